@@ -1,0 +1,196 @@
+//! Training pairs, validation initial states, and state CSV files.
+
+use std::io::Write;
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::compute::Compute;
+use crate::error::{ensure_finite, Error, Result};
+use crate::integrate::Integrator;
+use crate::report::AtomicFile;
+use crate::sampling::SampleSet;
+use crate::system::System;
+use crate::trajectory::Trajectories;
+
+/// Training pairs `(x_n, F(x_n))`, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pairs {
+    pub dim: usize,
+    pub x: Vec<f64>,
+    pub fx: Vec<f64>,
+}
+
+impl Pairs {
+    /// Number of pairs.
+    pub fn len(&self) -> usize {
+        self.x.len() / self.dim
+    }
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+}
+
+/// Steps every sample one `dt` through the true dynamics.
+pub fn training_pairs(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    integrator: &Integrator,
+    samples: &SampleSet,
+) -> Result<Pairs> {
+    let fx = compute.flow_map(sys, integrator, &samples.states)?;
+    Ok(Pairs {
+        dim: sys.dim(),
+        x: samples.states.clone(),
+        fx,
+    })
+}
+
+/// Consecutive pairs of trajectories, as classic (trajectory-data) EDMD uses.
+pub fn trajectory_pairs(traj: &Trajectories) -> Pairs {
+    let (x, fx) = traj.pairs();
+    Pairs {
+        dim: traj.dim(),
+        x,
+        fx,
+    }
+}
+
+/// Most box draws per requested state before giving up (the cable region is ~5.5 % of its box).
+const MAX_DRAWS_PER_STATE: u64 = 100_000;
+
+/// `n` states drawn uniformly in the energy region (box rejection sampling, ChaCha8 seeded).
+pub fn random_region_states(sys: &dyn System, n: usize, seed: u64) -> Result<Vec<f64>> {
+    if n == 0 {
+        return Err(Error::invalid(
+            "number of validation trajectories",
+            n,
+            "at least 1",
+        ));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let d = sys.dim();
+    let mut out = Vec::with_capacity(n * d);
+    let mut x = vec![0.0; d];
+    let mut draws = 0u64;
+    while out.len() < n * d {
+        draws += 1;
+        if draws > MAX_DRAWS_PER_STATE * n as u64 {
+            return Err(Error::EmptySampleSet(format!(
+                "{draws} uniform draws found only {} states in the {} region",
+                out.len() / d,
+                sys.name()
+            )));
+        }
+        for (v, b) in x.iter_mut().zip(sys.bounds()) {
+            *v = b.lo + b.width() * rng.random::<f64>();
+        }
+        if sys.energy(&x) <= sys.h_max() {
+            out.extend_from_slice(&x);
+        }
+    }
+    Ok(out)
+}
+
+/// Reads states from a CSV file whose header is exactly the system's state names.
+pub fn read_states_csv(path: &Path, names: &[&str]) -> Result<Vec<f64>> {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let csv_err = |line: u64, message: String| Error::Csv {
+        path: path.to_path_buf(),
+        line,
+        message,
+    };
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .comment(Some(b'#'))
+        .from_reader(file);
+    let header = reader
+        .headers()
+        .map_err(|e| csv_err(1, e.to_string()))?
+        .clone();
+    let got: Vec<&str> = header.iter().collect();
+    if got != names {
+        return Err(csv_err(
+            1,
+            format!(
+                "header is `{}`, expected `{}`",
+                got.join(","),
+                names.join(",")
+            ),
+        ));
+    }
+    let mut out = Vec::new();
+    for record in reader.records() {
+        let record = record.map_err(|e| {
+            let line = e.position().map_or(0, |p| p.line());
+            csv_err(line, e.to_string())
+        })?;
+        let line = record.position().map_or(0, |p| p.line());
+        if record.len() != names.len() {
+            return Err(csv_err(
+                line,
+                format!("{} fields, expected {}", record.len(), names.len()),
+            ));
+        }
+        for (field, name) in record.iter().zip(names) {
+            let v: f64 = field
+                .parse()
+                .map_err(|_| csv_err(line, format!("`{field}` is not a number ({name})")))?;
+            if !v.is_finite() {
+                return Err(csv_err(line, format!("{name} = {field} is not finite")));
+            }
+            out.push(v);
+        }
+    }
+    if out.is_empty() {
+        return Err(csv_err(1, "no states (only a header)".into()));
+    }
+    Ok(out)
+}
+
+/// Writes row-major states under a header of state names, atomically.
+pub fn write_states_csv(path: &Path, names: &[&str], states: &[f64]) -> Result<()> {
+    ensure_finite(states, || "states to write".into())?;
+    let mut file = AtomicFile::create(path)?;
+    let res = (|| -> std::io::Result<()> {
+        let w = file.writer();
+        writeln!(w, "{}", names.join(","))?;
+        for x in states.chunks_exact(names.len()) {
+            write_row(w, x)?;
+        }
+        Ok(())
+    })();
+    res.map_err(|e| Error::io(path, e))?;
+    file.commit()
+}
+
+/// Writes trajectories as `traj,step,<names>` rows, atomically.
+pub fn write_trajectories_csv(path: &Path, names: &[&str], traj: &Trajectories) -> Result<()> {
+    let mut file = AtomicFile::create(path)?;
+    let res = (|| -> std::io::Result<()> {
+        let w = file.writer();
+        writeln!(w, "traj,step,{}", names.join(","))?;
+        for k in 0..traj.n_traj() {
+            for t in 0..traj.n_states() {
+                write!(w, "{k},{t},")?;
+                write_row(w, traj.state(k, t))?;
+            }
+        }
+        Ok(())
+    })();
+    res.map_err(|e| Error::io(path, e))?;
+    file.commit()
+}
+
+/// One CSV row of shortest round-trip f64 representations.
+fn write_row(w: &mut impl Write, x: &[f64]) -> std::io::Result<()> {
+    for (i, v) in x.iter().enumerate() {
+        if i > 0 {
+            w.write_all(b",")?;
+        }
+        write!(w, "{v:?}")?;
+    }
+    w.write_all(b"\n")
+}

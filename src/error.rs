@@ -1,0 +1,83 @@
+//! The crate's one error type.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in bkde, with the offending value where there is one.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A configuration value outside its valid range.
+    #[error("invalid value for `{name}`: {value} (expected {expected})")]
+    InvalidParameter {
+        name: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+    /// A system name that is not registered.
+    #[error("unknown system `{0}` (known: pendulum, cable3)")]
+    UnknownSystem(String),
+    /// A computation was asked to work on no data.
+    #[error("empty sample set: {0}")]
+    EmptySampleSet(String),
+    /// A NaN or infinity appeared where only finite numbers make sense.
+    #[error("non-finite value in {context}")]
+    NonFinite { context: String },
+    /// A malformed CSV file, with the line it went wrong on.
+    #[error("{}: line {line}: {message}", path.display())]
+    Csv {
+        path: PathBuf,
+        line: u64,
+        message: String,
+    },
+    /// Shapes that do not fit together.
+    #[error("dimension mismatch: {0}")]
+    Dimension(String),
+    /// A decomposition that did not converge or a singular problem.
+    #[error("linear algebra: {0}")]
+    LinearAlgebra(String),
+    /// A file-system failure, with the path it concerned.
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A JSON (de)serialisation failure.
+    #[error("JSON: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+/// `Result` with [`Error`].
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    /// Shorthand for [`Error::InvalidParameter`].
+    pub fn invalid(
+        name: &'static str,
+        value: impl std::fmt::Display,
+        expected: &'static str,
+    ) -> Self {
+        Error::InvalidParameter {
+            name,
+            value: value.to_string(),
+            expected,
+        }
+    }
+
+    /// Shorthand for [`Error::Io`].
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}
+
+/// Fails with [`Error::NonFinite`] if any value of `values` is NaN or infinite.
+pub fn ensure_finite(values: &[f64], context: impl FnOnce() -> String) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Error::NonFinite {
+            context: format!("{} (element {i}: {})", context(), values[i]),
+        }),
+    }
+}

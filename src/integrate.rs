@@ -1,0 +1,356 @@
+//! Fixed-step explicit Runge–Kutta integration with switch (event) location, the flow map
+//! `F(x) = x(dt)` and trajectories, parallel over states (rayon), f64 throughout.
+//!
+//! # Switched right-hand sides
+//!
+//! The three-cable system's right-hand side changes form when a cable goes taut or slack
+//! (`s_i(x) = dL_i = 0`). Its derivative jumps there, and a step that straddles the switch
+//! loses RK4's order: the error per switch falls only like `h^2`. Every step here is
+//! therefore taken in a *frozen* mode (the mode at the step's start, see
+//! [`System::mode`]); when the mode at the end of a trial step differs, the earliest
+//! switching time `τ` is found by Illinois regula falsi on `τ ↦ s_i(Φ_τ(x))` (`Φ_τ` one RK
+//! step of size `τ` in the frozen mode), the state is advanced to just past `τ` and the
+//! step restarts there in the new mode. The one-step error then stays at the order of the
+//! smooth RK4 error. Grazing contacts that cross and recross within one substep are not
+//! seen, as with any sign-based event detection.
+
+use rayon::prelude::*;
+
+use crate::error::{ensure_finite, Error, Result};
+use crate::system::{mode_from_values, Mode, System};
+use crate::trajectory::Trajectories;
+
+/// An explicit Runge–Kutta method as a Butcher tableau `(c, A, b)`, `A` strictly lower triangular.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExplicitTableau<const S: usize> {
+    pub a: [[f64; S]; S],
+    pub b: [f64; S],
+    pub c: [f64; S],
+    /// Classical order of the method.
+    pub order: usize,
+}
+
+/// The classical fourth-order Runge–Kutta method (Kutta 1901; Hairer, Nørsett & Wanner,
+/// *Solving Ordinary Differential Equations I*, Table 1.2 of §II.1).
+pub const RK4: ExplicitTableau<4> = ExplicitTableau {
+    a: [
+        [0.0, 0.0, 0.0, 0.0],
+        [0.5, 0.0, 0.0, 0.0],
+        [0.0, 0.5, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+    ],
+    b: [1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0],
+    c: [0.0, 0.5, 0.5, 1.0],
+    order: 4,
+};
+
+const STAGES: usize = 4;
+/// Most switches located within one substep before the rest is stepped without location.
+const MAX_EVENTS_PER_SUBSTEP: usize = 16;
+/// Most regula-falsi iterations per located switch.
+const MAX_ROOT_ITERATIONS: usize = 64;
+/// Switching times are located to this fraction of the substep: the state error this
+/// leaves, `~ k |v| (δτ)^2`, is far below RK4's own one-step error.
+const ROOT_TIME_TOL: f64 = 1e-10;
+
+/// Scratch memory for one integrating thread.
+#[derive(Debug, Clone)]
+pub struct Workspace {
+    k: Vec<f64>,
+    stage: Vec<f64>,
+    trial: Vec<f64>,
+    probe: Vec<f64>,
+    event: Vec<f64>,
+    s_start: Vec<f64>,
+    s_end: Vec<f64>,
+    s_probe: Vec<f64>,
+}
+
+impl Workspace {
+    /// Scratch for system `sys`.
+    pub fn new<S: System + ?Sized>(sys: &S) -> Self {
+        let (d, n) = (sys.dim(), sys.n_switches());
+        Self {
+            k: vec![0.0; STAGES * d],
+            stage: vec![0.0; d],
+            trial: vec![0.0; d],
+            probe: vec![0.0; d],
+            event: vec![0.0; d],
+            s_start: vec![0.0; n],
+            s_end: vec![0.0; n],
+            s_probe: vec![0.0; n],
+        }
+    }
+}
+
+/// One RK step of size `h` from `x` in the frozen `mode`, into `out`.
+#[inline]
+fn rk_step<S: System + ?Sized>(
+    sys: &S,
+    x: &[f64],
+    mode: Mode,
+    h: f64,
+    out: &mut [f64],
+    k: &mut [f64],
+    stage: &mut [f64],
+) {
+    let d = x.len();
+    let t = &RK4;
+    for i in 0..STAGES {
+        stage.copy_from_slice(x);
+        for j in 0..i {
+            let a = t.a[i][j];
+            if a != 0.0 {
+                let kj = &k[j * d..(j + 1) * d];
+                for (s, &kv) in stage.iter_mut().zip(kj) {
+                    *s += h * a * kv;
+                }
+            }
+        }
+        sys.rhs(stage, mode, &mut k[i * d..(i + 1) * d]);
+    }
+    out.copy_from_slice(x);
+    for (i, &b) in t.b.iter().enumerate() {
+        let ki = &k[i * d..(i + 1) * d];
+        for (o, &kv) in out.iter_mut().zip(ki) {
+            *o += h * b * kv;
+        }
+    }
+}
+
+/// A fixed-step RK4 integrator: `substeps` equal steps per `dt`, with switch location.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Integrator {
+    substeps: usize,
+    locate_switches: bool,
+}
+
+impl Integrator {
+    /// `substeps >= 1` RK4 steps per time step, switches located.
+    pub fn new(substeps: usize) -> Result<Self> {
+        if substeps == 0 || substeps > 1_000_000 {
+            return Err(Error::invalid("substeps", substeps, "1 to 1000000"));
+        }
+        Ok(Self {
+            substeps,
+            locate_switches: true,
+        })
+    }
+
+    /// The system's default number of substeps.
+    pub fn for_system<S: System + ?Sized>(sys: &S) -> Self {
+        Self {
+            substeps: sys.default_substeps(),
+            locate_switches: true,
+        }
+    }
+
+    /// The same integrator with switch location turned on or off (off: plain RK4 in the
+    /// mode of each step's start, kept for comparison).
+    pub fn with_switch_location(mut self, on: bool) -> Self {
+        self.locate_switches = on;
+        self
+    }
+
+    /// RK4 steps per time step.
+    pub fn substeps(&self) -> usize {
+        self.substeps
+    }
+
+    /// Whether switches are located.
+    pub fn locates_switches(&self) -> bool {
+        self.locate_switches
+    }
+
+    /// Advances `x` in place by time `t` in `substeps` steps.
+    pub fn advance<S: System + ?Sized>(&self, sys: &S, x: &mut [f64], t: f64, ws: &mut Workspace) {
+        let h = t / self.substeps as f64;
+        for _ in 0..self.substeps {
+            self.substep(sys, x, h, ws);
+        }
+    }
+
+    fn substep<S: System + ?Sized>(&self, sys: &S, x: &mut [f64], h: f64, ws: &mut Workspace) {
+        let Workspace {
+            k,
+            stage,
+            trial,
+            probe,
+            event,
+            s_start,
+            s_end,
+            s_probe,
+        } = ws;
+        let mut left = h;
+        let located = if sys.n_switches() == 0 || !self.locate_switches {
+            0
+        } else {
+            MAX_EVENTS_PER_SUBSTEP
+        };
+        for _ in 0..located {
+            let mode = sys.mode(x, s_start);
+            rk_step(sys, x, mode, left, trial, k, stage);
+            sys.switch_values(trial, s_end);
+            let end_mode = mode_from_values(s_end);
+            if end_mode == mode {
+                x.copy_from_slice(trial);
+                return;
+            }
+            // Earliest switch among those that changed; `event` holds the state there.
+            let mut best_tau = left;
+            let mut found = false;
+            for i in 0..sys.n_switches() {
+                let bit = 1 << i;
+                if (end_mode ^ mode) & bit == 0 {
+                    continue;
+                }
+                // Has switch i changed by the current best time?
+                let (end_value, end_state): (f64, &[f64]) = if found {
+                    sys.switch_values(event, s_probe);
+                    (s_probe[i], event)
+                } else {
+                    (s_end[i], trial)
+                };
+                if (end_value >= 0.0) == (mode & bit != 0) {
+                    continue;
+                }
+                probe.copy_from_slice(end_state);
+                let tau = locate_switch(
+                    sys,
+                    x,
+                    mode,
+                    i,
+                    (s_start[i], end_value, best_tau),
+                    probe,
+                    (k, stage, trial, s_probe),
+                );
+                best_tau = tau;
+                event.copy_from_slice(probe);
+                found = true;
+            }
+            if !found {
+                rk_step(sys, x, mode, left, trial, k, stage);
+                x.copy_from_slice(trial);
+                return;
+            }
+            x.copy_from_slice(event);
+            left -= best_tau;
+            if left <= ROOT_TIME_TOL * h {
+                return;
+            }
+        }
+        let mode = sys.mode(x, s_start);
+        rk_step(sys, x, mode, left, trial, k, stage);
+        x.copy_from_slice(trial);
+    }
+
+    /// The flow map `F(x) = x(dt)` of every state in `states` (row-major), in parallel.
+    pub fn flow_map<S: System + ?Sized>(&self, sys: &S, states: &[f64]) -> Result<Vec<f64>> {
+        let d = sys.dim();
+        check_states(states, d)?;
+        let mut out = states.to_vec();
+        let dt = sys.dt();
+        out.par_chunks_mut(d)
+            .for_each_init(|| Workspace::new(sys), |ws, x| self.advance(sys, x, dt, ws));
+        ensure_finite(&out, || {
+            format!("{} flow map output (the integration blew up)", sys.name())
+        })?;
+        Ok(out)
+    }
+
+    /// Trajectories of `steps` time steps from each initial state in `x0` (row-major).
+    pub fn trajectories<S: System + ?Sized>(
+        &self,
+        sys: &S,
+        x0: &[f64],
+        steps: usize,
+    ) -> Result<Trajectories> {
+        let d = sys.dim();
+        check_states(x0, d)?;
+        let n_traj = x0.len() / d;
+        let len = (steps + 1) * d;
+        let mut data = vec![0.0; n_traj * len];
+        let dt = sys.dt();
+        data.par_chunks_mut(len)
+            .zip(x0.par_chunks(d))
+            .for_each_init(
+                || Workspace::new(sys),
+                |ws, (traj, start)| {
+                    traj[..d].copy_from_slice(start);
+                    for t in 0..steps {
+                        let (done, rest) = traj.split_at_mut((t + 1) * d);
+                        let next = &mut rest[..d];
+                        next.copy_from_slice(&done[t * d..]);
+                        self.advance(sys, next, dt, ws);
+                    }
+                },
+            );
+        ensure_finite(&data, || {
+            format!("{} trajectories (the integration blew up)", sys.name())
+        })?;
+        Trajectories::from_vec(n_traj, steps + 1, d, data)
+    }
+}
+
+/// Finds the time in `(0, t_hi]` at which switch `i` changes sign along one frozen-mode RK
+/// step from `x`, by Illinois regula falsi. `values = (s_i(x), s_i at t_hi, t_hi)`;
+/// `hi_state` enters as the state at `t_hi` and leaves as the state at the returned time,
+/// which is on the new side of the switch (so the next step starts in the new mode).
+fn locate_switch<S: System + ?Sized>(
+    sys: &S,
+    x: &[f64],
+    mode: Mode,
+    i: usize,
+    values: (f64, f64, f64),
+    hi_state: &mut [f64],
+    scratch: (&mut [f64], &mut [f64], &mut [f64], &mut [f64]),
+) -> f64 {
+    let (k, stage, tmp, s) = scratch;
+    let (fa0, fb0, t_hi) = values;
+    let old_side = mode & (1 << i) != 0;
+    let (mut a, mut fa, mut b, mut fb) = (0.0, fa0, t_hi, fb0);
+    let mut retained = 0i8;
+    let tol = ROOT_TIME_TOL * t_hi;
+    for _ in 0..MAX_ROOT_ITERATIONS {
+        if b - a <= tol {
+            break;
+        }
+        let mut c = b - fb * (b - a) / (fb - fa);
+        if !(c > a && c < b) {
+            c = 0.5 * (a + b);
+        }
+        rk_step(sys, x, mode, c, tmp, k, stage);
+        sys.switch_values(tmp, s);
+        let fc = s[i];
+        if (fc >= 0.0) == old_side {
+            a = c;
+            fa = fc;
+            if retained == -1 {
+                fb *= 0.5;
+            }
+            retained = -1;
+        } else {
+            b = c;
+            fb = fc;
+            hi_state.copy_from_slice(tmp);
+            if retained == 1 {
+                fa *= 0.5;
+            }
+            retained = 1;
+        }
+    }
+    b
+}
+
+fn check_states(states: &[f64], d: usize) -> Result<()> {
+    if states.is_empty() {
+        return Err(Error::EmptySampleSet("no states to integrate".into()));
+    }
+    if states.len() % d != 0 {
+        return Err(Error::Dimension(format!(
+            "{} values do not form states of dimension {d}",
+            states.len()
+        )));
+    }
+    ensure_finite(states, || "initial states".into())
+}

@@ -1,0 +1,378 @@
+//! The `bkde` command line: a thin layer over the library.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use bkde::data::{read_states_csv, write_states_csv, write_trajectories_csv};
+use bkde::edmd::{self, EdmdConfig, FitData, Validation};
+use bkde::eval::Rollout;
+use bkde::kde::KdeOptions;
+use bkde::progress::Progress;
+use bkde::sampling::{sample, SampleRequest};
+use bkde::{Compute, Cpu, Integrator, RbfWidth, SystemKind, SystemOptions};
+
+/// Koopman models of nonlinear systems from Quasi-Monte Carlo inner products (B-KDE).
+#[derive(Parser, Debug)]
+#[command(name = "bkde", version, about, long_about = None)]
+struct Cli {
+    /// Worker threads for the CPU path (default: all cores).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Draw Halton samples of a system's energy region and write them as CSV.
+    Sample(SampleArgs),
+    /// Integrate the true dynamics from initial states read from CSV.
+    Simulate(SimulateArgs),
+    /// Fit a Koopman matrix with a Gaussian RBF dictionary (EDMD / KDE) and validate it.
+    Edmd(EdmdArgs),
+}
+
+/// The system and its adjustable parameters.
+#[derive(Args, Debug)]
+struct SystemArgs {
+    /// Which system.
+    #[arg(long, value_enum)]
+    system: SystemKind,
+    /// Time step of the discrete map (default: pendulum 0.1, cable3 0.02).
+    #[arg(long)]
+    dt: Option<f64>,
+    /// Viscous damping coefficient b (default 0.3).
+    #[arg(long)]
+    damping: Option<f64>,
+    /// RK4 substeps per time step (default: pendulum 20, cable3 100).
+    #[arg(long)]
+    substeps: Option<usize>,
+}
+
+impl SystemArgs {
+    fn options(&self) -> SystemOptions {
+        SystemOptions {
+            dt: self.dt,
+            damping: self.damping,
+        }
+    }
+}
+
+/// How many Halton points to draw.
+#[derive(Args, Debug)]
+#[group(multiple = false)]
+struct CountArgs {
+    /// Number of raw Halton indices to draw (those in the energy region are kept).
+    #[arg(long)]
+    raw: Option<u64>,
+    /// Number of accepted samples to draw.
+    #[arg(long)]
+    accepted: Option<u64>,
+}
+
+impl CountArgs {
+    fn request(&self) -> Option<SampleRequest> {
+        self.raw
+            .map(SampleRequest::Raw)
+            .or(self.accepted.map(SampleRequest::Accepted))
+    }
+}
+
+#[derive(Args, Debug)]
+struct SampleArgs {
+    #[command(flatten)]
+    system: SystemArgs,
+    #[command(flatten)]
+    count: CountArgs,
+    /// First Halton index (index 0 is the corner of the box).
+    #[arg(long, default_value_t = 0)]
+    start: u64,
+    /// Output CSV (header = state names).
+    #[arg(long, short)]
+    output: PathBuf,
+}
+
+#[derive(Args, Debug)]
+struct SimulateArgs {
+    #[command(flatten)]
+    system: SystemArgs,
+    /// Initial states, CSV with a header of state names.
+    #[arg(long, short)]
+    input: PathBuf,
+    /// Number of time steps.
+    #[arg(long)]
+    steps: usize,
+    /// Output CSV: traj,step,<state names>.
+    #[arg(long, short)]
+    output: PathBuf,
+}
+
+#[derive(Args, Debug)]
+struct EdmdArgs {
+    #[command(flatten)]
+    system: SystemArgs,
+    #[command(flatten)]
+    count: CountArgs,
+    /// Number of Gaussian RBFs (centres: first Halton points of the energy region).
+    #[arg(long, default_value_t = 100)]
+    rbf: usize,
+    /// RBF width sigma in box-normalised units (overrides --rbf-width-factor).
+    #[arg(long)]
+    rbf_width: Option<f64>,
+    /// RBF width as a multiple of the mean centre spacing.
+    #[arg(long, default_value_t = bkde::observables::DEFAULT_WIDTH_FACTOR)]
+    rbf_width_factor: f64,
+    /// Relative eigenvalue cut-off of R^+, in [0, 1).
+    #[arg(long, default_value_t = bkde::kde::DEFAULT_RCOND)]
+    rcond: f64,
+    /// Fit on QMC pairs (KDE with RBFs) or on trajectory pairs (classic EDMD).
+    #[arg(long, value_enum, default_value_t = FitData::Qmc)]
+    fit_data: FitData,
+    /// Validation initial states, CSV with a header of state names (replaces the seeded draw).
+    #[arg(long)]
+    val_states: Option<PathBuf>,
+    /// Number of seeded validation trajectories (default: pendulum 259, cable3 191).
+    #[arg(long, conflicts_with = "val_states")]
+    n_val: Option<usize>,
+    /// Seed of the validation initial states.
+    #[arg(long, default_value_t = edmd::DEFAULT_VALIDATION_SEED)]
+    seed: u64,
+    /// Steps per validation trajectory (default: pendulum 101, cable3 200).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Run directory to write (metrics.json, A.npy, CSVs).
+    #[arg(long)]
+    output_dir: PathBuf,
+}
+
+/// Draws the library's progress with indicatif; hidden when stderr is not a terminal.
+struct Bars {
+    current: Mutex<Option<(ProgressBar, Instant)>>,
+}
+
+impl Bars {
+    fn new() -> Self {
+        Self {
+            current: Mutex::new(None),
+        }
+    }
+}
+
+impl Progress for Bars {
+    fn begin(&self, phase: &str, total: Option<u64>) {
+        let bar = match total {
+            Some(n) => ProgressBar::new(n).with_style(
+                ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} ({elapsed})")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            ),
+            None => ProgressBar::new_spinner().with_style(
+                ProgressStyle::with_template("{spinner} {msg:40} ({elapsed})")
+                    .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+            ),
+        };
+        bar.set_message(phase.to_string());
+        bar.enable_steady_tick(std::time::Duration::from_millis(120));
+        if let Ok(mut cur) = self.current.lock() {
+            *cur = Some((bar, Instant::now()));
+        }
+    }
+    fn advance(&self, done: u64) {
+        if let Ok(cur) = self.current.lock() {
+            if let Some((bar, _)) = cur.as_ref() {
+                bar.set_position(done);
+            }
+        }
+    }
+    fn finish(&self) {
+        if let Ok(mut cur) = self.current.lock() {
+            if let Some((bar, t)) = cur.take() {
+                bar.finish_and_clear();
+                log::info!(
+                    "{} done in {:.2} s",
+                    bar.message(),
+                    t.elapsed().as_secs_f64()
+                );
+            }
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn"))
+        .format_timestamp(None)
+        .init();
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    if let Some(n) = cli.threads {
+        anyhow::ensure!(n >= 1, "--threads must be at least 1");
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .context("setting up the thread pool")?;
+    }
+    match cli.command {
+        Command::Sample(a) => cmd_sample(a),
+        Command::Simulate(a) => cmd_simulate(a),
+        Command::Edmd(a) => cmd_edmd(a),
+    }
+}
+
+fn integrator(args: &SystemArgs, sys: &dyn bkde::System) -> Result<Integrator> {
+    Ok(match args.substeps {
+        Some(n) => Integrator::new(n)?,
+        None => Integrator::for_system(sys),
+    })
+}
+
+fn cmd_sample(a: SampleArgs) -> Result<()> {
+    let sys = a.system.system.build(a.system.options())?;
+    let request = a
+        .count
+        .request()
+        .context("give the number of points with --raw N or --accepted N")?;
+    let bars = Bars::new();
+    let total = match request {
+        SampleRequest::Raw(n) => Some(n),
+        SampleRequest::Accepted(_) => None,
+    };
+    bars.begin("sampling", total);
+    let set = sample(&Cpu, sys.as_ref(), request, a.start, &|d| bars.advance(d))?;
+    bars.finish();
+    write_states_csv(&a.output, sys.state_names(), &set.states)
+        .with_context(|| format!("writing {}", a.output.display()))?;
+    println!(
+        "{} samples accepted of {} raw Halton points (indices {}..{}, {:.2} %) -> {}",
+        set.len(),
+        set.raw_count,
+        set.start,
+        set.start + set.raw_count,
+        100.0 * set.acceptance(),
+        a.output.display()
+    );
+    Ok(())
+}
+
+fn cmd_simulate(a: SimulateArgs) -> Result<()> {
+    let sys = a.system.system.build(a.system.options())?;
+    let integ = integrator(&a.system, sys.as_ref())?;
+    let x0 = read_states_csv(&a.input, sys.state_names())?;
+    let t = Instant::now();
+    let traj = Cpu.trajectories(sys.as_ref(), &integ, &x0, a.steps)?;
+    write_trajectories_csv(&a.output, sys.state_names(), &traj)
+        .with_context(|| format!("writing {}", a.output.display()))?;
+    println!(
+        "{} trajectories x {} steps of {} (dt {}, {} RK4 substeps) in {:.3} s -> {}",
+        traj.n_traj(),
+        a.steps,
+        sys.name(),
+        sys.dt(),
+        integ.substeps(),
+        t.elapsed().as_secs_f64(),
+        a.output.display()
+    );
+    Ok(())
+}
+
+fn cmd_edmd(a: EdmdArgs) -> Result<()> {
+    let kind = a.system.system;
+    let mut config = EdmdConfig::new(kind);
+    config.system_options = a.system.options();
+    config.substeps = a.system.substeps;
+    if let Some(r) = a.count.request() {
+        config.samples = r;
+    }
+    config.rbf_count = a.rbf;
+    config.rbf_width = match a.rbf_width {
+        Some(s) => RbfWidth::Absolute(s),
+        None => RbfWidth::Spacing(a.rbf_width_factor),
+    };
+    config.kde = KdeOptions { rcond: a.rcond };
+    config.fit_data = a.fit_data;
+    config.steps = a.steps;
+    config.validation = match &a.val_states {
+        Some(path) => {
+            let names = kind.build(config.system_options)?.state_names();
+            let states = read_states_csv(path, names)?;
+            let count = states.len() / names.len();
+            Validation::States { states, count }
+        }
+        None => Validation::Seeded {
+            count: a.n_val.unwrap_or(kind.validation_shape().0),
+            seed: a.seed,
+        },
+    };
+    let bars = Bars::new();
+    let t = Instant::now();
+    let run = edmd::run(&config, &Cpu, &bars)?;
+    let dir = bkde::report::write_edmd(&run, &a.output_dir)?;
+    print_edmd_summary(&run, t.elapsed().as_secs_f64());
+    println!("wrote {}", dir.display());
+    Ok(())
+}
+
+/// Steps shown in summary tables.
+const SUMMARY_STEPS: [usize; 4] = [1, 10, 50, 100];
+
+fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
+    let d = &run.model.diagnostics;
+    println!(
+        "bkde edmd: {} | {} samples ({} raw) | {} observables ({} RBFs, sigma {:.4}) | {}",
+        run.config.system,
+        run.n_samples,
+        run.raw_count,
+        d.n_observables,
+        run.dictionary.count(),
+        run.dictionary.sigma(),
+        run.device
+    );
+    println!(
+        "R: cond {:.3e}, rank {} of {} kept at rcond {:e} | A: spectral radius {:.6}",
+        d.cond_r, d.rank, d.n_observables, d.rcond, d.spectral_radius
+    );
+    let steps: Vec<usize> = SUMMARY_STEPS
+        .iter()
+        .copied()
+        .filter(|&s| s < run.validation.n_states())
+        .collect();
+    print!("{:<10} {:>5}", "MAE", "step");
+    for n in &run.state_names {
+        print!(" {n:>11}");
+    }
+    println!();
+    for (rollout, stats) in &run.mae {
+        for (j, &s) in steps.iter().enumerate() {
+            let label = if j == 0 { rollout.key() } else { "" };
+            print!("{label:<10} {s:>5}");
+            for v in &stats.mean[s] {
+                print!(" {v:>11.3e}");
+            }
+            println!();
+        }
+        if *rollout == Rollout::Linear && stats.mean.iter().flatten().any(|v| !v.is_finite()) {
+            log::warn!(
+                "the pure linear rollout diverged (spectral radius {:.4})",
+                d.spectral_radius
+            );
+        }
+    }
+    let t = &run.timings;
+    println!(
+        "time: sample {:.2} s, flow {:.2} s, gram {:.2} s, solve {:.2} s, validate {:.2} s, total {:.2} s",
+        t.sample_s, t.flow_s, t.gram_s, t.solve_s, t.validate_s, seconds
+    );
+}

@@ -1,0 +1,173 @@
+//! Quasi-Monte Carlo sample sets: Halton points scaled to a system's box and kept where
+//! `H(x) <= H_max` (paper §III, Fig. 1).
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::compute::Compute;
+use crate::error::{Error, Result};
+use crate::qmc::{Halton, MAX_INDEX};
+use crate::system::System;
+
+/// Halton indices processed per block when streaming.
+pub const BLOCK: u64 = 1 << 18;
+
+/// How many points to draw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SampleRequest {
+    /// Exactly this many raw Halton indices; keep those in the region.
+    Raw(u64),
+    /// Draw raw indices until this many lie in the region.
+    Accepted(u64),
+}
+
+impl SampleRequest {
+    fn check(self) -> Result<Self> {
+        match self {
+            Self::Raw(0) | Self::Accepted(0) => Err(Error::EmptySampleSet(
+                "a sample count of 0 was requested (expected at least 1)".into(),
+            )),
+            Self::Raw(n) | Self::Accepted(n) if n >= MAX_INDEX => {
+                Err(Error::invalid("sample count", n, "below 2^53"))
+            }
+            r => Ok(r),
+        }
+    }
+}
+
+/// Accepted points of one contiguous block of Halton indices, in index order.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SampleBlock {
+    /// Accepted states, row-major.
+    pub states: Vec<f64>,
+    /// Their Halton indices.
+    pub indices: Vec<u64>,
+}
+
+/// An energy-bounded QMC sample set.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleSet {
+    /// State dimension.
+    pub dim: usize,
+    /// Accepted states, row-major.
+    pub states: Vec<f64>,
+    /// Halton index of each accepted state.
+    pub indices: Vec<u64>,
+    /// First Halton index drawn.
+    pub start: u64,
+    /// Raw indices drawn (`start .. start + raw_count`).
+    pub raw_count: u64,
+}
+
+impl SampleSet {
+    /// Number of accepted states.
+    pub fn len(&self) -> usize {
+        self.indices.len()
+    }
+    /// Whether no state was accepted.
+    pub fn is_empty(&self) -> bool {
+        self.indices.is_empty()
+    }
+    /// Fraction of raw points accepted.
+    pub fn acceptance(&self) -> f64 {
+        self.len() as f64 / self.raw_count as f64
+    }
+}
+
+/// The CPU reference of one block: points `start .. start + count`, scaled to the box
+/// (`x_j = lo_j + (hi_j - lo_j) u_j`), filtered by `H(x) <= H_max` in f64.
+pub fn sample_block_cpu<S: System + ?Sized>(
+    sys: &S,
+    start: u64,
+    count: u64,
+) -> Result<SampleBlock> {
+    let d = sys.dim();
+    let halton = Halton::new(d)?;
+    let n = usize::try_from(count)
+        .map_err(|_| Error::invalid("block size", count, "fits in memory"))?;
+    let mut pts = halton.points(start, n)?;
+    let bounds = sys.bounds();
+    let h_max = sys.h_max();
+    let keep: Vec<bool> = pts
+        .par_chunks_mut(d)
+        .map(|p| {
+            for (v, b) in p.iter_mut().zip(bounds) {
+                *v = b.lo + b.width() * *v;
+            }
+            sys.energy(p) <= h_max
+        })
+        .collect();
+    let kept = keep.iter().filter(|&&k| k).count();
+    let mut block = SampleBlock {
+        states: Vec::with_capacity(kept * d),
+        indices: Vec::with_capacity(kept),
+    };
+    for (i, (p, _)) in pts
+        .chunks_exact(d)
+        .zip(&keep)
+        .enumerate()
+        .filter(|(_, (_, &k))| k)
+    {
+        block.states.extend_from_slice(p);
+        block.indices.push(start + i as u64);
+    }
+    Ok(block)
+}
+
+/// Draws a sample set from Halton index `start` on, streaming blocks of [`BLOCK`] indices
+/// through `compute`. `progress` is called with the raw indices drawn so far.
+pub fn sample(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    request: SampleRequest,
+    start: u64,
+    progress: &dyn Fn(u64),
+) -> Result<SampleSet> {
+    let request = request.check()?;
+    let d = sys.dim();
+    let mut set = SampleSet {
+        dim: d,
+        states: Vec::new(),
+        indices: Vec::new(),
+        start,
+        raw_count: 0,
+    };
+    let (limit, target) = match request {
+        Request::Raw(n) => (n, u64::MAX),
+        Request::Accepted(n) => (MAX_INDEX - start.min(MAX_INDEX), n),
+    };
+    let mut drawn = 0u64;
+    while drawn < limit && (set.len() as u64) < target {
+        let count = BLOCK.min(limit - drawn);
+        let block = compute.sample_block(sys, start + drawn, count)?;
+        set.states.extend_from_slice(&block.states);
+        set.indices.extend_from_slice(&block.indices);
+        drawn += count;
+        progress(drawn);
+        if set.is_empty() && drawn >= 1 << 32 && matches!(request, Request::Accepted(_)) {
+            return Err(Error::EmptySampleSet(format!(
+                "no point of the first {drawn} Halton indices lies in the {} region",
+                sys.name()
+            )));
+        }
+    }
+    set.raw_count = drawn;
+    if let Request::Accepted(n) = request {
+        let n = n as usize;
+        if set.len() > n {
+            set.indices.truncate(n);
+            set.states.truncate(n * d);
+        }
+        set.raw_count = set.indices.last().map_or(drawn, |&i| i + 1 - start);
+    }
+    if set.is_empty() {
+        return Err(Error::EmptySampleSet(format!(
+            "none of the {drawn} raw Halton points lies in the {} energy region",
+            sys.name()
+        )));
+    }
+    Ok(set)
+}
+
+use SampleRequest as Request;

@@ -1,0 +1,147 @@
+//! The three-cable suspended point mass of paper §V-B.
+
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::{check_damping, check_dt, Interval, Mode, System, GRAVITY};
+use crate::error::Result;
+
+/// Cable stiffness `k`, N/m.
+pub const STIFFNESS: f64 = 2000.0;
+/// Unstretched cable length `L0`, m.
+pub const REST_LENGTH: f64 = 1.0;
+/// Radius of the pivot circle in the plane `z = 0`, m.
+pub const PIVOT_RADIUS: f64 = 0.5;
+/// Pivot angles of cables A, B, C, degrees.
+pub const PIVOT_ANGLES_DEG: [f64; 3] = [90.0, 210.0, 330.0];
+/// Speed bound of the box: `sqrt(2 g |z_min|)`, rounded outward.
+const SPEED_MAX: f64 = 4.27;
+
+/// Adjustable three-cable parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Cable3Params {
+    /// Viscous damping `b` (the paper gives none; we use 0.3).
+    pub damping: f64,
+    /// Time step of the discrete map (paper: 0.02).
+    pub dt: f64,
+}
+
+impl Default for Cable3Params {
+    fn default() -> Self {
+        Self {
+            damping: 0.3,
+            dt: 0.02,
+        }
+    }
+}
+
+/// Point mass `m = 1` on three Hooke cables that only pull (`k dL_i` when `dL_i >= 0`,
+/// slack otherwise), gravity `-g e_z`, damping `-b v`.
+///
+/// `H = |v|^2/2 + g z + Σ_i (k/2) max(dL_i, 0)^2`, `H_max = 0` (rest at the origin, all
+/// cables slack). Switching functions `s_i = dL_i = |P - P_i| - L0`.
+#[derive(Debug, Clone)]
+pub struct Cable3 {
+    params: Cable3Params,
+    pivots: [[f64; 2]; 3],
+    bounds: [Interval; 6],
+}
+
+impl Cable3 {
+    pub fn new(params: Cable3Params) -> Result<Self> {
+        check_dt(params.dt)?;
+        check_damping(params.damping)?;
+        let pivots = PIVOT_ANGLES_DEG.map(|a: f64| {
+            let r = a.to_radians();
+            [PIVOT_RADIUS * r.cos(), PIVOT_RADIUS * r.sin()]
+        });
+        let v = Interval::new(-SPEED_MAX, SPEED_MAX);
+        Ok(Self {
+            params,
+            pivots,
+            bounds: [
+                Interval::new(-0.595, 0.595),
+                Interval::new(-0.528, 0.671),
+                Interval::new(-0.93, 0.0),
+                v,
+                v,
+                v,
+            ],
+        })
+    }
+
+    /// Pivot positions `(x, y)` in the plane `z = 0`.
+    pub fn pivots(&self) -> &[[f64; 2]; 3] {
+        &self.pivots
+    }
+
+    /// Offset from pivot `i` to the mass and its length.
+    #[inline]
+    fn offset(&self, x: &[f64], i: usize) -> ([f64; 3], f64) {
+        let d = [x[0] - self.pivots[i][0], x[1] - self.pivots[i][1], x[2]];
+        let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        (d, len)
+    }
+}
+
+impl System for Cable3 {
+    fn name(&self) -> &'static str {
+        "cable3"
+    }
+    fn state_names(&self) -> &'static [&'static str] {
+        &["x", "y", "z", "vx", "vy", "vz"]
+    }
+    fn dt(&self) -> f64 {
+        self.params.dt
+    }
+    fn default_substeps(&self) -> usize {
+        // Max one-step error ~1e-9 against a 2000-substep reference (README, integrator).
+        100
+    }
+    fn h_max(&self) -> f64 {
+        0.0
+    }
+    fn bounds(&self) -> &[Interval] {
+        &self.bounds
+    }
+    fn energy(&self, x: &[f64]) -> f64 {
+        let kinetic = 0.5 * (x[3] * x[3] + x[4] * x[4] + x[5] * x[5]);
+        let elastic: f64 = (0..3)
+            .map(|i| {
+                let stretch = (self.offset(x, i).1 - REST_LENGTH).max(0.0);
+                0.5 * STIFFNESS * stretch * stretch
+            })
+            .sum();
+        kinetic + GRAVITY * x[2] + elastic
+    }
+    fn n_switches(&self) -> usize {
+        3
+    }
+    fn switch_values(&self, x: &[f64], out: &mut [f64]) {
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = self.offset(x, i).1 - REST_LENGTH;
+        }
+    }
+    #[inline]
+    fn rhs(&self, x: &[f64], mode: Mode, dx: &mut [f64]) {
+        let b = self.params.damping;
+        let mut acc = [-b * x[3], -b * x[4], -GRAVITY - b * x[5]];
+        for i in 0..3 {
+            if mode & (1 << i) != 0 {
+                let (d, len) = self.offset(x, i);
+                // Tension k dL along the unit vector towards the pivot.
+                let f = -STIFFNESS * (len - REST_LENGTH) / len;
+                acc[0] += f * d[0];
+                acc[1] += f * d[1];
+                acc[2] += f * d[2];
+            }
+        }
+        dx[..3].copy_from_slice(&x[3..6]);
+        dx[3..6].copy_from_slice(&acc);
+    }
+    fn params(&self) -> serde_json::Value {
+        json!({ "g": GRAVITY, "m": 1.0, "k": STIFFNESS, "L0": REST_LENGTH,
+                "pivot_radius": PIVOT_RADIUS, "pivot_angles_deg": PIVOT_ANGLES_DEG,
+                "b": self.params.damping, "dt": self.params.dt, "h_max": 0.0 })
+    }
+}

@@ -1,0 +1,197 @@
+//! Dynamical systems: data plus a right-hand side.
+//!
+//! A [`System`] is an autonomous ODE `ẋ = f(x)` with a state-space box, an energy `H`
+//! and a bound `H_max` (the sampling region is `{x in box : H(x) <= H_max}`), and a time
+//! step `dt` that defines the discrete map `x_{t+1} = F(x_t)`. Systems whose right-hand
+//! side switches across surfaces `s_i(x) = 0` (cables going slack) expose those surfaces so
+//! the integrator can locate the switch; the right-hand side is evaluated in a fixed *mode*
+//! (one bit per surface: set when `s_i >= 0`), which keeps every integration step smooth.
+//! Adding a system means implementing this trait; nothing in the pipeline changes.
+
+mod cable3;
+mod pendulum;
+
+pub use cable3::{Cable3, Cable3Params};
+pub use pendulum::{Pendulum, PendulumParams};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Standard gravity used by every model, m/s².
+pub const GRAVITY: f64 = 9.81;
+
+/// Switching mode: bit `i` is set when switching function `i` is non-negative.
+pub type Mode = u32;
+
+/// A closed interval `[lo, hi]` of one state coordinate.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Interval {
+    pub lo: f64,
+    pub hi: f64,
+}
+
+impl Interval {
+    pub const fn new(lo: f64, hi: f64) -> Self {
+        Self { lo, hi }
+    }
+
+    /// `hi - lo`.
+    pub fn width(&self) -> f64 {
+        self.hi - self.lo
+    }
+
+    /// Whether `v` lies in the interval.
+    pub fn contains(&self, v: f64) -> bool {
+        (self.lo..=self.hi).contains(&v)
+    }
+}
+
+/// An autonomous (possibly switched) dynamical system with an energy-bounded sampling region.
+pub trait System: Send + Sync + std::fmt::Debug {
+    /// Short identifier, as used on the command line (`pendulum`, `cable3`).
+    fn name(&self) -> &'static str;
+    /// Names of the state variables, in order; `dim()` is their number.
+    fn state_names(&self) -> &'static [&'static str];
+    /// State dimension `d`.
+    fn dim(&self) -> usize {
+        self.state_names().len()
+    }
+    /// Time step of the discrete map `F`.
+    fn dt(&self) -> f64;
+    /// Default number of RK4 substeps per `dt` (chosen from measured one-step errors).
+    fn default_substeps(&self) -> usize;
+    /// Energy bound of the sampling region.
+    fn h_max(&self) -> f64;
+    /// The state-space box, one interval per coordinate.
+    fn bounds(&self) -> &[Interval];
+    /// Energy `H(x)`.
+    fn energy(&self, x: &[f64]) -> f64;
+    /// Number of switching functions (0 for smooth systems).
+    fn n_switches(&self) -> usize {
+        0
+    }
+    /// Values of the switching functions `s_i(x)` into `out` (`out.len() == n_switches()`).
+    fn switch_values(&self, _x: &[f64], _out: &mut [f64]) {}
+    /// Right-hand side `f(x)` in the given switching `mode`, into `dx`.
+    fn rhs(&self, x: &[f64], mode: Mode, dx: &mut [f64]);
+    /// Model parameters, for reports.
+    fn params(&self) -> serde_json::Value;
+
+    /// Mode of state `x`: bit `i` set when `s_i(x) >= 0`. `scratch.len() >= n_switches()`.
+    fn mode(&self, x: &[f64], scratch: &mut [f64]) -> Mode {
+        let n = self.n_switches();
+        if n == 0 {
+            return 0;
+        }
+        self.switch_values(x, &mut scratch[..n]);
+        mode_from_values(&scratch[..n])
+    }
+
+    /// Whether `x` lies in the sampling region `{x in box : H(x) <= H_max}`.
+    fn in_region(&self, x: &[f64]) -> bool {
+        self.bounds().iter().zip(x).all(|(b, &v)| b.contains(v)) && self.energy(x) <= self.h_max()
+    }
+}
+
+/// The mode whose bit `i` is set exactly when `values[i] >= 0`.
+#[inline]
+pub fn mode_from_values(values: &[f64]) -> Mode {
+    values
+        .iter()
+        .enumerate()
+        .fold(0, |m, (i, &s)| if s >= 0.0 { m | (1 << i) } else { m })
+}
+
+/// The systems bkde ships with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SystemKind {
+    /// Damped pendulum (paper Eq. 16), state (theta, theta_dot).
+    Pendulum,
+    /// Three-cable suspended point mass (paper §V-B), state (x, y, z, vx, vy, vz).
+    Cable3,
+}
+
+impl std::str::FromStr for SystemKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "pendulum" => Ok(Self::Pendulum),
+            "cable3" => Ok(Self::Cable3),
+            other => Err(Error::UnknownSystem(other.to_string())),
+        }
+    }
+}
+
+impl std::fmt::Display for SystemKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Pendulum => "pendulum",
+            Self::Cable3 => "cable3",
+        })
+    }
+}
+
+/// Overrides of a system's adjustable parameters (those that leave the sampling region unchanged).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct SystemOptions {
+    /// Time step of the discrete map (default: the system's own).
+    pub dt: Option<f64>,
+    /// Viscous damping coefficient `b` (default 0.3).
+    pub damping: Option<f64>,
+}
+
+impl SystemKind {
+    /// Builds the system with the given overrides, validating them.
+    pub fn build(self, opts: SystemOptions) -> Result<Box<dyn System>> {
+        Ok(match self {
+            Self::Pendulum => {
+                let mut p = PendulumParams::default();
+                if let Some(dt) = opts.dt {
+                    p.dt = dt;
+                }
+                if let Some(b) = opts.damping {
+                    p.damping = b;
+                }
+                Box::new(Pendulum::new(p)?)
+            }
+            Self::Cable3 => {
+                let mut p = Cable3Params::default();
+                if let Some(dt) = opts.dt {
+                    p.dt = dt;
+                }
+                if let Some(b) = opts.damping {
+                    p.damping = b;
+                }
+                Box::new(Cable3::new(p)?)
+            }
+        })
+    }
+
+    /// Number of validation trajectories and steps per trajectory used by the paper.
+    pub fn validation_shape(self) -> (usize, usize) {
+        match self {
+            Self::Pendulum => (259, 101),
+            Self::Cable3 => (191, 200),
+        }
+    }
+}
+
+/// Checks a time step: finite and positive.
+pub(crate) fn check_dt(dt: f64) -> Result<()> {
+    if dt.is_finite() && dt > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::invalid("dt", dt, "a finite number > 0"))
+    }
+}
+
+/// Checks a damping coefficient: finite and non-negative.
+pub(crate) fn check_damping(b: f64) -> Result<()> {
+    if b.is_finite() && b >= 0.0 {
+        Ok(())
+    } else {
+        Err(Error::invalid("damping", b, "a finite number >= 0"))
+    }
+}

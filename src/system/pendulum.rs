@@ -1,0 +1,85 @@
+//! The damped pendulum of paper Eq. (16), `m = L = 1`.
+
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::{check_damping, check_dt, Interval, Mode, System, GRAVITY};
+use crate::error::Result;
+
+/// Largest angle of the sampling region: `H_max = H(3.1, 0)` (paper §III).
+pub const THETA_MAX: f64 = 3.1;
+
+/// Adjustable pendulum parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PendulumParams {
+    /// Viscous damping `b` (paper: 0.3; 0 gives the conservative pendulum of Fig. 1).
+    pub damping: f64,
+    /// Time step of the discrete map (paper: 0.1).
+    pub dt: f64,
+}
+
+impl Default for PendulumParams {
+    fn default() -> Self {
+        Self {
+            damping: 0.3,
+            dt: 0.1,
+        }
+    }
+}
+
+/// `θ'' = -g sin θ - b θ'`, `H = θ'^2/2 + g (1 - cos θ)`, `H_max = g (1 - cos 3.1)`,
+/// box `θ in [-3.1, 3.1]`, `θ' in [-sqrt(2 H_max), sqrt(2 H_max)]`.
+#[derive(Debug, Clone)]
+pub struct Pendulum {
+    params: PendulumParams,
+    h_max: f64,
+    bounds: [Interval; 2],
+}
+
+impl Pendulum {
+    pub fn new(params: PendulumParams) -> Result<Self> {
+        check_dt(params.dt)?;
+        check_damping(params.damping)?;
+        let h_max = GRAVITY * (1.0 - THETA_MAX.cos());
+        let w = (2.0 * h_max).sqrt();
+        Ok(Self {
+            params,
+            h_max,
+            bounds: [Interval::new(-THETA_MAX, THETA_MAX), Interval::new(-w, w)],
+        })
+    }
+}
+
+impl System for Pendulum {
+    fn name(&self) -> &'static str {
+        "pendulum"
+    }
+    fn state_names(&self) -> &'static [&'static str] {
+        &["theta", "theta_dot"]
+    }
+    fn dt(&self) -> f64 {
+        self.params.dt
+    }
+    fn default_substeps(&self) -> usize {
+        // Max one-step error ~1e-9 against a 2000-substep reference (README, integrator).
+        20
+    }
+    fn h_max(&self) -> f64 {
+        self.h_max
+    }
+    fn bounds(&self) -> &[Interval] {
+        &self.bounds
+    }
+    fn energy(&self, x: &[f64]) -> f64 {
+        0.5 * x[1] * x[1] + GRAVITY * (1.0 - x[0].cos())
+    }
+    #[inline]
+    fn rhs(&self, x: &[f64], _mode: Mode, dx: &mut [f64]) {
+        dx[0] = x[1];
+        dx[1] = -GRAVITY * x[0].sin() - self.params.damping * x[1];
+    }
+    fn params(&self) -> serde_json::Value {
+        json!({ "g": GRAVITY, "m": 1.0, "L": 1.0, "b": self.params.damping, "dt": self.params.dt,
+                "h_max": self.h_max, "theta_max": THETA_MAX })
+    }
+}
