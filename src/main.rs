@@ -45,10 +45,10 @@ struct SystemArgs {
     #[arg(long, value_enum)]
     system: SystemKind,
     /// Time step of the discrete map (default: pendulum 0.1, cable3 0.02).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     dt: Option<f64>,
     /// Viscous damping coefficient b (default 0.3).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     damping: Option<f64>,
     /// RK4 substeps per time step (default: pendulum 20, cable3 100).
     #[arg(long)]
@@ -123,13 +123,13 @@ struct EdmdArgs {
     #[arg(long, default_value_t = 100)]
     rbf: usize,
     /// RBF width sigma in box-normalised units (overrides --rbf-width-factor).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     rbf_width: Option<f64>,
     /// RBF width as a multiple of the mean centre spacing.
-    #[arg(long, default_value_t = bkde::observables::DEFAULT_WIDTH_FACTOR)]
+    #[arg(long, allow_hyphen_values = true, default_value_t = bkde::observables::DEFAULT_WIDTH_FACTOR)]
     rbf_width_factor: f64,
     /// Relative eigenvalue cut-off of R^+, in [0, 1).
-    #[arg(long, default_value_t = bkde::kde::DEFAULT_RCOND)]
+    #[arg(long, allow_hyphen_values = true, default_value_t = bkde::kde::DEFAULT_RCOND)]
     rcond: f64,
     /// Fit on QMC pairs (KDE with RBFs) or on trajectory pairs (classic EDMD).
     #[arg(long, value_enum, default_value_t = FitData::Qmc)]

@@ -1,0 +1,418 @@
+//! The `bkde` command line end to end: outputs, schemas, and clear errors on bad input.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn bkde(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_bkde"))
+        .args(args)
+        .output()
+        .expect("the bkde binary runs")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+#[test]
+fn sample_writes_the_accepted_points_and_prints_their_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("s.csv");
+    let o = bkde(&[
+        "sample",
+        "--system",
+        "pendulum",
+        "--raw",
+        "80000",
+        "--output",
+        p(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).starts_with("51558 samples accepted"),
+        "{}",
+        stdout(&o)
+    );
+    let text = std::fs::read_to_string(&out).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("theta,theta_dot"));
+    assert_eq!(lines.count(), 51_558);
+}
+
+#[test]
+fn simulate_writes_every_step_of_every_trajectory() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("x0.csv");
+    std::fs::write(
+        &input,
+        "x,y,z,vx,vy,vz\n0,0,-0.5,0,0,0\n0.1,0.05,-0.9,0.3,0,-1\n",
+    )
+    .unwrap();
+    let out = dir.path().join("traj.csv");
+    let o = bkde(&[
+        "simulate",
+        "--system",
+        "cable3",
+        "--input",
+        p(&input),
+        "--steps",
+        "7",
+        "--output",
+        p(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(&out).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines[0], "traj,step,x,y,z,vx,vy,vz");
+    assert_eq!(lines.len(), 1 + 2 * 8);
+    assert_eq!(lines[1], "0,0,0.0,0.0,-0.5,0.0,0.0,0.0");
+    assert!(lines[16].starts_with("1,7,"));
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn edmd_runs_end_to_end_and_writes_the_documented_schema() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "pendulum",
+        "--raw",
+        "20000",
+        "--rbf",
+        "30",
+        "--n-val",
+        "12",
+        "--steps",
+        "20",
+        "--output-dir",
+        p(&run),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    assert!(
+        s.contains("reencode") && s.contains("linear") && s.contains("spectral radius"),
+        "{s}"
+    );
+    let m = read_json(&run.join("metrics.json"));
+    assert_eq!(m["system"], "pendulum");
+    assert_eq!(m["n_observables"], 32);
+    assert!(m["n_samples"].as_u64().unwrap() > 12_000);
+    for key in ["cond_r", "spectral_radius"] {
+        assert!(m[key].as_f64().unwrap() > 0.0, "{key}");
+    }
+    assert!(m["rank"].as_u64().unwrap() <= 32);
+    for rollout in ["reencode", "linear"] {
+        for stat in ["mean", "std"] {
+            let arr = m["mae"][rollout][stat].as_array().unwrap();
+            assert_eq!(arr.len(), 21, "{rollout}.{stat}: steps 0..=20");
+            assert!(arr.iter().all(|row| row.as_array().unwrap().len() == 2));
+            assert_eq!(arr[0][0], 0.0, "step 0 is the true initial state");
+        }
+    }
+    // Re-encoded pendulum error stays far below the state range after 20 steps.
+    assert!(m["mae"]["reencode"]["mean"][20][0].as_f64().unwrap() < 0.1);
+    let (rows, cols, a) = bkde::report::read_npy(&run.join("A.npy")).unwrap();
+    assert_eq!((rows, cols, a.len()), (32, 32, 32 * 32));
+    assert!((m["spectral_radius"].as_f64().unwrap() - spectral_radius(rows, &a)).abs() < 1e-9);
+    for f in [
+        "config.json",
+        "mae_reencode.csv",
+        "mae_linear.csv",
+        "validation_initial_states.csv",
+    ] {
+        assert!(run.join(f).is_file(), "{f}");
+    }
+    // Nothing staged is left beside the run directory.
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(leftovers, vec![std::ffi::OsString::from("run")]);
+}
+
+fn spectral_radius(n: usize, row_major: &[f64]) -> f64 {
+    let a = nalgebra::DMatrix::from_row_slice(n, n, row_major);
+    bkde::kde::eigenvalues(&a).unwrap()[0]
+        .iter()
+        .map(|v| v * v)
+        .sum::<f64>()
+        .sqrt()
+}
+
+#[test]
+fn edmd_cable3_runs_with_given_validation_states() {
+    let dir = tempfile::tempdir().unwrap();
+    let val = dir.path().join("val.csv");
+    std::fs::write(
+        &val,
+        "x,y,z,vx,vy,vz\n0,0,-0.5,0,0,0\n0.05,0.05,-0.8,0.5,0,-1\n",
+    )
+    .unwrap();
+    let run = dir.path().join("c");
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "cable3",
+        "--accepted",
+        "3000",
+        "--rbf",
+        "20",
+        "--val-states",
+        p(&val),
+        "--steps",
+        "10",
+        "--output-dir",
+        p(&run),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = read_json(&run.join("metrics.json"));
+    assert_eq!(m["n_samples"], 3000);
+    assert_eq!(m["n_validation"], 2);
+    assert_eq!(
+        m["mae"]["reencode"]["mean"][10].as_array().unwrap().len(),
+        6
+    );
+}
+
+/// Runs a failing command, checks its message and that `must_not_exist` was not created.
+fn fails(args: &[&str], message: &str, must_not_exist: &Path) {
+    let o = bkde(args);
+    assert!(!o.status.success(), "{args:?} succeeded");
+    assert!(
+        stderr(&o).contains(message),
+        "{args:?}: `{}` lacks `{message}`",
+        stderr(&o)
+    );
+    assert!(
+        !must_not_exist.exists(),
+        "{} was left behind",
+        must_not_exist.display()
+    );
+}
+
+#[test]
+fn bad_inputs_give_clear_errors_and_leave_no_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.csv");
+    let run = dir.path().join("run");
+    let o = p(&out);
+    let r = p(&run);
+    fails(
+        &[
+            "sample", "--system", "pendulum", "--dt", "0", "--raw", "10", "-o", o,
+        ],
+        "dt",
+        &out,
+    );
+    fails(
+        &[
+            "sample", "--system", "pendulum", "--dt", "-1", "--raw", "10", "-o", o,
+        ],
+        "dt",
+        &out,
+    );
+    fails(
+        &["sample", "--system", "pendulum", "--raw", "0", "-o", o],
+        "empty sample set",
+        &out,
+    );
+    fails(
+        &["sample", "--system", "pendulum", "-o", o],
+        "--raw N or --accepted N",
+        &out,
+    );
+    fails(
+        &[
+            "sample",
+            "--system",
+            "pendulum",
+            "--raw",
+            "5",
+            "--accepted",
+            "5",
+            "-o",
+            o,
+        ],
+        "cannot be used with",
+        &out,
+    );
+    fails(
+        &[
+            "sample",
+            "--system",
+            "double-pendulum",
+            "--raw",
+            "5",
+            "-o",
+            o,
+        ],
+        "invalid value 'double-pendulum'",
+        &out,
+    );
+    fails(
+        &[
+            "edmd",
+            "--system",
+            "pendulum",
+            "--rcond",
+            "2",
+            "--output-dir",
+            r,
+        ],
+        "rcond",
+        &run,
+    );
+    fails(
+        &[
+            "edmd",
+            "--system",
+            "pendulum",
+            "--rcond",
+            "-1e-3",
+            "--output-dir",
+            r,
+        ],
+        "rcond",
+        &run,
+    );
+    fails(
+        &[
+            "edmd",
+            "--system",
+            "pendulum",
+            "--rbf",
+            "0",
+            "--output-dir",
+            r,
+        ],
+        "rbf",
+        &run,
+    );
+    fails(
+        &[
+            "edmd",
+            "--system",
+            "pendulum",
+            "--raw",
+            "0",
+            "--output-dir",
+            r,
+        ],
+        "empty sample set",
+        &run,
+    );
+    fails(
+        &[
+            "edmd",
+            "--system",
+            "cable3",
+            "--substeps",
+            "0",
+            "--output-dir",
+            r,
+        ],
+        "substeps",
+        &run,
+    );
+
+    let csv = dir.path().join("x0.csv");
+    let cases = [
+        (
+            "theta,omega\n1,2\n",
+            "header is `theta,omega`, expected `theta,theta_dot`",
+        ),
+        ("theta,theta_dot\n1,abc\n", "line 2: `abc` is not a number"),
+        ("theta,theta_dot\n1,2\n3\n", "line 3"),
+        ("theta,theta_dot\n1,NaN\n", "not finite"),
+        ("theta,theta_dot\n1,inf\n", "not finite"),
+        ("theta,theta_dot\n", "no states"),
+    ];
+    for (text, message) in cases {
+        std::fs::write(&csv, text).unwrap();
+        fails(
+            &[
+                "simulate",
+                "--system",
+                "pendulum",
+                "--input",
+                p(&csv),
+                "--steps",
+                "3",
+                "--output",
+                o,
+            ],
+            message,
+            &out,
+        );
+        fails(
+            &[
+                "edmd",
+                "--system",
+                "pendulum",
+                "--val-states",
+                p(&csv),
+                "--output-dir",
+                r,
+            ],
+            message,
+            &run,
+        );
+    }
+    fails(
+        &[
+            "simulate",
+            "--system",
+            "pendulum",
+            "--input",
+            p(&dir.path().join("missing.csv")),
+            "--steps",
+            "3",
+            "--output",
+            o,
+        ],
+        "missing.csv",
+        &out,
+    );
+    // Only the inputs written above remain: no staged partial files.
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, vec!["x0.csv".to_string()]);
+}
+
+#[test]
+fn an_output_directory_with_foreign_files_is_not_replaced() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("thesis.tex"), "precious").unwrap();
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "pendulum",
+        "--raw",
+        "2000",
+        "--rbf",
+        "5",
+        "--output-dir",
+        p(dir.path()),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("holds other files"), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read_to_string(dir.path().join("thesis.tex")).unwrap(),
+        "precious"
+    );
+}

@@ -1,0 +1,68 @@
+//! Test helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use bkde::system::{Interval, Mode, System};
+
+/// `ẋ = L x` with `L = [[0, 1], [-w2, -b]]`: a damped linear oscillator with a known flow.
+#[derive(Debug, Clone)]
+pub struct LinearOscillator {
+    pub w2: f64,
+    pub b: f64,
+    pub dt: f64,
+    pub bounds: [Interval; 2],
+}
+
+impl LinearOscillator {
+    pub fn new() -> Self {
+        Self {
+            w2: 4.0,
+            b: 0.3,
+            dt: 0.1,
+            bounds: [Interval::new(-1.0, 1.0), Interval::new(-2.0, 2.0)],
+        }
+    }
+
+    pub fn matrix(&self) -> [[f64; 2]; 2] {
+        [[0.0, 1.0], [-self.w2, -self.b]]
+    }
+}
+
+impl System for LinearOscillator {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+    fn state_names(&self) -> &'static [&'static str] {
+        &["q", "p"]
+    }
+    fn dt(&self) -> f64 {
+        self.dt
+    }
+    fn default_substeps(&self) -> usize {
+        1
+    }
+    fn h_max(&self) -> f64 {
+        f64::INFINITY
+    }
+    fn bounds(&self) -> &[Interval] {
+        &self.bounds
+    }
+    fn energy(&self, x: &[f64]) -> f64 {
+        0.5 * (x[1] * x[1] + self.w2 * x[0] * x[0])
+    }
+    fn rhs(&self, x: &[f64], _mode: Mode, dx: &mut [f64]) {
+        dx[0] = x[1];
+        dx[1] = -self.w2 * x[0] - self.b * x[1];
+    }
+    fn params(&self) -> serde_json::Value {
+        serde_json::json!({ "w2": self.w2, "b": self.b })
+    }
+}
+
+/// Largest absolute difference of two equally long slices.
+pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}

@@ -1,0 +1,235 @@
+//! RK4 with switch location: order, exactness on linear problems, and one-step accuracy
+//! of the switched three-cable system against a much finer reference.
+
+mod common;
+
+use bkde::sampling::{sample, SampleRequest};
+use bkde::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
+use bkde::{Cpu, Error, Integrator};
+use common::{max_abs_diff, LinearOscillator};
+
+#[test]
+fn one_rk4_step_of_a_linear_ode_is_the_degree_4_taylor_polynomial_of_exp() {
+    // For ẋ = L x, one RK4 step of size h is exactly Σ_{k<=4} (hL)^k / k! applied to x.
+    let sys = LinearOscillator::new();
+    let h = sys.dt;
+    let l = sys.matrix();
+    let mul = |a: [[f64; 2]; 2], b: [[f64; 2]; 2]| {
+        let mut c = [[0.0; 2]; 2];
+        for i in 0..2 {
+            for j in 0..2 {
+                c[i][j] = a[i][0] * b[0][j] + a[i][1] * b[1][j];
+            }
+        }
+        c
+    };
+    let mut term = [[1.0, 0.0], [0.0, 1.0]];
+    let mut taylor = term;
+    for k in 1..=4 {
+        term = mul(term, l);
+        let scale = h.powi(k) / (1..=k).product::<i32>() as f64;
+        for i in 0..2 {
+            for j in 0..2 {
+                taylor[i][j] += scale * term[i][j];
+            }
+        }
+    }
+    let x0 = [0.7, -1.3];
+    let got = Integrator::new(1).unwrap().flow_map(&sys, &x0).unwrap();
+    let want = [
+        taylor[0][0] * x0[0] + taylor[0][1] * x0[1],
+        taylor[1][0] * x0[0] + taylor[1][1] * x0[1],
+    ];
+    // A handful of roundings of O(1) terms.
+    assert!(max_abs_diff(&got, &want) < 1e-15, "{got:?} vs {want:?}");
+}
+
+#[test]
+fn rk4_is_fourth_order_on_the_pendulum() {
+    // Halving h cuts the one-dt error ~16x on a smooth system.
+    let sys = Pendulum::new(PendulumParams {
+        dt: 0.5,
+        ..Default::default()
+    })
+    .unwrap();
+    let x0 = [2.5, -1.0, 1.0, 3.0, -3.0, 0.5];
+    let reference = Integrator::new(4096).unwrap().flow_map(&sys, &x0).unwrap();
+    let err = |n: usize| {
+        let out = Integrator::new(n).unwrap().flow_map(&sys, &x0).unwrap();
+        max_abs_diff(&out, &reference)
+    };
+    let errors: Vec<f64> = [4usize, 8, 16, 32].iter().map(|&n| err(n)).collect();
+    for w in errors.windows(2) {
+        let ratio = w[0] / w[1];
+        // 2^4 = 16; the asymptotic regime is reached within these step sizes.
+        assert!(
+            (13.0..19.0).contains(&ratio),
+            "errors {errors:?}, ratio {ratio}"
+        );
+    }
+}
+
+#[test]
+fn damped_systems_lose_energy_over_one_step() {
+    let systems: [Box<dyn System>; 2] = [
+        Box::new(Pendulum::new(PendulumParams::default()).unwrap()),
+        Box::new(Cable3::new(Cable3Params::default()).unwrap()),
+    ];
+    for sys in &systems {
+        let set = sample(
+            &Cpu,
+            sys.as_ref(),
+            SampleRequest::Accepted(2_000),
+            0,
+            &|_| {},
+        )
+        .unwrap();
+        let fx = Integrator::for_system(sys.as_ref())
+            .flow_map(sys.as_ref(), &set.states)
+            .unwrap();
+        for (x, y) in set
+            .states
+            .chunks_exact(sys.dim())
+            .zip(fx.chunks_exact(sys.dim()))
+        {
+            // dH/dt = -b |v|^2 <= 0; allow the integrator's own error (~1e-9 per step).
+            assert!(
+                sys.energy(y) <= sys.energy(x) + 1e-7,
+                "{}: H rose from {} to {}",
+                sys.name(),
+                sys.energy(x),
+                sys.energy(y)
+            );
+        }
+    }
+}
+
+/// One dt of the three-cable system at the default substeps, with switch location, against
+/// the same integrator at 2000 substeps (its error there is ~1e-14, from the measured
+/// fourth-order convergence), cross-checked against plain RK4 at 20000 substeps, which is
+/// independent of the event logic and accurate to ~3e-9 (its switch error falls like h^2).
+#[test]
+fn cable3_one_step_error_is_about_1e_9_with_switch_location() {
+    let sys = Cable3::new(Cable3Params::default()).unwrap();
+    let set = sample(&Cpu, &sys, SampleRequest::Accepted(400), 0, &|_| {}).unwrap();
+    let x = &set.states;
+    let reference = Integrator::new(2000).unwrap().flow_map(&sys, x).unwrap();
+    let independent = Integrator::new(20_000)
+        .unwrap()
+        .with_switch_location(false)
+        .flow_map(&sys, x)
+        .unwrap();
+    assert!(max_abs_diff(&reference, &independent) < 1e-8);
+
+    let mut s = [0.0; 3];
+    let mut crossing = 0;
+    let (mut err_cross, mut err_smooth, mut err_plain_cross) = (0.0f64, 0.0f64, 0.0f64);
+    let located = Integrator::for_system(&sys).flow_map(&sys, x).unwrap();
+    let plain = Integrator::new(10)
+        .unwrap()
+        .with_switch_location(false)
+        .flow_map(&sys, x)
+        .unwrap();
+    for k in 0..set.len() {
+        let r = &reference[6 * k..6 * k + 6];
+        let crosses = sys.mode(&x[6 * k..6 * k + 6], &mut s) != sys.mode(r, &mut s.clone());
+        let e = max_abs_diff(&located[6 * k..6 * k + 6], r);
+        if crosses {
+            crossing += 1;
+            err_cross = err_cross.max(e);
+            err_plain_cross = err_plain_cross.max(max_abs_diff(&plain[6 * k..6 * k + 6], r));
+        } else {
+            err_smooth = err_smooth.max(e);
+        }
+    }
+    // About 15 % of sampled states change mode within one dt (the measurement).
+    let frac = crossing as f64 / set.len() as f64;
+    assert!((0.08..0.25).contains(&frac), "crossing fraction {frac}");
+    // Measured: ~1.2e-9 at switches and ~1e-9 elsewhere at 100 substeps.
+    assert!(err_cross < 5e-9, "max error at switches {err_cross:e}");
+    assert!(
+        err_smooth < 5e-9,
+        "max error away from switches {err_smooth:e}"
+    );
+    // Plain RK4 at h = dt/10 is off by ~1e-3 at switches: location is what fixes it.
+    assert!(
+        err_plain_cross > 1e-4,
+        "plain RK4 at switches {err_plain_cross:e}"
+    );
+}
+
+#[test]
+fn switch_location_converges_at_fourth_order() {
+    let sys = Cable3::new(Cable3Params::default()).unwrap();
+    let set = sample(&Cpu, &sys, SampleRequest::Accepted(200), 0, &|_| {}).unwrap();
+    let reference = Integrator::new(2000)
+        .unwrap()
+        .flow_map(&sys, &set.states)
+        .unwrap();
+    let err = |n| {
+        max_abs_diff(
+            &Integrator::new(n)
+                .unwrap()
+                .flow_map(&sys, &set.states)
+                .unwrap(),
+            &reference,
+        )
+    };
+    let (e20, e40) = (err(20), err(40));
+    // Without location the per-switch error would only fall 4x; with it, ~16x.
+    assert!(e20 / e40 > 10.0, "e20 {e20:e}, e40 {e40:e}");
+}
+
+#[test]
+fn trajectories_repeat_the_flow_map() {
+    let sys = Cable3::new(Cable3Params::default()).unwrap();
+    let set = sample(&Cpu, &sys, SampleRequest::Accepted(20), 0, &|_| {}).unwrap();
+    let integ = Integrator::for_system(&sys);
+    let traj = integ.trajectories(&sys, &set.states, 3).unwrap();
+    let mut x = set.states.clone();
+    for t in 1..=3 {
+        x = integ.flow_map(&sys, &x).unwrap();
+        for k in 0..20 {
+            assert_eq!(traj.state(k, t), &x[6 * k..6 * k + 6]);
+        }
+    }
+}
+
+#[test]
+fn bad_integrator_inputs_are_errors() {
+    assert!(Integrator::new(0).is_err());
+    let sys = Pendulum::new(PendulumParams::default()).unwrap();
+    let integ = Integrator::for_system(&sys);
+    assert!(matches!(
+        integ.flow_map(&sys, &[]),
+        Err(Error::EmptySampleSet(_))
+    ));
+    assert!(matches!(
+        integ.flow_map(&sys, &[1.0, 2.0, 3.0]),
+        Err(Error::Dimension(_))
+    ));
+    assert!(matches!(
+        integ.flow_map(&sys, &[1.0, f64::NAN]),
+        Err(Error::NonFinite { .. })
+    ));
+    assert!(Pendulum::new(PendulumParams {
+        dt: 0.0,
+        ..Default::default()
+    })
+    .is_err());
+    assert!(Pendulum::new(PendulumParams {
+        dt: f64::NAN,
+        ..Default::default()
+    })
+    .is_err());
+    assert!(Cable3::new(Cable3Params {
+        dt: -0.02,
+        ..Default::default()
+    })
+    .is_err());
+    assert!(Cable3::new(Cable3Params {
+        damping: -1.0,
+        ..Default::default()
+    })
+    .is_err());
+}
