@@ -59,6 +59,10 @@ pub struct EdmdConfig {
     /// First Halton index.
     pub halton_start: u64,
     pub rbf_count: usize,
+    /// RBF centres in state units (row-major); `None`: the first `rbf_count` Halton points
+    /// of the region.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rbf_centres: Option<Vec<f64>>,
     #[serde(serialize_with = "ser_width")]
     pub rbf_width: RbfWidth,
     pub kde: KdeOptions,
@@ -94,6 +98,7 @@ impl EdmdConfig {
             },
             halton_start: 0,
             rbf_count: 100,
+            rbf_centres: None,
             rbf_width: RbfWidth::default(),
             kde: KdeOptions::default(),
             fit_data: FitData::Qmc,
@@ -142,9 +147,6 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         None => Integrator::for_system(sys.as_ref()),
     };
     let kde = config.kde.validated()?;
-    if config.rbf_count == 0 {
-        return Err(Error::invalid("rbf", 0, "at least 1 basis function"));
-    }
     let steps = config.steps.unwrap_or(config.system.validation_shape().1);
     if steps == 0 {
         return Err(Error::invalid("steps", 0, "at least 1"));
@@ -167,7 +169,10 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
     progress.finish();
     timings.sample_s = t.elapsed().as_secs_f64();
 
-    let dictionary = RbfDictionary::halton(sys.as_ref(), config.rbf_count, config.rbf_width)?;
+    let dictionary = match &config.rbf_centres {
+        Some(c) => RbfDictionary::from_states(sys.as_ref(), c, config.rbf_width)?,
+        None => RbfDictionary::halton(sys.as_ref(), config.rbf_count, config.rbf_width)?,
+    };
     let t = Instant::now();
     progress.begin("flow map of the samples", None);
     let pairs: Pairs = match config.fit_data {

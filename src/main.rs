@@ -122,6 +122,9 @@ struct EdmdArgs {
     /// Number of Gaussian RBFs (centres: first Halton points of the energy region).
     #[arg(long, default_value_t = 100)]
     rbf: usize,
+    /// RBF centres, CSV with a header of state names (overrides --rbf).
+    #[arg(long)]
+    rbf_centres: Option<PathBuf>,
     /// RBF width sigma in box-normalised units (overrides --rbf-width-factor).
     #[arg(long, allow_hyphen_values = true)]
     rbf_width: Option<f64>,
@@ -297,6 +300,10 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
         config.samples = r;
     }
     config.rbf_count = a.rbf;
+    if let Some(path) = &a.rbf_centres {
+        let names = kind.build(config.system_options)?.state_names();
+        config.rbf_centres = Some(read_states_csv(path, names)?);
+    }
     config.rbf_width = match a.rbf_width {
         Some(s) => RbfWidth::Absolute(s),
         None => RbfWidth::Spacing(a.rbf_width_factor),

@@ -129,10 +129,33 @@ impl RbfDictionary {
             return Err(Error::invalid("rbf count", count, "at least 1"));
         }
         let set = sample(&Cpu, sys, SampleRequest::Accepted(count as u64), 0, &|_| {})?;
+        Self::with_centres(sys, &set.states, width, set.acceptance())
+    }
+
+    /// Centres at the given states (row-major, in state units). The region's volume
+    /// fraction for [`RbfWidth::Spacing`] is estimated from 2^16 Halton points.
+    pub fn from_states(sys: &dyn System, centres: &[f64], width: RbfWidth) -> Result<Self> {
+        let probe = sample(&Cpu, sys, SampleRequest::Raw(1 << 16), 0, &|_| {})?;
+        Self::with_centres(sys, centres, width, probe.acceptance())
+    }
+
+    fn with_centres(
+        sys: &dyn System,
+        states: &[f64],
+        width: RbfWidth,
+        volume: f64,
+    ) -> Result<Self> {
         let bounds = sys.bounds();
         let d = sys.dim();
-        let centres: Vec<f64> = set
-            .states
+        if states.is_empty() || states.len() % d != 0 {
+            return Err(Error::invalid(
+                "rbf centres",
+                states.len(),
+                "a non-empty list of states",
+            ));
+        }
+        let count = states.len() / d;
+        let centres: Vec<f64> = states
             .chunks_exact(d)
             .flat_map(|x| x.iter().zip(bounds).map(|(v, b)| (v - b.lo) / b.width()))
             .collect();
@@ -142,8 +165,7 @@ impl RbfDictionary {
                 if !(f.is_finite() && f > 0.0) {
                     return Err(Error::invalid("rbf width factor", f, "a finite number > 0"));
                 }
-                let spacing = (set.acceptance() / count as f64).powf(1.0 / d as f64);
-                f * spacing
+                f * (volume / count as f64).powf(1.0 / d as f64)
             }
         };
         Self::new(bounds, centres, sigma)
@@ -193,8 +215,7 @@ impl Observables for RbfDictionary {
         }
     }
     fn describe(&self) -> serde_json::Value {
-        json!({ "kind": "rbf", "count": self.count(), "sigma_normalised": self.sigma,
-                "centres": "first Halton points of the energy region" })
+        json!({ "kind": "rbf", "count": self.count(), "sigma_normalised": self.sigma })
     }
     fn as_rbf(&self) -> Option<&RbfDictionary> {
         Some(self)

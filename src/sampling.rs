@@ -134,8 +134,8 @@ pub fn sample(
         raw_count: 0,
     };
     let (limit, target) = match request {
-        Request::Raw(n) => (n, u64::MAX),
-        Request::Accepted(n) => (MAX_INDEX - start.min(MAX_INDEX), n),
+        SampleRequest::Raw(n) => (n, u64::MAX),
+        SampleRequest::Accepted(n) => (MAX_INDEX - start.min(MAX_INDEX), n),
     };
     let mut drawn = 0u64;
     while drawn < limit && (set.len() as u64) < target {
@@ -145,7 +145,7 @@ pub fn sample(
         set.indices.extend_from_slice(&block.indices);
         drawn += count;
         progress(drawn);
-        if set.is_empty() && drawn >= 1 << 32 && matches!(request, Request::Accepted(_)) {
+        if set.is_empty() && drawn >= 1 << 32 && matches!(request, SampleRequest::Accepted(_)) {
             return Err(Error::EmptySampleSet(format!(
                 "no point of the first {drawn} Halton indices lies in the {} region",
                 sys.name()
@@ -153,7 +153,7 @@ pub fn sample(
         }
     }
     set.raw_count = drawn;
-    if let Request::Accepted(n) = request {
+    if let SampleRequest::Accepted(n) = request {
         let n = n as usize;
         if set.len() > n {
             set.indices.truncate(n);
@@ -169,5 +169,3 @@ pub fn sample(
     }
     Ok(set)
 }
-
-use SampleRequest as Request;

@@ -161,6 +161,19 @@ fn edmd_cable3_runs_with_given_validation_states() {
         "x,y,z,vx,vy,vz\n0,0,-0.5,0,0,0\n0.05,0.05,-0.8,0.5,0,-1\n",
     )
     .unwrap();
+    let centres = dir.path().join("centres.csv");
+    let o = bkde(&[
+        "sample",
+        "--system",
+        "cable3",
+        "--accepted",
+        "25",
+        "--start",
+        "1000",
+        "-o",
+        p(&centres),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
     let run = dir.path().join("c");
     let o = bkde(&[
         "edmd",
@@ -168,8 +181,8 @@ fn edmd_cable3_runs_with_given_validation_states() {
         "cable3",
         "--accepted",
         "3000",
-        "--rbf",
-        "20",
+        "--rbf-centres",
+        p(&centres),
         "--val-states",
         p(&val),
         "--steps",
@@ -181,6 +194,7 @@ fn edmd_cable3_runs_with_given_validation_states() {
     let m = read_json(&run.join("metrics.json"));
     assert_eq!(m["n_samples"], 3000);
     assert_eq!(m["n_validation"], 2);
+    assert_eq!(m["n_observables"], 31, "25 given centres + 6 states");
     assert_eq!(
         m["mae"]["reencode"]["mean"][10].as_array().unwrap().len(),
         6
@@ -415,4 +429,32 @@ fn an_output_directory_with_foreign_files_is_not_replaced() {
         std::fs::read_to_string(dir.path().join("thesis.tex")).unwrap(),
         "precious"
     );
+}
+
+#[test]
+fn edmd_fits_on_trajectory_data_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("t");
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "pendulum",
+        "--raw",
+        "4000",
+        "--rbf",
+        "20",
+        "--fit-data",
+        "trajectories",
+        "--n-val",
+        "5",
+        "--steps",
+        "10",
+        "--output-dir",
+        p(&run),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = read_json(&run.join("metrics.json"));
+    assert_eq!(m["fit_data"], "trajectories");
+    // ceil(n_qmc / 10) trajectories of 10 pairs each: at least as many pairs as QMC samples.
+    assert!(m["n_samples"].as_u64().unwrap() >= 2_500);
 }

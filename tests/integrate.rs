@@ -233,3 +233,47 @@ fn bad_integrator_inputs_are_errors() {
     })
     .is_err());
 }
+
+/// A backend that keeps the trait's default `trajectories` (as a GPU backend may).
+struct FlowOnly;
+
+impl bkde::Compute for FlowOnly {
+    fn name(&self) -> String {
+        "flow-only".into()
+    }
+    fn sample_block(
+        &self,
+        sys: &dyn System,
+        start: u64,
+        count: u64,
+    ) -> bkde::Result<bkde::sampling::SampleBlock> {
+        Cpu.sample_block(sys, start, count)
+    }
+    fn flow_map(
+        &self,
+        sys: &dyn System,
+        integrator: &Integrator,
+        states: &[f64],
+    ) -> bkde::Result<Vec<f64>> {
+        Cpu.flow_map(sys, integrator, states)
+    }
+    fn gram(&self, obs: &dyn bkde::Observables, x: &[f64], fx: &[f64]) -> bkde::Result<bkde::Gram> {
+        Cpu.gram(obs, x, fx)
+    }
+}
+
+#[test]
+fn the_default_trajectories_of_a_backend_equal_the_cpu_ones() {
+    use bkde::Compute;
+    let sys = Cable3::new(Cable3Params::default()).unwrap();
+    let set = sample(&Cpu, &sys, SampleRequest::Accepted(30), 0, &|_| {}).unwrap();
+    let integ = Integrator::for_system(&sys);
+    let a = FlowOnly.trajectories(&sys, &integ, &set.states, 4).unwrap();
+    let b = Cpu.trajectories(&sys, &integ, &set.states, 4).unwrap();
+    assert_eq!(a, b);
+    // Consecutive pairs for classic EDMD: 4 per trajectory.
+    let (x, fx) = b.pairs();
+    assert_eq!((x.len(), fx.len()), (30 * 4 * 6, 30 * 4 * 6));
+    assert_eq!(&x[6..12], b.state(0, 1));
+    assert_eq!(&fx[..6], b.state(0, 1));
+}
