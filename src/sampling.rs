@@ -11,6 +11,8 @@ use crate::system::System;
 
 /// Halton indices processed per block when streaming.
 pub const BLOCK: u64 = 1 << 18;
+/// Most state values a sample set holds in memory (2^31 f64 = 16 GiB).
+pub const MAX_SET_VALUES: u64 = 1 << 31;
 
 /// How many points to draw.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -126,6 +128,14 @@ pub fn sample(
 ) -> Result<SampleSet> {
     let request = request.check()?;
     let d = sys.dim();
+    let (SampleRequest::Raw(n) | SampleRequest::Accepted(n)) = request;
+    if n.saturating_mul(d as u64) > MAX_SET_VALUES {
+        return Err(Error::invalid(
+            "sample count",
+            n,
+            "at most 2^31 state values in memory (a smaller count)",
+        ));
+    }
     let mut set = SampleSet {
         dim: d,
         states: Vec::new(),

@@ -85,6 +85,8 @@ fn zero_samples_is_a_clear_error() {
     assert!(matches!(err, Error::EmptySampleSet(_)), "{err}");
     let err = sample(&Cpu, &pendulum(), SampleRequest::Accepted(0), 0, &|_| {}).unwrap_err();
     assert!(matches!(err, Error::EmptySampleSet(_)), "{err}");
+    let err = sample(&Cpu, &pendulum(), SampleRequest::Raw(1 << 40), 0, &|_| {}).unwrap_err();
+    assert!(matches!(err, Error::InvalidParameter { .. }), "{err}");
     // One raw index at the box corner (index 0) lies outside the region: empty, not a panic.
     let err = sample(&Cpu, &pendulum(), SampleRequest::Raw(1), 0, &|_| {}).unwrap_err();
     assert!(matches!(err, Error::EmptySampleSet(_)), "{err}");

@@ -147,24 +147,18 @@ impl SystemKind {
     pub fn build(self, opts: SystemOptions) -> Result<Box<dyn System>> {
         Ok(match self {
             Self::Pendulum => {
-                let mut p = PendulumParams::default();
-                if let Some(dt) = opts.dt {
-                    p.dt = dt;
-                }
-                if let Some(b) = opts.damping {
-                    p.damping = b;
-                }
-                Box::new(Pendulum::new(p)?)
+                let d = PendulumParams::default();
+                Box::new(Pendulum::new(PendulumParams {
+                    dt: opts.dt.unwrap_or(d.dt),
+                    damping: opts.damping.unwrap_or(d.damping),
+                })?)
             }
             Self::Cable3 => {
-                let mut p = Cable3Params::default();
-                if let Some(dt) = opts.dt {
-                    p.dt = dt;
-                }
-                if let Some(b) = opts.damping {
-                    p.damping = b;
-                }
-                Box::new(Cable3::new(p)?)
+                let d = Cable3Params::default();
+                Box::new(Cable3::new(Cable3Params {
+                    dt: opts.dt.unwrap_or(d.dt),
+                    damping: opts.damping.unwrap_or(d.damping),
+                })?)
             }
         })
     }
