@@ -9,6 +9,23 @@
 //! map `F`, RK4 with switch location) → [`kde`] (Gram matrices, the `R^+` solve) →
 //! [`eval`] (rollouts, error statistics). The heavy steps run behind [`compute::Compute`];
 //! [`compute::Cpu`] is the f64 reference.
+//!
+//! ```
+//! use bkde::kde::{solve, KdeOptions};
+//! use bkde::sampling::{sample, SampleRequest};
+//! use bkde::system::{Pendulum, PendulumParams};
+//! use bkde::{Compute, Cpu, Integrator, RbfDictionary, RbfWidth};
+//!
+//! let sys = Pendulum::new(PendulumParams::default())?;
+//! // The paper's pendulum data set: Halton indices 0..80000 inside H <= H_max.
+//! let set = sample(&Cpu, &sys, SampleRequest::Raw(80_000), 0, &|_| {})?;
+//! assert_eq!(set.len(), 51_558);
+//! let fx = Cpu.flow_map(&sys, &Integrator::new(20)?, &set.states)?;
+//! let rbf = RbfDictionary::halton(&sys, 100, RbfWidth::default())?;
+//! let model = solve(&Cpu.gram(&rbf, &set.states, &fx)?, KdeOptions::default())?;
+//! assert_eq!(model.a.shape(), (102, 102));
+//! # Ok::<(), bkde::Error>(())
+//! ```
 
 pub mod compute;
 pub mod data;

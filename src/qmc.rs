@@ -11,6 +11,12 @@
 //! the correctly rounded f64 of the exact rational whenever `b^K < 2^53` (every index below
 //! `2^53 / b`; for the first six primes, indices up to at least `2^48`). Index 0 is the
 //! origin of the unit cube. Indices up to [`MAX_INDEX`] are accepted.
+//!
+//! ```
+//! let h = bkde::qmc::Halton::new(2)?;
+//! assert_eq!(h.points(1, 2)?, [0.5, 1.0 / 3.0, 0.25, 2.0 / 3.0]);
+//! # Ok::<(), bkde::Error>(())
+//! ```
 
 use rayon::prelude::*;
 
