@@ -296,12 +296,13 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
     let mut config = EdmdConfig::new(kind);
     config.system_options = a.system.options();
     config.substeps = a.system.substeps;
+    // Building the system also checks --dt and --damping before any file is read.
+    let names = kind.build(config.system_options)?.state_names();
     if let Some(r) = a.count.request() {
         config.samples = r;
     }
     config.rbf_count = a.rbf;
     if let Some(path) = &a.rbf_centres {
-        let names = kind.build(config.system_options)?.state_names();
         config.rbf_centres = Some(read_states_csv(path, names)?);
     }
     config.rbf_width = match a.rbf_width {
@@ -313,7 +314,6 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
     config.steps = a.steps;
     config.validation = match &a.val_states {
         Some(path) => {
-            let names = kind.build(config.system_options)?.state_names();
             let states = read_states_csv(path, names)?;
             let count = states.len() / names.len();
             Validation::States { states, count }
