@@ -42,6 +42,20 @@ pub enum Error {
         source: std::io::Error,
     },
     /// A JSON (de)serialisation failure.
+    /// `--device gpu` (or a GPU test) found no adapter, or none matched `--adapter`.
+    #[error("no GPU adapter: {0}")]
+    NoAdapter(String),
+    /// The GPU reported an error: validation, out of memory, a lost device, a time-out.
+    #[error("GPU: {0}")]
+    Gpu(String),
+    /// A buffer or dispatch the problem needs exceeds what the adapter allows.
+    #[error("{what} needs {size} but the adapter's `{limit_name}` is {limit}")]
+    OverLimit {
+        what: String,
+        size: u64,
+        limit_name: &'static str,
+        limit: u64,
+    },
     #[error("JSON: {0}")]
     Json(#[from] serde_json::Error),
 }

@@ -46,9 +46,9 @@ pub const RK4: ExplicitTableau<4> = ExplicitTableau {
 
 const STAGES: usize = 4;
 /// Most switches located within one substep before the rest is stepped without location.
-const MAX_EVENTS_PER_SUBSTEP: usize = 16;
+pub(crate) const MAX_EVENTS_PER_SUBSTEP: usize = 16;
 /// Most regula-falsi iterations per located switch.
-const MAX_ROOT_ITERATIONS: usize = 64;
+pub(crate) const MAX_ROOT_ITERATIONS: usize = 64;
 /// Switching times are located to this fraction of the substep: the state error this
 /// leaves, `~ k |v| (δτ)^2`, is far below RK4's own one-step error.
 const ROOT_TIME_TOL: f64 = 1e-10;

@@ -32,6 +32,7 @@ pub mod data;
 pub mod edmd;
 pub mod error;
 pub mod eval;
+pub mod gpu;
 pub mod integrate;
 pub mod kde;
 pub mod observables;

@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use super::{check_damping, check_dt, Interval, Mode, System, GRAVITY};
+use super::{check_damping, check_dt, Interval, Mode, System, Wgsl, GRAVITY};
 use crate::error::Result;
 
 /// Cable stiffness `k`, N/m.
@@ -143,5 +143,21 @@ impl System for Cable3 {
         json!({ "g": GRAVITY, "m": 1.0, "k": STIFFNESS, "L0": REST_LENGTH,
                 "pivot_radius": PIVOT_RADIUS, "pivot_angles_deg": PIVOT_ANGLES_DEG,
                 "b": self.params.damping, "dt": self.params.dt, "h_max": 0.0 })
+    }
+    fn wgsl(&self) -> Option<Wgsl> {
+        let mut params = vec![
+            GRAVITY as f32,
+            STIFFNESS as f32,
+            REST_LENGTH as f32,
+            self.params.damping as f32,
+        ];
+        params.extend(self.pivots.iter().flatten().map(|&v| v as f32));
+        Some(Wgsl {
+            source: include_str!("../../shaders/cable3.wgsl"),
+            params,
+            // f32 sqrt is good to ~3 ulp: the stretch is off by ~4e-7 and the elastic term
+            // k s ds by ~1e-3 at the box's largest stretch; 10x margin.
+            energy_band: 0.01,
+        })
     }
 }

@@ -78,6 +78,12 @@ pub trait System: Send + Sync + std::fmt::Debug {
     /// Model parameters, for reports.
     fn params(&self) -> serde_json::Value;
 
+    /// The system's WGSL piece for the GPU kernels (see `shaders/system.wgsl` for the
+    /// interface) and the parameter values it reads; `None` keeps the system on the CPU.
+    fn wgsl(&self) -> Option<Wgsl> {
+        None
+    }
+
     /// Mode of state `x`: bit `i` set when `s_i(x) >= 0`. `scratch.len() >= n_switches()`.
     fn mode(&self, x: &[f64], scratch: &mut [f64]) -> Mode {
         let n = self.n_switches();
@@ -95,6 +101,22 @@ pub trait System: Send + Sync + std::fmt::Debug {
 }
 
 /// The mode whose bit `i` is set exactly when `values[i] >= 0`.
+/// A system's GPU description: its WGSL source and the values `param(i)` returns there.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Wgsl {
+    pub source: &'static str,
+    /// At most [`Wgsl::MAX_PARAMS`] values.
+    pub params: Vec<f32>,
+    /// Half-width of the band around `H_max` in which the f32 energy cannot decide
+    /// membership: points with `|H_f32 - H_max| <= energy_band` are re-decided in f64 on the
+    /// host. It must exceed the f32 error of `energy` anywhere in the box.
+    pub energy_band: f64,
+}
+
+impl Wgsl {
+    pub const MAX_PARAMS: usize = 16;
+}
+
 #[inline]
 pub fn mode_from_values(values: &[f64]) -> Mode {
     values

@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use super::{check_damping, check_dt, Interval, Mode, System, GRAVITY};
+use super::{check_damping, check_dt, Interval, Mode, System, Wgsl, GRAVITY};
 use crate::error::Result;
 
 /// Largest angle of the sampling region: `H_max = H(3.1, 0)` (paper §III).
@@ -81,5 +81,14 @@ impl System for Pendulum {
     fn params(&self) -> serde_json::Value {
         json!({ "g": GRAVITY, "m": 1.0, "L": 1.0, "b": self.params.damping, "dt": self.params.dt,
                 "h_max": self.h_max, "theta_max": THETA_MAX })
+    }
+    fn wgsl(&self) -> Option<Wgsl> {
+        Some(Wgsl {
+            source: include_str!("../../shaders/pendulum.wgsl"),
+            params: vec![GRAVITY as f32, self.params.damping as f32],
+            // WGSL guarantees sin only to an absolute 2^-11 on [-pi, pi]: the f32 energy
+            // 2 g sin^2(theta/2) can be off by 4 g 2^-11 = 0.019, plus f32 rounding.
+            energy_band: 0.02,
+        })
     }
 }

@@ -66,3 +66,32 @@ pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f64::max)
 }
+
+/// The GPU context every GPU test shares (one per test binary), or `None` with a message
+/// when this machine has no adapter: GPU tests skip there instead of failing.
+pub fn gpu() -> Option<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
+    use std::sync::{Arc, OnceLock};
+    static CTX: OnceLock<Option<Arc<bkde::gpu::GpuContext>>> = OnceLock::new();
+    let ctx = CTX.get_or_init(|| match bkde::gpu::GpuContext::new(&Default::default()) {
+        Ok(ctx) => {
+            eprintln!("GPU tests run on {}", ctx.summary());
+            Some(Arc::new(ctx))
+        }
+        Err(e) => {
+            eprintln!("skipping GPU tests: {e}");
+            None
+        }
+    });
+    ctx.as_ref()
+}
+
+/// Like [`gpu`], but a context of its own with other options.
+pub fn gpu_with(opts: bkde::gpu::GpuOptions) -> Option<bkde::gpu::GpuContext> {
+    match bkde::gpu::GpuContext::new(&opts) {
+        Ok(ctx) => Some(ctx),
+        Err(e) => {
+            eprintln!("skipping GPU test: {e}");
+            None
+        }
+    }
+}

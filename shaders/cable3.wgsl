@@ -1,0 +1,40 @@
+// Three-cable suspended point mass (paper §V-B), src/system/cable3.rs.
+// Parameters: [g, k, L0, b, ax, ay, bx, by, cx, cy] (pivots A, B, C in the plane z = 0).
+
+const DIM: u32 = 6u;
+const N_SWITCH: u32 = 3u;
+alias State = array<f32, DIM>;
+
+// (P - P_i, |P - P_i|)
+fn cable_offset(x: State, i: u32) -> vec4<f32> {
+    let d = vec3<f32>(x[0] - param(4u + 2u * i), x[1] - param(5u + 2u * i), x[2]);
+    return vec4<f32>(d, length(d));
+}
+
+// Cable stretch dL_i = |P - P_i| - L0.
+fn switch_value(x: State, i: u32) -> f32 {
+    return cable_offset(x, i).w - param(2u);
+}
+
+// H = |v|^2 / 2 + g z + sum_i (k / 2) max(dL_i, 0)^2
+fn energy(x: State) -> f32 {
+    var h = 0.5 * (x[3] * x[3] + x[4] * x[4] + x[5] * x[5]) + param(0u) * x[2];
+    for (var i = 0u; i < 3u; i++) {
+        let s = max(switch_value(x, i), 0.0);
+        h += 0.5 * param(1u) * s * s;
+    }
+    return h;
+}
+
+fn rhs(x: State, mode: u32) -> State {
+    let b = param(3u);
+    var acc = vec3<f32>(-b * x[3], -b * x[4], -param(0u) - b * x[5]);
+    for (var i = 0u; i < 3u; i++) {
+        if ((mode & (1u << i)) != 0u) {
+            let o = cable_offset(x, i);
+            // Tension k dL along the unit vector towards the pivot.
+            acc += (-param(1u) * (o.w - param(2u)) / o.w) * o.xyz;
+        }
+    }
+    return State(x[3], x[4], x[5], acc.x, acc.y, acc.z);
+}

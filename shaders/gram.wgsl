@@ -1,0 +1,80 @@
+// Gram reduction over one chunk of rows: R = sum_n z_n z_n^T and Q = sum_n z'_n z_n^T
+// (Q[i][j] = sum_n z'_i(n) z_j(n), as kde::gram_cpu), without the 1/N (the host divides).
+//
+// Workgroup (tile, group): the TILE x TILE output tile `tile` (row-major over the tiles of
+// the m x m matrix) summed over the rows [group * rows_per_group, ...) of the chunk; each
+// invocation owns one (i, j). Rows are staged through workgroup memory ROWS at a time.
+// Products and sums use the accumulator `Acc` (acc_f64.wgsl: native f64; acc_df64.wgsl:
+// emulated double-f32), never plain f32. The partials of every group are written to
+// `partial[((group * 2 + {0: R, 1: Q}) * m + i) * m + j]` and summed in f64 on the host.
+// The row source (z_source_stored.wgsl or z_source_rbf.wgsl) defines
+// `fn load_z(which: u32, row: u32, col: u32) -> f32` (which: 0 -> z, 1 -> z').
+
+struct GramParams {
+    n: u32,
+    m: u32,
+    rows_per_group: u32,
+    tiles_per_side: u32,
+    // Always 0; an opaque operand for acc_df64.wgsl.
+    zero: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> gp: GramParams;
+
+var<workgroup> zi: array<f32, ROWS * TILE>;
+var<workgroup> zj: array<f32, ROWS * TILE>;
+var<workgroup> zfi: array<f32, ROWS * TILE>;
+
+@compute @workgroup_size(TILE * TILE)
+fn gram(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let ti = wid.x / gp.tiles_per_side;
+    let tj = wid.x % gp.tiles_per_side;
+    let li = lid / TILE;
+    let lj = lid % TILE;
+    let row0 = wid.y * gp.rows_per_group;
+    let row_end = min(row0 + gp.rows_per_group, gp.n);
+    var acc_r = acc_zero();
+    var acc_q = acc_zero();
+    for (var base = row0; base < row_end; base += ROWS) {
+        for (var e = lid; e < ROWS * TILE; e += TILE * TILE) {
+            let row = base + e / TILE;
+            let ci = ti * TILE + e % TILE;
+            let cj = tj * TILE + e % TILE;
+            var a = 0.0;
+            var b = 0.0;
+            var c = 0.0;
+            if (row < row_end) {
+                if (ci < gp.m) {
+                    a = load_z(0u, row, ci);
+                    c = load_z(1u, row, ci);
+                }
+                if (cj < gp.m) {
+                    b = load_z(0u, row, cj);
+                }
+            }
+            zi[e] = a;
+            zfi[e] = c;
+            zj[e] = b;
+        }
+        workgroupBarrier();
+        for (var r = 0u; r < ROWS; r++) {
+            let b = zj[r * TILE + lj];
+            acc_r = acc_add_prod(acc_r, zi[r * TILE + li], b);
+            acc_q = acc_add_prod(acc_q, zfi[r * TILE + li], b);
+        }
+        workgroupBarrier();
+    }
+    let i = ti * TILE + li;
+    let j = tj * TILE + lj;
+    if (i < gp.m && j < gp.m) {
+        let mm = gp.m * gp.m;
+        partial[(wid.y * 2u) * mm + i * gp.m + j] = acc_r;
+        partial[(wid.y * 2u + 1u) * mm + i * gp.m + j] = acc_q;
+    }
+}

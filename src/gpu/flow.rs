@@ -1,0 +1,153 @@
+//! The batched flow map on the GPU: `Integrator::flow_map` in f32, one invocation per state.
+
+use bytemuck::{Pod, Zeroable};
+
+use super::shader::{self, Access, Pipelines, WG};
+use super::GpuContext;
+use crate::error::{Error, Result};
+use crate::integrate::Integrator;
+use crate::system::{System, Wgsl};
+
+/// `SysParams` in `shaders/system.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct SysParams {
+    pub p: [f32; Wgsl::MAX_PARAMS],
+}
+
+impl SysParams {
+    pub fn from_wgsl(w: &Wgsl) -> Result<Self> {
+        if w.params.len() > Wgsl::MAX_PARAMS {
+            return Err(Error::invalid(
+                "system WGSL parameter count",
+                w.params.len(),
+                "at most 16",
+            ));
+        }
+        let mut p = [0.0; Wgsl::MAX_PARAMS];
+        p[..w.params.len()].copy_from_slice(&w.params);
+        Ok(Self { p })
+    }
+}
+
+/// `FlowParams` in `shaders/flow.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct FlowParams {
+    pub n: u32,
+    pub substeps: u32,
+    pub h: f32,
+    pub locate: u32,
+    pub steps: u32,
+    pub _pad: [u32; 3],
+}
+
+/// Largest number of states one submission integrates (keeps each submission short, far
+/// from driver watchdogs and the context's time-out).
+const MAX_STATES_PER_SUBMISSION: usize = 1 << 20;
+
+/// The flow-map kernel of one system.
+pub struct FlowKernel {
+    pipelines: Pipelines,
+    dim: usize,
+}
+
+/// The system's WGSL piece, or an error saying it has none.
+pub(crate) fn wgsl_of(sys: &dyn System) -> Result<Wgsl> {
+    sys.wgsl().ok_or_else(|| {
+        Error::Gpu(format!(
+            "system `{}` has no WGSL kernel; run it with --device cpu",
+            sys.name()
+        ))
+    })
+}
+
+impl FlowKernel {
+    pub fn new(ctx: &GpuContext, sys: &dyn System) -> Result<Self> {
+        let w = wgsl_of(sys)?;
+        let pipelines = Pipelines::new(
+            ctx,
+            &format!("flow/{}", sys.name()),
+            &shader::flow_source(w.source),
+            &["flow"],
+            &[
+                (0, Access::Uniform),
+                (1, Access::Uniform),
+                (2, Access::Read),
+                (3, Access::ReadWrite),
+            ],
+        )?;
+        Ok(Self {
+            pipelines,
+            dim: sys.dim(),
+        })
+    }
+
+    /// `steps` flow steps of every state (row-major f32): returns `n x steps` states,
+    /// state `k` at step `t` (1-based) at row `k * steps + t - 1`.
+    pub fn run(
+        &self,
+        ctx: &GpuContext,
+        sys: &dyn System,
+        integrator: &Integrator,
+        states: &[f32],
+        steps: usize,
+    ) -> Result<Vec<f32>> {
+        let d = self.dim;
+        if sys.dim() != d || states.len() % d != 0 {
+            return Err(Error::Dimension(format!(
+                "flow kernel for dimension {d} given {} values of a {}-dimensional system",
+                states.len(),
+                sys.dim()
+            )));
+        }
+        if steps == 0 {
+            return Err(Error::invalid("steps", steps, "at least 1"));
+        }
+        let n = states.len() / d;
+        if n == 0 {
+            return Err(Error::EmptySampleSet("no states to integrate".into()));
+        }
+        let w = wgsl_of(sys)?;
+        let sys_buf = ctx.uniform_buffer("flow sys", &SysParams::from_wgsl(&w)?);
+        let row_bytes = (d * 4) as u64;
+        let per_chunk = (ctx.max_binding_bytes() / (row_bytes * steps as u64)) as usize;
+        if per_chunk == 0 {
+            ctx.check_binding(
+                || format!("{steps} flow steps of one state"),
+                row_bytes * steps as u64,
+            )?;
+        }
+        let per_chunk = per_chunk.clamp(1, MAX_STATES_PER_SUBMISSION).min(n);
+        let in_buf = ctx.storage_buffer("flow in", per_chunk as u64 * row_bytes, false);
+        let out_buf = ctx.storage_buffer("flow out", (per_chunk * steps) as u64 * row_bytes, true);
+        let h = (sys.dt() / integrator.substeps() as f64) as f32;
+        let mut out = Vec::with_capacity(n * steps * d);
+        for chunk in states.chunks(per_chunk * d) {
+            let c = chunk.len() / d;
+            ctx.queue()
+                .write_buffer(&in_buf, 0, bytemuck::cast_slice(chunk));
+            let params = FlowParams {
+                n: c as u32,
+                substeps: integrator.substeps() as u32,
+                h,
+                locate: integrator.locates_switches() as u32,
+                steps: steps as u32,
+                _pad: [0; 3],
+            };
+            let params_buf = ctx.uniform_buffer("flow params", &params);
+            let bind = self
+                .pipelines
+                .bind(ctx, &[&sys_buf, &params_buf, &in_buf, &out_buf]);
+            let mut enc = ctx.encoder("flow");
+            shader::dispatch(
+                &mut enc,
+                &self.pipelines.pipelines[0],
+                &bind,
+                ctx.grid(c.div_ceil(WG as usize) as u64)?,
+            );
+            out.extend(ctx.read_back::<f32>(enc, &out_buf, 0, c * steps * d)?);
+        }
+        Ok(out)
+    }
+}

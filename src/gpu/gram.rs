@@ -1,0 +1,292 @@
+//! The Gram reduction on the GPU (`shaders/gram.wgsl`): the sums `R = Σ z zᵀ`,
+//! `Q = Σ z' zᵀ` over chunks of rows, the counterpart of [`crate::kde::gram_cpu`].
+//!
+//! Why not f32: with cond(R) ~ 1e9 (100 RBFs) to ~1e14 (learned observables), f32 sums
+//! (relative error ~1e-7 · √N per entry) give a KDE matrix `A = Q R⁺` with relative error
+//! of order 1. Each workgroup therefore accumulates its products exactly and its sums in
+//! f64 ([`GramPrecision::F64`], adapters with `SHADER_F64`) or in double-f32
+//! ([`GramPrecision::EmulatedF64`], 48 bits, everywhere else); the partials of all
+//! workgroups and chunks are added in f64 on the host. The input rows are f32, so the sums
+//! are those of the f32-rounded z (see the tests for what that does to `A`).
+//!
+//! Memory: input buffers hold one chunk of rows and the partials `G x 2 x m x m`, both
+//! bounded by the adapter's binding limit, so nothing on the device grows with N.
+
+use bytemuck::{Pod, Zeroable};
+use nalgebra::DMatrix;
+
+use super::shader::{self, Access, Pipelines, ROWS, TILE};
+use super::GpuContext;
+use crate::error::{Error, Result};
+use crate::observables::RbfDictionary;
+
+/// How the Gram kernel accumulates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GramPrecision {
+    /// Native f64 (`SHADER_F64`).
+    F64,
+    /// Double-f32 (hi + lo), for adapters without f64.
+    EmulatedF64,
+}
+
+impl GramPrecision {
+    fn bytes(self) -> u64 {
+        8
+    }
+}
+
+/// Where the rows come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GramSource {
+    /// Lifted states `z`, `z'` given as `n x m` arrays.
+    Stored,
+    /// States `x`, `F(x)` of dimension `dim`, lifted in the shader by an RBF dictionary.
+    Rbf { dim: usize },
+}
+
+/// `GramParams` in `shaders/gram.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct GramParams {
+    pub n: u32,
+    pub m: u32,
+    pub rows_per_group: u32,
+    pub tiles_per_side: u32,
+    /// Always 0 (an operand the shader compiler cannot fold, see `acc_df64.wgsl`).
+    pub zero: u32,
+    pub _pad: [u32; 3],
+}
+
+/// Rows per submission (keeps each submission short on slow adapters).
+const MAX_ROWS_PER_SUBMISSION: u64 = 1 << 18;
+/// Workgroups to aim for per dispatch (tiles x row groups), enough to fill a large GPU.
+const TARGET_WORKGROUPS: u64 = 8192;
+
+pub struct GramKernel {
+    pipelines: Pipelines,
+    precision: GramPrecision,
+    source: GramSource,
+}
+
+impl GramKernel {
+    pub fn new(ctx: &GpuContext, precision: GramPrecision, source: GramSource) -> Result<Self> {
+        if precision == GramPrecision::F64 && !ctx.summary().shader_f64 {
+            return Err(Error::Gpu(format!(
+                "{} has no SHADER_F64; use the emulated accumulator",
+                ctx.summary().name
+            )));
+        }
+        let f64 = precision == GramPrecision::F64;
+        let (src, mut bindings) = match source {
+            GramSource::Stored => (
+                shader::gram_source(f64, None),
+                vec![(0, Access::Uniform), (1, Access::Read), (2, Access::Read)],
+            ),
+            GramSource::Rbf { dim } => (
+                shader::gram_source(f64, Some(dim)),
+                vec![
+                    (0, Access::Uniform),
+                    (1, Access::Read),
+                    (2, Access::Read),
+                    (3, Access::Read),
+                ],
+            ),
+        };
+        bindings.push((4, Access::ReadWrite));
+        let pipelines = Pipelines::new(ctx, "gram", &src, &["gram"], &bindings)?;
+        Ok(Self {
+            pipelines,
+            precision,
+            source,
+        })
+    }
+
+    /// The precision the context asks for: f64 where the adapter has it and it is not
+    /// forced off.
+    pub fn precision_for(ctx: &GpuContext) -> GramPrecision {
+        if ctx.summary().gram_f64 {
+            GramPrecision::F64
+        } else {
+            GramPrecision::EmulatedF64
+        }
+    }
+
+    pub fn precision(&self) -> GramPrecision {
+        self.precision
+    }
+
+    /// Sums over stored rows: `z`, `zf` row-major `n x m` f32.
+    pub fn sums_stored(
+        &self,
+        ctx: &GpuContext,
+        m: usize,
+        z: &[f32],
+        zf: &[f32],
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
+        if self.source != GramSource::Stored {
+            return Err(Error::Dimension("RBF Gram kernel given stored rows".into()));
+        }
+        self.sums(ctx, m, m, z, zf, None)
+    }
+
+    /// Sums over the RBF lift of `x`, `fx` (row-major `n x d` f32).
+    pub fn sums_rbf(
+        &self,
+        ctx: &GpuContext,
+        rbf: &RbfDictionary,
+        x: &[f32],
+        fx: &[f32],
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
+        let d = match self.source {
+            GramSource::Rbf { dim } => dim,
+            GramSource::Stored => {
+                return Err(Error::Dimension(
+                    "stored Gram kernel given RBF states".into(),
+                ))
+            }
+        };
+        use crate::observables::Observables;
+        if rbf.state_dim() != d {
+            return Err(Error::Dimension(format!(
+                "{d}-D RBF Gram kernel given a {}-D dictionary",
+                rbf.state_dim()
+            )));
+        }
+        let (lo, inv_w) = rbf.normalisation();
+        let gamma = 0.5 / (rbf.sigma() * rbf.sigma());
+        let table: Vec<f32> = std::iter::once(gamma)
+            .chain(lo.iter().copied())
+            .chain(inv_w.iter().copied())
+            .chain(rbf.centres().iter().copied())
+            .map(|v| v as f32)
+            .collect();
+        ctx.check_binding(|| "the RBF table".into(), table.len() as u64 * 4)?;
+        let table_buf = ctx.storage_buffer("rbf table", table.len() as u64 * 4, false);
+        ctx.queue()
+            .write_buffer(&table_buf, 0, bytemuck::cast_slice(&table));
+        self.sums(ctx, rbf.dim(), d, x, fx, Some(&table_buf))
+    }
+
+    fn sums(
+        &self,
+        ctx: &GpuContext,
+        m: usize,
+        row_len: usize,
+        a: &[f32],
+        b: &[f32],
+        table: Option<&wgpu::Buffer>,
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
+        if a.len() != b.len() || row_len == 0 || a.len() % row_len != 0 {
+            return Err(Error::Dimension(format!(
+                "Gram rows: {} and {} values in rows of {row_len}",
+                a.len(),
+                b.len()
+            )));
+        }
+        let n = (a.len() / row_len) as u64;
+        if n == 0 {
+            return Err(Error::EmptySampleSet(
+                "no rows for the Gram matrices".into(),
+            ));
+        }
+        let tiles_per_side = (m as u64).div_ceil(TILE as u64);
+        let tiles = tiles_per_side * tiles_per_side;
+        let limits = ctx.limits();
+        let max_dim = limits.max_compute_workgroups_per_dimension as u64;
+        if tiles > max_dim {
+            return Err(Error::OverLimit {
+                what: format!("the Gram tiles of {m} observables"),
+                size: tiles,
+                limit_name: "max_compute_workgroups_per_dimension",
+                limit: max_dim,
+            });
+        }
+        let max_bytes = ctx.max_binding_bytes();
+        let pair_bytes = 2 * (m * m) as u64 * self.precision.bytes();
+        let max_groups = max_bytes / pair_bytes;
+        if max_groups == 0 {
+            ctx.check_binding(
+                || format!("the Gram partials of {m} observables"),
+                pair_bytes,
+            )?;
+        }
+        let row_bytes = (row_len * 4) as u64;
+        let chunk_rows = (max_bytes / row_bytes)
+            .min(MAX_ROWS_PER_SUBMISSION)
+            .min(n)
+            .max(1);
+        if chunk_rows * row_bytes > max_bytes {
+            ctx.check_binding(|| "one Gram row".into(), row_bytes)?;
+        }
+        let groups = TARGET_WORKGROUPS
+            .div_ceil(tiles)
+            .min(chunk_rows.div_ceil(ROWS as u64))
+            .min(max_groups)
+            .min(max_dim)
+            .max(1);
+        let a_buf = ctx.storage_buffer("gram a", chunk_rows * row_bytes, false);
+        let b_buf = ctx.storage_buffer("gram b", chunk_rows * row_bytes, false);
+        let partial = ctx.storage_buffer("gram partials", groups * pair_bytes, true);
+        let mut r = DMatrix::<f64>::zeros(m, m);
+        let mut q = DMatrix::<f64>::zeros(m, m);
+        let mm = m * m;
+        let step = chunk_rows as usize * row_len;
+        for (ca, cb) in a.chunks(step).zip(b.chunks(step)) {
+            let rows = (ca.len() / row_len) as u64;
+            ctx.queue()
+                .write_buffer(&a_buf, 0, bytemuck::cast_slice(ca));
+            ctx.queue()
+                .write_buffer(&b_buf, 0, bytemuck::cast_slice(cb));
+            let rows_per_group = rows.div_ceil(groups).next_multiple_of(ROWS as u64);
+            let params = GramParams {
+                n: rows as u32,
+                m: m as u32,
+                rows_per_group: rows_per_group as u32,
+                tiles_per_side: tiles_per_side as u32,
+                zero: 0,
+                _pad: [0; 3],
+            };
+            let params_buf = ctx.uniform_buffer("gram params", &params);
+            let bind = match table {
+                None => self
+                    .pipelines
+                    .bind(ctx, &[&params_buf, &a_buf, &b_buf, &partial]),
+                Some(t) => self
+                    .pipelines
+                    .bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial]),
+            };
+            let mut enc = ctx.encoder("gram");
+            shader::dispatch(
+                &mut enc,
+                &self.pipelines.pipelines[0],
+                &bind,
+                (tiles as u32, groups as u32),
+            );
+            let count = groups as usize * 2 * mm;
+            let sums: Vec<f64> = match self.precision {
+                GramPrecision::F64 => ctx.read_back::<f64>(enc, &partial, 0, count)?,
+                GramPrecision::EmulatedF64 => ctx
+                    .read_back::<[f32; 2]>(enc, &partial, 0, count)?
+                    .into_iter()
+                    .map(|[hi, lo]| hi as f64 + lo as f64)
+                    .collect(),
+            };
+            // partial[((g * 2 + {0: R, 1: Q}) * m + i) * m + j], row-major per matrix.
+            for g in sums.chunks_exact(2 * mm) {
+                for i in 0..m {
+                    for j in 0..m {
+                        r[(i, j)] += g[i * m + j];
+                        q[(i, j)] += g[mm + i * m + j];
+                    }
+                }
+            }
+        }
+        if !(r.iter().all(|v| v.is_finite()) && q.iter().all(|v| v.is_finite())) {
+            return Err(Error::NonFinite {
+                context: "GPU Gram sums (non-finite lifted states?)".into(),
+            });
+        }
+        Ok((r, q))
+    }
+}

@@ -1,0 +1,32 @@
+//! The GPU path: one wgpu context and the WGSL kernels, each the counterpart of a CPU
+//! function it is tested against.
+//!
+//! | kernel | CPU reference | shader |
+//! |---|---|---|
+//! | [`SampleKernel`] | [`crate::sampling::sample_block_cpu`] | `halton.wgsl` + `sample.wgsl` |
+//! | [`PointsKernel`] | [`crate::qmc::Halton::points`] | `halton.wgsl` + `points.wgsl` |
+//! | [`FlowKernel`] | [`crate::Integrator::flow_map`] | system + `rk4.wgsl` + `flow.wgsl` |
+//! | [`GramKernel`] | [`crate::kde::gram_cpu`] | `gram.wgsl` + accumulator + row source |
+//!
+//! Work functions take a [`GpuContext`] (device and queue), so tests can hand any adapter
+//! to them; [`Gpu`] puts the kernels behind [`crate::Compute`].
+//!
+//! Precision: kernels compute in f32. The accepted sample set is decided exactly (points
+//! near the energy bound are re-decided in f64 on the host), and the Gram reduction
+//! accumulates in f64 (native `SHADER_F64`) or emulated double-f32, with per-workgroup
+//! partials summed in f64 on the host.
+
+mod backend;
+mod context;
+mod flow;
+mod gram;
+mod sample;
+pub mod shader;
+
+pub use backend::Gpu;
+pub use context::{AdapterSummary, GpuContext, GpuOptions, ADAPTER_ENV};
+pub use flow::{FlowKernel, FlowParams, SysParams};
+pub use gram::{GramKernel, GramParams, GramPrecision, GramSource};
+pub use sample::{
+    Candidates, PointsKernel, SampleKernel, SampleParams, MAX_GPU_DIM, MAX_GPU_INDEX,
+};

@@ -1,0 +1,297 @@
+//! Halton sampling on the GPU: points scaled to the box, the energy filter, and a
+//! deterministic prefix-sum compaction (`shaders/sample.wgsl`), the counterpart of
+//! [`crate::sampling::sample_block_cpu`].
+//!
+//! The f32 energy decides every point farther than [`Wgsl::energy_band`] from `H_max`; the
+//! few inside the band come back marked undecided and are decided on the host by the CPU
+//! rule in f64, so the accepted set is the CPU's set, in the CPU's order.
+
+use bytemuck::{Pod, Zeroable};
+
+use super::flow::{wgsl_of, SysParams};
+use super::shader::{self, Access, Pipelines, WG};
+use super::GpuContext;
+use crate::error::{Error, Result};
+use crate::sampling::{sample_block_cpu, SampleBlock};
+use crate::system::{Interval, System};
+
+/// Largest state dimension of the GPU Halton kernels (`SampleParams` holds 8 lanes).
+pub const MAX_GPU_DIM: usize = 8;
+/// Halton indices on the GPU are `u32`.
+pub const MAX_GPU_INDEX: u64 = 1 << 32;
+/// Points per submission: 2^22 keeps the per-group offsets in one dispatch of the
+/// single-workgroup scan (16,384 groups, 64 per invocation).
+const MAX_BLOCK: u64 = 1 << 22;
+
+/// `SampleParams` in `shaders/halton.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct SampleParams {
+    pub start: u32,
+    pub n: u32,
+    pub h_max: f32,
+    pub band: f32,
+    pub lo: [f32; MAX_GPU_DIM],
+    pub width: [f32; MAX_GPU_DIM],
+}
+
+impl SampleParams {
+    fn new(bounds: &[Interval], start: u64, n: u64, h_max: f64, band: f64) -> Result<Self> {
+        if bounds.len() > MAX_GPU_DIM {
+            return Err(Error::invalid(
+                "GPU sampling dimension",
+                bounds.len(),
+                "at most 8",
+            ));
+        }
+        if start.checked_add(n).is_none_or(|end| end > MAX_GPU_INDEX) {
+            return Err(Error::invalid(
+                "GPU Halton index range end",
+                start.saturating_add(n),
+                "at most 2^32 (u32 indices on the GPU; use --device cpu beyond)",
+            ));
+        }
+        let mut p = SampleParams {
+            start: start as u32,
+            n: n as u32,
+            h_max: h_max as f32,
+            band: band as f32,
+            lo: [0.0; MAX_GPU_DIM],
+            width: [0.0; MAX_GPU_DIM],
+        };
+        for (c, b) in bounds.iter().enumerate() {
+            p.lo[c] = b.lo as f32;
+            p.width[c] = b.width() as f32;
+        }
+        Ok(p)
+    }
+}
+
+/// Halton points scaled to a box, no filter (`shaders/points.wgsl`).
+pub struct PointsKernel {
+    pipelines: Pipelines,
+    dim: usize,
+}
+
+impl PointsKernel {
+    pub fn new(ctx: &GpuContext, dim: usize) -> Result<Self> {
+        if dim == 0 || dim > MAX_GPU_DIM {
+            return Err(Error::invalid("GPU Halton dimension", dim, "1 to 8"));
+        }
+        let pipelines = Pipelines::new(
+            ctx,
+            &format!("points/{dim}d"),
+            &shader::points_source(dim),
+            &["points_main"],
+            &[(1, Access::Uniform), (2, Access::ReadWrite)],
+        )?;
+        Ok(Self { pipelines, dim })
+    }
+
+    /// Points of indices `start..start + n` scaled to `bounds`, row-major f32; they stay on
+    /// the device when `read` is false (benchmarks of generation alone) and an empty vector
+    /// is returned.
+    pub fn run(
+        &self,
+        ctx: &GpuContext,
+        bounds: &[Interval],
+        start: u64,
+        n: u64,
+        read: bool,
+    ) -> Result<Vec<f32>> {
+        if bounds.len() != self.dim {
+            return Err(Error::Dimension(format!(
+                "{}-D points kernel given a {}-D box",
+                self.dim,
+                bounds.len()
+            )));
+        }
+        let row = (self.dim * 4) as u64;
+        let per = (ctx.max_binding_bytes() / row)
+            .clamp(1, MAX_BLOCK)
+            .min(n.max(1));
+        let out_buf = ctx.storage_buffer("points", per * row, true);
+        let mut out = Vec::new();
+        let mut at = 0;
+        while at < n {
+            let c = per.min(n - at);
+            let params = SampleParams::new(bounds, start + at, c, 0.0, 0.0)?;
+            let params_buf = ctx.uniform_buffer("points params", &params);
+            let bind = self.pipelines.bind(ctx, &[&params_buf, &out_buf]);
+            let mut enc = ctx.encoder("points");
+            shader::dispatch(
+                &mut enc,
+                &self.pipelines.pipelines[0],
+                &bind,
+                ctx.grid(c.div_ceil(WG as u64))?,
+            );
+            if read {
+                out.extend(ctx.read_back::<f32>(enc, &out_buf, 0, (c as usize) * self.dim)?);
+            } else {
+                ctx.submit(enc)?;
+            }
+            at += c;
+        }
+        Ok(out)
+    }
+}
+
+/// The sampling kernel of one system.
+pub struct SampleKernel {
+    pipelines: Pipelines,
+    dim: usize,
+}
+
+/// Accepted points of a block as the GPU returns them, before the host's decisions.
+#[derive(Debug, Clone, Default)]
+pub struct Candidates {
+    /// Offsets from the block start, increasing.
+    pub offsets: Vec<u32>,
+    /// 1 accepted by the f32 energy, 2 undecided (within the band).
+    pub flags: Vec<u32>,
+    /// f32 states, row-major.
+    pub states: Vec<f32>,
+}
+
+impl SampleKernel {
+    pub fn new(ctx: &GpuContext, sys: &dyn System) -> Result<Self> {
+        let w = wgsl_of(sys)?;
+        if sys.dim() > MAX_GPU_DIM {
+            return Err(Error::invalid(
+                "GPU sampling dimension",
+                sys.dim(),
+                "at most 8",
+            ));
+        }
+        let pipelines = Pipelines::new(
+            ctx,
+            &format!("sample/{}", sys.name()),
+            &shader::sample_source(w.source),
+            &["classify", "scan_groups", "scatter"],
+            &[
+                (0, Access::Uniform),
+                (1, Access::Uniform),
+                (2, Access::ReadWrite),
+                (3, Access::ReadWrite),
+                (4, Access::ReadWrite),
+                (5, Access::ReadWrite),
+                (6, Access::ReadWrite),
+                (7, Access::ReadWrite),
+            ],
+        )?;
+        Ok(Self {
+            pipelines,
+            dim: sys.dim(),
+        })
+    }
+
+    /// Candidates (accepted or undecided) of indices `start..start + n`, `n <= 2^22`.
+    pub fn candidates(
+        &self,
+        ctx: &GpuContext,
+        sys: &dyn System,
+        start: u64,
+        n: u64,
+    ) -> Result<Candidates> {
+        if n == 0 {
+            return Ok(Candidates::default());
+        }
+        if n > MAX_BLOCK {
+            return Err(Error::invalid(
+                "GPU sample block",
+                n,
+                "at most 2^22 indices",
+            ));
+        }
+        let w = wgsl_of(sys)?;
+        let d = self.dim as u64;
+        ctx.check_binding(
+            || format!("a GPU sample block of {n} {d}-D states"),
+            n * d * 4,
+        )?;
+        let params = SampleParams::new(sys.bounds(), start, n, sys.h_max(), w.energy_band)?;
+        let grid = ctx.grid(n.div_ceil(WG as u64))?;
+        let groups = grid.0 as u64 * grid.1 as u64;
+        let sys_buf = ctx.uniform_buffer("sample sys", &SysParams::from_wgsl(&w)?);
+        let params_buf = ctx.uniform_buffer("sample params", &params);
+        let flags = ctx.storage_buffer("flags", n * 4, false);
+        let group_counts = ctx.storage_buffer("group counts", groups * 4, false);
+        let total = ctx.storage_buffer("total", 4, true);
+        let out_index = ctx.storage_buffer("out index", n * 4, true);
+        let out_flag = ctx.storage_buffer("out flag", n * 4, true);
+        let out_state = ctx.storage_buffer("out state", n * d * 4, true);
+        let bind = self.pipelines.bind(
+            ctx,
+            &[
+                &sys_buf,
+                &params_buf,
+                &flags,
+                &group_counts,
+                &total,
+                &out_index,
+                &out_flag,
+                &out_state,
+            ],
+        );
+        let mut enc = ctx.encoder("sample");
+        let [classify, scan, scatter] = &self.pipelines.pipelines[..] else {
+            unreachable!("three entry points were built")
+        };
+        shader::dispatch(&mut enc, classify, &bind, grid);
+        shader::dispatch(&mut enc, scan, &bind, (1, 1));
+        shader::dispatch(&mut enc, scatter, &bind, grid);
+        let kept = ctx.read_back::<u32>(enc, &total, 0, 1)?[0] as usize;
+        if kept as u64 > n {
+            return Err(Error::Gpu(format!("compaction kept {kept} of {n} points")));
+        }
+        let offsets = ctx.read_back::<u32>(ctx.encoder("read"), &out_index, 0, kept)?;
+        let flags = ctx.read_back::<u32>(ctx.encoder("read"), &out_flag, 0, kept)?;
+        let states = ctx.read_back::<f32>(ctx.encoder("read"), &out_state, 0, kept * self.dim)?;
+        Ok(Candidates {
+            offsets,
+            flags,
+            states,
+        })
+    }
+
+    /// The accepted points of indices `start..start + count`, in index order: the CPU's set
+    /// (undecided points decided in f64 by the CPU rule), with the GPU's f32 states.
+    pub fn run(
+        &self,
+        ctx: &GpuContext,
+        sys: &dyn System,
+        start: u64,
+        count: u64,
+    ) -> Result<SampleBlock> {
+        let d = self.dim;
+        // Blocks as large as the adapter's bindings allow (out_state is the largest).
+        let per = (ctx.max_binding_bytes() / (d as u64 * 4)).clamp(1, MAX_BLOCK);
+        let mut block = SampleBlock::default();
+        let mut at = 0;
+        while at < count {
+            let n = per.min(count - at);
+            let base = start + at;
+            let c = self.candidates(ctx, sys, base, n)?;
+            for (k, (&off, &flag)) in c.offsets.iter().zip(&c.flags).enumerate() {
+                let index = base + off as u64;
+                let keep = match flag {
+                    1 => true,
+                    2 => !sample_block_cpu(sys, index, 1)?.indices.is_empty(),
+                    other => {
+                        return Err(Error::Gpu(format!(
+                            "sample kernel returned flag {other} for index {index}"
+                        )))
+                    }
+                };
+                if keep {
+                    block.indices.push(index);
+                    block
+                        .states
+                        .extend(c.states[k * d..(k + 1) * d].iter().map(|&v| v as f64));
+                }
+            }
+            at += n;
+        }
+        Ok(block)
+    }
+}

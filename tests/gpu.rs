@@ -1,0 +1,321 @@
+//! GPU kernels against the CPU f64 reference, on whatever adapter is present (lavapipe in
+//! CI); each test skips with a message where there is none.
+
+mod common;
+
+use std::sync::Arc;
+
+use bkde::gpu::{
+    GpuContext, GpuOptions, GramKernel, GramPrecision, GramSource, PointsKernel, SampleKernel,
+};
+use bkde::kde::{gram_cpu, solve, KdeOptions};
+use bkde::qmc::Halton;
+use bkde::sampling::{sample, sample_block_cpu, SampleRequest};
+use bkde::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
+use bkde::{Compute, Cpu, Integrator, Observables, RbfDictionary, RbfWidth};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use common::{gpu, gpu_with};
+
+macro_rules! need_gpu {
+    () => {
+        match gpu() {
+            Some(ctx) => ctx,
+            None => return,
+        }
+    };
+}
+
+fn pendulum() -> Pendulum {
+    Pendulum::new(PendulumParams::default()).unwrap()
+}
+fn cable3() -> Cable3 {
+    Cable3::new(Cable3Params::default()).unwrap()
+}
+
+/// Random states of the sampling region (rejection from the box), seeded.
+fn region_states(sys: &dyn System, n: usize, seed: u64) -> Vec<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(n * sys.dim());
+    let mut x = vec![0.0; sys.dim()];
+    while out.len() < n * sys.dim() {
+        for (v, b) in x.iter_mut().zip(sys.bounds()) {
+            *v = rng.random_range(b.lo..b.hi);
+        }
+        if sys.in_region(&x) {
+            out.extend_from_slice(&x);
+        }
+    }
+    out
+}
+
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn halton_points_match_the_cpu_to_f32_rounding() {
+    let ctx = need_gpu!();
+    let sys = cable3();
+    let kernel = PointsKernel::new(ctx, 6).unwrap();
+    let start = 123_456;
+    let n = 100_000;
+    let gpu = kernel.run(ctx, sys.bounds(), start, n, true).unwrap();
+    let mut cpu = Halton::new(6).unwrap().points(start, n as usize).unwrap();
+    for p in cpu.chunks_mut(6) {
+        for (v, b) in p.iter_mut().zip(sys.bounds()) {
+            *v = b.lo + b.width() * *v;
+        }
+    }
+    // Horner radical inverse (~1 ulp) then lo + width * u (~1 ulp of the coordinate):
+    // 4 f32 ulps of the largest coordinate in the box.
+    let tol = 4.0 * f32::EPSILON as f64 * 4.27;
+    let err = max_abs_diff(&gpu.iter().map(|&v| v as f64).collect::<Vec<_>>(), &cpu);
+    eprintln!("halton max abs error {err:e} (tol {tol:e})");
+    assert!(err <= tol, "{err} > {tol}");
+}
+
+#[test]
+fn the_gpu_keeps_the_papers_51558_pendulum_samples_in_cpu_order() {
+    let ctx = need_gpu!();
+    let sys = pendulum();
+    let kernel = SampleKernel::new(ctx, &sys).unwrap();
+    let cand = kernel.candidates(ctx, &sys, 0, 80_000).unwrap();
+    let undecided = cand.flags.iter().filter(|&&f| f == 2).count();
+    eprintln!(
+        "pendulum 0..80000: {} candidates, {undecided} decided on the host",
+        cand.offsets.len()
+    );
+    assert!(undecided > 0, "the near-bound path must be exercised");
+    let gpu = kernel.run(ctx, &sys, 0, 80_000).unwrap();
+    let cpu = sample_block_cpu(&sys, 0, 80_000).unwrap();
+    assert_eq!(gpu.indices.len(), 51_558);
+    assert_eq!(gpu.indices, cpu.indices);
+    let err = max_abs_diff(&gpu.states, &cpu.states);
+    assert!(
+        err <= 4.0 * f32::EPSILON as f64 * 6.3,
+        "states differ by {err}"
+    );
+}
+
+#[test]
+fn gpu_sampling_is_the_cpu_set_on_random_cable3_ranges() {
+    let ctx = need_gpu!();
+    let sys = cable3();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    for _ in 0..3 {
+        let start = rng.random_range(0..50_000_000u64);
+        let count = rng.random_range(1..300_000u64);
+        let g = gpu.sample_block(&sys, start, count).unwrap();
+        let c = Cpu.sample_block(&sys, start, count).unwrap();
+        assert_eq!(g.indices, c.indices, "block {start}+{count}");
+        assert!(max_abs_diff(&g.states, &c.states) <= 4.0 * f32::EPSILON as f64 * 4.27);
+    }
+    // Through the streaming sampler, an accepted-count request.
+    let g = sample(&gpu, &sys, SampleRequest::Accepted(5_000), 0, &|_| {}).unwrap();
+    let c = sample(&Cpu, &sys, SampleRequest::Accepted(5_000), 0, &|_| {}).unwrap();
+    assert_eq!(g.indices, c.indices);
+}
+
+/// One flow step on random region states: GPU (f32) against CPU (f64); returns the max
+/// error per state component, relative to the component's box width.
+fn flow_error(ctx: &Arc<GpuContext>, sys: &dyn System, substeps: usize, locate: bool) -> f64 {
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let x = region_states(sys, 4096, 11);
+    let integ = Integrator::new(substeps)
+        .unwrap()
+        .with_switch_location(locate);
+    let g = gpu.flow_map(sys, &integ, &x).unwrap();
+    let c = Cpu.flow_map(sys, &integ, &x).unwrap();
+    let d = sys.dim();
+    let mut worst = 0.0f64;
+    for (k, (gv, cv)) in g.iter().zip(&c).enumerate() {
+        worst = worst.max((gv - cv).abs() / sys.bounds()[k % d].width());
+    }
+    worst
+}
+
+#[test]
+fn pendulum_flow_matches_the_cpu_within_f32_accuracy() {
+    let ctx = need_gpu!();
+    let err = flow_error(ctx, &pendulum(), 20, true);
+    eprintln!("pendulum one-step relative error {err:e}");
+    // 20 substeps x 4 stages of f32 arithmetic: ~100 roundings of 6e-8 relative.
+    assert!(err < 1e-5, "{err}");
+}
+
+#[test]
+fn cable3_flow_matches_the_cpu_within_f32_accuracy() {
+    let ctx = need_gpu!();
+    let err = flow_error(ctx, &cable3(), 100, true);
+    eprintln!("cable3 one-step relative error {err:e}");
+    assert!(err < 1e-4, "{err}");
+    let plain = flow_error(ctx, &cable3(), 10, false);
+    eprintln!("cable3 one-step relative error, no switch location {plain:e}");
+    assert!(plain < 1e-4, "{plain}");
+}
+
+#[test]
+fn gpu_trajectories_match_the_cpu() {
+    let ctx = need_gpu!();
+    let sys = pendulum();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let x = region_states(&sys, 64, 3);
+    let integ = Integrator::for_system(&sys);
+    let g = gpu.trajectories(&sys, &integ, &x, 50).unwrap();
+    let c = Cpu.trajectories(&sys, &integ, &x, 50).unwrap();
+    let err = max_abs_diff(g.as_slice(), c.as_slice());
+    eprintln!("pendulum 50-step trajectory max abs error {err:e}");
+    assert!(err < 1e-3, "{err}");
+}
+
+fn f32_round(v: &[f64]) -> Vec<f64> {
+    v.iter().map(|&x| x as f32 as f64).collect()
+}
+
+fn rel_frobenius(a: &nalgebra::DMatrix<f64>, b: &nalgebra::DMatrix<f64>) -> f64 {
+    (a - b).norm() / b.norm()
+}
+
+fn stored_gram_error(ctx: &GpuContext, precision: GramPrecision) -> f64 {
+    let (n, m) = (20_000, 37);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let z: Vec<f64> = (0..n * m)
+        .map(|_| rng.random_range(-1.0..1.0) as f32 as f64)
+        .collect();
+    let zf: Vec<f64> = (0..n * m)
+        .map(|_| rng.random_range(-1.0..1.0) as f32 as f64)
+        .collect();
+    let k = GramKernel::new(ctx, precision, GramSource::Stored).unwrap();
+    let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+    let (r, q) = k.sums_stored(ctx, m, &to32(&z), &to32(&zf)).unwrap();
+    let zt = nalgebra::DMatrix::from_row_slice(n, m, &z);
+    let zft = nalgebra::DMatrix::from_row_slice(n, m, &zf);
+    let r_cpu = zt.transpose() * &zt;
+    let q_cpu = zft.transpose() * &zt;
+    rel_frobenius(&r, &r_cpu).max(rel_frobenius(&q, &q_cpu))
+}
+
+#[test]
+fn stored_gram_sums_match_f64_on_the_same_f32_rows() {
+    let ctx = need_gpu!();
+    if ctx.summary().shader_f64 {
+        let e = stored_gram_error(ctx, GramPrecision::F64);
+        eprintln!("stored Gram, f64: relative error {e:e}");
+        assert!(e < 1e-14, "{e}");
+    }
+    let e = stored_gram_error(ctx, GramPrecision::EmulatedF64);
+    eprintln!("stored Gram, emulated f64: relative error {e:e}");
+    // 48-bit accumulators over 20000 / groups rows each, then f64: well below 1e-12.
+    assert!(e < 1e-12, "{e}");
+}
+
+/// KDE on the pendulum with 100 RBFs (cond(R) ~ 1e18): GPU Gram against CPU Gram.
+fn rbf_kde_case(ctx: &Arc<GpuContext>, force_emulated: bool) {
+    let sys = pendulum();
+    let set = sample(&Cpu, &sys, SampleRequest::Raw(20_000), 0, &|_| {}).unwrap();
+    let integ = Integrator::for_system(&sys);
+    let x = f32_round(&set.states);
+    let fx = f32_round(&Cpu.flow_map(&sys, &integ, &x).unwrap());
+    let rbf = RbfDictionary::halton(&sys, 100, RbfWidth::default()).unwrap();
+    let precision = if force_emulated || !ctx.summary().shader_f64 {
+        GramPrecision::EmulatedF64
+    } else {
+        GramPrecision::F64
+    };
+    let k = GramKernel::new(ctx, precision, GramSource::Rbf { dim: 2 }).unwrap();
+    let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+    let (r, q) = k.sums_rbf(ctx, &rbf, &to32(&x), &to32(&fx)).unwrap();
+    let g_gpu = bkde::Gram::from_sums(r, q, x.len() / 2).unwrap();
+    let g_cpu = gram_cpu(&rbf, &x, &fx).unwrap();
+    let er = rel_frobenius(&g_gpu.r, &g_cpu.r);
+    let eq = rel_frobenius(&g_gpu.q, &g_cpu.q);
+    let a_gpu = solve(&g_gpu, KdeOptions::default()).unwrap();
+    let a_cpu = solve(&g_cpu, KdeOptions::default()).unwrap();
+    let ea = rel_frobenius(&a_gpu.a, &a_cpu.a);
+    // What matters for the model: the one-step prediction of the lifted state.
+    let m = rbf.dim();
+    let mut z = vec![0.0; x.len() / 2 * m];
+    let mut zf = vec![0.0; x.len() / 2 * m];
+    rbf.lift_batch(&x, &mut z).unwrap();
+    rbf.lift_batch(&fx, &mut zf).unwrap();
+    let zt = nalgebra::DMatrix::from_row_slice(x.len() / 2, m, &z);
+    let zft = nalgebra::DMatrix::from_row_slice(x.len() / 2, m, &zf);
+    let res = |a: &nalgebra::DMatrix<f64>| (&zt * a.transpose() - &zft).norm() / zft.norm();
+    let (res_gpu, res_cpu) = (res(&a_gpu.a), res(&a_cpu.a));
+    eprintln!(
+        "RBF Gram {precision:?}: R {er:e}, Q {eq:e}; A {ea:e}; rank {} vs {}; \
+         one-step residual {res_gpu:e} vs {res_cpu:e}; rho {} vs {}",
+        a_gpu.diagnostics.rank,
+        a_cpu.diagnostics.rank,
+        a_gpu.diagnostics.spectral_radius,
+        a_cpu.diagnostics.spectral_radius
+    );
+    // exp in f32 (a few ulp) bounds the agreement of R and Q.
+    assert!(er < 1e-6 && eq < 1e-6, "R {er}, Q {eq}");
+    assert!(res_gpu < res_cpu * 1.01 + 1e-9, "{res_gpu} vs {res_cpu}");
+}
+
+#[test]
+fn fused_rbf_gram_gives_the_cpu_kde_model() {
+    let ctx = need_gpu!();
+    rbf_kde_case(ctx, false);
+}
+
+#[test]
+fn fused_rbf_gram_gives_the_cpu_kde_model_emulated() {
+    let ctx = need_gpu!();
+    rbf_kde_case(ctx, true);
+}
+
+#[test]
+fn an_unknown_adapter_name_is_a_clear_error() {
+    let err = GpuContext::new(&GpuOptions {
+        adapter: Some("no such adapter 42".into()),
+        ..Default::default()
+    })
+    .unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("no such adapter 42"), "{msg}");
+}
+
+#[test]
+fn small_adapter_limits_chunk_the_work_and_refuse_what_cannot_fit() {
+    let Some(small) = gpu_with(GpuOptions {
+        max_buffer_bytes: Some(1 << 16),
+        ..Default::default()
+    }) else {
+        return;
+    };
+    let small = Arc::new(small);
+    let sys = pendulum();
+    let gpu = bkde::gpu::Gpu::new(small.clone());
+    // 64 KiB bindings: 8192 pendulum states per chunk, 16384 f32 per Gram chunk.
+    let set = sample(&gpu, &sys, SampleRequest::Raw(80_000), 0, &|_| {}).unwrap();
+    assert_eq!(set.len(), 51_558);
+    let kernel = SampleKernel::new(&small, &sys).unwrap();
+    let err = kernel.candidates(&small, &sys, 0, 80_000).unwrap_err();
+    assert!(
+        err.to_string().contains("max_storage_buffer_binding_size"),
+        "{err}"
+    );
+    let x = region_states(&sys, 20_000, 9);
+    let integ = Integrator::for_system(&sys);
+    let g = gpu.flow_map(&sys, &integ, &x).unwrap();
+    let c = Cpu.flow_map(&sys, &integ, &x).unwrap();
+    assert!(max_abs_diff(&g, &c) < 1e-4);
+    let rbf = RbfDictionary::halton(&sys, 10, RbfWidth::default()).unwrap();
+    let gg = gpu.gram(&rbf, &x, &c).unwrap();
+    let gc = Cpu.gram(&rbf, &x, &c).unwrap();
+    assert!(rel_frobenius(&gg.r, &gc.r) < 1e-6);
+    // 100 RBFs: the partials alone (2 x 102^2 x 8 bytes) exceed 64 KiB.
+    let big = RbfDictionary::halton(&sys, 100, RbfWidth::default()).unwrap();
+    let err = gpu.gram(&big, &x, &c).unwrap_err();
+    assert!(matches!(err, bkde::Error::OverLimit { .. }), "{err}");
+}
