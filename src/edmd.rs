@@ -213,7 +213,9 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
             states.clone()
         }
     };
-    let validation = compute.trajectories(sys.as_ref(), &integrator, &x0, steps)?;
+    // The truth is the reference: validation trajectories are always integrated on the
+    // CPU in f64 (few states; a GPU's f32 truth would blur MAE comparisons across devices).
+    let validation = crate::compute::Cpu.trajectories(sys.as_ref(), &integrator, &x0, steps)?;
     let mae = evaluate(&model, &dictionary, &validation)?;
     progress.finish();
     timings.validate_s = t.elapsed().as_secs_f64();

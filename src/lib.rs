@@ -27,8 +27,10 @@
 //! # Ok::<(), bkde::Error>(())
 //! ```
 
+pub mod bench;
 pub mod compute;
 pub mod data;
+pub mod device;
 pub mod edmd;
 pub mod error;
 pub mod eval;

@@ -10,12 +10,14 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use bkde::data::{read_states_csv, write_states_csv, write_trajectories_csv};
+use bkde::device::{DeviceChoice, Selected};
 use bkde::edmd::{self, EdmdConfig, FitData, Validation};
 use bkde::eval::Rollout;
+use bkde::gpu::{GpuContext, GpuOptions};
 use bkde::kde::KdeOptions;
 use bkde::progress::Progress;
 use bkde::sampling::{sample, SampleRequest};
-use bkde::{Compute, Cpu, Integrator, RbfWidth, SystemKind, SystemOptions};
+use bkde::{Integrator, RbfWidth, SystemKind, SystemOptions};
 
 /// Koopman models of nonlinear systems from Quasi-Monte Carlo inner products (B-KDE).
 #[derive(Parser, Debug)]
@@ -36,6 +38,71 @@ enum Command {
     Simulate(SimulateArgs),
     /// Fit a Koopman matrix with a Gaussian RBF dictionary (EDMD / KDE) and validate it.
     Edmd(EdmdArgs),
+    /// Measure CPU and GPU throughput across sample counts (points/s, RK4 substeps/s, GFLOP/s).
+    Bench(BenchArgs),
+    /// List the GPU adapters wgpu can see, best first.
+    Adapters,
+}
+
+/// Where the heavy work runs.
+#[derive(Args, Debug, Clone)]
+struct DeviceArgs {
+    /// auto: a hardware GPU if there is one, else the CPU; gpu: any adapter, software ones
+    /// included (error if none); cpu: the f64 reference path.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    device: DeviceChoice,
+    /// Use the GPU adapter whose name contains this (case-insensitive); also BKDE_ADAPTER.
+    #[arg(long)]
+    adapter: Option<String>,
+    /// Accumulate the GPU Gram reduction in emulated double-f32 even where the adapter has f64.
+    #[arg(long)]
+    emulate_f64: bool,
+}
+
+impl DeviceArgs {
+    /// Opens the device, warning once when `auto` falls back to the CPU.
+    fn select(&self) -> Result<Selected> {
+        let opts = GpuOptions {
+            adapter: self.adapter.clone(),
+            force_emulated_f64: self.emulate_f64,
+            ..Default::default()
+        };
+        let selected = bkde::device::select(self.device, &opts)?;
+        if let Some(w) = &selected.warning {
+            log::warn!("{w}");
+            if !log::log_enabled!(log::Level::Warn) {
+                eprintln!("warning: {w}");
+            }
+        }
+        Ok(selected)
+    }
+}
+
+#[derive(Args, Debug)]
+struct BenchArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
+    /// Measure the CPU too when a GPU is used (default: yes; --no-cpu to skip).
+    #[arg(long)]
+    no_cpu: bool,
+    /// Sample counts, comma-separated (scientific notation allowed: 1e3,1e4,1e5,1e6).
+    #[arg(long, value_delimiter = ',', value_parser = parse_count)]
+    sizes: Option<Vec<u64>>,
+    /// Minimum seconds each measurement repeats for.
+    #[arg(long, default_value_t = 0.5)]
+    min_seconds: f64,
+    /// Write the table as JSON here.
+    #[arg(long)]
+    output: Option<PathBuf>,
+}
+
+fn parse_count(s: &str) -> std::result::Result<u64, String> {
+    let v: f64 = s.trim().parse().map_err(|e| format!("`{s}`: {e}"))?;
+    if v.is_finite() && v >= 1.0 && v.fract() == 0.0 && v <= 1e12 {
+        Ok(v as u64)
+    } else {
+        Err(format!("`{s}` is not a whole number from 1 to 1e12"))
+    }
 }
 
 /// The system and its adjustable parameters.
@@ -89,6 +156,8 @@ struct SampleArgs {
     #[command(flatten)]
     system: SystemArgs,
     #[command(flatten)]
+    device: DeviceArgs,
+    #[command(flatten)]
     count: CountArgs,
     /// First Halton index (index 0 is the corner of the box).
     #[arg(long, default_value_t = 0)]
@@ -102,6 +171,8 @@ struct SampleArgs {
 struct SimulateArgs {
     #[command(flatten)]
     system: SystemArgs,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Initial states, CSV with a header of state names.
     #[arg(long, short)]
     input: PathBuf,
@@ -117,6 +188,8 @@ struct SimulateArgs {
 struct EdmdArgs {
     #[command(flatten)]
     system: SystemArgs,
+    #[command(flatten)]
+    device: DeviceArgs,
     #[command(flatten)]
     count: CountArgs,
     /// Number of Gaussian RBFs (centres: first Halton points of the energy region).
@@ -232,6 +305,17 @@ fn run(cli: Cli) -> Result<()> {
         Command::Sample(a) => cmd_sample(a),
         Command::Simulate(a) => cmd_simulate(a),
         Command::Edmd(a) => cmd_edmd(a),
+        Command::Bench(a) => cmd_bench(a),
+        Command::Adapters => {
+            let names = GpuContext::list_adapters();
+            if names.is_empty() {
+                println!("no GPU adapter (on Debian: apt-get install mesa-vulkan-drivers)");
+            }
+            for n in names {
+                println!("{n}");
+            }
+            Ok(())
+        }
     }
 }
 
@@ -248,13 +332,16 @@ fn cmd_sample(a: SampleArgs) -> Result<()> {
         .count
         .request()
         .context("give the number of points with --raw N or --accepted N")?;
+    let dev = a.device.select()?;
     let bars = Bars::new();
     let total = match request {
         SampleRequest::Raw(n) => Some(n),
         SampleRequest::Accepted(_) => None,
     };
     bars.begin("sampling", total);
-    let set = sample(&Cpu, sys.as_ref(), request, a.start, &|d| bars.advance(d))?;
+    let set = sample(dev.compute.as_ref(), sys.as_ref(), request, a.start, &|d| {
+        bars.advance(d)
+    })?;
     bars.finish();
     write_states_csv(&a.output, sys.state_names(), &set.states)
         .with_context(|| format!("writing {}", a.output.display()))?;
@@ -267,6 +354,7 @@ fn cmd_sample(a: SampleArgs) -> Result<()> {
         100.0 * set.acceptance(),
         a.output.display()
     );
+    println!("device: {}", dev.compute.name());
     Ok(())
 }
 
@@ -274,8 +362,11 @@ fn cmd_simulate(a: SimulateArgs) -> Result<()> {
     let sys = a.system.system.build(a.system.options())?;
     let integ = integrator(&a.system, sys.as_ref())?;
     let x0 = read_states_csv(&a.input, sys.state_names())?;
+    let dev = a.device.select()?;
     let t = Instant::now();
-    let traj = Cpu.trajectories(sys.as_ref(), &integ, &x0, a.steps)?;
+    let traj = dev
+        .compute
+        .trajectories(sys.as_ref(), &integ, &x0, a.steps)?;
     write_trajectories_csv(&a.output, sys.state_names(), &traj)
         .with_context(|| format!("writing {}", a.output.display()))?;
     println!(
@@ -288,6 +379,7 @@ fn cmd_simulate(a: SimulateArgs) -> Result<()> {
         t.elapsed().as_secs_f64(),
         a.output.display()
     );
+    println!("device: {}", dev.compute.name());
     Ok(())
 }
 
@@ -323,9 +415,10 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
             seed: a.seed,
         },
     };
+    let dev = a.device.select()?;
     let bars = Bars::new();
     let t = Instant::now();
-    let run = edmd::run(&config, &Cpu, &bars)?;
+    let run = edmd::run(&config, dev.compute.as_ref(), &bars)?;
     let dir = bkde::report::write_edmd(&run, &a.output_dir)?;
     print_edmd_summary(&run, t.elapsed().as_secs_f64());
     println!("wrote {}", dir.display());
@@ -382,4 +475,42 @@ fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
         "time: sample {:.2} s, flow {:.2} s, gram {:.2} s, solve {:.2} s, validate {:.2} s, total {:.2} s",
         t.sample_s, t.flow_s, t.gram_s, t.solve_s, t.validate_s, seconds
     );
+}
+
+fn cmd_bench(a: BenchArgs) -> Result<()> {
+    let dev = a.device.select()?;
+    let gpu = dev.gpu.as_ref().map(|ctx| bkde::gpu::Gpu::new(ctx.clone()));
+    let mut config = bkde::bench::BenchConfig {
+        min_seconds: a.min_seconds,
+        ..Default::default()
+    };
+    if let Some(sizes) = a.sizes {
+        config.sizes = sizes;
+    }
+    let bars = Bars::new();
+    let report = bkde::bench::run(&config, gpu.is_none() || !a.no_cpu, gpu.as_ref(), &bars)?;
+    println!(
+        "bkde bench | CPU: {} ({} threads) | GPU: {}",
+        report.cpu,
+        report.cpu_threads,
+        report
+            .adapter
+            .as_ref()
+            .map_or("none".to_string(), |s| s.to_string())
+    );
+    println!(
+        "{:<24} {:<44} {:>10} {:>11} {:>12}  unit",
+        "kernel", "device", "N", "seconds", "throughput"
+    );
+    for r in &report.results {
+        println!(
+            "{:<24} {:<44} {:>10} {:>11.5} {:>12.3e}  {}",
+            r.kernel, r.device, r.n, r.seconds, r.throughput, r.unit
+        );
+    }
+    if let Some(path) = &a.output {
+        bkde::report::write_json(path, &report)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
 }

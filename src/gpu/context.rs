@@ -27,6 +27,9 @@ pub struct GpuOptions {
     /// Request the device with at most this many bytes per storage binding and buffer
     /// (to exercise chunking as on an adapter with small limits).
     pub max_buffer_bytes: Option<u64>,
+    /// Skip software adapters (lavapipe, WARP, SwiftShader) unless one is named: what
+    /// `--device auto` wants, since the CPU path beats a software rasteriser's compute.
+    pub hardware_only: bool,
 }
 
 /// What the run summary and `metrics.json` say about the adapter.
@@ -140,13 +143,18 @@ impl GpuContext {
                         ))
                     })?
             }
-            None => adapters.into_iter().next().ok_or_else(|| {
-                Error::NoAdapter(
-                    "wgpu found no adapter (on Debian, `apt-get install mesa-vulkan-drivers` \
-                     gives the software Vulkan adapter, lavapipe)"
-                        .into(),
-                )
-            })?,
+            None => adapters
+                .into_iter()
+                .find(|a| !opts.hardware_only || a.get_info().device_type != wgpu::DeviceType::Cpu)
+                .ok_or_else(|| {
+                    Error::NoAdapter(if seen.is_empty() {
+                        "wgpu found no adapter (on Debian, `apt-get install mesa-vulkan-drivers` \
+                         gives the software Vulkan adapter, lavapipe)"
+                            .into()
+                    } else {
+                        format!("only software adapters: {}", seen.join(", "))
+                    })
+                })?,
         };
         let mut limits = adapter.limits();
         if let Some(cap) = opts.max_buffer_bytes {

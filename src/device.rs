@@ -1,0 +1,83 @@
+//! Choosing where the heavy work runs: `--device auto|cpu|gpu`.
+
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::compute::{Compute, Cpu};
+use crate::error::{Error, Result};
+use crate::gpu::{Gpu, GpuContext, GpuOptions};
+
+/// Where the heavy work runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    /// A hardware GPU when there is one (or the adapter named with --adapter), else the
+    /// CPU, with one warning.
+    #[default]
+    Auto,
+    /// The CPU f64 reference path.
+    Cpu,
+    /// A GPU adapter, software ones included; an error when there is none.
+    Gpu,
+}
+
+/// The chosen backend.
+pub struct Selected {
+    pub compute: Arc<dyn Compute>,
+    /// The GPU context when the GPU was chosen (burn's wgpu backend shares it).
+    pub gpu: Option<Arc<GpuContext>>,
+    /// Set when `auto` fell back to the CPU: say it once to the user.
+    pub warning: Option<String>,
+}
+
+impl std::fmt::Debug for Selected {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Selected")
+            .field("compute", &self.compute.name())
+            .field("warning", &self.warning)
+            .finish()
+    }
+}
+
+fn cpu() -> Selected {
+    Selected {
+        compute: Arc::new(Cpu),
+        gpu: None,
+        warning: None,
+    }
+}
+
+/// Opens the device `choice` asks for.
+pub fn select(choice: DeviceChoice, opts: &GpuOptions) -> Result<Selected> {
+    let gpu = |ctx: GpuContext| {
+        let ctx = Arc::new(ctx);
+        Selected {
+            compute: Arc::new(Gpu::new(ctx.clone())),
+            gpu: Some(ctx),
+            warning: None,
+        }
+    };
+    match choice {
+        DeviceChoice::Cpu => Ok(cpu()),
+        DeviceChoice::Gpu => GpuContext::new(opts).map(gpu),
+        DeviceChoice::Auto => {
+            let named = opts.adapter.is_some()
+                || std::env::var(crate::gpu::ADAPTER_ENV).is_ok_and(|s| !s.is_empty());
+            let auto = GpuOptions {
+                hardware_only: !named,
+                ..opts.clone()
+            };
+            match GpuContext::new(&auto) {
+                Ok(ctx) => Ok(gpu(ctx)),
+                Err(e @ Error::NoAdapter(_)) => Ok(Selected {
+                    warning: Some(format!(
+                        "{e}; running on the CPU (--device gpu forces a GPU adapter)"
+                    )),
+                    ..cpu()
+                }),
+                Err(e) => Err(e),
+            }
+        }
+    }
+}
