@@ -458,3 +458,181 @@ fn edmd_fits_on_trajectory_data_too() {
     // ceil(n_qmc / 10) trajectories of 10 pairs each: at least as many pairs as QMC samples.
     assert!(m["n_samples"].as_u64().unwrap() >= 2_500);
 }
+
+/// Whether wgpu sees any adapter (GPU CLI tests skip without one, fail in CI).
+fn have_gpu() -> bool {
+    match bkde::gpu::GpuContext::new(&Default::default()) {
+        Ok(_) => true,
+        Err(e) => {
+            assert!(
+                std::env::var_os("BKDE_REQUIRE_GPU").is_none(),
+                "BKDE_REQUIRE_GPU is set but there is no GPU adapter: {e}"
+            );
+            eprintln!("skipping GPU CLI test: {e}");
+            false
+        }
+    }
+}
+
+#[test]
+fn sample_on_the_gpu_writes_the_cpu_set() {
+    if !have_gpu() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (cpu, gpu) = (dir.path().join("c.csv"), dir.path().join("g.csv"));
+    for (device, out) in [("cpu", &cpu), ("gpu", &gpu)] {
+        let o = bkde(&[
+            "sample",
+            "--system",
+            "pendulum",
+            "--raw",
+            "80000",
+            "--device",
+            device,
+            "--output",
+            p(out),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(
+            stdout(&o).starts_with("51558 samples accepted"),
+            "{}",
+            stdout(&o)
+        );
+        assert!(
+            stdout(&o).contains(&format!("device: {device}")),
+            "{}",
+            stdout(&o)
+        );
+    }
+    let read = |path: &Path| bkde::data::read_states_csv(path, &["theta", "theta_dot"]).unwrap();
+    let (c, g) = (read(&cpu), read(&gpu));
+    assert_eq!(c.len(), g.len());
+    // The same points in the same order; the GPU's are f32.
+    let worst = c
+        .iter()
+        .zip(&g)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 3e-6, "{worst}");
+}
+
+#[test]
+fn edmd_on_the_gpu_matches_the_cpu_run() {
+    if !have_gpu() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mut metrics = Vec::new();
+    for device in ["cpu", "gpu"] {
+        let run = dir.path().join(device);
+        let o = bkde(&[
+            "edmd",
+            "--system",
+            "pendulum",
+            "--raw",
+            "20000",
+            "--rbf",
+            "30",
+            "--n-val",
+            "12",
+            "--steps",
+            "20",
+            "--device",
+            device,
+            "--output-dir",
+            p(&run),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        metrics.push(read_json(&run.join("metrics.json")));
+    }
+    let (c, g) = (&metrics[0], &metrics[1]);
+    assert_eq!(c["n_samples"], g["n_samples"]);
+    assert!(
+        g["device"].as_str().unwrap().starts_with("gpu"),
+        "{}",
+        g["device"]
+    );
+    // f32 states, flows and RBF values (~1e-7 relative) against f64: the models agree to
+    // well within their own error.
+    let rho = |m: &serde_json::Value| m["spectral_radius"].as_f64().unwrap();
+    assert!((rho(c) - rho(g)).abs() < 1e-3, "{} vs {}", rho(c), rho(g));
+    let mae =
+        |m: &serde_json::Value, k: usize| m["mae"]["reencode"]["mean"][20][k].as_f64().unwrap();
+    for k in 0..2 {
+        let (a, b) = (mae(c, k), mae(g, k));
+        assert!((a - b).abs() <= 0.05 * a + 1e-6, "MAE[{k}] cpu {a} gpu {b}");
+    }
+}
+
+#[test]
+fn gpu_errors_are_clear() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("s.csv");
+    let o = bkde(&[
+        "sample",
+        "--system",
+        "pendulum",
+        "--raw",
+        "100",
+        "--device",
+        "gpu",
+        "--adapter",
+        "no-such-card",
+        "--output",
+        p(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("no GPU adapter"), "{}", stderr(&o));
+    assert!(!out.exists());
+    if have_gpu() {
+        // Beyond the GPU's u32 Halton indices.
+        let o = bkde(&[
+            "sample",
+            "--system",
+            "pendulum",
+            "--raw",
+            "100",
+            "--start",
+            "4294967290",
+            "--device",
+            "gpu",
+            "--output",
+            p(&out),
+        ]);
+        assert_eq!(o.status.code(), Some(1));
+        assert!(stderr(&o).contains("2^32"), "{}", stderr(&o));
+        assert!(!out.exists());
+    }
+}
+
+#[test]
+fn bench_prints_and_writes_the_throughput_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bench.json");
+    let o = bkde(&[
+        "bench",
+        "--device",
+        "cpu",
+        "--sizes",
+        "1e3,2000",
+        "--min-seconds",
+        "0",
+        "--output",
+        p(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    assert!(s.contains("halton_6d") && s.contains("GFLOP/s"), "{s}");
+    let report = read_json(&out);
+    let rows = report["results"].as_array().unwrap();
+    // 2 sizes x (points, sampling, flow, 2 Gram widths) on the CPU.
+    assert_eq!(rows.len(), 10, "{rows:?}");
+    for r in rows {
+        assert!(r["throughput"].as_f64().unwrap() > 0.0, "{r}");
+        assert_eq!(r["device"], "cpu");
+    }
+    assert!(report["cpu_threads"].as_u64().unwrap() >= 1);
+    let bad = bkde(&["bench", "--device", "cpu", "--sizes", "0"]);
+    assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
+}

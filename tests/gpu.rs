@@ -319,3 +319,22 @@ fn small_adapter_limits_chunk_the_work_and_refuse_what_cannot_fit() {
     let err = gpu.gram(&big, &x, &c).unwrap_err();
     assert!(matches!(err, bkde::Error::OverLimit { .. }), "{err}");
 }
+
+#[test]
+fn a_lost_device_gives_an_error_not_a_hang_or_a_panic() {
+    let Some(ctx) = gpu_with(GpuOptions::default()) else {
+        return;
+    };
+    let ctx = Arc::new(ctx);
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let sys = pendulum();
+    let x = region_states(&sys, 1000, 1);
+    let integ = Integrator::for_system(&sys);
+    gpu.flow_map(&sys, &integ, &x).unwrap();
+    ctx.device().destroy();
+    let err = gpu.flow_map(&sys, &integ, &x).unwrap_err();
+    assert!(matches!(err, bkde::Error::Gpu(_)), "{err}");
+    eprintln!("after destroy: {err}");
+    let err = gpu.sample_block(&sys, 0, 1000).unwrap_err();
+    assert!(matches!(err, bkde::Error::Gpu(_)), "{err}");
+}

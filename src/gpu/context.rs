@@ -5,7 +5,6 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use serde::Serialize;
-use wgpu::util::DeviceExt;
 
 use crate::error::{Error, Result};
 
@@ -221,14 +220,23 @@ impl GpuContext {
         {
             let errors = errors.clone();
             device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+                let text = match &e {
+                    wgpu::Error::OutOfMemory { .. } => "out of GPU memory".to_string(),
+                    wgpu::Error::Validation { description, .. }
+                    | wgpu::Error::Internal { description, .. } => description.trim().to_string(),
+                };
                 if let Ok(mut v) = errors.lock() {
-                    v.push(e.to_string());
+                    v.push(text);
                 }
             }));
             let lost = lost.clone();
             device.set_device_lost_callback(move |reason, message| {
                 if let Ok(mut l) = lost.lock() {
-                    *l = Some(format!("{reason:?}: {message}"));
+                    *l = Some(if message.is_empty() {
+                        format!("{reason:?}")
+                    } else {
+                        format!("{reason:?}: {message}")
+                    });
                 }
             });
         }
@@ -277,6 +285,8 @@ impl GpuContext {
 
     /// Fails with the first error the device reported since the last check, or if it is lost.
     pub fn check(&self) -> Result<()> {
+        // Lets wgpu run pending callbacks (device lost) without blocking.
+        let _ = self.device.poll(wgpu::PollType::Poll);
         if let Some(reason) = self.lost.lock().ok().and_then(|l| l.clone()) {
             return Err(Error::Gpu(format!("device lost ({reason})")));
         }
@@ -339,13 +349,20 @@ impl GpuContext {
         })
     }
 
-    pub fn uniform_buffer<T: bytemuck::Pod>(&self, label: &str, value: &T) -> wgpu::Buffer {
-        self.device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: bytemuck::bytes_of(value),
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            })
+    /// A uniform buffer holding `value`. Fails first if the device is lost or reported an
+    /// error (kernels call this before any other work, so a lost device stops them here).
+    pub fn uniform_buffer<T: bytemuck::Pod>(&self, label: &str, value: &T) -> Result<wgpu::Buffer> {
+        self.check()?;
+        let bytes = bytemuck::bytes_of(value);
+        // Not `create_buffer_init`: its mapping panics on a lost device.
+        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: (bytes.len() as u64).next_multiple_of(16),
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        self.queue.write_buffer(&buf, 0, bytes);
+        Ok(buf)
     }
 
     /// Submits, waits (with a time-out) and checks for device errors.

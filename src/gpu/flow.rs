@@ -109,7 +109,7 @@ impl FlowKernel {
             return Err(Error::EmptySampleSet("no states to integrate".into()));
         }
         let w = wgsl_of(sys)?;
-        let sys_buf = ctx.uniform_buffer("flow sys", &SysParams::from_wgsl(&w)?);
+        let sys_buf = ctx.uniform_buffer("flow sys", &SysParams::from_wgsl(&w)?)?;
         let row_bytes = (d * 4) as u64;
         let per_chunk = (ctx.max_binding_bytes() / (row_bytes * steps as u64)) as usize;
         if per_chunk == 0 {
@@ -135,7 +135,7 @@ impl FlowKernel {
                 steps: steps as u32,
                 _pad: [0; 3],
             };
-            let params_buf = ctx.uniform_buffer("flow params", &params);
+            let params_buf = ctx.uniform_buffer("flow params", &params)?;
             let bind = self
                 .pipelines
                 .bind(ctx, &[&sys_buf, &params_buf, &in_buf, &out_buf]);

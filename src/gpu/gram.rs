@@ -247,7 +247,7 @@ impl GramKernel {
                 zero: 0,
                 _pad: [0; 3],
             };
-            let params_buf = ctx.uniform_buffer("gram params", &params);
+            let params_buf = ctx.uniform_buffer("gram params", &params)?;
             let bind = match table {
                 None => self
                     .pipelines

@@ -116,7 +116,7 @@ impl PointsKernel {
         while at < n {
             let c = per.min(n - at);
             let params = SampleParams::new(bounds, start + at, c, 0.0, 0.0)?;
-            let params_buf = ctx.uniform_buffer("points params", &params);
+            let params_buf = ctx.uniform_buffer("points params", &params)?;
             let bind = self.pipelines.bind(ctx, &[&params_buf, &out_buf]);
             let mut enc = ctx.encoder("points");
             shader::dispatch(
@@ -212,8 +212,8 @@ impl SampleKernel {
         let params = SampleParams::new(sys.bounds(), start, n, sys.h_max(), w.energy_band)?;
         let grid = ctx.grid(n.div_ceil(WG as u64))?;
         let groups = grid.0 as u64 * grid.1 as u64;
-        let sys_buf = ctx.uniform_buffer("sample sys", &SysParams::from_wgsl(&w)?);
-        let params_buf = ctx.uniform_buffer("sample params", &params);
+        let sys_buf = ctx.uniform_buffer("sample sys", &SysParams::from_wgsl(&w)?)?;
+        let params_buf = ctx.uniform_buffer("sample params", &params)?;
         let flags = ctx.storage_buffer("flags", n * 4, false);
         let group_counts = ctx.storage_buffer("group counts", groups * 4, false);
         let total = ctx.storage_buffer("total", 4, true);

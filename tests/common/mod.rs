@@ -78,6 +78,10 @@ pub fn gpu() -> Option<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
             Some(Arc::new(ctx))
         }
         Err(e) => {
+            // CI has lavapipe and sets BKDE_REQUIRE_GPU, so a skip there is a failure.
+            if std::env::var_os("BKDE_REQUIRE_GPU").is_some() {
+                panic!("BKDE_REQUIRE_GPU is set but there is no GPU adapter: {e}");
+            }
             eprintln!("skipping GPU tests: {e}");
             None
         }

@@ -1,0 +1,141 @@
+//! Throughput across sample counts, CPU and GPU side by side: Halton points, the flow map,
+//! the Gram reduction. `cargo bench --bench throughput`; the GPU rows appear where wgpu
+//! finds an adapter (any, software ones included). Sizes run from 1e3 to
+//! `BKDE_BENCH_MAX_N` (default 1e6; 1e7 on a real GPU).
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+
+use bkde::gpu::{Gpu, GpuContext, GramKernel, GramPrecision, GramSource, PointsKernel};
+use bkde::kde::gram_cpu;
+use bkde::qmc::Halton;
+use bkde::sampling::{sample, SampleRequest};
+use bkde::system::{Cable3, Cable3Params, System};
+use bkde::{Compute, Cpu, Integrator, Observables, RbfDictionary, RbfWidth};
+use std::sync::{Arc, OnceLock};
+
+fn sizes() -> Vec<u64> {
+    let max: u64 = std::env::var("BKDE_BENCH_MAX_N")
+        .ok()
+        .and_then(|s| s.parse::<f64>().ok())
+        .map_or(1_000_000, |v| v as u64);
+    (3..=7)
+        .map(|e| 10u64.pow(e))
+        .filter(|&n| n <= max)
+        .collect()
+}
+
+fn gpu() -> Option<&'static Gpu> {
+    static GPU: OnceLock<Option<Gpu>> = OnceLock::new();
+    GPU.get_or_init(|| match GpuContext::new(&Default::default()) {
+        Ok(ctx) => {
+            eprintln!("GPU benches on {}", ctx.summary());
+            Some(Gpu::new(Arc::new(ctx)))
+        }
+        Err(e) => {
+            eprintln!("no GPU benches: {e}");
+            None
+        }
+    })
+    .as_ref()
+}
+
+fn cable3() -> Cable3 {
+    Cable3::new(Cable3Params::default()).unwrap()
+}
+
+/// Accepted cable3 states, the largest set once (prefixes for smaller N).
+fn states() -> &'static [f64] {
+    static SET: OnceLock<Vec<f64>> = OnceLock::new();
+    SET.get_or_init(|| {
+        let n = *sizes().last().unwrap();
+        sample(&Cpu, &cable3(), SampleRequest::Accepted(n), 0, &|_| {})
+            .unwrap()
+            .states
+    })
+}
+
+fn halton_6d(c: &mut Criterion) {
+    let mut g = c.benchmark_group("halton_6d");
+    g.sample_size(10);
+    let h = Halton::new(6).unwrap();
+    let sys = cable3();
+    for n in sizes() {
+        g.throughput(Throughput::Elements(n));
+        let mut out = vec![0.0; n as usize * 6];
+        g.bench_with_input(BenchmarkId::new("cpu", n), &n, |b, _| {
+            b.iter(|| h.fill(0, &mut out).unwrap())
+        });
+        if let Some(gpu) = gpu() {
+            let k = PointsKernel::new(gpu.context(), 6).unwrap();
+            // Generation on the device; the points stay there.
+            g.bench_with_input(BenchmarkId::new("gpu", n), &n, |b, &n| {
+                b.iter(|| k.run(gpu.context(), sys.bounds(), 0, n, false).unwrap())
+            });
+        }
+    }
+    g.finish();
+}
+
+fn flow_cable3(c: &mut Criterion) {
+    let sys = cable3();
+    let mut g = c.benchmark_group("flow_cable3_10_substeps");
+    g.sample_size(10);
+    let integ = Integrator::new(10).unwrap();
+    for n in sizes() {
+        let x = &states()[..n as usize * 6];
+        // Throughput in state-steps (one dt of one state, 10 RK4 substeps) per second.
+        g.throughput(Throughput::Elements(n));
+        g.bench_with_input(BenchmarkId::new("cpu", n), &n, |b, _| {
+            b.iter(|| integ.flow_map(&sys, x).unwrap())
+        });
+        if let Some(gpu) = gpu() {
+            g.bench_with_input(BenchmarkId::new("gpu", n), &n, |b, _| {
+                b.iter(|| gpu.flow_map(&sys, &integ, x).unwrap())
+            });
+        }
+    }
+    g.finish();
+}
+
+fn gram_rbf(c: &mut Criterion) {
+    let sys = cable3();
+    let mut g = c.benchmark_group("gram_rbf_cable3");
+    g.sample_size(10);
+    for count in [100usize, 500] {
+        let dict = RbfDictionary::halton(&sys, count, RbfWidth::default()).unwrap();
+        let cols = dict.dim() as u64;
+        for n in sizes() {
+            // 506 columns cost 25x more per row: stop at 1e5 on the CPU.
+            if cols > 200 && n > 100_000 {
+                continue;
+            }
+            let x = &states()[..n as usize * 6];
+            let fx: Vec<f64> = x.iter().map(|v| 0.99 * v).collect();
+            // Two m x m products per sample (R and Q), 2 flops per multiply-add.
+            g.throughput(Throughput::Elements(4 * n * cols * cols));
+            g.bench_with_input(BenchmarkId::new(format!("cpu/m{cols}"), n), &n, |b, _| {
+                b.iter(|| gram_cpu(&dict, x, &fx).unwrap())
+            });
+            if let Some(gpu) = gpu() {
+                let ctx = gpu.context();
+                let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+                let f32s: Vec<f32> = fx.iter().map(|&v| v as f32).collect();
+                let mut precisions = vec![GramPrecision::EmulatedF64];
+                if ctx.summary().gram_f64 {
+                    precisions.push(GramPrecision::F64);
+                }
+                for p in precisions {
+                    let k = GramKernel::new(ctx, p, GramSource::Rbf { dim: 6 }).unwrap();
+                    let id = format!("gpu-{p:?}/m{cols}");
+                    g.bench_with_input(BenchmarkId::new(id, n), &n, |b, _| {
+                        b.iter(|| k.sums_rbf(ctx, &dict, &x32, &f32s).unwrap())
+                    });
+                }
+            }
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, halton_6d, flow_cable3, gram_rbf);
+criterion_main!(benches);
