@@ -8,7 +8,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::compute::Compute;
-use crate::data::{random_region_states, training_pairs, trajectory_pairs, Pairs};
+use crate::data::{random_region_states, trajectory_pairs};
 use crate::error::{Error, Result};
 use crate::eval::{mae, predict, ErrorStats, Rollout};
 use crate::integrate::Integrator;
@@ -16,6 +16,7 @@ use crate::kde::{solve, KdeOptions, Koopman};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
 use crate::progress::Progress;
 use crate::sampling::{sample, SampleRequest};
+use crate::stream::qmc_gram;
 use crate::system::{SystemKind, SystemOptions};
 use crate::trajectory::Trajectories;
 
@@ -153,48 +154,66 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
     }
     let mut timings = Timings::default();
 
-    let t = Instant::now();
     let total = match config.samples {
         SampleRequest::Raw(n) => Some(n),
         SampleRequest::Accepted(_) => None,
     };
-    progress.begin("sampling (Halton + energy filter)", total);
-    let samples = sample(
-        compute,
-        sys.as_ref(),
-        config.samples,
-        config.halton_start,
-        &|done| progress.advance(done),
-    )?;
-    progress.finish();
-    timings.sample_s = t.elapsed().as_secs_f64();
-
     let dictionary = match &config.rbf_centres {
         Some(c) => RbfDictionary::from_states(sys.as_ref(), c, config.rbf_width)?,
         None => RbfDictionary::halton(sys.as_ref(), config.rbf_count, config.rbf_width)?,
     };
-    let t = Instant::now();
-    progress.begin("flow map of the samples", None);
-    let pairs: Pairs = match config.fit_data {
-        FitData::Qmc => training_pairs(compute, sys.as_ref(), &integrator, &samples)?,
+    let (gram, raw_count) = match config.fit_data {
+        FitData::Qmc => {
+            // Block by block: memory stays flat in N.
+            progress.begin("QMC samples -> flow map -> Gram R, Q", total);
+            let g = qmc_gram(
+                compute,
+                sys.as_ref(),
+                &integrator,
+                &dictionary,
+                config.samples,
+                config.halton_start,
+                &|done| progress.advance(done),
+            )?;
+            progress.finish();
+            timings.sample_s = g.sample_s;
+            timings.flow_s = g.flow_s;
+            timings.gram_s = g.gram_s;
+            (g.gram, g.raw_count)
+        }
         FitData::Trajectories => {
+            // As many pairs as the QMC set has points, from seeded trajectories.
+            let t = Instant::now();
+            progress.begin("sampling (Halton + energy filter)", total);
+            let samples = sample(
+                compute,
+                sys.as_ref(),
+                config.samples,
+                config.halton_start,
+                &|done| progress.advance(done),
+            )?;
+            progress.finish();
+            timings.sample_s = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            progress.begin("training trajectories", None);
             let seed = match config.validation {
                 Validation::Seeded { seed, .. } => seed,
                 Validation::States { .. } => DEFAULT_VALIDATION_SEED,
             } ^ FIT_SEED_OFFSET;
             let n_traj = samples.len().div_ceil(steps);
             let x0 = random_region_states(sys.as_ref(), n_traj, seed)?;
-            trajectory_pairs(&compute.trajectories(sys.as_ref(), &integrator, &x0, steps)?)
+            let pairs =
+                trajectory_pairs(&compute.trajectories(sys.as_ref(), &integrator, &x0, steps)?);
+            progress.finish();
+            timings.flow_s = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            progress.begin("Gram matrices R, Q", None);
+            let gram = compute.gram(&dictionary, &pairs.x, &pairs.fx)?;
+            progress.finish();
+            timings.gram_s = t.elapsed().as_secs_f64();
+            (gram, samples.raw_count)
         }
     };
-    progress.finish();
-    timings.flow_s = t.elapsed().as_secs_f64();
-
-    let t = Instant::now();
-    progress.begin("Gram matrices R, Q", None);
-    let gram = compute.gram(&dictionary, &pairs.x, &pairs.fx)?;
-    progress.finish();
-    timings.gram_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
     progress.begin("solve A = Q R^+", None);
@@ -226,8 +245,8 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         state_names: sys.state_names().iter().map(|s| s.to_string()).collect(),
         system_params: sys.params(),
         substeps: integrator.substeps(),
-        n_samples: pairs.len(),
-        raw_count: samples.raw_count,
+        n_samples: gram.n,
+        raw_count,
         dictionary,
         model,
         validation,

@@ -42,6 +42,7 @@ pub mod progress;
 pub mod qmc;
 pub mod report;
 pub mod sampling;
+pub mod stream;
 pub mod system;
 pub mod trajectory;
 

@@ -117,8 +117,68 @@ pub fn sample_block_cpu<S: System + ?Sized>(
     Ok(block)
 }
 
+/// Streams the accepted points of a request block by block (blocks of [`BLOCK`] Halton
+/// indices from `start`, in index order) into `each`, without holding them. For
+/// `Accepted(n)` the last block is cut at the n-th point. `progress` is called with the raw
+/// indices drawn so far. Returns `(accepted, raw_count)`, `raw_count` ending at the last
+/// accepted index for `Accepted`.
+pub fn for_each_block(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    request: SampleRequest,
+    start: u64,
+    progress: &dyn Fn(u64),
+    each: &mut dyn FnMut(SampleBlock) -> Result<()>,
+) -> Result<(u64, u64)> {
+    let request = request.check()?;
+    let d = sys.dim();
+    let (limit, target) = match request {
+        SampleRequest::Raw(n) => (n, u64::MAX),
+        SampleRequest::Accepted(n) => (MAX_INDEX - start.min(MAX_INDEX), n),
+    };
+    let mut drawn = 0u64;
+    let mut accepted = 0u64;
+    let mut last_index = None;
+    while drawn < limit && accepted < target {
+        let count = BLOCK.min(limit - drawn);
+        let mut block = compute.sample_block(sys, start + drawn, count)?;
+        drawn += count;
+        let room = (target - accepted) as usize;
+        if block.indices.len() > room {
+            block.indices.truncate(room);
+            block.states.truncate(room * d);
+        }
+        accepted += block.indices.len() as u64;
+        if let Some(&i) = block.indices.last() {
+            last_index = Some(i);
+        }
+        if !block.indices.is_empty() {
+            each(block)?;
+        }
+        progress(drawn);
+        if accepted == 0 && drawn >= 1 << 32 && matches!(request, SampleRequest::Accepted(_)) {
+            return Err(Error::EmptySampleSet(format!(
+                "no point of the first {drawn} Halton indices lies in the {} region",
+                sys.name()
+            )));
+        }
+    }
+    if accepted == 0 {
+        return Err(Error::EmptySampleSet(format!(
+            "none of the {drawn} raw Halton points lies in the {} energy region",
+            sys.name()
+        )));
+    }
+    let raw_count = match (request, last_index) {
+        (SampleRequest::Accepted(_), Some(i)) => i + 1 - start,
+        _ => drawn,
+    };
+    Ok((accepted, raw_count))
+}
+
 /// Draws a sample set from Halton index `start` on, streaming blocks of [`BLOCK`] indices
-/// through `compute`. `progress` is called with the raw indices drawn so far.
+/// through `compute` ([`for_each_block`]). `progress` is called with the raw indices drawn
+/// so far.
 pub fn sample(
     compute: &dyn Compute,
     sys: &dyn System,
@@ -126,14 +186,13 @@ pub fn sample(
     start: u64,
     progress: &dyn Fn(u64),
 ) -> Result<SampleSet> {
-    let request = request.check()?;
     let d = sys.dim();
     let (SampleRequest::Raw(n) | SampleRequest::Accepted(n)) = request;
     if n.saturating_mul(d as u64) > MAX_SET_VALUES {
         return Err(Error::invalid(
             "sample count",
             n,
-            "at most 2^31 state values in memory (a smaller count)",
+            "at most 2^31 state values in memory (a smaller count, or the streaming Gram path)",
         ));
     }
     let mut set = SampleSet {
@@ -143,39 +202,11 @@ pub fn sample(
         start,
         raw_count: 0,
     };
-    let (limit, target) = match request {
-        SampleRequest::Raw(n) => (n, u64::MAX),
-        SampleRequest::Accepted(n) => (MAX_INDEX - start.min(MAX_INDEX), n),
-    };
-    let mut drawn = 0u64;
-    while drawn < limit && (set.len() as u64) < target {
-        let count = BLOCK.min(limit - drawn);
-        let block = compute.sample_block(sys, start + drawn, count)?;
+    let (_, raw_count) = for_each_block(compute, sys, request, start, progress, &mut |block| {
         set.states.extend_from_slice(&block.states);
         set.indices.extend_from_slice(&block.indices);
-        drawn += count;
-        progress(drawn);
-        if set.is_empty() && drawn >= 1 << 32 && matches!(request, SampleRequest::Accepted(_)) {
-            return Err(Error::EmptySampleSet(format!(
-                "no point of the first {drawn} Halton indices lies in the {} region",
-                sys.name()
-            )));
-        }
-    }
-    set.raw_count = drawn;
-    if let SampleRequest::Accepted(n) = request {
-        let n = n as usize;
-        if set.len() > n {
-            set.indices.truncate(n);
-            set.states.truncate(n * d);
-        }
-        set.raw_count = set.indices.last().map_or(drawn, |&i| i + 1 - start);
-    }
-    if set.is_empty() {
-        return Err(Error::EmptySampleSet(format!(
-            "none of the {drawn} raw Halton points lies in the {} energy region",
-            sys.name()
-        )));
-    }
+        Ok(())
+    })?;
+    set.raw_count = raw_count;
     Ok(set)
 }

@@ -338,3 +338,36 @@ fn a_lost_device_gives_an_error_not_a_hang_or_a_panic() {
     let err = gpu.sample_block(&sys, 0, 1000).unwrap_err();
     assert!(matches!(err, bkde::Error::Gpu(_)), "{err}");
 }
+
+/// N = 1e7 accepted samples streamed through an adapter limited to 1 MiB per buffer:
+/// every device buffer is bounded by a block, none by N, and the result is the CPU's.
+#[test]
+fn ten_million_samples_stream_through_small_buffers() {
+    let Some(small) = gpu_with(GpuOptions {
+        max_buffer_bytes: Some(1 << 20),
+        ..Default::default()
+    }) else {
+        return;
+    };
+    let gpu = bkde::gpu::Gpu::new(Arc::new(small));
+    let sys = pendulum();
+    let integ = Integrator::for_system(&sys);
+    let rbf = RbfDictionary::halton(&sys, 4, RbfWidth::default()).unwrap();
+    let request = SampleRequest::Accepted(10_000_000);
+    let t = std::time::Instant::now();
+    let g = bkde::stream::qmc_gram(&gpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
+    let gpu_s = t.elapsed().as_secs_f64();
+    let c = bkde::stream::qmc_gram(&Cpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
+    assert_eq!(g.gram.n, 10_000_000);
+    assert_eq!(g.raw_count, c.raw_count);
+    let (er, eq) = (
+        rel_frobenius(&g.gram.r, &c.gram.r),
+        rel_frobenius(&g.gram.q, &c.gram.q),
+    );
+    eprintln!(
+        "1e7 samples ({} raw) in {gpu_s:.1} s on 1 MiB buffers: R {er:e}, Q {eq:e}",
+        g.raw_count
+    );
+    // f32 states and RBF values against f64 (see fused_rbf_gram_gives_the_cpu_kde_model).
+    assert!(er < 1e-6 && eq < 1e-6, "R {er}, Q {eq}");
+}
