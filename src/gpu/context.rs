@@ -416,11 +416,21 @@ impl GpuContext {
                 }
             });
         }
-        self.wait(None)?;
-        match mapped.lock().ok().and_then(|mut m| m.take()) {
-            Some(Ok(())) => {}
-            Some(Err(e)) => return Err(Error::Gpu(format!("mapping the read-back buffer: {e}"))),
-            None => return Err(Error::Gpu("the read-back buffer was never mapped".into())),
+        // Another thread's poll may be the one that runs our callback, a moment after our
+        // own wait returns: wait until it has run (or the time-out).
+        let waited = std::time::Instant::now();
+        loop {
+            self.wait(None)?;
+            match mapped.lock().ok().and_then(|mut m| m.take()) {
+                Some(Ok(())) => break,
+                Some(Err(e)) => {
+                    return Err(Error::Gpu(format!("mapping the read-back buffer: {e}")))
+                }
+                None if waited.elapsed() > SUBMISSION_TIMEOUT => {
+                    return Err(Error::Gpu("the read-back buffer was never mapped".into()))
+                }
+                None => std::thread::yield_now(),
+            }
         }
         let out = {
             let view = slice
