@@ -1,5 +1,9 @@
-// Batched flow map: one invocation per state, `steps` flow steps of `substeps` RK substeps
-// each. Input: n states; output: n x steps states (step t of state k at (k * steps + t)).
+// Batched flow map: one invocation per state. One dispatch advances every state `steps`
+// flow steps (of `substeps` RK substeps each) from step `t0`, writing step t0 + t + 1 of
+// state k at row (k * total_steps + t0 + t) of `xout`, and leaves the state in `xstate` for
+// the next dispatch. `done[k]` counts the substeps actually taken: some adapters cap the
+// iterations of a loop (llvmpipe stops loops after 65,535 iterations per invocation) and
+// the host checks the count, so a cut-short loop is an error, not a wrong answer.
 
 struct FlowParams {
     n: u32,
@@ -7,14 +11,15 @@ struct FlowParams {
     h: f32,
     locate: u32,
     steps: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
+    t0: u32,
+    total_steps: u32,
+    _pad: u32,
 }
 
 @group(0) @binding(1) var<uniform> fp: FlowParams;
-@group(0) @binding(2) var<storage, read> xin: array<f32>;
+@group(0) @binding(2) var<storage, read_write> xstate: array<f32>;
 @group(0) @binding(3) var<storage, read_write> xout: array<f32>;
+@group(0) @binding(4) var<storage, read_write> done: array<u32>;
 
 @compute @workgroup_size(WG)
 fn flow(
@@ -28,16 +33,22 @@ fn flow(
     }
     var x: State;
     for (var c = 0u; c < DIM; c++) {
-        x[c] = xin[k * DIM + c];
+        x[c] = xstate[k * DIM + c];
     }
     let locate = fp.locate != 0u;
+    var taken = 0u;
     for (var t = 0u; t < fp.steps; t++) {
         for (var s = 0u; s < fp.substeps; s++) {
             x = substep(x, fp.h, locate);
+            taken += 1u;
         }
-        let at = (k * fp.steps + t) * DIM;
+        let at = (k * fp.total_steps + fp.t0 + t) * DIM;
         for (var c = 0u; c < DIM; c++) {
             xout[at + c] = x[c];
         }
     }
+    for (var c = 0u; c < DIM; c++) {
+        xstate[k * DIM + c] = x[c];
+    }
+    done[k] += taken;
 }

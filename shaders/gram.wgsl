@@ -7,7 +7,9 @@
 // Products and sums use the accumulator `Acc` (acc_f64.wgsl: native f64; acc_df64.wgsl:
 // emulated double-f32), never plain f32. The partials of every group are written to
 // `partial[((group * 2 + {0: R, 1: Q}) * m + i) * m + j]` and summed in f64 on the host.
-// The row source (z_source_stored.wgsl or z_source_rbf.wgsl) defines
+// `done[group * tiles + tile]` counts the staged rows the workgroup summed, which the host
+// checks: some adapters cut long loops short (llvmpipe: 65,535 iterations per invocation).
+// The row source (z_stored.wgsl or z_rbf.wgsl) defines
 // `fn load_z(which: u32, row: u32, col: u32) -> f32` (which: 0 -> z, 1 -> z').
 
 struct GramParams {
@@ -23,6 +25,8 @@ struct GramParams {
 }
 
 @group(0) @binding(0) var<uniform> gp: GramParams;
+
+@group(0) @binding(5) var<storage, read_write> done: array<u32>;
 
 var<workgroup> zi: array<f32, ROWS * TILE>;
 var<workgroup> zj: array<f32, ROWS * TILE>;
@@ -41,6 +45,7 @@ fn gram(
     let row_end = min(row0 + gp.rows_per_group, gp.n);
     var acc_r = acc_zero();
     var acc_q = acc_zero();
+    var rows_done = 0u;
     for (var base = row0; base < row_end; base += ROWS) {
         for (var e = lid; e < ROWS * TILE; e += TILE * TILE) {
             let row = base + e / TILE;
@@ -67,8 +72,12 @@ fn gram(
             let b = zj[r * TILE + lj];
             acc_r = acc_add_prod(acc_r, zi[r * TILE + li], b);
             acc_q = acc_add_prod(acc_q, zfi[r * TILE + li], b);
+            rows_done += 1u;
         }
         workgroupBarrier();
+    }
+    if (lid == 0u) {
+        done[wid.y * gp.tiles_per_side * gp.tiles_per_side + wid.x] = rows_done;
     }
     let i = ti * TILE + li;
     let j = tj * TILE + lj;

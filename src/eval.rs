@@ -49,7 +49,7 @@ pub fn predict(
             a.shape()
         )));
     }
-    if x0.is_empty() || x0.len() % d != 0 {
+    if x0.is_empty() || !x0.len().is_multiple_of(d) {
         return Err(Error::Dimension(format!(
             "{} initial values do not form states of dimension {d}",
             x0.len()

@@ -346,7 +346,7 @@ fn check_states(states: &[f64], d: usize) -> Result<()> {
     if states.is_empty() {
         return Err(Error::EmptySampleSet("no states to integrate".into()));
     }
-    if states.len() % d != 0 {
+    if !states.len().is_multiple_of(d) {
         return Err(Error::Dimension(format!(
             "{} values do not form states of dimension {d}",
             states.len()

@@ -74,7 +74,7 @@ struct GramAcc {
 /// `Z^T` (`m × c`, a column per sample) and added as `R += Z^T Z`, `Q += Z'^T Z`.
 pub fn gram_cpu(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
     let (d, m) = (obs.state_dim(), obs.dim());
-    if x.len() != fx.len() || x.len() % d != 0 {
+    if x.len() != fx.len() || !x.len().is_multiple_of(d) {
         return Err(Error::Dimension(format!(
             "Gram inputs: {} and {} values for states of dimension {d}",
             x.len(),

@@ -23,7 +23,7 @@ pub trait Observables: Send + Sync {
     fn lift_batch(&self, xs: &[f64], zs: &mut [f64]) -> Result<()> {
         use rayon::prelude::*;
         let (d, m) = (self.state_dim(), self.dim());
-        if xs.len() % d != 0 || zs.len() != xs.len() / d * m {
+        if !xs.len().is_multiple_of(d) || zs.len() != xs.len() / d * m {
             return Err(Error::Dimension(format!(
                 "lift_batch: {} state values of dimension {d} into {} lifted values of dimension {m}",
                 xs.len(),
@@ -104,7 +104,7 @@ impl RbfDictionary {
         if d == 0 || d > MAX_STATE_DIM {
             return Err(Error::invalid("rbf state dimension", d, "1 to 32"));
         }
-        if centres.is_empty() || centres.len() % d != 0 {
+        if centres.is_empty() || !centres.len().is_multiple_of(d) {
             return Err(Error::invalid(
                 "rbf centres",
                 centres.len(),
@@ -147,7 +147,7 @@ impl RbfDictionary {
     ) -> Result<Self> {
         let bounds = sys.bounds();
         let d = sys.dim();
-        if states.is_empty() || states.len() % d != 0 {
+        if states.is_empty() || !states.len().is_multiple_of(d) {
             return Err(Error::invalid(
                 "rbf centres",
                 states.len(),

@@ -177,7 +177,7 @@ impl Halton {
     /// `start, start + 1, ...`, in parallel. Bit-identical to calling [`Halton::point`].
     pub fn fill(&self, start: u64, out: &mut [f64]) -> Result<()> {
         let d = self.dim();
-        if out.len() % d != 0 {
+        if !out.len().is_multiple_of(d) {
             return Err(Error::Dimension(format!(
                 "output length {} is not a multiple of the dimension {d}",
                 out.len()

@@ -251,11 +251,13 @@ fn rbf_kde_case(ctx: &Arc<GpuContext>, force_emulated: bool) {
     let (res_gpu, res_cpu) = (res(&a_gpu.a), res(&a_cpu.a));
     eprintln!(
         "RBF Gram {precision:?}: R {er:e}, Q {eq:e}; A {ea:e}; rank {} vs {}; \
-         one-step residual {res_gpu:e} vs {res_cpu:e}; rho {} vs {}",
+         one-step residual {res_gpu:e} vs {res_cpu:e}; rho {} vs {}; cond(R) {:e} vs {:e}",
         a_gpu.diagnostics.rank,
         a_cpu.diagnostics.rank,
         a_gpu.diagnostics.spectral_radius,
-        a_cpu.diagnostics.spectral_radius
+        a_cpu.diagnostics.spectral_radius,
+        a_gpu.diagnostics.cond_r,
+        a_cpu.diagnostics.cond_r
     );
     // exp in f32 (a few ulp) bounds the agreement of R and Q.
     assert!(er < 1e-6 && eq < 1e-6, "R {er}, Q {eq}");
@@ -370,4 +372,30 @@ fn ten_million_samples_stream_through_small_buffers() {
     );
     // f32 states and RBF values against f64 (see fused_rbf_gram_gives_the_cpu_kde_model).
     assert!(er < 1e-6 && eq < 1e-6, "R {er}, Q {eq}");
+}
+
+/// Long trajectories take several dispatches (the state carried on the device); a
+/// dispatch an adapter cuts short (llvmpipe caps loops at 65,535 iterations) is an error.
+#[test]
+fn long_trajectories_match_and_cut_short_loops_are_errors() {
+    let ctx = need_gpu!();
+    let sys = pendulum();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let x = region_states(&sys, 8, 4);
+    let integ = Integrator::for_system(&sys);
+    let g = gpu.trajectories(&sys, &integ, &x, 1000).unwrap();
+    let c = Cpu.trajectories(&sys, &integ, &x, 1000).unwrap();
+    let err = max_abs_diff(g.as_slice(), c.as_slice());
+    eprintln!("pendulum 1000-step trajectories (20,000 substeps) max abs error {err:e}");
+    // The damped pendulum contracts: f32 rounding does not grow past ~1e-5.
+    assert!(err < 1e-4, "{err}");
+    // One dt in 200,000 substeps: too long for llvmpipe's loop cap, fine on hardware.
+    let huge = Integrator::new(200_000).unwrap();
+    match gpu.flow_map(&sys, &huge, &x) {
+        Ok(g) => {
+            let c = Cpu.flow_map(&sys, &huge, &x).unwrap();
+            assert!(max_abs_diff(&g, &c) < 1e-3);
+        }
+        Err(e) => assert!(e.to_string().contains("cut a loop short"), "{e}"),
+    }
 }

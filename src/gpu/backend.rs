@@ -138,7 +138,7 @@ impl Compute for Gpu {
 
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
         let d = obs.state_dim();
-        if x.len() != fx.len() || x.len() % d != 0 {
+        if x.len() != fx.len() || !x.len().is_multiple_of(d) {
             return Err(Error::Dimension(format!(
                 "Gram inputs: {} and {} values for states of dimension {d}",
                 x.len(),

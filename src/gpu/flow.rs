@@ -39,12 +39,18 @@ pub struct FlowParams {
     pub h: f32,
     pub locate: u32,
     pub steps: u32,
-    pub _pad: [u32; 3],
+    pub t0: u32,
+    pub total_steps: u32,
+    pub _pad: u32,
 }
 
 /// Largest number of states one submission integrates (keeps each submission short, far
 /// from driver watchdogs and the context's time-out).
 const MAX_STATES_PER_SUBMISSION: usize = 1 << 20;
+/// RK substeps one invocation takes per dispatch (longer trajectories take several
+/// dispatches): llvmpipe ends a loop after 65,535 iterations per invocation, which it
+/// reaches after ~3,700 smooth pendulum substeps; 1,000 stays well inside on every adapter.
+const SUBSTEPS_PER_DISPATCH: usize = 1000;
 
 /// The flow-map kernel of one system.
 pub struct FlowKernel {
@@ -73,8 +79,9 @@ impl FlowKernel {
             &[
                 (0, Access::Uniform),
                 (1, Access::Uniform),
-                (2, Access::Read),
+                (2, Access::ReadWrite),
                 (3, Access::ReadWrite),
+                (4, Access::ReadWrite),
             ],
         )?;
         Ok(Self {
@@ -94,7 +101,7 @@ impl FlowKernel {
         steps: usize,
     ) -> Result<Vec<f32>> {
         let d = self.dim;
-        if sys.dim() != d || states.len() % d != 0 {
+        if sys.dim() != d || !states.len().is_multiple_of(d) {
             return Err(Error::Dimension(format!(
                 "flow kernel for dimension {d} given {} values of a {}-dimensional system",
                 states.len(),
@@ -119,34 +126,57 @@ impl FlowKernel {
             )?;
         }
         let per_chunk = per_chunk.clamp(1, MAX_STATES_PER_SUBMISSION).min(n);
-        let in_buf = ctx.storage_buffer("flow in", per_chunk as u64 * row_bytes, false);
+        let state_buf = ctx.storage_buffer("flow state", per_chunk as u64 * row_bytes, false);
         let out_buf = ctx.storage_buffer("flow out", (per_chunk * steps) as u64 * row_bytes, true);
+        let done_buf = ctx.storage_buffer("flow done", per_chunk as u64 * 4, true);
         let h = (sys.dt() / integrator.substeps() as f64) as f32;
+        let substeps = integrator.substeps();
+        let steps_per_dispatch = (SUBSTEPS_PER_DISPATCH / substeps).clamp(1, steps);
         let mut out = Vec::with_capacity(n * steps * d);
         for chunk in states.chunks(per_chunk * d) {
             let c = chunk.len() / d;
             ctx.queue()
-                .write_buffer(&in_buf, 0, bytemuck::cast_slice(chunk));
-            let params = FlowParams {
-                n: c as u32,
-                substeps: integrator.substeps() as u32,
-                h,
-                locate: integrator.locates_switches() as u32,
-                steps: steps as u32,
-                _pad: [0; 3],
-            };
-            let params_buf = ctx.uniform_buffer("flow params", &params)?;
-            let bind = self
-                .pipelines
-                .bind(ctx, &[&sys_buf, &params_buf, &in_buf, &out_buf]);
+                .write_buffer(&state_buf, 0, bytemuck::cast_slice(chunk));
+            ctx.queue().write_buffer(&done_buf, 0, &vec![0u8; c * 4]);
+            let grid = ctx.grid(c.div_ceil(WG as usize) as u64)?;
             let mut enc = ctx.encoder("flow");
-            shader::dispatch(
-                &mut enc,
-                &self.pipelines.pipelines[0],
-                &bind,
-                ctx.grid(c.div_ceil(WG as usize) as u64)?,
-            );
-            out.extend(ctx.read_back::<f32>(enc, &out_buf, 0, c * steps * d)?);
+            let mut t0 = 0;
+            while t0 < steps {
+                let k = steps_per_dispatch.min(steps - t0);
+                let params = FlowParams {
+                    n: c as u32,
+                    substeps: substeps as u32,
+                    h,
+                    locate: integrator.locates_switches() as u32,
+                    steps: k as u32,
+                    t0: t0 as u32,
+                    total_steps: steps as u32,
+                    _pad: 0,
+                };
+                let params_buf = ctx.uniform_buffer("flow params", &params)?;
+                let bind = self.pipelines.bind(
+                    ctx,
+                    &[&sys_buf, &params_buf, &state_buf, &out_buf, &done_buf],
+                );
+                shader::dispatch(&mut enc, &self.pipelines.pipelines[0], &bind, grid);
+                t0 += k;
+            }
+            let done = ctx.read_back::<u32>(enc, &done_buf, 0, c)?;
+            let expected = (steps * substeps) as u32;
+            if let Some(k) = done.iter().position(|&v| v != expected) {
+                return Err(Error::Gpu(format!(
+                    "the flow kernel took {} of {expected} substeps for state {k}: the adapter \
+                     cut a loop short (software adapters cap loop iterations); use fewer \
+                     --substeps or --device cpu",
+                    done[k]
+                )));
+            }
+            out.extend(ctx.read_back::<f32>(
+                ctx.encoder("flow read"),
+                &out_buf,
+                0,
+                c * steps * d,
+            )?);
         }
         Ok(out)
     }

@@ -60,6 +60,9 @@ pub struct GramParams {
 
 /// Rows per submission (keeps each submission short on slow adapters).
 const MAX_ROWS_PER_SUBMISSION: u64 = 1 << 18;
+/// Rows one workgroup sums per dispatch: 64 staged blocks, some 10^4 loop iterations, far
+/// inside llvmpipe's 65,535-iteration cap on a loop.
+const MAX_ROWS_PER_GROUP: u64 = 4096;
 /// Workgroups to aim for per dispatch (tiles x row groups), enough to fill a large GPU.
 const TARGET_WORKGROUPS: u64 = 8192;
 
@@ -94,6 +97,7 @@ impl GramKernel {
             ),
         };
         bindings.push((4, Access::ReadWrite));
+        bindings.push((5, Access::ReadWrite));
         let pipelines = Pipelines::new(ctx, "gram", &src, &["gram"], &bindings)?;
         Ok(Self {
             pipelines,
@@ -177,7 +181,7 @@ impl GramKernel {
         b: &[f32],
         table: Option<&wgpu::Buffer>,
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
-        if a.len() != b.len() || row_len == 0 || a.len() % row_len != 0 {
+        if a.len() != b.len() || row_len == 0 || !a.len().is_multiple_of(row_len) {
             return Err(Error::Dimension(format!(
                 "Gram rows: {} and {} values in rows of {row_len}",
                 a.len(),
@@ -225,9 +229,12 @@ impl GramKernel {
             .min(max_groups)
             .min(max_dim)
             .max(1);
+        // Few groups (wide matrices) take fewer rows per chunk.
+        let chunk_rows = chunk_rows.min(groups * MAX_ROWS_PER_GROUP);
         let a_buf = ctx.storage_buffer("gram a", chunk_rows * row_bytes, false);
         let b_buf = ctx.storage_buffer("gram b", chunk_rows * row_bytes, false);
         let partial = ctx.storage_buffer("gram partials", groups * pair_bytes, true);
+        let done = ctx.storage_buffer("gram done", groups * tiles * 4, true);
         let mut r = DMatrix::<f64>::zeros(m, m);
         let mut q = DMatrix::<f64>::zeros(m, m);
         let mm = m * m;
@@ -251,10 +258,10 @@ impl GramKernel {
             let bind = match table {
                 None => self
                     .pipelines
-                    .bind(ctx, &[&params_buf, &a_buf, &b_buf, &partial]),
+                    .bind(ctx, &[&params_buf, &a_buf, &b_buf, &partial, &done]),
                 Some(t) => self
                     .pipelines
-                    .bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial]),
+                    .bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done]),
             };
             let mut enc = ctx.encoder("gram");
             shader::dispatch(
@@ -263,6 +270,19 @@ impl GramKernel {
                 &bind,
                 (tiles as u32, groups as u32),
             );
+            let counts = ctx.read_back::<u32>(enc, &done, 0, (groups * tiles) as usize)?;
+            for (g, per_tile) in counts.chunks_exact(tiles as usize).enumerate() {
+                let begin = (g as u64 * rows_per_group).min(rows);
+                let end = ((g as u64 + 1) * rows_per_group).min(rows);
+                let expected = ((end - begin).div_ceil(ROWS as u64) * ROWS as u64) as u32;
+                if let Some(&got) = per_tile.iter().find(|&&c| c != expected) {
+                    return Err(Error::Gpu(format!(
+                        "a Gram workgroup summed {got} of {expected} rows: the adapter cut a \
+                         loop short"
+                    )));
+                }
+            }
+            let enc = ctx.encoder("gram read");
             let count = groups as usize * 2 * mm;
             let sums: Vec<f64> = match self.precision {
                 GramPrecision::F64 => ctx.read_back::<f64>(enc, &partial, 0, count)?,
