@@ -498,13 +498,18 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
             .as_ref()
             .map_or("none".to_string(), |s| s.to_string())
     );
+    let w = report
+        .results
+        .iter()
+        .map(|r| r.device.len())
+        .fold("device".len(), usize::max);
     println!(
-        "{:<24} {:<44} {:>10} {:>11} {:>12}  unit",
+        "{:<24} {:<w$} {:>10} {:>11} {:>12}  unit",
         "kernel", "device", "N", "seconds", "throughput"
     );
     for r in &report.results {
         println!(
-            "{:<24} {:<44} {:>10} {:>11.5} {:>12.3e}  {}",
+            "{:<24} {:<w$} {:>10} {:>11.5} {:>12.3e}  {}",
             r.kernel, r.device, r.n, r.seconds, r.throughput, r.unit
         );
     }
