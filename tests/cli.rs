@@ -468,7 +468,7 @@ fn have_gpu() -> bool {
                 std::env::var_os("BKDE_REQUIRE_GPU").is_none(),
                 "BKDE_REQUIRE_GPU is set but there is no GPU adapter: {e}"
             );
-            eprintln!("skipping GPU CLI test: {e}");
+            skip_message(&format!("skipping GPU CLI test: {e}"));
             false
         }
     }
@@ -635,4 +635,10 @@ fn bench_prints_and_writes_the_throughput_table() {
     assert!(report["cpu_threads"].as_u64().unwrap() >= 1);
     let bad = bkde(&["bench", "--device", "cpu", "--sizes", "0"]);
     assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
+}
+
+/// Writes past the test harness's output capture, so a skip is seen in `cargo test` output.
+fn skip_message(text: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "{text}");
 }

@@ -82,7 +82,7 @@ pub fn gpu() -> Option<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
             if std::env::var_os("BKDE_REQUIRE_GPU").is_some() {
                 panic!("BKDE_REQUIRE_GPU is set but there is no GPU adapter: {e}");
             }
-            eprintln!("skipping GPU tests: {e}");
+            skip_message(&format!("skipping GPU tests: {e}"));
             None
         }
     });
@@ -94,8 +94,17 @@ pub fn gpu_with(opts: bkde::gpu::GpuOptions) -> Option<bkde::gpu::GpuContext> {
     match bkde::gpu::GpuContext::new(&opts) {
         Ok(ctx) => Some(ctx),
         Err(e) => {
-            eprintln!("skipping GPU test: {e}");
+            if std::env::var_os("BKDE_REQUIRE_GPU").is_some() {
+                panic!("BKDE_REQUIRE_GPU is set but there is no GPU adapter: {e}");
+            }
+            skip_message(&format!("skipping GPU test: {e}"));
             None
         }
     }
+}
+
+/// Writes past the test harness's output capture, so a skip is seen in `cargo test` output.
+pub fn skip_message(text: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "{text}");
 }
