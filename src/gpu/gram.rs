@@ -30,12 +30,6 @@ pub enum GramPrecision {
     EmulatedF64,
 }
 
-impl GramPrecision {
-    fn bytes(self) -> u64 {
-        8
-    }
-}
-
 /// Where the rows come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum GramSource {
@@ -60,6 +54,8 @@ pub struct GramParams {
 
 /// Rows per submission (keeps each submission short on slow adapters).
 const MAX_ROWS_PER_SUBMISSION: u64 = 1 << 18;
+/// Bytes of one accumulator in the partials (an f64, or an f32 pair).
+const ACC_BYTES: u64 = 8;
 /// Rows one workgroup sums per dispatch: 64 staged blocks, some 10^4 loop iterations, far
 /// inside llvmpipe's 65,535-iteration cap on a loop.
 const MAX_ROWS_PER_GROUP: u64 = 4096;
@@ -207,7 +203,7 @@ impl GramKernel {
             });
         }
         let max_bytes = ctx.max_binding_bytes();
-        let pair_bytes = 2 * (m * m) as u64 * self.precision.bytes();
+        let pair_bytes = 2 * (m * m) as u64 * ACC_BYTES;
         let max_groups = max_bytes / pair_bytes;
         if max_groups == 0 {
             ctx.check_binding(
