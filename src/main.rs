@@ -85,7 +85,8 @@ struct BenchArgs {
     /// Measure the CPU too when a GPU is used (default: yes; --no-cpu to skip).
     #[arg(long)]
     no_cpu: bool,
-    /// Sample counts, comma-separated (scientific notation allowed: 1e3,1e4,1e5,1e6).
+    /// Sample counts, comma-separated, scientific notation allowed (default 1e3,1e4,1e5,1e6,
+    /// and 1e7 on a hardware GPU).
     #[arg(long, value_delimiter = ',', value_parser = parse_count)]
     sizes: Option<Vec<u64>>,
     /// Minimum seconds each measurement repeats for.
@@ -484,8 +485,16 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         min_seconds: a.min_seconds,
         ..Default::default()
     };
-    if let Some(sizes) = a.sizes {
-        config.sizes = sizes;
+    match a.sizes {
+        Some(sizes) => config.sizes = sizes,
+        // A hardware GPU is what N = 1e7 is for.
+        None if gpu
+            .as_ref()
+            .is_some_and(|g| g.context().summary().device_type != "Cpu") =>
+        {
+            config.sizes.push(10_000_000)
+        }
+        None => {}
     }
     let bars = Bars::new();
     let report = bkde::bench::run(&config, gpu.is_none() || !a.no_cpu, gpu.as_ref(), &bars)?;
