@@ -44,6 +44,13 @@ impl Default for BenchConfig {
     }
 }
 
+impl BenchConfig {
+    /// Whether the Gram with `columns` runs at `n` (wide ones stop at `max_n_wide_gram`).
+    fn runs_gram(&self, columns: usize, n: u64) -> bool {
+        columns <= 200 || n <= self.max_n_wide_gram
+    }
+}
+
 /// One measurement.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchRow {
@@ -163,11 +170,22 @@ pub fn run(
     let cable3 = Cable3::new(Cable3Params::default())?;
     let pendulum = Pendulum::new(PendulumParams::default())?;
     let max_n = config.sizes.iter().copied().max().unwrap_or(0);
-    let devices = cpu as u64 + gpu.map_or(0, |g| 1 + g.context().summary().gram_f64 as u64);
-    progress.begin(
-        "benchmarks",
-        Some(config.sizes.len() as u64 * (3 + config.rbf_counts.len() as u64) * devices),
-    );
+    // Measurements to come: three kernels per device, the Gram once per GPU precision.
+    let devices = cpu as u64 + gpu.is_some() as u64;
+    let gram_devices = devices + gpu.map_or(0, |g| g.context().summary().gram_f64 as u64);
+    let total: u64 = config
+        .sizes
+        .iter()
+        .map(|&n| {
+            let grams = config
+                .rbf_counts
+                .iter()
+                .filter(|&&c| config.runs_gram(c + cable3.dim(), n))
+                .count() as u64;
+            3 * devices + grams * gram_devices
+        })
+        .sum();
+    progress.begin("benchmarks", Some(total));
     let mut b = Bench {
         config,
         rows: Vec::new(),
@@ -179,6 +197,21 @@ pub fn run(
     let fx: Vec<f64> = set.states.iter().map(|v| 0.99 * v).collect();
     let integ = Integrator::new(FLOW_SUBSTEPS)?;
     let halton = Halton::new(6)?;
+    // Kernels built once (their pipelines compile outside the timed runs).
+    let points = gpu.map(|g| PointsKernel::new(g.context(), 6)).transpose()?;
+    let mut grams = Vec::new();
+    if let Some(g) = gpu {
+        let mut precisions = vec![GramPrecision::EmulatedF64];
+        if g.context().summary().gram_f64 {
+            precisions.insert(0, GramPrecision::F64);
+        }
+        for p in precisions {
+            grams.push((
+                p,
+                GramKernel::new(g.context(), p, GramSource::Rbf { dim: 6 })?,
+            ));
+        }
+    }
     let gpu_name = |g: &Gpu| format!("gpu ({})", g.context().summary().name);
     for &n in &config.sizes {
         let x = &set.states[..n as usize * 6];
@@ -190,8 +223,7 @@ pub fn run(
                 halton.fill(0, &mut out)
             })?;
         }
-        if let Some(g) = gpu {
-            let k = PointsKernel::new(g.context(), 6)?;
+        if let (Some(g), Some(k)) = (gpu, &points) {
             b.record("halton_6d", &gpu_name(g), n, n as f64, "points/s", || {
                 k.run(g.context(), cable3.bounds(), 0, n, false).map(|_| ())
             })?;
@@ -220,13 +252,20 @@ pub fn run(
                 || c.flow_map(&cable3, &integ, x).map(|_| ()),
             )?;
         }
-        // Gram R and Q with the RBF dictionary lifted in the kernel.
+        // Gram R and Q with the RBF dictionary lifted in the kernel (f32 rows for the GPU).
+        let (x32, f32s): (Vec<f32>, Vec<f32>) = match gpu {
+            Some(_) => (
+                x.iter().map(|&v| v as f32).collect(),
+                f.iter().map(|&v| v as f32).collect(),
+            ),
+            None => Default::default(),
+        };
         for &count in &config.rbf_counts {
             let rbf = RbfDictionary::halton(&cable3, count, RbfWidth::default())?;
-            let m = rbf.dim() as f64;
-            if m > 200.0 && n > config.max_n_wide_gram {
+            if !config.runs_gram(rbf.dim(), n) {
                 continue;
             }
+            let m = rbf.dim() as f64;
             let kernel = format!("gram_rbf_m{}", rbf.dim());
             // Two m x m products per sample (R and Q), 2 flops per multiply-add.
             let flops = 4.0 * n as f64 * m * m;
@@ -236,14 +275,7 @@ pub fn run(
                 })?;
             }
             if let Some(g) = gpu {
-                let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
-                let f32s: Vec<f32> = f.iter().map(|&v| v as f32).collect();
-                let mut precisions = vec![GramPrecision::EmulatedF64];
-                if g.context().summary().gram_f64 {
-                    precisions.insert(0, GramPrecision::F64);
-                }
-                for p in precisions {
-                    let k = GramKernel::new(g.context(), p, GramSource::Rbf { dim: 6 })?;
+                for &(p, ref k) in &grams {
                     let label = format!(
                         "{} {}",
                         gpu_name(g),

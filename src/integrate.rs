@@ -342,7 +342,9 @@ fn locate_switch<S: System + ?Sized>(
     b
 }
 
-fn check_states(states: &[f64], d: usize) -> Result<()> {
+/// Initial states must be non-empty, whole states of dimension `d`, and finite (CPU and
+/// GPU flow maps alike).
+pub(crate) fn check_states(states: &[f64], d: usize) -> Result<()> {
     if states.is_empty() {
         return Err(Error::EmptySampleSet("no states to integrate".into()));
     }

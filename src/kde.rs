@@ -68,12 +68,10 @@ struct GramAcc {
     zf: Vec<f64>,
 }
 
-/// The CPU reference of the Gram reduction, f64, parallel over chunks of rows.
-///
-/// `x` and `fx` are row-major states of equal count; each chunk is lifted into
-/// `Z^T` (`m × c`, a column per sample) and added as `R += Z^T Z`, `Q += Z'^T Z`.
-pub fn gram_cpu(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
-    let (d, m) = (obs.state_dim(), obs.dim());
+/// Checks that `x` and `fx` are equally many states of `obs`'s dimension, at least one;
+/// returns their count. Every [`crate::Compute::gram`] starts here.
+pub(crate) fn check_gram_inputs(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<usize> {
+    let d = obs.state_dim();
     if x.len() != fx.len() || !x.len().is_multiple_of(d) {
         return Err(Error::Dimension(format!(
             "Gram inputs: {} and {} values for states of dimension {d}",
@@ -81,12 +79,21 @@ pub fn gram_cpu(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
             fx.len()
         )));
     }
-    let n = x.len() / d;
-    if n == 0 {
+    if x.is_empty() {
         return Err(Error::EmptySampleSet(
             "no sample pairs for the Gram matrices".into(),
         ));
     }
+    Ok(x.len() / d)
+}
+
+/// The CPU reference of the Gram reduction, f64, parallel over chunks of rows.
+///
+/// `x` and `fx` are row-major states of equal count; each chunk is lifted into
+/// `Z^T` (`m × c`, a column per sample) and added as `R += Z^T Z`, `Q += Z'^T Z`.
+pub fn gram_cpu(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
+    let (d, m) = (obs.state_dim(), obs.dim());
+    let n = check_gram_inputs(obs, x, fx)?;
     let init = || GramAcc {
         r: DMatrix::zeros(m, m),
         q: DMatrix::zeros(m, m),

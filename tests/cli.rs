@@ -1,5 +1,7 @@
 //! The `bkde` command line end to end: outputs, schemas, and clear errors on bad input.
 
+mod common;
+
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -461,17 +463,7 @@ fn edmd_fits_on_trajectory_data_too() {
 
 /// Whether wgpu sees any adapter (GPU CLI tests skip without one, fail in CI).
 fn have_gpu() -> bool {
-    match bkde::gpu::GpuContext::new(&Default::default()) {
-        Ok(_) => true,
-        Err(e) => {
-            assert!(
-                std::env::var_os("BKDE_REQUIRE_GPU").is_none(),
-                "BKDE_REQUIRE_GPU is set but there is no GPU adapter: {e}"
-            );
-            skip_message(&format!("skipping GPU CLI test: {e}"));
-            false
-        }
-    }
+    common::gpu().is_some()
 }
 
 #[test]
@@ -637,8 +629,3 @@ fn bench_prints_and_writes_the_throughput_table() {
     assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
 }
 
-/// Writes past the test harness's output capture, so a skip is seen in `cargo test` output.
-fn skip_message(text: &str) {
-    use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "{text}");
-}

@@ -16,7 +16,7 @@ use bkde::{Compute, Cpu, Integrator, Observables, RbfDictionary, RbfWidth};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use common::{gpu, gpu_with};
+use common::{gpu, gpu_with, max_abs_diff};
 
 macro_rules! need_gpu {
     () => {
@@ -34,28 +34,9 @@ fn cable3() -> Cable3 {
     Cable3::new(Cable3Params::default()).unwrap()
 }
 
-/// Random states of the sampling region (rejection from the box), seeded.
+/// Random states of the sampling region, seeded (the validation-state generator).
 fn region_states(sys: &dyn System, n: usize, seed: u64) -> Vec<f64> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut out = Vec::with_capacity(n * sys.dim());
-    let mut x = vec![0.0; sys.dim()];
-    while out.len() < n * sys.dim() {
-        for (v, b) in x.iter_mut().zip(sys.bounds()) {
-            *v = rng.random_range(b.lo..b.hi);
-        }
-        if sys.in_region(&x) {
-            out.extend_from_slice(&x);
-        }
-    }
-    out
-}
-
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
+    bkde::data::random_region_states(sys, n, seed).unwrap()
 }
 
 #[test]

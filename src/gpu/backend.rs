@@ -6,8 +6,9 @@ use std::sync::{Arc, Mutex};
 use super::{FlowKernel, GpuContext, GramKernel, GramPrecision, GramSource, SampleKernel};
 use crate::compute::Compute;
 use crate::error::{ensure_finite, Error, Result};
+use crate::integrate::check_states;
 use crate::integrate::Integrator;
-use crate::kde::Gram;
+use crate::kde::{check_gram_inputs, Gram};
 use crate::observables::Observables;
 use crate::sampling::SampleBlock;
 use crate::system::System;
@@ -95,10 +96,7 @@ impl Gpu {
         states: &[f64],
         steps: usize,
     ) -> Result<Vec<f64>> {
-        if states.is_empty() {
-            return Err(Error::EmptySampleSet("no states to integrate".into()));
-        }
-        ensure_finite(states, || "initial states".into())?;
+        check_states(states, sys.dim())?;
         let out = self
             .flow_kernel(sys)?
             .run(&self.ctx, sys, integrator, &to_f32(states), steps)?;
@@ -138,19 +136,7 @@ impl Compute for Gpu {
 
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
         let d = obs.state_dim();
-        if x.len() != fx.len() || !x.len().is_multiple_of(d) {
-            return Err(Error::Dimension(format!(
-                "Gram inputs: {} and {} values for states of dimension {d}",
-                x.len(),
-                fx.len()
-            )));
-        }
-        let n = x.len() / d;
-        if n == 0 {
-            return Err(Error::EmptySampleSet(
-                "no sample pairs for the Gram matrices".into(),
-            ));
-        }
+        let n = check_gram_inputs(obs, x, fx)?;
         let (r, q) = match obs.as_rbf() {
             Some(rbf) => {
                 self.gram_kernel(Some(d))?

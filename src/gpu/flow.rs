@@ -137,9 +137,9 @@ impl FlowKernel {
             let c = chunk.len() / d;
             ctx.queue()
                 .write_buffer(&state_buf, 0, bytemuck::cast_slice(chunk));
-            ctx.queue().write_buffer(&done_buf, 0, &vec![0u8; c * 4]);
             let grid = ctx.grid(c.div_ceil(WG as usize) as u64)?;
             let mut enc = ctx.encoder("flow");
+            enc.clear_buffer(&done_buf, 0, None);
             let mut t0 = 0;
             while t0 < steps {
                 let k = steps_per_dispatch.min(steps - t0);
