@@ -56,6 +56,15 @@ pub enum Error {
         limit_name: &'static str,
         limit: u64,
     },
+    /// A run configuration that cannot be read or resolved (TOML, `--set`).
+    #[error("configuration: {0}")]
+    Config(String),
+    /// Training stopped: a non-finite loss, a diverging Koopman matrix, a burn failure.
+    #[error("training: {0}")]
+    Training(String),
+    /// A figure could not be drawn or written.
+    #[error("plot: {0}")]
+    Plot(String),
     #[error("JSON: {0}")]
     Json(#[from] serde_json::Error),
 }

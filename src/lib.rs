@@ -32,6 +32,7 @@ pub mod compute;
 pub mod data;
 pub mod device;
 pub mod edmd;
+pub mod encoder;
 pub mod error;
 pub mod eval;
 pub mod gpu;

@@ -12,12 +12,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 use bkde::data::{read_states_csv, write_states_csv, write_trajectories_csv};
 use bkde::device::{DeviceChoice, Selected};
 use bkde::edmd::{self, EdmdConfig, FitData, Validation};
+use bkde::encoder::RunConfig;
 use bkde::eval::Rollout;
 use bkde::gpu::{GpuContext, GpuOptions};
 use bkde::kde::KdeOptions;
 use bkde::progress::Progress;
 use bkde::sampling::{sample, SampleRequest};
-use bkde::{Integrator, RbfWidth, SystemKind, SystemOptions};
+use bkde::{Integrator, Observables, RbfWidth, SystemKind, SystemOptions};
 
 /// Koopman models of nonlinear systems from Quasi-Monte Carlo inner products (B-KDE).
 #[derive(Parser, Debug)]
@@ -38,6 +39,11 @@ enum Command {
     Simulate(SimulateArgs),
     /// Fit a Koopman matrix with a Gaussian RBF dictionary (EDMD / KDE) and validate it.
     Edmd(EdmdArgs),
+    /// Learn neural observables with B-KDE (pretraining, KDE swap, B-KDE) and evaluate them
+    /// against EDMD: the paper's experiments, with figures.
+    Run(RunArgs),
+    /// Roll a saved model (`bkde run`'s run directory or its model/) out from initial states.
+    Predict(PredictArgs),
     /// Measure CPU and GPU throughput across sample counts (points/s, RK4 substeps/s, GFLOP/s).
     Bench(BenchArgs),
     /// List the GPU adapters wgpu can see, best first.
@@ -76,6 +82,52 @@ impl DeviceArgs {
         }
         Ok(selected)
     }
+}
+
+#[derive(Args, Debug)]
+struct RunArgs {
+    /// Starting configuration: pendulum (Table I), pendulum-quick (minutes on a CPU),
+    /// pendulum-rekde (Table I with a recompute every B-KDE epoch), cable3 (Table II).
+    #[arg(long, default_value = "pendulum-quick")]
+    preset: String,
+    /// TOML file with any subset of the configuration's keys (see a run's config.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override one key, e.g. --set pretrain.epochs=50 --set hidden=[64,64] (repeatable;
+    /// applied after --config).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    #[command(flatten)]
+    device: DeviceArgs,
+    /// Validation initial states, CSV with a header of state names (replaces the seeded draw).
+    #[arg(long)]
+    val_states: Option<PathBuf>,
+    /// Print the resolved configuration and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Run directory to write (metrics.json, figures/, model/, CSVs, .npy).
+    #[arg(long, required_unless_present = "print_config")]
+    output_dir: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+struct PredictArgs {
+    /// A run directory of `bkde run` (or its model/ directory).
+    #[arg(long)]
+    model: PathBuf,
+    /// Initial states, CSV with a header of the model's state names.
+    #[arg(long, short)]
+    input: PathBuf,
+    /// Number of steps to predict.
+    #[arg(long)]
+    steps: usize,
+    /// reencode: lift the predicted state again every step (the paper's evaluation);
+    /// linear: z_t = A^t z(x_0).
+    #[arg(long, value_enum, default_value_t = Rollout::Reencode)]
+    rollout: Rollout,
+    /// Output CSV: traj,step,<state names>.
+    #[arg(long, short)]
+    output: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -245,7 +297,7 @@ impl Progress for Bars {
     fn begin(&self, phase: &str, total: Option<u64>) {
         let bar = match total {
             Some(n) => ProgressBar::new(n).with_style(
-                ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} ({elapsed})")
+                ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} ({elapsed}, eta {eta})")
                     .unwrap_or_else(|_| ProgressStyle::default_bar()),
             ),
             None => ProgressBar::new_spinner().with_style(
@@ -263,6 +315,15 @@ impl Progress for Bars {
         if let Ok(cur) = self.current.lock() {
             if let Some((bar, _)) = cur.as_ref() {
                 bar.set_position(done);
+            }
+        }
+    }
+    fn message(&self, msg: &str) {
+        if let Ok(cur) = self.current.lock() {
+            if let Some((bar, _)) = cur.as_ref() {
+                let phase = bar.message();
+                let phase = phase.split(" | ").next().unwrap_or_default().to_string();
+                bar.set_message(format!("{phase} | {msg}"));
             }
         }
     }
@@ -306,6 +367,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Sample(a) => cmd_sample(a),
         Command::Simulate(a) => cmd_simulate(a),
         Command::Edmd(a) => cmd_edmd(a),
+        Command::Run(a) => cmd_run(a),
+        Command::Predict(a) => cmd_predict(a),
         Command::Bench(a) => cmd_bench(a),
         Command::Adapters => {
             let names = GpuContext::list_adapters();
@@ -476,6 +539,161 @@ fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
         "time: sample {:.2} s, flow {:.2} s, gram {:.2} s, solve {:.2} s, validate {:.2} s, total {:.2} s",
         t.sample_s, t.flow_s, t.gram_s, t.solve_s, t.validate_s, seconds
     );
+}
+
+fn cmd_run(a: RunArgs) -> Result<()> {
+    let text = match &a.config {
+        Some(p) => Some(
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        ),
+        None => None,
+    };
+    let config = RunConfig::resolve(&a.preset, text.as_deref(), &a.sets)?;
+    if a.print_config {
+        print!("{}", config.to_toml()?);
+        return Ok(());
+    }
+    let out = a.output_dir.context("--output-dir is required")?;
+    let names = config.system.build(config.system_options())?.state_names();
+    let val_states = match &a.val_states {
+        Some(p) => Some(read_states_csv(p, names)?),
+        None => None,
+    };
+    let dev = a.device.select()?;
+    let (device, train_device) = bkde::encoder::burn_device(dev.gpu.as_deref())?;
+    let bars = Bars::new();
+    let t = Instant::now();
+    let run = bkde::encoder::run(
+        &config,
+        dev.compute.as_ref(),
+        &device,
+        train_device,
+        val_states,
+        &bars,
+    )?;
+    let dir = bkde::report::bkde::write_run(&run, &out)?;
+    print_run_summary(&run, t.elapsed().as_secs_f64());
+    println!("wrote {}", dir.display());
+    match &run.failure {
+        Some(f) => anyhow::bail!("{f} (what was measured so far is in {})", dir.display()),
+        None => Ok(()),
+    }
+}
+
+fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
+    let c = &run.config;
+    println!(
+        "bkde run --preset {}: {} | {} samples ({} raw) | hidden {:?}, z dim {} | batch {}",
+        c.preset,
+        c.system,
+        run.n_samples,
+        run.raw_count,
+        c.hidden,
+        run.model.dim(),
+        c.batch_size
+    );
+    println!(
+        "devices: compute {} | training {}",
+        run.compute_device, run.train_device
+    );
+    if let Some(s) = &run.swap {
+        println!(
+            "KDE swap after epoch {}: state MSE {:.3e} -> {:.3e} (x{:.0} lower) | cond(R) {:.2e}, rank {}/{} at rcond {:e} | spectral radius {:.6}",
+            s.epoch,
+            s.state_mse_before,
+            s.state_mse_after,
+            s.state_mse_before / s.state_mse_after,
+            s.diagnostics.cond_r,
+            s.diagnostics.rank,
+            s.diagnostics.n_observables,
+            s.diagnostics.rcond,
+            s.diagnostics.spectral_radius
+        );
+    }
+    if !run.rekdes.is_empty() {
+        let last = run.rekdes.last().expect("non-empty");
+        println!(
+            "B-KDE: {} recomputes, last state MSE {:.3e}; kept the model of epoch {}",
+            run.rekdes.len(),
+            last.state_mse_after,
+            run.bkde_epoch.unwrap_or(0)
+        );
+    }
+    let steps: Vec<usize> = bkde::report::bkde::SUMMARY_STEPS
+        .iter()
+        .copied()
+        .filter(|&s| s < run.validation.n_states())
+        .collect();
+    print!("{:<9} {:>7} {:>10} {:>11}", "method", "rollout", "rho(A)", "train MSE");
+    for s in &steps {
+        for n in &run.state_names {
+            print!(" {:>10}", format!("{n}@{s}"));
+        }
+    }
+    println!();
+    for m in &run.methods {
+        for (rollout, stats) in &m.mae {
+            print!(
+                "{:<9} {:>7} {:>10.6} {:>11.3e}",
+                m.name,
+                rollout.key(),
+                m.spectral_radius,
+                m.train_state_mse
+            );
+            for &s in &steps {
+                for v in &stats.mean[s] {
+                    print!(" {v:>10.3e}");
+                }
+            }
+            println!();
+        }
+    }
+    let t = &run.timings;
+    println!(
+        "time: sample {:.1} s, flow {:.1} s, pretrain {:.1} s ({:.3} s/epoch), B-KDE {:.1} s ({:.3} s/epoch), KDE {:.2} s, EDMD {:.1} s, total {:.1} s",
+        t.sample_s,
+        t.flow_s,
+        t.pretrain_s,
+        t.pretrain_epoch_mean_s,
+        t.bkde_s,
+        t.bkde_epoch_mean_s,
+        t.kde_s,
+        t.edmd_s,
+        seconds
+    );
+}
+
+fn cmd_predict(a: PredictArgs) -> Result<()> {
+    anyhow::ensure!(a.steps >= 1, "--steps must be at least 1");
+    let loaded = bkde::encoder::model::load(&a.model)?;
+    let names: Vec<&str> = loaded.info.state_names.iter().map(String::as_str).collect();
+    let x0 = read_states_csv(&a.input, &names)?;
+    let traj = bkde::eval::predict(
+        &loaded.encoder.a,
+        &loaded.encoder,
+        &x0,
+        a.steps,
+        a.rollout,
+    )?;
+    if let Some(i) = traj.as_slice().iter().position(|v| !v.is_finite()) {
+        anyhow::bail!(
+            "the {} rollout diverged (non-finite value at trajectory {}); nothing written",
+            a.rollout.key(),
+            i / (names.len() * (a.steps + 1))
+        );
+    }
+    write_trajectories_csv(&a.output, &names, &traj)
+        .with_context(|| format!("writing {}", a.output.display()))?;
+    println!(
+        "{} trajectories x {} steps ({} rollout, {} model of {}) -> {}",
+        traj.n_traj(),
+        a.steps,
+        a.rollout.key(),
+        loaded.info.method,
+        loaded.info.system,
+        a.output.display()
+    );
+    Ok(())
 }
 
 fn cmd_bench(a: BenchArgs) -> Result<()> {

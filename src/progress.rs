@@ -9,6 +9,8 @@ pub trait Progress: Sync {
     fn advance(&self, done: u64);
     /// The current phase is finished.
     fn finish(&self);
+    /// A short status line for the current phase (e.g. the latest loss).
+    fn message(&self, _msg: &str) {}
 }
 
 /// Progress that goes nowhere.

@@ -629,3 +629,153 @@ fn bench_prints_and_writes_the_throughput_table() {
     assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
 }
 
+
+/// `bkde run` arguments for a run of a few seconds.
+const QUICK_RUN: [&str; 20] = [
+    "--set",
+    "raw_samples=6000",
+    "--set",
+    "hidden=[24, 24]",
+    "--set",
+    "pretrain.epochs=4",
+    "--set",
+    "bkde.epochs=2",
+    "--set",
+    "edmd.rbf=20",
+    "--set",
+    "validation.count=8",
+    "--set",
+    "validation.steps=30",
+    "--set",
+    "batch_size=256",
+    "--device",
+    "cpu",
+    "--preset",
+    "pendulum-quick",
+];
+
+#[test]
+fn run_writes_the_documented_run_directory_and_predict_reads_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&["--output-dir", p(&run)]);
+    let o = bkde(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("KDE swap after epoch 4"), "{out}");
+    assert!(out.contains("bkde ") && out.contains("edmd "), "{out}");
+
+    let m = read_json(&run.join("metrics.json"));
+    assert_eq!(m["status"], "complete");
+    assert_eq!(m["history"].as_array().unwrap().len(), 6);
+    assert_eq!(m["history"][0]["phase"], "pretrain");
+    assert_eq!(m["history"][5]["phase"], "bkde");
+    let before = m["swap"]["state_mse_before"].as_f64().unwrap();
+    let after = m["swap"]["state_mse_after"].as_f64().unwrap();
+    assert!(after < before, "{before} -> {after}");
+    for method in ["pretrain", "kde", "bkde", "edmd"] {
+        let x = &m["methods"][method];
+        assert!(x["spectral_radius"].as_f64().is_some(), "{method}");
+        assert_eq!(x["mae"]["reencode"]["mean"].as_array().unwrap().len(), 31);
+        assert_eq!(x["mae"]["linear"]["std"][30].as_array().unwrap().len(), 2);
+    }
+    assert!(m["timings"]["pretrain_epoch_mean_s"].as_f64().unwrap() > 0.0);
+    assert!(m["device"]["train"].as_str().unwrap().contains("flex"));
+    // The resolved configuration is a valid --config file that reproduces itself.
+    let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(cfg.contains("raw_samples = 6000"), "{cfg}");
+    let o2 = bkde(&[
+        "run",
+        "--config",
+        p(&run.join("config.toml")),
+        "--print-config",
+    ]);
+    assert!(o2.status.success(), "{}", stderr(&o2));
+    assert_eq!(stdout(&o2), cfg);
+    for f in [
+        "model/encoder.bpk",
+        "model/A.npy",
+        "model/model.json",
+        "A_pretrain.npy",
+        "A_edmd.npy",
+        "mae_kde_linear.csv",
+        "validation_initial_states.csv",
+        "figures/fig6_mae.png",
+    ] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+
+    // predict: from the run's own validation states, twice, identical.
+    let pred = dir.path().join("pred.csv");
+    let pred2 = dir.path().join("pred2.csv");
+    for (model, file) in [(run.clone(), &pred), (run.join("model"), &pred2)] {
+        let o = bkde(&[
+            "predict",
+            "--model",
+            p(&model),
+            "--input",
+            p(&run.join("validation_initial_states.csv")),
+            "--steps",
+            "30",
+            "--output",
+            p(file),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let text = std::fs::read_to_string(&pred).unwrap();
+    assert_eq!(text, std::fs::read_to_string(&pred2).unwrap());
+    assert_eq!(text.lines().next(), Some("traj,step,theta,theta_dot"));
+    assert_eq!(text.lines().count(), 1 + 8 * 31);
+}
+
+#[test]
+fn run_and_predict_reject_bad_input_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let r = p(&run);
+    fails(&["run", "--preset", "nope", "--output-dir", r], "preset", &run);
+    fails(
+        &["run", "--set", "pretrain.lr=0", "--output-dir", r],
+        "pretrain.lr",
+        &run,
+    );
+    fails(
+        &["run", "--set", "pretrain.epoch=3", "--output-dir", r],
+        "unknown field",
+        &run,
+    );
+    fails(
+        &["run", "--set", "hidden=[0]", "--output-dir", r],
+        "hidden layer width",
+        &run,
+    );
+    let bad_toml = dir.path().join("bad.toml");
+    std::fs::write(&bad_toml, "pretrain = [").unwrap();
+    fails(
+        &["run", "--config", p(&bad_toml), "--output-dir", r],
+        "config file",
+        &run,
+    );
+    fails(
+        &["predict", "--model", p(dir.path()), "--input", "x.csv", "--steps", "3", "-o", "y.csv"],
+        "model.json",
+        &dir.path().join("y.csv"),
+    );
+}
+
+#[test]
+fn a_run_stopped_by_a_guard_fails_but_keeps_what_it_measured() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&["--set", "pretrain.lr=1e30", "--output-dir", p(&run)]);
+    let o = bkde(&args);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("non-finite loss"), "{}", stderr(&o));
+    let m = read_json(&run.join("metrics.json"));
+    assert_eq!(m["status"], "failed");
+    assert!(run.join("model/encoder.bpk").is_file());
+}

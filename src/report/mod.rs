@@ -4,7 +4,9 @@
 //! destination and renamed into place on success; a run directory is staged as
 //! `.NAME.partial-PID` and renamed when the run is complete.
 
+pub mod bkde;
 mod npy;
+pub mod plots;
 
 pub use npy::{read_npy, write_npy};
 

@@ -1,0 +1,236 @@
+//! The B-KDE network (paper Fig. 2): an MLP encoder with Mish activations whose last hidden
+//! layer is the observables `g(x)`, the lifted state `z = [x, g(x)]`, and a bias-free linear
+//! layer `A` of size `(d+m) x (d+m)` that predicts `z_{t+1}`.
+//!
+//! [`Network`] is the burn module that is trained (f32, on flex or wgpu). [`HostEncoder`] is
+//! an f64 copy of its weights on the host: KDE, evaluation and `bkde predict` all use it, so
+//! every reported number comes from the same f64 arithmetic whatever device trained.
+
+use burn::module::{Module, Param};
+use burn::nn::{Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::mish;
+use nalgebra::DMatrix;
+use serde_json::json;
+
+use crate::error::{Error, Result};
+use crate::observables::Observables;
+
+/// Largest width of one hidden layer.
+pub const MAX_WIDTH: usize = 1 << 14;
+
+/// Checks an architecture: state dimension `d >= 1`, at least one hidden layer, every
+/// width in `1..=MAX_WIDTH`.
+pub fn check_architecture(d: usize, hidden: &[usize]) -> Result<()> {
+    if d == 0 {
+        return Err(Error::invalid("state dimension", d, "at least 1"));
+    }
+    if hidden.is_empty() {
+        return Err(Error::invalid(
+            "hidden",
+            "[]",
+            "at least one hidden layer (the last one is g(x))",
+        ));
+    }
+    if let Some(w) = hidden.iter().find(|&&w| w == 0 || w > MAX_WIDTH) {
+        return Err(Error::invalid("hidden layer width", w, "1 to 16384"));
+    }
+    Ok(())
+}
+
+/// The encoder and the Koopman layer.
+#[derive(Module, Debug)]
+pub struct Network {
+    /// Hidden layers, each followed by Mish; the last one's output is `g(x)`.
+    pub hidden: Vec<Linear>,
+    /// `z_{t+1} = A z_t`, stored as burn stores a linear layer: `weight = A^T`.
+    pub koopman: Linear,
+}
+
+impl Network {
+    /// A freshly initialised network (burn's default, PyTorch-like Kaiming-uniform init;
+    /// the device's seed makes it reproducible).
+    pub fn new(d: usize, hidden: &[usize], device: &Device) -> Result<Self> {
+        check_architecture(d, hidden)?;
+        let mut layers = Vec::with_capacity(hidden.len());
+        let mut width = d;
+        for &w in hidden {
+            layers.push(LinearConfig::new(width, w).init(device));
+            width = w;
+        }
+        let n = d + width;
+        Ok(Self {
+            hidden: layers,
+            koopman: LinearConfig::new(n, n).with_bias(false).init(device),
+        })
+    }
+
+    /// State dimension `d`.
+    pub fn state_dim(&self) -> usize {
+        self.hidden[0].weight.dims()[0]
+    }
+
+    /// Lifted dimension `d + m`.
+    pub fn dim(&self) -> usize {
+        self.koopman.weight.dims()[0]
+    }
+
+    /// `z = [x, g(x)]` for a batch of states (rows).
+    pub fn lift(&self, x: Tensor<2>) -> Tensor<2> {
+        let mut h = x.clone();
+        for layer in &self.hidden {
+            h = mish(layer.forward(h));
+        }
+        Tensor::cat(vec![x, h], 1)
+    }
+
+    /// `A z` for a batch of lifted states (rows).
+    pub fn advance(&self, z: Tensor<2>) -> Tensor<2> {
+        self.koopman.forward(z)
+    }
+
+    /// Replaces `A` (f64, `(d+m) x (d+m)`) and freezes it: the optimiser then trains the
+    /// encoder only (B-KDE, Algorithm 1 lines 5-10).
+    pub fn with_frozen_koopman(mut self, a: &DMatrix<f64>) -> Result<Self> {
+        let n = self.dim();
+        if a.shape() != (n, n) {
+            return Err(Error::Dimension(format!(
+                "A is {:?}, the network's linear layer is {n}x{n}",
+                a.shape()
+            )));
+        }
+        let device = self.koopman.weight.device();
+        // weight = A^T, row-major: A^T[i][j] = A[j][i], i.e. A's column-major data.
+        let w: Vec<f32> = a.as_slice().iter().map(|&v| v as f32).collect();
+        let weight = Tensor::<2>::from_data(TensorData::new(w, [n, n]), &device);
+        self.koopman = Linear {
+            weight: Param::from_tensor(weight),
+            bias: None,
+        }
+        .no_grad();
+        Ok(self)
+    }
+
+    /// The f64 host copy of the weights.
+    pub fn to_host(&self) -> Result<HostEncoder> {
+        let d = self.state_dim();
+        let mut layers = Vec::with_capacity(self.hidden.len());
+        for layer in &self.hidden {
+            let [fan_in, fan_out] = layer.weight.dims();
+            let w = read_f32(layer.weight.val())?;
+            // burn's weight is [in, out] row-major = W (out x in) in column-major order.
+            let w = DMatrix::from_iterator(fan_out, fan_in, w.iter().map(|&v| v as f64));
+            let b = match &layer.bias {
+                Some(b) => read_f32(b.val())?.iter().map(|&v| v as f64).collect(),
+                None => vec![0.0; fan_out],
+            };
+            layers.push(HostLayer { w, b });
+        }
+        let n = self.dim();
+        let wk = read_f32(self.koopman.weight.val())?;
+        // weight = A^T row-major = A column-major.
+        let a = DMatrix::from_iterator(n, n, wk.iter().map(|&v| v as f64));
+        Ok(HostEncoder { d, layers, a })
+    }
+}
+
+/// Reads a tensor back to the host as f32 values.
+pub fn read_f32<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.try_into_vec_as::<f32>()
+        .map_err(|e| Error::Gpu(format!("reading a tensor back: {e:?}")))
+}
+
+/// One hidden layer on the host: `h' = mish(W h + b)`.
+#[derive(Debug, Clone, PartialEq)]
+struct HostLayer {
+    /// `out x in`.
+    w: DMatrix<f64>,
+    b: Vec<f64>,
+}
+
+/// Mish in f64: `x tanh(softplus(x))`, softplus taken as `x` above 20 as burn does.
+#[inline]
+pub fn mish_f64(x: f64) -> f64 {
+    let sp = if x > 20.0 { x } else { x.exp().ln_1p() };
+    x * sp.tanh()
+}
+
+/// The f64 host copy of a trained [`Network`]: the observables and the network's own `A`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HostEncoder {
+    d: usize,
+    layers: Vec<HostLayer>,
+    /// The Koopman layer's matrix when the copy was taken (f32 values widened).
+    pub a: DMatrix<f64>,
+}
+
+/// Rows per block of a batched lift (one matrix product per block, blocks in parallel).
+const LIFT_BLOCK: usize = 2048;
+
+impl HostEncoder {
+    /// Hidden widths.
+    pub fn hidden(&self) -> Vec<usize> {
+        self.layers.iter().map(|l| l.w.nrows()).collect()
+    }
+
+    /// Lifts `n` row-major states into the column-major `(d+m) x n` matrix `Z^T`.
+    fn lift_block(&self, xs: &[f64]) -> DMatrix<f64> {
+        let d = self.d;
+        let n = xs.len() / d;
+        // States as columns.
+        let x = DMatrix::from_column_slice(d, n, xs);
+        let mut h = x.clone();
+        for layer in &self.layers {
+            let mut pre = &layer.w * &h;
+            for mut col in pre.column_iter_mut() {
+                for (v, b) in col.iter_mut().zip(&layer.b) {
+                    *v = mish_f64(*v + b);
+                }
+            }
+            h = pre;
+        }
+        let mut z = DMatrix::zeros(d + h.nrows(), n);
+        z.rows_mut(0, d).copy_from(&x);
+        z.rows_mut(d, h.nrows()).copy_from(&h);
+        z
+    }
+}
+
+impl Observables for HostEncoder {
+    fn state_dim(&self) -> usize {
+        self.d
+    }
+    fn dim(&self) -> usize {
+        self.d + self.layers.last().map_or(0, |l| l.w.nrows())
+    }
+    fn lift(&self, x: &[f64], z: &mut [f64]) {
+        z.copy_from_slice(self.lift_block(x).as_slice());
+    }
+    fn lift_batch(&self, xs: &[f64], zs: &mut [f64]) -> Result<()> {
+        use rayon::prelude::*;
+        let (d, m) = (self.d, self.dim());
+        if !xs.len().is_multiple_of(d) || zs.len() != xs.len() / d * m {
+            return Err(Error::Dimension(format!(
+                "lift_batch: {} state values of dimension {d} into {} lifted values of dimension {m}",
+                xs.len(),
+                zs.len()
+            )));
+        }
+        // Column-major Z^T of a block is exactly the block's row-major Z.
+        zs.par_chunks_mut(LIFT_BLOCK * m)
+            .zip(xs.par_chunks(LIFT_BLOCK * d))
+            .for_each(|(z, x)| z.copy_from_slice(self.lift_block(x).as_slice()));
+        Ok(())
+    }
+    fn describe(&self) -> serde_json::Value {
+        json!({ "kind": "mlp-mish", "state_dim": self.d, "hidden": self.hidden(), "dim": self.dim() })
+    }
+}
+
+/// Spectral radius of a square matrix (0 for an empty one).
+pub fn spectral_radius(a: &DMatrix<f64>) -> Result<f64> {
+    Ok(crate::kde::eigenvalues(a)?
+        .iter()
+        .map(|[re, im]| re.hypot(*im))
+        .fold(0.0, f64::max))
+}

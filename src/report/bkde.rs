@@ -1,0 +1,276 @@
+//! The run directory of `bkde run`.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde_json::{json, Value};
+
+use super::plots::{self, Curve};
+use super::{write_atomic, write_json, write_mae_csv, write_npy, AtomicFile, OutputDir};
+use crate::encoder::model::{self, ModelInfo, MODEL_FORMAT};
+use crate::encoder::train::{BkdeRun, EpochRecord, KdeEvent, Phase};
+use crate::error::{Error, Result};
+use crate::observables::Observables;
+
+/// Steps at which summaries report the MAE (the paper's 1, 10, 50 and 101 where present).
+pub const SUMMARY_STEPS: [usize; 4] = [1, 10, 50, 101];
+
+fn event_json(e: &KdeEvent) -> Value {
+    json!({
+        "epoch": e.epoch,
+        "state_mse_before": e.state_mse_before,
+        "state_mse_after": e.state_mse_after,
+        "loss_before": e.loss_before,
+        "loss_after": e.loss_after,
+        "cond_r": e.diagnostics.cond_r,
+        "rank": e.diagnostics.rank,
+        "n_observables": e.diagnostics.n_observables,
+        "rcond": e.diagnostics.rcond,
+        "spectral_radius": e.diagnostics.spectral_radius,
+        "seconds": e.seconds,
+    })
+}
+
+/// The `metrics.json` document of a B-KDE run (stable keys).
+pub fn bkde_metrics(run: &BkdeRun) -> Value {
+    let methods: serde_json::Map<String, Value> = run
+        .methods
+        .iter()
+        .map(|m| {
+            let mae: serde_json::Map<String, Value> = m
+                .mae
+                .iter()
+                .map(|(r, s)| (r.key().to_string(), json!({ "mean": s.mean, "std": s.std })))
+                .collect();
+            (
+                m.name.to_string(),
+                json!({
+                    "spectral_radius": m.spectral_radius,
+                    "train_state_mse": m.train_state_mse,
+                    "dim": m.a.nrows(),
+                    "mae": mae,
+                }),
+            )
+        })
+        .collect();
+    let summary: serde_json::Map<String, Value> = run
+        .methods
+        .iter()
+        .map(|m| {
+            let steps: serde_json::Map<String, Value> = SUMMARY_STEPS
+                .iter()
+                .filter(|&&s| s < run.validation.n_states())
+                .map(|&s| (s.to_string(), json!(m.mae[0].1.mean[s])))
+                .collect();
+            (m.name.to_string(), Value::Object(steps))
+        })
+        .collect();
+    json!({
+        "status": if run.failure.is_some() { "failed" } else { "complete" },
+        "failure": run.failure,
+        "preset": run.config.preset,
+        "system": run.config.system,
+        "device": { "compute": run.compute_device, "train": run.train_device },
+        "state_names": run.state_names,
+        "system_params": run.system_params,
+        "substeps": run.substeps,
+        "n_samples": run.n_samples,
+        "raw_count": run.raw_count,
+        "network": { "hidden": run.config.hidden, "dim": run.model.dim() },
+        "history": run.history,
+        "swap": run.swap.as_ref().map(event_json),
+        "rekdes": run.rekdes.iter().map(event_json).collect::<Vec<_>>(),
+        "bkde_epoch": run.bkde_epoch,
+        "methods": methods,
+        "mae_reencode_at_steps": summary,
+        "n_validation": run.validation.n_traj(),
+        "steps": run.validation.n_states() - 1,
+        "timings": run.timings,
+    })
+}
+
+fn write_history_csv(path: &Path, history: &[EpochRecord]) -> Result<()> {
+    let mut f = AtomicFile::create(path)?;
+    let res = (|| -> std::io::Result<()> {
+        let w = f.writer();
+        writeln!(
+            w,
+            "epoch,phase,lr,loss,train_state_mse,val_loss,val_state_mse,seconds,rekde"
+        )?;
+        for h in history {
+            writeln!(
+                w,
+                "{},{},{:e},{:e},{:e},{:e},{:e},{:.4},{}",
+                h.epoch,
+                match h.phase {
+                    Phase::Pretrain => "pretrain",
+                    Phase::Bkde => "bkde",
+                },
+                h.lr,
+                h.loss,
+                h.train_state_mse,
+                h.val_loss,
+                h.val_state_mse,
+                h.seconds,
+                h.rekde
+            )?;
+        }
+        Ok(())
+    })();
+    res.map_err(|e| Error::io(path, e))?;
+    f.commit()
+}
+
+/// Draws the figures into `dir/figures`.
+pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
+    let figs = dir.join("figures");
+    std::fs::create_dir_all(&figs).map_err(|e| Error::io(&figs, e))?;
+    let d = run.state_names.len();
+    plots::sample_histogram(
+        &figs.join("fig1_samples_histogram.png"),
+        &run.samples,
+        d,
+        &run.state_names,
+    )?;
+    let curve = |label, color, f: fn(&EpochRecord) -> f64| Curve {
+        label,
+        color,
+        points: run.history.iter().map(|h| (h.epoch as f64, f(h))).collect(),
+    };
+    plots::mse_history(
+        &figs.join("fig3_state_mse.png"),
+        &[
+            curve("training", plots::method_color("edmd"), |h| h.train_state_mse),
+            curve("validation", plots::method_color("bkde"), |h| h.val_state_mse),
+        ],
+        run.swap.as_ref().map(|s| s.epoch as f64 + 0.5),
+        &run
+            .rekdes
+            .iter()
+            .map(|e| e.epoch as f64)
+            .collect::<Vec<_>>(),
+    )?;
+    let preds: Vec<(&str, &crate::trajectory::Trajectories)> =
+        run.methods.iter().map(|m| (m.name, &m.prediction)).collect();
+    let dt = run
+        .system_params
+        .get("dt")
+        .and_then(Value::as_f64)
+        .unwrap_or(1.0);
+    plots::trajectories(
+        &figs.join("fig4_trajectories.png"),
+        &run.validation,
+        &preds,
+        typical_trajectory(run),
+        &run.state_names,
+        dt,
+    )?;
+    let pairs: Vec<(usize, usize)> = if d == 2 {
+        vec![(0, 1)]
+    } else {
+        (0..d / 2).map(|i| (i, i + d / 2)).collect()
+    };
+    let best: Vec<(&str, &crate::trajectory::Trajectories)> = preds
+        .iter()
+        .copied()
+        .filter(|(n, _)| *n != "pretrain")
+        .collect();
+    plots::phase_planes(
+        &figs.join("fig5_phase_planes.png"),
+        &run.validation,
+        &best,
+        &pairs,
+        if d == 2 { 40 } else { 6 },
+        &run.state_names,
+    )?;
+    let stats: Vec<(&str, &crate::eval::ErrorStats)> = run
+        .methods
+        .iter()
+        .map(|m| (m.name, &m.mae[0].1))
+        .collect();
+    plots::mae_bands(&figs.join("fig6_mae.png"), &stats, &run.state_names)
+}
+
+/// The validation trajectory whose B-KDE (else KDE) error is the median one.
+fn typical_trajectory(run: &BkdeRun) -> usize {
+    let m = run
+        .methods
+        .iter()
+        .find(|m| m.name == "bkde")
+        .or_else(|| run.methods.iter().find(|m| m.name == "kde"))
+        .or(run.methods.first());
+    let Some(m) = m else { return 0 };
+    let truth = &run.validation;
+    let mut errs: Vec<(f64, usize)> = (0..truth.n_traj())
+        .map(|k| {
+            let e: f64 = (0..truth.n_states())
+                .map(|t| {
+                    truth
+                        .state(k, t)
+                        .iter()
+                        .zip(m.prediction.state(k, t))
+                        .map(|(a, b)| (a - b).abs())
+                        .sum::<f64>()
+                })
+                .sum();
+            (if e.is_finite() { e } else { f64::MAX }, k)
+        })
+        .collect();
+    errs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    errs[errs.len() / 2].1
+}
+
+/// Writes a complete run directory (also for a run a guard stopped: `metrics.json` then
+/// says `"status": "failed"` and why).
+pub fn write_run(run: &BkdeRun, dir: &Path) -> Result<PathBuf> {
+    let out = OutputDir::create(dir)?;
+    write_atomic(&out.file("config.toml"), run.config.to_toml()?.as_bytes())?;
+    write_json(&out.file("metrics.json"), &bkde_metrics(run))?;
+    write_history_csv(&out.file("history.csv"), &run.history)?;
+    for m in &run.methods {
+        write_npy(
+            &out.file(&format!("A_{}.npy", m.name)),
+            m.a.nrows(),
+            m.a.ncols(),
+            m.a.transpose().as_slice(),
+        )?;
+        for (rollout, stats) in &m.mae {
+            write_mae_csv(
+                &out.file(&format!("mae_{}_{}.csv", m.name, rollout.key())),
+                &run.state_names,
+                stats,
+            )?;
+        }
+    }
+    let names: Vec<&str> = run.state_names.iter().map(String::as_str).collect();
+    crate::data::write_states_csv(
+        &out.file("validation_initial_states.csv"),
+        &names,
+        &run.validation.initial_states(),
+    )?;
+    let model_dir = out.file("model");
+    std::fs::create_dir_all(&model_dir).map_err(|e| Error::io(&model_dir, e))?;
+    let method = if run.methods.iter().any(|m| m.name == "bkde") {
+        "bkde"
+    } else if run.methods.iter().any(|m| m.name == "kde") {
+        "kde"
+    } else {
+        "pretrain"
+    };
+    model::save(
+        &model_dir,
+        &run.network,
+        &run.model,
+        &ModelInfo {
+            format: MODEL_FORMAT.into(),
+            system: run.config.system,
+            system_params: run.system_params.clone(),
+            state_names: run.state_names.clone(),
+            hidden: run.config.hidden.clone(),
+            dim: run.model.dim(),
+            method: method.into(),
+        },
+    )?;
+    write_figures(run, &out.file(""))?;
+    out.commit()
+}

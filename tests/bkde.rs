@@ -1,0 +1,209 @@
+//! B-KDE end to end on the CPU (burn's flex backend): the network's host copy, the KDE
+//! swap, recomputes, guards, and save -> load -> predict.
+
+mod common;
+
+use bkde::encoder::config::RunConfig;
+use bkde::encoder::model;
+use bkde::encoder::network::Network;
+use bkde::encoder::train::{one_step_errors, BkdeRun};
+use bkde::eval::{predict, Rollout};
+use bkde::progress::Silent;
+use bkde::{Cpu, Observables};
+use burn::prelude::*;
+use nalgebra::DMatrix;
+
+/// f32 forward pass against the f64 host copy: both see the same f32 weights, so they
+/// differ by the f32 rounding of ~4 layers of O(1) values (a few 1e-7, relative).
+const F32_FORWARD_TOL: f64 = 2e-5;
+
+/// A small, fast configuration: ~5,000 pendulum samples, a 2x32 encoder.
+fn tiny(sets: &[&str]) -> RunConfig {
+    let mut all = vec![
+        "raw_samples=8000",
+        "hidden=[32, 32]",
+        "batch_size=256",
+        "pretrain.epochs=8",
+        "pretrain.lr=2e-3",
+        "bkde.epochs=3",
+        "bkde.lr=1e-5",
+        "edmd.rbf=30",
+        "validation.count=12",
+        "validation.steps=40",
+    ];
+    all.extend_from_slice(sets);
+    let sets: Vec<String> = all.iter().map(|s| s.to_string()).collect();
+    RunConfig::resolve("pendulum-quick", None, &sets).unwrap()
+}
+
+fn train(cfg: &RunConfig) -> BkdeRun {
+    let device = Device::flex();
+    bkde::encoder::run(cfg, &Cpu, &device, "flex".into(), None, &Silent).unwrap()
+}
+
+#[test]
+fn host_copy_lifts_and_advances_like_the_burn_network() {
+    let device = Device::flex();
+    device.seed(7);
+    let net = Network::new(2, &[16, 24, 8], &device).unwrap();
+    let host = net.to_host().unwrap();
+    assert_eq!((host.state_dim(), host.dim()), (2, 10));
+    let xs: Vec<f64> = (0..64)
+        .flat_map(|k| [(k as f64 * 0.37).sin() * 3.0, (k as f64 * 0.11).cos() * 5.0])
+        .collect();
+    let xt = Tensor::<2>::from_data(
+        TensorData::new(xs.iter().map(|&v| v as f32).collect::<Vec<f32>>(), [64, 2]),
+        &device,
+    );
+    let z_burn = bkde::encoder::network::read_f32(net.lift(xt.clone())).unwrap();
+    let mut z_host = vec![0.0; 64 * 10];
+    host.lift_batch(&xs, &mut z_host).unwrap();
+    let scale = z_host.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    for (a, b) in z_burn.iter().zip(&z_host) {
+        assert!(
+            (*a as f64 - b).abs() <= F32_FORWARD_TOL * scale,
+            "lift: burn {a} vs host {b}"
+        );
+    }
+    // A: burn stores weight = A^T; the host copy must be A itself.
+    let a_next = bkde::encoder::network::read_f32(net.advance(net.lift(xt))).unwrap();
+    let zt = DMatrix::from_column_slice(10, 64, &z_host);
+    let pred = &host.a * zt;
+    for k in 0..64 {
+        for i in 0..10 {
+            let (a, b) = (a_next[k * 10 + i] as f64, pred[(i, k)]);
+            assert!((a - b).abs() <= F32_FORWARD_TOL * scale, "A z: {a} vs {b}");
+        }
+    }
+    // Loading an f64 A into the layer and reading it back gives A rounded to f32.
+    let a = DMatrix::from_fn(10, 10, |i, j| (i as f64 + 1.0) / (j as f64 + 3.0));
+    let back = net.with_frozen_koopman(&a).unwrap().to_host().unwrap().a;
+    for (x, y) in a.iter().zip(back.iter()) {
+        assert_eq!(*x as f32 as f64, *y);
+    }
+}
+
+/// The acceptance check, on the shipped `pendulum-quick` preset itself.
+///
+/// KDE's `A = Q R^+` is the least-squares minimiser of Eq. 15 over `A` on the very
+/// samples the loss averages, so the swap can only lower the training loss; on the state
+/// rows it lowers the MSE by orders of magnitude because gradient descent had not
+/// converged `A` (paper Fig. 3; reference run: 2.0e-5 -> 2.3e-9, x8700). Here, with the
+/// quick preset's 40 epochs, we see x1920 (README); we require x100.
+#[test]
+fn the_kde_swap_lowers_the_state_mse_by_a_large_factor_on_pendulum_quick() {
+    let cfg = RunConfig::preset("pendulum-quick").unwrap();
+    let run = train(&cfg);
+    assert!(run.failure.is_none(), "{:?}", run.failure);
+    let swap = run.swap.as_ref().expect("the swap ran");
+    let factor = swap.state_mse_before / swap.state_mse_after;
+    eprintln!(
+        "pendulum-quick swap: state MSE {:.3e} -> {:.3e} (x{factor:.0}), loss {:.3e} -> {:.3e}",
+        swap.state_mse_before, swap.state_mse_after, swap.loss_before, swap.loss_after
+    );
+    assert!(factor > 100.0, "swap only lowered the state MSE x{factor:.1}");
+    assert!(swap.loss_after <= swap.loss_before, "KDE is the least-squares A of Eq. 15");
+    assert_eq!(run.n_samples, 12_890);
+    assert_eq!(run.history.len(), cfg.pretrain.epochs + cfg.bkde.epochs);
+    // KDE beats pretraining on validation too, re-encoded, at step 10.
+    let mae10 = |name: &str| {
+        let m = run.methods.iter().find(|m| m.name == name).unwrap();
+        m.mae[0].1.mean[10].iter().sum::<f64>()
+    };
+    assert!(mae10("kde") < mae10("pretrain") / 5.0);
+    // keep_best: B-KDE is never worse than the one-shot KDE on the training state MSE.
+    let train_mse = |name: &str| run.methods.iter().find(|m| m.name == name).unwrap().train_state_mse;
+    assert!(train_mse("bkde") <= train_mse("kde"));
+}
+
+#[test]
+fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
+    let cfg = tiny(&["rekde.at=[1]", "rekde.every=0", "rekde.keep_best=false"]);
+    let run = train(&cfg);
+    assert!(run.failure.is_none(), "{:?}", run.failure);
+    // After epoch 1 (scheduled) and at the end (always).
+    let pre = cfg.pretrain.epochs;
+    let epochs: Vec<usize> = run.rekdes.iter().map(|e| e.epoch).collect();
+    assert_eq!(epochs, vec![pre + 1, pre + 3]);
+    assert_eq!(run.bkde_epoch, Some(pre + 3), "without keep_best the last recompute is kept");
+    let names: Vec<&str> = run.methods.iter().map(|m| m.name).collect();
+    assert_eq!(names, ["pretrain", "kde", "bkde", "edmd"]);
+    // Each recompute's A is the least-squares one for its encoder.
+    for e in &run.rekdes {
+        assert!(e.loss_after <= e.loss_before * (1.0 + 1e-9), "{e:?}");
+    }
+    // The kept model's f64 training error is the reported one.
+    let (_, mse) = one_step_errors(&run.model, &run.model.a, &run.samples, &flow(&run)).unwrap();
+    let bkde = run.methods.iter().find(|m| m.name == "bkde").unwrap();
+    assert_eq!(mse, bkde.train_state_mse);
+
+    let dir = tempfile::tempdir().unwrap();
+    let out = bkde::report::bkde::write_run(&run, &dir.path().join("run")).unwrap();
+    let loaded = model::load(&out).unwrap();
+    assert_eq!(loaded.info.method, "bkde");
+    assert_eq!(loaded.encoder, run.model);
+    let x0 = run.validation.initial_states();
+    for rollout in Rollout::ALL {
+        let before = predict(&run.model.a, &run.model, &x0, 40, rollout).unwrap();
+        let after = predict(&loaded.encoder.a, &loaded.encoder, &x0, 40, rollout).unwrap();
+        assert_eq!(before.as_slice(), after.as_slice(), "{rollout:?}");
+    }
+    // And the re-encoded one is what the run evaluated.
+    let again = predict(&loaded.encoder.a, &loaded.encoder, &x0, 40, Rollout::Reencode).unwrap();
+    assert_eq!(again.as_slice(), bkde.prediction.as_slice());
+    for f in [
+        "metrics.json",
+        "config.toml",
+        "history.csv",
+        "A_kde.npy",
+        "A_bkde.npy",
+        "mae_bkde_reencode.csv",
+        "figures/fig1_samples_histogram.png",
+        "figures/fig3_state_mse.png",
+        "figures/fig4_trajectories.png",
+        "figures/fig5_phase_planes.png",
+        "figures/fig6_mae.png",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+}
+
+/// The true flow map of the run's samples (recomputed: the run does not keep it).
+fn flow(run: &BkdeRun) -> Vec<f64> {
+    use bkde::Compute;
+    let sys = run.config.system.build(run.config.system_options()).unwrap();
+    let integ = bkde::Integrator::for_system(sys.as_ref());
+    Cpu.flow_map(sys.as_ref(), &integ, &run.samples).unwrap()
+}
+
+#[test]
+fn a_non_finite_loss_stops_the_run_and_keeps_the_last_good_network() {
+    // Adam moves every weight by ~lr per step whatever the gradient: 1e30 overflows f32.
+    let cfg = tiny(&["pretrain.lr=1e30", "pretrain.lr_decay=1.0"]);
+    let run = train(&cfg);
+    let failure = run.failure.as_deref().expect("the guard stopped the run");
+    assert!(failure.contains("non-finite loss"), "{failure}");
+    assert!(run.swap.is_none());
+    // The network kept is the one before the bad epoch: finite, and so is what it predicts.
+    assert!(run.model.a.iter().all(|v| v.is_finite()));
+    let pre = &run.methods[0];
+    assert_eq!(pre.name, "pretrain");
+    assert!(pre.prediction.as_slice().iter().all(|v| v.is_finite()));
+    // The run directory is still written, marked as failed.
+    let dir = tempfile::tempdir().unwrap();
+    let out = bkde::report::bkde::write_run(&run, &dir.path().join("run")).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["status"], "failed");
+    assert!(m["failure"].as_str().unwrap().contains("non-finite"));
+}
+
+#[test]
+fn a_diverging_koopman_matrix_stops_the_run() {
+    // The damped pendulum's A has spectral radius ~1: a guard at 0.5 must trip at the swap.
+    let run = train(&tiny(&["guards.max_spectral_radius=0.5"]));
+    let failure = run.failure.as_deref().expect("the guard stopped the run");
+    assert!(failure.contains("diverging"), "{failure}");
+    assert!(run.swap.is_some(), "the swap was measured before it was refused");
+    assert!(run.rekdes.is_empty());
+}
