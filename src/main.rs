@@ -87,7 +87,7 @@ impl DeviceArgs {
 #[derive(Args, Debug)]
 struct RunArgs {
     /// Starting configuration: pendulum (Table I), pendulum-quick (minutes on a CPU),
-    /// pendulum-rekde (Table I with a recompute every B-KDE epoch), cable3 (Table II).
+    /// pendulum-tuned (Table I pretraining, then the B-KDE schedule that improves on KDE), cable3 (Table II).
     #[arg(long, default_value = "pendulum-quick")]
     preset: String,
     /// TOML file with any subset of the configuration's keys (see a run's config.toml).
@@ -280,15 +280,37 @@ struct EdmdArgs {
     output_dir: PathBuf,
 }
 
-/// Draws the library's progress with indicatif; hidden when stderr is not a terminal.
+/// Draws the library's progress with indicatif; hidden when stderr is not a terminal,
+/// where a status line is printed at most every [`LOG_EVERY`] instead (long runs in CI
+/// logs or under nohup are not silent for minutes).
 struct Bars {
     current: Mutex<Option<(ProgressBar, Instant)>>,
+    /// `None` on a terminal; else when the last status line was printed.
+    log: Option<Mutex<Instant>>,
 }
+
+/// Interval of the status lines when stderr is not a terminal.
+const LOG_EVERY: std::time::Duration = std::time::Duration::from_secs(30);
 
 impl Bars {
     fn new() -> Self {
+        use std::io::IsTerminal;
         Self {
             current: Mutex::new(None),
+            log: (!std::io::stderr().is_terminal()).then(|| Mutex::new(Instant::now())),
+        }
+    }
+
+    /// Prints the bar's state as a line when not on a terminal and it is time to.
+    fn log_line(&self, bar: &ProgressBar) {
+        let Some(last) = &self.log else { return };
+        let Ok(mut last) = last.lock() else { return };
+        if last.elapsed() >= LOG_EVERY {
+            *last = Instant::now();
+            match bar.length() {
+                Some(len) => eprintln!("{} [{}/{len}]", bar.message(), bar.position()),
+                None => eprintln!("{}", bar.message()),
+            }
         }
     }
 }
@@ -297,8 +319,10 @@ impl Progress for Bars {
     fn begin(&self, phase: &str, total: Option<u64>) {
         let bar = match total {
             Some(n) => ProgressBar::new(n).with_style(
-                ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} ({elapsed}, eta {eta})")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+                ProgressStyle::with_template(
+                    "{msg:40} [{bar:30}] {pos}/{len} ({elapsed}, eta {eta})",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
             ),
             None => ProgressBar::new_spinner().with_style(
                 ProgressStyle::with_template("{spinner} {msg:40} ({elapsed})")
@@ -315,6 +339,7 @@ impl Progress for Bars {
         if let Ok(cur) = self.current.lock() {
             if let Some((bar, _)) = cur.as_ref() {
                 bar.set_position(done);
+                self.log_line(bar);
             }
         }
     }
@@ -324,6 +349,7 @@ impl Progress for Bars {
                 let phase = bar.message();
                 let phase = phase.split(" | ").next().unwrap_or_default().to_string();
                 bar.set_message(format!("{phase} | {msg}"));
+                self.log_line(bar);
             }
         }
     }
@@ -543,9 +569,9 @@ fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
 
 fn cmd_run(a: RunArgs) -> Result<()> {
     let text = match &a.config {
-        Some(p) => Some(
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        ),
+        Some(p) => {
+            Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)
+        }
         None => None,
     };
     let config = RunConfig::resolve(&a.preset, text.as_deref(), &a.sets)?;
@@ -624,7 +650,10 @@ fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
         .copied()
         .filter(|&s| s < run.validation.n_states())
         .collect();
-    print!("{:<9} {:>7} {:>10} {:>11}", "method", "rollout", "rho(A)", "train MSE");
+    print!(
+        "{:<9} {:>7} {:>10} {:>11}",
+        "method", "rollout", "rho(A)", "train MSE"
+    );
     for s in &steps {
         for n in &run.state_names {
             print!(" {:>10}", format!("{n}@{s}"));
@@ -668,13 +697,7 @@ fn cmd_predict(a: PredictArgs) -> Result<()> {
     let loaded = bkde::encoder::model::load(&a.model)?;
     let names: Vec<&str> = loaded.info.state_names.iter().map(String::as_str).collect();
     let x0 = read_states_csv(&a.input, &names)?;
-    let traj = bkde::eval::predict(
-        &loaded.encoder.a,
-        &loaded.encoder,
-        &x0,
-        a.steps,
-        a.rollout,
-    )?;
+    let traj = bkde::eval::predict(&loaded.encoder.a, &loaded.encoder, &x0, a.steps, a.rollout)?;
     if let Some(i) = traj.as_slice().iter().position(|v| !v.is_finite()) {
         anyhow::bail!(
             "the {} rollout diverged (non-finite value at trajectory {}); nothing written",

@@ -101,8 +101,14 @@ fn the_kde_swap_lowers_the_state_mse_by_a_large_factor_on_pendulum_quick() {
         "pendulum-quick swap: state MSE {:.3e} -> {:.3e} (x{factor:.0}), loss {:.3e} -> {:.3e}",
         swap.state_mse_before, swap.state_mse_after, swap.loss_before, swap.loss_after
     );
-    assert!(factor > 100.0, "swap only lowered the state MSE x{factor:.1}");
-    assert!(swap.loss_after <= swap.loss_before, "KDE is the least-squares A of Eq. 15");
+    assert!(
+        factor > 100.0,
+        "swap only lowered the state MSE x{factor:.1}"
+    );
+    assert!(
+        swap.loss_after <= swap.loss_before,
+        "KDE is the least-squares A of Eq. 15"
+    );
     assert_eq!(run.n_samples, 12_890);
     assert_eq!(run.history.len(), cfg.pretrain.epochs + cfg.bkde.epochs);
     // KDE beats pretraining on validation too, re-encoded, at step 10.
@@ -111,9 +117,19 @@ fn the_kde_swap_lowers_the_state_mse_by_a_large_factor_on_pendulum_quick() {
         m.mae[0].1.mean[10].iter().sum::<f64>()
     };
     assert!(mae10("kde") < mae10("pretrain") / 5.0);
-    // keep_best: B-KDE is never worse than the one-shot KDE on the training state MSE.
-    let train_mse = |name: &str| run.methods.iter().find(|m| m.name == name).unwrap().train_state_mse;
-    assert!(train_mse("bkde") <= train_mse("kde"));
+    // The quick preset's B-KDE schedule (full-batch steps on the state rows, A_KDE
+    // recomputed after each) improves on the one-shot KDE: we see x7.9 on the training
+    // state MSE and x2.2 on the validation MAE at step 101 (README); we require x2 and any.
+    let method = |name: &str| run.methods.iter().find(|m| m.name == name).unwrap();
+    let (kde, bkde) = (method("kde"), method("bkde"));
+    assert!(
+        bkde.train_state_mse < kde.train_state_mse / 2.0,
+        "B-KDE {:.3e} vs KDE {:.3e}",
+        bkde.train_state_mse,
+        kde.train_state_mse
+    );
+    let mae101 = |m: &bkde::encoder::train::Method| m.mae[0].1.mean[101].iter().sum::<f64>();
+    assert!(mae101(bkde) < mae101(kde));
 }
 
 #[test]
@@ -125,7 +141,11 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
     let pre = cfg.pretrain.epochs;
     let epochs: Vec<usize> = run.rekdes.iter().map(|e| e.epoch).collect();
     assert_eq!(epochs, vec![pre + 1, pre + 3]);
-    assert_eq!(run.bkde_epoch, Some(pre + 3), "without keep_best the last recompute is kept");
+    assert_eq!(
+        run.bkde_epoch,
+        Some(pre + 3),
+        "without keep_best the last recompute is kept"
+    );
     let names: Vec<&str> = run.methods.iter().map(|m| m.name).collect();
     assert_eq!(names, ["pretrain", "kde", "bkde", "edmd"]);
     // Each recompute's A is the least-squares one for its encoder.
@@ -149,7 +169,14 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
         assert_eq!(before.as_slice(), after.as_slice(), "{rollout:?}");
     }
     // And the re-encoded one is what the run evaluated.
-    let again = predict(&loaded.encoder.a, &loaded.encoder, &x0, 40, Rollout::Reencode).unwrap();
+    let again = predict(
+        &loaded.encoder.a,
+        &loaded.encoder,
+        &x0,
+        40,
+        Rollout::Reencode,
+    )
+    .unwrap();
     assert_eq!(again.as_slice(), bkde.prediction.as_slice());
     for f in [
         "metrics.json",
@@ -171,7 +198,11 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
 /// The true flow map of the run's samples (recomputed: the run does not keep it).
 fn flow(run: &BkdeRun) -> Vec<f64> {
     use bkde::Compute;
-    let sys = run.config.system.build(run.config.system_options()).unwrap();
+    let sys = run
+        .config
+        .system
+        .build(run.config.system_options())
+        .unwrap();
     let integ = bkde::Integrator::for_system(sys.as_ref());
     Cpu.flow_map(sys.as_ref(), &integ, &run.samples).unwrap()
 }
@@ -204,6 +235,9 @@ fn a_diverging_koopman_matrix_stops_the_run() {
     let run = train(&tiny(&["guards.max_spectral_radius=0.5"]));
     let failure = run.failure.as_deref().expect("the guard stopped the run");
     assert!(failure.contains("diverging"), "{failure}");
-    assert!(run.swap.is_some(), "the swap was measured before it was refused");
+    assert!(
+        run.swap.is_some(),
+        "the swap was measured before it was refused"
+    );
     assert!(run.rekdes.is_empty());
 }

@@ -35,7 +35,10 @@ fn burn_trains_on_the_shared_wgpu_device_and_matches_the_host_copy() {
     host.lift_batch(&xs, &mut zh).unwrap();
     let scale = zh.iter().fold(1.0f64, |m, v| m.max(v.abs()));
     for (a, b) in z.iter().zip(&zh) {
-        assert!((*a as f64 - b).abs() <= F32_FORWARD_TOL * scale, "{a} vs {b}");
+        assert!(
+            (*a as f64 - b).abs() <= F32_FORWARD_TOL * scale,
+            "{a} vs {b}"
+        );
     }
 
     // A whole (tiny) run: training on wgpu, Gram reductions on the GPU kernels.
@@ -57,7 +60,10 @@ fn burn_trains_on_the_shared_wgpu_device_and_matches_the_host_copy() {
     let run = bkde::encoder::run(&cfg, &compute, &device, name, None, &Silent).unwrap();
     assert!(run.failure.is_none(), "{:?}", run.failure);
     assert_eq!(run.history.len(), 3);
-    assert!(run.history.iter().all(|h| h.loss.is_finite() && h.val_loss.is_finite()));
+    assert!(run
+        .history
+        .iter()
+        .all(|h| h.loss.is_finite() && h.val_loss.is_finite()));
     let swap = run.swap.unwrap();
     assert!(swap.loss_after <= swap.loss_before, "{swap:?}");
     assert!(swap.state_mse_after < swap.state_mse_before, "{swap:?}");

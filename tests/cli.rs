@@ -629,7 +629,6 @@ fn bench_prints_and_writes_the_throughput_table() {
     assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
 }
 
-
 /// `bkde run` arguments for a run of a few seconds.
 const QUICK_RUN: [&str; 20] = [
     "--set",
@@ -735,7 +734,11 @@ fn run_and_predict_reject_bad_input_clearly() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let r = p(&run);
-    fails(&["run", "--preset", "nope", "--output-dir", r], "preset", &run);
+    fails(
+        &["run", "--preset", "nope", "--output-dir", r],
+        "preset",
+        &run,
+    );
     fails(
         &["run", "--set", "pretrain.lr=0", "--output-dir", r],
         "pretrain.lr",
@@ -759,7 +762,17 @@ fn run_and_predict_reject_bad_input_clearly() {
         &run,
     );
     fails(
-        &["predict", "--model", p(dir.path()), "--input", "x.csv", "--steps", "3", "-o", "y.csv"],
+        &[
+            "predict",
+            "--model",
+            p(dir.path()),
+            "--input",
+            "x.csv",
+            "--steps",
+            "3",
+            "-o",
+            "y.csv",
+        ],
         "model.json",
         &dir.path().join("y.csv"),
     );

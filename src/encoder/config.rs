@@ -13,7 +13,7 @@ use crate::sampling::SampleRequest;
 use crate::system::{SystemKind, SystemOptions};
 
 /// Presets `bkde run --preset` knows, in help order.
-pub const PRESETS: [&str; 4] = ["pendulum", "pendulum-quick", "pendulum-rekde", "cable3"];
+pub const PRESETS: [&str; 4] = ["pendulum", "pendulum-quick", "pendulum-tuned", "cable3"];
 
 /// What a phase's gradient steps minimise.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -42,6 +42,9 @@ pub struct PhaseConfig {
     /// The objective of the gradient steps.
     #[serde(default)]
     pub loss: Loss,
+    /// Rows per step in this phase, overriding the top-level `batch_size` (0: all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<usize>,
 }
 
 /// When the B-KDE phase recomputes `A_KDE` (always at its end as well).
@@ -152,12 +155,14 @@ impl RunConfig {
                 lr: 5e-4,
                 lr_decay: 1.0,
                 loss: Loss::Eq15,
+                batch_size: None,
             },
             bkde: PhaseConfig {
                 epochs: 200,
                 lr: 5e-10,
                 lr_decay: 1.0,
                 loss: Loss::Eq15,
+                batch_size: None,
             },
             rekde: RekdeConfig {
                 at: vec![100],
@@ -193,20 +198,10 @@ impl RunConfig {
                     lr: 2e-3,
                     lr_decay: 0.97,
                     loss: Loss::Eq15,
+                    batch_size: None,
                 },
-                bkde: PhaseConfig {
-                    epochs: 10,
-                    lr: 1e-5,
-                    lr_decay: 1.0,
-                    loss: Loss::Eq15,
-                },
-                rekde: RekdeConfig {
-                    at: vec![],
-                    every: 1,
-                    plateau_patience: 0,
-                    plateau_tolerance: 1e-3,
-                    keep_best: true,
-                },
+                bkde: tuned_bkde(30),
+                rekde: tuned_rekde(),
                 edmd: EdmdBaseline {
                     rbf: 100,
                     width_factor: crate::observables::DEFAULT_WIDTH_FACTOR,
@@ -217,21 +212,10 @@ impl RunConfig {
                 },
                 ..pendulum()
             },
-            "pendulum-rekde" => RunConfig {
+            "pendulum-tuned" => RunConfig {
                 preset: name.into(),
-                bkde: PhaseConfig {
-                    epochs: 200,
-                    lr: 1e-5,
-                    lr_decay: 1.0,
-                    loss: Loss::Eq15,
-                },
-                rekde: RekdeConfig {
-                    at: vec![],
-                    every: 1,
-                    plateau_patience: 0,
-                    plateau_tolerance: 1e-3,
-                    keep_best: true,
-                },
+                bkde: tuned_bkde(200),
+                rekde: tuned_rekde(),
                 ..pendulum()
             },
             "cable3" => RunConfig {
@@ -247,12 +231,14 @@ impl RunConfig {
                     lr: 1e-2,
                     lr_decay: 0.999,
                     loss: Loss::Eq15,
+                    batch_size: None,
                 },
                 bkde: PhaseConfig {
                     epochs: 1000,
                     lr: 1e-8,
                     lr_decay: 1.0,
                     loss: Loss::Eq15,
+                    batch_size: None,
                 },
                 rekde: RekdeConfig {
                     at: vec![500],
@@ -275,7 +261,7 @@ impl RunConfig {
                 return Err(Error::invalid(
                     "preset",
                     other,
-                    "pendulum, pendulum-quick, pendulum-rekde or cable3",
+                    "pendulum, pendulum-quick, pendulum-tuned or cable3",
                 ))
             }
         })
@@ -294,7 +280,9 @@ impl RunConfig {
         }
         for s in sets {
             let (key, raw) = s.split_once('=').ok_or_else(|| {
-                Error::Config(format!("--set {s}: expected key=value, e.g. pretrain.epochs=50"))
+                Error::Config(format!(
+                    "--set {s}: expected key=value, e.g. pretrain.epochs=50"
+                ))
             })?;
             let key = key.trim();
             // A TOML value (number, bool, array); anything else is taken as a string.
@@ -315,9 +303,13 @@ impl RunConfig {
         }
         // Choosing one sample count clears the other.
         if let toml::Value::Table(t) = &mut value {
-            let has_accepted_override = sets.iter().any(|s| s.trim_start().starts_with("accepted_samples"))
+            let has_accepted_override = sets
+                .iter()
+                .any(|s| s.trim_start().starts_with("accepted_samples"))
                 || toml_text.is_some_and(|x| x.contains("accepted_samples"));
-            let has_raw_override = sets.iter().any(|s| s.trim_start().starts_with("raw_samples"))
+            let has_raw_override = sets
+                .iter()
+                .any(|s| s.trim_start().starts_with("raw_samples"))
                 || toml_text.is_some_and(|x| x.contains("raw_samples"));
             if has_accepted_override && !has_raw_override {
                 t.remove("raw_samples");
@@ -348,14 +340,22 @@ impl RunConfig {
         for (name, p) in [("pretrain", &self.pretrain), ("bkde", &self.bkde)] {
             if !(p.lr.is_finite() && p.lr > 0.0) {
                 return Err(Error::invalid(
-                    if name == "pretrain" { "pretrain.lr" } else { "bkde.lr" },
+                    if name == "pretrain" {
+                        "pretrain.lr"
+                    } else {
+                        "bkde.lr"
+                    },
                     p.lr,
                     "a finite number > 0",
                 ));
             }
             if !(p.lr_decay.is_finite() && p.lr_decay > 0.0 && p.lr_decay <= 1.0) {
                 return Err(Error::invalid(
-                    if name == "pretrain" { "pretrain.lr_decay" } else { "bkde.lr_decay" },
+                    if name == "pretrain" {
+                        "pretrain.lr_decay"
+                    } else {
+                        "bkde.lr_decay"
+                    },
                     p.lr_decay,
                     "a number in (0, 1]",
                 ));
@@ -368,8 +368,17 @@ impl RunConfig {
                 "at least 1 (KDE needs pretrained observables, paper §IV)",
             ));
         }
-        if let Some(&e) = self.rekde.at.iter().find(|&&e| e == 0 || e > self.bkde.epochs) {
-            return Err(Error::invalid("rekde.at", e, "epochs from 1 to bkde.epochs"));
+        if let Some(&e) = self
+            .rekde
+            .at
+            .iter()
+            .find(|&&e| e == 0 || e > self.bkde.epochs)
+        {
+            return Err(Error::invalid(
+                "rekde.at",
+                e,
+                "epochs from 1 to bkde.epochs",
+            ));
         }
         if !(self.rekde.plateau_tolerance.is_finite() && self.rekde.plateau_tolerance >= 0.0) {
             return Err(Error::invalid(
@@ -392,8 +401,7 @@ impl RunConfig {
         if self.validation.steps == 0 {
             return Err(Error::invalid("validation.steps", 0, "at least 1"));
         }
-        if !(self.guards.max_spectral_radius.is_finite() && self.guards.max_spectral_radius > 0.0)
-        {
+        if !(self.guards.max_spectral_radius.is_finite() && self.guards.max_spectral_radius > 0.0) {
             return Err(Error::invalid(
                 "guards.max_spectral_radius",
                 self.guards.max_spectral_radius,
@@ -429,6 +437,31 @@ impl RunConfig {
             )),
             r => Ok(r),
         })
+    }
+}
+
+/// The B-KDE schedule that improves on one-shot KDE (README, "B-KDE schedules"): full-batch
+/// Adam steps on the state rows with `A_KDE` recomputed after every step. By the envelope
+/// theorem each step is then a gradient step on `J(g) = min_A |[A z(x)]_x - F(x)|^2`, the
+/// one-step error of the best linear model on the current observables.
+fn tuned_bkde(epochs: usize) -> PhaseConfig {
+    PhaseConfig {
+        epochs,
+        lr: 1e-4,
+        lr_decay: 1.0,
+        loss: Loss::State,
+        batch_size: Some(0),
+    }
+}
+
+/// Recompute after every (full-batch) step and keep the best pair.
+fn tuned_rekde() -> RekdeConfig {
+    RekdeConfig {
+        at: vec![],
+        every: 1,
+        plateau_patience: 0,
+        plateau_tolerance: 1e-3,
+        keep_best: true,
     }
 }
 
@@ -481,7 +514,9 @@ mod tests {
 
         let err = |sets: &[&str]| {
             let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-            RunConfig::resolve("pendulum", None, &sets).unwrap_err().to_string()
+            RunConfig::resolve("pendulum", None, &sets)
+                .unwrap_err()
+                .to_string()
         };
         assert!(err(&["pretrain.lr=-1"]).contains("pretrain.lr"));
         assert!(err(&["pretrain.lr_decay=1.5"]).contains("lr_decay"));

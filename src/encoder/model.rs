@@ -74,11 +74,7 @@ pub fn load(path: &Path) -> Result<LoadedModel> {
     let text = std::fs::read_to_string(&info_path).map_err(|e| Error::io(&info_path, e))?;
     let info: ModelInfo = serde_json::from_str(&text)?;
     if info.format != MODEL_FORMAT {
-        return Err(Error::invalid(
-            "model format",
-            &info.format,
-            "bkde-model-1",
-        ));
+        return Err(Error::invalid("model format", &info.format, "bkde-model-1"));
     }
     let d = info.state_names.len();
     let device = Device::flex();

@@ -333,7 +333,11 @@ pub fn run(
             }
             s
         }
-        None => random_region_states(sys.as_ref(), config.validation.count, config.validation.seed)?,
+        None => random_region_states(
+            sys.as_ref(),
+            config.validation.count,
+            config.validation.seed,
+        )?,
     };
     let validation = Cpu.trajectories(sys.as_ref(), &integrator, &x0, config.validation.steps)?;
     let (val_x, val_fx) = validation.pairs();
@@ -355,10 +359,9 @@ pub fn run(
         val_x: to_tensor(&val_x, &plain),
         val_fx: to_tensor(&val_fx, &plain),
     };
-    let batch = if config.batch_size == 0 {
-        n
-    } else {
-        config.batch_size.min(n)
+    let batch_of = |p: &PhaseConfig| match p.batch_size.unwrap_or(config.batch_size) {
+        0 => n,
+        b => b.min(n),
     };
 
     device.seed(config.seed);
@@ -378,7 +381,16 @@ pub fn run(
         order.shuffle(&mut rng);
         let lr = lr_at(&config.pretrain, e);
         let good = net.clone();
-        let (next, loss, state) = train_epoch(net, &mut optim, lr, config.pretrain.loss, &data, batch, &order, device)?;
+        let (next, loss, state) = train_epoch(
+            net,
+            &mut optim,
+            lr,
+            config.pretrain.loss,
+            &data,
+            batch_of(&config.pretrain),
+            &order,
+            device,
+        )?;
         if !(loss.is_finite() && state.is_finite()) {
             net = good;
             failure = Some(format!(
@@ -465,8 +477,16 @@ pub fn run(
             order.shuffle(&mut rng);
             let lr = lr_at(&config.bkde, e);
             let good = net.clone();
-            let (next, loss, state) =
-                train_epoch(net, &mut optim, lr, config.bkde.loss, &data, batch, &order, device)?;
+            let (next, loss, state) = train_epoch(
+                net,
+                &mut optim,
+                lr,
+                config.bkde.loss,
+                &data,
+                batch_of(&config.bkde),
+                &order,
+                device,
+            )?;
             if !(loss.is_finite() && state.is_finite()) {
                 net = good;
                 failure = Some(format!(
@@ -546,7 +566,14 @@ pub fn run(
     // Evaluation of every method on the same validation trajectories.
     let t = Instant::now();
     progress.begin("evaluation rollouts", None);
-    let mut methods = vec![method("pretrain", &pretrained, &pretrained.a, &x, &fx, &validation)?];
+    let mut methods = vec![method(
+        "pretrain",
+        &pretrained,
+        &pretrained.a,
+        &x,
+        &fx,
+        &validation,
+    )?];
     if let Some(k) = &kde_model {
         methods.push(method("kde", &pretrained, &k.a, &x, &fx, &validation)?);
     }

@@ -140,18 +140,24 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
     plots::mse_history(
         &figs.join("fig3_state_mse.png"),
         &[
-            curve("training", plots::method_color("edmd"), |h| h.train_state_mse),
-            curve("validation", plots::method_color("bkde"), |h| h.val_state_mse),
+            curve("training", plots::method_color("edmd"), |h| {
+                h.train_state_mse
+            }),
+            curve("validation", plots::method_color("bkde"), |h| {
+                h.val_state_mse
+            }),
         ],
         run.swap.as_ref().map(|s| s.epoch as f64 + 0.5),
-        &run
-            .rekdes
+        &run.rekdes
             .iter()
             .map(|e| e.epoch as f64)
             .collect::<Vec<_>>(),
     )?;
-    let preds: Vec<(&str, &crate::trajectory::Trajectories)> =
-        run.methods.iter().map(|m| (m.name, &m.prediction)).collect();
+    let preds: Vec<(&str, &crate::trajectory::Trajectories)> = run
+        .methods
+        .iter()
+        .map(|m| (m.name, &m.prediction))
+        .collect();
     let dt = run
         .system_params
         .get("dt")
@@ -183,11 +189,8 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
         if d == 2 { 40 } else { 6 },
         &run.state_names,
     )?;
-    let stats: Vec<(&str, &crate::eval::ErrorStats)> = run
-        .methods
-        .iter()
-        .map(|m| (m.name, &m.mae[0].1))
-        .collect();
+    let stats: Vec<(&str, &crate::eval::ErrorStats)> =
+        run.methods.iter().map(|m| (m.name, &m.mae[0].1)).collect();
     plots::mae_bands(&figs.join("fig6_mae.png"), &stats, &run.state_names)
 }
 

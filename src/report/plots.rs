@@ -65,7 +65,7 @@ pub fn sample_histogram(path: &Path, states: &[f64], d: usize, names: &[String])
         counts[i * BINS + j] += 1;
     }
     let max = counts.iter().copied().max().unwrap_or(1).max(1) as f64;
-    let (plot, bar) = root.split_horizontally(620);
+    let (plot, bar) = root.split_horizontally(610);
     let mut chart = ChartBuilder::on(&plot)
         .caption(
             format!("QMC samples (N = {}, {BINS}x{BINS} bins)", states.len() / d),
@@ -101,9 +101,9 @@ pub fn sample_histogram(path: &Path, states: &[f64], d: usize, names: &[String])
     let mut cb = ChartBuilder::on(&bar)
         .margin_top(45)
         .margin_bottom(52)
-        .margin_right(40)
-        .y_label_area_size(0)
-        .right_y_label_area_size(40)
+        .margin_right(8)
+        .margin_left(4)
+        .y_label_area_size(50)
         .build_cartesian_2d(0.0..1.0, 0.0..max)
         .map_err(plot_err(path))?;
     cb.configure_mesh()
@@ -186,7 +186,9 @@ pub fn mse_history(
             ))
             .map_err(plot_err(path))?
             .label(c.label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
     }
     if let Some(s) = swap_epoch {
         chart
@@ -235,8 +237,8 @@ pub fn trajectories(
     let d = truth.dim();
     let cols = if d > 2 { 3 } else { d };
     let rows = d.div_ceil(cols);
-    let root = BitMapBackend::new(path, (440 * cols as u32, 330 * rows as u32 + 40))
-        .into_drawing_area();
+    let root =
+        BitMapBackend::new(path, (440 * cols as u32, 330 * rows as u32 + 40)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err(path))?;
     let (title, body) = root.split_vertically(40);
     title
@@ -248,14 +250,17 @@ pub fn trajectories(
     let steps = truth.n_states();
     for (i, area) in body.split_evenly((rows, cols)).iter().enumerate().take(d) {
         let series = |t: &Trajectories| -> Vec<(f64, f64)> {
-            (0..steps).map(|s| (s as f64 * dt, t.state(k, s)[i])).collect()
+            (0..steps)
+                .map(|s| (s as f64 * dt, t.state(k, s)[i]))
+                .collect()
         };
         let truth_pts = series(truth);
         let (y0, y1) = range(
-            truth_pts
-                .iter()
-                .map(|p| p.1)
-                .chain(methods.iter().flat_map(|(_, t)| series(t).into_iter().map(|p| p.1))),
+            truth_pts.iter().map(|p| p.1).chain(
+                methods
+                    .iter()
+                    .flat_map(|(_, t)| series(t).into_iter().map(|p| p.1)),
+            ),
         );
         let mut chart = ChartBuilder::on(area)
             .margin(10)
@@ -355,7 +360,10 @@ pub fn phase_planes(
                 let line: Vec<(f64, f64)> = (0..t.n_states())
                     .map(|s| (t.state(k, s)[a], t.state(k, s)[b]))
                     .filter(|p| {
-                        p.0.is_finite() && p.1.is_finite() && (x0..=x1).contains(&p.0) && (y0..=y1).contains(&p.1)
+                        p.0.is_finite()
+                            && p.1.is_finite()
+                            && (x0..=x1).contains(&p.0)
+                            && (y0..=y1).contains(&p.1)
                     })
                     .collect();
                 chart
@@ -425,7 +433,10 @@ pub fn mae_bands(path: &Path, methods: &[(&str, &ErrorStats)], names: &[String])
                 .filter(|p| p.1.is_finite())
                 .collect();
             chart
-                .draw_series(std::iter::once(Polygon::new(band, color.mix(0.25).filled())))
+                .draw_series(std::iter::once(Polygon::new(
+                    band,
+                    color.mix(0.25).filled(),
+                )))
                 .map_err(plot_err(path))?;
             chart
                 .draw_series(LineSeries::new(
