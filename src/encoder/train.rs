@@ -119,6 +119,8 @@ pub struct BkdeRun {
     pub swap: Option<KdeEvent>,
     /// Recomputes during B-KDE.
     pub rekdes: Vec<KdeEvent>,
+    /// The swap's Gram matrices solved at each of [`RCOND_SWEEP`].
+    pub rcond_sweep: Vec<RcondPoint>,
     /// Global epoch of the (encoder, A) kept as B-KDE.
     pub bkde_epoch: Option<usize>,
     pub methods: Vec<Method>,
@@ -173,27 +175,43 @@ pub fn one_step_errors(
     x: &[f64],
     fx: &[f64],
 ) -> Result<(f64, f64)> {
+    let (z, zf) = lift_pairs(enc, x, fx)?;
+    Ok(residuals(&z, &zf, a, enc.state_dim()))
+}
+
+/// The lifted pairs `Z^T`, `Z'^T` (columns are samples).
+fn lift_pairs(enc: &HostEncoder, x: &[f64], fx: &[f64]) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
     let (d, m) = (enc.state_dim(), enc.dim());
     let n = x.len() / d;
     let mut z = vec![0.0; n * m];
     let mut zf = vec![0.0; n * m];
     enc.lift_batch(x, &mut z)?;
     enc.lift_batch(fx, &mut zf)?;
-    // Columns are samples.
-    let zt = DMatrix::from_column_slice(m, n, &z);
-    let pred = a * &zt;
-    let (mut all, mut state) = (0.0, 0.0);
-    for k in 0..n {
-        for i in 0..m {
-            let e = pred[(i, k)] - zf[k * m + i];
-            all += e * e;
-            if i < d {
-                state += e * e;
-            }
-        }
-    }
-    Ok((all / (n * m) as f64, state / (n * d) as f64))
+    Ok((DMatrix::from_vec(m, n, z), DMatrix::from_vec(m, n, zf)))
 }
+
+/// (Eq. 15 loss, state-row MSE) of `A` on lifted pairs.
+fn residuals(z: &DMatrix<f64>, zf: &DMatrix<f64>, a: &DMatrix<f64>, d: usize) -> (f64, f64) {
+    let (m, n) = z.shape();
+    let err = a * z - zf;
+    let all = err.norm_squared();
+    let state = err.rows(0, d).norm_squared();
+    (all / (n * m) as f64, state / (n * d) as f64)
+}
+
+/// One point of the swap's sweep over the cut-off of `R^+`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RcondPoint {
+    pub rcond: f64,
+    pub rank: usize,
+    pub spectral_radius: f64,
+    /// One-step state MSE (f64) on the training pairs and on the validation pairs.
+    pub train_state_mse: f64,
+    pub val_state_mse: f64,
+}
+
+/// Cut-offs the swap reports besides the configured one.
+pub const RCOND_SWEEP: [f64; 7] = [0.0, 1e-15, 1e-14, 1e-13, 1e-12, 1e-11, 1e-10];
 
 /// One training epoch over shuffled mini-batches. Returns the updated network and the
 /// epoch means of the loss and of the state-row MSE (a non-finite mean is the caller's
@@ -422,6 +440,7 @@ pub fn run(
 
     let pretrained = net.to_host()?;
     let mut swap = None;
+    let mut rcond_sweep = Vec::new();
     let mut rekdes: Vec<KdeEvent> = Vec::new();
     // The kept B-KDE pair and its training state MSE.
     let mut kept: Option<(Network, HostEncoder, DMatrix<f64>, f64, usize)> = None;
@@ -431,9 +450,28 @@ pub fn run(
         // The swap (Algorithm 1, lines 8-10).
         let t = Instant::now();
         progress.begin("KDE swap: Gram R, Q and A = Q R^+", None);
-        let (loss_before, state_before) = one_step_errors(&pretrained, &pretrained.a, &x, &fx)?;
-        let k = kde(compute, &pretrained, &x, &fx, config.rcond)?;
-        let (loss_after, state_after) = one_step_errors(&pretrained, &k.a, &x, &fx)?;
+        let (z, zf) = lift_pairs(&pretrained, &x, &fx)?;
+        let (loss_before, state_before) = residuals(&z, &zf, &pretrained.a, d);
+        let gram = compute.gram(&pretrained, &x, &fx)?;
+        let k = solve(
+            &gram,
+            KdeOptions {
+                rcond: config.rcond,
+            },
+        )?;
+        let (loss_after, state_after) = residuals(&z, &zf, &k.a, d);
+        // The effect of the cut-off, on the same Gram matrices.
+        let (vz, vzf) = lift_pairs(&pretrained, &val_x, &val_fx)?;
+        for rcond in RCOND_SWEEP {
+            let ks = solve(&gram, KdeOptions { rcond })?;
+            rcond_sweep.push(RcondPoint {
+                rcond,
+                rank: ks.diagnostics.rank,
+                spectral_radius: ks.diagnostics.spectral_radius,
+                train_state_mse: residuals(&z, &zf, &ks.a, d).1,
+                val_state_mse: residuals(&vz, &vzf, &ks.a, d).1,
+            });
+        }
         progress.finish();
         let secs = t.elapsed().as_secs_f64();
         timings.kde_s += secs;
@@ -619,6 +657,7 @@ pub fn run(
         history,
         swap,
         rekdes,
+        rcond_sweep,
         bkde_epoch,
         methods,
         validation,

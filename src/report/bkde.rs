@@ -80,6 +80,7 @@ pub fn bkde_metrics(run: &BkdeRun) -> Value {
         "history": run.history,
         "swap": run.swap.as_ref().map(event_json),
         "rekdes": run.rekdes.iter().map(event_json).collect::<Vec<_>>(),
+        "rcond_sweep": run.rcond_sweep,
         "bkde_epoch": run.bkde_epoch,
         "methods": methods,
         "mae_reencode_at_steps": summary,
