@@ -134,7 +134,19 @@ pub struct BkdeRun {
     pub failure: Option<String>,
 }
 
-/// Training data on the burn device plus the f64 originals.
+/// The (encoder, `A_KDE`) pair kept as the run's model.
+struct Kept {
+    /// With `A_KDE` in its linear layer (f32).
+    network: Network,
+    /// Its f64 host copy with `A_KDE` in f64.
+    host: HostEncoder,
+    /// Training one-step state MSE (f64).
+    state_mse: f64,
+    /// Global epoch after which it was computed.
+    epoch: usize,
+}
+
+/// Training pairs (autodiff device) and validation pairs (plain device) as f32 tensors.
 struct Data {
     x: Tensor<2>,
     fx: Tensor<2>,
@@ -442,8 +454,8 @@ pub fn run(
     let mut swap = None;
     let mut rcond_sweep = Vec::new();
     let mut rekdes: Vec<KdeEvent> = Vec::new();
-    // The kept B-KDE pair and its training state MSE.
-    let mut kept: Option<(Network, HostEncoder, DMatrix<f64>, f64, usize)> = None;
+    // The kept (encoder, A_KDE) pair.
+    let mut kept: Option<Kept> = None;
     let mut kde_model: Option<Koopman> = None;
 
     if failure.is_none() {
@@ -497,7 +509,12 @@ pub fn run(
             net = net.with_frozen_koopman(&k.a)?;
             let mut host = pretrained.clone();
             host.a = k.a.clone();
-            kept = Some((net.clone(), host, k.a.clone(), state_after, pre_epochs));
+            kept = Some(Kept {
+                network: net.clone(),
+                host,
+                state_mse: state_after,
+                epoch: pre_epochs,
+            });
             kde_model = Some(k);
         }
     }
@@ -548,9 +565,10 @@ pub fn run(
             if due {
                 let tk = Instant::now();
                 let host = net.to_host()?;
-                let (loss_before, state_before) = one_step_errors(&host, &host.a, &x, &fx)?;
+                let (z, zf) = lift_pairs(&host, &x, &fx)?;
+                let (loss_before, state_before) = residuals(&z, &zf, &host.a, d);
                 let k = kde(compute, &host, &x, &fx, config.rcond)?;
-                let (loss_after, state_after) = one_step_errors(&host, &k.a, &x, &fx)?;
+                let (loss_after, state_after) = residuals(&z, &zf, &k.a, d);
                 let secs = tk.elapsed().as_secs_f64();
                 timings.kde_s += secs;
                 rekdes.push(KdeEvent {
@@ -572,11 +590,16 @@ pub fn run(
                     break;
                 }
                 net = net.with_frozen_koopman(&k.a)?;
-                let better = kept.as_ref().is_none_or(|kp| state_after < kp.3);
+                let better = kept.as_ref().is_none_or(|kp| state_after < kp.state_mse);
                 if !r.keep_best || better {
-                    let mut h = host;
-                    h.a = k.a.clone();
-                    kept = Some((net.clone(), h, k.a, state_after, pre_epochs + epoch));
+                    let mut host = host;
+                    host.a = k.a;
+                    kept = Some(Kept {
+                        network: net.clone(),
+                        host,
+                        state_mse: state_after,
+                        epoch: pre_epochs + epoch,
+                    });
                 }
                 best_since = f64::INFINITY;
                 stale = 0;
@@ -615,11 +638,9 @@ pub fn run(
     if let Some(k) = &kde_model {
         methods.push(method("kde", &pretrained, &k.a, &x, &fx, &validation)?);
     }
-    let bkde_epoch = kept.as_ref().map(|k| k.4);
-    if let Some((_, host, a, _, _)) = &kept {
-        if !rekdes.is_empty() {
-            methods.push(method("bkde", host, a, &x, &fx, &validation)?);
-        }
+    let bkde_epoch = kept.as_ref().map(|k| k.epoch);
+    if let Some(k) = kept.as_ref().filter(|_| !rekdes.is_empty()) {
+        methods.push(method("bkde", &k.host, &k.host.a, &x, &fx, &validation)?);
     }
     progress.finish();
     timings.evaluate_s = t.elapsed().as_secs_f64();
@@ -638,11 +659,8 @@ pub fn run(
     }
 
     let (network, model) = match kept {
-        Some((net, host, _, _, _)) => (net, host),
-        None => {
-            let host = pretrained.clone();
-            (net, host)
-        }
+        Some(k) => (k.network, k.host),
+        None => (net, pretrained.clone()),
     };
     Ok(BkdeRun {
         config: config.clone(),

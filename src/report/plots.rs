@@ -202,11 +202,13 @@ pub fn mse_history(
     }
     if !rekde_epochs.is_empty() {
         let grey = RGBColor(150, 150, 150);
+        // Many recomputes (one per step) become ticks along the bottom instead of lines.
+        let top = if rekde_epochs.len() > 20 { lo * 2.0 } else { hi };
         chart
             .draw_series(
                 rekde_epochs
                     .iter()
-                    .map(|&e| PathElement::new(vec![(e, lo), (e, hi)], grey.stroke_width(1))),
+                    .map(|&e| PathElement::new(vec![(e, lo), (e, top)], grey.stroke_width(1))),
             )
             .map_err(plot_err(path))?
             .label("A_KDE recomputed")
