@@ -192,7 +192,22 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
     )?;
     let stats: Vec<(&str, &crate::eval::ErrorStats)> =
         run.methods.iter().map(|m| (m.name, &m.mae[0].1)).collect();
-    plots::mae_bands(&figs.join("fig6_mae.png"), &stats, &run.state_names)
+    let truth = &run.validation;
+    let ranges: Vec<f64> = (0..d)
+        .map(|i| {
+            let v = truth.as_slice().iter().skip(i).step_by(d);
+            let (lo, hi) = v.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                (a.min(x), b.max(x))
+            });
+            hi - lo
+        })
+        .collect();
+    plots::mae_bands(
+        &figs.join("fig6_mae.png"),
+        &stats,
+        &run.state_names,
+        &ranges,
+    )
 }
 
 /// The validation trajectory whose B-KDE (else KDE) error is the median one.

@@ -203,7 +203,11 @@ pub fn mse_history(
     if !rekde_epochs.is_empty() {
         let grey = RGBColor(150, 150, 150);
         // Many recomputes (one per step) become ticks along the bottom instead of lines.
-        let top = if rekde_epochs.len() > 20 { lo * 2.0 } else { hi };
+        let top = if rekde_epochs.len() > 20 {
+            lo * 2.0
+        } else {
+            hi
+        };
         chart
             .draw_series(
                 rekde_epochs
@@ -380,7 +384,13 @@ pub fn phase_planes(
 
 /// Figs. 6 and 10: MAE per step with a ±1σ band, one row per method, one column per
 /// state variable.
-pub fn mae_bands(path: &Path, methods: &[(&str, &ErrorStats)], names: &[String]) -> Result<()> {
+/// `ranges[i]`: the spread (max - min) of variable `i` in the truth.
+pub fn mae_bands(
+    path: &Path,
+    methods: &[(&str, &ErrorStats)],
+    names: &[String],
+    ranges: &[f64],
+) -> Result<()> {
     font();
     let d = names.len();
     let root = BitMapBackend::new(path, (360 * d as u32, 250 * methods.len() as u32 + 40))
@@ -400,15 +410,25 @@ pub fn mae_bands(path: &Path, methods: &[(&str, &ErrorStats)], names: &[String])
             let steps = stats.mean.len();
             let mean: Vec<f64> = stats.mean.iter().map(|m| m[i]).collect();
             let std: Vec<f64> = stats.std.iter().map(|s| s[i]).collect();
-            let hi = mean
+            let tops: Vec<f64> = mean.iter().zip(&std).map(|(m, s)| m + s).collect();
+            let max = tops
                 .iter()
-                .zip(&std)
-                .map(|(m, s)| m + s)
+                .copied()
                 .filter(|v| v.is_finite())
                 .fold(0.0, f64::max);
+            // A diverging rollout would flatten the axis: cap it at twice the variable's
+            // range in the truth (an error beyond that says nothing more) and say so.
+            let cap = 2.0 * ranges[i];
+            let capped = cap > 0.0 && (max > cap || tops.iter().any(|v| !v.is_finite()));
+            let hi = if capped { cap } else { max };
             let hi = if hi > 0.0 { hi * 1.05 } else { 1.0 };
+            let caption = if capped {
+                format!("{name}: {} (diverges, axis capped)", names[i])
+            } else {
+                format!("{name}: {}", names[i])
+            };
             let mut chart = ChartBuilder::on(&areas[r * d + i])
-                .caption(format!("{name}: {}", names[i]), ("sans-serif", 16))
+                .caption(caption, ("sans-serif", 16))
                 .margin(8)
                 .x_label_area_size(32)
                 .y_label_area_size(62)
@@ -424,10 +444,11 @@ pub fn mae_bands(path: &Path, methods: &[(&str, &ErrorStats)], names: &[String])
                 .map_err(plot_err(path))?;
             let upper: Vec<(f64, f64)> = (0..steps)
                 .map(|t| (t as f64, (mean[t] + std[t]).min(hi)))
+                .filter(|p| p.1.is_finite())
                 .collect();
             let lower: Vec<(f64, f64)> = (0..steps)
                 .rev()
-                .map(|t| (t as f64, (mean[t] - std[t]).max(0.0)))
+                .map(|t| (t as f64, (mean[t] - std[t]).max(0.0).min(hi)))
                 .collect();
             let band: Vec<(f64, f64)> = upper
                 .into_iter()
@@ -444,7 +465,7 @@ pub fn mae_bands(path: &Path, methods: &[(&str, &ErrorStats)], names: &[String])
                 .draw_series(LineSeries::new(
                     (0..steps)
                         .map(|t| (t as f64, mean[t]))
-                        .filter(|p| p.1.is_finite()),
+                        .take_while(|p| p.1.is_finite() && p.1 <= hi),
                     color.stroke_width(2),
                 ))
                 .map_err(plot_err(path))?;
