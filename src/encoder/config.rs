@@ -276,7 +276,7 @@ impl RunConfig {
         if let Some(text) = toml_text {
             let file: toml::Table =
                 toml::from_str(text).map_err(|e| Error::Config(format!("config file: {e}")))?;
-            merge(&mut value, toml::Value::Table(file));
+            apply(&mut value, file);
         }
         for s in sets {
             let (key, raw) = s.split_once('=').ok_or_else(|| {
@@ -299,22 +299,8 @@ impl RunConfig {
                 t.insert(part.to_string(), patch);
                 patch = toml::Value::Table(t);
             }
-            merge(&mut value, patch);
-        }
-        // Choosing one sample count clears the other.
-        if let toml::Value::Table(t) = &mut value {
-            let has_accepted_override = sets
-                .iter()
-                .any(|s| s.trim_start().starts_with("accepted_samples"))
-                || toml_text.is_some_and(|x| x.contains("accepted_samples"));
-            let has_raw_override = sets
-                .iter()
-                .any(|s| s.trim_start().starts_with("raw_samples"))
-                || toml_text.is_some_and(|x| x.contains("raw_samples"));
-            if has_accepted_override && !has_raw_override {
-                t.remove("raw_samples");
-            } else if has_raw_override && !has_accepted_override {
-                t.remove("accepted_samples");
+            if let toml::Value::Table(t) = patch {
+                apply(&mut value, t);
             }
         }
         let cfg: RunConfig = value
@@ -463,6 +449,22 @@ fn tuned_rekde() -> RekdeConfig {
         plateau_tolerance: 1e-3,
         keep_best: true,
     }
+}
+
+/// Applies one override: a patch that sets one of the two sample counts clears the other
+/// (they are exclusive), then the patch is merged.
+fn apply(value: &mut toml::Value, patch: toml::Table) {
+    if let toml::Value::Table(t) = value {
+        for (key, other) in [
+            ("raw_samples", "accepted_samples"),
+            ("accepted_samples", "raw_samples"),
+        ] {
+            if patch.contains_key(key) && !patch.contains_key(other) {
+                t.remove(other);
+            }
+        }
+    }
+    merge(value, toml::Value::Table(patch));
 }
 
 /// Merges `patch` into `base`: tables key by key, anything else replaced.
