@@ -110,6 +110,8 @@ pub fn sample_histogram(path: &Path, states: &[f64], d: usize, names: &[String])
         .disable_mesh()
         .disable_x_axis()
         .y_labels(6)
+        .y_label_style(("sans-serif", 13))
+        .y_label_formatter(&|v| format!("{v:.0}"))
         .draw()
         .map_err(plot_err(path))?;
     cb.draw_series((0..100).map(|k| {
