@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use super::network::{HostEncoder, Network};
 use crate::error::{Error, Result};
 use crate::observables::Observables;
-use crate::report::{read_npy, write_atomic, write_json, write_npy};
+use crate::report::{read_npy, write_atomic, write_json, write_matrix_npy};
 use crate::system::SystemKind;
 
 /// Format tag of `model.json`.
@@ -46,13 +46,7 @@ pub fn save(dir: &Path, network: &Network, model: &HostEncoder, info: &ModelInfo
         .into_bytes()
         .map_err(|e| Error::Training(format!("serialising the encoder: {e}")))?;
     write_atomic(&dir.join("encoder.bpk"), &bytes)?;
-    let a = &model.a;
-    write_npy(
-        &dir.join("A.npy"),
-        a.nrows(),
-        a.ncols(),
-        a.transpose().as_slice(),
-    )?;
+    write_matrix_npy(&dir.join("A.npy"), &model.a)?;
     write_json(&dir.join("model.json"), info)
 }
 

@@ -281,6 +281,29 @@ fn train_epoch(
     Ok((net, read(loss_sum)?, read(state_sum)?))
 }
 
+/// [`train_epoch`] with the non-finite guard: the trained network and its epoch means, or
+/// the network from before the epoch and `None` when a mean is not finite.
+#[allow(clippy::too_many_arguments)]
+fn guarded_epoch(
+    net: Network,
+    optim: &mut ModuleOptimizer,
+    lr: f64,
+    phase: &PhaseConfig,
+    data: &Data,
+    batch: usize,
+    order: &[i64],
+    device: &Device,
+) -> Result<(Network, Option<(f64, f64)>)> {
+    let good = net.clone();
+    let (next, loss, state) = train_epoch(net, optim, lr, phase.loss, data, batch, order, device)?;
+    if loss.is_finite() && state.is_finite() {
+        Ok((next, Some((loss, state))))
+    } else {
+        log::warn!("epoch mean loss {loss}, state MSE {state}: not finite");
+        Ok((good, None))
+    }
+}
+
 /// Eq. 15 and the state-row MSE of the network on the validation pairs (no gradients).
 fn validation_errors(net: &Network, data: &Data) -> Result<(f64, f64)> {
     let net = net.valid();
@@ -410,27 +433,18 @@ pub fn run(
         let te = Instant::now();
         order.shuffle(&mut rng);
         let lr = lr_at(&config.pretrain, e);
-        let good = net.clone();
-        let (next, loss, state) = train_epoch(
-            net,
-            &mut optim,
-            lr,
-            config.pretrain.loss,
-            &data,
-            batch_of(&config.pretrain),
-            &order,
-            device,
-        )?;
-        if !(loss.is_finite() && state.is_finite()) {
-            net = good;
+        let p = &config.pretrain;
+        let (next, stats) =
+            guarded_epoch(net, &mut optim, lr, p, &data, batch_of(p), &order, device)?;
+        net = next;
+        let Some((loss, state)) = stats else {
             failure = Some(format!(
-                "non-finite loss ({loss}) in pretraining epoch {}; kept the network of the epoch before (try a smaller pretrain.lr or a larger batch_size)",
+                "non-finite loss in pretraining epoch {}; kept the network of the epoch before (try a smaller pretrain.lr or a larger batch_size)",
                 e + 1
             ));
             break;
-        }
-        net = next;
-        let (val_loss, val_state) = validation_errors(&net, &data)?;
+        };
+        let (val_loss, val_state_mse) = validation_errors(&net, &data)?;
         history.push(EpochRecord {
             epoch: e + 1,
             phase: Phase::Pretrain,
@@ -438,7 +452,7 @@ pub fn run(
             loss,
             train_state_mse: state,
             val_loss,
-            val_state_mse: val_state,
+            val_state_mse,
             seconds: te.elapsed().as_secs_f64(),
             rekde: false,
         });
@@ -531,26 +545,17 @@ pub fn run(
             let te = Instant::now();
             order.shuffle(&mut rng);
             let lr = lr_at(&config.bkde, e);
-            let good = net.clone();
-            let (next, loss, state) = train_epoch(
-                net,
-                &mut optim,
-                lr,
-                config.bkde.loss,
-                &data,
-                batch_of(&config.bkde),
-                &order,
-                device,
-            )?;
-            if !(loss.is_finite() && state.is_finite()) {
-                net = good;
+            let p = &config.bkde;
+            let (next, stats) =
+                guarded_epoch(net, &mut optim, lr, p, &data, batch_of(p), &order, device)?;
+            net = next;
+            let Some((loss, state)) = stats else {
                 failure = Some(format!(
-                    "non-finite loss ({loss}) in B-KDE epoch {}; kept the last good model (try a smaller bkde.lr)",
+                    "non-finite loss in B-KDE epoch {}; kept the last good model (try a smaller bkde.lr)",
                     e + 1
                 ));
                 break;
-            }
-            net = next;
+            };
             let epoch = e + 1;
             if state < best_since * (1.0 - r.plateau_tolerance) {
                 best_since = state;
@@ -604,7 +609,7 @@ pub fn run(
                 best_since = f64::INFINITY;
                 stale = 0;
             }
-            let (val_loss, val_state) = validation_errors(&net, &data)?;
+            let (val_loss, val_state_mse) = validation_errors(&net, &data)?;
             history.push(EpochRecord {
                 epoch: pre_epochs + epoch,
                 phase: Phase::Bkde,
@@ -612,7 +617,7 @@ pub fn run(
                 loss,
                 train_state_mse: state,
                 val_loss,
-                val_state_mse: val_state,
+                val_state_mse,
                 seconds: te.elapsed().as_secs_f64(),
                 rekde: due,
             });

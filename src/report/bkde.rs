@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde_json::{json, Value};
 
 use super::plots::{self, Curve};
-use super::{write_atomic, write_json, write_mae_csv, write_npy, AtomicFile, OutputDir};
+use super::{write_atomic, write_json, write_mae_csv, write_matrix_npy, AtomicFile, OutputDir};
 use crate::encoder::model::{self, ModelInfo, MODEL_FORMAT};
 use crate::encoder::train::{BkdeRun, EpochRecord, KdeEvent, Phase};
 use crate::error::{Error, Result};
@@ -247,12 +247,7 @@ pub fn write_run(run: &BkdeRun, dir: &Path) -> Result<PathBuf> {
     write_json(&out.file("metrics.json"), &bkde_metrics(run))?;
     write_history_csv(&out.file("history.csv"), &run.history)?;
     for m in &run.methods {
-        write_npy(
-            &out.file(&format!("A_{}.npy", m.name)),
-            m.a.nrows(),
-            m.a.ncols(),
-            m.a.transpose().as_slice(),
-        )?;
+        write_matrix_npy(&out.file(&format!("A_{}.npy", m.name)), &m.a)?;
         for (rollout, stats) in &m.mae {
             write_mae_csv(
                 &out.file(&format!("mae_{}_{}.csv", m.name, rollout.key())),

@@ -171,6 +171,11 @@ impl Drop for OutputDir {
     }
 }
 
+/// Writes a matrix as a row-major f64 `.npy` file.
+pub fn write_matrix_npy(path: &Path, a: &nalgebra::DMatrix<f64>) -> Result<()> {
+    write_npy(path, a.nrows(), a.ncols(), a.transpose().as_slice())
+}
+
 /// Writes `value` as pretty JSON (non-finite numbers become `null`).
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
     let mut bytes = serde_json::to_vec_pretty(value)?;
@@ -185,8 +190,7 @@ pub fn write_edmd(run: &crate::edmd::EdmdRun, dir: &Path) -> Result<PathBuf> {
     write_json(&out.file("metrics.json"), &edmd_metrics(run))?;
     write_json(&out.file("config.json"), &run.config)?;
     let a = &run.model.a;
-    let row_major: Vec<f64> = a.transpose().as_slice().to_vec();
-    write_npy(&out.file("A.npy"), a.nrows(), a.ncols(), &row_major)?;
+    write_matrix_npy(&out.file("A.npy"), a)?;
     for (rollout, stats) in &run.mae {
         write_mae_csv(
             &out.file(&format!("mae_{}.csv", rollout.key())),
