@@ -4,7 +4,7 @@
 
 use crate::error::Result;
 use crate::integrate::Integrator;
-use crate::kde::{gram_cpu, Gram};
+use crate::kde::{gram_cpu, gram_lifted_cpu, Gram};
 use crate::observables::Observables;
 use crate::sampling::{sample_block_cpu, SampleBlock};
 use crate::system::System;
@@ -29,6 +29,9 @@ pub trait Compute: Send + Sync {
 
     /// The means `R = Z^T Z / N` and `Q = Z'^T Z / N` over lifted pairs `(x_n, F(x_n))`.
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram>;
+    /// The same means over rows lifted already: `z`, `zf` row-major, `m` values per
+    /// sample (for callers that need the lifted rows themselves too).
+    fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> Result<Gram>;
 
     /// `steps` applications of the flow map from each initial state.
     fn trajectories(
@@ -81,6 +84,9 @@ impl Compute for Cpu {
 
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
         gram_cpu(obs, x, fx)
+    }
+    fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> Result<Gram> {
+        gram_lifted_cpu(m, z, zf)
     }
 
     fn trajectories(

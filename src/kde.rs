@@ -107,11 +107,7 @@ pub fn gram_cpu(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
             let c = xc.len() / d;
             obs.lift_batch(xc, &mut acc.z[..c * m])?;
             obs.lift_batch(fc, &mut acc.zf[..c * m])?;
-            let zt = DMatrixView::from_slice(&acc.z[..c * m], m, c);
-            let zft = DMatrixView::from_slice(&acc.zf[..c * m], m, c);
-            let z = zt.transpose();
-            acc.r.gemm(1.0, &zt, &z, 1.0);
-            acc.q.gemm(1.0, &zft, &z, 1.0);
+            add_rows(&mut acc.r, &mut acc.q, &acc.z[..c * m], &acc.zf[..c * m], m);
             Ok(acc)
         })
         .try_reduce(init, |mut a, b| {
@@ -120,6 +116,53 @@ pub fn gram_cpu(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
             Ok(a)
         })?;
     Gram::from_sums(acc.r, acc.q, n)
+}
+
+/// `R += Z^T Z`, `Q += Z'^T Z` for `c` lifted rows stored row-major (`c × m`), i.e. the
+/// column-major `Z^T`.
+fn add_rows(r: &mut DMatrix<f64>, q: &mut DMatrix<f64>, z: &[f64], zf: &[f64], m: usize) {
+    let c = z.len() / m;
+    let zt = DMatrixView::from_slice(z, m, c);
+    let zft = DMatrixView::from_slice(zf, m, c);
+    let zr = zt.transpose();
+    r.gemm(1.0, &zt, &zr, 1.0);
+    q.gemm(1.0, &zft, &zr, 1.0);
+}
+
+/// Checks lifted rows: `z` and `zf` equally many rows of `m` values, at least one, all
+/// finite; returns the row count. Every [`crate::Compute::gram_lifted`] starts here.
+pub(crate) fn check_lifted_inputs(m: usize, z: &[f64], zf: &[f64]) -> Result<usize> {
+    if m == 0 || z.len() != zf.len() || !z.len().is_multiple_of(m) {
+        return Err(Error::Dimension(format!(
+            "gram_lifted: {} and {} lifted values do not form equal rows of {m}",
+            z.len(),
+            zf.len()
+        )));
+    }
+    if z.is_empty() {
+        return Err(Error::EmptySampleSet(
+            "Gram matrices of zero samples".into(),
+        ));
+    }
+    ensure_finite(z, || "lifted states".into())?;
+    ensure_finite(zf, || "lifted successor states".into())?;
+    Ok(z.len() / m)
+}
+
+/// The CPU reference of the Gram reduction of rows lifted already (`z`, `zf`: row-major,
+/// `m` values per sample), in the same chunks as [`gram_cpu`].
+pub fn gram_lifted_cpu(m: usize, z: &[f64], zf: &[f64]) -> Result<Gram> {
+    let n = check_lifted_inputs(m, z, zf)?;
+    let init = || (DMatrix::zeros(m, m), DMatrix::zeros(m, m));
+    let (r, q) = z
+        .par_chunks(GRAM_CHUNK * m)
+        .zip(zf.par_chunks(GRAM_CHUNK * m))
+        .fold(init, |(mut r, mut q), (zc, fc)| {
+            add_rows(&mut r, &mut q, zc, fc, m);
+            (r, q)
+        })
+        .reduce(init, |(r, q), (r2, q2)| (r + r2, q + q2));
+    Gram::from_sums(r, q, n)
 }
 
 /// Settings of the KDE solve.

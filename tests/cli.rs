@@ -754,6 +754,20 @@ fn run_and_predict_reject_bad_input_clearly() {
         "hidden layer width",
         &run,
     );
+    // Halton index 0 is the box corner, outside the energy region: no sample at all.
+    fails(
+        &[
+            "run",
+            "--set",
+            "raw_samples=1",
+            "--device",
+            "cpu",
+            "--output-dir",
+            r,
+        ],
+        "energy region",
+        &run,
+    );
     let bad_toml = dir.path().join("bad.toml");
     std::fs::write(&bad_toml, "pretrain = [").unwrap();
     fails(

@@ -27,6 +27,30 @@ macro_rules! need_gpu {
     };
 }
 
+#[test]
+fn gram_of_lifted_rows_matches_the_cpu() {
+    let ctx = need_gpu!();
+    let sys = pendulum();
+    let rbf = RbfDictionary::halton(&sys, 40, RbfWidth::default()).unwrap();
+    let x = region_states(&sys, 3_000, 11);
+    let fx = Cpu
+        .flow_map(&sys, &Integrator::new(20).unwrap(), &x)
+        .unwrap();
+    let m = rbf.dim();
+    let (mut z, mut zf) = (vec![0.0; x.len() / 2 * m], vec![0.0; x.len() / 2 * m]);
+    rbf.lift_batch(&x, &mut z).unwrap();
+    rbf.lift_batch(&fx, &mut zf).unwrap();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone())
+        .gram_lifted(m, &z, &zf)
+        .unwrap();
+    let cpu = Cpu.gram_lifted(m, &z, &zf).unwrap();
+    // The GPU reads the rows in f32 (relative 6e-8 each) and sums in f64 or double-f32.
+    let rel = |a: &nalgebra::DMatrix<f64>, b: &nalgebra::DMatrix<f64>| (a - b).norm() / b.norm();
+    assert!(rel(&gpu.r, &cpu.r) < 1e-6, "R {:e}", rel(&gpu.r, &cpu.r));
+    assert!(rel(&gpu.q, &cpu.q) < 1e-6, "Q {:e}", rel(&gpu.q, &cpu.q));
+    assert_eq!(gpu.n, cpu.n);
+}
+
 fn pendulum() -> Pendulum {
     Pendulum::new(PendulumParams::default()).unwrap()
 }

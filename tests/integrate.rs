@@ -260,6 +260,9 @@ impl bkde::Compute for FlowOnly {
     fn gram(&self, obs: &dyn bkde::Observables, x: &[f64], fx: &[f64]) -> bkde::Result<bkde::Gram> {
         Cpu.gram(obs, x, fx)
     }
+    fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> bkde::Result<bkde::Gram> {
+        Cpu.gram_lifted(m, z, zf)
+    }
 }
 
 #[test]

@@ -4,7 +4,7 @@
 mod common;
 
 use bkde::data::training_pairs;
-use bkde::kde::{gram_cpu, solve, KdeOptions};
+use bkde::kde::{gram_cpu, gram_lifted_cpu, solve, KdeOptions};
 use bkde::qmc::Halton;
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Pendulum, PendulumParams, System};
@@ -121,6 +121,38 @@ fn chunked_parallel_gram_equals_a_direct_sum() {
     // Different summation orders of N ~ 3e3 terms of size <= 10: ~1e-13 absolute.
     assert!(max_abs_diff((r / n).as_slice(), g.r.as_slice()) < 1e-12);
     assert!(max_abs_diff((q / n).as_slice(), g.q.as_slice()) < 1e-12);
+}
+
+#[test]
+fn the_gram_of_lifted_rows_is_the_gram_of_the_states() {
+    let sys = Pendulum::new(PendulumParams::default()).unwrap();
+    let dict = RbfDictionary::halton(&sys, 30, RbfWidth::default()).unwrap();
+    let set = sample(&Cpu, &sys, SampleRequest::Raw(8_000), 0, &|_| {}).unwrap();
+    let fx: Vec<f64> = set.states.iter().map(|v| 0.9 * v).collect();
+    let m = bkde::Observables::dim(&dict);
+    let (mut z, mut zf) = (vec![0.0; set.len() * m], vec![0.0; set.len() * m]);
+    bkde::Observables::lift_batch(&dict, &set.states, &mut z).unwrap();
+    bkde::Observables::lift_batch(&dict, &fx, &mut zf).unwrap();
+    let a = gram_cpu(&dict, &set.states, &fx).unwrap();
+    let b = gram_lifted_cpu(m, &z, &zf).unwrap();
+    assert_eq!(b.n, a.n);
+    // Same products in the same chunks; only rayon's reduction order may differ.
+    assert!(max_abs_diff(a.r.as_slice(), b.r.as_slice()) < 1e-13);
+    assert!(max_abs_diff(a.q.as_slice(), b.q.as_slice()) < 1e-13);
+    assert!(matches!(
+        gram_lifted_cpu(m, &[], &[]),
+        Err(Error::EmptySampleSet(_))
+    ));
+    assert!(matches!(
+        gram_lifted_cpu(m, &z[..m], &zf[..m - 1]),
+        Err(Error::Dimension(_))
+    ));
+    let mut bad = z[..m].to_vec();
+    bad[3] = f64::NAN;
+    assert!(matches!(
+        gram_lifted_cpu(m, &bad, &zf[..m]),
+        Err(Error::NonFinite { .. })
+    ));
 }
 
 #[test]

@@ -18,7 +18,7 @@ use crate::data::random_region_states;
 use crate::error::{Error, Result};
 use crate::eval::{mae, predict, ErrorStats, Rollout};
 use crate::integrate::Integrator;
-use crate::kde::{solve, Diagnostics, KdeOptions, Koopman};
+use crate::kde::{solve, Diagnostics, Gram, KdeOptions, Koopman};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
 use crate::progress::Progress;
 use crate::sampling::{sample, SampleRequest};
@@ -276,7 +276,8 @@ fn train_epoch(
         start = end;
     }
     let read = |t: Option<Tensor<1>>| -> Result<f64> {
-        Ok(super::network::read_f32(t.expect("at least one batch"))?[0] as f64 / n as f64)
+        let t = t.ok_or_else(|| Error::EmptySampleSet("an epoch over no samples".into()))?;
+        Ok(super::network::read_f32(t)?[0] as f64 / n as f64)
     };
     Ok((net, read(loss_sum)?, read(state_sum)?))
 }
@@ -322,16 +323,50 @@ fn lr_at(p: &PhaseConfig, e: usize) -> f64 {
     p.lr * p.lr_decay.powi(e as i32)
 }
 
-/// KDE on the current encoder: the Gram reduction on `compute`, `A = Q R^+` in f64.
+/// One KDE solve on the current encoder: the Gram reduction of its lifted training pairs
+/// on `compute`, `A = Q R^+` in f64, and the training errors of the encoder's own `A`
+/// and of `A_KDE`.
+struct Solve {
+    koopman: Koopman,
+    gram: Gram,
+    /// The lifted training pairs, `Z^T` and `Z'^T`.
+    z: DMatrix<f64>,
+    zf: DMatrix<f64>,
+    event: KdeEvent,
+}
+
 fn kde(
     compute: &dyn Compute,
     enc: &HostEncoder,
     x: &[f64],
     fx: &[f64],
     rcond: f64,
-) -> Result<Koopman> {
-    let gram = compute.gram(enc, x, fx)?;
-    solve(&gram, KdeOptions { rcond })
+    epoch: usize,
+) -> Result<Solve> {
+    let t = Instant::now();
+    let d = enc.state_dim();
+    let (z, zf) = lift_pairs(enc, x, fx)?;
+    let (loss_before, state_mse_before) = residuals(&z, &zf, &enc.a, d);
+    // Column-major Z^T is the row-major Z that `gram_lifted` takes.
+    let gram = compute.gram_lifted(enc.dim(), z.as_slice(), zf.as_slice())?;
+    let koopman = solve(&gram, KdeOptions { rcond })?;
+    let (loss_after, state_mse_after) = residuals(&z, &zf, &koopman.a, d);
+    let event = KdeEvent {
+        epoch,
+        state_mse_before,
+        state_mse_after,
+        loss_before,
+        loss_after,
+        diagnostics: koopman.diagnostics.clone(),
+        seconds: t.elapsed().as_secs_f64(),
+    };
+    Ok(Solve {
+        koopman,
+        gram,
+        z,
+        zf,
+        event,
+    })
 }
 
 /// Runs Algorithm 1 end to end. Bad configuration and failures before training are
@@ -368,13 +403,19 @@ pub fn run(
     })?;
     progress.finish();
     timings.sample_s = t.elapsed().as_secs_f64();
+    if set.is_empty() {
+        return Err(Error::EmptySampleSet(format!(
+            "none of the {} Halton points drawn lies in the energy region (draw more)",
+            set.raw_count
+        )));
+    }
     let t = Instant::now();
     progress.begin("flow map F(x)", None);
     let fx = compute.flow_map(sys.as_ref(), &integrator, &set.states)?;
     progress.finish();
     timings.flow_s = t.elapsed().as_secs_f64();
-    let x = set.states.clone();
-    let n = set.len();
+    let (n, raw_count) = (set.len(), set.raw_count);
+    let x = set.states;
 
     // Validation: the truth in f64 on the CPU, whatever the device.
     let t = Instant::now();
@@ -476,16 +517,13 @@ pub fn run(
         // The swap (Algorithm 1, lines 8-10).
         let t = Instant::now();
         progress.begin("KDE swap: Gram R, Q and A = Q R^+", None);
-        let (z, zf) = lift_pairs(&pretrained, &x, &fx)?;
-        let (loss_before, state_before) = residuals(&z, &zf, &pretrained.a, d);
-        let gram = compute.gram(&pretrained, &x, &fx)?;
-        let k = solve(
-            &gram,
-            KdeOptions {
-                rcond: config.rcond,
-            },
-        )?;
-        let (loss_after, state_after) = residuals(&z, &zf, &k.a, d);
+        let Solve {
+            koopman: k,
+            gram,
+            z,
+            zf,
+            event,
+        } = kde(compute, &pretrained, &x, &fx, config.rcond, pre_epochs)?;
         // The effect of the cut-off, on the same Gram matrices.
         let (vz, vzf) = lift_pairs(&pretrained, &val_x, &val_fx)?;
         for rcond in RCOND_SWEEP {
@@ -499,21 +537,18 @@ pub fn run(
             });
         }
         progress.finish();
-        let secs = t.elapsed().as_secs_f64();
-        timings.kde_s += secs;
-        swap = Some(KdeEvent {
-            epoch: pre_epochs,
-            state_mse_before: state_before,
-            state_mse_after: state_after,
-            loss_before,
-            loss_after,
-            diagnostics: k.diagnostics.clone(),
-            seconds: secs,
-        });
+        timings.kde_s += t.elapsed().as_secs_f64();
         log::info!(
-            "KDE swap: state MSE {state_before:.3e} -> {state_after:.3e}, cond(R) {:.2e}, rank {}/{}, spectral radius {:.6}",
-            k.diagnostics.cond_r, k.diagnostics.rank, k.diagnostics.n_observables, k.diagnostics.spectral_radius
+            "KDE swap: state MSE {:.3e} -> {:.3e}, cond(R) {:.2e}, rank {}/{}, spectral radius {:.6}",
+            event.state_mse_before,
+            event.state_mse_after,
+            k.diagnostics.cond_r,
+            k.diagnostics.rank,
+            k.diagnostics.n_observables,
+            k.diagnostics.spectral_radius
         );
+        let state_after = event.state_mse_after;
+        swap = Some(event);
         if k.diagnostics.spectral_radius > config.guards.max_spectral_radius {
             failure = Some(format!(
                 "A_KDE at the swap is diverging: spectral radius {:.4} > guards.max_spectral_radius {} (pretrain longer, or raise rcond)",
@@ -568,23 +603,13 @@ pub fn run(
                 || (r.plateau_patience > 0 && stale >= r.plateau_patience)
                 || epoch == config.bkde.epochs;
             if due {
-                let tk = Instant::now();
                 let host = net.to_host()?;
-                let (z, zf) = lift_pairs(&host, &x, &fx)?;
-                let (loss_before, state_before) = residuals(&z, &zf, &host.a, d);
-                let k = kde(compute, &host, &x, &fx, config.rcond)?;
-                let (loss_after, state_after) = residuals(&z, &zf, &k.a, d);
-                let secs = tk.elapsed().as_secs_f64();
-                timings.kde_s += secs;
-                rekdes.push(KdeEvent {
-                    epoch: pre_epochs + epoch,
-                    state_mse_before: state_before,
-                    state_mse_after: state_after,
-                    loss_before,
-                    loss_after,
-                    diagnostics: k.diagnostics.clone(),
-                    seconds: secs,
-                });
+                let Solve {
+                    koopman: k, event, ..
+                } = kde(compute, &host, &x, &fx, config.rcond, pre_epochs + epoch)?;
+                timings.kde_s += event.seconds;
+                let state_after = event.state_mse_after;
+                rekdes.push(event);
                 if k.diagnostics.spectral_radius > config.guards.max_spectral_radius
                     || !state_after.is_finite()
                 {
@@ -632,20 +657,37 @@ pub fn run(
     // Evaluation of every method on the same validation trajectories.
     let t = Instant::now();
     progress.begin("evaluation rollouts", None);
-    let mut methods = vec![method(
+    // Training errors are the ones the swap and the recomputes measured; only a run
+    // stopped before the swap has to measure the pretrained model's.
+    let pretrain_mse = match &swap {
+        Some(s) => s.state_mse_before,
+        None => one_step_errors(&pretrained, &pretrained.a, &x, &fx)?.1,
+    };
+    let mut methods = vec![evaluated(
         "pretrain",
         &pretrained,
         &pretrained.a,
-        &x,
-        &fx,
+        pretrain_mse,
         &validation,
     )?];
-    if let Some(k) = &kde_model {
-        methods.push(method("kde", &pretrained, &k.a, &x, &fx, &validation)?);
+    if let (Some(k), Some(s)) = (&kde_model, &swap) {
+        methods.push(evaluated(
+            "kde",
+            &pretrained,
+            &k.a,
+            s.state_mse_after,
+            &validation,
+        )?);
     }
     let bkde_epoch = kept.as_ref().map(|k| k.epoch);
     if let Some(k) = kept.as_ref().filter(|_| !rekdes.is_empty()) {
-        methods.push(method("bkde", &k.host, &k.host.a, &x, &fx, &validation)?);
+        methods.push(evaluated(
+            "bkde",
+            &k.host,
+            &k.host.a,
+            k.state_mse,
+            &validation,
+        )?);
     }
     progress.finish();
     timings.evaluate_s = t.elapsed().as_secs_f64();
@@ -675,7 +717,7 @@ pub fn run(
         system_params: sys.params(),
         substeps: integrator.substeps(),
         n_samples: n,
-        raw_count: set.raw_count,
+        raw_count,
         samples: x,
         history,
         swap,
@@ -702,18 +744,6 @@ fn mean_seconds(history: &[EpochRecord], phase: Phase) -> f64 {
     } else {
         s.iter().sum::<f64>() / s.len() as f64
     }
-}
-
-fn method(
-    name: &'static str,
-    enc: &HostEncoder,
-    a: &DMatrix<f64>,
-    x: &[f64],
-    fx: &[f64],
-    truth: &Trajectories,
-) -> Result<Method> {
-    let (_, train_state_mse) = one_step_errors(enc, a, x, fx)?;
-    evaluated(name, enc, a, train_state_mse, truth)
 }
 
 fn method_rbf(
@@ -745,16 +775,12 @@ fn evaluated(
 ) -> Result<Method> {
     let x0 = truth.initial_states();
     let steps = truth.n_states() - 1;
-    let mut stats = Vec::with_capacity(Rollout::ALL.len());
-    let mut prediction = None;
-    for r in Rollout::ALL {
-        let p = predict(a, obs, &x0, steps, r)?;
-        stats.push((r, mae(&p, truth)?));
-        if r == Rollout::Reencode {
-            prediction = Some(p);
-        }
-    }
-    let prediction = prediction.expect("Rollout::ALL holds Reencode");
+    let prediction = predict(a, obs, &x0, steps, Rollout::Reencode)?;
+    let linear = predict(a, obs, &x0, steps, Rollout::Linear)?;
+    let stats = vec![
+        (Rollout::Reencode, mae(&prediction, truth)?),
+        (Rollout::Linear, mae(&linear, truth)?),
+    ];
     Ok(Method {
         name,
         a: a.clone(),

@@ -8,7 +8,7 @@ use crate::compute::Compute;
 use crate::error::{ensure_finite, Error, Result};
 use crate::integrate::check_states;
 use crate::integrate::Integrator;
-use crate::kde::{check_gram_inputs, Gram};
+use crate::kde::{check_gram_inputs, check_lifted_inputs, Gram};
 use crate::observables::Observables;
 use crate::sampling::SampleBlock;
 use crate::system::System;
@@ -149,12 +149,17 @@ impl Compute for Gpu {
                 let mut zf = vec![0.0; n * m];
                 obs.lift_batch(x, &mut z)?;
                 obs.lift_batch(fx, &mut zf)?;
-                ensure_finite(&z, || "lifted states".into())?;
-                ensure_finite(&zf, || "lifted successor states".into())?;
-                self.gram_kernel(None)?
-                    .sums_stored(&self.ctx, m, &to_f32(&z), &to_f32(&zf))?
+                return self.gram_lifted(m, &z, &zf);
             }
         };
+        Gram::from_sums(r, q, n)
+    }
+
+    fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> Result<Gram> {
+        let n = check_lifted_inputs(m, z, zf)?;
+        let (r, q) = self
+            .gram_kernel(None)?
+            .sums_stored(&self.ctx, m, &to_f32(z), &to_f32(zf))?;
         Gram::from_sums(r, q, n)
     }
 
