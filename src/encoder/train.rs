@@ -661,7 +661,7 @@ pub fn run(
     // stopped before the swap has to measure the pretrained model's.
     let pretrain_mse = match &swap {
         Some(s) => s.state_mse_before,
-        None => one_step_errors(&pretrained, &pretrained.a, &x, &fx)?.1,
+        None => state_mse(&pretrained, &pretrained.a, &x, &fx)?,
     };
     let mut methods = vec![evaluated(
         "pretrain",
@@ -700,7 +700,8 @@ pub fn run(
             RbfWidth::Spacing(config.edmd.width_factor),
         )?;
         let k = solve(&compute.gram(&rbf, &x, &fx)?, KdeOptions::default())?;
-        methods.push(method_rbf(&rbf, &k.a, &x, &fx, &validation)?);
+        let mse = state_mse(&rbf, &k.a, &x, &fx)?;
+        methods.push(evaluated("edmd", &rbf, &k.a, mse, &validation)?);
         progress.finish();
         timings.edmd_s = t.elapsed().as_secs_f64();
     }
@@ -746,24 +747,16 @@ fn mean_seconds(history: &[EpochRecord], phase: Phase) -> f64 {
     }
 }
 
-fn method_rbf(
-    rbf: &RbfDictionary,
-    a: &DMatrix<f64>,
-    x: &[f64],
-    fx: &[f64],
-    truth: &Trajectories,
-) -> Result<Method> {
-    // One-step state error of the RBF model on the training pairs.
-    let (d, m) = (rbf.state_dim(), rbf.dim());
+/// One-step state MSE of any observables with `A` on the training pairs: only the
+/// state rows of `A z(x)` are formed, and `F(x)` is compared directly.
+fn state_mse(obs: &dyn Observables, a: &DMatrix<f64>, x: &[f64], fx: &[f64]) -> Result<f64> {
+    let (d, m) = (obs.state_dim(), obs.dim());
     let n = x.len() / d;
     let mut z = vec![0.0; n * m];
-    rbf.lift_batch(x, &mut z)?;
-    let pred = a.rows(0, d) * DMatrix::from_column_slice(m, n, &z);
-    let se: f64 = (0..n)
-        .flat_map(|k| (0..d).map(move |i| (k, i)))
-        .map(|(k, i)| (pred[(i, k)] - fx[k * d + i]).powi(2))
-        .sum();
-    evaluated("edmd", rbf, a, se / (n * d) as f64, truth)
+    obs.lift_batch(x, &mut z)?;
+    let pred = a.rows(0, d) * DMatrix::from_vec(m, n, z);
+    let err = pred - DMatrix::from_column_slice(d, n, fx);
+    Ok(err.norm_squared() / (n * d) as f64)
 }
 
 fn evaluated(
