@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 use serde_json::{json, Value};
 
 use super::plots::{self, Curve};
-use super::{write_atomic, write_json, write_mae_csv, write_matrix_npy, AtomicFile, OutputDir};
+use super::{
+    write_atomic, write_initial_states, write_json, write_mae_csvs, write_matrix_npy, AtomicFile,
+    OutputDir,
+};
 use crate::encoder::model::{self, ModelInfo, MODEL_FORMAT};
 use crate::encoder::train::{BkdeRun, EpochRecord, KdeEvent, Phase};
 use crate::error::{Error, Result};
@@ -248,20 +251,9 @@ pub fn write_run(run: &BkdeRun, dir: &Path) -> Result<PathBuf> {
     write_history_csv(&out.file("history.csv"), &run.history)?;
     for m in &run.methods {
         write_matrix_npy(&out.file(&format!("A_{}.npy", m.name)), &m.a)?;
-        for (rollout, stats) in &m.mae {
-            write_mae_csv(
-                &out.file(&format!("mae_{}_{}.csv", m.name, rollout.key())),
-                &run.state_names,
-                stats,
-            )?;
-        }
+        write_mae_csvs(&out, &format!("mae_{}", m.name), &run.state_names, &m.mae)?;
     }
-    let names: Vec<&str> = run.state_names.iter().map(String::as_str).collect();
-    crate::data::write_states_csv(
-        &out.file("validation_initial_states.csv"),
-        &names,
-        &run.validation.initial_states(),
-    )?;
+    write_initial_states(&out, &run.state_names, &run.validation)?;
     let model_dir = out.file("model");
     std::fs::create_dir_all(&model_dir).map_err(|e| Error::io(&model_dir, e))?;
     let method = if run.methods.iter().any(|m| m.name == "bkde") {

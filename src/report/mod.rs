@@ -191,20 +191,40 @@ pub fn write_edmd(run: &crate::edmd::EdmdRun, dir: &Path) -> Result<PathBuf> {
     write_json(&out.file("config.json"), &run.config)?;
     let a = &run.model.a;
     write_matrix_npy(&out.file("A.npy"), a)?;
-    for (rollout, stats) in &run.mae {
+    write_mae_csvs(&out, "mae", &run.state_names, &run.mae)?;
+    write_initial_states(&out, &run.state_names, &run.validation)?;
+    out.commit()
+}
+
+/// Writes `PREFIX_<rollout>.csv` for each rollout's statistics.
+pub(crate) fn write_mae_csvs(
+    out: &OutputDir,
+    prefix: &str,
+    names: &[String],
+    mae: &[(crate::eval::Rollout, crate::eval::ErrorStats)],
+) -> Result<()> {
+    for (rollout, stats) in mae {
         write_mae_csv(
-            &out.file(&format!("mae_{}.csv", rollout.key())),
-            &run.state_names,
+            &out.file(&format!("{prefix}_{}.csv", rollout.key())),
+            names,
             stats,
         )?;
     }
-    let names: Vec<&str> = run.state_names.iter().map(String::as_str).collect();
+    Ok(())
+}
+
+/// Writes the validation trajectories' initial states (`validation_initial_states.csv`).
+pub(crate) fn write_initial_states(
+    out: &OutputDir,
+    names: &[String],
+    validation: &crate::trajectory::Trajectories,
+) -> Result<()> {
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
     crate::data::write_states_csv(
         &out.file("validation_initial_states.csv"),
         &names,
-        &run.validation.initial_states(),
-    )?;
-    out.commit()
+        &validation.initial_states(),
+    )
 }
 
 /// The `metrics.json` document of an EDMD run (stable keys).
