@@ -1,12 +1,14 @@
 //! Throughput across sample counts, CPU and GPU side by side: Halton points, the flow map,
-//! the Gram reduction. `cargo bench --bench throughput`; the GPU rows appear where wgpu
+//! the reductions of the two solvers (Gram sums, the streamed QR). `cargo bench --bench throughput`; the GPU rows appear where wgpu
 //! finds an adapter (any, software ones included). Sizes run from 1e3 to
 //! `BKDE_BENCH_MAX_N` (default 1e6; 1e7 on a real GPU).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
+use bkde::compute::reduce;
+use bkde::cpu::gram as gram_cpu;
 use bkde::gpu::{Gpu, GpuContext, GramKernel, GramPrecision, GramSource, PointsKernel};
-use bkde::kde::gram_cpu;
+use bkde::kde::Solver;
 use bkde::qmc::Halton;
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Cable3, Cable3Params, System};
@@ -137,5 +139,28 @@ fn gram_rbf(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, halton_6d, flow_cable3, gram_rbf);
+fn qr_rbf(c: &mut Criterion) {
+    let sys = cable3();
+    let mut g = c.benchmark_group("qr_rbf_cable3");
+    g.sample_size(10);
+    for count in [100usize, 500] {
+        let dict = RbfDictionary::halton(&sys, count, RbfWidth::default()).unwrap();
+        let cols = dict.dim() as u64;
+        for n in sizes() {
+            if cols > 200 && n > 100_000 {
+                continue;
+            }
+            let x = &states()[..n as usize * 6];
+            let fx: Vec<f64> = x.iter().map(|v| 0.99 * v).collect();
+            // A Householder QR of N x 2m: 2 N (2m)^2 flops.
+            g.throughput(Throughput::Elements(8 * n * cols * cols));
+            g.bench_with_input(BenchmarkId::new(format!("cpu/m{cols}"), n), &n, |b, _| {
+                b.iter(|| reduce(&Cpu, &dict, Solver::Qr, x, &fx).unwrap())
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, halton_6d, flow_cable3, gram_rbf, qr_rbf);
 criterion_main!(benches);

@@ -6,11 +6,12 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::compute::{Compute, Cpu};
+use crate::compute::{Compute, Reduction};
+use crate::cpu::{self, Cpu, QrReduction};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, GramKernel, GramPrecision, GramSource, PointsKernel};
 use crate::integrate::Integrator;
-use crate::kde::gram_cpu;
+use crate::kde::{Decomposition, KdeOptions, QrReducer, Solver, DEFAULT_BLOCK};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
 use crate::progress::Progress;
 use crate::qmc::Halton;
@@ -29,8 +30,12 @@ pub struct BenchConfig {
     pub min_seconds: f64,
     /// RBF counts of the Gram benchmarks (columns = count + 6).
     pub rbf_counts: Vec<usize>,
-    /// Largest N for Gram benchmarks with more than 200 columns (their cost grows as m^2).
+    /// Largest N for reductions with more than 200 columns (their cost grows as m^2).
     pub max_n_wide_gram: u64,
+    /// Largest N for reductions of stored rows (they hold `2 N m` f64 values).
+    pub max_n_stored: u64,
+    /// Which solvers' reductions to measure (the Gram reduction, the streamed QR).
+    pub solvers: Vec<Solver>,
 }
 
 impl Default for BenchConfig {
@@ -40,14 +45,20 @@ impl Default for BenchConfig {
             min_seconds: 0.5,
             rbf_counts: vec![100, 500],
             max_n_wide_gram: 100_000,
+            max_n_stored: 1_000_000,
+            solvers: vec![Solver::Gram, Solver::Qr],
         }
     }
 }
 
 impl BenchConfig {
-    /// Whether the Gram with `columns` runs at `n` (wide ones stop at `max_n_wide_gram`).
+    /// Whether a reduction with `columns` runs at `n` (wide ones stop at `max_n_wide_gram`).
     fn runs_gram(&self, columns: usize, n: u64) -> bool {
         columns <= 200 || n <= self.max_n_wide_gram
+    }
+
+    fn measures(&self, solver: Solver) -> bool {
+        self.solvers.contains(&solver)
     }
 }
 
@@ -101,45 +112,44 @@ pub fn cpu_name() -> String {
         .unwrap_or_else(|| std::env::consts::ARCH.to_string())
 }
 
-struct Bench<'a> {
-    config: &'a BenchConfig,
-    rows: Vec<BenchRow>,
-    progress: &'a dyn Progress,
-    done: u64,
+/// One measurement to take: what, where, how much work, and the work itself.
+struct Job<'a> {
+    kernel: String,
+    device: String,
+    n: u64,
+    work: f64,
+    unit: &'static str,
+    run: Box<dyn FnMut() -> Result<()> + 'a>,
 }
 
-impl Bench<'_> {
-    #[allow(clippy::too_many_arguments)]
-    fn record(
-        &mut self,
-        kernel: &str,
-        device: &str,
+impl<'a> Job<'a> {
+    fn new(
+        kernel: impl Into<String>,
+        device: impl Into<String>,
         n: u64,
         work: f64,
         unit: &'static str,
-        f: impl FnMut() -> Result<()>,
-    ) -> Result<()> {
-        let (seconds, repeats) = measure(self.config.min_seconds, f)?;
-        log::info!(
-            "{kernel} {device} N={n}: {seconds:.4} s, {:.3e} {unit}",
-            work / seconds
-        );
-        self.rows.push(BenchRow {
+        run: impl FnMut() -> Result<()> + 'a,
+    ) -> Self {
+        Self {
             kernel: kernel.into(),
             device: device.into(),
             n,
-            seconds,
-            throughput: work / seconds,
+            work,
             unit,
-            repeats,
-        });
-        self.done += 1;
-        self.progress.advance(self.done);
-        Ok(())
+            run: Box::new(run),
+        }
     }
 }
 
 /// Runs every benchmark on the CPU (when `cpu`) and on `gpu` (when given).
+///
+/// Kernels: Halton points (6-D), sampling (pendulum), the flow map (cable3, 10 substeps),
+/// and per RBF width (cable3, 100 and 500 RBFs: m = 106, 506) the reductions of the two
+/// solvers — `gram_rbf` (lift + Gram sums, CPU and GPU), `qr_rbf` (lift + streamed QR of
+/// `[Z | Z']`), the same on rows lifted beforehand (`gram_stored`, `qr_stored`), and the
+/// solve from the factor (`solve_qr`, `solve_gram`). FLOPs: the Gram `4 N m²` (R and Q),
+/// the QR `8 N m²` (a QR of `N x 2m`, `2 N (2m)²`).
 pub fn run(
     config: &BenchConfig,
     cpu: bool,
@@ -170,127 +180,264 @@ pub fn run(
     let cable3 = Cable3::new(Cable3Params::default())?;
     let pendulum = Pendulum::new(PendulumParams::default())?;
     let max_n = config.sizes.iter().copied().max().unwrap_or(0);
-    // Measurements to come: three kernels per device, the Gram once per GPU precision.
-    let devices = cpu as u64 + gpu.is_some() as u64;
-    let gram_devices = devices + gpu.map_or(0, |g| g.context().summary().gram_f64 as u64);
-    let total: u64 = config
-        .sizes
-        .iter()
-        .map(|&n| {
-            let grams = config
-                .rbf_counts
-                .iter()
-                .filter(|&&c| config.runs_gram(c + cable3.dim(), n))
-                .count() as u64;
-            3 * devices + grams * gram_devices
-        })
-        .sum();
-    progress.begin("benchmarks", Some(total));
-    let mut b = Bench {
-        config,
-        rows: Vec::new(),
-        progress,
-        done: 0,
-    };
     // Inputs: the largest accepted cable3 set, prefixes for smaller N.
     let set = sample(&Cpu, &cable3, SampleRequest::Accepted(max_n), 0, &|_| {})?;
     let fx: Vec<f64> = set.states.iter().map(|v| 0.99 * v).collect();
+    let (x32, f32s): (Vec<f32>, Vec<f32>) = match gpu {
+        Some(_) => (
+            set.states.iter().map(|&v| v as f32).collect(),
+            fx.iter().map(|&v| v as f32).collect(),
+        ),
+        None => Default::default(),
+    };
     let integ = Integrator::new(FLOW_SUBSTEPS)?;
-    let halton = Halton::new(6)?;
+    let halton = &Halton::new(6)?;
     // Kernels built once (their pipelines compile outside the timed runs).
     let points = gpu.map(|g| PointsKernel::new(g.context(), 6)).transpose()?;
     let mut grams = Vec::new();
-    if let Some(g) = gpu {
+    if let Some(g) = gpu.filter(|_| config.measures(Solver::Gram)) {
         let mut precisions = vec![GramPrecision::EmulatedF64];
         if g.context().summary().gram_f64 {
             precisions.insert(0, GramPrecision::F64);
         }
         for p in precisions {
+            let label = match p {
+                GramPrecision::F64 => "f64",
+                GramPrecision::EmulatedF64 => "emulated f64",
+            };
             grams.push((
-                p,
+                label,
                 GramKernel::new(g.context(), p, GramSource::Rbf { dim: 6 })?,
+                GramKernel::new(g.context(), p, GramSource::Stored)?,
             ));
         }
     }
+    let dictionaries = config
+        .rbf_counts
+        .iter()
+        .map(|&c| RbfDictionary::halton(&cable3, c, RbfWidth::default()))
+        .collect::<Result<Vec<_>>>()?;
+    // Rows lifted beforehand for the stored-rows reductions (as f64 and as the GPU's f32).
+    let stored: Vec<(Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>)> = dictionaries
+        .iter()
+        .map(|rbf| {
+            let n = config
+                .sizes
+                .iter()
+                .copied()
+                .filter(|&n| config.runs_gram(rbf.dim(), n) && n <= config.max_n_stored)
+                .max()
+                .unwrap_or(0) as usize;
+            let m = rbf.dim();
+            let (mut z, mut zf) = (vec![0.0; n * m], vec![0.0; n * m]);
+            rbf.lift_batch(&set.states[..n * 6], &mut z)?;
+            rbf.lift_batch(&fx[..n * 6], &mut zf)?;
+            let (z32, zf32) = match gpu {
+                Some(_) => (
+                    z.iter().map(|&v| v as f32).collect(),
+                    zf.iter().map(|&v| v as f32).collect(),
+                ),
+                None => Default::default(),
+            };
+            Ok((z, zf, z32, zf32))
+        })
+        .collect::<Result<_>>()?;
     let gpu_name = |g: &Gpu| format!("gpu ({})", g.context().summary().name);
-    for &n in &config.sizes {
-        let x = &set.states[..n as usize * 6];
-        let f = &fx[..n as usize * 6];
+    let mut backends: Vec<(String, &dyn Compute)> = Vec::new();
+    if cpu {
+        backends.push(("cpu".into(), &Cpu));
+    }
+    if let Some(g) = gpu {
+        backends.push((gpu_name(g), g));
+    }
+
+    let mut jobs: Vec<Job> = Vec::new();
+    for (i, &n) in config.sizes.iter().enumerate() {
+        let nu = n as usize;
+        let x = &set.states[..nu * 6];
+        let f = &fx[..nu * 6];
         // Halton points, 6-D.
         if cpu {
-            let mut out = vec![0.0; n as usize * 6];
-            b.record("halton_6d", "cpu", n, n as f64, "points/s", || {
-                halton.fill(0, &mut out)
-            })?;
+            let mut out = vec![0.0; nu * 6];
+            jobs.push(Job::new(
+                "halton_6d",
+                "cpu",
+                n,
+                n as f64,
+                "points/s",
+                move || halton.fill(0, &mut out),
+            ));
         }
         if let (Some(g), Some(k)) = (gpu, &points) {
-            b.record("halton_6d", &gpu_name(g), n, n as f64, "points/s", || {
-                k.run(g.context(), cable3.bounds(), 0, n, false).map(|_| ())
-            })?;
+            let bounds = cable3.bounds();
+            jobs.push(Job::new(
+                "halton_6d",
+                gpu_name(g),
+                n,
+                n as f64,
+                "points/s",
+                move || k.run(g.context(), bounds, 0, n, false).map(|_| ()),
+            ));
         }
         // Sampling: Halton + energy filter + compaction, pendulum raw indices.
-        let mut backends: Vec<(String, &dyn Compute)> = Vec::new();
-        if cpu {
-            backends.push(("cpu".into(), &Cpu));
-        }
-        if let Some(g) = gpu {
-            backends.push((gpu_name(g), g));
-        }
         for (name, c) in &backends {
-            b.record("sample_pendulum", name, n, n as f64, "points/s", || {
-                c.sample_block(&pendulum, 0, n).map(|_| ())
-            })?;
+            let (c, pendulum) = (*c, &pendulum);
+            jobs.push(Job::new(
+                "sample_pendulum",
+                name,
+                n,
+                n as f64,
+                "points/s",
+                move || c.sample_block(pendulum, 0, n).map(|_| ()),
+            ));
         }
         // Flow map: cable3, 10 substeps, switch location on; work in RK4 substeps.
         for (name, c) in &backends {
-            b.record(
+            let (c, cable3, integ) = (*c, &cable3, &integ);
+            let work = (nu * FLOW_SUBSTEPS) as f64;
+            jobs.push(Job::new(
                 "flow_cable3_10_substeps",
                 name,
                 n,
-                (n as usize * FLOW_SUBSTEPS) as f64,
+                work,
                 "RK4 substeps/s",
-                || c.flow_map(&cable3, &integ, x).map(|_| ()),
-            )?;
+                move || c.flow_map(cable3, integ, x).map(|_| ()),
+            ));
         }
-        // Gram R and Q with the RBF dictionary lifted in the kernel (f32 rows for the GPU).
-        let (x32, f32s): (Vec<f32>, Vec<f32>) = match gpu {
-            Some(_) => (
-                x.iter().map(|&v| v as f32).collect(),
-                f.iter().map(|&v| v as f32).collect(),
-            ),
-            None => Default::default(),
-        };
-        for &count in &config.rbf_counts {
-            let rbf = RbfDictionary::halton(&cable3, count, RbfWidth::default())?;
-            if !config.runs_gram(rbf.dim(), n) {
+        // The two solvers' reductions, per RBF width.
+        for (rbf, rows) in dictionaries.iter().zip(&stored) {
+            let m = rbf.dim();
+            if !config.runs_gram(m, n) {
                 continue;
             }
-            let m = rbf.dim() as f64;
-            let kernel = format!("gram_rbf_m{}", rbf.dim());
-            // Two m x m products per sample (R and Q), 2 flops per multiply-add.
-            let flops = 4.0 * n as f64 * m * m;
-            if cpu {
-                b.record(&kernel, "cpu", n, flops / 1e9, "GFLOP/s", || {
-                    gram_cpu(&rbf, x, f).map(|_| ())
-                })?;
-            }
-            if let Some(g) = gpu {
-                for &(p, ref k) in &grams {
-                    let label = format!(
-                        "{} {}",
-                        gpu_name(g),
-                        if p == GramPrecision::F64 {
-                            "f64"
-                        } else {
-                            "emulated f64"
+            let mf = m as f64;
+            let gram_gflop = 4.0 * n as f64 * mf * mf / 1e9;
+            let qr_gflop = 8.0 * n as f64 * mf * mf / 1e9;
+            let fits_stored = nu * m <= rows.0.len();
+            let (z, zf) = (
+                &rows.0[..nu.min(rows.0.len() / m) * m],
+                &rows.1[..nu.min(rows.1.len() / m) * m],
+            );
+            if config.measures(Solver::Gram) {
+                if cpu {
+                    jobs.push(Job::new(
+                        format!("gram_rbf_m{m}"),
+                        "cpu",
+                        n,
+                        gram_gflop,
+                        "GFLOP/s",
+                        move || cpu::gram(rbf, x, f).map(|_| ()),
+                    ));
+                    if fits_stored {
+                        jobs.push(Job::new(
+                            format!("gram_stored_m{m}"),
+                            "cpu",
+                            n,
+                            gram_gflop,
+                            "GFLOP/s",
+                            move || cpu::gram_lifted(m, z, zf).map(|_| ()),
+                        ));
+                    }
+                }
+                if let Some(g) = gpu {
+                    for (label, k_rbf, k_stored) in &grams {
+                        let (xs, fs) = (&x32[..nu * 6], &f32s[..nu * 6]);
+                        let device = format!("{} {label}", gpu_name(g));
+                        jobs.push(Job::new(
+                            format!("gram_rbf_m{m}"),
+                            device.clone(),
+                            n,
+                            gram_gflop,
+                            "GFLOP/s",
+                            move || k_rbf.sums_rbf(g.context(), rbf, xs, fs).map(|_| ()),
+                        ));
+                        if fits_stored {
+                            let (z32, zf32) = (&rows.2[..nu * m], &rows.3[..nu * m]);
+                            jobs.push(Job::new(
+                                format!("gram_stored_m{m}"),
+                                device,
+                                n,
+                                gram_gflop,
+                                "GFLOP/s",
+                                move || k_stored.sums_stored(g.context(), m, z32, zf32).map(|_| ()),
+                            ));
                         }
-                    );
-                    b.record(&kernel, &label, n, flops / 1e9, "GFLOP/s", || {
-                        k.sums_rbf(g.context(), &rbf, &x32, &f32s).map(|_| ())
-                    })?;
+                    }
+                }
+            }
+            if config.measures(Solver::Qr) && cpu {
+                jobs.push(Job::new(
+                    format!("qr_rbf_m{m}"),
+                    "cpu",
+                    n,
+                    qr_gflop,
+                    "GFLOP/s",
+                    move || {
+                        let mut r = Box::new(QrReduction::new(rbf, DEFAULT_BLOCK)?);
+                        r.push(x, f)?;
+                        r.finish().map(|_| ())
+                    },
+                ));
+                if fits_stored {
+                    jobs.push(Job::new(
+                        format!("qr_stored_m{m}"),
+                        "cpu",
+                        n,
+                        qr_gflop,
+                        "GFLOP/s",
+                        move || {
+                            let mut r = QrReducer::new(m, 6, DEFAULT_BLOCK)?;
+                            r.push(z, zf)?;
+                            r.finish().map(|_| ())
+                        },
+                    ));
+                }
+            }
+            // The solve from a factor costs the same whatever N: once, at the first size.
+            if i == 0 && cpu {
+                let factor = crate::compute::reduce(&Cpu, rbf, Solver::Qr, x, f)?;
+                for &solver in &config.solvers {
+                    let factor = factor.clone();
+                    jobs.push(Job::new(
+                        format!("solve_{solver}_m{m}"),
+                        "cpu",
+                        n,
+                        1.0,
+                        "solves/s",
+                        move || {
+                            let opts = KdeOptions::new(solver);
+                            Decomposition::new(&factor, solver)?
+                                .solve(opts.cutoff(factor.n_samples(), factor.dim()))
+                                .map(|_| ())
+                        },
+                    ));
                 }
             }
         }
+    }
+
+    progress.begin("benchmarks", Some(jobs.len() as u64));
+    let mut rows = Vec::with_capacity(jobs.len());
+    for (k, mut job) in jobs.into_iter().enumerate() {
+        let (seconds, repeats) = measure(config.min_seconds, &mut job.run)?;
+        log::info!(
+            "{} {} N={}: {seconds:.4} s, {:.3e} {}",
+            job.kernel,
+            job.device,
+            job.n,
+            job.work / seconds,
+            job.unit
+        );
+        rows.push(BenchRow {
+            kernel: job.kernel,
+            device: job.device,
+            n: job.n,
+            seconds,
+            throughput: job.work / seconds,
+            unit: job.unit,
+            repeats,
+        });
+        progress.advance(k as u64 + 1);
     }
     progress.finish();
     Ok(BenchReport {
@@ -298,6 +445,6 @@ pub fn run(
         cpu_threads: rayon::current_num_threads(),
         adapter: gpu.map(|g| g.context().summary().clone()),
         config: config.clone(),
-        results: b.rows,
+        results: rows,
     })
 }

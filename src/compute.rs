@@ -1,22 +1,41 @@
 //! The heavy, embarrassingly parallel operations behind one trait, so the pipeline does
-//! not know whether the CPU or a GPU runs them. [`Cpu`] is the f64 reference every other
-//! implementation is tested against.
+//! not know whether the CPU or a GPU runs them. [`crate::cpu::Cpu`] is the f64 reference
+//! every other implementation is tested against; [`crate::gpu::Gpu`] runs WGSL kernels.
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::integrate::Integrator;
-use crate::kde::{gram_cpu, gram_lifted_cpu, Gram};
+use crate::kde::{Factor, Gram, Solver};
 use crate::observables::Observables;
-use crate::sampling::{sample_block_cpu, SampleBlock};
 use crate::system::System;
 use crate::trajectory::Trajectories;
 
-/// Point generation, the batched flow map and the Gram reduction.
+/// Accepted points of one contiguous block of Halton indices, in index order.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SampleBlock {
+    /// Accepted states, row-major.
+    pub states: Vec<f64>,
+    /// Their Halton indices.
+    pub indices: Vec<u64>,
+}
+
+/// A running reduction of lifted pairs into the least-squares [`Factor`]: pairs may come
+/// in any number of blocks (a streamed high-N run), memory stays bounded.
+pub trait Reduction: Send {
+    /// Adds the pairs `(x_n, F(x_n))`, row-major states, lifted by the reduction's
+    /// observables.
+    fn push(&mut self, x: &[f64], fx: &[f64]) -> Result<()>;
+    /// The factor of every pair pushed.
+    fn finish(self: Box<Self>) -> Result<Factor>;
+}
+
+/// Point generation, the batched flow map and the reductions of lifted pairs.
 pub trait Compute: Send + Sync {
     /// Human-readable name of the device that runs the work.
     fn name(&self) -> String;
 
     /// Box-scaled Halton points of indices `start .. start + count` that satisfy
-    /// `H <= H_max`, in index order (the same set and order on every implementation).
+    /// `H <= H_max`, in index order (the same set and order on every implementation; the
+    /// states in f64 from their indices).
     fn sample_block(&self, sys: &dyn System, start: u64, count: u64) -> Result<SampleBlock>;
 
     /// `F(x)` for every row-major state of `states`.
@@ -29,9 +48,17 @@ pub trait Compute: Send + Sync {
 
     /// The means `R = Z^T Z / N` and `Q = Z'^T Z / N` over lifted pairs `(x_n, F(x_n))`.
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram>;
-    /// The same means over rows lifted already: `z`, `zf` row-major, `m` values per
-    /// sample (for callers that need the lifted rows themselves too).
+    /// The same means over rows lifted already: `z`, `zf` row-major, `m` values per sample.
     fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> Result<Gram>;
+
+    /// A reduction of pairs lifted by `obs` into the factor that `solver` solves from. Each
+    /// implementation says in [`Factor::reduction`] how it reduced (and so how exact the
+    /// factor is).
+    fn reduction<'a>(
+        &'a self,
+        obs: &'a dyn Observables,
+        solver: Solver,
+    ) -> Result<Box<dyn Reduction + 'a>>;
 
     /// `steps` applications of the flow map from each initial state.
     fn trajectories(
@@ -60,42 +87,52 @@ pub trait Compute: Send + Sync {
     }
 }
 
-/// The CPU reference: f64, rayon-parallel.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct Cpu;
+/// The factor of the pairs `(x, fx)` lifted by `obs`, in one reduction on `compute`.
+pub fn reduce(
+    compute: &dyn Compute,
+    obs: &dyn Observables,
+    solver: Solver,
+    x: &[f64],
+    fx: &[f64],
+) -> Result<Factor> {
+    let mut r = compute.reduction(obs, solver)?;
+    r.push(x, fx)?;
+    r.finish()
+}
 
-impl Compute for Cpu {
-    fn name(&self) -> String {
-        format!("cpu ({} threads, f64)", rayon::current_num_threads())
+/// Checks that `x` and `fx` are equally many states of `obs`'s dimension, at least one;
+/// returns their count. Every Gram reduction and every [`Reduction::push`] starts here.
+pub(crate) fn check_pairs(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<usize> {
+    let d = obs.state_dim();
+    if x.len() != fx.len() || !x.len().is_multiple_of(d) {
+        return Err(Error::Dimension(format!(
+            "sample pairs: {} and {} values for states of dimension {d}",
+            x.len(),
+            fx.len()
+        )));
     }
+    if x.is_empty() {
+        return Err(Error::EmptySampleSet("no sample pairs to reduce".into()));
+    }
+    Ok(x.len() / d)
+}
 
-    fn sample_block(&self, sys: &dyn System, start: u64, count: u64) -> Result<SampleBlock> {
-        sample_block_cpu(sys, start, count)
+/// Checks lifted rows: `z` and `zf` equally many rows of `m` values, at least one, all
+/// finite; returns the row count. Every [`Compute::gram_lifted`] starts here.
+pub(crate) fn check_lifted(m: usize, z: &[f64], zf: &[f64]) -> Result<usize> {
+    if m == 0 || z.len() != zf.len() || !z.len().is_multiple_of(m) {
+        return Err(Error::Dimension(format!(
+            "gram_lifted: {} and {} lifted values do not form equal rows of {m}",
+            z.len(),
+            zf.len()
+        )));
     }
-
-    fn flow_map(
-        &self,
-        sys: &dyn System,
-        integrator: &Integrator,
-        states: &[f64],
-    ) -> Result<Vec<f64>> {
-        integrator.flow_map(sys, states)
+    if z.is_empty() {
+        return Err(Error::EmptySampleSet(
+            "Gram matrices of zero samples".into(),
+        ));
     }
-
-    fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
-        gram_cpu(obs, x, fx)
-    }
-    fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> Result<Gram> {
-        gram_lifted_cpu(m, z, zf)
-    }
-
-    fn trajectories(
-        &self,
-        sys: &dyn System,
-        integrator: &Integrator,
-        x0: &[f64],
-        steps: usize,
-    ) -> Result<Trajectories> {
-        integrator.trajectories(sys, x0, steps)
-    }
+    crate::error::ensure_finite(z, || "lifted states".into())?;
+    crate::error::ensure_finite(zf, || "lifted successor states".into())?;
+    Ok(z.len() / m)
 }

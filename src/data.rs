@@ -1,15 +1,14 @@
-//! Training pairs, validation initial states, and state CSV files.
+//! Training pairs, validation initial states, and reading state CSV files (writing them is
+//! [`crate::report::csv`]'s).
 
-use std::io::Write;
 use std::path::Path;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::compute::Compute;
-use crate::error::{ensure_finite, Error, Result};
+use crate::error::{Error, Result};
 use crate::integrate::Integrator;
-use crate::report::AtomicFile;
 use crate::sampling::SampleSet;
 use crate::system::System;
 use crate::trajectory::Trajectories;
@@ -148,49 +147,4 @@ pub fn read_states_csv(path: &Path, names: &[&str]) -> Result<Vec<f64>> {
         return Err(csv_err(1, "no states (only a header)".into()));
     }
     Ok(out)
-}
-
-/// Writes row-major states under a header of state names, atomically.
-pub fn write_states_csv(path: &Path, names: &[&str], states: &[f64]) -> Result<()> {
-    ensure_finite(states, || "states to write".into())?;
-    let mut file = AtomicFile::create(path)?;
-    let res = (|| -> std::io::Result<()> {
-        let w = file.writer();
-        writeln!(w, "{}", names.join(","))?;
-        for x in states.chunks_exact(names.len()) {
-            write_row(w, x)?;
-        }
-        Ok(())
-    })();
-    res.map_err(|e| Error::io(path, e))?;
-    file.commit()
-}
-
-/// Writes trajectories as `traj,step,<names>` rows, atomically.
-pub fn write_trajectories_csv(path: &Path, names: &[&str], traj: &Trajectories) -> Result<()> {
-    let mut file = AtomicFile::create(path)?;
-    let res = (|| -> std::io::Result<()> {
-        let w = file.writer();
-        writeln!(w, "traj,step,{}", names.join(","))?;
-        for k in 0..traj.n_traj() {
-            for t in 0..traj.n_states() {
-                write!(w, "{k},{t},")?;
-                write_row(w, traj.state(k, t))?;
-            }
-        }
-        Ok(())
-    })();
-    res.map_err(|e| Error::io(path, e))?;
-    file.commit()
-}
-
-/// One CSV row of shortest round-trip f64 representations.
-fn write_row(w: &mut impl Write, x: &[f64]) -> std::io::Result<()> {
-    for (i, v) in x.iter().enumerate() {
-        if i > 0 {
-            w.write_all(b",")?;
-        }
-        write!(w, "{v:?}")?;
-    }
-    w.write_all(b"\n")
 }

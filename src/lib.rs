@@ -5,13 +5,16 @@
 //! (Nozawa, Kamienski, O'Neill & Asada, *A Monte Carlo Approach to Koopman Direct
 //! Encoding and Its Application to the Learning of Neural-Network Observables*).
 //!
-//! The pipeline: [`sampling`] (Halton points, energy filter) → [`integrate`] (the flow
-//! map `F`, RK4 with switch location) → [`kde`] (Gram matrices, the `R^+` solve) →
-//! [`eval`] (rollouts, error statistics). The heavy steps run behind [`compute::Compute`];
-//! [`compute::Cpu`] is the f64 reference.
+//! The pipeline ([`pipeline`]): [`sampling`] (Halton points, energy filter) →
+//! [`integrate`] (the flow map `F`, RK4 with switch location) → [`kde`] (the least-squares
+//! factor of the lifted pairs, `A` by QR or by the paper's `Q R^+`) → [`eval`] (rollouts,
+//! error statistics). The heavy steps run behind [`compute::Compute`]; [`cpu::Cpu`] is the
+//! f64 reference, [`gpu::Gpu`] the WGSL kernels. [`edmd`] and [`encoder`] (B-KDE) are the
+//! two commands built on it; [`report`] writes what they produce.
 //!
 //! ```
-//! use bkde::kde::{solve, KdeOptions};
+//! use bkde::compute::reduce;
+//! use bkde::kde::{solve, KdeOptions, Solver};
 //! use bkde::sampling::{sample, SampleRequest};
 //! use bkde::system::{Pendulum, PendulumParams};
 //! use bkde::{Compute, Cpu, Integrator, RbfDictionary, RbfWidth};
@@ -22,15 +25,21 @@
 //! assert_eq!(set.len(), 51_558);
 //! let fx = Cpu.flow_map(&sys, &Integrator::new(20)?, &set.states)?;
 //! let rbf = RbfDictionary::halton(&sys, 100, RbfWidth::default())?;
-//! let model = solve(&Cpu.gram(&rbf, &set.states, &fx)?, KdeOptions::default())?;
+//! let factor = reduce(&Cpu, &rbf, Solver::Qr, &set.states, &fx)?;
+//! let model = solve(&factor, KdeOptions::default())?;
 //! assert_eq!(model.a.shape(), (102, 102));
+//! // The exact solve keeps far more directions than the normal equations can.
+//! let paper = solve(&factor, KdeOptions::new(Solver::Gram))?;
+//! assert!(model.diagnostics.rank > paper.diagnostics.rank);
 //! # Ok::<(), bkde::Error>(())
 //! ```
 
 pub mod bench;
 pub mod compute;
+pub mod cpu;
 pub mod data;
 pub mod device;
+pub mod dictionary;
 pub mod edmd;
 pub mod encoder;
 pub mod error;
@@ -39,6 +48,7 @@ pub mod gpu;
 pub mod integrate;
 pub mod kde;
 pub mod observables;
+pub mod pipeline;
 pub mod progress;
 pub mod qmc;
 pub mod report;
@@ -47,10 +57,11 @@ pub mod stream;
 pub mod system;
 pub mod trajectory;
 
-pub use compute::{Compute, Cpu};
+pub use compute::Compute;
+pub use cpu::Cpu;
 pub use error::{Error, Result};
 pub use integrate::Integrator;
-pub use kde::{Gram, KdeOptions, Koopman};
+pub use kde::{Factor, Gram, KdeOptions, Koopman, Solver};
 pub use observables::{Observables, RbfDictionary, RbfWidth, StateObservables};
 pub use system::{System, SystemKind, SystemOptions};
 pub use trajectory::Trajectories;

@@ -9,14 +9,16 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use bkde::data::{read_states_csv, write_states_csv, write_trajectories_csv};
+use bkde::data::read_states_csv;
 use bkde::device::{DeviceChoice, Selected};
-use bkde::edmd::{self, EdmdConfig, FitData, Validation};
+use bkde::edmd::{self, EdmdConfig, FitOn};
 use bkde::encoder::RunConfig;
 use bkde::eval::Rollout;
 use bkde::gpu::{GpuContext, GpuOptions};
-use bkde::kde::KdeOptions;
+use bkde::kde::{Diagnostics, KdeOptions, Solver};
+use bkde::pipeline::{summary_steps, Validation};
 use bkde::progress::Progress;
+use bkde::report::csv::{write_states_csv, write_trajectories_csv};
 use bkde::sampling::{sample, SampleRequest};
 use bkde::{Integrator, Observables, RbfWidth, SystemKind, SystemOptions};
 
@@ -97,6 +99,10 @@ struct RunArgs {
     /// applied after --config).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
+    /// How every A of the run is solved (the same as --set solver=...): qr, least squares
+    /// on the rows; gram, the paper's A = Q R^+.
+    #[arg(long, value_enum)]
+    solver: Option<Solver>,
     #[command(flatten)]
     device: DeviceArgs,
     /// Validation initial states, CSV with a header of state names (replaces the seeded draw).
@@ -144,6 +150,9 @@ struct BenchArgs {
     /// Minimum seconds each measurement repeats for.
     #[arg(long, default_value_t = 0.5)]
     min_seconds: f64,
+    /// Measure only this solver's reduction (default: both, QR and Gram).
+    #[arg(long, value_enum)]
+    solver: Option<Solver>,
     /// Write the table as JSON here.
     #[arg(long)]
     output: Option<PathBuf>,
@@ -257,12 +266,17 @@ struct EdmdArgs {
     /// RBF width as a multiple of the mean centre spacing.
     #[arg(long, allow_hyphen_values = true, default_value_t = bkde::observables::DEFAULT_WIDTH_FACTOR)]
     rbf_width_factor: f64,
-    /// Relative eigenvalue cut-off of R^+, in [0, 1).
-    #[arg(long, allow_hyphen_values = true, default_value_t = bkde::kde::DEFAULT_RCOND)]
-    rcond: f64,
+    /// How A is solved: qr, least squares on the rows (exact); gram, the paper's
+    /// A = Q R^+ (normal equations).
+    #[arg(long, value_enum, default_value_t = Solver::Qr)]
+    solver: Solver,
+    /// Relative cut-off in [0, 1): on the singular values of Z for qr (default
+    /// max(N, m) eps), on the eigenvalues of R for gram (default 1e-12).
+    #[arg(long, allow_hyphen_values = true)]
+    rcond: Option<f64>,
     /// Fit on QMC pairs (KDE with RBFs) or on trajectory pairs (classic EDMD).
-    #[arg(long, value_enum, default_value_t = FitData::Qmc)]
-    fit_data: FitData,
+    #[arg(long, value_enum, default_value_t = FitOn::Qmc)]
+    fit_data: FitOn,
     /// Validation initial states, CSV with a header of state names (replaces the seeded draw).
     #[arg(long)]
     val_states: Option<PathBuf>,
@@ -270,7 +284,7 @@ struct EdmdArgs {
     #[arg(long, conflicts_with = "val_states")]
     n_val: Option<usize>,
     /// Seed of the validation initial states.
-    #[arg(long, default_value_t = edmd::DEFAULT_VALIDATION_SEED)]
+    #[arg(long, default_value_t = bkde::pipeline::DEFAULT_VALIDATION_SEED)]
     seed: u64,
     /// Steps per validation trajectory (default: pendulum 101, cable3 200).
     #[arg(long)]
@@ -491,15 +505,15 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
         Some(s) => RbfWidth::Absolute(s),
         None => RbfWidth::Spacing(a.rbf_width_factor),
     };
-    config.kde = KdeOptions { rcond: a.rcond };
+    config.kde = KdeOptions {
+        solver: a.solver,
+        rcond: a.rcond,
+    }
+    .validated()?;
     config.fit_data = a.fit_data;
     config.steps = a.steps;
     config.validation = match &a.val_states {
-        Some(path) => {
-            let states = read_states_csv(path, names)?;
-            let count = states.len() / names.len();
-            Validation::States { states, count }
-        }
+        Some(path) => Validation::states(read_states_csv(path, names)?, names.len())?,
         None => Validation::Seeded {
             count: a.n_val.unwrap_or(kind.validation_shape().0),
             seed: a.seed,
@@ -515,8 +529,22 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
     Ok(())
 }
 
-/// Steps shown in summary tables.
-const SUMMARY_STEPS: [usize; 4] = [1, 10, 50, 100];
+/// One line on how `A` was solved: the solver, the rank kept, the conditioning.
+fn solve_line(d: &Diagnostics) -> String {
+    format!(
+        "{} solve: rank {}/{} at rcond {:.1e} (sigma cut {:.2e}) | cond(Z) {:.2e}, sigma {:.2e}..{:.2e} | train state MSE {:.3e} | spectral radius {:.6}",
+        d.solver,
+        d.rank,
+        d.n_observables,
+        d.rcond,
+        d.sigma_cut,
+        d.cond_z,
+        d.sigma_max,
+        d.sigma_min,
+        d.train.state_mse,
+        d.spectral_radius
+    )
+}
 
 fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
     let d = &run.model.diagnostics;
@@ -530,21 +558,14 @@ fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
         run.dictionary.sigma(),
         run.device
     );
-    println!(
-        "R: cond {:.3e}, rank {} of {} kept at rcond {:e} | A: spectral radius {:.6}",
-        d.cond_r, d.rank, d.n_observables, d.rcond, d.spectral_radius
-    );
-    let steps: Vec<usize> = SUMMARY_STEPS
-        .iter()
-        .copied()
-        .filter(|&s| s < run.validation.n_states())
-        .collect();
+    println!("{}", solve_line(d));
+    let steps = summary_steps(run.validation.n_states());
     print!("{:<10} {:>5}", "MAE", "step");
     for n in &run.state_names {
         print!(" {n:>11}");
     }
     println!();
-    for (rollout, stats) in &run.mae {
+    for (rollout, stats) in &run.method.mae {
         for (j, &s) in steps.iter().enumerate() {
             let label = if j == 0 { rollout.key() } else { "" };
             print!("{label:<10} {s:>5}");
@@ -562,8 +583,13 @@ fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
     }
     let t = &run.timings;
     println!(
-        "time: sample {:.2} s, flow {:.2} s, gram {:.2} s, solve {:.2} s, validate {:.2} s, total {:.2} s",
-        t.sample_s, t.flow_s, t.gram_s, t.solve_s, t.validate_s, seconds
+        "time: sample {:.2} s, flow {:.2} s, reduce {:.2} s, solve {:.2} s, validate {:.2} s, total {:.2} s",
+        t.sample_s,
+        t.flow_s,
+        t.reduce_s,
+        t.solve_s,
+        t.validation_s + t.evaluate_s,
+        seconds
     );
 }
 
@@ -574,7 +600,11 @@ fn cmd_run(a: RunArgs) -> Result<()> {
         }
         None => None,
     };
-    let config = RunConfig::resolve(&a.preset, text.as_deref(), &a.sets)?;
+    let mut sets = a.sets.clone();
+    if let Some(solver) = a.solver {
+        sets.push(format!("solver={solver}"));
+    }
+    let config = RunConfig::resolve(&a.preset, text.as_deref(), &sets)?;
     if a.print_config {
         print!("{}", config.to_toml()?);
         return Ok(());
@@ -624,17 +654,13 @@ fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
     );
     if let Some(s) = &run.swap {
         println!(
-            "KDE swap after epoch {}: state MSE {:.3e} -> {:.3e} (x{:.0} lower) | cond(R) {:.2e}, rank {}/{} at rcond {:e} | spectral radius {:.6}",
+            "KDE swap after epoch {}: state MSE {:.3e} -> {:.3e} (x{:.0} lower)",
             s.epoch,
             s.state_mse_before,
             s.state_mse_after,
             s.state_mse_before / s.state_mse_after,
-            s.diagnostics.cond_r,
-            s.diagnostics.rank,
-            s.diagnostics.n_observables,
-            s.diagnostics.rcond,
-            s.diagnostics.spectral_radius
         );
+        println!("  {}", solve_line(&s.diagnostics));
     }
     if !run.rekdes.is_empty() {
         let last = run.rekdes.last().expect("non-empty");
@@ -645,11 +671,10 @@ fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
             run.bkde_epoch.unwrap_or(0)
         );
     }
-    let steps: Vec<usize> = bkde::report::bkde::SUMMARY_STEPS
-        .iter()
-        .copied()
-        .filter(|&s| s < run.validation.n_states())
-        .collect();
+    if let Some(d) = &run.edmd {
+        println!("EDMD baseline: {}", solve_line(d));
+    }
+    let steps = summary_steps(run.validation.n_states());
     print!(
         "{:<9} {:>7} {:>10} {:>11}",
         "method", "rollout", "rho(A)", "train MSE"
@@ -664,7 +689,7 @@ fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
         for (rollout, stats) in &m.mae {
             print!(
                 "{:<9} {:>7} {:>10.6} {:>11.3e}",
-                m.name,
+                m.kind.key(),
                 rollout.key(),
                 m.spectral_radius,
                 m.train_state_mse
@@ -694,7 +719,7 @@ fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
 
 fn cmd_predict(a: PredictArgs) -> Result<()> {
     anyhow::ensure!(a.steps >= 1, "--steps must be at least 1");
-    let loaded = bkde::encoder::model::load(&a.model)?;
+    let loaded = bkde::report::model::load(&a.model)?;
     let names: Vec<&str> = loaded.info.state_names.iter().map(String::as_str).collect();
     let x0 = read_states_csv(&a.input, &names)?;
     let traj = bkde::eval::predict(&loaded.encoder.a, &loaded.encoder, &x0, a.steps, a.rollout)?;
@@ -726,6 +751,9 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         min_seconds: a.min_seconds,
         ..Default::default()
     };
+    if let Some(solver) = a.solver {
+        config.solvers = vec![solver];
+    }
     match a.sizes {
         Some(sizes) => config.sizes = sizes,
         // A hardware GPU is what N = 1e7 is for.

@@ -5,9 +5,7 @@
 
 use serde_json::json;
 
-use crate::compute::Cpu;
 use crate::error::{Error, Result};
-use crate::sampling::{sample, SampleRequest};
 use crate::system::{Interval, System};
 
 /// A lifting `x -> z(x) = [x, g(x)]` of `state_dim()` states to `dim()` observables.
@@ -122,24 +120,9 @@ impl RbfDictionary {
         })
     }
 
-    /// `count` centres at the first `count` Halton points of the system's energy region
-    /// (index 0 on), with the given width rule.
-    pub fn halton(sys: &dyn System, count: usize, width: RbfWidth) -> Result<Self> {
-        if count == 0 {
-            return Err(Error::invalid("rbf count", count, "at least 1"));
-        }
-        let set = sample(&Cpu, sys, SampleRequest::Accepted(count as u64), 0, &|_| {})?;
-        Self::with_centres(sys, &set.states, width, set.acceptance())
-    }
-
-    /// Centres at the given states (row-major, in state units). The region's volume
-    /// fraction for [`RbfWidth::Spacing`] is estimated from 2^16 Halton points.
-    pub fn from_states(sys: &dyn System, centres: &[f64], width: RbfWidth) -> Result<Self> {
-        let probe = sample(&Cpu, sys, SampleRequest::Raw(1 << 16), 0, &|_| {})?;
-        Self::with_centres(sys, centres, width, probe.acceptance())
-    }
-
-    fn with_centres(
+    /// Centres at the given states (row-major, in state units), normalised to the box;
+    /// `volume` is the region's fraction of the box, for [`RbfWidth::Spacing`].
+    pub fn with_centres(
         sys: &dyn System,
         states: &[f64],
         width: RbfWidth,

@@ -1,12 +1,12 @@
 //! Quasi-Monte Carlo sample sets: Halton points scaled to a system's box and kept where
 //! `H(x) <= H_max` (paper §III, Fig. 1).
 
-use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::compute::Compute;
+pub use crate::compute::SampleBlock;
 use crate::error::{Error, Result};
-use crate::qmc::{Halton, MAX_INDEX};
+use crate::qmc::MAX_INDEX;
 use crate::system::System;
 
 /// Halton indices processed per block when streaming.
@@ -25,6 +25,14 @@ pub enum SampleRequest {
 }
 
 impl SampleRequest {
+    /// The raw indices a request draws, when it says (for progress bars).
+    pub fn raw_total(self) -> Option<u64> {
+        match self {
+            Self::Raw(n) => Some(n),
+            Self::Accepted(_) => None,
+        }
+    }
+
     fn check(self) -> Result<Self> {
         match self {
             Self::Raw(0) | Self::Accepted(0) => Err(Error::EmptySampleSet(
@@ -36,15 +44,6 @@ impl SampleRequest {
             r => Ok(r),
         }
     }
-}
-
-/// Accepted points of one contiguous block of Halton indices, in index order.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct SampleBlock {
-    /// Accepted states, row-major.
-    pub states: Vec<f64>,
-    /// Their Halton indices.
-    pub indices: Vec<u64>,
 }
 
 /// An energy-bounded QMC sample set.
@@ -75,46 +74,6 @@ impl SampleSet {
     pub fn acceptance(&self) -> f64 {
         self.len() as f64 / self.raw_count as f64
     }
-}
-
-/// The CPU reference of one block: points `start .. start + count`, scaled to the box
-/// (`x_j = lo_j + (hi_j - lo_j) u_j`), filtered by `H(x) <= H_max` in f64.
-pub fn sample_block_cpu<S: System + ?Sized>(
-    sys: &S,
-    start: u64,
-    count: u64,
-) -> Result<SampleBlock> {
-    let d = sys.dim();
-    let halton = Halton::new(d)?;
-    let n = usize::try_from(count)
-        .map_err(|_| Error::invalid("block size", count, "fits in memory"))?;
-    let mut pts = halton.points(start, n)?;
-    let bounds = sys.bounds();
-    let h_max = sys.h_max();
-    let keep: Vec<bool> = pts
-        .par_chunks_mut(d)
-        .map(|p| {
-            for (v, b) in p.iter_mut().zip(bounds) {
-                *v = b.lo + b.width() * *v;
-            }
-            sys.energy(p) <= h_max
-        })
-        .collect();
-    let kept = keep.iter().filter(|&&k| k).count();
-    let mut block = SampleBlock {
-        states: Vec::with_capacity(kept * d),
-        indices: Vec::with_capacity(kept),
-    };
-    for (i, (p, _)) in pts
-        .chunks_exact(d)
-        .zip(&keep)
-        .enumerate()
-        .filter(|(_, (_, &k))| k)
-    {
-        block.states.extend_from_slice(p);
-        block.indices.push(start + i as u64);
-    }
-    Ok(block)
 }
 
 /// Streams the accepted points of a request block by block (blocks of [`BLOCK`] Halton

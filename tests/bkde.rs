@@ -4,11 +4,13 @@
 mod common;
 
 use bkde::encoder::config::RunConfig;
-use bkde::encoder::model;
 use bkde::encoder::network::Network;
-use bkde::encoder::train::{one_step_errors, BkdeRun};
+use bkde::encoder::train::one_step_errors;
+use bkde::encoder::BkdeRun;
 use bkde::eval::{predict, Rollout};
+use bkde::pipeline::MethodKind;
 use bkde::progress::Silent;
+use bkde::report::model;
 use bkde::{Cpu, Observables};
 use burn::prelude::*;
 use nalgebra::DMatrix;
@@ -112,23 +114,26 @@ fn the_kde_swap_lowers_the_state_mse_by_a_large_factor_on_pendulum_quick() {
     assert_eq!(run.n_samples, 12_890);
     assert_eq!(run.history.len(), cfg.pretrain.epochs + cfg.bkde.epochs);
     // KDE beats pretraining on validation too, re-encoded, at step 10.
-    let mae10 = |name: &str| {
-        let m = run.methods.iter().find(|m| m.name == name).unwrap();
-        m.mae[0].1.mean[10].iter().sum::<f64>()
+    let mae10 = |kind| {
+        let m = run.method(kind).unwrap();
+        m.stats(Rollout::Reencode).mean[10].iter().sum::<f64>()
     };
-    assert!(mae10("kde") < mae10("pretrain") / 5.0);
+    assert!(mae10(MethodKind::Kde) < mae10(MethodKind::Pretrain) / 5.0);
     // The quick preset's B-KDE schedule (full-batch steps on the state rows, A_KDE
     // recomputed after each) improves on the one-shot KDE: we see x7.9 on the training
     // state MSE and x2.2 on the validation MAE at step 101 (README); we require x2 and any.
-    let method = |name: &str| run.methods.iter().find(|m| m.name == name).unwrap();
-    let (kde, bkde) = (method("kde"), method("bkde"));
+    let (kde, bkde) = (
+        run.method(MethodKind::Kde).unwrap(),
+        run.method(MethodKind::Bkde).unwrap(),
+    );
     assert!(
         bkde.train_state_mse < kde.train_state_mse / 2.0,
         "B-KDE {:.3e} vs KDE {:.3e}",
         bkde.train_state_mse,
         kde.train_state_mse
     );
-    let mae101 = |m: &bkde::encoder::train::Method| m.mae[0].1.mean[101].iter().sum::<f64>();
+    let mae101 =
+        |m: &bkde::pipeline::Method| m.stats(Rollout::Reencode).mean[101].iter().sum::<f64>();
     assert!(mae101(bkde) < mae101(kde));
 }
 
@@ -146,7 +151,7 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
         Some(pre + 3),
         "without keep_best the last recompute is kept"
     );
-    let names: Vec<&str> = run.methods.iter().map(|m| m.name).collect();
+    let names: Vec<&str> = run.methods.iter().map(|m| m.kind.key()).collect();
     assert_eq!(names, ["pretrain", "kde", "bkde", "edmd"]);
     // Each recompute's A is the least-squares one for its encoder.
     for e in &run.rekdes {
@@ -154,8 +159,15 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
     }
     // The kept model's f64 training error is the reported one.
     let (_, mse) = one_step_errors(&run.model, &run.model.a, &run.samples, &flow(&run)).unwrap();
-    let bkde = run.methods.iter().find(|m| m.name == "bkde").unwrap();
-    assert_eq!(mse, bkde.train_state_mse);
+    let bkde = run.method(MethodKind::Bkde).unwrap();
+    // The factor's training error is exact up to rounding: a direct f64 sum over the
+    // lifted rows agrees (both lose ~|A| ε relative to |z'| in the cancellation A z - z',
+    // here ~1e-13 against errors ~1e-4: 1e-6 relative is ample).
+    assert!(
+        (mse - bkde.train_state_mse).abs() <= 1e-6 * mse,
+        "{mse:e} vs {:e}",
+        bkde.train_state_mse
+    );
 
     let dir = tempfile::tempdir().unwrap();
     let out = bkde::report::bkde::write_run(&run, &dir.path().join("run")).unwrap();
@@ -218,7 +230,7 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_last_good_network() {
     // The network kept is the one before the bad epoch: finite, and so is what it predicts.
     assert!(run.model.a.iter().all(|v| v.is_finite()));
     let pre = &run.methods[0];
-    assert_eq!(pre.name, "pretrain");
+    assert_eq!(pre.kind, MethodKind::Pretrain);
     assert!(pre.prediction.as_slice().iter().all(|v| v.is_finite()));
     // The run directory is still written, marked as failed.
     let dir = tempfile::tempdir().unwrap();

@@ -112,10 +112,49 @@ fn edmd_runs_end_to_end_and_writes_the_documented_schema() {
     assert_eq!(m["system"], "pendulum");
     assert_eq!(m["n_observables"], 32);
     assert!(m["n_samples"].as_u64().unwrap() > 12_000);
-    for key in ["cond_r", "spectral_radius"] {
+    for key in [
+        "cond_r",
+        "cond_z",
+        "sigma_max",
+        "sigma_min",
+        "sigma_cut",
+        "spectral_radius",
+    ] {
         assert!(m[key].as_f64().unwrap() > 0.0, "{key}");
     }
     assert!(m["rank"].as_u64().unwrap() <= 32);
+    assert_eq!(m["solver"], "qr");
+    assert_eq!(m["singular_values"].as_array().unwrap().len(), 32);
+    assert!(m["train_state_mse"].as_f64().unwrap() > 0.0);
+    // The paper's solver on the same data keeps fewer directions (cond(R) = cond(Z)^2).
+    let gram = dir.path().join("gram");
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "pendulum",
+        "--raw",
+        "20000",
+        "--rbf",
+        "30",
+        "--n-val",
+        "12",
+        "--steps",
+        "20",
+        "--solver",
+        "gram",
+        "--output-dir",
+        p(&gram),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let g = read_json(&gram.join("metrics.json"));
+    assert_eq!(g["solver"], "gram");
+    assert!(
+        g["rank"].as_u64().unwrap() < m["rank"].as_u64().unwrap(),
+        "{} vs {}",
+        g["rank"],
+        m["rank"]
+    );
+    std::fs::remove_dir_all(&gram).unwrap();
     for rollout in ["reencode", "linear"] {
         for stat in ["mean", "std"] {
             let arr = m["mae"][rollout][stat].as_array().unwrap();
@@ -618,8 +657,19 @@ fn bench_prints_and_writes_the_throughput_table() {
     assert!(s.contains("halton_6d") && s.contains("GFLOP/s"), "{s}");
     let report = read_json(&out);
     let rows = report["results"].as_array().unwrap();
-    // 2 sizes x (points, sampling, flow, 2 Gram widths) on the CPU.
-    assert_eq!(rows.len(), 10, "{rows:?}");
+    // 2 sizes x (points, sampling, flow, and per RBF width the Gram and QR reductions of
+    // lifted and of stored rows) on the CPU, and the two solves per width once.
+    assert_eq!(rows.len(), 2 * (3 + 2 * 4) + 2 * 2, "{rows:?}");
+    let kernels: Vec<&str> = rows.iter().map(|r| r["kernel"].as_str().unwrap()).collect();
+    for k in [
+        "qr_rbf_m106",
+        "qr_stored_m506",
+        "gram_stored_m106",
+        "solve_qr_m506",
+        "solve_gram_m106",
+    ] {
+        assert!(kernels.contains(&k), "{k} missing from {kernels:?}");
+    }
     for r in rows {
         assert!(r["throughput"].as_f64().unwrap() > 0.0, "{r}");
         assert_eq!(r["device"], "cpu");

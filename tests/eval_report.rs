@@ -2,8 +2,9 @@
 
 mod common;
 
+use bkde::compute::reduce;
 use bkde::eval::{mae, predict, Rollout};
-use bkde::kde::{gram_cpu, solve, KdeOptions};
+use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::report::{read_npy, write_npy, OutputDir};
 use bkde::sampling::{sample, SampleRequest};
 use bkde::{Cpu, Integrator, StateObservables, Trajectories};
@@ -16,11 +17,8 @@ fn an_exact_model_predicts_a_linear_system_both_ways() {
     let set = sample(&Cpu, &sys, SampleRequest::Raw(3_000), 1, &|_| {}).unwrap();
     let fx = integ.flow_map(&sys, &set.states).unwrap();
     let obs = StateObservables { dim: 2 };
-    let model = solve(
-        &gram_cpu(&obs, &set.states, &fx).unwrap(),
-        KdeOptions::default(),
-    )
-    .unwrap();
+    let factor = reduce(&Cpu, &obs, Solver::Qr, &set.states, &fx).unwrap();
+    let model = solve(&factor, KdeOptions::default()).unwrap();
     let x0 = [0.5, 0.0, -0.2, 1.0, 0.9, -1.5];
     let truth = integ.trajectories(&sys, &x0, 50).unwrap();
     for r in Rollout::ALL {
@@ -82,5 +80,29 @@ fn an_uncommitted_run_directory_leaves_nothing_behind() {
     assert_eq!(
         std::fs::read_to_string(target.join("metrics.json")).unwrap(),
         "{\"v\": 2}"
+    );
+    // Nothing is left beside it: no staging directory, no previous run set aside.
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["run"]);
+}
+
+#[test]
+fn a_failed_commit_keeps_the_previous_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let target = dir.path().join("run");
+    let first = OutputDir::create(&target).unwrap();
+    std::fs::write(first.file("metrics.json"), "{\"v\": 1}").unwrap();
+    first.commit().unwrap();
+    // The staged directory vanishes before the commit (as if the disk refused the
+    // rename): the commit fails, and the previous run is still in place.
+    let second = OutputDir::create(&target).unwrap();
+    std::fs::remove_dir_all(second.file("")).unwrap();
+    assert!(second.commit().is_err());
+    assert_eq!(
+        std::fs::read_to_string(target.join("metrics.json")).unwrap(),
+        "{\"v\": 1}"
     );
 }

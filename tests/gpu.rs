@@ -5,12 +5,14 @@ mod common;
 
 use std::sync::Arc;
 
+use bkde::compute::reduce;
+use bkde::cpu::{gram as gram_cpu, sample_block as sample_block_cpu};
 use bkde::gpu::{
     GpuContext, GpuOptions, GramKernel, GramPrecision, GramSource, PointsKernel, SampleKernel,
 };
-use bkde::kde::{gram_cpu, solve, KdeOptions};
+use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::qmc::Halton;
-use bkde::sampling::{sample, sample_block_cpu, SampleRequest};
+use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
 use bkde::{Compute, Cpu, Integrator, Observables, RbfDictionary, RbfWidth};
 use rand::{Rng, SeedableRng};
@@ -101,11 +103,8 @@ fn the_gpu_keeps_the_papers_51558_pendulum_samples_in_cpu_order() {
     let cpu = sample_block_cpu(&sys, 0, 80_000).unwrap();
     assert_eq!(gpu.indices.len(), 51_558);
     assert_eq!(gpu.indices, cpu.indices);
-    let err = max_abs_diff(&gpu.states, &cpu.states);
-    assert!(
-        err <= 4.0 * f32::EPSILON as f64 * 6.3,
-        "states differ by {err}"
-    );
+    // The states come from their indices in f64: the CPU's, bit for bit.
+    assert_eq!(gpu.states, cpu.states);
 }
 
 #[test]
@@ -120,7 +119,7 @@ fn gpu_sampling_is_the_cpu_set_on_random_cable3_ranges() {
         let g = gpu.sample_block(&sys, start, count).unwrap();
         let c = Cpu.sample_block(&sys, start, count).unwrap();
         assert_eq!(g.indices, c.indices, "block {start}+{count}");
-        assert!(max_abs_diff(&g.states, &c.states) <= 4.0 * f32::EPSILON as f64 * 4.27);
+        assert_eq!(g.states, c.states, "block {start}+{count}");
     }
     // Through the streaming sampler, an accepted-count request.
     let g = sample(&gpu, &sys, SampleRequest::Accepted(5_000), 0, &|_| {}).unwrap();
@@ -221,7 +220,8 @@ fn stored_gram_sums_match_f64_on_the_same_f32_rows() {
     assert!(e < 1e-12, "{e}");
 }
 
-/// KDE on the pendulum with 100 RBFs (cond(R) ~ 1e18): GPU Gram against CPU Gram.
+/// KDE on the pendulum with 100 RBFs (cond(R) ~ 1e18): GPU Gram against CPU Gram, and
+/// the Gram solver's model from the GPU's reduction against the CPU's.
 fn rbf_kde_case(ctx: &Arc<GpuContext>, force_emulated: bool) {
     let sys = pendulum();
     let set = sample(&Cpu, &sys, SampleRequest::Raw(20_000), 0, &|_| {}).unwrap();
@@ -241,32 +241,135 @@ fn rbf_kde_case(ctx: &Arc<GpuContext>, force_emulated: bool) {
     let g_cpu = gram_cpu(&rbf, &x, &fx).unwrap();
     let er = rel_frobenius(&g_gpu.r, &g_cpu.r);
     let eq = rel_frobenius(&g_gpu.q, &g_cpu.q);
-    let a_gpu = solve(&g_gpu, KdeOptions::default()).unwrap();
-    let a_cpu = solve(&g_cpu, KdeOptions::default()).unwrap();
-    let ea = rel_frobenius(&a_gpu.a, &a_cpu.a);
-    // What matters for the model: the one-step prediction of the lifted state.
-    let m = rbf.dim();
-    let mut z = vec![0.0; x.len() / 2 * m];
-    let mut zf = vec![0.0; x.len() / 2 * m];
-    rbf.lift_batch(&x, &mut z).unwrap();
-    rbf.lift_batch(&fx, &mut zf).unwrap();
-    let zt = nalgebra::DMatrix::from_row_slice(x.len() / 2, m, &z);
-    let zft = nalgebra::DMatrix::from_row_slice(x.len() / 2, m, &zf);
-    let res = |a: &nalgebra::DMatrix<f64>| (&zt * a.transpose() - &zft).norm() / zft.norm();
+    // exp in f32 (a few ulp) bounds the agreement of R and Q.
+    assert!(er < 1e-6 && eq < 1e-6, "R {er}, Q {eq}");
+    // The Gram solver on the GPU's reduction (its sums, factored) against the CPU's.
+    let opts = GpuOptions {
+        force_emulated_f64: force_emulated,
+        ..Default::default()
+    };
+    let Some(own) = gpu_with(opts) else { return };
+    let gpu = bkde::gpu::Gpu::new(Arc::new(own));
+    let f_gpu = reduce(&gpu, &rbf, Solver::Gram, &x, &fx).unwrap();
+    let f_cpu = reduce(&Cpu, &rbf, Solver::Gram, &x, &fx).unwrap();
+    let a_gpu = solve(&f_gpu, KdeOptions::new(Solver::Gram)).unwrap();
+    let a_cpu = solve(&f_cpu, KdeOptions::new(Solver::Gram)).unwrap();
+    // What matters for the model: the one-step error of the lifted state, measured exactly
+    // on the CPU's f64 factor for both matrices.
+    let res = |a: &nalgebra::DMatrix<f64>| f_cpu.one_step(a).unwrap().loss;
     let (res_gpu, res_cpu) = (res(&a_gpu.a), res(&a_cpu.a));
     eprintln!(
-        "RBF Gram {precision:?}: R {er:e}, Q {eq:e}; A {ea:e}; rank {} vs {}; \
-         one-step residual {res_gpu:e} vs {res_cpu:e}; rho {} vs {}; cond(R) {:e} vs {:e}",
+        "RBF Gram {precision:?}: R {er:e}, Q {eq:e}; A {:e}; rank {} vs {}; \
+         one-step error {res_gpu:e} vs {res_cpu:e}; rho {} vs {}; reduced by {}",
+        rel_frobenius(&a_gpu.a, &a_cpu.a),
         a_gpu.diagnostics.rank,
         a_cpu.diagnostics.rank,
         a_gpu.diagnostics.spectral_radius,
         a_cpu.diagnostics.spectral_radius,
-        a_gpu.diagnostics.cond_r,
-        a_cpu.diagnostics.cond_r
+        a_gpu.diagnostics.reduction,
     );
-    // exp in f32 (a few ulp) bounds the agreement of R and Q.
-    assert!(er < 1e-6 && eq < 1e-6, "R {er}, Q {eq}");
-    assert!(res_gpu < res_cpu * 1.01 + 1e-9, "{res_gpu} vs {res_cpu}");
+    assert!(res_gpu < res_cpu * 1.02 + 1e-12, "{res_gpu} vs {res_cpu}");
+    // And the factor's own training error of its A is the exact one, within 2 %.
+    let own_res = a_gpu.diagnostics.train.loss;
+    assert!(
+        (own_res - res_gpu).abs() <= 0.02 * res_gpu,
+        "{own_res} vs {res_gpu}"
+    );
+}
+
+/// The exact solve through the GPU path (GPU sampling and flow map, the rows reduced in
+/// f64 on the host): the pendulum with 100 RBFs at σ = 3× spacing (cond(Z) ~1e12) reaches
+/// the CPU's validation MAE, within 5 %.
+#[test]
+fn the_exact_solve_on_the_gpu_path_reaches_the_cpus_accuracy() {
+    let ctx = need_gpu!();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let mut config = bkde::edmd::EdmdConfig::new(bkde::SystemKind::Pendulum);
+    config.samples = SampleRequest::Raw(20_000);
+    config.validation = bkde::pipeline::Validation::Seeded { count: 64, seed: 3 };
+    let silent = bkde::progress::Silent;
+    let g = bkde::edmd::run(&config, &gpu, &silent).unwrap();
+    let c = bkde::edmd::run(&config, &Cpu, &silent).unwrap();
+    let at = |r: &bkde::edmd::EdmdRun, t: usize| -> Vec<f64> {
+        r.method.stats(bkde::eval::Rollout::Reencode).mean[t].clone()
+    };
+    for t in [10, 100] {
+        let (eg, ec) = (at(&g, t), at(&c, t));
+        eprintln!("RBF sigma 3x, step {t}: GPU path MAE {eg:?}, CPU {ec:?}");
+        for (a, b) in eg.iter().zip(&ec) {
+            assert!((a - b).abs() <= 0.05 * b, "step {t}: {a:e} vs {b:e}");
+        }
+    }
+    assert_eq!(g.n_samples, c.n_samples);
+    assert_eq!(g.model.diagnostics.rank, c.model.diagnostics.rank);
+    // The RBF dictionary at this width is far too ill-conditioned for the normal equations:
+    // the exact solve is what reaches this accuracy.
+    assert!(
+        c.model.diagnostics.cond_z > 1e9,
+        "{:e}",
+        c.model.diagnostics.cond_z
+    );
+}
+
+/// The swap of a small encoder through the GPU path: pairs sampled and flowed on the GPU,
+/// A_KDE by the exact solve; validation MAE within 5 % of the CPU's.
+#[test]
+fn the_swap_of_a_small_encoder_on_the_gpu_path_matches_the_cpu() {
+    use burn::prelude::*;
+    let ctx = need_gpu!();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let setup =
+        bkde::pipeline::Setup::new(bkde::SystemKind::Pendulum, Default::default(), None).unwrap();
+    let device = Device::flex();
+    device.seed(11);
+    let net = bkde::encoder::Network::new(2, &[24, 24], &device).unwrap();
+    let host = net.to_host().unwrap();
+    let spec = bkde::pipeline::Validation::Seeded { count: 48, seed: 5 };
+    let truth = bkde::pipeline::validation_truth(&setup, &spec, 60).unwrap();
+    let mut mae = Vec::new();
+    for compute in [&gpu as &dyn Compute, &Cpu] {
+        let mut t = bkde::pipeline::Timings::default();
+        let silent = bkde::progress::Silent;
+        let pairs = bkde::pipeline::qmc_pairs(
+            compute,
+            &setup,
+            SampleRequest::Raw(8_000),
+            0,
+            &silent,
+            &mut t,
+        )
+        .unwrap();
+        let data = bkde::pipeline::FitData::Pairs {
+            x: &pairs.x,
+            fx: &pairs.fx,
+        };
+        let fit = bkde::pipeline::fit(
+            compute,
+            &setup,
+            &host,
+            data,
+            KdeOptions::default(),
+            &silent,
+            &mut t,
+        )
+        .unwrap();
+        let m = bkde::pipeline::evaluate(
+            bkde::pipeline::MethodKind::Kde,
+            &host,
+            &fit.koopman.a,
+            fit.koopman.diagnostics.train.state_mse,
+            &truth,
+        )
+        .unwrap();
+        mae.push(m.stats(bkde::eval::Rollout::Reencode).mean[60].clone());
+    }
+    eprintln!(
+        "encoder swap, MAE at step 60: GPU path {:?}, CPU {:?}",
+        mae[0], mae[1]
+    );
+    for (a, b) in mae[0].iter().zip(&mae[1]) {
+        assert!((a - b).abs() <= 0.05 * b, "{a:e} vs {b:e}");
+    }
 }
 
 #[test]
@@ -362,18 +465,15 @@ fn ten_million_samples_stream_through_small_buffers() {
     let rbf = RbfDictionary::halton(&sys, 4, RbfWidth::default()).unwrap();
     let request = SampleRequest::Accepted(10_000_000);
     let t = std::time::Instant::now();
-    let g = bkde::stream::qmc_gram(&gpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
+    let (g, gs) = bkde::stream::qmc_gram(&gpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
     let gpu_s = t.elapsed().as_secs_f64();
-    let c = bkde::stream::qmc_gram(&Cpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
-    assert_eq!(g.gram.n, 10_000_000);
-    assert_eq!(g.raw_count, c.raw_count);
-    let (er, eq) = (
-        rel_frobenius(&g.gram.r, &c.gram.r),
-        rel_frobenius(&g.gram.q, &c.gram.q),
-    );
+    let (c, cs) = bkde::stream::qmc_gram(&Cpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
+    assert_eq!(g.n, 10_000_000);
+    assert_eq!(gs.raw_count, cs.raw_count);
+    let (er, eq) = (rel_frobenius(&g.r, &c.r), rel_frobenius(&g.q, &c.q));
     eprintln!(
         "1e7 samples ({} raw) in {gpu_s:.1} s on 1 MiB buffers: R {er:e}, Q {eq:e}",
-        g.raw_count
+        gs.raw_count
     );
     // f32 states and RBF values against f64 (see fused_rbf_gram_gives_the_cpu_kde_model).
     assert!(er < 1e-6 && eq < 1e-6, "R {er}, Q {eq}");

@@ -263,6 +263,13 @@ impl bkde::Compute for FlowOnly {
     fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> bkde::Result<bkde::Gram> {
         Cpu.gram_lifted(m, z, zf)
     }
+    fn reduction<'a>(
+        &'a self,
+        obs: &'a dyn bkde::Observables,
+        solver: bkde::Solver,
+    ) -> bkde::Result<Box<dyn bkde::compute::Reduction + 'a>> {
+        Cpu.reduction(obs, solver)
+    }
 }
 
 #[test]

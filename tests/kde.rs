@@ -1,15 +1,17 @@
-//! KDE: Gram matrices, the relative-cut-off solve, exact recovery of a linear system,
-//! QMC convergence.
+//! KDE: Gram matrices, the streamed QR factor, both solvers (exact recovery of linear
+//! systems, the conditioning gap between them, cut-offs), QMC convergence.
 
 mod common;
 
+use bkde::compute::reduce;
+use bkde::cpu::{gram as gram_cpu, gram_lifted as gram_lifted_cpu};
 use bkde::data::training_pairs;
-use bkde::kde::{gram_cpu, gram_lifted_cpu, solve, KdeOptions};
+use bkde::kde::{solve, Decomposition, Factor, KdeOptions, QrReducer, Solver};
 use bkde::qmc::Halton;
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Pendulum, PendulumParams, System};
-use bkde::{Cpu, Error, Integrator, RbfDictionary, RbfWidth, StateObservables};
-use common::{max_abs_diff, LinearOscillator};
+use bkde::{Cpu, Error, Integrator, Observables, RbfDictionary, RbfWidth, StateObservables};
+use common::{max_abs_diff, scaled_pairs, LinearOscillator, Monomials};
 use nalgebra::{DMatrix, SymmetricEigen};
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -34,23 +36,247 @@ fn kde_recovers_a_linear_map_exactly_with_linear_observables() {
     let set = sample(&Cpu, &sys, SampleRequest::Raw(5_000), 1, &|_| {}).unwrap();
     let integ = Integrator::new(4).unwrap();
     let pairs = training_pairs(&Cpu, &sys, &integ, &set).unwrap();
-    let g = gram_cpu(&StateObservables { dim: 2 }, &pairs.x, &pairs.fx).unwrap();
-    let model = solve(&g, KdeOptions::default()).unwrap();
+    let obs = StateObservables { dim: 2 };
+    let factor = reduce(&Cpu, &obs, Solver::Qr, &pairs.x, &pairs.fx).unwrap();
     let cols = integ.flow_map(&sys, &[1.0, 0.0, 0.0, 1.0]).unwrap();
     let m = DMatrix::from_column_slice(2, 2, &cols);
-    // cond(R) ~ 4 here, so A carries only a few roundings of relative error.
-    assert!(
-        max_abs_diff(model.a.as_slice(), m.as_slice()) < 1e-13,
-        "{} vs {m}",
-        model.a
-    );
-    assert_eq!(model.diagnostics.rank, 2);
-    let radius = model.diagnostics.spectral_radius;
-    // The exact eigenvalues of exp(L dt) have modulus exp(-b dt / 2).
-    assert!(
-        (radius - (-sys.b * sys.dt / 2.0).exp()).abs() < 1e-6,
-        "{radius}"
-    );
+    for solver in [Solver::Qr, Solver::Gram] {
+        let model = solve(&factor, KdeOptions::new(solver)).unwrap();
+        // cond(Z) ~ 2 here, so A carries only a few roundings of relative error.
+        assert!(
+            max_abs_diff(model.a.as_slice(), m.as_slice()) < 1e-13,
+            "{solver}: {} vs {m}",
+            model.a
+        );
+        assert_eq!(model.diagnostics.rank, 2);
+        // The map is exact: the training error is rounding only.
+        assert!(
+            model.diagnostics.train.loss < 1e-28,
+            "{:?}",
+            model.diagnostics.train
+        );
+        let radius = model.diagnostics.spectral_radius;
+        // The exact eigenvalues of exp(L dt) have modulus exp(-b dt / 2).
+        assert!(
+            (radius - (-sys.b * sys.dt / 2.0).exp()).abs() < 1e-6,
+            "{radius}"
+        );
+    }
+}
+
+/// The Koopman matrix of `x -> 0.9 x` on monomials of degree 1..=10 is exactly
+/// `diag(0.9^k)`. On `x in [0.2, 1.2]` their lifted data has cond(Z) ≈ 5e7 (measured;
+/// NumPy's SVD agrees), so cond(R) ≈ 3e15: the normal equations lose all 16 digits and
+/// the QR solve keeps about 8 (first-order bound cond(Z) ε ≈ 1e-8 for a consistent
+/// system; measured 4e-10).
+#[test]
+fn qr_recovers_an_ill_conditioned_linear_map_where_the_normal_equations_cannot() {
+    let obs = Monomials { degree: 10 };
+    let (x, fx) = scaled_pairs(5_000, 0.2, 1.2, 0.9);
+    let exact = DMatrix::from_diagonal(&nalgebra::DVector::from_iterator(
+        10,
+        (1..=10).map(|k| 0.9f64.powi(k)),
+    ));
+    let factor = reduce(&Cpu, &obs, Solver::Qr, &x, &fx).unwrap();
+    let rel = |a: &DMatrix<f64>| (a - &exact).norm() / exact.norm();
+    let qr = solve(&factor, KdeOptions::new(Solver::Qr)).unwrap();
+    let d = &qr.diagnostics;
+    assert!((1e7..3e8).contains(&d.cond_z), "cond(Z) {:e}", d.cond_z);
+    assert_eq!(d.rank, 10, "the QR solve keeps every direction");
+    assert!(rel(&qr.a) <= 1e-8, "qr: relative error {:e}", rel(&qr.a));
+    for rcond in [None, Some(0.0)] {
+        let gram = solve(
+            &factor,
+            KdeOptions {
+                solver: Solver::Gram,
+                rcond,
+            },
+        )
+        .unwrap();
+        // The gap is why the QR solver exists: here more than 1e5 times.
+        assert!(
+            rel(&gram.a) > 1e5 * rel(&qr.a).max(1e-15),
+            "gram ({rcond:?}) {:e} vs qr {:e}",
+            rel(&gram.a),
+            rel(&qr.a)
+        );
+    }
+}
+
+#[test]
+fn on_a_well_conditioned_problem_both_solvers_agree() {
+    // Monomials of degree 3 on [-1, 1]: cond(Z) ≈ 5, cond(R) ≈ 30.
+    let obs = Monomials { degree: 3 };
+    let (x, _) = scaled_pairs(4_000, -1.0, 1.0, 1.0);
+    let fx: Vec<f64> = x.iter().map(|v| (1.3 * v).sin()).collect();
+    let factor = reduce(&Cpu, &obs, Solver::Qr, &x, &fx).unwrap();
+    let qr = solve(&factor, KdeOptions::new(Solver::Qr)).unwrap();
+    let gram = solve(&factor, KdeOptions::new(Solver::Gram)).unwrap();
+    let rel = (&qr.a - &gram.a).norm() / qr.a.norm();
+    assert!(rel <= 1e-10, "solvers differ by {rel:e}");
+    assert!(qr.diagnostics.cond_z < 20.0, "{:e}", qr.diagnostics.cond_z);
+    assert_eq!(qr.diagnostics.rank, 3);
+    assert_eq!(gram.diagnostics.rank, 3);
+    // Both are the least-squares A: the same training error.
+    let (a, b) = (qr.diagnostics.train.loss, gram.diagnostics.train.loss);
+    assert!((a - b).abs() <= 1e-10 * a, "{a:e} vs {b:e}");
+}
+
+/// Lifted rows of 10 RBFs (σ = 1× spacing) on pendulum states (cond(Z) ≈ 1e3: well conditioned, so two QR
+/// implementations agree to a few roundings).
+fn rbf_rows(n: usize) -> (usize, Vec<f64>, Vec<f64>) {
+    let sys = Pendulum::new(PendulumParams::default()).unwrap();
+    let rbf = RbfDictionary::halton(&sys, 10, RbfWidth::Spacing(1.0)).unwrap();
+    let set = sample(&Cpu, &sys, SampleRequest::Accepted(n as u64), 0, &|_| {}).unwrap();
+    let fx = Integrator::new(20)
+        .unwrap()
+        .flow_map(&sys, &set.states)
+        .unwrap();
+    let m = rbf.dim();
+    let (mut z, mut zf) = (vec![0.0; n * m], vec![0.0; n * m]);
+    rbf.lift_batch(&set.states, &mut z).unwrap();
+    rbf.lift_batch(&fx, &mut zf).unwrap();
+    (m, z, zf)
+}
+
+/// The factor of rows pushed in chunks of `chunk` rows, on a pool of `threads`.
+fn streamed(m: usize, z: &[f64], zf: &[f64], block: usize, chunk: usize, threads: usize) -> Factor {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let mut r = QrReducer::new(m, 2, block).unwrap();
+        for (a, b) in z.chunks(chunk * m).zip(zf.chunks(chunk * m)) {
+            r.push(a, b).unwrap();
+        }
+        r.finish().unwrap()
+    })
+}
+
+#[test]
+fn the_streamed_qr_is_bit_identical_for_any_thread_count_and_chunking() {
+    let n = 20_000;
+    let (m, z, zf) = rbf_rows(n);
+    // A one-shot dense Householder QR of the same 20,000 x 24 rows (nalgebra's).
+    let rows = DMatrix::from_fn(n, 2 * m, |i, j| {
+        if j < m {
+            z[i * m + j]
+        } else {
+            zf[i * m + j - m]
+        }
+    });
+    let dense = rows.qr().r() / (n as f64).sqrt();
+    for block in [256, 4096] {
+        let reference = streamed(m, &z, &zf, block, n, 1);
+        for (threads, chunk) in [(2, n), (8, n), (1, 777), (8, 5_000), (2, 1)] {
+            let other = streamed(m, &z, &zf, block, chunk, threads);
+            assert_eq!(
+                other.matrix().as_slice(),
+                reference.matrix().as_slice(),
+                "block {block}, {threads} threads, chunks of {chunk}: not bit-identical"
+            );
+        }
+        let a = solve(&reference, KdeOptions::default()).unwrap().a;
+        assert_eq!(
+            a,
+            solve(&streamed(m, &z, &zf, block, 999, 8), KdeOptions::default())
+                .unwrap()
+                .a
+        );
+        // The same factor as the dense QR up to the signs of its rows: relative 1e-12
+        // (backward-stable QRs of rows with cond ≈ 1e3 agree to ~cond ε).
+        let f = reference.matrix();
+        let scale = f.norm();
+        for i in 0..2 * m {
+            let sign = f[(i, i)].signum() * dense[(i, i)].signum();
+            for j in 0..2 * m {
+                let d = (f[(i, j)] - sign * dense[(i, j)]).abs();
+                assert!(d <= 1e-12 * scale, "block {block} ({i}, {j}): {d:e}");
+            }
+        }
+    }
+}
+
+#[test]
+fn the_factor_gives_the_exact_training_error_of_any_matrix() {
+    let n = 6_000;
+    let (m, z, zf) = rbf_rows(n);
+    let factor = streamed(m, &z, &zf, 512, n, 2);
+    // Any A: the factor's per-row error against the direct sum over the rows.
+    let a = DMatrix::from_fn(m, m, |i, j| ((i * 31 + j * 7) % 17) as f64 / 17.0 - 0.4);
+    let res = factor.residuals(&a).unwrap();
+    let zt = DMatrix::from_column_slice(m, n, &z);
+    let zft = DMatrix::from_column_slice(m, n, &zf);
+    let err = &a * zt - zft;
+    for (j, r) in res.iter().enumerate() {
+        let direct = err.row(j).norm_squared() / n as f64;
+        assert!(
+            (r - direct).abs() <= 1e-12 * direct.max(1e-300),
+            "row {j}: {r:e} vs {direct:e}"
+        );
+    }
+    // The Gram matrices from the factor are the summed ones.
+    let g = factor.gram().unwrap();
+    let sums = gram_lifted_cpu(m, &z, &zf).unwrap();
+    assert!((&g.r - &sums.r).amax() < 1e-13 * sums.r.amax());
+    assert!((&g.q - &sums.q).amax() < 1e-13 * sums.q.amax());
+}
+
+#[test]
+fn bad_input_to_the_solve_is_a_clear_error() {
+    let m = 3;
+    let mut r = QrReducer::new(m, 1, 64).unwrap();
+    let mut z = vec![1.0; 2 * m];
+    z[4] = f64::NAN;
+    assert!(matches!(
+        r.push(&z, &[0.0; 6]),
+        Err(Error::NonFinite { .. })
+    ));
+    assert!(matches!(
+        r.push(&[1.0; 6], &[1.0; 5]),
+        Err(Error::Dimension(_))
+    ));
+    // No rows at all.
+    assert!(matches!(
+        QrReducer::new(m, 1, 64).unwrap().finish(),
+        Err(Error::EmptySampleSet(_))
+    ));
+    assert!(matches!(
+        QrReducer::new(m, 1, 0),
+        Err(Error::InvalidParameter { .. })
+    ));
+    // Rows that are all zero: nothing to fit.
+    let mut r = QrReducer::new(m, 1, 64).unwrap();
+    r.push(&[0.0; 30], &[0.0; 30]).unwrap();
+    let zero = r.finish().unwrap();
+    for solver in [Solver::Qr, Solver::Gram] {
+        let err = solve(&zero, KdeOptions::new(solver)).unwrap_err();
+        assert!(matches!(err, Error::LinearAlgebra(_)), "{err}");
+        assert!(err.to_string().contains("zero"), "{err}");
+    }
+    // A cut-off outside [0, 1).
+    let (x, fx) = scaled_pairs(100, -1.0, 1.0, 0.5);
+    let factor = reduce(&Cpu, &Monomials { degree: 3 }, Solver::Qr, &x, &fx).unwrap();
+    for bad in [-1e-3, 1.0, 2.0, f64::NAN, f64::INFINITY] {
+        for solver in [Solver::Qr, Solver::Gram] {
+            let err = solve(
+                &factor,
+                KdeOptions {
+                    solver,
+                    rcond: Some(bad),
+                },
+            )
+            .unwrap_err();
+            assert!(
+                matches!(err, Error::InvalidParameter { name: "rcond", .. }),
+                "{err}"
+            );
+        }
+    }
+    // A factor that is not triangular, or of the wrong shape, is refused.
+    assert!(Factor::from_matrix(DMatrix::from_element(6, 6, 1.0), 3, 1, 10).is_err());
+    assert!(Factor::from_matrix(DMatrix::zeros(5, 5), 3, 1, 10).is_err());
 }
 
 #[test]
@@ -62,13 +288,13 @@ fn kde_with_rbfs_keeps_the_state_rows_of_a_linear_system_exact() {
     let integ = Integrator::new(4).unwrap();
     let pairs = training_pairs(&Cpu, &sys, &integ, &set).unwrap();
     let dict = RbfDictionary::halton(&sys, 10, RbfWidth::Absolute(0.3)).unwrap();
-    let g = gram_cpu(&dict, &pairs.x, &pairs.fx).unwrap();
-    let model = solve(&g, KdeOptions { rcond: 0.0 }).unwrap();
+    let factor = reduce(&Cpu, &dict, Solver::Qr, &pairs.x, &pairs.fx).unwrap();
+    let model = solve(&factor, KdeOptions::default()).unwrap();
     let x0 = [0.3, -0.4];
     let pred = bkde::eval::predict(&model.a, &dict, &x0, 1, bkde::eval::Rollout::Reencode).unwrap();
     let truth = integ.flow_map(&sys, &x0).unwrap();
-    // cond(R) ~1e6 for these RBFs: relative accuracy ~1e-10 on the state rows.
-    assert!(max_abs_diff(pred.state(0, 1), &truth) < 1e-8);
+    // cond(Z) ~1e3 for these RBFs: relative accuracy ~1e-13 on the state rows.
+    assert!(max_abs_diff(pred.state(0, 1), &truth) < 1e-11);
 }
 
 fn random_gram_is_symmetric_psd(seed: u64, n: usize, sigma: f64) {
@@ -156,35 +382,76 @@ fn the_gram_of_lifted_rows_is_the_gram_of_the_states() {
 }
 
 #[test]
-fn rcond_cuts_directions_relative_to_the_largest_eigenvalue() {
-    // R = diag(1, 1e-6, 1e-14): rcond 1e-12 keeps two directions, 1e-3 keeps one.
-    let r = DMatrix::from_diagonal(&nalgebra::DVector::from_vec(vec![1.0, 1e-6, 1e-14]));
-    let q = r.clone() * 0.5;
-    let g = bkde::Gram::from_sums(r * 10.0, q * 10.0, 10).unwrap();
-    let m = solve(&g, KdeOptions { rcond: 1e-12 }).unwrap();
-    assert_eq!(m.diagnostics.rank, 2);
-    assert!((m.diagnostics.cond_r - 1e14).abs() < 1e2);
-    assert_eq!(
-        solve(&g, KdeOptions { rcond: 1e-3 })
-            .unwrap()
-            .diagnostics
-            .rank,
-        1
-    );
-    assert_eq!(
-        solve(&g, KdeOptions { rcond: 0.0 })
-            .unwrap()
-            .diagnostics
-            .rank,
-        3
-    );
-    for bad in [-1e-3, 1.0, 2.0, f64::NAN] {
-        let err = solve(&g, KdeOptions { rcond: bad }).unwrap_err();
-        assert!(
-            matches!(err, Error::InvalidParameter { name: "rcond", .. }),
-            "{err}"
-        );
+fn rcond_cuts_singular_values_for_qr_and_eigenvalues_for_gram() {
+    // T = diag(1, 1e-3, 1e-7), C = T / 2, S = I: σ(Z) = (1, 1e-3, 1e-7), λ(R) = σ².
+    let mut f = DMatrix::<f64>::zeros(6, 6);
+    for (i, s) in [1.0, 1e-3, 1e-7].into_iter().enumerate() {
+        f[(i, i)] = s;
+        f[(i, i + 3)] = 0.5 * s;
+        f[(i + 3, i + 3)] = 1.0;
     }
+    let factor = Factor::from_matrix(f, 3, 1, 10).unwrap();
+    let rank = |solver, rcond: f64| {
+        solve(
+            &factor,
+            KdeOptions {
+                solver,
+                rcond: Some(rcond),
+            },
+        )
+        .unwrap()
+        .diagnostics
+        .rank
+    };
+    // QR: on σ (1e-7 < 1e-6 is cut, kept at 1e-8).
+    assert_eq!(rank(Solver::Qr, 1e-6), 2);
+    assert_eq!(rank(Solver::Qr, 1e-8), 3);
+    assert_eq!(rank(Solver::Qr, 1e-2), 1);
+    // Gram: on λ = σ² (1e-14 < 1e-12 is cut; 1e-6 > 1e-12 kept).
+    assert_eq!(rank(Solver::Gram, 1e-12), 2);
+    assert_eq!(rank(Solver::Gram, 1e-15), 3);
+    assert_eq!(rank(Solver::Gram, 1e-3), 1);
+    let k = solve(
+        &factor,
+        KdeOptions {
+            solver: Solver::Qr,
+            rcond: Some(0.0),
+        },
+    )
+    .unwrap();
+    assert!(
+        (k.diagnostics.cond_z - 1e7).abs() < 1e-2,
+        "{}",
+        k.diagnostics.cond_z
+    );
+    assert_eq!(k.singular_values.len(), 3);
+    // A = Cᵀ T⁻ᵀ = 0.5 I exactly: the error per row is |s_j|² = 1 (S = I).
+    assert!(
+        (k.a[(1, 1)] - 0.5).abs() < 1e-12 && k.a[(0, 1)].abs() < 1e-12,
+        "{}",
+        k.a
+    );
+    assert!((k.diagnostics.train.loss - 1.0).abs() < 1e-12);
+    // A sweep over cut-offs reuses one decomposition and agrees with single solves.
+    let dec = Decomposition::new(&factor, Solver::Qr).unwrap();
+    assert_eq!(
+        dec.solve(1e-6).unwrap().a,
+        solve(
+            &factor,
+            KdeOptions {
+                solver: Solver::Qr,
+                rcond: Some(1e-6)
+            }
+        )
+        .unwrap()
+        .a
+    );
+    // The defaults: max(N, m) ε for QR, 1e-12 for Gram.
+    assert_eq!(
+        KdeOptions::new(Solver::Qr).cutoff(51_558, 102),
+        51_558.0 * f64::EPSILON
+    );
+    assert_eq!(KdeOptions::new(Solver::Gram).cutoff(51_558, 102), 1e-12);
 }
 
 #[test]

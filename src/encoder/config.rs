@@ -8,7 +8,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::kde::KdeOptions;
+use crate::kde::{KdeOptions, Solver};
 use crate::sampling::SampleRequest;
 use crate::system::{SystemKind, SystemOptions};
 
@@ -127,8 +127,14 @@ pub struct RunConfig {
     pub pretrain: PhaseConfig,
     pub bkde: PhaseConfig,
     pub rekde: RekdeConfig,
-    /// Relative eigenvalue cut-off of `R^+`.
-    pub rcond: f64,
+    /// How every `A` of the run is solved: `qr` (least squares on the rows) or `gram` (the
+    /// paper's `A = Q R^+`).
+    #[serde(default)]
+    pub solver: Solver,
+    /// Relative cut-off of the solve, in `[0, 1)` (qr: on the singular values of `Z`,
+    /// default `max(N, m) eps`; gram: on the eigenvalues of `R`, default 1e-12).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rcond: Option<f64>,
     pub edmd: EdmdBaseline,
     pub validation: ValidationConfig,
     pub guards: Guards,
@@ -171,14 +177,15 @@ impl RunConfig {
                 plateau_tolerance: 1e-3,
                 keep_best: false,
             },
-            rcond: crate::kde::DEFAULT_RCOND,
+            solver: Solver::Qr,
+            rcond: None,
             edmd: EdmdBaseline {
                 rbf: 100,
                 width_factor: crate::observables::DEFAULT_WIDTH_FACTOR,
             },
             validation: ValidationConfig {
                 count: 259,
-                seed: crate::edmd::DEFAULT_VALIDATION_SEED,
+                seed: crate::pipeline::DEFAULT_VALIDATION_SEED,
                 steps: 101,
             },
             guards: Guards {
@@ -244,15 +251,13 @@ impl RunConfig {
                     at: vec![500],
                     ..pendulum().rekde
                 },
-                // Keeping all 506 directions fitted better than 1e-12 in the reference run.
-                rcond: 0.0,
                 edmd: EdmdBaseline {
                     rbf: 500,
                     width_factor: crate::observables::DEFAULT_WIDTH_FACTOR,
                 },
                 validation: ValidationConfig {
                     count: 191,
-                    seed: crate::edmd::DEFAULT_VALIDATION_SEED,
+                    seed: crate::pipeline::DEFAULT_VALIDATION_SEED,
                     steps: 200,
                 },
                 ..pendulum()
@@ -373,7 +378,7 @@ impl RunConfig {
                 "a finite number >= 0",
             ));
         }
-        KdeOptions { rcond: self.rcond }.validated()?;
+        self.kde_options().validated()?;
         if !(self.edmd.width_factor.is_finite() && self.edmd.width_factor > 0.0) {
             return Err(Error::invalid(
                 "edmd.width_factor",
@@ -395,6 +400,14 @@ impl RunConfig {
             ));
         }
         Ok(())
+    }
+
+    /// The KDE solve this configuration asks for.
+    pub fn kde_options(&self) -> KdeOptions {
+        KdeOptions {
+            solver: self.solver,
+            rcond: self.rcond,
+        }
     }
 
     /// The system overrides.

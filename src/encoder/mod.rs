@@ -3,14 +3,15 @@
 //! - [`network`]: the MLP encoder with Mish activations, `z = [x, g(x)]`, and the linear
 //!   Koopman layer; its f64 host copy implements [`crate::Observables`].
 //! - [`config`]: presets (Tables I and II) and their TOML / `--set` overrides.
-//! - [`train`]: pretraining (Eq. 15), the KDE swap, B-KDE with recomputes, evaluation.
-//! - [`model`]: saving a trained model and loading it back for `bkde predict`.
+//! - [`train`]: the trainer: pretraining (Eq. 15), the KDE swap, B-KDE steps, recomputes,
+//!   and their schedule.
+//! - [`run`]: `bkde run` end to end on the shared pipeline.
 
 pub mod config;
-pub mod model;
 pub mod network;
+pub mod run;
 pub mod train;
 
 pub use config::RunConfig;
 pub use network::{HostEncoder, Network};
-pub use train::{burn_device, run, BkdeRun};
+pub use run::{burn_device, run, BkdeRun};

@@ -226,11 +226,3 @@ impl Observables for HostEncoder {
         json!({ "kind": "mlp-mish", "state_dim": self.d, "hidden": self.hidden(), "dim": self.dim() })
     }
 }
-
-/// Spectral radius of a square matrix (0 for an empty one).
-pub fn spectral_radius(a: &DMatrix<f64>) -> Result<f64> {
-    Ok(crate::kde::eigenvalues(a)?
-        .iter()
-        .map(|[re, im]| re.hypot(*im))
-        .fold(0.0, f64::max))
-}

@@ -3,14 +3,16 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
+use nalgebra::DMatrix;
+
 use super::{FlowKernel, GpuContext, GramKernel, GramPrecision, GramSource, SampleKernel};
-use crate::compute::Compute;
+use crate::compute::{check_lifted, check_pairs, Compute, Reduction, SampleBlock};
+use crate::cpu::QrReduction;
 use crate::error::{ensure_finite, Error, Result};
 use crate::integrate::check_states;
 use crate::integrate::Integrator;
-use crate::kde::{check_gram_inputs, check_lifted_inputs, Gram};
+use crate::kde::{Factor, Gram, Solver, DEFAULT_BLOCK};
 use crate::observables::Observables;
-use crate::sampling::SampleBlock;
 use crate::system::System;
 use crate::trajectory::Trajectories;
 
@@ -89,6 +91,34 @@ impl Gpu {
         )
     }
 
+    /// Sums `(R, Q)` of the pairs on the device: RBFs lifted in the kernel, any other
+    /// observables lifted on the host and reduced as stored rows.
+    fn sums(
+        &self,
+        obs: &dyn Observables,
+        x: &[f64],
+        fx: &[f64],
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
+        let n = check_pairs(obs, x, fx)?;
+        match obs.as_rbf() {
+            Some(rbf) => self.gram_kernel(Some(obs.state_dim()))?.sums_rbf(
+                &self.ctx,
+                rbf,
+                &to_f32(x),
+                &to_f32(fx),
+            ),
+            None => {
+                let m = obs.dim();
+                let mut z = vec![0.0; n * m];
+                let mut zf = vec![0.0; n * m];
+                obs.lift_batch(x, &mut z)?;
+                obs.lift_batch(fx, &mut zf)?;
+                self.gram_kernel(None)?
+                    .sums_stored(&self.ctx, m, &to_f32(&z), &to_f32(&zf))
+            }
+        }
+    }
+
     fn flow_steps(
         &self,
         sys: &dyn System,
@@ -135,32 +165,34 @@ impl Compute for Gpu {
     }
 
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
-        let d = obs.state_dim();
-        let n = check_gram_inputs(obs, x, fx)?;
-        let (r, q) = match obs.as_rbf() {
-            Some(rbf) => {
-                self.gram_kernel(Some(d))?
-                    .sums_rbf(&self.ctx, rbf, &to_f32(x), &to_f32(fx))?
-            }
-            None => {
-                // Any other observables: lift on the host, reduce on the device.
-                let m = obs.dim();
-                let mut z = vec![0.0; n * m];
-                let mut zf = vec![0.0; n * m];
-                obs.lift_batch(x, &mut z)?;
-                obs.lift_batch(fx, &mut zf)?;
-                return self.gram_lifted(m, &z, &zf);
-            }
-        };
+        let n = check_pairs(obs, x, fx)?;
+        let (r, q) = self.sums(obs, x, fx)?;
         Gram::from_sums(r, q, n)
     }
 
     fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> Result<Gram> {
-        let n = check_lifted_inputs(m, z, zf)?;
+        let n = check_lifted(m, z, zf)?;
         let (r, q) = self
             .gram_kernel(None)?
             .sums_stored(&self.ctx, m, &to_f32(z), &to_f32(zf))?;
         Gram::from_sums(r, q, n)
+    }
+
+    /// The QR solver gets the exact factor of the f64 rows, reduced on the host: on the
+    /// GPU the rows are f32, and the least-squares `A` of f32-rounded `z(x)` is far from
+    /// the exact one at these condition numbers (README, "The exact solve on a GPU"); the
+    /// GPU still samples and integrates. The Gram solver gets the GPU's Gram sums (f64 or
+    /// double-f32 accumulation of f32 rows), factored by Cholesky for the exact training
+    /// errors.
+    fn reduction<'a>(
+        &'a self,
+        obs: &'a dyn Observables,
+        solver: Solver,
+    ) -> Result<Box<dyn Reduction + 'a>> {
+        Ok(match solver {
+            Solver::Qr => Box::new(QrReduction::new(obs, DEFAULT_BLOCK)?),
+            Solver::Gram => Box::new(GramReduction::new(self, obs)),
+        })
     }
 
     fn trajectories(
@@ -183,5 +215,59 @@ impl Compute for Gpu {
             data.extend_from_slice(&flowed[k * steps * d..(k + 1) * steps * d]);
         }
         Trajectories::from_vec(n, steps + 1, d, data)
+    }
+}
+
+/// How [`GramReduction`] reduces.
+pub const REDUCED_ON_GPU: &str = "gram sums of f32 rows on the gpu, cholesky";
+
+/// The Gram solver's reduction on the GPU: the augmented Gram sums
+/// `G = [Z | Z']ᵀ[Z | Z']` (`R`, `Q` from the pairs, `R' = Z'ᵀZ'` from `(F(x), F(x))`),
+/// added in f64 on the host across pushes, factored by Cholesky at the end.
+struct GramReduction<'a> {
+    gpu: &'a Gpu,
+    obs: &'a dyn Observables,
+    g: DMatrix<f64>,
+    n: usize,
+}
+
+impl<'a> GramReduction<'a> {
+    fn new(gpu: &'a Gpu, obs: &'a dyn Observables) -> Self {
+        let w = 2 * obs.dim();
+        Self {
+            gpu,
+            obs,
+            g: DMatrix::zeros(w, w),
+            n: 0,
+        }
+    }
+}
+
+impl Reduction for GramReduction<'_> {
+    fn push(&mut self, x: &[f64], fx: &[f64]) -> Result<()> {
+        self.n += check_pairs(self.obs, x, fx)?;
+        let m = self.obs.dim();
+        let (r, q) = self.gpu.sums(self.obs, x, fx)?;
+        let (rf, _) = self.gpu.sums(self.obs, fx, fx)?;
+        let mut g = self.g.view_mut((0, 0), (m, m));
+        g += &r;
+        let mut g = self.g.view_mut((m, 0), (m, m));
+        g += &q;
+        let mut g = self.g.view_mut((0, m), (m, m));
+        g += q.transpose();
+        let mut g = self.g.view_mut((m, m), (m, m));
+        g += &rf;
+        Ok(())
+    }
+
+    fn finish(self: Box<Self>) -> Result<Factor> {
+        if self.n == 0 {
+            return Err(Error::EmptySampleSet("no sample pairs to reduce".into()));
+        }
+        let g = &self.g / self.n as f64;
+        Ok(
+            Factor::from_gram(&g, self.obs.dim(), self.obs.state_dim(), self.n)?
+                .with_reduction(REDUCED_ON_GPU),
+        )
     }
 }

@@ -1,18 +1,22 @@
 //! Halton sampling on the GPU: points scaled to the box, the energy filter, and a
 //! deterministic prefix-sum compaction (`shaders/sample.wgsl`), the counterpart of
-//! [`crate::sampling::sample_block_cpu`].
+//! [`crate::cpu::sample_block`].
 //!
 //! The f32 energy decides every point farther than [`Wgsl::energy_band`] from `H_max`; the
 //! few inside the band come back marked undecided and are decided on the host by the CPU
-//! rule in f64, so the accepted set is the CPU's set, in the CPU's order.
+//! rule in f64, so the accepted set is the CPU's set, in the CPU's order. The states of the
+//! accepted indices are then computed on the host in f64 from their indices (the f32
+//! states of the kernel are off by up to an f32 rounding, enough to break `H <= H_max`
+//! for a point decided in f64, and to blur every fit on them).
 
 use bytemuck::{Pod, Zeroable};
 
 use super::flow::{wgsl_of, SysParams};
 use super::shader::{self, Access, Pipelines, WG};
 use super::GpuContext;
+use crate::compute::SampleBlock;
+use crate::cpu::{sample_block as sample_block_cpu, states_of_indices};
 use crate::error::{Error, Result};
-use crate::sampling::{sample_block_cpu, SampleBlock};
 use crate::system::{Interval, System};
 
 /// Largest state dimension of the GPU Halton kernels (`SampleParams` holds 8 lanes).
@@ -255,7 +259,8 @@ impl SampleKernel {
     }
 
     /// The accepted points of indices `start..start + count`, in index order: the CPU's set
-    /// (undecided points decided in f64 by the CPU rule), with the GPU's f32 states.
+    /// (undecided points decided in f64 by the CPU rule), their states in f64 from their
+    /// indices.
     pub fn run(
         &self,
         ctx: &GpuContext,
@@ -272,7 +277,7 @@ impl SampleKernel {
             let n = per.min(count - at);
             let base = start + at;
             let c = self.candidates(ctx, sys, base, n)?;
-            for (k, (&off, &flag)) in c.offsets.iter().zip(&c.flags).enumerate() {
+            for (&off, &flag) in c.offsets.iter().zip(&c.flags) {
                 let index = base + off as u64;
                 let keep = match flag {
                     1 => true,
@@ -285,13 +290,11 @@ impl SampleKernel {
                 };
                 if keep {
                     block.indices.push(index);
-                    block
-                        .states
-                        .extend(c.states[k * d..(k + 1) * d].iter().map(|&v| v as f64));
                 }
             }
             at += n;
         }
+        block.states = states_of_indices(sys, &block.indices)?;
         Ok(block)
     }
 }

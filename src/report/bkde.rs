@@ -5,33 +5,32 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};
 
+use super::model::{self, ModelInfo, MODEL_FORMAT};
 use super::plots::{self, Curve};
 use super::{
-    write_atomic, write_initial_states, write_json, write_mae_csvs, write_matrix_npy, AtomicFile,
-    OutputDir,
+    diagnostics_json, mae_json, write_atomic, write_initial_states, write_json, write_mae_csvs,
+    write_matrix_npy, AtomicFile, OutputDir,
 };
-use crate::encoder::model::{self, ModelInfo, MODEL_FORMAT};
-use crate::encoder::train::{BkdeRun, EpochRecord, KdeEvent, Phase};
+use crate::encoder::train::{EpochRecord, KdeEvent};
+use crate::encoder::BkdeRun;
 use crate::error::{Error, Result};
+use crate::eval::Rollout;
 use crate::observables::Observables;
-
-/// Steps at which summaries report the MAE (the paper's 1, 10, 50 and 101 where present).
-pub const SUMMARY_STEPS: [usize; 4] = [1, 10, 50, 101];
+use crate::pipeline::{summary_steps, MethodKind};
 
 fn event_json(e: &KdeEvent) -> Value {
-    json!({
+    let mut doc = json!({
         "epoch": e.epoch,
         "state_mse_before": e.state_mse_before,
         "state_mse_after": e.state_mse_after,
         "loss_before": e.loss_before,
         "loss_after": e.loss_after,
-        "cond_r": e.diagnostics.cond_r,
-        "rank": e.diagnostics.rank,
-        "n_observables": e.diagnostics.n_observables,
-        "rcond": e.diagnostics.rcond,
-        "spectral_radius": e.diagnostics.spectral_radius,
         "seconds": e.seconds,
-    })
+    });
+    if let (Some(doc), Value::Object(d)) = (doc.as_object_mut(), diagnostics_json(&e.diagnostics)) {
+        doc.extend(d);
+    }
+    doc
 }
 
 /// The `metrics.json` document of a B-KDE run (stable keys).
@@ -40,18 +39,13 @@ pub fn bkde_metrics(run: &BkdeRun) -> Value {
         .methods
         .iter()
         .map(|m| {
-            let mae: serde_json::Map<String, Value> = m
-                .mae
-                .iter()
-                .map(|(r, s)| (r.key().to_string(), json!({ "mean": s.mean, "std": s.std })))
-                .collect();
             (
-                m.name.to_string(),
+                m.kind.key().to_string(),
                 json!({
                     "spectral_radius": m.spectral_radius,
                     "train_state_mse": m.train_state_mse,
                     "dim": m.a.nrows(),
-                    "mae": mae,
+                    "mae": mae_json(&m.mae),
                 }),
             )
         })
@@ -60,12 +54,11 @@ pub fn bkde_metrics(run: &BkdeRun) -> Value {
         .methods
         .iter()
         .map(|m| {
-            let steps: serde_json::Map<String, Value> = SUMMARY_STEPS
-                .iter()
-                .filter(|&&s| s < run.validation.n_states())
-                .map(|&s| (s.to_string(), json!(m.mae[0].1.mean[s])))
+            let steps: serde_json::Map<String, Value> = summary_steps(run.validation.n_states())
+                .into_iter()
+                .map(|s| (s.to_string(), json!(m.stats(Rollout::Reencode).mean[s])))
                 .collect();
-            (m.name.to_string(), Value::Object(steps))
+            (m.kind.key().to_string(), Value::Object(steps))
         })
         .collect();
     json!({
@@ -80,10 +73,13 @@ pub fn bkde_metrics(run: &BkdeRun) -> Value {
         "n_samples": run.n_samples,
         "raw_count": run.raw_count,
         "network": { "hidden": run.config.hidden, "dim": run.model.dim() },
+        "solver": run.config.solver,
         "history": run.history,
         "swap": run.swap.as_ref().map(event_json),
         "rekdes": run.rekdes.iter().map(event_json).collect::<Vec<_>>(),
         "rcond_sweep": run.rcond_sweep,
+        "swap_singular_values": run.swap_singular_values,
+        "edmd_fit": run.edmd.as_ref().map(diagnostics_json),
         "bkde_epoch": run.bkde_epoch,
         "methods": methods,
         "mae_reencode_at_steps": summary,
@@ -106,10 +102,7 @@ fn write_history_csv(path: &Path, history: &[EpochRecord]) -> Result<()> {
                 w,
                 "{},{},{:e},{:e},{:e},{:e},{:e},{:.4},{}",
                 h.epoch,
-                match h.phase {
-                    Phase::Pretrain => "pretrain",
-                    Phase::Bkde => "bkde",
-                },
+                h.phase.key(),
                 h.lr,
                 h.loss,
                 h.train_state_mse,
@@ -144,10 +137,10 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
     plots::mse_history(
         &figs.join("fig3_state_mse.png"),
         &[
-            curve("training", plots::method_color("edmd"), |h| {
+            curve("training", plots::method_color(MethodKind::Edmd), |h| {
                 h.train_state_mse
             }),
-            curve("validation", plots::method_color("bkde"), |h| {
+            curve("validation", plots::method_color(MethodKind::Bkde), |h| {
                 h.val_state_mse
             }),
         ],
@@ -157,10 +150,10 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
             .map(|e| e.epoch as f64)
             .collect::<Vec<_>>(),
     )?;
-    let preds: Vec<(&str, &crate::trajectory::Trajectories)> = run
+    let preds: Vec<(MethodKind, &crate::trajectory::Trajectories)> = run
         .methods
         .iter()
-        .map(|m| (m.name, &m.prediction))
+        .map(|m| (m.kind, &m.prediction))
         .collect();
     let dt = run
         .system_params
@@ -180,10 +173,10 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
     } else {
         (0..d / 2).map(|i| (i, i + d / 2)).collect()
     };
-    let best: Vec<(&str, &crate::trajectory::Trajectories)> = preds
+    let best: Vec<(MethodKind, &crate::trajectory::Trajectories)> = preds
         .iter()
         .copied()
-        .filter(|(n, _)| *n != "pretrain")
+        .filter(|(k, _)| *k != MethodKind::Pretrain)
         .collect();
     plots::phase_planes(
         &figs.join("fig5_phase_planes.png"),
@@ -193,8 +186,11 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
         if d == 2 { 40 } else { 6 },
         &run.state_names,
     )?;
-    let stats: Vec<(&str, &crate::eval::ErrorStats)> =
-        run.methods.iter().map(|m| (m.name, &m.mae[0].1)).collect();
+    let stats: Vec<(MethodKind, &crate::eval::ErrorStats)> = run
+        .methods
+        .iter()
+        .map(|m| (m.kind, m.stats(Rollout::Reencode)))
+        .collect();
     let truth = &run.validation;
     let ranges: Vec<f64> = (0..d)
         .map(|i| {
@@ -216,10 +212,8 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
 /// The validation trajectory whose B-KDE (else KDE) error is the median one.
 fn typical_trajectory(run: &BkdeRun) -> usize {
     let m = run
-        .methods
-        .iter()
-        .find(|m| m.name == "bkde")
-        .or_else(|| run.methods.iter().find(|m| m.name == "kde"))
+        .method(MethodKind::Bkde)
+        .or_else(|| run.method(MethodKind::Kde))
         .or(run.methods.first());
     let Some(m) = m else { return 0 };
     let truth = &run.validation;
@@ -250,19 +244,17 @@ pub fn write_run(run: &BkdeRun, dir: &Path) -> Result<PathBuf> {
     write_json(&out.file("metrics.json"), &bkde_metrics(run))?;
     write_history_csv(&out.file("history.csv"), &run.history)?;
     for m in &run.methods {
-        write_matrix_npy(&out.file(&format!("A_{}.npy", m.name)), &m.a)?;
-        write_mae_csvs(&out, &format!("mae_{}", m.name), &run.state_names, &m.mae)?;
+        write_matrix_npy(&out.file(&format!("A_{}.npy", m.kind.key())), &m.a)?;
+        write_mae_csvs(
+            &out,
+            &format!("mae_{}", m.kind.key()),
+            &run.state_names,
+            &m.mae,
+        )?;
     }
     write_initial_states(&out, &run.state_names, &run.validation)?;
     let model_dir = out.file("model");
     std::fs::create_dir_all(&model_dir).map_err(|e| Error::io(&model_dir, e))?;
-    let method = if run.methods.iter().any(|m| m.name == "bkde") {
-        "bkde"
-    } else if run.methods.iter().any(|m| m.name == "kde") {
-        "kde"
-    } else {
-        "pretrain"
-    };
     model::save(
         &model_dir,
         &run.network,
@@ -274,7 +266,7 @@ pub fn write_run(run: &BkdeRun, dir: &Path) -> Result<PathBuf> {
             state_names: run.state_names.clone(),
             hidden: run.config.hidden.clone(),
             dim: run.model.dim(),
-            method: method.into(),
+            method: run.saved_method().key().into(),
         },
     )?;
     write_figures(run, &out.file(""))?;

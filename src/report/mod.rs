@@ -5,6 +5,8 @@
 //! `.NAME.partial-PID` and renamed when the run is complete.
 
 pub mod bkde;
+pub mod csv;
+pub mod model;
 mod npy;
 pub mod plots;
 
@@ -152,13 +154,38 @@ impl OutputDir {
         &self.target
     }
 
-    /// Moves the finished directory into place (replacing a previous run).
+    /// Moves the finished directory into place. A previous run there is first renamed
+    /// aside (`.NAME.old-PID`), and removed only once the new one is in place; if the new
+    /// one cannot be moved in, the old one is moved back. At no point is neither there
+    /// under some name.
     pub fn commit(mut self) -> Result<PathBuf> {
-        if self.target.exists() {
-            fs::remove_dir_all(&self.target).map_err(|e| Error::io(&self.target, e))?;
+        let aside = if self.target.exists() {
+            let name = self
+                .target
+                .file_name()
+                .unwrap_or_default()
+                .to_string_lossy();
+            let aside = self
+                .target
+                .with_file_name(format!(".{name}.old-{}", std::process::id()));
+            if aside.exists() {
+                fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
+            }
+            fs::rename(&self.target, &aside).map_err(|e| Error::io(&self.target, e))?;
+            Some(aside)
+        } else {
+            None
+        };
+        if let Err(e) = fs::rename(&self.staged, &self.target) {
+            if let Some(aside) = &aside {
+                let _ = fs::rename(aside, &self.target);
+            }
+            return Err(Error::io(&self.target, e));
         }
-        fs::rename(&self.staged, &self.target).map_err(|e| Error::io(&self.target, e))?;
         self.committed = true;
+        if let Some(aside) = aside {
+            fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
+        }
         Ok(self.target.clone())
     }
 }
@@ -191,7 +218,7 @@ pub fn write_edmd(run: &crate::edmd::EdmdRun, dir: &Path) -> Result<PathBuf> {
     write_json(&out.file("config.json"), &run.config)?;
     let a = &run.model.a;
     write_matrix_npy(&out.file("A.npy"), a)?;
-    write_mae_csvs(&out, "mae", &run.state_names, &run.mae)?;
+    write_mae_csvs(&out, "mae", &run.state_names, &run.method.mae)?;
     write_initial_states(&out, &run.state_names, &run.validation)?;
     out.commit()
 }
@@ -220,27 +247,54 @@ pub(crate) fn write_initial_states(
     validation: &crate::trajectory::Trajectories,
 ) -> Result<()> {
     let names: Vec<&str> = names.iter().map(String::as_str).collect();
-    crate::data::write_states_csv(
+    csv::write_states_csv(
         &out.file("validation_initial_states.csv"),
         &names,
         &validation.initial_states(),
     )
 }
 
-/// The `metrics.json` document of an EDMD run (stable keys).
-pub fn edmd_metrics(run: &crate::edmd::EdmdRun) -> serde_json::Value {
-    let diag = &run.model.diagnostics;
-    let mae: serde_json::Map<String, serde_json::Value> = run
-        .mae
-        .iter()
+/// The JSON of a solve's diagnostics (`metrics.json`: the EDMD fit, the swap, every
+/// recompute, the baseline).
+pub fn diagnostics_json(d: &crate::kde::Diagnostics) -> serde_json::Value {
+    serde_json::json!({
+        "solver": d.solver,
+        "reduction": d.reduction,
+        "n_samples": d.n_samples,
+        "n_observables": d.n_observables,
+        "rcond": d.rcond,
+        "rank": d.rank,
+        "sigma_max": d.sigma_max,
+        "sigma_min": d.sigma_min,
+        "sigma_cut": d.sigma_cut,
+        "cond_z": d.cond_z,
+        "cond_r": d.cond_r,
+        "spectral_radius": d.spectral_radius,
+        "leading_eigenvalues": d.leading_eigenvalues,
+        "train_state_mse": d.train.state_mse,
+        "train_loss": d.train.loss,
+    })
+}
+
+/// MAE statistics of every rollout as `{rollout: {mean, std}}`.
+pub(crate) fn mae_json(
+    mae: &[(crate::eval::Rollout, crate::eval::ErrorStats)],
+) -> serde_json::Value {
+    mae.iter()
         .map(|(r, s)| {
             (
                 r.key().to_string(),
                 serde_json::json!({ "mean": s.mean, "std": s.std }),
             )
         })
-        .collect();
-    serde_json::json!({
+        .collect::<serde_json::Map<String, serde_json::Value>>()
+        .into()
+}
+
+/// The `metrics.json` document of an EDMD run (stable keys).
+pub fn edmd_metrics(run: &crate::edmd::EdmdRun) -> serde_json::Value {
+    let diag = &run.model.diagnostics;
+    let mut doc = serde_json::json!({
         "system": run.config.system,
         "device": run.device,
         "state_names": run.state_names,
@@ -249,20 +303,18 @@ pub fn edmd_metrics(run: &crate::edmd::EdmdRun) -> serde_json::Value {
         "n_samples": run.n_samples,
         "raw_count": run.raw_count,
         "fit_data": run.config.fit_data,
-        "n_observables": diag.n_observables,
         "rbf": { "count": run.dictionary.count(), "sigma_normalised": run.dictionary.sigma() },
-        "cond_r": diag.cond_r,
-        "rank": diag.rank,
-        "rcond": diag.rcond,
-        "r_eigenvalue_max": diag.r_eigenvalue_max,
-        "r_eigenvalue_min": diag.r_eigenvalue_min,
-        "spectral_radius": diag.spectral_radius,
-        "leading_eigenvalues": diag.leading_eigenvalues,
+        "singular_values": run.model.singular_values,
         "n_validation": run.validation.n_traj(),
         "steps": run.validation.n_states() - 1,
-        "mae": mae,
+        "mae": mae_json(&run.method.mae),
         "timings": run.timings,
-    })
+    });
+    if let (Some(doc), serde_json::Value::Object(d)) = (doc.as_object_mut(), diagnostics_json(diag))
+    {
+        doc.extend(d);
+    }
+    doc
 }
 
 /// Writes `step,mean_<name>...,std_<name>...` rows.

@@ -7,6 +7,7 @@ use plotters::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::eval::ErrorStats;
+use crate::pipeline::MethodKind;
 use crate::trajectory::Trajectories;
 
 static FONT: Once = Once::new();
@@ -23,14 +24,13 @@ fn plot_err<E: std::fmt::Display>(path: &Path) -> impl FnOnce(E) -> Error + '_ {
     move |e| Error::Plot(format!("{}: {e}", path.display()))
 }
 
-/// Method colours, in report order (pretrain, kde, bkde, edmd, ...).
-pub fn method_color(name: &str) -> RGBColor {
-    match name {
-        "pretrain" => RGBColor(44, 160, 44),
-        "kde" => RGBColor(255, 127, 14),
-        "bkde" => RGBColor(214, 39, 40),
-        "edmd" => RGBColor(31, 119, 180),
-        _ => RGBColor(148, 103, 189),
+/// Method colours, in report order.
+pub fn method_color(kind: MethodKind) -> RGBColor {
+    match kind {
+        MethodKind::Pretrain => RGBColor(44, 160, 44),
+        MethodKind::Kde => RGBColor(255, 127, 14),
+        MethodKind::Bkde => RGBColor(214, 39, 40),
+        MethodKind::Edmd => RGBColor(31, 119, 180),
     }
 }
 
@@ -236,7 +236,7 @@ pub fn mse_history(
 pub fn trajectories(
     path: &Path,
     truth: &Trajectories,
-    methods: &[(&str, &Trajectories)],
+    methods: &[(MethodKind, &Trajectories)],
     k: usize,
     names: &[String],
     dt: f64,
@@ -284,11 +284,11 @@ pub fn trajectories(
             .draw()
             .map_err(plot_err(path))?;
         for (name, t) in methods {
-            let color = method_color(name);
+            let color = method_color(*name);
             chart
                 .draw_series(LineSeries::new(series(t), color.stroke_width(2)))
                 .map_err(plot_err(path))?
-                .label(*name)
+                .label(name.key())
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
                 });
@@ -316,7 +316,7 @@ pub fn trajectories(
 pub fn phase_planes(
     path: &Path,
     truth: &Trajectories,
-    methods: &[(&str, &Trajectories)],
+    methods: &[(MethodKind, &Trajectories)],
     pairs: &[(usize, usize)],
     count: usize,
     names: &[String],
@@ -348,7 +348,7 @@ pub fn phase_planes(
             let (label, color) = if c == 0 {
                 ("truth", BLACK)
             } else {
-                (methods[c - 1].0, method_color(methods[c - 1].0))
+                (methods[c - 1].0.key(), method_color(methods[c - 1].0))
             };
             let mut chart = ChartBuilder::on(&areas[r * panels + c])
                 .caption(label, ("sans-serif", 17))
@@ -389,7 +389,7 @@ pub fn phase_planes(
 /// `ranges[i]`: the spread (max - min) of variable `i` in the truth.
 pub fn mae_bands(
     path: &Path,
-    methods: &[(&str, &ErrorStats)],
+    methods: &[(MethodKind, &ErrorStats)],
     names: &[String],
     ranges: &[f64],
 ) -> Result<()> {
@@ -406,8 +406,8 @@ pub fn mae_bands(
         )
         .map_err(plot_err(path))?;
     let areas = body.split_evenly((methods.len(), d));
-    for (r, (name, stats)) in methods.iter().enumerate() {
-        let color = method_color(name);
+    for (r, &(kind, stats)) in methods.iter().enumerate() {
+        let (name, color) = (kind.key(), method_color(kind));
         for i in 0..d {
             let steps = stats.mean.len();
             let mean: Vec<f64> = stats.mean.iter().map(|m| m[i]).collect();

@@ -108,3 +108,40 @@ pub fn skip_message(text: &str) {
     use std::io::Write;
     let _ = writeln!(std::io::stderr(), "{text}");
 }
+
+/// Monomials `z(x) = [x, x², ..., x^degree]` of a scalar state: invariant under `x -> a x`,
+/// whose Koopman matrix on them is exactly `diag(a, a², ..., a^degree)`. Their Gram
+/// matrix on an interval away from 0 is as ill-conditioned as a Hilbert matrix.
+#[derive(Debug, Clone, Copy)]
+pub struct Monomials {
+    pub degree: usize,
+}
+
+impl bkde::Observables for Monomials {
+    fn state_dim(&self) -> usize {
+        1
+    }
+    fn dim(&self) -> usize {
+        self.degree
+    }
+    fn lift(&self, x: &[f64], z: &mut [f64]) {
+        let mut p = 1.0;
+        for zk in z.iter_mut() {
+            p *= x[0];
+            *zk = p;
+        }
+    }
+    fn describe(&self) -> serde_json::Value {
+        serde_json::json!({ "kind": "monomials", "degree": self.degree })
+    }
+}
+
+/// `n` scalar states evenly spread over `[lo, hi]` by the base-2 van der Corput sequence,
+/// and their images under `x -> a x`.
+pub fn scaled_pairs(n: usize, lo: f64, hi: f64, a: f64) -> (Vec<f64>, Vec<f64>) {
+    let x: Vec<f64> = (0..n as u64)
+        .map(|i| lo + (hi - lo) * bkde::qmc::radical_inverse(i, 2))
+        .collect();
+    let fx = x.iter().map(|v| a * v).collect();
+    (x, fx)
+}

@@ -15,10 +15,10 @@ use burn::store::ModuleRecord;
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
-use super::network::{HostEncoder, Network};
+use super::{read_npy, write_atomic, write_json, write_matrix_npy};
+use crate::encoder::network::{HostEncoder, Network};
 use crate::error::{Error, Result};
 use crate::observables::Observables;
-use crate::report::{read_npy, write_atomic, write_json, write_matrix_npy};
 use crate::system::SystemKind;
 
 /// Format tag of `model.json`.

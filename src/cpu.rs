@@ -1,0 +1,232 @@
+//! The CPU backend: the f64, rayon-parallel reference of every [`Compute`] operation. The
+//! GPU kernels (`crate::gpu`) follow these functions step for step and are tested against
+//! them.
+
+use nalgebra::{DMatrix, DMatrixView};
+use rayon::prelude::*;
+
+use crate::compute::{check_lifted, check_pairs, Compute, Reduction, SampleBlock};
+use crate::error::{Error, Result};
+use crate::integrate::Integrator;
+use crate::kde::{Factor, Gram, QrReducer, Solver, DEFAULT_BLOCK};
+use crate::observables::Observables;
+use crate::qmc::Halton;
+use crate::system::System;
+use crate::trajectory::Trajectories;
+
+/// Rows lifted and reduced at a time per thread by the Gram reduction: memory stays
+/// `O(chunk · m)`, not `O(N m)`.
+const GRAM_CHUNK: usize = 1024;
+/// Bytes of lifted rows (`z` and `z'`) a [`Reduction`] holds at once.
+const REDUCE_CHUNK_BYTES: usize = 128 << 20;
+
+/// The CPU reference: f64, rayon-parallel.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Cpu;
+
+impl Compute for Cpu {
+    fn name(&self) -> String {
+        format!("cpu ({} threads, f64)", rayon::current_num_threads())
+    }
+
+    fn sample_block(&self, sys: &dyn System, start: u64, count: u64) -> Result<SampleBlock> {
+        sample_block(sys, start, count)
+    }
+
+    fn flow_map(
+        &self,
+        sys: &dyn System,
+        integrator: &Integrator,
+        states: &[f64],
+    ) -> Result<Vec<f64>> {
+        integrator.flow_map(sys, states)
+    }
+
+    fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
+        gram(obs, x, fx)
+    }
+
+    fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> Result<Gram> {
+        gram_lifted(m, z, zf)
+    }
+
+    fn reduction<'a>(
+        &'a self,
+        obs: &'a dyn Observables,
+        _solver: Solver,
+    ) -> Result<Box<dyn Reduction + 'a>> {
+        Ok(Box::new(QrReduction::new(obs, DEFAULT_BLOCK)?))
+    }
+
+    fn trajectories(
+        &self,
+        sys: &dyn System,
+        integrator: &Integrator,
+        x0: &[f64],
+        steps: usize,
+    ) -> Result<Trajectories> {
+        integrator.trajectories(sys, x0, steps)
+    }
+}
+
+/// The CPU reference of one sample block: points `start .. start + count`, scaled to the
+/// box (`x_j = lo_j + (hi_j - lo_j) u_j`), filtered by `H(x) <= H_max` in f64.
+pub fn sample_block<S: System + ?Sized>(sys: &S, start: u64, count: u64) -> Result<SampleBlock> {
+    let d = sys.dim();
+    let halton = Halton::new(d)?;
+    let n = usize::try_from(count)
+        .map_err(|_| Error::invalid("block size", count, "fits in memory"))?;
+    let mut pts = halton.points(start, n)?;
+    let bounds = sys.bounds();
+    let h_max = sys.h_max();
+    let keep: Vec<bool> = pts
+        .par_chunks_mut(d)
+        .map(|p| {
+            for (v, b) in p.iter_mut().zip(bounds) {
+                *v = b.lo + b.width() * *v;
+            }
+            sys.energy(p) <= h_max
+        })
+        .collect();
+    let kept = keep.iter().filter(|&&k| k).count();
+    let mut block = SampleBlock {
+        states: Vec::with_capacity(kept * d),
+        indices: Vec::with_capacity(kept),
+    };
+    for (i, (p, _)) in pts
+        .chunks_exact(d)
+        .zip(&keep)
+        .enumerate()
+        .filter(|(_, (_, &k))| k)
+    {
+        block.states.extend_from_slice(p);
+        block.indices.push(start + i as u64);
+    }
+    Ok(block)
+}
+
+/// The box-scaled f64 Halton points of the given indices (row-major): the exact states of
+/// samples whose indices are known (a GPU's accepted set).
+pub fn states_of_indices<S: System + ?Sized>(sys: &S, indices: &[u64]) -> Result<Vec<f64>> {
+    let d = sys.dim();
+    let halton = Halton::new(d)?;
+    let bounds = sys.bounds();
+    let mut out = vec![0.0; indices.len() * d];
+    out.par_chunks_mut(d)
+        .zip(indices.par_iter())
+        .try_for_each(|(x, &i)| -> Result<()> {
+            halton.point(i, x)?;
+            for (v, b) in x.iter_mut().zip(bounds) {
+                *v = b.lo + b.width() * *v;
+            }
+            Ok(())
+        })?;
+    Ok(out)
+}
+
+struct GramAcc {
+    r: DMatrix<f64>,
+    q: DMatrix<f64>,
+    z: Vec<f64>,
+    zf: Vec<f64>,
+}
+
+/// The CPU reference of the Gram reduction, f64, parallel over chunks of rows.
+///
+/// `x` and `fx` are row-major states of equal count; each chunk is lifted into
+/// `Z^T` (`m × c`, a column per sample) and added as `R += Z^T Z`, `Q += Z'^T Z`.
+pub fn gram(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
+    let (d, m) = (obs.state_dim(), obs.dim());
+    let n = check_pairs(obs, x, fx)?;
+    let init = || GramAcc {
+        r: DMatrix::zeros(m, m),
+        q: DMatrix::zeros(m, m),
+        z: vec![0.0; GRAM_CHUNK * m],
+        zf: vec![0.0; GRAM_CHUNK * m],
+    };
+    let acc = x
+        .par_chunks(GRAM_CHUNK * d)
+        .zip(fx.par_chunks(GRAM_CHUNK * d))
+        .try_fold(init, |mut acc, (xc, fc)| -> Result<GramAcc> {
+            let c = xc.len() / d;
+            obs.lift_batch(xc, &mut acc.z[..c * m])?;
+            obs.lift_batch(fc, &mut acc.zf[..c * m])?;
+            add_rows(&mut acc.r, &mut acc.q, &acc.z[..c * m], &acc.zf[..c * m], m);
+            Ok(acc)
+        })
+        .try_reduce(init, |mut a, b| {
+            a.r += b.r;
+            a.q += b.q;
+            Ok(a)
+        })?;
+    Gram::from_sums(acc.r, acc.q, n)
+}
+
+/// The CPU reference of the Gram reduction of rows lifted already (`z`, `zf`: row-major,
+/// `m` values per sample), in the same chunks as [`gram`].
+pub fn gram_lifted(m: usize, z: &[f64], zf: &[f64]) -> Result<Gram> {
+    let n = check_lifted(m, z, zf)?;
+    let init = || (DMatrix::zeros(m, m), DMatrix::zeros(m, m));
+    let (r, q) = z
+        .par_chunks(GRAM_CHUNK * m)
+        .zip(zf.par_chunks(GRAM_CHUNK * m))
+        .fold(init, |(mut r, mut q), (zc, fc)| {
+            add_rows(&mut r, &mut q, zc, fc, m);
+            (r, q)
+        })
+        .reduce(init, |(r, q), (r2, q2)| (r + r2, q + q2));
+    Gram::from_sums(r, q, n)
+}
+
+/// `R += Z^T Z`, `Q += Z'^T Z` for `c` lifted rows stored row-major (`c × m`), i.e. the
+/// column-major `Z^T`.
+fn add_rows(r: &mut DMatrix<f64>, q: &mut DMatrix<f64>, z: &[f64], zf: &[f64], m: usize) {
+    let c = z.len() / m;
+    let zt = DMatrixView::from_slice(z, m, c);
+    let zft = DMatrixView::from_slice(zf, m, c);
+    let zr = zt.transpose();
+    r.gemm(1.0, &zt, &zr, 1.0);
+    q.gemm(1.0, &zft, &zr, 1.0);
+}
+
+/// The CPU reference of [`Compute::reduction`]: pairs are lifted in f64 a chunk at a time
+/// and fed to the streamed QR ([`QrReducer`]), so the factor is that of the exact rows.
+pub struct QrReduction<'a> {
+    obs: &'a dyn Observables,
+    qr: QrReducer,
+    /// States lifted per chunk.
+    chunk: usize,
+}
+
+impl<'a> QrReduction<'a> {
+    /// A reduction of pairs lifted by `obs`, with leaf blocks of `block` rows.
+    pub fn new(obs: &'a dyn Observables, block: usize) -> Result<Self> {
+        let m = obs.dim();
+        let qr = QrReducer::new(m, obs.state_dim(), block)?;
+        let fit = (REDUCE_CHUNK_BYTES / (16 * m.max(1))).max(1);
+        let chunk = (fit / block).max(1) * block;
+        Ok(Self { obs, qr, chunk })
+    }
+}
+
+impl Reduction for QrReduction<'_> {
+    fn push(&mut self, x: &[f64], fx: &[f64]) -> Result<()> {
+        check_pairs(self.obs, x, fx)?;
+        let (d, m) = (self.obs.state_dim(), self.obs.dim());
+        let mut z = Vec::new();
+        let mut zf = Vec::new();
+        for (xc, fc) in x.chunks(self.chunk * d).zip(fx.chunks(self.chunk * d)) {
+            let rows = xc.len() / d;
+            z.resize(rows * m, 0.0);
+            zf.resize(rows * m, 0.0);
+            self.obs.lift_batch(xc, &mut z)?;
+            self.obs.lift_batch(fc, &mut zf)?;
+            self.qr.push(&z, &zf)?;
+        }
+        Ok(())
+    }
+
+    fn finish(self: Box<Self>) -> Result<Factor> {
+        self.qr.finish()
+    }
+}

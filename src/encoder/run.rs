@@ -1,0 +1,402 @@
+//! `bkde run` end to end: the pipeline's data and validation truth, the [`Trainer`]'s
+//! phases in Algorithm 1's order, and the evaluation of every method (pretrain, KDE,
+//! B-KDE, the EDMD-RBF baseline fitted on the same pairs with the same solver).
+
+use std::time::Instant;
+
+use burn::prelude::*;
+
+use super::config::RunConfig;
+use super::network::{HostEncoder, Network};
+use super::train::{one_step_errors, EpochRecord, KdeEvent, Phase, RcondPoint, Schedule, Trainer};
+use crate::compute::Compute;
+use crate::error::{Error, Result};
+use crate::kde::Diagnostics;
+use crate::observables::RbfWidth;
+use crate::pipeline::{
+    self, evaluate, qmc_pairs, validation_truth, FitData, Method, MethodKind, RbfSpec, Setup,
+    Timings, Validation,
+};
+use crate::progress::{Progress, Silent};
+use crate::trajectory::Trajectories;
+
+/// Everything a run produced. A run stopped by a guard still returns one, with
+/// `failure` set and the last good model.
+pub struct BkdeRun {
+    pub config: RunConfig,
+    /// The device of sampling, flow map and reductions.
+    pub compute_device: String,
+    /// The device burn trained on.
+    pub train_device: String,
+    pub state_names: Vec<String>,
+    pub system_params: serde_json::Value,
+    pub substeps: usize,
+    pub n_samples: usize,
+    pub raw_count: u64,
+    /// The QMC sample states (row-major), for the histogram.
+    pub samples: Vec<f64>,
+    pub history: Vec<EpochRecord>,
+    /// The swap at the end of pretraining.
+    pub swap: Option<KdeEvent>,
+    /// Recomputes during B-KDE.
+    pub rekdes: Vec<KdeEvent>,
+    /// The swap's factor solved at each cut-off of [`super::train::rcond_sweep`].
+    pub rcond_sweep: Vec<RcondPoint>,
+    /// The singular values of the swap's `Z / √N`.
+    pub swap_singular_values: Vec<f64>,
+    /// Global epoch of the (encoder, A) kept as B-KDE.
+    pub bkde_epoch: Option<usize>,
+    pub methods: Vec<Method>,
+    /// How the EDMD baseline's `A` was solved.
+    pub edmd: Option<Diagnostics>,
+    pub validation: Trajectories,
+    pub timings: Timings,
+    /// The network to save (encoder + the kept A, f32), and its f64 host copy with the
+    /// kept `A` in f64 (`predict` uses this one).
+    pub network: Network,
+    pub model: HostEncoder,
+    /// Why the run stopped early, if it did.
+    pub failure: Option<String>,
+}
+
+impl BkdeRun {
+    /// The evaluated method `kind`, if the run got that far.
+    pub fn method(&self, kind: MethodKind) -> Option<&Method> {
+        self.methods.iter().find(|m| m.kind == kind)
+    }
+
+    /// The method the saved model is: B-KDE's pair, else KDE's, else pretraining's.
+    pub fn saved_method(&self) -> MethodKind {
+        [MethodKind::Bkde, MethodKind::Kde]
+            .into_iter()
+            .find(|&k| self.method(k).is_some())
+            .unwrap_or(MethodKind::Pretrain)
+    }
+}
+
+/// The (encoder, `A_KDE`) pair kept as the run's model.
+struct Kept {
+    /// With `A_KDE` in its linear layer (f32).
+    network: Network,
+    /// Its f64 host copy with `A_KDE` in f64.
+    host: HostEncoder,
+    /// Training one-step state MSE (f64).
+    state_mse: f64,
+    /// Global epoch after which it was computed.
+    epoch: usize,
+}
+
+/// The burn device of a run: wgpu on the GPU context's own device when there is one,
+/// else flex on the CPU.
+pub fn burn_device(gpu: Option<&crate::gpu::GpuContext>) -> Result<(Device, String)> {
+    match gpu {
+        Some(ctx) => {
+            let (instance, adapter, device, queue, backend) = ctx.setup_parts();
+            let dev = Device::wgpu_options()
+                .setup(burn::backend::wgpu::WgpuSetup {
+                    instance,
+                    adapter,
+                    device,
+                    queue,
+                    backend,
+                })
+                .init()
+                .map_err(|e| Error::Gpu(format!("burn could not use the adapter: {e:?}")))?;
+            Ok((dev, format!("burn wgpu, f32 ({})", ctx.summary())))
+        }
+        None => Ok((
+            Device::flex(),
+            format!("burn flex, f32 ({} threads)", rayon::current_num_threads()),
+        )),
+    }
+}
+
+fn mean_seconds(history: &[EpochRecord], phase: Phase) -> f64 {
+    let s: Vec<f64> = history
+        .iter()
+        .filter(|h| h.phase == phase)
+        .map(|h| h.seconds)
+        .collect();
+    if s.is_empty() {
+        0.0
+    } else {
+        s.iter().sum::<f64>() / s.len() as f64
+    }
+}
+
+/// Runs Algorithm 1 end to end. Bad configuration and failures before training are
+/// errors; a guard that stops training returns the run so far with `failure` set.
+pub fn run(
+    config: &RunConfig,
+    compute: &dyn Compute,
+    device: &Device,
+    train_device: String,
+    val_states: Option<Vec<f64>>,
+    progress: &dyn Progress,
+) -> Result<BkdeRun> {
+    config.validate()?;
+    let setup = Setup::new(config.system, config.system_options(), config.substeps)?;
+    let d = setup.sys.dim();
+    let mut timings = Timings::default();
+
+    // Data: the QMC set and its flow map; the validation truth in f64 on the CPU.
+    let pairs = qmc_pairs(
+        compute,
+        &setup,
+        config.samples()?,
+        config.halton_start,
+        progress,
+        &mut timings,
+    )?;
+    let t = Instant::now();
+    progress.begin("validation trajectories", None);
+    let spec = match val_states {
+        Some(s) => Validation::states(s, d)?,
+        None => Validation::Seeded {
+            count: config.validation.count,
+            seed: config.validation.seed,
+        },
+    };
+    let validation = validation_truth(&setup, &spec, config.validation.steps)?;
+    progress.finish();
+    timings.validation_s = t.elapsed().as_secs_f64();
+
+    let mut trainer = Trainer::new(config, compute, &setup, &pairs, &validation, device)?;
+    let mut failure = None;
+
+    // Pretraining (Eq. 15 with the linear layer trained too).
+    let t = Instant::now();
+    progress.begin("pretraining", Some(config.pretrain.epochs as u64));
+    for e in 0..config.pretrain.epochs {
+        let Some(rec) = trainer.pretrain_epoch(e)? else {
+            failure = Some(format!(
+                "non-finite loss in pretraining epoch {}; kept the network of the epoch before (try a smaller pretrain.lr or a larger batch_size)",
+                e + 1
+            ));
+            break;
+        };
+        progress.advance(e as u64 + 1);
+        progress.message(&format!(
+            "loss {:.3e}, state MSE {:.3e}",
+            rec.loss, rec.train_state_mse
+        ));
+    }
+    progress.finish();
+    timings.pretrain_s = t.elapsed().as_secs_f64();
+    let pre_epochs = trainer.history().len();
+
+    let pretrained = trainer.network().to_host()?;
+    let mut swap = None;
+    let mut rcond_sweep = Vec::new();
+    let mut swap_singular_values = Vec::new();
+    let mut rekdes: Vec<KdeEvent> = Vec::new();
+    let mut kept: Option<Kept> = None;
+    let mut kde_a = None;
+
+    if failure.is_none() {
+        // The swap (Algorithm 1, lines 8-10).
+        progress.begin(
+            &format!("KDE swap: reduce, solve A ({})", config.solver),
+            None,
+        );
+        let (solved, sweep) = trainer.swap(&pretrained, &mut timings)?;
+        progress.finish();
+        rcond_sweep = sweep;
+        let k = solved.koopman;
+        swap_singular_values = k.singular_values.clone();
+        let ev = &solved.event;
+        log::info!(
+            "KDE swap ({}): state MSE {:.3e} -> {:.3e}, cond(Z) {:.2e}, rank {}/{}, spectral radius {:.6}",
+            config.solver,
+            ev.state_mse_before,
+            ev.state_mse_after,
+            k.diagnostics.cond_z,
+            k.diagnostics.rank,
+            k.diagnostics.n_observables,
+            k.diagnostics.spectral_radius
+        );
+        let state_after = ev.state_mse_after;
+        swap = Some(solved.event);
+        if k.diagnostics.spectral_radius > config.guards.max_spectral_radius {
+            failure = Some(format!(
+                "A_KDE at the swap is diverging: spectral radius {:.4} > guards.max_spectral_radius {} (pretrain longer, or raise rcond)",
+                k.diagnostics.spectral_radius, config.guards.max_spectral_radius
+            ));
+        } else {
+            trainer.freeze(&k.a)?;
+            let mut host = pretrained.clone();
+            host.a = k.a.clone();
+            kept = Some(Kept {
+                network: trainer.network().clone(),
+                host,
+                state_mse: state_after,
+                epoch: pre_epochs,
+            });
+            kde_a = Some(k.a);
+        }
+    }
+
+    // B-KDE training (Algorithm 1, lines 5-17 of the training process).
+    let t = Instant::now();
+    if failure.is_none() && config.bkde.epochs > 0 {
+        trainer.begin_bkde();
+        let mut schedule = Schedule::new(&config.rekde, config.bkde.epochs);
+        progress.begin("B-KDE training", Some(config.bkde.epochs as u64));
+        for e in 0..config.bkde.epochs {
+            let Some(rec) = trainer.step(e)? else {
+                failure = Some(format!(
+                    "non-finite loss in B-KDE epoch {}; kept the last good model (try a smaller bkde.lr)",
+                    e + 1
+                ));
+                break;
+            };
+            let epoch = e + 1;
+            let due = schedule.due(epoch, rec.train_state_mse);
+            if due {
+                let (mut host, solved) = trainer.recompute(&mut timings)?;
+                let mut event = solved.event;
+                event.epoch = pre_epochs + epoch;
+                let k = solved.koopman;
+                let state_after = event.state_mse_after;
+                rekdes.push(event);
+                if k.diagnostics.spectral_radius > config.guards.max_spectral_radius
+                    || !state_after.is_finite()
+                {
+                    failure = Some(format!(
+                        "A_KDE recomputed after B-KDE epoch {epoch} is diverging (spectral radius {:.4}, state MSE {state_after:.3e}); kept the last good model",
+                        k.diagnostics.spectral_radius
+                    ));
+                    trainer.record(rec, true);
+                    break;
+                }
+                trainer.freeze(&k.a)?;
+                let better = kept.as_ref().is_none_or(|kp| state_after < kp.state_mse);
+                if !config.rekde.keep_best || better {
+                    host.a = k.a;
+                    kept = Some(Kept {
+                        network: trainer.network().clone(),
+                        host,
+                        state_mse: state_after,
+                        epoch: pre_epochs + epoch,
+                    });
+                }
+            }
+            let rec = trainer.record(rec, due);
+            progress.advance(epoch as u64);
+            progress.message(&format!(
+                "loss {:.3e}, state MSE {:.3e}",
+                rec.loss, rec.train_state_mse
+            ));
+        }
+        progress.finish();
+    }
+    timings.bkde_s = t.elapsed().as_secs_f64();
+
+    // Evaluation of every method on the same validation trajectories.
+    let t = Instant::now();
+    progress.begin("evaluation rollouts", None);
+    // Training errors are the ones the swap and the recomputes measured; only a run
+    // stopped before the swap has to measure the pretrained model's.
+    let pretrain_mse = match &swap {
+        Some(s) => s.state_mse_before,
+        None => one_step_errors(&pretrained, &pretrained.a, &pairs.x, &pairs.fx)?.1,
+    };
+    let mut methods = vec![evaluate(
+        MethodKind::Pretrain,
+        &pretrained,
+        &pretrained.a,
+        pretrain_mse,
+        &validation,
+    )?];
+    if let (Some(a), Some(s)) = (&kde_a, &swap) {
+        methods.push(evaluate(
+            MethodKind::Kde,
+            &pretrained,
+            a,
+            s.state_mse_after,
+            &validation,
+        )?);
+    }
+    let bkde_epoch = kept.as_ref().map(|k| k.epoch);
+    if let Some(k) = kept.as_ref().filter(|_| !rekdes.is_empty()) {
+        methods.push(evaluate(
+            MethodKind::Bkde,
+            &k.host,
+            &k.host.a,
+            k.state_mse,
+            &validation,
+        )?);
+    }
+    progress.finish();
+    timings.evaluate_s = t.elapsed().as_secs_f64();
+
+    // The EDMD-RBF baseline on the same pairs, solved the same way.
+    let mut edmd = None;
+    if config.edmd.rbf > 0 {
+        let t = Instant::now();
+        progress.begin("EDMD-RBF baseline", None);
+        let rbf = RbfSpec {
+            count: config.edmd.rbf,
+            centres: None,
+            width: RbfWidth::Spacing(config.edmd.width_factor),
+        }
+        .build(setup.sys.as_ref())?;
+        let data = FitData::Pairs {
+            x: &pairs.x,
+            fx: &pairs.fx,
+        };
+        let fit = pipeline::fit(
+            compute,
+            &setup,
+            &rbf,
+            data,
+            config.kde_options(),
+            &Silent,
+            &mut timings,
+        )?;
+        let k = fit.koopman;
+        methods.push(evaluate(
+            MethodKind::Edmd,
+            &rbf,
+            &k.a,
+            k.diagnostics.train.state_mse,
+            &validation,
+        )?);
+        edmd = Some(k.diagnostics);
+        progress.finish();
+        timings.edmd_s = t.elapsed().as_secs_f64();
+    }
+
+    let last_network = trainer.network().clone();
+    let history = trainer.into_history();
+    timings.pretrain_epoch_mean_s = mean_seconds(&history, Phase::Pretrain);
+    timings.bkde_epoch_mean_s = mean_seconds(&history, Phase::Bkde);
+    let (network, model) = match kept {
+        Some(k) => (k.network, k.host),
+        None => (last_network, pretrained.clone()),
+    };
+    Ok(BkdeRun {
+        config: config.clone(),
+        compute_device: compute.name(),
+        train_device,
+        state_names: setup.state_names(),
+        system_params: setup.sys.params(),
+        substeps: setup.integrator.substeps(),
+        n_samples: pairs.len(d),
+        raw_count: pairs.raw_count,
+        samples: pairs.x,
+        history,
+        swap,
+        rekdes,
+        rcond_sweep,
+        swap_singular_values,
+        bkde_epoch,
+        methods,
+        edmd,
+        validation,
+        timings,
+        network,
+        model,
+        failure,
+    })
+}

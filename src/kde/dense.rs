@@ -1,0 +1,219 @@
+//! Dense factorisations behind the KDE solve, through faer, always sequential
+//! (`Par::Seq`): the result of a call depends on its input only, never on the thread count,
+//! which the bit-for-bit reproducibility of the streamed QR relies on. Parallelism comes
+//! from the callers (independent blocks of rows).
+//!
+//! Every function checks that its input is finite first and reports a decomposition that
+//! does not converge as an error (faer's iterations are bounded), so a NaN can neither hang
+//! a solve nor come out of it.
+
+use faer::diag::Diag;
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::qr::no_pivoting::factor as qr;
+use faer::linalg::{evd, svd};
+use faer::{Mat, MatRef, Par};
+use nalgebra::DMatrix;
+
+use crate::error::{ensure_finite, Error, Result};
+
+/// A faer copy of a nalgebra matrix (both are column-major).
+pub(crate) fn to_faer(a: &DMatrix<f64>) -> Mat<f64> {
+    Mat::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)])
+}
+
+/// A nalgebra copy of a faer matrix.
+pub(crate) fn to_nalgebra(a: MatRef<'_, f64>) -> DMatrix<f64> {
+    DMatrix::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)])
+}
+
+/// The upper-trapezoidal factor `R` (`min(rows, cols) x cols`) of a Householder QR of
+/// `a`, the Householder vectors discarded. `R` is unique up to the signs of its rows.
+pub(crate) fn r_factor(mut a: Mat<f64>) -> Mat<f64> {
+    let (rows, cols) = (a.nrows(), a.ncols());
+    let size = rows.min(cols);
+    if size == 0 {
+        return Mat::zeros(0, cols);
+    }
+    let block = qr::recommended_block_size::<f64>(rows, cols);
+    let mut h = Mat::<f64>::zeros(block, size);
+    let mut mem = MemBuffer::new(qr::qr_in_place_scratch::<f64>(
+        rows,
+        cols,
+        block,
+        Par::Seq,
+        Default::default(),
+    ));
+    qr::qr_in_place(
+        a.as_mut(),
+        h.as_mut(),
+        Par::Seq,
+        MemStack::new(&mut mem),
+        Default::default(),
+    );
+    Mat::from_fn(size, cols, |i, j| if j >= i { a[(i, j)] } else { 0.0 })
+}
+
+/// A thin singular value decomposition `a = U diag(s) Vᵀ`, `s` non-increasing.
+pub(crate) struct Svd {
+    pub u: DMatrix<f64>,
+    pub s: Vec<f64>,
+    pub v: DMatrix<f64>,
+}
+
+/// The thin SVD of `a`.
+pub(crate) fn svd(a: &DMatrix<f64>, what: &str) -> Result<Svd> {
+    ensure_finite(a.as_slice(), || format!("{what} (SVD input)"))?;
+    let (rows, cols) = a.shape();
+    let size = rows.min(cols);
+    let fa = to_faer(a);
+    let mut s = Diag::<f64>::zeros(size);
+    let mut u = Mat::<f64>::zeros(rows, size);
+    let mut v = Mat::<f64>::zeros(cols, size);
+    let mut mem = MemBuffer::new(svd::svd_scratch::<f64>(
+        rows,
+        cols,
+        svd::ComputeSvdVectors::Thin,
+        svd::ComputeSvdVectors::Thin,
+        Par::Seq,
+        Default::default(),
+    ));
+    svd::svd(
+        fa.as_ref(),
+        s.as_mut(),
+        Some(u.as_mut()),
+        Some(v.as_mut()),
+        Par::Seq,
+        MemStack::new(&mut mem),
+        Default::default(),
+    )
+    .map_err(|_| Error::LinearAlgebra(format!("the SVD of {what} did not converge")))?;
+    Ok(Svd {
+        u: to_nalgebra(u.as_ref()),
+        s: s.column_vector().iter().copied().collect(),
+        v: to_nalgebra(v.as_ref()),
+    })
+}
+
+/// Eigenvalues (non-decreasing) and orthonormal eigenvectors of the symmetric `a` (its
+/// lower triangle is read).
+pub(crate) fn symmetric_eigen(a: &DMatrix<f64>, what: &str) -> Result<(Vec<f64>, DMatrix<f64>)> {
+    ensure_finite(a.as_slice(), || {
+        format!("{what} (eigendecomposition input)")
+    })?;
+    let n = a.nrows();
+    let fa = to_faer(a);
+    let mut s = Diag::<f64>::zeros(n);
+    let mut u = Mat::<f64>::zeros(n, n);
+    let mut mem = MemBuffer::new(evd::self_adjoint_evd_scratch::<f64>(
+        n,
+        evd::ComputeEigenvectors::Yes,
+        Par::Seq,
+        Default::default(),
+    ));
+    evd::self_adjoint_evd(
+        fa.as_ref(),
+        s.as_mut(),
+        Some(u.as_mut()),
+        Par::Seq,
+        MemStack::new(&mut mem),
+        Default::default(),
+    )
+    .map_err(|_| {
+        Error::LinearAlgebra(format!(
+            "the symmetric eigendecomposition of {what} did not converge"
+        ))
+    })?;
+    Ok((
+        s.column_vector().iter().copied().collect(),
+        to_nalgebra(u.as_ref()),
+    ))
+}
+
+/// Eigenvalues of a square matrix as `[re, im]`, largest modulus first.
+pub fn eigenvalues(a: &DMatrix<f64>) -> Result<Vec<[f64; 2]>> {
+    if !a.is_square() {
+        return Err(Error::Dimension(format!(
+            "eigenvalues of a {:?} matrix",
+            a.shape()
+        )));
+    }
+    ensure_finite(a.as_slice(), || "the Koopman matrix A".into())?;
+    let n = a.nrows();
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let fa = to_faer(a);
+    let mut re = Diag::<f64>::zeros(n);
+    let mut im = Diag::<f64>::zeros(n);
+    let mut mem = MemBuffer::new(evd::evd_scratch::<f64>(
+        n,
+        evd::ComputeEigenvectors::No,
+        evd::ComputeEigenvectors::No,
+        Par::Seq,
+        Default::default(),
+    ));
+    evd::evd_real(
+        fa.as_ref(),
+        re.as_mut(),
+        im.as_mut(),
+        None,
+        None,
+        Par::Seq,
+        MemStack::new(&mut mem),
+        Default::default(),
+    )
+    .map_err(|_| Error::LinearAlgebra("the eigenvalues of A did not converge".into()))?;
+    let mut ev: Vec<[f64; 2]> = re
+        .column_vector()
+        .iter()
+        .zip(im.column_vector().iter())
+        .map(|(&r, &i)| [r, i])
+        .collect();
+    ev.sort_by(|x, y| y[0].hypot(y[1]).total_cmp(&x[0].hypot(x[1])));
+    Ok(ev)
+}
+
+/// Largest `|λ(A)|` (0 for an empty matrix).
+pub fn spectral_radius(a: &DMatrix<f64>) -> Result<f64> {
+    Ok(eigenvalues(a)?.first().map_or(0.0, |e| e[0].hypot(e[1])))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn r_factor_reproduces_the_gram_matrix() {
+        let a = Mat::from_fn(7, 3, |i, j| {
+            ((i * 3 + j) as f64).sin() + if i == j { 2.0 } else { 0.0 }
+        });
+        let r = r_factor(a.clone());
+        assert_eq!((r.nrows(), r.ncols()), (3, 3));
+        let (an, rn) = (to_nalgebra(a.as_ref()), to_nalgebra(r.as_ref()));
+        let diff = an.transpose() * &an - rn.transpose() * &rn;
+        assert!(diff.amax() < 1e-13, "{diff}");
+        assert_eq!(rn[(1, 0)], 0.0);
+    }
+
+    #[test]
+    fn decompositions_refuse_non_finite_input() {
+        let mut a = DMatrix::<f64>::identity(3, 3);
+        a[(1, 2)] = f64::NAN;
+        assert!(matches!(svd(&a, "T"), Err(Error::NonFinite { .. })));
+        assert!(matches!(eigenvalues(&a), Err(Error::NonFinite { .. })));
+        assert!(matches!(
+            symmetric_eigen(&a, "R"),
+            Err(Error::NonFinite { .. })
+        ));
+    }
+
+    #[test]
+    fn eigenvalues_of_a_rotation_have_unit_modulus() {
+        let (c, s) = (0.6f64, 0.8f64);
+        let a = DMatrix::from_row_slice(3, 3, &[c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 0.5]);
+        let ev = eigenvalues(&a).unwrap();
+        assert!((ev[0][0].hypot(ev[0][1]) - 1.0).abs() < 1e-14);
+        assert!((ev[2][0] - 0.5).abs() < 1e-14);
+        assert!((spectral_radius(&a).unwrap() - 1.0).abs() < 1e-14);
+    }
+}

@@ -1,0 +1,472 @@
+//! The least-squares problem of KDE in factored form, and the streamed QR that builds it.
+//!
+//! KDE fits `A` to the QMC pairs: `min_A (1/N) Σ_n |A z(x_n) − z(F(x_n))|²`. With the
+//! lifted rows `Z` (`N x m`, row `n` = `z(x_n)ᵀ`) and `Z'` (row `n` = `z(F(x_n))ᵀ`), the
+//! whole problem is captured by the upper-triangular factor of the weighted rows
+//!
+//! ```text
+//! [Z | Z'] / √N = Q_F F,        F = [ T  C ]      (2m x 2m, T and S upper triangular)
+//!                                   [ 0  S ]
+//! ```
+//!
+//! From `F` alone: `Aᵀ = T⁺ C` (the least-squares solution, [`super::solve`]); the Gram
+//! matrices `R = TᵀT`, `Q = CᵀT` of the normal equations; and the exact one-step error of
+//! *any* `A`, column by column, without cancellation:
+//!
+//! ```text
+//! (1/N) Σ_n (A z_n − z'_n)_j² = |T a_j − c_j|² + |s_j|²      (a_j = row j of A)
+//! ```
+//!
+//! The factor is built without forming `ZᵀZ` (whose condition number is cond(Z)², 1e14–1e30
+//! here): blocks of rows are factored by Householder QR and the block factors are merged
+//! pairwise (stacked and factored again, TSQR) in a fixed binary tree over the global block
+//! index, so memory stays `O(m² log N + block · m)` and the result depends only on the rows
+//! and the block size, never on the thread count or on how the rows were streamed in.
+
+use faer::Mat;
+use nalgebra::{DMatrix, DMatrixView};
+use rayon::prelude::*;
+
+use super::dense::{r_factor, to_nalgebra};
+use super::Gram;
+use crate::error::{ensure_finite, Error, Result};
+
+/// Rows per leaf block of the streamed QR unless told otherwise.
+pub const DEFAULT_BLOCK: usize = 4096;
+
+/// The triangular factor `F` of `[Z | Z'] / √N` (module docs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Factor {
+    /// `2m x 2m`, upper triangular.
+    f: DMatrix<f64>,
+    /// Observables `m`.
+    m: usize,
+    /// State dimension `d` (the first `d` observables are the state).
+    d: usize,
+    /// Samples `N`.
+    n: usize,
+    /// How the rows were reduced ([`Factor::reduction`]).
+    reduction: &'static str,
+}
+
+/// How [`QrReducer`] reduces: Householder QR of the f64 rows.
+pub const REDUCED_BY_QR: &str = "householder qr of the f64 rows";
+/// How [`Factor::from_gram`] reduces: Cholesky of Gram sums.
+pub const REDUCED_BY_GRAM: &str = "cholesky of the augmented gram sums";
+
+/// The one-step training errors of a Koopman matrix, from the factor.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct OneStep {
+    /// Eq. 15: the mean over samples and all `m` rows of the squared error.
+    pub loss: f64,
+    /// The same over the `d` state rows only (the re-encoded rollout's one-step error).
+    pub state_mse: f64,
+}
+
+impl Factor {
+    /// A factor from its matrix (`2m x 2m`; the strictly lower triangle must be zero).
+    pub fn from_matrix(f: DMatrix<f64>, m: usize, d: usize, n: usize) -> Result<Self> {
+        if f.shape() != (2 * m, 2 * m) || m == 0 || d == 0 || d > m {
+            return Err(Error::Dimension(format!(
+                "a least-squares factor of {m} observables ({d} states) is {0}x{0}, got {1:?}",
+                2 * m,
+                f.shape()
+            )));
+        }
+        if n == 0 {
+            return Err(Error::EmptySampleSet(
+                "a least-squares factor of zero samples".into(),
+            ));
+        }
+        ensure_finite(f.as_slice(), || "the least-squares factor".into())?;
+        if (0..2 * m).any(|j| (j + 1..2 * m).any(|i| f[(i, j)] != 0.0)) {
+            return Err(Error::LinearAlgebra(
+                "a least-squares factor must be upper triangular".into(),
+            ));
+        }
+        Ok(Self {
+            f,
+            m,
+            d,
+            n,
+            reduction: "given",
+        })
+    }
+
+    /// The same factor, labelled with how it was reduced.
+    pub fn with_reduction(mut self, reduction: &'static str) -> Self {
+        self.reduction = reduction;
+        self
+    }
+
+    /// How the rows were reduced into this factor (reported with every solve).
+    pub fn reduction(&self) -> &'static str {
+        self.reduction
+    }
+
+    /// The factor of an augmented Gram matrix `G = [Z | Z']ᵀ[Z | Z'] / N` (`2m x 2m`, the
+    /// means), by a Cholesky factorisation `G = FᵀF` that gives a zero row for every pivot
+    /// below `4 (2m) ε max_i G_ii` (a column dependent on the previous ones, to the
+    /// precision of `G`). This is how statistics reduced as sums (a GPU) reach the same
+    /// solver; its accuracy is that of `G`, i.e. of the normal equations.
+    pub fn from_gram(g: &DMatrix<f64>, m: usize, d: usize, n: usize) -> Result<Self> {
+        let w = 2 * m;
+        if g.shape() != (w, w) {
+            return Err(Error::Dimension(format!(
+                "an augmented Gram matrix of {m} observables is {w}x{w}, got {:?}",
+                g.shape()
+            )));
+        }
+        ensure_finite(g.as_slice(), || "the augmented Gram matrix".into())?;
+        let scale = (0..w).map(|i| g[(i, i)]).fold(0.0f64, f64::max);
+        let tol = 4.0 * w as f64 * f64::EPSILON * scale;
+        let mut f = DMatrix::<f64>::zeros(w, w);
+        for k in 0..w {
+            let pivot = g[(k, k)] - (0..k).map(|i| f[(i, k)] * f[(i, k)]).sum::<f64>();
+            if pivot <= tol {
+                continue;
+            }
+            let r = pivot.sqrt();
+            f[(k, k)] = r;
+            for j in k + 1..w {
+                let dot: f64 = (0..k).map(|i| f[(i, k)] * f[(i, j)]).sum();
+                f[(k, j)] = (0.5 * (g[(k, j)] + g[(j, k)]) - dot) / r;
+            }
+        }
+        Ok(Self::from_matrix(f, m, d, n)?.with_reduction(REDUCED_BY_GRAM))
+    }
+
+    /// Number of observables `m`.
+    pub fn dim(&self) -> usize {
+        self.m
+    }
+    /// State dimension `d`.
+    pub fn state_dim(&self) -> usize {
+        self.d
+    }
+    /// Number of samples `N`.
+    pub fn n_samples(&self) -> usize {
+        self.n
+    }
+    /// The whole `2m x 2m` factor `F`.
+    pub fn matrix(&self) -> &DMatrix<f64> {
+        &self.f
+    }
+    /// `T`: `Z / √N = Q_Z T`.
+    pub fn t(&self) -> DMatrixView<'_, f64> {
+        self.f.view((0, 0), (self.m, self.m))
+    }
+    /// `C = Q_Zᵀ Z' / √N`.
+    pub fn c(&self) -> DMatrixView<'_, f64> {
+        self.f.view((0, self.m), (self.m, self.m))
+    }
+    /// `S`: the part of `Z' / √N` outside the column space of `Z`.
+    pub fn s(&self) -> DMatrixView<'_, f64> {
+        self.f.view((self.m, self.m), (self.m, self.m))
+    }
+
+    /// The Gram matrices of the same rows: `R = ZᵀZ/N = TᵀT`, `Q = Z'ᵀZ/N = CᵀT`
+    /// (what the normal equations `A = Q R⁺` work with).
+    pub fn gram(&self) -> Result<Gram> {
+        let t = self.t();
+        let r = t.transpose() * t;
+        let q = self.c().transpose() * t;
+        Gram::from_means(r, q, self.n)
+    }
+
+    /// The mean squared one-step error of `A` per target observable `j`:
+    /// `(1/N) Σ_n ((A z_n)_j − z'_{n,j})² = |T a_j − c_j|² + |s_j|²`.
+    pub fn residuals(&self, a: &DMatrix<f64>) -> Result<Vec<f64>> {
+        let m = self.m;
+        if a.shape() != (m, m) {
+            return Err(Error::Dimension(format!(
+                "A is {:?}, the factor has {m} observables",
+                a.shape()
+            )));
+        }
+        let fit = self.t() * a.transpose() - self.c();
+        let s = self.s();
+        Ok((0..m)
+            .map(|j| fit.column(j).norm_squared() + s.column(j).norm_squared())
+            .collect())
+    }
+
+    /// Eq. 15 and the state-row MSE of `A` on the training pairs.
+    pub fn one_step(&self, a: &DMatrix<f64>) -> Result<OneStep> {
+        let r = self.residuals(a)?;
+        Ok(OneStep {
+            loss: r.iter().sum::<f64>() / self.m as f64,
+            state_mse: r[..self.d].iter().sum::<f64>() / self.d as f64,
+        })
+    }
+}
+
+/// The streamed QR: feed lifted rows in any chunks with [`QrReducer::push`], get the
+/// [`Factor`] with [`QrReducer::finish`] (module docs for the tree).
+#[derive(Debug)]
+pub struct QrReducer {
+    m: usize,
+    d: usize,
+    block: usize,
+    /// Rows of the incomplete next leaf, row-major `[z | z']` (`2m` values each).
+    pending: Vec<f64>,
+    /// `levels[j]`: the factor of 2^j consecutive leaves waiting for its right neighbour.
+    levels: Vec<Option<Mat<f64>>>,
+    /// Complete leaves pushed so far.
+    leaves: u64,
+    rows: u64,
+}
+
+impl QrReducer {
+    /// A reducer of rows of `m` observables whose first `d` are the state, factoring leaf
+    /// blocks of `block` rows.
+    pub fn new(m: usize, d: usize, block: usize) -> Result<Self> {
+        if m == 0 || d == 0 || d > m {
+            return Err(Error::Dimension(format!(
+                "{m} observables of which {d} are the state"
+            )));
+        }
+        if block == 0 {
+            return Err(Error::invalid("QR block size", block, "at least 1 row"));
+        }
+        Ok(Self {
+            m,
+            d,
+            block,
+            pending: Vec::new(),
+            levels: Vec::new(),
+            leaves: 0,
+            rows: 0,
+        })
+    }
+
+    /// Rows pushed so far.
+    pub fn rows(&self) -> u64 {
+        self.rows
+    }
+
+    /// Adds lifted rows: `z`, `zf` row-major, `m` values per sample, all finite.
+    pub fn push(&mut self, z: &[f64], zf: &[f64]) -> Result<()> {
+        let m = self.m;
+        if z.len() != zf.len() || !z.len().is_multiple_of(m) {
+            return Err(Error::Dimension(format!(
+                "{} and {} lifted values do not form equal rows of {m}",
+                z.len(),
+                zf.len()
+            )));
+        }
+        ensure_finite(z, || "lifted states".into())?;
+        ensure_finite(zf, || "lifted successor states".into())?;
+        let rows = z.len() / m;
+        self.rows += rows as u64;
+        let mut at = 0;
+        // Complete the pending leaf first.
+        if !self.pending.is_empty() {
+            let have = self.pending.len() / (2 * m);
+            let take = (self.block - have).min(rows);
+            for i in 0..take {
+                self.pending.extend_from_slice(&z[i * m..(i + 1) * m]);
+                self.pending.extend_from_slice(&zf[i * m..(i + 1) * m]);
+            }
+            at = take;
+            if have + take == self.block {
+                let leaf = self.pending_factor();
+                self.pending.clear();
+                self.push_node(leaf, 0);
+            }
+        }
+        // Whole leaves straight from the input, aligned subtrees in parallel.
+        let full = ((rows - at) / self.block) as u64;
+        if full > 0 {
+            let blocks = dyadic_blocks(self.leaves, full);
+            let first = self.leaves;
+            let nodes: Vec<Mat<f64>> = blocks
+                .par_iter()
+                .map(|&(start, len)| {
+                    let row0 = at + ((start - first) as usize) * self.block;
+                    self.subtree(z, zf, row0, len)
+                })
+                .collect();
+            for ((_, len), node) in blocks.iter().zip(nodes) {
+                self.push_node(node, len.trailing_zeros() as usize);
+            }
+            at += full as usize * self.block;
+        }
+        for i in at..rows {
+            self.pending.extend_from_slice(&z[i * m..(i + 1) * m]);
+            self.pending.extend_from_slice(&zf[i * m..(i + 1) * m]);
+        }
+        Ok(())
+    }
+
+    /// The factor of every row pushed (an error if there were none).
+    pub fn finish(mut self) -> Result<Factor> {
+        if self.rows == 0 {
+            return Err(Error::EmptySampleSet(
+                "no sample pairs for the least-squares factor".into(),
+            ));
+        }
+        if !self.pending.is_empty() {
+            let leaf = self.pending_factor();
+            self.pending.clear();
+            self.push_node(leaf, 0);
+        }
+        // Higher levels hold earlier rows: fold them on top, lowest level first.
+        let mut acc: Option<Mat<f64>> = None;
+        for node in self.levels.into_iter().flatten() {
+            acc = Some(match acc {
+                None => node,
+                Some(later) => merge(&node, &later),
+            });
+        }
+        let top = acc.ok_or_else(|| Error::EmptySampleSet("no rows".into()))?;
+        let w = 2 * self.m;
+        let scale = 1.0 / (self.rows as f64).sqrt();
+        let top = to_nalgebra(top.as_ref());
+        let mut f = DMatrix::<f64>::zeros(w, w);
+        f.view_mut((0, 0), (top.nrows(), w))
+            .copy_from(&(top * scale));
+        Ok(Factor::from_matrix(f, self.m, self.d, self.rows as usize)?
+            .with_reduction(REDUCED_BY_QR))
+    }
+
+    fn pending_factor(&self) -> Mat<f64> {
+        let w = 2 * self.m;
+        let rows = self.pending.len() / w;
+        r_factor(Mat::from_fn(rows, w, |i, j| self.pending[i * w + j]))
+    }
+
+    /// The factor of `leaves` (a power of two) whole leaves from row `row0` of the input.
+    fn subtree(&self, z: &[f64], zf: &[f64], row0: usize, leaves: u64) -> Mat<f64> {
+        if leaves == 1 {
+            let (m, b) = (self.m, self.block);
+            let (zb, zfb) = (&z[row0 * m..(row0 + b) * m], &zf[row0 * m..(row0 + b) * m]);
+            return r_factor(Mat::from_fn(b, 2 * m, |i, j| {
+                if j < m {
+                    zb[i * m + j]
+                } else {
+                    zfb[i * m + j - m]
+                }
+            }));
+        }
+        let half = leaves / 2;
+        let rows_half = half as usize * self.block;
+        let (a, b) = rayon::join(
+            || self.subtree(z, zf, row0, half),
+            || self.subtree(z, zf, row0 + rows_half, half),
+        );
+        merge(&a, &b)
+    }
+
+    /// Adds the factor of 2^`level` leaves that start at leaf `self.leaves` (aligned), carrying
+    /// merges upward like a binary counter.
+    fn push_node(&mut self, mut node: Mat<f64>, level: usize) {
+        debug_assert!(self.leaves.is_multiple_of(1 << level));
+        self.leaves += 1 << level;
+        let mut j = level;
+        loop {
+            if self.levels.len() <= j {
+                self.levels.resize_with(j + 1, || None);
+            }
+            match self.levels[j].take() {
+                Some(earlier) => {
+                    node = merge(&earlier, &node);
+                    j += 1;
+                }
+                None => {
+                    self.levels[j] = Some(node);
+                    return;
+                }
+            }
+        }
+    }
+}
+
+/// The factor of `top` stacked on `bottom` (both upper trapezoidal, same columns).
+fn merge(top: &Mat<f64>, bottom: &Mat<f64>) -> Mat<f64> {
+    let (k1, w) = (top.nrows(), top.ncols());
+    r_factor(Mat::from_fn(k1 + bottom.nrows(), w, |i, j| {
+        if i < k1 {
+            top[(i, j)]
+        } else {
+            bottom[(i - k1, j)]
+        }
+    }))
+}
+
+/// `[start, start + count)` cut into maximal aligned power-of-two blocks, in order:
+/// `(first leaf, leaves)` with `first leaf` a multiple of `leaves`.
+fn dyadic_blocks(start: u64, count: u64) -> Vec<(u64, u64)> {
+    let end = start + count;
+    let mut out = Vec::new();
+    let mut pos = start;
+    while pos < end {
+        let mut size = if pos == 0 {
+            1u64 << (63 - (end - pos).leading_zeros())
+        } else {
+            1u64 << pos.trailing_zeros()
+        };
+        while size > end - pos {
+            size >>= 1;
+        }
+        out.push((pos, size));
+        pos += size;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dyadic_blocks_are_aligned_and_cover_the_range() {
+        for start in 0..40u64 {
+            for count in 1..40u64 {
+                let blocks = dyadic_blocks(start, count);
+                let mut pos = start;
+                for &(s, len) in &blocks {
+                    assert_eq!(s, pos);
+                    assert!(
+                        len.is_power_of_two() && s % len == 0,
+                        "{start} {count}: {blocks:?}"
+                    );
+                    pos += len;
+                }
+                assert_eq!(pos, start + count);
+            }
+        }
+        assert_eq!(dyadic_blocks(0, 6), vec![(0, 4), (4, 2)]);
+        assert_eq!(dyadic_blocks(3, 6), vec![(3, 1), (4, 4), (8, 1)]);
+    }
+
+    #[test]
+    fn a_cholesky_factor_of_the_gram_equals_the_qr_factor_up_to_row_signs() {
+        let (m, n) = (3, 50);
+        let z: Vec<f64> = (0..n * m)
+            .map(|k| ((k * 7 % 13) as f64 * 0.3).cos())
+            .collect();
+        let zf: Vec<f64> = (0..n * m)
+            .map(|k| ((k * 5 % 11) as f64 * 0.2).sin())
+            .collect();
+        let mut red = QrReducer::new(m, 1, 16).unwrap();
+        red.push(&z, &zf).unwrap();
+        let qr = red.finish().unwrap();
+        let rows = DMatrix::from_fn(n, 2 * m, |i, j| {
+            if j < m {
+                z[i * m + j]
+            } else {
+                zf[i * m + j - m]
+            }
+        });
+        let g = rows.transpose() * &rows / n as f64;
+        let ch = Factor::from_gram(&g, m, 1, n).unwrap();
+        for i in 0..2 * m {
+            let sign = qr.matrix()[(i, i)].signum();
+            for j in 0..2 * m {
+                let d = (sign * qr.matrix()[(i, j)] - ch.matrix()[(i, j)]).abs();
+                assert!(d < 1e-12, "({i},{j}): {d}");
+            }
+        }
+    }
+}

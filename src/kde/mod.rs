@@ -1,0 +1,337 @@
+//! Koopman Direct Encoding with Quasi-Monte Carlo inner products (paper Eqs. 13–14), and
+//! the least-squares solve behind every Koopman matrix bkde fits.
+//!
+//! With `N` pairs `(x_n, F(x_n))` and the lifting `z`, KDE's matrix is the least-squares
+//! fit `A = argmin (1/N) Σ_n |A z(x_n) − z(F(x_n))|²`. The paper writes it through the
+//! QMC inner products
+//!
+//! ```text
+//! R = (1/N) Σ_n z(x_n) z(x_n)ᵀ,     Q = (1/N) Σ_n z(F(x_n)) z(x_n)ᵀ,     A = Q R⁺
+//! ```
+//!
+//! (the box volume of Eqs. 13–14 multiplies `R` and `Q` alike and cancels). These are the
+//! normal equations of the fit: `R = ZᵀZ/N` has the condition number of the lifted data
+//! `Z` *squared* (cond(Z) ~1e6–1e15 here, so cond(R) ~1e12–1e30, beyond f64). Two solvers
+//! ([`Solver`]) work from the same [`Factor`] of the rows:
+//!
+//! - [`Solver::Qr`] (default): `Aᵀ = T⁺ C` from a Householder QR of the rows and an SVD of
+//!   the triangular `T`, with singular values `σ <= rcond · σ_max` dropped (default
+//!   `rcond = max(N, m) ε`, as LAPACK's `gelsd`). Only cond(Z) enters, never its square.
+//! - [`Solver::Gram`]: the paper's `A = Q R⁺`, `R⁺` from the symmetric eigendecomposition of
+//!   `R` with eigenvalues `λ <= rcond · λ_max` dropped (default `rcond = 1e-12`).
+//!
+//! Every solve reports what it saw ([`Diagnostics`]): the singular values of `Z`, the cut,
+//! the rank kept, cond(Z), the spectral radius of `A`, and the exact one-step training
+//! error of `A` from the factor.
+
+mod dense;
+mod factor;
+
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
+
+pub use dense::{eigenvalues, spectral_radius};
+pub use factor::{Factor, OneStep, QrReducer, DEFAULT_BLOCK, REDUCED_BY_GRAM, REDUCED_BY_QR};
+
+use crate::error::{ensure_finite, Error, Result};
+
+/// Eigenvalues of `A` reported in the diagnostics (largest modulus first).
+const LEADING_EIGENVALUES: usize = 10;
+
+/// Default relative eigenvalue cut-off of the Gram solver.
+pub const DEFAULT_GRAM_RCOND: f64 = 1e-12;
+
+/// How `A` is solved from the pairs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Solver {
+    /// Least squares on the rows: QR of `[Z | Z']`, SVD of `T` (conditioning cond(Z)).
+    #[default]
+    Qr,
+    /// The paper's normal equations `A = Q R⁺` (conditioning cond(Z)²).
+    Gram,
+}
+
+impl Solver {
+    /// Name in reports.
+    pub fn key(self) -> &'static str {
+        match self {
+            Self::Qr => "qr",
+            Self::Gram => "gram",
+        }
+    }
+}
+
+impl std::fmt::Display for Solver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.key())
+    }
+}
+
+/// QMC Gram matrices `R` and `Q` (means over the samples), with the sample count.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gram {
+    pub r: DMatrix<f64>,
+    pub q: DMatrix<f64>,
+    pub n: usize,
+}
+
+impl Gram {
+    /// Builds a Gram pair from *sums* over `n` samples (divides by `n`).
+    pub fn from_sums(r_sum: DMatrix<f64>, q_sum: DMatrix<f64>, n: usize) -> Result<Self> {
+        if n == 0 {
+            return Err(Error::EmptySampleSet(
+                "Gram matrices of zero samples".into(),
+            ));
+        }
+        let inv = 1.0 / n as f64;
+        Self::from_means(r_sum * inv, q_sum * inv, n)
+    }
+
+    /// A Gram pair from the means themselves.
+    pub fn from_means(r: DMatrix<f64>, q: DMatrix<f64>, n: usize) -> Result<Self> {
+        if n == 0 {
+            return Err(Error::EmptySampleSet(
+                "Gram matrices of zero samples".into(),
+            ));
+        }
+        if !r.is_square() || q.shape() != r.shape() {
+            return Err(Error::Dimension(format!(
+                "R is {:?} but Q is {:?}",
+                r.shape(),
+                q.shape()
+            )));
+        }
+        ensure_finite(r.as_slice(), || {
+            "Gram matrix R (non-finite observables?)".into()
+        })?;
+        ensure_finite(q.as_slice(), || {
+            "Gram matrix Q (non-finite observables?)".into()
+        })?;
+        Ok(Self { r, q, n })
+    }
+
+    /// Number of observables `m`.
+    pub fn dim(&self) -> usize {
+        self.r.nrows()
+    }
+}
+
+/// Settings of the KDE solve.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct KdeOptions {
+    pub solver: Solver,
+    /// Relative cut-off in `[0, 1)`: on the singular values of `Z` for [`Solver::Qr`], on
+    /// the eigenvalues of `R` for [`Solver::Gram`]; `None`: the solver's default
+    /// ([`KdeOptions::cutoff`]). 0 keeps every non-zero direction.
+    pub rcond: Option<f64>,
+}
+
+impl KdeOptions {
+    /// The default of a solver.
+    pub fn new(solver: Solver) -> Self {
+        Self {
+            solver,
+            rcond: None,
+        }
+    }
+
+    /// Checks `0 <= rcond < 1`.
+    pub fn validated(self) -> Result<Self> {
+        match self.rcond {
+            Some(r) if !(r.is_finite() && (0.0..1.0).contains(&r)) => {
+                Err(Error::invalid("rcond", r, "a number in [0, 1)"))
+            }
+            _ => Ok(self),
+        }
+    }
+
+    /// The relative cut-off for `n` samples of `m` observables: the configured one, else
+    /// `max(n, m) ε` for QR (LAPACK `gelsd`'s default) and `1e-12` for the Gram solver.
+    pub fn cutoff(&self, n: usize, m: usize) -> f64 {
+        self.rcond.unwrap_or(match self.solver {
+            Solver::Qr => n.max(m) as f64 * f64::EPSILON,
+            Solver::Gram => DEFAULT_GRAM_RCOND,
+        })
+    }
+}
+
+/// What a solve saw and produced.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Diagnostics {
+    pub solver: Solver,
+    /// How the rows were reduced ([`Factor::reduction`]).
+    pub reduction: &'static str,
+    pub n_samples: usize,
+    pub n_observables: usize,
+    /// The relative cut-off used (qr: on σ(Z); gram: on λ(R)).
+    pub rcond: f64,
+    /// Directions kept by the cut-off.
+    pub rank: usize,
+    /// Largest and smallest singular value of `Z / √N` (gram: `√λ(R)`, negative rounding
+    /// noise read as 0) and the absolute cut on them.
+    pub sigma_max: f64,
+    pub sigma_min: f64,
+    pub sigma_cut: f64,
+    /// `σ_max / σ_min` (infinite when `Z` is exactly rank deficient).
+    pub cond_z: f64,
+    /// cond(R) as the normal equations see it (qr: `cond(Z)²`; gram: `|λ|_max / |λ|_min`).
+    pub cond_r: f64,
+    /// Largest `|λ(A)|`.
+    pub spectral_radius: f64,
+    /// Eigenvalues of `A` of largest modulus, as `[re, im]`.
+    pub leading_eigenvalues: Vec<[f64; 2]>,
+    /// One-step error of `A` on the training pairs, exact from the factor.
+    pub train: OneStep,
+}
+
+/// A linear Koopman model `z_{t+1} = A z_t` and how it was solved.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Koopman {
+    pub a: DMatrix<f64>,
+    pub diagnostics: Diagnostics,
+    /// All singular values of `Z / √N`, non-increasing.
+    pub singular_values: Vec<f64>,
+}
+
+/// A factor decomposed once for one solver, to be solved at any cut-off (the swap's sweep
+/// solves the same problem at several).
+pub struct Decomposition<'a> {
+    factor: &'a Factor,
+    solver: Solver,
+    inner: Inner,
+}
+
+enum Inner {
+    /// `T = U diag(s) Vᵀ`, and `Cᵀ U`.
+    Qr {
+        s: Vec<f64>,
+        v: DMatrix<f64>,
+        ct_u: DMatrix<f64>,
+    },
+    /// `R = V diag(λ) Vᵀ` (λ non-increasing), and `Q V`.
+    Gram {
+        lambda: Vec<f64>,
+        v: DMatrix<f64>,
+        q_v: DMatrix<f64>,
+    },
+}
+
+impl<'a> Decomposition<'a> {
+    /// Decomposes `factor` for `solver`.
+    pub fn new(factor: &'a Factor, solver: Solver) -> Result<Self> {
+        let inner = match solver {
+            Solver::Qr => {
+                let t = factor.t().into_owned();
+                let svd = dense::svd(&t, "T (the triangular factor of Z)")?;
+                let ct_u = factor.c().transpose() * &svd.u;
+                Inner::Qr {
+                    s: svd.s,
+                    v: svd.v,
+                    ct_u,
+                }
+            }
+            Solver::Gram => {
+                let g = factor.gram()?;
+                let r_sym = (&g.r + g.r.transpose()) * 0.5;
+                let (lambda, v) = dense::symmetric_eigen(&r_sym, "R")?;
+                // Non-increasing, as the singular values.
+                let order: Vec<usize> = (0..lambda.len()).rev().collect();
+                let v = v.select_columns(&order);
+                let lambda: Vec<f64> = order.iter().map(|&i| lambda[i]).collect();
+                let q_v = &g.q * &v;
+                Inner::Gram { lambda, v, q_v }
+            }
+        };
+        Ok(Self {
+            factor,
+            solver,
+            inner,
+        })
+    }
+
+    /// Singular values of `Z / √N`, non-increasing (gram: from the eigenvalues of `R`).
+    pub fn singular_values(&self) -> Vec<f64> {
+        match &self.inner {
+            Inner::Qr { s, .. } => s.clone(),
+            Inner::Gram { lambda, .. } => lambda.iter().map(|l| l.max(0.0).sqrt()).collect(),
+        }
+    }
+
+    /// `A` with relative cut-off `rcond` (`[0, 1)`).
+    pub fn solve(&self, rcond: f64) -> Result<Koopman> {
+        KdeOptions {
+            solver: self.solver,
+            rcond: Some(rcond),
+        }
+        .validated()?;
+        let m = self.factor.dim();
+        let sv = self.singular_values();
+        let sigma_max = sv.first().copied().unwrap_or(0.0);
+        let sigma_min = sv.last().copied().unwrap_or(0.0);
+        if !(sigma_max > 0.0) {
+            return Err(Error::LinearAlgebra(
+                "the lifted data Z is zero: the observables vanish on the samples".into(),
+            ));
+        }
+        let (a, rank, sigma_cut, cond_r) = match &self.inner {
+            Inner::Qr { s, v, ct_u } => {
+                let cut = rcond * s[0];
+                let k = s.iter().take_while(|&&x| x > cut && x > 0.0).count();
+                // A = Cᵀ U_k Σ_k⁻¹ V_kᵀ.
+                let mut w = ct_u.columns(0, k).into_owned();
+                for (j, &sj) in s.iter().take(k).enumerate() {
+                    w.column_mut(j).scale_mut(1.0 / sj);
+                }
+                let a = w * v.columns(0, k).transpose();
+                let cond_z = sigma_max / sigma_min;
+                (a, k, cut, cond_z * cond_z)
+            }
+            Inner::Gram { lambda, v, q_v } => {
+                let l_max = lambda[0];
+                let cut = rcond * l_max;
+                let k = lambda.iter().take_while(|&&l| l > cut).count();
+                // A = (Q V_k) diag(1/λ_k) V_kᵀ.
+                let mut w = q_v.columns(0, k).into_owned();
+                for (j, &l) in lambda.iter().take(k).enumerate() {
+                    w.column_mut(j).scale_mut(1.0 / l);
+                }
+                let a = w * v.columns(0, k).transpose();
+                let abs_max = lambda.iter().fold(0.0f64, |a, l| a.max(l.abs()));
+                let abs_min = lambda.iter().fold(f64::INFINITY, |a, l| a.min(l.abs()));
+                (a, k, cut.max(0.0).sqrt(), abs_max / abs_min)
+            }
+        };
+        ensure_finite(a.as_slice(), || "Koopman matrix A".into())?;
+        let eigenvalues = eigenvalues(&a)?;
+        let spectral_radius = eigenvalues.first().map_or(0.0, |e| e[0].hypot(e[1]));
+        let train = self.factor.one_step(&a)?;
+        debug_assert_eq!(a.shape(), (m, m));
+        Ok(Koopman {
+            diagnostics: Diagnostics {
+                solver: self.solver,
+                reduction: self.factor.reduction(),
+                n_samples: self.factor.n_samples(),
+                n_observables: m,
+                rcond,
+                rank,
+                sigma_max,
+                sigma_min,
+                sigma_cut,
+                cond_z: sigma_max / sigma_min,
+                cond_r,
+                spectral_radius,
+                leading_eigenvalues: eigenvalues.into_iter().take(LEADING_EIGENVALUES).collect(),
+                train,
+            },
+            a,
+            singular_values: sv,
+        })
+    }
+}
+
+/// `A` from the factor with the solver and cut-off of `opts`.
+pub fn solve(factor: &Factor, opts: KdeOptions) -> Result<Koopman> {
+    let opts = opts.validated()?;
+    Decomposition::new(factor, opts.solver)?.solve(opts.cutoff(factor.n_samples(), factor.dim()))
+}
