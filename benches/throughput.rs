@@ -162,5 +162,62 @@ fn qr_rbf(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, halton_6d, flow_cable3, gram_rbf, qr_rbf);
+/// The dense factorisations behind the exact solve, faer (what bkde uses, sequential) against
+/// nalgebra on the same matrices: the QR of one leaf block of rows, and the SVD of `T`.
+fn dense_factorisations(c: &mut Criterion) {
+    use bkde::kde::{Decomposition, QrReducer};
+    let mut g = c.benchmark_group("dense_factorisations");
+    g.sample_size(10);
+    for m in [102usize, 506] {
+        let rows = 4096;
+        let w = 2 * m;
+        // Smooth, full-rank rows (the values do not change the flop count).
+        let data: Vec<f64> = (0..rows * w)
+            .map(|k| ((k % 977) as f64 * 0.37).sin() + ((k / w) as f64 * 1e-3).cos())
+            .collect();
+        let (z, zf): (Vec<f64>, Vec<f64>) = {
+            let mut z = Vec::with_capacity(rows * m);
+            let mut zf = Vec::with_capacity(rows * m);
+            for r in data.chunks_exact(w) {
+                z.extend_from_slice(&r[..m]);
+                zf.extend_from_slice(&r[m..]);
+            }
+            (z, zf)
+        };
+        g.throughput(Throughput::Elements((2 * rows * w * w) as u64));
+        g.bench_function(BenchmarkId::new(format!("qr_faer/{rows}x{w}"), m), |b| {
+            b.iter(|| {
+                let mut r = QrReducer::new(m, 1, rows).unwrap();
+                r.push(&z, &zf).unwrap();
+                r.finish().unwrap()
+            })
+        });
+        let a = nalgebra::DMatrix::from_row_slice(rows, w, &data);
+        g.bench_function(
+            BenchmarkId::new(format!("qr_nalgebra/{rows}x{w}"), m),
+            |b| b.iter(|| a.clone().qr().r()),
+        );
+        let mut red = QrReducer::new(m, 1, rows).unwrap();
+        red.push(&z, &zf).unwrap();
+        let factor = red.finish().unwrap();
+        let t = factor.t().into_owned();
+        g.throughput(Throughput::Elements(1));
+        g.bench_function(BenchmarkId::new(format!("svd_faer/{m}x{m}"), m), |b| {
+            b.iter(|| Decomposition::new(&factor, Solver::Qr).unwrap())
+        });
+        g.bench_function(BenchmarkId::new(format!("svd_nalgebra/{m}x{m}"), m), |b| {
+            b.iter(|| t.clone().svd(true, true))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(
+    benches,
+    halton_6d,
+    flow_cable3,
+    gram_rbf,
+    qr_rbf,
+    dense_factorisations
+);
 criterion_main!(benches);

@@ -11,7 +11,7 @@ use crate::cpu::{self, Cpu, QrReduction};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, GramKernel, GramPrecision, GramSource, PointsKernel};
 use crate::integrate::Integrator;
-use crate::kde::{Decomposition, KdeOptions, QrReducer, Solver, DEFAULT_BLOCK};
+use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
 use crate::progress::Progress;
 use crate::qmc::Halton;
@@ -31,9 +31,9 @@ pub struct BenchConfig {
     /// RBF counts of the Gram benchmarks (columns = count + 6).
     pub rbf_counts: Vec<usize>,
     /// Largest N for reductions with more than 200 columns (their cost grows as m^2).
-    pub max_n_wide_gram: u64,
-    /// Largest N for reductions of stored rows (they hold `2 N m` f64 values).
-    pub max_n_stored: u64,
+    pub max_n_wide: u64,
+    /// Most bytes of rows lifted beforehand for the stored-rows reductions (`16 N m`).
+    pub max_stored_bytes: u64,
     /// Which solvers' reductions to measure (the Gram reduction, the streamed QR).
     pub solvers: Vec<Solver>,
 }
@@ -44,17 +44,17 @@ impl Default for BenchConfig {
             sizes: vec![1_000, 10_000, 100_000, 1_000_000],
             min_seconds: 0.5,
             rbf_counts: vec![100, 500],
-            max_n_wide_gram: 100_000,
-            max_n_stored: 1_000_000,
+            max_n_wide: 100_000,
+            max_stored_bytes: 2 << 30,
             solvers: vec![Solver::Gram, Solver::Qr],
         }
     }
 }
 
 impl BenchConfig {
-    /// Whether a reduction with `columns` runs at `n` (wide ones stop at `max_n_wide_gram`).
+    /// Whether a reduction with `columns` runs at `n` (wide ones stop at `max_n_wide`).
     fn runs_gram(&self, columns: usize, n: u64) -> bool {
-        columns <= 200 || n <= self.max_n_wide_gram
+        columns <= 200 || n <= self.max_n_wide
     }
 
     fn measures(&self, solver: Solver) -> bool {
@@ -225,7 +225,10 @@ pub fn run(
                 .sizes
                 .iter()
                 .copied()
-                .filter(|&n| config.runs_gram(rbf.dim(), n) && n <= config.max_n_stored)
+                .filter(|&n| {
+                    config.runs_gram(rbf.dim(), n)
+                        && n * 16 * rbf.dim() as u64 <= config.max_stored_bytes
+                })
                 .max()
                 .unwrap_or(0) as usize;
             let m = rbf.dim();
@@ -373,7 +376,7 @@ pub fn run(
                     qr_gflop,
                     "GFLOP/s",
                     move || {
-                        let mut r = Box::new(QrReduction::new(rbf, DEFAULT_BLOCK)?);
+                        let mut r = Box::new(QrReduction::new(rbf, default_block(m))?);
                         r.push(x, f)?;
                         r.finish().map(|_| ())
                     },
@@ -386,7 +389,7 @@ pub fn run(
                         qr_gflop,
                         "GFLOP/s",
                         move || {
-                            let mut r = QrReducer::new(m, 6, DEFAULT_BLOCK)?;
+                            let mut r = QrReducer::new(m, 6, default_block(m))?;
                             r.push(z, zf)?;
                             r.finish().map(|_| ())
                         },

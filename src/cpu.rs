@@ -2,13 +2,14 @@
 //! GPU kernels (`crate::gpu`) follow these functions step for step and are tested against
 //! them.
 
-use nalgebra::{DMatrix, DMatrixView};
+use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use crate::compute::{check_lifted, check_pairs, Compute, Reduction, SampleBlock};
 use crate::error::{Error, Result};
 use crate::integrate::Integrator;
-use crate::kde::{Factor, Gram, QrReducer, Solver, DEFAULT_BLOCK};
+use crate::kde::dense::{add_gram, mirror_lower};
+use crate::kde::{default_block, Factor, Gram, QrReducer, RowSource, Solver};
 use crate::observables::Observables;
 use crate::qmc::Halton;
 use crate::system::System;
@@ -17,8 +18,6 @@ use crate::trajectory::Trajectories;
 /// Rows lifted and reduced at a time per thread by the Gram reduction: memory stays
 /// `O(chunk · m)`, not `O(N m)`.
 const GRAM_CHUNK: usize = 1024;
-/// Bytes of lifted rows (`z` and `z'`) a [`Reduction`] holds at once.
-const REDUCE_CHUNK_BYTES: usize = 128 << 20;
 
 /// The CPU reference: f64, rayon-parallel.
 #[derive(Debug, Clone, Copy, Default)]
@@ -55,7 +54,7 @@ impl Compute for Cpu {
         obs: &'a dyn Observables,
         _solver: Solver,
     ) -> Result<Box<dyn Reduction + 'a>> {
-        Ok(Box::new(QrReduction::new(obs, DEFAULT_BLOCK)?))
+        Ok(Box::new(QrReduction::new(obs, default_block(obs.dim()))?))
     }
 
     fn trajectories(
@@ -159,7 +158,9 @@ pub fn gram(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
             a.q += b.q;
             Ok(a)
         })?;
-    Gram::from_sums(acc.r, acc.q, n)
+    let mut r = acc.r;
+    mirror_lower(&mut r);
+    Gram::from_sums(r, acc.q, n)
 }
 
 /// The CPU reference of the Gram reduction of rows lifted already (`z`, `zf`: row-major,
@@ -175,55 +176,58 @@ pub fn gram_lifted(m: usize, z: &[f64], zf: &[f64]) -> Result<Gram> {
             (r, q)
         })
         .reduce(init, |(r, q), (r2, q2)| (r + r2, q + q2));
+    let mut r = r;
+    mirror_lower(&mut r);
     Gram::from_sums(r, q, n)
 }
 
-/// `R += Z^T Z`, `Q += Z'^T Z` for `c` lifted rows stored row-major (`c × m`), i.e. the
-/// column-major `Z^T`.
+/// `R += Z^T Z` (its lower triangle), `Q += Z'^T Z` for `c` lifted rows stored row-major
+/// (`c × m`), i.e. the column-major `Z^T`.
 fn add_rows(r: &mut DMatrix<f64>, q: &mut DMatrix<f64>, z: &[f64], zf: &[f64], m: usize) {
-    let c = z.len() / m;
-    let zt = DMatrixView::from_slice(z, m, c);
-    let zft = DMatrixView::from_slice(zf, m, c);
-    let zr = zt.transpose();
-    r.gemm(1.0, &zt, &zr, 1.0);
-    q.gemm(1.0, &zft, &zr, 1.0);
+    add_gram(r.as_mut_slice(), q.as_mut_slice(), z, zf, m);
 }
 
-/// The CPU reference of [`Compute::reduction`]: pairs are lifted in f64 a chunk at a time
-/// and fed to the streamed QR ([`QrReducer`]), so the factor is that of the exact rows.
+/// The CPU reference of [`Compute::reduction`]: the streamed QR ([`QrReducer`]) of the pairs
+/// lifted in f64, each leaf of rows lifted where it is factored (so at most the leaves in
+/// flight are lifted at a time), and the factor is that of the exact rows.
 pub struct QrReduction<'a> {
     obs: &'a dyn Observables,
     qr: QrReducer,
-    /// States lifted per chunk.
-    chunk: usize,
 }
 
 impl<'a> QrReduction<'a> {
     /// A reduction of pairs lifted by `obs`, with leaf blocks of `block` rows.
     pub fn new(obs: &'a dyn Observables, block: usize) -> Result<Self> {
-        let m = obs.dim();
-        let qr = QrReducer::new(m, obs.state_dim(), block)?;
-        let fit = (REDUCE_CHUNK_BYTES / (16 * m.max(1))).max(1);
-        let chunk = (fit / block).max(1) * block;
-        Ok(Self { obs, qr, chunk })
+        let qr = QrReducer::new(obs.dim(), obs.state_dim(), block)?;
+        Ok(Self { obs, qr })
+    }
+}
+
+/// Pairs `(x, F(x))` as a row source: each range of rows lifted on demand.
+struct LiftRows<'a> {
+    obs: &'a dyn Observables,
+    x: &'a [f64],
+    fx: &'a [f64],
+}
+
+impl RowSource for LiftRows<'_> {
+    fn len(&self) -> usize {
+        self.x.len() / self.obs.state_dim()
+    }
+    fn fill(&self, start: usize, z: &mut [f64], zf: &mut [f64]) -> Result<()> {
+        let d = self.obs.state_dim();
+        let rows = z.len() / self.obs.dim();
+        let range = start * d..(start + rows) * d;
+        self.obs.lift_batch(&self.x[range.clone()], z)?;
+        self.obs.lift_batch(&self.fx[range], zf)
     }
 }
 
 impl Reduction for QrReduction<'_> {
     fn push(&mut self, x: &[f64], fx: &[f64]) -> Result<()> {
         check_pairs(self.obs, x, fx)?;
-        let (d, m) = (self.obs.state_dim(), self.obs.dim());
-        let mut z = Vec::new();
-        let mut zf = Vec::new();
-        for (xc, fc) in x.chunks(self.chunk * d).zip(fx.chunks(self.chunk * d)) {
-            let rows = xc.len() / d;
-            z.resize(rows * m, 0.0);
-            zf.resize(rows * m, 0.0);
-            self.obs.lift_batch(xc, &mut z)?;
-            self.obs.lift_batch(fc, &mut zf)?;
-            self.qr.push(&z, &zf)?;
-        }
-        Ok(())
+        let (obs, qr) = (self.obs, &mut self.qr);
+        qr.push_source(&LiftRows { obs, x, fx })
     }
 
     fn finish(self: Box<Self>) -> Result<Factor> {

@@ -135,24 +135,15 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
     progress.finish();
     timings.validation_s = t.elapsed().as_secs_f64();
 
-    let (fit, raw_count) = match config.fit_data {
-        FitOn::Qmc => {
-            let data = FitData::Stream {
+    let trajectory_data;
+    let (data, raw_count) = match config.fit_data {
+        FitOn::Qmc => (
+            FitData::Stream {
                 request: config.samples,
                 start: config.halton_start,
-            };
-            let fit = pipeline::fit(
-                compute,
-                &setup,
-                &dictionary,
-                data,
-                kde,
-                progress,
-                &mut timings,
-            )?;
-            let raw = fit.raw_count.unwrap_or_default();
-            (fit, raw)
-        }
+            },
+            None,
+        ),
         FitOn::Trajectories => {
             // As many pairs as the QMC set has points, from seeded trajectories.
             let t = Instant::now();
@@ -172,26 +163,27 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
                 Validation::States { .. } => DEFAULT_VALIDATION_SEED,
             } ^ FIT_SEED_OFFSET;
             let x0 = random_region_states(sys, samples.len().div_ceil(steps), seed)?;
-            let pairs =
+            trajectory_data =
                 trajectory_pairs(&compute.trajectories(sys, &setup.integrator, &x0, steps)?);
             progress.finish();
             timings.flow_s = t.elapsed().as_secs_f64();
             let data = FitData::Pairs {
-                x: &pairs.x,
-                fx: &pairs.fx,
+                x: &trajectory_data.x,
+                fx: &trajectory_data.fx,
             };
-            let fit = pipeline::fit(
-                compute,
-                &setup,
-                &dictionary,
-                data,
-                kde,
-                progress,
-                &mut timings,
-            )?;
-            (fit, samples.raw_count)
+            (data, Some(samples.raw_count))
         }
     };
+    let fit = pipeline::fit(
+        compute,
+        &setup,
+        &dictionary,
+        data,
+        kde,
+        progress,
+        &mut timings,
+    )?;
+    let raw_count = raw_count.or(fit.raw_count).unwrap_or_default();
 
     let t = Instant::now();
     progress.begin("validation rollouts", None);

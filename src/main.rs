@@ -153,6 +153,9 @@ struct BenchArgs {
     /// Measure only this solver's reduction (default: both, QR and Gram).
     #[arg(long, value_enum)]
     solver: Option<Solver>,
+    /// Largest N for the reductions with 506 columns (their cost grows as m^2).
+    #[arg(long, value_parser = parse_count, default_value = "1e5")]
+    max_n_wide: u64,
     /// Write the table as JSON here.
     #[arg(long)]
     output: Option<PathBuf>,
@@ -531,14 +534,18 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
 
 /// One line on how `A` was solved: the solver, the rank kept, the conditioning.
 fn solve_line(d: &Diagnostics) -> String {
+    let cond = if d.cond_z.is_finite() {
+        format!("{:.2e}", d.cond_z)
+    } else {
+        "> 1e16 (rank deficient to f64)".into()
+    };
     format!(
-        "{} solve: rank {}/{} at rcond {:.1e} (sigma cut {:.2e}) | cond(Z) {:.2e}, sigma {:.2e}..{:.2e} | train state MSE {:.3e} | spectral radius {:.6}",
+        "{} solve: rank {}/{} at rcond {:.1e} (sigma cut {:.2e}) | cond(Z) {cond}, sigma {:.2e}..{:.2e} | train state MSE {:.3e} | spectral radius {:.6}",
         d.solver,
         d.rank,
         d.n_observables,
         d.rcond,
         d.sigma_cut,
-        d.cond_z,
         d.sigma_max,
         d.sigma_min,
         d.train.state_mse,
@@ -754,6 +761,7 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
     if let Some(solver) = a.solver {
         config.solvers = vec![solver];
     }
+    config.max_n_wide = a.max_n_wide;
     match a.sizes {
         Some(sizes) => config.sizes = sizes,
         // A hardware GPU is what N = 1e7 is for.

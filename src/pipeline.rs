@@ -20,7 +20,7 @@ use serde::Serialize;
 
 use crate::compute::Compute;
 use crate::cpu::Cpu;
-use crate::data::random_region_states;
+use crate::data::{random_region_states, training_pairs, Pairs};
 use crate::error::{Error, Result};
 use crate::eval::{mae, predict, ErrorStats, Rollout};
 use crate::integrate::Integrator;
@@ -166,18 +166,19 @@ pub struct Timings {
 /// Stage 2 held in memory: the QMC sample set and its flow map.
 #[derive(Debug, Clone)]
 pub struct QmcPairs {
-    /// Accepted states, row-major.
-    pub x: Vec<f64>,
-    /// `F(x)` of each.
-    pub fx: Vec<f64>,
+    /// `(x_n, F(x_n))` of the accepted samples.
+    pub pairs: Pairs,
     /// Raw Halton indices drawn.
     pub raw_count: u64,
 }
 
 impl QmcPairs {
-    /// Number of pairs.
-    pub fn len(&self, d: usize) -> usize {
-        self.x.len() / d
+    /// The pairs as [`FitData`].
+    pub fn fit_data(&self) -> FitData<'_> {
+        FitData::Pairs {
+            x: &self.pairs.x,
+            fx: &self.pairs.fx,
+        }
     }
 }
 
@@ -200,12 +201,11 @@ pub fn qmc_pairs(
     timings.sample_s += t.elapsed().as_secs_f64();
     let t = Instant::now();
     progress.begin("flow map F(x)", None);
-    let fx = compute.flow_map(setup.sys.as_ref(), &setup.integrator, &set.states)?;
+    let pairs = training_pairs(compute, setup.sys.as_ref(), &setup.integrator, &set)?;
     progress.finish();
     timings.flow_s += t.elapsed().as_secs_f64();
     Ok(QmcPairs {
-        x: set.states,
-        fx,
+        pairs,
         raw_count: set.raw_count,
     })
 }

@@ -584,10 +584,17 @@ fn edmd_on_the_gpu_matches_the_cpu_run() {
         "{}",
         g["device"]
     );
-    // f32 states, flows and RBF values (~1e-7 relative) against f64: the models agree to
-    // well within their own error.
-    let rho = |m: &serde_json::Value| m["spectral_radius"].as_f64().unwrap();
-    assert!((rho(c) - rho(g)).abs() < 1e-3, "{} vs {}", rho(c), rho(g));
+    // The GPU's f32 flow map (~4e-7 of the box) against f64: the models agree to well
+    // within their own error. (Not compared: ρ(A), an eigenvalue that may live in
+    // directions the samples barely see, where any perturbation of the targets moves A.)
+    assert_eq!(c["rank"], g["rank"]);
+    let train = |m: &serde_json::Value| m["train_state_mse"].as_f64().unwrap();
+    assert!(
+        (train(c) - train(g)).abs() <= 0.05 * train(c),
+        "{} vs {}",
+        train(c),
+        train(g)
+    );
     let mae =
         |m: &serde_json::Value, k: usize| m["mae"]["reencode"]["mean"][20][k].as_f64().unwrap();
     for k in 0..2 {

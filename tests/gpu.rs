@@ -286,6 +286,7 @@ fn the_exact_solve_on_the_gpu_path_reaches_the_cpus_accuracy() {
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let mut config = bkde::edmd::EdmdConfig::new(bkde::SystemKind::Pendulum);
     config.samples = SampleRequest::Raw(20_000);
+    config.rbf_width = RbfWidth::Spacing(3.0);
     config.validation = bkde::pipeline::Validation::Seeded { count: 64, seed: 3 };
     let silent = bkde::progress::Silent;
     let g = bkde::edmd::run(&config, &gpu, &silent).unwrap();
@@ -339,15 +340,11 @@ fn the_swap_of_a_small_encoder_on_the_gpu_path_matches_the_cpu() {
             &mut t,
         )
         .unwrap();
-        let data = bkde::pipeline::FitData::Pairs {
-            x: &pairs.x,
-            fx: &pairs.fx,
-        };
         let fit = bkde::pipeline::fit(
             compute,
             &setup,
             &host,
-            data,
+            pairs.fit_data(),
             KdeOptions::default(),
             &silent,
             &mut t,

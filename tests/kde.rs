@@ -541,3 +541,50 @@ fn qmc_error_falls_clearly_faster_than_monte_carlo() {
     );
     assert!(qmc[4] * 20.0 < mc[4], "QMC {qmc:?} vs MC {mc:?}");
 }
+
+/// Why the GPU path reduces the rows in f64 on the host: the exact least-squares `A` of
+/// rows rounded to f32 (as a GPU lifts them) is far from the exact one at the condition
+/// numbers of these dictionaries. Pendulum, 100 RBFs at σ = 3× spacing (cond(Z) ~1e12),
+/// 12,890 QMC pairs: rounding only `z(x)` to f32 costs a factor of several in validation
+/// MAE (measured ×12 here, ×9 in NumPy on the paper's 51,558 pairs), while rounding the
+/// successors `z(F(x))` costs nothing measurable (a perturbation of the targets moves
+/// the fitted predictions by at most its own size).
+#[test]
+fn f32_rounded_inputs_spoil_the_exact_solve_but_f32_targets_do_not() {
+    use bkde::pipeline::{evaluate, validation_truth, MethodKind, Setup, Validation};
+    let setup = Setup::new(bkde::SystemKind::Pendulum, Default::default(), None).unwrap();
+    let sys = setup.sys.as_ref();
+    let set = sample(&Cpu, sys, SampleRequest::Raw(20_000), 0, &|_| {}).unwrap();
+    let fx = setup.integrator.flow_map(sys, &set.states).unwrap();
+    let rbf = RbfDictionary::halton(sys, 100, RbfWidth::Spacing(3.0)).unwrap();
+    let m = rbf.dim();
+    let n = set.len();
+    let lift = |x: &[f64]| {
+        let mut z = vec![0.0; n * m];
+        rbf.lift_batch(x, &mut z).unwrap();
+        z
+    };
+    let (z, zf) = (lift(&set.states), lift(&fx));
+    let round = |v: &[f64]| v.iter().map(|&x| x as f32 as f64).collect::<Vec<_>>();
+    let truth = validation_truth(&setup, &Validation::Seeded { count: 64, seed: 9 }, 100).unwrap();
+    let mae100 = |z: &[f64], zf: &[f64]| {
+        let mut r = QrReducer::new(m, 2, 4096).unwrap();
+        r.push(z, zf).unwrap();
+        let k = solve(&r.finish().unwrap(), KdeOptions::default()).unwrap();
+        let e = evaluate(MethodKind::Edmd, &rbf, &k.a, 0.0, &truth).unwrap();
+        e.stats(bkde::eval::Rollout::Reencode).mean[100]
+            .iter()
+            .sum::<f64>()
+    };
+    let exact = mae100(&z, &zf);
+    let f32_inputs = mae100(&round(&z), &zf);
+    let f32_targets = mae100(&z, &round(&zf));
+    eprintln!(
+        "MAE at step 100: f64 rows {exact:e}, f32 z(x) {f32_inputs:e}, f32 z(F(x)) {f32_targets:e}"
+    );
+    assert!(f32_inputs > 3.0 * exact, "{f32_inputs:e} vs {exact:e}");
+    assert!(
+        (f32_targets - exact).abs() < 0.05 * exact,
+        "{f32_targets:e} vs {exact:e}"
+    );
+}

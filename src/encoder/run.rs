@@ -14,8 +14,8 @@ use crate::error::{Error, Result};
 use crate::kde::Diagnostics;
 use crate::observables::RbfWidth;
 use crate::pipeline::{
-    self, evaluate, qmc_pairs, validation_truth, FitData, Method, MethodKind, RbfSpec, Setup,
-    Timings, Validation,
+    self, evaluate, qmc_pairs, validation_truth, Method, MethodKind, RbfSpec, Setup, Timings,
+    Validation,
 };
 use crate::progress::{Progress, Silent};
 use crate::trajectory::Trajectories;
@@ -299,7 +299,7 @@ pub fn run(
     // stopped before the swap has to measure the pretrained model's.
     let pretrain_mse = match &swap {
         Some(s) => s.state_mse_before,
-        None => one_step_errors(&pretrained, &pretrained.a, &pairs.x, &pairs.fx)?.1,
+        None => one_step_errors(&pretrained, &pretrained.a, &pairs.pairs.x, &pairs.pairs.fx)?.1,
     };
     let mut methods = vec![evaluate(
         MethodKind::Pretrain,
@@ -341,15 +341,11 @@ pub fn run(
             width: RbfWidth::Spacing(config.edmd.width_factor),
         }
         .build(setup.sys.as_ref())?;
-        let data = FitData::Pairs {
-            x: &pairs.x,
-            fx: &pairs.fx,
-        };
         let fit = pipeline::fit(
             compute,
             &setup,
             &rbf,
-            data,
+            pairs.fit_data(),
             config.kde_options(),
             &Silent,
             &mut timings,
@@ -382,9 +378,9 @@ pub fn run(
         state_names: setup.state_names(),
         system_params: setup.sys.params(),
         substeps: setup.integrator.substeps(),
-        n_samples: pairs.len(d),
+        n_samples: pairs.pairs.len(),
         raw_count: pairs.raw_count,
-        samples: pairs.x,
+        samples: pairs.pairs.x,
         history,
         swap,
         rekdes,

@@ -22,7 +22,7 @@ use crate::compute::Compute;
 use crate::error::{Error, Result};
 use crate::kde::{Decomposition, Diagnostics, Factor, Koopman, Solver};
 use crate::observables::Observables;
-use crate::pipeline::{self, FitData, QmcPairs, Setup, Timings};
+use crate::pipeline::{self, QmcPairs, Setup, Timings};
 use crate::progress::Silent;
 use crate::trajectory::Trajectories;
 
@@ -191,7 +191,7 @@ impl<'a> Trainer<'a> {
         device: &Device,
     ) -> Result<Self> {
         let d = setup.sys.dim();
-        let n = pairs.len(d);
+        let n = pairs.pairs.len();
         if n == 0 {
             return Err(Error::EmptySampleSet("no training pairs".into()));
         }
@@ -204,8 +204,8 @@ impl<'a> Trainer<'a> {
             Tensor::<2>::from_data(TensorData::new(f, [v.len() / d, d]), dev)
         };
         let tensors = Tensors {
-            x: to_tensor(&pairs.x, &device),
-            fx: to_tensor(&pairs.fx, &device),
+            x: to_tensor(&pairs.pairs.x, &device),
+            fx: to_tensor(&pairs.pairs.fx, &device),
             n,
             val_x: to_tensor(&val.0, &plain),
             val_fx: to_tensor(&val.1, &plain),
@@ -311,15 +311,11 @@ impl<'a> Trainer<'a> {
     /// `A_KDE` from its factor.
     pub fn kde(&self, host: &HostEncoder, timings: &mut Timings) -> Result<Solved> {
         let t = Instant::now();
-        let data = FitData::Pairs {
-            x: &self.pairs.x,
-            fx: &self.pairs.fx,
-        };
         let fit = pipeline::fit(
             self.compute,
             self.setup,
             host,
-            data,
+            self.pairs.fit_data(),
             self.config.kde_options(),
             &Silent,
             timings,

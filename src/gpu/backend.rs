@@ -11,7 +11,7 @@ use crate::cpu::QrReduction;
 use crate::error::{ensure_finite, Error, Result};
 use crate::integrate::check_states;
 use crate::integrate::Integrator;
-use crate::kde::{Factor, Gram, Solver, DEFAULT_BLOCK};
+use crate::kde::{default_block, Factor, Gram, Solver};
 use crate::observables::Observables;
 use crate::system::System;
 use crate::trajectory::Trajectories;
@@ -190,7 +190,7 @@ impl Compute for Gpu {
         solver: Solver,
     ) -> Result<Box<dyn Reduction + 'a>> {
         Ok(match solver {
-            Solver::Qr => Box::new(QrReduction::new(obs, DEFAULT_BLOCK)?),
+            Solver::Qr => Box::new(QrReduction::new(obs, default_block(obs.dim()))?),
             Solver::Gram => Box::new(GramReduction::new(self, obs)),
         })
     }

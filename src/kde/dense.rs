@@ -16,6 +16,24 @@ use nalgebra::DMatrix;
 
 use crate::error::{ensure_finite, Error, Result};
 
+/// Clears the upper halves of the vector registers after a faer call. faer's x86 matrix
+/// kernels (the `private-gemm-x86` crate, generated assembly on AVX-512 registers) return
+/// without `vzeroupper`, and on this thread every legacy-SSE instruction afterwards —
+/// glibc's `exp`, most scalar f64 code — then runs many times slower: measured on the
+/// 2-core Xeon (AVX-512), an RBF lift of 36,074 states x 500 centres took 0.06 s before any
+/// QR and 1.4 s after one, until this was added.
+#[inline]
+fn clear_upper_registers() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU has AVX (checked at run time), and `vzeroupper` only zeroes
+            // the upper halves of the ymm/zmm registers, which hold no value across a call.
+            unsafe { std::arch::x86_64::_mm256_zeroupper() }
+        }
+    }
+}
+
 /// A faer copy of a nalgebra matrix (both are column-major).
 pub(crate) fn to_faer(a: &DMatrix<f64>) -> Mat<f64> {
     Mat::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)])
@@ -36,21 +54,64 @@ pub(crate) fn r_factor(mut a: Mat<f64>) -> Mat<f64> {
     }
     let block = qr::recommended_block_size::<f64>(rows, cols);
     let mut h = Mat::<f64>::zeros(block, size);
+    let par = Par::Seq;
     let mut mem = MemBuffer::new(qr::qr_in_place_scratch::<f64>(
         rows,
         cols,
         block,
-        Par::Seq,
+        par,
         Default::default(),
     ));
     qr::qr_in_place(
         a.as_mut(),
         h.as_mut(),
-        Par::Seq,
+        par,
         MemStack::new(&mut mem),
         Default::default(),
     );
+    clear_upper_registers();
     Mat::from_fn(size, cols, |i, j| if j >= i { a[(i, j)] } else { 0.0 })
+}
+
+/// `R += Zᵀ Z` (lower triangle only) and `Q += Z'ᵀ Z` for `c` lifted rows stored row-major
+/// (`c x m`, i.e. the column-major `Zᵀ`), where `r` and `q` are column-major `m x m`. The
+/// Gram reductions' inner update: faer's kernels, sequential (the callers split the rows
+/// over threads); call [`mirror_lower`] on `R` once all rows are in.
+pub(crate) fn add_gram(r: &mut [f64], q: &mut [f64], z: &[f64], zf: &[f64], m: usize) {
+    use faer::linalg::matmul::{self, triangular, triangular::BlockStructure};
+    use faer::{Accum, MatMut};
+    let c = z.len() / m;
+    let zt = MatRef::from_column_major_slice(z, m, c);
+    let zft = MatRef::from_column_major_slice(zf, m, c);
+    triangular::matmul(
+        MatMut::from_column_major_slice_mut(r, m, m),
+        BlockStructure::TriangularLower,
+        Accum::Add,
+        zt,
+        BlockStructure::Rectangular,
+        zt.transpose(),
+        BlockStructure::Rectangular,
+        1.0,
+        Par::Seq,
+    );
+    matmul::matmul(
+        MatMut::from_column_major_slice_mut(q, m, m),
+        Accum::Add,
+        zft,
+        zt.transpose(),
+        1.0,
+        Par::Seq,
+    );
+    clear_upper_registers();
+}
+
+/// Copies the lower triangle of a square matrix onto its upper one.
+pub(crate) fn mirror_lower(r: &mut DMatrix<f64>) {
+    for j in 0..r.ncols() {
+        for i in 0..j {
+            r[(i, j)] = r[(j, i)];
+        }
+    }
 }
 
 /// A thin singular value decomposition `a = U diag(s) Vᵀ`, `s` non-increasing.
@@ -77,7 +138,7 @@ pub(crate) fn svd(a: &DMatrix<f64>, what: &str) -> Result<Svd> {
         Par::Seq,
         Default::default(),
     ));
-    svd::svd(
+    let res = svd::svd(
         fa.as_ref(),
         s.as_mut(),
         Some(u.as_mut()),
@@ -85,8 +146,9 @@ pub(crate) fn svd(a: &DMatrix<f64>, what: &str) -> Result<Svd> {
         Par::Seq,
         MemStack::new(&mut mem),
         Default::default(),
-    )
-    .map_err(|_| Error::LinearAlgebra(format!("the SVD of {what} did not converge")))?;
+    );
+    clear_upper_registers();
+    res.map_err(|_| Error::LinearAlgebra(format!("the SVD of {what} did not converge")))?;
     Ok(Svd {
         u: to_nalgebra(u.as_ref()),
         s: s.column_vector().iter().copied().collect(),
@@ -110,15 +172,16 @@ pub(crate) fn symmetric_eigen(a: &DMatrix<f64>, what: &str) -> Result<(Vec<f64>,
         Par::Seq,
         Default::default(),
     ));
-    evd::self_adjoint_evd(
+    let res = evd::self_adjoint_evd(
         fa.as_ref(),
         s.as_mut(),
         Some(u.as_mut()),
         Par::Seq,
         MemStack::new(&mut mem),
         Default::default(),
-    )
-    .map_err(|_| {
+    );
+    clear_upper_registers();
+    res.map_err(|_| {
         Error::LinearAlgebra(format!(
             "the symmetric eigendecomposition of {what} did not converge"
         ))
@@ -152,7 +215,7 @@ pub fn eigenvalues(a: &DMatrix<f64>) -> Result<Vec<[f64; 2]>> {
         Par::Seq,
         Default::default(),
     ));
-    evd::evd_real(
+    let res = evd::evd_real(
         fa.as_ref(),
         re.as_mut(),
         im.as_mut(),
@@ -161,8 +224,9 @@ pub fn eigenvalues(a: &DMatrix<f64>) -> Result<Vec<[f64; 2]>> {
         Par::Seq,
         MemStack::new(&mut mem),
         Default::default(),
-    )
-    .map_err(|_| Error::LinearAlgebra("the eigenvalues of A did not converge".into()))?;
+    );
+    clear_upper_registers();
+    res.map_err(|_| Error::LinearAlgebra("the eigenvalues of A did not converge".into()))?;
     let mut ev: Vec<[f64; 2]> = re
         .column_vector()
         .iter()

@@ -31,8 +31,17 @@ use super::dense::{r_factor, to_nalgebra};
 use super::Gram;
 use crate::error::{ensure_finite, Error, Result};
 
-/// Rows per leaf block of the streamed QR unless told otherwise.
-pub const DEFAULT_BLOCK: usize = 4096;
+/// Fewest rows per leaf block of the streamed QR ([`default_block`]).
+pub const MIN_BLOCK: usize = 4096;
+
+/// Rows per leaf block for `m` observables: `max(4096, 8 m)`. Each merge of two leaves
+/// costs a QR of `4m x 2m` (≈ 27 m³ flops) against a leaf's `2 b (2m)²`, so the merges add
+/// `3.3 m / b` of the leaves' work (40 % for m = 506 at 4096 rows); larger leaves merge less
+/// but leave threads idle when N is small (measured on 2 cores, 36,074 x 506: 1.6–1.75 s
+/// at 4096 rows, 1.85 s at 8096; at N = 1e5, 4.5 s against 4.2 s).
+pub fn default_block(m: usize) -> usize {
+    MIN_BLOCK.max(8 * m)
+}
 
 /// The triangular factor `F` of `[Z | Z'] / √N` (module docs).
 #[derive(Debug, Clone, PartialEq)]
@@ -208,7 +217,8 @@ pub struct QrReducer {
     m: usize,
     d: usize,
     block: usize,
-    /// Rows of the incomplete next leaf, row-major `[z | z']` (`2m` values each).
+    /// Rows waiting to be factored (at most [`QrReducer::batch_leaves`] leaves), row-major
+    /// `[z | z']` (`2m` values each).
     pending: Vec<f64>,
     /// `levels[j]`: the factor of 2^j consecutive leaves waiting for its right neighbour.
     levels: Vec<Option<Mat<f64>>>,
@@ -255,46 +265,88 @@ impl QrReducer {
                 zf.len()
             )));
         }
-        ensure_finite(z, || "lifted states".into())?;
-        ensure_finite(zf, || "lifted successor states".into())?;
-        let rows = z.len() / m;
-        self.rows += rows as u64;
+        self.push_source(&SliceRows { m, z, zf })
+    }
+
+    /// Adds the rows of `source`, read a leaf at a time where they are factored: a source
+    /// that lifts states on demand (the CPU reduction's) never has more rows lifted than
+    /// the leaves in flight.
+    ///
+    /// Whole leaves are factored straight from the source, in parallel; rows short of a
+    /// leaf wait in a buffer of up to [`QrReducer::batch_leaves`] leaves, factored together
+    /// when it is full, so rows streamed in small blocks still use every thread. When a leaf
+    /// is factored never changes which rows it holds or where it sits in the tree.
+    pub fn push_source(&mut self, source: &dyn RowSource) -> Result<()> {
+        let (m, w) = (self.m, 2 * self.m);
+        let rows = source.len();
+        let buffer_rows = self.batch_leaves() * self.block;
         let mut at = 0;
-        // Complete the pending leaf first.
-        if !self.pending.is_empty() {
-            let have = self.pending.len() / (2 * m);
-            let take = (self.block - have).min(rows);
+        while at < rows {
+            let pending = self.pending.len() / w;
+            if pending == 0 && rows - at >= self.block {
+                // At a leaf boundary: whole leaves straight from the source.
+                let full = (rows - at) / self.block;
+                self.push_leaves(source, at, full as u64)?;
+                at += full * self.block;
+                continue;
+            }
+            let take = (buffer_rows - pending).min(rows - at);
+            let (z, zf) = read_rows(source, m, at, take)?;
             for i in 0..take {
                 self.pending.extend_from_slice(&z[i * m..(i + 1) * m]);
                 self.pending.extend_from_slice(&zf[i * m..(i + 1) * m]);
             }
-            at = take;
-            if have + take == self.block {
-                let leaf = self.pending_factor();
-                self.pending.clear();
-                self.push_node(leaf, 0);
+            at += take;
+            if pending + take == buffer_rows {
+                self.flush_pending()?;
             }
         }
-        // Whole leaves straight from the input, aligned subtrees in parallel.
-        let full = ((rows - at) / self.block) as u64;
+        self.rows += rows as u64;
+        Ok(())
+    }
+
+    /// Leaves buffered before they are factored together: twice the threads, at most
+    /// [`BUFFER_BYTES`] of rows.
+    fn batch_leaves(&self) -> usize {
+        let leaf_bytes = self.block * 2 * self.m * 8;
+        (2 * rayon::current_num_threads()).clamp(1, (BUFFER_BYTES / leaf_bytes).max(1))
+    }
+
+    /// Factors the buffered rows: their whole leaves, and a partial one if any is left.
+    fn flush_pending(&mut self) -> Result<()> {
+        let w = 2 * self.m;
+        let pending = std::mem::take(&mut self.pending);
+        let rows = pending.len() / w;
+        let full = rows / self.block;
+        let source = JoinedRows {
+            m: self.m,
+            rows: &pending,
+        };
         if full > 0 {
-            let blocks = dyadic_blocks(self.leaves, full);
-            let first = self.leaves;
-            let nodes: Vec<Mat<f64>> = blocks
-                .par_iter()
-                .map(|&(start, len)| {
-                    let row0 = at + ((start - first) as usize) * self.block;
-                    self.subtree(z, zf, row0, len)
-                })
-                .collect();
-            for ((_, len), node) in blocks.iter().zip(nodes) {
-                self.push_node(node, len.trailing_zeros() as usize);
-            }
-            at += full as usize * self.block;
+            self.push_leaves(&source, 0, full as u64)?;
         }
-        for i in at..rows {
-            self.pending.extend_from_slice(&z[i * m..(i + 1) * m]);
-            self.pending.extend_from_slice(&zf[i * m..(i + 1) * m]);
+        if rows > full * self.block {
+            // Only at the end (finish): the last, partial leaf.
+            let start = full * self.block;
+            let leaf = leaf_factor(&source, self.m, start, rows - start)?;
+            self.push_node(leaf, 0);
+        }
+        Ok(())
+    }
+
+    /// Factors `count` whole leaves of `source` from its row `at` (they start at leaf
+    /// `self.leaves`) as maximal aligned subtrees, in parallel, and adds them to the tree.
+    fn push_leaves(&mut self, source: &dyn RowSource, at: usize, count: u64) -> Result<()> {
+        let blocks = dyadic_blocks(self.leaves, count);
+        let first = self.leaves;
+        let nodes: Vec<Mat<f64>> = blocks
+            .par_iter()
+            .map(|&(start, len)| {
+                self.subtree(source, at + (start - first) as usize * self.block, len)
+            })
+            .collect::<Result<_>>()?;
+        for ((_, len), node) in blocks.iter().zip(nodes) {
+            self.push_node(node, len.trailing_zeros() as usize);
         }
         Ok(())
     }
@@ -307,9 +359,7 @@ impl QrReducer {
             ));
         }
         if !self.pending.is_empty() {
-            let leaf = self.pending_factor();
-            self.pending.clear();
-            self.push_node(leaf, 0);
+            self.flush_pending()?;
         }
         // Higher levels hold earlier rows: fold them on top, lowest level first.
         let mut acc: Option<Mat<f64>> = None;
@@ -330,32 +380,18 @@ impl QrReducer {
             .with_reduction(REDUCED_BY_QR))
     }
 
-    fn pending_factor(&self) -> Mat<f64> {
-        let w = 2 * self.m;
-        let rows = self.pending.len() / w;
-        r_factor(Mat::from_fn(rows, w, |i, j| self.pending[i * w + j]))
-    }
-
-    /// The factor of `leaves` (a power of two) whole leaves from row `row0` of the input.
-    fn subtree(&self, z: &[f64], zf: &[f64], row0: usize, leaves: u64) -> Mat<f64> {
+    /// The factor of `leaves` (a power of two) whole leaves from row `row0` of `source`.
+    fn subtree(&self, source: &dyn RowSource, row0: usize, leaves: u64) -> Result<Mat<f64>> {
         if leaves == 1 {
-            let (m, b) = (self.m, self.block);
-            let (zb, zfb) = (&z[row0 * m..(row0 + b) * m], &zf[row0 * m..(row0 + b) * m]);
-            return r_factor(Mat::from_fn(b, 2 * m, |i, j| {
-                if j < m {
-                    zb[i * m + j]
-                } else {
-                    zfb[i * m + j - m]
-                }
-            }));
+            return leaf_factor(source, self.m, row0, self.block);
         }
         let half = leaves / 2;
         let rows_half = half as usize * self.block;
         let (a, b) = rayon::join(
-            || self.subtree(z, zf, row0, half),
-            || self.subtree(z, zf, row0 + rows_half, half),
+            || self.subtree(source, row0, half),
+            || self.subtree(source, row0 + rows_half, half),
         );
-        merge(&a, &b)
+        Ok(merge(&a?, &b?))
     }
 
     /// Adds the factor of 2^`level` leaves that start at leaf `self.leaves` (aligned), carrying
@@ -380,6 +416,92 @@ impl QrReducer {
             }
         }
     }
+}
+
+/// Bytes of buffered rows a [`QrReducer`] holds at most (besides its tree).
+const BUFFER_BYTES: usize = 256 << 20;
+
+/// Lifted rows `[z | z']` a [`QrReducer`] reads a leaf at a time.
+pub trait RowSource: Sync {
+    /// Number of rows.
+    fn len(&self) -> usize;
+    /// Whether there are none.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Writes rows `start .. start + z.len() / m` into `z` and `zf` (row-major, `m` values
+    /// per row).
+    fn fill(&self, start: usize, z: &mut [f64], zf: &mut [f64]) -> Result<()>;
+}
+
+/// Rows lifted already: `z`, `zf` row-major.
+struct SliceRows<'a> {
+    m: usize,
+    z: &'a [f64],
+    zf: &'a [f64],
+}
+
+impl RowSource for SliceRows<'_> {
+    fn len(&self) -> usize {
+        self.z.len() / self.m
+    }
+    fn fill(&self, start: usize, z: &mut [f64], zf: &mut [f64]) -> Result<()> {
+        let at = start * self.m;
+        z.copy_from_slice(&self.z[at..at + z.len()]);
+        zf.copy_from_slice(&self.zf[at..at + zf.len()]);
+        Ok(())
+    }
+}
+
+/// The reducer's buffer: rows of `[z | z']` joined, `2m` values each.
+struct JoinedRows<'a> {
+    m: usize,
+    rows: &'a [f64],
+}
+
+impl RowSource for JoinedRows<'_> {
+    fn len(&self) -> usize {
+        self.rows.len() / (2 * self.m)
+    }
+    fn fill(&self, start: usize, z: &mut [f64], zf: &mut [f64]) -> Result<()> {
+        let m = self.m;
+        for (i, (zr, fr)) in z
+            .chunks_exact_mut(m)
+            .zip(zf.chunks_exact_mut(m))
+            .enumerate()
+        {
+            let row = &self.rows[(start + i) * 2 * m..(start + i + 1) * 2 * m];
+            zr.copy_from_slice(&row[..m]);
+            fr.copy_from_slice(&row[m..]);
+        }
+        Ok(())
+    }
+}
+
+/// Rows `start .. start + count` of `source`, checked finite.
+fn read_rows(
+    source: &dyn RowSource,
+    m: usize,
+    start: usize,
+    count: usize,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    let (mut z, mut zf) = (vec![0.0; count * m], vec![0.0; count * m]);
+    source.fill(start, &mut z, &mut zf)?;
+    ensure_finite(&z, || "lifted states".into())?;
+    ensure_finite(&zf, || "lifted successor states".into())?;
+    Ok((z, zf))
+}
+
+/// The factor of rows `start .. start + count` of `source`.
+fn leaf_factor(source: &dyn RowSource, m: usize, start: usize, count: usize) -> Result<Mat<f64>> {
+    let (z, zf) = read_rows(source, m, start, count)?;
+    Ok(r_factor(Mat::from_fn(count, 2 * m, |i, j| {
+        if j < m {
+            z[i * m + j]
+        } else {
+            zf[i * m + j - m]
+        }
+    })))
 }
 
 /// The factor of `top` stacked on `bottom` (both upper trapezoidal, same columns).

@@ -24,14 +24,16 @@
 //! the rank kept, cond(Z), the spectral radius of `A`, and the exact one-step training
 //! error of `A` from the factor.
 
-mod dense;
+pub(crate) mod dense;
 mod factor;
 
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 pub use dense::{eigenvalues, spectral_radius};
-pub use factor::{Factor, OneStep, QrReducer, DEFAULT_BLOCK, REDUCED_BY_GRAM, REDUCED_BY_QR};
+pub use factor::{
+    default_block, Factor, OneStep, QrReducer, RowSource, MIN_BLOCK, REDUCED_BY_GRAM, REDUCED_BY_QR,
+};
 
 use crate::error::{ensure_finite, Error, Result};
 
