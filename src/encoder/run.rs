@@ -266,7 +266,7 @@ pub fn run(
                         "A_KDE recomputed after B-KDE epoch {epoch} is diverging (spectral radius {:.4}, state MSE {state_after:.3e}); kept the last good model",
                         k.diagnostics.spectral_radius
                     ));
-                    trainer.record(rec, true);
+                    trainer.record(rec, true)?;
                     break;
                 }
                 trainer.freeze(&k.a)?;
@@ -281,7 +281,7 @@ pub fn run(
                     });
                 }
             }
-            let rec = trainer.record(rec, due);
+            let rec = trainer.record(rec, due)?;
             progress.advance(epoch as u64);
             progress.message(&format!(
                 "loss {:.3e}, state MSE {:.3e}",

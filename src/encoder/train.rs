@@ -251,9 +251,9 @@ impl<'a> Trainer<'a> {
         }
     }
 
-    /// One guarded epoch of `phase` (global epoch `epoch`, 0-based epoch `e` of the phase).
-    /// `Some((loss, state MSE))`, or `None` when a mean was not finite (the network is then
-    /// the one from before the epoch).
+    /// One guarded epoch of `phase` (0-based epoch `e` of the phase), its validation errors
+    /// not yet measured. `None` when a mean was not finite (the network is then the one from
+    /// before the epoch).
     fn epoch(&mut self, phase: Phase, e: usize) -> Result<Option<EpochRecord>> {
         let p = match phase {
             Phase::Pretrain => &self.config.pretrain,
@@ -280,28 +280,33 @@ impl<'a> Trainer<'a> {
             return Ok(None);
         }
         self.net = next;
-        let (val_loss, val_state_mse) = validation_errors(&self.net, &self.tensors)?;
         Ok(Some(EpochRecord {
             epoch: self.history.len() + 1,
             phase,
             lr,
             loss,
             train_state_mse: state,
-            val_loss,
-            val_state_mse,
+            val_loss: f64::NAN,
+            val_state_mse: f64::NAN,
             seconds: t.elapsed().as_secs_f64(),
             rekde: false,
         }))
+    }
+
+    /// Measures the network's validation errors into `rec` and appends it to the history.
+    fn push_record(&mut self, mut rec: EpochRecord) -> Result<&EpochRecord> {
+        let (val_loss, val_state_mse) = validation_errors(&self.net, &self.tensors)?;
+        rec.val_loss = val_loss;
+        rec.val_state_mse = val_state_mse;
+        self.history.push(rec);
+        Ok(&self.history[self.history.len() - 1])
     }
 
     /// Pretraining epoch `e` (0-based): Adam on the encoder and the linear layer. `None`
     /// when its loss was not finite (the network is kept from before it).
     pub fn pretrain_epoch(&mut self, e: usize) -> Result<Option<&EpochRecord>> {
         match self.epoch(Phase::Pretrain, e)? {
-            Some(rec) => {
-                self.history.push(rec);
-                Ok(self.history.last())
-            }
+            Some(rec) => self.push_record(rec).map(Some),
             None => Ok(None),
         }
     }
@@ -381,7 +386,8 @@ impl<'a> Trainer<'a> {
         self.optim = adam().init();
     }
 
-    /// B-KDE epoch `e` (0-based) with `A` frozen. `None` when its loss was not finite.
+    /// B-KDE epoch `e` (0-based) with `A` frozen; recorded with [`Trainer::record`] once its
+    /// recompute (if due) is done. `None` when its loss was not finite.
     pub fn step(&mut self, e: usize) -> Result<Option<EpochRecord>> {
         self.epoch(Phase::Bkde, e)
     }
@@ -393,11 +399,11 @@ impl<'a> Trainer<'a> {
         Ok((host, solved))
     }
 
-    /// Records a B-KDE epoch (after its recompute, if any).
-    pub fn record(&mut self, mut rec: EpochRecord, rekde: bool) -> &EpochRecord {
+    /// Records a B-KDE epoch after its recompute, if any: the validation errors are those of
+    /// the network with the `A` it goes on with.
+    pub fn record(&mut self, mut rec: EpochRecord, rekde: bool) -> Result<&EpochRecord> {
         rec.rekde = rekde;
-        self.history.push(rec);
-        &self.history[self.history.len() - 1]
+        self.push_record(rec)
     }
 }
 
