@@ -16,11 +16,11 @@ use bkde::encoder::RunConfig;
 use bkde::eval::Rollout;
 use bkde::gpu::{GpuContext, GpuOptions};
 use bkde::kde::{Diagnostics, KdeOptions, Solver};
-use bkde::pipeline::{summary_steps, Validation};
+use bkde::pipeline::{summary_steps, Setup, Validation};
 use bkde::progress::Progress;
 use bkde::report::csv::{write_states_csv, write_trajectories_csv};
 use bkde::sampling::{sample, SampleRequest};
-use bkde::{Integrator, Observables, RbfWidth, SystemKind, SystemOptions};
+use bkde::{Observables, RbfWidth, SystemKind, SystemOptions};
 
 /// Koopman models of nonlinear systems from Quasi-Monte Carlo inner products (B-KDE).
 #[derive(Parser, Debug)]
@@ -426,13 +426,6 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-fn integrator(args: &SystemArgs, sys: &dyn bkde::System) -> Result<Integrator> {
-    Ok(match args.substeps {
-        Some(n) => Integrator::new(n)?,
-        None => Integrator::for_system(sys),
-    })
-}
-
 fn cmd_sample(a: SampleArgs) -> Result<()> {
     let sys = a.system.system.build(a.system.options())?;
     let request = a
@@ -466,14 +459,14 @@ fn cmd_sample(a: SampleArgs) -> Result<()> {
 }
 
 fn cmd_simulate(a: SimulateArgs) -> Result<()> {
-    let sys = a.system.system.build(a.system.options())?;
-    let integ = integrator(&a.system, sys.as_ref())?;
+    let setup = Setup::new(a.system.system, a.system.options(), a.system.substeps)?;
+    let (sys, integ) = (&setup.sys, &setup.integrator);
     let x0 = read_states_csv(&a.input, sys.state_names())?;
     let dev = a.device.select()?;
     let t = Instant::now();
     let traj = dev
         .compute
-        .trajectories(sys.as_ref(), &integ, &x0, a.steps)?;
+        .trajectories(sys.as_ref(), integ, &x0, a.steps)?;
     write_trajectories_csv(&a.output, sys.state_names(), &traj)
         .with_context(|| format!("writing {}", a.output.display()))?;
     println!(

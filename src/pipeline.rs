@@ -63,7 +63,6 @@ pub fn paper_samples(kind: SystemKind) -> SampleRequest {
 
 /// Stage 1: the system and its integrator.
 pub struct Setup {
-    pub kind: SystemKind,
     pub sys: Box<dyn System>,
     pub integrator: Integrator,
 }
@@ -77,11 +76,7 @@ impl Setup {
             Some(n) => Integrator::new(n)?,
             None => Integrator::for_system(sys.as_ref()),
         };
-        Ok(Self {
-            kind,
-            sys,
-            integrator,
-        })
+        Ok(Self { sys, integrator })
     }
 
     /// The state names, owned.
@@ -111,9 +106,7 @@ pub enum Validation {
 impl Validation {
     /// Given states (row-major, `d` per state), checked.
     pub fn states(states: Vec<f64>, d: usize) -> Result<Self> {
-        if states.is_empty() || !states.len().is_multiple_of(d) {
-            return Err(Error::EmptySampleSet("no validation initial states".into()));
-        }
+        check_initial_states(&states, d)?;
         let count = states.len() / d;
         Ok(Self::States { states, count })
     }
@@ -123,13 +116,19 @@ impl Validation {
         match self {
             Self::Seeded { count, seed } => random_region_states(sys, *count, *seed),
             Self::States { states, .. } => {
-                if states.is_empty() || !states.len().is_multiple_of(sys.dim()) {
-                    return Err(Error::EmptySampleSet("no validation initial states".into()));
-                }
+                check_initial_states(states, sys.dim())?;
                 Ok(states.clone())
             }
         }
     }
+}
+
+/// At least one state of dimension `d`.
+fn check_initial_states(states: &[f64], d: usize) -> Result<()> {
+    if states.is_empty() || !states.len().is_multiple_of(d) {
+        return Err(Error::EmptySampleSet("no validation initial states".into()));
+    }
+    Ok(())
 }
 
 /// Stage 3: `steps` steps of the true dynamics from every validation initial state, on the

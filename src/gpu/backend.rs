@@ -91,30 +91,40 @@ impl Gpu {
         )
     }
 
-    /// Sums `(R, Q)` of the pairs on the device: RBFs lifted in the kernel, any other
-    /// observables lifted on the host and reduced as stored rows.
+    /// Sums `(R, Q)` of the pairs on the device, and `R' = Σ z' z'ᵀ` too when `with_next`:
+    /// RBFs lifted in the kernel, any other observables lifted once on the host and
+    /// reduced as stored rows.
     fn sums(
         &self,
         obs: &dyn Observables,
         x: &[f64],
         fx: &[f64],
-    ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
+        with_next: bool,
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>, Option<DMatrix<f64>>)> {
         let n = check_pairs(obs, x, fx)?;
         match obs.as_rbf() {
-            Some(rbf) => self.gram_kernel(Some(obs.state_dim()))?.sums_rbf(
-                &self.ctx,
-                rbf,
-                &to_f32(x),
-                &to_f32(fx),
-            ),
+            Some(rbf) => {
+                let k = self.gram_kernel(Some(obs.state_dim()))?;
+                let (x32, fx32) = (to_f32(x), to_f32(fx));
+                let (r, q) = k.sums_rbf(&self.ctx, rbf, &x32, &fx32)?;
+                let next = with_next
+                    .then(|| k.sums_rbf(&self.ctx, rbf, &fx32, &fx32).map(|(rf, _)| rf))
+                    .transpose()?;
+                Ok((r, q, next))
+            }
             None => {
                 let m = obs.dim();
                 let mut z = vec![0.0; n * m];
                 let mut zf = vec![0.0; n * m];
                 obs.lift_batch(x, &mut z)?;
                 obs.lift_batch(fx, &mut zf)?;
-                self.gram_kernel(None)?
-                    .sums_stored(&self.ctx, m, &to_f32(&z), &to_f32(&zf))
+                let k = self.gram_kernel(None)?;
+                let (z32, zf32) = (to_f32(&z), to_f32(&zf));
+                let (r, q) = k.sums_stored(&self.ctx, m, &z32, &zf32)?;
+                let next = with_next
+                    .then(|| k.sums_stored(&self.ctx, m, &zf32, &zf32).map(|(rf, _)| rf))
+                    .transpose()?;
+                Ok((r, q, next))
             }
         }
     }
@@ -166,7 +176,7 @@ impl Compute for Gpu {
 
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
         let n = check_pairs(obs, x, fx)?;
-        let (r, q) = self.sums(obs, x, fx)?;
+        let (r, q, _) = self.sums(obs, x, fx, false)?;
         Gram::from_sums(r, q, n)
     }
 
@@ -247,8 +257,8 @@ impl Reduction for GramReduction<'_> {
     fn push(&mut self, x: &[f64], fx: &[f64]) -> Result<()> {
         self.n += check_pairs(self.obs, x, fx)?;
         let m = self.obs.dim();
-        let (r, q) = self.gpu.sums(self.obs, x, fx)?;
-        let (rf, _) = self.gpu.sums(self.obs, fx, fx)?;
+        let (r, q, next) = self.gpu.sums(self.obs, x, fx, true)?;
+        let rf = next.ok_or_else(|| Error::Gpu("the Gram kernel returned no R'".into()))?;
         let mut g = self.g.view_mut((0, 0), (m, m));
         g += &r;
         let mut g = self.g.view_mut((m, 0), (m, m));

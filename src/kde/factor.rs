@@ -250,11 +250,6 @@ impl QrReducer {
         })
     }
 
-    /// Rows pushed so far.
-    pub fn rows(&self) -> u64 {
-        self.rows
-    }
-
     /// Adds lifted rows: `z`, `zf` row-major, `m` values per sample, all finite.
     pub fn push(&mut self, z: &[f64], zf: &[f64]) -> Result<()> {
         let m = self.m;
