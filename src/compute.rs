@@ -7,7 +7,7 @@ use crate::integrate::Integrator;
 use crate::kde::{Factor, Gram, Solver};
 use crate::observables::Observables;
 use crate::system::System;
-use crate::trajectory::Trajectories;
+use crate::trajectory::{Stepper, Trajectories};
 
 /// Accepted points of one contiguous block of Halton indices, in index order.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -135,4 +135,38 @@ pub(crate) fn check_lifted(m: usize, z: &[f64], zf: &[f64]) -> Result<usize> {
     crate::error::ensure_finite(z, || "lifted states".into())?;
     crate::error::ensure_finite(zf, || "lifted successor states".into())?;
     Ok(z.len() / m)
+}
+
+/// The true flow as a [`Stepper`]: pieces of trajectories on any [`Compute`], for outputs
+/// streamed in bounded memory (`bkde simulate`).
+pub struct FlowStepper<'a> {
+    pub compute: &'a dyn Compute,
+    pub sys: &'a dyn System,
+    pub integrator: &'a Integrator,
+}
+
+impl Stepper for FlowStepper<'_> {
+    /// The current state of each trajectory, row-major.
+    type Carry = Vec<f64>;
+
+    fn state_dim(&self) -> usize {
+        self.sys.dim()
+    }
+
+    fn start(&self, x0: &[f64]) -> Result<Vec<f64>> {
+        Ok(x0.to_vec())
+    }
+
+    fn advance(&self, carry: &mut Vec<f64>, k: usize) -> Result<Vec<f64>> {
+        let d = self.sys.dim();
+        let traj = self
+            .compute
+            .trajectories(self.sys, self.integrator, carry, k)?;
+        let mut out = Vec::with_capacity(traj.n_traj() * k * d);
+        for j in 0..traj.n_traj() {
+            out.extend_from_slice(&traj.trajectory(j)[d..]);
+            carry[j * d..(j + 1) * d].copy_from_slice(traj.state(j, k));
+        }
+        Ok(out)
+    }
 }

@@ -120,6 +120,13 @@ pub struct EdmdRun {
     pub timings: Timings,
 }
 
+impl EdmdRun {
+    /// What the user should know about the fit (printed, and in `metrics.json`).
+    pub fn warnings(&self) -> Vec<String> {
+        self.model.diagnostics.warnings()
+    }
+}
+
 /// Runs the pipeline on `compute`.
 pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) -> Result<EdmdRun> {
     let setup = Setup::new(config.system, config.system_options, config.substeps)?;

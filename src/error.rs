@@ -34,14 +34,13 @@ pub enum Error {
     /// A decomposition that did not converge or a singular problem.
     #[error("linear algebra: {0}")]
     LinearAlgebra(String),
-    /// A file-system failure, with the path it concerned.
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    /// A JSON (de)serialisation failure.
+    /// A file-system failure, with the path it concerned. The OS error is part of the
+    /// message and not also a `source()`, so error chains print it once.
+    #[error("{}: {err}", path.display())]
+    Io { path: PathBuf, err: std::io::Error },
+    /// A file that exists but is not what it should be (a model, a run marker), named.
+    #[error("{}: {message}", path.display())]
+    File { path: PathBuf, message: String },
     /// `--device gpu` (or a GPU test) found no adapter, or none matched `--adapter`.
     #[error("no GPU adapter: {0}")]
     NoAdapter(String),
@@ -65,6 +64,7 @@ pub enum Error {
     /// A figure could not be drawn or written.
     #[error("plot: {0}")]
     Plot(String),
+    /// A JSON (de)serialisation failure.
     #[error("JSON: {0}")]
     Json(#[from] serde_json::Error),
 }
@@ -90,7 +90,7 @@ impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
-            source,
+            err: source,
         }
     }
 }

@@ -5,7 +5,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::observables::Observables;
-use crate::trajectory::Trajectories;
+use crate::trajectory::{collect, Stepper, Trajectories};
+use rayon::prelude::*;
 
 /// How a Koopman model is rolled out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -32,9 +33,10 @@ impl Rollout {
 
 /// Predicts `steps` steps from each initial state of `x0` (row-major) with `A`.
 ///
-/// All trajectories advance together, so a learned encoder lifts one batch per step.
-/// The linear rollout of an unstable `A` may overflow; such values stay non-finite in
-/// the result (and in the error statistics) rather than being hidden.
+/// Trajectories advance in blocks of [`ROLLOUT_BLOCK`], blocks in parallel, so a learned
+/// encoder lifts one batch per block and step. The linear rollout of an unstable `A` may
+/// overflow; such values stay non-finite in the result (and in the error statistics)
+/// rather than being hidden.
 pub fn predict(
     a: &DMatrix<f64>,
     obs: &dyn Observables,
@@ -42,49 +44,104 @@ pub fn predict(
     steps: usize,
     rollout: Rollout,
 ) -> Result<Trajectories> {
-    let (d, m) = (obs.state_dim(), obs.dim());
-    if a.shape() != (m, m) {
-        return Err(Error::Dimension(format!(
-            "A is {:?}, the observables have dimension {m}",
-            a.shape()
-        )));
+    collect(&ModelStepper::new(a, obs, rollout)?, x0, steps)
+}
+
+/// Trajectories per block of a model rollout (one lift and one product per block and step).
+pub const ROLLOUT_BLOCK: usize = 1024;
+
+/// A Koopman model's rollout as a [`Stepper`], for [`predict`] and for predictions
+/// streamed to a file (`bkde predict`).
+pub struct ModelStepper<'a> {
+    a: &'a DMatrix<f64>,
+    /// The state rows of `A`: `x_{t+1} = A_x z_t` in the re-encoded rollout.
+    a_state: DMatrix<f64>,
+    obs: &'a dyn Observables,
+    rollout: Rollout,
+}
+
+impl<'a> ModelStepper<'a> {
+    /// Checks that `a` fits `obs`.
+    pub fn new(a: &'a DMatrix<f64>, obs: &'a dyn Observables, rollout: Rollout) -> Result<Self> {
+        let (d, m) = (obs.state_dim(), obs.dim());
+        if a.shape() != (m, m) || d > m {
+            return Err(Error::Dimension(format!(
+                "A is {:?}, the observables have dimension {m}",
+                a.shape()
+            )));
+        }
+        Ok(Self {
+            a,
+            a_state: a.rows(0, d).into_owned(),
+            obs,
+            rollout,
+        })
     }
-    if x0.is_empty() || !x0.len().is_multiple_of(d) {
-        return Err(Error::Dimension(format!(
-            "{} initial values do not form states of dimension {d}",
-            x0.len()
-        )));
+
+    /// `Z^T` (m x n) of row-major states.
+    fn lift(&self, x: &[f64]) -> Result<DMatrix<f64>> {
+        let m = self.obs.dim();
+        let n = x.len() / self.obs.state_dim();
+        let mut buf = vec![0.0; n * m];
+        self.obs.lift_batch(x, &mut buf)?;
+        Ok(DMatrix::from_vec(m, n, buf))
     }
-    let n = x0.len() / d;
-    let mut out = vec![0.0; n * (steps + 1) * d];
-    let store = |out: &mut [f64], t: usize, zt: &DMatrix<f64>| {
-        for k in 0..n {
-            let at = (k * (steps + 1) + t) * d;
-            for i in 0..d {
-                out[at + i] = zt[(i, k)];
+
+    /// `k` steps of one block; the states trajectory-major.
+    fn run(&self, zt: &mut DMatrix<f64>, k: usize) -> Result<Vec<f64>> {
+        let (d, m, n) = (self.obs.state_dim(), self.obs.dim(), zt.ncols());
+        let mut out = vec![0.0; n * k * d];
+        let mut buf = vec![0.0; n * m];
+        for t in 0..k {
+            match self.rollout {
+                Rollout::Linear => *zt = self.a * &*zt,
+                Rollout::Reencode => {
+                    let xt = &self.a_state * &*zt;
+                    self.obs.lift_batch(xt.as_slice(), &mut buf)?;
+                    zt.copy_from(&DMatrixView::from_slice(&buf, m, n));
+                }
+            }
+            for j in 0..n {
+                let at = (j * k + t) * d;
+                out[at..at + d].copy_from_slice(&zt.as_slice()[j * m..j * m + d]);
             }
         }
-    };
-    // Lifted states as columns: Z^T is m x n.
-    let mut buf = vec![0.0; n * m];
-    obs.lift_batch(x0, &mut buf)?;
-    let mut zt = DMatrix::from_column_slice(m, n, &buf);
-    store(&mut out, 0, &zt);
-    let a_state = a.rows(0, d).into_owned();
-    let mut x = vec![0.0; n * d];
-    for t in 1..=steps {
-        match rollout {
-            Rollout::Linear => zt = a * &zt,
-            Rollout::Reencode => {
-                let xt = &a_state * &zt;
-                x.copy_from_slice(xt.as_slice());
-                obs.lift_batch(&x, &mut buf)?;
-                zt.copy_from(&DMatrixView::from_slice(&buf, m, n));
-            }
-        }
-        store(&mut out, t, &zt);
+        Ok(out)
     }
-    Trajectories::from_vec(n, steps + 1, d, out)
+}
+
+impl Stepper for ModelStepper<'_> {
+    /// `Z^T` of each block of [`ROLLOUT_BLOCK`] trajectories.
+    type Carry = Vec<DMatrix<f64>>;
+
+    fn state_dim(&self) -> usize {
+        self.obs.state_dim()
+    }
+
+    fn carry_bytes(&self) -> usize {
+        self.obs.dim() * 8
+    }
+
+    fn start(&self, x0: &[f64]) -> Result<Self::Carry> {
+        let d = self.obs.state_dim();
+        if x0.is_empty() || !x0.len().is_multiple_of(d) {
+            return Err(Error::Dimension(format!(
+                "{} initial values do not form states of dimension {d}",
+                x0.len()
+            )));
+        }
+        x0.par_chunks(ROLLOUT_BLOCK * d)
+            .map(|x| self.lift(x))
+            .collect()
+    }
+
+    fn advance(&self, carry: &mut Self::Carry, k: usize) -> Result<Vec<f64>> {
+        let parts: Vec<Vec<f64>> = carry
+            .par_iter_mut()
+            .map(|zt| self.run(zt, k))
+            .collect::<Result<_>>()?;
+        Ok(parts.concat())
+    }
 }
 
 /// Mean and (population) standard deviation over trajectories of the absolute error,

@@ -18,7 +18,8 @@ use bkde::gpu::{GpuContext, GpuOptions};
 use bkde::kde::{Diagnostics, KdeOptions, Solver};
 use bkde::pipeline::{summary_steps, Setup, Validation};
 use bkde::progress::Progress;
-use bkde::report::csv::{write_states_csv, write_trajectories_csv};
+use bkde::report::csv::write_states_csv;
+use bkde::report::OutputDir;
 use bkde::sampling::{sample, SampleRequest};
 use bkde::{Observables, RbfWidth, SystemKind, SystemOptions};
 
@@ -77,9 +78,17 @@ impl DeviceArgs {
         };
         let selected = bkde::device::select(self.device, &opts)?;
         if let Some(w) = &selected.warning {
-            log::warn!("{w}");
-            if !log::log_enabled!(log::Level::Warn) {
-                eprintln!("warning: {w}");
+            eprintln!("warning: {w}");
+        }
+        if let Some(ctx) = &selected.gpu {
+            let s = ctx.summary();
+            eprintln!("GPU adapter: {} ({} backend, {})", s.name, s.backend, s.device_type);
+            if s.software {
+                eprintln!(
+                    "warning: {} is a software adapter: it runs on the CPU, slower than \
+                     --device cpu",
+                    s.name
+                );
             }
         }
         Ok(selected)
@@ -88,7 +97,7 @@ impl DeviceArgs {
 
 #[derive(Args, Debug)]
 struct RunArgs {
-    /// Starting configuration: pendulum (Table I), pendulum-quick (minutes on a CPU),
+    /// Starting configuration: pendulum (Table I), pendulum-quick (about half a minute on a CPU),
     /// pendulum-tuned (Table I pretraining, then the B-KDE schedule that improves on KDE), cable3 (Table II).
     #[arg(long, default_value = "pendulum-quick")]
     preset: String,
@@ -124,16 +133,19 @@ struct PredictArgs {
     /// Initial states, CSV with a header of the model's state names.
     #[arg(long, short)]
     input: PathBuf,
-    /// Number of steps to predict.
-    #[arg(long)]
+    /// Number of steps to predict (at least 1).
+    #[arg(long, value_parser = parse_steps)]
     steps: usize,
     /// reencode: lift the predicted state again every step (the paper's evaluation);
     /// linear: z_t = A^t z(x_0).
     #[arg(long, value_enum, default_value_t = Rollout::Reencode)]
     rollout: Rollout,
-    /// Output CSV: traj,step,<state names>.
+    /// Output CSV: traj,step,<state names> (not inside the model's directory).
     #[arg(long, short)]
     output: PathBuf,
+    /// Use a model whose run failed (a guard stopped its training).
+    #[arg(long)]
+    allow_failed: bool,
 }
 
 #[derive(Args, Debug)]
@@ -159,6 +171,15 @@ struct BenchArgs {
     /// Write the table as JSON here.
     #[arg(long)]
     output: Option<PathBuf>,
+}
+
+/// `--steps`: one rule for every command, at least one step.
+fn parse_steps(s: &str) -> std::result::Result<usize, String> {
+    match s.trim().parse::<usize>() {
+        Ok(n) if n >= 1 => Ok(n),
+        Ok(_) => Err("the number of steps must be at least 1".into()),
+        Err(e) => Err(format!("`{s}`: {e}")),
+    }
 }
 
 fn parse_count(s: &str) -> std::result::Result<u64, String> {
@@ -241,8 +262,8 @@ struct SimulateArgs {
     /// Initial states, CSV with a header of state names.
     #[arg(long, short)]
     input: PathBuf,
-    /// Number of time steps.
-    #[arg(long)]
+    /// Number of time steps (at least 1).
+    #[arg(long, value_parser = parse_steps)]
     steps: usize,
     /// Output CSV: traj,step,<state names>.
     #[arg(long, short)]
@@ -290,7 +311,7 @@ struct EdmdArgs {
     #[arg(long, default_value_t = bkde::pipeline::DEFAULT_VALIDATION_SEED)]
     seed: u64,
     /// Steps per validation trajectory (default: pendulum 101, cable3 200).
-    #[arg(long)]
+    #[arg(long, value_parser = parse_steps)]
     steps: Option<usize>,
     /// Run directory to write (metrics.json, A.npy, CSVs).
     #[arg(long)]
@@ -385,15 +406,99 @@ impl Progress for Bars {
 }
 
 fn main() -> ExitCode {
+    private_runtime_dir();
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn"))
         .format_timestamp(None)
         .init();
+    // Ctrl-C, SIGTERM and SIGHUP remove the outputs staged so far, then exit as
+    // interrupted. (The cleanup waits for a commit in progress: no run is left half moved.)
+    watch_interrupts();
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             ExitCode::FAILURE
+        }
+    }
+}
+
+/// Blocks SIGINT, SIGTERM and SIGHUP in every thread (call it before any thread starts:
+/// they inherit the mask) and waits for them in one thread of its own, which removes the
+/// staged outputs and exits with 130. No work happens in a signal handler.
+fn watch_interrupts() {
+    #[cfg(unix)]
+    // SAFETY: the sigset is initialised by sigemptyset before use; pthread_sigmask and
+    // sigwait only read it.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+            libc::sigaddset(&mut set, sig);
+        }
+        if libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut()) != 0 {
+            return;
+        }
+        let watched = SigSet(set);
+        let spawned = std::thread::Builder::new()
+            .name("signals".into())
+            .spawn(move || {
+                let set = watched;
+                let mut sig = 0;
+                while libc::sigwait(&set.0, &mut sig) != 0 {}
+                let n = bkde::report::output::remove_staged();
+                if n > 0 {
+                    eprintln!("interrupted: removed the unfinished outputs; nothing was written");
+                } else {
+                    eprintln!("interrupted");
+                }
+                std::process::exit(128 + sig);
+            });
+        if spawned.is_err() {
+            libc::pthread_sigmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut());
+        }
+    }
+}
+
+#[cfg(unix)]
+struct SigSet(libc::sigset_t);
+// SAFETY: a sigset_t is plain data.
+#[cfg(unix)]
+unsafe impl Send for SigSet {}
+
+/// The error and its causes, `: `-separated, each message once (a cause whose text its
+/// parent already shows is not repeated).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let msg = cause.to_string();
+        if out.contains(&msg) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&msg);
+    }
+    out
+}
+
+/// Mesa's software Vulkan driver complains on stderr (twice) when `XDG_RUNTIME_DIR` is not
+/// set; give the process a private one (mode 0700 under the temporary directory) then.
+fn private_runtime_dir() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| std::path::Path::new(&d).is_dir()) {
+        return;
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::{DirBuilderExt, MetadataExt};
+        // SAFETY: getuid has no preconditions.
+        let uid = unsafe { libc::getuid() };
+        let dir = std::env::temp_dir().join(format!("bkde-runtime-{uid}"));
+        let _ = std::fs::DirBuilder::new().mode(0o700).create(&dir);
+        if std::fs::metadata(&dir).is_ok_and(|m| m.is_dir() && m.uid() == uid) {
+            // Single-threaded still: nothing reads the environment concurrently.
+            std::env::set_var("XDG_RUNTIME_DIR", &dir);
         }
     }
 }
@@ -432,6 +537,7 @@ fn cmd_sample(a: SampleArgs) -> Result<()> {
         .count
         .request()
         .context("give the number of points with --raw N or --accepted N")?;
+    bkde::report::check_output_file(&a.output)?;
     let dev = a.device.select()?;
     let bars = Bars::new();
     let total = match request {
@@ -443,8 +549,7 @@ fn cmd_sample(a: SampleArgs) -> Result<()> {
         bars.advance(d)
     })?;
     bars.finish();
-    write_states_csv(&a.output, sys.state_names(), &set.states)
-        .with_context(|| format!("writing {}", a.output.display()))?;
+    write_states_csv(&a.output, sys.state_names(), &set.states)?;
     println!(
         "{} samples accepted of {} raw Halton points (indices {}..{}, {:.2} %) -> {}",
         set.len(),
@@ -461,17 +566,26 @@ fn cmd_sample(a: SampleArgs) -> Result<()> {
 fn cmd_simulate(a: SimulateArgs) -> Result<()> {
     let setup = Setup::new(a.system.system, a.system.options(), a.system.substeps)?;
     let (sys, integ) = (&setup.sys, &setup.integrator);
+    bkde::report::check_output_file(&a.output)?;
     let x0 = read_states_csv(&a.input, sys.state_names())?;
     let dev = a.device.select()?;
     let t = Instant::now();
-    let traj = dev
-        .compute
-        .trajectories(sys.as_ref(), integ, &x0, a.steps)?;
-    write_trajectories_csv(&a.output, sys.state_names(), &traj)
-        .with_context(|| format!("writing {}", a.output.display()))?;
+    let stepper = bkde::compute::FlowStepper {
+        compute: dev.compute.as_ref(),
+        sys: sys.as_ref(),
+        integrator: integ,
+    };
+    let n = x0.len() / sys.dim();
+    let rows = stream_rows(
+        &a.output,
+        sys.state_names(),
+        &stepper,
+        &x0,
+        a.steps,
+        "simulating",
+    )?;
     println!(
-        "{} trajectories x {} steps of {} (dt {}, {} RK4 substeps) in {:.3} s -> {}",
-        traj.n_traj(),
+        "{n} trajectories x {} steps of {} (dt {}, {} RK4 substeps) in {:.3} s: {rows} rows -> {}",
         a.steps,
         sys.name(),
         sys.dt(),
@@ -481,6 +595,30 @@ fn cmd_simulate(a: SimulateArgs) -> Result<()> {
     );
     println!("device: {}", dev.compute.name());
     Ok(())
+}
+
+/// Streams trajectories to a CSV file with a progress bar over its rows.
+fn stream_rows<S: bkde::trajectory::Stepper>(
+    path: &std::path::Path,
+    names: &[&str],
+    stepper: &S,
+    x0: &[f64],
+    steps: usize,
+    phase: &str,
+) -> Result<u64> {
+    let n = (x0.len() / names.len().max(1)) as u64;
+    let bars = Bars::new();
+    bars.begin(phase, Some(n.saturating_mul(steps as u64 + 1)));
+    let rows = bkde::report::csv::stream_trajectories_csv(
+        path,
+        names,
+        stepper,
+        x0,
+        steps,
+        &|r| bars.advance(r),
+    );
+    bars.finish();
+    Ok(rows?)
 }
 
 fn cmd_edmd(a: EdmdArgs) -> Result<()> {
@@ -508,6 +646,8 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
     .validated()?;
     config.fit_data = a.fit_data;
     config.steps = a.steps;
+    // The destination is checked (and staged) before any work.
+    let out = OutputDir::create(&a.output_dir, "edmd")?;
     config.validation = match &a.val_states {
         Some(path) => Validation::states(read_states_csv(path, names)?, names.len())?,
         None => Validation::Seeded {
@@ -519,9 +659,10 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
     let bars = Bars::new();
     let t = Instant::now();
     let run = edmd::run(&config, dev.compute.as_ref(), &bars)?;
-    let dir = bkde::report::write_edmd(&run, &a.output_dir)?;
+    let committed = bkde::report::write_edmd(&run, out)?;
     print_edmd_summary(&run, t.elapsed().as_secs_f64());
-    println!("wrote {}", dir.display());
+    print_warnings(&run.warnings());
+    println!("wrote {}", committed.path.display());
     Ok(())
 }
 
@@ -609,7 +750,10 @@ fn cmd_run(a: RunArgs) -> Result<()> {
         print!("{}", config.to_toml()?);
         return Ok(());
     }
-    let out = a.output_dir.context("--output-dir is required")?;
+    let out_path = a.output_dir.context("--output-dir is required")?;
+    // The destination is checked (and staged) before any work: a bad --output-dir fails
+    // now, not after hours of training.
+    let out = OutputDir::create(&out_path, "run")?;
     let names = config.system.build(config.system_options())?.state_names();
     let val_states = match &a.val_states {
         Some(p) => Some(read_states_csv(p, names)?),
@@ -627,12 +771,30 @@ fn cmd_run(a: RunArgs) -> Result<()> {
         val_states,
         &bars,
     )?;
-    let dir = bkde::report::bkde::write_run(&run, &out)?;
+    let committed = bkde::report::bkde::write_run(&run, out)?;
     print_run_summary(&run, t.elapsed().as_secs_f64());
-    println!("wrote {}", dir.display());
+    print_warnings(&run.warnings());
+    println!("wrote {}", committed.path.display());
     match &run.failure {
-        Some(f) => anyhow::bail!("{f} (what was measured so far is in {})", dir.display()),
+        Some(f) => match &committed.kept {
+            Some(kept) => anyhow::bail!(
+                "{f}; the complete run in {} was kept, this failed one is in {}",
+                kept.display(),
+                committed.path.display()
+            ),
+            None => anyhow::bail!(
+                "{f} (what was measured so far is in {})",
+                committed.path.display()
+            ),
+        },
         None => Ok(()),
+    }
+}
+
+/// The run's warnings on stderr (they are in metrics.json too).
+fn print_warnings(warnings: &[String]) {
+    for w in warnings {
+        eprintln!("warning: {w}");
     }
 }
 
@@ -718,28 +880,50 @@ fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
 }
 
 fn cmd_predict(a: PredictArgs) -> Result<()> {
-    anyhow::ensure!(a.steps >= 1, "--steps must be at least 1");
     let loaded = bkde::report::model::load(&a.model)?;
+    if let Some(f) = &loaded.info.failure {
+        anyhow::ensure!(
+            a.allow_failed,
+            "{} comes from a failed run ({f}); pass --allow-failed to use it anyway",
+            a.model.display()
+        );
+        eprintln!("warning: using the model of a failed run ({f})");
+    }
+    check_outside(&a.output, &a.model)?;
+    bkde::report::check_output_file(&a.output)?;
     let names: Vec<&str> = loaded.info.state_names.iter().map(String::as_str).collect();
     let x0 = read_states_csv(&a.input, &names)?;
-    let traj = bkde::eval::predict(&loaded.encoder.a, &loaded.encoder, &x0, a.steps, a.rollout)?;
-    if let Some(i) = traj.as_slice().iter().position(|v| !v.is_finite()) {
-        anyhow::bail!(
-            "the {} rollout diverged (non-finite value at trajectory {}); nothing written",
-            a.rollout.key(),
-            i / (names.len() * (a.steps + 1))
-        );
-    }
-    write_trajectories_csv(&a.output, &names, &traj)
-        .with_context(|| format!("writing {}", a.output.display()))?;
+    let t = Instant::now();
+    let stepper = bkde::eval::ModelStepper::new(&loaded.encoder.a, &loaded.encoder, a.rollout)?;
+    let rows = stream_rows(&a.output, &names, &stepper, &x0, a.steps, "predicting")?;
     println!(
-        "{} trajectories x {} steps ({} rollout, {} model of {}) -> {}",
-        traj.n_traj(),
+        "{} trajectories x {} steps ({} rollout, {} model of {}) in {:.3} s: {rows} rows -> {}",
+        x0.len() / names.len(),
         a.steps,
         a.rollout.key(),
         loaded.info.method,
         loaded.info.system,
+        t.elapsed().as_secs_f64(),
         a.output.display()
+    );
+    Ok(())
+}
+
+/// Refuses an output file inside `dir` (a model's or a run's directory): it could
+/// overwrite the model, and would be lost when the run is replaced.
+fn check_outside(output: &std::path::Path, dir: &std::path::Path) -> Result<()> {
+    let parent = match output.parent().filter(|p| !p.as_os_str().is_empty()) {
+        Some(p) => p.to_path_buf(),
+        None => PathBuf::from("."),
+    };
+    let (Ok(parent), Ok(dir)) = (parent.canonicalize(), dir.canonicalize()) else {
+        return Ok(());
+    };
+    anyhow::ensure!(
+        !parent.starts_with(&dir),
+        "--output {} is inside the model's directory {}: write predictions elsewhere",
+        output.display(),
+        dir.display()
     );
     Ok(())
 }
@@ -760,7 +944,7 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         // A hardware GPU is what N = 1e7 is for.
         None if gpu
             .as_ref()
-            .is_some_and(|g| g.context().summary().device_type != "Cpu") =>
+            .is_some_and(|g| !g.context().summary().software) =>
         {
             config.sizes.push(10_000_000)
         }

@@ -198,6 +198,7 @@ pub fn qmc_pairs(
     })?;
     progress.finish();
     timings.sample_s += t.elapsed().as_secs_f64();
+    check_sample_count(set.len(), setup.sys.dim())?;
     let t = Instant::now();
     progress.begin("flow map F(x)", None);
     let pairs = training_pairs(compute, setup.sys.as_ref(), &setup.integrator, &set)?;
@@ -207,6 +208,20 @@ pub fn qmc_pairs(
         pairs,
         raw_count: set.raw_count,
     })
+}
+
+/// Fewer than `d + 1` pairs cannot determine even a linear model of the state (it has
+/// `d` coefficients per row, plus the data's offset); refuse them rather than report a
+/// fit of noise. (Fewer pairs than observables is allowed, with a warning:
+/// [`crate::kde::Diagnostics::warnings`].)
+pub fn check_sample_count(n: usize, d: usize) -> Result<()> {
+    if n < d + 1 {
+        return Err(Error::EmptySampleSet(format!(
+            "{n} samples in the energy region, fewer than the {} that a model of {d} state              variables needs at the very least (raise the sample count)",
+            d + 1
+        )));
+    }
+    Ok(())
 }
 
 /// The pairs a fit reduces.
@@ -269,6 +284,7 @@ pub fn fit(
             (factor, Some(stats.raw_count))
         }
     };
+    check_sample_count(factor.n_samples(), setup.sys.dim())?;
     let t = Instant::now();
     progress.begin(&format!("solve A ({})", opts.solver), None);
     let koopman = solve(&factor, opts)?;

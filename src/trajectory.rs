@@ -76,3 +76,136 @@ impl Trajectories {
         (x, fx)
     }
 }
+
+/// Trajectories computed in pieces: the true flow ([`crate::compute::FlowStepper`]) or a
+/// model's rollout ([`crate::eval::ModelStepper`]). [`for_each_piece`] drives it so
+/// that memory stays bounded whatever the number of trajectories or steps.
+pub trait Stepper {
+    /// What a block of trajectories carries from one piece to the next.
+    type Carry;
+    /// State dimension `d`.
+    fn state_dim(&self) -> usize;
+    /// Bytes of carry per trajectory (for sizing blocks).
+    fn carry_bytes(&self) -> usize {
+        self.state_dim() * 8
+    }
+    /// Starts the trajectories from the row-major initial states `x0`.
+    fn start(&self, x0: &[f64]) -> Result<Self::Carry>;
+    /// Advances every trajectory of the block by `k` steps and returns the states of those
+    /// steps, trajectory-major (`n × k × d`).
+    fn advance(&self, carry: &mut Self::Carry, k: usize) -> Result<Vec<f64>>;
+}
+
+/// Bytes of states one piece of [`for_each_piece`] holds at most (plus the carry).
+pub const PIECE_BYTES: usize = 64 << 20;
+
+/// Most trajectories one piece advances together.
+const PIECE_TRAJ: usize = 1 << 16;
+
+/// A piece of trajectories: `n` trajectories from `traj0`, the states of steps
+/// `step0 .. step0 + len`, trajectory-major (`n × len × d`). Pieces arrive in row order of
+/// a `traj,step` table: by trajectory, then by step.
+#[derive(Debug)]
+pub struct Piece<'a> {
+    pub traj0: usize,
+    pub step0: usize,
+    pub n: usize,
+    pub len: usize,
+    pub states: &'a [f64],
+}
+
+/// Runs `steps` steps from each state of `x0` (row-major) in pieces of at most
+/// `piece_bytes` of states, handing each to `sink` in `traj,step` order: blocks of whole
+/// trajectories when one fits, else one trajectory at a time in runs of steps.
+pub fn for_each_piece<S: Stepper>(
+    stepper: &S,
+    x0: &[f64],
+    steps: usize,
+    piece_bytes: usize,
+    mut sink: impl FnMut(Piece<'_>) -> Result<()>,
+) -> Result<()> {
+    let d = stepper.state_dim();
+    if d == 0 || x0.is_empty() || !x0.len().is_multiple_of(d) {
+        return Err(Error::Dimension(format!(
+            "{} initial values do not form states of dimension {d}",
+            x0.len()
+        )));
+    }
+    let per_traj = (steps.saturating_add(1))
+        .saturating_mul(d * 8)
+        .saturating_add(stepper.carry_bytes());
+    if per_traj <= piece_bytes {
+        let block = (piece_bytes / per_traj).clamp(1, PIECE_TRAJ);
+        for (b, xb) in x0.chunks(block * d).enumerate() {
+            let nb = xb.len() / d;
+            let mut carry = stepper.start(xb)?;
+            let states = if steps == 0 {
+                xb.to_vec()
+            } else {
+                let later = stepper.advance(&mut carry, steps)?;
+                let mut states = Vec::with_capacity(nb * (steps + 1) * d);
+                for (x, rest) in xb.chunks_exact(d).zip(later.chunks_exact(steps * d)) {
+                    states.extend_from_slice(x);
+                    states.extend_from_slice(rest);
+                }
+                states
+            };
+            sink(Piece {
+                traj0: b * block,
+                step0: 0,
+                n: nb,
+                len: steps + 1,
+                states: &states,
+            })?;
+        }
+        return Ok(());
+    }
+    let run = (piece_bytes / (d * 8)).max(1);
+    for (k, x) in x0.chunks_exact(d).enumerate() {
+        let mut carry = stepper.start(x)?;
+        sink(Piece {
+            traj0: k,
+            step0: 0,
+            n: 1,
+            len: 1,
+            states: x,
+        })?;
+        let mut t = 0;
+        while t < steps {
+            let len = run.min(steps - t);
+            let states = stepper.advance(&mut carry, len)?;
+            sink(Piece {
+                traj0: k,
+                step0: t + 1,
+                n: 1,
+                len,
+                states: &states,
+            })?;
+            t += len;
+        }
+    }
+    Ok(())
+}
+
+/// All `steps` steps from each state of `x0`, in memory.
+pub fn collect<S: Stepper>(stepper: &S, x0: &[f64], steps: usize) -> Result<Trajectories> {
+    let d = stepper.state_dim();
+    let n = x0.len() / d.max(1);
+    let total = n
+        .checked_mul(steps + 1)
+        .and_then(|v| v.checked_mul(d))
+        .ok_or_else(|| Error::Dimension(format!("{n} trajectories of {steps} steps overflow")))?;
+    let mut data = Vec::new();
+    data.try_reserve_exact(total).map_err(|_| {
+        Error::Dimension(format!(
+            "{n} trajectories x {} states x {d} values ({:.1} GB) do not fit in memory",
+            steps + 1,
+            total as f64 * 8e-9
+        ))
+    })?;
+    for_each_piece(stepper, x0, steps, usize::MAX, |p| {
+        data.extend_from_slice(p.states);
+        Ok(())
+    })?;
+    Trajectories::from_vec(n, steps + 1, d, data)
+}

@@ -170,8 +170,10 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
     );
 
     let dir = tempfile::tempdir().unwrap();
-    let out = bkde::report::bkde::write_run(&run, &dir.path().join("run")).unwrap();
+    let staged = bkde::report::OutputDir::create(&dir.path().join("run"), "run").unwrap();
+    let out = bkde::report::bkde::write_run(&run, staged).unwrap().path;
     let loaded = model::load(&out).unwrap();
+    assert_eq!(loaded.info.failure, None);
     assert_eq!(loaded.info.method, "bkde");
     assert_eq!(loaded.encoder, run.model);
     let x0 = run.validation.initial_states();
@@ -234,7 +236,12 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_last_good_network() {
     assert!(pre.prediction.as_slice().iter().all(|v| v.is_finite()));
     // The run directory is still written, marked as failed.
     let dir = tempfile::tempdir().unwrap();
-    let out = bkde::report::bkde::write_run(&run, &dir.path().join("run")).unwrap();
+    let staged = bkde::report::OutputDir::create(&dir.path().join("run"), "run").unwrap();
+    let out = bkde::report::bkde::write_run(&run, staged).unwrap().path;
+    let marker = bkde::report::RunMarker::read(&out).unwrap().unwrap();
+    assert_eq!(marker.status, bkde::report::RunStatus::Failed);
+    let loaded = model::load(&out).unwrap();
+    assert!(loaded.info.failure.unwrap().contains("non-finite"));
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     assert_eq!(m["status"], "failed");

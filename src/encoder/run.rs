@@ -66,6 +66,27 @@ impl BkdeRun {
     }
 
     /// The method the saved model is: B-KDE's pair, else KDE's, else pretraining's.
+    /// What the user should know about the run's fits (printed, and in `metrics.json`):
+    /// each distinct warning of the swap, the recomputes and the EDMD baseline, once.
+    pub fn warnings(&self) -> Vec<String> {
+        let fits = self
+            .swap
+            .iter()
+            .map(|e| ("KDE", &e.diagnostics))
+            .chain(self.rekdes.iter().map(|e| ("B-KDE recompute", &e.diagnostics)))
+            .chain(self.edmd.iter().map(|d| ("EDMD baseline", d)));
+        let mut out: Vec<String> = Vec::new();
+        for (what, d) in fits {
+            for w in d.warnings() {
+                let w = format!("{what}: {w}");
+                if !out.contains(&w) {
+                    out.push(w);
+                }
+            }
+        }
+        out
+    }
+
     pub fn saved_method(&self) -> MethodKind {
         [MethodKind::Bkde, MethodKind::Kde]
             .into_iter()

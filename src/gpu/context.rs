@@ -37,6 +37,9 @@ pub struct AdapterSummary {
     pub name: String,
     pub backend: String,
     pub device_type: String,
+    /// A software rasteriser (lavapipe, llvmpipe, SwiftShader, WARP): it runs on the CPU,
+    /// slower than bkde's own CPU path.
+    pub software: bool,
     pub driver: String,
     pub shader_f64: bool,
     /// Whether the Gram reduction uses native f64 (else emulated double-f32).
@@ -81,7 +84,19 @@ impl std::fmt::Debug for GpuContext {
     }
 }
 
-fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
+/// Whether an adapter is a software rasteriser. GL drivers do not always report their type,
+/// so llvmpipe on GL may say `Other`: the name tells.
+pub fn is_software(info: &wgpu::AdapterInfo) -> bool {
+    let name = info.name.to_lowercase();
+    info.device_type == wgpu::DeviceType::Cpu
+        || ["llvmpipe", "lavapipe", "softpipe", "swiftshader", "microsoft basic render"]
+            .iter()
+            .any(|s| name.contains(s))
+}
+
+/// Sort key: hardware before software, then discrete, integrated, virtual, other; within
+/// each, Vulkan / Metal / DX12 before GL (so lavapipe is preferred to llvmpipe on GL).
+fn rank(info: &wgpu::AdapterInfo) -> (bool, u8, u8) {
     let device = match info.device_type {
         wgpu::DeviceType::DiscreteGpu => 0,
         wgpu::DeviceType::IntegratedGpu => 1,
@@ -94,7 +109,7 @@ fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
         wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
         _ => 1,
     };
-    (device, backend)
+    (is_software(info), device, backend)
 }
 
 fn describe(info: &wgpu::AdapterInfo) -> String {
@@ -144,7 +159,7 @@ impl GpuContext {
             }
             None => adapters
                 .into_iter()
-                .find(|a| !opts.hardware_only || a.get_info().device_type != wgpu::DeviceType::Cpu)
+                .find(|a| !opts.hardware_only || !is_software(&a.get_info()))
                 .ok_or_else(|| {
                     Error::NoAdapter(if seen.is_empty() {
                         "wgpu found no adapter (on Debian, `apt-get install mesa-vulkan-drivers` \
@@ -205,6 +220,7 @@ impl GpuContext {
             name: info.name.clone(),
             backend: format!("{:?}", info.backend),
             device_type: format!("{:?}", info.device_type),
+            software: is_software(&info),
             driver: format!("{} {}", info.driver, info.driver_info)
                 .trim()
                 .to_string(),

@@ -187,6 +187,20 @@ pub struct Diagnostics {
     pub train: OneStep,
 }
 
+impl Diagnostics {
+    /// What the user should know about this fit (also written to `metrics.json`).
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        if self.n_samples < self.n_observables {
+            w.push(format!(
+                "under-determined fit: {} samples for {} observables, so the data do not                  determine A (rank {} of {}); raise the sample count",
+                self.n_samples, self.n_observables, self.rank, self.n_observables
+            ));
+        }
+        w
+    }
+}
+
 /// A linear Koopman model `z_{t+1} = A z_t` and how it was solved.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Koopman {

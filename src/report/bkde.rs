@@ -1,7 +1,7 @@
 //! The run directory of `bkde run`.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde_json::{json, Value};
 
@@ -9,7 +9,7 @@ use super::model::{self, ModelInfo, MODEL_FORMAT};
 use super::plots::{self, Curve};
 use super::{
     diagnostics_json, mae_json, write_atomic, write_initial_states, write_json, write_mae_csvs,
-    write_matrix_npy, AtomicFile, OutputDir,
+    write_matrix_npy, AtomicFile, Committed, OutputDir, RunStatus,
 };
 use crate::encoder::train::{EpochRecord, KdeEvent};
 use crate::encoder::BkdeRun;
@@ -64,6 +64,7 @@ pub fn bkde_metrics(run: &BkdeRun) -> Value {
     json!({
         "status": if run.failure.is_some() { "failed" } else { "complete" },
         "failure": run.failure,
+        "warnings": run.warnings(),
         "preset": run.config.preset,
         "system": run.config.system,
         "device": { "compute": run.compute_device, "train": run.train_device },
@@ -236,10 +237,11 @@ fn typical_trajectory(run: &BkdeRun) -> usize {
     errs[errs.len() / 2].1
 }
 
-/// Writes a complete run directory (also for a run a guard stopped: `metrics.json` then
-/// says `"status": "failed"` and why).
-pub fn write_run(run: &BkdeRun, dir: &Path) -> Result<PathBuf> {
-    let out = OutputDir::create(dir)?;
+/// Writes a complete run directory into `out` (staged before the work with
+/// [`OutputDir::create`]) and commits it; also for a run a guard stopped: `metrics.json`
+/// then says `"status": "failed"` and why, and [`OutputDir::commit`] puts it beside a
+/// complete run at the destination instead of over it.
+pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
     write_atomic(&out.file("config.toml"), run.config.to_toml()?.as_bytes())?;
     write_json(&out.file("metrics.json"), &bkde_metrics(run))?;
     write_history_csv(&out.file("history.csv"), &run.history)?;
@@ -267,8 +269,13 @@ pub fn write_run(run: &BkdeRun, dir: &Path) -> Result<PathBuf> {
             hidden: run.config.hidden.clone(),
             dim: run.model.dim(),
             method: run.saved_method().key().into(),
+            failure: run.failure.clone(),
         },
     )?;
     write_figures(run, &out.file(""))?;
-    out.commit()
+    out.commit(if run.failure.is_some() {
+        RunStatus::Failed
+    } else {
+        RunStatus::Complete
+    })
 }

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use super::AtomicFile;
 use crate::error::{ensure_finite, Error, Result};
-use crate::trajectory::Trajectories;
+use crate::trajectory::{for_each_piece, Stepper, Trajectories, PIECE_BYTES};
 
 /// Writes row-major states under a header of state names, atomically.
 pub fn write_states_csv(path: &Path, names: &[&str], states: &[f64]) -> Result<()> {
@@ -39,6 +39,49 @@ pub fn write_trajectories_csv(path: &Path, names: &[&str], traj: &Trajectories) 
     })();
     res.map_err(|e| Error::io(path, e))?;
     file.commit()
+}
+
+/// Streams `steps` steps from each state of `x0` to `path` as `traj,step,<names>` rows,
+/// computed piece by piece ([`for_each_piece`]), so memory stays bounded whatever the
+/// horizon. A non-finite state stops the write with an error naming its trajectory and
+/// step; nothing is left under `path` then. Returns the number of rows.
+pub fn stream_trajectories_csv<S: Stepper>(
+    path: &Path,
+    names: &[&str],
+    stepper: &S,
+    x0: &[f64],
+    steps: usize,
+    progress: &dyn Fn(u64),
+) -> Result<u64> {
+    let d = names.len();
+    let mut file = AtomicFile::create(path)?;
+    writeln!(file.writer(), "traj,step,{}", names.join(",")).map_err(|e| Error::io(path, e))?;
+    let mut rows = 0u64;
+    for_each_piece(stepper, x0, steps, PIECE_BYTES, |piece| {
+        if let Some(i) = piece.states.iter().position(|v| !v.is_finite()) {
+            let (j, t) = (i / d / piece.len, i / d % piece.len);
+            return Err(Error::NonFinite {
+                context: format!(
+                    "trajectory {} at step {} (the rollout diverged; nothing written)",
+                    piece.traj0 + j,
+                    piece.step0 + t
+                ),
+            });
+        }
+        let w = file.writer();
+        for (j, traj) in piece.states.chunks_exact(piece.len * d).enumerate() {
+            for (t, x) in traj.chunks_exact(d).enumerate() {
+                write!(w, "{},{},", piece.traj0 + j, piece.step0 + t)
+                    .and_then(|()| write_row(w, x))
+                    .map_err(|e| Error::io(path, e))?;
+            }
+        }
+        rows += (piece.n * piece.len) as u64;
+        progress(rows);
+        Ok(())
+    })?;
+    file.commit()?;
+    Ok(rows)
 }
 
 /// One CSV row of shortest round-trip f64 representations.

@@ -1,202 +1,22 @@
-//! Outputs: atomic files and run directories, `.npy` matrices, JSON.
-//!
-//! Nothing half-written is ever left under a final name: files are written beside their
-//! destination and renamed into place on success; a run directory is staged as
-//! `.NAME.partial-PID` and renamed when the run is complete.
+//! Outputs: atomic files and run directories ([`output`]), `.npy` matrices, JSON, CSV,
+//! figures, saved models.
 
 pub mod bkde;
 pub mod csv;
 pub mod model;
 mod npy;
+pub mod output;
 pub mod plots;
 
 pub use npy::{read_npy, write_npy};
+pub use output::{
+    check_output_file, write_atomic, AtomicFile, Committed, OutputDir, RunMarker, RunStatus,
+};
 
-use std::fs;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::Path;
 
 use crate::error::{Error, Result};
-
-/// The staging name beside `path`: `.NAME.partial-PID`.
-fn staging_path(path: &Path) -> Result<PathBuf> {
-    let name = path.file_name().ok_or_else(|| {
-        Error::invalid(
-            "output path",
-            path.display(),
-            "a path ending in a file name",
-        )
-    })?;
-    let staged = format!(".{}.partial-{}", name.to_string_lossy(), std::process::id());
-    Ok(path.with_file_name(staged))
-}
-
-/// A file that appears under its name only when [`AtomicFile::commit`] succeeds.
-#[derive(Debug)]
-pub struct AtomicFile {
-    target: PathBuf,
-    staged: PathBuf,
-    writer: BufWriter<fs::File>,
-    committed: bool,
-}
-
-impl AtomicFile {
-    /// Starts writing `path` (its directory must exist).
-    pub fn create(path: &Path) -> Result<Self> {
-        let staged = staging_path(path)?;
-        let file = fs::File::create(&staged).map_err(|e| Error::io(&staged, e))?;
-        Ok(Self {
-            target: path.to_path_buf(),
-            staged,
-            writer: BufWriter::new(file),
-            committed: false,
-        })
-    }
-
-    /// The buffered writer.
-    pub fn writer(&mut self) -> &mut BufWriter<fs::File> {
-        &mut self.writer
-    }
-
-    /// Flushes, syncs and renames the file into place.
-    pub fn commit(mut self) -> Result<()> {
-        self.writer
-            .flush()
-            .map_err(|e| Error::io(&self.staged, e))?;
-        self.writer
-            .get_ref()
-            .sync_all()
-            .map_err(|e| Error::io(&self.staged, e))?;
-        fs::rename(&self.staged, &self.target).map_err(|e| Error::io(&self.target, e))?;
-        self.committed = true;
-        Ok(())
-    }
-}
-
-impl Drop for AtomicFile {
-    fn drop(&mut self) {
-        if !self.committed {
-            let _ = fs::remove_file(&self.staged);
-        }
-    }
-}
-
-/// Writes `bytes` to `path` atomically.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut f = AtomicFile::create(path)?;
-    f.writer()
-        .write_all(bytes)
-        .map_err(|e| Error::io(path, e))?;
-    f.commit()
-}
-
-/// A run directory, staged until [`OutputDir::commit`].
-///
-/// An existing directory at the destination is replaced only if it is empty or holds a
-/// previous run (`metrics.json`); anything else is an error, so a typo cannot delete a
-/// user's files.
-#[derive(Debug)]
-pub struct OutputDir {
-    target: PathBuf,
-    staged: PathBuf,
-    committed: bool,
-}
-
-impl OutputDir {
-    /// Stages a new run directory for `path`.
-    pub fn create(path: &Path) -> Result<Self> {
-        Self::check_replaceable(path)?;
-        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-            fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
-        }
-        let staged = staging_path(path)?;
-        if staged.exists() {
-            fs::remove_dir_all(&staged).map_err(|e| Error::io(&staged, e))?;
-        }
-        fs::create_dir(&staged).map_err(|e| Error::io(&staged, e))?;
-        Ok(Self {
-            target: path.to_path_buf(),
-            staged,
-            committed: false,
-        })
-    }
-
-    fn check_replaceable(path: &Path) -> Result<()> {
-        if !path.exists() {
-            return Ok(());
-        }
-        if !path.is_dir() {
-            return Err(Error::invalid(
-                "output directory",
-                path.display(),
-                "a directory path, not a file",
-            ));
-        }
-        let mut entries = fs::read_dir(path).map_err(|e| Error::io(path, e))?;
-        if entries.next().is_none() || path.join("metrics.json").is_file() {
-            Ok(())
-        } else {
-            Err(Error::invalid(
-                "output directory",
-                path.display(),
-                "a new, empty, or previous bkde run directory (it holds other files)",
-            ))
-        }
-    }
-
-    /// Path of `name` inside the staged directory.
-    pub fn file(&self, name: &str) -> PathBuf {
-        self.staged.join(name)
-    }
-
-    /// Final location.
-    pub fn target(&self) -> &Path {
-        &self.target
-    }
-
-    /// Moves the finished directory into place. A previous run there is first renamed
-    /// aside (`.NAME.old-PID`), and removed only once the new one is in place; if the new
-    /// one cannot be moved in, the old one is moved back. At no point is neither there
-    /// under some name.
-    pub fn commit(mut self) -> Result<PathBuf> {
-        let aside = if self.target.exists() {
-            let name = self
-                .target
-                .file_name()
-                .unwrap_or_default()
-                .to_string_lossy();
-            let aside = self
-                .target
-                .with_file_name(format!(".{name}.old-{}", std::process::id()));
-            if aside.exists() {
-                fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
-            }
-            fs::rename(&self.target, &aside).map_err(|e| Error::io(&self.target, e))?;
-            Some(aside)
-        } else {
-            None
-        };
-        if let Err(e) = fs::rename(&self.staged, &self.target) {
-            if let Some(aside) = &aside {
-                let _ = fs::rename(aside, &self.target);
-            }
-            return Err(Error::io(&self.target, e));
-        }
-        self.committed = true;
-        if let Some(aside) = aside {
-            fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
-        }
-        Ok(self.target.clone())
-    }
-}
-
-impl Drop for OutputDir {
-    fn drop(&mut self) {
-        if !self.committed {
-            let _ = fs::remove_dir_all(&self.staged);
-        }
-    }
-}
 
 /// Writes a matrix as a row-major f64 `.npy` file.
 pub fn write_matrix_npy(path: &Path, a: &nalgebra::DMatrix<f64>) -> Result<()> {
@@ -211,16 +31,16 @@ pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
 }
 
 /// Writes a complete EDMD run directory: `metrics.json`, `config.json`, `A.npy`,
-/// `mae_reencode.csv`, `mae_linear.csv` and `validation_initial_states.csv`.
-pub fn write_edmd(run: &crate::edmd::EdmdRun, dir: &Path) -> Result<PathBuf> {
-    let out = OutputDir::create(dir)?;
+/// `mae_reencode.csv`, `mae_linear.csv` and `validation_initial_states.csv`, into `out`
+/// (staged before the work with [`OutputDir::create`]), and commits it.
+pub fn write_edmd(run: &crate::edmd::EdmdRun, out: OutputDir) -> Result<Committed> {
     write_json(&out.file("metrics.json"), &edmd_metrics(run))?;
     write_json(&out.file("config.json"), &run.config)?;
     let a = &run.model.a;
     write_matrix_npy(&out.file("A.npy"), a)?;
     write_mae_csvs(&out, "mae", &run.state_names, &run.method.mae)?;
     write_initial_states(&out, &run.state_names, &run.validation)?;
-    out.commit()
+    out.commit(RunStatus::Complete)
 }
 
 /// Writes `PREFIX_<rollout>.csv` for each rollout's statistics.
@@ -273,6 +93,7 @@ pub fn diagnostics_json(d: &crate::kde::Diagnostics) -> serde_json::Value {
         "leading_eigenvalues": d.leading_eigenvalues,
         "train_state_mse": d.train.state_mse,
         "train_loss": d.train.loss,
+        "warnings": d.warnings(),
     })
 }
 

@@ -36,6 +36,10 @@ pub struct ModelInfo {
     pub dim: usize,
     /// Which method's `A` this is (`bkde`, or `kde` when B-KDE did not run).
     pub method: String,
+    /// Why the run that saved this model failed (a guard stopped it); `None` for a
+    /// complete run. `bkde predict` refuses such a model unless told otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failure: Option<String>,
 }
 
 /// Writes `network` and the f64 `model` into the existing directory `dir`.
@@ -44,7 +48,10 @@ pub fn save(dir: &Path, network: &Network, model: &HostEncoder, info: &ModelInfo
         .clone()
         .into_record()
         .into_bytes()
-        .map_err(|e| Error::Training(format!("serialising the encoder: {e}")))?;
+        .map_err(|e| Error::File {
+            path: dir.join("encoder.bpk"),
+            message: format!("serialising the encoder: {e}"),
+        })?;
     write_atomic(&dir.join("encoder.bpk"), &bytes)?;
     write_matrix_npy(&dir.join("A.npy"), &model.a)?;
     write_json(&dir.join("model.json"), info)
@@ -57,36 +64,86 @@ pub struct LoadedModel {
     pub encoder: HostEncoder,
 }
 
-/// Loads a model directory written by [`save`] (or a run directory holding `model/`).
-pub fn load(path: &Path) -> Result<LoadedModel> {
-    let dir = if path.join("model").join("model.json").is_file() {
+/// The model directory of `path`: `path/model` for a run directory, else `path`.
+pub fn model_dir(path: &Path) -> std::path::PathBuf {
+    if path.join("model").join("model.json").is_file() {
         path.join("model")
     } else {
         path.to_path_buf()
-    };
+    }
+}
+
+/// Loads a model directory written by [`save`] (or a run directory holding `model/`),
+/// checking the three files against each other: the system's state names, the
+/// architecture, the matrix's shape. Every error names the file it is about.
+pub fn load(path: &Path) -> Result<LoadedModel> {
+    let dir = model_dir(path);
     let info_path = dir.join("model.json");
+    let bad = |path: &Path, message: String| Error::File {
+        path: path.to_path_buf(),
+        message,
+    };
     let text = std::fs::read_to_string(&info_path).map_err(|e| Error::io(&info_path, e))?;
-    let info: ModelInfo = serde_json::from_str(&text)?;
+    let info: ModelInfo = serde_json::from_str(&text)
+        .map_err(|e| bad(&info_path, format!("not a bkde model description ({e})")))?;
     if info.format != MODEL_FORMAT {
-        return Err(Error::invalid("model format", &info.format, "bkde-model-1"));
+        return Err(bad(
+            &info_path,
+            format!("model format `{}` (expected `{MODEL_FORMAT}`)", info.format),
+        ));
+    }
+    let sys = info
+        .system
+        .build(Default::default())
+        .map_err(|e| bad(&info_path, e.to_string()))?;
+    if info.state_names != sys.state_names() {
+        return Err(bad(
+            &info_path,
+            format!(
+                "state names {:?} are not those of the {} system ({:?})",
+                info.state_names,
+                info.system,
+                sys.state_names()
+            ),
+        ));
     }
     let d = info.state_names.len();
     let device = Device::flex();
-    let net = Network::new(d, &info.hidden, &device)?;
+    let net = Network::new(d, &info.hidden, &device).map_err(|e| bad(&info_path, e.to_string()))?;
     let bpk = dir.join("encoder.bpk");
     let bytes = std::fs::read(&bpk).map_err(|e| Error::io(&bpk, e))?;
     let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
-        .map_err(|e| Error::Training(format!("{}: {e}", bpk.display())))?;
+        .map_err(|e| bad(&bpk, format!("not a burn record ({e})")))?;
     let net = net
         .try_load_record(record)
-        .map_err(|e| Error::Training(format!("{}: {e}", bpk.display())))?;
-    let mut encoder = net.to_host()?;
-    let (rows, cols, a) = read_npy(&dir.join("A.npy"))?;
-    if (rows, cols) != (encoder.dim(), encoder.dim()) || info.dim != encoder.dim() {
-        return Err(Error::Dimension(format!(
-            "A.npy is {rows}x{cols}, the encoder lifts to {}",
-            encoder.dim()
-        )));
+        .map_err(|e| bad(&bpk, format!("does not fit model.json's network ({e})")))?;
+    let mut encoder = net.to_host().map_err(|e| bad(&bpk, e.to_string()))?;
+    if encoder.state_dim() != d || encoder.hidden() != info.hidden || encoder.dim() != info.dim {
+        return Err(bad(
+            &bpk,
+            format!(
+                "the encoder is {} -> {:?} -> {}, model.json says {d} -> {:?} -> {}",
+                encoder.state_dim(),
+                encoder.hidden(),
+                encoder.dim(),
+                info.hidden,
+                info.dim
+            ),
+        ));
+    }
+    let a_path = dir.join("A.npy");
+    let (rows, cols, a) = read_npy(&a_path)?;
+    if (rows, cols) != (encoder.dim(), encoder.dim()) {
+        return Err(bad(
+            &a_path,
+            format!(
+                "A is {rows}x{cols}, the encoder lifts to {}",
+                encoder.dim()
+            ),
+        ));
+    }
+    if let Some(i) = a.iter().position(|v| !v.is_finite()) {
+        return Err(bad(&a_path, format!("non-finite entry {i}: {}", a[i])));
     }
     encoder.a = DMatrix::from_row_slice(rows, cols, &a);
     Ok(LoadedModel { info, encoder })

@@ -1,0 +1,536 @@
+//! Outputs that are never half-written and never lost.
+//!
+//! - [`AtomicFile`]: a file is written as `.NAME.partial-PID` beside its destination and
+//!   renamed into place when complete.
+//! - [`OutputDir`]: a run directory is staged as `.NAME.partial-PID` from the *start* of
+//!   the work (so a destination that cannot be written fails in milliseconds, not after
+//!   hours of training), and swapped into place when the run ends. On Linux the swap is
+//!   one `renameat2(RENAME_EXCHANGE)`: at every instant `NAME` holds the old run or the
+//!   new one. Where the file system cannot exchange, the old run is renamed aside
+//!   (`.NAME.old-PID`) first and restored at the next start if a kill came in between.
+//! - Only directories that bkde wrote are ever replaced: they carry the marker file
+//!   [`RUN_MARKER`] with the format and the run's status. A failed run never replaces a
+//!   complete one: it goes beside it, as `NAME.failed`.
+//! - Staging paths are registered while they exist: [`remove_staged`] (the CLI's SIGINT /
+//!   SIGTERM handler) removes them, and a later run of the same destination removes those
+//!   of processes that are no longer alive.
+
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, MutexGuard};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Marker file of a run directory written by bkde.
+pub const RUN_MARKER: &str = ".bkde-run";
+
+/// Format tag inside [`RUN_MARKER`].
+pub const RUN_FORMAT: &str = "bkde-run-1";
+
+/// Test hook: a comma-separated list of fault points (`kill-before-commit`,
+/// `kill-after-aside`, `kill-after-exchange`, `no-exchange`). At a `kill-*` point the
+/// process sends itself SIGKILL, exactly as an external kill would land there; `no-exchange`
+/// takes the rename-aside path where the exchange would work. Used by `tests/cli.rs`.
+pub const FAULT_ENV: &str = "BKDE_TEST_FAULT";
+
+/// How a run ended, as the marker file records it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunStatus {
+    Complete,
+    Failed,
+}
+
+/// The contents of [`RUN_MARKER`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunMarker {
+    pub format: String,
+    /// The command that wrote the directory (`run`, `edmd`).
+    pub command: String,
+    pub status: RunStatus,
+    /// bkde's version.
+    pub version: String,
+}
+
+impl RunMarker {
+    /// Reads `dir`'s marker; `Ok(None)` when it has none.
+    pub fn read(dir: &Path) -> Result<Option<Self>> {
+        let path = dir.join(RUN_MARKER);
+        if !path.is_file() {
+            return Ok(None);
+        }
+        let text = fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let marker: RunMarker = serde_json::from_str(&text).map_err(|e| Error::File {
+            path: path.clone(),
+            message: format!("not a bkde run marker ({e})"),
+        })?;
+        if marker.format != RUN_FORMAT {
+            return Err(Error::File {
+                path,
+                message: format!(
+                    "run marker format `{}` (this bkde writes `{RUN_FORMAT}`)",
+                    marker.format
+                ),
+            });
+        }
+        Ok(Some(marker))
+    }
+}
+
+/// Paths to remove if the process is interrupted: staging files and directories, and a
+/// previous run being removed after its replacement is in place.
+static STAGED: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+
+fn staged_lock() -> MutexGuard<'static, Vec<PathBuf>> {
+    STAGED.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn register(path: &Path) {
+    staged_lock().push(path.to_path_buf());
+}
+
+fn unregister(path: &Path) {
+    staged_lock().retain(|p| p != path);
+}
+
+/// Removes every staged file and directory of this process and returns how many there
+/// were. For a signal handler: it holds the registry's lock, so it never runs in the
+/// middle of a commit's renames (it waits for them), and nothing can be staged after it.
+/// The caller is expected to exit right after.
+pub fn remove_staged() -> usize {
+    let mut staged = staged_lock();
+    let n = staged.len();
+    for p in staged.drain(..) {
+        let _ = if p.is_dir() {
+            fs::remove_dir_all(&p)
+        } else {
+            fs::remove_file(&p)
+        };
+    }
+    // The lock is leaked on purpose: a commit that was waiting for it must not go on to
+    // rename a directory that was just removed while the process exits.
+    std::mem::forget(staged);
+    n
+}
+
+fn fault(point: &str) -> bool {
+    std::env::var(FAULT_ENV).is_ok_and(|v| v.split(',').any(|p| p.trim() == point))
+}
+
+/// Dies at `point` when the test hook asks for it.
+fn kill_point(point: &str) {
+    if fault(point) {
+        #[cfg(unix)]
+        // SAFETY: raise has no memory-safety preconditions.
+        unsafe {
+            libc::raise(libc::SIGKILL);
+        }
+        std::process::abort();
+    }
+}
+
+/// Whether process `pid` is alive (unknown counts as alive: nothing of it is removed).
+fn pid_alive(pid: u32) -> bool {
+    #[cfg(unix)]
+    {
+        let Ok(pid) = libc::pid_t::try_from(pid) else {
+            return true;
+        };
+        // SAFETY: kill with signal 0 only checks that the process exists.
+        if unsafe { libc::kill(pid, 0) } == 0 {
+            return true;
+        }
+        std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = pid;
+        true
+    }
+}
+
+fn file_name(path: &Path) -> Result<String> {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .ok_or_else(|| {
+            Error::invalid(
+                "output path",
+                path.display(),
+                "a path ending in a file name",
+            )
+        })
+}
+
+/// `.NAME.KIND-PID` beside `path`.
+fn beside(path: &Path, kind: &str, pid: u32) -> Result<PathBuf> {
+    Ok(path.with_file_name(format!(".{}.{kind}-{pid}", file_name(path)?)))
+}
+
+/// Removes what killed processes left beside `path` (staging files and directories,
+/// previous runs set aside), and puts a previous run back when a kill came between its
+/// rename aside and the new run's rename in. Never touches what a live process owns.
+fn clean_stale(path: &Path) -> Result<()> {
+    let name = file_name(path)?;
+    let parent = match path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        Some(p) => p.to_path_buf(),
+        None => PathBuf::from("."),
+    };
+    let Ok(entries) = fs::read_dir(&parent) else {
+        return Ok(());
+    };
+    let own = std::process::id();
+    for entry in entries.flatten() {
+        let entry_name = entry.file_name().to_string_lossy().into_owned();
+        let Some(rest) = entry_name.strip_prefix(&format!(".{name}.")) else {
+            continue;
+        };
+        let Some((kind, pid)) = rest.rsplit_once('-') else {
+            continue;
+        };
+        let Ok(pid) = pid.parse::<u32>() else {
+            continue;
+        };
+        if !matches!(kind, "partial" | "old") || pid == own || pid_alive(pid) {
+            continue;
+        }
+        let stale = entry.path();
+        if kind == "old" && !path.exists() {
+            fs::rename(&stale, path).map_err(|e| Error::io(&stale, e))?;
+            log::warn!(
+                "restored {}: a bkde run killed while replacing it had set it aside",
+                path.display()
+            );
+            continue;
+        }
+        let res = if stale.is_dir() {
+            fs::remove_dir_all(&stale)
+        } else {
+            fs::remove_file(&stale)
+        };
+        res.map_err(|e| Error::io(&stale, e))?;
+        log::info!(
+            "removed {}, left by process {pid} that is no longer running",
+            stale.display()
+        );
+    }
+    Ok(())
+}
+
+/// Checks that `path` can be written as an output file, before any work is done: not a
+/// directory, in a directory that exists.
+pub fn check_output_file(path: &Path) -> Result<()> {
+    file_name(path)?;
+    if path.is_dir() {
+        return Err(Error::invalid(
+            "output file",
+            path.display(),
+            "a file path, not a directory",
+        ));
+    }
+    let parent = path.parent().filter(|p| !p.as_os_str().is_empty());
+    if let Some(parent) = parent {
+        if !parent.is_dir() {
+            return Err(Error::invalid(
+                "output file",
+                path.display(),
+                "a path in an existing directory",
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// A file that appears under its name only when [`AtomicFile::commit`] succeeds.
+#[derive(Debug)]
+pub struct AtomicFile {
+    target: PathBuf,
+    staged: PathBuf,
+    writer: BufWriter<fs::File>,
+    committed: bool,
+}
+
+impl AtomicFile {
+    /// Starts writing `path` (its directory must exist).
+    pub fn create(path: &Path) -> Result<Self> {
+        check_output_file(path)?;
+        clean_stale(path)?;
+        let staged = beside(path, "partial", std::process::id())?;
+        let file = fs::File::create(&staged).map_err(|e| Error::io(&staged, e))?;
+        register(&staged);
+        Ok(Self {
+            target: path.to_path_buf(),
+            staged,
+            writer: BufWriter::new(file),
+            committed: false,
+        })
+    }
+
+    /// The buffered writer.
+    pub fn writer(&mut self) -> &mut BufWriter<fs::File> {
+        &mut self.writer
+    }
+
+    /// Where the file is staged until the commit.
+    pub fn staged_path(&self) -> &Path {
+        &self.staged
+    }
+
+    /// Flushes, syncs and renames the file into place.
+    pub fn commit(mut self) -> Result<()> {
+        self.writer
+            .flush()
+            .map_err(|e| Error::io(&self.staged, e))?;
+        self.writer
+            .get_ref()
+            .sync_all()
+            .map_err(|e| Error::io(&self.staged, e))?;
+        let lock = staged_lock();
+        fs::rename(&self.staged, &self.target).map_err(|e| Error::io(&self.target, e))?;
+        self.committed = true;
+        drop(lock);
+        unregister(&self.staged);
+        Ok(())
+    }
+}
+
+impl Drop for AtomicFile {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = fs::remove_file(&self.staged);
+            unregister(&self.staged);
+        }
+    }
+}
+
+/// Writes `bytes` to `path` atomically.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = AtomicFile::create(path)?;
+    f.writer()
+        .write_all(bytes)
+        .map_err(|e| Error::io(path, e))?;
+    f.commit()
+}
+
+/// What a committed run directory became.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Committed {
+    /// Where the run is.
+    pub path: PathBuf,
+    /// Set when a failed run was written beside a complete one: the complete run, kept.
+    pub kept: Option<PathBuf>,
+}
+
+/// What is at a run directory's destination.
+#[derive(Debug, Clone, PartialEq)]
+enum Existing {
+    Nothing,
+    Empty,
+    Run(RunMarker),
+}
+
+/// What `path` holds, or an error if bkde must not replace it.
+fn existing(path: &Path) -> Result<Existing> {
+    if !path.exists() {
+        return Ok(Existing::Nothing);
+    }
+    if !path.is_dir() {
+        return Err(Error::invalid(
+            "output directory",
+            path.display(),
+            "a directory path, not a file",
+        ));
+    }
+    if let Some(marker) = RunMarker::read(path)? {
+        return Ok(Existing::Run(marker));
+    }
+    let mut entries = fs::read_dir(path).map_err(|e| Error::io(path, e))?;
+    if entries.next().is_none() {
+        Ok(Existing::Empty)
+    } else {
+        Err(Error::invalid(
+            "output directory",
+            path.display(),
+            "a new or empty directory, or a run directory bkde wrote (it holds other files \
+             and no .bkde-run marker; bkde replaces only its own runs)",
+        ))
+    }
+}
+
+/// A run directory, staged from the start of the work until [`OutputDir::commit`].
+#[derive(Debug)]
+pub struct OutputDir {
+    target: PathBuf,
+    staged: PathBuf,
+    command: String,
+    committed: bool,
+}
+
+impl OutputDir {
+    /// Checks the destination and stages a new run directory for it. Call it before the
+    /// work: a destination that is a file, a directory of someone else's files, or one
+    /// that cannot be created fails here.
+    pub fn create(path: &Path, command: &str) -> Result<Self> {
+        existing(path)?;
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        }
+        clean_stale(path)?;
+        let staged = beside(path, "partial", std::process::id())?;
+        if staged.exists() {
+            fs::remove_dir_all(&staged).map_err(|e| Error::io(&staged, e))?;
+        }
+        fs::create_dir(&staged).map_err(|e| Error::io(&staged, e))?;
+        register(&staged);
+        Ok(Self {
+            target: path.to_path_buf(),
+            staged,
+            command: command.to_string(),
+            committed: false,
+        })
+    }
+
+    /// Path of `name` inside the staged directory.
+    pub fn file(&self, name: &str) -> PathBuf {
+        self.staged.join(name)
+    }
+
+    /// Final location (of a complete run).
+    pub fn target(&self) -> &Path {
+        &self.target
+    }
+
+    /// Moves the finished directory into place with its marker. A failed run whose
+    /// destination holds a complete run goes beside it (`NAME.failed`, or `NAME.failed.2`
+    /// ... when that is not bkde's), and the complete run stays.
+    pub fn commit(mut self, status: RunStatus) -> Result<Committed> {
+        let marker = RunMarker {
+            format: RUN_FORMAT.into(),
+            command: self.command.clone(),
+            status,
+            version: env!("CARGO_PKG_VERSION").into(),
+        };
+        let mut bytes = serde_json::to_vec_pretty(&marker)?;
+        bytes.push(b'\n');
+        write_atomic(&self.file(RUN_MARKER), &bytes)?;
+        kill_point("kill-before-commit");
+
+        let (dest, kept) = match existing(&self.target) {
+            Ok(Existing::Run(m)) if status == RunStatus::Failed && m.status == RunStatus::Complete => {
+                (self.free_sibling("failed")?, Some(self.target.clone()))
+            }
+            Ok(_) => (self.target.clone(), None),
+            // Someone put files there during the run: keep them, and the run too.
+            Err(e) => {
+                let dest = self.free_sibling("new")?;
+                log::warn!("{e}; the run goes to {} instead", dest.display());
+                (dest, None)
+            }
+        };
+        self.move_into(&dest)?;
+        Ok(Committed { path: dest, kept })
+    }
+
+    /// The first of `NAME.SUFFIX`, `NAME.SUFFIX.2`, ... that bkde may write.
+    fn free_sibling(&self, suffix: &str) -> Result<PathBuf> {
+        let name = file_name(&self.target)?;
+        let mut k = 1u32;
+        loop {
+            let candidate = self.target.with_file_name(if k == 1 {
+                format!("{name}.{suffix}")
+            } else {
+                format!("{name}.{suffix}.{k}")
+            });
+            if existing(&candidate).is_ok() {
+                return Ok(candidate);
+            }
+            k += 1;
+        }
+    }
+
+    /// Replaces `dest` by the staged directory.
+    fn move_into(&mut self, dest: &Path) -> Result<()> {
+        let staged = self.staged.clone();
+        let lock = staged_lock();
+        if !dest.exists() {
+            fs::rename(&staged, dest).map_err(|e| Error::io(dest, e))?;
+            self.committed = true;
+            drop(lock);
+            unregister(&staged);
+            return Ok(());
+        }
+        if !fault("no-exchange") && exchange(&staged, dest)? {
+            // The previous run now sits at the staging name; remove it.
+            self.committed = true;
+            drop(lock);
+            kill_point("kill-after-exchange");
+            fs::remove_dir_all(&staged).map_err(|e| Error::io(&staged, e))?;
+            unregister(&staged);
+            return Ok(());
+        }
+        let aside = beside(dest, "old", std::process::id())?;
+        if aside.exists() {
+            fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
+        }
+        fs::rename(dest, &aside).map_err(|e| Error::io(dest, e))?;
+        kill_point("kill-after-aside");
+        if let Err(e) = fs::rename(&staged, dest) {
+            let _ = fs::rename(&aside, dest);
+            return Err(Error::io(dest, e));
+        }
+        self.committed = true;
+        unregister(&staged);
+        register(&aside);
+        drop(lock);
+        fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
+        unregister(&aside);
+        Ok(())
+    }
+}
+
+impl Drop for OutputDir {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = fs::remove_dir_all(&self.staged);
+            unregister(&self.staged);
+        }
+    }
+}
+
+/// Swaps `a` and `b` atomically; `Ok(false)` where the system or file system cannot.
+#[cfg(target_os = "linux")]
+fn exchange(a: &Path, b: &Path) -> Result<bool> {
+    use std::ffi::CString;
+    use std::os::unix::ffi::OsStrExt;
+    let c = |p: &Path| {
+        CString::new(p.as_os_str().as_bytes())
+            .map_err(|_| Error::invalid("output path", p.display(), "a path without NUL bytes"))
+    };
+    let (ca, cb) = (c(a)?, c(b)?);
+    // SAFETY: both are valid NUL-terminated paths; renameat2 only reads them.
+    let rc = unsafe {
+        libc::syscall(
+            libc::SYS_renameat2,
+            libc::AT_FDCWD,
+            ca.as_ptr(),
+            libc::AT_FDCWD,
+            cb.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    if rc == 0 {
+        return Ok(true);
+    }
+    let err = std::io::Error::last_os_error();
+    match err.raw_os_error() {
+        Some(libc::EINVAL) | Some(libc::ENOSYS) | Some(libc::EOPNOTSUPP) => Ok(false),
+        _ => Err(Error::io(b, err)),
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn exchange(_a: &Path, _b: &Path) -> Result<bool> {
+    Ok(false)
+}
