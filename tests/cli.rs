@@ -863,3 +863,349 @@ fn a_run_stopped_by_a_guard_fails_but_keeps_what_it_measured() {
     assert_eq!(m["status"], "failed");
     assert!(run.join("model/encoder.bpk").is_file());
 }
+
+// ---- Reliability: every item of the issue, as a user meets it. ----
+
+fn bkde_env(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_bkde"));
+    cmd.args(args);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.output().expect("the bkde binary runs")
+}
+
+/// The arguments of a small EDMD run directory at `dir` (a second or less).
+fn tiny_edmd(dir: &Path, rbf: &str) -> Vec<String> {
+    let args = [
+        "edmd", "--system", "pendulum", "--raw", "3000", "--rbf", rbf, "--n-val", "4",
+        "--steps", "5", "--output-dir", p(dir),
+    ];
+    args.iter().map(|s| s.to_string()).collect()
+}
+
+fn args_of(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
+fn killed(o: &Output) -> bool {
+    use std::os::unix::process::ExitStatusExt;
+    o.status.signal() == Some(9)
+}
+
+/// Names in `dir` that start with `.` (staging and set-aside leftovers).
+fn hidden_in(dir: &Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect()
+}
+
+#[test]
+fn replacing_a_run_survives_a_kill_at_every_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let w1 = dir.path().join("w1");
+    let first = tiny_edmd(&w1, "5");
+    assert!(bkde(&args_of(&first)).status.success());
+    let old = std::fs::read_to_string(w1.join("metrics.json")).unwrap();
+    let second = tiny_edmd(&w1, "6");
+    let fault = |point: &str| {
+        let o = bkde_env(&args_of(&second), &[("BKDE_TEST_FAULT", point)]);
+        assert!(killed(&o), "{point}: {:?} {}", o.status, stderr(&o));
+    };
+
+    // Killed with the new run complete but not committed: the old run is untouched.
+    fault("kill-before-commit");
+    assert_eq!(std::fs::read_to_string(w1.join("metrics.json")).unwrap(), old);
+    assert_eq!(hidden_in(dir.path()).len(), 1, "the dead run's staging directory");
+
+    // Killed right after the atomic exchange: w1 is the new run, whole.
+    fault("kill-after-exchange");
+    let new = std::fs::read_to_string(w1.join("metrics.json")).unwrap();
+    assert_ne!(new, old);
+    assert!(w1.join(".bkde-run").is_file() && w1.join("A.npy").is_file());
+
+    // Where the file system cannot exchange: killed between setting the old run aside and
+    // moving the new one in. The next run of the same destination puts it back first.
+    fault("no-exchange,kill-after-aside");
+    assert!(!w1.exists());
+    let o = bkde(&[
+        "edmd", "--system", "pendulum", "--raw", "3000", "--rbf", "0", "--output-dir", p(&w1),
+    ]);
+    assert!(!o.status.success(), "--rbf 0 is refused after the destination is checked");
+    assert_eq!(std::fs::read_to_string(w1.join("metrics.json")).unwrap(), new);
+    assert!(hidden_in(dir.path()).is_empty(), "{:?}", hidden_in(dir.path()));
+
+    // And the rename-aside path completes normally too.
+    let o = bkde_env(&args_of(&second), &[("BKDE_TEST_FAULT", "no-exchange")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(hidden_in(dir.path()).is_empty());
+}
+
+#[test]
+fn an_interrupted_run_removes_what_it_staged() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("r");
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    // Far longer than the test waits.
+    args.extend_from_slice(&["--set", "pretrain.epochs=100000", "--output-dir", p(&run)]);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_bkde"))
+        .args(&args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let staged = dir.path().join(format!(".r.partial-{}", child.id()));
+    let t = std::time::Instant::now();
+    while !staged.is_dir() {
+        assert!(t.elapsed().as_secs() < 30, "the run never staged {}", staged.display());
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    // SAFETY: kill only sends a signal to the child's PID.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+    }
+    let t = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if t.elapsed().as_secs() > 30 {
+            let _ = child.kill();
+            panic!("SIGINT did not stop the run");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    assert_eq!(status.code(), Some(130), "{err}");
+    assert!(err.contains("removed the unfinished outputs"), "{err}");
+    assert!(!run.exists());
+    assert!(hidden_in(dir.path()).is_empty(), "{:?}", hidden_in(dir.path()));
+}
+
+#[test]
+fn a_dead_runs_staging_is_removed_and_a_live_ones_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("e");
+    let mut child = Command::new("true").spawn().unwrap();
+    let dead = child.id();
+    child.wait().unwrap();
+    let stale = dir.path().join(format!(".e.partial-{dead}"));
+    let live = dir.path().join(format!(".e.partial-{}", std::process::id()));
+    std::fs::create_dir_all(stale.join("figures")).unwrap();
+    std::fs::create_dir(&live).unwrap();
+    let o = bkde(&args_of(&tiny_edmd(&out, "5")));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stale.exists());
+    assert!(live.exists());
+}
+
+#[test]
+fn a_failed_run_never_replaces_a_complete_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let r1 = dir.path().join("r1");
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&["--output-dir", p(&r1)]);
+    assert!(bkde(&args).status.success());
+    let good = std::fs::read(r1.join("model/A.npy")).unwrap();
+    args.extend_from_slice(&["--set", "pretrain.lr=1e30"]);
+    let o = bkde(&args);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("was kept"), "{}", stderr(&o));
+    assert_eq!(std::fs::read(r1.join("model/A.npy")).unwrap(), good);
+    assert_eq!(read_json(&r1.join("metrics.json"))["status"], "complete");
+    let failed = dir.path().join("r1.failed");
+    assert_eq!(read_json(&failed.join("metrics.json"))["status"], "failed");
+
+    // predict refuses the failed run's model unless asked.
+    let pred = dir.path().join("pred.csv");
+    let x0 = r1.join("validation_initial_states.csv");
+    let predict = |model: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "predict", "--model", p(model), "--input", p(&x0), "--steps", "3", "-o", p(&pred),
+        ];
+        a.extend_from_slice(extra);
+        bkde(&a)
+    };
+    fails(
+        &[
+            "predict", "--model", p(&failed), "--input", p(&x0), "--steps", "3", "-o", p(&pred),
+        ],
+        "--allow-failed",
+        &pred,
+    );
+    let o = predict(&failed, &["--allow-failed"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("failed run"), "{}", stderr(&o));
+    assert!(predict(&r1, &[]).status.success());
+}
+
+#[test]
+fn foreign_directories_and_bad_destinations_are_refused_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().join("d");
+    std::fs::create_dir(&d).unwrap();
+    std::fs::write(d.join("metrics.json"), "{}").unwrap();
+    std::fs::write(d.join("notes.txt"), "x").unwrap();
+    let o = bkde(&args_of(&tiny_edmd(&d, "5")));
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no .bkde-run marker"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(d.join("notes.txt")).unwrap(), "x");
+
+    // The full cable3 experiment (hours) with a destination that is a file, or a foreign
+    // directory: refused at once (generously: the check is milliseconds, the work hours).
+    let file = dir.path().join("file");
+    std::fs::write(&file, "x").unwrap();
+    for (dest, message) in [(&file, "not a file"), (&d, "no .bkde-run marker")] {
+        let t = std::time::Instant::now();
+        let o = bkde(&["run", "--preset", "cable3", "--device", "cpu", "--output-dir", p(dest)]);
+        let secs = t.elapsed().as_secs_f64();
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains(message), "{}", stderr(&o));
+        assert!(secs < 1.0, "refused after {secs:.2} s");
+    }
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "x");
+    assert!(hidden_in(dir.path()).is_empty());
+}
+
+#[test]
+fn predict_refuses_outputs_inside_the_model_and_checks_model_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path().join("base");
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&["--output-dir", p(&base)]);
+    assert!(bkde(&args).status.success());
+    let a_npy = base.join("model/A.npy");
+    let good = std::fs::read(&a_npy).unwrap();
+    let x0 = base.join("validation_initial_states.csv");
+    for (model, out) in [
+        (base.join("model"), a_npy.clone()),
+        (base.clone(), base.join("model/pred.csv")),
+        (base.clone(), base.join("pred.csv")),
+    ] {
+        let o = bkde(&[
+            "predict", "--model", p(&model), "--input", p(&x0), "--steps", "2", "-o", p(&out),
+        ]);
+        assert!(!o.status.success(), "{}", out.display());
+        assert!(stderr(&o).contains("inside the model's directory"), "{}", stderr(&o));
+    }
+    assert_eq!(std::fs::read(&a_npy).unwrap(), good);
+
+    // model.json: corrupt, or edited to another system; the encoder corrupt. Each error
+    // names the file and none says "training".
+    let info_path = base.join("model/model.json");
+    let info = std::fs::read_to_string(&info_path).unwrap();
+    let bpk = base.join("model/encoder.bpk");
+    let record = std::fs::read(&bpk).unwrap();
+    let out = dir.path().join("p.csv");
+    let cable = info.replace("\"pendulum\"", "\"cable3\"");
+    assert_ne!(cable, info);
+    let theta = info.replace("\"theta\"", "\"phi\"");
+    for (file, contents, message) in [
+        (&info_path, b"{\"format\": ".to_vec(), "model.json"),
+        (&info_path, cable.into_bytes(), "model.json: state names"),
+        (&info_path, theta.into_bytes(), "model.json: state names"),
+        (&bpk, b"garbage".to_vec(), "encoder.bpk"),
+    ] {
+        std::fs::write(file, &contents).unwrap();
+        let o = bkde(&[
+            "predict", "--model", p(&base), "--input", p(&x0), "--steps", "2", "-o", p(&out),
+        ]);
+        assert!(!o.status.success());
+        let e = stderr(&o);
+        assert!(e.contains(message) && !e.contains("training"), "{message}: {e}");
+        std::fs::write(&info_path, &info).unwrap();
+        std::fs::write(&bpk, &record).unwrap();
+    }
+    assert!(!out.exists());
+}
+
+#[test]
+fn under_determined_fits_warn_and_too_few_samples_fail() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("r");
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&["--set", "raw_samples=10", "--output-dir", p(&run)]);
+    let o = bkde(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("under-determined fit"), "{}", stderr(&o));
+    let m = read_json(&run.join("metrics.json"));
+    let w = m["warnings"].as_array().unwrap();
+    assert!(w.iter().any(|w| w.as_str().unwrap().contains("7 samples for 26")), "{w:?}");
+    assert!(m["swap"]["warnings"][0].as_str().is_some());
+    // Two samples for a 2-state system: refused before training.
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&["--set", "raw_samples=4", "--output-dir", p(&run)]);
+    let o = bkde(&args);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("needs at the very least"), "{}", stderr(&o));
+    // The complete run above is still there.
+    assert_eq!(read_json(&run.join("metrics.json"))["status"], "complete");
+}
+
+#[test]
+fn steps_follow_one_rule_and_long_outputs_stream_or_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let x0 = dir.path().join("x0.csv");
+    std::fs::write(&x0, "theta,theta_dot\n0.5,0\n-1,0.5\n").unwrap();
+    let out = dir.path().join("t.csv");
+    let x = p(&x0);
+    let o = p(&out);
+    for args in [
+        vec!["simulate", "--system", "pendulum", "-i", x, "--steps", "0", "-o", o],
+        vec!["predict", "--model", x, "-i", x, "--steps", "0", "-o", o],
+        vec!["edmd", "--system", "pendulum", "--steps", "0", "--output-dir", o],
+    ] {
+        fails(&args, "at least 1", &out);
+    }
+    // A horizon whose CSV cannot fit on the disk: refused at once, nothing allocated.
+    fails(
+        &["simulate", "--system", "pendulum", "-i", x, "--steps", "1000000000000", "-o", o],
+        "the file system has",
+        &out,
+    );
+    // Long horizons stream: 2 x 200001 rows, identical to the in-memory trajectories' rows.
+    let s = bkde(&["simulate", "--system", "pendulum", "-i", x, "--steps", "200000", "-o", o]);
+    assert!(s.status.success(), "{}", stderr(&s));
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert_eq!(text.lines().count(), 1 + 2 * 200_001);
+    assert!(text.lines().nth(200_002).unwrap().starts_with("1,0,-1.0,0.5"));
+}
+
+#[test]
+fn messages_are_worded_once_and_gpu_choices_are_said() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.csv");
+    let o = bkde(&[
+        "simulate", "--system", "pendulum", "-i", p(&missing), "--steps", "2", "-o",
+        p(&dir.path().join("t.csv")),
+    ]);
+    let e = stderr(&o);
+    assert_eq!(e.matches("os error 2").count(), 1, "{e}");
+    let help = stdout(&bkde(&["run", "--help"]));
+    assert!(help.contains("pendulum-quick (about half a minute"), "{help}");
+    if have_gpu() {
+        // Without a runtime directory Mesa's software adapter complained twice; with
+        // --device gpu the chosen adapter is said, and a software one is called that.
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_bkde"));
+        cmd.args(["sample", "--system", "pendulum", "--raw", "1000", "--device", "gpu", "-o"])
+            .arg(dir.path().join("s.csv"))
+            .env_remove("XDG_RUNTIME_DIR");
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        let e = stderr(&o);
+        assert!(!e.contains("XDG_RUNTIME_DIR"), "{e}");
+        assert!(e.contains("GPU adapter: ") && e.contains(" backend"), "{e}");
+        if common::gpu().is_some_and(|g| g.summary().software) {
+            assert!(e.contains("is a software adapter"), "{e}");
+        }
+    }
+}

@@ -148,11 +148,20 @@ struct HostLayer {
     b: Vec<f64>,
 }
 
-/// Mish in f64: `x tanh(softplus(x))`, softplus taken as `x` above 20 as burn does.
+/// Mish in f64: `x tanh(softplus(x))`, with one exponential: `tanh(ln(1 + e^x)) =
+/// n / (n + 2)` where `n = e^x (e^x + 2)`, exactly. Above `x = 20` the factor is 1 to within
+/// `2e-17` (and `n` would overflow past 354), so Mish is `x` there, as burn takes
+/// softplus as `x` above 20. No cancellation anywhere: for very negative `x` the result is
+/// `≈ 2x e^x`, computed from `e^x` itself. (Three transcendentals made the host lift
+/// cost a third of what it does now.)
 #[inline]
 pub fn mish_f64(x: f64) -> f64 {
-    let sp = if x > 20.0 { x } else { x.exp().ln_1p() };
-    x * sp.tanh()
+    if x > 20.0 {
+        return x;
+    }
+    let e = x.exp();
+    let n = e * (e + 2.0);
+    x * n / (n + 2.0)
 }
 
 /// The f64 host copy of a trained [`Network`]: the observables and the network's own `A`.
@@ -224,5 +233,27 @@ impl Observables for HostEncoder {
     }
     fn describe(&self) -> serde_json::Value {
         json!({ "kind": "mlp-mish", "state_dim": self.d, "hidden": self.hidden(), "dim": self.dim() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::mish_f64;
+
+    /// The one-exponential form equals the definition `x tanh(ln(1 + e^x))` to a few ulps
+    /// (1e-15 relative: both sides round a handful of operations) across the range, and is
+    /// `x` past 20 where the definition's factor rounds to 1.
+    #[test]
+    fn mish_with_one_exponential_is_the_definition() {
+        for k in -4000..=4000 {
+            let x = k as f64 * 0.01;
+            let reference = x * x.exp().ln_1p().tanh();
+            let got = mish_f64(x);
+            let tol = 1e-15 * reference.abs().max(1e-300);
+            assert!((got - reference).abs() <= tol, "x = {x}: {got:e} vs {reference:e}");
+        }
+        assert_eq!(mish_f64(0.0), 0.0);
+        assert_eq!(mish_f64(1e3), 1e3);
+        assert!(mish_f64(-800.0) == 0.0 && mish_f64(-1e300).is_finite());
     }
 }

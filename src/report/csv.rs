@@ -1,6 +1,8 @@
 //! CSV outputs: states and trajectories, written atomically.
 
 use std::io::Write;
+
+use rayon::prelude::*;
 use std::path::Path;
 
 use super::AtomicFile;
@@ -41,6 +43,15 @@ pub fn write_trajectories_csv(path: &Path, names: &[&str], traj: &Trajectories) 
     file.commit()
 }
 
+/// Rows formatted per parallel task of [`stream_trajectories_csv`].
+const CSV_BLOCK_ROWS: usize = 8192;
+
+/// A lower bound of the size of a `traj,step,<d values>` CSV of `rows` rows: every row
+/// has at least one digit for each index, `0.0` for each value, and separators.
+pub fn trajectories_csv_min_bytes(rows: u64, d: usize) -> u64 {
+    rows.saturating_mul(4 + 4 * d as u64)
+}
+
 /// Streams `steps` steps from each state of `x0` to `path` as `traj,step,<names>` rows,
 /// computed piece by piece ([`for_each_piece`]), so memory stays bounded whatever the
 /// horizon. A non-finite state stops the write with an error naming its trajectory and
@@ -54,6 +65,13 @@ pub fn stream_trajectories_csv<S: Stepper>(
     progress: &dyn Fn(u64),
 ) -> Result<u64> {
     let d = names.len();
+    let n = (x0.len() / d.max(1)) as u64;
+    let rows = n.saturating_mul(steps as u64 + 1);
+    super::output::check_fits(
+        path,
+        &format!("{n} trajectories x {} states", steps as u64 + 1),
+        trajectories_csv_min_bytes(rows, d),
+    )?;
     let mut file = AtomicFile::create(path)?;
     writeln!(file.writer(), "traj,step,{}", names.join(",")).map_err(|e| Error::io(path, e))?;
     let mut rows = 0u64;
@@ -68,13 +86,26 @@ pub fn stream_trajectories_csv<S: Stepper>(
                 ),
             });
         }
+        // Rows are formatted in parallel, in blocks of rows, and written in order.
+        let text: Vec<Vec<u8>> = piece
+            .states
+            .par_chunks(CSV_BLOCK_ROWS * d)
+            .enumerate()
+            .map(|(b, block)| {
+                let mut buf = Vec::with_capacity(block.len() * 24);
+                for (r, x) in block.chunks_exact(d).enumerate() {
+                    let row = b * CSV_BLOCK_ROWS + r;
+                    let (j, t) = (row / piece.len, row % piece.len);
+                    // Writing into a Vec<u8> cannot fail.
+                    let _ = write!(buf, "{},{},", piece.traj0 + j, piece.step0 + t)
+                        .and_then(|()| write_row(&mut buf, x));
+                }
+                buf
+            })
+            .collect();
         let w = file.writer();
-        for (j, traj) in piece.states.chunks_exact(piece.len * d).enumerate() {
-            for (t, x) in traj.chunks_exact(d).enumerate() {
-                write!(w, "{},{},", piece.traj0 + j, piece.step0 + t)
-                    .and_then(|()| write_row(w, x))
-                    .map_err(|e| Error::io(path, e))?;
-            }
+        for buf in &text {
+            w.write_all(buf).map_err(|e| Error::io(path, e))?;
         }
         rows += (piece.n * piece.len) as u64;
         progress(rows);

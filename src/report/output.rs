@@ -243,6 +243,63 @@ pub fn check_output_file(path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Bytes free to an unprivileged user on the file system that would hold `path` (`None`
+/// where that cannot be asked).
+pub fn free_bytes(path: &Path) -> Option<u64> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        let dir = match path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            Some(p) => p,
+            None => Path::new("."),
+        };
+        let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+        // SAFETY: statvfs writes into the zeroed struct it is given, and only reads the
+        // NUL-terminated path.
+        unsafe {
+            let mut st: libc::statvfs = std::mem::zeroed();
+            if libc::statvfs(c.as_ptr(), &mut st) != 0 {
+                return None;
+            }
+            Some((st.f_bavail as u64).saturating_mul(st.f_frsize as u64))
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = path;
+        None
+    }
+}
+
+/// Refuses, before any work, an output that cannot fit: `at_least` is a lower bound of its
+/// size in bytes (a CSV of `rows` rows is at least a few bytes a row).
+pub fn check_fits(path: &Path, what: &str, at_least: u64) -> Result<()> {
+    if let Some(free) = free_bytes(path) {
+        if at_least > free {
+            return Err(Error::File {
+                path: path.to_path_buf(),
+                message: format!(
+                    "{what} needs at least {} and the file system has {} free",
+                    human_bytes(at_least),
+                    human_bytes(free)
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// `12.3 GB`.
+pub fn human_bytes(b: u64) -> String {
+    let b = b as f64;
+    match b {
+        b if b >= 1e12 => format!("{:.1} TB", b / 1e12),
+        b if b >= 1e9 => format!("{:.1} GB", b / 1e9),
+        b if b >= 1e6 => format!("{:.1} MB", b / 1e6),
+        b => format!("{:.0} kB", b / 1e3),
+    }
+}
+
 /// A file that appears under its name only when [`AtomicFile::commit`] succeeds.
 #[derive(Debug)]
 pub struct AtomicFile {
@@ -481,8 +538,9 @@ impl OutputDir {
             return Err(Error::io(dest, e));
         }
         self.committed = true;
-        unregister(&staged);
-        register(&aside);
+        let mut lock = lock;
+        lock.retain(|p| p != &staged);
+        lock.push(aside.clone());
         drop(lock);
         fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
         unregister(&aside);
