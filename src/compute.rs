@@ -70,7 +70,8 @@ pub trait Compute: Send + Sync {
     ) -> Result<Trajectories> {
         let d = sys.dim();
         let n = x0.len() / d;
-        let mut data = vec![0.0; n * (steps + 1) * d];
+        let mut data = crate::trajectory::reserve(n, steps.saturating_add(1), d)?;
+        data.resize(n * (steps + 1) * d, 0.0);
         let mut current = x0.to_vec();
         let put = |data: &mut [f64], t: usize, states: &[f64]| {
             for (k, x) in states.chunks_exact(d).enumerate() {

@@ -268,8 +268,9 @@ impl Integrator {
         let d = sys.dim();
         check_states(x0, d)?;
         let n_traj = x0.len() / d;
+        let mut data = crate::trajectory::reserve(n_traj, steps.saturating_add(1), d)?;
         let len = (steps + 1) * d;
-        let mut data = vec![0.0; n_traj * len];
+        data.resize(n_traj * len, 0.0);
         let dt = sys.dt();
         data.par_chunks_mut(len)
             .zip(x0.par_chunks(d))

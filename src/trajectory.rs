@@ -187,22 +187,30 @@ pub fn for_each_piece<S: Stepper>(
     Ok(())
 }
 
+/// An empty buffer with room for `n` trajectories of `states` states of dimension `d`, or
+/// a clear error when it cannot be had (an overflowing size, or more memory than the
+/// system grants), never an abort.
+pub fn reserve(n: usize, states: usize, d: usize) -> Result<Vec<f64>> {
+    let total = n
+        .checked_mul(states)
+        .and_then(|v| v.checked_mul(d))
+        .ok_or_else(|| Error::Dimension(format!("{n} trajectories of {states} states overflow")))?;
+    let mut data = Vec::new();
+    data.try_reserve_exact(total).map_err(|_| {
+        Error::Dimension(format!(
+            "{n} trajectories x {states} states x {d} values ({:.1} GB) do not fit in memory \
+             (bkde simulate and predict stream long outputs to a file)",
+            total as f64 * 8e-9
+        ))
+    })?;
+    Ok(data)
+}
+
 /// All `steps` steps from each state of `x0`, in memory.
 pub fn collect<S: Stepper>(stepper: &S, x0: &[f64], steps: usize) -> Result<Trajectories> {
     let d = stepper.state_dim();
     let n = x0.len() / d.max(1);
-    let total = n
-        .checked_mul(steps + 1)
-        .and_then(|v| v.checked_mul(d))
-        .ok_or_else(|| Error::Dimension(format!("{n} trajectories of {steps} steps overflow")))?;
-    let mut data = Vec::new();
-    data.try_reserve_exact(total).map_err(|_| {
-        Error::Dimension(format!(
-            "{n} trajectories x {} states x {d} values ({:.1} GB) do not fit in memory",
-            steps + 1,
-            total as f64 * 8e-9
-        ))
-    })?;
+    let mut data = reserve(n, steps.saturating_add(1), d)?;
     for_each_piece(stepper, x0, steps, usize::MAX, |p| {
         data.extend_from_slice(p.states);
         Ok(())

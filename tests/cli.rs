@@ -1209,3 +1209,18 @@ fn messages_are_worded_once_and_gpu_choices_are_said() {
         }
     }
 }
+
+#[test]
+fn a_validation_horizon_too_long_for_memory_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("e");
+    // 259 trajectories x 1e12 states: no allocation, no abort, a message.
+    fails(
+        &[
+            "edmd", "--system", "pendulum", "--raw", "3000", "--rbf", "5", "--steps",
+            "1000000000000", "--output-dir", p(&out),
+        ],
+        "do not fit in memory",
+        &out,
+    );
+}

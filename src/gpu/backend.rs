@@ -219,7 +219,7 @@ impl Compute for Gpu {
         // One dispatch for all steps; the kernel writes steps 1..=steps per state.
         let flowed = self.flow_steps(sys, integrator, x0, steps)?;
         let n = x0.len() / d;
-        let mut data = Vec::with_capacity(n * (steps + 1) * d);
+        let mut data = crate::trajectory::reserve(n, steps.saturating_add(1), d)?;
         for (k, start) in x0.chunks_exact(d).enumerate() {
             data.extend_from_slice(start);
             data.extend_from_slice(&flowed[k * steps * d..(k + 1) * steps * d]);
