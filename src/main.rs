@@ -760,14 +760,13 @@ fn cmd_run(a: RunArgs) -> Result<()> {
         None => None,
     };
     let dev = a.device.select()?;
-    let (device, train_device) = bkde::encoder::burn_device(dev.gpu.as_deref())?;
+    let train = bkde::encoder::burn_device(dev.gpu.as_deref())?;
     let bars = Bars::new();
     let t = Instant::now();
     let run = bkde::encoder::run(
         &config,
         dev.compute.as_ref(),
-        &device,
-        train_device,
+        &train,
         val_states,
         &bars,
     )?;

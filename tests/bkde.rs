@@ -6,7 +6,7 @@ mod common;
 use bkde::encoder::config::RunConfig;
 use bkde::encoder::network::Network;
 use bkde::encoder::train::one_step_errors;
-use bkde::encoder::BkdeRun;
+use bkde::encoder::{BkdeRun, TrainDevice};
 use bkde::eval::{predict, Rollout};
 use bkde::pipeline::MethodKind;
 use bkde::progress::Silent;
@@ -39,8 +39,7 @@ fn tiny(sets: &[&str]) -> RunConfig {
 }
 
 fn train(cfg: &RunConfig) -> BkdeRun {
-    let device = Device::flex();
-    bkde::encoder::run(cfg, &Cpu, &device, "flex".into(), None, &Silent).unwrap()
+    bkde::encoder::run(cfg, &Cpu, &TrainDevice::cpu(), None, &Silent).unwrap()
 }
 
 #[test]
@@ -259,4 +258,58 @@ fn a_diverging_koopman_matrix_stops_the_run() {
         "the swap was measured before it was refused"
     );
     assert!(run.rekdes.is_empty());
+}
+
+/// Relative difference, guarded at zero.
+fn rel(a: f64, b: f64) -> f64 {
+    (a - b).abs() / a.abs().max(b.abs()).max(1e-300)
+}
+
+/// The CPU's native trainer and burn's autodiff from the same initial weights follow the
+/// same trajectory: every epoch's training and validation losses, through the swap, the
+/// freeze and the B-KDE phase with its fresh optimiser and the state loss. Both compute
+/// in f32 with sums in another order, so they drift apart by rounding only.
+#[test]
+fn the_native_trainer_follows_burns_loss_trajectory() {
+    let sets = ["pretrain.epochs=5", "bkde.epochs=3", "bkde.loss=\"state\"", "bkde.lr=1e-4"];
+    let burn = train(&tiny(&[&sets[..], &["trainer=\"burn\""]].concat()));
+    let native = train(&tiny(&[&sets[..], &["trainer=\"native\""]].concat()));
+    assert!(native.train_device.contains("native"), "{}", native.train_device);
+    assert!(burn.train_device.contains("flex"), "{}", burn.train_device);
+    assert_eq!(burn.history.len(), 8);
+    for (b, n) in burn.history.iter().zip(&native.history) {
+        for (what, x, y) in [
+            ("loss", b.loss, n.loss),
+            ("train state MSE", b.train_state_mse, n.train_state_mse),
+            ("val loss", b.val_loss, n.val_loss),
+            ("val state MSE", b.val_state_mse, n.val_state_mse),
+        ] {
+            // Pretraining: the bound (measured <= 8e-7). After the swap the
+            // one-step residuals are ~1e-3 of the lifted values, so the f32 rounding of
+            // `A z` (1e-7 of O(1) values) is ~1e-4 of them and grows with each epoch
+            // (measured <= 4e-4 at epoch 8).
+            let tol = if b.epoch <= 5 { 1e-4 } else { 2e-3 };
+            assert!(rel(x, y) <= tol, "epoch {} {what}: burn {x:e}, native {y:e}", b.epoch);
+        }
+    }
+    let (sb, sn) = (burn.swap.as_ref().unwrap(), native.swap.as_ref().unwrap());
+    assert!(rel(sb.state_mse_after, sn.state_mse_after) <= 1e-3);
+}
+
+/// Same seed → the same loss curve bit for bit, whatever the number of threads (a batch
+/// is cut into chunks of fixed size whose gradients are added in order).
+#[test]
+fn the_native_trainer_is_deterministic_across_thread_counts() {
+    let cfg = tiny(&["pretrain.epochs=3", "bkde.epochs=1", "trainer=\"native\""]);
+    let a = train(&cfg);
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let b = one.install(|| train(&cfg));
+    let curve = |r: &BkdeRun| -> Vec<(f64, f64, f64)> {
+        r.history
+            .iter()
+            .map(|h| (h.loss, h.val_loss, h.train_state_mse))
+            .collect()
+    };
+    assert_eq!(curve(&a), curve(&b));
+    assert_eq!(a.model, b.model);
 }

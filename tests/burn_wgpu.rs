@@ -16,8 +16,9 @@ const F32_FORWARD_TOL: f64 = 2e-5;
 #[test]
 fn burn_trains_on_the_shared_wgpu_device_and_matches_the_host_copy() {
     let Some(ctx) = common::gpu() else { return };
-    let (device, name) = bkde::encoder::burn_device(Some(ctx.as_ref())).unwrap();
-    assert!(name.contains("wgpu"), "{name}");
+    let train = bkde::encoder::burn_device(Some(ctx.as_ref())).unwrap();
+    assert!(train.name.contains("wgpu") && train.gpu, "{}", train.name);
+    let device = train.device.clone();
 
     // The wgpu forward pass against the f64 host copy of the same weights.
     device.seed(3);
@@ -57,7 +58,7 @@ fn burn_trains_on_the_shared_wgpu_device_and_matches_the_host_copy() {
     .collect();
     let cfg = RunConfig::resolve("pendulum-quick", None, &sets).unwrap();
     let compute = Gpu::new(ctx.clone());
-    let run = bkde::encoder::run(&cfg, &compute, &device, name, None, &Silent).unwrap();
+    let run = bkde::encoder::run(&cfg, &compute, &train, None, &Silent).unwrap();
     assert!(run.failure.is_none(), "{:?}", run.failure);
     assert_eq!(run.history.len(), 3);
     assert!(run

@@ -738,7 +738,7 @@ fn run_writes_the_documented_run_directory_and_predict_reads_it() {
         assert_eq!(x["mae"]["linear"]["std"][30].as_array().unwrap().len(), 2);
     }
     assert!(m["timings"]["pretrain_epoch_mean_s"].as_f64().unwrap() > 0.0);
-    assert!(m["device"]["train"].as_str().unwrap().contains("flex"));
+    assert!(m["device"]["train"].as_str().unwrap().contains("native"));
     // The resolved configuration is a valid --config file that reproduces itself.
     let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(cfg.contains("raw_samples = 6000"), "{cfg}");

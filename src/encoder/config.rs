@@ -29,6 +29,20 @@ pub enum Loss {
     State,
 }
 
+/// Which code trains the network.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainerKind {
+    /// The native trainer on the CPU, burn on a GPU.
+    #[default]
+    Auto,
+    /// burn's autodiff on the run's device (flex on the CPU).
+    Burn,
+    /// The CPU's dedicated trainer ([`crate::encoder::native`]): the same network, loss and
+    /// Adam, a hand-written backward pass over faer's products.
+    Native,
+}
+
 /// Training settings of one phase (pretraining or B-KDE).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -124,6 +138,9 @@ pub struct RunConfig {
     pub hidden: Vec<usize>,
     /// Rows per mini-batch (0: the whole set, one step per epoch).
     pub batch_size: usize,
+    /// Who trains: `auto` (native on the CPU, burn on a GPU), `burn`, `native`.
+    #[serde(default)]
+    pub trainer: TrainerKind,
     pub pretrain: PhaseConfig,
     pub bkde: PhaseConfig,
     pub rekde: RekdeConfig,
@@ -156,6 +173,7 @@ impl RunConfig {
             seed: 1,
             hidden: vec![100, 100, 100],
             batch_size: 1024,
+            trainer: TrainerKind::Auto,
             pretrain: PhaseConfig {
                 epochs: 400,
                 lr: 5e-4,

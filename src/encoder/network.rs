@@ -111,6 +111,64 @@ impl Network {
         Ok(self)
     }
 
+    /// The parameters in burn's layout, f32, for the native CPU trainer:
+    /// `[W_1, b_1, ..., W_L, b_L, W_k]` with `W` as `[in, out]` row-major.
+    pub fn params_f32(&self) -> Result<super::native::Params> {
+        let mut tensors = Vec::with_capacity(2 * self.hidden.len() + 1);
+        for layer in &self.hidden {
+            tensors.push(read_f32(layer.weight.val())?);
+            tensors.push(match &layer.bias {
+                Some(b) => read_f32(b.val())?,
+                None => vec![0.0; layer.weight.dims()[1]],
+            });
+        }
+        tensors.push(read_f32(self.koopman.weight.val())?);
+        let widths = self.hidden.iter().map(|l| l.weight.dims()[1]).collect();
+        super::native::Params::new(self.state_dim(), widths, tensors)
+    }
+
+    /// The network with the weights of `params` (same architecture); the Koopman layer is
+    /// frozen when `koopman_frozen`.
+    pub fn with_params_f32(
+        &self,
+        params: &super::native::Params,
+        koopman_frozen: bool,
+    ) -> Result<Self> {
+        if params.d != self.state_dim() || params.tensors.len() != 2 * self.hidden.len() + 1 {
+            return Err(Error::Dimension("parameters of another network".into()));
+        }
+        let device = self.koopman.weight.device();
+        let tensor = |v: &[f32], shape: [usize; 2]| {
+            Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), &device)
+        };
+        let mut hidden = Vec::with_capacity(self.hidden.len());
+        for (l, layer) in self.hidden.iter().enumerate() {
+            let [fan_in, fan_out] = layer.weight.dims();
+            hidden.push(Linear {
+                weight: Param::from_tensor(tensor(&params.tensors[2 * l], [fan_in, fan_out])),
+                bias: Some(Param::from_tensor(
+                    Tensor::<1>::from_data(
+                        TensorData::new(params.tensors[2 * l + 1].clone(), [fan_out]),
+                        &device,
+                    ),
+                )),
+            });
+        }
+        let n = self.dim();
+        let koopman = Linear {
+            weight: Param::from_tensor(tensor(&params.tensors[2 * self.hidden.len()], [n, n])),
+            bias: None,
+        };
+        Ok(Self {
+            hidden,
+            koopman: if koopman_frozen {
+                koopman.no_grad()
+            } else {
+                koopman
+            },
+        })
+    }
+
     /// The f64 host copy of the weights.
     pub fn to_host(&self) -> Result<HostEncoder> {
         let d = self.state_dim();

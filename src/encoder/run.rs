@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use burn::prelude::*;
 
-use super::config::RunConfig;
+use super::config::{RunConfig, TrainerKind};
 use super::network::{HostEncoder, Network};
 use super::train::{one_step_errors, EpochRecord, KdeEvent, Phase, RcondPoint, Schedule, Trainer};
 use crate::compute::Compute;
@@ -107,9 +107,28 @@ struct Kept {
     epoch: usize,
 }
 
+/// Where a run trains: the burn device, its name for the reports, and whether it is a GPU.
+#[derive(Debug, Clone)]
+pub struct TrainDevice {
+    pub device: Device,
+    pub name: String,
+    pub gpu: bool,
+}
+
+impl TrainDevice {
+    /// burn's flex backend on the CPU.
+    pub fn cpu() -> Self {
+        Self {
+            device: Device::flex(),
+            name: format!("burn flex, f32 ({} threads)", rayon::current_num_threads()),
+            gpu: false,
+        }
+    }
+}
+
 /// The burn device of a run: wgpu on the GPU context's own device when there is one,
 /// else flex on the CPU.
-pub fn burn_device(gpu: Option<&crate::gpu::GpuContext>) -> Result<(Device, String)> {
+pub fn burn_device(gpu: Option<&crate::gpu::GpuContext>) -> Result<TrainDevice> {
     match gpu {
         Some(ctx) => {
             let (instance, adapter, device, queue, backend) = ctx.setup_parts();
@@ -123,12 +142,13 @@ pub fn burn_device(gpu: Option<&crate::gpu::GpuContext>) -> Result<(Device, Stri
                 })
                 .init()
                 .map_err(|e| Error::Gpu(format!("burn could not use the adapter: {e:?}")))?;
-            Ok((dev, format!("burn wgpu, f32 ({})", ctx.summary())))
+            Ok(TrainDevice {
+                device: dev,
+                name: format!("burn wgpu, f32 ({})", ctx.summary()),
+                gpu: true,
+            })
         }
-        None => Ok((
-            Device::flex(),
-            format!("burn flex, f32 ({} threads)", rayon::current_num_threads()),
-        )),
+        None => Ok(TrainDevice::cpu()),
     }
 }
 
@@ -150,8 +170,7 @@ fn mean_seconds(history: &[EpochRecord], phase: Phase) -> f64 {
 pub fn run(
     config: &RunConfig,
     compute: &dyn Compute,
-    device: &Device,
-    train_device: String,
+    train: &TrainDevice,
     val_states: Option<Vec<f64>>,
     progress: &dyn Progress,
 ) -> Result<BkdeRun> {
@@ -182,7 +201,34 @@ pub fn run(
     progress.finish();
     timings.validation_s = t.elapsed().as_secs_f64();
 
-    let mut trainer = Trainer::new(config, compute, &setup, &pairs, &validation, device)?;
+    let native = match config.trainer {
+        TrainerKind::Auto => !train.gpu,
+        TrainerKind::Native => {
+            if train.gpu {
+                return Err(Error::invalid(
+                    "trainer",
+                    "native",
+                    "burn on a GPU (the native trainer is the CPU's; use --device cpu)",
+                ));
+            }
+            true
+        }
+        TrainerKind::Burn => false,
+    };
+    let mut trainer = Trainer::new(
+        config,
+        compute,
+        &setup,
+        &pairs,
+        &validation,
+        &train.device,
+        native,
+    )?;
+    let train_device = if native {
+        format!("native f32 MLP trainer, faer ({} threads)", rayon::current_num_threads())
+    } else {
+        train.name.clone()
+    };
     let mut failure = None;
 
     // Pretraining (Eq. 15 with the linear layer trained too).

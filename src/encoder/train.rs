@@ -17,6 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use super::config::{Loss, PhaseConfig, RekdeConfig, RunConfig};
+use super::native::NativeTrainer;
 use super::network::{HostEncoder, Network};
 use crate::compute::Compute;
 use crate::error::{Error, Result};
@@ -178,6 +179,11 @@ pub struct Trainer<'a> {
     rng: ChaCha8Rng,
     order: Vec<i64>,
     history: Vec<EpochRecord>,
+    /// The CPU's trainer and the training pairs in f32, when it trains instead of burn.
+    native: Option<(NativeTrainer, Vec<f32>, Vec<f32>)>,
+    /// The validation pairs in f32 (the native trainer's validation errors).
+    val_f32: (Vec<f32>, Vec<f32>),
+    koopman_frozen: bool,
 }
 
 impl<'a> Trainer<'a> {
@@ -189,6 +195,7 @@ impl<'a> Trainer<'a> {
         pairs: &'a QmcPairs,
         validation: &Trajectories,
         device: &Device,
+        native: bool,
     ) -> Result<Self> {
         let d = setup.sys.dim();
         let n = pairs.pairs.len();
@@ -212,6 +219,17 @@ impl<'a> Trainer<'a> {
         };
         device.seed(config.seed);
         let net = Network::new(d, &config.hidden, &device)?;
+        let f32s = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+        let native = if native {
+            Some((
+                NativeTrainer::new(net.params_f32()?, ADAM_EPSILON),
+                f32s(&pairs.pairs.x),
+                f32s(&pairs.pairs.fx),
+            ))
+        } else {
+            None
+        };
+        let val_f32 = (f32s(&val.0), f32s(&val.1));
         Ok(Self {
             config,
             compute,
@@ -225,6 +243,9 @@ impl<'a> Trainer<'a> {
             rng: ChaCha8Rng::seed_from_u64(config.seed),
             order: (0..n as i64).collect(),
             history: Vec::new(),
+            native,
+            val_f32,
+            koopman_frozen: false,
         })
     }
 
@@ -263,6 +284,28 @@ impl<'a> Trainer<'a> {
         self.order.shuffle(&mut self.rng);
         let lr = p.lr * p.lr_decay.powi(e as i32);
         let batch = self.batch(p);
+        if let Some((native, x, fx)) = &mut self.native {
+            let good = native.clone();
+            let order: Vec<usize> = self.order.iter().map(|&i| i as usize).collect();
+            let (loss, state) = native.epoch(x, fx, &order, batch, lr as f32, p.loss)?;
+            if !(loss.is_finite() && state.is_finite()) {
+                log::warn!("epoch mean loss {loss}, state MSE {state}: not finite");
+                *native = good;
+                return Ok(None);
+            }
+            self.net = self.net.with_params_f32(native.params(), self.koopman_frozen)?;
+            return Ok(Some(EpochRecord {
+                epoch: self.history.len() + 1,
+                phase,
+                lr,
+                loss,
+                train_state_mse: state,
+                val_loss: f64::NAN,
+                val_state_mse: f64::NAN,
+                seconds: t.elapsed().as_secs_f64(),
+                rekde: false,
+            }));
+        }
         let good = self.net.clone();
         let (next, loss, state) = train_epoch(
             self.net.clone(),
@@ -295,7 +338,10 @@ impl<'a> Trainer<'a> {
 
     /// Measures the network's validation errors into `rec` and appends it to the history.
     fn push_record(&mut self, mut rec: EpochRecord) -> Result<&EpochRecord> {
-        let (val_loss, val_state_mse) = validation_errors(&self.net, &self.tensors)?;
+        let (val_loss, val_state_mse) = match &self.native {
+            Some((native, _, _)) => native.errors(&self.val_f32.0, &self.val_f32.1)?,
+            None => validation_errors(&self.net, &self.tensors)?,
+        };
         rec.val_loss = val_loss;
         rec.val_state_mse = val_state_mse;
         self.history.push(rec);
@@ -378,12 +424,19 @@ impl<'a> Trainer<'a> {
     /// Puts `a` into the linear layer, frozen: later epochs train the encoder only.
     pub fn freeze(&mut self, a: &DMatrix<f64>) -> Result<()> {
         self.net = self.net.clone().with_frozen_koopman(a)?;
+        self.koopman_frozen = true;
+        if let Some((native, _, _)) = &mut self.native {
+            native.load(self.net.params_f32()?, false)?;
+        }
         Ok(())
     }
 
     /// Starts the B-KDE phase: a fresh optimiser for the encoder alone.
     pub fn begin_bkde(&mut self) {
         self.optim = adam().init();
+        if let Some((native, _, _)) = &mut self.native {
+            native.reset_optimizer();
+        }
     }
 
     /// B-KDE epoch `e` (0-based) with `A` frozen; recorded with [`Trainer::record`] once its

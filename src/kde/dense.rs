@@ -34,6 +34,40 @@ fn clear_upper_registers() {
     }
 }
 
+/// `dst (rows x cols) = op(a) op(b)` (or `+=` with `accumulate`), all row-major f32: `a`
+/// is stored with `a_cols` columns and `op(a)` is it or its transpose (`ta`), `b` likewise.
+/// Sequential (the caller parallelises over independent products), and the AVX state is
+/// cleared after it as after every faer kernel.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_f32(
+    dst: &mut [f32],
+    rows: usize,
+    cols: usize,
+    a: &[f32],
+    a_cols: usize,
+    ta: bool,
+    b: &[f32],
+    b_cols: usize,
+    tb: bool,
+    accumulate: bool,
+) {
+    use faer::linalg::matmul::matmul;
+    use faer::{Accum, MatMut};
+    let am = MatRef::from_row_major_slice(a, a.len() / a_cols, a_cols);
+    let am = if ta { am.transpose() } else { am };
+    let bm = MatRef::from_row_major_slice(b, b.len() / b_cols, b_cols);
+    let bm = if tb { bm.transpose() } else { bm };
+    matmul(
+        MatMut::from_row_major_slice_mut(dst, rows, cols),
+        if accumulate { Accum::Add } else { Accum::Replace },
+        am,
+        bm,
+        1.0f32,
+        Par::Seq,
+    );
+    clear_upper_registers();
+}
+
 /// A faer copy of a nalgebra matrix (both are column-major).
 pub(crate) fn to_faer(a: &DMatrix<f64>) -> Mat<f64> {
     Mat::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)])

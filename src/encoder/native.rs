@@ -1,0 +1,517 @@
+//! The CPU trainer: the same network, loss and Adam as burn's, with a hand-written forward
+//! and backward pass over faer's f32 matrix products.
+//!
+//! burn's flex backend runs each of Mish's eager ops (about nine forward, as many
+//! backward) as a serial loop and most of an epoch's products below its parallel threshold,
+//! so a Table I epoch took 1.9 s on 2 cores. Here one mini-batch is one parallel region:
+//! the batch is cut into fixed chunks of [`CHUNK`] samples, and each chunk runs, on one
+//! thread, the forward pass over its stacked `[x; F(x)]` rows (one pass for both lifts),
+//! the loss, and the backward pass down to its share of every weight gradient. The shares
+//! are added in chunk order, so the result does not depend on the thread count. Mish takes
+//! one exponential each way (`x n / (n + 2)`, `n = e^x (e^x + 2)`).
+//!
+//! The weights come from burn's [`Network`] (one definition of the shape and the
+//! initialisation) and go back into it after every epoch, so validation, KDE, saving and
+//! everything else see one network. burn stays the trainer on wgpu; a test checks that
+//! both trainers give the same loss trajectory.
+
+use rayon::prelude::*;
+
+use super::config::Loss;
+use crate::error::{Error, Result};
+use crate::kde::dense::gemm_f32;
+
+/// Samples per chunk of a mini-batch (a chunk is one task; its rows are `2 CHUNK`).
+pub const CHUNK: usize = 128;
+
+/// Adam's constants, as burn's `AdamConfig` defaults and bkde's epsilon.
+const BETA_1: f32 = 0.9;
+const BETA_2: f32 = 0.999;
+
+/// Above this Mish is `x` (burn takes softplus as `x` there).
+const MISH_LINEAR: f32 = 20.0;
+
+#[inline]
+fn mish(x: f32) -> f32 {
+    if x > MISH_LINEAR {
+        return x;
+    }
+    let e = x.exp();
+    let n = e * (e + 2.0);
+    x * n / (n + 2.0)
+}
+
+/// `d/dx x tanh(softplus(x)) = t + x σ(x) (1 - t²)`, `t = n / (n + 2)`,
+/// `1 - t² = 4 (n + 1) / (n + 2)²` (no cancellation near `t = 1`).
+#[inline]
+fn mish_grad(x: f32) -> f32 {
+    if x > MISH_LINEAR {
+        return 1.0;
+    }
+    let e = x.exp();
+    let n = e * (e + 2.0);
+    let t = n / (n + 2.0);
+    let sigmoid = e / (1.0 + e);
+    let q = n + 2.0;
+    t + x * sigmoid * (4.0 * (n + 1.0) / (q * q))
+}
+
+/// The network's parameters in burn's layout, f32: hidden layer `l` has `W_l` (`in x out`,
+/// row-major, `h' = mish(h W_l + b_l)`) and `b_l`; the Koopman layer `W_k = Aᵀ`
+/// (`n x n`, `z' = z W_k`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Params {
+    pub d: usize,
+    pub widths: Vec<usize>,
+    /// `[W_1, b_1, ..., W_L, b_L, W_k]`.
+    pub tensors: Vec<Vec<f32>>,
+}
+
+impl Params {
+    /// Checks the shapes of `tensors` against `d` and `widths`.
+    pub fn new(d: usize, widths: Vec<usize>, tensors: Vec<Vec<f32>>) -> Result<Self> {
+        let p = Self { d, widths, tensors };
+        let expected = p.shapes();
+        if p.tensors.len() != expected.len()
+            || p.tensors.iter().zip(&expected).any(|(t, &n)| t.len() != n)
+        {
+            return Err(Error::Dimension(format!(
+                "native trainer: parameter sizes {:?}, expected {expected:?}",
+                p.tensors.iter().map(Vec::len).collect::<Vec<_>>()
+            )));
+        }
+        Ok(p)
+    }
+
+    fn layers(&self) -> usize {
+        self.widths.len()
+    }
+
+    /// Lifted dimension `n = d + m`.
+    fn dim(&self) -> usize {
+        self.d + self.widths[self.layers() - 1]
+    }
+
+    fn fan_in(&self, l: usize) -> usize {
+        if l == 0 {
+            self.d
+        } else {
+            self.widths[l - 1]
+        }
+    }
+
+    fn shapes(&self) -> Vec<usize> {
+        let mut s = Vec::new();
+        for l in 0..self.layers() {
+            s.push(self.fan_in(l) * self.widths[l]);
+            s.push(self.widths[l]);
+        }
+        s.push(self.dim() * self.dim());
+        s
+    }
+
+    fn koopman(&self) -> usize {
+        2 * self.layers()
+    }
+}
+
+/// burn's Adam (PyTorch's update written as burn writes it) over a list of tensors.
+#[derive(Debug, Clone, Default)]
+struct Adam {
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
+    t: i32,
+}
+
+impl Adam {
+    fn step(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>], trained: &[bool], lr: f32, eps: f32) {
+        if self.m.is_empty() {
+            self.m = grads.iter().map(|g| vec![0.0; g.len()]).collect();
+            self.v = self.m.clone();
+        }
+        self.t += 1;
+        let bc2 = (1.0 - BETA_2.powi(self.t)).sqrt();
+        let factor = bc2 / (1.0 - BETA_1.powi(self.t));
+        let eps = eps * bc2;
+        for k in 0..params.len() {
+            if !trained[k] {
+                continue;
+            }
+            let (p, g, m, v) = (&mut params[k], &grads[k], &mut self.m[k], &mut self.v[k]);
+            for i in 0..p.len() {
+                m[i] = m[i] * BETA_1 + g[i] * (1.0 - BETA_1);
+                v[i] = v[i] * BETA_2 + g[i] * g[i] * (1.0 - BETA_2);
+                let update = m[i] * factor / (v[i].sqrt() + eps);
+                p[i] -= update * lr;
+            }
+        }
+    }
+}
+
+/// The trainer's state: the parameters, which of them are trained, Adam's moments.
+#[derive(Debug, Clone)]
+pub struct NativeTrainer {
+    params: Params,
+    koopman_trained: bool,
+    adam: Adam,
+    epsilon: f32,
+}
+
+/// One chunk's share of a step: every gradient, and its sums of squared errors.
+struct Share {
+    grads: Vec<Vec<f32>>,
+    sum_sq: f64,
+    sum_sq_state: f64,
+}
+
+impl NativeTrainer {
+    /// A trainer of `params` with Adam's `epsilon`; the Koopman layer is trained.
+    pub fn new(params: Params, epsilon: f32) -> Self {
+        Self {
+            params,
+            koopman_trained: true,
+            adam: Adam::default(),
+            epsilon,
+        }
+    }
+
+    /// The current parameters.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// Replaces the parameters (after a freeze in the burn network) and sets whether the
+    /// Koopman layer is trained.
+    pub fn load(&mut self, params: Params, koopman_trained: bool) -> Result<()> {
+        if params.d != self.params.d || params.widths != self.params.widths {
+            return Err(Error::Dimension("native trainer: another architecture".into()));
+        }
+        self.params = params;
+        self.koopman_trained = koopman_trained;
+        Ok(())
+    }
+
+    /// A fresh optimiser (the B-KDE phase starts one).
+    pub fn reset_optimizer(&mut self) {
+        self.adam = Adam::default();
+    }
+
+    /// One epoch over the pairs `(x, fx)` (row-major f32) in mini-batches of `batch` rows
+    /// taken in `order`. Returns the epoch means of Eq. 15 and of the state-row MSE, as
+    /// burn's trainer reports them (each batch's mean weighted by its rows).
+    pub fn epoch(
+        &mut self,
+        x: &[f32],
+        fx: &[f32],
+        order: &[usize],
+        batch: usize,
+        lr: f32,
+        loss: Loss,
+    ) -> Result<(f64, f64)> {
+        let (d, n) = (self.params.d, self.params.dim());
+        let rows = order.len();
+        if rows == 0 || batch == 0 || x.len() != fx.len() || x.len() < rows * d {
+            return Err(Error::EmptySampleSet("a native epoch over no samples".into()));
+        }
+        let mut trained = vec![true; self.params.tensors.len()];
+        trained[self.params.koopman()] = self.koopman_trained;
+        let (mut sum_sq, mut sum_sq_state) = (0.0, 0.0);
+        for idx in order.chunks(batch) {
+            let b = idx.len();
+            let scale = match loss {
+                Loss::Eq15 => 2.0 / (b * n) as f32,
+                Loss::State => 2.0 / (b * d) as f32,
+            };
+            let params = &self.params;
+            let koopman_trained = self.koopman_trained;
+            let shares: Vec<Share> = idx
+                .par_chunks(CHUNK)
+                .map(|c| chunk(params, x, fx, c, scale, loss, koopman_trained, true))
+                .collect();
+            let mut shares = shares.into_iter();
+            let mut total = shares.next().expect("a batch has a chunk");
+            for s in shares {
+                for (t, g) in total.grads.iter_mut().zip(&s.grads) {
+                    for (a, v) in t.iter_mut().zip(g) {
+                        *a += v;
+                    }
+                }
+                total.sum_sq += s.sum_sq;
+                total.sum_sq_state += s.sum_sq_state;
+            }
+            sum_sq += total.sum_sq;
+            sum_sq_state += total.sum_sq_state;
+            self.adam.step(
+                &mut self.params.tensors,
+                &total.grads,
+                &trained,
+                lr,
+                self.epsilon,
+            );
+        }
+        Ok((
+            sum_sq / (rows * n) as f64,
+            sum_sq_state / (rows * d) as f64,
+        ))
+    }
+}
+
+impl NativeTrainer {
+    /// The gradient of `loss` (the mean over the samples `idx`) with respect to every
+    /// parameter, `[W_1, b_1, ..., W_k]`, as one step would take it (for checks).
+    pub fn gradients(&self, x: &[f32], fx: &[f32], idx: &[usize], loss: Loss) -> Vec<Vec<f32>> {
+        let (d, n) = (self.params.d, self.params.dim());
+        let scale = match loss {
+            Loss::Eq15 => 2.0 / (idx.len() * n) as f32,
+            Loss::State => 2.0 / (idx.len() * d) as f32,
+        };
+        let mut total: Option<Vec<Vec<f32>>> = None;
+        for c in idx.chunks(CHUNK) {
+            let s = chunk(&self.params, x, fx, c, scale, loss, self.koopman_trained, true);
+            match &mut total {
+                None => total = Some(s.grads),
+                Some(t) => {
+                    for (a, g) in t.iter_mut().zip(&s.grads) {
+                        for (u, v) in a.iter_mut().zip(g) {
+                            *u += v;
+                        }
+                    }
+                }
+            }
+        }
+        total.unwrap_or_default()
+    }
+
+    /// Eq. 15 and the state-row MSE of the current network on the pairs `(x, fx)`
+    /// (row-major f32), forward only: the validation errors after an epoch.
+    pub fn errors(&self, x: &[f32], fx: &[f32]) -> Result<(f64, f64)> {
+        let (d, n) = (self.params.d, self.params.dim());
+        let rows = x.len() / d;
+        if rows == 0 || x.len() != fx.len() {
+            return Err(Error::EmptySampleSet("no validation pairs".into()));
+        }
+        let idx: Vec<usize> = (0..rows).collect();
+        let (sum_sq, sum_sq_state) = idx
+            .par_chunks(CHUNK)
+            .map(|c| {
+                let s = chunk(&self.params, x, fx, c, 0.0, Loss::Eq15, false, false);
+                (s.sum_sq, s.sum_sq_state)
+            })
+            .collect::<Vec<_>>()
+            .into_iter()
+            .fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        Ok((sum_sq / (rows * n) as f64, sum_sq_state / (rows * d) as f64))
+    }
+}
+
+/// Forward and backward pass of one chunk of samples (`idx` into the pairs); forward and
+/// the error sums only without `backward`.
+#[allow(clippy::too_many_arguments)]
+fn chunk(
+    p: &Params,
+    x: &[f32],
+    fx: &[f32],
+    idx: &[usize],
+    scale: f32,
+    loss: Loss,
+    koopman_trained: bool,
+    backward: bool,
+) -> Share {
+    let (d, n, layers) = (p.d, p.dim(), p.layers());
+    let c = idx.len();
+    let r = 2 * c;
+    // Stacked inputs: rows 0..c are x, rows c..2c are F(x).
+    let mut input = vec![0.0f32; r * d];
+    for (k, &i) in idx.iter().enumerate() {
+        input[k * d..(k + 1) * d].copy_from_slice(&x[i * d..(i + 1) * d]);
+        input[(c + k) * d..(c + k + 1) * d].copy_from_slice(&fx[i * d..(i + 1) * d]);
+    }
+    // Forward: pre-activations and activations of every hidden layer.
+    let mut pre: Vec<Vec<f32>> = Vec::with_capacity(layers);
+    let mut act: Vec<Vec<f32>> = Vec::with_capacity(layers);
+    for l in 0..layers {
+        let (fin, w) = (p.fan_in(l), p.widths[l]);
+        let h = if l == 0 { &input } else { &act[l - 1] };
+        let mut z = vec![0.0f32; r * w];
+        let bias = &p.tensors[2 * l + 1];
+        for row in z.chunks_exact_mut(w) {
+            row.copy_from_slice(bias);
+        }
+        gemm_f32(&mut z, r, w, h, fin, false, &p.tensors[2 * l], w, false, true);
+        let a: Vec<f32> = z.iter().map(|&v| mish(v)).collect();
+        pre.push(z);
+        act.push(a);
+    }
+    let m = p.widths[layers - 1];
+    // z = [input | g] for all 2c rows.
+    let mut zl = vec![0.0f32; r * n];
+    for k in 0..r {
+        zl[k * n..k * n + d].copy_from_slice(&input[k * d..(k + 1) * d]);
+        zl[k * n + d..(k + 1) * n].copy_from_slice(&act[layers - 1][k * m..(k + 1) * m]);
+    }
+    let wk = &p.tensors[p.koopman()];
+    // diff = z_x W_k - z_fx.
+    let mut diff = zl[c * n..].to_vec();
+    for v in diff.iter_mut() {
+        *v = -*v;
+    }
+    gemm_f32(&mut diff, c, n, &zl[..c * n], n, false, wk, n, false, true);
+    let (mut sum_sq, mut sum_sq_state) = (0.0f64, 0.0f64);
+    for row in diff.chunks_exact(n) {
+        for (j, &v) in row.iter().enumerate() {
+            let s = (v as f64) * (v as f64);
+            sum_sq += s;
+            if j < d {
+                sum_sq_state += s;
+            }
+        }
+    }
+    if !backward {
+        return Share {
+            grads: Vec::new(),
+            sum_sq,
+            sum_sq_state,
+        };
+    }
+    // dL/d diff.
+    let mut g_diff = diff;
+    for row in g_diff.chunks_exact_mut(n) {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = if loss == Loss::State && j >= d {
+                0.0
+            } else {
+                *v * scale
+            };
+        }
+    }
+    let mut grads: Vec<Vec<f32>> = p.shapes().into_iter().map(|s| vec![0.0; s]).collect();
+    let kk = p.koopman();
+    if koopman_trained {
+        // dL/dW_k = z_xᵀ g_diff.
+        gemm_f32(&mut grads[kk], n, n, &zl[..c * n], n, true, &g_diff, n, false, false);
+    }
+    // dL/dz: rows of x get g_diff W_kᵀ, rows of F(x) get -g_diff; only g's columns go on.
+    let mut g_z = vec![0.0f32; c * n];
+    gemm_f32(&mut g_z, c, n, &g_diff, n, false, wk, n, true, false);
+    let mut g_h = vec![0.0f32; r * m];
+    for k in 0..c {
+        g_h[k * m..(k + 1) * m].copy_from_slice(&g_z[k * n + d..(k + 1) * n]);
+        for (o, v) in g_h[(c + k) * m..(c + k + 1) * m]
+            .iter_mut()
+            .zip(&g_diff[k * n + d..(k + 1) * n])
+        {
+            *o = -v;
+        }
+    }
+    for l in (0..layers).rev() {
+        let (fin, w) = (p.fan_in(l), p.widths[l]);
+        let mut g_pre = g_h;
+        for (g, &z) in g_pre.iter_mut().zip(&pre[l]) {
+            *g *= mish_grad(z);
+        }
+        let h = if l == 0 { &input } else { &act[l - 1] };
+        gemm_f32(&mut grads[2 * l], fin, w, h, fin, true, &g_pre, w, false, false);
+        let gb = &mut grads[2 * l + 1];
+        for row in g_pre.chunks_exact(w) {
+            for (b, v) in gb.iter_mut().zip(row) {
+                *b += v;
+            }
+        }
+        g_h = if l > 0 {
+            let mut g = vec![0.0f32; r * fin];
+            gemm_f32(&mut g, r, fin, &g_pre, w, false, &p.tensors[2 * l], w, true, false);
+            g
+        } else {
+            Vec::new()
+        };
+    }
+    Share {
+        grads,
+        sum_sq,
+        sum_sq_state,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Mish and its derivative against the definition and a central difference in f64.
+    #[test]
+    fn mish_and_its_derivative() {
+        for k in -300..=300 {
+            let x = k as f32 * 0.1;
+            let xd = x as f64;
+            let reference = xd * xd.exp().ln_1p().tanh();
+            assert!((mish(x) as f64 - reference).abs() <= 4e-7 * reference.abs().max(1e-30) + 1e-30);
+            let h = 1e-6;
+            let f = |v: f64| v * v.exp().ln_1p().tanh();
+            let slope = (f(xd + h) - f(xd - h)) / (2.0 * h);
+            assert!((mish_grad(x) as f64 - slope).abs() <= 2e-6, "x = {x}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod gradient_tests {
+    use super::*;
+
+    /// A small network with weights from a fixed formula.
+    fn trainer() -> NativeTrainer {
+        let (d, widths) = (2usize, vec![6usize, 5]);
+        let shapes = [d * 6, 6, 6 * 5, 5, 7 * 7];
+        let tensors = shapes
+            .iter()
+            .enumerate()
+            .map(|(k, &s)| {
+                (0..s)
+                    .map(|i| (0.37 * (i as f32 + 1.0) * (k as f32 + 1.3)).sin() * 0.6)
+                    .collect()
+            })
+            .collect();
+        NativeTrainer::new(Params::new(d, widths, tensors).unwrap(), 1e-8)
+    }
+
+    /// The loss of `t` on the samples, in f64 sums over its f32 forward pass.
+    fn loss_of(t: &NativeTrainer, x: &[f32], fx: &[f32], loss: Loss) -> f64 {
+        let (l, s) = t.errors(x, fx).unwrap();
+        match loss {
+            Loss::Eq15 => l,
+            Loss::State => s,
+        }
+    }
+
+    /// The hand-written backward pass against central differences of the forward pass, for
+    /// every parameter of every layer, both objectives and the frozen Koopman layer. The
+    /// forward is f32, so differences of step 1e-2 carry ~1e-6 of rounding: components
+    /// agree to 2 % of the gradient's largest entry.
+    #[test]
+    fn gradients_match_finite_differences() {
+        let x: Vec<f32> = (0..40).map(|i| (i as f32 * 0.77).sin() * 2.0).collect();
+        let fx: Vec<f32> = x.iter().map(|v| v * 0.9 + 0.05).collect();
+        let idx: Vec<usize> = (0..20).collect();
+        for (loss, frozen) in [(Loss::Eq15, false), (Loss::State, false), (Loss::State, true)] {
+            let mut t = trainer();
+            t.koopman_trained = !frozen;
+            let g = t.gradients(&x, &fx, &idx, loss);
+            let h = 1e-2f32;
+            for (k, gk) in g.iter().enumerate() {
+                let scale = gk.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+                for i in (0..gk.len()).step_by(3) {
+                    let mut plus = t.clone();
+                    plus.params.tensors[k][i] += h;
+                    let mut minus = t.clone();
+                    minus.params.tensors[k][i] -= h;
+                    let fd = (loss_of(&plus, &x, &fx, loss) - loss_of(&minus, &x, &fx, loss))
+                        / (2.0 * h as f64);
+                    let expected = if frozen && k == 4 { 0.0 } else { fd };
+                    assert!(
+                        (gk[i] as f64 - expected).abs() <= 0.02 * scale as f64,
+                        "{loss:?} frozen {frozen}: tensor {k}[{i}]: {} vs {expected}",
+                        gk[i]
+                    );
+                }
+            }
+        }
+    }
+}
