@@ -212,12 +212,34 @@ fn dense_factorisations(c: &mut Criterion) {
     g.finish();
 }
 
+/// One training epoch of the paper's shapes on the native CPU trainer (Table I: 51,558
+/// pendulum pairs, 2 -> 100 -> 100 -> 100, batch 1024; Table II: 36,074 cable3 pairs,
+/// 6 -> 100 -> 100 -> 100 -> 500, batch 4096).
+fn train_epoch(c: &mut Criterion) {
+    let mut group = c.benchmark_group("train_epoch");
+    group.sample_size(10);
+    for (name, d, hidden, n, batch) in bkde::encoder::native::TABLE_SHAPES {
+        let (mut trainer, x, fx) = bkde::encoder::native::bench_setup(d, hidden, n).unwrap();
+        let order: Vec<usize> = (0..n).collect();
+        group.throughput(Throughput::Elements(n as u64));
+        group.bench_function(BenchmarkId::new("native", name), |b| {
+            b.iter(|| {
+                trainer
+                    .epoch(&x, &fx, &order, batch, 1e-4, bkde::encoder::config::Loss::Eq15)
+                    .unwrap()
+            })
+        });
+    }
+    group.finish();
+}
+
 criterion_group!(
     benches,
     halton_6d,
     flow_cable3,
     gram_rbf,
     qr_rbf,
-    dense_factorisations
+    dense_factorisations,
+    train_epoch
 );
 criterion_main!(benches);

@@ -36,6 +36,8 @@ pub struct BenchConfig {
     pub max_stored_bytes: u64,
     /// Which solvers' reductions to measure (the Gram reduction, the streamed QR).
     pub solvers: Vec<Solver>,
+    /// Time a training epoch of the Table I and Table II shapes (native CPU trainer).
+    pub train: bool,
 }
 
 impl Default for BenchConfig {
@@ -47,6 +49,7 @@ impl Default for BenchConfig {
             max_n_wide: 100_000,
             max_stored_bytes: 2 << 30,
             solvers: vec![Solver::Gram, Solver::Qr],
+            train: true,
         }
     }
 }
@@ -149,7 +152,8 @@ impl<'a> Job<'a> {
 /// solvers — `gram_rbf` (lift + Gram sums, CPU and GPU), `qr_rbf` (lift + streamed QR of
 /// `[Z | Z']`), the same on rows lifted beforehand (`gram_stored`, `qr_stored`), and the
 /// solve from the factor (`solve_qr`, `solve_gram`). FLOPs: the Gram `4 N m²` (R and Q),
-/// the QR `8 N m²` (a QR of `N x 2m`, `2 N (2m)²`).
+/// the QR `8 N m²` (a QR of `N x 2m`, `2 N (2m)²`). With `config.train`, one training
+/// epoch of the Table I and Table II shapes on the native CPU trainer (`train_epoch_*`).
 pub fn run(
     config: &BenchConfig,
     cpu: bool,
@@ -416,6 +420,25 @@ pub fn run(
                     ));
                 }
             }
+        }
+    }
+
+    if cpu && config.train {
+        for (name, d, hidden, n, batch) in crate::encoder::native::TABLE_SHAPES {
+            let (mut trainer, x, fx) = crate::encoder::native::bench_setup(d, hidden, n)?;
+            let order: Vec<usize> = (0..n).collect();
+            jobs.push(Job::new(
+                format!("train_epoch_{name}"),
+                "cpu (native trainer)",
+                n as u64,
+                n as f64,
+                "samples/s",
+                move || {
+                    trainer
+                        .epoch(&x, &fx, &order, batch, 1e-4, crate::encoder::config::Loss::Eq15)
+                        .map(|_| ())
+                },
+            ));
         }
     }
 

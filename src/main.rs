@@ -165,6 +165,9 @@ struct BenchArgs {
     /// Measure only this solver's reduction (default: both, QR and Gram).
     #[arg(long, value_enum)]
     solver: Option<Solver>,
+    /// Skip the training-epoch rows (Table I and Table II shapes, native CPU trainer).
+    #[arg(long)]
+    no_train: bool,
     /// Largest N for the reductions with 506 columns (their cost grows as m^2).
     #[arg(long, value_parser = parse_count, default_value = "1e5")]
     max_n_wide: u64,
@@ -938,6 +941,7 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         config.solvers = vec![solver];
     }
     config.max_n_wide = a.max_n_wide;
+    config.train = !a.no_train;
     match a.sizes {
         Some(sizes) => config.sizes = sizes,
         // A hardware GPU is what N = 1e7 is for.

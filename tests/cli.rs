@@ -665,8 +665,9 @@ fn bench_prints_and_writes_the_throughput_table() {
     let report = read_json(&out);
     let rows = report["results"].as_array().unwrap();
     // 2 sizes x (points, sampling, flow, and per RBF width the Gram and QR reductions of
-    // lifted and of stored rows) on the CPU, and the two solves per width once.
-    assert_eq!(rows.len(), 2 * (3 + 2 * 4) + 2 * 2, "{rows:?}");
+    // lifted and of stored rows) on the CPU, the two solves per width once, and a training
+    // epoch of each of the paper's two shapes.
+    assert_eq!(rows.len(), 2 * (3 + 2 * 4) + 2 * 2 + 2, "{rows:?}");
     let kernels: Vec<&str> = rows.iter().map(|r| r["kernel"].as_str().unwrap()).collect();
     for k in [
         "qr_rbf_m106",
@@ -674,12 +675,14 @@ fn bench_prints_and_writes_the_throughput_table() {
         "gram_stored_m106",
         "solve_qr_m506",
         "solve_gram_m106",
+        "train_epoch_table1",
+        "train_epoch_table2",
     ] {
         assert!(kernels.contains(&k), "{k} missing from {kernels:?}");
     }
     for r in rows {
         assert!(r["throughput"].as_f64().unwrap() > 0.0, "{r}");
-        assert_eq!(r["device"], "cpu");
+        assert!(r["device"].as_str().unwrap().starts_with("cpu"), "{r}");
     }
     assert!(report["cpu_threads"].as_u64().unwrap() >= 1);
     let bad = bkde(&["bench", "--device", "cpu", "--sizes", "0"]);

@@ -432,6 +432,29 @@ fn chunk(
     }
 }
 
+/// The paper's training shapes, for benchmarks: name, state dimension, hidden widths,
+/// samples, mini-batch rows (Table I: pendulum; Table II: cable3).
+pub const TABLE_SHAPES: [(&str, usize, &[usize], usize, usize); 2] = [
+    ("table1", 2, &[100, 100, 100], 51_558, 1024),
+    ("table2", 6, &[100, 100, 100, 500], 36_074, 4096),
+];
+
+/// A trainer of a freshly initialised network of `hidden` (burn's initialisation, seed 1)
+/// and `n` synthetic pairs of dimension `d`, for timing epochs.
+pub fn bench_setup(d: usize, hidden: &[usize], n: usize) -> Result<(NativeTrainer, Vec<f32>, Vec<f32>)> {
+    use burn::prelude::*;
+    let device = Device::flex();
+    device.seed(1);
+    let net = super::network::Network::new(d, hidden, &device)?;
+    let x: Vec<f32> = (0..n * d).map(|i| (i as f32 * 0.618_034).sin()).collect();
+    let fx: Vec<f32> = x.iter().map(|v| 0.99 * v).collect();
+    Ok((
+        NativeTrainer::new(net.params_f32()?, super::train::ADAM_EPSILON),
+        x,
+        fx,
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
