@@ -97,7 +97,7 @@ impl DeviceArgs {
 
 #[derive(Args, Debug)]
 struct RunArgs {
-    /// Starting configuration: pendulum (Table I), pendulum-quick (about half a minute on a CPU),
+    /// Starting configuration: pendulum (Table I), pendulum-quick (seconds on a CPU),
     /// pendulum-tuned (Table I pretraining, then the B-KDE schedule that improves on KDE), cable3 (Table II).
     #[arg(long, default_value = "pendulum-quick")]
     preset: String,

@@ -1194,7 +1194,7 @@ fn messages_are_worded_once_and_gpu_choices_are_said() {
     let e = stderr(&o);
     assert_eq!(e.matches("os error 2").count(), 1, "{e}");
     let help = stdout(&bkde(&["run", "--help"]));
-    assert!(help.contains("pendulum-quick (about half a minute"), "{help}");
+    assert!(help.contains("pendulum-quick (seconds on a CPU)"), "{help}");
     if have_gpu() {
         // Without a runtime directory Mesa's software adapter complained twice; with
         // --device gpu the chosen adapter is said, and a software one is called that.

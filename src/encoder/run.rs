@@ -65,7 +65,6 @@ impl BkdeRun {
         self.methods.iter().find(|m| m.kind == kind)
     }
 
-    /// The method the saved model is: B-KDE's pair, else KDE's, else pretraining's.
     /// What the user should know about the run's fits (printed, and in `metrics.json`):
     /// each distinct warning of the swap, the recomputes and the EDMD baseline, once.
     pub fn warnings(&self) -> Vec<String> {
@@ -87,6 +86,7 @@ impl BkdeRun {
         out
     }
 
+    /// The method the saved model is: B-KDE's pair, else KDE's, else pretraining's.
     pub fn saved_method(&self) -> MethodKind {
         [MethodKind::Bkde, MethodKind::Kde]
             .into_iter()
