@@ -284,45 +284,40 @@ impl<'a> Trainer<'a> {
         self.order.shuffle(&mut self.rng);
         let lr = p.lr * p.lr_decay.powi(e as i32);
         let batch = self.batch(p);
-        if let Some((native, x, fx)) = &mut self.native {
-            let good = native.clone();
-            let order: Vec<usize> = self.order.iter().map(|&i| i as usize).collect();
-            let (loss, state) = native.epoch(x, fx, &order, batch, lr as f32, p.loss)?;
-            if !(loss.is_finite() && state.is_finite()) {
-                log::warn!("epoch mean loss {loss}, state MSE {state}: not finite");
-                *native = good;
-                return Ok(None);
+        // The network after the epoch, kept only when both means are finite.
+        let (loss, state) = match &mut self.native {
+            Some((native, x, fx)) => {
+                let good = native.clone();
+                let order: Vec<usize> = self.order.iter().map(|&i| i as usize).collect();
+                let (loss, state) = native.epoch(x, fx, &order, batch, lr as f32, p.loss)?;
+                if loss.is_finite() && state.is_finite() {
+                    self.net = self.net.with_params_f32(native.params(), self.koopman_frozen)?;
+                } else {
+                    *native = good;
+                }
+                (loss, state)
             }
-            self.net = self.net.with_params_f32(native.params(), self.koopman_frozen)?;
-            return Ok(Some(EpochRecord {
-                epoch: self.history.len() + 1,
-                phase,
-                lr,
-                loss,
-                train_state_mse: state,
-                val_loss: f64::NAN,
-                val_state_mse: f64::NAN,
-                seconds: t.elapsed().as_secs_f64(),
-                rekde: false,
-            }));
-        }
-        let good = self.net.clone();
-        let (next, loss, state) = train_epoch(
-            self.net.clone(),
-            &mut self.optim,
-            lr,
-            p.loss,
-            &self.tensors,
-            batch,
-            &self.order,
-            &self.device,
-        )?;
+            None => {
+                let (next, loss, state) = train_epoch(
+                    self.net.clone(),
+                    &mut self.optim,
+                    lr,
+                    p.loss,
+                    &self.tensors,
+                    batch,
+                    &self.order,
+                    &self.device,
+                )?;
+                if loss.is_finite() && state.is_finite() {
+                    self.net = next;
+                }
+                (loss, state)
+            }
+        };
         if !(loss.is_finite() && state.is_finite()) {
             log::warn!("epoch mean loss {loss}, state MSE {state}: not finite");
-            self.net = good;
             return Ok(None);
         }
-        self.net = next;
         Ok(Some(EpochRecord {
             epoch: self.history.len() + 1,
             phase,
