@@ -225,7 +225,14 @@ fn train_epoch(c: &mut Criterion) {
         group.bench_function(BenchmarkId::new("native", name), |b| {
             b.iter(|| {
                 trainer
-                    .epoch(&x, &fx, &order, batch, 1e-4, bkde::encoder::config::Loss::Eq15)
+                    .epoch(
+                        &x,
+                        &fx,
+                        &order,
+                        batch,
+                        1e-4,
+                        bkde::encoder::config::Loss::Eq15,
+                    )
                     .unwrap()
             })
         });

@@ -435,7 +435,14 @@ pub fn run(
                 "samples/s",
                 move || {
                     trainer
-                        .epoch(&x, &fx, &order, batch, 1e-4, crate::encoder::config::Loss::Eq15)
+                        .epoch(
+                            &x,
+                            &fx,
+                            &order,
+                            batch,
+                            1e-4,
+                            crate::encoder::config::Loss::Eq15,
+                        )
                         .map(|_| ())
                 },
             ));

@@ -82,7 +82,10 @@ impl DeviceArgs {
         }
         if let Some(ctx) = &selected.gpu {
             let s = ctx.summary();
-            eprintln!("GPU adapter: {} ({} backend, {})", s.name, s.backend, s.device_type);
+            eprintln!(
+                "GPU adapter: {} ({} backend, {})",
+                s.name, s.backend, s.device_type
+            );
             if s.software {
                 eprintln!(
                     "warning: {} is a software adapter: it runs on the CPU, slower than \
@@ -612,14 +615,9 @@ fn stream_rows<S: bkde::trajectory::Stepper>(
     let n = (x0.len() / names.len().max(1)) as u64;
     let bars = Bars::new();
     bars.begin(phase, Some(n.saturating_mul(steps as u64 + 1)));
-    let rows = bkde::report::csv::stream_trajectories_csv(
-        path,
-        names,
-        stepper,
-        x0,
-        steps,
-        &|r| bars.advance(r),
-    );
+    let rows = bkde::report::csv::stream_trajectories_csv(path, names, stepper, x0, steps, &|r| {
+        bars.advance(r)
+    });
     bars.finish();
     Ok(rows?)
 }
@@ -766,13 +764,7 @@ fn cmd_run(a: RunArgs) -> Result<()> {
     let train = bkde::encoder::burn_device(dev.gpu.as_deref())?;
     let bars = Bars::new();
     let t = Instant::now();
-    let run = bkde::encoder::run(
-        &config,
-        dev.compute.as_ref(),
-        &train,
-        val_states,
-        &bars,
-    )?;
+    let run = bkde::encoder::run(&config, dev.compute.as_ref(), &train, val_states, &bars)?;
     let committed = bkde::report::bkde::write_run(&run, out)?;
     print_run_summary(&run, t.elapsed().as_secs_f64());
     print_warnings(&run.warnings());

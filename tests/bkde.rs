@@ -271,10 +271,19 @@ fn rel(a: f64, b: f64) -> f64 {
 /// in f32 with sums in another order, so they drift apart by rounding only.
 #[test]
 fn the_native_trainer_follows_burns_loss_trajectory() {
-    let sets = ["pretrain.epochs=5", "bkde.epochs=3", "bkde.loss=\"state\"", "bkde.lr=1e-4"];
+    let sets = [
+        "pretrain.epochs=5",
+        "bkde.epochs=3",
+        "bkde.loss=\"state\"",
+        "bkde.lr=1e-4",
+    ];
     let burn = train(&tiny(&[&sets[..], &["trainer=\"burn\""]].concat()));
     let native = train(&tiny(&[&sets[..], &["trainer=\"native\""]].concat()));
-    assert!(native.train_device.contains("native"), "{}", native.train_device);
+    assert!(
+        native.train_device.contains("native"),
+        "{}",
+        native.train_device
+    );
     assert!(burn.train_device.contains("flex"), "{}", burn.train_device);
     assert_eq!(burn.history.len(), 8);
     for (b, n) in burn.history.iter().zip(&native.history) {
@@ -289,7 +298,11 @@ fn the_native_trainer_follows_burns_loss_trajectory() {
             // `A z` (1e-7 of O(1) values) is ~1e-4 of them and grows with each epoch
             // (measured <= 4e-4 at epoch 8).
             let tol = if b.epoch <= 5 { 1e-4 } else { 2e-3 };
-            assert!(rel(x, y) <= tol, "epoch {} {what}: burn {x:e}, native {y:e}", b.epoch);
+            assert!(
+                rel(x, y) <= tol,
+                "epoch {} {what}: burn {x:e}, native {y:e}",
+                b.epoch
+            );
         }
     }
     let (sb, sn) = (burn.swap.as_ref().unwrap(), native.swap.as_ref().unwrap());
@@ -302,7 +315,10 @@ fn the_native_trainer_follows_burns_loss_trajectory() {
 fn the_native_trainer_is_deterministic_across_thread_counts() {
     let cfg = tiny(&["pretrain.epochs=3", "bkde.epochs=1", "trainer=\"native\""]);
     let a = train(&cfg);
-    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
     let b = one.install(|| train(&cfg));
     let curve = |r: &BkdeRun| -> Vec<(f64, f64, f64)> {
         r.history

@@ -881,8 +881,19 @@ fn bkde_env(args: &[&str], env: &[(&str, &str)]) -> Output {
 /// The arguments of a small EDMD run directory at `dir` (a second or less).
 fn tiny_edmd(dir: &Path, rbf: &str) -> Vec<String> {
     let args = [
-        "edmd", "--system", "pendulum", "--raw", "3000", "--rbf", rbf, "--n-val", "4",
-        "--steps", "5", "--output-dir", p(dir),
+        "edmd",
+        "--system",
+        "pendulum",
+        "--raw",
+        "3000",
+        "--rbf",
+        rbf,
+        "--n-val",
+        "4",
+        "--steps",
+        "5",
+        "--output-dir",
+        p(dir),
     ];
     args.iter().map(|s| s.to_string()).collect()
 }
@@ -920,8 +931,15 @@ fn replacing_a_run_survives_a_kill_at_every_step() {
 
     // Killed with the new run complete but not committed: the old run is untouched.
     fault("kill-before-commit");
-    assert_eq!(std::fs::read_to_string(w1.join("metrics.json")).unwrap(), old);
-    assert_eq!(hidden_in(dir.path()).len(), 1, "the dead run's staging directory");
+    assert_eq!(
+        std::fs::read_to_string(w1.join("metrics.json")).unwrap(),
+        old
+    );
+    assert_eq!(
+        hidden_in(dir.path()).len(),
+        1,
+        "the dead run's staging directory"
+    );
 
     // Killed right after the atomic exchange: w1 is the new run, whole.
     fault("kill-after-exchange");
@@ -934,11 +952,29 @@ fn replacing_a_run_survives_a_kill_at_every_step() {
     fault("no-exchange,kill-after-aside");
     assert!(!w1.exists());
     let o = bkde(&[
-        "edmd", "--system", "pendulum", "--raw", "3000", "--rbf", "0", "--output-dir", p(&w1),
+        "edmd",
+        "--system",
+        "pendulum",
+        "--raw",
+        "3000",
+        "--rbf",
+        "0",
+        "--output-dir",
+        p(&w1),
     ]);
-    assert!(!o.status.success(), "--rbf 0 is refused after the destination is checked");
-    assert_eq!(std::fs::read_to_string(w1.join("metrics.json")).unwrap(), new);
-    assert!(hidden_in(dir.path()).is_empty(), "{:?}", hidden_in(dir.path()));
+    assert!(
+        !o.status.success(),
+        "--rbf 0 is refused after the destination is checked"
+    );
+    assert_eq!(
+        std::fs::read_to_string(w1.join("metrics.json")).unwrap(),
+        new
+    );
+    assert!(
+        hidden_in(dir.path()).is_empty(),
+        "{:?}",
+        hidden_in(dir.path())
+    );
 
     // And the rename-aside path completes normally too.
     let o = bkde_env(&args_of(&second), &[("BKDE_TEST_FAULT", "no-exchange")]);
@@ -963,7 +999,11 @@ fn an_interrupted_run_removes_what_it_staged() {
     let staged = dir.path().join(format!(".r.partial-{}", child.id()));
     let t = std::time::Instant::now();
     while !staged.is_dir() {
-        assert!(t.elapsed().as_secs() < 30, "the run never staged {}", staged.display());
+        assert!(
+            t.elapsed().as_secs() < 30,
+            "the run never staged {}",
+            staged.display()
+        );
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
     std::thread::sleep(std::time::Duration::from_millis(300));
@@ -987,7 +1027,11 @@ fn an_interrupted_run_removes_what_it_staged() {
     assert_eq!(status.code(), Some(130), "{err}");
     assert!(err.contains("removed the unfinished outputs"), "{err}");
     assert!(!run.exists());
-    assert!(hidden_in(dir.path()).is_empty(), "{:?}", hidden_in(dir.path()));
+    assert!(
+        hidden_in(dir.path()).is_empty(),
+        "{:?}",
+        hidden_in(dir.path())
+    );
 }
 
 #[test]
@@ -998,7 +1042,9 @@ fn a_dead_runs_staging_is_removed_and_a_live_ones_kept() {
     let dead = child.id();
     child.wait().unwrap();
     let stale = dir.path().join(format!(".e.partial-{dead}"));
-    let live = dir.path().join(format!(".e.partial-{}", std::process::id()));
+    let live = dir
+        .path()
+        .join(format!(".e.partial-{}", std::process::id()));
     std::fs::create_dir_all(stale.join("figures")).unwrap();
     std::fs::create_dir(&live).unwrap();
     let o = bkde(&args_of(&tiny_edmd(&out, "5")));
@@ -1030,14 +1076,30 @@ fn a_failed_run_never_replaces_a_complete_one() {
     let x0 = r1.join("validation_initial_states.csv");
     let predict = |model: &Path, extra: &[&str]| {
         let mut a = vec![
-            "predict", "--model", p(model), "--input", p(&x0), "--steps", "3", "-o", p(&pred),
+            "predict",
+            "--model",
+            p(model),
+            "--input",
+            p(&x0),
+            "--steps",
+            "3",
+            "-o",
+            p(&pred),
         ];
         a.extend_from_slice(extra);
         bkde(&a)
     };
     fails(
         &[
-            "predict", "--model", p(&failed), "--input", p(&x0), "--steps", "3", "-o", p(&pred),
+            "predict",
+            "--model",
+            p(&failed),
+            "--input",
+            p(&x0),
+            "--steps",
+            "3",
+            "-o",
+            p(&pred),
         ],
         "--allow-failed",
         &pred,
@@ -1066,7 +1128,15 @@ fn foreign_directories_and_bad_destinations_are_refused_before_any_work() {
     std::fs::write(&file, "x").unwrap();
     for (dest, message) in [(&file, "not a file"), (&d, "no .bkde-run marker")] {
         let t = std::time::Instant::now();
-        let o = bkde(&["run", "--preset", "cable3", "--device", "cpu", "--output-dir", p(dest)]);
+        let o = bkde(&[
+            "run",
+            "--preset",
+            "cable3",
+            "--device",
+            "cpu",
+            "--output-dir",
+            p(dest),
+        ]);
         let secs = t.elapsed().as_secs_f64();
         assert!(!o.status.success());
         assert!(stderr(&o).contains(message), "{}", stderr(&o));
@@ -1093,10 +1163,22 @@ fn predict_refuses_outputs_inside_the_model_and_checks_model_json() {
         (base.clone(), base.join("pred.csv")),
     ] {
         let o = bkde(&[
-            "predict", "--model", p(&model), "--input", p(&x0), "--steps", "2", "-o", p(&out),
+            "predict",
+            "--model",
+            p(&model),
+            "--input",
+            p(&x0),
+            "--steps",
+            "2",
+            "-o",
+            p(&out),
         ]);
         assert!(!o.status.success(), "{}", out.display());
-        assert!(stderr(&o).contains("inside the model's directory"), "{}", stderr(&o));
+        assert!(
+            stderr(&o).contains("inside the model's directory"),
+            "{}",
+            stderr(&o)
+        );
     }
     assert_eq!(std::fs::read(&a_npy).unwrap(), good);
 
@@ -1118,11 +1200,22 @@ fn predict_refuses_outputs_inside_the_model_and_checks_model_json() {
     ] {
         std::fs::write(file, &contents).unwrap();
         let o = bkde(&[
-            "predict", "--model", p(&base), "--input", p(&x0), "--steps", "2", "-o", p(&out),
+            "predict",
+            "--model",
+            p(&base),
+            "--input",
+            p(&x0),
+            "--steps",
+            "2",
+            "-o",
+            p(&out),
         ]);
         assert!(!o.status.success());
         let e = stderr(&o);
-        assert!(e.contains(message) && !e.contains("training"), "{message}: {e}");
+        assert!(
+            e.contains(message) && !e.contains("training"),
+            "{message}: {e}"
+        );
         std::fs::write(&info_path, &info).unwrap();
         std::fs::write(&bpk, &record).unwrap();
     }
@@ -1138,10 +1231,18 @@ fn under_determined_fits_warn_and_too_few_samples_fail() {
     args.extend_from_slice(&["--set", "raw_samples=10", "--output-dir", p(&run)]);
     let o = bkde(&args);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stderr(&o).contains("under-determined fit"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("under-determined fit"),
+        "{}",
+        stderr(&o)
+    );
     let m = read_json(&run.join("metrics.json"));
     let w = m["warnings"].as_array().unwrap();
-    assert!(w.iter().any(|w| w.as_str().unwrap().contains("7 samples for 26")), "{w:?}");
+    assert!(
+        w.iter()
+            .any(|w| w.as_str().unwrap().contains("7 samples for 26")),
+        "{w:?}"
+    );
     assert!(m["swap"]["warnings"][0].as_str().is_some());
     // Two samples for a 2-state system: refused before training.
     let mut args = vec!["run"];
@@ -1149,7 +1250,11 @@ fn under_determined_fits_warn_and_too_few_samples_fail() {
     args.extend_from_slice(&["--set", "raw_samples=4", "--output-dir", p(&run)]);
     let o = bkde(&args);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("needs at the very least"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("needs at the very least"),
+        "{}",
+        stderr(&o)
+    );
     // The complete run above is still there.
     assert_eq!(read_json(&run.join("metrics.json"))["status"], "complete");
 }
@@ -1163,24 +1268,50 @@ fn steps_follow_one_rule_and_long_outputs_stream_or_are_refused() {
     let x = p(&x0);
     let o = p(&out);
     for args in [
-        vec!["simulate", "--system", "pendulum", "-i", x, "--steps", "0", "-o", o],
+        vec![
+            "simulate", "--system", "pendulum", "-i", x, "--steps", "0", "-o", o,
+        ],
         vec!["predict", "--model", x, "-i", x, "--steps", "0", "-o", o],
-        vec!["edmd", "--system", "pendulum", "--steps", "0", "--output-dir", o],
+        vec![
+            "edmd",
+            "--system",
+            "pendulum",
+            "--steps",
+            "0",
+            "--output-dir",
+            o,
+        ],
     ] {
         fails(&args, "at least 1", &out);
     }
     // A horizon whose CSV cannot fit on the disk: refused at once, nothing allocated.
     fails(
-        &["simulate", "--system", "pendulum", "-i", x, "--steps", "1000000000000", "-o", o],
+        &[
+            "simulate",
+            "--system",
+            "pendulum",
+            "-i",
+            x,
+            "--steps",
+            "1000000000000",
+            "-o",
+            o,
+        ],
         "the file system has",
         &out,
     );
     // Long horizons stream: 2 x 200001 rows, identical to the in-memory trajectories' rows.
-    let s = bkde(&["simulate", "--system", "pendulum", "-i", x, "--steps", "200000", "-o", o]);
+    let s = bkde(&[
+        "simulate", "--system", "pendulum", "-i", x, "--steps", "200000", "-o", o,
+    ]);
     assert!(s.status.success(), "{}", stderr(&s));
     let text = std::fs::read_to_string(&out).unwrap();
     assert_eq!(text.lines().count(), 1 + 2 * 200_001);
-    assert!(text.lines().nth(200_002).unwrap().starts_with("1,0,-1.0,0.5"));
+    assert!(text
+        .lines()
+        .nth(200_002)
+        .unwrap()
+        .starts_with("1,0,-1.0,0.5"));
 }
 
 #[test]
@@ -1188,7 +1319,14 @@ fn messages_are_worded_once_and_gpu_choices_are_said() {
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("missing.csv");
     let o = bkde(&[
-        "simulate", "--system", "pendulum", "-i", p(&missing), "--steps", "2", "-o",
+        "simulate",
+        "--system",
+        "pendulum",
+        "-i",
+        p(&missing),
+        "--steps",
+        "2",
+        "-o",
         p(&dir.path().join("t.csv")),
     ]);
     let e = stderr(&o);
@@ -1199,9 +1337,11 @@ fn messages_are_worded_once_and_gpu_choices_are_said() {
         // Without a runtime directory Mesa's software adapter complained twice; with
         // --device gpu the chosen adapter is said, and a software one is called that.
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_bkde"));
-        cmd.args(["sample", "--system", "pendulum", "--raw", "1000", "--device", "gpu", "-o"])
-            .arg(dir.path().join("s.csv"))
-            .env_remove("XDG_RUNTIME_DIR");
+        cmd.args([
+            "sample", "--system", "pendulum", "--raw", "1000", "--device", "gpu", "-o",
+        ])
+        .arg(dir.path().join("s.csv"))
+        .env_remove("XDG_RUNTIME_DIR");
         let o = cmd.output().unwrap();
         assert!(o.status.success(), "{}", stderr(&o));
         let e = stderr(&o);
@@ -1220,8 +1360,17 @@ fn a_validation_horizon_too_long_for_memory_is_a_clear_error() {
     // 259 trajectories x 1e12 states: no allocation, no abort, a message.
     fails(
         &[
-            "edmd", "--system", "pendulum", "--raw", "3000", "--rbf", "5", "--steps",
-            "1000000000000", "--output-dir", p(&out),
+            "edmd",
+            "--system",
+            "pendulum",
+            "--raw",
+            "3000",
+            "--rbf",
+            "5",
+            "--steps",
+            "1000000000000",
+            "--output-dir",
+            p(&out),
         ],
         "do not fit in memory",
         &out,

@@ -149,7 +149,10 @@ fn only_directories_bkde_wrote_are_replaced() {
     std::fs::write(foreign.join("notes.txt"), "mine").unwrap();
     let e = OutputDir::create(&foreign, "test").unwrap_err().to_string();
     assert!(e.contains("no .bkde-run marker"), "{e}");
-    assert_eq!(std::fs::read_to_string(foreign.join("notes.txt")).unwrap(), "mine");
+    assert_eq!(
+        std::fs::read_to_string(foreign.join("notes.txt")).unwrap(),
+        "mine"
+    );
     // A file, and a corrupt marker, are refused too; an empty directory is taken.
     let file = dir.path().join("file");
     std::fs::write(&file, "x").unwrap();
@@ -158,7 +161,10 @@ fn only_directories_bkde_wrote_are_replaced() {
     std::fs::create_dir(&corrupt).unwrap();
     std::fs::write(corrupt.join(".bkde-run"), "{").unwrap();
     let e = OutputDir::create(&corrupt, "test").unwrap_err().to_string();
-    assert!(e.contains(".bkde-run") && e.contains("not a bkde run marker"), "{e}");
+    assert!(
+        e.contains(".bkde-run") && e.contains("not a bkde run marker"),
+        "{e}"
+    );
     let empty = dir.path().join("empty");
     std::fs::create_dir(&empty).unwrap();
     commit_run(&empty, "{}", RunStatus::Complete);
@@ -188,7 +194,10 @@ fn what_dead_processes_left_is_cleaned_and_a_run_set_aside_is_restored() {
     let out = OutputDir::create(&target, "test").unwrap();
     assert_eq!(metrics(&target), "previous", "the run set aside is back");
     assert!(!aside.exists() && !stale.exists());
-    assert!(live.exists(), "a live process's staging directory is left alone");
+    assert!(
+        live.exists(),
+        "a live process's staging directory is left alone"
+    );
     assert!(stale_file.exists(), "only exact staging names are touched");
     drop(out);
 
@@ -221,7 +230,11 @@ fn trajectories_in_bounded_pieces_equal_those_in_memory() {
         let mut rows = Vec::new();
         let mut next = (0, 0);
         for_each_piece(&stepper, &x0, steps, budget, |p| {
-            assert!(p.states.len() * 8 <= budget, "{} values over {budget} bytes", p.states.len());
+            assert!(
+                p.states.len() * 8 <= budget,
+                "{} values over {budget} bytes",
+                p.states.len()
+            );
             assert_eq!(p.states.len(), p.n * p.len * 2);
             assert_eq!((p.traj0, p.step0), next, "pieces in traj,step order");
             next = if p.step0 + p.len == steps + 1 {

@@ -124,7 +124,14 @@ struct Adam {
 }
 
 impl Adam {
-    fn step(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>], trained: &[bool], lr: f32, eps: f32) {
+    fn step(
+        &mut self,
+        params: &mut [Vec<f32>],
+        grads: &[Vec<f32>],
+        trained: &[bool],
+        lr: f32,
+        eps: f32,
+    ) {
         if self.m.is_empty() {
             self.m = grads.iter().map(|g| vec![0.0; g.len()]).collect();
             self.v = self.m.clone();
@@ -184,7 +191,9 @@ impl NativeTrainer {
     /// Koopman layer is trained.
     pub fn load(&mut self, params: Params, koopman_trained: bool) -> Result<()> {
         if params.d != self.params.d || params.widths != self.params.widths {
-            return Err(Error::Dimension("native trainer: another architecture".into()));
+            return Err(Error::Dimension(
+                "native trainer: another architecture".into(),
+            ));
         }
         self.params = params;
         self.koopman_trained = koopman_trained;
@@ -211,7 +220,9 @@ impl NativeTrainer {
         let (d, n) = (self.params.d, self.params.dim());
         let rows = order.len();
         if rows == 0 || batch == 0 || x.len() != fx.len() || x.len() < rows * d {
-            return Err(Error::EmptySampleSet("a native epoch over no samples".into()));
+            return Err(Error::EmptySampleSet(
+                "a native epoch over no samples".into(),
+            ));
         }
         let mut trained = vec![true; self.params.tensors.len()];
         trained[self.params.koopman()] = self.koopman_trained;
@@ -249,10 +260,7 @@ impl NativeTrainer {
                 self.epsilon,
             );
         }
-        Ok((
-            sum_sq / (rows * n) as f64,
-            sum_sq_state / (rows * d) as f64,
-        ))
+        Ok((sum_sq / (rows * n) as f64, sum_sq_state / (rows * d) as f64))
     }
 }
 
@@ -267,7 +275,16 @@ impl NativeTrainer {
         };
         let mut total: Option<Vec<Vec<f32>>> = None;
         for c in idx.chunks(CHUNK) {
-            let s = chunk(&self.params, x, fx, c, scale, loss, self.koopman_trained, true);
+            let s = chunk(
+                &self.params,
+                x,
+                fx,
+                c,
+                scale,
+                loss,
+                self.koopman_trained,
+                true,
+            );
             match &mut total {
                 None => total = Some(s.grads),
                 Some(t) => {
@@ -337,7 +354,18 @@ fn chunk(
         for row in z.chunks_exact_mut(w) {
             row.copy_from_slice(bias);
         }
-        gemm_f32(&mut z, r, w, h, fin, false, &p.tensors[2 * l], w, false, true);
+        gemm_f32(
+            &mut z,
+            r,
+            w,
+            h,
+            fin,
+            false,
+            &p.tensors[2 * l],
+            w,
+            false,
+            true,
+        );
         let a: Vec<f32> = z.iter().map(|&v| mish(v)).collect();
         pre.push(z);
         act.push(a);
@@ -388,7 +416,18 @@ fn chunk(
     let kk = p.koopman();
     if koopman_trained {
         // dL/dW_k = z_xᵀ g_diff.
-        gemm_f32(&mut grads[kk], n, n, &zl[..c * n], n, true, &g_diff, n, false, false);
+        gemm_f32(
+            &mut grads[kk],
+            n,
+            n,
+            &zl[..c * n],
+            n,
+            true,
+            &g_diff,
+            n,
+            false,
+            false,
+        );
     }
     // dL/dz: rows of x get g_diff W_kᵀ, rows of F(x) get -g_diff; only g's columns go on.
     let mut g_z = vec![0.0f32; c * n];
@@ -410,7 +449,18 @@ fn chunk(
             *g *= mish_grad(z);
         }
         let h = if l == 0 { &input } else { &act[l - 1] };
-        gemm_f32(&mut grads[2 * l], fin, w, h, fin, true, &g_pre, w, false, false);
+        gemm_f32(
+            &mut grads[2 * l],
+            fin,
+            w,
+            h,
+            fin,
+            true,
+            &g_pre,
+            w,
+            false,
+            false,
+        );
         let gb = &mut grads[2 * l + 1];
         for row in g_pre.chunks_exact(w) {
             for (b, v) in gb.iter_mut().zip(row) {
@@ -419,7 +469,18 @@ fn chunk(
         }
         g_h = if l > 0 {
             let mut g = vec![0.0f32; r * fin];
-            gemm_f32(&mut g, r, fin, &g_pre, w, false, &p.tensors[2 * l], w, true, false);
+            gemm_f32(
+                &mut g,
+                r,
+                fin,
+                &g_pre,
+                w,
+                false,
+                &p.tensors[2 * l],
+                w,
+                true,
+                false,
+            );
             g
         } else {
             Vec::new()
@@ -441,7 +502,11 @@ pub const TABLE_SHAPES: [(&str, usize, &[usize], usize, usize); 2] = [
 
 /// A trainer of a freshly initialised network of `hidden` (burn's initialisation, seed 1)
 /// and `n` synthetic pairs of dimension `d`, for timing epochs.
-pub fn bench_setup(d: usize, hidden: &[usize], n: usize) -> Result<(NativeTrainer, Vec<f32>, Vec<f32>)> {
+pub fn bench_setup(
+    d: usize,
+    hidden: &[usize],
+    n: usize,
+) -> Result<(NativeTrainer, Vec<f32>, Vec<f32>)> {
     use burn::prelude::*;
     let device = Device::flex();
     device.seed(1);
@@ -466,7 +531,9 @@ mod tests {
             let x = k as f32 * 0.1;
             let xd = x as f64;
             let reference = xd * xd.exp().ln_1p().tanh();
-            assert!((mish(x) as f64 - reference).abs() <= 4e-7 * reference.abs().max(1e-30) + 1e-30);
+            assert!(
+                (mish(x) as f64 - reference).abs() <= 4e-7 * reference.abs().max(1e-30) + 1e-30
+            );
             let h = 1e-6;
             let f = |v: f64| v * v.exp().ln_1p().tanh();
             let slope = (f(xd + h) - f(xd - h)) / (2.0 * h);
@@ -513,7 +580,11 @@ mod gradient_tests {
         let x: Vec<f32> = (0..40).map(|i| (i as f32 * 0.77).sin() * 2.0).collect();
         let fx: Vec<f32> = x.iter().map(|v| v * 0.9 + 0.05).collect();
         let idx: Vec<usize> = (0..20).collect();
-        for (loss, frozen) in [(Loss::Eq15, false), (Loss::State, false), (Loss::State, true)] {
+        for (loss, frozen) in [
+            (Loss::Eq15, false),
+            (Loss::State, false),
+            (Loss::State, true),
+        ] {
             let mut t = trainer();
             t.koopman_trained = !frozen;
             let g = t.gradients(&x, &fx, &idx, loss);

@@ -146,12 +146,10 @@ impl Network {
             let [fan_in, fan_out] = layer.weight.dims();
             hidden.push(Linear {
                 weight: Param::from_tensor(tensor(&params.tensors[2 * l], [fan_in, fan_out])),
-                bias: Some(Param::from_tensor(
-                    Tensor::<1>::from_data(
-                        TensorData::new(params.tensors[2 * l + 1].clone(), [fan_out]),
-                        &device,
-                    ),
-                )),
+                bias: Some(Param::from_tensor(Tensor::<1>::from_data(
+                    TensorData::new(params.tensors[2 * l + 1].clone(), [fan_out]),
+                    &device,
+                ))),
             });
         }
         let n = self.dim();
@@ -308,7 +306,10 @@ mod tests {
             let reference = x * x.exp().ln_1p().tanh();
             let got = mish_f64(x);
             let tol = 1e-15 * reference.abs().max(1e-300);
-            assert!((got - reference).abs() <= tol, "x = {x}: {got:e} vs {reference:e}");
+            assert!(
+                (got - reference).abs() <= tol,
+                "x = {x}: {got:e} vs {reference:e}"
+            );
         }
         assert_eq!(mish_f64(0.0), 0.0);
         assert_eq!(mish_f64(1e3), 1e3);

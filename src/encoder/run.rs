@@ -72,7 +72,11 @@ impl BkdeRun {
             .swap
             .iter()
             .map(|e| ("KDE", &e.diagnostics))
-            .chain(self.rekdes.iter().map(|e| ("B-KDE recompute", &e.diagnostics)))
+            .chain(
+                self.rekdes
+                    .iter()
+                    .map(|e| ("B-KDE recompute", &e.diagnostics)),
+            )
             .chain(self.edmd.iter().map(|d| ("EDMD baseline", d)));
         let mut out: Vec<String> = Vec::new();
         for (what, d) in fits {
@@ -225,7 +229,10 @@ pub fn run(
         native,
     )?;
     let train_device = if native {
-        format!("native f32 MLP trainer, faer ({} threads)", rayon::current_num_threads())
+        format!(
+            "native f32 MLP trainer, faer ({} threads)",
+            rayon::current_num_threads()
+        )
     } else {
         train.name.clone()
     };

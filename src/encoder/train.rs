@@ -291,7 +291,9 @@ impl<'a> Trainer<'a> {
                 let order: Vec<usize> = self.order.iter().map(|&i| i as usize).collect();
                 let (loss, state) = native.epoch(x, fx, &order, batch, lr as f32, p.loss)?;
                 if loss.is_finite() && state.is_finite() {
-                    self.net = self.net.with_params_f32(native.params(), self.koopman_frozen)?;
+                    self.net = self
+                        .net
+                        .with_params_f32(native.params(), self.koopman_frozen)?;
                 } else {
                     *native = good;
                 }

@@ -59,7 +59,11 @@ pub(crate) fn gemm_f32(
     let bm = if tb { bm.transpose() } else { bm };
     matmul(
         MatMut::from_row_major_slice_mut(dst, rows, cols),
-        if accumulate { Accum::Add } else { Accum::Replace },
+        if accumulate {
+            Accum::Add
+        } else {
+            Accum::Replace
+        },
         am,
         bm,
         1.0f32,

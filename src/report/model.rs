@@ -136,10 +136,7 @@ pub fn load(path: &Path) -> Result<LoadedModel> {
     if (rows, cols) != (encoder.dim(), encoder.dim()) {
         return Err(bad(
             &a_path,
-            format!(
-                "A is {rows}x{cols}, the encoder lifts to {}",
-                encoder.dim()
-            ),
+            format!("A is {rows}x{cols}, the encoder lifts to {}", encoder.dim()),
         ));
     }
     if let Some(i) = a.iter().position(|v| !v.is_finite()) {

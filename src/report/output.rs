@@ -475,7 +475,9 @@ impl OutputDir {
         kill_point("kill-before-commit");
 
         let (dest, kept) = match existing(&self.target) {
-            Ok(Existing::Run(m)) if status == RunStatus::Failed && m.status == RunStatus::Complete => {
+            Ok(Existing::Run(m))
+                if status == RunStatus::Failed && m.status == RunStatus::Complete =>
+            {
                 (self.free_sibling("failed")?, Some(self.target.clone()))
             }
             Ok(_) => (self.target.clone(), None),
