@@ -219,22 +219,10 @@ fn train_epoch(c: &mut Criterion) {
     let mut group = c.benchmark_group("train_epoch");
     group.sample_size(10);
     for (name, d, hidden, n, batch) in bkde::encoder::native::TABLE_SHAPES {
-        let (mut trainer, x, fx) = bkde::encoder::native::bench_setup(d, hidden, n).unwrap();
-        let order: Vec<usize> = (0..n).collect();
+        let mut epoch = bkde::encoder::native::BenchEpoch::new(d, hidden, n, batch).unwrap();
         group.throughput(Throughput::Elements(n as u64));
         group.bench_function(BenchmarkId::new("native", name), |b| {
-            b.iter(|| {
-                trainer
-                    .epoch(
-                        &x,
-                        &fx,
-                        &order,
-                        batch,
-                        1e-4,
-                        bkde::encoder::config::Loss::Eq15,
-                    )
-                    .unwrap()
-            })
+            b.iter(|| epoch.run().unwrap())
         });
     }
     group.finish();

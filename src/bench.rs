@@ -425,26 +425,14 @@ pub fn run(
 
     if cpu && config.train {
         for (name, d, hidden, n, batch) in crate::encoder::native::TABLE_SHAPES {
-            let (mut trainer, x, fx) = crate::encoder::native::bench_setup(d, hidden, n)?;
-            let order: Vec<usize> = (0..n).collect();
+            let mut epoch = crate::encoder::native::BenchEpoch::new(d, hidden, n, batch)?;
             jobs.push(Job::new(
                 format!("train_epoch_{name}"),
                 "cpu (native trainer)",
                 n as u64,
                 n as f64,
                 "samples/s",
-                move || {
-                    trainer
-                        .epoch(
-                            &x,
-                            &fx,
-                            &order,
-                            batch,
-                            1e-4,
-                            crate::encoder::config::Loss::Eq15,
-                        )
-                        .map(|_| ())
-                },
+                move || epoch.run(),
             ));
         }
     }

@@ -869,6 +869,15 @@ fn a_run_stopped_by_a_guard_fails_but_keeps_what_it_measured() {
 
 // ---- Reliability: every item of the issue, as a user meets it. ----
 
+/// `bkde run` with [`QUICK_RUN`], `extra` arguments and `--output-dir dir`.
+fn quick_run(dir: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["--output-dir", p(dir)]);
+    bkde(&args)
+}
+
 fn bkde_env(args: &[&str], env: &[(&str, &str)]) -> Output {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_bkde"));
     cmd.args(args);
@@ -1057,13 +1066,9 @@ fn a_dead_runs_staging_is_removed_and_a_live_ones_kept() {
 fn a_failed_run_never_replaces_a_complete_one() {
     let dir = tempfile::tempdir().unwrap();
     let r1 = dir.path().join("r1");
-    let mut args = vec!["run"];
-    args.extend_from_slice(&QUICK_RUN);
-    args.extend_from_slice(&["--output-dir", p(&r1)]);
-    assert!(bkde(&args).status.success());
+    assert!(quick_run(&r1, &[]).status.success());
     let good = std::fs::read(r1.join("model/A.npy")).unwrap();
-    args.extend_from_slice(&["--set", "pretrain.lr=1e30"]);
-    let o = bkde(&args);
+    let o = quick_run(&r1, &["--set", "pretrain.lr=1e30"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("was kept"), "{}", stderr(&o));
     assert_eq!(std::fs::read(r1.join("model/A.npy")).unwrap(), good);
@@ -1150,10 +1155,7 @@ fn foreign_directories_and_bad_destinations_are_refused_before_any_work() {
 fn predict_refuses_outputs_inside_the_model_and_checks_model_json() {
     let dir = tempfile::tempdir().unwrap();
     let base = dir.path().join("base");
-    let mut args = vec!["run"];
-    args.extend_from_slice(&QUICK_RUN);
-    args.extend_from_slice(&["--output-dir", p(&base)]);
-    assert!(bkde(&args).status.success());
+    assert!(quick_run(&base, &[]).status.success());
     let a_npy = base.join("model/A.npy");
     let good = std::fs::read(&a_npy).unwrap();
     let x0 = base.join("validation_initial_states.csv");
@@ -1226,10 +1228,7 @@ fn predict_refuses_outputs_inside_the_model_and_checks_model_json() {
 fn under_determined_fits_warn_and_too_few_samples_fail() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("r");
-    let mut args = vec!["run"];
-    args.extend_from_slice(&QUICK_RUN);
-    args.extend_from_slice(&["--set", "raw_samples=10", "--output-dir", p(&run)]);
-    let o = bkde(&args);
+    let o = quick_run(&run, &["--set", "raw_samples=10"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
         stderr(&o).contains("under-determined fit"),
@@ -1245,10 +1244,7 @@ fn under_determined_fits_warn_and_too_few_samples_fail() {
     );
     assert!(m["swap"]["warnings"][0].as_str().is_some());
     // Two samples for a 2-state system: refused before training.
-    let mut args = vec!["run"];
-    args.extend_from_slice(&QUICK_RUN);
-    args.extend_from_slice(&["--set", "raw_samples=4", "--output-dir", p(&run)]);
-    let o = bkde(&args);
+    let o = quick_run(&run, &["--set", "raw_samples=4"]);
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("needs at the very least"),

@@ -500,24 +500,40 @@ pub const TABLE_SHAPES: [(&str, usize, &[usize], usize, usize); 2] = [
     ("table2", 6, &[100, 100, 100, 500], 36_074, 4096),
 ];
 
-/// A trainer of a freshly initialised network of `hidden` (burn's initialisation, seed 1)
-/// and `n` synthetic pairs of dimension `d`, for timing epochs.
-pub fn bench_setup(
-    d: usize,
-    hidden: &[usize],
-    n: usize,
-) -> Result<(NativeTrainer, Vec<f32>, Vec<f32>)> {
-    use burn::prelude::*;
-    let device = Device::flex();
-    device.seed(1);
-    let net = super::network::Network::new(d, hidden, &device)?;
-    let x: Vec<f32> = (0..n * d).map(|i| (i as f32 * 0.618_034).sin()).collect();
-    let fx: Vec<f32> = x.iter().map(|v| 0.99 * v).collect();
-    Ok((
-        NativeTrainer::new(net.params_f32()?, super::train::ADAM_EPSILON),
-        x,
-        fx,
-    ))
+/// One epoch of a freshly initialised network of `hidden` (burn's initialisation, seed 1)
+/// on `n` synthetic pairs of dimension `d`, repeatable: what the benchmarks time.
+pub struct BenchEpoch {
+    trainer: NativeTrainer,
+    x: Vec<f32>,
+    fx: Vec<f32>,
+    order: Vec<usize>,
+    batch: usize,
+}
+
+impl BenchEpoch {
+    /// The set-up for one of [`TABLE_SHAPES`]' shapes.
+    pub fn new(d: usize, hidden: &[usize], n: usize, batch: usize) -> Result<Self> {
+        use burn::prelude::*;
+        let device = Device::flex();
+        device.seed(1);
+        let net = super::network::Network::new(d, hidden, &device)?;
+        let x: Vec<f32> = (0..n * d).map(|i| (i as f32 * 0.618_034).sin()).collect();
+        let fx = x.iter().map(|v| 0.99 * v).collect();
+        Ok(Self {
+            trainer: NativeTrainer::new(net.params_f32()?, super::train::ADAM_EPSILON),
+            x,
+            fx,
+            order: (0..n).collect(),
+            batch,
+        })
+    }
+
+    /// One epoch (Eq. 15, lr 1e-4).
+    pub fn run(&mut self) -> Result<()> {
+        self.trainer
+            .epoch(&self.x, &self.fx, &self.order, self.batch, 1e-4, Loss::Eq15)
+            .map(|_| ())
+    }
 }
 
 #[cfg(test)]
