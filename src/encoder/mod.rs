@@ -7,6 +7,8 @@
 //!   the default on the CPU; burn trains on a GPU.
 //! - [`train`]: the trainer: pretraining (Eq. 15), the KDE swap, B-KDE steps, recomputes,
 //!   and their schedule.
+//! - [`varpro`]: variable-projection B-KDE (the exact solve inside every gradient step),
+//!   Adam or L-BFGS, early stopping on the validation error.
 //! - [`run`]: `bkde run` end to end on the shared pipeline.
 
 pub mod config;
@@ -14,6 +16,7 @@ pub mod native;
 pub mod network;
 pub mod run;
 pub mod train;
+pub mod varpro;
 
 pub use config::RunConfig;
 pub use network::{HostEncoder, Network};

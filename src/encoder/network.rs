@@ -261,6 +261,139 @@ impl HostEncoder {
     }
 }
 
+impl HostEncoder {
+    /// Number of encoder parameters (every hidden layer's `W` and `b`; not `A`).
+    pub fn n_params(&self) -> usize {
+        self.layers.iter().map(|l| l.w.len() + l.b.len()).sum()
+    }
+
+    /// The encoder's parameters as one vector: per hidden layer `W` (`out x in`,
+    /// column-major, i.e. burn's `[in, out]` row-major) then `b`.
+    pub fn params(&self) -> Vec<f64> {
+        let mut p = Vec::with_capacity(self.n_params());
+        for l in &self.layers {
+            p.extend_from_slice(l.w.as_slice());
+            p.extend_from_slice(&l.b);
+        }
+        p
+    }
+
+    /// The same architecture with the parameters `p` (as [`HostEncoder::params`]) and `A`
+    /// kept.
+    pub fn with_params(&self, p: &[f64]) -> Result<Self> {
+        if p.len() != self.n_params() {
+            return Err(Error::Dimension(format!(
+                "{} encoder parameters given, the encoder has {}",
+                p.len(),
+                self.n_params()
+            )));
+        }
+        let mut at = 0;
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| {
+                let (r, c) = l.w.shape();
+                let w = DMatrix::from_column_slice(r, c, &p[at..at + r * c]);
+                at += r * c;
+                let b = p[at..at + r].to_vec();
+                at += r;
+                HostLayer { w, b }
+            })
+            .collect();
+        Ok(Self {
+            d: self.d,
+            layers,
+            a: self.a.clone(),
+        })
+    }
+
+    /// The parameters in burn's layout, f32 (rounded), with `A` as the Koopman layer: what
+    /// [`Network::with_params_f32`] loads. Rounding the f64 parameters to f32 and back is
+    /// exactly what the saved model (`encoder.bpk`) holds.
+    pub fn params_f32(&self) -> Result<super::native::Params> {
+        let mut tensors = Vec::with_capacity(2 * self.layers.len() + 1);
+        for l in &self.layers {
+            tensors.push(l.w.iter().map(|&v| v as f32).collect());
+            tensors.push(l.b.iter().map(|&v| v as f32).collect());
+        }
+        tensors.push(self.a.iter().map(|&v| v as f32).collect());
+        super::native::Params::new(self.d, self.hidden(), tensors)
+    }
+
+    /// The encoder's Jacobian transposed, applied: for `n` row-major states `xs` and a
+    /// cotangent `dg` (`m x n`, column `k` = `∂L/∂g(x_k)`), adds `∂L/∂θ = Σ_k J_θ g(x_k)ᵀ
+    /// dg_k` to `grad` (layout of [`HostEncoder::params`]). The forward pass is
+    /// recomputed with its pre-activations kept, then backpropagated in f64.
+    pub fn add_vjp(&self, xs: &[f64], dg: &DMatrix<f64>, grad: &mut [f64]) -> Result<()> {
+        let d = self.d;
+        let n = xs.len() / d;
+        let m = self.layers.last().map_or(0, |l| l.w.nrows());
+        if xs.len() != n * d || dg.shape() != (m, n) || grad.len() != self.n_params() {
+            return Err(Error::Dimension(format!(
+                "encoder gradient: {} state values, cotangent {:?}, {} gradient entries",
+                xs.len(),
+                dg.shape(),
+                grad.len()
+            )));
+        }
+        // Forward, keeping every layer's input and pre-activation.
+        let mut inputs = Vec::with_capacity(self.layers.len());
+        let mut pres = Vec::with_capacity(self.layers.len());
+        let mut h = DMatrix::from_column_slice(d, n, xs);
+        for layer in &self.layers {
+            let mut pre = &layer.w * &h;
+            for mut col in pre.column_iter_mut() {
+                for (v, b) in col.iter_mut().zip(&layer.b) {
+                    *v += b;
+                }
+            }
+            let out = pre.map(mish_f64);
+            inputs.push(h);
+            pres.push(pre);
+            h = out;
+        }
+        // Backward.
+        let mut offsets = Vec::with_capacity(self.layers.len());
+        let mut at = 0;
+        for l in &self.layers {
+            offsets.push(at);
+            at += l.w.len() + l.b.len();
+        }
+        let mut delta = dg.clone();
+        for (l, layer) in self.layers.iter().enumerate().rev() {
+            delta.zip_apply(&pres[l], |g, p| *g *= mish_grad_f64(p));
+            let dw = &delta * inputs[l].transpose();
+            let off = offsets[l];
+            for (g, v) in grad[off..off + dw.len()].iter_mut().zip(dw.as_slice()) {
+                *g += v;
+            }
+            let boff = off + dw.len();
+            for (i, g) in grad[boff..boff + layer.b.len()].iter_mut().enumerate() {
+                *g += delta.row(i).sum();
+            }
+            if l > 0 {
+                delta = layer.w.tr_mul(&delta);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `d/dx mish(x) = t + x σ(x) (1 - t²)` with `t = n / (n + 2)`, `1 - t² = 4 (n + 1) /
+/// (n + 2)²`, `n = e^x (e^x + 2)` (no cancellation near `t = 1`); 1 above 20, where
+/// [`mish_f64`] is `x`.
+#[inline]
+pub fn mish_grad_f64(x: f64) -> f64 {
+    if x > 20.0 {
+        return 1.0;
+    }
+    let e = x.exp();
+    let n = e * (e + 2.0);
+    let q = n + 2.0;
+    n / q + x * (e / (1.0 + e)) * (4.0 * (n + 1.0) / (q * q))
+}
+
 impl Observables for HostEncoder {
     fn state_dim(&self) -> usize {
         self.d

@@ -22,10 +22,11 @@
 //!
 //! Every solve reports what it saw ([`Diagnostics`]): the singular values of `Z`, the cut,
 //! the rank kept, cond(Z), the spectral radius of `A`, and the exact one-step training
-//! error of `A` from the factor.
+//! error of `A` from the factor. [`stable`] makes a fitted `A` stable (`ρ(A) ≤ ρ_max`).
 
 pub(crate) mod dense;
 mod factor;
+pub mod stable;
 
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
@@ -34,6 +35,8 @@ pub use dense::{eigenvalues, spectral_radius};
 pub use factor::{
     default_block, Factor, OneStep, QrReducer, RowSource, MIN_BLOCK, REDUCED_BY_GRAM, REDUCED_BY_QR,
 };
+
+pub use stable::{stabilize, Stabilize, StabilizeOptions, Stabilized};
 
 use crate::error::{ensure_finite, Error, Result};
 

@@ -1,0 +1,784 @@
+//! Variable-projection B-KDE: gradient descent on the encoder with the exact solve inside.
+//!
+//! For observables `z_θ = [x, g_θ(x)]` the one-step error of the *best* linear model is
+//!
+//! ```text
+//! J(θ) = min_A  L(A, θ),        A*(θ) = the least-squares solve on the rows z_θ(x_n)
+//! ```
+//!
+//! and by the envelope theorem `∇J(θ) = ∂L/∂θ (A*(θ), θ)`: the gradient with `A` held at
+//! its minimiser. So every evaluation here lifts the training pairs with the current
+//! encoder, factors and solves them exactly (the same streamed Householder QR as every fit,
+//! [`crate::kde::QrReducer`]), and backpropagates the residuals through the f64 host
+//! encoder ([`HostEncoder::add_vjp`]). Two objectives ([`Objective`]):
+//!
+//! - `state`: `J = (1/d) Σ_{j<d} r_j`, `r_j = (1/N) Σ_n ([A z_n]_j − x'_{n,j})²`, the
+//!   re-encoded rollout's one-step error (exact from the factor);
+//! - `lifted`: `J = (1/M) Σ_j r_j / v_j` over all `M = d + m` rows, each residual scaled by
+//!   the variance `v_j` of its target row `z_j(F(x))` over the samples (differentiated
+//!   too): invariant to the scale of every observable, so it cannot be lowered by
+//!   shrinking `g` (an unscaled lifted loss can: `g → c g`, `A_xg → A_xg / c` leaves the
+//!   state rows alone and shrinks the rest by `c²`). It is the objective of linear
+//!   rollouts `z_t = A^t z(x_0)`, where every row feeds back.
+//!
+//! Each evaluation is at the f32 rounding of the optimiser's f64 parameters, i.e. at
+//! exactly the encoder a saved model holds. [`optimize`] runs Adam or L-BFGS (two-loop
+//! recursion, Armijo backtracking) on any [`Problem`] and keeps the step with the lowest
+//! validation error, stopping on a plateau of it ([`EarlyStop`]).
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use nalgebra::DMatrix;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::network::HostEncoder;
+use crate::error::{Error, Result};
+use crate::kde::{default_block, solve, Factor, KdeOptions, Koopman, QrReducer};
+use crate::observables::Observables;
+
+/// What variable-projection B-KDE minimises (module docs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Objective {
+    /// The state rows' one-step error (re-encoded rollouts).
+    #[default]
+    State,
+    /// Every row, each scaled by its target's variance (linear rollouts).
+    Lifted,
+}
+
+/// The optimiser of variable-projection B-KDE.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Optimizer {
+    /// Full-batch Adam (β 0.9 / 0.999, ε 1e-8) at `lr`.
+    Adam,
+    /// Full-batch L-BFGS with Armijo backtracking; `lr` bounds its first step.
+    #[default]
+    Lbfgs,
+}
+
+/// Settings of [`optimize`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Settings {
+    /// Most optimiser steps (accepted steps; L-BFGS may evaluate more often).
+    pub steps: usize,
+    pub optimizer: Optimizer,
+    /// Adam's step; L-BFGS's first step has this largest parameter change.
+    pub lr: f64,
+    /// L-BFGS memory (pairs kept).
+    pub memory: usize,
+    /// Stop after this many steps without a validation improvement (0: never).
+    pub patience: usize,
+    /// Relative validation improvement that counts.
+    pub tolerance: f64,
+}
+
+/// A function with its gradient, and a validation error of each point it evaluates.
+pub trait Problem {
+    /// What a kept step carries (for the encoder: the encoder and its `A*`).
+    type Point;
+    /// `J`, `∇J` and the point at parameters `theta`.
+    fn eval(&self, theta: &[f64]) -> Result<Evaluated<Self::Point>>;
+    /// The error that early stopping watches (lower is better).
+    fn validate(&self, point: &Self::Point) -> Result<f64>;
+}
+
+/// One evaluation of a [`Problem`].
+pub struct Evaluated<P> {
+    pub value: f64,
+    pub gradient: Vec<f64>,
+    pub point: P,
+}
+
+/// One accepted optimiser step.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StepRecord {
+    /// 1-based (0 is the start).
+    pub step: usize,
+    pub value: f64,
+    pub validation: f64,
+    /// Largest parameter change of the step.
+    pub step_max: f64,
+    /// Evaluations of `J` the step took (line search included).
+    pub evaluations: usize,
+    pub seconds: f64,
+}
+
+/// Why [`optimize`] stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StopReason {
+    /// The configured number of steps.
+    Steps,
+    /// `patience` steps without a validation improvement.
+    Plateau,
+    /// No step along the search direction (or steepest descent) lowered `J`: a (local)
+    /// minimum at the resolution of the parameters.
+    NoDescent,
+    /// A non-finite `J` at every trial step.
+    NonFinite,
+}
+
+/// The best point seen by validation, and the run of steps.
+pub struct Outcome<P> {
+    /// Step of the kept point (0: the start).
+    pub best_step: usize,
+    pub best_validation: f64,
+    pub best: P,
+    pub best_theta: Vec<f64>,
+    pub records: Vec<StepRecord>,
+    pub stop: StopReason,
+}
+
+/// Keeps the item of lowest validation error and counts the steps since it improved by a
+/// relative `tolerance`.
+#[derive(Debug)]
+pub struct EarlyStop<T> {
+    patience: usize,
+    tolerance: f64,
+    best: Option<(usize, f64, T)>,
+    /// Best value the patience counter compares with (improves by `tolerance` only).
+    mark: f64,
+    stale: usize,
+}
+
+impl<T> EarlyStop<T> {
+    pub fn new(patience: usize, tolerance: f64) -> Self {
+        Self {
+            patience,
+            tolerance,
+            best: None,
+            mark: f64::INFINITY,
+            stale: 0,
+        }
+    }
+
+    /// Offers step `step` with validation error `val`; `item` is built only when it is the
+    /// best so far. Returns whether to go on (false: `patience` steps without an
+    /// improvement). A non-finite `val` is never kept.
+    pub fn offer(&mut self, step: usize, val: f64, item: impl FnOnce() -> T) -> bool {
+        if val.is_finite() && self.best.as_ref().is_none_or(|b| val < b.1) {
+            self.best = Some((step, val, item()));
+        }
+        if val.is_finite() && val < self.mark * (1.0 - self.tolerance) {
+            self.mark = val;
+            self.stale = 0;
+        } else {
+            self.stale += 1;
+        }
+        self.patience == 0 || self.stale < self.patience
+    }
+
+    /// The kept step, its error and item.
+    pub fn into_best(self) -> Option<(usize, f64, T)> {
+        self.best
+    }
+}
+
+/// Adam's constants (PyTorch's, with bkde's ε).
+const BETA_1: f64 = 0.9;
+const BETA_2: f64 = 0.999;
+const ADAM_EPSILON: f64 = 1e-8;
+/// Armijo's sufficient-decrease constant and the most halvings of a line search.
+const ARMIJO: f64 = 1e-4;
+const MAX_HALVINGS: usize = 30;
+
+/// Minimises `problem` from `theta` (whose evaluation is `start`), keeping the point of
+/// lowest validation error (the start included); `on_step` sees each accepted step.
+pub fn optimize<P: Problem>(
+    problem: &P,
+    theta: Vec<f64>,
+    start: Evaluated<P::Point>,
+    settings: &Settings,
+    on_step: &mut dyn FnMut(&StepRecord, &P::Point),
+) -> Result<Outcome<P::Point>> {
+    if !(settings.lr.is_finite() && settings.lr > 0.0) {
+        return Err(Error::invalid(
+            "varpro.lr",
+            settings.lr,
+            "a finite number > 0",
+        ));
+    }
+    let mut keeper = EarlyStop::new(settings.patience, settings.tolerance);
+    let val0 = problem.validate(&start.point)?;
+    let mut theta = theta;
+    let Evaluated {
+        value: mut f,
+        gradient: mut g,
+        point,
+    } = start;
+    keeper.offer(0, val0, || (point, theta.clone()));
+    let mut records = Vec::new();
+    let mut stop = StopReason::Steps;
+    let n = theta.len();
+    // Adam's moments; L-BFGS's pairs.
+    let (mut m1, mut m2) = (vec![0.0; n], vec![0.0; n]);
+    let mut pairs: VecDeque<(Vec<f64>, Vec<f64>)> = VecDeque::new();
+    for step in 1..=settings.steps {
+        let t = Instant::now();
+        let (next, evaluations) = match settings.optimizer {
+            Optimizer::Adam => {
+                let (b1, b2) = (BETA_1.powi(step as i32), BETA_2.powi(step as i32));
+                let mut next = theta.clone();
+                for i in 0..n {
+                    m1[i] = BETA_1 * m1[i] + (1.0 - BETA_1) * g[i];
+                    m2[i] = BETA_2 * m2[i] + (1.0 - BETA_2) * g[i] * g[i];
+                    let (mh, vh) = (m1[i] / (1.0 - b1), m2[i] / (1.0 - b2));
+                    next[i] -= settings.lr * mh / (vh.sqrt() + ADAM_EPSILON);
+                }
+                let e = problem.eval(&next)?;
+                if !e.value.is_finite() {
+                    stop = StopReason::NonFinite;
+                    break;
+                }
+                (Some((next, e)), 1)
+            }
+            Optimizer::Lbfgs => {
+                let mut dir = lbfgs_direction(&g, &pairs);
+                let mut searched = line_search(problem, &theta, f, &g, &dir, settings.lr)?;
+                if searched.0.is_none() && !pairs.is_empty() {
+                    // The quasi-Newton direction failed: forget the curvature and try
+                    // steepest descent once.
+                    pairs.clear();
+                    dir = lbfgs_direction(&g, &pairs);
+                    let again = line_search(problem, &theta, f, &g, &dir, settings.lr)?;
+                    searched = (again.0, searched.1 + again.1, again.2);
+                }
+                if searched.0.is_none() {
+                    stop = if searched.2 {
+                        StopReason::NonFinite
+                    } else {
+                        StopReason::NoDescent
+                    };
+                    break;
+                }
+                (searched.0, searched.1)
+            }
+        };
+        let Some((next, e)) = next else { break };
+        let step_max = next
+            .iter()
+            .zip(&theta)
+            .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
+        if settings.optimizer == Optimizer::Lbfgs {
+            let s: Vec<f64> = next.iter().zip(&theta).map(|(a, b)| a - b).collect();
+            let y: Vec<f64> = e.gradient.iter().zip(&g).map(|(a, b)| a - b).collect();
+            // Keep only pairs of positive curvature (the inverse Hessian stays positive
+            // definite).
+            if dot(&s, &y) > 1e-12 * norm(&s) * norm(&y) {
+                pairs.push_back((s, y));
+                if pairs.len() > settings.memory.max(1) {
+                    pairs.pop_front();
+                }
+            }
+        }
+        let val = problem.validate(&e.point)?;
+        let rec = StepRecord {
+            step,
+            value: e.value,
+            validation: val,
+            step_max,
+            evaluations,
+            seconds: t.elapsed().as_secs_f64(),
+        };
+        on_step(&rec, &e.point);
+        records.push(rec);
+        theta = next;
+        f = e.value;
+        g = e.gradient;
+        let point = e.point;
+        let go_on = keeper.offer(step, val, || (point, theta.clone()));
+        if !go_on {
+            stop = StopReason::Plateau;
+            break;
+        }
+    }
+    let (best_step, best_validation, (best, best_theta)) =
+        keeper.into_best().ok_or_else(|| Error::NonFinite {
+            context: "every validation error of B-KDE".into(),
+        })?;
+    Ok(Outcome {
+        best_step,
+        best_validation,
+        best,
+        best_theta,
+        records,
+        stop,
+    })
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn norm(a: &[f64]) -> f64 {
+    dot(a, a).sqrt()
+}
+
+/// The L-BFGS direction `−H g` by the two-loop recursion, `H_0 = γ I` with `γ = sᵀy / yᵀy`
+/// of the newest pair (steepest descent without pairs).
+fn lbfgs_direction(g: &[f64], pairs: &VecDeque<(Vec<f64>, Vec<f64>)>) -> Vec<f64> {
+    let mut q = g.to_vec();
+    let mut alphas = Vec::with_capacity(pairs.len());
+    for (s, y) in pairs.iter().rev() {
+        let rho = 1.0 / dot(y, s);
+        let a = rho * dot(s, &q);
+        for (qi, yi) in q.iter_mut().zip(y) {
+            *qi -= a * yi;
+        }
+        alphas.push((rho, a));
+    }
+    let gamma = pairs.back().map_or(1.0, |(s, y)| dot(s, y) / dot(y, y));
+    for v in &mut q {
+        *v *= gamma;
+    }
+    for ((s, y), (rho, a)) in pairs.iter().zip(alphas.into_iter().rev()) {
+        let b = rho * dot(y, &q);
+        for (qi, si) in q.iter_mut().zip(s) {
+            *qi += (a - b) * si;
+        }
+    }
+    q.iter().map(|v| -v).collect()
+}
+
+type Searched<P> = (Option<(Vec<f64>, Evaluated<P>)>, usize, bool);
+
+/// Backtracking from `t = 1` (capped so that no parameter moves more than `max_step` on a
+/// steepest-descent direction) until Armijo's condition holds. Returns the point, the
+/// evaluations taken, and whether every trial was non-finite.
+fn line_search<P: Problem>(
+    problem: &P,
+    theta: &[f64],
+    f: f64,
+    g: &[f64],
+    dir: &[f64],
+    max_step: f64,
+) -> Result<Searched<P::Point>> {
+    let slope = dot(g, dir);
+    if !(slope < 0.0) {
+        return Ok((None, 0, false));
+    }
+    let dmax = dir.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    // No parameter moves more than `max_step` in one step (a trust region in the
+    // ∞-norm): the first, steepest-descent direction has no length of its own, and the
+    // exact A* makes J steep in a few directions.
+    let mut t = if dmax > max_step {
+        max_step / dmax
+    } else {
+        1.0
+    };
+    let mut evaluations = 0;
+    let mut all_nonfinite = true;
+    for _ in 0..MAX_HALVINGS {
+        let next: Vec<f64> = theta.iter().zip(dir).map(|(x, d)| x + t * d).collect();
+        let e = problem.eval(&next)?;
+        evaluations += 1;
+        if e.value.is_finite() {
+            all_nonfinite = false;
+            if e.value <= f + ARMIJO * t * slope {
+                return Ok((Some((next, e)), evaluations, false));
+            }
+        }
+        t *= 0.5;
+    }
+    Ok((None, evaluations, all_nonfinite))
+}
+
+/// The encoder at one evaluation: its exact `A*` and the factor it was solved from.
+#[derive(Clone)]
+pub struct EncoderPoint {
+    /// The encoder (f32-representable weights) with `a = A*`.
+    pub host: HostEncoder,
+    pub koopman: Koopman,
+    pub factor: Factor,
+    /// Per-row scale of the lifted objective, `1 / (M v_j)` (state objective: `1/d` on the
+    /// state rows, 0 elsewhere).
+    pub weights: Vec<f64>,
+}
+
+/// Variable-projection B-KDE of an encoder on training pairs, with validation pairs for
+/// early stopping.
+pub struct EncoderProblem<'a> {
+    /// The architecture (and the start's weights).
+    pub template: &'a HostEncoder,
+    pub x: &'a [f64],
+    pub fx: &'a [f64],
+    pub val_x: &'a [f64],
+    pub val_fx: &'a [f64],
+    pub objective: Objective,
+    pub options: KdeOptions,
+    /// Evaluate at the f32 rounding of the parameters (what a saved model holds); off
+    /// only to check the gradient against finite differences.
+    pub round_f32: bool,
+}
+
+/// Rows per block of the gradient pass.
+const GRAD_BLOCK: usize = 1024;
+
+/// Variances below this fraction of the largest are floored (an observable that is
+/// constant on the samples would otherwise divide by zero); the floor is a constant.
+const VARIANCE_FLOOR: f64 = 1e-12;
+
+impl EncoderProblem<'_> {
+    /// The parameters rounded to f32, as the saved model holds them.
+    pub fn rounded(theta: &[f64]) -> Vec<f64> {
+        theta.iter().map(|&v| v as f32 as f64).collect()
+    }
+
+    /// `J` on the validation pairs with the point's `A*` and row weights.
+    fn objective_on(&self, p: &EncoderPoint, x: &[f64], fx: &[f64]) -> Result<f64> {
+        let m = p.host.dim();
+        let n = x.len() / p.host.state_dim();
+        let mut z = vec![0.0; n * m];
+        let mut zf = vec![0.0; n * m];
+        p.host.lift_batch(x, &mut z)?;
+        p.host.lift_batch(fx, &mut zf)?;
+        let z = DMatrix::from_vec(m, n, z);
+        let zf = DMatrix::from_vec(m, n, zf);
+        let e = &p.koopman.a * z - zf;
+        Ok((0..m)
+            .filter(|&j| p.weights[j] != 0.0)
+            .map(|j| p.weights[j] * e.row(j).norm_squared() / n as f64)
+            .sum())
+    }
+}
+
+impl Problem for EncoderProblem<'_> {
+    type Point = EncoderPoint;
+
+    fn eval(&self, theta: &[f64]) -> Result<Evaluated<EncoderPoint>> {
+        let host = if self.round_f32 {
+            self.template.with_params(&Self::rounded(theta))?
+        } else {
+            self.template.with_params(theta)?
+        };
+        let (d, m) = (host.state_dim(), host.dim());
+        let n = self.x.len() / d;
+        // Pass 1: the lifted pairs, their factor and the exact A*.
+        let mut z = vec![0.0; n * m];
+        let mut zf = vec![0.0; n * m];
+        host.lift_batch(self.x, &mut z)?;
+        host.lift_batch(self.fx, &mut zf)?;
+        let mut reducer = QrReducer::new(m, d, default_block(m))?;
+        reducer.push(&z, &zf)?;
+        let factor = reducer.finish()?;
+        let koopman = solve(&factor, self.options)?;
+        let a = &koopman.a;
+        let r = factor.residuals(a)?;
+        let weights: Vec<f64> = match self.objective {
+            Objective::State => (0..m)
+                .map(|j| if j < d { 1.0 / d as f64 } else { 0.0 })
+                .collect(),
+            Objective::Lifted => {
+                let var = column_variances(&zf, m);
+                let floor = VARIANCE_FLOOR * var.iter().fold(0.0f64, |a, &v| a.max(v));
+                var.iter()
+                    .map(|&v| 1.0 / (m as f64 * v.max(floor)))
+                    .collect()
+            }
+        };
+        let value: f64 = r.iter().zip(&weights).map(|(r, w)| r * w).sum();
+        let means: Vec<f64> = column_means(&zf, m);
+        drop((z, zf));
+        // Pass 2: ∂J/∂z_n = (2/N) Aᵀ W e_n and, lifted, ∂J/∂z'_n = −(2/N) W e_n −
+        // (2/N) (w_j r_j / v_j) (z'_n − μ) (the variance's own derivative; v_j = 1 / (M
+        // w_j)), backpropagated through the encoder, in blocks.
+        let wdiag = nalgebra::DVector::from_vec(weights.clone());
+        let scale = 2.0 / n as f64;
+        let var_coef: Vec<f64> = (0..m)
+            .map(|j| {
+                if j < d || self.objective == Objective::State {
+                    0.0
+                } else {
+                    // w r / v = w r (M w).
+                    weights[j] * r[j] * (m as f64 * weights[j])
+                }
+            })
+            .collect();
+        let blocks: Vec<(usize, usize)> = (0..n)
+            .step_by(GRAD_BLOCK)
+            .map(|s| (s, (s + GRAD_BLOCK).min(n)))
+            .collect();
+        let np = host.n_params();
+        let grads: Vec<Vec<f64>> = blocks
+            .par_iter()
+            .map(|&(s, e)| -> Result<Vec<f64>> {
+                let k = e - s;
+                let xs = &self.x[s * d..e * d];
+                let fxs = &self.fx[s * d..e * d];
+                let mut zb = vec![0.0; k * m];
+                let mut zfb = vec![0.0; k * m];
+                host.lift(xs, &mut zb);
+                host.lift(fxs, &mut zfb);
+                let zb = DMatrix::from_vec(m, k, zb);
+                let zfb = DMatrix::from_vec(m, k, zfb);
+                let mut we = a * &zb - &zfb;
+                for mut col in we.column_iter_mut() {
+                    col.component_mul_assign(&wdiag);
+                }
+                let dz = a.tr_mul(&we) * scale;
+                let mut grad = vec![0.0; np];
+                host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
+                if self.objective == Objective::Lifted {
+                    let mut dzf = we * (-scale);
+                    for (j, &c) in var_coef.iter().enumerate().skip(d) {
+                        if c != 0.0 {
+                            for (v, &zv) in dzf.row_mut(j).iter_mut().zip(zfb.row(j).iter()) {
+                                *v -= scale * c * (zv - means[j]);
+                            }
+                        }
+                    }
+                    host.add_vjp(fxs, &dzf.rows(d, m - d).into_owned(), &mut grad)?;
+                }
+                Ok(grad)
+            })
+            .collect::<Result<_>>()?;
+        // Blocks added in order: the gradient does not depend on the thread count.
+        let mut gradient = vec![0.0; np];
+        for g in grads {
+            for (a, b) in gradient.iter_mut().zip(g) {
+                *a += b;
+            }
+        }
+        let mut host = host;
+        host.a = koopman.a.clone();
+        Ok(Evaluated {
+            value,
+            gradient,
+            point: EncoderPoint {
+                host,
+                koopman,
+                factor,
+                weights,
+            },
+        })
+    }
+
+    fn validate(&self, p: &EncoderPoint) -> Result<f64> {
+        self.objective_on(p, self.val_x, self.val_fx)
+    }
+}
+
+/// Means of the columns (observables) of row-major rows of `m` values.
+fn column_means(rows: &[f64], m: usize) -> Vec<f64> {
+    let n = rows.len() / m;
+    let mut s = vec![0.0; m];
+    for r in rows.chunks_exact(m) {
+        for (a, v) in s.iter_mut().zip(r) {
+            *a += v;
+        }
+    }
+    s.iter().map(|v| v / n as f64).collect()
+}
+
+/// Population variances of the columns (two passes, no cancellation).
+fn column_variances(rows: &[f64], m: usize) -> Vec<f64> {
+    let n = rows.len() / m;
+    let mu = column_means(rows, m);
+    let mut s = vec![0.0; m];
+    for r in rows.chunks_exact(m) {
+        for ((a, v), u) in s.iter_mut().zip(r).zip(&mu) {
+            *a += (v - u) * (v - u);
+        }
+    }
+    s.iter().map(|v| v / n as f64).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A quadratic whose validation error falls until step `k` and rises after it.
+    struct Bowl {
+        k: usize,
+        calls: std::cell::Cell<usize>,
+    }
+
+    impl Problem for Bowl {
+        type Point = usize;
+        fn eval(&self, theta: &[f64]) -> Result<Evaluated<usize>> {
+            let c = self.calls.get();
+            self.calls.set(c + 1);
+            Ok(Evaluated {
+                value: theta.iter().map(|v| v * v).sum(),
+                gradient: theta.iter().map(|v| 2.0 * v).collect(),
+                point: c,
+            })
+        }
+        fn validate(&self, p: &usize) -> Result<f64> {
+            Ok((*p as f64 - self.k as f64).abs())
+        }
+    }
+
+    #[test]
+    fn early_stopping_keeps_the_best_step_and_stops_on_a_plateau() {
+        let bowl = Bowl {
+            k: 4,
+            calls: std::cell::Cell::new(0),
+        };
+        let theta = vec![1.0, -2.0, 0.5];
+        let start = bowl.eval(&theta).unwrap();
+        let settings = Settings {
+            steps: 50,
+            optimizer: Optimizer::Adam,
+            lr: 1e-2,
+            memory: 5,
+            patience: 3,
+            tolerance: 0.0,
+        };
+        let mut seen = 0;
+        let out = optimize(&bowl, theta, start, &settings, &mut |_, _| seen += 1).unwrap();
+        // Adam evaluates once per step: point k is step k.
+        assert_eq!(out.best_step, 4);
+        assert_eq!(out.best, 4);
+        assert_eq!(out.best_validation, 0.0);
+        assert_eq!(out.stop, StopReason::Plateau);
+        assert_eq!(seen, 7, "steps 5, 6, 7 did not improve: stop after 7");
+        assert_eq!(out.records.len(), 7);
+    }
+
+    #[test]
+    fn lbfgs_minimises_a_quadratic_and_adam_descends() {
+        // An ill-conditioned quadratic: L-BFGS reaches its minimum in a few steps.
+        struct Quad;
+        impl Problem for Quad {
+            type Point = f64;
+            fn eval(&self, t: &[f64]) -> Result<Evaluated<f64>> {
+                let w = [1.0, 10.0, 100.0, 1000.0];
+                let v: f64 = t
+                    .iter()
+                    .zip(w)
+                    .map(|(x, w)| w * (x - 1.0) * (x - 1.0))
+                    .sum();
+                Ok(Evaluated {
+                    value: v,
+                    gradient: t.iter().zip(w).map(|(x, w)| 2.0 * w * (x - 1.0)).collect(),
+                    point: v,
+                })
+            }
+            fn validate(&self, p: &f64) -> Result<f64> {
+                Ok(*p)
+            }
+        }
+        let theta = vec![0.0; 4];
+        let mut settings = Settings {
+            steps: 60,
+            optimizer: Optimizer::Lbfgs,
+            lr: 0.5,
+            memory: 8,
+            patience: 0,
+            tolerance: 0.0,
+        };
+        let out = optimize(
+            &Quad,
+            theta.clone(),
+            Quad.eval(&theta).unwrap(),
+            &settings,
+            &mut |_, _| {},
+        )
+        .unwrap();
+        assert!(
+            out.best_validation < 1e-12,
+            "L-BFGS: {}",
+            out.best_validation
+        );
+        assert!(out.best_theta.iter().all(|x| (x - 1.0).abs() < 1e-6));
+        settings.optimizer = Optimizer::Adam;
+        settings.lr = 1e-2;
+        let out = optimize(
+            &Quad,
+            theta.clone(),
+            Quad.eval(&theta).unwrap(),
+            &settings,
+            &mut |_, _| {},
+        )
+        .unwrap();
+        assert!(
+            out.best_validation < 1111.0 * 0.5,
+            "Adam: {}",
+            out.best_validation
+        );
+        assert_eq!(out.stop, StopReason::Steps);
+    }
+
+    #[test]
+    fn a_plateau_counts_only_improvements_beyond_the_tolerance() {
+        let mut es = EarlyStop::new(2, 0.1);
+        assert!(es.offer(0, 1.0, || 0));
+        assert!(es.offer(1, 0.95, || 1)); // best, but not 10 % better: stale 1
+        assert!(!es.offer(2, 0.94, || 2)); // stale 2: stop
+        assert_eq!(es.into_best().map(|b| b.2), Some(2));
+        let mut es = EarlyStop::new(0, 0.0);
+        assert!(es.offer(0, f64::NAN, || 0));
+        assert!(es.into_best().is_none());
+    }
+
+    /// The variable-projection gradient (envelope theorem, exact solve inside) equals
+    /// central differences of `J` along random directions, for both objectives. f64
+    /// throughout (no f32 rounding); step `h = 1e-5` gives a truncation error `O(h²)`
+    /// ≈ 1e-10 relative and a rounding error ≈ `ε J / h` ≈ 1e-11, so 1e-6 relative is a
+    /// wide margin that a wrong term (the variance's derivative, a transposed `A`) fails
+    /// by orders of magnitude.
+    #[test]
+    fn the_varpro_gradient_matches_finite_differences() {
+        use crate::encoder::Network;
+        use burn::prelude::Device;
+        use rand::{Rng, SeedableRng};
+        let device = Device::flex();
+        device.seed(7);
+        let host = Network::new(2, &[7, 5], &device)
+            .unwrap()
+            .to_host()
+            .unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let n = 400;
+        let x: Vec<f64> = (0..2 * n).map(|_| rng.random_range(-2.0..2.0)).collect();
+        // A smooth nonlinear map (a pendulum-like step).
+        let fx: Vec<f64> = x
+            .chunks(2)
+            .flat_map(|s| [s[0] + 0.1 * s[1], s[1] - 0.1 * s[0].sin() - 0.03 * s[1]])
+            .collect();
+        let theta = host.params();
+        for objective in [Objective::State, Objective::Lifted] {
+            let p = EncoderProblem {
+                template: &host,
+                x: &x,
+                fx: &fx,
+                val_x: &x,
+                val_fx: &fx,
+                objective,
+                options: KdeOptions::new(crate::kde::Solver::Qr),
+                round_f32: false,
+            };
+            let e = p.eval(&theta).unwrap();
+            assert!(e.value > 0.0 && e.value.is_finite());
+            for _ in 0..4 {
+                let v: Vec<f64> = (0..theta.len())
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect();
+                let h = 1e-5;
+                let at = |s: f64| -> f64 {
+                    let t: Vec<f64> = theta.iter().zip(&v).map(|(a, b)| a + s * b).collect();
+                    p.eval(&t).unwrap().value
+                };
+                let fd = (at(h) - at(-h)) / (2.0 * h);
+                let an = dot(&e.gradient, &v);
+                let rel = (fd - an).abs() / an.abs().max(1e-300);
+                assert!(
+                    rel < 1e-6,
+                    "{objective:?}: finite differences {fd:e}, gradient {an:e}, rel {rel:e}"
+                );
+            }
+            // The validation error is the objective itself on the same pairs.
+            let val = p.validate(&e.point).unwrap();
+            assert!(
+                (val - e.value).abs() <= 1e-9 * e.value,
+                "{val:e} vs {:e}",
+                e.value
+            );
+        }
+    }
+}
