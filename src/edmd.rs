@@ -9,11 +9,11 @@ use serde::Serialize;
 use crate::compute::Compute;
 use crate::data::{random_region_states, trajectory_pairs};
 use crate::error::Result;
-use crate::kde::{KdeOptions, Koopman};
+use crate::kde::{KdeOptions, Koopman, StabilizeOptions};
 use crate::observables::{RbfDictionary, RbfWidth};
 use crate::pipeline::{
-    self, evaluate, validation_truth, FitData, Method, MethodKind, RbfSpec, Setup, Timings,
-    Validation, DEFAULT_VALIDATION_SEED,
+    self, evaluate, evaluate_stable, validation_truth, FitData, Method, MethodKind, RbfSpec, Setup,
+    Timings, Validation, DEFAULT_VALIDATION_SEED,
 };
 use crate::progress::Progress;
 use crate::sampling::{sample, SampleRequest};
@@ -55,6 +55,8 @@ pub struct EdmdConfig {
     pub validation: Validation,
     /// Steps per validation trajectory (default: the paper's).
     pub steps: Option<usize>,
+    /// A stable variant of the fitted `A`, evaluated beside it.
+    pub stabilize: StabilizeOptions,
 }
 
 fn ser_width<S: serde::Serializer>(w: &RbfWidth, s: S) -> std::result::Result<S::Ok, S::Error> {
@@ -89,6 +91,7 @@ impl EdmdConfig {
                 seed: DEFAULT_VALIDATION_SEED,
             },
             steps: None,
+            stabilize: StabilizeOptions::default(),
         }
     }
 
@@ -195,11 +198,18 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
     let t = Instant::now();
     progress.begin("validation rollouts", None);
     let model = fit.koopman;
-    let method = evaluate(
+    let mut method = evaluate(
         MethodKind::Edmd,
         &dictionary,
         &model.a,
         model.diagnostics.train.state_mse,
+        &validation,
+    )?;
+    evaluate_stable(
+        &mut method,
+        &dictionary,
+        &fit.factor,
+        config.stabilize.validated()?,
         &validation,
     )?;
     progress.finish();

@@ -189,3 +189,25 @@ pub fn mae(pred: &Trajectories, truth: &Trajectories) -> Result<ErrorStats> {
     }
     Ok(ErrorStats { mean, std })
 }
+
+/// The MAE of the equilibrium predictor: `x̂_0 = x_0` and `x̂_t = x_eq` for `t ≥ 1` (the
+/// mass is at rest), against `truth`. A model whose error exceeds it has stopped
+/// predicting anything but the decay.
+pub fn equilibrium_mae(x_eq: &[f64], truth: &Trajectories) -> Result<ErrorStats> {
+    let d = truth.dim();
+    if x_eq.len() != d {
+        return Err(Error::Dimension(format!(
+            "an equilibrium of {} values for states of dimension {d}",
+            x_eq.len()
+        )));
+    }
+    let mut data = Vec::with_capacity(truth.n_traj() * truth.n_states() * d);
+    for k in 0..truth.n_traj() {
+        data.extend_from_slice(truth.state(k, 0));
+        for _ in 1..truth.n_states() {
+            data.extend_from_slice(x_eq);
+        }
+    }
+    let pred = Trajectories::from_vec(truth.n_traj(), truth.n_states(), d, data)?;
+    mae(&pred, truth)
+}

@@ -15,7 +15,7 @@ use bkde::edmd::{self, EdmdConfig, FitOn};
 use bkde::encoder::RunConfig;
 use bkde::eval::Rollout;
 use bkde::gpu::{GpuContext, GpuOptions};
-use bkde::kde::{Diagnostics, KdeOptions, Solver};
+use bkde::kde::{Diagnostics, KdeOptions, Solver, Stabilize, StabilizeOptions};
 use bkde::pipeline::{summary_steps, Setup, Validation};
 use bkde::progress::Progress;
 use bkde::report::csv::write_states_csv;
@@ -120,6 +120,11 @@ struct RunArgs {
     /// Validation initial states, CSV with a header of state names (replaces the seeded draw).
     #[arg(long)]
     val_states: Option<PathBuf>,
+    /// Start from a saved model's encoder and A (a run directory or its model/) instead of
+    /// a fresh network; pretrain.epochs (0 allowed) continue from it. One pretraining then
+    /// serves several B-KDE studies.
+    #[arg(long)]
+    init_model: Option<PathBuf>,
     /// Print the resolved configuration and exit.
     #[arg(long)]
     print_config: bool,
@@ -319,6 +324,13 @@ struct EdmdArgs {
     /// Steps per validation trajectory (default: pendulum 101, cable3 200).
     #[arg(long, value_parser = parse_steps)]
     steps: Option<usize>,
+    /// Also evaluate A made stable (rho(A) <= --rho-max): schur (the real-Schur
+    /// projection) or lstsq (the least-squares fit under the constraint).
+    #[arg(long, value_enum, default_value_t = Stabilize::None)]
+    stabilize: Stabilize,
+    /// Largest eigenvalue modulus of the stable A.
+    #[arg(long, default_value_t = 1.0)]
+    rho_max: f64,
     /// Run directory to write (metrics.json, A.npy, CSVs).
     #[arg(long)]
     output_dir: PathBuf,
@@ -647,6 +659,12 @@ fn cmd_edmd(a: EdmdArgs) -> Result<()> {
     .validated()?;
     config.fit_data = a.fit_data;
     config.steps = a.steps;
+    config.stabilize = StabilizeOptions {
+        method: a.stabilize,
+        rho_max: a.rho_max,
+        ..StabilizeOptions::default()
+    }
+    .validated()?;
     // The destination is checked (and staged) before any work.
     let out = OutputDir::create(&a.output_dir, "edmd")?;
     config.validation = match &a.val_states {
@@ -707,9 +725,37 @@ fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
         print!(" {n:>11}");
     }
     println!();
-    for (rollout, stats) in &run.method.mae {
+    let stable = run.method.stable.iter().flat_map(|st| {
+        st.mae
+            .iter()
+            .map(move |(r, s)| (format!("{}/{}", r.key(), st.report.method.key()), *r, s))
+    });
+    let rows: Vec<(String, Rollout, &bkde::eval::ErrorStats)> = run
+        .method
+        .mae
+        .iter()
+        .map(|(r, s)| (r.key().to_string(), *r, s))
+        .chain(stable)
+        .collect();
+    if let Some(st) = &run.method.stable {
+        let r = &st.report;
+        println!(
+            "stabilised ({}, rho_max {}): rho {:.6} -> {:.6}, {} eigenvalues moved, train state MSE {:.3e} -> {:.3e}, Eq. 15 loss {:.3e} -> {:.3e}",
+            r.method.key(),
+            r.rho_max,
+            r.rho_before,
+            r.rho_after,
+            r.moved,
+            r.before.state_mse,
+            r.after.state_mse,
+            r.before.loss,
+            r.after.loss
+        );
+    }
+    for (name, rollout, stats) in rows {
+        let rollout = &rollout;
         for (j, &s) in steps.iter().enumerate() {
-            let label = if j == 0 { rollout.key() } else { "" };
+            let label = if j == 0 { name.as_str() } else { "" };
             print!("{label:<10} {s:>5}");
             for v in &stats.mean[s] {
                 print!(" {v:>11.3e}");
@@ -760,11 +806,35 @@ fn cmd_run(a: RunArgs) -> Result<()> {
         Some(p) => Some(read_states_csv(p, names)?),
         None => None,
     };
+    let init = match &a.init_model {
+        Some(p) => {
+            let loaded = bkde::report::model::load(p)?;
+            anyhow::ensure!(
+                loaded.info.system == config.system,
+                "{} is a {} model, the configuration is for {}",
+                p.display(),
+                loaded.info.system,
+                config.system
+            );
+            if let Some(f) = &loaded.info.failure {
+                eprintln!("warning: starting from the model of a failed run ({f})");
+            }
+            Some(loaded.encoder)
+        }
+        None => None,
+    };
     let dev = a.device.select()?;
     let train = bkde::encoder::burn_device(dev.gpu.as_deref())?;
     let bars = Bars::new();
     let t = Instant::now();
-    let run = bkde::encoder::run(&config, dev.compute.as_ref(), &train, val_states, &bars)?;
+    let run = bkde::encoder::run_from(
+        &config,
+        dev.compute.as_ref(),
+        &train,
+        val_states,
+        init.as_ref(),
+        &bars,
+    )?;
     let committed = bkde::report::bkde::write_run(&run, out)?;
     print_run_summary(&run, t.elapsed().as_secs_f64());
     print_warnings(&run.warnings());
@@ -827,10 +897,41 @@ fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
             run.bkde_epoch.unwrap_or(0)
         );
     }
+    if let Some(v) = &run.varpro {
+        println!(
+            "B-KDE (variable projection, {:?}, {:?} objective): {} steps, stopped: {:?}; kept step {} (validation {:.3e} -> {:.3e}, x{:.2} lower)",
+            v.optimizer,
+            v.objective,
+            v.steps,
+            v.stop,
+            v.best_step,
+            v.start_validation,
+            v.best_validation,
+            v.start_validation / v.best_validation
+        );
+    }
     if let Some(d) = &run.edmd {
         println!("EDMD baseline: {}", solve_line(d));
     }
-    let steps = summary_steps(run.validation.n_states());
+    for m in &run.methods {
+        if let Some(st) = &m.stable {
+            let r = &st.report;
+            println!(
+                "stabilised {} ({}, rho_max {}): rho {:.6} -> {:.6}, {} eigenvalues moved, train state MSE {:.3e} -> {:.3e}, Eq. 15 loss {:.3e} -> {:.3e}",
+                m.kind.key(),
+                r.method.key(),
+                r.rho_max,
+                r.rho_before,
+                r.rho_after,
+                r.moved,
+                r.before.state_mse,
+                r.after.state_mse,
+                r.before.loss,
+                r.after.loss
+            );
+        }
+    }
+    let steps = run.summary_steps();
     print!(
         "{:<9} {:>7} {:>10} {:>11}",
         "method", "rollout", "rho(A)", "train MSE"
@@ -842,31 +943,58 @@ fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
     }
     println!();
     for m in &run.methods {
-        for (rollout, stats) in &m.mae {
-            print!(
-                "{:<9} {:>7} {:>10.6} {:>11.3e}",
-                m.kind.key(),
-                rollout.key(),
-                m.spectral_radius,
-                m.train_state_mse
-            );
-            for &s in &steps {
-                for v in &stats.mean[s] {
-                    print!(" {v:>10.3e}");
+        let stable = m.stable.iter().map(|st| {
+            (
+                format!("{}/{}", m.kind.key(), st.report.method.key()),
+                st.report.rho_after,
+                st.report.after.state_mse,
+                &st.mae,
+            )
+        });
+        let rows = std::iter::once((
+            m.kind.key().to_string(),
+            m.spectral_radius,
+            m.train_state_mse,
+            &m.mae,
+        ))
+        .chain(stable);
+        for (label, rho, mse, mae) in rows {
+            for (rollout, stats) in mae {
+                print!(
+                    "{:<9} {:>7} {:>10.6} {:>11.3e}",
+                    label,
+                    rollout.key(),
+                    rho,
+                    mse
+                );
+                for &s in &steps {
+                    for v in &stats.mean[s] {
+                        print!(" {v:>10.3e}");
+                    }
                 }
+                println!();
             }
-            println!();
         }
+    }
+    if let Some((_, stats)) = &run.equilibrium {
+        print!("{:<9} {:>7} {:>10} {:>11}", "equilib.", "-", "-", "-");
+        for &s in &steps {
+            for v in &stats.mean[s] {
+                print!(" {v:>10.3e}");
+            }
+        }
+        println!();
     }
     let t = &run.timings;
     println!(
-        "time: sample {:.1} s, flow {:.1} s, pretrain {:.1} s ({:.3} s/epoch), B-KDE {:.1} s ({:.3} s/epoch), KDE {:.2} s, EDMD {:.1} s, total {:.1} s",
+        "time: sample {:.1} s, flow {:.1} s, pretrain {:.1} s ({:.3} s/epoch), B-KDE {:.1} s ({:.3} s/epoch), variable projection {:.1} s, KDE {:.2} s, EDMD {:.1} s, total {:.1} s",
         t.sample_s,
         t.flow_s,
         t.pretrain_s,
         t.pretrain_epoch_mean_s,
         t.bkde_s,
         t.bkde_epoch_mean_s,
+        t.varpro_s,
         t.kde_s,
         t.edmd_s,
         seconds

@@ -24,7 +24,9 @@ use crate::data::{random_region_states, training_pairs, Pairs};
 use crate::error::{Error, Result};
 use crate::eval::{mae, predict, ErrorStats, Rollout};
 use crate::integrate::Integrator;
-use crate::kde::{solve, Factor, KdeOptions, Koopman};
+use crate::kde::{
+    solve, stabilize, Factor, KdeOptions, Koopman, Stabilize, StabilizeOptions, Stabilized,
+};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
 use crate::progress::Progress;
 use crate::sampling::{sample, SampleRequest};
@@ -36,7 +38,7 @@ use crate::trajectory::Trajectories;
 pub const DEFAULT_VALIDATION_SEED: u64 = 2024;
 
 /// Steps at which summaries report errors (those a validation set has), with its last.
-pub const SUMMARY_STEPS: [usize; 4] = [1, 10, 50, 100];
+pub const SUMMARY_STEPS: [usize; 5] = [1, 10, 50, 100, 1000];
 
 /// [`SUMMARY_STEPS`] below `n_states`, and the last step if it is not among them.
 pub fn summary_steps(n_states: usize) -> Vec<usize> {
@@ -155,6 +157,8 @@ pub struct Timings {
     pub pretrain_epoch_mean_s: f64,
     pub bkde_s: f64,
     pub bkde_epoch_mean_s: f64,
+    /// Variable-projection B-KDE, whole (its exact solves included).
+    pub varpro_s: f64,
     /// The swap and the recomputes of `A_KDE`, whole (lifting, reduction, solve, errors).
     pub kde_s: f64,
     /// The EDMD-RBF baseline of `bkde run`, whole.
@@ -355,6 +359,27 @@ pub struct Method {
     pub mae: Vec<(Rollout, ErrorStats)>,
     /// Re-encoded predictions of the validation trajectories (for figures).
     pub prediction: Trajectories,
+    /// The same method with `A` made stable ([`evaluate_stable`]), when asked for.
+    pub stable: Option<StableMethod>,
+}
+
+/// A method's stabilised `A` ([`crate::kde::stable`]), evaluated like the method.
+#[derive(Debug, Clone)]
+pub struct StableMethod {
+    pub report: Stabilized,
+    /// MAE statistics per rollout, in [`Rollout::ALL`] order.
+    pub mae: Vec<(Rollout, ErrorStats)>,
+}
+
+impl StableMethod {
+    /// The statistics of one rollout.
+    pub fn stats(&self, rollout: Rollout) -> &ErrorStats {
+        let i = Rollout::ALL
+            .iter()
+            .position(|&r| r == rollout)
+            .unwrap_or_default();
+        &self.mae[i].1
+    }
 }
 
 impl Method {
@@ -392,5 +417,29 @@ pub fn evaluate(
         train_state_mse,
         mae,
         prediction,
+        stable: None,
     })
+}
+
+/// Stage 5b: `method`'s `A` made stable with `opts` (its least-squares problem is
+/// `factor`), evaluated on the same truth; nothing when `opts` asks for none.
+pub fn evaluate_stable(
+    method: &mut Method,
+    obs: &dyn Observables,
+    factor: &Factor,
+    opts: StabilizeOptions,
+    truth: &Trajectories,
+) -> Result<()> {
+    if opts.method == Stabilize::None {
+        return Ok(());
+    }
+    let report = stabilize(&method.a, factor, opts)?;
+    let x0 = truth.initial_states();
+    let steps = truth.n_states() - 1;
+    let mae = Rollout::ALL
+        .iter()
+        .map(|&r| Ok((r, mae(&predict(&report.a, obs, &x0, steps, r)?, truth)?)))
+        .collect::<Result<Vec<_>>>()?;
+    method.stable = Some(StableMethod { report, mae });
+    Ok(())
 }

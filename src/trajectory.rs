@@ -61,6 +61,20 @@ impl Trajectories {
             .flat_map(|k| self.state(k, 0).iter().copied())
             .collect()
     }
+    /// The first `n_states` states of every trajectory (all of them if there are fewer).
+    pub fn head(&self, n_states: usize) -> Trajectories {
+        let keep = n_states.min(self.n_states);
+        let data = (0..self.n_traj)
+            .flat_map(|k| self.trajectory(k)[..keep * self.dim].iter().copied())
+            .collect();
+        Trajectories {
+            n_traj: self.n_traj,
+            n_states: keep,
+            dim: self.dim,
+            data,
+        }
+    }
+
     /// Consecutive pairs `(x_t, x_{t+1})` of every trajectory, as two row-major buffers.
     pub fn pairs(&self) -> (Vec<f64>, Vec<f64>) {
         let per = self.n_states.saturating_sub(1) * self.dim;

@@ -32,6 +32,8 @@ fn tiny(sets: &[&str]) -> RunConfig {
         "edmd.rbf=30",
         "validation.count=12",
         "validation.steps=40",
+        "validation.horizon=40",
+        "varpro.steps=0",
     ];
     all.extend_from_slice(sets);
     let sets: Vec<String> = all.iter().map(|s| s.to_string()).collect();
@@ -111,29 +113,70 @@ fn the_kde_swap_lowers_the_state_mse_by_a_large_factor_on_pendulum_quick() {
         "KDE is the least-squares A of Eq. 15"
     );
     assert_eq!(run.n_samples, 12_890);
-    assert_eq!(run.history.len(), cfg.pretrain.epochs + cfg.bkde.epochs);
+    let varpro = run
+        .varpro
+        .as_ref()
+        .expect("the quick preset bootstraps by variable projection");
+    assert_eq!(run.history.len(), cfg.pretrain.epochs + varpro.steps);
     // KDE beats pretraining on validation too, re-encoded, at step 10.
     let mae10 = |kind| {
         let m = run.method(kind).unwrap();
         m.stats(Rollout::Reencode).mean[10].iter().sum::<f64>()
     };
     assert!(mae10(MethodKind::Kde) < mae10(MethodKind::Pretrain) / 5.0);
-    // The quick preset's B-KDE schedule (full-batch steps on the state rows, A_KDE
-    // recomputed after each) improves on the one-shot KDE: we see x7.9 on the training
-    // state MSE and x2.2 on the validation MAE at step 101 (README); we require x2 and any.
+    // Variable-projection B-KDE (30 full-batch L-BFGS steps with the exact solve inside)
+    // improves on the one-shot KDE of the same pretrained encoder: we see x98 on the
+    // training state MSE and x13-15 on the validation MAE at step 101 (README); we
+    // require x20 and x4 on each variable.
     let (kde, bkde) = (
         run.method(MethodKind::Kde).unwrap(),
         run.method(MethodKind::Bkde).unwrap(),
     );
     assert!(
-        bkde.train_state_mse < kde.train_state_mse / 2.0,
+        bkde.train_state_mse < kde.train_state_mse / 20.0,
         "B-KDE {:.3e} vs KDE {:.3e}",
         bkde.train_state_mse,
         kde.train_state_mse
     );
-    let mae101 =
-        |m: &bkde::pipeline::Method| m.stats(Rollout::Reencode).mean[101].iter().sum::<f64>();
-    assert!(mae101(bkde) < mae101(kde));
+    let at101 = |m: &bkde::pipeline::Method| m.stats(Rollout::Reencode).mean[101].clone();
+    for (b, k) in at101(bkde).iter().zip(at101(kde)) {
+        assert!(
+            *b < k / 4.0,
+            "MAE at step 101: B-KDE {b:.3e} vs KDE {k:.3e}"
+        );
+    }
+    // The kept pair is the step of lowest validation error (the early stopping's
+    // choice), and its epoch is that step's.
+    let steps: Vec<&bkde::encoder::train::EpochRecord> = run
+        .history
+        .iter()
+        .filter(|h| h.phase == bkde::encoder::train::Phase::Varpro)
+        .collect();
+    let best = steps
+        .iter()
+        .min_by(|a, b| a.val_state_mse.total_cmp(&b.val_state_mse))
+        .unwrap();
+    assert!(best.val_state_mse < varpro.start_validation);
+    assert_eq!(run.bkde_epoch, Some(best.epoch));
+    assert_eq!(best.epoch, cfg.pretrain.epochs + varpro.best_step);
+    assert!((best.val_state_mse - varpro.best_validation).abs() <= 1e-12 * best.val_state_mse);
+    // The evaluation runs to the 1,000-step horizon; the stable variants (Schur
+    // projection) have rho <= 1 for the learned observables.
+    assert_eq!(run.validation.n_states(), 1001);
+    for kind in [MethodKind::Kde, MethodKind::Bkde] {
+        let st = run
+            .method(kind)
+            .unwrap()
+            .stable
+            .as_ref()
+            .expect("stabilised");
+        assert!(
+            st.report.rho_after <= 1.0 + 1e-9,
+            "{kind:?}: {}",
+            st.report.rho_after
+        );
+        assert!(st.report.after.loss >= st.report.before.loss);
+    }
 }
 
 #[test]

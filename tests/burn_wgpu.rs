@@ -52,6 +52,8 @@ fn burn_trains_on_the_shared_wgpu_device_and_matches_the_host_copy() {
         "edmd.rbf=0",
         "validation.count=4",
         "validation.steps=5",
+        "validation.horizon=5",
+        "varpro.steps=2",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -60,7 +62,10 @@ fn burn_trains_on_the_shared_wgpu_device_and_matches_the_host_copy() {
     let compute = Gpu::new(ctx.clone());
     let run = bkde::encoder::run(&cfg, &compute, &train, None, &Silent).unwrap();
     assert!(run.failure.is_none(), "{:?}", run.failure);
-    assert_eq!(run.history.len(), 3);
+    // Two pretraining epochs, one B-KDE epoch, and the variable-projection steps (on the
+    // host in f64 whatever the device) that ran before any early stop.
+    let varpro = run.varpro.as_ref().expect("variable projection ran");
+    assert_eq!(run.history.len(), 3 + varpro.steps);
     assert!(run
         .history
         .iter()

@@ -690,7 +690,11 @@ fn bench_prints_and_writes_the_throughput_table() {
 }
 
 /// `bkde run` arguments for a run of a few seconds.
-const QUICK_RUN: [&str; 20] = [
+const QUICK_RUN: [&str; 24] = [
+    "--set",
+    "varpro.steps=3",
+    "--set",
+    "validation.horizon=30",
     "--set",
     "raw_samples=6000",
     "--set",
@@ -728,9 +732,25 @@ fn run_writes_the_documented_run_directory_and_predict_reads_it() {
 
     let m = read_json(&run.join("metrics.json"));
     assert_eq!(m["status"], "complete");
-    assert_eq!(m["history"].as_array().unwrap().len(), 6);
+    // 4 pretraining epochs, 2 B-KDE epochs, 3 variable-projection steps.
+    assert_eq!(m["history"].as_array().unwrap().len(), 9);
     assert_eq!(m["history"][0]["phase"], "pretrain");
     assert_eq!(m["history"][5]["phase"], "bkde");
+    assert_eq!(m["history"][8]["phase"], "varpro");
+    assert_eq!(m["varpro"]["optimizer"], "lbfgs");
+    assert_eq!(m["varpro"]["records"].as_array().unwrap().len(), 3);
+    // The quick preset's Schur projection: every fitted method has a stable variant.
+    for method in ["kde", "bkde", "edmd"] {
+        let st = &m["methods"][method]["stable"];
+        assert_eq!(st["method"], "schur", "{method}");
+        assert!(
+            st["rho_after"].as_f64().unwrap() <= 1.0 + 1e-3,
+            "{method}: {st}"
+        );
+        assert_eq!(st["mae"]["linear"]["mean"].as_array().unwrap().len(), 31);
+    }
+    assert_eq!(m["equilibrium"]["state"], serde_json::json!([0.0, 0.0]));
+    assert!(out.contains("equilib."), "{out}");
     let before = m["swap"]["state_mse_before"].as_f64().unwrap();
     let after = m["swap"]["state_mse_after"].as_f64().unwrap();
     assert!(after < before, "{before} -> {after}");
@@ -760,8 +780,12 @@ fn run_writes_the_documented_run_directory_and_predict_reads_it() {
         "A_pretrain.npy",
         "A_edmd.npy",
         "mae_kde_linear.csv",
+        "A_kde_stable.npy",
+        "mae_bkde_stable_linear.csv",
+        "mae_equilibrium.csv",
         "validation_initial_states.csv",
         "figures/fig6_mae.png",
+        "figures/fig7_linear_rollouts.png",
     ] {
         assert!(run.join(f).is_file(), "{f} missing");
     }
@@ -787,6 +811,60 @@ fn run_writes_the_documented_run_directory_and_predict_reads_it() {
     assert_eq!(text, std::fs::read_to_string(&pred2).unwrap());
     assert_eq!(text.lines().next(), Some("traj,step,theta,theta_dot"));
     assert_eq!(text.lines().count(), 1 + 8 * 31);
+
+    // --init-model: B-KDE again from the saved encoder, no pretraining. Its swap solves
+    // the same least-squares problem on the same encoder: the kept model's A_KDE.
+    let again = dir.path().join("again");
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&[
+        "--set",
+        "pretrain.epochs=0",
+        "--set",
+        "bkde.epochs=0",
+        "--set",
+        "rekde.at=[]",
+        "--init-model",
+        p(&run),
+        "--output-dir",
+        p(&again),
+    ]);
+    let o = bkde(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m2 = read_json(&again.join("metrics.json"));
+    let kept = m["methods"]["bkde"]["train_state_mse"].as_f64().unwrap();
+    let swap = m2["swap"]["state_mse_after"].as_f64().unwrap();
+    assert!((swap - kept).abs() <= 1e-6 * kept, "{swap:e} vs {kept:e}");
+    assert_eq!(m2["history"].as_array().unwrap().len(), 3);
+    // A fresh network needs pretraining; a starting model must fit the configuration.
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&["--set", "pretrain.epochs=0"]);
+    let bad = dir.path().join("bad");
+    args.extend_from_slice(&["--output-dir", p(&bad)]);
+    fails(&args, "pretrain.epochs", &bad);
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&[
+        "--set",
+        "hidden=[8, 8]",
+        "--init-model",
+        p(&run),
+        "--output-dir",
+        p(&bad),
+    ]);
+    fails(&args, "the starting model is 2 -> [24, 24]", &bad);
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&[
+        "--set",
+        "system=\"cable3\"",
+        "--init-model",
+        p(&run),
+        "--output-dir",
+        p(&bad),
+    ]);
+    fails(&args, "is a pendulum model", &bad);
 }
 
 #[test]

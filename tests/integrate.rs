@@ -195,6 +195,50 @@ fn trajectories_repeat_the_flow_map() {
     }
 }
 
+/// The equilibria are rest states: the vector field vanishes there (to rounding of the
+/// cable forces, ~k · 1e-16), and a trajectory started near one settles onto it
+/// (damped, 5,000 steps = 100 s for cable3: the slowest mode decays as e^{-b t / 2} ≈ 3e-7).
+#[test]
+fn equilibria_are_rest_states_that_trajectories_settle_on() {
+    let systems: Vec<Box<dyn System>> = vec![
+        Box::new(Pendulum::new(PendulumParams::default()).unwrap()),
+        Box::new(Cable3::new(Cable3Params::default()).unwrap()),
+    ];
+    for sys in systems {
+        let eq = sys
+            .equilibrium()
+            .expect("both systems know their rest state");
+        let d = sys.dim();
+        let mut scratch = vec![0.0; sys.n_switches()];
+        let mut dx = vec![0.0; d];
+        sys.rhs(&eq, sys.mode(&eq, &mut scratch), &mut dx);
+        assert!(
+            dx.iter().all(|v| v.abs() < 1e-11),
+            "{}: f(x_eq) = {dx:?}",
+            sys.name()
+        );
+        let integ = Integrator::for_system(sys.as_ref());
+        let mut x: Vec<f64> = eq
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + if i < d / 2 { 0.01 } else { 0.0 })
+            .collect();
+        for _ in 0..5000 {
+            x = integ.flow_map(sys.as_ref(), &x).unwrap();
+        }
+        assert!(
+            max_abs_diff(&x, &eq) < 1e-5,
+            "{}: {x:?} vs {eq:?}",
+            sys.name()
+        );
+    }
+    let eq = Cable3::new(Cable3Params::default())
+        .unwrap()
+        .equilibrium()
+        .unwrap();
+    assert!((eq[2] + 0.8682).abs() < 1e-4, "{}", eq[2]);
+}
+
 #[test]
 fn bad_integrator_inputs_are_errors() {
     assert!(Integrator::new(0).is_err());

@@ -7,8 +7,9 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::varpro::{Objective, Optimizer, Settings};
 use crate::error::{Error, Result};
-use crate::kde::{KdeOptions, Solver};
+use crate::kde::{KdeOptions, Solver, StabilizeOptions};
 use crate::sampling::SampleRequest;
 use crate::system::{SystemKind, SystemOptions};
 
@@ -97,8 +98,68 @@ pub struct ValidationConfig {
     /// `--val-states`).
     pub count: usize,
     pub seed: u64,
-    /// Steps per trajectory.
+    /// Steps per trajectory of the validation pairs (the per-epoch validation errors and
+    /// B-KDE's early stopping).
     pub steps: usize,
+    /// Steps of the evaluation rollouts, when longer than `steps` (the pendulum presets:
+    /// 1,000, so that a model that diverges slowly shows it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub horizon: Option<usize>,
+}
+
+impl ValidationConfig {
+    /// Steps of the evaluation rollouts.
+    pub fn horizon(&self) -> usize {
+        self.horizon.unwrap_or(self.steps).max(self.steps)
+    }
+}
+
+/// Variable-projection B-KDE ([`super::varpro`]): after the B-KDE epochs (if any), full-batch
+/// steps on `J(g) = min_A L(A, g)` with the exact solve inside every evaluation, keeping
+/// the step of lowest validation error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VarproConfig {
+    /// Most steps (0: off).
+    pub steps: usize,
+    pub optimizer: Optimizer,
+    pub objective: Objective,
+    /// Adam's step size; for L-BFGS the largest change of any parameter in one step.
+    pub lr: f64,
+    /// L-BFGS memory.
+    pub memory: usize,
+    /// Stop after this many steps without a relative validation improvement of
+    /// `tolerance` (0: run every step).
+    pub patience: usize,
+    pub tolerance: f64,
+}
+
+impl Default for VarproConfig {
+    fn default() -> Self {
+        Self {
+            steps: 0,
+            optimizer: Optimizer::Lbfgs,
+            objective: Objective::State,
+            lr: 1e-3,
+            memory: 10,
+            patience: 20,
+            tolerance: 1e-3,
+        }
+    }
+}
+
+impl VarproConfig {
+    /// The optimiser settings.
+    pub fn settings(&self) -> Settings {
+        Settings {
+            steps: self.steps,
+            optimizer: self.optimizer,
+            lr: self.lr,
+            memory: self.memory,
+            patience: self.patience,
+            tolerance: self.tolerance,
+        }
+    }
 }
 
 /// Stops that protect a run.
@@ -155,6 +216,12 @@ pub struct RunConfig {
     pub edmd: EdmdBaseline,
     pub validation: ValidationConfig,
     pub guards: Guards,
+    /// Variable-projection B-KDE after the B-KDE epochs (`steps = 0`: off).
+    #[serde(default)]
+    pub varpro: VarproConfig,
+    /// Stable variants of every fitted `A` (KDE, B-KDE, EDMD), evaluated beside them.
+    #[serde(default)]
+    pub stabilize: StabilizeOptions,
 }
 
 impl RunConfig {
@@ -205,10 +272,13 @@ impl RunConfig {
                 count: 259,
                 seed: crate::pipeline::DEFAULT_VALIDATION_SEED,
                 steps: 101,
+                horizon: Some(1000),
             },
             guards: Guards {
                 max_spectral_radius: 2.0,
             },
+            varpro: VarproConfig::default(),
+            stabilize: StabilizeOptions::default(),
         };
         Ok(match name {
             "pendulum" => pendulum(),
@@ -225,8 +295,16 @@ impl RunConfig {
                     loss: Loss::Eq15,
                     batch_size: None,
                 },
-                bkde: tuned_bkde(30),
+                bkde: no_epochs(),
                 rekde: tuned_rekde(),
+                varpro: VarproConfig {
+                    steps: 30,
+                    ..VarproConfig::default()
+                },
+                stabilize: StabilizeOptions {
+                    method: crate::kde::Stabilize::Schur,
+                    ..StabilizeOptions::default()
+                },
                 edmd: EdmdBaseline {
                     rbf: 100,
                     width_factor: crate::observables::DEFAULT_WIDTH_FACTOR,
@@ -239,8 +317,17 @@ impl RunConfig {
             },
             "pendulum-tuned" => RunConfig {
                 preset: name.into(),
-                bkde: tuned_bkde(200),
+                bkde: no_epochs(),
                 rekde: tuned_rekde(),
+                varpro: VarproConfig {
+                    steps: 300,
+                    patience: 40,
+                    ..VarproConfig::default()
+                },
+                stabilize: StabilizeOptions {
+                    method: crate::kde::Stabilize::Lstsq,
+                    ..StabilizeOptions::default()
+                },
                 ..pendulum()
             },
             "cable3" => RunConfig {
@@ -277,6 +364,7 @@ impl RunConfig {
                     count: 191,
                     seed: crate::pipeline::DEFAULT_VALIDATION_SEED,
                     steps: 200,
+                    horizon: None,
                 },
                 ..pendulum()
             },
@@ -370,13 +458,6 @@ impl RunConfig {
                 ));
             }
         }
-        if self.pretrain.epochs == 0 {
-            return Err(Error::invalid(
-                "pretrain.epochs",
-                0,
-                "at least 1 (KDE needs pretrained observables, paper §IV)",
-            ));
-        }
         if let Some(&e) = self
             .rekde
             .at
@@ -410,6 +491,24 @@ impl RunConfig {
         if self.validation.steps == 0 {
             return Err(Error::invalid("validation.steps", 0, "at least 1"));
         }
+        if let Some(0) = self.validation.horizon {
+            return Err(Error::invalid("validation.horizon", 0, "at least 1"));
+        }
+        let v = &self.varpro;
+        if !(v.lr.is_finite() && v.lr > 0.0) {
+            return Err(Error::invalid("varpro.lr", v.lr, "a finite number > 0"));
+        }
+        if v.memory == 0 {
+            return Err(Error::invalid("varpro.memory", 0, "at least 1"));
+        }
+        if !(v.tolerance.is_finite() && v.tolerance >= 0.0) {
+            return Err(Error::invalid(
+                "varpro.tolerance",
+                v.tolerance,
+                "a finite number >= 0",
+            ));
+        }
+        self.stabilize.validated()?;
         if !(self.guards.max_spectral_radius.is_finite() && self.guards.max_spectral_radius > 0.0) {
             return Err(Error::invalid(
                 "guards.max_spectral_radius",
@@ -457,13 +556,13 @@ impl RunConfig {
     }
 }
 
-/// The B-KDE schedule that improves on one-shot KDE (README, "B-KDE schedules"): full-batch
-/// Adam steps on the state rows with `A_KDE` recomputed after every step. By the envelope
-/// theorem each step is then a gradient step on `J(g) = min_A |[A z(x)]_x - F(x)|^2`, the
-/// one-step error of the best linear model on the current observables.
-fn tuned_bkde(epochs: usize) -> PhaseConfig {
+/// No B-KDE epochs of the paper's kind: the presets that bootstrap do it by variable
+/// projection ([`VarproConfig`]), which measured ×100–×1000 lower one-step errors than the
+/// full-batch Adam schedule with a recompute after every step that it replaces (README,
+/// "B-KDE by variable projection").
+fn no_epochs() -> PhaseConfig {
     PhaseConfig {
-        epochs,
+        epochs: 0,
         lr: 1e-4,
         lr_decay: 1.0,
         loss: Loss::State,
@@ -560,6 +659,20 @@ mod tests {
         assert!(err(&["pretrain.epoch=3"]).contains("unknown field"));
         assert!(err(&["dt=nan"]).contains("dt"));
         assert!(err(&["batch_size"]).contains("key=value"));
+        assert!(err(&["varpro.lr=0"]).contains("varpro.lr"));
+        assert!(err(&["varpro.memory=0"]).contains("varpro.memory"));
+        assert!(err(&["varpro.optimizer=sgd"]).contains("unknown variant"));
+        assert!(err(&["stabilize.rho_max=-1"]).contains("stabilize.rho_max"));
+        assert!(err(&["stabilize.method=clip"]).contains("unknown variant"));
+        assert!(err(&["validation.horizon=0"]).contains("validation.horizon"));
+        // A config.toml written before these keys existed parses with them off.
+        let mut table: toml::Table =
+            toml::from_str(&RunConfig::preset("pendulum").unwrap().to_toml().unwrap()).unwrap();
+        table.remove("varpro");
+        table.remove("stabilize");
+        let old: RunConfig = toml::Value::Table(table).try_into().unwrap();
+        assert_eq!(old.varpro, VarproConfig::default());
+        assert_eq!(old.stabilize.method, crate::kde::Stabilize::None);
         assert!(RunConfig::preset("pendulum-fast").is_err());
     }
 }

@@ -20,4 +20,4 @@ pub mod varpro;
 
 pub use config::RunConfig;
 pub use network::{HostEncoder, Network};
-pub use run::{burn_device, run, BkdeRun, TrainDevice};
+pub use run::{burn_device, run, run_from, BkdeRun, TrainDevice};

@@ -9,13 +9,14 @@ use burn::prelude::*;
 use super::config::{RunConfig, TrainerKind};
 use super::network::{HostEncoder, Network};
 use super::train::{one_step_errors, EpochRecord, KdeEvent, Phase, RcondPoint, Schedule, Trainer};
+use super::varpro::{StepRecord, StopReason};
 use crate::compute::Compute;
 use crate::error::{Error, Result};
-use crate::kde::Diagnostics;
-use crate::observables::RbfWidth;
+use crate::kde::{Diagnostics, Factor};
+use crate::observables::{Observables, RbfWidth};
 use crate::pipeline::{
-    self, evaluate, qmc_pairs, validation_truth, Method, MethodKind, RbfSpec, Setup, Timings,
-    Validation,
+    self, evaluate, evaluate_stable, qmc_pairs, validation_truth, Method, MethodKind, RbfSpec,
+    Setup, Timings, Validation,
 };
 use crate::progress::{Progress, Silent};
 use crate::trajectory::Trajectories;
@@ -46,7 +47,12 @@ pub struct BkdeRun {
     pub swap_singular_values: Vec<f64>,
     /// Global epoch of the (encoder, A) kept as B-KDE.
     pub bkde_epoch: Option<usize>,
+    /// Variable-projection B-KDE, when it ran.
+    pub varpro: Option<VarproReport>,
     pub methods: Vec<Method>,
+    /// The equilibrium predictor `x̂_t = x_eq` ([`crate::eval::equilibrium_mae`]), when
+    /// the system knows its rest state.
+    pub equilibrium: Option<(Vec<f64>, crate::eval::ErrorStats)>,
     /// How the EDMD baseline's `A` was solved.
     pub edmd: Option<Diagnostics>,
     pub validation: Trajectories,
@@ -90,6 +96,18 @@ impl BkdeRun {
         out
     }
 
+    /// Steps the summaries report: [`pipeline::summary_steps`] of the evaluation horizon
+    /// and the last step of the validation pairs (the pendulum's step 101).
+    pub fn summary_steps(&self) -> Vec<usize> {
+        let mut s = pipeline::summary_steps(self.validation.n_states());
+        let v = self.config.validation.steps;
+        if v < self.validation.n_states() && !s.contains(&v) {
+            s.push(v);
+            s.sort_unstable();
+        }
+        s
+    }
+
     /// The method the saved model is: B-KDE's pair, else KDE's, else pretraining's.
     pub fn saved_method(&self) -> MethodKind {
         [MethodKind::Bkde, MethodKind::Kde]
@@ -97,6 +115,24 @@ impl BkdeRun {
             .find(|&k| self.method(k).is_some())
             .unwrap_or(MethodKind::Pretrain)
     }
+}
+
+/// What variable-projection B-KDE did (`metrics.json` `varpro`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct VarproReport {
+    pub optimizer: super::varpro::Optimizer,
+    pub objective: super::varpro::Objective,
+    /// The objective `J` and its value on the validation pairs at the start (the pair
+    /// B-KDE started from) and at the kept step.
+    pub start_value: f64,
+    pub start_validation: f64,
+    pub best_step: usize,
+    pub best_validation: f64,
+    pub steps: usize,
+    pub stop: StopReason,
+    /// Every accepted step: `J`, its validation value, the largest parameter change, the
+    /// evaluations of `J` it took (line search), seconds.
+    pub records: Vec<StepRecord>,
 }
 
 /// The (encoder, `A_KDE`) pair kept as the run's model.
@@ -109,6 +145,8 @@ struct Kept {
     state_mse: f64,
     /// Global epoch after which it was computed.
     epoch: usize,
+    /// The least-squares problem `A_KDE` was solved from (the stable variants' objective).
+    factor: Factor,
 }
 
 /// Where a run trains: the burn device, its name for the reports, and whether it is a GPU.
@@ -178,7 +216,29 @@ pub fn run(
     val_states: Option<Vec<f64>>,
     progress: &dyn Progress,
 ) -> Result<BkdeRun> {
+    run_from(config, compute, train, val_states, None, progress)
+}
+
+/// [`run`] from the encoder (and `A`) of `init` instead of a fresh network: the
+/// `pretrain.epochs` epochs (0 allowed) continue from it, and the swap, B-KDE and the
+/// evaluation follow as always. `bkde run --init-model DIR` (a saved model's encoder:
+/// one pretraining serves several B-KDE studies).
+pub fn run_from(
+    config: &RunConfig,
+    compute: &dyn Compute,
+    train: &TrainDevice,
+    val_states: Option<Vec<f64>>,
+    init: Option<&HostEncoder>,
+    progress: &dyn Progress,
+) -> Result<BkdeRun> {
     config.validate()?;
+    if init.is_none() && config.pretrain.epochs == 0 {
+        return Err(Error::invalid(
+            "pretrain.epochs",
+            0,
+            "at least 1 (KDE needs pretrained observables, paper §IV), or a starting model (--init-model)",
+        ));
+    }
     let setup = Setup::new(config.system, config.system_options(), config.substeps)?;
     let d = setup.sys.dim();
     let mut timings = Timings::default();
@@ -201,7 +261,9 @@ pub fn run(
             seed: config.validation.seed,
         },
     };
-    let validation = validation_truth(&setup, &spec, config.validation.steps)?;
+    // Integrated to the evaluation horizon; training sees the first `steps` steps.
+    let validation = validation_truth(&setup, &spec, config.validation.horizon())?;
+    let validation_pairs = validation.head(config.validation.steps + 1);
     progress.finish();
     timings.validation_s = t.elapsed().as_secs_f64();
 
@@ -224,10 +286,21 @@ pub fn run(
         compute,
         &setup,
         &pairs,
-        &validation,
+        &validation_pairs,
         &train.device,
         native,
     )?;
+    if let Some(init) = init {
+        if init.state_dim() != d || init.hidden() != config.hidden {
+            return Err(Error::Config(format!(
+                "the starting model is {} -> {:?}, the configuration asks for {d} -> {:?}",
+                init.state_dim(),
+                init.hidden(),
+                config.hidden
+            )));
+        }
+        trainer.load(init)?;
+    }
     let train_device = if native {
         format!(
             "native f32 MLP trainer, faer ({} threads)",
@@ -276,6 +349,7 @@ pub fn run(
         let (solved, sweep) = trainer.swap(&pretrained, &mut timings)?;
         progress.finish();
         rcond_sweep = sweep;
+        let swap_factor = solved.factor;
         let k = solved.koopman;
         swap_singular_values = k.singular_values.clone();
         let ev = &solved.event;
@@ -305,8 +379,9 @@ pub fn run(
                 host,
                 state_mse: state_after,
                 epoch: pre_epochs,
+                factor: swap_factor.clone(),
             });
-            kde_a = Some(k.a);
+            kde_a = Some((k.a, swap_factor));
         }
     }
 
@@ -331,6 +406,7 @@ pub fn run(
                 let mut event = solved.event;
                 event.epoch = pre_epochs + epoch;
                 let k = solved.koopman;
+                let factor = solved.factor;
                 let state_after = event.state_mse_after;
                 rekdes.push(event);
                 if k.diagnostics.spectral_radius > config.guards.max_spectral_radius
@@ -352,6 +428,7 @@ pub fn run(
                         host,
                         state_mse: state_after,
                         epoch: pre_epochs + epoch,
+                        factor,
                     });
                 }
             }
@@ -365,6 +442,50 @@ pub fn run(
         progress.finish();
     }
     timings.bkde_s = t.elapsed().as_secs_f64();
+
+    // Variable-projection B-KDE from the kept pair.
+    let mut varpro = None;
+    if failure.is_none() && config.varpro.steps > 0 {
+        if let Some(start) = kept.as_ref() {
+            let out = trainer.varpro(&start.host, progress, &mut timings)?;
+            let base = trainer.history().len() - out.records.len();
+            let best = out.best;
+            let radius = best.koopman.diagnostics.spectral_radius;
+            log::info!(
+                "variable-projection B-KDE: kept step {} of {} ({:?}), validation {:.3e} -> {:.3e}, spectral radius {radius:.6}",
+                out.best_step,
+                out.records.len(),
+                out.stop,
+                out.start_validation,
+                out.best_validation
+            );
+            if radius > config.guards.max_spectral_radius {
+                failure = Some(format!(
+                    "A* of the kept variable-projection step {} is diverging (spectral radius {radius:.4} > guards.max_spectral_radius); kept the last good model",
+                    out.best_step
+                ));
+            } else if out.best_step > 0 {
+                kept = Some(Kept {
+                    network: trainer.network().clone(),
+                    state_mse: best.koopman.diagnostics.train.state_mse,
+                    epoch: base + out.best_step,
+                    host: best.host,
+                    factor: best.factor,
+                });
+            }
+            varpro = Some(VarproReport {
+                optimizer: config.varpro.optimizer,
+                objective: config.varpro.objective,
+                start_value: out.start_value,
+                start_validation: out.start_validation,
+                best_step: out.best_step,
+                best_validation: out.best_validation,
+                steps: out.records.len(),
+                stop: out.stop,
+                records: out.records,
+            });
+        }
+    }
 
     // Evaluation of every method on the same validation trajectories.
     let t = Instant::now();
@@ -382,24 +503,32 @@ pub fn run(
         pretrain_mse,
         &validation,
     )?];
-    if let (Some(a), Some(s)) = (&kde_a, &swap) {
-        methods.push(evaluate(
+    let stable = config.stabilize;
+    if let (Some((a, factor)), Some(s)) = (&kde_a, &swap) {
+        let mut m = evaluate(
             MethodKind::Kde,
             &pretrained,
             a,
             s.state_mse_after,
             &validation,
-        )?);
+        )?;
+        evaluate_stable(&mut m, &pretrained, factor, stable, &validation)?;
+        methods.push(m);
     }
     let bkde_epoch = kept.as_ref().map(|k| k.epoch);
-    if let Some(k) = kept.as_ref().filter(|_| !rekdes.is_empty()) {
-        methods.push(evaluate(
+    if let Some(k) = kept
+        .as_ref()
+        .filter(|_| !rekdes.is_empty() || varpro.is_some())
+    {
+        let mut m = evaluate(
             MethodKind::Bkde,
             &k.host,
             &k.host.a,
             k.state_mse,
             &validation,
-        )?);
+        )?;
+        evaluate_stable(&mut m, &k.host, &k.factor, stable, &validation)?;
+        methods.push(m);
     }
     progress.finish();
     timings.evaluate_s = t.elapsed().as_secs_f64();
@@ -425,18 +554,27 @@ pub fn run(
             &mut timings,
         )?;
         let k = fit.koopman;
-        methods.push(evaluate(
+        let mut m = evaluate(
             MethodKind::Edmd,
             &rbf,
             &k.a,
             k.diagnostics.train.state_mse,
             &validation,
-        )?);
+        )?;
+        evaluate_stable(&mut m, &rbf, &fit.factor, stable, &validation)?;
+        methods.push(m);
         edmd = Some(k.diagnostics);
         progress.finish();
         timings.edmd_s = t.elapsed().as_secs_f64();
     }
 
+    let equilibrium = match setup.sys.equilibrium() {
+        Some(x_eq) => {
+            let stats = crate::eval::equilibrium_mae(&x_eq, &validation)?;
+            Some((x_eq, stats))
+        }
+        None => None,
+    };
     let last_network = trainer.network().clone();
     let history = trainer.into_history();
     timings.pretrain_epoch_mean_s = mean_seconds(&history, Phase::Pretrain);
@@ -461,7 +599,9 @@ pub fn run(
         rcond_sweep,
         swap_singular_values,
         bkde_epoch,
+        varpro,
         methods,
+        equilibrium,
         edmd,
         validation,
         timings,

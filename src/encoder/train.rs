@@ -19,12 +19,13 @@ use serde::Serialize;
 use super::config::{Loss, PhaseConfig, RekdeConfig, RunConfig};
 use super::native::NativeTrainer;
 use super::network::{HostEncoder, Network};
+use super::varpro::{optimize, EncoderPoint, EncoderProblem, StepRecord, StopReason};
 use crate::compute::Compute;
 use crate::error::{Error, Result};
 use crate::kde::{Decomposition, Diagnostics, Factor, Koopman, Solver};
 use crate::observables::Observables;
 use crate::pipeline::{self, QmcPairs, Setup, Timings};
-use crate::progress::Silent;
+use crate::progress::{Progress, Silent};
 use crate::trajectory::Trajectories;
 
 /// Adam's epsilon: PyTorch's default (burn's is 1e-5), as in the reference runs.
@@ -36,6 +37,8 @@ pub const ADAM_EPSILON: f32 = 1e-8;
 pub enum Phase {
     Pretrain,
     Bkde,
+    /// A variable-projection B-KDE step ([`super::varpro`]).
+    Varpro,
 }
 
 impl Phase {
@@ -44,6 +47,7 @@ impl Phase {
         match self {
             Self::Pretrain => "pretrain",
             Self::Bkde => "bkde",
+            Self::Varpro => "varpro",
         }
     }
 }
@@ -278,7 +282,7 @@ impl<'a> Trainer<'a> {
     fn epoch(&mut self, phase: Phase, e: usize) -> Result<Option<EpochRecord>> {
         let p = match phase {
             Phase::Pretrain => &self.config.pretrain,
-            Phase::Bkde => &self.config.bkde,
+            Phase::Bkde | Phase::Varpro => &self.config.bkde,
         };
         let t = Instant::now();
         self.order.shuffle(&mut self.rng);
@@ -428,6 +432,17 @@ impl<'a> Trainer<'a> {
         Ok(())
     }
 
+    /// Replaces the network's weights (encoder and `A`, rounded to f32) by `host`'s, to
+    /// train on from there.
+    pub fn load(&mut self, host: &HostEncoder) -> Result<()> {
+        self.net = self.net.with_params_f32(&host.params_f32()?, false)?;
+        self.koopman_frozen = false;
+        if let Some((native, _, _)) = &mut self.native {
+            native.load(self.net.params_f32()?, true)?;
+        }
+        Ok(())
+    }
+
     /// Starts the B-KDE phase: a fresh optimiser for the encoder alone.
     pub fn begin_bkde(&mut self) {
         self.optim = adam().init();
@@ -454,6 +469,107 @@ impl<'a> Trainer<'a> {
     pub fn record(&mut self, mut rec: EpochRecord, rekde: bool) -> Result<&EpochRecord> {
         rec.rekde = rekde;
         self.push_record(rec)
+    }
+}
+
+/// What variable-projection B-KDE did ([`Trainer::varpro`]).
+pub struct VarproOutcome {
+    /// The kept point: the encoder with its exact `A*`, and the factor.
+    pub best: EncoderPoint,
+    /// Its step (0: the starting pair).
+    pub best_step: usize,
+    pub best_validation: f64,
+    /// The objective and its validation value at the start.
+    pub start_value: f64,
+    pub start_validation: f64,
+    pub records: Vec<StepRecord>,
+    pub stop: StopReason,
+}
+
+impl Trainer<'_> {
+    /// Variable-projection B-KDE from the encoder `start` (`config.varpro`): each step
+    /// recomputes the exact `A*` of the training pairs; every accepted step is recorded in
+    /// the history (phase `varpro`, with `A*`'s exact training errors and its validation
+    /// errors). The network ends as the kept point's encoder with `A*` frozen.
+    pub fn varpro(
+        &mut self,
+        start: &HostEncoder,
+        progress: &dyn Progress,
+        timings: &mut Timings,
+    ) -> Result<VarproOutcome> {
+        let t0 = Instant::now();
+        let v = &self.config.varpro;
+        let settings = v.settings();
+        let problem = EncoderProblem {
+            template: start,
+            x: &self.pairs.pairs.x,
+            fx: &self.pairs.pairs.fx,
+            val_x: &self.val.0,
+            val_fx: &self.val.1,
+            objective: v.objective,
+            options: self.config.kde_options(),
+            round_f32: true,
+        };
+        // The start's parameters are f32 values already (the trained network's).
+        let theta = start.params();
+        let first = super::varpro::Problem::eval(&problem, &theta)?;
+        let start_value = first.value;
+        let start_validation = super::varpro::Problem::validate(&problem, &first.point)?;
+        let base = self.history.len();
+        let val = &self.val;
+        let mut records: Vec<EpochRecord> = Vec::new();
+        let mut failed: Option<Error> = None;
+        progress.begin("B-KDE (variable projection)", Some(settings.steps as u64));
+        let out = optimize(&problem, theta, first, &settings, &mut |rec, point| {
+            let (val_loss, val_state_mse) =
+                match one_step_errors(&point.host, &point.koopman.a, &val.0, &val.1) {
+                    Ok(e) => e,
+                    Err(e) => {
+                        failed.get_or_insert(e);
+                        (f64::NAN, f64::NAN)
+                    }
+                };
+            let train = point.koopman.diagnostics.train;
+            records.push(EpochRecord {
+                epoch: base + rec.step,
+                phase: Phase::Varpro,
+                lr: settings.lr,
+                loss: train.loss,
+                train_state_mse: train.state_mse,
+                val_loss,
+                val_state_mse,
+                seconds: rec.seconds,
+                rekde: true,
+            });
+            progress.advance(rec.step as u64);
+            progress.message(&format!(
+                "J {:.3e}, validation {:.3e}, state MSE {:.3e}",
+                rec.value, rec.validation, train.state_mse
+            ));
+        })?;
+        progress.finish();
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        self.history.extend(records);
+        // The kept encoder with its A*, frozen, in every copy of the network.
+        self.net = self
+            .net
+            .with_params_f32(&out.best.host.params_f32()?, true)?;
+        self.koopman_frozen = true;
+        if let Some((native, _, _)) = &mut self.native {
+            native.load(self.net.params_f32()?, false)?;
+        }
+        timings.varpro_s += t0.elapsed().as_secs_f64();
+        Ok(VarproOutcome {
+            best: out.best,
+            best_step: out.best_step,
+            best_validation: out.best_validation,
+            start_value,
+            start_validation,
+            records: out.records,
+            stop: out.stop,
+        })
     }
 }
 

@@ -510,28 +510,38 @@ impl Problem for EncoderProblem<'_> {
                 let xs = &self.x[s * d..e * d];
                 let fxs = &self.fx[s * d..e * d];
                 let mut zb = vec![0.0; k * m];
-                let mut zfb = vec![0.0; k * m];
                 host.lift(xs, &mut zb);
-                host.lift(fxs, &mut zfb);
                 let zb = DMatrix::from_vec(m, k, zb);
-                let zfb = DMatrix::from_vec(m, k, zfb);
-                let mut we = a * &zb - &zfb;
-                for mut col in we.column_iter_mut() {
-                    col.component_mul_assign(&wdiag);
-                }
-                let dz = a.tr_mul(&we) * scale;
                 let mut grad = vec![0.0; np];
-                host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
-                if self.objective == Objective::Lifted {
-                    let mut dzf = we * (-scale);
-                    for (j, &c) in var_coef.iter().enumerate().skip(d) {
-                        if c != 0.0 {
-                            for (v, &zv) in dzf.row_mut(j).iter_mut().zip(zfb.row(j).iter()) {
-                                *v -= scale * c * (zv - means[j]);
+                match self.objective {
+                    Objective::State => {
+                        // Only the state rows carry weight, and their targets are F(x).
+                        let ax = a.rows(0, d);
+                        let mut we = &ax * &zb - DMatrix::from_column_slice(d, k, fxs);
+                        we /= d as f64;
+                        let dz = ax.tr_mul(&we) * scale;
+                        host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
+                    }
+                    Objective::Lifted => {
+                        let mut zfb = vec![0.0; k * m];
+                        host.lift(fxs, &mut zfb);
+                        let zfb = DMatrix::from_vec(m, k, zfb);
+                        let mut we = a * &zb - &zfb;
+                        for mut col in we.column_iter_mut() {
+                            col.component_mul_assign(&wdiag);
+                        }
+                        let dz = a.tr_mul(&we) * scale;
+                        host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
+                        let mut dzf = we * (-scale);
+                        for (j, &c) in var_coef.iter().enumerate().skip(d) {
+                            if c != 0.0 {
+                                for (v, &zv) in dzf.row_mut(j).iter_mut().zip(zfb.row(j).iter()) {
+                                    *v -= scale * c * (zv - means[j]);
+                                }
                             }
                         }
+                        host.add_vjp(fxs, &dzf.rows(d, m - d).into_owned(), &mut grad)?;
                     }
-                    host.add_vjp(fxs, &dzf.rows(d, m - d).into_owned(), &mut grad)?;
                 }
                 Ok(grad)
             })

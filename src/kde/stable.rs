@@ -102,9 +102,20 @@ pub struct Stabilized {
 /// projection is repeated with a slightly smaller target.
 const RHO_SLACK: f64 = 1e-9;
 
+/// Margins below `ρ_max` tried in turn when the reconstruction of a projection lands
+/// outside the slack: each projects the previous result again at `ρ_max (1 − margin)`.
+const MARGINS: [f64; 8] = [0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3];
+
 /// The real-Schur projection of `a` onto `ρ ≤ rho_max` and the number of eigenvalues
 /// moved; `a` itself when it is stable already (to the slack [`RHO_SLACK`], so that a
 /// projected matrix projects to itself).
+///
+/// The eigenvalues of `U T' Uᵀ` are those of `T'` only up to `κ ε ‖A‖`, and for a Koopman
+/// matrix with large, cancelling coefficients (an RBF dictionary's `‖A‖` is ~1e5) the
+/// condition numbers `κ` of its eigenvalues are large enough that one projection can land
+/// at `ρ = 1.007`. The projection is then repeated on its own result with the targets of
+/// [`MARGINS`]; if none lands inside, the result of lowest `ρ` is returned and said
+/// (`log` warning), and [`Stabilized::rho_after`] reports it as it is.
 pub fn schur_project(a: &DMatrix<f64>, rho_max: f64) -> Result<(DMatrix<f64>, usize)> {
     ensure_finite(a.as_slice(), || "the Koopman matrix A".into())?;
     if spectral_radius(a)? <= rho_max * (1.0 + RHO_SLACK) {
@@ -112,18 +123,24 @@ pub fn schur_project(a: &DMatrix<f64>, rho_max: f64) -> Result<(DMatrix<f64>, us
     }
     let mut current = a.clone();
     let mut moved_first = None;
-    for attempt in 0..6 {
-        let target = rho_max * (1.0 - RHO_SLACK * (attempt as f64) * 0.5);
-        let (next, moved) = project_once(&current, target)?;
+    let mut best: Option<(f64, DMatrix<f64>)> = None;
+    for margin in MARGINS {
+        let (next, moved) = project_once(&current, rho_max * (1.0 - margin))?;
         moved_first.get_or_insert(moved);
-        current = next;
-        if spectral_radius(&current)? <= rho_max * (1.0 + RHO_SLACK) {
-            return Ok((current, moved_first.unwrap_or(0)));
+        let reached = spectral_radius(&next)?;
+        if reached <= rho_max * (1.0 + RHO_SLACK) {
+            return Ok((next, moved_first.unwrap_or(0)));
         }
+        if best.as_ref().is_none_or(|b| reached < b.0) {
+            best = Some((reached, next.clone()));
+        }
+        current = next;
     }
-    Err(Error::LinearAlgebra(format!(
-        "the Schur projection did not reach spectral radius {rho_max} (A's eigenvalues are too ill-conditioned)"
-    )))
+    let (reached, a) = best.expect("at least one margin");
+    log::warn!(
+        "the Schur projection reached spectral radius {reached:.6}, not {rho_max}: A's eigenvalues are too ill-conditioned for the projection to place them exactly"
+    );
+    Ok((a, moved_first.unwrap_or(0)))
 }
 
 fn project_once(a: &DMatrix<f64>, target: f64) -> Result<(DMatrix<f64>, usize)> {

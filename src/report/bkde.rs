@@ -8,15 +8,15 @@ use serde_json::{json, Value};
 use super::model::{self, ModelInfo, MODEL_FORMAT};
 use super::plots::{self, Curve};
 use super::{
-    diagnostics_json, mae_json, write_atomic, write_initial_states, write_json, write_mae_csvs,
-    write_matrix_npy, AtomicFile, Committed, OutputDir, RunStatus,
+    diagnostics_json, mae_json, stable_json, write_atomic, write_initial_states, write_json,
+    write_method_files, AtomicFile, Committed, OutputDir, RunStatus,
 };
 use crate::encoder::train::{EpochRecord, KdeEvent};
 use crate::encoder::BkdeRun;
 use crate::error::{Error, Result};
 use crate::eval::Rollout;
 use crate::observables::Observables;
-use crate::pipeline::{summary_steps, MethodKind};
+use crate::pipeline::MethodKind;
 
 fn event_json(e: &KdeEvent) -> Value {
     let mut doc = json!({
@@ -46,6 +46,7 @@ pub fn bkde_metrics(run: &BkdeRun) -> Value {
                     "train_state_mse": m.train_state_mse,
                     "dim": m.a.nrows(),
                     "mae": mae_json(&m.mae),
+                    "stable": stable_json(m),
                 }),
             )
         })
@@ -54,7 +55,8 @@ pub fn bkde_metrics(run: &BkdeRun) -> Value {
         .methods
         .iter()
         .map(|m| {
-            let steps: serde_json::Map<String, Value> = summary_steps(run.validation.n_states())
+            let steps: serde_json::Map<String, Value> = run
+                .summary_steps()
                 .into_iter()
                 .map(|s| (s.to_string(), json!(m.stats(Rollout::Reencode).mean[s])))
                 .collect();
@@ -82,10 +84,16 @@ pub fn bkde_metrics(run: &BkdeRun) -> Value {
         "swap_singular_values": run.swap_singular_values,
         "edmd_fit": run.edmd.as_ref().map(diagnostics_json),
         "bkde_epoch": run.bkde_epoch,
+        "varpro": run.varpro,
         "methods": methods,
+        "equilibrium": run.equilibrium.as_ref().map(|(x, s)| json!({
+            "state": x,
+            "mae": { "mean": s.mean, "std": s.std },
+        })),
         "mae_reencode_at_steps": summary,
         "n_validation": run.validation.n_traj(),
         "steps": run.validation.n_states() - 1,
+        "validation_pair_steps": run.config.validation.steps,
         "timings": run.timings,
     })
 }
@@ -207,6 +215,42 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
         &stats,
         &run.state_names,
         &ranges,
+    )?;
+    linear_rollout_figure(&figs.join("fig7_linear_rollouts.png"), run, &ranges)
+}
+
+/// `fig7_linear_rollouts.png`: MAE per step of the linear rollouts `A^t z(x_0)` of every
+/// fitted method, and of its stable variant (dashed) when the run made one.
+fn linear_rollout_figure(path: &Path, run: &BkdeRun, ranges: &[f64]) -> Result<()> {
+    let mut curves = Vec::new();
+    for m in run
+        .methods
+        .iter()
+        .filter(|m| m.kind != MethodKind::Pretrain)
+    {
+        let color = plots::method_color(m.kind);
+        curves.push(plots::MaeCurve {
+            label: m.kind.key().to_string(),
+            color,
+            dashed: false,
+            stats: m.stats(Rollout::Linear),
+        });
+        if let Some(st) = &m.stable {
+            curves.push(plots::MaeCurve {
+                label: format!("{} stabilised ({})", m.kind.key(), st.report.method.key()),
+                color,
+                dashed: true,
+                stats: st.stats(Rollout::Linear),
+            });
+        }
+    }
+    let cap = 10.0 * ranges.iter().copied().fold(0.0, f64::max).max(1e-300);
+    plots::mae_curves(
+        path,
+        "MAE per step of the linear rollout z_t = A^t z(x_0) (dashed: A made stable)",
+        &curves,
+        &run.state_names,
+        cap,
     )
 }
 
@@ -246,13 +290,10 @@ pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
     write_json(&out.file("metrics.json"), &bkde_metrics(run))?;
     write_history_csv(&out.file("history.csv"), &run.history)?;
     for m in &run.methods {
-        write_matrix_npy(&out.file(&format!("A_{}.npy", m.kind.key())), &m.a)?;
-        write_mae_csvs(
-            &out,
-            &format!("mae_{}", m.kind.key()),
-            &run.state_names,
-            &m.mae,
-        )?;
+        write_method_files(&out, &format!("_{}", m.kind.key()), &run.state_names, m)?;
+    }
+    if let Some((_, stats)) = &run.equilibrium {
+        super::write_mae_csv(&out.file("mae_equilibrium.csv"), &run.state_names, stats)?;
     }
     write_initial_states(&out, &run.state_names, &run.validation)?;
     let model_dir = out.file("model");

@@ -36,9 +36,7 @@ pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
 pub fn write_edmd(run: &crate::edmd::EdmdRun, out: OutputDir) -> Result<Committed> {
     write_json(&out.file("metrics.json"), &edmd_metrics(run))?;
     write_json(&out.file("config.json"), &run.config)?;
-    let a = &run.model.a;
-    write_matrix_npy(&out.file("A.npy"), a)?;
-    write_mae_csvs(&out, "mae", &run.state_names, &run.method.mae)?;
+    write_method_files(&out, "", &run.state_names, &run.method)?;
     write_initial_states(&out, &run.state_names, &run.validation)?;
     out.commit(RunStatus::Complete)
 }
@@ -112,6 +110,39 @@ pub(crate) fn mae_json(
         .into()
 }
 
+/// The JSON of a method's stable variant (`methods.<m>.stable`, `edmd`'s `stable`): the
+/// stabilisation's report (method, `rho_max`, `rho_before`, `rho_after`, `moved`, the
+/// one-step errors `before` and `after`, `iterations`) and `mae` as for the method.
+pub(crate) fn stable_json(m: &crate::pipeline::Method) -> serde_json::Value {
+    match &m.stable {
+        Some(st) => {
+            let mut doc = serde_json::to_value(&st.report).unwrap_or_default();
+            if let Some(map) = doc.as_object_mut() {
+                map.insert("mae".into(), mae_json(&st.mae));
+            }
+            doc
+        }
+        None => serde_json::Value::Null,
+    }
+}
+
+/// Writes a method's `A` and MAE files: `A<suffix>.npy`, `mae<suffix>_<rollout>.csv`, and
+/// the same with `_stable` for its stable variant.
+pub(crate) fn write_method_files(
+    out: &OutputDir,
+    suffix: &str,
+    names: &[String],
+    m: &crate::pipeline::Method,
+) -> Result<()> {
+    write_matrix_npy(&out.file(&format!("A{suffix}.npy")), &m.a)?;
+    write_mae_csvs(out, &format!("mae{suffix}"), names, &m.mae)?;
+    if let Some(st) = &m.stable {
+        write_matrix_npy(&out.file(&format!("A{suffix}_stable.npy")), &st.report.a)?;
+        write_mae_csvs(out, &format!("mae{suffix}_stable"), names, &st.mae)?;
+    }
+    Ok(())
+}
+
 /// The `metrics.json` document of an EDMD run (stable keys).
 pub fn edmd_metrics(run: &crate::edmd::EdmdRun) -> serde_json::Value {
     let diag = &run.model.diagnostics;
@@ -129,6 +160,7 @@ pub fn edmd_metrics(run: &crate::edmd::EdmdRun) -> serde_json::Value {
         "n_validation": run.validation.n_traj(),
         "steps": run.validation.n_states() - 1,
         "mae": mae_json(&run.method.mae),
+        "stable": stable_json(&run.method),
         "timings": run.timings,
     });
     if let (Some(doc), serde_json::Value::Object(d)) = (doc.as_object_mut(), diagnostics_json(diag))

@@ -476,3 +476,106 @@ pub fn mae_bands(
     root.present().map_err(plot_err(path))?;
     Ok(())
 }
+
+/// One line of [`mae_curves`]: a label, a colour, whether it is dashed, and its MAE.
+pub struct MaeCurve<'a> {
+    pub label: String,
+    pub color: RGBColor,
+    pub dashed: bool,
+    pub stats: &'a ErrorStats,
+}
+
+/// MAE per step on a log axis, one panel per state variable, one line per curve (the
+/// linear rollouts before and after stabilisation). Values beyond `cap` (a diverging
+/// rollout) are clipped to it, so one curve does not flatten the others.
+pub fn mae_curves(
+    path: &Path,
+    title: &str,
+    curves: &[MaeCurve],
+    names: &[String],
+    cap: f64,
+) -> Result<()> {
+    font();
+    let d = names.len();
+    let cols = d.min(3);
+    let rows = d.div_ceil(cols);
+    let root =
+        BitMapBackend::new(path, (480 * cols as u32, 340 * rows as u32 + 40)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err(path))?;
+    let (head, body) = root.split_vertically(40);
+    head.titled(title, ("sans-serif", 20))
+        .map_err(plot_err(path))?;
+    let areas = body.split_evenly((rows, cols));
+    for i in 0..d {
+        let values = || {
+            curves
+                .iter()
+                .flat_map(move |c| c.stats.mean.iter().map(move |m| m[i]))
+                .filter(|v| v.is_finite() && *v > 0.0)
+                .map(|v| v.min(cap))
+        };
+        let lo = values().fold(f64::INFINITY, f64::min);
+        let hi = values().fold(0.0, f64::max);
+        let (lo, hi) = if lo.is_finite() && hi > lo {
+            (lo / 2.0, hi * 2.0)
+        } else {
+            (1e-10, 1.0)
+        };
+        let steps = curves.iter().map(|c| c.stats.mean.len()).max().unwrap_or(1);
+        let mut chart = ChartBuilder::on(&areas[i])
+            .caption(&names[i], ("sans-serif", 16))
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(62)
+            .build_cartesian_2d(0.0..(steps - 1).max(1) as f64, (lo..hi).log_scale())
+            .map_err(plot_err(path))?;
+        chart
+            .configure_mesh()
+            .light_line_style(WHITE)
+            .x_desc("step")
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{v:.0e}"))
+            .draw()
+            .map_err(plot_err(path))?;
+        for c in curves {
+            let points: Vec<(f64, f64)> = c
+                .stats
+                .mean
+                .iter()
+                .enumerate()
+                .map(|(t, m)| (t as f64, m[i]))
+                .filter(|p| p.1 > 0.0 && !p.1.is_nan())
+                .map(|(t, v)| (t, v.min(cap)))
+                .collect();
+            let color = c.color;
+            let style = color.stroke_width(2);
+            let series = if c.dashed {
+                chart.draw_series(DashedLineSeries::new(points, 6, 4, style))
+            } else {
+                chart.draw_series(LineSeries::new(points, style))
+            }
+            .map_err(plot_err(path))?;
+            if i == 0 {
+                let dashed = c.dashed;
+                series.label(c.label.clone()).legend(move |(x, y)| {
+                    if dashed {
+                        PathElement::new(vec![(x, y), (x + 8, y)], color.stroke_width(2))
+                    } else {
+                        PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                    }
+                });
+            }
+        }
+        if i == 0 {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::LowerRight)
+                .draw()
+                .map_err(plot_err(path))?;
+        }
+    }
+    root.present().map_err(plot_err(path))?;
+    Ok(())
+}

@@ -88,6 +88,29 @@ impl System for Cable3 {
     fn name(&self) -> &'static str {
         "cable3"
     }
+    /// At rest below the centre of the pivots (by symmetry `x = y = 0`), where the three
+    /// taut cables carry the weight: the root of `dH/dz = g + 3 k (L − L0) z / L`, `L =
+    /// √(r² + z²)`, found by bisection to the f64 resolution (z ≈ −0.8682 m).
+    fn equilibrium(&self) -> Option<Vec<f64>> {
+        let slope = |z: f64| {
+            let l = (PIVOT_RADIUS * PIVOT_RADIUS + z * z).sqrt();
+            GRAVITY + 3.0 * STIFFNESS * (l - REST_LENGTH).max(0.0) * z / l
+        };
+        // slope(0) = g > 0; at the box's floor the cables pull up far more than g.
+        let (mut lo, mut hi) = (self.bounds[2].lo, 0.0);
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            if mid <= lo || mid >= hi {
+                break;
+            }
+            if slope(mid) < 0.0 {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        Some(vec![0.0, 0.0, 0.5 * (lo + hi), 0.0, 0.0, 0.0])
+    }
     fn state_names(&self) -> &'static [&'static str] {
         &["x", "y", "z", "vx", "vy", "vz"]
     }

@@ -77,6 +77,12 @@ pub trait System: Send + Sync + std::fmt::Debug {
     fn rhs(&self, x: &[f64], mode: Mode, dx: &mut [f64]);
     /// Model parameters, for reports.
     fn params(&self) -> serde_json::Value;
+    /// The rest state every trajectory of the damped system tends to (the equilibrium
+    /// predictor `x̂_t = x_eq` is the baseline a model must beat at long horizons);
+    /// `None` when the system does not know it.
+    fn equilibrium(&self) -> Option<Vec<f64>> {
+        None
+    }
 
     /// The system's WGSL piece for the GPU kernels (see `shaders/system.wgsl` for the
     /// interface) and the parameter values it reads; `None` keeps the system on the CPU.

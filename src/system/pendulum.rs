@@ -54,6 +54,10 @@ impl System for Pendulum {
     fn name(&self) -> &'static str {
         "pendulum"
     }
+    /// Hanging at rest.
+    fn equilibrium(&self) -> Option<Vec<f64>> {
+        Some(vec![0.0, 0.0])
+    }
     fn state_names(&self) -> &'static [&'static str] {
         &["theta", "theta_dot"]
     }
