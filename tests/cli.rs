@@ -500,6 +500,57 @@ fn edmd_fits_on_trajectory_data_too() {
     assert!(m["n_samples"].as_u64().unwrap() >= 2_500);
 }
 
+/// `--stabilize`: the stable variant is solved, evaluated and written beside the fit, and
+/// its report is in metrics.json and the summary; a bad `--rho-max` is refused up front.
+#[test]
+fn edmd_writes_a_stable_variant_when_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("s");
+    let args = |extra: &[&'static str], out: &Path| -> Vec<String> {
+        let mut a: Vec<String> = [
+            "edmd", "--system", "pendulum", "--raw", "4000", "--rbf", "30", "--n-val", "5",
+            "--steps", "20",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a.extend(["--output-dir".to_string(), p(out).to_string()]);
+        a
+    };
+    let a = args(&["--stabilize", "lstsq", "--rho-max", "0.999"], &run);
+    let o = bkde(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("stabilised (lstsq, rho_max 0.999)"),
+        "{}",
+        stdout(&o)
+    );
+    let m = read_json(&run.join("metrics.json"));
+    let st = &m["stable"];
+    assert_eq!(st["method"], "lstsq");
+    let (before, after) = (
+        st["rho_before"].as_f64().unwrap(),
+        st["rho_after"].as_f64().unwrap(),
+    );
+    assert!(
+        after <= 0.999 * (1.0 + 1e-3) && after <= before,
+        "{before} -> {after}"
+    );
+    assert!(st["after"]["loss"].as_f64().unwrap() >= st["before"]["loss"].as_f64().unwrap());
+    assert_eq!(st["mae"]["linear"]["mean"].as_array().unwrap().len(), 21);
+    for f in ["A_stable.npy", "mae_stable_linear.csv", "A.npy"] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+    let bad = dir.path().join("bad");
+    let a = args(&["--stabilize", "schur", "--rho-max", "0"], &bad);
+    fails(
+        &a.iter().map(String::as_str).collect::<Vec<_>>(),
+        "stabilize.rho_max",
+        &bad,
+    );
+}
+
 /// Whether wgpu sees any adapter (GPU CLI tests skip without one, fail in CI).
 fn have_gpu() -> bool {
     common::gpu().is_some()

@@ -241,6 +241,16 @@ pub fn run_from(
     }
     let setup = Setup::new(config.system, config.system_options(), config.substeps)?;
     let d = setup.sys.dim();
+    if let Some(init) = init {
+        if init.state_dim() != d || init.hidden() != config.hidden {
+            return Err(Error::Config(format!(
+                "the starting model is {} -> {:?}, the configuration asks for {d} -> {:?}",
+                init.state_dim(),
+                init.hidden(),
+                config.hidden
+            )));
+        }
+    }
     let mut timings = Timings::default();
 
     // Data: the QMC set and its flow map; the validation truth in f64 on the CPU.
@@ -291,14 +301,6 @@ pub fn run_from(
         native,
     )?;
     if let Some(init) = init {
-        if init.state_dim() != d || init.hidden() != config.hidden {
-            return Err(Error::Config(format!(
-                "the starting model is {} -> {:?}, the configuration asks for {d} -> {:?}",
-                init.state_dim(),
-                init.hidden(),
-                config.hidden
-            )));
-        }
         trainer.load(init)?;
     }
     let train_device = if native {
