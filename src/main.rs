@@ -706,6 +706,22 @@ fn solve_line(d: &Diagnostics) -> String {
     )
 }
 
+/// What a stabilisation did, for the summaries: `(method, rho_max): rho before -> after, ...`.
+fn stable_line(r: &bkde::kde::Stabilized) -> String {
+    format!(
+        "({}, rho_max {}): rho {:.6} -> {:.6}, {} eigenvalues moved, train state MSE {:.3e} -> {:.3e}, Eq. 15 loss {:.3e} -> {:.3e}",
+        r.method.key(),
+        r.rho_max,
+        r.rho_before,
+        r.rho_after,
+        r.moved,
+        r.before.state_mse,
+        r.after.state_mse,
+        r.before.loss,
+        r.after.loss
+    )
+}
+
 fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
     let d = &run.model.diagnostics;
     println!(
@@ -738,19 +754,7 @@ fn print_edmd_summary(run: &edmd::EdmdRun, seconds: f64) {
         .chain(stable)
         .collect();
     if let Some(st) = &run.method.stable {
-        let r = &st.report;
-        println!(
-            "stabilised ({}, rho_max {}): rho {:.6} -> {:.6}, {} eigenvalues moved, train state MSE {:.3e} -> {:.3e}, Eq. 15 loss {:.3e} -> {:.3e}",
-            r.method.key(),
-            r.rho_max,
-            r.rho_before,
-            r.rho_after,
-            r.moved,
-            r.before.state_mse,
-            r.after.state_mse,
-            r.before.loss,
-            r.after.loss
-        );
+        println!("stabilised {}", stable_line(&st.report));
     }
     for (name, rollout, stats) in rows {
         let rollout = &rollout;
@@ -915,20 +919,7 @@ fn print_run_summary(run: &bkde::encoder::BkdeRun, seconds: f64) {
     }
     for m in &run.methods {
         if let Some(st) = &m.stable {
-            let r = &st.report;
-            println!(
-                "stabilised {} ({}, rho_max {}): rho {:.6} -> {:.6}, {} eigenvalues moved, train state MSE {:.3e} -> {:.3e}, Eq. 15 loss {:.3e} -> {:.3e}",
-                m.kind.key(),
-                r.method.key(),
-                r.rho_max,
-                r.rho_before,
-                r.rho_after,
-                r.moved,
-                r.before.state_mse,
-                r.after.state_mse,
-                r.before.loss,
-                r.after.loss
-            );
+            println!("stabilised {} {}", m.kind.key(), stable_line(&st.report));
         }
     }
     let steps = run.summary_steps();

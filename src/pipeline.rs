@@ -371,25 +371,26 @@ pub struct StableMethod {
     pub mae: Vec<(Rollout, ErrorStats)>,
 }
 
+/// The statistics of `rollout` in a list in [`Rollout::ALL`] order.
+fn rollout_stats(mae: &[(Rollout, ErrorStats)], rollout: Rollout) -> &ErrorStats {
+    let i = mae
+        .iter()
+        .position(|(r, _)| *r == rollout)
+        .unwrap_or_default();
+    &mae[i].1
+}
+
 impl StableMethod {
     /// The statistics of one rollout.
     pub fn stats(&self, rollout: Rollout) -> &ErrorStats {
-        let i = Rollout::ALL
-            .iter()
-            .position(|&r| r == rollout)
-            .unwrap_or_default();
-        &self.mae[i].1
+        rollout_stats(&self.mae, rollout)
     }
 }
 
 impl Method {
     /// The statistics of one rollout.
     pub fn stats(&self, rollout: Rollout) -> &ErrorStats {
-        let i = Rollout::ALL
-            .iter()
-            .position(|&r| r == rollout)
-            .unwrap_or_default();
-        &self.mae[i].1
+        rollout_stats(&self.mae, rollout)
     }
 }
 

@@ -229,12 +229,13 @@ pub fn optimize<P: Problem>(
                     let (mh, vh) = (m1[i] / (1.0 - b1), m2[i] / (1.0 - b2));
                     next[i] -= settings.lr * mh / (vh.sqrt() + ADAM_EPSILON);
                 }
-                let e = problem.eval(&next)?;
-                if !e.value.is_finite() {
-                    stop = StopReason::NonFinite;
-                    break;
+                match finite(problem.eval(&next))? {
+                    Some(e) => (Some((next, e)), 1),
+                    None => {
+                        stop = StopReason::NonFinite;
+                        break;
+                    }
                 }
-                (Some((next, e)), 1)
             }
             Optimizer::Lbfgs => {
                 let mut dir = lbfgs_direction(&g, &pairs);
@@ -310,6 +311,17 @@ pub fn optimize<P: Problem>(
     })
 }
 
+/// An evaluation with a finite value, `None` for a non-finite one: a non-finite `J`, or
+/// a point whose lifted rows or `A*` are not finite (the trial step is then too long);
+/// other errors stay errors.
+fn finite<P>(e: Result<Evaluated<P>>) -> Result<Option<Evaluated<P>>> {
+    match e {
+        Ok(e) if e.value.is_finite() && e.gradient.iter().all(|g| g.is_finite()) => Ok(Some(e)),
+        Ok(_) | Err(Error::NonFinite { .. }) => Ok(None),
+        Err(e) => Err(e),
+    }
+}
+
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
@@ -374,9 +386,8 @@ fn line_search<P: Problem>(
     let mut all_nonfinite = true;
     for _ in 0..MAX_HALVINGS {
         let next: Vec<f64> = theta.iter().zip(dir).map(|(x, d)| x + t * d).collect();
-        let e = problem.eval(&next)?;
         evaluations += 1;
-        if e.value.is_finite() {
+        if let Some(e) = finite(problem.eval(&next))? {
             all_nonfinite = false;
             if e.value <= f + ARMIJO * t * slope {
                 return Ok((Some((next, e)), evaluations, false));
@@ -712,6 +723,51 @@ mod tests {
             out.best_validation
         );
         assert_eq!(out.stop, StopReason::Steps);
+    }
+
+    /// A trial point whose evaluation is not finite (here: an error, as a lift that
+    /// overflows gives) makes the line search step shorter instead of ending the run;
+    /// Adam, which cannot shorten its step, stops with `non-finite` and keeps its best.
+    #[test]
+    fn non_finite_trial_points_shorten_the_step() {
+        struct Cliff;
+        impl Problem for Cliff {
+            type Point = f64;
+            fn eval(&self, t: &[f64]) -> Result<Evaluated<f64>> {
+                if t.iter().any(|x| x.abs() > 2.0) {
+                    return Err(Error::NonFinite {
+                        context: "lifted states".into(),
+                    });
+                }
+                let v: f64 = t.iter().map(|x| (x - 1.5) * (x - 1.5)).sum();
+                Ok(Evaluated {
+                    value: v,
+                    gradient: t.iter().map(|x| 2.0 * (x - 1.5)).collect(),
+                    point: v,
+                })
+            }
+            fn validate(&self, p: &f64) -> Result<f64> {
+                Ok(*p)
+            }
+        }
+        let theta = vec![-1.0, 0.0];
+        let mut settings = Settings {
+            steps: 40,
+            optimizer: Optimizer::Lbfgs,
+            lr: 100.0,
+            memory: 5,
+            patience: 0,
+            tolerance: 0.0,
+        };
+        let start = Cliff.eval(&theta).unwrap();
+        let out = optimize(&Cliff, theta.clone(), start, &settings, &mut |_, _| {}).unwrap();
+        assert!(out.best_validation < 1e-12, "{}", out.best_validation);
+        settings.optimizer = Optimizer::Adam;
+        settings.lr = 3.0;
+        let start = Cliff.eval(&theta).unwrap();
+        let out = optimize(&Cliff, theta, start, &settings, &mut |_, _| {}).unwrap();
+        assert_eq!(out.stop, StopReason::NonFinite);
+        assert_eq!(out.best_step, 0);
     }
 
     #[test]
