@@ -324,8 +324,9 @@ struct EdmdArgs {
     /// Steps per validation trajectory (default: pendulum 101, cable3 200).
     #[arg(long, value_parser = parse_steps)]
     steps: Option<usize>,
-    /// Also evaluate A made stable (rho(A) <= --rho-max): schur (the real-Schur
-    /// projection) or lstsq (the least-squares fit under the constraint).
+    /// Also evaluate A made stable: schur (the real-Schur projection onto rho(A) <=
+    /// --rho-max), lstsq (the least-squares fit under that constraint) or norm (the
+    /// least-squares fit under ||A||_2 <= --rho-max, a contraction).
     #[arg(long, value_enum, default_value_t = Stabilize::None)]
     stabilize: Stabilize,
     /// Largest eigenvalue modulus of the stable A.
@@ -709,12 +710,22 @@ fn solve_line(d: &Diagnostics) -> String {
 /// What a stabilisation did, for the summaries: `(method, rho_max): rho before -> after, ...`.
 fn stable_line(r: &bkde::kde::Stabilized) -> String {
     format!(
-        "({}, rho_max {}): rho {:.6} -> {:.6}, {} eigenvalues moved, train state MSE {:.3e} -> {:.3e}, Eq. 15 loss {:.3e} -> {:.3e}",
+        "({}, rho_max {}): rho {:.6} -> {:.6}, {} {} {}, train state MSE {:.3e} -> {:.3e}, Eq. 15 loss {:.3e} -> {:.3e}",
         r.method.key(),
         r.rho_max,
         r.rho_before,
         r.rho_after,
         r.moved,
+        if r.method == Stabilize::Norm {
+            "singular values"
+        } else {
+            "eigenvalues"
+        },
+        if r.method == Stabilize::Norm {
+            "clipped"
+        } else {
+            "moved"
+        },
         r.before.state_mse,
         r.after.state_mse,
         r.before.loss,

@@ -13,6 +13,11 @@
 //!   constraint set is not convex, so the iterate of lowest error is kept, the projected
 //!   solve itself included). A projected-gradient equivalent of the stable least squares of
 //!   Mamakoukas, Abraham & Murphey (T-RO 2023, the paper's [18]).
+//! - [`Stabilize::Norm`]: the same least squares over `‖A‖₂ ≤ ρ_max`, a convex set (its
+//!   projection clips the singular values), so the projected gradient converges to the
+//!   constrained optimum. A contraction has no transient growth either (`‖A^t‖ ≤ ρ^t`),
+//!   which bounds what spectral stability does not: exact least-squares Koopman matrices
+//!   are strongly non-normal (README: `‖A^10‖₂ = 4e5` at `ρ = 1`).
 
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
@@ -32,6 +37,9 @@ pub enum Stabilize {
     Schur,
     /// Constrained least squares (projected gradient from the Schur projection).
     Lstsq,
+    /// Least squares under `‖A‖₂ ≤ rho_max` (a contraction: `|A^t z| ≤ rho_max^t |z|`,
+    /// so no transient growth either); convex, projected gradient onto the norm ball.
+    Norm,
 }
 
 impl Stabilize {
@@ -40,6 +48,7 @@ impl Stabilize {
             Self::None => "none",
             Self::Schur => "schur",
             Self::Lstsq => "lstsq",
+            Self::Norm => "norm",
         }
     }
 }
@@ -88,7 +97,8 @@ pub struct Stabilized {
     pub rho_max: f64,
     pub rho_before: f64,
     pub rho_after: f64,
-    /// Eigenvalues moved onto the circle `ρ_max` (counted with multiplicity).
+    /// Eigenvalues moved onto the circle `ρ_max` (counted with multiplicity); for
+    /// [`Stabilize::Norm`], the singular values clipped.
     pub moved: usize,
     /// One-step training errors (exact from the factor) of the fitted and the stable `A`.
     pub before: OneStep,
@@ -200,7 +210,18 @@ pub fn stabilize(a: &DMatrix<f64>, factor: &Factor, opts: StabilizeOptions) -> R
             if moved == 0 {
                 (s, 0, 0)
             } else {
-                let (best, its) = projected_gradient(factor, s, opts.rho_max, opts.iterations)?;
+                let project = |m: &DMatrix<f64>| Ok(schur_project(m, opts.rho_max)?.0);
+                let (best, its) = projected_gradient(factor, s, &project, opts.iterations)?;
+                (best, moved, its)
+            }
+        }
+        Stabilize::Norm => {
+            let (s, moved) = norm_project(a, opts.rho_max)?;
+            if moved == 0 {
+                (s, 0, 0)
+            } else {
+                let project = |m: &DMatrix<f64>| Ok(norm_project(m, opts.rho_max)?.0);
+                let (best, its) = projected_gradient(factor, s, &project, opts.iterations)?;
                 (best, moved, its)
             }
         }
@@ -219,13 +240,28 @@ pub fn stabilize(a: &DMatrix<f64>, factor: &Factor, opts: StabilizeOptions) -> R
     })
 }
 
+/// The nearest matrix (Frobenius and 2-norm) with `‖A‖₂ ≤ rho_max`: the singular values
+/// above it clipped to it; and how many were. `a` itself when it is within the ball.
+pub fn norm_project(a: &DMatrix<f64>, rho_max: f64) -> Result<(DMatrix<f64>, usize)> {
+    let svd = super::dense::svd(a, "A")?;
+    let moved = svd.s.iter().filter(|&&s| s > rho_max).count();
+    if moved == 0 {
+        return Ok((a.clone(), 0));
+    }
+    let mut us = svd.u.clone();
+    for (j, &sj) in svd.s.iter().enumerate() {
+        us.column_mut(j).scale_mut(sj.min(rho_max));
+    }
+    Ok((us * svd.v.transpose(), moved))
+}
+
 /// FISTA with adaptive restart on `E(A) = |T Aᵀ − C|²_F` (the factor's Eq. 15 up to
-/// constants), projected by [`schur_project`], from the feasible `start`; the feasible
-/// iterate of lowest `E` and the iterations run.
+/// constants), projected by `project`, from the feasible `start`; the feasible iterate of
+/// lowest `E` and the iterations run.
 fn projected_gradient(
     factor: &Factor,
     start: DMatrix<f64>,
-    rho_max: f64,
+    project: &dyn Fn(&DMatrix<f64>) -> Result<DMatrix<f64>>,
     iterations: usize,
 ) -> Result<(DMatrix<f64>, usize)> {
     let t = factor.t().into_owned();
@@ -253,14 +289,14 @@ fn projected_gradient(
         let next_m = 0.5 * (1.0 + (1.0 + 4.0 * momentum * momentum).sqrt());
         let y = &x + (&x - &x_prev) * ((momentum - 1.0) / next_m);
         let grad = (&y * &r - &ct_t) * 2.0;
-        let (candidate, _) = schur_project(&(y - grad * step), rho_max)?;
+        let candidate = project(&(y - grad * step))?;
         let fc = energy(&candidate);
         done += 1;
         if fc > fx {
             // Adaptive restart: drop the momentum, step from x itself.
             momentum = 1.0;
             let grad = (&x * &r - &ct_t) * 2.0;
-            let (plain, _) = schur_project(&(&x - grad * step), rho_max)?;
+            let plain = project(&(&x - grad * step))?;
             let fp = energy(&plain);
             x_prev = x.clone();
             if fp < fx {
@@ -379,6 +415,15 @@ mod tests {
         }
         assert!(lstsq.after.loss <= schur.after.loss);
         assert!(lstsq.iterations > 0);
+        // The norm ball: a contraction (so ρ ≤ ‖A‖₂ ≤ 1 as well), no worse than the plain
+        // clipping it starts from, and a costlier constraint than the spectral one.
+        let norm = stabilize(&fitted.a, &factor, opts(Stabilize::Norm)).unwrap();
+        let s_max = crate::kde::dense::svd(&norm.a, "A").unwrap().s[0];
+        assert!(s_max <= 1.0 + 1e-12, "{s_max}");
+        assert!(norm.rho_after <= 1.0 + 1e-12);
+        let clipped = norm_project(&fitted.a, 1.0).unwrap().0;
+        assert!(norm.after.loss <= factor.one_step(&clipped).unwrap().loss);
+        assert!(norm.after.loss >= lstsq.after.loss * (1.0 - 1e-9));
         let none = stabilize(&fitted.a, &factor, opts(Stabilize::None)).unwrap();
         assert_eq!(none.a, fitted.a);
         assert_eq!(none.after, none.before);
