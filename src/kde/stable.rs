@@ -193,8 +193,8 @@ fn project_once(a: &DMatrix<f64>, target: f64) -> Result<(DMatrix<f64>, usize)> 
 }
 
 /// `a` made stable with `opts`; `factor` (the least-squares problem `a` was solved from)
-/// measures the one-step errors and is the objective of `lstsq`. `None` keeps `a` as it is
-/// (with the report).
+/// measures the one-step errors and is the objective of `lstsq` and `norm`. `None` keeps `a`
+/// as it is (with the report).
 pub fn stabilize(a: &DMatrix<f64>, factor: &Factor, opts: StabilizeOptions) -> Result<Stabilized> {
     let opts = opts.validated()?;
     let rho_before = spectral_radius(a)?;
@@ -206,24 +206,12 @@ pub fn stabilize(a: &DMatrix<f64>, factor: &Factor, opts: StabilizeOptions) -> R
             (s, moved, 0)
         }
         Stabilize::Lstsq => {
-            let (s, moved) = schur_project(a, opts.rho_max)?;
-            if moved == 0 {
-                (s, 0, 0)
-            } else {
-                let project = |m: &DMatrix<f64>| Ok(schur_project(m, opts.rho_max)?.0);
-                let (best, its) = projected_gradient(factor, s, &project, opts.iterations)?;
-                (best, moved, its)
-            }
+            let project = |m: &DMatrix<f64>| schur_project(m, opts.rho_max);
+            constrained_fit(a, factor, &project, opts.iterations)?
         }
         Stabilize::Norm => {
-            let (s, moved) = norm_project(a, opts.rho_max)?;
-            if moved == 0 {
-                (s, 0, 0)
-            } else {
-                let project = |m: &DMatrix<f64>| Ok(norm_project(m, opts.rho_max)?.0);
-                let (best, its) = projected_gradient(factor, s, &project, opts.iterations)?;
-                (best, moved, its)
-            }
+            let project = |m: &DMatrix<f64>| norm_project(m, opts.rho_max);
+            constrained_fit(a, factor, &project, opts.iterations)?
         }
     };
     let after = factor.one_step(&stable)?;
@@ -255,13 +243,33 @@ pub fn norm_project(a: &DMatrix<f64>, rho_max: f64) -> Result<(DMatrix<f64>, usi
     Ok((us * svd.v.transpose(), moved))
 }
 
+/// A projection onto a constraint set: the projected matrix and how many eigenvalues or
+/// singular values it moved (0: the input was feasible, and is returned as it is).
+type Projection<'a> = dyn Fn(&DMatrix<f64>) -> Result<(DMatrix<f64>, usize)> + 'a;
+
+/// The least-squares fit of `factor` over the set `project` projects onto, from the
+/// projection of `a`: `(A, moved, iterations)`; `a` itself when it is feasible.
+fn constrained_fit(
+    a: &DMatrix<f64>,
+    factor: &Factor,
+    project: &Projection<'_>,
+    iterations: usize,
+) -> Result<(DMatrix<f64>, usize, usize)> {
+    let (start, moved) = project(a)?;
+    if moved == 0 {
+        return Ok((start, 0, 0));
+    }
+    let (best, its) = projected_gradient(factor, start, project, iterations)?;
+    Ok((best, moved, its))
+}
+
 /// FISTA with adaptive restart on `E(A) = |T Aᵀ − C|²_F` (the factor's Eq. 15 up to
 /// constants), projected by `project`, from the feasible `start`; the feasible iterate of
 /// lowest `E` and the iterations run.
 fn projected_gradient(
     factor: &Factor,
     start: DMatrix<f64>,
-    project: &dyn Fn(&DMatrix<f64>) -> Result<DMatrix<f64>>,
+    project: &Projection<'_>,
     iterations: usize,
 ) -> Result<(DMatrix<f64>, usize)> {
     let t = factor.t().into_owned();
@@ -289,14 +297,14 @@ fn projected_gradient(
         let next_m = 0.5 * (1.0 + (1.0 + 4.0 * momentum * momentum).sqrt());
         let y = &x + (&x - &x_prev) * ((momentum - 1.0) / next_m);
         let grad = (&y * &r - &ct_t) * 2.0;
-        let candidate = project(&(y - grad * step))?;
+        let (candidate, _) = project(&(y - grad * step))?;
         let fc = energy(&candidate);
         done += 1;
         if fc > fx {
             // Adaptive restart: drop the momentum, step from x itself.
             momentum = 1.0;
             let grad = (&x * &r - &ct_t) * 2.0;
-            let plain = project(&(&x - grad * step))?;
+            let (plain, _) = project(&(&x - grad * step))?;
             let fp = energy(&plain);
             x_prev = x.clone();
             if fp < fx {
