@@ -228,6 +228,21 @@ fn train_epoch(c: &mut Criterion) {
     group.finish();
 }
 
+/// One evaluation of the variable-projection objective and its gradient (lift, exact QR
+/// solve, f64 backward pass) at the paper's shapes.
+fn varpro_eval(c: &mut Criterion) {
+    let mut group = c.benchmark_group("varpro_eval");
+    group.sample_size(10);
+    for (name, d, hidden, n, _) in bkde::encoder::native::TABLE_SHAPES {
+        let eval = bkde::encoder::varpro::BenchEval::new(d, hidden, n).unwrap();
+        group.throughput(Throughput::Elements(n as u64));
+        group.bench_function(BenchmarkId::new("state", name), |b| {
+            b.iter(|| eval.run().unwrap())
+        });
+    }
+    group.finish();
+}
+
 criterion_group!(
     benches,
     halton_6d,
@@ -235,6 +250,7 @@ criterion_group!(
     gram_rbf,
     qr_rbf,
     dense_factorisations,
-    train_epoch
+    train_epoch,
+    varpro_eval
 );
 criterion_main!(benches);

@@ -434,6 +434,15 @@ pub fn run(
                 "samples/s",
                 move || epoch.run(),
             ));
+            let eval = crate::encoder::varpro::BenchEval::new(d, hidden, n)?;
+            jobs.push(Job::new(
+                format!("varpro_eval_{name}"),
+                "cpu (f64 host encoder, exact QR)",
+                n as u64,
+                n as f64,
+                "samples/s",
+                move || eval.run(),
+            ));
         }
     }
 

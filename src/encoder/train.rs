@@ -521,14 +521,17 @@ impl Trainer<'_> {
         let mut failed: Option<Error> = None;
         progress.begin("B-KDE (variable projection)", Some(settings.steps as u64));
         let out = optimize(&problem, theta, first, &settings, &mut |rec, point| {
-            let (val_loss, val_state_mse) =
-                match one_step_errors(&point.host, &point.koopman.a, &val.0, &val.1) {
+            // The validation errors `optimize` measured for the step (one lift of the pairs).
+            let (val_loss, val_state_mse) = match point.validation.get() {
+                Some(&e) => e,
+                None => match one_step_errors(&point.host, &point.koopman.a, &val.0, &val.1) {
                     Ok(e) => e,
                     Err(e) => {
                         failed.get_or_insert(e);
                         (f64::NAN, f64::NAN)
                     }
-                };
+                },
+            };
             let train = point.koopman.diagnostics.train;
             records.push(EpochRecord {
                 epoch: base + rec.step,

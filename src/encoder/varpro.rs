@@ -408,6 +408,9 @@ pub struct EncoderPoint {
     /// Per-row scale of the lifted objective, `1 / (M v_j)` (state objective: `1/d` on the
     /// state rows, 0 elsewhere).
     pub weights: Vec<f64>,
+    /// Eq. 15 and the state-row MSE of `(host, A*)` on the validation pairs, set by
+    /// [`Problem::validate`] (which lifts them once for the objective and these).
+    pub validation: std::cell::OnceCell<(f64, f64)>,
 }
 
 /// Variable-projection B-KDE of an encoder on training pairs, with validation pairs for
@@ -439,8 +442,9 @@ impl EncoderProblem<'_> {
         theta.iter().map(|&v| v as f32 as f64).collect()
     }
 
-    /// `J` on the validation pairs with the point's `A*` and row weights.
-    fn objective_on(&self, p: &EncoderPoint, x: &[f64], fx: &[f64]) -> Result<f64> {
+    /// `J` on the pairs `(x, fx)` with the point's `A*` and row weights, and Eq. 15 and the
+    /// state-row MSE there.
+    fn objective_on(&self, p: &EncoderPoint, x: &[f64], fx: &[f64]) -> Result<(f64, f64, f64)> {
         let m = p.host.dim();
         let n = x.len() / p.host.state_dim();
         let mut z = vec![0.0; n * m];
@@ -450,10 +454,13 @@ impl EncoderProblem<'_> {
         let z = DMatrix::from_vec(m, n, z);
         let zf = DMatrix::from_vec(m, n, zf);
         let e = &p.koopman.a * z - zf;
-        Ok((0..m)
-            .filter(|&j| p.weights[j] != 0.0)
-            .map(|j| p.weights[j] * e.row(j).norm_squared() / n as f64)
-            .sum())
+        let rows: Vec<f64> = (0..m).map(|j| e.row(j).norm_squared() / n as f64).collect();
+        let d = p.host.state_dim();
+        Ok((
+            rows.iter().zip(&p.weights).map(|(r, w)| r * w).sum(),
+            rows.iter().sum::<f64>() / m as f64,
+            rows[..d].iter().sum::<f64>() / d as f64,
+        ))
     }
 }
 
@@ -574,12 +581,53 @@ impl Problem for EncoderProblem<'_> {
                 koopman,
                 factor,
                 weights,
+                validation: std::cell::OnceCell::new(),
             },
         })
     }
 
     fn validate(&self, p: &EncoderPoint) -> Result<f64> {
-        self.objective_on(p, self.val_x, self.val_fx)
+        let (objective, loss, state) = self.objective_on(p, self.val_x, self.val_fx)?;
+        let _ = p.validation.set((loss, state));
+        Ok(objective)
+    }
+}
+
+/// One evaluation of `J` and `∇J` (state objective, exact QR solve) for a freshly
+/// initialised encoder of `hidden` (seed 1) on `n` synthetic pairs of dimension `d`:
+/// what `bkde bench` (`varpro_eval_*`) and criterion time, one step of variable
+/// projection when the line search takes its first trial.
+pub struct BenchEval {
+    host: HostEncoder,
+    x: Vec<f64>,
+    fx: Vec<f64>,
+}
+
+impl BenchEval {
+    /// The set-up for one of [`super::native::TABLE_SHAPES`]' shapes.
+    pub fn new(d: usize, hidden: &[usize], n: usize) -> Result<Self> {
+        use burn::prelude::*;
+        let device = Device::flex();
+        device.seed(1);
+        let host = super::network::Network::new(d, hidden, &device)?.to_host()?;
+        let x: Vec<f64> = (0..n * d).map(|i| (i as f64 * 0.618_034).sin()).collect();
+        let fx = x.iter().map(|v| 0.99 * v).collect();
+        Ok(Self { host, x, fx })
+    }
+
+    /// One evaluation with its gradient.
+    pub fn run(&self) -> Result<()> {
+        let problem = EncoderProblem {
+            template: &self.host,
+            x: &self.x,
+            fx: &self.fx,
+            val_x: &self.x[..self.host.state_dim()],
+            val_fx: &self.fx[..self.host.state_dim()],
+            objective: Objective::State,
+            options: KdeOptions::default(),
+            round_f32: true,
+        };
+        problem.eval(&self.host.params()).map(|_| ())
     }
 }
 
