@@ -154,6 +154,10 @@ struct PredictArgs {
     /// Use a model whose run failed (a guard stopped its training).
     #[arg(long)]
     allow_failed: bool,
+    /// Roll out the model's stable A (A_stable.npy, saved by a run with stabilize) instead
+    /// of the fitted one: what linear rollouts and MPC want.
+    #[arg(long)]
+    stable: bool,
 }
 
 #[derive(Args, Debug)]
@@ -1018,10 +1022,28 @@ fn cmd_predict(a: PredictArgs) -> Result<()> {
     let names: Vec<&str> = loaded.info.state_names.iter().map(String::as_str).collect();
     let x0 = read_states_csv(&a.input, &names)?;
     let t = Instant::now();
-    let stepper = bkde::eval::ModelStepper::new(&loaded.encoder.a, &loaded.encoder, a.rollout)?;
+    let (matrix, which) = if a.stable {
+        let st = loaded.info.stable.as_ref().zip(loaded.stable.as_ref());
+        let Some((info, m)) = st else {
+            anyhow::bail!(
+                "{} has no stable A: run with --set stabilize.method=schur (or lstsq, norm) to save one",
+                a.model.display()
+            );
+        };
+        (
+            m,
+            format!(
+                " (stable A, {}, rho {:.6})",
+                info.method, info.spectral_radius
+            ),
+        )
+    } else {
+        (&loaded.encoder.a, String::new())
+    };
+    let stepper = bkde::eval::ModelStepper::new(matrix, &loaded.encoder, a.rollout)?;
     let rows = stream_rows(&a.output, &names, &stepper, &x0, a.steps, "predicting")?;
     println!(
-        "{} trajectories x {} steps ({} rollout, {} model of {}) in {:.3} s: {rows} rows -> {}",
+        "{} trajectories x {} steps ({} rollout, {} model of {}{which}) in {:.3} s: {rows} rows -> {}",
         x0.len() / names.len(),
         a.steps,
         a.rollout.key(),

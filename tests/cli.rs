@@ -865,6 +865,32 @@ fn run_writes_the_documented_run_directory_and_predict_reads_it() {
     assert_eq!(text.lines().next(), Some("traj,step,theta,theta_dot"));
     assert_eq!(text.lines().count(), 1 + 8 * 31);
 
+    // The quick preset's Schur projection of the kept A is saved beside it: --stable rolls
+    // it out, and it is the run's own stable variant, bit for bit.
+    let info = read_json(&run.join("model/model.json"));
+    assert_eq!(info["stable"]["method"], "schur");
+    let stable_out = dir.path().join("stable.csv");
+    let o = bkde(&[
+        "predict",
+        "--model",
+        p(&run),
+        "--input",
+        p(&run.join("validation_initial_states.csv")),
+        "--steps",
+        "30",
+        "--rollout",
+        "linear",
+        "--stable",
+        "--output",
+        p(&stable_out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("(stable A, schur"), "{}", stdout(&o));
+    assert_eq!(
+        std::fs::read(run.join("model/A_stable.npy")).unwrap(),
+        std::fs::read(run.join("A_bkde_stable.npy")).unwrap()
+    );
+
     // --init-model: B-KDE again from the saved encoder, no pretraining. Its swap solves
     // the same least-squares problem on the same encoder: the kept model's A_KDE.
     let again = dir.path().join("again");
@@ -877,6 +903,8 @@ fn run_writes_the_documented_run_directory_and_predict_reads_it() {
         "bkde.epochs=0",
         "--set",
         "rekde.at=[]",
+        "--set",
+        "stabilize.method=none",
         "--init-model",
         p(&run),
         "--output-dir",
@@ -884,6 +912,25 @@ fn run_writes_the_documented_run_directory_and_predict_reads_it() {
     ]);
     let o = bkde(&args);
     assert!(o.status.success(), "{}", stderr(&o));
+    // Without stabilize the model has no stable A, and --stable says so.
+    assert!(!again.join("model/A_stable.npy").exists());
+    let none = dir.path().join("none.csv");
+    fails(
+        &[
+            "predict",
+            "--model",
+            p(&again),
+            "--input",
+            p(&run.join("validation_initial_states.csv")),
+            "--steps",
+            "3",
+            "--stable",
+            "--output",
+            p(&none),
+        ],
+        "has no stable A",
+        &none,
+    );
     let m2 = read_json(&again.join("metrics.json"));
     let kept = m["methods"]["bkde"]["train_state_mse"].as_f64().unwrap();
     let swap = m2["swap"]["state_mse_after"].as_f64().unwrap();

@@ -298,10 +298,17 @@ pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
     write_initial_states(&out, &run.state_names, &run.validation)?;
     let model_dir = out.file("model");
     std::fs::create_dir_all(&model_dir).map_err(|e| Error::io(&model_dir, e))?;
+    // The saved method's stable variant goes beside it, for linear rollouts (`predict
+    // --stable`).
+    let stable = run
+        .method(run.saved_method())
+        .and_then(|m| m.stable.as_ref())
+        .filter(|_| run.saved_method() != MethodKind::Pretrain);
     model::save(
         &model_dir,
         &run.network,
         &run.model,
+        stable.map(|st| &st.report.a),
         &ModelInfo {
             format: MODEL_FORMAT.into(),
             system: run.config.system,
@@ -311,6 +318,11 @@ pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
             dim: run.model.dim(),
             method: run.saved_method().key().into(),
             failure: run.failure.clone(),
+            stable: stable.map(|st| model::StableInfo {
+                method: st.report.method.key().into(),
+                rho_max: st.report.rho_max,
+                spectral_radius: st.report.rho_after,
+            }),
         },
     )?;
     write_figures(run, &out.file(""))?;

@@ -2,7 +2,9 @@
 //!
 //! - `encoder.bpk`: the burn record of the [`Network`] (encoder and linear layer, f32);
 //! - `A.npy`: the kept Koopman matrix in f64 (the linear layer holds it rounded to f32);
-//! - `model.json`: what is needed to rebuild it (system, state names, architecture).
+//! - `model.json`: what is needed to rebuild it (system, state names, architecture);
+//! - `A_stable.npy`, when the run made the kept `A` stable (`stabilize`): that matrix,
+//!   described by `model.json`'s `stable`; `bkde predict --stable` rolls it out.
 //!
 //! `bkde predict` loads the three and rolls the f64 model out; the predictions are those
 //! the run itself reports, bit for bit.
@@ -40,10 +42,30 @@ pub struct ModelInfo {
     /// complete run. `bkde predict` refuses such a model unless told otherwise.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub failure: Option<String>,
+    /// The stable variant saved beside `A` (`A_stable.npy`), when there is one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stable: Option<StableInfo>,
 }
 
-/// Writes `network` and the f64 `model` into the existing directory `dir`.
-pub fn save(dir: &Path, network: &Network, model: &HostEncoder, info: &ModelInfo) -> Result<()> {
+/// How `A_stable.npy` was made from `A.npy`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StableInfo {
+    /// `schur`, `lstsq` or `norm`.
+    pub method: String,
+    pub rho_max: f64,
+    /// Spectral radius of the stable matrix.
+    pub spectral_radius: f64,
+}
+
+/// Writes `network` and the f64 `model` into the existing directory `dir`, and `stable`
+/// (`A_stable.npy`) when `info.stable` describes one.
+pub fn save(
+    dir: &Path,
+    network: &Network,
+    model: &HostEncoder,
+    stable: Option<&DMatrix<f64>>,
+    info: &ModelInfo,
+) -> Result<()> {
     let bytes = network
         .clone()
         .into_record()
@@ -54,14 +76,19 @@ pub fn save(dir: &Path, network: &Network, model: &HostEncoder, info: &ModelInfo
         })?;
     write_atomic(&dir.join("encoder.bpk"), &bytes)?;
     write_matrix_npy(&dir.join("A.npy"), &model.a)?;
+    if let Some(a) = stable {
+        write_matrix_npy(&dir.join("A_stable.npy"), a)?;
+    }
     write_json(&dir.join("model.json"), info)
 }
 
-/// A loaded model: its description and the f64 encoder with its `A`.
+/// A loaded model: its description and the f64 encoder with its `A`, and the stable `A`
+/// when the model has one.
 #[derive(Debug, Clone)]
 pub struct LoadedModel {
     pub info: ModelInfo,
     pub encoder: HostEncoder,
+    pub stable: Option<DMatrix<f64>>,
 }
 
 /// The model directory of `path`: `path/model` for a run directory, else `path`.
@@ -131,17 +158,29 @@ pub fn load(path: &Path) -> Result<LoadedModel> {
             ),
         ));
     }
-    let a_path = dir.join("A.npy");
-    let (rows, cols, a) = read_npy(&a_path)?;
-    if (rows, cols) != (encoder.dim(), encoder.dim()) {
-        return Err(bad(
-            &a_path,
-            format!("A is {rows}x{cols}, the encoder lifts to {}", encoder.dim()),
-        ));
-    }
-    if let Some(i) = a.iter().position(|v| !v.is_finite()) {
-        return Err(bad(&a_path, format!("non-finite entry {i}: {}", a[i])));
-    }
-    encoder.a = DMatrix::from_row_slice(rows, cols, &a);
-    Ok(LoadedModel { info, encoder })
+    let read_a = |name: &str| -> Result<DMatrix<f64>> {
+        let a_path = dir.join(name);
+        let (rows, cols, a) = read_npy(&a_path)?;
+        if (rows, cols) != (encoder.dim(), encoder.dim()) {
+            return Err(bad(
+                &a_path,
+                format!("A is {rows}x{cols}, the encoder lifts to {}", encoder.dim()),
+            ));
+        }
+        if let Some(i) = a.iter().position(|v| !v.is_finite()) {
+            return Err(bad(&a_path, format!("non-finite entry {i}: {}", a[i])));
+        }
+        Ok(DMatrix::from_row_slice(rows, cols, &a))
+    };
+    let a = read_a("A.npy")?;
+    let stable = match &info.stable {
+        Some(_) => Some(read_a("A_stable.npy")?),
+        None => None,
+    };
+    encoder.a = a;
+    Ok(LoadedModel {
+        info,
+        encoder,
+        stable,
+    })
 }
