@@ -18,7 +18,7 @@ from=(--preset pendulum-tuned --init-model "$out/pretrained" --set pretrain.epoc
 run lbfgs-state "${from[@]}"
 run adam-state-1e-4 "${from[@]}" --set varpro.optimizer=adam --set varpro.lr=1e-4 --set varpro.steps=100
 run adam-state-1e-5 "${from[@]}" --set varpro.optimizer=adam --set varpro.lr=1e-5 --set varpro.steps=100
-run lbfgs-lifted "${from[@]}" --set varpro.objective=lifted
+run lbfgs-lifted "${from[@]}" --set varpro.objective=lifted --set varpro.steps=200
 for w in 2 3 3.5 4 4.5 5 6 8; do
   "$bkde" edmd --system pendulum --rbf 100 --rbf-width-factor "$w" --device cpu \
     --output-dir "$out/edmd-$w" | grep -E "^ +101 " | head -1 | sed "s/^/width $w: /"
