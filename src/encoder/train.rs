@@ -514,7 +514,6 @@ impl Trainer<'_> {
         let theta = start.params();
         let first = super::varpro::Problem::eval(&problem, &theta)?;
         let start_value = first.value;
-        let start_validation = super::varpro::Problem::validate(&problem, &first.point)?;
         let base = self.history.len();
         let val = &self.val;
         let mut records: Vec<EpochRecord> = Vec::new();
@@ -569,7 +568,7 @@ impl Trainer<'_> {
             best_step: out.best_step,
             best_validation: out.best_validation,
             start_value,
-            start_validation,
+            start_validation: out.start_validation,
             records: out.records,
             stop: out.stop,
         })

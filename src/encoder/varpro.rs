@@ -129,6 +129,8 @@ pub struct Outcome<P> {
     pub best_validation: f64,
     pub best: P,
     pub best_theta: Vec<f64>,
+    /// The validation error of the start (step 0).
+    pub start_validation: f64,
     pub records: Vec<StepRecord>,
     pub stop: StopReason,
 }
@@ -306,6 +308,7 @@ pub fn optimize<P: Problem>(
         best_validation,
         best,
         best_theta,
+        start_validation: val0,
         records,
         stop,
     })
