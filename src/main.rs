@@ -47,6 +47,12 @@ enum Command {
     Run(RunArgs),
     /// Roll a saved model (`bkde run`'s run directory or its model/) out from initial states.
     Predict(PredictArgs),
+    /// Fit a model with inputs, z' = A z + B u, from a saved encoder: QMC pairs over
+    /// state x input, KDE with inputs (exact solve), optional B-KDE and EDMD with inputs,
+    /// open-loop errors under random inputs.
+    FitInputs(FitInputsArgs),
+    /// Model predictive control with a saved model with inputs, closed on the true system.
+    Control(ControlArgs),
     /// Measure CPU and GPU throughput across sample counts (points/s, RK4 substeps/s, GFLOP/s).
     Bench(BenchArgs),
     /// List the GPU adapters wgpu can see, best first.
@@ -158,6 +164,123 @@ struct PredictArgs {
     /// of the fitted one: what linear rollouts and MPC want.
     #[arg(long)]
     stable: bool,
+    /// For a model with inputs: the input sequence, CSV with a header of the model's input
+    /// names and one row per step (--steps rows), applied to every initial state.
+    #[arg(long)]
+    input_sequence: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+struct FitInputsArgs {
+    /// A saved model (a run directory of `bkde run`, or its model/) whose encoder lifts the
+    /// state; its A is not used.
+    #[arg(long)]
+    model: PathBuf,
+    #[command(flatten)]
+    count: CountArgs,
+    /// First Halton index.
+    #[arg(long, default_value_t = 0)]
+    halton_start: u64,
+    /// Input bound: |u_i| <= u_max (default: pendulum 10 N m, cable3 0.05 m of winch).
+    #[arg(long)]
+    u_max: Option<f64>,
+    /// RK4 substeps per time step (default: the system's).
+    #[arg(long)]
+    substeps: Option<usize>,
+    #[arg(long, value_enum, default_value_t = Solver::Qr)]
+    solver: Solver,
+    /// Relative cut-off of the solve (default: the solver's).
+    #[arg(long)]
+    rcond: Option<f64>,
+    /// Variable-projection B-KDE steps with inputs (0: KDE only).
+    #[arg(long, default_value_t = 0)]
+    varpro_steps: usize,
+    /// L-BFGS's largest parameter change per step.
+    #[arg(long, default_value_t = 1e-3)]
+    varpro_lr: f64,
+    /// Stop B-KDE after this many steps without a 1e-3 relative validation gain.
+    #[arg(long, default_value_t = 20)]
+    varpro_patience: usize,
+    /// RBF centres of the EDMD-with-inputs baseline (0: none).
+    #[arg(long, default_value_t = 100)]
+    edmd_centres: usize,
+    /// RBF width as a multiple of the centre spacing.
+    #[arg(long, default_value_t = 4.0)]
+    edmd_width: f64,
+    /// Validation trajectories under random inputs (default: pendulum 259, cable3 191).
+    #[arg(long)]
+    n_val: Option<usize>,
+    /// Steps per validation trajectory (default: pendulum 101, cable3 200).
+    #[arg(long, value_parser = parse_steps)]
+    steps: Option<usize>,
+    /// Seed of the validation states and input sequences.
+    #[arg(long, default_value_t = bkde::pipeline::DEFAULT_VALIDATION_SEED)]
+    seed: u64,
+    /// Run directory to write (metrics.json, A_/B_ matrices, MAE CSVs, model/).
+    #[arg(long)]
+    output_dir: PathBuf,
+}
+
+#[derive(Args, Debug)]
+struct ControlArgs {
+    /// A model with inputs (a run directory of `bkde fit-inputs`, or its model/).
+    #[arg(long)]
+    model: PathBuf,
+    /// Initial state, comma-separated in the model's state order.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        required = true
+    )]
+    x0: Vec<f64>,
+    /// Target state, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        required = true
+    )]
+    target: Vec<f64>,
+    /// Prediction horizon H (steps).
+    #[arg(long, default_value_t = 20)]
+    horizon: usize,
+    /// Closed-loop steps on the true system.
+    #[arg(long, value_parser = parse_steps)]
+    steps: usize,
+    /// State weights Q, one per state (default 1 on the positions, the first half of the
+    /// state, and 0.1 on the velocities).
+    #[arg(long, value_delimiter = ',')]
+    q: Option<Vec<f64>>,
+    /// Input weights R, one per input (default 1e-6 each).
+    #[arg(long, value_delimiter = ',')]
+    r: Option<Vec<f64>>,
+    /// Input reference of the |u - u_ref|_R term: `model` (the input that holds the target
+    /// in the model: least squares of A z + B u = z at z(target) on the state rows),
+    /// `zero`, or comma-separated values.
+    #[arg(long, default_value = "model", allow_hyphen_values = true)]
+    u_ref: String,
+    /// lifted: offset-free MPC, the model's last lifted one-step error held as a
+    /// disturbance over the horizon; none: the model as it is.
+    #[arg(long, value_enum, default_value_t = bkde::control::mpc::Disturbance::Lifted)]
+    disturbance: bkde::control::mpc::Disturbance,
+    /// Also run the same MPC with the true system linearised at the target (finite
+    /// differences of the flow map, at the input that holds the target): the classic
+    /// baseline, written to <output>_linearised.csv.
+    #[arg(long)]
+    baseline: bool,
+    /// Settling band on the positions (the first half of the state), in state units.
+    #[arg(long, default_value_t = 1e-2)]
+    settle_tol: f64,
+    /// RK4 substeps of the true system (default: the system's).
+    #[arg(long)]
+    substeps: Option<usize>,
+    /// Closed-loop CSV: t,<states>,<inputs>,<target_states>,solve_ms,prediction_error.
+    #[arg(long, short)]
+    output: PathBuf,
+    /// Figure of the closed loop (default: the output with .png).
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -218,6 +341,9 @@ struct SystemArgs {
     /// Viscous damping coefficient b (default 0.3).
     #[arg(long, allow_hyphen_values = true)]
     damping: Option<f64>,
+    /// Input bound: |u_i| <= u_max (default: pendulum 10 N m, cable3 0.05 m of winch).
+    #[arg(long, allow_hyphen_values = true)]
+    u_max: Option<f64>,
     /// RK4 substeps per time step (default: pendulum 20, cable3 100).
     #[arg(long)]
     substeps: Option<usize>,
@@ -228,6 +354,7 @@ impl SystemArgs {
         SystemOptions {
             dt: self.dt,
             damping: self.damping,
+            u_max: self.u_max,
         }
     }
 }
@@ -540,6 +667,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Edmd(a) => cmd_edmd(a),
         Command::Run(a) => cmd_run(a),
         Command::Predict(a) => cmd_predict(a),
+        Command::FitInputs(a) => cmd_fit_inputs(a),
+        Command::Control(a) => cmd_control(a),
         Command::Bench(a) => cmd_bench(a),
         Command::Adapters => {
             let names = GpuContext::list_adapters();
@@ -701,7 +830,7 @@ fn solve_line(d: &Diagnostics) -> String {
         "{} solve: rank {}/{} at rcond {:.1e} (sigma cut {:.2e}) | cond(Z) {cond}, sigma {:.2e}..{:.2e} | train state MSE {:.3e} | spectral radius {:.6}",
         d.solver,
         d.rank,
-        d.n_observables,
+        d.n_observables + d.n_inputs,
         d.rcond,
         d.sigma_cut,
         d.sigma_max,
@@ -1022,6 +1151,20 @@ fn cmd_predict(a: PredictArgs) -> Result<()> {
     let names: Vec<&str> = loaded.info.state_names.iter().map(String::as_str).collect();
     let x0 = read_states_csv(&a.input, &names)?;
     let t = Instant::now();
+    if let Some(seq) = &a.input_sequence {
+        return predict_with_inputs(&a, &loaded, seq, &x0, t);
+    }
+    anyhow::ensure!(
+        loaded.b.is_none(),
+        "{} is a model with inputs ({}): pass --input-sequence FILE",
+        a.model.display(),
+        loaded
+            .info
+            .inputs
+            .as_ref()
+            .map(|i| i.names.join(", "))
+            .unwrap_or_default()
+    );
     let (matrix, which) = if a.stable {
         let st = loaded.info.stable.as_ref().zip(loaded.stable.as_ref());
         let Some((info, m)) = st else {
@@ -1053,6 +1196,349 @@ fn cmd_predict(a: PredictArgs) -> Result<()> {
         a.output.display()
     );
     Ok(())
+}
+
+/// `bkde predict --input-sequence`: the model with inputs rolled out under one sequence.
+fn predict_with_inputs(
+    a: &PredictArgs,
+    loaded: &bkde::report::model::LoadedModel,
+    seq: &std::path::Path,
+    x0: &[f64],
+    t: Instant,
+) -> Result<()> {
+    let (Some(b), Some(inputs)) = (&loaded.b, &loaded.info.inputs) else {
+        anyhow::bail!(
+            "{} has no inputs: --input-sequence needs a model of `bkde fit-inputs`",
+            a.model.display()
+        );
+    };
+    anyhow::ensure!(!a.stable, "--stable is for autonomous models");
+    let names: Vec<&str> = inputs.names.iter().map(String::as_str).collect();
+    let u = read_states_csv(seq, &names)?;
+    let rows = u.len() / names.len();
+    anyhow::ensure!(
+        rows == a.steps,
+        "{} has {rows} input rows, --steps is {}: give one row per step",
+        seq.display(),
+        a.steps
+    );
+    let d = loaded.info.state_names.len();
+    let n = x0.len() / d;
+    let all: Vec<f64> = (0..n).flat_map(|_| u.iter().copied()).collect();
+    let pred = bkde::control::predict(
+        &loaded.encoder.a,
+        b,
+        &loaded.encoder,
+        x0,
+        &all,
+        a.steps,
+        a.rollout,
+    )?;
+    let state_names: Vec<&str> = loaded.info.state_names.iter().map(String::as_str).collect();
+    bkde::report::csv::write_trajectories_csv(&a.output, &state_names, &pred)?;
+    println!(
+        "{n} trajectories x {} steps ({} rollout, {} model of {} with inputs {}) in {:.3} s -> {}",
+        a.steps,
+        a.rollout.key(),
+        loaded.info.method,
+        loaded.info.system,
+        inputs.names.join(", "),
+        t.elapsed().as_secs_f64(),
+        a.output.display()
+    );
+    Ok(())
+}
+
+fn cmd_fit_inputs(a: FitInputsArgs) -> Result<()> {
+    let loaded = bkde::report::model::load(&a.model)?;
+    anyhow::ensure!(
+        loaded.info.failure.is_none(),
+        "{} comes from a failed run",
+        a.model.display()
+    );
+    let kind = loaded.info.system;
+    let sys = kind.build(SystemOptions {
+        u_max: a.u_max,
+        ..Default::default()
+    })?;
+    let integrator = match a.substeps {
+        Some(n) => bkde::Integrator::new(n)?,
+        None => bkde::Integrator::for_system(sys.as_ref()),
+    };
+    let (n_val, steps) = kind.validation_shape();
+    let config = bkde::control::fit::FitConfig {
+        samples: a
+            .count
+            .request()
+            .unwrap_or(bkde::pipeline::paper_samples(kind)),
+        halton_start: a.halton_start,
+        kde: KdeOptions {
+            solver: a.solver,
+            rcond: a.rcond,
+        }
+        .validated()?,
+        varpro: bkde::encoder::varpro::Settings {
+            steps: a.varpro_steps,
+            optimizer: bkde::encoder::varpro::Optimizer::Lbfgs,
+            lr: a.varpro_lr,
+            memory: 10,
+            patience: a.varpro_patience,
+            tolerance: 1e-3,
+        },
+        objective: bkde::encoder::varpro::Objective::State,
+        edmd_centres: a.edmd_centres,
+        edmd_width: a.edmd_width,
+        n_val: a.n_val.unwrap_or(n_val),
+        steps: a.steps.unwrap_or(steps),
+        seed: a.seed,
+    };
+    let out = OutputDir::create(&a.output_dir, "fit-inputs")?;
+    let bars = Bars::new();
+    let t = Instant::now();
+    let run = bkde::control::fit::run(sys.as_ref(), &integrator, &loaded.encoder, &config, &bars)?;
+    let committed = bkde::report::control::write_fit(&run, sys.as_ref(), kind, &config, out)?;
+    let names = sys.state_names();
+    println!(
+        "{kind}: {} pairs over state x input ({} raw Halton points, inputs {} in {:?})",
+        run.n_samples,
+        run.raw_count,
+        sys.input_names().join(", "),
+        sys.input_bounds()
+            .iter()
+            .map(|b| [b.lo, b.hi])
+            .collect::<Vec<_>>()
+    );
+    if let Some(v) = &run.varpro {
+        println!(
+            "B-KDE with inputs: J {:.3e} -> {:.3e} (kept step {} of {}, {:?}, {:.1} s)",
+            v.start_value, v.best_value, v.best_step, v.steps, v.stop, v.seconds
+        );
+    }
+    let marks: Vec<usize> = summary_steps(config.steps + 1);
+    println!(
+        "open-loop MAE under random inputs ({} trajectories), re-encoded | linear:",
+        run.truth.n_traj()
+    );
+    for m in &run.methods {
+        println!("  {:5} {}", m.key, solve_line(&m.diagnostics));
+        for &step in &marks {
+            let cell = |r: usize| {
+                m.mae[r].1.mean[step]
+                    .iter()
+                    .map(|v| format!("{v:.2e}"))
+                    .collect::<Vec<_>>()
+                    .join(" / ")
+            };
+            println!("        step {step:4}: {} | {}", cell(0), cell(1));
+        }
+    }
+    println!(
+        "({} per step: {}) in {:.1} s; saved model: {}",
+        if names.len() > 2 {
+            "variables"
+        } else {
+            "state"
+        },
+        names.join(" / "),
+        t.elapsed().as_secs_f64(),
+        run.kept
+    );
+    println!("wrote {}", committed.path.display());
+    Ok(())
+}
+
+fn cmd_control(a: ControlArgs) -> Result<()> {
+    use bkde::control::mpc;
+    let loaded = bkde::report::model::load(&a.model)?;
+    let (Some(b), Some(inputs)) = (loaded.b.clone(), loaded.info.inputs.clone()) else {
+        anyhow::bail!(
+            "{} is a model without inputs: fit one with `bkde fit-inputs --model {}`",
+            a.model.display(),
+            a.model.display()
+        );
+    };
+    let kind = loaded.info.system;
+    let sys = kind.build(Default::default())?;
+    let names = loaded.info.state_names.clone();
+    let (d, p) = (names.len(), inputs.names.len());
+    anyhow::ensure!(
+        a.x0.len() == d && a.target.len() == d,
+        "--x0 and --target take {d} values ({}), got {} and {}",
+        names.join(", "),
+        a.x0.len(),
+        a.target.len()
+    );
+    anyhow::ensure!(
+        a.settle_tol.is_finite() && a.settle_tol > 0.0,
+        "--settle-tol must be a finite number > 0"
+    );
+    let integrator = match a.substeps {
+        Some(n) => bkde::Integrator::new(n)?,
+        None => bkde::Integrator::for_system(sys.as_ref()),
+    };
+    let settings = mpc::MpcSettings {
+        horizon: a.horizon,
+        q: a.q.clone().unwrap_or_else(|| {
+            (0..d)
+                .map(|i| if i < d.div_ceil(2) { 1.0 } else { 0.1 })
+                .collect()
+        }),
+        r: a.r.clone().unwrap_or_else(|| vec![1e-6; p]),
+        bounds: inputs.bounds.clone(),
+        disturbance: a.disturbance,
+    };
+    let model = mpc::LinearModel::new(loaded.encoder.a.clone(), b, d)?;
+    let controller = mpc::Mpc::new(model, settings.clone())?;
+    let u_ref = match a.u_ref.as_str() {
+        "model" => model_holding_input(&loaded.encoder, controller.model(), &a.target)?,
+        "zero" => vec![0.0; p],
+        list => {
+            let v: Vec<f64> = list
+                .split(',')
+                .map(|s| s.trim().parse::<f64>())
+                .collect::<std::result::Result<_, _>>()
+                .with_context(|| format!("--u-ref {list}: expected model, zero or {p} numbers"))?;
+            anyhow::ensure!(v.len() == p, "--u-ref takes {p} values, got {}", v.len());
+            v
+        }
+    };
+    bkde::report::check_output_file(&a.output)?;
+    let plot = a
+        .plot
+        .clone()
+        .unwrap_or_else(|| a.output.with_extension("png"));
+    bkde::report::check_output_file(&plot)?;
+    let baseline_csv = a.baseline.then(|| {
+        let stem = a.output.file_stem().unwrap_or_default().to_string_lossy();
+        a.output.with_file_name(format!("{stem}_linearised.csv"))
+    });
+    if let Some(path) = &baseline_csv {
+        bkde::report::check_output_file(path)?;
+    }
+    let bars = Bars::new();
+    let run_loop = |label: &str,
+                    lift: &dyn Observables,
+                    ctl: &mpc::Mpc,
+                    u_ref: &[f64]|
+     -> Result<mpc::ClosedLoop> {
+        bars.begin(&format!("MPC ({label})"), Some(a.steps as u64));
+        let run = mpc::closed_loop(
+            sys.as_ref(),
+            &integrator,
+            lift,
+            ctl,
+            &a.x0,
+            &a.target,
+            u_ref,
+            a.steps,
+            &mut |t| bars.advance(t as u64),
+        );
+        bars.finish();
+        Ok(run?)
+    };
+    let koopman = run_loop(&loaded.info.method, &loaded.encoder, &controller, &u_ref)?;
+    let tracked: Vec<usize> = (0..d.div_ceil(2)).collect();
+    let dt = sys.dt();
+    let mut runs = vec![(format!("koopman ({})", loaded.info.method), koopman)];
+    if a.baseline {
+        let (u_hold, residual) = mpc::holding_input(sys.as_ref(), &integrator, &a.target)?;
+        if residual > 1e-6 {
+            eprintln!(
+                "warning: no input holds the target at rest exactly (|F(x, u) - x| = {residual:.2e}): the linearisation point is not an equilibrium"
+            );
+        }
+        let lin = mpc::linearised(sys.as_ref(), &integrator, &a.target, &u_hold)?;
+        let lin_ctl = mpc::Mpc::new(lin, settings.clone())?;
+        let run = run_loop("linearised", &mpc::AffineLift { d }, &lin_ctl, &u_hold)?;
+        runs.push(("linearised at target".to_string(), run));
+    }
+    let input_names = inputs.names.clone();
+    bkde::report::control::write_closed_loop_csv(
+        &a.output,
+        &runs[0].1,
+        &names,
+        &input_names,
+        &a.target,
+        dt,
+    )?;
+    if let (Some(path), Some((_, run))) = (&baseline_csv, runs.get(1)) {
+        bkde::report::control::write_closed_loop_csv(
+            path,
+            run,
+            &names,
+            &input_names,
+            &a.target,
+            dt,
+        )?;
+    }
+    let refs: Vec<(&str, &mpc::ClosedLoop)> = runs.iter().map(|(n, r)| (n.as_str(), r)).collect();
+    bkde::report::control::closed_loop_figure(
+        &plot,
+        &refs,
+        &names,
+        &input_names,
+        &a.target,
+        &inputs.bounds,
+        dt,
+    )?;
+    println!(
+        "{kind}: MPC horizon {}, {} steps of {dt} s from {:?} to {:?}, |u| box {:?}, u_ref {:?}",
+        a.horizon,
+        a.steps,
+        a.x0,
+        a.target,
+        inputs
+            .bounds
+            .iter()
+            .map(|b| [b.lo, b.hi])
+            .collect::<Vec<_>>(),
+        u_ref
+    );
+    for (label, run) in &runs {
+        let tr = mpc::tracking(run, &a.target, &tracked, a.settle_tol, dt);
+        let settle = tr
+            .settle_time
+            .map_or("never".to_string(), |s| format!("{s:.2} s"));
+        println!(
+            "  {label:24} settles (±{:.0e}) in {settle}; steady-state error {:.2e}, final {:.2e}; max |u| {:.3}; QP {:.2} ms median, {:.2} ms max; model one-step error ≤ {:.2e}",
+            tr.tolerance,
+            tr.steady_error,
+            tr.final_error,
+            tr.max_input,
+            tr.solve_ms_median,
+            tr.solve_ms_max,
+            tr.max_prediction_error
+        );
+    }
+    println!("wrote {}, {}", a.output.display(), plot.display());
+    if let Some(path) = &baseline_csv {
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// The input that holds `target` at rest in the model: least squares of the state rows of
+/// `A z + B u = z` at `z = z(target)`.
+fn model_holding_input(
+    lift: &dyn Observables,
+    model: &bkde::control::mpc::LinearModel,
+    target: &[f64],
+) -> Result<Vec<f64>> {
+    let d = model.d;
+    let mut z = vec![0.0; lift.dim()];
+    lift.lift(target, &mut z);
+    let z = nalgebra::DVector::from_vec(z);
+    let rhs = (z.rows(0, d) - model.a.rows(0, d) * &z).into_owned();
+    let bx = model.b.rows(0, d).into_owned();
+    let u = bx
+        .svd(true, true)
+        .solve(&rhs, 1e-12)
+        .map_err(|e| anyhow::anyhow!("the model's holding input: {e}"))?;
+    anyhow::ensure!(
+        u.iter().all(|v| v.is_finite()),
+        "the model's holding input is not finite"
+    );
+    Ok(u.as_slice().to_vec())
 }
 
 /// Refuses an output file inside `dir` (a model's or a run's directory): it could

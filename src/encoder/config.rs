@@ -532,6 +532,7 @@ impl RunConfig {
         SystemOptions {
             dt: self.dt,
             damping: self.damping,
+            u_max: None,
         }
     }
 

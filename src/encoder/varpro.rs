@@ -61,7 +61,7 @@ pub enum Optimizer {
 }
 
 /// Settings of [`optimize`].
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Settings {
     /// Most optimiser steps (accepted steps; L-BFGS may evaluate more often).
     pub steps: usize,
@@ -425,6 +425,12 @@ pub struct EncoderProblem<'a> {
     pub fx: &'a [f64],
     pub val_x: &'a [f64],
     pub val_fx: &'a [f64],
+    /// Inputs per pair (`p` values each, held over the step) for a model `z' = A z + B u`
+    /// (`x' = F(x, u)`); `p = 0` and empty slices for an autonomous one. The inputs are not
+    /// lifted: `B` is solved with `A`, and only the prediction gains `B u`.
+    pub p: usize,
+    pub u: &'a [f64],
+    pub val_u: &'a [f64],
     pub objective: Objective,
     pub options: KdeOptions,
     /// Evaluate at the f32 rounding of the parameters (what a saved model holds); off
@@ -447,7 +453,13 @@ impl EncoderProblem<'_> {
 
     /// `J` on the pairs `(x, fx)` with the point's `A*` and row weights, and Eq. 15 and the
     /// state-row MSE there.
-    fn objective_on(&self, p: &EncoderPoint, x: &[f64], fx: &[f64]) -> Result<(f64, f64, f64)> {
+    fn objective_on(
+        &self,
+        p: &EncoderPoint,
+        x: &[f64],
+        u: &[f64],
+        fx: &[f64],
+    ) -> Result<(f64, f64, f64)> {
         let m = p.host.dim();
         let n = x.len() / p.host.state_dim();
         let mut z = vec![0.0; n * m];
@@ -456,7 +468,10 @@ impl EncoderProblem<'_> {
         p.host.lift_batch(fx, &mut zf)?;
         let z = DMatrix::from_vec(m, n, z);
         let zf = DMatrix::from_vec(m, n, zf);
-        let e = &p.koopman.a * z - zf;
+        let mut e = &p.koopman.a * z - zf;
+        if self.p > 0 {
+            e += &p.koopman.b * DMatrix::from_column_slice(self.p, n, u);
+        }
         let rows: Vec<f64> = (0..m).map(|j| e.row(j).norm_squared() / n as f64).collect();
         let d = p.host.state_dim();
         Ok((
@@ -476,19 +491,35 @@ impl Problem for EncoderProblem<'_> {
         } else {
             self.template.with_params(theta)?
         };
-        let (d, m) = (host.state_dim(), host.dim());
+        let (d, m, p) = (host.state_dim(), host.dim(), self.p);
         let n = self.x.len() / d;
-        // Pass 1: the lifted pairs, their factor and the exact A*.
+        if self.u.len() != n * p || self.val_u.len() != self.val_x.len() / d * p {
+            return Err(Error::Dimension(format!(
+                "{} and {} input values for {n} and {} pairs of {p} inputs",
+                self.u.len(),
+                self.val_u.len(),
+                self.val_x.len() / d
+            )));
+        }
+        // Pass 1: the lifted pairs, their factor and the exact A* (and B*).
         let mut z = vec![0.0; n * m];
         let mut zf = vec![0.0; n * m];
         host.lift_batch(self.x, &mut z)?;
         host.lift_batch(self.fx, &mut zf)?;
-        let mut reducer = QrReducer::new(m, d, default_block(m))?;
-        reducer.push(&z, &zf)?;
+        let mut reducer = QrReducer::with_inputs(m, p, d, default_block(m + p))?;
+        if p == 0 {
+            reducer.push(&z, &zf)?;
+        } else {
+            reducer.push(&rows_with_inputs(&z, m, self.u, p), &zf)?;
+        }
         let factor = reducer.finish()?;
         let koopman = solve(&factor, self.options)?;
         let a = &koopman.a;
-        let r = factor.residuals(a)?;
+        let r = if p == 0 {
+            factor.residuals(a)?
+        } else {
+            factor.residuals(&ab(&koopman))?
+        };
         let weights: Vec<f64> = match self.objective {
             Objective::State => (0..m)
                 .map(|j| if j < d { 1.0 / d as f64 } else { 0.0 })
@@ -533,12 +564,15 @@ impl Problem for EncoderProblem<'_> {
                 let mut zb = vec![0.0; k * m];
                 host.lift(xs, &mut zb);
                 let zb = DMatrix::from_vec(m, k, zb);
+                // B u of the block (zero columns without inputs).
+                let bu = &koopman.b * DMatrix::from_column_slice(p, k, &self.u[s * p..e * p]);
                 let mut grad = vec![0.0; np];
                 match self.objective {
                     Objective::State => {
                         // Only the state rows carry weight, and their targets are F(x).
                         let ax = a.rows(0, d);
                         let mut we = &ax * &zb - DMatrix::from_column_slice(d, k, fxs);
+                        we += bu.rows(0, d);
                         we /= d as f64;
                         let dz = ax.tr_mul(&we) * scale;
                         host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
@@ -547,7 +581,7 @@ impl Problem for EncoderProblem<'_> {
                         let mut zfb = vec![0.0; k * m];
                         host.lift(fxs, &mut zfb);
                         let zfb = DMatrix::from_vec(m, k, zfb);
-                        let mut we = a * &zb - &zfb;
+                        let mut we = a * &zb - &zfb + &bu;
                         for mut col in we.column_iter_mut() {
                             col.component_mul_assign(&wdiag);
                         }
@@ -590,7 +624,7 @@ impl Problem for EncoderProblem<'_> {
     }
 
     fn validate(&self, p: &EncoderPoint) -> Result<f64> {
-        let (objective, loss, state) = self.objective_on(p, self.val_x, self.val_fx)?;
+        let (objective, loss, state) = self.objective_on(p, self.val_x, self.val_u, self.val_fx)?;
         let _ = p.validation.set((loss, state));
         Ok(objective)
     }
@@ -626,12 +660,34 @@ impl BenchEval {
             fx: &self.fx,
             val_x: &self.x[..self.host.state_dim()],
             val_fx: &self.fx[..self.host.state_dim()],
+            p: 0,
+            u: &[],
+            val_u: &[],
             objective: Objective::State,
             options: KdeOptions::default(),
             round_f32: true,
         };
         problem.eval(&self.host.params()).map(|_| ())
     }
+}
+
+/// Rows `[z | u]`: `m` lifted and `p` input values a row, from the row-major parts.
+pub(crate) fn rows_with_inputs(z: &[f64], m: usize, u: &[f64], p: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(z.len() + u.len());
+    for (zr, ur) in z.chunks_exact(m).zip(u.chunks_exact(p)) {
+        out.extend_from_slice(zr);
+        out.extend_from_slice(ur);
+    }
+    out
+}
+
+/// `[A B]` of a model with inputs.
+pub(crate) fn ab(k: &Koopman) -> DMatrix<f64> {
+    let (m, p) = (k.a.nrows(), k.b.ncols());
+    let mut out = DMatrix::zeros(m, m + p);
+    out.columns_mut(0, m).copy_from(&k.a);
+    out.columns_mut(m, p).copy_from(&k.b);
+    out
 }
 
 /// Means of the columns (observables) of row-major rows of `m` values.
@@ -866,6 +922,9 @@ mod tests {
                 fx: &fx,
                 val_x: &x,
                 val_fx: &fx,
+                p: 0,
+                u: &[],
+                val_u: &[],
                 objective,
                 options: KdeOptions::new(crate::kde::Solver::Qr),
                 round_f32: false,

@@ -50,6 +50,8 @@ pub struct Factor {
     f: DMatrix<f64>,
     /// Observables `m`.
     m: usize,
+    /// Inputs `p`: the regressors are `[z | u]`, `m + p` columns ([`Factor::with_inputs`]).
+    p: usize,
     /// State dimension `d` (the first `d` observables are the state).
     d: usize,
     /// Samples `N`.
@@ -75,10 +77,19 @@ pub struct OneStep {
 impl Factor {
     /// A factor from its matrix (`2m x 2m`; the strictly lower triangle must be zero).
     pub fn from_matrix(f: DMatrix<f64>, m: usize, d: usize, n: usize) -> Result<Self> {
-        if f.shape() != (2 * m, 2 * m) || m == 0 || d == 0 || d > m {
+        Self::with_inputs(f, m, 0, d, n)
+    }
+
+    /// The factor of a model with `p` inputs, `z' = A z + B u`: the regressor rows are
+    /// `[z | u]` (`m + p` columns), so `F` is `(2m + p) x (2m + p)`, `T` is
+    /// `(m + p) x (m + p)`, `C` is `(m + p) x m` and `[A B]ᵀ = T⁺ C`. `p = 0` is
+    /// [`Factor::from_matrix`].
+    pub fn with_inputs(f: DMatrix<f64>, m: usize, p: usize, d: usize, n: usize) -> Result<Self> {
+        let w = 2 * m + p;
+        if f.shape() != (w, w) || m == 0 || d == 0 || d > m {
             return Err(Error::Dimension(format!(
-                "a least-squares factor of {m} observables ({d} states) is {0}x{0}, got {1:?}",
-                2 * m,
+                "a least-squares factor of {m} observables ({d} states) and {p} inputs is \
+                 {w}x{w}, got {:?}",
                 f.shape()
             )));
         }
@@ -88,7 +99,7 @@ impl Factor {
             ));
         }
         ensure_finite(f.as_slice(), || "the least-squares factor".into())?;
-        if (0..2 * m).any(|j| (j + 1..2 * m).any(|i| f[(i, j)] != 0.0)) {
+        if (0..w).any(|j| (j + 1..w).any(|i| f[(i, j)] != 0.0)) {
             return Err(Error::LinearAlgebra(
                 "a least-squares factor must be upper triangular".into(),
             ));
@@ -96,6 +107,7 @@ impl Factor {
         Ok(Self {
             f,
             m,
+            p,
             d,
             n,
             reduction: "given",
@@ -149,6 +161,14 @@ impl Factor {
     pub fn dim(&self) -> usize {
         self.m
     }
+    /// Inputs `p` (0 for an autonomous model).
+    pub fn inputs(&self) -> usize {
+        self.p
+    }
+    /// Regressor columns `m + p`.
+    pub fn regressors(&self) -> usize {
+        self.m + self.p
+    }
     /// State dimension `d`.
     pub fn state_dim(&self) -> usize {
         self.d
@@ -157,25 +177,29 @@ impl Factor {
     pub fn n_samples(&self) -> usize {
         self.n
     }
-    /// The whole `2m x 2m` factor `F`.
+    /// The whole `2m x 2m` factor `F` (`(2m + p)²` with inputs).
     pub fn matrix(&self) -> &DMatrix<f64> {
         &self.f
     }
-    /// `T`: `Z / √N = Q_Z T`.
+    /// `T`: `Z / √N = Q_Z T` (with inputs, of `[Z | U] / √N`).
     pub fn t(&self) -> DMatrixView<'_, f64> {
-        self.f.view((0, 0), (self.m, self.m))
+        let r = self.regressors();
+        self.f.view((0, 0), (r, r))
     }
     /// `C = Q_Zᵀ Z' / √N`.
     pub fn c(&self) -> DMatrixView<'_, f64> {
-        self.f.view((0, self.m), (self.m, self.m))
+        self.f
+            .view((0, self.regressors()), (self.regressors(), self.m))
     }
     /// `S`: the part of `Z' / √N` outside the column space of `Z`.
     pub fn s(&self) -> DMatrixView<'_, f64> {
-        self.f.view((self.m, self.m), (self.m, self.m))
+        let r = self.regressors();
+        self.f.view((r, r), (self.m, self.m))
     }
 
     /// The Gram matrices of the same rows: `R = ZᵀZ/N = TᵀT`, `Q = Z'ᵀZ/N = CᵀT`
-    /// (what the normal equations `A = Q R⁺` work with).
+    /// (what the normal equations `A = Q R⁺` work with; with inputs `Z` is `[Z | U]` and
+    /// `Q` is `m x (m + p)`).
     pub fn gram(&self) -> Result<Gram> {
         let t = self.t();
         let r = t.transpose() * t;
@@ -184,13 +208,15 @@ impl Factor {
     }
 
     /// The mean squared one-step error of `A` per target observable `j`:
-    /// `(1/N) Σ_n ((A z_n)_j − z'_{n,j})² = |T a_j − c_j|² + |s_j|²`.
+    /// `(1/N) Σ_n ((A z_n)_j − z'_{n,j})² = |T a_j − c_j|² + |s_j|²`. With inputs `a` is
+    /// `[A B]` (`m x (m + p)`).
     pub fn residuals(&self, a: &DMatrix<f64>) -> Result<Vec<f64>> {
         let m = self.m;
-        if a.shape() != (m, m) {
+        if a.shape() != (m, self.regressors()) {
             return Err(Error::Dimension(format!(
-                "A is {:?}, the factor has {m} observables",
-                a.shape()
+                "A is {:?}, the factor has {m} observables and {} inputs",
+                a.shape(),
+                self.p
             )));
         }
         let fit = self.t() * a.transpose() - self.c();
@@ -215,10 +241,12 @@ impl Factor {
 #[derive(Debug)]
 pub struct QrReducer {
     m: usize,
+    /// Inputs: each row's regressors are `[z | u]`, `m + p` values.
+    p: usize,
     d: usize,
     block: usize,
     /// Rows waiting to be factored (at most [`QrReducer::batch_leaves`] leaves), row-major
-    /// `[z | z']` (`2m` values each).
+    /// `[z | z']` (`2m + p` values each, `z` with its inputs).
     pending: Vec<f64>,
     /// `levels[j]`: the factor of 2^j consecutive leaves waiting for its right neighbour.
     levels: Vec<Option<Mat<f64>>>,
@@ -231,6 +259,12 @@ impl QrReducer {
     /// A reducer of rows of `m` observables whose first `d` are the state, factoring leaf
     /// blocks of `block` rows.
     pub fn new(m: usize, d: usize, block: usize) -> Result<Self> {
+        Self::with_inputs(m, 0, d, block)
+    }
+
+    /// A reducer of rows `[z | u | z']` of a model with `p` inputs ([`Factor::with_inputs`]):
+    /// [`QrReducer::push`] and [`RowSource::fill`] then take `m + p` regressor values a row.
+    pub fn with_inputs(m: usize, p: usize, d: usize, block: usize) -> Result<Self> {
         if m == 0 || d == 0 || d > m {
             return Err(Error::Dimension(format!(
                 "{m} observables of which {d} are the state"
@@ -241,6 +275,7 @@ impl QrReducer {
         }
         Ok(Self {
             m,
+            p,
             d,
             block,
             pending: Vec::new(),
@@ -250,17 +285,24 @@ impl QrReducer {
         })
     }
 
-    /// Adds lifted rows: `z`, `zf` row-major, `m` values per sample, all finite.
+    /// Adds lifted rows: `z`, `zf` row-major, `m` values per sample (`z` with its `p`
+    /// inputs appended: `m + p`), all finite.
     pub fn push(&mut self, z: &[f64], zf: &[f64]) -> Result<()> {
-        let m = self.m;
-        if z.len() != zf.len() || !z.len().is_multiple_of(m) {
+        let (m, r) = (self.m, self.m + self.p);
+        if !z.len().is_multiple_of(r) || !zf.len().is_multiple_of(m) || z.len() / r != zf.len() / m
+        {
             return Err(Error::Dimension(format!(
-                "{} and {} lifted values do not form equal rows of {m}",
+                "{} regressor and {} target values do not form equal rows of {r} and {m}",
                 z.len(),
                 zf.len()
             )));
         }
-        self.push_source(&SliceRows { m, z, zf })
+        self.push_source(&SliceRows { r, m, z, zf })
+    }
+
+    /// Columns of a row `[z | u | z']`.
+    fn width(&self) -> usize {
+        2 * self.m + self.p
     }
 
     /// Adds the rows of `source`, read a leaf at a time where they are factored: a source
@@ -272,7 +314,7 @@ impl QrReducer {
     /// when it is full, so rows streamed in small blocks still use every thread. When a leaf
     /// is factored never changes which rows it holds or where it sits in the tree.
     pub fn push_source(&mut self, source: &dyn RowSource) -> Result<()> {
-        let (m, w) = (self.m, 2 * self.m);
+        let (m, r, w) = (self.m, self.m + self.p, self.width());
         let rows = source.len();
         let buffer_rows = self.batch_leaves() * self.block;
         let mut at = 0;
@@ -286,9 +328,9 @@ impl QrReducer {
                 continue;
             }
             let take = (buffer_rows - pending).min(rows - at);
-            let (z, zf) = read_rows(source, m, at, take)?;
+            let (z, zf) = read_rows(source, r, m, at, take)?;
             for i in 0..take {
-                self.pending.extend_from_slice(&z[i * m..(i + 1) * m]);
+                self.pending.extend_from_slice(&z[i * r..(i + 1) * r]);
                 self.pending.extend_from_slice(&zf[i * m..(i + 1) * m]);
             }
             at += take;
@@ -303,17 +345,18 @@ impl QrReducer {
     /// Leaves buffered before they are factored together: twice the threads, at most
     /// [`BUFFER_BYTES`] of rows.
     fn batch_leaves(&self) -> usize {
-        let leaf_bytes = self.block * 2 * self.m * 8;
+        let leaf_bytes = self.block * self.width() * 8;
         (2 * rayon::current_num_threads()).clamp(1, (BUFFER_BYTES / leaf_bytes).max(1))
     }
 
     /// Factors the buffered rows: their whole leaves, and a partial one if any is left.
     fn flush_pending(&mut self) -> Result<()> {
-        let w = 2 * self.m;
+        let w = self.width();
         let pending = std::mem::take(&mut self.pending);
         let rows = pending.len() / w;
         let full = rows / self.block;
         let source = JoinedRows {
+            r: self.m + self.p,
             m: self.m,
             rows: &pending,
         };
@@ -323,7 +366,7 @@ impl QrReducer {
         if rows > full * self.block {
             // Only at the end (finish): the last, partial leaf.
             let start = full * self.block;
-            let leaf = leaf_factor(&source, self.m, start, rows - start)?;
+            let leaf = leaf_factor(&source, self.m + self.p, self.m, start, rows - start)?;
             self.push_node(leaf, 0);
         }
         Ok(())
@@ -356,6 +399,7 @@ impl QrReducer {
         if !self.pending.is_empty() {
             self.flush_pending()?;
         }
+        let w = self.width();
         // Higher levels hold earlier rows: fold them on top, lowest level first.
         let mut acc: Option<Mat<f64>> = None;
         for node in self.levels.into_iter().flatten() {
@@ -365,20 +409,21 @@ impl QrReducer {
             });
         }
         let top = acc.ok_or_else(|| Error::EmptySampleSet("no rows".into()))?;
-        let w = 2 * self.m;
         let scale = 1.0 / (self.rows as f64).sqrt();
         let top = to_nalgebra(top.as_ref());
         let mut f = DMatrix::<f64>::zeros(w, w);
         f.view_mut((0, 0), (top.nrows(), w))
             .copy_from(&(top * scale));
-        Ok(Factor::from_matrix(f, self.m, self.d, self.rows as usize)?
-            .with_reduction(REDUCED_BY_QR))
+        Ok(
+            Factor::with_inputs(f, self.m, self.p, self.d, self.rows as usize)?
+                .with_reduction(REDUCED_BY_QR),
+        )
     }
 
     /// The factor of `leaves` (a power of two) whole leaves from row `row0` of `source`.
     fn subtree(&self, source: &dyn RowSource, row0: usize, leaves: u64) -> Result<Mat<f64>> {
         if leaves == 1 {
-            return leaf_factor(source, self.m, row0, self.block);
+            return leaf_factor(source, self.m + self.p, self.m, row0, self.block);
         }
         let half = leaves / 2;
         let rows_half = half as usize * self.block;
@@ -424,13 +469,15 @@ pub trait RowSource: Sync {
     fn is_empty(&self) -> bool {
         self.len() == 0
     }
-    /// Writes rows `start .. start + z.len() / m` into `z` and `zf` (row-major, `m` values
-    /// per row).
+    /// Writes rows `start .. start + zf.len() / m` into `z` and `zf` (row-major, `m` values
+    /// per row; with `p` inputs `z` holds `m + p` a row, the inputs last).
     fn fill(&self, start: usize, z: &mut [f64], zf: &mut [f64]) -> Result<()>;
 }
 
 /// Rows lifted already: `z`, `zf` row-major.
 struct SliceRows<'a> {
+    /// Regressor values a row (`m + p`).
+    r: usize,
     m: usize,
     z: &'a [f64],
     zf: &'a [f64],
@@ -438,49 +485,51 @@ struct SliceRows<'a> {
 
 impl RowSource for SliceRows<'_> {
     fn len(&self) -> usize {
-        self.z.len() / self.m
+        self.zf.len() / self.m
     }
     fn fill(&self, start: usize, z: &mut [f64], zf: &mut [f64]) -> Result<()> {
-        let at = start * self.m;
+        let (at, atf) = (start * self.r, start * self.m);
         z.copy_from_slice(&self.z[at..at + z.len()]);
-        zf.copy_from_slice(&self.zf[at..at + zf.len()]);
+        zf.copy_from_slice(&self.zf[atf..atf + zf.len()]);
         Ok(())
     }
 }
 
-/// The reducer's buffer: rows of `[z | z']` joined, `2m` values each.
+/// The reducer's buffer: rows of `[z | z']` joined, `r + m` values each.
 struct JoinedRows<'a> {
+    r: usize,
     m: usize,
     rows: &'a [f64],
 }
 
 impl RowSource for JoinedRows<'_> {
     fn len(&self) -> usize {
-        self.rows.len() / (2 * self.m)
+        self.rows.len() / (self.r + self.m)
     }
     fn fill(&self, start: usize, z: &mut [f64], zf: &mut [f64]) -> Result<()> {
-        let m = self.m;
+        let (r, w) = (self.r, self.r + self.m);
         for (i, (zr, fr)) in z
-            .chunks_exact_mut(m)
-            .zip(zf.chunks_exact_mut(m))
+            .chunks_exact_mut(r)
+            .zip(zf.chunks_exact_mut(self.m))
             .enumerate()
         {
-            let row = &self.rows[(start + i) * 2 * m..(start + i + 1) * 2 * m];
-            zr.copy_from_slice(&row[..m]);
-            fr.copy_from_slice(&row[m..]);
+            let row = &self.rows[(start + i) * w..(start + i + 1) * w];
+            zr.copy_from_slice(&row[..r]);
+            fr.copy_from_slice(&row[r..]);
         }
         Ok(())
     }
 }
 
-/// Rows `start .. start + count` of `source`, checked finite.
+/// Rows `start .. start + count` of `source` (`r` regressors, `m` targets), checked finite.
 fn read_rows(
     source: &dyn RowSource,
+    r: usize,
     m: usize,
     start: usize,
     count: usize,
 ) -> Result<(Vec<f64>, Vec<f64>)> {
-    let (mut z, mut zf) = (vec![0.0; count * m], vec![0.0; count * m]);
+    let (mut z, mut zf) = (vec![0.0; count * r], vec![0.0; count * m]);
     source.fill(start, &mut z, &mut zf)?;
     ensure_finite(&z, || "lifted states".into())?;
     ensure_finite(&zf, || "lifted successor states".into())?;
@@ -488,13 +537,19 @@ fn read_rows(
 }
 
 /// The factor of rows `start .. start + count` of `source`.
-fn leaf_factor(source: &dyn RowSource, m: usize, start: usize, count: usize) -> Result<Mat<f64>> {
-    let (z, zf) = read_rows(source, m, start, count)?;
-    Ok(r_factor(Mat::from_fn(count, 2 * m, |i, j| {
-        if j < m {
-            z[i * m + j]
+fn leaf_factor(
+    source: &dyn RowSource,
+    r: usize,
+    m: usize,
+    start: usize,
+    count: usize,
+) -> Result<Mat<f64>> {
+    let (z, zf) = read_rows(source, r, m, start, count)?;
+    Ok(r_factor(Mat::from_fn(count, r + m, |i, j| {
+        if j < r {
+            z[i * r + j]
         } else {
-            zf[i * m + j - m]
+            zf[i * m + j - r]
         }
     })))
 }

@@ -100,7 +100,8 @@ impl Gram {
                 "Gram matrices of zero samples".into(),
             ));
         }
-        if !r.is_square() || q.shape() != r.shape() {
+        // With inputs `R` is `(m + p)²` and `Q` is `m x (m + p)`.
+        if !r.is_square() || q.ncols() != r.ncols() || q.nrows() > r.nrows() {
             return Err(Error::Dimension(format!(
                 "R is {:?} but Q is {:?}",
                 r.shape(),
@@ -169,6 +170,9 @@ pub struct Diagnostics {
     pub reduction: &'static str,
     pub n_samples: usize,
     pub n_observables: usize,
+    /// Inputs `p` of a model `z' = A z + B u` (0: autonomous); the regressors are
+    /// `n_observables + n_inputs` and `rank` counts among them.
+    pub n_inputs: usize,
     /// The relative cut-off used (qr: on σ(Z); gram: on λ(R)).
     pub rcond: f64,
     /// Directions kept by the cut-off.
@@ -204,10 +208,12 @@ impl Diagnostics {
     }
 }
 
-/// A linear Koopman model `z_{t+1} = A z_t` and how it was solved.
+/// A linear Koopman model `z_{t+1} = A z_t` (`+ B u_t` with inputs) and how it was solved.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Koopman {
     pub a: DMatrix<f64>,
+    /// `m x p`; no columns for an autonomous model.
+    pub b: DMatrix<f64>,
     pub diagnostics: Diagnostics,
     /// All singular values of `Z / √N`, non-increasing.
     pub singular_values: Vec<f64>,
@@ -284,7 +290,7 @@ impl<'a> Decomposition<'a> {
             rcond: Some(rcond),
         }
         .validated()?;
-        let m = self.factor.dim();
+        let (m, p) = (self.factor.dim(), self.factor.inputs());
         let sv = self.singular_values();
         let sigma_max = sv.first().copied().unwrap_or(0.0);
         let sigma_min = sv.last().copied().unwrap_or(0.0);
@@ -293,7 +299,7 @@ impl<'a> Decomposition<'a> {
                 "the lifted data Z is zero: the observables vanish on the samples".into(),
             ));
         }
-        let (a, rank, sigma_cut, cond_r) = match &self.inner {
+        let (ab, rank, sigma_cut, cond_r) = match &self.inner {
             Inner::Qr { s, v, ct_u } => {
                 let cut = rcond * s[0];
                 let k = s.iter().take_while(|&&x| x > cut && x > 0.0).count();
@@ -321,17 +327,19 @@ impl<'a> Decomposition<'a> {
                 (a, k, cut.max(0.0).sqrt(), abs_max / abs_min)
             }
         };
-        ensure_finite(a.as_slice(), || "Koopman matrix A".into())?;
+        ensure_finite(ab.as_slice(), || "Koopman matrix A".into())?;
+        debug_assert_eq!(ab.shape(), (m, m + p));
+        let train = self.factor.one_step(&ab)?;
+        let (a, b) = (ab.columns(0, m).into_owned(), ab.columns(m, p).into_owned());
         let eigenvalues = eigenvalues(&a)?;
         let spectral_radius = eigenvalues.first().map_or(0.0, |e| e[0].hypot(e[1]));
-        let train = self.factor.one_step(&a)?;
-        debug_assert_eq!(a.shape(), (m, m));
         Ok(Koopman {
             diagnostics: Diagnostics {
                 solver: self.solver,
                 reduction: self.factor.reduction(),
                 n_samples: self.factor.n_samples(),
                 n_observables: m,
+                n_inputs: p,
                 rcond,
                 rank,
                 sigma_max,
@@ -344,6 +352,7 @@ impl<'a> Decomposition<'a> {
                 train,
             },
             a,
+            b,
             singular_values: sv,
         })
     }
@@ -352,5 +361,6 @@ impl<'a> Decomposition<'a> {
 /// `A` from the factor with the solver and cut-off of `opts`.
 pub fn solve(factor: &Factor, opts: KdeOptions) -> Result<Koopman> {
     let opts = opts.validated()?;
-    Decomposition::new(factor, opts.solver)?.solve(opts.cutoff(factor.n_samples(), factor.dim()))
+    Decomposition::new(factor, opts.solver)?
+        .solve(opts.cutoff(factor.n_samples(), factor.regressors()))
 }

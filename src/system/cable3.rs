@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use super::{check_damping, check_dt, Interval, Mode, System, Wgsl, GRAVITY};
+use super::{check_damping, check_dt, check_u_max, Interval, Mode, System, Wgsl, GRAVITY};
 use crate::error::Result;
 
 /// Cable stiffness `k`, N/m.
@@ -24,6 +24,13 @@ pub struct Cable3Params {
     pub damping: f64,
     /// Time step of the discrete map (paper: 0.02).
     pub dt: f64,
+    /// Winch bound: each cable's rest length is `L0 + u_i`, `u_i in [-u_max, u_max]` m.
+    #[serde(default = "default_u_max")]
+    pub u_max: f64,
+}
+
+fn default_u_max() -> f64 {
+    0.05
 }
 
 impl Default for Cable3Params {
@@ -31,6 +38,7 @@ impl Default for Cable3Params {
         Self {
             damping: 0.3,
             dt: 0.02,
+            u_max: default_u_max(),
         }
     }
 }
@@ -40,17 +48,23 @@ impl Default for Cable3Params {
 ///
 /// `H = |v|^2/2 + g z + Σ_i (k/2) max(dL_i, 0)^2`, `H_max = 0` (rest at the origin, all
 /// cables slack). Switching functions `s_i = dL_i = |P - P_i| - L0`.
+///
+/// Inputs: three winches, cable `i`'s rest length `L0 + u_i` (so `s_i = |P - P_i| - L0 -
+/// u_i`: the switching surfaces move with the input, and the integrator locates them as
+/// before).
 #[derive(Debug, Clone)]
 pub struct Cable3 {
     params: Cable3Params,
     pivots: [[f64; 2]; 3],
     bounds: [Interval; 6],
+    input_bounds: [Interval; 3],
 }
 
 impl Cable3 {
     pub fn new(params: Cable3Params) -> Result<Self> {
         check_dt(params.dt)?;
         check_damping(params.damping)?;
+        check_u_max(params.u_max)?;
         let pivots = PIVOT_ANGLES_DEG.map(|a: f64| {
             let r = a.to_radians();
             [PIVOT_RADIUS * r.cos(), PIVOT_RADIUS * r.sin()]
@@ -67,6 +81,7 @@ impl Cable3 {
                 v,
                 v,
             ],
+            input_bounds: [Interval::new(-params.u_max, params.u_max); 3],
         })
     }
 
@@ -141,31 +156,30 @@ impl System for Cable3 {
         3
     }
     fn switch_values(&self, x: &[f64], out: &mut [f64]) {
-        for (i, o) in out.iter_mut().enumerate() {
-            *o = self.offset(x, i).1 - REST_LENGTH;
-        }
+        self.switch_values_at(x, [REST_LENGTH; 3], out)
     }
     #[inline]
     fn rhs(&self, x: &[f64], mode: Mode, dx: &mut [f64]) {
-        let b = self.params.damping;
-        let mut acc = [-b * x[3], -b * x[4], -GRAVITY - b * x[5]];
-        for i in 0..3 {
-            if mode & (1 << i) != 0 {
-                let (d, len) = self.offset(x, i);
-                // Tension k dL along the unit vector towards the pivot.
-                let f = -STIFFNESS * (len - REST_LENGTH) / len;
-                acc[0] += f * d[0];
-                acc[1] += f * d[1];
-                acc[2] += f * d[2];
-            }
-        }
-        dx[..3].copy_from_slice(&x[3..6]);
-        dx[3..6].copy_from_slice(&acc);
+        self.rhs_at(x, [REST_LENGTH; 3], mode, dx)
+    }
+    fn input_names(&self) -> &'static [&'static str] {
+        &["winch_a", "winch_b", "winch_c"]
+    }
+    fn input_bounds(&self) -> &[Interval] {
+        &self.input_bounds
+    }
+    fn switch_values_forced(&self, x: &[f64], u: &[f64], out: &mut [f64]) {
+        self.switch_values_at(x, rest_lengths(u), out)
+    }
+    #[inline]
+    fn rhs_forced(&self, x: &[f64], u: &[f64], mode: Mode, dx: &mut [f64]) {
+        self.rhs_at(x, rest_lengths(u), mode, dx)
     }
     fn params(&self) -> serde_json::Value {
         json!({ "g": GRAVITY, "m": 1.0, "k": STIFFNESS, "L0": REST_LENGTH,
                 "pivot_radius": PIVOT_RADIUS, "pivot_angles_deg": PIVOT_ANGLES_DEG,
-                "b": self.params.damping, "dt": self.params.dt, "h_max": 0.0 })
+                "b": self.params.damping, "dt": self.params.dt, "h_max": 0.0,
+                "u_max": self.params.u_max })
     }
     fn wgsl(&self) -> Option<Wgsl> {
         let mut params = vec![
@@ -182,5 +196,37 @@ impl System for Cable3 {
             // k s ds by ~1e-3 at the box's largest stretch; 10x margin.
             energy_band: 0.01,
         })
+    }
+}
+
+/// The cables' rest lengths `L0 + u_i` (`L0 + 0 = L0` exactly: the unforced flow).
+#[inline]
+fn rest_lengths(u: &[f64]) -> [f64; 3] {
+    [REST_LENGTH + u[0], REST_LENGTH + u[1], REST_LENGTH + u[2]]
+}
+
+impl Cable3 {
+    fn switch_values_at(&self, x: &[f64], rest: [f64; 3], out: &mut [f64]) {
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = self.offset(x, i).1 - rest[i];
+        }
+    }
+
+    #[inline]
+    fn rhs_at(&self, x: &[f64], rest: [f64; 3], mode: Mode, dx: &mut [f64]) {
+        let b = self.params.damping;
+        let mut acc = [-b * x[3], -b * x[4], -GRAVITY - b * x[5]];
+        for i in 0..3 {
+            if mode & (1 << i) != 0 {
+                let (d, len) = self.offset(x, i);
+                // Tension k dL along the unit vector towards the pivot.
+                let f = -STIFFNESS * (len - rest[i]) / len;
+                acc[0] += f * d[0];
+                acc[1] += f * d[1];
+                acc[2] += f * d[2];
+            }
+        }
+        dx[..3].copy_from_slice(&x[3..6]);
+        dx[3..6].copy_from_slice(&acc);
     }
 }

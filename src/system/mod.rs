@@ -7,6 +7,12 @@
 //! the integrator can locate the switch; the right-hand side is evaluated in a fixed *mode*
 //! (one bit per surface: set when `s_i >= 0`), which keeps every integration step smooth.
 //! Adding a system means implementing this trait; nothing in the pipeline changes.
+//!
+//! A system may take `p` inputs `u` in a box `U` ([`System::input_names`],
+//! [`System::input_bounds`]), held constant over each `dt` (zero-order hold):
+//! `x_{t+1} = F(x_t, u_t)`. [`Forced`] is the system with one input held, an autonomous
+//! [`System`] itself, so the integrator and its switch location serve both; `F(x, 0)` is
+//! the autonomous flow bit for bit.
 
 mod cable3;
 mod pendulum;
@@ -84,6 +90,30 @@ pub trait System: Send + Sync + std::fmt::Debug {
         None
     }
 
+    /// Names of the inputs, in order (none: the system takes no input); `input_dim()` is
+    /// their number `p`.
+    fn input_names(&self) -> &'static [&'static str] {
+        &[]
+    }
+    /// Input dimension `p`.
+    fn input_dim(&self) -> usize {
+        self.input_names().len()
+    }
+    /// The input box `U`, one interval per input.
+    fn input_bounds(&self) -> &[Interval] {
+        &[]
+    }
+    /// Right-hand side `f(x, u)` with the input `u` held (`u.len() == input_dim()`); for
+    /// `u = 0` it must equal [`System::rhs`] bit for bit.
+    fn rhs_forced(&self, x: &[f64], _u: &[f64], mode: Mode, dx: &mut [f64]) {
+        self.rhs(x, mode, dx)
+    }
+    /// Switching functions with the input `u` held (inputs may move the switching
+    /// surfaces: the three-cable winches change the cables' rest lengths).
+    fn switch_values_forced(&self, x: &[f64], _u: &[f64], out: &mut [f64]) {
+        self.switch_values(x, out)
+    }
+
     /// The system's WGSL piece for the GPU kernels (see `shaders/system.wgsl` for the
     /// interface) and the parameter values it reads; `None` keeps the system on the CPU.
     fn wgsl(&self) -> Option<Wgsl> {
@@ -106,7 +136,72 @@ pub trait System: Send + Sync + std::fmt::Debug {
     }
 }
 
-/// The mode whose bit `i` is set exactly when `values[i] >= 0`.
+/// The system with the input `u` held: an autonomous system whose right-hand side and
+/// switching functions are the forced ones (everything else is the system's own, and it
+/// has no GPU piece: the forced flow runs on the CPU).
+#[derive(Debug, Clone, Copy)]
+pub struct Forced<'a, S: System + ?Sized> {
+    pub system: &'a S,
+    pub input: &'a [f64],
+}
+
+impl<'a, S: System + ?Sized> Forced<'a, S> {
+    /// `system` with `input` held; an error unless `input` has `p` finite values.
+    pub fn new(system: &'a S, input: &'a [f64]) -> Result<Self> {
+        if input.len() != system.input_dim() {
+            return Err(Error::Dimension(format!(
+                "{} takes {} inputs, got {}",
+                system.name(),
+                system.input_dim(),
+                input.len()
+            )));
+        }
+        if let Some(v) = input.iter().find(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                context: format!("{} input {v}", system.name()),
+            });
+        }
+        Ok(Self { system, input })
+    }
+}
+
+impl<S: System + ?Sized> System for Forced<'_, S> {
+    fn name(&self) -> &'static str {
+        self.system.name()
+    }
+    fn state_names(&self) -> &'static [&'static str] {
+        self.system.state_names()
+    }
+    fn dt(&self) -> f64 {
+        self.system.dt()
+    }
+    fn default_substeps(&self) -> usize {
+        self.system.default_substeps()
+    }
+    fn h_max(&self) -> f64 {
+        self.system.h_max()
+    }
+    fn bounds(&self) -> &[Interval] {
+        self.system.bounds()
+    }
+    fn energy(&self, x: &[f64]) -> f64 {
+        self.system.energy(x)
+    }
+    fn n_switches(&self) -> usize {
+        self.system.n_switches()
+    }
+    fn switch_values(&self, x: &[f64], out: &mut [f64]) {
+        self.system.switch_values_forced(x, self.input, out)
+    }
+    #[inline]
+    fn rhs(&self, x: &[f64], mode: Mode, dx: &mut [f64]) {
+        self.system.rhs_forced(x, self.input, mode, dx)
+    }
+    fn params(&self) -> serde_json::Value {
+        self.system.params()
+    }
+}
+
 /// A system's GPU description: its WGSL source and the values `param(i)` returns there.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Wgsl {
@@ -123,6 +218,7 @@ impl Wgsl {
     pub const MAX_PARAMS: usize = 16;
 }
 
+/// The mode whose bit `i` is set exactly when `values[i] >= 0`.
 #[inline]
 pub fn mode_from_values(values: &[f64]) -> Mode {
     values
@@ -168,6 +264,10 @@ pub struct SystemOptions {
     pub dt: Option<f64>,
     /// Viscous damping coefficient `b` (default 0.3).
     pub damping: Option<f64>,
+    /// Half-width of the input box `U = [-u_max, u_max]^p` (default: pendulum 10 N m,
+    /// three-cable 0.05 m of winch travel).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub u_max: Option<f64>,
 }
 
 impl SystemKind {
@@ -179,6 +279,7 @@ impl SystemKind {
                 Box::new(Pendulum::new(PendulumParams {
                     dt: opts.dt.unwrap_or(d.dt),
                     damping: opts.damping.unwrap_or(d.damping),
+                    u_max: opts.u_max.unwrap_or(d.u_max),
                 })?)
             }
             Self::Cable3 => {
@@ -186,6 +287,7 @@ impl SystemKind {
                 Box::new(Cable3::new(Cable3Params {
                     dt: opts.dt.unwrap_or(d.dt),
                     damping: opts.damping.unwrap_or(d.damping),
+                    u_max: opts.u_max.unwrap_or(d.u_max),
                 })?)
             }
         })
@@ -206,6 +308,15 @@ pub(crate) fn check_dt(dt: f64) -> Result<()> {
         Ok(())
     } else {
         Err(Error::invalid("dt", dt, "a finite number > 0"))
+    }
+}
+
+/// Checks an input bound: finite and positive.
+pub(crate) fn check_u_max(u_max: f64) -> Result<()> {
+    if u_max.is_finite() && u_max > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::invalid("u_max", u_max, "a finite number > 0"))
     }
 }
 
