@@ -36,6 +36,7 @@
 
 pub mod bench;
 pub mod compute;
+pub mod control;
 pub mod cpu;
 pub mod data;
 pub mod device;

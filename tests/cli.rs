@@ -1550,3 +1550,199 @@ fn a_validation_horizon_too_long_for_memory_is_a_clear_error() {
         &out,
     );
 }
+
+#[test]
+fn fit_inputs_control_and_predict_with_inputs_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path().join("base");
+    assert!(quick_run(&base, &[]).status.success());
+    let fit = dir.path().join("fit");
+    let o = bkde(&[
+        "fit-inputs",
+        "--model",
+        p(&base),
+        "--raw",
+        "3000",
+        "--edmd-centres",
+        "10",
+        "--varpro-steps",
+        "2",
+        "--n-val",
+        "4",
+        "--steps",
+        "5",
+        "--output-dir",
+        p(&fit),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("pairs over state x input"),
+        "{}",
+        stdout(&o)
+    );
+    let m = read_json(&fit.join("metrics.json"));
+    assert_eq!(m["input_names"], serde_json::json!(["torque"]));
+    for method in ["kde", "bkde", "edmd"] {
+        assert_eq!(m["methods"][method]["fit"]["n_inputs"], 1, "{method}");
+        assert_eq!(
+            m["methods"][method]["mae"]["reencode"]["mean"]
+                .as_array()
+                .unwrap()
+                .len(),
+            6
+        );
+        assert!(fit.join(format!("B_{method}.npy")).is_file());
+    }
+    for f in [
+        "model/B.npy",
+        "model/A.npy",
+        "model/encoder.bpk",
+        "fig_inputs_mae.png",
+    ] {
+        assert!(fit.join(f).is_file(), "{f} missing");
+    }
+    let info = read_json(&fit.join("model/model.json"));
+    assert_eq!(info["inputs"]["names"], serde_json::json!(["torque"]));
+
+    // control: the CSV, its figure and the baseline's CSV; inputs inside the box.
+    let out = dir.path().join("loop.csv");
+    let o = bkde(&[
+        "control",
+        "--model",
+        p(&fit),
+        "--x0",
+        "0,0",
+        "--target",
+        "0.5,0",
+        "--steps",
+        "6",
+        "--horizon",
+        "10",
+        "--baseline",
+        "--output",
+        p(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("linearised at target"),
+        "{}",
+        stdout(&o)
+    );
+    let text = std::fs::read_to_string(&out).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(
+        lines[0],
+        "t,theta,theta_dot,torque,target_theta,target_theta_dot,solve_ms,prediction_error"
+    );
+    assert_eq!(lines.len(), 8);
+    for l in &lines[1..7] {
+        let u: f64 = l.split(',').nth(3).unwrap().parse().unwrap();
+        assert!(u.abs() <= 10.0, "{l}");
+    }
+    assert!(out.with_extension("png").is_file());
+    assert!(dir.path().join("loop_linearised.csv").is_file());
+
+    // control's clear errors: a model without inputs, wrong state counts, bad weights.
+    let o = bkde(&[
+        "control",
+        "--model",
+        p(&base),
+        "--x0",
+        "0,0",
+        "--target",
+        "1,0",
+        "--steps",
+        "3",
+        "--output",
+        p(&out),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("without inputs"), "{}", stderr(&o));
+    let o = bkde(&[
+        "control",
+        "--model",
+        p(&fit),
+        "--x0",
+        "0",
+        "--target",
+        "1,0",
+        "--steps",
+        "3",
+        "--output",
+        p(&out),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("take 2 values"), "{}", stderr(&o));
+    let o = bkde(&[
+        "control",
+        "--model",
+        p(&fit),
+        "--x0",
+        "0,0",
+        "--target",
+        "1,0",
+        "--steps",
+        "3",
+        "--r",
+        "0",
+        "--output",
+        p(&out),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("r"), "{}", stderr(&o));
+
+    // predict with an input sequence; wrong columns, wrong row counts, bad values.
+    let x0 = fit.join("x0.csv");
+    let x0 = dir.path().join(x0.file_name().unwrap());
+    std::fs::write(&x0, "theta,theta_dot\n0.1,0\n-0.5,0.2\n").unwrap();
+    let seq = dir.path().join("seq.csv");
+    std::fs::write(&seq, "torque\n1\n-2\n3\n").unwrap();
+    let pred = dir.path().join("pred.csv");
+    let predict = |seq: &Path, steps: &str, model: &Path| {
+        bkde(&[
+            "predict",
+            "--model",
+            p(model),
+            "--input",
+            p(&x0),
+            "--steps",
+            steps,
+            "--input-sequence",
+            p(seq),
+            "--output",
+            p(&pred),
+        ])
+    };
+    let o = predict(&seq, "3", &fit);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows = std::fs::read_to_string(&pred).unwrap();
+    assert_eq!(rows.lines().count(), 1 + 2 * 4, "{rows}");
+    let o = predict(&seq, "2", &fit);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("3 input rows"), "{}", stderr(&o));
+    let bad = dir.path().join("bad.csv");
+    std::fs::write(&bad, "force\n1\n2\n3\n").unwrap();
+    let o = predict(&bad, "3", &fit);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("expected `torque`"), "{}", stderr(&o));
+    std::fs::write(&bad, "torque\n1\nnope\n3\n").unwrap();
+    let o = predict(&bad, "3", &fit);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("not a number"), "{}", stderr(&o));
+    let o = predict(&seq, "3", &base);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("has no inputs"), "{}", stderr(&o));
+    let o = bkde(&[
+        "predict",
+        "--model",
+        p(&fit),
+        "--input",
+        p(&x0),
+        "--steps",
+        "3",
+        "--output",
+        p(&pred),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--input-sequence"), "{}", stderr(&o));
+}

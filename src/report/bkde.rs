@@ -309,6 +309,7 @@ pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
         &run.network,
         &run.model,
         stable.map(|st| &st.report.a),
+        None,
         &ModelInfo {
             format: MODEL_FORMAT.into(),
             system: run.config.system,
@@ -323,6 +324,7 @@ pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
                 rho_max: st.report.rho_max,
                 spectral_radius: st.report.rho_after,
             }),
+            inputs: None,
         },
     )?;
     write_figures(run, &out.file(""))?;

@@ -2,6 +2,7 @@
 //! figures, saved models.
 
 pub mod bkde;
+pub mod control;
 pub mod csv;
 pub mod model;
 mod npy;
@@ -80,6 +81,7 @@ pub fn diagnostics_json(d: &crate::kde::Diagnostics) -> serde_json::Value {
         "reduction": d.reduction,
         "n_samples": d.n_samples,
         "n_observables": d.n_observables,
+        "n_inputs": d.n_inputs,
         "rcond": d.rcond,
         "rank": d.rank,
         "sigma_max": d.sigma_max,

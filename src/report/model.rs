@@ -5,6 +5,9 @@
 //! - `model.json`: what is needed to rebuild it (system, state names, architecture);
 //! - `A_stable.npy`, when the run made the kept `A` stable (`stabilize`): that matrix,
 //!   described by `model.json`'s `stable`; `bkde predict --stable` rolls it out.
+//! - `B.npy`, for a model with inputs (`bkde fit-inputs`): `z' = A z + B u`, the inputs
+//!   named and boxed in `model.json`'s `inputs`; `bkde control` and `bkde predict
+//!   --inputs` use it.
 //!
 //! `bkde predict` loads the three and rolls the f64 model out; the predictions are those
 //! the run itself reports, bit for bit.
@@ -45,6 +48,17 @@ pub struct ModelInfo {
     /// The stable variant saved beside `A` (`A_stable.npy`), when there is one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stable: Option<StableInfo>,
+    /// The model's inputs (`B.npy` beside `A.npy`), when it has any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inputs: Option<InputInfo>,
+}
+
+/// The inputs of a model `z' = A z + B u`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InputInfo {
+    pub names: Vec<String>,
+    /// The input box the model was fitted on.
+    pub bounds: Vec<crate::system::Interval>,
 }
 
 /// How `A_stable.npy` was made from `A.npy`.
@@ -57,15 +71,22 @@ pub struct StableInfo {
     pub spectral_radius: f64,
 }
 
-/// Writes `network` and the f64 `model` into the existing directory `dir`, and `stable`
-/// (`A_stable.npy`) when `info.stable` describes one.
+/// Writes `network` and the f64 `model` into the existing directory `dir`, `stable`
+/// (`A_stable.npy`) when `info.stable` describes one and `b` (`B.npy`) when `info.inputs`
+/// does.
 pub fn save(
     dir: &Path,
     network: &Network,
     model: &HostEncoder,
     stable: Option<&DMatrix<f64>>,
+    b: Option<&DMatrix<f64>>,
     info: &ModelInfo,
 ) -> Result<()> {
+    if b.is_some() != info.inputs.is_some() || stable.is_some() != info.stable.is_some() {
+        return Err(Error::Dimension(
+            "model.json must describe exactly the matrices saved beside A".into(),
+        ));
+    }
     let bytes = network
         .clone()
         .into_record()
@@ -79,6 +100,9 @@ pub fn save(
     if let Some(a) = stable {
         write_matrix_npy(&dir.join("A_stable.npy"), a)?;
     }
+    if let Some(b) = b {
+        write_matrix_npy(&dir.join("B.npy"), b)?;
+    }
     write_json(&dir.join("model.json"), info)
 }
 
@@ -89,6 +113,8 @@ pub struct LoadedModel {
     pub info: ModelInfo,
     pub encoder: HostEncoder,
     pub stable: Option<DMatrix<f64>>,
+    /// `B` of a model with inputs.
+    pub b: Option<DMatrix<f64>>,
 }
 
 /// The model directory of `path`: `path/model` for a run directory, else `path`.
@@ -158,13 +184,18 @@ pub fn load(path: &Path) -> Result<LoadedModel> {
             ),
         ));
     }
-    let read_a = |name: &str| -> Result<DMatrix<f64>> {
+    let read_a = |name: &str, want_cols: usize| -> Result<DMatrix<f64>> {
         let a_path = dir.join(name);
         let (rows, cols, a) = read_npy(&a_path)?;
-        if (rows, cols) != (encoder.dim(), encoder.dim()) {
+        if (rows, cols) != (encoder.dim(), want_cols) {
             return Err(bad(
                 &a_path,
-                format!("A is {rows}x{cols}, the encoder lifts to {}", encoder.dim()),
+                format!(
+                    "the matrix is {rows}x{cols}, expected {}x{want_cols} (the encoder lifts \
+                     to {})",
+                    encoder.dim(),
+                    encoder.dim()
+                ),
             ));
         }
         if let Some(i) = a.iter().position(|v| !v.is_finite()) {
@@ -172,9 +203,45 @@ pub fn load(path: &Path) -> Result<LoadedModel> {
         }
         Ok(DMatrix::from_row_slice(rows, cols, &a))
     };
-    let a = read_a("A.npy")?;
+    let m = encoder.dim();
+    let a = read_a("A.npy", m)?;
     let stable = match &info.stable {
-        Some(_) => Some(read_a("A_stable.npy")?),
+        Some(_) => Some(read_a("A_stable.npy", m)?),
+        None => None,
+    };
+    let b = match &info.inputs {
+        Some(inputs) => {
+            let p = sys.input_dim();
+            if inputs.names.len() != p
+                || inputs.bounds.len() != p
+                || inputs
+                    .names
+                    .iter()
+                    .zip(sys.input_names())
+                    .any(|(a, b)| a != b)
+            {
+                return Err(bad(
+                    &info_path,
+                    format!(
+                        "inputs {:?} are not those of the {} system ({:?})",
+                        inputs.names,
+                        info.system,
+                        sys.input_names()
+                    ),
+                ));
+            }
+            if let Some(b) = inputs
+                .bounds
+                .iter()
+                .find(|b| !(b.lo.is_finite() && b.hi.is_finite() && b.lo <= b.hi))
+            {
+                return Err(bad(
+                    &info_path,
+                    format!("the input box [{}, {}] is empty", b.lo, b.hi),
+                ));
+            }
+            Some(read_a("B.npy", p)?)
+        }
         None => None,
     };
     encoder.a = a;
@@ -182,5 +249,6 @@ pub fn load(path: &Path) -> Result<LoadedModel> {
         info,
         encoder,
         stable,
+        b,
     })
 }

@@ -579,3 +579,119 @@ pub fn mae_curves(
     root.present().map_err(plot_err(path))?;
     Ok(())
 }
+
+/// Closed-loop runs (`bkde control`): one panel per state with the target dashed, one per
+/// input with the box dashed; one colour per controller.
+pub fn closed_loop(
+    path: &Path,
+    runs: &[(&str, &crate::control::mpc::ClosedLoop)],
+    names: &[String],
+    input_names: &[String],
+    target: &[f64],
+    bounds: &[crate::system::Interval],
+    dt: f64,
+) -> Result<()> {
+    const COLORS: [RGBColor; 4] = [
+        RGBColor(214, 39, 40),
+        RGBColor(31, 119, 180),
+        RGBColor(44, 160, 44),
+        RGBColor(255, 127, 14),
+    ];
+    font();
+    let (d, p) = (names.len(), input_names.len());
+    let panels = d + p;
+    let cols = panels.min(3);
+    let rows = panels.div_ceil(cols);
+    let root =
+        BitMapBackend::new(path, (460 * cols as u32, 320 * rows as u32 + 40)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err(path))?;
+    let (head, body) = root.split_vertically(40);
+    head.titled(
+        "Closed loop on the true system (dashed: target / input box)",
+        ("sans-serif", 20),
+    )
+    .map_err(plot_err(path))?;
+    let areas = body.split_evenly((rows, cols));
+    let steps = runs
+        .iter()
+        .map(|(_, r)| r.steps())
+        .max()
+        .unwrap_or(1)
+        .max(1);
+    let t_end = steps as f64 * dt;
+    for i in 0..panels {
+        let is_state = i < d;
+        let series = |r: &crate::control::mpc::ClosedLoop| -> Vec<(f64, f64)> {
+            if is_state {
+                (0..=r.steps())
+                    .map(|t| (t as f64 * dt, r.state(t)[i]))
+                    .collect()
+            } else {
+                let j = i - d;
+                (0..r.steps())
+                    .map(|t| (t as f64 * dt, r.inputs[t * r.p + j]))
+                    .collect()
+            }
+        };
+        let guide: Vec<f64> = if is_state {
+            vec![target[i]]
+        } else {
+            vec![bounds[i - d].lo, bounds[i - d].hi]
+        };
+        let (y0, y1) = range(
+            runs.iter()
+                .flat_map(|(_, r)| series(r).into_iter().map(|p| p.1))
+                .chain(guide.iter().copied()),
+        );
+        let label = if is_state {
+            &names[i]
+        } else {
+            &input_names[i - d]
+        };
+        let mut chart = ChartBuilder::on(&areas[i])
+            .margin(10)
+            .x_label_area_size(34)
+            .y_label_area_size(62)
+            .build_cartesian_2d(0.0..t_end, y0..y1)
+            .map_err(plot_err(path))?;
+        chart
+            .configure_mesh()
+            .light_line_style(WHITE)
+            .x_desc("t [s]")
+            .y_desc(label)
+            .draw()
+            .map_err(plot_err(path))?;
+        for g in &guide {
+            chart
+                .draw_series(DashedLineSeries::new(
+                    vec![(0.0, *g), (t_end, *g)],
+                    6,
+                    4,
+                    BLACK.stroke_width(1),
+                ))
+                .map_err(plot_err(path))?;
+        }
+        for (k, (name, r)) in runs.iter().enumerate() {
+            let color = COLORS[k % COLORS.len()];
+            let s = chart
+                .draw_series(LineSeries::new(series(r), color.stroke_width(2)))
+                .map_err(plot_err(path))?;
+            if i == 0 {
+                s.label(*name).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+            }
+        }
+        if i == 0 {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::LowerRight)
+                .draw()
+                .map_err(plot_err(path))?;
+        }
+    }
+    root.present().map_err(plot_err(path))?;
+    Ok(())
+}

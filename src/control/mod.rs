@@ -1,0 +1,368 @@
+//! Systems with inputs: QMC pairs over state × input, the lifted model with inputs, its
+//! open-loop evaluation, and model predictive control ([`mpc`]).
+//!
+//! The model is Korda & Mezić's (2018): the state is lifted, the input is not,
+//!
+//! ```text
+//! z_{t+1} = A z_t + B u_t,      z = [x, g(x)],      x_{t+1} = F(x_t, u_t)
+//! ```
+//!
+//! with `u` held over `dt`. `[A B]` is the least-squares fit on the rows `[z(x_n) | u_n]`
+//! against `z(F(x_n, u_n))`, solved exactly by the same streamed QR and solver as the
+//! autonomous KDE ([`crate::kde::Factor::with_inputs`]). The QMC points are Halton points in
+//! `d + p` dimensions: the first `d` coordinates are the state (bases 2, 3, …, the same
+//! points the autonomous sampling draws) kept where `H(x) ≤ H_max`, the last `p` are the
+//! input, scaled to the box `U`.
+
+pub mod fit;
+pub mod mpc;
+
+use nalgebra::DMatrix;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::error::{ensure_finite, Error, Result};
+use crate::integrate::{Integrator, Workspace};
+use crate::kde::{default_block, solve, Factor, KdeOptions, Koopman, QrReducer, RowSource};
+use crate::observables::Observables;
+use crate::qmc::{Halton, MAX_INDEX};
+use crate::sampling::{SampleRequest, BLOCK};
+use crate::system::{Forced, Interval, System};
+use crate::trajectory::Trajectories;
+
+/// QMC pairs of a system with inputs: `fx[n] = F(x[n], u[n])`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputPairs {
+    pub d: usize,
+    pub p: usize,
+    /// States, row-major (`d` a row).
+    pub x: Vec<f64>,
+    /// Inputs, row-major (`p` a row).
+    pub u: Vec<f64>,
+    /// Successors, row-major.
+    pub fx: Vec<f64>,
+    /// Halton indices of the pairs.
+    pub indices: Vec<u64>,
+    /// Raw Halton indices drawn.
+    pub raw_count: u64,
+}
+
+impl InputPairs {
+    pub fn len(&self) -> usize {
+        self.indices.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.indices.is_empty()
+    }
+}
+
+/// Scales a unit-cube coordinate into `b`.
+#[inline]
+fn scale(b: &Interval, v: f64) -> f64 {
+    b.lo + b.width() * v
+}
+
+/// Checks that a system takes inputs.
+pub fn check_inputs(sys: &dyn System) -> Result<usize> {
+    match sys.input_dim() {
+        0 => Err(Error::Config(format!(
+            "the {} system takes no inputs",
+            sys.name()
+        ))),
+        p => Ok(p),
+    }
+}
+
+/// Halton points of `d + p` dimensions from index `start`: states in the box kept where
+/// `H(x) ≤ H_max`, inputs in `U`. Returns the kept states, inputs, indices and the raw
+/// count drawn.
+pub fn sample(
+    sys: &dyn System,
+    request: SampleRequest,
+    start: u64,
+) -> Result<(Vec<f64>, Vec<f64>, Vec<u64>, u64)> {
+    let p = check_inputs(sys)?;
+    let d = sys.dim();
+    let (limit, target) = match request {
+        SampleRequest::Raw(0) | SampleRequest::Accepted(0) => {
+            return Err(Error::EmptySampleSet(
+                "a sample count of 0 was requested (expected at least 1)".into(),
+            ))
+        }
+        SampleRequest::Raw(n) => (n, u64::MAX),
+        SampleRequest::Accepted(n) => (MAX_INDEX - start.min(MAX_INDEX), n),
+    };
+    if start.saturating_add(limit.min(MAX_INDEX)) > MAX_INDEX {
+        return Err(Error::invalid(
+            "sample count",
+            limit,
+            "below 2^53 with the start",
+        ));
+    }
+    let halton = Halton::new(d + p)?;
+    let (bounds, ubounds, h_max) = (sys.bounds(), sys.input_bounds(), sys.h_max());
+    let (mut x, mut u, mut idx) = (Vec::new(), Vec::new(), Vec::new());
+    let mut drawn = 0u64;
+    while drawn < limit && (idx.len() as u64) < target {
+        let count = BLOCK.min(limit - drawn) as usize;
+        let mut pts = halton.points(start + drawn, count)?;
+        let keep: Vec<bool> = pts
+            .par_chunks_mut(d + p)
+            .map(|q| {
+                for (v, b) in q[..d].iter_mut().zip(bounds) {
+                    *v = scale(b, *v);
+                }
+                for (v, b) in q[d..].iter_mut().zip(ubounds) {
+                    *v = scale(b, *v);
+                }
+                sys.energy(&q[..d]) <= h_max
+            })
+            .collect();
+        for (i, q) in pts.chunks_exact(d + p).enumerate() {
+            if keep[i] {
+                x.extend_from_slice(&q[..d]);
+                u.extend_from_slice(&q[d..]);
+                idx.push(start + drawn + i as u64);
+            }
+        }
+        drawn += count as u64;
+    }
+    if idx.len() as u64 > target {
+        // Accepted(n): the first n, and the raw count up to the last of them.
+        let n = target as usize;
+        idx.truncate(n);
+        x.truncate(n * d);
+        u.truncate(n * p);
+        drawn = idx[n - 1] + 1 - start;
+    }
+    if idx.is_empty() {
+        return Err(Error::EmptySampleSet(format!(
+            "none of {drawn} Halton points lies in the {} sampling region",
+            sys.name()
+        )));
+    }
+    Ok((x, u, idx, drawn))
+}
+
+/// `F(x_n, u_n)` of every pair, in parallel (the input held over `dt`).
+pub fn forced_flow(
+    integrator: &Integrator,
+    sys: &dyn System,
+    x: &[f64],
+    u: &[f64],
+) -> Result<Vec<f64>> {
+    let (d, p) = (sys.dim(), sys.input_dim());
+    if !x.len().is_multiple_of(d) || u.len() != x.len() / d * p {
+        return Err(Error::Dimension(format!(
+            "{} state and {} input values for {d} states and {p} inputs a pair",
+            x.len(),
+            u.len()
+        )));
+    }
+    ensure_finite(x, || "states".into())?;
+    ensure_finite(u, || "inputs".into())?;
+    let mut out = x.to_vec();
+    let dt = sys.dt();
+    out.par_chunks_mut(d)
+        .zip(u.par_chunks(p.max(1)))
+        .for_each_init(
+            || Workspace::new(sys),
+            |ws, (xs, us)| {
+                let forced = Forced {
+                    system: sys,
+                    input: &us[..p],
+                };
+                integrator.advance(&forced, xs, dt, ws)
+            },
+        );
+    ensure_finite(&out, || {
+        format!("{} forced flow map (the integration blew up)", sys.name())
+    })?;
+    Ok(out)
+}
+
+/// The QMC pairs of a request: [`sample`], then [`forced_flow`].
+pub fn pairs(
+    sys: &dyn System,
+    integrator: &Integrator,
+    request: SampleRequest,
+    start: u64,
+) -> Result<InputPairs> {
+    let (x, u, indices, raw_count) = sample(sys, request, start)?;
+    let fx = forced_flow(integrator, sys, &x, &u)?;
+    Ok(InputPairs {
+        d: sys.dim(),
+        p: sys.input_dim(),
+        x,
+        u,
+        fx,
+        indices,
+        raw_count,
+    })
+}
+
+/// Pairs with inputs as QR rows `[z(x) | u]`, `z(F(x, u))`, lifted a leaf at a time.
+struct InputRows<'a> {
+    obs: &'a dyn Observables,
+    pairs: &'a InputPairs,
+}
+
+impl RowSource for InputRows<'_> {
+    fn len(&self) -> usize {
+        self.pairs.len()
+    }
+    fn fill(&self, start: usize, z: &mut [f64], zf: &mut [f64]) -> Result<()> {
+        let (d, p, m) = (self.pairs.d, self.pairs.p, self.obs.dim());
+        let rows = zf.len() / m;
+        let mut lifted = vec![0.0; rows * m];
+        self.obs
+            .lift_batch(&self.pairs.x[start * d..(start + rows) * d], &mut lifted)?;
+        for (i, row) in z.chunks_exact_mut(m + p).enumerate() {
+            row[..m].copy_from_slice(&lifted[i * m..(i + 1) * m]);
+            row[m..].copy_from_slice(&self.pairs.u[(start + i) * p..(start + i + 1) * p]);
+        }
+        self.obs
+            .lift_batch(&self.pairs.fx[start * d..(start + rows) * d], zf)
+    }
+}
+
+/// The exact least-squares factor of the pairs lifted by `obs` (inputs appended).
+pub fn factor(obs: &dyn Observables, pairs: &InputPairs) -> Result<Factor> {
+    if obs.state_dim() != pairs.d {
+        return Err(Error::Dimension(format!(
+            "observables of {} states for pairs of {}",
+            obs.state_dim(),
+            pairs.d
+        )));
+    }
+    if pairs.is_empty() {
+        return Err(Error::EmptySampleSet("no pairs with inputs".into()));
+    }
+    let (m, p) = (obs.dim(), pairs.p);
+    let mut red = QrReducer::with_inputs(m, p, pairs.d, default_block(m + p))?;
+    red.push_source(&InputRows { obs, pairs })?;
+    red.finish()
+}
+
+/// `[A B]` fitted to the pairs lifted by `obs` (KDE with inputs for a learned encoder,
+/// EDMD with inputs for a dictionary).
+pub fn fit(obs: &dyn Observables, pairs: &InputPairs, options: KdeOptions) -> Result<Koopman> {
+    solve(&factor(obs, pairs)?, options)
+}
+
+/// `n` random input sequences of `steps` inputs each, uniform in `U` and independent per
+/// step (`[sequence][step][input]`), from `seed`.
+pub fn random_inputs(sys: &dyn System, n: usize, steps: usize, seed: u64) -> Result<Vec<f64>> {
+    let p = check_inputs(sys)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let b = sys.input_bounds();
+    Ok((0..n * steps * p)
+        .map(|k| scale(&b[k % p], rng.random::<f64>()))
+        .collect())
+}
+
+/// True trajectories under input sequences: `x0` row-major (`n` states), `inputs`
+/// `[sequence][step][input]` with `steps` inputs per sequence.
+pub fn forced_trajectories(
+    sys: &dyn System,
+    integrator: &Integrator,
+    x0: &[f64],
+    inputs: &[f64],
+    steps: usize,
+) -> Result<Trajectories> {
+    let (d, p) = (sys.dim(), check_inputs(sys)?);
+    let n = check_sequences(x0, inputs, d, p, steps)?;
+    let mut data = vec![0.0; n * (steps + 1) * d];
+    data.par_chunks_mut((steps + 1) * d)
+        .enumerate()
+        .for_each_init(
+            || Workspace::new(sys),
+            |ws, (k, traj)| {
+                traj[..d].copy_from_slice(&x0[k * d..(k + 1) * d]);
+                for t in 0..steps {
+                    let (done, next) = traj.split_at_mut((t + 1) * d);
+                    next[..d].copy_from_slice(&done[t * d..]);
+                    let us = &inputs[(k * steps + t) * p..(k * steps + t + 1) * p];
+                    let forced = Forced {
+                        system: sys,
+                        input: us,
+                    };
+                    integrator.advance(&forced, &mut next[..d], sys.dt(), ws);
+                }
+            },
+        );
+    ensure_finite(&data, || {
+        format!(
+            "{} trajectories under inputs (the integration blew up)",
+            sys.name()
+        )
+    })?;
+    Trajectories::from_vec(n, steps + 1, d, data)
+}
+
+fn check_sequences(x0: &[f64], inputs: &[f64], d: usize, p: usize, steps: usize) -> Result<usize> {
+    let n = x0.len() / d;
+    if !x0.len().is_multiple_of(d) || inputs.len() != n * steps * p {
+        return Err(Error::Dimension(format!(
+            "{} initial-state values and {} inputs for sequences of {steps} steps ({d} states, \
+             {p} inputs)",
+            x0.len(),
+            inputs.len()
+        )));
+    }
+    ensure_finite(x0, || "initial states".into())?;
+    ensure_finite(inputs, || "inputs".into())?;
+    Ok(n)
+}
+
+/// How a model with inputs is rolled out ([`crate::eval::Rollout`] with `B u_t` added).
+pub use crate::eval::Rollout;
+
+/// Predictions of the model `(A, B)` lifted by `obs` under input sequences: re-encoded
+/// (`x_{t+1} = [A z(x_t) + B u_t]_{1..d}`) or linear (`z_{t+1} = A z_t + B u_t`).
+pub fn predict(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    obs: &dyn Observables,
+    x0: &[f64],
+    inputs: &[f64],
+    steps: usize,
+    rollout: Rollout,
+) -> Result<Trajectories> {
+    let (d, m, p) = (obs.state_dim(), obs.dim(), b.ncols());
+    if a.shape() != (m, m) || b.nrows() != m {
+        return Err(Error::Dimension(format!(
+            "A is {:?} and B {:?} for {m} observables",
+            a.shape(),
+            b.shape()
+        )));
+    }
+    let n = check_sequences(x0, inputs, d, p, steps)?;
+    let mut data = vec![0.0; n * (steps + 1) * d];
+    data.par_chunks_mut((steps + 1) * d)
+        .enumerate()
+        .for_each(|(k, traj)| {
+            traj[..d].copy_from_slice(&x0[k * d..(k + 1) * d]);
+            let mut z = nalgebra::DVector::zeros(m);
+            obs.lift(&x0[k * d..(k + 1) * d], z.as_mut_slice());
+            for t in 0..steps {
+                let us = &inputs[(k * steps + t) * p..(k * steps + t + 1) * p];
+                let u = nalgebra::DVector::from_column_slice(us);
+                if rollout == Rollout::Reencode && t > 0 {
+                    obs.lift(&traj[t * d..(t + 1) * d], z.as_mut_slice());
+                }
+                z = a * &z + b * u;
+                traj[(t + 1) * d..(t + 2) * d].copy_from_slice(&z.as_slice()[..d]);
+            }
+        });
+    Trajectories::from_vec(n, steps + 1, d, data)
+}
+
+/// The input names and box of a system, as saved with a model.
+pub fn input_box(sys: &dyn System) -> (Vec<String>, Vec<Interval>) {
+    (
+        sys.input_names().iter().map(|s| s.to_string()).collect(),
+        sys.input_bounds().to_vec(),
+    )
+}

@@ -1,0 +1,694 @@
+//! Model predictive control with a lifted linear model `z_{t+1} = A z_t + B u_t`.
+//!
+//! Each step solves the condensed QP over the horizon `H` (the states eliminated):
+//!
+//! ```text
+//! min_U  Σ_{k=1..H} |C z_k − x_ref|²_Q + Σ_{k=0..H−1} |u_k − u_ref|²_R,     u_k ∈ U
+//! z_k = A^k z_0 + Σ_{j<k} A^{k−1−j} B u_j          (C picks the d state rows of z)
+//! ```
+//!
+//! i.e. `½ Uᵀ P U + qᵀ U` with `Y = Φ z_0 + Γ U`, `P = 2 (Γᵀ Q̄ Γ + R̄)` and
+//! `q = 2 Γᵀ Q̄ (Φ z_0 − Y_ref) − 2 R̄ U_ref`. `Φ`, `Γ` and `P` depend only on the model and
+//! are built once; each step only `q` changes. The QP goes to Clarabel (an interior-point
+//! conic solver, pure Rust) with the box as `[I; −I] U ≤ [u_hi; −u_lo]`. The first input,
+//! clipped into the box (the interior point can sit 1e-9 outside it), is applied to the
+//! *true* system; the measured state is lifted again; repeat ([`closed_loop`]).
+//!
+//! **Offset-free** ([`Disturbance::Lifted`], the default): a model's one-step error near the
+//! target is a bias that the loop would settle on (measured: 4.8e-2 rad on the pendulum
+//! at θ = 2). The loop estimates it as the last one-step error in the lifted space,
+//! `d = z(x_t) − (A z(x_{t−1}) + B u_{t−1})`, and predicts with it held,
+//! `z_{k+1} = A z_k + B u_k + d`, which adds `Ψ d` (`Ψ_k = C Σ_{i<k} A^i`) to the free
+//! response. At a fixed point of the loop the model with `d` reproduces the plant exactly,
+//! so the loop can only rest where `C z = x_ref` (Pannocchia & Rawlings' disturbance
+//! model, in the lifted coordinates).
+
+use std::time::Instant;
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+};
+use nalgebra::{DMatrix, DVector};
+use serde::Serialize;
+
+use crate::error::{ensure_finite, Error, Result};
+use crate::integrate::{Integrator, Workspace};
+use crate::observables::Observables;
+use crate::system::{Forced, Interval, System};
+
+/// How the loop corrects the model's bias.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Disturbance {
+    /// The model as it is.
+    None,
+    /// The last lifted one-step error, held over the horizon (module docs).
+    #[default]
+    Lifted,
+}
+
+/// Weights and horizon of the MPC.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MpcSettings {
+    /// Steps predicted and optimised, `H >= 1`.
+    pub horizon: usize,
+    /// State weights `Q = diag(q)`, one per state (`>= 0`, not all zero).
+    pub q: Vec<f64>,
+    /// Input weights `R = diag(r)`, one per input (`> 0`).
+    pub r: Vec<f64>,
+    /// The input box.
+    pub bounds: Vec<Interval>,
+    pub disturbance: Disturbance,
+}
+
+/// A model the MPC predicts with: `z' = A z + B u`, the first `d` rows of `z` the state.
+#[derive(Debug, Clone)]
+pub struct LinearModel {
+    pub a: DMatrix<f64>,
+    pub b: DMatrix<f64>,
+    pub d: usize,
+}
+
+impl LinearModel {
+    pub fn new(a: DMatrix<f64>, b: DMatrix<f64>, d: usize) -> Result<Self> {
+        let m = a.nrows();
+        if !a.is_square() || b.nrows() != m || b.ncols() == 0 || d == 0 || d > m {
+            return Err(Error::Dimension(format!(
+                "a model with inputs needs A square, B with its rows and at least one column, \
+                 and d <= m: A is {:?}, B {:?}, d = {d}",
+                a.shape(),
+                b.shape()
+            )));
+        }
+        ensure_finite(a.as_slice(), || "A".into())?;
+        ensure_finite(b.as_slice(), || "B".into())?;
+        Ok(Self { a, b, d })
+    }
+
+    /// Inputs `p`.
+    pub fn inputs(&self) -> usize {
+        self.b.ncols()
+    }
+}
+
+/// One solved QP.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// The optimal inputs over the horizon, `H x p` row-major (clipped into the box).
+    pub inputs: Vec<f64>,
+    /// The predicted states `C z_k`, `k = 1..H`, `H x d` row-major.
+    pub predicted: Vec<f64>,
+    /// Interior-point iterations.
+    pub iterations: u32,
+    /// Wall time of the QP (set-up and solve), seconds.
+    pub seconds: f64,
+}
+
+/// The condensed MPC of a [`LinearModel`].
+#[derive(Debug, Clone)]
+pub struct Mpc {
+    model: LinearModel,
+    settings: MpcSettings,
+    /// `Φ` (`H d x m`): `Y = Φ z_0 + Γ U (+ Ψ d)`.
+    phi: DMatrix<f64>,
+    /// `Ψ` (`H d x m`), `Ψ_k = C Σ_{i<k} A^i`: the response to a held disturbance.
+    psi: DMatrix<f64>,
+    /// `Γ` (`H d x H p`).
+    gamma: DMatrix<f64>,
+    /// `P = 2 (Γᵀ Q̄ Γ + R̄)`, upper triangle in CSC.
+    hessian: CscMatrix<f64>,
+    /// The box as `[I; −I]`, CSC.
+    constraints: CscMatrix<f64>,
+    rhs: Vec<f64>,
+}
+
+impl Mpc {
+    /// Builds the horizon matrices; bad settings are errors here, not at a solve.
+    pub fn new(model: LinearModel, settings: MpcSettings) -> Result<Self> {
+        let (d, m, p, h) = (model.d, model.a.nrows(), model.inputs(), settings.horizon);
+        if h == 0 {
+            return Err(Error::invalid("horizon", 0, "at least 1 step"));
+        }
+        if settings.q.len() != d || settings.r.len() != p || settings.bounds.len() != p {
+            return Err(Error::Dimension(format!(
+                "{} state weights, {} input weights and {} input bounds for a model of {d} \
+                 states and {p} inputs",
+                settings.q.len(),
+                settings.r.len(),
+                settings.bounds.len()
+            )));
+        }
+        if let Some(q) = settings.q.iter().find(|q| !(q.is_finite() && **q >= 0.0)) {
+            return Err(Error::invalid("q", q, "finite weights >= 0"));
+        }
+        if settings.q.iter().all(|&q| q == 0.0) {
+            return Err(Error::invalid("q", 0.0, "at least one weight > 0"));
+        }
+        if let Some(r) = settings.r.iter().find(|r| !(r.is_finite() && **r > 0.0)) {
+            return Err(Error::invalid("r", r, "finite weights > 0"));
+        }
+        for b in &settings.bounds {
+            if !(b.lo.is_finite() && b.hi.is_finite() && b.lo <= b.hi) {
+                return Err(Error::Config(format!(
+                    "the input box [{}, {}] is empty or not finite: the QP has no feasible \
+                     input",
+                    b.lo, b.hi
+                )));
+            }
+        }
+        // Rows C A^k (k = 1..H; C A is A's first d rows) and impulse blocks C A^k B
+        // (k = 0..H-1).
+        let mut cak = model.a.rows(0, d).into_owned();
+        let mut phi = DMatrix::zeros(h * d, m);
+        let mut psi = DMatrix::zeros(h * d, m);
+        let mut sum = DMatrix::zeros(d, m);
+        sum.view_mut((0, 0), (d, d)).fill_with_identity();
+        let mut impulse = Vec::with_capacity(h);
+        impulse.push(model.b.rows(0, d).into_owned());
+        for k in 1..=h {
+            phi.view_mut(((k - 1) * d, 0), (d, m)).copy_from(&cak);
+            psi.view_mut(((k - 1) * d, 0), (d, m)).copy_from(&sum);
+            sum += &cak;
+            if k < h {
+                impulse.push(&cak * &model.b);
+                cak = &cak * &model.a;
+            }
+        }
+        ensure_finite(phi.as_slice(), || {
+            format!("the model's {h}-step predictions (A^k overflows)")
+        })?;
+        let mut gamma = DMatrix::zeros(h * d, h * p);
+        for k in 1..=h {
+            for j in 0..k {
+                gamma
+                    .view_mut(((k - 1) * d, j * p), (d, p))
+                    .copy_from(&impulse[k - 1 - j]);
+            }
+        }
+        let qbar = DVector::from_iterator(h * d, (0..h * d).map(|i| settings.q[i % d]));
+        let mut qg = gamma.clone();
+        for (i, mut row) in qg.row_iter_mut().enumerate() {
+            row *= qbar[i];
+        }
+        let mut hess = gamma.tr_mul(&qg) * 2.0;
+        for i in 0..h * p {
+            hess[(i, i)] += 2.0 * settings.r[i % p];
+        }
+        ensure_finite(hess.as_slice(), || "the QP's Hessian".into())?;
+        let n = h * p;
+        let (mut ri, mut ci, mut v) = (Vec::new(), Vec::new(), Vec::new());
+        for j in 0..n {
+            for i in 0..=j {
+                ri.push(i);
+                ci.push(j);
+                v.push(0.5 * (hess[(i, j)] + hess[(j, i)]));
+            }
+        }
+        let hessian = CscMatrix::new_from_triplets(n, n, ri, ci, v);
+        let (mut ri, mut ci, mut v) = (Vec::new(), Vec::new(), Vec::new());
+        for j in 0..n {
+            ri.extend([j, n + j]);
+            ci.extend([j, j]);
+            v.extend([1.0, -1.0]);
+        }
+        let constraints = CscMatrix::new_from_triplets(2 * n, n, ri, ci, v);
+        let mut rhs = vec![0.0; 2 * n];
+        for j in 0..n {
+            rhs[j] = settings.bounds[j % p].hi;
+            rhs[n + j] = -settings.bounds[j % p].lo;
+        }
+        ensure_finite(psi.as_slice(), || {
+            format!("the model's {h}-step disturbance response (A^k overflows)")
+        })?;
+        Ok(Self {
+            model,
+            settings,
+            phi,
+            psi,
+            gamma,
+            hessian,
+            constraints,
+            rhs,
+        })
+    }
+
+    pub fn settings(&self) -> &MpcSettings {
+        &self.settings
+    }
+
+    pub fn model(&self) -> &LinearModel {
+        &self.model
+    }
+
+    /// The inputs that minimise the cost from the lifted state `z0` towards the state
+    /// `target` (`d` values; held over the horizon), with the input reference `u_ref`
+    /// (`p` values; zero penalises the inputs themselves) and a lifted disturbance held
+    /// over the horizon (`m` values; `None`: zero).
+    pub fn solve(
+        &self,
+        z0: &[f64],
+        target: &[f64],
+        u_ref: &[f64],
+        disturbance: Option<&[f64]>,
+    ) -> Result<Plan> {
+        let t0 = Instant::now();
+        let (d, m, p, h) = (
+            self.model.d,
+            self.model.a.nrows(),
+            self.model.inputs(),
+            self.settings.horizon,
+        );
+        if z0.len() != m || target.len() != d || u_ref.len() != p {
+            return Err(Error::Dimension(format!(
+                "MPC of {m} observables, {d} states and {p} inputs given {} lifted values, a \
+                 target of {} and an input reference of {}",
+                z0.len(),
+                target.len(),
+                u_ref.len()
+            )));
+        }
+        ensure_finite(z0, || "the lifted state given to the MPC".into())?;
+        ensure_finite(target, || "the MPC target".into())?;
+        ensure_finite(u_ref, || "the MPC input reference".into())?;
+        let mut free = &self.phi * DVector::from_column_slice(z0);
+        if let Some(dist) = disturbance {
+            if dist.len() != m {
+                return Err(Error::Dimension(format!(
+                    "a disturbance of {} values for {m} observables",
+                    dist.len()
+                )));
+            }
+            ensure_finite(dist, || "the MPC's disturbance estimate".into())?;
+            free += &self.psi * DVector::from_column_slice(dist);
+        }
+        let mut err = free.clone();
+        for (i, e) in err.iter_mut().enumerate() {
+            *e = (*e - target[i % d]) * self.settings.q[i % d];
+        }
+        let mut lin = self.gamma.tr_mul(&err) * 2.0;
+        for (j, l) in lin.iter_mut().enumerate() {
+            *l -= 2.0 * self.settings.r[j % p] * u_ref[j % p];
+        }
+        ensure_finite(lin.as_slice(), || "the QP's linear term".into())?;
+        let settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .build()
+            .map_err(|e| Error::Config(format!("QP solver settings: {e}")))?;
+        let cones = [SupportedConeT::NonnegativeConeT(2 * h * p)];
+        let mut solver = DefaultSolver::new(
+            &self.hessian,
+            lin.as_slice(),
+            &self.constraints,
+            &self.rhs,
+            &cones,
+            settings,
+        );
+        solver.solve();
+        match solver.solution.status {
+            SolverStatus::Solved | SolverStatus::AlmostSolved => {}
+            SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+                return Err(Error::LinearAlgebra(
+                    "the MPC's QP is infeasible: no input in the box satisfies the constraints"
+                        .into(),
+                ))
+            }
+            other => {
+                return Err(Error::LinearAlgebra(format!(
+                    "the MPC's QP was not solved: {other:?} after {} iterations",
+                    solver.solution.iterations
+                )))
+            }
+        }
+        let mut inputs = solver.solution.x.clone();
+        ensure_finite(&inputs, || "the QP's solution".into())?;
+        for (j, u) in inputs.iter_mut().enumerate() {
+            let b = &self.settings.bounds[j % p];
+            *u = u.clamp(b.lo, b.hi);
+        }
+        let predicted = free + &self.gamma * DVector::from_column_slice(&inputs);
+        Ok(Plan {
+            inputs,
+            predicted: predicted.as_slice().to_vec(),
+            iterations: solver.solution.iterations,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+}
+
+/// A closed-loop run: the true system driven by the MPC's first inputs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClosedLoop {
+    pub d: usize,
+    pub p: usize,
+    /// `steps + 1` states, row-major.
+    pub states: Vec<f64>,
+    /// `steps` inputs applied, row-major.
+    pub inputs: Vec<f64>,
+    /// QP wall time of each step, seconds.
+    pub solve_seconds: Vec<f64>,
+    /// Interior-point iterations of each step.
+    pub iterations: Vec<u32>,
+    /// The model's one-step prediction error of each applied step, `|C z_1 − x_{t+1}|∞`
+    /// (with the disturbance estimate it predicted with).
+    pub prediction_error: Vec<f64>,
+}
+
+impl ClosedLoop {
+    pub fn steps(&self) -> usize {
+        self.inputs.len() / self.p
+    }
+    pub fn state(&self, t: usize) -> &[f64] {
+        &self.states[t * self.d..(t + 1) * self.d]
+    }
+}
+
+/// Runs `steps` steps of MPC on the true `sys` from `x0` towards `target`: lift the
+/// measured state with `lift`, solve, apply the first input for `dt` to the true
+/// (nonlinear) system, repeat. `on_step(t)` after each step (progress).
+#[allow(clippy::too_many_arguments)]
+pub fn closed_loop(
+    sys: &dyn System,
+    integrator: &Integrator,
+    lift: &dyn Observables,
+    mpc: &Mpc,
+    x0: &[f64],
+    target: &[f64],
+    u_ref: &[f64],
+    steps: usize,
+    on_step: &mut dyn FnMut(usize),
+) -> Result<ClosedLoop> {
+    let (d, p) = (sys.dim(), sys.input_dim());
+    if p == 0 || mpc.model.inputs() != p || mpc.model.d != d || lift.state_dim() != d {
+        return Err(Error::Dimension(format!(
+            "the {} system has {d} states and {p} inputs; the model {} states and {} inputs",
+            sys.name(),
+            mpc.model.d,
+            mpc.model.inputs()
+        )));
+    }
+    if lift.dim() != mpc.model.a.nrows() {
+        return Err(Error::Dimension(format!(
+            "the lifting gives {} observables, A is {}x{}",
+            lift.dim(),
+            mpc.model.a.nrows(),
+            mpc.model.a.nrows()
+        )));
+    }
+    if x0.len() != d {
+        return Err(Error::Dimension(format!(
+            "an initial state of {} values for {d} states",
+            x0.len()
+        )));
+    }
+    ensure_finite(x0, || "the initial state".into())?;
+    let mut out = ClosedLoop {
+        d,
+        p,
+        states: x0.to_vec(),
+        inputs: Vec::with_capacity(steps * p),
+        solve_seconds: Vec::with_capacity(steps),
+        iterations: Vec::with_capacity(steps),
+        prediction_error: Vec::with_capacity(steps),
+    };
+    let mut ws = Workspace::new(sys);
+    let m = lift.dim();
+    let mut z = vec![0.0; m];
+    let mut x = x0.to_vec();
+    // The model's one-step lifted prediction of the current state (set after a step).
+    let mut expected: Option<DVector<f64>> = None;
+    let mut dist = vec![0.0; m];
+    for t in 0..steps {
+        lift.lift(&x, &mut z);
+        ensure_finite(&z, || format!("the lifted state at step {t}"))?;
+        if let (Disturbance::Lifted, Some(e)) = (mpc.settings.disturbance, &expected) {
+            for ((di, zi), ei) in dist.iter_mut().zip(&z).zip(e.iter()) {
+                *di = zi - ei;
+            }
+        }
+        let used = (mpc.settings.disturbance == Disturbance::Lifted).then_some(&dist[..]);
+        let plan = mpc.solve(&z, target, u_ref, used)?;
+        let u = &plan.inputs[..p];
+        let zv = DVector::from_column_slice(&z);
+        expected = Some(&mpc.model.a * &zv + &mpc.model.b * DVector::from_column_slice(u));
+        let forced = Forced::new(sys, u)?;
+        integrator.advance(&forced, &mut x, sys.dt(), &mut ws);
+        ensure_finite(&x, || {
+            format!(
+                "the {} state at step {} (the integration blew up)",
+                sys.name(),
+                t + 1
+            )
+        })?;
+        let err = x
+            .iter()
+            .zip(&plan.predicted[..d])
+            .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
+        out.states.extend_from_slice(&x);
+        out.inputs.extend_from_slice(u);
+        out.solve_seconds.push(plan.seconds);
+        out.iterations.push(plan.iterations);
+        out.prediction_error.push(err);
+        on_step(t + 1);
+    }
+    Ok(out)
+}
+
+/// The true system linearised at an equilibrium `(x_ref, u_ref)` (`F(x_ref, u_ref) =
+/// x_ref`) by central differences of the flow map, as an affine model in the absolute
+/// state: `x' = x_ref + A (x − x_ref) + B (u − u_ref)`, written with a constant observable,
+/// `z = [x, 1]`, `A_z = [[A, c], [0, 1]]`, `B_z = [B; 0]`, `c = x_ref − A x_ref − B u_ref`.
+/// The classic baseline of Koopman MPC (lift: [`AffineLift`]).
+pub fn linearised(
+    sys: &dyn System,
+    integrator: &Integrator,
+    x_ref: &[f64],
+    u_ref: &[f64],
+) -> Result<LinearModel> {
+    let (d, p) = (sys.dim(), sys.input_dim());
+    if x_ref.len() != d || u_ref.len() != p || p == 0 {
+        return Err(Error::Dimension(format!(
+            "a linearisation point of {} states and {} inputs for {d} and {p}",
+            x_ref.len(),
+            u_ref.len()
+        )));
+    }
+    let flow = |x: &[f64], u: &[f64]| -> Result<Vec<f64>> {
+        let mut y = x.to_vec();
+        let forced = Forced::new(sys, u)?;
+        integrator.advance(&forced, &mut y, sys.dt(), &mut Workspace::new(sys));
+        ensure_finite(&y, || "the flow map at the linearisation point".into())?;
+        Ok(y)
+    };
+    // Central differences: truncation O(h²), rounding O(ε/h); h = 1e-5 balances them for
+    // O(1) states (error ~1e-10).
+    const H: f64 = 1e-5;
+    let mut a = DMatrix::zeros(d, d);
+    for j in 0..d {
+        let (mut xp, mut xm) = (x_ref.to_vec(), x_ref.to_vec());
+        xp[j] += H;
+        xm[j] -= H;
+        let (fp, fm) = (flow(&xp, u_ref)?, flow(&xm, u_ref)?);
+        for i in 0..d {
+            a[(i, j)] = (fp[i] - fm[i]) / (2.0 * H);
+        }
+    }
+    let mut b = DMatrix::zeros(d, p);
+    for j in 0..p {
+        let (mut up, mut um) = (u_ref.to_vec(), u_ref.to_vec());
+        up[j] += H;
+        um[j] -= H;
+        let (fp, fm) = (flow(x_ref, &up)?, flow(x_ref, &um)?);
+        for i in 0..d {
+            b[(i, j)] = (fp[i] - fm[i]) / (2.0 * H);
+        }
+    }
+    let xr = DVector::from_column_slice(x_ref);
+    let c = &xr - &a * &xr - &b * DVector::from_column_slice(u_ref);
+    let mut az = DMatrix::zeros(d + 1, d + 1);
+    az.view_mut((0, 0), (d, d)).copy_from(&a);
+    az.view_mut((0, d), (d, 1)).copy_from(&c);
+    az[(d, d)] = 1.0;
+    let mut bz = DMatrix::zeros(d + 1, p);
+    bz.view_mut((0, 0), (d, p)).copy_from(&b);
+    LinearModel::new(az, bz, d)
+}
+
+/// The input that holds `x_ref` at rest, `F(x_ref, u) = x_ref`, by Gauss–Newton on the
+/// flow map from several starts (least squares when no input holds it exactly); with the
+/// residual `|F(x_ref, u) − x_ref|∞` it leaves.
+pub fn holding_input(
+    sys: &dyn System,
+    integrator: &Integrator,
+    x_ref: &[f64],
+) -> Result<(Vec<f64>, f64)> {
+    let (d, p) = (sys.dim(), sys.input_dim());
+    if x_ref.len() != d || p == 0 {
+        return Err(Error::Dimension(format!(
+            "a state of {} values for {d} states ({p} inputs)",
+            x_ref.len()
+        )));
+    }
+    ensure_finite(x_ref, || "the target state".into())?;
+    let residual = |u: &[f64]| -> Result<DVector<f64>> {
+        let mut y = x_ref.to_vec();
+        let forced = Forced::new(sys, u)?;
+        integrator.advance(&forced, &mut y, sys.dt(), &mut Workspace::new(sys));
+        ensure_finite(&y, || "the flow map at the target".into())?;
+        Ok(DVector::from_iterator(
+            d,
+            y.iter().zip(x_ref).map(|(a, b)| a - b),
+        ))
+    };
+    // Gauss–Newton from several starts: u = 0 and the 3^p points {lo/2, 0, hi/2}^p (at most
+    // 3^4): from a start where a cable is slack the flow map is flat in that winch, and
+    // Newton cannot leave it. The best end point wins.
+    let bounds = sys.input_bounds();
+    let levels = |b: &Interval| [0.0, 0.5 * b.lo, 0.5 * b.hi];
+    let starts = 3usize.pow(p.min(4) as u32);
+    let mut best: Option<(Vec<f64>, DVector<f64>)> = None;
+    for s in 0..starts {
+        let mut code = s;
+        let u0: Vec<f64> = (0..p)
+            .map(|j| {
+                let level = if j < 4 { code % 3 } else { 0 };
+                code /= 3;
+                levels(&bounds[j])[level]
+            })
+            .collect();
+        let (u, r) = gauss_newton(&residual, u0, d, p)?;
+        if best.as_ref().is_none_or(|(_, b)| r.norm() < b.norm()) {
+            best = Some((u, r));
+        }
+    }
+    let (u, r) = best.ok_or_else(|| Error::LinearAlgebra("holding input: no start".into()))?;
+    Ok((u, r.amax()))
+}
+
+/// Gauss–Newton with backtracking on `residual(u)` from `u`, forward-difference Jacobian.
+fn gauss_newton(
+    residual: &dyn Fn(&[f64]) -> Result<DVector<f64>>,
+    mut u: Vec<f64>,
+    d: usize,
+    p: usize,
+) -> Result<(Vec<f64>, DVector<f64>)> {
+    const H: f64 = 1e-6;
+    let mut r = residual(&u)?;
+    for _ in 0..50 {
+        let mut jac = DMatrix::zeros(d, p);
+        for j in 0..p {
+            let mut up = u.clone();
+            up[j] += H;
+            let rp = residual(&up)?;
+            jac.set_column(j, &((rp - &r) / H));
+        }
+        let step = jac
+            .svd(true, true)
+            .solve(&r, 1e-12)
+            .map_err(|e| Error::LinearAlgebra(format!("holding input: {e}")))?;
+        // Backtracking: a full step can slacken a cable, where the flow map is flat in u.
+        let mut scale = 1.0;
+        let mut accepted = None;
+        while scale > 1e-6 {
+            let trial: Vec<f64> = u
+                .iter()
+                .zip(step.iter())
+                .map(|(v, s)| v - scale * s)
+                .collect();
+            let next = residual(&trial)?;
+            if next.norm() < r.norm() {
+                accepted = Some((trial, next));
+                break;
+            }
+            scale *= 0.5;
+        }
+        let Some((trial, next)) = accepted else { break };
+        let done = r.norm() - next.norm() <= 1e-12 * r.norm();
+        u = trial;
+        r = next;
+        if done || r.amax() < 1e-14 {
+            break;
+        }
+    }
+    Ok((u, r))
+}
+
+/// `z = [x, 1]`: the lifting of [`linearised`]'s affine model.
+#[derive(Debug, Clone, Copy)]
+pub struct AffineLift {
+    pub d: usize,
+}
+
+impl Observables for AffineLift {
+    fn state_dim(&self) -> usize {
+        self.d
+    }
+    fn dim(&self) -> usize {
+        self.d + 1
+    }
+    fn lift(&self, x: &[f64], z: &mut [f64]) {
+        z[..self.d].copy_from_slice(x);
+        z[self.d] = 1.0;
+    }
+    fn describe(&self) -> serde_json::Value {
+        serde_json::json!({ "kind": "affine", "dim": self.d + 1 })
+    }
+}
+
+/// Settling and tracking of a closed loop against `target` on the state coordinates
+/// `tracked` (the positions).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Tracking {
+    /// First time after which every tracked coordinate stays within `tolerance` of the
+    /// target (`None`: never settled).
+    pub settle_time: Option<f64>,
+    pub tolerance: f64,
+    /// `max |x_i − target_i|` over the tracked coordinates at the last step.
+    pub final_error: f64,
+    /// The same, the largest over the last 10 % of the steps (the steady state).
+    pub steady_error: f64,
+    /// Largest `|u|` applied.
+    pub max_input: f64,
+    /// QP wall time per step: median and largest, milliseconds.
+    pub solve_ms_median: f64,
+    pub solve_ms_max: f64,
+    /// Largest one-step prediction error of the model along the loop.
+    pub max_prediction_error: f64,
+}
+
+/// [`Tracking`] of a closed loop.
+pub fn tracking(
+    run: &ClosedLoop,
+    target: &[f64],
+    tracked: &[usize],
+    tolerance: f64,
+    dt: f64,
+) -> Tracking {
+    let err = |t: usize| {
+        tracked
+            .iter()
+            .map(|&i| (run.state(t)[i] - target[i]).abs())
+            .fold(0.0f64, f64::max)
+    };
+    let steps = run.steps();
+    let last_out = (0..=steps).rev().find(|&t| err(t) > tolerance);
+    let settle_time = match last_out {
+        None => Some(0.0),
+        Some(t) if t < steps => Some((t + 1) as f64 * dt),
+        Some(_) => None,
+    };
+    let tail = (steps / 10).max(1);
+    let steady_error = (steps + 1 - tail..=steps).map(err).fold(0.0, f64::max);
+    let mut ms: Vec<f64> = run.solve_seconds.iter().map(|s| s * 1e3).collect();
+    ms.sort_by(f64::total_cmp);
+    Tracking {
+        settle_time,
+        tolerance,
+        final_error: err(steps),
+        steady_error,
+        max_input: run.inputs.iter().fold(0.0f64, |a, u| a.max(u.abs())),
+        solve_ms_median: ms.get(ms.len() / 2).copied().unwrap_or(0.0),
+        solve_ms_max: ms.last().copied().unwrap_or(0.0),
+        max_prediction_error: run.prediction_error.iter().fold(0.0, |a: f64, &e| a.max(e)),
+    }
+}

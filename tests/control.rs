@@ -1,0 +1,260 @@
+//! Systems with inputs: sampling over state × input, the forced flow, `[A B]` by the exact
+//! solve, and the MPC.
+
+use bkde::control::mpc::{self, Disturbance, LinearModel, Mpc, MpcSettings};
+use bkde::control::{self, InputPairs};
+use bkde::kde::{KdeOptions, QrReducer};
+use bkde::observables::StateObservables;
+use bkde::sampling::SampleRequest;
+use bkde::system::{Cable3, Cable3Params, Forced, Interval, Pendulum, PendulumParams, System};
+use bkde::{Error, Integrator};
+use nalgebra::{DMatrix, DVector};
+
+fn pendulum() -> Pendulum {
+    Pendulum::new(PendulumParams::default()).unwrap()
+}
+
+#[test]
+fn input_box_sampling_keeps_the_region_and_scales_inputs_into_the_box() {
+    let sys = pendulum();
+    let (x, u, idx, raw) = control::sample(&sys, SampleRequest::Raw(20_000), 0).unwrap();
+    assert_eq!(raw, 20_000);
+    assert_eq!(x.len(), idx.len() * 2);
+    assert_eq!(u.len(), idx.len());
+    for (k, xs) in x.chunks(2).enumerate() {
+        assert!(sys.in_region(xs), "{xs:?}");
+        assert!((-10.0..=10.0).contains(&u[k]));
+    }
+    // The state part is the autonomous sampling's: the same first-two Halton coordinates,
+    // so the same points are kept (bases 2 and 3; the input takes base 5).
+    let auto = bkde::cpu::sample_block(&sys, 0, 20_000).unwrap();
+    assert_eq!(auto.indices, idx);
+    assert_eq!(auto.states, x);
+    // Input values are the base-5 radical inverse of the index, scaled to [-10, 10].
+    for (k, &i) in idx.iter().enumerate().take(50) {
+        let want = -10.0 + 20.0 * bkde::qmc::radical_inverse(i, 5);
+        assert_eq!(u[k], want);
+    }
+    // Accepted(n): exactly n, the raw count up to the last one kept.
+    let (x2, _, idx2, raw2) = control::sample(&sys, SampleRequest::Accepted(1000), 7).unwrap();
+    assert_eq!(idx2.len(), 1000);
+    assert_eq!(x2.len(), 2000);
+    assert_eq!(raw2, idx2[999] + 1 - 7);
+    assert!(matches!(
+        control::sample(&sys, SampleRequest::Raw(0), 0),
+        Err(Error::EmptySampleSet(_))
+    ));
+    // Cable3: three winch inputs in [-0.05, 0.05].
+    let cab = Cable3::new(Cable3Params::default()).unwrap();
+    let (xc, uc, ic, _) = control::sample(&cab, SampleRequest::Raw(5000), 0).unwrap();
+    assert_eq!((xc.len(), uc.len()), (6 * ic.len(), 3 * ic.len()));
+    assert!(uc.iter().all(|v| (-0.05..=0.05).contains(v)));
+}
+
+#[test]
+fn the_forced_flow_at_zero_input_is_the_autonomous_flow_bit_for_bit() {
+    let pend = pendulum();
+    let cab = Cable3::new(Cable3Params::default()).unwrap();
+    for sys in [&pend as &dyn System, &cab] {
+        let integ = Integrator::for_system(sys);
+        let (x, u, _, _) = control::sample(sys, SampleRequest::Raw(4000), 0).unwrap();
+        let zero = vec![0.0; u.len()];
+        let forced = control::forced_flow(&integ, sys, &x, &zero).unwrap();
+        let free = integ.flow_map(sys, &x).unwrap();
+        assert_eq!(forced.len(), free.len());
+        for (a, b) in forced.iter().zip(&free) {
+            assert_eq!(a.to_bits(), b.to_bits(), "{}", sys.name());
+        }
+        // A non-zero input changes the flow.
+        let moved = control::forced_flow(&integ, sys, &x, &u).unwrap();
+        assert!(moved.iter().zip(&free).any(|(a, b)| a != b));
+    }
+}
+
+#[test]
+fn pendulum_torque_enters_as_an_acceleration_and_winches_move_the_switching_surfaces() {
+    let sys = pendulum();
+    let (x, mut dx0, mut dx1) = ([0.3, -0.2], [0.0; 2], [0.0; 2]);
+    sys.rhs(&x, 0, &mut dx0);
+    sys.rhs_forced(&x, &[2.5], 0, &mut dx1);
+    assert_eq!(dx1[0], dx0[0]);
+    assert!((dx1[1] - dx0[1] - 2.5).abs() < 1e-15);
+    // Cable3: the rest state hangs lower when every winch pays out 1 cm.
+    let cab = Cable3::new(Cable3Params::default()).unwrap();
+    let eq = cab.equilibrium().unwrap();
+    let (mut s0, mut s1) = ([0.0; 3], [0.0; 3]);
+    cab.switch_values(&eq, &mut s0);
+    cab.switch_values_forced(&eq, &[0.01, 0.01, 0.01], &mut s1);
+    for i in 0..3 {
+        assert!((s0[i] - s1[i] - 0.01).abs() < 1e-15);
+    }
+    // Held input of the wrong length or non-finite: a clear error.
+    assert!(matches!(
+        Forced::new(&cab, &[0.0; 2]),
+        Err(Error::Dimension(_))
+    ));
+    assert!(matches!(
+        Forced::new(&sys, &[f64::NAN]),
+        Err(Error::NonFinite { .. })
+    ));
+}
+
+/// A stable linear system with inputs: `x' = A x + B u` (d = 3, p = 2).
+fn linear_system() -> (DMatrix<f64>, DMatrix<f64>) {
+    let a = DMatrix::from_row_slice(3, 3, &[0.9, 0.2, 0.0, -0.1, 0.8, 0.1, 0.05, 0.0, 0.7]);
+    let b = DMatrix::from_row_slice(3, 2, &[1.0, 0.0, 0.5, -0.3, 0.0, 0.2]);
+    (a, b)
+}
+
+#[test]
+fn a_linear_system_with_inputs_is_recovered_exactly() {
+    let (a, b) = linear_system();
+    let n = 2000;
+    // Deterministic, well-spread states and inputs.
+    let x: Vec<f64> = (0..n * 3)
+        .map(|k| ((k as f64) * 0.7548777).fract() * 2.0 - 1.0)
+        .collect();
+    let u: Vec<f64> = (0..n * 2)
+        .map(|k| ((k as f64) * 0.5698403).fract() - 0.5)
+        .collect();
+    let mut fx = Vec::with_capacity(n * 3);
+    for k in 0..n {
+        let xk = DVector::from_column_slice(&x[k * 3..k * 3 + 3]);
+        let uk = DVector::from_column_slice(&u[k * 2..k * 2 + 2]);
+        fx.extend((&a * xk + &b * uk).iter());
+    }
+    let pairs = InputPairs {
+        d: 3,
+        p: 2,
+        x,
+        u,
+        fx,
+        indices: (0..n as u64).collect(),
+        raw_count: n as u64,
+    };
+    let k = control::fit(&StateObservables { dim: 3 }, &pairs, KdeOptions::default()).unwrap();
+    // Least squares of exact data: the residual is rounding, cond ~10 here.
+    assert!((&k.a - &a).amax() < 1e-10, "{}", (&k.a - &a).amax());
+    assert!((&k.b - &b).amax() < 1e-10, "{}", (&k.b - &b).amax());
+    assert_eq!(k.diagnostics.n_inputs, 2);
+    assert_eq!(k.diagnostics.rank, 5);
+    assert!(k.diagnostics.train.loss < 1e-25);
+    // The Gram route gives the same [A B] (cond(R) ~ 100 here).
+    let g = control::fit(
+        &StateObservables { dim: 3 },
+        &pairs,
+        KdeOptions::new(bkde::kde::Solver::Gram),
+    )
+    .unwrap();
+    assert!((&g.a - &a).amax() < 1e-9 && (&g.b - &b).amax() < 1e-9);
+    // A reducer with inputs refuses rows that do not fit.
+    let mut red = QrReducer::with_inputs(3, 2, 3, 64).unwrap();
+    assert!(matches!(
+        red.push(&[0.0; 4], &[0.0; 3]),
+        Err(Error::Dimension(_))
+    ));
+}
+
+fn settings(p: usize, horizon: usize, lo: f64, hi: f64) -> MpcSettings {
+    MpcSettings {
+        horizon,
+        q: vec![1.0, 1.0, 1.0],
+        r: vec![1e-4; p],
+        bounds: vec![Interval::new(lo, hi); p],
+        disturbance: Disturbance::None,
+    }
+}
+
+#[test]
+fn mpc_on_a_known_linear_system_drives_it_to_the_target_within_the_box() {
+    let (a, b) = linear_system();
+    let model = LinearModel::new(a.clone(), b.clone(), 3).unwrap();
+    let ctl = Mpc::new(model, settings(2, 15, -0.4, 0.4)).unwrap();
+    // Target: an equilibrium x* = A x* + B u* for u* = (0.1, -0.1).
+    let u_star = DVector::from_column_slice(&[0.1, -0.1]);
+    let eye = DMatrix::<f64>::identity(3, 3);
+    let x_star = (eye - &a).lu().solve(&(&b * &u_star)).unwrap();
+    let mut x = DVector::from_column_slice(&[1.0, -1.0, 0.5]);
+    let mut max_u = 0.0f64;
+    for _ in 0..80 {
+        let plan = ctl
+            .solve(x.as_slice(), x_star.as_slice(), u_star.as_slice(), None)
+            .unwrap();
+        assert!(plan.inputs.iter().all(|u| (-0.4..=0.4).contains(u)));
+        max_u = plan.inputs.iter().fold(max_u, |m, u| m.max(u.abs()));
+        let u = DVector::from_column_slice(&plan.inputs[..2]);
+        x = &a * &x + &b * u;
+    }
+    assert!((&x - &x_star).amax() < 1e-8, "{}", (&x - &x_star).amax());
+    // The box was active at the start (the unconstrained optimum is larger).
+    assert!((max_u - 0.4).abs() < 1e-6, "{max_u}");
+}
+
+#[test]
+fn closed_loop_on_the_pendulum_with_its_linearisation_holds_the_target() {
+    let sys = pendulum();
+    let integ = Integrator::for_system(&sys);
+    let target = [2.0, 0.0];
+    let (u_hold, residual) = mpc::holding_input(&sys, &integ, &target).unwrap();
+    // At rest at θ = 2 the torque balances gravity: g sin 2.
+    assert!((u_hold[0] - 9.81 * 2f64.sin()).abs() < 1e-8, "{u_hold:?}");
+    assert!(residual < 1e-12);
+    let lin = mpc::linearised(&sys, &integ, &target, &u_hold).unwrap();
+    let ctl = Mpc::new(
+        lin,
+        MpcSettings {
+            horizon: 20,
+            q: vec![1.0, 0.01],
+            r: vec![1e-6],
+            bounds: vec![Interval::new(-10.0, 10.0)],
+            disturbance: Disturbance::Lifted,
+        },
+    )
+    .unwrap();
+    let run = mpc::closed_loop(
+        &sys,
+        &integ,
+        &mpc::AffineLift { d: 2 },
+        &ctl,
+        &[0.0, 0.0],
+        &target,
+        &u_hold,
+        60,
+        &mut |_| {},
+    )
+    .unwrap();
+    assert!(run.inputs.iter().all(|u| u.abs() <= 10.0));
+    let tr = mpc::tracking(&run, &target, &[0], 1e-2, sys.dt());
+    assert!(tr.final_error < 1e-3, "{tr:?}");
+    assert!(tr.settle_time.is_some_and(|t| t <= 5.0), "{tr:?}");
+}
+
+#[test]
+fn bad_mpc_problems_are_clear_errors() {
+    let (a, b) = linear_system();
+    let model = || LinearModel::new(a.clone(), b.clone(), 3).unwrap();
+    // An empty input box: no feasible input.
+    let e = Mpc::new(model(), settings(2, 10, 0.5, -0.5)).unwrap_err();
+    assert!(e.to_string().contains("no feasible input"), "{e}");
+    assert!(Mpc::new(model(), settings(2, 0, -1.0, 1.0)).is_err());
+    let mut s = settings(2, 10, -1.0, 1.0);
+    s.r = vec![0.0, 1.0];
+    assert!(Mpc::new(model(), s).is_err());
+    let ctl = Mpc::new(model(), settings(2, 10, -1.0, 1.0)).unwrap();
+    assert!(matches!(
+        ctl.solve(&[f64::NAN, 0.0, 0.0], &[0.0; 3], &[0.0; 2], None),
+        Err(Error::NonFinite { .. })
+    ));
+    assert!(matches!(
+        ctl.solve(&[0.0; 2], &[0.0; 3], &[0.0; 2], None),
+        Err(Error::Dimension(_))
+    ));
+    // A model whose powers overflow over the horizon.
+    let big = LinearModel::new(DMatrix::from_element(3, 3, 1e30), b.clone(), 3).unwrap();
+    assert!(matches!(
+        Mpc::new(big, settings(2, 20, -1.0, 1.0)),
+        Err(Error::NonFinite { .. })
+    ));
+    // A model with no input columns.
+    assert!(LinearModel::new(a.clone(), DMatrix::zeros(3, 0), 3).is_err());
+}
