@@ -152,7 +152,7 @@ pub fn forced_flow(
     x: &[f64],
     u: &[f64],
 ) -> Result<Vec<f64>> {
-    let (d, p) = (sys.dim(), sys.input_dim());
+    let (d, p) = (sys.dim(), check_inputs(sys)?);
     if !x.len().is_multiple_of(d) || u.len() != x.len() / d * p {
         return Err(Error::Dimension(format!(
             "{} state and {} input values for {d} states and {p} inputs a pair",
@@ -164,18 +164,16 @@ pub fn forced_flow(
     ensure_finite(u, || "inputs".into())?;
     let mut out = x.to_vec();
     let dt = sys.dt();
-    out.par_chunks_mut(d)
-        .zip(u.par_chunks(p.max(1)))
-        .for_each_init(
-            || Workspace::new(sys),
-            |ws, (xs, us)| {
-                let forced = Forced {
-                    system: sys,
-                    input: &us[..p],
-                };
-                integrator.advance(&forced, xs, dt, ws)
-            },
-        );
+    out.par_chunks_mut(d).zip(u.par_chunks(p)).for_each_init(
+        || Workspace::new(sys),
+        |ws, (xs, us)| {
+            let forced = Forced {
+                system: sys,
+                input: &us[..p],
+            };
+            integrator.advance(&forced, xs, dt, ws)
+        },
+    );
     ensure_finite(&out, || {
         format!("{} forced flow map (the integration blew up)", sys.name())
     })?;
