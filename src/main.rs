@@ -207,6 +207,10 @@ struct FitInputsArgs {
     /// RBF width as a multiple of the centre spacing.
     #[arg(long, default_value_t = 4.0)]
     edmd_width: f64,
+    /// Make every fitted pair stable, rho(A) <= RHO (real-Schur projection of A, B refitted
+    /// to the same rows): what MPC horizons want. The saved model is the stable pair.
+    #[arg(long, value_name = "RHO")]
+    stabilize: Option<f64>,
     /// Validation trajectories under random inputs (default: pendulum 259, cable3 191).
     #[arg(long)]
     n_val: Option<usize>,
@@ -248,16 +252,16 @@ struct ControlArgs {
     /// Closed-loop steps on the true system.
     #[arg(long, value_parser = parse_steps)]
     steps: usize,
-    /// State weights Q, one per state (default 1 on the positions, the first half of the
-    /// state, and 0.1 on the velocities).
+    /// State weights Q, one per state or one for all (default 1 on the positions, the
+    /// first half of the state, and 0.1 on the velocities).
     #[arg(long, value_delimiter = ',')]
     q: Option<Vec<f64>>,
-    /// Input weights R, one per input (default 1e-6 each).
+    /// Input weights R, one per input or one for all (default 1e-2 each).
     #[arg(long, value_delimiter = ',')]
     r: Option<Vec<f64>>,
     /// Input reference of the |u - u_ref|_R term: `model` (the input that holds the target
-    /// in the model: least squares of A z + B u = z at z(target) on the state rows),
-    /// `zero`, or comma-separated values.
+    /// in the model with the current disturbance estimate, every step: least squares of
+    /// the state rows of A z + B u + d = z at z(target)), `zero`, or comma-separated values.
     #[arg(long, default_value = "model", allow_hyphen_values = true)]
     u_ref: String,
     /// lifted: offset-free MPC, the model's last lifted one-step error held as a
@@ -1198,6 +1202,9 @@ fn cmd_predict(a: PredictArgs) -> Result<()> {
     Ok(())
 }
 
+/// Default input weight of `bkde control` (README "Control inputs": the pendulum sweep).
+const DEFAULT_R: f64 = 1e-2;
+
 /// `bkde predict --input-sequence`: the model with inputs rolled out under one sequence.
 fn predict_with_inputs(
     a: &PredictArgs,
@@ -1288,6 +1295,7 @@ fn cmd_fit_inputs(a: FitInputsArgs) -> Result<()> {
         objective: bkde::encoder::varpro::Objective::State,
         edmd_centres: a.edmd_centres,
         edmd_width: a.edmd_width,
+        stabilize: a.stabilize,
         n_val: a.n_val.unwrap_or(n_val),
         steps: a.steps.unwrap_or(steps),
         seed: a.seed,
@@ -1321,6 +1329,17 @@ fn cmd_fit_inputs(a: FitInputsArgs) -> Result<()> {
     );
     for m in &run.methods {
         println!("  {:5} {}", m.key, solve_line(&m.diagnostics));
+        if let Some(st) = &m.stable {
+            println!(
+                "        stable (rho <= {}): rho {:.6} -> {:.6} ({} moved), train state MSE {:.3e} -> {:.3e}",
+                st.rho_max,
+                st.rho_before,
+                st.rho_after,
+                st.moved,
+                st.before.state_mse,
+                st.after.state_mse
+            );
+        }
         for &step in &marks {
             let cell = |r: usize| {
                 m.mae[r].1.mean[step]
@@ -1378,20 +1397,26 @@ fn cmd_control(a: ControlArgs) -> Result<()> {
     };
     let settings = mpc::MpcSettings {
         horizon: a.horizon,
-        q: a.q.clone().unwrap_or_else(|| {
-            (0..d)
+        q: match &a.q {
+            Some(q) if q.len() == 1 => vec![q[0]; d],
+            Some(q) => q.clone(),
+            None => (0..d)
                 .map(|i| if i < d.div_ceil(2) { 1.0 } else { 0.1 })
-                .collect()
-        }),
-        r: a.r.clone().unwrap_or_else(|| vec![1e-6; p]),
+                .collect(),
+        },
+        r: match &a.r {
+            Some(r) if r.len() == 1 => vec![r[0]; p],
+            Some(r) => r.clone(),
+            None => vec![DEFAULT_R; p],
+        },
         bounds: inputs.bounds.clone(),
         disturbance: a.disturbance,
     };
     let model = mpc::LinearModel::new(loaded.encoder.a.clone(), b, d)?;
     let controller = mpc::Mpc::new(model, settings.clone())?;
     let u_ref = match a.u_ref.as_str() {
-        "model" => model_holding_input(&loaded.encoder, controller.model(), &a.target)?,
-        "zero" => vec![0.0; p],
+        "model" => mpc::InputReference::Steady,
+        "zero" => mpc::InputReference::Fixed(vec![0.0; p]),
         list => {
             let v: Vec<f64> = list
                 .split(',')
@@ -1399,7 +1424,7 @@ fn cmd_control(a: ControlArgs) -> Result<()> {
                 .collect::<std::result::Result<_, _>>()
                 .with_context(|| format!("--u-ref {list}: expected model, zero or {p} numbers"))?;
             anyhow::ensure!(v.len() == p, "--u-ref takes {p} values, got {}", v.len());
-            v
+            mpc::InputReference::Fixed(v)
         }
     };
     bkde::report::check_output_file(&a.output)?;
@@ -1419,7 +1444,7 @@ fn cmd_control(a: ControlArgs) -> Result<()> {
     let run_loop = |label: &str,
                     lift: &dyn Observables,
                     ctl: &mpc::Mpc,
-                    u_ref: &[f64]|
+                    u_ref: &mpc::InputReference|
      -> Result<mpc::ClosedLoop> {
         bars.begin(&format!("MPC ({label})"), Some(a.steps as u64));
         let run = mpc::closed_loop(
@@ -1449,7 +1474,7 @@ fn cmd_control(a: ControlArgs) -> Result<()> {
         }
         let lin = mpc::linearised(sys.as_ref(), &integrator, &a.target, &u_hold)?;
         let lin_ctl = mpc::Mpc::new(lin, settings.clone())?;
-        let run = run_loop("linearised", &mpc::AffineLift { d }, &lin_ctl, &u_hold)?;
+        let run = run_loop("linearised", &mpc::AffineLift { d }, &lin_ctl, &u_ref)?;
         runs.push(("linearised at target".to_string(), run));
     }
     let input_names = inputs.names.clone();
@@ -1515,30 +1540,6 @@ fn cmd_control(a: ControlArgs) -> Result<()> {
         println!("wrote {}", path.display());
     }
     Ok(())
-}
-
-/// The input that holds `target` at rest in the model: least squares of the state rows of
-/// `A z + B u = z` at `z = z(target)`.
-fn model_holding_input(
-    lift: &dyn Observables,
-    model: &bkde::control::mpc::LinearModel,
-    target: &[f64],
-) -> Result<Vec<f64>> {
-    let d = model.d;
-    let mut z = vec![0.0; lift.dim()];
-    lift.lift(target, &mut z);
-    let z = nalgebra::DVector::from_vec(z);
-    let rhs = (z.rows(0, d) - model.a.rows(0, d) * &z).into_owned();
-    let bx = model.b.rows(0, d).into_owned();
-    let u = bx
-        .svd(true, true)
-        .solve(&rhs, 1e-12)
-        .map_err(|e| anyhow::anyhow!("the model's holding input: {e}"))?;
-    anyhow::ensure!(
-        u.iter().all(|v| v.is_finite()),
-        "the model's holding input is not finite"
-    );
-    Ok(u.as_slice().to_vec())
 }
 
 /// Refuses an output file inside `dir` (a model's or a run's directory): it could

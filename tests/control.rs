@@ -1,7 +1,7 @@
 //! Systems with inputs: sampling over state × input, the forced flow, `[A B]` by the exact
 //! solve, and the MPC.
 
-use bkde::control::mpc::{self, Disturbance, LinearModel, Mpc, MpcSettings};
+use bkde::control::mpc::{self, Disturbance, InputReference, LinearModel, Mpc, MpcSettings};
 use bkde::control::{self, InputPairs};
 use bkde::kde::{KdeOptions, QrReducer};
 use bkde::observables::StateObservables;
@@ -218,7 +218,7 @@ fn closed_loop_on_the_pendulum_with_its_linearisation_holds_the_target() {
         &ctl,
         &[0.0, 0.0],
         &target,
-        &u_hold,
+        &InputReference::Fixed(u_hold.clone()),
         60,
         &mut |_| {},
     )
@@ -257,4 +257,103 @@ fn bad_mpc_problems_are_clear_errors() {
     ));
     // A model with no input columns.
     assert!(LinearModel::new(a.clone(), DMatrix::zeros(3, 0), 3).is_err());
+}
+
+#[test]
+fn the_offset_free_loop_removes_a_wrong_models_steady_state_error() {
+    // The model: the pendulum linearised at θ = 1.8 (a wrong operating point), asked to
+    // hold θ = 2. As it is, the loop settles where the wrong model is at rest; with the
+    // lifted disturbance and the steady input reference it settles on the target.
+    let sys = pendulum();
+    let integ = Integrator::for_system(&sys);
+    let target = [2.0, 0.0];
+    let wrong = [1.8, 0.0];
+    let (u_wrong, _) = mpc::holding_input(&sys, &integ, &wrong).unwrap();
+    let run = |disturbance, reference: &InputReference| {
+        let lin = mpc::linearised(&sys, &integ, &wrong, &u_wrong).unwrap();
+        let ctl = Mpc::new(
+            lin,
+            MpcSettings {
+                horizon: 20,
+                q: vec![1.0, 0.1],
+                r: vec![1e-2],
+                bounds: vec![Interval::new(-10.0, 10.0)],
+                disturbance,
+            },
+        )
+        .unwrap();
+        let out = mpc::closed_loop(
+            &sys,
+            &integ,
+            &mpc::AffineLift { d: 2 },
+            &ctl,
+            &[2.0, 0.0],
+            &target,
+            reference,
+            80,
+            &mut |_| {},
+        )
+        .unwrap();
+        mpc::tracking(&out, &target, &[0], 1e-2, sys.dt())
+    };
+    let biased = run(Disturbance::None, &InputReference::Steady);
+    let free = run(Disturbance::Lifted, &InputReference::Steady);
+    assert!(biased.final_error > 1e-3, "{biased:?}");
+    assert!(free.final_error < 1e-6, "{free:?}");
+    // A fixed reference away from the plant's holding input leaves the R term's offset.
+    let fixed = run(Disturbance::Lifted, &InputReference::Fixed(u_wrong.clone()));
+    assert!(fixed.final_error > 10.0 * free.final_error, "{fixed:?}");
+}
+
+#[test]
+fn a_stable_pair_has_its_spectral_radius_and_the_best_b_for_its_a() {
+    // z' = A z + B u with ρ(A) = 1.05 (a growing mode), exact data.
+    let a = DMatrix::from_row_slice(3, 3, &[1.05, 0.1, 0.0, 0.0, 0.6, 0.2, 0.0, -0.2, 0.6]);
+    let b = DMatrix::from_row_slice(3, 1, &[0.3, -0.2, 1.0]);
+    let n = 500;
+    let x: Vec<f64> = (0..n * 3)
+        .map(|k| ((k as f64) * 0.7548777).fract() - 0.5)
+        .collect();
+    let u: Vec<f64> = (0..n)
+        .map(|k| ((k as f64) * 0.5698403).fract() - 0.5)
+        .collect();
+    let mut fx = Vec::new();
+    for k in 0..n {
+        let xk = DVector::from_column_slice(&x[k * 3..k * 3 + 3]);
+        fx.extend((&a * xk + &b * u[k]).iter());
+    }
+    let pairs = InputPairs {
+        d: 3,
+        p: 1,
+        x,
+        u,
+        fx,
+        indices: (0..n as u64).collect(),
+        raw_count: n as u64,
+    };
+    let obs = StateObservables { dim: 3 };
+    let factor = control::factor(&obs, &pairs).unwrap();
+    let st = control::stabilize_pair(&factor, &a, &b, 1.0).unwrap();
+    assert!((st.rho_before - 1.05).abs() < 1e-12);
+    assert!(st.rho_after <= 1.0 + 1e-9, "{}", st.rho_after);
+    assert_eq!(st.moved, 1);
+    assert!(st.before.loss < 1e-25 && st.after.loss > st.before.loss);
+    // B is optimal for the stable A: a small change of B raises the error.
+    let joined = |b: &DMatrix<f64>| {
+        let mut ab = DMatrix::zeros(3, 4);
+        ab.columns_mut(0, 3).copy_from(&st.a);
+        ab.columns_mut(3, 1).copy_from(b);
+        ab
+    };
+    let best = factor.one_step(&joined(&st.b)).unwrap().loss;
+    for j in 0..3 {
+        let mut bb = st.b.clone();
+        bb[(j, 0)] += 1e-4;
+        assert!(factor.one_step(&joined(&bb)).unwrap().loss > best);
+    }
+    // A stable pair comes back as it was.
+    let again = control::stabilize_pair(&factor, &st.a, &st.b, 1.0).unwrap();
+    assert_eq!(again.moved, 0);
+    assert!((&again.a - &st.a).amax() == 0.0);
+    assert!((&again.b - &st.b).amax() < 1e-12);
 }

@@ -41,6 +41,9 @@ pub struct FitConfig {
     /// RBF centres of the EDMD baseline (0: none) and their width (factor of the spacing).
     pub edmd_centres: usize,
     pub edmd_width: f64,
+    /// Make every fitted pair stable (`ρ(A) ≤ rho_max`, `B` refitted) before it is
+    /// evaluated and saved: what horizon predictions (MPC) want. `None`: as fitted.
+    pub stabilize: Option<f64>,
     /// Validation: trajectories, steps, seed (initial states and input sequences).
     pub n_val: usize,
     pub steps: usize,
@@ -55,6 +58,8 @@ pub struct InputMethod {
     pub a: DMatrix<f64>,
     pub b: DMatrix<f64>,
     pub diagnostics: Diagnostics,
+    /// What the stabilisation did (`a`, `b` are then the stable pair).
+    pub stable: Option<super::StablePair>,
     pub mae: Vec<(Rollout, ErrorStats)>,
 }
 
@@ -151,11 +156,17 @@ pub fn run(
 
     let t = Instant::now();
     progress.begin("KDE with inputs (exact solve)", None);
-    let kde = super::fit(start, &train, config.kde)?;
+    let kde_factor = super::factor(start, &train)?;
+    let kde = crate::kde::solve(&kde_factor, config.kde)?;
     progress.finish();
     timings.kde_s = t.elapsed().as_secs_f64();
-    let mut fitted: Vec<(&'static str, DMatrix<f64>, DMatrix<f64>, Diagnostics)> =
-        vec![("kde", kde.a.clone(), kde.b.clone(), kde.diagnostics.clone())];
+    let mut fitted: Vec<Fitted> = vec![Fitted {
+        key: "kde",
+        a: kde.a.clone(),
+        b: kde.b.clone(),
+        diagnostics: kde.diagnostics.clone(),
+        factor: kde_factor,
+    }];
     let mut encoder = start.clone();
     encoder.a = kde.a.clone();
     let mut kept = "kde";
@@ -205,12 +216,13 @@ pub fn run(
             validation: out.records.iter().map(|r| r.validation).collect(),
             seconds: t.elapsed().as_secs_f64(),
         });
-        fitted.push((
-            "bkde",
-            best.koopman.a.clone(),
-            best.koopman.b.clone(),
-            best.koopman.diagnostics.clone(),
-        ));
+        fitted.push(Fitted {
+            key: "bkde",
+            a: best.koopman.a.clone(),
+            b: best.koopman.b.clone(),
+            diagnostics: best.koopman.diagnostics.clone(),
+            factor: best.factor.clone(),
+        });
         encoder = best.host;
         kept = "bkde";
         timings.varpro_s = t.elapsed().as_secs_f64();
@@ -225,9 +237,16 @@ pub fn run(
             centres: None,
         }
         .build(sys)?;
-        let k = super::fit(&dict, &train, config.kde)?;
+        let factor = super::factor(&dict, &train)?;
+        let k = crate::kde::solve(&factor, config.kde)?;
         progress.finish();
-        fitted.push(("edmd", k.a, k.b, k.diagnostics));
+        fitted.push(Fitted {
+            key: "edmd",
+            a: k.a,
+            b: k.b,
+            diagnostics: k.diagnostics,
+            factor,
+        });
         rbf = Some(dict);
         timings.edmd_s = t.elapsed().as_secs_f64();
     }
@@ -235,7 +254,16 @@ pub fn run(
     let t = Instant::now();
     progress.begin("open-loop evaluation", None);
     let mut methods = Vec::with_capacity(fitted.len());
-    for (key, a, b, diagnostics) in fitted {
+    for f in fitted {
+        let (key, diagnostics) = (f.key, f.diagnostics);
+        let stable = match config.stabilize {
+            Some(rho) => Some(super::stabilize_pair(&f.factor, &f.a, &f.b, rho)?),
+            None => None,
+        };
+        let (a, b) = match &stable {
+            Some(s) => (s.a.clone(), s.b.clone()),
+            None => (f.a, f.b),
+        };
         let obs: &dyn Observables = match key {
             "kde" => start,
             "bkde" => &encoder,
@@ -251,6 +279,7 @@ pub fn run(
             a,
             b,
             diagnostics,
+            stable,
             mae: errs,
         });
     }
@@ -267,6 +296,15 @@ pub fn run(
         inputs,
         timings,
     })
+}
+
+/// A fitted pair and the factor it was solved from.
+struct Fitted {
+    key: &'static str,
+    a: DMatrix<f64>,
+    b: DMatrix<f64>,
+    diagnostics: Diagnostics,
+    factor: crate::kde::Factor,
 }
 
 /// The one-step pairs `(x_t, u_t, x_{t+1})` of trajectories driven by `inputs`.

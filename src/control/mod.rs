@@ -364,3 +364,72 @@ pub fn input_box(sys: &dyn System) -> (Vec<String>, Vec<Interval>) {
         sys.input_bounds().to_vec(),
     )
 }
+
+/// A model with inputs made stable for prediction over a horizon: `A` projected onto
+/// `ρ(A) ≤ ρ_max` by the real-Schur projection ([`crate::kde::stable::schur_project`]),
+/// then `B` refitted to the same rows with that `A` held (`Bᵀ = T_u⁺ (C − T_z A_sᵀ)`, `T =
+/// [T_z | T_u]` the factor's regressor columns). The errors before and after are exact,
+/// from the factor.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StablePair {
+    #[serde(skip)]
+    pub a: DMatrix<f64>,
+    #[serde(skip)]
+    pub b: DMatrix<f64>,
+    pub rho_max: f64,
+    pub rho_before: f64,
+    pub rho_after: f64,
+    /// Eigenvalues moved onto the circle.
+    pub moved: usize,
+    pub before: crate::kde::OneStep,
+    pub after: crate::kde::OneStep,
+}
+
+/// [`StablePair`] of `(a, b)` solved from `factor`.
+pub fn stabilize_pair(
+    factor: &Factor,
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    rho_max: f64,
+) -> Result<StablePair> {
+    let (m, p) = (factor.dim(), factor.inputs());
+    if a.shape() != (m, m) || b.shape() != (m, p) || p == 0 {
+        return Err(Error::Dimension(format!(
+            "A {:?} and B {:?} for a factor of {m} observables and {p} inputs",
+            a.shape(),
+            b.shape()
+        )));
+    }
+    if !(rho_max.is_finite() && rho_max > 0.0) {
+        return Err(Error::invalid("rho_max", rho_max, "a finite number > 0"));
+    }
+    let joined = |a: &DMatrix<f64>, b: &DMatrix<f64>| {
+        let mut ab = DMatrix::zeros(m, m + p);
+        ab.columns_mut(0, m).copy_from(a);
+        ab.columns_mut(m, p).copy_from(b);
+        ab
+    };
+    let before = factor.one_step(&joined(a, b))?;
+    let rho_before = crate::kde::spectral_radius(a)?;
+    let (a_s, moved) = crate::kde::stable::schur_project(a, rho_max)?;
+    let t = factor.t();
+    let rhs = factor.c() - t.columns(0, m) * a_s.transpose();
+    let tu = t.columns(m, p).into_owned();
+    let bt = tu
+        .svd(true, true)
+        .solve(&rhs, 0.0)
+        .map_err(|e| Error::LinearAlgebra(format!("refitting B: {e}")))?;
+    let b_s = bt.transpose();
+    ensure_finite(b_s.as_slice(), || "the refitted B".into())?;
+    let after = factor.one_step(&joined(&a_s, &b_s))?;
+    Ok(StablePair {
+        rho_after: crate::kde::spectral_radius(&a_s)?,
+        a: a_s,
+        b: b_s,
+        rho_max,
+        rho_before,
+        moved,
+        before,
+        after,
+    })
+}

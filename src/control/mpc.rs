@@ -37,6 +37,52 @@ use crate::integrate::{Integrator, Workspace};
 use crate::observables::Observables;
 use crate::system::{Forced, Interval, System};
 
+/// The input reference `u_ref` of the `|u − u_ref|_R` term.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InputReference {
+    /// A fixed input (zero penalises the inputs themselves).
+    Fixed(Vec<f64>),
+    /// The input that holds the target in the model with the current disturbance
+    /// estimate: least squares of `C (A z + B u + d) = x_ref` at `z = z(x_ref)`, solved
+    /// every step (the steady-state target of offset-free MPC). At a fixed point of the
+    /// loop the model with `d` is exact, so this is the plant's holding input and the
+    /// R term leaves no offset.
+    Steady,
+}
+
+impl InputReference {
+    /// The reference for a step: `z_target = z(x_ref)`, `dist` the disturbance estimate.
+    pub fn at(
+        &self,
+        model: &LinearModel,
+        z_target: &[f64],
+        target: &[f64],
+        dist: Option<&[f64]>,
+    ) -> Result<Vec<f64>> {
+        match self {
+            Self::Fixed(u) => Ok(u.clone()),
+            Self::Steady => {
+                let d = model.d;
+                let z = DVector::from_column_slice(z_target);
+                let mut rhs = DVector::from_column_slice(target) - model.a.rows(0, d) * &z;
+                if let Some(dist) = dist {
+                    rhs -= DVector::from_column_slice(&dist[..d]);
+                }
+                let u = model
+                    .b
+                    .rows(0, d)
+                    .into_owned()
+                    .svd(true, true)
+                    .solve(&rhs, 1e-12)
+                    .map_err(|e| Error::LinearAlgebra(format!("the holding input: {e}")))?;
+                ensure_finite(u.as_slice(), || "the model's holding input".into())?;
+                Ok(u.as_slice().to_vec())
+            }
+        }
+    }
+}
+
 /// How the loop corrects the model's bias.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -374,7 +420,7 @@ pub fn closed_loop(
     mpc: &Mpc,
     x0: &[f64],
     target: &[f64],
-    u_ref: &[f64],
+    u_ref: &InputReference,
     steps: usize,
     on_step: &mut dyn FnMut(usize),
 ) -> Result<ClosedLoop> {
@@ -418,6 +464,11 @@ pub fn closed_loop(
     // The model's one-step lifted prediction of the current state (set after a step).
     let mut expected: Option<DVector<f64>> = None;
     let mut dist = vec![0.0; m];
+    let mut z_target = vec![0.0; m];
+    if target.len() == d {
+        lift.lift(target, &mut z_target);
+    }
+    ensure_finite(&z_target, || "the lifted target".into())?;
     for t in 0..steps {
         lift.lift(&x, &mut z);
         ensure_finite(&z, || format!("the lifted state at step {t}"))?;
@@ -427,7 +478,8 @@ pub fn closed_loop(
             }
         }
         let used = (mpc.settings.disturbance == Disturbance::Lifted).then_some(&dist[..]);
-        let plan = mpc.solve(&z, target, u_ref, used)?;
+        let reference = u_ref.at(&mpc.model, &z_target, target, used)?;
+        let plan = mpc.solve(&z, target, &reference, used)?;
         let u = &plan.inputs[..p];
         let zv = DVector::from_column_slice(&z);
         expected = Some(&mpc.model.a * &zv + &mpc.model.b * DVector::from_column_slice(u));

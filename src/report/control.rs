@@ -40,6 +40,7 @@ pub fn write_fit(
                 json!({
                     "fit": diagnostics_json(&m.diagnostics),
                     "b_norm": m.b.norm(),
+                    "stable": m.stable,
                     "mae": mae_json(&m.mae),
                 }),
             )
