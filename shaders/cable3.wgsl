@@ -1,8 +1,10 @@
 // Three-cable suspended point mass (paper §V-B), src/system/cable3.rs.
 // Parameters: [g, k, L0, b, ax, ay, bx, by, cx, cy] (pivots A, B, C in the plane z = 0).
+// Inputs: the winches, cable i's rest length L0 + u_i (L0 + 0 = L0: the unforced system).
 
 const DIM: u32 = 6u;
 const N_SWITCH: u32 = 3u;
+const N_INPUT: u32 = 3u;
 alias State = array<f32, DIM>;
 
 // (P - P_i, |P - P_i|)
@@ -11,12 +13,18 @@ fn cable_offset(x: State, i: u32) -> vec4<f32> {
     return vec4<f32>(d, length(d));
 }
 
-// Cable stretch dL_i = |P - P_i| - L0.
-fn switch_value(x: State, i: u32) -> f32 {
-    return cable_offset(x, i).w - param(2u);
+// Cable i's rest length with its winch.
+fn rest_length(i: u32) -> f32 {
+    return param(2u) + input(i);
 }
 
-// H = |v|^2 / 2 + g z + sum_i (k / 2) max(dL_i, 0)^2
+// Cable stretch dL_i = |P - P_i| - (L0 + u_i).
+fn switch_value(x: State, i: u32) -> f32 {
+    return cable_offset(x, i).w - rest_length(i);
+}
+
+// H = |v|^2 / 2 + g z + sum_i (k / 2) max(dL_i, 0)^2 (the autonomous energy: the sampling
+// kernels never set an input)
 fn energy(x: State) -> f32 {
     var h = 0.5 * (x[3] * x[3] + x[4] * x[4] + x[5] * x[5]) + param(0u) * x[2];
     for (var i = 0u; i < 3u; i++) {
@@ -33,7 +41,7 @@ fn rhs(x: State, mode: u32) -> State {
         if ((mode & (1u << i)) != 0u) {
             let o = cable_offset(x, i);
             // Tension k dL along the unit vector towards the pivot.
-            acc += (-param(1u) * (o.w - param(2u)) / o.w) * o.xyz;
+            acc += (-param(1u) * (o.w - rest_length(i)) / o.w) * o.xyz;
         }
     }
     return State(x[3], x[4], x[5], acc.x, acc.y, acc.z);

@@ -4,6 +4,8 @@
 // the next dispatch. `done[k]` counts the substeps actually taken: some adapters cap the
 // iterations of a loop (llvmpipe stops loops after 65,535 iterations per invocation) and
 // the host checks the count, so a cut-short loop is an error, not a wrong answer.
+// With `n_input > 0` (the forced flow map F(x, u)) state k's input, `inputs[k * n_input ..]`,
+// is held over every step.
 
 struct FlowParams {
     n: u32,
@@ -13,13 +15,14 @@ struct FlowParams {
     steps: u32,
     t0: u32,
     total_steps: u32,
-    _pad: u32,
+    n_input: u32,
 }
 
 @group(0) @binding(1) var<uniform> fp: FlowParams;
 @group(0) @binding(2) var<storage, read_write> xstate: array<f32>;
 @group(0) @binding(3) var<storage, read_write> xout: array<f32>;
 @group(0) @binding(4) var<storage, read_write> done: array<u32>;
+@group(0) @binding(5) var<storage, read> inputs: array<f32>;
 
 @compute @workgroup_size(WG)
 fn flow(
@@ -34,6 +37,9 @@ fn flow(
     var x: State;
     for (var c = 0u; c < DIM; c++) {
         x[c] = xstate[k * DIM + c];
+    }
+    for (var i = 0u; i < min(fp.n_input, 4u); i++) {
+        held_input[i] = inputs[k * fp.n_input + i];
     }
     let locate = fp.locate != 0u;
     var taken = 0u;

@@ -1,7 +1,9 @@
-// Damped pendulum (paper Eq. 16), src/system/pendulum.rs. Parameters: [g, b].
+// Damped pendulum (paper Eq. 16), src/system/pendulum.rs. Parameters: [g, b]. Input: the
+// torque u, theta'' = -g sin(theta) - b theta' + u.
 
 const DIM: u32 = 2u;
 const N_SWITCH: u32 = 0u;
+const N_INPUT: u32 = 1u;
 alias State = array<f32, DIM>;
 
 // H = theta_dot^2 / 2 + g (1 - cos theta), written as 2 g sin^2(theta / 2) to avoid the
@@ -16,5 +18,5 @@ fn switch_value(x: State, i: u32) -> f32 {
 }
 
 fn rhs(x: State, mode: u32) -> State {
-    return State(x[1], -param(0u) * sin(x[0]) - param(1u) * x[1]);
+    return State(x[1], -param(0u) * sin(x[0]) - param(1u) * x[1] + input(0u));
 }

@@ -7,7 +7,11 @@
 //   fn energy(x: State) -> f32
 //   fn switch_value(x: State, i: u32) -> f32      (s_i; the mode bit i is set when s_i >= 0)
 //   fn rhs(x: State, mode: u32) -> State          (the right-hand side frozen in `mode`)
+//   const N_INPUT: u32;        number of inputs (0 for a system without)
 // mirroring `System::{dim, n_switches, energy, switch_values, rhs}` in src/system/.
+// `rhs` and `switch_value` read the input held over the step through `input(i)`
+// (`System::{rhs_forced, switch_values_forced}`); it is zero unless the forced flow kernel
+// set it, and a zero input must leave them what they are without one.
 // Parameter values come from the host (`System::wgsl().params`), so dt/damping overrides
 // need no new shader.
 
@@ -19,6 +23,13 @@ struct SysParams {
 
 fn param(i: u32) -> f32 {
     return sys_params.p[i / 4u][i % 4u];
+}
+
+// The input held over the current flow step (at most 4 values), per invocation.
+var<private> held_input: array<f32, 4>;
+
+fn input(i: u32) -> f32 {
+    return held_input[i];
 }
 
 fn mode_of(x: State) -> u32 {

@@ -46,6 +46,17 @@ pub trait Compute: Send + Sync {
         states: &[f64],
     ) -> Result<Vec<f64>>;
 
+    /// `F(x, u)` for every row-major state of `states` with its input of `inputs` (`p`
+    /// values each, held over `dt`). The same contract as [`Compute::flow_map`]; the CPU's is
+    /// [`Integrator::forced_flow_map`].
+    fn forced_flow_map(
+        &self,
+        sys: &dyn System,
+        integrator: &Integrator,
+        states: &[f64],
+        inputs: &[f64],
+    ) -> Result<Vec<f64>>;
+
     /// The means `R = Z^T Z / N` and `Q = Z'^T Z / N` over lifted pairs `(x_n, F(x_n))`.
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram>;
     /// The same means over rows lifted already: `z`, `zf` row-major, `m` values per sample.

@@ -41,6 +41,16 @@ impl Compute for Cpu {
         integrator.flow_map(sys, states)
     }
 
+    fn forced_flow_map(
+        &self,
+        sys: &dyn System,
+        integrator: &Integrator,
+        states: &[f64],
+        inputs: &[f64],
+    ) -> Result<Vec<f64>> {
+        integrator.forced_flow_map(sys, states, inputs)
+    }
+
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {
         gram(obs, x, fx)
     }

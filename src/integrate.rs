@@ -17,7 +17,7 @@
 use rayon::prelude::*;
 
 use crate::error::{ensure_finite, Error, Result};
-use crate::system::{mode_from_values, Mode, System};
+use crate::system::{mode_from_values, Forced, Mode, System};
 use crate::trajectory::Trajectories;
 
 /// An explicit Runge–Kutta method as a Butcher tableau `(c, A, b)`, `A` strictly lower triangular.
@@ -242,6 +242,53 @@ impl Integrator {
         let mode = sys.mode(x, s_start);
         rk_step(sys, x, mode, left, trial, k, stage);
         x.copy_from_slice(trial);
+    }
+
+    /// The forced flow map `F(x_n, u_n)` (the input held over `dt`) of every state of
+    /// `states` with its input of `inputs` (row-major, `p` values each), in parallel.
+    pub fn forced_flow_map<S: System + ?Sized>(
+        &self,
+        sys: &S,
+        states: &[f64],
+        inputs: &[f64],
+    ) -> Result<Vec<f64>> {
+        let (d, p) = (sys.dim(), sys.input_dim());
+        check_states(states, d)?;
+        if p == 0 {
+            return Err(Error::Config(format!(
+                "the {} system takes no inputs",
+                sys.name()
+            )));
+        }
+        if inputs.len() != states.len() / d * p {
+            return Err(Error::Dimension(format!(
+                "{} input values for {} states of {p} inputs",
+                inputs.len(),
+                states.len() / d
+            )));
+        }
+        ensure_finite(inputs, || "inputs".into())?;
+        let mut out = states.to_vec();
+        let dt = sys.dt();
+        out.par_chunks_mut(d)
+            .zip(inputs.par_chunks(p))
+            .for_each_init(
+                || Workspace::new(sys),
+                |ws, (x, u)| {
+                    let forced = Forced {
+                        system: sys,
+                        input: u,
+                    };
+                    self.advance(&forced, x, dt, ws)
+                },
+            );
+        ensure_finite(&out, || {
+            format!(
+                "{} forced flow map output (the integration blew up)",
+                sys.name()
+            )
+        })?;
+        Ok(out)
     }
 
     /// The flow map `F(x) = x(dt)` of every state in `states` (row-major), in parallel.

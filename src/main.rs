@@ -176,6 +176,9 @@ struct FitInputsArgs {
     /// state; its A is not used.
     #[arg(long)]
     model: PathBuf,
+    /// Where the sampling and the forced flow map run (the solve is the exact host QR).
+    #[command(flatten)]
+    device: DeviceArgs,
     #[command(flatten)]
     count: CountArgs,
     /// First Halton index.
@@ -1301,9 +1304,17 @@ fn cmd_fit_inputs(a: FitInputsArgs) -> Result<()> {
         seed: a.seed,
     };
     let out = OutputDir::create(&a.output_dir, "fit-inputs")?;
+    let dev = a.device.select()?;
     let bars = Bars::new();
     let t = Instant::now();
-    let run = bkde::control::fit::run(sys.as_ref(), &integrator, &loaded.encoder, &config, &bars)?;
+    let run = bkde::control::fit::run(
+        dev.compute.as_ref(),
+        sys.as_ref(),
+        &integrator,
+        &loaded.encoder,
+        &config,
+        &bars,
+    )?;
     let committed = bkde::report::control::write_fit(&run, sys.as_ref(), kind, &config, out)?;
     let names = sys.state_names();
     println!(

@@ -7,7 +7,7 @@ use bkde::kde::{KdeOptions, QrReducer};
 use bkde::observables::StateObservables;
 use bkde::sampling::SampleRequest;
 use bkde::system::{Cable3, Cable3Params, Forced, Interval, Pendulum, PendulumParams, System};
-use bkde::{Error, Integrator};
+use bkde::{Cpu, Error, Integrator};
 use nalgebra::{DMatrix, DVector};
 
 fn pendulum() -> Pendulum {
@@ -17,7 +17,7 @@ fn pendulum() -> Pendulum {
 #[test]
 fn input_box_sampling_keeps_the_region_and_scales_inputs_into_the_box() {
     let sys = pendulum();
-    let (x, u, idx, raw) = control::sample(&sys, SampleRequest::Raw(20_000), 0).unwrap();
+    let (x, u, idx, raw) = control::sample(&Cpu, &sys, SampleRequest::Raw(20_000), 0).unwrap();
     assert_eq!(raw, 20_000);
     assert_eq!(x.len(), idx.len() * 2);
     assert_eq!(u.len(), idx.len());
@@ -36,17 +36,18 @@ fn input_box_sampling_keeps_the_region_and_scales_inputs_into_the_box() {
         assert_eq!(u[k], want);
     }
     // Accepted(n): exactly n, the raw count up to the last one kept.
-    let (x2, _, idx2, raw2) = control::sample(&sys, SampleRequest::Accepted(1000), 7).unwrap();
+    let (x2, _, idx2, raw2) =
+        control::sample(&Cpu, &sys, SampleRequest::Accepted(1000), 7).unwrap();
     assert_eq!(idx2.len(), 1000);
     assert_eq!(x2.len(), 2000);
     assert_eq!(raw2, idx2[999] + 1 - 7);
     assert!(matches!(
-        control::sample(&sys, SampleRequest::Raw(0), 0),
+        control::sample(&Cpu, &sys, SampleRequest::Raw(0), 0),
         Err(Error::EmptySampleSet(_))
     ));
     // Cable3: three winch inputs in [-0.05, 0.05].
     let cab = Cable3::new(Cable3Params::default()).unwrap();
-    let (xc, uc, ic, _) = control::sample(&cab, SampleRequest::Raw(5000), 0).unwrap();
+    let (xc, uc, ic, _) = control::sample(&Cpu, &cab, SampleRequest::Raw(5000), 0).unwrap();
     assert_eq!((xc.len(), uc.len()), (6 * ic.len(), 3 * ic.len()));
     assert!(uc.iter().all(|v| (-0.05..=0.05).contains(v)));
 }
@@ -57,16 +58,16 @@ fn the_forced_flow_at_zero_input_is_the_autonomous_flow_bit_for_bit() {
     let cab = Cable3::new(Cable3Params::default()).unwrap();
     for sys in [&pend as &dyn System, &cab] {
         let integ = Integrator::for_system(sys);
-        let (x, u, _, _) = control::sample(sys, SampleRequest::Raw(4000), 0).unwrap();
+        let (x, u, _, _) = control::sample(&Cpu, sys, SampleRequest::Raw(4000), 0).unwrap();
         let zero = vec![0.0; u.len()];
-        let forced = control::forced_flow(&integ, sys, &x, &zero).unwrap();
+        let forced = integ.forced_flow_map(sys, &x, &zero).unwrap();
         let free = integ.flow_map(sys, &x).unwrap();
         assert_eq!(forced.len(), free.len());
         for (a, b) in forced.iter().zip(&free) {
             assert_eq!(a.to_bits(), b.to_bits(), "{}", sys.name());
         }
         // A non-zero input changes the flow.
-        let moved = control::forced_flow(&integ, sys, &x, &u).unwrap();
+        let moved = integ.forced_flow_map(sys, &x, &u).unwrap();
         assert!(moved.iter().zip(&free).any(|(a, b)| a != b));
     }
 }

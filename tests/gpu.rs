@@ -165,6 +165,48 @@ fn cable3_flow_matches_the_cpu_within_f32_accuracy() {
     assert!(plain < 1e-4, "{plain}");
 }
 
+/// The forced flow map F(x, u) on QMC points over state × input: GPU (f32) against CPU
+/// (f64), and the GPU's zero-input forced flow against its autonomous flow, bit for bit.
+#[test]
+fn forced_flow_matches_the_cpu_and_zero_input_is_the_autonomous_kernel() {
+    let ctx = need_gpu!();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    for (sys, tol) in [(&pendulum() as &dyn System, 1e-5), (&cable3(), 1e-4)] {
+        // The same points, inputs included, on both devices.
+        let (x, u, idx, raw) =
+            bkde::control::sample(&gpu, sys, SampleRequest::Raw(8_000), 0).unwrap();
+        let (xc, uc, idxc, rawc) =
+            bkde::control::sample(&Cpu, sys, SampleRequest::Raw(8_000), 0).unwrap();
+        assert_eq!((&idx, raw), (&idxc, rawc));
+        assert_eq!((&x, &u), (&xc, &uc));
+        let integ = Integrator::for_system(sys);
+        let g = gpu.forced_flow_map(sys, &integ, &x, &u).unwrap();
+        let c = Cpu.forced_flow_map(sys, &integ, &x, &u).unwrap();
+        let d = sys.dim();
+        let worst = g
+            .iter()
+            .zip(&c)
+            .enumerate()
+            .map(|(k, (a, b))| (a - b).abs() / sys.bounds()[k % d].width())
+            .fold(0.0f64, f64::max);
+        eprintln!("{} forced one-step relative error {worst:e}", sys.name());
+        // The autonomous flow's tolerances (f32 RK over the same substeps).
+        assert!(worst < tol, "{}: {worst}", sys.name());
+        let zero = vec![0.0; u.len()];
+        let forced0 = gpu.forced_flow_map(sys, &integ, &x, &zero).unwrap();
+        let free = gpu.flow_map(sys, &integ, &x).unwrap();
+        assert!(
+            forced0.iter().zip(&free).all(|(a, b)| a == b),
+            "{}",
+            sys.name()
+        );
+    }
+    let err = gpu
+        .forced_flow_map(&pendulum(), &Integrator::new(20).unwrap(), &[0.0, 0.0], &[])
+        .unwrap_err();
+    assert!(matches!(err, bkde::Error::Dimension(_)), "{err}");
+}
+
 #[test]
 fn gpu_trajectories_match_the_cpu() {
     let ctx = need_gpu!();

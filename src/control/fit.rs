@@ -116,6 +116,7 @@ impl InputRun {
 
 /// Fits the models with inputs of `sys` from the encoder `start` (its `A` is not used).
 pub fn run(
+    compute: &dyn crate::compute::Compute,
     sys: &dyn System,
     integrator: &Integrator,
     start: &HostEncoder,
@@ -141,7 +142,13 @@ pub fn run(
     let mut timings = FitTimings::default();
     let t = Instant::now();
     progress.begin("QMC pairs over state x input", None);
-    let train = pairs(sys, integrator, config.samples, config.halton_start)?;
+    let train = pairs(
+        compute,
+        sys,
+        integrator,
+        config.samples,
+        config.halton_start,
+    )?;
     progress.finish();
     timings.pairs_s = t.elapsed().as_secs_f64();
 

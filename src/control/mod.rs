@@ -22,12 +22,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use crate::compute::Compute;
 use crate::error::{ensure_finite, Error, Result};
 use crate::integrate::{Integrator, Workspace};
 use crate::kde::{default_block, solve, Factor, KdeOptions, Koopman, QrReducer, RowSource};
 use crate::observables::Observables;
-use crate::qmc::{Halton, MAX_INDEX};
-use crate::sampling::{SampleRequest, BLOCK};
+use crate::qmc::Halton;
+use crate::sampling::SampleRequest;
 use crate::system::{Forced, Interval, System};
 use crate::trajectory::Trajectories;
 
@@ -74,121 +75,53 @@ pub fn check_inputs(sys: &dyn System) -> Result<usize> {
     }
 }
 
-/// Halton points of `d + p` dimensions from index `start`: states in the box kept where
-/// `H(x) ≤ H_max`, inputs in `U`. Returns the kept states, inputs, indices and the raw
-/// count drawn.
+/// QMC points over state × input: the accepted states of `request` (the autonomous
+/// sampling's, on `compute`: Halton coordinates 1..d, kept where `H(x) ≤ H_max`) with the
+/// input of each from the same Halton point's last `p` coordinates (bases after the
+/// state's), scaled to `U` in f64 on the host. Returns the states, inputs, indices and the
+/// raw count drawn.
 pub fn sample(
+    compute: &dyn Compute,
     sys: &dyn System,
     request: SampleRequest,
     start: u64,
 ) -> Result<(Vec<f64>, Vec<f64>, Vec<u64>, u64)> {
     let p = check_inputs(sys)?;
     let d = sys.dim();
-    let (limit, target) = match request {
-        SampleRequest::Raw(0) | SampleRequest::Accepted(0) => {
-            return Err(Error::EmptySampleSet(
-                "a sample count of 0 was requested (expected at least 1)".into(),
-            ))
-        }
-        SampleRequest::Raw(n) => (n, u64::MAX),
-        SampleRequest::Accepted(n) => (MAX_INDEX - start.min(MAX_INDEX), n),
-    };
-    if start.saturating_add(limit.min(MAX_INDEX)) > MAX_INDEX {
-        return Err(Error::invalid(
-            "sample count",
-            limit,
-            "below 2^53 with the start",
-        ));
-    }
-    let halton = Halton::new(d + p)?;
-    let (bounds, ubounds, h_max) = (sys.bounds(), sys.input_bounds(), sys.h_max());
-    let (mut x, mut u, mut idx) = (Vec::new(), Vec::new(), Vec::new());
-    let mut drawn = 0u64;
-    while drawn < limit && (idx.len() as u64) < target {
-        let count = BLOCK.min(limit - drawn) as usize;
-        let mut pts = halton.points(start + drawn, count)?;
-        let keep: Vec<bool> = pts
-            .par_chunks_mut(d + p)
-            .map(|q| {
-                for (v, b) in q[..d].iter_mut().zip(bounds) {
-                    *v = scale(b, *v);
-                }
-                for (v, b) in q[d..].iter_mut().zip(ubounds) {
-                    *v = scale(b, *v);
-                }
-                sys.energy(&q[..d]) <= h_max
-            })
-            .collect();
-        for (i, q) in pts.chunks_exact(d + p).enumerate() {
-            if keep[i] {
-                x.extend_from_slice(&q[..d]);
-                u.extend_from_slice(&q[d..]);
-                idx.push(start + drawn + i as u64);
-            }
-        }
-        drawn += count as u64;
-    }
-    if idx.len() as u64 > target {
-        // Accepted(n): the first n, and the raw count up to the last of them.
-        let n = target as usize;
-        idx.truncate(n);
-        x.truncate(n * d);
-        u.truncate(n * p);
-        drawn = idx[n - 1] + 1 - start;
-    }
-    if idx.is_empty() {
+    let set = crate::sampling::sample(compute, sys, request, start, &|_| {})?;
+    if set.is_empty() {
         return Err(Error::EmptySampleSet(format!(
-            "none of {drawn} Halton points lies in the {} sampling region",
+            "none of {} Halton points lies in the {} sampling region",
+            set.raw_count,
             sys.name()
         )));
     }
-    Ok((x, u, idx, drawn))
+    let halton = Halton::new(d + p)?;
+    let ubounds = sys.input_bounds();
+    let mut u = vec![0.0; set.len() * p];
+    u.par_chunks_mut(p)
+        .zip(set.indices.par_iter())
+        .try_for_each(|(us, &i)| -> Result<()> {
+            let mut point = vec![0.0; d + p];
+            halton.point(i, &mut point)?;
+            for ((v, q), b) in us.iter_mut().zip(&point[d..]).zip(ubounds) {
+                *v = scale(b, *q);
+            }
+            Ok(())
+        })?;
+    Ok((set.states, u, set.indices, set.raw_count))
 }
 
-/// `F(x_n, u_n)` of every pair, in parallel (the input held over `dt`).
-pub fn forced_flow(
-    integrator: &Integrator,
-    sys: &dyn System,
-    x: &[f64],
-    u: &[f64],
-) -> Result<Vec<f64>> {
-    let (d, p) = (sys.dim(), check_inputs(sys)?);
-    if !x.len().is_multiple_of(d) || u.len() != x.len() / d * p {
-        return Err(Error::Dimension(format!(
-            "{} state and {} input values for {d} states and {p} inputs a pair",
-            x.len(),
-            u.len()
-        )));
-    }
-    ensure_finite(x, || "states".into())?;
-    ensure_finite(u, || "inputs".into())?;
-    let mut out = x.to_vec();
-    let dt = sys.dt();
-    out.par_chunks_mut(d).zip(u.par_chunks(p)).for_each_init(
-        || Workspace::new(sys),
-        |ws, (xs, us)| {
-            let forced = Forced {
-                system: sys,
-                input: &us[..p],
-            };
-            integrator.advance(&forced, xs, dt, ws)
-        },
-    );
-    ensure_finite(&out, || {
-        format!("{} forced flow map (the integration blew up)", sys.name())
-    })?;
-    Ok(out)
-}
-
-/// The QMC pairs of a request: [`sample`], then [`forced_flow`].
+/// The QMC pairs of a request on `compute`: [`sample`], then [`Compute::forced_flow_map`].
 pub fn pairs(
+    compute: &dyn Compute,
     sys: &dyn System,
     integrator: &Integrator,
     request: SampleRequest,
     start: u64,
 ) -> Result<InputPairs> {
-    let (x, u, indices, raw_count) = sample(sys, request, start)?;
-    let fx = forced_flow(integrator, sys, &x, &u)?;
+    let (x, u, indices, raw_count) = sample(compute, sys, request, start)?;
+    let fx = compute.forced_flow_map(sys, integrator, &x, &u)?;
     Ok(InputPairs {
         d: sys.dim(),
         p: sys.input_dim(),

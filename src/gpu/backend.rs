@@ -137,9 +137,9 @@ impl Gpu {
         steps: usize,
     ) -> Result<Vec<f64>> {
         check_states(states, sys.dim())?;
-        let out = self
-            .flow_kernel(sys)?
-            .run(&self.ctx, sys, integrator, &to_f32(states), steps)?;
+        let out =
+            self.flow_kernel(sys)?
+                .run(&self.ctx, sys, integrator, &to_f32(states), None, steps)?;
         let out: Vec<f64> = out.into_iter().map(|v| v as f64).collect();
         ensure_finite(&out, || {
             format!(
@@ -172,6 +172,40 @@ impl Compute for Gpu {
         states: &[f64],
     ) -> Result<Vec<f64>> {
         self.flow_steps(sys, integrator, states, 1)
+    }
+
+    /// The flow kernel with each state's input held (`held_input` in the system WGSL).
+    fn forced_flow_map(
+        &self,
+        sys: &dyn System,
+        integrator: &Integrator,
+        states: &[f64],
+        inputs: &[f64],
+    ) -> Result<Vec<f64>> {
+        check_states(states, sys.dim())?;
+        if sys.input_dim() == 0 {
+            return Err(Error::Config(format!(
+                "the {} system takes no inputs",
+                sys.name()
+            )));
+        }
+        ensure_finite(inputs, || "inputs".into())?;
+        let out = self.flow_kernel(sys)?.run(
+            &self.ctx,
+            sys,
+            integrator,
+            &to_f32(states),
+            Some(&to_f32(inputs)),
+            1,
+        )?;
+        let out: Vec<f64> = out.into_iter().map(|v| v as f64).collect();
+        ensure_finite(&out, || {
+            format!(
+                "{} GPU forced flow map output (the integration blew up)",
+                sys.name()
+            )
+        })?;
+        Ok(out)
     }
 
     fn gram(&self, obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<Gram> {

@@ -41,7 +41,8 @@ pub struct FlowParams {
     pub steps: u32,
     pub t0: u32,
     pub total_steps: u32,
-    pub _pad: u32,
+    /// Inputs per state held over the steps (0: the autonomous flow).
+    pub n_input: u32,
 }
 
 /// Largest number of states one submission integrates (keeps each submission short, far
@@ -51,6 +52,9 @@ const MAX_STATES_PER_SUBMISSION: usize = 1 << 20;
 /// dispatches): llvmpipe ends a loop after 65,535 iterations per invocation, which it
 /// reaches after ~3,700 smooth pendulum substeps; 1,000 stays well inside on every adapter.
 const SUBSTEPS_PER_DISPATCH: usize = 1000;
+
+/// Inputs one invocation can hold (`held_input` in `shaders/system.wgsl`).
+pub const MAX_INPUTS: usize = 4;
 
 /// The flow-map kernel of one system.
 pub struct FlowKernel {
@@ -82,6 +86,7 @@ impl FlowKernel {
                 (2, Access::ReadWrite),
                 (3, Access::ReadWrite),
                 (4, Access::ReadWrite),
+                (5, Access::Read),
             ],
         )?;
         Ok(Self {
@@ -91,16 +96,33 @@ impl FlowKernel {
     }
 
     /// `steps` flow steps of every state (row-major f32): returns `n x steps` states,
-    /// state `k` at step `t` (1-based) at row `k * steps + t - 1`.
+    /// state `k` at step `t` (1-based) at row `k * steps + t - 1`. With `inputs` (`p`
+    /// values per state, row-major) each state's input is held over its steps: `F(x, u)`.
     pub fn run(
         &self,
         ctx: &GpuContext,
         sys: &dyn System,
         integrator: &Integrator,
         states: &[f32],
+        inputs: Option<&[f32]>,
         steps: usize,
     ) -> Result<Vec<f32>> {
         let d = self.dim;
+        let p = match inputs {
+            Some(u) => {
+                let p = sys.input_dim();
+                if p == 0 || p > MAX_INPUTS || u.len() != states.len() / d.max(1) * p {
+                    return Err(Error::Dimension(format!(
+                        "{} input values for {} states of a system with {p} inputs (the \
+                         kernel holds at most {MAX_INPUTS})",
+                        u.len(),
+                        states.len() / d.max(1)
+                    )));
+                }
+                p
+            }
+            None => 0,
+        };
         if sys.dim() != d || !states.len().is_multiple_of(d) {
             return Err(Error::Dimension(format!(
                 "flow kernel for dimension {d} given {} values of a {}-dimensional system",
@@ -129,14 +151,21 @@ impl FlowKernel {
         let state_buf = ctx.storage_buffer("flow state", per_chunk as u64 * row_bytes, false);
         let out_buf = ctx.storage_buffer("flow out", (per_chunk * steps) as u64 * row_bytes, true);
         let done_buf = ctx.storage_buffer("flow done", per_chunk as u64 * 4, true);
+        // The autonomous flow binds a small zero buffer the kernel never reads.
+        let input_buf = ctx.storage_buffer("flow inputs", (per_chunk * p).max(4) as u64 * 4, false);
         let h = (sys.dt() / integrator.substeps() as f64) as f32;
         let substeps = integrator.substeps();
         let steps_per_dispatch = (SUBSTEPS_PER_DISPATCH / substeps).clamp(1, steps);
         let mut out = Vec::with_capacity(n * steps * d);
-        for chunk in states.chunks(per_chunk * d) {
+        for (i, chunk) in states.chunks(per_chunk * d).enumerate() {
             let c = chunk.len() / d;
             ctx.queue()
                 .write_buffer(&state_buf, 0, bytemuck::cast_slice(chunk));
+            if let Some(u) = inputs {
+                let at = i * per_chunk * p;
+                ctx.queue()
+                    .write_buffer(&input_buf, 0, bytemuck::cast_slice(&u[at..at + c * p]));
+            }
             let grid = ctx.grid(c.div_ceil(WG as usize) as u64)?;
             let mut enc = ctx.encoder("flow");
             enc.clear_buffer(&done_buf, 0, None);
@@ -151,12 +180,19 @@ impl FlowKernel {
                     steps: k as u32,
                     t0: t0 as u32,
                     total_steps: steps as u32,
-                    _pad: 0,
+                    n_input: p as u32,
                 };
                 let params_buf = ctx.uniform_buffer("flow params", &params)?;
                 let bind = self.pipelines.bind(
                     ctx,
-                    &[&sys_buf, &params_buf, &state_buf, &out_buf, &done_buf],
+                    &[
+                        &sys_buf,
+                        &params_buf,
+                        &state_buf,
+                        &out_buf,
+                        &done_buf,
+                        &input_buf,
+                    ],
                 );
                 shader::dispatch(&mut enc, &self.pipelines.pipelines[0], &bind, grid);
                 t0 += k;
