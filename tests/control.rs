@@ -148,6 +148,13 @@ fn a_linear_system_with_inputs_is_recovered_exactly() {
     )
     .unwrap();
     assert!((&g.a - &a).amax() < 1e-9 && (&g.b - &b).amax() < 1e-9);
+    // The Gram route through a Compute's Gram of lifted rows (Cholesky of the augmented
+    // Gram): the normal equations again, cond(R) ~ 100.
+    let gram = KdeOptions::new(bkde::kde::Solver::Gram);
+    let f = control::factor_on(&Cpu, &StateObservables { dim: 3 }, &pairs, gram).unwrap();
+    assert_eq!(f.reduction(), bkde::kde::REDUCED_BY_GRAM);
+    let k2 = bkde::kde::solve(&f, gram).unwrap();
+    assert!((&k2.a - &a).amax() < 1e-9 && (&k2.b - &b).amax() < 1e-9);
     // A reducer with inputs refuses rows that do not fit.
     let mut red = QrReducer::with_inputs(3, 2, 3, 64).unwrap();
     assert!(matches!(

@@ -207,6 +207,45 @@ fn forced_flow_matches_the_cpu_and_zero_input_is_the_autonomous_kernel() {
     assert!(matches!(err, bkde::Error::Dimension(_)), "{err}");
 }
 
+/// `[A B]` of a linear system with inputs by the Gram route on the GPU (f32 rows): the
+/// rows' f32 rounding (~3e-8 relative) is noise that 3,000 rows average down (measured
+/// 2.8e-10 on lavapipe); 1e-7 leaves room for other adapters' summation orders.
+#[test]
+fn the_gram_route_with_inputs_on_the_gpu_recovers_a_linear_system() {
+    let ctx = need_gpu!();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let a = nalgebra::DMatrix::from_row_slice(2, 2, &[0.9, 0.2, -0.1, 0.8]);
+    let b = nalgebra::DMatrix::from_row_slice(2, 1, &[0.5, 1.0]);
+    let n = 3000;
+    let x: Vec<f64> = (0..n * 2)
+        .map(|k| ((k as f64) * 0.7548777).fract() - 0.5)
+        .collect();
+    let u: Vec<f64> = (0..n)
+        .map(|k| ((k as f64) * 0.5698403).fract() - 0.5)
+        .collect();
+    let mut fx = Vec::new();
+    for k in 0..n {
+        let xk = nalgebra::DVector::from_column_slice(&x[k * 2..k * 2 + 2]);
+        fx.extend((&a * xk + &b * u[k]).iter());
+    }
+    let pairs = bkde::control::InputPairs {
+        d: 2,
+        p: 1,
+        x,
+        u,
+        fx,
+        indices: (0..n as u64).collect(),
+        raw_count: n as u64,
+    };
+    let gram = KdeOptions::new(Solver::Gram);
+    let obs = bkde::StateObservables { dim: 2 };
+    let f = bkde::control::factor_on(&gpu, &obs, &pairs, gram).unwrap();
+    let k = solve(&f, gram).unwrap();
+    let err = (&k.a - &a).amax().max((&k.b - &b).amax());
+    eprintln!("GPU gram route with inputs: max error {err:e}");
+    assert!(err < 1e-7, "{err}");
+}
+
 #[test]
 fn gpu_trajectories_match_the_cpu() {
     let ctx = need_gpu!();

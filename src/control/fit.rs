@@ -1,7 +1,8 @@
 //! `bkde fit-inputs`: a model with inputs from a saved encoder.
 //!
 //! 1. QMC pairs over state × input ([`super::pairs`]).
-//! 2. KDE with inputs: the encoder's observables, `[A B]` by the exact solve.
+//! 2. KDE with inputs: the encoder's observables, `[A B]` by the exact solve (or, with
+//!    `--solver gram`, the normal equations from `compute`'s Gram sums).
 //! 3. B-KDE with inputs (optional): variable projection of the encoder on the one-step
 //!    error of `A z + B u` ([`crate::encoder::varpro`], `[A* B*]` exact at every step),
 //!    early-stopped on the validation pairs.
@@ -163,7 +164,7 @@ pub fn run(
 
     let t = Instant::now();
     progress.begin("KDE with inputs (exact solve)", None);
-    let kde_factor = super::factor(start, &train)?;
+    let kde_factor = super::factor_on(compute, start, &train, config.kde)?;
     let kde = crate::kde::solve(&kde_factor, config.kde)?;
     progress.finish();
     timings.kde_s = t.elapsed().as_secs_f64();
@@ -244,7 +245,7 @@ pub fn run(
             centres: None,
         }
         .build(sys)?;
-        let factor = super::factor(&dict, &train)?;
+        let factor = super::factor_on(compute, &dict, &train, config.kde)?;
         let k = crate::kde::solve(&factor, config.kde)?;
         progress.finish();
         fitted.push(Fitted {

@@ -176,8 +176,53 @@ pub fn factor(obs: &dyn Observables, pairs: &InputPairs) -> Result<Factor> {
     red.finish()
 }
 
+/// Rows lifted per block of the Gram route.
+const GRAM_BLOCK: usize = 8192;
+
+/// The factor the solver of `options` solves from, reduced on `compute`: the exact
+/// streamed QR on the host for [`crate::kde::Solver::Qr`] (as [`factor`]); for
+/// [`crate::kde::Solver::Gram`] the augmented Gram means `G = [Z | U | Z']ᵀ[Z | U | Z'] / N`
+/// from `compute`'s Gram of lifted rows (on a GPU: f32 rows, f64 or double-f32 sums),
+/// factored by Cholesky ([`Factor::from_gram_with_inputs`]), as the autonomous GPU route.
+pub fn factor_on(
+    compute: &dyn Compute,
+    obs: &dyn Observables,
+    pairs: &InputPairs,
+    options: KdeOptions,
+) -> Result<Factor> {
+    if options.solver == crate::kde::Solver::Qr {
+        return factor(obs, pairs);
+    }
+    if obs.state_dim() != pairs.d || pairs.is_empty() {
+        return Err(Error::Dimension(format!(
+            "observables of {} states for {} pairs of {} states",
+            obs.state_dim(),
+            pairs.len(),
+            pairs.d
+        )));
+    }
+    let (m, p, n) = (obs.dim(), pairs.p, pairs.len());
+    let w = 2 * m + p;
+    let rows = InputRows { obs, pairs };
+    let mut sum = DMatrix::<f64>::zeros(w, w);
+    for start in (0..n).step_by(GRAM_BLOCK) {
+        let k = GRAM_BLOCK.min(n - start);
+        let (mut z, mut zf) = (vec![0.0; k * (m + p)], vec![0.0; k * m]);
+        rows.fill(start, &mut z, &mut zf)?;
+        let mut joined = Vec::with_capacity(k * w);
+        for (zr, fr) in z.chunks_exact(m + p).zip(zf.chunks_exact(m)) {
+            joined.extend_from_slice(zr);
+            joined.extend_from_slice(fr);
+        }
+        // R of the joined rows is the augmented Gram block (its Q is not used).
+        let g = compute.gram_lifted(w, &joined, &joined)?;
+        sum += g.r * k as f64;
+    }
+    Factor::from_gram_with_inputs(&(sum / n as f64), m, p, pairs.d, n)
+}
+
 /// `[A B]` fitted to the pairs lifted by `obs` (KDE with inputs for a learned encoder,
-/// EDMD with inputs for a dictionary).
+/// EDMD with inputs for a dictionary), with the exact QR on the host.
 pub fn fit(obs: &dyn Observables, pairs: &InputPairs, options: KdeOptions) -> Result<Koopman> {
     solve(&factor(obs, pairs)?, options)
 }

@@ -131,10 +131,22 @@ impl Factor {
     /// precision of `G`). This is how statistics reduced as sums (a GPU) reach the same
     /// solver; its accuracy is that of `G`, i.e. of the normal equations.
     pub fn from_gram(g: &DMatrix<f64>, m: usize, d: usize, n: usize) -> Result<Self> {
-        let w = 2 * m;
+        Self::from_gram_with_inputs(g, m, 0, d, n)
+    }
+
+    /// [`Factor::from_gram`] of a model with `p` inputs: `G = [Z | U | Z']ᵀ[Z | U | Z'] / N`
+    /// (`2m + p` square).
+    pub fn from_gram_with_inputs(
+        g: &DMatrix<f64>,
+        m: usize,
+        p: usize,
+        d: usize,
+        n: usize,
+    ) -> Result<Self> {
+        let w = 2 * m + p;
         if g.shape() != (w, w) {
             return Err(Error::Dimension(format!(
-                "an augmented Gram matrix of {m} observables is {w}x{w}, got {:?}",
+                "an augmented Gram matrix of {m} observables and {p} inputs is {w}x{w}, got {:?}",
                 g.shape()
             )));
         }
@@ -154,7 +166,7 @@ impl Factor {
                 f[(k, j)] = (0.5 * (g[(k, j)] + g[(j, k)]) - dot) / r;
             }
         }
-        Ok(Self::from_matrix(f, m, d, n)?.with_reduction(REDUCED_BY_GRAM))
+        Ok(Self::with_inputs(f, m, p, d, n)?.with_reduction(REDUCED_BY_GRAM))
     }
 
     /// Number of observables `m`.
