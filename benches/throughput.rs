@@ -243,6 +243,20 @@ fn varpro_eval(c: &mut Criterion) {
     group.finish();
 }
 
+/// One step of `bkde control`'s MPC (condensed QP of horizon 20, clarabel) at the pendulum
+/// and cable3 shapes.
+fn mpc_step(c: &mut Criterion) {
+    let mut group = c.benchmark_group("mpc_step_h20");
+    for (name, m, d, p) in [
+        ("pendulum_m102_p1", 102, 2, 1),
+        ("cable3_m506_p3", 506, 6, 3),
+    ] {
+        let step = bkde::control::mpc::BenchMpc::new(m, d, p, 20).unwrap();
+        group.bench_function(name, |b| b.iter(|| step.run().unwrap()));
+    }
+    group.finish();
+}
+
 criterion_group!(
     benches,
     halton_6d,
@@ -251,6 +265,7 @@ criterion_group!(
     qr_rbf,
     dense_factorisations,
     train_epoch,
-    varpro_eval
+    varpro_eval,
+    mpc_step
 );
 criterion_main!(benches);

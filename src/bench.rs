@@ -446,6 +446,22 @@ pub fn run(
         }
     }
 
+    if cpu && config.train {
+        // The MPC step of `bkde control` at the pendulum's shape (m = 102, p = 1) and the
+        // cable3 Table II shape (m = 506, p = 3), horizon 20.
+        for (name, m, d, p) in [("pendulum", 102, 2, 1), ("cable3", 506, 6, 3)] {
+            let step = crate::control::mpc::BenchMpc::new(m, d, p, 20)?;
+            jobs.push(Job::new(
+                format!("mpc_step_{name}_h20"),
+                "cpu (condensed QP, clarabel)",
+                m as u64,
+                1.0,
+                "steps/s",
+                move || step.run(),
+            ));
+        }
+    }
+
     progress.begin("benchmarks", Some(jobs.len() as u64));
     let mut rows = Vec::with_capacity(jobs.len());
     for (k, mut job) in jobs.into_iter().enumerate() {
