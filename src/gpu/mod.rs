@@ -5,7 +5,7 @@
 //! |---|---|---|
 //! | [`SampleKernel`] | [`crate::sampling::sample_block_cpu`] | `halton.wgsl` + `sample.wgsl` |
 //! | [`PointsKernel`] | [`crate::qmc::Halton::points`] | `halton.wgsl` + `points.wgsl` |
-//! | [`FlowKernel`] | [`crate::Integrator::flow_map`] | system + `rk4.wgsl` + `flow.wgsl` |
+//! | [`FlowKernel`] | [`crate::Integrator::flow_map`], [`crate::Integrator::forced_flow_map`] (inputs held) | system + `rk4.wgsl` + `flow.wgsl` |
 //! | [`GramKernel`] | [`crate::kde::gram_cpu`] | `gram.wgsl` + accumulator + row source |
 //!
 //! Work functions take a [`GpuContext`] (device and queue), so tests can hand any adapter
