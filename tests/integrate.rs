@@ -301,6 +301,15 @@ impl bkde::Compute for FlowOnly {
     ) -> bkde::Result<Vec<f64>> {
         Cpu.flow_map(sys, integrator, states)
     }
+    fn forced_flow_map(
+        &self,
+        sys: &dyn System,
+        integrator: &Integrator,
+        states: &[f64],
+        inputs: &[f64],
+    ) -> bkde::Result<Vec<f64>> {
+        Cpu.forced_flow_map(sys, integrator, states, inputs)
+    }
     fn gram(&self, obs: &dyn bkde::Observables, x: &[f64], fx: &[f64]) -> bkde::Result<bkde::Gram> {
         Cpu.gram(obs, x, fx)
     }
