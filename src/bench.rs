@@ -9,7 +9,7 @@ use serde::Serialize;
 use crate::compute::{Compute, Reduction};
 use crate::cpu::{self, Cpu, QrReduction};
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, GramKernel, GramPrecision, GramSource, PointsKernel};
+use crate::gpu::{Gpu, GramKernel, GramLayout, GramPrecision, GramSource, PointsKernel};
 use crate::integrate::Integrator;
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
@@ -204,16 +204,23 @@ pub fn run(
         if g.context().summary().gram_f64 {
             precisions.insert(0, GramPrecision::F64);
         }
+        // The register-tiled kernel, and the one-output kernel it replaced for the ratio.
         for p in precisions {
-            let label = match p {
-                GramPrecision::F64 => "f64",
-                GramPrecision::EmulatedF64 => "emulated f64",
-            };
-            grams.push((
-                label,
-                GramKernel::new(g.context(), p, GramSource::Rbf { dim: 6 })?,
-                GramKernel::new(g.context(), p, GramSource::Stored)?,
-            ));
+            for layout in [GramLayout::Register, GramLayout::OneOutput] {
+                let label = match (p, layout) {
+                    (GramPrecision::F64, GramLayout::Register) => "f64",
+                    (GramPrecision::EmulatedF64, GramLayout::Register) => "emulated f64",
+                    (GramPrecision::F64, GramLayout::OneOutput) => "f64, one output",
+                    (GramPrecision::EmulatedF64, GramLayout::OneOutput) => {
+                        "emulated f64, one output"
+                    }
+                };
+                grams.push((
+                    label,
+                    GramKernel::with_layout(g.context(), p, GramSource::Rbf { dim: 6 }, layout)?,
+                    GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,
+                ));
+            }
         }
     }
     let dictionaries = config

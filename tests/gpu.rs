@@ -8,7 +8,8 @@ use std::sync::Arc;
 use bkde::compute::reduce;
 use bkde::cpu::{gram as gram_cpu, sample_block as sample_block_cpu};
 use bkde::gpu::{
-    GpuContext, GpuOptions, GramKernel, GramPrecision, GramSource, PointsKernel, SampleKernel,
+    GpuContext, GpuOptions, GramKernel, GramLayout, GramPrecision, GramSource, PointsKernel,
+    SampleKernel,
 };
 use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::qmc::Halton;
@@ -269,7 +270,16 @@ fn rel_frobenius(a: &nalgebra::DMatrix<f64>, b: &nalgebra::DMatrix<f64>) -> f64 
 }
 
 fn stored_gram_error(ctx: &GpuContext, precision: GramPrecision) -> f64 {
-    let (n, m) = (20_000, 37);
+    stored_gram_error_of(ctx, precision, GramLayout::Register, 20_000, 37)
+}
+
+fn stored_gram_error_of(
+    ctx: &GpuContext,
+    precision: GramPrecision,
+    layout: GramLayout,
+    n: usize,
+    m: usize,
+) -> f64 {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let z: Vec<f64> = (0..n * m)
         .map(|_| rng.random_range(-1.0..1.0) as f32 as f64)
@@ -277,7 +287,7 @@ fn stored_gram_error(ctx: &GpuContext, precision: GramPrecision) -> f64 {
     let zf: Vec<f64> = (0..n * m)
         .map(|_| rng.random_range(-1.0..1.0) as f32 as f64)
         .collect();
-    let k = GramKernel::new(ctx, precision, GramSource::Stored).unwrap();
+    let k = GramKernel::with_layout(ctx, precision, GramSource::Stored, layout).unwrap();
     let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
     let (r, q) = k.sums_stored(ctx, m, &to32(&z), &to32(&zf)).unwrap();
     let zt = nalgebra::DMatrix::from_row_slice(n, m, &z);
@@ -299,6 +309,21 @@ fn stored_gram_sums_match_f64_on_the_same_f32_rows() {
     eprintln!("stored Gram, emulated f64: relative error {e:e}");
     // 48-bit accumulators over 20000 / groups rows each, then f64: well below 1e-12.
     assert!(e < 1e-12, "{e}");
+}
+
+/// Both Gram layouts on random rows against f64 sums of the same f32 rows, at widths that
+/// end inside a tile and span three register tiles (so R's mirrored tiles are checked).
+#[test]
+fn both_gram_layouts_match_f64_across_tile_edges() {
+    let ctx = need_gpu!();
+    let precision = GramKernel::precision_for(ctx);
+    for layout in [GramLayout::Register, GramLayout::OneOutput] {
+        for m in [1, 17, 64, 65, 150] {
+            let e = stored_gram_error_of(ctx, precision, layout, 3_001, m);
+            // The accumulator's 48 or 53 bits over ~3000 products, then f64.
+            assert!(e < 1e-12, "{layout:?} m = {m}: {e}");
+        }
+    }
 }
 
 /// KDE on the pendulum with 100 RBFs (cond(R) ~ 1e18): GPU Gram against CPU Gram, and

@@ -15,7 +15,7 @@
 use bytemuck::{Pod, Zeroable};
 use nalgebra::DMatrix;
 
-use super::shader::{self, Access, Pipelines, ROWS, TILE};
+use super::shader::{self, Access, Pipelines, REG, ROWS, RROWS, RT, TILE};
 use super::GpuContext;
 use crate::error::{Error, Result};
 use crate::observables::RbfDictionary;
@@ -28,6 +28,37 @@ pub enum GramPrecision {
     F64,
     /// Double-f32 (hi + lo), for adapters without f64.
     EmulatedF64,
+}
+
+/// How the Gram kernel splits the output among invocations.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GramLayout {
+    /// One output per invocation, `TILE x TILE` tiles (`gram.wgsl`): 3 workgroup-memory
+    /// reads per 2 products.
+    OneOutput,
+    /// A `REG x REG` block per invocation, `4 RT` tiles (`gram_reg.wgsl`): 12 reads per 32
+    /// products, and `R` only on the tiles on and above the diagonal (mirrored on the host).
+    #[default]
+    Register,
+}
+
+impl GramLayout {
+    /// Name in reports.
+    pub fn key(self) -> &'static str {
+        match self {
+            Self::OneOutput => "one_output",
+            Self::Register => "register",
+        }
+    }
+
+    /// Output tile side and rows staged per step.
+    fn geometry(self) -> (u64, u64) {
+        match self {
+            Self::OneOutput => (TILE as u64, ROWS as u64),
+            Self::Register => ((RT * REG) as u64, RROWS as u64),
+        }
+    }
 }
 
 /// Where the rows come from.
@@ -66,10 +97,22 @@ pub struct GramKernel {
     pipelines: Pipelines,
     precision: GramPrecision,
     source: GramSource,
+    layout: GramLayout,
 }
 
 impl GramKernel {
+    /// The register-tiled kernel ([`GramLayout::Register`]).
     pub fn new(ctx: &GpuContext, precision: GramPrecision, source: GramSource) -> Result<Self> {
+        Self::with_layout(ctx, precision, source, GramLayout::Register)
+    }
+
+    /// The kernel of `layout` (the one-output kernel stays for comparison: `bkde bench`).
+    pub fn with_layout(
+        ctx: &GpuContext,
+        precision: GramPrecision,
+        source: GramSource,
+        layout: GramLayout,
+    ) -> Result<Self> {
         if precision == GramPrecision::F64 && !ctx.summary().shader_f64 {
             return Err(Error::Gpu(format!(
                 "{} has no SHADER_F64; use the emulated accumulator",
@@ -79,11 +122,11 @@ impl GramKernel {
         let f64 = precision == GramPrecision::F64;
         let (src, mut bindings) = match source {
             GramSource::Stored => (
-                shader::gram_source(f64, None),
+                shader::gram_source_with(f64, None, layout),
                 vec![(0, Access::Uniform), (1, Access::Read), (2, Access::Read)],
             ),
             GramSource::Rbf { dim } => (
-                shader::gram_source(f64, Some(dim)),
+                shader::gram_source_with(f64, Some(dim), layout),
                 vec![
                     (0, Access::Uniform),
                     (1, Access::Read),
@@ -99,6 +142,7 @@ impl GramKernel {
             pipelines,
             precision,
             source,
+            layout,
         })
     }
 
@@ -114,6 +158,10 @@ impl GramKernel {
 
     pub fn precision(&self) -> GramPrecision {
         self.precision
+    }
+
+    pub fn layout(&self) -> GramLayout {
+        self.layout
     }
 
     /// Sums over stored rows: `z`, `zf` row-major `n x m` f32.
@@ -190,7 +238,8 @@ impl GramKernel {
                 "no rows for the Gram matrices".into(),
             ));
         }
-        let tiles_per_side = (m as u64).div_ceil(TILE as u64);
+        let (tile, stage) = self.layout.geometry();
+        let tiles_per_side = (m as u64).div_ceil(tile);
         let tiles = tiles_per_side * tiles_per_side;
         let limits = ctx.limits();
         let max_dim = limits.max_compute_workgroups_per_dimension as u64;
@@ -221,7 +270,7 @@ impl GramKernel {
         }
         let groups = TARGET_WORKGROUPS
             .div_ceil(tiles)
-            .min(chunk_rows.div_ceil(ROWS as u64))
+            .min(chunk_rows.div_ceil(stage))
             .min(max_groups)
             .min(max_dim)
             .max(1);
@@ -241,7 +290,7 @@ impl GramKernel {
                 .write_buffer(&a_buf, 0, bytemuck::cast_slice(ca));
             ctx.queue()
                 .write_buffer(&b_buf, 0, bytemuck::cast_slice(cb));
-            let rows_per_group = rows.div_ceil(groups).next_multiple_of(ROWS as u64);
+            let rows_per_group = rows.div_ceil(groups).next_multiple_of(stage);
             let params = GramParams {
                 n: rows as u32,
                 m: m as u32,
@@ -270,7 +319,7 @@ impl GramKernel {
             for (g, per_tile) in counts.chunks_exact(tiles as usize).enumerate() {
                 let begin = (g as u64 * rows_per_group).min(rows);
                 let end = ((g as u64 + 1) * rows_per_group).min(rows);
-                let expected = ((end - begin).div_ceil(ROWS as u64) * ROWS as u64) as u32;
+                let expected = ((end - begin).div_ceil(stage) * stage) as u32;
                 if let Some(&got) = per_tile.iter().find(|&&c| c != expected) {
                     return Err(Error::Gpu(format!(
                         "a Gram workgroup summed {got} of {expected} rows: the adapter cut a \
@@ -294,6 +343,17 @@ impl GramKernel {
                     for j in 0..m {
                         r[(i, j)] += g[i * m + j];
                         q[(i, j)] += g[mm + i * m + j];
+                    }
+                }
+            }
+        }
+        if self.layout == GramLayout::Register {
+            // Tiles below the diagonal skipped R (and wrote zeros): mirror the upper tiles.
+            let t = tile as usize;
+            for i in 0..m {
+                for j in 0..i {
+                    if i / t > j / t {
+                        r[(i, j)] = r[(j, i)];
                     }
                 }
             }

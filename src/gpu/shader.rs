@@ -11,6 +11,16 @@ pub const WG: u32 = 256;
 pub const TILE: u32 = 16;
 /// Rows staged through workgroup memory per Gram step, shared as `ROWS`.
 pub const ROWS: u32 = 64;
+/// Invocations per side of the register-tiled Gram kernel's workgroup (`RT x RT`, each a
+/// `REG x REG` block of outputs: a `4 RT` output tile), shared as `RT`.
+pub const RT: u32 = 16;
+/// Outputs per side of one invocation of the register-tiled Gram kernel (`REG` in
+/// `gram_reg.wgsl`).
+pub const REG: u32 = 4;
+/// Rows staged per step of the register-tiled Gram kernel, shared as `RROWS`: three staged
+/// blocks of `RROWS x 4 RT` f32 take 12 KiB of the 16 KiB of workgroup memory WebGPU
+/// guarantees.
+pub const RROWS: u32 = 16;
 /// Relative time tolerance of the switch location in f32 (the CPU uses 1e-10 in f64):
 /// about 8 ulp of the substep.
 pub const ROOT_TIME_TOL_F32: f32 = 1e-6;
@@ -23,6 +33,7 @@ pub const HALTON: &str = include_str!("../../shaders/halton.wgsl");
 pub const POINTS: &str = include_str!("../../shaders/points.wgsl");
 pub const SAMPLE: &str = include_str!("../../shaders/sample.wgsl");
 pub const GRAM: &str = include_str!("../../shaders/gram.wgsl");
+pub const GRAM_REG: &str = include_str!("../../shaders/gram_reg.wgsl");
 pub const ACC_F64: &str = include_str!("../../shaders/acc_f64.wgsl");
 pub const ACC_DF64: &str = include_str!("../../shaders/acc_df64.wgsl");
 pub const Z_STORED: &str = include_str!("../../shaders/z_stored.wgsl");
@@ -52,6 +63,9 @@ pub fn header() -> String {
          const WG: u32 = {WG}u;\n\
          const TILE: u32 = {TILE}u;\n\
          const ROWS: u32 = {ROWS}u;\n\
+         const RT: u32 = {RT}u;\n\
+         const REG: u32 = {REG}u;\n\
+         const RROWS: u32 = {RROWS}u;\n\
          const RK_STAGES: u32 = {stages}u;\n\
          var<private> RK_A: array<f32, {a_len}> = array<f32, {a_len}>({a});\n\
          var<private> RK_B: array<f32, {stages}> = array<f32, {stages}>({b});\n\
@@ -109,22 +123,32 @@ pub fn points_source(dim: usize) -> String {
     ])
 }
 
-/// Gram kernel: `f64` picks the accumulator, `rbf_dim` the row source (`None`: stored z).
+/// Gram kernel: `f64` picks the accumulator, `rbf_dim` the row source (`None`: stored z);
+/// the register-tiled layout.
 pub fn gram_source(f64: bool, rbf_dim: Option<usize>) -> String {
+    gram_source_with(f64, rbf_dim, super::GramLayout::Register)
+}
+
+/// [`gram_source`] with the kernel's layout.
+pub fn gram_source_with(f64: bool, rbf_dim: Option<usize>, layout: super::GramLayout) -> String {
+    let kernel = match layout {
+        super::GramLayout::OneOutput => ("gram.wgsl", GRAM),
+        super::GramLayout::Register => ("gram_reg.wgsl", GRAM_REG),
+    };
     let acc = if f64 {
         ("acc_f64.wgsl", ACC_F64)
     } else {
         ("acc_df64.wgsl", ACC_DF64)
     };
     match rbf_dim {
-        None => compose(&[acc, ("z_stored.wgsl", Z_STORED), ("gram.wgsl", GRAM)]),
+        None => compose(&[acc, ("z_stored.wgsl", Z_STORED), kernel]),
         Some(d) => {
             let piece = format!("const RBF_DIM: u32 = {d}u;\n");
             compose(&[
                 acc,
                 ("rbf dimension", &piece),
                 ("z_rbf.wgsl", Z_RBF),
-                ("gram.wgsl", GRAM),
+                kernel,
             ])
         }
     }
@@ -147,8 +171,17 @@ pub fn all_sources() -> Vec<(String, String)> {
     }
     for f64 in [true, false] {
         let acc = if f64 { "f64" } else { "df64" };
-        out.push((format!("gram/stored/{acc}"), gram_source(f64, None)));
-        out.push((format!("gram/rbf/{acc}"), gram_source(f64, Some(6))));
+        for layout in [super::GramLayout::Register, super::GramLayout::OneOutput] {
+            let l = layout.key();
+            out.push((
+                format!("gram/{l}/stored/{acc}"),
+                gram_source_with(f64, None, layout),
+            ));
+            out.push((
+                format!("gram/{l}/rbf/{acc}"),
+                gram_source_with(f64, Some(6), layout),
+            ));
+        }
     }
     out
 }
