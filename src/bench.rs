@@ -9,7 +9,9 @@ use serde::Serialize;
 use crate::compute::{Compute, Reduction};
 use crate::cpu::{self, Cpu, QrReduction};
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, GramKernel, GramLayout, GramPrecision, GramSource, PointsKernel};
+use crate::gpu::{
+    Gpu, GramKernel, GramLayout, GramPrecision, GramSource, PeakAcc, PeakKernel, PointsKernel,
+};
 use crate::integrate::Integrator;
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
@@ -266,6 +268,31 @@ pub fn run(
     }
 
     let mut jobs: Vec<Job> = Vec::new();
+    // The adapter's multiply-add peak through each accumulator, once: the Gram rows'
+    // GFLOP/s are read against it (f64 or emulated f64, as the row's device says).
+    if let Some(g) = gpu {
+        let ctx = g.context();
+        let invocations: u64 = if ctx.summary().software {
+            1 << 16
+        } else {
+            1 << 20
+        };
+        let mut accs = vec![PeakAcc::F32, PeakAcc::Df64];
+        if ctx.summary().shader_f64 {
+            accs.insert(1, PeakAcc::F64);
+        }
+        for acc in accs {
+            let k = PeakKernel::new(ctx, acc)?;
+            jobs.push(Job::new(
+                format!("fma_peak_{}", acc.key()),
+                gpu_name(g),
+                invocations,
+                PeakKernel::flops(invocations) / 1e9,
+                "GFLOP/s",
+                move || k.run(ctx, invocations),
+            ));
+        }
+    }
     for (i, &n) in config.sizes.iter().enumerate() {
         let nu = n as usize;
         let x = &set.states[..nu * 6];

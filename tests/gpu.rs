@@ -311,6 +311,32 @@ fn stored_gram_sums_match_f64_on_the_same_f32_rows() {
     assert!(e < 1e-12, "{e}");
 }
 
+/// The FMA-peak kernels build and run through every accumulator the adapter has (their
+/// rate is `bkde bench`'s; here only that they run and refuse f64 where there is none).
+#[test]
+fn fma_peak_kernels_run_on_every_accumulator() {
+    let ctx = need_gpu!();
+    for acc in [
+        bkde::gpu::PeakAcc::F32,
+        bkde::gpu::PeakAcc::F64,
+        bkde::gpu::PeakAcc::Df64,
+    ] {
+        match bkde::gpu::PeakKernel::new(ctx, acc) {
+            Ok(k) => k.run(ctx, 1024).unwrap(),
+            Err(e) => {
+                assert!(
+                    acc == bkde::gpu::PeakAcc::F64 && !ctx.summary().shader_f64,
+                    "{e}"
+                );
+            }
+        }
+    }
+    assert_eq!(
+        bkde::gpu::PeakKernel::flops(1024),
+        (1024u64 * 1024 * 8 * 2) as f64
+    );
+}
+
 /// Both Gram layouts on random rows against f64 sums of the same f32 rows, at widths that
 /// end inside a tile and span three register tiles (so R's mirrored tiles are checked).
 #[test]

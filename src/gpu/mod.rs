@@ -6,6 +6,7 @@
 //! | [`SampleKernel`] | [`crate::sampling::sample_block_cpu`] | `halton.wgsl` + `sample.wgsl` |
 //! | [`PointsKernel`] | [`crate::qmc::Halton::points`] | `halton.wgsl` + `points.wgsl` |
 //! | [`FlowKernel`] | [`crate::Integrator::flow_map`], [`crate::Integrator::forced_flow_map`] (inputs held) | system + `rk4.wgsl` + `flow.wgsl` |
+//! | [`PeakKernel`] | – (the adapter's multiply-add rate, for `bkde bench`) | accumulator + `fma_peak.wgsl` |
 //! | [`GramKernel`] | [`crate::kde::gram_cpu`] | `gram_reg.wgsl` (register-tiled; `gram.wgsl`: one output per invocation) + accumulator + row source |
 //!
 //! Work functions take a [`GpuContext`] (device and queue), so tests can hand any adapter
@@ -20,6 +21,7 @@ mod backend;
 mod context;
 mod flow;
 mod gram;
+mod peak;
 mod sample;
 pub mod shader;
 
@@ -27,6 +29,7 @@ pub use backend::Gpu;
 pub use context::{AdapterSummary, GpuContext, GpuOptions, ADAPTER_ENV};
 pub use flow::{FlowKernel, FlowParams, SysParams};
 pub use gram::{GramKernel, GramLayout, GramParams, GramPrecision, GramSource};
+pub use peak::{PeakAcc, PeakKernel};
 pub use sample::{
     Candidates, PointsKernel, SampleKernel, SampleParams, MAX_GPU_DIM, MAX_GPU_INDEX,
 };

@@ -38,6 +38,8 @@ pub const ACC_F64: &str = include_str!("../../shaders/acc_f64.wgsl");
 pub const ACC_DF64: &str = include_str!("../../shaders/acc_df64.wgsl");
 pub const Z_STORED: &str = include_str!("../../shaders/z_stored.wgsl");
 pub const Z_RBF: &str = include_str!("../../shaders/z_rbf.wgsl");
+pub const ACC_F32: &str = include_str!("../../shaders/acc_f32.wgsl");
+pub const FMA_PEAK: &str = include_str!("../../shaders/fma_peak.wgsl");
 
 fn f32_list(values: impl IntoIterator<Item = f64>) -> String {
     values
@@ -154,6 +156,16 @@ pub fn gram_source_with(f64: bool, rbf_dim: Option<usize>, layout: super::GramLa
     }
 }
 
+/// The FMA-peak kernel through one accumulator.
+pub fn peak_source(acc: super::PeakAcc) -> String {
+    let acc = match acc {
+        super::PeakAcc::F32 => ("acc_f32.wgsl", ACC_F32),
+        super::PeakAcc::F64 => ("acc_f64.wgsl", ACC_F64),
+        super::PeakAcc::Df64 => ("acc_df64.wgsl", ACC_DF64),
+    };
+    compose(&[("common.wgsl", COMMON), acc, ("fma_peak.wgsl", FMA_PEAK)])
+}
+
 /// Every composed source the program can build, with a name (for validation tests).
 pub fn all_sources() -> Vec<(String, String)> {
     let mut out = Vec::new();
@@ -182,6 +194,13 @@ pub fn all_sources() -> Vec<(String, String)> {
                 gram_source_with(f64, Some(6), layout),
             ));
         }
+    }
+    for acc in [
+        super::PeakAcc::F32,
+        super::PeakAcc::F64,
+        super::PeakAcc::Df64,
+    ] {
+        out.push((format!("fma_peak/{}", acc.key()), peak_source(acc)));
     }
     out
 }
