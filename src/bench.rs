@@ -23,6 +23,9 @@ use crate::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
 /// Substeps per dt in the flow benchmark (the numpy anchor uses 10).
 pub const FLOW_SUBSTEPS: usize = 10;
 
+/// Largest N at which the one-output Gram kernel is measured beside the register-tiled one.
+const ONE_OUTPUT_MAX_N: u64 = 1_000_000;
+
 /// What to measure.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchConfig {
@@ -219,6 +222,7 @@ pub fn run(
                 };
                 grams.push((
                     label,
+                    layout,
                     GramKernel::with_layout(g.context(), p, GramSource::Rbf { dim: 6 }, layout)?,
                     GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,
                 ));
@@ -381,7 +385,11 @@ pub fn run(
                     }
                 }
                 if let Some(g) = gpu {
-                    for (label, k_rbf, k_stored) in &grams {
+                    for (label, layout, k_rbf, k_stored) in &grams {
+                        // The one-output kernel is there for the ratio: up to 1e6 rows.
+                        if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
+                            continue;
+                        }
                         let (xs, fs) = (&x32[..nu * 6], &f32s[..nu * 6]);
                         let device = format!("{} {label}", gpu_name(g));
                         jobs.push(Job::new(
