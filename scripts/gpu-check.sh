@@ -108,7 +108,7 @@ device() {
   local sizes large runs
   if [ "$dry" = 1 ]; then
     # lavapipe runs on this machine's 2 cores: small sizes, three times the time.
-    scale=3 sizes=1e3 large=1e4
+    scale=3 sizes=1e3 large=5e3
   else
     scale=1 sizes=1e4,1e5,1e6 large=1e7,1e8
   fi

@@ -94,19 +94,42 @@ const MAX_ROWS_PER_GROUP: u64 = 4096;
 const TARGET_WORKGROUPS: u64 = 8192;
 
 pub struct GramKernel {
-    pipelines: Pipelines,
+    /// The pipelines built, by layout.
+    pipelines: Vec<(GramLayout, Pipelines)>,
     precision: GramPrecision,
     source: GramSource,
-    layout: GramLayout,
+    /// `None`: each call picks by width ([`GramLayout::for_width`]).
+    layout: Option<GramLayout>,
 }
 
+impl GramLayout {
+    /// The layout for `m` observables: register-tiled above [`REGISTER_MIN_WIDTH`]; below,
+    /// its 64-wide tiles would compute mostly padding (m = 6: 114 times the outputs, where
+    /// 16-wide tiles compute 7 times; measured on lavapipe, a 1e7-sample m = 6 stream took
+    /// 116 s register-tiled).
+    pub fn for_width(m: usize) -> Self {
+        if m > REGISTER_MIN_WIDTH {
+            Self::Register
+        } else {
+            Self::OneOutput
+        }
+    }
+}
+
+/// Widths up to which [`GramLayout::for_width`] keeps the one-output kernel.
+pub const REGISTER_MIN_WIDTH: usize = 32;
+
 impl GramKernel {
-    /// The register-tiled kernel ([`GramLayout::Register`]).
+    /// Both kernels, each call taking the layout for its width ([`GramLayout::for_width`]).
     pub fn new(ctx: &GpuContext, precision: GramPrecision, source: GramSource) -> Result<Self> {
-        Self::with_layout(ctx, precision, source, GramLayout::Register)
+        let mut k = Self::with_layout(ctx, precision, source, GramLayout::Register)?;
+        let other = Self::with_layout(ctx, precision, source, GramLayout::OneOutput)?;
+        k.pipelines.extend(other.pipelines);
+        k.layout = None;
+        Ok(k)
     }
 
-    /// The kernel of `layout` (the one-output kernel stays for comparison: `bkde bench`).
+    /// The kernel of one `layout` whatever the width (`bkde bench` compares them).
     pub fn with_layout(
         ctx: &GpuContext,
         precision: GramPrecision,
@@ -139,10 +162,10 @@ impl GramKernel {
         bindings.push((5, Access::ReadWrite));
         let pipelines = Pipelines::new(ctx, "gram", &src, &["gram"], &bindings)?;
         Ok(Self {
-            pipelines,
+            pipelines: vec![(layout, pipelines)],
             precision,
             source,
-            layout,
+            layout: Some(layout),
         })
     }
 
@@ -160,8 +183,17 @@ impl GramKernel {
         self.precision
     }
 
-    pub fn layout(&self) -> GramLayout {
-        self.layout
+    /// The layout a call with `m` observables runs.
+    pub fn layout_for(&self, m: usize) -> GramLayout {
+        self.layout.unwrap_or_else(|| GramLayout::for_width(m))
+    }
+
+    fn pipelines_of(&self, layout: GramLayout) -> &Pipelines {
+        self.pipelines
+            .iter()
+            .find(|(l, _)| *l == layout)
+            .map(|(_, p)| p)
+            .unwrap_or(&self.pipelines[0].1)
     }
 
     /// Sums over stored rows: `z`, `zf` row-major `n x m` f32.
@@ -238,7 +270,9 @@ impl GramKernel {
                 "no rows for the Gram matrices".into(),
             ));
         }
-        let (tile, stage) = self.layout.geometry();
+        let layout = self.layout_for(m);
+        let pipelines = self.pipelines_of(layout);
+        let (tile, stage) = layout.geometry();
         let tiles_per_side = (m as u64).div_ceil(tile);
         let tiles = tiles_per_side * tiles_per_side;
         let limits = ctx.limits();
@@ -301,17 +335,13 @@ impl GramKernel {
             };
             let params_buf = ctx.uniform_buffer("gram params", &params)?;
             let bind = match table {
-                None => self
-                    .pipelines
-                    .bind(ctx, &[&params_buf, &a_buf, &b_buf, &partial, &done]),
-                Some(t) => self
-                    .pipelines
-                    .bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done]),
+                None => pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, &partial, &done]),
+                Some(t) => pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done]),
             };
             let mut enc = ctx.encoder("gram");
             shader::dispatch(
                 &mut enc,
-                &self.pipelines.pipelines[0],
+                &pipelines.pipelines[0],
                 &bind,
                 (tiles as u32, groups as u32),
             );
@@ -347,7 +377,7 @@ impl GramKernel {
                 }
             }
         }
-        if self.layout == GramLayout::Register {
+        if layout == GramLayout::Register {
             // Tiles below the diagonal skipped R (and wrote zeros): mirror the upper tiles.
             let t = tile as usize;
             for i in 0..m {

@@ -28,7 +28,7 @@ pub mod shader;
 pub use backend::Gpu;
 pub use context::{AdapterSummary, GpuContext, GpuOptions, ADAPTER_ENV};
 pub use flow::{FlowKernel, FlowParams, SysParams};
-pub use gram::{GramKernel, GramLayout, GramParams, GramPrecision, GramSource};
+pub use gram::{GramKernel, GramLayout, GramParams, GramPrecision, GramSource, REGISTER_MIN_WIDTH};
 pub use peak::{PeakAcc, PeakKernel};
 pub use sample::{
     Candidates, PointsKernel, SampleKernel, SampleParams, MAX_GPU_DIM, MAX_GPU_INDEX,
