@@ -31,7 +31,7 @@ pub enum GramPrecision {
 }
 
 /// How the Gram kernel splits the output among invocations.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GramLayout {
     /// One output per invocation, `TILE x TILE` tiles (`gram.wgsl`): 3 workgroup-memory
@@ -39,7 +39,6 @@ pub enum GramLayout {
     OneOutput,
     /// A `REG x REG` block per invocation, `4 RT` tiles (`gram_reg.wgsl`): 12 reads per 32
     /// products, and `R` only on the tiles on and above the diagonal (mirrored on the host).
-    #[default]
     Register,
 }
 
