@@ -5,18 +5,7 @@
 // written to `partial` so that nothing is dead code. `bkde bench` (fma_peak_*) divides the
 // Gram kernels' rates by it.
 
-struct GramParams {
-    n: u32,
-    m: u32,
-    rows_per_group: u32,
-    tiles_per_side: u32,
-    zero: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
-
-@group(0) @binding(0) var<uniform> gp: GramParams;
+// GramParams and `gp`: gram_params.wgsl.
 
 const CHAINS: u32 = 8u;
 

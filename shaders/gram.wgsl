@@ -12,19 +12,7 @@
 // The row source (z_stored.wgsl or z_rbf.wgsl) defines
 // `fn load_z(which: u32, row: u32, col: u32) -> f32` (which: 0 -> z, 1 -> z').
 
-struct GramParams {
-    n: u32,
-    m: u32,
-    rows_per_group: u32,
-    tiles_per_side: u32,
-    // Always 0; an opaque operand for acc_df64.wgsl.
-    zero: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
-
-@group(0) @binding(0) var<uniform> gp: GramParams;
+// GramParams and `gp`: gram_params.wgsl.
 
 @group(0) @binding(5) var<storage, read_write> done: array<u32>;
 

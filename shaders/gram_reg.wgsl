@@ -10,19 +10,7 @@
 // R is symmetric: tiles below the diagonal (ti > tj) skip R and write zeros there; the host
 // mirrors R from the tiles above (`GramLayout::Register`). Q is computed on every tile.
 
-struct GramParams {
-    n: u32,
-    m: u32,
-    rows_per_group: u32,
-    tiles_per_side: u32,
-    // Always 0; an opaque operand for acc_df64.wgsl.
-    zero: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
-
-@group(0) @binding(0) var<uniform> gp: GramParams;
+// GramParams and `gp`: gram_params.wgsl.
 
 @group(0) @binding(5) var<storage, read_write> done: array<u32>;
 

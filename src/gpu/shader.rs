@@ -32,6 +32,7 @@ pub const FLOW: &str = include_str!("../../shaders/flow.wgsl");
 pub const HALTON: &str = include_str!("../../shaders/halton.wgsl");
 pub const POINTS: &str = include_str!("../../shaders/points.wgsl");
 pub const SAMPLE: &str = include_str!("../../shaders/sample.wgsl");
+pub const GRAM_PARAMS: &str = include_str!("../../shaders/gram_params.wgsl");
 pub const GRAM: &str = include_str!("../../shaders/gram.wgsl");
 pub const GRAM_REG: &str = include_str!("../../shaders/gram_reg.wgsl");
 pub const ACC_F64: &str = include_str!("../../shaders/acc_f64.wgsl");
@@ -143,10 +144,16 @@ pub fn gram_source_with(f64: bool, rbf_dim: Option<usize>, layout: super::GramLa
         ("acc_df64.wgsl", ACC_DF64)
     };
     match rbf_dim {
-        None => compose(&[acc, ("z_stored.wgsl", Z_STORED), kernel]),
+        None => compose(&[
+            ("gram_params.wgsl", GRAM_PARAMS),
+            acc,
+            ("z_stored.wgsl", Z_STORED),
+            kernel,
+        ]),
         Some(d) => {
             let piece = format!("const RBF_DIM: u32 = {d}u;\n");
             compose(&[
+                ("gram_params.wgsl", GRAM_PARAMS),
                 acc,
                 ("rbf dimension", &piece),
                 ("z_rbf.wgsl", Z_RBF),
@@ -163,7 +170,12 @@ pub fn peak_source(acc: super::PeakAcc) -> String {
         super::PeakAcc::F64 => ("acc_f64.wgsl", ACC_F64),
         super::PeakAcc::Df64 => ("acc_df64.wgsl", ACC_DF64),
     };
-    compose(&[("common.wgsl", COMMON), acc, ("fma_peak.wgsl", FMA_PEAK)])
+    compose(&[
+        ("common.wgsl", COMMON),
+        ("gram_params.wgsl", GRAM_PARAMS),
+        acc,
+        ("fma_peak.wgsl", FMA_PEAK),
+    ])
 }
 
 /// Every composed source the program can build, with a name (for validation tests).
