@@ -1518,7 +1518,7 @@ fn cmd_control(a: ControlArgs) -> Result<()> {
         dt,
     )?;
     println!(
-        "{kind}: MPC horizon {}, {} steps of {dt} s from {:?} to {:?}, |u| box {:?}, u_ref {:?}",
+        "{kind}: MPC horizon {}, {} steps of {dt} s from {:?} to {:?}, |u| box {:?}, u_ref {}",
         a.horizon,
         a.steps,
         a.x0,
@@ -1528,7 +1528,10 @@ fn cmd_control(a: ControlArgs) -> Result<()> {
             .iter()
             .map(|b| [b.lo, b.hi])
             .collect::<Vec<_>>(),
-        u_ref
+        match &u_ref {
+            mpc::InputReference::Steady => "the model's holding input, every step".to_string(),
+            mpc::InputReference::Fixed(v) => format!("{v:?}"),
+        }
     );
     for (label, run) in &runs {
         let tr = mpc::tracking(run, &a.target, &tracked, a.settle_tol, dt);
