@@ -17,6 +17,10 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 verb=${1:-}
+# The project's build cache (.ci/run's) when there is one: a cold build is ~15 minutes here.
+if [ -z "${CARGO_TARGET_DIR:-}" ] && [ -d /var/cache/bkde/target/release ]; then
+  CARGO_TARGET_DIR=/var/cache/bkde/target
+fi
 target=${CARGO_TARGET_DIR:-target}
 
 # Test binaries that need a GPU (they fail rather than skip with BKDE_REQUIRE_GPU=1).
