@@ -93,7 +93,8 @@ fn the_gpu_keeps_the_papers_51558_pendulum_samples_in_cpu_order() {
     let ctx = need_gpu!();
     let sys = pendulum();
     let kernel = SampleKernel::new(ctx, &sys).unwrap();
-    let cand = kernel.candidates(ctx, &sys, 0, 80_000).unwrap();
+    let cand = kernel.candidates(ctx, &sys, 0, 80_000, true).unwrap();
+    assert_eq!(cand.states.len(), cand.offsets.len() * 2);
     let undecided = cand.flags.iter().filter(|&&f| f == 2).count();
     eprintln!(
         "pendulum 0..80000: {} candidates, {undecided} decided on the host",
@@ -539,7 +540,9 @@ fn small_adapter_limits_chunk_the_work_and_refuse_what_cannot_fit() {
     let set = sample(&gpu, &sys, SampleRequest::Raw(80_000), 0, &|_| {}).unwrap();
     assert_eq!(set.len(), 51_558);
     let kernel = SampleKernel::new(&small, &sys).unwrap();
-    let err = kernel.candidates(&small, &sys, 0, 80_000).unwrap_err();
+    let err = kernel
+        .candidates(&small, &sys, 0, 80_000, false)
+        .unwrap_err();
     assert!(
         err.to_string().contains("max_storage_buffer_binding_size"),
         "{err}"

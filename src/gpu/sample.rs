@@ -153,7 +153,8 @@ pub struct Candidates {
     pub offsets: Vec<u32>,
     /// 1 accepted by the f32 energy, 2 undecided (within the band).
     pub flags: Vec<u32>,
-    /// f32 states, row-major.
+    /// f32 states, row-major (empty unless asked for: [`SampleKernel::run`] computes the
+    /// f64 states from the indices on the host and reads none back).
     pub states: Vec<f32>,
 }
 
@@ -189,13 +190,15 @@ impl SampleKernel {
         })
     }
 
-    /// Candidates (accepted or undecided) of indices `start..start + n`, `n <= 2^22`.
+    /// Candidates (accepted or undecided) of indices `start..start + n`, `n <= 2^22`, with
+    /// their f32 states read back when `with_states`.
     pub fn candidates(
         &self,
         ctx: &GpuContext,
         sys: &dyn System,
         start: u64,
         n: u64,
+        with_states: bool,
     ) -> Result<Candidates> {
         if n == 0 {
             return Ok(Candidates::default());
@@ -250,7 +253,11 @@ impl SampleKernel {
         }
         let offsets = ctx.read_back::<u32>(ctx.encoder("read"), &out_index, 0, kept)?;
         let flags = ctx.read_back::<u32>(ctx.encoder("read"), &out_flag, 0, kept)?;
-        let states = ctx.read_back::<f32>(ctx.encoder("read"), &out_state, 0, kept * self.dim)?;
+        let states = if with_states {
+            ctx.read_back::<f32>(ctx.encoder("read"), &out_state, 0, kept * self.dim)?
+        } else {
+            Vec::new()
+        };
         Ok(Candidates {
             offsets,
             flags,
@@ -276,7 +283,7 @@ impl SampleKernel {
         while at < count {
             let n = per.min(count - at);
             let base = start + at;
-            let c = self.candidates(ctx, sys, base, n)?;
+            let c = self.candidates(ctx, sys, base, n, false)?;
             for (&off, &flag) in c.offsets.iter().zip(&c.flags) {
                 let index = base + off as u64;
                 let keep = match flag {
