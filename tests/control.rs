@@ -1,8 +1,10 @@
 //! Systems with inputs: sampling over state × input, the forced flow, `[A B]` by the exact
 //! solve, and the MPC.
 
+mod common;
+
+use bkde::control;
 use bkde::control::mpc::{self, Disturbance, InputReference, LinearModel, Mpc, MpcSettings};
-use bkde::control::{self, InputPairs};
 use bkde::kde::{KdeOptions, QrReducer};
 use bkde::observables::StateObservables;
 use bkde::sampling::SampleRequest;
@@ -110,29 +112,7 @@ fn linear_system() -> (DMatrix<f64>, DMatrix<f64>) {
 #[test]
 fn a_linear_system_with_inputs_is_recovered_exactly() {
     let (a, b) = linear_system();
-    let n = 2000;
-    // Deterministic, well-spread states and inputs.
-    let x: Vec<f64> = (0..n * 3)
-        .map(|k| ((k as f64) * 0.7548777).fract() * 2.0 - 1.0)
-        .collect();
-    let u: Vec<f64> = (0..n * 2)
-        .map(|k| ((k as f64) * 0.5698403).fract() - 0.5)
-        .collect();
-    let mut fx = Vec::with_capacity(n * 3);
-    for k in 0..n {
-        let xk = DVector::from_column_slice(&x[k * 3..k * 3 + 3]);
-        let uk = DVector::from_column_slice(&u[k * 2..k * 2 + 2]);
-        fx.extend((&a * xk + &b * uk).iter());
-    }
-    let pairs = InputPairs {
-        d: 3,
-        p: 2,
-        x,
-        u,
-        fx,
-        indices: (0..n as u64).collect(),
-        raw_count: n as u64,
-    };
+    let pairs = common::linear_input_pairs(&a, &b, 2000, 1.0);
     let k = control::fit(&StateObservables { dim: 3 }, &pairs, KdeOptions::default()).unwrap();
     // Least squares of exact data: the residual is rounding, cond ~10 here.
     assert!((&k.a - &a).amax() < 1e-10, "{}", (&k.a - &a).amax());
@@ -318,27 +298,7 @@ fn a_stable_pair_has_its_spectral_radius_and_the_best_b_for_its_a() {
     // z' = A z + B u with ρ(A) = 1.05 (a growing mode), exact data.
     let a = DMatrix::from_row_slice(3, 3, &[1.05, 0.1, 0.0, 0.0, 0.6, 0.2, 0.0, -0.2, 0.6]);
     let b = DMatrix::from_row_slice(3, 1, &[0.3, -0.2, 1.0]);
-    let n = 500;
-    let x: Vec<f64> = (0..n * 3)
-        .map(|k| ((k as f64) * 0.7548777).fract() - 0.5)
-        .collect();
-    let u: Vec<f64> = (0..n)
-        .map(|k| ((k as f64) * 0.5698403).fract() - 0.5)
-        .collect();
-    let mut fx = Vec::new();
-    for k in 0..n {
-        let xk = DVector::from_column_slice(&x[k * 3..k * 3 + 3]);
-        fx.extend((&a * xk + &b * u[k]).iter());
-    }
-    let pairs = InputPairs {
-        d: 3,
-        p: 1,
-        x,
-        u,
-        fx,
-        indices: (0..n as u64).collect(),
-        raw_count: n as u64,
-    };
+    let pairs = common::linear_input_pairs(&a, &b, 500, 0.5);
     let obs = StateObservables { dim: 3 };
     let factor = control::factor(&obs, &pairs).unwrap();
     let st = control::stabilize_pair(&factor, &a, &b, 1.0).unwrap();

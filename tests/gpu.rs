@@ -218,27 +218,7 @@ fn the_gram_route_with_inputs_on_the_gpu_recovers_a_linear_system() {
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let a = nalgebra::DMatrix::from_row_slice(2, 2, &[0.9, 0.2, -0.1, 0.8]);
     let b = nalgebra::DMatrix::from_row_slice(2, 1, &[0.5, 1.0]);
-    let n = 3000;
-    let x: Vec<f64> = (0..n * 2)
-        .map(|k| ((k as f64) * 0.7548777).fract() - 0.5)
-        .collect();
-    let u: Vec<f64> = (0..n)
-        .map(|k| ((k as f64) * 0.5698403).fract() - 0.5)
-        .collect();
-    let mut fx = Vec::new();
-    for k in 0..n {
-        let xk = nalgebra::DVector::from_column_slice(&x[k * 2..k * 2 + 2]);
-        fx.extend((&a * xk + &b * u[k]).iter());
-    }
-    let pairs = bkde::control::InputPairs {
-        d: 2,
-        p: 1,
-        x,
-        u,
-        fx,
-        indices: (0..n as u64).collect(),
-        raw_count: n as u64,
-    };
+    let pairs = common::linear_input_pairs(&a, &b, 3000, 0.5);
     let gram = KdeOptions::new(Solver::Gram);
     let obs = bkde::StateObservables { dim: 2 };
     let f = bkde::control::factor_on(&gpu, &obs, &pairs, gram).unwrap();

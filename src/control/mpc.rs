@@ -506,6 +506,22 @@ pub fn closed_loop(
     Ok(out)
 }
 
+/// One step `F(x, u)` of the true system, checked finite.
+fn forced_step(
+    sys: &dyn System,
+    integrator: &Integrator,
+    x: &[f64],
+    u: &[f64],
+) -> Result<Vec<f64>> {
+    let mut y = x.to_vec();
+    let forced = Forced::new(sys, u)?;
+    integrator.advance(&forced, &mut y, sys.dt(), &mut Workspace::new(sys));
+    ensure_finite(&y, || {
+        format!("the {} flow map at {x:?}, {u:?}", sys.name())
+    })?;
+    Ok(y)
+}
+
 /// The true system linearised at an equilibrium `(x_ref, u_ref)` (`F(x_ref, u_ref) =
 /// x_ref`) by central differences of the flow map, as an affine model in the absolute
 /// state: `x' = x_ref + A (x − x_ref) + B (u − u_ref)`, written with a constant observable,
@@ -525,13 +541,7 @@ pub fn linearised(
             u_ref.len()
         )));
     }
-    let flow = |x: &[f64], u: &[f64]| -> Result<Vec<f64>> {
-        let mut y = x.to_vec();
-        let forced = Forced::new(sys, u)?;
-        integrator.advance(&forced, &mut y, sys.dt(), &mut Workspace::new(sys));
-        ensure_finite(&y, || "the flow map at the linearisation point".into())?;
-        Ok(y)
-    };
+    let flow = |x: &[f64], u: &[f64]| forced_step(sys, integrator, x, u);
     // Central differences: truncation O(h²), rounding O(ε/h); h = 1e-5 balances them for
     // O(1) states (error ~1e-10).
     const H: f64 = 1e-5;
@@ -583,10 +593,7 @@ pub fn holding_input(
     }
     ensure_finite(x_ref, || "the target state".into())?;
     let residual = |u: &[f64]| -> Result<DVector<f64>> {
-        let mut y = x_ref.to_vec();
-        let forced = Forced::new(sys, u)?;
-        integrator.advance(&forced, &mut y, sys.dt(), &mut Workspace::new(sys));
-        ensure_finite(&y, || "the flow map at the target".into())?;
+        let y = forced_step(sys, integrator, x_ref, u)?;
         Ok(DVector::from_iterator(
             d,
             y.iter().zip(x_ref).map(|(a, b)| a - b),

@@ -145,3 +145,36 @@ pub fn scaled_pairs(n: usize, lo: f64, hi: f64, a: f64) -> (Vec<f64>, Vec<f64>) 
     let fx = x.iter().map(|v| a * v).collect();
     (x, fx)
 }
+
+/// `n` exact pairs of the linear system with inputs `x' = A x + B u`: states in
+/// `[-half, half]^d` and inputs in `[-0.5, 0.5]^p`, deterministic and well spread
+/// (fractional parts of multiples of irrational steps).
+pub fn linear_input_pairs(
+    a: &nalgebra::DMatrix<f64>,
+    b: &nalgebra::DMatrix<f64>,
+    n: usize,
+    half: f64,
+) -> bkde::control::InputPairs {
+    let (d, p) = (a.nrows(), b.ncols());
+    let x: Vec<f64> = (0..n * d)
+        .map(|k| (((k as f64) * 0.7548777).fract() - 0.5) * 2.0 * half)
+        .collect();
+    let u: Vec<f64> = (0..n * p)
+        .map(|k| ((k as f64) * 0.5698403).fract() - 0.5)
+        .collect();
+    let mut fx = Vec::with_capacity(n * d);
+    for k in 0..n {
+        let xk = nalgebra::DVector::from_column_slice(&x[k * d..(k + 1) * d]);
+        let uk = nalgebra::DVector::from_column_slice(&u[k * p..(k + 1) * p]);
+        fx.extend((a * xk + b * uk).iter());
+    }
+    bkde::control::InputPairs {
+        d,
+        p,
+        x,
+        u,
+        fx,
+        indices: (0..n as u64).collect(),
+        raw_count: n as u64,
+    }
+}
