@@ -43,6 +43,8 @@ pub struct BenchConfig {
     pub solvers: Vec<Solver>,
     /// Time a training epoch of the Table I and Table II shapes (native CPU trainer).
     pub train: bool,
+    /// Measure only the kernels whose name contains one of these (empty: all).
+    pub only: Vec<String>,
 }
 
 impl Default for BenchConfig {
@@ -55,6 +57,7 @@ impl Default for BenchConfig {
             max_stored_bytes: 2 << 30,
             solvers: vec![Solver::Gram, Solver::Qr],
             train: true,
+            only: Vec::new(),
         }
     }
 }
@@ -67,6 +70,11 @@ impl BenchConfig {
 
     fn measures(&self, solver: Solver) -> bool {
         self.solvers.contains(&solver)
+    }
+
+    /// Whether the kernel `name` is measured (`only`).
+    fn selects(&self, name: &str) -> bool {
+        self.only.is_empty() || self.only.iter().any(|o| name.contains(o.as_str()))
     }
 }
 
@@ -504,6 +512,14 @@ pub fn run(
         }
     }
 
+    jobs.retain(|j| config.selects(&j.kernel));
+    if jobs.is_empty() {
+        return Err(Error::invalid(
+            "bench --only",
+            format!("{:?}", config.only),
+            "a part of a kernel name (halton, sample, flow, gram, qr, fma_peak, train, ...)",
+        ));
+    }
     progress.begin("benchmarks", Some(jobs.len() as u64));
     let mut rows = Vec::with_capacity(jobs.len());
     for (k, mut job) in jobs.into_iter().enumerate() {

@@ -313,6 +313,10 @@ struct BenchArgs {
     /// Largest N for the reductions with 506 columns (their cost grows as m^2).
     #[arg(long, value_parser = parse_count, default_value = "1e5")]
     max_n_wide: u64,
+    /// Measure only the kernels whose name contains one of these, comma-separated
+    /// (e.g. `halton,sample`).
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
     /// Write the table as JSON here.
     #[arg(long)]
     output: Option<PathBuf>,
@@ -1587,6 +1591,7 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
     }
     config.max_n_wide = a.max_n_wide;
     config.train = !a.no_train;
+    config.only = a.only;
     match a.sizes {
         Some(sizes) => config.sizes = sizes,
         // A hardware GPU is what N = 1e7 is for.

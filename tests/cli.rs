@@ -743,6 +743,23 @@ fn bench_prints_and_writes_the_throughput_table() {
     assert!(report["cpu_threads"].as_u64().unwrap() >= 1);
     let bad = bkde(&["bench", "--device", "cpu", "--sizes", "0"]);
     assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
+    // --only keeps the kernels whose name contains one of its parts.
+    let only = dir.path().join("only.json");
+    let o = bkde(&[
+        "bench", "--device", "cpu", "--sizes", "1e3", "--min-seconds", "0", "--only",
+        "halton,sample", "--output", p(&only),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let kernels: Vec<String> = read_json(&only)["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["kernel"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(kernels, ["halton_6d", "sample_pendulum"], "{kernels:?}");
+    let none = bkde(&["bench", "--device", "cpu", "--sizes", "1e3", "--only", "nothing"]);
+    assert!(!none.status.success());
+    assert!(stderr(&none).contains("--only"), "{}", stderr(&none));
 }
 
 /// `bkde run` arguments for a run of a few seconds.
