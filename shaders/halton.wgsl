@@ -1,5 +1,12 @@
 // Halton points (src/qmc.rs) scaled to the system's box (src/sampling.rs), in f32.
-// HALTON_BASES (the first primes) is generated from qmc::PRIMES.
+// HALTON_BASES (the first primes) is generated from qmc::PRIMES; PER (indices per
+// invocation) from gpu::shader::HALTON_PER.
+//
+// Each invocation walks PER consecutive indices with a digit counter per coordinate, the
+// GPU form of the CPU's incremental `HaltonRange`: the first index costs one full
+// radical inverse per coordinate, every later one an add, a compare and one divide in
+// (b-1)/b of the steps. The walks start at multiples of PER (a power of two), so the
+// base-2 counters of a workgroup carry together.
 
 struct SampleParams {
     // First Halton index of this block and the block length (indices below 2^32).
@@ -8,6 +15,8 @@ struct SampleParams {
     h_max: f32,
     // Points with |H - h_max| <= band are marked undecided; the host decides them in f64.
     band: f32,
+    // 1: the scatter pass also writes the f32 states of the kept points.
+    states: u32,
     lo: array<vec4<f32>, 2>,
     width: array<vec4<f32>, 2>,
 }
@@ -16,27 +25,105 @@ struct SampleParams {
 
 // phi_b(i) = sum_k d_k b^-(k+1), evaluated by Horner from the last digit, so each step is
 // one correctly rounded add and divide (error about one ulp, against the CPU's exact value).
+// The digits are read from the top with p = b^k (b^(K-1) <= i < 2^32 fits), so no array
+// is needed (a private array indexed at run time lives in slow local memory on GPUs).
 fn radical_inverse(index: u32, base: u32) -> f32 {
-    var digits: array<u32, 32>;
-    var count = 0u;
+    var p = 1u;
     var q = index;
-    while (q > 0u) {
-        digits[count] = q % base;
+    while (q >= base) {
         q /= base;
-        count++;
+        p *= base;
     }
-    var r = 0.0;
     let b = f32(base);
-    for (var k = count; k > 0u; k--) {
-        r = (f32(digits[k - 1u]) + r) / b;
+    var r = 0.0;
+    loop {
+        r = (f32((index / p) % base) + r) / b;
+        if (p == 1u) {
+            break;
+        }
+        p /= base;
     }
     return r;
 }
 
-fn box_point(index: u32) -> State {
-    var x: State;
-    for (var c = 0u; c < DIM; c++) {
-        x[c] = sp.lo[c / 4u][c % 4u] + sp.width[c / 4u][c % 4u] * radical_inverse(index, HALTON_BASES[c]);
+// A base-b digit counter: the index's four lowest digits d, the Horner partials above them
+// (t.x is the value of digits 1.., t.w = phi_b(q) that of digits 4..), and q = index / b^4.
+// Its value (d.x + t.x) / b is radical_inverse(index, b) bit for bit: the same divisions
+// on the same operands (a leading zero digit adds an exact 0 / b).
+struct Digits {
+    d: vec4<u32>,
+    t: vec4<f32>,
+    q: u32,
+}
+
+fn digits_at(index: u32, base: u32) -> Digits {
+    var c: Digits;
+    var i = index;
+    c.d.x = i % base;
+    i /= base;
+    c.d.y = i % base;
+    i /= base;
+    c.d.z = i % base;
+    i /= base;
+    c.d.w = i % base;
+    c.q = i / base;
+    let b = f32(base);
+    c.t.w = radical_inverse(c.q, base);
+    c.t.z = (f32(c.d.w) + c.t.w) / b;
+    c.t.y = (f32(c.d.z) + c.t.z) / b;
+    c.t.x = (f32(c.d.y) + c.t.y) / b;
+    return c;
+}
+
+fn digits_value(c: Digits, base: u32) -> f32 {
+    return (f32(c.d.x) + c.t.x) / f32(base);
+}
+
+// The counter of index + 1: the carry goes as deep as it must, and each partial it passed
+// is recomputed; past the fourth digit, phi_b(q + 1) in full (once in b^4 steps).
+fn digits_next(c_in: Digits, base: u32) -> Digits {
+    var c = c_in;
+    let b = f32(base);
+    c.d.x += 1u;
+    if (c.d.x == base) {
+        c.d.x = 0u;
+        c.d.y += 1u;
+        if (c.d.y == base) {
+            c.d.y = 0u;
+            c.d.z += 1u;
+            if (c.d.z == base) {
+                c.d.z = 0u;
+                c.d.w += 1u;
+                if (c.d.w == base) {
+                    c.d.w = 0u;
+                    c.q += 1u;
+                    c.t.w = radical_inverse(c.q, base);
+                }
+                c.t.z = (f32(c.d.w) + c.t.w) / b;
+            }
+            c.t.y = (f32(c.d.z) + c.t.z) / b;
+        }
+        c.t.x = (f32(c.d.y) + c.t.y) / b;
     }
-    return x;
+    return c;
+}
+
+// The walk of one invocation, a counter per coordinate: `Walk`, `walk_at`, `walk_next` and
+// `walk_point` are generated for the dimension (gpu::shader::halton_walk), unrolled over
+// the coordinates with each base a literal.
+
+// Invocations of a block: walk `t` covers indices first_of_walk(t) + 0..PER, the first
+// walk starting at or below sp.start.
+fn walk_count() -> u32 {
+    return (sp.start % PER + sp.n + PER - 1u) / PER;
+}
+
+fn first_of_walk(t: u32) -> u32 {
+    return sp.start - sp.start % PER + t * PER;
+}
+
+// Whether index (of a walk below walk_count()) is in the block: no u32 overflow, as the
+// last index start + n - 1 is below 2^32 and PER divides 2^32.
+fn in_block(index: u32) -> bool {
+    return index >= sp.start && index - sp.start < sp.n;
 }

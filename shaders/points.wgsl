@@ -1,5 +1,5 @@
 // Halton points scaled to the box, no filter: point generation on its own (benchmarks and
-// the Halton-value test).
+// the Halton-value test). Invocation t writes the points of its walk that are in the block.
 
 @group(0) @binding(2) var<storage, read_write> points: array<f32>;
 
@@ -9,12 +9,23 @@ fn points_main(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let k = flat_index(wid, nwg, lid);
-    if (k >= sp.n) {
+    let t = flat_index(wid, nwg, lid);
+    if (t >= walk_count()) {
         return;
     }
-    let x = box_point(sp.start + k);
-    for (var c = 0u; c < DIM; c++) {
-        points[k * DIM + c] = x[c];
+    let first = first_of_walk(t);
+    var w = walk_at(first);
+    for (var j = 0u; j < PER; j++) {
+        let index = first + j;
+        if (in_block(index)) {
+            let x = walk_point(w);
+            let k = index - sp.start;
+            for (var c = 0u; c < DIM; c++) {
+                points[k * DIM + c] = x[c];
+            }
+        }
+        if (j + 1u < PER) {
+            w = walk_next(w);
+        }
     }
 }

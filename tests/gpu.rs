@@ -88,6 +88,51 @@ fn halton_points_match_the_cpu_to_f32_rounding() {
     assert!(err <= tol, "{err} > {tol}");
 }
 
+/// The Halton walks (`halton.wgsl`: 16 indices per invocation from a multiple of 16, a digit
+/// counter per coordinate) on blocks that start and end inside a walk, one of a single
+/// index, and the last indices a u32 holds: the points against the CPU's exact values,
+/// and the sampled sets against the CPU's.
+#[test]
+fn halton_walks_cover_unaligned_blocks_up_to_the_last_u32_index() {
+    let ctx = need_gpu!();
+    let sys = pendulum();
+    let points = PointsKernel::new(ctx, 2).unwrap();
+    let sampler = SampleKernel::new(ctx, &sys).unwrap();
+    let halton = Halton::new(2).unwrap();
+    let end = bkde::gpu::MAX_GPU_INDEX;
+    // As in halton_points_match_the_cpu_to_f32_rounding: 4 ulps of the largest coordinate.
+    let largest = sys
+        .bounds()
+        .iter()
+        .map(|b| b.lo.abs().max(b.hi.abs()))
+        .fold(0.0, f64::max);
+    let tol = 4.0 * f32::EPSILON as f64 * largest;
+    for (start, n) in [
+        (0, 1),
+        (1, 17),
+        (15, 2),
+        (123_457, 1_000),
+        // 3^4 = 81 and 2^4 = 16 carries past the counters' fourth digit.
+        (81 * 16 * 1_000 - 7, 3_000),
+        (end - 4_099, 4_099),
+        (end - 1, 1),
+    ] {
+        let gpu = points.run(ctx, sys.bounds(), start, n, true).unwrap();
+        let mut cpu = halton.points(start, n as usize).unwrap();
+        for p in cpu.chunks_mut(2) {
+            for (v, b) in p.iter_mut().zip(sys.bounds()) {
+                *v = b.lo + b.width() * *v;
+            }
+        }
+        let gpu: Vec<f64> = gpu.iter().map(|&v| v as f64).collect();
+        let err = max_abs_diff(&gpu, &cpu);
+        assert!(err <= tol, "points {start}+{n}: {err:e} > {tol:e}");
+        let g = sampler.run(ctx, &sys, start, n).unwrap();
+        let c = sample_block_cpu(&sys, start, n).unwrap();
+        assert_eq!(g.indices, c.indices, "sample {start}+{n}");
+    }
+}
+
 #[test]
 fn the_gpu_keeps_the_papers_51558_pendulum_samples_in_cpu_order() {
     let ctx = need_gpu!();
@@ -95,6 +140,24 @@ fn the_gpu_keeps_the_papers_51558_pendulum_samples_in_cpu_order() {
     let kernel = SampleKernel::new(ctx, &sys).unwrap();
     let cand = kernel.candidates(ctx, &sys, 0, 80_000, true).unwrap();
     assert_eq!(cand.states.len(), cand.offsets.len() * 2);
+    // The scatter pass's f32 states (the counters walked a second time) are the Halton
+    // points of their offsets, to the f32 tolerance of the points test.
+    let halton = Halton::new(2).unwrap();
+    let mut worst: f64 = 0.0;
+    for (k, &off) in cand.offsets.iter().enumerate() {
+        let u = halton.points(off as u64, 1).unwrap();
+        for (c, b) in sys.bounds().iter().enumerate() {
+            let exact = b.lo + b.width() * u[c];
+            worst = worst.max((cand.states[2 * k + c] as f64 - exact).abs());
+        }
+    }
+    let largest = sys
+        .bounds()
+        .iter()
+        .map(|b| b.lo.abs().max(b.hi.abs()))
+        .fold(0.0, f64::max);
+    let tol = 4.0 * f32::EPSILON as f64 * largest;
+    assert!(worst <= tol, "f32 states off by {worst:e} > {tol:e}");
     let undecided = cand.flags.iter().filter(|&&f| f == 2).count();
     eprintln!(
         "pendulum 0..80000: {} candidates, {undecided} decided on the host",

@@ -76,7 +76,7 @@ fn uniform_structs_match_their_wgsl_layout() {
     );
     let sample = parse(
         "sample",
-        &shader::sample_source(include_str!("../shaders/cable3.wgsl")),
+        &shader::sample_source(include_str!("../shaders/cable3.wgsl"), 6),
     );
     assert_eq!(
         struct_size(&sample, "SampleParams") as usize,

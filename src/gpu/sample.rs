@@ -9,10 +9,12 @@
 //! states of the kernel are off by up to an f32 rounding, enough to break `H <= H_max`
 //! for a point decided in f64, and to blur every fit on them).
 
+use std::sync::Mutex;
+
 use bytemuck::{Pod, Zeroable};
 
 use super::flow::{wgsl_of, SysParams};
-use super::shader::{self, Access, Pipelines, WG};
+use super::shader::{self, Access, Pipelines, HALTON_PER, WG};
 use super::GpuContext;
 use crate::compute::SampleBlock;
 use crate::cpu::{sample_block as sample_block_cpu, states_of_indices};
@@ -23,9 +25,16 @@ use crate::system::{Interval, System};
 pub const MAX_GPU_DIM: usize = 8;
 /// Halton indices on the GPU are `u32`.
 pub const MAX_GPU_INDEX: u64 = 1 << 32;
-/// Points per submission: 2^22 keeps the per-group offsets in one dispatch of the
-/// single-workgroup scan (16,384 groups, 64 per invocation).
-const MAX_BLOCK: u64 = 1 << 22;
+/// Indices per submission of the sampling kernel: at 2^24 the single-workgroup scan holds
+/// 4,096 group offsets (16 per invocation), the kept words take 64 MiB, and a block costs
+/// two read-backs.
+const MAX_BLOCK: u64 = 1 << 24;
+/// Points per submission of the points kernel (2^22 6-D points: 96 MiB).
+const MAX_POINTS_BLOCK: u64 = 1 << 22;
+/// The offset bits of a kept point's packed word (`out_kept` in `sample.wgsl`; the flag is
+/// in bits 30 and 31).
+const OFFSET_MASK: u32 = (1 << 30) - 1;
+const _: () = assert!(MAX_BLOCK <= OFFSET_MASK as u64 + 1);
 
 /// `SampleParams` in `shaders/halton.wgsl`.
 #[repr(C)]
@@ -35,6 +44,9 @@ pub struct SampleParams {
     pub n: u32,
     pub h_max: f32,
     pub band: f32,
+    /// 1: the scatter pass writes the f32 states of the kept points.
+    pub states: u32,
+    pub _pad: [u32; 3],
     pub lo: [f32; MAX_GPU_DIM],
     pub width: [f32; MAX_GPU_DIM],
 }
@@ -60,6 +72,8 @@ impl SampleParams {
             n: n as u32,
             h_max: h_max as f32,
             band: band as f32,
+            states: 0,
+            _pad: [0; 3],
             lo: [0.0; MAX_GPU_DIM],
             width: [0.0; MAX_GPU_DIM],
         };
@@ -69,12 +83,22 @@ impl SampleParams {
         }
         Ok(p)
     }
+
+    /// Invocations of the block: walks of [`HALTON_PER`] indices from the multiple of it at
+    /// or below `start` (`walk_count` in `halton.wgsl`).
+    fn walks(&self) -> u64 {
+        let per = HALTON_PER as u64;
+        (self.start as u64 % per + self.n as u64).div_ceil(per)
+    }
 }
 
 /// Halton points scaled to a box, no filter (`shaders/points.wgsl`).
 pub struct PointsKernel {
     pipelines: Pipelines,
     dim: usize,
+    /// The output buffer of the last run, reused while it is large enough: a new buffer is
+    /// zero-filled by wgpu before its first use, a second full write of the points.
+    out: Mutex<Option<wgpu::Buffer>>,
 }
 
 impl PointsKernel {
@@ -89,7 +113,11 @@ impl PointsKernel {
             &["points_main"],
             &[(1, Access::Uniform), (2, Access::ReadWrite)],
         )?;
-        Ok(Self { pipelines, dim })
+        Ok(Self {
+            pipelines,
+            dim,
+            out: Mutex::new(None),
+        })
     }
 
     /// Points of indices `start..start + n` scaled to `bounds`, row-major f32; they stay on
@@ -112,25 +140,31 @@ impl PointsKernel {
         }
         let row = (self.dim * 4) as u64;
         let per = (ctx.max_binding_bytes() / row)
-            .clamp(1, MAX_BLOCK)
+            .clamp(1, MAX_POINTS_BLOCK)
             .min(n.max(1));
-        let out_buf = ctx.storage_buffer("points", per * row, true);
+        // Held for the whole run: concurrent runs take turns.
+        let mut slot = self.out.lock().unwrap_or_else(|e| e.into_inner());
+        let out_buf = match slot.take().filter(|b| b.size() >= per * row) {
+            Some(b) => b,
+            None => ctx.storage_buffer("points", per * row, true),
+        };
+        let out_buf = &*slot.insert(out_buf);
         let mut out = Vec::new();
         let mut at = 0;
         while at < n {
             let c = per.min(n - at);
             let params = SampleParams::new(bounds, start + at, c, 0.0, 0.0)?;
             let params_buf = ctx.uniform_buffer("points params", &params)?;
-            let bind = self.pipelines.bind(ctx, &[&params_buf, &out_buf]);
+            let bind = self.pipelines.bind(ctx, &[&params_buf, out_buf]);
             let mut enc = ctx.encoder("points");
             shader::dispatch(
                 &mut enc,
                 &self.pipelines.pipelines[0],
                 &bind,
-                ctx.grid(c.div_ceil(WG as u64))?,
+                ctx.grid(params.walks().div_ceil(WG as u64))?,
             );
             if read {
-                out.extend(ctx.read_back::<f32>(enc, &out_buf, 0, (c as usize) * self.dim)?);
+                out.extend(ctx.read_back::<f32>(enc, out_buf, 0, (c as usize) * self.dim)?);
             } else {
                 ctx.submit(enc)?;
             }
@@ -171,7 +205,7 @@ impl SampleKernel {
         let pipelines = Pipelines::new(
             ctx,
             &format!("sample/{}", sys.name()),
-            &shader::sample_source(w.source),
+            &shader::sample_source(w.source, sys.dim()),
             &["classify", "scan_groups", "scatter"],
             &[
                 (0, Access::Uniform),
@@ -181,7 +215,6 @@ impl SampleKernel {
                 (4, Access::ReadWrite),
                 (5, Access::ReadWrite),
                 (6, Access::ReadWrite),
-                (7, Access::ReadWrite),
             ],
         )?;
         Ok(Self {
@@ -190,7 +223,7 @@ impl SampleKernel {
         })
     }
 
-    /// Candidates (accepted or undecided) of indices `start..start + n`, `n <= 2^22`, with
+    /// Candidates (accepted or undecided) of indices `start..start + n`, `n <= 2^24`, with
     /// their f32 states read back when `with_states`.
     pub fn candidates(
         &self,
@@ -207,26 +240,31 @@ impl SampleKernel {
             return Err(Error::invalid(
                 "GPU sample block",
                 n,
-                "at most 2^22 indices",
+                "at most 2^24 indices",
             ));
         }
         let w = wgsl_of(sys)?;
         let d = self.dim as u64;
-        ctx.check_binding(
-            || format!("a GPU sample block of {n} {d}-D states"),
-            n * d * 4,
-        )?;
-        let params = SampleParams::new(sys.bounds(), start, n, sys.h_max(), w.energy_band)?;
-        let grid = ctx.grid(n.div_ceil(WG as u64))?;
+        ctx.check_binding(|| format!("a GPU sample block of {n} indices"), n * 4)?;
+        if with_states {
+            ctx.check_binding(
+                || format!("a GPU sample block of {n} {d}-D states"),
+                n * d * 4,
+            )?;
+        }
+        let mut params = SampleParams::new(sys.bounds(), start, n, sys.h_max(), w.energy_band)?;
+        params.states = with_states as u32;
+        let walks = params.walks();
+        let grid = ctx.grid(walks.div_ceil(WG as u64))?;
         let groups = grid.0 as u64 * grid.1 as u64;
         let sys_buf = ctx.uniform_buffer("sample sys", &SysParams::from_wgsl(&w)?)?;
         let params_buf = ctx.uniform_buffer("sample params", &params)?;
-        let flags = ctx.storage_buffer("flags", n * 4, false);
+        let flags = ctx.storage_buffer("flags", walks * 4, false);
         let group_counts = ctx.storage_buffer("group counts", groups * 4, false);
         let total = ctx.storage_buffer("total", 4, true);
-        let out_index = ctx.storage_buffer("out index", n * 4, true);
-        let out_flag = ctx.storage_buffer("out flag", n * 4, true);
-        let out_state = ctx.storage_buffer("out state", n * d * 4, true);
+        let out_kept = ctx.storage_buffer("out kept", n * 4, true);
+        // Unwritten unless the states are asked for.
+        let out_state = ctx.storage_buffer("out state", if with_states { n * d * 4 } else { 4 }, true);
         let bind = self.pipelines.bind(
             ctx,
             &[
@@ -235,8 +273,7 @@ impl SampleKernel {
                 &flags,
                 &group_counts,
                 &total,
-                &out_index,
-                &out_flag,
+                &out_kept,
                 &out_state,
             ],
         );
@@ -251,8 +288,9 @@ impl SampleKernel {
         if kept as u64 > n {
             return Err(Error::Gpu(format!("compaction kept {kept} of {n} points")));
         }
-        let offsets = ctx.read_back::<u32>(ctx.encoder("read"), &out_index, 0, kept)?;
-        let flags = ctx.read_back::<u32>(ctx.encoder("read"), &out_flag, 0, kept)?;
+        let packed = ctx.read_back::<u32>(ctx.encoder("read"), &out_kept, 0, kept)?;
+        let offsets = packed.iter().map(|&p| p & OFFSET_MASK).collect();
+        let flags = packed.iter().map(|&p| p >> 30).collect();
         let states = if with_states {
             ctx.read_back::<f32>(ctx.encoder("read"), &out_state, 0, kept * self.dim)?
         } else {
@@ -275,9 +313,8 @@ impl SampleKernel {
         start: u64,
         count: u64,
     ) -> Result<SampleBlock> {
-        let d = self.dim;
-        // Blocks as large as the adapter's bindings allow (out_state is the largest).
-        let per = (ctx.max_binding_bytes() / (d as u64 * 4)).clamp(1, MAX_BLOCK);
+        // Blocks as large as the adapter's bindings allow (one u32 per index is kept).
+        let per = (ctx.max_binding_bytes() / 4).clamp(1, MAX_BLOCK);
         let mut block = SampleBlock::default();
         let mut at = 0;
         while at < count {

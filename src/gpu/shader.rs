@@ -21,6 +21,12 @@ pub const REG: u32 = 4;
 /// blocks of `RROWS x 4 RT` f32 take 12 KiB of the 16 KiB of workgroup memory WebGPU
 /// guarantees.
 pub const RROWS: u32 = 16;
+/// Consecutive Halton indices per invocation of the sampling kernels (a digit counter
+/// walks them, `halton.wgsl`), shared as `PER`: a power of two, so that walks start at
+/// multiples of it and their base-2 counters carry together, and 16, so that a walk's
+/// 2-bit flags pack into one `u32` (`sample.wgsl`).
+pub const HALTON_PER: u32 = 16;
+const _: () = assert!(HALTON_PER * 2 == u32::BITS);
 /// Relative time tolerance of the switch location in f32 (the CPU uses 1e-10 in f64):
 /// about 8 ulp of the substep.
 pub const ROOT_TIME_TOL_F32: f32 = 1e-6;
@@ -69,6 +75,7 @@ pub fn header() -> String {
          const RT: u32 = {RT}u;\n\
          const REG: u32 = {REG}u;\n\
          const RROWS: u32 = {RROWS}u;\n\
+         const PER: u32 = {HALTON_PER}u;\n\
          const RK_STAGES: u32 = {stages}u;\n\
          var<private> RK_A: array<f32, {a_len}> = array<f32, {a_len}>({a});\n\
          var<private> RK_B: array<f32, {stages}> = array<f32, {stages}>({b});\n\
@@ -109,19 +116,54 @@ pub fn flow_source(system: &str) -> String {
     compose(&[a, b, c, ("rk4.wgsl", RK4_STEPPER), ("flow.wgsl", FLOW)])
 }
 
-/// Sampling (classify, scan, scatter) kernel for a system's WGSL piece.
-pub fn sample_source(system: &str) -> String {
+/// Sampling (classify, scan, scatter) kernel for a system's WGSL piece of dimension `dim`.
+pub fn sample_source(system: &str, dim: usize) -> String {
     let [a, b, c] = system_parts(system);
-    compose(&[a, b, c, ("halton.wgsl", HALTON), ("sample.wgsl", SAMPLE)])
+    let walk = halton_walk(dim);
+    compose(&[
+        a,
+        b,
+        c,
+        ("halton.wgsl", HALTON),
+        ("halton walk", &walk),
+        ("sample.wgsl", SAMPLE),
+    ])
+}
+
+/// The walk functions of `halton.wgsl` for `dim` coordinates, unrolled, each coordinate's
+/// base (from [`PRIMES`]) a literal: the driver's compiler then keeps the counters in
+/// registers and divides by constants (a loop over a private array of counters went
+/// through memory on lavapipe).
+pub fn halton_walk(dim: usize) -> String {
+    let mut at = String::new();
+    let mut next = String::new();
+    let mut point = String::new();
+    for (c, base) in PRIMES.iter().take(dim).enumerate() {
+        at.push_str(&format!("    w[{c}] = digits_at(index, {base}u);\n"));
+        next.push_str(&format!("    n[{c}] = digits_next(w[{c}], {base}u);\n"));
+        point.push_str(&format!(
+            "    x[{c}] = sp.lo[{q}][{r}] + sp.width[{q}][{r}] * digits_value(w[{c}], {base}u);\n",
+            q = c / 4,
+            r = c % 4
+        ));
+    }
+    format!(
+        "alias Walk = array<Digits, {dim}>;\n\n\
+         fn walk_at(index: u32) -> Walk {{\n    var w: Walk;\n{at}    return w;\n}}\n\n\
+         fn walk_next(w: Walk) -> Walk {{\n    var n: Walk;\n{next}    return n;\n}}\n\n\
+         fn walk_point(w: Walk) -> State {{\n    var x: State;\n{point}    return x;\n}}\n"
+    )
 }
 
 /// Halton points of dimension `dim`, no system.
 pub fn points_source(dim: usize) -> String {
     let piece = format!("const DIM: u32 = {dim}u;\nalias State = array<f32, DIM>;\n");
+    let walk = halton_walk(dim);
     compose(&[
         ("common.wgsl", COMMON),
         ("dimension", &piece),
         ("halton.wgsl", HALTON),
+        ("halton walk", &walk),
         ("points.wgsl", POINTS),
     ])
 }
@@ -187,7 +229,7 @@ pub fn all_sources() -> Vec<(String, String)> {
         };
         if let Some(w) = sys.wgsl() {
             out.push((format!("flow/{kind}"), flow_source(w.source)));
-            out.push((format!("sample/{kind}"), sample_source(w.source)));
+            out.push((format!("sample/{kind}"), sample_source(w.source, sys.dim())));
         }
     }
     for d in [2, 6] {
