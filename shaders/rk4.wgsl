@@ -1,30 +1,10 @@
 // Explicit Runge–Kutta substeps with switch location: src/integrate.rs, step for step.
-// The tableau (RK_STAGES, RK_A, RK_B) and the event constants (MAX_EVENTS_PER_SUBSTEP,
+// The step (from the tableau, generated) and the event constants (MAX_EVENTS_PER_SUBSTEP,
 // MAX_ROOT_ITERATIONS, ROOT_TIME_TOL) are generated from the Rust constants.
 
-// One explicit RK step of size h in the frozen mode.
-fn rk_step(x: State, mode: u32, h: f32) -> State {
-    var k: array<State, RK_STAGES>;
-    for (var i = 0u; i < RK_STAGES; i++) {
-        var s = x;
-        for (var j = 0u; j < i; j++) {
-            let a = RK_A[i * RK_STAGES + j];
-            if (a != 0.0) {
-                for (var c = 0u; c < DIM; c++) {
-                    s[c] += h * a * k[j][c];
-                }
-            }
-        }
-        k[i] = rhs(s, mode);
-    }
-    var out = x;
-    for (var i = 0u; i < RK_STAGES; i++) {
-        for (var c = 0u; c < DIM; c++) {
-            out[c] += h * RK_B[i] * k[i][c];
-        }
-    }
-    return out;
-}
+// One explicit RK step of size h in the frozen mode, `rk_step(x, mode, h) -> State`, is
+// generated from the tableau (gpu::shader::rk_step_source): a `let` per stage and the
+// coefficients as literals, zero ones left out.
 
 struct Located {
     tau: f32,

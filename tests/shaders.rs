@@ -93,8 +93,22 @@ fn uniform_structs_match_their_wgsl_layout() {
 fn the_header_carries_the_rust_constants() {
     let h = shader::header();
     assert!(h.contains(&format!("const WG: u32 = {}u;", shader::WG)));
-    assert!(h.contains(
-        "RK_B: array<f32, 4> = array<f32, 4>(0.16666667, 0.33333334, 0.33333334, 0.16666667)"
-    ));
-    assert!(h.contains("array<u32, 32>(2u, 3u, 5u"));
+    assert!(h.contains(&format!("const PER: u32 = {}u;", shader::HALTON_PER)));
+    // The tableau's nonzero coefficients as literals, in the order of the loop they replace.
+    let step = shader::rk_step_source();
+    assert!(step.contains("let k0 = rhs(x, mode);"), "{step}");
+    assert!(step.contains("s1[c] = s1[c] + h * 0.5 * k0[c];"), "{step}");
+    assert!(step.contains("s3[c] = s3[c] + h * 1.0 * k2[c];"), "{step}");
+    assert!(
+        step.contains(
+            "out[c] = out[c] + h * 0.16666667 * k0[c] + h * 0.33333334 * k1[c] \
+             + h * 0.33333334 * k2[c] + h * 0.16666667 * k3[c];"
+        ),
+        "{step}"
+    );
+    // The first primes as the walk's literal bases.
+    let walk = shader::halton_walk(3);
+    for (c, b) in [(0, 2), (1, 3), (2, 5)] {
+        assert!(walk.contains(&format!("n[{c}] = digits_next(w[{c}], {b}u);")), "{walk}");
+    }
 }
