@@ -11,9 +11,9 @@
 # The device tool's call, once `prepare` has run (it prints it again):
 #   run(command="bash scripts/gpu-check.sh device", carry=[".gpu", ".gl"], timeout_s=590)
 # The steps' timeouts add up to about 8 minutes, so one call measures everything and a
-# hang loses one step, not the rest. Exactly 8 files come back (the tool's limit):
-# summary.json, log.txt, adapters.txt, bench.json, bench-large.json and one metrics
-# file per run.
+# hang loses one step, not the rest. Seven files come back (the tool's limit is 8):
+# summary.json, log.txt, adapters.txt, bench.json, bench-large.json, bench-train.json and
+# metrics.json (each run's metrics.json under its name).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 verb=${1:-}
@@ -118,8 +118,8 @@ device() {
   fi
   step adapters 30 sh -c "'$bin/bkde' adapters >'$out/adapters.txt' 2>&1"
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv >>"$out/adapters.txt" 2>&1 || true
-  # Budget (caps, not estimates): 30 + 105 + 100 + 60 + 40 + 100 + 50 s = 8.1 min.
-  step test_gpu 60 "$bin/gpu"
+  # Budget (caps, not estimates): 30 + 90 + 100 + 60 + 30 + 40 + 100 + 50 s = 8.3 min.
+  step test_gpu 45 "$bin/gpu"
   step test_shaders 15 "$bin/shaders"
   step test_burn_wgpu 30 "$bin/burn_wgpu"
   # Every kernel on CPU and GPU to 1e6; the Gram-only kernels further (the QR of 506 RBF
@@ -128,6 +128,14 @@ device() {
   # limit still reports what it had done (the JSON is written at the end).
   step bench 100 env RUST_LOG=bkde=info "$bin/bkde" bench --device gpu --sizes "$sizes" --no-train --output "$out/bench.json"
   step bench_large 60 env RUST_LOG=bkde=info "$bin/bkde" bench --device gpu --solver gram --sizes "$large" --no-train --output "$out/bench-large.json"
+  # burn's training epoch on the card, Table I and II shapes, at the paper's mini-batch and
+  # at 4x it (per-batch costs against arithmetic); sizes only set the bench's input set.
+  # On lavapipe burn's first steps cost minutes of shader compilation: not in the dry run.
+  if [ "$dry" = 1 ]; then
+    echo "=== bench_train: skipped in the dry run" >>"$out/log.txt"
+  else
+    step bench_train 30 env RUST_LOG=bkde=info "$bin/bkde" bench --device gpu --no-cpu --sizes 1e3 --min-seconds 2 --only train_epoch --output "$out/bench-train.json"
+  fi
   if [ "$dry" = 1 ]; then
     runs=(
       "pendulum-quick|--preset pendulum-quick --set pretrain.epochs=3 --set varpro.steps=2 --set validation.horizon=101|20"
@@ -140,12 +148,26 @@ device() {
       "cable3|--preset cable3 --set pretrain.epochs=100 --set bkde.epochs=0 --set rekde.at=[]|50"
     )
   fi
+  rm -rf /tmp/gpu-check-runs
   for r in "${runs[@]}"; do
     IFS='|' read -r name args limit <<<"$r"
     # shellcheck disable=SC2086
     step "run_$name" "$limit" "$bin/bkde" run $args --device gpu --output-dir "/tmp/gpu-check-runs/$name"
-    [ -f "/tmp/gpu-check-runs/$name/metrics.json" ] && cp "/tmp/gpu-check-runs/$name/metrics.json" "$out/metrics-$name.json"
   done
+  # One file of every run's metrics, keyed by run name.
+  {
+    echo "{"
+    local first=1 r name
+    for r in "${runs[@]}"; do
+      name=${r%%|*}
+      [ -f "/tmp/gpu-check-runs/$name/metrics.json" ] || continue
+      [ "$first" = 1 ] || echo ","
+      first=0
+      printf '"%s": ' "$name"
+      cat "/tmp/gpu-check-runs/$name/metrics.json"
+    done
+    echo "}"
+  } >"$out/metrics.json"
   {
     echo "{"
     echo "  \"dry_run\": $([ "$dry" = 1 ] && echo true || echo false),"

@@ -166,7 +166,8 @@ impl<'a> Job<'a> {
 /// `[Z | Z']`), the same on rows lifted beforehand (`gram_stored`, `qr_stored`), and the
 /// solve from the factor (`solve_qr`, `solve_gram`). FLOPs: the Gram `4 N m²` (R and Q),
 /// the QR `8 N m²` (a QR of `N x 2m`, `2 N (2m)²`). With `config.train`, one training
-/// epoch of the Table I and Table II shapes on the native CPU trainer (`train_epoch_*`).
+/// epoch of the Table I and Table II shapes on the native CPU trainer (`train_epoch_*`),
+/// and with a hardware GPU on burn's wgpu backend (also at 4x the mini-batch).
 pub fn run(
     config: &BenchConfig,
     cpu: bool,
@@ -493,6 +494,32 @@ pub fn run(
                 "samples/s",
                 move || eval.run(),
             ));
+        }
+    }
+
+    // burn's training epoch on the GPU (the trainer's own loop): at the paper's mini-batch
+    // and at 4x it, so that per-batch costs (launches, synchronisation) show apart from the
+    // arithmetic. Skipped on a software adapter unless asked for by name (`--only
+    // train_epoch`): there its first steps cost minutes of shader compilation.
+    if let Some(g) = gpu.filter(|g| {
+        config.train
+            && (!g.context().summary().software
+                || config.only.iter().any(|o| o.starts_with("train_epoch")))
+    }) {
+        let burn = crate::encoder::burn_device(Some(g.context()))?;
+        for (name, d, hidden, n, batch) in crate::encoder::native::TABLE_SHAPES {
+            for (suffix, b) in [("", batch), ("_batch4x", 4 * batch)] {
+                let mut epoch =
+                    crate::encoder::train::BenchBurnEpoch::new(d, hidden, n, b, &burn.device)?;
+                jobs.push(Job::new(
+                    format!("train_epoch_{name}{suffix}"),
+                    format!("{} (burn wgpu, batch {b})", gpu_name(g)),
+                    n as u64,
+                    n as f64,
+                    "samples/s",
+                    move || epoch.run().map(|_| ()),
+                ));
+            }
         }
     }
 

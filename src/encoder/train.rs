@@ -639,6 +639,96 @@ fn train_epoch(
     Ok((net, read(loss_sum)?, read(state_sum)?))
 }
 
+/// One burn training epoch of a freshly initialised network on `n` synthetic pairs (the
+/// trainer's own [`train_epoch`], on any burn device): what `bkde bench` times for burn on
+/// a GPU, at the paper's mini-batch and at larger ones, so that per-batch costs (launches,
+/// synchronisation) show apart from the arithmetic. The data stay on the device; the epoch
+/// reads its two means back once.
+pub struct BenchBurnEpoch {
+    net: Option<Network>,
+    optim: ModuleOptimizer,
+    data: Tensors,
+    order: Vec<i64>,
+    batch: usize,
+    device: Device,
+}
+
+impl BenchBurnEpoch {
+    pub fn new(
+        d: usize,
+        hidden: &[usize],
+        n: usize,
+        batch: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        if n == 0 || batch == 0 {
+            return Err(Error::invalid("bench epoch", format!("n {n}, batch {batch}"), "at least 1"));
+        }
+        let device = device.clone().autodiff();
+        device.seed(1);
+        let x: Vec<f32> = (0..n * d).map(|i| (i as f32 * 0.618_034).sin()).collect();
+        let fx: Vec<f32> = x.iter().map(|v| 0.99 * v).collect();
+        let tensor = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [n, d]), &device);
+        let empty = Tensor::<2>::zeros([0, d], &device.clone().without_autodiff());
+        Ok(Self {
+            net: Some(Network::new(d, hidden, &device)?),
+            optim: adam().init(),
+            data: Tensors {
+                x: tensor(x),
+                fx: tensor(fx),
+                n,
+                val_x: empty.clone(),
+                val_fx: empty,
+            },
+            order: (0..n as i64).collect(),
+            batch,
+            device,
+        })
+    }
+
+    /// One epoch (Eq. 15, lr 1e-4), waiting for its result; returns its mean loss.
+    pub fn run(&mut self) -> Result<f64> {
+        let net = self
+            .net
+            .take()
+            .ok_or_else(|| Error::Gpu("a failed bench epoch left no network".into()))?;
+        let (net, loss, _) = train_epoch(
+            net,
+            &mut self.optim,
+            1e-4,
+            Loss::Eq15,
+            &self.data,
+            self.batch,
+            &self.order,
+            &self.device,
+        )?;
+        self.net = Some(net);
+        if !loss.is_finite() {
+            return Err(Error::NonFinite {
+                context: format!("bench epoch loss {loss}"),
+            });
+        }
+        Ok(loss)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The bench epoch trains (its loss falls epoch after epoch on flex) and refuses an
+    /// empty shape.
+    #[test]
+    fn bench_burn_epoch_trains_and_refuses_empty_shapes() {
+        let device = Device::flex();
+        let mut epoch = BenchBurnEpoch::new(2, &[8, 8], 256, 32, &device).unwrap();
+        let losses: Vec<f64> = (0..5).map(|_| epoch.run().unwrap()).collect();
+        assert!(losses.windows(2).all(|w| w[1] < w[0]), "{losses:?}");
+        assert!(BenchBurnEpoch::new(2, &[8], 256, 0, &device).is_err());
+        assert!(BenchBurnEpoch::new(2, &[8], 0, 32, &device).is_err());
+    }
+}
+
 /// Eq. 15 and the state-row MSE of the network on the validation pairs (no gradients).
 fn validation_errors(net: &Network, data: &Tensors) -> Result<(f64, f64)> {
     let net = net.valid();
