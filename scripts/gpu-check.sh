@@ -10,7 +10,7 @@
 #
 # The device tool's call, once `prepare` has run (it prints it again):
 #   run(command="bash scripts/gpu-check.sh device", carry=[".gpu", ".gl"], timeout_s=590)
-# The steps' timeouts add up to about 8 minutes, so one call measures everything and a
+# The steps' timeouts add up to about 8.5 minutes, so one call measures everything and a
 # hang loses one step, not the rest. Seven files come back (the tool's limit is 8):
 # summary.json, log.txt, adapters.txt, bench.json, bench-large.json, bench-train.json and
 # metrics.json (each run's metrics.json under its name).
@@ -118,7 +118,7 @@ device() {
   fi
   step adapters 30 sh -c "'$bin/bkde' adapters >'$out/adapters.txt' 2>&1"
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv >>"$out/adapters.txt" 2>&1 || true
-  # Budget (caps, not estimates): 30 + 90 + 100 + 60 + 30 + 40 + 100 + 50 s = 8.3 min.
+  # Budget (caps, not estimates): 30 + 90 + 100 + 60 + 40 + 40 + 100 + 50 s = 8.5 min.
   step test_gpu 45 "$bin/gpu"
   step test_shaders 15 "$bin/shaders"
   step test_burn_wgpu 30 "$bin/burn_wgpu"
@@ -129,12 +129,13 @@ device() {
   step bench 100 env RUST_LOG=bkde=info "$bin/bkde" bench --device gpu --sizes "$sizes" --no-train --output "$out/bench.json"
   step bench_large 60 env RUST_LOG=bkde=info "$bin/bkde" bench --device gpu --solver gram --sizes "$large" --no-train --output "$out/bench-large.json"
   # burn's training epoch on the card, Table I and II shapes, at the paper's mini-batch and
-  # at 4x it (per-batch costs against arithmetic); sizes only set the bench's input set.
+  # at 4x it (per-batch costs against arithmetic), beside the native trainer on the
+  # machine's cores; sizes only set the bench's input set.
   # On lavapipe burn's first steps cost minutes of shader compilation: not in the dry run.
   if [ "$dry" = 1 ]; then
     echo "=== bench_train: skipped in the dry run" >>"$out/log.txt"
   else
-    step bench_train 30 env RUST_LOG=bkde=info "$bin/bkde" bench --device gpu --no-cpu --sizes 1e3 --min-seconds 2 --only train_epoch --output "$out/bench-train.json"
+    step bench_train 40 env RUST_LOG=bkde=info "$bin/bkde" bench --device gpu --sizes 1e3 --min-seconds 1 --only train_epoch --output "$out/bench-train.json"
   fi
   if [ "$dry" = 1 ]; then
     runs=(
