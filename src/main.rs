@@ -1271,9 +1271,11 @@ fn cmd_fit_inputs(a: FitInputsArgs) -> Result<()> {
         a.model.display()
     );
     let kind = loaded.info.system;
+    // The plant the model was made on (dt, damping), with this command's input box.
+    let base = loaded.info.system_options()?;
     let sys = kind.build(SystemOptions {
-        u_max: a.u_max,
-        ..Default::default()
+        u_max: a.u_max.or(base.u_max),
+        ..base
     })?;
     let integrator = match a.substeps {
         Some(n) => bkde::Integrator::new(n)?,
@@ -1392,7 +1394,7 @@ fn cmd_control(a: ControlArgs) -> Result<()> {
         );
     };
     let kind = loaded.info.system;
-    let sys = kind.build(Default::default())?;
+    let sys = kind.build(loaded.info.system_options()?)?;
     let names = loaded.info.state_names.clone();
     let (d, p) = (names.len(), inputs.names.len());
     anyhow::ensure!(

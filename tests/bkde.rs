@@ -266,7 +266,8 @@ fn flow(run: &BkdeRun) -> Vec<f64> {
 #[test]
 fn a_non_finite_loss_stops_the_run_and_keeps_the_last_good_network() {
     // Adam moves every weight by ~lr per step whatever the gradient: 1e30 overflows f32.
-    let cfg = tiny(&["pretrain.lr=1e30", "pretrain.lr_decay=1.0"]);
+    // A non-default plant too: the saved model must say which one it was made on.
+    let cfg = tiny(&["pretrain.lr=1e30", "pretrain.lr_decay=1.0", "dt=0.05", "damping=0.2"]);
     let run = train(&cfg);
     let failure = run.failure.as_deref().expect("the guard stopped the run");
     assert!(failure.contains("non-finite loss"), "{failure}");
@@ -283,6 +284,8 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_last_good_network() {
     let marker = bkde::report::RunMarker::read(&out).unwrap().unwrap();
     assert_eq!(marker.status, bkde::report::RunStatus::Failed);
     let loaded = model::load(&out).unwrap();
+    let opts = loaded.info.system_options().unwrap();
+    assert_eq!((opts.dt, opts.damping), (Some(0.05), Some(0.2)), "{opts:?}");
     assert!(loaded.info.failure.unwrap().contains("non-finite"));
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();

@@ -24,7 +24,7 @@ use super::{read_npy, write_atomic, write_json, write_matrix_npy};
 use crate::encoder::network::{HostEncoder, Network};
 use crate::error::{Error, Result};
 use crate::observables::Observables;
-use crate::system::SystemKind;
+use crate::system::{SystemKind, SystemOptions};
 
 /// Format tag of `model.json`.
 pub const MODEL_FORMAT: &str = "bkde-model-1";
@@ -69,6 +69,27 @@ pub struct StableInfo {
     pub rho_max: f64,
     /// Spectral radius of the stable matrix.
     pub spectral_radius: f64,
+}
+
+impl ModelInfo {
+    /// The overrides of the system the model was made on, from `system_params` (`dt`, `b`,
+    /// `u_max`; absent ones take the defaults): the commands that run the true system
+    /// (`fit-inputs`, `control`) run that one, not the default plant.
+    pub fn system_options(&self) -> Result<SystemOptions> {
+        let get = |key: &str| -> Result<Option<f64>> {
+            match self.system_params.get(key) {
+                None | Some(serde_json::Value::Null) => Ok(None),
+                Some(v) => v.as_f64().map(Some).ok_or_else(|| {
+                    Error::invalid("model.json system_params", format!("{key} = {v}"), "numbers")
+                }),
+            }
+        };
+        Ok(SystemOptions {
+            dt: get("dt")?,
+            damping: get("b")?,
+            u_max: get("u_max")?,
+        })
+    }
 }
 
 /// Writes `network` and the f64 `model` into the existing directory `dir`, `stable`
@@ -146,8 +167,8 @@ pub fn load(path: &Path) -> Result<LoadedModel> {
         ));
     }
     let sys = info
-        .system
-        .build(Default::default())
+        .system_options()
+        .and_then(|opts| info.system.build(opts))
         .map_err(|e| bad(&info_path, e.to_string()))?;
     if info.state_names != sys.state_names() {
         return Err(bad(
