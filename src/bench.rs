@@ -18,6 +18,7 @@ use crate::observables::{Observables, RbfDictionary, RbfWidth};
 use crate::progress::Progress;
 use crate::qmc::Halton;
 use crate::sampling::{sample, SampleRequest};
+use crate::stream;
 use crate::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
 
 /// Substeps per dt in the flow benchmark (the numpy anchor uses 10).
@@ -209,6 +210,8 @@ pub fn run(
         None => Default::default(),
     };
     let integ = Integrator::new(FLOW_SUBSTEPS)?;
+    let pendulum_integ = Integrator::for_system(&pendulum);
+    let pendulum_rbf = RbfDictionary::halton(&pendulum, 100, RbfWidth::default())?;
     let halton = &Halton::new(6)?;
     // Kernels built once (their pipelines compile outside the timed runs).
     let points = gpu.map(|g| PointsKernel::new(g.context(), 6)).transpose()?;
@@ -357,6 +360,30 @@ pub fn run(
                 "RK4 substeps/s",
                 move || c.flow_map(cable3, integ, x).map(|_| ()),
             ));
+        }
+        // The whole streamed QMC Gram of `bkde edmd` / a KDE fit: Halton blocks of
+        // `sampling::BLOCK` indices sampled, stepped and reduced one after the other
+        // (pendulum, 100 RBFs: m = 102), work in raw Halton indices. Each block costs the
+        // sampler's, the flow map's and the reduction's transfers and waits, which this row
+        // shows against the kernels' own rows. The CPU up to 1e6.
+        if config.measures(Solver::Gram) {
+            for (name, c) in &backends {
+                if name == "cpu" && n > ONE_OUTPUT_MAX_N {
+                    continue;
+                }
+                let (c, pendulum, integ, rbf) = (*c, &pendulum, &pendulum_integ, &pendulum_rbf);
+                jobs.push(Job::new(
+                    format!("qmc_gram_pendulum_m{}", rbf.dim()),
+                    name,
+                    n,
+                    n as f64,
+                    "indices/s",
+                    move || {
+                        stream::qmc_gram(c, pendulum, integ, rbf, SampleRequest::Raw(n), 0, &|_| {})
+                            .map(|_| ())
+                    },
+                ));
+            }
         }
         // The two solvers' reductions, per RBF width.
         for (rbf, rows) in dictionaries.iter().zip(&stored) {
