@@ -29,3 +29,21 @@ fn points_main(
         }
     }
 }
+
+// Every point from scratch (its own full radical inverses, as the first point of a walk):
+// what the walk must equal bit for bit (a test), and the bench's kernel without the walk.
+@compute @workgroup_size(WG)
+fn points_direct(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let k = flat_index(wid, nwg, lid);
+    if (k >= sp.n) {
+        return;
+    }
+    let x = walk_point(walk_at(sp.start + k));
+    for (var c = 0u; c < DIM; c++) {
+        points[k * DIM + c] = x[c];
+    }
+}

@@ -11,6 +11,7 @@ use crate::cpu::{self, Cpu, QrReduction};
 use crate::error::{Error, Result};
 use crate::gpu::{
     Gpu, GramKernel, GramLayout, GramPrecision, GramSource, PeakAcc, PeakKernel, PointsKernel,
+    PointsMethod,
 };
 use crate::integrate::Integrator;
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
@@ -327,14 +328,20 @@ pub fn run(
         }
         if let (Some(g), Some(k)) = (gpu, &points) {
             let bounds = cable3.bounds();
-            jobs.push(Job::new(
-                "halton_6d",
-                gpu_name(g),
-                n,
-                n as f64,
-                "points/s",
-                move || k.run(g.context(), bounds, 0, n, false).map(|_| ()),
-            ));
+            // The walks (what the sampler uses), and every point from scratch for the ratio.
+            for (method, label) in [(PointsMethod::Walk, ""), (PointsMethod::Direct, " direct")] {
+                jobs.push(Job::new(
+                    "halton_6d",
+                    format!("{}{label}", gpu_name(g)),
+                    n,
+                    n as f64,
+                    "points/s",
+                    move || {
+                        k.run_with(g.context(), bounds, 0, n, false, method)
+                            .map(|_| ())
+                    },
+                ));
+            }
         }
         // Sampling: Halton + energy filter + compaction, pendulum raw indices.
         for (name, c) in &backends {

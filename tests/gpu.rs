@@ -9,7 +9,7 @@ use bkde::compute::reduce;
 use bkde::cpu::{gram as gram_cpu, sample_block as sample_block_cpu};
 use bkde::gpu::{
     GpuContext, GpuOptions, GramKernel, GramLayout, GramPrecision, GramSource, PointsKernel,
-    SampleKernel,
+    PointsMethod, SampleKernel,
 };
 use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::qmc::Halton;
@@ -86,6 +86,33 @@ fn halton_points_match_the_cpu_to_f32_rounding() {
     let err = max_abs_diff(&gpu.iter().map(|&v| v as f64).collect::<Vec<_>>(), &cpu);
     eprintln!("halton max abs error {err:e} (tol {tol:e})");
     assert!(err <= tol, "{err} > {tol}");
+}
+
+/// The digit counter's claim (`halton.wgsl`): a walked point is the point computed from
+/// scratch bit for bit (the same f32 divisions on the same operands), over carries past the
+/// counters' fourth digit in every base, from an unaligned start.
+#[test]
+fn halton_walks_equal_the_points_from_scratch_bit_for_bit() {
+    let ctx = need_gpu!();
+    for dim in [2, 6] {
+        let kernel = PointsKernel::new(ctx, dim).unwrap();
+        let bounds = vec![bkde::system::Interval::new(-1.5, 2.5); dim];
+        for start in [7, 3_000_001] {
+            let walked = kernel
+                .run_with(ctx, &bounds, start, 60_000, true, PointsMethod::Walk)
+                .unwrap();
+            let direct = kernel
+                .run_with(ctx, &bounds, start, 60_000, true, PointsMethod::Direct)
+                .unwrap();
+            assert_eq!(walked.len(), direct.len());
+            let differ = walked
+                .iter()
+                .zip(&direct)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(differ, 0, "{dim}-D from {start}: {differ} values differ");
+        }
+    }
 }
 
 /// The Halton walks (`halton.wgsl`: 16 indices per invocation from a multiple of 16, a digit

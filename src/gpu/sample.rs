@@ -92,6 +92,17 @@ impl SampleParams {
     }
 }
 
+/// How the points kernel computes its points.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PointsMethod {
+    /// Walks of [`HALTON_PER`] consecutive indices, a digit counter per coordinate (what
+    /// the sampler uses).
+    Walk,
+    /// Every point from its own full radical inverses: the reference the walk equals bit
+    /// for bit, and the bench's kernel without the walk.
+    Direct,
+}
+
 /// Halton points scaled to a box, no filter (`shaders/points.wgsl`).
 pub struct PointsKernel {
     pipelines: Pipelines,
@@ -110,7 +121,7 @@ impl PointsKernel {
             ctx,
             &format!("points/{dim}d"),
             &shader::points_source(dim),
-            &["points_main"],
+            &["points_main", "points_direct"],
             &[(1, Access::Uniform), (2, Access::ReadWrite)],
         )?;
         Ok(Self {
@@ -130,6 +141,19 @@ impl PointsKernel {
         start: u64,
         n: u64,
         read: bool,
+    ) -> Result<Vec<f32>> {
+        self.run_with(ctx, bounds, start, n, read, PointsMethod::Walk)
+    }
+
+    /// [`PointsKernel::run`] by either method.
+    pub fn run_with(
+        &self,
+        ctx: &GpuContext,
+        bounds: &[Interval],
+        start: u64,
+        n: u64,
+        read: bool,
+        method: PointsMethod,
     ) -> Result<Vec<f32>> {
         if bounds.len() != self.dim {
             return Err(Error::Dimension(format!(
@@ -157,11 +181,15 @@ impl PointsKernel {
             let params_buf = ctx.uniform_buffer("points params", &params)?;
             let bind = self.pipelines.bind(ctx, &[&params_buf, out_buf]);
             let mut enc = ctx.encoder("points");
+            let (pipeline, invocations) = match method {
+                PointsMethod::Walk => (&self.pipelines.pipelines[0], params.walks()),
+                PointsMethod::Direct => (&self.pipelines.pipelines[1], c),
+            };
             shader::dispatch(
                 &mut enc,
-                &self.pipelines.pipelines[0],
+                pipeline,
                 &bind,
-                ctx.grid(params.walks().div_ceil(WG as u64))?,
+                ctx.grid(invocations.div_ceil(WG as u64))?,
             );
             if read {
                 out.extend(ctx.read_back::<f32>(enc, out_buf, 0, (c as usize) * self.dim)?);
