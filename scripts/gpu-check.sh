@@ -13,7 +13,8 @@
 # The steps' timeouts add up to about 8.5 minutes, so one call measures everything and a
 # hang loses one step, not the rest. Seven files come back (the tool's limit is 8):
 # summary.json, log.txt, adapters.txt, bench.json, bench-large.json, bench-train.json and
-# metrics.json (each run's metrics.json under its name).
+# metrics.json (each run's metrics.json under its name). `python3 scripts/gpu-report.py
+# DIR` makes the README's tables from them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 verb=${1:-}
