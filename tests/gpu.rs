@@ -66,6 +66,17 @@ fn region_states(sys: &dyn System, n: usize, seed: u64) -> Vec<f64> {
     bkde::data::random_region_states(sys, n, seed).unwrap()
 }
 
+/// Tolerance of an f32 Halton point against the CPU's exact one: the Horner radical inverse
+/// (~1 ulp) then `lo + width * u` (~1 ulp of the coordinate): 4 f32 ulps of the largest
+/// coordinate of the box.
+fn f32_point_tol(bounds: &[bkde::system::Interval]) -> f64 {
+    let largest = bounds
+        .iter()
+        .map(|b| b.lo.abs().max(b.hi.abs()))
+        .fold(0.0, f64::max);
+    4.0 * f32::EPSILON as f64 * largest
+}
+
 #[test]
 fn halton_points_match_the_cpu_to_f32_rounding() {
     let ctx = need_gpu!();
@@ -80,9 +91,7 @@ fn halton_points_match_the_cpu_to_f32_rounding() {
             *v = b.lo + b.width() * *v;
         }
     }
-    // Horner radical inverse (~1 ulp) then lo + width * u (~1 ulp of the coordinate):
-    // 4 f32 ulps of the largest coordinate in the box.
-    let tol = 4.0 * f32::EPSILON as f64 * 4.27;
+    let tol = f32_point_tol(sys.bounds());
     let err = max_abs_diff(&gpu.iter().map(|&v| v as f64).collect::<Vec<_>>(), &cpu);
     eprintln!("halton max abs error {err:e} (tol {tol:e})");
     assert!(err <= tol, "{err} > {tol}");
@@ -127,13 +136,7 @@ fn halton_walks_cover_unaligned_blocks_up_to_the_last_u32_index() {
     let sampler = SampleKernel::new(ctx, &sys).unwrap();
     let halton = Halton::new(2).unwrap();
     let end = bkde::gpu::MAX_GPU_INDEX;
-    // As in halton_points_match_the_cpu_to_f32_rounding: 4 ulps of the largest coordinate.
-    let largest = sys
-        .bounds()
-        .iter()
-        .map(|b| b.lo.abs().max(b.hi.abs()))
-        .fold(0.0, f64::max);
-    let tol = 4.0 * f32::EPSILON as f64 * largest;
+    let tol = f32_point_tol(sys.bounds());
     for (start, n) in [
         (0, 1),
         (1, 17),
@@ -178,12 +181,7 @@ fn the_gpu_keeps_the_papers_51558_pendulum_samples_in_cpu_order() {
             worst = worst.max((cand.states[2 * k + c] as f64 - exact).abs());
         }
     }
-    let largest = sys
-        .bounds()
-        .iter()
-        .map(|b| b.lo.abs().max(b.hi.abs()))
-        .fold(0.0, f64::max);
-    let tol = 4.0 * f32::EPSILON as f64 * largest;
+    let tol = f32_point_tol(sys.bounds());
     assert!(worst <= tol, "f32 states off by {worst:e} > {tol:e}");
     let undecided = cand.flags.iter().filter(|&&f| f == 2).count();
     eprintln!(
