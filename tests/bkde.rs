@@ -267,7 +267,12 @@ fn flow(run: &BkdeRun) -> Vec<f64> {
 fn a_non_finite_loss_stops_the_run_and_keeps_the_last_good_network() {
     // Adam moves every weight by ~lr per step whatever the gradient: 1e30 overflows f32.
     // A non-default plant too: the saved model must say which one it was made on.
-    let cfg = tiny(&["pretrain.lr=1e30", "pretrain.lr_decay=1.0", "dt=0.05", "damping=0.2"]);
+    let cfg = tiny(&[
+        "pretrain.lr=1e30",
+        "pretrain.lr_decay=1.0",
+        "dt=0.05",
+        "damping=0.2",
+    ]);
     let run = train(&cfg);
     let failure = run.failure.as_deref().expect("the guard stopped the run");
     assert!(failure.contains("non-finite loss"), "{failure}");

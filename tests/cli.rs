@@ -747,8 +747,17 @@ fn bench_prints_and_writes_the_throughput_table() {
     // --only keeps the kernels whose name contains one of its parts.
     let only = dir.path().join("only.json");
     let o = bkde(&[
-        "bench", "--device", "cpu", "--sizes", "1e3", "--min-seconds", "0", "--only",
-        "halton,sample", "--output", p(&only),
+        "bench",
+        "--device",
+        "cpu",
+        "--sizes",
+        "1e3",
+        "--min-seconds",
+        "0",
+        "--only",
+        "halton,sample",
+        "--output",
+        p(&only),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let kernels: Vec<String> = read_json(&only)["results"]
@@ -758,7 +767,9 @@ fn bench_prints_and_writes_the_throughput_table() {
         .map(|r| r["kernel"].as_str().unwrap().to_string())
         .collect();
     assert_eq!(kernels, ["halton_6d", "sample_pendulum"], "{kernels:?}");
-    let none = bkde(&["bench", "--device", "cpu", "--sizes", "1e3", "--only", "nothing"]);
+    let none = bkde(&[
+        "bench", "--device", "cpu", "--sizes", "1e3", "--only", "nothing",
+    ]);
     assert!(!none.status.success());
     assert!(stderr(&none).contains("--only"), "{}", stderr(&none));
 }

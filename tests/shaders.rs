@@ -109,6 +109,9 @@ fn the_header_carries_the_rust_constants() {
     // The first primes as the walk's literal bases.
     let walk = shader::halton_walk(3);
     for (c, b) in [(0, 2), (1, 3), (2, 5)] {
-        assert!(walk.contains(&format!("n[{c}] = digits_next(w[{c}], {b}u);")), "{walk}");
+        assert!(
+            walk.contains(&format!("n[{c}] = digits_next(w[{c}], {b}u);")),
+            "{walk}"
+        );
     }
 }

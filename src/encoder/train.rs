@@ -662,7 +662,11 @@ impl BenchBurnEpoch {
         device: &Device,
     ) -> Result<Self> {
         if n == 0 || batch == 0 {
-            return Err(Error::invalid("bench epoch", format!("n {n}, batch {batch}"), "at least 1"));
+            return Err(Error::invalid(
+                "bench epoch",
+                format!("n {n}, batch {batch}"),
+                "at least 1",
+            ));
         }
         let device = device.clone().autodiff();
         device.seed(1);

@@ -31,6 +31,5 @@ pub use flow::{FlowKernel, FlowParams, SysParams};
 pub use gram::{GramKernel, GramLayout, GramParams, GramPrecision, GramSource, REGISTER_MIN_WIDTH};
 pub use peak::{PeakAcc, PeakKernel};
 pub use sample::{
-    Candidates, PointsKernel, PointsMethod, SampleKernel, SampleParams, MAX_GPU_DIM,
-    MAX_GPU_INDEX,
+    Candidates, PointsKernel, PointsMethod, SampleKernel, SampleParams, MAX_GPU_DIM, MAX_GPU_INDEX,
 };

@@ -292,7 +292,8 @@ impl SampleKernel {
         let total = ctx.storage_buffer("total", 4, true);
         let out_kept = ctx.storage_buffer("out kept", n * 4, true);
         // Unwritten unless the states are asked for.
-        let out_state = ctx.storage_buffer("out state", if with_states { n * d * 4 } else { 4 }, true);
+        let out_state =
+            ctx.storage_buffer("out state", if with_states { n * d * 4 } else { 4 }, true);
         let bind = self.pipelines.bind(
             ctx,
             &[

@@ -80,7 +80,11 @@ impl ModelInfo {
             match self.system_params.get(key) {
                 None | Some(serde_json::Value::Null) => Ok(None),
                 Some(v) => v.as_f64().map(Some).ok_or_else(|| {
-                    Error::invalid("model.json system_params", format!("{key} = {v}"), "numbers")
+                    Error::invalid(
+                        "model.json system_params",
+                        format!("{key} = {v}"),
+                        "numbers",
+                    )
                 }),
             }
         };
