@@ -1,9 +1,10 @@
 // Halton points (src/qmc.rs) scaled to the system's box (src/sampling.rs), in f32.
-// HALTON_BASES (the first primes) is generated from qmc::PRIMES; PER (indices per
-// invocation) from gpu::shader::HALTON_PER.
+// PER (indices per invocation) is generated from gpu::shader::HALTON_PER; the walk
+// functions, with the first primes (qmc::PRIMES) as literal bases, by
+// gpu::shader::halton_walk.
 //
 // Each invocation walks PER consecutive indices with a digit counter per coordinate, the
-// GPU form of the CPU's incremental `HaltonRange`: the first index costs one full
+// GPU form of the CPU's incremental `RadicalCounter`: the first index costs one full
 // radical inverse per coordinate, every later one an add, a compare and one divide in
 // (b-1)/b of the steps. The walks start at multiples of PER (a power of two), so the
 // base-2 counters of a workgroup carry together.

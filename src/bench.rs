@@ -534,9 +534,10 @@ pub fn run(
     // burn's training epoch on the GPU (the trainer's own loop): at the paper's mini-batch
     // and at 4x it, so that per-batch costs (launches, synchronisation) show apart from the
     // arithmetic. Skipped on a software adapter unless asked for by name (`--only
-    // train_epoch`): there its first steps cost minutes of shader compilation.
+    // train_epoch`): on lavapipe an epoch takes 8-22 s.
     if let Some(g) = gpu.filter(|g| {
         config.train
+            && config.selects("train_epoch")
             && (!g.context().summary().software
                 || config.only.iter().any(|o| o.starts_with("train_epoch")))
     }) {
