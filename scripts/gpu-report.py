@@ -29,8 +29,9 @@ BANDWIDTH_GBS = [
 ]
 
 # Bytes each kernel's work unit writes to device memory (the f32 points: 6-D for
-# halton_6d; sample_pendulum's equivalent is a 2-D point).
-BYTES_PER_UNIT = {"halton_6d": 24, "sample_pendulum": 8}
+# halton_6d); the sampling rows write no points, and are read as the rate of 2-D pendulum
+# points generated and filtered against the bandwidth of writing them.
+BYTES_PER_UNIT = {"halton_6d": 24, "sample_pendulum": 8, "sample_kernel_pendulum": 8}
 
 GOALS = {
     "points": 0.5,  # of the write bandwidth

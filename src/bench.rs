@@ -11,7 +11,7 @@ use crate::cpu::{self, Cpu, QrReduction};
 use crate::error::{Error, Result};
 use crate::gpu::{
     Gpu, GramKernel, GramLayout, GramPrecision, GramSource, PeakAcc, PeakKernel, PointsKernel,
-    PointsMethod,
+    PointsMethod, SampleKernel,
 };
 use crate::integrate::Integrator;
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
@@ -24,6 +24,9 @@ use crate::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
 
 /// Substeps per dt in the flow benchmark (the numpy anchor uses 10).
 pub const FLOW_SUBSTEPS: usize = 10;
+
+/// Indices per call of the sampling kernel in `sample_kernel_pendulum` (its largest block).
+const SAMPLE_KERNEL_BLOCK: u64 = 1 << 24;
 
 /// Largest N at which the one-output Gram kernel is measured beside the register-tiled one.
 const ONE_OUTPUT_MAX_N: u64 = 1_000_000;
@@ -216,6 +219,9 @@ pub fn run(
     let halton = &Halton::new(6)?;
     // Kernels built once (their pipelines compile outside the timed runs).
     let points = gpu.map(|g| PointsKernel::new(g.context(), 6)).transpose()?;
+    let sampler = gpu
+        .map(|g| SampleKernel::new(g.context(), &pendulum))
+        .transpose()?;
     let mut grams = Vec::new();
     if let Some(g) = gpu.filter(|_| config.measures(Solver::Gram)) {
         let mut precisions = vec![GramPrecision::EmulatedF64];
@@ -353,6 +359,28 @@ pub fn run(
                 n as f64,
                 "points/s",
                 move || c.sample_block(pendulum, 0, n).map(|_| ()),
+            ));
+        }
+        // The sampling kernel alone: Halton walks, energy filter and compaction, the kept
+        // offsets and flags read back, without `sample_block`'s host part (the undecided
+        // points decided and every accepted state computed in f64 on the host).
+        if let (Some(g), Some(k)) = (gpu, &sampler) {
+            let pendulum = &pendulum;
+            jobs.push(Job::new(
+                "sample_kernel_pendulum",
+                gpu_name(g),
+                n,
+                n as f64,
+                "points/s",
+                move || {
+                    let mut at = 0;
+                    while at < n {
+                        let c = (n - at).min(SAMPLE_KERNEL_BLOCK);
+                        k.candidates(g.context(), pendulum, at, c, false)?;
+                        at += c;
+                    }
+                    Ok(())
+                },
             ));
         }
         // Flow map: cable3, 10 substeps, switch location on; work in RK4 substeps.
