@@ -115,21 +115,19 @@ pub fn sample_block<S: System + ?Sized>(sys: &S, start: u64, count: u64) -> Resu
 }
 
 /// The box-scaled f64 Halton points of the given indices (row-major): the exact states of
-/// samples whose indices are known (a GPU's accepted set).
+/// samples whose indices are known (a GPU's accepted set; strictly increasing, as every
+/// sample set's are).
 pub fn states_of_indices<S: System + ?Sized>(sys: &S, indices: &[u64]) -> Result<Vec<f64>> {
     let d = sys.dim();
     let halton = Halton::new(d)?;
     let bounds = sys.bounds();
     let mut out = vec![0.0; indices.len() * d];
-    out.par_chunks_mut(d)
-        .zip(indices.par_iter())
-        .try_for_each(|(x, &i)| -> Result<()> {
-            halton.point(i, x)?;
-            for (v, b) in x.iter_mut().zip(bounds) {
-                *v = b.lo + b.width() * *v;
-            }
-            Ok(())
-        })?;
+    halton.fill_indices(indices, &mut out)?;
+    out.par_chunks_mut(d).for_each(|x| {
+        for (v, b) in x.iter_mut().zip(bounds) {
+            *v = b.lo + b.width() * *v;
+        }
+    });
     Ok(out)
 }
 

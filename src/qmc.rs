@@ -33,6 +33,10 @@ pub const MAX_INDEX: u64 = 1 << 53;
 
 /// Indices handled by one parallel task of [`Halton::fill`].
 const FILL_CHUNK: usize = 4096;
+/// [`Halton::fill_indices`] steps a counter through a chunk's index range when it spans
+/// fewer than this many indices per point (a counter step costs a few ns, a radical
+/// inverse per coordinate a division per digit).
+const SPARSE_SPAN: u64 = 8;
 
 /// Radical inverse `φ_b(i)` of `index` in `base`, correctly rounded (see the module docs).
 ///
@@ -201,6 +205,57 @@ impl Halton {
         Ok(())
     }
 
+    /// The points of `indices` (strictly increasing) into `out`, row-major, in parallel:
+    /// where a chunk's indices are dense (their range at most [`SPARSE_SPAN`] times their
+    /// number) a digit counter steps through the range, elsewhere each index gets its own
+    /// radical inverses. Bit-identical to calling [`Halton::point`] on each index.
+    pub fn fill_indices(&self, indices: &[u64], out: &mut [f64]) -> Result<()> {
+        let d = self.dim();
+        if out.len() != indices.len() * d {
+            return Err(Error::Dimension(format!(
+                "output length {} for {} {d}-D points",
+                out.len(),
+                indices.len()
+            )));
+        }
+        let (Some(&first), Some(&last)) = (indices.first(), indices.last()) else {
+            return Ok(());
+        };
+        if let Some(w) = indices.windows(2).find(|w| w[1] <= w[0]) {
+            return Err(Error::invalid(
+                "halton indices",
+                format!("{} after {}", w[1], w[0]),
+                "strictly increasing",
+            ));
+        }
+        self.check_range(first, last - first + 1)?;
+        out.par_chunks_mut(FILL_CHUNK * d)
+            .zip(indices.par_chunks(FILL_CHUNK))
+            .for_each(|(chunk, idx)| {
+                let (lo, hi) = (idx[0], idx[idx.len() - 1]);
+                if hi - lo >= SPARSE_SPAN * idx.len() as u64 {
+                    for (row, &i) in chunk.chunks_exact_mut(d).zip(idx) {
+                        for (o, &b) in row.iter_mut().zip(&self.bases) {
+                            *o = radical_inverse(i, b);
+                        }
+                    }
+                    return;
+                }
+                for (j, &b) in self.bases.iter().enumerate() {
+                    let mut counter = RadicalCounter::new(lo, hi + 1, b);
+                    let mut at = lo;
+                    for (row, &i) in chunk.chunks_exact_mut(d).zip(idx) {
+                        while at < i {
+                            counter.advance();
+                            at += 1;
+                        }
+                        row[j] = counter.value();
+                    }
+                }
+            });
+        Ok(())
+    }
+
     /// `count` points from index `start`, row-major.
     pub fn points(&self, start: u64, count: usize) -> Result<Vec<f64>> {
         let mut out = vec![0.0; count * self.dim()];
@@ -228,6 +283,29 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// `fill_indices` on dense runs, sparse jumps and both in one set, against `point` bit
+    /// for bit; unordered indices are refused.
+    #[test]
+    fn fill_indices_is_point_bit_for_bit() {
+        let h = Halton::new(6).unwrap();
+        let mut indices: Vec<u64> = (5..9_000).filter(|i| i % 3 != 0).collect();
+        indices.extend((0..3_000u64).map(|k| 1_000_000 + 997 * k));
+        indices.extend(123_456_789..123_460_000);
+        let mut out = vec![0.0; indices.len() * 6];
+        h.fill_indices(&indices, &mut out).unwrap();
+        let mut p = [0.0; 6];
+        for (row, &i) in out.chunks(6).zip(&indices) {
+            h.point(i, &mut p).unwrap();
+            for (a, b) in row.iter().zip(&p) {
+                assert_eq!(a.to_bits(), b.to_bits(), "index {i}");
+            }
+        }
+        assert!(h.fill_indices(&[3, 3], &mut [0.0; 12]).is_err());
+        assert!(h.fill_indices(&[4, 2], &mut [0.0; 12]).is_err());
+        assert!(h.fill_indices(&[1], &mut [0.0; 5]).is_err());
+        h.fill_indices(&[], &mut []).unwrap();
     }
 
     #[test]
