@@ -119,9 +119,11 @@ def main():
         elif k.startswith("flow_"):
             frac = f"{t / GOALS['flow']:.2f} × the goal of 1e10 substeps/s"
         elif k.startswith(("gram_", "qr_")) and r["unit"] == "GFLOP/s":
+            # The bench's own fraction (`of_peak`), else from this file's peak rows.
             acc = "fma_peak_df64" if "emulated" in r["device"] else "fma_peak_f64"
-            if peaks.get(acc):
-                frac = f"{t / peaks[acc]:.0%} of {acc} ({peaks[acc]:.0f} GFLOP/s; goal {GOALS['gram']:.0%})"
+            of_peak = r.get("of_peak") or (t / peaks[acc] if peaks.get(acc) else None)
+            if of_peak is not None:
+                frac = f"{of_peak:.0%} of {acc} ({peaks.get(acc, float('nan')):.0f} GFLOP/s; goal {GOALS['gram']:.0%})"
         elif k.startswith("train_epoch"):
             frac = f"{r['seconds']:.3f} s per epoch"
         if r["device"].startswith("cpu"):

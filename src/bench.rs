@@ -94,6 +94,10 @@ pub struct BenchRow {
     pub throughput: f64,
     pub unit: &'static str,
     pub repeats: usize,
+    /// A GPU Gram row's GFLOP/s as a fraction of the adapter's FMA peak through the same
+    /// accumulator (its `fma_peak_*` row, when measured in the same run).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub of_peak: Option<f64>,
 }
 
 /// Machine and adapter the numbers came from.
@@ -141,6 +145,8 @@ struct Job<'a> {
     work: f64,
     unit: &'static str,
     run: Box<dyn FnMut() -> Result<()> + 'a>,
+    /// The `fma_peak_*` row this one is read against.
+    peak: Option<String>,
 }
 
 impl<'a> Job<'a> {
@@ -159,7 +165,14 @@ impl<'a> Job<'a> {
             work,
             unit,
             run: Box::new(run),
+            peak: None,
         }
+    }
+
+    /// Read against the peak row `kernel`.
+    fn against(mut self, kernel: String) -> Self {
+        self.peak = Some(kernel);
+        self
     }
 }
 
@@ -239,8 +252,13 @@ pub fn run(
                         "emulated f64, one output"
                     }
                 };
+                let peak = match p {
+                    GramPrecision::F64 => PeakAcc::F64,
+                    GramPrecision::EmulatedF64 => PeakAcc::Df64,
+                };
                 grams.push((
                     label,
+                    format!("fma_peak_{}", peak.key()),
                     layout,
                     GramKernel::with_layout(g.context(), p, GramSource::Rbf { dim: 6 }, layout)?,
                     GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,
@@ -456,31 +474,39 @@ pub fn run(
                     }
                 }
                 if let Some(g) = gpu {
-                    for (label, layout, k_rbf, k_stored) in &grams {
+                    for (label, peak, layout, k_rbf, k_stored) in &grams {
                         // The one-output kernel is there for the ratio: up to 1e6 rows.
                         if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
                             continue;
                         }
                         let (xs, fs) = (&x32[..nu * 6], &f32s[..nu * 6]);
                         let device = format!("{} {label}", gpu_name(g));
-                        jobs.push(Job::new(
-                            format!("gram_rbf_m{m}"),
-                            device.clone(),
-                            n,
-                            gram_gflop,
-                            "GFLOP/s",
-                            move || k_rbf.sums_rbf(g.context(), rbf, xs, fs).map(|_| ()),
-                        ));
-                        if fits_stored {
-                            let (z32, zf32) = (&rows.2[..nu * m], &rows.3[..nu * m]);
-                            jobs.push(Job::new(
-                                format!("gram_stored_m{m}"),
-                                device,
+                        jobs.push(
+                            Job::new(
+                                format!("gram_rbf_m{m}"),
+                                device.clone(),
                                 n,
                                 gram_gflop,
                                 "GFLOP/s",
-                                move || k_stored.sums_stored(g.context(), m, z32, zf32).map(|_| ()),
-                            ));
+                                move || k_rbf.sums_rbf(g.context(), rbf, xs, fs).map(|_| ()),
+                            )
+                            .against(peak.clone()),
+                        );
+                        if fits_stored {
+                            let (z32, zf32) = (&rows.2[..nu * m], &rows.3[..nu * m]);
+                            jobs.push(
+                                Job::new(
+                                    format!("gram_stored_m{m}"),
+                                    device,
+                                    n,
+                                    gram_gflop,
+                                    "GFLOP/s",
+                                    move || {
+                                        k_stored.sums_stored(g.context(), m, z32, zf32).map(|_| ())
+                                    },
+                                )
+                                .against(peak.clone()),
+                            );
                         }
                     }
                 }
@@ -622,14 +648,21 @@ pub fn run(
             job.work / seconds,
             job.unit
         );
+        let throughput = job.work / seconds;
+        let of_peak = job.peak.as_ref().and_then(|p| {
+            rows.iter()
+                .find(|r: &&BenchRow| &r.kernel == p)
+                .map(|r| throughput / r.throughput)
+        });
         rows.push(BenchRow {
             kernel: job.kernel,
             device: job.device,
             n: job.n,
             seconds,
-            throughput: job.work / seconds,
+            throughput,
             unit: job.unit,
             repeats,
+            of_peak,
         });
         progress.advance(k as u64 + 1);
     }

@@ -1622,12 +1622,15 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         .map(|r| r.device.len())
         .fold("device".len(), usize::max);
     println!(
-        "{:<24} {:<w$} {:>10} {:>11} {:>12}  unit",
-        "kernel", "device", "N", "seconds", "throughput"
+        "{:<24} {:<w$} {:>10} {:>11} {:>12}  {:<16} of peak",
+        "kernel", "device", "N", "seconds", "throughput", "unit"
     );
     for r in &report.results {
+        let of_peak = r
+            .of_peak
+            .map_or(String::new(), |f| format!("{:.1} %", 100.0 * f));
         println!(
-            "{:<24} {:<w$} {:>10} {:>11.5} {:>12.3e}  {}",
+            "{:<24} {:<w$} {:>10} {:>11.5} {:>12.3e}  {:<16} {of_peak}",
             r.kernel, r.device, r.n, r.seconds, r.throughput, r.unit
         );
     }

@@ -695,6 +695,61 @@ fn gpu_errors_are_clear() {
     }
 }
 
+/// On a GPU each Gram row is read against the FMA peak of its own accumulator, measured in
+/// the same run: `of_peak` is that ratio.
+#[test]
+fn gpu_bench_reads_the_gram_against_its_accumulators_peak() {
+    if !have_gpu() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bench.json");
+    let o = bkde(&[
+        "bench",
+        "--device",
+        "gpu",
+        "--no-cpu",
+        "--no-train",
+        "--solver",
+        "gram",
+        "--sizes",
+        "500",
+        "--min-seconds",
+        "0",
+        "--only",
+        "fma_peak,gram_stored_m106",
+        "--output",
+        p(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("of peak"), "{}", stdout(&o));
+    let rows = read_json(&out)["results"].as_array().unwrap().clone();
+    let peak = |k: &str| {
+        rows.iter()
+            .find(|r| r["kernel"] == k)
+            .map(|r| r["throughput"].as_f64().unwrap())
+    };
+    let grams: Vec<_> = rows
+        .iter()
+        .filter(|r| r["kernel"] == "gram_stored_m106")
+        .collect();
+    assert!(!grams.is_empty(), "{rows:?}");
+    for r in grams {
+        let device = r["device"].as_str().unwrap();
+        let acc = if device.contains("emulated") {
+            "fma_peak_df64"
+        } else {
+            "fma_peak_f64"
+        };
+        let expected = r["throughput"].as_f64().unwrap() / peak(acc).unwrap();
+        let got = r["of_peak"].as_f64().unwrap();
+        assert!(
+            (got - expected).abs() <= 1e-12 * expected && got > 0.0,
+            "{r}"
+        );
+    }
+}
+
 #[test]
 fn bench_prints_and_writes_the_throughput_table() {
     let dir = tempfile::tempdir().unwrap();
