@@ -115,7 +115,7 @@ def main():
         frac = ""
         if k in BYTES_PER_UNIT and bandwidth:
             gbs = t * BYTES_PER_UNIT[k] / 1e9
-            frac = f"{gbs:.0f} GB/s written, {gbs / bandwidth:.0%} of {bandwidth:.0f} GB/s (goal {GOALS['points']:.0%})"
+            frac = f"{gbs:.3g} GB/s written, {gbs / bandwidth:.1%} of {bandwidth:.0f} GB/s (goal {GOALS['points']:.0%})"
         elif k.startswith("flow_"):
             frac = f"{t / GOALS['flow']:.2f} × the goal of 1e10 substeps/s"
         elif k.startswith(("gram_", "qr_")) and r["unit"] == "GFLOP/s":
