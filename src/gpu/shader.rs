@@ -152,9 +152,9 @@ pub fn sample_source(system: &str, dim: usize) -> String {
 }
 
 /// The walk functions of `halton.wgsl` for `dim` coordinates, unrolled, each coordinate's
-/// base (from [`PRIMES`]) a literal: the driver's compiler then keeps the counters in
-/// registers and divides by constants (a loop over a private array of counters went
-/// through memory on lavapipe).
+/// base (from [`PRIMES`]) a literal, so that the driver's compiler can keep the counters
+/// in registers and divide by constants (a loop over a private array of counters was ×1.5
+/// slower on lavapipe; callers keep `dim` within `MAX_GPU_DIM`, far below `PRIMES.len()`).
 pub fn halton_walk(dim: usize) -> String {
     let mut at = String::new();
     let mut next = String::new();
