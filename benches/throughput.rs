@@ -218,8 +218,9 @@ fn dense_factorisations(c: &mut Criterion) {
 fn train_epoch(c: &mut Criterion) {
     let mut group = c.benchmark_group("train_epoch");
     group.sample_size(10);
-    for (name, d, hidden, n, batch) in bkde::encoder::native::TABLE_SHAPES {
-        let mut epoch = bkde::encoder::native::BenchEpoch::new(d, hidden, n, batch).unwrap();
+    for s in bkde::bench::fixtures::table_shapes() {
+        let (name, n) = (s.name, s.n);
+        let mut epoch = bkde::bench::fixtures::BenchEpoch::new(s.d, s.hidden, n, s.batch).unwrap();
         group.throughput(Throughput::Elements(n as u64));
         group.bench_function(BenchmarkId::new("native", name), |b| {
             b.iter(|| epoch.run().unwrap())
@@ -233,8 +234,9 @@ fn train_epoch(c: &mut Criterion) {
 fn varpro_eval(c: &mut Criterion) {
     let mut group = c.benchmark_group("varpro_eval");
     group.sample_size(10);
-    for (name, d, hidden, n, _) in bkde::encoder::native::TABLE_SHAPES {
-        let eval = bkde::encoder::varpro::BenchEval::new(d, hidden, n).unwrap();
+    for s in bkde::bench::fixtures::table_shapes() {
+        let (name, n) = (s.name, s.n);
+        let eval = bkde::bench::fixtures::BenchEval::new(s.d, s.hidden, n).unwrap();
         group.throughput(Throughput::Elements(n as u64));
         group.bench_function(BenchmarkId::new("state", name), |b| {
             b.iter(|| eval.run().unwrap())
@@ -251,7 +253,7 @@ fn mpc_step(c: &mut Criterion) {
         ("pendulum_m102_p1", 102, 2, 1),
         ("cable3_m506_p3", 506, 6, 3),
     ] {
-        let step = bkde::control::mpc::BenchMpc::new(m, d, p, 20).unwrap();
+        let step = bkde::bench::fixtures::BenchMpc::new(m, d, p, 20).unwrap();
         group.bench_function(name, |b| b.iter(|| step.run().unwrap()));
     }
     group.finish();

@@ -165,7 +165,7 @@ impl Stepper for FlowStepper<'_> {
         self.sys.dim()
     }
 
-    fn start(&self, x0: &[f64]) -> Result<Vec<f64>> {
+    fn start(&self, _first: usize, x0: &[f64]) -> Result<Vec<f64>> {
         Ok(x0.to_vec())
     }
 

@@ -6,11 +6,15 @@ use std::path::Path;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use std::time::Instant;
+
 use crate::compute::Compute;
 use crate::error::{Error, Result};
 use crate::integrate::Integrator;
-use crate::sampling::SampleSet;
+use crate::progress::Progress;
+use crate::sampling::{SampleRequest, SampleSet};
 use crate::system::System;
+use crate::timings::Timings;
 use crate::trajectory::Trajectories;
 
 /// Training pairs `(x_n, F(x_n))`, row-major.
@@ -44,6 +48,53 @@ pub fn training_pairs(
         dim: sys.dim(),
         x: samples.states.clone(),
         fx,
+    })
+}
+
+/// The QMC sample set and its flow map, held in memory.
+#[derive(Debug, Clone)]
+pub struct QmcPairs {
+    /// `(x_n, F(x_n))` of the accepted samples.
+    pub pairs: Pairs,
+    /// Raw Halton indices drawn.
+    pub raw_count: u64,
+}
+
+impl QmcPairs {
+    /// The pairs as [`FitData`].
+    pub fn fit_data(&self) -> crate::fit::FitData<'_> {
+        crate::fit::FitData::Pairs {
+            x: &self.pairs.x,
+            fx: &self.pairs.fx,
+        }
+    }
+}
+
+/// The QMC sample set of `request` (Halton indices from `start`) and its flow map, on
+/// `compute`.
+pub fn qmc_pairs(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    integrator: &Integrator,
+    request: SampleRequest,
+    start: u64,
+    progress: &dyn Progress,
+    timings: &mut Timings,
+) -> Result<QmcPairs> {
+    let t = Instant::now();
+    progress.begin("QMC samples (Halton + energy filter)", request.raw_total());
+    let set = crate::sampling::sample(compute, sys, request, start, &|k| progress.advance(k))?;
+    progress.finish();
+    timings.sample_s += t.elapsed().as_secs_f64();
+    crate::fit::check_sample_count(set.len(), sys.dim())?;
+    let t = Instant::now();
+    progress.begin("flow map F(x)", None);
+    let pairs = training_pairs(compute, sys, integrator, &set)?;
+    progress.finish();
+    timings.flow_s += t.elapsed().as_secs_f64();
+    Ok(QmcPairs {
+        pairs,
+        raw_count: set.raw_count,
     })
 }
 

@@ -2,25 +2,24 @@
 
 use std::sync::Arc;
 
-use serde::{Deserialize, Serialize};
-
 use crate::compute::Compute;
 use crate::cpu::Cpu;
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, GpuContext, GpuOptions};
 
-/// Where the heavy work runs.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum DeviceChoice {
-    /// A hardware GPU when there is one (or the adapter named with --adapter), else the
-    /// CPU, with one warning.
-    #[default]
-    Auto,
-    /// The CPU f64 reference path.
-    Cpu,
-    /// A GPU adapter, software ones included; an error when there is none.
-    Gpu,
+crate::choice! {
+    /// Where the heavy work runs.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum DeviceChoice: "device" {
+        /// A hardware GPU when there is one (or the adapter named with --adapter), else the
+        /// CPU, with one warning.
+        #[default]
+        Auto = "auto",
+        /// The CPU f64 reference path.
+        Cpu = "cpu",
+        /// A GPU adapter, software ones included; an error when there is none.
+        Gpu = "gpu",
+    }
 }
 
 /// The chosen backend.

@@ -12,9 +12,13 @@ pub enum Error {
         value: String,
         expected: &'static str,
     },
-    /// A system name that is not registered.
-    #[error("unknown system `{0}` (known: pendulum, cable3)")]
-    UnknownSystem(String),
+    /// A name that is not one of a choice's values (a system, a solver, a preset).
+    #[error("unknown {what} `{value}` (expected {expected})")]
+    UnknownName {
+        what: &'static str,
+        value: String,
+        expected: String,
+    },
     /// A computation was asked to work on no data.
     #[error("empty sample set: {0}")]
     EmptySampleSet(String),
@@ -28,9 +32,19 @@ pub enum Error {
         line: u64,
         message: String,
     },
-    /// Shapes that do not fit together.
+    /// Shapes that do not fit together: what, the shape it needs, the shape it got.
+    #[error("dimension mismatch: {what}: expected {expected}, found {found}")]
+    Shape {
+        what: &'static str,
+        expected: String,
+        found: String,
+    },
+    /// Shapes that do not fit together, said in one sentence.
     #[error("dimension mismatch: {0}")]
     Dimension(String),
+    /// Inputs were given to (or asked of) a system that takes none.
+    #[error("the {system} system takes no inputs")]
+    NoInputs { system: String },
     /// A decomposition that did not converge or a singular problem.
     #[error("linear algebra: {0}")]
     LinearAlgebra(String),

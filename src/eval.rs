@@ -1,78 +1,187 @@
 //! Multi-step prediction with a Koopman model and its error statistics.
 
 use nalgebra::{DMatrix, DMatrixView};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use crate::error::{Error, Result};
+use crate::error::{ensure_finite, Error, Result};
 use crate::observables::Observables;
 use crate::trajectory::{collect, Stepper, Trajectories};
 use rayon::prelude::*;
 
-/// How a Koopman model is rolled out.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Rollout {
-    /// Re-lift every step: `x_{t+1} = [A z(x_t)]_{1..d}` (the paper's evaluation, §V-A).
-    Reencode,
-    /// Pure linear: `z_t = A^t z(x_0)`, `x_t = [z_t]_{1..d}`.
-    Linear,
-}
-
-impl Rollout {
-    /// Both rollouts, in report order.
-    pub const ALL: [Rollout; 2] = [Rollout::Reencode, Rollout::Linear];
-
-    /// Key used in reports.
-    pub fn key(self) -> &'static str {
-        match self {
-            Self::Reencode => "reencode",
-            Self::Linear => "linear",
-        }
+crate::choice! {
+    /// How a Koopman model is rolled out.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum Rollout: "rollout" {
+        /// Re-lift every step: `x_{t+1} = [A z(x_t)]_{1..d}` (the paper's evaluation, §V-A).
+        Reencode = "reencode",
+        /// Pure linear: `z_t = A^t z(x_0)`, `x_t = [z_t]_{1..d}`.
+        Linear = "linear",
     }
 }
 
-/// Predicts `steps` steps from each initial state of `x0` (row-major) with `A`.
+/// Predicts `steps` steps from each initial state of `x0` (row-major) with `A` (and `B`
+/// under `inputs`, for a model with inputs).
 ///
 /// Trajectories advance in blocks of [`ROLLOUT_BLOCK`], blocks in parallel, so a learned
 /// encoder lifts one batch per block and step. The linear rollout of an unstable `A` may
 /// overflow; such values stay non-finite in the result (and in the error statistics)
 /// rather than being hidden.
 pub fn predict(
-    a: &DMatrix<f64>,
+    model: Model<'_>,
     obs: &dyn Observables,
     x0: &[f64],
     steps: usize,
     rollout: Rollout,
 ) -> Result<Trajectories> {
-    collect(&ModelStepper::new(a, obs, rollout)?, x0, steps)
+    collect(&ModelStepper::new(model, obs, rollout)?, x0, steps)
 }
 
 /// Trajectories per block of a model rollout (one lift and one product per block and step).
 pub const ROLLOUT_BLOCK: usize = 1024;
 
-/// A Koopman model's rollout as a [`Stepper`], for [`predict`] and for predictions
-/// streamed to a file (`bkde predict`).
+/// The inputs `u_t` a rollout of a model with inputs applies, held over each step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Inputs<'a> {
+    /// An autonomous model.
+    None,
+    /// One sequence for every trajectory: `steps × p` values, row-major.
+    Shared(&'a [f64]),
+    /// A sequence per trajectory: `[trajectory][step][input]`, `steps` inputs each.
+    PerTrajectory { values: &'a [f64], steps: usize },
+}
+
+/// A linear model in the lifted space: `z' = A z` or, with inputs, `z' = A z + B u`.
+#[derive(Debug, Clone, Copy)]
+pub struct Model<'a> {
+    pub a: &'a DMatrix<f64>,
+    /// `B` (`dim × p`) and the inputs applied, for a model with inputs.
+    pub b: Option<(&'a DMatrix<f64>, Inputs<'a>)>,
+}
+
+impl<'a> Model<'a> {
+    /// The autonomous model `z' = A z`.
+    pub fn autonomous(a: &'a DMatrix<f64>) -> Self {
+        Self { a, b: None }
+    }
+
+    /// The model `z' = A z + B u` under `inputs`.
+    pub fn forced(a: &'a DMatrix<f64>, b: &'a DMatrix<f64>, inputs: Inputs<'a>) -> Self {
+        Self {
+            a,
+            b: Some((b, inputs)),
+        }
+    }
+}
+
+/// The input part of a [`ModelStepper`]: `B`, its state rows, the inputs.
+struct Forcing<'a> {
+    b: &'a DMatrix<f64>,
+    b_state: DMatrix<f64>,
+    inputs: Inputs<'a>,
+}
+
+impl Forcing<'_> {
+    /// Inputs per step.
+    fn p(&self) -> usize {
+        self.b.ncols()
+    }
+
+    /// Steps the inputs cover.
+    fn steps(&self) -> usize {
+        match self.inputs {
+            Inputs::None => 0,
+            Inputs::Shared(u) => u.len() / self.p(),
+            Inputs::PerTrajectory { steps, .. } => steps,
+        }
+    }
+
+    /// `U` (`p × n`, a column per trajectory) of step `t` for trajectories `first..first + n`.
+    fn at(&self, first: usize, n: usize, t: usize) -> DMatrix<f64> {
+        let p = self.p();
+        match self.inputs {
+            Inputs::None => DMatrix::zeros(p, n),
+            Inputs::Shared(u) => {
+                let ut = &u[t * p..(t + 1) * p];
+                DMatrix::from_fn(p, n, |i, _| ut[i])
+            }
+            Inputs::PerTrajectory { values, steps } => {
+                DMatrix::from_fn(p, n, |i, j| values[((first + j) * steps + t) * p + i])
+            }
+        }
+    }
+}
+
+/// A Koopman model's rollout as a [`Stepper`]: the one rollout of every model, with
+/// inputs or without, for [`predict`] and for predictions streamed to a file (`bkde
+/// predict`).
+///
+/// - re-encoded: `x_{t+1} = [A z(x_t) + B u_t]_{1..d}`, then `z_{t+1} = z(x_{t+1})`;
+/// - linear: `z_{t+1} = A z_t + B u_t`, `x_t = [z_t]_{1..d}`.
 pub struct ModelStepper<'a> {
     a: &'a DMatrix<f64>,
     /// The state rows of `A`: `x_{t+1} = A_x z_t` in the re-encoded rollout.
     a_state: DMatrix<f64>,
+    forcing: Option<Forcing<'a>>,
     obs: &'a dyn Observables,
     rollout: Rollout,
 }
 
+/// One block of trajectories of a [`ModelStepper`] between pieces.
+pub struct Block {
+    /// `Z^T` (`m × n`): the lifted state of each trajectory.
+    zt: DMatrix<f64>,
+    /// Index of the block's first trajectory, and the step it is at.
+    first: usize,
+    t: usize,
+}
+
 impl<'a> ModelStepper<'a> {
-    /// Checks that `a` fits `obs`.
-    pub fn new(a: &'a DMatrix<f64>, obs: &'a dyn Observables, rollout: Rollout) -> Result<Self> {
+    /// Checks that `model` fits `obs` (and that inputs come with `B`, in whole steps).
+    pub fn new(model: Model<'a>, obs: &'a dyn Observables, rollout: Rollout) -> Result<Self> {
         let (d, m) = (obs.state_dim(), obs.dim());
+        let a = model.a;
         if a.shape() != (m, m) || d > m {
-            return Err(Error::Dimension(format!(
-                "A is {:?}, the observables have dimension {m}",
-                a.shape()
-            )));
+            return Err(Error::Shape {
+                what: "A",
+                expected: format!("{m} x {m} for the observables' {m}"),
+                found: format!("{} x {}", a.nrows(), a.ncols()),
+            });
         }
+        let forcing = match model.b {
+            None => None,
+            Some((b, inputs)) => {
+                let p = b.ncols();
+                if b.nrows() != m || p == 0 {
+                    return Err(Error::Shape {
+                        what: "B",
+                        expected: format!("{m} rows and at least one input"),
+                        found: format!("{} x {p}", b.nrows()),
+                    });
+                }
+                let values = match inputs {
+                    Inputs::None => &[][..],
+                    Inputs::Shared(u) => u,
+                    Inputs::PerTrajectory { values, .. } => values,
+                };
+                if !values.len().is_multiple_of(p) {
+                    return Err(Error::Shape {
+                        what: "input sequence",
+                        expected: format!("whole steps of {p} inputs"),
+                        found: format!("{} values", values.len()),
+                    });
+                }
+                ensure_finite(values, || "inputs".into())?;
+                Some(Forcing {
+                    b,
+                    b_state: b.rows(0, d).into_owned(),
+                    inputs,
+                })
+            }
+        };
         Ok(Self {
             a,
             a_state: a.rows(0, d).into_owned(),
+            forcing,
             obs,
             rollout,
         })
@@ -88,31 +197,50 @@ impl<'a> ModelStepper<'a> {
     }
 
     /// `k` steps of one block; the states trajectory-major.
-    fn run(&self, zt: &mut DMatrix<f64>, k: usize) -> Result<Vec<f64>> {
-        let (d, m, n) = (self.obs.state_dim(), self.obs.dim(), zt.ncols());
+    fn run(&self, block: &mut Block, k: usize) -> Result<Vec<f64>> {
+        let (d, m, n) = (self.obs.state_dim(), self.obs.dim(), block.zt.ncols());
+        if let Some(f) = &self.forcing {
+            if block.t + k > f.steps() {
+                return Err(Error::Shape {
+                    what: "input sequence",
+                    expected: format!("at least {} steps", block.t + k),
+                    found: format!("{} steps", f.steps()),
+                });
+            }
+        }
+        let zt = &mut block.zt;
         let mut out = vec![0.0; n * k * d];
         let mut buf = vec![0.0; n * m];
-        for t in 0..k {
-            match self.rollout {
-                Rollout::Linear => *zt = self.a * &*zt,
-                Rollout::Reencode => {
-                    let xt = &self.a_state * &*zt;
+        for s in 0..k {
+            let u = self
+                .forcing
+                .as_ref()
+                .map(|f| (f, f.at(block.first, n, block.t + s)));
+            match (self.rollout, u) {
+                (Rollout::Linear, None) => *zt = self.a * &*zt,
+                (Rollout::Linear, Some((f, u))) => *zt = self.a * &*zt + f.b * u,
+                (Rollout::Reencode, u) => {
+                    let xt = match u {
+                        None => &self.a_state * &*zt,
+                        Some((f, u)) => &self.a_state * &*zt + &f.b_state * u,
+                    };
                     self.obs.lift_batch(xt.as_slice(), &mut buf)?;
                     zt.copy_from(&DMatrixView::from_slice(&buf, m, n));
                 }
             }
             for j in 0..n {
-                let at = (j * k + t) * d;
+                let at = (j * k + s) * d;
                 out[at..at + d].copy_from_slice(&zt.as_slice()[j * m..j * m + d]);
             }
         }
+        block.t += k;
         Ok(out)
     }
 }
 
 impl Stepper for ModelStepper<'_> {
-    /// `Z^T` of each block of [`ROLLOUT_BLOCK`] trajectories.
-    type Carry = Vec<DMatrix<f64>>;
+    /// The blocks of [`ROLLOUT_BLOCK`] trajectories.
+    type Carry = Vec<Block>;
 
     fn state_dim(&self) -> usize {
         self.obs.state_dim()
@@ -122,23 +250,46 @@ impl Stepper for ModelStepper<'_> {
         self.obs.dim() * 8
     }
 
-    fn start(&self, x0: &[f64]) -> Result<Self::Carry> {
+    fn start(&self, first: usize, x0: &[f64]) -> Result<Self::Carry> {
         let d = self.obs.state_dim();
         if x0.is_empty() || !x0.len().is_multiple_of(d) {
-            return Err(Error::Dimension(format!(
-                "{} initial values do not form states of dimension {d}",
-                x0.len()
-            )));
+            return Err(Error::Shape {
+                what: "initial states",
+                expected: format!("whole states of dimension {d}"),
+                found: format!("{} values", x0.len()),
+            });
+        }
+        if let Some(Forcing {
+            inputs: Inputs::PerTrajectory { values, steps },
+            b,
+            ..
+        }) = &self.forcing
+        {
+            let need = (first + x0.len() / d) * steps * b.ncols();
+            if values.len() < need {
+                return Err(Error::Shape {
+                    what: "input sequences",
+                    expected: format!("{need} values, one sequence per trajectory"),
+                    found: format!("{}", values.len()),
+                });
+            }
         }
         x0.par_chunks(ROLLOUT_BLOCK * d)
-            .map(|x| self.lift(x))
+            .enumerate()
+            .map(|(i, x)| {
+                Ok(Block {
+                    zt: self.lift(x)?,
+                    first: first + i * ROLLOUT_BLOCK,
+                    t: 0,
+                })
+            })
             .collect()
     }
 
     fn advance(&self, carry: &mut Self::Carry, k: usize) -> Result<Vec<f64>> {
         let parts: Vec<Vec<f64>> = carry
             .par_iter_mut()
-            .map(|zt| self.run(zt, k))
+            .map(|block| self.run(block, k))
             .collect::<Result<_>>()?;
         Ok(parts.concat())
     }

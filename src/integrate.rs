@@ -244,6 +244,12 @@ impl Integrator {
         x.copy_from_slice(trial);
     }
 
+    /// The flow map `F(x) = x(dt)` of every state in `states` (row-major), in parallel.
+    pub fn flow_map<S: System + ?Sized>(&self, sys: &S, states: &[f64]) -> Result<Vec<f64>> {
+        let what = || format!("{} flow map output", sys.name());
+        self.drive(sys, states, Held::None, 1, Keep::Last, &what)
+    }
+
     /// The forced flow map `F(x_n, u_n)` (the input held over `dt`) of every state of
     /// `states` with its input of `inputs` (row-major, `p` values each), in parallel.
     pub fn forced_flow_map<S: System + ?Sized>(
@@ -252,57 +258,8 @@ impl Integrator {
         states: &[f64],
         inputs: &[f64],
     ) -> Result<Vec<f64>> {
-        let (d, p) = (sys.dim(), sys.input_dim());
-        check_states(states, d)?;
-        if p == 0 {
-            return Err(Error::Config(format!(
-                "the {} system takes no inputs",
-                sys.name()
-            )));
-        }
-        if inputs.len() != states.len() / d * p {
-            return Err(Error::Dimension(format!(
-                "{} input values for {} states of {p} inputs",
-                inputs.len(),
-                states.len() / d
-            )));
-        }
-        ensure_finite(inputs, || "inputs".into())?;
-        let mut out = states.to_vec();
-        let dt = sys.dt();
-        out.par_chunks_mut(d)
-            .zip(inputs.par_chunks(p))
-            .for_each_init(
-                || Workspace::new(sys),
-                |ws, (x, u)| {
-                    let forced = Forced {
-                        system: sys,
-                        input: u,
-                    };
-                    self.advance(&forced, x, dt, ws)
-                },
-            );
-        ensure_finite(&out, || {
-            format!(
-                "{} forced flow map output (the integration blew up)",
-                sys.name()
-            )
-        })?;
-        Ok(out)
-    }
-
-    /// The flow map `F(x) = x(dt)` of every state in `states` (row-major), in parallel.
-    pub fn flow_map<S: System + ?Sized>(&self, sys: &S, states: &[f64]) -> Result<Vec<f64>> {
-        let d = sys.dim();
-        check_states(states, d)?;
-        let mut out = states.to_vec();
-        let dt = sys.dt();
-        out.par_chunks_mut(d)
-            .for_each_init(|| Workspace::new(sys), |ws, x| self.advance(sys, x, dt, ws));
-        ensure_finite(&out, || {
-            format!("{} flow map output (the integration blew up)", sys.name())
-        })?;
-        Ok(out)
+        let what = || format!("{} forced flow map output", sys.name());
+        self.drive(sys, states, Held::PerState(inputs), 1, Keep::Last, &what)
     }
 
     /// Trajectories of `steps` time steps from each initial state in `x0` (row-major).
@@ -312,32 +269,122 @@ impl Integrator {
         x0: &[f64],
         steps: usize,
     ) -> Result<Trajectories> {
+        let what = || format!("{} trajectories", sys.name());
+        let data = self.drive(sys, x0, Held::None, steps, Keep::All, &what)?;
+        Trajectories::from_vec(x0.len() / sys.dim(), steps + 1, sys.dim(), data)
+    }
+
+    /// True trajectories under input sequences: `x0` row-major (`n` states), `inputs`
+    /// `[sequence][step][input]` with `steps` inputs per sequence.
+    pub fn forced_trajectories<S: System + ?Sized>(
+        &self,
+        sys: &S,
+        x0: &[f64],
+        inputs: &[f64],
+        steps: usize,
+    ) -> Result<Trajectories> {
+        let what = || format!("{} trajectories under inputs", sys.name());
+        let data = self.drive(sys, x0, Held::Sequences(inputs), steps, Keep::All, &what)?;
+        Trajectories::from_vec(x0.len() / sys.dim(), steps + 1, sys.dim(), data)
+    }
+
+    /// The one parallel driver of every batch of integrations: `steps` steps of `dt` from each
+    /// state of `x0` (row-major), each trajectory on its own thread-local [`Workspace`],
+    /// with the input `held` (if any) over each step. Returns every state of each
+    /// trajectory (`[trajectory][step][coordinate]`, [`Keep::All`]) or only the last
+    /// ([`Keep::Last`]); a non-finite result is an error that names `what`.
+    fn drive<S: System + ?Sized>(
+        &self,
+        sys: &S,
+        x0: &[f64],
+        held: Held<'_>,
+        steps: usize,
+        keep: Keep,
+        what: &dyn Fn() -> String,
+    ) -> Result<Vec<f64>> {
         let d = sys.dim();
         check_states(x0, d)?;
-        let n_traj = x0.len() / d;
-        let mut data = crate::trajectory::reserve(n_traj, steps.saturating_add(1), d)?;
-        let len = (steps + 1) * d;
-        data.resize(n_traj * len, 0.0);
+        let n = x0.len() / d;
+        let p = sys.input_dim();
+        if let Held::PerState(u) | Held::Sequences(u) = held {
+            if p == 0 {
+                return Err(Error::NoInputs {
+                    system: sys.name().to_string(),
+                });
+            }
+            let per = if matches!(held, Held::Sequences(_)) {
+                steps * p
+            } else {
+                p
+            };
+            if u.len() != n * per {
+                return Err(Error::Shape {
+                    what: "inputs",
+                    expected: format!("{} values ({per} per state, {n} states)", n * per),
+                    found: format!("{}", u.len()),
+                });
+            }
+            ensure_finite(u, || "inputs".into())?;
+        }
+        let states = match keep {
+            Keep::All => steps.saturating_add(1),
+            Keep::Last => 1,
+        };
+        let len = states * d;
+        let mut data = crate::trajectory::reserve(n, states, d)?;
+        data.resize(n * len, 0.0);
         let dt = sys.dt();
-        data.par_chunks_mut(len)
-            .zip(x0.par_chunks(d))
-            .for_each_init(
-                || Workspace::new(sys),
-                |ws, (traj, start)| {
-                    traj[..d].copy_from_slice(start);
-                    for t in 0..steps {
-                        let (done, rest) = traj.split_at_mut((t + 1) * d);
-                        let next = &mut rest[..d];
-                        next.copy_from_slice(&done[t * d..]);
-                        self.advance(sys, next, dt, ws);
+        data.par_chunks_mut(len).enumerate().for_each_init(
+            || Workspace::new(sys),
+            |ws, (k, traj)| {
+                traj[..d].copy_from_slice(&x0[k * d..(k + 1) * d]);
+                for t in 0..steps {
+                    let next = match keep {
+                        Keep::Last => &mut traj[..d],
+                        Keep::All => {
+                            let (done, rest) = traj.split_at_mut((t + 1) * d);
+                            let next = &mut rest[..d];
+                            next.copy_from_slice(&done[t * d..]);
+                            next
+                        }
+                    };
+                    let input = match held {
+                        Held::None => None,
+                        Held::PerState(u) => Some(&u[k * p..(k + 1) * p]),
+                        Held::Sequences(u) => {
+                            Some(&u[(k * steps + t) * p..(k * steps + t + 1) * p])
+                        }
+                    };
+                    match input {
+                        None => self.advance(sys, next, dt, ws),
+                        Some(input) => self.advance(&Forced { system: sys, input }, next, dt, ws),
                     }
-                },
-            );
-        ensure_finite(&data, || {
-            format!("{} trajectories (the integration blew up)", sys.name())
-        })?;
-        Trajectories::from_vec(n_traj, steps + 1, d, data)
+                }
+            },
+        );
+        ensure_finite(&data, || format!("{} (the integration blew up)", what()))?;
+        Ok(data)
     }
+}
+
+/// The input a [`Integrator::drive`] holds over each step.
+#[derive(Debug, Clone, Copy)]
+enum Held<'a> {
+    /// None: the autonomous flow.
+    None,
+    /// One input per state (`p` values each), the same at every step.
+    PerState(&'a [f64]),
+    /// A sequence per state: `[state][step][input]`.
+    Sequences(&'a [f64]),
+}
+
+/// Which states a [`Integrator::drive`] returns.
+#[derive(Debug, Clone, Copy)]
+enum Keep {
+    /// Every state of each trajectory, the initial one included.
+    All,
+    /// The state after the last step.
+    Last,
 }
 
 /// Finds the time in `(0, t_hi]` at which switch `i` changes sign along one frozen-mode RK

@@ -5,12 +5,18 @@
 //! (Nozawa, Kamienski, O'Neill & Asada, *A Monte Carlo Approach to Koopman Direct
 //! Encoding and Its Application to the Learning of Neural-Network Observables*).
 //!
-//! The pipeline ([`pipeline`]): [`sampling`] (Halton points, energy filter) →
-//! [`integrate`] (the flow map `F`, RK4 with switch location) → [`kde`] (the least-squares
-//! factor of the lifted pairs, `A` by QR or by the paper's `Q R^+`) → [`eval`] (rollouts,
-//! error statistics). The heavy steps run behind [`compute::Compute`]; [`cpu::Cpu`] is the
-//! f64 reference, [`gpu::Gpu`] the WGSL kernels. [`edmd`] and [`encoder`] (B-KDE) are the
-//! two commands built on it; [`report`] writes what they produce.
+//! Three layers, edges pointing down:
+//!
+//! - **stages**, each testable alone: [`qmc`], [`system`], [`sampling`], [`integrate`] (the
+//!   flow map `F`, RK4 with switch location), [`observables`], [`fit`] (the least-squares
+//!   factor of lifted pairs on a device, `A` solved on the host by [`kde`]), [`eval`] (the
+//!   one rollout, error statistics), [`encoder`] (the MLP and its trainers), [`control`]
+//!   (pairs with inputs, MPC), and the devices behind [`compute::Compute`]: [`cpu::Cpu`] is
+//!   the f64 reference, [`gpu::Gpu`] the WGSL kernels;
+//! - **experiments** ([`experiment`]), the one place stages are composed, with typed
+//!   configurations ([`config`]): EDMD, B-KDE runs, fits with inputs, control;
+//! - **outputs** ([`report`]: atomic run directories, typed `metrics.json`, figures,
+//!   summaries) and the bench ([`bench`]). The `bkde` command line is one front-end on top.
 //!
 //! ```
 //! use bkde::compute::reduce;
@@ -33,29 +39,46 @@
 //! assert!(model.diagnostics.rank > paper.diagnostics.rank);
 //! # Ok::<(), bkde::Error>(())
 //! ```
+//!
+//! The experiments take typed configurations:
+//!
+//! ```no_run
+//! use bkde::config::Preset;
+//! use bkde::encoder::TrainDevice;
+//! use bkde::progress::Silent;
+//!
+//! let mut config = Preset::PendulumQuick.config();
+//! config.pretrain.epochs = 10;
+//! let run = bkde::experiment::bkde::run(&config, &bkde::Cpu, &TrainDevice::cpu(), None, None, &Silent)?;
+//! println!("{}", bkde::report::summary::RunSummary { run: &run, seconds: 0.0 });
+//! # Ok::<(), bkde::Error>(())
+//! ```
 
 pub mod bench;
+pub mod choice;
 pub mod compute;
+pub mod config;
 pub mod control;
 pub mod cpu;
 pub mod data;
 pub mod device;
 pub mod dictionary;
-pub mod edmd;
 pub mod encoder;
 pub mod error;
 pub mod eval;
+pub mod experiment;
+pub mod fit;
 pub mod gpu;
 pub mod integrate;
 pub mod kde;
 pub mod observables;
-pub mod pipeline;
 pub mod progress;
 pub mod qmc;
 pub mod report;
 pub mod sampling;
 pub mod stream;
 pub mod system;
+pub mod timings;
 pub mod trajectory;
 
 pub use compute::Compute;

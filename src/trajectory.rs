@@ -103,8 +103,8 @@ pub trait Stepper {
     fn carry_bytes(&self) -> usize {
         self.state_dim() * 8
     }
-    /// Starts the trajectories from the row-major initial states `x0`.
-    fn start(&self, x0: &[f64]) -> Result<Self::Carry>;
+    /// Starts the trajectories `first..` from their row-major initial states `x0`.
+    fn start(&self, first: usize, x0: &[f64]) -> Result<Self::Carry>;
     /// Advances every trajectory of the block by `k` steps and returns the states of those
     /// steps, trajectory-major (`n × k × d`).
     fn advance(&self, carry: &mut Self::Carry, k: usize) -> Result<Vec<f64>>;
@@ -152,7 +152,7 @@ pub fn for_each_piece<S: Stepper>(
         let block = (piece_bytes / per_traj).clamp(1, PIECE_TRAJ);
         for (b, xb) in x0.chunks(block * d).enumerate() {
             let nb = xb.len() / d;
-            let mut carry = stepper.start(xb)?;
+            let mut carry = stepper.start(b * block, xb)?;
             let states = if steps == 0 {
                 xb.to_vec()
             } else {
@@ -176,7 +176,7 @@ pub fn for_each_piece<S: Stepper>(
     }
     let run = (piece_bytes / (d * 8)).max(1);
     for (k, x) in x0.chunks_exact(d).enumerate() {
-        let mut carry = stepper.start(x)?;
+        let mut carry = stepper.start(k, x)?;
         sink(Piece {
             traj0: k,
             step0: 0,

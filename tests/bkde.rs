@@ -3,12 +3,14 @@
 
 mod common;
 
-use bkde::encoder::config::RunConfig;
-use bkde::encoder::network::Network;
-use bkde::encoder::train::one_step_errors;
-use bkde::encoder::{BkdeRun, TrainDevice};
-use bkde::eval::{predict, Rollout};
-use bkde::pipeline::MethodKind;
+use bkde::choice::Choice;
+use bkde::config::{Loss, Preset, RunConfig, TrainerKind};
+use bkde::encoder::model::Network;
+use bkde::encoder::trainer::one_step_errors;
+use bkde::encoder::TrainDevice;
+use bkde::eval::{predict, Model, Rollout};
+use bkde::experiment::bkde::BkdeRun;
+use bkde::experiment::{Failure, MethodKind};
 use bkde::progress::Silent;
 use bkde::report::model;
 use bkde::{Cpu, Observables};
@@ -20,28 +22,26 @@ use nalgebra::DMatrix;
 const F32_FORWARD_TOL: f64 = 2e-5;
 
 /// A small, fast configuration: ~5,000 pendulum samples, a 2x32 encoder.
-fn tiny(sets: &[&str]) -> RunConfig {
-    let mut all = vec![
-        "raw_samples=8000",
-        "hidden=[32, 32]",
-        "batch_size=256",
-        "pretrain.epochs=8",
-        "pretrain.lr=2e-3",
-        "bkde.epochs=3",
-        "bkde.lr=1e-5",
-        "edmd.rbf=30",
-        "validation.count=12",
-        "validation.steps=40",
-        "validation.horizon=40",
-        "varpro.steps=0",
-    ];
-    all.extend_from_slice(sets);
-    let sets: Vec<String> = all.iter().map(|s| s.to_string()).collect();
-    RunConfig::resolve("pendulum-quick", None, &sets).unwrap()
+fn tiny() -> RunConfig {
+    let mut c = Preset::PendulumQuick.config();
+    c.raw_samples = Some(8000);
+    c.hidden = vec![32, 32];
+    c.batch_size = 256;
+    c.pretrain.epochs = 8;
+    c.pretrain.lr = 2e-3;
+    c.bkde.epochs = 3;
+    c.bkde.lr = 1e-5;
+    c.edmd.rbf = 30;
+    c.validation.count = 12;
+    c.validation.steps = 40;
+    c.validation.horizon = Some(40);
+    c.varpro.steps = 0;
+    c
 }
 
 fn train(cfg: &RunConfig) -> BkdeRun {
-    bkde::encoder::run(cfg, &Cpu, &TrainDevice::cpu(), None, &Silent).unwrap()
+    cfg.validate().unwrap();
+    bkde::experiment::bkde::run(cfg, &Cpu, &TrainDevice::cpu(), None, None, &Silent).unwrap()
 }
 
 #[test]
@@ -58,7 +58,7 @@ fn host_copy_lifts_and_advances_like_the_burn_network() {
         TensorData::new(xs.iter().map(|&v| v as f32).collect::<Vec<f32>>(), [64, 2]),
         &device,
     );
-    let z_burn = bkde::encoder::network::read_f32(net.lift(xt.clone())).unwrap();
+    let z_burn = bkde::encoder::model::read_f32(net.lift(xt.clone())).unwrap();
     let mut z_host = vec![0.0; 64 * 10];
     host.lift_batch(&xs, &mut z_host).unwrap();
     let scale = z_host.iter().fold(1.0f64, |m, v| m.max(v.abs()));
@@ -69,7 +69,7 @@ fn host_copy_lifts_and_advances_like_the_burn_network() {
         );
     }
     // A: burn stores weight = A^T; the host copy must be A itself.
-    let a_next = bkde::encoder::network::read_f32(net.advance(net.lift(xt))).unwrap();
+    let a_next = bkde::encoder::model::read_f32(net.advance(net.lift(xt))).unwrap();
     let zt = DMatrix::from_column_slice(10, 64, &z_host);
     let pred = &host.a * zt;
     for k in 0..64 {
@@ -95,7 +95,7 @@ fn host_copy_lifts_and_advances_like_the_burn_network() {
 /// quick preset's 40 epochs, we see x1920 (README); we require x100.
 #[test]
 fn the_kde_swap_lowers_the_state_mse_by_a_large_factor_on_pendulum_quick() {
-    let cfg = RunConfig::preset("pendulum-quick").unwrap();
+    let cfg = Preset::PendulumQuick.config();
     let run = train(&cfg);
     assert!(run.failure.is_none(), "{:?}", run.failure);
     let swap = run.swap.as_ref().expect("the swap ran");
@@ -138,7 +138,7 @@ fn the_kde_swap_lowers_the_state_mse_by_a_large_factor_on_pendulum_quick() {
         bkde.train_state_mse,
         kde.train_state_mse
     );
-    let at101 = |m: &bkde::pipeline::Method| m.stats(Rollout::Reencode).mean[101].clone();
+    let at101 = |m: &bkde::experiment::Method| m.stats(Rollout::Reencode).mean[101].clone();
     for (b, k) in at101(bkde).iter().zip(at101(kde)) {
         assert!(
             *b < k / 4.0,
@@ -147,10 +147,10 @@ fn the_kde_swap_lowers_the_state_mse_by_a_large_factor_on_pendulum_quick() {
     }
     // The kept pair is the step of lowest validation error (the early stopping's
     // choice), and its epoch is that step's.
-    let steps: Vec<&bkde::encoder::train::EpochRecord> = run
+    let steps: Vec<&bkde::encoder::trainer::EpochRecord> = run
         .history
         .iter()
-        .filter(|h| h.phase == bkde::encoder::train::Phase::Varpro)
+        .filter(|h| h.phase == bkde::encoder::trainer::Phase::Varpro)
         .collect();
     let best = steps
         .iter()
@@ -181,7 +181,10 @@ fn the_kde_swap_lowers_the_state_mse_by_a_large_factor_on_pendulum_quick() {
 
 #[test]
 fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
-    let cfg = tiny(&["rekde.at=[1]", "rekde.every=0", "rekde.keep_best=false"]);
+    let mut cfg = tiny();
+    cfg.rekde.at = vec![1];
+    cfg.rekde.every = 0;
+    cfg.rekde.keep_best = false;
     let run = train(&cfg);
     assert!(run.failure.is_none(), "{:?}", run.failure);
     // After epoch 1 (scheduled) and at the end (always).
@@ -219,14 +222,28 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
     assert_eq!(loaded.info.method, "bkde");
     assert_eq!(loaded.encoder, run.model);
     let x0 = run.validation.initial_states();
-    for rollout in Rollout::ALL {
-        let before = predict(&run.model.a, &run.model, &x0, 40, rollout).unwrap();
-        let after = predict(&loaded.encoder.a, &loaded.encoder, &x0, 40, rollout).unwrap();
+    for &rollout in Rollout::ALL {
+        let before = predict(
+            Model::autonomous(&run.model.a),
+            &run.model,
+            &x0,
+            40,
+            rollout,
+        )
+        .unwrap();
+        let after = predict(
+            Model::autonomous(&loaded.encoder.a),
+            &loaded.encoder,
+            &x0,
+            40,
+            rollout,
+        )
+        .unwrap();
         assert_eq!(before.as_slice(), after.as_slice(), "{rollout:?}");
     }
     // And the re-encoded one is what the run evaluated.
     let again = predict(
-        &loaded.encoder.a,
+        Model::autonomous(&loaded.encoder.a),
         &loaded.encoder,
         &x0,
         40,
@@ -267,15 +284,18 @@ fn flow(run: &BkdeRun) -> Vec<f64> {
 fn a_non_finite_loss_stops_the_run_and_keeps_the_last_good_network() {
     // Adam moves every weight by ~lr per step whatever the gradient: 1e30 overflows f32.
     // A non-default plant too: the saved model must say which one it was made on.
-    let cfg = tiny(&[
-        "pretrain.lr=1e30",
-        "pretrain.lr_decay=1.0",
-        "dt=0.05",
-        "damping=0.2",
-    ]);
+    let mut cfg = tiny();
+    cfg.pretrain.lr = 1e30;
+    cfg.pretrain.lr_decay = 1.0;
+    cfg.dt = Some(0.05);
+    cfg.damping = Some(0.2);
     let run = train(&cfg);
-    let failure = run.failure.as_deref().expect("the guard stopped the run");
-    assert!(failure.contains("non-finite loss"), "{failure}");
+    let failure = run.failure.as_ref().expect("the guard stopped the run");
+    assert!(
+        matches!(failure, Failure::NonFiniteLoss { epoch: 1, .. }),
+        "{failure:?}"
+    );
+    assert!(failure.to_string().contains("non-finite loss"), "{failure}");
     assert!(run.swap.is_none());
     // The network kept is the one before the bad epoch: finite, and so is what it predicts.
     assert!(run.model.a.iter().all(|v| v.is_finite()));
@@ -301,9 +321,15 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_last_good_network() {
 #[test]
 fn a_diverging_koopman_matrix_stops_the_run() {
     // The damped pendulum's A has spectral radius ~1: a guard at 0.5 must trip at the swap.
-    let run = train(&tiny(&["guards.max_spectral_radius=0.5"]));
-    let failure = run.failure.as_deref().expect("the guard stopped the run");
-    assert!(failure.contains("diverging"), "{failure}");
+    let mut cfg = tiny();
+    cfg.guards.max_spectral_radius = 0.5;
+    let run = train(&cfg);
+    let failure = run.failure.as_ref().expect("the guard stopped the run");
+    assert!(
+        matches!(failure, Failure::SwapDiverging { limit, .. } if *limit == 0.5),
+        "{failure:?}"
+    );
+    assert!(failure.to_string().contains("diverging"), "{failure}");
     assert!(
         run.swap.is_some(),
         "the swap was measured before it was refused"
@@ -322,14 +348,17 @@ fn rel(a: f64, b: f64) -> f64 {
 /// in f32 with sums in another order, so they drift apart by rounding only.
 #[test]
 fn the_native_trainer_follows_burns_loss_trajectory() {
-    let sets = [
-        "pretrain.epochs=5",
-        "bkde.epochs=3",
-        "bkde.loss=\"state\"",
-        "bkde.lr=1e-4",
-    ];
-    let burn = train(&tiny(&[&sets[..], &["trainer=\"burn\""]].concat()));
-    let native = train(&tiny(&[&sets[..], &["trainer=\"native\""]].concat()));
+    let with = |trainer| {
+        let mut c = tiny();
+        c.pretrain.epochs = 5;
+        c.bkde.epochs = 3;
+        c.bkde.loss = Loss::State;
+        c.bkde.lr = 1e-4;
+        c.trainer = trainer;
+        c
+    };
+    let burn = train(&with(TrainerKind::Burn));
+    let native = train(&with(TrainerKind::Native));
     assert!(
         native.train_device.contains("native"),
         "{}",
@@ -364,7 +393,10 @@ fn the_native_trainer_follows_burns_loss_trajectory() {
 /// is cut into chunks of fixed size whose gradients are added in order).
 #[test]
 fn the_native_trainer_is_deterministic_across_thread_counts() {
-    let cfg = tiny(&["pretrain.epochs=3", "bkde.epochs=1", "trainer=\"native\""]);
+    let mut cfg = tiny();
+    cfg.pretrain.epochs = 3;
+    cfg.bkde.epochs = 1;
+    cfg.trainer = TrainerKind::Native;
     let a = train(&cfg);
     let one = rayon::ThreadPoolBuilder::new()
         .num_threads(1)

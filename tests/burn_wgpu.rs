@@ -3,8 +3,8 @@
 
 mod common;
 
-use bkde::encoder::config::RunConfig;
-use bkde::encoder::network::{read_f32, Network};
+use bkde::config::Preset;
+use bkde::encoder::model::{read_f32, Network};
 use bkde::gpu::Gpu;
 use bkde::progress::Silent;
 use bkde::Observables;
@@ -43,24 +43,20 @@ fn burn_trains_on_the_shared_wgpu_device_and_matches_the_host_copy() {
     }
 
     // A whole (tiny) run: training on wgpu, Gram reductions on the GPU kernels.
-    let sets: Vec<String> = [
-        "raw_samples=2000",
-        "hidden=[16, 16]",
-        "batch_size=0",
-        "pretrain.epochs=2",
-        "bkde.epochs=1",
-        "edmd.rbf=0",
-        "validation.count=4",
-        "validation.steps=5",
-        "validation.horizon=5",
-        "varpro.steps=2",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    let cfg = RunConfig::resolve("pendulum-quick", None, &sets).unwrap();
+    let mut cfg = Preset::PendulumQuick.config();
+    cfg.raw_samples = Some(2000);
+    cfg.hidden = vec![16, 16];
+    cfg.batch_size = 0;
+    cfg.pretrain.epochs = 2;
+    cfg.bkde.epochs = 1;
+    cfg.edmd.rbf = 0;
+    cfg.validation.count = 4;
+    cfg.validation.steps = 5;
+    cfg.validation.horizon = Some(5);
+    cfg.varpro.steps = 2;
+    cfg.validate().unwrap();
     let compute = Gpu::new(ctx.clone());
-    let run = bkde::encoder::run(&cfg, &compute, &train, None, &Silent).unwrap();
+    let run = bkde::experiment::bkde::run(&cfg, &compute, &train, None, None, &Silent).unwrap();
     assert!(run.failure.is_none(), "{:?}", run.failure);
     // Two pretraining epochs, one B-KDE epoch, and the variable-projection steps (on the
     // host in f64 whatever the device) that ran before any early stop.

@@ -1593,7 +1593,10 @@ fn messages_are_worded_once_and_gpu_choices_are_said() {
     let e = stderr(&o);
     assert_eq!(e.matches("os error 2").count(), 1, "{e}");
     let help = stdout(&bkde(&["run", "--help"]));
-    assert!(help.contains("pendulum-quick (seconds on a CPU)"), "{help}");
+    assert!(
+        help.contains("pendulum-quick: A pendulum run of seconds on a CPU"),
+        "{help}"
+    );
     if have_gpu() {
         // Without a runtime directory Mesa's software adapter complained twice; with
         // --device gpu the chosen adapter is said, and a software one is called that.
@@ -1759,7 +1762,11 @@ fn fit_inputs_control_and_predict_with_inputs_end_to_end() {
         p(&out),
     ]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("take 2 values"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("expected 2 values each"),
+        "{}",
+        stderr(&o)
+    );
     let o = bkde(&[
         "control",
         "--model",

@@ -132,7 +132,7 @@ fn a_linear_system_with_inputs_is_recovered_exactly() {
     // Gram): the normal equations again, cond(R) ~ 100.
     let gram = KdeOptions::new(bkde::kde::Solver::Gram);
     let f = control::factor_on(&Cpu, &StateObservables { dim: 3 }, &pairs, gram).unwrap();
-    assert_eq!(f.reduction(), bkde::kde::REDUCED_BY_GRAM);
+    assert_eq!(f.reduction(), bkde::kde::Reduced::Gram);
     let k2 = bkde::kde::solve(&f, gram).unwrap();
     assert!((&k2.a - &a).amax() < 1e-9 && (&k2.b - &b).amax() < 1e-9);
     // A reducer with inputs refuses rows that do not fit.

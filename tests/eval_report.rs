@@ -3,7 +3,7 @@
 mod common;
 
 use bkde::compute::reduce;
-use bkde::eval::{mae, predict, Rollout};
+use bkde::eval::{mae, predict, Model, Rollout};
 use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::report::{read_npy, write_npy, Committed, OutputDir, RunMarker, RunStatus};
 use bkde::sampling::{sample, SampleRequest};
@@ -21,8 +21,8 @@ fn an_exact_model_predicts_a_linear_system_both_ways() {
     let model = solve(&factor, KdeOptions::default()).unwrap();
     let x0 = [0.5, 0.0, -0.2, 1.0, 0.9, -1.5];
     let truth = integ.trajectories(&sys, &x0, 50).unwrap();
-    for r in Rollout::ALL {
-        let pred = predict(&model.a, &obs, &x0, 50, r).unwrap();
+    for &r in <Rollout as bkde::choice::Choice>::ALL {
+        let pred = predict(Model::autonomous(&model.a), &obs, &x0, 50, r).unwrap();
         // 50 products with a matrix exact to ~1e-15: error grows linearly, ~1e-13.
         assert!(
             max_abs_diff(pred.as_slice(), truth.as_slice()) < 1e-12,

@@ -485,14 +485,14 @@ fn rbf_kde_case(ctx: &Arc<GpuContext>, force_emulated: bool) {
 fn the_exact_solve_on_the_gpu_path_reaches_the_cpus_accuracy() {
     let ctx = need_gpu!();
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
-    let mut config = bkde::edmd::EdmdConfig::new(bkde::SystemKind::Pendulum);
+    let mut config = bkde::experiment::edmd::EdmdConfig::new(bkde::SystemKind::Pendulum);
     config.samples = SampleRequest::Raw(20_000);
     config.rbf_width = RbfWidth::Spacing(3.0);
-    config.validation = bkde::pipeline::Validation::Seeded { count: 64, seed: 3 };
+    config.validation = bkde::experiment::Validation::Seeded { count: 64, seed: 3 };
     let silent = bkde::progress::Silent;
-    let g = bkde::edmd::run(&config, &gpu, &silent).unwrap();
-    let c = bkde::edmd::run(&config, &Cpu, &silent).unwrap();
-    let at = |r: &bkde::edmd::EdmdRun, t: usize| -> Vec<f64> {
+    let g = bkde::experiment::edmd::run(&config, &gpu, &silent).unwrap();
+    let c = bkde::experiment::edmd::run(&config, &Cpu, &silent).unwrap();
+    let at = |r: &bkde::experiment::edmd::EdmdRun, t: usize| -> Vec<f64> {
         r.method.stats(bkde::eval::Rollout::Reencode).mean[t].clone()
     };
     for t in [10, 100] {
@@ -521,29 +521,31 @@ fn the_swap_of_a_small_encoder_on_the_gpu_path_matches_the_cpu() {
     let ctx = need_gpu!();
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let setup =
-        bkde::pipeline::Setup::new(bkde::SystemKind::Pendulum, Default::default(), None).unwrap();
+        bkde::experiment::Setup::new(bkde::SystemKind::Pendulum, Default::default(), None).unwrap();
     let device = Device::flex();
     device.seed(11);
     let net = bkde::encoder::Network::new(2, &[24, 24], &device).unwrap();
     let host = net.to_host().unwrap();
-    let spec = bkde::pipeline::Validation::Seeded { count: 48, seed: 5 };
-    let truth = bkde::pipeline::validation_truth(&setup, &spec, 60).unwrap();
+    let spec = bkde::experiment::Validation::Seeded { count: 48, seed: 5 };
+    let truth = bkde::experiment::validation_truth(&setup, &spec, 60).unwrap();
     let mut mae = Vec::new();
     for compute in [&gpu as &dyn Compute, &Cpu] {
-        let mut t = bkde::pipeline::Timings::default();
+        let mut t = bkde::timings::Timings::default();
         let silent = bkde::progress::Silent;
-        let pairs = bkde::pipeline::qmc_pairs(
+        let pairs = bkde::data::qmc_pairs(
             compute,
-            &setup,
+            setup.sys.as_ref(),
+            &setup.integrator,
             SampleRequest::Raw(8_000),
             0,
             &silent,
             &mut t,
         )
         .unwrap();
-        let fit = bkde::pipeline::fit(
+        let fit = bkde::fit::fit(
             compute,
-            &setup,
+            setup.sys.as_ref(),
+            &setup.integrator,
             &host,
             pairs.fit_data(),
             KdeOptions::default(),
@@ -551,12 +553,13 @@ fn the_swap_of_a_small_encoder_on_the_gpu_path_matches_the_cpu() {
             &mut t,
         )
         .unwrap();
-        let m = bkde::pipeline::evaluate(
-            bkde::pipeline::MethodKind::Kde,
+        let m = bkde::experiment::evaluate(
+            bkde::experiment::MethodKind::Kde,
             &host,
             &fit.koopman.a,
+            None,
             fit.koopman.diagnostics.train.state_mse,
-            &truth,
+            bkde::experiment::Truth::autonomous(&truth),
         )
         .unwrap();
         mae.push(m.stats(bkde::eval::Rollout::Reencode).mean[60].clone());

@@ -291,7 +291,14 @@ fn kde_with_rbfs_keeps_the_state_rows_of_a_linear_system_exact() {
     let factor = reduce(&Cpu, &dict, Solver::Qr, &pairs.x, &pairs.fx).unwrap();
     let model = solve(&factor, KdeOptions::default()).unwrap();
     let x0 = [0.3, -0.4];
-    let pred = bkde::eval::predict(&model.a, &dict, &x0, 1, bkde::eval::Rollout::Reencode).unwrap();
+    let pred = bkde::eval::predict(
+        bkde::eval::Model::autonomous(&model.a),
+        &dict,
+        &x0,
+        1,
+        bkde::eval::Rollout::Reencode,
+    )
+    .unwrap();
     let truth = integ.flow_map(&sys, &x0).unwrap();
     // cond(Z) ~1e3 for these RBFs: relative accuracy ~1e-13 on the state rows.
     assert!(max_abs_diff(pred.state(0, 1), &truth) < 1e-11);
@@ -551,7 +558,7 @@ fn qmc_error_falls_clearly_faster_than_monte_carlo() {
 /// the fitted predictions by at most its own size).
 #[test]
 fn f32_rounded_inputs_spoil_the_exact_solve_but_f32_targets_do_not() {
-    use bkde::pipeline::{evaluate, validation_truth, MethodKind, Setup, Validation};
+    use bkde::experiment::{evaluate, validation_truth, MethodKind, Setup, Truth, Validation};
     let setup = Setup::new(bkde::SystemKind::Pendulum, Default::default(), None).unwrap();
     let sys = setup.sys.as_ref();
     let set = sample(&Cpu, sys, SampleRequest::Raw(20_000), 0, &|_| {}).unwrap();
@@ -571,7 +578,15 @@ fn f32_rounded_inputs_spoil_the_exact_solve_but_f32_targets_do_not() {
         let mut r = QrReducer::new(m, 2, 4096).unwrap();
         r.push(z, zf).unwrap();
         let k = solve(&r.finish().unwrap(), KdeOptions::default()).unwrap();
-        let e = evaluate(MethodKind::Edmd, &rbf, &k.a, 0.0, &truth).unwrap();
+        let e = evaluate(
+            MethodKind::Edmd,
+            &rbf,
+            &k.a,
+            None,
+            0.0,
+            Truth::autonomous(&truth),
+        )
+        .unwrap();
         e.stats(bkde::eval::Rollout::Reencode).mean[100]
             .iter()
             .sum::<f64>()

@@ -14,7 +14,6 @@
 //! points the autonomous sampling draws) kept where `H(x) ≤ H_max`, the last `p` are the
 //! input, scaled to the box `U`.
 
-pub mod fit;
 pub mod mpc;
 
 use nalgebra::DMatrix;
@@ -24,12 +23,13 @@ use rayon::prelude::*;
 
 use crate::compute::Compute;
 use crate::error::{ensure_finite, Error, Result};
-use crate::integrate::{Integrator, Workspace};
+use crate::integrate::Integrator;
 use crate::kde::{default_block, solve, Factor, KdeOptions, Koopman, QrReducer, RowSource};
 use crate::observables::Observables;
 use crate::qmc::Halton;
 use crate::sampling::SampleRequest;
-use crate::system::{Forced, Interval, System};
+use crate::system::{Interval, System};
+use crate::timings::{timed, Timings};
 use crate::trajectory::Trajectories;
 
 /// QMC pairs of a system with inputs: `fx[n] = F(x[n], u[n])`.
@@ -50,6 +50,29 @@ pub struct InputPairs {
 }
 
 impl InputPairs {
+    /// The one-step pairs `(x_t, u_t, x_{t+1})` of trajectories driven by `inputs`
+    /// (`[trajectory][step][input]`, `p` per step), in the order of [`Trajectories::pairs`].
+    pub fn from_trajectories(truth: &Trajectories, inputs: &[f64], p: usize) -> Result<Self> {
+        let (x, fx) = truth.pairs();
+        let n = x.len() / truth.dim().max(1);
+        if inputs.len() != n * p {
+            return Err(Error::Shape {
+                what: "inputs of the trajectories",
+                expected: format!("{} values ({p} per step, {n} steps)", n * p),
+                found: format!("{}", inputs.len()),
+            });
+        }
+        Ok(Self {
+            d: truth.dim(),
+            p,
+            x,
+            u: inputs.to_vec(),
+            fx,
+            indices: (0..n as u64).collect(),
+            raw_count: 0,
+        })
+    }
+
     pub fn len(&self) -> usize {
         self.indices.len()
     }
@@ -64,13 +87,12 @@ fn scale(b: &Interval, v: f64) -> f64 {
     b.lo + b.width() * v
 }
 
-/// Checks that a system takes inputs.
+/// Checks that a system takes inputs; returns how many.
 pub fn check_inputs(sys: &dyn System) -> Result<usize> {
     match sys.input_dim() {
-        0 => Err(Error::Config(format!(
-            "the {} system takes no inputs",
-            sys.name()
-        ))),
+        0 => Err(Error::NoInputs {
+            system: sys.name().to_string(),
+        }),
         p => Ok(p),
     }
 }
@@ -112,16 +134,22 @@ pub fn sample(
     Ok((set.states, u, set.indices, set.raw_count))
 }
 
-/// The QMC pairs of a request on `compute`: [`sample`], then [`Compute::forced_flow_map`].
+/// The QMC pairs of a request on `compute`: [`sample`], then [`Compute::forced_flow_map`],
+/// each timed into `timings`.
 pub fn pairs(
     compute: &dyn Compute,
     sys: &dyn System,
     integrator: &Integrator,
     request: SampleRequest,
     start: u64,
+    timings: &mut Timings,
 ) -> Result<InputPairs> {
-    let (x, u, indices, raw_count) = sample(compute, sys, request, start)?;
-    let fx = compute.forced_flow_map(sys, integrator, &x, &u)?;
+    let (x, u, indices, raw_count) = timed(&mut timings.sample_s, || {
+        sample(compute, sys, request, start)
+    })?;
+    let fx = timed(&mut timings.flow_s, || {
+        compute.forced_flow_map(sys, integrator, &x, &u)
+    })?;
     Ok(InputPairs {
         d: sys.dim(),
         p: sys.input_dim(),
@@ -236,103 +264,6 @@ pub fn random_inputs(sys: &dyn System, n: usize, steps: usize, seed: u64) -> Res
     Ok((0..n * steps * p)
         .map(|k| scale(&b[k % p], rng.random::<f64>()))
         .collect())
-}
-
-/// True trajectories under input sequences: `x0` row-major (`n` states), `inputs`
-/// `[sequence][step][input]` with `steps` inputs per sequence.
-pub fn forced_trajectories(
-    sys: &dyn System,
-    integrator: &Integrator,
-    x0: &[f64],
-    inputs: &[f64],
-    steps: usize,
-) -> Result<Trajectories> {
-    let (d, p) = (sys.dim(), check_inputs(sys)?);
-    let n = check_sequences(x0, inputs, d, p, steps)?;
-    let mut data = vec![0.0; n * (steps + 1) * d];
-    data.par_chunks_mut((steps + 1) * d)
-        .enumerate()
-        .for_each_init(
-            || Workspace::new(sys),
-            |ws, (k, traj)| {
-                traj[..d].copy_from_slice(&x0[k * d..(k + 1) * d]);
-                for t in 0..steps {
-                    let (done, next) = traj.split_at_mut((t + 1) * d);
-                    next[..d].copy_from_slice(&done[t * d..]);
-                    let us = &inputs[(k * steps + t) * p..(k * steps + t + 1) * p];
-                    let forced = Forced {
-                        system: sys,
-                        input: us,
-                    };
-                    integrator.advance(&forced, &mut next[..d], sys.dt(), ws);
-                }
-            },
-        );
-    ensure_finite(&data, || {
-        format!(
-            "{} trajectories under inputs (the integration blew up)",
-            sys.name()
-        )
-    })?;
-    Trajectories::from_vec(n, steps + 1, d, data)
-}
-
-fn check_sequences(x0: &[f64], inputs: &[f64], d: usize, p: usize, steps: usize) -> Result<usize> {
-    let n = x0.len() / d;
-    if !x0.len().is_multiple_of(d) || inputs.len() != n * steps * p {
-        return Err(Error::Dimension(format!(
-            "{} initial-state values and {} inputs for sequences of {steps} steps ({d} states, \
-             {p} inputs)",
-            x0.len(),
-            inputs.len()
-        )));
-    }
-    ensure_finite(x0, || "initial states".into())?;
-    ensure_finite(inputs, || "inputs".into())?;
-    Ok(n)
-}
-
-/// How a model with inputs is rolled out ([`crate::eval::Rollout`] with `B u_t` added).
-pub use crate::eval::Rollout;
-
-/// Predictions of the model `(A, B)` lifted by `obs` under input sequences: re-encoded
-/// (`x_{t+1} = [A z(x_t) + B u_t]_{1..d}`) or linear (`z_{t+1} = A z_t + B u_t`).
-pub fn predict(
-    a: &DMatrix<f64>,
-    b: &DMatrix<f64>,
-    obs: &dyn Observables,
-    x0: &[f64],
-    inputs: &[f64],
-    steps: usize,
-    rollout: Rollout,
-) -> Result<Trajectories> {
-    let (d, m, p) = (obs.state_dim(), obs.dim(), b.ncols());
-    if a.shape() != (m, m) || b.nrows() != m {
-        return Err(Error::Dimension(format!(
-            "A is {:?} and B {:?} for {m} observables",
-            a.shape(),
-            b.shape()
-        )));
-    }
-    let n = check_sequences(x0, inputs, d, p, steps)?;
-    let mut data = vec![0.0; n * (steps + 1) * d];
-    data.par_chunks_mut((steps + 1) * d)
-        .enumerate()
-        .for_each(|(k, traj)| {
-            traj[..d].copy_from_slice(&x0[k * d..(k + 1) * d]);
-            let mut z = nalgebra::DVector::zeros(m);
-            obs.lift(&x0[k * d..(k + 1) * d], z.as_mut_slice());
-            for t in 0..steps {
-                let us = &inputs[(k * steps + t) * p..(k * steps + t + 1) * p];
-                let u = nalgebra::DVector::from_column_slice(us);
-                if rollout == Rollout::Reencode && t > 0 {
-                    obs.lift(&traj[t * d..(t + 1) * d], z.as_mut_slice());
-                }
-                z = a * &z + b * u;
-                traj[(t + 1) * d..(t + 2) * d].copy_from_slice(&z.as_slice()[..d]);
-            }
-        });
-    Trajectories::from_vec(n, steps + 1, d, data)
 }
 
 /// The input names and box of a system, as saved with a model.

@@ -83,15 +83,16 @@ impl InputReference {
     }
 }
 
-/// How the loop corrects the model's bias.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Disturbance {
-    /// The model as it is.
-    None,
-    /// The last lifted one-step error, held over the horizon (module docs).
-    #[default]
-    Lifted,
+crate::choice! {
+    /// How the loop corrects the model's bias.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum Disturbance: "disturbance model" {
+        /// The model as it is.
+        None = "none",
+        /// The last lifted one-step error, held over the horizon (module docs).
+        #[default]
+        Lifted = "lifted",
+    }
 }
 
 /// Weights and horizon of the MPC.
@@ -749,51 +750,5 @@ pub fn tracking(
         solve_ms_median: ms.get(ms.len() / 2).copied().unwrap_or(0.0),
         solve_ms_max: ms.last().copied().unwrap_or(0.0),
         max_prediction_error: run.prediction_error.iter().fold(0.0, |a: f64, &e| a.max(e)),
-    }
-}
-
-/// One MPC step at a synthetic model of `m` observables and `p` inputs over horizon `h`
-/// (the QP's set-up and solve, the free response included): what `bkde bench`
-/// (`mpc_step_*`) and criterion time. `A = 0.98 I + noise / √m`, `B` and `z_0` seeded.
-pub struct BenchMpc {
-    mpc: Mpc,
-    z0: Vec<f64>,
-    target: Vec<f64>,
-    u_ref: Vec<f64>,
-}
-
-impl BenchMpc {
-    pub fn new(m: usize, d: usize, p: usize, h: usize) -> Result<Self> {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let mut noise = |scale: f64| scale * (rng.random::<f64>() - 0.5);
-        let a = DMatrix::from_fn(m, m, |i, j| {
-            (if i == j { 0.98 } else { 0.0 }) + noise(0.1 / (m as f64).sqrt())
-        });
-        let b = DMatrix::from_fn(m, p, |_, _| noise(0.2));
-        let z0 = (0..m).map(|_| noise(2.0)).collect();
-        let mpc = Mpc::new(
-            LinearModel::new(a, b, d)?,
-            MpcSettings {
-                horizon: h,
-                q: vec![1.0; d],
-                r: vec![1e-2; p],
-                bounds: vec![Interval::new(-1.0, 1.0); p],
-                disturbance: Disturbance::Lifted,
-            },
-        )?;
-        Ok(Self {
-            mpc,
-            z0,
-            target: vec![0.5; d],
-            u_ref: vec![0.0; p],
-        })
-    }
-
-    /// One solve.
-    pub fn run(&self) -> Result<()> {
-        self.mpc
-            .solve(&self.z0, &self.target, &self.u_ref, None)
-            .map(|_| ())
     }
 }

@@ -1,23 +1,25 @@
-//! Neural observables and B-KDE (paper §IV, Algorithm 1), in burn.
+//! Neural observables and B-KDE's training (paper §IV, Algorithm 1), in burn. The edges
+//! point one way: [`crate::config`] ← [`model`] ← {[`burn`], [`native`]} ← [`trainer`],
+//! which holds either trainer through [`model::EpochTrainer`]; [`varpro`] is the optimiser
+//! of variable projection, [`adam`] the one Adam.
 //!
-//! - [`network`]: the MLP encoder with Mish activations, `z = [x, g(x)]`, and the linear
+//! - [`model`]: the MLP encoder with Mish activations, `z = [x, g(x)]`, and the linear
 //!   Koopman layer; its f64 host copy implements [`crate::Observables`].
-//! - [`config`]: presets (Tables I and II) and their TOML / `--set` overrides.
-//! - [`native`]: the CPU's trainer (a hand-written forward and backward pass, burn's Adam),
-//!   the default on the CPU; burn trains on a GPU.
-//! - [`train`]: the trainer: pretraining (Eq. 15), the KDE swap, B-KDE steps, recomputes,
-//!   and their schedule.
+//! - [`burn`]: burn's autodiff trainer (the GPU's) and the training device.
+//! - [`native`]: the CPU's trainer (a hand-written forward and backward pass).
+//! - [`trainer`]: pretraining (Eq. 15), the KDE swap, B-KDE steps, recomputes and their
+//!   schedule, variable projection from the kept pair.
 //! - [`varpro`]: variable-projection B-KDE (the exact solve inside every gradient step),
 //!   Adam or L-BFGS, early stopping on the validation error.
-//! - [`run`]: `bkde run` end to end on the shared pipeline.
+//!
+//! The run itself (data, phases, evaluation) is the experiment [`crate::experiment::bkde`].
 
-pub mod config;
+pub mod adam;
+pub mod burn;
+pub mod model;
 pub mod native;
-pub mod network;
-pub mod run;
-pub mod train;
+pub mod trainer;
 pub mod varpro;
 
-pub use config::RunConfig;
-pub use network::{HostEncoder, Network};
-pub use run::{burn_device, run, run_from, BkdeRun, TrainDevice};
+pub use self::burn::{burn_device, TrainDevice};
+pub use model::{HostEncoder, Network};

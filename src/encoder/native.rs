@@ -17,16 +17,15 @@
 
 use rayon::prelude::*;
 
-use super::config::Loss;
+use super::adam::Adam;
+use super::model::EpochTrainer;
+use super::model::{Network, Params};
+use crate::config::Loss;
 use crate::error::{Error, Result};
 use crate::kde::dense::gemm_f32;
 
 /// Samples per chunk of a mini-batch (a chunk is one task; its rows are `2 CHUNK`).
 pub const CHUNK: usize = 128;
-
-/// Adam's constants, as burn's `AdamConfig` defaults and bkde's epsilon.
-const BETA_1: f32 = 0.9;
-const BETA_2: f32 = 0.999;
 
 /// Above this Mish is `x` (burn takes softplus as `x` there).
 const MISH_LINEAR: f32 = 20.0;
@@ -56,112 +55,12 @@ fn mish_grad(x: f32) -> f32 {
     t + x * sigmoid * (4.0 * (n + 1.0) / (q * q))
 }
 
-/// The network's parameters in burn's layout, f32: hidden layer `l` has `W_l` (`in x out`,
-/// row-major, `h' = mish(h W_l + b_l)`) and `b_l`; the Koopman layer `W_k = Aᵀ`
-/// (`n x n`, `z' = z W_k`).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Params {
-    pub d: usize,
-    pub widths: Vec<usize>,
-    /// `[W_1, b_1, ..., W_L, b_L, W_k]`.
-    pub tensors: Vec<Vec<f32>>,
-}
-
-impl Params {
-    /// Checks the shapes of `tensors` against `d` and `widths`.
-    pub fn new(d: usize, widths: Vec<usize>, tensors: Vec<Vec<f32>>) -> Result<Self> {
-        let p = Self { d, widths, tensors };
-        let expected = p.shapes();
-        if p.tensors.len() != expected.len()
-            || p.tensors.iter().zip(&expected).any(|(t, &n)| t.len() != n)
-        {
-            return Err(Error::Dimension(format!(
-                "native trainer: parameter sizes {:?}, expected {expected:?}",
-                p.tensors.iter().map(Vec::len).collect::<Vec<_>>()
-            )));
-        }
-        Ok(p)
-    }
-
-    fn layers(&self) -> usize {
-        self.widths.len()
-    }
-
-    /// Lifted dimension `n = d + m`.
-    fn dim(&self) -> usize {
-        self.d + self.widths[self.layers() - 1]
-    }
-
-    fn fan_in(&self, l: usize) -> usize {
-        if l == 0 {
-            self.d
-        } else {
-            self.widths[l - 1]
-        }
-    }
-
-    fn shapes(&self) -> Vec<usize> {
-        let mut s = Vec::new();
-        for l in 0..self.layers() {
-            s.push(self.fan_in(l) * self.widths[l]);
-            s.push(self.widths[l]);
-        }
-        s.push(self.dim() * self.dim());
-        s
-    }
-
-    fn koopman(&self) -> usize {
-        2 * self.layers()
-    }
-}
-
-/// burn's Adam (PyTorch's update written as burn writes it) over a list of tensors.
-#[derive(Debug, Clone, Default)]
-struct Adam {
-    m: Vec<Vec<f32>>,
-    v: Vec<Vec<f32>>,
-    t: i32,
-}
-
-impl Adam {
-    fn step(
-        &mut self,
-        params: &mut [Vec<f32>],
-        grads: &[Vec<f32>],
-        trained: &[bool],
-        lr: f32,
-        eps: f32,
-    ) {
-        if self.m.is_empty() {
-            self.m = grads.iter().map(|g| vec![0.0; g.len()]).collect();
-            self.v = self.m.clone();
-        }
-        self.t += 1;
-        let bc2 = (1.0 - BETA_2.powi(self.t)).sqrt();
-        let factor = bc2 / (1.0 - BETA_1.powi(self.t));
-        let eps = eps * bc2;
-        for k in 0..params.len() {
-            if !trained[k] {
-                continue;
-            }
-            let (p, g, m, v) = (&mut params[k], &grads[k], &mut self.m[k], &mut self.v[k]);
-            for i in 0..p.len() {
-                m[i] = m[i] * BETA_1 + g[i] * (1.0 - BETA_1);
-                v[i] = v[i] * BETA_2 + g[i] * g[i] * (1.0 - BETA_2);
-                let update = m[i] * factor / (v[i].sqrt() + eps);
-                p[i] -= update * lr;
-            }
-        }
-    }
-}
-
 /// The trainer's state: the parameters, which of them are trained, Adam's moments.
 #[derive(Debug, Clone)]
 pub struct NativeTrainer {
     params: Params,
     koopman_trained: bool,
-    adam: Adam,
-    epsilon: f32,
+    adam: Adam<f32>,
 }
 
 /// One chunk's share of a step: every gradient, and its sums of squared errors.
@@ -172,13 +71,12 @@ struct Share {
 }
 
 impl NativeTrainer {
-    /// A trainer of `params` with Adam's `epsilon`; the Koopman layer is trained.
-    pub fn new(params: Params, epsilon: f32) -> Self {
+    /// A trainer of `params`; the Koopman layer is trained.
+    pub fn new(params: Params) -> Self {
         Self {
             params,
             koopman_trained: true,
             adam: Adam::default(),
-            epsilon,
         }
     }
 
@@ -252,13 +150,8 @@ impl NativeTrainer {
             }
             sum_sq += total.sum_sq;
             sum_sq_state += total.sum_sq_state;
-            self.adam.step(
-                &mut self.params.tensors,
-                &total.grads,
-                &trained,
-                lr,
-                self.epsilon,
-            );
+            self.adam
+                .step(&mut self.params.tensors, &total.grads, &trained, lr);
         }
         Ok((sum_sq / (rows * n) as f64, sum_sq_state / (rows * d) as f64))
     }
@@ -493,46 +386,76 @@ fn chunk(
     }
 }
 
-/// The paper's training shapes, for benchmarks: name, state dimension, hidden widths,
-/// samples, mini-batch rows (Table I: pendulum; Table II: cable3).
-pub const TABLE_SHAPES: [(&str, usize, &[usize], usize, usize); 2] = [
-    ("table1", 2, &[100, 100, 100], 51_558, 1024),
-    ("table2", 6, &[100, 100, 100, 500], 36_074, 4096),
-];
-
-/// One epoch of a freshly initialised network of `hidden` (burn's initialisation, seed 1)
-/// on `n` synthetic pairs of dimension `d`, repeatable: what the benchmarks time.
-pub struct BenchEpoch {
+/// The native trainer with its training and validation pairs in f32: the CPU's
+/// [`EpochTrainer`].
+pub struct NativeBackend {
     trainer: NativeTrainer,
     x: Vec<f32>,
     fx: Vec<f32>,
-    order: Vec<usize>,
-    batch: usize,
+    val_x: Vec<f32>,
+    val_fx: Vec<f32>,
 }
 
-impl BenchEpoch {
-    /// The set-up for one of [`TABLE_SHAPES`]' shapes.
-    pub fn new(d: usize, hidden: &[usize], n: usize, batch: usize) -> Result<Self> {
-        use burn::prelude::*;
-        let device = Device::flex();
-        device.seed(1);
-        let net = super::network::Network::new(d, hidden, &device)?;
-        let x: Vec<f32> = (0..n * d).map(|i| (i as f32 * 0.618_034).sin()).collect();
-        let fx = x.iter().map(|v| 0.99 * v).collect();
+impl NativeBackend {
+    /// The trainer of `net`'s weights on the pairs `(x, fx)`, validated on `(val_x, val_fx)`
+    /// (row-major f64, rounded to f32).
+    pub fn new(
+        net: &Network,
+        (x, fx): (&[f64], &[f64]),
+        (val_x, val_fx): (&[f64], &[f64]),
+    ) -> Result<Self> {
+        let f32s = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
         Ok(Self {
-            trainer: NativeTrainer::new(net.params_f32()?, super::train::ADAM_EPSILON),
-            x,
-            fx,
-            order: (0..n).collect(),
-            batch,
+            trainer: NativeTrainer::new(net.params_f32()?),
+            x: f32s(x),
+            fx: f32s(fx),
+            val_x: f32s(val_x),
+            val_fx: f32s(val_fx),
         })
     }
+}
 
-    /// One epoch (Eq. 15, lr 1e-4).
-    pub fn run(&mut self) -> Result<()> {
-        self.trainer
-            .epoch(&self.x, &self.fx, &self.order, self.batch, 1e-4, Loss::Eq15)
-            .map(|_| ())
+impl EpochTrainer for NativeBackend {
+    fn rows(&self) -> usize {
+        self.x.len() / self.trainer.params().d
+    }
+
+    fn epoch(
+        &mut self,
+        net: &Network,
+        order: &[i64],
+        batch: usize,
+        lr: f64,
+        loss: Loss,
+        koopman_frozen: bool,
+    ) -> Result<(Network, f64, f64)> {
+        let good = self.trainer.clone();
+        let order: Vec<usize> = order.iter().map(|&i| i as usize).collect();
+        let (l, s) = self
+            .trainer
+            .epoch(&self.x, &self.fx, &order, batch, lr as f32, loss)?;
+        if l.is_finite() && s.is_finite() {
+            Ok((
+                net.with_params_f32(self.trainer.params(), koopman_frozen)?,
+                l,
+                s,
+            ))
+        } else {
+            self.trainer = good;
+            Ok((net.clone(), l, s))
+        }
+    }
+
+    fn validation_errors(&self, _net: &Network) -> Result<(f64, f64)> {
+        self.trainer.errors(&self.val_x, &self.val_fx)
+    }
+
+    fn reload(&mut self, net: &Network, koopman_trained: bool) -> Result<()> {
+        self.trainer.load(net.params_f32()?, koopman_trained)
+    }
+
+    fn reset_optimizer(&mut self) {
+        self.trainer.reset_optimizer();
     }
 }
 
@@ -575,7 +498,7 @@ mod gradient_tests {
                     .collect()
             })
             .collect();
-        NativeTrainer::new(Params::new(d, widths, tensors).unwrap(), 1e-8)
+        NativeTrainer::new(Params::new(d, widths, tensors).unwrap())
     }
 
     /// The loss of `t` on the samples, in f64 sums over its f32 forward pass.

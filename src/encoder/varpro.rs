@@ -31,50 +31,15 @@ use std::time::Instant;
 
 use nalgebra::DMatrix;
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use super::network::HostEncoder;
+use super::adam::Adam;
+use super::model::HostEncoder;
+use crate::config::VarproConfig;
+pub use crate::config::{Objective, Optimizer};
 use crate::error::{Error, Result};
 use crate::kde::{default_block, solve, Factor, KdeOptions, Koopman, QrReducer};
 use crate::observables::Observables;
-
-/// What variable-projection B-KDE minimises (module docs).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Objective {
-    /// The state rows' one-step error (re-encoded rollouts).
-    #[default]
-    State,
-    /// Every row, each scaled by its target's variance (linear rollouts).
-    Lifted,
-}
-
-/// The optimiser of variable-projection B-KDE.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Optimizer {
-    /// Full-batch Adam (β 0.9 / 0.999, ε 1e-8) at `lr`.
-    Adam,
-    /// Full-batch L-BFGS with Armijo backtracking; `lr` bounds its first step.
-    #[default]
-    Lbfgs,
-}
-
-/// Settings of [`optimize`].
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Settings {
-    /// Most optimiser steps (accepted steps; L-BFGS may evaluate more often).
-    pub steps: usize,
-    pub optimizer: Optimizer,
-    /// Adam's step; L-BFGS's first step has this largest parameter change.
-    pub lr: f64,
-    /// L-BFGS memory (pairs kept).
-    pub memory: usize,
-    /// Stop after this many steps without a validation improvement (0: never).
-    pub patience: usize,
-    /// Relative validation improvement that counts.
-    pub tolerance: f64,
-}
 
 /// A function with its gradient, and a validation error of each point it evaluates.
 pub trait Problem {
@@ -180,10 +145,6 @@ impl<T> EarlyStop<T> {
     }
 }
 
-/// Adam's constants (PyTorch's, with bkde's ε).
-const BETA_1: f64 = 0.9;
-const BETA_2: f64 = 0.999;
-const ADAM_EPSILON: f64 = 1e-8;
 /// Armijo's sufficient-decrease constant and the most halvings of a line search.
 const ARMIJO: f64 = 1e-4;
 const MAX_HALVINGS: usize = 30;
@@ -194,7 +155,7 @@ pub fn optimize<P: Problem>(
     problem: &P,
     theta: Vec<f64>,
     start: Evaluated<P::Point>,
-    settings: &Settings,
+    settings: &VarproConfig,
     on_step: &mut dyn FnMut(&StepRecord, &P::Point),
 ) -> Result<Outcome<P::Point>> {
     if !(settings.lr.is_finite() && settings.lr > 0.0) {
@@ -215,22 +176,16 @@ pub fn optimize<P: Problem>(
     keeper.offer(0, val0, || (point, theta.clone()));
     let mut records = Vec::new();
     let mut stop = StopReason::Steps;
-    let n = theta.len();
     // Adam's moments; L-BFGS's pairs.
-    let (mut m1, mut m2) = (vec![0.0; n], vec![0.0; n]);
+    let mut adam = Adam::<f64>::default();
     let mut pairs: VecDeque<(Vec<f64>, Vec<f64>)> = VecDeque::new();
     for step in 1..=settings.steps {
         let t = Instant::now();
         let (next, evaluations) = match settings.optimizer {
             Optimizer::Adam => {
-                let (b1, b2) = (BETA_1.powi(step as i32), BETA_2.powi(step as i32));
-                let mut next = theta.clone();
-                for i in 0..n {
-                    m1[i] = BETA_1 * m1[i] + (1.0 - BETA_1) * g[i];
-                    m2[i] = BETA_2 * m2[i] + (1.0 - BETA_2) * g[i] * g[i];
-                    let (mh, vh) = (m1[i] / (1.0 - b1), m2[i] / (1.0 - b2));
-                    next[i] -= settings.lr * mh / (vh.sqrt() + ADAM_EPSILON);
-                }
+                let mut next = [theta.clone()];
+                adam.step(&mut next, std::slice::from_ref(&g), &[true], settings.lr);
+                let [next] = next;
                 match finite(problem.eval(&next))? {
                     Some(e) => (Some((next, e)), 1),
                     None => {
@@ -630,47 +585,6 @@ impl Problem for EncoderProblem<'_> {
     }
 }
 
-/// One evaluation of `J` and `∇J` (state objective, exact QR solve) for a freshly
-/// initialised encoder of `hidden` (seed 1) on `n` synthetic pairs of dimension `d`:
-/// what `bkde bench` (`varpro_eval_*`) and criterion time, one step of variable
-/// projection when the line search takes its first trial.
-pub struct BenchEval {
-    host: HostEncoder,
-    x: Vec<f64>,
-    fx: Vec<f64>,
-}
-
-impl BenchEval {
-    /// The set-up for one of [`super::native::TABLE_SHAPES`]' shapes.
-    pub fn new(d: usize, hidden: &[usize], n: usize) -> Result<Self> {
-        use burn::prelude::*;
-        let device = Device::flex();
-        device.seed(1);
-        let host = super::network::Network::new(d, hidden, &device)?.to_host()?;
-        let x: Vec<f64> = (0..n * d).map(|i| (i as f64 * 0.618_034).sin()).collect();
-        let fx = x.iter().map(|v| 0.99 * v).collect();
-        Ok(Self { host, x, fx })
-    }
-
-    /// One evaluation with its gradient.
-    pub fn run(&self) -> Result<()> {
-        let problem = EncoderProblem {
-            template: &self.host,
-            x: &self.x,
-            fx: &self.fx,
-            val_x: &self.x[..self.host.state_dim()],
-            val_fx: &self.fx[..self.host.state_dim()],
-            p: 0,
-            u: &[],
-            val_u: &[],
-            objective: Objective::State,
-            options: KdeOptions::default(),
-            round_f32: true,
-        };
-        problem.eval(&self.host.params()).map(|_| ())
-    }
-}
-
 /// Rows `[z | u]`: `m` lifted and `p` input values a row, from the row-major parts.
 pub(crate) fn rows_with_inputs(z: &[f64], m: usize, u: &[f64], p: usize) -> Vec<f64> {
     let mut out = Vec::with_capacity(z.len() + u.len());
@@ -749,13 +663,14 @@ mod tests {
         };
         let theta = vec![1.0, -2.0, 0.5];
         let start = bowl.eval(&theta).unwrap();
-        let settings = Settings {
+        let settings = VarproConfig {
             steps: 50,
             optimizer: Optimizer::Adam,
             lr: 1e-2,
             memory: 5,
             patience: 3,
             tolerance: 0.0,
+            objective: Objective::State,
         };
         let mut seen = 0;
         let out = optimize(&bowl, theta, start, &settings, &mut |_, _| seen += 1).unwrap();
@@ -792,13 +707,14 @@ mod tests {
             }
         }
         let theta = vec![0.0; 4];
-        let mut settings = Settings {
+        let mut settings = VarproConfig {
             steps: 60,
             optimizer: Optimizer::Lbfgs,
             lr: 0.5,
             memory: 8,
             patience: 0,
             tolerance: 0.0,
+            objective: Objective::State,
         };
         let out = optimize(
             &Quad,
@@ -858,13 +774,14 @@ mod tests {
             }
         }
         let theta = vec![-1.0, 0.0];
-        let mut settings = Settings {
+        let mut settings = VarproConfig {
             steps: 40,
             optimizer: Optimizer::Lbfgs,
             lr: 100.0,
             memory: 5,
             patience: 0,
             tolerance: 0.0,
+            objective: Objective::State,
         };
         let start = Cliff.eval(&theta).unwrap();
         let out = optimize(&Cliff, theta.clone(), start, &settings, &mut |_, _| {}).unwrap();

@@ -262,9 +262,6 @@ impl Compute for Gpu {
     }
 }
 
-/// How [`GramReduction`] reduces.
-pub const REDUCED_ON_GPU: &str = "gram sums of f32 rows on the gpu, cholesky";
-
 /// The Gram solver's reduction on the GPU: the augmented Gram sums
 /// `G = [Z | Z']ᵀ[Z | Z']` (`R`, `Q` from the pairs, `R' = Z'ᵀZ'` from `(F(x), F(x))`),
 /// added in f64 on the host across pushes, factored by Cholesky at the end.
@@ -311,7 +308,7 @@ impl Reduction for GramReduction<'_> {
         let g = &self.g / self.n as f64;
         Ok(
             Factor::from_gram(&g, self.obs.dim(), self.obs.state_dim(), self.n)?
-                .with_reduction(REDUCED_ON_GPU),
+                .with_reduction(crate::kde::Reduced::GpuGram),
         )
     }
 }

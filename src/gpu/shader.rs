@@ -244,7 +244,7 @@ pub fn peak_source(acc: super::PeakAcc) -> String {
 /// Every composed source the program can build, with a name (for validation tests).
 pub fn all_sources() -> Vec<(String, String)> {
     let mut out = Vec::new();
-    for kind in <SystemKind as clap::ValueEnum>::value_variants() {
+    for kind in <SystemKind as crate::choice::Choice>::ALL {
         let Ok(sys) = kind.build(Default::default()) else {
             continue;
         };

@@ -57,13 +57,24 @@ pub struct Factor {
     /// Samples `N`.
     n: usize,
     /// How the rows were reduced ([`Factor::reduction`]).
-    reduction: &'static str,
+    reduction: Reduced,
 }
 
-/// How [`QrReducer`] reduces: Householder QR of the f64 rows.
-pub const REDUCED_BY_QR: &str = "householder qr of the f64 rows";
-/// How [`Factor::from_gram`] reduces: Cholesky of Gram sums.
-pub const REDUCED_BY_GRAM: &str = "cholesky of the augmented gram sums";
+crate::choice! {
+    /// How a [`Factor`]'s rows were reduced, and so how exact it is (`metrics.json`'s
+    /// `reduction`).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum Reduced: "reduction" {
+        /// Given as it is ([`Factor::new`]).
+        Given = "given",
+        /// [`QrReducer`]: Householder QR of the f64 rows (exact to rounding).
+        Qr = "householder qr of the f64 rows",
+        /// [`Factor::from_gram`]: Cholesky of the Gram sums (the normal equations).
+        Gram = "cholesky of the augmented gram sums",
+        /// The GPU's Gram sums of f32 rows, accumulated in f64 or double-f32, then Cholesky.
+        GpuGram = "gram sums of f32 rows on the gpu, cholesky",
+    }
+}
 
 /// The one-step training errors of a Koopman matrix, from the factor.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -110,18 +121,18 @@ impl Factor {
             p,
             d,
             n,
-            reduction: "given",
+            reduction: Reduced::Given,
         })
     }
 
     /// The same factor, labelled with how it was reduced.
-    pub fn with_reduction(mut self, reduction: &'static str) -> Self {
+    pub fn with_reduction(mut self, reduction: Reduced) -> Self {
         self.reduction = reduction;
         self
     }
 
     /// How the rows were reduced into this factor (reported with every solve).
-    pub fn reduction(&self) -> &'static str {
+    pub fn reduction(&self) -> Reduced {
         self.reduction
     }
 
@@ -166,7 +177,7 @@ impl Factor {
                 f[(k, j)] = (0.5 * (g[(k, j)] + g[(j, k)]) - dot) / r;
             }
         }
-        Ok(Self::with_inputs(f, m, p, d, n)?.with_reduction(REDUCED_BY_GRAM))
+        Ok(Self::with_inputs(f, m, p, d, n)?.with_reduction(Reduced::Gram))
     }
 
     /// Number of observables `m`.
@@ -428,7 +439,7 @@ impl QrReducer {
             .copy_from(&(top * scale));
         Ok(
             Factor::with_inputs(f, self.m, self.p, self.d, self.rows as usize)?
-                .with_reduction(REDUCED_BY_QR),
+                .with_reduction(Reduced::Qr),
         )
     }
 

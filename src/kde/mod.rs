@@ -29,12 +29,10 @@ mod factor;
 pub mod stable;
 
 use nalgebra::DMatrix;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 pub use dense::{eigenvalues, spectral_radius};
-pub use factor::{
-    default_block, Factor, OneStep, QrReducer, RowSource, MIN_BLOCK, REDUCED_BY_GRAM, REDUCED_BY_QR,
-};
+pub use factor::{default_block, Factor, OneStep, QrReducer, Reduced, RowSource, MIN_BLOCK};
 
 pub use stable::{stabilize, Stabilize, StabilizeOptions, Stabilized};
 
@@ -46,30 +44,15 @@ const LEADING_EIGENVALUES: usize = 10;
 /// Default relative eigenvalue cut-off of the Gram solver.
 pub const DEFAULT_GRAM_RCOND: f64 = 1e-12;
 
-/// How `A` is solved from the pairs.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Solver {
-    /// Least squares on the rows: QR of `[Z | Z']`, SVD of `T` (conditioning cond(Z)).
-    #[default]
-    Qr,
-    /// The paper's normal equations `A = Q R⁺` (conditioning cond(Z)²).
-    Gram,
-}
-
-impl Solver {
-    /// Name in reports.
-    pub fn key(self) -> &'static str {
-        match self {
-            Self::Qr => "qr",
-            Self::Gram => "gram",
-        }
-    }
-}
-
-impl std::fmt::Display for Solver {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.key())
+crate::choice! {
+    /// How `A` is solved from the pairs.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum Solver: "solver" {
+        /// Least squares on the rows: QR of `[Z | Z']`, SVD of `T` (conditioning cond(Z)).
+        #[default]
+        Qr = "qr",
+        /// The paper's normal equations `A = Q R⁺` (conditioning cond(Z)²).
+        Gram = "gram",
     }
 }
 
@@ -167,7 +150,7 @@ impl KdeOptions {
 pub struct Diagnostics {
     pub solver: Solver,
     /// How the rows were reduced ([`Factor::reduction`]).
-    pub reduction: &'static str,
+    pub reduction: Reduced,
     pub n_samples: usize,
     pub n_observables: usize,
     /// Inputs `p` of a model `z' = A z + B u` (0: autonomous); the regressors are
@@ -200,7 +183,7 @@ impl Diagnostics {
         let mut w = Vec::new();
         if self.n_samples < self.n_observables {
             w.push(format!(
-                "under-determined fit: {} samples for {} observables, so the data do not                  determine A (rank {} of {}); raise the sample count",
+                "under-determined fit: {} samples for {} observables, so the data do not determine A (rank {} of {}); raise the sample count",
                 self.n_samples, self.n_observables, self.rank, self.n_observables
             ));
         }

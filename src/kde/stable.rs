@@ -26,30 +26,20 @@ use super::factor::{Factor, OneStep};
 use super::spectral_radius;
 use crate::error::{ensure_finite, Error, Result};
 
-/// How a fitted `A` is made stable.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Stabilize {
-    /// Leave `A` as fitted.
-    #[default]
-    None,
-    /// The real-Schur projection.
-    Schur,
-    /// Constrained least squares (projected gradient from the Schur projection).
-    Lstsq,
-    /// Least squares under `‖A‖₂ ≤ rho_max` (a contraction: `|A^t z| ≤ rho_max^t |z|`,
-    /// so no transient growth either); convex, projected gradient onto the norm ball.
-    Norm,
-}
-
-impl Stabilize {
-    pub fn key(self) -> &'static str {
-        match self {
-            Self::None => "none",
-            Self::Schur => "schur",
-            Self::Lstsq => "lstsq",
-            Self::Norm => "norm",
-        }
+crate::choice! {
+    /// How a fitted `A` is made stable.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum Stabilize: "stabilisation" {
+        /// Leave `A` as fitted.
+        #[default]
+        None = "none",
+        /// The real-Schur projection.
+        Schur = "schur",
+        /// Constrained least squares (projected gradient from the Schur projection).
+        Lstsq = "lstsq",
+        /// Least squares under `‖A‖₂ ≤ rho_max` (a contraction: `|A^t z| ≤ rho_max^t |z|`,
+        /// so no transient growth either); convex, projected gradient onto the norm ball.
+        Norm = "norm",
     }
 }
 

@@ -3,100 +3,21 @@
 use std::io::Write;
 use std::path::Path;
 
-use serde_json::{json, Value};
+use serde_json::Value;
 
+use super::metrics::BkdeMetrics;
 use super::model::{self, ModelInfo, MODEL_FORMAT};
 use super::plots::{self, Curve};
 use super::{
-    diagnostics_json, mae_json, stable_json, write_atomic, write_initial_states, write_json,
-    write_method_files, AtomicFile, Committed, OutputDir, RunStatus,
+    write_atomic, write_initial_states, write_json, write_method_files, AtomicFile, Committed,
+    OutputDir, RunStatus,
 };
-use crate::encoder::train::{EpochRecord, KdeEvent};
-use crate::encoder::BkdeRun;
+use crate::encoder::trainer::EpochRecord;
 use crate::error::{Error, Result};
 use crate::eval::Rollout;
+use crate::experiment::bkde::BkdeRun;
+use crate::experiment::MethodKind;
 use crate::observables::Observables;
-use crate::pipeline::MethodKind;
-
-fn event_json(e: &KdeEvent) -> Value {
-    let mut doc = json!({
-        "epoch": e.epoch,
-        "state_mse_before": e.state_mse_before,
-        "state_mse_after": e.state_mse_after,
-        "loss_before": e.loss_before,
-        "loss_after": e.loss_after,
-        "seconds": e.seconds,
-    });
-    if let (Some(doc), Value::Object(d)) = (doc.as_object_mut(), diagnostics_json(&e.diagnostics)) {
-        doc.extend(d);
-    }
-    doc
-}
-
-/// The `metrics.json` document of a B-KDE run (stable keys).
-pub fn bkde_metrics(run: &BkdeRun) -> Value {
-    let methods: serde_json::Map<String, Value> = run
-        .methods
-        .iter()
-        .map(|m| {
-            (
-                m.kind.key().to_string(),
-                json!({
-                    "spectral_radius": m.spectral_radius,
-                    "train_state_mse": m.train_state_mse,
-                    "dim": m.a.nrows(),
-                    "mae": mae_json(&m.mae),
-                    "stable": stable_json(m),
-                }),
-            )
-        })
-        .collect();
-    let summary: serde_json::Map<String, Value> = run
-        .methods
-        .iter()
-        .map(|m| {
-            let steps: serde_json::Map<String, Value> = run
-                .summary_steps()
-                .into_iter()
-                .map(|s| (s.to_string(), json!(m.stats(Rollout::Reencode).mean[s])))
-                .collect();
-            (m.kind.key().to_string(), Value::Object(steps))
-        })
-        .collect();
-    json!({
-        "status": if run.failure.is_some() { "failed" } else { "complete" },
-        "failure": run.failure,
-        "warnings": run.warnings(),
-        "preset": run.config.preset,
-        "system": run.config.system,
-        "device": { "compute": run.compute_device, "train": run.train_device },
-        "state_names": run.state_names,
-        "system_params": run.system_params,
-        "substeps": run.substeps,
-        "n_samples": run.n_samples,
-        "raw_count": run.raw_count,
-        "network": { "hidden": run.config.hidden, "dim": run.model.dim() },
-        "solver": run.config.solver,
-        "history": run.history,
-        "swap": run.swap.as_ref().map(event_json),
-        "rekdes": run.rekdes.iter().map(event_json).collect::<Vec<_>>(),
-        "rcond_sweep": run.rcond_sweep,
-        "swap_singular_values": run.swap_singular_values,
-        "edmd_fit": run.edmd.as_ref().map(diagnostics_json),
-        "bkde_epoch": run.bkde_epoch,
-        "varpro": run.varpro,
-        "methods": methods,
-        "equilibrium": run.equilibrium.as_ref().map(|(x, s)| json!({
-            "state": x,
-            "mae": { "mean": s.mean, "std": s.std },
-        })),
-        "mae_reencode_at_steps": summary,
-        "n_validation": run.validation.n_traj(),
-        "steps": run.validation.n_states() - 1,
-        "validation_pair_steps": run.config.validation.steps,
-        "timings": run.timings,
-    })
-}
 
 fn write_history_csv(path: &Path, history: &[EpochRecord]) -> Result<()> {
     let mut f = AtomicFile::create(path)?;
@@ -287,7 +208,7 @@ fn typical_trajectory(run: &BkdeRun) -> usize {
 /// complete run at the destination instead of over it.
 pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
     write_atomic(&out.file("config.toml"), run.config.to_toml()?.as_bytes())?;
-    write_json(&out.file("metrics.json"), &bkde_metrics(run))?;
+    write_json(&out.file("metrics.json"), &BkdeMetrics::from(run))?;
     write_history_csv(&out.file("history.csv"), &run.history)?;
     for m in &run.methods {
         write_method_files(&out, &format!("_{}", m.kind.key()), &run.state_names, m)?;
@@ -318,7 +239,7 @@ pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
             hidden: run.config.hidden.clone(),
             dim: run.model.dim(),
             method: run.saved_method().key().into(),
-            failure: run.failure.clone(),
+            failure: run.failure.as_ref().map(ToString::to_string),
             stable: stable.map(|st| model::StableInfo {
                 method: st.report.method.key().into(),
                 rho_max: st.report.rho_max,

@@ -5,83 +5,44 @@ use std::io::Write;
 use std::path::Path;
 
 use burn::prelude::Device;
-use serde_json::json;
 
+use super::metrics::InputsMetrics;
 use super::model::{self, InputInfo, ModelInfo, MODEL_FORMAT};
 use super::plots::{self, MaeCurve};
-use super::{diagnostics_json, mae_json, write_json, write_mae_csvs, write_matrix_npy};
+use super::{write_json, write_mae_csvs, write_matrix_npy};
 use super::{AtomicFile, Committed, OutputDir, RunStatus};
-use crate::control::fit::{FitConfig, InputRun};
 use crate::control::mpc::ClosedLoop;
-use crate::encoder::network::Network;
+use crate::encoder::model::Network;
 use crate::error::{Error, Result};
 use crate::eval::Rollout;
+use crate::experiment::control::ControlRun;
+use crate::experiment::inputs::InputRun;
 use crate::observables::Observables;
-use crate::system::{Interval, System, SystemKind};
+use crate::system::{Interval, System};
 
 /// Writes a `bkde fit-inputs` run directory and commits it: `metrics.json`, per method
 /// `A_<m>.npy`, `B_<m>.npy`, `mae_<m>_<rollout>.csv`, `fig_inputs_mae.png`, and `model/`
 /// (the kept encoder with its `A` and `B`).
-pub fn write_fit(
-    run: &InputRun,
-    sys: &dyn System,
-    kind: SystemKind,
-    config: &FitConfig,
-    out: OutputDir,
-) -> Result<Committed> {
-    let names: Vec<String> = sys.state_names().iter().map(|s| s.to_string()).collect();
+pub fn write_fit(run: &InputRun, sys: &dyn System, out: OutputDir) -> Result<Committed> {
+    let names = &run.state_names;
     let (input_names, bounds) = crate::control::input_box(sys);
-    let methods: serde_json::Map<String, serde_json::Value> = run
-        .methods
-        .iter()
-        .map(|m| {
-            (
-                m.key.to_string(),
-                json!({
-                    "fit": diagnostics_json(&m.diagnostics),
-                    "b_norm": m.b.norm(),
-                    "stable": m.stable,
-                    "mae": mae_json(&m.mae),
-                }),
-            )
-        })
-        .collect();
     write_json(
         &out.file("metrics.json"),
-        &json!({
-            "system": kind,
-            "system_params": sys.params(),
-            "state_names": names,
-            "input_names": input_names,
-            "input_bounds": bounds,
-            "n_samples": run.n_samples,
-            "raw_count": run.raw_count,
-            "n_validation": run.truth.n_traj(),
-            "steps": run.truth.n_states() - 1,
-            "kept": run.kept,
-            "methods": methods,
-            "varpro": run.varpro,
-            "timings": run.timings,
-            "config": config,
-        }),
+        &InputsMetrics::new(run, input_names.clone(), bounds.clone()),
     )?;
     for m in &run.methods {
-        write_matrix_npy(&out.file(&format!("A_{}.npy", m.key)), &m.a)?;
-        write_matrix_npy(&out.file(&format!("B_{}.npy", m.key)), &m.b)?;
-        write_mae_csvs(&out, &format!("mae_{}", m.key), &names, &m.mae)?;
+        let key = m.kind().key();
+        write_matrix_npy(&out.file(&format!("A_{key}.npy")), &m.method.a)?;
+        write_matrix_npy(&out.file(&format!("B_{key}.npy")), m.b())?;
+        write_mae_csvs(&out, &format!("mae_{key}"), names, &m.method.mae)?;
     }
-    let colors = |key: &str| match key {
-        "kde" => plots::method_color(crate::pipeline::MethodKind::Kde),
-        "bkde" => plots::method_color(crate::pipeline::MethodKind::Bkde),
-        _ => plots::method_color(crate::pipeline::MethodKind::Edmd),
-    };
     let curves: Vec<MaeCurve> = run
         .methods
         .iter()
         .flat_map(|m| {
-            m.mae.iter().map(move |(r, s)| MaeCurve {
-                label: format!("{} {}", m.key, r.key()),
-                color: colors(m.key),
+            m.method.mae.iter().map(move |(r, s)| MaeCurve {
+                label: format!("{} {}", m.kind().key(), r.key()),
+                color: plots::method_color(m.kind()),
                 dashed: *r == Rollout::Linear,
                 stats: s,
             })
@@ -91,14 +52,14 @@ pub fn write_fit(
         &out.file("fig_inputs_mae.png"),
         "Open-loop MAE under random inputs (solid: re-encoded, dashed: linear)",
         &curves,
-        &names,
+        names,
         1e3,
     )?;
     let model_dir = out.file("model");
     std::fs::create_dir_all(&model_dir).map_err(|e| Error::io(&model_dir, e))?;
     let kept = run.kept_method();
     let mut host = run.encoder.clone();
-    host.a = kept.a.clone();
+    host.a = kept.method.a.clone();
     let network = Network::new(sys.dim(), &host.hidden(), &Device::flex())?
         .with_params_f32(&host.params_f32()?, true)?;
     model::save(
@@ -106,15 +67,15 @@ pub fn write_fit(
         &network,
         &host,
         None,
-        Some(&kept.b),
+        Some(kept.b()),
         &ModelInfo {
             format: MODEL_FORMAT.into(),
-            system: kind,
-            system_params: sys.params(),
+            system: run.system,
+            system_params: run.system_params.clone(),
             state_names: names.clone(),
             hidden: host.hidden(),
             dim: host.dim(),
-            method: kept.key.into(),
+            method: kept.kind().key().into(),
             failure: None,
             stable: None,
             inputs: Some(InputInfo {
@@ -172,6 +133,47 @@ pub fn write_closed_loop_csv(
     })();
     res.map_err(|e| Error::io(path, e))?;
     f.commit()
+}
+
+/// Writes `bkde control`'s outputs: the Koopman loop's CSV at `csv`, the baseline's (when
+/// it ran) at `baseline_csv`, and the figure of every loop at `figure`.
+pub fn write_control(
+    run: &ControlRun,
+    state_names: &[String],
+    input_names: &[String],
+    csv: &Path,
+    baseline_csv: Option<&Path>,
+    figure: &Path,
+) -> Result<()> {
+    let target = &run.config.target;
+    let mut loops = run.loops.iter();
+    if let Some(first) = loops.next() {
+        write_closed_loop_csv(csv, &first.run, state_names, input_names, target, run.dt)?;
+    }
+    if let (Some(path), Some(baseline)) = (baseline_csv, loops.next()) {
+        write_closed_loop_csv(
+            path,
+            &baseline.run,
+            state_names,
+            input_names,
+            target,
+            run.dt,
+        )?;
+    }
+    let refs: Vec<(&str, &ClosedLoop)> = run
+        .loops
+        .iter()
+        .map(|l| (l.label.as_str(), &l.run))
+        .collect();
+    closed_loop_figure(
+        figure,
+        &refs,
+        state_names,
+        input_names,
+        target,
+        &run.settings.bounds,
+        run.dt,
+    )
 }
 
 /// The closed-loop figure: one panel per state (target dashed) and one per input (box

@@ -21,7 +21,7 @@ use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 use super::{read_npy, write_atomic, write_json, write_matrix_npy};
-use crate::encoder::network::{HostEncoder, Network};
+use crate::encoder::model::{HostEncoder, Network};
 use crate::error::{Error, Result};
 use crate::observables::Observables;
 use crate::system::{SystemKind, SystemOptions};

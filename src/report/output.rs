@@ -30,10 +30,11 @@ pub const RUN_MARKER: &str = ".bkde-run";
 /// Format tag inside [`RUN_MARKER`].
 pub const RUN_FORMAT: &str = "bkde-run-1";
 
-/// Test hook: a comma-separated list of fault points (`kill-before-commit`,
-/// `kill-after-aside`, `kill-after-exchange`, `no-exchange`). At a `kill-*` point the
-/// process sends itself SIGKILL, exactly as an external kill would land there; `no-exchange`
-/// takes the rename-aside path where the exchange would work. Used by `tests/cli.rs`.
+/// Test hook (feature `fault-injection`, which only the test build enables): a
+/// comma-separated list of fault points (`kill-before-commit`, `kill-after-aside`,
+/// `kill-after-exchange`, `no-exchange`). At a `kill-*` point the process sends itself
+/// SIGKILL, exactly as an external kill would land there; `no-exchange` takes the
+/// rename-aside path where the exchange would work. Used by `tests/cli.rs`.
 pub const FAULT_ENV: &str = "BKDE_TEST_FAULT";
 
 /// How a run ended, as the marker file records it.
@@ -116,8 +117,15 @@ pub fn remove_staged() -> usize {
     n
 }
 
+#[cfg(feature = "fault-injection")]
 fn fault(point: &str) -> bool {
     std::env::var(FAULT_ENV).is_ok_and(|v| v.split(',').any(|p| p.trim() == point))
+}
+
+/// Without the test hook no fault point fires.
+#[cfg(not(feature = "fault-injection"))]
+fn fault(_point: &str) -> bool {
+    false
 }
 
 /// Dies at `point` when the test hook asks for it.
@@ -239,6 +247,29 @@ pub fn check_output_file(path: &Path) -> Result<()> {
                 "a path in an existing directory",
             ));
         }
+    }
+    Ok(())
+}
+
+/// Refuses an output file inside `dir` (a model's or a run's directory): it could
+/// overwrite the model, and would be lost when the run is replaced. `what` names the
+/// output for the message (`--output`).
+pub fn check_outside(output: &Path, dir: &Path, what: &str) -> Result<()> {
+    let parent = match output.parent().filter(|p| !p.as_os_str().is_empty()) {
+        Some(p) => p.to_path_buf(),
+        None => PathBuf::from("."),
+    };
+    let (Ok(parent), Ok(dir)) = (parent.canonicalize(), dir.canonicalize()) else {
+        return Ok(());
+    };
+    if parent.starts_with(&dir) {
+        return Err(Error::File {
+            path: output.to_path_buf(),
+            message: format!(
+                "{what} is inside the model's directory {}: write predictions elsewhere",
+                dir.display()
+            ),
+        });
     }
     Ok(())
 }

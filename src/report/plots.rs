@@ -7,7 +7,7 @@ use plotters::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::eval::ErrorStats;
-use crate::pipeline::MethodKind;
+use crate::experiment::MethodKind;
 use crate::trajectory::Trajectories;
 
 static FONT: Once = Once::new();

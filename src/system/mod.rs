@@ -227,33 +227,14 @@ pub fn mode_from_values(values: &[f64]) -> Mode {
         .fold(0, |m, (i, &s)| if s >= 0.0 { m | (1 << i) } else { m })
 }
 
-/// The systems bkde ships with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum SystemKind {
-    /// Damped pendulum (paper Eq. 16), state (theta, theta_dot).
-    Pendulum,
-    /// Three-cable suspended point mass (paper §V-B), state (x, y, z, vx, vy, vz).
-    Cable3,
-}
-
-impl std::str::FromStr for SystemKind {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "pendulum" => Ok(Self::Pendulum),
-            "cable3" => Ok(Self::Cable3),
-            other => Err(Error::UnknownSystem(other.to_string())),
-        }
-    }
-}
-
-impl std::fmt::Display for SystemKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Pendulum => "pendulum",
-            Self::Cable3 => "cable3",
-        })
+crate::choice! {
+    /// The systems bkde ships with.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum SystemKind: "system" {
+        /// Damped pendulum (paper Eq. 16), state (theta, theta_dot).
+        Pendulum = "pendulum",
+        /// Three-cable suspended point mass (paper §V-B), state (x, y, z, vx, vy, vz).
+        Cable3 = "cable3",
     }
 }
 

@@ -113,7 +113,7 @@ impl Network {
 
     /// The parameters in burn's layout, f32, for the native CPU trainer:
     /// `[W_1, b_1, ..., W_L, b_L, W_k]` with `W` as `[in, out]` row-major.
-    pub fn params_f32(&self) -> Result<super::native::Params> {
+    pub fn params_f32(&self) -> Result<Params> {
         let mut tensors = Vec::with_capacity(2 * self.hidden.len() + 1);
         for layer in &self.hidden {
             tensors.push(read_f32(layer.weight.val())?);
@@ -124,16 +124,12 @@ impl Network {
         }
         tensors.push(read_f32(self.koopman.weight.val())?);
         let widths = self.hidden.iter().map(|l| l.weight.dims()[1]).collect();
-        super::native::Params::new(self.state_dim(), widths, tensors)
+        Params::new(self.state_dim(), widths, tensors)
     }
 
     /// The network with the weights of `params` (same architecture); the Koopman layer is
     /// frozen when `koopman_frozen`.
-    pub fn with_params_f32(
-        &self,
-        params: &super::native::Params,
-        koopman_frozen: bool,
-    ) -> Result<Self> {
+    pub fn with_params_f32(&self, params: &Params, koopman_frozen: bool) -> Result<Self> {
         if params.d != self.state_dim() || params.tensors.len() != 2 * self.hidden.len() + 1 {
             return Err(Error::Dimension("parameters of another network".into()));
         }
@@ -188,6 +184,94 @@ impl Network {
         let a = DMatrix::from_iterator(n, n, wk.iter().map(|&v| v as f64));
         Ok(HostEncoder { d, layers, a })
     }
+}
+
+/// The network's parameters in burn's layout, f32: hidden layer `l` has `W_l` (`in x out`,
+/// row-major, `h' = mish(h W_l + b_l)`) and `b_l`; the Koopman layer `W_k = Aᵀ`
+/// (`n x n`, `z' = z W_k`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Params {
+    pub d: usize,
+    pub widths: Vec<usize>,
+    /// `[W_1, b_1, ..., W_L, b_L, W_k]`.
+    pub tensors: Vec<Vec<f32>>,
+}
+
+impl Params {
+    /// Checks the shapes of `tensors` against `d` and `widths`.
+    pub fn new(d: usize, widths: Vec<usize>, tensors: Vec<Vec<f32>>) -> Result<Self> {
+        let p = Self { d, widths, tensors };
+        let expected = p.shapes();
+        if p.tensors.len() != expected.len()
+            || p.tensors.iter().zip(&expected).any(|(t, &n)| t.len() != n)
+        {
+            return Err(Error::Dimension(format!(
+                "network parameter sizes {:?}, expected {expected:?}",
+                p.tensors.iter().map(Vec::len).collect::<Vec<_>>()
+            )));
+        }
+        Ok(p)
+    }
+
+    pub(crate) fn layers(&self) -> usize {
+        self.widths.len()
+    }
+
+    /// Lifted dimension `n = d + m`.
+    pub(crate) fn dim(&self) -> usize {
+        self.d + self.widths[self.layers() - 1]
+    }
+
+    pub(crate) fn fan_in(&self, l: usize) -> usize {
+        if l == 0 {
+            self.d
+        } else {
+            self.widths[l - 1]
+        }
+    }
+
+    pub(crate) fn shapes(&self) -> Vec<usize> {
+        let mut s = Vec::new();
+        for l in 0..self.layers() {
+            s.push(self.fan_in(l) * self.widths[l]);
+            s.push(self.widths[l]);
+        }
+        s.push(self.dim() * self.dim());
+        s
+    }
+
+    pub(crate) fn koopman(&self) -> usize {
+        2 * self.layers()
+    }
+}
+
+/// What trains the network's weights epoch by epoch: burn's autodiff
+/// ([`super::burn::BurnTrainer`], the GPU's) or the CPU's hand-written passes
+/// ([`super::native::NativeBackend`]). The [`super::trainer::Trainer`] holds one and does
+/// not know which.
+pub trait EpochTrainer {
+    /// Training pairs.
+    fn rows(&self) -> usize;
+    /// One epoch from `net` over mini-batches of `batch` rows taken in `order`, at `lr`, on
+    /// `loss`; the Koopman layer is frozen when `koopman_frozen`. Returns the network after
+    /// the epoch and the epoch means of the loss and of the state-row MSE; when a mean is not
+    /// finite the caller keeps `net` (and the trainer its state from before the epoch).
+    fn epoch(
+        &mut self,
+        net: &Network,
+        order: &[i64],
+        batch: usize,
+        lr: f64,
+        loss: crate::config::Loss,
+        koopman_frozen: bool,
+    ) -> Result<(Network, f64, f64)>;
+    /// Eq. 15 and the state-row MSE of `net` on the validation pairs (no gradients).
+    fn validation_errors(&self, net: &Network) -> Result<(f64, f64)>;
+    /// `net`'s weights were set outside training (a freeze, a start from a saved model):
+    /// train on from them, the Koopman layer trained when `koopman_trained`.
+    fn reload(&mut self, net: &Network, koopman_trained: bool) -> Result<()>;
+    /// A fresh optimiser (the B-KDE phase starts one).
+    fn reset_optimizer(&mut self);
 }
 
 /// Reads a tensor back to the host as f32 values.
@@ -311,14 +395,14 @@ impl HostEncoder {
     /// The parameters in burn's layout, f32 (rounded), with `A` as the Koopman layer: what
     /// [`Network::with_params_f32`] loads. Rounding the f64 parameters to f32 and back is
     /// exactly what the saved model (`encoder.bpk`) holds.
-    pub fn params_f32(&self) -> Result<super::native::Params> {
+    pub fn params_f32(&self) -> Result<Params> {
         let mut tensors = Vec::with_capacity(2 * self.layers.len() + 1);
         for l in &self.layers {
             tensors.push(l.w.iter().map(|&v| v as f32).collect());
             tensors.push(l.b.iter().map(|&v| v as f32).collect());
         }
         tensors.push(self.a.iter().map(|&v| v as f32).collect());
-        super::native::Params::new(self.d, self.hidden(), tensors)
+        Params::new(self.d, self.hidden(), tensors)
     }
 
     /// The encoder's Jacobian transposed, applied: for `n` row-major states `xs` and a

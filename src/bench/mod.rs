@@ -2,6 +2,8 @@
 //! side, in the units the README's tables use. The criterion benches (`benches/`) measure
 //! the same kernels with statistics; this is the one-command version for a user's card.
 
+pub mod fixtures;
+
 use std::time::Instant;
 
 use serde::Serialize;
@@ -563,8 +565,15 @@ pub fn run(
     }
 
     if cpu && config.train {
-        for (name, d, hidden, n, batch) in crate::encoder::native::TABLE_SHAPES {
-            let mut epoch = crate::encoder::native::BenchEpoch::new(d, hidden, n, batch)?;
+        for fixtures::Shape {
+            name,
+            d,
+            hidden,
+            n,
+            batch,
+        } in fixtures::table_shapes()
+        {
+            let mut epoch = fixtures::BenchEpoch::new(d, hidden, n, batch)?;
             jobs.push(Job::new(
                 format!("train_epoch_{name}"),
                 "cpu (native trainer)",
@@ -573,7 +582,7 @@ pub fn run(
                 "samples/s",
                 move || epoch.run(),
             ));
-            let eval = crate::encoder::varpro::BenchEval::new(d, hidden, n)?;
+            let eval = fixtures::BenchEval::new(d, hidden, n)?;
             jobs.push(Job::new(
                 format!("varpro_eval_{name}"),
                 "cpu (f64 host encoder, exact QR)",
@@ -596,10 +605,16 @@ pub fn run(
                 || config.only.iter().any(|o| o.starts_with("train_epoch")))
     }) {
         let burn = crate::encoder::burn_device(Some(g.context()))?;
-        for (name, d, hidden, n, batch) in crate::encoder::native::TABLE_SHAPES {
+        for fixtures::Shape {
+            name,
+            d,
+            hidden,
+            n,
+            batch,
+        } in fixtures::table_shapes()
+        {
             for (suffix, b) in [("", batch), ("_batch4x", 4 * batch)] {
-                let mut epoch =
-                    crate::encoder::train::BenchBurnEpoch::new(d, hidden, n, b, &burn.device)?;
+                let mut epoch = fixtures::BenchBurnEpoch::new(d, hidden, n, b, &burn.device)?;
                 jobs.push(Job::new(
                     format!("train_epoch_{name}{suffix}"),
                     format!("{} (burn wgpu, batch {b})", gpu_name(g)),
@@ -616,7 +631,7 @@ pub fn run(
         // The MPC step of `bkde control` at the pendulum's shape (m = 102, p = 1) and the
         // cable3 Table II shape (m = 506, p = 3), horizon 20.
         for (name, m, d, p) in [("pendulum", 102, 2, 1), ("cable3", 506, 6, 3)] {
-            let step = crate::control::mpc::BenchMpc::new(m, d, p, 20)?;
+            let step = fixtures::BenchMpc::new(m, d, p, 20)?;
             jobs.push(Job::new(
                 format!("mpc_step_{name}_h20"),
                 "cpu (condensed QP, clarabel)",

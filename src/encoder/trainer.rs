@@ -1,14 +1,13 @@
-//! Algorithm 1 as a [`Trainer`] with explicit phases: [`Trainer::pretrain_epoch`] (Eq. 15,
-//! the linear layer trained too), [`Trainer::swap`] (`A_KDE` from the pretrained encoder's
-//! observables replaces the linear layer, frozen), [`Trainer::step`] (one B-KDE epoch of
-//! the encoder alone) and [`Trainer::recompute`] (a new `A_KDE`), with a [`Schedule`]
-//! deciding when to recompute. Every KDE solve is the pipeline's fit
-//! ([`crate::pipeline::fit`]) on the encoder's f64 host copy.
+//! Algorithm 1's training as a [`Trainer`] with explicit steps: [`Trainer::pretrain_epoch`]
+//! (Eq. 15, the linear layer trained too), [`Trainer::swap`] (`A_KDE` from the pretrained
+//! encoder's observables replaces the linear layer, frozen), [`Trainer::step`] (one B-KDE
+//! epoch of the encoder alone) and [`Trainer::recompute`] (a new `A_KDE`), with a
+//! [`Schedule`] deciding when to recompute, and [`Trainer::varpro`] (variable projection).
+//! The epochs run on an [`EpochTrainer`] (burn's or the native one); every KDE solve is the
+//! stage [`crate::fit::fit`] on the encoder's f64 host copy.
 
 use std::time::Instant;
 
-use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
@@ -16,20 +15,22 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use super::config::{Loss, PhaseConfig, RekdeConfig, RunConfig};
-use super::native::NativeTrainer;
-use super::network::{HostEncoder, Network};
+use super::burn::BurnTrainer;
+use super::model::{EpochTrainer, HostEncoder, Network};
+use super::native::NativeBackend;
 use super::varpro::{optimize, EncoderPoint, EncoderProblem, StepRecord, StopReason};
 use crate::compute::Compute;
+use crate::config::{PhaseConfig, RekdeConfig, RunConfig};
+use crate::data::QmcPairs;
 use crate::error::{Error, Result};
+use crate::fit::fit;
+use crate::integrate::Integrator;
 use crate::kde::{Decomposition, Diagnostics, Factor, Koopman, Solver};
 use crate::observables::Observables;
-use crate::pipeline::{self, QmcPairs, Setup, Timings};
 use crate::progress::{Progress, Silent};
+use crate::system::System;
+use crate::timings::Timings;
 use crate::trajectory::Trajectories;
-
-/// Adam's epsilon: PyTorch's default (burn's is 1e-5), as in the reference runs.
-pub const ADAM_EPSILON: f32 = 1e-8;
 
 /// Training phase of an epoch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -152,15 +153,6 @@ impl Schedule {
     }
 }
 
-/// Training pairs (autodiff device) and validation pairs (plain device) as f32 tensors.
-struct Tensors {
-    x: Tensor<2>,
-    fx: Tensor<2>,
-    n: usize,
-    val_x: Tensor<2>,
-    val_fx: Tensor<2>,
-}
-
 /// A KDE solve on the current encoder.
 pub struct Solved {
     pub koopman: Koopman,
@@ -168,87 +160,69 @@ pub struct Solved {
     pub event: KdeEvent,
 }
 
-/// The state of Algorithm 1 between its phases.
+/// The state of Algorithm 1 between its steps.
 pub struct Trainer<'a> {
     config: &'a RunConfig,
     compute: &'a dyn Compute,
-    setup: &'a Setup,
+    sys: &'a dyn System,
+    integrator: &'a Integrator,
     pairs: &'a QmcPairs,
     /// The validation pairs `(x_t, x_{t+1})`, f64.
     val: (Vec<f64>, Vec<f64>),
-    device: Device,
-    tensors: Tensors,
+    backend: Box<dyn EpochTrainer>,
     net: Network,
-    optim: ModuleOptimizer,
     rng: ChaCha8Rng,
     order: Vec<i64>,
     history: Vec<EpochRecord>,
-    /// The CPU's trainer and the training pairs in f32, when it trains instead of burn.
-    native: Option<(NativeTrainer, Vec<f32>, Vec<f32>)>,
-    /// The validation pairs in f32 (the native trainer's validation errors).
-    val_f32: (Vec<f32>, Vec<f32>),
     koopman_frozen: bool,
 }
 
 impl<'a> Trainer<'a> {
-    /// A freshly initialised network (seeded) on `device`, the pairs as tensors.
+    /// A freshly initialised network (seeded) on `device`, trained by the native trainer
+    /// (`native`) or by burn.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         config: &'a RunConfig,
         compute: &'a dyn Compute,
-        setup: &'a Setup,
+        sys: &'a dyn System,
+        integrator: &'a Integrator,
         pairs: &'a QmcPairs,
         validation: &Trajectories,
         device: &Device,
         native: bool,
     ) -> Result<Self> {
-        let d = setup.sys.dim();
+        let d = sys.dim();
         let n = pairs.pairs.len();
         if n == 0 {
             return Err(Error::EmptySampleSet("no training pairs".into()));
         }
         let val = validation.pairs();
-        // Training runs on the autodiff decoration of the device, validation on the plain one.
-        let plain = device.clone().without_autodiff();
-        let device = device.clone().autodiff();
-        let to_tensor = |v: &[f64], dev: &Device| {
-            let f: Vec<f32> = v.iter().map(|&a| a as f32).collect();
-            Tensor::<2>::from_data(TensorData::new(f, [v.len() / d, d]), dev)
-        };
-        let tensors = Tensors {
-            x: to_tensor(&pairs.pairs.x, &device),
-            fx: to_tensor(&pairs.pairs.fx, &device),
-            n,
-            val_x: to_tensor(&val.0, &plain),
-            val_fx: to_tensor(&val.1, &plain),
-        };
-        device.seed(config.seed);
-        let net = Network::new(d, &config.hidden, &device)?;
-        let f32s = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
-        let native = if native {
-            Some((
-                NativeTrainer::new(net.params_f32()?, ADAM_EPSILON),
-                f32s(&pairs.pairs.x),
-                f32s(&pairs.pairs.fx),
-            ))
+        let train = (&pairs.pairs.x[..], &pairs.pairs.fx[..]);
+        let backend: Box<dyn EpochTrainer>;
+        let net;
+        if native {
+            let device = device.clone().autodiff();
+            device.seed(config.seed);
+            net = Network::new(d, &config.hidden, &device)?;
+            backend = Box::new(NativeBackend::new(&net, train, (&val.0, &val.1))?);
         } else {
-            None
-        };
-        let val_f32 = (f32s(&val.0), f32s(&val.1));
+            let burn = BurnTrainer::new(device, d, train, (&val.0, &val.1))?;
+            burn.device().seed(config.seed);
+            net = Network::new(d, &config.hidden, burn.device())?;
+            backend = Box::new(burn);
+        }
         Ok(Self {
             config,
             compute,
-            setup,
+            sys,
+            integrator,
             pairs,
             val,
-            device,
-            tensors,
+            backend,
             net,
-            optim: adam().init(),
             rng: ChaCha8Rng::seed_from_u64(config.seed),
             order: (0..n as i64).collect(),
             history: Vec::new(),
-            native,
-            val_f32,
             koopman_frozen: false,
         })
     }
@@ -270,9 +244,10 @@ impl<'a> Trainer<'a> {
 
     /// Rows per step of a phase.
     fn batch(&self, p: &PhaseConfig) -> usize {
+        let n = self.backend.rows();
         match p.batch_size.unwrap_or(self.config.batch_size) {
-            0 => self.tensors.n,
-            b => b.min(self.tensors.n),
+            0 => n,
+            b => b.min(n),
         }
     }
 
@@ -289,37 +264,17 @@ impl<'a> Trainer<'a> {
         let lr = p.lr * p.lr_decay.powi(e as i32);
         let batch = self.batch(p);
         // The network after the epoch, kept only when both means are finite.
-        let (loss, state) = match &mut self.native {
-            Some((native, x, fx)) => {
-                let good = native.clone();
-                let order: Vec<usize> = self.order.iter().map(|&i| i as usize).collect();
-                let (loss, state) = native.epoch(x, fx, &order, batch, lr as f32, p.loss)?;
-                if loss.is_finite() && state.is_finite() {
-                    self.net = self
-                        .net
-                        .with_params_f32(native.params(), self.koopman_frozen)?;
-                } else {
-                    *native = good;
-                }
-                (loss, state)
-            }
-            None => {
-                let (next, loss, state) = train_epoch(
-                    self.net.clone(),
-                    &mut self.optim,
-                    lr,
-                    p.loss,
-                    &self.tensors,
-                    batch,
-                    &self.order,
-                    &self.device,
-                )?;
-                if loss.is_finite() && state.is_finite() {
-                    self.net = next;
-                }
-                (loss, state)
-            }
-        };
+        let (next, loss, state) = self.backend.epoch(
+            &self.net,
+            &self.order,
+            batch,
+            lr,
+            p.loss,
+            self.koopman_frozen,
+        )?;
+        if loss.is_finite() && state.is_finite() {
+            self.net = next;
+        }
         if !(loss.is_finite() && state.is_finite()) {
             log::warn!("epoch mean loss {loss}, state MSE {state}: not finite");
             return Ok(None);
@@ -339,10 +294,7 @@ impl<'a> Trainer<'a> {
 
     /// Measures the network's validation errors into `rec` and appends it to the history.
     fn push_record(&mut self, mut rec: EpochRecord) -> Result<&EpochRecord> {
-        let (val_loss, val_state_mse) = match &self.native {
-            Some((native, _, _)) => native.errors(&self.val_f32.0, &self.val_f32.1)?,
-            None => validation_errors(&self.net, &self.tensors)?,
-        };
+        let (val_loss, val_state_mse) = self.backend.validation_errors(&self.net)?;
         rec.val_loss = val_loss;
         rec.val_state_mse = val_state_mse;
         self.history.push(rec);
@@ -363,9 +315,10 @@ impl<'a> Trainer<'a> {
     /// `A_KDE` from its factor.
     pub fn kde(&self, host: &HostEncoder, timings: &mut Timings) -> Result<Solved> {
         let t = Instant::now();
-        let fit = pipeline::fit(
+        let fit = fit(
             self.compute,
-            self.setup,
+            self.sys,
+            self.integrator,
             host,
             self.pairs.fit_data(),
             self.config.kde_options(),
@@ -426,10 +379,7 @@ impl<'a> Trainer<'a> {
     pub fn freeze(&mut self, a: &DMatrix<f64>) -> Result<()> {
         self.net = self.net.clone().with_frozen_koopman(a)?;
         self.koopman_frozen = true;
-        if let Some((native, _, _)) = &mut self.native {
-            native.load(self.net.params_f32()?, false)?;
-        }
-        Ok(())
+        self.backend.reload(&self.net, false)
     }
 
     /// Replaces the network's weights (encoder and `A`, rounded to f32) by `host`'s, to
@@ -437,18 +387,12 @@ impl<'a> Trainer<'a> {
     pub fn load(&mut self, host: &HostEncoder) -> Result<()> {
         self.net = self.net.with_params_f32(&host.params_f32()?, false)?;
         self.koopman_frozen = false;
-        if let Some((native, _, _)) = &mut self.native {
-            native.load(self.net.params_f32()?, true)?;
-        }
-        Ok(())
+        self.backend.reload(&self.net, true)
     }
 
     /// Starts the B-KDE phase: a fresh optimiser for the encoder alone.
     pub fn begin_bkde(&mut self) {
-        self.optim = adam().init();
-        if let Some((native, _, _)) = &mut self.native {
-            native.reset_optimizer();
-        }
+        self.backend.reset_optimizer();
     }
 
     /// B-KDE epoch `e` (0-based) with `A` frozen; recorded with [`Trainer::record`] once its
@@ -499,7 +443,6 @@ impl Trainer<'_> {
     ) -> Result<VarproOutcome> {
         let t0 = Instant::now();
         let v = &self.config.varpro;
-        let settings = v.settings();
         let problem = EncoderProblem {
             template: start,
             x: &self.pairs.pairs.x,
@@ -521,8 +464,8 @@ impl Trainer<'_> {
         let val = &self.val;
         let mut records: Vec<EpochRecord> = Vec::new();
         let mut failed: Option<Error> = None;
-        progress.begin("B-KDE (variable projection)", Some(settings.steps as u64));
-        let out = optimize(&problem, theta, first, &settings, &mut |rec, point| {
+        progress.begin("B-KDE (variable projection)", Some(v.steps as u64));
+        let out = optimize(&problem, theta, first, v, &mut |rec, point| {
             // The validation errors `optimize` measured for the step (one lift of the pairs).
             let (val_loss, val_state_mse) = match point.validation.get() {
                 Some(&e) => e,
@@ -538,7 +481,7 @@ impl Trainer<'_> {
             records.push(EpochRecord {
                 epoch: base + rec.step,
                 phase: Phase::Varpro,
-                lr: settings.lr,
+                lr: v.lr,
                 loss: train.loss,
                 train_state_mse: train.state_mse,
                 val_loss,
@@ -562,9 +505,7 @@ impl Trainer<'_> {
             .net
             .with_params_f32(&out.best.host.params_f32()?, true)?;
         self.koopman_frozen = true;
-        if let Some((native, _, _)) = &mut self.native {
-            native.load(self.net.params_f32()?, false)?;
-        }
+        self.backend.reload(&self.net, false)?;
         timings.varpro_s += t0.elapsed().as_secs_f64();
         Ok(VarproOutcome {
             best: out.best,
@@ -576,174 +517,6 @@ impl Trainer<'_> {
             stop: out.stop,
         })
     }
-}
-
-fn adam() -> AdamConfig {
-    AdamConfig::new().with_epsilon(ADAM_EPSILON)
-}
-
-/// One training epoch over shuffled mini-batches. Returns the updated network and the
-/// epoch means of the loss and of the state-row MSE (a non-finite mean is the caller's
-/// to handle).
-#[allow(clippy::too_many_arguments)]
-fn train_epoch(
-    mut net: Network,
-    optim: &mut ModuleOptimizer,
-    lr: f64,
-    objective: Loss,
-    data: &Tensors,
-    batch: usize,
-    order: &[i64],
-    device: &Device,
-) -> Result<(Network, f64, f64)> {
-    let d = net.state_dim();
-    let n = data.n;
-    let perm = Tensor::<1, Int>::from_data(TensorData::new(order.to_vec(), [n]), device);
-    let mut loss_sum: Option<Tensor<1>> = None;
-    let mut state_sum: Option<Tensor<1>> = None;
-    let mut start = 0;
-    while start < n {
-        let end = (start + batch).min(n);
-        let rows = end - start;
-        let idx = perm.clone().slice(start..end);
-        let xb = data.x.clone().select(0, idx.clone());
-        let fxb = data.fx.clone().select(0, idx);
-        let z = net.lift(xb);
-        let zn = net.lift(fxb);
-        let diff = net.advance(z) - zn;
-        let sq = diff.square();
-        let loss = sq.clone().mean();
-        let state = sq.slice([0..rows, 0..d]).mean();
-        let weighted = loss.clone().detach() * (rows as f64);
-        let weighted_state = state.clone().detach() * (rows as f64);
-        let objective = match objective {
-            Loss::Eq15 => loss,
-            Loss::State => state,
-        };
-        loss_sum = Some(match loss_sum {
-            Some(s) => s + weighted,
-            None => weighted,
-        });
-        state_sum = Some(match state_sum {
-            Some(s) => s + weighted_state,
-            None => weighted_state,
-        });
-        let grads = GradientsParams::from_grads(objective.backward(), &net);
-        net = optim.step(lr, net, grads);
-        start = end;
-    }
-    let read = |t: Option<Tensor<1>>| -> Result<f64> {
-        let t = t.ok_or_else(|| Error::EmptySampleSet("an epoch over no samples".into()))?;
-        Ok(super::network::read_f32(t)?[0] as f64 / n as f64)
-    };
-    Ok((net, read(loss_sum)?, read(state_sum)?))
-}
-
-/// One burn training epoch of a freshly initialised network on `n` synthetic pairs (the
-/// trainer's own [`train_epoch`], on any burn device): what `bkde bench` times for burn on
-/// a GPU, at the paper's mini-batch and at larger ones, so that per-batch costs (launches,
-/// synchronisation) show apart from the arithmetic. The data stay on the device; the epoch
-/// reads its two means back once.
-pub struct BenchBurnEpoch {
-    net: Option<Network>,
-    optim: ModuleOptimizer,
-    data: Tensors,
-    order: Vec<i64>,
-    batch: usize,
-    device: Device,
-}
-
-impl BenchBurnEpoch {
-    pub fn new(
-        d: usize,
-        hidden: &[usize],
-        n: usize,
-        batch: usize,
-        device: &Device,
-    ) -> Result<Self> {
-        if n == 0 || batch == 0 {
-            return Err(Error::invalid(
-                "bench epoch",
-                format!("n {n}, batch {batch}"),
-                "at least 1",
-            ));
-        }
-        let device = device.clone().autodiff();
-        device.seed(1);
-        let x: Vec<f32> = (0..n * d).map(|i| (i as f32 * 0.618_034).sin()).collect();
-        let fx: Vec<f32> = x.iter().map(|v| 0.99 * v).collect();
-        let tensor = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [n, d]), &device);
-        let empty = Tensor::<2>::zeros([0, d], &device.clone().without_autodiff());
-        Ok(Self {
-            net: Some(Network::new(d, hidden, &device)?),
-            optim: adam().init(),
-            data: Tensors {
-                x: tensor(x),
-                fx: tensor(fx),
-                n,
-                val_x: empty.clone(),
-                val_fx: empty,
-            },
-            order: (0..n as i64).collect(),
-            batch,
-            device,
-        })
-    }
-
-    /// One epoch (Eq. 15, lr 1e-4), waiting for its result; returns its mean loss.
-    pub fn run(&mut self) -> Result<f64> {
-        let net = self
-            .net
-            .take()
-            .ok_or_else(|| Error::Gpu("a failed bench epoch left no network".into()))?;
-        let (net, loss, _) = train_epoch(
-            net,
-            &mut self.optim,
-            1e-4,
-            Loss::Eq15,
-            &self.data,
-            self.batch,
-            &self.order,
-            &self.device,
-        )?;
-        self.net = Some(net);
-        if !loss.is_finite() {
-            return Err(Error::NonFinite {
-                context: format!("bench epoch loss {loss}"),
-            });
-        }
-        Ok(loss)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The bench epoch trains (its loss falls epoch after epoch on flex) and refuses an
-    /// empty shape.
-    #[test]
-    fn bench_burn_epoch_trains_and_refuses_empty_shapes() {
-        let device = Device::flex();
-        let mut epoch = BenchBurnEpoch::new(2, &[8, 8], 256, 32, &device).unwrap();
-        let losses: Vec<f64> = (0..5).map(|_| epoch.run().unwrap()).collect();
-        assert!(losses.windows(2).all(|w| w[1] < w[0]), "{losses:?}");
-        assert!(BenchBurnEpoch::new(2, &[8], 256, 0, &device).is_err());
-        assert!(BenchBurnEpoch::new(2, &[8], 0, 32, &device).is_err());
-    }
-}
-
-/// Eq. 15 and the state-row MSE of the network on the validation pairs (no gradients).
-fn validation_errors(net: &Network, data: &Tensors) -> Result<(f64, f64)> {
-    let net = net.valid();
-    let x = data.val_x.clone();
-    let fx = data.val_fx.clone();
-    let [rows, _] = x.dims();
-    let d = net.state_dim();
-    let sq = (net.advance(net.lift(x)) - net.lift(fx)).square();
-    let loss = super::network::read_f32(sq.clone().mean())?[0] as f64;
-    let state = super::network::read_f32(sq.slice([0..rows, 0..d]).mean())?[0] as f64;
-    Ok((loss, state))
 }
 
 /// The lifted rows `Zᵀ`, `Z'ᵀ` (columns are samples) of pairs.

@@ -1,20 +1,23 @@
-//! Run configuration of `bkde run`: presets (the paper's Tables I and II and a quick one),
-//! overridable from a TOML file and from `--set key=value` on the command line.
+//! Typed configurations: the B-KDE run's ([`RunConfig`]), its presets and the paper's
+//! numbers ([`presets`]), and the overrides a user applies to them ([`overrides`]).
 //!
-//! Resolution order: preset, then the TOML file (any subset of the keys), then each
-//! `--set`. The resolved configuration is written into the run directory as `config.toml`
-//! and is itself a valid `--config` file.
+//! Resolution order: preset, then a TOML file (any subset of the keys), then each `key=value`
+//! (`--set` on the command line). The resolved configuration is written into the run
+//! directory as `config.toml` and is itself a valid `--config` file. Code builds
+//! configurations as structs (`Preset::PendulumQuick.config()` and field updates); the
+//! `key=value` form is for users.
+
+pub mod overrides;
+pub mod presets;
+
+pub use presets::{paper, paper_batch, Paper, Preset, DEFAULT_VALIDATION_SEED, PAPER};
 
 use serde::{Deserialize, Serialize};
 
-use super::varpro::{Objective, Optimizer, Settings};
 use crate::error::{Error, Result};
 use crate::kde::{KdeOptions, Solver, StabilizeOptions};
 use crate::sampling::SampleRequest;
 use crate::system::{SystemKind, SystemOptions};
-
-/// Presets `bkde run --preset` knows, in help order.
-pub const PRESETS: [&str; 4] = ["pendulum", "pendulum-quick", "pendulum-tuned", "cable3"];
 
 /// What a phase's gradient steps minimise.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -114,13 +117,35 @@ impl ValidationConfig {
     }
 }
 
-/// Variable-projection B-KDE ([`super::varpro`]): after the B-KDE epochs (if any), full-batch
+/// What variable-projection B-KDE minimises ([`crate::encoder::varpro`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Objective {
+    /// The state rows' one-step error (re-encoded rollouts).
+    #[default]
+    State,
+    /// Every row, each scaled by its target's variance (linear rollouts).
+    Lifted,
+}
+
+/// The optimiser of variable-projection B-KDE.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Optimizer {
+    /// Full-batch Adam (β 0.9 / 0.999, ε 1e-8) at `lr`.
+    Adam,
+    /// Full-batch L-BFGS with Armijo backtracking; `lr` bounds its first step.
+    #[default]
+    Lbfgs,
+}
+
+/// Variable-projection B-KDE ([`crate::encoder::varpro`]): after the B-KDE epochs (if any), full-batch
 /// steps on `J(g) = min_A L(A, g)` with the exact solve inside every evaluation, keeping
 /// the step of lowest validation error.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VarproConfig {
-    /// Most steps (0: off).
+    /// Most optimiser steps (0: off); L-BFGS may evaluate more often.
     pub steps: usize,
     pub optimizer: Optimizer,
     pub objective: Objective,
@@ -149,16 +174,22 @@ impl Default for VarproConfig {
 }
 
 impl VarproConfig {
-    /// The optimiser settings.
-    pub fn settings(&self) -> Settings {
-        Settings {
-            steps: self.steps,
-            optimizer: self.optimizer,
-            lr: self.lr,
-            memory: self.memory,
-            patience: self.patience,
-            tolerance: self.tolerance,
+    /// Checks every value; the first bad one is the error.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(Error::invalid("varpro.lr", self.lr, "a finite number > 0"));
         }
+        if self.memory == 0 {
+            return Err(Error::invalid("varpro.memory", 0, "at least 1"));
+        }
+        if !(self.tolerance.is_finite() && self.tolerance >= 0.0) {
+            return Err(Error::invalid(
+                "varpro.tolerance",
+                self.tolerance,
+                "a finite number >= 0",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -175,7 +206,7 @@ pub struct Guards {
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
     /// The preset this configuration started from.
-    pub preset: String,
+    pub preset: Preset,
     pub system: SystemKind,
     /// Time step (default: the system's).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -225,198 +256,10 @@ pub struct RunConfig {
 }
 
 impl RunConfig {
-    /// A named preset.
-    pub fn preset(name: &str) -> Result<Self> {
-        let pendulum = || RunConfig {
-            preset: "pendulum".into(),
-            system: SystemKind::Pendulum,
-            dt: None,
-            damping: None,
-            substeps: None,
-            // Halton indices 0..80000: the paper's 51,558 samples.
-            raw_samples: Some(80_000),
-            accepted_samples: None,
-            halton_start: 0,
-            seed: 1,
-            hidden: vec![100, 100, 100],
-            batch_size: 1024,
-            trainer: TrainerKind::Auto,
-            pretrain: PhaseConfig {
-                epochs: 400,
-                lr: 5e-4,
-                lr_decay: 1.0,
-                loss: Loss::Eq15,
-                batch_size: None,
-            },
-            bkde: PhaseConfig {
-                epochs: 200,
-                lr: 5e-10,
-                lr_decay: 1.0,
-                loss: Loss::Eq15,
-                batch_size: None,
-            },
-            rekde: RekdeConfig {
-                at: vec![100],
-                every: 0,
-                plateau_patience: 0,
-                plateau_tolerance: 1e-3,
-                keep_best: false,
-            },
-            solver: Solver::Qr,
-            rcond: None,
-            edmd: EdmdBaseline {
-                rbf: 100,
-                width_factor: crate::observables::DEFAULT_WIDTH_FACTOR,
-            },
-            validation: ValidationConfig {
-                count: 259,
-                seed: crate::pipeline::DEFAULT_VALIDATION_SEED,
-                steps: 101,
-                horizon: Some(1000),
-            },
-            guards: Guards {
-                max_spectral_radius: 2.0,
-            },
-            varpro: VarproConfig::default(),
-            stabilize: StabilizeOptions::default(),
-        };
-        Ok(match name {
-            "pendulum" => pendulum(),
-            "pendulum-quick" => RunConfig {
-                preset: name.into(),
-                // 12,890 samples.
-                raw_samples: Some(20_000),
-                hidden: vec![64, 64, 64],
-                batch_size: 512,
-                pretrain: PhaseConfig {
-                    epochs: 40,
-                    lr: 2e-3,
-                    lr_decay: 0.97,
-                    loss: Loss::Eq15,
-                    batch_size: None,
-                },
-                bkde: no_epochs(),
-                rekde: tuned_rekde(),
-                varpro: VarproConfig {
-                    steps: 30,
-                    ..VarproConfig::default()
-                },
-                stabilize: StabilizeOptions {
-                    method: crate::kde::Stabilize::Schur,
-                    ..StabilizeOptions::default()
-                },
-                edmd: EdmdBaseline {
-                    rbf: 100,
-                    width_factor: crate::observables::DEFAULT_WIDTH_FACTOR,
-                },
-                validation: ValidationConfig {
-                    count: 64,
-                    ..pendulum().validation
-                },
-                ..pendulum()
-            },
-            "pendulum-tuned" => RunConfig {
-                preset: name.into(),
-                bkde: no_epochs(),
-                rekde: tuned_rekde(),
-                varpro: VarproConfig {
-                    steps: 300,
-                    patience: 40,
-                    ..VarproConfig::default()
-                },
-                stabilize: StabilizeOptions {
-                    method: crate::kde::Stabilize::Lstsq,
-                    ..StabilizeOptions::default()
-                },
-                ..pendulum()
-            },
-            "cable3" => RunConfig {
-                preset: name.into(),
-                system: SystemKind::Cable3,
-                raw_samples: None,
-                accepted_samples: Some(36_074),
-                hidden: vec![100, 100, 100, 500],
-                // 1024 diverged twice at lr 1e-2 in the reference run; 4096 was stable.
-                batch_size: 4096,
-                pretrain: PhaseConfig {
-                    epochs: 2500,
-                    lr: 1e-2,
-                    lr_decay: 0.999,
-                    loss: Loss::Eq15,
-                    batch_size: None,
-                },
-                bkde: PhaseConfig {
-                    epochs: 1000,
-                    lr: 1e-8,
-                    lr_decay: 1.0,
-                    loss: Loss::Eq15,
-                    batch_size: None,
-                },
-                rekde: RekdeConfig {
-                    at: vec![500],
-                    ..pendulum().rekde
-                },
-                edmd: EdmdBaseline {
-                    rbf: 500,
-                    width_factor: crate::observables::DEFAULT_WIDTH_FACTOR,
-                },
-                validation: ValidationConfig {
-                    count: 191,
-                    seed: crate::pipeline::DEFAULT_VALIDATION_SEED,
-                    steps: 200,
-                    horizon: None,
-                },
-                ..pendulum()
-            },
-            other => {
-                return Err(Error::invalid(
-                    "preset",
-                    other,
-                    "pendulum, pendulum-quick, pendulum-tuned or cable3",
-                ))
-            }
-        })
-    }
-
-    /// The preset `name` with a TOML document's keys and then `key=value` overrides
-    /// applied, validated.
-    pub fn resolve(name: &str, toml_text: Option<&str>, sets: &[String]) -> Result<Self> {
-        let base = Self::preset(name)?;
-        let mut value = toml::Value::try_from(&base)
-            .map_err(|e| Error::Config(format!("preset {name}: {e}")))?;
-        if let Some(text) = toml_text {
-            let file: toml::Table =
-                toml::from_str(text).map_err(|e| Error::Config(format!("config file: {e}")))?;
-            apply(&mut value, file);
-        }
-        for s in sets {
-            let (key, raw) = s.split_once('=').ok_or_else(|| {
-                Error::Config(format!(
-                    "--set {s}: expected key=value, e.g. pretrain.epochs=50"
-                ))
-            })?;
-            let key = key.trim();
-            // A TOML value (number, bool, array); anything else is taken as a string.
-            let parsed = toml::from_str::<toml::Table>(&format!("v = {}", raw.trim()))
-                .ok()
-                .and_then(|mut t| t.remove("v"))
-                .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
-            let mut patch = parsed;
-            for part in key.split('.').rev() {
-                if part.is_empty() {
-                    return Err(Error::Config(format!("--set {s}: empty key")));
-                }
-                let mut t = toml::Table::new();
-                t.insert(part.to_string(), patch);
-                patch = toml::Value::Table(t);
-            }
-            if let toml::Value::Table(t) = patch {
-                apply(&mut value, t);
-            }
-        }
-        let cfg: RunConfig = value
-            .try_into()
-            .map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))?;
+    /// `preset` with a TOML document's keys and then `key=value` overrides applied,
+    /// validated.
+    pub fn resolve(preset: Preset, toml_text: Option<&str>, sets: &[String]) -> Result<Self> {
+        let cfg: RunConfig = overrides::resolve(&preset.config(), toml_text, sets)?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -433,7 +276,7 @@ impl RunConfig {
             crate::integrate::Integrator::new(n)?;
         }
         self.samples()?;
-        super::network::check_architecture(1, &self.hidden)?;
+        crate::encoder::model::check_architecture(1, &self.hidden)?;
         for (name, p) in [("pretrain", &self.pretrain), ("bkde", &self.bkde)] {
             if !(p.lr.is_finite() && p.lr > 0.0) {
                 return Err(Error::invalid(
@@ -494,20 +337,7 @@ impl RunConfig {
         if let Some(0) = self.validation.horizon {
             return Err(Error::invalid("validation.horizon", 0, "at least 1"));
         }
-        let v = &self.varpro;
-        if !(v.lr.is_finite() && v.lr > 0.0) {
-            return Err(Error::invalid("varpro.lr", v.lr, "a finite number > 0"));
-        }
-        if v.memory == 0 {
-            return Err(Error::invalid("varpro.memory", 0, "at least 1"));
-        }
-        if !(v.tolerance.is_finite() && v.tolerance >= 0.0) {
-            return Err(Error::invalid(
-                "varpro.tolerance",
-                v.tolerance,
-                "a finite number >= 0",
-            ));
-        }
+        self.varpro.validate()?;
         self.stabilize.validated()?;
         if !(self.guards.max_spectral_radius.is_finite() && self.guards.max_spectral_radius > 0.0) {
             return Err(Error::invalid(
@@ -557,83 +387,27 @@ impl RunConfig {
     }
 }
 
-/// No B-KDE epochs of the paper's kind: the presets that bootstrap do it by variable
-/// projection ([`VarproConfig`]), which measured ×100–×1000 lower one-step errors than the
-/// full-batch Adam schedule with a recompute after every step that it replaces (README,
-/// "B-KDE by variable projection").
-fn no_epochs() -> PhaseConfig {
-    PhaseConfig {
-        epochs: 0,
-        lr: 1e-4,
-        lr_decay: 1.0,
-        loss: Loss::State,
-        batch_size: Some(0),
-    }
-}
-
-/// Recompute after every (full-batch) step and keep the best pair.
-fn tuned_rekde() -> RekdeConfig {
-    RekdeConfig {
-        at: vec![],
-        every: 1,
-        plateau_patience: 0,
-        plateau_tolerance: 1e-3,
-        keep_best: true,
-    }
-}
-
-/// Applies one override: a patch that sets one of the two sample counts clears the other
-/// (they are exclusive), then the patch is merged.
-fn apply(value: &mut toml::Value, patch: toml::Table) {
-    if let toml::Value::Table(t) = value {
-        for (key, other) in [
-            ("raw_samples", "accepted_samples"),
-            ("accepted_samples", "raw_samples"),
-        ] {
-            if patch.contains_key(key) && !patch.contains_key(other) {
-                t.remove(other);
-            }
-        }
-    }
-    merge(value, toml::Value::Table(patch));
-}
-
-/// Merges `patch` into `base`: tables key by key, anything else replaced.
-fn merge(base: &mut toml::Value, patch: toml::Value) {
-    match (base, patch) {
-        (toml::Value::Table(b), toml::Value::Table(p)) => {
-            for (k, v) in p {
-                match b.get_mut(&k) {
-                    Some(slot) => merge(slot, v),
-                    None => {
-                        b.insert(k, v);
-                    }
-                }
-            }
-        }
-        (slot, v) => *slot = v,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn every_preset_is_valid_and_round_trips_through_toml() {
-        for name in PRESETS {
-            let cfg = RunConfig::preset(name).unwrap();
+        use crate::choice::Choice;
+        for &preset in Preset::ALL {
+            let cfg = preset.config();
             cfg.validate().unwrap();
             let text = cfg.to_toml().unwrap();
-            let back = RunConfig::resolve(name, Some(&text), &[]).unwrap();
-            assert_eq!(back, cfg, "{name}");
+            assert!(text.contains(&format!("preset = \"{preset}\"")), "{text}");
+            let back = RunConfig::resolve(preset, Some(&text), &[]).unwrap();
+            assert_eq!(back, cfg, "{preset}");
         }
     }
 
     #[test]
     fn overrides_apply_in_order_and_bad_values_are_named() {
         let cfg = RunConfig::resolve(
-            "pendulum",
+            Preset::Pendulum,
             Some("batch_size = 256\n[pretrain]\nepochs = 7\n"),
             &["pretrain.epochs=9".into(), "hidden=[8, 8]".into()],
         )
@@ -642,12 +416,13 @@ mod tests {
         assert_eq!(cfg.pretrain.epochs, 9);
         assert_eq!(cfg.pretrain.lr, 5e-4);
         assert_eq!(cfg.hidden, vec![8, 8]);
-        let cfg = RunConfig::resolve("pendulum", None, &["accepted_samples=500".into()]).unwrap();
+        let cfg =
+            RunConfig::resolve(Preset::Pendulum, None, &["accepted_samples=500".into()]).unwrap();
         assert_eq!(cfg.samples().unwrap(), SampleRequest::Accepted(500));
 
         let err = |sets: &[&str]| {
             let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-            RunConfig::resolve("pendulum", None, &sets)
+            RunConfig::resolve(Preset::Pendulum, None, &sets)
                 .unwrap_err()
                 .to_string()
         };
@@ -668,12 +443,16 @@ mod tests {
         assert!(err(&["validation.horizon=0"]).contains("validation.horizon"));
         // A config.toml written before these keys existed parses with them off.
         let mut table: toml::Table =
-            toml::from_str(&RunConfig::preset("pendulum").unwrap().to_toml().unwrap()).unwrap();
+            toml::from_str(&Preset::Pendulum.config().to_toml().unwrap()).unwrap();
         table.remove("varpro");
         table.remove("stabilize");
         let old: RunConfig = toml::Value::Table(table).try_into().unwrap();
         assert_eq!(old.varpro, VarproConfig::default());
         assert_eq!(old.stabilize.method, crate::kde::Stabilize::None);
-        assert!(RunConfig::preset("pendulum-fast").is_err());
+        assert!("pendulum-fast".parse::<Preset>().is_err());
+        let err = RunConfig::resolve(Preset::Pendulum, None, &["preset=pendulum-fast".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("unknown variant"), "{err}");
     }
 }

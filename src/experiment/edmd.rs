@@ -1,36 +1,40 @@
-//! `bkde edmd`: the pipeline ([`crate::pipeline`]) with a Gaussian RBF dictionary. With QMC
-//! pairs this *is* KDE with RBF observables (the least-squares `A` over Halton samples of
-//! the energy region); with trajectory pairs it is classic EDMD.
+//! EDMD with a Gaussian RBF dictionary (`bkde edmd`). With QMC pairs this *is* KDE with RBF
+//! observables (the least-squares `A` over Halton samples of the energy region); with
+//! trajectory pairs it is classic EDMD.
 
 use std::time::Instant;
 
 use serde::Serialize;
 
+use super::{
+    evaluate, evaluate_stable, validation_truth, Method, MethodKind, RbfSpec, Setup, Truth,
+    Validation, DEFAULT_VALIDATION_SEED,
+};
 use crate::compute::Compute;
+use crate::config::paper;
 use crate::data::{random_region_states, trajectory_pairs};
 use crate::error::Result;
+use crate::fit::{fit, FitData};
 use crate::kde::{KdeOptions, Koopman, StabilizeOptions};
 use crate::observables::{RbfDictionary, RbfWidth};
-use crate::pipeline::{
-    self, evaluate, evaluate_stable, validation_truth, FitData, Method, MethodKind, RbfSpec, Setup,
-    Timings, Validation, DEFAULT_VALIDATION_SEED,
-};
 use crate::progress::Progress;
 use crate::sampling::{sample, SampleRequest};
 use crate::system::{SystemKind, SystemOptions};
+use crate::timings::Timings;
 use crate::trajectory::Trajectories;
 
 /// Seed of trajectory-data fitting states (different from validation's).
 const FIT_SEED_OFFSET: u64 = 0x5eed;
 
-/// Which pairs the dictionary is fitted on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum FitOn {
-    /// `(x_n, F(x_n))` over the Halton samples of the energy region (KDE with RBFs).
-    Qmc,
-    /// Consecutive states of seeded trajectories (classic EDMD).
-    Trajectories,
+crate::choice! {
+    /// Which pairs the dictionary is fitted on.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum FitOn: "fit data" {
+        /// `(x_n, F(x_n))` over the Halton samples of the energy region (KDE with RBFs).
+        Qmc = "qmc",
+        /// Consecutive states of seeded trajectories (classic EDMD).
+        Trajectories = "trajectories",
+    }
 }
 
 /// A complete EDMD run description.
@@ -74,12 +78,12 @@ impl EdmdConfig {
     /// 0..80000 = 51,558 samples; cable3: 36,074 accepted samples), 100 RBFs, QMC pairs,
     /// the exact least-squares solve, the paper's validation set shape.
     pub fn new(system: SystemKind) -> Self {
-        let (count, _) = system.validation_shape();
+        let (count, _) = paper(system).validation;
         Self {
             system,
             system_options: SystemOptions::default(),
             substeps: None,
-            samples: pipeline::paper_samples(system),
+            samples: paper(system).samples(),
             halton_start: 0,
             rbf_count: 100,
             rbf_centres: None,
@@ -130,12 +134,12 @@ impl EdmdRun {
     }
 }
 
-/// Runs the pipeline on `compute`.
+/// Runs the experiment on `compute`.
 pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) -> Result<EdmdRun> {
     let setup = Setup::new(config.system, config.system_options, config.substeps)?;
     let sys = setup.sys.as_ref();
     let kde = config.kde.validated()?;
-    let steps = config.steps.unwrap_or(config.system.validation_shape().1);
+    let steps = config.steps.unwrap_or(paper(config.system).validation.1);
     let mut timings = Timings::default();
     let dictionary = config.rbf().build(sys)?;
 
@@ -184,9 +188,10 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
             (data, Some(samples.raw_count))
         }
     };
-    let fit = pipeline::fit(
+    let fit = fit(
         compute,
-        &setup,
+        sys,
+        &setup.integrator,
         &dictionary,
         data,
         kde,
@@ -202,8 +207,9 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         MethodKind::Edmd,
         &dictionary,
         &model.a,
+        None,
         model.diagnostics.train.state_mse,
-        &validation,
+        Truth::autonomous(&validation),
     )?;
     evaluate_stable(
         &mut method,

@@ -1,0 +1,135 @@
+//! Argument groups several commands share, and the value parsers of every command.
+
+use anyhow::Result;
+use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+use clap::Args;
+
+use bkde::choice::Choice;
+use bkde::device::{DeviceChoice, Selected};
+use bkde::gpu::GpuOptions;
+use bkde::sampling::SampleRequest;
+use bkde::{SystemKind, SystemOptions};
+
+/// The values of a library enum as clap's possible values, each with its help.
+pub fn choice<T: Choice + Clone + Send + Sync>() -> impl TypedValueParser<Value = T> {
+    PossibleValuesParser::new(
+        T::ALL
+            .iter()
+            .map(|v| PossibleValue::new(v.key()).help(v.help())),
+    )
+    .map(|s| T::from_key(&s).expect("clap accepts only the possible values"))
+}
+
+/// `--steps`: one rule for every command, at least one step.
+pub fn parse_steps(s: &str) -> std::result::Result<usize, String> {
+    match s.trim().parse::<usize>() {
+        Ok(n) if n >= 1 => Ok(n),
+        Ok(_) => Err("the number of steps must be at least 1".into()),
+        Err(e) => Err(format!("`{s}`: {e}")),
+    }
+}
+
+/// A count in scientific notation allowed (`1e6`), a whole number from 1 to 1e12.
+pub fn parse_count(s: &str) -> std::result::Result<u64, String> {
+    let v: f64 = s.trim().parse().map_err(|e| format!("`{s}`: {e}"))?;
+    if v.is_finite() && v >= 1.0 && v.fract() == 0.0 && v <= 1e12 {
+        Ok(v as u64)
+    } else {
+        Err(format!("`{s}` is not a whole number from 1 to 1e12"))
+    }
+}
+
+/// Where the heavy work runs.
+#[derive(Args, Debug, Clone)]
+pub struct DeviceArgs {
+    /// auto: a hardware GPU if there is one, else the CPU; gpu: any adapter, software ones
+    /// included (error if none); cpu: the f64 reference path.
+    #[arg(long, value_parser = choice::<DeviceChoice>(), default_value_t = DeviceChoice::Auto)]
+    pub device: DeviceChoice,
+    /// Use the GPU adapter whose name contains this (case-insensitive); also BKDE_ADAPTER.
+    #[arg(long)]
+    pub adapter: Option<String>,
+    /// Accumulate the GPU Gram reduction in emulated double-f32 even where the adapter has f64.
+    #[arg(long)]
+    pub emulate_f64: bool,
+}
+
+impl DeviceArgs {
+    /// Opens the device, warning once when `auto` falls back to the CPU.
+    pub fn select(&self) -> Result<Selected> {
+        let opts = GpuOptions {
+            adapter: self.adapter.clone(),
+            force_emulated_f64: self.emulate_f64,
+            ..Default::default()
+        };
+        let selected = bkde::device::select(self.device, &opts)?;
+        if let Some(w) = &selected.warning {
+            eprintln!("warning: {w}");
+        }
+        if let Some(ctx) = &selected.gpu {
+            let s = ctx.summary();
+            eprintln!(
+                "GPU adapter: {} ({} backend, {})",
+                s.name, s.backend, s.device_type
+            );
+            if s.software {
+                eprintln!(
+                    "warning: {} is a software adapter: it runs on the CPU, slower than \
+                     --device cpu",
+                    s.name
+                );
+            }
+        }
+        Ok(selected)
+    }
+}
+
+/// The system and its adjustable parameters.
+#[derive(Args, Debug)]
+pub struct SystemArgs {
+    /// Which system.
+    #[arg(long, value_parser = choice::<SystemKind>())]
+    pub system: SystemKind,
+    /// Time step of the discrete map (default: pendulum 0.1, cable3 0.02).
+    #[arg(long, allow_hyphen_values = true)]
+    pub dt: Option<f64>,
+    /// Viscous damping coefficient b (default 0.3).
+    #[arg(long, allow_hyphen_values = true)]
+    pub damping: Option<f64>,
+    /// Input bound: |u_i| <= u_max (default: pendulum 10 N m, cable3 0.05 m of winch).
+    #[arg(long, allow_hyphen_values = true)]
+    pub u_max: Option<f64>,
+    /// RK4 substeps per time step (default: pendulum 20, cable3 100).
+    #[arg(long)]
+    pub substeps: Option<usize>,
+}
+
+impl SystemArgs {
+    pub fn options(&self) -> SystemOptions {
+        SystemOptions {
+            dt: self.dt,
+            damping: self.damping,
+            u_max: self.u_max,
+        }
+    }
+}
+
+/// How many Halton points to draw.
+#[derive(Args, Debug)]
+#[group(multiple = false)]
+pub struct CountArgs {
+    /// Number of raw Halton indices to draw (those in the energy region are kept).
+    #[arg(long)]
+    pub raw: Option<u64>,
+    /// Number of accepted samples to draw.
+    #[arg(long)]
+    pub accepted: Option<u64>,
+}
+
+impl CountArgs {
+    pub fn request(&self) -> Option<SampleRequest> {
+        self.raw
+            .map(SampleRequest::Raw)
+            .or(self.accepted.map(SampleRequest::Accepted))
+    }
+}

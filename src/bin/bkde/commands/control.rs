@@ -1,0 +1,139 @@
+//! `bkde control`: MPC with a saved model with inputs, closed on the true system; the
+//! closed loop as CSV and a figure.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+
+use crate::args::{choice, parse_steps};
+use crate::progress::Bars;
+use bkde::control::mpc::Disturbance;
+use bkde::experiment::control::{self, ControlConfig, ControlModel, URef, Weights};
+use bkde::report::summary::ControlSummary;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// A model with inputs (a run directory of `bkde fit-inputs`, or its model/).
+    #[arg(long)]
+    model: PathBuf,
+    /// Initial state, comma-separated in the model's state order.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        required = true
+    )]
+    x0: Vec<f64>,
+    /// Target state, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        required = true
+    )]
+    target: Vec<f64>,
+    /// Prediction horizon H (steps).
+    #[arg(long, default_value_t = control::DEFAULT_HORIZON)]
+    horizon: usize,
+    /// Closed-loop steps on the true system.
+    #[arg(long, value_parser = parse_steps)]
+    steps: usize,
+    /// State weights Q, one per state or one for all (default 1 on the positions, the
+    /// first half of the state, and 0.1 on the velocities).
+    #[arg(long, value_delimiter = ',')]
+    q: Option<Vec<f64>>,
+    /// Input weights R, one per input or one for all (default 1e-2 each).
+    #[arg(long, value_delimiter = ',')]
+    r: Option<Vec<f64>>,
+    /// Input reference of the |u - u_ref|_R term: `model` (the input that holds the target
+    /// in the model with the current disturbance estimate, every step: least squares of
+    /// the state rows of A z + B u + d = z at z(target)), `zero`, or comma-separated values.
+    #[arg(long, default_value = "model", allow_hyphen_values = true)]
+    u_ref: URef,
+    /// lifted: offset-free MPC, the model's last lifted one-step error held as a
+    /// disturbance over the horizon; none: the model as it is.
+    #[arg(long, value_parser = choice::<Disturbance>(), default_value_t = Disturbance::Lifted)]
+    disturbance: Disturbance,
+    /// Also run the same MPC with the true system linearised at the target (finite
+    /// differences of the flow map, at the input that holds the target): the classic
+    /// baseline, written to <output>_linearised.csv.
+    #[arg(long)]
+    baseline: bool,
+    /// Settling band on the positions (the first half of the state), in state units.
+    #[arg(long, default_value_t = control::DEFAULT_SETTLE_TOL)]
+    settle_tol: f64,
+    /// RK4 substeps of the true system (default: the system's).
+    #[arg(long)]
+    substeps: Option<usize>,
+    /// Closed-loop CSV: t,<states>,<inputs>,<target_states>,solve_ms,prediction_error.
+    #[arg(long, short)]
+    output: PathBuf,
+    /// Figure of the closed loop (default: the output with .png).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+}
+
+pub fn exec(a: Args) -> Result<()> {
+    let loaded = bkde::report::model::load(&a.model)?;
+    let (Some(b), Some(inputs)) = (loaded.b.clone(), loaded.info.inputs.clone()) else {
+        anyhow::bail!(
+            "{} is a model without inputs: fit one with `bkde fit-inputs --model {}`",
+            a.model.display(),
+            a.model.display()
+        );
+    };
+    let sys = loaded.info.system.build(loaded.info.system_options()?)?;
+    let integrator = match a.substeps {
+        Some(n) => bkde::Integrator::new(n)?,
+        None => bkde::Integrator::for_system(sys.as_ref()),
+    };
+    let config = ControlConfig {
+        horizon: a.horizon,
+        q: Weights::from_list(a.q),
+        r: Weights::from_list(a.r),
+        u_ref: a.u_ref,
+        disturbance: a.disturbance,
+        baseline: a.baseline,
+        settle_tol: a.settle_tol,
+        ..ControlConfig::new(a.x0, a.target, a.steps)
+    };
+    let names = loaded.info.state_names.clone();
+    config.resolve(&names, &inputs.bounds)?;
+    bkde::report::check_output_file(&a.output)?;
+    let plot = a.plot.unwrap_or_else(|| a.output.with_extension("png"));
+    bkde::report::check_output_file(&plot)?;
+    let baseline_csv = a.baseline.then(|| {
+        let stem = a.output.file_stem().unwrap_or_default().to_string_lossy();
+        a.output.with_file_name(format!("{stem}_linearised.csv"))
+    });
+    if let Some(path) = &baseline_csv {
+        bkde::report::check_output_file(path)?;
+    }
+    let model = ControlModel {
+        label: format!("koopman ({})", loaded.info.method),
+        obs: &loaded.encoder,
+        a: loaded.encoder.a.clone(),
+        b,
+        state_names: names.clone(),
+        bounds: inputs.bounds.clone(),
+    };
+    let run = control::run(sys.as_ref(), &integrator, &model, &config, &Bars::new())?;
+    for w in &run.warnings {
+        eprintln!("warning: {w}");
+    }
+    bkde::report::control::write_control(
+        &run,
+        &names,
+        &inputs.names,
+        &a.output,
+        baseline_csv.as_deref(),
+        &plot,
+    )?;
+    let system = loaded.info.system.key();
+    println!("{}", ControlSummary { run: &run, system });
+    println!("wrote {}, {}", a.output.display(), plot.display());
+    if let Some(path) = &baseline_csv {
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,138 @@
+//! `bkde fit-inputs`: models with inputs `z' = A z + B u` from a saved encoder, written as a
+//! run directory with the kept model.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Result;
+
+use crate::args::{choice, parse_steps, CountArgs, DeviceArgs};
+use crate::progress::Bars;
+use bkde::experiment::inputs::{self, InputsConfig};
+use bkde::kde::{KdeOptions, Solver};
+use bkde::report::summary::InputsSummary;
+use bkde::report::OutputDir;
+use bkde::SystemOptions;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// A saved model (a run directory of `bkde run`, or its model/) whose encoder lifts the
+    /// state; its A is not used.
+    #[arg(long)]
+    model: PathBuf,
+    /// Where the sampling and the forced flow map run (the solve is the exact host QR).
+    #[command(flatten)]
+    device: DeviceArgs,
+    #[command(flatten)]
+    count: CountArgs,
+    /// First Halton index.
+    #[arg(long, default_value_t = 0)]
+    halton_start: u64,
+    /// Input bound: |u_i| <= u_max (default: pendulum 10 N m, cable3 0.05 m of winch).
+    #[arg(long)]
+    u_max: Option<f64>,
+    /// RK4 substeps per time step (default: the system's).
+    #[arg(long)]
+    substeps: Option<usize>,
+    #[arg(long, value_parser = choice::<Solver>(), default_value_t = Solver::Qr)]
+    solver: Solver,
+    /// Relative cut-off of the solve (default: the solver's).
+    #[arg(long)]
+    rcond: Option<f64>,
+    /// Variable-projection B-KDE steps with inputs (0: KDE only).
+    #[arg(long, default_value_t = 0)]
+    varpro_steps: usize,
+    /// L-BFGS's largest parameter change per step (default: the run configuration's
+    /// varpro.lr).
+    #[arg(long)]
+    varpro_lr: Option<f64>,
+    /// Stop B-KDE after this many steps without a relative validation gain of
+    /// varpro.tolerance (default: the run configuration's varpro.patience).
+    #[arg(long)]
+    varpro_patience: Option<usize>,
+    /// RBF centres of the EDMD-with-inputs baseline (0: none).
+    #[arg(long, default_value_t = 100)]
+    edmd_centres: usize,
+    /// RBF width as a multiple of the centre spacing.
+    #[arg(long, default_value_t = bkde::observables::DEFAULT_WIDTH_FACTOR)]
+    edmd_width: f64,
+    /// Make every fitted pair stable, rho(A) <= RHO (real-Schur projection of A, B refitted
+    /// to the same rows): what MPC horizons want. The saved model is the stable pair.
+    #[arg(long, value_name = "RHO")]
+    stabilize: Option<f64>,
+    /// Validation trajectories under random inputs (default: pendulum 259, cable3 191).
+    #[arg(long)]
+    n_val: Option<usize>,
+    /// Steps per validation trajectory (default: pendulum 101, cable3 200).
+    #[arg(long, value_parser = parse_steps)]
+    steps: Option<usize>,
+    /// Seed of the validation states and input sequences.
+    #[arg(long, default_value_t = bkde::experiment::DEFAULT_VALIDATION_SEED)]
+    seed: u64,
+    /// Run directory to write (metrics.json, A_/B_ matrices, MAE CSVs, model/).
+    #[arg(long)]
+    output_dir: PathBuf,
+}
+
+pub fn exec(a: Args) -> Result<()> {
+    let loaded = bkde::report::model::load(&a.model)?;
+    anyhow::ensure!(
+        loaded.info.failure.is_none(),
+        "{} comes from a failed run",
+        a.model.display()
+    );
+    let kind = loaded.info.system;
+    // The plant the model was made on (dt, damping), with this command's input box.
+    let base = loaded.info.system_options()?;
+    let sys = kind.build(SystemOptions {
+        u_max: a.u_max.or(base.u_max),
+        ..base
+    })?;
+    let integrator = match a.substeps {
+        Some(n) => bkde::Integrator::new(n)?,
+        None => bkde::Integrator::for_system(sys.as_ref()),
+    };
+    let mut config = InputsConfig::new(kind);
+    if let Some(r) = a.count.request() {
+        config.samples = r;
+    }
+    config.halton_start = a.halton_start;
+    config.kde = KdeOptions {
+        solver: a.solver,
+        rcond: a.rcond,
+    };
+    config.varpro.steps = a.varpro_steps;
+    config.varpro.lr = a.varpro_lr.unwrap_or(config.varpro.lr);
+    config.varpro.patience = a.varpro_patience.unwrap_or(config.varpro.patience);
+    config.edmd.rbf = a.edmd_centres;
+    config.edmd.width_factor = a.edmd_width;
+    config.stabilize = a.stabilize;
+    config.n_val = a.n_val.unwrap_or(config.n_val);
+    config.steps = a.steps.unwrap_or(config.steps);
+    config.seed = a.seed;
+    config.validate()?;
+    let out = OutputDir::create(&a.output_dir, "fit-inputs")?;
+    let dev = a.device.select()?;
+    let t = Instant::now();
+    let run = inputs::run(
+        dev.compute.as_ref(),
+        sys.as_ref(),
+        kind,
+        &integrator,
+        &loaded.encoder,
+        &config,
+        &Bars::new(),
+    )?;
+    let committed = bkde::report::control::write_fit(&run, sys.as_ref(), out)?;
+    println!(
+        "{}",
+        InputsSummary {
+            run: &run,
+            input_names: sys.input_names(),
+            input_bounds: sys.input_bounds(),
+            seconds: t.elapsed().as_secs_f64(),
+        }
+    );
+    println!("wrote {}", committed.path.display());
+    Ok(())
+}

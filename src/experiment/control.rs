@@ -1,0 +1,301 @@
+//! `bkde control`: model predictive control of the true system with a model with inputs
+//! ([`crate::control::mpc`]), and optionally the same MPC with the true system linearised
+//! at the target (the classic baseline).
+//!
+//! The control policy is here, in [`ControlConfig`], with its defaults:
+//!
+//! - weights `Q = 1` on the positions and `0.1` on the velocities ([`default_q`]: the
+//!   built-in systems' states are positions then velocities, the first `⌈d/2⌉` coordinates
+//!   being positions), `R = 1e-2` per input ([`DEFAULT_R`]: the pendulum sweep of
+//!   docs/results/control.md), horizon 20 ([`DEFAULT_HORIZON`]);
+//! - the input reference of the `|u − u_ref|_R` term ([`URef`]): the input that holds the
+//!   target in the model with the current disturbance estimate, solved every step;
+//! - offset-free: the last lifted one-step error held as a disturbance over the horizon;
+//! - settling measured on the positions in a band of `1e-2` state units.
+
+use nalgebra::DMatrix;
+use serde::Serialize;
+
+use crate::control::mpc::{
+    self, closed_loop, holding_input, linearised, tracking, AffineLift, ClosedLoop, Disturbance,
+    InputReference, Mpc, MpcSettings, Tracking,
+};
+use crate::error::{Error, Result};
+use crate::integrate::Integrator;
+use crate::observables::Observables;
+use crate::progress::Progress;
+use crate::system::{Interval, System};
+
+/// Default prediction horizon (steps).
+pub const DEFAULT_HORIZON: usize = 20;
+/// Default input weight, one per input.
+pub const DEFAULT_R: f64 = 1e-2;
+/// Default settling band on the positions, in state units.
+pub const DEFAULT_SETTLE_TOL: f64 = 1e-2;
+/// Above this residual `|F(x, u) − x|` the baseline's linearisation point is reported as
+/// no equilibrium.
+const EQUILIBRIUM_RESIDUAL: f64 = 1e-6;
+
+/// The default state weights: 1 on the positions (the first `⌈d/2⌉` coordinates), 0.1 on
+/// the velocities.
+pub fn default_q(d: usize) -> Vec<f64> {
+    (0..d)
+        .map(|i| if i < d.div_ceil(2) { 1.0 } else { 0.1 })
+        .collect()
+}
+
+/// The coordinates settling is measured on: the positions, the first `⌈d/2⌉`.
+pub fn positions(d: usize) -> Vec<usize> {
+    (0..d.div_ceil(2)).collect()
+}
+
+/// The input reference of the `|u − u_ref|_R` term, as a user names it: `model`, `zero`
+/// or comma-separated values.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum URef {
+    /// The input that holds the target in the model with the current disturbance
+    /// estimate, every step ([`InputReference::Steady`]).
+    Model,
+    /// Zero: the inputs themselves are penalised.
+    Zero,
+    /// A fixed input, one value per input.
+    Values(Vec<f64>),
+}
+
+impl std::str::FromStr for URef {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim() {
+            "model" => Ok(Self::Model),
+            "zero" => Ok(Self::Zero),
+            list => list
+                .split(',')
+                .map(|v| v.trim().parse::<f64>())
+                .collect::<std::result::Result<Vec<f64>, _>>()
+                .map(Self::Values)
+                .map_err(|_| Error::invalid("u_ref", list, "model, zero or numbers")),
+        }
+    }
+}
+
+/// Weights given per coordinate or one for all.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub enum Weights {
+    /// The policy's default.
+    Default,
+    /// One weight for every coordinate.
+    All(f64),
+    /// One weight per coordinate.
+    Each(Vec<f64>),
+}
+
+impl Weights {
+    /// From a list a user gave: none, one for all, or one each.
+    pub fn from_list(v: Option<Vec<f64>>) -> Self {
+        match v {
+            None => Self::Default,
+            Some(v) if v.len() == 1 => Self::All(v[0]),
+            Some(v) => Self::Each(v),
+        }
+    }
+
+    fn resolve(&self, n: usize, default: impl FnOnce() -> Vec<f64>) -> Vec<f64> {
+        match self {
+            Self::Default => default(),
+            Self::All(w) => vec![*w; n],
+            Self::Each(v) => v.clone(),
+        }
+    }
+}
+
+/// What `bkde control` does.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ControlConfig {
+    /// Initial state and target state.
+    pub x0: Vec<f64>,
+    pub target: Vec<f64>,
+    /// Prediction horizon `H` (steps).
+    pub horizon: usize,
+    /// Closed-loop steps on the true system.
+    pub steps: usize,
+    /// State weights `Q` (default [`default_q`]) and input weights `R` (default
+    /// [`DEFAULT_R`] each).
+    pub q: Weights,
+    pub r: Weights,
+    pub u_ref: URef,
+    pub disturbance: Disturbance,
+    /// Also run the MPC on the true system linearised at the target.
+    pub baseline: bool,
+    /// Settling band on the positions, state units.
+    pub settle_tol: f64,
+}
+
+impl ControlConfig {
+    /// The policy's defaults from `x0` to `target` over `steps` steps.
+    pub fn new(x0: Vec<f64>, target: Vec<f64>, steps: usize) -> Self {
+        Self {
+            x0,
+            target,
+            horizon: DEFAULT_HORIZON,
+            steps,
+            q: Weights::Default,
+            r: Weights::Default,
+            u_ref: URef::Model,
+            disturbance: Disturbance::default(),
+            baseline: false,
+            settle_tol: DEFAULT_SETTLE_TOL,
+        }
+    }
+
+    /// Checks the values against a model of `state_names` with `p` inputs; the MPC's
+    /// settings and the input reference.
+    pub fn resolve(
+        &self,
+        state_names: &[String],
+        bounds: &[Interval],
+    ) -> Result<(MpcSettings, InputReference)> {
+        let (d, p) = (state_names.len(), bounds.len());
+        if self.x0.len() != d || self.target.len() != d {
+            return Err(Error::Shape {
+                what: "x0 and target",
+                expected: format!("{d} values each ({})", state_names.join(", ")),
+                found: format!("{} and {}", self.x0.len(), self.target.len()),
+            });
+        }
+        if !(self.settle_tol.is_finite() && self.settle_tol > 0.0) {
+            return Err(Error::invalid(
+                "settle_tol",
+                self.settle_tol,
+                "a finite number > 0",
+            ));
+        }
+        let u_ref = match &self.u_ref {
+            URef::Model => InputReference::Steady,
+            URef::Zero => InputReference::Fixed(vec![0.0; p]),
+            URef::Values(v) if v.len() == p => InputReference::Fixed(v.clone()),
+            URef::Values(v) => {
+                return Err(Error::Shape {
+                    what: "u_ref",
+                    expected: format!("{p} values (one per input)"),
+                    found: format!("{}", v.len()),
+                })
+            }
+        };
+        let settings = MpcSettings {
+            horizon: self.horizon,
+            q: self.q.resolve(d, || default_q(d)),
+            r: self.r.resolve(p, || vec![DEFAULT_R; p]),
+            bounds: bounds.to_vec(),
+            disturbance: self.disturbance,
+        };
+        Ok((settings, u_ref))
+    }
+}
+
+/// A model with inputs to control with: `z' = A z + B u` over the lifting `obs`.
+pub struct ControlModel<'a> {
+    /// Its name in reports (`koopman (kde)`).
+    pub label: String,
+    pub obs: &'a dyn Observables,
+    pub a: DMatrix<f64>,
+    pub b: DMatrix<f64>,
+    pub state_names: Vec<String>,
+    pub bounds: Vec<Interval>,
+}
+
+/// One closed loop and how it tracked the target.
+#[derive(Debug, Clone)]
+pub struct Loop {
+    pub label: String,
+    pub run: ClosedLoop,
+    pub tracking: Tracking,
+}
+
+/// What `bkde control` produced: the Koopman loop first, then the baseline's.
+pub struct ControlRun {
+    pub config: ControlConfig,
+    pub settings: MpcSettings,
+    pub u_ref: InputReference,
+    pub dt: f64,
+    pub loops: Vec<Loop>,
+    /// What the user should know (a baseline linearised away from an equilibrium).
+    pub warnings: Vec<String>,
+}
+
+/// Runs the MPC of `config` with `model` on the true `sys` (and the linearised baseline
+/// when asked), `progress` over each loop's steps.
+pub fn run(
+    sys: &dyn System,
+    integrator: &Integrator,
+    model: &ControlModel<'_>,
+    config: &ControlConfig,
+    progress: &dyn Progress,
+) -> Result<ControlRun> {
+    let d = model.state_names.len();
+    let (settings, u_ref) = config.resolve(&model.state_names, &model.bounds)?;
+    let lin_model = mpc::LinearModel::new(model.a.clone(), model.b.clone(), d)?;
+    let controller = Mpc::new(lin_model, settings.clone())?;
+    let dt = sys.dt();
+    let tracked = positions(d);
+    let run_loop = |label: String, lift: &dyn Observables, ctl: &Mpc| -> Result<Loop> {
+        progress.begin(&format!("MPC ({label})"), Some(config.steps as u64));
+        let run = closed_loop(
+            sys,
+            integrator,
+            lift,
+            ctl,
+            &config.x0,
+            &config.target,
+            &u_ref,
+            config.steps,
+            &mut |t| progress.advance(t as u64),
+        );
+        progress.finish();
+        let run = run?;
+        let tracking = tracking(&run, &config.target, &tracked, config.settle_tol, dt);
+        Ok(Loop {
+            label,
+            run,
+            tracking,
+        })
+    };
+    let mut loops = vec![run_loop(model.label.clone(), model.obs, &controller)?];
+    let mut warnings = Vec::new();
+    if config.baseline {
+        let (u_hold, residual) = holding_input(sys, integrator, &config.target)?;
+        if residual > EQUILIBRIUM_RESIDUAL {
+            warnings.push(format!(
+                "no input holds the target at rest exactly (|F(x, u) - x| = {residual:.2e}): the linearisation point is not an equilibrium"
+            ));
+        }
+        let lin = linearised(sys, integrator, &config.target, &u_hold)?;
+        let lin_ctl = Mpc::new(lin, settings.clone())?;
+        loops.push(run_loop(
+            "linearised at target".to_string(),
+            &AffineLift { d },
+            &lin_ctl,
+        )?);
+    }
+    Ok(ControlRun {
+        config: config.clone(),
+        settings,
+        u_ref,
+        dt,
+        loops,
+        warnings,
+    })
+}
+
+impl std::fmt::Display for URef {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Model => f.write_str("model"),
+            Self::Zero => f.write_str("zero"),
+            Self::Values(v) => {
+                let s: Vec<String> = v.iter().map(|x| x.to_string()).collect();
+                f.write_str(&s.join(","))
+            }
+        }
+    }
+}

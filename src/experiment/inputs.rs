@@ -1,0 +1,383 @@
+//! `bkde fit-inputs`: models with inputs `z' = A z + B u` from a saved encoder.
+//!
+//! 1. QMC pairs over state × input ([`crate::control::pairs`]).
+//! 2. KDE with inputs: the encoder's observables, `[A B]` by the exact solve (or, with the
+//!    Gram solver, the normal equations from the device's Gram sums).
+//! 3. B-KDE with inputs (optional): variable projection of the encoder on the one-step
+//!    error of `A z + B u` ([`crate::encoder::varpro`], `[A* B*]` exact at every step),
+//!    early-stopped on the validation pairs.
+//! 4. EDMD with inputs (optional): a Gaussian RBF dictionary with the same solve.
+//! 5. Each model made stable when asked (`ρ(A) ≤ ρ_max`, `B` refitted), then the open-loop
+//!    evaluation of each on random input sequences from random initial states: the same
+//!    [`super::evaluate`] (both rollouts of [`crate::eval::ModelStepper`]) as every
+//!    autonomous method.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::{evaluate, Method, MethodKind, RbfSpec, Truth, DEFAULT_VALIDATION_SEED};
+use crate::compute::Compute;
+use crate::config::{paper, EdmdBaseline, VarproConfig};
+use crate::control::{pairs, random_inputs, stabilize_pair, InputPairs, StablePair};
+use crate::data::random_region_states;
+use crate::encoder::model::HostEncoder;
+use crate::encoder::varpro::{optimize, EncoderProblem, Problem, StopReason};
+use crate::error::{Error, Result};
+use crate::integrate::Integrator;
+use crate::kde::{Diagnostics, Factor, KdeOptions, Koopman};
+use crate::observables::{Observables, RbfWidth, DEFAULT_WIDTH_FACTOR};
+use crate::progress::Progress;
+use crate::sampling::SampleRequest;
+use crate::system::{System, SystemKind};
+use crate::timings::Timings;
+use crate::trajectory::Trajectories;
+
+/// Seed offset of the validation input sequences (from the states' seed).
+const INPUT_SEED_OFFSET: u64 = 0x5eed;
+
+/// What `bkde fit-inputs` does.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputsConfig {
+    pub samples: SampleRequest,
+    pub halton_start: u64,
+    pub kde: KdeOptions,
+    /// Variable-projection B-KDE with inputs (`steps = 0`: KDE only).
+    pub varpro: VarproConfig,
+    /// The EDMD-with-inputs baseline (`rbf = 0`: none).
+    pub edmd: EdmdBaseline,
+    /// Make every fitted pair stable (`ρ(A) ≤ rho_max`, `B` refitted) before it is
+    /// evaluated and saved: what horizon predictions (MPC) want. `None`: as fitted.
+    pub stabilize: Option<f64>,
+    /// Validation: trajectories, steps, seed (initial states and input sequences).
+    pub n_val: usize,
+    pub steps: usize,
+    pub seed: u64,
+}
+
+impl InputsConfig {
+    /// The defaults for `system`: the paper's sample set and validation shape, the exact
+    /// solve, no B-KDE, an EDMD baseline of 100 RBFs at the default width.
+    pub fn new(system: SystemKind) -> Self {
+        let p = paper(system);
+        Self {
+            samples: p.samples(),
+            halton_start: 0,
+            kde: KdeOptions::default(),
+            varpro: VarproConfig::default(),
+            edmd: EdmdBaseline {
+                rbf: 100,
+                width_factor: DEFAULT_WIDTH_FACTOR,
+            },
+            stabilize: None,
+            n_val: p.validation.0,
+            steps: p.validation.1,
+            seed: DEFAULT_VALIDATION_SEED,
+        }
+    }
+
+    /// Checks every value; the first bad one is the error.
+    pub fn validate(&self) -> Result<()> {
+        self.kde.validated()?;
+        self.varpro.validate()?;
+        if self.n_val == 0 || self.steps == 0 {
+            return Err(Error::invalid(
+                "validation",
+                format!("{} x {}", self.n_val, self.steps),
+                "at least 1 trajectory of at least 1 step",
+            ));
+        }
+        if !(self.edmd.width_factor.is_finite() && self.edmd.width_factor > 0.0) {
+            return Err(Error::invalid(
+                "edmd width factor",
+                self.edmd.width_factor,
+                "a finite number > 0",
+            ));
+        }
+        if let Some(rho) = self.stabilize {
+            if !(rho.is_finite() && rho > 0.0) {
+                return Err(Error::invalid("rho_max", rho, "a finite number > 0"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One fitted model with inputs: the method (its `A`, `B` and open-loop errors), how it was
+/// solved, and what the stabilisation did (`A`, `B` are then the stable pair).
+#[derive(Debug, Clone)]
+pub struct InputMethod {
+    pub method: Method,
+    pub diagnostics: Diagnostics,
+    pub stable: Option<StablePair>,
+}
+
+impl InputMethod {
+    /// Which method it is.
+    pub fn kind(&self) -> MethodKind {
+        self.method.kind
+    }
+
+    /// `B`.
+    pub fn b(&self) -> &nalgebra::DMatrix<f64> {
+        match &self.method.b {
+            Some(b) => b,
+            None => unreachable!("a model with inputs has B"),
+        }
+    }
+}
+
+/// The B-KDE phase's record.
+#[derive(Debug, Clone, Serialize)]
+pub struct VarproSummary {
+    pub start_value: f64,
+    pub best_value: f64,
+    pub best_step: usize,
+    pub steps: usize,
+    pub stop: StopReason,
+    /// Training objective and validation error per accepted step.
+    pub values: Vec<f64>,
+    pub validation: Vec<f64>,
+    pub seconds: f64,
+}
+
+/// Everything a fit produced.
+pub struct InputRun {
+    pub config: InputsConfig,
+    pub system: SystemKind,
+    pub system_params: serde_json::Value,
+    pub state_names: Vec<String>,
+    pub n_samples: usize,
+    pub raw_count: u64,
+    /// KDE first, then B-KDE and EDMD when run.
+    pub methods: Vec<InputMethod>,
+    /// The encoder of the kept model (B-KDE's when it ran, else the start's) with its `A`.
+    pub encoder: HostEncoder,
+    /// Which method the saved model is (B-KDE's when it ran, else KDE's).
+    pub kept: MethodKind,
+    pub varpro: Option<VarproSummary>,
+    pub truth: Trajectories,
+    pub inputs: Vec<f64>,
+    pub timings: Timings,
+}
+
+impl InputRun {
+    /// The kept method.
+    pub fn kept_method(&self) -> &InputMethod {
+        match self.methods.iter().find(|m| m.kind() == self.kept) {
+            Some(m) => m,
+            None => unreachable!("the kept method is fitted"),
+        }
+    }
+}
+
+/// A fitted pair, the observables it lifts with and the factor it was solved from.
+struct Fitted<'o> {
+    kind: MethodKind,
+    obs: Box<dyn Observables + 'o>,
+    koopman: Koopman,
+    factor: Factor,
+}
+
+/// Fits the models with inputs of `sys` (the system `kind`) from the encoder `start` (its
+/// `A` is not used).
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    kind: SystemKind,
+    integrator: &Integrator,
+    start: &HostEncoder,
+    config: &InputsConfig,
+    progress: &dyn Progress,
+) -> Result<InputRun> {
+    let p = crate::control::check_inputs(sys)?;
+    let d = sys.dim();
+    if start.state_dim() != d {
+        return Err(Error::Shape {
+            what: "encoder",
+            expected: format!("{d} states (the {} system)", sys.name()),
+            found: format!("{} states", start.state_dim()),
+        });
+    }
+    config.validate()?;
+    let mut timings = Timings::default();
+    progress.begin("QMC pairs over state x input", None);
+    let train = pairs(
+        compute,
+        sys,
+        integrator,
+        config.samples,
+        config.halton_start,
+        &mut timings,
+    )?;
+    progress.finish();
+
+    let t = Instant::now();
+    progress.begin("validation trajectories under random inputs", None);
+    let x0 = random_region_states(sys, config.n_val, config.seed)?;
+    let inputs = random_inputs(
+        sys,
+        config.n_val,
+        config.steps,
+        config.seed ^ INPUT_SEED_OFFSET,
+    )?;
+    let truth = integrator.forced_trajectories(sys, &x0, &inputs, config.steps)?;
+    progress.finish();
+    timings.validation_s = t.elapsed().as_secs_f64();
+    let val = InputPairs::from_trajectories(&truth, &inputs, p)?;
+
+    let t = Instant::now();
+    progress.begin("KDE with inputs (exact solve)", None);
+    let kde_factor = crate::control::factor_on(compute, start, &train, config.kde)?;
+    let kde = crate::kde::solve(&kde_factor, config.kde)?;
+    progress.finish();
+    timings.kde_s = t.elapsed().as_secs_f64();
+    let mut encoder = start.clone();
+    encoder.a = kde.a.clone();
+    let mut fitted = vec![Fitted {
+        kind: MethodKind::Kde,
+        obs: Box::new(start.clone()),
+        koopman: kde,
+        factor: kde_factor,
+    }];
+    let mut kept = MethodKind::Kde;
+    let mut varpro = None;
+    if config.varpro.steps > 0 {
+        let (summary, point) = bootstrap(start, &train, &val, config, progress)?;
+        timings.varpro_s = summary.seconds;
+        varpro = Some(summary);
+        encoder = point.host.clone();
+        fitted.push(Fitted {
+            kind: MethodKind::Bkde,
+            obs: Box::new(point.host),
+            koopman: point.koopman,
+            factor: point.factor,
+        });
+        kept = MethodKind::Bkde;
+    }
+    if config.edmd.rbf > 0 {
+        let t = Instant::now();
+        progress.begin("EDMD with inputs (RBF dictionary)", None);
+        let dict = RbfSpec {
+            count: config.edmd.rbf,
+            width: RbfWidth::Spacing(config.edmd.width_factor),
+            centres: None,
+        }
+        .build(sys)?;
+        let factor = crate::control::factor_on(compute, &dict, &train, config.kde)?;
+        let koopman = crate::kde::solve(&factor, config.kde)?;
+        progress.finish();
+        fitted.push(Fitted {
+            kind: MethodKind::Edmd,
+            obs: Box::new(dict),
+            koopman,
+            factor,
+        });
+        timings.edmd_s = t.elapsed().as_secs_f64();
+    }
+
+    let t = Instant::now();
+    progress.begin("open-loop evaluation", None);
+    let truth_with_inputs = Truth {
+        trajectories: &truth,
+        inputs: Some(&inputs),
+    };
+    let mut methods = Vec::with_capacity(fitted.len());
+    for f in fitted {
+        let k = f.koopman;
+        let stable = match config.stabilize {
+            Some(rho) => Some(stabilize_pair(&f.factor, &k.a, &k.b, rho)?),
+            None => None,
+        };
+        let (a, b) = match &stable {
+            Some(s) => (&s.a, &s.b),
+            None => (&k.a, &k.b),
+        };
+        let method = evaluate(
+            f.kind,
+            f.obs.as_ref(),
+            a,
+            Some(b),
+            k.diagnostics.train.state_mse,
+            truth_with_inputs,
+        )?;
+        methods.push(InputMethod {
+            method,
+            diagnostics: k.diagnostics,
+            stable,
+        });
+    }
+    progress.finish();
+    timings.evaluate_s = t.elapsed().as_secs_f64();
+    Ok(InputRun {
+        config: config.clone(),
+        system: kind,
+        system_params: sys.params(),
+        state_names: sys.state_names().iter().map(|s| s.to_string()).collect(),
+        n_samples: train.len(),
+        raw_count: train.raw_count,
+        methods,
+        encoder,
+        kept,
+        varpro,
+        truth,
+        inputs,
+        timings,
+    })
+}
+
+/// B-KDE with inputs: variable projection of `start` on the training pairs, early-stopped
+/// on the validation pairs; the kept point (the encoder with its exact `[A* B*]`).
+fn bootstrap(
+    start: &HostEncoder,
+    train: &InputPairs,
+    val: &InputPairs,
+    config: &InputsConfig,
+    progress: &dyn Progress,
+) -> Result<(VarproSummary, crate::encoder::varpro::EncoderPoint)> {
+    let t = Instant::now();
+    let problem = EncoderProblem {
+        template: start,
+        x: &train.x,
+        fx: &train.fx,
+        val_x: &val.x,
+        val_fx: &val.fx,
+        p: train.p,
+        u: &train.u,
+        val_u: &val.u,
+        objective: config.varpro.objective,
+        options: config.kde,
+        round_f32: true,
+    };
+    let theta = start.params();
+    let first = problem.eval(&theta)?;
+    let start_value = first.value;
+    progress.begin(
+        "B-KDE with inputs (variable projection)",
+        Some(config.varpro.steps as u64),
+    );
+    let out = optimize(&problem, theta, first, &config.varpro, &mut |rec, _| {
+        progress.advance(rec.step as u64);
+        progress.message(&format!(
+            "J {:.3e}, validation {:.3e}",
+            rec.value, rec.validation
+        ));
+    })?;
+    progress.finish();
+    let summary = VarproSummary {
+        start_value,
+        best_value: out
+            .records
+            .iter()
+            .find(|r| r.step == out.best_step)
+            .map_or(start_value, |r| r.value),
+        best_step: out.best_step,
+        steps: out.records.len(),
+        stop: out.stop,
+        values: out.records.iter().map(|r| r.value).collect(),
+        validation: out.records.iter().map(|r| r.validation).collect(),
+        seconds: t.elapsed().as_secs_f64(),
+    };
+    Ok((summary, out.best))
+}

@@ -1,0 +1,407 @@
+//! The experiment layer: the one place where stages are composed. Every front-end (the
+//! CLI, the Python package, the bench's end-to-end rows) calls an experiment here and
+//! writes what it returns through [`crate::report`].
+//!
+//! - [`edmd`]: the QMC pairs (or trajectory pairs), an RBF dictionary, the exact fit, the
+//!   evaluation: `bkde edmd`.
+//! - [`bkde`]: Algorithm 1 as a value with phases (pretrain, swap, bootstrap, variable
+//!   projection, evaluate, stabilise, the EDMD baseline): `bkde run`.
+//! - [`inputs`]: models with inputs `z' = A z + B u` from a saved encoder (KDE, B-KDE, EDMD
+//!   with inputs): `bkde fit-inputs`.
+//! - [`control`]: model predictive control closed on the true system: `bkde control`.
+//!
+//! What they share is here: the system and its integrator ([`Setup`]), the validation truth
+//! ([`validation_truth`], always on the CPU in f64: a GPU's f32 truth would blur comparisons
+//! between devices), one evaluation of a fitted method ([`evaluate`]: both rollouts of
+//! [`crate::eval::ModelStepper`] against the truth), and one failure type ([`Failure`]).
+//! The stages themselves (sampling, flow map, [`crate::fit::fit`], training) know nothing
+//! of experiments.
+
+pub mod bkde;
+pub mod control;
+pub mod edmd;
+pub mod inputs;
+
+use nalgebra::DMatrix;
+use serde::Serialize;
+
+use crate::compute::Compute;
+use crate::cpu::Cpu;
+use crate::data::random_region_states;
+use crate::error::{Error, Result};
+use crate::eval::{mae, predict, ErrorStats, Model, Rollout};
+use crate::integrate::Integrator;
+use crate::kde::{stabilize, Factor, Stabilize, StabilizeOptions, Stabilized};
+use crate::observables::{Observables, RbfDictionary, RbfWidth};
+use crate::system::{System, SystemKind, SystemOptions};
+use crate::trajectory::Trajectories;
+
+pub use crate::config::DEFAULT_VALIDATION_SEED;
+
+/// Steps at which summaries report errors (those a validation set has), with its last.
+pub const SUMMARY_STEPS: [usize; 5] = [1, 10, 50, 100, 1000];
+
+/// [`SUMMARY_STEPS`] below `n_states`, and the last step if it is not among them.
+pub fn summary_steps(n_states: usize) -> Vec<usize> {
+    let last = n_states.saturating_sub(1);
+    let mut steps: Vec<usize> = SUMMARY_STEPS
+        .iter()
+        .copied()
+        .filter(|&s| s <= last)
+        .collect();
+    if last > 0 && steps.last() != Some(&last) {
+        steps.push(last);
+    }
+    steps
+}
+
+/// The system and its integrator.
+pub struct Setup {
+    pub sys: Box<dyn System>,
+    pub integrator: Integrator,
+}
+
+impl Setup {
+    /// The system `kind` with `options`, integrated with `substeps` RK4 steps per `dt`
+    /// (default: the system's).
+    pub fn new(kind: SystemKind, options: SystemOptions, substeps: Option<usize>) -> Result<Self> {
+        let sys = kind.build(options)?;
+        let integrator = match substeps {
+            Some(n) => Integrator::new(n)?,
+            None => Integrator::for_system(sys.as_ref()),
+        };
+        Ok(Self { sys, integrator })
+    }
+
+    /// The state names, owned.
+    pub fn state_names(&self) -> Vec<String> {
+        self.sys
+            .state_names()
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    }
+}
+
+/// Where the validation trajectories start.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Validation {
+    /// `count` states drawn uniformly in the energy region with `seed`.
+    Seeded { count: usize, seed: u64 },
+    /// Given initial states (row-major), e.g. from a CSV file.
+    States {
+        #[serde(skip)]
+        states: Vec<f64>,
+        count: usize,
+    },
+}
+
+impl Validation {
+    /// Given states (row-major, `d` per state), checked.
+    pub fn states(states: Vec<f64>, d: usize) -> Result<Self> {
+        check_initial_states(&states, d)?;
+        let count = states.len() / d;
+        Ok(Self::States { states, count })
+    }
+
+    /// The initial states for `sys`.
+    pub fn initial_states(&self, sys: &dyn System) -> Result<Vec<f64>> {
+        match self {
+            Self::Seeded { count, seed } => random_region_states(sys, *count, *seed),
+            Self::States { states, .. } => {
+                check_initial_states(states, sys.dim())?;
+                Ok(states.clone())
+            }
+        }
+    }
+}
+
+/// At least one state of dimension `d`.
+fn check_initial_states(states: &[f64], d: usize) -> Result<()> {
+    if states.is_empty() || !states.len().is_multiple_of(d) {
+        return Err(Error::EmptySampleSet("no validation initial states".into()));
+    }
+    Ok(())
+}
+
+/// `steps` steps of the true dynamics from every validation initial state, on the CPU in
+/// f64 whatever the device.
+pub fn validation_truth(setup: &Setup, spec: &Validation, steps: usize) -> Result<Trajectories> {
+    if steps == 0 {
+        return Err(Error::invalid("validation steps", 0, "at least 1"));
+    }
+    let x0 = spec.initial_states(setup.sys.as_ref())?;
+    Cpu.trajectories(setup.sys.as_ref(), &setup.integrator, &x0, steps)
+}
+
+/// An RBF dictionary as a command describes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RbfSpec {
+    pub count: usize,
+    /// Centres in state units (row-major); `None`: the first `count` Halton points of the
+    /// region.
+    pub centres: Option<Vec<f64>>,
+    pub width: RbfWidth,
+}
+
+impl RbfSpec {
+    /// The dictionary for `sys`.
+    pub fn build(&self, sys: &dyn System) -> Result<RbfDictionary> {
+        match &self.centres {
+            Some(c) => RbfDictionary::from_states(sys, c, self.width),
+            None => RbfDictionary::halton(sys, self.count, self.width),
+        }
+    }
+}
+
+crate::choice! {
+    /// A fitted method an experiment evaluates.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum MethodKind: "method" {
+        /// The encoder and `A` at the end of pretraining.
+        Pretrain = "pretrain",
+        /// KDE: `A_KDE` of the (pretrained, or given) encoder's observables.
+        Kde = "kde",
+        /// The (encoder, `A_KDE`) pair B-KDE kept.
+        Bkde = "bkde",
+        /// A Gaussian RBF dictionary fitted on the same pairs.
+        Edmd = "edmd",
+    }
+}
+
+/// A fitted method, evaluated.
+#[derive(Debug, Clone)]
+pub struct Method {
+    pub kind: MethodKind,
+    pub a: DMatrix<f64>,
+    /// `B` of a model with inputs, `z' = A z + B u`.
+    pub b: Option<DMatrix<f64>>,
+    pub spectral_radius: f64,
+    /// State-row MSE of one step on the training pairs (f64).
+    pub train_state_mse: f64,
+    /// MAE statistics per rollout, in [`Rollout::ALL`](crate::choice::Choice::ALL) order.
+    pub mae: Vec<(Rollout, ErrorStats)>,
+    /// Re-encoded predictions of the validation trajectories (for figures).
+    pub prediction: Trajectories,
+    /// The same method with `A` made stable ([`evaluate_stable`]), when asked for.
+    pub stable: Option<StableMethod>,
+}
+
+/// A method's stabilised `A` ([`crate::kde::stable`]), evaluated like the method.
+#[derive(Debug, Clone)]
+pub struct StableMethod {
+    pub report: Stabilized,
+    /// MAE statistics per rollout, in [`Rollout::ALL`](crate::choice::Choice::ALL) order.
+    pub mae: Vec<(Rollout, ErrorStats)>,
+}
+
+/// The statistics of `rollout` in a list that has every rollout (the lists [`evaluate`]
+/// makes).
+fn rollout_stats(mae: &[(Rollout, ErrorStats)], rollout: Rollout) -> &ErrorStats {
+    match mae.iter().find(|(r, _)| *r == rollout) {
+        Some((_, s)) => s,
+        None => unreachable!("evaluate measures every rollout"),
+    }
+}
+
+impl StableMethod {
+    /// The statistics of one rollout.
+    pub fn stats(&self, rollout: Rollout) -> &ErrorStats {
+        rollout_stats(&self.mae, rollout)
+    }
+}
+
+impl Method {
+    /// The statistics of one rollout.
+    pub fn stats(&self, rollout: Rollout) -> &ErrorStats {
+        rollout_stats(&self.mae, rollout)
+    }
+}
+
+/// The truth a method is evaluated on: trajectories of the true system, and the inputs
+/// that drove them (`[trajectory][step][input]`) for models with inputs.
+#[derive(Debug, Clone, Copy)]
+pub struct Truth<'a> {
+    pub trajectories: &'a Trajectories,
+    pub inputs: Option<&'a [f64]>,
+}
+
+impl<'a> Truth<'a> {
+    /// Trajectories of an autonomous system.
+    pub fn autonomous(trajectories: &'a Trajectories) -> Self {
+        Self {
+            trajectories,
+            inputs: None,
+        }
+    }
+
+    /// The model `(a, b)` under this truth's inputs.
+    fn model(&self, a: &'a DMatrix<f64>, b: Option<&'a DMatrix<f64>>) -> Result<Model<'a>> {
+        let steps = self.trajectories.n_states() - 1;
+        match (b, self.inputs) {
+            (None, None) => Ok(Model::autonomous(a)),
+            (Some(b), Some(values)) => Ok(Model::forced(
+                a,
+                b,
+                crate::eval::Inputs::PerTrajectory { values, steps },
+            )),
+            (Some(_), None) => Err(Error::Shape {
+                what: "validation inputs",
+                expected: "the input sequences of a model with inputs".into(),
+                found: "none".into(),
+            }),
+            (None, Some(_)) => Err(Error::Shape {
+                what: "model",
+                expected: "B for trajectories driven by inputs".into(),
+                found: "an autonomous model".into(),
+            }),
+        }
+    }
+
+    /// Every rollout of `(a, b)` lifted by `obs` against the truth: the MAE statistics in
+    /// [`Rollout::ALL`](crate::choice::Choice::ALL) order and the re-encoded prediction.
+    fn errors(
+        &self,
+        obs: &dyn Observables,
+        a: &DMatrix<f64>,
+        b: Option<&DMatrix<f64>>,
+    ) -> Result<(Vec<(Rollout, ErrorStats)>, Trajectories)> {
+        use crate::choice::Choice;
+        let truth = self.trajectories;
+        let x0 = truth.initial_states();
+        let steps = truth.n_states() - 1;
+        let model = self.model(a, b)?;
+        let mut mae_all = Vec::with_capacity(Rollout::ALL.len());
+        let mut reencoded = None;
+        for &rollout in Rollout::ALL {
+            let pred = predict(model, obs, &x0, steps, rollout)?;
+            mae_all.push((rollout, mae(&pred, truth)?));
+            if rollout == Rollout::Reencode {
+                reencoded = Some(pred);
+            }
+        }
+        match reencoded {
+            Some(p) => Ok((mae_all, p)),
+            None => unreachable!("Rollout::ALL has the re-encoded rollout"),
+        }
+    }
+}
+
+/// Both rollouts of `(obs, a[, b])` from the truth's initial states, their MAE against it,
+/// and `ρ(A)`: the one evaluation of every experiment.
+pub fn evaluate(
+    kind: MethodKind,
+    obs: &dyn Observables,
+    a: &DMatrix<f64>,
+    b: Option<&DMatrix<f64>>,
+    train_state_mse: f64,
+    truth: Truth<'_>,
+) -> Result<Method> {
+    let (mae, prediction) = truth.errors(obs, a, b)?;
+    Ok(Method {
+        kind,
+        a: a.clone(),
+        b: b.cloned(),
+        spectral_radius: crate::kde::spectral_radius(a)?,
+        train_state_mse,
+        mae,
+        prediction,
+        stable: None,
+    })
+}
+
+/// `method`'s `A` made stable with `opts` (its least-squares problem is `factor`),
+/// evaluated on the same truth; nothing when `opts` asks for none.
+pub fn evaluate_stable(
+    method: &mut Method,
+    obs: &dyn Observables,
+    factor: &Factor,
+    opts: StabilizeOptions,
+    truth: &Trajectories,
+) -> Result<()> {
+    if opts.method == Stabilize::None {
+        return Ok(());
+    }
+    let report = stabilize(&method.a, factor, opts)?;
+    let (mae, _) = Truth::autonomous(truth).errors(obs, &report.a, None)?;
+    method.stable = Some(StableMethod { report, mae });
+    Ok(())
+}
+
+/// Why an experiment stopped before its end. The experiment still returns what it has:
+/// its last good model, the history so far, the methods it could evaluate.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Failure {
+    /// A mean loss that is not finite: the network of the epoch before is kept.
+    NonFiniteLoss {
+        /// `pretrain` or `bkde`.
+        phase: crate::encoder::trainer::Phase,
+        /// 1-based epoch of the phase.
+        epoch: usize,
+    },
+    /// `A_KDE` at the swap has `ρ(A) >` the guard.
+    SwapDiverging { spectral_radius: f64, limit: f64 },
+    /// `A_KDE` recomputed after a B-KDE epoch has `ρ(A) >` the guard or a non-finite
+    /// training error.
+    RecomputeDiverging {
+        epoch: usize,
+        spectral_radius: f64,
+        state_mse: f64,
+    },
+    /// `A*` of the kept variable-projection step has `ρ(A) >` the guard.
+    VarproDiverging { step: usize, spectral_radius: f64 },
+}
+
+impl std::fmt::Display for Failure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use crate::encoder::trainer::Phase;
+        match self {
+            Failure::NonFiniteLoss {
+                phase: Phase::Pretrain,
+                epoch,
+            } => write!(
+                f,
+                "non-finite loss in pretraining epoch {epoch}; kept the network of the epoch \
+                 before (try a smaller pretrain.lr or a larger batch_size)"
+            ),
+            Failure::NonFiniteLoss { epoch, .. } => write!(
+                f,
+                "non-finite loss in B-KDE epoch {epoch}; kept the last good model (try a \
+                 smaller bkde.lr)"
+            ),
+            Failure::SwapDiverging {
+                spectral_radius,
+                limit,
+            } => write!(
+                f,
+                "A_KDE at the swap is diverging: spectral radius {spectral_radius:.4} > \
+                 guards.max_spectral_radius {limit} (pretrain longer, or raise rcond)"
+            ),
+            Failure::RecomputeDiverging {
+                epoch,
+                spectral_radius,
+                state_mse,
+            } => write!(
+                f,
+                "A_KDE recomputed after B-KDE epoch {epoch} is diverging (spectral radius \
+                 {spectral_radius:.4}, state MSE {state_mse:.3e}); kept the last good model"
+            ),
+            Failure::VarproDiverging {
+                step,
+                spectral_radius,
+            } => write!(
+                f,
+                "A* of the kept variable-projection step {step} is diverging (spectral radius \
+                 {spectral_radius:.4} > guards.max_spectral_radius); kept the last good model"
+            ),
+        }
+    }
+}
+
+impl Serialize for Failure {
+    /// As its message (`metrics.json`'s `failure`, `model.json`'s).
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}

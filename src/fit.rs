@@ -1,0 +1,104 @@
+//! Stage 4 of every experiment: observables + pairs → the least-squares factor on a
+//! [`Compute`] device → `A` solved in f64 on the host ([`fit`]).
+
+use std::time::Instant;
+
+use crate::compute::Compute;
+use crate::error::{Error, Result};
+use crate::integrate::Integrator;
+use crate::kde::{solve, Factor, KdeOptions, Koopman};
+use crate::observables::Observables;
+use crate::progress::Progress;
+use crate::sampling::SampleRequest;
+use crate::stream::qmc_factor;
+use crate::system::System;
+use crate::timings::Timings;
+
+/// Fewer than `d + 1` pairs cannot determine even a linear model of the state (it has
+/// `d` coefficients per row, plus the data's offset); refuse them rather than report a
+/// fit of noise. (Fewer pairs than observables is allowed, with a warning:
+/// [`crate::kde::Diagnostics::warnings`].)
+pub fn check_sample_count(n: usize, d: usize) -> Result<()> {
+    if n < d + 1 {
+        return Err(Error::EmptySampleSet(format!(
+            "{n} samples in the energy region, fewer than the {} that a model of {d} state variables needs at the very least (raise the sample count)",
+            d + 1
+        )));
+    }
+    Ok(())
+}
+
+/// The pairs a fit reduces.
+#[derive(Debug, Clone, Copy)]
+pub enum FitData<'a> {
+    /// Pairs in memory (row-major states).
+    Pairs { x: &'a [f64], fx: &'a [f64] },
+    /// The QMC set of `request` from Halton index `start`, sampled, flowed and reduced one
+    /// block at a time: memory flat in N.
+    Stream { request: SampleRequest, start: u64 },
+}
+
+/// A fitted Koopman matrix and the factor it was solved from (which evaluates the exact
+/// training error of any other `A` on the same pairs).
+#[derive(Debug, Clone)]
+pub struct Fit {
+    pub koopman: Koopman,
+    pub factor: Factor,
+    /// Raw Halton indices behind a streamed fit.
+    pub raw_count: Option<u64>,
+}
+
+/// The least-squares factor of `data` lifted by `obs` on `compute`, then `A` with `opts` in
+/// f64 on the host. `sys` and `integrator` make the pairs of [`FitData::Stream`].
+#[allow(clippy::too_many_arguments)]
+pub fn fit(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    integrator: &Integrator,
+    obs: &dyn Observables,
+    data: FitData<'_>,
+    opts: KdeOptions,
+    progress: &dyn Progress,
+    timings: &mut Timings,
+) -> Result<Fit> {
+    let opts = opts.validated()?;
+    let (factor, raw_count) = match data {
+        FitData::Pairs { x, fx } => {
+            let t = Instant::now();
+            progress.begin("reduce the lifted pairs", None);
+            let factor = crate::compute::reduce(compute, obs, opts.solver, x, fx)?;
+            progress.finish();
+            timings.reduce_s += t.elapsed().as_secs_f64();
+            (factor, None)
+        }
+        FitData::Stream { request, start } => {
+            progress.begin("QMC samples -> flow map -> reduction", request.raw_total());
+            let (factor, stats) = qmc_factor(
+                compute,
+                sys,
+                integrator,
+                obs,
+                opts.solver,
+                request,
+                start,
+                &|done| progress.advance(done),
+            )?;
+            progress.finish();
+            timings.sample_s += stats.sample_s;
+            timings.flow_s += stats.flow_s;
+            timings.reduce_s += stats.reduce_s;
+            (factor, Some(stats.raw_count))
+        }
+    };
+    check_sample_count(factor.n_samples(), sys.dim())?;
+    let t = Instant::now();
+    progress.begin(&format!("solve A ({})", opts.solver), None);
+    let koopman = solve(&factor, opts)?;
+    progress.finish();
+    timings.solve_s += t.elapsed().as_secs_f64();
+    Ok(Fit {
+        koopman,
+        factor,
+        raw_count,
+    })
+}

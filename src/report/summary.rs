@@ -1,0 +1,422 @@
+//! The summaries a front-end prints at the end of each experiment, as `Display` values:
+//! `println!("{}", EdmdSummary { run: &run, seconds })`. The library never prints; a
+//! front-end decides where the text goes.
+
+use std::fmt::{self, Display, Formatter};
+
+use crate::control::mpc::InputReference;
+use crate::eval::{ErrorStats, Rollout};
+use crate::experiment::bkde::BkdeRun;
+use crate::experiment::control::ControlRun;
+use crate::experiment::edmd::EdmdRun;
+use crate::experiment::inputs::InputRun;
+use crate::experiment::summary_steps;
+use crate::kde::{Diagnostics, Stabilize, Stabilized};
+
+/// One line on how `A` was solved: the solver, the rank kept, the conditioning.
+pub struct SolveLine<'a>(pub &'a Diagnostics);
+
+impl Display for SolveLine<'_> {
+    fn fmt(&self, f: &mut Formatter<'_>) -> fmt::Result {
+        let d = self.0;
+        let cond = if d.cond_z.is_finite() {
+            format!("{:.2e}", d.cond_z)
+        } else {
+            "> 1e16 (rank deficient to f64)".into()
+        };
+        write!(
+            f,
+            "{} solve: rank {}/{} at rcond {:.1e} (sigma cut {:.2e}) | cond(Z) {cond}, sigma {:.2e}..{:.2e} | train state MSE {:.3e} | spectral radius {:.6}",
+            d.solver,
+            d.rank,
+            d.n_observables + d.n_inputs,
+            d.rcond,
+            d.sigma_cut,
+            d.sigma_max,
+            d.sigma_min,
+            d.train.state_mse,
+            d.spectral_radius
+        )
+    }
+}
+
+/// What a stabilisation did: `(method, rho_max): rho before -> after, ...`.
+pub struct StableLine<'a>(pub &'a Stabilized);
+
+impl Display for StableLine<'_> {
+    fn fmt(&self, f: &mut Formatter<'_>) -> fmt::Result {
+        let r = self.0;
+        let (what, how) = if r.method == Stabilize::Norm {
+            ("singular values", "clipped")
+        } else {
+            ("eigenvalues", "moved")
+        };
+        write!(
+            f,
+            "({}, rho_max {}): rho {:.6} -> {:.6}, {} {what} {how}, train state MSE {:.3e} -> {:.3e}, Eq. 15 loss {:.3e} -> {:.3e}",
+            r.method.key(),
+            r.rho_max,
+            r.rho_before,
+            r.rho_after,
+            r.moved,
+            r.before.state_mse,
+            r.after.state_mse,
+            r.before.loss,
+            r.after.loss
+        )
+    }
+}
+
+/// `bkde edmd`'s summary: the fit, the MAE table, the timings of a run of `seconds`.
+pub struct EdmdSummary<'a> {
+    pub run: &'a EdmdRun,
+    pub seconds: f64,
+}
+
+impl Display for EdmdSummary<'_> {
+    fn fmt(&self, f: &mut Formatter<'_>) -> fmt::Result {
+        let run = self.run;
+        let d = &run.model.diagnostics;
+        writeln!(
+            f,
+            "bkde edmd: {} | {} samples ({} raw) | {} observables ({} RBFs, sigma {:.4}) | {}",
+            run.config.system,
+            run.n_samples,
+            run.raw_count,
+            d.n_observables,
+            run.dictionary.count(),
+            run.dictionary.sigma(),
+            run.device
+        )?;
+        writeln!(f, "{}", SolveLine(d))?;
+        let steps = summary_steps(run.validation.n_states());
+        write!(f, "{:<10} {:>5}", "MAE", "step")?;
+        for n in &run.state_names {
+            write!(f, " {n:>11}")?;
+        }
+        writeln!(f)?;
+        let stable = run.method.stable.iter().flat_map(|st| {
+            st.mae
+                .iter()
+                .map(move |(r, s)| (format!("{}/{}", r.key(), st.report.method.key()), s))
+        });
+        let rows: Vec<(String, &ErrorStats)> = run
+            .method
+            .mae
+            .iter()
+            .map(|(r, s)| (r.key().to_string(), s))
+            .chain(stable)
+            .collect();
+        if let Some(st) = &run.method.stable {
+            writeln!(f, "stabilised {}", StableLine(&st.report))?;
+        }
+        for (name, stats) in rows {
+            for (j, &s) in steps.iter().enumerate() {
+                let label = if j == 0 { name.as_str() } else { "" };
+                write!(f, "{label:<10} {s:>5}")?;
+                for v in &stats.mean[s] {
+                    write!(f, " {v:>11.3e}")?;
+                }
+                writeln!(f)?;
+            }
+        }
+        let t = &run.timings;
+        write!(
+            f,
+            "time: sample {:.2} s, flow {:.2} s, reduce {:.2} s, solve {:.2} s, validate {:.2} s, total {:.2} s",
+            t.sample_s,
+            t.flow_s,
+            t.reduce_s,
+            t.solve_s,
+            t.validation_s + t.evaluate_s,
+            self.seconds
+        )
+    }
+}
+
+/// Whether the pure linear rollout of an EDMD run diverged (a warning for the user).
+pub fn linear_rollout_diverged(run: &EdmdRun) -> bool {
+    run.method
+        .mae
+        .iter()
+        .any(|(r, s)| *r == Rollout::Linear && s.mean.iter().flatten().any(|v| !v.is_finite()))
+}
+
+/// `bkde run`'s summary: the swap, B-KDE, the baseline, every method's errors at the
+/// summary steps, the timings of a run of `seconds`.
+pub struct RunSummary<'a> {
+    pub run: &'a BkdeRun,
+    pub seconds: f64,
+}
+
+impl Display for RunSummary<'_> {
+    fn fmt(&self, f: &mut Formatter<'_>) -> fmt::Result {
+        let run = self.run;
+        let c = &run.config;
+        writeln!(
+            f,
+            "bkde run --preset {}: {} | {} samples ({} raw) | hidden {:?}, z dim {} | batch {}",
+            c.preset,
+            c.system,
+            run.n_samples,
+            run.raw_count,
+            c.hidden,
+            crate::observables::Observables::dim(&run.model),
+            c.batch_size
+        )?;
+        writeln!(
+            f,
+            "devices: compute {} | training {}",
+            run.compute_device, run.train_device
+        )?;
+        if let Some(s) = &run.swap {
+            writeln!(
+                f,
+                "KDE swap after epoch {}: state MSE {:.3e} -> {:.3e} (x{:.0} lower)",
+                s.epoch,
+                s.state_mse_before,
+                s.state_mse_after,
+                s.state_mse_before / s.state_mse_after,
+            )?;
+            writeln!(f, "  {}", SolveLine(&s.diagnostics))?;
+        }
+        if let Some(last) = run.rekdes.last() {
+            writeln!(
+                f,
+                "B-KDE: {} recomputes, last state MSE {:.3e}; kept the model of epoch {}",
+                run.rekdes.len(),
+                last.state_mse_after,
+                run.bkde_epoch.unwrap_or(0)
+            )?;
+        }
+        if let Some(v) = &run.varpro {
+            writeln!(
+                f,
+                "B-KDE (variable projection, {:?}, {:?} objective): {} steps, stopped: {:?}; kept step {} (validation {:.3e} -> {:.3e}, x{:.2} lower)",
+                v.optimizer,
+                v.objective,
+                v.steps,
+                v.stop,
+                v.best_step,
+                v.start_validation,
+                v.best_validation,
+                v.start_validation / v.best_validation
+            )?;
+        }
+        if let Some(d) = &run.edmd {
+            writeln!(f, "EDMD baseline: {}", SolveLine(d))?;
+        }
+        for m in &run.methods {
+            if let Some(st) = &m.stable {
+                writeln!(f, "stabilised {} {}", m.kind.key(), StableLine(&st.report))?;
+            }
+        }
+        let steps = run.summary_steps();
+        write!(
+            f,
+            "{:<9} {:>7} {:>10} {:>11}",
+            "method", "rollout", "rho(A)", "train MSE"
+        )?;
+        for s in &steps {
+            for n in &run.state_names {
+                write!(f, " {:>10}", format!("{n}@{s}"))?;
+            }
+        }
+        writeln!(f)?;
+        for m in &run.methods {
+            let stable = m.stable.iter().map(|st| {
+                (
+                    format!("{}/{}", m.kind.key(), st.report.method.key()),
+                    st.report.rho_after,
+                    st.report.after.state_mse,
+                    &st.mae,
+                )
+            });
+            let rows = std::iter::once((
+                m.kind.key().to_string(),
+                m.spectral_radius,
+                m.train_state_mse,
+                &m.mae,
+            ))
+            .chain(stable);
+            for (label, rho, mse, mae) in rows {
+                for (rollout, stats) in mae {
+                    write!(
+                        f,
+                        "{:<9} {:>7} {:>10.6} {:>11.3e}",
+                        label,
+                        rollout.key(),
+                        rho,
+                        mse
+                    )?;
+                    for &s in &steps {
+                        for v in &stats.mean[s] {
+                            write!(f, " {v:>10.3e}")?;
+                        }
+                    }
+                    writeln!(f)?;
+                }
+            }
+        }
+        if let Some((_, stats)) = &run.equilibrium {
+            write!(f, "{:<9} {:>7} {:>10} {:>11}", "equilib.", "-", "-", "-")?;
+            for &s in &steps {
+                for v in &stats.mean[s] {
+                    write!(f, " {v:>10.3e}")?;
+                }
+            }
+            writeln!(f)?;
+        }
+        let t = &run.timings;
+        write!(
+            f,
+            "time: sample {:.1} s, flow {:.1} s, pretrain {:.1} s ({:.3} s/epoch), B-KDE {:.1} s ({:.3} s/epoch), variable projection {:.1} s, KDE {:.2} s, EDMD {:.1} s, total {:.1} s",
+            t.sample_s,
+            t.flow_s,
+            t.pretrain_s,
+            t.pretrain_epoch_mean_s,
+            t.bkde_s,
+            t.bkde_epoch_mean_s,
+            t.varpro_s,
+            t.kde_s,
+            t.edmd_s,
+            self.seconds
+        )
+    }
+}
+
+/// `bkde fit-inputs`' summary: the pairs, B-KDE with inputs, every method's fit and
+/// open-loop errors, of a run of `seconds`.
+pub struct InputsSummary<'a> {
+    pub run: &'a InputRun,
+    /// The system's input names and box, as the pairs were drawn.
+    pub input_names: &'a [&'a str],
+    pub input_bounds: &'a [crate::system::Interval],
+    pub seconds: f64,
+}
+
+impl Display for InputsSummary<'_> {
+    fn fmt(&self, f: &mut Formatter<'_>) -> fmt::Result {
+        let run = self.run;
+        writeln!(
+            f,
+            "{}: {} pairs over state x input ({} raw Halton points, inputs {} in {:?})",
+            run.system,
+            run.n_samples,
+            run.raw_count,
+            self.input_names.join(", "),
+            self.input_bounds
+                .iter()
+                .map(|b| [b.lo, b.hi])
+                .collect::<Vec<_>>()
+        )?;
+        if let Some(v) = &run.varpro {
+            writeln!(
+                f,
+                "B-KDE with inputs: J {:.3e} -> {:.3e} (kept step {} of {}, {:?}, {:.1} s)",
+                v.start_value, v.best_value, v.best_step, v.steps, v.stop, v.seconds
+            )?;
+        }
+        let marks: Vec<usize> = summary_steps(run.config.steps + 1);
+        writeln!(
+            f,
+            "open-loop MAE under random inputs ({} trajectories), re-encoded | linear:",
+            run.truth.n_traj()
+        )?;
+        for m in &run.methods {
+            writeln!(f, "  {:5} {}", m.kind().key(), SolveLine(&m.diagnostics))?;
+            if let Some(st) = &m.stable {
+                writeln!(
+                    f,
+                    "        stable (rho <= {}): rho {:.6} -> {:.6} ({} moved), train state MSE {:.3e} -> {:.3e}",
+                    st.rho_max,
+                    st.rho_before,
+                    st.rho_after,
+                    st.moved,
+                    st.before.state_mse,
+                    st.after.state_mse
+                )?;
+            }
+            for &step in &marks {
+                let cell = |r: Rollout| {
+                    m.method.stats(r).mean[step]
+                        .iter()
+                        .map(|v| format!("{v:.2e}"))
+                        .collect::<Vec<_>>()
+                        .join(" / ")
+                };
+                writeln!(
+                    f,
+                    "        step {step:4}: {} | {}",
+                    cell(Rollout::Reencode),
+                    cell(Rollout::Linear)
+                )?;
+            }
+        }
+        let names = &run.state_names;
+        write!(
+            f,
+            "({} per step: {}) in {:.1} s; saved model: {}",
+            if names.len() > 2 {
+                "variables"
+            } else {
+                "state"
+            },
+            names.join(" / "),
+            self.seconds,
+            run.kept.key()
+        )
+    }
+}
+
+/// `bkde control`'s summary: the set-up and each loop's tracking.
+pub struct ControlSummary<'a> {
+    pub run: &'a ControlRun,
+    /// The system's name.
+    pub system: &'a str,
+}
+
+impl Display for ControlSummary<'_> {
+    fn fmt(&self, f: &mut Formatter<'_>) -> fmt::Result {
+        let run = self.run;
+        let c = &run.config;
+        write!(
+            f,
+            "{}: MPC horizon {}, {} steps of {} s from {:?} to {:?}, |u| box {:?}, u_ref {}",
+            self.system,
+            c.horizon,
+            c.steps,
+            run.dt,
+            c.x0,
+            c.target,
+            run.settings
+                .bounds
+                .iter()
+                .map(|b| [b.lo, b.hi])
+                .collect::<Vec<_>>(),
+            match &run.u_ref {
+                InputReference::Steady => "the model's holding input, every step".to_string(),
+                InputReference::Fixed(v) => format!("{v:?}"),
+            }
+        )?;
+        for l in &run.loops {
+            let tr = &l.tracking;
+            let settle = tr
+                .settle_time
+                .map_or("never".to_string(), |s| format!("{s:.2} s"));
+            write!(
+                f,
+                "\n  {:24} settles (±{:.0e}) in {settle}; steady-state error {:.2e}, final {:.2e}; max |u| {:.3}; QP {:.2} ms median, {:.2} ms max; model one-step error ≤ {:.2e}",
+                l.label,
+                tr.tolerance,
+                tr.steady_error,
+                tr.final_error,
+                tr.max_input,
+                tr.solve_ms_median,
+                tr.solve_ms_max,
+                tr.max_prediction_error
+            )?;
+        }
+        Ok(())
+    }
+}
