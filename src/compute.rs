@@ -117,11 +117,11 @@ pub fn reduce(
 pub(crate) fn check_pairs(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Result<usize> {
     let d = obs.state_dim();
     if x.len() != fx.len() || !x.len().is_multiple_of(d) {
-        return Err(Error::Dimension(format!(
-            "sample pairs: {} and {} values for states of dimension {d}",
-            x.len(),
-            fx.len()
-        )));
+        return Err(crate::error::shape(
+            "sample pairs",
+            format!("equally many states of dimension {d}"),
+            format!("{} and {} values", x.len(), fx.len()),
+        ));
     }
     if x.is_empty() {
         return Err(Error::EmptySampleSet("no sample pairs to reduce".into()));
@@ -133,11 +133,11 @@ pub(crate) fn check_pairs(obs: &dyn Observables, x: &[f64], fx: &[f64]) -> Resul
 /// finite; returns the row count. Every [`Compute::gram_lifted`] starts here.
 pub(crate) fn check_lifted(m: usize, z: &[f64], zf: &[f64]) -> Result<usize> {
     if m == 0 || z.len() != zf.len() || !z.len().is_multiple_of(m) {
-        return Err(Error::Dimension(format!(
-            "gram_lifted: {} and {} lifted values do not form equal rows of {m}",
-            z.len(),
-            zf.len()
-        )));
+        return Err(crate::error::shape(
+            "gram_lifted",
+            format!("equally many rows of {m} lifted values"),
+            format!("{} and {} values", z.len(), zf.len()),
+        ));
     }
     if z.is_empty() {
         return Err(Error::EmptySampleSet(

@@ -70,7 +70,7 @@ pub fn select(choice: DeviceChoice, opts: &GpuOptions) -> Result<Selected> {
             };
             match GpuContext::new(&auto) {
                 Ok(ctx) => Ok(gpu(ctx)),
-                Err(e @ Error::NoAdapter(_)) => Ok(Selected {
+                Err(e @ Error::NoAdapter { .. }) => Ok(Selected {
                     warning: Some(format!(
                         "{e}; running on the CPU (--device gpu forces a GPU adapter)"
                     )),

@@ -39,9 +39,15 @@ pub enum Error {
         expected: String,
         found: String,
     },
-    /// Shapes that do not fit together, said in one sentence.
-    #[error("dimension mismatch: {0}")]
-    Dimension(String),
+    /// A buffer the problem needs that cannot be had: an overflowing size, or more memory
+    /// than the system grants.
+    #[error("{what}: {size} do not fit in memory{hint}")]
+    Memory {
+        what: String,
+        size: String,
+        /// What to do instead, with its leading separator (` (…)`), or empty.
+        hint: &'static str,
+    },
     /// Inputs were given to (or asked of) a system that takes none.
     #[error("the {system} system takes no inputs")]
     NoInputs { system: String },
@@ -55,9 +61,13 @@ pub enum Error {
     /// A file that exists but is not what it should be (a model, a run marker), named.
     #[error("{}: {message}", path.display())]
     File { path: PathBuf, message: String },
-    /// `--device gpu` (or a GPU test) found no adapter, or none matched `--adapter`.
-    #[error("no GPU adapter: {0}")]
-    NoAdapter(String),
+    /// `--device gpu` (or a GPU test) found no adapter, or none matched `--adapter`:
+    /// `wanted` the name asked for, `available` the adapters wgpu saw.
+    #[error("no GPU adapter: {}", no_adapter(.wanted.as_deref(), .available))]
+    NoAdapter {
+        wanted: Option<String>,
+        available: Vec<String>,
+    },
     /// The GPU reported an error: validation, out of memory, a lost device, a time-out.
     #[error("GPU: {0}")]
     Gpu(String),
@@ -106,6 +116,31 @@ impl Error {
             path: path.into(),
             err: source,
         }
+    }
+}
+
+/// The reason of an [`Error::NoAdapter`].
+fn no_adapter(wanted: Option<&str>, available: &[String]) -> String {
+    let seen = if available.is_empty() {
+        "none".to_string()
+    } else {
+        available.join(", ")
+    };
+    match wanted {
+        Some(name) => format!("none matches `{name}`; available: {seen}"),
+        None if available.is_empty() => "wgpu found no adapter (on Debian, `apt-get install \
+            mesa-vulkan-drivers` gives the software Vulkan adapter, lavapipe)"
+            .into(),
+        None => format!("only software adapters: {seen}"),
+    }
+}
+
+/// A [`Error::Shape`]: `what` needs `expected` and got `found`.
+pub fn shape(what: &'static str, expected: impl Into<String>, found: impl Into<String>) -> Error {
+    Error::Shape {
+        what,
+        expected: expected.into(),
+        found: found.into(),
     }
 }
 

@@ -315,15 +315,16 @@ pub fn mae(pred: &Trajectories, truth: &Trajectories) -> Result<ErrorStats> {
     if (pred.n_traj(), pred.n_states(), pred.dim())
         != (truth.n_traj(), truth.n_states(), truth.dim())
     {
-        return Err(Error::Dimension(format!(
-            "prediction {}x{}x{} vs truth {}x{}x{}",
-            pred.n_traj(),
-            pred.n_states(),
-            pred.dim(),
-            truth.n_traj(),
-            truth.n_states(),
-            truth.dim()
-        )));
+        return Err(crate::error::shape(
+            "prediction",
+            format!(
+                "{} x {} x {} (the truth)",
+                truth.n_traj(),
+                truth.n_states(),
+                truth.dim()
+            ),
+            format!("{} x {} x {}", pred.n_traj(), pred.n_states(), pred.dim()),
+        ));
     }
     let (n, d) = (pred.n_traj() as f64, pred.dim());
     let mut mean = vec![vec![0.0; d]; pred.n_states()];
@@ -347,10 +348,11 @@ pub fn mae(pred: &Trajectories, truth: &Trajectories) -> Result<ErrorStats> {
 pub fn equilibrium_mae(x_eq: &[f64], truth: &Trajectories) -> Result<ErrorStats> {
     let d = truth.dim();
     if x_eq.len() != d {
-        return Err(Error::Dimension(format!(
-            "an equilibrium of {} values for states of dimension {d}",
-            x_eq.len()
-        )));
+        return Err(crate::error::shape(
+            "equilibrium",
+            format!("{d} values"),
+            format!("{}", x_eq.len()),
+        ));
     }
     let mut data = Vec::with_capacity(truth.n_traj() * truth.n_states() * d);
     for k in 0..truth.n_traj() {

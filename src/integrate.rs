@@ -444,10 +444,11 @@ pub(crate) fn check_states(states: &[f64], d: usize) -> Result<()> {
         return Err(Error::EmptySampleSet("no states to integrate".into()));
     }
     if !states.len().is_multiple_of(d) {
-        return Err(Error::Dimension(format!(
-            "{} values do not form states of dimension {d}",
-            states.len()
-        )));
+        return Err(crate::error::shape(
+            "states",
+            format!("whole states of dimension {d}"),
+            format!("{} values", states.len()),
+        ));
     }
     ensure_finite(states, || "initial states".into())
 }

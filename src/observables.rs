@@ -22,11 +22,11 @@ pub trait Observables: Send + Sync {
         use rayon::prelude::*;
         let (d, m) = (self.state_dim(), self.dim());
         if !xs.len().is_multiple_of(d) || zs.len() != xs.len() / d * m {
-            return Err(Error::Dimension(format!(
-                "lift_batch: {} state values of dimension {d} into {} lifted values of dimension {m}",
-                xs.len(),
-                zs.len()
-            )));
+            return Err(crate::error::shape(
+                "lift_batch",
+                format!("whole states of {d} and {m} lifted values each"),
+                format!("{} state values and {} lifted values", xs.len(), zs.len()),
+            ));
         }
         zs.par_chunks_mut(m)
             .zip(xs.par_chunks(d))
@@ -35,9 +35,42 @@ pub trait Observables: Send + Sync {
     }
     /// A description for reports.
     fn describe(&self) -> serde_json::Value;
-    /// The RBF dictionary behind this lifting, if it is one (lets a GPU backend fuse it).
-    fn as_rbf(&self) -> Option<&RbfDictionary> {
+    /// The lifting as data a GPU kernel can evaluate itself, if it is of such a form: a
+    /// backend then fuses the lift into its reduction (the rows are never stored) without
+    /// knowing the concrete type. `None`: the rows are lifted on the host.
+    fn shader_lift(&self) -> Option<ShaderLift<'_>> {
         None
+    }
+}
+
+/// A lifting described by its data, in a form the GPU's Gram kernel evaluates in the shader
+/// (`shaders/z_rbf.wgsl`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ShaderLift<'a> {
+    /// `z = [x, g(x)]` with Gaussian RBFs on box-normalised coordinates,
+    /// `g_j(x) = exp(-γ |u(x) - c_j|²)`, `u_i = (x_i - lo_i) · inv_width_i`.
+    GaussianRbf {
+        lo: &'a [f64],
+        inv_width: &'a [f64],
+        /// Normalised centres, row-major.
+        centres: &'a [f64],
+        gamma: f64,
+    },
+}
+
+impl ShaderLift<'_> {
+    /// Dimension of the states lifted.
+    pub fn state_dim(&self) -> usize {
+        match self {
+            Self::GaussianRbf { lo, .. } => lo.len(),
+        }
+    }
+
+    /// Dimension of the lifted state, `d + m`.
+    pub fn dim(&self) -> usize {
+        match self {
+            Self::GaussianRbf { lo, centres, .. } => lo.len() + centres.len() / lo.len().max(1),
+        }
     }
 }
 
@@ -203,7 +236,12 @@ impl Observables for RbfDictionary {
     fn describe(&self) -> serde_json::Value {
         json!({ "kind": "rbf", "count": self.count(), "sigma_normalised": self.sigma })
     }
-    fn as_rbf(&self) -> Option<&RbfDictionary> {
-        Some(self)
+    fn shader_lift(&self) -> Option<ShaderLift<'_>> {
+        Some(ShaderLift::GaussianRbf {
+            lo: &self.lo,
+            inv_width: &self.inv_width,
+            centres: &self.centres,
+            gamma: 0.5 / (self.sigma * self.sigma),
+        })
     }
 }

@@ -182,10 +182,11 @@ impl Halton {
     pub fn fill(&self, start: u64, out: &mut [f64]) -> Result<()> {
         let d = self.dim();
         if !out.len().is_multiple_of(d) {
-            return Err(Error::Dimension(format!(
-                "output length {} is not a multiple of the dimension {d}",
-                out.len()
-            )));
+            return Err(crate::error::shape(
+                "Halton output",
+                format!("a multiple of the dimension {d}"),
+                format!("{} values", out.len()),
+            ));
         }
         let count = (out.len() / d) as u64;
         self.check_range(start, count)?;
@@ -212,11 +213,15 @@ impl Halton {
     pub fn fill_indices(&self, indices: &[u64], out: &mut [f64]) -> Result<()> {
         let d = self.dim();
         if out.len() != indices.len() * d {
-            return Err(Error::Dimension(format!(
-                "output length {} for {} {d}-D points",
-                out.len(),
-                indices.len()
-            )));
+            return Err(crate::error::shape(
+                "Halton output",
+                format!(
+                    "{} values ({} {d}-D points)",
+                    indices.len() * d,
+                    indices.len()
+                ),
+                format!("{}", out.len()),
+            ));
         }
         let (Some(&first), Some(&last)) = (indices.first(), indices.last()) else {
             return Ok(());

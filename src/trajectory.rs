@@ -16,10 +16,11 @@ impl Trajectories {
     /// Wraps a buffer of `n_traj * n_states * dim` values.
     pub fn from_vec(n_traj: usize, n_states: usize, dim: usize, data: Vec<f64>) -> Result<Self> {
         if data.len() != n_traj * n_states * dim {
-            return Err(Error::Dimension(format!(
-                "trajectory buffer has {} values, expected {n_traj} x {n_states} x {dim}",
-                data.len()
-            )));
+            return Err(crate::error::shape(
+                "trajectory buffer",
+                format!("{n_traj} x {n_states} x {dim} values"),
+                format!("{}", data.len()),
+            ));
         }
         Ok(Self {
             n_traj,
@@ -140,10 +141,11 @@ pub fn for_each_piece<S: Stepper>(
 ) -> Result<()> {
     let d = stepper.state_dim();
     if d == 0 || x0.is_empty() || !x0.len().is_multiple_of(d) {
-        return Err(Error::Dimension(format!(
-            "{} initial values do not form states of dimension {d}",
-            x0.len()
-        )));
+        return Err(crate::error::shape(
+            "initial states",
+            format!("whole states of dimension {d}"),
+            format!("{} values", x0.len()),
+        ));
     }
     let per_traj = (steps.saturating_add(1))
         .saturating_mul(d * 8)
@@ -208,14 +210,16 @@ pub fn reserve(n: usize, states: usize, d: usize) -> Result<Vec<f64>> {
     let total = n
         .checked_mul(states)
         .and_then(|v| v.checked_mul(d))
-        .ok_or_else(|| Error::Dimension(format!("{n} trajectories of {states} states overflow")))?;
+        .ok_or_else(|| Error::Memory {
+            what: format!("{n} trajectories of {states} states"),
+            size: "more values than an address space holds".into(),
+            hint: "",
+        })?;
     let mut data = Vec::new();
-    data.try_reserve_exact(total).map_err(|_| {
-        Error::Dimension(format!(
-            "{n} trajectories x {states} states x {d} values ({:.1} GB) do not fit in memory \
-             (bkde simulate and predict stream long outputs to a file)",
-            total as f64 * 8e-9
-        ))
+    data.try_reserve_exact(total).map_err(|_| Error::Memory {
+        what: format!("{n} trajectories x {states} states x {d} values"),
+        size: format!("{:.1} GB", total as f64 * 8e-9),
+        hint: " (bkde simulate and predict stream long outputs to a file)",
     })?;
     Ok(data)
 }

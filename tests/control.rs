@@ -94,7 +94,7 @@ fn pendulum_torque_enters_as_an_acceleration_and_winches_move_the_switching_surf
     // Held input of the wrong length or non-finite: a clear error.
     assert!(matches!(
         Forced::new(&cab, &[0.0; 2]),
-        Err(Error::Dimension(_))
+        Err(Error::Shape { .. })
     ));
     assert!(matches!(
         Forced::new(&sys, &[f64::NAN]),
@@ -139,7 +139,7 @@ fn a_linear_system_with_inputs_is_recovered_exactly() {
     let mut red = QrReducer::with_inputs(3, 2, 3, 64).unwrap();
     assert!(matches!(
         red.push(&[0.0; 4], &[0.0; 3]),
-        Err(Error::Dimension(_))
+        Err(Error::Shape { .. })
     ));
 }
 
@@ -235,7 +235,7 @@ fn bad_mpc_problems_are_clear_errors() {
     ));
     assert!(matches!(
         ctl.solve(&[0.0; 2], &[0.0; 3], &[0.0; 2], None),
-        Err(Error::Dimension(_))
+        Err(Error::Shape { .. })
     ));
     // A model whose powers overflow over the horizon.
     let big = LinearModel::new(DMatrix::from_element(3, 3, 1e30), b.clone(), 3).unwrap();

@@ -294,7 +294,7 @@ fn forced_flow_matches_the_cpu_and_zero_input_is_the_autonomous_kernel() {
     let err = gpu
         .forced_flow_map(&pendulum(), &Integrator::new(20).unwrap(), &[0.0, 0.0], &[])
         .unwrap_err();
-    assert!(matches!(err, bkde::Error::Dimension(_)), "{err}");
+    assert!(matches!(err, bkde::Error::Shape { .. }), "{err}");
 }
 
 /// `[A B]` of a linear system with inputs by the Gram route on the GPU (f32 rows): the

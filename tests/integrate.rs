@@ -250,7 +250,7 @@ fn bad_integrator_inputs_are_errors() {
     ));
     assert!(matches!(
         integ.flow_map(&sys, &[1.0, 2.0, 3.0]),
-        Err(Error::Dimension(_))
+        Err(Error::Shape { .. })
     ));
     assert!(matches!(
         integ.flow_map(&sys, &[1.0, f64::NAN]),

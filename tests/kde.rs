@@ -235,7 +235,7 @@ fn bad_input_to_the_solve_is_a_clear_error() {
     ));
     assert!(matches!(
         r.push(&[1.0; 6], &[1.0; 5]),
-        Err(Error::Dimension(_))
+        Err(Error::Shape { .. })
     ));
     // No rows at all.
     assert!(matches!(
@@ -378,7 +378,7 @@ fn the_gram_of_lifted_rows_is_the_gram_of_the_states() {
     ));
     assert!(matches!(
         gram_lifted_cpu(m, &z[..m], &zf[..m - 1]),
-        Err(Error::Dimension(_))
+        Err(Error::Shape { .. })
     ));
     let mut bad = z[..m].to_vec();
     bad[3] = f64::NAN;
@@ -470,7 +470,7 @@ fn empty_and_mismatched_gram_inputs_are_errors() {
     ));
     assert!(matches!(
         gram_cpu(&obs, &[1.0, 2.0], &[1.0]),
-        Err(Error::Dimension(_))
+        Err(Error::Shape { .. })
     ));
     assert!(matches!(
         gram_cpu(&obs, &[1.0, f64::INFINITY], &[1.0, 2.0]),

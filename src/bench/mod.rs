@@ -79,6 +79,26 @@ impl BenchConfig {
         self.solvers.contains(&solver)
     }
 
+    /// Checks the sizes and the time per measurement.
+    pub fn validate(&self) -> Result<()> {
+        let config = self;
+        if config.sizes.is_empty() || config.sizes.contains(&0) {
+            return Err(Error::invalid(
+                "bench sizes",
+                format!("{:?}", config.sizes),
+                "positive counts",
+            ));
+        }
+        if !(config.min_seconds.is_finite() && config.min_seconds >= 0.0) {
+            return Err(Error::invalid(
+                "min seconds",
+                config.min_seconds,
+                "a finite number >= 0",
+            ));
+        }
+        Ok(())
+    }
+
     /// Whether the kernel `name` is measured (`only`).
     fn selects(&self, name: &str) -> bool {
         self.only.is_empty() || self.only.iter().any(|o| name.contains(o.as_str()))
@@ -94,7 +114,7 @@ pub struct BenchRow {
     /// Median seconds per run.
     pub seconds: f64,
     pub throughput: f64,
-    pub unit: &'static str,
+    pub unit: Unit,
     pub repeats: usize,
     /// A GPU Gram row's GFLOP/s as a fraction of the adapter's FMA peak through the same
     /// accumulator (its `fma_peak_*` row, when measured in the same run).
@@ -110,6 +130,47 @@ pub struct BenchReport {
     pub adapter: Option<crate::gpu::AdapterSummary>,
     pub config: BenchConfig,
     pub results: Vec<BenchRow>,
+}
+
+impl std::fmt::Display for BenchReport {
+    /// The table `bkde bench` prints: a line on the machine, then a row per case.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "bkde bench | CPU: {} ({} threads) | GPU: {}",
+            self.cpu,
+            self.cpu_threads,
+            self.adapter
+                .as_ref()
+                .map_or("none".to_string(), |s| s.to_string())
+        )?;
+        let w = self
+            .results
+            .iter()
+            .map(|r| r.device.len())
+            .fold("device".len(), usize::max);
+        write!(
+            f,
+            "{:<24} {:<w$} {:>10} {:>11} {:>12}  {:<16} of peak",
+            "kernel", "device", "N", "seconds", "throughput", "unit"
+        )?;
+        for r in &self.results {
+            let of_peak = r
+                .of_peak
+                .map_or(String::new(), |p| format!("{:.1} %", 100.0 * p));
+            write!(
+                f,
+                "\n{:<24} {:<w$} {:>10} {:>11.5} {:>12.3e}  {:<16} {of_peak}",
+                r.kernel,
+                r.device,
+                r.n,
+                r.seconds,
+                r.throughput,
+                r.unit.key()
+            )?;
+        }
+        Ok(())
+    }
 }
 
 /// Median wall time of `f` after one warm-up run (pipelines compile there).
@@ -139,25 +200,60 @@ pub fn cpu_name() -> String {
         .unwrap_or_else(|| std::env::consts::ARCH.to_string())
 }
 
-/// One measurement to take: what, where, how much work, and the work itself.
-struct Job<'a> {
-    kernel: String,
-    device: String,
-    n: u64,
-    work: f64,
-    unit: &'static str,
-    run: Box<dyn FnMut() -> Result<()> + 'a>,
-    /// The `fma_peak_*` row this one is read against.
-    peak: Option<String>,
+crate::choice! {
+    /// The unit of a benchmark's throughput (per second).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum Unit: "unit" {
+        /// Halton points (or sampled indices) per second.
+        Points = "points/s",
+        /// RK4 substeps per second (the flow map).
+        Substeps = "RK4 substeps/s",
+        /// Billions of floating-point operations per second.
+        Gflops = "GFLOP/s",
+        /// Solves from a factor per second.
+        Solves = "solves/s",
+        /// Training samples per second.
+        Samples = "samples/s",
+        /// MPC steps per second.
+        Steps = "steps/s",
+        /// Raw Halton indices per second (a whole streamed pipeline).
+        Indices = "indices/s",
+    }
 }
 
-impl<'a> Job<'a> {
+impl Unit {
+    /// Elements (criterion's count) in one unit of work: a GFLOP is 1e9 operations.
+    pub fn elements(self, work: f64) -> u64 {
+        match self {
+            Unit::Gflops => (work * 1e9).round() as u64,
+            _ => work.round().max(1.0) as u64,
+        }
+    }
+}
+
+/// One benchmark case: what, where, how much work, and the work itself. [`cases`] is the
+/// one list that `bkde bench` ([`run`]) and the criterion benches (`benches/`) both measure.
+pub struct Case<'a> {
+    pub kernel: String,
+    pub device: String,
+    pub n: u64,
+    /// Work per run, in `unit` · seconds.
+    pub work: f64,
+    pub unit: Unit,
+    pub run: Box<dyn FnMut() -> Result<()> + 'a>,
+    /// The adapter's multiply-add peak through this accumulator, when the case measures it.
+    pub peak_of: Option<PeakAcc>,
+    /// The peak this case's throughput is read against (a GPU Gram row).
+    pub against: Option<PeakAcc>,
+}
+
+impl<'a> Case<'a> {
     fn new(
         kernel: impl Into<String>,
         device: impl Into<String>,
         n: u64,
         work: f64,
-        unit: &'static str,
+        unit: Unit,
         run: impl FnMut() -> Result<()> + 'a,
     ) -> Self {
         Self {
@@ -167,18 +263,165 @@ impl<'a> Job<'a> {
             work,
             unit,
             run: Box::new(run),
-            peak: None,
+            peak_of: None,
+            against: None,
         }
     }
 
-    /// Read against the peak row `kernel`.
-    fn against(mut self, kernel: String) -> Self {
-        self.peak = Some(kernel);
+    /// Read against the peak of `acc`.
+    fn against(mut self, acc: PeakAcc) -> Self {
+        self.against = Some(acc);
+        self
+    }
+
+    /// The peak of `acc`.
+    fn peak_of(mut self, acc: PeakAcc) -> Self {
+        self.peak_of = Some(acc);
         self
     }
 }
 
-/// Runs every benchmark on the CPU (when `cpu`) and on `gpu` (when given).
+/// The data and kernels the cases work on, built once (pipelines compile here, outside
+/// the timed runs): the largest accepted cable3 set (prefixes for smaller N), its stand-in
+/// successors, the dictionaries and their rows lifted beforehand, the GPU's kernels.
+pub struct Inputs {
+    cable3: Cable3,
+    pendulum: Pendulum,
+    states: Vec<f64>,
+    fx: Vec<f64>,
+    x32: Vec<f32>,
+    f32s: Vec<f32>,
+    integ: Integrator,
+    pendulum_integ: Integrator,
+    pendulum_rbf: RbfDictionary,
+    halton: Halton,
+    points: Option<PointsKernel>,
+    sampler: Option<SampleKernel>,
+    /// Per Gram precision and layout: its label, the peak it is read against, the RBF and
+    /// the stored-rows kernels.
+    grams: Vec<(&'static str, PeakAcc, GramLayout, GramKernel, GramKernel)>,
+    dictionaries: Vec<RbfDictionary>,
+    /// Per dictionary: its rows lifted beforehand, f64 and f32.
+    stored: Vec<(Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>)>,
+}
+
+impl Inputs {
+    /// The inputs of `config`'s cases, with `gpu`'s kernels when there is one.
+    pub fn new(config: &BenchConfig, gpu: Option<&Gpu>) -> Result<Self> {
+        config.validate()?;
+        let cable3 = Cable3::new(Cable3Params::default())?;
+        let pendulum = Pendulum::new(PendulumParams::default())?;
+        let max_n = config.sizes.iter().copied().max().unwrap_or(0);
+        // Inputs: the largest accepted cable3 set, prefixes for smaller N.
+        let set = sample(&Cpu, &cable3, SampleRequest::Accepted(max_n), 0, &|_| {})?;
+        let fx: Vec<f64> = set.states.iter().map(|v| 0.99 * v).collect();
+        let (x32, f32s): (Vec<f32>, Vec<f32>) = match gpu {
+            Some(_) => (
+                set.states.iter().map(|&v| v as f32).collect(),
+                fx.iter().map(|&v| v as f32).collect(),
+            ),
+            None => Default::default(),
+        };
+        let integ = Integrator::new(FLOW_SUBSTEPS)?;
+        let pendulum_integ = Integrator::for_system(&pendulum);
+        let pendulum_rbf = RbfDictionary::halton(&pendulum, 100, RbfWidth::default())?;
+        let halton = Halton::new(6)?;
+        // Kernels built once (their pipelines compile outside the timed runs).
+        let points = gpu.map(|g| PointsKernel::new(g.context(), 6)).transpose()?;
+        let sampler = gpu
+            .map(|g| SampleKernel::new(g.context(), &pendulum))
+            .transpose()?;
+        let mut grams = Vec::new();
+        if let Some(g) = gpu.filter(|_| config.measures(Solver::Gram)) {
+            let mut precisions = vec![GramPrecision::EmulatedF64];
+            if g.context().summary().gram_f64 {
+                precisions.insert(0, GramPrecision::F64);
+            }
+            // The register-tiled kernel, and the one-output kernel it replaced for the ratio.
+            for p in precisions {
+                for layout in [GramLayout::Register, GramLayout::OneOutput] {
+                    let label = match (p, layout) {
+                        (GramPrecision::F64, GramLayout::Register) => "f64",
+                        (GramPrecision::EmulatedF64, GramLayout::Register) => "emulated f64",
+                        (GramPrecision::F64, GramLayout::OneOutput) => "f64, one output",
+                        (GramPrecision::EmulatedF64, GramLayout::OneOutput) => {
+                            "emulated f64, one output"
+                        }
+                    };
+                    let peak = match p {
+                        GramPrecision::F64 => PeakAcc::F64,
+                        GramPrecision::EmulatedF64 => PeakAcc::Df64,
+                    };
+                    grams.push((
+                        label,
+                        peak,
+                        layout,
+                        GramKernel::with_layout(
+                            g.context(),
+                            p,
+                            GramSource::Rbf { dim: 6 },
+                            layout,
+                        )?,
+                        GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,
+                    ));
+                }
+            }
+        }
+        let dictionaries = config
+            .rbf_counts
+            .iter()
+            .map(|&c| RbfDictionary::halton(&cable3, c, RbfWidth::default()))
+            .collect::<Result<Vec<_>>>()?;
+        // Rows lifted beforehand for the stored-rows reductions (as f64 and as the GPU's f32).
+        let stored: Vec<(Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>)> = dictionaries
+            .iter()
+            .map(|rbf| {
+                let n = config
+                    .sizes
+                    .iter()
+                    .copied()
+                    .filter(|&n| {
+                        config.runs_gram(rbf.dim(), n)
+                            && n * 16 * rbf.dim() as u64 <= config.max_stored_bytes
+                    })
+                    .max()
+                    .unwrap_or(0) as usize;
+                let m = rbf.dim();
+                let (mut z, mut zf) = (vec![0.0; n * m], vec![0.0; n * m]);
+                rbf.lift_batch(&set.states[..n * 6], &mut z)?;
+                rbf.lift_batch(&fx[..n * 6], &mut zf)?;
+                let (z32, zf32) = match gpu {
+                    Some(_) => (
+                        z.iter().map(|&v| v as f32).collect(),
+                        zf.iter().map(|&v| v as f32).collect(),
+                    ),
+                    None => Default::default(),
+                };
+                Ok((z, zf, z32, zf32))
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            cable3,
+            pendulum,
+            states: set.states,
+            fx,
+            x32,
+            f32s,
+            integ,
+            pendulum_integ,
+            pendulum_rbf,
+            halton,
+            points,
+            sampler,
+            grams,
+            dictionaries,
+            stored,
+        })
+    }
+}
+
+/// Every case of `config` on the CPU (when `cpu`) and on `gpu` (when given), on `inputs`:
+/// the one list `bkde bench` and criterion measure.
 ///
 /// Kernels: Halton points (6-D), sampling (pendulum), the flow map (cable3, 10 substeps),
 /// and per RBF width (cable3, 100 and 500 RBFs: m = 106, 506) the reductions of the two
@@ -188,119 +431,29 @@ impl<'a> Job<'a> {
 /// the QR `8 N m²` (a QR of `N x 2m`, `2 N (2m)²`). With `config.train`, one training
 /// epoch of the Table I and Table II shapes on the native CPU trainer (`train_epoch_*`),
 /// and with a hardware GPU on burn's wgpu backend (also at 4x the mini-batch).
-pub fn run(
-    config: &BenchConfig,
+pub fn cases<'a>(
+    config: &'a BenchConfig,
+    inputs: &'a Inputs,
     cpu: bool,
-    gpu: Option<&Gpu>,
-    progress: &dyn Progress,
-) -> Result<BenchReport> {
-    if config.sizes.is_empty() || config.sizes.contains(&0) {
-        return Err(Error::invalid(
-            "bench sizes",
-            format!("{:?}", config.sizes),
-            "positive counts",
-        ));
-    }
-    if !(config.min_seconds.is_finite() && config.min_seconds >= 0.0) {
-        return Err(Error::invalid(
-            "min seconds",
-            config.min_seconds,
-            "a finite number >= 0",
-        ));
-    }
-    if !cpu && gpu.is_none() {
-        return Err(Error::invalid(
-            "bench devices",
-            "none",
-            "the CPU, a GPU or both",
-        ));
-    }
-    let cable3 = Cable3::new(Cable3Params::default())?;
-    let pendulum = Pendulum::new(PendulumParams::default())?;
-    let max_n = config.sizes.iter().copied().max().unwrap_or(0);
-    // Inputs: the largest accepted cable3 set, prefixes for smaller N.
-    let set = sample(&Cpu, &cable3, SampleRequest::Accepted(max_n), 0, &|_| {})?;
-    let fx: Vec<f64> = set.states.iter().map(|v| 0.99 * v).collect();
-    let (x32, f32s): (Vec<f32>, Vec<f32>) = match gpu {
-        Some(_) => (
-            set.states.iter().map(|&v| v as f32).collect(),
-            fx.iter().map(|&v| v as f32).collect(),
-        ),
-        None => Default::default(),
-    };
-    let integ = Integrator::new(FLOW_SUBSTEPS)?;
-    let pendulum_integ = Integrator::for_system(&pendulum);
-    let pendulum_rbf = RbfDictionary::halton(&pendulum, 100, RbfWidth::default())?;
-    let halton = &Halton::new(6)?;
-    // Kernels built once (their pipelines compile outside the timed runs).
-    let points = gpu.map(|g| PointsKernel::new(g.context(), 6)).transpose()?;
-    let sampler = gpu
-        .map(|g| SampleKernel::new(g.context(), &pendulum))
-        .transpose()?;
-    let mut grams = Vec::new();
-    if let Some(g) = gpu.filter(|_| config.measures(Solver::Gram)) {
-        let mut precisions = vec![GramPrecision::EmulatedF64];
-        if g.context().summary().gram_f64 {
-            precisions.insert(0, GramPrecision::F64);
-        }
-        // The register-tiled kernel, and the one-output kernel it replaced for the ratio.
-        for p in precisions {
-            for layout in [GramLayout::Register, GramLayout::OneOutput] {
-                let label = match (p, layout) {
-                    (GramPrecision::F64, GramLayout::Register) => "f64",
-                    (GramPrecision::EmulatedF64, GramLayout::Register) => "emulated f64",
-                    (GramPrecision::F64, GramLayout::OneOutput) => "f64, one output",
-                    (GramPrecision::EmulatedF64, GramLayout::OneOutput) => {
-                        "emulated f64, one output"
-                    }
-                };
-                let peak = match p {
-                    GramPrecision::F64 => PeakAcc::F64,
-                    GramPrecision::EmulatedF64 => PeakAcc::Df64,
-                };
-                grams.push((
-                    label,
-                    format!("fma_peak_{}", peak.key()),
-                    layout,
-                    GramKernel::with_layout(g.context(), p, GramSource::Rbf { dim: 6 }, layout)?,
-                    GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,
-                ));
-            }
-        }
-    }
-    let dictionaries = config
-        .rbf_counts
-        .iter()
-        .map(|&c| RbfDictionary::halton(&cable3, c, RbfWidth::default()))
-        .collect::<Result<Vec<_>>>()?;
-    // Rows lifted beforehand for the stored-rows reductions (as f64 and as the GPU's f32).
-    let stored: Vec<(Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>)> = dictionaries
-        .iter()
-        .map(|rbf| {
-            let n = config
-                .sizes
-                .iter()
-                .copied()
-                .filter(|&n| {
-                    config.runs_gram(rbf.dim(), n)
-                        && n * 16 * rbf.dim() as u64 <= config.max_stored_bytes
-                })
-                .max()
-                .unwrap_or(0) as usize;
-            let m = rbf.dim();
-            let (mut z, mut zf) = (vec![0.0; n * m], vec![0.0; n * m]);
-            rbf.lift_batch(&set.states[..n * 6], &mut z)?;
-            rbf.lift_batch(&fx[..n * 6], &mut zf)?;
-            let (z32, zf32) = match gpu {
-                Some(_) => (
-                    z.iter().map(|&v| v as f32).collect(),
-                    zf.iter().map(|&v| v as f32).collect(),
-                ),
-                None => Default::default(),
-            };
-            Ok((z, zf, z32, zf32))
-        })
-        .collect::<Result<_>>()?;
+    gpu: Option<&'a Gpu>,
+) -> Result<Vec<Case<'a>>> {
+    let Inputs {
+        cable3,
+        pendulum,
+        states,
+        fx,
+        x32,
+        f32s,
+        integ,
+        pendulum_integ,
+        pendulum_rbf,
+        halton,
+        points,
+        sampler,
+        grams,
+        dictionaries,
+        stored,
+    } = inputs;
     let gpu_name = |g: &Gpu| format!("gpu ({})", g.context().summary().name);
     let mut backends: Vec<(String, &dyn Compute)> = Vec::new();
     if cpu {
@@ -310,7 +463,7 @@ pub fn run(
         backends.push((gpu_name(g), g));
     }
 
-    let mut jobs: Vec<Job> = Vec::new();
+    let mut jobs: Vec<Case> = Vec::new();
     // The adapter's multiply-add peak through each accumulator, once: the Gram rows'
     // GFLOP/s are read against it (f64 or emulated f64, as the row's device says).
     if let Some(g) = gpu {
@@ -326,42 +479,45 @@ pub fn run(
         }
         for acc in accs {
             let k = PeakKernel::new(ctx, acc)?;
-            jobs.push(Job::new(
-                format!("fma_peak_{}", acc.key()),
-                gpu_name(g),
-                invocations,
-                PeakKernel::flops(invocations) / 1e9,
-                "GFLOP/s",
-                move || k.run(ctx, invocations),
-            ));
+            jobs.push(
+                Case::new(
+                    format!("fma_peak_{}", acc.key()),
+                    gpu_name(g),
+                    invocations,
+                    PeakKernel::flops(invocations) / 1e9,
+                    Unit::Gflops,
+                    move || k.run(ctx, invocations),
+                )
+                .peak_of(acc),
+            );
         }
     }
     for (i, &n) in config.sizes.iter().enumerate() {
         let nu = n as usize;
-        let x = &set.states[..nu * 6];
+        let x = &states[..nu * 6];
         let f = &fx[..nu * 6];
         // Halton points, 6-D.
         if cpu {
             let mut out = vec![0.0; nu * 6];
-            jobs.push(Job::new(
+            jobs.push(Case::new(
                 "halton_6d",
                 "cpu",
                 n,
                 n as f64,
-                "points/s",
+                Unit::Points,
                 move || halton.fill(0, &mut out),
             ));
         }
-        if let (Some(g), Some(k)) = (gpu, &points) {
+        if let (Some(g), Some(k)) = (gpu, points) {
             let bounds = cable3.bounds();
             // The walks (what the sampler uses), and every point from scratch for the ratio.
             for (method, label) in [(PointsMethod::Walk, ""), (PointsMethod::Direct, " direct")] {
-                jobs.push(Job::new(
+                jobs.push(Case::new(
                     "halton_6d",
                     format!("{}{label}", gpu_name(g)),
                     n,
                     n as f64,
-                    "points/s",
+                    Unit::Points,
                     move || {
                         k.run_with(g.context(), bounds, 0, n, false, method)
                             .map(|_| ())
@@ -371,27 +527,26 @@ pub fn run(
         }
         // Sampling: Halton + energy filter + compaction, pendulum raw indices.
         for (name, c) in &backends {
-            let (c, pendulum) = (*c, &pendulum);
-            jobs.push(Job::new(
+            let c = *c;
+            jobs.push(Case::new(
                 "sample_pendulum",
                 name,
                 n,
                 n as f64,
-                "points/s",
+                Unit::Points,
                 move || c.sample_block(pendulum, 0, n).map(|_| ()),
             ));
         }
         // The sampling kernel alone: Halton walks, energy filter and compaction, the kept
         // offsets and flags read back, without `sample_block`'s host part (the undecided
         // points decided and every accepted state computed in f64 on the host).
-        if let (Some(g), Some(k)) = (gpu, &sampler) {
-            let pendulum = &pendulum;
-            jobs.push(Job::new(
+        if let (Some(g), Some(k)) = (gpu, sampler) {
+            jobs.push(Case::new(
                 "sample_kernel_pendulum",
                 gpu_name(g),
                 n,
                 n as f64,
-                "points/s",
+                Unit::Points,
                 move || {
                     let mut at = 0;
                     while at < n {
@@ -405,14 +560,14 @@ pub fn run(
         }
         // Flow map: cable3, 10 substeps, switch location on; work in RK4 substeps.
         for (name, c) in &backends {
-            let (c, cable3, integ) = (*c, &cable3, &integ);
+            let c = *c;
             let work = (nu * FLOW_SUBSTEPS) as f64;
-            jobs.push(Job::new(
+            jobs.push(Case::new(
                 "flow_cable3_10_substeps",
                 name,
                 n,
                 work,
-                "RK4 substeps/s",
+                Unit::Substeps,
                 move || c.flow_map(cable3, integ, x).map(|_| ()),
             ));
         }
@@ -426,13 +581,13 @@ pub fn run(
                 if name == "cpu" && n > ONE_OUTPUT_MAX_N {
                     continue;
                 }
-                let (c, pendulum, integ, rbf) = (*c, &pendulum, &pendulum_integ, &pendulum_rbf);
-                jobs.push(Job::new(
+                let (c, integ, rbf) = (*c, pendulum_integ, pendulum_rbf);
+                jobs.push(Case::new(
                     format!("qmc_gram_pendulum_m{}", rbf.dim()),
                     name,
                     n,
                     n as f64,
-                    "indices/s",
+                    Unit::Indices,
                     move || {
                         stream::qmc_gram(c, pendulum, integ, rbf, SampleRequest::Raw(n), 0, &|_| {})
                             .map(|_| ())
@@ -441,7 +596,7 @@ pub fn run(
             }
         }
         // The two solvers' reductions, per RBF width.
-        for (rbf, rows) in dictionaries.iter().zip(&stored) {
+        for (rbf, rows) in dictionaries.iter().zip(stored) {
             let m = rbf.dim();
             if !config.runs_gram(m, n) {
                 continue;
@@ -456,27 +611,27 @@ pub fn run(
             );
             if config.measures(Solver::Gram) {
                 if cpu {
-                    jobs.push(Job::new(
+                    jobs.push(Case::new(
                         format!("gram_rbf_m{m}"),
                         "cpu",
                         n,
                         gram_gflop,
-                        "GFLOP/s",
+                        Unit::Gflops,
                         move || cpu::gram(rbf, x, f).map(|_| ()),
                     ));
                     if fits_stored {
-                        jobs.push(Job::new(
+                        jobs.push(Case::new(
                             format!("gram_stored_m{m}"),
                             "cpu",
                             n,
                             gram_gflop,
-                            "GFLOP/s",
+                            Unit::Gflops,
                             move || cpu::gram_lifted(m, z, zf).map(|_| ()),
                         ));
                     }
                 }
                 if let Some(g) = gpu {
-                    for (label, peak, layout, k_rbf, k_stored) in &grams {
+                    for (label, peak, layout, k_rbf, k_stored) in grams {
                         // The one-output kernel is there for the ratio: up to 1e6 rows.
                         if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
                             continue;
@@ -484,42 +639,42 @@ pub fn run(
                         let (xs, fs) = (&x32[..nu * 6], &f32s[..nu * 6]);
                         let device = format!("{} {label}", gpu_name(g));
                         jobs.push(
-                            Job::new(
+                            Case::new(
                                 format!("gram_rbf_m{m}"),
                                 device.clone(),
                                 n,
                                 gram_gflop,
-                                "GFLOP/s",
+                                Unit::Gflops,
                                 move || k_rbf.sums_rbf(g.context(), rbf, xs, fs).map(|_| ()),
                             )
-                            .against(peak.clone()),
+                            .against(*peak),
                         );
                         if fits_stored {
                             let (z32, zf32) = (&rows.2[..nu * m], &rows.3[..nu * m]);
                             jobs.push(
-                                Job::new(
+                                Case::new(
                                     format!("gram_stored_m{m}"),
                                     device,
                                     n,
                                     gram_gflop,
-                                    "GFLOP/s",
+                                    Unit::Gflops,
                                     move || {
                                         k_stored.sums_stored(g.context(), m, z32, zf32).map(|_| ())
                                     },
                                 )
-                                .against(peak.clone()),
+                                .against(*peak),
                             );
                         }
                     }
                 }
             }
             if config.measures(Solver::Qr) && cpu {
-                jobs.push(Job::new(
+                jobs.push(Case::new(
                     format!("qr_rbf_m{m}"),
                     "cpu",
                     n,
                     qr_gflop,
-                    "GFLOP/s",
+                    Unit::Gflops,
                     move || {
                         let mut r = Box::new(QrReduction::new(rbf, default_block(m))?);
                         r.push(x, f)?;
@@ -527,12 +682,12 @@ pub fn run(
                     },
                 ));
                 if fits_stored {
-                    jobs.push(Job::new(
+                    jobs.push(Case::new(
                         format!("qr_stored_m{m}"),
                         "cpu",
                         n,
                         qr_gflop,
-                        "GFLOP/s",
+                        Unit::Gflops,
                         move || {
                             let mut r = QrReducer::new(m, 6, default_block(m))?;
                             r.push(z, zf)?;
@@ -546,12 +701,12 @@ pub fn run(
                 let factor = crate::compute::reduce(&Cpu, rbf, Solver::Qr, x, f)?;
                 for &solver in &config.solvers {
                     let factor = factor.clone();
-                    jobs.push(Job::new(
+                    jobs.push(Case::new(
                         format!("solve_{solver}_m{m}"),
                         "cpu",
                         n,
                         1.0,
-                        "solves/s",
+                        Unit::Solves,
                         move || {
                             let opts = KdeOptions::new(solver);
                             Decomposition::new(&factor, solver)?
@@ -574,21 +729,21 @@ pub fn run(
         } in fixtures::table_shapes()
         {
             let mut epoch = fixtures::BenchEpoch::new(d, hidden, n, batch)?;
-            jobs.push(Job::new(
+            jobs.push(Case::new(
                 format!("train_epoch_{name}"),
                 "cpu (native trainer)",
                 n as u64,
                 n as f64,
-                "samples/s",
+                Unit::Samples,
                 move || epoch.run(),
             ));
             let eval = fixtures::BenchEval::new(d, hidden, n)?;
-            jobs.push(Job::new(
+            jobs.push(Case::new(
                 format!("varpro_eval_{name}"),
                 "cpu (f64 host encoder, exact QR)",
                 n as u64,
                 n as f64,
-                "samples/s",
+                Unit::Samples,
                 move || eval.run(),
             ));
         }
@@ -615,12 +770,12 @@ pub fn run(
         {
             for (suffix, b) in [("", batch), ("_batch4x", 4 * batch)] {
                 let mut epoch = fixtures::BenchBurnEpoch::new(d, hidden, n, b, &burn.device)?;
-                jobs.push(Job::new(
+                jobs.push(Case::new(
                     format!("train_epoch_{name}{suffix}"),
                     format!("{} (burn wgpu, batch {b})", gpu_name(g)),
                     n as u64,
                     n as f64,
-                    "samples/s",
+                    Unit::Samples,
                     move || epoch.run().map(|_| ()),
                 ));
             }
@@ -632,12 +787,12 @@ pub fn run(
         // cable3 Table II shape (m = 506, p = 3), horizon 20.
         for (name, m, d, p) in [("pendulum", 102, 2, 1), ("cable3", 506, 6, 3)] {
             let step = fixtures::BenchMpc::new(m, d, p, 20)?;
-            jobs.push(Job::new(
+            jobs.push(Case::new(
                 format!("mpc_step_{name}_h20"),
                 "cpu (condensed QP, clarabel)",
                 m as u64,
                 1.0,
-                "steps/s",
+                Unit::Steps,
                 move || step.run(),
             ));
         }
@@ -651,8 +806,30 @@ pub fn run(
             "a part of a kernel name (halton, sample, flow, gram, qr, fma_peak, train, ...)",
         ));
     }
+    Ok(jobs)
+}
+
+/// Runs every case ([`cases`]) on the CPU (when `cpu`) and on `gpu` (when given): the
+/// median of repeated runs after a warm-up, each GPU Gram row also as a fraction of the
+/// adapter's FMA peak through its accumulator when that was measured in the same run.
+pub fn run(
+    config: &BenchConfig,
+    cpu: bool,
+    gpu: Option<&Gpu>,
+    progress: &dyn Progress,
+) -> Result<BenchReport> {
+    if !cpu && gpu.is_none() {
+        return Err(Error::invalid(
+            "bench devices",
+            "none",
+            "the CPU, a GPU or both",
+        ));
+    }
+    let inputs = Inputs::new(config, gpu)?;
+    let jobs = cases(config, &inputs, cpu, gpu)?;
     progress.begin("benchmarks", Some(jobs.len() as u64));
     let mut rows = Vec::with_capacity(jobs.len());
+    let mut peaks: Vec<(PeakAcc, f64)> = Vec::new();
     for (k, mut job) in jobs.into_iter().enumerate() {
         let (seconds, repeats) = measure(config.min_seconds, &mut job.run)?;
         log::info!(
@@ -664,11 +841,13 @@ pub fn run(
             job.unit
         );
         let throughput = job.work / seconds;
-        let of_peak = job.peak.as_ref().and_then(|p| {
-            rows.iter()
-                .find(|r: &&BenchRow| &r.kernel == p)
-                .map(|r| throughput / r.throughput)
-        });
+        let of_peak = job
+            .against
+            .and_then(|acc| peaks.iter().find(|(a, _)| *a == acc))
+            .map(|(_, peak)| throughput / peak);
+        if let Some(acc) = job.peak_of {
+            peaks.push((acc, throughput));
+        }
         rows.push(BenchRow {
             kernel: job.kernel,
             device: job.device,

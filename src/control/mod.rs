@@ -189,11 +189,11 @@ impl RowSource for InputRows<'_> {
 /// The exact least-squares factor of the pairs lifted by `obs` (inputs appended).
 pub fn factor(obs: &dyn Observables, pairs: &InputPairs) -> Result<Factor> {
     if obs.state_dim() != pairs.d {
-        return Err(Error::Dimension(format!(
-            "observables of {} states for pairs of {}",
-            obs.state_dim(),
-            pairs.d
-        )));
+        return Err(crate::error::shape(
+            "observables",
+            format!("states of dimension {} (the pairs')", pairs.d),
+            format!("{}", obs.state_dim()),
+        ));
     }
     if pairs.is_empty() {
         return Err(Error::EmptySampleSet("no pairs with inputs".into()));
@@ -222,12 +222,11 @@ pub fn factor_on(
         return factor(obs, pairs);
     }
     if obs.state_dim() != pairs.d || pairs.is_empty() {
-        return Err(Error::Dimension(format!(
-            "observables of {} states for {} pairs of {} states",
-            obs.state_dim(),
-            pairs.len(),
-            pairs.d
-        )));
+        return Err(crate::error::shape(
+            "observables and pairs",
+            format!("states of dimension {} and at least one pair", pairs.d),
+            format!("{} states, {} pairs", obs.state_dim(), pairs.len()),
+        ));
     }
     let (m, p, n) = (obs.dim(), pairs.p, pairs.len());
     let w = 2 * m + p;
@@ -303,11 +302,11 @@ pub fn stabilize_pair(
 ) -> Result<StablePair> {
     let (m, p) = (factor.dim(), factor.inputs());
     if a.shape() != (m, m) || b.shape() != (m, p) || p == 0 {
-        return Err(Error::Dimension(format!(
-            "A {:?} and B {:?} for a factor of {m} observables and {p} inputs",
-            a.shape(),
-            b.shape()
-        )));
+        return Err(crate::error::shape(
+            "A and B",
+            format!("{m} x {m} and {m} x {p}, at least one input"),
+            format!("{:?} and {:?}", a.shape(), b.shape()),
+        ));
     }
     if !(rho_max.is_finite() && rho_max > 0.0) {
         return Err(Error::invalid("rho_max", rho_max, "a finite number > 0"));

@@ -121,12 +121,11 @@ impl LinearModel {
     pub fn new(a: DMatrix<f64>, b: DMatrix<f64>, d: usize) -> Result<Self> {
         let m = a.nrows();
         if !a.is_square() || b.nrows() != m || b.ncols() == 0 || d == 0 || d > m {
-            return Err(Error::Dimension(format!(
-                "a model with inputs needs A square, B with its rows and at least one column, \
-                 and d <= m: A is {:?}, B {:?}, d = {d}",
-                a.shape(),
-                b.shape()
-            )));
+            return Err(crate::error::shape(
+                "model with inputs",
+                "A square, B with its rows and at least one column, 0 < d <= m",
+                format!("A {:?}, B {:?}, d = {d}", a.shape(), b.shape()),
+            ));
         }
         ensure_finite(a.as_slice(), || "A".into())?;
         ensure_finite(b.as_slice(), || "B".into())?;
@@ -178,13 +177,16 @@ impl Mpc {
             return Err(Error::invalid("horizon", 0, "at least 1 step"));
         }
         if settings.q.len() != d || settings.r.len() != p || settings.bounds.len() != p {
-            return Err(Error::Dimension(format!(
-                "{} state weights, {} input weights and {} input bounds for a model of {d} \
-                 states and {p} inputs",
-                settings.q.len(),
-                settings.r.len(),
-                settings.bounds.len()
-            )));
+            return Err(crate::error::shape(
+                "MPC weights and bounds",
+                format!("{d} state weights, {p} input weights and {p} input bounds"),
+                format!(
+                    "{}, {} and {}",
+                    settings.q.len(),
+                    settings.r.len(),
+                    settings.bounds.len()
+                ),
+            ));
         }
         if let Some(q) = settings.q.iter().find(|q| !(q.is_finite() && **q >= 0.0)) {
             return Err(Error::invalid("q", q, "finite weights >= 0"));
@@ -307,13 +309,11 @@ impl Mpc {
             self.settings.horizon,
         );
         if z0.len() != m || target.len() != d || u_ref.len() != p {
-            return Err(Error::Dimension(format!(
-                "MPC of {m} observables, {d} states and {p} inputs given {} lifted values, a \
-                 target of {} and an input reference of {}",
-                z0.len(),
-                target.len(),
-                u_ref.len()
-            )));
+            return Err(crate::error::shape(
+                "MPC step",
+                format!("{m} lifted values, a target of {d} and an input reference of {p}"),
+                format!("{}, {} and {}", z0.len(), target.len(), u_ref.len()),
+            ));
         }
         ensure_finite(z0, || "the lifted state given to the MPC".into())?;
         ensure_finite(target, || "the MPC target".into())?;
@@ -321,10 +321,11 @@ impl Mpc {
         let mut free = &self.phi * DVector::from_column_slice(z0);
         if let Some(dist) = disturbance {
             if dist.len() != m {
-                return Err(Error::Dimension(format!(
-                    "a disturbance of {} values for {m} observables",
-                    dist.len()
-                )));
+                return Err(crate::error::shape(
+                    "disturbance",
+                    format!("{m} values"),
+                    format!("{}", dist.len()),
+                ));
             }
             ensure_finite(dist, || "the MPC's disturbance estimate".into())?;
             free += &self.psi * DVector::from_column_slice(dist);
@@ -427,26 +428,25 @@ pub fn closed_loop(
 ) -> Result<ClosedLoop> {
     let (d, p) = (sys.dim(), sys.input_dim());
     if p == 0 || mpc.model.inputs() != p || mpc.model.d != d || lift.state_dim() != d {
-        return Err(Error::Dimension(format!(
-            "the {} system has {d} states and {p} inputs; the model {} states and {} inputs",
-            sys.name(),
-            mpc.model.d,
-            mpc.model.inputs()
-        )));
+        return Err(crate::error::shape(
+            "model",
+            format!("{d} states and {p} inputs (the {} system's)", sys.name()),
+            format!("{} states and {} inputs", mpc.model.d, mpc.model.inputs()),
+        ));
     }
     if lift.dim() != mpc.model.a.nrows() {
-        return Err(Error::Dimension(format!(
-            "the lifting gives {} observables, A is {}x{}",
-            lift.dim(),
-            mpc.model.a.nrows(),
-            mpc.model.a.nrows()
-        )));
+        return Err(crate::error::shape(
+            "lifting",
+            format!("{} observables (A's)", mpc.model.a.nrows()),
+            format!("{}", lift.dim()),
+        ));
     }
     if x0.len() != d {
-        return Err(Error::Dimension(format!(
-            "an initial state of {} values for {d} states",
-            x0.len()
-        )));
+        return Err(crate::error::shape(
+            "initial state",
+            format!("{d} values"),
+            format!("{}", x0.len()),
+        ));
     }
     ensure_finite(x0, || "the initial state".into())?;
     let mut out = ClosedLoop {
@@ -536,11 +536,11 @@ pub fn linearised(
 ) -> Result<LinearModel> {
     let (d, p) = (sys.dim(), sys.input_dim());
     if x_ref.len() != d || u_ref.len() != p || p == 0 {
-        return Err(Error::Dimension(format!(
-            "a linearisation point of {} states and {} inputs for {d} and {p}",
-            x_ref.len(),
-            u_ref.len()
-        )));
+        return Err(crate::error::shape(
+            "linearisation point",
+            format!("{d} states and {p} inputs"),
+            format!("{} and {}", x_ref.len(), u_ref.len()),
+        ));
     }
     let flow = |x: &[f64], u: &[f64]| forced_step(sys, integrator, x, u);
     // Central differences: truncation O(h²), rounding O(ε/h); h = 1e-5 balances them for
@@ -587,10 +587,11 @@ pub fn holding_input(
 ) -> Result<(Vec<f64>, f64)> {
     let (d, p) = (sys.dim(), sys.input_dim());
     if x_ref.len() != d || p == 0 {
-        return Err(Error::Dimension(format!(
-            "a state of {} values for {d} states ({p} inputs)",
-            x_ref.len()
-        )));
+        return Err(crate::error::shape(
+            "target state",
+            format!("{d} values ({p} inputs)"),
+            format!("{}", x_ref.len()),
+        ));
     }
     ensure_finite(x_ref, || "the target state".into())?;
     let residual = |u: &[f64]| -> Result<DVector<f64>> {

@@ -94,10 +94,11 @@ impl Network {
     pub fn with_frozen_koopman(mut self, a: &DMatrix<f64>) -> Result<Self> {
         let n = self.dim();
         if a.shape() != (n, n) {
-            return Err(Error::Dimension(format!(
-                "A is {:?}, the network's linear layer is {n}x{n}",
-                a.shape()
-            )));
+            return Err(crate::error::shape(
+                "A",
+                format!("{n} x {n} (the network's linear layer)"),
+                format!("{} x {}", a.nrows(), a.ncols()),
+            ));
         }
         let device = self.koopman.weight.device();
         // weight = A^T, row-major: A^T[i][j] = A[j][i], i.e. A's column-major data.
@@ -131,7 +132,15 @@ impl Network {
     /// frozen when `koopman_frozen`.
     pub fn with_params_f32(&self, params: &Params, koopman_frozen: bool) -> Result<Self> {
         if params.d != self.state_dim() || params.tensors.len() != 2 * self.hidden.len() + 1 {
-            return Err(Error::Dimension("parameters of another network".into()));
+            return Err(crate::error::shape(
+                "network parameters",
+                format!(
+                    "{} states and {} tensors",
+                    self.state_dim(),
+                    2 * self.hidden.len() + 1
+                ),
+                format!("{} states and {} tensors", params.d, params.tensors.len()),
+            ));
         }
         let device = self.koopman.weight.device();
         let tensor = |v: &[f32], shape: [usize; 2]| {
@@ -205,10 +214,11 @@ impl Params {
         if p.tensors.len() != expected.len()
             || p.tensors.iter().zip(&expected).any(|(t, &n)| t.len() != n)
         {
-            return Err(Error::Dimension(format!(
-                "network parameter sizes {:?}, expected {expected:?}",
-                p.tensors.iter().map(Vec::len).collect::<Vec<_>>()
-            )));
+            return Err(crate::error::shape(
+                "network parameter sizes",
+                format!("{expected:?}"),
+                format!("{:?}", p.tensors.iter().map(Vec::len).collect::<Vec<_>>()),
+            ));
         }
         Ok(p)
     }
@@ -366,11 +376,11 @@ impl HostEncoder {
     /// kept.
     pub fn with_params(&self, p: &[f64]) -> Result<Self> {
         if p.len() != self.n_params() {
-            return Err(Error::Dimension(format!(
-                "{} encoder parameters given, the encoder has {}",
-                p.len(),
-                self.n_params()
-            )));
+            return Err(crate::error::shape(
+                "encoder parameters",
+                format!("{}", self.n_params()),
+                format!("{}", p.len()),
+            ));
         }
         let mut at = 0;
         let layers = self
@@ -414,12 +424,20 @@ impl HostEncoder {
         let n = xs.len() / d;
         let m = self.layers.last().map_or(0, |l| l.w.nrows());
         if xs.len() != n * d || dg.shape() != (m, n) || grad.len() != self.n_params() {
-            return Err(Error::Dimension(format!(
-                "encoder gradient: {} state values, cotangent {:?}, {} gradient entries",
-                xs.len(),
-                dg.shape(),
-                grad.len()
-            )));
+            return Err(crate::error::shape(
+                "encoder gradient",
+                format!(
+                    "whole states, an m x N cotangent and {} entries",
+                    self.n_params()
+                ),
+                format!(
+                    "{} state values, a {} x {} cotangent, {} entries",
+                    xs.len(),
+                    dg.nrows(),
+                    dg.ncols(),
+                    grad.len()
+                ),
+            ));
         }
         // Forward, keeping every layer's input and pre-activation.
         let mut inputs = Vec::with_capacity(self.layers.len());
@@ -492,11 +510,11 @@ impl Observables for HostEncoder {
         use rayon::prelude::*;
         let (d, m) = (self.d, self.dim());
         if !xs.len().is_multiple_of(d) || zs.len() != xs.len() / d * m {
-            return Err(Error::Dimension(format!(
-                "lift_batch: {} state values of dimension {d} into {} lifted values of dimension {m}",
-                xs.len(),
-                zs.len()
-            )));
+            return Err(crate::error::shape(
+                "lift_batch",
+                format!("whole states of {d} and {m} lifted values each"),
+                format!("{} state values and {} lifted values", xs.len(), zs.len()),
+            ));
         }
         // Column-major Z^T of a block is exactly the block's row-major Z.
         zs.par_chunks_mut(LIFT_BLOCK * m)

@@ -89,8 +89,10 @@ impl NativeTrainer {
     /// Koopman layer is trained.
     pub fn load(&mut self, params: Params, koopman_trained: bool) -> Result<()> {
         if params.d != self.params.d || params.widths != self.params.widths {
-            return Err(Error::Dimension(
-                "native trainer: another architecture".into(),
+            return Err(crate::error::shape(
+                "native trainer's parameters",
+                format!("{} -> {:?}", self.params.d, self.params.widths),
+                format!("{} -> {:?}", params.d, params.widths),
             ));
         }
         self.params = params;

@@ -449,12 +449,16 @@ impl Problem for EncoderProblem<'_> {
         let (d, m, p) = (host.state_dim(), host.dim(), self.p);
         let n = self.x.len() / d;
         if self.u.len() != n * p || self.val_u.len() != self.val_x.len() / d * p {
-            return Err(Error::Dimension(format!(
-                "{} and {} input values for {n} and {} pairs of {p} inputs",
-                self.u.len(),
-                self.val_u.len(),
-                self.val_x.len() / d
-            )));
+            return Err(crate::error::shape(
+                "inputs of the pairs",
+                format!(
+                    "{} and {} values ({p} per pair, {n} and {} pairs)",
+                    n * p,
+                    self.val_x.len() / d * p,
+                    self.val_x.len() / d
+                ),
+                format!("{} and {}", self.u.len(), self.val_u.len()),
+            ));
         }
         // Pass 1: the lifted pairs, their factor and the exact A* (and B*).
         let mut z = vec![0.0; n * m];

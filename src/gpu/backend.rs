@@ -92,8 +92,8 @@ impl Gpu {
     }
 
     /// Sums `(R, Q)` of the pairs on the device, and `R' = Σ z' z'ᵀ` too when `with_next`:
-    /// RBFs lifted in the kernel, any other observables lifted once on the host and
-    /// reduced as stored rows.
+    /// a [`crate::observables::ShaderLift`] lifted in the kernel, any other observables
+    /// lifted once on the host and reduced as stored rows.
     fn sums(
         &self,
         obs: &dyn Observables,
@@ -102,13 +102,13 @@ impl Gpu {
         with_next: bool,
     ) -> Result<(DMatrix<f64>, DMatrix<f64>, Option<DMatrix<f64>>)> {
         let n = check_pairs(obs, x, fx)?;
-        match obs.as_rbf() {
-            Some(rbf) => {
+        match obs.shader_lift() {
+            Some(lift) => {
                 let k = self.gram_kernel(Some(obs.state_dim()))?;
                 let (x32, fx32) = (to_f32(x), to_f32(fx));
-                let (r, q) = k.sums_rbf(&self.ctx, rbf, &x32, &fx32)?;
+                let (r, q) = k.sums_lift(&self.ctx, lift, &x32, &fx32)?;
                 let next = with_next
-                    .then(|| k.sums_rbf(&self.ctx, rbf, &fx32, &fx32).map(|(rf, _)| rf))
+                    .then(|| k.sums_lift(&self.ctx, lift, &fx32, &fx32).map(|(rf, _)| rf))
                     .transpose()?;
                 Ok((r, q, next))
             }

@@ -152,28 +152,17 @@ impl GpuContext {
                 adapters
                     .into_iter()
                     .find(|a| a.get_info().name.to_lowercase().contains(&needle))
-                    .ok_or_else(|| {
-                        Error::NoAdapter(format!(
-                            "none matches `{name}`; available: {}",
-                            if seen.is_empty() {
-                                "none".into()
-                            } else {
-                                seen.join(", ")
-                            }
-                        ))
+                    .ok_or_else(|| Error::NoAdapter {
+                        wanted: Some(name.clone()),
+                        available: seen.clone(),
                     })?
             }
             None => adapters
                 .into_iter()
                 .find(|a| !opts.hardware_only || !is_software(&a.get_info()))
-                .ok_or_else(|| {
-                    Error::NoAdapter(if seen.is_empty() {
-                        "wgpu found no adapter (on Debian, `apt-get install mesa-vulkan-drivers` \
-                         gives the software Vulkan adapter, lavapipe)"
-                            .into()
-                    } else {
-                        format!("only software adapters: {}", seen.join(", "))
-                    })
+                .ok_or_else(|| Error::NoAdapter {
+                    wanted: None,
+                    available: seen.clone(),
                 })?,
         };
         let mut limits = adapter.limits();

@@ -112,23 +112,29 @@ impl FlowKernel {
             Some(u) => {
                 let p = sys.input_dim();
                 if p == 0 || p > MAX_INPUTS || u.len() != states.len() / d.max(1) * p {
-                    return Err(Error::Dimension(format!(
-                        "{} input values for {} states of a system with {p} inputs (the \
-                         kernel holds at most {MAX_INPUTS})",
-                        u.len(),
-                        states.len() / d.max(1)
-                    )));
+                    return Err(crate::error::shape(
+                        "inputs",
+                        format!(
+                            "{p} per state for {} states (the kernel holds at most {MAX_INPUTS})",
+                            states.len() / d.max(1)
+                        ),
+                        format!("{} values", u.len()),
+                    ));
                 }
                 p
             }
             None => 0,
         };
         if sys.dim() != d || !states.len().is_multiple_of(d) {
-            return Err(Error::Dimension(format!(
-                "flow kernel for dimension {d} given {} values of a {}-dimensional system",
-                states.len(),
-                sys.dim()
-            )));
+            return Err(crate::error::shape(
+                "flow kernel's states",
+                format!("whole states of dimension {d}"),
+                format!(
+                    "{} values of a {}-dimensional system",
+                    states.len(),
+                    sys.dim()
+                ),
+            ));
         }
         if steps == 0 {
             return Err(Error::invalid("steps", steps, "at least 1"));

@@ -18,7 +18,7 @@ use nalgebra::DMatrix;
 use super::shader::{self, Access, Pipelines, REG, ROWS, RROWS, RT, TILE};
 use super::GpuContext;
 use crate::error::{Error, Result};
-use crate::observables::RbfDictionary;
+use crate::observables::{Observables, RbfDictionary, ShaderLift};
 
 /// How the Gram kernel accumulates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -187,12 +187,14 @@ impl GramKernel {
         self.layout.unwrap_or_else(|| GramLayout::for_width(m))
     }
 
-    fn pipelines_of(&self, layout: GramLayout) -> &Pipelines {
+    /// The pipelines of `layout`; [`GramKernel::layout_for`] only picks a layout the kernel
+    /// was built with, so the error is a broken invariant, said as such.
+    fn pipelines_of(&self, layout: GramLayout) -> Result<&Pipelines> {
         self.pipelines
             .iter()
             .find(|(l, _)| *l == layout)
             .map(|(_, p)| p)
-            .unwrap_or(&self.pipelines[0].1)
+            .ok_or_else(|| Error::Gpu(format!("the Gram kernel has no {layout:?} pipeline")))
     }
 
     /// Sums over stored rows: `z`, `zf` row-major `n x m` f32.
@@ -204,7 +206,11 @@ impl GramKernel {
         zf: &[f32],
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         if self.source != GramSource::Stored {
-            return Err(Error::Dimension("RBF Gram kernel given stored rows".into()));
+            return Err(crate::error::shape(
+                "Gram kernel rows",
+                "RBF states (an RBF kernel)",
+                "stored rows",
+            ));
         }
         self.sums(ctx, m, m, z, zf, None)
     }
@@ -217,34 +223,55 @@ impl GramKernel {
         x: &[f32],
         fx: &[f32],
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
+        match rbf.shader_lift() {
+            Some(lift) => self.sums_lift(ctx, lift, x, fx),
+            None => unreachable!("an RBF dictionary is a shader lift"),
+        }
+    }
+
+    /// Sums over the lift `lift` of `x`, `fx` (row-major `n x d` f32), evaluated in the
+    /// shader.
+    pub fn sums_lift(
+        &self,
+        ctx: &GpuContext,
+        lift: ShaderLift<'_>,
+        x: &[f32],
+        fx: &[f32],
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         let d = match self.source {
             GramSource::Rbf { dim } => dim,
             GramSource::Stored => {
-                return Err(Error::Dimension(
-                    "stored Gram kernel given RBF states".into(),
+                return Err(crate::error::shape(
+                    "Gram kernel rows",
+                    "stored rows (a stored-rows kernel)",
+                    "RBF states",
                 ))
             }
         };
-        use crate::observables::Observables;
-        if rbf.state_dim() != d {
-            return Err(Error::Dimension(format!(
-                "{d}-D RBF Gram kernel given a {}-D dictionary",
-                rbf.state_dim()
-            )));
+        if lift.state_dim() != d {
+            return Err(Error::Shape {
+                what: "RBF dictionary",
+                expected: format!("{d}-D states (the kernel's)"),
+                found: format!("{}-D", lift.state_dim()),
+            });
         }
-        let (lo, inv_w) = rbf.normalisation();
-        let gamma = 0.5 / (rbf.sigma() * rbf.sigma());
+        let ShaderLift::GaussianRbf {
+            lo,
+            inv_width,
+            centres,
+            gamma,
+        } = lift;
         let table: Vec<f32> = std::iter::once(gamma)
             .chain(lo.iter().copied())
-            .chain(inv_w.iter().copied())
-            .chain(rbf.centres().iter().copied())
+            .chain(inv_width.iter().copied())
+            .chain(centres.iter().copied())
             .map(|v| v as f32)
             .collect();
         ctx.check_binding(|| "the RBF table".into(), table.len() as u64 * 4)?;
         let table_buf = ctx.storage_buffer("rbf table", table.len() as u64 * 4, false);
         ctx.queue()
             .write_buffer(&table_buf, 0, bytemuck::cast_slice(&table));
-        self.sums(ctx, rbf.dim(), d, x, fx, Some(&table_buf))
+        self.sums(ctx, lift.dim(), d, x, fx, Some(&table_buf))
     }
 
     fn sums(
@@ -257,11 +284,11 @@ impl GramKernel {
         table: Option<&wgpu::Buffer>,
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         if a.len() != b.len() || row_len == 0 || !a.len().is_multiple_of(row_len) {
-            return Err(Error::Dimension(format!(
-                "Gram rows: {} and {} values in rows of {row_len}",
-                a.len(),
-                b.len()
-            )));
+            return Err(crate::error::shape(
+                "Gram rows",
+                format!("equally many rows of {row_len}"),
+                format!("{} and {} values", a.len(), b.len()),
+            ));
         }
         let n = (a.len() / row_len) as u64;
         if n == 0 {
@@ -270,7 +297,7 @@ impl GramKernel {
             ));
         }
         let layout = self.layout_for(m);
-        let pipelines = self.pipelines_of(layout);
+        let pipelines = self.pipelines_of(layout)?;
         let (tile, stage) = layout.geometry();
         let tiles_per_side = (m as u64).div_ceil(tile);
         let tiles = tiles_per_side * tiles_per_side;

@@ -156,11 +156,11 @@ impl PointsKernel {
         method: PointsMethod,
     ) -> Result<Vec<f32>> {
         if bounds.len() != self.dim {
-            return Err(Error::Dimension(format!(
-                "{}-D points kernel given a {}-D box",
-                self.dim,
-                bounds.len()
-            )));
+            return Err(crate::error::shape(
+                "points kernel's box",
+                format!("{}-D", self.dim),
+                format!("{}-D", bounds.len()),
+            ));
         }
         let row = (self.dim * 4) as u64;
         let per = (ctx.max_binding_bytes() / row)

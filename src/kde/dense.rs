@@ -233,10 +233,11 @@ pub(crate) fn symmetric_eigen(a: &DMatrix<f64>, what: &str) -> Result<(Vec<f64>,
 /// Eigenvalues of a square matrix as `[re, im]`, largest modulus first.
 pub fn eigenvalues(a: &DMatrix<f64>) -> Result<Vec<[f64; 2]>> {
     if !a.is_square() {
-        return Err(Error::Dimension(format!(
-            "eigenvalues of a {:?} matrix",
-            a.shape()
-        )));
+        return Err(crate::error::shape(
+            "eigenvalues",
+            "a square matrix",
+            format!("{} x {}", a.nrows(), a.ncols()),
+        ));
     }
     ensure_finite(a.as_slice(), || "the Koopman matrix A".into())?;
     let n = a.nrows();

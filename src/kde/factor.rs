@@ -98,11 +98,11 @@ impl Factor {
     pub fn with_inputs(f: DMatrix<f64>, m: usize, p: usize, d: usize, n: usize) -> Result<Self> {
         let w = 2 * m + p;
         if f.shape() != (w, w) || m == 0 || d == 0 || d > m {
-            return Err(Error::Dimension(format!(
-                "a least-squares factor of {m} observables ({d} states) and {p} inputs is \
-                 {w}x{w}, got {:?}",
-                f.shape()
-            )));
+            return Err(crate::error::shape(
+                "least-squares factor",
+                format!("{w} x {w} ({m} observables, {d} states, {p} inputs)"),
+                format!("{} x {}", f.nrows(), f.ncols()),
+            ));
         }
         if n == 0 {
             return Err(Error::EmptySampleSet(
@@ -156,10 +156,11 @@ impl Factor {
     ) -> Result<Self> {
         let w = 2 * m + p;
         if g.shape() != (w, w) {
-            return Err(Error::Dimension(format!(
-                "an augmented Gram matrix of {m} observables and {p} inputs is {w}x{w}, got {:?}",
-                g.shape()
-            )));
+            return Err(crate::error::shape(
+                "augmented Gram matrix",
+                format!("{w} x {w} ({m} observables, {p} inputs)"),
+                format!("{} x {}", g.nrows(), g.ncols()),
+            ));
         }
         ensure_finite(g.as_slice(), || "the augmented Gram matrix".into())?;
         let scale = (0..w).map(|i| g[(i, i)]).fold(0.0f64, f64::max);
@@ -236,11 +237,11 @@ impl Factor {
     pub fn residuals(&self, a: &DMatrix<f64>) -> Result<Vec<f64>> {
         let m = self.m;
         if a.shape() != (m, self.regressors()) {
-            return Err(Error::Dimension(format!(
-                "A is {:?}, the factor has {m} observables and {} inputs",
-                a.shape(),
-                self.p
-            )));
+            return Err(crate::error::shape(
+                "A",
+                format!("{m} x {} ({m} observables, {} inputs)", m + self.p, self.p),
+                format!("{} x {}", a.nrows(), a.ncols()),
+            ));
         }
         let fit = self.t() * a.transpose() - self.c();
         let s = self.s();
@@ -289,9 +290,11 @@ impl QrReducer {
     /// [`QrReducer::push`] and [`RowSource::fill`] then take `m + p` regressor values a row.
     pub fn with_inputs(m: usize, p: usize, d: usize, block: usize) -> Result<Self> {
         if m == 0 || d == 0 || d > m {
-            return Err(Error::Dimension(format!(
-                "{m} observables of which {d} are the state"
-            )));
+            return Err(crate::error::shape(
+                "observables",
+                format!("at least the {d} state variables, and at least one"),
+                format!("{m}"),
+            ));
         }
         if block == 0 {
             return Err(Error::invalid("QR block size", block, "at least 1 row"));
@@ -314,11 +317,11 @@ impl QrReducer {
         let (m, r) = (self.m, self.m + self.p);
         if !z.len().is_multiple_of(r) || !zf.len().is_multiple_of(m) || z.len() / r != zf.len() / m
         {
-            return Err(Error::Dimension(format!(
-                "{} regressor and {} target values do not form equal rows of {r} and {m}",
-                z.len(),
-                zf.len()
-            )));
+            return Err(crate::error::shape(
+                "least-squares rows",
+                format!("equally many rows of {r} regressors and {m} targets"),
+                format!("{} and {} values", z.len(), zf.len()),
+            ));
         }
         self.push_source(&SliceRows { r, m, z, zf })
     }

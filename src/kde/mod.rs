@@ -85,11 +85,11 @@ impl Gram {
         }
         // With inputs `R` is `(m + p)²` and `Q` is `m x (m + p)`.
         if !r.is_square() || q.ncols() != r.ncols() || q.nrows() > r.nrows() {
-            return Err(Error::Dimension(format!(
-                "R is {:?} but Q is {:?}",
-                r.shape(),
-                q.shape()
-            )));
+            return Err(crate::error::shape(
+                "Gram matrices",
+                "R and Q square of one size",
+                format!("R {:?}, Q {:?}", r.shape(), q.shape()),
+            ));
         }
         ensure_finite(r.as_slice(), || {
             "Gram matrix R (non-finite observables?)".into()

@@ -108,8 +108,16 @@ pub fn save(
     info: &ModelInfo,
 ) -> Result<()> {
     if b.is_some() != info.inputs.is_some() || stable.is_some() != info.stable.is_some() {
-        return Err(Error::Dimension(
-            "model.json must describe exactly the matrices saved beside A".into(),
+        return Err(crate::error::shape(
+            "model.json",
+            "exactly the matrices saved beside A described",
+            format!(
+                "B {} and inputs {}, A_stable {} and stable {}",
+                b.is_some(),
+                info.inputs.is_some(),
+                stable.is_some(),
+                info.stable.is_some()
+            ),
         ));
     }
     let bytes = network

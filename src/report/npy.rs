@@ -10,10 +10,11 @@ const MAGIC: &[u8] = b"\x93NUMPY";
 /// Writes a `rows x cols` C-order f64 array.
 pub fn write_npy(path: &Path, rows: usize, cols: usize, row_major: &[f64]) -> Result<()> {
     if row_major.len() != rows * cols {
-        return Err(Error::Dimension(format!(
-            "npy: {} values for a {rows}x{cols} array",
-            row_major.len()
-        )));
+        return Err(crate::error::shape(
+            "npy array",
+            format!("{} values ({rows} x {cols})", rows * cols),
+            format!("{}", row_major.len()),
+        ));
     }
     let mut header =
         format!("{{'descr': '<f8', 'fortran_order': False, 'shape': ({rows}, {cols}), }}");

@@ -149,12 +149,15 @@ impl<'a, S: System + ?Sized> Forced<'a, S> {
     /// `system` with `input` held; an error unless `input` has `p` finite values.
     pub fn new(system: &'a S, input: &'a [f64]) -> Result<Self> {
         if input.len() != system.input_dim() {
-            return Err(Error::Dimension(format!(
-                "{} takes {} inputs, got {}",
-                system.name(),
-                system.input_dim(),
-                input.len()
-            )));
+            return Err(crate::error::shape(
+                "input",
+                format!(
+                    "{} values (the {} system's inputs)",
+                    system.input_dim(),
+                    system.name()
+                ),
+                format!("{}", input.len()),
+            ));
         }
         if let Some(v) = input.iter().find(|v| !v.is_finite()) {
             return Err(Error::NonFinite {

@@ -71,33 +71,7 @@ pub fn exec(a: Args) -> Result<()> {
         gpu.as_ref(),
         &Bars::new(),
     )?;
-    println!(
-        "bkde bench | CPU: {} ({} threads) | GPU: {}",
-        report.cpu,
-        report.cpu_threads,
-        report
-            .adapter
-            .as_ref()
-            .map_or("none".to_string(), |s| s.to_string())
-    );
-    let w = report
-        .results
-        .iter()
-        .map(|r| r.device.len())
-        .fold("device".len(), usize::max);
-    println!(
-        "{:<24} {:<w$} {:>10} {:>11} {:>12}  {:<16} of peak",
-        "kernel", "device", "N", "seconds", "throughput", "unit"
-    );
-    for r in &report.results {
-        let of_peak = r
-            .of_peak
-            .map_or(String::new(), |f| format!("{:.1} %", 100.0 * f));
-        println!(
-            "{:<24} {:<w$} {:>10} {:>11.5} {:>12.3e}  {:<16} {of_peak}",
-            r.kernel, r.device, r.n, r.seconds, r.throughput, r.unit
-        );
-    }
+    println!("{report}");
     if let Some(path) = &a.output {
         bkde::report::write_json(path, &report)?;
         println!("wrote {}", path.display());
