@@ -1,20 +1,21 @@
 #!/usr/bin/env bash
-# One prepared GPU check for a lent device machine (issue 14), in three verbs:
+# One prepared GPU check for a machine with a GPU, in three verbs: run `prepare` on a build
+# machine, copy .gpu/ and .gl/ beside the checkout on the GPU machine, run `device` there.
 #
-#   bash scripts/gpu-check.sh prepare     # here: build, strip + compress the binaries into
-#                                         # .gpu/, fetch the Vulkan loader into .gl/
-#   bash scripts/gpu-check.sh device      # there: unpack, then every step with its own
-#                                         # timeout; one summary.json + logs under $OUT
-#   bash scripts/gpu-check.sh dry-run     # here: the device verb on this machine's adapter
-#                                         # (lavapipe) with small sizes, into /tmp/gpu-check
+#   bash scripts/gpu-check.sh prepare     # build machine: build, strip + compress the
+#                                         # binaries into .gpu/, fetch the Vulkan loader
+#                                         # into .gl/
+#   bash scripts/gpu-check.sh device      # GPU machine: unpack, then every step with its
+#                                         # own time-out; one summary.json + logs under
+#                                         # $OUT (default /tmp/gpu-check)
+#   bash scripts/gpu-check.sh dry-run     # build machine: the device verb on its own
+#                                         # adapter (lavapipe), small sizes
 #
-# The device tool's call, once `prepare` has run (it prints it again):
-#   run(command="bash scripts/gpu-check.sh device", carry=[".gpu", ".gl"], timeout_s=590)
-# The steps' timeouts add up to about 8.5 minutes, so one call measures everything and a
-# hang loses one step, not the rest. Seven files come back (the tool's limit is 8):
-# summary.json, log.txt, adapters.txt, bench.json, bench-large.json, bench-train.json and
-# metrics.json (each run's metrics.json under its name). `python3 scripts/gpu-report.py
-# DIR` makes the README's tables from them.
+# The steps' time-outs add up to about 8.5 minutes, so one run measures everything and a
+# hang loses one step, not the rest. Seven files result: summary.json, log.txt,
+# adapters.txt, bench.json, bench-large.json, bench-train.json and metrics.json (each run's
+# metrics.json under its name). `python3 scripts/gpu-report.py DIR` makes the tables of
+# docs/gpu.md from them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 verb=${1:-}
@@ -53,8 +54,8 @@ for line in sys.stdin:
     strip -o ".gpu/$name" "$exe"
   done
   strip -o .gpu/bkde "$target/release/bkde"
-  # xz: the stripped binaries are ~25-65 MB each, ~6x smaller compressed; the carry limit
-  # is 64 MiB for the whole tree.
+  # xz: the stripped binaries are ~25-65 MB each, ~6x smaller compressed (the copy to the
+  # GPU machine stays under 64 MiB).
   xz -T0 -6 -f .gpu/bkde .gpu/throughput "${GPU_TESTS[@]/#/.gpu/}"
   grep -qx '/.gpu/' .git/info/exclude 2>/dev/null || echo '/.gpu/' >>.git/info/exclude
   if ! ls .gl/*.deb >/dev/null 2>&1; then
@@ -67,7 +68,7 @@ for line in sys.stdin:
     (cd .gl && apt-get $o download libvulkan1 libegl1 libglvnd0 libopengl0 libgl1 libglx0 libgles2)
   fi
   du -ch .gpu .gl | tail -n 1
-  echo 'device call: run(command="bash scripts/gpu-check.sh device", carry=[".gpu", ".gl"], timeout_s=590)'
+  echo 'next: copy .gpu/ and .gl/ to the GPU machine and run: bash scripts/gpu-check.sh device'
 }
 
 # step NAME SECONDS COMMAND...: runs COMMAND with a timeout (SECONDS × $scale), its output

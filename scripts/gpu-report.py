@@ -7,7 +7,7 @@ DIR holds summary.json, adapters.txt, bench.json, bench-large.json, bench-train.
 metrics.json (any of them may be missing: a step that failed or timed out). Prints
 markdown: the card, the steps, every GPU kernel row with its figure as a fraction of the
 card's limit (memory bandwidth for point generation, the measured FMA peak of the same
-accumulator for the Gram), and the runs against the issue's goals.
+accumulator for the Gram), and the runs against the goals.
 
 The memory bandwidth is the card's specification, looked up by name (`--bandwidth-gbs`
 overrides it); the FMA peaks are the bench's own `fma_peak_*` rows.

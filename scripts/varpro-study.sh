@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The measurements behind README "B-KDE by variable projection" (issue 11), reproducible:
+# The measurements behind docs/results/varpro.md, reproducible:
 # one Table I pretraining, then every B-KDE variant from the same pretrained encoder
 # (--init-model), and the EDMD-RBF100 width sweep. CPU, about an hour on 2 cores.
 #   bash scripts/varpro-study.sh OUT_DIR

@@ -134,3 +134,39 @@ macro_rules! __choice_doc {
         $crate::__choice_doc!([$($acc),*] $($rest)*)
     };
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kde::{Solver, Stabilize};
+    use crate::system::SystemKind;
+
+    #[test]
+    fn a_choice_is_named_once_for_display_parsing_serde_and_help() {
+        for &s in Solver::ALL {
+            assert_eq!(s.to_string(), s.key());
+            assert_eq!(s.key().parse::<Solver>().unwrap(), s);
+            let json = serde_json::to_string(&s).unwrap();
+            assert_eq!(json, format!("\"{}\"", s.key()));
+            assert_eq!(serde_json::from_str::<Solver>(&json).unwrap(), s);
+        }
+        assert_eq!(Solver::KEYS, ["qr", "gram"]);
+        assert!(Solver::Gram
+            .help()
+            .starts_with("The paper's normal equations"));
+        // Multi-line doc comments are one paragraph of help.
+        assert!(Stabilize::Norm
+            .help()
+            .contains("no transient growth either); convex"));
+        let e = "pendulum2".parse::<SystemKind>().unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "unknown system `pendulum2` (expected pendulum or cable3)"
+        );
+        let e = serde_json::from_str::<Stabilize>("\"clip\"")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown variant `clip`"), "{e}");
+        assert_eq!(one_of(&["a", "b", "c"]), "a, b or c");
+    }
+}

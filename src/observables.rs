@@ -112,7 +112,7 @@ pub enum RbfWidth {
 /// solve by a sweep on data other than the validation set: the pendulum's multi-step error
 /// on 259 trajectories of another seed is lowest at 4 (flat from 3 to 4), its one-step
 /// training error within 6 % of its minimum (at 5); cable3's one-step error hardly moves
-/// with the width (README, "RBF width"). The normal equations preferred 3.
+/// with the width (docs/numerics.md, "RBF width"). The normal equations preferred 3.
 pub const DEFAULT_WIDTH_FACTOR: f64 = 4.0;
 
 impl Default for RbfWidth {

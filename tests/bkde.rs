@@ -412,3 +412,50 @@ fn the_native_trainer_is_deterministic_across_thread_counts() {
     assert_eq!(curve(&a), curve(&b));
     assert_eq!(a.model, b.model);
 }
+
+/// The run's phases are methods a program (or a test) calls one at a time: the data, the
+/// pretraining, the swap, the evaluation, without B-KDE; the result is the one `run` would
+/// give for the same configuration without B-KDE.
+#[test]
+fn the_phases_run_one_at_a_time_as_the_whole_run_does() {
+    use bkde::experiment::bkde::{Bkde, BkdeData};
+    use std::ops::ControlFlow;
+    let mut cfg = tiny();
+    cfg.bkde.epochs = 0;
+    cfg.rekde.every = 0;
+    cfg.edmd.rbf = 0;
+    cfg.validate().unwrap();
+    let data = BkdeData::prepare(&cfg, &Cpu, None, &Silent).unwrap();
+    assert_eq!(data.validation.n_traj(), cfg.validation.count);
+    let mut run = Bkde::new(&cfg, &Cpu, &data, &TrainDevice::cpu(), None).unwrap();
+    assert_eq!(run.pretrain(&Silent).unwrap(), ControlFlow::Continue(()));
+    assert_eq!(run.swap(&Silent).unwrap(), ControlFlow::Continue(()));
+    run.evaluate(&Silent).unwrap();
+    let phases = run.finish().unwrap();
+    let kinds: Vec<MethodKind> = phases.methods.iter().map(|m| m.kind).collect();
+    assert_eq!(kinds, [MethodKind::Pretrain, MethodKind::Kde]);
+    let swap = phases.swap.as_ref().unwrap();
+    assert!(swap.state_mse_after < swap.state_mse_before);
+    // The whole run of the same configuration gives the same numbers bit for bit.
+    let whole = train(&cfg);
+    let curve = |r: &BkdeRun| -> Vec<(usize, f64, f64, f64, f64)> {
+        r.history
+            .iter()
+            .map(|h| {
+                (
+                    h.epoch,
+                    h.loss,
+                    h.train_state_mse,
+                    h.val_loss,
+                    h.val_state_mse,
+                )
+            })
+            .collect()
+    };
+    assert_eq!(curve(&whole), curve(&phases));
+    let kde = |r: &BkdeRun| r.method(MethodKind::Kde).unwrap().a.clone();
+    assert_eq!(kde(&whole), kde(&phases));
+    // Phases out of order are an error, not a panic.
+    let mut early = Bkde::new(&cfg, &Cpu, &data, &TrainDevice::cpu(), None).unwrap();
+    assert!(early.swap(&Silent).is_err());
+}

@@ -1,5 +1,5 @@
 //! `bkde bench`: throughput of the heavy kernels across sample counts, CPU and GPU side by
-//! side, in the units the README's tables use. The criterion benches (`benches/`) measure
+//! side, in the units of docs/benchmarks.md. The criterion benches (`benches/`) measure
 //! the same kernels with statistics; this is the one-command version for a user's card.
 
 pub mod fixtures;

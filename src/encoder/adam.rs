@@ -64,3 +64,27 @@ impl<T: Float> Adam<T> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The f32 trainer's constants are the f32 literals burn uses (no double rounding
+    /// through f64 changes them), and one step is the formula above.
+    #[test]
+    fn constants_round_to_burns_and_a_step_follows_the_formula() {
+        assert_eq!(BETA_1 as f32, 0.9f32);
+        assert_eq!(BETA_2 as f32, 0.999f32);
+        assert_eq!(EPSILON as f32, 1e-8f32);
+        let mut adam = Adam::<f64>::default();
+        let mut p = vec![vec![1.0, -2.0]];
+        adam.step(&mut p, &[vec![0.5, -4.0]], &[true], 0.1);
+        // First step: m = 0.1 g, v = 0.001 g², the bias corrections make it lr · g / |g|.
+        for (x, want) in p[0].iter().zip([1.0 - 0.1, -2.0 + 0.1]) {
+            assert!((x - want).abs() < 1e-7, "{x} vs {want}");
+        }
+        let frozen = p.clone();
+        adam.step(&mut p, &[vec![1.0, 1.0]], &[false], 0.1);
+        assert_eq!(p, frozen);
+    }
+}

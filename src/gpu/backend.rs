@@ -224,7 +224,7 @@ impl Compute for Gpu {
 
     /// The QR solver gets the exact factor of the f64 rows, reduced on the host: on the
     /// GPU the rows are f32, and the least-squares `A` of f32-rounded `z(x)` is far from
-    /// the exact one at these condition numbers (README, "The exact solve on a GPU"); the
+    /// the exact one at these condition numbers (docs/numerics.md, "On a GPU"); the
     /// GPU still samples and integrates. The Gram solver gets the GPU's Gram sums (f64 or
     /// double-f32 accumulation of f32 rows), factored by Cholesky for the exact training
     /// errors.

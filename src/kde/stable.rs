@@ -17,7 +17,7 @@
 //!   projection clips the singular values), so the projected gradient converges to the
 //!   constrained optimum. A contraction has no transient growth either (`‖A^t‖ ≤ ρ^t`),
 //!   which bounds what spectral stability does not: exact least-squares Koopman matrices
-//!   are strongly non-normal (README: `‖A^10‖₂ = 4e5` at `ρ = 1`).
+//!   are strongly non-normal (docs/results/varpro.md: `‖A^10‖₂ = 4e5` at `ρ = 1`).
 
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};

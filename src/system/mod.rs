@@ -276,14 +276,6 @@ impl SystemKind {
             }
         })
     }
-
-    /// Number of validation trajectories and steps per trajectory used by the paper.
-    pub fn validation_shape(self) -> (usize, usize) {
-        match self {
-            Self::Pendulum => (259, 101),
-            Self::Cable3 => (191, 200),
-        }
-    }
 }
 
 /// Checks a time step: finite and positive.

@@ -76,7 +76,7 @@ impl System for Pendulum {
         self.params.dt
     }
     fn default_substeps(&self) -> usize {
-        // Max one-step error ~1e-9 against a 2000-substep reference (README, integrator).
+        // Max one-step error ~1e-9 against a 2000-substep reference (docs/numerics.md, integrator).
         20
     }
     fn h_max(&self) -> f64 {
