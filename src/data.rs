@@ -61,7 +61,7 @@ pub struct QmcPairs {
 }
 
 impl QmcPairs {
-    /// The pairs as [`FitData`].
+    /// The pairs as [`crate::fit::FitData`].
     pub fn fit_data(&self) -> crate::fit::FitData<'_> {
         crate::fit::FitData::Pairs {
             x: &self.pairs.x,

@@ -16,7 +16,7 @@
 //! - **experiments** ([`experiment`]), the one place stages are composed, with typed
 //!   configurations ([`config`]): EDMD, B-KDE runs, fits with inputs, control;
 //! - **outputs** ([`report`]: atomic run directories, typed `metrics.json`, figures,
-//!   summaries) and the bench ([`bench`]). The `bkde` command line is one front-end on top.
+//!   summaries) and the bench ([`mod@bench`]). The `bkde` command line is one front-end on top.
 //!
 //! ```
 //! use bkde::compute::reduce;

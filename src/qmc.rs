@@ -207,7 +207,7 @@ impl Halton {
     }
 
     /// The points of `indices` (strictly increasing) into `out`, row-major, in parallel:
-    /// where a chunk's indices are dense (their range at most [`SPARSE_SPAN`] times their
+    /// where a chunk's indices are dense (their range at most `SPARSE_SPAN` times their
     /// number) a digit counter steps through the range, elsewhere each index gets its own
     /// radical inverses. Bit-identical to calling [`Halton::point`] on each index.
     pub fn fill_indices(&self, indices: &[u64], out: &mut [f64]) -> Result<()> {

@@ -437,36 +437,66 @@ pub fn cases<'a>(
     cpu: bool,
     gpu: Option<&'a Gpu>,
 ) -> Result<Vec<Case<'a>>> {
-    let Inputs {
-        cable3,
-        pendulum,
-        states,
-        fx,
-        x32,
-        f32s,
-        integ,
-        pendulum_integ,
-        pendulum_rbf,
-        halton,
-        points,
-        sampler,
-        grams,
-        dictionaries,
-        stored,
-    } = inputs;
-    let gpu_name = |g: &Gpu| format!("gpu ({})", g.context().summary().name);
-    let mut backends: Vec<(String, &dyn Compute)> = Vec::new();
+    let mut backends: Vec<(String, &'a dyn Compute)> = Vec::new();
     if cpu {
         backends.push(("cpu".into(), &Cpu));
     }
     if let Some(g) = gpu {
         backends.push((gpu_name(g), g));
     }
-
-    let mut jobs: Vec<Case> = Vec::new();
-    // The adapter's multiply-add peak through each accumulator, once: the Gram rows'
-    // GFLOP/s are read against it (f64 or emulated f64, as the row's device says).
+    let c = Cases {
+        config,
+        inputs,
+        cpu,
+        gpu,
+        backends,
+    };
+    let mut out: Vec<Case> = Vec::new();
     if let Some(g) = gpu {
+        c.peaks(g, &mut out)?;
+    }
+    for (i, &n) in config.sizes.iter().enumerate() {
+        c.points(n, &mut out);
+        c.sampling(n, &mut out);
+        c.flow(n, &mut out);
+        c.stream(n, &mut out);
+        c.reductions(n, i == 0, &mut out)?;
+    }
+    if cpu && config.train {
+        c.training(&mut out)?;
+        c.mpc(&mut out)?;
+    }
+    c.gpu_training(&mut out)?;
+    out.retain(|j| config.selects(&j.kernel));
+    if out.is_empty() {
+        return Err(Error::invalid(
+            "bench --only",
+            format!("{:?}", config.only),
+            "a part of a kernel name (halton, sample, flow, gram, qr, fma_peak, train, ...)",
+        ));
+    }
+    Ok(out)
+}
+
+/// A GPU's name in the bench table.
+fn gpu_name(g: &Gpu) -> String {
+    format!("gpu ({})", g.context().summary().name)
+}
+
+/// What every family of cases needs: the configuration, the inputs, the devices.
+struct Cases<'a> {
+    config: &'a BenchConfig,
+    inputs: &'a Inputs,
+    cpu: bool,
+    gpu: Option<&'a Gpu>,
+    /// The CPU and the GPU as [`Compute`] devices, with their names.
+    backends: Vec<(String, &'a dyn Compute)>,
+}
+
+impl<'a> Cases<'a> {
+    /// The adapter's multiply-add peak through each accumulator, once: the Gram rows'
+    /// GFLOP/s are read against it (f64 or emulated f64, as the row's device says).
+    fn peaks(&self, g: &'a Gpu, out: &mut Vec<Case<'a>>) -> Result<()> {
         let ctx = g.context();
         let invocations: u64 = if ctx.summary().software {
             1 << 16
@@ -479,7 +509,7 @@ pub fn cases<'a>(
         }
         for acc in accs {
             let k = PeakKernel::new(ctx, acc)?;
-            jobs.push(
+            out.push(
                 Case::new(
                     format!("fma_peak_{}", acc.key()),
                     gpu_name(g),
@@ -491,28 +521,34 @@ pub fn cases<'a>(
                 .peak_of(acc),
             );
         }
+        Ok(())
     }
-    for (i, &n) in config.sizes.iter().enumerate() {
-        let nu = n as usize;
-        let x = &states[..nu * 6];
-        let f = &fx[..nu * 6];
-        // Halton points, 6-D.
+
+    /// Halton points, 6-D: the CPU's, and the GPU's walks and every point from scratch.
+    fn points(&self, n: u64, out: &mut Vec<Case<'a>>) {
+        let Inputs {
+            cable3,
+            halton,
+            points,
+            ..
+        } = self.inputs;
+        let (cpu, gpu, nu) = (self.cpu, self.gpu, n as usize);
         if cpu {
-            let mut out = vec![0.0; nu * 6];
-            jobs.push(Case::new(
+            let mut buf = vec![0.0; nu * 6];
+            out.push(Case::new(
                 "halton_6d",
                 "cpu",
                 n,
                 n as f64,
                 Unit::Points,
-                move || halton.fill(0, &mut out),
+                move || halton.fill(0, &mut buf),
             ));
         }
         if let (Some(g), Some(k)) = (gpu, points) {
             let bounds = cable3.bounds();
             // The walks (what the sampler uses), and every point from scratch for the ratio.
             for (method, label) in [(PointsMethod::Walk, ""), (PointsMethod::Direct, " direct")] {
-                jobs.push(Case::new(
+                out.push(Case::new(
                     "halton_6d",
                     format!("{}{label}", gpu_name(g)),
                     n,
@@ -525,10 +561,18 @@ pub fn cases<'a>(
                 ));
             }
         }
-        // Sampling: Halton + energy filter + compaction, pendulum raw indices.
-        for (name, c) in &backends {
+    }
+
+    /// Sampling (Halton + energy filter + compaction, pendulum raw indices) on every
+    /// device, and the GPU's sampling kernel alone.
+    fn sampling(&self, n: u64, out: &mut Vec<Case<'a>>) {
+        let Inputs {
+            pendulum, sampler, ..
+        } = self.inputs;
+        let gpu = self.gpu;
+        for (name, c) in &self.backends {
             let c = *c;
-            jobs.push(Case::new(
+            out.push(Case::new(
                 "sample_pendulum",
                 name,
                 n,
@@ -541,7 +585,7 @@ pub fn cases<'a>(
         // offsets and flags read back, without `sample_block`'s host part (the undecided
         // points decided and every accepted state computed in f64 on the host).
         if let (Some(g), Some(k)) = (gpu, sampler) {
-            jobs.push(Case::new(
+            out.push(Case::new(
                 "sample_kernel_pendulum",
                 gpu_name(g),
                 n,
@@ -558,11 +602,22 @@ pub fn cases<'a>(
                 },
             ));
         }
-        // Flow map: cable3, 10 substeps, switch location on; work in RK4 substeps.
-        for (name, c) in &backends {
+    }
+
+    /// The flow map: cable3, 10 substeps, switch location on; work in RK4 substeps.
+    fn flow(&self, n: u64, out: &mut Vec<Case<'a>>) {
+        let Inputs {
+            cable3,
+            states,
+            integ,
+            ..
+        } = self.inputs;
+        let nu = n as usize;
+        let x = &states[..nu * 6];
+        for (name, c) in &self.backends {
             let c = *c;
             let work = (nu * FLOW_SUBSTEPS) as f64;
-            jobs.push(Case::new(
+            out.push(Case::new(
                 "flow_cable3_10_substeps",
                 name,
                 n,
@@ -571,18 +626,28 @@ pub fn cases<'a>(
                 move || c.flow_map(cable3, integ, x).map(|_| ()),
             ));
         }
-        // The whole streamed QMC Gram of `bkde edmd` / a KDE fit: Halton blocks of
-        // `sampling::BLOCK` indices sampled, stepped and reduced one after the other
-        // (pendulum, 100 RBFs: m = 102), work in raw Halton indices. Each block costs the
-        // sampler's, the flow map's and the reduction's transfers and waits, which this row
-        // shows against the kernels' own rows. The CPU up to 1e6.
+    }
+
+    /// The whole streamed QMC Gram of `bkde edmd` / a KDE fit: Halton blocks of
+    /// `sampling::BLOCK` indices sampled, stepped and reduced one after the other
+    /// (pendulum, 100 RBFs: m = 102), work in raw Halton indices. Each block costs the
+    /// sampler's, the flow map's and the reduction's transfers and waits, which this row
+    /// shows against the kernels' own rows. The CPU up to 1e6.
+    fn stream(&self, n: u64, out: &mut Vec<Case<'a>>) {
+        let Inputs {
+            pendulum,
+            pendulum_integ,
+            pendulum_rbf,
+            ..
+        } = self.inputs;
+        let config = self.config;
         if config.measures(Solver::Gram) {
-            for (name, c) in &backends {
+            for (name, c) in &self.backends {
                 if name == "cpu" && n > ONE_OUTPUT_MAX_N {
                     continue;
                 }
                 let (c, integ, rbf) = (*c, pendulum_integ, pendulum_rbf);
-                jobs.push(Case::new(
+                out.push(Case::new(
                     format!("qmc_gram_pendulum_m{}", rbf.dim()),
                     name,
                     n,
@@ -595,7 +660,25 @@ pub fn cases<'a>(
                 ));
             }
         }
-        // The two solvers' reductions, per RBF width.
+    }
+
+    /// The two solvers' reductions per RBF width: the Gram sums (CPU, every GPU precision
+    /// and layout), the streamed QR, each from the states (lifted inside) and from rows
+    /// lifted beforehand; and, at the first size, the solve from the factor.
+    fn reductions(&self, n: u64, first: bool, out: &mut Vec<Case<'a>>) -> Result<()> {
+        let Inputs {
+            states,
+            fx,
+            x32,
+            f32s,
+            grams,
+            dictionaries,
+            stored,
+            ..
+        } = self.inputs;
+        let (config, cpu, gpu, nu) = (self.config, self.cpu, self.gpu, n as usize);
+        let x = &states[..nu * 6];
+        let f = &fx[..nu * 6];
         for (rbf, rows) in dictionaries.iter().zip(stored) {
             let m = rbf.dim();
             if !config.runs_gram(m, n) {
@@ -611,7 +694,7 @@ pub fn cases<'a>(
             );
             if config.measures(Solver::Gram) {
                 if cpu {
-                    jobs.push(Case::new(
+                    out.push(Case::new(
                         format!("gram_rbf_m{m}"),
                         "cpu",
                         n,
@@ -620,7 +703,7 @@ pub fn cases<'a>(
                         move || cpu::gram(rbf, x, f).map(|_| ()),
                     ));
                     if fits_stored {
-                        jobs.push(Case::new(
+                        out.push(Case::new(
                             format!("gram_stored_m{m}"),
                             "cpu",
                             n,
@@ -638,7 +721,7 @@ pub fn cases<'a>(
                         }
                         let (xs, fs) = (&x32[..nu * 6], &f32s[..nu * 6]);
                         let device = format!("{} {label}", gpu_name(g));
-                        jobs.push(
+                        out.push(
                             Case::new(
                                 format!("gram_rbf_m{m}"),
                                 device.clone(),
@@ -651,7 +734,7 @@ pub fn cases<'a>(
                         );
                         if fits_stored {
                             let (z32, zf32) = (&rows.2[..nu * m], &rows.3[..nu * m]);
-                            jobs.push(
+                            out.push(
                                 Case::new(
                                     format!("gram_stored_m{m}"),
                                     device,
@@ -669,7 +752,7 @@ pub fn cases<'a>(
                 }
             }
             if config.measures(Solver::Qr) && cpu {
-                jobs.push(Case::new(
+                out.push(Case::new(
                     format!("qr_rbf_m{m}"),
                     "cpu",
                     n,
@@ -682,7 +765,7 @@ pub fn cases<'a>(
                     },
                 ));
                 if fits_stored {
-                    jobs.push(Case::new(
+                    out.push(Case::new(
                         format!("qr_stored_m{m}"),
                         "cpu",
                         n,
@@ -697,11 +780,11 @@ pub fn cases<'a>(
                 }
             }
             // The solve from a factor costs the same whatever N: once, at the first size.
-            if i == 0 && cpu {
+            if first && cpu {
                 let factor = crate::compute::reduce(&Cpu, rbf, Solver::Qr, x, f)?;
                 for &solver in &config.solvers {
                     let factor = factor.clone();
-                    jobs.push(Case::new(
+                    out.push(Case::new(
                         format!("solve_{solver}_m{m}"),
                         "cpu",
                         n,
@@ -717,9 +800,12 @@ pub fn cases<'a>(
                 }
             }
         }
+        Ok(())
     }
 
-    if cpu && config.train {
+    /// One training epoch of the paper's shapes on the native CPU trainer, and one
+    /// evaluation of the variable-projection objective with its gradient.
+    fn training(&self, out: &mut Vec<Case<'a>>) -> Result<()> {
         for fixtures::Shape {
             name,
             d,
@@ -729,7 +815,7 @@ pub fn cases<'a>(
         } in fixtures::table_shapes()
         {
             let mut epoch = fixtures::BenchEpoch::new(d, hidden, n, batch)?;
-            jobs.push(Case::new(
+            out.push(Case::new(
                 format!("train_epoch_{name}"),
                 "cpu (native trainer)",
                 n as u64,
@@ -738,7 +824,7 @@ pub fn cases<'a>(
                 move || epoch.run(),
             ));
             let eval = fixtures::BenchEval::new(d, hidden, n)?;
-            jobs.push(Case::new(
+            out.push(Case::new(
                 format!("varpro_eval_{name}"),
                 "cpu (f64 host encoder, exact QR)",
                 n as u64,
@@ -747,47 +833,15 @@ pub fn cases<'a>(
                 move || eval.run(),
             ));
         }
+        Ok(())
     }
 
-    // burn's training epoch on the GPU (the trainer's own loop): at the paper's mini-batch
-    // and at 4x it, so that per-batch costs (launches, synchronisation) show apart from the
-    // arithmetic. Skipped on a software adapter unless asked for by name (`--only
-    // train_epoch`): on lavapipe an epoch takes 8-22 s.
-    if let Some(g) = gpu.filter(|g| {
-        config.train
-            && config.selects("train_epoch")
-            && (!g.context().summary().software
-                || config.only.iter().any(|o| o.starts_with("train_epoch")))
-    }) {
-        let burn = crate::encoder::burn_device(Some(g.context()))?;
-        for fixtures::Shape {
-            name,
-            d,
-            hidden,
-            n,
-            batch,
-        } in fixtures::table_shapes()
-        {
-            for (suffix, b) in [("", batch), ("_batch4x", 4 * batch)] {
-                let mut epoch = fixtures::BenchBurnEpoch::new(d, hidden, n, b, &burn.device)?;
-                jobs.push(Case::new(
-                    format!("train_epoch_{name}{suffix}"),
-                    format!("{} (burn wgpu, batch {b})", gpu_name(g)),
-                    n as u64,
-                    n as f64,
-                    Unit::Samples,
-                    move || epoch.run().map(|_| ()),
-                ));
-            }
-        }
-    }
-
-    if cpu && config.train {
-        // The MPC step of `bkde control` at the pendulum's shape (m = 102, p = 1) and the
-        // cable3 Table II shape (m = 506, p = 3), horizon 20.
+    /// The MPC step of `bkde control` at the pendulum's shape (m = 102, p = 1) and the
+    /// cable3 Table II shape (m = 506, p = 3), horizon 20.
+    fn mpc(&self, out: &mut Vec<Case<'a>>) -> Result<()> {
         for (name, m, d, p) in [("pendulum", 102, 2, 1), ("cable3", 506, 6, 3)] {
             let step = fixtures::BenchMpc::new(m, d, p, 20)?;
-            jobs.push(Case::new(
+            out.push(Case::new(
                 format!("mpc_step_{name}_h20"),
                 "cpu (condensed QP, clarabel)",
                 m as u64,
@@ -796,17 +850,45 @@ pub fn cases<'a>(
                 move || step.run(),
             ));
         }
+        Ok(())
     }
 
-    jobs.retain(|j| config.selects(&j.kernel));
-    if jobs.is_empty() {
-        return Err(Error::invalid(
-            "bench --only",
-            format!("{:?}", config.only),
-            "a part of a kernel name (halton, sample, flow, gram, qr, fma_peak, train, ...)",
-        ));
+    /// burn's training epoch on the GPU (the trainer's own loop): at the paper's mini-batch
+    /// and at 4x it, so that per-batch costs (launches, synchronisation) show apart from the
+    /// arithmetic. Skipped on a software adapter unless asked for by name (`--only
+    /// train_epoch`): on lavapipe an epoch takes 8-22 s.
+    fn gpu_training(&self, out: &mut Vec<Case<'a>>) -> Result<()> {
+        let (config, gpu) = (self.config, self.gpu);
+        if let Some(g) = gpu.filter(|g| {
+            config.train
+                && config.selects("train_epoch")
+                && (!g.context().summary().software
+                    || config.only.iter().any(|o| o.starts_with("train_epoch")))
+        }) {
+            let burn = crate::encoder::burn_device(Some(g.context()))?;
+            for fixtures::Shape {
+                name,
+                d,
+                hidden,
+                n,
+                batch,
+            } in fixtures::table_shapes()
+            {
+                for (suffix, b) in [("", batch), ("_batch4x", 4 * batch)] {
+                    let mut epoch = fixtures::BenchBurnEpoch::new(d, hidden, n, b, &burn.device)?;
+                    out.push(Case::new(
+                        format!("train_epoch_{name}{suffix}"),
+                        format!("{} (burn wgpu, batch {b})", gpu_name(g)),
+                        n as u64,
+                        n as f64,
+                        Unit::Samples,
+                        move || epoch.run().map(|_| ()),
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
-    Ok(jobs)
 }
 
 /// Runs every case ([`cases`]) on the CPU (when `cpu`) and on `gpu` (when given): the

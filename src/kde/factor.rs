@@ -65,7 +65,7 @@ crate::choice! {
     /// `reduction`).
     #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
     pub enum Reduced: "reduction" {
-        /// Given as it is ([`Factor::new`]).
+        /// Given as it is ([`Factor::from_matrix`], [`Factor::with_inputs`]).
         Given = "given",
         /// [`QrReducer`]: Householder QR of the f64 rows (exact to rounding).
         Qr = "householder qr of the f64 rows",
@@ -269,7 +269,7 @@ pub struct QrReducer {
     p: usize,
     d: usize,
     block: usize,
-    /// Rows waiting to be factored (at most [`QrReducer::batch_leaves`] leaves), row-major
+    /// Rows waiting to be factored (at most `QrReducer::batch_leaves` leaves), row-major
     /// `[z | z']` (`2m + p` values each, `z` with its inputs).
     pending: Vec<f64>,
     /// `levels[j]`: the factor of 2^j consecutive leaves waiting for its right neighbour.
@@ -336,7 +336,7 @@ impl QrReducer {
     /// the leaves in flight.
     ///
     /// Whole leaves are factored straight from the source, in parallel; rows short of a
-    /// leaf wait in a buffer of up to [`QrReducer::batch_leaves`] leaves, factored together
+    /// leaf wait in a buffer of up to `QrReducer::batch_leaves` leaves, factored together
     /// when it is full, so rows streamed in small blocks still use every thread. When a leaf
     /// is factored never changes which rows it holds or where it sits in the tree.
     pub fn push_source(&mut self, source: &dyn RowSource) -> Result<()> {

@@ -12,7 +12,7 @@
 //!   accelerated projected gradient with the Schur projection as the projection (the
 //!   constraint set is not convex, so the iterate of lowest error is kept, the projected
 //!   solve itself included). A projected-gradient equivalent of the stable least squares of
-//!   Mamakoukas, Abraham & Murphey (T-RO 2023, the paper's [18]).
+//!   Mamakoukas, Abraham & Murphey (T-RO 2023, the paper's \[18\]).
 //! - [`Stabilize::Norm`]: the same least squares over `‖A‖₂ ≤ ρ_max`, a convex set (its
 //!   projection clips the singular values), so the projected gradient converges to the
 //!   constrained optimum. A contraction has no transient growth either (`‖A^t‖ ≤ ρ^t`),
@@ -107,14 +107,14 @@ const RHO_SLACK: f64 = 1e-9;
 const MARGINS: [f64; 8] = [0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3];
 
 /// The real-Schur projection of `a` onto `ρ ≤ rho_max` and the number of eigenvalues
-/// moved; `a` itself when it is stable already (to the slack [`RHO_SLACK`], so that a
+/// moved; `a` itself when it is stable already (to the slack `RHO_SLACK`, so that a
 /// projected matrix projects to itself).
 ///
 /// The eigenvalues of `U T' Uᵀ` are those of `T'` only up to `κ ε ‖A‖`, and for a Koopman
 /// matrix with large, cancelling coefficients (an RBF dictionary's `‖A‖` is ~1e5) the
 /// condition numbers `κ` of its eigenvalues are large enough that one projection can land
 /// at `ρ = 1.007`. The projection is then repeated on its own result with the targets of
-/// [`MARGINS`]; if none lands inside, the result of lowest `ρ` is returned and said
+/// `MARGINS`; if none lands inside, the result of lowest `ρ` is returned and said
 /// (`log` warning), and [`Stabilized::rho_after`] reports it as it is.
 pub fn schur_project(a: &DMatrix<f64>, rho_max: f64) -> Result<(DMatrix<f64>, usize)> {
     ensure_finite(a.as_slice(), || "the Koopman matrix A".into())?;
@@ -357,7 +357,7 @@ mod tests {
     /// The projection puts the four unstable eigenvalues (1.3, −1.1, a pair of 1.25) on the
     /// circle and leaves the stable ones (0.5, a pair of 0.5) where they were. Tolerance:
     /// the eigenvalues of a 7×7 matrix with a condition-number-10 basis are known to ~1e-12
-    /// after the `U T Uᵀ` round trip; 1e-9 is the slack [`RHO_SLACK`] allows.
+    /// after the `U T Uᵀ` round trip; 1e-9 is the slack `RHO_SLACK` allows.
     #[test]
     fn the_schur_projection_moves_exactly_the_unstable_eigenvalues() {
         for seed in 0..5 {
