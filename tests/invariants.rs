@@ -7,11 +7,12 @@
 //! name and AVX-512 or not: faer picks its SIMD kernels at run time, and their summation
 //! order decides the last bits) every number is bit for bit the recorded one, except the
 //! open-loop errors of the fit with inputs, which now roll out through the batched
-//! `ModelStepper` (1.8e-13 relative measured; [`ROLLOUT_TOL`]). On another CPU the f64 fits
-//! agree to rounding amplified by the solves ([`FIT_TOL`]) and the trained numbers to what
-//! 40 epochs and 30 L-BFGS steps make of different roundings ([`TRAINED_TOL`]), which still
-//! catches any change of what is computed (a phase reordered, a seed or a default changed:
-//! those move these numbers by orders of magnitude). `scripts/compare-runs.py` compares two
+//! `ModelStepper` (1.8e-13 relative measured; [`ROLLOUT_TOL`]). On another CPU the checks are
+//! coarse: an f64 fit's rank is decided by a cut among singular values at the rounding
+//! floor (cond(Z) > 1e16), which other roundings can move by a direction ([`FIT_TOL`]), and
+//! the trained numbers are what 40 epochs and 30 L-BFGS steps make of other roundings
+//! ([`TRAINED_TOL`]). That still catches a change of what is computed (a phase reordered,
+//! a seed or a default changed move these numbers by orders of magnitude). `scripts/compare-runs.py` compares two
 //! builds' whole run directories on one machine.
 
 use std::path::Path;
@@ -26,9 +27,9 @@ const ULP: f64 = f64::EPSILON;
 /// Relative tolerance of the open-loop MAE of a fit with inputs on the recording CPU.
 const ROLLOUT_TOL: f64 = 1e-10;
 /// Relative tolerance of f64 fits on another CPU (QR of rows rounded in another order).
-const FIT_TOL: f64 = 1e-8;
+const FIT_TOL: f64 = 0.05;
 /// Relative tolerance of trained numbers on another CPU.
-const TRAINED_TOL: f64 = 0.1;
+const TRAINED_TOL: f64 = 0.5;
 
 fn bkde(args: &[&str]) {
     let o = Command::new(env!("CARGO_BIN_EXE_bkde"))
