@@ -42,8 +42,6 @@ pub const ROLLOUT_BLOCK: usize = 1024;
 /// The inputs `u_t` a rollout of a model with inputs applies, held over each step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Inputs<'a> {
-    /// An autonomous model.
-    None,
     /// One sequence for every trajectory: `steps × p` values, row-major.
     Shared(&'a [f64]),
     /// A sequence per trajectory: `[trajectory][step][input]`, `steps` inputs each.
@@ -89,7 +87,6 @@ impl Forcing<'_> {
     /// Steps the inputs cover.
     fn steps(&self) -> usize {
         match self.inputs {
-            Inputs::None => 0,
             Inputs::Shared(u) => u.len() / self.p(),
             Inputs::PerTrajectory { steps, .. } => steps,
         }
@@ -99,7 +96,6 @@ impl Forcing<'_> {
     fn at(&self, first: usize, n: usize, t: usize) -> DMatrix<f64> {
         let p = self.p();
         match self.inputs {
-            Inputs::None => DMatrix::zeros(p, n),
             Inputs::Shared(u) => {
                 let ut = &u[t * p..(t + 1) * p];
                 DMatrix::from_fn(p, n, |i, _| ut[i])
@@ -159,7 +155,6 @@ impl<'a> ModelStepper<'a> {
                     });
                 }
                 let values = match inputs {
-                    Inputs::None => &[][..],
                     Inputs::Shared(u) => u,
                     Inputs::PerTrajectory { values, .. } => values,
                 };

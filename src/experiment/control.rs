@@ -286,16 +286,3 @@ pub fn run(
         warnings,
     })
 }
-
-impl std::fmt::Display for URef {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Model => f.write_str("model"),
-            Self::Zero => f.write_str("zero"),
-            Self::Values(v) => {
-                let s: Vec<String> = v.iter().map(|x| x.to_string()).collect();
-                f.write_str(&s.join(","))
-            }
-        }
-    }
-}

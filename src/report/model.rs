@@ -165,115 +165,18 @@ pub fn model_dir(path: &Path) -> std::path::PathBuf {
 pub fn load(path: &Path) -> Result<LoadedModel> {
     let dir = model_dir(path);
     let info_path = dir.join("model.json");
-    let bad = |path: &Path, message: String| Error::File {
-        path: path.to_path_buf(),
-        message,
-    };
-    let text = std::fs::read_to_string(&info_path).map_err(|e| Error::io(&info_path, e))?;
-    let info: ModelInfo = serde_json::from_str(&text)
-        .map_err(|e| bad(&info_path, format!("not a bkde model description ({e})")))?;
-    if info.format != MODEL_FORMAT {
-        return Err(bad(
-            &info_path,
-            format!("model format `{}` (expected `{MODEL_FORMAT}`)", info.format),
-        ));
-    }
-    let sys = info
-        .system_options()
-        .and_then(|opts| info.system.build(opts))
-        .map_err(|e| bad(&info_path, e.to_string()))?;
-    if info.state_names != sys.state_names() {
-        return Err(bad(
-            &info_path,
-            format!(
-                "state names {:?} are not those of the {} system ({:?})",
-                info.state_names,
-                info.system,
-                sys.state_names()
-            ),
-        ));
-    }
-    let d = info.state_names.len();
-    let device = Device::flex();
-    let net = Network::new(d, &info.hidden, &device).map_err(|e| bad(&info_path, e.to_string()))?;
-    let bpk = dir.join("encoder.bpk");
-    let bytes = std::fs::read(&bpk).map_err(|e| Error::io(&bpk, e))?;
-    let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
-        .map_err(|e| bad(&bpk, format!("not a burn record ({e})")))?;
-    let net = net
-        .try_load_record(record)
-        .map_err(|e| bad(&bpk, format!("does not fit model.json's network ({e})")))?;
-    let mut encoder = net.to_host().map_err(|e| bad(&bpk, e.to_string()))?;
-    if encoder.state_dim() != d || encoder.hidden() != info.hidden || encoder.dim() != info.dim {
-        return Err(bad(
-            &bpk,
-            format!(
-                "the encoder is {} -> {:?} -> {}, model.json says {d} -> {:?} -> {}",
-                encoder.state_dim(),
-                encoder.hidden(),
-                encoder.dim(),
-                info.hidden,
-                info.dim
-            ),
-        ));
-    }
-    let read_a = |name: &str, want_cols: usize| -> Result<DMatrix<f64>> {
-        let a_path = dir.join(name);
-        let (rows, cols, a) = read_npy(&a_path)?;
-        if (rows, cols) != (encoder.dim(), want_cols) {
-            return Err(bad(
-                &a_path,
-                format!(
-                    "the matrix is {rows}x{cols}, expected {}x{want_cols} (the encoder lifts \
-                     to {})",
-                    encoder.dim(),
-                    encoder.dim()
-                ),
-            ));
-        }
-        if let Some(i) = a.iter().position(|v| !v.is_finite()) {
-            return Err(bad(&a_path, format!("non-finite entry {i}: {}", a[i])));
-        }
-        Ok(DMatrix::from_row_slice(rows, cols, &a))
-    };
+    let (info, sys) = read_info(&info_path)?;
+    let mut encoder = read_encoder(&dir.join("encoder.bpk"), &info)?;
     let m = encoder.dim();
-    let a = read_a("A.npy", m)?;
+    let a = read_matrix(&dir.join("A.npy"), m, m)?;
     let stable = match &info.stable {
-        Some(_) => Some(read_a("A_stable.npy", m)?),
+        Some(_) => Some(read_matrix(&dir.join("A_stable.npy"), m, m)?),
         None => None,
     };
     let b = match &info.inputs {
         Some(inputs) => {
-            let p = sys.input_dim();
-            if inputs.names.len() != p
-                || inputs.bounds.len() != p
-                || inputs
-                    .names
-                    .iter()
-                    .zip(sys.input_names())
-                    .any(|(a, b)| a != b)
-            {
-                return Err(bad(
-                    &info_path,
-                    format!(
-                        "inputs {:?} are not those of the {} system ({:?})",
-                        inputs.names,
-                        info.system,
-                        sys.input_names()
-                    ),
-                ));
-            }
-            if let Some(b) = inputs
-                .bounds
-                .iter()
-                .find(|b| !(b.lo.is_finite() && b.hi.is_finite() && b.lo <= b.hi))
-            {
-                return Err(bad(
-                    &info_path,
-                    format!("the input box [{}, {}] is empty", b.lo, b.hi),
-                ));
-            }
-            Some(read_a("B.npy", p)?)
+            check_inputs(&info_path, &info, inputs, sys.as_ref())?;
+            Some(read_matrix(&dir.join("B.npy"), m, sys.input_dim())?)
         }
         None => None,
     };
@@ -284,4 +187,124 @@ pub fn load(path: &Path) -> Result<LoadedModel> {
         stable,
         b,
     })
+}
+
+/// An [`Error::File`] about `path`.
+fn bad(path: &Path, message: String) -> Error {
+    Error::File {
+        path: path.to_path_buf(),
+        message,
+    }
+}
+
+/// `model.json`, checked: its format, and state names that are its system's.
+fn read_info(info_path: &Path) -> Result<(ModelInfo, Box<dyn crate::system::System>)> {
+    let text = std::fs::read_to_string(info_path).map_err(|e| Error::io(info_path, e))?;
+    let info: ModelInfo = serde_json::from_str(&text)
+        .map_err(|e| bad(info_path, format!("not a bkde model description ({e})")))?;
+    if info.format != MODEL_FORMAT {
+        return Err(bad(
+            info_path,
+            format!("model format `{}` (expected `{MODEL_FORMAT}`)", info.format),
+        ));
+    }
+    let sys = info
+        .system_options()
+        .and_then(|opts| info.system.build(opts))
+        .map_err(|e| bad(info_path, e.to_string()))?;
+    if info.state_names != sys.state_names() {
+        return Err(bad(
+            info_path,
+            format!(
+                "state names {:?} are not those of the {} system ({:?})",
+                info.state_names,
+                info.system,
+                sys.state_names()
+            ),
+        ));
+    }
+    Ok((info, sys))
+}
+
+/// The encoder of `encoder.bpk` as its f64 host copy, checked against `info`'s network.
+fn read_encoder(bpk: &Path, info: &ModelInfo) -> Result<HostEncoder> {
+    let d = info.state_names.len();
+    let device = Device::flex();
+    let net = Network::new(d, &info.hidden, &device).map_err(|e| bad(bpk, e.to_string()))?;
+    let bytes = std::fs::read(bpk).map_err(|e| Error::io(bpk, e))?;
+    let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+        .map_err(|e| bad(bpk, format!("not a burn record ({e})")))?;
+    let net = net
+        .try_load_record(record)
+        .map_err(|e| bad(bpk, format!("does not fit model.json's network ({e})")))?;
+    let encoder = net.to_host().map_err(|e| bad(bpk, e.to_string()))?;
+    if encoder.state_dim() != d || encoder.hidden() != info.hidden || encoder.dim() != info.dim {
+        return Err(bad(
+            bpk,
+            format!(
+                "the encoder is {} -> {:?} -> {}, model.json says {d} -> {:?} -> {}",
+                encoder.state_dim(),
+                encoder.hidden(),
+                encoder.dim(),
+                info.hidden,
+                info.dim
+            ),
+        ));
+    }
+    Ok(encoder)
+}
+
+/// A finite `rows x cols` matrix from the `.npy` file `path` (`rows`: the encoder's lifted
+/// dimension).
+fn read_matrix(path: &Path, rows: usize, cols: usize) -> Result<DMatrix<f64>> {
+    let (r, c, a) = read_npy(path)?;
+    if (r, c) != (rows, cols) {
+        return Err(bad(
+            path,
+            format!("the matrix is {r}x{c}, expected {rows}x{cols} (the encoder lifts to {rows})"),
+        ));
+    }
+    if let Some(i) = a.iter().position(|v| !v.is_finite()) {
+        return Err(bad(path, format!("non-finite entry {i}: {}", a[i])));
+    }
+    Ok(DMatrix::from_row_slice(r, c, &a))
+}
+
+/// `model.json`'s inputs: those of the system, in a box that is not empty.
+fn check_inputs(
+    info_path: &Path,
+    info: &ModelInfo,
+    inputs: &InputInfo,
+    sys: &dyn crate::system::System,
+) -> Result<()> {
+    let p = sys.input_dim();
+    if inputs.names.len() != p
+        || inputs.bounds.len() != p
+        || inputs
+            .names
+            .iter()
+            .zip(sys.input_names())
+            .any(|(a, b)| a != b)
+    {
+        return Err(bad(
+            info_path,
+            format!(
+                "inputs {:?} are not those of the {} system ({:?})",
+                inputs.names,
+                info.system,
+                sys.input_names()
+            ),
+        ));
+    }
+    if let Some(b) = inputs
+        .bounds
+        .iter()
+        .find(|b| !(b.lo.is_finite() && b.hi.is_finite() && b.lo <= b.hi))
+    {
+        return Err(bad(
+            info_path,
+            format!("the input box [{}, {}] is empty", b.lo, b.hi),
+        ));
+    }
+    Ok(())
 }
