@@ -61,6 +61,15 @@ pub enum Error {
     /// A file that exists but is not what it should be (a model, a run marker), named.
     #[error("{}: {message}", path.display())]
     File { path: PathBuf, message: String },
+    /// A system file that cannot be read as a system, with the line and column (1-based;
+    /// 0 when the fault has no place in the file, e.g. an override).
+    #[error("{}:{line}:{column}: {message}", path.display())]
+    SystemFile {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        message: String,
+    },
     /// `--device gpu` (or a GPU test) found no adapter, or none matched `--adapter`:
     /// `wanted` the name asked for, `available` the adapters wgpu saw.
     #[error("no GPU adapter: {}", no_adapter(.wanted.as_deref(), .available))]

@@ -118,6 +118,9 @@ fn rk_step<S: System + ?Sized>(
     }
 }
 
+/// The most substeps per time step an integrator takes.
+pub const MAX_SUBSTEPS: usize = 1_000_000;
+
 /// A fixed-step RK4 integrator: `substeps` equal steps per `dt`, with switch location.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Integrator {
@@ -128,7 +131,7 @@ pub struct Integrator {
 impl Integrator {
     /// `substeps >= 1` RK4 steps per time step, switches located.
     pub fn new(substeps: usize) -> Result<Self> {
-        if substeps == 0 || substeps > 1_000_000 {
+        if substeps == 0 || substeps > MAX_SUBSTEPS {
             return Err(Error::invalid("substeps", substeps, "1 to 1000000"));
         }
         Ok(Self {

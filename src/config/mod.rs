@@ -10,14 +10,17 @@
 pub mod overrides;
 pub mod presets;
 
-pub use presets::{paper, paper_batch, Paper, Preset, DEFAULT_VALIDATION_SEED, PAPER};
+pub use presets::{
+    defaults, paper, paper_batch, Paper, Preset, SystemDefaults, DEFAULT_VALIDATION_SEED,
+    FILE_DEFAULTS, PAPER,
+};
 
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::kde::{KdeOptions, Solver, StabilizeOptions};
 use crate::sampling::SampleRequest;
-use crate::system::{SystemKind, SystemOptions};
+use crate::system::{SystemOptions, SystemSpec};
 
 /// What a phase's gradient steps minimise.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -207,7 +210,8 @@ pub struct Guards {
 pub struct RunConfig {
     /// The preset this configuration started from.
     pub preset: Preset,
-    pub system: SystemKind,
+    /// A built-in system's name or a system file's path.
+    pub system: SystemSpec,
     /// Time step (default: the system's).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dt: Option<f64>,

@@ -7,7 +7,7 @@ use super::{
 use crate::kde::{Solver, Stabilize, StabilizeOptions};
 use crate::observables::DEFAULT_WIDTH_FACTOR;
 use crate::sampling::SampleRequest;
-use crate::system::SystemKind;
+use crate::system::{SystemKind, SystemSpec};
 
 /// Seed of the validation initial states unless told otherwise.
 pub const DEFAULT_VALIDATION_SEED: u64 = 2024;
@@ -74,6 +74,31 @@ pub const PAPER: [Paper; 2] = [
     },
 ];
 
+/// What a system file runs with unless told: accepted samples and validation shape.
+pub const FILE_DEFAULTS: SystemDefaults = SystemDefaults {
+    samples: SampleRequest::Accepted(20_000),
+    validation: (100, 100),
+};
+
+/// The sample request and the validation shape (trajectories, steps) a command starts from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SystemDefaults {
+    pub samples: SampleRequest,
+    pub validation: (usize, usize),
+}
+
+/// The defaults of `system`: the paper's experiment for a built-in, [`FILE_DEFAULTS`] for
+/// a system file.
+pub fn defaults(system: &SystemSpec) -> SystemDefaults {
+    match system.builtin() {
+        Some(k) => SystemDefaults {
+            samples: paper(k).samples(),
+            validation: paper(k).validation,
+        },
+        None => FILE_DEFAULTS,
+    }
+}
+
 /// The paper's experiment on `system`.
 pub fn paper(system: SystemKind) -> &'static Paper {
     match system {
@@ -121,7 +146,7 @@ fn table(preset: Preset, system: SystemKind) -> RunConfig {
     };
     RunConfig {
         preset,
-        system,
+        system: system.into(),
         dt: None,
         damping: None,
         substeps: None,

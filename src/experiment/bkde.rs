@@ -180,7 +180,11 @@ impl BkdeData {
         progress: &dyn Progress,
     ) -> Result<Self> {
         config.validate()?;
-        let setup = Setup::new(config.system, config.system_options(), config.substeps)?;
+        let setup = Setup::new(
+            config.system.clone(),
+            config.system_options(),
+            config.substeps,
+        )?;
         let d = setup.sys.dim();
         let mut timings = Timings::default();
         let pairs = qmc_pairs(

@@ -11,7 +11,7 @@ use super::{
     Validation, DEFAULT_VALIDATION_SEED,
 };
 use crate::compute::Compute;
-use crate::config::paper;
+use crate::config::defaults;
 use crate::data::{random_region_states, trajectory_pairs};
 use crate::error::Result;
 use crate::fit::{fit, FitData};
@@ -19,7 +19,7 @@ use crate::kde::{KdeOptions, Koopman, StabilizeOptions};
 use crate::observables::{RbfDictionary, RbfWidth};
 use crate::progress::Progress;
 use crate::sampling::{sample, SampleRequest};
-use crate::system::{SystemKind, SystemOptions};
+use crate::system::{SystemOptions, SystemSpec};
 use crate::timings::Timings;
 use crate::trajectory::Trajectories;
 
@@ -40,7 +40,8 @@ crate::choice! {
 /// A complete EDMD run description.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EdmdConfig {
-    pub system: SystemKind,
+    /// A built-in system's name or a system file's path.
+    pub system: SystemSpec,
     pub system_options: SystemOptions,
     /// RK4 substeps per `dt` (default: the system's).
     pub substeps: Option<usize>,
@@ -76,14 +77,17 @@ fn ser_width<S: serde::Serializer>(w: &RbfWidth, s: S) -> std::result::Result<S:
 impl EdmdConfig {
     /// The defaults for a system: the paper's sample counts (pendulum: raw Halton indices
     /// 0..80000 = 51,558 samples; cable3: 36,074 accepted samples), 100 RBFs, QMC pairs,
-    /// the exact least-squares solve, the paper's validation set shape.
-    pub fn new(system: SystemKind) -> Self {
-        let (count, _) = paper(system).validation;
+    /// the exact least-squares solve, the paper's validation set shape; a system file
+    /// starts from [`crate::config::FILE_DEFAULTS`].
+    pub fn new(system: impl Into<SystemSpec>) -> Self {
+        let system = system.into();
+        let defaults = defaults(&system);
+        let (count, _) = defaults.validation;
         Self {
             system,
             system_options: SystemOptions::default(),
             substeps: None,
-            samples: paper(system).samples(),
+            samples: defaults.samples,
             halton_start: 0,
             rbf_count: 100,
             rbf_centres: None,
@@ -136,10 +140,16 @@ impl EdmdRun {
 
 /// Runs the experiment on `compute`.
 pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) -> Result<EdmdRun> {
-    let setup = Setup::new(config.system, config.system_options, config.substeps)?;
+    let setup = Setup::new(
+        config.system.clone(),
+        config.system_options,
+        config.substeps,
+    )?;
     let sys = setup.sys.as_ref();
     let kde = config.kde.validated()?;
-    let steps = config.steps.unwrap_or(paper(config.system).validation.1);
+    let steps = config
+        .steps
+        .unwrap_or(defaults(&config.system).validation.1);
     let mut timings = Timings::default();
     let dictionary = config.rbf().build(sys)?;
 

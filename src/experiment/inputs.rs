@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use super::{evaluate, Method, MethodKind, RbfSpec, Truth, DEFAULT_VALIDATION_SEED};
 use crate::compute::Compute;
-use crate::config::{paper, EdmdBaseline, VarproConfig};
+use crate::config::{defaults, EdmdBaseline, VarproConfig};
 use crate::control::{pairs, random_inputs, stabilize_pair, InputPairs, StablePair};
 use crate::data::random_region_states;
 use crate::encoder::model::HostEncoder;
@@ -29,7 +29,7 @@ use crate::kde::{Diagnostics, Factor, KdeOptions, Koopman};
 use crate::observables::{Observables, RbfWidth, DEFAULT_WIDTH_FACTOR};
 use crate::progress::Progress;
 use crate::sampling::SampleRequest;
-use crate::system::{System, SystemKind};
+use crate::system::{System, SystemSpec};
 use crate::timings::Timings;
 use crate::trajectory::Trajectories;
 
@@ -58,10 +58,10 @@ pub struct InputsConfig {
 impl InputsConfig {
     /// The defaults for `system`: the paper's sample set and validation shape, the exact
     /// solve, no B-KDE, an EDMD baseline of 100 RBFs at the default width.
-    pub fn new(system: SystemKind) -> Self {
-        let p = paper(system);
+    pub fn new(system: &SystemSpec) -> Self {
+        let p = defaults(system);
         Self {
-            samples: p.samples(),
+            samples: p.samples,
             halton_start: 0,
             kde: KdeOptions::default(),
             varpro: VarproConfig::default(),
@@ -144,7 +144,7 @@ pub struct VarproSummary {
 /// Everything a fit produced.
 pub struct InputRun {
     pub config: InputsConfig,
-    pub system: SystemKind,
+    pub system: SystemSpec,
     pub system_params: serde_json::Value,
     pub state_names: Vec<String>,
     pub n_samples: usize,
@@ -185,7 +185,7 @@ struct Fitted<'o> {
 pub fn run(
     compute: &dyn Compute,
     sys: &dyn System,
-    kind: SystemKind,
+    kind: SystemSpec,
     integrator: &Integrator,
     start: &HostEncoder,
     config: &InputsConfig,

@@ -33,7 +33,7 @@ use crate::eval::{mae, predict, ErrorStats, Model, Rollout};
 use crate::integrate::Integrator;
 use crate::kde::{stabilize, Factor, Stabilize, StabilizeOptions, Stabilized};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
-use crate::system::{System, SystemKind, SystemOptions};
+use crate::system::{System, SystemOptions, SystemSpec};
 use crate::trajectory::Trajectories;
 
 pub use crate::config::DEFAULT_VALIDATION_SEED;
@@ -62,10 +62,14 @@ pub struct Setup {
 }
 
 impl Setup {
-    /// The system `kind` with `options`, integrated with `substeps` RK4 steps per `dt`
-    /// (default: the system's).
-    pub fn new(kind: SystemKind, options: SystemOptions, substeps: Option<usize>) -> Result<Self> {
-        let sys = kind.build(options)?;
+    /// The system `spec` (a built-in's name or a system file) with `options`, integrated
+    /// with `substeps` RK4 steps per `dt` (default: the system's).
+    pub fn new(
+        spec: impl Into<SystemSpec>,
+        options: SystemOptions,
+        substeps: Option<usize>,
+    ) -> Result<Self> {
+        let sys = spec.into().build(options)?;
         let integrator = match substeps {
             Some(n) => Integrator::new(n)?,
             None => Integrator::for_system(sys.as_ref()),

@@ -78,7 +78,7 @@ impl FlowKernel {
         let pipelines = Pipelines::new(
             ctx,
             &format!("flow/{}", sys.name()),
-            &shader::flow_source(w.source),
+            &shader::flow_source(&w.source),
             &["flow"],
             &[
                 (0, Access::Uniform),

@@ -233,7 +233,7 @@ impl SampleKernel {
         let pipelines = Pipelines::new(
             ctx,
             &format!("sample/{}", sys.name()),
-            &shader::sample_source(w.source, sys.dim()),
+            &shader::sample_source(&w.source, sys.dim()),
             &["classify", "scan_groups", "scatter"],
             &[
                 (0, Access::Uniform),

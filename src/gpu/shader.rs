@@ -249,8 +249,11 @@ pub fn all_sources() -> Vec<(String, String)> {
             continue;
         };
         if let Some(w) = sys.wgsl() {
-            out.push((format!("flow/{kind}"), flow_source(w.source)));
-            out.push((format!("sample/{kind}"), sample_source(w.source, sys.dim())));
+            out.push((format!("flow/{kind}"), flow_source(&w.source)));
+            out.push((
+                format!("sample/{kind}"),
+                sample_source(&w.source, sys.dim()),
+            ));
         }
     }
     for d in [2, 6] {

@@ -233,7 +233,7 @@ pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
         None,
         &ModelInfo {
             format: MODEL_FORMAT.into(),
-            system: run.config.system,
+            system: run.config.system.clone(),
             system_params: run.system_params.clone(),
             state_names: run.state_names.clone(),
             hidden: run.config.hidden.clone(),

@@ -70,7 +70,7 @@ pub fn write_fit(run: &InputRun, sys: &dyn System, out: OutputDir) -> Result<Com
         Some(kept.b()),
         &ModelInfo {
             format: MODEL_FORMAT.into(),
-            system: run.system,
+            system: run.system.clone(),
             system_params: run.system_params.clone(),
             state_names: names.clone(),
             hidden: host.hidden(),

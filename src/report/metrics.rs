@@ -16,7 +16,7 @@ use crate::experiment::inputs::{InputRun, InputsConfig, VarproSummary};
 use crate::experiment::{Failure, Method};
 use crate::kde::{Diagnostics, Reduced, Solver, Stabilized};
 use crate::sampling::SampleRequest;
-use crate::system::{Interval, SystemKind};
+use crate::system::{Interval, SystemSpec};
 use crate::timings::Timings;
 
 /// A solve's diagnostics (the EDMD fit, the swap, every recompute, the baselines).
@@ -118,7 +118,7 @@ pub struct RbfJson {
 /// `metrics.json` of `bkde edmd`.
 #[derive(Serialize)]
 pub struct EdmdMetrics<'a> {
-    pub system: SystemKind,
+    pub system: SystemSpec,
     pub device: &'a str,
     pub state_names: &'a [String],
     pub system_params: &'a serde_json::Value,
@@ -141,7 +141,7 @@ pub struct EdmdMetrics<'a> {
 impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
     fn from(run: &'a EdmdRun) -> Self {
         Self {
-            system: run.config.system,
+            system: run.config.system.clone(),
             device: &run.device,
             state_names: &run.state_names,
             system_params: &run.system_params,
@@ -237,7 +237,7 @@ pub struct BkdeMetrics<'a> {
     pub failure: Option<&'a Failure>,
     pub warnings: Vec<String>,
     pub preset: crate::config::Preset,
-    pub system: SystemKind,
+    pub system: SystemSpec,
     pub device: DevicesJson<'a>,
     pub state_names: &'a [String],
     pub system_params: &'a serde_json::Value,
@@ -304,7 +304,7 @@ impl<'a> From<&'a BkdeRun> for BkdeMetrics<'a> {
             failure: run.failure.as_ref(),
             warnings: run.warnings(),
             preset: run.config.preset,
-            system: run.config.system,
+            system: run.config.system.clone(),
             device: DevicesJson {
                 compute: &run.compute_device,
                 train: &run.train_device,
@@ -417,7 +417,7 @@ impl From<&InputsConfig> for InputsConfigJson {
 /// `metrics.json` of `bkde fit-inputs`.
 #[derive(Serialize)]
 pub struct InputsMetrics<'a> {
-    pub system: SystemKind,
+    pub system: SystemSpec,
     pub system_params: &'a serde_json::Value,
     pub state_names: &'a [String],
     pub input_names: Vec<String>,
@@ -439,7 +439,7 @@ impl<'a> InputsMetrics<'a> {
     pub fn new(run: &'a InputRun, names: Vec<String>, bounds: Vec<Interval>) -> Self {
         let t = &run.timings;
         Self {
-            system: run.system,
+            system: run.system.clone(),
             system_params: &run.system_params,
             state_names: &run.state_names,
             input_names: names,

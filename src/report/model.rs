@@ -24,7 +24,7 @@ use super::{read_npy, write_atomic, write_json, write_matrix_npy};
 use crate::encoder::model::{HostEncoder, Network};
 use crate::error::{Error, Result};
 use crate::observables::Observables;
-use crate::system::{SystemKind, SystemOptions};
+use crate::system::{SystemOptions, SystemSpec};
 
 /// Format tag of `model.json`.
 pub const MODEL_FORMAT: &str = "bkde-model-1";
@@ -33,7 +33,8 @@ pub const MODEL_FORMAT: &str = "bkde-model-1";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelInfo {
     pub format: String,
-    pub system: SystemKind,
+    /// A built-in system's name or the system file's path (as the run was given it).
+    pub system: SystemSpec,
     pub system_params: serde_json::Value,
     pub state_names: Vec<String>,
     pub hidden: Vec<usize>,
@@ -88,10 +89,19 @@ impl ModelInfo {
                 }),
             }
         };
-        Ok(SystemOptions {
-            dt: get("dt")?,
-            damping: get("b")?,
-            u_max: get("u_max")?,
+        // A system file's parameters are its own; `damping` and `dt` are the two the
+        // options can override, and its input box is kept in model.json's inputs.
+        Ok(match self.system {
+            SystemSpec::Builtin(_) => SystemOptions {
+                dt: get("dt")?,
+                damping: get("b")?,
+                u_max: get("u_max")?,
+            },
+            SystemSpec::File(_) => SystemOptions {
+                dt: get("dt")?,
+                damping: get("damping")?,
+                u_max: None,
+            },
         })
     }
 }

@@ -190,7 +190,7 @@ impl System for Cable3 {
         ];
         params.extend(self.pivots.iter().flatten().map(|&v| v as f32));
         Some(Wgsl {
-            source: include_str!("../../shaders/cable3.wgsl"),
+            source: include_str!("../../shaders/cable3.wgsl").into(),
             params,
             // f32 sqrt is good to ~3 ulp: the stretch is off by ~4e-7 and the elastic term
             // k s ds by ~1e-3 at the box's largest stretch; 10x margin.

@@ -15,10 +15,14 @@
 //! the autonomous flow bit for bit.
 
 mod cable3;
+pub mod file;
 mod pendulum;
 
 pub use cable3::{Cable3, Cable3Params};
+pub use file::FileSystem;
 pub use pendulum::{Pendulum, PendulumParams};
+
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -208,7 +212,8 @@ impl<S: System + ?Sized> System for Forced<'_, S> {
 /// A system's GPU description: its WGSL source and the values `param(i)` returns there.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Wgsl {
-    pub source: &'static str,
+    /// The piece's source: a shipped file or one generated from a system file.
+    pub source: std::borrow::Cow<'static, str>,
     /// At most [`Wgsl::MAX_PARAMS`] values.
     pub params: Vec<f32>,
     /// Half-width of the band around `H_max` in which the f32 energy cannot decide
@@ -275,6 +280,100 @@ impl SystemKind {
                 })?)
             }
         })
+    }
+}
+
+/// Which system: one bkde ships with, or a system file (`systems/*.toml`, or a user's).
+///
+/// Written as the built-in's name or the file's path: `pendulum`, `systems/duffing.toml`.
+/// A name that is not a built-in's is a path when it ends in `.toml` or names a file that
+/// exists.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub enum SystemSpec {
+    Builtin(SystemKind),
+    File(PathBuf),
+}
+
+impl SystemSpec {
+    /// Builds the system with the given overrides, validating them (a file is read and
+    /// compiled).
+    pub fn build(&self, opts: SystemOptions) -> Result<Box<dyn System>> {
+        match self {
+            Self::Builtin(k) => k.build(opts),
+            Self::File(p) => Ok(Box::new(FileSystem::load(p, opts)?)),
+        }
+    }
+
+    /// The built-in system, if it is one.
+    pub fn builtin(&self) -> Option<SystemKind> {
+        match self {
+            Self::Builtin(k) => Some(*k),
+            Self::File(_) => None,
+        }
+    }
+
+    /// The system file, if it is one.
+    pub fn file(&self) -> Option<&Path> {
+        match self {
+            Self::File(p) => Some(p),
+            Self::Builtin(_) => None,
+        }
+    }
+}
+
+impl Default for SystemSpec {
+    fn default() -> Self {
+        Self::Builtin(SystemKind::Pendulum)
+    }
+}
+
+impl From<SystemKind> for SystemSpec {
+    fn from(k: SystemKind) -> Self {
+        Self::Builtin(k)
+    }
+}
+
+impl std::fmt::Display for SystemSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Builtin(k) => write!(f, "{k}"),
+            Self::File(p) => write!(f, "{}", p.display()),
+        }
+    }
+}
+
+impl std::str::FromStr for SystemSpec {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        if let Ok(k) = s.parse::<SystemKind>() {
+            return Ok(Self::Builtin(k));
+        }
+        let path = Path::new(s);
+        if s.ends_with(".toml") || path.is_file() {
+            return Ok(Self::File(path.to_path_buf()));
+        }
+        Err(Error::UnknownName {
+            what: "system",
+            value: s.to_string(),
+            expected: format!(
+                "one of {}, or a system file (.toml)",
+                <SystemKind as crate::choice::Choice>::KEYS.join(", ")
+            ),
+        })
+    }
+}
+
+impl Serialize for SystemSpec {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for SystemSpec {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
     }
 }
 

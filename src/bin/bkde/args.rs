@@ -8,7 +8,8 @@ use bkde::choice::Choice;
 use bkde::device::{DeviceChoice, Selected};
 use bkde::gpu::GpuOptions;
 use bkde::sampling::SampleRequest;
-use bkde::{SystemKind, SystemOptions};
+use bkde::system::SystemSpec;
+use bkde::SystemOptions;
 
 /// The values of a library enum as clap's possible values, each with its help.
 pub fn choice<T: Choice + Clone + Send + Sync>() -> impl TypedValueParser<Value = T> {
@@ -87,9 +88,10 @@ impl DeviceArgs {
 /// The system and its adjustable parameters.
 #[derive(Args, Debug)]
 pub struct SystemArgs {
-    /// Which system.
-    #[arg(long, value_parser = choice::<SystemKind>())]
-    pub system: SystemKind,
+    /// Which system: pendulum, cable3, or a system file (e.g. systems/duffing.toml; see
+    /// docs/systems.md).
+    #[arg(long)]
+    pub system: SystemSpec,
     /// Time step of the discrete map (default: pendulum 0.1, cable3 0.02).
     #[arg(long, allow_hyphen_values = true)]
     pub dt: Option<f64>,

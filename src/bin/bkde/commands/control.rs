@@ -129,8 +129,13 @@ pub fn exec(a: Args) -> Result<()> {
         baseline_csv.as_deref(),
         &plot,
     )?;
-    let system = loaded.info.system.key();
-    println!("{}", ControlSummary { run: &run, system });
+    println!(
+        "{}",
+        ControlSummary {
+            run: &run,
+            system: sys.name()
+        }
+    );
     println!("wrote {}, {}", a.output.display(), plot.display());
     if let Some(path) = &baseline_csv {
         println!("wrote {}", path.display());

@@ -73,8 +73,8 @@ pub struct Args {
 }
 
 pub fn exec(a: Args) -> Result<()> {
-    let kind = a.system.system;
-    let mut config = EdmdConfig::new(kind);
+    let kind = a.system.system.clone();
+    let mut config = EdmdConfig::new(kind.clone());
     config.system_options = a.system.options();
     config.substeps = a.system.substeps;
     // Building the system also checks --dt and --damping before any file is read.
@@ -108,7 +108,9 @@ pub fn exec(a: Args) -> Result<()> {
     config.validation = match &a.val_states {
         Some(path) => Validation::states(read_states_csv(path, names)?, names.len())?,
         None => Validation::Seeded {
-            count: a.n_val.unwrap_or(bkde::config::paper(kind).validation.0),
+            count: a
+                .n_val
+                .unwrap_or(bkde::config::defaults(&kind).validation.0),
             seed: a.seed,
         },
     };

@@ -81,7 +81,7 @@ pub fn exec(a: Args) -> Result<()> {
         "{} comes from a failed run",
         a.model.display()
     );
-    let kind = loaded.info.system;
+    let kind = loaded.info.system.clone();
     // The plant the model was made on (dt, damping), with this command's input box.
     let base = loaded.info.system_options()?;
     let sys = kind.build(SystemOptions {
@@ -92,7 +92,7 @@ pub fn exec(a: Args) -> Result<()> {
         Some(n) => bkde::Integrator::new(n)?,
         None => bkde::Integrator::for_system(sys.as_ref()),
     };
-    let mut config = InputsConfig::new(kind);
+    let mut config = InputsConfig::new(&kind);
     if let Some(r) = a.count.request() {
         config.samples = r;
     }

@@ -27,7 +27,11 @@ pub struct Args {
 }
 
 pub fn exec(a: Args) -> Result<()> {
-    let setup = Setup::new(a.system.system, a.system.options(), a.system.substeps)?;
+    let setup = Setup::new(
+        a.system.system.clone(),
+        a.system.options(),
+        a.system.substeps,
+    )?;
     let (sys, integ) = (&setup.sys, &setup.integrator);
     bkde::report::check_output_file(&a.output)?;
     let x0 = read_states_csv(&a.input, sys.state_names())?;

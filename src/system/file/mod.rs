@@ -1,0 +1,1111 @@
+//! Systems written as TOML files: an ODE with its region, compiled once for the CPU (a
+//! register bytecode, [`program`]) and for the GPU (generated WGSL, [`wgsl`]), from one
+//! operator tree per expression ([`expr`]).
+//!
+//! ```toml
+//! name = "duffing"
+//! states = ["x", "v"]
+//! dt = 0.05
+//! substeps = 10
+//! energy = "0.5 * v^2 - 0.5 * x^2 + 0.25 * x^4"   # optional: without it the region is the box
+//! h_max = 0.25
+//!
+//! [parameters]          # constants: numbers, or expressions of other parameters
+//! damping = 0.1
+//!
+//! [define]              # named intermediates of the state, inputs and parameters
+//! force = "x - x^3"
+//!
+//! [rhs]                 # one right-hand side per state: d(state)/dt
+//! x = "v"
+//! v = "force - damping * v"
+//!
+//! [box]                 # one [lo, hi] per state: numbers or constant expressions
+//! x = [-1.6, 1.6]
+//! v = ["-sqrt(2 * h_max)", "sqrt(2 * h_max)"]
+//! ```
+//!
+//! Optional keys: `inputs = [...]` with `[input_box]`, `switches = [...]` (names of
+//! `[define]` entries whose zero the integrator locates; `on(s)` in a right-hand side is 1
+//! while switch `s` is on, `s >= 0`, in the step's frozen mode), `equilibrium = [...]`,
+//! `energy_band` (the f32 energy's error bound on the GPU), `description`. The language
+//! and every rule are in `docs/systems.md`.
+
+pub mod expr;
+pub mod program;
+pub mod wgsl;
+
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use toml::Spanned;
+
+use self::program::{Def, DefKind, ExprError, Func, Program, Resolved, Scope, Uses};
+use super::{mode_from_values, Interval, Mode, System, SystemOptions, Wgsl};
+use crate::error::{Error, Result};
+
+/// Names a file may not give: WGSL's keywords and reserved words that could be mistaken
+/// for names (generated code never uses a file's names, but a name that reads as a keyword
+/// is refused so that the file reads the same in both), the functions and the language's
+/// own names.
+const RESERVED: &[&str] = &[
+    "alias",
+    "break",
+    "case",
+    "const",
+    "const_assert",
+    "continue",
+    "continuing",
+    "default",
+    "diagnostic",
+    "discard",
+    "else",
+    "enable",
+    "false",
+    "fn",
+    "for",
+    "if",
+    "let",
+    "loop",
+    "override",
+    "requires",
+    "return",
+    "struct",
+    "switch",
+    "true",
+    "var",
+    "while",
+    "f16",
+    "f32",
+    "i32",
+    "u32",
+    "bool",
+    "vec2",
+    "vec3",
+    "vec4",
+    "mat2x2",
+    "mat3x3",
+    "mat4x4",
+    "array",
+    "atomic",
+    "ptr",
+    "sampler",
+    "texture_2d",
+    "private",
+    "storage",
+    "uniform",
+    "workgroup",
+    "function",
+    "read",
+    "write",
+    "read_write",
+    "self",
+    "super",
+    "null",
+    "NULL",
+    "this",
+    "static",
+    "typedef",
+    "var",
+    "void",
+    "do",
+    "mod",
+    "mut",
+    "new",
+    "enum",
+    "match",
+    "type",
+    "where",
+    "yield",
+    "async",
+    "await",
+    "export",
+    "import",
+    "module",
+    "package",
+    "public",
+    "select",
+    "bitcast",
+    program::ON,
+    program::PI,
+];
+
+/// A system file as written (spans are byte ranges in the file).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Spec {
+    name: Option<Spanned<String>>,
+    description: Option<String>,
+    states: Spanned<Vec<Spanned<String>>>,
+    #[serde(default)]
+    inputs: Vec<Spanned<String>>,
+    dt: Spanned<toml::Value>,
+    substeps: Option<Spanned<i64>>,
+    energy: Option<Spanned<String>>,
+    h_max: Option<Spanned<toml::Value>>,
+    energy_band: Option<Spanned<f64>>,
+    #[serde(default)]
+    switches: Vec<Spanned<String>>,
+    equilibrium: Option<Spanned<Vec<Spanned<toml::Value>>>>,
+    #[serde(default)]
+    parameters: BTreeMap<Spanned<String>, Spanned<toml::Value>>,
+    #[serde(default)]
+    define: BTreeMap<Spanned<String>, Spanned<String>>,
+    rhs: Spanned<BTreeMap<Spanned<String>, Spanned<String>>>,
+    #[serde(rename = "box")]
+    bounds: Spanned<BTreeMap<Spanned<String>, Spanned<Vec<Spanned<toml::Value>>>>>,
+    #[serde(default)]
+    input_box: Option<Spanned<BTreeMap<Spanned<String>, Spanned<Vec<Spanned<toml::Value>>>>>>,
+}
+
+/// Where an expression's text sits in the file, for error positions.
+#[derive(Debug, Clone)]
+struct Source {
+    label: String,
+    /// Byte offset of the text's first character in the file (`None`: not from the file).
+    at: Option<usize>,
+}
+
+/// An ODE read from a file: the [`System`] with compiled programs and a generated WGSL
+/// piece.
+#[derive(Debug, Clone)]
+pub struct FileSystem {
+    path: PathBuf,
+    name: &'static str,
+    description: Option<String>,
+    states: &'static [&'static str],
+    inputs: &'static [&'static str],
+    dt: f64,
+    substeps: usize,
+    bounds: Vec<Interval>,
+    input_bounds: Vec<Interval>,
+    h_max: f64,
+    energy: Option<Program>,
+    switches: Program,
+    rhs: Program,
+    /// Zeros, the input of the autonomous flow.
+    zero_input: Vec<f64>,
+    equilibrium: Option<Vec<f64>>,
+    parameters: Vec<(String, f64)>,
+    wgsl: std::result::Result<String, String>,
+    energy_band: f64,
+}
+
+impl FileSystem {
+    /// Reads, checks and compiles the system file at `path`; `options` override `dt`, the
+    /// parameter `damping` and the input box (`[-u_max, u_max]` for every input).
+    pub fn load(path: &Path, options: SystemOptions) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::parse(path, &text, options)
+    }
+
+    /// [`FileSystem::load`] of a file's text (`path` names it in errors).
+    pub fn parse(path: &Path, text: &str, options: SystemOptions) -> Result<Self> {
+        Loader {
+            path,
+            text,
+            sources: Vec::new(),
+        }
+        .load(options)
+    }
+
+    /// The file it was read from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The file's `description`, if any.
+    pub fn description(&self) -> Option<&str> {
+        self.description.as_deref()
+    }
+
+    /// Instructions of the right-hand side's program (a measure of its cost).
+    pub fn rhs_instructions(&self) -> usize {
+        self.rhs.instructions()
+    }
+
+    /// The generated WGSL piece, or why the system has none.
+    pub fn wgsl_source(&self) -> std::result::Result<&str, &str> {
+        match &self.wgsl {
+            Ok(s) => Ok(s),
+            Err(e) => Err(e),
+        }
+    }
+}
+
+/// A name that lives as long as the program: the [`System`] trait hands out `&'static`
+/// names, so a file's names are interned once per distinct string (loading the same file
+/// again reuses them).
+fn intern(s: &str) -> &'static str {
+    use std::sync::{Mutex, OnceLock};
+    static NAMES: OnceLock<Mutex<HashSet<&'static str>>> = OnceLock::new();
+    let mut set = NAMES
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    if let Some(&n) = set.get(s) {
+        return n;
+    }
+    let n: &'static str = Box::leak(s.to_string().into_boxed_str());
+    set.insert(n);
+    n
+}
+
+fn intern_all(names: &[String]) -> &'static [&'static str] {
+    let v: Vec<&'static str> = names.iter().map(|s| intern(s)).collect();
+    // One slice per distinct list, interned by its joined form.
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static LISTS: OnceLock<Mutex<HashMap<Vec<&'static str>, &'static [&'static str]>>> =
+        OnceLock::new();
+    let mut lists = LISTS
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    if let Some(&l) = lists.get(&v) {
+        return l;
+    }
+    let l: &'static [&'static str] = Box::leak(v.clone().into_boxed_slice());
+    lists.insert(v, l);
+    l
+}
+
+struct Loader<'a> {
+    path: &'a Path,
+    text: &'a str,
+    sources: Vec<Source>,
+}
+
+/// 1-based line and column (in characters) of byte `offset` of `text`.
+fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let offset = offset.min(text.len());
+    let before = &text[..offset];
+    let line = before.matches('\n').count() + 1;
+    let start = before.rfind('\n').map_or(0, |i| i + 1);
+    (line, before[start..].chars().count() + 1)
+}
+
+impl Loader<'_> {
+    fn error_at(&self, offset: Option<usize>, message: impl Into<String>) -> Error {
+        let (line, column) = offset.map_or((0, 0), |o| line_col(self.text, o));
+        Error::SystemFile {
+            path: self.path.to_path_buf(),
+            line,
+            column,
+            message: message.into(),
+        }
+    }
+
+    fn error_span<T>(&self, s: &Spanned<T>, message: impl Into<String>) -> Error {
+        self.error_at(Some(s.span().start), message)
+    }
+
+    fn expr_error(&self, e: ExprError) -> Error {
+        let src = &self.sources[e.source];
+        let message = format!("{}: {}", src.label, e.message);
+        self.error_at(src.at.map(|a| a + e.offset), message)
+    }
+
+    /// Registers a string value as an expression source; returns its index and the file
+    /// offset of its first character.
+    fn source(&mut self, label: String, value: &Spanned<String>) -> usize {
+        let start = value.span().start;
+        // The span covers the quotes: skip `"`, `'`, `"""` or `'''` (and the newline a
+        // multi-line string may start with).
+        let rest = &self.text[start.min(self.text.len())..];
+        let quote = if rest.starts_with("\"\"\"") || rest.starts_with("'''") {
+            3 + usize::from(rest[3..].starts_with('\n'))
+        } else if rest.starts_with('"') || rest.starts_with('\'') {
+            1
+        } else {
+            0
+        };
+        let i = self.sources.len();
+        self.sources.push(Source {
+            label,
+            at: Some(start + quote),
+        });
+        i
+    }
+
+    /// Parses a string value as an expression.
+    fn parse_expr(
+        &mut self,
+        label: String,
+        value: &Spanned<String>,
+    ) -> Result<(expr::Expr, usize)> {
+        let src = self.source(label, value);
+        expr::parse(value.get_ref()).map(|e| (e, src)).map_err(|e| {
+            self.expr_error(ExprError {
+                source: src,
+                offset: e.offset,
+                message: e.message,
+            })
+        })
+    }
+
+    /// A number or an expression string, as an expression.
+    fn value_expr(
+        &mut self,
+        label: String,
+        v: &Spanned<toml::Value>,
+    ) -> Result<(expr::Expr, usize)> {
+        match v.get_ref() {
+            toml::Value::String(s) => {
+                let s = Spanned::new(v.span(), s.clone());
+                self.parse_expr(label, &s)
+            }
+            toml::Value::Integer(i) => Ok(self.number(label, *i as f64, v)),
+            toml::Value::Float(f) => {
+                if !f.is_finite() {
+                    return Err(self.error_span(v, format!("{label}: {f} is not finite")));
+                }
+                Ok(self.number(label, *f, v))
+            }
+            other => Err(self.error_span(
+                v,
+                format!(
+                    "{label}: expected a number or an expression in quotes, found a {}",
+                    other.type_str()
+                ),
+            )),
+        }
+    }
+
+    fn number(
+        &mut self,
+        label: String,
+        value: f64,
+        v: &Spanned<toml::Value>,
+    ) -> (expr::Expr, usize) {
+        let i = self.sources.len();
+        self.sources.push(Source {
+            label,
+            at: Some(v.span().start),
+        });
+        let len = v.span().end - v.span().start;
+        (
+            expr::Expr {
+                node: expr::Node::Num(value),
+                span: (0, len),
+            },
+            i,
+        )
+    }
+
+    fn check_name(
+        &self,
+        what: &str,
+        n: &Spanned<String>,
+        seen: &mut HashSet<String>,
+    ) -> Result<()> {
+        let s = n.get_ref();
+        let ident = s
+            .chars()
+            .next()
+            .is_some_and(|c| c.is_ascii_alphabetic() || c == '_')
+            && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
+        if !ident {
+            return Err(self.error_span(
+                n,
+                format!("{what} `{s}` is not a name (letters, digits and `_`, not starting with a digit)"),
+            ));
+        }
+        if Func::from_name(s).is_some() {
+            return Err(self.error_span(n, format!("{what} `{s}` is named like a function")));
+        }
+        if RESERVED.contains(&s.as_str()) {
+            return Err(self.error_span(
+                n,
+                format!("{what} `{s}` is a reserved word (of WGSL or of system files)"),
+            ));
+        }
+        if !seen.insert(s.clone()) {
+            return Err(self.error_span(n, format!("`{s}` is defined twice")));
+        }
+        Ok(())
+    }
+
+    fn load(mut self, options: SystemOptions) -> Result<FileSystem> {
+        let spec: Spec = toml::from_str(self.text).map_err(|e| {
+            let at = e.span().map(|s| s.start);
+            self.error_at(at, e.message().trim().to_string())
+        })?;
+
+        // Names.
+        let mut seen = HashSet::new();
+        if spec.states.get_ref().is_empty() {
+            return Err(self.error_span(&spec.states, "`states` is empty"));
+        }
+        for s in spec.states.get_ref() {
+            self.check_name("state", s, &mut seen)?;
+        }
+        for s in &spec.inputs {
+            self.check_name("input", s, &mut seen)?;
+        }
+        for k in spec.parameters.keys() {
+            self.check_name("parameter", k, &mut seen)?;
+        }
+        for k in spec.define.keys() {
+            self.check_name("intermediate", k, &mut seen)?;
+        }
+        let states: Vec<String> = spec
+            .states
+            .get_ref()
+            .iter()
+            .map(|s| s.get_ref().clone())
+            .collect();
+        let inputs: Vec<String> = spec.inputs.iter().map(|s| s.get_ref().clone()).collect();
+
+        // Definitions: parameters (with the damping override) and intermediates.
+        let mut defs = Vec::new();
+        let mut damping_found = false;
+        for (k, v) in &spec.parameters {
+            let label = format!("parameters.{}", k.get_ref());
+            let (expr, source) = if k.get_ref() == "damping" && options.damping.is_some() {
+                damping_found = true;
+                let d = options.damping.unwrap_or_default();
+                crate::system::check_damping(d)?;
+                let i = self.sources.len();
+                self.sources.push(Source {
+                    label: "--damping".into(),
+                    at: None,
+                });
+                (
+                    expr::Expr {
+                        node: expr::Node::Num(d),
+                        span: (0, 0),
+                    },
+                    i,
+                )
+            } else {
+                self.value_expr(label, v)?
+            };
+            defs.push(Def {
+                name: k.get_ref().clone(),
+                kind: DefKind::Parameter,
+                expr,
+                source,
+            });
+        }
+        if options.damping.is_some() && !damping_found {
+            return Err(Error::invalid(
+                "damping",
+                options.damping.unwrap_or_default(),
+                "no override: the system file has no parameter named `damping`",
+            ));
+        }
+        for (k, v) in &spec.define {
+            let (expr, source) = self.parse_expr(format!("define.{}", k.get_ref()), v)?;
+            defs.push(Def {
+                name: k.get_ref().clone(),
+                kind: DefKind::Intermediate,
+                expr,
+                source,
+            });
+        }
+        let mut scope = Scope::new(&states, &inputs, defs);
+
+        // Switching functions: names of intermediates, in mode-bit order.
+        if spec.switches.len() > 31 {
+            return Err(self.error_span(&spec.switches[31], "at most 31 switching functions"));
+        }
+        let mut switch_defs = Vec::new();
+        for s in &spec.switches {
+            let Some(d) = scope.def_index(s.get_ref()) else {
+                return Err(self.error_span(
+                    s,
+                    format!(
+                        "switch `{}` is not an intermediate of [define]",
+                        s.get_ref()
+                    ),
+                ));
+            };
+            if switch_defs.contains(&d) {
+                return Err(self.error_span(s, format!("switch `{}` is listed twice", s.get_ref())));
+            }
+            switch_defs.push(d);
+        }
+        scope.set_switches(switch_defs.clone());
+        // Every parameter is constant (resolving reports the first that is not).
+        for i in 0..scope.defs().len() {
+            if scope.defs()[i].kind == DefKind::Parameter {
+                scope.def(i).map_err(|e| self.expr_error(e))?;
+            }
+        }
+        let parameters: Vec<(String, f64)> = (0..scope.defs().len())
+            .filter(|&i| scope.defs()[i].kind == DefKind::Parameter)
+            .map(|i| {
+                let v = match scope.resolved_def(i) {
+                    Some(Resolved::Const(v)) => *v,
+                    _ => f64::NAN,
+                };
+                (scope.defs()[i].name.clone(), v)
+            })
+            .collect();
+
+        // Constants of the file: dt, substeps, H_max, the boxes, the equilibrium.
+        let dt = match options.dt {
+            Some(dt) => dt,
+            None => {
+                let (e, s) = self.value_expr("dt".into(), &spec.dt)?;
+                scope
+                    .constant(&e, s, "dt")
+                    .map_err(|e| self.expr_error(e))?
+            }
+        };
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(self.error_span(&spec.dt, format!("dt: {dt} is not a finite number > 0")));
+        }
+        let substeps = match &spec.substeps {
+            Some(n)
+                if *n.get_ref() >= 1 && *n.get_ref() <= crate::integrate::MAX_SUBSTEPS as i64 =>
+            {
+                *n.get_ref() as usize
+            }
+            Some(n) => {
+                return Err(self.error_span(
+                    n,
+                    format!(
+                        "substeps: {} is not in 1..={}",
+                        n.get_ref(),
+                        crate::integrate::MAX_SUBSTEPS
+                    ),
+                ))
+            }
+            None => DEFAULT_SUBSTEPS,
+        };
+        let h_max = match (&spec.energy, &spec.h_max) {
+            (Some(_), Some(h)) => {
+                let (e, s) = self.value_expr("h_max".into(), h)?;
+                let v = scope
+                    .constant(&e, s, "h_max")
+                    .map_err(|e| self.expr_error(e))?;
+                // `h_max` may be used by the box and the equilibrium.
+                Some(v)
+            }
+            (None, None) => None,
+            (Some(e), None) => {
+                return Err(self.error_span(e, "`energy` is given without `h_max`"));
+            }
+            (None, Some(h)) => {
+                return Err(self.error_span(h, "`h_max` is given without `energy`"));
+            }
+        };
+        if let (Some(h), Some(at)) = (h_max, &spec.h_max) {
+            let src = self.sources.len() - 1;
+            if !scope.add_constant("h_max", h, src) {
+                return Err(self.error_span(
+                    at,
+                    "a parameter is named `h_max`, the name of the file's energy bound: rename it",
+                ));
+            }
+        }
+        let bounds = self.boxes("box", &spec.bounds, &states, &mut scope)?;
+        let mut input_bounds = match (&spec.input_box, inputs.is_empty()) {
+            (Some(b), _) => self.boxes("input_box", b, &inputs, &mut scope)?,
+            (None, true) => Vec::new(),
+            (None, false) => {
+                return Err(self.error_span(
+                    &spec.inputs[0],
+                    "inputs are declared without an [input_box]",
+                ));
+            }
+        };
+        if let Some(u) = options.u_max {
+            if inputs.is_empty() {
+                return Err(Error::NoInputs {
+                    system: self.display_name(&spec),
+                });
+            }
+            crate::system::check_u_max(u)?;
+            input_bounds = vec![Interval::new(-u, u); inputs.len()];
+        }
+        let equilibrium = match &spec.equilibrium {
+            None => None,
+            Some(eq) => {
+                if eq.get_ref().len() != states.len() {
+                    return Err(self.error_span(
+                        eq,
+                        format!(
+                            "equilibrium has {} values for {} states",
+                            eq.get_ref().len(),
+                            states.len()
+                        ),
+                    ));
+                }
+                let mut v = Vec::new();
+                for (i, c) in eq.get_ref().iter().enumerate() {
+                    let (e, s) = self.value_expr(format!("equilibrium[{i}]"), c)?;
+                    v.push(
+                        scope
+                            .constant(&e, s, "equilibrium")
+                            .map_err(|e| self.expr_error(e))?,
+                    );
+                }
+                Some(v)
+            }
+        };
+
+        // The three functions: energy, switches, right-hand side.
+        let energy = match &spec.energy {
+            None => None,
+            Some(e) => {
+                let (expr, s) = self.parse_expr("energy".into(), e)?;
+                let (r, uses) = scope.resolve(&expr, s).map_err(|e| self.expr_error(e))?;
+                self.only_state("energy", e, uses)?;
+                Some(r)
+            }
+        };
+        let mut switches = Vec::new();
+        for (i, &d) in switch_defs.iter().enumerate() {
+            let (r, uses) = scope.def(d).map_err(|e| self.expr_error(e))?;
+            if uses.mode {
+                return Err(self.error_span(
+                    &spec.switches[i],
+                    format!(
+                        "switch `{}` reads the mode (`on`): only a right-hand side may",
+                        spec.switches[i].get_ref()
+                    ),
+                ));
+            }
+            switches.push(r);
+        }
+        let rhs_table = spec.rhs.get_ref();
+        for k in rhs_table.keys() {
+            if !states.contains(k.get_ref()) {
+                return Err(self.error_span(
+                    k,
+                    format!(
+                        "[rhs] has `{}`, which is not a state (states: {})",
+                        k.get_ref(),
+                        states.join(", ")
+                    ),
+                ));
+            }
+        }
+        let mut rhs = Vec::new();
+        for s in &states {
+            let Some((_, v)) = rhs_table.iter().find(|(k, _)| k.get_ref() == s) else {
+                return Err(self.error_span(
+                    &spec.rhs,
+                    format!(
+                        "[rhs] has {} right-hand sides for {} states: none for `{s}`",
+                        rhs_table.len(),
+                        states.len()
+                    ),
+                ));
+            };
+            let (expr, src) = self.parse_expr(format!("rhs.{s}"), v)?;
+            let (r, _) = scope.resolve(&expr, src).map_err(|e| self.expr_error(e))?;
+            rhs.push(r);
+        }
+
+        let name = self.display_name(&spec);
+        let wgsl = wgsl::generate(
+            &mut scope,
+            &wgsl::Piece {
+                name: &name,
+                states: &states,
+                inputs: inputs.len(),
+                energy: energy.as_ref(),
+                switches: &switches,
+                rhs: &rhs,
+            },
+        )
+        .map_err(|e| e.0);
+        let sys = FileSystem {
+            path: self.path.to_path_buf(),
+            name: intern(&name),
+            description: spec.description.clone(),
+            states: intern_all(&states),
+            inputs: intern_all(&inputs),
+            dt,
+            substeps,
+            bounds,
+            input_bounds,
+            h_max: h_max.unwrap_or(0.0),
+            energy: energy
+                .as_ref()
+                .map(|e| Program::compile(&scope, std::slice::from_ref(e))),
+            switches: Program::compile(&scope, &switches),
+            rhs: Program::compile(&scope, &rhs),
+            zero_input: vec![0.0; inputs.len()],
+            equilibrium,
+            parameters,
+            wgsl,
+            energy_band: 0.0,
+        };
+        let band = match &spec.energy_band {
+            Some(b) if b.get_ref().is_finite() && *b.get_ref() > 0.0 => *b.get_ref(),
+            Some(b) => {
+                return Err(self.error_span(
+                    b,
+                    format!("energy_band: {} is not a finite number > 0", b.get_ref()),
+                ));
+            }
+            None => default_energy_band(&sys),
+        };
+        let sys = FileSystem {
+            energy_band: band,
+            ..sys
+        };
+        self.probe(&sys, &mut scope, &spec, &states, &switch_defs)?;
+        Ok(sys)
+    }
+
+    fn display_name(&self, spec: &Spec) -> String {
+        match &spec.name {
+            Some(n) => n.get_ref().clone(),
+            None => self
+                .path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "system".into()),
+        }
+    }
+
+    /// The energy is a function of the state: it may not read the mode, and reads every
+    /// input as 0 (the autonomous system's region).
+    fn only_state(&self, what: &str, at: &Spanned<String>, uses: Uses) -> Result<()> {
+        if uses.mode {
+            return Err(self.error_span(
+                at,
+                format!("{what} reads the mode (`on`): only a right-hand side may"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// One `[lo, hi]` per name, constant, finite, `lo < hi`.
+    #[allow(clippy::type_complexity)]
+    fn boxes(
+        &mut self,
+        table: &str,
+        b: &Spanned<BTreeMap<Spanned<String>, Spanned<Vec<Spanned<toml::Value>>>>>,
+        names: &[String],
+        scope: &mut Scope,
+    ) -> Result<Vec<Interval>> {
+        for k in b.get_ref().keys() {
+            if !names.contains(k.get_ref()) {
+                return Err(self.error_span(
+                    k,
+                    format!(
+                        "[{table}] has `{}`, which is not one of {}",
+                        k.get_ref(),
+                        names.join(", ")
+                    ),
+                ));
+            }
+        }
+        let mut out = Vec::new();
+        for n in names {
+            let Some((_, v)) = b.get_ref().iter().find(|(k, _)| k.get_ref() == n) else {
+                return Err(self.error_span(b, format!("[{table}] has no interval for `{n}`")));
+            };
+            let [lo, hi] = v.get_ref().as_slice() else {
+                return Err(self.error_span(v, format!("{table}.{n}: expected [lo, hi]")));
+            };
+            let (le, ls) = self.value_expr(format!("{table}.{n}[0]"), lo)?;
+            let lo_v = scope
+                .constant(&le, ls, "a bound")
+                .map_err(|e| self.expr_error(e))?;
+            let (he, hs) = self.value_expr(format!("{table}.{n}[1]"), hi)?;
+            let hi_v = scope
+                .constant(&he, hs, "a bound")
+                .map_err(|e| self.expr_error(e))?;
+            if !(lo_v < hi_v) {
+                return Err(self.error_span(
+                    v,
+                    format!("{table}.{n}: [{lo_v}, {hi_v}] is empty or inverted (needs lo < hi)"),
+                ));
+            }
+            out.push(Interval::new(lo_v, hi_v));
+        }
+        Ok(out)
+    }
+
+    /// Evaluates every intermediate, the energy, the switches and the right-hand side at
+    /// Halton points of the region (with inputs at Halton points of the input box, and
+    /// zero), so that an expression that is not finite there is named before any work.
+    fn probe(
+        &self,
+        sys: &FileSystem,
+        scope: &mut Scope,
+        spec: &Spec,
+        states: &[String],
+        switch_defs: &[usize],
+    ) -> Result<()> {
+        let d = states.len();
+        let p = sys.input_dim();
+        // Roots: every intermediate that is not constant, then the three functions.
+        let mut roots = Vec::new();
+        let mut labels: Vec<(String, Option<usize>)> = Vec::new();
+        for i in 0..scope.defs().len() {
+            if scope.defs()[i].kind == DefKind::Intermediate {
+                if let Some(r) = scope.resolved_def(i) {
+                    if !matches!(r, Resolved::Const(_)) {
+                        roots.push(Resolved::Define(i));
+                        let src = scope.defs()[i].source;
+                        labels.push((
+                            format!("define.{}", scope.defs()[i].name),
+                            self.sources[src].at,
+                        ));
+                    }
+                }
+            }
+        }
+        let _ = switch_defs;
+        let probe = Program::compile(scope, &roots);
+        let halton = crate::qmc::Halton::new(d + p)?;
+        let mut point = vec![0.0; d + p];
+        let mut vals = vec![0.0; probe.len()];
+        let mut dx = vec![0.0; d];
+        let mut sw = vec![0.0; sys.n_switches()];
+        let mut checked = 0;
+        for index in 0..PROBE_POINTS {
+            halton.point(index, &mut point)?;
+            let mut x: Vec<f64> = (0..d)
+                .map(|c| sys.bounds[c].lo + sys.bounds[c].width() * point[c])
+                .collect();
+            if index == 0 {
+                // The box's centre too.
+                x = sys.bounds.iter().map(|b| 0.5 * (b.lo + b.hi)).collect();
+            }
+            let h = sys.energy(&x);
+            if !h.is_finite() {
+                return Err(self.at_state(
+                    spec.energy.as_ref().map(|e| e.span().start),
+                    "energy",
+                    &x,
+                    states,
+                    h,
+                ));
+            }
+            if h > sys.h_max() {
+                continue;
+            }
+            checked += 1;
+            let u: Vec<f64> = (0..p)
+                .map(|c| {
+                    let b = sys.input_bounds[c];
+                    b.lo + b.width() * point[d + c]
+                })
+                .collect();
+            for input in [&sys.zero_input, &u] {
+                sys.switches.run(&x, input, 0, &mut sw);
+                let mode = mode_from_values(&sw);
+                probe.run(&x, input, mode, &mut vals);
+                if let Some(k) = vals.iter().position(|v| !v.is_finite()) {
+                    let (label, at) = &labels[k];
+                    return Err(self.at_state_input(*at, label, &x, input, states, vals[k]));
+                }
+                for (k, s) in sw.iter().enumerate() {
+                    if !s.is_finite() {
+                        return Err(self.at_state_input(
+                            Some(spec.switches[k].span().start),
+                            &format!("switch {}", spec.switches[k].get_ref()),
+                            &x,
+                            input,
+                            states,
+                            *s,
+                        ));
+                    }
+                }
+                sys.rhs.run(&x, input, mode, &mut dx);
+                if let Some(k) = dx.iter().position(|v| !v.is_finite()) {
+                    let name = &states[k];
+                    let at = spec
+                        .rhs
+                        .get_ref()
+                        .iter()
+                        .find(|(key, _)| key.get_ref() == name)
+                        .map(|(_, v)| v.span().start);
+                    return Err(self.at_state_input(
+                        at,
+                        &format!("rhs.{name}"),
+                        &x,
+                        input,
+                        states,
+                        dx[k],
+                    ));
+                }
+            }
+        }
+        if checked == 0 {
+            return Err(self.error_at(
+                spec.h_max.as_ref().map(|h| h.span().start),
+                format!(
+                    "no state of the box has energy <= h_max ({}): the region is empty",
+                    sys.h_max()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    fn at_state(
+        &self,
+        at: Option<usize>,
+        label: &str,
+        x: &[f64],
+        names: &[String],
+        v: f64,
+    ) -> Error {
+        self.error_at(
+            at,
+            format!(
+                "{label} is {v} at the sampled state {}",
+                show_state(names, x)
+            ),
+        )
+    }
+
+    fn at_state_input(
+        &self,
+        at: Option<usize>,
+        label: &str,
+        x: &[f64],
+        u: &[f64],
+        names: &[String],
+        v: f64,
+    ) -> Error {
+        let inputs = if u.iter().all(|&v| v == 0.0) {
+            String::new()
+        } else {
+            format!(" with inputs {u:?}")
+        };
+        self.error_at(
+            at,
+            format!(
+                "{label} is {v} at the sampled state {}{inputs}",
+                show_state(names, x)
+            ),
+        )
+    }
+}
+
+fn show_state(names: &[String], x: &[f64]) -> String {
+    let parts: Vec<String> = names
+        .iter()
+        .zip(x)
+        .map(|(n, v)| format!("{n} = {v}"))
+        .collect();
+    format!("({})", parts.join(", "))
+}
+
+/// RK4 substeps per `dt` when a file gives none.
+pub const DEFAULT_SUBSTEPS: usize = 20;
+/// Halton points of the box at which every expression is checked to be finite on load.
+const PROBE_POINTS: u64 = 2048;
+
+/// A band that exceeds the f32 energy's error anywhere in the box when no `energy_band` is
+/// given: 1e-3 of the largest |H| at the probe points (f32 arithmetic is good to ~1e-7
+/// relative; WGSL's `sin` and `cos` only to an absolute 2^-11 ≈ 4.9e-4 on [-π, π], so a
+/// term `c cos θ` with `|c| <= max |H|` is off by at most half the band), and at least 1e-6.
+fn default_energy_band(sys: &FileSystem) -> f64 {
+    let Some(_) = &sys.energy else {
+        return 1e-6;
+    };
+    let d = sys.dim();
+    let Ok(halton) = crate::qmc::Halton::new(d) else {
+        return 1e-6;
+    };
+    let mut point = vec![0.0; d];
+    let mut max = 0.0f64;
+    for index in 0..PROBE_POINTS {
+        if halton.point(index, &mut point).is_err() {
+            break;
+        }
+        let x: Vec<f64> = (0..d)
+            .map(|c| sys.bounds[c].lo + sys.bounds[c].width() * point[c])
+            .collect();
+        let h = sys.energy(&x);
+        if h.is_finite() {
+            max = max.max(h.abs());
+        }
+    }
+    (1e-3 * max.max(sys.h_max.abs())).max(1e-6)
+}
+
+impl System for FileSystem {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn state_names(&self) -> &'static [&'static str] {
+        self.states
+    }
+    fn dim(&self) -> usize {
+        self.states.len()
+    }
+    fn dt(&self) -> f64 {
+        self.dt
+    }
+    fn default_substeps(&self) -> usize {
+        self.substeps
+    }
+    fn h_max(&self) -> f64 {
+        self.h_max
+    }
+    fn bounds(&self) -> &[Interval] {
+        &self.bounds
+    }
+    fn energy(&self, x: &[f64]) -> f64 {
+        match &self.energy {
+            Some(p) => {
+                let mut h = [0.0];
+                p.run(x, &self.zero_input, 0, &mut h);
+                h[0]
+            }
+            None => 0.0,
+        }
+    }
+    fn n_switches(&self) -> usize {
+        self.switches.len()
+    }
+    fn switch_values(&self, x: &[f64], out: &mut [f64]) {
+        self.switches.run(x, &self.zero_input, 0, out)
+    }
+    #[inline]
+    fn rhs(&self, x: &[f64], mode: Mode, dx: &mut [f64]) {
+        self.rhs.run(x, &self.zero_input, mode, dx)
+    }
+    fn params(&self) -> serde_json::Value {
+        let mut m = serde_json::Map::new();
+        m.insert("file".into(), self.path.display().to_string().into());
+        for (k, v) in &self.parameters {
+            m.insert(k.clone(), (*v).into());
+        }
+        m.insert("dt".into(), self.dt.into());
+        m.insert("h_max".into(), self.h_max.into());
+        serde_json::Value::Object(m)
+    }
+    fn equilibrium(&self) -> Option<Vec<f64>> {
+        self.equilibrium.clone()
+    }
+    fn input_names(&self) -> &'static [&'static str] {
+        self.inputs
+    }
+    fn input_dim(&self) -> usize {
+        self.inputs.len()
+    }
+    fn input_bounds(&self) -> &[Interval] {
+        &self.input_bounds
+    }
+    #[inline]
+    fn rhs_forced(&self, x: &[f64], u: &[f64], mode: Mode, dx: &mut [f64]) {
+        self.rhs.run(x, u, mode, dx)
+    }
+    fn switch_values_forced(&self, x: &[f64], u: &[f64], out: &mut [f64]) {
+        self.switches.run(x, u, 0, out)
+    }
+    fn wgsl(&self) -> Option<Wgsl> {
+        let source = self.wgsl.as_ref().ok()?;
+        Some(Wgsl {
+            source: source.clone().into(),
+            params: Vec::new(),
+            energy_band: self.energy_band,
+        })
+    }
+}
