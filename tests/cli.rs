@@ -770,11 +770,12 @@ fn bench_prints_and_writes_the_throughput_table() {
     assert!(s.contains("halton_6d") && s.contains("GFLOP/s"), "{s}");
     let report = read_json(&out);
     let rows = report["results"].as_array().unwrap();
-    // 2 sizes x (points, sampling, flow, the streamed QMC Gram, and per RBF width the Gram
-    // and QR reductions of lifted and of stored rows) on the CPU, the two solves per width
-    // once, and a training epoch and a variable-projection evaluation of each of the
-    // paper's two shapes, and an MPC step at the pendulum and cable3 shapes.
-    assert_eq!(rows.len(), 2 * (4 + 2 * 4) + 2 * 2 + 2 * 2 + 2, "{rows:?}");
+    // 2 sizes x (points, sampling, four flows — cable3 and the pendulum, built-in and as
+    // system files —, the streamed QMC Gram, and per RBF width the Gram and QR reductions
+    // of lifted and of stored rows) on the CPU, the two solves per width once, and a
+    // training epoch and a variable-projection evaluation of each of the paper's two
+    // shapes, and an MPC step at the pendulum and cable3 shapes.
+    assert_eq!(rows.len(), 2 * (7 + 2 * 4) + 2 * 2 + 2 * 2 + 2, "{rows:?}");
     let kernels: Vec<&str> = rows.iter().map(|r| r["kernel"].as_str().unwrap()).collect();
     for k in [
         "qr_rbf_m106",

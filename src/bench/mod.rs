@@ -22,7 +22,7 @@ use crate::progress::Progress;
 use crate::qmc::Halton;
 use crate::sampling::{sample, SampleRequest};
 use crate::stream;
-use crate::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
+use crate::system::{Cable3, Cable3Params, FileSystem, Pendulum, PendulumParams, System};
 
 /// Substeps per dt in the flow benchmark (the numpy anchor uses 10).
 pub const FLOW_SUBSTEPS: usize = 10;
@@ -287,6 +287,11 @@ impl<'a> Case<'a> {
 pub struct Inputs {
     cable3: Cable3,
     pendulum: Pendulum,
+    /// `systems/cable3.toml` and `systems/pendulum.toml`: the built-ins as system files.
+    cable3_file: FileSystem,
+    pendulum_file: FileSystem,
+    /// Pendulum states (the accepted set, prefixes for smaller N).
+    pendulum_states: Vec<f64>,
     states: Vec<f64>,
     fx: Vec<f64>,
     x32: Vec<f32>,
@@ -323,6 +328,10 @@ impl Inputs {
             None => Default::default(),
         };
         let integ = Integrator::new(FLOW_SUBSTEPS)?;
+        let cable3_file = crate::system::file::shipped("cable3.toml")?;
+        let pendulum_file = crate::system::file::shipped("pendulum.toml")?;
+        let pendulum_states =
+            sample(&Cpu, &pendulum, SampleRequest::Accepted(max_n), 0, &|_| {})?.states;
         let pendulum_integ = Integrator::for_system(&pendulum);
         let pendulum_rbf = RbfDictionary::halton(&pendulum, 100, RbfWidth::default())?;
         let halton = Halton::new(6)?;
@@ -403,6 +412,9 @@ impl Inputs {
         Ok(Self {
             cable3,
             pendulum,
+            cable3_file,
+            pendulum_file,
+            pendulum_states,
             states: set.states,
             fx,
             x32,
@@ -604,27 +616,52 @@ impl<'a> Cases<'a> {
         }
     }
 
-    /// The flow map: cable3, 10 substeps, switch location on; work in RK4 substeps.
+    /// The flow map, 10 substeps, switch location on, work in RK4 substeps: cable3 and the
+    /// pendulum, each as the built-in and as its system file (`*_file_*`: the compiled
+    /// bytecode on the CPU, the generated kernel on the GPU), side by side.
     fn flow(&self, n: u64, out: &mut Vec<Case<'a>>) {
         let Inputs {
             cable3,
+            pendulum,
+            cable3_file,
+            pendulum_file,
             states,
+            pendulum_states,
             integ,
             ..
         } = self.inputs;
         let nu = n as usize;
-        let x = &states[..nu * 6];
-        for (name, c) in &self.backends {
-            let c = *c;
-            let work = (nu * FLOW_SUBSTEPS) as f64;
-            out.push(Case::new(
-                "flow_cable3_10_substeps",
-                name,
-                n,
-                work,
-                Unit::Substeps,
-                move || c.flow_map(cable3, integ, x).map(|_| ()),
-            ));
+        let systems: [(&'static str, &'a dyn System, &'a [f64]); 4] = [
+            ("flow_cable3_10_substeps", cable3, &states[..nu * 6]),
+            (
+                "flow_cable3_file_10_substeps",
+                cable3_file,
+                &states[..nu * 6],
+            ),
+            (
+                "flow_pendulum_10_substeps",
+                pendulum,
+                &pendulum_states[..nu * 2],
+            ),
+            (
+                "flow_pendulum_file_10_substeps",
+                pendulum_file,
+                &pendulum_states[..nu * 2],
+            ),
+        ];
+        for (kernel, sys, x) in systems {
+            for (name, c) in &self.backends {
+                let c = *c;
+                let work = (nu * FLOW_SUBSTEPS) as f64;
+                out.push(Case::new(
+                    kernel,
+                    name,
+                    n,
+                    work,
+                    Unit::Substeps,
+                    move || c.flow_map(sys, integ, x).map(|_| ()),
+                ));
+            }
         }
     }
 

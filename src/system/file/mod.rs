@@ -995,6 +995,50 @@ fn show_state(names: &[String], x: &[f64]) -> String {
     format!("({})", parts.join(", "))
 }
 
+/// The system files shipped in `systems/`, embedded (file name, text): the built-ins as
+/// files and the examples.
+pub const SHIPPED: [(&str, &str); 6] = [
+    (
+        "pendulum.toml",
+        include_str!("../../../systems/pendulum.toml"),
+    ),
+    ("cable3.toml", include_str!("../../../systems/cable3.toml")),
+    (
+        "duffing.toml",
+        include_str!("../../../systems/duffing.toml"),
+    ),
+    (
+        "vanderpol.toml",
+        include_str!("../../../systems/vanderpol.toml"),
+    ),
+    (
+        "cartpole.toml",
+        include_str!("../../../systems/cartpole.toml"),
+    ),
+    (
+        "double_pendulum.toml",
+        include_str!("../../../systems/double_pendulum.toml"),
+    ),
+];
+
+/// A shipped system file by file name (`"cable3.toml"`), from its embedded text.
+pub fn shipped(name: &str) -> Result<FileSystem> {
+    let (file, text) =
+        SHIPPED
+            .iter()
+            .find(|(n, _)| *n == name)
+            .ok_or_else(|| Error::UnknownName {
+                what: "shipped system file",
+                value: name.to_string(),
+                expected: SHIPPED.map(|(n, _)| n).join(", "),
+            })?;
+    FileSystem::parse(
+        &Path::new("systems").join(file),
+        text,
+        SystemOptions::default(),
+    )
+}
+
 /// RK4 substeps per `dt` when a file gives none.
 pub const DEFAULT_SUBSTEPS: usize = 20;
 /// Halton points of the box at which every expression is checked to be finite on load.
