@@ -751,7 +751,7 @@ impl Loader<'_> {
             energy_band: band,
             ..sys
         };
-        self.probe(&sys, &mut scope, &spec, &states, &switch_defs)?;
+        self.probe(&sys, &mut scope, &spec, &states)?;
         Ok(sys)
     }
 
@@ -835,7 +835,6 @@ impl Loader<'_> {
         scope: &mut Scope,
         spec: &Spec,
         states: &[String],
-        switch_defs: &[usize],
     ) -> Result<()> {
         let d = states.len();
         let p = sys.input_dim();
@@ -856,7 +855,6 @@ impl Loader<'_> {
                 }
             }
         }
-        let _ = switch_defs;
         let probe = Program::compile(scope, &roots);
         let halton = crate::qmc::Halton::new(d + p)?;
         let mut point = vec![0.0; d + p];

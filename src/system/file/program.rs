@@ -862,7 +862,6 @@ mod tests {
     use super::*;
 
     fn scope_with(params: &[(&str, &str)], defines: &[(&str, &str)]) -> Scope {
-        let mut texts = Vec::new();
         let mut defs = Vec::new();
         for (kind, list) in [
             (DefKind::Parameter, params),
@@ -873,12 +872,10 @@ mod tests {
                     name: name.to_string(),
                     kind,
                     expr: parse(text).unwrap(),
-                    source: texts.len(),
+                    source: defs.len(),
                 });
-                texts.push(text.to_string());
             }
         }
-        let _ = texts;
         Scope::new(
             &["x".to_string(), "y".to_string()],
             &["u".to_string()],
