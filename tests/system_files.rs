@@ -73,6 +73,16 @@ fn max_rel(a: &[f64], b: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// Largest `|a - b|` of a batch of states, relative to each coordinate's box width.
+fn box_error(a: &[f64], b: &[f64], sys: &dyn System) -> f64 {
+    let d = sys.dim();
+    a.iter()
+        .zip(b)
+        .enumerate()
+        .map(|(k, (p, q))| (p - q).abs() / sys.bounds()[k % d].width())
+        .fold(0.0, f64::max)
+}
+
 /// 10^4 random states of the box (and of the region), with and without random inputs.
 fn random_states(sys: &dyn System, n: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -214,12 +224,7 @@ fn every_shipped_file_runs_on_the_gpu_like_the_cpu() {
         let g = gpu.flow_map(&sys, &integ, &x).unwrap();
         let c = Cpu.flow_map(&sys, &integ, &x).unwrap();
         let d = sys.dim();
-        let worst = g
-            .iter()
-            .zip(&c)
-            .enumerate()
-            .map(|(k, (a, b))| (a - b).abs() / sys.bounds()[k % d].width())
-            .fold(0.0f64, f64::max);
+        let worst = box_error(&g, &c, &sys);
         eprintln!("{name}: GPU one-step relative error {worst:e}");
         assert!(worst < 1e-4, "{name}: {worst:e}");
         let a = sample(&gpu, &sys, SampleRequest::Raw(50_000), 0, &|_| {}).unwrap();
@@ -229,12 +234,7 @@ fn every_shipped_file_runs_on_the_gpu_like_the_cpu() {
             let u = vec![0.5 * sys.input_bounds()[0].hi; x.len() / d * sys.input_dim()];
             let g = gpu.forced_flow_map(&sys, &integ, &x, &u).unwrap();
             let c = Cpu.forced_flow_map(&sys, &integ, &x, &u).unwrap();
-            let worst = g
-                .iter()
-                .zip(&c)
-                .enumerate()
-                .map(|(k, (a, b))| (a - b).abs() / sys.bounds()[k % d].width())
-                .fold(0.0f64, f64::max);
+            let worst = box_error(&g, &c, &sys);
             assert!(worst < 1e-4, "{name} forced: {worst:e}");
         }
     }
@@ -262,13 +262,7 @@ fn generated_kernels_match_the_hand_written_ones() {
         let integ = Integrator::for_system(builtin.as_ref());
         let a = gpu.flow_map(file, &integ, &x).unwrap();
         let b = gpu.flow_map(builtin.as_ref(), &integ, &x).unwrap();
-        let d = builtin.dim();
-        let worst = a
-            .iter()
-            .zip(&b)
-            .enumerate()
-            .map(|(k, (p, q))| (p - q).abs() / builtin.bounds()[k % d].width())
-            .fold(0.0f64, f64::max);
+        let worst = box_error(&a, &b, builtin.as_ref());
         eprintln!(
             "{}: generated vs hand-written kernel {worst:e}",
             file.name()
