@@ -1,7 +1,9 @@
 //! Numbers a change of the code's structure must not move: the runs of
 //! `scripts/reference-runs.sh` (the quick B-KDE preset, EDMD on the pendulum, a fit with
-//! inputs on the quick model, MPC with it), recorded in `tests/data/invariants.json` from
-//! the build before the experiment layer existed, compared with this build's.
+//! inputs on the quick model, MPC with it), recorded in `tests/data/invariants.json`
+//! (its `recorded_with` says by which build; a change meant to move them re-records them
+//! with `BKDE_RECORD_INVARIANTS="<why>" cargo test --release --test invariants`), compared
+//! with this build's.
 //!
 //! How close they must be depends on the machine. On the CPU they were recorded on (model
 //! name and AVX-512 or not: faer picks its SIMD kernels at run time, and their summation
@@ -152,6 +154,10 @@ fn the_reference_runs_give_the_recorded_numbers() {
             "another CPU than the recording one, within tolerances"
         }
     );
+    // `BKDE_RECORD_INVARIANTS="<what was recorded with>"` rewrites the recording with this
+    // build's numbers on this CPU (after a change meant to move them), and checks nothing.
+    let record = std::env::var("BKDE_RECORD_INVARIANTS").ok();
+    let mut rerecorded = Vec::new();
     let mut failures = Vec::new();
     for v in recorded["values"].as_array().unwrap() {
         let (run, key, class) = (
@@ -183,12 +189,33 @@ fn the_reference_runs_give_the_recorded_numbers() {
             ("fit", false) => FIT_TOL,
             (_, false) => TRAINED_TOL,
         };
+        if record.is_some() {
+            let mut entry = v.clone();
+            entry["value"] = match run {
+                "control" => format!("{got:?}"),
+                _ => serde_json::to_string(&got).unwrap(),
+            }
+            .into();
+            rerecorded.push(entry);
+            continue;
+        }
         let rel = (got - want).abs() / want.abs().max(f64::MIN_POSITIVE);
         if rel > tol {
             failures.push(format!(
                 "{run} {key}: {got:e}, recorded {want:e} (relative {rel:.1e} > {tol:e})"
             ));
         }
+    }
+    if let Some(note) = record {
+        let doc = serde_json::json!({
+            "recorded_with": note,
+            "cpu": model,
+            "avx512f": avx512,
+            "values": rerecorded,
+        });
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/invariants.json");
+        std::fs::write(path, serde_json::to_string_pretty(&doc).unwrap() + "\n").unwrap();
+        return;
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }

@@ -103,6 +103,91 @@ fn qr_recovers_an_ill_conditioned_linear_map_where_the_normal_equations_cannot()
     }
 }
 
+/// `z = [x, x², x² + δ x³]`: the third column is the second plus a direction of relative
+/// size ~1e-12, far below `N ε`, yet exactly what the map needs. Under `x -> 0.9 x`,
+/// `z'_3 = 0.81 x² + 0.729 δ x³ = 0.081 z_2 + 0.729 z_3`, so `A` is known exactly.
+struct NearlyDependent {
+    delta: f64,
+}
+
+impl Observables for NearlyDependent {
+    fn state_dim(&self) -> usize {
+        1
+    }
+    fn dim(&self) -> usize {
+        3
+    }
+    fn lift(&self, x: &[f64], z: &mut [f64]) {
+        let x = x[0];
+        z.copy_from_slice(&[x, x * x, x * x + self.delta * x * x * x]);
+    }
+    fn describe(&self) -> serde_json::Value {
+        serde_json::json!({ "kind": "nearly dependent", "delta": self.delta })
+    }
+}
+
+/// The streamed QR keeps a direction far below `N ε` of σ_max(Z) (here ~6e-13 of the
+/// column it sits in, over 20,000 rows in five leaves and their merges), so the solve with
+/// no cut-off finds it and recovers `A` to the first-order bound cond(Z) ε ≈ 1e-3
+/// (cond(Z) ≈ 4e12; measured 1.9e-5, and 2.8e-4 with faer's QR in place of bkde's).
+#[test]
+fn the_streamed_qr_keeps_directions_far_below_n_eps() {
+    let obs = NearlyDependent { delta: 1e-11 };
+    let (x, fx) = scaled_pairs(20_000, 0.2, 1.2, 0.9);
+    let (mut z, mut zf) = (vec![0.0; x.len() * 3], vec![0.0; x.len() * 3]);
+    obs.lift_batch(&x, &mut z).unwrap();
+    obs.lift_batch(&fx, &mut zf).unwrap();
+    let factor = streamed(3, &z, &zf, 4096, 3_000, 2);
+    let t = factor.t();
+    assert!(t[(2, 2)].abs() > 1e-13, "T[2,2] = {:e}", t[(2, 2)]);
+    let fit = solve(
+        &factor,
+        KdeOptions {
+            solver: Solver::Qr,
+            rcond: Some(0.0),
+        },
+    )
+    .unwrap();
+    let d = &fit.diagnostics;
+    assert_eq!(d.rank, 3, "every direction of Z kept (cond(Z) {:e})", d.cond_z);
+    let exact = DMatrix::from_row_slice(3, 3, &[0.9, 0.0, 0.0, 0.0, 0.81, 0.0, 0.0, 0.081, 0.729]);
+    // First-order bound on the coefficients: cond(Z) ε ≈ 1e-4 (measured ~1e-5).
+    let err = (&fit.a - &exact).amax();
+    assert!(err < 1e-3, "A differs from the exact map by {err:e}:\n{}", fit.a);
+}
+
+/// The pendulum's Table I pairs (51,558) on 100 Gaussian RBFs at 4x spacing: cond(Z) ≈
+/// 1.7e15, 29 singular values below the default cut `N ε`. The least-squares solution with
+/// no cut-off keeps all 102 directions and fits its own data better than the truncated
+/// one (measured: state MSE 4.5e-15 against 3.5e-12 at rank 73; NumPy's SVD of the same
+/// rows: 4.6e-15). With faer's QR, whose panels drop columns with a remaining norm
+/// below `16 · rows · ε` of their norm, `T` came out with four zeros on its diagonal,
+/// rank 98 at no cut-off, and a state MSE of 3e-8, worse than the truncated solve.
+#[test]
+fn with_no_cut_off_the_solve_keeps_every_direction_of_an_rbf_dictionary() {
+    let sys = Pendulum::new(PendulumParams::default()).unwrap();
+    let rbf = RbfDictionary::halton(&sys, 100, RbfWidth::Spacing(4.0)).unwrap();
+    let set = sample(&Cpu, &sys, SampleRequest::Raw(80_000), 0, &|_| {}).unwrap();
+    let fx = Integrator::new(20)
+        .unwrap()
+        .flow_map(&sys, &set.states)
+        .unwrap();
+    let factor = reduce(&Cpu, &rbf, Solver::Qr, &set.states, &fx).unwrap();
+    let dec = Decomposition::new(&factor, Solver::Qr).unwrap();
+    let exact = dec.solve(0.0).unwrap();
+    let cut = dec.solve(KdeOptions::new(Solver::Qr).cutoff(set.len(), rbf.dim())).unwrap();
+    let (e, c) = (&exact.diagnostics, &cut.diagnostics);
+    assert!(e.sigma_min > 0.0, "T is singular: a direction of Z was lost");
+    assert_eq!(e.rank, rbf.dim());
+    assert!(c.rank < e.rank, "the default cut keeps {} of {}", c.rank, e.rank);
+    assert!(
+        e.train.state_mse < 0.01 * c.train.state_mse,
+        "no cut-off {:e} vs the default cut {:e}",
+        e.train.state_mse,
+        c.train.state_mse
+    );
+}
+
 #[test]
 fn on_a_well_conditioned_problem_both_solvers_agree() {
     // Monomials of degree 3 on [-1, 1]: cond(Z) ≈ 5, cond(R) ≈ 30.

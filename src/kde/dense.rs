@@ -9,9 +9,9 @@
 
 use faer::diag::Diag;
 use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::linalg::qr::no_pivoting::factor as qr;
 use faer::linalg::{evd, svd};
 use faer::{Mat, MatRef, Par};
+use std::ops::Range;
 use nalgebra::DMatrix;
 
 use crate::error::{ensure_finite, Error, Result};
@@ -82,33 +82,148 @@ pub(crate) fn to_nalgebra(a: MatRef<'_, f64>) -> DMatrix<f64> {
     DMatrix::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)])
 }
 
+/// Columns per panel of [`r_factor`]'s blocked QR, and per sub-panel inside a panel: a
+/// sub-panel is factored column by column and the rest of its panel updated with its block
+/// reflector; each whole panel's block reflector updates the columns right of it in three
+/// matrix products. On 2 cores a 4096-row leaf takes ~1.5x faer's QR at 1012 columns and
+/// ~2x at 204 (panels of 32 to 256 and sub-panels of 8 to 32 are within the noise).
+const QR_PANEL: usize = 128;
+const QR_SUBPANEL: usize = 16;
+
 /// The upper-trapezoidal factor `R` (`min(rows, cols) x cols`) of a Householder QR of
 /// `a`, the Householder vectors discarded. `R` is unique up to the signs of its rows.
+///
+/// A blocked Householder QR of its own (compact WY, LAPACK's `geqrf`/`larft`/`larfb`, the
+/// products through faer's kernels) rather than faer's `qr_in_place`: faer's panel
+/// factorisation skips every column whose remaining norm is below `16 · rows · ε` of the
+/// column's norm, and the rows of `R` then no longer line up with its columns (zeros on
+/// the diagonal, the last rows empty). On the pendulum's RBF rows that dropped every
+/// direction below ~1e-11 of σ_max(Z) — 29 of 102, which no cut-off could bring back —
+/// where the SVD of `Z` itself finds them all (σ_min ≈ 2.8e-15 · σ_max, docs/numerics.md,
+/// "The triangular factor"). Here every column is reflected, whatever its norm; a column
+/// that is exactly zero below the diagonal is left as it is.
 pub(crate) fn r_factor(mut a: Mat<f64>) -> Mat<f64> {
     let (rows, cols) = (a.nrows(), a.ncols());
     let size = rows.min(cols);
     if size == 0 {
         return Mat::zeros(0, cols);
     }
-    let block = qr::recommended_block_size::<f64>(rows, cols);
-    let mut h = Mat::<f64>::zeros(block, size);
-    let par = Par::Seq;
-    let mut mem = MemBuffer::new(qr::qr_in_place_scratch::<f64>(
-        rows,
-        cols,
-        block,
-        par,
-        Default::default(),
-    ));
-    qr::qr_in_place(
-        a.as_mut(),
-        h.as_mut(),
-        par,
-        MemStack::new(&mut mem),
-        Default::default(),
-    );
+    let mut tau = vec![0.0f64; size];
+    let mut k0 = 0;
+    while k0 < size {
+        let nb = QR_PANEL.min(size - k0);
+        let mut k1 = k0;
+        while k1 < k0 + nb {
+            let b = QR_SUBPANEL.min(k0 + nb - k1);
+            reflect_columns(&mut a, k1, &mut tau[k1..k1 + b]);
+            apply_block_reflector(&mut a, k1, &tau[k1..k1 + b], k1 + b..k0 + nb);
+            k1 += b;
+        }
+        apply_block_reflector(&mut a, k0, &tau[k0..k0 + nb], k0 + nb..cols);
+        k0 += nb;
+    }
     clear_upper_registers();
     Mat::from_fn(size, cols, |i, j| if j >= i { a[(i, j)] } else { 0.0 })
+}
+
+/// Householder reflections of the columns `k0 .. k0 + tau.len()` of `a`, one at a time,
+/// each applied to the later columns of that range only (`geqr2`): column `k` keeps `R`'s
+/// entries on and above the diagonal and the tail of its `v` (`v[0] = 1`) below it.
+fn reflect_columns(a: &mut Mat<f64>, k0: usize, tau: &mut [f64]) {
+    let rows = a.nrows();
+    let end = k0 + tau.len();
+    let mut v = vec![0.0; rows - k0];
+    for (i, t) in tau.iter_mut().enumerate() {
+        let k = k0 + i;
+        let n = rows - k;
+        *t = householder(&mut a.col_as_slice_mut(k)[k..]);
+        if *t == 0.0 {
+            continue;
+        }
+        v[..n].copy_from_slice(&a.col_as_slice(k)[k..]);
+        v[0] = 1.0;
+        for j in k + 1..end {
+            let c = &mut a.col_as_slice_mut(j)[k..];
+            let w = -*t * dot(&v[..n], c);
+            c.iter_mut().zip(&v[..n]).for_each(|(c, v)| *c += w * v);
+        }
+    }
+}
+
+/// Applies `H_{b-1} ⋯ H_0` — the reflectors stored in the columns `k0 .. k0 + b` of `a`
+/// (`b = tau.len()`) — to the columns `targets` of `a`, rows `k0..`, as one block
+/// reflector: `H_0 ⋯ H_{b-1} = I - V T Vᵀ` with `T` upper triangular (`larft`), and
+/// `C <- (I - V Tᵀ Vᵀ) C` in three products (`larfb`).
+fn apply_block_reflector(a: &mut Mat<f64>, k0: usize, tau: &[f64], targets: Range<usize>) {
+    use faer::linalg::matmul::matmul;
+    use faer::Accum;
+    let (b, h) = (tau.len(), a.nrows() - k0);
+    if targets.is_empty() || b == 0 {
+        return;
+    }
+    let vm = Mat::<f64>::from_fn(h, b, |i, j| match i.cmp(&j) {
+        std::cmp::Ordering::Less => 0.0,
+        std::cmp::Ordering::Equal => 1.0,
+        std::cmp::Ordering::Greater => a[(k0 + i, k0 + j)],
+    });
+    let mut vtv = Mat::<f64>::zeros(b, b);
+    matmul(vtv.as_mut(), Accum::Replace, vm.transpose(), vm.as_ref(), 1.0, Par::Seq);
+    // T[i, i] = tau_i, T[..i, i] = -tau_i T[..i, ..i] (Vᵀ v_i)[..i].
+    let mut t = Mat::<f64>::zeros(b, b);
+    for i in 0..b {
+        t[(i, i)] = tau[i];
+        for r in 0..i {
+            let s: f64 = (r..i).map(|c| t[(r, c)] * vtv[(c, i)]).sum();
+            t[(r, i)] = -tau[i] * s;
+        }
+    }
+    let n = targets.len();
+    let mut c = a.as_mut().submatrix_mut(k0, targets.start, h, n);
+    let mut w = Mat::<f64>::zeros(b, n);
+    matmul(w.as_mut(), Accum::Replace, vm.transpose(), c.as_ref(), 1.0, Par::Seq);
+    let mut tw = Mat::<f64>::zeros(b, n);
+    matmul(tw.as_mut(), Accum::Replace, t.transpose(), w.as_ref(), 1.0, Par::Seq);
+    matmul(c.as_mut(), Accum::Add, vm.as_ref(), tw.as_ref(), -1.0, Par::Seq);
+}
+
+/// Makes `x` the Householder reflection of itself (`larfg`): `x[0] = β`, `x[1..]` the
+/// tail of `v` (`v[0] = 1`) with `(I - τ v vᵀ) x = β e_0`; returns `τ` (0 when the tail is
+/// exactly zero: nothing to reflect).
+fn householder(x: &mut [f64]) -> f64 {
+    let (head, tail) = match x.split_first_mut() {
+        Some(s) => s,
+        None => return 0.0,
+    };
+    // Scaled by the largest entry, so neither tiny nor huge columns under- or overflow.
+    let scale = tail.iter().fold(head.abs(), |m, x| m.max(x.abs()));
+    if !(scale > 0.0 && scale.is_finite()) {
+        return 0.0;
+    }
+    let tail_sq: f64 = tail.iter().map(|x| (x / scale) * (x / scale)).sum();
+    if tail_sq == 0.0 {
+        return 0.0;
+    }
+    let alpha = *head;
+    let norm = scale * ((alpha / scale) * (alpha / scale) + tail_sq).sqrt();
+    let beta = if alpha >= 0.0 { -norm } else { norm };
+    let inv = 1.0 / (alpha - beta);
+    tail.iter_mut().for_each(|x| *x *= inv);
+    *head = beta;
+    (beta - alpha) / beta
+}
+
+/// `Σ a_i b_i`, in four running sums (vectorises; the order is fixed by the lengths).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut s = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..4 {
+            s[l] += x[l] * y[l];
+        }
+    }
+    let tail: f64 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
 }
 
 /// `R += Zᵀ Z` (lower triangle only) and `Q += Z'ᵀ Z` for `c` lifted rows stored row-major
@@ -296,6 +411,28 @@ mod tests {
         let diff = an.transpose() * &an - rn.transpose() * &rn;
         assert!(diff.amax() < 1e-13, "{diff}");
         assert_eq!(rn[(1, 0)], 0.0);
+    }
+
+    /// Across panels and sub-panels (300 columns: three panels of up to 128, sub-panels
+    /// of 16), tall and wide: `RᵀR = AᵀA` to rounding, `R` upper trapezoidal.
+    #[test]
+    fn the_blocked_qr_reproduces_the_gram_matrix_across_panels() {
+        for (rows, cols) in [(600, 300), (50, 80), (129, 129)] {
+            let a = Mat::from_fn(rows, cols, |i, j| {
+                ((i * 31 + j * 17) as f64 * 0.37).sin() + if i == j { 0.5 } else { 0.0 }
+            });
+            let r = r_factor(a.clone());
+            assert_eq!((r.nrows(), r.ncols()), (rows.min(cols), cols));
+            let (an, rn) = (to_nalgebra(a.as_ref()), to_nalgebra(r.as_ref()));
+            let g = an.transpose() * &an;
+            let diff = &g - rn.transpose() * &rn;
+            assert!(diff.amax() < 1e-12 * g.amax(), "{rows}x{cols}: {:e}", diff.amax());
+            for j in 0..cols {
+                for i in j + 1..rows.min(cols) {
+                    assert_eq!(rn[(i, j)], 0.0);
+                }
+            }
+        }
     }
 
     #[test]
