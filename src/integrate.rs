@@ -44,7 +44,63 @@ pub const RK4: ExplicitTableau<4> = ExplicitTableau {
     order: 4,
 };
 
-const STAGES: usize = 4;
+/// The eighth-order Runge–Kutta method of Prince and Dormand (1981): the 8th-order
+/// solution of DOP853 without its error estimators (Hairer, Nørsett & Wanner, *Solving
+/// Ordinary Differential Equations I*, §II.5 and `dop853.f`; the values as SciPy's
+/// `dop853_coefficients.py` computes them, printed to round-trip). Twelve stages.
+pub const RK8: ExplicitTableau<12> = ExplicitTableau {
+    a: [
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.05260015195876773, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.0197250569845379, 0.0591751709536137, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.02958758547680685, 0.0, 0.08876275643042054, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.2413651341592667, 0.0, -0.8845494793282861, 0.924834003261792, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.037037037037037035, 0.0, 0.0, 0.17082860872947386, 0.12546768756682242, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.037109375, 0.0, 0.0, 0.17025221101954405, 0.06021653898045596, -0.017578125, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.03709200011850479, 0.0, 0.0, 0.17038392571223998, 0.10726203044637328, -0.015319437748624402, 0.008273789163814023, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.6241109587160757, 0.0, 0.0, -3.3608926294469414, -0.868219346841726, 27.59209969944671, 20.154067550477894, -43.48988418106996, 0.0, 0.0, 0.0, 0.0],
+        [0.47766253643826434, 0.0, 0.0, -2.4881146199716677, -0.590290826836843, 21.230051448181193, 15.279233632882423, -33.28821096898486, -0.020331201708508627, 0.0, 0.0, 0.0],
+        [-0.9371424300859873, 0.0, 0.0, 5.186372428844064, 1.0914373489967295, -8.149787010746927, -18.52006565999696, 22.739487099350505, 2.4936055526796523, -3.0467644718982196, 0.0, 0.0],
+        [2.273310147516538, 0.0, 0.0, -10.53449546673725, -2.0008720582248625, -17.9589318631188, 27.94888452941996, -2.8589982771350235, -8.87285693353063, 12.360567175794303, 0.6433927460157636, 0.0],
+    ],
+    b: [0.054293734116568765, 0.0, 0.0, 0.0, 0.0, 4.450312892752409, 1.8915178993145003, -5.801203960010585, 0.3111643669578199, -0.1521609496625161, 0.20136540080403034, 0.04471061572777259],
+    c: [0.0, 0.05260015195876773, 0.0789002279381516, 0.1183503419072274, 0.2816496580927726, 0.3333333333333333, 0.25, 0.3076923076923077, 0.6512820512820513, 0.6, 0.8571428571428571, 1.0],
+    order: 8,
+};
+
+crate::choice! {
+    /// The explicit Runge–Kutta method of an [`Integrator`].
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum RkMethod: "integration method" {
+        /// The classical fourth-order method, four stages (the paper's; the GPU kernels').
+        #[default]
+        Rk4 = "rk4",
+        /// The eighth-order method of DOP853, twelve stages (CPU only): at the same
+        /// substeps its error is many orders below RK4's for three times the work.
+        Rk8 = "rk8",
+    }
+}
+
+impl RkMethod {
+    /// Classical order.
+    pub fn order(self) -> usize {
+        match self {
+            Self::Rk4 => RK4.order,
+            Self::Rk8 => RK8.order,
+        }
+    }
+
+    /// Right-hand-side evaluations per step.
+    pub fn stages(self) -> usize {
+        match self {
+            Self::Rk4 => 4,
+            Self::Rk8 => 12,
+        }
+    }
+}
+
+/// Stages of the largest tableau (the workspace holds this many slopes).
+const MAX_STAGES: usize = 12;
 /// Most switches located within one substep before the rest is stepped without location.
 pub(crate) const MAX_EVENTS_PER_SUBSTEP: usize = 16;
 /// Most regula-falsi iterations per located switch.
@@ -71,7 +127,7 @@ impl Workspace {
     pub fn new<S: System + ?Sized>(sys: &S) -> Self {
         let (d, n) = (sys.dim(), sys.n_switches());
         Self {
-            k: vec![0.0; STAGES * d],
+            k: vec![0.0; MAX_STAGES * d],
             stage: vec![0.0; d],
             trial: vec![0.0; d],
             probe: vec![0.0; d],
@@ -83,10 +139,31 @@ impl Workspace {
     }
 }
 
-/// One RK step of size `h` from `x` in the frozen `mode`, into `out`.
+/// One step of `method` of size `h` from `x` in the frozen `mode`, into `out`.
 #[inline]
+#[allow(clippy::too_many_arguments)]
 fn rk_step<S: System + ?Sized>(
     sys: &S,
+    method: RkMethod,
+    x: &[f64],
+    mode: Mode,
+    h: f64,
+    out: &mut [f64],
+    k: &mut [f64],
+    stage: &mut [f64],
+) {
+    match method {
+        RkMethod::Rk4 => tableau_step(sys, &RK4, x, mode, h, out, k, stage),
+        RkMethod::Rk8 => tableau_step(sys, &RK8, x, mode, h, out, k, stage),
+    }
+}
+
+/// One step of the tableau `t` (the zero entries skipped).
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn tableau_step<S: System + ?Sized, const N: usize>(
+    sys: &S,
+    t: &ExplicitTableau<N>,
     x: &[f64],
     mode: Mode,
     h: f64,
@@ -95,8 +172,7 @@ fn rk_step<S: System + ?Sized>(
     stage: &mut [f64],
 ) {
     let d = x.len();
-    let t = &RK4;
-    for i in 0..STAGES {
+    for i in 0..N {
         stage.copy_from_slice(x);
         for j in 0..i {
             let a = t.a[i][j];
@@ -111,6 +187,9 @@ fn rk_step<S: System + ?Sized>(
     }
     out.copy_from_slice(x);
     for (i, &b) in t.b.iter().enumerate() {
+        if b == 0.0 {
+            continue;
+        }
         let ki = &k[i * d..(i + 1) * d];
         for (o, &kv) in out.iter_mut().zip(ki) {
             *o += h * b * kv;
@@ -121,11 +200,13 @@ fn rk_step<S: System + ?Sized>(
 /// The most substeps per time step an integrator takes.
 pub const MAX_SUBSTEPS: usize = 1_000_000;
 
-/// A fixed-step RK4 integrator: `substeps` equal steps per `dt`, with switch location.
+/// A fixed-step Runge–Kutta integrator (RK4 unless told otherwise, [`RkMethod`]):
+/// `substeps` equal steps per `dt`, with switch location.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Integrator {
     substeps: usize,
     locate_switches: bool,
+    method: RkMethod,
 }
 
 impl Integrator {
@@ -137,6 +218,7 @@ impl Integrator {
         Ok(Self {
             substeps,
             locate_switches: true,
+            method: RkMethod::Rk4,
         })
     }
 
@@ -145,6 +227,7 @@ impl Integrator {
         Self {
             substeps: sys.default_substeps(),
             locate_switches: true,
+            method: RkMethod::Rk4,
         }
     }
 
@@ -155,7 +238,18 @@ impl Integrator {
         self
     }
 
-    /// RK4 steps per time step.
+    /// The same integrator with another Runge–Kutta method (RK4 by default).
+    pub fn with_method(mut self, method: RkMethod) -> Self {
+        self.method = method;
+        self
+    }
+
+    /// Its Runge–Kutta method.
+    pub fn method(&self) -> RkMethod {
+        self.method
+    }
+
+    /// RK steps per time step.
     pub fn substeps(&self) -> usize {
         self.substeps
     }
@@ -192,7 +286,7 @@ impl Integrator {
         };
         for _ in 0..located {
             let mode = sys.mode(x, s_start);
-            rk_step(sys, x, mode, left, trial, k, stage);
+            rk_step(sys, self.method, x, mode, left, trial, k, stage);
             sys.switch_values(trial, s_end);
             let end_mode = mode_from_values(s_end);
             if end_mode == mode {
@@ -220,6 +314,7 @@ impl Integrator {
                 probe.copy_from_slice(end_state);
                 let tau = locate_switch(
                     sys,
+                    self.method,
                     x,
                     mode,
                     i,
@@ -232,7 +327,7 @@ impl Integrator {
                 found = true;
             }
             if !found {
-                rk_step(sys, x, mode, left, trial, k, stage);
+                rk_step(sys, self.method, x, mode, left, trial, k, stage);
                 x.copy_from_slice(trial);
                 return;
             }
@@ -243,7 +338,7 @@ impl Integrator {
             }
         }
         let mode = sys.mode(x, s_start);
-        rk_step(sys, x, mode, left, trial, k, stage);
+        rk_step(sys, self.method, x, mode, left, trial, k, stage);
         x.copy_from_slice(trial);
     }
 
@@ -394,8 +489,10 @@ enum Keep {
 /// step from `x`, by Illinois regula falsi. `values = (s_i(x), s_i at t_hi, t_hi)`;
 /// `hi_state` enters as the state at `t_hi` and leaves as the state at the returned time,
 /// which is on the new side of the switch (so the next step starts in the new mode).
+#[allow(clippy::too_many_arguments)]
 fn locate_switch<S: System + ?Sized>(
     sys: &S,
+    method: RkMethod,
     x: &[f64],
     mode: Mode,
     i: usize,
@@ -417,7 +514,7 @@ fn locate_switch<S: System + ?Sized>(
         if !(c > a && c < b) {
             c = 0.5 * (a + b);
         }
-        rk_step(sys, x, mode, c, tmp, k, stage);
+        rk_step(sys, method, x, mode, c, tmp, k, stage);
         sys.switch_values(tmp, s);
         let fc = s[i];
         if (fc >= 0.0) == old_side {

@@ -1,10 +1,11 @@
-//! RK4 with switch location: order, exactness on linear problems, and one-step accuracy
+//! RK4 (and RK8) with switch location: order, exactness on linear problems, and one-step accuracy
 //! of the switched three-cable system against a much finer reference.
 
 mod common;
 
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
+use bkde::integrate::RkMethod;
 use bkde::{Cpu, Error, Integrator};
 use common::{max_abs_diff, LinearOscillator};
 
@@ -67,6 +68,59 @@ fn rk4_is_fourth_order_on_the_pendulum() {
             "errors {errors:?}, ratio {ratio}"
         );
     }
+}
+
+/// The eighth-order tableau: its weights satisfy the quadrature conditions
+/// `Σ b_i c_i^k = 1/(k + 1)` for `k < 8`, the rows of `A` sum to `c`, and the local error
+/// of one step on the pendulum falls like `h^9` (against the same method at 64 substeps).
+#[test]
+fn rk8_is_eighth_order_on_the_pendulum() {
+    let t = &bkde::integrate::RK8;
+    assert_eq!(t.order, 8);
+    for k in 0..8 {
+        let q: f64 = t.b.iter().zip(&t.c).map(|(b, c)| b * c.powi(k)).sum();
+        assert!((q - 1.0 / (k + 1) as f64).abs() < 1e-14, "k = {k}: {q}");
+    }
+    for (row, c) in t.a.iter().zip(&t.c) {
+        assert!((row.iter().sum::<f64>() - c).abs() < 1e-14);
+    }
+    // The local error of one step of size h falls like h^9 (halving: ~512x).
+    let x0 = [2.5, -1.0];
+    let one_step_error = |h: f64| {
+        let sys = Pendulum::new(PendulumParams {
+            dt: h,
+            ..Default::default()
+        })
+        .unwrap();
+        let rk8 = |n: usize| {
+            Integrator::new(n)
+                .unwrap()
+                .with_method(RkMethod::Rk8)
+                .flow_map(&sys, &x0)
+                .unwrap()
+        };
+        max_abs_diff(&rk8(1), &rk8(64))
+    };
+    // Step sizes 0.8 .. 0.1: the least-squares slope of log(error) on log(h).
+    let hs = [0.8, 0.4, 0.2, 0.1];
+    let errors: Vec<f64> = hs.iter().map(|&h| one_step_error(h)).collect();
+    let (lx, ly): (Vec<f64>, Vec<f64>) = hs.iter().zip(&errors).map(|(h, e)| (h.ln(), e.ln())).unzip();
+    let (mx, my) = (lx.iter().sum::<f64>() / 4.0, ly.iter().sum::<f64>() / 4.0);
+    let slope = lx.iter().zip(&ly).map(|(x, y)| (x - mx) * (y - my)).sum::<f64>()
+        / lx.iter().map(|x| (x - mx) * (x - mx)).sum::<f64>();
+    // Local order 9, reached from above at these steps (a 7th-order method gives 8).
+    assert!((8.6..10.5).contains(&slope), "errors {errors:?}, slope {slope}");
+    eprintln!("RK8ERR {errors:?} {slope}");
+    // At the pendulum's own dt and substeps, RK8 is the exact flow to rounding where RK4
+    // is not: a check of the two against each other (RK4's error ~1e-11 a step).
+    let own = Pendulum::new(PendulumParams::default()).unwrap();
+    let x0 = [2.5, -1.0, 1.0, 3.0, -3.0, 0.5];
+    let exact = Integrator::new(20).unwrap().with_method(RkMethod::Rk8).flow_map(&own, &x0).unwrap();
+    let fine = Integrator::new(640).unwrap().with_method(RkMethod::Rk8).flow_map(&own, &x0).unwrap();
+    let rk4 = Integrator::new(20).unwrap().flow_map(&own, &x0).unwrap();
+    // Rounding over 640 steps against 20: ~1e-14.
+    assert!(max_abs_diff(&exact, &fine) < 1e-13, "{:e}", max_abs_diff(&exact, &fine));
+    assert!(max_abs_diff(&rk4, &fine) > 1e-12, "{:e}", max_abs_diff(&rk4, &fine));
 }
 
 #[test]

@@ -107,6 +107,13 @@ impl FlowKernel {
         inputs: Option<&[f32]>,
         steps: usize,
     ) -> Result<Vec<f32>> {
+        if integrator.method() != crate::integrate::RkMethod::Rk4 {
+            return Err(Error::Gpu(format!(
+                "the GPU flow kernels integrate with rk4, not {} (run with --device cpu, or \
+                 --integrator rk4)",
+                integrator.method()
+            )));
+        }
         let d = self.dim;
         let p = match inputs {
             Some(u) => {

@@ -7,6 +7,7 @@ use clap::Args;
 use bkde::choice::Choice;
 use bkde::device::{DeviceChoice, Selected};
 use bkde::gpu::GpuOptions;
+use bkde::integrate::RkMethod;
 use bkde::sampling::SampleRequest;
 use bkde::system::SystemSpec;
 use bkde::SystemOptions;
@@ -101,9 +102,13 @@ pub struct SystemArgs {
     /// Input bound: |u_i| <= u_max (default: pendulum 10 N m, cable3 0.05 m of winch).
     #[arg(long, allow_hyphen_values = true)]
     pub u_max: Option<f64>,
-    /// RK4 substeps per time step (default: pendulum 20, cable3 100).
+    /// RK substeps per time step (default: pendulum 20, cable3 100).
     #[arg(long)]
     pub substeps: Option<usize>,
+    /// Runge–Kutta method of the flow map: rk4 (the paper's, and the GPU's) or rk8 (the
+    /// eighth-order method of DOP853, CPU only).
+    #[arg(long, value_parser = choice::<RkMethod>(), default_value_t = RkMethod::Rk4)]
+    pub integrator: RkMethod,
 }
 
 impl SystemArgs {

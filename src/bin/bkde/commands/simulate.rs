@@ -31,7 +31,8 @@ pub fn exec(a: Args) -> Result<()> {
         a.system.system.clone(),
         a.system.options(),
         a.system.substeps,
-    )?;
+    )?
+    .with_method(a.system.integrator);
     let (sys, integ) = (&setup.sys, &setup.integrator);
     bkde::report::check_output_file(&a.output)?;
     let x0 = read_states_csv(&a.input, sys.state_names())?;
@@ -52,11 +53,12 @@ pub fn exec(a: Args) -> Result<()> {
         "simulating",
     )?;
     println!(
-        "{n} trajectories x {} steps of {} (dt {}, {} RK4 substeps) in {:.3} s: {rows} rows -> {}",
+        "{n} trajectories x {} steps of {} (dt {}, {} {} substeps) in {:.3} s: {rows} rows -> {}",
         a.steps,
         sys.name(),
         sys.dt(),
         integ.substeps(),
+        integ.method(),
         t.elapsed().as_secs_f64(),
         a.output.display()
     );
