@@ -8,7 +8,8 @@
 //! Three layers, edges pointing down:
 //!
 //! - **stages**, each testable alone: [`qmc`], [`system`], [`sampling`], [`integrate`] (the
-//!   flow map `F`, RK4 with switch location), [`observables`], [`fit`] (the least-squares
+//!   flow map `F`, RK4 with switch location), [`observables`] (RBFs, [`polynomial`], the
+//!   fixed kinds as one [`dictionary::Dictionary`]), [`fit`] (the least-squares
 //!   factor of lifted pairs on a device, `A` solved on the host by [`kde`]), [`eval`] (the
 //!   one rollout, error statistics), [`encoder`] (the MLP and its trainers), [`control`]
 //!   (pairs with inputs, MPC), and the devices behind [`compute::Compute`]: [`cpu::Cpu`] is
@@ -72,6 +73,7 @@ pub mod gpu;
 pub mod integrate;
 pub mod kde;
 pub mod observables;
+pub mod polynomial;
 pub mod progress;
 pub mod qmc;
 pub mod report;

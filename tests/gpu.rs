@@ -487,7 +487,10 @@ fn the_exact_solve_on_the_gpu_path_reaches_the_cpus_accuracy() {
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let mut config = bkde::experiment::edmd::EdmdConfig::new(bkde::SystemKind::Pendulum);
     config.samples = SampleRequest::Raw(20_000);
-    config.rbf_width = RbfWidth::Spacing(3.0);
+    config.dictionary = bkde::experiment::DictionarySpec::Rbf(bkde::experiment::RbfSpec {
+        width: RbfWidth::Spacing(3.0),
+        ..bkde::experiment::RbfSpec::halton(100)
+    });
     config.validation = bkde::experiment::Validation::Seeded { count: 64, seed: 3 };
     let silent = bkde::progress::Silent;
     let g = bkde::experiment::edmd::run(&config, &gpu, &silent).unwrap();

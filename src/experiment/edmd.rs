@@ -1,22 +1,24 @@
-//! EDMD with a Gaussian RBF dictionary (`bkde edmd`). With QMC pairs this *is* KDE with RBF
-//! observables (the least-squares `A` over Halton samples of the energy region); with
-//! trajectory pairs it is classic EDMD.
+//! EDMD with a fixed dictionary, Gaussian RBFs or orthogonal polynomials (`bkde edmd`).
+//! With QMC pairs this *is* KDE with those observables (the least-squares `A` over Halton
+//! samples of the energy region); with trajectory pairs it is classic EDMD.
 
 use std::time::Instant;
 
 use serde::Serialize;
 
 use super::{
-    evaluate, evaluate_stable, validation_truth, Method, MethodKind, RbfSpec, Setup, Truth,
+    evaluate, evaluate_stable, validation_truth_with, DictionarySpec, TruthIntegrator, Method, MethodKind, Setup, Truth,
     Validation, DEFAULT_VALIDATION_SEED,
 };
 use crate::compute::Compute;
 use crate::config::defaults;
 use crate::data::{random_region_states, trajectory_pairs};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::fit::{fit, FitData};
+use super::select::{select, SelectOptions, Selection};
+use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{KdeOptions, Koopman, StabilizeOptions};
-use crate::observables::{RbfDictionary, RbfWidth};
+use crate::dictionary::Dictionary;
 use crate::progress::Progress;
 use crate::sampling::{sample, SampleRequest};
 use crate::system::{SystemOptions, SystemSpec};
@@ -43,18 +45,20 @@ pub struct EdmdConfig {
     /// A built-in system's name or a system file's path.
     pub system: SystemSpec,
     pub system_options: SystemOptions,
-    /// RK4 substeps per `dt` (default: the system's).
+    /// RK substeps per `dt` (default: the system's).
     pub substeps: Option<usize>,
+    /// The Runge–Kutta method of the training pairs' flow map (RK4 by default; RK8 only on
+    /// the CPU).
+    pub integrator: RkMethod,
+    /// How the validation truth is integrated (default: as the training pairs).
+    pub truth: TruthIntegrator,
     pub samples: SampleRequest,
     /// First Halton index.
     pub halton_start: u64,
-    pub rbf_count: usize,
-    /// RBF centres in state units (row-major); `None`: the first `rbf_count` Halton points
-    /// of the region.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub rbf_centres: Option<Vec<f64>>,
-    #[serde(serialize_with = "ser_width")]
-    pub rbf_width: RbfWidth,
+    /// The dictionary fitted (with [`EdmdConfig::select`]: replaced by the chosen one).
+    pub dictionary: DictionarySpec,
+    /// Choose the dictionary and cut-off on held-out QMC pairs first ([`select`]).
+    pub select: Option<SelectOptions>,
     pub kde: KdeOptions,
     pub fit_data: FitOn,
     pub validation: Validation,
@@ -64,19 +68,9 @@ pub struct EdmdConfig {
     pub stabilize: StabilizeOptions,
 }
 
-fn ser_width<S: serde::Serializer>(w: &RbfWidth, s: S) -> std::result::Result<S::Ok, S::Error> {
-    use serde::ser::SerializeMap;
-    let mut m = s.serialize_map(Some(1))?;
-    match w {
-        RbfWidth::Absolute(v) => m.serialize_entry("sigma", v)?,
-        RbfWidth::Spacing(f) => m.serialize_entry("spacing_factor", f)?,
-    }
-    m.end()
-}
-
 impl EdmdConfig {
     /// The defaults for a system: the paper's sample counts (pendulum: raw Halton indices
-    /// 0..80000 = 51,558 samples; cable3: 36,074 accepted samples), 100 RBFs, QMC pairs,
+    /// 0..80000 = 51,558 samples; cable3: 36,074 accepted samples), 100 RBFs at 4x spacing, QMC pairs,
     /// the exact least-squares solve, the paper's validation set shape; a system file
     /// starts from [`crate::config::FILE_DEFAULTS`].
     pub fn new(system: impl Into<SystemSpec>) -> Self {
@@ -87,11 +81,12 @@ impl EdmdConfig {
             system,
             system_options: SystemOptions::default(),
             substeps: None,
+            integrator: RkMethod::Rk4,
+            truth: TruthIntegrator::default(),
             samples: defaults.samples,
             halton_start: 0,
-            rbf_count: 100,
-            rbf_centres: None,
-            rbf_width: RbfWidth::default(),
+            dictionary: DictionarySpec::default(),
+            select: None,
             kde: KdeOptions::default(),
             fit_data: FitOn::Qmc,
             validation: Validation::Seeded {
@@ -100,15 +95,6 @@ impl EdmdConfig {
             },
             steps: None,
             stabilize: StabilizeOptions::default(),
-        }
-    }
-
-    /// The dictionary this configuration describes.
-    pub fn rbf(&self) -> RbfSpec {
-        RbfSpec {
-            count: self.rbf_count,
-            centres: self.rbf_centres.clone(),
-            width: self.rbf_width,
         }
     }
 }
@@ -121,13 +107,17 @@ pub struct EdmdRun {
     pub state_names: Vec<String>,
     pub system_params: serde_json::Value,
     pub substeps: usize,
+    /// The integrator of the validation truth.
+    pub truth_integrator: Integrator,
     pub n_samples: usize,
     pub raw_count: u64,
-    pub dictionary: RbfDictionary,
+    pub dictionary: Dictionary,
     pub model: Koopman,
     pub validation: Trajectories,
     /// The evaluated model (MAE of both rollouts, ρ(A), predictions).
     pub method: Method,
+    /// The selection that chose the dictionary and cut-off, when it ran.
+    pub selection: Option<Selection>,
     pub timings: Timings,
 }
 
@@ -144,31 +134,56 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         config.system.clone(),
         config.system_options,
         config.substeps,
-    )?;
+    )?
+    .with_method(config.integrator);
+    let truth_integrator = config.truth.resolve(&setup.integrator)?;
     let sys = setup.sys.as_ref();
     let kde = config.kde.validated()?;
     let steps = config
         .steps
         .unwrap_or(defaults(&config.system).validation.1);
     let mut timings = Timings::default();
-    let dictionary = config.rbf().build(sys)?;
 
     let t = Instant::now();
     progress.begin("validation trajectories", None);
-    let validation = validation_truth(&setup, &config.validation, steps)?;
+    let validation = validation_truth_with(&setup, &truth_integrator, &config.validation, steps)?;
     progress.finish();
     timings.validation_s = t.elapsed().as_secs_f64();
 
-    let trajectory_data;
-    let (data, raw_count) = match config.fit_data {
-        FitOn::Qmc => (
+    let (mut dictionary_spec, mut kde) = (config.dictionary.clone(), kde);
+    let mut selection = None;
+    let pairs;
+    let (data, raw_count) = match (config.fit_data, &config.select) {
+        (FitOn::Qmc, None) => (
             FitData::Stream {
                 request: config.samples,
                 start: config.halton_start,
             },
             None,
         ),
-        FitOn::Trajectories => {
+        (FitOn::Qmc, Some(opts)) => {
+            // The pairs are needed in memory twice: split for the selection, whole for the
+            // fit of the choice.
+            let (samples, fx) = qmc_pairs(config, &setup, compute, progress, &mut timings)?;
+            let s = select(compute, &setup, &samples.states, &fx, opts, progress)?;
+            dictionary_spec = s.choice().dictionary.clone();
+            kde.rcond = Some(s.choice().rcond_used);
+            selection = Some(s);
+            pairs = (samples.states, fx);
+            (
+                FitData::Pairs {
+                    x: &pairs.0,
+                    fx: &pairs.1,
+                },
+                Some(samples.raw_count),
+            )
+        }
+        (FitOn::Trajectories, Some(_)) => {
+            return Err(Error::Config(
+                "--select chooses on held-out QMC pairs: it needs --fit-data qmc".into(),
+            ))
+        }
+        (FitOn::Trajectories, None) => {
             // As many pairs as the QMC set has points, from seeded trajectories.
             let t = Instant::now();
             progress.begin(
@@ -187,17 +202,20 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
                 Validation::States { .. } => DEFAULT_VALIDATION_SEED,
             } ^ FIT_SEED_OFFSET;
             let x0 = random_region_states(sys, samples.len().div_ceil(steps), seed)?;
-            trajectory_data =
-                trajectory_pairs(&compute.trajectories(sys, &setup.integrator, &x0, steps)?);
+            let data = trajectory_pairs(&compute.trajectories(sys, &setup.integrator, &x0, steps)?);
             progress.finish();
             timings.flow_s = t.elapsed().as_secs_f64();
-            let data = FitData::Pairs {
-                x: &trajectory_data.x,
-                fx: &trajectory_data.fx,
-            };
-            (data, Some(samples.raw_count))
+            pairs = (data.x, data.fx);
+            (
+                FitData::Pairs {
+                    x: &pairs.0,
+                    fx: &pairs.1,
+                },
+                Some(samples.raw_count),
+            )
         }
     };
+    let dictionary = dictionary_spec.build(sys)?;
     let fit = fit(
         compute,
         sys,
@@ -209,6 +227,11 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         &mut timings,
     )?;
     let raw_count = raw_count.or(fit.raw_count).unwrap_or_default();
+    let config = &EdmdConfig {
+        dictionary: dictionary_spec,
+        kde,
+        ..config.clone()
+    };
 
     let t = Instant::now();
     progress.begin("validation rollouts", None);
@@ -237,12 +260,39 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         state_names: setup.state_names(),
         system_params: sys.params(),
         substeps: setup.integrator.substeps(),
+        truth_integrator,
         n_samples: fit.factor.n_samples(),
         raw_count,
         dictionary,
         model,
         validation,
         method,
+        selection,
         timings,
     })
+}
+
+/// The QMC sample set of `config` and its flow map, in memory.
+fn qmc_pairs(
+    config: &EdmdConfig,
+    setup: &Setup,
+    compute: &dyn Compute,
+    progress: &dyn Progress,
+    timings: &mut Timings,
+) -> Result<(crate::sampling::SampleSet, Vec<f64>)> {
+    let sys = setup.sys.as_ref();
+    let t = Instant::now();
+    progress.begin("sampling (Halton + energy filter)", config.samples.raw_total());
+    let samples = sample(compute, sys, config.samples, config.halton_start, &|done| {
+        progress.advance(done)
+    })?;
+    progress.finish();
+    timings.sample_s += t.elapsed().as_secs_f64();
+    crate::fit::check_sample_count(samples.len(), sys.dim())?;
+    let t = Instant::now();
+    progress.begin("flow map", None);
+    let fx = compute.flow_map(sys, &setup.integrator, &samples.states)?;
+    progress.finish();
+    timings.flow_s += t.elapsed().as_secs_f64();
+    Ok((samples, fx))
 }

@@ -9,6 +9,8 @@
 //! - [`inputs`]: models with inputs `z' = A z + B u` from a saved encoder (KDE, B-KDE, EDMD
 //!   with inputs): `bkde fit-inputs`.
 //! - [`control`]: model predictive control closed on the true system: `bkde control`.
+//! - [`select`]: which dictionary and cut-off `bkde edmd --select` fits, chosen on held-out
+//!   QMC pairs.
 //!
 //! What they share is here: the system and its integrator ([`Setup`]), the validation truth
 //! ([`validation_truth`], always on the CPU in f64: a GPU's f32 truth would blur comparisons
@@ -21,6 +23,7 @@ pub mod bkde;
 pub mod control;
 pub mod edmd;
 pub mod inputs;
+pub mod select;
 
 use nalgebra::DMatrix;
 use serde::Serialize;
@@ -30,9 +33,11 @@ use crate::cpu::Cpu;
 use crate::data::random_region_states;
 use crate::error::{Error, Result};
 use crate::eval::{mae, predict, ErrorStats, Model, Rollout};
-use crate::integrate::Integrator;
+use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{stabilize, Factor, Stabilize, StabilizeOptions, Stabilized};
+use crate::dictionary::Dictionary;
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
+use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::system::{System, SystemOptions, SystemSpec};
 use crate::trajectory::Trajectories;
 
@@ -75,6 +80,12 @@ impl Setup {
             None => Integrator::for_system(sys.as_ref()),
         };
         Ok(Self { sys, integrator })
+    }
+
+    /// The same setup integrating with `method` (RK4 by default).
+    pub fn with_method(mut self, method: RkMethod) -> Self {
+        self.integrator = self.integrator.with_method(method);
+        self
     }
 
     /// The state names, owned.
@@ -130,13 +141,42 @@ fn check_initial_states(states: &[f64], d: usize) -> Result<()> {
 }
 
 /// `steps` steps of the true dynamics from every validation initial state, on the CPU in
-/// f64 whatever the device.
+/// f64 whatever the device, integrated as the training pairs are.
 pub fn validation_truth(setup: &Setup, spec: &Validation, steps: usize) -> Result<Trajectories> {
+    validation_truth_with(setup, &setup.integrator, spec, steps)
+}
+
+/// [`validation_truth`] integrated with `integrator` (e.g. a more accurate one than the
+/// training pairs', so that errors are measured against the exact flow).
+pub fn validation_truth_with(
+    setup: &Setup,
+    integrator: &Integrator,
+    spec: &Validation,
+    steps: usize,
+) -> Result<Trajectories> {
     if steps == 0 {
         return Err(Error::invalid("validation steps", 0, "at least 1"));
     }
     let x0 = spec.initial_states(setup.sys.as_ref())?;
-    Cpu.trajectories(setup.sys.as_ref(), &setup.integrator, &x0, steps)
+    Cpu.trajectories(setup.sys.as_ref(), integrator, &x0, steps)
+}
+
+/// How the validation truth is integrated, where it differs from the training pairs'
+/// integrator (`None` fields: as those).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct TruthIntegrator {
+    pub method: Option<RkMethod>,
+    pub substeps: Option<usize>,
+}
+
+impl TruthIntegrator {
+    /// The integrator of the truth, given the training pairs'.
+    pub fn resolve(&self, training: &Integrator) -> Result<Integrator> {
+        let substeps = self.substeps.unwrap_or(training.substeps());
+        Ok(Integrator::new(substeps)?
+            .with_switch_location(training.locates_switches())
+            .with_method(self.method.unwrap_or(training.method())))
+    }
 }
 
 /// An RBF dictionary as a command describes it.
@@ -150,12 +190,104 @@ pub struct RbfSpec {
 }
 
 impl RbfSpec {
+    /// `count` centres at the first Halton points of the region, the default width.
+    pub fn halton(count: usize) -> Self {
+        Self {
+            count,
+            centres: None,
+            width: RbfWidth::default(),
+        }
+    }
+
     /// The dictionary for `sys`.
     pub fn build(&self, sys: &dyn System) -> Result<RbfDictionary> {
         match &self.centres {
             Some(c) => RbfDictionary::from_states(sys, c, self.width),
             None => RbfDictionary::halton(sys, self.count, self.width),
         }
+    }
+}
+
+crate::choice! {
+    /// The kinds of fixed dictionary (`bkde edmd --dictionary`).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum DictionaryKind: "dictionary" {
+        /// Gaussian RBFs on the box-normalised state.
+        Rbf = "rbf",
+        /// Legendre polynomials on the state box.
+        Legendre = "legendre",
+        /// Chebyshev polynomials on the state box.
+        Chebyshev = "chebyshev",
+    }
+}
+
+/// A fixed dictionary as a command describes it (`bkde edmd --dictionary`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum DictionarySpec {
+    Rbf(RbfSpec),
+    Polynomial(PolynomialSpec),
+}
+
+impl Default for DictionarySpec {
+    /// 100 Gaussian RBFs at the first Halton points of the region, 4x their spacing wide.
+    fn default() -> Self {
+        Self::Rbf(RbfSpec::halton(100))
+    }
+}
+
+impl DictionarySpec {
+    /// A short description (`legendre total 17`, `rbf 100 x4`).
+    pub fn label(&self) -> String {
+        match self {
+            Self::Rbf(r) => {
+                let count = match &r.centres {
+                    Some(_) => "given".to_string(),
+                    None => r.count.to_string(),
+                };
+                match r.width {
+                    RbfWidth::Spacing(f) => format!("rbf {count} x{f}"),
+                    RbfWidth::Absolute(s) => format!("rbf {count} sigma {s}"),
+                }
+            }
+            Self::Polynomial(p) => format!("{} {} {}", p.basis, p.index_set, p.degree),
+        }
+    }
+
+    /// The dictionary for `sys` (polynomials on its box).
+    pub fn build(&self, sys: &dyn System) -> Result<Dictionary> {
+        Ok(match self {
+            Self::Rbf(r) => Dictionary::Rbf(r.build(sys)?),
+            Self::Polynomial(p) => {
+                Dictionary::Polynomial(PolynomialDictionary::new(sys.bounds(), *p)?)
+            }
+        })
+    }
+}
+
+impl Serialize for DictionarySpec {
+    /// `{"kind": "rbf", "count", "centres": "halton" | "given", "spacing_factor" | "sigma"}`
+    /// or `{"kind": "polynomial", "basis", "degree", "index_set"}`.
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        let v = match self {
+            Self::Rbf(r) => {
+                let mut v = match r.centres {
+                    Some(_) => serde_json::json!({ "kind": "rbf", "centres": "given" }),
+                    None => serde_json::json!({ "kind": "rbf", "centres": "halton", "count": r.count }),
+                };
+                match r.width {
+                    RbfWidth::Absolute(sigma) => v["sigma"] = sigma.into(),
+                    RbfWidth::Spacing(f) => v["spacing_factor"] = f.into(),
+                }
+                v
+            }
+            Self::Polynomial(p) => serde_json::json!({
+                "kind": "polynomial",
+                "basis": p.basis,
+                "degree": p.degree,
+                "index_set": p.index_set,
+            }),
+        };
+        v.serialize(s)
     }
 }
 

@@ -12,8 +12,11 @@ use crate::encoder::trainer::{EpochRecord, KdeEvent, RcondPoint};
 use crate::eval::{ErrorStats, Rollout};
 use crate::experiment::bkde::{BkdeRun, VarproReport};
 use crate::experiment::edmd::{EdmdRun, FitOn};
+use crate::experiment::select::Selection;
 use crate::experiment::inputs::{InputRun, InputsConfig, VarproSummary};
 use crate::experiment::{Failure, Method};
+use crate::integrate::RkMethod;
+use crate::observables::Observables;
 use crate::kde::{Diagnostics, Reduced, Solver, Stabilized};
 use crate::sampling::SampleRequest;
 use crate::system::{Interval, SystemSpec};
@@ -123,15 +126,27 @@ pub struct EdmdMetrics<'a> {
     pub state_names: &'a [String],
     pub system_params: &'a serde_json::Value,
     pub substeps: usize,
+    /// The training pairs' Runge–Kutta method.
+    pub integrator: RkMethod,
+    /// How the validation truth was integrated: `{"method", "substeps"}`.
+    pub truth_integrator: serde_json::Value,
     pub n_samples: usize,
     pub raw_count: u64,
     pub fit_data: FitOn,
-    pub rbf: RbfJson,
+    /// The dictionary as built ([`Observables::describe`]).
+    pub dictionary: serde_json::Value,
+    /// The RBFs, for an RBF dictionary.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rbf: Option<RbfJson>,
     pub singular_values: &'a [f64],
     pub n_validation: usize,
     pub steps: usize,
     pub mae: MaeJson<'a>,
     pub stable: Option<StableJson<'a>>,
+    /// The selection that chose the dictionary and cut-off (`--select`): every
+    /// candidate's held-out scores and the choice.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub selection: Option<&'a Selection>,
     pub timings: &'a Timings,
     /// The fit's diagnostics, at the top level.
     #[serde(flatten)]
@@ -146,18 +161,25 @@ impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
             state_names: &run.state_names,
             system_params: &run.system_params,
             substeps: run.substeps,
+            integrator: run.config.integrator,
+            truth_integrator: serde_json::json!({
+                "method": run.truth_integrator.method(),
+                "substeps": run.truth_integrator.substeps(),
+            }),
             n_samples: run.n_samples,
             raw_count: run.raw_count,
             fit_data: run.config.fit_data,
-            rbf: RbfJson {
-                count: run.dictionary.count(),
-                sigma_normalised: run.dictionary.sigma(),
-            },
+            dictionary: run.dictionary.describe(),
+            rbf: run.dictionary.as_rbf().map(|r| RbfJson {
+                count: r.count(),
+                sigma_normalised: r.sigma(),
+            }),
             singular_values: &run.model.singular_values,
             n_validation: run.validation.n_traj(),
             steps: run.validation.n_states() - 1,
             mae: MaeJson(&run.method.mae),
             stable: stable_json(&run.method),
+            selection: run.selection.as_ref(),
             timings: &run.timings,
             fit: (&run.model.diagnostics).into(),
         }

@@ -73,21 +73,60 @@ pub struct EdmdSummary<'a> {
     pub seconds: f64,
 }
 
+/// Candidates of a selection a summary lists (all are in `metrics.json`).
+const SELECTION_ROWS: usize = 6;
+
 impl Display for EdmdSummary<'_> {
     fn fmt(&self, f: &mut Formatter<'_>) -> fmt::Result {
         let run = self.run;
         let d = &run.model.diagnostics;
         writeln!(
             f,
-            "bkde edmd: {} | {} samples ({} raw) | {} observables ({} RBFs, sigma {:.4}) | {}",
+            "bkde edmd: {} | {} samples ({} raw) | {} observables ({}) | {}",
             run.config.system,
             run.n_samples,
             run.raw_count,
             d.n_observables,
-            run.dictionary.count(),
-            run.dictionary.sigma(),
+            run.dictionary.label(),
             run.device
         )?;
+        if let Some(sel) = &run.selection {
+            writeln!(
+                f,
+                "selection: {} candidates on held-out pairs ({} fit, {} held out; rollouts of {} starts x {} steps) in {:.2} s; best first:",
+                sel.scores.len(),
+                sel.n_fit,
+                sel.n_holdout,
+                sel.rollout_starts,
+                sel.rollout_steps,
+                sel.seconds
+            )?;
+            let mut order: Vec<usize> = (0..sel.scores.len()).collect();
+            order.sort_by(|&a, &b| {
+                sel.scores[a]
+                    .holdout_rollout_error
+                    .total_cmp(&sel.scores[b].holdout_rollout_error)
+            });
+            writeln!(
+                f,
+                "  {:<24} {:>9} {:>5} {:>5} {:>12} {:>12}",
+                "dictionary", "rcond", "m", "rank", "one-step", "rollout"
+            )?;
+            for &i in order.iter().take(SELECTION_ROWS) {
+                let s = &sel.scores[i];
+                writeln!(
+                    f,
+                    "{} {:<24} {:>9.1e} {:>5} {:>5} {:>12.3e} {:>12.3e}",
+                    if i == sel.chosen { "*" } else { " " },
+                    s.dictionary.label(),
+                    s.rcond_used,
+                    s.observables,
+                    s.rank,
+                    s.holdout_one_step_mse,
+                    s.holdout_rollout_error
+                )?;
+            }
+        }
         writeln!(f, "{}", SolveLine(d))?;
         let steps = summary_steps(run.validation.n_states());
         write!(f, "{:<10} {:>5}", "MAE", "step")?;

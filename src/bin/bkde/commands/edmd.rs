@@ -1,5 +1,6 @@
-//! `bkde edmd`: a Gaussian RBF dictionary fitted on the QMC pairs (KDE with RBFs) or on
-//! trajectory pairs (classic EDMD), validated, written as a run directory.
+//! `bkde edmd`: a fixed dictionary (Gaussian RBFs or orthogonal polynomials) fitted on the
+//! QMC pairs (KDE with that dictionary) or on trajectory pairs (classic EDMD), validated,
+//! written as a run directory.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -10,7 +11,12 @@ use crate::args::{choice, parse_steps, CountArgs, DeviceArgs, SystemArgs};
 use crate::progress::Bars;
 use bkde::data::read_states_csv;
 use bkde::experiment::edmd::{self, EdmdConfig, FitOn};
-use bkde::experiment::{Validation, DEFAULT_VALIDATION_SEED};
+use bkde::experiment::{
+    DictionaryKind, DictionarySpec, RbfSpec, TruthIntegrator, Validation, DEFAULT_VALIDATION_SEED,
+};
+use bkde::integrate::RkMethod;
+use bkde::experiment::select::SelectOptions;
+use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
 use bkde::kde::{KdeOptions, Solver, Stabilize, StabilizeOptions};
 use bkde::report::summary::{linear_rollout_diverged, EdmdSummary};
 use bkde::report::OutputDir;
@@ -24,6 +30,33 @@ pub struct Args {
     device: DeviceArgs,
     #[command(flatten)]
     count: CountArgs,
+    /// The dictionary: rbf (Gaussian RBFs, --rbf*), legendre or chebyshev (orthogonal
+    /// polynomials on the state box, --degree, --index-set); the state is always in it.
+    #[arg(long, value_parser = choice::<DictionaryKind>(), default_value_t = DictionaryKind::Rbf)]
+    dictionary: DictionaryKind,
+    /// Largest polynomial degree (legendre, chebyshev).
+    #[arg(long, default_value_t = 10)]
+    degree: usize,
+    /// Which multi-indices up to --degree: total (|alpha| <= degree) or hyperbolic
+    /// (prod (alpha_i + 1) <= degree + 1).
+    #[arg(long, value_parser = choice::<IndexSet>(), default_value_t = IndexSet::Total)]
+    index_set: IndexSet,
+    /// Choose the dictionary and cut-off on held-out QMC pairs (never the validation set)
+    /// from a grid: by default Legendre total degrees and 100/200/400 RBFs, each with
+    /// rcond 0, 1e-13, 1e-11 and the default; --select-degrees, --select-rbf and
+    /// --select-rcond replace parts of it. The scores are in metrics.json.
+    #[arg(long)]
+    select: bool,
+    /// Polynomial degrees of the selection grid, comma-separated (basis: --dictionary's
+    /// if it is a polynomial one, else legendre; --index-set).
+    #[arg(long, value_delimiter = ',', requires = "select")]
+    select_degrees: Option<Vec<usize>>,
+    /// RBF counts of the selection grid, comma-separated (0: none).
+    #[arg(long, value_delimiter = ',', requires = "select")]
+    select_rbf: Option<Vec<usize>>,
+    /// Cut-offs of the selection grid, comma-separated.
+    #[arg(long, value_delimiter = ',', requires = "select", allow_hyphen_values = true)]
+    select_rcond: Option<Vec<f64>>,
     /// Number of Gaussian RBFs (centres: first Halton points of the energy region).
     #[arg(long, default_value_t = 100)]
     rbf: usize,
@@ -44,6 +77,13 @@ pub struct Args {
     /// max(N, m) eps), on the eigenvalues of R for gram (default 1e-12).
     #[arg(long, allow_hyphen_values = true)]
     rcond: Option<f64>,
+    /// Runge–Kutta method of the validation truth (default: as the training pairs, see
+    /// --integrator); rk8 measures errors against the exact flow.
+    #[arg(long, value_parser = choice::<RkMethod>())]
+    truth_integrator: Option<RkMethod>,
+    /// Substeps of the validation truth (default: as the training pairs).
+    #[arg(long)]
+    truth_substeps: Option<usize>,
     /// Fit on QMC pairs (KDE with RBFs) or on trajectory pairs (classic EDMD).
     #[arg(long, value_parser = choice::<FitOn>(), default_value_t = FitOn::Qmc)]
     fit_data: FitOn,
@@ -77,19 +117,67 @@ pub fn exec(a: Args) -> Result<()> {
     let mut config = EdmdConfig::new(kind.clone());
     config.system_options = a.system.options();
     config.substeps = a.system.substeps;
+    config.integrator = a.system.integrator;
+    config.truth = TruthIntegrator {
+        method: a.truth_integrator,
+        substeps: a.truth_substeps,
+    };
     // Building the system also checks --dt and --damping before any file is read.
     let names = kind.build(config.system_options)?.state_names();
     if let Some(r) = a.count.request() {
         config.samples = r;
     }
-    config.rbf_count = a.rbf;
-    if let Some(path) = &a.rbf_centres {
-        config.rbf_centres = Some(read_states_csv(path, names)?);
-    }
-    config.rbf_width = match a.rbf_width {
-        Some(s) => RbfWidth::Absolute(s),
-        None => RbfWidth::Spacing(a.rbf_width_factor),
+    config.dictionary = match a.dictionary {
+        DictionaryKind::Rbf => DictionarySpec::Rbf(RbfSpec {
+            count: a.rbf,
+            centres: match &a.rbf_centres {
+                Some(path) => Some(read_states_csv(path, names)?),
+                None => None,
+            },
+            width: match a.rbf_width {
+                Some(s) => RbfWidth::Absolute(s),
+                None => RbfWidth::Spacing(a.rbf_width_factor),
+            },
+        }),
+        DictionaryKind::Legendre | DictionaryKind::Chebyshev => {
+            DictionarySpec::Polynomial(PolynomialSpec {
+                basis: if a.dictionary == DictionaryKind::Legendre {
+                    PolyBasis::Legendre
+                } else {
+                    PolyBasis::Chebyshev
+                },
+                degree: a.degree,
+                index_set: a.index_set,
+            })
+        }
     };
+    if a.select {
+        let sys = kind.build(config.system_options)?;
+        let mut opts = SelectOptions::default_for(sys.as_ref());
+        let is_poly = |d: &DictionarySpec| matches!(d, DictionarySpec::Polynomial(_));
+        if let Some(degrees) = &a.select_degrees {
+            let basis = match a.dictionary {
+                DictionaryKind::Chebyshev => PolyBasis::Chebyshev,
+                _ => PolyBasis::Legendre,
+            };
+            opts.dictionaries.retain(|d| !is_poly(d));
+            opts.dictionaries
+                .extend(SelectOptions::polynomials(degrees, basis, a.index_set));
+        }
+        if let Some(counts) = &a.select_rbf {
+            opts.dictionaries.retain(is_poly);
+            opts.dictionaries.extend(
+                counts
+                    .iter()
+                    .filter(|&&c| c > 0)
+                    .map(|&c| DictionarySpec::Rbf(RbfSpec::halton(c))),
+            );
+        }
+        if let Some(r) = &a.select_rcond {
+            opts.rconds = r.iter().map(|&r| Some(r)).collect();
+        }
+        config.select = Some(opts);
+    }
     config.kde = KdeOptions {
         solver: a.solver,
         rcond: a.rcond,

@@ -1,0 +1,147 @@
+//! Fixed dictionaries beyond the RBFs, and the selection among them: a polynomial map whose
+//! Koopman lift is finite is recovered exactly; the selection never looks at the validation
+//! set; high-degree Legendre polynomials fitted on RK8 pairs reach the exact flow.
+
+use bkde::compute::reduce;
+use bkde::experiment::edmd::{self, EdmdConfig};
+use bkde::experiment::select::SelectOptions;
+use bkde::experiment::{DictionarySpec, RbfSpec, TruthIntegrator, Validation};
+use bkde::integrate::RkMethod;
+use bkde::kde::{solve, KdeOptions, Solver};
+use bkde::polynomial::{IndexSet, PolyBasis, PolynomialDictionary, PolynomialSpec};
+use bkde::progress::Silent;
+use bkde::sampling::SampleRequest;
+use bkde::system::{Interval, SystemKind};
+use bkde::{Cpu, Observables};
+
+/// `x' = λ x, y' = μ y + c x²` (a polynomial map with the finite invariant span
+/// `{1, x, y, x²}`) on Legendre polynomials of total degree 2 over `[-1, 1]²`:
+/// `z = [x, y, p_0, p_2(x), p_1(x) p_1(y), p_2(y)]`. The images of `x`, `y`, the constant
+/// and `p_2(x)` lie in the span, so their rows of the least-squares `A` are exact (zero
+/// residual to rounding) and equal the map's coefficients; the images of `xy` and `y²`
+/// have cubic and quartic terms, so theirs cannot be.
+#[test]
+fn a_polynomial_map_with_a_finite_lift_is_recovered_exactly() {
+    let (lambda, mu, c) = (0.9, 0.5, 0.3);
+    let bounds = [Interval::new(-1.0, 1.0), Interval::new(-1.0, 1.0)];
+    let dict = PolynomialDictionary::new(&bounds, PolynomialSpec::legendre(2)).unwrap();
+    assert_eq!(dict.dim(), 6);
+    let n = 2000;
+    let mut x = Vec::with_capacity(2 * n);
+    for i in 0..n as u64 {
+        x.push(2.0 * bkde::qmc::radical_inverse(i, 2) - 1.0);
+        x.push(2.0 * bkde::qmc::radical_inverse(i, 3) - 1.0);
+    }
+    let fx: Vec<f64> = x
+        .chunks_exact(2)
+        .flat_map(|s| [lambda * s[0], mu * s[1] + c * s[0] * s[0]])
+        .collect();
+    let factor = reduce(&Cpu, &dict, Solver::Qr, &x, &fx).unwrap();
+    let fit = solve(&factor, KdeOptions::default()).unwrap();
+    let residuals = factor.residuals(&fit.a).unwrap();
+    let order: Vec<Vec<u8>> = dict.multi_indices().map(|a| a.to_vec()).collect();
+    assert_eq!(order, vec![vec![0, 0], vec![2, 0], vec![1, 1], vec![0, 2]]);
+    for (j, r) in residuals.iter().enumerate() {
+        let exact = j < 4; // x, y, 1, p_2(x)
+        if exact {
+            assert!(*r < 1e-28, "row {j}: residual {r:e}");
+        } else {
+            assert!(*r > 1e-6, "row {j}: residual {r:e} (its image is not in the span)");
+        }
+    }
+    // The state rows are the map: x' = λ x; y' = μ y + c x², with
+    // x² = (1 + 2 p_2(x) / √5) / 3 (p_2 = √5 (3x² − 1) / 2).
+    let a = &fit.a;
+    let want_x = [lambda, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let want_y = [0.0, mu, c / 3.0, 2.0 * c / (3.0 * 5f64.sqrt()), 0.0, 0.0];
+    for k in 0..6 {
+        assert!((a[(0, k)] - want_x[k]).abs() < 1e-13, "A[0,{k}] = {}", a[(0, k)]);
+        assert!((a[(1, k)] - want_y[k]).abs() < 1e-13, "A[1,{k}] = {}", a[(1, k)]);
+    }
+}
+
+/// A small selection grid on the pendulum (4,000 raw Halton points).
+fn small_config(validation_seed: u64) -> EdmdConfig {
+    let mut c = EdmdConfig::new(SystemKind::Pendulum);
+    c.samples = SampleRequest::Raw(4_000);
+    c.validation = Validation::Seeded {
+        count: 16,
+        seed: validation_seed,
+    };
+    c.steps = Some(20);
+    c.select = Some(SelectOptions {
+        dictionaries: vec![
+            DictionarySpec::Polynomial(PolynomialSpec::legendre(4)),
+            DictionarySpec::Polynomial(PolynomialSpec::legendre(8)),
+            DictionarySpec::Polynomial(PolynomialSpec {
+                basis: PolyBasis::Chebyshev,
+                degree: 10,
+                index_set: IndexSet::Hyperbolic,
+            }),
+            DictionarySpec::Rbf(RbfSpec::halton(30)),
+        ],
+        rconds: vec![Some(0.0), None],
+        rollout_steps: 5,
+    });
+    c
+}
+
+/// The selection sees the training samples only: another validation set (seed) changes the
+/// validation errors but not one score nor the choice; and the model fitted is the chosen
+/// candidate refitted on every sample.
+#[test]
+fn the_selection_never_looks_at_the_validation_set() {
+    let a = edmd::run(&small_config(1), &Cpu, &Silent).unwrap();
+    let b = edmd::run(&small_config(99), &Cpu, &Silent).unwrap();
+    let (sa, sb) = (a.selection.as_ref().unwrap(), b.selection.as_ref().unwrap());
+    // Everything but the clock.
+    let untimed = |s: &bkde::experiment::select::Selection| {
+        let mut s = s.clone();
+        s.seconds = 0.0;
+        s.scores.iter_mut().for_each(|c| c.seconds = 0.0);
+        s
+    };
+    assert_eq!(untimed(sa), untimed(sb), "the selections differ");
+    assert_eq!(sa.scores.len(), 8);
+    assert_ne!(
+        a.method.stats(bkde::eval::Rollout::Reencode).mean[20],
+        b.method.stats(bkde::eval::Rollout::Reencode).mean[20],
+        "the two validation sets should differ"
+    );
+    let choice = sa.choice();
+    assert_eq!(a.config.dictionary, choice.dictionary);
+    assert_eq!(a.model.diagnostics.rcond, choice.rcond_used);
+    assert_eq!(a.dictionary.dim(), choice.observables);
+    // The choice is the smallest held-out rollout error, every score finite here.
+    for s in &sa.scores {
+        assert!(s.holdout_rollout_error.is_finite() && s.holdout_one_step_mse.is_finite());
+        assert!(choice.holdout_rollout_error <= s.holdout_rollout_error);
+    }
+    assert_eq!(sa.n_fit + sa.n_holdout, a.n_samples);
+}
+
+/// Legendre polynomials of total degree 20 fitted on the paper's pendulum pairs with the
+/// RK8 flow map, validated against RK8 trajectories (the exact flow to ~1e-14): the
+/// re-encoded MAE at step 100 is below 1e-9 / 3e-9 (measured 3.0e-11 / 1.1e-10), where the
+/// RK4 pairs at the same substeps are limited by RK4's own error (~3e-9 / 1e-8 there).
+#[test]
+fn legendre_polynomials_on_rk8_pairs_reach_the_exact_flow() {
+    let run = |integrator: RkMethod| {
+        let mut c = EdmdConfig::new(SystemKind::Pendulum);
+        c.dictionary = DictionarySpec::Polynomial(PolynomialSpec::legendre(20));
+        c.kde.rcond = Some(0.0);
+        c.integrator = integrator;
+        c.truth = TruthIntegrator {
+            method: Some(RkMethod::Rk8),
+            substeps: None,
+        };
+        c.validation = Validation::Seeded { count: 64, seed: 7 };
+        edmd::run(&c, &Cpu, &Silent).unwrap()
+    };
+    let at100 = |r: &edmd::EdmdRun| r.method.stats(bkde::eval::Rollout::Reencode).mean[100].clone();
+    let rk8 = at100(&run(RkMethod::Rk8));
+    let rk4 = at100(&run(RkMethod::Rk4));
+    eprintln!("Legendre 20 at step 100: RK8 pairs {rk8:?}, RK4 pairs {rk4:?}");
+    assert!(rk8[0] < 1e-9 && rk8[1] < 3e-9, "RK8 pairs: {rk8:?}");
+    assert!(rk4[0] > 10.0 * rk8[0], "RK4 pairs {rk4:?} vs RK8 pairs {rk8:?}");
+}
