@@ -1841,3 +1841,63 @@ fn fit_inputs_control_and_predict_with_inputs_end_to_end() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--input-sequence"), "{}", stderr(&o));
 }
+
+/// `edmd` with a polynomial dictionary and with `--select`: the dictionary and the
+/// selection are in `metrics.json` and the summary; bad dictionary settings and RK8 on a
+/// GPU are one-line errors that leave nothing behind.
+#[test]
+fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = |out: &Path| -> Vec<String> {
+        [
+            "edmd", "--system", "pendulum", "--raw", "3000", "--n-val", "4", "--steps", "5",
+            "--device", "cpu", "--output-dir", p(out),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let poly = dir.path().join("poly");
+    let mut a = base(&poly);
+    a.extend(["--dictionary", "legendre", "--degree", "6", "--integrator", "rk8"].map(String::from));
+    let o = bkde(&args_of(&a));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("28 observables (26 polynomials, total degree 6 (legendre))"));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(poly.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["dictionary"]["kind"], "polynomial");
+    assert_eq!(m["dictionary"]["degree"], 6);
+    assert_eq!(m["integrator"], "rk8");
+    assert_eq!(m["truth_integrator"]["method"], "rk8");
+    assert!(m.get("rbf").is_none() && m.get("selection").is_none());
+
+    let sel = dir.path().join("sel");
+    let mut a = base(&sel);
+    a.extend(["--select", "--select-degrees", "4,6", "--select-rbf", "20", "--select-rcond", "0"].map(String::from));
+    let o = bkde(&args_of(&a));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("selection: 3 candidates on held-out pairs"), "{}", stdout(&o));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(sel.join("metrics.json")).unwrap()).unwrap();
+    let s = &m["selection"];
+    assert_eq!(s["scores"].as_array().unwrap().len(), 3);
+    let chosen = &s["scores"][s["chosen"].as_u64().unwrap() as usize];
+    assert_eq!(chosen["dictionary"]["kind"], m["dictionary"]["kind"]);
+    assert_eq!(m["rcond"], 0.0);
+
+    for (extra, says) in [
+        (&["--dictionary", "legendre", "--degree", "1"][..], "polynomial degree"),
+        (&["--dictionary", "chebyshev", "--degree", "65"][..], "polynomial degree"),
+        (&["--select", "--select-rcond", "2"][..], "rcond"),
+        (&["--select", "--fit-data", "trajectories"][..], "--fit-data qmc"),
+    ] {
+        let out = dir.path().join("bad");
+        let mut a = base(&out);
+        a.extend(extra.iter().map(|s| s.to_string()));
+        let o = bkde(&args_of(&a));
+        assert!(!o.status.success(), "{extra:?} succeeded");
+        assert!(stderr(&o).contains(says), "{extra:?}: {}", stderr(&o));
+        assert!(!out.exists(), "{extra:?} left {out:?}");
+        assert!(hidden_in(dir.path()).is_empty(), "{:?}", hidden_in(dir.path()));
+    }
+}

@@ -710,3 +710,35 @@ fn long_trajectories_match_and_cut_short_loops_are_errors() {
         Err(e) => assert!(e.to_string().contains("cut a loop short"), "{e}"),
     }
 }
+
+/// A polynomial dictionary has no shader lift: the GPU path samples and flows on the GPU
+/// and lifts the rows on the host. Legendre polynomials of total degree 8 on 20,000 pendulum
+/// pairs reach the CPU's validation MAE within 5 % (measured on lavapipe: within 0.3 %; the
+/// model's error, 3e-7 to 1e-3, is far above the f32 flow map's ~4e-7 of the box in one
+/// step only at step 1's θ); and RK8 on the GPU is a clear error.
+#[test]
+fn a_polynomial_dictionary_on_the_gpu_path_reaches_the_cpus_accuracy() {
+    use bkde::experiment::edmd::{self, EdmdConfig};
+    let ctx = need_gpu!();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let mut config = EdmdConfig::new(bkde::SystemKind::Pendulum);
+    config.samples = SampleRequest::Raw(20_000);
+    config.dictionary = bkde::experiment::DictionarySpec::Polynomial(
+        bkde::polynomial::PolynomialSpec::legendre(8),
+    );
+    config.validation = bkde::experiment::Validation::Seeded { count: 32, seed: 5 };
+    let silent = bkde::progress::Silent;
+    let g = edmd::run(&config, &gpu, &silent).unwrap();
+    let c = edmd::run(&config, &Cpu, &silent).unwrap();
+    for t in [1, 10, 100] {
+        let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+        let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+        eprintln!("Legendre 8, step {t}: GPU path {eg:?}, CPU {ec:?}");
+        for (a, b) in eg.iter().zip(ec) {
+            assert!((a - b).abs() <= 0.05 * b, "step {t}: {a:e} vs {b:e}");
+        }
+    }
+    config.integrator = bkde::integrate::RkMethod::Rk8;
+    let err = edmd::run(&config, &gpu, &silent).unwrap_err().to_string();
+    assert!(err.contains("rk4, not rk8"), "{err}");
+}

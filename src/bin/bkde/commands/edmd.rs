@@ -47,8 +47,8 @@ pub struct Args {
     /// --select-rcond replace parts of it. The scores are in metrics.json.
     #[arg(long)]
     select: bool,
-    /// Polynomial degrees of the selection grid, comma-separated (basis: --dictionary's
-    /// if it is a polynomial one, else legendre; --index-set).
+    /// Polynomial degrees of the selection grid, comma-separated (0: none; basis:
+    /// --dictionary's if it is a polynomial one, else legendre; --index-set).
     #[arg(long, value_delimiter = ',', requires = "select")]
     select_degrees: Option<Vec<usize>>,
     /// RBF counts of the selection grid, comma-separated (0: none).
@@ -161,8 +161,9 @@ pub fn exec(a: Args) -> Result<()> {
                 _ => PolyBasis::Legendre,
             };
             opts.dictionaries.retain(|d| !is_poly(d));
+            let degrees: Vec<usize> = degrees.iter().copied().filter(|&p| p > 0).collect();
             opts.dictionaries
-                .extend(SelectOptions::polynomials(degrees, basis, a.index_set));
+                .extend(SelectOptions::polynomials(&degrees, basis, a.index_set));
         }
         if let Some(counts) = &a.select_rbf {
             opts.dictionaries.retain(is_poly);
