@@ -713,9 +713,9 @@ fn long_trajectories_match_and_cut_short_loops_are_errors() {
 
 /// A polynomial dictionary has no shader lift: the GPU path samples and flows on the GPU
 /// and lifts the rows on the host. Legendre polynomials of total degree 8 on 20,000 pendulum
-/// pairs reach the CPU's validation MAE within 5 % (measured on lavapipe: within 0.3 %; the
-/// model's error, 3e-7 to 1e-3, is far above the f32 flow map's ~4e-7 of the box in one
-/// step only at step 1's θ); and RK8 on the GPU is a clear error.
+/// pairs reach the CPU's validation MAE within 5 % (measured on lavapipe: within 0.3 %):
+/// the model's own error (3e-7 to 1e-3 over the steps) dominates the f32 flow map's
+/// (~4e-7 of the box in one dt). And RK8 on the GPU is a clear error.
 #[test]
 fn a_polynomial_dictionary_on_the_gpu_path_reaches_the_cpus_accuracy() {
     use bkde::experiment::edmd::{self, EdmdConfig};
