@@ -1,6 +1,6 @@
 //! Fixed dictionaries: RBF dictionaries whose centres and widths come from the QMC sample
 //! set of a system (this needs the sampler, which the plain [`RbfDictionary`] type does
-//! not), and [`Dictionary`], the one type over the fixed kinds.
+//! not), and [`Dictionary`], the one type over the fixed kinds and their unions.
 
 use crate::cpu::Cpu;
 use crate::error::{Error, Result};
@@ -40,6 +40,9 @@ pub enum Dictionary {
     Rbf(RbfDictionary),
     /// Orthogonal polynomials on the box.
     Polynomial(PolynomialDictionary),
+    /// The union of fixed dictionaries of one state: `z = [x, g_1(x), g_2(x), …]`, each
+    /// part's observables after the state once.
+    Union(Vec<Dictionary>),
 }
 
 impl Dictionary {
@@ -57,42 +60,124 @@ impl Dictionary {
                     s.basis
                 )
             }
+            Self::Union(parts) => parts
+                .iter()
+                .map(Dictionary::label)
+                .collect::<Vec<_>>()
+                .join(" + "),
         }
+    }
+
+    /// The union of `parts` (at least two, all of one state dimension; unions inside are
+    /// flattened).
+    pub fn union(parts: Vec<Dictionary>) -> Result<Self> {
+        let mut flat = Vec::new();
+        for p in parts {
+            match p {
+                Self::Union(inner) => flat.extend(inner),
+                other => flat.push(other),
+            }
+        }
+        let d = flat.first().map(|p| p.state_dim());
+        if flat.len() < 2 || flat.iter().any(|p| Some(p.state_dim()) != d) {
+            return Err(crate::error::Error::invalid(
+                "dictionary union",
+                format!("{} parts", flat.len()),
+                "at least two dictionaries of the same state",
+            ));
+        }
+        Ok(Self::Union(flat))
     }
 
     /// The RBF dictionary, if it is one.
     pub fn as_rbf(&self) -> Option<&RbfDictionary> {
         match self {
             Self::Rbf(r) => Some(r),
-            Self::Polynomial(_) => None,
-        }
-    }
-
-    fn inner(&self) -> &dyn Observables {
-        match self {
-            Self::Rbf(r) => r,
-            Self::Polynomial(p) => p,
+            Self::Polynomial(_) | Self::Union(_) => None,
         }
     }
 }
 
 impl Observables for Dictionary {
     fn state_dim(&self) -> usize {
-        self.inner().state_dim()
+        match self {
+            Self::Rbf(r) => r.state_dim(),
+            Self::Polynomial(p) => p.state_dim(),
+            Self::Union(parts) => parts[0].state_dim(),
+        }
     }
     fn dim(&self) -> usize {
-        self.inner().dim()
+        match self {
+            Self::Rbf(r) => r.dim(),
+            Self::Polynomial(p) => p.dim(),
+            Self::Union(parts) => {
+                let d = self.state_dim();
+                d + parts.iter().map(|p| p.dim() - d).sum::<usize>()
+            }
+        }
     }
     fn lift(&self, x: &[f64], z: &mut [f64]) {
-        self.inner().lift(x, z)
+        match self {
+            Self::Rbf(r) => r.lift(x, z),
+            Self::Polynomial(p) => p.lift(x, z),
+            Self::Union(parts) => {
+                let d = x.len();
+                z[..d].copy_from_slice(x);
+                let mut at = d;
+                for p in parts {
+                    let mut part = vec![0.0; p.dim()];
+                    p.lift(x, &mut part);
+                    z[at..at + part.len() - d].copy_from_slice(&part[d..]);
+                    at += part.len() - d;
+                }
+            }
+        }
     }
     fn lift_batch(&self, xs: &[f64], zs: &mut [f64]) -> Result<()> {
-        self.inner().lift_batch(xs, zs)
+        let parts = match self {
+            Self::Rbf(r) => return r.lift_batch(xs, zs),
+            Self::Polynomial(p) => return p.lift_batch(xs, zs),
+            Self::Union(parts) => parts,
+        };
+        let (d, m) = (self.state_dim(), self.dim());
+        let n = xs.len() / d.max(1);
+        if !xs.len().is_multiple_of(d) || zs.len() != n * m {
+            return Err(crate::error::shape(
+                "lift_batch",
+                format!("whole states of {d} and {m} lifted values each"),
+                format!("{} state values and {} lifted values", xs.len(), zs.len()),
+            ));
+        }
+        for (z, x) in zs.chunks_exact_mut(m).zip(xs.chunks_exact(d)) {
+            z[..d].copy_from_slice(x);
+        }
+        // Each part lifted in one batch, its observables copied into place.
+        let mut at = d;
+        for p in parts {
+            let mp = p.dim();
+            let mut part = vec![0.0; n * mp];
+            p.lift_batch(xs, &mut part)?;
+            for (z, zp) in zs.chunks_exact_mut(m).zip(part.chunks_exact(mp)) {
+                z[at..at + mp - d].copy_from_slice(&zp[d..]);
+            }
+            at += mp - d;
+        }
+        Ok(())
     }
     fn describe(&self) -> serde_json::Value {
-        self.inner().describe()
+        match self {
+            Self::Rbf(r) => r.describe(),
+            Self::Polynomial(p) => p.describe(),
+            Self::Union(parts) => serde_json::json!({
+                "kind": "union",
+                "parts": parts.iter().map(Dictionary::describe).collect::<Vec<_>>(),
+            }),
+        }
     }
     fn shader_lift(&self) -> Option<ShaderLift<'_>> {
-        self.inner().shader_lift()
+        match self {
+            Self::Rbf(r) => r.shader_lift(),
+            Self::Polynomial(_) | Self::Union(_) => None,
+        }
     }
 }

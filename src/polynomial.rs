@@ -26,6 +26,9 @@ pub const MAX_DEGREE: usize = 64;
 /// Largest number of observables a [`PolynomialDictionary`] builds.
 pub const MAX_TERMS: usize = 20_000;
 
+// The error messages spell these limits out.
+const _: () = assert!(MAX_DEGREE == 64 && MAX_TERMS == 20_000 && MAX_STATE_DIM == 32);
+
 crate::choice! {
     /// The univariate family of a polynomial dictionary.
     #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
@@ -301,20 +304,8 @@ mod tests {
         let n = 12;
         // Gauss–Legendre nodes by Newton on P_40 (exact for degree ≤ 79).
         let q = 40;
-        let mut nodes = Vec::new();
-        for i in 0..q {
-            let mut u = (std::f64::consts::PI * (i as f64 + 0.75) / (q as f64 + 0.5)).cos();
-            for _ in 0..100 {
-                let (mut p0, mut p1) = (1.0, u);
-                for k in 1..q {
-                    let kf = k as f64;
-                    let p2 = ((2.0 * kf + 1.0) * u * p1 - kf * p0) / (kf + 1.0);
-                    p0 = p1;
-                    p1 = p2;
-                }
-                let dp = q as f64 * (u * p1 - p0) / (u * u - 1.0);
-                u -= p1 / dp;
-            }
+        // (P_q(u), P_q'(u)) by the three-term recurrence.
+        let p_q = |u: f64| {
             let (mut p0, mut p1) = (1.0, u);
             for k in 1..q {
                 let kf = k as f64;
@@ -322,7 +313,16 @@ mod tests {
                 p0 = p1;
                 p1 = p2;
             }
-            let dp = q as f64 * (u * p1 - p0) / (u * u - 1.0);
+            (p1, q as f64 * (u * p1 - p0) / (u * u - 1.0))
+        };
+        let mut nodes = Vec::new();
+        for i in 0..q {
+            let mut u = (std::f64::consts::PI * (i as f64 + 0.75) / (q as f64 + 0.5)).cos();
+            for _ in 0..100 {
+                let (p, dp) = p_q(u);
+                u -= p / dp;
+            }
+            let (_, dp) = p_q(u);
             nodes.push((u, 2.0 / ((1.0 - u * u) * dp * dp)));
         }
         let mut v = vec![0.0; n];

@@ -1890,6 +1890,8 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
         (&["--dictionary", "chebyshev", "--degree", "65"][..], "polynomial degree"),
         (&["--select", "--select-rcond", "2"][..], "rcond"),
         (&["--select", "--fit-data", "trajectories"][..], "--fit-data qmc"),
+        (&["--select", "--select-union", "11-24"][..], "DEGREE:RBFS"),
+        (&["--dictionary", "legendre+rbf", "--degree", "3", "--rbf", "0"][..], "rbf count"),
     ] {
         let out = dir.path().join("bad");
         let mut a = base(&out);

@@ -145,3 +145,35 @@ fn legendre_polynomials_on_rk8_pairs_reach_the_exact_flow() {
     assert!(rk8[0] < 1e-9 && rk8[1] < 3e-9, "RK8 pairs: {rk8:?}");
     assert!(rk4[0] > 10.0 * rk8[0], "RK4 pairs {rk4:?} vs RK8 pairs {rk8:?}");
 }
+
+/// A union is the state once and then each part's observables, in order: its lift equals
+/// the parts' lifts put side by side, one state at a time or in a batch.
+#[test]
+fn a_union_lifts_the_state_once_and_then_each_part() {
+    use bkde::dictionary::Dictionary;
+    use bkde::system::{Pendulum, PendulumParams};
+    let sys = Pendulum::new(PendulumParams::default()).unwrap();
+    let poly = DictionarySpec::Polynomial(PolynomialSpec::legendre(5));
+    let rbf = DictionarySpec::Rbf(RbfSpec::halton(7));
+    let union = DictionarySpec::Union(vec![poly.clone(), rbf.clone()]).build(&sys).unwrap();
+    let (p, r) = (poly.build(&sys).unwrap(), rbf.build(&sys).unwrap());
+    assert_eq!(union.dim(), 2 + (p.dim() - 2) + (r.dim() - 2));
+    assert!(union.shader_lift().is_none());
+    assert_eq!(union.describe()["kind"], "union");
+    let xs = [0.3, -1.2, -2.0, 0.7, 1.1, 2.5];
+    let mut batch = vec![0.0; 3 * union.dim()];
+    union.lift_batch(&xs, &mut batch).unwrap();
+    for (i, x) in xs.chunks_exact(2).enumerate() {
+        let (mut zu, mut zp, mut zr) = (vec![0.0; union.dim()], vec![0.0; p.dim()], vec![0.0; r.dim()]);
+        union.lift(x, &mut zu);
+        p.lift(x, &mut zp);
+        r.lift(x, &mut zr);
+        let want: Vec<f64> = x.iter().chain(&zp[2..]).chain(&zr[2..]).copied().collect();
+        assert_eq!(zu, want);
+        assert_eq!(&batch[i * union.dim()..(i + 1) * union.dim()], &want[..]);
+    }
+    // Fewer than two parts, or parts of different states, are errors.
+    assert!(Dictionary::union(vec![p.clone()]).is_err());
+    let other = PolynomialDictionary::new(&[Interval::new(-1.0, 1.0)], PolynomialSpec::legendre(3)).unwrap();
+    assert!(Dictionary::union(vec![p, Dictionary::Polynomial(other)]).is_err());
+}

@@ -218,6 +218,8 @@ crate::choice! {
         Legendre = "legendre",
         /// Chebyshev polynomials on the state box.
         Chebyshev = "chebyshev",
+        /// Legendre polynomials and Gaussian RBFs together.
+        LegendreRbf = "legendre+rbf",
     }
 }
 
@@ -226,6 +228,8 @@ crate::choice! {
 pub enum DictionarySpec {
     Rbf(RbfSpec),
     Polynomial(PolynomialSpec),
+    /// The state once, then every part's observables.
+    Union(Vec<DictionarySpec>),
 }
 
 impl Default for DictionarySpec {
@@ -250,6 +254,11 @@ impl DictionarySpec {
                 }
             }
             Self::Polynomial(p) => format!("{} {} {}", p.basis, p.index_set, p.degree),
+            Self::Union(parts) => parts
+                .iter()
+                .map(DictionarySpec::label)
+                .collect::<Vec<_>>()
+                .join(" + "),
         }
     }
 
@@ -260,6 +269,12 @@ impl DictionarySpec {
             Self::Polynomial(p) => {
                 Dictionary::Polynomial(PolynomialDictionary::new(sys.bounds(), *p)?)
             }
+            Self::Union(parts) => Dictionary::union(
+                parts
+                    .iter()
+                    .map(|p| p.build(sys))
+                    .collect::<Result<Vec<_>>>()?,
+            )?,
         })
     }
 }
@@ -285,6 +300,10 @@ impl Serialize for DictionarySpec {
                 "basis": p.basis,
                 "degree": p.degree,
                 "index_set": p.index_set,
+            }),
+            Self::Union(parts) => serde_json::json!({
+                "kind": "union",
+                "parts": parts.iter().map(serde_json::to_value).collect::<std::result::Result<Vec<_>, _>>().map_err(serde::ser::Error::custom)?,
             }),
         };
         v.serialize(s)

@@ -109,14 +109,14 @@ impl Display for EdmdSummary<'_> {
             });
             writeln!(
                 f,
-                "  {:<24} {:>9} {:>5} {:>5} {:>12} {:>12}",
+                "  {:<30} {:>9} {:>5} {:>5} {:>12} {:>12}",
                 "dictionary", "rcond", "m", "rank", "one-step", "rollout"
             )?;
             for &i in order.iter().take(SELECTION_ROWS) {
                 let s = &sel.scores[i];
                 writeln!(
                     f,
-                    "{} {:<24} {:>9.1e} {:>5} {:>5} {:>12.3e} {:>12.3e}",
+                    "{} {:<30} {:>9.1e} {:>5} {:>5} {:>12.3e} {:>12.3e}",
                     if i == sel.chosen { "*" } else { " " },
                     s.dictionary.label(),
                     s.rcond_used,

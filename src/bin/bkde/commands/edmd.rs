@@ -31,7 +31,8 @@ pub struct Args {
     #[command(flatten)]
     count: CountArgs,
     /// The dictionary: rbf (Gaussian RBFs, --rbf*), legendre or chebyshev (orthogonal
-    /// polynomials on the state box, --degree, --index-set); the state is always in it.
+    /// polynomials on the state box, --degree, --index-set), or legendre+rbf (both); the
+    /// state is always in it.
     #[arg(long, value_parser = choice::<DictionaryKind>(), default_value_t = DictionaryKind::Rbf)]
     dictionary: DictionaryKind,
     /// Largest polynomial degree (legendre, chebyshev).
@@ -54,6 +55,10 @@ pub struct Args {
     /// RBF counts of the selection grid, comma-separated (0: none).
     #[arg(long, value_delimiter = ',', requires = "select")]
     select_rbf: Option<Vec<usize>>,
+    /// Unions of Legendre polynomials and RBFs in the selection grid, comma-separated
+    /// `DEGREE:RBFS` pairs (e.g. 11:24,12:11), with --index-set.
+    #[arg(long, value_delimiter = ',', value_parser = parse_union, requires = "select")]
+    select_union: Option<Vec<(usize, usize)>>,
     /// Cut-offs of the selection grid, comma-separated.
     #[arg(long, value_delimiter = ',', requires = "select", allow_hyphen_values = true)]
     select_rcond: Option<Vec<f64>>,
@@ -112,6 +117,13 @@ pub struct Args {
     output_dir: PathBuf,
 }
 
+/// `DEGREE:RBFS`, e.g. `11:24`.
+fn parse_union(s: &str) -> std::result::Result<(usize, usize), String> {
+    let bad = || format!("expected DEGREE:RBFS (e.g. 11:24), got {s:?}");
+    let (p, m) = s.split_once(':').ok_or_else(bad)?;
+    Ok((p.trim().parse().map_err(|_| bad())?, m.trim().parse().map_err(|_| bad())?))
+}
+
 pub fn exec(a: Args) -> Result<()> {
     let kind = a.system.system.clone();
     let mut config = EdmdConfig::new(kind.clone());
@@ -127,8 +139,8 @@ pub fn exec(a: Args) -> Result<()> {
     if let Some(r) = a.count.request() {
         config.samples = r;
     }
-    config.dictionary = match a.dictionary {
-        DictionaryKind::Rbf => DictionarySpec::Rbf(RbfSpec {
+    let rbf = || -> Result<DictionarySpec> {
+        Ok(DictionarySpec::Rbf(RbfSpec {
             count: a.rbf,
             centres: match &a.rbf_centres {
                 Some(path) => Some(read_states_csv(path, names)?),
@@ -138,17 +150,21 @@ pub fn exec(a: Args) -> Result<()> {
                 Some(s) => RbfWidth::Absolute(s),
                 None => RbfWidth::Spacing(a.rbf_width_factor),
             },
-        }),
-        DictionaryKind::Legendre | DictionaryKind::Chebyshev => {
-            DictionarySpec::Polynomial(PolynomialSpec {
-                basis: if a.dictionary == DictionaryKind::Legendre {
-                    PolyBasis::Legendre
-                } else {
-                    PolyBasis::Chebyshev
-                },
-                degree: a.degree,
-                index_set: a.index_set,
-            })
+        }))
+    };
+    let poly = |basis| {
+        DictionarySpec::Polynomial(PolynomialSpec {
+            basis,
+            degree: a.degree,
+            index_set: a.index_set,
+        })
+    };
+    config.dictionary = match a.dictionary {
+        DictionaryKind::Rbf => rbf()?,
+        DictionaryKind::Legendre => poly(PolyBasis::Legendre),
+        DictionaryKind::Chebyshev => poly(PolyBasis::Chebyshev),
+        DictionaryKind::LegendreRbf => {
+            DictionarySpec::Union(vec![poly(PolyBasis::Legendre), rbf()?])
         }
     };
     if a.select {
@@ -173,6 +189,18 @@ pub fn exec(a: Args) -> Result<()> {
                     .filter(|&&c| c > 0)
                     .map(|&c| DictionarySpec::Rbf(RbfSpec::halton(c))),
             );
+        }
+        if let Some(unions) = &a.select_union {
+            opts.dictionaries.extend(unions.iter().map(|&(degree, rbf)| {
+                DictionarySpec::Union(vec![
+                    DictionarySpec::Polynomial(PolynomialSpec {
+                        basis: PolyBasis::Legendre,
+                        degree,
+                        index_set: a.index_set,
+                    }),
+                    DictionarySpec::Rbf(RbfSpec::halton(rbf)),
+                ])
+            }));
         }
         if let Some(r) = &a.select_rcond {
             opts.rconds = r.iter().map(|&r| Some(r)).collect();
