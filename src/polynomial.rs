@@ -174,7 +174,14 @@ fn multi_indices(d: usize, spec: PolynomialSpec) -> Result<Vec<u8>> {
 
 /// Every multi-index of `spec` from coordinate `at` on, given the sum and the product of
 /// `Π (α_i + 1)` of the coordinates before it.
-fn visit(spec: PolynomialSpec, a: &mut [usize], at: usize, sum: usize, prod: usize, out: &mut Vec<Vec<usize>>) {
+fn visit(
+    spec: PolynomialSpec,
+    a: &mut [usize],
+    at: usize,
+    sum: usize,
+    prod: usize,
+    out: &mut Vec<Vec<usize>>,
+) {
     if at == a.len() {
         out.push(a.to_vec());
         return;
@@ -235,11 +242,7 @@ impl Observables for PolynomialDictionary {
         let mut table = [0.0f64; MAX_STATE_DIM * (MAX_DEGREE + 1)];
         for i in 0..d {
             let u = (x[i] - self.lo[i]) * self.scale[i] - 1.0;
-            univariate(
-                self.spec.basis,
-                u,
-                &mut table[i * width..(i + 1) * width],
-            );
+            univariate(self.spec.basis, u, &mut table[i * width..(i + 1) * width]);
         }
         z[..d].copy_from_slice(x);
         for (zj, a) in z[d..].iter_mut().zip(self.alphas.chunks_exact(d)) {
@@ -338,7 +341,11 @@ mod tests {
         for i in 0..n {
             for j in 0..n {
                 let e = if i == j { 1.0 } else { 0.0 };
-                assert!((gram[i * n + j] - e).abs() < 1e-13, "legendre ({i},{j}) {}", gram[i * n + j]);
+                assert!(
+                    (gram[i * n + j] - e).abs() < 1e-13,
+                    "legendre ({i},{j}) {}",
+                    gram[i * n + j]
+                );
             }
         }
         // Gauss–Chebyshev: nodes cos((2k + 1) π / 2q), equal weights 1/q.
@@ -359,7 +366,11 @@ mod tests {
                     _ if i == j => 0.5,
                     _ => 0.0,
                 };
-                assert!((gram[i * n + j] - e).abs() < 1e-13, "chebyshev ({i},{j}) {}", gram[i * n + j]);
+                assert!(
+                    (gram[i * n + j] - e).abs() < 1e-13,
+                    "chebyshev ({i},{j}) {}",
+                    gram[i * n + j]
+                );
             }
         }
     }

@@ -1850,8 +1850,19 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
     let dir = tempfile::tempdir().unwrap();
     let base = |out: &Path| -> Vec<String> {
         [
-            "edmd", "--system", "pendulum", "--raw", "3000", "--n-val", "4", "--steps", "5",
-            "--device", "cpu", "--output-dir", p(out),
+            "edmd",
+            "--system",
+            "pendulum",
+            "--raw",
+            "3000",
+            "--n-val",
+            "4",
+            "--steps",
+            "5",
+            "--device",
+            "cpu",
+            "--output-dir",
+            p(out),
         ]
         .iter()
         .map(|s| s.to_string())
@@ -1859,7 +1870,17 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
     };
     let poly = dir.path().join("poly");
     let mut a = base(&poly);
-    a.extend(["--dictionary", "legendre", "--degree", "6", "--integrator", "rk8"].map(String::from));
+    a.extend(
+        [
+            "--dictionary",
+            "legendre",
+            "--degree",
+            "6",
+            "--integrator",
+            "rk8",
+        ]
+        .map(String::from),
+    );
     let o = bkde(&args_of(&a));
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("28 observables (26 polynomials, total degree 6 (legendre))"));
@@ -1873,10 +1894,25 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
 
     let sel = dir.path().join("sel");
     let mut a = base(&sel);
-    a.extend(["--select", "--select-degrees", "4,6", "--select-rbf", "20", "--select-rcond", "0"].map(String::from));
+    a.extend(
+        [
+            "--select",
+            "--select-degrees",
+            "4,6",
+            "--select-rbf",
+            "20",
+            "--select-rcond",
+            "0",
+        ]
+        .map(String::from),
+    );
     let o = bkde(&args_of(&a));
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stdout(&o).contains("selection: 3 candidates on held-out pairs"), "{}", stdout(&o));
+    assert!(
+        stdout(&o).contains("selection: 3 candidates on held-out pairs"),
+        "{}",
+        stdout(&o)
+    );
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(sel.join("metrics.json")).unwrap()).unwrap();
     let s = &m["selection"];
@@ -1886,12 +1922,31 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
     assert_eq!(m["rcond"], 0.0);
 
     for (extra, says) in [
-        (&["--dictionary", "legendre", "--degree", "1"][..], "polynomial degree"),
-        (&["--dictionary", "chebyshev", "--degree", "65"][..], "polynomial degree"),
+        (
+            &["--dictionary", "legendre", "--degree", "1"][..],
+            "polynomial degree",
+        ),
+        (
+            &["--dictionary", "chebyshev", "--degree", "65"][..],
+            "polynomial degree",
+        ),
         (&["--select", "--select-rcond", "2"][..], "rcond"),
-        (&["--select", "--fit-data", "trajectories"][..], "--fit-data qmc"),
+        (
+            &["--select", "--fit-data", "trajectories"][..],
+            "--fit-data qmc",
+        ),
         (&["--select", "--select-union", "11-24"][..], "DEGREE:RBFS"),
-        (&["--dictionary", "legendre+rbf", "--degree", "3", "--rbf", "0"][..], "rbf count"),
+        (
+            &[
+                "--dictionary",
+                "legendre+rbf",
+                "--degree",
+                "3",
+                "--rbf",
+                "0",
+            ][..],
+            "rbf count",
+        ),
     ] {
         let out = dir.path().join("bad");
         let mut a = base(&out);
@@ -1900,6 +1955,10 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
         assert!(!o.status.success(), "{extra:?} succeeded");
         assert!(stderr(&o).contains(says), "{extra:?}: {}", stderr(&o));
         assert!(!out.exists(), "{extra:?} left {out:?}");
-        assert!(hidden_in(dir.path()).is_empty(), "{:?}", hidden_in(dir.path()));
+        assert!(
+            hidden_in(dir.path()).is_empty(),
+            "{:?}",
+            hidden_in(dir.path())
+        );
     }
 }

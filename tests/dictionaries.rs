@@ -46,7 +46,10 @@ fn a_polynomial_map_with_a_finite_lift_is_recovered_exactly() {
         if exact {
             assert!(*r < 1e-28, "row {j}: residual {r:e}");
         } else {
-            assert!(*r > 1e-6, "row {j}: residual {r:e} (its image is not in the span)");
+            assert!(
+                *r > 1e-6,
+                "row {j}: residual {r:e} (its image is not in the span)"
+            );
         }
     }
     // The state rows are the map: x' = λ x; y' = μ y + c x², with
@@ -55,8 +58,16 @@ fn a_polynomial_map_with_a_finite_lift_is_recovered_exactly() {
     let want_x = [lambda, 0.0, 0.0, 0.0, 0.0, 0.0];
     let want_y = [0.0, mu, c / 3.0, 2.0 * c / (3.0 * 5f64.sqrt()), 0.0, 0.0];
     for k in 0..6 {
-        assert!((a[(0, k)] - want_x[k]).abs() < 1e-13, "A[0,{k}] = {}", a[(0, k)]);
-        assert!((a[(1, k)] - want_y[k]).abs() < 1e-13, "A[1,{k}] = {}", a[(1, k)]);
+        assert!(
+            (a[(0, k)] - want_x[k]).abs() < 1e-13,
+            "A[0,{k}] = {}",
+            a[(0, k)]
+        );
+        assert!(
+            (a[(1, k)] - want_y[k]).abs() < 1e-13,
+            "A[1,{k}] = {}",
+            a[(1, k)]
+        );
     }
 }
 
@@ -143,7 +154,10 @@ fn legendre_polynomials_on_rk8_pairs_reach_the_exact_flow() {
     let rk4 = at100(&run(RkMethod::Rk4));
     eprintln!("Legendre 20 at step 100: RK8 pairs {rk8:?}, RK4 pairs {rk4:?}");
     assert!(rk8[0] < 1e-9 && rk8[1] < 3e-9, "RK8 pairs: {rk8:?}");
-    assert!(rk4[0] > 10.0 * rk8[0], "RK4 pairs {rk4:?} vs RK8 pairs {rk8:?}");
+    assert!(
+        rk4[0] > 10.0 * rk8[0],
+        "RK4 pairs {rk4:?} vs RK8 pairs {rk8:?}"
+    );
 }
 
 /// A union is the state once and then each part's observables, in order: its lift equals
@@ -155,7 +169,9 @@ fn a_union_lifts_the_state_once_and_then_each_part() {
     let sys = Pendulum::new(PendulumParams::default()).unwrap();
     let poly = DictionarySpec::Polynomial(PolynomialSpec::legendre(5));
     let rbf = DictionarySpec::Rbf(RbfSpec::halton(7));
-    let union = DictionarySpec::Union(vec![poly.clone(), rbf.clone()]).build(&sys).unwrap();
+    let union = DictionarySpec::Union(vec![poly.clone(), rbf.clone()])
+        .build(&sys)
+        .unwrap();
     let (p, r) = (poly.build(&sys).unwrap(), rbf.build(&sys).unwrap());
     assert_eq!(union.dim(), 2 + (p.dim() - 2) + (r.dim() - 2));
     assert!(union.shader_lift().is_none());
@@ -164,7 +180,11 @@ fn a_union_lifts_the_state_once_and_then_each_part() {
     let mut batch = vec![0.0; 3 * union.dim()];
     union.lift_batch(&xs, &mut batch).unwrap();
     for (i, x) in xs.chunks_exact(2).enumerate() {
-        let (mut zu, mut zp, mut zr) = (vec![0.0; union.dim()], vec![0.0; p.dim()], vec![0.0; r.dim()]);
+        let (mut zu, mut zp, mut zr) = (
+            vec![0.0; union.dim()],
+            vec![0.0; p.dim()],
+            vec![0.0; r.dim()],
+        );
         union.lift(x, &mut zu);
         p.lift(x, &mut zp);
         r.lift(x, &mut zr);
@@ -174,6 +194,7 @@ fn a_union_lifts_the_state_once_and_then_each_part() {
     }
     // Fewer than two parts, or parts of different states, are errors.
     assert!(Dictionary::union(vec![p.clone()]).is_err());
-    let other = PolynomialDictionary::new(&[Interval::new(-1.0, 1.0)], PolynomialSpec::legendre(3)).unwrap();
+    let other = PolynomialDictionary::new(&[Interval::new(-1.0, 1.0)], PolynomialSpec::legendre(3))
+        .unwrap();
     assert!(Dictionary::union(vec![p, Dictionary::Polynomial(other)]).is_err());
 }

@@ -723,9 +723,8 @@ fn a_polynomial_dictionary_on_the_gpu_path_reaches_the_cpus_accuracy() {
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let mut config = EdmdConfig::new(bkde::SystemKind::Pendulum);
     config.samples = SampleRequest::Raw(20_000);
-    config.dictionary = bkde::experiment::DictionarySpec::Polynomial(
-        bkde::polynomial::PolynomialSpec::legendre(8),
-    );
+    config.dictionary =
+        bkde::experiment::DictionarySpec::Polynomial(bkde::polynomial::PolynomialSpec::legendre(8));
     config.validation = bkde::experiment::Validation::Seeded { count: 32, seed: 5 };
     let silent = bkde::progress::Silent;
     let g = edmd::run(&config, &gpu, &silent).unwrap();

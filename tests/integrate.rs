@@ -3,9 +3,9 @@
 
 mod common;
 
+use bkde::integrate::RkMethod;
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
-use bkde::integrate::RkMethod;
 use bkde::{Cpu, Error, Integrator};
 use common::{max_abs_diff, LinearOscillator};
 
@@ -104,23 +104,50 @@ fn rk8_is_eighth_order_on_the_pendulum() {
     // Step sizes 0.8 .. 0.1: the least-squares slope of log(error) on log(h).
     let hs = [0.8, 0.4, 0.2, 0.1];
     let errors: Vec<f64> = hs.iter().map(|&h| one_step_error(h)).collect();
-    let (lx, ly): (Vec<f64>, Vec<f64>) = hs.iter().zip(&errors).map(|(h, e)| (h.ln(), e.ln())).unzip();
+    let (lx, ly): (Vec<f64>, Vec<f64>) = hs
+        .iter()
+        .zip(&errors)
+        .map(|(h, e)| (h.ln(), e.ln()))
+        .unzip();
     let (mx, my) = (lx.iter().sum::<f64>() / 4.0, ly.iter().sum::<f64>() / 4.0);
-    let slope = lx.iter().zip(&ly).map(|(x, y)| (x - mx) * (y - my)).sum::<f64>()
+    let slope = lx
+        .iter()
+        .zip(&ly)
+        .map(|(x, y)| (x - mx) * (y - my))
+        .sum::<f64>()
         / lx.iter().map(|x| (x - mx) * (x - mx)).sum::<f64>();
     // Local order 9, reached from above at these steps (a 7th-order method gives 8).
-    assert!((8.6..10.5).contains(&slope), "errors {errors:?}, slope {slope}");
+    assert!(
+        (8.6..10.5).contains(&slope),
+        "errors {errors:?}, slope {slope}"
+    );
     eprintln!("RK8ERR {errors:?} {slope}");
     // At the pendulum's own dt and substeps, RK8 is the exact flow to rounding where RK4
     // is not: a check of the two against each other (RK4's error ~1e-11 a step).
     let own = Pendulum::new(PendulumParams::default()).unwrap();
     let x0 = [2.5, -1.0, 1.0, 3.0, -3.0, 0.5];
-    let exact = Integrator::new(20).unwrap().with_method(RkMethod::Rk8).flow_map(&own, &x0).unwrap();
-    let fine = Integrator::new(640).unwrap().with_method(RkMethod::Rk8).flow_map(&own, &x0).unwrap();
+    let exact = Integrator::new(20)
+        .unwrap()
+        .with_method(RkMethod::Rk8)
+        .flow_map(&own, &x0)
+        .unwrap();
+    let fine = Integrator::new(640)
+        .unwrap()
+        .with_method(RkMethod::Rk8)
+        .flow_map(&own, &x0)
+        .unwrap();
     let rk4 = Integrator::new(20).unwrap().flow_map(&own, &x0).unwrap();
     // Rounding over 640 steps against 20: ~1e-14.
-    assert!(max_abs_diff(&exact, &fine) < 1e-13, "{:e}", max_abs_diff(&exact, &fine));
-    assert!(max_abs_diff(&rk4, &fine) > 1e-12, "{:e}", max_abs_diff(&rk4, &fine));
+    assert!(
+        max_abs_diff(&exact, &fine) < 1e-13,
+        "{:e}",
+        max_abs_diff(&exact, &fine)
+    );
+    assert!(
+        max_abs_diff(&rk4, &fine) > 1e-12,
+        "{:e}",
+        max_abs_diff(&rk4, &fine)
+    );
 }
 
 #[test]

@@ -149,11 +149,19 @@ fn the_streamed_qr_keeps_directions_far_below_n_eps() {
     )
     .unwrap();
     let d = &fit.diagnostics;
-    assert_eq!(d.rank, 3, "every direction of Z kept (cond(Z) {:e})", d.cond_z);
+    assert_eq!(
+        d.rank, 3,
+        "every direction of Z kept (cond(Z) {:e})",
+        d.cond_z
+    );
     let exact = DMatrix::from_row_slice(3, 3, &[0.9, 0.0, 0.0, 0.0, 0.81, 0.0, 0.0, 0.081, 0.729]);
     // First-order bound on the coefficients: cond(Z) ε ≈ 1e-4 (measured ~1e-5).
     let err = (&fit.a - &exact).amax();
-    assert!(err < 1e-3, "A differs from the exact map by {err:e}:\n{}", fit.a);
+    assert!(
+        err < 1e-3,
+        "A differs from the exact map by {err:e}:\n{}",
+        fit.a
+    );
 }
 
 /// The pendulum's Table I pairs (51,558) on 100 Gaussian RBFs at 4x spacing: cond(Z) ≈
@@ -175,11 +183,21 @@ fn with_no_cut_off_the_solve_keeps_every_direction_of_an_rbf_dictionary() {
     let factor = reduce(&Cpu, &rbf, Solver::Qr, &set.states, &fx).unwrap();
     let dec = Decomposition::new(&factor, Solver::Qr).unwrap();
     let exact = dec.solve(0.0).unwrap();
-    let cut = dec.solve(KdeOptions::new(Solver::Qr).cutoff(set.len(), rbf.dim())).unwrap();
+    let cut = dec
+        .solve(KdeOptions::new(Solver::Qr).cutoff(set.len(), rbf.dim()))
+        .unwrap();
     let (e, c) = (&exact.diagnostics, &cut.diagnostics);
-    assert!(e.sigma_min > 0.0, "T is singular: a direction of Z was lost");
+    assert!(
+        e.sigma_min > 0.0,
+        "T is singular: a direction of Z was lost"
+    );
     assert_eq!(e.rank, rbf.dim());
-    assert!(c.rank < e.rank, "the default cut keeps {} of {}", c.rank, e.rank);
+    assert!(
+        c.rank < e.rank,
+        "the default cut keeps {} of {}",
+        c.rank,
+        e.rank
+    );
     assert!(
         e.train.state_mse < 0.01 * c.train.state_mse,
         "no cut-off {:e} vs the default cut {:e}",

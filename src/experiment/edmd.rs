@@ -6,19 +6,19 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+use super::select::{select, SelectOptions, Selection};
 use super::{
-    evaluate, evaluate_stable, validation_truth_with, DictionarySpec, TruthIntegrator, Method, MethodKind, Setup, Truth,
-    Validation, DEFAULT_VALIDATION_SEED,
+    evaluate, evaluate_stable, validation_truth_with, DictionarySpec, Method, MethodKind, Setup,
+    Truth, TruthIntegrator, Validation, DEFAULT_VALIDATION_SEED,
 };
 use crate::compute::Compute;
 use crate::config::defaults;
 use crate::data::{random_region_states, trajectory_pairs};
+use crate::dictionary::Dictionary;
 use crate::error::{Error, Result};
 use crate::fit::{fit, FitData};
-use super::select::{select, SelectOptions, Selection};
 use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{KdeOptions, Koopman, StabilizeOptions};
-use crate::dictionary::Dictionary;
 use crate::progress::Progress;
 use crate::sampling::{sample, SampleRequest};
 use crate::system::{SystemOptions, SystemSpec};
@@ -202,7 +202,8 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
                 Validation::States { .. } => DEFAULT_VALIDATION_SEED,
             } ^ FIT_SEED_OFFSET;
             let x0 = random_region_states(sys, samples.len().div_ceil(steps), seed)?;
-            let data = trajectory_pairs(&compute.trajectories(sys, &setup.integrator, &x0, steps)?);
+            let data =
+                trajectory_pairs(&compute.trajectories(sys, &setup.integrator, &x0, steps)?);
             progress.finish();
             timings.flow_s = t.elapsed().as_secs_f64();
             pairs = (data.x, data.fx);
@@ -282,7 +283,10 @@ fn qmc_pairs(
 ) -> Result<(crate::sampling::SampleSet, Vec<f64>)> {
     let sys = setup.sys.as_ref();
     let t = Instant::now();
-    progress.begin("sampling (Halton + energy filter)", config.samples.raw_total());
+    progress.begin(
+        "sampling (Halton + energy filter)",
+        config.samples.raw_total(),
+    );
     let samples = sample(compute, sys, config.samples, config.halton_start, &|done| {
         progress.advance(done)
     })?;

@@ -31,11 +31,11 @@ use serde::Serialize;
 use crate::compute::Compute;
 use crate::cpu::Cpu;
 use crate::data::random_region_states;
+use crate::dictionary::Dictionary;
 use crate::error::{Error, Result};
 use crate::eval::{mae, predict, ErrorStats, Model, Rollout};
 use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{stabilize, Factor, Stabilize, StabilizeOptions, Stabilized};
-use crate::dictionary::Dictionary;
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
 use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::system::{System, SystemOptions, SystemSpec};
@@ -287,7 +287,9 @@ impl Serialize for DictionarySpec {
             Self::Rbf(r) => {
                 let mut v = match r.centres {
                     Some(_) => serde_json::json!({ "kind": "rbf", "centres": "given" }),
-                    None => serde_json::json!({ "kind": "rbf", "centres": "halton", "count": r.count }),
+                    None => {
+                        serde_json::json!({ "kind": "rbf", "centres": "halton", "count": r.count })
+                    }
                 };
                 match r.width {
                     RbfWidth::Absolute(sigma) => v["sigma"] = sigma.into(),

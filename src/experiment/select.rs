@@ -15,11 +15,11 @@ use serde::Serialize;
 
 use super::{DictionarySpec, RbfSpec, Setup};
 use crate::compute::{reduce, Compute};
+use crate::error::{Error, Result};
 use crate::eval::{mae, predict, Model, Rollout};
 use crate::kde::{Decomposition, KdeOptions};
 use crate::observables::Observables;
 use crate::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
-use crate::error::{Error, Result};
 use crate::progress::Progress;
 use crate::system::System;
 
@@ -78,7 +78,11 @@ impl SelectOptions {
     }
 
     /// Legendre polynomials of total degree `degrees` (one basis and index set for all).
-    pub fn polynomials(degrees: &[usize], basis: PolyBasis, index_set: IndexSet) -> Vec<DictionarySpec> {
+    pub fn polynomials(
+        degrees: &[usize],
+        basis: PolyBasis,
+        index_set: IndexSet,
+    ) -> Vec<DictionarySpec> {
         degrees
             .iter()
             .map(|&degree| {
@@ -95,7 +99,11 @@ impl SelectOptions {
         if self.dictionaries.is_empty() || self.rconds.is_empty() {
             return Err(Error::invalid(
                 "selection grid",
-                format!("{} dictionaries x {} cut-offs", self.dictionaries.len(), self.rconds.len()),
+                format!(
+                    "{} dictionaries x {} cut-offs",
+                    self.dictionaries.len(),
+                    self.rconds.len()
+                ),
                 "at least one dictionary and one cut-off",
             ));
         }
@@ -220,8 +228,14 @@ pub fn select(
                 }
             }
             let one_step = sq / (n_holdout * d) as f64;
-            let rollout = match predict(Model::autonomous(&k.a), &dict, x0, opts.rollout_steps, Rollout::Reencode)
-                .and_then(|p| mae(&p, &truth))
+            let rollout = match predict(
+                Model::autonomous(&k.a),
+                &dict,
+                x0,
+                opts.rollout_steps,
+                Rollout::Reencode,
+            )
+            .and_then(|p| mae(&p, &truth))
             {
                 Ok(stats) => {
                     let last = &stats.mean[opts.rollout_steps];
@@ -248,7 +262,11 @@ pub fn select(
                 rcond_used: used,
                 observables: m,
                 rank: k.diagnostics.rank,
-                holdout_one_step_mse: if one_step.is_finite() { one_step } else { f64::INFINITY },
+                holdout_one_step_mse: if one_step.is_finite() {
+                    one_step
+                } else {
+                    f64::INFINITY
+                },
                 holdout_rollout_error: rollout,
                 seconds,
             });

@@ -11,8 +11,8 @@ use faer::diag::Diag;
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::{evd, svd};
 use faer::{Mat, MatRef, Par};
-use std::ops::Range;
 use nalgebra::DMatrix;
+use std::ops::Range;
 
 use crate::error::{ensure_finite, Error, Result};
 
@@ -167,7 +167,14 @@ fn apply_block_reflector(a: &mut Mat<f64>, k0: usize, tau: &[f64], targets: Rang
         std::cmp::Ordering::Greater => a[(k0 + i, k0 + j)],
     });
     let mut vtv = Mat::<f64>::zeros(b, b);
-    matmul(vtv.as_mut(), Accum::Replace, vm.transpose(), vm.as_ref(), 1.0, Par::Seq);
+    matmul(
+        vtv.as_mut(),
+        Accum::Replace,
+        vm.transpose(),
+        vm.as_ref(),
+        1.0,
+        Par::Seq,
+    );
     // T[i, i] = tau_i, T[..i, i] = -tau_i T[..i, ..i] (Vᵀ v_i)[..i].
     let mut t = Mat::<f64>::zeros(b, b);
     for i in 0..b {
@@ -180,10 +187,31 @@ fn apply_block_reflector(a: &mut Mat<f64>, k0: usize, tau: &[f64], targets: Rang
     let n = targets.len();
     let mut c = a.as_mut().submatrix_mut(k0, targets.start, h, n);
     let mut w = Mat::<f64>::zeros(b, n);
-    matmul(w.as_mut(), Accum::Replace, vm.transpose(), c.as_ref(), 1.0, Par::Seq);
+    matmul(
+        w.as_mut(),
+        Accum::Replace,
+        vm.transpose(),
+        c.as_ref(),
+        1.0,
+        Par::Seq,
+    );
     let mut tw = Mat::<f64>::zeros(b, n);
-    matmul(tw.as_mut(), Accum::Replace, t.transpose(), w.as_ref(), 1.0, Par::Seq);
-    matmul(c.as_mut(), Accum::Add, vm.as_ref(), tw.as_ref(), -1.0, Par::Seq);
+    matmul(
+        tw.as_mut(),
+        Accum::Replace,
+        t.transpose(),
+        w.as_ref(),
+        1.0,
+        Par::Seq,
+    );
+    matmul(
+        c.as_mut(),
+        Accum::Add,
+        vm.as_ref(),
+        tw.as_ref(),
+        -1.0,
+        Par::Seq,
+    );
 }
 
 /// Makes `x` the Householder reflection of itself (`larfg`): `x[0] = β`, `x[1..]` the
@@ -426,7 +454,11 @@ mod tests {
             let (an, rn) = (to_nalgebra(a.as_ref()), to_nalgebra(r.as_ref()));
             let g = an.transpose() * &an;
             let diff = &g - rn.transpose() * &rn;
-            assert!(diff.amax() < 1e-12 * g.amax(), "{rows}x{cols}: {:e}", diff.amax());
+            assert!(
+                diff.amax() < 1e-12 * g.amax(),
+                "{rows}x{cols}: {:e}",
+                diff.amax()
+            );
             for j in 0..cols {
                 for i in j + 1..rows.min(cols) {
                     assert_eq!(rn[(i, j)], 0.0);

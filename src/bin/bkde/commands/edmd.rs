@@ -11,13 +11,13 @@ use crate::args::{choice, parse_steps, CountArgs, DeviceArgs, SystemArgs};
 use crate::progress::Bars;
 use bkde::data::read_states_csv;
 use bkde::experiment::edmd::{self, EdmdConfig, FitOn};
+use bkde::experiment::select::SelectOptions;
 use bkde::experiment::{
     DictionaryKind, DictionarySpec, RbfSpec, TruthIntegrator, Validation, DEFAULT_VALIDATION_SEED,
 };
 use bkde::integrate::RkMethod;
-use bkde::experiment::select::SelectOptions;
-use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
 use bkde::kde::{KdeOptions, Solver, Stabilize, StabilizeOptions};
+use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
 use bkde::report::summary::{linear_rollout_diverged, EdmdSummary};
 use bkde::report::OutputDir;
 use bkde::RbfWidth;
@@ -60,7 +60,12 @@ pub struct Args {
     #[arg(long, value_delimiter = ',', value_parser = parse_union, requires = "select")]
     select_union: Option<Vec<(usize, usize)>>,
     /// Cut-offs of the selection grid, comma-separated.
-    #[arg(long, value_delimiter = ',', requires = "select", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        requires = "select",
+        allow_hyphen_values = true
+    )]
     select_rcond: Option<Vec<f64>>,
     /// Number of Gaussian RBFs (centres: first Halton points of the energy region).
     #[arg(long, default_value_t = 100)]
@@ -121,7 +126,10 @@ pub struct Args {
 fn parse_union(s: &str) -> std::result::Result<(usize, usize), String> {
     let bad = || format!("expected DEGREE:RBFS (e.g. 11:24), got {s:?}");
     let (p, m) = s.split_once(':').ok_or_else(bad)?;
-    Ok((p.trim().parse().map_err(|_| bad())?, m.trim().parse().map_err(|_| bad())?))
+    Ok((
+        p.trim().parse().map_err(|_| bad())?,
+        m.trim().parse().map_err(|_| bad())?,
+    ))
 }
 
 pub fn exec(a: Args) -> Result<()> {
@@ -191,16 +199,17 @@ pub fn exec(a: Args) -> Result<()> {
             );
         }
         if let Some(unions) = &a.select_union {
-            opts.dictionaries.extend(unions.iter().map(|&(degree, rbf)| {
-                DictionarySpec::Union(vec![
-                    DictionarySpec::Polynomial(PolynomialSpec {
-                        basis: PolyBasis::Legendre,
-                        degree,
-                        index_set: a.index_set,
-                    }),
-                    DictionarySpec::Rbf(RbfSpec::halton(rbf)),
-                ])
-            }));
+            opts.dictionaries
+                .extend(unions.iter().map(|&(degree, rbf)| {
+                    DictionarySpec::Union(vec![
+                        DictionarySpec::Polynomial(PolynomialSpec {
+                            basis: PolyBasis::Legendre,
+                            degree,
+                            index_set: a.index_set,
+                        }),
+                        DictionarySpec::Rbf(RbfSpec::halton(rbf)),
+                    ])
+                }));
         }
         if let Some(r) = &a.select_rcond {
             opts.rconds = r.iter().map(|&r| Some(r)).collect();
