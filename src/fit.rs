@@ -19,6 +19,18 @@ use crate::timings::Timings;
 /// fit of noise. (Fewer pairs than observables is allowed, with a warning:
 /// [`crate::kde::Diagnostics::warnings`].)
 pub fn check_sample_count(n: usize, d: usize) -> Result<()> {
+    check_sample_count_with_inputs(n, d, 0)
+}
+
+/// [`check_sample_count`] for a model with `p` inputs `z' = A z + B u`: its state rows have
+/// `d + p` coefficients, so fewer than `d + p + 1` pairs are refused.
+pub fn check_sample_count_with_inputs(n: usize, d: usize, p: usize) -> Result<()> {
+    if p > 0 && n < d + p + 1 {
+        return Err(Error::EmptySampleSet(format!(
+            "{n} samples over state x input, fewer than the {} that a model of {d} state variables and {p} inputs needs at the very least (raise the sample count)",
+            d + p + 1
+        )));
+    }
     if n < d + 1 {
         return Err(Error::EmptySampleSet(format!(
             "{n} samples in the energy region, fewer than the {} that a model of {d} state variables needs at the very least (raise the sample count)",

@@ -1695,6 +1695,47 @@ fn fit_inputs_control_and_predict_with_inputs_end_to_end() {
     let info = read_json(&fit.join("model/model.json"));
     assert_eq!(info["inputs"]["names"], serde_json::json!(["torque"]));
 
+    // Too few pairs over state x input: below d + p + 1 an error that leaves nothing;
+    // fewer than the regressors (this model's 26 observables + 1 input) a warning, as for
+    // edmd and run.
+    let few = |extra: &[&str], out: &Path| {
+        let mut a = vec![
+            "fit-inputs",
+            "--model",
+            p(&base),
+            "--varpro-steps",
+            "0",
+            "--edmd-centres",
+            "0",
+            "--n-val",
+            "2",
+            "--steps",
+            "3",
+            "--output-dir",
+            p(out),
+        ];
+        a.extend_from_slice(extra);
+        bkde(&a)
+    };
+    let one = dir.path().join("one");
+    let o = few(&["--accepted", "1"], &one);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("needs at the very least"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!one.exists());
+    let under = dir.path().join("under");
+    let o = few(&["--raw", "40"], &under);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("under-determined fit")
+            && stderr(&o).contains("27 regressors (26 observables and 1 input)"),
+        "{}",
+        stderr(&o)
+    );
+
     // control: the CSV, its figure and the baseline's CSV; inputs inside the box.
     let out = dir.path().join("loop.csv");
     let o = bkde(&[

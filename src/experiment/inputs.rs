@@ -162,6 +162,20 @@ pub struct InputRun {
 }
 
 impl InputRun {
+    /// What the user should know about the fits (each method's solve, said once).
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w: Vec<String> = Vec::new();
+        for m in &self.methods {
+            for line in m.diagnostics.warnings() {
+                let line = format!("{}: {line}", m.kind());
+                if !w.contains(&line) {
+                    w.push(line);
+                }
+            }
+        }
+        w
+    }
+
     /// The kept method.
     pub fn kept_method(&self) -> &InputMethod {
         match self.methods.iter().find(|m| m.kind() == self.kept) {
@@ -212,6 +226,7 @@ pub fn run(
         &mut timings,
     )?;
     progress.finish();
+    crate::fit::check_sample_count_with_inputs(train.len(), d, p)?;
 
     let t = Instant::now();
     progress.begin("validation trajectories under random inputs", None);

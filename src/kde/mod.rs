@@ -181,10 +181,23 @@ impl Diagnostics {
     /// What the user should know about this fit (also written to `metrics.json`).
     pub fn warnings(&self) -> Vec<String> {
         let mut w = Vec::new();
-        if self.n_samples < self.n_observables {
+        // With inputs the regressors are [z | u]: m + p unknowns per row.
+        let regressors = self.n_observables + self.n_inputs;
+        if self.n_samples < regressors {
+            let what = if self.n_inputs == 0 {
+                format!("{} observables", self.n_observables)
+            } else {
+                format!(
+                    "{} regressors ({} observables and {} input{})",
+                    regressors,
+                    self.n_observables,
+                    self.n_inputs,
+                    if self.n_inputs == 1 { "" } else { "s" }
+                )
+            };
             w.push(format!(
-                "under-determined fit: {} samples for {} observables, so the data do not determine A (rank {} of {}); raise the sample count",
-                self.n_samples, self.n_observables, self.rank, self.n_observables
+                "under-determined fit: {} samples for {what}, so the data do not determine A (rank {} of {regressors}); raise the sample count",
+                self.n_samples, self.rank
             ));
         }
         w

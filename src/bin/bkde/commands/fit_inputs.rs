@@ -133,6 +133,7 @@ pub fn exec(a: Args) -> Result<()> {
             seconds: t.elapsed().as_secs_f64(),
         }
     );
+    super::print_warnings(&run.warnings());
     println!("wrote {}", committed.path.display());
     Ok(())
 }
