@@ -165,7 +165,15 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
             // The pairs are needed in memory twice: split for the selection, whole for the
             // fit of the choice.
             let (samples, fx) = qmc_pairs(config, &setup, compute, progress, &mut timings)?;
-            let s = select(compute, &setup, &samples.states, &fx, opts, progress)?;
+            let s = select(
+                compute,
+                &setup,
+                &samples.states,
+                &fx,
+                opts,
+                kde.solver,
+                progress,
+            )?;
             dictionary_spec = s.choice().dictionary.clone();
             kde.rcond = Some(s.choice().rcond_used);
             selection = Some(s);

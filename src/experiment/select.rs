@@ -17,7 +17,7 @@ use super::{DictionarySpec, RbfSpec, Setup};
 use crate::compute::{reduce, Compute};
 use crate::error::{Error, Result};
 use crate::eval::{mae, predict, Model, Rollout};
-use crate::kde::{Decomposition, KdeOptions};
+use crate::kde::{Decomposition, KdeOptions, Solver};
 use crate::observables::Observables;
 use crate::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
 use crate::progress::Progress;
@@ -163,13 +163,14 @@ impl Selection {
 }
 
 /// Scores every candidate of `opts` on the pairs `(x, fx)` (row-major, in QMC order) split
-/// into a fitting and a held-out part, and chooses one.
+/// into a fitting and a held-out part, each solved with `solver`, and chooses one.
 pub fn select(
     compute: &dyn Compute,
     setup: &Setup,
     x: &[f64],
     fx: &[f64],
     opts: &SelectOptions,
+    solver: Solver,
     progress: &dyn Progress,
 ) -> Result<Selection> {
     opts.validated()?;
@@ -206,18 +207,14 @@ pub fn select(
         let t = Instant::now();
         let dict = spec.build(sys)?;
         let m = dict.dim();
-        let factor = reduce(compute, &dict, KdeOptions::default().solver, &xf, &yf)?;
-        let dec = Decomposition::new(&factor, KdeOptions::default().solver)?;
+        let factor = reduce(compute, &dict, solver, &xf, &yf)?;
+        let dec = Decomposition::new(&factor, solver)?;
         let mut zh = vec![0.0; n_holdout * m];
         dict.lift_batch(&xh, &mut zh)?;
         let mut first = true;
         for &rcond in &opts.rconds {
             let t_solve = Instant::now();
-            let used = KdeOptions {
-                rcond,
-                ..KdeOptions::default()
-            }
-            .cutoff(factor.n_samples(), factor.regressors());
+            let used = KdeOptions { solver, rcond }.cutoff(factor.n_samples(), factor.regressors());
             let k = dec.solve(used)?;
             // One step on the held-out pairs: the state rows of A z(x) against F(x).
             let mut sq = 0.0;
