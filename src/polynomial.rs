@@ -5,7 +5,8 @@
 //! `[−1, 1]` (`√(2n + 1) P_n`, so `∫ p_m p_n du / 2 = δ_mn`), or the Chebyshev polynomial
 //! `T_n` (orthogonal under `1/√(1 − u²)`). Either makes the columns far better conditioned
 //! than monomials of the same degree: on the pendulum's samples at total degree 17,
-//! cond(Z) is ~1e5 with Legendre polynomials where monomials of the raw states give ~1e14.
+//! cond(Z) is 1.7e7 with Legendre polynomials where monomials of the raw states give 8.5e14
+//! (measured; docs/results/accuracy.md).
 //!
 //! The multi-indices `α` are those of total degree `|α| ≤ p` or of the hyperbolic cross
 //! `Π (α_i + 1) ≤ p + 1`, less the `d` of degree one in a single coordinate: those are

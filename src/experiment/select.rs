@@ -77,7 +77,7 @@ impl SelectOptions {
         }
     }
 
-    /// Legendre polynomials of total degree `degrees` (one basis and index set for all).
+    /// A polynomial dictionary of each of `degrees` (one basis and index set for all).
     pub fn polynomials(
         degrees: &[usize],
         basis: PolyBasis,

@@ -97,11 +97,12 @@ const QR_SUBPANEL: usize = 16;
 /// products through faer's kernels) rather than faer's `qr_in_place`: faer's panel
 /// factorisation skips every column whose remaining norm is below `16 · rows · ε` of the
 /// column's norm, and the rows of `R` then no longer line up with its columns (zeros on
-/// the diagonal, the last rows empty). On the pendulum's RBF rows that dropped every
-/// direction below ~1e-11 of σ_max(Z) — 29 of 102, which no cut-off could bring back —
-/// where the SVD of `Z` itself finds them all (σ_min ≈ 2.8e-15 · σ_max, docs/numerics.md,
-/// "The triangular factor"). Here every column is reflected, whatever its norm; a column
-/// that is exactly zero below the diagonal is left as it is.
+/// the diagonal, the last rows empty). On the pendulum's RBF rows that left four zeros on
+/// `T`'s diagonal and its smallest singular values wrong (no cut-off: rank 98 and
+/// a fit worse than the truncated one), where the SVD of `Z` itself finds all 102
+/// (σ_min ≈ 2.8e-15 · σ_max, docs/numerics.md, "The triangular factor"). Here every column
+/// is reflected, whatever its norm; a column that is exactly zero below the diagonal is
+/// left as it is.
 pub(crate) fn r_factor(mut a: Mat<f64>) -> Mat<f64> {
     let (rows, cols) = (a.nrows(), a.ncols());
     let size = rows.min(cols);
