@@ -1774,6 +1774,71 @@ fn fit_inputs_control_and_predict_with_inputs_end_to_end() {
     assert!(out.with_extension("png").is_file());
     assert!(dir.path().join("loop_linearised.csv").is_file());
 
+    // control never writes into the model's run, nor two outputs into one file, nor a figure
+    // that is not a PNG: refused before the run, nothing touched.
+    let metrics_before = std::fs::read(fit.join("metrics.json")).unwrap();
+    let model_before = std::fs::read(fit.join("model/model.json")).unwrap();
+    let ctl = |extra: &[&str]| {
+        let mut a = vec![
+            "control",
+            "--model",
+            p(&fit),
+            "--x0",
+            "0,0",
+            "--target",
+            "0.5,0",
+            "--steps",
+            "3",
+            "--horizon",
+            "5",
+            "--baseline",
+        ];
+        a.extend_from_slice(extra);
+        bkde(&a)
+    };
+    let into_model = fit.join("model").join("model.json");
+    let into_run = fit.join("metrics.json");
+    let same = dir.path().join("same.png");
+    let elsewhere = dir.path().join("c.csv");
+    for (extra, says) in [
+        (
+            vec!["--output", p(&into_model)],
+            "inside the model's directory",
+        ),
+        (
+            vec!["--output", p(&into_run)],
+            "inside the model's directory",
+        ),
+        (
+            vec!["--output", p(&elsewhere), "--plot", p(&into_run)],
+            "inside the model's directory",
+        ),
+        (
+            vec!["--output", p(&same), "--plot", p(&same)],
+            "the same file as --output",
+        ),
+        (
+            vec!["--output", p(&elsewhere), "--plot", "x.csv"],
+            "must be a .png file",
+        ),
+    ] {
+        let o = ctl(&extra);
+        assert!(!o.status.success(), "{extra:?} succeeded");
+        assert!(stderr(&o).contains(says), "{extra:?}: {}", stderr(&o));
+        assert!(
+            !same.exists() && !elsewhere.exists(),
+            "{extra:?} wrote an output"
+        );
+    }
+    assert_eq!(
+        std::fs::read(fit.join("metrics.json")).unwrap(),
+        metrics_before
+    );
+    assert_eq!(
+        std::fs::read(fit.join("model/model.json")).unwrap(),
+        model_before
+    );
+
     // control's clear errors: a model without inputs, wrong state counts, bad weights.
     let o = bkde(&[
         "control",

@@ -169,6 +169,17 @@ pub fn model_dir(path: &Path) -> std::path::PathBuf {
     }
 }
 
+/// The directory a command reading the model at `path` must not write into: the run
+/// directory holding it (its metrics, figures and the model itself), or the model
+/// directory when it is not inside a run.
+pub fn protected_dir(path: &Path) -> std::path::PathBuf {
+    let dir = model_dir(path);
+    match dir.parent() {
+        Some(run) if run.join(super::output::RUN_MARKER).is_file() => run.to_path_buf(),
+        _ => dir,
+    }
+}
+
 /// Loads a model directory written by [`save`] (or a run directory holding `model/`),
 /// checking the three files against each other: the system's state names, the
 /// architecture, the matrix's shape. Every error names the file it is about.

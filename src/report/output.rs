@@ -251,6 +251,55 @@ pub fn check_output_file(path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Checks a command's output files before any work: each writable
+/// ([`check_output_file`]), none inside `protected` (the directory of the model the command
+/// reads, [`check_outside`]), no two the same file, and each with the extension its role
+/// needs when one is given (`Some("png")` for a figure). `outputs` pairs each path with the
+/// option that named it (`--output`, `--plot`).
+pub fn check_outputs(outputs: &[(&Path, &str, Option<&str>)], protected: &Path) -> Result<()> {
+    for (i, (path, what, ext)) in outputs.iter().enumerate() {
+        check_output_file(path)?;
+        check_outside(path, protected, what)?;
+        if let Some(ext) = ext {
+            let ok = path
+                .extension()
+                .is_some_and(|e| e.to_string_lossy().eq_ignore_ascii_case(ext));
+            if !ok {
+                return Err(Error::File {
+                    path: path.to_path_buf(),
+                    message: format!("{what} must be a .{ext} file"),
+                });
+            }
+        }
+        for (other, other_what, _) in &outputs[..i] {
+            if same_file_path(path, other) {
+                return Err(Error::File {
+                    path: path.to_path_buf(),
+                    message: format!("{what} is the same file as {other_what}: give each its own"),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Whether two output paths name the same file (their directories resolved, the names
+/// compared as given).
+fn same_file_path(a: &Path, b: &Path) -> bool {
+    let split = |p: &Path| {
+        let dir = p
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        (
+            dir.canonicalize().ok(),
+            p.file_name().map(|n| n.to_os_string()),
+        )
+    };
+    let ((da, na), (db, nb)) = (split(a), split(b));
+    na.is_some() && na == nb && (da == db || a == b)
+}
+
 /// Refuses an output file inside `dir` (a model's or a run's directory): it could
 /// overwrite the model, and would be lost when the run is replaced. `what` names the
 /// output for the message (`--output`).
@@ -266,7 +315,7 @@ pub fn check_outside(output: &Path, dir: &Path, what: &str) -> Result<()> {
         return Err(Error::File {
             path: output.to_path_buf(),
             message: format!(
-                "{what} is inside the model's directory {}: write predictions elsewhere",
+                "{what} is inside the model's directory {}: write it elsewhere",
                 dir.display()
             ),
         });

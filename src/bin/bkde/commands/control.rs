@@ -99,16 +99,25 @@ pub fn exec(a: Args) -> Result<()> {
     };
     let names = loaded.info.state_names.clone();
     config.resolve(&names, &inputs.bounds)?;
-    bkde::report::check_output_file(&a.output)?;
     let plot = a.plot.unwrap_or_else(|| a.output.with_extension("png"));
-    bkde::report::check_output_file(&plot)?;
     let baseline_csv = a.baseline.then(|| {
         let stem = a.output.file_stem().unwrap_or_default().to_string_lossy();
         a.output.with_file_name(format!("{stem}_linearised.csv"))
     });
+    // Every output checked before the run: writable, outside the model's run, no two the
+    // same file, the figure a PNG.
+    let mut outputs = vec![
+        (a.output.as_path(), "--output", None),
+        (plot.as_path(), "--plot", Some("png")),
+    ];
     if let Some(path) = &baseline_csv {
-        bkde::report::check_output_file(path)?;
+        outputs.push((
+            path.as_path(),
+            "the baseline's CSV (--output's name + _linearised)",
+            None,
+        ));
     }
+    bkde::report::output::check_outputs(&outputs, &bkde::report::model::protected_dir(&a.model))?;
     let model = ControlModel {
         label: format!("koopman ({})", loaded.info.method),
         obs: &loaded.encoder,

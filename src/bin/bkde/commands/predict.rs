@@ -51,8 +51,10 @@ pub fn exec(a: Args) -> Result<()> {
         );
         eprintln!("warning: using the model of a failed run ({f})");
     }
-    bkde::report::output::check_outside(&a.output, &a.model, "--output")?;
-    bkde::report::check_output_file(&a.output)?;
+    bkde::report::output::check_outputs(
+        &[(a.output.as_path(), "--output", None)],
+        &bkde::report::model::protected_dir(&a.model),
+    )?;
     let names: Vec<&str> = loaded.info.state_names.iter().map(String::as_str).collect();
     let x0 = read_states_csv(&a.input, &names)?;
     let t = Instant::now();
