@@ -1839,6 +1839,45 @@ fn fit_inputs_control_and_predict_with_inputs_end_to_end() {
         model_before
     );
 
+    // An input box no figure or fit can use (±1e308, finite) is refused when the model is
+    // loaded, as is an input bound past 1e12 on the command line.
+    let tampered = dir.path().join("tampered");
+    std::fs::create_dir(&tampered).unwrap();
+    for f in std::fs::read_dir(fit.join("model")).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, tampered.join(f.file_name().unwrap())).unwrap();
+    }
+    let mut info = read_json(&tampered.join("model.json"));
+    info["inputs"]["bounds"][0] = serde_json::json!({ "lo": -1e308, "hi": 1e308 });
+    std::fs::write(tampered.join("model.json"), info.to_string()).unwrap();
+    let o = bkde(&[
+        "control",
+        "--model",
+        p(&tampered),
+        "--x0",
+        "0,0",
+        "--target",
+        "0.5,0",
+        "--steps",
+        "3",
+        "--output",
+        p(&elsewhere),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("reaches past"), "{}", stderr(&o));
+    assert!(!elsewhere.exists());
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "pendulum",
+        "--u-max",
+        "1e300",
+        "--output-dir",
+        p(&dir.path().join("u")),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("u_max"), "{}", stderr(&o));
+
     // control's clear errors: a model without inputs, wrong state counts, bad weights.
     let o = bkde(&[
         "control",

@@ -327,5 +327,16 @@ fn check_inputs(
             format!("the input box [{}, {}] is empty", b.lo, b.hi),
         ));
     }
+    let limit = crate::system::MAX_INPUT_BOUND;
+    if let Some(b) = inputs
+        .bounds
+        .iter()
+        .find(|b| b.lo.abs() > limit || b.hi.abs() > limit)
+    {
+        return Err(bad(
+            info_path,
+            format!("the input box [{}, {}] reaches past ±{limit:e}", b.lo, b.hi),
+        ));
+    }
     Ok(())
 }

@@ -386,12 +386,17 @@ pub(crate) fn check_dt(dt: f64) -> Result<()> {
     }
 }
 
-/// Checks an input bound: finite and positive.
+/// Largest input bound accepted, in the input's own units: beyond it the input columns of
+/// the lifted rows dwarf the observables (every fit's cond(Z) past 1e16) and a figure's
+/// axis range overflows.
+pub const MAX_INPUT_BOUND: f64 = 1e12;
+
+/// Checks an input bound: finite, positive, at most [`MAX_INPUT_BOUND`].
 pub(crate) fn check_u_max(u_max: f64) -> Result<()> {
-    if u_max.is_finite() && u_max > 0.0 {
+    if u_max.is_finite() && u_max > 0.0 && u_max <= MAX_INPUT_BOUND {
         Ok(())
     } else {
-        Err(Error::invalid("u_max", u_max, "a finite number > 0"))
+        Err(Error::invalid("u_max", u_max, "a number in (0, 1e12]"))
     }
 }
 
