@@ -399,6 +399,12 @@ fn bad_files_name_the_line_and_column() {
         "19:5",
         "empty or inverted",
     );
+    // An input box past ±1e12.
+    assert_error(
+        &with("u = [-1, 1]", "u = [-1e300, 1e300]"),
+        "23:5",
+        "reaches past",
+    );
     assert_error(
         &with("x = [-1, 1]", "x = [-1]"),
         "19:5",

@@ -821,6 +821,13 @@ impl Loader<'_> {
                     format!("{table}.{n}: [{lo_v}, {hi_v}] is empty or inverted (needs lo < hi)"),
                 ));
             }
+            let limit = crate::system::MAX_INPUT_BOUND;
+            if table == "input_box" && (lo_v.abs() > limit || hi_v.abs() > limit) {
+                return Err(self.error_span(
+                    v,
+                    format!("{table}.{n}: [{lo_v}, {hi_v}] reaches past ±{limit:e}"),
+                ));
+            }
             out.push(Interval::new(lo_v, hi_v));
         }
         Ok(out)
