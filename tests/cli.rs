@@ -1773,6 +1773,15 @@ fn fit_inputs_control_and_predict_with_inputs_end_to_end() {
     }
     assert!(out.with_extension("png").is_file());
     assert!(dir.path().join("loop_linearised.csv").is_file());
+    // The figure was staged under a name keeping its extension and committed with the CSVs:
+    // a whole PNG, and nothing staged left behind.
+    let png = std::fs::read(out.with_extension("png")).unwrap();
+    assert!(png.len() > 1000 && png.starts_with(b"\x89PNG\r\n\x1a\n"));
+    assert!(
+        hidden_in(dir.path()).is_empty(),
+        "{:?}",
+        hidden_in(dir.path())
+    );
 
     // control never writes into the model's run, nor two outputs into one file, nor a figure
     // that is not a PNG: refused before the run, nothing touched.

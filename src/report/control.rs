@@ -97,6 +97,18 @@ pub fn write_closed_loop_csv(
     target: &[f64],
     dt: f64,
 ) -> Result<()> {
+    stage_closed_loop_csv(path, run, names, input_names, target, dt)?.commit()
+}
+
+/// [`write_closed_loop_csv`], staged and not yet committed.
+fn stage_closed_loop_csv(
+    path: &Path,
+    run: &ClosedLoop,
+    names: &[String],
+    input_names: &[String],
+    target: &[f64],
+    dt: f64,
+) -> Result<AtomicFile> {
     let mut f = AtomicFile::create(path)?;
     let res = (|| -> std::io::Result<()> {
         let w = f.writer();
@@ -132,7 +144,7 @@ pub fn write_closed_loop_csv(
         Ok(())
     })();
     res.map_err(|e| Error::io(path, e))?;
-    f.commit()
+    Ok(f)
 }
 
 /// Writes `bkde control`'s outputs: the Koopman loop's CSV at `csv`, the baseline's (when
@@ -146,34 +158,47 @@ pub fn write_control(
     figure: &Path,
 ) -> Result<()> {
     let target = &run.config.target;
+    // Every output staged, then committed together: an interrupt or a failure leaves the
+    // previous files, never a mix of new and old or a truncated figure.
+    let mut staged = Vec::new();
     let mut loops = run.loops.iter();
     if let Some(first) = loops.next() {
-        write_closed_loop_csv(csv, &first.run, state_names, input_names, target, run.dt)?;
+        staged.push(stage_closed_loop_csv(
+            csv,
+            &first.run,
+            state_names,
+            input_names,
+            target,
+            run.dt,
+        )?);
     }
     if let (Some(path), Some(baseline)) = (baseline_csv, loops.next()) {
-        write_closed_loop_csv(
+        staged.push(stage_closed_loop_csv(
             path,
             &baseline.run,
             state_names,
             input_names,
             target,
             run.dt,
-        )?;
+        )?);
     }
     let refs: Vec<(&str, &ClosedLoop)> = run
         .loops
         .iter()
         .map(|l| (l.label.as_str(), &l.run))
         .collect();
+    let fig = AtomicFile::create_rendered(figure)?;
     closed_loop_figure(
-        figure,
+        fig.staged_path(),
         &refs,
         state_names,
         input_names,
         target,
         &run.settings.bounds,
         run.dt,
-    )
+    )?;
+    staged.push(fig);
+    super::output::commit_all(staged)
 }
 
 /// The closed-loop figure: one panel per state (target dashed) and one per input (box

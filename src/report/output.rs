@@ -195,6 +195,13 @@ fn clean_stale(path: &Path) -> Result<()> {
         let Some(rest) = entry_name.strip_prefix(&format!(".{name}.")) else {
             continue;
         };
+        // A staged figure keeps its target's extension ([`AtomicFile::create_rendered`]).
+        let rest = match path.extension() {
+            Some(ext) => rest
+                .strip_suffix(&format!(".{}", ext.to_string_lossy()))
+                .unwrap_or(rest),
+            None => rest,
+        };
         let Some((kind, pid)) = rest.rsplit_once('-') else {
             continue;
         };
@@ -405,6 +412,30 @@ impl AtomicFile {
         })
     }
 
+    /// Starts a file that a renderer writes by path (a figure): staged as
+    /// [`AtomicFile::create`] does, but under a name that keeps `path`'s extension, from
+    /// which the renderer picks the format. Render into [`AtomicFile::staged_path`], then
+    /// commit.
+    pub fn create_rendered(path: &Path) -> Result<Self> {
+        check_output_file(path)?;
+        clean_stale(path)?;
+        let mut staged = beside(path, "partial", std::process::id())?;
+        if let Some(ext) = path.extension() {
+            let mut name = staged.file_name().unwrap_or_default().to_os_string();
+            name.push(".");
+            name.push(ext);
+            staged.set_file_name(name);
+        }
+        let file = fs::File::create(&staged).map_err(|e| Error::io(&staged, e))?;
+        register(&staged);
+        Ok(Self {
+            target: path.to_path_buf(),
+            staged,
+            writer: BufWriter::new(file),
+            committed: false,
+        })
+    }
+
     /// The buffered writer.
     pub fn writer(&mut self) -> &mut BufWriter<fs::File> {
         &mut self.writer
@@ -440,6 +471,32 @@ impl Drop for AtomicFile {
             unregister(&self.staged);
         }
     }
+}
+
+/// Commits staged files together: every one is flushed and synced first (an error there
+/// commits none), then all are renamed into place at once, under the lock that a signal's
+/// clean-up takes, so an interrupt sees either none of them or all.
+pub fn commit_all(mut files: Vec<AtomicFile>) -> Result<()> {
+    for f in &mut files {
+        f.writer.flush().map_err(|e| Error::io(&f.staged, e))?;
+        // A rendered file was rewritten by path; its handle still names the same inode.
+        f.writer
+            .get_ref()
+            .sync_all()
+            .map_err(|e| Error::io(&f.staged, e))?;
+    }
+    let lock = staged_lock();
+    let mut renamed = Vec::new();
+    for f in &mut files {
+        fs::rename(&f.staged, &f.target).map_err(|e| Error::io(&f.target, e))?;
+        f.committed = true;
+        renamed.push(f.staged.clone());
+    }
+    drop(lock);
+    for p in renamed {
+        unregister(&p);
+    }
+    Ok(())
 }
 
 /// Writes `bytes` to `path` atomically.
