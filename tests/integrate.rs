@@ -121,7 +121,7 @@ fn rk8_is_eighth_order_on_the_pendulum() {
         (8.6..10.5).contains(&slope),
         "errors {errors:?}, slope {slope}"
     );
-    eprintln!("RK8ERR {errors:?} {slope}");
+    eprintln!("RK8 one-step errors {errors:?}, slope {slope}");
     // At the pendulum's own dt and substeps, RK8 is the exact flow to rounding where RK4
     // is not: a check of the two against each other (RK4's error ~1e-11 a step).
     let own = Pendulum::new(PendulumParams::default()).unwrap();
