@@ -103,7 +103,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.state_dim(),
             Self::Polynomial(p) => p.state_dim(),
-            Self::Union(parts) => parts[0].state_dim(),
+            Self::Union(parts) => parts.first().map_or(0, |p| p.state_dim()),
         }
     }
     fn dim(&self) -> usize {

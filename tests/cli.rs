@@ -2038,8 +2038,7 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
     let o = bkde(&args_of(&a));
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("28 observables (26 polynomials, total degree 6 (legendre))"));
-    let m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(poly.join("metrics.json")).unwrap()).unwrap();
+    let m = read_json(&poly.join("metrics.json"));
     assert_eq!(m["dictionary"]["kind"], "polynomial");
     assert_eq!(m["dictionary"]["degree"], 6);
     assert_eq!(m["integrator"], "rk8");
@@ -2067,8 +2066,7 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
         "{}",
         stdout(&o)
     );
-    let m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(sel.join("metrics.json")).unwrap()).unwrap();
+    let m = read_json(&sel.join("metrics.json"));
     let s = &m["selection"];
     assert_eq!(s["scores"].as_array().unwrap().len(), 3);
     let chosen = &s["scores"][s["chosen"].as_u64().unwrap() as usize];

@@ -193,16 +193,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         }
         (FitOn::Trajectories, None) => {
             // As many pairs as the QMC set has points, from seeded trajectories.
-            let t = Instant::now();
-            progress.begin(
-                "sampling (Halton + energy filter)",
-                config.samples.raw_total(),
-            );
-            let samples = sample(compute, sys, config.samples, config.halton_start, &|done| {
-                progress.advance(done)
-            })?;
-            progress.finish();
-            timings.sample_s = t.elapsed().as_secs_f64();
+            let samples = qmc_samples(config, &setup, compute, progress, &mut timings)?;
             let t = Instant::now();
             progress.begin("training trajectories", None);
             let seed = match config.validation {
@@ -281,6 +272,31 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
     })
 }
 
+/// The QMC sample set of `config`, timed into `timings`.
+fn qmc_samples(
+    config: &EdmdConfig,
+    setup: &Setup,
+    compute: &dyn Compute,
+    progress: &dyn Progress,
+    timings: &mut Timings,
+) -> Result<crate::sampling::SampleSet> {
+    let t = Instant::now();
+    progress.begin(
+        "sampling (Halton + energy filter)",
+        config.samples.raw_total(),
+    );
+    let samples = sample(
+        compute,
+        setup.sys.as_ref(),
+        config.samples,
+        config.halton_start,
+        &|done| progress.advance(done),
+    )?;
+    progress.finish();
+    timings.sample_s += t.elapsed().as_secs_f64();
+    Ok(samples)
+}
+
 /// The QMC sample set of `config` and its flow map, in memory.
 fn qmc_pairs(
     config: &EdmdConfig,
@@ -290,16 +306,7 @@ fn qmc_pairs(
     timings: &mut Timings,
 ) -> Result<(crate::sampling::SampleSet, Vec<f64>)> {
     let sys = setup.sys.as_ref();
-    let t = Instant::now();
-    progress.begin(
-        "sampling (Halton + energy filter)",
-        config.samples.raw_total(),
-    );
-    let samples = sample(compute, sys, config.samples, config.halton_start, &|done| {
-        progress.advance(done)
-    })?;
-    progress.finish();
-    timings.sample_s += t.elapsed().as_secs_f64();
+    let samples = qmc_samples(config, setup, compute, progress, timings)?;
     crate::fit::check_sample_count(samples.len(), sys.dim())?;
     let t = Instant::now();
     progress.begin("flow map", None);

@@ -87,20 +87,9 @@ pub fn write_fit(run: &InputRun, sys: &dyn System, out: OutputDir) -> Result<Com
     out.commit(RunStatus::Complete)
 }
 
-/// Writes a closed loop as CSV, atomically: `t,<states>,<inputs>,<target_states>,solve_ms,
-/// prediction_error`; the last row (the final state) has no input.
-pub fn write_closed_loop_csv(
-    path: &Path,
-    run: &ClosedLoop,
-    names: &[String],
-    input_names: &[String],
-    target: &[f64],
-    dt: f64,
-) -> Result<()> {
-    stage_closed_loop_csv(path, run, names, input_names, target, dt)?.commit()
-}
-
-/// [`write_closed_loop_csv`], staged and not yet committed.
+/// A closed loop as CSV, staged (commit it, alone or with the other outputs):
+/// `t,<states>,<inputs>,<target_states>,solve_ms,prediction_error`; the last row (the final
+/// state) has no input.
 fn stage_closed_loop_csv(
     path: &Path,
     run: &ClosedLoop,

@@ -399,17 +399,7 @@ pub struct AtomicFile {
 impl AtomicFile {
     /// Starts writing `path` (its directory must exist).
     pub fn create(path: &Path) -> Result<Self> {
-        check_output_file(path)?;
-        clean_stale(path)?;
-        let staged = beside(path, "partial", std::process::id())?;
-        let file = fs::File::create(&staged).map_err(|e| Error::io(&staged, e))?;
-        register(&staged);
-        Ok(Self {
-            target: path.to_path_buf(),
-            staged,
-            writer: BufWriter::new(file),
-            committed: false,
-        })
+        Self::staged_as(path, beside(path, "partial", std::process::id())?)
     }
 
     /// Starts a file that a renderer writes by path (a figure): staged as
@@ -417,8 +407,6 @@ impl AtomicFile {
     /// which the renderer picks the format. Render into [`AtomicFile::staged_path`], then
     /// commit.
     pub fn create_rendered(path: &Path) -> Result<Self> {
-        check_output_file(path)?;
-        clean_stale(path)?;
         let mut staged = beside(path, "partial", std::process::id())?;
         if let Some(ext) = path.extension() {
             let mut name = staged.file_name().unwrap_or_default().to_os_string();
@@ -426,6 +414,13 @@ impl AtomicFile {
             name.push(ext);
             staged.set_file_name(name);
         }
+        Self::staged_as(path, staged)
+    }
+
+    /// `path` written at `staged` until the commit.
+    fn staged_as(path: &Path, staged: PathBuf) -> Result<Self> {
+        check_output_file(path)?;
+        clean_stale(path)?;
         let file = fs::File::create(&staged).map_err(|e| Error::io(&staged, e))?;
         register(&staged);
         Ok(Self {
@@ -447,20 +442,8 @@ impl AtomicFile {
     }
 
     /// Flushes, syncs and renames the file into place.
-    pub fn commit(mut self) -> Result<()> {
-        self.writer
-            .flush()
-            .map_err(|e| Error::io(&self.staged, e))?;
-        self.writer
-            .get_ref()
-            .sync_all()
-            .map_err(|e| Error::io(&self.staged, e))?;
-        let lock = staged_lock();
-        fs::rename(&self.staged, &self.target).map_err(|e| Error::io(&self.target, e))?;
-        self.committed = true;
-        drop(lock);
-        unregister(&self.staged);
-        Ok(())
+    pub fn commit(self) -> Result<()> {
+        commit_all(vec![self])
     }
 }
 

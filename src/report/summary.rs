@@ -10,6 +10,7 @@ use crate::experiment::bkde::BkdeRun;
 use crate::experiment::control::ControlRun;
 use crate::experiment::edmd::EdmdRun;
 use crate::experiment::inputs::InputRun;
+use crate::experiment::select::Selection;
 use crate::experiment::summary_steps;
 use crate::kde::{Diagnostics, Stabilize, Stabilized};
 
@@ -73,6 +74,51 @@ pub struct EdmdSummary<'a> {
     pub seconds: f64,
 }
 
+/// The selection's best candidates, best first, the chosen one starred.
+struct SelectionTable<'a>(&'a Selection);
+
+impl Display for SelectionTable<'_> {
+    fn fmt(&self, f: &mut Formatter<'_>) -> fmt::Result {
+        let sel = self.0;
+        writeln!(
+            f,
+            "selection: {} candidates on held-out pairs ({} fit, {} held out; rollouts of {} starts x {} steps) in {:.2} s; best first:",
+            sel.scores.len(),
+            sel.n_fit,
+            sel.n_holdout,
+            sel.rollout_starts,
+            sel.rollout_steps,
+            sel.seconds
+        )?;
+        let mut order: Vec<usize> = (0..sel.scores.len()).collect();
+        order.sort_by(|&a, &b| {
+            sel.scores[a]
+                .holdout_rollout_error
+                .total_cmp(&sel.scores[b].holdout_rollout_error)
+        });
+        writeln!(
+            f,
+            "  {:<30} {:>9} {:>5} {:>5} {:>12} {:>12}",
+            "dictionary", "rcond", "m", "rank", "one-step", "rollout"
+        )?;
+        for &i in order.iter().take(SELECTION_ROWS) {
+            let s = &sel.scores[i];
+            writeln!(
+                f,
+                "{} {:<30} {:>9.1e} {:>5} {:>5} {:>12.3e} {:>12.3e}",
+                if i == sel.chosen { "*" } else { " " },
+                s.dictionary.label(),
+                s.rcond_used,
+                s.observables,
+                s.rank,
+                s.holdout_one_step_mse,
+                s.holdout_rollout_error
+            )?;
+        }
+        Ok(())
+    }
+}
+
 /// Candidates of a selection a summary lists (all are in `metrics.json`).
 const SELECTION_ROWS: usize = 6;
 
@@ -91,41 +137,7 @@ impl Display for EdmdSummary<'_> {
             run.device
         )?;
         if let Some(sel) = &run.selection {
-            writeln!(
-                f,
-                "selection: {} candidates on held-out pairs ({} fit, {} held out; rollouts of {} starts x {} steps) in {:.2} s; best first:",
-                sel.scores.len(),
-                sel.n_fit,
-                sel.n_holdout,
-                sel.rollout_starts,
-                sel.rollout_steps,
-                sel.seconds
-            )?;
-            let mut order: Vec<usize> = (0..sel.scores.len()).collect();
-            order.sort_by(|&a, &b| {
-                sel.scores[a]
-                    .holdout_rollout_error
-                    .total_cmp(&sel.scores[b].holdout_rollout_error)
-            });
-            writeln!(
-                f,
-                "  {:<30} {:>9} {:>5} {:>5} {:>12} {:>12}",
-                "dictionary", "rcond", "m", "rank", "one-step", "rollout"
-            )?;
-            for &i in order.iter().take(SELECTION_ROWS) {
-                let s = &sel.scores[i];
-                writeln!(
-                    f,
-                    "{} {:<30} {:>9.1e} {:>5} {:>5} {:>12.3e} {:>12.3e}",
-                    if i == sel.chosen { "*" } else { " " },
-                    s.dictionary.label(),
-                    s.rcond_used,
-                    s.observables,
-                    s.rank,
-                    s.holdout_one_step_mse,
-                    s.holdout_rollout_error
-                )?;
-            }
+            write!(f, "{}", SelectionTable(sel))?;
         }
         writeln!(f, "{}", SolveLine(d))?;
         let steps = summary_steps(run.validation.n_states());
