@@ -14,10 +14,22 @@
 //! smooth RK4 error. Grazing contacts that cross and recross within one substep are not
 //! seen, as with any sign-based event detection.
 
+//!
+//! # Lanes
+//!
+//! A system whose right-hand side is interpreted (a system file's bytecode) says so with
+//! [`System::prefers_lanes`]; its states are then stepped [`LANES`] at a time in lockstep
+//! (one frozen-mode step for all, the bytecode's dispatch shared by the lanes), and a lane
+//! whose mode changes over a substep is stepped again on its own, with switch location,
+//! from the trial already taken. Every value equals the one-state-at-a-time integrator's
+//! bit for bit (`tests/system_files.rs`).
+
 use rayon::prelude::*;
 
 use crate::error::{ensure_finite, Error, Result};
-use crate::system::{mode_from_values, Forced, Mode, System};
+use crate::system::{
+    gather_lane, lane_mode, mode_from_values, scatter_lane, Forced, Lanes, Mode, System, LANES,
+};
 use crate::trajectory::Trajectories;
 
 /// An explicit Runge–Kutta method as a Butcher tableau `(c, A, b)`, `A` strictly lower triangular.
@@ -366,6 +378,111 @@ fn tableau_step<S: System + ?Sized, const N: usize>(
     }
 }
 
+/// Scratch memory for [`LANES`] states stepped in lockstep (coordinate-major), with the
+/// single-state workspace a lane falls back to when it crosses a switch.
+#[derive(Debug, Clone)]
+struct LaneWorkspace {
+    x: Vec<Lanes>,
+    u: Vec<Lanes>,
+    k: Vec<Lanes>,
+    stage: Vec<Lanes>,
+    trial: Vec<Lanes>,
+    s_start: Vec<Lanes>,
+    s_end: Vec<Lanes>,
+    modes: [Mode; LANES],
+    /// Whether `s_start` holds the switch values at `x` (set by a located substep,
+    /// cleared when the held inputs may change).
+    s_known: bool,
+    single: Workspace,
+    xl: Vec<f64>,
+    ul: Vec<f64>,
+}
+
+impl LaneWorkspace {
+    fn new<S: System + ?Sized>(sys: &S) -> Self {
+        let (d, p, n) = (sys.dim(), sys.input_dim(), sys.n_switches());
+        let lanes = |len| vec![[0.0; LANES]; len];
+        Self {
+            x: lanes(d),
+            u: lanes(p),
+            k: lanes(MAX_STAGES * d),
+            stage: lanes(d),
+            trial: lanes(d),
+            s_start: lanes(n),
+            s_end: lanes(n),
+            modes: [0; LANES],
+            s_known: false,
+            single: Workspace::new(sys),
+            xl: vec![0.0; d],
+            ul: vec![0.0; p],
+        }
+    }
+}
+
+/// [`rk_step`] of [`LANES`] states at once, lane `l` in `modes[l]`: the same operations in
+/// the same order as the single step, so the same values bit for bit.
+#[allow(clippy::too_many_arguments)]
+fn rk_step_lanes<S: System + ?Sized>(
+    sys: &S,
+    method: RkMethod,
+    x: &[Lanes],
+    u: &[Lanes],
+    modes: &[Mode; LANES],
+    h: f64,
+    out: &mut [Lanes],
+    k: &mut [Lanes],
+    stage: &mut [Lanes],
+) {
+    match method {
+        RkMethod::Rk4 => tableau_step_lanes(sys, &RK4, x, u, modes, h, out, k, stage),
+        RkMethod::Rk8 => tableau_step_lanes(sys, &RK8, x, u, modes, h, out, k, stage),
+    }
+}
+
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn tableau_step_lanes<S: System + ?Sized, const N: usize>(
+    sys: &S,
+    t: &ExplicitTableau<N>,
+    x: &[Lanes],
+    u: &[Lanes],
+    modes: &[Mode; LANES],
+    h: f64,
+    out: &mut [Lanes],
+    k: &mut [Lanes],
+    stage: &mut [Lanes],
+) {
+    let d = x.len();
+    for i in 0..N {
+        stage.copy_from_slice(x);
+        for j in 0..i {
+            let a = t.a[i][j];
+            if a != 0.0 {
+                // `h * a * kv` of the single step, `h * a` rounded first as there.
+                let ha = h * a;
+                for (s, kv) in stage.iter_mut().zip(&k[j * d..(j + 1) * d]) {
+                    for l in 0..LANES {
+                        s[l] += ha * kv[l];
+                    }
+                }
+            }
+        }
+        sys.rhs_lanes(stage, u, modes, &mut k[i * d..(i + 1) * d]);
+    }
+    out.copy_from_slice(x);
+    for (i, &b) in t.b.iter().enumerate() {
+        if b == 0.0 {
+            continue;
+        }
+        let hb = h * b;
+        for (o, kv) in out.iter_mut().zip(&k[i * d..(i + 1) * d]) {
+            for l in 0..LANES {
+                o[l] += hb * kv[l];
+            }
+        }
+    }
+}
+
 /// The most substeps per time step an integrator takes.
 pub const MAX_SUBSTEPS: usize = 1_000_000;
 
@@ -437,6 +554,20 @@ impl Integrator {
     }
 
     fn substep<S: System + ?Sized>(&self, sys: &S, x: &mut [f64], h: f64, ws: &mut Workspace) {
+        self.substep_known(sys, x, h, ws, false)
+    }
+
+    /// [`Integrator::substep`]; with `known`, `ws.s_start`, `ws.trial` and `ws.s_end`
+    /// already hold its first trial from `x` (the switch values at `x`, the full step in
+    /// their mode, the switch values there), which are then not computed again.
+    fn substep_known<S: System + ?Sized>(
+        &self,
+        sys: &S,
+        x: &mut [f64],
+        h: f64,
+        ws: &mut Workspace,
+        mut known: bool,
+    ) {
         let Workspace {
             k,
             stage,
@@ -454,9 +585,15 @@ impl Integrator {
             MAX_EVENTS_PER_SUBSTEP
         };
         for _ in 0..located {
-            let mode = sys.mode(x, s_start);
-            rk_step(sys, self.method, x, mode, left, trial, k, stage);
-            sys.switch_values(trial, s_end);
+            let mode = if known {
+                known = false;
+                mode_from_values(s_start)
+            } else {
+                let mode = sys.mode(x, s_start);
+                rk_step(sys, self.method, x, mode, left, trial, k, stage);
+                sys.switch_values(trial, s_end);
+                mode
+            };
             let end_mode = mode_from_values(s_end);
             if end_mode == mode {
                 x.copy_from_slice(trial);
@@ -508,6 +645,96 @@ impl Integrator {
         }
         let mode = sys.mode(x, s_start);
         rk_step(sys, self.method, x, mode, left, trial, k, stage);
+        x.copy_from_slice(trial);
+    }
+
+    /// [`Integrator::advance`] of the [`LANES`] states in `ws.x` (the first `active` of
+    /// them real, the rest padding) with the inputs `ws.u` held (`held`: else the
+    /// autonomous flow), in lockstep: every lane takes the frozen-mode step together, and a
+    /// lane whose mode changed over it is stepped again on its own with switch location,
+    /// exactly as [`Integrator::advance`] would. The same values bit for bit.
+    fn advance_lanes<S: System + ?Sized>(
+        &self,
+        sys: &S,
+        held: bool,
+        t: f64,
+        active: usize,
+        ws: &mut LaneWorkspace,
+    ) {
+        let h = t / self.substeps as f64;
+        for _ in 0..self.substeps {
+            self.substep_lanes(sys, held, h, active, ws);
+        }
+        if held {
+            // The next step may hold other inputs, which move the switches.
+            ws.s_known = false;
+        }
+    }
+
+    fn substep_lanes<S: System + ?Sized>(
+        &self,
+        sys: &S,
+        held: bool,
+        h: f64,
+        active: usize,
+        ws: &mut LaneWorkspace,
+    ) {
+        let LaneWorkspace {
+            x,
+            u,
+            k,
+            stage,
+            trial,
+            s_start,
+            s_end,
+            modes,
+            s_known,
+            single,
+            xl,
+            ul,
+        } = ws;
+        let n = sys.n_switches();
+        if n > 0 {
+            if !*s_known {
+                sys.switch_values_lanes(x, u, s_start);
+            }
+            for (l, m) in modes.iter_mut().enumerate() {
+                *m = lane_mode(s_start, l);
+            }
+        }
+        rk_step_lanes(sys, self.method, x, u, modes, h, trial, k, stage);
+        *s_known = false;
+        if n > 0 && self.locate_switches {
+            sys.switch_values_lanes(trial, u, s_end);
+            for l in 0..active {
+                if lane_mode(s_end, l) == modes[l] {
+                    continue;
+                }
+                // The lane's first trial is the one just taken: hand it over.
+                gather_lane(x, l, xl);
+                gather_lane(s_start, l, &mut single.s_start);
+                gather_lane(trial, l, &mut single.trial);
+                gather_lane(s_end, l, &mut single.s_end);
+                if held {
+                    gather_lane(u, l, ul);
+                    let forced = Forced {
+                        system: sys,
+                        input: ul,
+                    };
+                    self.substep_known(&forced, xl, h, single, true);
+                    sys.switch_values_forced(xl, ul, &mut single.s_end);
+                } else {
+                    self.substep_known(sys, xl, h, single, true);
+                    sys.switch_values(xl, &mut single.s_end);
+                }
+                scatter_lane(xl, l, trial);
+                scatter_lane(&single.s_end, l, s_end);
+            }
+            // `s_end` holds the switch values at every lane's new state now: the next
+            // substep's start (the values it would compute).
+            std::mem::swap(s_start, s_end);
+            *s_known = true;
+        }
         x.copy_from_slice(trial);
     }
 
@@ -601,6 +828,14 @@ impl Integrator {
         let mut data = crate::trajectory::reserve(n, states, d)?;
         data.resize(n * len, 0.0);
         let dt = sys.dt();
+        if sys.prefers_lanes() {
+            data.par_chunks_mut(len * LANES).enumerate().for_each_init(
+                || LaneWorkspace::new(sys),
+                |ws, (c, trajs)| self.drive_lanes(sys, x0, held, steps, keep, c * LANES, trajs, ws),
+            );
+            ensure_finite(&data, || format!("{} (the integration blew up)", what()))?;
+            return Ok(data);
+        }
         data.par_chunks_mut(len).enumerate().for_each_init(
             || Workspace::new(sys),
             |ws, (k, traj)| {
@@ -631,6 +866,71 @@ impl Integrator {
         );
         ensure_finite(&data, || format!("{} (the integration blew up)", what()))?;
         Ok(data)
+    }
+}
+
+impl Integrator {
+    /// [`Integrator::drive`]'s work for the trajectories `first..` whose output rows are
+    /// `trajs` (at most [`LANES`] of them), in lockstep. Missing lanes repeat the first
+    /// trajectory's state, so they compute finite values that are thrown away.
+    #[allow(clippy::too_many_arguments)]
+    fn drive_lanes<S: System + ?Sized>(
+        &self,
+        sys: &S,
+        x0: &[f64],
+        held: Held<'_>,
+        steps: usize,
+        keep: Keep,
+        first: usize,
+        trajs: &mut [f64],
+        ws: &mut LaneWorkspace,
+    ) {
+        let (d, p) = (sys.dim(), sys.input_dim());
+        let len = match keep {
+            Keep::All => (steps + 1) * d,
+            Keep::Last => d,
+        };
+        let active = trajs.len() / len;
+        let traj = |l: usize| first + l.min(active - 1);
+        ws.s_known = false;
+        for l in 0..LANES {
+            let k = traj(l);
+            scatter_lane(&x0[k * d..(k + 1) * d], l, &mut ws.x);
+        }
+        for l in 0..active {
+            trajs[l * len..l * len + d].copy_from_slice(&x0[(first + l) * d..(first + l + 1) * d]);
+        }
+        match held {
+            Held::None => ws.u.iter_mut().for_each(|c| *c = [0.0; LANES]),
+            Held::PerState(u) => {
+                for l in 0..LANES {
+                    let k = traj(l);
+                    scatter_lane(&u[k * p..(k + 1) * p], l, &mut ws.u);
+                }
+            }
+            Held::Sequences(_) => {}
+        }
+        let dt = sys.dt();
+        for t in 0..steps {
+            if let Held::Sequences(u) = held {
+                for l in 0..LANES {
+                    let at = traj(l) * steps + t;
+                    scatter_lane(&u[at * p..(at + 1) * p], l, &mut ws.u);
+                }
+            }
+            self.advance_lanes(sys, !matches!(held, Held::None), dt, active, ws);
+            if let Keep::All = keep {
+                for l in 0..active {
+                    let at = l * len + (t + 1) * d;
+                    gather_lane(&ws.x, l, &mut trajs[at..at + d]);
+                }
+            }
+        }
+        if let Keep::Last = keep {
+            for l in 0..active {
+                gather_lane(&ws.x, l, &mut trajs[l * len..(l + 1) * len]);
+            }
+        }
     }
 }
 

@@ -489,3 +489,79 @@ fn a_bad_file_on_the_command_line_names_the_place_and_writes_nothing() {
     let metrics = std::fs::read_to_string(out.join("metrics.json")).unwrap();
     assert!(metrics.contains("duffing.toml"), "{metrics}");
 }
+
+/// A system file's right-hand side is stepped [`bkde::system::LANES`] states at a time in
+/// lockstep; every integration path then equals the one-state-at-a-time integrator
+/// ([`Integrator::advance`]) bit for bit: flow maps and trajectories, autonomous and under
+/// inputs, RK4 and RK8, switch location on and off, and a batch that is not a whole number
+/// of lane groups.
+#[test]
+fn lockstep_lanes_integrate_every_file_exactly_as_one_state_at_a_time() {
+    use bkde::integrate::{RkMethod, Workspace};
+    use bkde::system::Forced;
+    for (name, sys) in shipped() {
+        assert!(sys.prefers_lanes());
+        let (d, p) = (sys.dim(), sys.input_dim());
+        let (x, u) = random_states(&sys, 203, 11);
+        let steps = 3;
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let sequences: Vec<f64> = (0..203 * steps)
+            .flat_map(|_| {
+                sys.input_bounds()
+                    .iter()
+                    .map(|b| rng.random_range(b.lo..=b.hi))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let base = Integrator::new(4).unwrap();
+        for integ in [
+            base,
+            base.with_method(RkMethod::Rk8),
+            base.with_switch_location(false),
+        ] {
+            let mut ws = Workspace::new(&sys);
+            let one = |x0: &[f64], input: Option<&[f64]>, ws: &mut Workspace| {
+                let mut y = x0.to_vec();
+                match input {
+                    None => integ.advance(&sys, &mut y, sys.dt(), ws),
+                    Some(u) => integ.advance(&Forced::new(&sys, u).unwrap(), &mut y, sys.dt(), ws),
+                }
+                y
+            };
+            let what = format!("{name}, {integ:?}");
+            let flow = integ.flow_map(&sys, &x).unwrap();
+            let traj = integ.trajectories(&sys, &x, steps).unwrap();
+            for (k, x0) in x.chunks(d).enumerate() {
+                let mut y = x0.to_vec();
+                for t in 0..steps {
+                    y = one(&y, None, &mut ws);
+                    if t == 0 {
+                        assert_eq!(&flow[k * d..(k + 1) * d], &y[..], "{what}: state {k}");
+                    }
+                    assert_eq!(traj.state(k, t + 1), &y[..], "{what}: state {k}, step {t}");
+                }
+            }
+            if p == 0 {
+                continue;
+            }
+            let forced = integ.forced_flow_map(&sys, &x, &u).unwrap();
+            let under = integ
+                .forced_trajectories(&sys, &x, &sequences, steps)
+                .unwrap();
+            for (k, x0) in x.chunks(d).enumerate() {
+                let y = one(x0, Some(&u[k * p..(k + 1) * p]), &mut ws);
+                assert_eq!(&forced[k * d..(k + 1) * d], &y[..], "{what}: forced {k}");
+                let mut y = x0.to_vec();
+                for t in 0..steps {
+                    let at = (k * steps + t) * p;
+                    y = one(&y, Some(&sequences[at..at + p]), &mut ws);
+                    assert_eq!(
+                        under.state(k, t + 1),
+                        &y[..],
+                        "{what}: sequence {k}, step {t}"
+                    );
+                }
+            }
+        }
+    }
+}

@@ -124,6 +124,52 @@ pub trait System: Send + Sync + std::fmt::Debug {
         None
     }
 
+    /// Whether [`System::rhs_lanes`] and [`System::switch_values_lanes`] cost less than
+    /// [`LANES`] single calls (an interpreted right-hand side: a system file's bytecode,
+    /// whose dispatch is shared by the lanes). When true the CPU integrator steps [`LANES`]
+    /// states in lockstep; it gives the same numbers bit for bit either way.
+    fn prefers_lanes(&self) -> bool {
+        false
+    }
+
+    /// `f(x, u)` of [`LANES`] states at once, coordinate-major: `x[c][l]` is coordinate `c`
+    /// of lane `l` (`d` arrays), `u[j][l]` its held input `j` (`p` arrays, zeros for the
+    /// autonomous flow), `modes[l]` its mode. Lane by lane it must equal
+    /// [`System::rhs_forced`] (so [`System::rhs`] at `u = 0`) bit for bit. The default
+    /// makes the single calls.
+    fn rhs_lanes(&self, x: &[Lanes], u: &[Lanes], modes: &[Mode; LANES], dx: &mut [Lanes]) {
+        let (d, p) = (self.dim(), self.input_dim());
+        let (mut xl, mut ul, mut dl) = (vec![0.0; d], vec![0.0; p], vec![0.0; d]);
+        for (l, &mode) in modes.iter().enumerate() {
+            gather_lane(x, l, &mut xl);
+            if p == 0 {
+                self.rhs(&xl, mode, &mut dl);
+            } else {
+                gather_lane(u, l, &mut ul);
+                self.rhs_forced(&xl, &ul, mode, &mut dl);
+            }
+            scatter_lane(&dl, l, dx);
+        }
+    }
+
+    /// The switching functions of [`LANES`] states at once (layout as
+    /// [`System::rhs_lanes`]; `out` has `n_switches()` arrays). Lane by lane it must equal
+    /// [`System::switch_values_forced`] bit for bit. The default makes the single calls.
+    fn switch_values_lanes(&self, x: &[Lanes], u: &[Lanes], out: &mut [Lanes]) {
+        let (d, p, n) = (self.dim(), self.input_dim(), self.n_switches());
+        let (mut xl, mut ul, mut sl) = (vec![0.0; d], vec![0.0; p], vec![0.0; n]);
+        for l in 0..LANES {
+            gather_lane(x, l, &mut xl);
+            if p == 0 {
+                self.switch_values(&xl, &mut sl);
+            } else {
+                gather_lane(u, l, &mut ul);
+                self.switch_values_forced(&xl, &ul, &mut sl);
+            }
+            scatter_lane(&sl, l, out);
+        }
+    }
+
     /// Mode of state `x`: bit `i` set when `s_i(x) >= 0`. `scratch.len() >= n_switches()`.
     fn mode(&self, x: &[f64], scratch: &mut [f64]) -> Mode {
         let n = self.n_switches();
@@ -224,6 +270,38 @@ pub struct Wgsl {
 
 impl Wgsl {
     pub const MAX_PARAMS: usize = 16;
+}
+
+/// States stepped in lockstep by [`System::rhs_lanes`]: eight f64s are two AVX2 (or one
+/// AVX-512) registers per coordinate.
+pub const LANES: usize = 16;
+
+/// One coordinate of [`LANES`] states.
+pub type Lanes = [f64; LANES];
+
+/// Lane `l` of coordinate-major `lanes` into `out` (`out.len()` coordinates).
+#[inline]
+pub fn gather_lane(lanes: &[Lanes], l: usize, out: &mut [f64]) {
+    for (o, c) in out.iter_mut().zip(lanes) {
+        *o = c[l];
+    }
+}
+
+/// `values` into lane `l` of coordinate-major `lanes`.
+#[inline]
+pub fn scatter_lane(values: &[f64], l: usize, lanes: &mut [Lanes]) {
+    for (c, &v) in lanes.iter_mut().zip(values) {
+        c[l] = v;
+    }
+}
+
+/// The mode of lane `l` from coordinate-major switch values.
+#[inline]
+pub fn lane_mode(values: &[Lanes], l: usize) -> Mode {
+    values
+        .iter()
+        .enumerate()
+        .fold(0, |m, (i, s)| if s[l] >= 0.0 { m | (1 << i) } else { m })
 }
 
 /// The mode whose bit `i` is set exactly when `values[i] >= 0`.

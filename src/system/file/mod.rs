@@ -42,7 +42,7 @@ use serde::Deserialize;
 use toml::Spanned;
 
 use self::program::{Def, DefKind, ExprError, Func, Program, Resolved, Scope, Uses};
-use super::{mode_from_values, Interval, Mode, System, SystemOptions, Wgsl};
+use super::{mode_from_values, Interval, Lanes, Mode, System, SystemOptions, Wgsl, LANES};
 use crate::error::{Error, Result};
 
 /// Names a file may not give: WGSL's keywords and reserved words that could be mistaken
@@ -1148,6 +1148,16 @@ impl System for FileSystem {
     }
     fn switch_values_forced(&self, x: &[f64], u: &[f64], out: &mut [f64]) {
         self.switches.run(x, u, 0, out)
+    }
+    fn prefers_lanes(&self) -> bool {
+        true
+    }
+    #[inline]
+    fn rhs_lanes(&self, x: &[Lanes], u: &[Lanes], modes: &[Mode; LANES], dx: &mut [Lanes]) {
+        self.rhs.run_lanes(x, u, modes, dx)
+    }
+    fn switch_values_lanes(&self, x: &[Lanes], u: &[Lanes], out: &mut [Lanes]) {
+        self.switches.run_lanes(x, u, &[0; LANES], out)
     }
     fn wgsl(&self) -> Option<Wgsl> {
         let source = self.wgsl.as_ref().ok()?;

@@ -14,7 +14,7 @@ use std::cell::RefCell;
 use std::collections::HashMap;
 
 use super::expr::{BinOp, Expr, Node, Span};
-use crate::system::Mode;
+use crate::system::{Lanes, Mode, LANES};
 
 /// A function of the expression language.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -128,6 +128,44 @@ impl Func {
             Self::Hypot => a.hypot(b),
             Self::Pow => a.powf(b),
             _ => f64::NAN,
+        }
+    }
+}
+
+/// `f` on every lane: one dispatch per instruction, not per lane.
+#[inline]
+fn lanes1(a: &Lanes, f: impl Fn(f64) -> f64) -> Lanes {
+    std::array::from_fn(|l| f(a[l]))
+}
+
+#[inline]
+fn lanes2(a: &Lanes, b: &Lanes, f: impl Fn(f64, f64) -> f64) -> Lanes {
+    std::array::from_fn(|l| f(a[l], b[l]))
+}
+
+impl Func {
+    /// [`Func::eval1`] on every lane, the match taken once.
+    #[inline]
+    fn eval1_lanes(self, a: &Lanes) -> Lanes {
+        match self {
+            Self::Sin => lanes1(a, f64::sin),
+            Self::Cos => lanes1(a, f64::cos),
+            Self::Sqrt => lanes1(a, f64::sqrt),
+            Self::Abs => lanes1(a, f64::abs),
+            Self::Exp => lanes1(a, f64::exp),
+            Self::Tanh => lanes1(a, f64::tanh),
+            f => lanes1(a, |v| f.eval1(v)),
+        }
+    }
+
+    /// [`Func::eval2`] on every lane, the match taken once.
+    #[inline]
+    fn eval2_lanes(self, a: &Lanes, b: &Lanes) -> Lanes {
+        match self {
+            Self::Min => lanes2(a, b, f64::min),
+            Self::Max => lanes2(a, b, f64::max),
+            Self::Atan2 => lanes2(a, b, f64::atan2),
+            f => lanes2(a, b, |x, y| f.eval2(x, y)),
         }
     }
 }
@@ -622,6 +660,15 @@ enum Inst {
     Powi(u32, i32),
     F1(Func, u32),
     F2(Func, u32, u32),
+    /// `a * b + c`: a product read once, by a sum (two roundings, as the pair it
+    /// replaces; [`fuse`]).
+    MulAdd(u32, u32, u32),
+    /// `a * a + c`.
+    SqAdd(u32, u32),
+    /// `a * b - c`.
+    MulSub(u32, u32, u32),
+    /// `c - a * b`.
+    SubMul(u32, u32, u32),
 }
 
 /// Straight-line code computing several outputs from `(x, u, mode)`.
@@ -630,13 +677,23 @@ pub struct Program {
     dim: usize,
     inputs: usize,
     consts: Vec<f64>,
+    /// `consts`, each on every lane.
+    const_lanes: Vec<Lanes>,
     code: Vec<Inst>,
     outputs: Vec<u32>,
 }
 
+/// Most registers of a program run on the fixed register array (a power of two).
+const SMALL: usize = 1024;
+
 thread_local! {
     /// Registers of [`Program::run`], one buffer per thread, grown to the largest program.
     static REGISTERS: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
+    /// Registers of [`Program::run`] for programs of at most [`SMALL`] registers: a fixed
+    /// array indexed through a mask, so the loop has no bounds checks.
+    static SMALL_REGISTERS: RefCell<[f64; SMALL]> = const { RefCell::new([0.0; SMALL]) };
+    /// Registers of [`Program::run_lanes`], likewise.
+    static LANE_REGISTERS: RefCell<Vec<Lanes>> = const { RefCell::new(Vec::new()) };
 }
 
 impl Program {
@@ -659,12 +716,15 @@ impl Program {
             memo: HashMap::new(),
             defs: HashMap::new(),
         };
-        let outputs = roots.iter().map(|r| c.emit(r)).collect();
+        let outputs: Vec<u32> = roots.iter().map(|r| c.emit(r)).collect();
+        let base = c.base;
+        let (code, outputs) = fuse(c.code, outputs, base);
         Self {
             dim,
             inputs,
+            const_lanes: consts.iter().map(|&v| [v; LANES]).collect(),
             consts,
-            code: c.code,
+            code,
             outputs,
         }
     }
@@ -691,6 +751,9 @@ impl Program {
     /// into `out` (`out.len() == self.len()`).
     #[inline]
     pub fn run(&self, x: &[f64], u: &[f64], mode: Mode, out: &mut [f64]) {
+        if self.registers() <= SMALL {
+            return SMALL_REGISTERS.with(|r| self.run_small(&mut r.borrow_mut(), x, u, mode, out));
+        }
         REGISTERS.with(|r| {
             let mut r = r.borrow_mut();
             let n = self.registers();
@@ -701,6 +764,34 @@ impl Program {
         })
     }
 
+    /// [`Program::run_in`] on the fixed array: every index is below [`SMALL`] (the program
+    /// has at most that many registers), and the mask says so to the compiler.
+    #[inline]
+    fn run_small(&self, r: &mut [f64; SMALL], x: &[f64], u: &[f64], mode: Mode, out: &mut [f64]) {
+        let (d, p, k) = (self.dim, self.inputs, self.consts.len());
+        r[..d].copy_from_slice(&x[..d]);
+        r[d..d + p].copy_from_slice(&u[..p]);
+        r[d + p..d + p + k].copy_from_slice(&self.consts);
+        let base = d + p + k;
+        // Four dispatch sites instead of one: each sees a quarter of the program, whose
+        // targets the branch predictor learns far better than the whole sequence at one.
+        let mut quads = self.code.chunks_exact(4);
+        let mut i = base;
+        for q in &mut quads {
+            for (j, &inst) in q.iter().enumerate() {
+                r[(i + j) & MASK] = eval(inst, |a| r[a as usize & MASK], mode);
+            }
+            i += 4;
+        }
+        for &inst in quads.remainder() {
+            r[i & MASK] = eval(inst, |a| r[a as usize & MASK], mode);
+            i += 1;
+        }
+        for (o, &k) in out.iter_mut().zip(&self.outputs) {
+            *o = r[k as usize & MASK];
+        }
+    }
+
     #[inline]
     fn run_in(&self, r: &mut [f64], x: &[f64], u: &[f64], mode: Mode, out: &mut [f64]) {
         let (d, p, k) = (self.dim, self.inputs, self.consts.len());
@@ -708,25 +799,74 @@ impl Program {
         r[d..d + p].copy_from_slice(&u[..p]);
         r[d + p..d + p + k].copy_from_slice(&self.consts);
         let base = d + p + k;
+        for (i, &inst) in self.code.iter().enumerate() {
+            r[base + i] = eval(inst, |a| r[a as usize], mode);
+        }
+        for (o, &k) in out.iter_mut().zip(&self.outputs) {
+            *o = r[k as usize];
+        }
+    }
+}
+
+impl Program {
+    /// The outputs of [`LANES`] states at once, coordinate-major (`x[c][l]`, `u[j][l]`,
+    /// `out[k][l]`), lane `l` in mode `modes[l]`: each instruction runs over the lanes, so
+    /// its dispatch is paid once per [`LANES`] states. Lane by lane the same f64 operations
+    /// as [`Program::run`], so the same values bit for bit.
+    #[inline]
+    pub fn run_lanes(&self, x: &[Lanes], u: &[Lanes], modes: &[Mode; LANES], out: &mut [Lanes]) {
+        LANE_REGISTERS.with(|r| {
+            let mut r = r.borrow_mut();
+            let n = self.registers();
+            if r.len() < n {
+                r.resize(n, [0.0; LANES]);
+            }
+            self.run_lanes_in(&mut r[..n], x, u, modes, out)
+        })
+    }
+
+    #[inline]
+    fn run_lanes_in(
+        &self,
+        r: &mut [Lanes],
+        x: &[Lanes],
+        u: &[Lanes],
+        modes: &[Mode; LANES],
+        out: &mut [Lanes],
+    ) {
+        let (d, p, k) = (self.dim, self.inputs, self.consts.len());
+        r[..d].copy_from_slice(&x[..d]);
+        r[d..d + p].copy_from_slice(&u[..p]);
+        r[d + p..d + p + k].copy_from_slice(&self.const_lanes);
+        let base = d + p + k;
         for (i, inst) in self.code.iter().enumerate() {
             let v = match *inst {
                 Inst::On(b) => {
-                    if mode & (1 << b) != 0 {
-                        1.0
-                    } else {
-                        0.0
-                    }
+                    std::array::from_fn(|l| if modes[l] & (1 << b) != 0 { 1.0 } else { 0.0 })
                 }
-                Inst::Neg(a) => -r[a as usize],
-                Inst::Add(a, b) => r[a as usize] + r[b as usize],
-                Inst::Sub(a, b) => r[a as usize] - r[b as usize],
-                Inst::Mul(a, b) => r[a as usize] * r[b as usize],
-                Inst::Div(a, b) => r[a as usize] / r[b as usize],
-                Inst::Sq(a) => r[a as usize] * r[a as usize],
-                Inst::Powf(a, b) => r[a as usize].powf(r[b as usize]),
-                Inst::Powi(a, n) => r[a as usize].powi(n),
-                Inst::F1(f, a) => f.eval1(r[a as usize]),
-                Inst::F2(f, a, b) => f.eval2(r[a as usize], r[b as usize]),
+                Inst::Neg(a) => lanes1(&r[a as usize], |a| -a),
+                Inst::Add(a, b) => lanes2(&r[a as usize], &r[b as usize], |a, b| a + b),
+                Inst::Sub(a, b) => lanes2(&r[a as usize], &r[b as usize], |a, b| a - b),
+                Inst::Mul(a, b) => lanes2(&r[a as usize], &r[b as usize], |a, b| a * b),
+                Inst::Div(a, b) => lanes2(&r[a as usize], &r[b as usize], |a, b| a / b),
+                Inst::Sq(a) => lanes1(&r[a as usize], |a| a * a),
+                Inst::Powf(a, b) => lanes2(&r[a as usize], &r[b as usize], f64::powf),
+                Inst::Powi(a, n) => lanes1(&r[a as usize], |a| a.powi(n)),
+                Inst::F1(f, a) => f.eval1_lanes(&r[a as usize]),
+                Inst::F2(f, a, b) => f.eval2_lanes(&r[a as usize], &r[b as usize]),
+                Inst::MulAdd(a, b, c) => {
+                    let (a, b, c) = (&r[a as usize], &r[b as usize], &r[c as usize]);
+                    std::array::from_fn(|l| a[l] * b[l] + c[l])
+                }
+                Inst::SqAdd(a, c) => lanes2(&r[a as usize], &r[c as usize], |a, c| a * a + c),
+                Inst::MulSub(a, b, c) => {
+                    let (a, b, c) = (&r[a as usize], &r[b as usize], &r[c as usize]);
+                    std::array::from_fn(|l| a[l] * b[l] - c[l])
+                }
+                Inst::SubMul(a, b, c) => {
+                    let (a, b, c) = (&r[a as usize], &r[b as usize], &r[c as usize]);
+                    std::array::from_fn(|l| c[l] - a[l] * b[l])
+                }
             };
             r[base + i] = v;
         }
@@ -734,6 +874,131 @@ impl Program {
             *o = r[k as usize];
         }
     }
+}
+
+const MASK: usize = SMALL - 1;
+
+/// One instruction, its operands read through `at`.
+#[inline(always)]
+fn eval(inst: Inst, at: impl Fn(u32) -> f64, mode: Mode) -> f64 {
+    match inst {
+        Inst::On(b) => {
+            if mode & (1 << b) != 0 {
+                1.0
+            } else {
+                0.0
+            }
+        }
+        Inst::Neg(a) => -at(a),
+        Inst::Add(a, b) => at(a) + at(b),
+        Inst::Sub(a, b) => at(a) - at(b),
+        Inst::Mul(a, b) => at(a) * at(b),
+        Inst::Div(a, b) => at(a) / at(b),
+        Inst::Sq(a) => at(a) * at(a),
+        Inst::Powf(a, b) => at(a).powf(at(b)),
+        Inst::Powi(a, n) => at(a).powi(n),
+        Inst::F1(f, a) => f.eval1(at(a)),
+        Inst::F2(f, a, b) => f.eval2(at(a), at(b)),
+        Inst::MulAdd(a, b, c) => at(a) * at(b) + at(c),
+        Inst::SqAdd(a, c) => at(a) * at(a) + at(c),
+        Inst::MulSub(a, b, c) => at(a) * at(b) - at(c),
+        Inst::SubMul(a, b, c) => at(c) - at(a) * at(b),
+    }
+}
+
+impl Inst {
+    /// The registers it reads, mutably (for renumbering).
+    fn operands_mut(&mut self) -> Vec<&mut u32> {
+        match self {
+            Inst::On(_) => vec![],
+            Inst::Neg(a) | Inst::Sq(a) | Inst::Powi(a, _) | Inst::F1(_, a) => vec![a],
+            Inst::Add(a, b)
+            | Inst::Sub(a, b)
+            | Inst::Mul(a, b)
+            | Inst::Div(a, b)
+            | Inst::Powf(a, b)
+            | Inst::F2(_, a, b)
+            | Inst::SqAdd(a, b) => vec![a, b],
+            Inst::MulAdd(a, b, c) | Inst::MulSub(a, b, c) | Inst::SubMul(a, b, c) => {
+                vec![a, b, c]
+            }
+        }
+    }
+}
+
+/// Fuses each product read only by one sum or difference into it (`a * b + c` as one
+/// instruction: a quarter fewer dispatches on cable3), and renumbers the results. The
+/// fused instruction computes the product, rounded, then the sum, rounded — the two
+/// instructions' operations — and `c + p` is `p + c` in IEEE arithmetic, so every value
+/// is unchanged bit for bit. Registers below `base` are inputs and constants.
+fn fuse(mut code: Vec<Inst>, mut outputs: Vec<u32>, base: u32) -> (Vec<Inst>, Vec<u32>) {
+    let result = |reg: u32| reg.checked_sub(base).map(|i| i as usize);
+    let mut uses = vec![0usize; code.len()];
+    for inst in code.iter_mut() {
+        for a in inst.operands_mut() {
+            if let Some(i) = result(*a) {
+                uses[i] += 1;
+            }
+        }
+    }
+    for &o in &outputs {
+        if let Some(i) = result(o) {
+            uses[i] += 1;
+        }
+    }
+    let mut dead = vec![false; code.len()];
+    for i in 0..code.len() {
+        // A product (or square) at `reg`, read by this instruction alone and not fused yet.
+        let single = |reg: u32, dead: &[bool]| {
+            result(reg)
+                .filter(|&j| uses[j] == 1 && !dead[j])
+                .and_then(|j| match code[j] {
+                    Inst::Mul(a, b) => Some((j, a, Some(b))),
+                    Inst::Sq(a) => Some((j, a, None)),
+                    _ => None,
+                })
+        };
+        let fused = match code[i] {
+            Inst::Add(x, y) => match (single(y, &dead), single(x, &dead)) {
+                (Some((j, a, Some(b))), _) => Some((j, Inst::MulAdd(a, b, x))),
+                (Some((j, a, None)), _) => Some((j, Inst::SqAdd(a, x))),
+                (None, Some((j, a, Some(b)))) => Some((j, Inst::MulAdd(a, b, y))),
+                (None, Some((j, a, None))) => Some((j, Inst::SqAdd(a, y))),
+                (None, None) => None,
+            },
+            Inst::Sub(x, y) => match (single(x, &dead), single(y, &dead)) {
+                (Some((j, a, b)), _) => Some((j, Inst::MulSub(a, b.unwrap_or(a), y))),
+                (None, Some((j, a, b))) => Some((j, Inst::SubMul(a, b.unwrap_or(a), x))),
+                (None, None) => None,
+            },
+            _ => None,
+        };
+        if let Some((j, inst)) = fused {
+            dead[j] = true;
+            code[i] = inst;
+        }
+    }
+    // Renumber: live instruction `i` moves to `new[i]`.
+    let mut new = vec![0u32; code.len()];
+    let mut kept = Vec::with_capacity(code.len());
+    for (i, mut inst) in code.into_iter().enumerate() {
+        if dead[i] {
+            continue;
+        }
+        for a in inst.operands_mut() {
+            if let Some(j) = result(*a) {
+                *a = base + new[j];
+            }
+        }
+        new[i] = kept.len() as u32;
+        kept.push(inst);
+    }
+    for o in &mut outputs {
+        if let Some(j) = result(*o) {
+            *o = base + new[j];
+        }
+    }
+    (kept, outputs)
 }
 
 /// The constants `r` reads (through the intermediates too), each once, in first-use order.
@@ -979,6 +1244,55 @@ mod tests {
             .filter(|i| matches!(i, Inst::F1(Func::Sqrt, _)))
             .count();
         assert_eq!(sqrt_count, 1);
+    }
+
+    /// Products read once by a sum or difference are fused, every value stays the pair's
+    /// bit for bit (one state at a time and in lanes), and a product read twice is not.
+    #[test]
+    fn fused_products_give_the_pairs_values() {
+        let mut s = scope_with(&[], &[("p", "x * y")]);
+        let cases: [(&str, fn(f64, f64, f64) -> f64, usize); 7] = [
+            ("x * y + u", |x, y, u| x * y + u, 1),
+            ("u + x * y", |x, y, u| u + x * y, 1),
+            ("x * y - u", |x, y, u| x * y - u, 1),
+            ("u - x * y", |x, y, u| u - x * y, 1),
+            ("x^2 + u", |x, _, u| x * x + u, 1),
+            ("u - y^2", |_, y, u| u - y * y, 1),
+            // `p` is read twice: its product stays, one sum takes the other product.
+            (
+                "(p + u) * (p - u * y)",
+                |x, y, u| (x * y + u) * (x * y - u * y),
+                4,
+            ),
+        ];
+        let mut rng = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            (rng >> 11) as f64 / (1u64 << 53) as f64 * 4.0 - 2.0
+        };
+        for (text, f, instructions) in cases {
+            let (r, _) = s.resolve(&parse(text).unwrap(), 0).unwrap();
+            let p = Program::compile(&s, &[r]);
+            assert_eq!(p.instructions(), instructions, "{text}: {:?}", p.code);
+            let mut x = [[0.0; LANES]; 2];
+            let mut u = [[0.0; LANES]; 1];
+            for l in 0..LANES {
+                x[0][l] = next();
+                x[1][l] = next();
+                u[0][l] = next();
+            }
+            let mut lanes = [[0.0; LANES]; 1];
+            p.run_lanes(&x, &u, &[0; LANES], &mut lanes);
+            for l in 0..LANES {
+                let mut out = [0.0];
+                p.run(&[x[0][l], x[1][l]], &[u[0][l]], 0, &mut out);
+                let want = f(x[0][l], x[1][l], u[0][l]);
+                assert_eq!(out[0].to_bits(), want.to_bits(), "{text}");
+                assert_eq!(lanes[0][l].to_bits(), want.to_bits(), "{text}, lane {l}");
+            }
+        }
     }
 
     #[test]
