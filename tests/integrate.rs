@@ -421,3 +421,83 @@ fn the_default_trajectories_of_a_backend_equal_the_cpu_ones() {
     assert_eq!(&x[6..12], b.state(0, 1));
     assert_eq!(&fx[..6], b.state(0, 1));
 }
+
+/// A system that asks for lanes but keeps `System::rhs_lanes`' default (one call per lane)
+/// is integrated in lockstep exactly as the system itself one state at a time: the
+/// built-in cable3 (switches, inputs) wrapped so.
+#[derive(Debug)]
+struct InLanes(Cable3);
+
+impl System for InLanes {
+    fn name(&self) -> &'static str {
+        "cable3-in-lanes"
+    }
+    fn state_names(&self) -> &'static [&'static str] {
+        self.0.state_names()
+    }
+    fn dt(&self) -> f64 {
+        self.0.dt()
+    }
+    fn default_substeps(&self) -> usize {
+        self.0.default_substeps()
+    }
+    fn h_max(&self) -> f64 {
+        self.0.h_max()
+    }
+    fn bounds(&self) -> &[bkde::system::Interval] {
+        self.0.bounds()
+    }
+    fn energy(&self, x: &[f64]) -> f64 {
+        self.0.energy(x)
+    }
+    fn n_switches(&self) -> usize {
+        self.0.n_switches()
+    }
+    fn switch_values(&self, x: &[f64], out: &mut [f64]) {
+        self.0.switch_values(x, out)
+    }
+    fn rhs(&self, x: &[f64], mode: bkde::system::Mode, dx: &mut [f64]) {
+        self.0.rhs(x, mode, dx)
+    }
+    fn params(&self) -> serde_json::Value {
+        self.0.params()
+    }
+    fn input_names(&self) -> &'static [&'static str] {
+        self.0.input_names()
+    }
+    fn input_bounds(&self) -> &[bkde::system::Interval] {
+        self.0.input_bounds()
+    }
+    fn rhs_forced(&self, x: &[f64], u: &[f64], mode: bkde::system::Mode, dx: &mut [f64]) {
+        self.0.rhs_forced(x, u, mode, dx)
+    }
+    fn switch_values_forced(&self, x: &[f64], u: &[f64], out: &mut [f64]) {
+        self.0.switch_values_forced(x, u, out)
+    }
+    fn prefers_lanes(&self) -> bool {
+        true
+    }
+}
+
+#[test]
+fn the_default_lanes_integrate_as_the_system_does_one_state_at_a_time() {
+    let cable = Cable3::new(Cable3Params::default()).unwrap();
+    let lanes = InLanes(Cable3::new(Cable3Params::default()).unwrap());
+    let set = sample(&Cpu, &cable, SampleRequest::Accepted(501), 0, &|_| {}).unwrap();
+    let u: Vec<f64> = (0..501 * 3)
+        .map(|k| 0.05 * ((k as f64 * 0.37).sin()))
+        .collect();
+    let integ = Integrator::new(10).unwrap();
+    assert_eq!(
+        integ.flow_map(&lanes, &set.states).unwrap(),
+        integ.flow_map(&cable, &set.states).unwrap()
+    );
+    assert_eq!(
+        integ.forced_flow_map(&lanes, &set.states, &u).unwrap(),
+        integ.forced_flow_map(&cable, &set.states, &u).unwrap()
+    );
+    assert_eq!(
+        integ.trajectories(&lanes, &set.states, 4).unwrap(),
+        integ.trajectories(&cable, &set.states, 4).unwrap()
+    );
+}
