@@ -51,6 +51,12 @@ pub enum Error {
     /// Inputs were given to (or asked of) a system that takes none.
     #[error("the {system} system takes no inputs")]
     NoInputs { system: String },
+    /// Integration asked of a system without a right-hand side (a data-only system file).
+    #[error(
+        "the {system} system has no right-hand side (its file has no [rhs]): it is fitted from \
+         data (--pairs or --trajectories, validated on --val-trajectories) and cannot be integrated"
+    )]
+    NoDynamics { system: String },
     /// A decomposition that did not converge or a singular problem.
     #[error("linear algebra: {0}")]
     LinearAlgebra(String),

@@ -796,6 +796,7 @@ impl Integrator {
         keep: Keep,
         what: &dyn Fn() -> String,
     ) -> Result<Vec<f64>> {
+        check_dynamics(sys)?;
         let d = sys.dim();
         check_states(x0, d)?;
         let n = x0.len() / d;
@@ -1004,6 +1005,17 @@ fn locate_switch<S: System + ?Sized>(
         }
     }
     b
+}
+
+/// A system must have a right-hand side to be integrated (CPU and GPU flow maps alike).
+pub(crate) fn check_dynamics<S: System + ?Sized>(sys: &S) -> Result<()> {
+    if sys.has_dynamics() {
+        Ok(())
+    } else {
+        Err(Error::NoDynamics {
+            system: sys.name().to_string(),
+        })
+    }
 }
 
 /// Initial states must be non-empty, whole states of dimension `d`, and finite (CPU and

@@ -111,6 +111,12 @@ pub struct ValidationConfig {
     /// 1,000, so that a model that diverges slowly shows it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub horizon: Option<usize>,
+    /// Validation trajectories read from this file (`.npy` n x T x d or CSV
+    /// `traj,step,<states>`) instead of integrated from a seeded draw (`count` and `seed`
+    /// are then unused; the rollouts are as long as the file's trajectories, at most
+    /// `horizon`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectories: Option<std::path::PathBuf>,
 }
 
 impl ValidationConfig {
@@ -227,6 +233,11 @@ pub struct RunConfig {
     /// Accepted samples to draw.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub accepted_samples: Option<u64>,
+    /// Training pairs from a file instead of QMC samples of the system:
+    /// `data = { pairs = "pairs.npy" }` or `{ trajectories = "runs.csv" }`
+    /// ([`crate::data::files`]); the sample counts and `halton_start` are then unused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data: Option<crate::data::DataFile>,
     pub halton_start: u64,
     /// Seed of the weight initialisation and of the mini-batch order.
     pub seed: u64,

@@ -152,6 +152,7 @@ fn table(preset: Preset, system: SystemKind) -> RunConfig {
         substeps: None,
         raw_samples: p.raw,
         accepted_samples: p.raw.is_none().then_some(p.n),
+        data: None,
         halton_start: 0,
         seed: 1,
         hidden: p.hidden.to_vec(),
@@ -179,6 +180,7 @@ fn table(preset: Preset, system: SystemKind) -> RunConfig {
             // The pendulum's evaluation runs to 1,000 steps, so that a model that diverges
             // slowly shows it.
             horizon: (system == SystemKind::Pendulum).then_some(1000),
+            trajectories: None,
         },
         guards: Guards {
             max_spectral_radius: 2.0,

@@ -43,7 +43,7 @@ pub struct InputPairs {
     pub u: Vec<f64>,
     /// Successors, row-major.
     pub fx: Vec<f64>,
-    /// Halton indices of the pairs.
+    /// Halton indices of the pairs (empty for pairs read from a file).
     pub indices: Vec<u64>,
     /// Raw Halton indices drawn.
     pub raw_count: u64,
@@ -74,10 +74,10 @@ impl InputPairs {
     }
 
     pub fn len(&self) -> usize {
-        self.indices.len()
+        self.x.len() / self.d.max(1)
     }
     pub fn is_empty(&self) -> bool {
-        self.indices.is_empty()
+        self.x.is_empty()
     }
 }
 

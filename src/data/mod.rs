@@ -3,6 +3,11 @@
 
 use std::path::Path;
 
+pub mod files;
+pub mod npy;
+
+pub use files::{read_trajectories, DataFile, DataSource, FileData};
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -56,11 +61,23 @@ pub fn training_pairs(
 pub struct QmcPairs {
     /// `(x_n, F(x_n))` of the accepted samples.
     pub pairs: Pairs,
-    /// Raw Halton indices drawn.
+    /// Raw Halton indices drawn (0 for pairs read from a file).
     pub raw_count: u64,
+    /// Where the pairs came from.
+    pub source: DataSource,
 }
 
 impl QmcPairs {
+    /// The autonomous pairs of `file` (no sampling: `raw_count` 0).
+    pub fn from_file(file: &DataFile, sys: &dyn System) -> Result<Self> {
+        let data = file.read(sys.state_names(), &[])?;
+        Ok(Self {
+            pairs: data.pairs,
+            raw_count: 0,
+            source: data.source,
+        })
+    }
+
     /// The pairs as [`crate::fit::FitData`].
     pub fn fit_data(&self) -> crate::fit::FitData<'_> {
         crate::fit::FitData::Pairs {
@@ -93,6 +110,7 @@ pub fn qmc_pairs(
     progress.finish();
     timings.flow_s += t.elapsed().as_secs_f64();
     Ok(QmcPairs {
+        source: DataSource::qmc(pairs.len()),
         pairs,
         raw_count: set.raw_count,
     })
@@ -146,56 +164,14 @@ pub fn random_region_states(sys: &dyn System, n: usize, seed: u64) -> Result<Vec
 
 /// Reads states from a CSV file whose header is exactly the system's state names.
 pub fn read_states_csv(path: &Path, names: &[&str]) -> Result<Vec<f64>> {
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let csv_err = |line: u64, message: String| Error::Csv {
-        path: path.to_path_buf(),
-        line,
-        message,
-    };
-    let mut reader = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .comment(Some(b'#'))
-        .from_reader(file);
-    let header = reader
-        .headers()
-        .map_err(|e| csv_err(1, e.to_string()))?
-        .clone();
-    let got: Vec<&str> = header.iter().collect();
-    if got != names {
-        return Err(csv_err(
-            1,
-            format!(
-                "header is `{}`, expected `{}`",
-                got.join(","),
-                names.join(",")
-            ),
-        ));
-    }
-    let mut out = Vec::new();
-    for record in reader.records() {
-        let record = record.map_err(|e| {
-            let line = e.position().map_or(0, |p| p.line());
-            csv_err(line, e.to_string())
-        })?;
-        let line = record.position().map_or(0, |p| p.line());
-        if record.len() != names.len() {
-            return Err(csv_err(
-                line,
-                format!("{} fields, expected {}", record.len(), names.len()),
-            ));
-        }
-        for (field, name) in record.iter().zip(names) {
-            let v: f64 = field
-                .parse()
-                .map_err(|_| csv_err(line, format!("`{field}` is not a number ({name})")))?;
-            if !v.is_finite() {
-                return Err(csv_err(line, format!("{name} = {field} is not finite")));
-            }
-            out.push(v);
-        }
-    }
+    let header: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+    let (_, out) = files::read_csv(path, &header)?;
     if out.is_empty() {
-        return Err(csv_err(1, "no states (only a header)".into()));
+        return Err(Error::Csv {
+            path: path.to_path_buf(),
+            line: 1,
+            message: "no states (only a header)".into(),
+        });
     }
     Ok(out)
 }

@@ -56,6 +56,8 @@ pub struct BkdeRun {
     pub substeps: usize,
     pub n_samples: usize,
     pub raw_count: u64,
+    /// Where the training pairs came from.
+    pub data: crate::data::DataSource,
     /// The QMC sample states (row-major), for the histogram.
     pub samples: Vec<f64>,
     pub history: Vec<EpochRecord>,
@@ -187,20 +189,37 @@ impl BkdeData {
         )?;
         let d = setup.sys.dim();
         let mut timings = Timings::default();
-        let pairs = qmc_pairs(
-            compute,
-            setup.sys.as_ref(),
-            &setup.integrator,
-            config.samples()?,
-            config.halton_start,
-            progress,
-            &mut timings,
-        )?;
+        let pairs = match &config.data {
+            None => qmc_pairs(
+                compute,
+                setup.sys.as_ref(),
+                &setup.integrator,
+                config.samples()?,
+                config.halton_start,
+                progress,
+                &mut timings,
+            )?,
+            Some(file) => {
+                let t = Instant::now();
+                progress.begin("training data", None);
+                let pairs = QmcPairs::from_file(file, setup.sys.as_ref())?;
+                progress.finish();
+                timings.sample_s = t.elapsed().as_secs_f64();
+                pairs
+            }
+        };
         let t = Instant::now();
         progress.begin("validation trajectories", None);
-        let spec = match val_states {
-            Some(s) => Validation::states(s, d)?,
-            None => Validation::Seeded {
+        let spec = match (val_states, &config.validation.trajectories) {
+            (Some(_), Some(path)) => {
+                return Err(Error::Config(format!(
+                    "validation initial states and validation trajectories ({}) were both given: give one",
+                    path.display()
+                )))
+            }
+            (Some(s), None) => Validation::states(s, d)?,
+            (None, Some(path)) => Validation::trajectories(path, setup.sys.as_ref())?,
+            (None, None) => Validation::Seeded {
                 count: config.validation.count,
                 seed: config.validation.seed,
             },
@@ -724,6 +743,7 @@ impl<'a> Bkde<'a> {
             substeps: data.setup.integrator.substeps(),
             n_samples: data.pairs.pairs.len(),
             raw_count: data.pairs.raw_count,
+            data: data.pairs.source.clone(),
             samples: data.pairs.pairs.x.clone(),
             history,
             swap: self.swap,

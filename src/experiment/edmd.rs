@@ -13,7 +13,7 @@ use super::{
 };
 use crate::compute::Compute;
 use crate::config::defaults;
-use crate::data::{random_region_states, trajectory_pairs};
+use crate::data::{random_region_states, trajectory_pairs, DataFile, DataSource};
 use crate::dictionary::Dictionary;
 use crate::error::{Error, Result};
 use crate::fit::{fit, FitData};
@@ -61,6 +61,9 @@ pub struct EdmdConfig {
     pub select: Option<SelectOptions>,
     pub kde: KdeOptions,
     pub fit_data: FitOn,
+    /// Training pairs from a file instead ([`crate::data::files`]; `samples`,
+    /// `halton_start` and `fit_data` are then unused).
+    pub data: Option<DataFile>,
     pub validation: Validation,
     /// Steps per validation trajectory (default: the paper's).
     pub steps: Option<usize>,
@@ -89,6 +92,7 @@ impl EdmdConfig {
             select: None,
             kde: KdeOptions::default(),
             fit_data: FitOn::Qmc,
+            data: None,
             validation: Validation::Seeded {
                 count,
                 seed: DEFAULT_VALIDATION_SEED,
@@ -111,6 +115,8 @@ pub struct EdmdRun {
     pub truth_integrator: Integrator,
     pub n_samples: usize,
     pub raw_count: u64,
+    /// Where the training pairs came from.
+    pub data: DataSource,
     pub dictionary: Dictionary,
     pub model: Koopman,
     pub validation: Trajectories,
@@ -152,68 +158,68 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
 
     let (mut dictionary_spec, mut kde) = (config.dictionary.clone(), kde);
     let mut selection = None;
-    let pairs;
-    let (data, raw_count) = match (config.fit_data, &config.select) {
-        (FitOn::Qmc, None) => (
-            FitData::Stream {
-                request: config.samples,
-                start: config.halton_start,
-            },
-            None,
-        ),
-        (FitOn::Qmc, Some(opts)) => {
-            // The pairs are needed in memory twice: split for the selection, whole for the
-            // fit of the choice.
-            let (samples, fx) = qmc_pairs(config, &setup, compute, progress, &mut timings)?;
-            let s = select(
-                compute,
-                &setup,
-                &samples.states,
-                &fx,
-                opts,
-                kde.solver,
-                progress,
-            )?;
-            dictionary_spec = s.choice().dictionary.clone();
-            kde.rcond = Some(s.choice().rcond_used);
-            selection = Some(s);
-            pairs = (samples.states, fx);
-            (
-                FitData::Pairs {
-                    x: &pairs.0,
-                    fx: &pairs.1,
-                },
-                Some(samples.raw_count),
-            )
+    // The pairs in memory: a file's, or those the selection or trajectory data need; else
+    // (QMC pairs without selection) the fit streams them.
+    let held: Option<(Vec<f64>, Vec<f64>, u64, DataSource)> = match (&config.data, config.fit_data)
+    {
+        (Some(file), _) => {
+            let t = Instant::now();
+            progress.begin("training data", None);
+            let data = file.read(sys.state_names(), &[])?;
+            progress.finish();
+            timings.sample_s += t.elapsed().as_secs_f64();
+            Some((data.pairs.x, data.pairs.fx, 0, data.source))
         }
-        (FitOn::Trajectories, Some(_)) => {
-            return Err(Error::Config(
-                "--select chooses on held-out QMC pairs: it needs --fit-data qmc".into(),
-            ))
-        }
-        (FitOn::Trajectories, None) => {
+        (None, FitOn::Qmc) => match config.select {
+            None => None,
+            Some(_) => {
+                let (samples, fx) = qmc_pairs(config, &setup, compute, progress, &mut timings)?;
+                let source = DataSource::qmc(samples.len());
+                Some((samples.states, fx, samples.raw_count, source))
+            }
+        },
+        (None, FitOn::Trajectories) => {
+            if config.select.is_some() {
+                return Err(Error::Config(
+                    "--select chooses on held-out QMC pairs (or a data file's): it needs --fit-data qmc"
+                        .into(),
+                ));
+            }
             // As many pairs as the QMC set has points, from seeded trajectories.
             let samples = qmc_samples(config, &setup, compute, progress, &mut timings)?;
             let t = Instant::now();
             progress.begin("training trajectories", None);
-            let seed = match config.validation {
-                Validation::Seeded { seed, .. } => seed,
-                Validation::States { .. } => DEFAULT_VALIDATION_SEED,
-            } ^ FIT_SEED_OFFSET;
+            let seed = config.validation.seed() ^ FIT_SEED_OFFSET;
             let x0 = random_region_states(sys, samples.len().div_ceil(steps), seed)?;
             let data =
                 trajectory_pairs(&compute.trajectories(sys, &setup.integrator, &x0, steps)?);
             progress.finish();
             timings.flow_s = t.elapsed().as_secs_f64();
-            pairs = (data.x, data.fx);
-            (
-                FitData::Pairs {
-                    x: &pairs.0,
-                    fx: &pairs.1,
-                },
-                Some(samples.raw_count),
-            )
+            let source = DataSource {
+                kind: "trajectories",
+                path: None,
+                pairs: data.len(),
+                trajectories: Some(x0.len() / sys.dim()),
+            };
+            Some((data.x, data.fx, samples.raw_count, source))
         }
+    };
+    if let (Some(opts), Some((x, fx, ..))) = (&config.select, &held) {
+        let s = select(compute, &setup, x, fx, opts, kde.solver, progress)?;
+        dictionary_spec = s.choice().dictionary.clone();
+        kde.rcond = Some(s.choice().rcond_used);
+        selection = Some(s);
+    }
+    let (data, raw_count, source) = match &held {
+        Some((x, fx, raw, source)) => (FitData::Pairs { x, fx }, Some(*raw), Some(source.clone())),
+        None => (
+            FitData::Stream {
+                request: config.samples,
+                start: config.halton_start,
+            },
+            None,
+            None,
+        ),
     };
     let dictionary = dictionary_spec.build(sys)?;
     let fit = fit(
@@ -227,6 +233,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         &mut timings,
     )?;
     let raw_count = raw_count.or(fit.raw_count).unwrap_or_default();
+    let data_source = source.unwrap_or_else(|| DataSource::qmc(fit.factor.n_samples()));
     let config = &EdmdConfig {
         dictionary: dictionary_spec,
         kde,
@@ -263,6 +270,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         truth_integrator,
         n_samples: fit.factor.n_samples(),
         raw_count,
+        data: data_source,
         dictionary,
         model,
         validation,

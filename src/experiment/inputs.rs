@@ -20,7 +20,7 @@ use super::{evaluate, Method, MethodKind, RbfSpec, Truth, DEFAULT_VALIDATION_SEE
 use crate::compute::Compute;
 use crate::config::{defaults, EdmdBaseline, VarproConfig};
 use crate::control::{pairs, random_inputs, stabilize_pair, InputPairs, StablePair};
-use crate::data::random_region_states;
+use crate::data::{random_region_states, DataFile, DataSource};
 use crate::encoder::model::HostEncoder;
 use crate::encoder::varpro::{optimize, EncoderProblem, Problem, StopReason};
 use crate::error::{Error, Result};
@@ -41,6 +41,9 @@ const INPUT_SEED_OFFSET: u64 = 0x5eed;
 pub struct InputsConfig {
     pub samples: SampleRequest,
     pub halton_start: u64,
+    /// Training pairs `(x, u, y)` from a file instead of QMC samples over state × input
+    /// ([`crate::data::files`]; `samples` and `halton_start` are then unused).
+    pub data: Option<DataFile>,
     pub kde: KdeOptions,
     /// Variable-projection B-KDE with inputs (`steps = 0`: KDE only).
     pub varpro: VarproConfig,
@@ -63,6 +66,7 @@ impl InputsConfig {
         Self {
             samples: p.samples,
             halton_start: 0,
+            data: None,
             kde: KdeOptions::default(),
             varpro: VarproConfig::default(),
             edmd: EdmdBaseline {
@@ -149,6 +153,8 @@ pub struct InputRun {
     pub state_names: Vec<String>,
     pub n_samples: usize,
     pub raw_count: u64,
+    /// Where the training pairs came from.
+    pub data: DataSource,
     /// KDE first, then B-KDE and EDMD when run.
     pub methods: Vec<InputMethod>,
     /// The encoder of the kept model (B-KDE's when it ran, else the start's) with its `A`.
@@ -216,16 +222,39 @@ pub fn run(
     }
     config.validate()?;
     let mut timings = Timings::default();
-    progress.begin("QMC pairs over state x input", None);
-    let train = pairs(
-        compute,
-        sys,
-        integrator,
-        config.samples,
-        config.halton_start,
-        &mut timings,
-    )?;
-    progress.finish();
+    let (train, data) = match &config.data {
+        None => {
+            progress.begin("QMC pairs over state x input", None);
+            let train = pairs(
+                compute,
+                sys,
+                integrator,
+                config.samples,
+                config.halton_start,
+                &mut timings,
+            )?;
+            progress.finish();
+            let source = DataSource::qmc(train.len());
+            (train, source)
+        }
+        Some(file) => {
+            let t = Instant::now();
+            progress.begin("training data", None);
+            let data = file.read(sys.state_names(), sys.input_names())?;
+            progress.finish();
+            timings.sample_s = t.elapsed().as_secs_f64();
+            let train = InputPairs {
+                d,
+                p,
+                x: data.pairs.x,
+                u: data.inputs,
+                fx: data.pairs.fx,
+                indices: Vec::new(),
+                raw_count: 0,
+            };
+            (train, data.source)
+        }
+    };
     crate::fit::check_sample_count_with_inputs(train.len(), d, p)?;
 
     let t = Instant::now();
@@ -332,6 +361,7 @@ pub fn run(
         state_names: sys.state_names().iter().map(|s| s.to_string()).collect(),
         n_samples: train.len(),
         raw_count: train.raw_count,
+        data,
         methods,
         encoder,
         kept,

@@ -110,6 +110,15 @@ pub enum Validation {
         states: Vec<f64>,
         count: usize,
     },
+    /// Trajectories read from a file: the truth itself, not integrated (data from an
+    /// experiment or another simulator).
+    Trajectories {
+        path: std::path::PathBuf,
+        #[serde(skip)]
+        truth: Trajectories,
+        count: usize,
+        steps: usize,
+    },
 }
 
 impl Validation {
@@ -120,6 +129,17 @@ impl Validation {
         Ok(Self::States { states, count })
     }
 
+    /// The trajectories of a trajectories file ([`crate::data::files`]) of `sys`'s states.
+    pub fn trajectories(path: &std::path::Path, sys: &dyn System) -> Result<Self> {
+        let truth = crate::data::read_trajectories(path, sys.state_names())?;
+        Ok(Self::Trajectories {
+            path: path.to_path_buf(),
+            count: truth.n_traj(),
+            steps: truth.n_states() - 1,
+            truth,
+        })
+    }
+
     /// The initial states for `sys`.
     pub fn initial_states(&self, sys: &dyn System) -> Result<Vec<f64>> {
         match self {
@@ -128,6 +148,16 @@ impl Validation {
                 check_initial_states(states, sys.dim())?;
                 Ok(states.clone())
             }
+            Self::Trajectories { truth, .. } => Ok(truth.initial_states()),
+        }
+    }
+
+    /// A seed for draws that must differ from the validation's (the seeded draw's, else the
+    /// default).
+    pub fn seed(&self) -> u64 {
+        match self {
+            Self::Seeded { seed, .. } => *seed,
+            _ => DEFAULT_VALIDATION_SEED,
         }
     }
 }
@@ -156,6 +186,10 @@ pub fn validation_truth_with(
 ) -> Result<Trajectories> {
     if steps == 0 {
         return Err(Error::invalid("validation steps", 0, "at least 1"));
+    }
+    if let Validation::Trajectories { truth, .. } = spec {
+        // The file's first `steps` steps (all it has when it is shorter).
+        return Ok(truth.head(steps + 1));
     }
     let x0 = spec.initial_states(setup.sys.as_ref())?;
     Cpu.trajectories(setup.sys.as_ref(), integrator, &x0, steps)

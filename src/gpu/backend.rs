@@ -9,8 +9,8 @@ use super::{FlowKernel, GpuContext, GramKernel, GramPrecision, GramSource, Sampl
 use crate::compute::{check_lifted, check_pairs, Compute, Reduction, SampleBlock};
 use crate::cpu::QrReduction;
 use crate::error::{ensure_finite, Error, Result};
-use crate::integrate::check_states;
 use crate::integrate::Integrator;
+use crate::integrate::{check_dynamics, check_states};
 use crate::kde::{default_block, Factor, Gram, Solver};
 use crate::observables::Observables;
 use crate::system::System;
@@ -136,6 +136,7 @@ impl Gpu {
         states: &[f64],
         steps: usize,
     ) -> Result<Vec<f64>> {
+        check_dynamics(sys)?;
         check_states(states, sys.dim())?;
         let out =
             self.flow_kernel(sys)?
@@ -182,6 +183,7 @@ impl Compute for Gpu {
         states: &[f64],
         inputs: &[f64],
     ) -> Result<Vec<f64>> {
+        check_dynamics(sys)?;
         check_states(states, sys.dim())?;
         if sys.input_dim() == 0 {
             return Err(Error::Config(format!(

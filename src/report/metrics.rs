@@ -133,6 +133,8 @@ pub struct EdmdMetrics<'a> {
     pub n_samples: usize,
     pub raw_count: u64,
     pub fit_data: FitOn,
+    /// Where the training pairs came from (as in `bkde run`'s metrics).
+    pub data: &'a crate::data::DataSource,
     /// The dictionary as built ([`Observables::describe`]).
     pub dictionary: serde_json::Value,
     /// The RBFs, for an RBF dictionary.
@@ -169,6 +171,7 @@ impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
             n_samples: run.n_samples,
             raw_count: run.raw_count,
             fit_data: run.config.fit_data,
+            data: &run.data,
             dictionary: run.dictionary.describe(),
             rbf: run.dictionary.as_rbf().map(|r| RbfJson {
                 count: r.count(),
@@ -266,6 +269,8 @@ pub struct BkdeMetrics<'a> {
     pub substeps: usize,
     pub n_samples: usize,
     pub raw_count: u64,
+    /// Where the training pairs came from: `{"kind": "qmc" | "pairs" | "trajectories", "path", "pairs", "trajectories"}`.
+    pub data: &'a crate::data::DataSource,
     pub network: NetworkJson<'a>,
     pub solver: Solver,
     pub history: &'a [EpochRecord],
@@ -336,6 +341,7 @@ impl<'a> From<&'a BkdeRun> for BkdeMetrics<'a> {
             substeps: run.substeps,
             n_samples: run.n_samples,
             raw_count: run.raw_count,
+            data: &run.data,
             network: NetworkJson {
                 hidden: &run.config.hidden,
                 dim: crate::observables::Observables::dim(&run.model),
@@ -446,6 +452,8 @@ pub struct InputsMetrics<'a> {
     pub input_bounds: Vec<Interval>,
     pub n_samples: usize,
     pub raw_count: u64,
+    /// Where the training pairs came from (as in `bkde run`'s metrics).
+    pub data: &'a crate::data::DataSource,
     pub n_validation: usize,
     pub steps: usize,
     pub kept: crate::experiment::MethodKind,
@@ -468,6 +476,7 @@ impl<'a> InputsMetrics<'a> {
             input_bounds: bounds,
             n_samples: run.n_samples,
             raw_count: run.raw_count,
+            data: &run.data,
             n_validation: run.truth.n_traj(),
             steps: run.truth.n_states() - 1,
             kept: run.kept,

@@ -11,7 +11,8 @@ pub mod output;
 pub mod plots;
 pub mod summary;
 
-pub use npy::{read_npy, write_npy};
+pub use crate::data::npy::read_npy;
+pub use npy::write_npy;
 pub use output::{
     check_output_file, write_atomic, AtomicFile, Committed, OutputDir, RunMarker, RunStatus,
 };

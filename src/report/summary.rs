@@ -128,10 +128,9 @@ impl Display for EdmdSummary<'_> {
         let d = &run.model.diagnostics;
         writeln!(
             f,
-            "bkde edmd: {} | {} samples ({} raw) | {} observables ({}) | {}",
+            "bkde edmd: {} | {} | {} observables ({}) | {}",
             run.config.system,
-            run.n_samples,
-            run.raw_count,
+            run.data.label(run.raw_count),
             d.n_observables,
             run.dictionary.label(),
             run.device
@@ -206,11 +205,10 @@ impl Display for RunSummary<'_> {
         let c = &run.config;
         writeln!(
             f,
-            "bkde run --preset {}: {} | {} samples ({} raw) | hidden {:?}, z dim {} | batch {}",
+            "bkde run --preset {}: {} | {} | hidden {:?}, z dim {} | batch {}",
             c.preset,
             c.system,
-            run.n_samples,
-            run.raw_count,
+            run.data.label(run.raw_count),
             c.hidden,
             crate::observables::Observables::dim(&run.model),
             c.batch_size
@@ -351,10 +349,13 @@ impl Display for InputsSummary<'_> {
         let run = self.run;
         writeln!(
             f,
-            "{}: {} pairs over state x input ({} raw Halton points, inputs {} in {:?})",
+            "{}: {} pairs over state x input ({}, inputs {} in {:?})",
             run.system,
             run.n_samples,
-            run.raw_count,
+            match &run.data.path {
+                Some(p) => format!("from {}", p.display()),
+                None => format!("{} raw Halton points", run.raw_count),
+            },
             self.input_names.join(", "),
             self.input_bounds
                 .iter()

@@ -124,6 +124,12 @@ pub trait System: Send + Sync + std::fmt::Debug {
         None
     }
 
+    /// Whether it has a right-hand side at all: a system file without `[rhs]` describes
+    /// data (states, box, `dt`) and is never integrated ([`crate::error::Error::NoDynamics`]).
+    fn has_dynamics(&self) -> bool {
+        true
+    }
+
     /// Whether [`System::rhs_lanes`] and [`System::switch_values_lanes`] cost less than
     /// [`LANES`] single calls (an interpreted right-hand side: a system file's bytecode,
     /// whose dispatch is shared by the lanes). When true the CPU integrator steps [`LANES`]

@@ -140,3 +140,34 @@ impl CountArgs {
             .or(self.accepted.map(SampleRequest::Accepted))
     }
 }
+
+/// Training data and validation trajectories from files instead of sampled and integrated
+/// (`.npy` or CSV; the layouts are in docs/data.md).
+#[derive(Args, Debug, Clone, Default)]
+pub struct DataArgs {
+    /// Training pairs from a file instead of QMC samples: a 2-D .npy with the columns
+    /// [x | y], or a CSV with the header <states>,<states>_next.
+    #[arg(long, value_name = "FILE", conflicts_with = "trajectories")]
+    pub pairs: Option<std::path::PathBuf>,
+    /// Training trajectories from a file (every consecutive pair of states a training
+    /// pair): a .npy of shape n x T x d, or a CSV traj,step,<states> as `bkde simulate`
+    /// writes.
+    #[arg(long, value_name = "FILE")]
+    pub trajectories: Option<std::path::PathBuf>,
+    /// Validation trajectories from a file (the same layouts as --trajectories) instead of
+    /// integrated from seeded initial states.
+    #[arg(long, value_name = "FILE", conflicts_with = "val_states")]
+    pub val_trajectories: Option<std::path::PathBuf>,
+}
+
+impl DataArgs {
+    /// The training data file, if one was given.
+    pub fn file(&self) -> Option<bkde::data::DataFile> {
+        use bkde::data::DataFile;
+        match (&self.pairs, &self.trajectories) {
+            (Some(p), _) => Some(DataFile::Pairs(p.clone())),
+            (None, Some(t)) => Some(DataFile::Trajectories(t.clone())),
+            (None, None) => None,
+        }
+    }
+}

@@ -25,6 +25,9 @@
 //! v = ["-sqrt(2 * h_max)", "sqrt(2 * h_max)"]
 //! ```
 //!
+//! Without `[rhs]` the file describes data only (states, box, `dt`): such a system is
+//! fitted from files (`--pairs`, `--trajectories`) and never integrated.
+//!
 //! Optional keys: `inputs = [...]` with `[input_box]`, `switches = [...]` (names of
 //! `[define]` entries whose zero the integrator locates; `on(s)` in a right-hand side is 1
 //! while switch `s` is on, `s >= 0`, in the step's frozen mode), `equilibrium = [...]`,
@@ -152,7 +155,8 @@ struct Spec {
     parameters: BTreeMap<Spanned<String>, Spanned<toml::Value>>,
     #[serde(default)]
     define: BTreeMap<Spanned<String>, Spanned<String>>,
-    rhs: Spanned<BTreeMap<Spanned<String>, Spanned<String>>>,
+    /// Absent: a data-only system (fitted from files, never integrated).
+    rhs: Option<Spanned<BTreeMap<Spanned<String>, Spanned<String>>>>,
     #[serde(rename = "box")]
     bounds: Spanned<BTreeMap<Spanned<String>, Spanned<Vec<Spanned<toml::Value>>>>>,
     #[serde(default)]
@@ -184,6 +188,8 @@ pub struct FileSystem {
     energy: Option<Program>,
     switches: Program,
     rhs: Program,
+    /// Whether the file has a `[rhs]` (else it describes data only).
+    dynamics: bool,
     /// Zeros, the input of the autonomous flow.
     zero_input: Vec<f64>,
     equilibrium: Option<Vec<f64>>,
@@ -672,49 +678,27 @@ impl Loader<'_> {
             }
             switches.push(r);
         }
-        let rhs_table = spec.rhs.get_ref();
-        for k in rhs_table.keys() {
-            if !states.contains(k.get_ref()) {
-                return Err(self.error_span(
-                    k,
-                    format!(
-                        "[rhs] has `{}`, which is not a state (states: {})",
-                        k.get_ref(),
-                        states.join(", ")
-                    ),
-                ));
-            }
-        }
         let mut rhs = Vec::new();
-        for s in &states {
-            let Some((_, v)) = rhs_table.iter().find(|(k, _)| k.get_ref() == s) else {
-                return Err(self.error_span(
-                    &spec.rhs,
-                    format!(
-                        "[rhs] has {} right-hand sides for {} states: none for `{s}`",
-                        rhs_table.len(),
-                        states.len()
-                    ),
-                ));
-            };
-            let (expr, src) = self.parse_expr(format!("rhs.{s}"), v)?;
-            let (r, _) = scope.resolve(&expr, src).map_err(|e| self.expr_error(e))?;
-            rhs.push(r);
+        if let Some(rhs_spec) = &spec.rhs {
+            self.right_hand_sides(rhs_spec, &states, &mut scope, &mut rhs)?;
         }
 
         let name = self.display_name(&spec);
-        let wgsl = wgsl::generate(
-            &mut scope,
-            &wgsl::Piece {
-                name: &name,
-                states: &states,
-                inputs: inputs.len(),
-                energy: energy.as_ref(),
-                switches: &switches,
-                rhs: &rhs,
-            },
-        )
-        .map_err(|e| e.0);
+        let wgsl = match &spec.rhs {
+            None => Err("it has no right-hand side (a data-only system)".to_string()),
+            Some(_) => wgsl::generate(
+                &mut scope,
+                &wgsl::Piece {
+                    name: &name,
+                    states: &states,
+                    inputs: inputs.len(),
+                    energy: energy.as_ref(),
+                    switches: &switches,
+                    rhs: &rhs,
+                },
+            )
+            .map_err(|e| e.0),
+        };
         let sys = FileSystem {
             path: self.path.to_path_buf(),
             name: intern(&name),
@@ -731,12 +715,63 @@ impl Loader<'_> {
                 .map(|e| Program::compile(&scope, std::slice::from_ref(e))),
             switches: Program::compile(&scope, &switches),
             rhs: Program::compile(&scope, &rhs),
+            dynamics: spec.rhs.is_some(),
             zero_input: vec![0.0; inputs.len()],
             equilibrium,
             parameters,
             wgsl,
             energy_band: 0.0,
         };
+        self.finish(sys, &mut scope, &spec, &states)
+    }
+
+    /// The right-hand side of every state, resolved, into `rhs` (in the states' order).
+    fn right_hand_sides(
+        &mut self,
+        rhs_spec: &Spanned<BTreeMap<Spanned<String>, Spanned<String>>>,
+        states: &[String],
+        scope: &mut Scope,
+        rhs: &mut Vec<Resolved>,
+    ) -> Result<()> {
+        let rhs_table = rhs_spec.get_ref();
+        for k in rhs_table.keys() {
+            if !states.contains(k.get_ref()) {
+                return Err(self.error_span(
+                    k,
+                    format!(
+                        "[rhs] has `{}`, which is not a state (states: {})",
+                        k.get_ref(),
+                        states.join(", ")
+                    ),
+                ));
+            }
+        }
+        for s in states {
+            let Some((_, v)) = rhs_table.iter().find(|(k, _)| k.get_ref() == s) else {
+                return Err(self.error_span(
+                    rhs_spec,
+                    format!(
+                        "[rhs] has {} right-hand sides for {} states: none for `{s}`",
+                        rhs_table.len(),
+                        states.len()
+                    ),
+                ));
+            };
+            let (expr, src) = self.parse_expr(format!("rhs.{s}"), v)?;
+            let (r, _) = scope.resolve(&expr, src).map_err(|e| self.expr_error(e))?;
+            rhs.push(r);
+        }
+        Ok(())
+    }
+
+    /// The energy band (given or measured) and the probe of every expression.
+    fn finish(
+        &self,
+        sys: FileSystem,
+        scope: &mut Scope,
+        spec: &Spec,
+        states: &[String],
+    ) -> Result<FileSystem> {
         let band = match &spec.energy_band {
             Some(b) if b.get_ref().is_finite() && *b.get_ref() > 0.0 => *b.get_ref(),
             Some(b) => {
@@ -751,7 +786,7 @@ impl Loader<'_> {
             energy_band: band,
             ..sys
         };
-        self.probe(&sys, &mut scope, &spec, &states)?;
+        self.probe(&sys, scope, spec, states)?;
         Ok(sys)
     }
 
@@ -921,12 +956,12 @@ impl Loader<'_> {
                 sys.rhs.run(&x, input, mode, &mut dx);
                 if let Some(k) = dx.iter().position(|v| !v.is_finite()) {
                     let name = &states[k];
-                    let at = spec
-                        .rhs
-                        .get_ref()
-                        .iter()
-                        .find(|(key, _)| key.get_ref() == name)
-                        .map(|(_, v)| v.span().start);
+                    let at = spec.rhs.as_ref().and_then(|r| {
+                        r.get_ref()
+                            .iter()
+                            .find(|(key, _)| key.get_ref() == name)
+                            .map(|(_, v)| v.span().start)
+                    });
                     return Err(self.at_state_input(
                         at,
                         &format!("rhs.{name}"),
@@ -1148,6 +1183,9 @@ impl System for FileSystem {
     }
     fn switch_values_forced(&self, x: &[f64], u: &[f64], out: &mut [f64]) {
         self.switches.run(x, u, 0, out)
+    }
+    fn has_dynamics(&self) -> bool {
+        self.dynamics
     }
     fn prefers_lanes(&self) -> bool {
         true

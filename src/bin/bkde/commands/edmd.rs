@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 
-use crate::args::{choice, parse_steps, CountArgs, DeviceArgs, SystemArgs};
+use crate::args::{choice, parse_steps, CountArgs, DataArgs, DeviceArgs, SystemArgs};
 use crate::progress::Bars;
 use bkde::data::read_states_csv;
 use bkde::experiment::edmd::{self, EdmdConfig, FitOn};
@@ -100,6 +100,8 @@ pub struct Args {
     /// Validation initial states, CSV with a header of state names (replaces the seeded draw).
     #[arg(long)]
     val_states: Option<PathBuf>,
+    #[command(flatten)]
+    data: DataArgs,
     /// Number of seeded validation trajectories (default: pendulum 259, cable3 191).
     #[arg(long, conflicts_with = "val_states")]
     n_val: Option<usize>,
@@ -222,6 +224,7 @@ pub fn exec(a: Args) -> Result<()> {
     }
     .validated()?;
     config.fit_data = a.fit_data;
+    config.data = a.data.file();
     config.steps = a.steps;
     config.stabilize = StabilizeOptions {
         method: a.stabilize,
@@ -231,9 +234,12 @@ pub fn exec(a: Args) -> Result<()> {
     .validated()?;
     // The destination is checked (and staged) before any work.
     let out = OutputDir::create(&a.output_dir, "edmd")?;
-    config.validation = match &a.val_states {
-        Some(path) => Validation::states(read_states_csv(path, names)?, names.len())?,
-        None => Validation::Seeded {
+    config.validation = match (&a.val_states, &a.data.val_trajectories) {
+        (Some(path), _) => Validation::states(read_states_csv(path, names)?, names.len())?,
+        (None, Some(path)) => {
+            Validation::trajectories(path, kind.build(config.system_options)?.as_ref())?
+        }
+        (None, None) => Validation::Seeded {
             count: a
                 .n_val
                 .unwrap_or(bkde::config::defaults(&kind).validation.0),

@@ -28,6 +28,10 @@ pub struct Args {
     /// First Halton index.
     #[arg(long, default_value_t = 0)]
     halton_start: u64,
+    /// Training pairs with inputs from a file instead of QMC samples: a 2-D .npy with the
+    /// columns [x | u | y], or a CSV with the header <states>,<inputs>,<states>_next.
+    #[arg(long, value_name = "FILE")]
+    pairs: Option<PathBuf>,
     /// Input bound: |u_i| <= u_max (default: pendulum 10 N m, cable3 0.05 m of winch).
     #[arg(long)]
     u_max: Option<f64>,
@@ -97,6 +101,7 @@ pub fn exec(a: Args) -> Result<()> {
         config.samples = r;
     }
     config.halton_start = a.halton_start;
+    config.data = a.pairs.clone().map(bkde::data::DataFile::Pairs);
     config.kde = KdeOptions {
         solver: a.solver,
         rcond: a.rcond,

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 
-use crate::args::{choice, DeviceArgs};
+use crate::args::{choice, DataArgs, DeviceArgs};
 use crate::progress::Bars;
 use bkde::config::{Preset, RunConfig};
 use bkde::data::read_states_csv;
@@ -35,6 +35,8 @@ pub struct Args {
     /// Validation initial states, CSV with a header of state names (replaces the seeded draw).
     #[arg(long)]
     val_states: Option<PathBuf>,
+    #[command(flatten)]
+    data: DataArgs,
     /// Start from a saved model's encoder and A (a run directory or its model/) instead of
     /// a fresh network; pretrain.epochs (0 allowed) continue from it. One pretraining then
     /// serves several B-KDE studies.
@@ -58,8 +60,16 @@ pub fn exec(a: Args) -> Result<()> {
     let mut config = RunConfig::resolve(a.preset, text.as_deref(), &a.sets)?;
     if let Some(solver) = a.solver {
         config.solver = solver;
-        config.validate()?;
     }
+    // The files given on the command line are recorded in the configuration, so that the
+    // run's config.toml reproduces the run.
+    if let Some(file) = a.data.file() {
+        config.data = Some(file);
+    }
+    if let Some(path) = &a.data.val_trajectories {
+        config.validation.trajectories = Some(path.clone());
+    }
+    config.validate()?;
     if a.print_config {
         print!("{}", config.to_toml()?);
         return Ok(());
