@@ -334,12 +334,33 @@ fn rk_step<S: System + ?Sized>(
     stage: &mut [f64],
 ) {
     match method {
-        RkMethod::Rk4 => tableau_step(sys, &RK4, x, mode, h, out, k, stage),
-        RkMethod::Rk8 => tableau_step(sys, &RK8, x, mode, h, out, k, stage),
+        RkMethod::Rk4 => tableau_step(sys, &RK4, x, mode, h, out, k, stage, false),
+        RkMethod::Rk8 => tableau_step(sys, &RK8, x, mode, h, out, k, stage, false),
     }
 }
 
-/// One step of the tableau `t` (the zero entries skipped).
+/// [`rk_step`] when `k[..d]` already holds `f(x)` in `mode` (the first stage does not
+/// depend on the step size: every trial of a switch location from `x` shares it).
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn rk_step_from_slope<S: System + ?Sized>(
+    sys: &S,
+    method: RkMethod,
+    x: &[f64],
+    mode: Mode,
+    h: f64,
+    out: &mut [f64],
+    k: &mut [f64],
+    stage: &mut [f64],
+) {
+    match method {
+        RkMethod::Rk4 => tableau_step(sys, &RK4, x, mode, h, out, k, stage, true),
+        RkMethod::Rk8 => tableau_step(sys, &RK8, x, mode, h, out, k, stage, true),
+    }
+}
+
+/// One step of the tableau `t` (the zero entries skipped); with `first_known`, `k[..d]`
+/// holds the first stage's slope `f(x)` already.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn tableau_step<S: System + ?Sized, const N: usize>(
@@ -351,9 +372,10 @@ fn tableau_step<S: System + ?Sized, const N: usize>(
     out: &mut [f64],
     k: &mut [f64],
     stage: &mut [f64],
+    first_known: bool,
 ) {
     let d = x.len();
-    for i in 0..N {
+    for i in usize::from(first_known)..N {
         stage.copy_from_slice(x);
         for j in 0..i {
             let a = t.a[i][j];
@@ -715,6 +737,10 @@ impl Integrator {
                 gather_lane(s_start, l, &mut single.s_start);
                 gather_lane(trial, l, &mut single.trial);
                 gather_lane(s_end, l, &mut single.s_end);
+                // The first slope f(x), which the switch location reuses.
+                for (c, kc) in k[..xl.len()].iter().enumerate() {
+                    single.k[c] = kc[l];
+                }
                 if held {
                     gather_lane(u, l, ul);
                     let forced = Forced {
@@ -959,6 +985,7 @@ enum Keep {
 /// step from `x`, by Illinois regula falsi. `values = (s_i(x), s_i at t_hi, t_hi)`;
 /// `hi_state` enters as the state at `t_hi` and leaves as the state at the returned time,
 /// which is on the new side of the switch (so the next step starts in the new mode).
+/// `scratch.0` (the slopes) enters holding `f(x)` in `mode` from the trial step.
 #[allow(clippy::too_many_arguments)]
 fn locate_switch<S: System + ?Sized>(
     sys: &S,
@@ -984,7 +1011,7 @@ fn locate_switch<S: System + ?Sized>(
         if !(c > a && c < b) {
             c = 0.5 * (a + b);
         }
-        rk_step(sys, method, x, mode, c, tmp, k, stage);
+        rk_step_from_slope(sys, method, x, mode, c, tmp, k, stage);
         sys.switch_values(tmp, s);
         let fc = s[i];
         if (fc >= 0.0) == old_side {

@@ -672,13 +672,16 @@ enum Inst {
 }
 
 /// Straight-line code computing several outputs from `(x, u, mode)`.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct Program {
     dim: usize,
     inputs: usize,
     consts: Vec<f64>,
     /// `consts`, each on every lane.
     const_lanes: Vec<Lanes>,
+    /// Which program this is, for the per-thread lane registers (a clone is the same
+    /// program: the same constants).
+    id: u64,
     code: Vec<Inst>,
     outputs: Vec<u32>,
 }
@@ -686,14 +689,22 @@ pub struct Program {
 /// Most registers of a program run on the fixed register array (a power of two).
 const SMALL: usize = 1024;
 
+/// Lane register files kept per thread (a system's right-hand side, switches and energy,
+/// and one more).
+const LANE_FILES: usize = 4;
+
+/// Ids of compiled programs.
+static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
 thread_local! {
     /// Registers of [`Program::run`], one buffer per thread, grown to the largest program.
     static REGISTERS: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
     /// Registers of [`Program::run`] for programs of at most [`SMALL`] registers: a fixed
     /// array indexed through a mask, so the loop has no bounds checks.
     static SMALL_REGISTERS: RefCell<[f64; SMALL]> = const { RefCell::new([0.0; SMALL]) };
-    /// Registers of [`Program::run_lanes`], likewise.
-    static LANE_REGISTERS: RefCell<Vec<Lanes>> = const { RefCell::new(Vec::new()) };
+    /// Registers of [`Program::run_lanes`]: one file per program (the last
+    /// [`LANE_FILES`] run on the thread), whose constants are loaded once.
+    static LANE_REGISTERS: RefCell<Vec<(u64, Vec<Lanes>)>> = const { RefCell::new(Vec::new()) };
 }
 
 impl Program {
@@ -723,6 +734,7 @@ impl Program {
             dim,
             inputs,
             const_lanes: consts.iter().map(|&v| [v; LANES]).collect(),
+            id: NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             consts,
             code,
             outputs,
@@ -815,13 +827,22 @@ impl Program {
     /// as [`Program::run`], so the same values bit for bit.
     #[inline]
     pub fn run_lanes(&self, x: &[Lanes], u: &[Lanes], modes: &[Mode; LANES], out: &mut [Lanes]) {
-        LANE_REGISTERS.with(|r| {
-            let mut r = r.borrow_mut();
-            let n = self.registers();
-            if r.len() < n {
-                r.resize(n, [0.0; LANES]);
-            }
-            self.run_lanes_in(&mut r[..n], x, u, modes, out)
+        LANE_REGISTERS.with(|files| {
+            let mut files = files.borrow_mut();
+            let at = match files.iter().position(|(id, _)| *id == self.id) {
+                Some(at) => at,
+                None => {
+                    if files.len() == LANE_FILES {
+                        files.remove(0);
+                    }
+                    let (d, p, k) = (self.dim, self.inputs, self.consts.len());
+                    let mut r = vec![[0.0; LANES]; self.registers()];
+                    r[d + p..d + p + k].copy_from_slice(&self.const_lanes);
+                    files.push((self.id, r));
+                    files.len() - 1
+                }
+            };
+            self.run_lanes_in(&mut files[at].1, x, u, modes, out)
         })
     }
 
@@ -834,10 +855,10 @@ impl Program {
         modes: &[Mode; LANES],
         out: &mut [Lanes],
     ) {
+        // The constants are in place since the file was made (`run_lanes`).
         let (d, p, k) = (self.dim, self.inputs, self.consts.len());
         r[..d].copy_from_slice(&x[..d]);
         r[d..d + p].copy_from_slice(&u[..p]);
-        r[d + p..d + p + k].copy_from_slice(&self.const_lanes);
         let base = d + p + k;
         for (i, inst) in self.code.iter().enumerate() {
             let v = match *inst {
