@@ -2114,3 +2114,107 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
         );
     }
 }
+
+/// Metrics without what varies between identical runs (times).
+fn without_timings(v: &serde_json::Value) -> serde_json::Value {
+    match v {
+        serde_json::Value::Object(m) => serde_json::Value::Object(
+            m.iter()
+                .filter(|(k, _)| *k != "timings" && *k != "seconds")
+                .map(|(k, v)| (k.clone(), without_timings(v)))
+                .collect(),
+        ),
+        serde_json::Value::Array(a) => {
+            serde_json::Value::Array(a.iter().map(without_timings).collect())
+        }
+        v => v.clone(),
+    }
+}
+
+/// A run's `config.toml` reproduces it: `run --config DIR/config.toml` starts from the
+/// file's preset (not the default one, whose keys would fill the ones the file leaves out:
+/// cable3 has no evaluation horizon beyond its validation steps, the pendulum presets
+/// 1,000), and gives the same metrics apart from times and the same saved files byte for
+/// byte (burn's random parameter ids are numbered before saving). Asking for another
+/// preset than the file's is an error.
+#[test]
+fn a_runs_config_toml_reproduces_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (first, again) = (dir.path().join("first"), dir.path().join("again"));
+    let o = bkde(&[
+        "run",
+        "--preset",
+        "cable3",
+        "--device",
+        "cpu",
+        "--set",
+        "accepted_samples=3000",
+        "--set",
+        "hidden=[24, 24]",
+        "--set",
+        "pretrain.epochs=4",
+        "--set",
+        "bkde.epochs=2",
+        "--set",
+        "rekde.at=[1]",
+        "--set",
+        "varpro.steps=2",
+        "--set",
+        "edmd.rbf=20",
+        "--set",
+        "validation.count=6",
+        "--set",
+        "validation.steps=25",
+        "--set",
+        "batch_size=256",
+        "--output-dir",
+        p(&first),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let config = first.join("config.toml");
+    let o = bkde(&[
+        "run",
+        "--config",
+        p(&config),
+        "--device",
+        "cpu",
+        "--output-dir",
+        p(&again),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (a, b) = (
+        read_json(&first.join("metrics.json")),
+        read_json(&again.join("metrics.json")),
+    );
+    assert_eq!(b["steps"], 25);
+    assert_eq!(without_timings(&a), without_timings(&b));
+    for f in [
+        "config.toml",
+        "model/encoder.bpk",
+        "model/A.npy",
+        "model/model.json",
+    ] {
+        assert_eq!(
+            std::fs::read(first.join(f)).unwrap(),
+            std::fs::read(again.join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
+    let other = dir.path().join("other");
+    let o = bkde(&[
+        "run",
+        "--preset",
+        "pendulum",
+        "--config",
+        p(&config),
+        "--output-dir",
+        p(&other),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("the configuration file is of preset cable3"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!other.exists());
+}

@@ -279,6 +279,38 @@ impl RunConfig {
         Ok(cfg)
     }
 
+    /// The preset a configuration starts from: the one asked for, else the `preset` key of
+    /// the TOML document (a run's `config.toml` names its own, so that it reproduces the
+    /// run: the keys it leaves out are that preset's), else `pendulum-quick`. Asking for
+    /// another preset than the document's is an error.
+    pub fn base_preset(asked: Option<Preset>, toml_text: Option<&str>) -> Result<Preset> {
+        let in_file = match toml_text {
+            None => None,
+            Some(text) => {
+                let table: toml::Table =
+                    toml::from_str(text).map_err(|e| Error::Config(format!("config file: {e}")))?;
+                match table.get("preset") {
+                    None => None,
+                    Some(toml::Value::String(s)) => Some(s.parse::<Preset>()?),
+                    Some(v) => {
+                        return Err(Error::Config(format!(
+                            "config file: preset = {v} is not a preset's name"
+                        )))
+                    }
+                }
+            }
+        };
+        match (asked, in_file) {
+            (Some(a), Some(f)) if a != f => Err(Error::Config(format!(
+                "--preset {a}, but the configuration file is of preset {f}: leave --preset out \
+                 (the file's preset is the base) or remove the file's preset line"
+            ))),
+            (Some(a), _) => Ok(a),
+            (None, Some(f)) => Ok(f),
+            (None, None) => Ok(Preset::PendulumQuick),
+        }
+    }
+
     /// The configuration as TOML.
     pub fn to_toml(&self) -> Result<String> {
         toml::to_string_pretty(self).map_err(|e| Error::Config(e.to_string()))

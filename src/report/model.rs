@@ -132,6 +132,7 @@ pub fn save(
     }
     let bytes = network
         .clone()
+        .map(&mut NumberedIds(0))
         .into_record()
         .into_bytes()
         .map_err(|e| Error::File {
@@ -339,4 +340,19 @@ fn check_inputs(
         ));
     }
     Ok(())
+}
+
+/// Numbers the parameters in the order burn visits them (it draws their ids at random), so
+/// that identical runs save identical `encoder.bpk` files; loading ignores the ids.
+struct NumberedIds(u64);
+
+impl burn::module::ModuleMapper for NumberedIds {
+    fn map_float<const D: usize>(
+        &mut self,
+        param: burn::module::Param<burn::prelude::Tensor<D>>,
+    ) -> burn::module::Param<burn::prelude::Tensor<D>> {
+        self.0 += 1;
+        let (_, value, _) = param.consume();
+        burn::module::Param::initialized(burn::module::ParamId::from(self.0), value)
+    }
 }

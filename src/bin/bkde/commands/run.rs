@@ -16,9 +16,10 @@ use bkde::report::OutputDir;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Starting configuration (see the presets table of the README).
-    #[arg(long, value_parser = choice::<Preset>(), default_value_t = Preset::PendulumQuick)]
-    preset: Preset,
+    /// Starting configuration (see the presets table of the README; default: the --config
+    /// file's `preset`, else pendulum-quick).
+    #[arg(long, value_parser = choice::<Preset>())]
+    preset: Option<Preset>,
     /// TOML file with any subset of the configuration's keys (see a run's config.toml).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -57,7 +58,8 @@ pub fn exec(a: Args) -> Result<()> {
         }
         None => None,
     };
-    let mut config = RunConfig::resolve(a.preset, text.as_deref(), &a.sets)?;
+    let preset = RunConfig::base_preset(a.preset, text.as_deref())?;
+    let mut config = RunConfig::resolve(preset, text.as_deref(), &a.sets)?;
     if let Some(solver) = a.solver {
         config.solver = solver;
     }
