@@ -72,6 +72,7 @@ pub mod fit;
 pub mod gpu;
 pub mod integrate;
 pub mod kde;
+pub mod memory;
 pub mod observables;
 pub mod polynomial;
 pub mod progress;

@@ -1848,6 +1848,41 @@ fn fit_inputs_control_and_predict_with_inputs_end_to_end() {
         model_before
     );
 
+    // A closed loop or a condensed horizon larger than the machine's memory is refused
+    // before the work (it aborted on an 80 GB allocation, or grew past 18 GB).
+    for (steps, horizon, says) in [
+        ("10000000000", "5", "a closed loop of 10000000000 steps"),
+        (
+            "3",
+            "10000000",
+            "the condensed MPC problem of horizon 10000000",
+        ),
+    ] {
+        let o = bkde(&[
+            "control",
+            "--model",
+            p(&fit),
+            "--x0",
+            "0,0",
+            "--target",
+            "0.5,0",
+            "--steps",
+            steps,
+            "--horizon",
+            horizon,
+            "--output",
+            p(&elsewhere),
+        ]);
+        assert!(!o.status.success(), "{steps} x {horizon} succeeded");
+        let e = stderr(&o);
+        assert!(
+            e.contains(says) && e.contains("do not fit in memory"),
+            "{e}"
+        );
+        assert!(!e.contains("panicked"), "{e}");
+        assert!(!elsewhere.exists());
+    }
+
     // An input box no figure or fit can use (±1e308, finite) is refused when the model is
     // loaded, as is an input bound past 1e12 on the command line.
     let tampered = dir.path().join("tampered");

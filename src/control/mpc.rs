@@ -206,6 +206,21 @@ impl Mpc {
                 )));
             }
         }
+        // What the condensed problem holds at once: the prediction rows (Φ, Ψ: 2 H d m),
+        // the impulse matrix and its weighted copy (Γ, Q Γ: 2 H d · H p), the dense Hessian
+        // and its upper triangle as triplets ((H p)^2 · 8 B + (H p)^2 / 2 · 24 B).
+        let (hf, df, mf, pf) = (h as f64, d as f64, m as f64, p as f64);
+        let bytes = 8.0 * (2.0 * hf * df * mf + 2.0 * hf * df * hf * pf) + 20.0 * (hf * pf).powi(2);
+        crate::memory::check_fits(
+            || {
+                format!(
+                    "the condensed MPC problem of horizon {h} ({} inputs to choose)",
+                    h * p
+                )
+            },
+            bytes,
+            " (a horizon of tens of steps is usual; the default is 20)",
+        )?;
         // Rows C A^k (k = 1..H; C A is A's first d rows) and impulse blocks C A^k B
         // (k = 0..H-1).
         let mut cak = model.a.rows(0, d).into_owned();
@@ -449,6 +464,13 @@ pub fn closed_loop(
         ));
     }
     ensure_finite(x0, || "the initial state".into())?;
+    // The closed loop is kept whole: per step the state, the input, the solve's time,
+    // iterations and prediction error.
+    crate::memory::check_fits(
+        || format!("a closed loop of {steps} steps"),
+        steps as f64 * (d + p + 3) as f64 * 8.0,
+        " (control keeps the whole closed loop in memory: ask for fewer steps)",
+    )?;
     let mut out = ClosedLoop {
         d,
         p,
