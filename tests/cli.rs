@@ -2253,3 +2253,134 @@ fn a_runs_config_toml_reproduces_the_run() {
     );
     assert!(!other.exists());
 }
+
+/// A run directory is replaced only when it holds nothing but what bkde wrote there (its
+/// marker lists every file): a user's notes, a prediction written into it, a hand-written
+/// marker beside a user's files, or another run inside it stop the new run before any
+/// work, naming them, and nothing is deleted. A command never writes its output over the
+/// model run it reads.
+#[test]
+fn a_users_files_in_a_run_directory_are_never_deleted() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("r");
+    let edmd = |out: &Path| bkde(&args_of(&tiny_edmd(out, "5")));
+    assert!(edmd(&run).status.success());
+    let marker = read_json(&run.join(".bkde-run"));
+    let files: Vec<&str> = marker["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f.as_str().unwrap())
+        .collect();
+    assert!(
+        files.contains(&"A.npy") && files.contains(&"metrics.json"),
+        "{files:?}"
+    );
+    // Replacing a run of bkde's own files works.
+    assert!(edmd(&run).status.success());
+
+    let refused = |target: &Path, names: &str| {
+        let o = edmd(target);
+        assert!(!o.status.success(), "{} was replaced", target.display());
+        let e = stderr(&o);
+        assert!(e.contains(names) && e.contains("did not write"), "{e}");
+    };
+    std::fs::write(run.join("my_notes.txt"), "mine").unwrap();
+    refused(&run, "my_notes.txt");
+    assert_eq!(
+        std::fs::read_to_string(run.join("my_notes.txt")).unwrap(),
+        "mine"
+    );
+    std::fs::remove_file(run.join("my_notes.txt")).unwrap();
+
+    // A nested run is not bkde's file of the outer run either.
+    assert!(edmd(&run.join("sub")).status.success());
+    refused(&run, "sub/.bkde-run");
+    assert!(run.join("sub/A.npy").is_file());
+
+    // A marker written by hand lists no file: nothing beside it is bkde's.
+    let hand = dir.path().join("hand");
+    std::fs::create_dir(&hand).unwrap();
+    std::fs::write(
+        hand.join(".bkde-run"),
+        r#"{"format": "bkde-run-1", "command": "run", "status": "complete", "version": "0.1.0"}"#,
+    )
+    .unwrap();
+    std::fs::write(hand.join("thesis.tex"), "precious").unwrap();
+    refused(&hand, "thesis.tex");
+    assert_eq!(
+        std::fs::read_to_string(hand.join("thesis.tex")).unwrap(),
+        "precious"
+    );
+}
+
+/// `fit-inputs` (and `run --init-model`) never write their run over, into or around the
+/// model run they read.
+#[test]
+fn an_output_directory_is_never_the_model_run_it_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path().join("base");
+    assert!(quick_run(&base, &[]).status.success());
+    let before = std::fs::read(base.join("metrics.json")).unwrap();
+    for out in [base.clone(), base.join("inner"), dir.path().to_path_buf()] {
+        let o = bkde(&[
+            "fit-inputs",
+            "--model",
+            p(&base.join("model")),
+            "--raw",
+            "2000",
+            "--n-val",
+            "2",
+            "--steps",
+            "3",
+            "--output-dir",
+            p(&out),
+        ]);
+        assert!(!o.status.success(), "{} accepted", out.display());
+        assert!(stderr(&o).contains("the model's run"), "{}", stderr(&o));
+        let o = bkde(&[
+            "run",
+            "--init-model",
+            p(&base),
+            "--set",
+            "pretrain.epochs=0",
+            "--output-dir",
+            p(&out),
+        ]);
+        assert!(!o.status.success(), "{} accepted", out.display());
+        assert!(stderr(&o).contains("the model's run"), "{}", stderr(&o));
+    }
+    assert_eq!(std::fs::read(base.join("metrics.json")).unwrap(), before);
+    assert!(!base.join("inner").exists());
+}
+
+/// Two runs into the same new directory at once both land (the last one wins), as when
+/// the directory exists: the second used to fail after all its work with "Directory not
+/// empty". Twelve pairs.
+#[test]
+fn concurrent_runs_into_a_new_directory_both_land() {
+    let dir = tempfile::tempdir().unwrap();
+    for k in 0..12 {
+        let out = dir.path().join(format!("c{k}"));
+        let args = tiny_edmd(&out, "5");
+        let spawn = || {
+            Command::new(env!("CARGO_BIN_EXE_bkde"))
+                .args(&args)
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        };
+        let (a, b) = (spawn(), spawn());
+        for child in [a, b] {
+            let o = child.wait_with_output().unwrap();
+            assert!(o.status.success(), "pair {k}: {}", stderr(&o));
+        }
+        assert!(out.join("A.npy").is_file());
+    }
+    assert!(
+        hidden_in(dir.path()).is_empty(),
+        "{:?}",
+        hidden_in(dir.path())
+    );
+}

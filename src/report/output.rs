@@ -9,8 +9,10 @@
 //!   new one. Where the file system cannot exchange, the old run is renamed aside
 //!   (`.NAME.old-PID`) first and restored at the next start if a kill came in between.
 //! - Only directories that bkde wrote are ever replaced: they carry the marker file
-//!   [`RUN_MARKER`] with the format and the run's status. A failed run never replaces a
-//!   complete one: it goes beside it, as `NAME.failed`.
+//!   [`RUN_MARKER`] with the format, the run's status and every file the run wrote. A
+//!   directory holding anything else — a user's notes, a prediction written into it,
+//!   another run inside it — is not replaced: the error names what is there. A failed run
+//!   never replaces a complete one: it goes beside it, as `NAME.failed`.
 //! - Staging paths are registered while they exist: [`remove_staged`] (the CLI's SIGINT /
 //!   SIGTERM handler) removes them, and a later run of the same destination removes those
 //!   of processes that are no longer alive.
@@ -54,6 +56,10 @@ pub struct RunMarker {
     pub status: RunStatus,
     /// bkde's version.
     pub version: String,
+    /// Every file the run wrote, relative to its directory (`/`-separated, sorted). A
+    /// marker without the list (written by hand) vouches for no file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub files: Option<Vec<String>>,
 }
 
 impl RunMarker {
@@ -330,6 +336,52 @@ pub fn check_outside(output: &Path, dir: &Path, what: &str) -> Result<()> {
     Ok(())
 }
 
+/// Refuses an output directory that is the model's (or run's) directory `dir`, lies inside
+/// it, or holds it: replacing it would delete the model the command reads.
+pub fn check_apart(output_dir: &Path, dir: &Path) -> Result<()> {
+    let Ok(dir) = dir.canonicalize() else {
+        return Ok(());
+    };
+    // The output may not exist yet: compare its nearest existing ancestor, then the rest.
+    let mut base = output_dir.to_path_buf();
+    let mut rest = Vec::new();
+    while !base.exists() {
+        match (base.parent(), base.file_name()) {
+            (Some(parent), Some(name)) => {
+                rest.push(name.to_os_string());
+                base = if parent.as_os_str().is_empty() {
+                    PathBuf::from(".")
+                } else {
+                    parent.to_path_buf()
+                };
+            }
+            _ => return Ok(()),
+        }
+    }
+    let Ok(mut out) = base.canonicalize() else {
+        return Ok(());
+    };
+    for name in rest.into_iter().rev() {
+        out.push(name);
+    }
+    if out.starts_with(&dir) || dir.starts_with(&out) {
+        return Err(Error::File {
+            path: output_dir.to_path_buf(),
+            message: format!(
+                "the output directory {} the model's run {}, which replacing it would delete: \
+                 write it elsewhere",
+                if out.starts_with(&dir) {
+                    "is or lies inside"
+                } else {
+                    "holds"
+                },
+                dir.display()
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// Bytes free to an unprivileged user on the file system that would hold `path` (`None`
 /// where that cannot be asked).
 pub fn free_bytes(path: &Path) -> Option<u64> {
@@ -521,6 +573,26 @@ fn existing(path: &Path) -> Result<Existing> {
         ));
     }
     if let Some(marker) = RunMarker::read(path)? {
+        let foreign = foreign_files(path, &marker)?;
+        if !foreign.is_empty() {
+            const SHOWN: usize = 5;
+            let mut list = foreign
+                .iter()
+                .take(SHOWN)
+                .cloned()
+                .collect::<Vec<_>>()
+                .join(", ");
+            if foreign.len() > SHOWN {
+                list.push_str(&format!(" and {} more", foreign.len() - SHOWN));
+            }
+            return Err(Error::File {
+                path: path.to_path_buf(),
+                message: format!(
+                    "this bkde run directory also holds {list}, which bkde did not write and a \
+                     new run would delete: move them out, or choose another output directory"
+                ),
+            });
+        }
         return Ok(Existing::Run(marker));
     }
     let mut entries = fs::read_dir(path).map_err(|e| Error::io(path, e))?;
@@ -534,6 +606,39 @@ fn existing(path: &Path) -> Result<Existing> {
              and no .bkde-run marker; bkde replaces only its own runs)",
         ))
     }
+}
+
+/// Every file under `dir` (not directories), relative, `/`-separated, sorted.
+fn list_files(dir: &Path) -> Result<Vec<String>> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<String>) -> Result<()> {
+        for entry in fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+            let entry = entry.map_err(|e| Error::io(dir, e))?;
+            let path = entry.path();
+            let kind = entry.file_type().map_err(|e| Error::io(&path, e))?;
+            if kind.is_dir() {
+                walk(root, &path, out)?;
+            } else {
+                let rel = path.strip_prefix(root).unwrap_or(&path);
+                let parts: Vec<_> = rel.iter().map(|c| c.to_string_lossy()).collect();
+                out.push(parts.join("/"));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    walk(dir, dir, &mut out)?;
+    out.sort();
+    Ok(out)
+}
+
+/// The files of run directory `dir` that its marker does not list (the marker itself
+/// aside): what replacing it would delete that bkde did not write.
+fn foreign_files(dir: &Path, marker: &RunMarker) -> Result<Vec<String>> {
+    let listed = marker.files.as_deref().unwrap_or(&[]);
+    Ok(list_files(dir)?
+        .into_iter()
+        .filter(|f| f != RUN_MARKER && listed.binary_search(f).is_err())
+        .collect())
 }
 
 /// A run directory, staged from the start of the work until [`OutputDir::commit`].
@@ -588,6 +693,7 @@ impl OutputDir {
             command: self.command.clone(),
             status,
             version: env!("CARGO_PKG_VERSION").into(),
+            files: Some(list_files(&self.staged)?),
         };
         let mut bytes = serde_json::to_vec_pretty(&marker)?;
         bytes.push(b'\n');
@@ -634,11 +740,18 @@ impl OutputDir {
         let staged = self.staged.clone();
         let lock = staged_lock();
         if !dest.exists() {
-            fs::rename(&staged, dest).map_err(|e| Error::io(dest, e))?;
-            self.committed = true;
-            drop(lock);
-            unregister(&staged);
-            return Ok(());
+            match fs::rename(&staged, dest) {
+                Ok(()) => {
+                    self.committed = true;
+                    drop(lock);
+                    unregister(&staged);
+                    return Ok(());
+                }
+                // Another process's run landed there first: replace it as any run (the
+                // last one wins), below.
+                Err(_) if dest.is_dir() && matches!(existing(dest), Ok(Existing::Run(_))) => {}
+                Err(e) => return Err(Error::io(dest, e)),
+            }
         }
         if !fault("no-exchange") && exchange(&staged, dest)? {
             // The previous run now sits at the staging name; remove it.

@@ -116,6 +116,10 @@ pub fn exec(a: Args) -> Result<()> {
     config.steps = a.steps.unwrap_or(config.steps);
     config.seed = a.seed;
     config.validate()?;
+    bkde::report::output::check_apart(
+        &a.output_dir,
+        &bkde::report::model::protected_dir(&a.model),
+    )?;
     let out = OutputDir::create(&a.output_dir, "fit-inputs")?;
     let dev = a.device.select()?;
     let t = Instant::now();

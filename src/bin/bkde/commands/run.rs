@@ -79,6 +79,9 @@ pub fn exec(a: Args) -> Result<()> {
     let out_path = a.output_dir.context("--output-dir is required")?;
     // The destination is checked (and staged) before any work: a bad --output-dir fails
     // now, not after hours of training.
+    if let Some(model) = &a.init_model {
+        bkde::report::output::check_apart(&out_path, &bkde::report::model::protected_dir(model))?;
+    }
     let out = OutputDir::create(&out_path, "run")?;
     let names = config.system.build(config.system_options())?.state_names();
     let val_states = match &a.val_states {
