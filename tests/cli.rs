@@ -2029,6 +2029,25 @@ fn fit_inputs_control_and_predict_with_inputs_end_to_end() {
     ]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--input-sequence"), "{}", stderr(&o));
+
+    // A rollout under inputs that diverges is an error that writes nothing, as the
+    // autonomous one (it wrote NaN and -inf lines with exit 0).
+    let mut wild = String::from("torque\n");
+    for k in 0..8000 {
+        wild.push_str(&format!("{}\n", if k % 3 == 0 { 1e300 } else { -1e300 }));
+    }
+    let wild_path = dir.path().join("wild.csv");
+    std::fs::write(&wild_path, wild).unwrap();
+    std::fs::remove_file(&pred).unwrap();
+    let o = predict(&wild_path, "8000", &fit);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("non-finite"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("8000 of 8000 torque values lie outside the input box"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!pred.exists());
 }
 
 /// `edmd` with a polynomial dictionary and with `--select`: the dictionary and the
@@ -2383,4 +2402,111 @@ fn concurrent_runs_into_a_new_directory_both_land() {
         "{:?}",
         hidden_in(dir.path())
     );
+}
+
+/// Cheap reliability items: a 250-byte directory name stages like any other; a command
+/// that fails leaves no folder it made for its output; `bench --output` is checked before
+/// the benchmark; negative weights are values (`--q -1`), refused by the MPC's own check;
+/// a target outside the model's box, an input reference outside the input box and a
+/// target no input holds are said whether or not the baseline runs.
+#[test]
+fn names_folders_outputs_and_doubtful_control_tasks() {
+    let dir = tempfile::tempdir().unwrap();
+    let long = dir.path().join("r".repeat(250));
+    assert!(bkde(&args_of(&tiny_edmd(&long, "5"))).status.success());
+    assert!(long.join("A.npy").is_file());
+    assert!(bkde(&args_of(&tiny_edmd(&long, "5"))).status.success());
+    assert!(
+        hidden_in(dir.path()).is_empty(),
+        "{:?}",
+        hidden_in(dir.path())
+    );
+
+    let bad = dir.path().join("bad.csv");
+    std::fs::write(
+        &bad,
+        "theta,theta_dot,theta_next,theta_dot_next\n1,NaN,0,0\n",
+    )
+    .unwrap();
+    let deep = dir.path().join("a/b/c/out");
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "pendulum",
+        "--pairs",
+        p(&bad),
+        "--output-dir",
+        p(&deep),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        !dir.path().join("a").exists(),
+        "the folders made for the output stayed"
+    );
+
+    let o = bkde(&[
+        "bench",
+        "--device",
+        "cpu",
+        "--sizes",
+        "1e3",
+        "--output",
+        p(&dir.path().join("missing/bench.json")),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        !stdout(&o).contains("kernel"),
+        "the benchmark ran: {}",
+        stdout(&o)
+    );
+
+    let base = dir.path().join("base");
+    assert!(quick_run(&base, &[]).status.success());
+    let fit = dir.path().join("fit");
+    let o = bkde(&[
+        "fit-inputs",
+        "--model",
+        p(&base),
+        "--raw",
+        "2000",
+        "--edmd-centres",
+        "0",
+        "--n-val",
+        "2",
+        "--steps",
+        "3",
+        "--output-dir",
+        p(&fit),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let control = |extra: &[&str]| {
+        let out = dir.path().join("c.csv");
+        let mut a = vec![
+            "control",
+            "--model",
+            p(&fit),
+            "--x0",
+            "0,0",
+            "--steps",
+            "3",
+            "--horizon",
+            "5",
+            "--output",
+            p(&out),
+        ];
+        a.extend_from_slice(extra);
+        bkde(&a)
+    };
+    let o = control(&["--target", "0.5,0", "--q", "-1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("finite weights >= 0"), "{}", stderr(&o));
+    let o = control(&["--target", "0.5,30", "--u-ref", "50"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains("the target lies outside the box"), "{e}");
+    assert!(
+        e.contains("the input reference lies outside the input box"),
+        "{e}"
+    );
+    assert!(e.contains("no input holds the target at rest"), "{e}");
 }

@@ -325,3 +325,34 @@ fn a_stable_pair_has_its_spectral_radius_and_the_best_b_for_its_a() {
     assert!((&again.a - &st.a).amax() == 0.0);
     assert!((&again.b - &st.b).amax() < 1e-12);
 }
+
+/// A loop has settled when it stays inside the band to the end for at least the last 10 %
+/// of its steps (two states at the least); one that only ends inside has not.
+#[test]
+fn settling_needs_a_stay_inside_the_band_not_a_last_state() {
+    let loop_of = |x: &[f64]| mpc::ClosedLoop {
+        d: 1,
+        p: 1,
+        states: x.to_vec(),
+        inputs: vec![0.0; x.len() - 1],
+        solve_seconds: vec![0.0; x.len() - 1],
+        iterations: vec![0; x.len() - 1],
+        prediction_error: vec![0.0; x.len() - 1],
+    };
+    let tr = |x: &[f64]| mpc::tracking(&loop_of(x), &[0.0], &[0], 0.1, 0.5).settle_time;
+    // Ten steps: outside until the last state, then until the last two.
+    let mut x = vec![1.0; 11];
+    x[10] = 0.0;
+    assert_eq!(tr(&x), None);
+    x[9] = 0.0;
+    assert_eq!(tr(&x), Some(4.5));
+    assert_eq!(tr(&[0.0; 11]), Some(0.0));
+    // Forty steps: the last 10 % (4 states) must be inside.
+    let mut x = vec![1.0; 41];
+    for v in &mut x[38..] {
+        *v = 0.05;
+    }
+    assert_eq!(tr(&x), None);
+    x[37] = 0.0;
+    assert_eq!(tr(&x), Some(18.5));
+}

@@ -723,7 +723,8 @@ impl Observables for AffineLift {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Tracking {
     /// First time after which every tracked coordinate stays within `tolerance` of the
-    /// target (`None`: never settled).
+    /// target to the end, for at least the last 10 % of the steps (two states at the
+    /// least): a loop that only ends inside the band has not settled (`None`).
     pub settle_time: Option<f64>,
     pub tolerance: f64,
     /// `max |x_i − target_i|` over the tracked coordinates at the last step.
@@ -754,13 +755,14 @@ pub fn tracking(
             .fold(0.0f64, f64::max)
     };
     let steps = run.steps();
+    let tail = (steps / 10).max(1);
     let last_out = (0..=steps).rev().find(|&t| err(t) > tolerance);
     let settle_time = match last_out {
         None => Some(0.0),
-        Some(t) if t < steps => Some((t + 1) as f64 * dt),
+        // States t+1..=steps are inside: enough of them to call it settled.
+        Some(t) if steps - t >= tail.max(2) => Some((t + 1) as f64 * dt),
         Some(_) => None,
     };
-    let tail = (steps / 10).max(1);
     let steady_error = (steps + 1 - tail..=steps).map(err).fold(0.0, f64::max);
     let mut ms: Vec<f64> = run.solve_seconds.iter().map(|s| s * 1e3).collect();
     ms.sort_by(f64::total_cmp);

@@ -260,15 +260,47 @@ pub fn run(
             tracking,
         })
     };
-    let mut loops = vec![run_loop(model.label.clone(), model.obs, &controller)?];
+    // What makes a task doubtful, said whether or not the baseline runs.
     let mut warnings = Vec::new();
-    if config.baseline {
-        let (u_hold, residual) = holding_input(sys, integrator, &config.target)?;
-        if residual > EQUILIBRIUM_RESIDUAL {
+    for (what, x) in [("initial state", &config.x0), ("target", &config.target)] {
+        let outside: Vec<String> = sys
+            .bounds()
+            .iter()
+            .zip(x.iter())
+            .zip(&model.state_names)
+            .filter(|((b, v), _)| !b.contains(**v))
+            .map(|((b, v), n)| format!("{n} = {v} not in [{}, {}]", b.lo, b.hi))
+            .collect();
+        if !outside.is_empty() {
             warnings.push(format!(
-                "no input holds the target at rest exactly (|F(x, u) - x| = {residual:.2e}): the linearisation point is not an equilibrium"
+                "the {what} lies outside the box the model was fitted on ({}): its predictions there are extrapolations",
+                outside.join(", ")
             ));
         }
+    }
+    if let InputReference::Fixed(u) = &u_ref {
+        let outside: Vec<String> = model
+            .bounds
+            .iter()
+            .zip(u)
+            .filter(|(b, v)| !b.contains(**v))
+            .map(|(b, v)| format!("{v} not in [{}, {}]", b.lo, b.hi))
+            .collect();
+        if !outside.is_empty() {
+            warnings.push(format!(
+                "the input reference lies outside the input box ({}): the inputs are clipped to the box",
+                outside.join(", ")
+            ));
+        }
+    }
+    let (u_hold, residual) = holding_input(sys, integrator, &config.target)?;
+    if residual > EQUILIBRIUM_RESIDUAL {
+        warnings.push(format!(
+            "no input holds the target at rest exactly (|F(x, u) - x| = {residual:.2e}): the target is not an equilibrium the loop can settle on"
+        ));
+    }
+    let mut loops = vec![run_loop(model.label.clone(), model.obs, &controller)?];
+    if config.baseline {
         let lin = linearised(sys, integrator, &config.target, &u_hold)?;
         let lin_ctl = Mpc::new(lin, settings.clone())?;
         loops.push(run_loop(

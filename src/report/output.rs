@@ -178,16 +178,38 @@ fn file_name(path: &Path) -> Result<String> {
         })
 }
 
+/// Longest file name part a staging name keeps: with `.`, `.partial-PID` and a figure's
+/// extension it stays below the 255 bytes file systems allow.
+const STAGED_NAME_MAX: usize = 200;
+
+/// The part of a staging name that stands for the file name `name`: the name itself, or
+/// for a long one its first bytes and a hash of the whole (so that a valid name of 250
+/// bytes can still be staged, and two long names sharing a prefix do not collide).
+fn staged_stem(name: &str) -> String {
+    if name.len() <= STAGED_NAME_MAX {
+        return name.to_string();
+    }
+    let mut cut = STAGED_NAME_MAX - 17;
+    while !name.is_char_boundary(cut) {
+        cut -= 1;
+    }
+    // FNV-1a, 64 bits: stable across runs and platforms.
+    let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    });
+    format!("{}~{hash:016x}", &name[..cut])
+}
+
 /// `.NAME.KIND-PID` beside `path`.
 fn beside(path: &Path, kind: &str, pid: u32) -> Result<PathBuf> {
-    Ok(path.with_file_name(format!(".{}.{kind}-{pid}", file_name(path)?)))
+    Ok(path.with_file_name(format!(".{}.{kind}-{pid}", staged_stem(&file_name(path)?))))
 }
 
 /// Removes what killed processes left beside `path` (staging files and directories,
 /// previous runs set aside), and puts a previous run back when a kill came between its
 /// rename aside and the new run's rename in. Never touches what a live process owns.
 fn clean_stale(path: &Path) -> Result<()> {
-    let name = file_name(path)?;
+    let name = staged_stem(&file_name(path)?);
     let parent = match path.parent().filter(|p| !p.as_os_str().is_empty()) {
         Some(p) => p.to_path_buf(),
         None => PathBuf::from("."),
@@ -648,6 +670,8 @@ pub struct OutputDir {
     staged: PathBuf,
     command: String,
     committed: bool,
+    /// Parent folders [`OutputDir::create`] made, deepest first.
+    made: Vec<PathBuf>,
 }
 
 impl OutputDir {
@@ -656,7 +680,14 @@ impl OutputDir {
     /// that cannot be created fails here.
     pub fn create(path: &Path, command: &str) -> Result<Self> {
         existing(path)?;
+        // The folders made for it, deepest first: removed again if the run never lands.
+        let mut made = Vec::new();
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            let mut missing = Some(parent);
+            while let Some(dir) = missing.filter(|d| !d.as_os_str().is_empty() && !d.exists()) {
+                made.push(dir.to_path_buf());
+                missing = dir.parent();
+            }
             fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
         }
         clean_stale(path)?;
@@ -671,6 +702,7 @@ impl OutputDir {
             staged,
             command: command.to_string(),
             committed: false,
+            made,
         })
     }
 
@@ -788,6 +820,13 @@ impl Drop for OutputDir {
         if !self.committed {
             let _ = fs::remove_dir_all(&self.staged);
             unregister(&self.staged);
+            // Folders made for a run that never landed go too, while empty (remove_dir
+            // leaves a folder someone has put something in since).
+            for dir in &self.made {
+                if fs::remove_dir(dir).is_err() {
+                    break;
+                }
+            }
         }
     }
 }

@@ -65,6 +65,10 @@ pub fn exec(a: Args) -> Result<()> {
         }
         None => {}
     }
+    // The output is checked before the benchmark, not after minutes of it.
+    if let Some(path) = &a.output {
+        bkde::report::check_output_file(path)?;
+    }
     let report = bkde::bench::run(
         &config,
         gpu.is_none() || !a.no_cpu,

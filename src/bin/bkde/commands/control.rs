@@ -40,10 +40,10 @@ pub struct Args {
     steps: usize,
     /// State weights Q, one per state or one for all (default 1 on the positions, the
     /// first half of the state, and 0.1 on the velocities).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     q: Option<Vec<f64>>,
     /// Input weights R, one per input or one for all (default 1e-2 each).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     r: Option<Vec<f64>>,
     /// Input reference of the |u - u_ref|_R term: `model` (the input that holds the target
     /// in the model with the current disturbance estimate, every step: least squares of

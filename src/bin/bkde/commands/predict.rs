@@ -72,6 +72,22 @@ pub fn exec(a: Args) -> Result<()> {
                 seq.display(),
                 a.steps
             );
+            // Inputs outside the box the model was fitted on are extrapolations: said,
+            // not refused (a user may probe a model there on purpose).
+            for (j, (name, b)) in inputs.names.iter().zip(&inputs.bounds).enumerate() {
+                let outside = u
+                    .iter()
+                    .skip(j)
+                    .step_by(input_names.len())
+                    .filter(|v| !b.contains(**v))
+                    .count();
+                if outside > 0 {
+                    eprintln!(
+                        "warning: {outside} of {rows} {name} values lie outside the input box [{}, {}] the model was fitted on",
+                        b.lo, b.hi
+                    );
+                }
+            }
             what = format!(" with inputs {}", inputs.names.join(", "));
             Model::forced(&loaded.encoder.a, b, Inputs::Shared(&u))
         }
