@@ -438,6 +438,27 @@ impl RunConfig {
 mod tests {
     use super::*;
 
+    /// A value of the wrong type is an error that names its key, table included, from
+    /// `--set` and from a file alike.
+    #[test]
+    fn type_errors_name_the_key_and_its_table() {
+        for (set, key) in [
+            ("pretrain.epochs=abc", "pretrain.epochs:"),
+            ("hidden=5", "hidden:"),
+            ("seed=-1", "seed:"),
+            ("validation.horizon=x", "validation.horizon:"),
+        ] {
+            let e = RunConfig::resolve(Preset::Pendulum, None, &[set.into()])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key), "{set}: {e}");
+        }
+        let e = RunConfig::resolve(Preset::Pendulum, Some("[bkde]\nlr = \"fast\"\n"), &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bkde.lr:"), "{e}");
+    }
+
     #[test]
     fn every_preset_is_valid_and_round_trips_through_toml() {
         use crate::choice::Choice;

@@ -25,9 +25,44 @@ pub fn resolve<T: Serialize + DeserializeOwned>(
     for s in sets {
         apply(&mut value, parse_set(s)?);
     }
-    value
-        .try_into()
-        .map_err(|e: toml::de::Error| Error::Config(e.message().to_string()))
+    // Read back from text, so that a bad value's error points at its place, which names
+    // the key and its table.
+    let text = toml::to_string(&value).map_err(|e| Error::Config(e.to_string()))?;
+    toml::from_str(&text).map_err(|e: toml::de::Error| {
+        let key = e.span().map(|span| key_at(&text, span.start));
+        Error::Config(match key {
+            Some(key) if !key.is_empty() => format!("{key}: {}", e.message()),
+            _ => e.message().to_string(),
+        })
+    })
+}
+
+/// The dotted key of the value at byte `at` of a TOML document as `toml::to_string`
+/// writes it (`key = value` lines under `[table]` headers).
+fn key_at(text: &str, at: usize) -> String {
+    let before = &text[..at.min(text.len())];
+    let line_start = before.rfind('\n').map_or(0, |i| i + 1);
+    let line = &text[line_start..];
+    let line = line.lines().next().unwrap_or("");
+    let table = before[..line_start]
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('['))
+        .map(|l| l.trim_matches(|c| c == '[' || c == ']').trim().to_string());
+    if line.starts_with('[') {
+        return table.unwrap_or_default();
+    }
+    let key = line
+        .split('=')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .trim_matches('"');
+    match table {
+        Some(t) if !key.is_empty() => format!("{t}.{key}"),
+        Some(t) => t,
+        None => key.to_string(),
+    }
 }
 
 /// One `key=value` as the TOML table it patches.
