@@ -320,7 +320,9 @@ impl Workspace {
     }
 }
 
-/// One step of `method` of size `h` from `x` in the frozen `mode`, into `out`.
+/// One step of `method` of size `h` from `x` in the frozen `mode`, into `out`; with
+/// `first_known`, `k[..d]` already holds the first stage's slope `f(x)` in `mode` (it does
+/// not depend on `h`: every trial of a switch location from `x` shares it).
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn rk_step<S: System + ?Sized>(
@@ -332,30 +334,11 @@ fn rk_step<S: System + ?Sized>(
     out: &mut [f64],
     k: &mut [f64],
     stage: &mut [f64],
+    first_known: bool,
 ) {
     match method {
-        RkMethod::Rk4 => tableau_step(sys, &RK4, x, mode, h, out, k, stage, false),
-        RkMethod::Rk8 => tableau_step(sys, &RK8, x, mode, h, out, k, stage, false),
-    }
-}
-
-/// [`rk_step`] when `k[..d]` already holds `f(x)` in `mode` (the first stage does not
-/// depend on the step size: every trial of a switch location from `x` shares it).
-#[inline]
-#[allow(clippy::too_many_arguments)]
-fn rk_step_from_slope<S: System + ?Sized>(
-    sys: &S,
-    method: RkMethod,
-    x: &[f64],
-    mode: Mode,
-    h: f64,
-    out: &mut [f64],
-    k: &mut [f64],
-    stage: &mut [f64],
-) {
-    match method {
-        RkMethod::Rk4 => tableau_step(sys, &RK4, x, mode, h, out, k, stage, true),
-        RkMethod::Rk8 => tableau_step(sys, &RK8, x, mode, h, out, k, stage, true),
+        RkMethod::Rk4 => tableau_step(sys, &RK4, x, mode, h, out, k, stage, first_known),
+        RkMethod::Rk8 => tableau_step(sys, &RK8, x, mode, h, out, k, stage, first_known),
     }
 }
 
@@ -612,7 +595,7 @@ impl Integrator {
                 mode_from_values(s_start)
             } else {
                 let mode = sys.mode(x, s_start);
-                rk_step(sys, self.method, x, mode, left, trial, k, stage);
+                rk_step(sys, self.method, x, mode, left, trial, k, stage, false);
                 sys.switch_values(trial, s_end);
                 mode
             };
@@ -655,7 +638,7 @@ impl Integrator {
                 found = true;
             }
             if !found {
-                rk_step(sys, self.method, x, mode, left, trial, k, stage);
+                rk_step(sys, self.method, x, mode, left, trial, k, stage, false);
                 x.copy_from_slice(trial);
                 return;
             }
@@ -666,7 +649,7 @@ impl Integrator {
             }
         }
         let mode = sys.mode(x, s_start);
-        rk_step(sys, self.method, x, mode, left, trial, k, stage);
+        rk_step(sys, self.method, x, mode, left, trial, k, stage, false);
         x.copy_from_slice(trial);
     }
 
@@ -1011,7 +994,7 @@ fn locate_switch<S: System + ?Sized>(
         if !(c > a && c < b) {
             c = 0.5 * (a + b);
         }
-        rk_step_from_slope(sys, method, x, mode, c, tmp, k, stage);
+        rk_step(sys, method, x, mode, c, tmp, k, stage, true);
         sys.switch_values(tmp, s);
         let fc = s[i];
         if (fc >= 0.0) == old_side {
