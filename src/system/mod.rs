@@ -278,8 +278,9 @@ impl Wgsl {
     pub const MAX_PARAMS: usize = 16;
 }
 
-/// States stepped in lockstep by [`System::rhs_lanes`]: eight f64s are two AVX2 (or one
-/// AVX-512) registers per coordinate.
+/// States stepped in lockstep by [`System::rhs_lanes`]: sixteen f64s per coordinate are
+/// four AVX2 registers, and an interpreted instruction's dispatch is shared by all of them
+/// (measured on cable3's file: 16 lanes a little faster than 8).
 pub const LANES: usize = 16;
 
 /// One coordinate of [`LANES`] states.
