@@ -2510,3 +2510,86 @@ fn names_folders_outputs_and_doubtful_control_tasks() {
     );
     assert!(e.contains("no input holds the target at rest"), "{e}");
 }
+
+/// `control` commits its outputs together: an interrupt (SIGINT, as Ctrl-C) between two of
+/// them waits for the commit, every output is the new run's, and no message claims that
+/// nothing was written.
+#[test]
+fn an_interrupt_between_controls_outputs_lands_them_all() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path().join("base");
+    assert!(quick_run(&base, &[]).status.success());
+    let fit = dir.path().join("fit");
+    let o = bkde(&[
+        "fit-inputs",
+        "--model",
+        p(&base),
+        "--raw",
+        "2000",
+        "--edmd-centres",
+        "0",
+        "--n-val",
+        "2",
+        "--steps",
+        "3",
+        "--output-dir",
+        p(&fit),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = dir.path().join("c.csv");
+    let control = |target: &str, fault: &str| {
+        bkde_env(
+            &[
+                "control",
+                "--model",
+                p(&fit),
+                "--x0",
+                "0,0",
+                "--target",
+                target,
+                "--steps",
+                "4",
+                "--horizon",
+                "5",
+                "--baseline",
+                "--output",
+                p(&out),
+            ],
+            &[("BKDE_TEST_FAULT", fault)],
+        )
+    };
+    assert!(control("0.3,0", "").status.success());
+    let outputs = [
+        out.clone(),
+        dir.path().join("c_linearised.csv"),
+        dir.path().join("c.png"),
+    ];
+    let before: Vec<Vec<u8>> = outputs.iter().map(|f| std::fs::read(f).unwrap()).collect();
+    let o = control("0.6,0", "interrupt-between-outputs");
+    // The interrupt is taken once the commit is done: the process exits 130, or 0 when
+    // the command finished first; either way it never says that nothing was written.
+    assert!(
+        matches!(o.status.code(), Some(130) | Some(0)),
+        "{:?}: {}",
+        o.status.code(),
+        stderr(&o)
+    );
+    assert!(
+        !stderr(&o).contains("nothing was written"),
+        "{}",
+        stderr(&o)
+    );
+    for (f, old) in outputs.iter().zip(&before) {
+        assert_ne!(
+            &std::fs::read(f).unwrap(),
+            old,
+            "{} is the old run's",
+            f.display()
+        );
+    }
+    assert!(
+        hidden_in(dir.path()).is_empty(),
+        "{:?}",
+        hidden_in(dir.path())
+    );
+}

@@ -34,6 +34,7 @@ pub const RUN_FORMAT: &str = "bkde-run-1";
 
 /// Test hook (feature `fault-injection`, which only the test build enables): a
 /// comma-separated list of fault points (`kill-before-commit`, `kill-after-aside`,
+/// `interrupt-between-outputs` (a SIGINT between two files of one commit),
 /// `kill-after-exchange`, `no-exchange`). At a `kill-*` point the process sends itself
 /// SIGKILL, exactly as an external kill would land there; `no-exchange` takes the
 /// rename-aside path where the exchange would work. Used by `tests/cli.rs`.
@@ -143,6 +144,19 @@ fn kill_point(point: &str) {
             libc::raise(libc::SIGKILL);
         }
         std::process::abort();
+    }
+}
+
+/// Interrupts the process (SIGINT to itself, as Ctrl-C would) at `point` when the test
+/// hook asks for it, and gives the signal thread time to take it.
+fn interrupt_point(point: &str) {
+    if fault(point) {
+        #[cfg(unix)]
+        // SAFETY: kill and getpid have no memory-safety preconditions.
+        unsafe {
+            libc::kill(libc::getpid(), libc::SIGINT);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(300));
     }
 }
 
@@ -542,17 +556,17 @@ pub fn commit_all(mut files: Vec<AtomicFile>) -> Result<()> {
             .sync_all()
             .map_err(|e| Error::io(&f.staged, e))?;
     }
-    let lock = staged_lock();
-    let mut renamed = Vec::new();
+    let mut lock = staged_lock();
     for f in &mut files {
         fs::rename(&f.staged, &f.target).map_err(|e| Error::io(&f.target, e))?;
         f.committed = true;
-        renamed.push(f.staged.clone());
+        // Unregistered under the same lock: an interrupt that waited for it finds nothing
+        // staged and says so truthfully (not "nothing was written").
+        lock.retain(|p| p != &f.staged);
+        // An interrupt here waits for the lock: every file lands, or (before) none.
+        interrupt_point("interrupt-between-outputs");
     }
     drop(lock);
-    for p in renamed {
-        unregister(&p);
-    }
     Ok(())
 }
 
@@ -770,13 +784,13 @@ impl OutputDir {
     /// Replaces `dest` by the staged directory.
     fn move_into(&mut self, dest: &Path) -> Result<()> {
         let staged = self.staged.clone();
-        let lock = staged_lock();
+        let mut lock = staged_lock();
         if !dest.exists() {
             match fs::rename(&staged, dest) {
                 Ok(()) => {
                     self.committed = true;
-                    drop(lock);
-                    unregister(&staged);
+                    // Unregistered under the lock, as in [`commit_all`].
+                    lock.retain(|p| p != &staged);
                     return Ok(());
                 }
                 // Another process's run landed there first: replace it as any run (the
