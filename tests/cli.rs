@@ -2593,3 +2593,78 @@ fn an_interrupt_between_controls_outputs_lands_them_all() {
         hidden_in(dir.path())
     );
 }
+
+/// RK8 reaches every command that integrates: `run` (`integrator = "rk8"` in the
+/// configuration, recorded in config.toml and metrics.json), `fit-inputs` and `control`
+/// (`--integrator rk8`); the GPU refuses it with the way out.
+#[test]
+fn rk8_reaches_run_fit_inputs_and_control() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path().join("base");
+    let o = quick_run(&base, &["--set", "integrator=rk8"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(read_json(&base.join("metrics.json"))["integrator"], "rk8");
+    let config = std::fs::read_to_string(base.join("config.toml")).unwrap();
+    assert!(config.contains("integrator = \"rk8\""), "{config}");
+    let fit = dir.path().join("fit");
+    let o = bkde(&[
+        "fit-inputs",
+        "--model",
+        p(&base),
+        "--device",
+        "cpu",
+        "--integrator",
+        "rk8",
+        "--raw",
+        "2000",
+        "--edmd-centres",
+        "0",
+        "--n-val",
+        "2",
+        "--steps",
+        "3",
+        "--output-dir",
+        p(&fit),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(read_json(&fit.join("metrics.json"))["integrator"], "rk8");
+    let o = bkde(&[
+        "control",
+        "--model",
+        p(&fit),
+        "--integrator",
+        "rk8",
+        "--x0",
+        "0,0",
+        "--target",
+        "0.5,0",
+        "--steps",
+        "3",
+        "--horizon",
+        "5",
+        "--output",
+        p(&dir.path().join("c.csv")),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    if have_gpu() {
+        let gpu = dir.path().join("gpu");
+        let o = bkde(&[
+            "run",
+            "--device",
+            "gpu",
+            "--set",
+            "integrator=rk8",
+            "--set",
+            "pretrain.epochs=1",
+            "--output-dir",
+            p(&gpu),
+        ]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("integrate with rk4, not rk8"),
+            "{}",
+            stderr(&o)
+        );
+        assert!(!gpu.exists());
+    }
+}

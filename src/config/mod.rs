@@ -224,9 +224,13 @@ pub struct RunConfig {
     /// Damping coefficient (default 0.3).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub damping: Option<f64>,
-    /// RK4 substeps per dt (default: the system's).
+    /// RK substeps per dt (default: the system's).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub substeps: Option<usize>,
+    /// Runge–Kutta method of the training pairs and the validation truth: `rk4` (the
+    /// paper's, and the GPU's) or `rk8` (DOP853's eighth-order method, CPU only).
+    #[serde(default)]
+    pub integrator: crate::integrate::RkMethod,
     /// Raw Halton indices to draw (exclusive with `accepted_samples`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub raw_samples: Option<u64>,

@@ -150,6 +150,7 @@ fn table(preset: Preset, system: SystemKind) -> RunConfig {
         dt: None,
         damping: None,
         substeps: None,
+        integrator: Default::default(),
         raw_samples: p.raw,
         accepted_samples: p.raw.is_none().then_some(p.n),
         data: None,

@@ -186,7 +186,8 @@ impl BkdeData {
             config.system.clone(),
             config.system_options(),
             config.substeps,
-        )?;
+        )?
+        .with_method(config.integrator);
         let d = setup.sys.dim();
         let mut timings = Timings::default();
         let pairs = match &config.data {

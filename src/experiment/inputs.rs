@@ -155,6 +155,8 @@ pub struct InputRun {
     pub raw_count: u64,
     /// Where the training pairs came from.
     pub data: DataSource,
+    /// The integrator of the pairs and the validation truth.
+    pub integrator: Integrator,
     /// KDE first, then B-KDE and EDMD when run.
     pub methods: Vec<InputMethod>,
     /// The encoder of the kept model (B-KDE's when it ran, else the start's) with its `A`.
@@ -362,6 +364,7 @@ pub fn run(
         n_samples: train.len(),
         raw_count: train.raw_count,
         data,
+        integrator: *integrator,
         methods,
         encoder,
         kept,

@@ -267,6 +267,8 @@ pub struct BkdeMetrics<'a> {
     pub state_names: &'a [String],
     pub system_params: &'a serde_json::Value,
     pub substeps: usize,
+    /// The Runge–Kutta method of the training pairs and the validation truth.
+    pub integrator: crate::integrate::RkMethod,
     pub n_samples: usize,
     pub raw_count: u64,
     /// Where the training pairs came from: `{"kind": "qmc" | "pairs" | "trajectories", "path", "pairs", "trajectories"}`.
@@ -339,6 +341,7 @@ impl<'a> From<&'a BkdeRun> for BkdeMetrics<'a> {
             state_names: &run.state_names,
             system_params: &run.system_params,
             substeps: run.substeps,
+            integrator: run.config.integrator,
             n_samples: run.n_samples,
             raw_count: run.raw_count,
             data: &run.data,
@@ -450,6 +453,9 @@ pub struct InputsMetrics<'a> {
     pub state_names: &'a [String],
     pub input_names: Vec<String>,
     pub input_bounds: Vec<Interval>,
+    /// The Runge–Kutta method and substeps of the forced flow map.
+    pub integrator: crate::integrate::RkMethod,
+    pub substeps: usize,
     pub n_samples: usize,
     pub raw_count: u64,
     /// Where the training pairs came from (as in `bkde run`'s metrics).
@@ -474,6 +480,8 @@ impl<'a> InputsMetrics<'a> {
             state_names: &run.state_names,
             input_names: names,
             input_bounds: bounds,
+            integrator: run.integrator.method(),
+            substeps: run.integrator.substeps(),
             n_samples: run.n_samples,
             raw_count: run.raw_count,
             data: &run.data,

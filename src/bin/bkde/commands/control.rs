@@ -9,6 +9,7 @@ use crate::args::{choice, parse_steps};
 use crate::progress::Bars;
 use bkde::control::mpc::Disturbance;
 use bkde::experiment::control::{self, ControlConfig, ControlModel, URef, Weights};
+use bkde::integrate::RkMethod;
 use bkde::report::summary::ControlSummary;
 
 #[derive(clap::Args, Debug)]
@@ -65,6 +66,10 @@ pub struct Args {
     /// RK4 substeps of the true system (default: the system's).
     #[arg(long)]
     substeps: Option<usize>,
+    /// Runge–Kutta method of the true system: rk4 (the paper's, and the GPU's) or rk8 (the
+    /// eighth-order method of DOP853, CPU only).
+    #[arg(long, value_parser = choice::<RkMethod>(), default_value_t = RkMethod::Rk4)]
+    integrator: RkMethod,
     /// Closed-loop CSV: t,<states>,<inputs>,<target_states>,solve_ms,prediction_error.
     #[arg(long, short)]
     output: PathBuf,
@@ -86,7 +91,8 @@ pub fn exec(a: Args) -> Result<()> {
     let integrator = match a.substeps {
         Some(n) => bkde::Integrator::new(n)?,
         None => bkde::Integrator::for_system(sys.as_ref()),
-    };
+    }
+    .with_method(a.integrator);
     let config = ControlConfig {
         horizon: a.horizon,
         q: Weights::from_list(a.q),

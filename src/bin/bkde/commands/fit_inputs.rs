@@ -9,6 +9,7 @@ use anyhow::Result;
 use crate::args::{choice, parse_steps, CountArgs, DeviceArgs};
 use crate::progress::Bars;
 use bkde::experiment::inputs::{self, InputsConfig};
+use bkde::integrate::RkMethod;
 use bkde::kde::{KdeOptions, Solver};
 use bkde::report::summary::InputsSummary;
 use bkde::report::OutputDir;
@@ -38,6 +39,10 @@ pub struct Args {
     /// RK4 substeps per time step (default: the system's).
     #[arg(long)]
     substeps: Option<usize>,
+    /// Runge–Kutta method of the flow map of the training pairs and the validation truth: rk4 (the paper's, and the GPU's) or rk8 (the
+    /// eighth-order method of DOP853, CPU only).
+    #[arg(long, value_parser = choice::<RkMethod>(), default_value_t = RkMethod::Rk4)]
+    integrator: RkMethod,
     #[arg(long, value_parser = choice::<Solver>(), default_value_t = Solver::Qr)]
     solver: Solver,
     /// Relative cut-off of the solve (default: the solver's).
@@ -95,7 +100,8 @@ pub fn exec(a: Args) -> Result<()> {
     let integrator = match a.substeps {
         Some(n) => bkde::Integrator::new(n)?,
         None => bkde::Integrator::for_system(sys.as_ref()),
-    };
+    }
+    .with_method(a.integrator);
     let mut config = InputsConfig::new(&kind);
     if let Some(r) = a.count.request() {
         config.samples = r;
