@@ -837,15 +837,31 @@ impl Integrator {
         let len = states * d;
         let mut data = crate::trajectory::reserve(n, states, d)?;
         data.resize(n * len, 0.0);
-        let dt = sys.dt();
         if sys.prefers_lanes() {
             data.par_chunks_mut(len * LANES).enumerate().for_each_init(
                 || LaneWorkspace::new(sys),
                 |ws, (c, trajs)| self.drive_lanes(sys, x0, held, steps, keep, c * LANES, trajs, ws),
             );
-            ensure_finite(&data, || format!("{} (the integration blew up)", what()))?;
-            return Ok(data);
+        } else {
+            self.drive_one_by_one(sys, x0, held, steps, keep, &mut data);
         }
+        ensure_finite(&data, || format!("{} (the integration blew up)", what()))?;
+        Ok(data)
+    }
+
+    /// [`Integrator::drive`]'s work one trajectory at a time, each on its own thread-local
+    /// [`Workspace`], into `data` (one chunk of [`Keep`]'s length per trajectory).
+    fn drive_one_by_one<S: System + ?Sized>(
+        &self,
+        sys: &S,
+        x0: &[f64],
+        held: Held<'_>,
+        steps: usize,
+        keep: Keep,
+        data: &mut [f64],
+    ) {
+        let (d, p, dt) = (sys.dim(), sys.input_dim(), sys.dt());
+        let len = data.len() / (x0.len() / d);
         data.par_chunks_mut(len).enumerate().for_each_init(
             || Workspace::new(sys),
             |ws, (k, traj)| {
@@ -874,12 +890,8 @@ impl Integrator {
                 }
             },
         );
-        ensure_finite(&data, || format!("{} (the integration blew up)", what()))?;
-        Ok(data)
     }
-}
 
-impl Integrator {
     /// [`Integrator::drive`]'s work for the trajectories `first..` whose output rows are
     /// `trajs` (at most [`LANES`] of them), in lockstep. Missing lanes repeat the first
     /// trajectory's state, so they compute finite values that are thrown away.

@@ -15,12 +15,15 @@
 //! and the column.
 
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
 use super::npy::read_npy_array;
 use super::Pairs;
 use crate::error::{Error, Result};
+use crate::progress::Progress;
+use crate::timings::Timings;
 use crate::trajectory::Trajectories;
 
 /// A file of training data (`data = { pairs = "..." }` or `{ trajectories = "..." }` in a
@@ -114,6 +117,23 @@ impl DataFile {
             )));
         }
         Ok(data)
+    }
+
+    /// [`DataFile::read`] as an experiment's stage: shown in `progress`, its seconds added to
+    /// `timings.sample_s` (the reading stands where the sampling would).
+    pub fn read_timed(
+        &self,
+        states: &[&str],
+        inputs: &[&str],
+        progress: &dyn Progress,
+        timings: &mut Timings,
+    ) -> Result<FileData> {
+        let t = Instant::now();
+        progress.begin("training data", None);
+        let data = self.read(states, inputs);
+        progress.finish();
+        timings.sample_s += t.elapsed().as_secs_f64();
+        data
     }
 
     fn read_unchecked(&self, states: &[&str], inputs: &[&str]) -> Result<FileData> {

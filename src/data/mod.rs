@@ -68,9 +68,15 @@ pub struct QmcPairs {
 }
 
 impl QmcPairs {
-    /// The autonomous pairs of `file` (no sampling: `raw_count` 0).
-    pub fn from_file(file: &DataFile, sys: &dyn System) -> Result<Self> {
-        let data = file.read(sys.state_names(), &[])?;
+    /// The autonomous pairs of `file` (no sampling: `raw_count` 0), read as
+    /// [`DataFile::read_timed`].
+    pub fn from_file(
+        file: &DataFile,
+        sys: &dyn System,
+        progress: &dyn Progress,
+        timings: &mut Timings,
+    ) -> Result<Self> {
+        let data = file.read_timed(sys.state_names(), &[], progress, timings)?;
         Ok(Self {
             pairs: data.pairs,
             raw_count: 0,

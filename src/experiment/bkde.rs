@@ -200,14 +200,7 @@ impl BkdeData {
                 progress,
                 &mut timings,
             )?,
-            Some(file) => {
-                let t = Instant::now();
-                progress.begin("training data", None);
-                let pairs = QmcPairs::from_file(file, setup.sys.as_ref())?;
-                progress.finish();
-                timings.sample_s = t.elapsed().as_secs_f64();
-                pairs
-            }
+            Some(file) => QmcPairs::from_file(file, setup.sys.as_ref(), progress, &mut timings)?,
         };
         let t = Instant::now();
         progress.begin("validation trajectories", None);

@@ -163,11 +163,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
     let held: Option<(Vec<f64>, Vec<f64>, u64, DataSource)> = match (&config.data, config.fit_data)
     {
         (Some(file), _) => {
-            let t = Instant::now();
-            progress.begin("training data", None);
-            let data = file.read(sys.state_names(), &[])?;
-            progress.finish();
-            timings.sample_s += t.elapsed().as_secs_f64();
+            let data = file.read_timed(sys.state_names(), &[], progress, &mut timings)?;
             Some((data.pairs.x, data.pairs.fx, 0, data.source))
         }
         (None, FitOn::Qmc) => match config.select {

@@ -240,11 +240,8 @@ pub fn run(
             (train, source)
         }
         Some(file) => {
-            let t = Instant::now();
-            progress.begin("training data", None);
-            let data = file.read(sys.state_names(), sys.input_names())?;
-            progress.finish();
-            timings.sample_s = t.elapsed().as_secs_f64();
+            let data =
+                file.read_timed(sys.state_names(), sys.input_names(), progress, &mut timings)?;
             let train = InputPairs {
                 d,
                 p,

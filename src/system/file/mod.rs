@@ -187,9 +187,8 @@ pub struct FileSystem {
     h_max: f64,
     energy: Option<Program>,
     switches: Program,
+    /// No outputs when the file has no `[rhs]` (it describes data only).
     rhs: Program,
-    /// Whether the file has a `[rhs]` (else it describes data only).
-    dynamics: bool,
     /// Zeros, the input of the autonomous flow.
     zero_input: Vec<f64>,
     equilibrium: Option<Vec<f64>>,
@@ -715,7 +714,6 @@ impl Loader<'_> {
                 .map(|e| Program::compile(&scope, std::slice::from_ref(e))),
             switches: Program::compile(&scope, &switches),
             rhs: Program::compile(&scope, &rhs),
-            dynamics: spec.rhs.is_some(),
             zero_input: vec![0.0; inputs.len()],
             equilibrium,
             parameters,
@@ -1185,7 +1183,7 @@ impl System for FileSystem {
         self.switches.run(x, u, 0, out)
     }
     fn has_dynamics(&self) -> bool {
-        self.dynamics
+        !self.rhs.is_empty()
     }
     fn prefers_lanes(&self) -> bool {
         true
