@@ -88,15 +88,14 @@ pub fn sample_block<S: System + ?Sized>(sys: &S, start: u64, count: u64) -> Resu
     let mut pts = halton.points(start, n)?;
     let bounds = sys.bounds();
     let h_max = sys.h_max();
-    let keep: Vec<bool> = pts
-        .par_chunks_mut(d)
-        .map(|p| {
-            for (v, b) in p.iter_mut().zip(bounds) {
-                *v = b.lo + b.width() * *v;
-            }
-            sys.energy(p) <= h_max
-        })
-        .collect();
+    pts.par_chunks_mut(d).for_each(|p| {
+        for (v, b) in p.iter_mut().zip(bounds) {
+            *v = b.lo + b.width() * *v;
+        }
+    });
+    let mut energy = vec![0.0; n];
+    sys.energies(&pts, &mut energy)?;
+    let keep: Vec<bool> = energy.iter().map(|&h| h <= h_max).collect();
     let kept = keep.iter().filter(|&&k| k).count();
     let mut block = SampleBlock {
         states: Vec::with_capacity(kept * d),

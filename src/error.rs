@@ -51,12 +51,23 @@ pub enum Error {
     /// Inputs were given to (or asked of) a system that takes none.
     #[error("the {system} system takes no inputs")]
     NoInputs { system: String },
-    /// Integration asked of a system without a right-hand side (a data-only system file).
+    /// Integration asked of a system without a right-hand side (a data-only system file,
+    /// or a system of functions given none).
     #[error(
-        "the {system} system has no right-hand side (its file has no [rhs]): it is fitted from \
-         data (--pairs or --trajectories, validated on --val-trajectories) and cannot be integrated"
+        "the {system} system has no dynamics (a system file without [rhs], or functions \
+         without a flow map or right-hand side): it is fitted from data (--pairs or \
+         --trajectories, validated on --val-trajectories) and cannot be integrated"
     )]
     NoDynamics { system: String },
+    /// A user function of an external system failed or returned non-finite values.
+    #[error("the {what} of the {system} system failed on the block of states {first}..{last}: {message}")]
+    External {
+        system: String,
+        what: String,
+        first: usize,
+        last: usize,
+        message: String,
+    },
     /// A decomposition that did not converge or a singular problem.
     #[error("linear algebra: {0}")]
     LinearAlgebra(String),

@@ -28,7 +28,8 @@ use rayon::prelude::*;
 
 use crate::error::{ensure_finite, Error, Result};
 use crate::system::{
-    gather_lane, lane_mode, mode_from_values, scatter_lane, Forced, Lanes, Mode, System, LANES,
+    gather_lane, lane_mode, mode_from_values, scatter_lane, DynamicsKind, ExternalSystem, Forced,
+    Lanes, Mode, System, LANES,
 };
 use crate::trajectory::Trajectories;
 
@@ -380,6 +381,57 @@ fn tableau_step<S: System + ?Sized, const N: usize>(
         for (o, &kv) in out.iter_mut().zip(ki) {
             *o += h * b * kv;
         }
+    }
+}
+
+/// Slopes and stage states of a whole batch of states stepped together by a right-hand
+/// side of user functions ([`Integrator::drive_external`]).
+#[derive(Debug, Default)]
+struct BatchWorkspace {
+    k: Vec<f64>,
+    stage: Vec<f64>,
+}
+
+impl BatchWorkspace {
+    /// One step of the tableau `t` from every state of `x` (row-major) into `out`, the
+    /// slopes from `f` on the whole batch. Each value is computed with exactly the
+    /// operations of [`tableau_step`] (the zero entries skipped), so a batch equals the
+    /// one-state step bit for bit.
+    fn step<const N: usize>(
+        &mut self,
+        t: &ExplicitTableau<N>,
+        f: &mut dyn FnMut(&[f64], &mut [f64]) -> Result<()>,
+        x: &[f64],
+        h: f64,
+        out: &mut [f64],
+    ) -> Result<()> {
+        let len = x.len();
+        self.k.resize(N * len, 0.0);
+        self.stage.resize(len, 0.0);
+        for i in 0..N {
+            self.stage.copy_from_slice(x);
+            for j in 0..i {
+                let a = t.a[i][j];
+                if a != 0.0 {
+                    let kj = &self.k[j * len..(j + 1) * len];
+                    for (s, &kv) in self.stage.iter_mut().zip(kj) {
+                        *s += h * a * kv;
+                    }
+                }
+            }
+            f(&self.stage, &mut self.k[i * len..(i + 1) * len])?;
+        }
+        out.copy_from_slice(x);
+        for (i, &b) in t.b.iter().enumerate() {
+            if b == 0.0 {
+                continue;
+            }
+            let ki = &self.k[i * len..(i + 1) * len];
+            for (o, &kv) in out.iter_mut().zip(ki) {
+                *o += h * b * kv;
+            }
+        }
+        Ok(())
     }
 }
 
@@ -837,7 +889,9 @@ impl Integrator {
         let len = states * d;
         let mut data = crate::trajectory::reserve(n, states, d)?;
         data.resize(n * len, 0.0);
-        if sys.prefers_lanes() {
+        if let Some(ext) = sys.external() {
+            self.drive_external(ext, x0, held, steps, keep, &mut data)?;
+        } else if sys.prefers_lanes() {
             data.par_chunks_mut(len * LANES).enumerate().for_each_init(
                 || LaneWorkspace::new(sys),
                 |ws, (c, trajs)| self.drive_lanes(sys, x0, held, steps, keep, c * LANES, trajs, ws),
@@ -847,6 +901,78 @@ impl Integrator {
         }
         ensure_finite(&data, || format!("{} (the integration blew up)", what()))?;
         Ok(data)
+    }
+
+    /// [`Integrator::drive`]'s work for a system of user functions: every state steps
+    /// together, one call of its flow map per step, or this integrator's tableau over all
+    /// of them with its right-hand side (the system cuts each call into its blocks). On
+    /// this thread: the functions hold whatever parallelism they have.
+    fn drive_external(
+        &self,
+        ext: &ExternalSystem,
+        x0: &[f64],
+        held: Held<'_>,
+        steps: usize,
+        keep: Keep,
+        data: &mut [f64],
+    ) -> Result<()> {
+        let (d, p) = (ext.dim(), ext.input_dim());
+        let n = x0.len() / d;
+        let len = data.len() / n;
+        let store = |data: &mut [f64], x: &[f64], t: usize| {
+            for (traj, row) in data.chunks_exact_mut(len).zip(x.chunks_exact(d)) {
+                traj[t * d..(t + 1) * d].copy_from_slice(row);
+            }
+        };
+        let mut x = x0.to_vec();
+        let mut next = vec![0.0; x.len()];
+        let mut u = Vec::new();
+        let mut batch = BatchWorkspace::default();
+        if matches!(keep, Keep::All) {
+            store(data, &x, 0);
+        }
+        for t in 0..steps {
+            let u: &[f64] = match held {
+                Held::None => &[],
+                Held::PerState(all) => all,
+                Held::Sequences(all) => {
+                    u.clear();
+                    for k in 0..n {
+                        u.extend_from_slice(&all[(k * steps + t) * p..(k * steps + t + 1) * p]);
+                    }
+                    &u
+                }
+            };
+            match ext.dynamics_kind() {
+                Some(DynamicsKind::FlowMap) => {
+                    ext.dynamics(&x, u, &mut next)?;
+                    std::mem::swap(&mut x, &mut next);
+                }
+                Some(DynamicsKind::Rhs) => {
+                    let h = ext.dt() / self.substeps as f64;
+                    for _ in 0..self.substeps {
+                        let mut f = |stage: &[f64], k: &mut [f64]| ext.dynamics(stage, u, k);
+                        match self.method {
+                            RkMethod::Rk4 => batch.step(&RK4, &mut f, &x, h, &mut next)?,
+                            RkMethod::Rk8 => batch.step(&RK8, &mut f, &x, h, &mut next)?,
+                        }
+                        std::mem::swap(&mut x, &mut next);
+                    }
+                }
+                None => {
+                    return Err(Error::NoDynamics {
+                        system: ext.name().to_string(),
+                    })
+                }
+            }
+            if matches!(keep, Keep::All) {
+                store(data, &x, t + 1);
+            }
+        }
+        if matches!(keep, Keep::Last) {
+            store(data, &x, 0);
+        }
+        Ok(())
     }
 
     /// [`Integrator::drive`]'s work one trajectory at a time, each on its own thread-local

@@ -324,7 +324,7 @@ fn a_data_only_system_fits_files_and_refuses_integration() {
         .flow_map(&sys, &[0.1, 0.2])
         .unwrap_err()
         .to_string();
-    assert!(e.contains("has no right-hand side"), "{e}");
+    assert!(e.contains("has no dynamics"), "{e}");
     // Data of the pendulum, named as the file names its states.
     let pend = SystemKind::Pendulum.build(Default::default()).unwrap();
     let integ = Integrator::for_system(pend.as_ref());
@@ -355,7 +355,7 @@ fn a_data_only_system_fits_files_and_refuses_integration() {
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
-        e.contains("has no right-hand side") && e.contains("--val-trajectories"),
+        e.contains("has no dynamics") && e.contains("--val-trajectories"),
         "{e}"
     );
     assert!(!at("e").exists());

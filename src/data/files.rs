@@ -35,6 +35,78 @@ pub enum DataFile {
     Pairs(PathBuf),
     /// Trajectories `n x T x d`.
     Trajectories(PathBuf),
+    /// Pairs handed over in memory (the Python package's `fit(X, Y[, U])`), recorded by
+    /// their count; a configuration cannot name them.
+    #[serde(skip_deserializing)]
+    Arrays(ArrayData),
+}
+
+/// Training pairs in memory, checked once when made ([`ArrayData::new`]). Shared, so a
+/// configuration that holds them clones cheaply; equal only to itself.
+#[derive(Debug, Clone)]
+pub struct ArrayData(std::sync::Arc<FileData>);
+
+impl ArrayData {
+    /// Pairs `(x_n, u_n, y_n)` of a system with `d` states and `p` inputs (`u` empty when
+    /// `p = 0`), row-major: whole rows, the same count of each, finite, at least `d + p + 1`.
+    pub fn new(d: usize, p: usize, x: Vec<f64>, u: Vec<f64>, y: Vec<f64>) -> Result<Self> {
+        let n = if d == 0 { 0 } else { x.len() / d };
+        for (what, values, per) in [("states", &x, d), ("inputs", &u, p), ("next states", &y, d)] {
+            if values.len() != n * per || (per > 0 && values.len() % per != 0) {
+                return Err(crate::error::shape(
+                    what,
+                    format!("{n} rows of {per}"),
+                    format!("{} values", values.len()),
+                ));
+            }
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                return Err(Error::NonFinite {
+                    context: format!(
+                        "{what}: {} at row {}, column {}",
+                        values[i],
+                        i / per,
+                        i % per
+                    ),
+                });
+            }
+        }
+        if n < d + p + 1 {
+            return Err(Error::EmptySampleSet(format!(
+                "{n} pairs, fewer than the {} that a model of {d} state variables{} needs at the very least",
+                d + p + 1,
+                if p > 0 { format!(" and {p} inputs") } else { String::new() }
+            )));
+        }
+        Ok(Self(std::sync::Arc::new(FileData {
+            pairs: Pairs { dim: d, x, fx: y },
+            inputs: u,
+            source: DataSource {
+                kind: "arrays",
+                path: None,
+                pairs: n,
+                trajectories: None,
+            },
+        })))
+    }
+
+    /// The pairs.
+    pub fn data(&self) -> &FileData {
+        &self.0
+    }
+}
+
+impl PartialEq for ArrayData {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
+impl Eq for ArrayData {}
+
+impl Serialize for ArrayData {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_str(&format_args!("{} pairs in memory", self.0.source.pairs))
+    }
 }
 
 /// Where a fit's training pairs came from (recorded in `metrics.json`).
@@ -88,18 +160,20 @@ pub struct FileData {
 }
 
 impl DataFile {
-    /// The file.
-    pub fn path(&self) -> &Path {
+    /// The file (none for pairs in memory).
+    pub fn path(&self) -> Option<&Path> {
         match self {
-            Self::Pairs(p) | Self::Trajectories(p) => p,
+            Self::Pairs(p) | Self::Trajectories(p) => Some(p),
+            Self::Arrays(_) => None,
         }
     }
 
-    /// `pairs` or `trajectories`.
+    /// `pairs`, `trajectories` or `arrays`.
     pub fn kind(&self) -> &'static str {
         match self {
             Self::Pairs(_) => "pairs",
             Self::Trajectories(_) => "trajectories",
+            Self::Arrays(_) => "arrays",
         }
     }
 
@@ -111,7 +185,7 @@ impl DataFile {
         if n < d + p + 1 {
             return Err(Error::EmptySampleSet(format!(
                 "{n} pairs in {}, fewer than the {} that a model of {d} state variables{} needs at the very least",
-                self.path().display(),
+                self.path().unwrap_or(Path::new("memory")).display(),
                 d + p + 1,
                 if p > 0 { format!(" and {p} inputs") } else { String::new() }
             )));
@@ -139,6 +213,18 @@ impl DataFile {
     fn read_unchecked(&self, states: &[&str], inputs: &[&str]) -> Result<FileData> {
         let d = states.len();
         match self {
+            Self::Arrays(a) => {
+                let data = a.data();
+                let p = data.inputs.len() / data.pairs.len().max(1);
+                if data.pairs.dim != d || p != inputs.len() {
+                    return Err(crate::error::shape(
+                        "training pairs",
+                        format!("{d} states and {} inputs per pair", inputs.len()),
+                        format!("{} states and {p} inputs", data.pairs.dim),
+                    ));
+                }
+                Ok(data.clone())
+            }
             Self::Pairs(path) => {
                 let (x, u, y) = read_pairs(path, states, inputs)?;
                 let n = x.len() / d;

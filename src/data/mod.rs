@@ -6,7 +6,7 @@ use std::path::Path;
 pub mod files;
 pub mod npy;
 
-pub use files::{read_trajectories, DataFile, DataSource, FileData};
+pub use files::{read_trajectories, ArrayData, DataFile, DataSource, FileData};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -161,7 +161,9 @@ pub fn random_region_states(sys: &dyn System, n: usize, seed: u64) -> Result<Vec
         for (v, b) in x.iter_mut().zip(sys.bounds()) {
             *v = b.lo + b.width() * rng.random::<f64>();
         }
-        if sys.energy(&x) <= sys.h_max() {
+        let mut h = [0.0];
+        sys.energies(&x, &mut h)?;
+        if h[0] <= sys.h_max() {
             out.extend_from_slice(&x);
         }
     }

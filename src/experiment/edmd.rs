@@ -134,17 +134,56 @@ impl EdmdRun {
     }
 }
 
-/// Runs the experiment on `compute`.
-pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) -> Result<EdmdRun> {
-    let setup = Setup::new(
+/// A fitted EDMD model before any validation ([`fit_model`]): what a front-end that
+/// evaluates on its own data (the Python package) keeps.
+#[derive(Debug, Clone)]
+pub struct EdmdFit {
+    /// The configuration fitted, with the dictionary and cut-off a selection chose.
+    pub config: EdmdConfig,
+    pub dictionary: Dictionary,
+    pub model: Koopman,
+    /// The least-squares factor `A` was solved from (for stable variants).
+    pub factor: crate::kde::Factor,
+    pub n_samples: usize,
+    pub raw_count: u64,
+    /// Where the training pairs came from.
+    pub data: DataSource,
+    pub selection: Option<Selection>,
+    pub timings: Timings,
+}
+
+/// The system and integrator of `config`.
+fn setup(config: &EdmdConfig) -> Result<Setup> {
+    Ok(Setup::new(
         config.system.clone(),
         config.system_options,
         config.substeps,
     )?
-    .with_method(config.integrator);
+    .with_method(config.integrator))
+}
+
+/// Fits the model of `config` on `compute` (its pairs, the selection when asked, the exact
+/// fit) without validating it: the first half of [`run`]. `config.validation` and
+/// `config.steps` are unused.
+pub fn fit_model(
+    config: &EdmdConfig,
+    compute: &dyn Compute,
+    progress: &dyn Progress,
+) -> Result<EdmdFit> {
+    fit_on(
+        config,
+        &setup(config)?,
+        compute,
+        progress,
+        Timings::default(),
+    )
+}
+
+/// Runs the experiment on `compute`: the validation truth first (a bad validation file
+/// fails before the fit), then [`fit_model`]'s fit, then both rollouts against the truth.
+pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) -> Result<EdmdRun> {
+    let setup = setup(config)?;
     let truth_integrator = config.truth.resolve(&setup.integrator)?;
-    let sys = setup.sys.as_ref();
-    let kde = config.kde.validated()?;
     let steps = config
         .steps
         .unwrap_or(defaults(&config.system).validation.1);
@@ -156,6 +195,64 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
     progress.finish();
     timings.validation_s = t.elapsed().as_secs_f64();
 
+    let fitted = fit_on(config, &setup, compute, progress, timings)?;
+    let mut timings = fitted.timings;
+    let config = &fitted.config;
+    let dictionary = fitted.dictionary;
+
+    let t = Instant::now();
+    progress.begin("validation rollouts", None);
+    let model = fitted.model;
+    let mut method = evaluate(
+        MethodKind::Edmd,
+        &dictionary,
+        &model.a,
+        None,
+        model.diagnostics.train.state_mse,
+        Truth::autonomous(&validation),
+    )?;
+    evaluate_stable(
+        &mut method,
+        &dictionary,
+        &fitted.factor,
+        config.stabilize.validated()?,
+        &validation,
+    )?;
+    progress.finish();
+    timings.evaluate_s = t.elapsed().as_secs_f64();
+
+    Ok(EdmdRun {
+        config: config.clone(),
+        device: compute.name(),
+        state_names: setup.state_names(),
+        system_params: setup.sys.params(),
+        substeps: setup.integrator.substeps(),
+        truth_integrator,
+        n_samples: fitted.n_samples,
+        raw_count: fitted.raw_count,
+        data: fitted.data,
+        dictionary,
+        model,
+        validation,
+        method,
+        selection: fitted.selection,
+        timings,
+    })
+}
+
+/// [`fit_model`] on a built `setup`, adding to `timings`.
+fn fit_on(
+    config: &EdmdConfig,
+    setup: &Setup,
+    compute: &dyn Compute,
+    progress: &dyn Progress,
+    mut timings: Timings,
+) -> Result<EdmdFit> {
+    let sys = setup.sys.as_ref();
+    let kde = config.kde.validated()?;
+    let steps = config
+        .steps
+        .unwrap_or(defaults(&config.system).validation.1);
     let (mut dictionary_spec, mut kde) = (config.dictionary.clone(), kde);
     let mut selection = None;
     // The pairs in memory: a file's, or those the selection or trajectory data need; else
@@ -169,7 +266,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         (None, FitOn::Qmc) => match config.select {
             None => None,
             Some(_) => {
-                let (samples, fx) = qmc_pairs(config, &setup, compute, progress, &mut timings)?;
+                let (samples, fx) = qmc_pairs(config, setup, compute, progress, &mut timings)?;
                 let source = DataSource::qmc(samples.len());
                 Some((samples.states, fx, samples.raw_count, source))
             }
@@ -182,7 +279,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
                 ));
             }
             // As many pairs as the QMC set has points, from seeded trajectories.
-            let samples = qmc_samples(config, &setup, compute, progress, &mut timings)?;
+            let samples = qmc_samples(config, setup, compute, progress, &mut timings)?;
             let t = Instant::now();
             progress.begin("training trajectories", None);
             let seed = config.validation.seed() ^ FIT_SEED_OFFSET;
@@ -201,7 +298,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         }
     };
     if let (Some(opts), Some((x, fx, ..))) = (&config.select, &held) {
-        let s = select(compute, &setup, x, fx, opts, kde.solver, progress)?;
+        let s = select(compute, setup, x, fx, opts, kde.solver, progress)?;
         dictionary_spec = s.choice().dictionary.clone();
         kde.rcond = Some(s.choice().rcond_used);
         selection = Some(s);
@@ -229,48 +326,19 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         &mut timings,
     )?;
     let raw_count = raw_count.or(fit.raw_count).unwrap_or_default();
-    let data_source = source.unwrap_or_else(|| DataSource::qmc(fit.factor.n_samples()));
-    let config = &EdmdConfig {
-        dictionary: dictionary_spec,
-        kde,
-        ..config.clone()
-    };
-
-    let t = Instant::now();
-    progress.begin("validation rollouts", None);
-    let model = fit.koopman;
-    let mut method = evaluate(
-        MethodKind::Edmd,
-        &dictionary,
-        &model.a,
-        None,
-        model.diagnostics.train.state_mse,
-        Truth::autonomous(&validation),
-    )?;
-    evaluate_stable(
-        &mut method,
-        &dictionary,
-        &fit.factor,
-        config.stabilize.validated()?,
-        &validation,
-    )?;
-    progress.finish();
-    timings.evaluate_s = t.elapsed().as_secs_f64();
-
-    Ok(EdmdRun {
-        config: config.clone(),
-        device: compute.name(),
-        state_names: setup.state_names(),
-        system_params: sys.params(),
-        substeps: setup.integrator.substeps(),
-        truth_integrator,
-        n_samples: fit.factor.n_samples(),
-        raw_count,
-        data: data_source,
+    let data = source.unwrap_or_else(|| DataSource::qmc(fit.factor.n_samples()));
+    Ok(EdmdFit {
+        config: EdmdConfig {
+            dictionary: dictionary_spec,
+            kde,
+            ..config.clone()
+        },
         dictionary,
-        model,
-        validation,
-        method,
+        n_samples: fit.factor.n_samples(),
+        model: fit.koopman,
+        factor: fit.factor,
+        raw_count,
+        data,
         selection,
         timings,
     })

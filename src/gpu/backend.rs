@@ -157,7 +157,12 @@ impl Compute for Gpu {
         format!("gpu: {}", self.ctx.summary())
     }
 
+    /// A system of user functions ([`System::external`]) samples and steps on the host,
+    /// where its functions run: the GPU serves its dictionary's reductions only.
     fn sample_block(&self, sys: &dyn System, start: u64, count: u64) -> Result<SampleBlock> {
+        if sys.external().is_some() {
+            return crate::cpu::sample_block(sys, start, count);
+        }
         let kernel = self.cached(
             |c| &mut c.sample,
             sys.name(),
@@ -172,6 +177,9 @@ impl Compute for Gpu {
         integrator: &Integrator,
         states: &[f64],
     ) -> Result<Vec<f64>> {
+        if sys.external().is_some() {
+            return integrator.flow_map(sys, states);
+        }
         self.flow_steps(sys, integrator, states, 1)
     }
 
@@ -183,6 +191,9 @@ impl Compute for Gpu {
         states: &[f64],
         inputs: &[f64],
     ) -> Result<Vec<f64>> {
+        if sys.external().is_some() {
+            return integrator.forced_flow_map(sys, states, inputs);
+        }
         check_dynamics(sys)?;
         check_states(states, sys.dim())?;
         if sys.input_dim() == 0 {
@@ -248,6 +259,9 @@ impl Compute for Gpu {
         x0: &[f64],
         steps: usize,
     ) -> Result<Trajectories> {
+        if sys.external().is_some() {
+            return integrator.trajectories(sys, x0, steps);
+        }
         let d = sys.dim();
         if steps == 0 {
             return Trajectories::from_vec(x0.len() / d.max(1), 1, d, x0.to_vec());

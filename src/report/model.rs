@@ -102,6 +102,7 @@ impl ModelInfo {
                 damping: get("damping")?,
                 u_max: None,
             },
+            SystemSpec::External(_) => SystemOptions::default(),
         })
     }
 }

@@ -15,10 +15,12 @@
 //! the autonomous flow bit for bit.
 
 mod cable3;
+pub mod external;
 pub mod file;
 mod pendulum;
 
 pub use cable3::{Cable3, Cable3Params};
+pub use external::{BlockFn, DynamicsKind, ExternalSpec, ExternalSystem};
 pub use file::FileSystem;
 pub use pendulum::{Pendulum, PendulumParams};
 
@@ -128,6 +130,25 @@ pub trait System: Send + Sync + std::fmt::Debug {
     /// data (states, box, `dt`) and is never integrated ([`crate::error::Error::NoDynamics`]).
     fn has_dynamics(&self) -> bool {
         true
+    }
+
+    /// The energies `H(x)` of the states `x` (row-major) into `out`, one per state: what
+    /// sampling filters by. The default evaluates [`System::energy`] in parallel; an
+    /// [`ExternalSystem`] calls its function on blocks and reports its failures.
+    fn energies(&self, x: &[f64], out: &mut [f64]) -> Result<()> {
+        use rayon::prelude::*;
+        let d = self.dim();
+        out.par_iter_mut()
+            .zip(x.par_chunks_exact(d))
+            .for_each(|(h, p)| *h = self.energy(p));
+        Ok(())
+    }
+
+    /// The system as an [`ExternalSystem`] when its dynamics are user functions on blocks
+    /// of states: the integrator and the devices then call those instead of integrating
+    /// [`System::rhs`] state by state.
+    fn external(&self) -> Option<&ExternalSystem> {
+        None
     }
 
     /// Whether [`System::rhs_lanes`] and [`System::switch_values_lanes`] cost less than
@@ -368,16 +389,22 @@ impl SystemKind {
     }
 }
 
-/// Which system: one bkde ships with, or a system file (`systems/*.toml`, or a user's).
+/// Which system: one bkde ships with, a system file (`systems/*.toml`, or a user's), or
+/// user functions ([`ExternalSystem`], e.g. from the Python package).
 ///
-/// Written as the built-in's name or the file's path: `pendulum`, `systems/duffing.toml`.
-/// A name that is not a built-in's is a path when it ends in `.toml` or names a file that
-/// exists.
+/// Written as the built-in's name, the file's path, or `external:<name>`: `pendulum`,
+/// `systems/duffing.toml`. A name that is not a built-in's is a path when it ends in
+/// `.toml` or names a file that exists. An external system is recorded by name but cannot
+/// be rebuilt from it: its functions are the caller's.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub enum SystemSpec {
     Builtin(SystemKind),
     File(PathBuf),
+    External(ExternalSystem),
 }
+
+/// How an external system is written in configurations and metrics.
+const EXTERNAL_PREFIX: &str = "external:";
 
 impl SystemSpec {
     /// Builds the system with the given overrides, validating them (a file is read and
@@ -386,6 +413,16 @@ impl SystemSpec {
         match self {
             Self::Builtin(k) => k.build(opts),
             Self::File(p) => Ok(Box::new(FileSystem::load(p, opts)?)),
+            Self::External(s) => {
+                if opts != SystemOptions::default() {
+                    return Err(Error::Config(format!(
+                        "the {} system is given as functions: its dt and parameters are its \
+                         own (no dt, damping or u_max overrides)",
+                        s.name()
+                    )));
+                }
+                Ok(Box::new(s.clone()))
+            }
         }
     }
 
@@ -393,7 +430,7 @@ impl SystemSpec {
     pub fn builtin(&self) -> Option<SystemKind> {
         match self {
             Self::Builtin(k) => Some(*k),
-            Self::File(_) => None,
+            Self::File(_) | Self::External(_) => None,
         }
     }
 
@@ -401,7 +438,7 @@ impl SystemSpec {
     pub fn file(&self) -> Option<&Path> {
         match self {
             Self::File(p) => Some(p),
-            Self::Builtin(_) => None,
+            Self::Builtin(_) | Self::External(_) => None,
         }
     }
 }
@@ -423,6 +460,7 @@ impl std::fmt::Display for SystemSpec {
         match self {
             Self::Builtin(k) => write!(f, "{k}"),
             Self::File(p) => write!(f, "{}", p.display()),
+            Self::External(s) => write!(f, "{EXTERNAL_PREFIX}{}", s.name()),
         }
     }
 }
@@ -433,6 +471,12 @@ impl std::str::FromStr for SystemSpec {
     fn from_str(s: &str) -> Result<Self> {
         if let Ok(k) = s.parse::<SystemKind>() {
             return Ok(Self::Builtin(k));
+        }
+        if let Some(name) = s.strip_prefix(EXTERNAL_PREFIX) {
+            return Err(Error::Config(format!(
+                "`{name}` was a system given as functions (the Python package's \
+                 System.from_function): it cannot be rebuilt from its name; pass the system"
+            )));
         }
         let path = Path::new(s);
         if s.ends_with(".toml") || path.is_file() {
