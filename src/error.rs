@@ -59,6 +59,9 @@ pub enum Error {
          --trajectories, validated on --val-trajectories) and cannot be integrated"
     )]
     NoDynamics { system: String },
+    /// What a user function reported, in its words (the message of an [`Error::External`]).
+    #[error("{0}")]
+    Function(String),
     /// A user function of an external system failed or returned non-finite values.
     #[error("the {what} of the {system} system failed on the block of states {first}..{last}: {message}")]
     External {

@@ -46,6 +46,11 @@ impl Trajectories {
     pub fn as_slice(&self) -> &[f64] {
         &self.data
     }
+
+    /// The values, `[trajectory][step][coordinate]`, without a copy.
+    pub fn into_vec(self) -> Vec<f64> {
+        self.data
+    }
     /// Trajectory `k` as `n_states * dim` values.
     pub fn trajectory(&self, k: usize) -> &[f64] {
         let len = self.n_states * self.dim;

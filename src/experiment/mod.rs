@@ -274,6 +274,22 @@ impl Default for DictionarySpec {
 }
 
 impl DictionarySpec {
+    /// The dictionary of `kind` as a front-end describes it: `rbf` for the RBF part,
+    /// `poly` for the polynomial part (its basis replaced by the kind's; a union takes
+    /// Legendre polynomials).
+    pub fn of_kind(kind: DictionaryKind, rbf: RbfSpec, poly: PolynomialSpec) -> Self {
+        use crate::polynomial::PolyBasis;
+        let poly = |basis| Self::Polynomial(PolynomialSpec { basis, ..poly });
+        match kind {
+            DictionaryKind::Rbf => Self::Rbf(rbf),
+            DictionaryKind::Legendre => poly(PolyBasis::Legendre),
+            DictionaryKind::Chebyshev => poly(PolyBasis::Chebyshev),
+            DictionaryKind::LegendreRbf => {
+                Self::Union(vec![poly(PolyBasis::Legendre), Self::Rbf(rbf)])
+            }
+        }
+    }
+
     /// A short description (`legendre total 17`, `rbf 100 x4`).
     pub fn label(&self) -> String {
         match self {

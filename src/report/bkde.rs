@@ -202,6 +202,33 @@ fn typical_trajectory(run: &BkdeRun) -> usize {
     errs[errs.len() / 2].1
 }
 
+/// What `model/` holds of a run besides the network: the stable variant of the kept `A`
+/// (saved beside it for linear rollouts, `predict --stable`), when the run made one, and
+/// `model.json`.
+pub fn saved_model(run: &BkdeRun) -> (Option<&nalgebra::DMatrix<f64>>, ModelInfo) {
+    let stable = run
+        .method(run.saved_method())
+        .and_then(|m| m.stable.as_ref())
+        .filter(|_| run.saved_method() != MethodKind::Pretrain);
+    let info = ModelInfo {
+        format: MODEL_FORMAT.into(),
+        system: run.config.system.clone(),
+        system_params: run.system_params.clone(),
+        state_names: run.state_names.clone(),
+        hidden: run.config.hidden.clone(),
+        dim: run.model.dim(),
+        method: run.saved_method().key().into(),
+        failure: run.failure.as_ref().map(ToString::to_string),
+        stable: stable.map(|st| model::StableInfo {
+            method: st.report.method.key().into(),
+            rho_max: st.report.rho_max,
+            spectral_radius: st.report.rho_after,
+        }),
+        inputs: None,
+    };
+    (stable.map(|st| &st.report.a), info)
+}
+
 /// Writes a complete run directory into `out` (staged before the work with
 /// [`OutputDir::create`]) and commits it; also for a run a guard stopped: `metrics.json`
 /// then says `"status": "failed"` and why, and [`OutputDir::commit`] puts it beside a
@@ -219,35 +246,8 @@ pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
     write_initial_states(&out, &run.state_names, &run.validation)?;
     let model_dir = out.file("model");
     std::fs::create_dir_all(&model_dir).map_err(|e| Error::io(&model_dir, e))?;
-    // The saved method's stable variant goes beside it, for linear rollouts (`predict
-    // --stable`).
-    let stable = run
-        .method(run.saved_method())
-        .and_then(|m| m.stable.as_ref())
-        .filter(|_| run.saved_method() != MethodKind::Pretrain);
-    model::save(
-        &model_dir,
-        &run.network,
-        &run.model,
-        stable.map(|st| &st.report.a),
-        None,
-        &ModelInfo {
-            format: MODEL_FORMAT.into(),
-            system: run.config.system.clone(),
-            system_params: run.system_params.clone(),
-            state_names: run.state_names.clone(),
-            hidden: run.config.hidden.clone(),
-            dim: run.model.dim(),
-            method: run.saved_method().key().into(),
-            failure: run.failure.as_ref().map(ToString::to_string),
-            stable: stable.map(|st| model::StableInfo {
-                method: st.report.method.key().into(),
-                rho_max: st.report.rho_max,
-                spectral_radius: st.report.rho_after,
-            }),
-            inputs: None,
-        },
-    )?;
+    let (stable, info) = saved_model(run);
+    model::save(&model_dir, &run.network, &run.model, stable, None, &info)?;
     write_figures(run, &out.file(""))?;
     out.commit(if run.failure.is_some() {
         RunStatus::Failed

@@ -149,34 +149,25 @@ pub fn exec(a: Args) -> Result<()> {
     if let Some(r) = a.count.request() {
         config.samples = r;
     }
-    let rbf = || -> Result<DictionarySpec> {
-        Ok(DictionarySpec::Rbf(RbfSpec {
-            count: a.rbf,
-            centres: match &a.rbf_centres {
-                Some(path) => Some(read_states_csv(path, names)?),
-                None => None,
-            },
-            width: match a.rbf_width {
-                Some(s) => RbfWidth::Absolute(s),
-                None => RbfWidth::Spacing(a.rbf_width_factor),
-            },
-        }))
+    let rbf = RbfSpec {
+        count: a.rbf,
+        centres: match (&a.rbf_centres, a.dictionary) {
+            (Some(path), DictionaryKind::Rbf | DictionaryKind::LegendreRbf) => {
+                Some(read_states_csv(path, names)?)
+            }
+            _ => None,
+        },
+        width: match a.rbf_width {
+            Some(s) => RbfWidth::Absolute(s),
+            None => RbfWidth::Spacing(a.rbf_width_factor),
+        },
     };
-    let poly = |basis| {
-        DictionarySpec::Polynomial(PolynomialSpec {
-            basis,
-            degree: a.degree,
-            index_set: a.index_set,
-        })
+    let poly = PolynomialSpec {
+        basis: PolyBasis::Legendre,
+        degree: a.degree,
+        index_set: a.index_set,
     };
-    config.dictionary = match a.dictionary {
-        DictionaryKind::Rbf => rbf()?,
-        DictionaryKind::Legendre => poly(PolyBasis::Legendre),
-        DictionaryKind::Chebyshev => poly(PolyBasis::Chebyshev),
-        DictionaryKind::LegendreRbf => {
-            DictionarySpec::Union(vec![poly(PolyBasis::Legendre), rbf()?])
-        }
-    };
+    config.dictionary = DictionarySpec::of_kind(a.dictionary, rbf, poly);
     if a.select {
         let sys = kind.build(config.system_options)?;
         let mut opts = SelectOptions::default_for(sys.as_ref());

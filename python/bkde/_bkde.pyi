@@ -1,0 +1,193 @@
+"""Type stubs of the extension module ``bkde._bkde`` (the Rust side of the package)."""
+
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+Array = npt.NDArray[np.float64]
+Progress = Callable[[str, int, Optional[int]], Any]
+
+class System:
+    """A dynamical system: a built-in, a system file, or Python functions."""
+
+    @staticmethod
+    def builtin(
+        name: str,
+        *,
+        dt: Optional[float] = None,
+        damping: Optional[float] = None,
+        u_max: Optional[float] = None,
+    ) -> "System":
+        """A built-in system, ``"pendulum"`` or ``"cable3"``, with optional overrides."""
+    @staticmethod
+    def from_toml(path: str, *, dt: Optional[float] = None, damping: Optional[float] = None) -> "System":
+        """A system file (the format of docs/systems.md), compiled."""
+    @staticmethod
+    def from_function(
+        *,
+        states: Sequence[str],
+        bounds: Sequence[tuple[float, float]],
+        dt: float,
+        flow_map: Optional[Callable[..., Array]] = None,
+        rhs: Optional[Callable[..., Array]] = None,
+        energy: Optional[Callable[[Array], Array]] = None,
+        h_max: Optional[float] = None,
+        inputs: Optional[Sequence[str]] = None,
+        input_bounds: Optional[Sequence[tuple[float, float]]] = None,
+        substeps: int = 10,
+        block_size: int = 4096,
+        name: str = "python",
+    ) -> "System":
+        """A system of vectorised Python functions, called on blocks of at most
+        ``block_size`` states.
+
+        - ``flow_map(X) -> Y`` (``F(X, U)`` with ``inputs``): the state one ``dt`` later,
+          e.g. one step of a simulator; or
+        - ``rhs(X) -> dX/dt`` (``f(X, U)``): bkde integrates it with ``substeps`` RK4 (or
+          RK8) steps per ``dt``; or neither: a data-only system (fitted from data).
+
+        ``X`` is ``n x d`` float64, ``U`` ``n x p``; each must return a float64 array of
+        ``n x d``. ``energy(X) -> H`` (``n`` values) with ``h_max`` bounds the sampling
+        region ``{x in bounds : H(x) <= h_max}``; without it the region is the box. A
+        function that raises, or returns the wrong shape, dtype or a non-finite value, is a
+        ``RuntimeError`` naming the block of states (its exception is the ``__cause__``).
+        """
+    @property
+    def kind(self) -> str:
+        """``"builtin"``, ``"file"`` or ``"function"``."""
+    @property
+    def name(self) -> str: ...
+    @property
+    def state_names(self) -> list[str]: ...
+    @property
+    def input_names(self) -> list[str]: ...
+    @property
+    def dim(self) -> int: ...
+    @property
+    def n_inputs(self) -> int: ...
+    @property
+    def dt(self) -> float: ...
+    @property
+    def h_max(self) -> float: ...
+    @property
+    def substeps(self) -> int: ...
+    @property
+    def has_dynamics(self) -> bool: ...
+    @property
+    def bounds(self) -> list[tuple[float, float]]: ...
+    @property
+    def input_bounds(self) -> list[tuple[float, float]]: ...
+    def params_json(self) -> str: ...
+    def energy(self, x: Array) -> Array:
+        """``H(x)`` of each state (``n x d`` in, ``n`` out)."""
+
+class EdmdModel:
+    """A fitted model with a fixed dictionary (what :class:`bkde.EDMD` holds)."""
+
+    @property
+    def A(self) -> Array: ...
+    @property
+    def eigenvalues(self) -> tuple[Array, Array]:
+        """Real and imaginary parts of the eigenvalues of ``A``."""
+    def diagnostics_json(self) -> str: ...
+    def selection_json(self) -> Optional[str]: ...
+    def config_json(self) -> str: ...
+    def timings_json(self) -> str: ...
+    @property
+    def dictionary(self) -> str: ...
+    @property
+    def n_observables(self) -> int: ...
+    @property
+    def n_samples(self) -> int: ...
+    @property
+    def system(self) -> System: ...
+    def lift(self, x: Array) -> Array: ...
+    def predict(self, x0: Array, steps: int, rollout: str = "reencode") -> Array: ...
+
+def sample(system: System, n: int, *, raw: bool = False, start: int = 0, device: str = "cpu") -> Array: ...
+def flow_map(
+    system: System,
+    x: Array,
+    u: Optional[Array] = None,
+    *,
+    integrator: str = "rk4",
+    substeps: Optional[int] = None,
+    device: str = "cpu",
+) -> Array: ...
+def simulate(
+    system: System,
+    x0: Array,
+    steps: int,
+    u: Optional[Array] = None,
+    *,
+    integrator: str = "rk4",
+    substeps: Optional[int] = None,
+    device: str = "cpu",
+) -> Array: ...
+def fit_edmd(
+    system: System,
+    x: Optional[Array] = None,
+    y: Optional[Array] = None,
+    *,
+    dictionary: str = "rbf",
+    n_rbf: int = 100,
+    width_factor: float = 4.0,
+    width: Optional[float] = None,
+    centres: Optional[Array] = None,
+    degree: int = 10,
+    index_set: str = "total",
+    solver: str = "qr",
+    rcond: Optional[float] = None,
+    select: bool = False,
+    select_degrees: Optional[list[int]] = None,
+    select_rbf: Optional[list[int]] = None,
+    select_rcond: Optional[list[float]] = None,
+    samples: Optional[int] = None,
+    raw: bool = True,
+    start: int = 0,
+    integrator: str = "rk4",
+    substeps: Optional[int] = None,
+    device: str = "cpu",
+    progress: Optional[Progress] = None,
+) -> EdmdModel: ...
+
+class KoopmanModel:
+    """A model with learned observables: a B-KDE run fitted here, or a loaded model directory."""
+
+    @property
+    def A(self) -> Array: ...
+    @property
+    def A_stable(self) -> Optional[Array]: ...
+    @property
+    def B(self) -> Optional[Array]: ...
+    @property
+    def eigenvalues(self) -> tuple[Array, Array]: ...
+    def info_json(self) -> str: ...
+    def metrics_json(self) -> Optional[str]: ...
+    def config_toml(self) -> Optional[str]: ...
+    @property
+    def n_observables(self) -> int: ...
+    @property
+    def state_names(self) -> list[str]: ...
+    @property
+    def path(self) -> Optional[str]: ...
+    def lift(self, x: Array) -> Array: ...
+    def predict(self, x0: Array, steps: int, rollout: str = "reencode", stable: bool = False) -> Array: ...
+    def save(self, path: str) -> str:
+        """Writes the run directory as ``bkde run --output-dir`` does; returns it."""
+
+def fit_bkde(
+    system: Optional[System] = None,
+    x: Optional[Array] = None,
+    y: Optional[Array] = None,
+    *,
+    preset: Optional[str] = None,
+    config: Optional[str] = None,
+    set: Sequence[str] = (),
+    device: str = "cpu",
+    progress: Optional[Progress] = None,
+) -> KoopmanModel: ...
+def load_model(path: str) -> KoopmanModel: ...

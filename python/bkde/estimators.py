@@ -1,0 +1,407 @@
+"""Estimators with ``fit`` / ``predict`` / ``score``, as scikit-learn and PyKoopman users
+expect them."""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from . import _bkde
+from ._bkde import System
+from .core import as_states
+
+__all__ = ["EDMD", "BKDE", "load"]
+
+Progress = Callable[[str, int, Optional[int]], Any]
+
+
+def _data_system(x: np.ndarray, y: np.ndarray) -> System:
+    """A data-only system whose box holds every state of ``x`` and ``y``."""
+    both = np.vstack([x, y])
+    lo, hi = both.min(axis=0), both.max(axis=0)
+    pad = np.where(hi > lo, 0.0, 0.5)
+    d = x.shape[1]
+    return System.from_function(
+        states=[f"x{i}" for i in range(d)],
+        bounds=[(float(a - p), float(b + p)) for a, b, p in zip(lo, hi, pad)],
+        dt=1.0,
+        name="data",
+    )
+
+
+class _Model:
+    """What every fitted Koopman model offers: lifting, rollouts, scores."""
+
+    model_: Any = None
+
+    def _model(self):
+        if self.model_ is None:
+            raise ValueError(f"this {type(self).__name__} is not fitted yet: call fit first")
+        return self.model_
+
+    def _dim(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def A(self) -> np.ndarray:
+        """``A``: ``z(x_{t+1}) ≈ A z(x_t)``, the state first in ``z``."""
+        return self._model().A
+
+    @property
+    def eigenvalues_(self) -> np.ndarray:
+        re, im = self._model().eigenvalues
+        return re + 1j * im
+
+    @property
+    def n_observables_(self) -> int:
+        return self._model().n_observables
+
+    def lift(self, X) -> np.ndarray:
+        """The observables ``z(x)`` of each state (``n x m``), the state first."""
+        return self._model().lift(as_states(X, self._dim(), "X"))
+
+    def predict(self, x0, steps: int = 1, rollout: str = "reencode") -> np.ndarray:
+        """``steps`` steps from each state of ``x0``: shape ``(n, steps + 1, d)``.
+
+        ``rollout="reencode"`` lifts every predicted state again (the paper's evaluation);
+        ``"linear"`` is ``z_t = A^t z(x_0)``.
+        """
+        return self._model().predict(as_states(x0, self._dim(), "x0"), int(steps), rollout)
+
+    def score(self, X, Y) -> float:
+        """The coefficient of determination R² of the one-step predictions of ``Y`` from
+        ``X`` (1 is perfect), as scikit-learn's regressors and PyKoopman score."""
+        d = self._dim()
+        x, y = as_states(X, d, "X"), as_states(Y, d, "Y")
+        pred = self.predict(x, 1)[:, 1, :]
+        ss_res = float(np.sum((y - pred) ** 2))
+        ss_tot = float(np.sum((y - y.mean(axis=0)) ** 2))
+        return 1.0 - ss_res / ss_tot if ss_tot > 0 else float(ss_res == 0.0)
+
+    def error(self, trajectories, rollout: str = "reencode") -> np.ndarray:
+        """The mean absolute error of predictions from each trajectory's first state, per
+        step and coordinate: shape ``(steps, d)`` for trajectories ``(n, steps, d)``."""
+        d = self._dim()
+        t = np.asarray(trajectories, dtype=np.float64)
+        if t.ndim != 3 or t.shape[2] != d:
+            raise ValueError(f"trajectories: expected shape (n, steps, {d}), got {t.shape}")
+        pred = self.predict(t[:, 0, :], t.shape[1] - 1, rollout)
+        return np.mean(np.abs(pred - t), axis=0)
+
+
+def _pairs(X, Y, trajectories, d: Optional[int]):
+    """``(x, y)`` as checked arrays from pairs or trajectories, or ``(None, None)``."""
+    if trajectories is not None:
+        if X is not None or Y is not None:
+            raise ValueError("give pairs (X, Y) or trajectories, not both")
+        t = np.asarray(trajectories, dtype=np.float64)
+        if t.ndim != 3 or t.shape[1] < 2:
+            raise ValueError(f"trajectories: expected shape (n, steps >= 2, d), got {t.shape}")
+        X = t[:, :-1, :].reshape(-1, t.shape[2])
+        Y = t[:, 1:, :].reshape(-1, t.shape[2])
+    if (X is None) != (Y is None):
+        raise ValueError("give both X and Y (pairs), or neither (the QMC pairs of system)")
+    if X is None:
+        return None, None
+    if d is None:
+        d = np.asarray(X).reshape(len(X), -1).shape[1]
+    x, y = as_states(X, d, "X"), as_states(Y, d, "Y")
+    if x.shape != y.shape:
+        raise ValueError(f"X has shape {x.shape} and Y {y.shape}: one Y row per X row")
+    return x, y
+
+
+class EDMD(_Model):
+    """EDMD / KDE with a fixed dictionary: ``A`` by exact least squares on the lifted pairs.
+
+    Fitted on a system's Quasi-Monte Carlo pairs (``fit(system=...)``: Halton samples of
+    its region stepped through its flow map, which is Koopman Direct Encoding with this
+    dictionary) or on given pairs (``fit(X, Y)``, or ``fit(trajectories=T)``).
+
+    Parameters
+    ----------
+    dictionary : ``"rbf"`` (Gaussian RBFs), ``"legendre"`` or ``"chebyshev"`` (orthogonal
+        polynomials on the state box), or ``"legendre+rbf"``; the state is always in it.
+    n_rbf, width_factor, width, centres : the RBFs: their count (centres at the first
+        Halton points of the region, or ``centres`` given, ``n x d``), and their width,
+        ``width_factor`` times the mean centre spacing or ``width`` in box-normalised units.
+    degree, index_set : the polynomials: largest degree, ``"total"`` or ``"hyperbolic"``.
+    solver : ``"qr"`` (exact least squares on the rows) or ``"gram"`` (the paper's normal
+        equations ``A = Q R^+``).
+    rcond : relative cut-off on the singular values (default ``max(N, m) eps``).
+    select : choose the dictionary and cut-off on held-out QMC pairs (never on data you
+        score with): the grid is Legendre degrees and 100/200/400 RBFs, each with several
+        cut-offs; ``select_degrees``, ``select_rbf``, ``select_rcond`` replace parts of it.
+        The table is ``selection_`` after the fit.
+    integrator, substeps : the flow map of the QMC pairs (``"rk4"`` or ``"rk8"``).
+    device : ``"cpu"`` (f64 reference), ``"gpu"`` or ``"auto"``.
+    progress : ``None`` (silent), or ``callback(phase, done, total)``.
+
+    Attributes (after ``fit``)
+    --------------------------
+    A, eigenvalues_, diagnostics_ (rank, cut-off, condition, training error),
+    selection_, dictionary_, n_observables_, n_samples_, system_, model_.
+    """
+
+    def __init__(
+        self,
+        dictionary: str = "rbf",
+        *,
+        n_rbf: int = 100,
+        width_factor: float = 4.0,
+        width: Optional[float] = None,
+        centres=None,
+        degree: int = 10,
+        index_set: str = "total",
+        solver: str = "qr",
+        rcond: Optional[float] = None,
+        select: bool = False,
+        select_degrees: Optional[Sequence[int]] = None,
+        select_rbf: Optional[Sequence[int]] = None,
+        select_rcond: Optional[Sequence[float]] = None,
+        integrator: str = "rk4",
+        substeps: Optional[int] = None,
+        device: str = "cpu",
+        progress: Optional[Progress] = None,
+    ):
+        self.dictionary = dictionary
+        self.n_rbf = n_rbf
+        self.width_factor = width_factor
+        self.width = width
+        self.centres = centres
+        self.degree = degree
+        self.index_set = index_set
+        self.solver = solver
+        self.rcond = rcond
+        self.select = select
+        self.select_degrees = select_degrees
+        self.select_rbf = select_rbf
+        self.select_rcond = select_rcond
+        self.integrator = integrator
+        self.substeps = substeps
+        self.device = device
+        self.progress = progress
+        self.model_: Optional[_bkde.EdmdModel] = None
+
+    def get_params(self, deep: bool = True) -> dict:
+        """The constructor's parameters (scikit-learn's protocol)."""
+        names = [
+            "dictionary", "n_rbf", "width_factor", "width", "centres", "degree", "index_set",
+            "solver", "rcond", "select", "select_degrees", "select_rbf", "select_rcond",
+            "integrator", "substeps", "device", "progress",
+        ]
+        return {k: getattr(self, k) for k in names}
+
+    def set_params(self, **params) -> "EDMD":
+        for k, v in params.items():
+            if k not in self.get_params():
+                raise ValueError(f"EDMD has no parameter {k!r}")
+            setattr(self, k, v)
+        return self
+
+    def fit(
+        self,
+        X=None,
+        Y=None,
+        *,
+        system: Optional[System] = None,
+        trajectories=None,
+        samples: Optional[int] = None,
+        raw: bool = True,
+        start: int = 0,
+    ) -> "EDMD":
+        """Fits ``A``.
+
+        - ``fit(system=S)``: on ``S``'s QMC pairs (``samples`` Halton indices from ``start``,
+          ``raw=False`` for that many accepted states; default: the paper's count for the
+          built-ins, 20,000 accepted states otherwise);
+        - ``fit(X, Y)``: on the pairs ``Y[i] = F(X[i])`` (``n x d`` each); the box of the
+          dictionary is ``system``'s when given, else the data's;
+        - ``fit(trajectories=T)``: on every consecutive pair of states of ``T``
+          (``n x steps x d``).
+        """
+        x, y = _pairs(X, Y, trajectories, None if system is None else system.dim)
+        if x is None and system is None:
+            raise ValueError("fit needs a system (its QMC pairs) or data (X, Y)")
+        if system is None:
+            system = _data_system(x, y)
+        centres = None if self.centres is None else as_states(self.centres, system.dim, "centres")
+        self.model_ = _bkde.fit_edmd(
+            system,
+            x,
+            y,
+            dictionary=self.dictionary,
+            n_rbf=int(self.n_rbf),
+            width_factor=float(self.width_factor),
+            width=self.width,
+            centres=centres,
+            degree=int(self.degree),
+            index_set=self.index_set,
+            solver=self.solver,
+            rcond=self.rcond,
+            select=bool(self.select),
+            select_degrees=None if self.select_degrees is None else list(self.select_degrees),
+            select_rbf=None if self.select_rbf is None else list(self.select_rbf),
+            select_rcond=None if self.select_rcond is None else list(self.select_rcond),
+            samples=samples,
+            raw=raw,
+            start=int(start),
+            integrator=self.integrator,
+            substeps=self.substeps,
+            device=self.device,
+            progress=self.progress,
+        )
+        return self
+
+    def _dim(self) -> int:
+        return self._model().system.dim
+
+    @property
+    def diagnostics_(self) -> dict:
+        return json.loads(self._model().diagnostics_json())
+
+    @property
+    def selection_(self) -> Optional[dict]:
+        s = self._model().selection_json()
+        return None if s is None else json.loads(s)
+
+    @property
+    def config_(self) -> dict:
+        return json.loads(self._model().config_json())
+
+    @property
+    def timings_(self) -> dict:
+        return json.loads(self._model().timings_json())
+
+    @property
+    def dictionary_(self) -> str:
+        return self._model().dictionary
+
+    @property
+    def n_samples_(self) -> int:
+        return self._model().n_samples
+
+    @property
+    def system_(self) -> System:
+        return self._model().system
+
+    def __repr__(self) -> str:
+        fitted = "" if self.model_ is None else f", fitted: {self.model_.dictionary}"
+        return f"EDMD(dictionary={self.dictionary!r}{fitted})"
+
+
+def _toml_value(v) -> str:
+    """A Python value as the TOML value of a ``key=value`` override."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return repr(float(v)) if isinstance(v, (float, np.floating)) else str(int(v))
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ValueError(f"cannot write {v!r} as a configuration value")
+
+
+class BKDE(_Model):
+    """B-KDE (Algorithm 1 of the paper): an MLP encoder of observables trained with its
+    Koopman matrix, ``A`` solved exactly from the Quasi-Monte Carlo pairs.
+
+    The configuration is a ``bkde run`` configuration: ``preset`` (``"pendulum"``, Table I;
+    ``"pendulum-quick"``, seconds; ``"pendulum-tuned"``; ``"cable3"``, Table II), then
+    ``config`` (a TOML text, any subset of the keys), then ``set`` (``{"pretrain.epochs":
+    40, ...}``, or ``["pretrain.epochs=40", ...]``): the keys of docs/cli.md. ``device``
+    is where sampling, the flow map, the reductions and the training run.
+
+    The fitted model's run directory is written by ``save(path)``, in the format of ``bkde
+    run --output-dir`` (``bkde predict --model path`` reads it); :func:`load` reads one back.
+    """
+
+    def __init__(
+        self,
+        preset: Optional[str] = None,
+        *,
+        config: Optional[str] = None,
+        set=None,
+        device: str = "cpu",
+        progress: Optional[Progress] = None,
+    ):
+        self.preset = preset
+        self.config = config
+        self.set = set
+        self.device = device
+        self.progress = progress
+        self.model_ = None
+
+    def _sets(self) -> list:
+        if self.set is None:
+            return []
+        if isinstance(self.set, dict):
+            return [f"{k}={_toml_value(v)}" for k, v in self.set.items()]
+        return [str(s) for s in self.set]
+
+    def fit(self, X=None, Y=None, *, system: Optional[System] = None, trajectories=None) -> "BKDE":
+        """Trains on ``system``'s QMC pairs (default: the configuration's system), or on the
+        pairs ``Y[i] = F(X[i])`` (or ``trajectories``) of ``system``, which then gives the
+        box, the names and the validation truth."""
+        x, y = _pairs(X, Y, trajectories, None if system is None else system.dim)
+        if x is not None and system is None:
+            raise ValueError("B-KDE on data needs the system it came from (its box and validation)")
+        self.model_ = _bkde.fit_bkde(
+            system,
+            x,
+            y,
+            preset=self.preset,
+            config=self.config,
+            set=self._sets(),
+            device=self.device,
+            progress=self.progress,
+        )
+        return self
+
+    def _dim(self) -> int:
+        return len(self._model().state_names)
+
+    @property
+    def A_stable_(self) -> Optional[np.ndarray]:
+        """The stable ``A`` saved beside the kept one (``stabilize`` in the configuration)."""
+        return self._model().A_stable
+
+    @property
+    def info_(self) -> dict:
+        """``model.json``: the system, the state names, the architecture, the method."""
+        return json.loads(self._model().info_json())
+
+    @property
+    def metrics_(self) -> Optional[dict]:
+        """The run's ``metrics.json`` (validation errors per method, timings, the solves)."""
+        m = self._model().metrics_json()
+        return None if m is None else json.loads(m)
+
+    @property
+    def config_(self) -> Optional[str]:
+        """The run's configuration as TOML (``config.toml`` of its run directory)."""
+        return self._model().config_toml()
+
+    def predict(self, x0, steps: int = 1, rollout: str = "reencode", stable: bool = False) -> np.ndarray:
+        """As :meth:`EDMD.predict`; ``stable=True`` rolls out ``A_stable_``."""
+        return self._model().predict(as_states(x0, self._dim(), "x0"), int(steps), rollout, stable)
+
+    def save(self, path) -> str:
+        """Writes the run directory ``path`` (atomically, as ``bkde run`` does); returns it."""
+        return str(self._model().save(path))
+
+    def __repr__(self) -> str:
+        fitted = "" if self.model_ is None else f", fitted: {self.model_.n_observables} observables"
+        return f"BKDE(preset={self.preset!r}{fitted})"
+
+
+def load(path) -> BKDE:
+    """The model of a run directory written by ``bkde run`` or :meth:`BKDE.save` (or its
+    ``model/``), checked as ``bkde predict`` checks it; it predicts the same numbers as
+    ``bkde predict``, bit for bit."""
+    est = BKDE()
+    est.model_ = _bkde.load_model(path)
+    return est

@@ -1,0 +1,1208 @@
+//! `bkde._bkde`: the Python package's extension module, one more thin front-end on bkde's
+//! experiment layer (like the CLI). numpy arrays in and out; the GIL is released during
+//! bkde's work and taken back only to call a user's function; bkde's errors become Python
+//! exceptions with its messages. The package `bkde` (python/bkde) wraps it in estimators.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+use bkde::compute::Compute;
+use bkde::config::{Preset, RunConfig};
+use bkde::data::{ArrayData, DataFile};
+use bkde::device::{select as select_device, DeviceChoice};
+use bkde::dictionary::Dictionary;
+use bkde::encoder::burn_device;
+use bkde::encoder::model::HostEncoder;
+use bkde::eval::{predict as rollout, Model, Rollout};
+use bkde::experiment::bkde::{run as run_bkde, BkdeRun};
+use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
+use bkde::experiment::select::SelectOptions;
+use bkde::experiment::{DictionaryKind, DictionarySpec, RbfSpec};
+use bkde::gpu::{GpuContext, GpuOptions};
+use bkde::integrate::{Integrator, RkMethod};
+use bkde::kde::{KdeOptions, Solver};
+use bkde::observables::Observables;
+use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
+use bkde::progress::Progress;
+use bkde::report::bkde::{saved_model, write_run};
+use bkde::report::metrics::BkdeMetrics;
+use bkde::report::model::ModelInfo;
+use bkde::report::OutputDir;
+use bkde::sampling::{sample as draw, SampleRequest};
+use bkde::system::{
+    BlockFn, DynamicsKind, ExternalSpec, ExternalSystem, Interval, System, SystemKind,
+    SystemOptions, SystemSpec,
+};
+use bkde::{Error, RbfWidth};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayDyn, PyArrayMethods, PyReadonlyArray2,
+    PyReadonlyArray3, PyUntypedArrayMethods,
+};
+use pyo3::exceptions::{
+    PyFileNotFoundError, PyKeyboardInterrupt, PyMemoryError, PyOSError, PyPermissionError,
+    PyRuntimeError, PyTypeError, PyValueError,
+};
+use pyo3::prelude::*;
+use pyo3::types::PyTuple;
+
+/// Where a user function's own exception waits while bkde unwinds, to become the cause of
+/// the exception bkde raises (or to be raised as it is: a `KeyboardInterrupt`).
+type Stash = Arc<Mutex<Option<PyErr>>>;
+
+fn stash_take(stash: &Stash) -> Option<PyErr> {
+    stash.lock().unwrap_or_else(|e| e.into_inner()).take()
+}
+
+/// bkde's error as the Python exception a user expects: `ValueError` for bad values,
+/// shapes and files, `FileNotFoundError` / `PermissionError` / `OSError` for the file
+/// system, `MemoryError`, and `RuntimeError` for failures of a run (a user function, the
+/// GPU, the linear algebra). A user function's exception is its `__cause__`; a
+/// `KeyboardInterrupt` raised in one is raised as it is.
+fn to_py(py: Python<'_>, e: Error, stash: Option<&Stash>) -> PyErr {
+    let cause = stash.and_then(stash_take);
+    if let Some(c) = &cause {
+        if c.is_instance_of::<PyKeyboardInterrupt>(py) {
+            return c.clone_ref(py);
+        }
+    }
+    let msg = e.to_string();
+    let err = match &e {
+        Error::Io { err, .. } => match err.kind() {
+            std::io::ErrorKind::NotFound => PyFileNotFoundError::new_err(msg),
+            std::io::ErrorKind::PermissionDenied => PyPermissionError::new_err(msg),
+            _ => PyOSError::new_err(msg),
+        },
+        Error::Memory { .. } => PyMemoryError::new_err(msg),
+        Error::External { .. }
+        | Error::NoAdapter { .. }
+        | Error::Gpu(_)
+        | Error::LinearAlgebra(_)
+        | Error::Training(_)
+        | Error::Plot(_)
+        | Error::Json(_) => PyRuntimeError::new_err(msg),
+        _ => PyValueError::new_err(msg),
+    };
+    if let Some(c) = cause {
+        err.set_cause(py, Some(c));
+    }
+    err
+}
+
+/// Runs `work` without the GIL; its error as a Python exception.
+fn detached<T: Send>(
+    py: Python<'_>,
+    stash: Option<&Stash>,
+    work: impl FnOnce() -> bkde::Result<T> + Send,
+) -> PyResult<T> {
+    py.detach(work).map_err(|e| to_py(py, e, stash))
+}
+
+fn choice<T: std::str::FromStr<Err = Error>>(py: Python<'_>, s: &str) -> PyResult<T> {
+    s.parse().map_err(|e| to_py(py, e, None))
+}
+
+/// A device: the compute, and the GPU context burn trains on when it is a GPU.
+type Device = (Arc<dyn Compute>, Option<Arc<GpuContext>>);
+
+/// The device of a choice, opened once per process.
+fn device(py: Python<'_>, device: &str) -> PyResult<Device> {
+    static OPENED: OnceLock<Mutex<Vec<(DeviceChoice, Device)>>> = OnceLock::new();
+    let choice: DeviceChoice = self::choice(py, device)?;
+    let opened = OPENED.get_or_init(Default::default);
+    if let Some((_, d)) = opened.lock().unwrap().iter().find(|(k, _)| *k == choice) {
+        return Ok(d.clone());
+    }
+    let selected = detached(py, None, || select_device(choice, &GpuOptions::default()))?;
+    if let Some(w) = &selected.warning {
+        warn(py, w)?;
+    }
+    let d: Device = (selected.compute, selected.gpu);
+    opened.lock().unwrap().push((choice, d.clone()));
+    Ok(d)
+}
+
+/// The compute of a device choice.
+fn compute(py: Python<'_>, device: &str) -> PyResult<Arc<dyn Compute>> {
+    Ok(self::device(py, device)?.0)
+}
+
+/// A Python `UserWarning`.
+fn warn(py: Python<'_>, message: &str) -> PyResult<()> {
+    py.import("warnings")?.call_method1("warn", (message,))?;
+    Ok(())
+}
+
+/// A Python callable as a block function: called with `X` (`n x d`, and `U`, `n x p`, when
+/// the system has inputs), it must return a float64 array of `n x d` (dynamics) or `n`
+/// (energy) values.
+struct PyBlockFn {
+    func: Py<PyAny>,
+    role: &'static str,
+    d: usize,
+    p: usize,
+    /// Values per state returned: `d`, or 1 for the energy (a 1-D array).
+    per: usize,
+    stash: Stash,
+}
+
+impl PyBlockFn {
+    fn fail(&self, message: String) -> Error {
+        Error::Function(format!("`{}` {message}", self.role))
+    }
+}
+
+impl BlockFn for PyBlockFn {
+    fn call(&self, x: &[f64], u: &[f64], out: &mut [f64]) -> bkde::Result<()> {
+        Python::attach(|py| {
+            let n = x.len() / self.d;
+            let array = |v: &[f64], cols: usize| {
+                PyArray1::from_slice(py, v)
+                    .reshape([n, cols])
+                    .map_err(|e| self.fail(e.to_string()))
+            };
+            let xa = array(x, self.d)?;
+            let args = if self.p > 0 {
+                PyTuple::new(py, [xa, array(u, self.p)?])
+            } else {
+                PyTuple::new(py, [xa])
+            }
+            .map_err(|e| self.fail(e.to_string()))?;
+            let result = match self.func.bind(py).call1(args) {
+                Ok(r) => r,
+                Err(e) => {
+                    let msg = format!("raised {e}");
+                    *self.stash.lock().unwrap_or_else(|e| e.into_inner()) = Some(e);
+                    return Err(self.fail(msg));
+                }
+            };
+            let Ok(arr) = result.cast::<PyArrayDyn<f64>>() else {
+                let what = match result.getattr("dtype") {
+                    Ok(dtype) => format!("an array of dtype {dtype}"),
+                    Err(_) => format!(
+                        "a {}",
+                        result
+                            .get_type()
+                            .name()
+                            .map(|n| n.to_string())
+                            .unwrap_or_default()
+                    ),
+                };
+                return Err(self.fail(format!(
+                    "returned {what} (expected a numpy array of float64)"
+                )));
+            };
+            let expected: Vec<usize> = if self.per == 1 {
+                vec![n]
+            } else {
+                vec![n, self.per]
+            };
+            if arr.shape() != expected.as_slice() {
+                return Err(self.fail(format!(
+                    "returned shape {:?} for {n} states (expected {:?})",
+                    arr.shape(),
+                    expected
+                )));
+            }
+            let view = arr.readonly();
+            for (o, v) in out.iter_mut().zip(view.as_array().iter()) {
+                *o = *v;
+            }
+            Ok(())
+        })
+    }
+}
+
+/// A dynamical system: a built-in, a system file, or Python functions.
+#[pyclass(name = "System", module = "bkde._bkde", frozen)]
+struct PySystem {
+    spec: SystemSpec,
+    options: SystemOptions,
+    sys: Arc<dyn System>,
+    /// The exceptions of its Python functions.
+    stash: Option<Stash>,
+}
+
+impl PySystem {
+    fn built(py: Python<'_>, spec: SystemSpec, options: SystemOptions) -> PyResult<Self> {
+        let sys: Arc<dyn System> = Arc::from(spec.build(options).map_err(|e| to_py(py, e, None))?);
+        Ok(Self {
+            spec,
+            options,
+            sys,
+            stash: None,
+        })
+    }
+
+    fn stash(&self) -> Option<&Stash> {
+        self.stash.as_ref()
+    }
+}
+
+fn intervals(py: Python<'_>, what: &str, v: Vec<(f64, f64)>) -> PyResult<Vec<Interval>> {
+    let _ = py;
+    if v.iter().any(|(lo, hi)| !(lo.is_finite() && hi.is_finite())) {
+        return Err(PyValueError::new_err(format!(
+            "{what}: bounds must be finite"
+        )));
+    }
+    Ok(v.into_iter()
+        .map(|(lo, hi)| Interval::new(lo, hi))
+        .collect())
+}
+
+fn callable(py: Python<'_>, role: &str, f: &Option<Py<PyAny>>) -> PyResult<()> {
+    match f {
+        Some(f) if !f.bind(py).is_callable() => {
+            Err(PyTypeError::new_err(format!("{role} must be callable")))
+        }
+        _ => Ok(()),
+    }
+}
+
+#[pymethods]
+impl PySystem {
+    /// A built-in system (`pendulum`, `cable3`) with optional overrides.
+    #[staticmethod]
+    #[pyo3(signature = (name, *, dt=None, damping=None, u_max=None))]
+    fn builtin(
+        py: Python<'_>,
+        name: &str,
+        dt: Option<f64>,
+        damping: Option<f64>,
+        u_max: Option<f64>,
+    ) -> PyResult<Self> {
+        let kind: SystemKind = choice(py, name)?;
+        Self::built(py, kind.into(), SystemOptions { dt, damping, u_max })
+    }
+
+    /// A system file (`systems/*.toml`, or a user's), compiled.
+    #[staticmethod]
+    #[pyo3(signature = (path, *, dt=None, damping=None))]
+    fn from_toml(
+        py: Python<'_>,
+        path: std::path::PathBuf,
+        dt: Option<f64>,
+        damping: Option<f64>,
+    ) -> PyResult<Self> {
+        if !path.is_file() {
+            return Err(PyFileNotFoundError::new_err(format!(
+                "{}: no such system file",
+                path.display()
+            )));
+        }
+        let options = SystemOptions {
+            dt,
+            damping,
+            u_max: None,
+        };
+        Self::built(py, SystemSpec::File(path), options)
+    }
+
+    /// A system of Python functions (see the package's `System.from_function`).
+    #[staticmethod]
+    #[pyo3(signature = (*, states, bounds, dt, flow_map=None, rhs=None, energy=None, h_max=None,
+        inputs=None, input_bounds=None, substeps=10, block_size=4096, name="python".to_string()))]
+    #[allow(clippy::too_many_arguments)]
+    fn from_function(
+        py: Python<'_>,
+        states: Vec<String>,
+        bounds: Vec<(f64, f64)>,
+        dt: f64,
+        flow_map: Option<Py<PyAny>>,
+        rhs: Option<Py<PyAny>>,
+        energy: Option<Py<PyAny>>,
+        h_max: Option<f64>,
+        inputs: Option<Vec<String>>,
+        input_bounds: Option<Vec<(f64, f64)>>,
+        substeps: usize,
+        block_size: usize,
+        name: String,
+    ) -> PyResult<Self> {
+        callable(py, "flow_map", &flow_map)?;
+        callable(py, "rhs", &rhs)?;
+        callable(py, "energy", &energy)?;
+        let input_names = inputs.unwrap_or_default();
+        let spec = ExternalSpec {
+            name,
+            bounds: intervals(py, "bounds", bounds)?,
+            input_bounds: intervals(py, "input_bounds", input_bounds.unwrap_or_default())?,
+            input_names,
+            dt,
+            h_max,
+            substeps,
+            block: block_size,
+            state_names: states,
+        };
+        let (d, p) = (spec.state_names.len(), spec.input_names.len());
+        let stash: Stash = Arc::default();
+        let wrap = |func: Py<PyAny>, role, per| -> Box<dyn BlockFn> {
+            Box::new(PyBlockFn {
+                func,
+                role,
+                d,
+                p,
+                per,
+                stash: stash.clone(),
+            })
+        };
+        let dynamics = match (flow_map, rhs) {
+            (Some(_), Some(_)) => return Err(PyValueError::new_err(
+                "give a flow_map (the simulator's step) or an rhs (bkde integrates it), not both",
+            )),
+            (Some(f), None) => Some((DynamicsKind::FlowMap, wrap(f, "flow_map", d))),
+            (None, Some(f)) => Some((DynamicsKind::Rhs, wrap(f, "rhs", d))),
+            (None, None) => None,
+        };
+        // The energy takes the states only.
+        let energy = energy.map(|f| -> Box<dyn BlockFn> {
+            Box::new(PyBlockFn {
+                func: f,
+                role: "energy",
+                d,
+                p: 0,
+                per: 1,
+                stash: stash.clone(),
+            })
+        });
+        let ext = ExternalSystem::new(spec, dynamics, energy).map_err(|e| to_py(py, e, None))?;
+        Ok(Self {
+            spec: SystemSpec::External(ext.clone()),
+            options: SystemOptions::default(),
+            sys: Arc::new(ext),
+            stash: Some(stash),
+        })
+    }
+
+    /// `builtin`, `file` or `function`.
+    #[getter]
+    fn kind(&self) -> &'static str {
+        match self.spec {
+            SystemSpec::Builtin(_) => "builtin",
+            SystemSpec::File(_) => "file",
+            SystemSpec::External(_) => "function",
+        }
+    }
+
+    #[getter]
+    fn name(&self) -> &'static str {
+        self.sys.name()
+    }
+
+    #[getter]
+    fn state_names(&self) -> Vec<&'static str> {
+        self.sys.state_names().to_vec()
+    }
+
+    #[getter]
+    fn input_names(&self) -> Vec<&'static str> {
+        self.sys.input_names().to_vec()
+    }
+
+    #[getter]
+    fn dim(&self) -> usize {
+        self.sys.dim()
+    }
+
+    #[getter]
+    fn n_inputs(&self) -> usize {
+        self.sys.input_dim()
+    }
+
+    #[getter]
+    fn dt(&self) -> f64 {
+        self.sys.dt()
+    }
+
+    #[getter]
+    fn h_max(&self) -> f64 {
+        self.sys.h_max()
+    }
+
+    #[getter]
+    fn substeps(&self) -> usize {
+        self.sys.default_substeps()
+    }
+
+    #[getter]
+    fn has_dynamics(&self) -> bool {
+        self.sys.has_dynamics()
+    }
+
+    /// The sampling box, `[(lo, hi), ...]` per state.
+    #[getter]
+    fn bounds(&self) -> Vec<(f64, f64)> {
+        self.sys.bounds().iter().map(|b| (b.lo, b.hi)).collect()
+    }
+
+    #[getter]
+    fn input_bounds(&self) -> Vec<(f64, f64)> {
+        self.sys
+            .input_bounds()
+            .iter()
+            .map(|b| (b.lo, b.hi))
+            .collect()
+    }
+
+    /// The system's parameters as JSON (what metrics record).
+    fn params_json(&self) -> String {
+        self.sys.params().to_string()
+    }
+
+    /// `H(x)` of each state of `x` (`n x d`).
+    fn energy<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let x = states(&x, self.sys.dim(), "x")?;
+        let sys = self.sys.clone();
+        let h = detached(py, self.stash(), move || {
+            let mut h = vec![0.0; x.len() / sys.dim()];
+            sys.energies(&x, &mut h)?;
+            Ok(h)
+        })?;
+        Ok(h.into_pyarray(py))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "System({:?}, kind={:?}, states={:?}, inputs={:?}, dt={})",
+            self.spec.to_string(),
+            self.kind(),
+            self.sys.state_names(),
+            self.sys.input_names(),
+            self.sys.dt()
+        )
+    }
+}
+
+/// The rows of a C-contiguous `n x cols` float64 array, copied out (the GIL is released
+/// after).
+fn states(a: &PyReadonlyArray2<'_, f64>, cols: usize, what: &str) -> PyResult<Vec<f64>> {
+    let shape = a.shape();
+    if shape[1] != cols {
+        return Err(PyValueError::new_err(format!(
+            "{what} has {} columns; the system has {cols}",
+            shape[1]
+        )));
+    }
+    Ok(a.as_array().iter().copied().collect())
+}
+
+/// An integrator for `sys`: `substeps` (default: the system's) of `method`.
+fn integrator(
+    py: Python<'_>,
+    sys: &dyn System,
+    method: &str,
+    substeps: Option<usize>,
+) -> PyResult<Integrator> {
+    let method: RkMethod = choice(py, method)?;
+    let i = match substeps {
+        Some(n) => Integrator::new(n).map_err(|e| to_py(py, e, None))?,
+        None => Integrator::for_system(sys),
+    };
+    Ok(i.with_method(method))
+}
+
+/// Halton samples of the system's region (`n x d`).
+#[pyfunction]
+#[pyo3(signature = (system, n, *, raw=false, start=0, device="cpu"))]
+fn sample<'py>(
+    py: Python<'py>,
+    system: &PySystem,
+    n: u64,
+    raw: bool,
+    start: u64,
+    device: &str,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let compute = compute(py, device)?;
+    let sys = system.sys.clone();
+    let request = if raw {
+        SampleRequest::Raw(n)
+    } else {
+        SampleRequest::Accepted(n)
+    };
+    let set = detached(py, system.stash(), move || {
+        draw(compute.as_ref(), sys.as_ref(), request, start, &|_| {})
+    })?;
+    let d = set.dim;
+    let rows = set.len();
+    set.states.into_pyarray(py).reshape([rows, d])
+}
+
+/// The flow map `F(x)` (or `F(x, u)`) of each state (`n x d`).
+#[pyfunction]
+#[pyo3(signature = (system, x, u=None, *, integrator="rk4", substeps=None, device="cpu"))]
+fn flow_map<'py>(
+    py: Python<'py>,
+    system: &PySystem,
+    x: PyReadonlyArray2<'py, f64>,
+    u: Option<PyReadonlyArray2<'py, f64>>,
+    integrator: &str,
+    substeps: Option<usize>,
+    device: &str,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let sys = system.sys.clone();
+    let n = x.shape()[0];
+    let xs = states(&x, sys.dim(), "x")?;
+    let us = u
+        .map(|u| {
+            if u.shape()[0] != n {
+                return Err(PyValueError::new_err(format!(
+                    "u has {} rows for {n} states",
+                    u.shape()[0]
+                )));
+            }
+            states(&u, sys.input_dim(), "u")
+        })
+        .transpose()?;
+    let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
+    let compute = compute(py, device)?;
+    let y = detached(py, system.stash(), move || match us {
+        None => compute.flow_map(sys.as_ref(), &integ, &xs),
+        Some(us) => compute.forced_flow_map(sys.as_ref(), &integ, &xs, &us),
+    })?;
+    let d = system.sys.dim();
+    y.into_pyarray(py).reshape([n, d])
+}
+
+/// Trajectories of `steps` steps from each state of `x0` (`n x (steps + 1) x d`), under
+/// input sequences `u` (`n x steps x p`) when given.
+#[pyfunction]
+#[pyo3(signature = (system, x0, steps, u=None, *, integrator="rk4", substeps=None, device="cpu"))]
+#[allow(clippy::too_many_arguments)]
+fn simulate<'py>(
+    py: Python<'py>,
+    system: &PySystem,
+    x0: PyReadonlyArray2<'py, f64>,
+    steps: usize,
+    u: Option<PyReadonlyArray3<'py, f64>>,
+    integrator: &str,
+    substeps: Option<usize>,
+    device: &str,
+) -> PyResult<Bound<'py, PyArray3<f64>>> {
+    let sys = system.sys.clone();
+    let (n, d, p) = (x0.shape()[0], sys.dim(), sys.input_dim());
+    let xs = states(&x0, d, "x0")?;
+    let us = match u {
+        None => None,
+        Some(u) => {
+            if u.shape() != [n, steps, p] {
+                return Err(PyValueError::new_err(format!(
+                    "u has shape {:?}; expected ({n}, {steps}, {p}): an input per state, step and input",
+                    u.shape()
+                )));
+            }
+            Some(u.as_array().iter().copied().collect::<Vec<f64>>())
+        }
+    };
+    let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
+    let compute = compute(py, device)?;
+    let traj = detached(py, system.stash(), move || match us {
+        None => compute.trajectories(sys.as_ref(), &integ, &xs, steps),
+        Some(us) => integ.forced_trajectories(sys.as_ref(), &xs, &us, steps),
+    })?;
+    traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
+}
+
+/// Progress to a Python callable `callback(phase, done, total)`, at most every 0.1 s
+/// within a phase; its exception is kept and raised after the work.
+struct PyProgress {
+    callback: Py<PyAny>,
+    phase: Mutex<(String, Option<u64>, Instant)>,
+    error: Mutex<Option<PyErr>>,
+}
+
+impl PyProgress {
+    fn call(&self, phase: &str, done: u64, total: Option<u64>) {
+        Python::attach(|py| {
+            if let Err(e) = self.callback.bind(py).call1((phase, done, total)) {
+                self.error.lock().unwrap().get_or_insert(e);
+            }
+        })
+    }
+}
+
+impl Progress for PyProgress {
+    fn begin(&self, phase: &str, total: Option<u64>) {
+        *self.phase.lock().unwrap() = (phase.to_string(), total, Instant::now());
+        self.call(phase, 0, total);
+    }
+
+    fn advance(&self, done: u64) {
+        let (phase, total) = {
+            let mut p = self.phase.lock().unwrap();
+            if p.2.elapsed() < Duration::from_millis(100) {
+                return;
+            }
+            p.2 = Instant::now();
+            (p.0.clone(), p.1)
+        };
+        self.call(&phase, done, total);
+    }
+
+    fn finish(&self) {
+        let (phase, total) = {
+            let p = self.phase.lock().unwrap();
+            (p.0.clone(), p.1)
+        };
+        self.call(&phase, total.unwrap_or(1), total);
+    }
+}
+
+/// Progress to nowhere, or to a callback.
+fn progress(callback: Option<Py<PyAny>>) -> Option<PyProgress> {
+    callback.map(|callback| PyProgress {
+        callback,
+        phase: Mutex::new((String::new(), None, Instant::now())),
+        error: Mutex::new(None),
+    })
+}
+
+/// A fitted EDMD / KDE model with a fixed dictionary.
+#[pyclass(name = "EdmdModel", module = "bkde._bkde", frozen)]
+struct PyEdmdModel {
+    fit: EdmdFit,
+    system: Py<PySystem>,
+}
+
+fn matrix<'py>(py: Python<'py>, m: &nalgebra::DMatrix<f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let (r, c) = m.shape();
+    let rows: Vec<f64> = (0..r)
+        .flat_map(|i| (0..c).map(move |j| m[(i, j)]))
+        .collect();
+    rows.into_pyarray(py).reshape([r, c])
+}
+
+/// Fits EDMD with a fixed dictionary on the system's QMC pairs, or on the pairs `x -> y`.
+#[pyfunction]
+#[pyo3(signature = (system, x=None, y=None, *, dictionary="rbf", n_rbf=100, width_factor=4.0,
+    width=None, centres=None, degree=10, index_set="total", solver="qr", rcond=None, select=false,
+    select_degrees=None, select_rbf=None, select_rcond=None, samples=None, raw=true, start=0,
+    integrator="rk4", substeps=None, device="cpu", progress=None))]
+#[allow(clippy::too_many_arguments)]
+fn fit_edmd<'py>(
+    py: Python<'py>,
+    system: Bound<'py, PySystem>,
+    x: Option<PyReadonlyArray2<'py, f64>>,
+    y: Option<PyReadonlyArray2<'py, f64>>,
+    dictionary: &str,
+    n_rbf: usize,
+    width_factor: f64,
+    width: Option<f64>,
+    centres: Option<PyReadonlyArray2<'py, f64>>,
+    degree: usize,
+    index_set: &str,
+    solver: &str,
+    rcond: Option<f64>,
+    select: bool,
+    select_degrees: Option<Vec<usize>>,
+    select_rbf: Option<Vec<usize>>,
+    select_rcond: Option<Vec<f64>>,
+    samples: Option<u64>,
+    raw: bool,
+    start: u64,
+    integrator: &str,
+    substeps: Option<usize>,
+    device: &str,
+    progress: Option<Py<PyAny>>,
+) -> PyResult<PyEdmdModel> {
+    let sys_ref = system.get();
+    let sys = sys_ref.sys.clone();
+    let d = sys.dim();
+    let mut config = EdmdConfig::new(sys_ref.spec.clone());
+    config.system_options = sys_ref.options;
+    config.substeps = substeps;
+    config.integrator = choice(py, integrator)?;
+    config.halton_start = start;
+    if let Some(n) = samples {
+        config.samples = if raw {
+            SampleRequest::Raw(n)
+        } else {
+            SampleRequest::Accepted(n)
+        };
+    }
+    let rbf = RbfSpec {
+        count: n_rbf,
+        centres: centres.map(|c| states(&c, d, "centres")).transpose()?,
+        width: match width {
+            Some(s) => RbfWidth::Absolute(s),
+            None => RbfWidth::Spacing(width_factor),
+        },
+    };
+    let poly = PolynomialSpec {
+        basis: PolyBasis::Legendre,
+        degree,
+        index_set: choice::<IndexSet>(py, index_set)?,
+    };
+    let kind: DictionaryKind = choice(py, dictionary)?;
+    config.dictionary = DictionarySpec::of_kind(kind, rbf, poly);
+    config.kde = KdeOptions {
+        solver: choice::<Solver>(py, solver)?,
+        rcond,
+    };
+    if select {
+        let mut opts = SelectOptions::default_for(sys.as_ref());
+        let is_poly = |d: &DictionarySpec| matches!(d, DictionarySpec::Polynomial(_));
+        if let Some(degrees) = select_degrees {
+            opts.dictionaries.retain(|d| !is_poly(d));
+            let degrees: Vec<usize> = degrees.into_iter().filter(|&p| p > 0).collect();
+            opts.dictionaries.extend(SelectOptions::polynomials(
+                &degrees,
+                PolyBasis::Legendre,
+                poly.index_set,
+            ));
+        }
+        if let Some(counts) = select_rbf {
+            opts.dictionaries.retain(is_poly);
+            opts.dictionaries.extend(
+                counts
+                    .into_iter()
+                    .filter(|&c| c > 0)
+                    .map(|c| DictionarySpec::Rbf(RbfSpec::halton(c))),
+            );
+        }
+        if let Some(r) = select_rcond {
+            opts.rconds = r.into_iter().map(Some).collect();
+        }
+        config.select = Some(opts);
+    }
+    match (x, y) {
+        (None, None) => {}
+        (Some(x), Some(y)) => {
+            if x.shape() != y.shape() {
+                return Err(PyValueError::new_err(format!(
+                    "x has shape {:?} and y {:?}: one next state per state",
+                    x.shape(),
+                    y.shape()
+                )));
+            }
+            let data = ArrayData::new(d, 0, states(&x, d, "x")?, Vec::new(), states(&y, d, "y")?)
+                .map_err(|e| to_py(py, e, None))?;
+            config.data = Some(DataFile::Arrays(data));
+        }
+        _ => {
+            return Err(PyValueError::new_err(
+                "give both x and y (pairs), or neither (QMC)",
+            ))
+        }
+    }
+    let compute = compute(py, device)?;
+    let progress = self::progress(progress);
+    let fit = detached(py, sys_ref.stash(), || match &progress {
+        Some(p) => fit_model(&config, compute.as_ref(), p),
+        None => fit_model(&config, compute.as_ref(), &bkde::progress::Silent),
+    })?;
+    if let Some(e) = progress.and_then(|p| p.error.into_inner().unwrap()) {
+        return Err(e);
+    }
+    Ok(PyEdmdModel {
+        fit,
+        system: system.unbind(),
+    })
+}
+
+#[pymethods]
+impl PyEdmdModel {
+    /// `A` (`m x m`): `z(x_{t+1}) ≈ A z(x_t)`, the state first in `z`.
+    #[getter]
+    #[allow(non_snake_case)]
+    fn A<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        matrix(py, &self.fit.model.a)
+    }
+
+    /// The eigenvalues of `A` (complex).
+    #[getter]
+    fn eigenvalues<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+        eigenvalues(py, &self.fit.model.a)
+    }
+
+    /// The solve's diagnostics (JSON): rank, cut-off, condition, training error.
+    fn diagnostics_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.fit.model.diagnostics)
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// The selection's table and choice (JSON), when it ran.
+    fn selection_json(&self) -> PyResult<Option<String>> {
+        self.fit
+            .selection
+            .as_ref()
+            .map(serde_json::to_string)
+            .transpose()
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// The configuration fitted (JSON), with a selection's choice.
+    fn config_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.fit.config).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// Seconds per stage (JSON).
+    fn timings_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.fit.timings).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// The dictionary, e.g. `rbf 100 x4`.
+    #[getter]
+    fn dictionary(&self) -> String {
+        self.fit.config.dictionary.label()
+    }
+
+    #[getter]
+    fn n_observables(&self) -> usize {
+        self.fit.dictionary.dim()
+    }
+
+    #[getter]
+    fn n_samples(&self) -> usize {
+        self.fit.n_samples
+    }
+
+    #[getter]
+    fn system(&self, py: Python<'_>) -> Py<PySystem> {
+        self.system.clone_ref(py)
+    }
+
+    /// The observables `z(x)` of each state (`n x m`).
+    fn lift<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let dict: &Dictionary = &self.fit.dictionary;
+        let (d, m) = (dict.state_dim(), dict.dim());
+        let xs = states(&x, d, "x")?;
+        let n = xs.len() / d;
+        let z = detached(py, None, || {
+            let mut z = vec![0.0; n * m];
+            dict.lift_batch(&xs, &mut z)?;
+            Ok(z)
+        })?;
+        z.into_pyarray(py).reshape([n, m])
+    }
+
+    /// `steps` steps from each state of `x0` (`n x (steps + 1) x d`): `reencode` lifts
+    /// every predicted state again (the paper's evaluation), `linear` is `z_t = A^t z(x_0)`.
+    #[pyo3(signature = (x0, steps, rollout="reencode"))]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        x0: PyReadonlyArray2<'py, f64>,
+        steps: usize,
+        rollout: &str,
+    ) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        let how: Rollout = choice(py, rollout)?;
+        let dict = &self.fit.dictionary;
+        let d = dict.state_dim();
+        let xs = states(&x0, d, "x0")?;
+        let n = xs.len() / d;
+        let a = &self.fit.model.a;
+        let traj = detached(py, None, || {
+            self::rollout(Model::autonomous(a), dict, &xs, steps, how)
+        })?;
+        traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
+    }
+}
+
+/// A Koopman model with learned observables (an encoder): a B-KDE run fitted here
+/// ([`fit_bkde`]) or a model directory loaded from disk ([`load_model`]).
+#[pyclass(name = "KoopmanModel", module = "bkde._bkde", frozen)]
+struct PyKoopmanModel {
+    encoder: HostEncoder,
+    stable: Option<nalgebra::DMatrix<f64>>,
+    b: Option<nalgebra::DMatrix<f64>>,
+    info: ModelInfo,
+    /// The whole run, for `save`, when it was fitted here.
+    run: Option<Box<BkdeRun>>,
+    /// Where it was loaded from.
+    path: Option<PathBuf>,
+}
+
+/// The JSON of a serialisable value.
+fn json(v: &impl serde::Serialize) -> PyResult<String> {
+    serde_json::to_string(v).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+}
+
+/// Trains B-KDE (Algorithm 1) with a run configuration: a preset, then a TOML text, then
+/// `key=value` overrides, exactly as `bkde run --preset P --config F --set K=V`.
+#[pyfunction]
+#[pyo3(signature = (system=None, x=None, y=None, *, preset=None, config=None, set=Vec::new(),
+    device="cpu", progress=None))]
+#[allow(clippy::too_many_arguments)]
+fn fit_bkde<'py>(
+    py: Python<'py>,
+    system: Option<Bound<'py, PySystem>>,
+    x: Option<PyReadonlyArray2<'py, f64>>,
+    y: Option<PyReadonlyArray2<'py, f64>>,
+    preset: Option<&str>,
+    config: Option<&str>,
+    set: Vec<String>,
+    device: &str,
+    progress: Option<Py<PyAny>>,
+) -> PyResult<PyKoopmanModel> {
+    let preset = match preset {
+        Some(p) => Some(choice::<Preset>(py, p)?),
+        None => None,
+    };
+    let err = |e| to_py(py, e, None);
+    let preset = RunConfig::base_preset(preset, config).map_err(err)?;
+    let mut cfg = RunConfig::resolve(preset, config, &set).map_err(err)?;
+    let stash = system.as_ref().and_then(|s| s.get().stash.clone());
+    if let Some(sys) = &system {
+        let sys = sys.get();
+        if !matches!(sys.spec, SystemSpec::External(_)) || sys.options != SystemOptions::default() {
+            // A built-in or a file keeps its overrides in the configuration's keys.
+            cfg.dt = sys.options.dt.or(cfg.dt);
+            cfg.damping = sys.options.damping.or(cfg.damping);
+        }
+        cfg.system = sys.spec.clone();
+    }
+    let d = cfg.system.build(cfg.system_options()).map_err(err)?.dim();
+    match (x, y) {
+        (None, None) => {}
+        (Some(x), Some(y)) => {
+            if x.shape() != y.shape() {
+                return Err(PyValueError::new_err(format!(
+                    "x has shape {:?} and y {:?}: one next state per state",
+                    x.shape(),
+                    y.shape()
+                )));
+            }
+            let data = ArrayData::new(d, 0, states(&x, d, "x")?, Vec::new(), states(&y, d, "y")?)
+                .map_err(err)?;
+            cfg.data = Some(DataFile::Arrays(data));
+        }
+        _ => {
+            return Err(PyValueError::new_err(
+                "give both x and y (pairs), or neither (QMC)",
+            ))
+        }
+    }
+    cfg.validate().map_err(err)?;
+    let (compute, gpu) = self::device(py, device)?;
+    let progress = self::progress(progress);
+    let run = detached(py, stash.as_ref(), || {
+        let train = burn_device(gpu.as_deref())?;
+        match &progress {
+            Some(p) => run_bkde(&cfg, compute.as_ref(), &train, None, None, p),
+            None => run_bkde(
+                &cfg,
+                compute.as_ref(),
+                &train,
+                None,
+                None,
+                &bkde::progress::Silent,
+            ),
+        }
+    })?;
+    if let Some(e) = progress.and_then(|p| p.error.into_inner().unwrap()) {
+        return Err(e);
+    }
+    if let Some(f) = &run.failure {
+        warn(
+            py,
+            &format!("the run stopped early: {f}; its model is the last one kept"),
+        )?;
+    }
+    let (stable, info) = saved_model(&run);
+    let stable = stable.cloned();
+    Ok(PyKoopmanModel {
+        encoder: run.model.clone(),
+        stable,
+        b: None,
+        info,
+        run: Some(Box::new(run)),
+        path: None,
+    })
+}
+
+/// Loads a model directory written by `bkde run` or `KoopmanModel.save` (a run directory,
+/// or its `model/`), checked as `bkde predict` checks it.
+#[pyfunction]
+fn load_model(py: Python<'_>, path: PathBuf) -> PyResult<PyKoopmanModel> {
+    if !path.exists() {
+        return Err(PyFileNotFoundError::new_err(format!(
+            "{}: no such model or run directory",
+            path.display()
+        )));
+    }
+    let p = path.clone();
+    let loaded = detached(py, None, move || bkde::report::model::load(&p))?;
+    Ok(PyKoopmanModel {
+        encoder: loaded.encoder,
+        stable: loaded.stable,
+        b: loaded.b,
+        info: loaded.info,
+        run: None,
+        path: Some(path),
+    })
+}
+
+#[pymethods]
+impl PyKoopmanModel {
+    /// `A` (`(d + m) x (d + m)`) in f64.
+    #[getter]
+    #[allow(non_snake_case)]
+    fn A<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        matrix(py, &self.encoder.a)
+    }
+
+    /// The stable `A` saved beside it (a run with `stabilize`), if any.
+    #[getter]
+    #[allow(non_snake_case)]
+    fn A_stable<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
+        self.stable.as_ref().map(|a| matrix(py, a)).transpose()
+    }
+
+    /// `B` of a model with inputs (`z' = A z + B u`), if any.
+    #[getter]
+    #[allow(non_snake_case)]
+    fn B<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
+        self.b.as_ref().map(|b| matrix(py, b)).transpose()
+    }
+
+    /// The eigenvalues of `A` (real and imaginary parts).
+    #[getter]
+    fn eigenvalues<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+        eigenvalues(py, &self.encoder.a)
+    }
+
+    /// `model.json`: the system, the state names, the architecture, the method.
+    fn info_json(&self) -> PyResult<String> {
+        json(&self.info)
+    }
+
+    /// The run's `metrics.json` (a model fitted here), else `None`.
+    fn metrics_json(&self) -> PyResult<Option<String>> {
+        self.run
+            .as_ref()
+            .map(|r| json(&BkdeMetrics::from(r.as_ref())))
+            .transpose()
+    }
+
+    /// The run's configuration as TOML (a model fitted here), else `None`.
+    fn config_toml(&self, py: Python<'_>) -> PyResult<Option<String>> {
+        self.run
+            .as_ref()
+            .map(|r| r.config.to_toml().map_err(|e| to_py(py, e, None)))
+            .transpose()
+    }
+
+    #[getter]
+    fn n_observables(&self) -> usize {
+        self.encoder.dim()
+    }
+
+    #[getter]
+    fn state_names(&self) -> Vec<String> {
+        self.info.state_names.clone()
+    }
+
+    #[getter]
+    fn path(&self) -> Option<PathBuf> {
+        self.path.clone()
+    }
+
+    /// The observables `z(x) = [x, g(x)]` of each state (`n x (d + m)`).
+    fn lift<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (d, m) = (self.encoder.state_dim(), self.encoder.dim());
+        let xs = states(&x, d, "x")?;
+        let n = xs.len() / d;
+        let enc = &self.encoder;
+        let z = detached(py, None, || {
+            let mut z = vec![0.0; n * m];
+            enc.lift_batch(&xs, &mut z)?;
+            Ok(z)
+        })?;
+        z.into_pyarray(py).reshape([n, m])
+    }
+
+    /// `steps` steps from each state of `x0` (`n x (steps + 1) x d`), as `bkde predict`
+    /// rolls the model out (the same numbers, bit for bit); `stable` rolls out `A_stable`.
+    #[pyo3(signature = (x0, steps, rollout="reencode", stable=false))]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        x0: PyReadonlyArray2<'py, f64>,
+        steps: usize,
+        rollout: &str,
+        stable: bool,
+    ) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        let how: Rollout = choice(py, rollout)?;
+        let a = match (stable, &self.stable) {
+            (false, _) => &self.encoder.a,
+            (true, Some(a)) => a,
+            (true, None) => {
+                return Err(PyValueError::new_err(
+                    "this model has no stable A (train with stabilize set)",
+                ))
+            }
+        };
+        let d = self.encoder.state_dim();
+        let xs = states(&x0, d, "x0")?;
+        let n = xs.len() / d;
+        let enc = &self.encoder;
+        let traj = detached(py, None, || {
+            self::rollout(Model::autonomous(a), enc, &xs, steps, how)
+        })?;
+        traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
+    }
+
+    /// Writes the run directory `path` as `bkde run --output-dir path` does (config.toml,
+    /// metrics.json, the CSVs, figures, model/), atomically; returns where it is.
+    fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<PathBuf> {
+        let Some(run) = &self.run else {
+            return Err(PyValueError::new_err(format!(
+                "this model was loaded from {}: it is saved there already",
+                self.path
+                    .as_deref()
+                    .unwrap_or(std::path::Path::new("?"))
+                    .display()
+            )));
+        };
+        let committed = detached(py, None, || {
+            let out = OutputDir::create(&path, "run")?;
+            write_run(run, out)
+        })?;
+        Ok(committed.path)
+    }
+}
+
+/// The eigenvalues of `a` (real and imaginary parts).
+fn eigenvalues<'py>(
+    py: Python<'py>,
+    a: &nalgebra::DMatrix<f64>,
+) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+    let a = a.clone();
+    let ev = py.detach(move || a.complex_eigenvalues());
+    let re: Vec<f64> = ev.iter().map(|c| c.re).collect();
+    let im: Vec<f64> = ev.iter().map(|c| c.im).collect();
+    Ok((re.into_pyarray(py), im.into_pyarray(py)))
+}
+
+#[pymodule]
+fn _bkde(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PySystem>()?;
+    m.add_class::<PyEdmdModel>()?;
+    m.add_class::<PyKoopmanModel>()?;
+    m.add_function(wrap_pyfunction!(fit_bkde, m)?)?;
+    m.add_function(wrap_pyfunction!(load_model, m)?)?;
+    m.add_function(wrap_pyfunction!(sample, m)?)?;
+    m.add_function(wrap_pyfunction!(flow_map, m)?)?;
+    m.add_function(wrap_pyfunction!(simulate, m)?)?;
+    m.add_function(wrap_pyfunction!(fit_edmd, m)?)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

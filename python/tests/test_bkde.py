@@ -1,0 +1,378 @@
+"""The Python package: arrays in and out, systems of Python functions, the EDMD
+estimator, exceptions, and the GIL released during bkde's work."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import bkde
+
+G, B = 9.81, 0.3
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    return bkde.System.builtin("pendulum")
+
+
+def pendulum_rhs(x, u=None):
+    dx = np.empty_like(x)
+    dx[:, 0] = x[:, 1]
+    dx[:, 1] = -G * np.sin(x[:, 0]) - B * x[:, 1]
+    if u is not None:
+        dx[:, 1] += u[:, 0]
+    return dx
+
+
+def pendulum_energy(x):
+    return 0.5 * x[:, 1] ** 2 + G * (1.0 - np.cos(x[:, 0]))
+
+
+def imitation(pendulum, **kw):
+    """The built-in pendulum written as numpy functions."""
+    args = dict(
+        states=["theta", "theta_dot"],
+        bounds=pendulum.bounds,
+        dt=pendulum.dt,
+        energy=pendulum_energy,
+        h_max=pendulum.h_max,
+        substeps=pendulum.substeps,
+        name="numpy-pendulum",
+    )
+    args.update(kw)
+    return bkde.System.from_function(**args)
+
+
+def test_paper_sample_set(pendulum):
+    x = bkde.sample(pendulum, 80_000, raw=True)
+    assert x.shape == (51_558, 2) and x.dtype == np.float64 and x.flags.c_contiguous
+    # The Halton points (radical inverses in bases 2 and 3) of indices 0..80000 in the box,
+    # filtered by H <= H_max here: the same states, to the rounding of the sums (values of
+    # magnitude <= 16, a few ulps).
+    def radical_inverse(i, base):
+        i, f, scale = i.copy(), np.zeros(len(i)), 1.0 / base
+        while np.any(i > 0):
+            f += (i % base) * scale
+            i //= base
+            scale /= base
+        return f
+
+    idx = np.arange(80_000)
+    lo, hi = np.array(pendulum.bounds).T
+    pts = lo + (hi - lo) * np.stack([radical_inverse(idx, 2), radical_inverse(idx, 3)], axis=1)
+    keep = pendulum_energy(pts) <= pendulum.h_max
+    assert keep.sum() == 51_558
+    np.testing.assert_allclose(x, pts[keep], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(pendulum.energy(x), pendulum_energy(x), rtol=0, atol=1e-13)
+    assert bkde.sample(pendulum, 1000).shape == (1000, 2)
+
+
+def test_array_round_trips(pendulum):
+    x = bkde.sample(pendulum, 200)
+    y = bkde.flow_map(pendulum, x)
+    # Fortran order, a strided view, another dtype and a list give the same numbers.
+    assert np.array_equal(bkde.flow_map(pendulum, np.asfortranarray(x)), y)
+    wide = np.zeros((200, 4))
+    wide[:, ::2] = x
+    assert np.array_equal(bkde.flow_map(pendulum, wide[:, ::2]), y)
+    assert np.array_equal(bkde.flow_map(pendulum, x.tolist()), y)
+    ints = np.array([[1, 0], [0, 2]], dtype=np.int32)
+    assert np.array_equal(bkde.flow_map(pendulum, ints), bkde.flow_map(pendulum, ints.astype(float)))
+    # One state of shape (d,) is one row.
+    assert bkde.flow_map(pendulum, x[0]).shape == (1, 2)
+    traj = bkde.simulate(pendulum, x[:3], 10)
+    assert traj.shape == (3, 11, 2) and np.array_equal(traj[:, 0], x[:3])
+    assert np.array_equal(traj[:, 1], y[:3])
+
+
+def test_inputs(pendulum):
+    x = bkde.sample(pendulum, 50)
+    u = np.linspace(-5, 5, 50)[:, None]
+    forced = bkde.flow_map(pendulum, x, u)
+    assert not np.array_equal(forced, bkde.flow_map(pendulum, x))
+    assert np.array_equal(bkde.flow_map(pendulum, x, np.zeros((50, 1))), bkde.flow_map(pendulum, x))
+    seq = np.tile(u[:, None, :], (1, 4, 1))
+    traj = bkde.simulate(pendulum, x, 4, seq)
+    assert np.array_equal(traj[:, 1], forced)
+    shared = bkde.simulate(pendulum, x, 4, np.ones((4, 1)))
+    assert np.array_equal(shared, bkde.simulate(pendulum, x, 4, np.ones((50, 4, 1))))
+
+
+def test_a_numpy_pendulum_equals_the_builtin(pendulum):
+    reference = bkde.EDMD().fit(system=pendulum)
+    for kind in ["rhs", "flow_map"]:
+        if kind == "rhs":
+            sys = imitation(pendulum, rhs=pendulum_rhs, block_size=10_000)
+        else:
+            sys = imitation(pendulum, flow_map=lambda x: bkde.flow_map(pendulum, x))
+        assert sys.kind == "function"
+        model = bkde.EDMD().fit(system=sys, samples=80_000)
+        assert model.n_samples_ == 51_558
+        np.testing.assert_allclose(model.A, reference.A, rtol=0, atol=1e-12)
+    # With an input, bkde integrates f(x, u) as it integrates the built-in.
+    forced = imitation(pendulum, rhs=pendulum_rhs, inputs=["torque"], input_bounds=[(-10, 10)])
+    x = bkde.sample(pendulum, 300)
+    u = np.cos(np.arange(300.0))[:, None]
+    np.testing.assert_allclose(
+        bkde.flow_map(forced, x, u), bkde.flow_map(pendulum, x, u), rtol=0, atol=1e-13
+    )
+
+
+def test_edmd_estimator(pendulum):
+    model = bkde.EDMD("legendre", degree=12).fit(system=pendulum)
+    assert model.A.shape == (model.n_observables_, model.n_observables_)
+    assert model.dictionary_.startswith("legendre")
+    assert model.eigenvalues_.dtype == np.complex128
+    assert model.diagnostics_["rank"] <= model.n_observables_
+    x0 = bkde.sample(pendulum, 20, start=10_000)
+    truth = bkde.simulate(pendulum, x0, 50)
+    err = model.error(truth)
+    assert err.shape == (51, 2) and err[0].max() == 0.0 and err[-1].max() < 1e-3
+    z = model.lift(x0)
+    assert z.shape == (20, model.n_observables_) and np.array_equal(z[:, :2], x0)
+    assert model.score(truth[:, 0], truth[:, 1]) > 0.999999
+    # Pairs in memory: the same pairs give the same A as the QMC fit.
+    x = bkde.sample(pendulum, 80_000, raw=True)
+    from_pairs = bkde.EDMD("legendre", degree=12).fit(x, bkde.flow_map(pendulum, x), system=pendulum)
+    assert np.array_equal(from_pairs.A, model.A)
+    # Trajectories without a system: the box comes from the data.
+    data_only = bkde.EDMD(n_rbf=30).fit(trajectories=truth)
+    assert data_only.system_.kind == "function" and data_only.system_.has_dynamics is False
+    assert data_only.predict(x0, 3).shape == (20, 4, 2)
+
+
+def test_selection_reports_its_table(pendulum):
+    model = bkde.EDMD(select=True, select_degrees=[8, 11], select_rbf=[0], select_rcond=[0.0]).fit(
+        system=pendulum, samples=20_000
+    )
+    sel = model.selection_
+    assert sel is not None and len(sel["scores"]) == 2
+    assert model.dictionary_.startswith("legendre")
+
+
+def test_bad_input_raises(pendulum, tmp_path):
+    with pytest.raises(ValueError, match="system"):
+        bkde.System.builtin("pendulumm")
+    with pytest.raises(FileNotFoundError):
+        bkde.System.from_toml(tmp_path / "missing.toml")
+    with pytest.raises(ValueError, match="dt"):
+        bkde.System.builtin("pendulum", dt=-1.0)
+    with pytest.raises(ValueError, match="sample count"):
+        bkde.sample(pendulum, 0)
+    with pytest.raises(ValueError, match=r"shape \(n, 2\)"):
+        bkde.flow_map(pendulum, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="not finite"):
+        bkde.flow_map(pendulum, [[np.nan, 0.0]])
+    with pytest.raises(ValueError, match="integration method"):
+        bkde.flow_map(pendulum, [[0.0, 0.0]], integrator="euler")
+    with pytest.raises(ValueError, match="not fitted"):
+        bkde.EDMD().predict([[0.0, 0.0]])
+    with pytest.raises(ValueError, match="dictionary"):
+        bkde.EDMD("splines").fit(system=pendulum)
+    with pytest.raises(ValueError, match="both"):
+        bkde.System.from_function(states=["a"], bounds=[(0, 1)], dt=0.1, rhs=abs, flow_map=abs)
+    with pytest.raises(TypeError, match="callable"):
+        bkde.System.from_function(states=["a"], bounds=[(0, 1)], dt=0.1, rhs=3)
+    with pytest.raises(ValueError, match="h_max"):
+        bkde.System.from_function(states=["a"], bounds=[(0, 1)], dt=0.1, energy=lambda x: x[:, 0])
+    with pytest.raises(ValueError, match="lo < hi"):
+        bkde.System.from_function(states=["a"], bounds=[(1, 0)], dt=0.1)
+    data_only = bkde.System.from_function(states=["a"], bounds=[(0, 1)], dt=0.1)
+    with pytest.raises(ValueError, match="no dynamics"):
+        bkde.simulate(data_only, [[0.5]], 3)
+
+
+def box(**kw):
+    return bkde.System.from_function(states=["a", "b"], bounds=[(-1, 1), (-1, 1)], dt=0.1, block_size=64, **kw)
+
+
+def test_a_failing_user_function_names_the_block():
+    def crashes(x):
+        if np.any(x[:, 0] > 0.5):
+            raise ValueError("the simulator crashed")
+        return x
+
+    x = np.linspace(-1, 1, 400).reshape(200, 2)
+    with pytest.raises(RuntimeError, match=r"flow map .* block of states 128\.\.192.*simulator crashed") as e:
+        bkde.flow_map(box(flow_map=crashes), x)
+    assert isinstance(e.value.__cause__, ValueError)
+
+    cases = [
+        (lambda x: x[:5], r"shape \[5, 2\] for 64 states"),
+        (lambda x: x.astype(np.float32), "dtype float32"),
+        (lambda x: x.tolist(), "a list"),
+        (lambda x: np.where(x > 0.9, np.nan, x), "returned NaN for state"),
+    ]
+    for f, want in cases:
+        with pytest.raises(RuntimeError, match=want):
+            bkde.flow_map(box(flow_map=f), x)
+    with pytest.raises(RuntimeError, match="energy"):
+        bkde.sample(
+            bkde.System.from_function(
+                states=["a"], bounds=[(0, 1)], dt=0.1, energy=lambda x: x, h_max=1.0
+            ),
+            10,
+        )
+
+
+def test_keyboard_interrupt_in_a_user_function_stops_the_work():
+    calls = []
+
+    def interrupted(x):
+        calls.append(len(x))
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        bkde.simulate(box(flow_map=interrupted), np.zeros((1000, 2)), 50)
+    assert calls == [64], "the first failing block stops the run"
+
+
+def test_the_gil_is_released_during_a_fit(pendulum):
+    ticks = []
+    done = threading.Event()
+
+    def count():
+        while not done.is_set():
+            ticks.append(time.perf_counter())
+            time.sleep(0.001)
+
+    t = threading.Thread(target=count)
+    start = time.perf_counter()
+    t.start()
+    try:
+        bkde.EDMD(n_rbf=400).fit(system=pendulum)
+    finally:
+        stop = time.perf_counter()
+        done.set()
+        t.join()
+    during = [s for s in ticks if start + 0.05 < s < stop - 0.05]
+    # A thread starved of the GIL would tick about once per switch interval of the fit's
+    # Python calls, i.e. almost never; released, it ticks every millisecond or so.
+    assert stop - start > 0.3, "the fit was too short to tell"
+    assert len(during) > 0.25 * (stop - start - 0.1) / 0.001
+
+
+def test_progress_callback(pendulum):
+    seen = []
+    bkde.EDMD(progress=lambda phase, done, total: seen.append((phase, done, total))).fit(system=pendulum, samples=5000)
+    assert seen and all(isinstance(p, str) and p for p, _, _ in seen)
+    assert any(total is not None and done == total for _, done, total in seen)
+
+    def broken(phase, done, total):
+        raise RuntimeError("callback broke")
+
+    with pytest.raises(RuntimeError, match="callback broke"):
+        bkde.EDMD(progress=broken).fit(system=pendulum, samples=5000)
+
+
+def test_the_gpu_path_samples_as_the_cpu_and_steps_within_f32(pendulum):
+    import os
+
+    try:
+        x = bkde.sample(pendulum, 20_000, raw=True, device="gpu")
+    except RuntimeError as e:
+        if os.environ.get("BKDE_REQUIRE_GPU"):
+            raise
+        pytest.skip(f"no GPU adapter: {e}")
+    assert np.array_equal(x, bkde.sample(pendulum, 20_000, raw=True))
+    # The GPU flow map is f32: 3e-7 to 4e-7 of the box width per step for the pendulum
+    # (docs/gpu.md); 1e-5 of the width leaves room.
+    width = np.array([hi - lo for lo, hi in pendulum.bounds])
+    diff = np.abs(bkde.flow_map(pendulum, x, device="gpu") - bkde.flow_map(pendulum, x)) / width
+    assert diff.max() < 1e-5
+    # A system of Python functions runs where its functions run, whatever the device.
+    sys = imitation(pendulum, rhs=pendulum_rhs)
+    assert np.array_equal(bkde.flow_map(sys, x[:500], device="gpu"), bkde.flow_map(sys, x[:500]))
+
+
+QUICK = {
+    "raw_samples": 4000,
+    "hidden": [16, 16],
+    "pretrain.epochs": 3,
+    "varpro.steps": 3,
+    "validation.count": 8,
+    "validation.steps": 20,
+    "validation.horizon": 30,
+    "edmd.rbf": 20,
+}
+
+
+def bkde_binary():
+    """The command line the Rust build made (CI passes BKDE_BIN), else the one on PATH."""
+    import os
+    import shutil
+
+    path = os.environ.get("BKDE_BIN") or shutil.which("bkde")
+    if path is None:
+        if os.environ.get("BKDE_BIN_REQUIRED"):
+            raise RuntimeError("BKDE_BIN_REQUIRED is set but no bkde binary was found")
+        pytest.skip("no bkde binary (set BKDE_BIN)")
+    return path
+
+
+def test_bkde_fits_saves_and_predicts_as_the_cli(pendulum, tmp_path):
+    import subprocess
+
+    est = bkde.BKDE("pendulum-quick", set=QUICK).fit()
+    m = est.n_observables_
+    assert est.A.shape == (m, m) and m == 2 + 16
+    metrics = est.metrics_
+    assert metrics["status"] == "complete"
+    assert "raw_samples = 4000" in est.config_
+    x0 = bkde.sample(pendulum, 7, start=30_000)
+    pred = est.predict(x0, 25)
+    assert pred.shape == (7, 26, 2) and np.array_equal(pred[:, 0], x0)
+    # The run directory is the CLI's: `bkde predict` reads it and gives the same numbers.
+    run = tmp_path / "run"
+    assert est.save(run) == str(run)
+    assert (run / "model" / "model.json").is_file() and (run / "metrics.json").is_file()
+    loaded = bkde.load(run)
+    assert np.array_equal(loaded.A, est.A)
+    assert np.array_equal(loaded.predict(x0, 25), pred)
+    exe = bkde_binary()
+    states = tmp_path / "x0.csv"
+    np.savetxt(states, x0, delimiter=",", header="theta,theta_dot", comments="", fmt="%.17g")
+    out = tmp_path / "pred.csv"
+    subprocess.run(
+        [exe, "predict", "--model", str(run), "--input", str(states), "--steps", "25", "--output", str(out)],
+        check=True,
+        capture_output=True,
+    )
+    cli = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert np.array_equal(cli[:, 2:].reshape(7, 26, 2), pred), "bit for bit"
+
+    # And back: a model the CLI trains loads here and predicts what the CLI predicts.
+    config = tmp_path / "quick.toml"
+    config.write_text(est.config_)
+    cli_run = tmp_path / "cli-run"
+    subprocess.run(
+        [exe, "run", "--config", str(config), "--output-dir", str(cli_run)],
+        check=True,
+        capture_output=True,
+    )
+    out2 = tmp_path / "pred2.csv"
+    subprocess.run(
+        [exe, "predict", "--model", str(cli_run), "--input", str(states), "--steps", "25", "--output", str(out2)],
+        check=True,
+        capture_output=True,
+    )
+    from_cli = bkde.load(cli_run)
+    assert np.array_equal(
+        np.loadtxt(out2, delimiter=",", skiprows=1)[:, 2:].reshape(7, 26, 2), from_cli.predict(x0, 25)
+    )
+    # The same configuration trains the same model in both front-ends (deterministic
+    # training on the CPU).
+    assert np.array_equal(from_cli.A, est.A)
+
+
+def test_bkde_bad_configuration_raises():
+    with pytest.raises(ValueError, match="preset"):
+        bkde.BKDE("pendulum-slow").fit()
+    with pytest.raises(ValueError, match="pretrain.epochs"):
+        bkde.BKDE("pendulum-quick", set={"pretrain.epochs": "many"}).fit()
+    with pytest.raises(ValueError, match="not fitted"):
+        bkde.BKDE().A
+    with pytest.raises(FileNotFoundError):
+        bkde.load("/nonexistent/run")
