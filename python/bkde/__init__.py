@@ -19,8 +19,8 @@ with the state box, ``dt`` and optionally an energy bound. bkde calls it on bloc
 states, with the GIL held only for those calls.
 """
 
-from ._bkde import EdmdModel, KoopmanModel, System, __version__
+from ._bkde import EdmdModel, InputModel, KoopmanModel, System, __version__
 from .core import flow_map, sample, simulate
-from .estimators import BKDE, EDMD, load
+from .estimators import BKDE, EDMD, MPC, EDMDc, load
 
-__all__ = ["System", "EDMD", "BKDE", "load", "EdmdModel", "KoopmanModel", "sample", "simulate", "flow_map", "__version__"]
+__all__ = ["System", "EDMD", "EDMDc", "BKDE", "MPC", "load", "EdmdModel", "InputModel", "KoopmanModel", "sample", "simulate", "flow_map", "__version__"]

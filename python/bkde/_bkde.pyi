@@ -191,3 +191,74 @@ def fit_bkde(
     progress: Optional[Progress] = None,
 ) -> KoopmanModel: ...
 def load_model(path: str) -> KoopmanModel: ...
+
+class InputModel:
+    """A fitted model with inputs ``z' = A z + B u`` and its fixed dictionary."""
+
+    @property
+    def A(self) -> Array: ...
+    @property
+    def B(self) -> Array: ...
+    @property
+    def eigenvalues(self) -> tuple[Array, Array]: ...
+    def diagnostics_json(self) -> str: ...
+    def stable_json(self) -> Optional[str]: ...
+    @property
+    def dictionary(self) -> str: ...
+    @property
+    def n_observables(self) -> int: ...
+    @property
+    def n_samples(self) -> int: ...
+    @property
+    def system(self) -> System: ...
+    def lift(self, x: Array) -> Array: ...
+    def predict(self, x0: Array, u: npt.NDArray[np.float64], rollout: str = "reencode") -> Array: ...
+
+def fit_edmdc(
+    system: System,
+    x: Optional[Array] = None,
+    u: Optional[Array] = None,
+    y: Optional[Array] = None,
+    *,
+    dictionary: str = "rbf",
+    n_rbf: int = 100,
+    width_factor: float = 4.0,
+    width: Optional[float] = None,
+    degree: int = 10,
+    index_set: str = "total",
+    rcond: Optional[float] = None,
+    stabilize: Optional[float] = None,
+    samples: Optional[int] = None,
+    raw: bool = True,
+    start: int = 0,
+    integrator: str = "rk4",
+    substeps: Optional[int] = None,
+    device: str = "cpu",
+) -> InputModel: ...
+
+class MPC:
+    """Offset-free MPC of an :class:`InputModel` (the condensed QP of each step)."""
+
+    def __init__(
+        self,
+        model: InputModel,
+        target: Sequence[float],
+        *,
+        horizon: int = 20,
+        q: Optional[Sequence[float]] = None,
+        r: Optional[Sequence[float]] = None,
+        bounds: Optional[Sequence[tuple[float, float]]] = None,
+        u_ref: Any = None,
+        disturbance: str = "lifted",
+    ) -> None: ...
+    def step(self, x: Sequence[float]) -> tuple[Array, dict]: ...
+    def closed_loop(
+        self,
+        x0: Sequence[float],
+        steps: int,
+        *,
+        system: Optional[System] = None,
+        integrator: str = "rk4",
+        substeps: Optional[int] = None,
+    ) -> dict: ...
+    def reset(self) -> None: ...

@@ -12,7 +12,7 @@ from . import _bkde
 from ._bkde import System
 from .core import as_states
 
-__all__ = ["EDMD", "BKDE", "load"]
+__all__ = ["EDMD", "EDMDc", "BKDE", "MPC", "load"]
 
 Progress = Callable[[str, int, Optional[int]], Any]
 
@@ -405,3 +405,149 @@ def load(path) -> BKDE:
     est = BKDE()
     est.model_ = _bkde.load_model(path)
     return est
+
+
+class EDMDc:
+    """EDMD with inputs: ``z(x') ≈ A z(x) + B u`` by exact least squares, on the system's
+    QMC pairs over state × input (Halton points of the region with an input from the same
+    point's further coordinates, stepped with the input held) or on given triples.
+
+    The dictionary parameters are :class:`EDMD`'s; ``stabilize=rho`` projects ``A`` onto
+    ``rho(A) <= rho`` and refits ``B`` (what horizon predictions, MPC, want).
+    """
+
+    def __init__(
+        self,
+        dictionary: str = "rbf",
+        *,
+        n_rbf: int = 100,
+        width_factor: float = 4.0,
+        width: Optional[float] = None,
+        degree: int = 10,
+        index_set: str = "total",
+        rcond: Optional[float] = None,
+        stabilize: Optional[float] = None,
+        integrator: str = "rk4",
+        substeps: Optional[int] = None,
+        device: str = "cpu",
+    ):
+        self.dictionary = dictionary
+        self.n_rbf = n_rbf
+        self.width_factor = width_factor
+        self.width = width
+        self.degree = degree
+        self.index_set = index_set
+        self.rcond = rcond
+        self.stabilize = stabilize
+        self.integrator = integrator
+        self.substeps = substeps
+        self.device = device
+        self.model_ = None
+
+    def fit(self, X=None, U=None, Y=None, *, system: System, samples: Optional[int] = None,
+            raw: bool = True, start: int = 0) -> "EDMDc":
+        """Fits ``[A B]`` on ``system``'s QMC pairs over state × input (``samples``), or
+        on the triples ``Y[i] = F(X[i], U[i])`` (the box and names are ``system``'s)."""
+        given = [a is None for a in (X, U, Y)]
+        if any(given) and not all(given):
+            raise ValueError("give X, U and Y together, or none (the QMC pairs of system)")
+        x = u = y = None
+        if X is not None:
+            x, y = as_states(X, system.dim, "X"), as_states(Y, system.dim, "Y")
+            u = as_states(U, system.n_inputs, "U")
+        self.model_ = _bkde.fit_edmdc(
+            system, x, u, y,
+            dictionary=self.dictionary, n_rbf=int(self.n_rbf),
+            width_factor=float(self.width_factor), width=self.width, degree=int(self.degree),
+            index_set=self.index_set, rcond=self.rcond, stabilize=self.stabilize,
+            samples=samples, raw=raw, start=int(start), integrator=self.integrator,
+            substeps=self.substeps, device=self.device,
+        )
+        return self
+
+    def _model(self):
+        if self.model_ is None:
+            raise ValueError("this EDMDc is not fitted yet: call fit first")
+        return self.model_
+
+    @property
+    def A(self) -> np.ndarray:
+        return self._model().A
+
+    @property
+    def B(self) -> np.ndarray:
+        return self._model().B
+
+    @property
+    def eigenvalues_(self) -> np.ndarray:
+        re, im = self._model().eigenvalues
+        return re + 1j * im
+
+    @property
+    def diagnostics_(self) -> dict:
+        return json.loads(self._model().diagnostics_json())
+
+    @property
+    def n_observables_(self) -> int:
+        return self._model().n_observables
+
+    @property
+    def system_(self) -> System:
+        return self._model().system
+
+    def lift(self, X) -> np.ndarray:
+        m = self._model()
+        return m.lift(as_states(X, m.system.dim, "X"))
+
+    def predict(self, x0, u, rollout: str = "reencode") -> np.ndarray:
+        """Rollouts from each state of ``x0`` under the input sequences ``u`` (``n x steps
+        x p``, or one ``steps x p`` sequence for all): ``(n, steps + 1, d)``."""
+        m = self._model()
+        x = as_states(x0, m.system.dim, "x0")
+        ua = np.asarray(u, dtype=np.float64)
+        if ua.ndim == 2:
+            ua = np.broadcast_to(ua, (x.shape[0],) + ua.shape)
+        return m.predict(x, np.ascontiguousarray(ua), rollout)
+
+
+class MPC:
+    """Offset-free model predictive control with a model with inputs (:class:`EDMDc`).
+
+    ``MPC(model, target, horizon=20, q=None, r=None, bounds=None, u_ref="model",
+    disturbance="lifted")``: the condensed QP of each step (clarabel) over ``horizon``
+    steps, state weights ``q`` (default 1 on the positions, 0.1 on the velocities), input
+    weights ``r`` (default 1e-2), the input box of the model's system (or ``bounds``), the
+    input reference (``"model"``: the input that holds the target in the model; ``"zero"``;
+    or values) and the lifted disturbance estimate that removes offsets.
+
+    ``step(x)`` returns the input to apply now (and the plan); ``closed_loop(x0, steps)``
+    drives the model's system (or ``system=``), as ``bkde control`` does.
+    """
+
+    def __init__(self, model, target, *, horizon: int = 20, q=None, r=None, bounds=None,
+                 u_ref="model", disturbance: str = "lifted"):
+        inner = model.model_ if hasattr(model, "model_") else model
+        if inner is None:
+            raise ValueError("the model is not fitted yet: call fit first")
+        self._mpc = _bkde.MPC(
+            inner, [float(v) for v in np.ravel(target)], horizon=int(horizon),
+            q=None if q is None else [float(v) for v in q],
+            r=None if r is None else [float(v) for v in r],
+            bounds=bounds, u_ref=u_ref, disturbance=disturbance,
+        )
+
+    def step(self, x):
+        """The input to apply now from the measured state ``x``, and the plan (a dict of
+        the horizon's ``inputs`` and ``predicted`` states, ``iterations``, ``seconds``)."""
+        return self._mpc.step([float(v) for v in np.ravel(x)])
+
+    def closed_loop(self, x0, steps: int, *, system: Optional[System] = None,
+                    integrator: str = "rk4", substeps: Optional[int] = None) -> dict:
+        """``steps`` steps on the true system from ``x0``: ``states``, ``inputs``,
+        ``solve_seconds``, ``iterations`` and ``prediction_error`` per step."""
+        return self._mpc.closed_loop([float(v) for v in np.ravel(x0)], int(steps), system=system,
+                                     integrator=integrator, substeps=substeps)
+
+    def reset(self) -> None:
+        """Forgets the disturbance estimate (a new run)."""
+        self._mpc.reset()

@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 
 use bkde::compute::Compute;
 use bkde::config::{Preset, RunConfig};
+use bkde::control::mpc::{closed_loop, Controller, InputReference, LinearModel, Mpc, MpcSettings};
 use bkde::data::{ArrayData, DataFile};
 use bkde::device::{select as select_device, DeviceChoice};
 use bkde::dictionary::Dictionary;
@@ -1192,11 +1193,446 @@ fn eigenvalues<'py>(
     Ok((re.into_pyarray(py), im.into_pyarray(py)))
 }
 
+/// A fitted model with inputs `z' = A z + B u` and its fixed dictionary (EDMD with
+/// inputs, on QMC pairs over state × input or given triples).
+#[pyclass(name = "InputModel", module = "bkde._bkde", frozen)]
+struct PyInputModel {
+    a: nalgebra::DMatrix<f64>,
+    b: nalgebra::DMatrix<f64>,
+    dictionary: Arc<Dictionary>,
+    label: String,
+    diagnostics: bkde::kde::Diagnostics,
+    /// What stabilising did, when asked.
+    stable: Option<bkde::control::StablePair>,
+    n_samples: usize,
+    system: Py<PySystem>,
+}
+
+/// Fits EDMD with inputs (`[A B]` by the exact least squares on `[z(x) | u] -> z(y)`) on
+/// the system's QMC pairs over state × input, or on the triples `(x, u, y)`.
+#[pyfunction]
+#[pyo3(signature = (system, x=None, u=None, y=None, *, dictionary="rbf", n_rbf=100,
+    width_factor=4.0, width=None, degree=10, index_set="total", rcond=None, stabilize=None,
+    samples=None, raw=true, start=0, integrator="rk4", substeps=None, device="cpu"))]
+#[allow(clippy::too_many_arguments)]
+fn fit_edmdc<'py>(
+    py: Python<'py>,
+    system: Bound<'py, PySystem>,
+    x: Option<PyReadonlyArray2<'py, f64>>,
+    u: Option<PyReadonlyArray2<'py, f64>>,
+    y: Option<PyReadonlyArray2<'py, f64>>,
+    dictionary: &str,
+    n_rbf: usize,
+    width_factor: f64,
+    width: Option<f64>,
+    degree: usize,
+    index_set: &str,
+    rcond: Option<f64>,
+    stabilize: Option<f64>,
+    samples: Option<u64>,
+    raw: bool,
+    start: u64,
+    integrator: &str,
+    substeps: Option<usize>,
+    device: &str,
+) -> PyResult<PyInputModel> {
+    let sys_ref = system.get();
+    let sys = sys_ref.sys.clone();
+    let err = |e| to_py(py, e, None);
+    let p = bkde::control::check_inputs(sys.as_ref()).map_err(err)?;
+    let d = sys.dim();
+    let kind: DictionaryKind = choice(py, dictionary)?;
+    let spec = DictionarySpec::of_kind(
+        kind,
+        RbfSpec {
+            count: n_rbf,
+            centres: None,
+            width: match width {
+                Some(s) => RbfWidth::Absolute(s),
+                None => RbfWidth::Spacing(width_factor),
+            },
+        },
+        PolynomialSpec {
+            basis: PolyBasis::Legendre,
+            degree,
+            index_set: choice::<IndexSet>(py, index_set)?,
+        },
+    );
+    let kde = KdeOptions {
+        solver: Solver::Qr,
+        rcond,
+    }
+    .validated()
+    .map_err(err)?;
+    let given = match (x, u, y) {
+        (None, None, None) => None,
+        (Some(x), Some(u), Some(y)) => {
+            let n = x.shape()[0];
+            if u.shape()[0] != n || y.shape()[0] != n {
+                return Err(PyValueError::new_err(format!(
+                    "x, u and y have {n}, {} and {} rows: one input and one next state per state",
+                    u.shape()[0],
+                    y.shape()[0]
+                )));
+            }
+            let data = ArrayData::new(
+                d,
+                p,
+                states(&x, d, "x")?,
+                states(&u, p, "u")?,
+                states(&y, d, "y")?,
+            )
+            .map_err(err)?;
+            Some(data)
+        }
+        _ => {
+            return Err(PyValueError::new_err(
+                "give x, u and y together, or none (QMC)",
+            ))
+        }
+    };
+    let request = match samples {
+        Some(n) if raw => SampleRequest::Raw(n),
+        Some(n) => SampleRequest::Accepted(n),
+        None => bkde::config::defaults(&sys_ref.spec).samples,
+    };
+    let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
+    let compute = compute(py, device)?;
+    let (pairs, dict, koopman, stable) = detached(py, sys_ref.stash(), || {
+        let pairs = match given {
+            None => bkde::control::pairs(
+                compute.as_ref(),
+                sys.as_ref(),
+                &integ,
+                request,
+                start,
+                &mut bkde::timings::Timings::default(),
+            )?,
+            Some(data) => {
+                let f = data.data();
+                bkde::control::InputPairs {
+                    d,
+                    p,
+                    x: f.pairs.x.clone(),
+                    u: f.inputs.clone(),
+                    fx: f.pairs.fx.clone(),
+                    indices: Vec::new(),
+                    raw_count: 0,
+                }
+            }
+        };
+        bkde::fit::check_sample_count_with_inputs(pairs.len(), d, p)?;
+        let dict = spec.build(sys.as_ref())?;
+        let factor = bkde::control::factor(&dict, &pairs)?;
+        let koopman = bkde::kde::solve(&factor, kde)?;
+        let stable = stabilize
+            .map(|rho| bkde::control::stabilize_pair(&factor, &koopman.a, &koopman.b, rho))
+            .transpose()?;
+        Ok((pairs.len(), dict, koopman, stable))
+    })?;
+    let (a, b) = match &stable {
+        Some(st) => (st.a.clone(), st.b.clone()),
+        None => (koopman.a.clone(), koopman.b.clone()),
+    };
+    Ok(PyInputModel {
+        a,
+        b,
+        dictionary: Arc::new(dict),
+        label: spec.label(),
+        diagnostics: koopman.diagnostics,
+        stable,
+        n_samples: pairs,
+        system: system.unbind(),
+    })
+}
+
+#[pymethods]
+impl PyInputModel {
+    /// `A` (`m x m`), the stable one when the fit was stabilised.
+    #[getter]
+    #[allow(non_snake_case)]
+    fn A<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        matrix(py, &self.a)
+    }
+
+    /// `B` (`m x p`).
+    #[getter]
+    #[allow(non_snake_case)]
+    fn B<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        matrix(py, &self.b)
+    }
+
+    #[getter]
+    fn eigenvalues<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+        eigenvalues(py, &self.a)
+    }
+
+    fn diagnostics_json(&self) -> PyResult<String> {
+        json(&self.diagnostics)
+    }
+
+    /// What the stabilisation did (JSON), when asked.
+    fn stable_json(&self) -> PyResult<Option<String>> {
+        self.stable.as_ref().map(json).transpose()
+    }
+
+    #[getter]
+    fn dictionary(&self) -> String {
+        self.label.clone()
+    }
+
+    #[getter]
+    fn n_observables(&self) -> usize {
+        self.dictionary.dim()
+    }
+
+    #[getter]
+    fn n_samples(&self) -> usize {
+        self.n_samples
+    }
+
+    #[getter]
+    fn system(&self, py: Python<'_>) -> Py<PySystem> {
+        self.system.clone_ref(py)
+    }
+
+    fn lift<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let dict = self.dictionary.as_ref();
+        let (d, m) = (dict.state_dim(), dict.dim());
+        let xs = states(&x, d, "x")?;
+        let n = xs.len() / d;
+        let z = detached(py, None, || {
+            let mut z = vec![0.0; n * m];
+            dict.lift_batch(&xs, &mut z)?;
+            Ok(z)
+        })?;
+        z.into_pyarray(py).reshape([n, m])
+    }
+
+    /// `steps` steps from each state of `x0` under the input sequences `u` (`n x steps x
+    /// p`): `(n, steps + 1, d)`.
+    #[pyo3(signature = (x0, u, rollout="reencode"))]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        x0: PyReadonlyArray2<'py, f64>,
+        u: PyReadonlyArray3<'py, f64>,
+        rollout: &str,
+    ) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        let how: Rollout = choice(py, rollout)?;
+        let dict = self.dictionary.as_ref();
+        let (d, p) = (dict.state_dim(), self.b.ncols());
+        let xs = states(&x0, d, "x0")?;
+        let n = xs.len() / d;
+        let shape = u.shape().to_vec();
+        if shape[0] != n || shape[2] != p {
+            return Err(PyValueError::new_err(format!(
+                "u has shape {shape:?}; expected ({n}, steps, {p})"
+            )));
+        }
+        let steps = shape[1];
+        let us: Vec<f64> = u.as_array().iter().copied().collect();
+        let (a, b) = (&self.a, &self.b);
+        let traj = detached(py, None, || {
+            let inputs = bkde::eval::Inputs::PerTrajectory { values: &us, steps };
+            self::rollout(Model::forced(a, b, inputs), dict, &xs, steps, how)
+        })?;
+        traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
+    }
+}
+
+/// Offset-free model predictive control of a model with inputs: the condensed QP of each
+/// step (clarabel), the input box, the lifted disturbance estimate.
+#[pyclass(name = "MPC", module = "bkde._bkde")]
+struct PyMpc {
+    mpc: Mpc,
+    dictionary: Arc<Dictionary>,
+    controller: Controller,
+    model: Py<PyInputModel>,
+    steps: usize,
+}
+
+/// The input reference of a user's choice: `model` (the input that holds the target in
+/// the model), `zero`, or values.
+fn input_reference(py: Python<'_>, u_ref: &Bound<'_, PyAny>, p: usize) -> PyResult<InputReference> {
+    if let Ok(s) = u_ref.extract::<String>() {
+        return match s.as_str() {
+            "model" => Ok(InputReference::Steady),
+            "zero" => Ok(InputReference::Fixed(vec![0.0; p])),
+            _ => Err(PyValueError::new_err(format!(
+                "u_ref: `{s}` (expected \"model\", \"zero\" or {p} numbers)"
+            ))),
+        };
+    }
+    let v: Vec<f64> = u_ref.extract()?;
+    if v.len() != p || v.iter().any(|x| !x.is_finite()) {
+        let _ = py;
+        return Err(PyValueError::new_err(format!(
+            "u_ref: {} values (expected {p} finite numbers)",
+            v.len()
+        )));
+    }
+    Ok(InputReference::Fixed(v))
+}
+
+#[pymethods]
+impl PyMpc {
+    /// MPC of `model` towards `target` over `horizon` steps: state weights `q` (default:
+    /// 1 on the positions, 0.1 on the rest), input weights `r` (default 1e-2 each), the
+    /// input box of the model's system (or `bounds`), `u_ref` and `disturbance`
+    /// (`lifted`, offset-free, or `none`).
+    #[new]
+    #[pyo3(signature = (model, target, *, horizon=20, q=None, r=None, bounds=None,
+        u_ref=None, disturbance="lifted"))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        model: Bound<'_, PyInputModel>,
+        target: Vec<f64>,
+        horizon: usize,
+        q: Option<Vec<f64>>,
+        r: Option<Vec<f64>>,
+        bounds: Option<Vec<(f64, f64)>>,
+        u_ref: Option<Bound<'_, PyAny>>,
+        disturbance: &str,
+    ) -> PyResult<Self> {
+        let m = model.get();
+        let sys = m.system.get().sys.clone();
+        let (d, p) = (sys.dim(), sys.input_dim());
+        let err = |e| to_py(py, e, None);
+        let settings = MpcSettings {
+            horizon,
+            q: q.unwrap_or_else(|| bkde::experiment::control::default_q(d)),
+            r: r.unwrap_or_else(|| vec![bkde::experiment::control::DEFAULT_R; p]),
+            bounds: match bounds {
+                Some(b) => intervals(py, "bounds", b)?,
+                None => sys.input_bounds().to_vec(),
+            },
+            disturbance: choice(py, disturbance)?,
+        };
+        let lin = LinearModel::new(m.a.clone(), m.b.clone(), d).map_err(err)?;
+        let mpc = Mpc::new(lin, settings).map_err(err)?;
+        let u_ref = match u_ref {
+            None => InputReference::Steady,
+            Some(v) => input_reference(py, &v, p)?,
+        };
+        let controller =
+            Controller::new(&mpc, m.dictionary.as_ref(), &target, u_ref).map_err(err)?;
+        Ok(Self {
+            dictionary: m.dictionary.clone(),
+            mpc,
+            controller,
+            model: model.unbind(),
+            steps: 0,
+        })
+    }
+
+    /// The input to apply now from the measured state `x` (`d` values), and the plan:
+    /// `(u, plan)` with `plan` the dict of the horizon's inputs and predicted states, the
+    /// interior-point iterations and the QP's seconds. The next call assumes `u` was applied.
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        x: Vec<f64>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, pyo3::types::PyDict>)> {
+        let (mpc, dict, t) = (&self.mpc, self.dictionary.clone(), self.steps);
+        let controller = &mut self.controller;
+        let plan = detached(py, None, || controller.step(mpc, dict.as_ref(), &x, t))?;
+        self.steps += 1;
+        let (p, d, h) = (mpc.model().inputs(), mpc.model().d, mpc.settings().horizon);
+        let out = pyo3::types::PyDict::new(py);
+        out.set_item(
+            "inputs",
+            plan.inputs.clone().into_pyarray(py).reshape([h, p])?,
+        )?;
+        out.set_item(
+            "predicted",
+            plan.predicted.clone().into_pyarray(py).reshape([h, d])?,
+        )?;
+        out.set_item("iterations", plan.iterations)?;
+        out.set_item("seconds", plan.seconds)?;
+        Ok((plan.inputs[..p].to_vec().into_pyarray(py), out))
+    }
+
+    /// Closes the loop on the true system for `steps` steps from `x0` (the model's system,
+    /// or `system`): a dict of `states` (`steps + 1 x d`), `inputs`, `solve_seconds`,
+    /// `iterations` and `prediction_error` per step. Starts from a fresh controller state.
+    #[pyo3(signature = (x0, steps, *, system=None, integrator="rk4", substeps=None))]
+    fn closed_loop<'py>(
+        &mut self,
+        py: Python<'py>,
+        x0: Vec<f64>,
+        steps: usize,
+        system: Option<Bound<'py, PySystem>>,
+        integrator: &str,
+        substeps: Option<usize>,
+    ) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+        let system = match system {
+            Some(s) => s.unbind(),
+            None => self.model.get().system.clone_ref(py),
+        };
+        let s = system.get();
+        let sys = s.sys.clone();
+        let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
+        let target = self.controller.target().to_vec();
+        let u_ref = self.controller.input_reference().clone();
+        let (mpc, dict) = (&self.mpc, self.dictionary.clone());
+        let run = detached(py, s.stash(), || {
+            closed_loop(
+                sys.as_ref(),
+                &integ,
+                dict.as_ref(),
+                mpc,
+                &x0,
+                &target,
+                &u_ref,
+                steps,
+                &mut |_| {},
+            )
+        })?;
+        let (d, p) = (run.d, run.p);
+        let out = pyo3::types::PyDict::new(py);
+        out.set_item(
+            "states",
+            run.states.into_pyarray(py).reshape([steps + 1, d])?,
+        )?;
+        out.set_item("inputs", run.inputs.into_pyarray(py).reshape([steps, p])?)?;
+        out.set_item("solve_seconds", run.solve_seconds.into_pyarray(py))?;
+        out.set_item("iterations", run.iterations)?;
+        out.set_item("prediction_error", run.prediction_error.into_pyarray(py))?;
+        Ok(out)
+    }
+
+    /// Forgets the disturbance estimate and the step count (a new run).
+    fn reset(&mut self, py: Python<'_>) -> PyResult<()> {
+        let c = Controller::new(
+            &self.mpc,
+            self.dictionary.as_ref(),
+            self.controller.target(),
+            self.controller.input_reference().clone(),
+        )
+        .map_err(|e| to_py(py, e, None))?;
+        self.controller = c;
+        self.steps = 0;
+        Ok(())
+    }
+}
+
 #[pymodule]
 fn _bkde(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PySystem>()?;
     m.add_class::<PyEdmdModel>()?;
     m.add_class::<PyKoopmanModel>()?;
+    m.add_class::<PyInputModel>()?;
+    m.add_class::<PyMpc>()?;
+    m.add_function(wrap_pyfunction!(fit_edmdc, m)?)?;
     m.add_function(wrap_pyfunction!(fit_bkde, m)?)?;
     m.add_function(wrap_pyfunction!(load_model, m)?)?;
     m.add_function(wrap_pyfunction!(sample, m)?)?;

@@ -376,3 +376,40 @@ def test_bkde_bad_configuration_raises():
         bkde.BKDE().A
     with pytest.raises(FileNotFoundError):
         bkde.load("/nonexistent/run")
+
+
+def test_edmd_with_inputs_and_mpc(pendulum):
+    model = bkde.EDMDc(n_rbf=50).fit(system=pendulum, samples=20_000)
+    m = model.n_observables_
+    assert model.A.shape == (m, m) and model.B.shape == (m, 1)
+    # The linear-B floor of the pendulum: one-step state MSE about 1.5e-5 (docs).
+    assert 1e-7 < model.diagnostics_["train"]["state_mse"] < 1e-3
+    x0 = bkde.sample(pendulum, 10, start=40_000)
+    u = np.random.default_rng(1).uniform(-10, 10, (10, 5, 1))
+    pred = model.predict(x0, u)
+    truth = bkde.simulate(pendulum, x0, 5, u)
+    assert pred.shape == truth.shape == (10, 6, 2)
+    assert np.max(np.abs(pred[:, 1] - truth[:, 1])) < 0.05
+    # One sequence for every trajectory broadcasts.
+    assert np.array_equal(model.predict(x0, u[0]), model.predict(x0, np.broadcast_to(u[0], u.shape)))
+
+    mpc = bkde.MPC(model, [1.0, 0.0], horizon=15, r=[1e-2])
+    loop = mpc.closed_loop([0.0, 0.0], 40)
+    assert loop["states"].shape == (41, 2) and loop["inputs"].shape == (40, 1)
+    assert np.all(np.abs(loop["inputs"]) <= 10.0)
+    # Stepping by hand gives the closed loop bit for bit.
+    mpc.reset()
+    x = np.zeros(2)
+    for t in range(40):
+        u_t, plan = mpc.step(x)
+        assert plan["inputs"].shape == (15, 1) and plan["predicted"].shape == (15, 2)
+        assert np.array_equal(u_t, loop["inputs"][t])
+        x = bkde.flow_map(pendulum, x, u_t[None, :])[0]
+        assert np.array_equal(x, loop["states"][t + 1])
+    with pytest.raises(ValueError, match="u_ref"):
+        bkde.MPC(model, [1.0, 0.0], u_ref="steady")
+    with pytest.raises(ValueError, match="controller|target"):
+        bkde.MPC(model, [1.0, 0.0, 3.0])
+    with pytest.raises(ValueError, match="no inputs"):
+        data_only = bkde.System.from_function(states=["a"], bounds=[(0, 1)], dt=0.1)
+        bkde.EDMDc().fit(system=data_only)

@@ -33,9 +33,9 @@ use nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 
 use crate::error::{ensure_finite, Error, Result};
-use crate::integrate::{Integrator, Workspace};
+use crate::integrate::Integrator;
 use crate::observables::Observables;
-use crate::system::{Forced, Interval, System};
+use crate::system::{Interval, System};
 
 /// The input reference `u_ref` of the `|u − u_ref|_R` term.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -480,34 +480,13 @@ pub fn closed_loop(
         iterations: Vec::with_capacity(steps),
         prediction_error: Vec::with_capacity(steps),
     };
-    let mut ws = Workspace::new(sys);
-    let m = lift.dim();
-    let mut z = vec![0.0; m];
+    let mut controller = Controller::new(mpc, lift, target, u_ref.clone())?;
     let mut x = x0.to_vec();
-    // The model's one-step lifted prediction of the current state (set after a step).
-    let mut expected: Option<DVector<f64>> = None;
-    let mut dist = vec![0.0; m];
-    let mut z_target = vec![0.0; m];
-    if target.len() == d {
-        lift.lift(target, &mut z_target);
-    }
-    ensure_finite(&z_target, || "the lifted target".into())?;
     for t in 0..steps {
-        lift.lift(&x, &mut z);
-        ensure_finite(&z, || format!("the lifted state at step {t}"))?;
-        if let (Disturbance::Lifted, Some(e)) = (mpc.settings.disturbance, &expected) {
-            for ((di, zi), ei) in dist.iter_mut().zip(&z).zip(e.iter()) {
-                *di = zi - ei;
-            }
-        }
-        let used = (mpc.settings.disturbance == Disturbance::Lifted).then_some(&dist[..]);
-        let reference = u_ref.at(&mpc.model, &z_target, target, used)?;
-        let plan = mpc.solve(&z, target, &reference, used)?;
+        let plan = controller.step(mpc, lift, &x, t)?;
         let u = &plan.inputs[..p];
-        let zv = DVector::from_column_slice(&z);
-        expected = Some(&mpc.model.a * &zv + &mpc.model.b * DVector::from_column_slice(u));
-        let forced = Forced::new(sys, u)?;
-        integrator.advance(&forced, &mut x, sys.dt(), &mut ws);
+        // Through the integrator's driver: a system of user functions steps there.
+        x = integrator.forced_flow_map(sys, &x, u)?;
         ensure_finite(&x, || {
             format!(
                 "the {} state at step {} (the integration blew up)",
@@ -529,6 +508,98 @@ pub fn closed_loop(
     Ok(out)
 }
 
+/// The state of an offset-free MPC between its steps: the target, its lifted value, the
+/// input reference, and the model's prediction of the state it will measure next (the
+/// disturbance estimate is its error). [`closed_loop`] drives one over the true system; a
+/// front-end that steps the plant itself (the Python package's `MPC.step`) drives another.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    target: Vec<f64>,
+    z_target: Vec<f64>,
+    u_ref: InputReference,
+    /// The model's one-step lifted prediction of the next measured state.
+    expected: Option<DVector<f64>>,
+    dist: Vec<f64>,
+    z: Vec<f64>,
+}
+
+impl Controller {
+    /// A controller of `mpc` towards `target` (`d` values), lifting with `lift`.
+    pub fn new(
+        mpc: &Mpc,
+        lift: &dyn Observables,
+        target: &[f64],
+        u_ref: InputReference,
+    ) -> Result<Self> {
+        let (d, m) = (mpc.model.d, mpc.model.a.nrows());
+        if target.len() != d || lift.dim() != m || lift.state_dim() != d {
+            return Err(crate::error::shape(
+                "controller",
+                format!("a target of {d} values and a lifting of {d} states to {m}"),
+                format!(
+                    "a target of {} values and a lifting of {} states to {}",
+                    target.len(),
+                    lift.state_dim(),
+                    lift.dim()
+                ),
+            ));
+        }
+        ensure_finite(target, || "the target".into())?;
+        let mut z_target = vec![0.0; m];
+        lift.lift(target, &mut z_target);
+        ensure_finite(&z_target, || "the lifted target".into())?;
+        Ok(Self {
+            target: target.to_vec(),
+            z_target,
+            u_ref,
+            expected: None,
+            dist: vec![0.0; m],
+            z: vec![0.0; m],
+        })
+    }
+
+    /// The target state.
+    pub fn target(&self) -> &[f64] {
+        &self.target
+    }
+
+    /// The input reference.
+    pub fn input_reference(&self) -> &InputReference {
+        &self.u_ref
+    }
+
+    /// The plan from the measured state `x` (step `t`, for messages): lift it, update the
+    /// disturbance estimate from the last prediction, solve. The caller applies the plan's
+    /// first input; the next call assumes it was.
+    pub fn step(&mut self, mpc: &Mpc, lift: &dyn Observables, x: &[f64], t: usize) -> Result<Plan> {
+        let p = mpc.model.inputs();
+        if x.len() != mpc.model.d {
+            return Err(crate::error::shape(
+                "measured state",
+                format!("{} values", mpc.model.d),
+                format!("{}", x.len()),
+            ));
+        }
+        ensure_finite(x, || format!("the measured state at step {t}"))?;
+        lift.lift(x, &mut self.z);
+        ensure_finite(&self.z, || format!("the lifted state at step {t}"))?;
+        if let (Disturbance::Lifted, Some(e)) = (mpc.settings.disturbance, &self.expected) {
+            for ((di, zi), ei) in self.dist.iter_mut().zip(&self.z).zip(e.iter()) {
+                *di = zi - ei;
+            }
+        }
+        let used = (mpc.settings.disturbance == Disturbance::Lifted).then_some(&self.dist[..]);
+        let reference = self
+            .u_ref
+            .at(&mpc.model, &self.z_target, &self.target, used)?;
+        let plan = mpc.solve(&self.z, &self.target, &reference, used)?;
+        let zv = DVector::from_column_slice(&self.z);
+        self.expected =
+            Some(&mpc.model.a * &zv + &mpc.model.b * DVector::from_column_slice(&plan.inputs[..p]));
+        Ok(plan)
+    }
+}
+
 /// One step `F(x, u)` of the true system, checked finite.
 fn forced_step(
     sys: &dyn System,
@@ -536,9 +607,7 @@ fn forced_step(
     x: &[f64],
     u: &[f64],
 ) -> Result<Vec<f64>> {
-    let mut y = x.to_vec();
-    let forced = Forced::new(sys, u)?;
-    integrator.advance(&forced, &mut y, sys.dt(), &mut Workspace::new(sys));
+    let y = integrator.forced_flow_map(sys, x, u)?;
     ensure_finite(&y, || {
         format!("the {} flow map at {x:?}, {u:?}", sys.name())
     })?;
