@@ -607,25 +607,68 @@ fn simulate<'py>(
     traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
 }
 
-/// Progress to a Python callable `callback(phase, done, total)`, at most every 0.1 s
-/// within a phase; its exception is kept and raised after the work.
-struct PyProgress {
-    callback: Py<PyAny>,
+/// The unwinding payload of an interrupted fit ([`Watch`]).
+struct Interrupted;
+
+/// The progress of a fit run from Python: reported to a callable `callback(phase, done,
+/// total)` at most every 0.1 s within a phase (when there is one), and a watch for Ctrl-C.
+/// bkde's experiments report progress between blocks, epochs and stages; every report
+/// (at most every 0.1 s) asks Python for a pending signal, and a `KeyboardInterrupt`
+/// unwinds the fit from there to [`interruptible`], which raises it. The fits write no
+/// files, so nothing is left half-written.
+struct Watch {
+    callback: Option<Py<PyAny>>,
     phase: Mutex<(String, Option<u64>, Instant)>,
+    polled: Mutex<Instant>,
+    /// The callback's exception (raised after the fit), or the interrupt.
     error: Mutex<Option<PyErr>>,
 }
 
-impl PyProgress {
+impl Watch {
+    fn new(callback: Option<Py<PyAny>>) -> Self {
+        Self {
+            callback,
+            phase: Mutex::new((String::new(), None, Instant::now())),
+            polled: Mutex::new(Instant::now()),
+            error: Mutex::new(None),
+        }
+    }
+
     fn call(&self, phase: &str, done: u64, total: Option<u64>) {
-        Python::attach(|py| {
-            if let Err(e) = self.callback.bind(py).call1((phase, done, total)) {
-                self.error.lock().unwrap().get_or_insert(e);
+        if let Some(cb) = &self.callback {
+            Python::attach(|py| {
+                if let Err(e) = cb.bind(py).call1((phase, done, total)) {
+                    self.error.lock().unwrap().get_or_insert(e);
+                }
+            })
+        }
+        self.poll();
+    }
+
+    /// Unwinds with [`Interrupted`] when Python has a pending `KeyboardInterrupt` (or
+    /// another signal handler raised). Signals are seen on the main thread only, where the
+    /// fits run and report.
+    fn poll(&self) {
+        {
+            let mut last = self.polled.lock().unwrap();
+            if last.elapsed() < Duration::from_millis(100) {
+                return;
             }
-        })
+            *last = Instant::now();
+        }
+        if let Some(e) = Python::attach(|py| py.check_signals().err()) {
+            *self.error.lock().unwrap() = Some(e);
+            std::panic::resume_unwind(Box::new(Interrupted));
+        }
+    }
+
+    /// The callback's exception or the interrupt, if any.
+    fn take_error(&self) -> Option<PyErr> {
+        self.error.lock().unwrap_or_else(|e| e.into_inner()).take()
     }
 }
 
-impl Progress for PyProgress {
+impl Progress for Watch {
     fn begin(&self, phase: &str, total: Option<u64>) {
         *self.phase.lock().unwrap() = (phase.to_string(), total, Instant::now());
         self.call(phase, 0, total);
@@ -635,6 +678,8 @@ impl Progress for PyProgress {
         let (phase, total) = {
             let mut p = self.phase.lock().unwrap();
             if p.2.elapsed() < Duration::from_millis(100) {
+                drop(p);
+                self.poll();
                 return;
             }
             p.2 = Instant::now();
@@ -650,15 +695,32 @@ impl Progress for PyProgress {
         };
         self.call(&phase, total.unwrap_or(1), total);
     }
+
+    fn message(&self, _msg: &str) {
+        self.poll();
+    }
 }
 
-/// Progress to nowhere, or to a callback.
-fn progress(callback: Option<Py<PyAny>>) -> Option<PyProgress> {
-    callback.map(|callback| PyProgress {
-        callback,
-        phase: Mutex::new((String::new(), None, Instant::now())),
-        error: Mutex::new(None),
-    })
+/// Runs a fit without the GIL, watched by `watch`: a `KeyboardInterrupt` while it runs is
+/// raised as it is, a callback's exception after it, bkde's error as a Python exception.
+fn interruptible<T: Send>(
+    py: Python<'_>,
+    stash: Option<&Stash>,
+    watch: &Watch,
+    work: impl FnOnce() -> bkde::Result<T> + Send,
+) -> PyResult<T> {
+    let result = py.detach(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)));
+    match result {
+        Ok(Ok(v)) => match watch.take_error() {
+            Some(e) => Err(e),
+            None => Ok(v),
+        },
+        Ok(Err(e)) => Err(to_py(py, e, stash)),
+        Err(payload) if payload.is::<Interrupted>() => Err(watch
+            .take_error()
+            .unwrap_or_else(|| PyKeyboardInterrupt::new_err("interrupted"))),
+        Err(payload) => std::panic::resume_unwind(payload),
+    }
 }
 
 /// A fitted EDMD / KDE model with a fixed dictionary.
@@ -790,14 +852,10 @@ fn fit_edmd<'py>(
         }
     }
     let compute = compute(py, device)?;
-    let progress = self::progress(progress);
-    let fit = detached(py, sys_ref.stash(), || match &progress {
-        Some(p) => fit_model(&config, compute.as_ref(), p),
-        None => fit_model(&config, compute.as_ref(), &bkde::progress::Silent),
+    let watch = Watch::new(progress);
+    let fit = interruptible(py, sys_ref.stash(), &watch, || {
+        fit_model(&config, compute.as_ref(), &watch)
     })?;
-    if let Some(e) = progress.and_then(|p| p.error.into_inner().unwrap()) {
-        return Err(e);
-    }
     Ok(PyEdmdModel {
         fit,
         system: system.unbind(),
@@ -986,24 +1044,11 @@ fn fit_bkde<'py>(
     }
     cfg.validate().map_err(err)?;
     let (compute, gpu) = self::device(py, device)?;
-    let progress = self::progress(progress);
-    let run = detached(py, stash.as_ref(), || {
+    let watch = Watch::new(progress);
+    let run = interruptible(py, stash.as_ref(), &watch, || {
         let train = burn_device(gpu.as_deref())?;
-        match &progress {
-            Some(p) => run_bkde(&cfg, compute.as_ref(), &train, None, None, p),
-            None => run_bkde(
-                &cfg,
-                compute.as_ref(),
-                &train,
-                None,
-                None,
-                &bkde::progress::Silent,
-            ),
-        }
+        run_bkde(&cfg, compute.as_ref(), &train, None, None, &watch)
     })?;
-    if let Some(e) = progress.and_then(|p| p.error.into_inner().unwrap()) {
-        return Err(e);
-    }
     if let Some(f) = &run.failure {
         warn(
             py,

@@ -413,3 +413,29 @@ def test_edmd_with_inputs_and_mpc(pendulum):
     with pytest.raises(ValueError, match="no inputs"):
         data_only = bkde.System.from_function(states=["a"], bounds=[(0, 1)], dt=0.1)
         bkde.EDMDc().fit(system=data_only)
+
+
+@pytest.mark.parametrize("fit", ["bkde", "edmd"])
+def test_ctrl_c_interrupts_a_long_fit_within_a_second(pendulum, fit):
+    import os
+    import signal
+
+    if fit == "bkde":
+        est = bkde.BKDE("pendulum-quick", set={"pretrain.epochs": 1_000_000})
+        run = est.fit
+    else:
+        # 2^24 raw Halton indices: 64 streamed blocks, several seconds uninterrupted.
+        est = bkde.EDMD()
+        run = lambda: est.fit(system=pendulum, samples=1 << 24)
+    timer = threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT))
+    start = time.perf_counter()
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run()
+    finally:
+        timer.cancel()
+    assert time.perf_counter() - start < 0.5 + 1.0
+    assert est.model_ is None
+    # Nothing is left broken: the next fit runs.
+    assert bkde.EDMD(n_rbf=20).fit(system=pendulum, samples=3000).n_observables_ == 22
