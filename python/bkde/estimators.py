@@ -31,8 +31,8 @@ def _data_system(x: np.ndarray, y: np.ndarray) -> System:
     )
 
 
-class _Model:
-    """What every fitted Koopman model offers: lifting, rollouts, scores."""
+class _Lifted:
+    """What every fitted model offers: its matrix, its spectrum, its observables."""
 
     model_: Any = None
 
@@ -42,11 +42,12 @@ class _Model:
         return self.model_
 
     def _dim(self) -> int:
-        raise NotImplementedError
+        """State dimension (a fitted model's)."""
+        return self._model().system.dim
 
     @property
     def A(self) -> np.ndarray:
-        """``A``: ``z(x_{t+1}) ≈ A z(x_t)``, the state first in ``z``."""
+        """``A``: ``z(x_{t+1}) ≈ A z(x_t) (+ B u)``, the state first in ``z``."""
         return self._model().A
 
     @property
@@ -61,6 +62,10 @@ class _Model:
     def lift(self, X) -> np.ndarray:
         """The observables ``z(x)`` of each state (``n x m``), the state first."""
         return self._model().lift(as_states(X, self._dim(), "X"))
+
+
+class _Model(_Lifted):
+    """An autonomous model: rollouts and scores."""
 
     def predict(self, x0, steps: int = 1, rollout: str = "reencode") -> np.ndarray:
         """``steps`` steps from each state of ``x0``: shape ``(n, steps + 1, d)``.
@@ -255,9 +260,6 @@ class EDMD(_Model):
         )
         return self
 
-    def _dim(self) -> int:
-        return self._model().system.dim
-
     @property
     def diagnostics_(self) -> dict:
         return json.loads(self._model().diagnostics_json())
@@ -407,7 +409,7 @@ def load(path) -> BKDE:
     return est
 
 
-class EDMDc:
+class EDMDc(_Lifted):
     """EDMD with inputs: ``z(x') ≈ A z(x) + B u`` by exact least squares, on the system's
     QMC pairs over state × input (Halton points of the region with an input from the same
     point's further coordinates, stepped with the input held) or on given triples.
@@ -465,39 +467,18 @@ class EDMDc:
         )
         return self
 
-    def _model(self):
-        if self.model_ is None:
-            raise ValueError("this EDMDc is not fitted yet: call fit first")
-        return self.model_
-
-    @property
-    def A(self) -> np.ndarray:
-        return self._model().A
-
     @property
     def B(self) -> np.ndarray:
+        """``B`` (``m x p``)."""
         return self._model().B
-
-    @property
-    def eigenvalues_(self) -> np.ndarray:
-        re, im = self._model().eigenvalues
-        return re + 1j * im
 
     @property
     def diagnostics_(self) -> dict:
         return json.loads(self._model().diagnostics_json())
 
     @property
-    def n_observables_(self) -> int:
-        return self._model().n_observables
-
-    @property
     def system_(self) -> System:
         return self._model().system
-
-    def lift(self, X) -> np.ndarray:
-        m = self._model()
-        return m.lift(as_states(X, m.system.dim, "X"))
 
     def predict(self, x0, u, rollout: str = "reencode") -> np.ndarray:
         """Rollouts from each state of ``x0`` under the input sequences ``u`` (``n x steps

@@ -19,7 +19,7 @@ use bkde::eval::{predict as rollout, Model, Rollout};
 use bkde::experiment::bkde::{run as run_bkde, BkdeRun};
 use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
 use bkde::experiment::select::SelectOptions;
-use bkde::experiment::{DictionaryKind, DictionarySpec, RbfSpec};
+use bkde::experiment::{DictionarySpec, RbfSpec};
 use bkde::gpu::{GpuContext, GpuOptions};
 use bkde::integrate::{Integrator, RkMethod};
 use bkde::kde::{KdeOptions, Solver};
@@ -738,6 +738,61 @@ fn matrix<'py>(py: Python<'py>, m: &nalgebra::DMatrix<f64>) -> PyResult<Bound<'p
     rows.into_pyarray(py).reshape([r, c])
 }
 
+/// The dictionary a front-end's arguments describe (those of `bkde edmd`).
+#[allow(clippy::too_many_arguments)]
+fn dictionary_spec(
+    py: Python<'_>,
+    kind: &str,
+    n_rbf: usize,
+    width_factor: f64,
+    width: Option<f64>,
+    centres: Option<Vec<f64>>,
+    degree: usize,
+    index_set: IndexSet,
+) -> PyResult<DictionarySpec> {
+    let rbf = RbfSpec {
+        count: n_rbf,
+        centres,
+        width: match width {
+            Some(s) => RbfWidth::Absolute(s),
+            None => RbfWidth::Spacing(width_factor),
+        },
+    };
+    let poly = PolynomialSpec {
+        basis: PolyBasis::Legendre,
+        degree,
+        index_set,
+    };
+    Ok(DictionarySpec::of_kind(choice(py, kind)?, rbf, poly))
+}
+
+/// The training pairs `x -> y` (`d` states each) as data, or none (QMC pairs).
+fn pairs_arg(
+    py: Python<'_>,
+    d: usize,
+    x: Option<PyReadonlyArray2<'_, f64>>,
+    y: Option<PyReadonlyArray2<'_, f64>>,
+) -> PyResult<Option<DataFile>> {
+    match (x, y) {
+        (None, None) => Ok(None),
+        (Some(x), Some(y)) => {
+            if x.shape() != y.shape() {
+                return Err(PyValueError::new_err(format!(
+                    "x has shape {:?} and y {:?}: one next state per state",
+                    x.shape(),
+                    y.shape()
+                )));
+            }
+            let data = ArrayData::new(d, 0, states(&x, d, "x")?, Vec::new(), states(&y, d, "y")?)
+                .map_err(|e| to_py(py, e, None))?;
+            Ok(Some(DataFile::Arrays(data)))
+        }
+        _ => Err(PyValueError::new_err(
+            "give both x and y (pairs), or neither (QMC)",
+        )),
+    }
+}
+
 /// Fits EDMD with a fixed dictionary on the system's QMC pairs, or on the pairs `x -> y`.
 #[pyfunction]
 #[pyo3(signature = (system, x=None, y=None, *, dictionary="rbf", n_rbf=100, width_factor=4.0,
@@ -786,21 +841,18 @@ fn fit_edmd<'py>(
             SampleRequest::Accepted(n)
         };
     }
-    let rbf = RbfSpec {
-        count: n_rbf,
-        centres: centres.map(|c| states(&c, d, "centres")).transpose()?,
-        width: match width {
-            Some(s) => RbfWidth::Absolute(s),
-            None => RbfWidth::Spacing(width_factor),
-        },
-    };
-    let poly = PolynomialSpec {
-        basis: PolyBasis::Legendre,
+    let centres = centres.map(|c| states(&c, d, "centres")).transpose()?;
+    let index_set = choice::<IndexSet>(py, index_set)?;
+    config.dictionary = dictionary_spec(
+        py,
+        dictionary,
+        n_rbf,
+        width_factor,
+        width,
+        centres,
         degree,
-        index_set: choice::<IndexSet>(py, index_set)?,
-    };
-    let kind: DictionaryKind = choice(py, dictionary)?;
-    config.dictionary = DictionarySpec::of_kind(kind, rbf, poly);
+        index_set,
+    )?;
     config.kde = KdeOptions {
         solver: choice::<Solver>(py, solver)?,
         rcond,
@@ -814,7 +866,7 @@ fn fit_edmd<'py>(
             opts.dictionaries.extend(SelectOptions::polynomials(
                 &degrees,
                 PolyBasis::Legendre,
-                poly.index_set,
+                index_set,
             ));
         }
         if let Some(counts) = select_rbf {
@@ -831,26 +883,7 @@ fn fit_edmd<'py>(
         }
         config.select = Some(opts);
     }
-    match (x, y) {
-        (None, None) => {}
-        (Some(x), Some(y)) => {
-            if x.shape() != y.shape() {
-                return Err(PyValueError::new_err(format!(
-                    "x has shape {:?} and y {:?}: one next state per state",
-                    x.shape(),
-                    y.shape()
-                )));
-            }
-            let data = ArrayData::new(d, 0, states(&x, d, "x")?, Vec::new(), states(&y, d, "y")?)
-                .map_err(|e| to_py(py, e, None))?;
-            config.data = Some(DataFile::Arrays(data));
-        }
-        _ => {
-            return Err(PyValueError::new_err(
-                "give both x and y (pairs), or neither (QMC)",
-            ))
-        }
-    }
+    config.data = pairs_arg(py, d, x, y)?;
     let compute = compute(py, device)?;
     let watch = Watch::new(progress);
     let fit = interruptible(py, sys_ref.stash(), &watch, || {
@@ -1014,34 +1047,13 @@ fn fit_bkde<'py>(
     let stash = system.as_ref().and_then(|s| s.get().stash.clone());
     if let Some(sys) = &system {
         let sys = sys.get();
-        if !matches!(sys.spec, SystemSpec::External(_)) || sys.options != SystemOptions::default() {
-            // A built-in or a file keeps its overrides in the configuration's keys.
-            cfg.dt = sys.options.dt.or(cfg.dt);
-            cfg.damping = sys.options.damping.or(cfg.damping);
-        }
+        // The system's overrides (a built-in's or a file's) are the configuration's keys.
+        cfg.dt = sys.options.dt.or(cfg.dt);
+        cfg.damping = sys.options.damping.or(cfg.damping);
         cfg.system = sys.spec.clone();
     }
     let d = cfg.system.build(cfg.system_options()).map_err(err)?.dim();
-    match (x, y) {
-        (None, None) => {}
-        (Some(x), Some(y)) => {
-            if x.shape() != y.shape() {
-                return Err(PyValueError::new_err(format!(
-                    "x has shape {:?} and y {:?}: one next state per state",
-                    x.shape(),
-                    y.shape()
-                )));
-            }
-            let data = ArrayData::new(d, 0, states(&x, d, "x")?, Vec::new(), states(&y, d, "y")?)
-                .map_err(err)?;
-            cfg.data = Some(DataFile::Arrays(data));
-        }
-        _ => {
-            return Err(PyValueError::new_err(
-                "give both x and y (pairs), or neither (QMC)",
-            ))
-        }
-    }
+    cfg.data = pairs_arg(py, d, x, y)?;
     cfg.validate().map_err(err)?;
     let (compute, gpu) = self::device(py, device)?;
     let watch = Watch::new(progress);
@@ -1286,23 +1298,17 @@ fn fit_edmdc<'py>(
     let err = |e| to_py(py, e, None);
     let p = bkde::control::check_inputs(sys.as_ref()).map_err(err)?;
     let d = sys.dim();
-    let kind: DictionaryKind = choice(py, dictionary)?;
-    let spec = DictionarySpec::of_kind(
-        kind,
-        RbfSpec {
-            count: n_rbf,
-            centres: None,
-            width: match width {
-                Some(s) => RbfWidth::Absolute(s),
-                None => RbfWidth::Spacing(width_factor),
-            },
-        },
-        PolynomialSpec {
-            basis: PolyBasis::Legendre,
-            degree,
-            index_set: choice::<IndexSet>(py, index_set)?,
-        },
-    );
+    let index_set = choice::<IndexSet>(py, index_set)?;
+    let spec = dictionary_spec(
+        py,
+        dictionary,
+        n_rbf,
+        width_factor,
+        width,
+        None,
+        degree,
+        index_set,
+    )?;
     let kde = KdeOptions {
         solver: Solver::Qr,
         rcond,
