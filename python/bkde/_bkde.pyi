@@ -175,7 +175,19 @@ class KoopmanModel:
     @property
     def path(self) -> Optional[str]: ...
     def lift(self, x: Array) -> Array: ...
-    def predict(self, x0: Array, steps: int, rollout: str = "reencode", stable: bool = False) -> Array: ...
+    def inputs_json(self) -> Optional[str]: ...
+    @property
+    def system(self) -> Optional[System]: ...
+    @property
+    def has_inputs(self) -> bool: ...
+    def predict(
+        self,
+        x0: Array,
+        steps: int,
+        rollout: str = "reencode",
+        stable: bool = False,
+        u: Optional[npt.NDArray[np.float64]] = None,
+    ) -> Array: ...
     def save(self, path: str) -> str:
         """Writes the run directory as ``bkde run --output-dir`` does; returns it."""
 
@@ -191,6 +203,29 @@ def fit_bkde(
     progress: Optional[Progress] = None,
 ) -> KoopmanModel: ...
 def load_model(path: str) -> KoopmanModel: ...
+def fit_inputs(
+    model: KoopmanModel,
+    system: Optional[System] = None,
+    x: Optional[Array] = None,
+    u: Optional[Array] = None,
+    y: Optional[Array] = None,
+    *,
+    samples: Optional[int] = None,
+    raw: bool = True,
+    start: int = 0,
+    solver: str = "qr",
+    rcond: Optional[float] = None,
+    varpro_steps: int = 0,
+    edmd_rbf: int = 0,
+    stabilize: Optional[float] = None,
+    n_val: Optional[int] = None,
+    steps: Optional[int] = None,
+    seed: int = ...,
+    integrator: str = "rk4",
+    substeps: Optional[int] = None,
+    device: str = "cpu",
+    progress: Optional[Progress] = None,
+) -> KoopmanModel: ...
 
 class InputModel:
     """A fitted model with inputs ``z' = A z + B u`` and its fixed dictionary."""
@@ -241,7 +276,7 @@ class MPC:
 
     def __init__(
         self,
-        model: InputModel,
+        model: "InputModel | KoopmanModel",
         target: Sequence[float],
         *,
         horizon: int = 20,

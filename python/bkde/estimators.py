@@ -387,9 +387,64 @@ class BKDE(_Model):
         """The run's configuration as TOML (``config.toml`` of its run directory)."""
         return self._model().config_toml()
 
-    def predict(self, x0, steps: int = 1, rollout: str = "reencode", stable: bool = False) -> np.ndarray:
-        """As :meth:`EDMD.predict`; ``stable=True`` rolls out ``A_stable_``."""
-        return self._model().predict(as_states(x0, self._dim(), "x0"), int(steps), rollout, stable)
+    def predict(self, x0, steps: int = 1, rollout: str = "reencode", stable: bool = False, u=None) -> np.ndarray:
+        """As :meth:`EDMD.predict`; ``stable=True`` rolls out ``A_stable_``. A model with
+        inputs (:meth:`fit_inputs`) rolls out under the input sequences ``u`` (``n x steps
+        x p``, or one ``steps x p`` for all; ``steps`` is then ``u``'s)."""
+        x = as_states(x0, self._dim(), "x0")
+        if u is None:
+            return self._model().predict(x, int(steps), rollout, stable)
+        ua = np.asarray(u, dtype=np.float64)
+        if ua.ndim == 2:
+            ua = np.broadcast_to(ua, (x.shape[0],) + ua.shape)
+        return self._model().predict(x, ua.shape[1], rollout, stable, np.ascontiguousarray(ua))
+
+    @property
+    def B(self) -> Optional[np.ndarray]:
+        """``B`` of a model with inputs (:meth:`fit_inputs`), else ``None``."""
+        return self._model().B
+
+    @property
+    def inputs_(self) -> Optional[list]:
+        """Per method of a fit with inputs made here: its training error and MAE per step."""
+        m = self._model().inputs_json()
+        return None if m is None else json.loads(m)
+
+    @property
+    def system_(self) -> Optional[System]:
+        return self._model().system
+
+    def fit_inputs(self, X=None, U=None, Y=None, *, system: Optional[System] = None,
+                   samples: Optional[int] = None, raw: bool = True, start: int = 0,
+                   solver: str = "qr", rcond: Optional[float] = None, varpro_steps: int = 0,
+                   edmd_rbf: int = 0, stabilize: Optional[float] = None,
+                   n_val: Optional[int] = None, steps: Optional[int] = None,
+                   integrator: str = "rk4", substeps: Optional[int] = None) -> "BKDE":
+        """A model with inputs ``z' = A z + B u`` on this model's encoder, as ``bkde
+        fit-inputs`` makes it: KDE with inputs on the system's QMC pairs over state × input
+        (or the triples ``Y[i] = F(X[i], U[i])``), B-KDE with inputs when ``varpro_steps >
+        0``, an EDMD-with-inputs baseline of ``edmd_rbf`` RBFs, ``stabilize=rho``; validated
+        under random input sequences. Returns a new fitted :class:`BKDE` (``save`` writes a
+        ``fit-inputs`` run directory; :class:`MPC` controls with it)."""
+        model = self._model()
+        sys = system if system is not None else model.system
+        x = u = y = None
+        given = [a is None for a in (X, U, Y)]
+        if any(given) and not all(given):
+            raise ValueError("give X, U and Y together, or none (the QMC pairs of the system)")
+        if X is not None:
+            if sys is None:
+                raise ValueError("give the system the model was made on")
+            x, y = as_states(X, sys.dim, "X"), as_states(Y, sys.dim, "Y")
+            u = as_states(U, sys.n_inputs, "U")
+        out = BKDE(self.preset, config=self.config, set=self.set, device=self.device, progress=self.progress)
+        out.model_ = _bkde.fit_inputs(
+            model, system, x, u, y, samples=samples, raw=raw, start=int(start), solver=solver,
+            rcond=rcond, varpro_steps=int(varpro_steps), edmd_rbf=int(edmd_rbf),
+            stabilize=stabilize, n_val=n_val, steps=steps, integrator=integrator,
+            substeps=substeps, device=self.device, progress=self.progress,
+        )
+        return out
 
     def save(self, path) -> str:
         """Writes the run directory ``path`` (atomically, as ``bkde run`` does); returns it."""
@@ -492,7 +547,8 @@ class EDMDc(_Lifted):
 
 
 class MPC:
-    """Offset-free model predictive control with a model with inputs (:class:`EDMDc`).
+    """Offset-free model predictive control with a model with inputs (:class:`EDMDc`, or a
+    :class:`BKDE` after ``fit_inputs``, or one loaded from a ``bkde fit-inputs`` run).
 
     ``MPC(model, target, horizon=20, q=None, r=None, bounds=None, u_ref="model",
     disturbance="lifted")``: the condensed QP of each step (clarabel) over ``horizon``

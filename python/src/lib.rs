@@ -18,6 +18,7 @@ use bkde::encoder::model::HostEncoder;
 use bkde::eval::{predict as rollout, Model, Rollout};
 use bkde::experiment::bkde::{run as run_bkde, BkdeRun};
 use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
+use bkde::experiment::inputs::{InputRun, InputsConfig};
 use bkde::experiment::select::SelectOptions;
 use bkde::experiment::{DictionarySpec, RbfSpec};
 use bkde::gpu::{GpuContext, GpuOptions};
@@ -27,6 +28,7 @@ use bkde::observables::Observables;
 use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
 use bkde::progress::Progress;
 use bkde::report::bkde::{saved_model, write_run};
+use bkde::report::control::write_fit;
 use bkde::report::metrics::BkdeMetrics;
 use bkde::report::model::ModelInfo;
 use bkde::report::OutputDir;
@@ -1010,9 +1012,19 @@ struct PyKoopmanModel {
     b: Option<nalgebra::DMatrix<f64>>,
     info: ModelInfo,
     /// The whole run, for `save`, when it was fitted here.
-    run: Option<Box<BkdeRun>>,
+    run: Option<Box<Fitted>>,
     /// Where it was loaded from.
     path: Option<PathBuf>,
+    /// The system it was made on, when it can be had (a loaded model of a built-in or a
+    /// file rebuilds it).
+    system: Option<Py<PySystem>>,
+}
+
+/// A run fitted in this process, kept for `save`.
+enum Fitted {
+    Bkde(BkdeRun),
+    /// A fit with inputs and the system it ran on (its input box is saved).
+    Inputs(InputRun, Arc<dyn System>),
 }
 
 /// The JSON of a serialisable value.
@@ -1069,13 +1081,156 @@ fn fit_bkde<'py>(
     }
     let (stable, info) = saved_model(&run);
     let stable = stable.cloned();
+    let system = match system {
+        Some(s) => Some(s.unbind()),
+        None => Some(Py::new(
+            py,
+            PySystem::built(py, cfg.system.clone(), cfg.system_options())?,
+        )?),
+    };
     Ok(PyKoopmanModel {
         encoder: run.model.clone(),
         stable,
         b: None,
         info,
-        run: Some(Box::new(run)),
+        run: Some(Box::new(Fitted::Bkde(run))),
         path: None,
+        system,
+    })
+}
+
+/// Input sequences `n x steps x p` as values (`[trajectory][step][input]`).
+fn sequences(u: &PyReadonlyArray3<'_, f64>, n: usize, p: usize) -> PyResult<Vec<f64>> {
+    let shape = u.shape();
+    if shape[0] != n || shape[2] != p {
+        return Err(PyValueError::new_err(format!(
+            "u has shape {shape:?}; expected ({n}, steps, {p})"
+        )));
+    }
+    Ok(u.as_array().iter().copied().collect())
+}
+
+/// Fits a model with inputs `z' = A z + B u` from a learned encoder (`bkde fit-inputs`):
+/// KDE with inputs on the system's QMC pairs over state × input (or given triples), then
+/// B-KDE with inputs when `varpro_steps > 0`, validated under random input sequences.
+#[pyfunction]
+#[pyo3(signature = (model, system=None, x=None, u=None, y=None, *, samples=None, raw=true,
+    start=0, solver="qr", rcond=None, varpro_steps=0, edmd_rbf=0, stabilize=None, n_val=None,
+    steps=None, seed=bkde::experiment::DEFAULT_VALIDATION_SEED, integrator="rk4",
+    substeps=None, device="cpu", progress=None))]
+#[allow(clippy::too_many_arguments)]
+fn fit_inputs<'py>(
+    py: Python<'py>,
+    model: &PyKoopmanModel,
+    system: Option<Bound<'py, PySystem>>,
+    x: Option<PyReadonlyArray2<'py, f64>>,
+    u: Option<PyReadonlyArray2<'py, f64>>,
+    y: Option<PyReadonlyArray2<'py, f64>>,
+    samples: Option<u64>,
+    raw: bool,
+    start: u64,
+    solver: &str,
+    rcond: Option<f64>,
+    varpro_steps: usize,
+    edmd_rbf: usize,
+    stabilize: Option<f64>,
+    n_val: Option<usize>,
+    steps: Option<usize>,
+    seed: u64,
+    integrator: &str,
+    substeps: Option<usize>,
+    device: &str,
+    progress: Option<Py<PyAny>>,
+) -> PyResult<PyKoopmanModel> {
+    if model.info.failure.is_some() {
+        return Err(PyValueError::new_err("this model comes from a failed run"));
+    }
+    let system = match system {
+        Some(s) => s.unbind(),
+        None => match &model.system {
+            Some(s) => s.clone_ref(py),
+            None => {
+                return Err(PyValueError::new_err(
+                    "give the system the model was made on",
+                ))
+            }
+        },
+    };
+    let s = system.get();
+    let sys = s.sys.clone();
+    let err = |e| to_py(py, e, None);
+    let p = bkde::control::check_inputs(sys.as_ref()).map_err(err)?;
+    let d = sys.dim();
+    let mut config = InputsConfig::new(&s.spec);
+    if let Some(n) = samples {
+        config.samples = if raw {
+            SampleRequest::Raw(n)
+        } else {
+            SampleRequest::Accepted(n)
+        };
+    }
+    config.halton_start = start;
+    config.kde = KdeOptions {
+        solver: choice(py, solver)?,
+        rcond,
+    };
+    config.varpro.steps = varpro_steps;
+    config.edmd.rbf = edmd_rbf;
+    config.stabilize = stabilize;
+    config.n_val = n_val.unwrap_or(config.n_val);
+    config.steps = steps.unwrap_or(config.steps);
+    config.seed = seed;
+    config.data = match (x, u, y) {
+        (None, None, None) => None,
+        (Some(x), Some(u), Some(y)) => Some(DataFile::Arrays(
+            ArrayData::new(
+                d,
+                p,
+                states(&x, d, "x")?,
+                states(&u, p, "u")?,
+                states(&y, d, "y")?,
+            )
+            .map_err(err)?,
+        )),
+        _ => {
+            return Err(PyValueError::new_err(
+                "give x, u and y together, or none (QMC)",
+            ))
+        }
+    };
+    config.validate().map_err(err)?;
+    let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
+    let compute = compute(py, device)?;
+    let watch = Watch::new(progress);
+    let (spec, start_encoder) = (s.spec.clone(), &model.encoder);
+    let run = interruptible(py, s.stash(), &watch, || {
+        bkde::experiment::inputs::run(
+            compute.as_ref(),
+            sys.as_ref(),
+            spec,
+            &integ,
+            start_encoder,
+            &config,
+            &watch,
+        )
+    })?;
+    let kept = run.kept_method();
+    let mut encoder = run.encoder.clone();
+    encoder.a = kept.method.a.clone();
+    let b = kept.b().clone();
+    let mut info = model.info.clone();
+    info.method = kept.kind().key().into();
+    info.stable = None;
+    let (names, bounds) = bkde::control::input_box(sys.as_ref());
+    info.inputs = Some(bkde::report::model::InputInfo { names, bounds });
+    Ok(PyKoopmanModel {
+        encoder,
+        stable: None,
+        b: Some(b),
+        info,
+        run: Some(Box::new(Fitted::Inputs(run, sys))),
+        path: None,
+        system: Some(system),
     })
 }
 
@@ -1091,6 +1246,15 @@ fn load_model(py: Python<'_>, path: PathBuf) -> PyResult<PyKoopmanModel> {
     }
     let p = path.clone();
     let loaded = detached(py, None, move || bkde::report::model::load(&p))?;
+    // The plant it was made on (its dt, damping and input box, as model.json records them).
+    let options = loaded
+        .info
+        .system_options()
+        .map_err(|e| to_py(py, e, None))?;
+    let system = Py::new(
+        py,
+        PySystem::built(py, loaded.info.system.clone(), options)?,
+    )?;
     Ok(PyKoopmanModel {
         encoder: loaded.encoder,
         stable: loaded.stable,
@@ -1098,6 +1262,7 @@ fn load_model(py: Python<'_>, path: PathBuf) -> PyResult<PyKoopmanModel> {
         info: loaded.info,
         run: None,
         path: Some(path),
+        system: Some(system),
     })
 }
 
@@ -1138,20 +1303,60 @@ impl PyKoopmanModel {
         json(&self.info)
     }
 
-    /// The run's `metrics.json` (a model fitted here), else `None`.
+    /// The run's `metrics.json` (a B-KDE run fitted here), else `None`.
     fn metrics_json(&self) -> PyResult<Option<String>> {
-        self.run
-            .as_ref()
-            .map(|r| json(&BkdeMetrics::from(r.as_ref())))
-            .transpose()
+        match self.run.as_deref() {
+            Some(Fitted::Bkde(r)) => json(&BkdeMetrics::from(r)).map(Some),
+            _ => Ok(None),
+        }
     }
 
-    /// The run's configuration as TOML (a model fitted here), else `None`.
+    /// The run's configuration as TOML (a B-KDE run fitted here), else `None`.
     fn config_toml(&self, py: Python<'_>) -> PyResult<Option<String>> {
-        self.run
-            .as_ref()
-            .map(|r| r.config.to_toml().map_err(|e| to_py(py, e, None)))
-            .transpose()
+        match self.run.as_deref() {
+            Some(Fitted::Bkde(r)) => r.config.to_toml().map(Some).map_err(|e| to_py(py, e, None)),
+            _ => Ok(None),
+        }
+    }
+
+    /// Open-loop errors of each method with inputs (JSON: `method`, MAE per step), for a
+    /// fit with inputs made here.
+    fn inputs_json(&self) -> PyResult<Option<String>> {
+        match self.run.as_deref() {
+            Some(Fitted::Inputs(r, _)) => {
+                let rows: Vec<serde_json::Value> = r
+                    .methods
+                    .iter()
+                    .map(|m| {
+                        let mae: serde_json::Map<String, serde_json::Value> = m
+                            .method
+                            .mae
+                            .iter()
+                            .map(|(r, stats)| (r.key().to_string(), serde_json::json!(stats.mean)))
+                            .collect();
+                        serde_json::json!({
+                            "method": m.kind().key(),
+                            "train_state_mse": m.diagnostics.train.state_mse,
+                            "mae": mae,
+                        })
+                    })
+                    .collect();
+                json(&rows).map(Some)
+            }
+            _ => Ok(None),
+        }
+    }
+
+    /// The system the model was made on, when it can be rebuilt.
+    #[getter]
+    fn system(&self, py: Python<'_>) -> Option<Py<PySystem>> {
+        self.system.as_ref().map(|s| s.clone_ref(py))
+    }
+
+    /// Whether it is a model with inputs (`B`).
+    #[getter]
+    fn has_inputs(&self) -> bool {
+        self.b.is_some()
     }
 
     #[getter]
@@ -1188,8 +1393,9 @@ impl PyKoopmanModel {
     }
 
     /// `steps` steps from each state of `x0` (`n x (steps + 1) x d`), as `bkde predict`
-    /// rolls the model out (the same numbers, bit for bit); `stable` rolls out `A_stable`.
-    #[pyo3(signature = (x0, steps, rollout="reencode", stable=false))]
+    /// rolls the model out (the same numbers, bit for bit); `stable` rolls out `A_stable`;
+    /// a model with inputs takes the input sequences `u` (`n x steps x p`).
+    #[pyo3(signature = (x0, steps, rollout="reencode", stable=false, u=None))]
     fn predict<'py>(
         &self,
         py: Python<'py>,
@@ -1197,7 +1403,34 @@ impl PyKoopmanModel {
         steps: usize,
         rollout: &str,
         stable: bool,
+        u: Option<PyReadonlyArray3<'py, f64>>,
     ) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        if let Some(u) = u {
+            let Some(b) = &self.b else {
+                return Err(PyValueError::new_err(
+                    "this model has no inputs (no B): predict without u",
+                ));
+            };
+            if stable {
+                return Err(PyValueError::new_err("a model with inputs is saved stable already (stabilize): predict without stable"));
+            }
+            let how: Rollout = choice(py, rollout)?;
+            let d = self.encoder.state_dim();
+            let xs = states(&x0, d, "x0")?;
+            let us = sequences(&u, xs.len() / d, b.ncols())?;
+            let (n, steps) = (xs.len() / d, us.len() / (xs.len() / d * b.ncols()));
+            let (enc, a) = (&self.encoder, &self.encoder.a);
+            let traj = detached(py, None, || {
+                let inputs = bkde::eval::Inputs::PerTrajectory { values: &us, steps };
+                self::rollout(Model::forced(a, b, inputs), enc, &xs, steps, how)
+            })?;
+            return traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d]);
+        }
+        if self.b.is_some() {
+            return Err(PyValueError::new_err(
+                "a model with inputs predicts under inputs: give u (n x steps x p)",
+            ));
+        }
         let how: Rollout = choice(py, rollout)?;
         let a = match (stable, &self.stable) {
             (false, _) => &self.encoder.a,
@@ -1230,9 +1463,11 @@ impl PyKoopmanModel {
                     .display()
             )));
         };
-        let committed = detached(py, None, || {
-            let out = OutputDir::create(&path, "run")?;
-            write_run(run, out)
+        let committed = detached(py, None, || match run.as_ref() {
+            Fitted::Bkde(run) => write_run(run, OutputDir::create(&path, "run")?),
+            Fitted::Inputs(run, sys) => {
+                write_fit(run, sys.as_ref(), OutputDir::create(&path, "fit-inputs")?)
+            }
         })?;
         Ok(committed.path)
     }
@@ -1504,9 +1739,10 @@ impl PyInputModel {
 #[pyclass(name = "MPC", module = "bkde._bkde")]
 struct PyMpc {
     mpc: Mpc,
-    dictionary: Arc<Dictionary>,
+    lift: Arc<dyn Observables>,
     controller: Controller,
-    model: Py<PyInputModel>,
+    /// The model's system: the default plant of `closed_loop`.
+    system: Option<Py<PySystem>>,
     steps: usize,
 }
 
@@ -1545,7 +1781,7 @@ impl PyMpc {
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
-        model: Bound<'_, PyInputModel>,
+        model: Bound<'_, PyAny>,
         target: Vec<f64>,
         horizon: usize,
         q: Option<Vec<f64>>,
@@ -1554,33 +1790,68 @@ impl PyMpc {
         u_ref: Option<Bound<'_, PyAny>>,
         disturbance: &str,
     ) -> PyResult<Self> {
-        let m = model.get();
-        let sys = m.system.get().sys.clone();
-        let (d, p) = (sys.dim(), sys.input_dim());
+        type Parts = (
+            nalgebra::DMatrix<f64>,
+            nalgebra::DMatrix<f64>,
+            Arc<dyn Observables>,
+            Option<Py<PySystem>>,
+        );
+        let (a, b, lift, system): Parts = if let Ok(m) = model.cast::<PyInputModel>() {
+            let m = m.get();
+            (
+                m.a.clone(),
+                m.b.clone(),
+                m.dictionary.clone(),
+                Some(m.system.clone_ref(py)),
+            )
+        } else if let Ok(m) = model.cast::<PyKoopmanModel>() {
+            let m = m.get();
+            let Some(b) = &m.b else {
+                return Err(PyValueError::new_err(
+                    "this model has no inputs (no B): fit one with inputs first (fit_inputs)",
+                ));
+            };
+            let system = m.system.as_ref().map(|s| s.clone_ref(py));
+            (
+                m.encoder.a.clone(),
+                b.clone(),
+                Arc::new(m.encoder.clone()),
+                system,
+            )
+        } else {
+            return Err(PyTypeError::new_err(
+                "MPC takes a model with inputs (an InputModel or a KoopmanModel with B)",
+            ));
+        };
+        let (d, p) = (lift.state_dim(), b.ncols());
         let err = |e| to_py(py, e, None);
         let settings = MpcSettings {
             horizon,
             q: q.unwrap_or_else(|| bkde::experiment::control::default_q(d)),
             r: r.unwrap_or_else(|| vec![bkde::experiment::control::DEFAULT_R; p]),
-            bounds: match bounds {
-                Some(b) => intervals(py, "bounds", b)?,
-                None => sys.input_bounds().to_vec(),
+            bounds: match (bounds, &system) {
+                (Some(b), _) => intervals(py, "bounds", b)?,
+                (None, Some(s)) => s.get().sys.input_bounds().to_vec(),
+                (None, None) => {
+                    return Err(PyValueError::new_err(
+                        "the model's system is not known: give the input bounds",
+                    ))
+                }
             },
             disturbance: choice(py, disturbance)?,
         };
-        let lin = LinearModel::new(m.a.clone(), m.b.clone(), d).map_err(err)?;
+        let lin = LinearModel::new(a, b, d).map_err(err)?;
         let mpc = Mpc::new(lin, settings).map_err(err)?;
         let u_ref = match u_ref {
             None => InputReference::Steady,
             Some(v) => input_reference(py, &v, p)?,
         };
-        let controller =
-            Controller::new(&mpc, m.dictionary.as_ref(), &target, u_ref).map_err(err)?;
+        let controller = Controller::new(&mpc, lift.as_ref(), &target, u_ref).map_err(err)?;
         Ok(Self {
-            dictionary: m.dictionary.clone(),
+            lift,
             mpc,
             controller,
-            model: model.unbind(),
+            system,
             steps: 0,
         })
     }
@@ -1593,9 +1864,9 @@ impl PyMpc {
         py: Python<'py>,
         x: Vec<f64>,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, pyo3::types::PyDict>)> {
-        let (mpc, dict, t) = (&self.mpc, self.dictionary.clone(), self.steps);
+        let (mpc, lift, t) = (&self.mpc, self.lift.clone(), self.steps);
         let controller = &mut self.controller;
-        let plan = detached(py, None, || controller.step(mpc, dict.as_ref(), &x, t))?;
+        let plan = detached(py, None, || controller.step(mpc, lift.as_ref(), &x, t))?;
         self.steps += 1;
         let (p, d, h) = (mpc.model().inputs(), mpc.model().d, mpc.settings().horizon);
         let out = pyo3::types::PyDict::new(py);
@@ -1625,21 +1896,26 @@ impl PyMpc {
         integrator: &str,
         substeps: Option<usize>,
     ) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
-        let system = match system {
-            Some(s) => s.unbind(),
-            None => self.model.get().system.clone_ref(py),
+        let system = match (system, &self.system) {
+            (Some(s), _) => s.unbind(),
+            (None, Some(s)) => s.clone_ref(py),
+            (None, None) => {
+                return Err(PyValueError::new_err(
+                    "the model's system is not known: pass system=",
+                ))
+            }
         };
         let s = system.get();
         let sys = s.sys.clone();
         let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
         let target = self.controller.target().to_vec();
         let u_ref = self.controller.input_reference().clone();
-        let (mpc, dict) = (&self.mpc, self.dictionary.clone());
+        let (mpc, lift) = (&self.mpc, self.lift.clone());
         let run = detached(py, s.stash(), || {
             closed_loop(
                 sys.as_ref(),
                 &integ,
-                dict.as_ref(),
+                lift.as_ref(),
                 mpc,
                 &x0,
                 &target,
@@ -1665,7 +1941,7 @@ impl PyMpc {
     fn reset(&mut self, py: Python<'_>) -> PyResult<()> {
         let c = Controller::new(
             &self.mpc,
-            self.dictionary.as_ref(),
+            self.lift.as_ref(),
             self.controller.target(),
             self.controller.input_reference().clone(),
         )
@@ -1686,6 +1962,7 @@ fn _bkde(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fit_edmdc, m)?)?;
     m.add_function(wrap_pyfunction!(fit_bkde, m)?)?;
     m.add_function(wrap_pyfunction!(load_model, m)?)?;
+    m.add_function(wrap_pyfunction!(fit_inputs, m)?)?;
     m.add_function(wrap_pyfunction!(sample, m)?)?;
     m.add_function(wrap_pyfunction!(flow_map, m)?)?;
     m.add_function(wrap_pyfunction!(simulate, m)?)?;

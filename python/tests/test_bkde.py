@@ -439,3 +439,41 @@ def test_ctrl_c_interrupts_a_long_fit_within_a_second(pendulum, fit):
     assert est.model_ is None
     # Nothing is left broken: the next fit runs.
     assert bkde.EDMD(n_rbf=20).fit(system=pendulum, samples=3000).n_observables_ == 22
+
+
+def test_bkde_with_inputs_round_trips_with_the_cli_and_controls(pendulum, tmp_path):
+    import subprocess
+
+    base = bkde.BKDE("pendulum-quick", set=QUICK).fit()
+    assert base.B is None
+    with pytest.raises(ValueError, match="no inputs"):
+        bkde.MPC(base, [1.0, 0.0])
+    forced = base.fit_inputs(samples=8000, n_val=8, steps=20)
+    m = forced.n_observables_
+    assert forced.B.shape == (m, 1) and forced.inputs_[0]["method"] == "kde"
+    x0 = bkde.sample(pendulum, 4, start=50_000)
+    u = np.random.default_rng(2).uniform(-10, 10, (4, 12, 1))
+    pred = forced.predict(x0, u=u)
+    assert pred.shape == (4, 13, 2)
+    with pytest.raises(ValueError, match="give u"):
+        forced.predict(x0, 3)
+    # Saved as `bkde fit-inputs` saves it; `bkde predict --input-sequence` agrees bit for bit.
+    run = tmp_path / "inputs"
+    forced.save(run)
+    loaded = bkde.load(run)
+    assert np.array_equal(loaded.B, forced.B) and np.array_equal(loaded.predict(x0, u=u), pred)
+    states = tmp_path / "x0.csv"
+    np.savetxt(states, x0, delimiter=",", header="theta,theta_dot", comments="", fmt="%.17g")
+    seq = tmp_path / "u.csv"
+    np.savetxt(seq, u[0], delimiter=",", header="torque", comments="", fmt="%.17g")
+    out = tmp_path / "pred.csv"
+    subprocess.run(
+        [bkde_binary(), "predict", "--model", str(run), "--input", str(states), "--steps", "12",
+         "--input-sequence", str(seq), "--output", str(out)],
+        check=True, capture_output=True,
+    )
+    cli = np.loadtxt(out, delimiter=",", skiprows=1)[:, 2:].reshape(4, 13, 2)
+    assert np.array_equal(cli, loaded.predict(x0, u=u[0]))
+    # The loaded model controls the pendulum it was made on.
+    loop = bkde.MPC(loaded, [1.0, 0.0], horizon=15).closed_loop([0.0, 0.0], 30)
+    assert loop["states"].shape == (31, 2) and np.all(np.abs(loop["inputs"]) <= 10.0)
