@@ -477,3 +477,18 @@ def test_bkde_with_inputs_round_trips_with_the_cli_and_controls(pendulum, tmp_pa
     # The loaded model controls the pendulum it was made on.
     loop = bkde.MPC(loaded, [1.0, 0.0], horizon=15).closed_loop([0.0, 0.0], 30)
     assert loop["states"].shape == (31, 2) and np.all(np.abs(loop["inputs"]) <= 10.0)
+
+
+def test_bkde_on_a_numpy_pendulum_trains_the_builtins_model(pendulum, tmp_path):
+    theirs = bkde.BKDE("pendulum-quick", set=QUICK).fit()
+    mine = imitation(pendulum, rhs=pendulum_rhs)
+    ours = bkde.BKDE("pendulum-quick", set=QUICK).fit(system=mine)
+    # Samples, flow map, validation truth and training all see the same numbers.
+    assert np.array_equal(ours.A, theirs.A)
+    assert ours.metrics_["methods"] == theirs.metrics_["methods"]
+    # Its run directory records the system by name; it cannot be rebuilt from there.
+    run = tmp_path / "run"
+    ours.save(run)
+    assert 'system = "external:numpy-pendulum"' in (run / "config.toml").read_text()
+    with pytest.raises(ValueError, match="cannot be rebuilt"):
+        bkde.load(run)
