@@ -455,12 +455,14 @@ class BKDE(_Model):
         return f"BKDE(preset={self.preset!r}{fitted})"
 
 
-def load(path) -> BKDE:
-    """The model of a run directory written by ``bkde run`` or :meth:`BKDE.save` (or its
-    ``model/``), checked as ``bkde predict`` checks it; it predicts the same numbers as
-    ``bkde predict``, bit for bit."""
+def load(path, system: Optional[System] = None) -> BKDE:
+    """The model of a run directory written by ``bkde run``, ``bkde fit-inputs`` or
+    :meth:`BKDE.save` (or its ``model/``), checked as ``bkde predict`` checks it; it
+    predicts the same numbers as ``bkde predict``, bit for bit. A model of a system of
+    Python functions needs that system again (``system=``): its ``model.json`` names it
+    but cannot rebuild it."""
     est = BKDE()
-    est.model_ = _bkde.load_model(path)
+    est.model_ = _bkde.load_model(path, system)
     return est
 
 

@@ -1235,9 +1235,15 @@ fn fit_inputs<'py>(
 }
 
 /// Loads a model directory written by `bkde run` or `KoopmanModel.save` (a run directory,
-/// or its `model/`), checked as `bkde predict` checks it.
+/// or its `model/`), checked as `bkde predict` checks it. `system` is the system it was
+/// made on when `model.json` cannot rebuild it (a system of Python functions).
 #[pyfunction]
-fn load_model(py: Python<'_>, path: PathBuf) -> PyResult<PyKoopmanModel> {
+#[pyo3(signature = (path, system=None))]
+fn load_model(
+    py: Python<'_>,
+    path: PathBuf,
+    system: Option<Bound<'_, PySystem>>,
+) -> PyResult<PyKoopmanModel> {
     if !path.exists() {
         return Err(PyFileNotFoundError::new_err(format!(
             "{}: no such model or run directory",
@@ -1245,16 +1251,25 @@ fn load_model(py: Python<'_>, path: PathBuf) -> PyResult<PyKoopmanModel> {
         )));
     }
     let p = path.clone();
-    let loaded = detached(py, None, move || bkde::report::model::load(&p))?;
-    // The plant it was made on (its dt, damping and input box, as model.json records them).
-    let options = loaded
-        .info
-        .system_options()
-        .map_err(|e| to_py(py, e, None))?;
-    let system = Py::new(
-        py,
-        PySystem::built(py, loaded.info.system.clone(), options)?,
-    )?;
+    let spec = system.as_ref().map(|s| s.get().spec.clone());
+    let loaded = detached(py, None, move || {
+        bkde::report::model::load_for(&p, spec.as_ref())
+    })?;
+    let system = match system {
+        Some(s) => s.unbind(),
+        None => {
+            // The plant it was made on (its dt, damping and input box, as model.json
+            // records them).
+            let options = loaded
+                .info
+                .system_options()
+                .map_err(|e| to_py(py, e, None))?;
+            Py::new(
+                py,
+                PySystem::built(py, loaded.info.system.clone(), options)?,
+            )?
+        }
+    };
     Ok(PyKoopmanModel {
         encoder: loaded.encoder,
         stable: loaded.stable,

@@ -492,3 +492,9 @@ def test_bkde_on_a_numpy_pendulum_trains_the_builtins_model(pendulum, tmp_path):
     assert 'system = "external:numpy-pendulum"' in (run / "config.toml").read_text()
     with pytest.raises(ValueError, match="cannot be rebuilt"):
         bkde.load(run)
+    # Given the system again, it loads and predicts what was saved.
+    loaded = bkde.load(run, system=mine)
+    x0 = bkde.sample(pendulum, 5, start=70_000)
+    assert np.array_equal(loaded.predict(x0, 30), ours.predict(x0, 30))
+    with pytest.raises(ValueError, match="not of pendulum"):
+        bkde.load(run, system=pendulum)

@@ -186,9 +186,17 @@ pub fn protected_dir(path: &Path) -> std::path::PathBuf {
 /// checking the three files against each other: the system's state names, the
 /// architecture, the matrix's shape. Every error names the file it is about.
 pub fn load(path: &Path) -> Result<LoadedModel> {
+    load_for(path, None)
+}
+
+/// [`load`] with the system given by the caller instead of rebuilt from `model.json`'s
+/// name: what a model of a system of functions needs (`external:<name>` names it but
+/// cannot rebuild it). The system must be the one `model.json` names, with its state
+/// names; `None` is [`load`].
+pub fn load_for(path: &Path, system: Option<&SystemSpec>) -> Result<LoadedModel> {
     let dir = model_dir(path);
     let info_path = dir.join("model.json");
-    let (info, sys) = read_info(&info_path)?;
+    let (info, sys) = read_info(&info_path, system)?;
     let mut encoder = read_encoder(&dir.join("encoder.bpk"), &info)?;
     let m = encoder.dim();
     let a = read_matrix(&dir.join("A.npy"), m, m)?;
@@ -220,11 +228,36 @@ fn bad(path: &Path, message: String) -> Error {
     }
 }
 
-/// `model.json`, checked: its format, and state names that are its system's.
-fn read_info(info_path: &Path) -> Result<(ModelInfo, Box<dyn crate::system::System>)> {
+/// `model.json`, checked: its format, and state names that are its system's (`given`, or
+/// the one it names).
+fn read_info(
+    info_path: &Path,
+    given: Option<&SystemSpec>,
+) -> Result<(ModelInfo, Box<dyn crate::system::System>)> {
     let text = std::fs::read_to_string(info_path).map_err(|e| Error::io(info_path, e))?;
-    let info: ModelInfo = serde_json::from_str(&text)
-        .map_err(|e| bad(info_path, format!("not a bkde model description ({e})")))?;
+    let not_model =
+        |e: serde_json::Error| bad(info_path, format!("not a bkde model description ({e})"));
+    let mut value: serde_json::Value = serde_json::from_str(&text).map_err(not_model)?;
+    if let Some(given) = given {
+        let named = value
+            .get("system")
+            .and_then(|s| s.as_str())
+            .unwrap_or_default();
+        if named != given.to_string() {
+            return Err(bad(
+                info_path,
+                format!("a model of the {named} system, not of {given}"),
+            ));
+        }
+        // The name is checked; the system is the caller's. A name such as
+        // `external:<name>` does not parse back into a system, so the description is
+        // read with a built-in's name standing in, then given the caller's system.
+        value["system"] = serde_json::Value::String(SystemSpec::default().to_string());
+    }
+    let mut info: ModelInfo = serde_json::from_value(value).map_err(not_model)?;
+    if let Some(given) = given {
+        info.system = given.clone();
+    }
     if info.format != MODEL_FORMAT {
         return Err(bad(
             info_path,
