@@ -242,8 +242,8 @@ impl PySystem {
     }
 }
 
-fn intervals(py: Python<'_>, what: &str, v: Vec<(f64, f64)>) -> PyResult<Vec<Interval>> {
-    let _ = py;
+/// Finite `(lo, hi)` pairs as intervals (their order is checked where they are used).
+fn intervals(what: &str, v: Vec<(f64, f64)>) -> PyResult<Vec<Interval>> {
     if v.iter().any(|(lo, hi)| !(lo.is_finite() && hi.is_finite())) {
         return Err(PyValueError::new_err(format!(
             "{what}: bounds must be finite"
@@ -328,8 +328,8 @@ impl PySystem {
         let input_names = inputs.unwrap_or_default();
         let spec = ExternalSpec {
             name,
-            bounds: intervals(py, "bounds", bounds)?,
-            input_bounds: intervals(py, "input_bounds", input_bounds.unwrap_or_default())?,
+            bounds: intervals("bounds", bounds)?,
+            input_bounds: intervals("input_bounds", input_bounds.unwrap_or_default())?,
             input_names,
             dt,
             h_max,
@@ -1845,7 +1845,7 @@ impl PyMpc {
             q: q.unwrap_or_else(|| bkde::experiment::control::default_q(d)),
             r: r.unwrap_or_else(|| vec![bkde::experiment::control::DEFAULT_R; p]),
             bounds: match (bounds, &system) {
-                (Some(b), _) => intervals(py, "bounds", b)?,
+                (Some(b), _) => intervals("bounds", b)?,
                 (None, Some(s)) => s.get().sys.input_bounds().to_vec(),
                 (None, None) => {
                     return Err(PyValueError::new_err(
