@@ -48,18 +48,25 @@ pub enum Inputs<'a> {
     PerTrajectory { values: &'a [f64], steps: usize },
 }
 
-/// A linear model in the lifted space: `z' = A z` or, with inputs, `z' = A z + B u`.
+/// A linear model in the lifted space: `z' = A z` or, with inputs, `z' = A z + B u`, or
+/// the bilinear `z' = A z + Σ_i u_i B_i z + B u` ([`crate::control::ModelClass`]).
 #[derive(Debug, Clone, Copy)]
 pub struct Model<'a> {
     pub a: &'a DMatrix<f64>,
-    /// `B` (`dim × p`) and the inputs applied, for a model with inputs.
+    /// The input matrix (`dim × p`, or `dim × p (dim + 1)` bilinear: `[B_0 … B_{p-1} B]`)
+    /// and the inputs applied, for a model with inputs.
     pub b: Option<(&'a DMatrix<f64>, Inputs<'a>)>,
+    pub class: crate::control::ModelClass,
 }
 
 impl<'a> Model<'a> {
     /// The autonomous model `z' = A z`.
     pub fn autonomous(a: &'a DMatrix<f64>) -> Self {
-        Self { a, b: None }
+        Self {
+            a,
+            b: None,
+            class: crate::control::ModelClass::Linear,
+        }
     }
 
     /// The model `z' = A z + B u` under `inputs`.
@@ -67,6 +74,17 @@ impl<'a> Model<'a> {
         Self {
             a,
             b: Some((b, inputs)),
+            class: crate::control::ModelClass::Linear,
+        }
+    }
+
+    /// The bilinear model `z' = A z + Σ_i u_i B_i z + B u` under `inputs`; `b` is
+    /// `[B_0 … B_{p-1} B]` (`dim × p (dim + 1)`).
+    pub fn bilinear(a: &'a DMatrix<f64>, b: &'a DMatrix<f64>, inputs: Inputs<'a>) -> Self {
+        Self {
+            a,
+            b: Some((b, inputs)),
+            class: crate::control::ModelClass::Bilinear,
         }
     }
 }
@@ -76,12 +94,34 @@ struct Forcing<'a> {
     b: &'a DMatrix<f64>,
     b_state: DMatrix<f64>,
     inputs: Inputs<'a>,
+    class: crate::control::ModelClass,
+    /// Inputs per step.
+    p: usize,
 }
 
 impl Forcing<'_> {
     /// Inputs per step.
     fn p(&self) -> usize {
-        self.b.ncols()
+        self.p
+    }
+
+    /// The regressors `W` (a column per trajectory) that `B` multiplies, from the inputs
+    /// `U` (`p × n`) and the lifted states `Z^T` (`m × n`): `U`, or `[u ⊗ z; u]`.
+    fn regressors(&self, u: DMatrix<f64>, zt: &DMatrix<f64>) -> DMatrix<f64> {
+        match self.class {
+            crate::control::ModelClass::Linear => u,
+            crate::control::ModelClass::Bilinear => {
+                let (m, n, p) = (zt.nrows(), zt.ncols(), self.p);
+                let mut w = DMatrix::zeros(p * (m + 1), n);
+                for j in 0..n {
+                    let (z, uj) = (zt.column(j), u.column(j));
+                    let mut col = w.column_mut(j);
+                    self.class
+                        .fill(z.as_slice(), uj.as_slice(), col.as_mut_slice());
+                }
+                w
+            }
+        }
     }
 
     /// Steps the inputs cover.
@@ -146,12 +186,22 @@ impl<'a> ModelStepper<'a> {
         let forcing = match model.b {
             None => None,
             Some((b, inputs)) => {
-                let p = b.ncols();
-                if b.nrows() != m || p == 0 {
+                let p = match model.class {
+                    crate::control::ModelClass::Linear => b.ncols(),
+                    crate::control::ModelClass::Bilinear => b.ncols() / (m + 1),
+                };
+                if b.nrows() != m || p == 0 || model.class.regressors(m, p) != b.ncols() {
                     return Err(Error::Shape {
                         what: "B",
-                        expected: format!("{m} rows and at least one input"),
-                        found: format!("{} x {p}", b.nrows()),
+                        expected: match model.class {
+                            crate::control::ModelClass::Linear => {
+                                format!("{m} rows and at least one input")
+                            }
+                            crate::control::ModelClass::Bilinear => {
+                                format!("{m} rows and p ({m} + 1) columns ([B_0 … B_(p-1) B])")
+                            }
+                        },
+                        found: format!("{} x {}", b.nrows(), b.ncols()),
                     });
                 }
                 let values = match inputs {
@@ -170,6 +220,8 @@ impl<'a> ModelStepper<'a> {
                     b,
                     b_state: b.rows(0, d).into_owned(),
                     inputs,
+                    class: model.class,
+                    p,
                 })
             }
         };
@@ -213,11 +265,17 @@ impl<'a> ModelStepper<'a> {
                 .map(|f| (f, f.at(block.first, n, block.t + s)));
             match (self.rollout, u) {
                 (Rollout::Linear, None) => *zt = self.a * &*zt,
-                (Rollout::Linear, Some((f, u))) => *zt = self.a * &*zt + f.b * u,
+                (Rollout::Linear, Some((f, u))) => {
+                    let w = f.regressors(u, zt);
+                    *zt = self.a * &*zt + f.b * w
+                }
                 (Rollout::Reencode, u) => {
                     let xt = match u {
                         None => &self.a_state * &*zt,
-                        Some((f, u)) => &self.a_state * &*zt + &f.b_state * u,
+                        Some((f, u)) => {
+                            let w = f.regressors(u, zt);
+                            &self.a_state * &*zt + &f.b_state * w
+                        }
                     };
                     self.obs.lift_batch(xt.as_slice(), &mut buf)?;
                     zt.copy_from(&DMatrixView::from_slice(&buf, m, n));
@@ -254,13 +312,14 @@ impl Stepper for ModelStepper<'_> {
                 found: format!("{} values", x0.len()),
             });
         }
-        if let Some(Forcing {
-            inputs: Inputs::PerTrajectory { values, steps },
-            b,
-            ..
-        }) = &self.forcing
+        if let Some(
+            f @ Forcing {
+                inputs: Inputs::PerTrajectory { values, steps },
+                ..
+            },
+        ) = &self.forcing
         {
-            let need = (first + x0.len() / d) * steps * b.ncols();
+            let need = (first + x0.len() / d) * steps * f.p();
             if values.len() < need {
                 return Err(Error::Shape {
                     what: "input sequences",

@@ -473,6 +473,9 @@ class EDMDc(_Lifted):
 
     The dictionary parameters are :class:`EDMD`'s; ``stabilize=rho`` projects ``A`` onto
     ``rho(A) <= rho`` and refits ``B`` (what horizon predictions, MPC, want).
+    ``model_class="bilinear"`` fits ``z' = A z + Σ_i u_i B_i z + B u`` on the rows
+    ``[z | u ⊗ z | u]``: the input acting through the state, which a constant ``B`` cannot
+    represent (``B`` is then ``[B_0 … B_{p-1} B]``, ``m x p (m + 1)``).
     """
 
     def __init__(
@@ -486,10 +489,12 @@ class EDMDc(_Lifted):
         index_set: str = "total",
         rcond: Optional[float] = None,
         stabilize: Optional[float] = None,
+        model_class: str = "linear",
         integrator: str = "rk4",
         substeps: Optional[int] = None,
         device: str = "cpu",
     ):
+        self.model_class = model_class
         self.dictionary = dictionary
         self.n_rbf = n_rbf
         self.width_factor = width_factor
@@ -519,6 +524,7 @@ class EDMDc(_Lifted):
             dictionary=self.dictionary, n_rbf=int(self.n_rbf),
             width_factor=float(self.width_factor), width=self.width, degree=int(self.degree),
             index_set=self.index_set, rcond=self.rcond, stabilize=self.stabilize,
+            model_class=self.model_class,
             samples=samples, raw=raw, start=int(start), integrator=self.integrator,
             substeps=self.substeps, device=self.device,
         )

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use bkde::compute::Compute;
 use bkde::config::{Preset, RunConfig};
 use bkde::control::mpc::{closed_loop, Controller, InputReference, LinearModel, Mpc, MpcSettings};
+use bkde::control::ModelClass;
 use bkde::data::{ArrayData, DataFile};
 use bkde::device::{select as select_device, DeviceChoice};
 use bkde::dictionary::Dictionary;
@@ -1505,7 +1506,9 @@ fn eigenvalues<'py>(
 #[pyclass(name = "InputModel", module = "bkde._bkde", frozen)]
 struct PyInputModel {
     a: nalgebra::DMatrix<f64>,
+    /// `B`, or `[B_0 … B_{p-1} B]` for a bilinear model.
     b: nalgebra::DMatrix<f64>,
+    class: ModelClass,
     dictionary: Arc<Dictionary>,
     label: String,
     diagnostics: bkde::kde::Diagnostics,
@@ -1520,7 +1523,8 @@ struct PyInputModel {
 #[pyfunction]
 #[pyo3(signature = (system, x=None, u=None, y=None, *, dictionary="rbf", n_rbf=100,
     width_factor=4.0, width=None, degree=10, index_set="total", rcond=None, stabilize=None,
-    samples=None, raw=true, start=0, integrator="rk4", substeps=None, device="cpu"))]
+    model_class="linear", samples=None, raw=true, start=0, integrator="rk4", substeps=None,
+    device="cpu"))]
 #[allow(clippy::too_many_arguments)]
 fn fit_edmdc<'py>(
     py: Python<'py>,
@@ -1536,6 +1540,7 @@ fn fit_edmdc<'py>(
     index_set: &str,
     rcond: Option<f64>,
     stabilize: Option<f64>,
+    model_class: &str,
     samples: Option<u64>,
     raw: bool,
     start: u64,
@@ -1543,6 +1548,7 @@ fn fit_edmdc<'py>(
     substeps: Option<usize>,
     device: &str,
 ) -> PyResult<PyInputModel> {
+    let class: ModelClass = choice(py, model_class)?;
     let sys_ref = system.get();
     let sys = sys_ref.sys.clone();
     let err = |e| to_py(py, e, None);
@@ -1624,7 +1630,7 @@ fn fit_edmdc<'py>(
         };
         bkde::fit::check_sample_count_with_inputs(pairs.len(), d, p)?;
         let dict = spec.build(sys.as_ref())?;
-        let factor = bkde::control::factor(&dict, &pairs)?;
+        let factor = bkde::control::factor_of_class(&dict, &pairs, class)?;
         let koopman = bkde::kde::solve(&factor, kde)?;
         let stable = stabilize
             .map(|rho| bkde::control::stabilize_pair(&factor, &koopman.a, &koopman.b, rho))
@@ -1638,6 +1644,7 @@ fn fit_edmdc<'py>(
     Ok(PyInputModel {
         a,
         b,
+        class,
         dictionary: Arc::new(dict),
         label: spec.label(),
         diagnostics: koopman.diagnostics,
@@ -1656,7 +1663,8 @@ impl PyInputModel {
         matrix(py, &self.a)
     }
 
-    /// `B` (`m x p`).
+    /// `B` (`m x p`); for a bilinear model `[B_0 … B_{p-1} B]` (`m x p (m + 1)`: `B_i`
+    /// multiplies `u_i z`).
     #[getter]
     #[allow(non_snake_case)]
     fn B<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
@@ -1683,6 +1691,17 @@ impl PyInputModel {
     #[getter]
     fn dictionary(&self) -> String {
         self.label.clone()
+    }
+
+    /// `linear` or `bilinear`.
+    #[getter]
+    fn model_class(&self) -> &'static str {
+        self.class.key()
+    }
+
+    #[getter]
+    fn n_inputs(&self) -> usize {
+        self.b.ncols() / (self.class.regressors(self.dictionary.dim(), 1))
     }
 
     #[getter]
@@ -1729,7 +1748,8 @@ impl PyInputModel {
     ) -> PyResult<Bound<'py, PyArray3<f64>>> {
         let how: Rollout = choice(py, rollout)?;
         let dict = self.dictionary.as_ref();
-        let (d, p) = (dict.state_dim(), self.b.ncols());
+        let class = self.class;
+        let (d, p) = (dict.state_dim(), self.n_inputs());
         let xs = states(&x0, d, "x0")?;
         let n = xs.len() / d;
         let shape = u.shape().to_vec();
@@ -1743,7 +1763,11 @@ impl PyInputModel {
         let (a, b) = (&self.a, &self.b);
         let traj = detached(py, None, || {
             let inputs = bkde::eval::Inputs::PerTrajectory { values: &us, steps };
-            self::rollout(Model::forced(a, b, inputs), dict, &xs, steps, how)
+            let model = match class {
+                ModelClass::Linear => Model::forced(a, b, inputs),
+                ModelClass::Bilinear => Model::bilinear(a, b, inputs),
+            };
+            self::rollout(model, dict, &xs, steps, how)
         })?;
         traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
     }
@@ -1813,6 +1837,12 @@ impl PyMpc {
         );
         let (a, b, lift, system): Parts = if let Ok(m) = model.cast::<PyInputModel>() {
             let m = m.get();
+            if m.class != ModelClass::Linear {
+                return Err(PyValueError::new_err(
+                    "the MPC predicts with a linear model z' = A z + B u; a bilinear model needs \
+                     the nonlinear MPC, which is not built yet",
+                ));
+            }
             (
                 m.a.clone(),
                 m.b.clone(),

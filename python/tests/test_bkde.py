@@ -498,3 +498,30 @@ def test_bkde_on_a_numpy_pendulum_trains_the_builtins_model(pendulum, tmp_path):
     assert np.array_equal(loaded.predict(x0, 30), ours.predict(x0, 30))
     with pytest.raises(ValueError, match="not of pendulum"):
         bkde.load(run, system=pendulum)
+
+
+def test_bilinear_edmd_with_inputs(pendulum):
+    linear = bkde.EDMDc(n_rbf=50).fit(system=pendulum, samples=20_000)
+    bilinear = bkde.EDMDc(n_rbf=50, model_class="bilinear").fit(system=pendulum, samples=20_000)
+    m = bilinear.n_observables_
+    assert bilinear.B.shape == (m, m + 1) and bilinear.model_.model_class == "bilinear"
+    # The input acting through the state: the one-step floor of a constant B goes.
+    assert bilinear.diagnostics_["train"]["state_mse"] < 1e-3 * linear.diagnostics_["train"]["state_mse"]
+    # The rollout is the bilinear recursion z' = A z + u B_0 z + B u, re-encoded.
+    x0 = bkde.sample(pendulum, 3, start=60_000)
+    u = np.random.default_rng(3).uniform(-10, 10, (3, 4, 1))
+    pred = bilinear.predict(x0, u)
+    a, b = bilinear.A, bilinear.B
+    x = x0.copy()
+    for t in range(4):
+        z = bilinear.lift(x)
+        zn = z @ a.T + (u[:, t, :1] * z) @ b[:, :m].T + u[:, t, :] @ b[:, m:].T
+        x = zn[:, :2]
+        # The same products summed in another order: rounding of the sums of |A||z| and
+        # |B||w| terms (the fitted coefficients reach ~1e3), a few ulps of each.
+        scale = (np.abs(z) @ np.abs(a).T + np.abs(u[:, t, :1] * z) @ np.abs(b[:, :m]).T)[:, :2]
+        np.testing.assert_allclose(pred[:, t + 1], x, rtol=0, atol=float(64 * np.finfo(float).eps * scale.max()))
+    with pytest.raises(ValueError, match="bilinear model needs"):
+        bkde.MPC(bilinear, [1.0, 0.0])
+    with pytest.raises(ValueError, match="model class"):
+        bkde.EDMDc(model_class="quadratic").fit(system=pendulum, samples=5000)

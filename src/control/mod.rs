@@ -13,6 +13,19 @@
 //! `d + p` dimensions: the first `d` coordinates are the state (bases 2, 3, …, the same
 //! points the autonomous sampling draws) kept where `H(x) ≤ H_max`, the last `p` are the
 //! input, scaled to the box `U`.
+//!
+//! A constant `B` cannot represent an input that acts through the state (RK4's update
+//! multiplies `u` by functions of `x`): its one-step error has a floor no dictionary moves.
+//! The **bilinear** class ([`ModelClass::Bilinear`]) adds the products of each input with
+//! the lifted state,
+//!
+//! ```text
+//! z_{t+1} = A z_t + Σ_i u_i B_i z_t + B u_t
+//! ```
+//!
+//! fitted the same way on the rows `[z | u ⊗ z | u]` (Bruder, Fu & Vasudevan 2021;
+//! Folkestad & Burdick 2021): the factor's input columns are those `p (m + 1)` regressors,
+//! `B_i` the columns `i m .. (i + 1) m` of the fitted input matrix and `B` its last `p`.
 
 pub mod mpc;
 
@@ -85,6 +98,46 @@ impl InputPairs {
 #[inline]
 fn scale(b: &Interval, v: f64) -> f64 {
     b.lo + b.width() * v
+}
+
+crate::choice! {
+    /// How the inputs enter a lifted model.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum ModelClass: "model class" {
+        /// `z' = A z + B u` (Korda & Mezić).
+        #[default]
+        Linear = "linear",
+        /// `z' = A z + Σ_i u_i B_i z + B u`: the input acts through the state.
+        Bilinear = "bilinear",
+    }
+}
+
+impl ModelClass {
+    /// The input regressors of a row for `m` observables and `p` inputs: `p`, or
+    /// `p (m + 1)` (`u ⊗ z`, then `u`).
+    pub fn regressors(self, m: usize, p: usize) -> usize {
+        match self {
+            Self::Linear => p,
+            Self::Bilinear => p * (m + 1),
+        }
+    }
+
+    /// The input regressors of one row into `out` ([`ModelClass::regressors`] values): `u`,
+    /// or `u_0 z, …, u_{p-1} z, u`.
+    pub fn fill(self, z: &[f64], u: &[f64], out: &mut [f64]) {
+        match self {
+            Self::Linear => out.copy_from_slice(u),
+            Self::Bilinear => {
+                let m = z.len();
+                for (i, &ui) in u.iter().enumerate() {
+                    for (o, &zj) in out[i * m..(i + 1) * m].iter_mut().zip(z) {
+                        *o = ui * zj;
+                    }
+                }
+                out[u.len() * m..].copy_from_slice(u);
+            }
+        }
+    }
 }
 
 /// Checks that a system takes inputs; returns how many.
@@ -165,6 +218,7 @@ pub fn pairs(
 struct InputRows<'a> {
     obs: &'a dyn Observables,
     pairs: &'a InputPairs,
+    class: ModelClass,
 }
 
 impl RowSource for InputRows<'_> {
@@ -173,13 +227,16 @@ impl RowSource for InputRows<'_> {
     }
     fn fill(&self, start: usize, z: &mut [f64], zf: &mut [f64]) -> Result<()> {
         let (d, p, m) = (self.pairs.d, self.pairs.p, self.obs.dim());
+        let r = self.class.regressors(m, p);
         let rows = zf.len() / m;
         let mut lifted = vec![0.0; rows * m];
         self.obs
             .lift_batch(&self.pairs.x[start * d..(start + rows) * d], &mut lifted)?;
-        for (i, row) in z.chunks_exact_mut(m + p).enumerate() {
-            row[..m].copy_from_slice(&lifted[i * m..(i + 1) * m]);
-            row[m..].copy_from_slice(&self.pairs.u[(start + i) * p..(start + i + 1) * p]);
+        for (i, row) in z.chunks_exact_mut(m + r).enumerate() {
+            let zi = &lifted[i * m..(i + 1) * m];
+            row[..m].copy_from_slice(zi);
+            let u = &self.pairs.u[(start + i) * p..(start + i + 1) * p];
+            self.class.fill(zi, u, &mut row[m..]);
         }
         self.obs
             .lift_batch(&self.pairs.fx[start * d..(start + rows) * d], zf)
@@ -188,6 +245,15 @@ impl RowSource for InputRows<'_> {
 
 /// The exact least-squares factor of the pairs lifted by `obs` (inputs appended).
 pub fn factor(obs: &dyn Observables, pairs: &InputPairs) -> Result<Factor> {
+    factor_of_class(obs, pairs, ModelClass::Linear)
+}
+
+/// [`factor`] for a model class: its input regressors appended ([`ModelClass::fill`]).
+pub fn factor_of_class(
+    obs: &dyn Observables,
+    pairs: &InputPairs,
+    class: ModelClass,
+) -> Result<Factor> {
     if obs.state_dim() != pairs.d {
         return Err(crate::error::shape(
             "observables",
@@ -198,9 +264,9 @@ pub fn factor(obs: &dyn Observables, pairs: &InputPairs) -> Result<Factor> {
     if pairs.is_empty() {
         return Err(Error::EmptySampleSet("no pairs with inputs".into()));
     }
-    let (m, p) = (obs.dim(), pairs.p);
-    let mut red = QrReducer::with_inputs(m, p, pairs.d, default_block(m + p))?;
-    red.push_source(&InputRows { obs, pairs })?;
+    let (m, r) = (obs.dim(), class.regressors(obs.dim(), pairs.p));
+    let mut red = QrReducer::with_inputs(m, r, pairs.d, default_block(m + r))?;
+    red.push_source(&InputRows { obs, pairs, class })?;
     red.finish()
 }
 
@@ -230,7 +296,11 @@ pub fn factor_on(
     }
     let (m, p, n) = (obs.dim(), pairs.p, pairs.len());
     let w = 2 * m + p;
-    let rows = InputRows { obs, pairs };
+    let rows = InputRows {
+        obs,
+        pairs,
+        class: ModelClass::Linear,
+    };
     let mut sum = DMatrix::<f64>::zeros(w, w);
     for start in (0..n).step_by(GRAM_BLOCK) {
         let k = GRAM_BLOCK.min(n - start);

@@ -1,0 +1,40 @@
+"""Linear against bilinear models with inputs on the pendulum: one-step training error and
+re-encoded open-loop MAE under random torques.
+
+    python python/examples/bilinear_pendulum.py
+
+The pairs are the paper's 51,558 QMC pairs over state x input (80,000 raw Halton points);
+the validation is 259 trajectories from states of the region past the training indices,
+torques uniform in the input box (+-10), independent per step.
+"""
+
+import time
+
+import numpy as np
+
+import bkde
+
+
+def main() -> None:
+    pendulum = bkde.System.builtin("pendulum")
+    rng = np.random.default_rng(5)
+    x0 = bkde.sample(pendulum, 259, start=300_000)
+    u = rng.uniform(-10, 10, (259, 10, 1))
+    truth = bkde.simulate(pendulum, x0, 10, u)
+    print(f"{'dictionary':<14} {'class':<9} {'regressors':>11} {'fit s':>6} {'train MSE':>10}"
+          f"  {'MAE@1 theta / theta_dot':>24}  {'MAE@10 theta / theta_dot':>24}")
+    for kind, kw, label in [("rbf", {"n_rbf": 100}, "100 RBFs"), ("legendre", {"degree": 12}, "Legendre 12"),
+                            ("legendre", {"degree": 16}, "Legendre 16")]:
+        for cls in ["linear", "bilinear"]:
+            t = time.perf_counter()
+            m = bkde.EDMDc(kind, model_class=cls, **kw).fit(system=pendulum, samples=80_000)
+            seconds = time.perf_counter() - t
+            with np.errstate(all="ignore"):
+                err = np.abs(m.predict(x0, u) - truth).mean(axis=0)
+            cells = [f"{err[s, 0]:.2e} / {err[s, 1]:.2e}" for s in (1, 10)]
+            print(f"{label:<14} {cls:<9} {m.n_observables_:>5} + {m.B.shape[1]:<3} {seconds:6.2f} "
+                  f"{m.diagnostics_['train']['state_mse']:10.2e}  {cells[0]:>24}  {cells[1]:>24}")
+
+
+if __name__ == "__main__":
+    main()

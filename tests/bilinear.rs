@@ -1,0 +1,160 @@
+//! The bilinear model class `z' = A z + Σ_i u_i B_i z + B u`: exact recovery of a known
+//! bilinear system by the same streamed QR, its rollout against the formula, and on the
+//! pendulum the one-step floor of a constant `B` removed.
+
+use bkde::control::{factor_of_class, InputPairs, ModelClass};
+use bkde::eval::{predict, Inputs, Model, Rollout};
+use bkde::kde::{solve, KdeOptions};
+use bkde::{RbfDictionary, RbfWidth, StateObservables};
+use nalgebra::{DMatrix, DVector};
+use rand::{Rng, SeedableRng};
+
+/// `x' = A x + u_0 B_0 x + u_1 B_1 x + B u`, `d = 3`, `p = 2`.
+fn truth() -> (DMatrix<f64>, Vec<DMatrix<f64>>, DMatrix<f64>) {
+    let a = DMatrix::from_row_slice(3, 3, &[0.9, 0.1, 0.0, -0.2, 0.8, 0.3, 0.05, 0.0, 0.7]);
+    let b0 = DMatrix::from_row_slice(3, 3, &[0.1, 0.0, -0.3, 0.2, 0.05, 0.0, 0.0, 0.4, -0.1]);
+    let b1 = DMatrix::from_row_slice(3, 3, &[0.0, 0.2, 0.0, -0.1, 0.0, 0.3, 0.25, 0.0, 0.0]);
+    let b = DMatrix::from_row_slice(3, 2, &[1.0, 0.0, 0.5, -1.0, 0.0, 2.0]);
+    (a, vec![b0, b1], b)
+}
+
+fn step(x: &[f64], u: &[f64]) -> Vec<f64> {
+    let (a, bi, b) = truth();
+    let xv = DVector::from_column_slice(x);
+    let uv = DVector::from_column_slice(u);
+    let mut y = &a * &xv + &b * &uv;
+    for (i, bi) in bi.iter().enumerate() {
+        y += bi * &xv * u[i];
+    }
+    y.as_slice().to_vec()
+}
+
+fn pairs(n: usize, seed: u64) -> InputPairs {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let (mut x, mut u, mut fx) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..n {
+        let xi: Vec<f64> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let ui: Vec<f64> = (0..2).map(|_| rng.random_range(-1.0..1.0)).collect();
+        fx.extend(step(&xi, &ui));
+        x.extend(xi);
+        u.extend(ui);
+    }
+    InputPairs {
+        d: 3,
+        p: 2,
+        x,
+        u,
+        fx,
+        indices: Vec::new(),
+        raw_count: 0,
+    }
+}
+
+#[test]
+fn a_known_bilinear_system_is_recovered_exactly() {
+    let obs = StateObservables { dim: 3 };
+    let data = pairs(2000, 7);
+    let fit = solve(
+        &factor_of_class(&obs, &data, ModelClass::Bilinear).unwrap(),
+        KdeOptions::default(),
+    )
+    .unwrap();
+    let (a, bi, b) = truth();
+    assert_eq!(fit.b.shape(), (3, 2 * 3 + 2));
+    // Exact data and exact solve: to the rounding of 2000-row least squares (1e-10 asked).
+    let close = |x: &DMatrix<f64>, y: &DMatrix<f64>| (x - y).abs().max();
+    assert!(close(&fit.a, &a) < 1e-12, "A off by {}", close(&fit.a, &a));
+    for (i, bi) in bi.iter().enumerate() {
+        let got = fit.b.columns(i * 3, 3).into_owned();
+        assert!(close(&got, bi) < 1e-12, "B_{i} off by {}", close(&got, bi));
+    }
+    assert!(close(&fit.b.columns(6, 2).into_owned(), &b) < 1e-12);
+    assert!(fit.diagnostics.train.state_mse < 1e-25);
+    // The linear class cannot represent it: its floor is far above.
+    let linear = solve(
+        &factor_of_class(&obs, &data, ModelClass::Linear).unwrap(),
+        KdeOptions::default(),
+    )
+    .unwrap();
+    assert!(linear.diagnostics.train.state_mse > 1e-4);
+
+    // The rollout is the bilinear recursion, step by step.
+    let x0 = [0.3, -0.2, 0.5, -0.6, 0.1, 0.0];
+    let u: Vec<f64> = (0..2 * 2 * 8).map(|k| ((k as f64) * 0.7).sin()).collect();
+    let inputs = Inputs::PerTrajectory {
+        values: &u,
+        steps: 8,
+    };
+    for rollout in [Rollout::Linear, Rollout::Reencode] {
+        let pred = predict(
+            Model::bilinear(&fit.a, &fit.b, inputs),
+            &obs,
+            &x0,
+            8,
+            rollout,
+        )
+        .unwrap();
+        for k in 0..2 {
+            let mut x = x0[k * 3..(k + 1) * 3].to_vec();
+            for t in 0..8 {
+                x = step(&x, &u[(k * 8 + t) * 2..(k * 8 + t + 1) * 2]);
+                let p = pred.state(k, t + 1);
+                let err = x
+                    .iter()
+                    .zip(p)
+                    .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    err < 1e-11,
+                    "{rollout} trajectory {k} step {}: {err}",
+                    t + 1
+                );
+            }
+        }
+    }
+    // A B of the wrong shape for the class is a clear error.
+    let e = predict(
+        Model::bilinear(&fit.a, &linear.b, inputs),
+        &obs,
+        &x0,
+        8,
+        Rollout::Linear,
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("[B_0"), "{e}");
+}
+
+#[test]
+fn on_the_pendulum_the_bilinear_class_removes_the_constant_b_floor() {
+    use bkde::system::{SystemKind, SystemOptions};
+    let sys = SystemKind::Pendulum
+        .build(SystemOptions::default())
+        .unwrap();
+    let integrator = bkde::Integrator::for_system(sys.as_ref());
+    let data = bkde::control::pairs(
+        &bkde::Cpu,
+        sys.as_ref(),
+        &integrator,
+        bkde::sampling::SampleRequest::Raw(20_000),
+        0,
+        &mut Default::default(),
+    )
+    .unwrap();
+    let rbf = RbfDictionary::halton(sys.as_ref(), 50, RbfWidth::default()).unwrap();
+    let fit = |class| {
+        solve(
+            &factor_of_class(&rbf, &data, class).unwrap(),
+            KdeOptions::default(),
+        )
+        .unwrap()
+        .diagnostics
+        .train
+        .state_mse
+    };
+    let (linear, bilinear) = (fit(ModelClass::Linear), fit(ModelClass::Bilinear));
+    // Measured (docs/results/control.md): 1.5e-5 against ~1e-9; at least x1000 here.
+    assert!(linear > 1e-6, "linear {linear:e}");
+    assert!(
+        bilinear < linear * 1e-3,
+        "bilinear {bilinear:e}, linear {linear:e}"
+    );
+}
