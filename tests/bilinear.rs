@@ -158,3 +158,145 @@ fn on_the_pendulum_the_bilinear_class_removes_the_constant_b_floor() {
         "bilinear {bilinear:e}, linear {linear:e}"
     );
 }
+
+fn bkde(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_bkde"))
+        .args(args)
+        .output()
+        .expect("the bkde binary runs")
+}
+
+fn ok(args: &[&str]) {
+    let o = bkde(args);
+    assert!(
+        o.status.success(),
+        "bkde {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_refuses() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    ok(&[
+        "run",
+        "--preset",
+        "pendulum-quick",
+        "--set",
+        "raw_samples=4000",
+        "--set",
+        "hidden=[16,16]",
+        "--set",
+        "pretrain.epochs=3",
+        "--set",
+        "varpro.steps=2",
+        "--set",
+        "validation.count=8",
+        "--set",
+        "validation.steps=20",
+        "--set",
+        "validation.horizon=30",
+        "--set",
+        "edmd.rbf=20",
+        "--output-dir",
+        &p("run"),
+    ]);
+    ok(&[
+        "fit-inputs",
+        "--model",
+        &p("run"),
+        "--model-class",
+        "bilinear",
+        "--raw",
+        "8000",
+        "--edmd-centres",
+        "20",
+        "--n-val",
+        "8",
+        "--steps",
+        "20",
+        "--output-dir",
+        &p("inputs"),
+    ]);
+    let info: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("inputs/model/model.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(info["inputs"]["class"], "bilinear");
+    let (r, c, _) = bkde::report::read_npy(&dir.path().join("inputs/model/B.npy")).unwrap();
+    assert_eq!((r, c), (18, 19), "[B_0 B]: m x (m + 1)");
+    let loaded = bkde::report::model::load(&dir.path().join("inputs")).unwrap();
+    std::fs::write(p("x0.csv"), "theta,theta_dot\n0.3,-0.2\n-1.0,0.5\n").unwrap();
+    std::fs::write(p("u.csv"), "torque\n1.5\n-3.0\n4.0\n").unwrap();
+    ok(&[
+        "predict",
+        "--model",
+        &p("inputs"),
+        "--input",
+        &p("x0.csv"),
+        "--steps",
+        "3",
+        "--input-sequence",
+        &p("u.csv"),
+        "--output",
+        &p("pred.csv"),
+    ]);
+    // The CLI's rollout is the bilinear recursion of the saved matrices.
+    let text = std::fs::read_to_string(p("pred.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').skip(2).map(|v| v.parse().unwrap()).collect())
+        .collect();
+    let u = [1.5, -3.0, 4.0];
+    let expected = predict(
+        Model::bilinear(
+            &loaded.encoder.a,
+            loaded.b.as_ref().unwrap(),
+            Inputs::Shared(&u),
+        ),
+        &loaded.encoder,
+        &[0.3, -0.2, -1.0, 0.5],
+        3,
+        Rollout::Reencode,
+    )
+    .unwrap();
+    for (i, row) in rows.iter().enumerate() {
+        let (k, t) = (i / 4, i % 4);
+        assert_eq!(
+            row.as_slice(),
+            expected.state(k, t),
+            "trajectory {k} step {t}"
+        );
+    }
+    let o = bkde(&[
+        "control",
+        "--model",
+        &p("inputs"),
+        "--x0",
+        "0,0",
+        "--target",
+        "1,0",
+        "--steps",
+        "5",
+        "--output",
+        &p("loop.csv"),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("bilinear model"));
+    let o = bkde(&[
+        "fit-inputs",
+        "--model",
+        &p("run"),
+        "--model-class",
+        "bilinear",
+        "--solver",
+        "gram",
+        "--output-dir",
+        &p("gram"),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("exact QR"));
+}

@@ -416,7 +416,8 @@ class BKDE(_Model):
 
     def fit_inputs(self, X=None, U=None, Y=None, *, system: Optional[System] = None,
                    samples: Optional[int] = None, raw: bool = True, start: int = 0,
-                   solver: str = "qr", rcond: Optional[float] = None, varpro_steps: int = 0,
+                   solver: str = "qr", rcond: Optional[float] = None,
+                   model_class: str = "linear", varpro_steps: int = 0,
                    edmd_rbf: int = 0, stabilize: Optional[float] = None,
                    n_val: Optional[int] = None, steps: Optional[int] = None,
                    integrator: str = "rk4", substeps: Optional[int] = None) -> "BKDE":
@@ -440,7 +441,7 @@ class BKDE(_Model):
         out = BKDE(self.preset, config=self.config, set=self.set, device=self.device, progress=self.progress)
         out.model_ = _bkde.fit_inputs(
             model, system, x, u, y, samples=samples, raw=raw, start=int(start), solver=solver,
-            rcond=rcond, varpro_steps=int(varpro_steps), edmd_rbf=int(edmd_rbf),
+            rcond=rcond, model_class=model_class, varpro_steps=int(varpro_steps), edmd_rbf=int(edmd_rbf),
             stabilize=stabilize, n_val=n_val, steps=steps, integrator=integrator,
             substeps=substeps, device=self.device, progress=self.progress,
         )

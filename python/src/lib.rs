@@ -1116,7 +1116,8 @@ fn sequences(u: &PyReadonlyArray3<'_, f64>, n: usize, p: usize) -> PyResult<Vec<
 /// B-KDE with inputs when `varpro_steps > 0`, validated under random input sequences.
 #[pyfunction]
 #[pyo3(signature = (model, system=None, x=None, u=None, y=None, *, samples=None, raw=true,
-    start=0, solver="qr", rcond=None, varpro_steps=0, edmd_rbf=0, stabilize=None, n_val=None,
+    start=0, solver="qr", rcond=None, model_class="linear", varpro_steps=0, edmd_rbf=0,
+    stabilize=None, n_val=None,
     steps=None, seed=bkde::experiment::DEFAULT_VALIDATION_SEED, integrator="rk4",
     substeps=None, device="cpu", progress=None))]
 #[allow(clippy::too_many_arguments)]
@@ -1132,6 +1133,7 @@ fn fit_inputs<'py>(
     start: u64,
     solver: &str,
     rcond: Option<f64>,
+    model_class: &str,
     varpro_steps: usize,
     edmd_rbf: usize,
     stabilize: Option<f64>,
@@ -1175,6 +1177,7 @@ fn fit_inputs<'py>(
         solver: choice(py, solver)?,
         rcond,
     };
+    config.model_class = choice(py, model_class)?;
     config.varpro.steps = varpro_steps;
     config.edmd.rbf = edmd_rbf;
     config.stabilize = stabilize;
@@ -1223,7 +1226,11 @@ fn fit_inputs<'py>(
     info.method = kept.kind().key().into();
     info.stable = None;
     let (names, bounds) = bkde::control::input_box(sys.as_ref());
-    info.inputs = Some(bkde::report::model::InputInfo { names, bounds });
+    info.inputs = Some(bkde::report::model::InputInfo {
+        names,
+        bounds,
+        class: config.model_class,
+    });
     Ok(PyKoopmanModel {
         encoder,
         stable: None,
@@ -1280,6 +1287,16 @@ fn load_model(
         path: Some(path),
         system: Some(system),
     })
+}
+
+impl PyKoopmanModel {
+    /// How its inputs enter and how many there are (`B`'s columns for a linear model).
+    fn input_class(&self) -> (ModelClass, usize) {
+        match &self.info.inputs {
+            Some(i) => (i.class, i.names.len()),
+            None => (ModelClass::Linear, self.b.as_ref().map_or(0, |b| b.ncols())),
+        }
+    }
 }
 
 #[pymethods]
@@ -1431,14 +1448,20 @@ impl PyKoopmanModel {
                 return Err(PyValueError::new_err("a model with inputs is saved stable already (stabilize): predict without stable"));
             }
             let how: Rollout = choice(py, rollout)?;
+            let (class, p) = self.input_class();
             let d = self.encoder.state_dim();
             let xs = states(&x0, d, "x0")?;
-            let us = sequences(&u, xs.len() / d, b.ncols())?;
-            let (n, steps) = (xs.len() / d, us.len() / (xs.len() / d * b.ncols()));
+            let n = xs.len() / d;
+            let us = sequences(&u, n, p)?;
+            let steps = us.len() / (n * p);
             let (enc, a) = (&self.encoder, &self.encoder.a);
             let traj = detached(py, None, || {
                 let inputs = bkde::eval::Inputs::PerTrajectory { values: &us, steps };
-                self::rollout(Model::forced(a, b, inputs), enc, &xs, steps, how)
+                let model = match class {
+                    ModelClass::Linear => Model::forced(a, b, inputs),
+                    ModelClass::Bilinear => Model::bilinear(a, b, inputs),
+                };
+                self::rollout(model, enc, &xs, steps, how)
             })?;
             return traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d]);
         }
@@ -1856,6 +1879,12 @@ impl PyMpc {
                     "this model has no inputs (no B): fit one with inputs first (fit_inputs)",
                 ));
             };
+            if m.input_class().0 != ModelClass::Linear {
+                return Err(PyValueError::new_err(
+                    "the MPC predicts with a linear model z' = A z + B u; a bilinear model needs \
+                     the nonlinear MPC, which is not built yet",
+                ));
+            }
             let system = m.system.as_ref().map(|s| s.clone_ref(py));
             (
                 m.encoder.a.clone(),

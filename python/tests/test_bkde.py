@@ -525,3 +525,34 @@ def test_bilinear_edmd_with_inputs(pendulum):
         bkde.MPC(bilinear, [1.0, 0.0])
     with pytest.raises(ValueError, match="model class"):
         bkde.EDMDc(model_class="quadratic").fit(system=pendulum, samples=5000)
+
+
+def test_bilinear_fit_inputs_round_trips_with_the_cli(pendulum, tmp_path):
+    import subprocess
+
+    base = bkde.BKDE("pendulum-quick", set=QUICK).fit()
+    forced = base.fit_inputs(model_class="bilinear", samples=8000, n_val=8, steps=20)
+    m = forced.n_observables_
+    assert forced.B.shape == (m, m + 1)
+    x0 = bkde.sample(pendulum, 3, start=80_000)
+    u = np.random.default_rng(4).uniform(-10, 10, (3, 6, 1))
+    run = tmp_path / "bilinear"
+    forced.save(run)
+    loaded = bkde.load(run)
+    assert np.array_equal(loaded.predict(x0, u=u), forced.predict(x0, u=u))
+    states = tmp_path / "x0.csv"
+    np.savetxt(states, x0, delimiter=",", header="theta,theta_dot", comments="", fmt="%.17g")
+    seq = tmp_path / "u.csv"
+    np.savetxt(seq, u[0], delimiter=",", header="torque", comments="", fmt="%.17g")
+    out = tmp_path / "pred.csv"
+    subprocess.run(
+        [bkde_binary(), "predict", "--model", str(run), "--input", str(states), "--steps", "6",
+         "--input-sequence", str(seq), "--output", str(out)],
+        check=True, capture_output=True,
+    )
+    cli = np.loadtxt(out, delimiter=",", skiprows=1)[:, 2:].reshape(3, 7, 2)
+    assert np.array_equal(cli, loaded.predict(x0, u=u[0]))
+    with pytest.raises(ValueError, match="bilinear model needs"):
+        bkde.MPC(loaded, [1.0, 0.0])
+    with pytest.raises(ValueError, match="exact QR"):
+        base.fit_inputs(model_class="bilinear", solver="gram", samples=4000)

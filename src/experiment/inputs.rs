@@ -19,7 +19,7 @@ use serde::Serialize;
 use super::{evaluate, Method, MethodKind, RbfSpec, Truth, DEFAULT_VALIDATION_SEED};
 use crate::compute::Compute;
 use crate::config::{defaults, EdmdBaseline, VarproConfig};
-use crate::control::{pairs, random_inputs, stabilize_pair, InputPairs, StablePair};
+use crate::control::{pairs, random_inputs, stabilize_pair, InputPairs, ModelClass, StablePair};
 use crate::data::{random_region_states, DataFile, DataSource};
 use crate::encoder::model::HostEncoder;
 use crate::encoder::varpro::{optimize, EncoderProblem, Problem, StopReason};
@@ -52,6 +52,8 @@ pub struct InputsConfig {
     /// Make every fitted pair stable (`ρ(A) ≤ rho_max`, `B` refitted) before it is
     /// evaluated and saved: what horizon predictions (MPC) want. `None`: as fitted.
     pub stabilize: Option<f64>,
+    /// How the inputs enter the models: `z' = A z + B u`, or bilinear ([`ModelClass`]).
+    pub model_class: ModelClass,
     /// Validation: trajectories, steps, seed (initial states and input sequences).
     pub n_val: usize,
     pub steps: usize,
@@ -74,6 +76,7 @@ impl InputsConfig {
                 width_factor: DEFAULT_WIDTH_FACTOR,
             },
             stabilize: None,
+            model_class: ModelClass::Linear,
             n_val: p.validation.0,
             steps: p.validation.1,
             seed: DEFAULT_VALIDATION_SEED,
@@ -101,6 +104,20 @@ impl InputsConfig {
         if let Some(rho) = self.stabilize {
             if !(rho.is_finite() && rho > 0.0) {
                 return Err(Error::invalid("rho_max", rho, "a finite number > 0"));
+            }
+        }
+        if self.model_class == ModelClass::Bilinear {
+            if self.kde.solver != crate::kde::Solver::Qr {
+                return Err(Error::Config(
+                    "the bilinear class is fitted by the exact QR (--solver qr)".into(),
+                ));
+            }
+            if self.varpro.steps > 0 {
+                return Err(Error::Config(
+                    "B-KDE with inputs trains the linear class only (--varpro-steps 0 with \
+                     --model-class bilinear)"
+                        .into(),
+                ));
             }
         }
         Ok(())
@@ -272,7 +289,7 @@ pub fn run(
 
     let t = Instant::now();
     progress.begin("KDE with inputs (exact solve)", None);
-    let kde_factor = crate::control::factor_on(compute, start, &train, config.kde)?;
+    let kde_factor = factor(compute, start, &train, config)?;
     let kde = crate::kde::solve(&kde_factor, config.kde)?;
     progress.finish();
     timings.kde_s = t.elapsed().as_secs_f64();
@@ -308,7 +325,7 @@ pub fn run(
             centres: None,
         }
         .build(sys)?;
-        let factor = crate::control::factor_on(compute, &dict, &train, config.kde)?;
+        let factor = factor(compute, &dict, &train, config)?;
         let koopman = crate::kde::solve(&factor, config.kde)?;
         progress.finish();
         fitted.push(Fitted {
@@ -341,7 +358,7 @@ pub fn run(
             f.kind,
             f.obs.as_ref(),
             a,
-            Some(b),
+            Some((b, config.model_class)),
             k.diagnostics.train.state_mse,
             truth_with_inputs,
         )?;
@@ -370,6 +387,20 @@ pub fn run(
         inputs,
         timings,
     })
+}
+
+/// The factor of the pairs lifted by `obs` for the configuration's class and solver: the
+/// linear class on `compute` by either solver, the bilinear by the exact QR.
+fn factor(
+    compute: &dyn Compute,
+    obs: &dyn Observables,
+    train: &InputPairs,
+    config: &InputsConfig,
+) -> Result<Factor> {
+    match config.model_class {
+        ModelClass::Linear => crate::control::factor_on(compute, obs, train, config.kde),
+        class => crate::control::factor_of_class(obs, train, class),
+    }
 }
 
 /// B-KDE with inputs: variable projection of `start` on the training pairs, early-stopped

@@ -29,6 +29,7 @@ use nalgebra::DMatrix;
 use serde::Serialize;
 
 use crate::compute::Compute;
+use crate::control::ModelClass;
 use crate::cpu::Cpu;
 use crate::data::random_region_states;
 use crate::dictionary::Dictionary;
@@ -443,16 +444,22 @@ impl<'a> Truth<'a> {
         }
     }
 
-    /// The model `(a, b)` under this truth's inputs.
-    fn model(&self, a: &'a DMatrix<f64>, b: Option<&'a DMatrix<f64>>) -> Result<Model<'a>> {
+    /// The model `(a, b)` under this truth's inputs, `b` entering as its class says.
+    fn model(
+        &self,
+        a: &'a DMatrix<f64>,
+        b: Option<(&'a DMatrix<f64>, ModelClass)>,
+    ) -> Result<Model<'a>> {
         let steps = self.trajectories.n_states() - 1;
         match (b, self.inputs) {
             (None, None) => Ok(Model::autonomous(a)),
-            (Some(b), Some(values)) => Ok(Model::forced(
-                a,
-                b,
-                crate::eval::Inputs::PerTrajectory { values, steps },
-            )),
+            (Some((b, class)), Some(values)) => {
+                let inputs = crate::eval::Inputs::PerTrajectory { values, steps };
+                Ok(match class {
+                    ModelClass::Linear => Model::forced(a, b, inputs),
+                    ModelClass::Bilinear => Model::bilinear(a, b, inputs),
+                })
+            }
             (Some(_), None) => Err(Error::Shape {
                 what: "validation inputs",
                 expected: "the input sequences of a model with inputs".into(),
@@ -472,7 +479,7 @@ impl<'a> Truth<'a> {
         &self,
         obs: &dyn Observables,
         a: &DMatrix<f64>,
-        b: Option<&DMatrix<f64>>,
+        b: Option<(&DMatrix<f64>, ModelClass)>,
     ) -> Result<(Vec<(Rollout, ErrorStats)>, Trajectories)> {
         use crate::choice::Choice;
         let truth = self.trajectories;
@@ -496,12 +503,12 @@ impl<'a> Truth<'a> {
 }
 
 /// Both rollouts of `(obs, a[, b])` from the truth's initial states, their MAE against it,
-/// and `ρ(A)`: the one evaluation of every experiment.
+/// and `ρ(A)`: the one evaluation of every experiment (`b` with the class it enters by).
 pub fn evaluate(
     kind: MethodKind,
     obs: &dyn Observables,
     a: &DMatrix<f64>,
-    b: Option<&DMatrix<f64>>,
+    b: Option<(&DMatrix<f64>, ModelClass)>,
     train_state_mse: f64,
     truth: Truth<'_>,
 ) -> Result<Method> {
@@ -509,7 +516,7 @@ pub fn evaluate(
     Ok(Method {
         kind,
         a: a.clone(),
-        b: b.cloned(),
+        b: b.map(|(b, _)| b.clone()),
         spectral_radius: crate::kde::spectral_radius(a)?,
         train_state_mse,
         mae,

@@ -81,6 +81,7 @@ pub fn write_fit(run: &InputRun, sys: &dyn System, out: OutputDir) -> Result<Com
             inputs: Some(InputInfo {
                 names: input_names,
                 bounds,
+                class: run.config.model_class,
             }),
         },
     )?;

@@ -6,8 +6,8 @@
 //! - `A_stable.npy`, when the run made the kept `A` stable (`stabilize`): that matrix,
 //!   described by `model.json`'s `stable`; `bkde predict --stable` rolls it out.
 //! - `B.npy`, for a model with inputs (`bkde fit-inputs`): `z' = A z + B u`, the inputs
-//!   named and boxed in `model.json`'s `inputs`; `bkde control` and `bkde predict
-//!   --inputs` use it.
+//!   named and boxed in `model.json`'s `inputs` (a bilinear model's `[B_0 … B_{p-1} B]`,
+//!   `inputs.class = "bilinear"`); `bkde control` and `bkde predict --inputs` use it.
 //!
 //! `bkde predict` loads the three and rolls the f64 model out; the predictions are those
 //! the run itself reports, bit for bit.
@@ -60,6 +60,14 @@ pub struct InputInfo {
     pub names: Vec<String>,
     /// The input box the model was fitted on.
     pub bounds: Vec<crate::system::Interval>,
+    /// How the inputs enter: `linear` (`B.npy` is `m x p`) or `bilinear` (`B.npy` is
+    /// `[B_0 … B_{p-1} B]`, `m x p (m + 1)`). Absent: linear.
+    #[serde(default, skip_serializing_if = "is_linear")]
+    pub class: crate::control::ModelClass,
+}
+
+fn is_linear(class: &crate::control::ModelClass) -> bool {
+    *class == crate::control::ModelClass::Linear
 }
 
 /// How `A_stable.npy` was made from `A.npy`.
@@ -207,7 +215,8 @@ pub fn load_for(path: &Path, system: Option<&SystemSpec>) -> Result<LoadedModel>
     let b = match &info.inputs {
         Some(inputs) => {
             check_inputs(&info_path, &info, inputs, sys.as_ref())?;
-            Some(read_matrix(&dir.join("B.npy"), m, sys.input_dim())?)
+            let cols = inputs.class.regressors(m, sys.input_dim());
+            Some(read_matrix(&dir.join("B.npy"), m, cols)?)
         }
         None => None,
     };

@@ -87,6 +87,13 @@ pub fn exec(a: Args) -> Result<()> {
             a.model.display()
         );
     };
+    anyhow::ensure!(
+        inputs.class == bkde::control::ModelClass::Linear,
+        "{} is a {} model: the MPC predicts with z' = A z + B u (a bilinear model needs the \
+         nonlinear MPC, which is not built yet)",
+        a.model.display(),
+        inputs.class
+    );
     let sys = loaded.info.system.build(loaded.info.system_options()?)?;
     let integrator = match a.substeps {
         Some(n) => bkde::Integrator::new(n)?,

@@ -1,6 +1,7 @@
 //! `bkde fit-inputs`: models with inputs `z' = A z + B u` from a saved encoder, written as a
 //! run directory with the kept model.
 
+use bkde::control::ModelClass;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -45,6 +46,10 @@ pub struct Args {
     integrator: RkMethod,
     #[arg(long, value_parser = choice::<Solver>(), default_value_t = Solver::Qr)]
     solver: Solver,
+    /// How the inputs enter: linear (z' = A z + B u) or bilinear (z' = A z + sum_i u_i B_i z
+    /// + B u, the input acting through the state; exact QR, KDE and EDMD only).
+    #[arg(long, value_parser = choice::<ModelClass>(), default_value_t = ModelClass::Linear)]
+    model_class: ModelClass,
     /// Relative cut-off of the solve (default: the solver's).
     #[arg(long)]
     rcond: Option<f64>,
@@ -118,6 +123,7 @@ pub fn exec(a: Args) -> Result<()> {
     config.edmd.rbf = a.edmd_centres;
     config.edmd.width_factor = a.edmd_width;
     config.stabilize = a.stabilize;
+    config.model_class = a.model_class;
     config.n_val = a.n_val.unwrap_or(config.n_val);
     config.steps = a.steps.unwrap_or(config.steps);
     config.seed = a.seed;

@@ -1,6 +1,7 @@
 //! `bkde predict`: a saved model rolled out from initial states (under an input sequence
 //! for a model with inputs), streamed to CSV.
 
+use bkde::control::ModelClass;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -89,7 +90,10 @@ pub fn exec(a: Args) -> Result<()> {
                 }
             }
             what = format!(" with inputs {}", inputs.names.join(", "));
-            Model::forced(&loaded.encoder.a, b, Inputs::Shared(&u))
+            match inputs.class {
+                ModelClass::Linear => Model::forced(&loaded.encoder.a, b, Inputs::Shared(&u)),
+                ModelClass::Bilinear => Model::bilinear(&loaded.encoder.a, b, Inputs::Shared(&u)),
+            }
         }
         (Some(_), _, _) => anyhow::bail!(
             "{} has no inputs: --input-sequence needs a model of `bkde fit-inputs`",
