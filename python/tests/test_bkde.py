@@ -441,9 +441,23 @@ def test_ctrl_c_interrupts_a_long_fit_within_a_second(pendulum, fit):
     assert bkde.EDMD(n_rbf=20).fit(system=pendulum, samples=3000).n_observables_ == 22
 
 
-def test_bkde_with_inputs_round_trips_with_the_cli_and_controls(pendulum, tmp_path):
+def cli_predict(tmp_path, run, x0, u):
+    """`bkde predict --input-sequence` of the pendulum model in `run` from the states `x0`
+    under the one sequence `u` (steps x 1), as an array (n, steps + 1, 2)."""
     import subprocess
 
+    states, seq, out = tmp_path / "x0.csv", tmp_path / "u.csv", tmp_path / "pred.csv"
+    np.savetxt(states, x0, delimiter=",", header="theta,theta_dot", comments="", fmt="%.17g")
+    np.savetxt(seq, u, delimiter=",", header="torque", comments="", fmt="%.17g")
+    subprocess.run(
+        [bkde_binary(), "predict", "--model", str(run), "--input", str(states), "--steps",
+         str(len(u)), "--input-sequence", str(seq), "--output", str(out)],
+        check=True, capture_output=True,
+    )
+    return np.loadtxt(out, delimiter=",", skiprows=1)[:, 2:].reshape(len(x0), len(u) + 1, 2)
+
+
+def test_bkde_with_inputs_round_trips_with_the_cli_and_controls(pendulum, tmp_path):
     base = bkde.BKDE("pendulum-quick", set=QUICK).fit()
     assert base.B is None
     with pytest.raises(ValueError, match="no inputs"):
@@ -462,18 +476,7 @@ def test_bkde_with_inputs_round_trips_with_the_cli_and_controls(pendulum, tmp_pa
     forced.save(run)
     loaded = bkde.load(run)
     assert np.array_equal(loaded.B, forced.B) and np.array_equal(loaded.predict(x0, u=u), pred)
-    states = tmp_path / "x0.csv"
-    np.savetxt(states, x0, delimiter=",", header="theta,theta_dot", comments="", fmt="%.17g")
-    seq = tmp_path / "u.csv"
-    np.savetxt(seq, u[0], delimiter=",", header="torque", comments="", fmt="%.17g")
-    out = tmp_path / "pred.csv"
-    subprocess.run(
-        [bkde_binary(), "predict", "--model", str(run), "--input", str(states), "--steps", "12",
-         "--input-sequence", str(seq), "--output", str(out)],
-        check=True, capture_output=True,
-    )
-    cli = np.loadtxt(out, delimiter=",", skiprows=1)[:, 2:].reshape(4, 13, 2)
-    assert np.array_equal(cli, loaded.predict(x0, u=u[0]))
+    assert np.array_equal(cli_predict(tmp_path, run, x0, u[0]), loaded.predict(x0, u=u[0]))
     # The loaded model controls the pendulum it was made on.
     loop = bkde.MPC(loaded, [1.0, 0.0], horizon=15).closed_loop([0.0, 0.0], 30)
     assert loop["states"].shape == (31, 2) and np.all(np.abs(loop["inputs"]) <= 10.0)
@@ -528,8 +531,6 @@ def test_bilinear_edmd_with_inputs(pendulum):
 
 
 def test_bilinear_fit_inputs_round_trips_with_the_cli(pendulum, tmp_path):
-    import subprocess
-
     base = bkde.BKDE("pendulum-quick", set=QUICK).fit()
     forced = base.fit_inputs(model_class="bilinear", samples=8000, n_val=8, steps=20)
     m = forced.n_observables_
@@ -540,18 +541,7 @@ def test_bilinear_fit_inputs_round_trips_with_the_cli(pendulum, tmp_path):
     forced.save(run)
     loaded = bkde.load(run)
     assert np.array_equal(loaded.predict(x0, u=u), forced.predict(x0, u=u))
-    states = tmp_path / "x0.csv"
-    np.savetxt(states, x0, delimiter=",", header="theta,theta_dot", comments="", fmt="%.17g")
-    seq = tmp_path / "u.csv"
-    np.savetxt(seq, u[0], delimiter=",", header="torque", comments="", fmt="%.17g")
-    out = tmp_path / "pred.csv"
-    subprocess.run(
-        [bkde_binary(), "predict", "--model", str(run), "--input", str(states), "--steps", "6",
-         "--input-sequence", str(seq), "--output", str(out)],
-        check=True, capture_output=True,
-    )
-    cli = np.loadtxt(out, delimiter=",", skiprows=1)[:, 2:].reshape(3, 7, 2)
-    assert np.array_equal(cli, loaded.predict(x0, u=u[0]))
+    assert np.array_equal(cli_predict(tmp_path, run, x0, u[0]), loaded.predict(x0, u=u[0]))
     with pytest.raises(ValueError, match="bilinear model needs"):
         bkde.MPC(loaded, [1.0, 0.0])
     with pytest.raises(ValueError, match="exact QR"):
