@@ -78,14 +78,25 @@ impl<'a> Model<'a> {
         }
     }
 
-    /// The bilinear model `z' = A z + Σ_i u_i B_i z + B u` under `inputs`; `b` is
-    /// `[B_0 … B_{p-1} B]` (`dim × p (dim + 1)`).
-    pub fn bilinear(a: &'a DMatrix<f64>, b: &'a DMatrix<f64>, inputs: Inputs<'a>) -> Self {
+    /// The model of `class` under `inputs`: `b` is the input matrix of its regressors
+    /// ([`crate::control::ModelClass::fill`]; for the bilinear class `[B_0 … B_{p-1} B]`).
+    pub fn of_class(
+        a: &'a DMatrix<f64>,
+        b: &'a DMatrix<f64>,
+        inputs: Inputs<'a>,
+        class: crate::control::ModelClass,
+    ) -> Self {
         Self {
             a,
             b: Some((b, inputs)),
-            class: crate::control::ModelClass::Bilinear,
+            class,
         }
+    }
+
+    /// The bilinear model `z' = A z + Σ_i u_i B_i z + B u` under `inputs`; `b` is
+    /// `[B_0 … B_{p-1} B]` (`dim × p (dim + 1)`).
+    pub fn bilinear(a: &'a DMatrix<f64>, b: &'a DMatrix<f64>, inputs: Inputs<'a>) -> Self {
+        Self::of_class(a, b, inputs, crate::control::ModelClass::Bilinear)
     }
 }
 
@@ -110,9 +121,9 @@ impl Forcing<'_> {
     fn regressors(&self, u: DMatrix<f64>, zt: &DMatrix<f64>) -> DMatrix<f64> {
         match self.class {
             crate::control::ModelClass::Linear => u,
-            crate::control::ModelClass::Bilinear => {
+            class => {
                 let (m, n, p) = (zt.nrows(), zt.ncols(), self.p);
-                let mut w = DMatrix::zeros(p * (m + 1), n);
+                let mut w = DMatrix::zeros(class.regressors(m, p), n);
                 for j in 0..n {
                     let (z, uj) = (zt.column(j), u.column(j));
                     let mut col = w.column_mut(j);
@@ -186,21 +197,16 @@ impl<'a> ModelStepper<'a> {
         let forcing = match model.b {
             None => None,
             Some((b, inputs)) => {
-                let p = match model.class {
-                    crate::control::ModelClass::Linear => b.ncols(),
-                    crate::control::ModelClass::Bilinear => b.ncols() / (m + 1),
-                };
-                if b.nrows() != m || p == 0 || model.class.regressors(m, p) != b.ncols() {
+                let p = model.class.inputs(m, b.ncols()).unwrap_or(0);
+                if b.nrows() != m || p == 0 {
                     return Err(Error::Shape {
                         what: "B",
-                        expected: match model.class {
-                            crate::control::ModelClass::Linear => {
-                                format!("{m} rows and at least one input")
-                            }
-                            crate::control::ModelClass::Bilinear => {
-                                format!("{m} rows and p ({m} + 1) columns ([B_0 … B_(p-1) B])")
-                            }
-                        },
+                        expected: format!(
+                            "{m} rows and a whole multiple of {} columns (the {} class's \
+                             regressors per input; bilinear: [B_0 … B_(p-1) B])",
+                            model.class.regressors(m, 1),
+                            model.class
+                        ),
                         found: format!("{} x {}", b.nrows(), b.ncols()),
                     });
                 }

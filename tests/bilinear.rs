@@ -300,3 +300,82 @@ fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_refuses() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("exact QR"));
 }
+
+#[test]
+fn a_system_quadratic_in_its_input_is_recovered_exactly_by_the_quadratic_class() {
+    // x' = A x + u B_0 x + u² C_0 x + b u + c u², d = 2, p = 1.
+    let a = DMatrix::from_row_slice(2, 2, &[0.9, 0.2, -0.1, 0.8]);
+    let b0 = DMatrix::from_row_slice(2, 2, &[0.1, 0.0, 0.3, -0.2]);
+    let c0 = DMatrix::from_row_slice(2, 2, &[0.0, -0.05, 0.02, 0.04]);
+    let (b, c) = ([1.0, 0.5], [-0.3, 0.2]);
+    let f = |x: &[f64], u: f64| -> Vec<f64> {
+        let xv = DVector::from_column_slice(x);
+        let y = &a * &xv + &b0 * &xv * u + &c0 * &xv * (u * u);
+        (0..2).map(|i| y[i] + b[i] * u + c[i] * u * u).collect()
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let (mut x, mut u, mut fx) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..1000 {
+        let xi: Vec<f64> = (0..2).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let ui: f64 = rng.random_range(-1.0..1.0);
+        fx.extend(f(&xi, ui));
+        x.extend(xi);
+        u.push(ui);
+    }
+    let data = InputPairs {
+        d: 2,
+        p: 1,
+        x,
+        u,
+        fx,
+        indices: Vec::new(),
+        raw_count: 0,
+    };
+    let obs = StateObservables { dim: 2 };
+    let fit = |class| {
+        solve(
+            &factor_of_class(&obs, &data, class).unwrap(),
+            KdeOptions::default(),
+        )
+        .unwrap()
+    };
+    let quad = fit(ModelClass::Quadratic);
+    // Columns: u z (2), u² z (2), u, u².
+    assert_eq!(quad.b.ncols(), 2 * (2 + 1));
+    let close = |x: &DMatrix<f64>, y: &DMatrix<f64>| (x - y).abs().max();
+    assert!(close(&quad.a, &a) < 1e-12);
+    assert!(close(&quad.b.columns(0, 2).into_owned(), &b0) < 1e-12);
+    assert!(close(&quad.b.columns(2, 2).into_owned(), &c0) < 1e-12);
+    let tail = quad.b.columns(4, 2).into_owned();
+    assert!(
+        (0..2).all(|i| (tail[(i, 0)] - b[i]).abs() < 1e-12 && (tail[(i, 1)] - c[i]).abs() < 1e-12)
+    );
+    assert!(quad.diagnostics.train.state_mse < 1e-25);
+    // The bilinear class stops at the u² terms it cannot carry.
+    assert!(fit(ModelClass::Bilinear).diagnostics.train.state_mse > 1e-6);
+    // The rollout of the quadratic class is the recursion.
+    let seq = [0.4, -0.7, 0.9];
+    let pred = predict(
+        Model::of_class(
+            &quad.a,
+            &quad.b,
+            Inputs::Shared(&seq),
+            ModelClass::Quadratic,
+        ),
+        &obs,
+        &[0.2, -0.5],
+        3,
+        Rollout::Linear,
+    )
+    .unwrap();
+    let mut xs = vec![0.2, -0.5];
+    for (t, &ut) in seq.iter().enumerate() {
+        xs = f(&xs, ut);
+        let p = pred.state(0, t + 1);
+        assert!(
+            (p[0] - xs[0]).abs() < 1e-12 && (p[1] - xs[1]).abs() < 1e-12,
+            "step {}",
+            t + 1
+        );
+    }
+}

@@ -476,7 +476,8 @@ class EDMDc(_Lifted):
     ``rho(A) <= rho`` and refits ``B`` (what horizon predictions, MPC, want).
     ``model_class="bilinear"`` fits ``z' = A z + Σ_i u_i B_i z + B u`` on the rows
     ``[z | u ⊗ z | u]``: the input acting through the state, which a constant ``B`` cannot
-    represent (``B`` is then ``[B_0 … B_{p-1} B]``, ``m x p (m + 1)``).
+    represent (``B`` is then ``[B_0 … B_{p-1} B]``, ``m x p (m + 1)``);
+    ``"quadratic"`` adds each input's square (``[u ⊗ z, u² ⊗ z, u, u²]``).
     """
 
     def __init__(

@@ -1,4 +1,4 @@
-"""Linear against bilinear models with inputs on the pendulum: one-step training error and
+"""Linear, bilinear and quadratic-in-u models with inputs on the pendulum: one-step training error and
 re-encoded open-loop MAE under random torques.
 
     python python/examples/bilinear_pendulum.py
@@ -25,7 +25,7 @@ def main() -> None:
           f"  {'MAE@1 theta / theta_dot':>24}  {'MAE@10 theta / theta_dot':>24}")
     for kind, kw, label in [("rbf", {"n_rbf": 100}, "100 RBFs"), ("legendre", {"degree": 12}, "Legendre 12"),
                             ("legendre", {"degree": 16}, "Legendre 16")]:
-        for cls in ["linear", "bilinear"]:
+        for cls in ["linear", "bilinear", "quadratic"]:
             t = time.perf_counter()
             m = bkde.EDMDc(kind, model_class=cls, **kw).fit(system=pendulum, samples=80_000)
             seconds = time.perf_counter() - t

@@ -1457,11 +1457,7 @@ impl PyKoopmanModel {
             let (enc, a) = (&self.encoder, &self.encoder.a);
             let traj = detached(py, None, || {
                 let inputs = bkde::eval::Inputs::PerTrajectory { values: &us, steps };
-                let model = match class {
-                    ModelClass::Linear => Model::forced(a, b, inputs),
-                    ModelClass::Bilinear => Model::bilinear(a, b, inputs),
-                };
-                self::rollout(model, enc, &xs, steps, how)
+                self::rollout(Model::of_class(a, b, inputs, class), enc, &xs, steps, how)
             })?;
             return traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d]);
         }
@@ -1724,7 +1720,9 @@ impl PyInputModel {
 
     #[getter]
     fn n_inputs(&self) -> usize {
-        self.b.ncols() / (self.class.regressors(self.dictionary.dim(), 1))
+        self.class
+            .inputs(self.dictionary.dim(), self.b.ncols())
+            .unwrap_or(0)
     }
 
     #[getter]
@@ -1786,11 +1784,7 @@ impl PyInputModel {
         let (a, b) = (&self.a, &self.b);
         let traj = detached(py, None, || {
             let inputs = bkde::eval::Inputs::PerTrajectory { values: &us, steps };
-            let model = match class {
-                ModelClass::Linear => Model::forced(a, b, inputs),
-                ModelClass::Bilinear => Model::bilinear(a, b, inputs),
-            };
-            self::rollout(model, dict, &xs, steps, how)
+            self::rollout(Model::of_class(a, b, inputs, class), dict, &xs, steps, how)
         })?;
         traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
     }
@@ -1806,6 +1800,14 @@ struct PyMpc {
     /// The model's system: the default plant of `closed_loop`.
     system: Option<Py<PySystem>>,
     steps: usize,
+}
+
+/// Why the MPC refuses a model of `class` (not linear).
+fn nonlinear_mpc(class: ModelClass) -> PyErr {
+    PyValueError::new_err(format!(
+        "the MPC predicts with a linear model z' = A z + B u; a {class} model needs the \
+         nonlinear MPC, which is not built yet"
+    ))
 }
 
 /// The input reference of a user's choice: `model` (the input that holds the target in
@@ -1861,10 +1863,7 @@ impl PyMpc {
         let (a, b, lift, system): Parts = if let Ok(m) = model.cast::<PyInputModel>() {
             let m = m.get();
             if m.class != ModelClass::Linear {
-                return Err(PyValueError::new_err(
-                    "the MPC predicts with a linear model z' = A z + B u; a bilinear model needs \
-                     the nonlinear MPC, which is not built yet",
-                ));
+                return Err(nonlinear_mpc(m.class));
             }
             (
                 m.a.clone(),
@@ -1880,10 +1879,7 @@ impl PyMpc {
                 ));
             };
             if m.input_class().0 != ModelClass::Linear {
-                return Err(PyValueError::new_err(
-                    "the MPC predicts with a linear model z' = A z + B u; a bilinear model needs \
-                     the nonlinear MPC, which is not built yet",
-                ));
+                return Err(nonlinear_mpc(m.input_class().0));
             }
             let system = m.system.as_ref().map(|s| s.clone_ref(py));
             (

@@ -526,8 +526,13 @@ def test_bilinear_edmd_with_inputs(pendulum):
         np.testing.assert_allclose(pred[:, t + 1], x, rtol=0, atol=float(64 * np.finfo(float).eps * scale.max()))
     with pytest.raises(ValueError, match="bilinear model needs"):
         bkde.MPC(bilinear, [1.0, 0.0])
+    quadratic = bkde.EDMDc(n_rbf=50, model_class="quadratic").fit(system=pendulum, samples=20_000)
+    assert quadratic.B.shape == (m, 2 * (m + 1))
+    assert quadratic.diagnostics_["train"]["state_mse"] < bilinear.diagnostics_["train"]["state_mse"]
+    with pytest.raises(ValueError, match="quadratic model needs"):
+        bkde.MPC(quadratic, [1.0, 0.0])
     with pytest.raises(ValueError, match="model class"):
-        bkde.EDMDc(model_class="quadratic").fit(system=pendulum, samples=5000)
+        bkde.EDMDc(model_class="cubic").fit(system=pendulum, samples=5000)
 
 
 def test_bilinear_fit_inputs_round_trips_with_the_cli(pendulum, tmp_path):

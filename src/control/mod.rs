@@ -109,32 +109,60 @@ crate::choice! {
         Linear = "linear",
         /// `z' = A z + Σ_i u_i B_i z + B u`: the input acts through the state.
         Bilinear = "bilinear",
+        /// `z' = A z + Σ_i (u_i B_i + u_i² C_i) z + B u + C u²` (each input squared, no
+        /// cross products): RK4's held-input update is a polynomial in `u`, of which the
+        /// bilinear class keeps the first power.
+        Quadratic = "quadratic",
     }
 }
 
 impl ModelClass {
-    /// The input regressors of a row for `m` observables and `p` inputs: `p`, or
-    /// `p (m + 1)` (`u ⊗ z`, then `u`).
-    pub fn regressors(self, m: usize, p: usize) -> usize {
+    /// Powers of the input in the regressors.
+    fn degree(self) -> usize {
         match self {
-            Self::Linear => p,
-            Self::Bilinear => p * (m + 1),
+            Self::Linear => 0,
+            Self::Bilinear => 1,
+            Self::Quadratic => 2,
         }
     }
 
+    /// The input regressors of a row for `m` observables and `p` inputs: `p` (linear), or
+    /// `k p (m + 1)` for the powers `k` = 1 (bilinear: `u ⊗ z`, then `u`) or 2
+    /// (quadratic: `u ⊗ z, u² ⊗ z`, then `u, u²`).
+    pub fn regressors(self, m: usize, p: usize) -> usize {
+        match self.degree() {
+            0 => p,
+            k => k * p * (m + 1),
+        }
+    }
+
+    /// The inputs `p` of an input matrix of `cols` columns for `m` observables, if whole.
+    pub fn inputs(self, m: usize, cols: usize) -> Option<usize> {
+        let per = self.regressors(m, 1);
+        (cols > 0 && cols % per == 0).then_some(cols / per)
+    }
+
     /// The input regressors of one row into `out` ([`ModelClass::regressors`] values): `u`,
-    /// or `u_0 z, …, u_{p-1} z, u`.
+    /// or `u_0 z, …, u_{p-1} z, u` (bilinear), or `u ⊗ z, u² ⊗ z, u, u²` (quadratic).
     pub fn fill(self, z: &[f64], u: &[f64], out: &mut [f64]) {
-        match self {
-            Self::Linear => out.copy_from_slice(u),
-            Self::Bilinear => {
-                let m = z.len();
-                for (i, &ui) in u.iter().enumerate() {
-                    for (o, &zj) in out[i * m..(i + 1) * m].iter_mut().zip(z) {
-                        *o = ui * zj;
-                    }
+        let (m, p, k) = (z.len(), u.len(), self.degree());
+        if k == 0 {
+            out.copy_from_slice(u);
+            return;
+        }
+        for power in 1..=k {
+            let block = &mut out[(power - 1) * p * m..power * p * m];
+            for (i, &ui) in u.iter().enumerate() {
+                let w = ui.powi(power as i32);
+                for (o, &zj) in block[i * m..(i + 1) * m].iter_mut().zip(z) {
+                    *o = w * zj;
                 }
-                out[u.len() * m..].copy_from_slice(u);
+            }
+        }
+        let tail = &mut out[k * p * m..];
+        for power in 1..=k {
+            for (o, &ui) in tail[(power - 1) * p..power * p].iter_mut().zip(u) {
+                *o = ui.powi(power as i32);
             }
         }
     }

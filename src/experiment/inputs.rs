@@ -106,18 +106,19 @@ impl InputsConfig {
                 return Err(Error::invalid("rho_max", rho, "a finite number > 0"));
             }
         }
-        if self.model_class == ModelClass::Bilinear {
+        if self.model_class != ModelClass::Linear {
             if self.kde.solver != crate::kde::Solver::Qr {
-                return Err(Error::Config(
-                    "the bilinear class is fitted by the exact QR (--solver qr)".into(),
-                ));
+                return Err(Error::Config(format!(
+                    "the {} class is fitted by the exact QR (--solver qr)",
+                    self.model_class
+                )));
             }
             if self.varpro.steps > 0 {
-                return Err(Error::Config(
+                return Err(Error::Config(format!(
                     "B-KDE with inputs trains the linear class only (--varpro-steps 0 with \
-                     --model-class bilinear)"
-                        .into(),
-                ));
+                     --model-class {})",
+                    self.model_class
+                )));
             }
         }
         Ok(())

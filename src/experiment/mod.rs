@@ -455,10 +455,7 @@ impl<'a> Truth<'a> {
             (None, None) => Ok(Model::autonomous(a)),
             (Some((b, class)), Some(values)) => {
                 let inputs = crate::eval::Inputs::PerTrajectory { values, steps };
-                Ok(match class {
-                    ModelClass::Linear => Model::forced(a, b, inputs),
-                    ModelClass::Bilinear => Model::bilinear(a, b, inputs),
-                })
+                Ok(Model::of_class(a, b, inputs, class))
             }
             (Some(_), None) => Err(Error::Shape {
                 what: "validation inputs",

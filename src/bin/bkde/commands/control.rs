@@ -89,9 +89,10 @@ pub fn exec(a: Args) -> Result<()> {
     };
     anyhow::ensure!(
         inputs.class == bkde::control::ModelClass::Linear,
-        "{} is a {} model: the MPC predicts with z' = A z + B u (a bilinear model needs the \
+        "{} is a {} model: the MPC predicts with z' = A z + B u (a {} model needs the \
          nonlinear MPC, which is not built yet)",
         a.model.display(),
+        inputs.class,
         inputs.class
     );
     let sys = loaded.info.system.build(loaded.info.system_options()?)?;

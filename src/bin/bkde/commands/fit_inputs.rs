@@ -46,8 +46,9 @@ pub struct Args {
     integrator: RkMethod,
     #[arg(long, value_parser = choice::<Solver>(), default_value_t = Solver::Qr)]
     solver: Solver,
-    /// How the inputs enter: linear (z' = A z + B u) or bilinear (z' = A z + sum_i u_i B_i z
-    /// + B u, the input acting through the state; exact QR, KDE and EDMD only).
+    /// How the inputs enter: linear (z' = A z + B u), bilinear (z' = A z + sum_i u_i B_i z
+    /// + B u, the input acting through the state) or quadratic (also u_i^2 C_i z + C u^2);
+    /// the last two by the exact QR, for KDE and EDMD.
     #[arg(long, value_parser = choice::<ModelClass>(), default_value_t = ModelClass::Linear)]
     model_class: ModelClass,
     /// Relative cut-off of the solve (default: the solver's).

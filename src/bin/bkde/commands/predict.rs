@@ -1,7 +1,6 @@
 //! `bkde predict`: a saved model rolled out from initial states (under an input sequence
 //! for a model with inputs), streamed to CSV.
 
-use bkde::control::ModelClass;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -90,10 +89,7 @@ pub fn exec(a: Args) -> Result<()> {
                 }
             }
             what = format!(" with inputs {}", inputs.names.join(", "));
-            match inputs.class {
-                ModelClass::Linear => Model::forced(&loaded.encoder.a, b, Inputs::Shared(&u)),
-                ModelClass::Bilinear => Model::bilinear(&loaded.encoder.a, b, Inputs::Shared(&u)),
-            }
+            Model::of_class(&loaded.encoder.a, b, Inputs::Shared(&u), inputs.class)
         }
         (Some(_), _, _) => anyhow::bail!(
             "{} has no inputs: --input-sequence needs a model of `bkde fit-inputs`",
