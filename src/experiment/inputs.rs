@@ -52,7 +52,8 @@ pub struct InputsConfig {
     /// Make every fitted pair stable (`ρ(A) ≤ rho_max`, `B` refitted) before it is
     /// evaluated and saved: what horizon predictions (MPC) want. `None`: as fitted.
     pub stabilize: Option<f64>,
-    /// How the inputs enter the models: `z' = A z + B u`, or bilinear ([`ModelClass`]).
+    /// How the inputs enter the models: `z' = A z + B u`, bilinear or quadratic in `u`
+    /// ([`ModelClass`]).
     pub model_class: ModelClass,
     /// Validation: trajectories, steps, seed (initial states and input sequences).
     pub n_val: usize,
