@@ -509,6 +509,68 @@ fn integrator(
     Ok(i.with_method(method))
 }
 
+/// `z(x)` of each state of `x` (`n x m`) by `obs`, without the GIL.
+fn lift_rows<'py>(
+    py: Python<'py>,
+    obs: &dyn Observables,
+    x: &PyReadonlyArray2<'py, f64>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let (d, m) = (obs.state_dim(), obs.dim());
+    let xs = states(x, d, "x")?;
+    let n = xs.len() / d;
+    let z = detached(py, None, || {
+        let mut z = vec![0.0; n * m];
+        obs.lift_batch(&xs, &mut z)?;
+        Ok(z)
+    })?;
+    z.into_pyarray(py).reshape([n, m])
+}
+
+/// The input matrix, its class and the input sequences (`n x steps x p`) of a rollout with
+/// inputs.
+type Forcing<'a, 'py> = Option<(
+    &'a nalgebra::DMatrix<f64>,
+    ModelClass,
+    PyReadonlyArray3<'py, f64>,
+)>;
+
+/// The rollout of `A` (with `forcing`'s inputs, whose sequences then set the steps; else
+/// `steps`) lifted by `obs` from each state of `x0`, as bkde's one rollout makes it:
+/// `(n, steps + 1, d)`, without the GIL.
+fn rollout_rows<'py>(
+    py: Python<'py>,
+    obs: &dyn Observables,
+    x0: &PyReadonlyArray2<'py, f64>,
+    a: &nalgebra::DMatrix<f64>,
+    forcing: Forcing<'_, 'py>,
+    steps: usize,
+    rollout: &str,
+) -> PyResult<Bound<'py, PyArray3<f64>>> {
+    let how: Rollout = choice(py, rollout)?;
+    let d = obs.state_dim();
+    let xs = states(x0, d, "x0")?;
+    let n = xs.len() / d;
+    let (inputs, steps) = match forcing {
+        None => (None, steps),
+        Some((b, class, u)) => {
+            let p = class.inputs(obs.dim(), b.ncols()).unwrap_or(0);
+            let us = sequences(&u, n, p)?;
+            (Some((b, class, us)), u.shape()[1])
+        }
+    };
+    let traj = detached(py, None, || {
+        let model = match &inputs {
+            None => Model::autonomous(a),
+            Some((b, class, us)) => {
+                let inputs = bkde::eval::Inputs::PerTrajectory { values: us, steps };
+                Model::of_class(a, b, inputs, *class)
+            }
+        };
+        self::rollout(model, obs, &xs, steps, how)
+    })?;
+    traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
+}
+
 /// Halton samples of the system's region (`n x d`).
 #[pyfunction]
 #[pyo3(signature = (system, n, *, raw=false, start=0, device="cpu"))]
@@ -969,16 +1031,7 @@ impl PyEdmdModel {
         py: Python<'py>,
         x: PyReadonlyArray2<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let dict: &Dictionary = &self.fit.dictionary;
-        let (d, m) = (dict.state_dim(), dict.dim());
-        let xs = states(&x, d, "x")?;
-        let n = xs.len() / d;
-        let z = detached(py, None, || {
-            let mut z = vec![0.0; n * m];
-            dict.lift_batch(&xs, &mut z)?;
-            Ok(z)
-        })?;
-        z.into_pyarray(py).reshape([n, m])
+        lift_rows(py, &self.fit.dictionary, &x)
     }
 
     /// `steps` steps from each state of `x0` (`n x (steps + 1) x d`): `reencode` lifts
@@ -991,16 +1044,15 @@ impl PyEdmdModel {
         steps: usize,
         rollout: &str,
     ) -> PyResult<Bound<'py, PyArray3<f64>>> {
-        let how: Rollout = choice(py, rollout)?;
-        let dict = &self.fit.dictionary;
-        let d = dict.state_dim();
-        let xs = states(&x0, d, "x0")?;
-        let n = xs.len() / d;
-        let a = &self.fit.model.a;
-        let traj = detached(py, None, || {
-            self::rollout(Model::autonomous(a), dict, &xs, steps, how)
-        })?;
-        traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
+        rollout_rows(
+            py,
+            &self.fit.dictionary,
+            &x0,
+            &self.fit.model.a,
+            None,
+            steps,
+            rollout,
+        )
     }
 }
 
@@ -1218,19 +1270,9 @@ fn fit_inputs<'py>(
             &watch,
         )
     })?;
-    let kept = run.kept_method();
-    let mut encoder = run.encoder.clone();
-    encoder.a = kept.method.a.clone();
-    let b = kept.b().clone();
-    let mut info = model.info.clone();
-    info.method = kept.kind().key().into();
-    info.stable = None;
-    let (names, bounds) = bkde::control::input_box(sys.as_ref());
-    info.inputs = Some(bkde::report::model::InputInfo {
-        names,
-        bounds,
-        class: config.model_class,
-    });
+    // What `save` will write into model/, so the model here is the one saved.
+    let (encoder, info) = bkde::report::control::saved_model(&run, sys.as_ref());
+    let b = run.kept_method().b().clone();
     Ok(PyKoopmanModel {
         encoder,
         stable: None,
@@ -1290,12 +1332,13 @@ fn load_model(
 }
 
 impl PyKoopmanModel {
-    /// How its inputs enter and how many there are (`B`'s columns for a linear model).
-    fn input_class(&self) -> (ModelClass, usize) {
-        match &self.info.inputs {
-            Some(i) => (i.class, i.names.len()),
-            None => (ModelClass::Linear, self.b.as_ref().map_or(0, |b| b.ncols())),
-        }
+    /// How its inputs enter (`model.json`'s class; linear without inputs).
+    fn input_class(&self) -> ModelClass {
+        self.info
+            .inputs
+            .as_ref()
+            .map(|i| i.class)
+            .unwrap_or_default()
     }
 }
 
@@ -1413,16 +1456,7 @@ impl PyKoopmanModel {
         py: Python<'py>,
         x: PyReadonlyArray2<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let (d, m) = (self.encoder.state_dim(), self.encoder.dim());
-        let xs = states(&x, d, "x")?;
-        let n = xs.len() / d;
-        let enc = &self.encoder;
-        let z = detached(py, None, || {
-            let mut z = vec![0.0; n * m];
-            enc.lift_batch(&xs, &mut z)?;
-            Ok(z)
-        })?;
-        z.into_pyarray(py).reshape([n, m])
+        lift_rows(py, &self.encoder, &x)
     }
 
     /// `steps` steps from each state of `x0` (`n x (steps + 1) x d`), as `bkde predict`
@@ -1447,26 +1481,22 @@ impl PyKoopmanModel {
             if stable {
                 return Err(PyValueError::new_err("a model with inputs is saved stable already (stabilize): predict without stable"));
             }
-            let how: Rollout = choice(py, rollout)?;
-            let (class, p) = self.input_class();
-            let d = self.encoder.state_dim();
-            let xs = states(&x0, d, "x0")?;
-            let n = xs.len() / d;
-            let us = sequences(&u, n, p)?;
-            let steps = us.len() / (n * p);
-            let (enc, a) = (&self.encoder, &self.encoder.a);
-            let traj = detached(py, None, || {
-                let inputs = bkde::eval::Inputs::PerTrajectory { values: &us, steps };
-                self::rollout(Model::of_class(a, b, inputs, class), enc, &xs, steps, how)
-            })?;
-            return traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d]);
+            let forcing = Some((b, self.input_class(), u));
+            return rollout_rows(
+                py,
+                &self.encoder,
+                &x0,
+                &self.encoder.a,
+                forcing,
+                steps,
+                rollout,
+            );
         }
         if self.b.is_some() {
             return Err(PyValueError::new_err(
                 "a model with inputs predicts under inputs: give u (n x steps x p)",
             ));
         }
-        let how: Rollout = choice(py, rollout)?;
         let a = match (stable, &self.stable) {
             (false, _) => &self.encoder.a,
             (true, Some(a)) => a,
@@ -1476,14 +1506,7 @@ impl PyKoopmanModel {
                 ))
             }
         };
-        let d = self.encoder.state_dim();
-        let xs = states(&x0, d, "x0")?;
-        let n = xs.len() / d;
-        let enc = &self.encoder;
-        let traj = detached(py, None, || {
-            self::rollout(Model::autonomous(a), enc, &xs, steps, how)
-        })?;
-        traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
+        rollout_rows(py, &self.encoder, &x0, a, None, steps, rollout)
     }
 
     /// Writes the run directory `path` as `bkde run --output-dir path` does (config.toml,
@@ -1745,16 +1768,7 @@ impl PyInputModel {
         py: Python<'py>,
         x: PyReadonlyArray2<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let dict = self.dictionary.as_ref();
-        let (d, m) = (dict.state_dim(), dict.dim());
-        let xs = states(&x, d, "x")?;
-        let n = xs.len() / d;
-        let z = detached(py, None, || {
-            let mut z = vec![0.0; n * m];
-            dict.lift_batch(&xs, &mut z)?;
-            Ok(z)
-        })?;
-        z.into_pyarray(py).reshape([n, m])
+        lift_rows(py, self.dictionary.as_ref(), &x)
     }
 
     /// `steps` steps from each state of `x0` under the input sequences `u` (`n x steps x
@@ -1767,26 +1781,16 @@ impl PyInputModel {
         u: PyReadonlyArray3<'py, f64>,
         rollout: &str,
     ) -> PyResult<Bound<'py, PyArray3<f64>>> {
-        let how: Rollout = choice(py, rollout)?;
-        let dict = self.dictionary.as_ref();
-        let class = self.class;
-        let (d, p) = (dict.state_dim(), self.n_inputs());
-        let xs = states(&x0, d, "x0")?;
-        let n = xs.len() / d;
-        let shape = u.shape().to_vec();
-        if shape[0] != n || shape[2] != p {
-            return Err(PyValueError::new_err(format!(
-                "u has shape {shape:?}; expected ({n}, steps, {p})"
-            )));
-        }
-        let steps = shape[1];
-        let us: Vec<f64> = u.as_array().iter().copied().collect();
-        let (a, b) = (&self.a, &self.b);
-        let traj = detached(py, None, || {
-            let inputs = bkde::eval::Inputs::PerTrajectory { values: &us, steps };
-            self::rollout(Model::of_class(a, b, inputs, class), dict, &xs, steps, how)
-        })?;
-        traj.into_vec().into_pyarray(py).reshape([n, steps + 1, d])
+        let forcing = Some((&self.b, self.class, u));
+        rollout_rows(
+            py,
+            self.dictionary.as_ref(),
+            &x0,
+            &self.a,
+            forcing,
+            0,
+            rollout,
+        )
     }
 }
 
@@ -1878,8 +1882,8 @@ impl PyMpc {
                     "this model has no inputs (no B): fit one with inputs first (fit_inputs)",
                 ));
             };
-            if m.input_class().0 != ModelClass::Linear {
-                return Err(nonlinear_mpc(m.input_class().0));
+            if m.input_class() != ModelClass::Linear {
+                return Err(nonlinear_mpc(m.input_class()));
             }
             let system = m.system.as_ref().map(|s| s.clone_ref(py));
             (

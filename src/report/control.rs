@@ -12,7 +12,7 @@ use super::plots::{self, MaeCurve};
 use super::{write_json, write_mae_csvs, write_matrix_npy};
 use super::{AtomicFile, Committed, OutputDir, RunStatus};
 use crate::control::mpc::ClosedLoop;
-use crate::encoder::model::Network;
+use crate::encoder::model::{HostEncoder, Network};
 use crate::error::{Error, Result};
 use crate::eval::Rollout;
 use crate::experiment::control::ControlRun;
@@ -28,7 +28,7 @@ pub fn write_fit(run: &InputRun, sys: &dyn System, out: OutputDir) -> Result<Com
     let (input_names, bounds) = crate::control::input_box(sys);
     write_json(
         &out.file("metrics.json"),
-        &InputsMetrics::new(run, input_names.clone(), bounds.clone()),
+        &InputsMetrics::new(run, input_names, bounds),
     )?;
     for m in &run.methods {
         let key = m.kind().key();
@@ -57,9 +57,7 @@ pub fn write_fit(run: &InputRun, sys: &dyn System, out: OutputDir) -> Result<Com
     )?;
     let model_dir = out.file("model");
     std::fs::create_dir_all(&model_dir).map_err(|e| Error::io(&model_dir, e))?;
-    let kept = run.kept_method();
-    let mut host = run.encoder.clone();
-    host.a = kept.method.a.clone();
+    let (host, info) = saved_model(run, sys);
     let network = Network::new(sys.dim(), &host.hidden(), &Device::flex())?
         .with_params_f32(&host.params_f32()?, true)?;
     model::save(
@@ -67,25 +65,36 @@ pub fn write_fit(run: &InputRun, sys: &dyn System, out: OutputDir) -> Result<Com
         &network,
         &host,
         None,
-        Some(kept.b()),
-        &ModelInfo {
-            format: MODEL_FORMAT.into(),
-            system: run.system.clone(),
-            system_params: run.system_params.clone(),
-            state_names: names.clone(),
-            hidden: host.hidden(),
-            dim: host.dim(),
-            method: kept.kind().key().into(),
-            failure: None,
-            stable: None,
-            inputs: Some(InputInfo {
-                names: input_names,
-                bounds,
-                class: run.config.model_class,
-            }),
-        },
+        Some(run.kept_method().b()),
+        &info,
     )?;
     out.commit(RunStatus::Complete)
+}
+
+/// What `model/` holds of a fit with inputs: the kept method's encoder with its `A`, and
+/// `model.json` (its inputs named, boxed and classed); `B` is the kept method's.
+pub fn saved_model(run: &InputRun, sys: &dyn System) -> (HostEncoder, ModelInfo) {
+    let kept = run.kept_method();
+    let mut host = run.encoder.clone();
+    host.a = kept.method.a.clone();
+    let (names, bounds) = crate::control::input_box(sys);
+    let info = ModelInfo {
+        format: MODEL_FORMAT.into(),
+        system: run.system.clone(),
+        system_params: run.system_params.clone(),
+        state_names: run.state_names.clone(),
+        hidden: host.hidden(),
+        dim: host.dim(),
+        method: kept.kind().key().into(),
+        failure: None,
+        stable: None,
+        inputs: Some(InputInfo {
+            names,
+            bounds,
+            class: run.config.model_class,
+        }),
+    };
+    (host, info)
 }
 
 /// A closed loop as CSV, staged (commit it, alone or with the other outputs):
