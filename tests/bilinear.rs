@@ -177,7 +177,7 @@ fn ok(args: &[&str]) {
 }
 
 #[test]
-fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_refuses() {
+fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_drives() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
     ok(&[
@@ -271,6 +271,7 @@ fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_refuses() {
             "trajectory {k} step {t}"
         );
     }
+    // `bkde control` drives it by SQP, inside the box.
     let o = bkde(&[
         "control",
         "--model",
@@ -284,8 +285,36 @@ fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_refuses() {
         "--output",
         &p("loop.csv"),
     ]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.contains("bilinear"), "{out}");
+    let text = std::fs::read_to_string(p("loop.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "torque").unwrap();
+    let applied: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(col).and_then(|v| v.parse().ok()))
+        .collect();
+    assert_eq!(applied.len(), 5, "{text}");
+    assert!(applied.iter().all(|u| u.abs() <= 10.0));
+    let o = bkde(&[
+        "control",
+        "--model",
+        &p("inputs"),
+        "--x0",
+        "0,0",
+        "--target",
+        "1,0",
+        "--steps",
+        "5",
+        "--sqp-iterations",
+        "0",
+        "--output",
+        &p("loop0.csv"),
+    ]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("bilinear model"));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("sqp iterations"));
     let o = bkde(&[
         "fit-inputs",
         "--model",
@@ -378,4 +407,247 @@ fn a_system_quadratic_in_its_input_is_recovered_exactly_by_the_quadratic_class()
             t + 1
         );
     }
+}
+
+// Koopman NMPC: the SQP of a bilinear or quadratic model.
+
+use bkde::control::mpc::{Disturbance, InputModel, Mpc, MpcSettings, SqpSettings};
+use bkde::system::Interval;
+
+fn settings(p: usize, h: usize, bound: f64, iterations: usize) -> MpcSettings {
+    MpcSettings {
+        horizon: h,
+        q: vec![1.0, 0.5, 0.1],
+        r: vec![1e-2; p],
+        bounds: vec![Interval::new(-bound, bound); p],
+        disturbance: Disturbance::Lifted,
+        sqp: SqpSettings {
+            iterations,
+            tolerance: 0.0,
+        },
+    }
+}
+
+/// `[B_0 B_1 B]` of the bilinear truth.
+fn bilinear_b() -> DMatrix<f64> {
+    let (_, bi, b) = truth();
+    let mut all = DMatrix::zeros(3, 3 * 2 + 2);
+    all.columns_mut(0, 3).copy_from(&bi[0]);
+    all.columns_mut(3, 3).copy_from(&bi[1]);
+    all.columns_mut(6, 2).copy_from(&b);
+    all
+}
+
+#[test]
+fn sqp_on_a_linear_model_is_the_linear_mpc_after_one_qp_from_any_start() {
+    let (a, _, b) = truth();
+    // The linear model written in the bilinear class: B_i = 0.
+    let mut padded = DMatrix::zeros(3, 8);
+    padded.columns_mut(6, 2).copy_from(&b);
+    let linear = Mpc::new(
+        InputModel::new(a.clone(), b.clone(), 3).unwrap(),
+        settings(2, 12, 0.3, 1),
+    )
+    .unwrap();
+    let z0 = [0.8, -0.5, 0.3];
+    let target = [0.2, 0.1, 0.0];
+    let dist = [1e-3, -2e-3, 5e-4];
+    let want = linear
+        .solve(&z0, &target, &[0.0, 0.0], Some(&dist), None)
+        .unwrap();
+    // The box is active somewhere, so the constraints take part.
+    assert!(want.inputs.iter().any(|u| (u.abs() - 0.3).abs() < 1e-9));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    for iterations in [1, 5] {
+        let mut s = settings(2, 12, 0.3, iterations);
+        s.sqp.tolerance = 1e-9;
+        let sqp = Mpc::of(&a, &padded, s);
+        let warm: Vec<f64> = (0..24).map(|_| rng.random_range(-0.3..0.3)).collect();
+        let got = sqp
+            .solve(&z0, &target, &[0.0, 0.0], Some(&dist), Some(&warm))
+            .unwrap();
+        // The same QP by two routes (impulse blocks and forward sensitivities): equal to
+        // the interior point's accuracy (Clarabel's tolerance 1e-8).
+        let off = got
+            .inputs
+            .iter()
+            .zip(&want.inputs)
+            .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+        assert!(off < 1e-7, "{iterations} iterations: off by {off:e}");
+        let pred = got
+            .predicted
+            .iter()
+            .zip(&want.predicted)
+            .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+        assert!(pred < 1e-7, "predictions off by {pred:e}");
+        // The second QP moves nothing beyond the interior point's accuracy and stops.
+        assert!(got.qps <= iterations.min(2) as u32, "{} QPs", got.qps);
+    }
+}
+
+trait Of {
+    fn of(a: &DMatrix<f64>, b: &DMatrix<f64>, s: MpcSettings) -> Mpc;
+}
+impl Of for Mpc {
+    fn of(a: &DMatrix<f64>, b: &DMatrix<f64>, s: MpcSettings) -> Mpc {
+        let model = InputModel::of_class(a.clone(), b.clone(), 3, ModelClass::Bilinear).unwrap();
+        Mpc::new(model, s).unwrap()
+    }
+}
+
+/// The MPC's cost of inputs `u` on the true bilinear system from `x0`.
+fn true_cost(s: &MpcSettings, x0: &[f64], u: &[f64], target: &[f64]) -> f64 {
+    let mut x = x0.to_vec();
+    let mut c = 0.0;
+    for uk in u.chunks(2) {
+        x = step(&x, uk);
+        c += (0..3)
+            .map(|i| s.q[i] * (x[i] - target[i]).powi(2))
+            .sum::<f64>();
+        c += uk.iter().map(|v| s.r[0] * v * v).sum::<f64>();
+    }
+    c
+}
+
+#[test]
+fn sqp_ends_at_a_stationary_point_of_the_nonlinear_cost_inside_the_box() {
+    let (a, _, b) = truth();
+    const U: f64 = 0.15;
+    let s = settings(2, 10, U, 40);
+    let sqp = Mpc::of(&a, &bilinear_b(), s.clone());
+    let (x0, target) = ([0.9, -0.6, 0.4], [0.3, -0.2, 0.1]);
+    let plan = sqp.solve(&x0, &target, &[0.0, 0.0], None, None).unwrap();
+    assert!(plan.qps > 1, "a bilinear model needs more than one QP");
+    assert!(plan.inputs.iter().all(|u| u.abs() <= U));
+    // Projected gradient by central differences (h = 1e-6: truncation ~1e-12, rounding
+    // ~1e-10): zero inside the box, pointing out of it at an active bound. The QP's own
+    // accuracy (1e-8 on U, times a Hessian of O(1)) sets the tolerance, 1e-6. The interior
+    // point stops ~1e-7 inside an active bound: within 1e-5 of it counts as on it.
+    let h = 1e-6;
+    let mut active = 0;
+    for j in 0..plan.inputs.len() {
+        let (mut up, mut um) = (plan.inputs.clone(), plan.inputs.clone());
+        up[j] += h;
+        um[j] -= h;
+        let g = (true_cost(&s, &x0, &up, &target) - true_cost(&s, &x0, &um, &target)) / (2.0 * h);
+        let u = plan.inputs[j];
+        if u >= U - 1e-5 {
+            active += 1;
+            assert!(
+                g <= 1e-6,
+                "input {j} at the upper bound with gradient {g:e}"
+            );
+        } else if u <= -U + 1e-5 {
+            active += 1;
+            assert!(
+                g >= -1e-6,
+                "input {j} at the lower bound with gradient {g:e}"
+            );
+        } else {
+            assert!(g.abs() <= 1e-6, "input {j} = {u} with gradient {g:e}");
+        }
+    }
+    assert!(active > 0, "the box should bind in this task");
+    // Its predictions are the model's rollout, which is the true system here.
+    let mut x = x0.to_vec();
+    for (k, uk) in plan.inputs.chunks(2).enumerate() {
+        x = step(&x, uk);
+        for i in 0..3 {
+            assert!((plan.predicted[k * 3 + i] - x[i]).abs() < 1e-12);
+        }
+    }
+    // The linear MPC on the same system without its bilinear terms does worse on it.
+    let linear = Mpc::new(InputModel::new(a, b, 3).unwrap(), s.clone()).unwrap();
+    let lin = linear.solve(&x0, &target, &[0.0, 0.0], None, None).unwrap();
+    assert!(true_cost(&s, &x0, &plan.inputs, &target) < true_cost(&s, &x0, &lin.inputs, &target));
+}
+
+#[test]
+fn the_nmpc_holds_a_pendulum_target_with_a_bilinear_model_inside_the_box() {
+    use bkde::control::mpc::{closed_loop, tracking, InputReference};
+    use bkde::system::{SystemKind, SystemOptions};
+    let sys = SystemKind::Pendulum
+        .build(SystemOptions::default())
+        .unwrap();
+    let integrator = bkde::Integrator::for_system(sys.as_ref());
+    let data = bkde::control::pairs(
+        &bkde::Cpu,
+        sys.as_ref(),
+        &integrator,
+        bkde::sampling::SampleRequest::Raw(20_000),
+        0,
+        &mut Default::default(),
+    )
+    .unwrap();
+    let rbf = RbfDictionary::halton(sys.as_ref(), 50, RbfWidth::default()).unwrap();
+    let target = [2.0, 0.0];
+    let run = |class| {
+        let fit = solve(
+            &factor_of_class(&rbf, &data, class).unwrap(),
+            KdeOptions::default(),
+        )
+        .unwrap();
+        let settings = MpcSettings {
+            horizon: 5,
+            q: vec![1.0, 0.1],
+            r: vec![1e-2],
+            bounds: vec![Interval::new(-10.0, 10.0)],
+            disturbance: Disturbance::Lifted,
+            sqp: SqpSettings::default(),
+        };
+        let model = InputModel::of_class(fit.a, fit.b, 2, class).unwrap();
+        let mpc = Mpc::new(model, settings).unwrap();
+        closed_loop(
+            sys.as_ref(),
+            &integrator,
+            &rbf,
+            &mpc,
+            &[0.0, 0.0],
+            &target,
+            &InputReference::Steady,
+            100,
+            &mut |_| {},
+        )
+        .unwrap()
+    };
+    let (bilinear, linear) = (run(ModelClass::Bilinear), run(ModelClass::Linear));
+    assert!(
+        bilinear.inputs.iter().all(|u| u.abs() <= 10.0),
+        "box violated"
+    );
+    assert!(bilinear.qps.iter().all(|&q| (1..=3).contains(&q)));
+    assert!(linear.qps.iter().all(|&q| q == 1));
+    let tr = |run| tracking(run, &target, &[0], 1e-2, sys.dt());
+    let (tb, tl) = (tr(&bilinear), tr(&linear));
+    // Measured on this 50-RBF model at H = 5 (docs/results/control.md): the bilinear
+    // loop settles in 2.5 s to 1e-4 rad, the linear one on the same dictionary in 3.3 s
+    // to 5e-3 rad.
+    assert!(tb.settle_time.is_some(), "{tb:?}");
+    assert!(tb.steady_error < 1e-3, "{tb:?}");
+    assert!(tb.steady_error < tl.steady_error, "{tb:?}\n{tl:?}");
+}
+
+#[test]
+fn bad_bilinear_models_and_sqp_settings_are_clear_errors() {
+    let (a, _, b) = truth();
+    // B with the linear class's columns given as bilinear.
+    let e = InputModel::of_class(a.clone(), b.clone(), 3, ModelClass::Bilinear).unwrap_err();
+    assert!(e.to_string().contains("bilinear"), "{e}");
+    let e = InputModel::of_class(a.clone(), DMatrix::zeros(3, 9), 3, ModelClass::Quadratic)
+        .unwrap_err();
+    assert!(e.to_string().contains("quadratic"), "{e}");
+    let model = InputModel::of_class(a, bilinear_b(), 3, ModelClass::Bilinear).unwrap();
+    let e = Mpc::new(model.clone(), settings(2, 10, 0.5, 0)).unwrap_err();
+    assert!(e.to_string().contains("sqp iterations"), "{e}");
+    let mut s = settings(2, 10, 0.5, 3);
+    s.sqp.tolerance = f64::NAN;
+    assert!(Mpc::new(model.clone(), s).is_err());
+    let mpc = Mpc::new(model, settings(2, 10, 0.5, 3)).unwrap();
+    let e = mpc
+        .solve(&[0.1; 3], &[0.0; 3], &[0.0; 2], None, Some(&[0.0; 7]))
+        .unwrap_err();
+    assert!(e.to_string().contains("warm start"), "{e}");
+    assert!(mpc
+        .solve(&[0.1; 3], &[0.0; 3], &[0.0; 2], None, Some(&[f64::NAN; 20]))
+        .is_err());
 }

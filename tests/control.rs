@@ -4,7 +4,7 @@
 mod common;
 
 use bkde::control;
-use bkde::control::mpc::{self, Disturbance, InputReference, LinearModel, Mpc, MpcSettings};
+use bkde::control::mpc::{self, Disturbance, InputModel, InputReference, Mpc, MpcSettings};
 use bkde::kde::{KdeOptions, QrReducer};
 use bkde::observables::StateObservables;
 use bkde::sampling::SampleRequest;
@@ -150,13 +150,14 @@ fn settings(p: usize, horizon: usize, lo: f64, hi: f64) -> MpcSettings {
         r: vec![1e-4; p],
         bounds: vec![Interval::new(lo, hi); p],
         disturbance: Disturbance::None,
+        sqp: Default::default(),
     }
 }
 
 #[test]
 fn mpc_on_a_known_linear_system_drives_it_to_the_target_within_the_box() {
     let (a, b) = linear_system();
-    let model = LinearModel::new(a.clone(), b.clone(), 3).unwrap();
+    let model = InputModel::new(a.clone(), b.clone(), 3).unwrap();
     let ctl = Mpc::new(model, settings(2, 15, -0.4, 0.4)).unwrap();
     // Target: an equilibrium x* = A x* + B u* for u* = (0.1, -0.1).
     let u_star = DVector::from_column_slice(&[0.1, -0.1]);
@@ -196,6 +197,7 @@ fn closed_loop_on_the_pendulum_with_its_linearisation_holds_the_target() {
             r: vec![1e-6],
             bounds: vec![Interval::new(-10.0, 10.0)],
             disturbance: Disturbance::Lifted,
+            sqp: Default::default(),
         },
     )
     .unwrap();
@@ -220,7 +222,7 @@ fn closed_loop_on_the_pendulum_with_its_linearisation_holds_the_target() {
 #[test]
 fn bad_mpc_problems_are_clear_errors() {
     let (a, b) = linear_system();
-    let model = || LinearModel::new(a.clone(), b.clone(), 3).unwrap();
+    let model = || InputModel::new(a.clone(), b.clone(), 3).unwrap();
     // An empty input box: no feasible input.
     let e = Mpc::new(model(), settings(2, 10, 0.5, -0.5)).unwrap_err();
     assert!(e.to_string().contains("no feasible input"), "{e}");
@@ -230,21 +232,21 @@ fn bad_mpc_problems_are_clear_errors() {
     assert!(Mpc::new(model(), s).is_err());
     let ctl = Mpc::new(model(), settings(2, 10, -1.0, 1.0)).unwrap();
     assert!(matches!(
-        ctl.solve(&[f64::NAN, 0.0, 0.0], &[0.0; 3], &[0.0; 2], None),
+        ctl.solve(&[f64::NAN, 0.0, 0.0], &[0.0; 3], &[0.0; 2], None, None),
         Err(Error::NonFinite { .. })
     ));
     assert!(matches!(
-        ctl.solve(&[0.0; 2], &[0.0; 3], &[0.0; 2], None),
+        ctl.solve(&[0.0; 2], &[0.0; 3], &[0.0; 2], None, None),
         Err(Error::Shape { .. })
     ));
     // A model whose powers overflow over the horizon.
-    let big = LinearModel::new(DMatrix::from_element(3, 3, 1e30), b.clone(), 3).unwrap();
+    let big = InputModel::new(DMatrix::from_element(3, 3, 1e30), b.clone(), 3).unwrap();
     assert!(matches!(
         Mpc::new(big, settings(2, 20, -1.0, 1.0)),
         Err(Error::NonFinite { .. })
     ));
     // A model with no input columns.
-    assert!(LinearModel::new(a.clone(), DMatrix::zeros(3, 0), 3).is_err());
+    assert!(InputModel::new(a.clone(), DMatrix::zeros(3, 0), 3).is_err());
 }
 
 #[test]
@@ -267,6 +269,7 @@ fn the_offset_free_loop_removes_a_wrong_models_steady_state_error() {
                 r: vec![1e-2],
                 bounds: vec![Interval::new(-10.0, 10.0)],
                 disturbance,
+                sqp: Default::default(),
             },
         )
         .unwrap();
@@ -337,6 +340,7 @@ fn settling_needs_a_stay_inside_the_band_not_a_last_state() {
         inputs: vec![0.0; x.len() - 1],
         solve_seconds: vec![0.0; x.len() - 1],
         iterations: vec![0; x.len() - 1],
+        qps: vec![1; x.len() - 1],
         prediction_error: vec![0.0; x.len() - 1],
     };
     let tr = |x: &[f64]| mpc::tracking(&loop_of(x), &[0.0], &[0], 0.1, 0.5).settle_time;

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use bkde::compute::Compute;
 use bkde::config::{Preset, RunConfig};
-use bkde::control::mpc::{closed_loop, Controller, InputReference, LinearModel, Mpc, MpcSettings};
+use bkde::control::mpc::{closed_loop, Controller, InputModel, InputReference, Mpc, MpcSettings};
 use bkde::control::ModelClass;
 use bkde::data::{ArrayData, DataFile};
 use bkde::device::{select as select_device, DeviceChoice};
@@ -1806,14 +1806,6 @@ struct PyMpc {
     steps: usize,
 }
 
-/// Why the MPC refuses a model of `class` (not linear).
-fn nonlinear_mpc(class: ModelClass) -> PyErr {
-    PyValueError::new_err(format!(
-        "the MPC predicts with a linear model z' = A z + B u; a {class} model needs the \
-         nonlinear MPC, which is not built yet"
-    ))
-}
-
 /// The input reference of a user's choice: `model` (the input that holds the target in
 /// the model), `zero`, or values.
 fn input_reference(py: Python<'_>, u_ref: &Bound<'_, PyAny>, p: usize) -> PyResult<InputReference> {
@@ -1842,10 +1834,12 @@ impl PyMpc {
     /// MPC of `model` towards `target` over `horizon` steps: state weights `q` (default:
     /// 1 on the positions, 0.1 on the rest), input weights `r` (default 1e-2 each), the
     /// input box of the model's system (or `bounds`), `u_ref` and `disturbance`
-    /// (`lifted`, offset-free, or `none`).
+    /// (`lifted`, offset-free, or `none`). A bilinear or quadratic model is controlled by
+    /// SQP: at most `sqp_iterations` QPs a step, stopping when no input moves by more than
+    /// `sqp_tol` of its box.
     #[new]
     #[pyo3(signature = (model, target, *, horizon=20, q=None, r=None, bounds=None,
-        u_ref=None, disturbance="lifted"))]
+        u_ref=None, disturbance="lifted", sqp_iterations=3, sqp_tol=1e-6))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -1857,21 +1851,22 @@ impl PyMpc {
         bounds: Option<Vec<(f64, f64)>>,
         u_ref: Option<Bound<'_, PyAny>>,
         disturbance: &str,
+        sqp_iterations: usize,
+        sqp_tol: f64,
     ) -> PyResult<Self> {
         type Parts = (
             nalgebra::DMatrix<f64>,
             nalgebra::DMatrix<f64>,
+            ModelClass,
             Arc<dyn Observables>,
             Option<Py<PySystem>>,
         );
-        let (a, b, lift, system): Parts = if let Ok(m) = model.cast::<PyInputModel>() {
+        let (a, b, class, lift, system): Parts = if let Ok(m) = model.cast::<PyInputModel>() {
             let m = m.get();
-            if m.class != ModelClass::Linear {
-                return Err(nonlinear_mpc(m.class));
-            }
             (
                 m.a.clone(),
                 m.b.clone(),
+                m.class,
                 m.dictionary.clone(),
                 Some(m.system.clone_ref(py)),
             )
@@ -1882,13 +1877,11 @@ impl PyMpc {
                     "this model has no inputs (no B): fit one with inputs first (fit_inputs)",
                 ));
             };
-            if m.input_class() != ModelClass::Linear {
-                return Err(nonlinear_mpc(m.input_class()));
-            }
             let system = m.system.as_ref().map(|s| s.clone_ref(py));
             (
                 m.encoder.a.clone(),
                 b.clone(),
+                m.input_class(),
                 Arc::new(m.encoder.clone()),
                 system,
             )
@@ -1897,7 +1890,14 @@ impl PyMpc {
                 "MPC takes a model with inputs (an InputModel or a KoopmanModel with B)",
             ));
         };
-        let (d, p) = (lift.state_dim(), b.ncols());
+        let d = lift.state_dim();
+        let p = class.inputs(a.nrows(), b.ncols()).ok_or_else(|| {
+            PyValueError::new_err(format!(
+                "B has {} columns, not a {class} model's over {} observables",
+                b.ncols(),
+                a.nrows()
+            ))
+        })?;
         let err = |e| to_py(py, e, None);
         let settings = MpcSettings {
             horizon,
@@ -1913,8 +1913,12 @@ impl PyMpc {
                 }
             },
             disturbance: choice(py, disturbance)?,
+            sqp: bkde::control::mpc::SqpSettings {
+                iterations: sqp_iterations,
+                tolerance: sqp_tol,
+            },
         };
-        let lin = LinearModel::new(a, b, d).map_err(err)?;
+        let lin = InputModel::of_class(a, b, d, class).map_err(err)?;
         let mpc = Mpc::new(lin, settings).map_err(err)?;
         let u_ref = match u_ref {
             None => InputReference::Steady,
@@ -1953,6 +1957,7 @@ impl PyMpc {
             plan.predicted.clone().into_pyarray(py).reshape([h, d])?,
         )?;
         out.set_item("iterations", plan.iterations)?;
+        out.set_item("qps", plan.qps)?;
         out.set_item("seconds", plan.seconds)?;
         Ok((plan.inputs[..p].to_vec().into_pyarray(py), out))
     }
@@ -2007,6 +2012,7 @@ impl PyMpc {
         out.set_item("inputs", run.inputs.into_pyarray(py).reshape([steps, p])?)?;
         out.set_item("solve_seconds", run.solve_seconds.into_pyarray(py))?;
         out.set_item("iterations", run.iterations)?;
+        out.set_item("qps", run.qps)?;
         out.set_item("prediction_error", run.prediction_error.into_pyarray(py))?;
         Ok(out)
     }

@@ -7,7 +7,7 @@ use nalgebra::DMatrix;
 
 use crate::config::Loss;
 use crate::config::{paper, paper_batch};
-use crate::control::mpc::{Disturbance, LinearModel, Mpc, MpcSettings};
+use crate::control::mpc::{Disturbance, InputModel, Mpc, MpcSettings};
 use crate::encoder::burn::BurnTrainer;
 use crate::encoder::model::{EpochTrainer, HostEncoder, Network};
 use crate::encoder::native::NativeTrainer;
@@ -204,13 +204,14 @@ impl BenchMpc {
         let b = DMatrix::from_fn(m, p, |_, _| noise(0.2));
         let z0 = (0..m).map(|_| noise(2.0)).collect();
         let mpc = Mpc::new(
-            LinearModel::new(a, b, d)?,
+            InputModel::new(a, b, d)?,
             MpcSettings {
                 horizon: h,
                 q: vec![1.0; d],
                 r: vec![1e-2; p],
                 bounds: vec![Interval::new(-1.0, 1.0); p],
                 disturbance: Disturbance::Lifted,
+                sqp: Default::default(),
             },
         )?;
         Ok(Self {
@@ -224,7 +225,7 @@ impl BenchMpc {
     /// One solve.
     pub fn run(&self) -> Result<()> {
         self.mpc
-            .solve(&self.z0, &self.target, &self.u_ref, None)
+            .solve(&self.z0, &self.target, &self.u_ref, None, None)
             .map(|_| ())
     }
 }

@@ -22,6 +22,13 @@
 //! response. At a fixed point of the loop the model with `d` reproduces the plant exactly,
 //! so the loop can only rest where `C z = x_ref` (Pannocchia & Rawlings' disturbance
 //! model, in the lifted coordinates).
+//!
+//! **Bilinear and quadratic models** ([`ModelClass`]: `z' = A z + Σ_i u_i B_i z + B u`, and
+//! the `u²` terms) are controlled by sequential quadratic programming ([`crate::control::sqp`]):
+//! the prediction is linearised about the current guess's trajectory, the condensed QP of
+//! that linearisation solved for the inputs, a step taken along it with backtracking on the
+//! nonlinear cost, and repeated a few times ([`SqpSettings`]), warm-started from the last
+//! step's plan shifted by one. On a linear model the first QP is the exact one.
 
 use std::time::Instant;
 
@@ -32,6 +39,8 @@ use clarabel::solver::{
 use nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 
+use super::sqp;
+use super::ModelClass;
 use crate::error::{ensure_finite, Error, Result};
 use crate::integrate::Integrator;
 use crate::observables::Observables;
@@ -55,13 +64,16 @@ impl InputReference {
     /// The reference for a step: `z_target = z(x_ref)`, `dist` the disturbance estimate.
     pub fn at(
         &self,
-        model: &LinearModel,
+        model: &InputModel,
         z_target: &[f64],
         target: &[f64],
         dist: Option<&[f64]>,
     ) -> Result<Vec<f64>> {
         match self {
             Self::Fixed(u) => Ok(u.clone()),
+            Self::Steady if model.class != ModelClass::Linear => {
+                sqp::holding_input(model, z_target, target, dist)
+            }
             Self::Steady => {
                 let d = model.d;
                 let z = DVector::from_column_slice(z_target);
@@ -95,6 +107,26 @@ crate::choice! {
     }
 }
 
+/// How a bilinear or quadratic model's MPC iterates ([`crate::control::sqp`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SqpSettings {
+    /// QPs per control step at most (`>= 1`): each linearises about the last iterate.
+    pub iterations: usize,
+    /// Stop when no input moved by more than this fraction of its box's width.
+    pub tolerance: f64,
+}
+
+impl Default for SqpSettings {
+    /// Three QPs, stopping at steps below 1e-6 of the box: warm-started from the last
+    /// plan, the iterates of a closed loop move little after the first.
+    fn default() -> Self {
+        Self {
+            iterations: 3,
+            tolerance: 1e-6,
+        }
+    }
+}
+
 /// Weights and horizon of the MPC.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct MpcSettings {
@@ -107,34 +139,70 @@ pub struct MpcSettings {
     /// The input box.
     pub bounds: Vec<Interval>,
     pub disturbance: Disturbance,
+    /// The iteration of a bilinear or quadratic model (unused by a linear one).
+    pub sqp: SqpSettings,
 }
 
-/// A model the MPC predicts with: `z' = A z + B u`, the first `d` rows of `z` the state.
+/// A model the MPC predicts with: `z' = A z + B W(z, u)`, the first `d` rows of `z` the
+/// state, `W` the input regressors of its class ([`ModelClass::fill`]: `u` for a linear
+/// model).
 #[derive(Debug, Clone)]
-pub struct LinearModel {
+pub struct InputModel {
     pub a: DMatrix<f64>,
     pub b: DMatrix<f64>,
     pub d: usize,
+    pub class: ModelClass,
+    p: usize,
 }
 
-impl LinearModel {
+impl InputModel {
+    /// `z' = A z + B u`.
     pub fn new(a: DMatrix<f64>, b: DMatrix<f64>, d: usize) -> Result<Self> {
+        Self::of_class(a, b, d, ModelClass::Linear)
+    }
+
+    /// A model of `class`: `B` holds that class's input columns
+    /// ([`ModelClass::regressors`]).
+    pub fn of_class(a: DMatrix<f64>, b: DMatrix<f64>, d: usize, class: ModelClass) -> Result<Self> {
         let m = a.nrows();
-        if !a.is_square() || b.nrows() != m || b.ncols() == 0 || d == 0 || d > m {
+        let p = class.inputs(m, b.ncols());
+        if !a.is_square() || b.nrows() != m || p.is_none() || d == 0 || d > m {
             return Err(crate::error::shape(
                 "model with inputs",
-                "A square, B with its rows and at least one column, 0 < d <= m",
+                format!(
+                    "A square, B with its rows and a {class} model's columns ({} per input), \
+                     0 < d <= m",
+                    class.regressors(m, 1)
+                ),
                 format!("A {:?}, B {:?}, d = {d}", a.shape(), b.shape()),
             ));
         }
         ensure_finite(a.as_slice(), || "A".into())?;
         ensure_finite(b.as_slice(), || "B".into())?;
-        Ok(Self { a, b, d })
+        Ok(Self {
+            a,
+            b,
+            d,
+            class,
+            p: p.unwrap_or(0),
+        })
     }
 
     /// Inputs `p`.
     pub fn inputs(&self) -> usize {
-        self.b.ncols()
+        self.p
+    }
+
+    /// Observables `m`.
+    pub fn dim(&self) -> usize {
+        self.a.nrows()
+    }
+
+    /// One step of the model, `A z + B W(z, u)`.
+    pub fn step(&self, z: &DVector<f64>, u: &[f64]) -> DVector<f64> {
+        let mut w = DVector::zeros(self.b.ncols());
+        self.class.fill(z.as_slice(), u, w.as_mut_slice());
+        &self.a * z + &self.b * w
     }
 }
 
@@ -145,17 +213,17 @@ pub struct Plan {
     pub inputs: Vec<f64>,
     /// The predicted states `C z_k`, `k = 1..H`, `H x d` row-major.
     pub predicted: Vec<f64>,
-    /// Interior-point iterations.
+    /// Interior-point iterations, summed over the QPs.
     pub iterations: u32,
-    /// Wall time of the QP (set-up and solve), seconds.
+    /// QPs solved: 1 for a linear model, up to [`SqpSettings::iterations`] otherwise.
+    pub qps: u32,
+    /// Wall time of the step (set-up and solves), seconds.
     pub seconds: f64,
 }
 
-/// The condensed MPC of a [`LinearModel`].
+/// The horizon matrices of a linear model, built once.
 #[derive(Debug, Clone)]
-pub struct Mpc {
-    model: LinearModel,
-    settings: MpcSettings,
+struct Condensed {
     /// `Φ` (`H d x m`): `Y = Φ z_0 + Γ U (+ Ψ d)`.
     phi: DMatrix<f64>,
     /// `Ψ` (`H d x m`), `Ψ_k = C Σ_{i<k} A^i`: the response to a held disturbance.
@@ -164,48 +232,11 @@ pub struct Mpc {
     gamma: DMatrix<f64>,
     /// `P = 2 (Γᵀ Q̄ Γ + R̄)`, upper triangle in CSC.
     hessian: CscMatrix<f64>,
-    /// The box as `[I; −I]`, CSC.
-    constraints: CscMatrix<f64>,
-    rhs: Vec<f64>,
 }
 
-impl Mpc {
-    /// Builds the horizon matrices; bad settings are errors here, not at a solve.
-    pub fn new(model: LinearModel, settings: MpcSettings) -> Result<Self> {
-        let (d, m, p, h) = (model.d, model.a.nrows(), model.inputs(), settings.horizon);
-        if h == 0 {
-            return Err(Error::invalid("horizon", 0, "at least 1 step"));
-        }
-        if settings.q.len() != d || settings.r.len() != p || settings.bounds.len() != p {
-            return Err(crate::error::shape(
-                "MPC weights and bounds",
-                format!("{d} state weights, {p} input weights and {p} input bounds"),
-                format!(
-                    "{}, {} and {}",
-                    settings.q.len(),
-                    settings.r.len(),
-                    settings.bounds.len()
-                ),
-            ));
-        }
-        if let Some(q) = settings.q.iter().find(|q| !(q.is_finite() && **q >= 0.0)) {
-            return Err(Error::invalid("q", q, "finite weights >= 0"));
-        }
-        if settings.q.iter().all(|&q| q == 0.0) {
-            return Err(Error::invalid("q", 0.0, "at least one weight > 0"));
-        }
-        if let Some(r) = settings.r.iter().find(|r| !(r.is_finite() && **r > 0.0)) {
-            return Err(Error::invalid("r", r, "finite weights > 0"));
-        }
-        for b in &settings.bounds {
-            if !(b.lo.is_finite() && b.hi.is_finite() && b.lo <= b.hi) {
-                return Err(Error::Config(format!(
-                    "the input box [{}, {}] is empty or not finite: the QP has no feasible \
-                     input",
-                    b.lo, b.hi
-                )));
-            }
-        }
+impl Condensed {
+    fn new(model: &InputModel, settings: &MpcSettings) -> Result<Self> {
+        let (d, m, p, h) = (model.d, model.dim(), model.inputs(), settings.horizon);
         // What the condensed problem holds at once: the prediction rows (Φ, Ψ: 2 H d m),
         // the impulse matrix and its weighted copy (Γ, Q Γ: 2 H d · H p), the dense Hessian
         // and its upper triangle as triplets ((H p)^2 · 8 B + (H p)^2 / 2 · 24 B).
@@ -250,26 +281,132 @@ impl Mpc {
                     .copy_from(&impulse[k - 1 - j]);
             }
         }
-        let qbar = DVector::from_iterator(h * d, (0..h * d).map(|i| settings.q[i % d]));
-        let mut qg = gamma.clone();
-        for (i, mut row) in qg.row_iter_mut().enumerate() {
-            row *= qbar[i];
+        let hess = hessian(&gamma, settings)?;
+        let hessian = upper_csc(&hess);
+        ensure_finite(psi.as_slice(), || {
+            format!("the model's {h}-step disturbance response (A^k overflows)")
+        })?;
+        Ok(Self {
+            phi,
+            psi,
+            gamma,
+            hessian,
+        })
+    }
+}
+
+/// `P = 2 (Γᵀ Q̄ Γ + R̄)` of the condensed QP, dense.
+pub(crate) fn hessian(gamma: &DMatrix<f64>, settings: &MpcSettings) -> Result<DMatrix<f64>> {
+    let (d, p) = (settings.q.len(), settings.r.len());
+    let mut qg = gamma.clone();
+    for (i, mut row) in qg.row_iter_mut().enumerate() {
+        row *= settings.q[i % d];
+    }
+    let mut hess = gamma.tr_mul(&qg) * 2.0;
+    for i in 0..hess.nrows() {
+        hess[(i, i)] += 2.0 * settings.r[i % p];
+    }
+    ensure_finite(hess.as_slice(), || "the QP's Hessian".into())?;
+    Ok(hess)
+}
+
+/// The upper triangle of a symmetric matrix (symmetrised) in CSC, as Clarabel takes it.
+pub(crate) fn upper_csc(hess: &DMatrix<f64>) -> CscMatrix<f64> {
+    let n = hess.nrows();
+    let (mut ri, mut ci, mut v) = (Vec::new(), Vec::new(), Vec::new());
+    for j in 0..n {
+        for i in 0..=j {
+            ri.push(i);
+            ci.push(j);
+            v.push(0.5 * (hess[(i, j)] + hess[(j, i)]));
         }
-        let mut hess = gamma.tr_mul(&qg) * 2.0;
-        for i in 0..h * p {
-            hess[(i, i)] += 2.0 * settings.r[i % p];
+    }
+    CscMatrix::new_from_triplets(n, n, ri, ci, v)
+}
+
+/// `q = 2 Γᵀ Q̄ (free − Y_ref) − 2 R̄ U_ref`: the QP's linear term for the predictions
+/// `Y = free + Γ U`.
+pub(crate) fn linear_term(
+    gamma: &DMatrix<f64>,
+    free: &DVector<f64>,
+    target: &[f64],
+    u_ref: &[f64],
+    settings: &MpcSettings,
+) -> Result<DVector<f64>> {
+    let (d, p) = (target.len(), u_ref.len());
+    let mut err = free.clone();
+    for (i, e) in err.iter_mut().enumerate() {
+        *e = (*e - target[i % d]) * settings.q[i % d];
+    }
+    let mut lin = gamma.tr_mul(&err) * 2.0;
+    for (j, l) in lin.iter_mut().enumerate() {
+        *l -= 2.0 * settings.r[j % p] * u_ref[j % p];
+    }
+    ensure_finite(lin.as_slice(), || "the QP's linear term".into())?;
+    Ok(lin)
+}
+
+/// The condensed MPC of an [`InputModel`]: one QP a step for a linear model, SQP for the
+/// others.
+#[derive(Debug, Clone)]
+pub struct Mpc {
+    model: InputModel,
+    settings: MpcSettings,
+    /// `None` for a bilinear or quadratic model (its `Γ` changes with the trajectory).
+    condensed: Option<Condensed>,
+    /// The box as `[I; −I]`, CSC.
+    constraints: CscMatrix<f64>,
+    rhs: Vec<f64>,
+}
+
+impl Mpc {
+    /// Builds the horizon matrices; bad settings are errors here, not at a solve.
+    pub fn new(model: InputModel, settings: MpcSettings) -> Result<Self> {
+        let (d, p, h) = (model.d, model.inputs(), settings.horizon);
+        if h == 0 {
+            return Err(Error::invalid("horizon", 0, "at least 1 step"));
         }
-        ensure_finite(hess.as_slice(), || "the QP's Hessian".into())?;
-        let n = h * p;
-        let (mut ri, mut ci, mut v) = (Vec::new(), Vec::new(), Vec::new());
-        for j in 0..n {
-            for i in 0..=j {
-                ri.push(i);
-                ci.push(j);
-                v.push(0.5 * (hess[(i, j)] + hess[(j, i)]));
+        if settings.q.len() != d || settings.r.len() != p || settings.bounds.len() != p {
+            return Err(crate::error::shape(
+                "MPC weights and bounds",
+                format!("{d} state weights, {p} input weights and {p} input bounds"),
+                format!(
+                    "{}, {} and {}",
+                    settings.q.len(),
+                    settings.r.len(),
+                    settings.bounds.len()
+                ),
+            ));
+        }
+        if let Some(q) = settings.q.iter().find(|q| !(q.is_finite() && **q >= 0.0)) {
+            return Err(Error::invalid("q", q, "finite weights >= 0"));
+        }
+        if settings.q.iter().all(|&q| q == 0.0) {
+            return Err(Error::invalid("q", 0.0, "at least one weight > 0"));
+        }
+        if let Some(r) = settings.r.iter().find(|r| !(r.is_finite() && **r > 0.0)) {
+            return Err(Error::invalid("r", r, "finite weights > 0"));
+        }
+        for b in &settings.bounds {
+            if !(b.lo.is_finite() && b.hi.is_finite() && b.lo <= b.hi) {
+                return Err(Error::Config(format!(
+                    "the input box [{}, {}] is empty or not finite: the QP has no feasible \
+                     input",
+                    b.lo, b.hi
+                )));
             }
         }
-        let hessian = CscMatrix::new_from_triplets(n, n, ri, ci, v);
+        if settings.sqp.iterations == 0 {
+            return Err(Error::invalid("sqp iterations", 0, "at least 1 QP a step"));
+        }
+        if !(settings.sqp.tolerance.is_finite() && settings.sqp.tolerance >= 0.0) {
+            return Err(Error::invalid(
+                "sqp tolerance",
+                settings.sqp.tolerance,
+                "a finite number >= 0",
+            ));
+        }
+        let n = h * p;
         let (mut ri, mut ci, mut v) = (Vec::new(), Vec::new(), Vec::new());
         for j in 0..n {
             ri.extend([j, n + j]);
@@ -282,16 +419,16 @@ impl Mpc {
             rhs[j] = settings.bounds[j % p].hi;
             rhs[n + j] = -settings.bounds[j % p].lo;
         }
-        ensure_finite(psi.as_slice(), || {
-            format!("the model's {h}-step disturbance response (A^k overflows)")
-        })?;
+        let condensed = if model.class == ModelClass::Linear {
+            Some(Condensed::new(&model, &settings)?)
+        } else {
+            sqp::check_fits(&model, h)?;
+            None
+        };
         Ok(Self {
             model,
             settings,
-            phi,
-            psi,
-            gamma,
-            hessian,
+            condensed,
             constraints,
             rhs,
         })
@@ -301,25 +438,28 @@ impl Mpc {
         &self.settings
     }
 
-    pub fn model(&self) -> &LinearModel {
+    pub fn model(&self) -> &InputModel {
         &self.model
     }
 
     /// The inputs that minimise the cost from the lifted state `z0` towards the state
     /// `target` (`d` values; held over the horizon), with the input reference `u_ref`
     /// (`p` values; zero penalises the inputs themselves) and a lifted disturbance held
-    /// over the horizon (`m` values; `None`: zero).
+    /// over the horizon (`m` values; `None`: zero). `warm` (`H p` values) is where a
+    /// bilinear or quadratic model's SQP starts (default: `u_ref` held); a linear model's
+    /// single QP does not use it.
     pub fn solve(
         &self,
         z0: &[f64],
         target: &[f64],
         u_ref: &[f64],
         disturbance: Option<&[f64]>,
+        warm: Option<&[f64]>,
     ) -> Result<Plan> {
         let t0 = Instant::now();
         let (d, m, p, h) = (
             self.model.d,
-            self.model.a.nrows(),
+            self.model.dim(),
             self.model.inputs(),
             self.settings.horizon,
         );
@@ -333,7 +473,6 @@ impl Mpc {
         ensure_finite(z0, || "the lifted state given to the MPC".into())?;
         ensure_finite(target, || "the MPC target".into())?;
         ensure_finite(u_ref, || "the MPC input reference".into())?;
-        let mut free = &self.phi * DVector::from_column_slice(z0);
         if let Some(dist) = disturbance {
             if dist.len() != m {
                 return Err(crate::error::shape(
@@ -343,24 +482,53 @@ impl Mpc {
                 ));
             }
             ensure_finite(dist, || "the MPC's disturbance estimate".into())?;
-            free += &self.psi * DVector::from_column_slice(dist);
         }
-        let mut err = free.clone();
-        for (i, e) in err.iter_mut().enumerate() {
-            *e = (*e - target[i % d]) * self.settings.q[i % d];
+        let Some(c) = &self.condensed else {
+            if let Some(w) = warm {
+                if w.len() != h * p {
+                    return Err(crate::error::shape(
+                        "warm start",
+                        format!("{} inputs ({h} steps of {p})", h * p),
+                        format!("{}", w.len()),
+                    ));
+                }
+                ensure_finite(w, || "the MPC's warm start".into())?;
+            }
+            let mut plan = sqp::solve(self, z0, target, u_ref, disturbance, warm)?;
+            plan.seconds = t0.elapsed().as_secs_f64();
+            return Ok(plan);
+        };
+        let mut free = &c.phi * DVector::from_column_slice(z0);
+        if let Some(dist) = disturbance {
+            free += &c.psi * DVector::from_column_slice(dist);
         }
-        let mut lin = self.gamma.tr_mul(&err) * 2.0;
-        for (j, l) in lin.iter_mut().enumerate() {
-            *l -= 2.0 * self.settings.r[j % p] * u_ref[j % p];
-        }
-        ensure_finite(lin.as_slice(), || "the QP's linear term".into())?;
+        let lin = linear_term(&c.gamma, &free, target, u_ref, &self.settings)?;
+        let (inputs, iterations) = self.qp(&c.hessian, &lin)?;
+        let predicted = free + &c.gamma * DVector::from_column_slice(&inputs);
+        Ok(Plan {
+            inputs,
+            predicted: predicted.as_slice().to_vec(),
+            iterations,
+            qps: 1,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// The box-constrained QP `min ½ Uᵀ P U + qᵀ U`: its solution clipped into the box
+    /// (the interior point can sit 1e-9 outside it), and Clarabel's iterations.
+    pub(crate) fn qp(
+        &self,
+        hessian: &CscMatrix<f64>,
+        lin: &DVector<f64>,
+    ) -> Result<(Vec<f64>, u32)> {
+        let p = self.model.inputs();
         let settings = DefaultSettingsBuilder::default()
             .verbose(false)
             .build()
             .map_err(|e| Error::Config(format!("QP solver settings: {e}")))?;
-        let cones = [SupportedConeT::NonnegativeConeT(2 * h * p)];
+        let cones = [SupportedConeT::NonnegativeConeT(self.rhs.len())];
         let mut solver = DefaultSolver::new(
-            &self.hessian,
+            hessian,
             lin.as_slice(),
             &self.constraints,
             &self.rhs,
@@ -389,13 +557,7 @@ impl Mpc {
             let b = &self.settings.bounds[j % p];
             *u = u.clamp(b.lo, b.hi);
         }
-        let predicted = free + &self.gamma * DVector::from_column_slice(&inputs);
-        Ok(Plan {
-            inputs,
-            predicted: predicted.as_slice().to_vec(),
-            iterations: solver.solution.iterations,
-            seconds: t0.elapsed().as_secs_f64(),
-        })
+        Ok((inputs, solver.solution.iterations))
     }
 }
 
@@ -410,8 +572,10 @@ pub struct ClosedLoop {
     pub inputs: Vec<f64>,
     /// QP wall time of each step, seconds.
     pub solve_seconds: Vec<f64>,
-    /// Interior-point iterations of each step.
+    /// Interior-point iterations of each step (summed over its QPs).
     pub iterations: Vec<u32>,
+    /// QPs of each step (SQP iterations; 1 for a linear model).
+    pub qps: Vec<u32>,
     /// The model's one-step prediction error of each applied step, `|C z_1 − x_{t+1}|∞`
     /// (with the disturbance estimate it predicted with).
     pub prediction_error: Vec<f64>,
@@ -468,7 +632,7 @@ pub fn closed_loop(
     // iterations and prediction error.
     crate::memory::check_fits(
         || format!("a closed loop of {steps} steps"),
-        steps as f64 * (d + p + 3) as f64 * 8.0,
+        steps as f64 * (d + p + 4) as f64 * 8.0,
         " (control keeps the whole closed loop in memory: ask for fewer steps)",
     )?;
     let mut out = ClosedLoop {
@@ -478,6 +642,7 @@ pub fn closed_loop(
         inputs: Vec::with_capacity(steps * p),
         solve_seconds: Vec::with_capacity(steps),
         iterations: Vec::with_capacity(steps),
+        qps: Vec::with_capacity(steps),
         prediction_error: Vec::with_capacity(steps),
     };
     let mut controller = Controller::new(mpc, lift, target, u_ref.clone())?;
@@ -502,6 +667,7 @@ pub fn closed_loop(
         out.inputs.extend_from_slice(u);
         out.solve_seconds.push(plan.seconds);
         out.iterations.push(plan.iterations);
+        out.qps.push(plan.qps);
         out.prediction_error.push(err);
         on_step(t + 1);
     }
@@ -521,6 +687,8 @@ pub struct Controller {
     expected: Option<DVector<f64>>,
     dist: Vec<f64>,
     z: Vec<f64>,
+    /// The last plan's inputs shifted by one step (the last held): the next SQP's start.
+    warm: Option<Vec<f64>>,
 }
 
 impl Controller {
@@ -555,6 +723,7 @@ impl Controller {
             expected: None,
             dist: vec![0.0; m],
             z: vec![0.0; m],
+            warm: None,
         })
     }
 
@@ -592,11 +761,26 @@ impl Controller {
         let reference = self
             .u_ref
             .at(&mpc.model, &self.z_target, &self.target, used)?;
-        let plan = mpc.solve(&self.z, &self.target, &reference, used)?;
+        let plan = mpc.solve(
+            &self.z,
+            &self.target,
+            &reference,
+            used,
+            self.warm.as_deref(),
+        )?;
         let zv = DVector::from_column_slice(&self.z);
-        self.expected =
-            Some(&mpc.model.a * &zv + &mpc.model.b * DVector::from_column_slice(&plan.inputs[..p]));
+        self.expected = Some(mpc.model.step(&zv, &plan.inputs[..p]));
+        let mut warm = plan.inputs[p..].to_vec();
+        warm.extend_from_slice(&plan.inputs[plan.inputs.len() - p..]);
+        self.warm = Some(warm);
         Ok(plan)
+    }
+
+    /// Forgets the last plan and disturbance estimate: the next step starts afresh.
+    pub fn reset(&mut self) {
+        self.expected = None;
+        self.dist.fill(0.0);
+        self.warm = None;
     }
 }
 
@@ -624,7 +808,7 @@ pub fn linearised(
     integrator: &Integrator,
     x_ref: &[f64],
     u_ref: &[f64],
-) -> Result<LinearModel> {
+) -> Result<InputModel> {
     let (d, p) = (sys.dim(), sys.input_dim());
     if x_ref.len() != d || u_ref.len() != p || p == 0 {
         return Err(crate::error::shape(
@@ -665,7 +849,7 @@ pub fn linearised(
     az[(d, d)] = 1.0;
     let mut bz = DMatrix::zeros(d + 1, p);
     bz.view_mut((0, 0), (d, p)).copy_from(&b);
-    LinearModel::new(az, bz, d)
+    InputModel::new(az, bz, d)
 }
 
 /// The input that holds `x_ref` at rest, `F(x_ref, u) = x_ref`, by Gauss–Newton on the
@@ -802,9 +986,12 @@ pub struct Tracking {
     pub steady_error: f64,
     /// Largest `|u|` applied.
     pub max_input: f64,
-    /// QP wall time per step: median and largest, milliseconds.
+    /// Wall time of a step's solve (all its QPs): median and largest, milliseconds.
     pub solve_ms_median: f64,
     pub solve_ms_max: f64,
+    /// QPs per step, mean and largest (1 for a linear model; the SQP's iterations).
+    pub qps_mean: f64,
+    pub qps_max: u32,
     /// Largest one-step prediction error of the model along the loop.
     pub max_prediction_error: f64,
 }
@@ -843,6 +1030,8 @@ pub fn tracking(
         max_input: run.inputs.iter().fold(0.0f64, |a, u| a.max(u.abs())),
         solve_ms_median: ms.get(ms.len() / 2).copied().unwrap_or(0.0),
         solve_ms_max: ms.last().copied().unwrap_or(0.0),
+        qps_mean: run.qps.iter().map(|&q| q as f64).sum::<f64>() / run.qps.len().max(1) as f64,
+        qps_max: run.qps.iter().copied().max().unwrap_or(0),
         max_prediction_error: run.prediction_error.iter().fold(0.0, |a: f64, &e| a.max(e)),
     }
 }

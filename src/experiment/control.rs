@@ -18,8 +18,9 @@ use serde::Serialize;
 
 use crate::control::mpc::{
     self, closed_loop, holding_input, linearised, tracking, AffineLift, ClosedLoop, Disturbance,
-    InputReference, Mpc, MpcSettings, Tracking,
+    InputReference, Mpc, MpcSettings, SqpSettings, Tracking,
 };
+use crate::control::ModelClass;
 use crate::error::{Error, Result};
 use crate::integrate::Integrator;
 use crate::observables::Observables;
@@ -125,6 +126,8 @@ pub struct ControlConfig {
     pub r: Weights,
     pub u_ref: URef,
     pub disturbance: Disturbance,
+    /// The SQP of a bilinear or quadratic model.
+    pub sqp: SqpSettings,
     /// Also run the MPC on the true system linearised at the target.
     pub baseline: bool,
     /// Settling band on the positions, state units.
@@ -143,6 +146,7 @@ impl ControlConfig {
             r: Weights::Default,
             u_ref: URef::Model,
             disturbance: Disturbance::default(),
+            sqp: SqpSettings::default(),
             baseline: false,
             settle_tol: DEFAULT_SETTLE_TOL,
         }
@@ -188,18 +192,21 @@ impl ControlConfig {
             r: self.r.resolve(p, || vec![DEFAULT_R; p]),
             bounds: bounds.to_vec(),
             disturbance: self.disturbance,
+            sqp: self.sqp,
         };
         Ok((settings, u_ref))
     }
 }
 
-/// A model with inputs to control with: `z' = A z + B u` over the lifting `obs`.
+/// A model with inputs to control with: `z' = A z + B W(z, u)` over the lifting `obs`, `W`
+/// the input regressors of its class (`u` for a linear model).
 pub struct ControlModel<'a> {
     /// Its name in reports (`koopman (kde)`).
     pub label: String,
     pub obs: &'a dyn Observables,
     pub a: DMatrix<f64>,
     pub b: DMatrix<f64>,
+    pub class: ModelClass,
     pub state_names: Vec<String>,
     pub bounds: Vec<Interval>,
 }
@@ -234,7 +241,7 @@ pub fn run(
 ) -> Result<ControlRun> {
     let d = model.state_names.len();
     let (settings, u_ref) = config.resolve(&model.state_names, &model.bounds)?;
-    let lin_model = mpc::LinearModel::new(model.a.clone(), model.b.clone(), d)?;
+    let lin_model = mpc::InputModel::of_class(model.a.clone(), model.b.clone(), d, model.class)?;
     let controller = Mpc::new(lin_model, settings.clone())?;
     let dt = sys.dt();
     let tracked = positions(d);

@@ -458,12 +458,17 @@ impl Display for ControlSummary<'_> {
                 .map_or("never".to_string(), |s| format!("{s:.2} s"));
             write!(
                 f,
-                "\n  {:24} settles (±{:.0e}) in {settle}; steady-state error {:.2e}, final {:.2e}; max |u| {:.3}; QP {:.2} ms median, {:.2} ms max; model one-step error ≤ {:.2e}",
+                "\n  {:24} settles (±{:.0e}) in {settle}; steady-state error {:.2e}, final {:.2e}; max |u| {:.3}; {} {:.2} ms median, {:.2} ms max; model one-step error ≤ {:.2e}",
                 l.label,
                 tr.tolerance,
                 tr.steady_error,
                 tr.final_error,
                 tr.max_input,
+                if tr.qps_max > 1 {
+                    format!("SQP ({:.1} QPs a step, at most {})", tr.qps_mean, tr.qps_max)
+                } else {
+                    "QP".to_string()
+                },
                 tr.solve_ms_median,
                 tr.solve_ms_max,
                 tr.max_prediction_error

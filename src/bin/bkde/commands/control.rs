@@ -7,7 +7,7 @@ use anyhow::Result;
 
 use crate::args::{choice, parse_steps};
 use crate::progress::Bars;
-use bkde::control::mpc::Disturbance;
+use bkde::control::mpc::{Disturbance, SqpSettings};
 use bkde::experiment::control::{self, ControlConfig, ControlModel, URef, Weights};
 use bkde::integrate::RkMethod;
 use bkde::report::summary::ControlSummary;
@@ -55,6 +55,13 @@ pub struct Args {
     /// disturbance over the horizon; none: the model as it is.
     #[arg(long, value_parser = choice::<Disturbance>(), default_value_t = Disturbance::Lifted)]
     disturbance: Disturbance,
+    /// QPs per step at most for a bilinear or quadratic model (its SQP, warm-started from
+    /// the last plan; a linear model solves one QP).
+    #[arg(long, default_value_t = SqpSettings::default().iterations)]
+    sqp_iterations: usize,
+    /// The SQP stops when no input moves by more than this fraction of its box.
+    #[arg(long, default_value_t = SqpSettings::default().tolerance)]
+    sqp_tol: f64,
     /// Also run the same MPC with the true system linearised at the target (finite
     /// differences of the flow map, at the input that holds the target): the classic
     /// baseline, written to <output>_linearised.csv.
@@ -87,14 +94,6 @@ pub fn exec(a: Args) -> Result<()> {
             a.model.display()
         );
     };
-    anyhow::ensure!(
-        inputs.class == bkde::control::ModelClass::Linear,
-        "{} is a {} model: the MPC predicts with z' = A z + B u (a {} model needs the \
-         nonlinear MPC, which is not built yet)",
-        a.model.display(),
-        inputs.class,
-        inputs.class
-    );
     let sys = loaded.info.system.build(loaded.info.system_options()?)?;
     let integrator = match a.substeps {
         Some(n) => bkde::Integrator::new(n)?,
@@ -107,6 +106,10 @@ pub fn exec(a: Args) -> Result<()> {
         r: Weights::from_list(a.r),
         u_ref: a.u_ref,
         disturbance: a.disturbance,
+        sqp: SqpSettings {
+            iterations: a.sqp_iterations,
+            tolerance: a.sqp_tol,
+        },
         baseline: a.baseline,
         settle_tol: a.settle_tol,
         ..ControlConfig::new(a.x0, a.target, a.steps)
@@ -133,10 +136,14 @@ pub fn exec(a: Args) -> Result<()> {
     }
     bkde::report::output::check_outputs(&outputs, &bkde::report::model::protected_dir(&a.model))?;
     let model = ControlModel {
-        label: format!("koopman ({})", loaded.info.method),
+        label: match inputs.class {
+            bkde::control::ModelClass::Linear => format!("koopman ({})", loaded.info.method),
+            class => format!("koopman ({}, {class})", loaded.info.method),
+        },
         obs: &loaded.encoder,
         a: loaded.encoder.a.clone(),
         b,
+        class: inputs.class,
         state_names: names.clone(),
         bounds: inputs.bounds.clone(),
     };
