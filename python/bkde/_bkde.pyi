@@ -272,7 +272,8 @@ def fit_edmdc(
 ) -> InputModel: ...
 
 class MPC:
-    """Offset-free MPC of an :class:`InputModel` (the condensed QP of each step)."""
+    """Offset-free MPC of an :class:`InputModel` (the condensed QP of each step; SQP for a
+    bilinear or quadratic model)."""
 
     def __init__(
         self,
@@ -285,6 +286,8 @@ class MPC:
         bounds: Optional[Sequence[tuple[float, float]]] = None,
         u_ref: Any = None,
         disturbance: str = "lifted",
+        sqp_iterations: int = 3,
+        sqp_tol: float = 1e-6,
     ) -> None: ...
     def step(self, x: Sequence[float]) -> tuple[Array, dict]: ...
     def closed_loop(

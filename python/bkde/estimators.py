@@ -561,18 +561,25 @@ class MPC:
     :class:`BKDE` after ``fit_inputs``, or one loaded from a ``bkde fit-inputs`` run).
 
     ``MPC(model, target, horizon=20, q=None, r=None, bounds=None, u_ref="model",
-    disturbance="lifted")``: the condensed QP of each step (clarabel) over ``horizon``
-    steps, state weights ``q`` (default 1 on the positions, 0.1 on the velocities), input
-    weights ``r`` (default 1e-2), the input box of the model's system (or ``bounds``), the
-    input reference (``"model"``: the input that holds the target in the model; ``"zero"``;
-    or values) and the lifted disturbance estimate that removes offsets.
+    disturbance="lifted", sqp_iterations=3, sqp_tol=1e-6)``: the condensed QP of each step
+    (clarabel) over ``horizon`` steps, state weights ``q`` (default 1 on the positions, 0.1
+    on the velocities), input weights ``r`` (default 1e-2), the input box of the model's
+    system (or ``bounds``), the input reference (``"model"``: the input that holds the
+    target in the model; ``"zero"``; or values) and the lifted disturbance estimate that
+    removes offsets.
+
+    A bilinear or quadratic model (``model_class``) is controlled by SQP: each step
+    linearises the model along the last plan, solves that QP, and repeats, at most
+    ``sqp_iterations`` QPs, stopping when no input moves by more than ``sqp_tol`` of its
+    box.
 
     ``step(x)`` returns the input to apply now (and the plan); ``closed_loop(x0, steps)``
     drives the model's system (or ``system=``), as ``bkde control`` does.
     """
 
     def __init__(self, model, target, *, horizon: int = 20, q=None, r=None, bounds=None,
-                 u_ref="model", disturbance: str = "lifted"):
+                 u_ref="model", disturbance: str = "lifted", sqp_iterations: int = 3,
+                 sqp_tol: float = 1e-6):
         inner = model.model_ if hasattr(model, "model_") else model
         if inner is None:
             raise ValueError("the model is not fitted yet: call fit first")
@@ -581,17 +588,19 @@ class MPC:
             q=None if q is None else [float(v) for v in q],
             r=None if r is None else [float(v) for v in r],
             bounds=bounds, u_ref=u_ref, disturbance=disturbance,
+            sqp_iterations=int(sqp_iterations), sqp_tol=float(sqp_tol),
         )
 
     def step(self, x):
         """The input to apply now from the measured state ``x``, and the plan (a dict of
-        the horizon's ``inputs`` and ``predicted`` states, ``iterations``, ``seconds``)."""
+        the horizon's ``inputs`` and ``predicted`` states, interior-point ``iterations``,
+        ``qps`` solved, ``seconds``)."""
         return self._mpc.step([float(v) for v in np.ravel(x)])
 
     def closed_loop(self, x0, steps: int, *, system: Optional[System] = None,
                     integrator: str = "rk4", substeps: Optional[int] = None) -> dict:
         """``steps`` steps on the true system from ``x0``: ``states``, ``inputs``,
-        ``solve_seconds``, ``iterations`` and ``prediction_error`` per step."""
+        ``solve_seconds``, ``iterations``, ``qps`` and ``prediction_error`` per step."""
         return self._mpc.closed_loop([float(v) for v in np.ravel(x0)], int(steps), system=system,
                                      integrator=integrator, substeps=substeps)
 

@@ -524,13 +524,18 @@ def test_bilinear_edmd_with_inputs(pendulum):
         # |B||w| terms (the fitted coefficients reach ~1e3), a few ulps of each.
         scale = (np.abs(z) @ np.abs(a).T + np.abs(u[:, t, :1] * z) @ np.abs(b[:, :m]).T)[:, :2]
         np.testing.assert_allclose(pred[:, t + 1], x, rtol=0, atol=float(64 * np.finfo(float).eps * scale.max()))
-    with pytest.raises(ValueError, match="bilinear model needs"):
-        bkde.MPC(bilinear, [1.0, 0.0])
+    # Its MPC is the SQP: at most three QPs a step, inside the box, to the target.
+    loop = bkde.MPC(bilinear, [2.0, 0.0], horizon=5).closed_loop([0.0, 0.0], 100)
+    assert np.all(np.abs(loop["inputs"]) <= 10.0)
+    assert all(1 <= q <= 3 for q in loop["qps"]) and max(loop["qps"]) > 1
+    assert abs(loop["states"][-1, 0] - 2.0) < 1e-2
     quadratic = bkde.EDMDc(n_rbf=50, model_class="quadratic").fit(system=pendulum, samples=20_000)
     assert quadratic.B.shape == (m, 2 * (m + 1))
     assert quadratic.diagnostics_["train"]["state_mse"] < bilinear.diagnostics_["train"]["state_mse"]
-    with pytest.raises(ValueError, match="quadratic model needs"):
-        bkde.MPC(quadratic, [1.0, 0.0])
+    u0, plan = bkde.MPC(quadratic, [1.0, 0.0], horizon=5, sqp_iterations=2).step([0.0, 0.0])
+    assert abs(u0[0]) <= 10.0 and 1 <= plan["qps"] <= 2
+    with pytest.raises(ValueError, match="sqp iterations"):
+        bkde.MPC(quadratic, [1.0, 0.0], sqp_iterations=0)
     with pytest.raises(ValueError, match="model class"):
         bkde.EDMDc(model_class="cubic").fit(system=pendulum, samples=5000)
 
@@ -547,7 +552,7 @@ def test_bilinear_fit_inputs_round_trips_with_the_cli(pendulum, tmp_path):
     loaded = bkde.load(run)
     assert np.array_equal(loaded.predict(x0, u=u), forced.predict(x0, u=u))
     assert np.array_equal(cli_predict(tmp_path, run, x0, u[0]), loaded.predict(x0, u=u[0]))
-    with pytest.raises(ValueError, match="bilinear model needs"):
-        bkde.MPC(loaded, [1.0, 0.0])
+    _, plan = bkde.MPC(loaded, [1.0, 0.0], horizon=5).step([0.0, 0.0])
+    assert plan["inputs"].shape == (5, 1) and plan["qps"] >= 1
     with pytest.raises(ValueError, match="exact QR"):
         base.fit_inputs(model_class="bilinear", solver="gram", samples=4000)
