@@ -8,6 +8,7 @@ use nalgebra::DMatrix;
 use crate::config::Loss;
 use crate::config::{paper, paper_batch};
 use crate::control::mpc::{Disturbance, InputModel, Mpc, MpcSettings};
+use crate::control::ModelClass;
 use crate::encoder::burn::BurnTrainer;
 use crate::encoder::model::{EpochTrainer, HostEncoder, Network};
 use crate::encoder::native::NativeTrainer;
@@ -195,16 +196,34 @@ pub struct BenchMpc {
 
 impl BenchMpc {
     pub fn new(m: usize, d: usize, p: usize, h: usize) -> Result<Self> {
+        Self::of_class(m, d, p, h, ModelClass::Linear)
+    }
+
+    /// The same for a model of `class`: its `B_{q,i}` seeded at a tenth of `A`'s noise, so
+    /// the SQP (default settings, from a cold start: at most three QPs) has work to do.
+    pub fn of_class(m: usize, d: usize, p: usize, h: usize, class: ModelClass) -> Result<Self> {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let mut noise = |scale: f64| scale * (rng.random::<f64>() - 0.5);
         let a = DMatrix::from_fn(m, m, |i, j| {
             (if i == j { 0.98 } else { 0.0 }) + noise(0.1 / (m as f64).sqrt())
         });
-        let b = DMatrix::from_fn(m, p, |_, _| noise(0.2));
+        let cols = class.regressors(m, p);
+        // The input columns `u` (and `u²`) come last: `k p` of the `k p (m + 1)`.
+        let tail = match class {
+            ModelClass::Linear => 0,
+            _ => cols - cols / (m + 1),
+        };
+        let b = DMatrix::from_fn(m, cols, |_, j| {
+            if j >= tail {
+                noise(0.2)
+            } else {
+                noise(0.01 / (m as f64).sqrt())
+            }
+        });
         let z0 = (0..m).map(|_| noise(2.0)).collect();
         let mpc = Mpc::new(
-            InputModel::new(a, b, d)?,
+            InputModel::of_class(a, b, d, class)?,
             MpcSettings {
                 horizon: h,
                 q: vec![1.0; d],

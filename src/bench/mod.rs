@@ -874,13 +874,24 @@ impl<'a> Cases<'a> {
     }
 
     /// The MPC step of `bkde control` at the pendulum's shape (m = 102, p = 1) and the
-    /// cable3 Table II shape (m = 506, p = 3), horizon 20.
+    /// cable3 Table II shape (m = 506, p = 3), horizon 20: a linear model's one QP, and a
+    /// bilinear model's SQP.
     fn mpc(&self, out: &mut Vec<Case<'a>>) -> Result<()> {
         for (name, m, d, p) in [("pendulum", 102, 2, 1), ("cable3", 506, 6, 3)] {
             let step = fixtures::BenchMpc::new(m, d, p, 20)?;
             out.push(Case::new(
                 format!("mpc_step_{name}_h20"),
                 "cpu (condensed QP, clarabel)",
+                m as u64,
+                1.0,
+                Unit::Steps,
+                move || step.run(),
+            ));
+            let step =
+                fixtures::BenchMpc::of_class(m, d, p, 20, crate::control::ModelClass::Bilinear)?;
+            out.push(Case::new(
+                format!("nmpc_step_{name}_h20"),
+                "cpu (bilinear model, SQP: at most 3 clarabel QPs, cold start)",
                 m as u64,
                 1.0,
                 Unit::Steps,

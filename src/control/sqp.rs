@@ -27,6 +27,7 @@
 //! [`SqpSettings::tolerance`]: super::mpc::SqpSettings::tolerance
 
 use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
 
 use super::mpc::{hessian, linear_term, upper_csc, InputModel, Mpc, Plan};
 use crate::error::{ensure_finite, Error, Result};
@@ -47,25 +48,84 @@ pub(crate) fn check_fits(model: &InputModel, h: usize) -> Result<()> {
     )
 }
 
-/// The model's rollout of the inputs `u` (`H p`) from `z0`, the disturbance added each step:
-/// `H + 1` lifted states.
-fn rollout(
-    model: &InputModel,
-    z0: &[f64],
-    u: &[f64],
-    dist: Option<&DVector<f64>>,
-) -> Vec<DVector<f64>> {
-    let p = model.inputs();
-    let mut traj = Vec::with_capacity(u.len() / p + 1);
+/// Powers of the input in a model's regressors (1 bilinear, 2 quadratic).
+fn degree(model: &InputModel) -> usize {
+    let (m, p) = (model.dim(), model.inputs());
+    model.class.regressors(m, p) / (p * (m + 1))
+}
+
+/// `B_{q,i}` (`q = 1..=K`, input `i`): columns `((q − 1) p + i) m .. + m` of `B`,
+/// contiguous in column-major storage.
+fn block(model: &InputModel, q: usize, i: usize) -> &[f64] {
+    let (m, p) = (model.dim(), model.inputs());
+    let off = ((q - 1) * p + i) * m;
+    &model.b.as_slice()[off * m..(off + m) * m]
+}
+
+/// `b_{q,i}`: the column of `u_i^q` alone, after the blocks.
+fn tail(model: &InputModel, q: usize, i: usize) -> &[f64] {
+    let (m, p) = (model.dim(), model.inputs());
+    let col = degree(model) * p * m + (q - 1) * p + i;
+    &model.b.as_slice()[col * m..(col + 1) * m]
+}
+
+/// A rollout: the lifted states `z̄_0..z̄_H` and, per step, the products `B_{q,i} z̄_k`
+/// (`m x K p`, column `(q − 1) p + i`), which the Jacobians reuse.
+struct Rollout {
+    traj: Vec<DVector<f64>>,
+    products: Vec<DMatrix<f64>>,
+}
+
+/// `y = M z` for an `m x m` column-major block `M`.
+fn gemv(block: &[f64], z: &DVector<f64>, y: &mut [f64]) {
+    let m = z.len();
+    let view = nalgebra::DMatrixView::from_slice(block, m, m);
+    let mut out = nalgebra::DVectorViewMut::from_slice(y, m);
+    out.gemv(1.0, &view, z, 0.0);
+}
+
+/// The model's rollout of the inputs `u` (`H p`) from `z0`, the disturbance added each step.
+/// Each step's products `A z` and `B_{q,i} z` are the `1 + K p` matrix-vector products of
+/// `m x m` blocks, in parallel (at cable3's shape a step reads 8 MB of matrices).
+fn rollout(model: &InputModel, z0: &[f64], u: &[f64], dist: Option<&DVector<f64>>) -> Rollout {
+    let (m, p, k) = (model.dim(), model.inputs(), degree(model));
+    let h = u.len() / p;
+    let mut traj = Vec::with_capacity(h + 1);
+    let mut products = Vec::with_capacity(h);
     traj.push(DVector::from_column_slice(z0));
     for uk in u.chunks_exact(p) {
-        let mut next = model.step(traj.last().expect("the rollout starts with z0"), uk);
+        let z = traj.last().expect("the rollout starts with z0");
+        let mut prod = DMatrix::zeros(m, 1 + k * p);
+        let product = |(c, col): (usize, &mut [f64])| match c {
+            0 => gemv(model.a.as_slice(), z, col),
+            c => gemv(block(model, 1 + (c - 1) / p, (c - 1) % p), z, col),
+        };
+        if m >= PARALLEL_MIN_DIM {
+            prod.as_mut_slice()
+                .par_chunks_mut(m)
+                .enumerate()
+                .for_each(product);
+        } else {
+            prod.as_mut_slice()
+                .chunks_mut(m)
+                .enumerate()
+                .for_each(product);
+        }
+        let mut next = prod.column(0).into_owned();
+        for q in 1..=k {
+            for (i, &ui) in uk.iter().enumerate() {
+                let w = ui.powi(q as i32);
+                next.axpy(w, &prod.column(1 + (q - 1) * p + i), 1.0);
+                next.axpy(w, &DVector::from_column_slice(tail(model, q, i)), 1.0);
+            }
+        }
         if let Some(d) = dist {
             next += d;
         }
         traj.push(next);
+        products.push(prod.columns(1, k * p).into_owned());
     }
-    traj
+    Rollout { traj, products }
 }
 
 /// The predicted states `C z_k`, `k = 1..H`, of a rollout, `H x d` row-major.
@@ -96,49 +156,95 @@ fn cost(mpc: &Mpc, traj: &[DVector<f64>], u: &[f64], target: &[f64], u_ref: &[f6
     states + inputs
 }
 
-/// The Jacobians of `f` at `(z, u)`: `F_z` (`m x m`) and `F_u` (`m x p`), into `fz`, `fu`.
-pub(crate) fn jacobians(
-    model: &InputModel,
-    z: &DVector<f64>,
-    u: &[f64],
-    fz: &mut DMatrix<f64>,
-    fu: &mut DMatrix<f64>,
-) {
-    let (m, p) = (model.dim(), model.inputs());
-    let k = model.class.regressors(m, p) / (p * (m + 1));
-    fz.copy_from(&model.a);
+/// `F_u` (`m x p`) at `(z, u)` from the products `B_{q,i} z`:
+/// `F_u[:, i] = Σ_q q u_i^{q−1} (B_{q,i} z + b_{q,i})`.
+fn input_jacobian(model: &InputModel, products: &DMatrix<f64>, u: &[f64], fu: &mut DMatrix<f64>) {
+    let p = model.inputs();
     fu.fill(0.0);
-    let b = model.b.as_slice();
-    for q in 1..=k {
+    for q in 1..=degree(model) {
         for (i, &ui) in u.iter().enumerate() {
-            // B_{q,i}: columns ((q−1) p + i) m .. + m, contiguous in column-major B.
-            let off = ((q - 1) * p + i) * m;
-            let block = model.b.columns(off, m);
-            let w = ui.powi(q as i32);
-            for (f, bv) in fz.as_mut_slice().iter_mut().zip(&b[off * m..(off + m) * m]) {
-                *f += w * bv;
-            }
             let dq = q as f64 * ui.powi(q as i32 - 1);
             let mut col = fu.column_mut(i);
-            col.gemv(dq, &block, z, 1.0);
-            col.axpy(dq, &model.b.column(k * p * m + (q - 1) * p + i), 1.0);
+            col.axpy(dq, &products.column((q - 1) * p + i), 1.0);
+            for (c, t) in col.iter_mut().zip(tail(model, q, i)) {
+                *c += dq * t;
+            }
         }
     }
 }
 
-/// The condensed sensitivities `Γ` (`H d x H p`, block `(k, j)` = `C ∂z_{k+1}/∂u_j`) of the
-/// rollout `traj` of `u`.
-fn sensitivities(model: &InputModel, traj: &[DVector<f64>], u: &[f64]) -> DMatrix<f64> {
+/// Below this many observables the SQP's products run on one thread: at the pendulum's
+/// 102 the threads' start costs more than the work (measured in `bkde bench`).
+const PARALLEL_MIN_DIM: usize = 256;
+
+/// `F_z = A + Σ_{q,i} u_i^q B_{q,i}` into `fz`, a band of columns per thread.
+fn state_jacobian(model: &InputModel, u: &[f64], fz: &mut DMatrix<f64>) {
+    let (m, p, k) = (model.dim(), model.inputs(), degree(model));
+    let weights: Vec<(f64, &[f64])> = (1..=k)
+        .flat_map(|q| (0..p).map(move |i| (q, i)))
+        .map(|(q, i)| (u[i].powi(q as i32), block(model, q, i)))
+        .collect();
+    const BAND: usize = 32;
+    let band = |(c, out): (usize, &mut [f64])| {
+        let start = c * BAND * m;
+        out.copy_from_slice(&model.a.as_slice()[start..start + out.len()]);
+        let len = out.len();
+        for (w, b) in &weights {
+            for (o, v) in out.iter_mut().zip(&b[start..start + len]) {
+                *o += w * v;
+            }
+        }
+    };
+    if m >= PARALLEL_MIN_DIM {
+        fz.as_mut_slice()
+            .par_chunks_mut(BAND * m)
+            .enumerate()
+            .for_each(band);
+    } else {
+        fz.as_mut_slice()
+            .chunks_mut(BAND * m)
+            .enumerate()
+            .for_each(band);
+    }
+}
+
+/// The condensed sensitivities `Γ` (`H d x H p`, block `(k, j)` = `C ∂z_{k+1}/∂u_j`) of a
+/// rollout of `u`. The product `F_z,k S` is split by columns over the threads.
+fn sensitivities(model: &InputModel, roll: &Rollout, u: &[f64]) -> DMatrix<f64> {
     let (m, p, d) = (model.dim(), model.inputs(), model.d);
     let h = u.len() / p;
     let (mut s, mut next) = (DMatrix::zeros(m, h * p), DMatrix::zeros(m, h * p));
     let (mut fz, mut fu) = (DMatrix::zeros(m, m), DMatrix::zeros(m, p));
     let mut gamma = DMatrix::zeros(h * d, h * p);
+    // Columns per task: at least 8, so that each product is a real matrix product.
+    let threads = if m >= PARALLEL_MIN_DIM {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    let per = |cols: usize| cols.div_ceil(threads).max(8);
     for k in 0..h {
-        jacobians(model, &traj[k], &u[k * p..(k + 1) * p], &mut fz, &mut fu);
+        let uk = &u[k * p..(k + 1) * p];
+        input_jacobian(model, &roll.products[k], uk, &mut fu);
         if k > 0 {
-            next.columns_mut(0, k * p)
-                .gemm(1.0, &fz, &s.columns(0, k * p), 0.0);
+            state_jacobian(model, uk, &mut fz);
+            let cols = k * p;
+            let chunk = per(cols);
+            let src = s.as_slice();
+            next.as_mut_slice()[..cols * m]
+                .par_chunks_mut(chunk * m)
+                .enumerate()
+                .for_each(|(c, out)| {
+                    let n = out.len() / m;
+                    let from = &src[c * chunk * m..(c * chunk + n) * m];
+                    let mut out = nalgebra::DMatrixViewMut::from_slice(out, m, n);
+                    out.gemm(
+                        1.0,
+                        &fz,
+                        &nalgebra::DMatrixView::from_slice(from, m, n),
+                        0.0,
+                    );
+                });
         }
         next.columns_mut(k * p, p).copy_from(&fu);
         std::mem::swap(&mut s, &mut next);
@@ -169,8 +275,8 @@ pub(crate) fn solve(
         Some(w) => w.iter().enumerate().map(|(j, &v)| clip(j, v)).collect(),
         None => (0..h * p).map(|j| clip(j, u_ref[j % p])).collect(),
     };
-    let mut traj = rollout(model, z0, &u, dist.as_ref());
-    let mut best = cost(mpc, &traj, &u, target, u_ref);
+    let mut roll = rollout(model, z0, &u, dist.as_ref());
+    let mut best = cost(mpc, &roll.traj, &u, target, u_ref);
     if !best.is_finite() {
         return Err(Error::NonFinite {
             context: "the MPC's prediction from its first guess (the model's rollout overflows)"
@@ -179,11 +285,12 @@ pub(crate) fn solve(
     }
     let (mut qps, mut iterations) = (0u32, 0u32);
     for _ in 0..settings.sqp.iterations {
-        let gamma = sensitivities(model, &traj, &u);
+        let gamma = sensitivities(model, &roll, &u);
         ensure_finite(gamma.as_slice(), || {
             "the SQP's linearised predictions (the sensitivities overflow)".into()
         })?;
-        let free = DVector::from_vec(states(&traj, d)) - &gamma * DVector::from_column_slice(&u);
+        let free =
+            DVector::from_vec(states(&roll.traj, d)) - &gamma * DVector::from_column_slice(&u);
         let lin = linear_term(&gamma, &free, target, u_ref, settings)?;
         let hess = upper_csc(&hessian(&gamma, settings)?);
         let (x, its) = mpc.qp(&hess, &lin)?;
@@ -200,7 +307,7 @@ pub(crate) fn solve(
                 .map(|(j, (a, b))| clip(j, a + alpha * (b - a)))
                 .collect();
             let t = rollout(model, z0, &trial, dist.as_ref());
-            let c = cost(mpc, &t, &trial, target, u_ref);
+            let c = cost(mpc, &t.traj, &trial, target, u_ref);
             if c <= best {
                 accepted = Some((trial, t, c));
                 break;
@@ -216,12 +323,12 @@ pub(crate) fn solve(
                 (a - b).abs() / settings.bounds[j % p].width().max(f64::MIN_POSITIVE)
             })
             .fold(0.0f64, f64::max);
-        (u, traj, best) = (trial, t, c);
+        (u, roll, best) = (trial, t, c);
         if moved <= settings.sqp.tolerance {
             break;
         }
     }
-    let predicted = states(&traj, d);
+    let predicted = states(&roll.traj, d);
     ensure_finite(&predicted, || "the SQP's predicted states".into())?;
     Ok(Plan {
         inputs: u,
@@ -242,10 +349,22 @@ pub(crate) fn holding_input(
     dist: Option<&[f64]>,
 ) -> Result<Vec<f64>> {
     let (m, p, d) = (model.dim(), model.inputs(), model.d);
-    let z = DVector::from_column_slice(z_target);
-    let (mut fz, mut fu) = (DMatrix::zeros(m, m), DMatrix::zeros(m, p));
+    // One step at u = 0 gives A z and the products B_{q,i} z: f(z, u) and F_u follow.
+    let at = rollout(model, z_target, &vec![0.0; p], None);
+    let (az, products) = (&at.traj[1], &at.products[0]);
+    let mut fu = DMatrix::zeros(m, p);
     let residual = |u: &[f64]| {
-        let mut r = model.step(&z, u).rows(0, d) - DVector::from_column_slice(target);
+        let mut f = az.rows(0, d).into_owned();
+        for q in 1..=degree(model) {
+            for (i, &ui) in u.iter().enumerate() {
+                let w = ui.powi(q as i32);
+                let col = products.column((q - 1) * p + i);
+                for (r, fr) in f.iter_mut().enumerate() {
+                    *fr += w * (col[r] + tail(model, q, i)[r]);
+                }
+            }
+        }
+        let mut r = f - DVector::from_column_slice(target);
         if let Some(dist) = dist {
             r += DVector::from_column_slice(&dist[..d]);
         }
@@ -254,7 +373,7 @@ pub(crate) fn holding_input(
     let mut u = vec![0.0; p];
     let mut r = residual(&u);
     for _ in 0..20 {
-        jacobians(model, &z, &u, &mut fz, &mut fu);
+        input_jacobian(model, products, &u, &mut fu);
         let step = fu
             .rows(0, d)
             .into_owned()
