@@ -411,8 +411,12 @@ fn a_system_quadratic_in_its_input_is_recovered_exactly_by_the_quadratic_class()
 
 // Koopman NMPC: the SQP of a bilinear or quadratic model.
 
-use bkde::control::mpc::{Disturbance, InputModel, Mpc, MpcSettings, SqpSettings};
+use bkde::control::mpc::{Disturbance, InputModel, Mpc, MpcSettings, Prediction, SqpSettings};
 use bkde::system::Interval;
+
+/// The identity lifting of the 3-state bilinear truth: its lifted and re-encoded
+/// predictions coincide.
+const ID: StateObservables = StateObservables { dim: 3 };
 
 fn settings(p: usize, h: usize, bound: f64, iterations: usize) -> MpcSettings {
     MpcSettings {
@@ -424,6 +428,7 @@ fn settings(p: usize, h: usize, bound: f64, iterations: usize) -> MpcSettings {
         sqp: SqpSettings {
             iterations,
             tolerance: 0.0,
+            prediction: Prediction::Auto,
         },
     }
 }
@@ -453,7 +458,7 @@ fn sqp_on_a_linear_model_is_the_linear_mpc_after_one_qp_from_any_start() {
     let target = [0.2, 0.1, 0.0];
     let dist = [1e-3, -2e-3, 5e-4];
     let want = linear
-        .solve(&z0, &target, &[0.0, 0.0], Some(&dist), None)
+        .solve(&z0, &target, &[0.0, 0.0], Some(&dist), None, None)
         .unwrap();
     // The box is active somewhere, so the constraints take part.
     assert!(want.inputs.iter().any(|u| (u.abs() - 0.3).abs() < 1e-9));
@@ -464,7 +469,14 @@ fn sqp_on_a_linear_model_is_the_linear_mpc_after_one_qp_from_any_start() {
         let sqp = Mpc::of(&a, &padded, s);
         let warm: Vec<f64> = (0..24).map(|_| rng.random_range(-0.3..0.3)).collect();
         let got = sqp
-            .solve(&z0, &target, &[0.0, 0.0], Some(&dist), Some(&warm))
+            .solve(
+                &z0,
+                &target,
+                &[0.0, 0.0],
+                Some(&dist),
+                Some(&warm),
+                Some(&ID),
+            )
             .unwrap();
         // The same QP by two routes (impulse blocks and forward sensitivities): equal to
         // the interior point's accuracy (Clarabel's tolerance 1e-8).
@@ -483,6 +495,52 @@ fn sqp_on_a_linear_model_is_the_linear_mpc_after_one_qp_from_any_start() {
         // The second QP moves nothing beyond the interior point's accuracy and stops.
         assert!(got.qps <= iterations.min(2) as u32, "{} QPs", got.qps);
     }
+}
+
+#[test]
+fn reencoded_sqp_on_an_exact_lifting_is_the_condensed_qp() {
+    // z = [x, 1] with A_z = [[A, c], [0, 1]]: lifting the predicted state again gives the
+    // lifted prediction back, so the re-encoded SQP (the lifting's Jacobian by central
+    // differences, m = 4 > d = 3) solves the condensed QP.
+    use bkde::control::mpc::AffineLift;
+    let (a, _, b) = truth();
+    let mut az = DMatrix::zeros(4, 4);
+    az.view_mut((0, 0), (3, 3)).copy_from(&a);
+    az.view_mut((0, 3), (3, 1))
+        .copy_from(&DMatrix::from_column_slice(3, 1, &[0.05, -0.02, 0.01]));
+    az[(3, 3)] = 1.0;
+    let mut bz = DMatrix::zeros(4, 2);
+    bz.view_mut((0, 0), (3, 2)).copy_from(&b);
+    let lift = AffineLift { d: 3 };
+    let (z0, target) = ([0.8, -0.5, 0.3, 1.0], [0.2, 0.1, 0.0]);
+    let with = |prediction| {
+        let mut s = settings(2, 12, 0.3, 1);
+        s.sqp.prediction = prediction;
+        let mpc = Mpc::new(InputModel::new(az.clone(), bz.clone(), 3).unwrap(), s).unwrap();
+        assert_eq!(mpc.prediction(), prediction);
+        mpc.solve(&z0, &target, &[0.0, 0.0], None, None, Some(&lift))
+            .unwrap()
+    };
+    let (condensed, reencoded) = (with(Prediction::Lifted), with(Prediction::Reencoded));
+    let off = condensed
+        .inputs
+        .iter()
+        .zip(&reencoded.inputs)
+        .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+    // Clarabel's tolerance (1e-8) and the difference Jacobian's error (~1e-10).
+    assert!(off < 1e-7, "off by {off:e}");
+    assert!(condensed
+        .inputs
+        .iter()
+        .any(|u| (u.abs() - 0.3).abs() < 1e-9));
+    // Without the lifting the re-encoded prediction cannot run.
+    let mut s = settings(2, 12, 0.3, 1);
+    s.sqp.prediction = Prediction::Reencoded;
+    let mpc = Mpc::new(InputModel::new(az, bz, 3).unwrap(), s).unwrap();
+    let e = mpc
+        .solve(&z0, &target, &[0.0, 0.0], None, None, None)
+        .unwrap_err();
+    assert!(e.to_string().contains("lifting"), "{e}");
 }
 
 trait Of {
@@ -513,57 +571,68 @@ fn true_cost(s: &MpcSettings, x0: &[f64], u: &[f64], target: &[f64]) -> f64 {
 fn sqp_ends_at_a_stationary_point_of_the_nonlinear_cost_inside_the_box() {
     let (a, _, b) = truth();
     const U: f64 = 0.15;
-    let s = settings(2, 10, U, 40);
-    let sqp = Mpc::of(&a, &bilinear_b(), s.clone());
-    let (x0, target) = ([0.9, -0.6, 0.4], [0.3, -0.2, 0.1]);
-    let plan = sqp.solve(&x0, &target, &[0.0, 0.0], None, None).unwrap();
-    assert!(plan.qps > 1, "a bilinear model needs more than one QP");
-    assert!(plan.inputs.iter().all(|u| u.abs() <= U));
-    // Projected gradient by central differences (h = 1e-6: truncation ~1e-12, rounding
-    // ~1e-10): zero inside the box, pointing out of it at an active bound. The QP's own
-    // accuracy (1e-8 on U, times a Hessian of O(1)) sets the tolerance, 1e-6. The interior
-    // point stops ~1e-7 inside an active bound: within 1e-5 of it counts as on it.
-    let h = 1e-6;
-    let mut active = 0;
-    for j in 0..plan.inputs.len() {
-        let (mut up, mut um) = (plan.inputs.clone(), plan.inputs.clone());
-        up[j] += h;
-        um[j] -= h;
-        let g = (true_cost(&s, &x0, &up, &target) - true_cost(&s, &x0, &um, &target)) / (2.0 * h);
-        let u = plan.inputs[j];
-        if u >= U - 1e-5 {
-            active += 1;
-            assert!(
-                g <= 1e-6,
-                "input {j} at the upper bound with gradient {g:e}"
-            );
-        } else if u <= -U + 1e-5 {
-            active += 1;
-            assert!(
-                g >= -1e-6,
-                "input {j} at the lower bound with gradient {g:e}"
-            );
-        } else {
-            assert!(g.abs() <= 1e-6, "input {j} = {u} with gradient {g:e}");
+    for prediction in [Prediction::Lifted, Prediction::Reencoded] {
+        let mut s = settings(2, 10, U, 40);
+        s.sqp.prediction = prediction;
+        let sqp = Mpc::of(&a, &bilinear_b(), s.clone());
+        let (x0, target) = ([0.9, -0.6, 0.4], [0.3, -0.2, 0.1]);
+        let plan = sqp
+            .solve(&x0, &target, &[0.0, 0.0], None, None, Some(&ID))
+            .unwrap();
+        assert!(plan.qps > 1, "a bilinear model needs more than one QP");
+        assert!(plan.inputs.iter().all(|u| u.abs() <= U));
+        // Projected gradient by central differences (h = 1e-6: truncation ~1e-12, rounding
+        // ~1e-10): zero inside the box, pointing out of it at an active bound. The QP's own
+        // accuracy (1e-8 on U, times a Hessian of O(1)) sets the tolerance, 1e-6. The interior
+        // point stops ~1e-7 inside an active bound: within 1e-5 of it counts as on it.
+        let h = 1e-6;
+        let mut active = 0;
+        for j in 0..plan.inputs.len() {
+            let (mut up, mut um) = (plan.inputs.clone(), plan.inputs.clone());
+            up[j] += h;
+            um[j] -= h;
+            let g =
+                (true_cost(&s, &x0, &up, &target) - true_cost(&s, &x0, &um, &target)) / (2.0 * h);
+            let u = plan.inputs[j];
+            if u >= U - 1e-5 {
+                active += 1;
+                assert!(
+                    g <= 1e-6,
+                    "input {j} at the upper bound with gradient {g:e}"
+                );
+            } else if u <= -U + 1e-5 {
+                active += 1;
+                assert!(
+                    g >= -1e-6,
+                    "input {j} at the lower bound with gradient {g:e}"
+                );
+            } else {
+                assert!(g.abs() <= 1e-6, "input {j} = {u} with gradient {g:e}");
+            }
         }
-    }
-    assert!(active > 0, "the box should bind in this task");
-    // Its predictions are the model's rollout, which is the true system here.
-    let mut x = x0.to_vec();
-    for (k, uk) in plan.inputs.chunks(2).enumerate() {
-        x = step(&x, uk);
-        for i in 0..3 {
-            assert!((plan.predicted[k * 3 + i] - x[i]).abs() < 1e-12);
+        assert!(active > 0, "the box should bind in this task");
+        // Its predictions are the model's rollout, which is the true system here.
+        let mut x = x0.to_vec();
+        for (k, uk) in plan.inputs.chunks(2).enumerate() {
+            x = step(&x, uk);
+            for i in 0..3 {
+                assert!((plan.predicted[k * 3 + i] - x[i]).abs() < 1e-12);
+            }
         }
+        // The linear MPC on the same system without its bilinear terms does worse on it.
+        let linear =
+            Mpc::new(InputModel::new(a.clone(), b.clone(), 3).unwrap(), s.clone()).unwrap();
+        let lin = linear
+            .solve(&x0, &target, &[0.0, 0.0], None, None, Some(&ID))
+            .unwrap();
+        assert!(
+            true_cost(&s, &x0, &plan.inputs, &target) < true_cost(&s, &x0, &lin.inputs, &target)
+        );
     }
-    // The linear MPC on the same system without its bilinear terms does worse on it.
-    let linear = Mpc::new(InputModel::new(a, b, 3).unwrap(), s.clone()).unwrap();
-    let lin = linear.solve(&x0, &target, &[0.0, 0.0], None, None).unwrap();
-    assert!(true_cost(&s, &x0, &plan.inputs, &target) < true_cost(&s, &x0, &lin.inputs, &target));
 }
 
 #[test]
-fn the_nmpc_holds_a_pendulum_target_with_a_bilinear_model_inside_the_box() {
+fn the_reencoded_nmpc_swings_the_pendulum_up_where_the_lifted_prediction_fails() {
     use bkde::control::mpc::{closed_loop, tracking, InputReference};
     use bkde::system::{SystemKind, SystemOptions};
     let sys = SystemKind::Pendulum
@@ -581,19 +650,22 @@ fn the_nmpc_holds_a_pendulum_target_with_a_bilinear_model_inside_the_box() {
     .unwrap();
     let rbf = RbfDictionary::halton(sys.as_ref(), 50, RbfWidth::default()).unwrap();
     let target = [2.0, 0.0];
-    let run = |class| {
+    let run = |class, prediction| {
         let fit = solve(
             &factor_of_class(&rbf, &data, class).unwrap(),
             KdeOptions::default(),
         )
         .unwrap();
         let settings = MpcSettings {
-            horizon: 5,
+            horizon: 20,
             q: vec![1.0, 0.1],
             r: vec![1e-2],
             bounds: vec![Interval::new(-10.0, 10.0)],
             disturbance: Disturbance::Lifted,
-            sqp: SqpSettings::default(),
+            sqp: SqpSettings {
+                prediction,
+                ..SqpSettings::default()
+            },
         };
         let model = InputModel::of_class(fit.a, fit.b, 2, class).unwrap();
         let mpc = Mpc::new(model, settings).unwrap();
@@ -610,21 +682,29 @@ fn the_nmpc_holds_a_pendulum_target_with_a_bilinear_model_inside_the_box() {
         )
         .unwrap()
     };
-    let (bilinear, linear) = (run(ModelClass::Bilinear), run(ModelClass::Linear));
+    let tr = |run: &bkde::control::mpc::ClosedLoop| tracking(run, &target, &[0], 1e-2, sys.dt());
+    // The bilinear model's default: the re-encoded prediction, by SQP.
+    let bilinear = run(ModelClass::Bilinear, Prediction::Auto);
     assert!(
         bilinear.inputs.iter().all(|u| u.abs() <= 10.0),
         "box violated"
     );
     assert!(bilinear.qps.iter().all(|&q| (1..=3).contains(&q)));
-    assert!(linear.qps.iter().all(|&q| q == 1));
-    let tr = |run| tracking(run, &target, &[0], 1e-2, sys.dt());
-    let (tb, tl) = (tr(&bilinear), tr(&linear));
-    // Measured on this 50-RBF model at H = 5 (docs/results/control.md): the bilinear
-    // loop settles in 2.5 s to 1e-4 rad, the linear one on the same dictionary in 3.3 s
-    // to 5e-3 rad.
-    assert!(tb.settle_time.is_some(), "{tb:?}");
-    assert!(tb.steady_error < 1e-3, "{tb:?}");
-    assert!(tb.steady_error < tl.steady_error, "{tb:?}\n{tl:?}");
+    let tb = tr(&bilinear);
+    // Measured on this 50-RBF model (docs/results/control.md): it settles in 1.7 s to
+    // 4.6e-7 rad at H = 20.
+    assert!(tb.settle_time.is_some_and(|t| t < 3.0), "{tb:?}");
+    assert!(tb.steady_error < 1e-5, "{tb:?}");
+    // The linear model on the same dictionary: its lifted prediction (the condensed QP)
+    // does not settle at this horizon, its re-encoded one does.
+    let lifted = run(ModelClass::Linear, Prediction::Lifted);
+    assert!(lifted.qps.iter().all(|&q| q == 1));
+    assert!(tr(&lifted).settle_time.is_none(), "{:?}", tr(&lifted));
+    let reencoded = tr(&run(ModelClass::Linear, Prediction::Reencoded));
+    assert!(
+        reencoded.settle_time.is_some() && reencoded.steady_error < 1e-5,
+        "{reencoded:?}"
+    );
 }
 
 #[test]
@@ -644,10 +724,24 @@ fn bad_bilinear_models_and_sqp_settings_are_clear_errors() {
     assert!(Mpc::new(model.clone(), s).is_err());
     let mpc = Mpc::new(model, settings(2, 10, 0.5, 3)).unwrap();
     let e = mpc
-        .solve(&[0.1; 3], &[0.0; 3], &[0.0; 2], None, Some(&[0.0; 7]))
+        .solve(
+            &[0.1; 3],
+            &[0.0; 3],
+            &[0.0; 2],
+            None,
+            Some(&[0.0; 7]),
+            Some(&ID),
+        )
         .unwrap_err();
     assert!(e.to_string().contains("warm start"), "{e}");
     assert!(mpc
-        .solve(&[0.1; 3], &[0.0; 3], &[0.0; 2], None, Some(&[f64::NAN; 20]))
+        .solve(
+            &[0.1; 3],
+            &[0.0; 3],
+            &[0.0; 2],
+            None,
+            Some(&[f64::NAN; 20]),
+            Some(&ID)
+        )
         .is_err());
 }

@@ -167,7 +167,14 @@ fn mpc_on_a_known_linear_system_drives_it_to_the_target_within_the_box() {
     let mut max_u = 0.0f64;
     for _ in 0..80 {
         let plan = ctl
-            .solve(x.as_slice(), x_star.as_slice(), u_star.as_slice(), None)
+            .solve(
+                x.as_slice(),
+                x_star.as_slice(),
+                u_star.as_slice(),
+                None,
+                None,
+                None,
+            )
             .unwrap();
         assert!(plan.inputs.iter().all(|u| (-0.4..=0.4).contains(u)));
         max_u = plan.inputs.iter().fold(max_u, |m, u| m.max(u.abs()));
@@ -232,11 +239,18 @@ fn bad_mpc_problems_are_clear_errors() {
     assert!(Mpc::new(model(), s).is_err());
     let ctl = Mpc::new(model(), settings(2, 10, -1.0, 1.0)).unwrap();
     assert!(matches!(
-        ctl.solve(&[f64::NAN, 0.0, 0.0], &[0.0; 3], &[0.0; 2], None, None),
+        ctl.solve(
+            &[f64::NAN, 0.0, 0.0],
+            &[0.0; 3],
+            &[0.0; 2],
+            None,
+            None,
+            None
+        ),
         Err(Error::NonFinite { .. })
     ));
     assert!(matches!(
-        ctl.solve(&[0.0; 2], &[0.0; 3], &[0.0; 2], None, None),
+        ctl.solve(&[0.0; 2], &[0.0; 3], &[0.0; 2], None, None, None),
         Err(Error::Shape { .. })
     ));
     // A model whose powers overflow over the horizon.

@@ -288,6 +288,7 @@ class MPC:
         disturbance: str = "lifted",
         sqp_iterations: int = 3,
         sqp_tol: float = 1e-6,
+        prediction: str = "auto",
     ) -> None: ...
     def step(self, x: Sequence[float]) -> tuple[Array, dict]: ...
     def closed_loop(

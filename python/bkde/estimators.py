@@ -561,17 +561,19 @@ class MPC:
     :class:`BKDE` after ``fit_inputs``, or one loaded from a ``bkde fit-inputs`` run).
 
     ``MPC(model, target, horizon=20, q=None, r=None, bounds=None, u_ref="model",
-    disturbance="lifted", sqp_iterations=3, sqp_tol=1e-6)``: the condensed QP of each step
+    disturbance="lifted", sqp_iterations=3, sqp_tol=1e-6, prediction="auto")``: the condensed QP of each step
     (clarabel) over ``horizon`` steps, state weights ``q`` (default 1 on the positions, 0.1
     on the velocities), input weights ``r`` (default 1e-2), the input box of the model's
     system (or ``bounds``), the input reference (``"model"``: the input that holds the
     target in the model; ``"zero"``; or values) and the lifted disturbance estimate that
     removes offsets.
 
-    A bilinear or quadratic model (``model_class``) is controlled by SQP: each step
-    linearises the model along the last plan, solves that QP, and repeats, at most
-    ``sqp_iterations`` QPs, stopping when no input moves by more than ``sqp_tol`` of its
-    box.
+    ``prediction``: ``"lifted"`` (``z' = f(z, u)``), ``"reencoded"`` (``x' = C f(z(x), u)``,
+    the state lifted again each step: far more accurate over a horizon) or ``"auto"``
+    (lifted for a linear model, reencoded for a bilinear or quadratic one). A nonlinear
+    prediction is solved by SQP: each step linearises it along the last plan, solves that
+    QP, and repeats, at most ``sqp_iterations`` QPs, stopping when no input moves by more
+    than ``sqp_tol`` of its box.
 
     ``step(x)`` returns the input to apply now (and the plan); ``closed_loop(x0, steps)``
     drives the model's system (or ``system=``), as ``bkde control`` does.
@@ -579,7 +581,7 @@ class MPC:
 
     def __init__(self, model, target, *, horizon: int = 20, q=None, r=None, bounds=None,
                  u_ref="model", disturbance: str = "lifted", sqp_iterations: int = 3,
-                 sqp_tol: float = 1e-6):
+                 sqp_tol: float = 1e-6, prediction: str = "auto"):
         inner = model.model_ if hasattr(model, "model_") else model
         if inner is None:
             raise ValueError("the model is not fitted yet: call fit first")
@@ -588,7 +590,7 @@ class MPC:
             q=None if q is None else [float(v) for v in q],
             r=None if r is None else [float(v) for v in r],
             bounds=bounds, u_ref=u_ref, disturbance=disturbance,
-            sqp_iterations=int(sqp_iterations), sqp_tol=float(sqp_tol),
+            sqp_iterations=int(sqp_iterations), sqp_tol=float(sqp_tol), prediction=prediction,
         )
 
     def step(self, x):

@@ -1834,12 +1834,14 @@ impl PyMpc {
     /// MPC of `model` towards `target` over `horizon` steps: state weights `q` (default:
     /// 1 on the positions, 0.1 on the rest), input weights `r` (default 1e-2 each), the
     /// input box of the model's system (or `bounds`), `u_ref` and `disturbance`
-    /// (`lifted`, offset-free, or `none`). A bilinear or quadratic model is controlled by
+    /// (`lifted`, offset-free, or `none`). `prediction`: `lifted` (`z' = f(z, u)`),
+    /// `reencoded` (`x' = C f(z(x), u)`, the state lifted again each step) or `auto`
+    /// (lifted for a linear model, reencoded otherwise). A nonlinear prediction is solved by
     /// SQP: at most `sqp_iterations` QPs a step, stopping when no input moves by more than
     /// `sqp_tol` of its box.
     #[new]
     #[pyo3(signature = (model, target, *, horizon=20, q=None, r=None, bounds=None,
-        u_ref=None, disturbance="lifted", sqp_iterations=3, sqp_tol=1e-6))]
+        u_ref=None, disturbance="lifted", sqp_iterations=3, sqp_tol=1e-6, prediction="auto"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -1853,6 +1855,7 @@ impl PyMpc {
         disturbance: &str,
         sqp_iterations: usize,
         sqp_tol: f64,
+        prediction: &str,
     ) -> PyResult<Self> {
         type Parts = (
             nalgebra::DMatrix<f64>,
@@ -1916,6 +1919,7 @@ impl PyMpc {
             sqp: bkde::control::mpc::SqpSettings {
                 iterations: sqp_iterations,
                 tolerance: sqp_tol,
+                prediction: choice(py, prediction)?,
             },
         };
         let lin = InputModel::of_class(a, b, d, class).map_err(err)?;

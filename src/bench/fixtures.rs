@@ -244,7 +244,7 @@ impl BenchMpc {
     /// One solve.
     pub fn run(&self) -> Result<()> {
         self.mpc
-            .solve(&self.z0, &self.target, &self.u_ref, None, None)
+            .solve(&self.z0, &self.target, &self.u_ref, None, None, None)
             .map(|_| ())
     }
 }

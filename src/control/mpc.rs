@@ -107,13 +107,31 @@ crate::choice! {
     }
 }
 
-/// How a bilinear or quadratic model's MPC iterates ([`crate::control::sqp`]).
+crate::choice! {
+    /// What the MPC predicts with over its horizon.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum Prediction: "prediction" {
+        /// `lifted` for a linear model, `reencoded` for a bilinear or quadratic one.
+        #[default]
+        Auto = "auto",
+        /// The lifted recursion `z_{k+1} = f(z_k, u_k) + d` (for a linear model the
+        /// condensed QP, built once).
+        Lifted = "lifted",
+        /// The state re-encoded every step, `x_{k+1} = C f(z(x_k), u_k) + C d`, by SQP: the
+        /// re-encoded rollouts that bkde evaluates, far more accurate over a horizon than
+        /// the lifted recursion, whose errors grow through `A`.
+        Reencoded = "reencoded",
+    }
+}
+
+/// How the MPC iterates when its prediction is nonlinear ([`crate::control::sqp`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SqpSettings {
     /// QPs per control step at most (`>= 1`): each linearises about the last iterate.
     pub iterations: usize,
     /// Stop when no input moved by more than this fraction of its box's width.
     pub tolerance: f64,
+    pub prediction: Prediction,
 }
 
 impl Default for SqpSettings {
@@ -123,6 +141,18 @@ impl Default for SqpSettings {
         Self {
             iterations: 3,
             tolerance: 1e-6,
+            prediction: Prediction::Auto,
+        }
+    }
+}
+
+impl Prediction {
+    /// `Auto` made definite for a model of `class`.
+    pub fn resolve(self, class: ModelClass) -> Self {
+        match (self, class) {
+            (Self::Auto, ModelClass::Linear) => Self::Lifted,
+            (Self::Auto, _) => Self::Reencoded,
+            (p, _) => p,
         }
     }
 }
@@ -346,14 +376,19 @@ pub(crate) fn linear_term(
     Ok(lin)
 }
 
-/// The condensed MPC of an [`InputModel`]: one QP a step for a linear model, SQP for the
-/// others.
+/// The condensed MPC of an [`InputModel`]: one QP a step for a linear model's lifted
+/// prediction, SQP otherwise.
 #[derive(Debug, Clone)]
 pub struct Mpc {
     model: InputModel,
     settings: MpcSettings,
-    /// `None` for a bilinear or quadratic model (its `Γ` changes with the trajectory).
+    /// The prediction, made definite.
+    prediction: Prediction,
+    /// The horizon matrices of a linear model's lifted prediction (`None`: SQP, whose `Γ`
+    /// changes with the trajectory).
     condensed: Option<Condensed>,
+    /// The state rows `C A`, `C B` of a re-encoded prediction.
+    rows: Option<sqp::Rows>,
     /// The box as `[I; −I]`, CSC.
     constraints: CscMatrix<f64>,
     rhs: Vec<f64>,
@@ -419,16 +454,21 @@ impl Mpc {
             rhs[j] = settings.bounds[j % p].hi;
             rhs[n + j] = -settings.bounds[j % p].lo;
         }
-        let condensed = if model.class == ModelClass::Linear {
-            Some(Condensed::new(&model, &settings)?)
-        } else {
-            sqp::check_fits(&model, h)?;
-            None
+        let prediction = settings.sqp.prediction.resolve(model.class);
+        let condensed = match (prediction, model.class) {
+            (Prediction::Lifted, ModelClass::Linear) => Some(Condensed::new(&model, &settings)?),
+            _ => {
+                sqp::check_fits(&model, h, prediction)?;
+                None
+            }
         };
+        let rows = (prediction == Prediction::Reencoded).then(|| sqp::Rows::new(&model));
         Ok(Self {
             model,
             settings,
+            prediction,
             condensed,
+            rows,
             constraints,
             rhs,
         })
@@ -442,12 +482,23 @@ impl Mpc {
         &self.model
     }
 
+    /// The prediction it solves with ([`Prediction::Auto`] made definite).
+    pub fn prediction(&self) -> Prediction {
+        self.prediction
+    }
+
+    pub(crate) fn rows(&self) -> Option<&sqp::Rows> {
+        self.rows.as_ref()
+    }
+
     /// The inputs that minimise the cost from the lifted state `z0` towards the state
     /// `target` (`d` values; held over the horizon), with the input reference `u_ref`
     /// (`p` values; zero penalises the inputs themselves) and a lifted disturbance held
-    /// over the horizon (`m` values; `None`: zero). `warm` (`H p` values) is where a
-    /// bilinear or quadratic model's SQP starts (default: `u_ref` held); a linear model's
-    /// single QP does not use it.
+    /// over the horizon (`m` values; `None`: zero). `warm` (`H p` values) is where the
+    /// SQP starts (default: `u_ref` held); a linear model's single QP does not use it.
+    /// `lift` is the lifting `z0` came from (its first `d` values the state): the
+    /// re-encoded prediction lifts every predicted state with it.
+    #[allow(clippy::too_many_arguments)]
     pub fn solve(
         &self,
         z0: &[f64],
@@ -455,6 +506,7 @@ impl Mpc {
         u_ref: &[f64],
         disturbance: Option<&[f64]>,
         warm: Option<&[f64]>,
+        lift: Option<&dyn Observables>,
     ) -> Result<Plan> {
         let t0 = Instant::now();
         let (d, m, p, h) = (
@@ -494,7 +546,24 @@ impl Mpc {
                 }
                 ensure_finite(w, || "the MPC's warm start".into())?;
             }
-            let mut plan = sqp::solve(self, z0, target, u_ref, disturbance, warm)?;
+            let lift = match (self.prediction, lift) {
+                (Prediction::Reencoded, None) => {
+                    return Err(Error::Config(
+                        "the re-encoded prediction lifts each predicted state: give the MPC \
+                         its lifting"
+                            .into(),
+                    ))
+                }
+                (Prediction::Reencoded, Some(l)) if l.dim() != m || l.state_dim() != d => {
+                    return Err(crate::error::shape(
+                        "lifting",
+                        format!("{d} states to {m} observables"),
+                        format!("{} states to {}", l.state_dim(), l.dim()),
+                    ))
+                }
+                (_, l) => l,
+            };
+            let mut plan = sqp::solve(self, z0, target, u_ref, disturbance, warm, lift)?;
             plan.seconds = t0.elapsed().as_secs_f64();
             return Ok(plan);
         };
@@ -767,6 +836,7 @@ impl Controller {
             &reference,
             used,
             self.warm.as_deref(),
+            Some(lift),
         )?;
         let zv = DVector::from_column_slice(&self.z);
         self.expected = Some(mpc.model.step(&zv, &plan.inputs[..p]));

@@ -7,7 +7,7 @@ use anyhow::Result;
 
 use crate::args::{choice, parse_steps};
 use crate::progress::Bars;
-use bkde::control::mpc::{Disturbance, SqpSettings};
+use bkde::control::mpc::{Disturbance, Prediction, SqpSettings};
 use bkde::experiment::control::{self, ControlConfig, ControlModel, URef, Weights};
 use bkde::integrate::RkMethod;
 use bkde::report::summary::ControlSummary;
@@ -62,6 +62,11 @@ pub struct Args {
     /// The SQP stops when no input moves by more than this fraction of its box.
     #[arg(long, default_value_t = SqpSettings::default().tolerance)]
     sqp_tol: f64,
+    /// What the MPC predicts with: lifted (z' = f(z, u), for a linear model the condensed
+    /// QP), reencoded (x' = C f(z(x), u), the state lifted again every step, by SQP), or
+    /// auto (lifted for a linear model, reencoded for a bilinear or quadratic one).
+    #[arg(long, value_parser = choice::<Prediction>(), default_value_t = Prediction::Auto)]
+    prediction: Prediction,
     /// Also run the same MPC with the true system linearised at the target (finite
     /// differences of the flow map, at the input that holds the target): the classic
     /// baseline, written to <output>_linearised.csv.
@@ -109,6 +114,7 @@ pub fn exec(a: Args) -> Result<()> {
         sqp: SqpSettings {
             iterations: a.sqp_iterations,
             tolerance: a.sqp_tol,
+            prediction: a.prediction,
         },
         baseline: a.baseline,
         settle_tol: a.settle_tol,
