@@ -7,7 +7,7 @@ use nalgebra::DMatrix;
 
 use crate::config::Loss;
 use crate::config::{paper, paper_batch};
-use crate::control::mpc::{Disturbance, InputModel, Mpc, MpcSettings};
+use crate::control::mpc::{Disturbance, InputModel, Mpc, MpcSettings, Prediction, SqpSettings};
 use crate::control::ModelClass;
 use crate::encoder::burn::BurnTrainer;
 use crate::encoder::model::{EpochTrainer, HostEncoder, Network};
@@ -192,16 +192,52 @@ pub struct BenchMpc {
     z0: Vec<f64>,
     target: Vec<f64>,
     u_ref: Vec<f64>,
+    lift: Features,
+}
+
+/// A lifting `z = [x, tanh(W x + c)]` of `d` states to `m` observables (`W`, `c` seeded):
+/// what the re-encoded prediction lifts with in the bench.
+struct Features {
+    d: usize,
+    w: DMatrix<f64>,
+    c: Vec<f64>,
+}
+
+impl crate::observables::Observables for Features {
+    fn state_dim(&self) -> usize {
+        self.d
+    }
+    fn dim(&self) -> usize {
+        self.d + self.c.len()
+    }
+    fn lift(&self, x: &[f64], z: &mut [f64]) {
+        z[..self.d].copy_from_slice(x);
+        for (i, (zi, ci)) in z[self.d..].iter_mut().zip(&self.c).enumerate() {
+            let s: f64 = (0..self.d).map(|j| self.w[(i, j)] * x[j]).sum();
+            *zi = (s + ci).tanh();
+        }
+    }
+    fn describe(&self) -> serde_json::Value {
+        serde_json::json!({ "kind": "bench features", "dim": self.dim() })
+    }
 }
 
 impl BenchMpc {
     pub fn new(m: usize, d: usize, p: usize, h: usize) -> Result<Self> {
-        Self::of_class(m, d, p, h, ModelClass::Linear)
+        Self::of_class(m, d, p, h, ModelClass::Linear, Prediction::Lifted)
     }
 
-    /// The same for a model of `class`: its `B_{q,i}` seeded at a tenth of `A`'s noise, so
-    /// the SQP (default settings, from a cold start: at most three QPs) has work to do.
-    pub fn of_class(m: usize, d: usize, p: usize, h: usize, class: ModelClass) -> Result<Self> {
+    /// The same for a model of `class` and a prediction: its `B_{q,i}` seeded at a tenth
+    /// of `A`'s noise, so the SQP (at most three QPs, from a cold start) has work to do;
+    /// the state is lifted by random features ([`Features`]).
+    pub fn of_class(
+        m: usize,
+        d: usize,
+        p: usize,
+        h: usize,
+        class: ModelClass,
+        prediction: Prediction,
+    ) -> Result<Self> {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let mut noise = |scale: f64| scale * (rng.random::<f64>() - 0.5);
@@ -221,7 +257,14 @@ impl BenchMpc {
                 noise(0.01 / (m as f64).sqrt())
             }
         });
-        let z0 = (0..m).map(|_| noise(2.0)).collect();
+        let lift = Features {
+            d,
+            w: DMatrix::from_fn(m - d, d, |_, _| noise(4.0)),
+            c: (d..m).map(|_| noise(2.0)).collect(),
+        };
+        let x0: Vec<f64> = (0..d).map(|_| noise(1.0)).collect();
+        let mut z0 = vec![0.0; m];
+        crate::observables::Observables::lift(&lift, &x0, &mut z0);
         let mpc = Mpc::new(
             InputModel::of_class(a, b, d, class)?,
             MpcSettings {
@@ -230,7 +273,10 @@ impl BenchMpc {
                 r: vec![1e-2; p],
                 bounds: vec![Interval::new(-1.0, 1.0); p],
                 disturbance: Disturbance::Lifted,
-                sqp: Default::default(),
+                sqp: SqpSettings {
+                    prediction,
+                    ..SqpSettings::default()
+                },
             },
         )?;
         Ok(Self {
@@ -238,13 +284,21 @@ impl BenchMpc {
             z0,
             target: vec![0.5; d],
             u_ref: vec![0.0; p],
+            lift,
         })
     }
 
     /// One solve.
     pub fn run(&self) -> Result<()> {
         self.mpc
-            .solve(&self.z0, &self.target, &self.u_ref, None, None, None)
+            .solve(
+                &self.z0,
+                &self.target,
+                &self.u_ref,
+                None,
+                None,
+                Some(&self.lift),
+            )
             .map(|_| ())
     }
 }

@@ -887,16 +887,25 @@ impl<'a> Cases<'a> {
                 Unit::Steps,
                 move || step.run(),
             ));
-            let step =
-                fixtures::BenchMpc::of_class(m, d, p, 20, crate::control::ModelClass::Bilinear)?;
-            out.push(Case::new(
-                format!("nmpc_step_{name}_h20"),
-                "cpu (bilinear model, SQP: at most 3 clarabel QPs, cold start)",
-                m as u64,
-                1.0,
-                Unit::Steps,
-                move || step.run(),
-            ));
+            use crate::control::{mpc::Prediction, ModelClass};
+            for (prefix, prediction) in [
+                ("nmpc", Prediction::Reencoded),
+                ("nmpc_lifted", Prediction::Lifted),
+            ] {
+                let step =
+                    fixtures::BenchMpc::of_class(m, d, p, 20, ModelClass::Bilinear, prediction)?;
+                out.push(Case::new(
+                    format!("{prefix}_step_{name}_h20"),
+                    format!(
+                        "cpu (bilinear model, {prediction} prediction, SQP: at most 3 clarabel \
+                         QPs, cold start)"
+                    ),
+                    m as u64,
+                    1.0,
+                    Unit::Steps,
+                    move || step.run(),
+                ));
+            }
         }
         Ok(())
     }
