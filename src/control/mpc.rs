@@ -614,10 +614,19 @@ impl Mpc {
                 ))
             }
             other => {
+                // A QP that fails numerically has data far out of scale: the model's
+                // predictions over the horizon grow (an unstable lifted recursion).
+                let scale = hessian
+                    .nzval
+                    .iter()
+                    .chain(lin.iter())
+                    .fold(0.0f64, |a, v| a.max(v.abs()));
                 return Err(Error::LinearAlgebra(format!(
-                    "the MPC's QP was not solved: {other:?} after {} iterations",
+                    "the MPC's QP was not solved: {other:?} after {} iterations (its \
+                     largest coefficient is {scale:.1e}: if the model's predictions grow over \
+                     the horizon, try a shorter horizon or the re-encoded prediction)",
                     solver.solution.iterations
-                )))
+                )));
             }
         }
         let mut inputs = solver.solution.x.clone();
