@@ -615,16 +615,20 @@ impl Mpc {
             }
             other => {
                 // A QP that fails numerically has data far out of scale: the model's
-                // predictions over the horizon grow (an unstable lifted recursion).
+                // predictions over the horizon grow.
                 let scale = hessian
                     .nzval
                     .iter()
                     .chain(lin.iter())
                     .fold(0.0f64, |a, v| a.max(v.abs()));
+                let hint = match self.prediction {
+                    Prediction::Reencoded => "a shorter horizon, or a model fitted nearer the task",
+                    _ => "a shorter horizon or the re-encoded prediction",
+                };
                 return Err(Error::LinearAlgebra(format!(
-                    "the MPC's QP was not solved: {other:?} after {} iterations (its \
-                     largest coefficient is {scale:.1e}: if the model's predictions grow over \
-                     the horizon, try a shorter horizon or the re-encoded prediction)",
+                    "the MPC's QP was not solved: {other:?} after {} iterations (its largest \
+                     coefficient is {scale:.1e}; if the model's predictions grow over the \
+                     horizon, try {hint})",
                     solver.solution.iterations
                 )));
             }
