@@ -1,5 +1,6 @@
 """Linear, bilinear and quadratic-in-u models with inputs on the pendulum: one-step training error and
-re-encoded open-loop MAE under random torques.
+re-encoded open-loop MAE under random torques; then the swing-up to theta = 2 rad by MPC with
+each class and each prediction (lifted or re-encoded).
 
     python python/examples/bilinear_pendulum.py
 
@@ -36,5 +37,26 @@ def main() -> None:
                   f"{m.diagnostics_['train']['state_mse']:10.2e}  {cells[0]:>24}  {cells[1]:>24}")
 
 
+
+def swing_up() -> None:
+    """The MPC from rest to theta = 2 rad (10 s, |u| <= 10, q = 1, 0.1, r = 1e-2) on 50-RBF
+    models of 20,000 raw QMC points: settling in +-1e-2 rad, the error over the last second."""
+    pendulum = bkde.System.builtin("pendulum")
+    print(f"\n{'class':<9} {'prediction':<10} {'H':>3} {'settles':>8} {'steady error':>13}"
+          f" {'QPs/step':>8} {'ms/step':>8}")
+    for cls in ["linear", "bilinear", "quadratic"]:
+        model = bkde.EDMDc(n_rbf=50, model_class=cls).fit(system=pendulum, samples=20_000)
+        for prediction in ["lifted", "reencoded"]:
+            for horizon in [5, 20]:
+                mpc = bkde.MPC(model, [2.0, 0.0], horizon=horizon, prediction=prediction)
+                loop = mpc.closed_loop([0.0, 0.0], 100)
+                err = np.abs(loop["states"][:, 0] - 2.0)
+                out = np.nonzero(err > 1e-2)[0]
+                settle = "never" if len(out) and out[-1] >= 90 else f"{0.1 * (out[-1] + 1 if len(out) else 0):.1f} s"
+                print(f"{cls:<9} {prediction:<10} {horizon:>3} {settle:>8} {err[-10:].max():13.1e}"
+                      f" {np.mean(loop['qps']):8.2f} {1e3 * np.median(loop['solve_seconds']):8.2f}")
+
+
 if __name__ == "__main__":
     main()
+    swing_up()

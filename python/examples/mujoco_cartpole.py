@@ -123,11 +123,13 @@ def settling_time(states: np.ndarray, dt: float) -> float | None:
     return 0.0 if len(outside) == 0 else float((outside[-1] + 1) * dt)
 
 
-def study(quick: bool = False) -> dict:
+def study(quick: bool = False, model_class: str = "linear", prediction: str = "auto",
+          degree: int = 2) -> dict:
     t0 = time.perf_counter()
     system, _ = cartpole()
     samples = 4000 if quick else 20_000
-    edmdc = bkde.EDMDc("legendre", degree=2).fit(system=system, samples=samples, raw=False)
+    edmdc = bkde.EDMDc("legendre", degree=degree, model_class=model_class).fit(
+        system=system, samples=samples, raw=False)
     fit_s = time.perf_counter() - t0
     q = [1.0, 10.0, 0.1, 0.1]
     r = [1e-2]
@@ -138,15 +140,20 @@ def study(quick: bool = False) -> dict:
     rows = []
     for theta0 in angles:
         x0 = [0.0, theta0, 0.0, 0.0]
-        mpc = bkde.MPC(edmdc, [0.0, 0.0, 0.0, 0.0], horizon=horizon, q=q, r=r)
-        loop = mpc.closed_loop(x0, steps)
+        mpc = bkde.MPC(edmdc, [0.0, 0.0, 0.0, 0.0], horizon=horizon, q=q, r=r,
+                       prediction=prediction)
+        try:
+            loop = mpc.closed_loop(x0, steps)
+            settle, step_ms = settling_time(loop["states"], system.dt), 1e3 * float(np.mean(loop["solve_seconds"]))
+        except (RuntimeError, ValueError):  # the predictions blew up (far outside the box)
+            settle, step_ms = None, float("nan")
         lqr = lqr_loop(system, k, x0, steps)
         rows.append(
             {
                 "theta0": theta0,
-                "koopman_mpc_settle_s": settling_time(loop["states"], system.dt),
+                "koopman_mpc_settle_s": settle,
                 "lqr_settle_s": settling_time(lqr, system.dt),
-                "mpc_step_ms": 1e3 * float(np.mean(loop["solve_seconds"])),
+                "mpc_step_ms": step_ms,
             }
         )
 
@@ -172,8 +179,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the small version the test runs")
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--model-class", default="linear", choices=["linear", "bilinear", "quadratic"])
+    ap.add_argument("--prediction", default="auto", choices=["auto", "lifted", "reencoded"])
+    ap.add_argument("--degree", type=int, default=2, help="Legendre total degree")
     args = ap.parse_args()
-    out = study(args.quick)
+    out = study(args.quick, args.model_class, args.prediction, args.degree)
     print(f"{out['samples']} QMC pairs, {out['observables']} observables, fit {out['fit_s']:.1f} s, "
           f"one-step state MSE {out['one_step_state_mse']:.2e}")
     print(f"{'theta0':>7} {'Koopman MPC settles':>20} {'LQR settles':>12} {'MPC step':>9}")
