@@ -745,3 +745,68 @@ fn bad_bilinear_models_and_sqp_settings_are_clear_errors() {
         )
         .is_err());
 }
+
+#[test]
+fn the_mpc_tracks_a_feasible_reference_with_either_prediction() {
+    // The reference is a trajectory of the linear truth under inputs inside the box, so a
+    // model that is the system can follow it; the rows are the states wanted at each step.
+    let (a, _, b) = truth();
+    let steps = 40;
+    let mut reference = vec![0.3, -0.2, 0.1];
+    let mut x = DVector::from_column_slice(&reference);
+    for t in 0..steps + 20 {
+        let u = DVector::from_column_slice(&[
+            0.2 * (0.3 * t as f64).sin(),
+            0.1 * (0.2 * t as f64).cos(),
+        ]);
+        x = &a * &x + &b * u;
+        reference.extend(x.iter());
+    }
+    let sys_step = |x: &[f64], u: &[f64]| -> Vec<f64> {
+        let y = &a * DVector::from_column_slice(x) + &b * DVector::from_column_slice(u);
+        y.as_slice().to_vec()
+    };
+    for prediction in [Prediction::Lifted, Prediction::Reencoded] {
+        let mut s = settings(2, 10, 0.5, 3);
+        s.q = vec![1.0; 3];
+        s.r = vec![1e-8; 2];
+        s.sqp.prediction = prediction;
+        let mpc = Mpc::new(InputModel::new(a.clone(), b.clone(), 3).unwrap(), s).unwrap();
+        let mut ctl = bkde::control::mpc::Controller::new(
+            &mpc,
+            &ID,
+            &reference,
+            bkde::control::mpc::InputReference::Fixed(vec![0.0; 2]),
+        )
+        .unwrap();
+        assert_eq!(ctl.target().len(), reference.len());
+        let mut x = reference[..3].to_vec();
+        let mut worst = 0.0f64;
+        for t in 0..steps {
+            let plan = ctl.step(&mpc, &ID, &x, t).unwrap();
+            assert!(plan.inputs.iter().all(|u| u.abs() <= 0.5));
+            x = sys_step(&x, &plan.inputs[..2]);
+            let want = &reference[(t + 1) * 3..(t + 2) * 3];
+            worst = worst.max(
+                x.iter()
+                    .zip(want)
+                    .fold(0.0f64, |m, (a, b)| m.max((a - b).abs())),
+            );
+        }
+        // The exact model with R = 1e-8: the plan reproduces the reference up to the
+        // inputs' weight and the interior point's tolerance.
+        assert!(worst < 1e-4, "{prediction}: tracking error {worst:e}");
+    }
+    // A fixed target is the one-row reference: the same plan either way.
+    let mpc = Mpc::new(InputModel::new(a, b, 3).unwrap(), settings(2, 10, 0.5, 3)).unwrap();
+    let (z0, target) = ([0.5, 0.1, -0.3], [0.1, 0.0, 0.2]);
+    let held: Vec<f64> = target.iter().copied().cycle().take(30).collect();
+    let one = mpc
+        .solve(&z0, &target, &[0.0; 2], None, None, None)
+        .unwrap();
+    let many = mpc.solve(&z0, &held, &[0.0; 2], None, None, None).unwrap();
+    assert_eq!(one.inputs, many.inputs);
+    assert!(mpc
+        .solve(&z0, &held[..9], &[0.0; 2], None, None, None)
+        .is_err());
+}

@@ -774,8 +774,13 @@ fn bench_prints_and_writes_the_throughput_table() {
     // system files —, the streamed QMC Gram, and per RBF width the Gram and QR reductions
     // of lifted and of stored rows) on the CPU, the two solves per width once, and a
     // training epoch and a variable-projection evaluation of each of the paper's two
-    // shapes, and an MPC step at the pendulum and cable3 shapes.
-    assert_eq!(rows.len(), 2 * (7 + 2 * 4) + 2 * 2 + 2 * 2 + 2, "{rows:?}");
+    // shapes, and an MPC step at the pendulum and cable3 shapes: a linear model's QP and a
+    // bilinear model's SQP with each prediction.
+    assert_eq!(
+        rows.len(),
+        2 * (7 + 2 * 4) + 2 * 2 + 2 * 2 + 2 * 3,
+        "{rows:?}"
+    );
     let kernels: Vec<&str> = rows.iter().map(|r| r["kernel"].as_str().unwrap()).collect();
     for k in [
         "qr_rbf_m106",
@@ -788,6 +793,8 @@ fn bench_prints_and_writes_the_throughput_table() {
         "varpro_eval_table1",
         "varpro_eval_table2",
         "mpc_step_pendulum_h20",
+        "nmpc_step_cable3_h20",
+        "nmpc_lifted_step_pendulum_h20",
         "mpc_step_cable3_h20",
         "qmc_gram_pendulum_m102",
     ] {

@@ -355,7 +355,7 @@ pub(crate) fn upper_csc(hess: &DMatrix<f64>) -> CscMatrix<f64> {
 }
 
 /// `q = 2 Γᵀ Q̄ (free − Y_ref) − 2 R̄ U_ref`: the QP's linear term for the predictions
-/// `Y = free + Γ U`.
+/// `Y = free + Γ U`; `target` is one state held over the horizon or one per step.
 pub(crate) fn linear_term(
     gamma: &DMatrix<f64>,
     free: &DVector<f64>,
@@ -363,10 +363,10 @@ pub(crate) fn linear_term(
     u_ref: &[f64],
     settings: &MpcSettings,
 ) -> Result<DVector<f64>> {
-    let (d, p) = (target.len(), u_ref.len());
+    let (d, p, n) = (settings.q.len(), u_ref.len(), target.len());
     let mut err = free.clone();
     for (i, e) in err.iter_mut().enumerate() {
-        *e = (*e - target[i % d]) * settings.q[i % d];
+        *e = (*e - target[i % n]) * settings.q[i % d];
     }
     let mut lin = gamma.tr_mul(&err) * 2.0;
     for (j, l) in lin.iter_mut().enumerate() {
@@ -492,7 +492,8 @@ impl Mpc {
     }
 
     /// The inputs that minimise the cost from the lifted state `z0` towards the state
-    /// `target` (`d` values; held over the horizon), with the input reference `u_ref`
+    /// `target` (`d` values held over the horizon, or `H d`: one state per predicted step,
+    /// a reference to track), with the input reference `u_ref`
     /// (`p` values; zero penalises the inputs themselves) and a lifted disturbance held
     /// over the horizon (`m` values; `None`: zero). `warm` (`H p` values) is where the
     /// SQP starts (default: `u_ref` held); a linear model's single QP does not use it.
@@ -515,10 +516,13 @@ impl Mpc {
             self.model.inputs(),
             self.settings.horizon,
         );
-        if z0.len() != m || target.len() != d || u_ref.len() != p {
+        if z0.len() != m || (target.len() != d && target.len() != h * d) || u_ref.len() != p {
             return Err(crate::error::shape(
                 "MPC step",
-                format!("{m} lifted values, a target of {d} and an input reference of {p}"),
+                format!(
+                    "{m} lifted values, a target of {d} (or {h} x {d}, one per step) and an \
+                     input reference of {p}"
+                ),
                 format!("{}, {} and {}", z0.len(), target.len(), u_ref.len()),
             ));
         }
@@ -672,9 +676,10 @@ impl ClosedLoop {
     }
 }
 
-/// Runs `steps` steps of MPC on the true `sys` from `x0` towards `target`: lift the
-/// measured state with `lift`, solve, apply the first input for `dt` to the true
-/// (nonlinear) system, repeat. `on_step(t)` after each step (progress).
+/// Runs `steps` steps of MPC on the true `sys` from `x0` towards `target` (`d` values, or a
+/// reference of `d` values a step: [`Controller::new`]): lift the measured state with
+/// `lift`, solve, apply the first input for `dt` to the true (nonlinear) system, repeat.
+/// `on_step(t)` after each step (progress).
 #[allow(clippy::too_many_arguments)]
 pub fn closed_loop(
     sys: &dyn System,
@@ -762,7 +767,10 @@ pub fn closed_loop(
 /// front-end that steps the plant itself (the Python package's `MPC.step`) drives another.
 #[derive(Debug, Clone)]
 pub struct Controller {
+    /// The reference, `d` values a step from step 0 (one row: a fixed target; the last
+    /// row is held past the end).
     target: Vec<f64>,
+    /// The first row lifted.
     z_target: Vec<f64>,
     u_ref: InputReference,
     /// The model's one-step lifted prediction of the next measured state.
@@ -774,7 +782,9 @@ pub struct Controller {
 }
 
 impl Controller {
-    /// A controller of `mpc` towards `target` (`d` values), lifting with `lift`.
+    /// A controller of `mpc` towards `target` (`d` values), or along a reference (`d`
+    /// values for each step from the current one, row `t` the state wanted at step `t`; the
+    /// last row is held once passed), lifting with `lift`.
     pub fn new(
         mpc: &Mpc,
         lift: &dyn Observables,
@@ -782,10 +792,12 @@ impl Controller {
         u_ref: InputReference,
     ) -> Result<Self> {
         let (d, m) = (mpc.model.d, mpc.model.a.nrows());
-        if target.len() != d || lift.dim() != m || lift.state_dim() != d {
+        if target.is_empty() || target.len() % d != 0 || lift.dim() != m || lift.state_dim() != d {
             return Err(crate::error::shape(
                 "controller",
-                format!("a target of {d} values and a lifting of {d} states to {m}"),
+                format!(
+                    "a target of {d} values (or {d} a step) and a lifting of {d} states to {m}"
+                ),
                 format!(
                     "a target of {} values and a lifting of {} states to {}",
                     target.len(),
@@ -796,7 +808,7 @@ impl Controller {
         }
         ensure_finite(target, || "the target".into())?;
         let mut z_target = vec![0.0; m];
-        lift.lift(target, &mut z_target);
+        lift.lift(&target[..d], &mut z_target);
         ensure_finite(&z_target, || "the lifted target".into())?;
         Ok(Self {
             target: target.to_vec(),
@@ -809,7 +821,7 @@ impl Controller {
         })
     }
 
-    /// The target state.
+    /// The target state (or the reference, `d` values a step).
     pub fn target(&self) -> &[f64] {
         &self.target
     }
@@ -840,17 +852,45 @@ impl Controller {
             }
         }
         let used = (mpc.settings.disturbance == Disturbance::Lifted).then_some(&self.dist[..]);
-        let reference = self
-            .u_ref
-            .at(&mpc.model, &self.z_target, &self.target, used)?;
-        let plan = mpc.solve(
-            &self.z,
-            &self.target,
-            &reference,
-            used,
-            self.warm.as_deref(),
-            Some(lift),
-        )?;
+        let d = mpc.model.d;
+        let plan = if self.target.len() == d {
+            let reference = self
+                .u_ref
+                .at(&mpc.model, &self.z_target, &self.target, used)?;
+            mpc.solve(
+                &self.z,
+                &self.target,
+                &reference,
+                used,
+                self.warm.as_deref(),
+                Some(lift),
+            )?
+        } else {
+            // Tracking: the rows t + 1 .. t + H of the reference (the last held), and the
+            // input reference that holds the next one.
+            let rows = self.target.len() / d;
+            let row = |k: usize| {
+                let r = k.min(rows - 1);
+                &self.target[r * d..(r + 1) * d]
+            };
+            let ahead: Vec<f64> = (1..=mpc.settings.horizon)
+                .flat_map(|k| row(t + k).iter().copied())
+                .collect();
+            let mut z_next = vec![0.0; self.z.len()];
+            lift.lift(row(t + 1), &mut z_next);
+            ensure_finite(&z_next, || {
+                format!("the lifted reference at step {}", t + 1)
+            })?;
+            let reference = self.u_ref.at(&mpc.model, &z_next, row(t + 1), used)?;
+            mpc.solve(
+                &self.z,
+                &ahead,
+                &reference,
+                used,
+                self.warm.as_deref(),
+                Some(lift),
+            )?
+        };
         let zv = DVector::from_column_slice(&self.z);
         self.expected = Some(mpc.model.step(&zv, &plan.inputs[..p]));
         let mut warm = plan.inputs[p..].to_vec();
@@ -1054,8 +1094,8 @@ impl Observables for AffineLift {
     }
 }
 
-/// Settling and tracking of a closed loop against `target` on the state coordinates
-/// `tracked` (the positions).
+/// Settling and tracking of a closed loop against `target` (or a reference, row `t` the
+/// state wanted at step `t`) on the state coordinates `tracked` (the positions).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Tracking {
     /// First time after which every tracked coordinate stays within `tolerance` of the
@@ -1087,10 +1127,13 @@ pub fn tracking(
     tolerance: f64,
     dt: f64,
 ) -> Tracking {
+    // A reference: row t is the state wanted at step t (the last held).
+    let rows = (target.len() / run.d.max(1)).max(1);
     let err = |t: usize| {
+        let row = &target[t.min(rows - 1) * run.d..];
         tracked
             .iter()
-            .map(|&i| (run.state(t)[i] - target[i]).abs())
+            .map(|&i| (run.state(t)[i] - row[i]).abs())
             .fold(0.0f64, f64::max)
     };
     let steps = run.steps();

@@ -248,16 +248,17 @@ fn states(traj: &[DVector<f64>], d: usize) -> Vec<f64> {
         .collect()
 }
 
-/// The MPC's cost of a rollout: `Σ_k |C z_k − x_ref|²_Q + |u_k − u_ref|²_R`.
+/// The MPC's cost of a rollout: `Σ_k |C z_k − x_ref,k|²_Q + |u_k − u_ref|²_R` (`target`: one
+/// state held, or one per step).
 fn cost(mpc: &Mpc, traj: &[DVector<f64>], u: &[f64], target: &[f64], u_ref: &[f64]) -> f64 {
     let s = mpc.settings();
-    let (d, p) = (target.len(), u_ref.len());
+    let (d, p, n) = (s.q.len(), u_ref.len(), target.len());
     let states: f64 = traj[1..]
         .iter()
-        .map(|z| {
-            (0..d)
-                .map(|i| s.q[i] * (z[i] - target[i]).powi(2))
-                .sum::<f64>()
+        .enumerate()
+        .map(|(k, z)| {
+            let tk = &target[(k * d) % n..][..d];
+            (0..d).map(|i| s.q[i] * (z[i] - tk[i]).powi(2)).sum::<f64>()
         })
         .sum();
     let inputs: f64 = u
