@@ -298,6 +298,48 @@ fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_drives() {
         .collect();
     assert_eq!(applied.len(), 5, "{text}");
     assert!(applied.iter().all(|u| u.abs() <= 10.0));
+    // A reference to track: row t the state wanted at step t, the last held; the CSV's
+    // target columns follow it.
+    std::fs::write(p("ref.csv"), "theta,theta_dot\n0,0\n0.2,0.5\n0.4,0.5\n").unwrap();
+    ok(&[
+        "control",
+        "--model",
+        &p("inputs"),
+        "--x0",
+        "0,0",
+        "--reference",
+        &p("ref.csv"),
+        "--steps",
+        "5",
+        "--baseline",
+        "--output",
+        &p("track.csv"),
+    ]);
+    let text = std::fs::read_to_string(p("track.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "target_theta").unwrap();
+    let wanted: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(wanted, [0.0, 0.2, 0.4, 0.4, 0.4, 0.4]);
+    let o = bkde(&[
+        "control",
+        "--model",
+        &p("inputs"),
+        "--x0",
+        "0,0",
+        "--target",
+        "1,0",
+        "--reference",
+        &p("ref.csv"),
+        "--steps",
+        "5",
+        "--output",
+        &p("both.csv"),
+    ]);
+    assert!(!o.status.success(), "--target and --reference together");
     let o = bkde(&[
         "control",
         "--model",

@@ -532,6 +532,19 @@ def test_bilinear_edmd_with_inputs(pendulum):
     quadratic = bkde.EDMDc(n_rbf=50, model_class="quadratic").fit(system=pendulum, samples=20_000)
     assert quadratic.B.shape == (m, 2 * (m + 1))
     assert quadratic.diagnostics_["train"]["state_mse"] < bilinear.diagnostics_["train"]["state_mse"]
+    # The lifted prediction at the default horizon is what the re-encoded one fixes.
+    lifted = bkde.MPC(bilinear, [2.0, 0.0], prediction="lifted").closed_loop([0.0, 0.0], 100)
+    reencoded = bkde.MPC(bilinear, [2.0, 0.0]).closed_loop([0.0, 0.0], 100)
+    assert abs(reencoded["states"][-1, 0] - 2.0) < 1e-5 < abs(lifted["states"][-1, 0] - 2.0)
+    with pytest.raises(ValueError, match="prediction"):
+        bkde.MPC(bilinear, [2.0, 0.0], prediction="exact")
+    # A reference, one state a step: the plan's targets move with it.
+    k = np.arange(60)
+    ref = np.stack([np.minimum(0.05 * k, 1.5), np.where(0.05 * k < 1.5, 0.5, 0.0)], 1)
+    track = bkde.MPC(bilinear, ref, horizon=10, r=[1e-4]).closed_loop([0.0, 0.0], 50)
+    err = np.abs(track["states"][:, 0] - ref[:51, 0])
+    # Measured: 2.3e-2 at the start, 1.2e-2 at the ramp's corner, 6e-5 at rest.
+    assert err[10:].max() < 2e-2 and err[-5:].max() < 1e-3, err
     u0, plan = bkde.MPC(quadratic, [1.0, 0.0], horizon=5, sqp_iterations=2).step([0.0, 0.0])
     assert abs(u0[0]) <= 10.0 and 1 <= plan["qps"] <= 2
     with pytest.raises(ValueError, match="sqp iterations"):

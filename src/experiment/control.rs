@@ -113,7 +113,8 @@ impl Weights {
 /// What `bkde control` does.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ControlConfig {
-    /// Initial state and target state.
+    /// Initial state and target state, or a reference to track: `d` values a step, row
+    /// `t` the state wanted at step `t` (the last row held once passed).
     pub x0: Vec<f64>,
     pub target: Vec<f64>,
     /// Prediction horizon `H` (steps).
@@ -152,6 +153,19 @@ impl ControlConfig {
         }
     }
 
+    /// Steps of the reference (1: a fixed target).
+    pub fn reference_steps(&self) -> usize {
+        self.target.len() / self.x0.len().max(1)
+    }
+
+    /// Where the baseline linearises: the target, or the mean state of a reference.
+    pub fn set_point(&self) -> Vec<f64> {
+        let (d, rows) = (self.x0.len(), self.reference_steps());
+        (0..d)
+            .map(|i| (0..rows).map(|r| self.target[r * d + i]).sum::<f64>() / rows as f64)
+            .collect()
+    }
+
     /// Checks the values against a model of `state_names` with `p` inputs; the MPC's
     /// settings and the input reference.
     pub fn resolve(
@@ -160,10 +174,13 @@ impl ControlConfig {
         bounds: &[Interval],
     ) -> Result<(MpcSettings, InputReference)> {
         let (d, p) = (state_names.len(), bounds.len());
-        if self.x0.len() != d || self.target.len() != d {
+        if self.x0.len() != d || self.target.is_empty() || self.target.len() % d != 0 {
             return Err(Error::Shape {
                 what: "x0 and target",
-                expected: format!("{d} values each ({})", state_names.join(", ")),
+                expected: format!(
+                    "{d} values each ({}), or a reference of {d} a step",
+                    state_names.join(", ")
+                ),
                 found: format!("{} and {}", self.x0.len(), self.target.len()),
             });
         }
@@ -269,7 +286,18 @@ pub fn run(
     };
     // What makes a task doubtful, said whether or not the baseline runs.
     let mut warnings = Vec::new();
-    for (what, x) in [("initial state", &config.x0), ("target", &config.target)] {
+    let rows: Vec<(String, &[f64])> =
+        std::iter::once(("initial state".to_string(), &config.x0[..]))
+            .chain(config.target.chunks_exact(d).enumerate().map(|(t, x)| {
+                let what = if config.reference_steps() == 1 {
+                    "target".to_string()
+                } else {
+                    format!("reference at step {t}")
+                };
+                (what, x)
+            }))
+            .collect();
+    for (what, x) in rows {
         let outside: Vec<String> = sys
             .bounds()
             .iter()
@@ -283,6 +311,9 @@ pub fn run(
                 "the {what} lies outside the box the model was fitted on ({}): its predictions there are extrapolations",
                 outside.join(", ")
             ));
+            if what != "initial state" {
+                break; // the first step of a reference that leaves the box is enough
+            }
         }
     }
     if let InputReference::Fixed(u) = &u_ref {
@@ -300,18 +331,29 @@ pub fn run(
             ));
         }
     }
-    let (u_hold, residual) = holding_input(sys, integrator, &config.target)?;
+    let point = config.set_point();
+    let (u_hold, residual) = holding_input(sys, integrator, &point)?;
     if residual > EQUILIBRIUM_RESIDUAL {
-        warnings.push(format!(
-            "no input holds the target at rest exactly (|F(x, u) - x| = {residual:.2e}): the target is not an equilibrium the loop can settle on"
-        ));
+        warnings.push(if config.reference_steps() == 1 {
+            format!(
+                "no input holds the target at rest exactly (|F(x, u) - x| = {residual:.2e}): the target is not an equilibrium the loop can settle on"
+            )
+        } else {
+            format!(
+                "no input holds the reference's mean state at rest exactly (|F(x, u) - x| = {residual:.2e}): the baseline is linearised away from an equilibrium"
+            )
+        });
     }
     let mut loops = vec![run_loop(model.label.clone(), model.obs, &controller)?];
     if config.baseline {
-        let lin = linearised(sys, integrator, &config.target, &u_hold)?;
+        let lin = linearised(sys, integrator, &point, &u_hold)?;
         let lin_ctl = Mpc::new(lin, settings.clone())?;
         loops.push(run_loop(
-            "linearised at target".to_string(),
+            if config.reference_steps() == 1 {
+                "linearised at target".to_string()
+            } else {
+                "linearised at the mean".to_string()
+            },
             &AffineLift { d },
             &lin_ctl,
         )?);

@@ -131,7 +131,10 @@ fn stage_closed_loop_csv(
             } else {
                 row.extend(std::iter::repeat_n(String::new(), run.p));
             }
-            row.extend(target.iter().map(|v| format!("{v:e}")));
+            // A reference: row t at step t (the last held).
+            let d = names.len();
+            let r = t.min(target.len() / d.max(1) - 1);
+            row.extend(target[r * d..(r + 1) * d].iter().map(|v| format!("{v:e}")));
             if t < steps {
                 row.push(format!("{:.4}", run.solve_seconds[t] * 1e3));
                 row.push(format!("{:e}", run.prediction_error[t]));

@@ -633,8 +633,18 @@ pub fn closed_loop(
                     .collect()
             }
         };
+        // The target of a state: one value held, or a reference, row t at step t (the
+        // last held).
+        let rows = (target.len() / d.max(1)).max(1);
+        let reference: Vec<(f64, f64)> = if is_state {
+            (0..=steps)
+                .map(|t| (t as f64 * dt, target[t.min(rows - 1) * d + i]))
+                .collect()
+        } else {
+            Vec::new()
+        };
         let guide: Vec<f64> = if is_state {
-            vec![target[i]]
+            reference.iter().map(|p| p.1).collect()
         } else {
             vec![bounds[i - d].lo, bounds[i - d].hi]
         };
@@ -661,14 +671,14 @@ pub fn closed_loop(
             .y_desc(label)
             .draw()
             .map_err(plot_err(path))?;
-        for g in &guide {
+        let dashed: Vec<Vec<(f64, f64)>> = if is_state {
+            vec![reference]
+        } else {
+            guide.iter().map(|g| vec![(0.0, *g), (t_end, *g)]).collect()
+        };
+        for line in dashed {
             chart
-                .draw_series(DashedLineSeries::new(
-                    vec![(0.0, *g), (t_end, *g)],
-                    6,
-                    4,
-                    BLACK.stroke_width(1),
-                ))
+                .draw_series(DashedLineSeries::new(line, 6, 4, BLACK.stroke_width(1)))
                 .map_err(plot_err(path))?;
         }
         for (k, (name, r)) in runs.iter().enumerate() {

@@ -434,13 +434,16 @@ impl Display for ControlSummary<'_> {
         let c = &run.config;
         write!(
             f,
-            "{}: MPC horizon {}, {} steps of {} s from {:?} to {:?}, |u| box {:?}, u_ref {}",
+            "{}: MPC horizon {}, {} steps of {} s from {:?} to {}, |u| box {:?}, u_ref {}",
             self.system,
             c.horizon,
             c.steps,
             run.dt,
             c.x0,
-            c.target,
+            match c.reference_steps() {
+                1 => format!("{:?}", c.target),
+                n => format!("a reference of {n} steps"),
+            },
             run.settings
                 .bounds
                 .iter()

@@ -30,9 +30,15 @@ pub struct Args {
         long,
         value_delimiter = ',',
         allow_hyphen_values = true,
-        required = true
+        required_unless_present = "reference",
+        conflicts_with = "reference"
     )]
     target: Vec<f64>,
+    /// A reference to track instead of a target: a CSV with the model's state names as its
+    /// header, row t the state wanted at step t (the last row held once passed). The
+    /// baseline is linearised at its mean state.
+    #[arg(long, value_name = "FILE")]
+    reference: Option<PathBuf>,
     /// Prediction horizon H (steps).
     #[arg(long, default_value_t = control::DEFAULT_HORIZON)]
     horizon: usize,
@@ -105,6 +111,14 @@ pub fn exec(a: Args) -> Result<()> {
         None => bkde::Integrator::for_system(sys.as_ref()),
     }
     .with_method(a.integrator);
+    let names = loaded.info.state_names.clone();
+    let target = match &a.reference {
+        Some(path) => {
+            let header: Vec<&str> = names.iter().map(String::as_str).collect();
+            bkde::data::read_states_csv(path, &header)?
+        }
+        None => a.target,
+    };
     let config = ControlConfig {
         horizon: a.horizon,
         q: Weights::from_list(a.q),
@@ -118,9 +132,8 @@ pub fn exec(a: Args) -> Result<()> {
         },
         baseline: a.baseline,
         settle_tol: a.settle_tol,
-        ..ControlConfig::new(a.x0, a.target, a.steps)
+        ..ControlConfig::new(a.x0, target, a.steps)
     };
-    let names = loaded.info.state_names.clone();
     config.resolve(&names, &inputs.bounds)?;
     let plot = a.plot.unwrap_or_else(|| a.output.with_extension("png"));
     let baseline_csv = a.baseline.then(|| {
