@@ -7,10 +7,14 @@ cables are taut at both ends of the step (mode-aware data); EDMD with inputs fit
 bilinear and quadratic models on Legendre polynomials over that box, and the MPC controls
 the true system with each, predicting with the lifted recursion or the re-encoded state.
 
-    python python/examples/cable3_nmpc.py            # the table of docs/results/control.md
+    python python/examples/cable3_nmpc.py            # the 5 cm move table of docs/results/control.md
+    python python/examples/cable3_nmpc.py --circle   # the circle-tracking table; also writes
+                                                     # circle_<f>Hz.csv for bkde control --reference
 
-The linearised baseline of the same task: ``bkde control --baseline`` (see the docs).
+The linearised baseline of the same tasks: ``bkde control --baseline`` (see the docs).
 """
+
+import argparse
 
 import time
 
@@ -89,5 +93,42 @@ def main():
         del fit
 
 
+def circle(radius=0.03, centre=(0.025, 0.0), steps=250):
+    """Tracks a horizontal circle with its velocity at 0.5, 1 and 1.5 Hz: the largest position
+    error over the last 2 s, for the linear and bilinear models on the taut pairs."""
+    x, u, y = pairs(120_000, True)
+    models = {cls: bkde.EDMDc("legendre", degree=2, model_class=cls).fit(x, u, y, system=local)
+              for cls in ["linear", "bilinear"]}
+    t = 0.02 * np.arange(steps + 40)
+    for hz in [0.5, 1.0, 1.5]:
+        w = 2 * np.pi * hz
+        ref = np.zeros((len(t), 6))
+        ref[:, 0] = centre[0] + radius * np.cos(w * t)
+        ref[:, 1] = centre[1] + radius * np.sin(w * t)
+        ref[:, 2] = Z0
+        ref[:, 3] = -radius * w * np.sin(w * t)
+        ref[:, 4] = radius * w * np.cos(w * t)
+        path = f"circle_{hz:g}Hz.csv"
+        np.savetxt(path, ref, delimiter=",", header="x,y,z,vx,vy,vz", comments="")
+        print(f"{hz:g} Hz (reference in {path}, x0 = {','.join(str(v) for v in ref[0])}):")
+        for cls, model in models.items():
+            for prediction in ["lifted", "reencoded"]:
+                mpc = bkde.MPC(model, ref, horizon=20, bounds=[(-0.05, 0.05)] * 3,
+                               q=[10.0] * 3 + [0.1] * 3, r=[1e-3] * 3, prediction=prediction)
+                try:
+                    loop = mpc.closed_loop(ref[0], steps, system=cable)
+                except (RuntimeError, ValueError) as err:
+                    print(f"  {cls:9s} {prediction:9s} fails: {err}")
+                    continue
+                err = np.abs(loop["states"][:, :3] - ref[:steps + 1, :3]).max(axis=1)
+                print(f"  {cls:9s} {prediction:9s} largest error over the last 2 s "
+                      f"{err[-100:].max():.1e} m", flush=True)
+
+
 if __name__ == "__main__":
-    main()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--circle", action="store_true", help="the circle-tracking study")
+    if ap.parse_args().circle:
+        circle()
+    else:
+        main()
