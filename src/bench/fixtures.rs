@@ -176,6 +176,7 @@ impl BenchEval {
             p: 0,
             u: &[],
             val_u: &[],
+            class: ModelClass::Linear,
             objective: Objective::State,
             options: KdeOptions::default(),
             round_f32: true,

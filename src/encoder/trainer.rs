@@ -452,6 +452,7 @@ impl Trainer<'_> {
             p: 0,
             u: &[],
             val_u: &[],
+            class: crate::control::ModelClass::Linear,
             objective: v.objective,
             options: self.config.kde_options(),
             round_f32: true,

@@ -380,12 +380,14 @@ pub struct EncoderProblem<'a> {
     pub fx: &'a [f64],
     pub val_x: &'a [f64],
     pub val_fx: &'a [f64],
-    /// Inputs per pair (`p` values each, held over the step) for a model `z' = A z + B u`
-    /// (`x' = F(x, u)`); `p = 0` and empty slices for an autonomous one. The inputs are not
-    /// lifted: `B` is solved with `A`, and only the prediction gains `B u`.
+    /// Inputs per pair (`p` values each, held over the step) for a model `z' = A z + B W(z,
+    /// u)` (`x' = F(x, u)`); `p = 0` and empty slices for an autonomous one. `B` is solved
+    /// with `A`; `W` is `u` for the linear class, `[u ⊗ z, u]` (and the `u²` terms) for the
+    /// bilinear and quadratic ones, whose `∂/∂z` adds `Σ u_i^q B_{q,i}` to `A` in the gradient.
     pub p: usize,
     pub u: &'a [f64],
     pub val_u: &'a [f64],
+    pub class: crate::control::ModelClass,
     pub objective: Objective,
     pub options: KdeOptions,
     /// Evaluate at the f32 rounding of the parameters (what a saved model holds); off
@@ -423,9 +425,9 @@ impl EncoderProblem<'_> {
         p.host.lift_batch(fx, &mut zf)?;
         let z = DMatrix::from_vec(m, n, z);
         let zf = DMatrix::from_vec(m, n, zf);
-        let mut e = &p.koopman.a * z - zf;
+        let mut e = &p.koopman.a * &z - zf;
         if self.p > 0 {
-            e += &p.koopman.b * DMatrix::from_column_slice(self.p, n, u);
+            e += &p.koopman.b * regressors(&z, u, self.p, self.class);
         }
         let rows: Vec<f64> = (0..m).map(|j| e.row(j).norm_squared() / n as f64).collect();
         let d = p.host.state_dim();
@@ -465,11 +467,16 @@ impl Problem for EncoderProblem<'_> {
         let mut zf = vec![0.0; n * m];
         host.lift_batch(self.x, &mut z)?;
         host.lift_batch(self.fx, &mut zf)?;
-        let mut reducer = QrReducer::with_inputs(m, p, d, default_block(m + p))?;
+        let r_in = if p == 0 {
+            0
+        } else {
+            self.class.regressors(m, p)
+        };
+        let mut reducer = QrReducer::with_inputs(m, r_in, d, default_block(m + r_in))?;
         if p == 0 {
             reducer.push(&z, &zf)?;
         } else {
-            reducer.push(&rows_with_inputs(&z, m, self.u, p), &zf)?;
+            reducer.push(&rows_with_inputs(&z, m, self.u, p, self.class), &zf)?;
         }
         let factor = reducer.finish()?;
         let koopman = solve(&factor, self.options)?;
@@ -523,8 +530,13 @@ impl Problem for EncoderProblem<'_> {
                 let mut zb = vec![0.0; k * m];
                 host.lift(xs, &mut zb);
                 let zb = DMatrix::from_vec(m, k, zb);
-                // B u of the block (zero columns without inputs).
-                let bu = &koopman.b * DMatrix::from_column_slice(p, k, &self.u[s * p..e * p]);
+                // B W of the block (zero columns without inputs).
+                let ub = &self.u[s * p..e * p];
+                let bu = if p == 0 {
+                    DMatrix::zeros(m, k)
+                } else {
+                    &koopman.b * regressors(&zb, ub, p, self.class)
+                };
                 let mut grad = vec![0.0; np];
                 match self.objective {
                     Objective::State => {
@@ -533,7 +545,9 @@ impl Problem for EncoderProblem<'_> {
                         let mut we = &ax * &zb - DMatrix::from_column_slice(d, k, fxs);
                         we += bu.rows(0, d);
                         we /= d as f64;
-                        let dz = ax.tr_mul(&we) * scale;
+                        let mut dz = ax.tr_mul(&we);
+                        add_input_terms(&mut dz, &koopman.b.rows(0, d), &we, ub, p, m, self.class);
+                        dz *= scale;
                         host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
                     }
                     Objective::Lifted => {
@@ -544,7 +558,9 @@ impl Problem for EncoderProblem<'_> {
                         for mut col in we.column_iter_mut() {
                             col.component_mul_assign(&wdiag);
                         }
-                        let dz = a.tr_mul(&we) * scale;
+                        let mut dz = a.tr_mul(&we);
+                        add_input_terms(&mut dz, &koopman.b.rows(0, m), &we, ub, p, m, self.class);
+                        dz *= scale;
                         host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
                         let mut dzf = we * (-scale);
                         for (j, &c) in var_coef.iter().enumerate().skip(d) {
@@ -589,14 +605,72 @@ impl Problem for EncoderProblem<'_> {
     }
 }
 
-/// Rows `[z | u]`: `m` lifted and `p` input values a row, from the row-major parts.
-pub(crate) fn rows_with_inputs(z: &[f64], m: usize, u: &[f64], p: usize) -> Vec<f64> {
-    let mut out = Vec::with_capacity(z.len() + u.len());
+/// Rows `[z | W(z, u)]`: `m` lifted values and the class's input regressors a row, from the
+/// row-major parts (`W = u` for the linear class).
+pub(crate) fn rows_with_inputs(
+    z: &[f64],
+    m: usize,
+    u: &[f64],
+    p: usize,
+    class: crate::control::ModelClass,
+) -> Vec<f64> {
+    let r = class.regressors(m, p);
+    let mut out = Vec::with_capacity(z.len() / m * (m + r));
+    let mut w = vec![0.0; r];
     for (zr, ur) in z.chunks_exact(m).zip(u.chunks_exact(p)) {
         out.extend_from_slice(zr);
-        out.extend_from_slice(ur);
+        class.fill(zr, ur, &mut w);
+        out.extend_from_slice(&w);
     }
     out
+}
+
+/// The input regressors `W(z, u)` of the columns of `z` (`m x k`), `r x k`.
+fn regressors(
+    z: &DMatrix<f64>,
+    u: &[f64],
+    p: usize,
+    class: crate::control::ModelClass,
+) -> DMatrix<f64> {
+    let (m, k) = z.shape();
+    let r = class.regressors(m, p);
+    let mut w = DMatrix::zeros(r, k);
+    for (j, mut col) in w.column_iter_mut().enumerate() {
+        class.fill(
+            z.column(j).as_slice(),
+            &u[j * p..(j + 1) * p],
+            col.as_mut_slice(),
+        );
+    }
+    w
+}
+
+/// Adds the input terms of `∂(B W(z, u))/∂z` to a gradient `dz = Aᵀ we`: `Σ_{q,i} B_{q,i}ᵀ
+/// (we · u_i^q)`, column by column (`b` the rows of `B` the residual `we` has; `B_{q,i}` its
+/// columns `((q − 1) p + i) m .. + m`). Nothing for the linear class.
+fn add_input_terms(
+    dz: &mut DMatrix<f64>,
+    b: &nalgebra::DMatrixView<'_, f64>,
+    we: &DMatrix<f64>,
+    u: &[f64],
+    p: usize,
+    m: usize,
+    class: crate::control::ModelClass,
+) {
+    if p == 0 {
+        return;
+    }
+    let degree = class.regressors(m, p) / (p * (m + 1));
+    for q in 1..=degree {
+        for i in 0..p {
+            let mut scaled = we.clone();
+            for (j, mut col) in scaled.column_iter_mut().enumerate() {
+                col *= u[j * p + i].powi(q as i32);
+            }
+            let block = b.columns(((q - 1) * p + i) * m, m);
+            dz.gemm_tr(1.0, &block, &scaled, 1.0);
+        }
+    }
 }
 
 /// `[A B]` of a model with inputs.
@@ -810,6 +884,88 @@ mod tests {
         assert!(es.into_best().is_none());
     }
 
+    /// With inputs in each model class (`[A B]` on `[z | W(z, u)]`, whose `∂/∂z` carries
+    /// `Σ u_i^q B_{q,i}`), the gradient equals finite differences too: a missing input term
+    /// is off by orders of magnitude, the stencil's error is ~1e-10 relative.
+    #[test]
+    fn the_varpro_gradient_with_inputs_matches_finite_differences_in_every_class() {
+        use crate::control::ModelClass;
+        use crate::encoder::Network;
+        use burn::prelude::Device;
+        use rand::{Rng, SeedableRng};
+        let device = Device::flex();
+        device.seed(11);
+        let host = Network::new(2, &[6, 5], &device)
+            .unwrap()
+            .to_host()
+            .unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let n = 500;
+        let x: Vec<f64> = (0..2 * n).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let u: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        // A pendulum-like step whose input acts through the state.
+        let fx: Vec<f64> = x
+            .chunks(2)
+            .zip(&u)
+            .flat_map(|(s, &ui)| {
+                [
+                    s[0] + 0.1 * s[1],
+                    s[1] - 0.1 * s[0].sin() + 0.1 * ui * s[0].cos(),
+                ]
+            })
+            .collect();
+        let theta = host.params();
+        for class in [
+            ModelClass::Linear,
+            ModelClass::Bilinear,
+            ModelClass::Quadratic,
+        ] {
+            for objective in [Objective::State, Objective::Lifted] {
+                let p = EncoderProblem {
+                    template: &host,
+                    x: &x,
+                    fx: &fx,
+                    val_x: &x,
+                    val_fx: &fx,
+                    p: 1,
+                    u: &u,
+                    val_u: &u,
+                    class,
+                    objective,
+                    options: KdeOptions::new(crate::kde::Solver::Qr),
+                    round_f32: false,
+                };
+                let e = p.eval(&theta).unwrap();
+                assert_eq!(e.point.koopman.b.ncols(), class.regressors(host.dim(), 1));
+                for _ in 0..3 {
+                    let v: Vec<f64> = (0..theta.len())
+                        .map(|_| rng.random_range(-1.0..1.0))
+                        .collect();
+                    // The five-point stencil (truncation O(h⁴)): the quadratic class's small
+                    // gradient leaves the central difference's O(h²) at 1e-6 relative.
+                    let h = 1e-4;
+                    let at = |s: f64| -> f64 {
+                        let t: Vec<f64> = theta.iter().zip(&v).map(|(a, b)| a + s * b).collect();
+                        p.eval(&t).unwrap().value
+                    };
+                    let fd = (8.0 * (at(h) - at(-h)) - (at(2.0 * h) - at(-2.0 * h))) / (12.0 * h);
+                    let an = dot(&e.gradient, &v);
+                    let rel = (fd - an).abs() / an.abs().max(1e-300);
+                    assert!(
+                        rel < 1e-6,
+                        "{class} {objective:?}: finite differences {fd:e}, gradient {an:e}, rel {rel:e}"
+                    );
+                }
+                let val = p.validate(&e.point).unwrap();
+                assert!(
+                    (val - e.value).abs() <= 1e-9 * e.value,
+                    "{val:e} vs {:e}",
+                    e.value
+                );
+            }
+        }
+    }
+
     /// The variable-projection gradient (envelope theorem, exact solve inside) equals
     /// central differences of `J` along random directions, for both objectives. f64
     /// throughout (no f32 rounding); step `h = 1e-5` gives a truncation error `O(h²)`
@@ -846,6 +1002,7 @@ mod tests {
                 p: 0,
                 u: &[],
                 val_u: &[],
+                class: crate::control::ModelClass::Linear,
                 objective,
                 options: KdeOptions::new(crate::kde::Solver::Qr),
                 round_f32: false,

@@ -114,13 +114,6 @@ impl InputsConfig {
                     self.model_class
                 )));
             }
-            if self.varpro.steps > 0 {
-                return Err(Error::Config(format!(
-                    "B-KDE with inputs trains the linear class only (--varpro-steps 0 with \
-                     --model-class {})",
-                    self.model_class
-                )));
-            }
         }
         Ok(())
     }
@@ -424,6 +417,7 @@ fn bootstrap(
         p: train.p,
         u: &train.u,
         val_u: &val.u,
+        class: config.model_class,
         objective: config.varpro.objective,
         options: config.kde,
         round_f32: true,
