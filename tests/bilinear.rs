@@ -852,3 +852,78 @@ fn the_mpc_tracks_a_feasible_reference_with_either_prediction() {
         .solve(&z0, &held[..9], &[0.0; 2], None, None, None)
         .is_err());
 }
+
+/// `x1' = λ x1`, `x2' = μ x2 + c x1² + u x1`: control-affine and polynomial, with the exact
+/// bilinear lift `z = [x1, x2, x1²]` (`z3' = λ² z3`, `z2' = μ z2 + c z3 + u z1`).
+struct SquareLift;
+
+impl bkde::observables::Observables for SquareLift {
+    fn state_dim(&self) -> usize {
+        2
+    }
+    fn dim(&self) -> usize {
+        3
+    }
+    fn lift(&self, x: &[f64], z: &mut [f64]) {
+        z[..2].copy_from_slice(x);
+        z[2] = x[0] * x[0];
+    }
+    fn describe(&self) -> serde_json::Value {
+        serde_json::json!({ "kind": "x1 squared" })
+    }
+}
+
+#[test]
+fn a_control_affine_polynomial_system_has_an_exact_bilinear_lift() {
+    let (lambda, mu, c) = (0.9, 0.7, 0.3);
+    let f = |x: &[f64], u: f64| [lambda * x[0], mu * x[1] + c * x[0] * x[0] + u * x[0]];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+    let (mut x, mut u, mut fx) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..500 {
+        let xi = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+        let ui: f64 = rng.random_range(-1.0..1.0);
+        fx.extend(f(&xi, ui));
+        x.extend(xi);
+        u.push(ui);
+    }
+    let data = InputPairs {
+        d: 2,
+        p: 1,
+        x,
+        u,
+        fx,
+        indices: Vec::new(),
+        raw_count: 0,
+    };
+    let fit = |class| {
+        solve(
+            &factor_of_class(&SquareLift, &data, class).unwrap(),
+            KdeOptions::default(),
+        )
+        .unwrap()
+    };
+    let bilinear = fit(ModelClass::Bilinear);
+    // The lifted one-step error vanishes (every observable, not only the state), and the
+    // coefficients are the system's: A = [[λ,0,0],[0,μ,c],[0,0,λ²]], B_0 z puts z1 in z2.
+    assert!(
+        bilinear.diagnostics.train.loss < 1e-25,
+        "{:?}",
+        bilinear.diagnostics.train
+    );
+    let want_a = DMatrix::from_row_slice(
+        3,
+        3,
+        &[lambda, 0.0, 0.0, 0.0, mu, c, 0.0, 0.0, lambda * lambda],
+    );
+    assert!(
+        (&bilinear.a - &want_a).abs().max() < 1e-12,
+        "{}",
+        bilinear.a
+    );
+    let mut want_b0 = DMatrix::zeros(3, 3);
+    want_b0[(1, 0)] = 1.0;
+    assert!((bilinear.b.columns(0, 3) - &want_b0).abs().max() < 1e-12);
+    assert!(bilinear.b.column(3).amax() < 1e-12, "no input alone");
+    // The linear class cannot carry u x1.
+    assert!(fit(ModelClass::Linear).diagnostics.train.state_mse > 1e-4);
+}

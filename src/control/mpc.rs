@@ -28,7 +28,13 @@
 //! the prediction is linearised about the current guess's trajectory, the condensed QP of
 //! that linearisation solved for the inputs, a step taken along it with backtracking on the
 //! nonlinear cost, and repeated a few times ([`SqpSettings`]), warm-started from the last
-//! step's plan shifted by one. On a linear model the first QP is the exact one.
+//! step's plan shifted by one. On a linear model the first QP is the exact one. Their
+//! default prediction re-encodes the state at every step, `x_{k+1} = C f(z(x_k), u_k)`
+//! ([`Prediction::Reencoded`]; a linear model can use it too): over a horizon the lifted
+//! recursion's errors grow through `A`.
+//!
+//! The target is one state held over the horizon, or a reference of one state a step
+//! ([`Controller::new`]) to track.
 
 use std::time::Instant;
 
