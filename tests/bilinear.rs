@@ -123,8 +123,13 @@ fn a_known_bilinear_system_is_recovered_exactly() {
     assert!(e.to_string().contains("[B_0"), "{e}");
 }
 
-#[test]
-fn on_the_pendulum_the_bilinear_class_removes_the_constant_b_floor() {
+/// The pendulum, its integrator, 20,000 raw QMC pairs over state x input and 50 RBFs.
+fn pendulum_with_inputs() -> (
+    Box<dyn bkde::system::System>,
+    bkde::Integrator,
+    InputPairs,
+    RbfDictionary,
+) {
     use bkde::system::{SystemKind, SystemOptions};
     let sys = SystemKind::Pendulum
         .build(SystemOptions::default())
@@ -140,6 +145,12 @@ fn on_the_pendulum_the_bilinear_class_removes_the_constant_b_floor() {
     )
     .unwrap();
     let rbf = RbfDictionary::halton(sys.as_ref(), 50, RbfWidth::default()).unwrap();
+    (sys, integrator, data, rbf)
+}
+
+#[test]
+fn on_the_pendulum_the_bilinear_class_removes_the_constant_b_floor() {
+    let (_, _, data, rbf) = pendulum_with_inputs();
     let fit = |class| {
         solve(
             &factor_of_class(&rbf, &data, class).unwrap(),
@@ -676,21 +687,7 @@ fn sqp_ends_at_a_stationary_point_of_the_nonlinear_cost_inside_the_box() {
 #[test]
 fn the_reencoded_nmpc_swings_the_pendulum_up_where_the_lifted_prediction_fails() {
     use bkde::control::mpc::{closed_loop, tracking, InputReference};
-    use bkde::system::{SystemKind, SystemOptions};
-    let sys = SystemKind::Pendulum
-        .build(SystemOptions::default())
-        .unwrap();
-    let integrator = bkde::Integrator::for_system(sys.as_ref());
-    let data = bkde::control::pairs(
-        &bkde::Cpu,
-        sys.as_ref(),
-        &integrator,
-        bkde::sampling::SampleRequest::Raw(20_000),
-        0,
-        &mut Default::default(),
-    )
-    .unwrap();
-    let rbf = RbfDictionary::halton(sys.as_ref(), 50, RbfWidth::default()).unwrap();
+    let (sys, integrator, data, rbf) = pendulum_with_inputs();
     let target = [2.0, 0.0];
     let run = |class, prediction| {
         let fit = solve(

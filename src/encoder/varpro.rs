@@ -884,9 +884,49 @@ mod tests {
         assert!(es.into_best().is_none());
     }
 
+    /// The gradient at `theta` against the five-point difference of `J` along three random
+    /// directions (f64 throughout, no f32 rounding): with `h = 1e-4` the truncation error
+    /// `O(h⁴)` and the rounding error `ε J / h` are both ~1e-11 relative, so 1e-6 relative is
+    /// a wide margin that a wrong term (the variance's derivative, a transposed `A`, a
+    /// missing input term) fails by orders of magnitude. Then the validation error on the
+    /// same pairs is the objective itself.
+    fn check_gradient(
+        p: &EncoderProblem<'_>,
+        theta: &[f64],
+        rng: &mut rand_chacha::ChaCha8Rng,
+        what: &str,
+    ) {
+        use rand::Rng;
+        let e = p.eval(theta).unwrap();
+        assert!(e.value > 0.0 && e.value.is_finite(), "{what}");
+        for _ in 0..3 {
+            let v: Vec<f64> = (0..theta.len())
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let h = 1e-4;
+            let at = |s: f64| -> f64 {
+                let t: Vec<f64> = theta.iter().zip(&v).map(|(a, b)| a + s * b).collect();
+                p.eval(&t).unwrap().value
+            };
+            let fd = (8.0 * (at(h) - at(-h)) - (at(2.0 * h) - at(-2.0 * h))) / (12.0 * h);
+            let an = dot(&e.gradient, &v);
+            let rel = (fd - an).abs() / an.abs().max(1e-300);
+            assert!(
+                rel < 1e-6,
+                "{what}: finite differences {fd:e}, gradient {an:e}, rel {rel:e}"
+            );
+        }
+        let val = p.validate(&e.point).unwrap();
+        assert!(
+            (val - e.value).abs() <= 1e-9 * e.value,
+            "{what}: {val:e} vs {:e}",
+            e.value
+        );
+    }
+
     /// With inputs in each model class (`[A B]` on `[z | W(z, u)]`, whose `∂/∂z` carries
-    /// `Σ u_i^q B_{q,i}`), the gradient equals finite differences too: a missing input term
-    /// is off by orders of magnitude, the stencil's error is ~1e-10 relative.
+    /// `Σ u_i^q B_{q,i}`), the gradient equals finite differences too (without the input
+    /// terms the bilinear check is off by 126 %).
     #[test]
     fn the_varpro_gradient_with_inputs_matches_finite_differences_in_every_class() {
         use crate::control::ModelClass;
@@ -937,41 +977,14 @@ mod tests {
                 };
                 let e = p.eval(&theta).unwrap();
                 assert_eq!(e.point.koopman.b.ncols(), class.regressors(host.dim(), 1));
-                for _ in 0..3 {
-                    let v: Vec<f64> = (0..theta.len())
-                        .map(|_| rng.random_range(-1.0..1.0))
-                        .collect();
-                    // The five-point stencil (truncation O(h⁴)): the quadratic class's small
-                    // gradient leaves the central difference's O(h²) at 1e-6 relative.
-                    let h = 1e-4;
-                    let at = |s: f64| -> f64 {
-                        let t: Vec<f64> = theta.iter().zip(&v).map(|(a, b)| a + s * b).collect();
-                        p.eval(&t).unwrap().value
-                    };
-                    let fd = (8.0 * (at(h) - at(-h)) - (at(2.0 * h) - at(-2.0 * h))) / (12.0 * h);
-                    let an = dot(&e.gradient, &v);
-                    let rel = (fd - an).abs() / an.abs().max(1e-300);
-                    assert!(
-                        rel < 1e-6,
-                        "{class} {objective:?}: finite differences {fd:e}, gradient {an:e}, rel {rel:e}"
-                    );
-                }
-                let val = p.validate(&e.point).unwrap();
-                assert!(
-                    (val - e.value).abs() <= 1e-9 * e.value,
-                    "{val:e} vs {:e}",
-                    e.value
-                );
+                check_gradient(&p, &theta, &mut rng, &format!("{class} {objective:?}"));
             }
         }
     }
 
     /// The variable-projection gradient (envelope theorem, exact solve inside) equals
-    /// central differences of `J` along random directions, for both objectives. f64
-    /// throughout (no f32 rounding); step `h = 1e-5` gives a truncation error `O(h²)`
-    /// ≈ 1e-10 relative and a rounding error ≈ `ε J / h` ≈ 1e-11, so 1e-6 relative is a
-    /// wide margin that a wrong term (the variance's derivative, a transposed `A`) fails
-    /// by orders of magnitude.
+    /// finite differences of `J` along random directions, for both objectives
+    /// ([`check_gradient`]).
     #[test]
     fn the_varpro_gradient_matches_finite_differences() {
         use crate::encoder::Network;
@@ -1007,32 +1020,7 @@ mod tests {
                 options: KdeOptions::new(crate::kde::Solver::Qr),
                 round_f32: false,
             };
-            let e = p.eval(&theta).unwrap();
-            assert!(e.value > 0.0 && e.value.is_finite());
-            for _ in 0..4 {
-                let v: Vec<f64> = (0..theta.len())
-                    .map(|_| rng.random_range(-1.0..1.0))
-                    .collect();
-                let h = 1e-5;
-                let at = |s: f64| -> f64 {
-                    let t: Vec<f64> = theta.iter().zip(&v).map(|(a, b)| a + s * b).collect();
-                    p.eval(&t).unwrap().value
-                };
-                let fd = (at(h) - at(-h)) / (2.0 * h);
-                let an = dot(&e.gradient, &v);
-                let rel = (fd - an).abs() / an.abs().max(1e-300);
-                assert!(
-                    rel < 1e-6,
-                    "{objective:?}: finite differences {fd:e}, gradient {an:e}, rel {rel:e}"
-                );
-            }
-            // The validation error is the objective itself on the same pairs.
-            let val = p.validate(&e.point).unwrap();
-            assert!(
-                (val - e.value).abs() <= 1e-9 * e.value,
-                "{val:e} vs {:e}",
-                e.value
-            );
+            check_gradient(&p, &theta, &mut rng, &format!("{objective:?}"));
         }
     }
 }
