@@ -383,6 +383,28 @@ fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_drives() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("exact QR"));
 }
 
+/// `n` pairs `(x, u, f(x, u))` of a 2-state, 1-input map, uniform in `[-1, 1]^3`.
+fn random_pairs(n: usize, seed: u64, f: impl Fn(&[f64], f64) -> Vec<f64>) -> InputPairs {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let (mut x, mut u, mut fx) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..n {
+        let xi = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+        let ui: f64 = rng.random_range(-1.0..1.0);
+        fx.extend(f(&xi, ui));
+        x.extend(xi);
+        u.push(ui);
+    }
+    InputPairs {
+        d: 2,
+        p: 1,
+        x,
+        u,
+        fx,
+        indices: Vec::new(),
+        raw_count: 0,
+    }
+}
+
 #[test]
 fn a_system_quadratic_in_its_input_is_recovered_exactly_by_the_quadratic_class() {
     // x' = A x + u B_0 x + u² C_0 x + b u + c u², d = 2, p = 1.
@@ -395,24 +417,7 @@ fn a_system_quadratic_in_its_input_is_recovered_exactly_by_the_quadratic_class()
         let y = &a * &xv + &b0 * &xv * u + &c0 * &xv * (u * u);
         (0..2).map(|i| y[i] + b[i] * u + c[i] * u * u).collect()
     };
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-    let (mut x, mut u, mut fx) = (Vec::new(), Vec::new(), Vec::new());
-    for _ in 0..1000 {
-        let xi: Vec<f64> = (0..2).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let ui: f64 = rng.random_range(-1.0..1.0);
-        fx.extend(f(&xi, ui));
-        x.extend(xi);
-        u.push(ui);
-    }
-    let data = InputPairs {
-        d: 2,
-        p: 1,
-        x,
-        u,
-        fx,
-        indices: Vec::new(),
-        raw_count: 0,
-    };
+    let data = random_pairs(1000, 11, |x, u| f(x, u));
     let obs = StateObservables { dim: 2 };
     let fit = |class| {
         solve(
@@ -874,24 +879,7 @@ impl bkde::observables::Observables for SquareLift {
 fn a_control_affine_polynomial_system_has_an_exact_bilinear_lift() {
     let (lambda, mu, c) = (0.9, 0.7, 0.3);
     let f = |x: &[f64], u: f64| [lambda * x[0], mu * x[1] + c * x[0] * x[0] + u * x[0]];
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
-    let (mut x, mut u, mut fx) = (Vec::new(), Vec::new(), Vec::new());
-    for _ in 0..500 {
-        let xi = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
-        let ui: f64 = rng.random_range(-1.0..1.0);
-        fx.extend(f(&xi, ui));
-        x.extend(xi);
-        u.push(ui);
-    }
-    let data = InputPairs {
-        d: 2,
-        p: 1,
-        x,
-        u,
-        fx,
-        indices: Vec::new(),
-        raw_count: 0,
-    };
+    let data = random_pairs(500, 17, |x, u| f(x, u).to_vec());
     let fit = |class| {
         solve(
             &factor_of_class(&SquareLift, &data, class).unwrap(),
