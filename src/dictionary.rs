@@ -52,8 +52,12 @@ impl Dictionary {
             Self::Rbf(r) => format!("{} RBFs, sigma {:.4}", r.count(), r.sigma()),
             Self::Polynomial(p) => {
                 let s = p.spec();
+                let angles = match crate::polynomial::angle_list(s.angles) {
+                    a if a.is_empty() => String::new(),
+                    a => format!(", trigonometric in {a:?}"),
+                };
                 format!(
-                    "{} polynomials, {} degree {} ({})",
+                    "{} polynomials, {} degree {} ({}{angles})",
                     p.count(),
                     s.index_set,
                     s.degree,

@@ -8,10 +8,18 @@
 //! cond(Z) is 1.7e7 with Legendre polynomials where monomials of the raw states give 8.5e14
 //! (measured; docs/results/accuracy.md).
 //!
+//! A coordinate that is an angle (`PolynomialSpec::angles`) takes the trigonometric family
+//! instead, on the angle itself rather than the box: `t_0 = 1`, `t_{2j−1} = √2 cos(j θ)`,
+//! `t_{2j} = √2 sin(j θ)`, orthonormal under the uniform weight on a period, so the lift is
+//! `2π`-periodic in that coordinate (a pendulum that swings over the top stays in the
+//! dictionary's domain). Its index `k` counts the functions, and the total degree counts
+//! them like polynomial degrees.
+//!
 //! The multi-indices `α` are those of total degree `|α| ≤ p` or of the hyperbolic cross
 //! `Π (α_i + 1) ≤ p + 1`, less the `d` of degree one in a single coordinate: those are
 //! affine in `x`, which the dictionary already holds with the constant `α = 0`, so keeping
-//! them would make `Z` exactly rank deficient. Total degree `p` in `d` states gives
+//! them would make `Z` exactly rank deficient (an angle's `t_1 = √2 cos θ` is kept: it is
+//! not affine). Total degree `p` in `d` states gives
 //! `C(p + d, d)` observables in all, as a monomial EDMD of degree `p` with the constant.
 
 use serde_json::json;
@@ -60,6 +68,23 @@ pub struct PolynomialSpec {
     pub basis: PolyBasis,
     pub degree: usize,
     pub index_set: IndexSet,
+    /// The coordinates that are angles, bit `i` for coordinate `i` (module docs).
+    #[serde(serialize_with = "serialize_angles")]
+    pub angles: u32,
+}
+
+/// The angle coordinates as the list of their indices.
+fn serialize_angles<S: serde::Serializer>(
+    bits: &u32,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    use serde::Serialize;
+    angle_list(*bits).serialize(s)
+}
+
+/// The indices of the set bits of `bits`.
+pub fn angle_list(bits: u32) -> Vec<usize> {
+    (0..32).filter(|i| bits >> i & 1 == 1).collect()
 }
 
 impl PolynomialSpec {
@@ -69,7 +94,23 @@ impl PolynomialSpec {
             basis: PolyBasis::Legendre,
             degree,
             index_set: IndexSet::Total,
+            angles: 0,
         }
+    }
+
+    /// The same with the coordinates `angles` (indices) taken as angles.
+    pub fn with_angles(self, angles: &[usize]) -> Result<Self> {
+        let mut bits = 0u32;
+        for &i in angles {
+            if i >= MAX_STATE_DIM {
+                return Err(Error::invalid("angle coordinate", i, "0 to 31"));
+            }
+            bits |= 1 << i;
+        }
+        Ok(Self {
+            angles: bits,
+            ..self
+        })
     }
 }
 
@@ -111,6 +152,13 @@ impl PolynomialDictionary {
                 format!("[{}, {}]", b.lo, b.hi),
                 "finite bounds with lo < hi",
             ));
+        }
+        if spec.angles >> d != 0 {
+            return Err(Error::Config(format!(
+                "angle coordinates {:?}: the state has {d} coordinates (0 to {})",
+                angle_list(spec.angles),
+                d - 1
+            )));
         }
         let alphas = multi_indices(d, spec)?;
         Ok(Self {
@@ -155,7 +203,13 @@ fn multi_indices(d: usize, spec: PolynomialSpec) -> Result<Vec<u8>> {
     let mut out: Vec<Vec<usize>> = Vec::new();
     let mut a = vec![0usize; d];
     visit(spec, &mut a, 0, 0, 1, &mut out);
-    out.retain(|a| a.iter().sum::<usize>() != 1);
+    // Degree one in a single coordinate is affine in it, unless the coordinate is an angle.
+    out.retain(|a| {
+        a.iter().sum::<usize>() != 1
+            || a.iter()
+                .enumerate()
+                .any(|(i, &k)| k == 1 && spec.angles >> i & 1 == 1)
+    });
     out.sort_by(|x, y| {
         let (sx, sy) = (x.iter().sum::<usize>(), y.iter().sum::<usize>());
         sx.cmp(&sy).then_with(|| y.cmp(x))
@@ -202,6 +256,24 @@ fn visit(
     a[at] = 0;
 }
 
+/// `t_0(θ) .. t_n(θ)` of the trigonometric family into `out` (`n + 1` values): `1, √2 cos θ,
+/// √2 sin θ, √2 cos 2θ, …`, by the angle-addition recurrence.
+#[inline]
+fn trigonometric(theta: f64, out: &mut [f64]) {
+    out[0] = 1.0;
+    let (s1, c1) = theta.sin_cos();
+    let (mut s, mut c) = (0.0f64, 1.0f64);
+    let mut k = 1;
+    while k < out.len() {
+        (s, c) = (s * c1 + c * s1, c * c1 - s * s1);
+        out[k] = std::f64::consts::SQRT_2 * c;
+        if k + 1 < out.len() {
+            out[k + 1] = std::f64::consts::SQRT_2 * s;
+        }
+        k += 2;
+    }
+}
+
 /// `p_0(u) .. p_n(u)` of `basis` into `out` (`n + 1` values).
 #[inline]
 fn univariate(basis: PolyBasis, u: f64, out: &mut [f64]) {
@@ -242,8 +314,13 @@ impl Observables for PolynomialDictionary {
         let width = self.spec.degree + 1;
         let mut table = [0.0f64; MAX_STATE_DIM * (MAX_DEGREE + 1)];
         for i in 0..d {
-            let u = (x[i] - self.lo[i]) * self.scale[i] - 1.0;
-            univariate(self.spec.basis, u, &mut table[i * width..(i + 1) * width]);
+            let row = &mut table[i * width..(i + 1) * width];
+            if self.spec.angles >> i & 1 == 1 {
+                trigonometric(x[i], row);
+            } else {
+                let u = (x[i] - self.lo[i]) * self.scale[i] - 1.0;
+                univariate(self.spec.basis, u, row);
+            }
         }
         z[..d].copy_from_slice(x);
         for (zj, a) in z[d..].iter_mut().zip(self.alphas.chunks_exact(d)) {
@@ -262,6 +339,7 @@ impl Observables for PolynomialDictionary {
             "basis": self.spec.basis,
             "degree": self.spec.degree,
             "index_set": self.spec.index_set,
+            "angles": angle_list(self.spec.angles),
             "count": self.count(),
         })
     }
@@ -278,6 +356,63 @@ mod tests {
 
     fn binomial(n: usize, k: usize) -> usize {
         (0..k).fold(1, |acc, i| acc * (n - i) / (i + 1))
+    }
+
+    /// An angle coordinate takes 1, √2 cos kθ, √2 sin kθ: orthonormal under the uniform
+    /// weight on a period (the rectangle rule on N points integrates trigonometric
+    /// polynomials of degree < N exactly: to rounding, 1e-14), 2π-periodic, and its first
+    /// function kept (not affine).
+    #[test]
+    fn angle_coordinates_take_an_orthonormal_periodic_trigonometric_family() {
+        let spec = PolynomialSpec::legendre(6).with_angles(&[0]).unwrap();
+        let bounds = [Interval::new(-3.1, 3.1), Interval::new(-2.0, 2.0)];
+        let dct = PolynomialDictionary::new(&bounds, spec).unwrap();
+        // Total degree 6 in 2 coordinates, less only the θ̇ unit index: C(8, 2) − 1.
+        assert_eq!(dct.count(), binomial(8, 2) - 1);
+        let mut t = [0.0; 7];
+        let n = 64;
+        let mut gram = [[0.0f64; 7]; 7];
+        for j in 0..n {
+            let theta = -std::f64::consts::PI + 2.0 * std::f64::consts::PI * j as f64 / n as f64;
+            trigonometric(theta, &mut t);
+            for a in 0..7 {
+                for b in 0..7 {
+                    gram[a][b] += t[a] * t[b] / n as f64;
+                }
+            }
+        }
+        for (a, row) in gram.iter().enumerate() {
+            for (b, &g) in row.iter().enumerate() {
+                let want = if a == b { 1.0 } else { 0.0 };
+                assert!((g - want).abs() < 1e-14, "<t_{a}, t_{b}> = {g}");
+            }
+        }
+        trigonometric(0.7, &mut t);
+        let s2 = std::f64::consts::SQRT_2;
+        for (k, want) in [
+            (1, (0.7f64).cos()),
+            (2, (0.7f64).sin()),
+            (5, (2.1f64).cos()),
+            (6, (2.1f64).sin()),
+        ] {
+            assert!((t[k] - s2 * want).abs() < 1e-15, "t_{k}");
+        }
+        // The lift is periodic in θ (the state itself, z's first rows, is not).
+        let (mut z1, mut z2) = (vec![0.0; dct.dim()], vec![0.0; dct.dim()]);
+        dct.lift(&[1.2, 0.4], &mut z1);
+        dct.lift(&[1.2 + 2.0 * std::f64::consts::PI, 0.4], &mut z2);
+        let off = z1[2..]
+            .iter()
+            .zip(&z2[2..])
+            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(off < 1e-13, "{off:e}");
+        // cos θ alone is kept; θ̇'s degree-one term is not (it is the state).
+        assert!(dct.multi_indices().any(|a| a == [1, 0]));
+        assert!(!dct.multi_indices().any(|a| a == [0, 1]));
+        // An angle outside the state is an error.
+        let bad = PolynomialSpec::legendre(4).with_angles(&[2]).unwrap();
+        assert!(PolynomialDictionary::new(&bounds, bad).is_err());
+        assert!(PolynomialSpec::legendre(4).with_angles(&[40]).is_err());
     }
 
     #[test]

@@ -88,6 +88,7 @@ fn small_config(validation_seed: u64) -> EdmdConfig {
                 basis: PolyBasis::Chebyshev,
                 degree: 10,
                 index_set: IndexSet::Hyperbolic,
+                angles: 0,
             }),
             DictionarySpec::Rbf(RbfSpec::halton(30)),
         ],

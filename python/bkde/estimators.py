@@ -133,6 +133,8 @@ class EDMD(_Model):
         Halton points of the region, or ``centres`` given, ``n x d``), and their width,
         ``width_factor`` times the mean centre spacing or ``width`` in box-normalised units.
     degree, index_set : the polynomials: largest degree, ``"total"`` or ``"hyperbolic"``.
+    angles : the coordinates that are angles (indices): the polynomial dictionaries take
+        the trigonometric family ``1, cos k x, sin k x`` in them (2 pi-periodic).
     solver : ``"qr"`` (exact least squares on the rows) or ``"gram"`` (the paper's normal
         equations ``A = Q R^+``).
     rcond : relative cut-off on the singular values (default ``max(N, m) eps``).
@@ -160,6 +162,7 @@ class EDMD(_Model):
         centres=None,
         degree: int = 10,
         index_set: str = "total",
+        angles=(),
         solver: str = "qr",
         rcond: Optional[float] = None,
         select: bool = False,
@@ -178,6 +181,7 @@ class EDMD(_Model):
         self.centres = centres
         self.degree = degree
         self.index_set = index_set
+        self.angles = tuple(int(a) for a in angles)
         self.solver = solver
         self.rcond = rcond
         self.select = select
@@ -194,7 +198,7 @@ class EDMD(_Model):
         """The constructor's parameters (scikit-learn's protocol)."""
         names = [
             "dictionary", "n_rbf", "width_factor", "width", "centres", "degree", "index_set",
-            "solver", "rcond", "select", "select_degrees", "select_rbf", "select_rcond",
+            "angles", "solver", "rcond", "select", "select_degrees", "select_rbf", "select_rcond",
             "integrator", "substeps", "device", "progress",
         ]
         return {k: getattr(self, k) for k in names}
@@ -243,7 +247,7 @@ class EDMD(_Model):
             width=self.width,
             centres=centres,
             degree=int(self.degree),
-            index_set=self.index_set,
+            index_set=self.index_set, angles=list(self.angles),
             solver=self.solver,
             rcond=self.rcond,
             select=bool(self.select),
@@ -489,6 +493,7 @@ class EDMDc(_Lifted):
         width: Optional[float] = None,
         degree: int = 10,
         index_set: str = "total",
+        angles=(),
         rcond: Optional[float] = None,
         stabilize: Optional[float] = None,
         model_class: str = "linear",
@@ -503,6 +508,7 @@ class EDMDc(_Lifted):
         self.width = width
         self.degree = degree
         self.index_set = index_set
+        self.angles = tuple(int(a) for a in angles)
         self.rcond = rcond
         self.stabilize = stabilize
         self.integrator = integrator
@@ -525,7 +531,8 @@ class EDMDc(_Lifted):
             system, x, u, y,
             dictionary=self.dictionary, n_rbf=int(self.n_rbf),
             width_factor=float(self.width_factor), width=self.width, degree=int(self.degree),
-            index_set=self.index_set, rcond=self.rcond, stabilize=self.stabilize,
+            index_set=self.index_set, angles=list(self.angles), rcond=self.rcond,
+            stabilize=self.stabilize,
             model_class=self.model_class,
             samples=samples, raw=raw, start=int(start), integrator=self.integrator,
             substeps=self.substeps, device=self.device,

@@ -803,6 +803,14 @@ fn matrix<'py>(py: Python<'py>, m: &nalgebra::DMatrix<f64>) -> PyResult<Bound<'p
     rows.into_pyarray(py).reshape([r, c])
 }
 
+/// The angle coordinates as `PolynomialSpec::angles`' bits.
+fn angle_bits(py: Python<'_>, angles: &[usize]) -> PyResult<u32> {
+    Ok(PolynomialSpec::legendre(2)
+        .with_angles(angles)
+        .map_err(|e| to_py(py, e, None))?
+        .angles)
+}
+
 /// The dictionary a front-end's arguments describe (those of `bkde edmd`).
 #[allow(clippy::too_many_arguments)]
 fn dictionary_spec(
@@ -814,6 +822,7 @@ fn dictionary_spec(
     centres: Option<Vec<f64>>,
     degree: usize,
     index_set: IndexSet,
+    angles: &[usize],
 ) -> PyResult<DictionarySpec> {
     let rbf = RbfSpec {
         count: n_rbf,
@@ -827,7 +836,10 @@ fn dictionary_spec(
         basis: PolyBasis::Legendre,
         degree,
         index_set,
-    };
+        angles: 0,
+    }
+    .with_angles(angles)
+    .map_err(|e| to_py(py, e, None))?;
     Ok(DictionarySpec::of_kind(choice(py, kind)?, rbf, poly))
 }
 
@@ -861,7 +873,8 @@ fn pairs_arg(
 /// Fits EDMD with a fixed dictionary on the system's QMC pairs, or on the pairs `x -> y`.
 #[pyfunction]
 #[pyo3(signature = (system, x=None, y=None, *, dictionary="rbf", n_rbf=100, width_factor=4.0,
-    width=None, centres=None, degree=10, index_set="total", solver="qr", rcond=None, select=false,
+    width=None, centres=None, degree=10, index_set="total", angles=Vec::new(), solver="qr",
+    rcond=None, select=false,
     select_degrees=None, select_rbf=None, select_rcond=None, samples=None, raw=true, start=0,
     integrator="rk4", substeps=None, device="cpu", progress=None))]
 #[allow(clippy::too_many_arguments)]
@@ -877,6 +890,7 @@ fn fit_edmd<'py>(
     centres: Option<PyReadonlyArray2<'py, f64>>,
     degree: usize,
     index_set: &str,
+    angles: Vec<usize>,
     solver: &str,
     rcond: Option<f64>,
     select: bool,
@@ -917,6 +931,7 @@ fn fit_edmd<'py>(
         centres,
         degree,
         index_set,
+        &angles,
     )?;
     config.kde = KdeOptions {
         solver: choice::<Solver>(py, solver)?,
@@ -924,6 +939,12 @@ fn fit_edmd<'py>(
     };
     if select {
         let mut opts = SelectOptions::default_for(sys.as_ref());
+        let bits = angle_bits(py, &angles)?;
+        for spec in opts.dictionaries.iter_mut() {
+            if let DictionarySpec::Polynomial(p) = spec {
+                p.angles = bits;
+            }
+        }
         let is_poly = |d: &DictionarySpec| matches!(d, DictionarySpec::Polynomial(_));
         if let Some(degrees) = select_degrees {
             opts.dictionaries.retain(|d| !is_poly(d));
@@ -932,6 +953,7 @@ fn fit_edmd<'py>(
                 &degrees,
                 PolyBasis::Legendre,
                 index_set,
+                angle_bits(py, &angles)?,
             ));
         }
         if let Some(counts) = select_rbf {
@@ -1564,7 +1586,8 @@ struct PyInputModel {
 /// the system's QMC pairs over state × input, or on the triples `(x, u, y)`.
 #[pyfunction]
 #[pyo3(signature = (system, x=None, u=None, y=None, *, dictionary="rbf", n_rbf=100,
-    width_factor=4.0, width=None, degree=10, index_set="total", rcond=None, stabilize=None,
+    width_factor=4.0, width=None, degree=10, index_set="total", angles=Vec::new(), rcond=None,
+    stabilize=None,
     model_class="linear", samples=None, raw=true, start=0, integrator="rk4", substeps=None,
     device="cpu"))]
 #[allow(clippy::too_many_arguments)]
@@ -1580,6 +1603,7 @@ fn fit_edmdc<'py>(
     width: Option<f64>,
     degree: usize,
     index_set: &str,
+    angles: Vec<usize>,
     rcond: Option<f64>,
     stabilize: Option<f64>,
     model_class: &str,
@@ -1606,6 +1630,7 @@ fn fit_edmdc<'py>(
         None,
         degree,
         index_set,
+        &angles,
     )?;
     let kde = KdeOptions {
         solver: Solver::Qr,

@@ -378,6 +378,21 @@ def test_bkde_bad_configuration_raises():
         bkde.load("/nonexistent/run")
 
 
+def test_angle_coordinates_take_the_periodic_trigonometric_family(pendulum):
+    plain = bkde.EDMD("legendre", degree=13, rcond=0.0).fit(system=pendulum)
+    trig = bkde.EDMD("legendre", degree=13, angles=[0], rcond=0.0).fit(system=pendulum)
+    assert trig.n_observables_ == plain.n_observables_ + 1  # cos(theta) is kept
+    # theta is an angle: its Fourier modes are what the pendulum's observables want
+    # (measured: 5.6e-16 -> 1.1e-21).
+    assert trig.diagnostics_["train"]["state_mse"] < 1e-4 * plain.diagnostics_["train"]["state_mse"]
+    x = np.array([[1.2, 0.4], [-2.9, -1.0]])
+    wrapped = x + [2 * np.pi, 0.0]
+    np.testing.assert_allclose(trig.lift(x)[:, 2:], trig.lift(wrapped)[:, 2:], rtol=0, atol=1e-12)
+    assert trig.get_params()["angles"] == (0,)
+    with pytest.raises(ValueError, match="angle coordinates"):
+        bkde.EDMD("legendre", degree=5, angles=[2]).fit(system=pendulum)
+
+
 def test_edmd_with_inputs_and_mpc(pendulum):
     model = bkde.EDMDc(n_rbf=50).fit(system=pendulum, samples=20_000)
     m = model.n_observables_

@@ -353,6 +353,7 @@ impl Serialize for DictionarySpec {
                 "basis": p.basis,
                 "degree": p.degree,
                 "index_set": p.index_set,
+                "angles": crate::polynomial::angle_list(p.angles),
             }),
             Self::Union(parts) => serde_json::json!({
                 "kind": "union",

@@ -77,11 +77,13 @@ impl SelectOptions {
         }
     }
 
-    /// A polynomial dictionary of each of `degrees` (one basis and index set for all).
+    /// A polynomial dictionary of each of `degrees` (one basis, index set and set of angle
+    /// coordinates for all, [`PolynomialSpec::angles`]).
     pub fn polynomials(
         degrees: &[usize],
         basis: PolyBasis,
         index_set: IndexSet,
+        angles: u32,
     ) -> Vec<DictionarySpec> {
         degrees
             .iter()
@@ -90,6 +92,7 @@ impl SelectOptions {
                     basis,
                     degree,
                     index_set,
+                    angles,
                 })
             })
             .collect()

@@ -42,6 +42,10 @@ pub struct Args {
     /// (prod (alpha_i + 1) <= degree + 1).
     #[arg(long, value_parser = choice::<IndexSet>(), default_value_t = IndexSet::Total)]
     index_set: IndexSet,
+    /// Coordinates that are angles (0-based, comma-separated): the polynomial dictionaries
+    /// take the trigonometric family 1, cos k x, sin k x in them, 2 pi-periodic.
+    #[arg(long, value_delimiter = ',')]
+    angles: Vec<usize>,
     /// Choose the dictionary and cut-off on held-out QMC pairs (never the validation set)
     /// from a grid: by default Legendre total degrees and 100/200/400 RBFs, each with
     /// rcond 0, 1e-13, 1e-11 and the default; --select-degrees, --select-rbf and
@@ -166,11 +170,19 @@ pub fn exec(a: Args) -> Result<()> {
         basis: PolyBasis::Legendre,
         degree: a.degree,
         index_set: a.index_set,
-    };
+        angles: 0,
+    }
+    .with_angles(&a.angles)?;
     config.dictionary = DictionarySpec::of_kind(a.dictionary, rbf, poly);
     if a.select {
         let sys = kind.build(config.system_options)?;
         let mut opts = SelectOptions::default_for(sys.as_ref());
+        // The angle coordinates hold for every polynomial dictionary of the grid.
+        for d in opts.dictionaries.iter_mut() {
+            if let DictionarySpec::Polynomial(p) = d {
+                p.angles = poly.angles;
+            }
+        }
         let is_poly = |d: &DictionarySpec| matches!(d, DictionarySpec::Polynomial(_));
         if let Some(degrees) = &a.select_degrees {
             let basis = match a.dictionary {
@@ -179,8 +191,12 @@ pub fn exec(a: Args) -> Result<()> {
             };
             opts.dictionaries.retain(|d| !is_poly(d));
             let degrees: Vec<usize> = degrees.iter().copied().filter(|&p| p > 0).collect();
-            opts.dictionaries
-                .extend(SelectOptions::polynomials(&degrees, basis, a.index_set));
+            opts.dictionaries.extend(SelectOptions::polynomials(
+                &degrees,
+                basis,
+                a.index_set,
+                poly.angles,
+            ));
         }
         if let Some(counts) = &a.select_rbf {
             opts.dictionaries.retain(is_poly);
@@ -199,6 +215,7 @@ pub fn exec(a: Args) -> Result<()> {
                             basis: PolyBasis::Legendre,
                             degree,
                             index_set: a.index_set,
+                            angles: poly.angles,
                         }),
                         DictionarySpec::Rbf(RbfSpec::halton(rbf)),
                     ])
