@@ -568,12 +568,13 @@ class MPC:
     :class:`BKDE` after ``fit_inputs``, or one loaded from a ``bkde fit-inputs`` run).
 
     ``MPC(model, target, horizon=20, q=None, r=None, bounds=None, u_ref="model",
-    disturbance="lifted", sqp_iterations=3, sqp_tol=1e-6, prediction="auto")``: the condensed QP of each step
-    (clarabel) over ``horizon`` steps, state weights ``q`` (default 1 on the positions, 0.1
+    disturbance="lifted", sqp_iterations=3, sqp_tol=1e-6, prediction="auto")``: the
+    condensed QP of each step (clarabel) over ``horizon`` steps, state weights ``q`` (default 1 on the positions, 0.1
     on the velocities), input weights ``r`` (default 1e-2), the input box of the model's
     system (or ``bounds``), the input reference (``"model"``: the input that holds the
     target in the model; ``"zero"``; or values) and the lifted disturbance estimate that
-    removes offsets.
+    removes offsets. ``target`` is one state, or a reference to track (``T x d``, row ``t``
+    the state wanted at step ``t``, the last row held).
 
     ``prediction``: ``"lifted"`` (``z' = f(z, u)``), ``"reencoded"`` (``x' = C f(z(x), u)``,
     the state lifted again each step: far more accurate over a horizon) or ``"auto"``

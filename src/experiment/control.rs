@@ -127,7 +127,7 @@ pub struct ControlConfig {
     pub r: Weights,
     pub u_ref: URef,
     pub disturbance: Disturbance,
-    /// The SQP of a bilinear or quadratic model.
+    /// The SQP of a nonlinear prediction (a bilinear or quadratic model, or re-encoded).
     pub sqp: SqpSettings,
     /// Also run the MPC on the true system linearised at the target.
     pub baseline: bool,
@@ -258,8 +258,8 @@ pub fn run(
 ) -> Result<ControlRun> {
     let d = model.state_names.len();
     let (settings, u_ref) = config.resolve(&model.state_names, &model.bounds)?;
-    let lin_model = mpc::InputModel::of_class(model.a.clone(), model.b.clone(), d, model.class)?;
-    let controller = Mpc::new(lin_model, settings.clone())?;
+    let input_model = mpc::InputModel::of_class(model.a.clone(), model.b.clone(), d, model.class)?;
+    let controller = Mpc::new(input_model, settings.clone())?;
     let dt = sys.dt();
     let tracked = positions(d);
     let run_loop = |label: String, lift: &dyn Observables, ctl: &Mpc| -> Result<Loop> {
