@@ -282,90 +282,46 @@ fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_drives() {
             "trajectory {k} step {t}"
         );
     }
+    // `bkde control` on the model from rest, five steps, with the given arguments.
+    let control = |args: &[&str], output: &str| {
+        let (model, out) = (p("inputs"), p(output));
+        let mut all = vec!["control", "--model", &model, "--x0", "0,0", "--steps", "5"];
+        all.extend_from_slice(args);
+        all.extend(["--output", &out]);
+        let o = bkde(&all);
+        let text = std::fs::read_to_string(&out).unwrap_or_default();
+        (o, text)
+    };
+    // A column of a control CSV, its empty cells (the final state's inputs) left out.
+    let column = |text: &str, name: &str| -> Vec<f64> {
+        let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+        let col = header.iter().position(|h| *h == name).unwrap();
+        text.lines()
+            .skip(1)
+            .filter_map(|l| l.split(',').nth(col).and_then(|v| v.parse().ok()))
+            .collect()
+    };
     // `bkde control` drives it by SQP, inside the box.
-    let o = bkde(&[
-        "control",
-        "--model",
-        &p("inputs"),
-        "--x0",
-        "0,0",
-        "--target",
-        "1,0",
-        "--steps",
-        "5",
-        "--output",
-        &p("loop.csv"),
-    ]);
+    let (o, text) = control(&["--target", "1,0"], "loop.csv");
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(out.contains("bilinear"), "{out}");
-    let text = std::fs::read_to_string(p("loop.csv")).unwrap();
-    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
-    let col = header.iter().position(|h| *h == "torque").unwrap();
-    let applied: Vec<f64> = text
-        .lines()
-        .skip(1)
-        .filter_map(|l| l.split(',').nth(col).and_then(|v| v.parse().ok()))
-        .collect();
+    let applied = column(&text, "torque");
     assert_eq!(applied.len(), 5, "{text}");
     assert!(applied.iter().all(|u| u.abs() <= 10.0));
     // A reference to track: row t the state wanted at step t, the last held; the CSV's
     // target columns follow it.
     std::fs::write(p("ref.csv"), "theta,theta_dot\n0,0\n0.2,0.5\n0.4,0.5\n").unwrap();
-    ok(&[
-        "control",
-        "--model",
-        &p("inputs"),
-        "--x0",
-        "0,0",
-        "--reference",
-        &p("ref.csv"),
-        "--steps",
-        "5",
-        "--baseline",
-        "--output",
-        &p("track.csv"),
-    ]);
-    let text = std::fs::read_to_string(p("track.csv")).unwrap();
-    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
-    let col = header.iter().position(|h| *h == "target_theta").unwrap();
-    let wanted: Vec<f64> = text
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
-        .collect();
-    assert_eq!(wanted, [0.0, 0.2, 0.4, 0.4, 0.4, 0.4]);
-    let o = bkde(&[
-        "control",
-        "--model",
-        &p("inputs"),
-        "--x0",
-        "0,0",
-        "--target",
-        "1,0",
-        "--reference",
-        &p("ref.csv"),
-        "--steps",
-        "5",
-        "--output",
-        &p("both.csv"),
-    ]);
+    let reference = p("ref.csv");
+    let (o, text) = control(&["--reference", &reference, "--baseline"], "track.csv");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        column(&text, "target_theta"),
+        [0.0, 0.2, 0.4, 0.4, 0.4, 0.4]
+    );
+    let (o, _) = control(&["--target", "1,0", "--reference", &reference], "both.csv");
     assert!(!o.status.success(), "--target and --reference together");
-    let o = bkde(&[
-        "control",
-        "--model",
-        &p("inputs"),
-        "--x0",
-        "0,0",
-        "--target",
-        "1,0",
-        "--steps",
-        "5",
-        "--sqp-iterations",
-        "0",
-        "--output",
-        &p("loop0.csv"),
-    ]);
+    let (o, _) = control(&["--target", "1,0", "--sqp-iterations", "0"], "loop0.csv");
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("sqp iterations"));
     let o = bkde(&[

@@ -939,12 +939,6 @@ fn fit_edmd<'py>(
     };
     if select {
         let mut opts = SelectOptions::default_for(sys.as_ref());
-        let bits = angle_bits(py, &angles)?;
-        for spec in opts.dictionaries.iter_mut() {
-            if let DictionarySpec::Polynomial(p) = spec {
-                p.angles = bits;
-            }
-        }
         let is_poly = |d: &DictionarySpec| matches!(d, DictionarySpec::Polynomial(_));
         if let Some(degrees) = select_degrees {
             opts.dictionaries.retain(|d| !is_poly(d));
@@ -953,7 +947,6 @@ fn fit_edmd<'py>(
                 &degrees,
                 PolyBasis::Legendre,
                 index_set,
-                angle_bits(py, &angles)?,
             ));
         }
         if let Some(counts) = select_rbf {
@@ -968,7 +961,7 @@ fn fit_edmd<'py>(
         if let Some(r) = select_rcond {
             opts.rconds = r.into_iter().map(Some).collect();
         }
-        config.select = Some(opts);
+        config.select = Some(opts.with_angles(angle_bits(py, &angles)?));
     }
     config.data = pairs_arg(py, d, x, y)?;
     let compute = compute(py, device)?;
@@ -1919,14 +1912,10 @@ impl PyMpc {
             ));
         };
         let d = lift.state_dim();
-        let p = class.inputs(a.nrows(), b.ncols()).ok_or_else(|| {
-            PyValueError::new_err(format!(
-                "B has {} columns, not a {class} model's over {} observables",
-                b.ncols(),
-                a.nrows()
-            ))
-        })?;
         let err = |e| to_py(py, e, None);
+        // The model checks B's width for its class; p follows from it.
+        let model = InputModel::of_class(a, b, d, class).map_err(err)?;
+        let p = model.inputs();
         let settings = MpcSettings {
             horizon,
             q: q.unwrap_or_else(|| bkde::experiment::control::default_q(d)),
@@ -1947,8 +1936,7 @@ impl PyMpc {
                 prediction: choice(py, prediction)?,
             },
         };
-        let lin = InputModel::of_class(a, b, d, class).map_err(err)?;
-        let mpc = Mpc::new(lin, settings).map_err(err)?;
+        let mpc = Mpc::new(model, settings).map_err(err)?;
         let u_ref = match u_ref {
             None => InputReference::Steady,
             Some(v) => input_reference(py, &v, p)?,

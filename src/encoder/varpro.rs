@@ -521,60 +521,15 @@ impl Problem for EncoderProblem<'_> {
             .map(|s| (s, (s + GRAD_BLOCK).min(n)))
             .collect();
         let np = host.n_params();
+        let terms = GradientTerms {
+            wdiag,
+            scale,
+            var_coef,
+            means,
+        };
         let grads: Vec<Vec<f64>> = blocks
             .par_iter()
-            .map(|&(s, e)| -> Result<Vec<f64>> {
-                let k = e - s;
-                let xs = &self.x[s * d..e * d];
-                let fxs = &self.fx[s * d..e * d];
-                let mut zb = vec![0.0; k * m];
-                host.lift(xs, &mut zb);
-                let zb = DMatrix::from_vec(m, k, zb);
-                // B W of the block (zero columns without inputs).
-                let ub = &self.u[s * p..e * p];
-                let bu = if p == 0 {
-                    DMatrix::zeros(m, k)
-                } else {
-                    &koopman.b * regressors(&zb, ub, p, self.class)
-                };
-                let mut grad = vec![0.0; np];
-                match self.objective {
-                    Objective::State => {
-                        // Only the state rows carry weight, and their targets are F(x).
-                        let ax = a.rows(0, d);
-                        let mut we = &ax * &zb - DMatrix::from_column_slice(d, k, fxs);
-                        we += bu.rows(0, d);
-                        we /= d as f64;
-                        let mut dz = ax.tr_mul(&we);
-                        add_input_terms(&mut dz, &koopman.b.rows(0, d), &we, ub, p, m, self.class);
-                        dz *= scale;
-                        host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
-                    }
-                    Objective::Lifted => {
-                        let mut zfb = vec![0.0; k * m];
-                        host.lift(fxs, &mut zfb);
-                        let zfb = DMatrix::from_vec(m, k, zfb);
-                        let mut we = a * &zb - &zfb + &bu;
-                        for mut col in we.column_iter_mut() {
-                            col.component_mul_assign(&wdiag);
-                        }
-                        let mut dz = a.tr_mul(&we);
-                        add_input_terms(&mut dz, &koopman.b.rows(0, m), &we, ub, p, m, self.class);
-                        dz *= scale;
-                        host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
-                        let mut dzf = we * (-scale);
-                        for (j, &c) in var_coef.iter().enumerate().skip(d) {
-                            if c != 0.0 {
-                                for (v, &zv) in dzf.row_mut(j).iter_mut().zip(zfb.row(j).iter()) {
-                                    *v -= scale * c * (zv - means[j]);
-                                }
-                            }
-                        }
-                        host.add_vjp(fxs, &dzf.rows(d, m - d).into_owned(), &mut grad)?;
-                    }
-                }
-                Ok(grad)
-            })
+            .map(|&(s, e)| self.block_gradient(&host, &koopman, &terms, s, e))
             .collect::<Result<_>>()?;
         // Blocks added in order: the gradient does not depend on the thread count.
         let mut gradient = vec![0.0; np];
@@ -602,6 +557,80 @@ impl Problem for EncoderProblem<'_> {
         let (objective, loss, state) = self.objective_on(p, self.val_x, self.val_u, self.val_fx)?;
         let _ = p.validation.set((loss, state));
         Ok(objective)
+    }
+}
+
+/// What pass 2 of [`EncoderProblem::eval`] needs of pass 1: the weights as a diagonal, `2 /
+/// N`, the variance terms' coefficients and the targets' column means.
+struct GradientTerms {
+    wdiag: nalgebra::DVector<f64>,
+    scale: f64,
+    var_coef: Vec<f64>,
+    means: Vec<f64>,
+}
+
+impl EncoderProblem<'_> {
+    /// The gradient of the pairs `s..e`: `∂J/∂z` (and `∂J/∂z'`) at the exact `[A* B*]`,
+    /// backpropagated through the encoder.
+    fn block_gradient(
+        &self,
+        host: &HostEncoder,
+        koopman: &Koopman,
+        t: &GradientTerms,
+        s: usize,
+        e: usize,
+    ) -> Result<Vec<f64>> {
+        let (d, m, p) = (host.state_dim(), host.dim(), self.p);
+        let k = e - s;
+        let xs = &self.x[s * d..e * d];
+        let fxs = &self.fx[s * d..e * d];
+        let mut zb = vec![0.0; k * m];
+        host.lift(xs, &mut zb);
+        let zb = DMatrix::from_vec(m, k, zb);
+        // B W of the block (zero columns without inputs).
+        let ub = &self.u[s * p..e * p];
+        let bu = if p == 0 {
+            DMatrix::zeros(m, k)
+        } else {
+            &koopman.b * regressors(&zb, ub, p, self.class)
+        };
+        let mut grad = vec![0.0; host.n_params()];
+        match self.objective {
+            Objective::State => {
+                // Only the state rows carry weight, and their targets are F(x).
+                let ax = koopman.a.rows(0, d);
+                let mut we = &ax * &zb - DMatrix::from_column_slice(d, k, fxs);
+                we += bu.rows(0, d);
+                we /= d as f64;
+                let mut dz = ax.tr_mul(&we);
+                add_input_terms(&mut dz, &koopman.b.rows(0, d), &we, ub, p, m, self.class);
+                dz *= t.scale;
+                host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
+            }
+            Objective::Lifted => {
+                let mut zfb = vec![0.0; k * m];
+                host.lift(fxs, &mut zfb);
+                let zfb = DMatrix::from_vec(m, k, zfb);
+                let mut we = &koopman.a * &zb - &zfb + &bu;
+                for mut col in we.column_iter_mut() {
+                    col.component_mul_assign(&t.wdiag);
+                }
+                let mut dz = koopman.a.tr_mul(&we);
+                add_input_terms(&mut dz, &koopman.b.rows(0, m), &we, ub, p, m, self.class);
+                dz *= t.scale;
+                host.add_vjp(xs, &dz.rows(d, m - d).into_owned(), &mut grad)?;
+                let mut dzf = we * (-t.scale);
+                for (j, &c) in t.var_coef.iter().enumerate().skip(d) {
+                    if c != 0.0 {
+                        for (v, &zv) in dzf.row_mut(j).iter_mut().zip(zfb.row(j).iter()) {
+                            *v -= t.scale * c * (zv - t.means[j]);
+                        }
+                    }
+                }
+                host.add_vjp(fxs, &dzf.rows(d, m - d).into_owned(), &mut grad)?;
+            }
+        }
+        Ok(grad)
     }
 }
 

@@ -291,6 +291,15 @@ impl DictionarySpec {
         }
     }
 
+    /// The coordinates `angles` ([`PolynomialSpec::angles`]) in every polynomial part.
+    pub fn set_angles(&mut self, angles: u32) {
+        match self {
+            Self::Rbf(_) => {}
+            Self::Polynomial(p) => p.angles = angles,
+            Self::Union(parts) => parts.iter_mut().for_each(|p| p.set_angles(angles)),
+        }
+    }
+
     /// A short description (`legendre total 17`, `rbf 100 x4`).
     pub fn label(&self) -> String {
         match self {

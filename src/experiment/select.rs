@@ -77,25 +77,32 @@ impl SelectOptions {
         }
     }
 
-    /// A polynomial dictionary of each of `degrees` (one basis, index set and set of angle
-    /// coordinates for all, [`PolynomialSpec::angles`]).
+    /// A polynomial dictionary of each of `degrees` (one basis and index set for all).
     pub fn polynomials(
         degrees: &[usize],
         basis: PolyBasis,
         index_set: IndexSet,
-        angles: u32,
     ) -> Vec<DictionarySpec> {
         degrees
             .iter()
             .map(|&degree| {
                 DictionarySpec::Polynomial(PolynomialSpec {
-                    basis,
                     degree,
+                    basis,
                     index_set,
-                    angles,
+                    angles: 0,
                 })
             })
             .collect()
+    }
+
+    /// The grid with the coordinates `angles` ([`PolynomialSpec::angles`]) in every
+    /// polynomial dictionary, those inside unions included.
+    pub fn with_angles(mut self, angles: u32) -> Self {
+        for d in &mut self.dictionaries {
+            d.set_angles(angles);
+        }
+        self
     }
 
     fn validated(&self) -> Result<()> {

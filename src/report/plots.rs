@@ -581,6 +581,28 @@ pub fn mae_curves(
 }
 
 /// Closed-loop runs (`bkde control`): one panel per state with the target dashed, one per
+/// Panel `i` of a closed loop over time: state `i`, or input `i − d` (one fewer point).
+fn loop_series(r: &crate::control::mpc::ClosedLoop, i: usize, dt: f64) -> Vec<(f64, f64)> {
+    if i < r.d {
+        (0..=r.steps())
+            .map(|t| (t as f64 * dt, r.state(t)[i]))
+            .collect()
+    } else {
+        (0..r.steps())
+            .map(|t| (t as f64 * dt, r.inputs[t * r.p + i - r.d]))
+            .collect()
+    }
+}
+
+/// The target of state `i` over `steps`: one value held, or a reference, row `t` at step
+/// `t` (the last held).
+fn reference_line(target: &[f64], d: usize, i: usize, steps: usize, dt: f64) -> Vec<(f64, f64)> {
+    let rows = (target.len() / d.max(1)).max(1);
+    (0..=steps)
+        .map(|t| (t as f64 * dt, target[t.min(rows - 1) * d + i]))
+        .collect()
+}
+
 /// input with the box dashed; one colour per controller.
 pub fn closed_loop(
     path: &Path,
@@ -621,25 +643,9 @@ pub fn closed_loop(
     let t_end = steps as f64 * dt;
     for i in 0..panels {
         let is_state = i < d;
-        let series = |r: &crate::control::mpc::ClosedLoop| -> Vec<(f64, f64)> {
-            if is_state {
-                (0..=r.steps())
-                    .map(|t| (t as f64 * dt, r.state(t)[i]))
-                    .collect()
-            } else {
-                let j = i - d;
-                (0..r.steps())
-                    .map(|t| (t as f64 * dt, r.inputs[t * r.p + j]))
-                    .collect()
-            }
-        };
-        // The target of a state: one value held, or a reference, row t at step t (the
-        // last held).
-        let rows = (target.len() / d.max(1)).max(1);
-        let reference: Vec<(f64, f64)> = if is_state {
-            (0..=steps)
-                .map(|t| (t as f64 * dt, target[t.min(rows - 1) * d + i]))
-                .collect()
+        let series = |r: &crate::control::mpc::ClosedLoop| loop_series(r, i, dt);
+        let reference = if is_state {
+            reference_line(target, d, i, steps, dt)
         } else {
             Vec::new()
         };

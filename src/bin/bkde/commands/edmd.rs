@@ -177,12 +177,6 @@ pub fn exec(a: Args) -> Result<()> {
     if a.select {
         let sys = kind.build(config.system_options)?;
         let mut opts = SelectOptions::default_for(sys.as_ref());
-        // The angle coordinates hold for every polynomial dictionary of the grid.
-        for d in opts.dictionaries.iter_mut() {
-            if let DictionarySpec::Polynomial(p) = d {
-                p.angles = poly.angles;
-            }
-        }
         let is_poly = |d: &DictionarySpec| matches!(d, DictionarySpec::Polynomial(_));
         if let Some(degrees) = &a.select_degrees {
             let basis = match a.dictionary {
@@ -191,12 +185,8 @@ pub fn exec(a: Args) -> Result<()> {
             };
             opts.dictionaries.retain(|d| !is_poly(d));
             let degrees: Vec<usize> = degrees.iter().copied().filter(|&p| p > 0).collect();
-            opts.dictionaries.extend(SelectOptions::polynomials(
-                &degrees,
-                basis,
-                a.index_set,
-                poly.angles,
-            ));
+            opts.dictionaries
+                .extend(SelectOptions::polynomials(&degrees, basis, a.index_set));
         }
         if let Some(counts) = &a.select_rbf {
             opts.dictionaries.retain(is_poly);
@@ -215,7 +205,7 @@ pub fn exec(a: Args) -> Result<()> {
                             basis: PolyBasis::Legendre,
                             degree,
                             index_set: a.index_set,
-                            angles: poly.angles,
+                            angles: 0,
                         }),
                         DictionarySpec::Rbf(RbfSpec::halton(rbf)),
                     ])
@@ -224,7 +214,8 @@ pub fn exec(a: Args) -> Result<()> {
         if let Some(r) = &a.select_rcond {
             opts.rconds = r.iter().map(|&r| Some(r)).collect();
         }
-        config.select = Some(opts);
+        // The angle coordinates hold for every polynomial dictionary of the grid.
+        config.select = Some(opts.with_angles(poly.angles));
     }
     config.kde = KdeOptions {
         solver: a.solver,
