@@ -1,6 +1,7 @@
 // Gram rows lifted in the shader by the RBF dictionary (src/observables.rs), so Z is never
-// stored: z = [x, g_1(u), ..., g_M(u)], g_j(u) = exp(-gamma |u - c_j|^2),
-// u_c = (x_c - lo_c) * inv_width_c. `rbf` holds [gamma, lo[D], inv_width[D], centres[M][D]].
+// stored: z = [x, g_1(u), ..., g_M(u)], u_c = (x_c - lo_c) * inv_width_c, r_j = |u - c_j|,
+// g_j = exp(-gamma r_j^2) (RBF_KERNEL 0, Gaussian) or r_j^2 ln r_j (RBF_KERNEL 1, thin-plate
+// spline, 0 at the centre). `rbf` holds [gamma, lo[D], inv_width[D], centres[M][D]].
 
 @group(0) @binding(1) var<storage, read> x_in: array<f32>;
 @group(0) @binding(2) var<storage, read> fx_in: array<f32>;
@@ -24,5 +25,10 @@ fn load_z(which: u32, row: u32, col: u32) -> f32 {
         let d = u - rbf[centre + c];
         r2 += d * d;
     }
-    return exp(-rbf[0] * r2);
+    if (RBF_KERNEL == 0u) {
+        return exp(-rbf[0] * r2);
+    }
+    // r^2 ln r = r^2 ln(r^2) / 2; log's absolute error (2^-21 near 1, 3 ulp elsewhere) times
+    // r^2 <= D keeps the value's error a few ulp of its range.
+    return select(0.0, 0.5 * r2 * log(r2), r2 > 0.0);
 }

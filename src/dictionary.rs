@@ -49,7 +49,14 @@ impl Dictionary {
     /// A short description for summaries.
     pub fn label(&self) -> String {
         match self {
-            Self::Rbf(r) => format!("{} RBFs, sigma {:.4}", r.count(), r.sigma()),
+            Self::Rbf(r) => match r.kernel() {
+                crate::observables::RbfKernel::Gaussian => {
+                    format!("{} RBFs, sigma {:.4}", r.count(), r.sigma())
+                }
+                crate::observables::RbfKernel::ThinPlate => {
+                    format!("{} thin-plate splines", r.count())
+                }
+            },
             Self::Polynomial(p) => {
                 let s = p.spec();
                 let angles = match crate::polynomial::angle_list(s.angles) {
@@ -181,7 +188,8 @@ impl Observables for Dictionary {
     fn shader_lift(&self) -> Option<ShaderLift<'_>> {
         match self {
             Self::Rbf(r) => r.shader_lift(),
-            Self::Polynomial(_) | Self::Union(_) => None,
+            Self::Polynomial(p) => p.shader_lift(),
+            Self::Union(_) => None,
         }
     }
 }

@@ -44,32 +44,61 @@ pub trait Observables: Send + Sync {
 }
 
 /// A lifting described by its data, in a form the GPU's Gram kernel evaluates in the shader
-/// (`shaders/z_rbf.wgsl`).
+/// (`shaders/z_rbf.wgsl`, `shaders/z_poly.wgsl`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ShaderLift<'a> {
-    /// `z = [x, g(x)]` with Gaussian RBFs on box-normalised coordinates,
-    /// `g_j(x) = exp(-γ |u(x) - c_j|²)`, `u_i = (x_i - lo_i) · inv_width_i`.
-    GaussianRbf {
+    /// `z = [x, g(x)]` with radial functions of box-normalised coordinates,
+    /// `g_j(x) = φ(|u(x) - c_j|²)`, `u_i = (x_i - lo_i) · inv_width_i`: `exp(-γ r²)` for
+    /// Gaussians, `r² ln r` for thin-plate splines (`γ` unused).
+    Rbf {
+        kernel: RbfKernel,
         lo: &'a [f64],
         inv_width: &'a [f64],
         /// Normalised centres, row-major.
         centres: &'a [f64],
         gamma: f64,
     },
+    /// `z = [x, g_α(x)]` with products of orthogonal polynomials (or of the trigonometric
+    /// family in the `angles` coordinates) over the multi-indices `alphas` (row-major, `d`
+    /// per observable), `u_i = (x_i − lo_i) · scale_i − 1` ([`crate::polynomial`]).
+    Polynomial {
+        basis: crate::polynomial::PolyBasis,
+        lo: &'a [f64],
+        scale: &'a [f64],
+        angles: u32,
+        alphas: &'a [u8],
+    },
+}
+
+/// Which kernel source a [`ShaderLift`] needs: the shader is specialised to it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ShaderLiftKind {
+    Rbf(RbfKernel),
+    Polynomial(crate::polynomial::PolyBasis),
 }
 
 impl ShaderLift<'_> {
     /// Dimension of the states lifted.
     pub fn state_dim(&self) -> usize {
         match self {
-            Self::GaussianRbf { lo, .. } => lo.len(),
+            Self::Rbf { lo, .. } | Self::Polynomial { lo, .. } => lo.len(),
         }
     }
 
     /// Dimension of the lifted state, `d + m`.
     pub fn dim(&self) -> usize {
+        let d = self.state_dim();
         match self {
-            Self::GaussianRbf { lo, centres, .. } => lo.len() + centres.len() / lo.len().max(1),
+            Self::Rbf { centres, .. } => d + centres.len() / d.max(1),
+            Self::Polynomial { alphas, .. } => d + alphas.len() / d.max(1),
+        }
+    }
+
+    /// The kernel source it needs.
+    pub fn kind(&self) -> ShaderLiftKind {
+        match self {
+            Self::Rbf { kernel, .. } => ShaderLiftKind::Rbf(*kernel),
+            Self::Polynomial { basis, .. } => ShaderLiftKind::Polynomial(*basis),
         }
     }
 }
@@ -98,7 +127,19 @@ impl Observables for StateObservables {
 /// Largest state dimension an [`RbfDictionary`] accepts (its lift keeps `u` on the stack).
 pub const MAX_STATE_DIM: usize = 32;
 
-/// Width of the Gaussian RBFs.
+crate::choice! {
+    /// The radial function of an RBF dictionary.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum RbfKernel: "rbf kernel" {
+        /// exp(-r^2 / (2 sigma^2)): smooth, width set by --rbf-width-factor.
+        #[default]
+        Gaussian = "gaussian",
+        /// Thin-plate splines r^2 ln r (polyharmonic, no width).
+        ThinPlate = "thin-plate",
+    }
+}
+
+/// Width of the Gaussian RBFs (thin-plate splines have none).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum RbfWidth {
     /// `σ` in box-normalised units (each coordinate scaled to `[0, 1]`).
@@ -121,14 +162,17 @@ impl Default for RbfWidth {
     }
 }
 
-/// Gaussian radial basis functions on box-normalised coordinates:
-/// `g_j(x) = exp(-|u(x) - c_j|^2 / (2 σ^2))`, `u_i = (x_i - lo_i) / (hi_i - lo_i)`.
+/// Radial basis functions on box-normalised coordinates, `u_i = (x_i - lo_i) / (hi_i -
+/// lo_i)`, `r_j = |u(x) - c_j|`: Gaussians `g_j(x) = exp(-r_j^2 / (2 σ^2))`, or thin-plate
+/// splines `g_j(x) = r_j^2 ln r_j` (0 at the centre), the polyharmonic spline of the plane
+/// that needs no width (σ is kept but unused).
 #[derive(Debug, Clone, PartialEq)]
 pub struct RbfDictionary {
     lo: Vec<f64>,
     inv_width: Vec<f64>,
     centres: Vec<f64>,
     sigma: f64,
+    kernel: RbfKernel,
 }
 
 impl RbfDictionary {
@@ -153,7 +197,18 @@ impl RbfDictionary {
             inv_width: bounds.iter().map(|b| 1.0 / b.width()).collect(),
             centres,
             sigma,
+            kernel: RbfKernel::Gaussian,
         })
+    }
+
+    /// The same centres with the radial function `kernel`.
+    pub fn with_kernel(self, kernel: RbfKernel) -> Self {
+        Self { kernel, ..self }
+    }
+
+    /// The radial function.
+    pub fn kernel(&self) -> RbfKernel {
+        self.kernel
     }
 
     /// Centres at the given states (row-major, in state units), normalised to the box;
@@ -230,18 +285,39 @@ impl Observables for RbfDictionary {
                 .zip(&u[..d])
                 .map(|(ci, ui)| (ui - ci) * (ui - ci))
                 .sum();
-            *zj = (-gamma * r2).exp();
+            *zj = match self.kernel {
+                RbfKernel::Gaussian => (-gamma * r2).exp(),
+                RbfKernel::ThinPlate => thin_plate(r2),
+            };
         }
     }
     fn describe(&self) -> serde_json::Value {
-        json!({ "kind": "rbf", "count": self.count(), "sigma_normalised": self.sigma })
+        match self.kernel {
+            RbfKernel::Gaussian => {
+                json!({ "kind": "rbf", "count": self.count(), "sigma_normalised": self.sigma })
+            }
+            RbfKernel::ThinPlate => {
+                json!({ "kind": "rbf", "kernel": "thin-plate", "count": self.count() })
+            }
+        }
     }
     fn shader_lift(&self) -> Option<ShaderLift<'_>> {
-        Some(ShaderLift::GaussianRbf {
+        Some(ShaderLift::Rbf {
+            kernel: self.kernel,
             lo: &self.lo,
             inv_width: &self.inv_width,
             centres: &self.centres,
             gamma: 0.5 / (self.sigma * self.sigma),
         })
+    }
+}
+
+/// The thin-plate spline `r² ln r` from `r²` (`½ r² ln r²`), 0 at `r = 0` (its limit).
+#[inline]
+pub fn thin_plate(r2: f64) -> f64 {
+    if r2 > 0.0 {
+        0.5 * r2 * r2.ln()
+    } else {
+        0.0
     }
 }

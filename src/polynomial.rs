@@ -343,6 +343,15 @@ impl Observables for PolynomialDictionary {
             "count": self.count(),
         })
     }
+    fn shader_lift(&self) -> Option<crate::observables::ShaderLift<'_>> {
+        Some(crate::observables::ShaderLift::Polynomial {
+            basis: self.spec.basis,
+            lo: &self.lo,
+            scale: &self.scale,
+            angles: self.spec.angles,
+            alphas: &self.alphas,
+        })
+    }
 }
 
 #[cfg(test)]

@@ -199,3 +199,72 @@ fn a_union_lifts_the_state_once_and_then_each_part() {
         .unwrap();
     assert!(Dictionary::union(vec![p, Dictionary::Polynomial(other)]).is_err());
 }
+
+/// Thin-plate splines: `g_j = r_j² ln r_j` of the box-normalised distance to centre `j`
+/// (closed form at a hand-picked point, 0 at the centre itself, where the function's limit
+/// is), and the width plays no part.
+#[test]
+fn thin_plate_splines_are_r_squared_log_r_of_the_normalised_distance() {
+    use bkde::observables::RbfKernel;
+    let bounds = [Interval::new(-2.0, 2.0), Interval::new(0.0, 1.0)];
+    // Centres (normalised) at (0.5, 0.5) and (0, 1).
+    let make = |sigma| {
+        bkde::RbfDictionary::new(&bounds, vec![0.5, 0.5, 0.0, 1.0], sigma)
+            .unwrap()
+            .with_kernel(RbfKernel::ThinPlate)
+    };
+    let dict = make(0.3);
+    let mut z = [0.0; 4];
+    // x = (0, 0.5) is u = (0.5, 0.5): the first centre.
+    dict.lift(&[0.0, 0.5], &mut z);
+    assert_eq!(z[..3], [0.0, 0.5, 0.0]);
+    let r2: f64 = 0.5 * 0.5 + 0.5 * 0.5;
+    assert!((z[3] - 0.5 * r2 * r2.ln()).abs() < 1e-15, "{}", z[3]);
+    // x = (1, 0.25) is u = (0.75, 0.25).
+    dict.lift(&[1.0, 0.25], &mut z);
+    let tps = |dx: f64, dy: f64| {
+        let r = (dx * dx + dy * dy).sqrt();
+        r * r * r.ln()
+    };
+    assert!((z[2] - tps(0.25, 0.25)).abs() < 1e-15);
+    assert!((z[3] - tps(0.75, 0.75)).abs() < 1e-15);
+    let mut w = [0.0; 4];
+    make(2.0).lift(&[1.0, 0.25], &mut w);
+    assert_eq!(z, w, "the width must not matter");
+    assert_eq!(dict.describe()["kernel"], "thin-plate");
+}
+
+/// `--dictionary thin-plate` and `legendre+thin-plate` build thin-plate splines at the RBF
+/// centres. Their interpolation error falls algebraically with the spacing `h` (at least
+/// as `h²` for a smooth map, the spline's order in the plane), so four times the centres
+/// (half the spacing) lower the one-step state MSE at least ×16; on the pendulum it falls
+/// ×50, where Gaussians at 4× their spacing converge spectrally (docs/results/accuracy.md).
+#[test]
+fn thin_plate_splines_converge_at_their_algebraic_order() {
+    use bkde::experiment::DictionaryKind;
+    let rbf = RbfSpec::halton(100);
+    let poly = PolynomialSpec::legendre(6);
+    let spec = DictionarySpec::of_kind(DictionaryKind::ThinPlate, rbf.clone(), poly);
+    assert_eq!(spec.label(), "thin-plate 100");
+    let union = DictionarySpec::of_kind(DictionaryKind::LegendreThinPlate, rbf, poly);
+    assert_eq!(union.label(), "legendre total 6 + thin-plate 100");
+    let mse = |count| {
+        let mut config = EdmdConfig::new(SystemKind::Pendulum);
+        config.samples = SampleRequest::Raw(10_000);
+        config.validation = Validation::Seeded { count: 8, seed: 4 };
+        config.dictionary =
+            DictionarySpec::of_kind(DictionaryKind::ThinPlate, RbfSpec::halton(count), poly);
+        let run = edmd::run(&config, &Cpu, &Silent).unwrap();
+        assert_eq!(
+            run.dictionary.label(),
+            format!("{count} thin-plate splines")
+        );
+        run.model.diagnostics.train.state_mse
+    };
+    let (coarse, fine) = (mse(100), mse(400));
+    eprintln!("thin-plate one-step state MSE: 100 centres {coarse:e}, 400 {fine:e}");
+    assert!(
+        fine.is_finite() && fine * 16.0 < coarse,
+        "{coarse:e} -> {fine:e}"
+    );
+}

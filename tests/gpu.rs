@@ -435,7 +435,7 @@ fn rbf_kde_case(ctx: &Arc<GpuContext>, force_emulated: bool) {
     } else {
         GramPrecision::F64
     };
-    let k = GramKernel::new(ctx, precision, GramSource::Rbf { dim: 2 }).unwrap();
+    let k = GramKernel::new(ctx, precision, GramSource::gaussian_rbf(2)).unwrap();
     let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
     let (r, q) = k.sums_rbf(ctx, &rbf, &to32(&x), &to32(&fx)).unwrap();
     let g_gpu = bkde::Gram::from_sums(r, q, x.len() / 2).unwrap();
@@ -740,4 +740,107 @@ fn a_polynomial_dictionary_on_the_gpu_path_reaches_the_cpus_accuracy() {
     config.integrator = bkde::integrate::RkMethod::Rk8;
     let err = edmd::run(&config, &gpu, &silent).unwrap_err().to_string();
     assert!(err.contains("rk4, not rk8"), "{err}");
+}
+
+/// Every dictionary the Gram kernel lifts in the shader, against the CPU's f64 Gram sums of
+/// the same f32-rounded pairs: Gaussian and thin-plate RBFs, Legendre and Chebyshev
+/// polynomials, and the trigonometric family of an angle, on the pendulum (2-D) and cable3
+/// (6-D). The f32 lift is the error: each observable is a product of `d` factors, each off
+/// by its recurrence's rounding (a few ulp per degree, ~1e-6 relative at degree 10), the
+/// Taylor sine and cosine (1 ulp, growing one ulp a multiple of the angle) or `log` (3 ulp),
+/// so the sums agree to `TOL` = 2e-6 in the Frobenius norm: ten times the largest measured
+/// on lavapipe (1.9e-7, Legendre degree 10), for adapters whose `exp` and `log` are a few
+/// ulp coarser.
+#[test]
+fn every_shader_lift_matches_the_cpu_lift() {
+    use bkde::observables::{RbfKernel, ShaderLiftKind};
+    use bkde::polynomial::{PolyBasis, PolynomialDictionary, PolynomialSpec};
+    use bkde::Observables;
+    const TOL: f64 = 2e-6;
+    let ctx = need_gpu!();
+    let (p, c) = (pendulum(), cable3());
+    let legendre = |degree| PolynomialSpec::legendre(degree);
+    let chebyshev = |degree| PolynomialSpec {
+        basis: PolyBasis::Chebyshev,
+        ..legendre(degree)
+    };
+    let poly = |sys: &dyn System, spec| {
+        Box::new(PolynomialDictionary::new(sys.bounds(), spec).unwrap()) as Box<dyn Observables>
+    };
+    let rbf = |sys: &dyn System, count, kernel| {
+        Box::new(
+            RbfDictionary::halton(sys, count, RbfWidth::default())
+                .unwrap()
+                .with_kernel(kernel),
+        ) as Box<dyn Observables>
+    };
+    let cases: Vec<(&str, &dyn System, Box<dyn Observables>)> = vec![
+        ("thin-plate 60", &p, rbf(&p, 60, RbfKernel::ThinPlate)),
+        (
+            "thin-plate 40, cable3",
+            &c,
+            rbf(&c, 40, RbfKernel::ThinPlate),
+        ),
+        ("legendre 10", &p, poly(&p, legendre(10))),
+        ("chebyshev 10", &p, poly(&p, chebyshev(10))),
+        (
+            "legendre 10, angle 0",
+            &p,
+            poly(&p, legendre(10).with_angles(&[0]).unwrap()),
+        ),
+        ("legendre 3, cable3", &c, poly(&c, legendre(3))),
+    ];
+    let precision = GramKernel::precision_for(&ctx);
+    let mut worst = 0.0f64;
+    for (name, sys, dict) in cases {
+        let lift = dict.shader_lift().expect("a shader lift");
+        let x = f32_round(&region_states(sys, 4_000, 21));
+        let fx = f32_round(&Cpu.flow_map(sys, &Integrator::for_system(sys), &x).unwrap());
+        let kind: ShaderLiftKind = lift.kind();
+        let k = GramKernel::new(
+            &ctx,
+            precision,
+            GramSource::Lift {
+                dim: sys.dim(),
+                kind,
+            },
+        )
+        .unwrap();
+        let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+        let (r, q) = k.sums_lift(&ctx, lift, &to32(&x), &to32(&fx)).unwrap();
+        let g = gram_cpu(dict.as_ref(), &x, &fx).unwrap();
+        let n = (x.len() / sys.dim()) as f64;
+        let (er, eq) = (rel_frobenius(&(r / n), &g.r), rel_frobenius(&(q / n), &g.q));
+        eprintln!(
+            "{name} ({} observables): R {er:.2e}, Q {eq:.2e}",
+            dict.dim()
+        );
+        assert!(er < TOL && eq < TOL, "{name}: R {er:e}, Q {eq:e}");
+        worst = worst.max(er).max(eq);
+    }
+    eprintln!("largest relative difference {worst:.2e} (tolerance {TOL:e})");
+}
+
+/// A kernel built for one lift refuses another's data rather than reading it wrongly.
+#[test]
+fn a_gram_kernel_refuses_a_lift_of_another_kind() {
+    let ctx = need_gpu!();
+    let p = pendulum();
+    let poly = bkde::polynomial::PolynomialDictionary::new(
+        p.bounds(),
+        bkde::polynomial::PolynomialSpec::legendre(4),
+    )
+    .unwrap();
+    let k = GramKernel::new(
+        &ctx,
+        GramKernel::precision_for(&ctx),
+        GramSource::gaussian_rbf(2),
+    )
+    .unwrap();
+    let x = vec![0.1f32; 20];
+    let err = k
+        .sums_lift(&ctx, poly.shader_lift().unwrap(), &x, &x)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("Polynomial"), "{err}");
 }

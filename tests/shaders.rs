@@ -82,7 +82,16 @@ fn uniform_structs_match_their_wgsl_layout() {
         struct_size(&sample, "SampleParams") as usize,
         std::mem::size_of::<bkde::gpu::SampleParams>()
     );
-    let gram = parse("gram", &shader::gram_source(false, Some(2)));
+    let gram = parse(
+        "gram",
+        &shader::gram_source(
+            false,
+            Some((
+                2,
+                bkde::observables::ShaderLiftKind::Rbf(Default::default()),
+            )),
+        ),
+    );
     assert_eq!(
         struct_size(&gram, "GramParams") as usize,
         std::mem::size_of::<bkde::gpu::GramParams>()

@@ -127,8 +127,10 @@ class EDMD(_Model):
 
     Parameters
     ----------
-    dictionary : ``"rbf"`` (Gaussian RBFs), ``"legendre"`` or ``"chebyshev"`` (orthogonal
-        polynomials on the state box), or ``"legendre+rbf"``; the state is always in it.
+    dictionary : ``"rbf"`` (Gaussian RBFs), ``"thin-plate"`` (thin-plate splines
+        ``r² ln r`` at the RBF centres, no width), ``"legendre"`` or ``"chebyshev"``
+        (orthogonal polynomials on the state box), or the unions ``"legendre+rbf"``,
+        ``"legendre+thin-plate"``; the state is always in it.
     n_rbf, width_factor, width, centres : the RBFs: their count (centres at the first
         Halton points of the region, or ``centres`` given, ``n x d``), and their width,
         ``width_factor`` times the mean centre spacing or ``width`` in box-normalised units.

@@ -831,6 +831,7 @@ fn dictionary_spec(
             Some(s) => RbfWidth::Absolute(s),
             None => RbfWidth::Spacing(width_factor),
         },
+        ..RbfSpec::halton(n_rbf)
     };
     let poly = PolynomialSpec {
         basis: PolyBasis::Legendre,

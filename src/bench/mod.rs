@@ -368,7 +368,7 @@ impl Inputs {
                         GramKernel::with_layout(
                             g.context(),
                             p,
-                            GramSource::Rbf { dim: 6 },
+                            GramSource::gaussian_rbf(6),
                             layout,
                         )?,
                         GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,

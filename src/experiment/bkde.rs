@@ -674,8 +674,8 @@ impl<'a> Bkde<'a> {
         let setup = &self.data.setup;
         let rbf = RbfSpec {
             count: c.edmd.rbf,
-            centres: None,
             width: RbfWidth::Spacing(c.edmd.width_factor),
+            ..RbfSpec::halton(c.edmd.rbf)
         }
         .build(setup.sys.as_ref())?;
         let fit = crate::fit::fit(

@@ -317,7 +317,7 @@ pub fn run(
         let dict = RbfSpec {
             count: config.edmd.rbf,
             width: RbfWidth::Spacing(config.edmd.width_factor),
-            centres: None,
+            ..RbfSpec::halton(config.edmd.rbf)
         }
         .build(sys)?;
         let factor = factor(compute, &dict, &train, config)?;

@@ -37,7 +37,7 @@ use crate::error::{Error, Result};
 use crate::eval::{mae, predict, ErrorStats, Model, Rollout};
 use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{stabilize, Factor, Stabilize, StabilizeOptions, Stabilized};
-use crate::observables::{Observables, RbfDictionary, RbfWidth};
+use crate::observables::{Observables, RbfDictionary, RbfKernel, RbfWidth};
 use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::system::{System, SystemOptions, SystemSpec};
 use crate::trajectory::Trajectories;
@@ -222,24 +222,28 @@ pub struct RbfSpec {
     /// region.
     pub centres: Option<Vec<f64>>,
     pub width: RbfWidth,
+    /// The radial function (thin-plate splines ignore the width).
+    pub kernel: RbfKernel,
 }
 
 impl RbfSpec {
-    /// `count` centres at the first Halton points of the region, the default width.
+    /// `count` Gaussians at the first Halton points of the region, the default width.
     pub fn halton(count: usize) -> Self {
         Self {
             count,
             centres: None,
             width: RbfWidth::default(),
+            kernel: RbfKernel::Gaussian,
         }
     }
 
     /// The dictionary for `sys`.
     pub fn build(&self, sys: &dyn System) -> Result<RbfDictionary> {
-        match &self.centres {
+        let rbf = match &self.centres {
             Some(c) => RbfDictionary::from_states(sys, c, self.width),
             None => RbfDictionary::halton(sys, self.count, self.width),
-        }
+        }?;
+        Ok(rbf.with_kernel(self.kernel))
     }
 }
 
@@ -255,6 +259,10 @@ crate::choice! {
         Chebyshev = "chebyshev",
         /// Legendre polynomials and Gaussian RBFs together.
         LegendreRbf = "legendre+rbf",
+        /// Thin-plate splines r^2 ln r at the RBF centres (no width).
+        ThinPlate = "thin-plate",
+        /// Legendre polynomials and thin-plate splines together.
+        LegendreThinPlate = "legendre+thin-plate",
     }
 }
 
@@ -275,19 +283,30 @@ impl Default for DictionarySpec {
 }
 
 impl DictionarySpec {
-    /// The dictionary of `kind` as a front-end describes it: `rbf` for the RBF part,
-    /// `poly` for the polynomial part (its basis replaced by the kind's; a union takes
-    /// Legendre polynomials).
+    /// The dictionary of `kind` as a front-end describes it: `rbf` for the RBF part (its
+    /// kernel replaced by the kind's), `poly` for the polynomial part (its basis replaced
+    /// by the kind's; a union takes Legendre polynomials).
     pub fn of_kind(kind: DictionaryKind, rbf: RbfSpec, poly: PolynomialSpec) -> Self {
         use crate::polynomial::PolyBasis;
         let poly = |basis| Self::Polynomial(PolynomialSpec { basis, ..poly });
+        let radial = |kernel| {
+            Self::Rbf(RbfSpec {
+                kernel,
+                ..rbf.clone()
+            })
+        };
         match kind {
-            DictionaryKind::Rbf => Self::Rbf(rbf),
+            DictionaryKind::Rbf => radial(RbfKernel::Gaussian),
+            DictionaryKind::ThinPlate => radial(RbfKernel::ThinPlate),
             DictionaryKind::Legendre => poly(PolyBasis::Legendre),
             DictionaryKind::Chebyshev => poly(PolyBasis::Chebyshev),
             DictionaryKind::LegendreRbf => {
-                Self::Union(vec![poly(PolyBasis::Legendre), Self::Rbf(rbf)])
+                Self::Union(vec![poly(PolyBasis::Legendre), radial(RbfKernel::Gaussian)])
             }
+            DictionaryKind::LegendreThinPlate => Self::Union(vec![
+                poly(PolyBasis::Legendre),
+                radial(RbfKernel::ThinPlate),
+            ]),
         }
     }
 
@@ -308,9 +327,12 @@ impl DictionarySpec {
                     Some(_) => "given".to_string(),
                     None => r.count.to_string(),
                 };
-                match r.width {
-                    RbfWidth::Spacing(f) => format!("rbf {count} x{f}"),
-                    RbfWidth::Absolute(s) => format!("rbf {count} sigma {s}"),
+                match (r.kernel, r.width) {
+                    (RbfKernel::ThinPlate, _) => format!("thin-plate {count}"),
+                    (RbfKernel::Gaussian, RbfWidth::Spacing(f)) => format!("rbf {count} x{f}"),
+                    (RbfKernel::Gaussian, RbfWidth::Absolute(s)) => {
+                        format!("rbf {count} sigma {s}")
+                    }
                 }
             }
             Self::Polynomial(p) => format!("{} {} {}", p.basis, p.index_set, p.degree),

@@ -12,7 +12,7 @@ use crate::error::{ensure_finite, Error, Result};
 use crate::integrate::Integrator;
 use crate::integrate::{check_dynamics, check_states};
 use crate::kde::{default_block, Factor, Gram, Solver};
-use crate::observables::Observables;
+use crate::observables::{Observables, ShaderLiftKind};
 use crate::system::System;
 use crate::trajectory::Trajectories;
 
@@ -20,7 +20,7 @@ use crate::trajectory::Trajectories;
 struct Cache {
     sample: HashMap<&'static str, Arc<SampleKernel>>,
     flow: HashMap<&'static str, Arc<FlowKernel>>,
-    gram: HashMap<(Option<usize>, bool), Arc<GramKernel>>,
+    gram: HashMap<(Option<(usize, ShaderLiftKind)>, bool), Arc<GramKernel>>,
 }
 
 /// The GPU implementation of [`Compute`] on one [`GpuContext`].
@@ -78,15 +78,17 @@ impl Gpu {
         )
     }
 
-    fn gram_kernel(&self, rbf_dim: Option<usize>) -> Result<Arc<GramKernel>> {
+    /// The Gram kernel of rows lifted in the shader (`lift`: the state dimension and the
+    /// lift's kind) or stored (`None`).
+    fn gram_kernel(&self, lift: Option<(usize, ShaderLiftKind)>) -> Result<Arc<GramKernel>> {
         let precision = GramKernel::precision_for(&self.ctx);
-        let source = match rbf_dim {
-            Some(dim) => GramSource::Rbf { dim },
+        let source = match lift {
+            Some((dim, kind)) => GramSource::Lift { dim, kind },
             None => GramSource::Stored,
         };
         self.cached(
             |c| &mut c.gram,
-            (rbf_dim, precision == GramPrecision::F64),
+            (lift, precision == GramPrecision::F64),
             || GramKernel::new(&self.ctx, precision, source),
         )
     }
@@ -104,7 +106,7 @@ impl Gpu {
         let n = check_pairs(obs, x, fx)?;
         match obs.shader_lift() {
             Some(lift) => {
-                let k = self.gram_kernel(Some(obs.state_dim()))?;
+                let k = self.gram_kernel(Some((obs.state_dim(), lift.kind())))?;
                 let (x32, fx32) = (to_f32(x), to_f32(fx));
                 let (r, q) = k.sums_lift(&self.ctx, lift, &x32, &fx32)?;
                 let next = with_next

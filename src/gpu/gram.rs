@@ -18,7 +18,7 @@ use nalgebra::DMatrix;
 use super::shader::{self, Access, Pipelines, REG, ROWS, RROWS, RT, TILE};
 use super::GpuContext;
 use crate::error::{Error, Result};
-use crate::observables::{Observables, RbfDictionary, ShaderLift};
+use crate::observables::{Observables, RbfDictionary, RbfKernel, ShaderLift, ShaderLiftKind};
 
 /// How the Gram kernel accumulates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -65,8 +65,19 @@ impl GramLayout {
 pub enum GramSource {
     /// Lifted states `z`, `z'` given as `n x m` arrays.
     Stored,
-    /// States `x`, `F(x)` of dimension `dim`, lifted in the shader by an RBF dictionary.
-    Rbf { dim: usize },
+    /// States `x`, `F(x)` of dimension `dim`, lifted in the shader by a dictionary of the
+    /// kind `kind` ([`ShaderLift`]).
+    Lift { dim: usize, kind: ShaderLiftKind },
+}
+
+impl GramSource {
+    /// Rows lifted in the shader by Gaussian RBFs of `dim`-D states.
+    pub fn gaussian_rbf(dim: usize) -> Self {
+        Self::Lift {
+            dim,
+            kind: ShaderLiftKind::Rbf(RbfKernel::Gaussian),
+        }
+    }
 }
 
 /// `GramParams` in `shaders/gram.wgsl`.
@@ -91,6 +102,37 @@ const ACC_BYTES: u64 = 8;
 const MAX_ROWS_PER_GROUP: u64 = 4096;
 /// Workgroups to aim for per dispatch (tiles x row groups), enough to fill a large GPU.
 const TARGET_WORKGROUPS: u64 = 8192;
+
+/// The data of `lift` as the shader reads it (`z_rbf.wgsl`, `z_poly.wgsl`).
+fn lift_table(lift: &ShaderLift<'_>) -> Vec<f32> {
+    match *lift {
+        ShaderLift::Rbf {
+            lo,
+            inv_width,
+            centres,
+            gamma,
+            ..
+        } => std::iter::once(gamma)
+            .chain(lo.iter().copied())
+            .chain(inv_width.iter().copied())
+            .chain(centres.iter().copied())
+            .map(|v| v as f32)
+            .collect(),
+        ShaderLift::Polynomial {
+            lo,
+            scale,
+            angles,
+            alphas,
+            ..
+        } => lo
+            .iter()
+            .chain(scale)
+            .map(|&v| v as f32)
+            .chain((0..lo.len()).map(|i| (angles >> i & 1) as f32))
+            .chain(alphas.iter().map(|&k| k as f32))
+            .collect(),
+    }
+}
 
 pub struct GramKernel {
     /// The pipelines built, by layout.
@@ -147,8 +189,8 @@ impl GramKernel {
                 shader::gram_source_with(f64, None, layout),
                 vec![(0, Access::Uniform), (1, Access::Read), (2, Access::Read)],
             ),
-            GramSource::Rbf { dim } => (
-                shader::gram_source_with(f64, Some(dim), layout),
+            GramSource::Lift { dim, kind } => (
+                shader::gram_source_with(f64, Some((dim, kind)), layout),
                 vec![
                     (0, Access::Uniform),
                     (1, Access::Read),
@@ -208,7 +250,7 @@ impl GramKernel {
         if self.source != GramSource::Stored {
             return Err(crate::error::shape(
                 "Gram kernel rows",
-                "RBF states (an RBF kernel)",
+                "states to lift (a lifting kernel)",
                 "stored rows",
             ));
         }
@@ -239,36 +281,32 @@ impl GramKernel {
         fx: &[f32],
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         let d = match self.source {
-            GramSource::Rbf { dim } => dim,
+            GramSource::Lift { dim, kind } if kind == lift.kind() => dim,
+            GramSource::Lift { kind, .. } => {
+                return Err(crate::error::shape(
+                    "Gram kernel rows",
+                    format!("a {kind:?} lift (the kernel's)"),
+                    format!("a {:?} lift", lift.kind()),
+                ))
+            }
             GramSource::Stored => {
                 return Err(crate::error::shape(
                     "Gram kernel rows",
                     "stored rows (a stored-rows kernel)",
-                    "RBF states",
+                    "states to lift",
                 ))
             }
         };
         if lift.state_dim() != d {
             return Err(Error::Shape {
-                what: "RBF dictionary",
+                what: "lifted dictionary",
                 expected: format!("{d}-D states (the kernel's)"),
                 found: format!("{}-D", lift.state_dim()),
             });
         }
-        let ShaderLift::GaussianRbf {
-            lo,
-            inv_width,
-            centres,
-            gamma,
-        } = lift;
-        let table: Vec<f32> = std::iter::once(gamma)
-            .chain(lo.iter().copied())
-            .chain(inv_width.iter().copied())
-            .chain(centres.iter().copied())
-            .map(|v| v as f32)
-            .collect();
-        ctx.check_binding(|| "the RBF table".into(), table.len() as u64 * 4)?;
-        let table_buf = ctx.storage_buffer("rbf table", table.len() as u64 * 4, false);
+        let table = lift_table(&lift);
+        ctx.check_binding(|| "the lift's table".into(), table.len() as u64 * 4)?;
+        let table_buf = ctx.storage_buffer("lift table", table.len() as u64 * 4, false);
         ctx.queue()
             .write_buffer(&table_buf, 0, bytemuck::cast_slice(&table));
         self.sums(ctx, lift.dim(), d, x, fx, Some(&table_buf))

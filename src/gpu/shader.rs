@@ -2,6 +2,8 @@
 //! constants Rust and WGSL share) followed by the files it is built from, in order.
 
 use crate::integrate::{MAX_EVENTS_PER_SUBSTEP, MAX_ROOT_ITERATIONS, RK4};
+use crate::observables::{RbfKernel, ShaderLiftKind};
+use crate::polynomial::PolyBasis;
 use crate::qmc::PRIMES;
 use crate::system::SystemKind;
 
@@ -45,6 +47,7 @@ pub const ACC_F64: &str = include_str!("../../shaders/acc_f64.wgsl");
 pub const ACC_DF64: &str = include_str!("../../shaders/acc_df64.wgsl");
 pub const Z_STORED: &str = include_str!("../../shaders/z_stored.wgsl");
 pub const Z_RBF: &str = include_str!("../../shaders/z_rbf.wgsl");
+pub const Z_POLY: &str = include_str!("../../shaders/z_poly.wgsl");
 pub const ACC_F32: &str = include_str!("../../shaders/acc_f32.wgsl");
 pub const FMA_PEAK: &str = include_str!("../../shaders/fma_peak.wgsl");
 
@@ -189,14 +192,18 @@ pub fn points_source(dim: usize) -> String {
     ])
 }
 
-/// Gram kernel: `f64` picks the accumulator, `rbf_dim` the row source (`None`: stored z);
-/// the register-tiled layout.
-pub fn gram_source(f64: bool, rbf_dim: Option<usize>) -> String {
-    gram_source_with(f64, rbf_dim, super::GramLayout::Register)
+/// Gram kernel: `f64` picks the accumulator, `lift` the row source (`None`: stored z; a
+/// state dimension and the lift's kind: lifted in the shader); the register-tiled layout.
+pub fn gram_source(f64: bool, lift: Option<(usize, ShaderLiftKind)>) -> String {
+    gram_source_with(f64, lift, super::GramLayout::Register)
 }
 
 /// [`gram_source`] with the kernel's layout.
-pub fn gram_source_with(f64: bool, rbf_dim: Option<usize>, layout: super::GramLayout) -> String {
+pub fn gram_source_with(
+    f64: bool,
+    lift: Option<(usize, ShaderLiftKind)>,
+    layout: super::GramLayout,
+) -> String {
     let kernel = match layout {
         super::GramLayout::OneOutput => ("gram.wgsl", GRAM),
         super::GramLayout::Register => ("gram_reg.wgsl", GRAM_REG),
@@ -206,24 +213,50 @@ pub fn gram_source_with(f64: bool, rbf_dim: Option<usize>, layout: super::GramLa
     } else {
         ("acc_df64.wgsl", ACC_DF64)
     };
-    match rbf_dim {
-        None => compose(&[
-            ("gram_params.wgsl", GRAM_PARAMS),
-            acc,
-            ("z_stored.wgsl", Z_STORED),
-            kernel,
-        ]),
-        Some(d) => {
-            let piece = format!("const RBF_DIM: u32 = {d}u;\n");
-            compose(&[
-                ("gram_params.wgsl", GRAM_PARAMS),
-                acc,
-                ("rbf dimension", &piece),
+    let (piece, rows) = match lift {
+        None => (String::new(), ("z_stored.wgsl", Z_STORED)),
+        Some((d, ShaderLiftKind::Rbf(kernel))) => {
+            let k = match kernel {
+                RbfKernel::Gaussian => 0,
+                RbfKernel::ThinPlate => 1,
+            };
+            (
+                format!("const RBF_DIM: u32 = {d}u;\nconst RBF_KERNEL: u32 = {k}u;\n"),
                 ("z_rbf.wgsl", Z_RBF),
-                kernel,
-            ])
+            )
         }
-    }
+        Some((d, ShaderLiftKind::Polynomial(basis))) => {
+            let b = match basis {
+                PolyBasis::Legendre => 0,
+                PolyBasis::Chebyshev => 1,
+            };
+            (
+                format!("const POLY_DIM: u32 = {d}u;\nconst POLY_BASIS: u32 = {b}u;\n"),
+                ("z_poly.wgsl", Z_POLY),
+            )
+        }
+    };
+    compose(&[
+        ("gram_params.wgsl", GRAM_PARAMS),
+        acc,
+        ("lift constants", &piece),
+        rows,
+        kernel,
+    ])
+}
+
+/// Every kind of lift a Gram kernel can be specialised to.
+pub fn lift_kinds() -> Vec<ShaderLiftKind> {
+    use crate::choice::Choice;
+    RbfKernel::ALL
+        .iter()
+        .map(|&k| ShaderLiftKind::Rbf(k))
+        .chain(
+            PolyBasis::ALL
+                .iter()
+                .map(|&b| ShaderLiftKind::Polynomial(b)),
+        )
+        .collect()
 }
 
 /// The FMA-peak kernel through one accumulator.
@@ -267,10 +300,12 @@ pub fn all_sources() -> Vec<(String, String)> {
                 format!("gram/{l}/stored/{acc}"),
                 gram_source_with(f64, None, layout),
             ));
-            out.push((
-                format!("gram/{l}/rbf/{acc}"),
-                gram_source_with(f64, Some(6), layout),
-            ));
+            for kind in lift_kinds() {
+                out.push((
+                    format!("gram/{l}/{kind:?}/{acc}"),
+                    gram_source_with(f64, Some((6, kind)), layout),
+                ));
+            }
         }
     }
     for acc in [

@@ -30,9 +30,10 @@ pub struct Args {
     device: DeviceArgs,
     #[command(flatten)]
     count: CountArgs,
-    /// The dictionary: rbf (Gaussian RBFs, --rbf*), legendre or chebyshev (orthogonal
-    /// polynomials on the state box, --degree, --index-set), or legendre+rbf (both); the
-    /// state is always in it.
+    /// The dictionary: rbf (Gaussian RBFs, --rbf*), thin-plate (thin-plate splines r^2 ln r
+    /// at the RBF centres, no width), legendre or chebyshev (orthogonal polynomials on the
+    /// state box, --degree, --index-set), or legendre+rbf, legendre+thin-plate (unions);
+    /// the state is always in it.
     #[arg(long, value_parser = choice::<DictionaryKind>(), default_value_t = DictionaryKind::Rbf)]
     dictionary: DictionaryKind,
     /// Largest polynomial degree (legendre, chebyshev).
@@ -156,15 +157,20 @@ pub fn exec(a: Args) -> Result<()> {
     let rbf = RbfSpec {
         count: a.rbf,
         centres: match (&a.rbf_centres, a.dictionary) {
-            (Some(path), DictionaryKind::Rbf | DictionaryKind::LegendreRbf) => {
-                Some(read_states_csv(path, names)?)
-            }
+            (
+                Some(path),
+                DictionaryKind::Rbf
+                | DictionaryKind::LegendreRbf
+                | DictionaryKind::ThinPlate
+                | DictionaryKind::LegendreThinPlate,
+            ) => Some(read_states_csv(path, names)?),
             _ => None,
         },
         width: match a.rbf_width {
             Some(s) => RbfWidth::Absolute(s),
             None => RbfWidth::Spacing(a.rbf_width_factor),
         },
+        ..RbfSpec::halton(a.rbf)
     };
     let poly = PolynomialSpec {
         basis: PolyBasis::Legendre,
