@@ -201,6 +201,25 @@ impl RbfDictionary {
         })
     }
 
+    /// The same box and kernel with other normalised centres (as many) and width `σ`.
+    pub fn with_centres_and_width(&self, centres: Vec<f64>, sigma: f64) -> Result<Self> {
+        if centres.len() != self.centres.len() || centres.iter().any(|c| !c.is_finite()) {
+            return Err(crate::error::shape(
+                "rbf centres",
+                format!("{} finite values", self.centres.len()),
+                format!("{} values", centres.len()),
+            ));
+        }
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(Error::invalid("rbf width", sigma, "a finite number > 0"));
+        }
+        Ok(Self {
+            centres,
+            sigma,
+            ..self.clone()
+        })
+    }
+
     /// The same centres with the radial function `kernel`.
     pub fn with_kernel(self, kernel: RbfKernel) -> Self {
         Self { kernel, ..self }

@@ -268,3 +268,39 @@ fn thin_plate_splines_converge_at_their_algebraic_order() {
         "{coarse:e} -> {fine:e}"
     );
 }
+
+/// `--train-steps`: variable projection moves the RBFs' centres and width. On narrow
+/// Gaussians (1x their spacing, a well-conditioned solve) twenty steps lower the one-step
+/// state MSE of the final fit at least ×10 (measured ×46 on these 10,000 pairs), the record
+/// says where it stopped, and the width moved; a dictionary without parameters is a clear
+/// error.
+#[test]
+fn training_the_rbf_centres_and_width_lowers_the_one_step_error() {
+    use bkde::observables::RbfWidth;
+    let mut config = EdmdConfig::new(SystemKind::Pendulum);
+    config.samples = SampleRequest::Raw(10_000);
+    config.validation = Validation::Seeded { count: 8, seed: 4 };
+    config.dictionary = DictionarySpec::Rbf(RbfSpec {
+        width: RbfWidth::Spacing(1.0),
+        ..RbfSpec::halton(40)
+    });
+    let fixed = edmd::run(&config, &Cpu, &Silent).unwrap();
+    assert!(fixed.training.is_none());
+    config.train.steps = 20;
+    config.train.lr = 1e-2;
+    let trained = edmd::run(&config, &Cpu, &Silent).unwrap();
+    let t = trained.training.as_ref().expect("a training record");
+    assert!(t.steps >= 1 && t.best_step >= 1, "{t:?}");
+    assert!(t.best_value < t.start_value, "{t:?}");
+    let (before, after) = (
+        fixed.model.diagnostics.train.state_mse,
+        trained.model.diagnostics.train.state_mse,
+    );
+    eprintln!("40 RBFs at 1x: one-step state MSE {before:e} -> {after:e} trained");
+    assert!(after * 10.0 < before, "{before:e} -> {after:e}");
+    let sigma = |r: &edmd::EdmdRun| r.dictionary.as_rbf().unwrap().sigma();
+    assert!(sigma(&trained) != sigma(&fixed));
+    config.dictionary = DictionarySpec::Polynomial(PolynomialSpec::legendre(4));
+    let err = edmd::run(&config, &Cpu, &Silent).unwrap_err().to_string();
+    assert!(err.contains("has none"), "{err}");
+}

@@ -94,6 +94,7 @@ class EdmdModel:
         """Real and imaginary parts of the eigenvalues of ``A``."""
     def diagnostics_json(self) -> str: ...
     def selection_json(self) -> Optional[str]: ...
+    def training_json(self) -> Optional[str]: ...
     def config_json(self) -> str: ...
     def timings_json(self) -> str: ...
     @property
@@ -146,6 +147,8 @@ def fit_edmd(
     select_degrees: Optional[list[int]] = None,
     select_rbf: Optional[list[int]] = None,
     select_rcond: Optional[list[float]] = None,
+    train_steps: int = 0,
+    train_lr: float = 1e-2,
     samples: Optional[int] = None,
     raw: bool = True,
     start: int = 0,

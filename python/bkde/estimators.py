@@ -144,6 +144,12 @@ class EDMD(_Model):
         score with): the grid is Legendre degrees and 100/200/400 RBFs, each with several
         cut-offs; ``select_degrees``, ``select_rbf``, ``select_rcond`` replace parts of it.
         The table is ``selection_`` after the fit.
+    train_steps, train_lr : train the RBFs' centres and width (an ``"rbf"`` or
+        ``"thin-plate"`` dictionary, or a union's RBF part) by variable projection for at
+        most ``train_steps`` L-BFGS steps before the fit, early-stopped on held-out pairs
+        (``train_lr``: the largest change of a parameter a step); the record is
+        ``training_``. It helps where the exact solve is well conditioned (narrow RBFs),
+        not where it is at the rounding floor (the default 4x width).
     integrator, substeps : the flow map of the QMC pairs (``"rk4"`` or ``"rk8"``).
     device : ``"cpu"`` (f64 reference), ``"gpu"`` or ``"auto"``.
     progress : ``None`` (silent), or ``callback(phase, done, total)``.
@@ -151,7 +157,7 @@ class EDMD(_Model):
     Attributes (after ``fit``)
     --------------------------
     A, eigenvalues_, diagnostics_ (rank, cut-off, condition, training error),
-    selection_, dictionary_, n_observables_, n_samples_, system_, model_.
+    selection_, training_, dictionary_, n_observables_, n_samples_, system_, model_.
     """
 
     def __init__(
@@ -171,6 +177,8 @@ class EDMD(_Model):
         select_degrees: Optional[Sequence[int]] = None,
         select_rbf: Optional[Sequence[int]] = None,
         select_rcond: Optional[Sequence[float]] = None,
+        train_steps: int = 0,
+        train_lr: float = 1e-2,
         integrator: str = "rk4",
         substeps: Optional[int] = None,
         device: str = "cpu",
@@ -190,6 +198,8 @@ class EDMD(_Model):
         self.select_degrees = select_degrees
         self.select_rbf = select_rbf
         self.select_rcond = select_rcond
+        self.train_steps = train_steps
+        self.train_lr = train_lr
         self.integrator = integrator
         self.substeps = substeps
         self.device = device
@@ -201,7 +211,7 @@ class EDMD(_Model):
         names = [
             "dictionary", "n_rbf", "width_factor", "width", "centres", "degree", "index_set",
             "angles", "solver", "rcond", "select", "select_degrees", "select_rbf", "select_rcond",
-            "integrator", "substeps", "device", "progress",
+            "train_steps", "train_lr", "integrator", "substeps", "device", "progress",
         ]
         return {k: getattr(self, k) for k in names}
 
@@ -256,6 +266,8 @@ class EDMD(_Model):
             select_degrees=None if self.select_degrees is None else list(self.select_degrees),
             select_rbf=None if self.select_rbf is None else list(self.select_rbf),
             select_rcond=None if self.select_rcond is None else list(self.select_rcond),
+            train_steps=int(self.train_steps),
+            train_lr=float(self.train_lr),
             samples=samples,
             raw=raw,
             start=int(start),
@@ -273,6 +285,12 @@ class EDMD(_Model):
     @property
     def selection_(self) -> Optional[dict]:
         s = self._model().selection_json()
+        return None if s is None else json.loads(s)
+
+    @property
+    def training_(self) -> Optional[dict]:
+        """The training of the dictionary's parameters: objective and held-out error per step."""
+        s = self._model().training_json()
         return None if s is None else json.loads(s)
 
     @property

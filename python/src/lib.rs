@@ -876,8 +876,9 @@ fn pairs_arg(
 #[pyo3(signature = (system, x=None, y=None, *, dictionary="rbf", n_rbf=100, width_factor=4.0,
     width=None, centres=None, degree=10, index_set="total", angles=Vec::new(), solver="qr",
     rcond=None, select=false,
-    select_degrees=None, select_rbf=None, select_rcond=None, samples=None, raw=true, start=0,
-    integrator="rk4", substeps=None, device="cpu", progress=None))]
+    select_degrees=None, select_rbf=None, select_rcond=None, train_steps=0, train_lr=1e-2,
+    samples=None, raw=true, start=0, integrator="rk4", substeps=None, device="cpu",
+    progress=None))]
 #[allow(clippy::too_many_arguments)]
 fn fit_edmd<'py>(
     py: Python<'py>,
@@ -898,6 +899,8 @@ fn fit_edmd<'py>(
     select_degrees: Option<Vec<usize>>,
     select_rbf: Option<Vec<usize>>,
     select_rcond: Option<Vec<f64>>,
+    train_steps: usize,
+    train_lr: f64,
     samples: Option<u64>,
     raw: bool,
     start: u64,
@@ -964,6 +967,12 @@ fn fit_edmd<'py>(
         }
         config.select = Some(opts.with_angles(angle_bits(py, &angles)?));
     }
+    config.train = bkde::config::VarproConfig {
+        steps: train_steps,
+        lr: train_lr,
+        ..Default::default()
+    };
+    config.train.validate().map_err(|e| to_py(py, e, None))?;
     config.data = pairs_arg(py, d, x, y)?;
     let compute = compute(py, device)?;
     let watch = Watch::new(progress);
@@ -1004,6 +1013,16 @@ impl PyEdmdModel {
     fn selection_json(&self) -> PyResult<Option<String>> {
         self.fit
             .selection
+            .as_ref()
+            .map(serde_json::to_string)
+            .transpose()
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// The training of the dictionary's parameters (JSON), when it ran.
+    fn training_json(&self) -> PyResult<Option<String>> {
+        self.fit
+            .training
             .as_ref()
             .map(serde_json::to_string)
             .transpose()

@@ -393,6 +393,28 @@ def test_angle_coordinates_take_the_periodic_trigonometric_family(pendulum):
         bkde.EDMD("legendre", degree=5, angles=[2]).fit(system=pendulum)
 
 
+def test_thin_plate_splines_and_trained_rbfs(pendulum):
+    tps = bkde.EDMD("thin-plate", n_rbf=60).fit(system=pendulum, samples=10_000)
+    assert tps.n_observables_ == 62
+    assert tps.dictionary_ == "thin-plate 60"
+    assert np.isfinite(tps.diagnostics_["train"]["state_mse"])
+    fixed = bkde.EDMD(n_rbf=40, width_factor=1.0).fit(system=pendulum, samples=10_000)
+    trained = bkde.EDMD(n_rbf=40, width_factor=1.0, train_steps=20).fit(
+        system=pendulum, samples=10_000
+    )
+    assert fixed.training_ is None
+    t = trained.training_
+    assert t["steps"] >= 1 and t["best_value"] < t["start_value"]
+    # Narrow RBFs (a well-conditioned solve) train far: x46 on these pairs (the Rust test).
+    assert (
+        trained.diagnostics_["train"]["state_mse"]
+        < 0.1 * fixed.diagnostics_["train"]["state_mse"]
+    )
+    assert trained.get_params()["train_steps"] == 20
+    with pytest.raises(ValueError, match="has none"):
+        bkde.EDMD("legendre", degree=4, train_steps=3).fit(system=pendulum, samples=2_000)
+
+
 def test_edmd_with_inputs_and_mpc(pendulum):
     model = bkde.EDMDc(n_rbf=50).fit(system=pendulum, samples=20_000)
     m = model.n_observables_

@@ -10,7 +10,8 @@
 //! - [`trainer`]: pretraining (Eq. 15), the KDE swap, B-KDE steps, recomputes and their
 //!   schedule, variable projection from the kept pair.
 //! - [`varpro`]: variable-projection B-KDE (the exact solve inside every gradient step),
-//!   Adam or L-BFGS, early stopping on the validation error.
+//!   Adam or L-BFGS, early stopping on the validation error, of any [`Trainable`] lifting
+//!   ([`trainable`]: the encoder, and RBF dictionaries' centres and width).
 //!
 //! The run itself (data, phases, evaluation) is the experiment [`crate::experiment::bkde`].
 
@@ -18,8 +19,10 @@ pub mod adam;
 pub mod burn;
 pub mod model;
 pub mod native;
+pub mod trainable;
 pub mod trainer;
 pub mod varpro;
 
 pub use self::burn::{burn_device, TrainDevice};
 pub use model::{HostEncoder, Network};
+pub use trainable::Trainable;

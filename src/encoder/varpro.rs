@@ -35,11 +35,11 @@ use serde::Serialize;
 
 use super::adam::Adam;
 use super::model::HostEncoder;
+use super::trainable::Trainable;
 use crate::config::VarproConfig;
 pub use crate::config::{Objective, Optimizer};
 use crate::error::{Error, Result};
 use crate::kde::{default_block, solve, Factor, KdeOptions, Koopman, QrReducer};
-use crate::observables::Observables;
 
 /// A function with its gradient, and a validation error of each point it evaluates.
 pub trait Problem {
@@ -358,9 +358,9 @@ fn line_search<P: Problem>(
 
 /// The encoder at one evaluation: its exact `A*` and the factor it was solved from.
 #[derive(Clone)]
-pub struct EncoderPoint {
-    /// The encoder (f32-representable weights) with `a = A*`.
-    pub host: HostEncoder,
+pub struct EncoderPoint<E = HostEncoder> {
+    /// The encoder (f32-representable weights) with `a = A*`, or another trained lifting.
+    pub host: E,
     pub koopman: Koopman,
     pub factor: Factor,
     /// Per-row scale of the lifted objective, `1 / (M v_j)` (state objective: `1/d` on the
@@ -373,9 +373,9 @@ pub struct EncoderPoint {
 
 /// Variable-projection B-KDE of an encoder on training pairs, with validation pairs for
 /// early stopping.
-pub struct EncoderProblem<'a> {
+pub struct EncoderProblem<'a, E = HostEncoder> {
     /// The architecture (and the start's weights).
-    pub template: &'a HostEncoder,
+    pub template: &'a E,
     pub x: &'a [f64],
     pub fx: &'a [f64],
     pub val_x: &'a [f64],
@@ -407,12 +407,14 @@ impl EncoderProblem<'_> {
     pub fn rounded(theta: &[f64]) -> Vec<f64> {
         theta.iter().map(|&v| v as f32 as f64).collect()
     }
+}
 
+impl<E: Trainable> EncoderProblem<'_, E> {
     /// `J` on the pairs `(x, fx)` with the point's `A*` and row weights, and Eq. 15 and the
     /// state-row MSE there.
     fn objective_on(
         &self,
-        p: &EncoderPoint,
+        p: &EncoderPoint<E>,
         x: &[f64],
         u: &[f64],
         fx: &[f64],
@@ -439,12 +441,12 @@ impl EncoderProblem<'_> {
     }
 }
 
-impl Problem for EncoderProblem<'_> {
-    type Point = EncoderPoint;
+impl<E: Trainable> Problem for EncoderProblem<'_, E> {
+    type Point = EncoderPoint<E>;
 
-    fn eval(&self, theta: &[f64]) -> Result<Evaluated<EncoderPoint>> {
+    fn eval(&self, theta: &[f64]) -> Result<Evaluated<EncoderPoint<E>>> {
         let host = if self.round_f32 {
-            self.template.with_params(&Self::rounded(theta))?
+            self.template.with_params(&EncoderProblem::rounded(theta))?
         } else {
             self.template.with_params(theta)?
         };
@@ -539,7 +541,7 @@ impl Problem for EncoderProblem<'_> {
             }
         }
         let mut host = host;
-        host.a = koopman.a.clone();
+        host.set_koopman(&koopman.a);
         Ok(Evaluated {
             value,
             gradient,
@@ -553,7 +555,7 @@ impl Problem for EncoderProblem<'_> {
         })
     }
 
-    fn validate(&self, p: &EncoderPoint) -> Result<f64> {
+    fn validate(&self, p: &EncoderPoint<E>) -> Result<f64> {
         let (objective, loss, state) = self.objective_on(p, self.val_x, self.val_u, self.val_fx)?;
         let _ = p.validation.set((loss, state));
         Ok(objective)
@@ -569,12 +571,12 @@ struct GradientTerms {
     means: Vec<f64>,
 }
 
-impl EncoderProblem<'_> {
+impl<E: Trainable> EncoderProblem<'_, E> {
     /// The gradient of the pairs `s..e`: `∂J/∂z` (and `∂J/∂z'`) at the exact `[A* B*]`,
     /// backpropagated through the encoder.
     fn block_gradient(
         &self,
-        host: &HostEncoder,
+        host: &E,
         koopman: &Koopman,
         t: &GradientTerms,
         s: usize,
@@ -585,7 +587,7 @@ impl EncoderProblem<'_> {
         let xs = &self.x[s * d..e * d];
         let fxs = &self.fx[s * d..e * d];
         let mut zb = vec![0.0; k * m];
-        host.lift(xs, &mut zb);
+        host.lift_batch(xs, &mut zb)?;
         let zb = DMatrix::from_vec(m, k, zb);
         // B W of the block (zero columns without inputs).
         let ub = &self.u[s * p..e * p];
@@ -609,7 +611,7 @@ impl EncoderProblem<'_> {
             }
             Objective::Lifted => {
                 let mut zfb = vec![0.0; k * m];
-                host.lift(fxs, &mut zfb);
+                host.lift_batch(fxs, &mut zfb)?;
                 let zfb = DMatrix::from_vec(m, k, zfb);
                 let mut we = &koopman.a * &zb - &zfb + &bu;
                 for mut col in we.column_iter_mut() {
@@ -739,6 +741,7 @@ fn column_variances(rows: &[f64], m: usize) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::observables::Observables;
 
     /// A quadratic whose validation error falls until step `k` and rises after it.
     struct Bowl {
@@ -919,8 +922,8 @@ mod tests {
     /// a wide margin that a wrong term (the variance's derivative, a transposed `A`, a
     /// missing input term) fails by orders of magnitude. Then the validation error on the
     /// same pairs is the objective itself.
-    fn check_gradient(
-        p: &EncoderProblem<'_>,
+    fn check_gradient<E: Trainable>(
+        p: &EncoderProblem<'_, E>,
         theta: &[f64],
         rng: &mut rand_chacha::ChaCha8Rng,
         what: &str,
@@ -1050,6 +1053,68 @@ mod tests {
                 round_f32: false,
             };
             check_gradient(&p, &theta, &mut rng, &format!("{objective:?}"));
+        }
+    }
+
+    /// The fixed dictionaries' parameters train through the same objective: Gaussian RBF
+    /// centres and `ln σ`, thin-plate centres, and the RBF part of a union with Legendre
+    /// polynomials (whose columns have no parameters); the gradient equals finite
+    /// differences ([`check_gradient`]) for both objectives.
+    #[test]
+    fn the_varpro_gradient_of_rbf_centres_and_width_matches_finite_differences() {
+        use crate::dictionary::Dictionary;
+        use crate::observables::{RbfDictionary, RbfKernel};
+        use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
+        use crate::system::Interval;
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let bounds = [Interval::new(-2.0, 2.0), Interval::new(-2.0, 2.0)];
+        let n = 400;
+        let x: Vec<f64> = (0..2 * n).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let fx: Vec<f64> = x
+            .chunks(2)
+            .flat_map(|s| [s[0] + 0.1 * s[1], s[1] - 0.1 * s[0].sin() - 0.03 * s[1]])
+            .collect();
+        let centres: Vec<f64> = (0..2 * 9).map(|_| rng.random_range(0.0..1.0)).collect();
+        let rbf = RbfDictionary::new(&bounds, centres, 0.35).unwrap();
+        let poly = PolynomialDictionary::new(&bounds, PolynomialSpec::legendre(3)).unwrap();
+        let cases = [
+            ("gaussian", Dictionary::Rbf(rbf.clone())),
+            (
+                "thin-plate",
+                Dictionary::Rbf(rbf.clone().with_kernel(RbfKernel::ThinPlate)),
+            ),
+            (
+                "legendre 3 + gaussian",
+                Dictionary::union(vec![Dictionary::Polynomial(poly), Dictionary::Rbf(rbf)])
+                    .unwrap(),
+            ),
+        ];
+        for (name, dict) in &cases {
+            assert_eq!(dict.n_params(), 2 * 9 + 1, "{name}");
+            let theta = dict.params();
+            let back = dict.with_params(&theta).unwrap().params();
+            assert!(
+                back.iter().zip(&theta).all(|(a, b)| (a - b).abs() <= 1e-15),
+                "{name}: the parameters round-trip (exp and ln to an ulp)"
+            );
+            for objective in [Objective::State, Objective::Lifted] {
+                let p = EncoderProblem {
+                    template: dict,
+                    x: &x,
+                    fx: &fx,
+                    val_x: &x,
+                    val_fx: &fx,
+                    p: 0,
+                    u: &[],
+                    val_u: &[],
+                    class: crate::control::ModelClass::Linear,
+                    objective,
+                    options: KdeOptions::new(crate::kde::Solver::Qr),
+                    round_f32: false,
+                };
+                check_gradient(&p, &theta, &mut rng, &format!("{name}, {objective:?}"));
+            }
         }
     }
 }

@@ -6,13 +6,14 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::select::{select, SelectOptions, Selection};
+use super::select::{select, Holdout, SelectOptions, Selection};
 use super::{
     evaluate, evaluate_stable, validation_truth_with, DictionarySpec, Method, MethodKind, Setup,
-    Truth, TruthIntegrator, Validation, DEFAULT_VALIDATION_SEED,
+    Truth, TruthIntegrator, Validation, VarproSummary, DEFAULT_VALIDATION_SEED,
 };
 use crate::compute::Compute;
 use crate::config::defaults;
+use crate::config::VarproConfig;
 use crate::data::{random_region_states, trajectory_pairs, DataFile, DataSource};
 use crate::dictionary::Dictionary;
 use crate::error::{Error, Result};
@@ -69,6 +70,9 @@ pub struct EdmdConfig {
     pub steps: Option<usize>,
     /// A stable variant of the fitted `A`, evaluated beside it.
     pub stabilize: StabilizeOptions,
+    /// Train the dictionary's parameters (RBF centres and width) by variable projection
+    /// on held-out pairs before the fit ([`train_dictionary`]; `steps` 0: off).
+    pub train: VarproConfig,
 }
 
 impl EdmdConfig {
@@ -99,6 +103,7 @@ impl EdmdConfig {
             },
             steps: None,
             stabilize: StabilizeOptions::default(),
+            train: VarproConfig::default(),
         }
     }
 }
@@ -124,6 +129,8 @@ pub struct EdmdRun {
     pub method: Method,
     /// The selection that chose the dictionary and cut-off, when it ran.
     pub selection: Option<Selection>,
+    /// The training of the dictionary's parameters, when it ran.
+    pub training: Option<VarproSummary>,
     pub timings: Timings,
 }
 
@@ -149,6 +156,8 @@ pub struct EdmdFit {
     /// Where the training pairs came from.
     pub data: DataSource,
     pub selection: Option<Selection>,
+    /// The training of the dictionary's parameters, when it ran.
+    pub training: Option<VarproSummary>,
     pub timings: Timings,
 }
 
@@ -236,6 +245,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         validation,
         method,
         selection: fitted.selection,
+        training: fitted.training,
         timings,
     })
 }
@@ -263,9 +273,9 @@ fn fit_on(
             let data = file.read_timed(sys.state_names(), &[], progress, &mut timings)?;
             Some((data.pairs.x, data.pairs.fx, 0, data.source))
         }
-        (None, FitOn::Qmc) => match config.select {
-            None => None,
-            Some(_) => {
+        (None, FitOn::Qmc) => match config.select.is_some() || config.train.steps > 0 {
+            false => None,
+            true => {
                 let (samples, fx) = qmc_pairs(config, setup, compute, progress, &mut timings)?;
                 let source = DataSource::qmc(samples.len());
                 Some((samples.states, fx, samples.raw_count, source))
@@ -314,7 +324,15 @@ fn fit_on(
             None,
         ),
     };
-    let dictionary = dictionary_spec.build(sys)?;
+    let mut dictionary = dictionary_spec.build(sys)?;
+    let mut training = None;
+    if let (true, Some((x, fx, ..))) = (config.train.steps > 0, &held) {
+        let (trained, summary) =
+            train_dictionary(&dictionary, x, fx, sys.dim(), config, kde, progress)?;
+        timings.varpro_s += summary.seconds;
+        dictionary = trained;
+        training = Some(summary);
+    }
     let fit = fit(
         compute,
         sys,
@@ -340,8 +358,67 @@ fn fit_on(
         raw_count,
         data,
         selection,
+        training,
         timings,
     })
+}
+
+/// Trains the parameters of `dictionary` (its RBFs' centres and width; a union's RBF part,
+/// its polynomials fixed) by variable projection ([`crate::encoder::varpro`]) on the
+/// pairs `(x, fx)` split as the selection splits them: the objective on four in five, early
+/// stopping on the held-out fifth, the step of lowest held-out error kept. The fit then
+/// uses the trained dictionary on all the pairs.
+pub fn train_dictionary(
+    dictionary: &Dictionary,
+    x: &[f64],
+    fx: &[f64],
+    d: usize,
+    config: &EdmdConfig,
+    kde: KdeOptions,
+    progress: &dyn Progress,
+) -> Result<(Dictionary, VarproSummary)> {
+    use crate::encoder::varpro::{optimize, EncoderProblem, Problem};
+    use crate::encoder::Trainable;
+    config.train.validate()?;
+    if dictionary.n_params() == 0 {
+        return Err(Error::Config(format!(
+            "training a dictionary moves its RBFs' centres and width; {} has none",
+            dictionary.label()
+        )));
+    }
+    let t = Instant::now();
+    let h = Holdout::split(x, fx, d, "the dictionary's training")?;
+    let problem = EncoderProblem {
+        template: dictionary,
+        x: &h.xf,
+        fx: &h.yf,
+        val_x: &h.xh,
+        val_fx: &h.yh,
+        p: 0,
+        u: &[],
+        val_u: &[],
+        class: crate::control::ModelClass::Linear,
+        objective: config.train.objective,
+        options: kde,
+        round_f32: false,
+    };
+    let theta = dictionary.params();
+    let first = problem.eval(&theta)?;
+    let start_value = first.value;
+    progress.begin(
+        "training the dictionary (variable projection)",
+        Some(config.train.steps as u64),
+    );
+    let out = optimize(&problem, theta, first, &config.train, &mut |rec, _| {
+        progress.advance(rec.step as u64);
+        progress.message(&format!(
+            "J {:.3e}, held-out {:.3e}",
+            rec.value, rec.validation
+        ));
+    })?;
+    progress.finish();
+    let summary = VarproSummary::of(&out, start_value, t.elapsed().as_secs_f64());
+    Ok((out.best.host, summary))
 }
 
 /// The QMC sample set of `config`, timed into `timings`.

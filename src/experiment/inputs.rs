@@ -14,15 +14,13 @@
 
 use std::time::Instant;
 
-use serde::Serialize;
-
-use super::{evaluate, Method, MethodKind, RbfSpec, Truth, DEFAULT_VALIDATION_SEED};
+use super::{evaluate, Method, MethodKind, RbfSpec, Truth, VarproSummary, DEFAULT_VALIDATION_SEED};
 use crate::compute::Compute;
 use crate::config::{defaults, EdmdBaseline, VarproConfig};
 use crate::control::{pairs, random_inputs, stabilize_pair, InputPairs, ModelClass, StablePair};
 use crate::data::{random_region_states, DataFile, DataSource};
 use crate::encoder::model::HostEncoder;
-use crate::encoder::varpro::{optimize, EncoderProblem, Problem, StopReason};
+use crate::encoder::varpro::{optimize, EncoderProblem, Problem};
 use crate::error::{Error, Result};
 use crate::integrate::Integrator;
 use crate::kde::{Diagnostics, Factor, KdeOptions, Koopman};
@@ -141,20 +139,6 @@ impl InputMethod {
             None => unreachable!("a model with inputs has B"),
         }
     }
-}
-
-/// The B-KDE phase's record.
-#[derive(Debug, Clone, Serialize)]
-pub struct VarproSummary {
-    pub start_value: f64,
-    pub best_value: f64,
-    pub best_step: usize,
-    pub steps: usize,
-    pub stop: StopReason,
-    /// Training objective and validation error per accepted step.
-    pub values: Vec<f64>,
-    pub validation: Vec<f64>,
-    pub seconds: f64,
 }
 
 /// Everything a fit produced.
@@ -437,19 +421,6 @@ fn bootstrap(
         ));
     })?;
     progress.finish();
-    let summary = VarproSummary {
-        start_value,
-        best_value: out
-            .records
-            .iter()
-            .find(|r| r.step == out.best_step)
-            .map_or(start_value, |r| r.value),
-        best_step: out.best_step,
-        steps: out.records.len(),
-        stop: out.stop,
-        values: out.records.iter().map(|r| r.value).collect(),
-        validation: out.records.iter().map(|r| r.validation).collect(),
-        seconds: t.elapsed().as_secs_f64(),
-    };
+    let summary = VarproSummary::of(&out, start_value, t.elapsed().as_secs_f64());
     Ok((summary, out.best))
 }

@@ -266,6 +266,41 @@ crate::choice! {
     }
 }
 
+/// The record of a variable-projection phase (B-KDE of an encoder, or the training of a
+/// dictionary's parameters).
+#[derive(Debug, Clone, Serialize)]
+pub struct VarproSummary {
+    pub start_value: f64,
+    pub best_value: f64,
+    pub best_step: usize,
+    pub steps: usize,
+    pub stop: crate::encoder::varpro::StopReason,
+    /// Training objective and validation error per accepted step.
+    pub values: Vec<f64>,
+    pub validation: Vec<f64>,
+    pub seconds: f64,
+}
+
+impl VarproSummary {
+    /// The record of `out`, which started at the objective `start_value`.
+    pub fn of<P>(out: &crate::encoder::varpro::Outcome<P>, start_value: f64, seconds: f64) -> Self {
+        Self {
+            start_value,
+            best_value: out
+                .records
+                .iter()
+                .find(|r| r.step == out.best_step)
+                .map_or(start_value, |r| r.value),
+            best_step: out.best_step,
+            steps: out.records.len(),
+            stop: out.stop,
+            values: out.records.iter().map(|r| r.value).collect(),
+            validation: out.records.iter().map(|r| r.validation).collect(),
+            seconds,
+        }
+    }
+}
+
 /// A fixed dictionary as a command describes it (`bkde edmd --dictionary`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum DictionarySpec {

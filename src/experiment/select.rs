@@ -172,6 +172,45 @@ impl Selection {
     }
 }
 
+/// Row-major pairs split by position: every [`HOLDOUT_EVERY`]-th held out (`xh`, `yh`), the
+/// rest to fit (`xf`, `yf`); both halves stay spread over the region.
+pub struct Holdout {
+    pub xf: Vec<f64>,
+    pub yf: Vec<f64>,
+    pub xh: Vec<f64>,
+    pub yh: Vec<f64>,
+}
+
+impl Holdout {
+    /// The split of the pairs `(x, fx)` of `d`-D states; `what` names the user in the
+    /// error when none is left to hold out.
+    pub fn split(x: &[f64], fx: &[f64], d: usize, what: &str) -> Result<Self> {
+        let n = x.len() / d;
+        let mut h = Self {
+            xf: Vec::new(),
+            yf: Vec::new(),
+            xh: Vec::new(),
+            yh: Vec::new(),
+        };
+        for i in 0..n {
+            let (a, b) = (&x[i * d..(i + 1) * d], &fx[i * d..(i + 1) * d]);
+            if i % HOLDOUT_EVERY == HOLDOUT_EVERY - 1 {
+                h.xh.extend_from_slice(a);
+                h.yh.extend_from_slice(b);
+            } else {
+                h.xf.extend_from_slice(a);
+                h.yf.extend_from_slice(b);
+            }
+        }
+        if h.xh.is_empty() {
+            return Err(Error::EmptySampleSet(format!(
+                "{n} samples leave none to hold out for {what} (at least {HOLDOUT_EVERY} needed)"
+            )));
+        }
+        Ok(h)
+    }
+}
+
 /// Scores every candidate of `opts` on the pairs `(x, fx)` (row-major, in QMC order) split
 /// into a fitting and a held-out part, each solved with `solver`, and chooses one.
 pub fn select(
@@ -187,24 +226,8 @@ pub fn select(
     let t0 = Instant::now();
     let sys = setup.sys.as_ref();
     let d = sys.dim();
-    let n = x.len() / d;
-    let (mut xf, mut yf, mut xh, mut yh) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for i in 0..n {
-        let (a, b) = (&x[i * d..(i + 1) * d], &fx[i * d..(i + 1) * d]);
-        if i % HOLDOUT_EVERY == HOLDOUT_EVERY - 1 {
-            xh.extend_from_slice(a);
-            yh.extend_from_slice(b);
-        } else {
-            xf.extend_from_slice(a);
-            yf.extend_from_slice(b);
-        }
-    }
+    let Holdout { xf, yf, xh, yh } = Holdout::split(x, fx, d, "the selection")?;
     let (n_fit, n_holdout) = (xf.len() / d, xh.len() / d);
-    if n_holdout == 0 {
-        return Err(Error::EmptySampleSet(format!(
-            "{n} samples leave none to hold out for the selection (at least {HOLDOUT_EVERY} needed)"
-        )));
-    }
     let starts = n_holdout.min(ROLLOUT_STARTS);
     let x0 = &xh[..starts * d];
     let truth = crate::cpu::Cpu.trajectories(sys, &setup.integrator, x0, opts.rollout_steps)?;

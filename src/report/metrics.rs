@@ -12,8 +12,9 @@ use crate::encoder::trainer::{EpochRecord, KdeEvent, RcondPoint};
 use crate::eval::{ErrorStats, Rollout};
 use crate::experiment::bkde::{BkdeRun, VarproReport};
 use crate::experiment::edmd::{EdmdRun, FitOn};
-use crate::experiment::inputs::{InputRun, InputsConfig, VarproSummary};
+use crate::experiment::inputs::{InputRun, InputsConfig};
 use crate::experiment::select::Selection;
+use crate::experiment::VarproSummary;
 use crate::experiment::{Failure, Method};
 use crate::integrate::RkMethod;
 use crate::kde::{Diagnostics, Reduced, Solver, Stabilized};
@@ -149,6 +150,10 @@ pub struct EdmdMetrics<'a> {
     /// candidate's held-out scores and the choice.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub selection: Option<&'a Selection>,
+    /// The training of the dictionary's parameters (`--train-steps`): the objective and
+    /// held-out error per step.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub training: Option<&'a VarproSummary>,
     pub timings: &'a Timings,
     /// The fit's diagnostics, at the top level.
     #[serde(flatten)]
@@ -183,6 +188,7 @@ impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
             mae: MaeJson(&run.method.mae),
             stable: stable_json(&run.method),
             selection: run.selection.as_ref(),
+            training: run.training.as_ref(),
             timings: &run.timings,
             fit: (&run.model.diagnostics).into(),
         }

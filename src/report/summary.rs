@@ -138,6 +138,13 @@ impl Display for EdmdSummary<'_> {
         if let Some(sel) = &run.selection {
             write!(f, "{}", SelectionTable(sel))?;
         }
+        if let Some(t) = &run.training {
+            writeln!(
+                f,
+                "dictionary trained: J {:.3e} -> {:.3e} (kept step {} of {}, {:?}) in {:.1} s",
+                t.start_value, t.best_value, t.best_step, t.steps, t.stop, t.seconds
+            )?;
+        }
         writeln!(f, "{}", SolveLine(d))?;
         let steps = summary_steps(run.validation.n_states());
         write!(f, "{:<10} {:>5}", "MAE", "step")?;

@@ -124,6 +124,16 @@ pub struct Args {
     /// Largest eigenvalue modulus of the stable A.
     #[arg(long, default_value_t = 1.0)]
     rho_max: f64,
+    /// Train the RBFs' centres and width (of an rbf or thin-plate dictionary, or a union's
+    /// RBF part) by variable projection for at most this many L-BFGS steps before the fit:
+    /// the one-step error of the exact A on four in five of the pairs, the step of lowest
+    /// error on the held-out fifth kept (0: off).
+    #[arg(long, default_value_t = 0)]
+    train_steps: usize,
+    /// The training's largest change of a parameter in one step (centres in box-normalised
+    /// units, the width as ln sigma).
+    #[arg(long, default_value_t = 1e-2)]
+    train_lr: f64,
     /// Run directory to write (metrics.json, A.npy, CSVs).
     #[arg(long)]
     output_dir: PathBuf,
@@ -237,6 +247,12 @@ pub fn exec(a: Args) -> Result<()> {
         ..StabilizeOptions::default()
     }
     .validated()?;
+    config.train = bkde::config::VarproConfig {
+        steps: a.train_steps,
+        lr: a.train_lr,
+        ..Default::default()
+    };
+    config.train.validate()?;
     // The destination is checked (and staged) before any work.
     let out = OutputDir::create(&a.output_dir, "edmd")?;
     config.validation = match (&a.val_states, &a.data.val_trajectories) {
