@@ -1,8 +1,10 @@
-//! Fixed dictionaries: RBF dictionaries whose centres and widths come from the QMC sample
-//! set of a system (this needs the sampler, which the plain [`RbfDictionary`] type does
-//! not), and [`Dictionary`], the one type over the fixed kinds and their unions.
+//! Dictionaries: RBF dictionaries whose centres and widths come from the QMC sample set of a
+//! system (this needs the sampler, which the plain [`RbfDictionary`] type does not), and
+//! [`Dictionary`], the one type over the kinds (RBFs, polynomials, an encoder) and their
+//! unions.
 
 use crate::cpu::Cpu;
+use crate::encoder::HostEncoder;
 use crate::error::{Error, Result};
 use crate::observables::{Observables, RbfDictionary, RbfWidth, ShaderLift};
 use crate::polynomial::PolynomialDictionary;
@@ -40,8 +42,12 @@ pub enum Dictionary {
     Rbf(RbfDictionary),
     /// Orthogonal polynomials on the box.
     Polynomial(PolynomialDictionary),
-    /// The union of fixed dictionaries of one state: `z = [x, g_1(x), g_2(x), …]`, each
-    /// part's observables after the state once.
+    /// A neural encoder's outputs (an MLP with Mish, [`HostEncoder`]), whose weights
+    /// variable projection trains (`bkde edmd --encoder`, in a union beside the fixed
+    /// dictionaries: it learns what they miss).
+    Encoder(HostEncoder),
+    /// The union of dictionaries of one state: `z = [x, g_1(x), g_2(x), …]`, each part's
+    /// observables after the state once.
     Union(Vec<Dictionary>),
 }
 
@@ -71,6 +77,11 @@ impl Dictionary {
                     s.basis
                 )
             }
+            Self::Encoder(e) => format!(
+                "an encoder of {} (hidden {:?}, Mish)",
+                e.dim() - e.state_dim(),
+                e.hidden()
+            ),
             Self::Union(parts) => parts
                 .iter()
                 .map(Dictionary::label)
@@ -104,7 +115,7 @@ impl Dictionary {
     pub fn as_rbf(&self) -> Option<&RbfDictionary> {
         match self {
             Self::Rbf(r) => Some(r),
-            Self::Polynomial(_) | Self::Union(_) => None,
+            Self::Polynomial(_) | Self::Encoder(_) | Self::Union(_) => None,
         }
     }
 }
@@ -114,6 +125,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.state_dim(),
             Self::Polynomial(p) => p.state_dim(),
+            Self::Encoder(e) => e.state_dim(),
             Self::Union(parts) => parts.first().map_or(0, |p| p.state_dim()),
         }
     }
@@ -121,6 +133,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.dim(),
             Self::Polynomial(p) => p.dim(),
+            Self::Encoder(e) => e.dim(),
             Self::Union(parts) => {
                 let d = self.state_dim();
                 d + parts.iter().map(|p| p.dim() - d).sum::<usize>()
@@ -131,6 +144,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.lift(x, z),
             Self::Polynomial(p) => p.lift(x, z),
+            Self::Encoder(e) => e.lift(x, z),
             Self::Union(parts) => {
                 let d = x.len();
                 z[..d].copy_from_slice(x);
@@ -148,6 +162,7 @@ impl Observables for Dictionary {
         let parts = match self {
             Self::Rbf(r) => return r.lift_batch(xs, zs),
             Self::Polynomial(p) => return p.lift_batch(xs, zs),
+            Self::Encoder(e) => return e.lift_batch(xs, zs),
             Self::Union(parts) => parts,
         };
         let (d, m) = (self.state_dim(), self.dim());
@@ -179,6 +194,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.describe(),
             Self::Polynomial(p) => p.describe(),
+            Self::Encoder(e) => e.describe(),
             Self::Union(parts) => serde_json::json!({
                 "kind": "union",
                 "parts": parts.iter().map(Dictionary::describe).collect::<Vec<_>>(),
@@ -189,7 +205,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.shader_lift(),
             Self::Polynomial(p) => p.shader_lift(),
-            Self::Union(_) => None,
+            Self::Encoder(_) | Self::Union(_) => None,
         }
     }
 }

@@ -304,3 +304,35 @@ fn training_the_rbf_centres_and_width_lowers_the_one_step_error() {
     let err = edmd::run(&config, &Cpu, &Silent).unwrap_err().to_string();
     assert!(err.contains("has none"), "{err}");
 }
+
+/// `--encoder`: an encoder added to a polynomial dictionary, its weights trained by
+/// variable projection with the polynomials fixed, learns what they miss. On Legendre 4
+/// (15 observables) eight random Mish features already lower the one-step state MSE ×95
+/// (7.2e-4 → 7.7e-6); sixty steps of training lower it ×6.8 more (1.1e-6; asserted ×4).
+#[test]
+fn an_encoder_added_to_polynomials_learns_what_they_miss() {
+    use bkde::experiment::EncoderSpec;
+    let mut config = EdmdConfig::new(SystemKind::Pendulum);
+    config.samples = SampleRequest::Raw(10_000);
+    config.validation = Validation::Seeded { count: 8, seed: 4 };
+    config.dictionary = DictionarySpec::Polynomial(PolynomialSpec::legendre(4));
+    let poly = edmd::run(&config, &Cpu, &Silent).unwrap();
+    config.dictionary = config.dictionary.with_encoder(EncoderSpec {
+        hidden: vec![8],
+        seed: 1,
+    });
+    let untrained = edmd::run(&config, &Cpu, &Silent).unwrap();
+    config.train.steps = 60;
+    let trained = edmd::run(&config, &Cpu, &Silent).unwrap();
+    assert_eq!(trained.dictionary.dim(), poly.dictionary.dim() + 8);
+    let mse = |r: &edmd::EdmdRun| r.model.diagnostics.train.state_mse;
+    eprintln!(
+        "Legendre 4: {:e}; + encoder of 8: untrained {:e}, trained {:e}",
+        mse(&poly),
+        mse(&untrained),
+        mse(&trained)
+    );
+    assert!(mse(&untrained) * 10.0 < mse(&poly));
+    assert!(mse(&trained) * 4.0 < mse(&untrained));
+    assert!(trained.dictionary.label().contains("encoder of 8"));
+}

@@ -147,6 +147,8 @@ def fit_edmd(
     select_degrees: Optional[list[int]] = None,
     select_rbf: Optional[list[int]] = None,
     select_rcond: Optional[list[float]] = None,
+    encoder: Optional[list[int]] = None,
+    encoder_seed: int = 0,
     train_steps: int = 0,
     train_lr: float = 1e-2,
     samples: Optional[int] = None,

@@ -144,12 +144,16 @@ class EDMD(_Model):
         score with): the grid is Legendre degrees and 100/200/400 RBFs, each with several
         cut-offs; ``select_degrees``, ``select_rbf``, ``select_rcond`` replace parts of it.
         The table is ``selection_`` after the fit.
+    encoder, encoder_seed : add an encoder (an MLP with Mish, hidden widths ``[..., m]``:
+        ``m`` observables) to the dictionary, trained by ``train_steps`` with the rest fixed:
+        it learns what the fixed dictionary misses.
     train_steps, train_lr : train the RBFs' centres and width (an ``"rbf"`` or
-        ``"thin-plate"`` dictionary, or a union's RBF part) by variable projection for at
-        most ``train_steps`` L-BFGS steps before the fit, early-stopped on held-out pairs
-        (``train_lr``: the largest change of a parameter a step); the record is
-        ``training_``. It helps where the exact solve is well conditioned (narrow RBFs),
-        not where it is at the rounding floor (the default 4x width).
+        ``"thin-plate"`` dictionary, or a union's RBF part) and an ``encoder``'s weights by
+        variable projection for at most ``train_steps`` L-BFGS steps before the fit,
+        early-stopped on held-out pairs (``train_lr``: the largest change of a parameter a
+        step); the record is ``training_``. It helps where the exact solve is well
+        conditioned (narrow RBFs, low-degree polynomials with an encoder), not where it is
+        at the rounding floor (the default 4x width).
     integrator, substeps : the flow map of the QMC pairs (``"rk4"`` or ``"rk8"``).
     device : ``"cpu"`` (f64 reference), ``"gpu"`` or ``"auto"``.
     progress : ``None`` (silent), or ``callback(phase, done, total)``.
@@ -177,6 +181,8 @@ class EDMD(_Model):
         select_degrees: Optional[Sequence[int]] = None,
         select_rbf: Optional[Sequence[int]] = None,
         select_rcond: Optional[Sequence[float]] = None,
+        encoder: Optional[Sequence[int]] = None,
+        encoder_seed: int = 0,
         train_steps: int = 0,
         train_lr: float = 1e-2,
         integrator: str = "rk4",
@@ -198,6 +204,8 @@ class EDMD(_Model):
         self.select_degrees = select_degrees
         self.select_rbf = select_rbf
         self.select_rcond = select_rcond
+        self.encoder = encoder
+        self.encoder_seed = encoder_seed
         self.train_steps = train_steps
         self.train_lr = train_lr
         self.integrator = integrator
@@ -211,7 +219,7 @@ class EDMD(_Model):
         names = [
             "dictionary", "n_rbf", "width_factor", "width", "centres", "degree", "index_set",
             "angles", "solver", "rcond", "select", "select_degrees", "select_rbf", "select_rcond",
-            "train_steps", "train_lr", "integrator", "substeps", "device", "progress",
+            "encoder", "encoder_seed", "train_steps", "train_lr", "integrator", "substeps", "device", "progress",
         ]
         return {k: getattr(self, k) for k in names}
 
@@ -266,6 +274,8 @@ class EDMD(_Model):
             select_degrees=None if self.select_degrees is None else list(self.select_degrees),
             select_rbf=None if self.select_rbf is None else list(self.select_rbf),
             select_rcond=None if self.select_rcond is None else list(self.select_rcond),
+            encoder=None if self.encoder is None else [int(w) for w in self.encoder],
+            encoder_seed=int(self.encoder_seed),
             train_steps=int(self.train_steps),
             train_lr=float(self.train_lr),
             samples=samples,

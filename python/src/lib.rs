@@ -876,7 +876,7 @@ fn pairs_arg(
 #[pyo3(signature = (system, x=None, y=None, *, dictionary="rbf", n_rbf=100, width_factor=4.0,
     width=None, centres=None, degree=10, index_set="total", angles=Vec::new(), solver="qr",
     rcond=None, select=false,
-    select_degrees=None, select_rbf=None, select_rcond=None, train_steps=0, train_lr=1e-2,
+    select_degrees=None, select_rbf=None, select_rcond=None, encoder=None, encoder_seed=0, train_steps=0, train_lr=1e-2,
     samples=None, raw=true, start=0, integrator="rk4", substeps=None, device="cpu",
     progress=None))]
 #[allow(clippy::too_many_arguments)]
@@ -899,6 +899,8 @@ fn fit_edmd<'py>(
     select_degrees: Option<Vec<usize>>,
     select_rbf: Option<Vec<usize>>,
     select_rcond: Option<Vec<f64>>,
+    encoder: Option<Vec<usize>>,
+    encoder_seed: u64,
     train_steps: usize,
     train_lr: f64,
     samples: Option<u64>,
@@ -966,6 +968,19 @@ fn fit_edmd<'py>(
             opts.rconds = r.into_iter().map(Some).collect();
         }
         config.select = Some(opts.with_angles(angle_bits(py, &angles)?));
+    }
+    if let Some(hidden) = encoder {
+        if select {
+            return Err(PyValueError::new_err(
+                "encoder adds a trained encoder to one dictionary; select chooses among fixed ones: use one of them",
+            ));
+        }
+        config.dictionary = config
+            .dictionary
+            .with_encoder(bkde::experiment::EncoderSpec {
+                hidden,
+                seed: encoder_seed,
+            });
     }
     config.train = bkde::config::VarproConfig {
         steps: train_steps,

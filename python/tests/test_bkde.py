@@ -393,7 +393,7 @@ def test_angle_coordinates_take_the_periodic_trigonometric_family(pendulum):
         bkde.EDMD("legendre", degree=5, angles=[2]).fit(system=pendulum)
 
 
-def test_thin_plate_splines_and_trained_rbfs(pendulum):
+def test_thin_plate_splines_trained_rbfs_and_an_added_encoder(pendulum):
     tps = bkde.EDMD("thin-plate", n_rbf=60).fit(system=pendulum, samples=10_000)
     assert tps.n_observables_ == 62
     assert tps.dictionary_ == "thin-plate 60"
@@ -413,6 +413,20 @@ def test_thin_plate_splines_and_trained_rbfs(pendulum):
     assert trained.get_params()["train_steps"] == 20
     with pytest.raises(ValueError, match="has none"):
         bkde.EDMD("legendre", degree=4, train_steps=3).fit(system=pendulum, samples=2_000)
+    # An encoder added to low-degree polynomials learns what they miss.
+    poly = bkde.EDMD("legendre", degree=4).fit(system=pendulum, samples=10_000)
+    random = bkde.EDMD("legendre", degree=4, encoder=[8], encoder_seed=1).fit(
+        system=pendulum, samples=10_000
+    )
+    both = bkde.EDMD("legendre", degree=4, encoder=[8], encoder_seed=1, train_steps=60).fit(
+        system=pendulum, samples=10_000
+    )
+    assert both.n_observables_ == poly.n_observables_ + 8
+    # x6.8 below the same encoder untrained (the Rust test).
+    mse = lambda m: m.diagnostics_["train"]["state_mse"]
+    assert mse(both) < 0.25 * mse(random) and mse(random) < 0.1 * mse(poly)
+    with pytest.raises(ValueError, match="select"):
+        bkde.EDMD("legendre", encoder=[8], select=True).fit(system=pendulum, samples=2_000)
 
 
 def test_edmd_with_inputs_and_mpc(pendulum):

@@ -10,8 +10,8 @@
 //! each) and `ln σ` (one width for all: Gaussians `g_j = exp(-r_j² / (2σ²))` give
 //! `∂g_j/∂c_j = g_j (u − c_j) / σ²` and `∂g_j/∂ln σ = g_j r_j² / σ²`); thin-plate splines
 //! `g_j = ½ r_j² ln r_j²` give `∂g_j/∂c_j = −(u − c_j)(ln r_j² + 1)` and have no width
-//! (its gradient is 0). A polynomial dictionary has no parameters; a union's are its parts'
-//! in order.
+//! (its gradient is 0). A polynomial dictionary has no parameters, an encoder in a
+//! dictionary has its weights; a union's are its parts' in order.
 
 use nalgebra::DMatrix;
 
@@ -145,6 +145,7 @@ impl Trainable for Dictionary {
     fn n_params(&self) -> usize {
         match self {
             Self::Rbf(r) => r.n_params(),
+            Self::Encoder(e) => Trainable::n_params(e),
             Self::Polynomial(_) => 0,
             Self::Union(parts) => parts.iter().map(Trainable::n_params).sum(),
         }
@@ -152,6 +153,7 @@ impl Trainable for Dictionary {
     fn params(&self) -> Vec<f64> {
         match self {
             Self::Rbf(r) => r.params(),
+            Self::Encoder(e) => Trainable::params(e),
             Self::Polynomial(_) => Vec::new(),
             Self::Union(parts) => parts.iter().flat_map(Trainable::params).collect(),
         }
@@ -166,6 +168,7 @@ impl Trainable for Dictionary {
         }
         Ok(match self {
             Self::Rbf(r) => Self::Rbf(r.with_params(p)?),
+            Self::Encoder(e) => Self::Encoder(Trainable::with_params(e, p)?),
             Self::Polynomial(_) => self.clone(),
             Self::Union(parts) => {
                 let mut at = 0;
@@ -183,6 +186,7 @@ impl Trainable for Dictionary {
         check_vjp("dictionary gradient", self, self.n_params(), xs, dg, grad)?;
         match self {
             Self::Rbf(r) => r.add_vjp(xs, dg, grad),
+            Self::Encoder(e) => Trainable::add_vjp(e, xs, dg, grad),
             Self::Polynomial(_) => Ok(()),
             Self::Union(parts) => {
                 // Each part's rows of the cotangent, its slice of the gradient.

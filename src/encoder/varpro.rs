@@ -1086,12 +1086,34 @@ mod tests {
             ),
             (
                 "legendre 3 + gaussian",
-                Dictionary::union(vec![Dictionary::Polynomial(poly), Dictionary::Rbf(rbf)])
-                    .unwrap(),
+                Dictionary::union(vec![
+                    Dictionary::Polynomial(poly.clone()),
+                    Dictionary::Rbf(rbf),
+                ])
+                .unwrap(),
             ),
         ];
         for (name, dict) in &cases {
             assert_eq!(dict.n_params(), 2 * 9 + 1, "{name}");
+        }
+        // And an encoder added to the polynomials (its weights the parameters).
+        let device = burn::prelude::Device::flex();
+        device.seed(13);
+        let encoder = crate::encoder::Network::new(2, &[6, 4], &device)
+            .unwrap()
+            .to_host()
+            .unwrap();
+        let with_encoder = Dictionary::union(vec![
+            Dictionary::Polynomial(poly),
+            Dictionary::Encoder(encoder),
+        ])
+        .unwrap();
+        assert_eq!(with_encoder.n_params(), 2 * 6 + 6 + 6 * 4 + 4);
+        let cases: Vec<(&str, Dictionary)> = cases
+            .into_iter()
+            .chain([("legendre 3 + encoder", with_encoder)])
+            .collect();
+        for (name, dict) in &cases {
             let theta = dict.params();
             let back = dict.with_params(&theta).unwrap().params();
             assert!(

@@ -301,11 +301,30 @@ impl VarproSummary {
     }
 }
 
-/// A fixed dictionary as a command describes it (`bkde edmd --dictionary`).
+/// An encoder in a dictionary: its hidden widths (the last is its number of observables)
+/// and the seed of its initial weights.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EncoderSpec {
+    pub hidden: Vec<usize>,
+    pub seed: u64,
+}
+
+impl EncoderSpec {
+    /// The encoder of `d`-D states, freshly initialised (burn's default init, seeded).
+    pub fn build(&self, d: usize) -> Result<crate::encoder::HostEncoder> {
+        let device = burn::prelude::Device::flex();
+        device.seed(self.seed);
+        crate::encoder::Network::new(d, &self.hidden, &device)?.to_host()
+    }
+}
+
+/// A dictionary as a command describes it (`bkde edmd --dictionary`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum DictionarySpec {
     Rbf(RbfSpec),
     Polynomial(PolynomialSpec),
+    /// A freshly initialised encoder (trained with the dictionary, `EdmdConfig::train`).
+    Encoder(EncoderSpec),
     /// The state once, then every part's observables.
     Union(Vec<DictionarySpec>),
 }
@@ -345,10 +364,21 @@ impl DictionarySpec {
         }
     }
 
+    /// The union of this dictionary and an encoder `encoder` (what the encoder learns is
+    /// what the rest misses).
+    pub fn with_encoder(self, encoder: EncoderSpec) -> Self {
+        let mut parts = match self {
+            Self::Union(parts) => parts,
+            other => vec![other],
+        };
+        parts.push(Self::Encoder(encoder));
+        Self::Union(parts)
+    }
+
     /// The coordinates `angles` ([`PolynomialSpec::angles`]) in every polynomial part.
     pub fn set_angles(&mut self, angles: u32) {
         match self {
-            Self::Rbf(_) => {}
+            Self::Rbf(_) | Self::Encoder(_) => {}
             Self::Polynomial(p) => p.angles = angles,
             Self::Union(parts) => parts.iter_mut().for_each(|p| p.set_angles(angles)),
         }
@@ -371,6 +401,7 @@ impl DictionarySpec {
                 }
             }
             Self::Polynomial(p) => format!("{} {} {}", p.basis, p.index_set, p.degree),
+            Self::Encoder(e) => format!("encoder {:?}", e.hidden),
             Self::Union(parts) => parts
                 .iter()
                 .map(DictionarySpec::label)
@@ -386,6 +417,7 @@ impl DictionarySpec {
             Self::Polynomial(p) => {
                 Dictionary::Polynomial(PolynomialDictionary::new(sys.bounds(), *p)?)
             }
+            Self::Encoder(e) => Dictionary::Encoder(e.build(sys.dim())?),
             Self::Union(parts) => Dictionary::union(
                 parts
                     .iter()
@@ -408,9 +440,10 @@ impl Serialize for DictionarySpec {
                         serde_json::json!({ "kind": "rbf", "centres": "halton", "count": r.count })
                     }
                 };
-                match r.width {
-                    RbfWidth::Absolute(sigma) => v["sigma"] = sigma.into(),
-                    RbfWidth::Spacing(f) => v["spacing_factor"] = f.into(),
+                match (r.kernel, r.width) {
+                    (RbfKernel::ThinPlate, _) => v["kernel"] = "thin-plate".into(),
+                    (RbfKernel::Gaussian, RbfWidth::Absolute(sigma)) => v["sigma"] = sigma.into(),
+                    (RbfKernel::Gaussian, RbfWidth::Spacing(f)) => v["spacing_factor"] = f.into(),
                 }
                 v
             }
@@ -420,6 +453,11 @@ impl Serialize for DictionarySpec {
                 "degree": p.degree,
                 "index_set": p.index_set,
                 "angles": crate::polynomial::angle_list(p.angles),
+            }),
+            Self::Encoder(e) => serde_json::json!({
+                "kind": "encoder",
+                "hidden": e.hidden,
+                "seed": e.seed,
             }),
             Self::Union(parts) => serde_json::json!({
                 "kind": "union",

@@ -13,7 +13,8 @@ use bkde::data::read_states_csv;
 use bkde::experiment::edmd::{self, EdmdConfig, FitOn};
 use bkde::experiment::select::SelectOptions;
 use bkde::experiment::{
-    DictionaryKind, DictionarySpec, RbfSpec, TruthIntegrator, Validation, DEFAULT_VALIDATION_SEED,
+    DictionaryKind, DictionarySpec, EncoderSpec, RbfSpec, TruthIntegrator, Validation,
+    DEFAULT_VALIDATION_SEED,
 };
 use bkde::integrate::RkMethod;
 use bkde::kde::{KdeOptions, Solver, Stabilize, StabilizeOptions};
@@ -130,6 +131,14 @@ pub struct Args {
     /// error on the held-out fifth kept (0: off).
     #[arg(long, default_value_t = 0)]
     train_steps: usize,
+    /// Add an encoder (an MLP with Mish; hidden widths, comma-separated, the last its number
+    /// of observables) to the dictionary: a union whose encoder --train-steps trains with
+    /// the rest fixed, so it learns what the fixed dictionary misses.
+    #[arg(long, value_delimiter = ',', conflicts_with = "select")]
+    encoder: Option<Vec<usize>>,
+    /// Seed of the encoder's initial weights.
+    #[arg(long, default_value_t = 0, requires = "encoder")]
+    encoder_seed: u64,
     /// The training's largest change of a parameter in one step (centres in box-normalised
     /// units, the width as ln sigma).
     #[arg(long, default_value_t = 1e-2)]
@@ -190,6 +199,12 @@ pub fn exec(a: Args) -> Result<()> {
     }
     .with_angles(&a.angles)?;
     config.dictionary = DictionarySpec::of_kind(a.dictionary, rbf, poly);
+    if let Some(hidden) = &a.encoder {
+        config.dictionary = config.dictionary.with_encoder(EncoderSpec {
+            hidden: hidden.clone(),
+            seed: a.encoder_seed,
+        });
+    }
     if a.select {
         let sys = kind.build(config.system_options)?;
         let mut opts = SelectOptions::default_for(sys.as_ref());
