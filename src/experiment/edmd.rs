@@ -70,8 +70,9 @@ pub struct EdmdConfig {
     pub steps: Option<usize>,
     /// A stable variant of the fitted `A`, evaluated beside it.
     pub stabilize: StabilizeOptions,
-    /// Train the dictionary's parameters (RBF centres and width) by variable projection
-    /// on held-out pairs before the fit ([`train_dictionary`]; `steps` 0: off).
+    /// Train the dictionary's parameters (RBF centres and width, an encoder's weights) by
+    /// variable projection on held-out pairs before the fit ([`train_dictionary`]; `steps`
+    /// 0: off).
     pub train: VarproConfig,
 }
 
@@ -137,7 +138,30 @@ pub struct EdmdRun {
 impl EdmdRun {
     /// What the user should know about the fit (printed, and in `metrics.json`).
     pub fn warnings(&self) -> Vec<String> {
-        self.model.diagnostics.warnings()
+        let mut out = self.model.diagnostics.warnings();
+        for (rollout, stats) in &self.method.mae {
+            let first = stats
+                .mean
+                .iter()
+                .position(|row| row.iter().any(|v| !v.is_finite()));
+            if let Some(step) = first {
+                let why = match rollout {
+                    crate::eval::Rollout::Linear => format!(
+                        "spectral radius {:.4}",
+                        self.model.diagnostics.spectral_radius
+                    ),
+                    crate::eval::Rollout::Reencode => {
+                        "the predicted states left the region the dictionary was fitted on"
+                            .to_string()
+                    }
+                };
+                out.push(format!(
+                    "the {} rollout diverged: its errors are not finite from step {step} ({why})",
+                    rollout.key()
+                ));
+            }
+        }
+        out
     }
 }
 
@@ -363,8 +387,8 @@ fn fit_on(
     })
 }
 
-/// Trains the parameters of `dictionary` (its RBFs' centres and width; a union's RBF part,
-/// its polynomials fixed) by variable projection ([`crate::encoder::varpro`]) on the
+/// Trains the parameters of `dictionary` (its RBFs' centres and width, an encoder's
+/// weights; in a union those parts, the polynomials fixed) by variable projection ([`crate::encoder::varpro`]) on the
 /// pairs `(x, fx)` split as the selection splits them: the objective on four in five, early
 /// stopping on the held-out fifth, the step of lowest held-out error kept. The fit then
 /// uses the trained dictionary on all the pairs.
@@ -382,7 +406,7 @@ pub fn train_dictionary(
     config.train.validate()?;
     if dictionary.n_params() == 0 {
         return Err(Error::Config(format!(
-            "training a dictionary moves its RBFs' centres and width; {} has none",
+            "training a dictionary moves its RBFs' centres and width and an encoder's weights (--encoder); {} has none",
             dictionary.label()
         )));
     }

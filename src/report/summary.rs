@@ -191,14 +191,6 @@ impl Display for EdmdSummary<'_> {
     }
 }
 
-/// Whether the pure linear rollout of an EDMD run diverged (a warning for the user).
-pub fn linear_rollout_diverged(run: &EdmdRun) -> bool {
-    run.method
-        .mae
-        .iter()
-        .any(|(r, s)| *r == Rollout::Linear && s.mean.iter().flatten().any(|v| !v.is_finite()))
-}
-
 /// `bkde run`'s summary: the swap, B-KDE, the baseline, every method's errors at the
 /// summary steps, the timings of a run of `seconds`.
 pub struct RunSummary<'a> {

@@ -19,7 +19,7 @@ use bkde::experiment::{
 use bkde::integrate::RkMethod;
 use bkde::kde::{KdeOptions, Solver, Stabilize, StabilizeOptions};
 use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
-use bkde::report::summary::{linear_rollout_diverged, EdmdSummary};
+use bkde::report::summary::EdmdSummary;
 use bkde::report::OutputDir;
 use bkde::RbfWidth;
 
@@ -293,12 +293,6 @@ pub fn exec(a: Args) -> Result<()> {
             seconds: t.elapsed().as_secs_f64()
         }
     );
-    if linear_rollout_diverged(&run) {
-        log::warn!(
-            "the pure linear rollout diverged (spectral radius {:.4})",
-            run.model.diagnostics.spectral_radius
-        );
-    }
     super::print_warnings(&run.warnings());
     println!("wrote {}", committed.path.display());
     Ok(())
