@@ -922,6 +922,42 @@ mod tests {
     /// a wide margin that a wrong term (the variance's derivative, a transposed `A`, a
     /// missing input term) fails by orders of magnitude. Then the validation error on the
     /// same pairs is the objective itself.
+    /// `n` random states of `[-2, 2]²` and their images under a smooth nonlinear map (a
+    /// pendulum-like step).
+    fn pendulum_like_pairs(rng: &mut rand_chacha::ChaCha8Rng, n: usize) -> (Vec<f64>, Vec<f64>) {
+        use rand::Rng;
+        let x: Vec<f64> = (0..2 * n).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let fx = x
+            .chunks(2)
+            .flat_map(|s| [s[0] + 0.1 * s[1], s[1] - 0.1 * s[0].sin() - 0.03 * s[1]])
+            .collect();
+        (x, fx)
+    }
+
+    /// The autonomous problem of `template` on `(x, fx)`, validated on the same pairs, in f64
+    /// (no rounding, for finite differences).
+    fn autonomous<'a, E>(
+        template: &'a E,
+        x: &'a [f64],
+        fx: &'a [f64],
+        objective: Objective,
+    ) -> EncoderProblem<'a, E> {
+        EncoderProblem {
+            template,
+            x,
+            fx,
+            val_x: x,
+            val_fx: fx,
+            p: 0,
+            u: &[],
+            val_u: &[],
+            class: crate::control::ModelClass::Linear,
+            objective,
+            options: KdeOptions::new(crate::kde::Solver::Qr),
+            round_f32: false,
+        }
+    }
+
     fn check_gradient<E: Trainable>(
         p: &EncoderProblem<'_, E>,
         theta: &[f64],
@@ -1021,7 +1057,7 @@ mod tests {
     fn the_varpro_gradient_matches_finite_differences() {
         use crate::encoder::Network;
         use burn::prelude::Device;
-        use rand::{Rng, SeedableRng};
+        use rand::SeedableRng;
         let device = Device::flex();
         device.seed(7);
         let host = Network::new(2, &[7, 5], &device)
@@ -1030,28 +1066,10 @@ mod tests {
             .unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let n = 400;
-        let x: Vec<f64> = (0..2 * n).map(|_| rng.random_range(-2.0..2.0)).collect();
-        // A smooth nonlinear map (a pendulum-like step).
-        let fx: Vec<f64> = x
-            .chunks(2)
-            .flat_map(|s| [s[0] + 0.1 * s[1], s[1] - 0.1 * s[0].sin() - 0.03 * s[1]])
-            .collect();
+        let (x, fx) = pendulum_like_pairs(&mut rng, n);
         let theta = host.params();
         for objective in [Objective::State, Objective::Lifted] {
-            let p = EncoderProblem {
-                template: &host,
-                x: &x,
-                fx: &fx,
-                val_x: &x,
-                val_fx: &fx,
-                p: 0,
-                u: &[],
-                val_u: &[],
-                class: crate::control::ModelClass::Linear,
-                objective,
-                options: KdeOptions::new(crate::kde::Solver::Qr),
-                round_f32: false,
-            };
+            let p = autonomous(&host, &x, &fx, objective);
             check_gradient(&p, &theta, &mut rng, &format!("{objective:?}"));
         }
     }
@@ -1070,11 +1088,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let bounds = [Interval::new(-2.0, 2.0), Interval::new(-2.0, 2.0)];
         let n = 400;
-        let x: Vec<f64> = (0..2 * n).map(|_| rng.random_range(-2.0..2.0)).collect();
-        let fx: Vec<f64> = x
-            .chunks(2)
-            .flat_map(|s| [s[0] + 0.1 * s[1], s[1] - 0.1 * s[0].sin() - 0.03 * s[1]])
-            .collect();
+        let (x, fx) = pendulum_like_pairs(&mut rng, n);
         let centres: Vec<f64> = (0..2 * 9).map(|_| rng.random_range(0.0..1.0)).collect();
         let rbf = RbfDictionary::new(&bounds, centres, 0.35).unwrap();
         let poly = PolynomialDictionary::new(&bounds, PolynomialSpec::legendre(3)).unwrap();
@@ -1121,20 +1135,7 @@ mod tests {
                 "{name}: the parameters round-trip (exp and ln to an ulp)"
             );
             for objective in [Objective::State, Objective::Lifted] {
-                let p = EncoderProblem {
-                    template: dict,
-                    x: &x,
-                    fx: &fx,
-                    val_x: &x,
-                    val_fx: &fx,
-                    p: 0,
-                    u: &[],
-                    val_u: &[],
-                    class: crate::control::ModelClass::Linear,
-                    objective,
-                    options: KdeOptions::new(crate::kde::Solver::Qr),
-                    round_f32: false,
-                };
+                let p = autonomous(dict, &x, &fx, objective);
                 check_gradient(&p, &theta, &mut rng, &format!("{name}, {objective:?}"));
             }
         }

@@ -401,7 +401,7 @@ pub fn train_dictionary(
     kde: KdeOptions,
     progress: &dyn Progress,
 ) -> Result<(Dictionary, VarproSummary)> {
-    use crate::encoder::varpro::{optimize, EncoderProblem, Problem};
+    use crate::encoder::varpro::EncoderProblem;
     use crate::encoder::Trainable;
     config.train.validate()?;
     if dictionary.n_params() == 0 {
@@ -410,7 +410,6 @@ pub fn train_dictionary(
             dictionary.label()
         )));
     }
-    let t = Instant::now();
     let h = Holdout::split(x, fx, d, "the dictionary's training")?;
     let problem = EncoderProblem {
         template: dictionary,
@@ -426,23 +425,14 @@ pub fn train_dictionary(
         options: kde,
         round_f32: false,
     };
-    let theta = dictionary.params();
-    let first = problem.eval(&theta)?;
-    let start_value = first.value;
-    progress.begin(
+    let (summary, best) = super::run_varpro(
+        &problem,
+        dictionary.params(),
+        &config.train,
         "training the dictionary (variable projection)",
-        Some(config.train.steps as u64),
-    );
-    let out = optimize(&problem, theta, first, &config.train, &mut |rec, _| {
-        progress.advance(rec.step as u64);
-        progress.message(&format!(
-            "J {:.3e}, held-out {:.3e}",
-            rec.value, rec.validation
-        ));
-    })?;
-    progress.finish();
-    let summary = VarproSummary::of(&out, start_value, t.elapsed().as_secs_f64());
-    Ok((out.best.host, summary))
+        progress,
+    )?;
+    Ok((best.host, summary))
 }
 
 /// The QMC sample set of `config`, timed into `timings`.

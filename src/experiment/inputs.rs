@@ -14,13 +14,16 @@
 
 use std::time::Instant;
 
-use super::{evaluate, Method, MethodKind, RbfSpec, Truth, VarproSummary, DEFAULT_VALIDATION_SEED};
+use super::{
+    evaluate, run_varpro, Method, MethodKind, RbfSpec, Truth, VarproSummary,
+    DEFAULT_VALIDATION_SEED,
+};
 use crate::compute::Compute;
 use crate::config::{defaults, EdmdBaseline, VarproConfig};
 use crate::control::{pairs, random_inputs, stabilize_pair, InputPairs, ModelClass, StablePair};
 use crate::data::{random_region_states, DataFile, DataSource};
 use crate::encoder::model::HostEncoder;
-use crate::encoder::varpro::{optimize, EncoderProblem, Problem};
+use crate::encoder::varpro::EncoderProblem;
 use crate::error::{Error, Result};
 use crate::integrate::Integrator;
 use crate::kde::{Diagnostics, Factor, KdeOptions, Koopman};
@@ -391,7 +394,6 @@ fn bootstrap(
     config: &InputsConfig,
     progress: &dyn Progress,
 ) -> Result<(VarproSummary, crate::encoder::varpro::EncoderPoint)> {
-    let t = Instant::now();
     let problem = EncoderProblem {
         template: start,
         x: &train.x,
@@ -406,21 +408,11 @@ fn bootstrap(
         options: config.kde,
         round_f32: true,
     };
-    let theta = start.params();
-    let first = problem.eval(&theta)?;
-    let start_value = first.value;
-    progress.begin(
+    run_varpro(
+        &problem,
+        start.params(),
+        &config.varpro,
         "B-KDE with inputs (variable projection)",
-        Some(config.varpro.steps as u64),
-    );
-    let out = optimize(&problem, theta, first, &config.varpro, &mut |rec, _| {
-        progress.advance(rec.step as u64);
-        progress.message(&format!(
-            "J {:.3e}, validation {:.3e}",
-            rec.value, rec.validation
-        ));
-    })?;
-    progress.finish();
-    let summary = VarproSummary::of(&out, start_value, t.elapsed().as_secs_f64());
-    Ok((summary, out.best))
+        progress,
+    )
 }

@@ -301,6 +301,33 @@ impl VarproSummary {
     }
 }
 
+/// Variable projection of `problem` from `theta` with `settings`, its steps shown on
+/// `progress` as `label`: the record and the kept point (the step of lowest held-out
+/// error). What `fit-inputs`'s B-KDE and `edmd --train-steps` share.
+pub(crate) fn run_varpro<E: crate::encoder::Trainable>(
+    problem: &crate::encoder::varpro::EncoderProblem<'_, E>,
+    theta: Vec<f64>,
+    settings: &crate::config::VarproConfig,
+    label: &str,
+    progress: &dyn crate::progress::Progress,
+) -> Result<(VarproSummary, crate::encoder::varpro::EncoderPoint<E>)> {
+    use crate::encoder::varpro::{optimize, Problem};
+    let t = std::time::Instant::now();
+    let first = problem.eval(&theta)?;
+    let start_value = first.value;
+    progress.begin(label, Some(settings.steps as u64));
+    let out = optimize(problem, theta, first, settings, &mut |rec, _| {
+        progress.advance(rec.step as u64);
+        progress.message(&format!(
+            "J {:.3e}, held-out {:.3e}",
+            rec.value, rec.validation
+        ));
+    })?;
+    progress.finish();
+    let summary = VarproSummary::of(&out, start_value, t.elapsed().as_secs_f64());
+    Ok((summary, out.best))
+}
+
 /// An encoder in a dictionary: its hidden widths (the last is its number of observables)
 /// and the seed of its initial weights.
 #[derive(Debug, Clone, PartialEq, Eq)]
