@@ -33,9 +33,9 @@ impl RbfDictionary {
     }
 }
 
-/// A fixed dictionary (the lifting `bkde edmd` fits), one type over the kinds so that a
-/// run holds its dictionary by value and a backend still sees an RBF lift it can fuse
-/// ([`Observables::shader_lift`]).
+/// A dictionary (the lifting `bkde edmd` fits), one type over the kinds so that a run
+/// holds its dictionary by value and a backend still sees an RBF or polynomial lift it can
+/// fuse ([`Observables::shader_lift`]).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Dictionary {
     /// Gaussian RBFs on the box-normalised state.

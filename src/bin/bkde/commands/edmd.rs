@@ -126,7 +126,8 @@ pub struct Args {
     #[arg(long, default_value_t = 1.0)]
     rho_max: f64,
     /// Train the RBFs' centres and width (of an rbf or thin-plate dictionary, or a union's
-    /// RBF part) by variable projection for at most this many L-BFGS steps before the fit:
+    /// RBF part) and an --encoder's weights by variable projection for at most this many
+    /// L-BFGS steps before the fit:
     /// the one-step error of the exact A on four in five of the pairs, the step of lowest
     /// error on the held-out fifth kept (0: off).
     #[arg(long, default_value_t = 0)]
