@@ -17,7 +17,8 @@ use crate::gpu::{
 };
 use crate::integrate::Integrator;
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
-use crate::observables::{Observables, RbfDictionary, RbfWidth};
+use crate::observables::{Observables, RbfDictionary, RbfWidth, ShaderLiftKind};
+use crate::polynomial::{PolyBasis, PolynomialDictionary, PolynomialSpec};
 use crate::progress::Progress;
 use crate::qmc::Halton;
 use crate::sampling::{sample, SampleRequest};
@@ -302,10 +303,20 @@ pub struct Inputs {
     halton: Halton,
     points: Option<PointsKernel>,
     sampler: Option<SampleKernel>,
-    /// Per Gram precision and layout: its label, the peak it is read against, the RBF and
-    /// the stored-rows kernels.
-    grams: Vec<(&'static str, PeakAcc, GramLayout, GramKernel, GramKernel)>,
+    /// Per Gram precision and layout: its label, the peak it is read against, the RBF,
+    /// the stored-rows and the polynomial kernels.
+    grams: Vec<(
+        &'static str,
+        PeakAcc,
+        GramLayout,
+        GramKernel,
+        GramKernel,
+        GramKernel,
+    )>,
     dictionaries: Vec<RbfDictionary>,
+    /// Legendre polynomials of total degree 3 on cable3's box (m = 84), lifted in the
+    /// shader by `gram_poly`.
+    poly: PolynomialDictionary,
     /// Per dictionary: its rows lifted beforehand, f64 and f32.
     stored: Vec<(Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>)>,
 }
@@ -335,6 +346,7 @@ impl Inputs {
         let pendulum_integ = Integrator::for_system(&pendulum);
         let pendulum_rbf = RbfDictionary::halton(&pendulum, 100, RbfWidth::default())?;
         let halton = Halton::new(6)?;
+        let poly = PolynomialDictionary::new(cable3.bounds(), PolynomialSpec::legendre(3))?;
         // Kernels built once (their pipelines compile outside the timed runs).
         let points = gpu.map(|g| PointsKernel::new(g.context(), 6)).transpose()?;
         let sampler = gpu
@@ -372,6 +384,15 @@ impl Inputs {
                             layout,
                         )?,
                         GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,
+                        GramKernel::with_layout(
+                            g.context(),
+                            p,
+                            GramSource::Lift {
+                                dim: 6,
+                                kind: ShaderLiftKind::Polynomial(PolyBasis::Legendre),
+                            },
+                            layout,
+                        )?,
                     ));
                 }
             }
@@ -428,6 +449,7 @@ impl Inputs {
             grams,
             dictionaries,
             stored,
+            poly,
         })
     }
 }
@@ -439,7 +461,8 @@ impl Inputs {
 /// and per RBF width (cable3, 100 and 500 RBFs: m = 106, 506) the reductions of the two
 /// solvers — `gram_rbf` (lift + Gram sums, CPU and GPU), `qr_rbf` (lift + streamed QR of
 /// `[Z | Z']`), the same on rows lifted beforehand (`gram_stored`, `qr_stored`), and the
-/// solve from the factor (`solve_qr`, `solve_gram`). FLOPs: the Gram `4 N m²` (R and Q),
+/// solve from the factor (`solve_qr`, `solve_gram`); the Gram sums of Legendre polynomials
+/// lifted on the CPU and in the shader (`gram_poly_m84`). FLOPs: the Gram `4 N m²` (R and Q),
 /// the QR `8 N m²` (a QR of `N x 2m`, `2 N (2m)²`). With `config.train`, one training
 /// epoch of the Table I and Table II shapes on the native CPU trainer (`train_epoch_*`),
 /// and with a hardware GPU on burn's wgpu backend (also at 4x the mini-batch).
@@ -473,6 +496,7 @@ pub fn cases<'a>(
         c.flow(n, &mut out);
         c.stream(n, &mut out);
         c.reductions(n, i == 0, &mut out)?;
+        c.polynomial_grams(n, &mut out);
     }
     if cpu && config.train {
         c.training(&mut out)?;
@@ -699,6 +723,56 @@ impl<'a> Cases<'a> {
         }
     }
 
+    /// The Gram sums of Legendre polynomials (degree 3 on cable3's box, m = 84), lifted on
+    /// the CPU and in the shader (`z_poly.wgsl`).
+    fn polynomial_grams(&self, n: u64, out: &mut Vec<Case<'a>>) {
+        let Inputs {
+            states,
+            fx,
+            x32,
+            f32s,
+            grams,
+            poly,
+            ..
+        } = self.inputs;
+        let (config, nu) = (self.config, n as usize);
+        if !config.measures(Solver::Gram) {
+            return;
+        }
+        let m = poly.dim() as f64;
+        let gflop = 4.0 * n as f64 * m * m / 1e9;
+        let name = format!("gram_poly_m{}", poly.dim());
+        let (x, f) = (&states[..nu * 6], &fx[..nu * 6]);
+        if self.cpu {
+            out.push(Case::new(
+                name.clone(),
+                "cpu",
+                n,
+                gflop,
+                Unit::Gflops,
+                move || cpu::gram(poly, x, f).map(|_| ()),
+            ));
+        }
+        if let Some(g) = self.gpu {
+            let Some(lift) = poly.shader_lift() else {
+                return;
+            };
+            let (xs, fs) = (&x32[..nu * 6], &f32s[..nu * 6]);
+            for (label, peak, layout, _, _, k_poly) in grams {
+                if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
+                    continue;
+                }
+                let device = format!("{} {label}", gpu_name(g));
+                out.push(
+                    Case::new(name.clone(), device, n, gflop, Unit::Gflops, move || {
+                        k_poly.sums_lift(g.context(), lift, xs, fs).map(|_| ())
+                    })
+                    .against(*peak),
+                );
+            }
+        }
+    }
+
     /// The two solvers' reductions per RBF width: the Gram sums (CPU, every GPU precision
     /// and layout), the streamed QR, each from the states (lifted inside) and from rows
     /// lifted beforehand; and, at the first size, the solve from the factor.
@@ -751,7 +825,7 @@ impl<'a> Cases<'a> {
                     }
                 }
                 if let Some(g) = gpu {
-                    for (label, peak, layout, k_rbf, k_stored) in grams {
+                    for (label, peak, layout, k_rbf, k_stored, _) in grams {
                         // The one-output kernel is there for the ratio: up to 1e6 rows.
                         if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
                             continue;
