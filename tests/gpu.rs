@@ -711,9 +711,10 @@ fn long_trajectories_match_and_cut_short_loops_are_errors() {
     }
 }
 
-/// A polynomial dictionary has no shader lift: the GPU path samples and flows on the GPU
-/// and lifts the rows on the host. Legendre polynomials of total degree 8 on 20,000 pendulum
-/// pairs reach the CPU's validation MAE within 5 % (measured on lavapipe: within 0.3 %):
+/// A polynomial dictionary on the GPU path: sampled and flowed on the GPU, the rows lifted
+/// on the host for the QR solve and in the shader for the Gram solver. Legendre
+/// polynomials of total degree 8 on 20,000 pendulum pairs reach the CPU's validation MAE
+/// within 5 % with either solver (measured on lavapipe: within 0.3 %):
 /// the model's own error (3e-7 to 1e-3 over the steps) dominates the f32 flow map's
 /// (~4e-7 of the box in one dt). And RK8 on the GPU is a clear error.
 #[test]
@@ -735,6 +736,19 @@ fn a_polynomial_dictionary_on_the_gpu_path_reaches_the_cpus_accuracy() {
         eprintln!("Legendre 8, step {t}: GPU path {eg:?}, CPU {ec:?}");
         for (a, b) in eg.iter().zip(ec) {
             assert!((a - b).abs() <= 0.05 * b, "step {t}: {a:e} vs {b:e}");
+        }
+    }
+    // The paper's Gram solver: the GPU sums the polynomials it lifts in the shader
+    // (z_poly.wgsl) and reaches the CPU's f64 sums' model within 5 % too.
+    config.kde = bkde::KdeOptions::new(Solver::Gram);
+    let g = edmd::run(&config, &gpu, &silent).unwrap();
+    let c = edmd::run(&config, &Cpu, &silent).unwrap();
+    for t in [1, 10, 100] {
+        let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+        let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+        eprintln!("Legendre 8, Gram solver, step {t}: GPU {eg:?}, CPU {ec:?}");
+        for (a, b) in eg.iter().zip(ec) {
+            assert!((a - b).abs() <= 0.05 * b, "Gram, step {t}: {a:e} vs {b:e}");
         }
     }
     config.integrator = bkde::integrate::RkMethod::Rk8;
