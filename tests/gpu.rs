@@ -728,27 +728,22 @@ fn a_polynomial_dictionary_on_the_gpu_path_reaches_the_cpus_accuracy() {
         bkde::experiment::DictionarySpec::Polynomial(bkde::polynomial::PolynomialSpec::legendre(8));
     config.validation = bkde::experiment::Validation::Seeded { count: 32, seed: 5 };
     let silent = bkde::progress::Silent;
-    let g = edmd::run(&config, &gpu, &silent).unwrap();
-    let c = edmd::run(&config, &Cpu, &silent).unwrap();
-    for t in [1, 10, 100] {
-        let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
-        let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
-        eprintln!("Legendre 8, step {t}: GPU path {eg:?}, CPU {ec:?}");
-        for (a, b) in eg.iter().zip(ec) {
-            assert!((a - b).abs() <= 0.05 * b, "step {t}: {a:e} vs {b:e}");
-        }
-    }
-    // The paper's Gram solver: the GPU sums the polynomials it lifts in the shader
-    // (z_poly.wgsl) and reaches the CPU's f64 sums' model within 5 % too.
-    config.kde = bkde::KdeOptions::new(Solver::Gram);
-    let g = edmd::run(&config, &gpu, &silent).unwrap();
-    let c = edmd::run(&config, &Cpu, &silent).unwrap();
-    for t in [1, 10, 100] {
-        let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
-        let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
-        eprintln!("Legendre 8, Gram solver, step {t}: GPU {eg:?}, CPU {ec:?}");
-        for (a, b) in eg.iter().zip(ec) {
-            assert!((a - b).abs() <= 0.05 * b, "Gram, step {t}: {a:e} vs {b:e}");
+    // The QR solve (rows lifted on the host), then the paper's Gram solver (the GPU sums
+    // the polynomials it lifts in the shader, z_poly.wgsl).
+    for solver in [Solver::Qr, Solver::Gram] {
+        config.kde = bkde::KdeOptions::new(solver);
+        let g = edmd::run(&config, &gpu, &silent).unwrap();
+        let c = edmd::run(&config, &Cpu, &silent).unwrap();
+        for t in [1, 10, 100] {
+            let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+            let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+            eprintln!("Legendre 8, {solver}, step {t}: GPU path {eg:?}, CPU {ec:?}");
+            for (a, b) in eg.iter().zip(ec) {
+                assert!(
+                    (a - b).abs() <= 0.05 * b,
+                    "{solver}, step {t}: {a:e} vs {b:e}"
+                );
+            }
         }
     }
     config.integrator = bkde::integrate::RkMethod::Rk8;
