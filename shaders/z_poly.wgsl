@@ -1,32 +1,20 @@
-// Gram rows lifted in the shader by a polynomial dictionary (src/polynomial.rs), so Z is
-// never stored: z = [x, g_alpha(x)], g_alpha = prod_c p_{alpha_c}(u_c),
+// Products of orthogonal polynomials (src/polynomial.rs): g_alpha = prod_c p_{alpha_c}(u_c),
 // u_c = (x_c - lo_c) * scale_c - 1 in [-1, 1]; p_k is the orthonormal Legendre polynomial
-// (POLY_BASIS 0) or Chebyshev's T_k (POLY_BASIS 1) by the three-term recurrence, and an
-// angle coordinate takes t_0 = 1, t_{2j-1} = sqrt2 cos(j x), t_{2j} = sqrt2 sin(j x) of the
-// coordinate itself. `poly` holds [lo[D], scale[D], is_angle[D], alphas[M][D]] (small
-// integers, exact in f32).
-
-@group(0) @binding(1) var<storage, read> x_in: array<f32>;
-@group(0) @binding(2) var<storage, read> fx_in: array<f32>;
-@group(0) @binding(3) var<storage, read> poly: array<f32>;
+// (basis 0) or Chebyshev's T_k (basis 1) by the three-term recurrence, and an angle
+// coordinate takes t_0 = 1, t_{2j-1} = sqrt2 cos(j x), t_{2j} = sqrt2 sin(j x) of the
+// coordinate itself. The part's data at `base` in `lift` (z_lift.wgsl):
+// [lo[D], scale[D], is_angle[D], alphas[M][D]] (small integers, exact in f32).
 
 const SQRT2: f32 = 1.4142135623730951;
 
-fn state_value(which: u32, row: u32, c: u32) -> f32 {
-    if (which == 0u) {
-        return x_in[row * POLY_DIM + c];
-    }
-    return fx_in[row * POLY_DIM + c];
-}
-
 // p_k(u) by the recurrence (k >= 1).
-fn univariate(u: f32, k: u32) -> f32 {
+fn univariate(u: f32, k: u32, basis: u32) -> f32 {
     var p0 = 1.0;
     var p1 = u;
     for (var j = 1u; j < k; j++) {
         let jf = f32(j);
         var p2: f32;
-        if (POLY_BASIS == 0u) {
+        if (basis == 0u) {
             p2 = ((2.0 * jf + 1.0) * u * p1 - jf * p0) / (jf + 1.0);
         } else {
             p2 = 2.0 * u * p1 - p0;
@@ -34,7 +22,7 @@ fn univariate(u: f32, k: u32) -> f32 {
         p0 = p1;
         p1 = p2;
     }
-    if (POLY_BASIS == 0u) {
+    if (basis == 0u) {
         return p1 * sqrt(2.0 * f32(k) + 1.0);
     }
     return p1;
@@ -77,20 +65,17 @@ fn trigonometric(x: f32, k: u32) -> f32 {
     return SQRT2 * s;
 }
 
-fn load_z(which: u32, row: u32, col: u32) -> f32 {
-    if (col < POLY_DIM) {
-        return state_value(which, row, col);
-    }
-    let alpha = 3u * POLY_DIM + (col - POLY_DIM) * POLY_DIM;
+fn poly_value(which: u32, row: u32, j: u32, base: u32, basis: u32) -> f32 {
+    let alpha = base + 3u * LIFT_DIM + j * LIFT_DIM;
     var v = 1.0;
-    for (var c = 0u; c < POLY_DIM; c++) {
-        let k = u32(poly[alpha + c]);
+    for (var c = 0u; c < LIFT_DIM; c++) {
+        let k = u32(lift[alpha + c]);
         if (k > 0u) {
             let x = state_value(which, row, c);
-            if (poly[2u * POLY_DIM + c] > 0.5) {
+            if (lift[base + 2u * LIFT_DIM + c] > 0.5) {
                 v *= trigonometric(x, k);
             } else {
-                v *= univariate((x - poly[c]) * poly[POLY_DIM + c] - 1.0, k);
+                v *= univariate((x - lift[base + c]) * lift[base + LIFT_DIM + c] - 1.0, k, basis);
             }
         }
     }

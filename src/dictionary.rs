@@ -205,7 +205,14 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.shader_lift(),
             Self::Polynomial(p) => p.shader_lift(),
-            Self::Encoder(_) | Self::Union(_) => None,
+            Self::Encoder(_) => None,
+            // Fused when every part is (an encoder's outputs are lifted on the host).
+            Self::Union(parts) => ShaderLift::union(
+                parts
+                    .iter()
+                    .map(|p| p.shader_lift())
+                    .collect::<Option<_>>()?,
+            ),
         }
     }
 }

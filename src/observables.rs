@@ -44,8 +44,8 @@ pub trait Observables: Send + Sync {
 }
 
 /// A lifting described by its data, in a form the GPU's Gram kernel evaluates in the shader
-/// (`shaders/z_rbf.wgsl`, `shaders/z_poly.wgsl`).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// (`shaders/z_lift.wgsl` with `z_rbf.wgsl`, `z_poly.wgsl`).
+#[derive(Debug, Clone, PartialEq)]
 pub enum ShaderLift<'a> {
     /// `z = [x, g(x)]` with radial functions of box-normalised coordinates,
     /// `g_j(x) = φ(|u(x) - c_j|²)`, `u_i = (x_i - lo_i) · inv_width_i`: `exp(-γ r²)` for
@@ -68,30 +68,78 @@ pub enum ShaderLift<'a> {
         angles: u32,
         alphas: &'a [u8],
     },
+    /// `z = [x, g_1(x), g_2(x), …]`: the state once, then each part's observables (parts
+    /// of one state dimension, none of them a union; [`ShaderLift::union`]).
+    Union(Vec<ShaderLift<'a>>),
 }
 
 /// Which kernel source a [`ShaderLift`] needs: the shader is specialised to it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub enum ShaderLiftKind {
     Rbf(RbfKernel),
     Polynomial(crate::polynomial::PolyBasis),
+    /// The parts' kinds in order (none a union).
+    Union(Vec<ShaderLiftKind>),
 }
 
-impl ShaderLift<'_> {
+impl ShaderLiftKind {
+    /// The single kinds in order: the parts of a union (unions inside flattened), or the
+    /// kind itself.
+    pub fn parts(&self) -> Vec<&ShaderLiftKind> {
+        match self {
+            Self::Union(parts) => parts.iter().flat_map(Self::parts).collect(),
+            single => vec![single],
+        }
+    }
+}
+
+impl<'a> ShaderLift<'a> {
+    /// The union of `parts` (unions inside flattened), or `None` when they lift states of
+    /// different dimensions or there are none.
+    pub fn union(parts: Vec<ShaderLift<'a>>) -> Option<Self> {
+        let mut flat = Vec::new();
+        for p in parts {
+            match p {
+                Self::Union(inner) => flat.extend(inner),
+                single => flat.push(single),
+            }
+        }
+        let d = flat.first()?.state_dim();
+        flat.iter()
+            .all(|p| p.state_dim() == d)
+            .then_some(Self::Union(flat))
+    }
+
+    /// The single lifts in order: the parts of a union (unions inside flattened), or the
+    /// lift itself.
+    pub fn parts(&self) -> Vec<&ShaderLift<'a>> {
+        match self {
+            Self::Union(parts) => parts.iter().flat_map(Self::parts).collect(),
+            single => vec![single],
+        }
+    }
+
     /// Dimension of the states lifted.
     pub fn state_dim(&self) -> usize {
         match self {
             Self::Rbf { lo, .. } | Self::Polynomial { lo, .. } => lo.len(),
+            Self::Union(parts) => parts.first().map_or(0, |p| p.state_dim()),
+        }
+    }
+
+    /// Observables after the state: `dim() - state_dim()`.
+    pub fn count(&self) -> usize {
+        let d = self.state_dim().max(1);
+        match self {
+            Self::Rbf { centres, .. } => centres.len() / d,
+            Self::Polynomial { alphas, .. } => alphas.len() / d,
+            Self::Union(parts) => parts.iter().map(ShaderLift::count).sum(),
         }
     }
 
     /// Dimension of the lifted state, `d + m`.
     pub fn dim(&self) -> usize {
-        let d = self.state_dim();
-        match self {
-            Self::Rbf { centres, .. } => d + centres.len() / d.max(1),
-            Self::Polynomial { alphas, .. } => d + alphas.len() / d.max(1),
-        }
+        self.state_dim() + self.count()
     }
 
     /// The kernel source it needs.
@@ -99,6 +147,7 @@ impl ShaderLift<'_> {
         match self {
             Self::Rbf { kernel, .. } => ShaderLiftKind::Rbf(*kernel),
             Self::Polynomial { basis, .. } => ShaderLiftKind::Polynomial(*basis),
+            Self::Union(parts) => ShaderLiftKind::Union(parts.iter().map(Self::kind).collect()),
         }
     }
 }

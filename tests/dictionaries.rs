@@ -175,7 +175,10 @@ fn a_union_lifts_the_state_once_and_then_each_part() {
         .unwrap();
     let (p, r) = (poly.build(&sys).unwrap(), rbf.build(&sys).unwrap());
     assert_eq!(union.dim(), 2 + (p.dim() - 2) + (r.dim() - 2));
-    assert!(union.shader_lift().is_none());
+    // Polynomials and RBFs lift in the shader, so their union does, part after part.
+    let lift = union.shader_lift().expect("a union of shader lifts is one");
+    assert_eq!(lift.parts().len(), 2);
+    assert_eq!(lift.dim(), union.dim());
     assert_eq!(union.describe()["kind"], "union");
     let xs = [0.3, -1.2, -2.0, 0.7, 1.1, 2.5];
     let mut batch = vec![0.0; 3 * union.dim()];
@@ -335,4 +338,6 @@ fn an_encoder_added_to_polynomials_learns_what_they_miss() {
     assert!(mse(&untrained) * 10.0 < mse(&poly));
     assert!(mse(&trained) * 4.0 < mse(&untrained));
     assert!(trained.dictionary.label().contains("encoder of 8"));
+    // An encoder's outputs are lifted on the host, and so is a union holding one.
+    assert!(trained.dictionary.shader_lift().is_none());
 }

@@ -711,38 +711,56 @@ fn long_trajectories_match_and_cut_short_loops_are_errors() {
     }
 }
 
-/// A polynomial dictionary on the GPU path: sampled and flowed on the GPU, the rows lifted
+/// Polynomial dictionaries on the GPU path: sampled and flowed on the GPU, the rows lifted
 /// on the host for the QR solve and in the shader for the Gram solver. Legendre
-/// polynomials of total degree 8 on 20,000 pendulum pairs reach the CPU's validation MAE
-/// within 5 % with either solver (measured on lavapipe: within 0.3 %):
+/// polynomials of total degree 8, and Legendre 6 with 24 Gaussian RBFs after them (the
+/// shader's union lift), on 20,000 pendulum pairs reach the CPU's validation MAE within
+/// 5 % with either solver (measured on lavapipe: within 0.3 % for Legendre 8, 1.5 % for the
+/// union's Gram solve at step 100):
 /// the model's own error (3e-7 to 1e-3 over the steps) dominates the f32 flow map's
 /// (~4e-7 of the box in one dt). And RK8 on the GPU is a clear error.
 #[test]
-fn a_polynomial_dictionary_on_the_gpu_path_reaches_the_cpus_accuracy() {
+fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
     use bkde::experiment::edmd::{self, EdmdConfig};
+    use bkde::experiment::{DictionarySpec, RbfSpec};
+    use bkde::polynomial::PolynomialSpec;
     let ctx = need_gpu!();
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let mut config = EdmdConfig::new(bkde::SystemKind::Pendulum);
     config.samples = SampleRequest::Raw(20_000);
-    config.dictionary =
-        bkde::experiment::DictionarySpec::Polynomial(bkde::polynomial::PolynomialSpec::legendre(8));
     config.validation = bkde::experiment::Validation::Seeded { count: 32, seed: 5 };
     let silent = bkde::progress::Silent;
-    // The QR solve (rows lifted on the host), then the paper's Gram solver (the GPU sums
-    // the polynomials it lifts in the shader, z_poly.wgsl).
-    for solver in [Solver::Qr, Solver::Gram] {
-        config.kde = bkde::KdeOptions::new(solver);
-        let g = edmd::run(&config, &gpu, &silent).unwrap();
-        let c = edmd::run(&config, &Cpu, &silent).unwrap();
-        for t in [1, 10, 100] {
-            let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
-            let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
-            eprintln!("Legendre 8, {solver}, step {t}: GPU path {eg:?}, CPU {ec:?}");
-            for (a, b) in eg.iter().zip(ec) {
-                assert!(
-                    (a - b).abs() <= 0.05 * b,
-                    "{solver}, step {t}: {a:e} vs {b:e}"
-                );
+    let dictionaries = [
+        (
+            "Legendre 8",
+            DictionarySpec::Polynomial(PolynomialSpec::legendre(8)),
+        ),
+        (
+            "Legendre 6 + 24 RBFs",
+            DictionarySpec::Union(vec![
+                DictionarySpec::Polynomial(PolynomialSpec::legendre(6)),
+                DictionarySpec::Rbf(RbfSpec::halton(24)),
+            ]),
+        ),
+    ];
+    for (name, dictionary) in dictionaries {
+        config.dictionary = dictionary;
+        // The QR solve (rows lifted on the host), then the paper's Gram solver (the GPU
+        // sums the observables it lifts in the shader, z_lift.wgsl).
+        for solver in [Solver::Qr, Solver::Gram] {
+            config.kde = bkde::KdeOptions::new(solver);
+            let g = edmd::run(&config, &gpu, &silent).unwrap();
+            let c = edmd::run(&config, &Cpu, &silent).unwrap();
+            for t in [1, 10, 100] {
+                let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+                let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+                eprintln!("{name}, {solver}, step {t}: GPU path {eg:?}, CPU {ec:?}");
+                for (a, b) in eg.iter().zip(ec) {
+                    assert!(
+                        (a - b).abs() <= 0.05 * b,
+                        "{name}, {solver}, step {t}: {a:e} vs {b:e}"
+                    );
+                }
             }
         }
     }
@@ -753,15 +771,16 @@ fn a_polynomial_dictionary_on_the_gpu_path_reaches_the_cpus_accuracy() {
 
 /// Every dictionary the Gram kernel lifts in the shader, against the CPU's f64 Gram sums of
 /// the same f32-rounded pairs: Gaussian and thin-plate RBFs, Legendre and Chebyshev
-/// polynomials, and the trigonometric family of an angle, on the pendulum (2-D) and cable3
-/// (6-D). The f32 lift is the error: each observable is a product of `d` factors, each off
-/// by its recurrence's rounding (a few ulp per degree, ~1e-6 relative at degree 10), the
+/// polynomials, the trigonometric family of an angle, and unions of polynomials and RBFs,
+/// on the pendulum (2-D) and cable3 (6-D). The f32 lift is the error: each observable is
+/// a product of `d` factors, each off by its recurrence's rounding (a few ulp per degree, ~1e-6 relative at degree 10), the
 /// Taylor sine and cosine (1 ulp, growing one ulp a multiple of the angle) or `log` (3 ulp),
 /// so the sums agree to `TOL` = 2e-6 in the Frobenius norm: ten times the largest measured
 /// on lavapipe (1.9e-7, Legendre degree 10), for adapters whose `exp` and `log` are a few
 /// ulp coarser.
 #[test]
 fn every_shader_lift_matches_the_cpu_lift() {
+    use bkde::dictionary::Dictionary;
     use bkde::observables::{RbfKernel, ShaderLiftKind};
     use bkde::polynomial::{PolyBasis, PolynomialDictionary, PolynomialSpec};
     use bkde::Observables;
@@ -783,6 +802,16 @@ fn every_shader_lift_matches_the_cpu_lift() {
                 .with_kernel(kernel),
         ) as Box<dyn Observables>
     };
+    // A union's parts as the dictionary's own: the shader sends each column to its part.
+    let union = |sys: &dyn System, spec, count, kernel| {
+        let rbf = RbfDictionary::halton(sys, count, RbfWidth::default())
+            .unwrap()
+            .with_kernel(kernel);
+        let poly = PolynomialDictionary::new(sys.bounds(), spec).unwrap();
+        Box::new(
+            Dictionary::union(vec![Dictionary::Polynomial(poly), Dictionary::Rbf(rbf)]).unwrap(),
+        ) as Box<dyn Observables>
+    };
     let cases: Vec<(&str, &dyn System, Box<dyn Observables>)> = vec![
         ("thin-plate 60", &p, rbf(&p, 60, RbfKernel::ThinPlate)),
         (
@@ -798,6 +827,26 @@ fn every_shader_lift_matches_the_cpu_lift() {
             poly(&p, legendre(10).with_angles(&[0]).unwrap()),
         ),
         ("legendre 3, cable3", &c, poly(&c, legendre(3))),
+        (
+            "legendre 6 + 24 gaussians",
+            &p,
+            union(&p, legendre(6), 24, RbfKernel::Gaussian),
+        ),
+        (
+            "chebyshev 5, angle 0 + 30 thin-plate",
+            &p,
+            union(
+                &p,
+                chebyshev(5).with_angles(&[0]).unwrap(),
+                30,
+                RbfKernel::ThinPlate,
+            ),
+        ),
+        (
+            "legendre 2 + 40 gaussians, cable3",
+            &c,
+            union(&c, legendre(2), 40, RbfKernel::Gaussian),
+        ),
     ];
     let precision = GramKernel::precision_for(&ctx);
     let mut worst = 0.0f64;
@@ -816,7 +865,7 @@ fn every_shader_lift_matches_the_cpu_lift() {
         )
         .unwrap();
         let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
-        let (r, q) = k.sums_lift(&ctx, lift, &to32(&x), &to32(&fx)).unwrap();
+        let (r, q) = k.sums_lift(&ctx, &lift, &to32(&x), &to32(&fx)).unwrap();
         let g = gram_cpu(dict.as_ref(), &x, &fx).unwrap();
         let n = (x.len() / sys.dim()) as f64;
         let (er, eq) = (rel_frobenius(&(r / n), &g.r), rel_frobenius(&(q / n), &g.q));
@@ -848,7 +897,7 @@ fn a_gram_kernel_refuses_a_lift_of_another_kind() {
     .unwrap();
     let x = vec![0.1f32; 20];
     let err = k
-        .sums_lift(&ctx, poly.shader_lift().unwrap(), &x, &x)
+        .sums_lift(&ctx, &poly.shader_lift().unwrap(), &x, &x)
         .unwrap_err()
         .to_string();
     assert!(err.contains("Polynomial"), "{err}");

@@ -763,9 +763,10 @@ impl<'a> Cases<'a> {
                     continue;
                 }
                 let device = format!("{} {label}", gpu_name(g));
+                let lift = lift.clone();
                 out.push(
                     Case::new(name.clone(), device, n, gflop, Unit::Gflops, move || {
-                        k_poly.sums_lift(g.context(), lift, xs, fs).map(|_| ())
+                        k_poly.sums_lift(g.context(), &lift, xs, fs).map(|_| ())
                     })
                     .against(*peak),
                 );

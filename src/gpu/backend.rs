@@ -82,8 +82,11 @@ impl Gpu {
     /// lift's kind) or stored (`None`).
     fn gram_kernel(&self, lift: Option<(usize, ShaderLiftKind)>) -> Result<Arc<GramKernel>> {
         let precision = GramKernel::precision_for(&self.ctx);
-        let source = match lift {
-            Some((dim, kind)) => GramSource::Lift { dim, kind },
+        let source = match &lift {
+            Some((dim, kind)) => GramSource::Lift {
+                dim: *dim,
+                kind: kind.clone(),
+            },
             None => GramSource::Stored,
         };
         self.cached(
@@ -108,9 +111,12 @@ impl Gpu {
             Some(lift) => {
                 let k = self.gram_kernel(Some((obs.state_dim(), lift.kind())))?;
                 let (x32, fx32) = (to_f32(x), to_f32(fx));
-                let (r, q) = k.sums_lift(&self.ctx, lift, &x32, &fx32)?;
+                let (r, q) = k.sums_lift(&self.ctx, &lift, &x32, &fx32)?;
                 let next = with_next
-                    .then(|| k.sums_lift(&self.ctx, lift, &fx32, &fx32).map(|(rf, _)| rf))
+                    .then(|| {
+                        k.sums_lift(&self.ctx, &lift, &fx32, &fx32)
+                            .map(|(rf, _)| rf)
+                    })
                     .transpose()?;
                 Ok((r, q, next))
             }

@@ -61,7 +61,7 @@ impl GramLayout {
 }
 
 /// Where the rows come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum GramSource {
     /// Lifted states `z`, `z'` given as `n x m` arrays.
     Stored,
@@ -103,8 +103,24 @@ const MAX_ROWS_PER_GROUP: u64 = 4096;
 /// Workgroups to aim for per dispatch (tiles x row groups), enough to fill a large GPU.
 const TARGET_WORKGROUPS: u64 = 8192;
 
-/// The data of `lift` as the shader reads it (`z_rbf.wgsl`, `z_poly.wgsl`).
+/// The data of `lift` as the shader reads it (`z_lift.wgsl`): two entries per part (its
+/// count of observables, the index of its data), then each part's data (`z_rbf.wgsl`,
+/// `z_poly.wgsl`).
 fn lift_table(lift: &ShaderLift<'_>) -> Vec<f32> {
+    let parts = lift.parts();
+    let mut header = Vec::with_capacity(2 * parts.len());
+    let mut data = Vec::new();
+    for part in &parts {
+        header.push(part.count() as f32);
+        header.push((2 * parts.len() + data.len()) as f32);
+        data.extend(part_table(part));
+    }
+    header.extend(data);
+    header
+}
+
+/// One single lift's data.
+fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
     match *lift {
         ShaderLift::Rbf {
             lo,
@@ -131,6 +147,8 @@ fn lift_table(lift: &ShaderLift<'_>) -> Vec<f32> {
             .chain((0..lo.len()).map(|i| (angles >> i & 1) as f32))
             .chain(alphas.iter().map(|&k| k as f32))
             .collect(),
+        // `ShaderLift::parts` flattens: a part is never a union.
+        ShaderLift::Union(_) => Vec::new(),
     }
 }
 
@@ -163,7 +181,7 @@ pub const REGISTER_MIN_WIDTH: usize = 32;
 impl GramKernel {
     /// Both kernels, each call taking the layout for its width ([`GramLayout::for_width`]).
     pub fn new(ctx: &GpuContext, precision: GramPrecision, source: GramSource) -> Result<Self> {
-        let mut k = Self::with_layout(ctx, precision, source, GramLayout::Register)?;
+        let mut k = Self::with_layout(ctx, precision, source.clone(), GramLayout::Register)?;
         let other = Self::with_layout(ctx, precision, source, GramLayout::OneOutput)?;
         k.pipelines.extend(other.pipelines);
         k.layout = None;
@@ -184,13 +202,13 @@ impl GramKernel {
             )));
         }
         let f64 = precision == GramPrecision::F64;
-        let (src, mut bindings) = match source {
+        let (src, mut bindings) = match &source {
             GramSource::Stored => (
                 shader::gram_source_with(f64, None, layout),
                 vec![(0, Access::Uniform), (1, Access::Read), (2, Access::Read)],
             ),
             GramSource::Lift { dim, kind } => (
-                shader::gram_source_with(f64, Some((dim, kind)), layout),
+                shader::gram_source_with(f64, Some((*dim, kind.clone())), layout),
                 vec![
                     (0, Access::Uniform),
                     (1, Access::Read),
@@ -266,7 +284,7 @@ impl GramKernel {
         fx: &[f32],
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         match rbf.shader_lift() {
-            Some(lift) => self.sums_lift(ctx, lift, x, fx),
+            Some(lift) => self.sums_lift(ctx, &lift, x, fx),
             None => unreachable!("an RBF dictionary is a shader lift"),
         }
     }
@@ -276,12 +294,12 @@ impl GramKernel {
     pub fn sums_lift(
         &self,
         ctx: &GpuContext,
-        lift: ShaderLift<'_>,
+        lift: &ShaderLift<'_>,
         x: &[f32],
         fx: &[f32],
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
-        let d = match self.source {
-            GramSource::Lift { dim, kind } if kind == lift.kind() => dim,
+        let d = match &self.source {
+            GramSource::Lift { dim, kind } if kind.parts() == lift.kind().parts() => *dim,
             GramSource::Lift { kind, .. } => {
                 return Err(crate::error::shape(
                     "Gram kernel rows",
@@ -304,7 +322,15 @@ impl GramKernel {
                 found: format!("{}-D", lift.state_dim()),
             });
         }
-        let table = lift_table(&lift);
+        let table = lift_table(lift);
+        // The shader reads the header's counts and indices as f32: exact below 2^24.
+        if table.len() >= 1 << 24 {
+            return Err(Error::invalid(
+                "shader lift",
+                format!("a table of {} values", table.len()),
+                "fewer than 2^24 values (the shader's indices are exact f32)",
+            ));
+        }
         ctx.check_binding(|| "the lift's table".into(), table.len() as u64 * 4)?;
         let table_buf = ctx.storage_buffer("lift table", table.len() as u64 * 4, false);
         ctx.queue()

@@ -46,6 +46,7 @@ pub const GRAM_REG: &str = include_str!("../../shaders/gram_reg.wgsl");
 pub const ACC_F64: &str = include_str!("../../shaders/acc_f64.wgsl");
 pub const ACC_DF64: &str = include_str!("../../shaders/acc_df64.wgsl");
 pub const Z_STORED: &str = include_str!("../../shaders/z_stored.wgsl");
+pub const Z_LIFT: &str = include_str!("../../shaders/z_lift.wgsl");
 pub const Z_RBF: &str = include_str!("../../shaders/z_rbf.wgsl");
 pub const Z_POLY: &str = include_str!("../../shaders/z_poly.wgsl");
 pub const ACC_F32: &str = include_str!("../../shaders/acc_f32.wgsl");
@@ -213,42 +214,86 @@ pub fn gram_source_with(
     } else {
         ("acc_df64.wgsl", ACC_DF64)
     };
-    let (piece, rows) = match lift {
-        None => (String::new(), ("z_stored.wgsl", Z_STORED)),
-        Some((d, ShaderLiftKind::Rbf(kernel))) => {
-            let k = match kernel {
-                RbfKernel::Gaussian => 0,
-                RbfKernel::ThinPlate => 1,
-            };
-            (
-                format!("const RBF_DIM: u32 = {d}u;\nconst RBF_KERNEL: u32 = {k}u;\n"),
-                ("z_rbf.wgsl", Z_RBF),
-            )
+    let mut parts = vec![
+        ("gram_params.wgsl", GRAM_PARAMS.to_string()),
+        (acc.0, acc.1.to_string()),
+    ];
+    match lift {
+        None => parts.push(("z_stored.wgsl", Z_STORED.to_string())),
+        Some((d, kind)) => {
+            let singles = kind.parts();
+            parts.push(("lift constants", format!("const LIFT_DIM: u32 = {d}u;\n")));
+            parts.push(("z_lift.wgsl", Z_LIFT.to_string()));
+            if singles.iter().any(|k| matches!(k, ShaderLiftKind::Rbf(_))) {
+                parts.push(("z_rbf.wgsl", Z_RBF.to_string()));
+            }
+            if singles
+                .iter()
+                .any(|k| matches!(k, ShaderLiftKind::Polynomial(_)))
+            {
+                parts.push(("z_poly.wgsl", Z_POLY.to_string()));
+            }
+            parts.push(("load_z", load_z_source(&singles)));
         }
-        Some((d, ShaderLiftKind::Polynomial(basis))) => {
-            let b = match basis {
-                PolyBasis::Legendre => 0,
-                PolyBasis::Chebyshev => 1,
-            };
-            (
-                format!("const POLY_DIM: u32 = {d}u;\nconst POLY_BASIS: u32 = {b}u;\n"),
-                ("z_poly.wgsl", Z_POLY),
-            )
-        }
-    };
-    compose(&[
-        ("gram_params.wgsl", GRAM_PARAMS),
-        acc,
-        ("lift constants", &piece),
-        rows,
-        kernel,
-    ])
+    }
+    parts.push((kernel.0, kernel.1.to_string()));
+    let refs: Vec<(&str, &str)> = parts.iter().map(|(n, s)| (*n, s.as_str())).collect();
+    compose(&refs)
 }
 
-/// Every kind of lift a Gram kernel can be specialised to.
+/// `load_z` over the parts `kinds` (single kinds, in order): the state's columns, then
+/// each part's count of columns (`lift[2 k]`) from its data (at `lift[2 k + 1]`,
+/// z_lift.wgsl).
+fn load_z_source(kinds: &[&ShaderLiftKind]) -> String {
+    let mut body = String::from(
+        "fn load_z(which: u32, row: u32, col: u32) -> f32 {\n    \
+         if (col < LIFT_DIM) {\n        return state_value(which, row, col);\n    }\n    \
+         var j = col - LIFT_DIM;\n",
+    );
+    for (k, kind) in kinds.iter().enumerate() {
+        let call = match kind {
+            ShaderLiftKind::Rbf(kernel) => {
+                let code = match kernel {
+                    RbfKernel::Gaussian => 0,
+                    RbfKernel::ThinPlate => 1,
+                };
+                format!(
+                    "rbf_value(which, row, j, u32(lift[{}]), {code}u)",
+                    2 * k + 1
+                )
+            }
+            ShaderLiftKind::Polynomial(basis) => {
+                let code = match basis {
+                    PolyBasis::Legendre => 0,
+                    PolyBasis::Chebyshev => 1,
+                };
+                format!(
+                    "poly_value(which, row, j, u32(lift[{}]), {code}u)",
+                    2 * k + 1
+                )
+            }
+            // `ShaderLiftKind::parts` flattens: a part is never a union.
+            ShaderLiftKind::Union(_) => unreachable!("a flattened part is a union"),
+        };
+        if k + 1 == kinds.len() {
+            body.push_str(&format!("    return {call};\n"));
+        } else {
+            body.push_str(&format!(
+                "    if (j < u32(lift[{c}])) {{\n        return {call};\n    }}\n    \
+                 j -= u32(lift[{c}]);\n",
+                c = 2 * k
+            ));
+        }
+    }
+    body.push_str("}\n");
+    body
+}
+
+/// Every kind of lift a Gram kernel can be specialised to, and two unions (polynomials
+/// with Gaussians, with both RBF kernels after them).
 pub fn lift_kinds() -> Vec<ShaderLiftKind> {
     use crate::choice::Choice;
-    RbfKernel::ALL
+    let mut kinds: Vec<ShaderLiftKind> = RbfKernel::ALL
         .iter()
         .map(|&k| ShaderLiftKind::Rbf(k))
         .chain(
@@ -256,7 +301,17 @@ pub fn lift_kinds() -> Vec<ShaderLiftKind> {
                 .iter()
                 .map(|&b| ShaderLiftKind::Polynomial(b)),
         )
-        .collect()
+        .collect();
+    kinds.push(ShaderLiftKind::Union(vec![
+        ShaderLiftKind::Polynomial(PolyBasis::Legendre),
+        ShaderLiftKind::Rbf(RbfKernel::Gaussian),
+    ]));
+    kinds.push(ShaderLiftKind::Union(vec![
+        ShaderLiftKind::Polynomial(PolyBasis::Chebyshev),
+        ShaderLiftKind::Rbf(RbfKernel::Gaussian),
+        ShaderLiftKind::Rbf(RbfKernel::ThinPlate),
+    ]));
+    kinds
 }
 
 /// The FMA-peak kernel through one accumulator.
@@ -303,7 +358,7 @@ pub fn all_sources() -> Vec<(String, String)> {
             for kind in lift_kinds() {
                 out.push((
                     format!("gram/{l}/{kind:?}/{acc}"),
-                    gram_source_with(f64, Some((6, kind)), layout),
+                    gram_source_with(f64, Some((6, kind.clone())), layout),
                 ));
             }
         }
