@@ -1,7 +1,7 @@
 //! Dictionaries: RBF dictionaries whose centres and widths come from the QMC sample set of a
 //! system (this needs the sampler, which the plain [`RbfDictionary`] type does not), and
-//! [`Dictionary`], the one type over the kinds (RBFs, polynomials, an encoder) and their
-//! unions.
+//! [`Dictionary`], the one type over the kinds (RBFs, polynomials, switch observables, an
+//! encoder) and their unions.
 
 use crate::cpu::Cpu;
 use crate::encoder::HostEncoder;
@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 use crate::observables::{Observables, RbfDictionary, RbfWidth, ShaderLift};
 use crate::polynomial::PolynomialDictionary;
 use crate::sampling::{sample, SampleRequest};
+use crate::switching::SwitchDictionary;
 use crate::system::System;
 
 /// Halton points drawn to estimate a region's volume fraction for given centres.
@@ -42,6 +43,9 @@ pub enum Dictionary {
     Rbf(RbfDictionary),
     /// Orthogonal polynomials on the box.
     Polynomial(PolynomialDictionary),
+    /// A switched system's switching functions at drifted states, times polynomials
+    /// ([`crate::switching`]).
+    Switch(SwitchDictionary),
     /// A neural encoder's outputs (an MLP with Mish, [`HostEncoder`]), whose weights
     /// variable projection trains (`bkde edmd --encoder`, in a union beside the fixed
     /// dictionaries: it learns what they miss).
@@ -77,6 +81,12 @@ impl Dictionary {
                     s.basis
                 )
             }
+            Self::Switch(s) => format!(
+                "{} switch observables ({} times, degree {})",
+                s.count(),
+                s.spec().times,
+                s.spec().degree
+            ),
             Self::Encoder(e) => format!(
                 "an encoder of {} (hidden {:?}, Mish)",
                 e.dim() - e.state_dim(),
@@ -115,7 +125,7 @@ impl Dictionary {
     pub fn as_rbf(&self) -> Option<&RbfDictionary> {
         match self {
             Self::Rbf(r) => Some(r),
-            Self::Polynomial(_) | Self::Encoder(_) | Self::Union(_) => None,
+            Self::Polynomial(_) | Self::Switch(_) | Self::Encoder(_) | Self::Union(_) => None,
         }
     }
 }
@@ -125,6 +135,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.state_dim(),
             Self::Polynomial(p) => p.state_dim(),
+            Self::Switch(s) => s.state_dim(),
             Self::Encoder(e) => e.state_dim(),
             Self::Union(parts) => parts.first().map_or(0, |p| p.state_dim()),
         }
@@ -133,6 +144,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.dim(),
             Self::Polynomial(p) => p.dim(),
+            Self::Switch(s) => s.dim(),
             Self::Encoder(e) => e.dim(),
             Self::Union(parts) => {
                 let d = self.state_dim();
@@ -144,6 +156,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.lift(x, z),
             Self::Polynomial(p) => p.lift(x, z),
+            Self::Switch(s) => s.lift(x, z),
             Self::Encoder(e) => e.lift(x, z),
             Self::Union(parts) => {
                 let d = x.len();
@@ -162,6 +175,7 @@ impl Observables for Dictionary {
         let parts = match self {
             Self::Rbf(r) => return r.lift_batch(xs, zs),
             Self::Polynomial(p) => return p.lift_batch(xs, zs),
+            Self::Switch(s) => return s.lift_batch(xs, zs),
             Self::Encoder(e) => return e.lift_batch(xs, zs),
             Self::Union(parts) => parts,
         };
@@ -194,6 +208,7 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.describe(),
             Self::Polynomial(p) => p.describe(),
+            Self::Switch(s) => s.describe(),
             Self::Encoder(e) => e.describe(),
             Self::Union(parts) => serde_json::json!({
                 "kind": "union",
@@ -205,8 +220,9 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.shader_lift(),
             Self::Polynomial(p) => p.shader_lift(),
-            Self::Encoder(_) => None,
-            // Fused when every part is (an encoder's outputs are lifted on the host).
+            Self::Switch(_) | Self::Encoder(_) => None,
+            // Fused when every part is (an encoder's outputs and the switch observables
+            // are lifted on the host).
             Self::Union(parts) => ShaderLift::union(
                 parts
                     .iter()

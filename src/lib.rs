@@ -80,6 +80,7 @@ pub mod qmc;
 pub mod report;
 pub mod sampling;
 pub mod stream;
+pub mod switching;
 pub mod system;
 pub mod timings;
 pub mod trajectory;

@@ -2152,6 +2152,10 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
         ),
         (&["--select", "--select-union", "11-24"][..], "DEGREE:RBFS"),
         (
+            &["--dictionary", "legendre+switch", "--degree", "2"][..],
+            "no switching functions",
+        ),
+        (
             &[
                 "--dictionary",
                 "legendre+rbf",

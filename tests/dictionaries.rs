@@ -341,3 +341,94 @@ fn an_encoder_added_to_polynomials_learns_what_they_miss() {
     // An encoder's outputs are lifted on the host, and so is a union holding one.
     assert!(trained.dictionary.shader_lift().is_none());
 }
+
+/// Switch observables follow the kinks of a switched flow map: on cable3 (a slack cable
+/// goes taut within a step), Legendre 2 with `max(s_i(x_j), 0) · [x, 1]` at five drift
+/// times (133 observables) fits the one-step map far better than Legendre 3 (84), which
+/// only smooths across the kinks: state MSE on 5,400 QMC pairs 2.7e-2 → 1.3e-5 measured
+/// (×2,000; asserted ×100). And so does the held-out rollout the selection scores: the
+/// default grid holds the union for cable3, not for the smooth pendulum.
+#[test]
+fn switch_observables_follow_the_kinks_of_a_switched_flow_map() {
+    use bkde::switching::SwitchSpec;
+    let mut config = EdmdConfig::new(SystemKind::Cable3);
+    config.samples = SampleRequest::Raw(100_000);
+    config.validation = Validation::Seeded { count: 8, seed: 4 };
+    config.steps = Some(10);
+    config.dictionary = DictionarySpec::Polynomial(PolynomialSpec::legendre(3));
+    let poly = edmd::run(&config, &Cpu, &Silent).unwrap();
+    config.dictionary = DictionarySpec::Union(vec![
+        DictionarySpec::Polynomial(PolynomialSpec::legendre(2)),
+        DictionarySpec::Switch(SwitchSpec::default()),
+    ]);
+    let switch = edmd::run(&config, &Cpu, &Silent).unwrap();
+    assert_eq!(switch.dictionary.dim(), 28 + 5 * 3 * 7);
+    assert_eq!(switch.dictionary.shader_lift(), None);
+    let mse = |r: &edmd::EdmdRun| r.model.diagnostics.train.state_mse;
+    eprintln!(
+        "cable3 one-step state MSE: Legendre 3 {:e}, Legendre 2 + switch {:e}",
+        mse(&poly),
+        mse(&switch)
+    );
+    assert!(mse(&switch) * 100.0 < mse(&poly));
+    let mae = |r: &edmd::EdmdRun, t: usize| {
+        r.method.stats(bkde::eval::Rollout::Reencode).mean[t][..3]
+            .iter()
+            .sum::<f64>()
+    };
+    assert!(mae(&switch, 10) * 10.0 < mae(&poly, 10));
+
+    let has_switch = |o: &SelectOptions| {
+        o.dictionaries
+            .iter()
+            .any(|d| serde_json::to_string(d).unwrap().contains("\"switch\""))
+    };
+    let cable3 = SystemKind::Cable3.build(Default::default()).unwrap();
+    let pendulum = SystemKind::Pendulum.build(Default::default()).unwrap();
+    assert!(has_switch(&SelectOptions::default_for(cable3.as_ref())));
+    assert!(!has_switch(&SelectOptions::default_for(pendulum.as_ref())));
+}
+
+/// A system without switching functions, or zero drift times, is a clear error.
+#[test]
+fn switch_observables_need_a_switched_system_and_a_drift_time() {
+    use bkde::switching::{SwitchDictionary, SwitchSpec};
+    let pendulum = SystemKind::Pendulum.build(Default::default()).unwrap();
+    let err = SwitchDictionary::new(pendulum.as_ref(), SwitchSpec::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no switching functions"), "{err}");
+    let cable3 = SystemKind::Cable3.build(Default::default()).unwrap();
+    let err = SwitchDictionary::new(
+        cable3.as_ref(),
+        SwitchSpec {
+            times: 0,
+            degree: 1,
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("switch times"), "{err}");
+    // One drift time is τ = 0 alone: the switching functions at the state itself.
+    let one = SwitchDictionary::new(
+        cable3.as_ref(),
+        SwitchSpec {
+            times: 1,
+            degree: 0,
+        },
+    )
+    .unwrap();
+    assert_eq!(one.dim(), 6 + 3);
+    let x = [0.0, 0.0, -0.95, 0.1, 0.0, 0.0];
+    let mut z = vec![0.0; one.dim()];
+    one.lift(&x, &mut z);
+    let mut s = [0.0; 3];
+    cable3.switch_values(&x, &mut s);
+    for (zi, si) in z[6..].iter().zip(s) {
+        assert_eq!(*zi, si.max(0.0));
+    }
+    assert!(
+        s.iter().any(|&v| v > 0.0),
+        "a cable is taut at {x:?}: {s:?}"
+    );
+}

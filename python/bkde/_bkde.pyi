@@ -151,6 +151,8 @@ def fit_edmd(
     encoder_seed: int = 0,
     train_steps: int = 0,
     train_lr: float = 1e-2,
+    switch_times: int = 5,
+    switch_degree: int = 1,
     samples: Optional[int] = None,
     raw: bool = True,
     start: int = 0,

@@ -130,7 +130,8 @@ class EDMD(_Model):
     dictionary : ``"rbf"`` (Gaussian RBFs), ``"thin-plate"`` (thin-plate splines
         ``r² ln r`` at the RBF centres, no width), ``"legendre"`` or ``"chebyshev"``
         (orthogonal polynomials on the state box), or the unions ``"legendre+rbf"``,
-        ``"legendre+thin-plate"``; the state is always in it.
+        ``"legendre+thin-plate"``, ``"legendre+switch"`` (with a switched system's switch
+        observables); the state is always in it.
     n_rbf, width_factor, width, centres : the RBFs: their count (centres at the first
         Halton points of the region, or ``centres`` given, ``n x d``), and their width,
         ``width_factor`` times the mean centre spacing or ``width`` in box-normalised units.
@@ -154,6 +155,10 @@ class EDMD(_Model):
         step); the record is ``training_``. It helps where the exact solve is well
         conditioned (narrow RBFs, low-degree polynomials with an encoder), not where it is
         at the rounding floor (the default 4x width).
+    switch_times, switch_degree : the switch observables (``"legendre+switch"``):
+        ``max(s_i(x_j), 0) q_k(x)`` for each switching function ``s_i`` at the state moved
+        by a midpoint step of ``0, dt / (n - 1), ..., dt`` (``n = switch_times``), times
+        Legendre polynomials ``q_k`` up to ``switch_degree``.
     integrator, substeps : the flow map of the QMC pairs (``"rk4"`` or ``"rk8"``).
     device : ``"cpu"`` (f64 reference), ``"gpu"`` or ``"auto"``.
     progress : ``None`` (silent), or ``callback(phase, done, total)``.
@@ -185,6 +190,8 @@ class EDMD(_Model):
         encoder_seed: int = 0,
         train_steps: int = 0,
         train_lr: float = 1e-2,
+        switch_times: int = 5,
+        switch_degree: int = 1,
         integrator: str = "rk4",
         substeps: Optional[int] = None,
         device: str = "cpu",
@@ -208,6 +215,8 @@ class EDMD(_Model):
         self.encoder_seed = encoder_seed
         self.train_steps = train_steps
         self.train_lr = train_lr
+        self.switch_times = switch_times
+        self.switch_degree = switch_degree
         self.integrator = integrator
         self.substeps = substeps
         self.device = device
@@ -219,7 +228,8 @@ class EDMD(_Model):
         names = [
             "dictionary", "n_rbf", "width_factor", "width", "centres", "degree", "index_set",
             "angles", "solver", "rcond", "select", "select_degrees", "select_rbf", "select_rcond",
-            "encoder", "encoder_seed", "train_steps", "train_lr", "integrator", "substeps", "device", "progress",
+            "encoder", "encoder_seed", "train_steps", "train_lr", "switch_times", "switch_degree",
+            "integrator", "substeps", "device", "progress",
         ]
         return {k: getattr(self, k) for k in names}
 
@@ -278,6 +288,8 @@ class EDMD(_Model):
             encoder_seed=int(self.encoder_seed),
             train_steps=int(self.train_steps),
             train_lr=float(self.train_lr),
+            switch_times=int(self.switch_times),
+            switch_degree=int(self.switch_degree),
             samples=samples,
             raw=raw,
             start=int(start),

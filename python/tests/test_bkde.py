@@ -393,6 +393,23 @@ def test_angle_coordinates_take_the_periodic_trigonometric_family(pendulum):
         bkde.EDMD("legendre", degree=5, angles=[2]).fit(system=pendulum)
 
 
+def test_switch_observables_on_a_switched_system(pendulum):
+    cable3 = bkde.System.builtin("cable3")
+    poly = bkde.EDMD("legendre", degree=3).fit(system=cable3, samples=100_000)
+    switch = bkde.EDMD("legendre+switch", degree=2).fit(system=cable3, samples=100_000)
+    assert switch.n_observables_ == 28 + 5 * 3 * 7
+    assert switch.get_params()["switch_times"] == 5
+    # The kinks of slack cables: x2,000 on the one-step state MSE (the Rust test).
+    mse = lambda m: m.diagnostics_["train"]["state_mse"]
+    assert mse(switch) < 0.01 * mse(poly)
+    fewer = bkde.EDMD("legendre+switch", degree=2, switch_times=2, switch_degree=0).fit(
+        system=cable3, samples=100_000
+    )
+    assert fewer.n_observables_ == 28 + 2 * 3
+    with pytest.raises(ValueError, match="no switching functions"):
+        bkde.EDMD("legendre+switch", degree=2).fit(system=pendulum, samples=2_000)
+
+
 def test_thin_plate_splines_trained_rbfs_and_an_added_encoder(pendulum):
     tps = bkde.EDMD("thin-plate", n_rbf=60).fit(system=pendulum, samples=10_000)
     assert tps.n_observables_ == 62

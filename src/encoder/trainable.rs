@@ -146,7 +146,7 @@ impl Trainable for Dictionary {
         match self {
             Self::Rbf(r) => r.n_params(),
             Self::Encoder(e) => Trainable::n_params(e),
-            Self::Polynomial(_) => 0,
+            Self::Polynomial(_) | Self::Switch(_) => 0,
             Self::Union(parts) => parts.iter().map(Trainable::n_params).sum(),
         }
     }
@@ -154,7 +154,7 @@ impl Trainable for Dictionary {
         match self {
             Self::Rbf(r) => r.params(),
             Self::Encoder(e) => Trainable::params(e),
-            Self::Polynomial(_) => Vec::new(),
+            Self::Polynomial(_) | Self::Switch(_) => Vec::new(),
             Self::Union(parts) => parts.iter().flat_map(Trainable::params).collect(),
         }
     }
@@ -169,7 +169,7 @@ impl Trainable for Dictionary {
         Ok(match self {
             Self::Rbf(r) => Self::Rbf(r.with_params(p)?),
             Self::Encoder(e) => Self::Encoder(Trainable::with_params(e, p)?),
-            Self::Polynomial(_) => self.clone(),
+            Self::Polynomial(_) | Self::Switch(_) => self.clone(),
             Self::Union(parts) => {
                 let mut at = 0;
                 let mut out = Vec::with_capacity(parts.len());
@@ -187,7 +187,7 @@ impl Trainable for Dictionary {
         match self {
             Self::Rbf(r) => r.add_vjp(xs, dg, grad),
             Self::Encoder(e) => Trainable::add_vjp(e, xs, dg, grad),
-            Self::Polynomial(_) => Ok(()),
+            Self::Polynomial(_) | Self::Switch(_) => Ok(()),
             Self::Union(parts) => {
                 // Each part's rows of the cotangent, its slice of the gradient.
                 let d = self.state_dim();

@@ -263,6 +263,8 @@ crate::choice! {
         ThinPlate = "thin-plate",
         /// Legendre polynomials and thin-plate splines together.
         LegendreThinPlate = "legendre+thin-plate",
+        /// Legendre polynomials and a switched system's switch observables together.
+        LegendreSwitch = "legendre+switch",
     }
 }
 
@@ -350,6 +352,8 @@ impl EncoderSpec {
 pub enum DictionarySpec {
     Rbf(RbfSpec),
     Polynomial(PolynomialSpec),
+    /// Switch observables ([`crate::switching`]).
+    Switch(crate::switching::SwitchSpec),
     /// A freshly initialised encoder (trained with the dictionary, `EdmdConfig::train`).
     Encoder(EncoderSpec),
     /// The state once, then every part's observables.
@@ -366,7 +370,8 @@ impl Default for DictionarySpec {
 impl DictionarySpec {
     /// The dictionary of `kind` as a front-end describes it: `rbf` for the RBF part (its
     /// kernel replaced by the kind's), `poly` for the polynomial part (its basis replaced
-    /// by the kind's; a union takes Legendre polynomials).
+    /// by the kind's; a union takes Legendre polynomials), the default switch observables
+    /// ([`DictionarySpec::set_switch`] replaces them).
     pub fn of_kind(kind: DictionaryKind, rbf: RbfSpec, poly: PolynomialSpec) -> Self {
         use crate::polynomial::PolyBasis;
         let poly = |basis| Self::Polynomial(PolynomialSpec { basis, ..poly });
@@ -388,6 +393,10 @@ impl DictionarySpec {
                 poly(PolyBasis::Legendre),
                 radial(RbfKernel::ThinPlate),
             ]),
+            DictionaryKind::LegendreSwitch => Self::Union(vec![
+                poly(PolyBasis::Legendre),
+                Self::Switch(Default::default()),
+            ]),
         }
     }
 
@@ -402,10 +411,19 @@ impl DictionarySpec {
         Self::Union(parts)
     }
 
+    /// `spec` for every switch part.
+    pub fn set_switch(&mut self, spec: crate::switching::SwitchSpec) {
+        match self {
+            Self::Switch(s) => *s = spec,
+            Self::Union(parts) => parts.iter_mut().for_each(|p| p.set_switch(spec)),
+            Self::Rbf(_) | Self::Polynomial(_) | Self::Encoder(_) => {}
+        }
+    }
+
     /// The coordinates `angles` ([`PolynomialSpec::angles`]) in every polynomial part.
     pub fn set_angles(&mut self, angles: u32) {
         match self {
-            Self::Rbf(_) | Self::Encoder(_) => {}
+            Self::Rbf(_) | Self::Switch(_) | Self::Encoder(_) => {}
             Self::Polynomial(p) => p.angles = angles,
             Self::Union(parts) => parts.iter_mut().for_each(|p| p.set_angles(angles)),
         }
@@ -428,6 +446,7 @@ impl DictionarySpec {
                 }
             }
             Self::Polynomial(p) => format!("{} {} {}", p.basis, p.index_set, p.degree),
+            Self::Switch(s) => format!("switch {}x{}", s.times, s.degree),
             Self::Encoder(e) => format!("encoder {:?}", e.hidden),
             Self::Union(parts) => parts
                 .iter()
@@ -443,6 +462,9 @@ impl DictionarySpec {
             Self::Rbf(r) => Dictionary::Rbf(r.build(sys)?),
             Self::Polynomial(p) => {
                 Dictionary::Polynomial(PolynomialDictionary::new(sys.bounds(), *p)?)
+            }
+            Self::Switch(s) => {
+                Dictionary::Switch(crate::switching::SwitchDictionary::new(sys, *s)?)
             }
             Self::Encoder(e) => Dictionary::Encoder(e.build(sys.dim())?),
             Self::Union(parts) => Dictionary::union(
@@ -480,6 +502,11 @@ impl Serialize for DictionarySpec {
                 "degree": p.degree,
                 "index_set": p.index_set,
                 "angles": crate::polynomial::angle_list(p.angles),
+            }),
+            Self::Switch(w) => serde_json::json!({
+                "kind": "switch",
+                "times": w.times,
+                "degree": w.degree,
             }),
             Self::Encoder(e) => serde_json::json!({
                 "kind": "encoder",

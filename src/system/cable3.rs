@@ -100,6 +100,9 @@ impl Cable3 {
 }
 
 impl System for Cable3 {
+    fn shared(&self) -> Option<std::sync::Arc<dyn System>> {
+        Some(std::sync::Arc::new(self.clone()))
+    }
     fn name(&self) -> &'static str {
         "cable3"
     }

@@ -341,6 +341,9 @@ struct Params<'a> {
 }
 
 impl System for ExternalSystem {
+    fn shared(&self) -> Option<std::sync::Arc<dyn System>> {
+        Some(std::sync::Arc::new(self.clone()))
+    }
     fn name(&self) -> &'static str {
         self.inner.name
     }

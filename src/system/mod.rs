@@ -89,6 +89,11 @@ pub trait System: Send + Sync + std::fmt::Debug {
     fn rhs(&self, x: &[f64], mode: Mode, dx: &mut [f64]);
     /// Model parameters, for reports.
     fn params(&self) -> serde_json::Value;
+    /// A shared copy of the system, for what outlives the borrow it was given (the switch
+    /// observables evaluate its right-hand side when they lift); `None` when it has none.
+    fn shared(&self) -> Option<std::sync::Arc<dyn System>> {
+        None
+    }
     /// The rest state every trajectory of the damped system tends to (the equilibrium
     /// predictor `x̂_t = x_eq` is the baseline a model must beat at long horizons);
     /// `None` when the system does not know it.

@@ -62,6 +62,9 @@ impl Pendulum {
 }
 
 impl System for Pendulum {
+    fn shared(&self) -> Option<std::sync::Arc<dyn System>> {
+        Some(std::sync::Arc::new(self.clone()))
+    }
     fn name(&self) -> &'static str {
         "pendulum"
     }

@@ -1112,6 +1112,9 @@ fn default_energy_band(sys: &FileSystem) -> f64 {
 }
 
 impl System for FileSystem {
+    fn shared(&self) -> Option<std::sync::Arc<dyn System>> {
+        Some(std::sync::Arc::new(self.clone()))
+    }
     fn name(&self) -> &'static str {
         self.name
     }

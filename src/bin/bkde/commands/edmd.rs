@@ -33,8 +33,9 @@ pub struct Args {
     count: CountArgs,
     /// The dictionary: rbf (Gaussian RBFs, --rbf*), thin-plate (thin-plate splines r^2 ln r
     /// at the RBF centres, no width), legendre or chebyshev (orthogonal polynomials on the
-    /// state box, --degree, --index-set), or legendre+rbf, legendre+thin-plate (unions);
-    /// the state is always in it.
+    /// state box, --degree, --index-set), or legendre+rbf, legendre+thin-plate,
+    /// legendre+switch (unions; switch: a switched system's switching functions at drifted
+    /// states, --switch-times, --switch-degree); the state is always in it.
     #[arg(long, value_parser = choice::<DictionaryKind>(), default_value_t = DictionaryKind::Rbf)]
     dictionary: DictionaryKind,
     /// Largest polynomial degree (legendre, chebyshev).
@@ -73,6 +74,14 @@ pub struct Args {
         allow_hyphen_values = true
     )]
     select_rcond: Option<Vec<f64>>,
+    /// Drift times of the switch observables (legendre+switch): the switching functions
+    /// at the state moved by a midpoint step of 0, dt/(n-1), ..., dt.
+    #[arg(long, default_value_t = bkde::switching::SwitchSpec::default().times)]
+    switch_times: usize,
+    /// Degree of the Legendre polynomials that multiply each switch observable (0: the
+    /// constant alone).
+    #[arg(long, default_value_t = bkde::switching::SwitchSpec::default().degree)]
+    switch_degree: usize,
     /// Number of Gaussian RBFs (centres: first Halton points of the energy region).
     #[arg(long, default_value_t = 100)]
     rbf: usize,
@@ -200,6 +209,10 @@ pub fn exec(a: Args) -> Result<()> {
     }
     .with_angles(&a.angles)?;
     config.dictionary = DictionarySpec::of_kind(a.dictionary, rbf, poly);
+    config.dictionary.set_switch(bkde::switching::SwitchSpec {
+        times: a.switch_times,
+        degree: a.switch_degree,
+    });
     if let Some(hidden) = &a.encoder {
         config.dictionary = config.dictionary.with_encoder(EncoderSpec {
             hidden: hidden.clone(),
@@ -221,7 +234,8 @@ pub fn exec(a: Args) -> Result<()> {
                 .extend(SelectOptions::polynomials(&degrees, basis, a.index_set));
         }
         if let Some(counts) = &a.select_rbf {
-            opts.dictionaries.retain(is_poly);
+            opts.dictionaries
+                .retain(|d| !matches!(d, DictionarySpec::Rbf(_)));
             opts.dictionaries.extend(
                 counts
                     .iter()
