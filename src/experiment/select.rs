@@ -49,8 +49,10 @@ pub struct SelectOptions {
 impl SelectOptions {
     /// The default grid for `sys`: Legendre polynomials of total degree 8, 11, 14, … (up
     /// to 2 states) or 2, 3, 4, … (more states), as long as they have at most
-    /// [`MAX_DEFAULT_OBSERVABLES`] observables, and 100, 200 and 400 Gaussian RBFs (4x
-    /// spacing), each with no cut-off, 1e-13, 1e-11 and the solver's default.
+    /// [`MAX_DEFAULT_OBSERVABLES`] observables, 100, 200 and 400 Gaussian RBFs (4x
+    /// spacing), and for a switched system Legendre 2 with switch observables (5 times ×
+    /// degree 1, 3 times × degree 2; [`crate::switching`]), each with no cut-off, 1e-13,
+    /// 1e-11 and the solver's default.
     pub fn default_for(sys: &dyn System) -> Self {
         let d = sys.dim();
         let size = |p: usize| (1..=d).fold(1.0f64, |acc, i| acc * (p + i) as f64 / i as f64);
@@ -70,6 +72,23 @@ impl SelectOptions {
                 .filter(|&c| c + d <= MAX_DEFAULT_OBSERVABLES)
                 .map(|c| DictionarySpec::Rbf(RbfSpec::halton(c))),
         );
+        // A switched system's kinks: Legendre 2 with switch observables.
+        if sys.n_switches() > 0 && sys.has_dynamics() && sys.shared().is_some() {
+            let switches = sys.n_switches() as f64;
+            dictionaries.extend(
+                [(5, 1), (3, 2)]
+                    .into_iter()
+                    .filter(|&(t, q)| {
+                        size(2) + t as f64 * switches * size(q) <= MAX_DEFAULT_OBSERVABLES as f64
+                    })
+                    .map(|(times, degree)| {
+                        DictionarySpec::Union(vec![
+                            DictionarySpec::Polynomial(PolynomialSpec::legendre(2)),
+                            DictionarySpec::Switch(crate::switching::SwitchSpec { times, degree }),
+                        ])
+                    }),
+            );
+        }
         Self {
             dictionaries,
             rconds: vec![Some(0.0), Some(1e-13), Some(1e-11), None],
