@@ -31,8 +31,11 @@ use crate::system::System;
 /// Largest number of drift times a [`SwitchDictionary`] takes.
 pub const MAX_TIMES: usize = 64;
 
+/// Largest number of observables a [`SwitchDictionary`] builds (as polynomials).
+pub const MAX_OBSERVABLES: usize = crate::polynomial::MAX_TERMS;
+
 // The error messages spell these limits out.
-const _: () = assert!(MAX_TIMES == 64 && MAX_STATE_DIM == 32);
+const _: () = assert!(MAX_TIMES == 64 && MAX_STATE_DIM == 32 && MAX_OBSERVABLES == 20_000);
 
 /// Which switch observables: `times` drift times over `[0, dt]` (`n`, at least 1; with 1
 /// only `τ = 0`), multiplied by the Legendre polynomials of total degree up to `degree`.
@@ -121,6 +124,18 @@ impl SwitchDictionary {
             )?),
         };
         let n = spec.times;
+        let count = n * sys.n_switches() * multipliers(poly.as_ref(), spec.degree, sys.dim());
+        if count > MAX_OBSERVABLES {
+            return Err(Error::invalid(
+                "switch observables",
+                format!(
+                    "{count} ({n} times x {} switches x {} polynomials)",
+                    sys.n_switches(),
+                    count / (n * sys.n_switches())
+                ),
+                "at most 20,000 (fewer times or a lower degree)",
+            ));
+        }
         let taus = (0..n)
             .map(|j| match n {
                 1 => 0.0,
@@ -139,14 +154,9 @@ impl SwitchDictionary {
         self.spec
     }
 
-    /// Multipliers per switch and time: the constant (degree 0), `[x, 1]` (degree 1: the
-    /// affine functions), or the polynomials' lift `[x, 1, g_α]`.
+    /// Multipliers per switch and time ([`multipliers`]).
     fn multipliers(&self) -> usize {
-        match (&self.poly, self.spec.degree) {
-            (Some(p), _) => p.dim(),
-            (None, 0) => 1,
-            (None, _) => self.system.dim() + 1,
-        }
+        multipliers(self.poly.as_ref(), self.spec.degree, self.system.dim())
     }
 
     /// Observables after the state.
@@ -213,5 +223,15 @@ impl Observables for SwitchDictionary {
             "switches": self.system.n_switches(),
             "count": self.count(),
         })
+    }
+}
+
+/// Multipliers per switch and time: the constant (degree 0), `[x, 1]` (degree 1: the
+/// affine functions of `d` states), or the polynomials' lift `[x, 1, g_α]`.
+fn multipliers(poly: Option<&PolynomialDictionary>, degree: usize, d: usize) -> usize {
+    match (poly, degree) {
+        (Some(p), _) => p.dim(),
+        (None, 0) => 1,
+        (None, _) => d + 1,
     }
 }

@@ -389,7 +389,8 @@ fn switch_observables_follow_the_kinks_of_a_switched_flow_map() {
     assert!(!has_switch(&SelectOptions::default_for(pendulum.as_ref())));
 }
 
-/// A system without switching functions, or zero drift times, is a clear error.
+/// A system without switching functions, zero drift times or too many observables is a
+/// clear error.
 #[test]
 fn switch_observables_need_a_switched_system_and_a_drift_time() {
     use bkde::switching::{SwitchDictionary, SwitchSpec};
@@ -409,6 +410,17 @@ fn switch_observables_need_a_switched_system_and_a_drift_time() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("switch times"), "{err}");
+    // 64 times x 3 cables x C(16, 6) polynomials of degree 10: far too many.
+    let err = SwitchDictionary::new(
+        cable3.as_ref(),
+        SwitchSpec {
+            times: 64,
+            degree: 10,
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("at most 20,000"), "{err}");
     // One drift time is τ = 0 alone: the switching functions at the state itself.
     let one = SwitchDictionary::new(
         cable3.as_ref(),
