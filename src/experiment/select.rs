@@ -51,8 +51,8 @@ impl SelectOptions {
     /// to 2 states) or 2, 3, 4, … (more states), as long as they have at most
     /// [`MAX_DEFAULT_OBSERVABLES`] observables, 100, 200 and 400 Gaussian RBFs (4x
     /// spacing), and for a switched system Legendre 2 with switch observables (5 times ×
-    /// degree 1, 3 times × degree 2; [`crate::switching`]), each with no cut-off, 1e-13,
-    /// 1e-11 and the solver's default.
+    /// degree 1 and 2, up to twice as many observables; [`crate::switching`]), each with no
+    /// cut-off, 1e-13, 1e-11 and the solver's default.
     pub fn default_for(sys: &dyn System) -> Self {
         let d = sys.dim();
         let size = |p: usize| (1..=d).fold(1.0f64, |acc, i| acc * (p + i) as f64 / i as f64);
@@ -72,14 +72,17 @@ impl SelectOptions {
                 .filter(|&c| c + d <= MAX_DEFAULT_OBSERVABLES)
                 .map(|c| DictionarySpec::Rbf(RbfSpec::halton(c))),
         );
-        // A switched system's kinks: Legendre 2 with switch observables.
+        // A switched system's kinks: Legendre 2 with switch observables, allowed twice the
+        // size (they are worth it: on cable3 5 x 2, 448 observables, is x2 more accurate
+        // at step 10 than 5 x 1, 133).
         if sys.n_switches() > 0 && sys.has_dynamics() && sys.shared().is_some() {
             let switches = sys.n_switches() as f64;
             dictionaries.extend(
-                [(5, 1), (3, 2)]
+                [(5, 1), (5, 2)]
                     .into_iter()
                     .filter(|&(t, q)| {
-                        size(2) + t as f64 * switches * size(q) <= MAX_DEFAULT_OBSERVABLES as f64
+                        size(2) + t as f64 * switches * size(q)
+                            <= 2.0 * MAX_DEFAULT_OBSERVABLES as f64
                     })
                     .map(|(times, degree)| {
                         DictionarySpec::Union(vec![
