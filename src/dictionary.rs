@@ -220,9 +220,9 @@ impl Observables for Dictionary {
         match self {
             Self::Rbf(r) => r.shader_lift(),
             Self::Polynomial(p) => p.shader_lift(),
-            Self::Switch(_) | Self::Encoder(_) => None,
-            // Fused when every part is (an encoder's outputs and the switch observables
-            // are lifted on the host).
+            Self::Switch(s) => s.shader_lift(),
+            Self::Encoder(_) => None,
+            // Fused when every part is (an encoder's outputs are lifted on the host).
             Self::Union(parts) => ShaderLift::union(
                 parts
                     .iter()

@@ -44,7 +44,7 @@ pub trait Observables: Send + Sync {
 }
 
 /// A lifting described by its data, in a form the GPU's Gram kernel evaluates in the shader
-/// (`shaders/z_lift.wgsl` with `z_rbf.wgsl`, `z_poly.wgsl`).
+/// (`shaders/z_lift.wgsl` with `z_rbf.wgsl`, `z_poly.wgsl`, `z_switch.wgsl`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum ShaderLift<'a> {
     /// `z = [x, g(x)]` with radial functions of box-normalised coordinates,
@@ -68,6 +68,20 @@ pub enum ShaderLift<'a> {
         angles: u32,
         alphas: &'a [u8],
     },
+    /// `z = [x, g(x)]` with switch observables `max(s_i(x_τ), 0) · q_k(x)`
+    /// ([`crate::switching`]), evaluated by the system's own WGSL piece.
+    Switch {
+        /// The system's WGSL piece and its parameters ([`crate::system::System::wgsl`]).
+        system: &'a str,
+        params: &'a [f32],
+        dim: usize,
+        switches: usize,
+        taus: &'a [f64],
+        /// 0: the constant; 1: `[x, 1]`; 2 and more: `[x, g_α]` with the Legendre
+        /// polynomials `poly` (its box and multi-indices).
+        degree: usize,
+        poly: Option<(&'a [f64], &'a [f64], &'a [u8])>,
+    },
     /// `z = [x, g_1(x), g_2(x), …]`: the state once, then each part's observables (parts
     /// of one state dimension, none of them a union; [`ShaderLift::union`]).
     Union(Vec<ShaderLift<'a>>),
@@ -78,6 +92,8 @@ pub enum ShaderLift<'a> {
 pub enum ShaderLiftKind {
     Rbf(RbfKernel),
     Polynomial(crate::polynomial::PolyBasis),
+    /// Switch observables of the system whose WGSL piece this is.
+    Switch(String),
     /// The parts' kinds in order (none a union).
     Union(Vec<ShaderLiftKind>),
 }
@@ -123,6 +139,7 @@ impl<'a> ShaderLift<'a> {
     pub fn state_dim(&self) -> usize {
         match self {
             Self::Rbf { lo, .. } | Self::Polynomial { lo, .. } => lo.len(),
+            Self::Switch { dim, .. } => *dim,
             Self::Union(parts) => parts.first().map_or(0, |p| p.state_dim()),
         }
     }
@@ -133,6 +150,20 @@ impl<'a> ShaderLift<'a> {
         match self {
             Self::Rbf { centres, .. } => centres.len() / d,
             Self::Polynomial { alphas, .. } => alphas.len() / d,
+            Self::Switch {
+                switches,
+                taus,
+                degree,
+                poly,
+                ..
+            } => {
+                let multipliers = match (degree, poly) {
+                    (0, _) => 1,
+                    (_, None) => d + 1,
+                    (_, Some((_, _, alphas))) => d + alphas.len() / d,
+                };
+                taus.len() * switches * multipliers
+            }
             Self::Union(parts) => parts.iter().map(ShaderLift::count).sum(),
         }
     }
@@ -147,6 +178,7 @@ impl<'a> ShaderLift<'a> {
         match self {
             Self::Rbf { kernel, .. } => ShaderLiftKind::Rbf(*kernel),
             Self::Polynomial { basis, .. } => ShaderLiftKind::Polynomial(*basis),
+            Self::Switch { system, .. } => ShaderLiftKind::Switch(system.to_string()),
             Self::Union(parts) => ShaderLiftKind::Union(parts.iter().map(Self::kind).collect()),
         }
     }

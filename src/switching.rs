@@ -18,13 +18,16 @@
 //!
 //! The drift is a cheap guess of where the step goes, not the flow: one midpoint step of
 //! `dt` where the training pairs take `substeps` RK4 steps with the switches located.
+//!
+//! A system with a WGSL piece is lifted in the GPU's Gram kernel too
+//! (`shaders/z_switch.wgsl`, calling the piece's `rhs` and `switch_value` in f32).
 
 use std::sync::Arc;
 
 use serde_json::json;
 
 use crate::error::{Error, Result};
-use crate::observables::{Observables, MAX_STATE_DIM};
+use crate::observables::{Observables, ShaderLift, MAX_STATE_DIM};
 use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::system::System;
 
@@ -60,6 +63,8 @@ impl Default for SwitchSpec {
 #[derive(Clone)]
 pub struct SwitchDictionary {
     system: Arc<dyn System>,
+    /// The system's WGSL piece, for the GPU's shader lift (`None`: lifted on the host).
+    wgsl: Option<crate::system::Wgsl>,
     spec: SwitchSpec,
     /// The multipliers of degree 2 and more, with `x` and the constant (`None` below 2).
     poly: Option<PolynomialDictionary>,
@@ -143,6 +148,7 @@ impl SwitchDictionary {
             })
             .collect();
         Ok(Self {
+            wgsl: sys.wgsl(),
             system,
             spec,
             poly,
@@ -214,6 +220,27 @@ impl Observables for SwitchDictionary {
                 at += q.len();
             }
         }
+    }
+    fn shader_lift(&self) -> Option<ShaderLift<'_>> {
+        let w = self.wgsl.as_ref()?;
+        let poly = match &self.poly {
+            None => None,
+            Some(p) => match p.shader_lift()? {
+                ShaderLift::Polynomial {
+                    lo, scale, alphas, ..
+                } => Some((lo, scale, alphas)),
+                _ => return None,
+            },
+        };
+        Some(ShaderLift::Switch {
+            system: &w.source,
+            params: &w.params,
+            dim: self.system.dim(),
+            switches: self.system.n_switches(),
+            taus: &self.taus,
+            degree: self.spec.degree,
+            poly,
+        })
     }
     fn describe(&self) -> serde_json::Value {
         json!({

@@ -363,7 +363,9 @@ fn switch_observables_follow_the_kinks_of_a_switched_flow_map() {
     ]);
     let switch = edmd::run(&config, &Cpu, &Silent).unwrap();
     assert_eq!(switch.dictionary.dim(), 28 + 5 * 3 * 7);
-    assert_eq!(switch.dictionary.shader_lift(), None);
+    // cable3 has a WGSL piece: the GPU's Gram kernel lifts the union in the shader.
+    let lift = switch.dictionary.shader_lift().expect("a shader lift");
+    assert_eq!(lift.dim(), switch.dictionary.dim());
     let mse = |r: &edmd::EdmdRun| r.model.diagnostics.train.state_mse;
     eprintln!(
         "cable3 one-step state MSE: Legendre 3 {:e}, Legendre 2 + switch {:e}",

@@ -769,10 +769,50 @@ fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
     assert!(err.contains("rk4, not rk8"), "{err}");
 }
 
+/// Switch observables on the GPU path (cable3 sampled and flowed on the GPU, the Gram
+/// solver's sums lifted in the shader by the system's WGSL piece) reach the CPU's
+/// validation MAE within 5 % (measured on lavapipe: within 0.1 %), with either solver.
+#[test]
+fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
+    use bkde::experiment::edmd::{self, EdmdConfig};
+    use bkde::experiment::{DictionaryKind, DictionarySpec, RbfSpec};
+    let ctx = need_gpu!();
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let mut config = EdmdConfig::new(bkde::SystemKind::Cable3);
+    config.samples = SampleRequest::Raw(200_000);
+    config.validation = bkde::experiment::Validation::Seeded { count: 16, seed: 5 };
+    config.steps = Some(10);
+    config.dictionary = DictionarySpec::of_kind(
+        DictionaryKind::LegendreSwitch,
+        RbfSpec::halton(1),
+        bkde::polynomial::PolynomialSpec::legendre(2),
+    );
+    let silent = bkde::progress::Silent;
+    for solver in [Solver::Qr, Solver::Gram] {
+        config.kde = bkde::KdeOptions::new(solver);
+        let g = edmd::run(&config, &gpu, &silent).unwrap();
+        let c = edmd::run(&config, &Cpu, &silent).unwrap();
+        for t in [1, 10] {
+            let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+            let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+            eprintln!("switch 5x1, {solver}, step {t}: GPU path {eg:?}, CPU {ec:?}");
+            for (a, b) in eg.iter().zip(ec).take(3) {
+                assert!(
+                    (a - b).abs() <= 0.05 * b,
+                    "{solver}, step {t}: {a:e} vs {b:e}"
+                );
+            }
+        }
+    }
+}
+
 /// Every dictionary the Gram kernel lifts in the shader, against the CPU's f64 Gram sums of
 /// the same f32-rounded pairs: Gaussian and thin-plate RBFs, Legendre and Chebyshev
-/// polynomials, the trigonometric family of an angle, and unions of polynomials and RBFs,
-/// on the pendulum (2-D) and cable3 (6-D). The f32 lift is the error: each observable is
+/// polynomials, the trigonometric family of an angle, unions of polynomials and RBFs, and
+/// cable3's switch observables (its own WGSL piece drifts the state), on the pendulum (2-D)
+/// and cable3 (6-D); the last part's block alone as well as the whole matrix. The switch
+/// block is the largest (3.9e-7 on lavapipe): a cable's stretch `|P − P_i| − L0` loses
+/// digits to cancellation in f32. The f32 lift is the error: each observable is
 /// a product of `d` factors, each off by its recurrence's rounding (a few ulp per degree, ~1e-6 relative at degree 10), the
 /// Taylor sine and cosine (1 ulp, growing one ulp a multiple of the angle) or `log` (3 ulp),
 /// so the sums agree to `TOL` = 2e-6 in the Frobenius norm: ten times the largest measured
@@ -812,6 +852,22 @@ fn every_shader_lift_matches_the_cpu_lift() {
             Dictionary::union(vec![Dictionary::Polynomial(poly), Dictionary::Rbf(rbf)]).unwrap(),
         ) as Box<dyn Observables>
     };
+    // Switch observables, evaluated by the system's own WGSL piece.
+    let switch = |sys: &dyn System, times, degree| {
+        let poly = PolynomialDictionary::new(sys.bounds(), legendre(2)).unwrap();
+        let switch = bkde::switching::SwitchDictionary::new(
+            sys,
+            bkde::switching::SwitchSpec { times, degree },
+        )
+        .unwrap();
+        Box::new(
+            Dictionary::union(vec![
+                Dictionary::Polynomial(poly),
+                Dictionary::Switch(switch),
+            ])
+            .unwrap(),
+        ) as Box<dyn Observables>
+    };
     let cases: Vec<(&str, &dyn System, Box<dyn Observables>)> = vec![
         ("thin-plate 60", &p, rbf(&p, 60, RbfKernel::ThinPlate)),
         (
@@ -847,6 +903,9 @@ fn every_shader_lift_matches_the_cpu_lift() {
             &c,
             union(&c, legendre(2), 40, RbfKernel::Gaussian),
         ),
+        ("legendre 2 + switch 5x1, cable3", &c, switch(&c, 5, 1)),
+        ("legendre 2 + switch 3x2, cable3", &c, switch(&c, 3, 2)),
+        ("legendre 2 + switch 2x0, cable3", &c, switch(&c, 2, 0)),
     ];
     let precision = GramKernel::precision_for(&ctx);
     let mut worst = 0.0f64;
@@ -868,13 +927,27 @@ fn every_shader_lift_matches_the_cpu_lift() {
         let (r, q) = k.sums_lift(&ctx, &lift, &to32(&x), &to32(&fx)).unwrap();
         let g = gram_cpu(dict.as_ref(), &x, &fx).unwrap();
         let n = (x.len() / sys.dim()) as f64;
-        let (er, eq) = (rel_frobenius(&(r / n), &g.r), rel_frobenius(&(q / n), &g.q));
+        let (r, q) = (r / n, q / n);
+        let (er, eq) = (rel_frobenius(&r, &g.r), rel_frobenius(&q, &g.q));
+        // The last part's own block too: small observables (switch observables ~1e-2)
+        // would hide in the norm of the whole matrix.
+        let t = lift.parts().last().map_or(0, |p| p.count());
+        let o = dict.dim() - t;
+        let block = |a: &nalgebra::DMatrix<f64>| a.view((o, o), (t, t)).into_owned();
+        let (br, bq) = (
+            rel_frobenius(&block(&r), &block(&g.r)),
+            rel_frobenius(&block(&q), &block(&g.q)),
+        );
         eprintln!(
-            "{name} ({} observables): R {er:.2e}, Q {eq:.2e}",
+            "{name} ({} observables): R {er:.2e}, Q {eq:.2e}; last part's block R {br:.2e}, Q {bq:.2e}",
             dict.dim()
         );
         assert!(er < TOL && eq < TOL, "{name}: R {er:e}, Q {eq:e}");
-        worst = worst.max(er).max(eq);
+        assert!(
+            br < TOL && bq < TOL,
+            "{name}, last part: R {br:e}, Q {bq:e}"
+        );
+        worst = worst.max(er).max(eq).max(br).max(bq);
     }
     eprintln!("largest relative difference {worst:.2e} (tolerance {TOL:e})");
 }

@@ -147,9 +147,54 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
             .chain((0..lo.len()).map(|i| (angles >> i & 1) as f32))
             .chain(alphas.iter().map(|&k| k as f32))
             .collect(),
+        ShaderLift::Switch {
+            taus, degree, poly, ..
+        } => {
+            let d = lift.state_dim();
+            let multipliers = lift.count() / (taus.len() * switches_of(lift)).max(1);
+            let mut t = vec![
+                taus.len() as f32,
+                multipliers as f32,
+                if degree > 0 { 1.0 } else { 0.0 },
+            ];
+            t.extend(taus.iter().map(|&v| v as f32));
+            if let Some((lo, scale, alphas)) = poly {
+                t.extend(lo.iter().chain(scale).map(|&v| v as f32));
+                t.extend(std::iter::repeat_n(0.0, d));
+                t.extend(alphas.iter().map(|&k| k as f32));
+            }
+            t
+        }
         // `ShaderLift::parts` flattens: a part is never a union.
         ShaderLift::Union(_) => Vec::new(),
     }
+}
+
+fn switches_of(lift: &ShaderLift<'_>) -> usize {
+    match lift {
+        ShaderLift::Switch { switches, .. } => *switches,
+        _ => 0,
+    }
+}
+
+/// The system parameters a lift with switch observables needs (`SysParams` at binding 6,
+/// `z_switch.wgsl`), if it has them.
+fn switch_params(lift: &ShaderLift<'_>) -> Result<Option<super::flow::SysParams>> {
+    for part in lift.parts() {
+        if let ShaderLift::Switch { params, .. } = part {
+            if params.len() > crate::system::Wgsl::MAX_PARAMS {
+                return Err(Error::invalid(
+                    "system WGSL parameter count",
+                    params.len(),
+                    "at most 16",
+                ));
+            }
+            let mut p = [0.0; crate::system::Wgsl::MAX_PARAMS];
+            p[..params.len()].copy_from_slice(params);
+            return Ok(Some(super::flow::SysParams { p }));
+        }
+    }
+    Ok(None)
 }
 
 pub struct GramKernel {
@@ -219,6 +264,16 @@ impl GramKernel {
         };
         bindings.push((4, Access::ReadWrite));
         bindings.push((5, Access::ReadWrite));
+        if let GramSource::Lift { kind, .. } = &source {
+            if kind
+                .parts()
+                .iter()
+                .any(|k| matches!(k, ShaderLiftKind::Switch(_)))
+            {
+                // The system's parameters, for its WGSL piece (z_switch.wgsl).
+                bindings.push((6, Access::Uniform));
+            }
+        }
         let pipelines = Pipelines::new(ctx, "gram", &src, &["gram"], &bindings)?;
         Ok(Self {
             pipelines: vec![(layout, pipelines)],
@@ -335,7 +390,17 @@ impl GramKernel {
         let table_buf = ctx.storage_buffer("lift table", table.len() as u64 * 4, false);
         ctx.queue()
             .write_buffer(&table_buf, 0, bytemuck::cast_slice(&table));
-        self.sums(ctx, lift.dim(), d, x, fx, Some(&table_buf))
+        let sys_buf = switch_params(lift)?
+            .map(|p| ctx.uniform_buffer("lift system", &p))
+            .transpose()?;
+        self.sums(
+            ctx,
+            lift.dim(),
+            d,
+            x,
+            fx,
+            Some((&table_buf, sys_buf.as_ref())),
+        )
     }
 
     fn sums(
@@ -345,7 +410,7 @@ impl GramKernel {
         row_len: usize,
         a: &[f32],
         b: &[f32],
-        table: Option<&wgpu::Buffer>,
+        table: Option<(&wgpu::Buffer, Option<&wgpu::Buffer>)>,
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         if a.len() != b.len() || row_len == 0 || !a.len().is_multiple_of(row_len) {
             return Err(crate::error::shape(
@@ -426,7 +491,12 @@ impl GramKernel {
             let params_buf = ctx.uniform_buffer("gram params", &params)?;
             let bind = match table {
                 None => pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, &partial, &done]),
-                Some(t) => pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done]),
+                Some((t, None)) => {
+                    pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done])
+                }
+                Some((t, Some(sys))) => {
+                    pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done, sys])
+                }
             };
             let mut enc = ctx.encoder("gram");
             shader::dispatch(

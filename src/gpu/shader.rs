@@ -49,6 +49,7 @@ pub const Z_STORED: &str = include_str!("../../shaders/z_stored.wgsl");
 pub const Z_LIFT: &str = include_str!("../../shaders/z_lift.wgsl");
 pub const Z_RBF: &str = include_str!("../../shaders/z_rbf.wgsl");
 pub const Z_POLY: &str = include_str!("../../shaders/z_poly.wgsl");
+pub const Z_SWITCH: &str = include_str!("../../shaders/z_switch.wgsl");
 pub const ACC_F32: &str = include_str!("../../shaders/acc_f32.wgsl");
 pub const FMA_PEAK: &str = include_str!("../../shaders/fma_peak.wgsl");
 
@@ -224,14 +225,34 @@ pub fn gram_source_with(
             let singles = kind.parts();
             parts.push(("lift constants", format!("const LIFT_DIM: u32 = {d}u;\n")));
             parts.push(("z_lift.wgsl", Z_LIFT.to_string()));
+            let system = singles.iter().find_map(|k| match k {
+                ShaderLiftKind::Switch(source) => Some(source),
+                _ => None,
+            });
+            if let Some(source) = system {
+                // The system's piece and interface, its parameters at binding 6 (0 is the
+                // Gram kernel's).
+                parts.push(("system", source.clone()));
+                parts.push((
+                    "system.wgsl (parameters at binding 6)",
+                    SYSTEM.replace(
+                        "@group(0) @binding(0) var<uniform> sys_params",
+                        "@group(0) @binding(6) var<uniform> sys_params",
+                    ),
+                ));
+            }
             if singles.iter().any(|k| matches!(k, ShaderLiftKind::Rbf(_))) {
                 parts.push(("z_rbf.wgsl", Z_RBF.to_string()));
             }
-            if singles
-                .iter()
-                .any(|k| matches!(k, ShaderLiftKind::Polynomial(_)))
+            if system.is_some()
+                || singles
+                    .iter()
+                    .any(|k| matches!(k, ShaderLiftKind::Polynomial(_)))
             {
                 parts.push(("z_poly.wgsl", Z_POLY.to_string()));
+            }
+            if system.is_some() {
+                parts.push(("z_switch.wgsl", Z_SWITCH.to_string()));
             }
             parts.push(("load_z", load_z_source(&singles)));
         }
@@ -271,6 +292,9 @@ fn load_z_source(kinds: &[&ShaderLiftKind]) -> String {
                     "poly_value(which, row, j, u32(lift[{}]), {code}u)",
                     2 * k + 1
                 )
+            }
+            ShaderLiftKind::Switch(_) => {
+                format!("switch_obs(which, row, j, u32(lift[{}]))", 2 * k + 1)
             }
             // `ShaderLiftKind::parts` flattens: a part is never a union.
             ShaderLiftKind::Union(_) => unreachable!("a flattened part is a union"),
@@ -360,6 +384,22 @@ pub fn all_sources() -> Vec<(String, String)> {
                     format!("gram/{l}/{kind:?}/{acc}"),
                     gram_source_with(f64, Some((6, kind.clone())), layout),
                 ));
+            }
+            // Switch observables with each switched system's piece.
+            for kind in <SystemKind as crate::choice::Choice>::ALL {
+                let Ok(sys) = kind.build(Default::default()) else {
+                    continue;
+                };
+                if let (Some(w), true) = (sys.wgsl(), sys.n_switches() > 0) {
+                    let lift = ShaderLiftKind::Union(vec![
+                        ShaderLiftKind::Polynomial(PolyBasis::Legendre),
+                        ShaderLiftKind::Switch(w.source.into_owned()),
+                    ]);
+                    out.push((
+                        format!("gram/{l}/switch/{kind}/{acc}"),
+                        gram_source_with(f64, Some((sys.dim(), lift)), layout),
+                    ));
+                }
             }
         }
     }
