@@ -772,14 +772,15 @@ fn bench_prints_and_writes_the_throughput_table() {
     let rows = report["results"].as_array().unwrap();
     // 2 sizes x (points, sampling, four flows — cable3 and the pendulum, built-in and as
     // system files —, the streamed QMC Gram, per RBF width the Gram and QR reductions of
-    // lifted and of stored rows, and the polynomials' Gram sums) on the CPU, the two solves
+    // lifted and of stored rows, and the Gram sums of polynomials and of the switch union) on
+    // the CPU, the two solves
     // per width once, and a
     // training epoch and a variable-projection evaluation of each of the paper's two
     // shapes, and an MPC step at the pendulum and cable3 shapes: a linear model's QP and a
     // bilinear model's SQP with each prediction.
     assert_eq!(
         rows.len(),
-        2 * (7 + 2 * 4 + 1) + 2 * 2 + 2 * 2 + 2 * 3,
+        2 * (7 + 2 * 4 + 2) + 2 * 2 + 2 * 2 + 2 * 3,
         "{rows:?}"
     );
     let kernels: Vec<&str> = rows.iter().map(|r| r["kernel"].as_str().unwrap()).collect();
@@ -799,6 +800,7 @@ fn bench_prints_and_writes_the_throughput_table() {
         "mpc_step_cable3_h20",
         "qmc_gram_pendulum_m102",
         "gram_poly_m84",
+        "gram_switch_m133",
     ] {
         assert!(kernels.contains(&k), "{k} missing from {kernels:?}");
     }

@@ -10,6 +10,7 @@ use serde::Serialize;
 
 use crate::compute::{Compute, Reduction};
 use crate::cpu::{self, Cpu, QrReduction};
+use crate::dictionary::Dictionary;
 use crate::error::{Error, Result};
 use crate::gpu::{
     Gpu, GramKernel, GramLayout, GramPrecision, GramSource, PeakAcc, PeakKernel, PointsKernel,
@@ -17,12 +18,13 @@ use crate::gpu::{
 };
 use crate::integrate::Integrator;
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
-use crate::observables::{Observables, RbfDictionary, RbfWidth, ShaderLiftKind};
-use crate::polynomial::{PolyBasis, PolynomialDictionary, PolynomialSpec};
+use crate::observables::{Observables, RbfDictionary, RbfWidth};
+use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::progress::Progress;
 use crate::qmc::Halton;
 use crate::sampling::{sample, SampleRequest};
 use crate::stream;
+use crate::switching::{SwitchDictionary, SwitchSpec};
 use crate::system::{Cable3, Cable3Params, FileSystem, Pendulum, PendulumParams, System};
 
 /// Substeps per dt in the flow benchmark (the numpy anchor uses 10).
@@ -303,20 +305,21 @@ pub struct Inputs {
     halton: Halton,
     points: Option<PointsKernel>,
     sampler: Option<SampleKernel>,
-    /// Per Gram precision and layout: its label, the peak it is read against, the RBF,
-    /// the stored-rows and the polynomial kernels.
+    /// Per Gram precision and layout: its label, the peak it is read against, the RBF and
+    /// the stored-rows kernels, and one kernel per dictionary of `lifted`.
     grams: Vec<(
         &'static str,
         PeakAcc,
         GramLayout,
         GramKernel,
         GramKernel,
-        GramKernel,
+        Vec<GramKernel>,
     )>,
     dictionaries: Vec<RbfDictionary>,
-    /// Legendre polynomials of total degree 3 on cable3's box (m = 84), lifted in the
-    /// shader by `gram_poly`.
-    poly: PolynomialDictionary,
+    /// Dictionaries the Gram kernel lifts in the shader, by name: Legendre polynomials of
+    /// total degree 3 on cable3's box (`poly`, m = 84) and Legendre 2 with cable3's switch
+    /// observables at 5 times × degree 1 (`switch`, m = 133).
+    lifted: Vec<(&'static str, Dictionary)>,
     /// Per dictionary: its rows lifted beforehand, f64 and f32.
     stored: Vec<(Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>)>,
 }
@@ -346,7 +349,25 @@ impl Inputs {
         let pendulum_integ = Integrator::for_system(&pendulum);
         let pendulum_rbf = RbfDictionary::halton(&pendulum, 100, RbfWidth::default())?;
         let halton = Halton::new(6)?;
-        let poly = PolynomialDictionary::new(cable3.bounds(), PolynomialSpec::legendre(3))?;
+        let lifted = vec![
+            (
+                "poly",
+                Dictionary::Polynomial(PolynomialDictionary::new(
+                    cable3.bounds(),
+                    PolynomialSpec::legendre(3),
+                )?),
+            ),
+            (
+                "switch",
+                Dictionary::union(vec![
+                    Dictionary::Polynomial(PolynomialDictionary::new(
+                        cable3.bounds(),
+                        PolynomialSpec::legendre(2),
+                    )?),
+                    Dictionary::Switch(SwitchDictionary::new(&cable3, SwitchSpec::default())?),
+                ])?,
+            ),
+        ];
         // Kernels built once (their pipelines compile outside the timed runs).
         let points = gpu.map(|g| PointsKernel::new(g.context(), 6)).transpose()?;
         let sampler = gpu
@@ -384,15 +405,23 @@ impl Inputs {
                             layout,
                         )?,
                         GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,
-                        GramKernel::with_layout(
-                            g.context(),
-                            p,
-                            GramSource::Lift {
-                                dim: 6,
-                                kind: ShaderLiftKind::Polynomial(PolyBasis::Legendre),
-                            },
-                            layout,
-                        )?,
+                        lifted
+                            .iter()
+                            .map(|(_, dict)| {
+                                let kind = dict
+                                    .shader_lift()
+                                    .ok_or_else(|| {
+                                        Error::Gpu("a bench lift is a shader lift".into())
+                                    })?
+                                    .kind();
+                                GramKernel::with_layout(
+                                    g.context(),
+                                    p,
+                                    GramSource::Lift { dim: 6, kind },
+                                    layout,
+                                )
+                            })
+                            .collect::<Result<Vec<_>>>()?,
                     ));
                 }
             }
@@ -449,7 +478,7 @@ impl Inputs {
             grams,
             dictionaries,
             stored,
-            poly,
+            lifted,
         })
     }
 }
@@ -462,7 +491,8 @@ impl Inputs {
 /// solvers — `gram_rbf` (lift + Gram sums, CPU and GPU), `qr_rbf` (lift + streamed QR of
 /// `[Z | Z']`), the same on rows lifted beforehand (`gram_stored`, `qr_stored`), and the
 /// solve from the factor (`solve_qr`, `solve_gram`); the Gram sums of Legendre polynomials
-/// lifted on the CPU and in the shader (`gram_poly_m84`). FLOPs: the Gram `4 N m²` (R and Q),
+/// and of Legendre 2 with cable3's switch observables, lifted on the CPU and in the shader
+/// (`gram_poly_m84`, `gram_switch_m133`). FLOPs: the Gram `4 N m²` (R and Q),
 /// the QR `8 N m²` (a QR of `N x 2m`, `2 N (2m)²`). With `config.train`, one training
 /// epoch of the Table I and Table II shapes on the native CPU trainer (`train_epoch_*`),
 /// and with a hardware GPU on burn's wgpu backend (also at 4x the mini-batch).
@@ -496,7 +526,7 @@ pub fn cases<'a>(
         c.flow(n, &mut out);
         c.stream(n, &mut out);
         c.reductions(n, i == 0, &mut out)?;
-        c.polynomial_grams(n, &mut out);
+        c.lifted_grams(n, &mut out);
     }
     if cpu && config.train {
         c.training(&mut out)?;
@@ -723,50 +753,51 @@ impl<'a> Cases<'a> {
         }
     }
 
-    /// The Gram sums of Legendre polynomials (degree 3 on cable3's box, m = 84), lifted on
-    /// the CPU and in the shader (`z_poly.wgsl`).
-    fn polynomial_grams(&self, n: u64, out: &mut Vec<Case<'a>>) {
+    /// The Gram sums of each dictionary of `lifted` (Legendre 3, m = 84; Legendre 2 with
+    /// cable3's switch observables, m = 133), lifted on the CPU and in the shader
+    /// (`z_poly.wgsl`, `z_switch.wgsl`).
+    fn lifted_grams(&self, n: u64, out: &mut Vec<Case<'a>>) {
         let Inputs {
             states,
             fx,
             x32,
             f32s,
             grams,
-            poly,
+            lifted,
             ..
         } = self.inputs;
         let (config, nu) = (self.config, n as usize);
         if !config.measures(Solver::Gram) {
             return;
         }
-        let m = poly.dim() as f64;
-        let gflop = 4.0 * n as f64 * m * m / 1e9;
-        let name = format!("gram_poly_m{}", poly.dim());
-        let (x, f) = (&states[..nu * 6], &fx[..nu * 6]);
-        if self.cpu {
-            out.push(Case::new(
-                name.clone(),
-                "cpu",
-                n,
-                gflop,
-                Unit::Gflops,
-                move || cpu::gram(poly, x, f).map(|_| ()),
-            ));
-        }
-        if let Some(g) = self.gpu {
-            let Some(lift) = poly.shader_lift() else {
-                return;
+        for (i, (label, dict)) in lifted.iter().enumerate() {
+            let m = dict.dim() as f64;
+            let gflop = 4.0 * n as f64 * m * m / 1e9;
+            let name = format!("gram_{label}_m{}", dict.dim());
+            let (x, f) = (&states[..nu * 6], &fx[..nu * 6]);
+            if self.cpu {
+                out.push(Case::new(
+                    name.clone(),
+                    "cpu",
+                    n,
+                    gflop,
+                    Unit::Gflops,
+                    move || cpu::gram(dict, x, f).map(|_| ()),
+                ));
+            }
+            let (Some(g), Some(lift)) = (self.gpu, dict.shader_lift()) else {
+                continue;
             };
             let (xs, fs) = (&x32[..nu * 6], &f32s[..nu * 6]);
-            for (label, peak, layout, _, _, k_poly) in grams {
+            for (label, peak, layout, _, _, kernels) in grams {
                 if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
                     continue;
                 }
                 let device = format!("{} {label}", gpu_name(g));
-                let lift = lift.clone();
+                let (lift, kernel) = (lift.clone(), &kernels[i]);
                 out.push(
                     Case::new(name.clone(), device, n, gflop, Unit::Gflops, move || {
-                        k_poly.sums_lift(g.context(), &lift, xs, fs).map(|_| ())
+                        kernel.sums_lift(g.context(), &lift, xs, fs).map(|_| ())
                     })
                     .against(*peak),
                 );
