@@ -3,7 +3,7 @@
 // src/dictionary.rs). The generated `load_z` (bkde::gpu::shader) sends column `col` to its
 // part. `lift` starts with two entries per part, its count of observables and the index of
 // its data in `lift` (small integers, exact in f32); the parts' data follow
-// (z_rbf.wgsl, z_poly.wgsl).
+// (z_rbf.wgsl, z_poly.wgsl, z_switch.wgsl).
 
 @group(0) @binding(1) var<storage, read> x_in: array<f32>;
 @group(0) @binding(2) var<storage, read> fx_in: array<f32>;

@@ -13,8 +13,8 @@
 //! and RBFs converge slowly across a kink). `max(s_i(x_j), 0)` puts a kink where the drifted
 //! state crosses a switching surface, so the dictionary spans functions with kinks near
 //! the flow map's own. On cable3 (measured, docs/results/accuracy.md), Legendre 2 with
-//! these observables at `n = 5`, `p = 1` (133 in all) is ×80 more accurate after one step
-//! than Legendre 3 (84), and ×75 after ten.
+//! these observables at `n = 5`, `p = 1` (133 in all) is ×70 more accurate than Legendre 3
+//! (84) after one step and after ten.
 //!
 //! The drift is a cheap guess of where the step goes, not the flow: one midpoint step of
 //! `dt` where the training pairs take `substeps` RK4 steps with the switches located.

@@ -810,14 +810,14 @@ fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
 /// the same f32-rounded pairs: Gaussian and thin-plate RBFs, Legendre and Chebyshev
 /// polynomials, the trigonometric family of an angle, unions of polynomials and RBFs, and
 /// cable3's switch observables (its own WGSL piece drifts the state), on the pendulum (2-D)
-/// and cable3 (6-D); the last part's block alone as well as the whole matrix. The switch
-/// block is the largest (3.9e-7 on lavapipe): a cable's stretch `|P − P_i| − L0` loses
-/// digits to cancellation in f32. The f32 lift is the error: each observable is
-/// a product of `d` factors, each off by its recurrence's rounding (a few ulp per degree, ~1e-6 relative at degree 10), the
-/// Taylor sine and cosine (1 ulp, growing one ulp a multiple of the angle) or `log` (3 ulp),
-/// so the sums agree to `TOL` = 2e-6 in the Frobenius norm: ten times the largest measured
-/// on lavapipe (1.9e-7, Legendre degree 10), for adapters whose `exp` and `log` are a few
-/// ulp coarser.
+/// and cable3 (6-D); the last part's block alone as well as the whole matrix. The f32 lift
+/// is the error: each observable is a product of `d` factors, each off by its recurrence's
+/// rounding (a few ulp per degree, ~1e-6 relative at degree 10), the Taylor sine and cosine
+/// (1 ulp, growing one ulp a multiple of the angle), `log` (3 ulp) or, for the switch
+/// observables, a cable's stretch `|P − P_i| − L0`, which loses digits to cancellation.
+/// So the sums agree to `TOL` = 2e-6 in the Frobenius norm: five times the largest
+/// measured on lavapipe (3.9e-7, the switch block; 1.9e-7 for Legendre degree 10), for
+/// adapters whose `exp`, `log` and `sqrt` are a few ulp coarser.
 #[test]
 fn every_shader_lift_matches_the_cpu_lift() {
     use bkde::dictionary::Dictionary;
