@@ -80,6 +80,8 @@ pub enum ShaderLift<'a> {
         /// 0: the constant; 1: `[x, 1]`; 2 and more: `[x, g_α]` with the Legendre
         /// polynomials `poly` (its box and multi-indices).
         degree: usize,
+        /// Multipliers per switch and time (1, `d + 1`, or `d` + the polynomials).
+        multipliers: usize,
         poly: Option<(&'a [f64], &'a [f64], &'a [u8])>,
     },
     /// `z = [x, g_1(x), g_2(x), …]`: the state once, then each part's observables (parts
@@ -153,17 +155,9 @@ impl<'a> ShaderLift<'a> {
             Self::Switch {
                 switches,
                 taus,
-                degree,
-                poly,
+                multipliers,
                 ..
-            } => {
-                let multipliers = match (degree, poly) {
-                    (0, _) => 1,
-                    (_, None) => d + 1,
-                    (_, Some((_, _, alphas))) => d + alphas.len() / d,
-                };
-                taus.len() * switches * multipliers
-            }
+            } => taus.len() * switches * multipliers,
             Self::Union(parts) => parts.iter().map(ShaderLift::count).sum(),
         }
     }

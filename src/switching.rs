@@ -90,9 +90,10 @@ impl PartialEq for SwitchDictionary {
 }
 
 impl SwitchDictionary {
-    /// The switch observables of `sys` (a system with switching functions and a
-    /// right-hand side bkde can share).
-    pub fn new(sys: &dyn System, spec: SwitchSpec) -> Result<Self> {
+    /// Whether `sys` can have switch observables: switching functions, a right-hand side,
+    /// at most [`MAX_STATE_DIM`] states and a copy bkde can keep (returned); the reason as
+    /// an error otherwise.
+    pub fn check_system(sys: &dyn System) -> Result<Arc<dyn System>> {
         let name = sys.name();
         if sys.n_switches() == 0 {
             return Err(Error::invalid(
@@ -108,19 +109,25 @@ impl SwitchDictionary {
                 "a system with a right-hand side (the drift uses it)",
             ));
         }
-        if spec.times == 0 || spec.times > MAX_TIMES {
-            return Err(Error::invalid("switch times", spec.times, "1 to 64"));
-        }
         if sys.dim() > MAX_STATE_DIM {
             return Err(Error::invalid("state dimension", sys.dim(), "at most 32"));
         }
-        let system = sys.shared().ok_or_else(|| {
+        sys.shared().ok_or_else(|| {
             Error::invalid(
                 "switch observables",
                 format!("{name}, which bkde cannot keep a copy of"),
                 "a built-in system or one from a file",
             )
-        })?;
+        })
+    }
+
+    /// The switch observables of `sys` (a system with switching functions and a
+    /// right-hand side bkde can share).
+    pub fn new(sys: &dyn System, spec: SwitchSpec) -> Result<Self> {
+        let system = Self::check_system(sys)?;
+        if spec.times == 0 || spec.times > MAX_TIMES {
+            return Err(Error::invalid("switch times", spec.times, "1 to 64"));
+        }
         let poly = match spec.degree {
             0 | 1 => None,
             p => Some(PolynomialDictionary::new(
@@ -239,6 +246,7 @@ impl Observables for SwitchDictionary {
             switches: self.system.n_switches(),
             taus: &self.taus,
             degree: self.spec.degree,
+            multipliers: self.multipliers(),
             poly,
         })
     }

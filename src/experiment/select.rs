@@ -75,7 +75,7 @@ impl SelectOptions {
         // A switched system's kinks: Legendre 2 with switch observables, allowed twice the
         // size (they are worth it: on cable3 5 x 2, 448 observables, is x2 more accurate
         // at step 10 than 5 x 1, 133).
-        if sys.n_switches() > 0 && sys.has_dynamics() && sys.shared().is_some() {
+        if crate::switching::SwitchDictionary::check_system(sys).is_ok() {
             let switches = sys.n_switches() as f64;
             dictionaries.extend(
                 [(5, 1), (5, 2)]

@@ -17,15 +17,20 @@ pub struct SysParams {
 
 impl SysParams {
     pub fn from_wgsl(w: &Wgsl) -> Result<Self> {
-        if w.params.len() > Wgsl::MAX_PARAMS {
+        Self::from_values(&w.params)
+    }
+
+    /// The values `param(i)` returns, padded with zeros (at most [`Wgsl::MAX_PARAMS`]).
+    pub fn from_values(values: &[f32]) -> Result<Self> {
+        if values.len() > Wgsl::MAX_PARAMS {
             return Err(Error::invalid(
                 "system WGSL parameter count",
-                w.params.len(),
+                values.len(),
                 "at most 16",
             ));
         }
         let mut p = [0.0; Wgsl::MAX_PARAMS];
-        p[..w.params.len()].copy_from_slice(&w.params);
+        p[..values.len()].copy_from_slice(values);
         Ok(Self { p })
     }
 }

@@ -148,10 +148,13 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
             .chain(alphas.iter().map(|&k| k as f32))
             .collect(),
         ShaderLift::Switch {
-            taus, degree, poly, ..
+            dim,
+            taus,
+            degree,
+            multipliers,
+            poly,
+            ..
         } => {
-            let d = lift.state_dim();
-            let multipliers = lift.count() / (taus.len() * switches_of(lift)).max(1);
             let mut t = vec![
                 taus.len() as f32,
                 multipliers as f32,
@@ -160,7 +163,7 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
             t.extend(taus.iter().map(|&v| v as f32));
             if let Some((lo, scale, alphas)) = poly {
                 t.extend(lo.iter().chain(scale).map(|&v| v as f32));
-                t.extend(std::iter::repeat_n(0.0, d));
+                t.extend(std::iter::repeat_n(0.0, dim));
                 t.extend(alphas.iter().map(|&k| k as f32));
             }
             t
@@ -170,31 +173,16 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
     }
 }
 
-fn switches_of(lift: &ShaderLift<'_>) -> usize {
-    match lift {
-        ShaderLift::Switch { switches, .. } => *switches,
-        _ => 0,
-    }
-}
-
 /// The system parameters a lift with switch observables needs (`SysParams` at binding 6,
 /// `z_switch.wgsl`), if it has them.
 fn switch_params(lift: &ShaderLift<'_>) -> Result<Option<super::flow::SysParams>> {
-    for part in lift.parts() {
-        if let ShaderLift::Switch { params, .. } = part {
-            if params.len() > crate::system::Wgsl::MAX_PARAMS {
-                return Err(Error::invalid(
-                    "system WGSL parameter count",
-                    params.len(),
-                    "at most 16",
-                ));
-            }
-            let mut p = [0.0; crate::system::Wgsl::MAX_PARAMS];
-            p[..params.len()].copy_from_slice(params);
-            return Ok(Some(super::flow::SysParams { p }));
-        }
-    }
-    Ok(None)
+    lift.parts()
+        .into_iter()
+        .find_map(|part| match part {
+            ShaderLift::Switch { params, .. } => Some(super::flow::SysParams::from_values(params)),
+            _ => None,
+        })
+        .transpose()
 }
 
 pub struct GramKernel {
