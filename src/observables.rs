@@ -68,8 +68,9 @@ pub enum ShaderLift<'a> {
         angles: u32,
         alphas: &'a [u8],
     },
-    /// `z = [x, g(x)]` with switch observables `max(s_i(x_τ), 0) · q_k(x)`
-    /// ([`crate::switching`]), evaluated by the system's own WGSL piece.
+    /// `z = [x, g(x)]` with switch observables ([`crate::switching`]: the integrals of
+    /// `max(s_i, 0)` over the drifted path, or its values at the drift times, times
+    /// `q_k(x)`), evaluated by the system's own WGSL piece.
     Switch {
         /// The system's WGSL piece and its parameters ([`crate::system::System::wgsl`]).
         system: &'a str,
@@ -77,6 +78,7 @@ pub enum ShaderLift<'a> {
         dim: usize,
         switches: usize,
         taus: &'a [f64],
+        form: crate::switching::SwitchForm,
         /// 0: the constant; 1: `[x, 1]`; 2 and more: `[x, g_α]` with the Legendre
         /// polynomials `poly` (its box and multi-indices).
         degree: usize,
@@ -155,9 +157,10 @@ impl<'a> ShaderLift<'a> {
             Self::Switch {
                 switches,
                 taus,
+                form,
                 multipliers,
                 ..
-            } => taus.len() * switches * multipliers,
+            } => form.per_switch(taus.len()) * switches * multipliers,
             Self::Union(parts) => parts.iter().map(ShaderLift::count).sum(),
         }
     }

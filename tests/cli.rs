@@ -772,7 +772,7 @@ fn bench_prints_and_writes_the_throughput_table() {
     let rows = report["results"].as_array().unwrap();
     // 2 sizes x (points, sampling, four flows — cable3 and the pendulum, built-in and as
     // system files —, the streamed QMC Gram, per RBF width the Gram and QR reductions of
-    // lifted and of stored rows, and the Gram sums of polynomials and of the switch union) on
+    // lifted and of stored rows, and the Gram sums of polynomials and of two switch unions) on
     // the CPU, the two solves
     // per width once, and a
     // training epoch and a variable-projection evaluation of each of the paper's two
@@ -780,7 +780,7 @@ fn bench_prints_and_writes_the_throughput_table() {
     // bilinear model's SQP with each prediction.
     assert_eq!(
         rows.len(),
-        2 * (7 + 2 * 4 + 2) + 2 * 2 + 2 * 2 + 2 * 3,
+        2 * (7 + 2 * 4 + 3) + 2 * 2 + 2 * 2 + 2 * 3,
         "{rows:?}"
     );
     let kernels: Vec<&str> = rows.iter().map(|r| r["kernel"].as_str().unwrap()).collect();
@@ -801,6 +801,7 @@ fn bench_prints_and_writes_the_throughput_table() {
         "qmc_gram_pendulum_m102",
         "gram_poly_m84",
         "gram_switch_m133",
+        "gram_switch_integrals_m196",
     ] {
         assert!(kernels.contains(&k), "{k} missing from {kernels:?}");
     }
@@ -2156,6 +2157,14 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
         (
             &["--dictionary", "legendre+switch", "--degree", "2"][..],
             "no switching functions",
+        ),
+        (
+            &["--dictionary", "legendre", "--switch-degree", "2"][..],
+            "only --dictionary legendre+switch has",
+        ),
+        (
+            &["--dictionary", "legendre+switch", "--switch-form", "points"][..],
+            "--switch-form",
         ),
         (
             &[

@@ -362,7 +362,8 @@ fn switch_observables_follow_the_kinks_of_a_switched_flow_map() {
         DictionarySpec::Switch(SwitchSpec::default()),
     ]);
     let switch = edmd::run(&config, &Cpu, &Silent).unwrap();
-    assert_eq!(switch.dictionary.dim(), 28 + 5 * 3 * 7);
+    // The state and Legendre 2 (28), then 2 integrals x 3 cables x [x, 1].
+    assert_eq!(switch.dictionary.dim(), 28 + 2 * 3 * 7);
     // cable3 has a WGSL piece: the GPU's Gram kernel lifts the union in the shader.
     let lift = switch.dictionary.shader_lift().expect("a shader lift");
     assert_eq!(lift.dim(), switch.dictionary.dim());
@@ -395,7 +396,7 @@ fn switch_observables_follow_the_kinks_of_a_switched_flow_map() {
 /// clear error.
 #[test]
 fn switch_observables_need_a_switched_system_and_a_drift_time() {
-    use bkde::switching::{SwitchDictionary, SwitchSpec};
+    use bkde::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
     let pendulum = SystemKind::Pendulum.build(Default::default()).unwrap();
     let err = SwitchDictionary::new(pendulum.as_ref(), SwitchSpec::default())
         .unwrap_err()
@@ -407,17 +408,30 @@ fn switch_observables_need_a_switched_system_and_a_drift_time() {
         SwitchSpec {
             times: 0,
             degree: 1,
+            form: SwitchForm::Values,
         },
     )
     .unwrap_err()
     .to_string();
     assert!(err.contains("switch times"), "{err}");
+    // The integrals interpolate between times: one is not enough.
+    let err = SwitchDictionary::new(
+        cable3.as_ref(),
+        SwitchSpec {
+            times: 1,
+            ..SwitchSpec::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("2 to 64 for the integrals"), "{err}");
     // 64 times x 3 cables x C(16, 6) polynomials of degree 10: far too many.
     let err = SwitchDictionary::new(
         cable3.as_ref(),
         SwitchSpec {
             times: 64,
             degree: 10,
+            form: SwitchForm::Values,
         },
     )
     .unwrap_err()
@@ -429,6 +443,7 @@ fn switch_observables_need_a_switched_system_and_a_drift_time() {
         SwitchSpec {
             times: 1,
             degree: 0,
+            form: SwitchForm::Values,
         },
     )
     .unwrap();
@@ -445,4 +460,112 @@ fn switch_observables_need_a_switched_system_and_a_drift_time() {
         s.iter().any(|&v| v > 0.0),
         "a cable is taut at {x:?}: {s:?}"
     );
+}
+
+/// The exact moments of a hinge: `hinge_moments` against a fine midpoint rule on random
+/// segments (either end taut or slack), and additive when a segment is split. The midpoint
+/// rule of 20,000 cells errs by O(h²) on the smooth pieces and O(h²) at the kink: ~1e-9 of
+/// the values here, so 1e-8 is a safe bound.
+#[test]
+fn hinge_moments_are_exact_for_a_linear_piece() {
+    use bkde::switching::hinge_moments;
+    let fine = |u0: f64, u1: f64, a: f64, b: f64| {
+        let cells = 20_000;
+        let h = (u1 - u0) / cells as f64;
+        (0..cells).fold((0.0, 0.0), |(m0, m1), c| {
+            let u = u0 + (c as f64 + 0.5) * h;
+            let l = (a + (b - a) * (u - u0) / (u1 - u0)).max(0.0);
+            (m0 + h * l, m1 + h * (1.0 - u) * l)
+        })
+    };
+    for i in 0..200u64 {
+        let r = |b| bkde::qmc::radical_inverse(i + 1, b);
+        let (u0, u1) = (0.5 * r(2), 0.5 + 0.5 * r(3));
+        let (a, b) = (2.0 * r(5) - 1.0, 2.0 * r(7) - 1.0);
+        let exact = hinge_moments(u0, u1, a, b);
+        let reference = fine(u0, u1, a, b);
+        assert!(
+            (exact.0 - reference.0).abs() < 1e-8 && (exact.1 - reference.1).abs() < 1e-8,
+            "[{u0}, {u1}], {a} -> {b}: {exact:?} against {reference:?}"
+        );
+        let um = 0.5 * (u0 + u1);
+        let lm = 0.5 * (a + b);
+        let (left, right) = (hinge_moments(u0, um, a, lm), hinge_moments(um, u1, lm, b));
+        assert!((left.0 + right.0 - exact.0).abs() < 1e-14);
+        assert!((left.1 + right.1 - exact.1).abs() < 1e-14);
+    }
+    assert_eq!(hinge_moments(0.0, 1.0, -1.0, 0.0), (0.0, 0.0));
+    assert_eq!(hinge_moments(0.0, 1.0, 1.0, 1.0), (1.0, 0.5));
+}
+
+/// The switch integrals converge to the integrals along the path: at 64 drift times, the
+/// interpolant's moments against a 2,001-point trapezoid of `max(s_i, 0)` at states
+/// drifted by the same RK4 step (written out here), on cable3 states where a cable is taut
+/// over part of the step. Linear interpolation errs by `h² |s''| / 8` per cell, with
+/// `h = 1/63` and the stretch's curvature along the path in `u` up to
+/// `|s''| ≲ dt² (|v|² / L0 + k s) ≈ 4e-4 (18 + 2000 · 0.05) ≈ 0.05`: ~1.6e-6 (measured
+/// 1.1e-6), so 3e-6; the trapezoid adds ~1e-8.
+#[test]
+fn switch_integrals_follow_the_drifted_path() {
+    use bkde::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
+    let cable3 = SystemKind::Cable3.build(Default::default()).unwrap();
+    let sys = cable3.as_ref();
+    let dict = SwitchDictionary::new(
+        sys,
+        SwitchSpec {
+            times: 64,
+            degree: 0,
+            form: SwitchForm::Integrals,
+        },
+    )
+    .unwrap();
+    assert_eq!(dict.dim(), 6 + 2 * 3);
+    let rhs = |x: &[f64]| {
+        let mut scratch = [0.0; 3];
+        let mut dx = [0.0; 6];
+        sys.rhs(x, sys.mode(x, &mut scratch), &mut dx);
+        dx
+    };
+    let drift = |x: &[f64], tau: f64| {
+        let step = |base: &[f64], k: &[f64; 6], h: f64| -> [f64; 6] {
+            std::array::from_fn(|c| base[c] + h * k[c])
+        };
+        let k1 = rhs(x);
+        let k2 = rhs(&step(x, &k1, tau / 2.0));
+        let k3 = rhs(&step(x, &k2, tau / 2.0));
+        let k4 = rhs(&step(x, &k3, tau));
+        std::array::from_fn::<f64, 6, _>(|c| {
+            x[c] + tau / 6.0 * (k1[c] + 2.0 * k2[c] + 2.0 * k3[c] + k4[c])
+        })
+    };
+    let states = bkde::data::random_region_states(sys, 400, 7).unwrap();
+    let (mut worst, mut partly) = (0.0f64, 0);
+    for x in states.chunks_exact(6) {
+        let points = 2001;
+        let mut moments = [[0.0; 2]; 3];
+        let mut signs = [[false; 2]; 3];
+        for p in 0..points {
+            let u = p as f64 / (points - 1) as f64;
+            let w = if p == 0 || p == points - 1 { 0.5 } else { 1.0 } / (points - 1) as f64;
+            let mut s = [0.0; 3];
+            sys.switch_values(&drift(x, u * sys.dt()), &mut s);
+            for i in 0..3 {
+                moments[i][0] += w * s[i].max(0.0);
+                moments[i][1] += w * (1.0 - u) * s[i].max(0.0);
+                signs[i][usize::from(s[i] > 0.0)] = true;
+            }
+        }
+        partly += signs.iter().filter(|s| s[0] && s[1]).count();
+        let mut z = vec![0.0; dict.dim()];
+        dict.lift(x, &mut z);
+        for i in 0..3 {
+            for m in 0..2 {
+                let got = z[6 + 3 * m + i];
+                worst = worst.max((got - moments[i][m]).abs());
+            }
+        }
+    }
+    eprintln!("switch integrals against the path: largest difference {worst:.2e}; {partly} cables taut over part of the step");
+    assert!(worst < 3e-6, "{worst:e}");
+    assert!(partly > 5, "only {partly} cables switch within the step");
 }

@@ -853,11 +853,16 @@ fn every_shader_lift_matches_the_cpu_lift() {
         ) as Box<dyn Observables>
     };
     // Switch observables, evaluated by the system's own WGSL piece.
-    let switch = |sys: &dyn System, times, degree| {
+    use bkde::switching::SwitchForm::{Integrals, Values};
+    let switch = |sys: &dyn System, times, degree, form| {
         let poly = PolynomialDictionary::new(sys.bounds(), legendre(2)).unwrap();
         let switch = bkde::switching::SwitchDictionary::new(
             sys,
-            bkde::switching::SwitchSpec { times, degree },
+            bkde::switching::SwitchSpec {
+                times,
+                degree,
+                form,
+            },
         )
         .unwrap();
         Box::new(
@@ -903,9 +908,36 @@ fn every_shader_lift_matches_the_cpu_lift() {
             &c,
             union(&c, legendre(2), 40, RbfKernel::Gaussian),
         ),
-        ("legendre 2 + switch 5x1, cable3", &c, switch(&c, 5, 1)),
-        ("legendre 2 + switch 3x2, cable3", &c, switch(&c, 3, 2)),
-        ("legendre 2 + switch 2x0, cable3", &c, switch(&c, 2, 0)),
+        (
+            "legendre 2 + switch values 5x1, cable3",
+            &c,
+            switch(&c, 5, 1, Values),
+        ),
+        (
+            "legendre 2 + switch values 3x2, cable3",
+            &c,
+            switch(&c, 3, 2, Values),
+        ),
+        (
+            "legendre 2 + switch values 2x0, cable3",
+            &c,
+            switch(&c, 2, 0, Values),
+        ),
+        (
+            "legendre 2 + switch integrals 5x1, cable3",
+            &c,
+            switch(&c, 5, 1, Integrals),
+        ),
+        (
+            "legendre 2 + switch integrals 9x2, cable3",
+            &c,
+            switch(&c, 9, 2, Integrals),
+        ),
+        (
+            "legendre 2 + switch integrals 2x0, cable3",
+            &c,
+            switch(&c, 2, 0, Integrals),
+        ),
     ];
     let precision = GramKernel::precision_for(&ctx);
     let mut worst = 0.0f64;

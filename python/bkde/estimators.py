@@ -155,10 +155,12 @@ class EDMD(_Model):
         step); the record is ``training_``. It helps where the exact solve is well
         conditioned (narrow RBFs, low-degree polynomials with an encoder), not where it is
         at the rounding floor (the default 4x width).
-    switch_times, switch_degree : the switch observables (``"legendre+switch"``):
-        ``max(s_i(x_j), 0) q_k(x)`` for each switching function ``s_i`` at the state moved
-        by a midpoint step of ``0, dt / (n - 1), ..., dt`` (``n = switch_times``), times
-        Legendre polynomials ``q_k`` up to ``switch_degree``.
+    switch_form, switch_times, switch_degree : the switch observables
+        (``"legendre+switch"``) of each switching function ``s_i`` at the states drifted
+        by ``0, dt / (n - 1), ..., dt`` (``n = switch_times``), times Legendre polynomials
+        ``q_k`` up to ``switch_degree``: ``"integrals"``, the two moments
+        ``int (1 - u)^m max(s_i, 0) du`` (``m = 0, 1``) over the RK4-drifted path, or
+        ``"values"``, ``max(s_i(x_j), 0)`` at each midpoint-drifted time.
     integrator, substeps : the flow map of the QMC pairs (``"rk4"`` or ``"rk8"``).
     device : ``"cpu"`` (f64 reference), ``"gpu"`` or ``"auto"``.
     progress : ``None`` (silent), or ``callback(phase, done, total)``.
@@ -190,7 +192,8 @@ class EDMD(_Model):
         encoder_seed: int = 0,
         train_steps: int = 0,
         train_lr: float = 1e-2,
-        switch_times: int = 5,
+        switch_form: str = "integrals",
+        switch_times: int = 9,
         switch_degree: int = 1,
         integrator: str = "rk4",
         substeps: Optional[int] = None,
@@ -215,6 +218,7 @@ class EDMD(_Model):
         self.encoder_seed = encoder_seed
         self.train_steps = train_steps
         self.train_lr = train_lr
+        self.switch_form = switch_form
         self.switch_times = switch_times
         self.switch_degree = switch_degree
         self.integrator = integrator
@@ -228,8 +232,8 @@ class EDMD(_Model):
         names = [
             "dictionary", "n_rbf", "width_factor", "width", "centres", "degree", "index_set",
             "angles", "solver", "rcond", "select", "select_degrees", "select_rbf", "select_rcond",
-            "encoder", "encoder_seed", "train_steps", "train_lr", "switch_times", "switch_degree",
-            "integrator", "substeps", "device", "progress",
+            "encoder", "encoder_seed", "train_steps", "train_lr", "switch_form", "switch_times",
+            "switch_degree", "integrator", "substeps", "device", "progress",
         ]
         return {k: getattr(self, k) for k in names}
 
@@ -288,6 +292,7 @@ class EDMD(_Model):
             encoder_seed=int(self.encoder_seed),
             train_steps=int(self.train_steps),
             train_lr=float(self.train_lr),
+            switch_form=str(self.switch_form),
             switch_times=int(self.switch_times),
             switch_degree=int(self.switch_degree),
             samples=samples,

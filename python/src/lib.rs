@@ -877,7 +877,7 @@ fn pairs_arg(
     width=None, centres=None, degree=10, index_set="total", angles=Vec::new(), solver="qr",
     rcond=None, select=false,
     select_degrees=None, select_rbf=None, select_rcond=None, encoder=None, encoder_seed=0, train_steps=0, train_lr=1e-2,
-    switch_times=5, switch_degree=1,
+    switch_form="integrals", switch_times=9, switch_degree=1,
     samples=None, raw=true, start=0, integrator="rk4", substeps=None, device="cpu",
     progress=None))]
 #[allow(clippy::too_many_arguments)]
@@ -904,6 +904,7 @@ fn fit_edmd<'py>(
     encoder_seed: u64,
     train_steps: usize,
     train_lr: f64,
+    switch_form: &str,
     switch_times: usize,
     switch_degree: usize,
     samples: Option<u64>,
@@ -945,6 +946,7 @@ fn fit_edmd<'py>(
     config.dictionary.set_switch(bkde::switching::SwitchSpec {
         times: switch_times,
         degree: switch_degree,
+        form: choice(py, switch_form)?,
     });
     config.kde = KdeOptions {
         solver: choice::<Solver>(py, solver)?,

@@ -397,15 +397,21 @@ def test_switch_observables_on_a_switched_system(pendulum):
     cable3 = bkde.System.builtin("cable3")
     poly = bkde.EDMD("legendre", degree=3).fit(system=cable3, samples=100_000)
     switch = bkde.EDMD("legendre+switch", degree=2).fit(system=cable3, samples=100_000)
-    assert switch.n_observables_ == 28 + 5 * 3 * 7
-    assert switch.get_params()["switch_times"] == 5
+    # The state and Legendre 2 (28), then 2 integrals x 3 cables x [x, 1].
+    assert switch.n_observables_ == 28 + 2 * 3 * 7
+    assert switch.get_params()["switch_times"] == 9
+    assert switch.get_params()["switch_form"] == "integrals"
     # The kinks of slack cables: x2,000 on the one-step state MSE (the Rust test).
     mse = lambda m: m.diagnostics_["train"]["state_mse"]
     assert mse(switch) < 0.01 * mse(poly)
-    fewer = bkde.EDMD("legendre+switch", degree=2, switch_times=2, switch_degree=0).fit(
-        system=cable3, samples=100_000
-    )
-    assert fewer.n_observables_ == 28 + 2 * 3
+    values = bkde.EDMD(
+        "legendre+switch", degree=2, switch_form="values", switch_times=3, switch_degree=0
+    ).fit(system=cable3, samples=100_000)
+    assert values.n_observables_ == 28 + 3 * 3
+    with pytest.raises(ValueError, match="switch form"):
+        bkde.EDMD("legendre+switch", degree=2, switch_form="points").fit(
+            system=cable3, samples=2_000
+        )
     with pytest.raises(ValueError, match="no switching functions"):
         bkde.EDMD("legendre+switch", degree=2).fit(system=pendulum, samples=2_000)
 

@@ -24,7 +24,7 @@ use crate::progress::Progress;
 use crate::qmc::Halton;
 use crate::sampling::{sample, SampleRequest};
 use crate::stream;
-use crate::switching::{SwitchDictionary, SwitchSpec};
+use crate::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
 use crate::system::{Cable3, Cable3Params, FileSystem, Pendulum, PendulumParams, System};
 
 /// Substeps per dt in the flow benchmark (the numpy anchor uses 10).
@@ -318,7 +318,8 @@ pub struct Inputs {
     dictionaries: Vec<RbfDictionary>,
     /// Dictionaries the Gram kernel lifts in the shader, by name: Legendre polynomials of
     /// total degree 3 on cable3's box (`poly`, m = 84) and Legendre 2 with cable3's switch
-    /// observables at 5 times × degree 1 (`switch`, m = 133).
+    /// values at 5 times × degree 1 (`switch`, m = 133) and integrals at 9 times × degree 2
+    /// (`switch_integrals`, m = 196).
     lifted: Vec<(&'static str, Dictionary)>,
     /// Per dictionary: its rows lifted beforehand, f64 and f32.
     stored: Vec<(Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>)>,
@@ -349,6 +350,23 @@ impl Inputs {
         let pendulum_integ = Integrator::for_system(&pendulum);
         let pendulum_rbf = RbfDictionary::halton(&pendulum, 100, RbfWidth::default())?;
         let halton = Halton::new(6)?;
+        // Legendre 2 with cable3's switch observables.
+        let switch_union = |form, times, degree| {
+            Dictionary::union(vec![
+                Dictionary::Polynomial(PolynomialDictionary::new(
+                    cable3.bounds(),
+                    PolynomialSpec::legendre(2),
+                )?),
+                Dictionary::Switch(SwitchDictionary::new(
+                    &cable3,
+                    SwitchSpec {
+                        times,
+                        degree,
+                        form,
+                    },
+                )?),
+            ])
+        };
         let lifted = vec![
             (
                 "poly",
@@ -357,15 +375,10 @@ impl Inputs {
                     PolynomialSpec::legendre(3),
                 )?),
             ),
+            ("switch", switch_union(SwitchForm::Values, 5, 1)?),
             (
-                "switch",
-                Dictionary::union(vec![
-                    Dictionary::Polynomial(PolynomialDictionary::new(
-                        cable3.bounds(),
-                        PolynomialSpec::legendre(2),
-                    )?),
-                    Dictionary::Switch(SwitchDictionary::new(&cable3, SwitchSpec::default())?),
-                ])?,
+                "switch_integrals",
+                switch_union(SwitchForm::Integrals, 9, 2)?,
             ),
         ];
         // Kernels built once (their pipelines compile outside the timed runs).
@@ -491,8 +504,9 @@ impl Inputs {
 /// solvers — `gram_rbf` (lift + Gram sums, CPU and GPU), `qr_rbf` (lift + streamed QR of
 /// `[Z | Z']`), the same on rows lifted beforehand (`gram_stored`, `qr_stored`), and the
 /// solve from the factor (`solve_qr`, `solve_gram`); the Gram sums of Legendre polynomials
-/// and of Legendre 2 with cable3's switch observables, lifted on the CPU and in the shader
-/// (`gram_poly_m84`, `gram_switch_m133`). FLOPs: the Gram `4 N m²` (R and Q),
+/// and of Legendre 2 with cable3's switch observables (the values 5 × 1 and the integrals
+/// 9 × 2), lifted on the CPU and in the shader (`gram_poly_m84`, `gram_switch_m133`,
+/// `gram_switch_integrals_m196`). FLOPs: the Gram `4 N m²` (R and Q),
 /// the QR `8 N m²` (a QR of `N x 2m`, `2 N (2m)²`). With `config.train`, one training
 /// epoch of the Table I and Table II shapes on the native CPU trainer (`train_epoch_*`),
 /// and with a hardware GPU on burn's wgpu backend (also at 4x the mini-batch).
@@ -754,7 +768,8 @@ impl<'a> Cases<'a> {
     }
 
     /// The Gram sums of each dictionary of `lifted` (Legendre 3, m = 84; Legendre 2 with
-    /// cable3's switch observables, m = 133), lifted on the CPU and in the shader
+    /// cable3's switch values, m = 133, and integrals, m = 196), lifted on the CPU and in
+    /// the shader
     /// (`z_poly.wgsl`, `z_switch.wgsl`).
     fn lifted_grams(&self, n: u64, out: &mut Vec<Case<'a>>) {
         let Inputs {

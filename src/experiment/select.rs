@@ -50,8 +50,8 @@ impl SelectOptions {
     /// The default grid for `sys`: Legendre polynomials of total degree 8, 11, 14, … (up
     /// to 2 states) or 2, 3, 4, … (more states), as long as they have at most
     /// [`MAX_DEFAULT_OBSERVABLES`] observables, 100, 200 and 400 Gaussian RBFs (4x
-    /// spacing), and for a switched system Legendre 2 with switch observables (5 times ×
-    /// degree 1 and 2, up to twice as many observables; [`crate::switching`]), each with no
+    /// spacing), and for a switched system Legendre 2 with switch integrals (9 times ×
+    /// degree 2 and 3, up to twice as many observables; [`crate::switching`]), each with no
     /// cut-off, 1e-13, 1e-11 and the solver's default.
     pub fn default_for(sys: &dyn System) -> Self {
         let d = sys.dim();
@@ -72,22 +72,25 @@ impl SelectOptions {
                 .filter(|&c| c + d <= MAX_DEFAULT_OBSERVABLES)
                 .map(|c| DictionarySpec::Rbf(RbfSpec::halton(c))),
         );
-        // A switched system's kinks: Legendre 2 with switch observables, allowed twice the
-        // size (they are worth it: on cable3 5 x 2, 448 observables, is x2 more accurate
-        // at step 10 than 5 x 1, 133).
+        // A switched system's kinks: Legendre 2 with switch integrals, allowed twice the
+        // size (they are worth it: on cable3 the integrals of degree 3, 532 observables,
+        // are x6.5 more accurate after one step than those of degree 2, 196).
         if crate::switching::SwitchDictionary::check_system(sys).is_ok() {
-            let switches = sys.n_switches() as f64;
             dictionaries.extend(
-                [(5, 1), (5, 2)]
+                [2, 3]
                     .into_iter()
-                    .filter(|&(t, q)| {
-                        size(2) + t as f64 * switches * size(q)
+                    .map(|degree| crate::switching::SwitchSpec {
+                        degree,
+                        ..Default::default()
+                    })
+                    .filter(|spec| {
+                        size(2) + spec.count(d, sys.n_switches()) as f64
                             <= 2.0 * MAX_DEFAULT_OBSERVABLES as f64
                     })
-                    .map(|(times, degree)| {
+                    .map(|spec| {
                         DictionarySpec::Union(vec![
                             DictionarySpec::Polynomial(PolynomialSpec::legendre(2)),
-                            DictionarySpec::Switch(crate::switching::SwitchSpec { times, degree }),
+                            DictionarySpec::Switch(spec),
                         ])
                     }),
             );

@@ -150,6 +150,7 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
         ShaderLift::Switch {
             dim,
             taus,
+            form,
             degree,
             multipliers,
             poly,
@@ -159,6 +160,10 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
                 taus.len() as f32,
                 multipliers as f32,
                 if degree > 0 { 1.0 } else { 0.0 },
+                match form {
+                    crate::switching::SwitchForm::Values => 0.0,
+                    crate::switching::SwitchForm::Integrals => 1.0,
+                },
             ];
             t.extend(taus.iter().map(|&v| v as f32));
             if let Some((lo, scale, alphas)) = poly {

@@ -21,6 +21,7 @@ use bkde::kde::{KdeOptions, Solver, Stabilize, StabilizeOptions};
 use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
 use bkde::report::summary::EdmdSummary;
 use bkde::report::OutputDir;
+use bkde::switching::{SwitchForm, SwitchSpec};
 use bkde::RbfWidth;
 
 #[derive(clap::Args, Debug)]
@@ -34,8 +35,9 @@ pub struct Args {
     /// The dictionary: rbf (Gaussian RBFs, --rbf*), thin-plate (thin-plate splines r^2 ln r
     /// at the RBF centres, no width), legendre or chebyshev (orthogonal polynomials on the
     /// state box, --degree, --index-set), or legendre+rbf, legendre+thin-plate,
-    /// legendre+switch (unions; switch: a switched system's switching functions at drifted
-    /// states, --switch-times, --switch-degree); the state is always in it.
+    /// legendre+switch (unions; switch: a switched system's switching functions along
+    /// drifted states, --switch-form, --switch-times, --switch-degree); the state is always
+    /// in it.
     #[arg(long, value_parser = choice::<DictionaryKind>(), default_value_t = DictionaryKind::Rbf)]
     dictionary: DictionaryKind,
     /// Largest polynomial degree (legendre, chebyshev).
@@ -74,14 +76,19 @@ pub struct Args {
         allow_hyphen_values = true
     )]
     select_rcond: Option<Vec<f64>>,
-    /// Drift times of the switch observables (legendre+switch): the switching functions
-    /// at the state moved by a midpoint step of 0, dt/(n-1), ..., dt.
-    #[arg(long, default_value_t = bkde::switching::SwitchSpec::default().times)]
-    switch_times: usize,
+    /// The switch observables (legendre+switch): integrals (the two moments of
+    /// max(s_i, 0) over the step, along the RK4-drifted path through the times) or values
+    /// (max(s_i, 0) at each midpoint-drifted time) [default: integrals].
+    #[arg(long, value_parser = choice::<SwitchForm>())]
+    switch_form: Option<SwitchForm>,
+    /// Drift times of the switch observables (legendre+switch): 0, dt/(n-1), ..., dt
+    /// [default: 9].
+    #[arg(long)]
+    switch_times: Option<usize>,
     /// Degree of the Legendre polynomials that multiply each switch observable (0: the
-    /// constant alone).
-    #[arg(long, default_value_t = bkde::switching::SwitchSpec::default().degree)]
-    switch_degree: usize,
+    /// constant alone) [default: 1].
+    #[arg(long)]
+    switch_degree: Option<usize>,
     /// Number of Gaussian RBFs (centres: first Halton points of the energy region).
     #[arg(long, default_value_t = 100)]
     rbf: usize,
@@ -209,9 +216,26 @@ pub fn exec(a: Args) -> Result<()> {
     }
     .with_angles(&a.angles)?;
     config.dictionary = DictionarySpec::of_kind(a.dictionary, rbf, poly);
-    config.dictionary.set_switch(bkde::switching::SwitchSpec {
-        times: a.switch_times,
-        degree: a.switch_degree,
+    let given = [
+        a.switch_form.map(|_| "--switch-form"),
+        a.switch_times.map(|_| "--switch-times"),
+        a.switch_degree.map(|_| "--switch-degree"),
+    ];
+    if let (Some(flag), false) = (
+        given.iter().flatten().next(),
+        a.dictionary == DictionaryKind::LegendreSwitch,
+    ) {
+        anyhow::bail!(
+            "{flag} sets the switch observables, which only --dictionary legendre+switch has \
+             (this run's dictionary: {})",
+            a.dictionary
+        );
+    }
+    let default = SwitchSpec::default();
+    config.dictionary.set_switch(SwitchSpec {
+        times: a.switch_times.unwrap_or(default.times),
+        degree: a.switch_degree.unwrap_or(default.degree),
+        form: a.switch_form.unwrap_or(default.form),
     });
     if let Some(hidden) = &a.encoder {
         config.dictionary = config.dictionary.with_encoder(EncoderSpec {
