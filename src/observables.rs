@@ -115,7 +115,7 @@ impl ShaderLiftKind {
 
 impl<'a> ShaderLift<'a> {
     /// The union of `parts` (unions inside flattened), or `None` when they lift states of
-    /// different dimensions or there are none.
+    /// different dimensions, hold more than one switch part, or there are none.
     pub fn union(parts: Vec<ShaderLift<'a>>) -> Option<Self> {
         let mut flat = Vec::new();
         for p in parts {
@@ -125,9 +125,12 @@ impl<'a> ShaderLift<'a> {
             }
         }
         let d = flat.first()?.state_dim();
-        flat.iter()
-            .all(|p| p.state_dim() == d)
-            .then_some(Self::Union(flat))
+        // The Gram kernel's drift pass writes one switch part's values.
+        let switches = flat
+            .iter()
+            .filter(|p| matches!(p, Self::Switch { .. }))
+            .count();
+        (flat.iter().all(|p| p.state_dim() == d) && switches <= 1).then_some(Self::Union(flat))
     }
 
     /// The single lifts in order: the parts of a union (unions inside flattened), or the

@@ -569,3 +569,39 @@ fn switch_integrals_follow_the_drifted_path() {
     assert!(worst < 3e-6, "{worst:e}");
     assert!(partly > 5, "only {partly} cables switch within the step");
 }
+
+/// The GPU's Gram kernel drifts one switch part per lift: a union of two has no shader lift
+/// (it is lifted on the host), a union of one has.
+#[test]
+fn a_union_of_two_switch_parts_is_lifted_on_the_host() {
+    use bkde::dictionary::Dictionary;
+    use bkde::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
+    let cable3 = SystemKind::Cable3.build(Default::default()).unwrap();
+    let part = |form| {
+        Dictionary::Switch(
+            SwitchDictionary::new(
+                cable3.as_ref(),
+                SwitchSpec {
+                    form,
+                    ..SwitchSpec::default()
+                },
+            )
+            .unwrap(),
+        )
+    };
+    let poly = || {
+        Dictionary::Polynomial(
+            PolynomialDictionary::new(cable3.bounds(), PolynomialSpec::legendre(2)).unwrap(),
+        )
+    };
+    let one = Dictionary::union(vec![poly(), part(SwitchForm::Integrals)]).unwrap();
+    assert!(one.shader_lift().is_some());
+    let two = Dictionary::union(vec![
+        poly(),
+        part(SwitchForm::Integrals),
+        part(SwitchForm::Values),
+    ])
+    .unwrap();
+    assert_eq!(two.dim(), 28 + 2 * 3 * 7 + 9 * 3 * 7);
+    assert!(two.shader_lift().is_none());
+}

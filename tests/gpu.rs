@@ -769,9 +769,10 @@ fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
     assert!(err.contains("rk4, not rk8"), "{err}");
 }
 
-/// Switch observables on the GPU path (cable3 sampled and flowed on the GPU, the Gram
-/// solver's sums lifted in the shader by the system's WGSL piece) reach the CPU's
-/// validation MAE within 5 % (measured on lavapipe: within 0.1 %), with either solver.
+/// Switch observables on the GPU path (the default integrals 9 × 1; cable3 sampled and
+/// flowed on the GPU, the Gram solver's sums lifted in the shader, the system's WGSL piece
+/// drifting each row once) reach the CPU's validation MAE within 5 % (measured on
+/// lavapipe: within 0.1 %), with either solver.
 #[test]
 fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
     use bkde::experiment::edmd::{self, EdmdConfig};
@@ -795,7 +796,7 @@ fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
         for t in [1, 10] {
             let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
             let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
-            eprintln!("switch 5x1, {solver}, step {t}: GPU path {eg:?}, CPU {ec:?}");
+            eprintln!("switch integrals 9x1, {solver}, step {t}: GPU path {eg:?}, CPU {ec:?}");
             for (a, b) in eg.iter().zip(ec).take(3) {
                 assert!(
                     (a - b).abs() <= 0.05 * b,

@@ -93,6 +93,27 @@ pub struct GramParams {
     pub _pad: [u32; 3],
 }
 
+/// `PreParams` in `shaders/switch_pre.wgsl`: the rows of each of x and f(x), and the
+/// switch part's data index in the lift's table.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+struct PreParams {
+    n: u32,
+    base: u32,
+    _pad: [u32; 2],
+}
+
+/// Invocations per workgroup of the drift pass (`switch_pre.wgsl`).
+const PRE_WORKGROUP: u64 = 64;
+
+/// A lift's switch part as the drift pass needs it: the system's parameters (binding 6),
+/// the part's data index in the table, and the values of `r` per row.
+struct SwitchPass<'b> {
+    params: &'b wgpu::Buffer,
+    base: u32,
+    per_row: usize,
+}
+
 /// Rows per submission (keeps each submission short on slow adapters).
 const MAX_ROWS_PER_SUBMISSION: u64 = 1 << 18;
 /// Bytes of one accumulator in the partials (an f64, or an f32 pair).
@@ -178,13 +199,25 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
     }
 }
 
-/// The system parameters a lift with switch observables needs (`SysParams` at binding 6,
-/// `z_switch.wgsl`), if it has them.
-fn switch_params(lift: &ShaderLift<'_>) -> Result<Option<super::flow::SysParams>> {
+/// A lift's switch part, if it has one: its index among the parts, the system's
+/// parameters (`SysParams` at binding 6) and the values of `r` per row the drift pass
+/// writes (switches × times for the values, switches × 2 for the integrals). A lift has at
+/// most one ([`ShaderLift::union`]).
+fn switch_part(lift: &ShaderLift<'_>) -> Result<Option<(usize, super::flow::SysParams, usize)>> {
     lift.parts()
         .into_iter()
-        .find_map(|part| match part {
-            ShaderLift::Switch { params, .. } => Some(super::flow::SysParams::from_values(params)),
+        .enumerate()
+        .find_map(|(k, part)| match part {
+            ShaderLift::Switch {
+                params,
+                switches,
+                taus,
+                form,
+                ..
+            } => Some(
+                super::flow::SysParams::from_values(params)
+                    .map(|p| (k, p, form.per_switch(taus.len()) * switches)),
+            ),
             _ => None,
         })
         .transpose()
@@ -197,6 +230,8 @@ pub struct GramKernel {
     source: GramSource,
     /// `None`: each call picks by width ([`GramLayout::for_width`]).
     layout: Option<GramLayout>,
+    /// The drift pass of a lift with switch observables (`switch_pre.wgsl`).
+    pre: Option<Pipelines>,
 }
 
 impl GramLayout {
@@ -221,6 +256,7 @@ impl GramKernel {
     pub fn new(ctx: &GpuContext, precision: GramPrecision, source: GramSource) -> Result<Self> {
         let mut k = Self::with_layout(ctx, precision, source.clone(), GramLayout::Register)?;
         let other = Self::with_layout(ctx, precision, source, GramLayout::OneOutput)?;
+        // One drift pass serves both layouts.
         k.pipelines.extend(other.pipelines);
         k.layout = None;
         Ok(k)
@@ -257,14 +293,31 @@ impl GramKernel {
         };
         bindings.push((4, Access::ReadWrite));
         bindings.push((5, Access::ReadWrite));
-        if let GramSource::Lift { kind, .. } = &source {
-            if kind
-                .parts()
-                .iter()
-                .any(|k| matches!(k, ShaderLiftKind::Switch(_)))
-            {
-                // The system's parameters, for its WGSL piece (z_switch.wgsl).
+        let mut pre = None;
+        if let GramSource::Lift { dim, kind } = &source {
+            let system = kind.parts().into_iter().find_map(|k| match k {
+                ShaderLiftKind::Switch(system) => Some(system),
+                _ => None,
+            });
+            if let Some(system) = system {
+                // The system's parameters, for its WGSL piece, and the rows' switch values
+                // or integrals the drift pass writes (z_switch.wgsl, switch_pre.wgsl).
                 bindings.push((6, Access::Uniform));
+                bindings.push((7, Access::Read));
+                pre = Some(Pipelines::new(
+                    ctx,
+                    "switch drift pass",
+                    &shader::switch_pre_source(*dim, system),
+                    &["switch_pre"],
+                    &[
+                        (0, Access::Uniform),
+                        (1, Access::Read),
+                        (2, Access::Read),
+                        (3, Access::Read),
+                        (6, Access::Uniform),
+                        (7, Access::ReadWrite),
+                    ],
+                )?);
             }
         }
         let pipelines = Pipelines::new(ctx, "gram", &src, &["gram"], &bindings)?;
@@ -273,6 +326,7 @@ impl GramKernel {
             precision,
             source,
             layout: Some(layout),
+            pre,
         })
     }
 
@@ -383,17 +437,20 @@ impl GramKernel {
         let table_buf = ctx.storage_buffer("lift table", table.len() as u64 * 4, false);
         ctx.queue()
             .write_buffer(&table_buf, 0, bytemuck::cast_slice(&table));
-        let sys_buf = switch_params(lift)?
-            .map(|p| ctx.uniform_buffer("lift system", &p))
+        let switch = switch_part(lift)?;
+        let sys_buf = switch
+            .as_ref()
+            .map(|(_, p, _)| ctx.uniform_buffer("lift system", p))
             .transpose()?;
-        self.sums(
-            ctx,
-            lift.dim(),
-            d,
-            x,
-            fx,
-            Some((&table_buf, sys_buf.as_ref())),
-        )
+        let pass = match (&switch, &sys_buf) {
+            (Some((k, _, per_row)), Some(params)) => Some(SwitchPass {
+                params,
+                base: table[2 * k + 1] as u32,
+                per_row: *per_row,
+            }),
+            _ => None,
+        };
+        self.sums(ctx, lift.dim(), d, x, fx, Some((&table_buf, pass)))
     }
 
     fn sums(
@@ -403,7 +460,7 @@ impl GramKernel {
         row_len: usize,
         a: &[f32],
         b: &[f32],
-        table: Option<(&wgpu::Buffer, Option<&wgpu::Buffer>)>,
+        table: Option<(&wgpu::Buffer, Option<SwitchPass<'_>>)>,
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         if a.len() != b.len() || row_len == 0 || !a.len().is_multiple_of(row_len) {
             return Err(crate::error::shape(
@@ -443,12 +500,18 @@ impl GramKernel {
             )?;
         }
         let row_bytes = (row_len * 4) as u64;
-        let chunk_rows = (max_bytes / row_bytes)
+        let switch = table.as_ref().and_then(|(_, s)| s.as_ref());
+        // The drift pass's values of a row of x and of f(x).
+        let switch_bytes = switch.map_or(0, |s| (2 * s.per_row * 4) as u64);
+        let chunk_rows = (max_bytes / row_bytes.max(switch_bytes))
             .min(MAX_ROWS_PER_SUBMISSION)
             .min(n)
             .max(1);
         if chunk_rows * row_bytes > max_bytes {
             ctx.check_binding(|| "one Gram row".into(), row_bytes)?;
+        }
+        if chunk_rows * switch_bytes > max_bytes {
+            ctx.check_binding(|| "one row's switch observables".into(), switch_bytes)?;
         }
         let groups = TARGET_WORKGROUPS
             .div_ceil(tiles)
@@ -461,6 +524,8 @@ impl GramKernel {
         let a_buf = ctx.storage_buffer("gram a", chunk_rows * row_bytes, false);
         let b_buf = ctx.storage_buffer("gram b", chunk_rows * row_bytes, false);
         let partial = ctx.storage_buffer("gram partials", groups * pair_bytes, true);
+        let switch_buf =
+            switch.map(|_| ctx.storage_buffer("switch values", chunk_rows * switch_bytes, false));
         let done = ctx.storage_buffer("gram done", groups * tiles * 4, true);
         let mut r = DMatrix::<f64>::zeros(m, m);
         let mut q = DMatrix::<f64>::zeros(m, m);
@@ -482,16 +547,48 @@ impl GramKernel {
                 _pad: [0; 3],
             };
             let params_buf = ctx.uniform_buffer("gram params", &params)?;
-            let bind = match table {
-                None => pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, &partial, &done]),
-                Some((t, None)) => {
+            let mut enc = ctx.encoder("gram");
+            let bind = match (&table, &switch_buf) {
+                (None, _) => pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, &partial, &done]),
+                (Some((t, None)), _) | (Some((t, Some(_))), None) => {
                     pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done])
                 }
-                Some((t, Some(sys))) => {
-                    pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done, sys])
+                (Some((t, Some(s))), Some(values)) => {
+                    // The drift pass first: each row drifted once, for every column.
+                    let pre = self.pre.as_ref().ok_or_else(|| {
+                        Error::Gpu("a switch lift's Gram kernel has no drift pass".into())
+                    })?;
+                    let pre_params = ctx.uniform_buffer(
+                        "switch drift params",
+                        &PreParams {
+                            n: rows as u32,
+                            base: s.base,
+                            _pad: [0; 2],
+                        },
+                    )?;
+                    let pre_bind =
+                        pre.bind(ctx, &[&pre_params, &a_buf, &b_buf, t, s.params, values]);
+                    shader::dispatch(
+                        &mut enc,
+                        &pre.pipelines[0],
+                        &pre_bind,
+                        ((2 * rows).div_ceil(PRE_WORKGROUP) as u32, 1),
+                    );
+                    pipelines.bind(
+                        ctx,
+                        &[
+                            &params_buf,
+                            &a_buf,
+                            &b_buf,
+                            t,
+                            &partial,
+                            &done,
+                            s.params,
+                            values,
+                        ],
+                    )
                 }
             };
-            let mut enc = ctx.encoder("gram");
             shader::dispatch(
                 &mut enc,
                 &pipelines.pipelines[0],

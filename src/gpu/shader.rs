@@ -50,6 +50,8 @@ pub const Z_LIFT: &str = include_str!("../../shaders/z_lift.wgsl");
 pub const Z_RBF: &str = include_str!("../../shaders/z_rbf.wgsl");
 pub const Z_POLY: &str = include_str!("../../shaders/z_poly.wgsl");
 pub const Z_SWITCH: &str = include_str!("../../shaders/z_switch.wgsl");
+pub const SWITCH_DRIFT: &str = include_str!("../../shaders/switch_drift.wgsl");
+pub const SWITCH_PRE: &str = include_str!("../../shaders/switch_pre.wgsl");
 pub const ACC_F32: &str = include_str!("../../shaders/acc_f32.wgsl");
 pub const FMA_PEAK: &str = include_str!("../../shaders/fma_peak.wgsl");
 
@@ -230,16 +232,7 @@ pub fn gram_source_with(
                 _ => None,
             });
             if let Some(source) = system {
-                // The system's piece and interface, its parameters at binding 6 (0 is the
-                // Gram kernel's).
-                parts.push(("system", source.clone()));
-                parts.push((
-                    "system.wgsl (parameters at binding 6)",
-                    SYSTEM.replace(
-                        "@group(0) @binding(0) var<uniform> sys_params",
-                        "@group(0) @binding(6) var<uniform> sys_params",
-                    ),
-                ));
+                parts.extend(system_at_binding_6(source));
             }
             if singles.iter().any(|k| matches!(k, ShaderLiftKind::Rbf(_))) {
                 parts.push(("z_rbf.wgsl", Z_RBF.to_string()));
@@ -258,6 +251,35 @@ pub fn gram_source_with(
         }
     }
     parts.push((kernel.0, kernel.1.to_string()));
+    let refs: Vec<(&str, &str)> = parts.iter().map(|(n, s)| (*n, s.as_str())).collect();
+    compose(&refs)
+}
+
+/// The system's piece and interface, its parameters at binding 6 (0 is the kernel's own).
+fn system_at_binding_6(source: &str) -> [(&'static str, String); 2] {
+    [
+        ("system", source.to_string()),
+        (
+            "system.wgsl (parameters at binding 6)",
+            SYSTEM.replace(
+                "@group(0) @binding(0) var<uniform> sys_params",
+                "@group(0) @binding(6) var<uniform> sys_params",
+            ),
+        ),
+    ]
+}
+
+/// The drift pass of switch observables (`switch_pre.wgsl`) for `d`-D states of the system
+/// whose WGSL piece `system` is: its rows' switch values or integrals, which the Gram
+/// kernel's `z_switch.wgsl` reads at binding 7.
+pub fn switch_pre_source(d: usize, system: &str) -> String {
+    let mut parts = vec![
+        ("lift constants", format!("const LIFT_DIM: u32 = {d}u;\n")),
+        ("z_lift.wgsl", Z_LIFT.to_string()),
+    ];
+    parts.extend(system_at_binding_6(system));
+    parts.push(("switch_drift.wgsl", SWITCH_DRIFT.to_string()));
+    parts.push(("switch_pre.wgsl", SWITCH_PRE.to_string()));
     let refs: Vec<(&str, &str)> = parts.iter().map(|(n, s)| (*n, s.as_str())).collect();
     compose(&refs)
 }
@@ -391,6 +413,12 @@ pub fn all_sources() -> Vec<(String, String)> {
                     continue;
                 };
                 if let (Some(w), true) = (sys.wgsl(), sys.n_switches() > 0) {
+                    if f64 && layout == super::GramLayout::Register {
+                        out.push((
+                            format!("switch_pre/{kind}"),
+                            switch_pre_source(sys.dim(), &w.source),
+                        ));
+                    }
                     let lift = ShaderLiftKind::Union(vec![
                         ShaderLiftKind::Polynomial(PolyBasis::Legendre),
                         ShaderLiftKind::Switch(w.source.into_owned()),
