@@ -82,8 +82,9 @@ impl Dictionary {
                 )
             }
             Self::Switch(s) => format!(
-                "{} switch observables ({} times, degree {})",
+                "{} switch observables ({}, {} times, degree {})",
                 s.count(),
+                s.spec().form,
                 s.spec().times,
                 s.spec().degree
             ),

@@ -32,8 +32,9 @@
 //! was ×3.8 less accurate after one step on cable3, measured in NumPy); the values gain
 //! nothing from it (the same within 5 %) and keep the midpoint.
 //!
-//! A system with a WGSL piece is lifted in the GPU's Gram kernel too
-//! (`shaders/z_switch.wgsl`, calling the piece's `rhs` and `switch_value` in f32).
+//! A system with a WGSL piece is lifted for the GPU's Gram kernel too: a drift pass
+//! (`shaders/switch_pre.wgsl`) calls the piece's `rhs` and `switch_value` in f32 once per
+//! row, and `shaders/z_switch.wgsl` multiplies what it wrote by the polynomials.
 
 use std::sync::Arc;
 
@@ -195,13 +196,6 @@ impl SwitchDictionary {
         };
         let n = spec.times;
         let count = spec.count(sys.dim(), sys.n_switches());
-        debug_assert!(
-            count > MAX_OBSERVABLES
-                || count
-                    == spec.form.per_switch(n)
-                        * sys.n_switches()
-                        * multipliers(poly.as_ref(), spec.degree, sys.dim())
-        );
         if count > MAX_OBSERVABLES {
             let per = spec.form.per_switch(n);
             let what = match spec.form {

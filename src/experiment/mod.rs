@@ -446,7 +446,7 @@ impl DictionarySpec {
                 }
             }
             Self::Polynomial(p) => format!("{} {} {}", p.basis, p.index_set, p.degree),
-            Self::Switch(s) => format!("switch {}x{}", s.times, s.degree),
+            Self::Switch(s) => format!("switch {} {}x{}", s.form, s.times, s.degree),
             Self::Encoder(e) => format!("encoder {:?}", e.hidden),
             Self::Union(parts) => parts
                 .iter()

@@ -548,12 +548,12 @@ impl GramKernel {
             };
             let params_buf = ctx.uniform_buffer("gram params", &params)?;
             let mut enc = ctx.encoder("gram");
-            let bind = match (&table, &switch_buf) {
+            let bind = match (&table, switch.zip(switch_buf.as_ref())) {
                 (None, _) => pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, &partial, &done]),
-                (Some((t, None)), _) | (Some((t, Some(_))), None) => {
+                (Some((t, _)), None) => {
                     pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done])
                 }
-                (Some((t, Some(s))), Some(values)) => {
+                (Some((t, _)), Some((s, values))) => {
                     // The drift pass first: each row drifted once, for every column.
                     let pre = self.pre.as_ref().ok_or_else(|| {
                         Error::Gpu("a switch lift's Gram kernel has no drift pass".into())
