@@ -523,7 +523,8 @@ class EDMDc(_Lifted):
     QMC pairs over state × input (Halton points of the region with an input from the same
     point's further coordinates, stepped with the input held) or on given triples.
 
-    The dictionary parameters are :class:`EDMD`'s; ``stabilize=rho`` projects ``A`` onto
+    The dictionary parameters are :class:`EDMD`'s (the switch observables' drift follows
+    the unforced right-hand side); ``stabilize=rho`` projects ``A`` onto
     ``rho(A) <= rho`` and refits ``B`` (what horizon predictions, MPC, want).
     ``model_class="bilinear"`` fits ``z' = A z + Σ_i u_i B_i z + B u`` on the rows
     ``[z | u ⊗ z | u]``: the input acting through the state, which a constant ``B`` cannot
@@ -543,12 +544,18 @@ class EDMDc(_Lifted):
         angles=(),
         rcond: Optional[float] = None,
         stabilize: Optional[float] = None,
+        switch_form: str = "integrals",
+        switch_times: int = 9,
+        switch_degree: int = 1,
         model_class: str = "linear",
         integrator: str = "rk4",
         substeps: Optional[int] = None,
         device: str = "cpu",
     ):
         self.model_class = model_class
+        self.switch_form = switch_form
+        self.switch_times = switch_times
+        self.switch_degree = switch_degree
         self.dictionary = dictionary
         self.n_rbf = n_rbf
         self.width_factor = width_factor
@@ -580,6 +587,9 @@ class EDMDc(_Lifted):
             width_factor=float(self.width_factor), width=self.width, degree=int(self.degree),
             index_set=self.index_set, angles=list(self.angles), rcond=self.rcond,
             stabilize=self.stabilize,
+            switch_form=str(self.switch_form),
+            switch_times=int(self.switch_times),
+            switch_degree=int(self.switch_degree),
             model_class=self.model_class,
             samples=samples, raw=raw, start=int(start), integrator=self.integrator,
             substeps=self.substeps, device=self.device,

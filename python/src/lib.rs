@@ -871,6 +871,20 @@ fn pairs_arg(
     }
 }
 
+/// The switch observables of a `legendre+switch` dictionary, from the keyword arguments.
+fn switch_spec(
+    py: Python<'_>,
+    form: &str,
+    times: usize,
+    degree: usize,
+) -> PyResult<bkde::switching::SwitchSpec> {
+    Ok(bkde::switching::SwitchSpec {
+        times,
+        degree,
+        form: choice(py, form)?,
+    })
+}
+
 /// Fits EDMD with a fixed dictionary on the system's QMC pairs, or on the pairs `x -> y`.
 #[pyfunction]
 #[pyo3(signature = (system, x=None, y=None, *, dictionary="rbf", n_rbf=100, width_factor=4.0,
@@ -943,11 +957,9 @@ fn fit_edmd<'py>(
         index_set,
         &angles,
     )?;
-    config.dictionary.set_switch(bkde::switching::SwitchSpec {
-        times: switch_times,
-        degree: switch_degree,
-        form: choice(py, switch_form)?,
-    });
+    config
+        .dictionary
+        .set_switch(switch_spec(py, switch_form, switch_times, switch_degree)?);
     config.kde = KdeOptions {
         solver: choice::<Solver>(py, solver)?,
         rcond,
@@ -1625,7 +1637,7 @@ struct PyInputModel {
 #[pyfunction]
 #[pyo3(signature = (system, x=None, u=None, y=None, *, dictionary="rbf", n_rbf=100,
     width_factor=4.0, width=None, degree=10, index_set="total", angles=Vec::new(), rcond=None,
-    stabilize=None,
+    stabilize=None, switch_form="integrals", switch_times=9, switch_degree=1,
     model_class="linear", samples=None, raw=true, start=0, integrator="rk4", substeps=None,
     device="cpu"))]
 #[allow(clippy::too_many_arguments)]
@@ -1644,6 +1656,9 @@ fn fit_edmdc<'py>(
     angles: Vec<usize>,
     rcond: Option<f64>,
     stabilize: Option<f64>,
+    switch_form: &str,
+    switch_times: usize,
+    switch_degree: usize,
     model_class: &str,
     samples: Option<u64>,
     raw: bool,
@@ -1659,7 +1674,7 @@ fn fit_edmdc<'py>(
     let p = bkde::control::check_inputs(sys.as_ref()).map_err(err)?;
     let d = sys.dim();
     let index_set = choice::<IndexSet>(py, index_set)?;
-    let spec = dictionary_spec(
+    let mut spec = dictionary_spec(
         py,
         dictionary,
         n_rbf,
@@ -1670,6 +1685,7 @@ fn fit_edmdc<'py>(
         index_set,
         &angles,
     )?;
+    spec.set_switch(switch_spec(py, switch_form, switch_times, switch_degree)?);
     let kde = KdeOptions {
         solver: Solver::Qr,
         rcond,

@@ -412,6 +412,12 @@ def test_switch_observables_on_a_switched_system(pendulum):
         bkde.EDMD("legendre+switch", degree=2, switch_form="points").fit(
             system=cable3, samples=2_000
         )
+    # With inputs (cable3's winches) the same switch observables, the spec given.
+    forced = bkde.EDMDc(
+        "legendre+switch", degree=2, switch_form="values", switch_times=3, switch_degree=0
+    ).fit(system=cable3, samples=20_000)
+    assert forced.n_observables_ == 28 + 3 * 3
+    assert np.isfinite(forced.diagnostics_["train"]["state_mse"])
     with pytest.raises(ValueError, match="no switching functions"):
         bkde.EDMD("legendre+switch", degree=2).fit(system=pendulum, samples=2_000)
 
