@@ -2139,6 +2139,52 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
     assert_eq!(chosen["dictionary"]["kind"], m["dictionary"]["kind"]);
     assert_eq!(m["rcond"], 0.0);
 
+    // A switched system's grid holds Legendre 2 with the switch integrals 9 x 2 and 9 x 3;
+    // --dictionary legendre+switch adds the union its flags describe.
+    let switched = dir.path().join("switched");
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "cable3",
+        "--raw",
+        "40000",
+        "--n-val",
+        "2",
+        "--steps",
+        "3",
+        "--device",
+        "cpu",
+        "--select",
+        "--select-degrees",
+        "2",
+        "--select-rbf",
+        "0",
+        "--select-rcond",
+        "0",
+        "--dictionary",
+        "legendre+switch",
+        "--degree",
+        "2",
+        "--switch-form",
+        "values",
+        "--switch-times",
+        "3",
+        "--switch-degree",
+        "0",
+        "--output-dir",
+        p(&switched),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("selection: 4 candidates"), "{out}");
+    for label in [
+        "switch integrals 9x2",
+        "switch integrals 9x3",
+        "switch values 3x0",
+    ] {
+        assert!(out.contains(label), "{label} missing: {out}");
+    }
+
     for (extra, says) in [
         (
             &["--dictionary", "legendre", "--degree", "1"][..],

@@ -52,9 +52,11 @@ pub struct Args {
     #[arg(long, value_delimiter = ',')]
     angles: Vec<usize>,
     /// Choose the dictionary and cut-off on held-out QMC pairs (never the validation set)
-    /// from a grid: by default Legendre total degrees and 100/200/400 RBFs, each with
-    /// rcond 0, 1e-13, 1e-11 and the default; --select-degrees, --select-rbf and
-    /// --select-rcond replace parts of it. The scores are in metrics.json.
+    /// from a grid: by default Legendre total degrees and 100/200/400 RBFs (and Legendre 2
+    /// with switch integrals for a switched system), each with rcond 0, 1e-13, 1e-11 and
+    /// the default; --select-degrees, --select-rbf and --select-rcond replace parts of it,
+    /// and --dictionary legendre+switch adds that union (--degree, --switch-*). The scores
+    /// are in metrics.json.
     #[arg(long)]
     select: bool,
     /// Polynomial degrees of the selection grid, comma-separated (0: none; basis:
@@ -266,6 +268,12 @@ pub fn exec(a: Args) -> Result<()> {
                     .filter(|&&c| c > 0)
                     .map(|&c| DictionarySpec::Rbf(RbfSpec::halton(c))),
             );
+        }
+        // The switch union the flags describe is one more candidate.
+        if a.dictionary == DictionaryKind::LegendreSwitch
+            && !opts.dictionaries.contains(&config.dictionary)
+        {
+            opts.dictionaries.push(config.dictionary.clone());
         }
         if let Some(unions) = &a.select_union {
             opts.dictionaries
