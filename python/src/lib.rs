@@ -21,7 +21,7 @@ use bkde::experiment::bkde::{run as run_bkde, BkdeRun};
 use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
 use bkde::experiment::inputs::{InputRun, InputsConfig};
 use bkde::experiment::select::SelectOptions;
-use bkde::experiment::{DictionarySpec, RbfSpec};
+use bkde::experiment::{DictionaryKind, DictionarySpec, RbfSpec};
 use bkde::gpu::{GpuContext, GpuOptions};
 use bkde::integrate::{Integrator, RkMethod};
 use bkde::kde::{KdeOptions, Solver};
@@ -988,6 +988,10 @@ fn fit_edmd<'py>(
         }
         if let Some(r) = select_rcond {
             opts.rconds = r.into_iter().map(Some).collect();
+        }
+        // The switch union the keywords describe is one more candidate.
+        if choice::<DictionaryKind>(py, dictionary)? == DictionaryKind::LegendreSwitch {
+            opts = opts.with_candidate(config.dictionary.clone());
         }
         config.select = Some(opts.with_angles(angle_bits(py, &angles)?));
     }

@@ -412,6 +412,20 @@ def test_switch_observables_on_a_switched_system(pendulum):
         bkde.EDMD("legendre+switch", degree=2, switch_form="points").fit(
             system=cable3, samples=2_000
         )
+    # select: the grid for a switched system, plus the union the keywords describe.
+    chosen = bkde.EDMD(
+        "legendre+switch", degree=2, switch_form="values", switch_times=3, switch_degree=0,
+        select=True, select_degrees=[2], select_rbf=[0], select_rcond=[0.0],
+    ).fit(system=cable3, samples=40_000)
+    switch_parts = [
+        part
+        for score in chosen.selection_["scores"]
+        for part in score["dictionary"].get("parts", [])
+        if part["kind"] == "switch"
+    ]
+    assert {(p["form"], p["times"], p["degree"]) for p in switch_parts} == {
+        ("integrals", 9, 2), ("integrals", 9, 3), ("values", 3, 0)
+    }, switch_parts
     # With inputs (cable3's winches) the same switch observables, the spec given.
     forced = bkde.EDMDc(
         "legendre+switch", degree=2, switch_form="values", switch_times=3, switch_degree=0

@@ -505,6 +505,7 @@ impl Serialize for DictionarySpec {
             }),
             Self::Switch(w) => serde_json::json!({
                 "kind": "switch",
+                "form": w.form,
                 "times": w.times,
                 "degree": w.degree,
             }),

@@ -121,6 +121,14 @@ impl SelectOptions {
             .collect()
     }
 
+    /// The grid with `dictionary` among its candidates (once).
+    pub fn with_candidate(mut self, dictionary: DictionarySpec) -> Self {
+        if !self.dictionaries.contains(&dictionary) {
+            self.dictionaries.push(dictionary);
+        }
+        self
+    }
+
     /// The grid with the coordinates `angles` ([`PolynomialSpec::angles`]) in every
     /// polynomial dictionary, those inside unions included.
     pub fn with_angles(mut self, angles: u32) -> Self {

@@ -239,6 +239,9 @@ pub fn exec(a: Args) -> Result<()> {
         degree: a.switch_degree.unwrap_or(default.degree),
         form: a.switch_form.unwrap_or(default.form),
     });
+    // The switch union the flags describe, one more candidate of a selection.
+    let switch_union =
+        (a.dictionary == DictionaryKind::LegendreSwitch).then(|| config.dictionary.clone());
     if let Some(hidden) = &a.encoder {
         config.dictionary = config.dictionary.with_encoder(EncoderSpec {
             hidden: hidden.clone(),
@@ -269,11 +272,8 @@ pub fn exec(a: Args) -> Result<()> {
                     .map(|&c| DictionarySpec::Rbf(RbfSpec::halton(c))),
             );
         }
-        // The switch union the flags describe is one more candidate.
-        if a.dictionary == DictionaryKind::LegendreSwitch
-            && !opts.dictionaries.contains(&config.dictionary)
-        {
-            opts.dictionaries.push(config.dictionary.clone());
+        if let Some(union) = switch_union {
+            opts = opts.with_candidate(union);
         }
         if let Some(unions) = &a.select_union {
             opts.dictionaries
