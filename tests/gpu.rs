@@ -940,7 +940,7 @@ fn every_shader_lift_matches_the_cpu_lift() {
             switch(&c, 2, 0, Integrals),
         ),
     ];
-    let precision = GramKernel::precision_for(&ctx);
+    let precision = GramKernel::precision_for(ctx);
     let mut worst = 0.0f64;
     for (name, sys, dict) in cases {
         let lift = dict.shader_lift().expect("a shader lift");
@@ -948,7 +948,7 @@ fn every_shader_lift_matches_the_cpu_lift() {
         let fx = f32_round(&Cpu.flow_map(sys, &Integrator::for_system(sys), &x).unwrap());
         let kind: ShaderLiftKind = lift.kind();
         let k = GramKernel::new(
-            &ctx,
+            ctx,
             precision,
             GramSource::Lift {
                 dim: sys.dim(),
@@ -957,7 +957,7 @@ fn every_shader_lift_matches_the_cpu_lift() {
         )
         .unwrap();
         let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
-        let (r, q) = k.sums_lift(&ctx, &lift, &to32(&x), &to32(&fx)).unwrap();
+        let (r, q) = k.sums_lift(ctx, &lift, &to32(&x), &to32(&fx)).unwrap();
         let g = gram_cpu(dict.as_ref(), &x, &fx).unwrap();
         let n = (x.len() / sys.dim()) as f64;
         let (r, q) = (r / n, q / n);
@@ -996,14 +996,14 @@ fn a_gram_kernel_refuses_a_lift_of_another_kind() {
     )
     .unwrap();
     let k = GramKernel::new(
-        &ctx,
-        GramKernel::precision_for(&ctx),
+        ctx,
+        GramKernel::precision_for(ctx),
         GramSource::gaussian_rbf(2),
     )
     .unwrap();
     let x = vec![0.1f32; 20];
     let err = k
-        .sums_lift(&ctx, &poly.shader_lift().unwrap(), &x, &x)
+        .sums_lift(ctx, &poly.shader_lift().unwrap(), &x, &x)
         .unwrap_err()
         .to_string();
     assert!(err.contains("Polynomial"), "{err}");

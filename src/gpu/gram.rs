@@ -223,6 +223,14 @@ fn switch_part(lift: &ShaderLift<'_>) -> Result<Option<(usize, super::flow::SysP
         .transpose()
 }
 
+/// The WGSL piece of the system whose switch observables are part of `kind`, if any.
+fn switch_system(kind: &ShaderLiftKind) -> Option<&str> {
+    kind.parts().into_iter().find_map(|k| match k {
+        ShaderLiftKind::Switch(system) => Some(system.as_str()),
+        _ => None,
+    })
+}
+
 pub struct GramKernel {
     /// The pipelines built, by layout.
     pipelines: Vec<(GramLayout, Pipelines)>,
@@ -254,10 +262,10 @@ pub const REGISTER_MIN_WIDTH: usize = 32;
 impl GramKernel {
     /// Both kernels, each call taking the layout for its width ([`GramLayout::for_width`]).
     pub fn new(ctx: &GpuContext, precision: GramPrecision, source: GramSource) -> Result<Self> {
-        let mut k = Self::with_layout(ctx, precision, source.clone(), GramLayout::Register)?;
-        let other = Self::with_layout(ctx, precision, source, GramLayout::OneOutput)?;
+        let mut k = Self::with_layout(ctx, precision, source, GramLayout::Register)?;
         // One drift pass serves both layouts.
-        k.pipelines.extend(other.pipelines);
+        let other = Self::kernel(ctx, precision, &k.source, GramLayout::OneOutput)?;
+        k.pipelines.push((GramLayout::OneOutput, other));
         k.layout = None;
         Ok(k)
     }
@@ -269,6 +277,27 @@ impl GramKernel {
         source: GramSource,
         layout: GramLayout,
     ) -> Result<Self> {
+        let pipelines = Self::kernel(ctx, precision, &source, layout)?;
+        let pre = match &source {
+            GramSource::Lift { dim, kind } => Self::drift_pass(ctx, *dim, kind)?,
+            GramSource::Stored => None,
+        };
+        Ok(Self {
+            pipelines: vec![(layout, pipelines)],
+            precision,
+            source,
+            layout: Some(layout),
+            pre,
+        })
+    }
+
+    /// The Gram kernel's pipelines for `source` in `layout`.
+    fn kernel(
+        ctx: &GpuContext,
+        precision: GramPrecision,
+        source: &GramSource,
+        layout: GramLayout,
+    ) -> Result<Pipelines> {
         if precision == GramPrecision::F64 && !ctx.summary().shader_f64 {
             return Err(Error::Gpu(format!(
                 "{} has no SHADER_F64; use the emulated accumulator",
@@ -276,7 +305,7 @@ impl GramKernel {
             )));
         }
         let f64 = precision == GramPrecision::F64;
-        let (src, mut bindings) = match &source {
+        let (src, mut bindings) = match source {
             GramSource::Stored => (
                 shader::gram_source_with(f64, None, layout),
                 vec![(0, Access::Uniform), (1, Access::Read), (2, Access::Read)],
@@ -293,41 +322,42 @@ impl GramKernel {
         };
         bindings.push((4, Access::ReadWrite));
         bindings.push((5, Access::ReadWrite));
-        let mut pre = None;
-        if let GramSource::Lift { dim, kind } = &source {
-            let system = kind.parts().into_iter().find_map(|k| match k {
-                ShaderLiftKind::Switch(system) => Some(system),
-                _ => None,
-            });
-            if let Some(system) = system {
+        if let GramSource::Lift { kind, .. } = source {
+            if switch_system(kind).is_some() {
                 // The system's parameters, for its WGSL piece, and the rows' switch values
                 // or integrals the drift pass writes (z_switch.wgsl, switch_pre.wgsl).
                 bindings.push((6, Access::Uniform));
                 bindings.push((7, Access::Read));
-                pre = Some(Pipelines::new(
-                    ctx,
-                    "switch drift pass",
-                    &shader::switch_pre_source(*dim, system),
-                    &["switch_pre"],
-                    &[
-                        (0, Access::Uniform),
-                        (1, Access::Read),
-                        (2, Access::Read),
-                        (3, Access::Read),
-                        (6, Access::Uniform),
-                        (7, Access::ReadWrite),
-                    ],
-                )?);
             }
         }
-        let pipelines = Pipelines::new(ctx, "gram", &src, &["gram"], &bindings)?;
-        Ok(Self {
-            pipelines: vec![(layout, pipelines)],
-            precision,
-            source,
-            layout: Some(layout),
-            pre,
-        })
+        Pipelines::new(ctx, "gram", &src, &["gram"], &bindings)
+    }
+
+    /// The drift pass (`switch_pre.wgsl`) of a lift of `dim`-D states with switch
+    /// observables; `None` for a lift without them.
+    fn drift_pass(
+        ctx: &GpuContext,
+        dim: usize,
+        kind: &ShaderLiftKind,
+    ) -> Result<Option<Pipelines>> {
+        let Some(system) = switch_system(kind) else {
+            return Ok(None);
+        };
+        Pipelines::new(
+            ctx,
+            "switch drift pass",
+            &shader::switch_pre_source(dim, system),
+            &["switch_pre"],
+            &[
+                (0, Access::Uniform),
+                (1, Access::Read),
+                (2, Access::Read),
+                (3, Access::Read),
+                (6, Access::Uniform),
+                (7, Access::ReadWrite),
+            ],
+        )
+        .map(Some)
     }
 
     /// The precision the context asks for: f64 where the adapter has it and it is not
