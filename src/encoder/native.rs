@@ -229,16 +229,79 @@ fn chunk(
     koopman_trained: bool,
     backward: bool,
 ) -> Share {
+    let (d, n) = (p.d, p.dim());
+    let c = idx.len();
+    let fw = forward(p, x, fx, idx);
+    let wk = &p.tensors[p.koopman()];
+    // diff = z_x W_k - z_fx.
+    let mut diff = fw.z[c * n..].to_vec();
+    for v in diff.iter_mut() {
+        *v = -*v;
+    }
+    gemm_f32(
+        &mut diff,
+        c,
+        n,
+        &fw.z[..c * n],
+        n,
+        false,
+        wk,
+        n,
+        false,
+        true,
+    );
+    let (mut sum_sq, mut sum_sq_state) = (0.0f64, 0.0f64);
+    for row in diff.chunks_exact(n) {
+        for (j, &v) in row.iter().enumerate() {
+            let s = (v as f64) * (v as f64);
+            sum_sq += s;
+            if j < d {
+                sum_sq_state += s;
+            }
+        }
+    }
+    let grads = if backward {
+        // dL/d diff.
+        for row in diff.chunks_exact_mut(n) {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = if loss == Loss::State && j >= d {
+                    0.0
+                } else {
+                    *v * scale
+                };
+            }
+        }
+        backpropagate(p, &fw, &diff, koopman_trained)
+    } else {
+        Vec::new()
+    };
+    Share {
+        grads,
+        sum_sq,
+        sum_sq_state,
+    }
+}
+
+/// One chunk's forward pass: the stacked inputs (rows `0..c` are x, rows `c..2c` are F(x)),
+/// every hidden layer's pre-activations and activations, and the lifted rows
+/// `z = [input | g]`.
+struct Forward {
+    input: Vec<f32>,
+    pre: Vec<Vec<f32>>,
+    act: Vec<Vec<f32>>,
+    z: Vec<f32>,
+}
+
+/// The forward pass of the samples `idx` and their images.
+fn forward(p: &Params, x: &[f32], fx: &[f32], idx: &[usize]) -> Forward {
     let (d, n, layers) = (p.d, p.dim(), p.layers());
     let c = idx.len();
     let r = 2 * c;
-    // Stacked inputs: rows 0..c are x, rows c..2c are F(x).
     let mut input = vec![0.0f32; r * d];
     for (k, &i) in idx.iter().enumerate() {
         input[k * d..(k + 1) * d].copy_from_slice(&x[i * d..(i + 1) * d]);
         input[(c + k) * d..(c + k + 1) * d].copy_from_slice(&fx[i * d..(i + 1) * d]);
     }
-    // Forward: pre-activations and activations of every hidden layer.
     let mut pre: Vec<Vec<f32>> = Vec::with_capacity(layers);
     let mut act: Vec<Vec<f32>> = Vec::with_capacity(layers);
     for l in 0..layers {
@@ -266,59 +329,34 @@ fn chunk(
         act.push(a);
     }
     let m = p.widths[layers - 1];
-    // z = [input | g] for all 2c rows.
-    let mut zl = vec![0.0f32; r * n];
+    let mut z = vec![0.0f32; r * n];
     for k in 0..r {
-        zl[k * n..k * n + d].copy_from_slice(&input[k * d..(k + 1) * d]);
-        zl[k * n + d..(k + 1) * n].copy_from_slice(&act[layers - 1][k * m..(k + 1) * m]);
+        z[k * n..k * n + d].copy_from_slice(&input[k * d..(k + 1) * d]);
+        z[k * n + d..(k + 1) * n].copy_from_slice(&act[layers - 1][k * m..(k + 1) * m]);
     }
+    Forward { input, pre, act, z }
+}
+
+/// The backward pass of one chunk from `g_diff`, the loss's gradient with respect to
+/// `z_x W_k - z_fx` (`c` rows): every parameter's share of the gradient, `W_k`'s left at
+/// zero unless `koopman_trained`.
+fn backpropagate(p: &Params, fw: &Forward, g_diff: &[f32], koopman_trained: bool) -> Vec<Vec<f32>> {
+    let (d, n, layers) = (p.d, p.dim(), p.layers());
+    let c = g_diff.len() / n;
+    let r = 2 * c;
+    let m = p.widths[layers - 1];
     let wk = &p.tensors[p.koopman()];
-    // diff = z_x W_k - z_fx.
-    let mut diff = zl[c * n..].to_vec();
-    for v in diff.iter_mut() {
-        *v = -*v;
-    }
-    gemm_f32(&mut diff, c, n, &zl[..c * n], n, false, wk, n, false, true);
-    let (mut sum_sq, mut sum_sq_state) = (0.0f64, 0.0f64);
-    for row in diff.chunks_exact(n) {
-        for (j, &v) in row.iter().enumerate() {
-            let s = (v as f64) * (v as f64);
-            sum_sq += s;
-            if j < d {
-                sum_sq_state += s;
-            }
-        }
-    }
-    if !backward {
-        return Share {
-            grads: Vec::new(),
-            sum_sq,
-            sum_sq_state,
-        };
-    }
-    // dL/d diff.
-    let mut g_diff = diff;
-    for row in g_diff.chunks_exact_mut(n) {
-        for (j, v) in row.iter_mut().enumerate() {
-            *v = if loss == Loss::State && j >= d {
-                0.0
-            } else {
-                *v * scale
-            };
-        }
-    }
     let mut grads: Vec<Vec<f32>> = p.shapes().into_iter().map(|s| vec![0.0; s]).collect();
-    let kk = p.koopman();
     if koopman_trained {
         // dL/dW_k = z_xᵀ g_diff.
         gemm_f32(
-            &mut grads[kk],
+            &mut grads[p.koopman()],
             n,
             n,
-            &zl[..c * n],
+            &fw.z[..c * n],
             n,
             true,
-            &g_diff,
+            g_diff,
             n,
             false,
             false,
@@ -326,7 +364,7 @@ fn chunk(
     }
     // dL/dz: rows of x get g_diff W_kᵀ, rows of F(x) get -g_diff; only g's columns go on.
     let mut g_z = vec![0.0f32; c * n];
-    gemm_f32(&mut g_z, c, n, &g_diff, n, false, wk, n, true, false);
+    gemm_f32(&mut g_z, c, n, g_diff, n, false, wk, n, true, false);
     let mut g_h = vec![0.0f32; r * m];
     for k in 0..c {
         g_h[k * m..(k + 1) * m].copy_from_slice(&g_z[k * n + d..(k + 1) * n]);
@@ -340,10 +378,10 @@ fn chunk(
     for l in (0..layers).rev() {
         let (fin, w) = (p.fan_in(l), p.widths[l]);
         let mut g_pre = g_h;
-        for (g, &z) in g_pre.iter_mut().zip(&pre[l]) {
+        for (g, &z) in g_pre.iter_mut().zip(&fw.pre[l]) {
             *g *= mish_grad(z);
         }
-        let h = if l == 0 { &input } else { &act[l - 1] };
+        let h = if l == 0 { &fw.input } else { &fw.act[l - 1] };
         gemm_f32(
             &mut grads[2 * l],
             fin,
@@ -381,11 +419,7 @@ fn chunk(
             Vec::new()
         };
     }
-    Share {
-        grads,
-        sum_sq,
-        sum_sq_state,
-    }
+    grads
 }
 
 /// The native trainer with its training and validation pairs in f32: the CPU's
