@@ -508,49 +508,17 @@ impl GramKernel {
         let layout = self.layout_for(m);
         let pipelines = self.pipelines_of(layout)?;
         let (tile, stage) = layout.geometry();
-        let tiles_per_side = (m as u64).div_ceil(tile);
-        let tiles = tiles_per_side * tiles_per_side;
-        let limits = ctx.limits();
-        let max_dim = limits.max_compute_workgroups_per_dimension as u64;
-        if tiles > max_dim {
-            return Err(Error::OverLimit {
-                what: format!("the Gram tiles of {m} observables"),
-                size: tiles,
-                limit_name: "max_compute_workgroups_per_dimension",
-                limit: max_dim,
-            });
-        }
-        let max_bytes = ctx.max_binding_bytes();
-        let pair_bytes = 2 * (m * m) as u64 * ACC_BYTES;
-        let max_groups = max_bytes / pair_bytes;
-        if max_groups == 0 {
-            ctx.check_binding(
-                || format!("the Gram partials of {m} observables"),
-                pair_bytes,
-            )?;
-        }
-        let row_bytes = (row_len * 4) as u64;
         let switch = table.as_ref().and_then(|(_, s)| s.as_ref());
         // The drift pass's values of a row of x and of f(x).
         let switch_bytes = switch.map_or(0, |s| (2 * s.per_row * 4) as u64);
-        let chunk_rows = (max_bytes / row_bytes.max(switch_bytes))
-            .min(MAX_ROWS_PER_SUBMISSION)
-            .min(n)
-            .max(1);
-        if chunk_rows * row_bytes > max_bytes {
-            ctx.check_binding(|| "one Gram row".into(), row_bytes)?;
-        }
-        if chunk_rows * switch_bytes > max_bytes {
-            ctx.check_binding(|| "one row's switch observables".into(), switch_bytes)?;
-        }
-        let groups = TARGET_WORKGROUPS
-            .div_ceil(tiles)
-            .min(chunk_rows.div_ceil(stage))
-            .min(max_groups)
-            .min(max_dim)
-            .max(1);
-        // Few groups (wide matrices) take fewer rows per chunk.
-        let chunk_rows = chunk_rows.min(groups * MAX_ROWS_PER_GROUP);
+        let row_bytes = (row_len * 4) as u64;
+        let ChunkPlan {
+            tiles_per_side,
+            tiles,
+            pair_bytes,
+            chunk_rows,
+            groups,
+        } = ChunkPlan::new(ctx, layout, m, n, row_bytes, switch_bytes)?;
         let a_buf = ctx.storage_buffer("gram a", chunk_rows * row_bytes, false);
         let b_buf = ctx.storage_buffer("gram b", chunk_rows * row_bytes, false);
         let partial = ctx.storage_buffer("gram partials", groups * pair_bytes, true);
@@ -559,7 +527,6 @@ impl GramKernel {
         let done = ctx.storage_buffer("gram done", groups * tiles * 4, true);
         let mut r = DMatrix::<f64>::zeros(m, m);
         let mut q = DMatrix::<f64>::zeros(m, m);
-        let mm = m * m;
         let step = chunk_rows as usize * row_len;
         for (ca, cb) in a.chunks(step).zip(b.chunks(step)) {
             let rows = (ca.len() / row_len) as u64;
@@ -584,26 +551,7 @@ impl GramKernel {
                     pipelines.bind(ctx, &[&params_buf, &a_buf, &b_buf, t, &partial, &done])
                 }
                 (Some((t, _)), Some((s, values))) => {
-                    // The drift pass first: each row drifted once, for every column.
-                    let pre = self.pre.as_ref().ok_or_else(|| {
-                        Error::Gpu("a switch lift's Gram kernel has no drift pass".into())
-                    })?;
-                    let pre_params = ctx.uniform_buffer(
-                        "switch drift params",
-                        &PreParams {
-                            n: rows as u32,
-                            base: s.base,
-                            _pad: [0; 2],
-                        },
-                    )?;
-                    let pre_bind =
-                        pre.bind(ctx, &[&pre_params, &a_buf, &b_buf, t, s.params, values]);
-                    shader::dispatch(
-                        &mut enc,
-                        &pre.pipelines[0],
-                        &pre_bind,
-                        ((2 * rows).div_ceil(PRE_WORKGROUP) as u32, 1),
-                    );
+                    self.drift_rows(ctx, &mut enc, rows, [&a_buf, &b_buf, t], s, values)?;
                     pipelines.bind(
                         ctx,
                         &[
@@ -626,36 +574,8 @@ impl GramKernel {
                 (tiles as u32, groups as u32),
             );
             let counts = ctx.read_back::<u32>(enc, &done, 0, (groups * tiles) as usize)?;
-            for (g, per_tile) in counts.chunks_exact(tiles as usize).enumerate() {
-                let begin = (g as u64 * rows_per_group).min(rows);
-                let end = ((g as u64 + 1) * rows_per_group).min(rows);
-                let expected = ((end - begin).div_ceil(stage) * stage) as u32;
-                if let Some(&got) = per_tile.iter().find(|&&c| c != expected) {
-                    return Err(Error::Gpu(format!(
-                        "a Gram workgroup summed {got} of {expected} rows: the adapter cut a \
-                         loop short"
-                    )));
-                }
-            }
-            let enc = ctx.encoder("gram read");
-            let count = groups as usize * 2 * mm;
-            let sums: Vec<f64> = match self.precision {
-                GramPrecision::F64 => ctx.read_back::<f64>(enc, &partial, 0, count)?,
-                GramPrecision::EmulatedF64 => ctx
-                    .read_back::<[f32; 2]>(enc, &partial, 0, count)?
-                    .into_iter()
-                    .map(|[hi, lo]| hi as f64 + lo as f64)
-                    .collect(),
-            };
-            // partial[((g * 2 + {0: R, 1: Q}) * m + i) * m + j], row-major per matrix.
-            for g in sums.chunks_exact(2 * mm) {
-                for i in 0..m {
-                    for j in 0..m {
-                        r[(i, j)] += g[i * m + j];
-                        q[(i, j)] += g[mm + i * m + j];
-                    }
-                }
-            }
+            check_row_counts(&counts, tiles, rows, rows_per_group, stage)?;
+            self.add_partials(ctx, &partial, groups as usize, &mut r, &mut q)?;
         }
         if layout == GramLayout::Register {
             // Tiles below the diagonal skipped R (and wrote zeros): mirror the upper tiles.
@@ -675,4 +595,166 @@ impl GramKernel {
         }
         Ok((r, q))
     }
+
+    /// The drift pass of one chunk of `rows` rows into `enc`, before the Gram kernel: each
+    /// row of x and of f(x) (`rows_in`: those two and the lift table) drifted once, its
+    /// switch values or integrals written to `values` for every column to read.
+    fn drift_rows(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        rows: u64,
+        rows_in: [&wgpu::Buffer; 3],
+        switch: &SwitchPass<'_>,
+        values: &wgpu::Buffer,
+    ) -> Result<()> {
+        let pre = self
+            .pre
+            .as_ref()
+            .ok_or_else(|| Error::Gpu("a switch lift's Gram kernel has no drift pass".into()))?;
+        let params = ctx.uniform_buffer(
+            "switch drift params",
+            &PreParams {
+                n: rows as u32,
+                base: switch.base,
+                _pad: [0; 2],
+            },
+        )?;
+        let [a, b, table] = rows_in;
+        let bind = pre.bind(ctx, &[&params, a, b, table, switch.params, values]);
+        shader::dispatch(
+            enc,
+            &pre.pipelines[0],
+            &bind,
+            ((2 * rows).div_ceil(PRE_WORKGROUP) as u32, 1),
+        );
+        Ok(())
+    }
+
+    /// Adds one chunk's per-group partial sums (`groups` pairs of `m × m` matrices in
+    /// `partial`) to `r` and `q`.
+    fn add_partials(
+        &self,
+        ctx: &GpuContext,
+        partial: &wgpu::Buffer,
+        groups: usize,
+        r: &mut DMatrix<f64>,
+        q: &mut DMatrix<f64>,
+    ) -> Result<()> {
+        let m = r.nrows();
+        let mm = m * m;
+        let enc = ctx.encoder("gram read");
+        let count = groups * 2 * mm;
+        let sums: Vec<f64> = match self.precision {
+            GramPrecision::F64 => ctx.read_back::<f64>(enc, partial, 0, count)?,
+            GramPrecision::EmulatedF64 => ctx
+                .read_back::<[f32; 2]>(enc, partial, 0, count)?
+                .into_iter()
+                .map(|[hi, lo]| hi as f64 + lo as f64)
+                .collect(),
+        };
+        // partial[((g * 2 + {0: R, 1: Q}) * m + i) * m + j], row-major per matrix.
+        for g in sums.chunks_exact(2 * mm) {
+            for i in 0..m {
+                for j in 0..m {
+                    r[(i, j)] += g[i * m + j];
+                    q[(i, j)] += g[mm + i * m + j];
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// How the Gram sums of `n` rows are cut: the output's tiles, the chunks of rows one
+/// submission takes and the workgroups that share a chunk, within the adapter's limits.
+struct ChunkPlan {
+    tiles_per_side: u64,
+    tiles: u64,
+    /// Bytes of one workgroup's partial R and Q.
+    pair_bytes: u64,
+    chunk_rows: u64,
+    groups: u64,
+}
+
+impl ChunkPlan {
+    /// The plan for `m` observables in `layout`, rows of `row_bytes` and, with switch
+    /// observables, `switch_bytes` of drift-pass values per row of x and f(x); an error
+    /// when one tile grid, one group's partials or one row is over the adapter's limits.
+    fn new(
+        ctx: &GpuContext,
+        layout: GramLayout,
+        m: usize,
+        n: u64,
+        row_bytes: u64,
+        switch_bytes: u64,
+    ) -> Result<Self> {
+        let (tile, stage) = layout.geometry();
+        let tiles_per_side = (m as u64).div_ceil(tile);
+        let tiles = tiles_per_side * tiles_per_side;
+        let max_dim = ctx.limits().max_compute_workgroups_per_dimension as u64;
+        if tiles > max_dim {
+            return Err(Error::OverLimit {
+                what: format!("the Gram tiles of {m} observables"),
+                size: tiles,
+                limit_name: "max_compute_workgroups_per_dimension",
+                limit: max_dim,
+            });
+        }
+        let max_bytes = ctx.max_binding_bytes();
+        let pair_bytes = 2 * (m * m) as u64 * ACC_BYTES;
+        let max_groups = max_bytes / pair_bytes;
+        if max_groups == 0 {
+            ctx.check_binding(
+                || format!("the Gram partials of {m} observables"),
+                pair_bytes,
+            )?;
+        }
+        let chunk_rows = (max_bytes / row_bytes.max(switch_bytes))
+            .min(MAX_ROWS_PER_SUBMISSION)
+            .min(n)
+            .max(1);
+        if chunk_rows * row_bytes > max_bytes {
+            ctx.check_binding(|| "one Gram row".into(), row_bytes)?;
+        }
+        if chunk_rows * switch_bytes > max_bytes {
+            ctx.check_binding(|| "one row's switch observables".into(), switch_bytes)?;
+        }
+        let groups = TARGET_WORKGROUPS
+            .div_ceil(tiles)
+            .min(chunk_rows.div_ceil(stage))
+            .min(max_groups)
+            .min(max_dim)
+            .max(1);
+        Ok(Self {
+            tiles_per_side,
+            tiles,
+            pair_bytes,
+            // Few groups (wide matrices) take fewer rows per chunk.
+            chunk_rows: chunk_rows.min(groups * MAX_ROWS_PER_GROUP),
+            groups,
+        })
+    }
+}
+
+/// Every tile of every workgroup summed its share of the chunk's `rows` rows
+/// (`rows_per_group` each, padded to whole stages), or the adapter cut a loop short.
+fn check_row_counts(
+    counts: &[u32],
+    tiles: u64,
+    rows: u64,
+    rows_per_group: u64,
+    stage: u64,
+) -> Result<()> {
+    for (g, per_tile) in counts.chunks_exact(tiles as usize).enumerate() {
+        let begin = (g as u64 * rows_per_group).min(rows);
+        let end = ((g as u64 + 1) * rows_per_group).min(rows);
+        let expected = ((end - begin).div_ceil(stage) * stage) as u32;
+        if let Some(&got) = per_tile.iter().find(|&&c| c != expected) {
+            return Err(Error::Gpu(format!(
+                "a Gram workgroup summed {got} of {expected} rows: the adapter cut a loop short"
+            )));
+        }
+    }
+    Ok(())
 }
