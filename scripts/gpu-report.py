@@ -77,7 +77,7 @@ def main():
     if bandwidth is None:
         bandwidth = next((bw for key, bw in BANDWIDTH_GBS if key in name), None)
     print(f"**{name}** ({adapter.get('backend', '?')}, driver {adapter.get('driver', '?')}, "
-          f"f64 Gram: {adapter.get('gram_f64', '?')}); host CPU {benches[0].get('cpu')} "
+          f"kernels in {adapter.get('precision', '?')}, f64 Gram: {adapter.get('gram_f64', '?')}); host CPU {benches[0].get('cpu')} "
           f"({benches[0].get('cpu_threads')} threads)")
     # nvidia-smi's CSV: a header line "name, driver_version, memory.total [MiB]", then one
     # line per card.
@@ -120,7 +120,7 @@ def main():
             frac = f"{t / GOALS['flow']:.2f} × the goal of 1e10 substeps/s"
         elif k.startswith(("gram_", "qr_")) and r["unit"] == "GFLOP/s":
             # The bench's own fraction (`of_peak`), else from this file's peak rows.
-            acc = "fma_peak_df64" if "emulated" in r["device"] else "fma_peak_f64"
+            acc = "fma_peak_df64" if ("df64" in r["device"] or "emulated" in r["device"]) else "fma_peak_f64"
             of_peak = r.get("of_peak") or (t / peaks[acc] if peaks.get(acc) else None)
             if of_peak is not None:
                 frac = f"{of_peak:.0%} of {acc} ({peaks.get(acc, float('nan')):.0f} GFLOP/s; goal {GOALS['gram']:.0%})"

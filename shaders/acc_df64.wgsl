@@ -1,5 +1,5 @@
 // Gram accumulator in emulated double precision for adapters without SHADER_F64 (GL,
-// WebGPU, Metal): an unevaluated sum hi + lo of two f32 ("double-f32", 48 significant
+// WebGPU, Metal; f32 rows, `Real = f32`): an unevaluated sum hi + lo of two f32 ("double-f32", 48 significant
 // bits). Products are exact by Dekker's splitting (no reliance on a fused fma, which WGSL
 // does not guarantee), sums by Knuth's two-sum; the pair is renormalised after each add.
 // Error per add about 2^-47 relative to the running sum, against 2^-24 for plain f32.

@@ -1,4 +1,4 @@
-// Batched flow map: one invocation per state. One dispatch advances every state `steps`
+// Batched flow map in `Real`: one invocation per state. One dispatch advances every state `steps`
 // flow steps (of `substeps` RK substeps each) from step `t0`, writing step t0 + t + 1 of
 // state k at row (k * total_steps + t0 + t) of `xout`, and leaves the state in `xstate` for
 // the next dispatch. `done[k]` counts the substeps actually taken: some adapters cap the
@@ -10,19 +10,21 @@
 struct FlowParams {
     n: u32,
     substeps: u32,
-    h: f32,
     locate: u32,
     steps: u32,
     t0: u32,
     total_steps: u32,
     n_input: u32,
+    _pad: u32,
+    // The substep dt / substeps, computed once on the host.
+    h: Real,
 }
 
 @group(0) @binding(1) var<uniform> fp: FlowParams;
-@group(0) @binding(2) var<storage, read_write> xstate: array<f32>;
-@group(0) @binding(3) var<storage, read_write> xout: array<f32>;
+@group(0) @binding(2) var<storage, read_write> xstate: array<Real>;
+@group(0) @binding(3) var<storage, read_write> xout: array<Real>;
 @group(0) @binding(4) var<storage, read_write> done: array<u32>;
-@group(0) @binding(5) var<storage, read> inputs: array<f32>;
+@group(0) @binding(5) var<storage, read> inputs: array<Real>;
 
 @compute @workgroup_size(WG)
 fn flow(

@@ -1,6 +1,7 @@
 // The adapter's multiply-add peak through an accumulator (acc_f32 / acc_f64 / acc_df64):
 // each invocation runs CHAINS independent chains acc = acc + a * b for gp.n iterations,
-// the operand made opaque per iteration (xor with a uniform zero) so that no compiler can
+// in `Real` operands (f32, or f64 for the f64 path's rate), the operand made opaque per
+// iteration (plus a uniform zero) so that no compiler can
 // hoist the product out of the loop, as the Gram kernel's products cannot be. The sums are
 // written to `partial` so that nothing is dead code. `bkde bench` (fma_peak_*) divides the
 // Gram kernels' rates by it.
@@ -16,16 +17,17 @@ fn peak(
     @builtin(local_invocation_index) lid: u32,
 ) {
     let k = flat_index(wid, nwg, lid);
-    let a0 = 1.0 + f32(k % 7u) * 1e-3;
-    let b = 0.5 + f32(lid) * 1e-4;
+    let a0 = 1.0 + Real(k % 7u) * 1e-3;
+    let b = 0.5 + Real(lid) * 1e-4;
     var acc: array<Acc, CHAINS>;
     for (var c = 0u; c < CHAINS; c++) {
         acc[c] = acc_zero();
     }
     for (var i = 0u; i < gp.n; i++) {
-        let a = bitcast<f32>(bitcast<u32>(a0) ^ (i & gp.zero));
+        // + 0 from a uniform the compiler cannot see: a0 exactly, but not hoistable.
+        let a = a0 + Real(i & gp.zero);
         for (var c = 0u; c < CHAINS; c++) {
-            acc[c] = acc_add_prod(acc[c], a, b + f32(c));
+            acc[c] = acc_add_prod(acc[c], a, b + Real(c));
         }
     }
     var total = acc[0];

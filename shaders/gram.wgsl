@@ -5,20 +5,20 @@
 // the m x m matrix) summed over the rows [group * rows_per_group, ...) of the chunk; each
 // invocation owns one (i, j). Rows are staged through workgroup memory ROWS at a time.
 // Products and sums use the accumulator `Acc` (acc_f64.wgsl: native f64; acc_df64.wgsl:
-// emulated double-f32), never plain f32. The partials of every group are written to
+// emulated double-f32), never plain f32; the rows are `Real` (f64, or f32 at `--gpu-precision f32`/df64). The partials of every group are written to
 // `partial[((group * 2 + {0: R, 1: Q}) * m + i) * m + j]` and summed in f64 on the host.
 // `done[group * tiles + tile]` counts the staged rows the workgroup summed, which the host
 // checks: some adapters cut long loops short (llvmpipe: 65,535 iterations per invocation).
 // The row source (z_stored.wgsl or z_rbf.wgsl) defines
-// `fn load_z(which: u32, row: u32, col: u32) -> f32` (which: 0 -> z, 1 -> z').
+// `fn load_z(which: u32, row: u32, col: u32) -> Real` (which: 0 -> z, 1 -> z').
 
 // GramParams and `gp`: gram_params.wgsl.
 
 @group(0) @binding(5) var<storage, read_write> done: array<u32>;
 
-var<workgroup> zi: array<f32, ROWS * TILE>;
-var<workgroup> zj: array<f32, ROWS * TILE>;
-var<workgroup> zfi: array<f32, ROWS * TILE>;
+var<workgroup> zi: array<Real, ROWS * TILE>;
+var<workgroup> zj: array<Real, ROWS * TILE>;
+var<workgroup> zfi: array<Real, ROWS * TILE>;
 
 @compute @workgroup_size(TILE * TILE)
 fn gram(
@@ -39,9 +39,9 @@ fn gram(
             let row = base + e / TILE;
             let ci = ti * TILE + e % TILE;
             let cj = tj * TILE + e % TILE;
-            var a = 0.0;
-            var b = 0.0;
-            var c = 0.0;
+            var a: Real = 0.0;
+            var b: Real = 0.0;
+            var c: Real = 0.0;
             if (row < row_end) {
                 if (ci < gp.m) {
                     a = load_z(0u, row, ci);

@@ -17,9 +17,9 @@
 // RT, REG, RROWS come from the generated header (bkde::gpu::shader).
 const OT: u32 = RT * REG;
 
-var<workgroup> zi: array<f32, RROWS * OT>;
-var<workgroup> zj: array<f32, RROWS * OT>;
-var<workgroup> zfi: array<f32, RROWS * OT>;
+var<workgroup> zi: array<Real, RROWS * OT>;
+var<workgroup> zj: array<Real, RROWS * OT>;
+var<workgroup> zfi: array<Real, RROWS * OT>;
 
 @compute @workgroup_size(RT * RT)
 fn gram(
@@ -45,9 +45,9 @@ fn gram(
             let row = base + e / OT;
             let ci = ti * OT + e % OT;
             let cj = tj * OT + e % OT;
-            var a = 0.0;
-            var b = 0.0;
-            var c = 0.0;
+            var a: Real = 0.0;
+            var b: Real = 0.0;
+            var c: Real = 0.0;
             if (row < row_end) {
                 if (ci < gp.m) {
                     a = load_z(0u, row, ci);
@@ -64,9 +64,9 @@ fn gram(
         workgroupBarrier();
         for (var r = 0u; r < RROWS; r++) {
             let at = r * OT;
-            var a: array<f32, REG>;
-            var c: array<f32, REG>;
-            var b: array<f32, REG>;
+            var a: array<Real, REG>;
+            var c: array<Real, REG>;
+            var b: array<Real, REG>;
             for (var k = 0u; k < REG; k++) {
                 a[k] = zi[at + li + k * RT];
                 c[k] = zfi[at + li + k * RT];

@@ -1,7 +1,7 @@
 // Halton points scaled to the box, no filter: point generation on its own (benchmarks and
 // the Halton-value test). Invocation t writes the points of its walk that are in the block.
 
-@group(0) @binding(2) var<storage, read_write> points: array<f32>;
+@group(0) @binding(2) var<storage, read_write> points: array<Real>;
 
 @compute @workgroup_size(WG)
 fn points_main(

@@ -1,21 +1,23 @@
-// Explicit Runge–Kutta substeps with switch location: src/integrate.rs, step for step.
-// The step (from the tableau, generated) and the event constants (MAX_EVENTS_PER_SUBSTEP,
-// MAX_ROOT_ITERATIONS, ROOT_TIME_TOL) are generated from the Rust constants.
+// Explicit Runge–Kutta substeps with switch location: src/integrate.rs, step for step, in
+// `Real` (f64 or f32). The step (from the method's tableau, generated) and the event
+// constants (MAX_EVENTS_PER_SUBSTEP, MAX_ROOT_ITERATIONS, ROOT_TIME_TOL) are generated from
+// the Rust constants.
 
 // One explicit RK step of size h in the frozen mode, `rk_step(x, mode, h) -> State`, is
-// generated from the tableau (gpu::shader::rk_step_source): a `let` per stage and the
-// coefficients as literals, zero ones left out.
+// generated from the tableau of the integrator's method, RK4 or RK8
+// (gpu::shader::rk_step_source): a `let` per stage and the coefficients as literals, zero
+// ones left out.
 
 struct Located {
-    tau: f32,
+    tau: Real,
     state: State,
 }
 
 // Illinois regula falsi on tau -> s_i(rk_step(x, mode, tau)), bracketed by [0, t_hi];
 // returns the first time found on the new side and the state there (`locate_switch`).
-fn locate_switch(x: State, mode: u32, i: u32, fa0: f32, fb0: f32, t_hi: f32, hi_state: State) -> Located {
+fn locate_switch(x: State, mode: u32, i: u32, fa0: Real, fb0: Real, t_hi: Real, hi_state: State) -> Located {
     let old_side = (mode & (1u << i)) != 0u;
-    var a = 0.0;
+    var a: Real = 0.0;
     var fa = fa0;
     var b = t_hi;
     var fb = fb0;
@@ -53,7 +55,7 @@ fn locate_switch(x: State, mode: u32, i: u32, fa0: f32, fb0: f32, t_hi: f32, hi_
 }
 
 // One substep of size h: frozen-mode steps, restarted at each located switch (`substep`).
-fn substep(x0: State, h: f32, locate: bool) -> State {
+fn substep(x0: State, h: Real, locate: bool) -> State {
     var x = x0;
     var left = h;
     var located = 0u;

@@ -15,7 +15,7 @@
 @group(0) @binding(4) var<storage, read_write> total: array<u32>;
 // Offset from sp.start in bits 0..29, the flag in bits 30..31.
 @group(0) @binding(5) var<storage, read_write> out_kept: array<u32>;
-@group(0) @binding(6) var<storage, read_write> out_state: array<f32>;
+@group(0) @binding(6) var<storage, read_write> out_state: array<Real>;
 
 var<workgroup> scan: array<u32, WG>;
 
@@ -59,10 +59,12 @@ fn classify(
             let index = first + j;
             if (in_block(index)) {
                 let h = energy(walk_point(w));
+                let h_max = sample_real[0];
+                let band = sample_real[1];
                 var flag = 0u;
-                if (h < sp.h_max - sp.band) {
+                if (h < h_max - band) {
                     flag = 1u;
-                } else if (!(h > sp.h_max + sp.band)) {
+                } else if (!(h > h_max + band)) {
                     // Near the bound, or not a number: the host decides.
                     flag = 2u;
                 }

@@ -4,7 +4,7 @@
 // linear piece's positive part. The drift pass (switch_pre.wgsl) calls them; the Gram
 // kernel reads what the pass wrote (z_switch.wgsl).
 
-fn switch_drift(x: State, tau: f32, rk4: bool) -> State {
+fn switch_drift(x: State, tau: Real, rk4: bool) -> State {
     let k1 = rhs(x, mode_of(x));
     var at: State;
     for (var c = 0u; c < DIM; c++) {
@@ -34,7 +34,7 @@ fn switch_drift(x: State, tau: f32, rk4: bool) -> State {
 
 // int max(l, 0) (m = 0) or int (1 - u) max(l, 0) (m = 1) over [u0, u1], l linear from a
 // to b (src/switching.rs, hinge_moments).
-fn hinge_moment(u0: f32, u1: f32, a: f32, b: f32, m: u32) -> f32 {
+fn hinge_moment(u0: Real, u1: Real, a: Real, b: Real, m: u32) -> Real {
     var c0 = u0;
     var l0 = a;
     var c1 = u1;

@@ -12,7 +12,7 @@ struct PreParams {
 }
 
 @group(0) @binding(0) var<uniform> pp: PreParams;
-@group(0) @binding(7) var<storage, read_write> switch_r: array<f32>;
+@group(0) @binding(7) var<storage, read_write> switch_r: array<Real>;
 
 @compute @workgroup_size(64)
 fn switch_pre(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -31,17 +31,17 @@ fn switch_pre(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (lift[base + 3u] > 0.5) {
         // The integrals: the moments of the stretch's interpolant, one segment at a time.
         let out = index * 2u * N_SWITCH;
-        var prev: array<f32, N_SWITCH>;
-        var m0: array<f32, N_SWITCH>;
-        var m1: array<f32, N_SWITCH>;
-        let last = f32(n_taus - 1u);
+        var prev: array<Real, N_SWITCH>;
+        var m0: array<Real, N_SWITCH>;
+        var m1: array<Real, N_SWITCH>;
+        let last = Real(n_taus - 1u);
         for (var t = 0u; t < n_taus; t++) {
             let drifted = switch_drift(x, lift[base + 4u + t], true);
             for (var i = 0u; i < N_SWITCH; i++) {
                 let s = switch_value(drifted, i);
                 if (t > 0u) {
-                    let u0 = f32(t - 1u) / last;
-                    let u1 = f32(t) / last;
+                    let u0 = Real(t - 1u) / last;
+                    let u1 = Real(t) / last;
                     m0[i] += hinge_moment(u0, u1, prev[i], s, 0u);
                     m1[i] += hinge_moment(u0, u1, prev[i], s, 1u);
                 }

@@ -7,9 +7,9 @@
 // taus[n_taus], then the multipliers' polynomial data]. `switch_r` holds, per row of x_in
 // then of fx_in (`gp.n` rows each), the row's t-major values of r.
 
-@group(0) @binding(7) var<storage, read> switch_r: array<f32>;
+@group(0) @binding(7) var<storage, read> switch_r: array<Real>;
 
-fn switch_obs(which: u32, row: u32, j: u32, base: u32) -> f32 {
+fn switch_obs(which: u32, row: u32, j: u32, base: u32) -> Real {
     let n_taus = u32(lift[base]);
     let n_mult = u32(lift[base + 1u]);
     var per_switch = n_taus;
@@ -22,7 +22,7 @@ fn switch_obs(which: u32, row: u32, j: u32, base: u32) -> f32 {
     let k = rest % n_mult;
     let n_r = per_switch * N_SWITCH;
     let r = switch_r[(which * gp.n + row) * n_r + t * N_SWITCH + i];
-    var q = 1.0;
+    var q: Real = 1.0;
     if (lift[base + 2u] > 0.5 && k < DIM) {
         q = state_value(which, row, k);
     } else if (n_mult > DIM + 1u) {

@@ -33,6 +33,12 @@ pub trait Compute: Send + Sync {
     /// Human-readable name of the device that runs the work.
     fn name(&self) -> String;
 
+    /// The precision the work computes in: f64 on the CPU, the kernels' on a GPU
+    /// (`--gpu-precision`).
+    fn precision(&self) -> crate::gpu::precision::Precision {
+        crate::gpu::precision::Precision::F64
+    }
+
     /// Box-scaled Halton points of indices `start .. start + count` that satisfy
     /// `H <= H_max`, in index order (the same set and order on every implementation; the
     /// states in f64 from their indices).

@@ -254,10 +254,10 @@ crate::choice! {
     /// The explicit Runge–Kutta method of an [`Integrator`].
     #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
     pub enum RkMethod: "integration method" {
-        /// The classical fourth-order method, four stages (the paper's; the GPU kernels').
+        /// The classical fourth-order method, four stages (the paper's).
         #[default]
         Rk4 = "rk4",
-        /// The eighth-order method of DOP853, twelve stages (CPU only): at the same
+        /// The eighth-order method of DOP853, twelve stages: at the same
         /// substeps its error is many orders below RK4's for three times the work.
         Rk8 = "rk8",
     }
@@ -289,7 +289,7 @@ pub(crate) const MAX_EVENTS_PER_SUBSTEP: usize = 16;
 pub(crate) const MAX_ROOT_ITERATIONS: usize = 64;
 /// Switching times are located to this fraction of the substep: the state error this
 /// leaves, `~ k |v| (δτ)^2`, is far below RK4's own one-step error.
-const ROOT_TIME_TOL: f64 = 1e-10;
+pub(crate) const ROOT_TIME_TOL: f64 = 1e-10;
 
 /// Scratch memory for one integrating thread.
 #[derive(Debug, Clone)]

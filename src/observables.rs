@@ -74,7 +74,7 @@ pub enum ShaderLift<'a> {
     Switch {
         /// The system's WGSL piece and its parameters ([`crate::system::System::wgsl`]).
         system: &'a str,
-        params: &'a [f32],
+        params: &'a [f64],
         dim: usize,
         switches: usize,
         taus: &'a [f64],

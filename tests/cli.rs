@@ -736,7 +736,8 @@ fn gpu_bench_reads_the_gram_against_its_accumulators_peak() {
     assert!(!grams.is_empty(), "{rows:?}");
     for r in grams {
         let device = r["device"].as_str().unwrap();
-        let acc = if device.contains("emulated") {
+        // The df64 rows sum in double-f32; the f64 and "f32 rows" ones in f64.
+        let acc = if device.contains("df64") {
             "fma_peak_df64"
         } else {
             "fma_peak_f64"
@@ -2717,24 +2718,77 @@ fn rk8_reaches_run_fit_inputs_and_control() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     if have_gpu() {
+        // The GPU's RK8 kernel (generated from the same tableau) takes the pairs there.
         let gpu = dir.path().join("gpu");
         let o = bkde(&[
-            "run",
+            "edmd",
+            "--system",
+            "pendulum",
             "--device",
             "gpu",
-            "--set",
-            "integrator=rk8",
-            "--set",
-            "pretrain.epochs=1",
+            "--integrator",
+            "rk8",
+            "--raw",
+            "2000",
+            "--rbf",
+            "10",
+            "--steps",
+            "5",
             "--output-dir",
             p(&gpu),
         ]);
-        assert!(!o.status.success());
-        assert!(
-            stderr(&o).contains("integrate with rk4, not rk8"),
-            "{}",
-            stderr(&o)
-        );
-        assert!(!gpu.exists());
+        assert!(o.status.success(), "{}", stderr(&o));
+        let m = read_json(&gpu.join("metrics.json"));
+        assert_eq!(m["integrator"], "rk8", "{m}");
+        assert!(m["device"].as_str().unwrap().starts_with("gpu"), "{m}");
     }
+}
+
+/// `--gpu-precision`: the summary line and `metrics.json` say which precision ran; `auto`
+/// is f64 on an adapter with `SHADER_F64`; an f64 request on one without it (llvmpipe's GL
+/// backend, where this machine has it) fails with the alternatives named and no output.
+#[test]
+fn gpu_precision_is_chosen_said_and_recorded() {
+    let Some(ctx) = common::gpu() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let run = |precision: &str| {
+        let out = dir.path().join(precision);
+        let o = bkde(&[
+            "edmd", "--system", "pendulum", "--device", "gpu", "--gpu-precision", precision,
+            "--raw", "2000", "--rbf", "10", "--steps", "5", "--output-dir", p(&out),
+        ]);
+        assert!(o.status.success(), "{precision}: {}", stderr(&o));
+        let m = read_json(&out.join("metrics.json"));
+        (m["precision"].as_str().unwrap().to_string(), stdout(&o) + &stderr(&o))
+    };
+    let auto = if ctx.summary().shader_f64 { "f64" } else { "df64" };
+    let (got, text) = run("auto");
+    assert_eq!(got, auto);
+    assert!(text.contains(&format!("kernels in {}", &auto[auto.len() - 3..])), "{text}");
+    for precision in ["f32", "df64"] {
+        let (got, text) = run(precision);
+        assert_eq!(got, precision);
+        assert!(text.contains("kernels in f32"), "{text}");
+    }
+    if ctx.summary().shader_f64 {
+        assert_eq!(run("f64").0, "f64");
+    }
+    let out = dir.path().join("gl");
+    let o = bkde_env(
+        &[
+            "edmd", "--system", "pendulum", "--device", "gpu", "--gpu-precision", "f64",
+            "--raw", "2000", "--rbf", "10", "--output-dir", p(&out),
+        ],
+        &[("WGPU_BACKEND", "gl")],
+    );
+    let e = stderr(&o);
+    if e.contains("no GPU adapter") || e.contains("No GPU adapter") {
+        common::skip_message("skipping the f64 refusal: no GL adapter here");
+        return;
+    }
+    assert!(!o.status.success(), "{e}");
+    for part in ["SHADER_F64", "df64", "f32", "--device cpu"] {
+        assert!(e.contains(part), "{part}: {e}");
+    }
+    assert!(!out.exists());
 }

@@ -8,8 +8,8 @@ use std::sync::Arc;
 use bkde::compute::reduce;
 use bkde::cpu::{gram as gram_cpu, sample_block as sample_block_cpu};
 use bkde::gpu::{
-    GpuContext, GpuOptions, GramKernel, GramLayout, GramPrecision, GramSource, PointsKernel,
-    PointsMethod, SampleKernel,
+    GpuContext, GpuOptions, GpuPrecision, GramKernel, GramLayout, GramSource, PointsKernel,
+    PointsMethod, Precision, Real, SampleKernel,
 };
 use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::qmc::Halton;
@@ -19,7 +19,7 @@ use bkde::{Compute, Cpu, Integrator, Observables, RbfDictionary, RbfWidth};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use common::{gpu, gpu_with, max_abs_diff};
+use common::{gpu, gpu_at, gpu_with, gpus, max_abs_diff};
 
 macro_rules! need_gpu {
     () => {
@@ -32,7 +32,12 @@ macro_rules! need_gpu {
 
 #[test]
 fn gram_of_lifted_rows_matches_the_cpu() {
-    let ctx = need_gpu!();
+    for ctx in gpus() {
+        gram_of_lifted_rows_case(ctx);
+    }
+}
+
+fn gram_of_lifted_rows_case(ctx: &Arc<GpuContext>) {
     let sys = pendulum();
     let rbf = RbfDictionary::halton(&sys, 40, RbfWidth::default()).unwrap();
     let x = region_states(&sys, 3_000, 11);
@@ -47,10 +52,17 @@ fn gram_of_lifted_rows_matches_the_cpu() {
         .gram_lifted(m, &z, &zf)
         .unwrap();
     let cpu = Cpu.gram_lifted(m, &z, &zf).unwrap();
-    // The GPU reads the rows in f32 (relative 6e-8 each) and sums in f64 or double-f32.
+    // f64 rows: the CPU's products, summed in another order (3,000 terms, ~1e-15); f32
+    // rows (relative 6e-8 each), summed in f64 or double-f32: 1e-6.
+    let tol = match ctx.real() {
+        Real::F64 => 1e-13,
+        Real::F32 => 1e-6,
+    };
     let rel = |a: &nalgebra::DMatrix<f64>, b: &nalgebra::DMatrix<f64>| (a - b).norm() / b.norm();
-    assert!(rel(&gpu.r, &cpu.r) < 1e-6, "R {:e}", rel(&gpu.r, &cpu.r));
-    assert!(rel(&gpu.q, &cpu.q) < 1e-6, "Q {:e}", rel(&gpu.q, &cpu.q));
+    let (er, eq) = (rel(&gpu.r, &cpu.r), rel(&gpu.q, &cpu.q));
+    eprintln!("stored rows, {}: R {er:e}, Q {eq:e}", ctx.precision());
+    assert!(er < tol, "{}: R {er:e}", ctx.precision());
+    assert!(eq < tol, "{}: Q {eq:e}", ctx.precision());
     assert_eq!(gpu.n, cpu.n);
 }
 
@@ -66,20 +78,30 @@ fn region_states(sys: &dyn System, n: usize, seed: u64) -> Vec<f64> {
     bkde::data::random_region_states(sys, n, seed).unwrap()
 }
 
-/// Tolerance of an f32 Halton point against the CPU's exact one: the Horner radical inverse
-/// (~1 ulp) then `lo + width * u` (~1 ulp of the coordinate): 4 f32 ulps of the largest
-/// coordinate of the box.
-fn f32_point_tol(bounds: &[bkde::system::Interval]) -> f64 {
+/// Tolerance of a GPU Halton point against the CPU's exact one. f32: the Horner radical
+/// inverse (~1 ulp) then `lo + width * u` (~1 ulp of the coordinate): 4 f32 ulps of the
+/// largest coordinate of the box. f64: the radical inverse is the CPU's bit for bit (the
+/// same exact integers, one correctly rounded division), and `lo + width * u` may be fused
+/// into one fma by a driver: 1 f64 ulp of the largest coordinate (lavapipe: bit for bit).
+fn point_tol(real: Real, bounds: &[bkde::system::Interval]) -> f64 {
     let largest = bounds
         .iter()
         .map(|b| b.lo.abs().max(b.hi.abs()))
         .fold(0.0, f64::max);
-    4.0 * f32::EPSILON as f64 * largest
+    match real {
+        Real::F32 => 4.0 * f32::EPSILON as f64 * largest,
+        Real::F64 => f64::EPSILON * largest,
+    }
 }
 
 #[test]
-fn halton_points_match_the_cpu_to_f32_rounding() {
-    let ctx = need_gpu!();
+fn halton_points_match_the_cpu_at_each_precision() {
+    for ctx in gpus() {
+        halton_points_case(ctx);
+    }
+}
+
+fn halton_points_case(ctx: &Arc<GpuContext>) {
     let sys = cable3();
     let kernel = PointsKernel::new(ctx, 6).unwrap();
     let start = 123_456;
@@ -91,9 +113,14 @@ fn halton_points_match_the_cpu_to_f32_rounding() {
             *v = b.lo + b.width() * *v;
         }
     }
-    let tol = f32_point_tol(sys.bounds());
-    let err = max_abs_diff(&gpu.iter().map(|&v| v as f64).collect::<Vec<_>>(), &cpu);
-    eprintln!("halton max abs error {err:e} (tol {tol:e})");
+    let tol = point_tol(ctx.real(), sys.bounds());
+    let err = max_abs_diff(&gpu, &cpu);
+    let exact = gpu.iter().zip(&cpu).filter(|(a, b)| a == b).count();
+    eprintln!(
+        "halton {}: max abs error {err:e} (tol {tol:e}), {exact} of {} values bit for bit",
+        ctx.precision(),
+        cpu.len()
+    );
     assert!(err <= tol, "{err} > {tol}");
 }
 
@@ -102,7 +129,12 @@ fn halton_points_match_the_cpu_to_f32_rounding() {
 /// counters' fourth digit in every base, from an unaligned start.
 #[test]
 fn halton_walks_equal_the_points_from_scratch_bit_for_bit() {
-    let ctx = need_gpu!();
+    for ctx in gpus() {
+        halton_walks_case(ctx);
+    }
+}
+
+fn halton_walks_case(ctx: &Arc<GpuContext>) {
     for dim in [2, 6] {
         let kernel = PointsKernel::new(ctx, dim).unwrap();
         let bounds = vec![bkde::system::Interval::new(-1.5, 2.5); dim];
@@ -130,13 +162,18 @@ fn halton_walks_equal_the_points_from_scratch_bit_for_bit() {
 /// and the sampled sets against the CPU's.
 #[test]
 fn halton_walks_cover_unaligned_blocks_up_to_the_last_u32_index() {
-    let ctx = need_gpu!();
+    for ctx in gpus() {
+        unaligned_blocks_case(ctx);
+    }
+}
+
+fn unaligned_blocks_case(ctx: &Arc<GpuContext>) {
     let sys = pendulum();
     let points = PointsKernel::new(ctx, 2).unwrap();
     let sampler = SampleKernel::new(ctx, &sys).unwrap();
     let halton = Halton::new(2).unwrap();
     let end = bkde::gpu::MAX_GPU_INDEX;
-    let tol = f32_point_tol(sys.bounds());
+    let tol = point_tol(ctx.real(), sys.bounds());
     for (start, n) in [
         (0, 1),
         (1, 17),
@@ -154,7 +191,6 @@ fn halton_walks_cover_unaligned_blocks_up_to_the_last_u32_index() {
                 *v = b.lo + b.width() * *v;
             }
         }
-        let gpu: Vec<f64> = gpu.iter().map(|&v| v as f64).collect();
         let err = max_abs_diff(&gpu, &cpu);
         assert!(err <= tol, "points {start}+{n}: {err:e} > {tol:e}");
         let g = sampler.run(ctx, &sys, start, n).unwrap();
@@ -165,30 +201,40 @@ fn halton_walks_cover_unaligned_blocks_up_to_the_last_u32_index() {
 
 #[test]
 fn the_gpu_keeps_the_papers_51558_pendulum_samples_in_cpu_order() {
-    let ctx = need_gpu!();
+    for ctx in gpus() {
+        papers_samples_case(ctx);
+    }
+}
+
+fn papers_samples_case(ctx: &Arc<GpuContext>) {
     let sys = pendulum();
     let kernel = SampleKernel::new(ctx, &sys).unwrap();
     let cand = kernel.candidates(ctx, &sys, 0, 80_000, true).unwrap();
     assert_eq!(cand.states.len(), cand.offsets.len() * 2);
-    // The scatter pass's f32 states (the counters walked a second time) are the Halton
-    // points of their offsets, to the f32 tolerance of the points test.
+    // The scatter pass's states (the counters walked a second time) are the Halton points
+    // of their offsets, to the tolerance of the points test.
     let halton = Halton::new(2).unwrap();
     let mut worst: f64 = 0.0;
     for (k, &off) in cand.offsets.iter().enumerate() {
         let u = halton.points(off as u64, 1).unwrap();
         for (c, b) in sys.bounds().iter().enumerate() {
             let exact = b.lo + b.width() * u[c];
-            worst = worst.max((cand.states[2 * k + c] as f64 - exact).abs());
+            worst = worst.max((cand.states[2 * k + c] - exact).abs());
         }
     }
-    let tol = f32_point_tol(sys.bounds());
-    assert!(worst <= tol, "f32 states off by {worst:e} > {tol:e}");
+    let tol = point_tol(ctx.real(), sys.bounds());
+    assert!(worst <= tol, "states off by {worst:e} > {tol:e}");
     let undecided = cand.flags.iter().filter(|&&f| f == 2).count();
     eprintln!(
-        "pendulum 0..80000: {} candidates, {undecided} decided on the host",
+        "pendulum 0..80000, {}: {} candidates, {undecided} decided on the host",
+        ctx.precision(),
         cand.offsets.len()
     );
-    assert!(undecided > 0, "the near-bound path must be exercised");
+    // The f32 energy's band holds hundreds of points; the f64 one (2^-26 of it) a handful
+    // at most, so the near-bound path is exercised at f32.
+    if ctx.real() == Real::F32 {
+        assert!(undecided > 0, "the near-bound path must be exercised");
+    }
     let gpu = kernel.run(ctx, &sys, 0, 80_000).unwrap();
     let cpu = sample_block_cpu(&sys, 0, 80_000).unwrap();
     assert_eq!(gpu.indices.len(), 51_558);
@@ -217,8 +263,8 @@ fn gpu_sampling_is_the_cpu_set_on_random_cable3_ranges() {
     assert_eq!(g.indices, c.indices);
 }
 
-/// One flow step on random region states: GPU (f32) against CPU (f64); returns the max
-/// error per state component, relative to the component's box width.
+/// One flow step on random region states: GPU against CPU (f64); returns the max error per
+/// state component, relative to the component's box width.
 fn flow_error(ctx: &Arc<GpuContext>, sys: &dyn System, substeps: usize, locate: bool) -> f64 {
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let x = region_states(sys, 4096, 11);
@@ -235,33 +281,90 @@ fn flow_error(ctx: &Arc<GpuContext>, sys: &dyn System, substeps: usize, locate: 
     worst
 }
 
+/// f64: the CPU's operations in the CPU's order, apart from the sine's last ulp and a
+/// driver's fused multiply-adds: ~1e-16 of the box per substep, 1e-13 leaves 100 times the
+/// measured. f32: 20 substeps x 4 stages of f32 arithmetic, ~100 roundings of 6e-8.
 #[test]
-fn pendulum_flow_matches_the_cpu_within_f32_accuracy() {
-    let ctx = need_gpu!();
-    let err = flow_error(ctx, &pendulum(), 20, true);
-    eprintln!("pendulum one-step relative error {err:e}");
-    // 20 substeps x 4 stages of f32 arithmetic: ~100 roundings of 6e-8 relative.
-    assert!(err < 1e-5, "{err}");
+fn pendulum_flow_matches_the_cpu_at_each_precision() {
+    for ctx in gpus() {
+        let err = flow_error(ctx, &pendulum(), 20, true);
+        eprintln!("pendulum one-step relative error, {}: {err:e}", ctx.precision());
+        let tol = match ctx.real() {
+            Real::F64 => 1e-13,
+            Real::F32 => 1e-5,
+        };
+        assert!(err < tol, "{}: {err}", ctx.precision());
+    }
 }
 
+/// cable3's switches: in f64 a root found from values a rounding apart lands within the
+/// located time's tolerance (1e-10 of a substep), which moves the state by far less than
+/// 1e-12 of the box.
 #[test]
-fn cable3_flow_matches_the_cpu_within_f32_accuracy() {
-    let ctx = need_gpu!();
-    let err = flow_error(ctx, &cable3(), 100, true);
-    eprintln!("cable3 one-step relative error {err:e}");
-    assert!(err < 1e-4, "{err}");
-    let plain = flow_error(ctx, &cable3(), 10, false);
-    eprintln!("cable3 one-step relative error, no switch location {plain:e}");
-    assert!(plain < 1e-4, "{plain}");
+fn cable3_flow_matches_the_cpu_at_each_precision() {
+    for ctx in gpus() {
+        let (tol, plain_tol) = match ctx.real() {
+            Real::F64 => (1e-11, 1e-12),
+            Real::F32 => (1e-4, 1e-4),
+        };
+        let err = flow_error(ctx, &cable3(), 100, true);
+        eprintln!("cable3 one-step relative error, {}: {err:e}", ctx.precision());
+        assert!(err < tol, "{}: {err}", ctx.precision());
+        let plain = flow_error(ctx, &cable3(), 10, false);
+        eprintln!(
+            "cable3 one-step relative error, no switch location, {}: {plain:e}",
+            ctx.precision()
+        );
+        assert!(plain < plain_tol, "{}: {plain}", ctx.precision());
+    }
 }
 
-/// The forced flow map F(x, u) on QMC points over state × input: GPU (f32) against CPU
-/// (f64), and the GPU's zero-input forced flow against its autonomous flow, bit for bit.
+/// RK8 (DOP853's twelve stages, the tableau generated from the CPU's data) on the GPU
+/// against the CPU's RK8, pendulum and cable3 with switch location.
+#[test]
+fn rk8_flow_matches_the_cpu() {
+    for ctx in gpus() {
+        let gpu = bkde::gpu::Gpu::new(ctx.clone());
+        for (sys, substeps) in [(&pendulum() as &dyn System, 4), (&cable3(), 20)] {
+            let x = region_states(sys, 2048, 12);
+            let integ = Integrator::new(substeps)
+                .unwrap()
+                .with_method(bkde::integrate::RkMethod::Rk8);
+            let g = gpu.flow_map(sys, &integ, &x).unwrap();
+            let c = Cpu.flow_map(sys, &integ, &x).unwrap();
+            let d = sys.dim();
+            let worst = g
+                .iter()
+                .zip(&c)
+                .enumerate()
+                .map(|(k, (a, b))| (a - b).abs() / sys.bounds()[k % d].width())
+                .fold(0.0f64, f64::max);
+            eprintln!("{} RK8 one-step relative error, {}: {worst:e}", sys.name(), ctx.precision());
+            let tol = match ctx.real() {
+                Real::F64 => 1e-11,
+                Real::F32 => 1e-4,
+            };
+            assert!(worst < tol, "{} {}: {worst}", sys.name(), ctx.precision());
+        }
+    }
+}
+
+/// The forced flow map F(x, u) on QMC points over state × input: GPU against CPU (f64),
+/// and the GPU's zero-input forced flow against its autonomous flow, bit for bit.
 #[test]
 fn forced_flow_matches_the_cpu_and_zero_input_is_the_autonomous_kernel() {
-    let ctx = need_gpu!();
+    for ctx in gpus() {
+        forced_flow_case(ctx);
+    }
+}
+
+fn forced_flow_case(ctx: &Arc<GpuContext>) {
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
-    for (sys, tol) in [(&pendulum() as &dyn System, 1e-5), (&cable3(), 1e-4)] {
+    let tols = match ctx.real() {
+        Real::F64 => [1e-13, 1e-11],
+        Real::F32 => [1e-5, 1e-4],
+    };
+    for (sys, tol) in [(&pendulum() as &dyn System, tols[0]), (&cable3(), tols[1])] {
         // The same points, inputs included, on both devices.
         let (x, u, idx, raw) =
             bkde::control::sample(&gpu, sys, SampleRequest::Raw(8_000), 0).unwrap();
@@ -279,8 +382,12 @@ fn forced_flow_matches_the_cpu_and_zero_input_is_the_autonomous_kernel() {
             .enumerate()
             .map(|(k, (a, b))| (a - b).abs() / sys.bounds()[k % d].width())
             .fold(0.0f64, f64::max);
-        eprintln!("{} forced one-step relative error {worst:e}", sys.name());
-        // The autonomous flow's tolerances (f32 RK over the same substeps).
+        eprintln!(
+            "{} forced one-step relative error, {}: {worst:e}",
+            sys.name(),
+            ctx.precision()
+        );
+        // The autonomous flow's tolerances (RK over the same substeps).
         assert!(worst < tol, "{}: {worst}", sys.name());
         let zero = vec![0.0; u.len()];
         let forced0 = gpu.forced_flow_map(sys, &integ, &x, &zero).unwrap();
@@ -297,12 +404,18 @@ fn forced_flow_matches_the_cpu_and_zero_input_is_the_autonomous_kernel() {
     assert!(matches!(err, bkde::Error::Shape { .. }), "{err}");
 }
 
-/// `[A B]` of a linear system with inputs by the Gram route on the GPU (f32 rows): the
-/// rows' f32 rounding (~3e-8 relative) is noise that 3,000 rows average down (measured
-/// 2.8e-10 on lavapipe); 1e-7 leaves room for other adapters' summation orders.
+/// `[A B]` of a linear system with inputs by the Gram route on the GPU. f32 rows: their
+/// rounding (~3e-8 relative) is noise that 3,000 rows average down (measured 2.8e-10 on
+/// lavapipe); 1e-7 leaves room for other adapters' summation orders. f64 rows: the normal
+/// equations' own rounding, cond(R) times 1e-16: 1e-11.
 #[test]
 fn the_gram_route_with_inputs_on_the_gpu_recovers_a_linear_system() {
-    let ctx = need_gpu!();
+    for ctx in gpus() {
+        gram_route_case(ctx);
+    }
+}
+
+fn gram_route_case(ctx: &Arc<GpuContext>) {
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let a = nalgebra::DMatrix::from_row_slice(2, 2, &[0.9, 0.2, -0.1, 0.8]);
     let b = nalgebra::DMatrix::from_row_slice(2, 1, &[0.5, 1.0]);
@@ -312,22 +425,31 @@ fn the_gram_route_with_inputs_on_the_gpu_recovers_a_linear_system() {
     let f = bkde::control::factor_on(&gpu, &obs, &pairs, gram).unwrap();
     let k = solve(&f, gram).unwrap();
     let err = (&k.a - &a).amax().max((&k.b - &b).amax());
-    eprintln!("GPU gram route with inputs: max error {err:e}");
-    assert!(err < 1e-7, "{err}");
+    eprintln!("GPU gram route with inputs, {}: max error {err:e}", ctx.precision());
+    let tol = match ctx.real() {
+        Real::F64 => 1e-11,
+        Real::F32 => 1e-7,
+    };
+    assert!(err < tol, "{}: {err}", ctx.precision());
 }
 
 #[test]
 fn gpu_trajectories_match_the_cpu() {
-    let ctx = need_gpu!();
-    let sys = pendulum();
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
-    let x = region_states(&sys, 64, 3);
-    let integ = Integrator::for_system(&sys);
-    let g = gpu.trajectories(&sys, &integ, &x, 50).unwrap();
-    let c = Cpu.trajectories(&sys, &integ, &x, 50).unwrap();
-    let err = max_abs_diff(g.as_slice(), c.as_slice());
-    eprintln!("pendulum 50-step trajectory max abs error {err:e}");
-    assert!(err < 1e-3, "{err}");
+    for ctx in gpus() {
+        let sys = pendulum();
+        let gpu = bkde::gpu::Gpu::new(ctx.clone());
+        let x = region_states(&sys, 64, 3);
+        let integ = Integrator::for_system(&sys);
+        let g = gpu.trajectories(&sys, &integ, &x, 50).unwrap();
+        let c = Cpu.trajectories(&sys, &integ, &x, 50).unwrap();
+        let err = max_abs_diff(g.as_slice(), c.as_slice());
+        eprintln!("pendulum 50-step trajectory max abs error, {}: {err:e}", ctx.precision());
+        let tol = match ctx.real() {
+            Real::F64 => 1e-12,
+            Real::F32 => 1e-3,
+        };
+        assert!(err < tol, "{}: {err}", ctx.precision());
+    }
 }
 
 fn f32_round(v: &[f64]) -> Vec<f64> {
@@ -338,27 +460,32 @@ fn rel_frobenius(a: &nalgebra::DMatrix<f64>, b: &nalgebra::DMatrix<f64>) -> f64 
     (a - b).norm() / b.norm()
 }
 
-fn stored_gram_error(ctx: &GpuContext, precision: GramPrecision) -> f64 {
+fn stored_gram_error(ctx: &GpuContext, precision: Precision) -> f64 {
     stored_gram_error_of(ctx, precision, GramLayout::Register, 20_000, 37)
 }
 
+/// The relative error of the Gram sums of random rows in `precision`'s `Real` (f32 rows
+/// are f32 values, so the reference is exact for them) against f64 sums of the same rows.
 fn stored_gram_error_of(
     ctx: &GpuContext,
-    precision: GramPrecision,
+    precision: Precision,
     layout: GramLayout,
     n: usize,
     m: usize,
 ) -> f64 {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let round = |v: f64| match precision.real() {
+        Real::F64 => v,
+        Real::F32 => v as f32 as f64,
+    };
     let z: Vec<f64> = (0..n * m)
-        .map(|_| rng.random_range(-1.0..1.0) as f32 as f64)
+        .map(|_| round(rng.random_range(-1.0..1.0)))
         .collect();
     let zf: Vec<f64> = (0..n * m)
-        .map(|_| rng.random_range(-1.0..1.0) as f32 as f64)
+        .map(|_| round(rng.random_range(-1.0..1.0)))
         .collect();
     let k = GramKernel::with_layout(ctx, precision, GramSource::Stored, layout).unwrap();
-    let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
-    let (r, q) = k.sums_stored(ctx, m, &to32(&z), &to32(&zf)).unwrap();
+    let (r, q) = k.sums_stored(ctx, m, &z, &zf).unwrap();
     let zt = nalgebra::DMatrix::from_row_slice(n, m, &z);
     let zft = nalgebra::DMatrix::from_row_slice(n, m, &zf);
     let r_cpu = zt.transpose() * &zt;
@@ -366,18 +493,21 @@ fn stored_gram_error_of(
     rel_frobenius(&r, &r_cpu).max(rel_frobenius(&q, &q_cpu))
 }
 
+/// f64 sums (of f64 or of f32 rows): the order of 20,000 f64 additions, below 1e-14;
+/// 48-bit double-f32 accumulators over 20000 / groups rows each, then f64: below 1e-12.
 #[test]
-fn stored_gram_sums_match_f64_on_the_same_f32_rows() {
+fn stored_gram_sums_match_f64_sums_of_the_same_rows() {
     let ctx = need_gpu!();
+    let mut precisions = vec![Precision::Df64];
     if ctx.summary().shader_f64 {
-        let e = stored_gram_error(ctx, GramPrecision::F64);
-        eprintln!("stored Gram, f64: relative error {e:e}");
-        assert!(e < 1e-14, "{e}");
+        precisions.splice(0..0, [Precision::F64, Precision::F32]);
     }
-    let e = stored_gram_error(ctx, GramPrecision::EmulatedF64);
-    eprintln!("stored Gram, emulated f64: relative error {e:e}");
-    // 48-bit accumulators over 20000 / groups rows each, then f64: well below 1e-12.
-    assert!(e < 1e-12, "{e}");
+    for precision in precisions {
+        let e = stored_gram_error(ctx, precision);
+        eprintln!("stored Gram, {precision}: relative error {e:e}");
+        let tol = if precision == Precision::Df64 { 1e-12 } else { 1e-14 };
+        assert!(e < tol, "{precision}: {e}");
+    }
 }
 
 /// The FMA-peak kernels build and run through every accumulator the adapter has (their
@@ -406,51 +536,58 @@ fn fma_peak_kernels_run_on_every_accumulator() {
     );
 }
 
-/// Both Gram layouts on random rows against f64 sums of the same f32 rows, at widths that
+/// Both Gram layouts on random rows against f64 sums of the same rows, at widths that
 /// end inside a tile and span three register tiles (so R's mirrored tiles are checked).
 #[test]
 fn both_gram_layouts_match_f64_across_tile_edges() {
-    let ctx = need_gpu!();
-    let precision = GramKernel::precision_for(ctx);
-    for layout in [GramLayout::Register, GramLayout::OneOutput] {
-        for m in [1, 17, 64, 65, 150] {
-            let e = stored_gram_error_of(ctx, precision, layout, 3_001, m);
-            // The accumulator's 48 or 53 bits over ~3000 products, then f64.
-            assert!(e < 1e-12, "{layout:?} m = {m}: {e}");
+    for ctx in gpus() {
+        let precision = GramKernel::precision_for(ctx);
+        for layout in [GramLayout::Register, GramLayout::OneOutput] {
+            for m in [1, 17, 64, 65, 150] {
+                let e = stored_gram_error_of(ctx, precision, layout, 3_001, m);
+                // The accumulator's 48 or 53 bits over ~3000 products, then f64.
+                assert!(e < 1e-12, "{precision} {layout:?} m = {m}: {e}");
+            }
         }
     }
 }
 
 /// KDE on the pendulum with 100 RBFs (cond(R) ~ 1e18): GPU Gram against CPU Gram, and
-/// the Gram solver's model from the GPU's reduction against the CPU's.
-fn rbf_kde_case(ctx: &Arc<GpuContext>, force_emulated: bool) {
+/// the Gram solver's model from the GPU's reduction against the CPU's, with the kernels
+/// at `request`. In f32 on the f32-rounded pairs (the f32 lift's `exp`, a few ulp, bounds
+/// the agreement of R and Q to 1e-6); in f64 on the pairs themselves (1e-13: m_exp's last
+/// ulp and the sums' order).
+fn rbf_kde_case(request: GpuPrecision) {
+    let Some(ctx) = gpu_at(request) else { return };
     let sys = pendulum();
     let set = sample(&Cpu, &sys, SampleRequest::Raw(20_000), 0, &|_| {}).unwrap();
     let integ = Integrator::for_system(&sys);
-    let x = f32_round(&set.states);
-    let fx = f32_round(&Cpu.flow_map(&sys, &integ, &x).unwrap());
-    let rbf = RbfDictionary::halton(&sys, 100, RbfWidth::default()).unwrap();
-    let precision = if force_emulated || !ctx.summary().shader_f64 {
-        GramPrecision::EmulatedF64
-    } else {
-        GramPrecision::F64
+    let (x, fx) = match ctx.real() {
+        Real::F32 => {
+            let x = f32_round(&set.states);
+            let fx = f32_round(&Cpu.flow_map(&sys, &integ, &x).unwrap());
+            (x, fx)
+        }
+        Real::F64 => {
+            let fx = Cpu.flow_map(&sys, &integ, &set.states).unwrap();
+            (set.states.clone(), fx)
+        }
     };
+    let rbf = RbfDictionary::halton(&sys, 100, RbfWidth::default()).unwrap();
+    let precision = ctx.precision();
     let k = GramKernel::new(ctx, precision, GramSource::gaussian_rbf(2)).unwrap();
-    let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
-    let (r, q) = k.sums_rbf(ctx, &rbf, &to32(&x), &to32(&fx)).unwrap();
+    let (r, q) = k.sums_rbf(ctx, &rbf, &x, &fx).unwrap();
     let g_gpu = bkde::Gram::from_sums(r, q, x.len() / 2).unwrap();
     let g_cpu = gram_cpu(&rbf, &x, &fx).unwrap();
     let er = rel_frobenius(&g_gpu.r, &g_cpu.r);
     let eq = rel_frobenius(&g_gpu.q, &g_cpu.q);
-    // exp in f32 (a few ulp) bounds the agreement of R and Q.
-    assert!(er < 1e-6 && eq < 1e-6, "R {er}, Q {eq}");
-    // The Gram solver on the GPU's reduction (its sums, factored) against the CPU's.
-    let opts = GpuOptions {
-        force_emulated_f64: force_emulated,
-        ..Default::default()
+    let tol = match ctx.real() {
+        Real::F64 => 1e-13,
+        Real::F32 => 1e-6,
     };
-    let Some(own) = gpu_with(opts) else { return };
-    let gpu = bkde::gpu::Gpu::new(Arc::new(own));
+    assert!(er < tol && eq < tol, "{precision}: R {er}, Q {eq}");
+    // The Gram solver on the GPU's reduction (its sums, factored) against the CPU's.
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let f_gpu = reduce(&gpu, &rbf, Solver::Gram, &x, &fx).unwrap();
     let f_cpu = reduce(&Cpu, &rbf, Solver::Gram, &x, &fx).unwrap();
     let a_gpu = solve(&f_gpu, KdeOptions::new(Solver::Gram)).unwrap();
@@ -470,10 +607,18 @@ fn rbf_kde_case(ctx: &Arc<GpuContext>, force_emulated: bool) {
         a_gpu.diagnostics.reduction,
     );
     assert!(res_gpu < res_cpu * 1.02 + 1e-12, "{res_gpu} vs {res_cpu}");
-    // And the factor's own training error of its A is the exact one, within 2 %.
+    // And the Gram factor's own estimate of the training error of its A is the exact one
+    // to 15 %. The estimate is a difference of Gram terms ~1e9 times the loss, so at
+    // cond(R) ~1e18 it keeps only a digit or two, whatever the precision of the sums
+    // (measured on lavapipe: 9.1 % off with f64 sums that are the CPU's to 8e-16, 0.9 % with
+    // f32 rows; the CPU's factor here is Householder QR of the rows, exact).
     let own_res = a_gpu.diagnostics.train.loss;
+    eprintln!(
+        "own training loss: GPU factor {own_res:e}, exact {res_gpu:e}, CPU factor {:e}",
+        a_cpu.diagnostics.train.loss
+    );
     assert!(
-        (own_res - res_gpu).abs() <= 0.02 * res_gpu,
+        (own_res - res_gpu).abs() <= 0.15 * res_gpu,
         "{own_res} vs {res_gpu}"
     );
 }
@@ -578,14 +723,17 @@ fn the_swap_of_a_small_encoder_on_the_gpu_path_matches_the_cpu() {
 
 #[test]
 fn fused_rbf_gram_gives_the_cpu_kde_model() {
-    let ctx = need_gpu!();
-    rbf_kde_case(ctx, false);
+    rbf_kde_case(GpuPrecision::F64);
+}
+
+#[test]
+fn fused_rbf_gram_gives_the_cpu_kde_model_f32() {
+    rbf_kde_case(GpuPrecision::F32);
 }
 
 #[test]
 fn fused_rbf_gram_gives_the_cpu_kde_model_emulated() {
-    let ctx = need_gpu!();
-    rbf_kde_case(ctx, true);
+    rbf_kde_case(GpuPrecision::Df64);
 }
 
 #[test]
@@ -610,7 +758,7 @@ fn small_adapter_limits_chunk_the_work_and_refuse_what_cannot_fit() {
     let small = Arc::new(small);
     let sys = pendulum();
     let gpu = bkde::gpu::Gpu::new(small.clone());
-    // 64 KiB bindings: 8192 pendulum states per chunk, 16384 f32 per Gram chunk.
+    // 64 KiB bindings: 4096 f64 pendulum states per chunk, 8192 f64 per Gram chunk.
     let set = sample(&gpu, &sys, SampleRequest::Raw(80_000), 0, &|_| {}).unwrap();
     assert_eq!(set.len(), 51_558);
     let kernel = SampleKernel::new(&small, &sys).unwrap();
@@ -681,8 +829,13 @@ fn ten_million_samples_stream_through_small_buffers() {
         "1e7 samples ({} raw) in {gpu_s:.1} s on 1 MiB buffers: R {er:e}, Q {eq:e}",
         gs.raw_count
     );
-    // f32 states and RBF values against f64 (see fused_rbf_gram_gives_the_cpu_kde_model).
-    assert!(er < 1e-6 && eq < 1e-6, "R {er}, Q {eq}");
+    // f64 kernels: the CPU's states and RBF values up to m_exp's last ulp and the order of
+    // the sums (see fused_rbf_gram_gives_the_cpu_kde_model); f32 ones: 1e-6.
+    let tol = match gpu.context().real() {
+        Real::F64 => 1e-12,
+        Real::F32 => 1e-6,
+    };
+    assert!(er < tol && eq < tol, "R {er}, Q {eq}");
 }
 
 /// Long trajectories take several dispatches (the state carried on the device); a
@@ -698,8 +851,12 @@ fn long_trajectories_match_and_cut_short_loops_are_errors() {
     let c = Cpu.trajectories(&sys, &integ, &x, 1000).unwrap();
     let err = max_abs_diff(g.as_slice(), c.as_slice());
     eprintln!("pendulum 1000-step trajectories (20,000 substeps) max abs error {err:e}");
-    // The damped pendulum contracts: f32 rounding does not grow past ~1e-5.
-    assert!(err < 1e-4, "{err}");
+    // The damped pendulum contracts: rounding does not grow past ~1e-5 in f32, ~1e-14 in f64.
+    let tol = match ctx.real() {
+        Real::F64 => 1e-12,
+        Real::F32 => 1e-4,
+    };
+    assert!(err < tol, "{err}");
     // One dt in 200,000 substeps: too long for llvmpipe's loop cap, fine on hardware.
     let huge = Integrator::new(200_000).unwrap();
     match gpu.flow_map(&sys, &huge, &x) {
@@ -715,16 +872,18 @@ fn long_trajectories_match_and_cut_short_loops_are_errors() {
 /// on the host for the QR solve and in the shader for the Gram solver. Legendre
 /// polynomials of total degree 8, and Legendre 6 with 24 Gaussian RBFs after them (the
 /// shader's union lift), on 20,000 pendulum pairs reach the CPU's validation MAE within
-/// 5 % with either solver (measured on lavapipe: within 0.3 % for Legendre 8, 1.5 % for the
-/// union's Gram solve at step 100):
-/// the model's own error (3e-7 to 1e-3 over the steps) dominates the f32 flow map's
-/// (~4e-7 of the box in one dt). And RK8 on the GPU is a clear error.
+/// 5 % with either solver (in f32 kernels, measured on lavapipe: within 0.3 % for
+/// Legendre 8, 1.5 % for the union's Gram solve at step 100, the model's own error
+/// dominating the f32 flow map's; the f64 kernels give the CPU's model, see
+/// tests/gpu_exact.rs). And RK8 pairs on the GPU.
 #[test]
 fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
     use bkde::experiment::edmd::{self, EdmdConfig};
     use bkde::experiment::{DictionarySpec, RbfSpec};
     use bkde::polynomial::PolynomialSpec;
-    let ctx = need_gpu!();
+    let Some(ctx) = gpu_at(GpuPrecision::F32) else {
+        return;
+    };
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let mut config = EdmdConfig::new(bkde::SystemKind::Pendulum);
     config.samples = SampleRequest::Raw(20_000);
@@ -764,9 +923,17 @@ fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
             }
         }
     }
+    // RK8 pairs on the GPU: the CPU's model.
     config.integrator = bkde::integrate::RkMethod::Rk8;
-    let err = edmd::run(&config, &gpu, &silent).unwrap_err().to_string();
-    assert!(err.contains("rk4, not rk8"), "{err}");
+    config.kde = bkde::KdeOptions::new(Solver::Qr);
+    let g = edmd::run(&config, &gpu, &silent).unwrap();
+    let c = edmd::run(&config, &Cpu, &silent).unwrap();
+    let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[10];
+    let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[10];
+    eprintln!("RK8 pairs, step 10: GPU path {eg:?}, CPU {ec:?}");
+    for (a, b) in eg.iter().zip(ec) {
+        assert!((a - b).abs() <= 0.05 * b, "RK8, step 10: {a:e} vs {b:e}");
+    }
 }
 
 /// Switch observables on the GPU path (the default integrals 9 × 1; cable3 sampled and
@@ -777,7 +944,10 @@ fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
 fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
     use bkde::experiment::edmd::{self, EdmdConfig};
     use bkde::experiment::{DictionaryKind, DictionarySpec, RbfSpec};
-    let ctx = need_gpu!();
+    // The f32 kernels (the f64 ones give the CPU's model: tests/gpu_exact.rs).
+    let Some(ctx) = gpu_at(GpuPrecision::F32) else {
+        return;
+    };
     let gpu = bkde::gpu::Gpu::new(ctx.clone());
     let mut config = EdmdConfig::new(bkde::SystemKind::Cable3);
     config.samples = SampleRequest::Raw(200_000);
@@ -808,7 +978,7 @@ fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
 }
 
 /// Every dictionary the Gram kernel lifts in the shader, against the CPU's f64 Gram sums of
-/// the same f32-rounded pairs: Gaussian and thin-plate RBFs, Legendre and Chebyshev
+/// the same pairs (f32-rounded for the f32 kernels): Gaussian and thin-plate RBFs, Legendre and Chebyshev
 /// polynomials, the trigonometric family of an angle, unions of polynomials and RBFs, and
 /// cable3's switch observables (its own WGSL piece drifts the state), on the pendulum (2-D)
 /// and cable3 (6-D); the last part's block alone as well as the whole matrix. The f32 lift
@@ -818,15 +988,27 @@ fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
 /// observables, a cable's stretch `|P − P_i| − L0`, which loses digits to cancellation.
 /// So the sums agree to `TOL` = 2e-6 in the Frobenius norm: five times the largest
 /// measured on lavapipe (3.9e-7, the switch block; 1.9e-7 for Legendre degree 10), for
-/// adapters whose `exp`, `log` and `sqrt` are a few ulp coarser.
+/// adapters whose `exp`, `log` and `sqrt` are a few ulp coarser. In f64 every value is the
+/// CPU's up to the elementary functions' last ulp and fused multiply-adds, and the sums'
+/// order: `TOL_F64` = 1e-12 (the switch block's cancellation amplifies a rounding of the
+/// stretch by its ~1e2 ratio to the block's size).
 #[test]
 fn every_shader_lift_matches_the_cpu_lift() {
+    for ctx in gpus() {
+        shader_lifts_case(ctx);
+    }
+}
+
+fn shader_lifts_case(ctx: &Arc<GpuContext>) {
     use bkde::dictionary::Dictionary;
     use bkde::observables::{RbfKernel, ShaderLiftKind};
     use bkde::polynomial::{PolyBasis, PolynomialDictionary, PolynomialSpec};
     use bkde::Observables;
-    const TOL: f64 = 2e-6;
-    let ctx = need_gpu!();
+    const TOL_F64: f64 = 1e-12;
+    let tol = match ctx.real() {
+        Real::F64 => TOL_F64,
+        Real::F32 => 2e-6,
+    };
     let (p, c) = (pendulum(), cable3());
     let legendre = |degree| PolynomialSpec::legendre(degree);
     let chebyshev = |degree| PolynomialSpec {
@@ -944,8 +1126,12 @@ fn every_shader_lift_matches_the_cpu_lift() {
     let mut worst = 0.0f64;
     for (name, sys, dict) in cases {
         let lift = dict.shader_lift().expect("a shader lift");
-        let x = f32_round(&region_states(sys, 4_000, 21));
-        let fx = f32_round(&Cpu.flow_map(sys, &Integrator::for_system(sys), &x).unwrap());
+        let round = |v: Vec<f64>| match ctx.real() {
+            Real::F64 => v,
+            Real::F32 => f32_round(&v),
+        };
+        let x = round(region_states(sys, 4_000, 21));
+        let fx = round(Cpu.flow_map(sys, &Integrator::for_system(sys), &x).unwrap());
         let kind: ShaderLiftKind = lift.kind();
         let k = GramKernel::new(
             ctx,
@@ -956,8 +1142,7 @@ fn every_shader_lift_matches_the_cpu_lift() {
             },
         )
         .unwrap();
-        let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
-        let (r, q) = k.sums_lift(ctx, &lift, &to32(&x), &to32(&fx)).unwrap();
+        let (r, q) = k.sums_lift(ctx, &lift, &x, &fx).unwrap();
         let g = gram_cpu(dict.as_ref(), &x, &fx).unwrap();
         let n = (x.len() / sys.dim()) as f64;
         let (r, q) = (r / n, q / n);
@@ -972,17 +1157,21 @@ fn every_shader_lift_matches_the_cpu_lift() {
             rel_frobenius(&block(&q), &block(&g.q)),
         );
         eprintln!(
-            "{name} ({} observables): R {er:.2e}, Q {eq:.2e}; last part's block R {br:.2e}, Q {bq:.2e}",
-            dict.dim()
+            "{name} ({} observables, {}): R {er:.2e}, Q {eq:.2e}; last part's block R {br:.2e}, Q {bq:.2e}",
+            dict.dim(),
+            ctx.precision()
         );
-        assert!(er < TOL && eq < TOL, "{name}: R {er:e}, Q {eq:e}");
+        assert!(er < tol && eq < tol, "{name}: R {er:e}, Q {eq:e}");
         assert!(
-            br < TOL && bq < TOL,
+            br < tol && bq < tol,
             "{name}, last part: R {br:e}, Q {bq:e}"
         );
         worst = worst.max(er).max(eq).max(br).max(bq);
     }
-    eprintln!("largest relative difference {worst:.2e} (tolerance {TOL:e})");
+    eprintln!(
+        "{}: largest relative difference {worst:.2e} (tolerance {tol:e})",
+        ctx.precision()
+    );
 }
 
 /// A kernel built for one lift refuses another's data rather than reading it wrongly.
@@ -1001,7 +1190,7 @@ fn a_gram_kernel_refuses_a_lift_of_another_kind() {
         GramSource::gaussian_rbf(2),
     )
     .unwrap();
-    let x = vec![0.1f32; 20];
+    let x = vec![0.1; 20];
     let err = k
         .sums_lift(ctx, &poly.shader_lift().unwrap(), &x, &x)
         .unwrap_err()

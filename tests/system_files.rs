@@ -170,13 +170,17 @@ fn overrides_reach_a_files_parameters() {
     assert!(err.contains("no parameter named `damping`"), "{err}");
 }
 
+/// Parses and validates `src`, with FLOAT64 when its name says it is an f64 kernel (the
+/// f32 ones must validate without it).
 fn validate(name: &str, src: &str) {
     let module = naga::front::wgsl::parse_str(src)
         .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
-    naga::valid::Validator::new(
-        naga::valid::ValidationFlags::all(),
-        naga::valid::Capabilities::empty(),
-    )
+    let caps = if name.ends_with("F64") {
+        naga::valid::Capabilities::FLOAT64
+    } else {
+        naga::valid::Capabilities::empty()
+    };
+    naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
     .validate(&module)
     .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
 }
@@ -187,14 +191,21 @@ fn every_shipped_files_generated_wgsl_validates() {
         let w = sys
             .wgsl()
             .unwrap_or_else(|| panic!("{name}: no WGSL: {:?}", sys.wgsl_source()));
-        validate(
-            &format!("flow/{name}"),
-            &bkde::gpu::shader::flow_source(&w.source),
-        );
-        validate(
-            &format!("sample/{name}"),
-            &bkde::gpu::shader::sample_source(&w.source, sys.dim()),
-        );
+        use bkde::gpu::Real;
+        for real in [Real::F64, Real::F32] {
+            validate(
+                &format!("flow/{name}/{real:?}"),
+                &bkde::gpu::shader::flow_source(
+                    &w.source,
+                    bkde::integrate::RkMethod::Rk4,
+                    real,
+                ),
+            );
+            validate(
+                &format!("sample/{name}/{real:?}"),
+                &bkde::gpu::shader::sample_source(&w.source, sys.dim(), real),
+            );
+        }
         // The file's names never reach WGSL: only indices do (`x` is the kernels' own
         // name of the state array).
         for s in sys.state_names().iter().filter(|s| **s != "x") {

@@ -13,8 +13,8 @@ use crate::cpu::{self, Cpu, QrReduction};
 use crate::dictionary::Dictionary;
 use crate::error::{Error, Result};
 use crate::gpu::{
-    Gpu, GramKernel, GramLayout, GramPrecision, GramSource, PeakAcc, PeakKernel, PointsKernel,
-    PointsMethod, SampleKernel,
+    FlowKernel, Gpu, GramKernel, GramLayout, GramPrecision, GramSource, PeakAcc, PeakKernel,
+    PointsKernel, PointsMethod, Precision, Real, SampleKernel,
 };
 use crate::integrate::Integrator;
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
@@ -297,16 +297,19 @@ pub struct Inputs {
     pendulum_states: Vec<f64>,
     states: Vec<f64>,
     fx: Vec<f64>,
-    x32: Vec<f32>,
-    f32s: Vec<f32>,
     integ: Integrator,
     pendulum_integ: Integrator,
     pendulum_rbf: RbfDictionary,
     halton: Halton,
-    points: Option<PointsKernel>,
+    /// The points kernel in each precision the adapter has (f64 first), with its label.
+    points: Vec<(&'static str, PointsKernel)>,
     sampler: Option<SampleKernel>,
-    /// Per Gram precision and layout: its label, the peak it is read against, the RBF and
-    /// the stored-rows kernels, and one kernel per dictionary of `lifted`.
+    /// The flow kernels of the four flow systems ([`Cases::flow`]) in f32, beside the
+    /// backend's (f64 where the adapter has it): the rows `flow_* ... f32 kernel`.
+    flow_f32: Vec<FlowKernel>,
+    /// Per Gram precision (f64 rows and sums, f32 rows with f64 sums, double-f32) and
+    /// layout: its label, the peak it is read against, the RBF and the stored-rows kernels,
+    /// and one kernel per dictionary of `lifted`.
     grams: Vec<(
         &'static str,
         PeakAcc,
@@ -321,8 +324,8 @@ pub struct Inputs {
     /// values at 5 times × degree 1 (`switch`, m = 133) and integrals at 9 times × degree 2
     /// (`switch_integrals`, m = 196).
     lifted: Vec<(&'static str, Dictionary)>,
-    /// Per dictionary: its rows lifted beforehand, f64 and f32.
-    stored: Vec<(Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>)>,
+    /// Per dictionary: its rows lifted beforehand.
+    stored: Vec<(Vec<f64>, Vec<f64>)>,
 }
 
 impl Inputs {
@@ -335,13 +338,6 @@ impl Inputs {
         // Inputs: the largest accepted cable3 set, prefixes for smaller N.
         let set = sample(&Cpu, &cable3, SampleRequest::Accepted(max_n), 0, &|_| {})?;
         let fx: Vec<f64> = set.states.iter().map(|v| 0.99 * v).collect();
-        let (x32, f32s): (Vec<f32>, Vec<f32>) = match gpu {
-            Some(_) => (
-                set.states.iter().map(|&v| v as f32).collect(),
-                fx.iter().map(|&v| v as f32).collect(),
-            ),
-            None => Default::default(),
-        };
         let integ = Integrator::new(FLOW_SUBSTEPS)?;
         let cable3_file = crate::system::file::shipped("cable3.toml")?;
         let pendulum_file = crate::system::file::shipped("pendulum.toml")?;
@@ -382,28 +378,50 @@ impl Inputs {
             ),
         ];
         // Kernels built once (their pipelines compile outside the timed runs).
-        let points = gpu.map(|g| PointsKernel::new(g.context(), 6)).transpose()?;
+        let shader_f64 = gpu.is_some_and(|g| g.context().summary().shader_f64);
+        let reals: &[(Real, &str)] = if shader_f64 {
+            &[(Real::F64, "f64"), (Real::F32, "f32")]
+        } else {
+            &[(Real::F32, "f32")]
+        };
+        let points = match gpu {
+            Some(g) => reals
+                .iter()
+                .map(|&(real, label)| Ok((label, PointsKernel::with_real(g.context(), 6, real)?)))
+                .collect::<Result<Vec<_>>>()?,
+            None => Vec::new(),
+        };
         let sampler = gpu
             .map(|g| SampleKernel::new(g.context(), &pendulum))
             .transpose()?;
+        let flow_f32 = match gpu.filter(|g| g.context().real() == Real::F64) {
+            Some(g) => {
+                let systems: [&dyn System; 4] = [&cable3, &cable3_file, &pendulum, &pendulum_file];
+                systems
+                    .iter()
+                    .map(|sys| FlowKernel::with_real(g.context(), *sys, integ.method(), Real::F32))
+                    .collect::<Result<Vec<_>>>()?
+            }
+            None => Vec::new(),
+        };
         let mut grams = Vec::new();
         if let Some(g) = gpu.filter(|_| config.measures(Solver::Gram)) {
-            let mut precisions = vec![GramPrecision::EmulatedF64];
-            if g.context().summary().gram_f64 {
-                precisions.insert(0, GramPrecision::F64);
+            let mut precisions = vec![Precision::Df64];
+            if shader_f64 {
+                precisions.splice(0..0, [Precision::F64, Precision::F32]);
             }
             // The register-tiled kernel, and the one-output kernel it replaced for the ratio.
             for p in precisions {
                 for layout in [GramLayout::Register, GramLayout::OneOutput] {
                     let label = match (p, layout) {
-                        (GramPrecision::F64, GramLayout::Register) => "f64",
-                        (GramPrecision::EmulatedF64, GramLayout::Register) => "emulated f64",
-                        (GramPrecision::F64, GramLayout::OneOutput) => "f64, one output",
-                        (GramPrecision::EmulatedF64, GramLayout::OneOutput) => {
-                            "emulated f64, one output"
-                        }
+                        (Precision::F64, GramLayout::Register) => "f64",
+                        (Precision::F32, GramLayout::Register) => "f32 rows",
+                        (Precision::Df64, GramLayout::Register) => "df64",
+                        (Precision::F64, GramLayout::OneOutput) => "f64, one output",
+                        (Precision::F32, GramLayout::OneOutput) => "f32 rows, one output",
+                        (Precision::Df64, GramLayout::OneOutput) => "df64, one output",
                     };
-                    let peak = match p {
+                    let peak = match p.gram(shader_f64) {
                         GramPrecision::F64 => PeakAcc::F64,
                         GramPrecision::EmulatedF64 => PeakAcc::Df64,
                     };
@@ -444,8 +462,8 @@ impl Inputs {
             .iter()
             .map(|&c| RbfDictionary::halton(&cable3, c, RbfWidth::default()))
             .collect::<Result<Vec<_>>>()?;
-        // Rows lifted beforehand for the stored-rows reductions (as f64 and as the GPU's f32).
-        let stored: Vec<(Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>)> = dictionaries
+        // Rows lifted beforehand for the stored-rows reductions.
+        let stored: Vec<(Vec<f64>, Vec<f64>)> = dictionaries
             .iter()
             .map(|rbf| {
                 let n = config
@@ -462,14 +480,7 @@ impl Inputs {
                 let (mut z, mut zf) = (vec![0.0; n * m], vec![0.0; n * m]);
                 rbf.lift_batch(&set.states[..n * 6], &mut z)?;
                 rbf.lift_batch(&fx[..n * 6], &mut zf)?;
-                let (z32, zf32) = match gpu {
-                    Some(_) => (
-                        z.iter().map(|&v| v as f32).collect(),
-                        zf.iter().map(|&v| v as f32).collect(),
-                    ),
-                    None => Default::default(),
-                };
-                Ok((z, zf, z32, zf32))
+                Ok((z, zf))
             })
             .collect::<Result<_>>()?;
         Ok(Self {
@@ -480,14 +491,13 @@ impl Inputs {
             pendulum_states,
             states: set.states,
             fx,
-            x32,
-            f32s,
             integ,
             pendulum_integ,
             pendulum_rbf,
             halton,
             points,
             sampler,
+            flow_f32,
             grams,
             dictionaries,
             stored,
@@ -624,13 +634,17 @@ impl<'a> Cases<'a> {
                 move || halton.fill(0, &mut buf),
             ));
         }
-        if let (Some(g), Some(k)) = (gpu, points) {
-            let bounds = cable3.bounds();
-            // The walks (what the sampler uses), and every point from scratch for the ratio.
+        let Some(g) = gpu else {
+            return;
+        };
+        let bounds = cable3.bounds();
+        // Per precision, the walks (what the sampler uses) and every point from scratch for
+        // the ratio (in f64 the walk is the direct radical inverse of each index).
+        for (real, k) in points {
             for (method, label) in [(PointsMethod::Walk, ""), (PointsMethod::Direct, " direct")] {
                 out.push(Case::new(
                     "halton_6d",
-                    format!("{}{label}", gpu_name(g)),
+                    format!("{} {real}{label}", gpu_name(g)),
                     n,
                     n as f64,
                     Unit::Points,
@@ -696,6 +710,7 @@ impl<'a> Cases<'a> {
             states,
             pendulum_states,
             integ,
+            flow_f32,
             ..
         } = self.inputs;
         let nu = n as usize;
@@ -717,10 +732,10 @@ impl<'a> Cases<'a> {
                 &pendulum_states[..nu * 2],
             ),
         ];
-        for (kernel, sys, x) in systems {
+        let work = (nu * FLOW_SUBSTEPS) as f64;
+        for (i, (kernel, sys, x)) in systems.into_iter().enumerate() {
             for (name, c) in &self.backends {
                 let c = *c;
-                let work = (nu * FLOW_SUBSTEPS) as f64;
                 out.push(Case::new(
                     kernel,
                     name,
@@ -728,6 +743,17 @@ impl<'a> Cases<'a> {
                     work,
                     Unit::Substeps,
                     move || c.flow_map(sys, integ, x).map(|_| ()),
+                ));
+            }
+            // The same flow in f32 kernels beside the backend's f64 ones.
+            if let (Some(g), Some(k)) = (self.gpu, flow_f32.get(i)) {
+                out.push(Case::new(
+                    kernel,
+                    format!("{} f32 kernel", gpu_name(g)),
+                    n,
+                    work,
+                    Unit::Substeps,
+                    move || k.run(g.context(), sys, integ, x, None, 1).map(|_| ()),
                 ));
             }
         }
@@ -775,8 +801,6 @@ impl<'a> Cases<'a> {
         let Inputs {
             states,
             fx,
-            x32,
-            f32s,
             grams,
             lifted,
             ..
@@ -803,7 +827,6 @@ impl<'a> Cases<'a> {
             let (Some(g), Some(lift)) = (self.gpu, dict.shader_lift()) else {
                 continue;
             };
-            let (xs, fs) = (&x32[..nu * 6], &f32s[..nu * 6]);
             for (label, peak, layout, _, _, kernels) in grams {
                 if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
                     continue;
@@ -812,7 +835,7 @@ impl<'a> Cases<'a> {
                 let (lift, kernel) = (lift.clone(), &kernels[i]);
                 out.push(
                     Case::new(name.clone(), device, n, gflop, Unit::Gflops, move || {
-                        kernel.sums_lift(g.context(), &lift, xs, fs).map(|_| ())
+                        kernel.sums_lift(g.context(), &lift, x, f).map(|_| ())
                     })
                     .against(*peak),
                 );
@@ -827,8 +850,6 @@ impl<'a> Cases<'a> {
         let Inputs {
             states,
             fx,
-            x32,
-            f32s,
             grams,
             dictionaries,
             stored,
@@ -877,7 +898,6 @@ impl<'a> Cases<'a> {
                         if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
                             continue;
                         }
-                        let (xs, fs) = (&x32[..nu * 6], &f32s[..nu * 6]);
                         let device = format!("{} {label}", gpu_name(g));
                         out.push(
                             Case::new(
@@ -886,12 +906,12 @@ impl<'a> Cases<'a> {
                                 n,
                                 gram_gflop,
                                 Unit::Gflops,
-                                move || k_rbf.sums_rbf(g.context(), rbf, xs, fs).map(|_| ()),
+                                move || k_rbf.sums_rbf(g.context(), rbf, x, f).map(|_| ()),
                             )
                             .against(*peak),
                         );
                         if fits_stored {
-                            let (z32, zf32) = (&rows.2[..nu * m], &rows.3[..nu * m]);
+                            let (zs, zfs) = (&rows.0[..nu * m], &rows.1[..nu * m]);
                             out.push(
                                 Case::new(
                                     format!("gram_stored_m{m}"),
@@ -900,7 +920,7 @@ impl<'a> Cases<'a> {
                                     gram_gflop,
                                     Unit::Gflops,
                                     move || {
-                                        k_stored.sums_stored(g.context(), m, z32, zf32).map(|_| ())
+                                        k_stored.sums_stored(g.context(), m, zs, zfs).map(|_| ())
                                     },
                                 )
                                 .against(*peak),

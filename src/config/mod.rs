@@ -228,7 +228,7 @@ pub struct RunConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub substeps: Option<usize>,
     /// Runge–Kutta method of the training pairs and the validation truth: `rk4` (the
-    /// paper's, and the GPU's) or `rk8` (DOP853's eighth-order method, CPU only).
+    /// paper's) or `rk8` (DOP853's eighth-order method), on the CPU and the GPU alike.
     #[serde(default)]
     pub integrator: crate::integrate::RkMethod,
     /// Raw Halton indices to draw (exclusive with `accepted_samples`).

@@ -49,6 +49,8 @@ pub struct BkdeRun {
     pub config: RunConfig,
     /// The device of sampling, flow map and reductions.
     pub compute_device: String,
+    /// Their precision (f64 on the CPU; the GPU kernels', `--gpu-precision`).
+    pub compute_precision: crate::gpu::precision::Precision,
     /// The device burn trained on.
     pub train_device: String,
     pub state_names: Vec<String>,
@@ -731,6 +733,7 @@ impl<'a> Bkde<'a> {
         Ok(BkdeRun {
             config: self.config.clone(),
             compute_device: self.compute.name(),
+            compute_precision: self.compute.precision(),
             train_device: self.train_device,
             state_names: data.setup.state_names(),
             system_params: data.setup.sys.params(),

@@ -114,6 +114,8 @@ impl EdmdConfig {
 pub struct EdmdRun {
     pub config: EdmdConfig,
     pub device: String,
+    /// The precision of the sampling, flow map and reductions (f64 on the CPU).
+    pub precision: crate::gpu::precision::Precision,
     pub state_names: Vec<String>,
     pub system_params: serde_json::Value,
     pub substeps: usize,
@@ -257,6 +259,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
     Ok(EdmdRun {
         config: config.clone(),
         device: compute.name(),
+        precision: compute.precision(),
         state_names: setup.state_names(),
         system_params: setup.sys.params(),
         substeps: setup.integrator.substeps(),

@@ -5,12 +5,12 @@ use std::sync::{Arc, Mutex};
 
 use nalgebra::DMatrix;
 
-use super::{FlowKernel, GpuContext, GramKernel, GramPrecision, GramSource, SampleKernel};
+use super::{FlowKernel, GpuContext, GramKernel, GramSource, Real, SampleKernel};
 use crate::compute::{check_lifted, check_pairs, Compute, Reduction, SampleBlock};
 use crate::cpu::QrReduction;
 use crate::error::{ensure_finite, Error, Result};
-use crate::integrate::Integrator;
 use crate::integrate::{check_dynamics, check_states};
+use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{default_block, Factor, Gram, Solver};
 use crate::observables::{Observables, ShaderLiftKind};
 use crate::system::System;
@@ -19,11 +19,12 @@ use crate::trajectory::Trajectories;
 #[derive(Default)]
 struct Cache {
     sample: HashMap<&'static str, Arc<SampleKernel>>,
-    flow: HashMap<&'static str, Arc<FlowKernel>>,
-    gram: HashMap<(Option<(usize, ShaderLiftKind)>, bool), Arc<GramKernel>>,
+    flow: HashMap<(&'static str, RkMethod), Arc<FlowKernel>>,
+    gram: HashMap<Option<(usize, ShaderLiftKind)>, Arc<GramKernel>>,
 }
 
-/// The GPU implementation of [`Compute`] on one [`GpuContext`].
+/// The GPU implementation of [`Compute`] on one [`GpuContext`], every kernel in the
+/// context's precision.
 pub struct Gpu {
     ctx: Arc<GpuContext>,
     cache: Mutex<Cache>,
@@ -33,10 +34,6 @@ impl std::fmt::Debug for Gpu {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Gpu").field("ctx", &self.ctx).finish()
     }
-}
-
-fn to_f32(values: &[f64]) -> Vec<f32> {
-    values.iter().map(|&v| v as f32).collect()
 }
 
 impl Gpu {
@@ -70,18 +67,18 @@ impl Gpu {
         Ok(k)
     }
 
-    fn flow_kernel(&self, sys: &dyn System) -> Result<Arc<FlowKernel>> {
+    fn flow_kernel(&self, sys: &dyn System, method: RkMethod) -> Result<Arc<FlowKernel>> {
         self.cached(
             |c| &mut c.flow,
-            sys.name(),
-            || FlowKernel::new(&self.ctx, sys),
+            (sys.name(), method),
+            || FlowKernel::new(&self.ctx, sys, method),
         )
     }
 
     /// The Gram kernel of rows lifted in the shader (`lift`: the state dimension and the
     /// lift's kind) or stored (`None`).
     fn gram_kernel(&self, lift: Option<(usize, ShaderLiftKind)>) -> Result<Arc<GramKernel>> {
-        let precision = GramKernel::precision_for(&self.ctx);
+        let precision = self.ctx.precision();
         let source = match &lift {
             Some((dim, kind)) => GramSource::Lift {
                 dim: *dim,
@@ -91,7 +88,7 @@ impl Gpu {
         };
         self.cached(
             |c| &mut c.gram,
-            (lift, precision == GramPrecision::F64),
+            lift,
             || GramKernel::new(&self.ctx, precision, source),
         )
     }
@@ -110,13 +107,9 @@ impl Gpu {
         match obs.shader_lift() {
             Some(lift) => {
                 let k = self.gram_kernel(Some((obs.state_dim(), lift.kind())))?;
-                let (x32, fx32) = (to_f32(x), to_f32(fx));
-                let (r, q) = k.sums_lift(&self.ctx, &lift, &x32, &fx32)?;
+                let (r, q) = k.sums_lift(&self.ctx, &lift, x, fx)?;
                 let next = with_next
-                    .then(|| {
-                        k.sums_lift(&self.ctx, &lift, &fx32, &fx32)
-                            .map(|(rf, _)| rf)
-                    })
+                    .then(|| k.sums_lift(&self.ctx, &lift, fx, fx).map(|(rf, _)| rf))
                     .transpose()?;
                 Ok((r, q, next))
             }
@@ -127,10 +120,9 @@ impl Gpu {
                 obs.lift_batch(x, &mut z)?;
                 obs.lift_batch(fx, &mut zf)?;
                 let k = self.gram_kernel(None)?;
-                let (z32, zf32) = (to_f32(&z), to_f32(&zf));
-                let (r, q) = k.sums_stored(&self.ctx, m, &z32, &zf32)?;
+                let (r, q) = k.sums_stored(&self.ctx, m, &z, &zf)?;
                 let next = with_next
-                    .then(|| k.sums_stored(&self.ctx, m, &zf32, &zf32).map(|(rf, _)| rf))
+                    .then(|| k.sums_stored(&self.ctx, m, &zf, &zf).map(|(rf, _)| rf))
                     .transpose()?;
                 Ok((r, q, next))
             }
@@ -146,10 +138,9 @@ impl Gpu {
     ) -> Result<Vec<f64>> {
         check_dynamics(sys)?;
         check_states(states, sys.dim())?;
-        let out =
-            self.flow_kernel(sys)?
-                .run(&self.ctx, sys, integrator, &to_f32(states), None, steps)?;
-        let out: Vec<f64> = out.into_iter().map(|v| v as f64).collect();
+        let out = self.flow_kernel(sys, integrator.method())?.run(
+            &self.ctx, sys, integrator, states, None, steps,
+        )?;
         ensure_finite(&out, || {
             format!(
                 "{} GPU flow map output (the integration blew up)",
@@ -163,6 +154,10 @@ impl Gpu {
 impl Compute for Gpu {
     fn name(&self) -> String {
         format!("gpu: {}", self.ctx.summary())
+    }
+
+    fn precision(&self) -> super::Precision {
+        self.ctx.precision()
     }
 
     /// A system of user functions ([`System::external`]) samples and steps on the host,
@@ -211,15 +206,14 @@ impl Compute for Gpu {
             )));
         }
         ensure_finite(inputs, || "inputs".into())?;
-        let out = self.flow_kernel(sys)?.run(
+        let out = self.flow_kernel(sys, integrator.method())?.run(
             &self.ctx,
             sys,
             integrator,
-            &to_f32(states),
-            Some(&to_f32(inputs)),
+            states,
+            Some(inputs),
             1,
         )?;
-        let out: Vec<f64> = out.into_iter().map(|v| v as f64).collect();
         ensure_finite(&out, || {
             format!(
                 "{} GPU forced flow map output (the integration blew up)",
@@ -237,18 +231,15 @@ impl Compute for Gpu {
 
     fn gram_lifted(&self, m: usize, z: &[f64], zf: &[f64]) -> Result<Gram> {
         let n = check_lifted(m, z, zf)?;
-        let (r, q) = self
-            .gram_kernel(None)?
-            .sums_stored(&self.ctx, m, &to_f32(z), &to_f32(zf))?;
+        let (r, q) = self.gram_kernel(None)?.sums_stored(&self.ctx, m, z, zf)?;
         Gram::from_sums(r, q, n)
     }
 
-    /// The QR solver gets the exact factor of the f64 rows, reduced on the host: on the
-    /// GPU the rows are f32, and the least-squares `A` of f32-rounded `z(x)` is far from
-    /// the exact one at these condition numbers (docs/numerics.md, "On a GPU"); the
-    /// GPU still samples and integrates. The Gram solver gets the GPU's Gram sums (f64 or
-    /// double-f32 accumulation of f32 rows), factored by Cholesky for the exact training
-    /// errors.
+    /// The QR solver gets the exact factor of the rows lifted on the host from the GPU's
+    /// pairs (in f64 at `--gpu-precision f64`: the CPU's pairs), a streamed Householder QR no
+    /// Gram kernel can give; the GPU samples and integrates. The Gram solver gets the
+    /// GPU's Gram sums (rows in the context's precision, sums in f64 or double-f32),
+    /// factored by Cholesky for the exact training errors.
     fn reduction<'a>(
         &'a self,
         obs: &'a dyn Observables,
@@ -330,9 +321,11 @@ impl Reduction for GramReduction<'_> {
             return Err(Error::EmptySampleSet("no sample pairs to reduce".into()));
         }
         let g = &self.g / self.n as f64;
-        Ok(
-            Factor::from_gram(&g, self.obs.dim(), self.obs.state_dim(), self.n)?
-                .with_reduction(crate::kde::Reduced::GpuGram),
-        )
+        let reduction = match self.gpu.ctx.real() {
+            Real::F64 => crate::kde::Reduced::GpuGramF64,
+            Real::F32 => crate::kde::Reduced::GpuGram,
+        };
+        Ok(Factor::from_gram(&g, self.obs.dim(), self.obs.state_dim(), self.n)?
+            .with_reduction(reduction))
     }
 }

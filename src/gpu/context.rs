@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use serde::Serialize;
 
+use super::precision::{GpuPrecision, GramPrecision, Precision, Real};
 use crate::error::{Error, Result};
 
 /// Environment variable naming the adapter to use, as `--adapter` does.
@@ -20,9 +21,10 @@ const SUBMISSION_TIMEOUT: Duration = Duration::from_secs(300);
 pub struct GpuOptions {
     /// Case-insensitive substring of the adapter's name (`--adapter`, or [`ADAPTER_ENV`]).
     pub adapter: Option<String>,
-    /// Use the emulated double-f32 Gram accumulator even where the adapter has f64 (to test
-    /// and benchmark the path that GL, WebGPU and Metal adapters take).
-    pub force_emulated_f64: bool,
+    /// The precision of every kernel (`--gpu-precision`; `auto`: f64 where the adapter has
+    /// it, else df64). `df64` on an adapter with f64 tests and benchmarks the path that GL,
+    /// WebGPU and Metal adapters take.
+    pub precision: GpuPrecision,
     /// Request the device with at most this many bytes per storage binding and buffer
     /// (to exercise chunking as on an adapter with small limits).
     pub max_buffer_bytes: Option<u64>,
@@ -42,6 +44,8 @@ pub struct AdapterSummary {
     pub software: bool,
     pub driver: String,
     pub shader_f64: bool,
+    /// The precision every kernel runs in (the request resolved on this adapter).
+    pub precision: Precision,
     /// Whether the Gram reduction uses native f64 (else emulated double-f32).
     pub gram_f64: bool,
     pub max_storage_buffer_binding_size: u64,
@@ -54,11 +58,12 @@ impl std::fmt::Display for AdapterSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{} ({}, {}; Gram in {}; max binding {} MiB, max workgroups/dim {})",
+            "{} ({}, {}; kernels in {}, Gram sums in {}; max binding {} MiB, max workgroups/dim {})",
             self.name,
             self.backend,
             self.device_type,
-            if self.gram_f64 { "f64" } else { "emulated f64" },
+            self.precision.real().wgsl(),
+            if self.gram_f64 { "f64" } else { "double-f32" },
             self.max_storage_buffer_binding_size >> 20,
             self.max_compute_workgroups_per_dimension
         )
@@ -191,26 +196,22 @@ impl GpuContext {
                 describe(&adapter.get_info())
             ))
         })?;
-        Ok(Self::from_parts(
-            instance,
-            adapter,
-            device,
-            queue,
-            opts.force_emulated_f64,
-        ))
+        Self::from_parts(instance, adapter, device, queue, opts.precision)
     }
 
-    /// Wraps an existing device (any adapter, any limits).
+    /// Wraps an existing device (any adapter, any limits), its kernels in the precision
+    /// `precision` resolves to there (an error for f64 on an adapter without it).
     pub fn from_parts(
         instance: wgpu::Instance,
         adapter: wgpu::Adapter,
         device: wgpu::Device,
         queue: wgpu::Queue,
-        force_emulated_f64: bool,
-    ) -> Self {
+        precision: GpuPrecision,
+    ) -> Result<Self> {
         let info = adapter.get_info();
         let limits = device.limits();
         let shader_f64 = device.features().contains(wgpu::Features::SHADER_F64);
+        let precision = Precision::resolve(precision, shader_f64, &describe(&info))?;
         let summary = AdapterSummary {
             name: info.name.clone(),
             backend: format!("{:?}", info.backend),
@@ -220,7 +221,8 @@ impl GpuContext {
                 .trim()
                 .to_string(),
             shader_f64,
-            gram_f64: shader_f64 && !force_emulated_f64,
+            precision,
+            gram_f64: precision.gram(shader_f64) == GramPrecision::F64,
             max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
             max_buffer_size: limits.max_buffer_size,
             max_compute_workgroups_per_dimension: limits.max_compute_workgroups_per_dimension,
@@ -251,7 +253,7 @@ impl GpuContext {
                 }
             });
         }
-        Self {
+        Ok(Self {
             instance,
             adapter,
             device,
@@ -259,7 +261,7 @@ impl GpuContext {
             summary,
             errors,
             lost,
-        }
+        })
     }
 
     pub fn device(&self) -> &wgpu::Device {
@@ -273,6 +275,14 @@ impl GpuContext {
     }
     pub fn limits(&self) -> wgpu::Limits {
         self.device.limits()
+    }
+    /// The precision every kernel on this context runs in.
+    pub fn precision(&self) -> Precision {
+        self.summary.precision
+    }
+    /// The kernels' scalar type.
+    pub fn real(&self) -> Real {
+        self.summary.precision.real()
     }
 
     /// Clones of the handles burn's `WgpuSetup` takes, to share this device.
@@ -358,6 +368,28 @@ impl GpuContext {
             usage,
             mapped_at_creation: false,
         })
+    }
+
+    /// A read-only storage buffer holding `values` in `real` (at least one value's room).
+    pub fn real_buffer(&self, label: &str, real: Real, values: &[f64]) -> Result<wgpu::Buffer> {
+        let bytes = real.encode(values);
+        self.check_binding(|| label.to_string(), bytes.len() as u64)?;
+        let buf = self.storage_buffer(label, bytes.len() as u64, false);
+        self.queue.write_buffer(&buf, 0, &bytes);
+        Ok(buf)
+    }
+
+    /// Copies `count` values in `real` from the start of `src` to the host as f64 (after the
+    /// commands in `encoder`, which run in the same submission).
+    pub fn read_back_real(
+        &self,
+        encoder: wgpu::CommandEncoder,
+        src: &wgpu::Buffer,
+        real: Real,
+        count: usize,
+    ) -> Result<Vec<f64>> {
+        let bytes = self.read_back::<u8>(encoder, src, 0, count * real.bytes() as usize)?;
+        Ok(real.decode(&bytes))
     }
 
     /// A uniform buffer holding `value`. Fails first if the device is lost or reported an

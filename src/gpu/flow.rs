@@ -1,53 +1,47 @@
-//! The batched flow map on the GPU: `Integrator::flow_map` in f32, one invocation per state.
+//! The batched flow map on the GPU: `Integrator::flow_map` in the context's precision (f64:
+//! the CPU's operations in the CPU's order), RK4 or RK8, one invocation per state.
 
 use bytemuck::{Pod, Zeroable};
 
+use super::precision::Real;
 use super::shader::{self, Access, Pipelines, WG};
 use super::GpuContext;
 use crate::error::{Error, Result};
-use crate::integrate::Integrator;
+use crate::integrate::{Integrator, RkMethod};
 use crate::system::{System, Wgsl};
 
-/// `SysParams` in `shaders/system.wgsl`.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct SysParams {
-    pub p: [f32; Wgsl::MAX_PARAMS],
+/// The values `param(i)` returns in `shaders/system.wgsl` (`sys_params`, a storage array of
+/// `Real`), padded with zeros to [`Wgsl::MAX_PARAMS`]; more is an error.
+pub fn sys_params(values: &[f64]) -> Result<Vec<f64>> {
+    if values.len() > Wgsl::MAX_PARAMS {
+        return Err(Error::invalid(
+            "system WGSL parameter count",
+            values.len(),
+            "at most 16",
+        ));
+    }
+    let mut p = vec![0.0; Wgsl::MAX_PARAMS];
+    p[..values.len()].copy_from_slice(values);
+    Ok(p)
 }
 
-impl SysParams {
-    pub fn from_wgsl(w: &Wgsl) -> Result<Self> {
-        Self::from_values(&w.params)
-    }
-
-    /// The values `param(i)` returns, padded with zeros (at most [`Wgsl::MAX_PARAMS`]).
-    pub fn from_values(values: &[f32]) -> Result<Self> {
-        if values.len() > Wgsl::MAX_PARAMS {
-            return Err(Error::invalid(
-                "system WGSL parameter count",
-                values.len(),
-                "at most 16",
-            ));
-        }
-        let mut p = [0.0; Wgsl::MAX_PARAMS];
-        p[..values.len()].copy_from_slice(values);
-        Ok(Self { p })
-    }
-}
-
-/// `FlowParams` in `shaders/flow.wgsl`.
+/// `FlowParams` in `shaders/flow.wgsl`: eight `u32`, then the substep `h` as one `Real` at
+/// byte 32 ([`Real::words`]), padded to 48 bytes (the WGSL struct is 36 or 40).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
 pub struct FlowParams {
     pub n: u32,
     pub substeps: u32,
-    pub h: f32,
     pub locate: u32,
     pub steps: u32,
     pub t0: u32,
     pub total_steps: u32,
     /// Inputs per state held over the steps (0: the autonomous flow).
     pub n_input: u32,
+    pub _pad: u32,
+    /// `h` in the kernel's `Real`.
+    pub h: [u32; 2],
+    pub _tail: [u32; 2],
 }
 
 /// Largest number of states one submission integrates (keeps each submission short, far
@@ -61,10 +55,12 @@ const SUBSTEPS_PER_DISPATCH: usize = 1000;
 /// Inputs one invocation can hold (`held_input` in `shaders/system.wgsl`).
 pub const MAX_INPUTS: usize = 4;
 
-/// The flow-map kernel of one system.
+/// The flow-map kernel of one system and method, in one precision.
 pub struct FlowKernel {
     pipelines: Pipelines,
     dim: usize,
+    method: RkMethod,
+    real: Real,
 }
 
 /// The system's WGSL piece, or an error saying it has none.
@@ -78,15 +74,26 @@ pub(crate) fn wgsl_of(sys: &dyn System) -> Result<Wgsl> {
 }
 
 impl FlowKernel {
-    pub fn new(ctx: &GpuContext, sys: &dyn System) -> Result<Self> {
+    /// The kernel of `sys` stepping with `method`, in the context's precision.
+    pub fn new(ctx: &GpuContext, sys: &dyn System, method: RkMethod) -> Result<Self> {
+        Self::with_real(ctx, sys, method, ctx.real())
+    }
+
+    /// The kernel in `real` (an f64 kernel needs an adapter with `SHADER_F64`).
+    pub fn with_real(
+        ctx: &GpuContext,
+        sys: &dyn System,
+        method: RkMethod,
+        real: Real,
+    ) -> Result<Self> {
         let w = wgsl_of(sys)?;
         let pipelines = Pipelines::new(
             ctx,
-            &format!("flow/{}", sys.name()),
-            &shader::flow_source(&w.source),
+            &format!("flow/{}/{method}/{}", sys.name(), real.wgsl()),
+            &shader::flow_source(&w.source, method, real),
             &["flow"],
             &[
-                (0, Access::Uniform),
+                (0, Access::Read),
                 (1, Access::Uniform),
                 (2, Access::ReadWrite),
                 (3, Access::ReadWrite),
@@ -97,10 +104,17 @@ impl FlowKernel {
         Ok(Self {
             pipelines,
             dim: sys.dim(),
+            method,
+            real,
         })
     }
 
-    /// `steps` flow steps of every state (row-major f32): returns `n x steps` states,
+    /// The kernels' scalar type.
+    pub fn real(&self) -> Real {
+        self.real
+    }
+
+    /// `steps` flow steps of every state (row-major): returns `n x steps` states,
     /// state `k` at step `t` (1-based) at row `k * steps + t - 1`. With `inputs` (`p`
     /// values per state, row-major) each state's input is held over its steps: `F(x, u)`.
     pub fn run(
@@ -108,14 +122,14 @@ impl FlowKernel {
         ctx: &GpuContext,
         sys: &dyn System,
         integrator: &Integrator,
-        states: &[f32],
-        inputs: Option<&[f32]>,
+        states: &[f64],
+        inputs: Option<&[f64]>,
         steps: usize,
-    ) -> Result<Vec<f32>> {
-        if integrator.method() != crate::integrate::RkMethod::Rk4 {
+    ) -> Result<Vec<f64>> {
+        if integrator.method() != self.method {
             return Err(Error::Gpu(format!(
-                "the GPU flow kernels integrate with rk4, not {} (run with --device cpu, or \
-                 --integrator rk4)",
+                "a {} flow kernel asked to integrate with {}",
+                self.method,
                 integrator.method()
             )));
         }
@@ -156,8 +170,9 @@ impl FlowKernel {
             return Err(Error::EmptySampleSet("no states to integrate".into()));
         }
         let w = wgsl_of(sys)?;
-        let sys_buf = ctx.uniform_buffer("flow sys", &SysParams::from_wgsl(&w)?)?;
-        let row_bytes = (d * 4) as u64;
+        let real = self.real;
+        let sys_buf = ctx.real_buffer("flow sys", real, &sys_params(&w.params)?)?;
+        let row_bytes = d as u64 * real.bytes();
         let per_chunk = (ctx.max_binding_bytes() / (row_bytes * steps as u64)) as usize;
         if per_chunk == 0 {
             ctx.check_binding(
@@ -170,19 +185,23 @@ impl FlowKernel {
         let out_buf = ctx.storage_buffer("flow out", (per_chunk * steps) as u64 * row_bytes, true);
         let done_buf = ctx.storage_buffer("flow done", per_chunk as u64 * 4, true);
         // The autonomous flow binds a small zero buffer the kernel never reads.
-        let input_buf = ctx.storage_buffer("flow inputs", (per_chunk * p).max(4) as u64 * 4, false);
-        let h = (sys.dt() / integrator.substeps() as f64) as f32;
+        let input_buf = ctx.storage_buffer(
+            "flow inputs",
+            (per_chunk * p).max(4) as u64 * real.bytes(),
+            false,
+        );
+        let h = real.words(sys.dt() / integrator.substeps() as f64);
         let substeps = integrator.substeps();
         let steps_per_dispatch = (SUBSTEPS_PER_DISPATCH / substeps).clamp(1, steps);
         let mut out = Vec::with_capacity(n * steps * d);
         for (i, chunk) in states.chunks(per_chunk * d).enumerate() {
             let c = chunk.len() / d;
             ctx.queue()
-                .write_buffer(&state_buf, 0, bytemuck::cast_slice(chunk));
+                .write_buffer(&state_buf, 0, &real.encode(chunk));
             if let Some(u) = inputs {
                 let at = i * per_chunk * p;
                 ctx.queue()
-                    .write_buffer(&input_buf, 0, bytemuck::cast_slice(&u[at..at + c * p]));
+                    .write_buffer(&input_buf, 0, &real.encode(&u[at..at + c * p]));
             }
             let grid = ctx.grid(c.div_ceil(WG as usize) as u64)?;
             let mut enc = ctx.encoder("flow");
@@ -193,12 +212,14 @@ impl FlowKernel {
                 let params = FlowParams {
                     n: c as u32,
                     substeps: substeps as u32,
-                    h,
                     locate: integrator.locates_switches() as u32,
                     steps: k as u32,
                     t0: t0 as u32,
                     total_steps: steps as u32,
                     n_input: p as u32,
+                    _pad: 0,
+                    h,
+                    _tail: [0; 2],
                 };
                 let params_buf = ctx.uniform_buffer("flow params", &params)?;
                 let bind = self.pipelines.bind(
@@ -225,10 +246,10 @@ impl FlowKernel {
                     done[k]
                 )));
             }
-            out.extend(ctx.read_back::<f32>(
+            out.extend(ctx.read_back_real(
                 ctx.encoder("flow read"),
                 &out_buf,
-                0,
+                real,
                 c * steps * d,
             )?);
         }

@@ -6,8 +6,9 @@
 //! of order 1. Each workgroup therefore accumulates its products exactly and its sums in
 //! f64 ([`GramPrecision::F64`], adapters with `SHADER_F64`) or in double-f32
 //! ([`GramPrecision::EmulatedF64`], 48 bits, everywhere else); the partials of all
-//! workgroups and chunks are added in f64 on the host. The input rows are f32, so the sums
-//! are those of the f32-rounded z (see the tests for what that does to `A`).
+//! workgroups and chunks are added in f64 on the host. The rows are the kernel's `Real`:
+//! f64 at [`Precision::F64`] (the CPU's products and sums, in another order), f32 otherwise
+//! (the sums of the f32-rounded z: see the tests for what that does to `A`).
 //!
 //! Memory: input buffers hold one chunk of rows and the partials `G x 2 x m x m`, both
 //! bounded by the adapter's binding limit, so nothing on the device grows with N.
@@ -15,20 +16,11 @@
 use bytemuck::{Pod, Zeroable};
 use nalgebra::DMatrix;
 
-use super::shader::{self, Access, Pipelines, REG, ROWS, RROWS, RT, TILE};
+use super::precision::{GramPrecision, Precision, Real};
+use super::shader::{self, Access, Pipelines, REG, RT, TILE};
 use super::GpuContext;
 use crate::error::{Error, Result};
 use crate::observables::{Observables, RbfDictionary, RbfKernel, ShaderLift, ShaderLiftKind};
-
-/// How the Gram kernel accumulates.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum GramPrecision {
-    /// Native f64 (`SHADER_F64`).
-    F64,
-    /// Double-f32 (hi + lo), for adapters without f64.
-    EmulatedF64,
-}
 
 /// How the Gram kernel splits the output among invocations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -51,11 +43,12 @@ impl GramLayout {
         }
     }
 
-    /// Output tile side and rows staged per step.
-    fn geometry(self) -> (u64, u64) {
+    /// Output tile side and rows staged per step, for rows of `real`.
+    fn geometry(self, real: Real) -> (u64, u64) {
+        let (rows, rrows) = shader::rows(real);
         match self {
-            Self::OneOutput => (TILE as u64, ROWS as u64),
-            Self::Register => ((RT * REG) as u64, RROWS as u64),
+            Self::OneOutput => (TILE as u64, rows as u64),
+            Self::Register => ((RT * REG) as u64, rrows as u64),
         }
     }
 }
@@ -106,7 +99,8 @@ struct PreParams {
 /// Invocations per workgroup of the drift pass (`switch_pre.wgsl`).
 const PRE_WORKGROUP: u64 = 64;
 
-/// A lift's switch part as the drift pass needs it: the system's parameters (binding 6),
+/// A lift's switch part as the drift pass needs it: the system's parameters (binding 6, in
+/// the kernel's `Real`),
 /// the part's data index in the table, and the values of `r` per row.
 struct SwitchPass<'b> {
     params: &'b wgpu::Buffer,
@@ -127,13 +121,13 @@ const TARGET_WORKGROUPS: u64 = 8192;
 /// The data of `lift` as the shader reads it (`z_lift.wgsl`): two entries per part (its
 /// count of observables, the index of its data), then each part's data (`z_rbf.wgsl`,
 /// `z_poly.wgsl`).
-fn lift_table(lift: &ShaderLift<'_>) -> Vec<f32> {
+fn lift_table(lift: &ShaderLift<'_>) -> Vec<f64> {
     let parts = lift.parts();
     let mut header = Vec::with_capacity(2 * parts.len());
     let mut data = Vec::new();
     for part in &parts {
-        header.push(part.count() as f32);
-        header.push((2 * parts.len() + data.len()) as f32);
+        header.push(part.count() as f64);
+        header.push((2 * parts.len() + data.len()) as f64);
         data.extend(part_table(part));
     }
     header.extend(data);
@@ -141,7 +135,7 @@ fn lift_table(lift: &ShaderLift<'_>) -> Vec<f32> {
 }
 
 /// One single lift's data.
-fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
+fn part_table(lift: &ShaderLift<'_>) -> Vec<f64> {
     match *lift {
         ShaderLift::Rbf {
             lo,
@@ -153,7 +147,6 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
             .chain(lo.iter().copied())
             .chain(inv_width.iter().copied())
             .chain(centres.iter().copied())
-            .map(|v| v as f32)
             .collect(),
         ShaderLift::Polynomial {
             lo,
@@ -164,9 +157,9 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
         } => lo
             .iter()
             .chain(scale)
-            .map(|&v| v as f32)
-            .chain((0..lo.len()).map(|i| (angles >> i & 1) as f32))
-            .chain(alphas.iter().map(|&k| k as f32))
+            .copied()
+            .chain((0..lo.len()).map(|i| (angles >> i & 1) as f64))
+            .chain(alphas.iter().map(|&k| k as f64))
             .collect(),
         ShaderLift::Switch {
             dim,
@@ -178,19 +171,19 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
             ..
         } => {
             let mut t = vec![
-                taus.len() as f32,
-                multipliers as f32,
+                taus.len() as f64,
+                multipliers as f64,
                 if degree > 0 { 1.0 } else { 0.0 },
                 match form {
                     crate::switching::SwitchForm::Values => 0.0,
                     crate::switching::SwitchForm::Integrals => 1.0,
                 },
             ];
-            t.extend(taus.iter().map(|&v| v as f32));
+            t.extend(taus.iter().copied());
             if let Some((lo, scale, alphas)) = poly {
-                t.extend(lo.iter().chain(scale).map(|&v| v as f32));
+                t.extend(lo.iter().chain(scale).copied());
                 t.extend(std::iter::repeat_n(0.0, dim));
-                t.extend(alphas.iter().map(|&k| k as f32));
+                t.extend(alphas.iter().map(|&k| k as f64));
             }
             t
         }
@@ -200,10 +193,10 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f32> {
 }
 
 /// A lift's switch part, if it has one: its index among the parts, the system's
-/// parameters (`SysParams` at binding 6) and the values of `r` per row the drift pass
+/// parameters (`sys_params` at binding 6) and the values of `r` per row the drift pass
 /// writes (switches × times for the values, switches × 2 for the integrals). A lift has at
 /// most one ([`ShaderLift::union`]).
-fn switch_part(lift: &ShaderLift<'_>) -> Result<Option<(usize, super::flow::SysParams, usize)>> {
+fn switch_part(lift: &ShaderLift<'_>) -> Result<Option<(usize, Vec<f64>, usize)>> {
     lift.parts()
         .into_iter()
         .enumerate()
@@ -215,7 +208,7 @@ fn switch_part(lift: &ShaderLift<'_>) -> Result<Option<(usize, super::flow::SysP
                 form,
                 ..
             } => Some(
-                super::flow::SysParams::from_values(params)
+                super::flow::sys_params(params)
                     .map(|p| (k, p, form.per_switch(taus.len()) * switches)),
             ),
             _ => None,
@@ -234,7 +227,10 @@ fn switch_system(kind: &ShaderLiftKind) -> Option<&str> {
 pub struct GramKernel {
     /// The pipelines built, by layout.
     pipelines: Vec<(GramLayout, Pipelines)>,
-    precision: GramPrecision,
+    precision: Precision,
+    /// The rows' scalar type and the accumulator ([`Precision::real`], [`Precision::gram`]).
+    real: Real,
+    acc: GramPrecision,
     source: GramSource,
     /// `None`: each call picks by width ([`GramLayout::for_width`]).
     layout: Option<GramLayout>,
@@ -260,8 +256,9 @@ impl GramLayout {
 pub const REGISTER_MIN_WIDTH: usize = 32;
 
 impl GramKernel {
-    /// Both kernels, each call taking the layout for its width ([`GramLayout::for_width`]).
-    pub fn new(ctx: &GpuContext, precision: GramPrecision, source: GramSource) -> Result<Self> {
+    /// Both kernels in `precision`, each call taking the layout for its width
+    /// ([`GramLayout::for_width`]).
+    pub fn new(ctx: &GpuContext, precision: Precision, source: GramSource) -> Result<Self> {
         let mut k = Self::with_layout(ctx, precision, source, GramLayout::Register)?;
         // One drift pass serves both layouts.
         let other = Self::kernel(ctx, precision, &k.source, GramLayout::OneOutput)?;
@@ -273,18 +270,21 @@ impl GramKernel {
     /// The kernel of one `layout` whatever the width (`bkde bench` compares them).
     pub fn with_layout(
         ctx: &GpuContext,
-        precision: GramPrecision,
+        precision: Precision,
         source: GramSource,
         layout: GramLayout,
     ) -> Result<Self> {
         let pipelines = Self::kernel(ctx, precision, &source, layout)?;
+        let real = precision.real();
         let pre = match &source {
-            GramSource::Lift { dim, kind } => Self::drift_pass(ctx, *dim, kind)?,
+            GramSource::Lift { dim, kind } => Self::drift_pass(ctx, *dim, kind, real)?,
             GramSource::Stored => None,
         };
         Ok(Self {
             pipelines: vec![(layout, pipelines)],
             precision,
+            real,
+            acc: precision.gram(ctx.summary().shader_f64),
             source,
             layout: Some(layout),
             pre,
@@ -294,24 +294,25 @@ impl GramKernel {
     /// The Gram kernel's pipelines for `source` in `layout`.
     fn kernel(
         ctx: &GpuContext,
-        precision: GramPrecision,
+        precision: Precision,
         source: &GramSource,
         layout: GramLayout,
     ) -> Result<Pipelines> {
-        if precision == GramPrecision::F64 && !ctx.summary().shader_f64 {
+        let shader_f64 = ctx.summary().shader_f64;
+        if precision.needs_f64() && !shader_f64 {
             return Err(Error::Gpu(format!(
-                "{} has no SHADER_F64; use the emulated accumulator",
+                "{} has no SHADER_F64 for the {precision} Gram kernel; use df64",
                 ctx.summary().name
             )));
         }
-        let f64 = precision == GramPrecision::F64;
+        let (real, acc) = (precision.real(), precision.gram(shader_f64));
         let (src, mut bindings) = match source {
             GramSource::Stored => (
-                shader::gram_source_with(f64, None, layout),
+                shader::gram_source_with(real, acc, None, layout),
                 vec![(0, Access::Uniform), (1, Access::Read), (2, Access::Read)],
             ),
             GramSource::Lift { dim, kind } => (
-                shader::gram_source_with(f64, Some((*dim, kind.clone())), layout),
+                shader::gram_source_with(real, acc, Some((*dim, kind.clone())), layout),
                 vec![
                     (0, Access::Uniform),
                     (1, Access::Read),
@@ -326,7 +327,7 @@ impl GramKernel {
             if switch_system(kind).is_some() {
                 // The system's parameters, for its WGSL piece, and the rows' switch values
                 // or integrals the drift pass writes (z_switch.wgsl, switch_pre.wgsl).
-                bindings.push((6, Access::Uniform));
+                bindings.push((6, Access::Read));
                 bindings.push((7, Access::Read));
             }
         }
@@ -339,6 +340,7 @@ impl GramKernel {
         ctx: &GpuContext,
         dim: usize,
         kind: &ShaderLiftKind,
+        real: Real,
     ) -> Result<Option<Pipelines>> {
         let Some(system) = switch_system(kind) else {
             return Ok(None);
@@ -346,32 +348,32 @@ impl GramKernel {
         Pipelines::new(
             ctx,
             "switch drift pass",
-            &shader::switch_pre_source(dim, system),
+            &shader::switch_pre_source(dim, system, real),
             &["switch_pre"],
             &[
                 (0, Access::Uniform),
                 (1, Access::Read),
                 (2, Access::Read),
                 (3, Access::Read),
-                (6, Access::Uniform),
+                (6, Access::Read),
                 (7, Access::ReadWrite),
             ],
         )
         .map(Some)
     }
 
-    /// The precision the context asks for: f64 where the adapter has it and it is not
-    /// forced off.
-    pub fn precision_for(ctx: &GpuContext) -> GramPrecision {
-        if ctx.summary().gram_f64 {
-            GramPrecision::F64
-        } else {
-            GramPrecision::EmulatedF64
-        }
+    /// The precision the context's kernels run in.
+    pub fn precision_for(ctx: &GpuContext) -> Precision {
+        ctx.precision()
     }
 
-    pub fn precision(&self) -> GramPrecision {
+    pub fn precision(&self) -> Precision {
         self.precision
+    }
+
+    /// How the kernel accumulates.
+    pub fn accumulator(&self) -> GramPrecision {
+        self.acc
     }
 
     /// The layout a call with `m` observables runs.
@@ -389,13 +391,13 @@ impl GramKernel {
             .ok_or_else(|| Error::Gpu(format!("the Gram kernel has no {layout:?} pipeline")))
     }
 
-    /// Sums over stored rows: `z`, `zf` row-major `n x m` f32.
+    /// Sums over stored rows: `z`, `zf` row-major `n x m` (uploaded in the kernel's `Real`).
     pub fn sums_stored(
         &self,
         ctx: &GpuContext,
         m: usize,
-        z: &[f32],
-        zf: &[f32],
+        z: &[f64],
+        zf: &[f64],
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         if self.source != GramSource::Stored {
             return Err(crate::error::shape(
@@ -407,13 +409,13 @@ impl GramKernel {
         self.sums(ctx, m, m, z, zf, None)
     }
 
-    /// Sums over the RBF lift of `x`, `fx` (row-major `n x d` f32).
+    /// Sums over the RBF lift of `x`, `fx` (row-major `n x d`).
     pub fn sums_rbf(
         &self,
         ctx: &GpuContext,
         rbf: &RbfDictionary,
-        x: &[f32],
-        fx: &[f32],
+        x: &[f64],
+        fx: &[f64],
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         match rbf.shader_lift() {
             Some(lift) => self.sums_lift(ctx, &lift, x, fx),
@@ -421,14 +423,13 @@ impl GramKernel {
         }
     }
 
-    /// Sums over the lift `lift` of `x`, `fx` (row-major `n x d` f32), evaluated in the
-    /// shader.
+    /// Sums over the lift `lift` of `x`, `fx` (row-major `n x d`), evaluated in the shader.
     pub fn sums_lift(
         &self,
         ctx: &GpuContext,
         lift: &ShaderLift<'_>,
-        x: &[f32],
-        fx: &[f32],
+        x: &[f64],
+        fx: &[f64],
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         let d = match &self.source {
             GramSource::Lift { dim, kind } if kind.parts() == lift.kind().parts() => *dim,
@@ -455,7 +456,7 @@ impl GramKernel {
             });
         }
         let table = lift_table(lift);
-        // The shader reads the header's counts and indices as f32: exact below 2^24.
+        // The shader reads the header's counts and indices as `Real`: exact below 2^24 in f32.
         if table.len() >= 1 << 24 {
             return Err(Error::invalid(
                 "shader lift",
@@ -463,14 +464,11 @@ impl GramKernel {
                 "fewer than 2^24 values (the shader's indices are exact f32)",
             ));
         }
-        ctx.check_binding(|| "the lift's table".into(), table.len() as u64 * 4)?;
-        let table_buf = ctx.storage_buffer("lift table", table.len() as u64 * 4, false);
-        ctx.queue()
-            .write_buffer(&table_buf, 0, bytemuck::cast_slice(&table));
+        let table_buf = ctx.real_buffer("the lift's table", self.real, &table)?;
         let switch = switch_part(lift)?;
         let sys_buf = switch
             .as_ref()
-            .map(|(_, p, _)| ctx.uniform_buffer("lift system", p))
+            .map(|(_, p, _)| ctx.real_buffer("lift system", self.real, p))
             .transpose()?;
         let pass = match (&switch, &sys_buf) {
             (Some((k, _, per_row)), Some(params)) => Some(SwitchPass {
@@ -488,8 +486,8 @@ impl GramKernel {
         ctx: &GpuContext,
         m: usize,
         row_len: usize,
-        a: &[f32],
-        b: &[f32],
+        a: &[f64],
+        b: &[f64],
         table: Option<(&wgpu::Buffer, Option<SwitchPass<'_>>)>,
     ) -> Result<(DMatrix<f64>, DMatrix<f64>)> {
         if a.len() != b.len() || row_len == 0 || !a.len().is_multiple_of(row_len) {
@@ -507,18 +505,19 @@ impl GramKernel {
         }
         let layout = self.layout_for(m);
         let pipelines = self.pipelines_of(layout)?;
-        let (tile, stage) = layout.geometry();
+        let real = self.real;
+        let (tile, stage) = layout.geometry(real);
         let switch = table.as_ref().and_then(|(_, s)| s.as_ref());
         // The drift pass's values of a row of x and of f(x).
-        let switch_bytes = switch.map_or(0, |s| (2 * s.per_row * 4) as u64);
-        let row_bytes = (row_len * 4) as u64;
+        let switch_bytes = switch.map_or(0, |s| 2 * s.per_row as u64 * real.bytes());
+        let row_bytes = row_len as u64 * real.bytes();
         let ChunkPlan {
             tiles_per_side,
             tiles,
             pair_bytes,
             chunk_rows,
             groups,
-        } = ChunkPlan::new(ctx, layout, m, n, row_bytes, switch_bytes)?;
+        } = ChunkPlan::new(ctx, layout, real, m, n, row_bytes, switch_bytes)?;
         let a_buf = ctx.storage_buffer("gram a", chunk_rows * row_bytes, false);
         let b_buf = ctx.storage_buffer("gram b", chunk_rows * row_bytes, false);
         let partial = ctx.storage_buffer("gram partials", groups * pair_bytes, true);
@@ -530,10 +529,8 @@ impl GramKernel {
         let step = chunk_rows as usize * row_len;
         for (ca, cb) in a.chunks(step).zip(b.chunks(step)) {
             let rows = (ca.len() / row_len) as u64;
-            ctx.queue()
-                .write_buffer(&a_buf, 0, bytemuck::cast_slice(ca));
-            ctx.queue()
-                .write_buffer(&b_buf, 0, bytemuck::cast_slice(cb));
+            ctx.queue().write_buffer(&a_buf, 0, &real.encode(ca));
+            ctx.queue().write_buffer(&b_buf, 0, &real.encode(cb));
             let rows_per_group = rows.div_ceil(groups).next_multiple_of(stage);
             let params = GramParams {
                 n: rows as u32,
@@ -645,7 +642,7 @@ impl GramKernel {
         let mm = m * m;
         let enc = ctx.encoder("gram read");
         let count = groups * 2 * mm;
-        let sums: Vec<f64> = match self.precision {
+        let sums: Vec<f64> = match self.acc {
             GramPrecision::F64 => ctx.read_back::<f64>(enc, partial, 0, count)?,
             GramPrecision::EmulatedF64 => ctx
                 .read_back::<[f32; 2]>(enc, partial, 0, count)?
@@ -684,12 +681,13 @@ impl ChunkPlan {
     fn new(
         ctx: &GpuContext,
         layout: GramLayout,
+        real: Real,
         m: usize,
         n: u64,
         row_bytes: u64,
         switch_bytes: u64,
     ) -> Result<Self> {
-        let (tile, stage) = layout.geometry();
+        let (tile, stage) = layout.geometry(real);
         let tiles_per_side = (m as u64).div_ceil(tile);
         let tiles = tiles_per_side * tiles_per_side;
         let max_dim = ctx.limits().max_compute_workgroups_per_dimension as u64;

@@ -12,24 +12,28 @@
 //! Work functions take a [`GpuContext`] (device and queue), so tests can hand any adapter
 //! to them; [`Gpu`] puts the kernels behind [`crate::Compute`].
 //!
-//! Precision: kernels compute in f32. The accepted sample set is decided exactly (points
-//! near the energy bound are re-decided in f64 on the host), and the Gram reduction
-//! accumulates in f64 (native `SHADER_F64`) or emulated double-f32, with per-workgroup
-//! partials summed in f64 on the host.
+//! Precision ([`precision`], one choice for every kernel): the kernels compute in f64 where
+//! the adapter has `SHADER_F64` (the elementary functions from `shaders/math_f64.wgsl`), so
+//! a GPU run gives the CPU's model; in f32 on request or where there is no f64, with the
+//! Gram sums in f64 or double-f32. The accepted sample set is decided exactly (points near
+//! the energy bound are re-decided in f64 on the host), and per-workgroup Gram partials are
+//! summed in f64 on the host.
 
 mod backend;
 mod context;
 mod flow;
 mod gram;
 mod peak;
+pub mod precision;
 mod sample;
 pub mod shader;
 
 pub use backend::Gpu;
 pub use context::{AdapterSummary, GpuContext, GpuOptions, ADAPTER_ENV};
-pub use flow::{FlowKernel, FlowParams, SysParams};
-pub use gram::{GramKernel, GramLayout, GramParams, GramPrecision, GramSource, REGISTER_MIN_WIDTH};
+pub use flow::{sys_params, FlowKernel, FlowParams};
+pub use gram::{GramKernel, GramLayout, GramParams, GramSource, REGISTER_MIN_WIDTH};
 pub use peak::{PeakAcc, PeakKernel};
+pub use precision::{GpuPrecision, GramPrecision, Precision, Real};
 pub use sample::{
     Candidates, PointsKernel, PointsMethod, SampleKernel, SampleParams, MAX_GPU_DIM, MAX_GPU_INDEX,
 };

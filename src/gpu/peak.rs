@@ -11,7 +11,7 @@ use crate::error::{Error, Result};
 pub enum PeakAcc {
     /// Plain f32 `acc + a * b` (the hardware's f32 FMA rate).
     F32,
-    /// Native f64 (`SHADER_F64`): the f64 Gram's accumulator.
+    /// Native f64 (`SHADER_F64`), f64 operands: the f64 path's Gram accumulator.
     F64,
     /// Double-f32: the emulated Gram's accumulator (one `acc_add_prod` counted as 2 flops).
     Df64,

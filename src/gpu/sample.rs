@@ -2,24 +2,25 @@
 //! deterministic prefix-sum compaction (`shaders/sample.wgsl`), the counterpart of
 //! [`crate::cpu::sample_block`].
 //!
-//! The f32 energy decides every point farther than [`Wgsl::energy_band`] from `H_max`; the
-//! few inside the band come back marked undecided and are decided on the host by the CPU
-//! rule in f64, so the accepted set is the CPU's set, in the CPU's order. The states of the
-//! accepted indices are then computed on the host in f64 from their indices (the f32
-//! states of the kernel are off by up to an f32 rounding, enough to break `H <= H_max`
-//! for a point decided in f64, and to blur every fit on them).
+//! The kernel's energy (f64, or f32) decides every point farther than [`energy_band`] from
+//! `H_max`; the few inside the band come back marked undecided and are decided on the host
+//! by the CPU rule in f64, so the accepted set is the CPU's set, in the CPU's order. The
+//! states of the accepted indices are then computed on the host in f64 from their indices
+//! (the f64 kernel's states are the same values; f32 ones are off by an f32 rounding, enough
+//! to break `H <= H_max` for a point decided in f64, and to blur every fit on them).
 
 use std::sync::Mutex;
 
 use bytemuck::{Pod, Zeroable};
 
-use super::flow::{wgsl_of, SysParams};
+use super::flow::{sys_params, wgsl_of};
+use super::precision::Real;
 use super::shader::{self, Access, Pipelines, HALTON_PER, WG};
 use super::GpuContext;
 use crate::compute::SampleBlock;
 use crate::cpu::{sample_block as sample_block_cpu, states_of_indices};
 use crate::error::{Error, Result};
-use crate::system::{Interval, System};
+use crate::system::{Interval, System, Wgsl};
 
 /// Largest state dimension of the GPU Halton kernels (`SampleParams` holds 8 lanes).
 pub const MAX_GPU_DIM: usize = 8;
@@ -36,23 +37,32 @@ const MAX_POINTS_BLOCK: u64 = 1 << 22;
 const OFFSET_MASK: u32 = (1 << 30) - 1;
 const _: () = assert!(MAX_BLOCK <= OFFSET_MASK as u64 + 1);
 
-/// `SampleParams` in `shaders/halton.wgsl`.
+/// `SampleParams` in `shaders/halton.wgsl`: the block, and whether the states are written.
+/// Its real values (the bound, the band and the box) go in a storage array of the kernel's
+/// `Real` ([`SampleParams::reals`]).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
 pub struct SampleParams {
     pub start: u32,
     pub n: u32,
-    pub h_max: f32,
-    pub band: f32,
-    /// 1: the scatter pass writes the f32 states of the kept points.
+    /// 1: the scatter pass writes the states of the kept points.
     pub states: u32,
-    pub _pad: [u32; 3],
-    pub lo: [f32; MAX_GPU_DIM],
-    pub width: [f32; MAX_GPU_DIM],
+    pub _pad: u32,
+}
+
+/// The band around `H_max` within which the kernel leaves a point undecided, for kernels in
+/// `real`: the f32 band of the system ([`Wgsl::energy_band`], which bounds the f32 energy's
+/// error) scaled by 2^-26 in f64, where the energy's error is 2^-29 of f32's (a margin of
+/// 8 for the elementary functions' last ulp).
+pub fn energy_band(w: &Wgsl, real: Real) -> f64 {
+    match real {
+        Real::F32 => w.energy_band,
+        Real::F64 => w.energy_band * 2f64.powi(-26),
+    }
 }
 
 impl SampleParams {
-    fn new(bounds: &[Interval], start: u64, n: u64, h_max: f64, band: f64) -> Result<Self> {
+    fn new(bounds: &[Interval], start: u64, n: u64) -> Result<Self> {
         if bounds.len() > MAX_GPU_DIM {
             return Err(Error::invalid(
                 "GPU sampling dimension",
@@ -67,21 +77,20 @@ impl SampleParams {
                 "at most 2^32 (u32 indices on the GPU; use --device cpu beyond)",
             ));
         }
-        let mut p = SampleParams {
+        Ok(SampleParams {
             start: start as u32,
             n: n as u32,
-            h_max: h_max as f32,
-            band: band as f32,
             states: 0,
-            _pad: [0; 3],
-            lo: [0.0; MAX_GPU_DIM],
-            width: [0.0; MAX_GPU_DIM],
-        };
-        for (c, b) in bounds.iter().enumerate() {
-            p.lo[c] = b.lo as f32;
-            p.width[c] = b.width() as f32;
-        }
-        Ok(p)
+            _pad: 0,
+        })
+    }
+
+    /// `sample_real` of `halton.wgsl`: `[h_max, band, lo[d], width[d]]`.
+    fn reals(bounds: &[Interval], h_max: f64, band: f64) -> Vec<f64> {
+        let mut v = vec![h_max, band];
+        v.extend(bounds.iter().map(|b| b.lo));
+        v.extend(bounds.iter().map(|b| b.width()));
+        v
     }
 
     /// Invocations of the block: walks of [`HALTON_PER`] indices from the multiple of it at
@@ -107,31 +116,44 @@ pub enum PointsMethod {
 pub struct PointsKernel {
     pipelines: Pipelines,
     dim: usize,
+    real: Real,
     /// The output buffer of the last run, reused while it is large enough: a new buffer is
     /// zero-filled by wgpu before its first use, a second full write of the points.
     out: Mutex<Option<wgpu::Buffer>>,
 }
 
 impl PointsKernel {
+    /// The kernel of `dim`-D points in the context's precision.
     pub fn new(ctx: &GpuContext, dim: usize) -> Result<Self> {
+        Self::with_real(ctx, dim, ctx.real())
+    }
+
+    /// The kernel in `real` (f64: the CPU's values bit for bit).
+    pub fn with_real(ctx: &GpuContext, dim: usize, real: Real) -> Result<Self> {
         if dim == 0 || dim > MAX_GPU_DIM {
             return Err(Error::invalid("GPU Halton dimension", dim, "1 to 8"));
         }
         let pipelines = Pipelines::new(
             ctx,
-            &format!("points/{dim}d"),
-            &shader::points_source(dim),
+            &format!("points/{dim}d/{}", real.wgsl()),
+            &shader::points_source(dim, real),
             &["points_main", "points_direct"],
-            &[(1, Access::Uniform), (2, Access::ReadWrite)],
+            &[(1, Access::Uniform), (2, Access::ReadWrite), (7, Access::Read)],
         )?;
         Ok(Self {
             pipelines,
             dim,
+            real,
             out: Mutex::new(None),
         })
     }
 
-    /// Points of indices `start..start + n` scaled to `bounds`, row-major f32; they stay on
+    /// The kernels' scalar type.
+    pub fn real(&self) -> Real {
+        self.real
+    }
+
+    /// Points of indices `start..start + n` scaled to `bounds`, row-major; they stay on
     /// the device when `read` is false (benchmarks of generation alone) and an empty vector
     /// is returned.
     pub fn run(
@@ -141,7 +163,7 @@ impl PointsKernel {
         start: u64,
         n: u64,
         read: bool,
-    ) -> Result<Vec<f32>> {
+    ) -> Result<Vec<f64>> {
         self.run_with(ctx, bounds, start, n, read, PointsMethod::Walk)
     }
 
@@ -154,7 +176,7 @@ impl PointsKernel {
         n: u64,
         read: bool,
         method: PointsMethod,
-    ) -> Result<Vec<f32>> {
+    ) -> Result<Vec<f64>> {
         if bounds.len() != self.dim {
             return Err(crate::error::shape(
                 "points kernel's box",
@@ -162,7 +184,9 @@ impl PointsKernel {
                 format!("{}-D", bounds.len()),
             ));
         }
-        let row = (self.dim * 4) as u64;
+        let real = self.real;
+        let row = self.dim as u64 * real.bytes();
+        let box_buf = ctx.real_buffer("points box", real, &SampleParams::reals(bounds, 0.0, 0.0))?;
         let per = (ctx.max_binding_bytes() / row)
             .clamp(1, MAX_POINTS_BLOCK)
             .min(n.max(1));
@@ -177,9 +201,9 @@ impl PointsKernel {
         let mut at = 0;
         while at < n {
             let c = per.min(n - at);
-            let params = SampleParams::new(bounds, start + at, c, 0.0, 0.0)?;
+            let params = SampleParams::new(bounds, start + at, c)?;
             let params_buf = ctx.uniform_buffer("points params", &params)?;
-            let bind = self.pipelines.bind(ctx, &[&params_buf, out_buf]);
+            let bind = self.pipelines.bind(ctx, &[&params_buf, out_buf, &box_buf]);
             let mut enc = ctx.encoder("points");
             let (pipeline, invocations) = match method {
                 PointsMethod::Walk => (&self.pipelines.pipelines[0], params.walks()),
@@ -192,7 +216,7 @@ impl PointsKernel {
                 ctx.grid(invocations.div_ceil(WG as u64))?,
             );
             if read {
-                out.extend(ctx.read_back::<f32>(enc, out_buf, 0, (c as usize) * self.dim)?);
+                out.extend(ctx.read_back_real(enc, out_buf, real, (c as usize) * self.dim)?);
             } else {
                 ctx.submit(enc)?;
             }
@@ -206,6 +230,7 @@ impl PointsKernel {
 pub struct SampleKernel {
     pipelines: Pipelines,
     dim: usize,
+    real: Real,
 }
 
 /// Accepted points of a block as the GPU returns them, before the host's decisions.
@@ -213,15 +238,21 @@ pub struct SampleKernel {
 pub struct Candidates {
     /// Offsets from the block start, increasing.
     pub offsets: Vec<u32>,
-    /// 1 accepted by the f32 energy, 2 undecided (within the band).
+    /// 1 accepted by the kernel's energy, 2 undecided (within the band).
     pub flags: Vec<u32>,
-    /// f32 states, row-major (empty unless asked for: [`SampleKernel::run`] computes the
-    /// f64 states from the indices on the host and reads none back).
-    pub states: Vec<f32>,
+    /// The kernel's states, row-major (empty unless asked for: [`SampleKernel::run`]
+    /// computes the f64 states from the indices on the host and reads none back).
+    pub states: Vec<f64>,
 }
 
 impl SampleKernel {
+    /// The kernel of `sys` in the context's precision.
     pub fn new(ctx: &GpuContext, sys: &dyn System) -> Result<Self> {
+        Self::with_real(ctx, sys, ctx.real())
+    }
+
+    /// The kernel in `real`.
+    pub fn with_real(ctx: &GpuContext, sys: &dyn System, real: Real) -> Result<Self> {
         let w = wgsl_of(sys)?;
         if sys.dim() > MAX_GPU_DIM {
             return Err(Error::invalid(
@@ -232,27 +263,34 @@ impl SampleKernel {
         }
         let pipelines = Pipelines::new(
             ctx,
-            &format!("sample/{}", sys.name()),
-            &shader::sample_source(&w.source, sys.dim()),
+            &format!("sample/{}/{}", sys.name(), real.wgsl()),
+            &shader::sample_source(&w.source, sys.dim(), real),
             &["classify", "scan_groups", "scatter"],
             &[
-                (0, Access::Uniform),
+                (0, Access::Read),
                 (1, Access::Uniform),
                 (2, Access::ReadWrite),
                 (3, Access::ReadWrite),
                 (4, Access::ReadWrite),
                 (5, Access::ReadWrite),
                 (6, Access::ReadWrite),
+                (7, Access::Read),
             ],
         )?;
         Ok(Self {
             pipelines,
             dim: sys.dim(),
+            real,
         })
     }
 
+    /// The kernels' scalar type.
+    pub fn real(&self) -> Real {
+        self.real
+    }
+
     /// Candidates (accepted or undecided) of indices `start..start + n`, `n <= 2^24`, with
-    /// their f32 states read back when `with_states`.
+    /// their states read back when `with_states`.
     pub fn candidates(
         &self,
         ctx: &GpuContext,
@@ -272,28 +310,34 @@ impl SampleKernel {
             ));
         }
         let w = wgsl_of(sys)?;
+        let real = self.real;
         let d = self.dim as u64;
         ctx.check_binding(|| format!("a GPU sample block of {n} indices"), n * 4)?;
         if with_states {
             ctx.check_binding(
                 || format!("a GPU sample block of {n} {d}-D states"),
-                n * d * 4,
+                n * d * real.bytes(),
             )?;
         }
-        let mut params = SampleParams::new(sys.bounds(), start, n, sys.h_max(), w.energy_band)?;
+        let mut params = SampleParams::new(sys.bounds(), start, n)?;
         params.states = with_states as u32;
+        let reals = SampleParams::reals(sys.bounds(), sys.h_max(), energy_band(&w, real));
+        let reals_buf = ctx.real_buffer("sample reals", real, &reals)?;
         let walks = params.walks();
         let grid = ctx.grid(walks.div_ceil(WG as u64))?;
         let groups = grid.0 as u64 * grid.1 as u64;
-        let sys_buf = ctx.uniform_buffer("sample sys", &SysParams::from_wgsl(&w)?)?;
+        let sys_buf = ctx.real_buffer("sample sys", real, &sys_params(&w.params)?)?;
         let params_buf = ctx.uniform_buffer("sample params", &params)?;
         let flags = ctx.storage_buffer("flags", walks * 4, false);
         let group_counts = ctx.storage_buffer("group counts", groups * 4, false);
         let total = ctx.storage_buffer("total", 4, true);
         let out_kept = ctx.storage_buffer("out kept", n * 4, true);
         // Unwritten unless the states are asked for.
-        let out_state =
-            ctx.storage_buffer("out state", if with_states { n * d * 4 } else { 4 }, true);
+        let out_state = ctx.storage_buffer(
+            "out state",
+            if with_states { n * d * real.bytes() } else { 8 },
+            true,
+        );
         let bind = self.pipelines.bind(
             ctx,
             &[
@@ -304,6 +348,7 @@ impl SampleKernel {
                 &total,
                 &out_kept,
                 &out_state,
+                &reals_buf,
             ],
         );
         let mut enc = ctx.encoder("sample");
@@ -321,7 +366,7 @@ impl SampleKernel {
         let offsets = packed.iter().map(|&p| p & OFFSET_MASK).collect();
         let flags = packed.iter().map(|&p| p >> 30).collect();
         let states = if with_states {
-            ctx.read_back::<f32>(ctx.encoder("read"), &out_state, 0, kept * self.dim)?
+            ctx.read_back_real(ctx.encoder("read"), &out_state, real, kept * self.dim)?
         } else {
             Vec::new()
         };

@@ -71,8 +71,12 @@ crate::choice! {
         Qr = "householder qr of the f64 rows",
         /// [`Factor::from_gram`]: Cholesky of the Gram sums (the normal equations).
         Gram = "cholesky of the augmented gram sums",
-        /// The GPU's Gram sums of f32 rows, accumulated in f64 or double-f32, then Cholesky.
+        /// The GPU's Gram sums of f32 rows (`--gpu-precision f32` or `df64`), accumulated
+        /// in f64 or double-f32, then Cholesky.
         GpuGram = "gram sums of f32 rows on the gpu, cholesky",
+        /// The GPU's Gram sums of f64 rows in f64 (`--gpu-precision f64`), then Cholesky:
+        /// [`Reduced::Gram`] up to the order of the sums.
+        GpuGramF64 = "gram sums of f64 rows on the gpu, cholesky",
     }
 }
 

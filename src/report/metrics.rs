@@ -124,6 +124,9 @@ pub struct RbfJson {
 pub struct EdmdMetrics<'a> {
     pub system: SystemSpec,
     pub device: &'a str,
+    /// The precision of the sampling, flow map and reductions: `f64` (the CPU, or a GPU at
+    /// `--gpu-precision f64`), `df64` or `f32`.
+    pub precision: crate::gpu::precision::Precision,
     pub state_names: &'a [String],
     pub system_params: &'a serde_json::Value,
     pub substeps: usize,
@@ -165,6 +168,7 @@ impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
         Self {
             system: run.config.system.clone(),
             device: &run.device,
+            precision: run.precision,
             state_names: &run.state_names,
             system_params: &run.system_params,
             substeps: run.substeps,
@@ -270,6 +274,8 @@ pub struct BkdeMetrics<'a> {
     pub preset: crate::config::Preset,
     pub system: SystemSpec,
     pub device: DevicesJson<'a>,
+    /// The precision of the sampling, flow map and reductions (as in `bkde edmd`'s).
+    pub precision: crate::gpu::precision::Precision,
     pub state_names: &'a [String],
     pub system_params: &'a serde_json::Value,
     pub substeps: usize,
@@ -344,6 +350,7 @@ impl<'a> From<&'a BkdeRun> for BkdeMetrics<'a> {
                 compute: &run.compute_device,
                 train: &run.train_device,
             },
+            precision: run.compute_precision,
             state_names: &run.state_names,
             system_params: &run.system_params,
             substeps: run.substeps,

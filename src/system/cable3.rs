@@ -185,13 +185,8 @@ impl System for Cable3 {
                 "u_max": self.params.u_max })
     }
     fn wgsl(&self) -> Option<Wgsl> {
-        let mut params = vec![
-            GRAVITY as f32,
-            STIFFNESS as f32,
-            REST_LENGTH as f32,
-            self.params.damping as f32,
-        ];
-        params.extend(self.pivots.iter().flatten().map(|&v| v as f32));
+        let mut params = vec![GRAVITY, STIFFNESS, REST_LENGTH, self.params.damping];
+        params.extend(self.pivots.iter().flatten().copied());
         Some(Wgsl {
             source: include_str!("../../shaders/cable3.wgsl").into(),
             params,

@@ -292,11 +292,12 @@ impl<S: System + ?Sized> System for Forced<'_, S> {
 pub struct Wgsl {
     /// The piece's source: a shipped file or one generated from a system file.
     pub source: std::borrow::Cow<'static, str>,
-    /// At most [`Wgsl::MAX_PARAMS`] values.
-    pub params: Vec<f32>,
+    /// At most [`Wgsl::MAX_PARAMS`] values (uploaded in the kernels' precision).
+    pub params: Vec<f64>,
     /// Half-width of the band around `H_max` in which the f32 energy cannot decide
     /// membership: points with `|H_f32 - H_max| <= energy_band` are re-decided in f64 on the
-    /// host. It must exceed the f32 error of `energy` anywhere in the box.
+    /// host. It must exceed the f32 error of `energy` anywhere in the box (the f64 kernels
+    /// use it scaled by 2^-26: `gpu::sample::energy_band`).
     pub energy_band: f64,
 }
 

@@ -114,9 +114,9 @@ impl System for Pendulum {
     fn wgsl(&self) -> Option<Wgsl> {
         Some(Wgsl {
             source: include_str!("../../shaders/pendulum.wgsl").into(),
-            params: vec![GRAVITY as f32, self.params.damping as f32],
-            // WGSL guarantees sin only to an absolute 2^-11 on [-pi, pi]: the f32 energy
-            // 2 g sin^2(theta/2) can be off by 4 g 2^-11 = 0.019, plus f32 rounding.
+            params: vec![GRAVITY, self.params.damping],
+            // WGSL guarantees cos only to an absolute 2^-11 on [-pi, pi]: the f32 energy
+            // g (1 - cos theta) can be off by g 2^-11 = 0.005, plus f32 rounding.
             energy_band: 0.02,
         })
     }

@@ -89,6 +89,44 @@ pub fn gpu() -> Option<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
     ctx.as_ref()
 }
 
+/// A GPU context whose kernels run at `precision` (one per test binary and precision), or
+/// `None` where there is no adapter or it lacks the precision (f64 without `SHADER_F64`).
+pub fn gpu_at(
+    precision: bkde::gpu::GpuPrecision,
+) -> Option<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
+    use bkde::gpu::GpuPrecision;
+    use std::sync::{Arc, OnceLock};
+    type Slot = OnceLock<Option<Arc<bkde::gpu::GpuContext>>>;
+    static SLOTS: [Slot; 4] = [const { OnceLock::new() }; 4];
+    let at = match precision {
+        GpuPrecision::Auto => 0,
+        GpuPrecision::F64 => 1,
+        GpuPrecision::Df64 => 2,
+        GpuPrecision::F32 => 3,
+    };
+    SLOTS[at]
+        .get_or_init(|| {
+            gpu()?;
+            bkde::gpu::GpuContext::new(&bkde::gpu::GpuOptions {
+                precision,
+                ..Default::default()
+            })
+            .ok()
+            .map(Arc::new)
+        })
+        .as_ref()
+}
+
+/// The contexts of every kernel precision the adapter offers: f64 (with `SHADER_F64`), f32
+/// and df64 (f32 kernels, double-f32 Gram sums); empty without an adapter.
+pub fn gpus() -> Vec<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
+    use bkde::gpu::GpuPrecision;
+    [GpuPrecision::F64, GpuPrecision::F32, GpuPrecision::Df64]
+        .into_iter()
+        .filter_map(gpu_at)
+        .collect()
+}
+
 /// Like [`gpu`], but a context of its own with other options.
 pub fn gpu_with(opts: bkde::gpu::GpuOptions) -> Option<bkde::gpu::GpuContext> {
     match bkde::gpu::GpuContext::new(&opts) {

@@ -6,7 +6,7 @@ use clap::Args;
 
 use bkde::choice::Choice;
 use bkde::device::{DeviceChoice, Selected};
-use bkde::gpu::GpuOptions;
+use bkde::gpu::{GpuOptions, GpuPrecision};
 use bkde::integrate::RkMethod;
 use bkde::sampling::SampleRequest;
 use bkde::system::SystemSpec;
@@ -51,9 +51,10 @@ pub struct DeviceArgs {
     /// Use the GPU adapter whose name contains this (case-insensitive); also BKDE_ADAPTER.
     #[arg(long)]
     pub adapter: Option<String>,
-    /// Accumulate the GPU Gram reduction in emulated double-f32 even where the adapter has f64.
-    #[arg(long)]
-    pub emulate_f64: bool,
+    /// The precision of every GPU kernel: auto (f64 where the adapter has it, else df64),
+    /// f64, df64 or f32.
+    #[arg(long, value_parser = choice::<GpuPrecision>(), default_value_t = GpuPrecision::Auto)]
+    pub gpu_precision: GpuPrecision,
 }
 
 impl DeviceArgs {
@@ -61,7 +62,7 @@ impl DeviceArgs {
     pub fn select(&self) -> Result<Selected> {
         let opts = GpuOptions {
             adapter: self.adapter.clone(),
-            force_emulated_f64: self.emulate_f64,
+            precision: self.gpu_precision,
             ..Default::default()
         };
         let selected = bkde::device::select(self.device, &opts)?;
@@ -71,8 +72,12 @@ impl DeviceArgs {
         if let Some(ctx) = &selected.gpu {
             let s = ctx.summary();
             eprintln!(
-                "GPU adapter: {} ({} backend, {})",
-                s.name, s.backend, s.device_type
+                "GPU adapter: {} ({} backend, {}; kernels in {}, --gpu-precision {})",
+                s.name,
+                s.backend,
+                s.device_type,
+                s.precision.real().wgsl(),
+                s.precision
             );
             if s.software {
                 eprintln!(
@@ -105,8 +110,8 @@ pub struct SystemArgs {
     /// RK substeps per time step (default: pendulum 20, cable3 100).
     #[arg(long)]
     pub substeps: Option<usize>,
-    /// Runge–Kutta method of the flow map: rk4 (the paper's, and the GPU's) or rk8 (the
-    /// eighth-order method of DOP853, CPU only).
+    /// Runge–Kutta method of the flow map: rk4 (the paper's) or rk8 (the eighth-order
+    /// method of DOP853), on the CPU and the GPU alike.
     #[arg(long, value_parser = choice::<RkMethod>(), default_value_t = RkMethod::Rk4)]
     pub integrator: RkMethod,
 }

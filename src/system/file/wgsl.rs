@@ -3,8 +3,11 @@
 //!
 //! Generated names cannot collide with WGSL keywords or the kernels' own names: an
 //! intermediate is `d_<index>`, a state `x[i]`, an input `input(i)`, and the file's names
-//! appear only in comments. Constants (the folded parameters) are f32 literals, so a
-//! kernel reads no parameter buffer.
+//! appear only in comments. The piece is written in `Real` (f64 or f32, the kernels'
+//! precision) with the elementary functions of `shaders/math_f64.wgsl` (`m_sin`, ...), the
+//! same operations in the same order as the CPU's bytecode. Constants (the folded
+//! parameters) are abstract-float literals with the f64's shortest round-trip digits, exact
+//! in f64 (and rounded to f32 by the f32 kernels), so a kernel reads no parameter buffer.
 
 use std::fmt::Write;
 
@@ -47,12 +50,13 @@ pub fn generate(scope: &mut Scope, p: &Piece) -> Result<String, NoWgsl> {
     )
     .expect("writing to a String");
     out.push_str(&format!(
-        "const DIM: u32 = {dim}u;\nconst N_SWITCH: u32 = {}u;\nconst N_INPUT: u32 = {}u;\nalias State = array<f32, DIM>;\n\n",
+        "const DIM: u32 = {dim}u;\nconst N_SWITCH: u32 = {}u;\nconst N_INPUT: u32 = {}u;\nalias State = array<Real, DIM>;\n\n",
         p.switches.len(),
         p.inputs
     ));
+    // a^n by binary powering, as the CPU's `f64::powi` (compiler-rt's `__powidf2`) does.
     out.push_str(
-        "fn bk_powi(a: f32, n: i32) -> f32 {\n    var r = 1.0;\n    for (var i = 0; i < abs(n); i++) {\n        r *= a;\n    }\n    if (n < 0) {\n        r = 1.0 / r;\n    }\n    return r;\n}\n\n",
+        "fn bk_powi(a_in: Real, n: i32) -> Real {\n    var a = a_in;\n    var b = n;\n    var r: Real = 1.0;\n    loop {\n        if ((b & 1) != 0) {\n            r *= a;\n        }\n        b /= 2;\n        if (b == 0) {\n            break;\n        }\n        a *= a;\n    }\n    if (n < 0) {\n        return 1.0 / r;\n    }\n    return r;\n}\n\n",
     );
 
     // energy
@@ -62,12 +66,12 @@ pub fn generate(scope: &mut Scope, p: &Piece) -> Result<String, NoWgsl> {
     };
     let defs = lets(scope, std::slice::from_ref(&energy), "    ")?;
     out.push_str(&format!(
-        "fn energy(x: State) -> f32 {{\n{defs}    return {};\n}}\n\n",
+        "fn energy(x: State) -> Real {{\n{defs}    return {};\n}}\n\n",
         expr(&energy)?
     ));
 
     // switch_value
-    out.push_str("fn switch_value(x: State, i: u32) -> f32 {\n");
+    out.push_str("fn switch_value(x: State, i: u32) -> Real {\n");
     for (i, s) in p.switches.iter().enumerate() {
         let defs = lets(scope, std::slice::from_ref(s), "        ")?;
         out.push_str(&format!(
@@ -101,18 +105,14 @@ fn lets(scope: &mut Scope, roots: &[Resolved], indent: &str) -> Result<String, N
     Ok(s)
 }
 
-/// An f32 literal, parenthesised when negative.
+/// A literal of the f64 `v` (shortest round-trip digits, exact as a WGSL abstract float),
+/// typed `Real` and parenthesised; constants that do not fit in f32 still build for the
+/// f64 kernels, and the f32 ones refuse them when they are built.
 fn literal(v: f64) -> Result<String, NoWgsl> {
-    let f = v as f32;
-    if !f.is_finite() {
-        return Err(NoWgsl(format!("the constant {v} does not fit in f32")));
+    if !v.is_finite() {
+        return Err(NoWgsl(format!("the constant {v} is not finite")));
     }
-    let s = format!("{f:?}");
-    Ok(if f.is_sign_negative() {
-        format!("({s})")
-    } else {
-        s
-    })
+    Ok(format!("Real({v:?})"))
 }
 
 fn expr(r: &Resolved) -> Result<String, NoWgsl> {
@@ -121,10 +121,10 @@ fn expr(r: &Resolved) -> Result<String, NoWgsl> {
         Resolved::State(i) => format!("x[{i}u]"),
         Resolved::Input(i) => format!("input({i}u)"),
         Resolved::Define(i) => format!("d_{i}"),
-        Resolved::On(i) => format!("select(0.0, 1.0, (mode & {}u) != 0u)", 1u32 << i),
+        Resolved::On(i) => format!("select(Real(0.0), Real(1.0), (mode & {}u) != 0u)", 1u32 << i),
         Resolved::Neg(a) => format!("(-{})", expr(a)?),
         Resolved::Powi(a, n) => match n {
-            0 => "1.0".to_string(),
+            0 => "Real(1.0)".to_string(),
             1 => expr(a)?,
             2 => {
                 let a = expr(a)?;
@@ -132,15 +132,17 @@ fn expr(r: &Resolved) -> Result<String, NoWgsl> {
             }
             n => format!("bk_powi({}, {n})", expr(a)?),
         },
-        Resolved::Bin(BinOp::Pow, a, b) => format!("pow({}, {})", expr(a)?, expr(b)?),
+        Resolved::Bin(BinOp::Pow, a, b) => format!("m_pow({}, {})", expr(a)?, expr(b)?),
         Resolved::Bin(op, a, b) => format!("({} {} {})", expr(a)?, op.symbol(), expr(b)?),
         Resolved::Call(f, args) => {
             let a: Vec<String> = args.iter().map(expr).collect::<Result<_, _>>()?;
-            match (f, a.as_slice()) {
-                (Func::Log10, [x]) => format!("(log({x}) * 0.4342945)"),
-                (Func::Cbrt, [x]) => format!("(sign({x}) * pow(abs({x}), 0.33333334))"),
-                (Func::Hypot, [x, y]) => format!("length(vec2<f32>({x}, {y}))"),
-                (f, args) => format!("{}({})", f.name(), args.join(", ")),
+            match f {
+                // Exact or correctly rounded in f64 as WGSL built-ins (the CPU's `abs`,
+                // `sqrt`, `min`, `max`).
+                Func::Abs | Func::Sqrt | Func::Min | Func::Max => {
+                    format!("{}({})", f.name(), a.join(", "))
+                }
+                _ => format!("m_{}({})", f.name(), a.join(", ")),
             }
         }
     })

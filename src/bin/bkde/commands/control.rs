@@ -84,8 +84,8 @@ pub struct Args {
     /// RK4 substeps of the true system (default: the system's).
     #[arg(long)]
     substeps: Option<usize>,
-    /// Runge–Kutta method of the true system: rk4 (the paper's, and the GPU's) or rk8 (the
-    /// eighth-order method of DOP853, CPU only).
+    /// Runge–Kutta method of the true system: rk4 (the paper's) or rk8 (the eighth-order
+    /// method of DOP853).
     #[arg(long, value_parser = choice::<RkMethod>(), default_value_t = RkMethod::Rk4)]
     integrator: RkMethod,
     /// Closed-loop CSV: t,<states>,<inputs>,<target_states>,solve_ms,prediction_error.

@@ -40,8 +40,8 @@ pub struct Args {
     /// RK4 substeps per time step (default: the system's).
     #[arg(long)]
     substeps: Option<usize>,
-    /// Runge–Kutta method of the flow map of the training pairs and the validation truth: rk4 (the paper's, and the GPU's) or rk8 (the
-    /// eighth-order method of DOP853, CPU only).
+    /// Runge–Kutta method of the flow map of the training pairs and the validation truth:
+    /// rk4 (the paper's) or rk8 (the eighth-order method of DOP853).
     #[arg(long, value_parser = choice::<RkMethod>(), default_value_t = RkMethod::Rk4)]
     integrator: RkMethod,
     #[arg(long, value_parser = choice::<Solver>(), default_value_t = Solver::Qr)]
