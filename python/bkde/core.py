@@ -53,7 +53,7 @@ def sample(
     ``n`` accepted states (``n x d``), or with ``raw=True`` those of the ``n`` Halton indices
     ``start .. start + n`` that lie in the region (the paper's pendulum set is
     ``sample(pendulum, 80_000, raw=True)``: 51,558 states). ``device`` is ``"cpu"``,
-    ``"gpu"`` or ``"auto"``.
+    ``"gpu"`` or ``"auto"``, the GPU's precision after a colon (``"gpu:f64"``).
     """
     return _bkde.sample(system, int(n), raw=raw, start=int(start), device=device)
 
@@ -70,7 +70,7 @@ def flow_map(
     """The discrete map ``x(t + dt)`` of each state of ``x`` (``n x d``), with each state's
     input ``u`` (``n x p``) held over the step when given.
 
-    ``integrator`` is ``"rk4"`` or ``"rk8"`` (CPU only), with ``substeps`` steps per ``dt``
+    ``integrator`` is ``"rk4"`` or ``"rk8"``, with ``substeps`` steps per ``dt``
     (default: the system's). A system of functions with a flow map calls it instead.
     """
     xs = as_states(x, system.dim, "x")

@@ -162,7 +162,9 @@ class EDMD(_Model):
         ``int (1 - u)^m max(s_i, 0) du`` (``m = 0, 1``) over the RK4-drifted path, or
         ``"values"``, ``max(s_i(x_j), 0)`` at each midpoint-drifted time.
     integrator, substeps : the flow map of the QMC pairs (``"rk4"`` or ``"rk8"``).
-    device : ``"cpu"`` (f64 reference), ``"gpu"`` or ``"auto"``.
+    device : ``"cpu"`` (f64 reference), ``"gpu"`` or ``"auto"``, the GPU kernels' precision
+        after a colon: ``"gpu:f64"`` (the CPU's model), ``"gpu:df64"``, ``"gpu:f32"``
+        (``"gpu"``: f64 where the adapter has it, else df64).
     progress : ``None`` (silent), or ``callback(phase, done, total)``.
 
     Attributes (after ``fit``)

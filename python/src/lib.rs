@@ -22,7 +22,7 @@ use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
 use bkde::experiment::inputs::{InputRun, InputsConfig};
 use bkde::experiment::select::SelectOptions;
 use bkde::experiment::{DictionaryKind, DictionarySpec, RbfSpec};
-use bkde::gpu::{GpuContext, GpuOptions};
+use bkde::gpu::{GpuContext, GpuOptions, GpuPrecision};
 use bkde::integrate::{Integrator, RkMethod};
 use bkde::kde::{KdeOptions, Solver};
 use bkde::observables::Observables;
@@ -109,20 +109,31 @@ fn choice<T: std::str::FromStr<Err = Error>>(py: Python<'_>, s: &str) -> PyResul
 /// A device: the compute, and the GPU context burn trains on when it is a GPU.
 type Device = (Arc<dyn Compute>, Option<Arc<GpuContext>>);
 
-/// The device of a choice, opened once per process.
+/// The device of a choice, opened once per process: `cpu`, `gpu` or `auto`, with the GPU
+/// kernels' precision after a colon (`gpu:f32`; `auto` when not given, as
+/// `--gpu-precision`).
 fn device(py: Python<'_>, device: &str) -> PyResult<Device> {
-    static OPENED: OnceLock<Mutex<Vec<(DeviceChoice, Device)>>> = OnceLock::new();
-    let choice: DeviceChoice = self::choice(py, device)?;
+    static OPENED: OnceLock<Mutex<Vec<((DeviceChoice, GpuPrecision), Device)>>> = OnceLock::new();
+    let (name, precision) = match device.split_once(':') {
+        Some((name, precision)) => (name, self::choice(py, precision)?),
+        None => (device, GpuPrecision::Auto),
+    };
+    let choice: DeviceChoice = self::choice(py, name)?;
+    let key = (choice, precision);
     let opened = OPENED.get_or_init(Default::default);
-    if let Some((_, d)) = opened.lock().unwrap().iter().find(|(k, _)| *k == choice) {
+    if let Some((_, d)) = opened.lock().unwrap().iter().find(|(k, _)| *k == key) {
         return Ok(d.clone());
     }
-    let selected = detached(py, None, || select_device(choice, &GpuOptions::default()))?;
+    let opts = GpuOptions {
+        precision,
+        ..GpuOptions::default()
+    };
+    let selected = detached(py, None, || select_device(choice, &opts))?;
     if let Some(w) = &selected.warning {
         warn(py, w)?;
     }
     let d: Device = (selected.compute, selected.gpu);
-    opened.lock().unwrap().push((choice, d.clone()));
+    opened.lock().unwrap().push((key, d.clone()));
     Ok(d)
 }
 

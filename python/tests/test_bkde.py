@@ -267,7 +267,7 @@ def test_progress_callback(pendulum):
         bkde.EDMD(progress=broken).fit(system=pendulum, samples=5000)
 
 
-def test_the_gpu_path_samples_as_the_cpu_and_steps_within_f32(pendulum):
+def test_the_gpu_path_samples_as_the_cpu_and_steps_at_each_precision(pendulum):
     import os
 
     try:
@@ -277,11 +277,23 @@ def test_the_gpu_path_samples_as_the_cpu_and_steps_within_f32(pendulum):
             raise
         pytest.skip(f"no GPU adapter: {e}")
     assert np.array_equal(x, bkde.sample(pendulum, 20_000, raw=True))
-    # The GPU flow map is f32: 3e-7 to 4e-7 of the box width per step for the pendulum
-    # (docs/gpu.md); 1e-5 of the width leaves room.
     width = np.array([hi - lo for lo, hi in pendulum.bounds])
-    diff = np.abs(bkde.flow_map(pendulum, x, device="gpu") - bkde.flow_map(pendulum, x)) / width
-    assert diff.max() < 1e-5
+    cpu = bkde.flow_map(pendulum, x)
+    # The f32 kernels: 3e-7 to 4e-7 of the box width per step for the pendulum
+    # (docs/gpu.md); 1e-5 of the width leaves room.
+    diff = np.abs(bkde.flow_map(pendulum, x, device="gpu:f32") - cpu) / width
+    assert 1e-9 < diff.max() < 1e-5
+    # The f64 kernels, where the adapter has them (plain "gpu" is f64 there): the CPU's
+    # flow to the last bits of m_sin (tests/gpu.rs bounds it by 1e-13 of the box).
+    try:
+        f64 = bkde.flow_map(pendulum, x, device="gpu:f64")
+    except ValueError as e:
+        assert "SHADER_F64" in str(e) and "df64" in str(e)
+    else:
+        assert (np.abs(f64 - cpu) / width).max() < 1e-13
+        assert np.array_equal(f64, bkde.flow_map(pendulum, x, device="gpu"))
+    with pytest.raises(ValueError, match="f64"):
+        bkde.flow_map(pendulum, x[:10], device="gpu:f128")
     # A system of Python functions runs where its functions run, whatever the device.
     sys = imitation(pendulum, rhs=pendulum_rhs)
     assert np.array_equal(bkde.flow_map(sys, x[:500], device="gpu"), bkde.flow_map(sys, x[:500]))
