@@ -4,6 +4,7 @@
 //! exceptions with its messages. The package `bkde` (python/bkde) wraps it in estimators.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
@@ -686,16 +687,26 @@ fn simulate<'py>(
 /// The unwinding payload of an interrupted fit ([`Watch`]).
 struct Interrupted;
 
+/// How often the thread waiting for a fit asks Python for pending signals.
+const SIGNAL_POLL: Duration = Duration::from_millis(20);
+
+/// The stack of a fit's thread: a main thread's (8 MiB), not a spawned thread's 2 MiB, so
+/// a fit runs as it would on the calling thread.
+const FIT_STACK_BYTES: usize = 8 << 20;
+
 /// The progress of a fit run from Python: reported to a callable `callback(phase, done,
 /// total)` at most every 0.1 s within a phase (when there is one), and a watch for Ctrl-C.
-/// bkde's experiments report progress between blocks, epochs and stages; every report
-/// (at most every 0.1 s) asks Python for a pending signal, and a `KeyboardInterrupt`
-/// unwinds the fit from there to [`interruptible`], which raises it. The fits write no
-/// files, so nothing is left half-written.
+/// The fit runs on a thread of its own while the calling thread waits and asks Python for
+/// pending signals ([`interruptible`]); a `KeyboardInterrupt` raises the `interrupted`
+/// flag, and the fit's next report, from whichever thread (bkde's experiments report
+/// between blocks, epochs and stages, some of them from pool threads), unwinds it to
+/// [`interruptible`], which raises the interrupt. The fits write no files, so nothing is
+/// left half-written.
 struct Watch {
     callback: Option<Py<PyAny>>,
     phase: Mutex<(String, Option<u64>, Instant)>,
-    polled: Mutex<Instant>,
+    /// Set by the waiting thread when Python raised on a signal; `error` holds the raise.
+    interrupted: AtomicBool,
     /// The callback's exception (raised after the fit), or the interrupt.
     error: Mutex<Option<PyErr>>,
 }
@@ -705,9 +716,15 @@ impl Watch {
         Self {
             callback,
             phase: Mutex::new((String::new(), None, Instant::now())),
-            polled: Mutex::new(Instant::now()),
+            interrupted: AtomicBool::new(false),
             error: Mutex::new(None),
         }
+    }
+
+    /// Called by the waiting thread with what Python's signal handler raised.
+    fn interrupt(&self, e: PyErr) {
+        *self.error.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+        self.interrupted.store(true, Ordering::SeqCst);
     }
 
     fn call(&self, phase: &str, done: u64, total: Option<u64>) {
@@ -721,19 +738,10 @@ impl Watch {
         self.poll();
     }
 
-    /// Unwinds with [`Interrupted`] when Python has a pending `KeyboardInterrupt` (or
-    /// another signal handler raised). Signals are seen on the main thread only, where the
-    /// fits run and report.
+    /// Unwinds with [`Interrupted`] once the waiting thread has seen a signal handler raise
+    /// (a `KeyboardInterrupt`, or another handler's exception). Any thread may call it.
     fn poll(&self) {
-        {
-            let mut last = self.polled.lock().unwrap();
-            if last.elapsed() < Duration::from_millis(100) {
-                return;
-            }
-            *last = Instant::now();
-        }
-        if let Some(e) = Python::attach(|py| py.check_signals().err()) {
-            *self.error.lock().unwrap() = Some(e);
+        if self.interrupted.load(Ordering::SeqCst) {
             std::panic::resume_unwind(Box::new(Interrupted));
         }
     }
@@ -779,13 +787,44 @@ impl Progress for Watch {
 
 /// Runs a fit without the GIL, watched by `watch`: a `KeyboardInterrupt` while it runs is
 /// raised as it is, a callback's exception after it, bkde's error as a Python exception.
+///
+/// The work runs on a thread of its own (with a main thread's stack); this thread waits
+/// for it and asks Python for pending signals every [`SIGNAL_POLL`], so a Ctrl-C is seen
+/// whichever thread the fit reports from. Python runs signal handlers on its main thread
+/// only: a fit called from another Python thread is not interrupted, as a `time.sleep`
+/// there is not.
 fn interruptible<T: Send>(
     py: Python<'_>,
     stash: Option<&Stash>,
     watch: &Watch,
     work: impl FnOnce() -> bkde::Result<T> + Send,
 ) -> PyResult<T> {
-    let result = py.detach(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)));
+    let result = py.detach(|| {
+        let waiter = std::thread::current();
+        std::thread::scope(|scope| {
+            let worker = std::thread::Builder::new()
+                .name("bkde-fit".into())
+                .stack_size(FIT_STACK_BYTES)
+                .spawn_scoped(scope, move || {
+                    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(work));
+                    waiter.unpark();
+                    r
+                })?;
+            while !worker.is_finished() {
+                std::thread::park_timeout(SIGNAL_POLL);
+                if !watch.interrupted.load(Ordering::SeqCst) {
+                    if let Some(e) = Python::attach(|py| py.check_signals().err()) {
+                        watch.interrupt(e);
+                    }
+                }
+            }
+            // The work's own panics were caught inside it.
+            Ok::<_, std::io::Error>(worker.join().unwrap_or_else(|p| Err(p)))
+        })
+    });
+    let result = result.map_err(|e| {
+        PyRuntimeError::new_err(format!("could not start the fit's thread: {e}"))
+    })?;
     match result {
         Ok(Ok(v)) => match watch.take_error() {
             Some(e) => Err(e),
