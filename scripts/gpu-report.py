@@ -108,6 +108,14 @@ def main():
         ]
         peaks = {r["kernel"]: r["throughput"] for r in gpu_rows if r["kernel"].startswith("fma_peak")}
         rows += [(r, peaks) for r in gpu_rows]
+    # The card's multiply-add peaks per accumulator, and what f64 costs against f32 there.
+    for b in benches:
+        peak = {r["kernel"][len("fma_peak_"):]: r["throughput"] for r in b["results"]
+                if r["kernel"].startswith("fma_peak") and r["device"].startswith("gpu")}
+        if peak:
+            ratio = f"; f64 / f32 = {peak['f64'] / peak['f32']:.2f}" if peak.get("f64") and peak.get("f32") else ""
+            print("FMA peaks: " + ", ".join(f"{k} {v:.4g} GFLOP/s" for k, v in sorted(peak.items())) + ratio)
+            print()
     print("| kernel | device | N | throughput | of the limit |")
     print("|---|---|---|---|---|")
     for r, peaks in rows:
