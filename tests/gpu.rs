@@ -273,12 +273,18 @@ fn flow_error(ctx: &Arc<GpuContext>, sys: &dyn System, substeps: usize, locate: 
         .with_switch_location(locate);
     let g = gpu.flow_map(sys, &integ, &x).unwrap();
     let c = Cpu.flow_map(sys, &integ, &x).unwrap();
+    box_error(sys, &g, &c)
+}
+
+/// The largest difference of two row-major state sets, per component relative to its box
+/// width.
+fn box_error(sys: &dyn System, a: &[f64], b: &[f64]) -> f64 {
     let d = sys.dim();
-    let mut worst = 0.0f64;
-    for (k, (gv, cv)) in g.iter().zip(&c).enumerate() {
-        worst = worst.max((gv - cv).abs() / sys.bounds()[k % d].width());
-    }
-    worst
+    a.iter()
+        .zip(b)
+        .enumerate()
+        .map(|(k, (x, y))| (x - y).abs() / sys.bounds()[k % d].width())
+        .fold(0.0f64, f64::max)
 }
 
 /// f64: the CPU's operations in the CPU's order, apart from the sine's last ulp and a
@@ -332,13 +338,7 @@ fn rk8_flow_matches_the_cpu() {
                 .with_method(bkde::integrate::RkMethod::Rk8);
             let g = gpu.flow_map(sys, &integ, &x).unwrap();
             let c = Cpu.flow_map(sys, &integ, &x).unwrap();
-            let d = sys.dim();
-            let worst = g
-                .iter()
-                .zip(&c)
-                .enumerate()
-                .map(|(k, (a, b))| (a - b).abs() / sys.bounds()[k % d].width())
-                .fold(0.0f64, f64::max);
+            let worst = box_error(sys, &g, &c);
             eprintln!("{} RK8 one-step relative error, {}: {worst:e}", sys.name(), ctx.precision());
             let tol = match ctx.real() {
                 Real::F64 => 1e-11,
@@ -375,13 +375,7 @@ fn forced_flow_case(ctx: &Arc<GpuContext>) {
         let integ = Integrator::for_system(sys);
         let g = gpu.forced_flow_map(sys, &integ, &x, &u).unwrap();
         let c = Cpu.forced_flow_map(sys, &integ, &x, &u).unwrap();
-        let d = sys.dim();
-        let worst = g
-            .iter()
-            .zip(&c)
-            .enumerate()
-            .map(|(k, (a, b))| (a - b).abs() / sys.bounds()[k % d].width())
-            .fold(0.0f64, f64::max);
+        let worst = box_error(sys, &g, &c);
         eprintln!(
             "{} forced one-step relative error, {}: {worst:e}",
             sys.name(),
