@@ -13,6 +13,12 @@ use crate::system::System;
 pub const BLOCK: u64 = 1 << 18;
 /// Most state values a sample set holds in memory (2^31 f64 = 16 GiB).
 pub const MAX_SET_VALUES: u64 = 1 << 31;
+/// Most raw Halton indices an `Accepted` request draws (the GPU's `u32` index range; ~90 s
+/// of sampling on two CPU cores). A request that needs more is refused as soon as the
+/// acceptance seen so far says so ([`for_each_block`]); `Raw` requests have no such cap.
+pub const MAX_ACCEPTED_DRAW: u64 = 1 << 32;
+/// Raw indices drawn before the acceptance seen so far is trusted to refuse a request.
+const ACCEPTANCE_PROBE: u64 = 1 << 22;
 
 /// How many points to draw.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -93,7 +99,7 @@ pub fn for_each_block(
     let d = sys.dim();
     let (limit, target) = match request {
         SampleRequest::Raw(n) => (n, u64::MAX),
-        SampleRequest::Accepted(n) => (MAX_INDEX - start.min(MAX_INDEX), n),
+        SampleRequest::Accepted(n) => (MAX_ACCEPTED_DRAW.min(MAX_INDEX - start.min(MAX_INDEX)), n),
     };
     let mut drawn = 0u64;
     let mut accepted = 0u64;
@@ -115,11 +121,8 @@ pub fn for_each_block(
             each(block)?;
         }
         progress(drawn);
-        if accepted == 0 && drawn >= 1 << 32 && matches!(request, SampleRequest::Accepted(_)) {
-            return Err(Error::EmptySampleSet(format!(
-                "no point of the first {drawn} Halton indices lies in the {} region",
-                sys.name()
-            )));
+        if let SampleRequest::Accepted(n) = request {
+            unreachable_request(sys, n, accepted, drawn, limit)?;
         }
     }
     if accepted == 0 {
@@ -133,6 +136,50 @@ pub fn for_each_block(
         _ => drawn,
     };
     Ok((accepted, raw_count))
+}
+
+/// Refuses an `Accepted(n)` request that `accepted` points in the first `drawn` indices
+/// say cannot be met within `limit` indices: the projection `n · drawn / (accepted + 1)`
+/// (the `+ 1` an optimistic rate, so a reachable request is never refused) once
+/// [`ACCEPTANCE_PROBE`] indices are in, and any request still short at the limit.
+fn unreachable_request(
+    sys: &dyn System,
+    n: u64,
+    accepted: u64,
+    drawn: u64,
+    limit: u64,
+) -> Result<()> {
+    if accepted >= n {
+        return Ok(());
+    }
+    let needed = n as f64 * drawn as f64 / (accepted + 1) as f64;
+    if drawn < limit && (drawn < ACCEPTANCE_PROBE || needed <= limit as f64) {
+        return Ok(());
+    }
+    let rate = if accepted == 0 {
+        format!(
+            "no point of the first {drawn} Halton indices lies in the {} region",
+            sys.name()
+        )
+    } else {
+        format!(
+            "the {} region accepts {accepted} of the first {drawn} Halton points (about 1 in {:.2e})",
+            sys.name(),
+            drawn as f64 / accepted as f64
+        )
+    };
+    let (bound, cap) = (
+        if accepted == 0 { "more than" } else { "~" },
+        if limit == MAX_ACCEPTED_DRAW {
+            "2^32".to_string()
+        } else {
+            limit.to_string()
+        },
+    );
+    Err(Error::EmptySampleSet(format!(
+        "{rate}: {n} accepted points would need {bound} {needed:.1e} raw indices, past the {cap} \
+         a request for accepted points may draw (widen the region, or request raw indices)"
+    )))
 }
 
 /// Draws a sample set from Halton index `start` on, streaming blocks of [`BLOCK`] indices

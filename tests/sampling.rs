@@ -91,3 +91,57 @@ fn zero_samples_is_a_clear_error() {
     let err = sample(&Cpu, &pendulum(), SampleRequest::Raw(1), 0, &|_| {}).unwrap_err();
     assert!(matches!(err, Error::EmptySampleSet(_)), "{err}");
 }
+
+/// A disc of radius `r` in the box [-1, 1]²: the region accepts π r² / 4 of the box.
+fn disc(r2: &str) -> bkde::system::FileSystem {
+    let text = format!(
+        "states = [\"x\", \"v\"]\ndt = 0.1\nenergy = \"x^2 + v^2\"\nh_max = {r2}\n\n\
+         [rhs]\nx = \"v\"\nv = \"-x\"\n\n[box]\nx = [-1, 1]\nv = [-1, 1]\n"
+    );
+    bkde::system::FileSystem::parse(std::path::Path::new("disc.toml"), &text, Default::default())
+        .unwrap()
+}
+
+#[test]
+fn an_accepted_request_a_sparse_region_cannot_meet_is_refused_early() {
+    // r² = 1e-6: about 1 in 1.3e6 points. 1e5 of them need ~1.3e11 indices, past the 2^32
+    // an accepted request may draw: refused after the probe's 2^22 indices, naming the
+    // rate, instead of drawing 2^32 (or, before, toward 2^53).
+    let sys = disc("1e-6");
+    let seen = std::cell::Cell::new(0u64);
+    let err = sample(&Cpu, &sys, SampleRequest::Accepted(100_000), 0, &|d| {
+        seen.set(d)
+    })
+    .unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, Error::EmptySampleSet(_)), "{msg}");
+    assert!(
+        msg.contains("region accepts") && msg.contains("raw indices"),
+        "{msg}"
+    );
+    assert!(
+        seen.get() < 1 << 23,
+        "drew {} indices before refusing",
+        seen.get()
+    );
+    // A request the region can meet still runs: 3 points (~4e6 indices).
+    let set = sample(&Cpu, &sys, SampleRequest::Accepted(3), 0, &|_| {}).unwrap();
+    assert_eq!(set.len(), 3);
+    assert!(set
+        .states
+        .chunks(2)
+        .all(|x| x[0] * x[0] + x[1] * x[1] <= 1e-6));
+    // A region of one point (h_max = 0 at the origin): refused once the indices drawn
+    // without a point say the request is out of reach, far below 2^32 for 1000 points.
+    let point = disc("0");
+    let err = sample(&Cpu, &point, SampleRequest::Accepted(1000), 0, &|d| {
+        seen.set(d)
+    })
+    .unwrap_err();
+    assert!(matches!(err, Error::EmptySampleSet(_)), "{err}");
+    assert!(
+        seen.get() <= 1 << 23,
+        "drew {} indices before refusing",
+        seen.get()
+    );
+}
