@@ -2752,17 +2752,40 @@ fn gpu_precision_is_chosen_said_and_recorded() {
     let run = |precision: &str| {
         let out = dir.path().join(precision);
         let o = bkde(&[
-            "edmd", "--system", "pendulum", "--device", "gpu", "--gpu-precision", precision,
-            "--raw", "2000", "--rbf", "10", "--steps", "5", "--output-dir", p(&out),
+            "edmd",
+            "--system",
+            "pendulum",
+            "--device",
+            "gpu",
+            "--gpu-precision",
+            precision,
+            "--raw",
+            "2000",
+            "--rbf",
+            "10",
+            "--steps",
+            "5",
+            "--output-dir",
+            p(&out),
         ]);
         assert!(o.status.success(), "{precision}: {}", stderr(&o));
         let m = read_json(&out.join("metrics.json"));
-        (m["precision"].as_str().unwrap().to_string(), stdout(&o) + &stderr(&o))
+        (
+            m["precision"].as_str().unwrap().to_string(),
+            stdout(&o) + &stderr(&o),
+        )
     };
-    let auto = if ctx.summary().shader_f64 { "f64" } else { "df64" };
+    let auto = if ctx.summary().shader_f64 {
+        "f64"
+    } else {
+        "df64"
+    };
     let (got, text) = run("auto");
     assert_eq!(got, auto);
-    assert!(text.contains(&format!("kernels in {}", &auto[auto.len() - 3..])), "{text}");
+    assert!(
+        text.contains(&format!("kernels in {}", &auto[auto.len() - 3..])),
+        "{text}"
+    );
     for precision in ["f32", "df64"] {
         let (got, text) = run(precision);
         assert_eq!(got, precision);
@@ -2774,8 +2797,19 @@ fn gpu_precision_is_chosen_said_and_recorded() {
     let out = dir.path().join("gl");
     let o = bkde_env(
         &[
-            "edmd", "--system", "pendulum", "--device", "gpu", "--gpu-precision", "f64",
-            "--raw", "2000", "--rbf", "10", "--output-dir", p(&out),
+            "edmd",
+            "--system",
+            "pendulum",
+            "--device",
+            "gpu",
+            "--gpu-precision",
+            "f64",
+            "--raw",
+            "2000",
+            "--rbf",
+            "10",
+            "--output-dir",
+            p(&out),
         ],
         &[("WGPU_BACKEND", "gl")],
     );

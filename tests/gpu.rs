@@ -294,7 +294,10 @@ fn box_error(sys: &dyn System, a: &[f64], b: &[f64]) -> f64 {
 fn pendulum_flow_matches_the_cpu_at_each_precision() {
     for ctx in gpus() {
         let err = flow_error(ctx, &pendulum(), 20, true);
-        eprintln!("pendulum one-step relative error, {}: {err:e}", ctx.precision());
+        eprintln!(
+            "pendulum one-step relative error, {}: {err:e}",
+            ctx.precision()
+        );
         let tol = match ctx.real() {
             Real::F64 => 1e-13,
             Real::F32 => 1e-5,
@@ -314,7 +317,10 @@ fn cable3_flow_matches_the_cpu_at_each_precision() {
             Real::F32 => (1e-4, 1e-4),
         };
         let err = flow_error(ctx, &cable3(), 100, true);
-        eprintln!("cable3 one-step relative error, {}: {err:e}", ctx.precision());
+        eprintln!(
+            "cable3 one-step relative error, {}: {err:e}",
+            ctx.precision()
+        );
         assert!(err < tol, "{}: {err}", ctx.precision());
         let plain = flow_error(ctx, &cable3(), 10, false);
         eprintln!(
@@ -339,7 +345,11 @@ fn rk8_flow_matches_the_cpu() {
             let g = gpu.flow_map(sys, &integ, &x).unwrap();
             let c = Cpu.flow_map(sys, &integ, &x).unwrap();
             let worst = box_error(sys, &g, &c);
-            eprintln!("{} RK8 one-step relative error, {}: {worst:e}", sys.name(), ctx.precision());
+            eprintln!(
+                "{} RK8 one-step relative error, {}: {worst:e}",
+                sys.name(),
+                ctx.precision()
+            );
             let tol = match ctx.real() {
                 Real::F64 => 1e-11,
                 Real::F32 => 1e-4,
@@ -419,7 +429,10 @@ fn gram_route_case(ctx: &Arc<GpuContext>) {
     let f = bkde::control::factor_on(&gpu, &obs, &pairs, gram).unwrap();
     let k = solve(&f, gram).unwrap();
     let err = (&k.a - &a).amax().max((&k.b - &b).amax());
-    eprintln!("GPU gram route with inputs, {}: max error {err:e}", ctx.precision());
+    eprintln!(
+        "GPU gram route with inputs, {}: max error {err:e}",
+        ctx.precision()
+    );
     let tol = match ctx.real() {
         Real::F64 => 1e-11,
         Real::F32 => 1e-7,
@@ -437,7 +450,10 @@ fn gpu_trajectories_match_the_cpu() {
         let g = gpu.trajectories(&sys, &integ, &x, 50).unwrap();
         let c = Cpu.trajectories(&sys, &integ, &x, 50).unwrap();
         let err = max_abs_diff(g.as_slice(), c.as_slice());
-        eprintln!("pendulum 50-step trajectory max abs error, {}: {err:e}", ctx.precision());
+        eprintln!(
+            "pendulum 50-step trajectory max abs error, {}: {err:e}",
+            ctx.precision()
+        );
         let tol = match ctx.real() {
             Real::F64 => 1e-12,
             Real::F32 => 1e-3,
@@ -499,7 +515,11 @@ fn stored_gram_sums_match_f64_sums_of_the_same_rows() {
     for precision in precisions {
         let e = stored_gram_error(ctx, precision);
         eprintln!("stored Gram, {precision}: relative error {e:e}");
-        let tol = if precision == Precision::Df64 { 1e-12 } else { 1e-14 };
+        let tol = if precision == Precision::Df64 {
+            1e-12
+        } else {
+            1e-14
+        };
         assert!(e < tol, "{precision}: {e}");
     }
 }

@@ -95,7 +95,11 @@ fn same_model(name: &str, config: &EdmdConfig, tol: Tol) {
          CPU MAE at step {last}: {:?}",
         c.n_samples,
         c.model.a.nrows(),
-        if tol.mae.is_some() { "relative" } else { "absolute" },
+        if tol.mae.is_some() {
+            "relative"
+        } else {
+            "absolute"
+        },
         mae(&c, last)
     );
     assert!(da <= tol.a, "{name}: A differs by {da:e}");
@@ -108,9 +112,8 @@ fn same_model(name: &str, config: &EdmdConfig, tol: Tol) {
 #[test]
 fn the_degree_17_pendulum_model_on_the_gpu_is_the_cpus() {
     let mut config = EdmdConfig::new(bkde::SystemKind::Pendulum);
-    config.dictionary = DictionarySpec::Polynomial(
-        PolynomialSpec::legendre(17).with_angles(&[0]).unwrap(),
-    );
+    config.dictionary =
+        DictionarySpec::Polynomial(PolynomialSpec::legendre(17).with_angles(&[0]).unwrap());
     config.kde.rcond = Some(0.0);
     same_model("pendulum, trigonometric Legendre 17", &config, FLOOR);
 }
@@ -135,7 +138,11 @@ fn rbf100_and_cable3_switch_models_on_the_gpu_are_the_cpus() {
         form: bkde::switching::SwitchForm::Integrals,
     });
     config.steps = Some(50);
-    same_model("cable3, Legendre 2 + switch integrals 9 x 3", &config, EXACT);
+    same_model(
+        "cable3, Legendre 2 + switch integrals 9 x 3",
+        &config,
+        EXACT,
+    );
     // Through the Gram solver too, on a smaller set (switch degree 1, 70 observables, 2,729
     // pairs: the in-shader lift of 532 observables costs minutes on lavapipe): the switch
     // lift in the shader and its f64 sums, in the GPU's order. Those sums are the CPU's to
@@ -192,7 +199,9 @@ fn auto_picks_f64_where_the_adapter_has_it() {
     };
     assert_eq!(ctx.precision(), want, "{}", ctx.summary());
     assert!(
-        ctx.summary().to_string().contains(&format!("kernels in {}", want.real().wgsl())),
+        ctx.summary()
+            .to_string()
+            .contains(&format!("kernels in {}", want.real().wgsl())),
         "{}",
         ctx.summary()
     );
@@ -205,7 +214,13 @@ fn an_f64_request_without_shader_f64_is_a_clear_error() {
     let e = Precision::resolve(GpuPrecision::F64, false, "Apple M2 (Metal)")
         .unwrap_err()
         .to_string();
-    for part in ["SHADER_F64", "Apple M2 (Metal)", "df64", "f32", "--device cpu"] {
+    for part in [
+        "SHADER_F64",
+        "Apple M2 (Metal)",
+        "df64",
+        "f32",
+        "--device cpu",
+    ] {
         assert!(e.contains(part), "{part}: {e}");
     }
     assert_eq!(

@@ -223,7 +223,13 @@ fn cases() -> Vec<Case> {
                 v.push((x, y));
             }
         }
-        v.extend([(-8.0, 1.0 / 3.0), (2.0, 1024.0), (2.0, -1074.0), (2.0, 0.5), (-2.0, 3.0)]);
+        v.extend([
+            (-8.0, 1.0 / 3.0),
+            (2.0, 1024.0),
+            (2.0, -1074.0),
+            (2.0, 0.5),
+            (-2.0, 3.0),
+        ]);
         v
     };
     let atan2s = |r: &mut ChaCha8Rng| {
@@ -503,7 +509,10 @@ fn f64_elementary_functions_match_libm() {
             ));
         }
     }
-    eprintln!("f64 elementary functions against libm on {}:", ctx.summary().name);
+    eprintln!(
+        "f64 elementary functions against libm on {}:",
+        ctx.summary().name
+    );
     for line in report {
         eprintln!("  {line}");
     }

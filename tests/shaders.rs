@@ -38,7 +38,11 @@ fn every_composed_shader_validates() {
         validate(&c.name, &c.source, caps);
     }
     // Every kernel in both scalar types, both methods.
-    for name in ["flow/cable3/rk8/f64", "flow/pendulum/rk4/f32", "sample/cable3/f64"] {
+    for name in [
+        "flow/cable3/rk8/f64",
+        "flow/pendulum/rk4/f32",
+        "sample/cable3/f64",
+    ] {
         assert!(sources.iter().any(|c| c.name == name), "no {name}");
     }
 }
@@ -53,12 +57,32 @@ fn the_f64_kernels_need_float64_and_the_df64_ones_do_not() {
         .validate(&parse("f64 probe", src))
         .is_ok()
     };
-    assert!(!without_f64(&shader::gram_source(Precision::F64, true, None)));
-    assert!(!without_f64(&shader::gram_source(Precision::F32, true, None)));
-    assert!(without_f64(&shader::gram_source(Precision::Df64, true, None)));
+    assert!(!without_f64(&shader::gram_source(
+        Precision::F64,
+        true,
+        None
+    )));
+    assert!(!without_f64(&shader::gram_source(
+        Precision::F32,
+        true,
+        None
+    )));
+    assert!(without_f64(&shader::gram_source(
+        Precision::Df64,
+        true,
+        None
+    )));
     let pendulum = include_str!("../shaders/pendulum.wgsl");
-    assert!(!without_f64(&shader::flow_source(pendulum, RkMethod::Rk4, Real::F64)));
-    assert!(without_f64(&shader::flow_source(pendulum, RkMethod::Rk4, Real::F32)));
+    assert!(!without_f64(&shader::flow_source(
+        pendulum,
+        RkMethod::Rk4,
+        Real::F64
+    )));
+    assert!(without_f64(&shader::flow_source(
+        pendulum,
+        RkMethod::Rk4,
+        Real::F32
+    )));
 }
 
 fn struct_size(module: &naga::Module, name: &str) -> u32 {
@@ -95,7 +119,10 @@ fn uniform_structs_match_their_wgsl_layout() {
         let flow = parse("flow", &shader::flow_source(pendulum, RkMethod::Rk4, real));
         // `h`, one `Real`, at byte 32 ([`Real::words`]); the host's struct holds the rest.
         assert_eq!(member_offset(&flow, "FlowParams", "h"), 32);
-        assert!(struct_size(&flow, "FlowParams") as usize <= host, "{real:?}");
+        assert!(
+            struct_size(&flow, "FlowParams") as usize <= host,
+            "{real:?}"
+        );
     }
     let sample = parse(
         "sample",
@@ -129,7 +156,10 @@ fn the_header_carries_the_rust_constants() {
         assert!(h.contains(&format!("alias Real = {ty};")), "{h}");
         assert!(h.contains(&format!("const WG: u32 = {}u;", shader::WG)));
         assert!(h.contains(&format!("const PER: u32 = {}u;", shader::HALTON_PER)));
-        assert!(h.contains(&format!("const ROOT_TIME_TOL: Real = {tol};")), "{h}");
+        assert!(
+            h.contains(&format!("const ROOT_TIME_TOL: Real = {tol};")),
+            "{h}"
+        );
         // The Gram kernels stage the same bytes of rows whatever the precision.
         let (rows, rrows) = shader::rows(real);
         assert_eq!(rows as u64 * real.bytes(), shader::ROWS as u64 * 4);

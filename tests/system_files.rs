@@ -181,8 +181,8 @@ fn validate(name: &str, src: &str) {
         naga::valid::Capabilities::empty()
     };
     naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
-    .validate(&module)
-    .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
+        .validate(&module)
+        .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
 }
 
 #[test]
@@ -195,11 +195,7 @@ fn every_shipped_files_generated_wgsl_validates() {
         for real in [Real::F64, Real::F32] {
             validate(
                 &format!("flow/{name}/{real:?}"),
-                &bkde::gpu::shader::flow_source(
-                    &w.source,
-                    bkde::integrate::RkMethod::Rk4,
-                    real,
-                ),
+                &bkde::gpu::shader::flow_source(&w.source, bkde::integrate::RkMethod::Rk4, real),
             );
             validate(
                 &format!("sample/{name}/{real:?}"),

@@ -822,9 +822,8 @@ fn interruptible<T: Send>(
             Ok::<_, std::io::Error>(worker.join().unwrap_or_else(|p| Err(p)))
         })
     });
-    let result = result.map_err(|e| {
-        PyRuntimeError::new_err(format!("could not start the fit's thread: {e}"))
-    })?;
+    let result = result
+        .map_err(|e| PyRuntimeError::new_err(format!("could not start the fit's thread: {e}")))?;
     match result {
         Ok(Ok(v)) => match watch.take_error() {
             Some(e) => Err(e),

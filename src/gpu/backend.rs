@@ -138,9 +138,9 @@ impl Gpu {
     ) -> Result<Vec<f64>> {
         check_dynamics(sys)?;
         check_states(states, sys.dim())?;
-        let out = self.flow_kernel(sys, integrator.method())?.run(
-            &self.ctx, sys, integrator, states, None, steps,
-        )?;
+        let out = self
+            .flow_kernel(sys, integrator.method())?
+            .run(&self.ctx, sys, integrator, states, None, steps)?;
         ensure_finite(&out, || {
             format!(
                 "{} GPU flow map output (the integration blew up)",
@@ -325,7 +325,9 @@ impl Reduction for GramReduction<'_> {
             Real::F64 => crate::kde::Reduced::GpuGramF64,
             Real::F32 => crate::kde::Reduced::GpuGram,
         };
-        Ok(Factor::from_gram(&g, self.obs.dim(), self.obs.state_dim(), self.n)?
-            .with_reduction(reduction))
+        Ok(
+            Factor::from_gram(&g, self.obs.dim(), self.obs.state_dim(), self.n)?
+                .with_reduction(reduction),
+        )
     }
 }

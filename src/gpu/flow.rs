@@ -196,8 +196,7 @@ impl FlowKernel {
         let mut out = Vec::with_capacity(n * steps * d);
         for (i, chunk) in states.chunks(per_chunk * d).enumerate() {
             let c = chunk.len() / d;
-            ctx.queue()
-                .write_buffer(&state_buf, 0, &real.encode(chunk));
+            ctx.queue().write_buffer(&state_buf, 0, &real.encode(chunk));
             if let Some(u) = inputs {
                 let at = i * per_chunk * p;
                 ctx.queue()

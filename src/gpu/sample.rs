@@ -138,7 +138,11 @@ impl PointsKernel {
             &format!("points/{dim}d/{}", real.wgsl()),
             &shader::points_source(dim, real),
             &["points_main", "points_direct"],
-            &[(1, Access::Uniform), (2, Access::ReadWrite), (7, Access::Read)],
+            &[
+                (1, Access::Uniform),
+                (2, Access::ReadWrite),
+                (7, Access::Read),
+            ],
         )?;
         Ok(Self {
             pipelines,
@@ -186,7 +190,8 @@ impl PointsKernel {
         }
         let real = self.real;
         let row = self.dim as u64 * real.bytes();
-        let box_buf = ctx.real_buffer("points box", real, &SampleParams::reals(bounds, 0.0, 0.0))?;
+        let box_buf =
+            ctx.real_buffer("points box", real, &SampleParams::reals(bounds, 0.0, 0.0))?;
         let per = (ctx.max_binding_bytes() / row)
             .clamp(1, MAX_POINTS_BLOCK)
             .min(n.max(1));

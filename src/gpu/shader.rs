@@ -3,8 +3,7 @@
 
 use super::precision::{GramPrecision, Precision, Real};
 use crate::integrate::{
-    ExplicitTableau, RkMethod, MAX_EVENTS_PER_SUBSTEP, MAX_ROOT_ITERATIONS, RK4, RK8,
-    ROOT_TIME_TOL,
+    ExplicitTableau, RkMethod, MAX_EVENTS_PER_SUBSTEP, MAX_ROOT_ITERATIONS, RK4, RK8, ROOT_TIME_TOL,
 };
 use crate::observables::{RbfKernel, ShaderLiftKind};
 use crate::polynomial::PolyBasis;
@@ -171,13 +170,12 @@ fn tableau_source<const N: usize>(t: &ExplicitTableau<N>, real: Real) -> String 
             ));
         }
     }
-    let out: String = t
-        .b
-        .iter()
-        .enumerate()
-        .filter(|(_, &b)| b != 0.0)
-        .map(|(i, &b)| format!(" + h * {} * k{i}[c]", real.literal(b)))
-        .collect();
+    let out: String =
+        t.b.iter()
+            .enumerate()
+            .filter(|(_, &b)| b != 0.0)
+            .map(|(i, &b)| format!(" + h * {} * k{i}[c]", real.literal(b)))
+            .collect();
     format!(
         "fn rk_step(x: State, mode: u32, h: Real) -> State {{\n{body}    var out = x;\n    for (var c = 0u; c < DIM; c++) {{\n        out[c] = out[c]{out};\n    }}\n    return out;\n}}\n"
     )

@@ -121,7 +121,10 @@ fn expr(r: &Resolved) -> Result<String, NoWgsl> {
         Resolved::State(i) => format!("x[{i}u]"),
         Resolved::Input(i) => format!("input({i}u)"),
         Resolved::Define(i) => format!("d_{i}"),
-        Resolved::On(i) => format!("select(Real(0.0), Real(1.0), (mode & {}u) != 0u)", 1u32 << i),
+        Resolved::On(i) => format!(
+            "select(Real(0.0), Real(1.0), (mode & {}u) != 0u)",
+            1u32 << i
+        ),
         Resolved::Neg(a) => format!("(-{})", expr(a)?),
         Resolved::Powi(a, n) => match n {
             0 => "Real(1.0)".to_string(),
