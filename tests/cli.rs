@@ -2824,3 +2824,60 @@ fn gpu_precision_is_chosen_said_and_recorded() {
     }
     assert!(!out.exists());
 }
+
+/// Output files inside any bkde run directory (one holding a `.bkde-run` marker), or below
+/// one, are refused before any work, naming the run: `sample` and `simulate --output`
+/// would otherwise replace `metrics.json` or `A.npy` of a run that still says `complete`.
+#[test]
+fn outputs_inside_another_run_are_refused_naming_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let o = bkde(&args_of(&tiny_edmd(&run, "5")));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let metrics = std::fs::read(run.join("metrics.json")).unwrap();
+    std::fs::create_dir(run.join("sub")).unwrap();
+    for target in [run.join("metrics.json"), run.join("sub/points.csv")] {
+        let o = bkde(&[
+            "sample",
+            "--system",
+            "pendulum",
+            "--raw",
+            "10",
+            "--output",
+            p(&target),
+        ]);
+        assert!(!o.status.success());
+        let err = stderr(&o);
+        assert!(
+            err.contains("inside the bkde run") && err.contains(p(&run)),
+            "{err}"
+        );
+        let o = bkde(&[
+            "simulate",
+            "--system",
+            "pendulum",
+            "--input",
+            p(&run.join("validation_initial_states.csv")),
+            "--steps",
+            "2",
+            "--output",
+            p(&target),
+        ]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("inside the bkde run"), "{}", stderr(&o));
+    }
+    assert_eq!(std::fs::read(run.join("metrics.json")).unwrap(), metrics);
+    assert!(!run.join("sub/points.csv").exists());
+    // Beside the run, not in it: written.
+    let beside = dir.path().join("points.csv");
+    let o = bkde(&[
+        "sample",
+        "--system",
+        "pendulum",
+        "--raw",
+        "10",
+        "--output",
+        p(&beside),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}

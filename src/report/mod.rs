@@ -14,7 +14,8 @@ pub mod summary;
 pub use crate::data::npy::read_npy;
 pub use npy::write_npy;
 pub use output::{
-    check_output_file, write_atomic, AtomicFile, Committed, OutputDir, RunMarker, RunStatus,
+    check_command_output, check_output_file, write_atomic, AtomicFile, Committed, OutputDir,
+    RunMarker, RunStatus,
 };
 
 use std::io::Write;

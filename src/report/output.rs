@@ -287,8 +287,7 @@ pub fn check_output_file(path: &Path) -> Result<()> {
             "a file path, not a directory",
         ));
     }
-    let parent = path.parent().filter(|p| !p.as_os_str().is_empty());
-    if let Some(parent) = parent {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         if !parent.is_dir() {
             return Err(Error::invalid(
                 "output file",
@@ -300,15 +299,46 @@ pub fn check_output_file(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Checks a command's output files before any work: each writable
-/// ([`check_output_file`]), none inside `protected` (the directory of the model the command
+/// Checks a command's own output file (`--output`, `--plot`) before any work:
+/// [`check_output_file`], and in no bkde run directory ([`run_holding`]): the run's marker
+/// lists its files, so a file written there could replace one of them, and would be
+/// deleted with the run.
+pub fn check_command_output(path: &Path) -> Result<()> {
+    check_output_file(path)?;
+    let parent = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    if let Some(run) = run_holding(parent) {
+        return Err(Error::File {
+            path: path.to_path_buf(),
+            message: format!(
+                "the output is inside the bkde run {} (it holds a {RUN_MARKER} marker): \
+                 writing there could replace that run's files; write it elsewhere",
+                run.display()
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// The bkde run directory (one holding a [`RUN_MARKER`]) that `dir` is or lies in, if any.
+pub fn run_holding(dir: &Path) -> Option<PathBuf> {
+    let dir = dir.canonicalize().ok()?;
+    dir.ancestors()
+        .find(|d| d.join(RUN_MARKER).is_file())
+        .map(Path::to_path_buf)
+}
+
+/// Checks a command's output files before any work: each writable and in no run
+/// ([`check_command_output`]), none inside `protected` (the directory of the model the command
 /// reads, [`check_outside`]), no two the same file, and each with the extension its role
 /// needs when one is given (`Some("png")` for a figure). `outputs` pairs each path with the
 /// option that named it (`--output`, `--plot`).
 pub fn check_outputs(outputs: &[(&Path, &str, Option<&str>)], protected: &Path) -> Result<()> {
     for (i, (path, what, ext)) in outputs.iter().enumerate() {
-        check_output_file(path)?;
         check_outside(path, protected, what)?;
+        check_command_output(path)?;
         if let Some(ext) = ext {
             let ok = path
                 .extension()

@@ -67,7 +67,7 @@ pub fn exec(a: Args) -> Result<()> {
     }
     // The output is checked before the benchmark, not after minutes of it.
     if let Some(path) = &a.output {
-        bkde::report::check_output_file(path)?;
+        bkde::report::check_command_output(path)?;
     }
     let report = bkde::bench::run(
         &config,

@@ -32,7 +32,7 @@ pub fn exec(a: Args) -> Result<()> {
         .count
         .request()
         .context("give the number of points with --raw N or --accepted N")?;
-    bkde::report::check_output_file(&a.output)?;
+    bkde::report::check_command_output(&a.output)?;
     let dev = a.device.select()?;
     let bars = Bars::new();
     let total = match request {

@@ -34,7 +34,7 @@ pub fn exec(a: Args) -> Result<()> {
     )?
     .with_method(a.system.integrator);
     let (sys, integ) = (&setup.sys, &setup.integrator);
-    bkde::report::check_output_file(&a.output)?;
+    bkde::report::check_command_output(&a.output)?;
     let x0 = read_states_csv(&a.input, sys.state_names())?;
     let dev = a.device.select()?;
     let t = Instant::now();
