@@ -2881,3 +2881,26 @@ fn outputs_inside_another_run_are_refused_naming_the_run() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+/// An interrupt after the new run landed (while the run it replaced is being removed)
+/// says that the run landed and exits 0: the destination holds the complete new run and
+/// nothing of the old one is left, whether the file system exchanged the two or the old
+/// one was set aside first.
+#[test]
+fn an_interrupt_after_the_commit_says_the_run_landed() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("r");
+    for point in ["interrupt-after-exchange", "no-exchange,interrupt-after-aside"] {
+        let first = tiny_edmd(&run, "5");
+        assert!(bkde(&args_of(&first)).status.success());
+        let old = std::fs::read(run.join("A.npy")).unwrap();
+        let second = tiny_edmd(&run, "7");
+        let o = bkde_env(&args_of(&second), &[("BKDE_TEST_FAULT", point)]);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(0), "{point}: {err}");
+        assert!(err.contains("landed") && !err.contains("nothing was written"), "{point}: {err}");
+        assert_ne!(std::fs::read(run.join("A.npy")).unwrap(), old, "{point}");
+        assert!(run.join(".bkde-run").is_file(), "{point}");
+        assert!(hidden_in(dir.path()).is_empty(), "{point}: {:?}", hidden_in(dir.path()));
+    }
+}

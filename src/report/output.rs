@@ -88,40 +88,68 @@ impl RunMarker {
     }
 }
 
-/// Paths to remove if the process is interrupted: staging files and directories, and a
-/// previous run being removed after its replacement is in place.
-static STAGED: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+/// What the process has on disk that an interrupt must remove or report, under one lock.
+#[derive(Default)]
+struct Registry {
+    /// Staging files and directories: unfinished outputs.
+    staged: Vec<PathBuf>,
+    /// Previous runs being removed after their replacement landed (the exchanged staging
+    /// path, or the aside directory): removed on an interrupt, but not unfinished work.
+    leftovers: Vec<PathBuf>,
+    /// Run directories this process committed.
+    landed: Vec<PathBuf>,
+}
 
-fn staged_lock() -> MutexGuard<'static, Vec<PathBuf>> {
-    STAGED.lock().unwrap_or_else(|e| e.into_inner())
+static REGISTRY: Mutex<Registry> = Mutex::new(Registry {
+    staged: Vec::new(),
+    leftovers: Vec::new(),
+    landed: Vec::new(),
+});
+
+fn registry() -> MutexGuard<'static, Registry> {
+    REGISTRY.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 fn register(path: &Path) {
-    staged_lock().push(path.to_path_buf());
+    registry().staged.push(path.to_path_buf());
 }
 
 fn unregister(path: &Path) {
-    staged_lock().retain(|p| p != path);
+    registry().staged.retain(|p| p != path);
 }
 
-/// Removes every staged file and directory of this process and returns how many there
-/// were. For a signal handler: it holds the registry's lock, so it never runs in the
-/// middle of a commit's renames (it waits for them), and nothing can be staged after it.
-/// The caller is expected to exit right after.
-pub fn remove_staged() -> usize {
-    let mut staged = staged_lock();
-    let n = staged.len();
-    for p in staged.drain(..) {
+/// What an interrupt found ([`remove_staged`]).
+#[derive(Debug)]
+pub struct Interrupted {
+    /// Unfinished outputs removed.
+    pub unfinished: usize,
+    /// Run directories that had landed before the interrupt, complete.
+    pub landed: Vec<PathBuf>,
+}
+
+/// Removes every staged file and directory of this process, and any previous run still
+/// being removed after its replacement landed, and says what there was. For a signal
+/// handler: it holds the registry's lock, so it never runs in the middle of a commit's
+/// renames (it waits for them), and nothing can be staged after it. The caller is
+/// expected to exit right after.
+pub fn remove_staged() -> Interrupted {
+    let mut reg = registry();
+    let unfinished = reg.staged.len();
+    let Registry {
+        staged, leftovers, ..
+    } = &mut *reg;
+    for p in staged.drain(..).chain(leftovers.drain(..)) {
         let _ = if p.is_dir() {
             fs::remove_dir_all(&p)
         } else {
             fs::remove_file(&p)
         };
     }
+    let landed = reg.landed.clone();
     // The lock is leaked on purpose: a commit that was waiting for it must not go on to
     // rename a directory that was just removed while the process exits.
-    std::mem::forget(staged);
-    n
+    std::mem::forget(reg);
+    Interrupted { unfinished, landed }
 }
 
 #[cfg(feature = "fault-injection")]
@@ -586,13 +614,13 @@ pub fn commit_all(mut files: Vec<AtomicFile>) -> Result<()> {
             .sync_all()
             .map_err(|e| Error::io(&f.staged, e))?;
     }
-    let mut lock = staged_lock();
+    let mut lock = registry();
     for f in &mut files {
         fs::rename(&f.staged, &f.target).map_err(|e| Error::io(&f.target, e))?;
         f.committed = true;
         // Unregistered under the same lock: an interrupt that waited for it finds nothing
         // staged and says so truthfully (not "nothing was written").
-        lock.retain(|p| p != &f.staged);
+        lock.staged.retain(|p| p != &f.staged);
         // An interrupt here waits for the lock: every file lands, or (before) none.
         interrupt_point("interrupt-between-outputs");
     }
@@ -814,13 +842,14 @@ impl OutputDir {
     /// Replaces `dest` by the staged directory.
     fn move_into(&mut self, dest: &Path) -> Result<()> {
         let staged = self.staged.clone();
-        let mut lock = staged_lock();
+        let mut lock = registry();
         if !dest.exists() {
             match fs::rename(&staged, dest) {
                 Ok(()) => {
                     self.committed = true;
                     // Unregistered under the lock, as in [`commit_all`].
-                    lock.retain(|p| p != &staged);
+                    lock.staged.retain(|p| p != &staged);
+                    lock.landed.push(dest.to_path_buf());
                     return Ok(());
                 }
                 // Another process's run landed there first: replace it as any run (the
@@ -830,12 +859,18 @@ impl OutputDir {
             }
         }
         if !fault("no-exchange") && exchange(&staged, dest)? {
-            // The previous run now sits at the staging name; remove it.
+            // The previous run now sits at the staging name: no longer unfinished work,
+            // a leftover to remove, and the new run has landed. All under the lock, so an
+            // interrupt from here on says so.
             self.committed = true;
+            lock.staged.retain(|p| p != &staged);
+            lock.leftovers.push(staged.clone());
+            lock.landed.push(dest.to_path_buf());
             drop(lock);
             kill_point("kill-after-exchange");
+            interrupt_point("interrupt-after-exchange");
             fs::remove_dir_all(&staged).map_err(|e| Error::io(&staged, e))?;
-            unregister(&staged);
+            registry().leftovers.retain(|p| p != &staged);
             return Ok(());
         }
         let aside = beside(dest, "old", std::process::id())?;
@@ -849,12 +884,13 @@ impl OutputDir {
             return Err(Error::io(dest, e));
         }
         self.committed = true;
-        let mut lock = lock;
-        lock.retain(|p| p != &staged);
-        lock.push(aside.clone());
+        lock.staged.retain(|p| p != &staged);
+        lock.leftovers.push(aside.clone());
+        lock.landed.push(dest.to_path_buf());
         drop(lock);
+        interrupt_point("interrupt-after-aside");
         fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
-        unregister(&aside);
+        registry().leftovers.retain(|p| p != &aside);
         Ok(())
     }
 }

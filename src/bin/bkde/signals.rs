@@ -3,7 +3,9 @@
 
 /// Blocks SIGINT, SIGTERM and SIGHUP in every thread (call it before any thread starts:
 /// they inherit the mask) and waits for them in one thread of its own, which removes the
-/// staged outputs and exits with 130. No work happens in a signal handler.
+/// staged outputs and exits with 128 + the signal (0 when the run had already landed,
+/// complete, and only the removal of the run it replaced was cut short). No work happens in
+/// a signal handler.
 pub fn watch_interrupts() {
     #[cfg(unix)]
     // SAFETY: the sigset is initialised by sigemptyset before use; pthread_sigmask and
@@ -24,11 +26,32 @@ pub fn watch_interrupts() {
                 let set = watched;
                 let mut sig = 0;
                 while libc::sigwait(&set.0, &mut sig) != 0 {}
-                let n = bkde::report::output::remove_staged();
-                if n > 0 {
-                    eprintln!("interrupted: removed the unfinished outputs; nothing was written");
-                } else {
-                    eprintln!("interrupted");
+                let found = bkde::report::output::remove_staged();
+                let landed: Vec<String> = found
+                    .landed
+                    .iter()
+                    .map(|d| d.display().to_string())
+                    .collect();
+                match (found.unfinished, landed.is_empty()) {
+                    // The run is complete where it belongs: what was interrupted is the
+                    // removal of the run it replaced, which is finished here.
+                    (0, false) => {
+                        eprintln!(
+                            "interrupted after the run landed in {}: it is complete",
+                            landed.join(", ")
+                        );
+                        std::process::exit(0);
+                    }
+                    (_, false) => eprintln!(
+                        "interrupted: {} landed, complete; removed the unfinished outputs",
+                        landed.join(", ")
+                    ),
+                    (0, true) => eprintln!("interrupted"),
+                    (_, true) => {
+                        eprintln!(
+                            "interrupted: removed the unfinished outputs; nothing was written"
+                        )
+                    }
                 }
                 std::process::exit(128 + sig);
             });
