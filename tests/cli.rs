@@ -2890,7 +2890,10 @@ fn outputs_inside_another_run_are_refused_naming_the_run() {
 fn an_interrupt_after_the_commit_says_the_run_landed() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("r");
-    for point in ["interrupt-after-exchange", "no-exchange,interrupt-after-aside"] {
+    for point in [
+        "interrupt-after-exchange",
+        "no-exchange,interrupt-after-aside",
+    ] {
         let first = tiny_edmd(&run, "5");
         assert!(bkde(&args_of(&first)).status.success());
         let old = std::fs::read(run.join("A.npy")).unwrap();
@@ -2898,9 +2901,56 @@ fn an_interrupt_after_the_commit_says_the_run_landed() {
         let o = bkde_env(&args_of(&second), &[("BKDE_TEST_FAULT", point)]);
         let err = stderr(&o);
         assert_eq!(o.status.code(), Some(0), "{point}: {err}");
-        assert!(err.contains("landed") && !err.contains("nothing was written"), "{point}: {err}");
+        assert!(
+            err.contains("landed") && !err.contains("nothing was written"),
+            "{point}: {err}"
+        );
         assert_ne!(std::fs::read(run.join("A.npy")).unwrap(), old, "{point}");
         assert!(run.join(".bkde-run").is_file(), "{point}");
-        assert!(hidden_in(dir.path()).is_empty(), "{point}: {:?}", hidden_in(dir.path()));
+        assert!(
+            hidden_in(dir.path()).is_empty(),
+            "{point}: {:?}",
+            hidden_in(dir.path())
+        );
     }
+}
+
+/// `--threads` is bounded: 0 and 100,000 (which took minutes to start a pool) are refused
+/// before any work, naming the range; 1 runs.
+#[test]
+fn threads_out_of_range_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.csv");
+    for n in ["0", "100000"] {
+        let o = bkde(&[
+            "--threads",
+            n,
+            "sample",
+            "--system",
+            "pendulum",
+            "--raw",
+            "10",
+            "--output",
+            p(&out),
+        ]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("--threads must be between 1 and"),
+            "{}",
+            stderr(&o)
+        );
+        assert!(!out.exists());
+    }
+    let o = bkde(&[
+        "--threads",
+        "1",
+        "sample",
+        "--system",
+        "pendulum",
+        "--raw",
+        "10",
+        "--output",
+        p(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
 }

@@ -65,9 +65,19 @@ fn main() -> ExitCode {
     }
 }
 
+/// The most worker threads `--threads` may ask for, per available core.
+const MAX_THREADS_PER_CORE: usize = 16;
+
 fn run(cli: Cli) -> Result<()> {
     if let Some(n) = cli.threads {
-        anyhow::ensure!(n >= 1, "--threads must be at least 1");
+        // Beyond 16 per core a pool only adds stacks (2 MiB each) and contention; 100,000
+        // threads took minutes to start.
+        let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+        let most = MAX_THREADS_PER_CORE * cores;
+        anyhow::ensure!(
+            (1..=most).contains(&n),
+            "--threads must be between 1 and {most} ({MAX_THREADS_PER_CORE} per core on this machine's {cores}), not {n}"
+        );
         rayon::ThreadPoolBuilder::new()
             .num_threads(n)
             .build_global()
