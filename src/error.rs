@@ -125,6 +125,15 @@ pub enum Error {
 /// `Result` with [`Error`].
 pub type Result<T> = std::result::Result<T, Error>;
 
+/// A value for a message: a number whose decimal form is long (an f64's `Display` writes
+/// 1e300 with 301 digits) in scientific notation, anything else as it is.
+fn short_number(text: String) -> String {
+    match text.parse::<f64>() {
+        Ok(v) if text.len() > 20 && v.is_finite() => format!("{v:e}"),
+        _ => text,
+    }
+}
+
 impl Error {
     /// Shorthand for [`Error::InvalidParameter`].
     pub fn invalid(
@@ -134,7 +143,7 @@ impl Error {
     ) -> Self {
         Error::InvalidParameter {
             name,
-            value: value.to_string(),
+            value: short_number(value.to_string()),
             expected,
         }
     }
@@ -180,5 +189,31 @@ pub fn ensure_finite(values: &[f64], context: impl FnOnce() -> String) -> Result
         Some(i) => Err(Error::NonFinite {
             context: format!("{} (element {i}: {})", context(), values[i]),
         }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_numbers_in_messages_are_scientific() {
+        let e = Error::invalid("dt", 1e300, "a positive number");
+        assert_eq!(
+            e.to_string(),
+            "invalid value for `dt`: 1e300 (expected a positive number)"
+        );
+        let e = Error::invalid("dt", 1e-300, "x");
+        assert!(e.to_string().contains("`dt`: 1e-300 "), "{e}");
+        // Short values and names are left as they are.
+        assert!(Error::invalid("dt", 0.5, "x")
+            .to_string()
+            .contains("`dt`: 0.5 "));
+        assert!(Error::invalid("n", "abc", "x")
+            .to_string()
+            .contains("`n`: abc "));
+        assert!(Error::invalid("n", 12345678901234567890u64, "x")
+            .to_string()
+            .contains("`n`: 12345678901234567890 "));
     }
 }
