@@ -73,7 +73,10 @@ class _Model(_Lifted):
         ``rollout="reencode"`` lifts every predicted state again (the paper's evaluation);
         ``"linear"`` is ``z_t = A^t z(x_0)``.
         """
-        return self._model().predict(as_states(x0, self._dim(), "x0"), int(steps), rollout)
+        x = as_states(x0, self._dim(), "x0")
+        if len(x) == 0 and int(steps) >= 1:
+            return np.empty((0, int(steps) + 1, self._dim()))
+        return self._model().predict(x, int(steps), rollout)
 
     def score(self, X, Y) -> float:
         """The coefficient of determination R² of the one-step predictions of ``Y`` from
@@ -446,10 +449,14 @@ class BKDE(_Model):
         x p``, or one ``steps x p`` for all; ``steps`` is then ``u``'s)."""
         x = as_states(x0, self._dim(), "x0")
         if u is None:
+            if len(x) == 0 and int(steps) >= 1:
+                return np.empty((0, int(steps) + 1, self._dim()))
             return self._model().predict(x, int(steps), rollout, stable)
         ua = np.asarray(u, dtype=np.float64)
         if ua.ndim == 2:
             ua = np.broadcast_to(ua, (x.shape[0],) + ua.shape)
+        if len(x) == 0 and ua.ndim == 3 and ua.shape[0] == 0 and ua.shape[1] >= 1:
+            return np.empty((0, ua.shape[1] + 1, self._dim()))
         return self._model().predict(x, ua.shape[1], rollout, stable, np.ascontiguousarray(ua))
 
     @property

@@ -255,6 +255,32 @@ impl PySystem {
     }
 }
 
+/// `(lo, hi)` pairs from any array-like of shape `(n, 2)`: a list of tuples or of lists,
+/// a NumPy array (read through `numpy.asarray(..., float64)`).
+fn pairs(what: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec<(f64, f64)>> {
+    let py = obj.py();
+    let shape_error = || {
+        PyValueError::new_err(format!(
+            "{what}: expected (lo, hi) pairs, an array-like of shape (n, 2)"
+        ))
+    };
+    let arr = py
+        .import("numpy")?
+        .call_method1("asarray", (obj, "float64"))
+        .map_err(|_| shape_error())?;
+    if arr.getattr("ndim")?.extract::<usize>()? == 1
+        && arr.getattr("size")?.extract::<usize>()? == 0
+    {
+        return Ok(Vec::new());
+    }
+    let arr: PyReadonlyArray2<'_, f64> = arr.extract().map_err(|_| shape_error())?;
+    let view = arr.as_array();
+    if view.ncols() != 2 {
+        return Err(shape_error());
+    }
+    Ok(view.rows().into_iter().map(|r| (r[0], r[1])).collect())
+}
+
 /// Finite `(lo, hi)` pairs as intervals (their order is checked where they are used).
 fn intervals(what: &str, v: Vec<(f64, f64)>) -> PyResult<Vec<Interval>> {
     if v.iter().any(|(lo, hi)| !(lo.is_finite() && hi.is_finite())) {
@@ -323,14 +349,14 @@ impl PySystem {
     fn from_function(
         py: Python<'_>,
         states: Vec<String>,
-        bounds: Vec<(f64, f64)>,
+        bounds: Bound<'_, PyAny>,
         dt: f64,
         flow_map: Option<Py<PyAny>>,
         rhs: Option<Py<PyAny>>,
         energy: Option<Py<PyAny>>,
         h_max: Option<f64>,
         inputs: Option<Vec<String>>,
-        input_bounds: Option<Vec<(f64, f64)>>,
+        input_bounds: Option<Bound<'_, PyAny>>,
         substeps: usize,
         block_size: usize,
         name: String,
@@ -341,8 +367,14 @@ impl PySystem {
         let input_names = inputs.unwrap_or_default();
         let spec = ExternalSpec {
             name,
-            bounds: intervals("bounds", bounds)?,
-            input_bounds: intervals("input_bounds", input_bounds.unwrap_or_default())?,
+            bounds: intervals("bounds", pairs("bounds", &bounds)?)?,
+            input_bounds: intervals(
+                "input_bounds",
+                match &input_bounds {
+                    Some(b) => pairs("input_bounds", b)?,
+                    None => Vec::new(),
+                },
+            )?,
             input_names,
             dt,
             h_max,
@@ -1982,7 +2014,7 @@ impl PyMpc {
         horizon: usize,
         q: Option<Vec<f64>>,
         r: Option<Vec<f64>>,
-        bounds: Option<Vec<(f64, f64)>>,
+        bounds: Option<Bound<'_, PyAny>>,
         u_ref: Option<Bound<'_, PyAny>>,
         disturbance: &str,
         sqp_iterations: usize,
@@ -2035,7 +2067,7 @@ impl PyMpc {
             q: q.unwrap_or_else(|| bkde::experiment::control::default_q(d)),
             r: r.unwrap_or_else(|| vec![bkde::experiment::control::DEFAULT_R; p]),
             bounds: match (bounds, &system) {
-                (Some(b), _) => intervals("bounds", b)?,
+                (Some(b), _) => intervals("bounds", pairs("bounds", &b)?)?,
                 (None, Some(s)) => s.get().sys.input_bounds().to_vec(),
                 (None, None) => {
                     return Err(PyValueError::new_err(

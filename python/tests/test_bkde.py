@@ -677,3 +677,16 @@ def test_bilinear_fit_inputs_round_trips_with_the_cli(pendulum, tmp_path):
     assert plan["inputs"].shape == (5, 1) and plan["qps"] >= 1
     with pytest.raises(ValueError, match="exact QR"):
         base.fit_inputs(model_class="bilinear", solver="gram", samples=4000)
+
+
+def test_bounds_take_any_array_like_and_no_states_predict_nothing(pendulum):
+    rhs = lambda x, u=None: -x
+    for bounds in ([(0, 1), (0, 2)], [[0, 1], [0, 2]], np.array([[0.0, 1.0], [0.0, 2.0]])):
+        s = bkde.System.from_function(states=["a", "b"], bounds=bounds, dt=0.1, rhs=rhs)
+        assert s.bounds == [(0.0, 1.0), (0.0, 2.0)]
+    for bad in ([0, 1], [[0, 1, 2]], "ab"):
+        with pytest.raises(ValueError, match="bounds"):
+            bkde.System.from_function(states=["a"], bounds=bad, dt=0.1, rhs=rhs)
+    model = bkde.EDMD(n_rbf=10).fit(system=pendulum, samples=2000)
+    out = model.predict(np.zeros((0, 2)), 3)
+    assert out.shape == (0, 4, 2) and out.dtype == np.float64
