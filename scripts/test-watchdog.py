@@ -59,8 +59,9 @@ def main() -> int:
     reader.start()
     while child.poll() is None:
         time.sleep(1.0)
+        now = time.monotonic()
         with lock:
-            over = [(name, time.monotonic() - t0) for name, t0 in running.items() if time.monotonic() - t0 > args.per_test]
+            over = [(name, now - t0) for name, t0 in running.items() if now - t0 > args.per_test]
         if over:
             name, secs = over[0]
             print(

@@ -114,18 +114,16 @@ impl FlowKernel {
         self.real
     }
 
-    /// `steps` flow steps of every state (row-major): returns `n x steps` states,
-    /// state `k` at step `t` (1-based) at row `k * steps + t - 1`. With `inputs` (`p`
-    /// values per state, row-major) each state's input is held over its steps: `F(x, u)`.
-    pub fn run(
+    /// Checks a [`run`](Self::run)'s arguments against the kernel and the system; the
+    /// number of states and of inputs per state.
+    fn check(
         &self,
-        ctx: &GpuContext,
         sys: &dyn System,
         integrator: &Integrator,
         states: &[f64],
         inputs: Option<&[f64]>,
         steps: usize,
-    ) -> Result<Vec<f64>> {
+    ) -> Result<(usize, usize)> {
         if integrator.method() != self.method {
             return Err(Error::Gpu(format!(
                 "a {} flow kernel asked to integrate with {}",
@@ -169,6 +167,23 @@ impl FlowKernel {
         if n == 0 {
             return Err(Error::EmptySampleSet("no states to integrate".into()));
         }
+        Ok((n, p))
+    }
+
+    /// `steps` flow steps of every state (row-major): returns `n x steps` states,
+    /// state `k` at step `t` (1-based) at row `k * steps + t - 1`. With `inputs` (`p`
+    /// values per state, row-major) each state's input is held over its steps: `F(x, u)`.
+    pub fn run(
+        &self,
+        ctx: &GpuContext,
+        sys: &dyn System,
+        integrator: &Integrator,
+        states: &[f64],
+        inputs: Option<&[f64]>,
+        steps: usize,
+    ) -> Result<Vec<f64>> {
+        let (n, p) = self.check(sys, integrator, states, inputs, steps)?;
+        let d = self.dim;
         let w = wgsl_of(sys)?;
         let real = self.real;
         let sys_buf = ctx.real_buffer("flow sys", real, &sys_params(&w.params)?)?;
