@@ -572,3 +572,243 @@ fn lockstep_lanes_integrate_every_file_exactly_as_one_state_at_a_time() {
         }
     }
 }
+
+/// A one-state file (`x` in [-1, 1], no energy) with right-hand side `rhs` and the
+/// `[define]` lines `define`.
+fn one_state(rhs: &str, define: &str) -> String {
+    format!("states = [\"x\"]\ndt = 0.01\n\n[define]\n{define}\n[rhs]\nx = \"{rhs}\"\n\n[box]\nx = [-1, 1]\n")
+}
+
+fn parse_text(text: &str) -> bkde::Result<FileSystem> {
+    FileSystem::parse(Path::new("bad.toml"), text, Default::default())
+}
+
+/// The file's rhs at x = 0.5.
+fn rhs_at_half(sys: &FileSystem) -> f64 {
+    let mut dx = [0.0];
+    sys.rhs_forced(&[0.5], &[], 0, &mut dx);
+    dx[0]
+}
+
+fn repeat(s: &str, n: usize) -> String {
+    s.repeat(n)
+}
+
+/// The first 200 characters of a message (some quote a long expression).
+fn head(s: impl ToString) -> String {
+    s.to_string().chars().take(200).collect()
+}
+
+/// Expressions deeper than `expr::MAX_DEPTH` (1000) are refused at their place, naming the
+/// limit, where they used to overflow the stack of a later pass (rc 134, or SIGSEGV in
+/// Python). This test runs on a harness thread of 2 MiB, a quarter of a main thread's.
+#[test]
+fn expressions_deeper_than_the_limit_are_errors_at_their_place() {
+    let depth = bkde::system::file::MAX_DEPTH;
+    assert_eq!(depth, 1000);
+    let nest = "parentheses and calls nest more than 1000 deep here (the limit)";
+    let ops = "the expression nests more than 1000 operations deep here (the limit)";
+    let cases = [
+        // The shapes of the probe that overflowed.
+        (
+            "a flat sum of 30,000 terms",
+            format!("x{}", repeat(" + x", 29_999)),
+            ops,
+        ),
+        (
+            "10,000 nested parentheses",
+            format!("{}x{}", repeat("(", 10_000), repeat(")", 10_000)),
+            nest,
+        ),
+        (
+            "10,000 nested calls",
+            format!("{}x{}", repeat("sin(", 10_000), repeat(")", 10_000)),
+            nest,
+        ),
+        (
+            "100,000 unary minuses",
+            format!("{}x", repeat("-", 100_000)),
+            ops,
+        ),
+        (
+            "x^x^... 10,000 high",
+            format!("x{}", repeat("^x", 10_000)),
+            ops,
+        ),
+        // One past each limit.
+        (
+            "a sum of 1001 terms",
+            format!("x{}", repeat(" + x", depth)),
+            ops,
+        ),
+        (
+            "1001 nested parentheses",
+            format!("{}x{}", repeat("(", depth + 1), repeat(")", depth + 1)),
+            nest,
+        ),
+        (
+            "1000 unary minuses",
+            format!("{}x", repeat("-", depth)),
+            ops,
+        ),
+    ];
+    for (what, rhs, message) in cases {
+        let e = parse_text(&one_state(&rhs, ""))
+            .map(|_| ())
+            .unwrap_err()
+            .to_string();
+        // `[rhs]` is line 7; the column is where the limit is crossed.
+        assert!(e.starts_with("bad.toml:7:"), "{what}: {}", head(&e));
+        assert!(e.contains("rhs.x: "), "{what}: {e}");
+        assert!(e.contains(message), "{what}: {e}");
+    }
+}
+
+/// At the limits every pass runs, on the CPU and into WGSL that naga takes (its parser
+/// refuses expressions nested about 200 deep, so the piece binds deep subtrees to `let`s),
+/// and the GPU flows like the CPU where an adapter is present.
+#[test]
+fn expressions_at_the_limit_load_compute_and_build_for_the_gpu() {
+    let depth = bkde::system::file::MAX_DEPTH;
+    let cases = [
+        // (rhs, its value at x = 0.5)
+        (format!("x{}", repeat(" + x", depth - 1)), 500.0),
+        (
+            format!("{}x{}", repeat("(", depth), repeat(")", depth)),
+            0.5,
+        ),
+        (format!("{}x", repeat("-", depth - 1)), -0.5),
+        (
+            format!("{}x{}", repeat("abs(", depth - 1), repeat(")", depth - 1)),
+            0.5,
+        ),
+        // x^1^1^...: right-associative, 500 high.
+        (format!("x{}", repeat("^1", 499)), 0.5),
+        // ((x^2)^2)^2... 60 deep: the piece once wrote `a` twice per level (2^60 bytes).
+        (format!("{}x{}", repeat("(", 60), repeat("^2)", 60)), 0.0),
+    ];
+    let gpu = common::gpu_at(bkde::gpu::GpuPrecision::F64).map(|c| bkde::gpu::Gpu::new(c.clone()));
+    for (rhs, value) in cases {
+        let what = &rhs[..rhs.len().min(40)];
+        let sys =
+            parse_text(&one_state(&rhs, "")).unwrap_or_else(|e| panic!("{what}: {}", head(e)));
+        assert_eq!(rhs_at_half(&sys), value, "{what}");
+        let w = sys.wgsl().unwrap_or_else(|| panic!("{what}: no WGSL"));
+        assert!(
+            w.source.len() < 200_000,
+            "{what}: {} bytes of WGSL",
+            w.source.len()
+        );
+        use bkde::gpu::Real;
+        for real in [Real::F64, Real::F32] {
+            validate(
+                &format!("flow/{what}/{real:?}"),
+                &bkde::gpu::shader::flow_source(&w.source, bkde::integrate::RkMethod::Rk4, real),
+            );
+        }
+        if let Some(gpu) = &gpu {
+            let x: Vec<f64> = (0..64).map(|i| -1.0 + i as f64 / 32.0).collect();
+            let integ = Integrator::for_system(&sys);
+            let g = gpu.flow_map(&sys, &integ, &x).unwrap();
+            let c = Cpu.flow_map(&sys, &integ, &x).unwrap();
+            // f64 on both; 1e-12 of the box leaves room for a driver that reorders the sum.
+            let worst = box_error(&g, &c, &sys);
+            assert!(worst < 1e-12, "{what}: GPU against CPU {worst:e}");
+        }
+    }
+}
+
+/// A chain of 10,000 `[define]` intermediates, written in either order, loads, computes,
+/// and builds for the GPU: definitions are resolved, ordered and compiled one at a time,
+/// not by recursion through the chain (which overflowed the stack). A cycle through the
+/// whole chain is still named.
+#[test]
+fn a_long_chain_of_definitions_loads_in_either_order() {
+    let n = 10_000;
+    let lines: Vec<String> = (0..n)
+        .map(|k| match k {
+            0 => "d0 = \"x\"".to_string(),
+            k => format!("d{k} = \"d{} + 1\"", k - 1),
+        })
+        .collect();
+    let rhs = format!("d{}", n - 1);
+    for (order, define) in [
+        ("in order", lines.join("\n")),
+        (
+            "reversed",
+            lines.iter().rev().cloned().collect::<Vec<_>>().join("\n"),
+        ),
+    ] {
+        let sys = parse_text(&one_state(&rhs, &define)).unwrap_or_else(|e| panic!("{order}: {e}"));
+        assert_eq!(rhs_at_half(&sys), 0.5 + (n - 1) as f64, "{order}");
+        let w = sys.wgsl().unwrap();
+        validate(
+            &format!("flow/chain {order}/F64"),
+            &bkde::gpu::shader::flow_source(
+                &w.source,
+                bkde::integrate::RkMethod::Rk4,
+                bkde::gpu::Real::F64,
+            ),
+        );
+    }
+    let mut cyclic = lines.clone();
+    cyclic[0] = format!("d0 = \"d{} + x\"", n - 1);
+    let e = parse_text(&one_state(&rhs, &cyclic.join("\n")))
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("is defined in terms of itself"), "{}", head(&e));
+}
+
+/// An expression of more than `expr::MAX_NODES` nodes (here 480,000 in a tree 1,000 deep)
+/// and a file over `MAX_FILE_BYTES` are refused before they are built; a system file
+/// that never ends (`/dev/zero`) is read only up to the limit.
+#[test]
+fn oversized_expressions_and_files_are_refused() {
+    let group = format!("(x{})", repeat(" + x", 599));
+    let rhs = format!("{group}{}", repeat(&format!(" + {group}"), 399));
+    let e = parse_text(&one_state(&rhs, ""))
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(e.starts_with("bad.toml:7:"), "{}", head(&e));
+    assert!(
+        e.contains("more than 200000 terms and operations (the limit)"),
+        "{e}"
+    );
+
+    let limit = bkde::system::file::MAX_FILE_BYTES;
+    let padded = format!("{}{}", one_state("x", ""), repeat("#", limit));
+    let e = parse_text(&padded).map(|_| ()).unwrap_err().to_string();
+    assert_eq!(
+        e,
+        "bad.toml: larger than 2 MiB, the limit for a system file"
+    );
+    let e = FileSystem::load(Path::new("/dev/zero"), Default::default())
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert_eq!(
+        e,
+        "/dev/zero: larger than 2 MiB, the limit for a system file"
+    );
+}
+
+/// The GPU keeps its kernels per system: two files of one name (a file edited and loaded
+/// again in one Python session) get their own, where the second used to run the first's.
+#[test]
+fn two_files_of_one_name_get_their_own_gpu_kernels() {
+    let Some(ctx) = common::gpu() else { return };
+    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let x: Vec<f64> = (0..64).map(|i| -1.0 + i as f64 / 32.0).collect();
+    for rhs in ["x", "-x", "2 * x"] {
+        let sys = parse_text(&one_state(rhs, "")).unwrap();
+        let integ = Integrator::for_system(&sys);
+        let g = gpu.flow_map(&sys, &integ, &x).unwrap();
+        let c = Cpu.flow_map(&sys, &integ, &x).unwrap();
+        let worst = box_error(&g, &c, &sys);
+        assert!(worst < 1e-6, "rhs {rhs}: GPU against CPU {worst:e}");
+        let a = sample(&gpu, &sys, SampleRequest::Raw(1000), 0, &|_| {}).unwrap();
+        assert_eq!(a.len(), 1000, "rhs {rhs}");
+    }
+}

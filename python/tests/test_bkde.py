@@ -152,6 +152,25 @@ def test_selection_reports_its_table(pendulum):
     assert model.dictionary_.startswith("legendre")
 
 
+def test_untrusted_system_files_are_errors_not_crashes(tmp_path):
+    # These shapes overflowed the stack of a later pass and killed the interpreter
+    # (SIGSEGV, no message); each is now a ValueError naming the place and the limit.
+    head = 'states = ["x"]\ndt = 0.01\n\n[rhs]\nx = "'
+    tail = '"\n\n[box]\nx = [-1, 1]\n'
+    for rhs, limit in [
+        ("x" + " + x" * 29_999, "nests more than 1000 operations deep"),
+        ("(" * 10_000 + "x" + ")" * 10_000, "parentheses and calls nest more than 1000 deep"),
+        ("-" * 100_000 + "x", "nests more than 1000 operations deep"),
+    ]:
+        path = tmp_path / "deep.toml"
+        path.write_text(head + rhs + tail)
+        with pytest.raises(ValueError, match=r"deep\.toml:5:\d+: rhs\.x: .*" + limit):
+            bkde.System.from_toml(path)
+    path.write_text(head + "x" + tail + "#" * (2 << 20))
+    with pytest.raises(ValueError, match="larger than 2 MiB, the limit for a system file"):
+        bkde.System.from_toml(path)
+
+
 def test_bad_input_raises(pendulum, tmp_path):
     with pytest.raises(ValueError, match="system"):
         bkde.System.builtin("pendulumm")

@@ -16,10 +16,32 @@ use crate::observables::{Observables, ShaderLiftKind};
 use crate::system::System;
 use crate::trajectory::Trajectories;
 
+/// What a system's kernels are built from: its name, its WGSL piece (two files of one
+/// name, or a file edited and loaded again, differ only there) and its sizes. The
+/// parameters are uploaded at each run, so they are not part of it.
+#[derive(Clone, PartialEq, Eq, Hash)]
+struct SystemKey {
+    name: &'static str,
+    source: Option<String>,
+    dim: usize,
+    inputs: usize,
+}
+
+impl SystemKey {
+    fn of(sys: &dyn System) -> Self {
+        Self {
+            name: sys.name(),
+            source: sys.wgsl().map(|w| w.source.into_owned()),
+            dim: sys.dim(),
+            inputs: sys.input_dim(),
+        }
+    }
+}
+
 #[derive(Default)]
 struct Cache {
-    sample: HashMap<&'static str, Arc<SampleKernel>>,
-    flow: HashMap<(&'static str, RkMethod), Arc<FlowKernel>>,
+    sample: HashMap<SystemKey, Arc<SampleKernel>>,
+    flow: HashMap<(SystemKey, RkMethod), Arc<FlowKernel>>,
     gram: HashMap<Option<(usize, ShaderLiftKind)>, Arc<GramKernel>>,
 }
 
@@ -70,7 +92,7 @@ impl Gpu {
     fn flow_kernel(&self, sys: &dyn System, method: RkMethod) -> Result<Arc<FlowKernel>> {
         self.cached(
             |c| &mut c.flow,
-            (sys.name(), method),
+            (SystemKey::of(sys), method),
             || FlowKernel::new(&self.ctx, sys, method),
         )
     }
@@ -168,7 +190,7 @@ impl Compute for Gpu {
         }
         let kernel = self.cached(
             |c| &mut c.sample,
-            sys.name(),
+            SystemKey::of(sys),
             || SampleKernel::new(&self.ctx, sys),
         )?;
         kernel.run(&self.ctx, sys, start, count)

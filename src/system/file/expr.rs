@@ -3,12 +3,9 @@
 //! `+ - * / ^`, unary minus, parentheses, numbers (`1`, `0.5`, `1e-3`), names and calls
 //! `f(a, b)`. Precedence, lowest first: `+ -` (left), `* /` (left), unary `-`, `^` (right),
 //! so `-x^2 = -(x^2)`, `2^3^2 = 2^9` and `a - b - c = (a - b) - c`, as in mathematics and
-//! in Python (`**`). The grammar is `expr.pest`; pest's Pratt parser applies the precedence.
-
-use std::sync::LazyLock;
+//! in Python (`**`). The grammar is `expr.pest`; [`build`] applies the precedence.
 
 use pest::iterators::Pairs;
-use pest::pratt_parser::{Assoc, Op, PrattParser};
 use pest::Parser;
 
 /// Byte range of a node in the expression's text.
@@ -75,6 +72,18 @@ impl Expr {
     }
 }
 
+impl Expr {
+    /// The expression written back for a message: its first 60 characters and `...` when
+    /// longer (a subtree can hold [`MAX_NODES`] nodes).
+    pub fn brief(&self) -> String {
+        let text = self.to_string();
+        match text.char_indices().nth(60) {
+            Some((cut, _)) => format!("{}...", &text[..cut]),
+            None => text,
+        }
+    }
+}
+
 /// The expression written back with the parentheses its tree needs (for messages).
 impl std::fmt::Display for Expr {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -130,16 +139,20 @@ pub struct SyntaxError {
 #[grammar = "system/file/expr.pest"]
 struct Grammar;
 
-static PRATT: LazyLock<PrattParser<Rule>> = LazyLock::new(|| {
-    PrattParser::new()
-        .op(Op::infix(Rule::add, Assoc::Left) | Op::infix(Rule::sub, Assoc::Left))
-        .op(Op::infix(Rule::mul, Assoc::Left) | Op::infix(Rule::div, Assoc::Left))
-        .op(Op::prefix(Rule::neg))
-        .op(Op::infix(Rule::pow, Assoc::Right))
-});
+/// The deepest expression tree a system file may hold, and the deepest nesting of
+/// parentheses and calls. The later passes (resolving, the bytecode, the WGSL piece,
+/// messages, dropping the tree) recurse over one expression's tree, so this depth bounds
+/// their stack; a test runs every pass at it on a thread of 2 MiB (the test harness's). A
+/// longer sum is split with `[define]` intermediates, which the passes take one at a time.
+pub const MAX_DEPTH: usize = 1000;
+
+/// The most nodes (numbers, names, operators, calls) one expression may have: about a
+/// megabyte of text at the densest (`x+x+...`), and some 20 MB of tree.
+pub const MAX_NODES: usize = 200_000;
 
 /// Parses one expression.
 pub fn parse(text: &str) -> Result<Expr, SyntaxError> {
+    check_nesting(text)?;
     let mut pairs = Grammar::parse(Rule::formula, text).map_err(|e| {
         let offset = match e.location {
             pest::error::InputLocation::Pos(p) => p,
@@ -151,7 +164,32 @@ pub fn parse(text: &str) -> Result<Expr, SyntaxError> {
         }
     })?;
     let expr = pairs.next().expect("formula holds one expr");
-    build(expr.into_inner())
+    let mut nodes = 0;
+    build(expr.into_inner(), &mut nodes).map(|(e, _)| e)
+}
+
+/// Refuses parentheses (and calls) nested deeper than [`MAX_DEPTH`] before the grammar,
+/// whose rules recurse once per level, sees them.
+fn check_nesting(text: &str) -> Result<(), SyntaxError> {
+    let mut depth = 0usize;
+    for (i, b) in text.bytes().enumerate() {
+        match b {
+            b'(' => {
+                depth += 1;
+                if depth > MAX_DEPTH {
+                    return Err(SyntaxError {
+                        offset: i,
+                        message: format!(
+                            "parentheses and calls nest more than {MAX_DEPTH} deep here (the limit)"
+                        ),
+                    });
+                }
+            }
+            b')' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    Ok(())
 }
 
 /// A short message for a pest error: what was expected where.
@@ -190,73 +228,157 @@ fn span_of(pair: &pest::iterators::Pair<Rule>) -> Span {
     (s.start(), s.end())
 }
 
-fn build(pairs: Pairs<Rule>) -> Result<Expr, SyntaxError> {
-    PRATT
-        .map_primary(|p| -> Result<Expr, SyntaxError> {
-            let span = span_of(&p);
-            match p.as_rule() {
-                Rule::number => {
-                    let v: f64 = p.as_str().parse().map_err(|_| SyntaxError {
-                        offset: span.0,
-                        message: format!("`{}` is not a number", p.as_str()),
-                    })?;
-                    if !v.is_finite() {
-                        return Err(SyntaxError {
-                            offset: span.0,
-                            message: format!("`{}` is too large for a double", p.as_str()),
-                        });
-                    }
-                    Ok(Expr {
-                        node: Node::Num(v),
-                        span,
-                    })
-                }
-                Rule::ident => Ok(Expr {
-                    node: Node::Name(p.as_str().to_string()),
-                    span,
-                }),
-                Rule::call => {
-                    let mut inner = p.into_inner();
-                    let name = inner.next().expect("a call starts with its name");
-                    let args = inner
-                        .map(|a| build(a.into_inner()))
-                        .collect::<Result<Vec<_>, _>>()?;
-                    Ok(Expr {
-                        node: Node::Call(name.as_str().to_string(), args),
-                        span,
-                    })
-                }
-                Rule::expr => build(p.into_inner()),
-                r => unreachable!("primary {r:?}"),
-            }
-        })
-        .map_prefix(|op, rhs| {
-            let rhs = rhs?;
-            let span = (op.as_span().start(), rhs.span.1);
-            Ok(Expr {
-                node: Node::Neg(Box::new(rhs)),
-                span,
-            })
-        })
-        .map_infix(|lhs, op, rhs| {
-            let (lhs, rhs) = (lhs?, rhs?);
-            let op = match op.as_rule() {
-                Rule::add => BinOp::Add,
-                Rule::sub => BinOp::Sub,
-                Rule::mul => BinOp::Mul,
-                Rule::div => BinOp::Div,
-                Rule::pow => BinOp::Pow,
-                r => unreachable!("infix {r:?}"),
-            };
-            let span = (lhs.span.0, rhs.span.1);
-            Ok(Expr {
-                node: Node::Bin(op, Box::new(lhs), Box::new(rhs)),
-                span,
-            })
-        })
-        .parse(pairs)
+/// An operator waiting on the stack of [`build`]: unary minus or a binary operator, with
+/// the offset of its symbol.
+#[derive(Clone, Copy)]
+enum Pending {
+    Neg(usize),
+    Bin(BinOp, usize),
 }
 
+impl Pending {
+    /// Whether this operator, on the stack, applies before the binary `next` is pushed:
+    /// it binds tighter, or as tight and `next` is left-associative.
+    fn applies_before(self, next: BinOp) -> bool {
+        let p = match self {
+            Self::Neg(_) => 3,
+            Self::Bin(op, _) => op.precedence(),
+        };
+        let q = next.precedence();
+        p > q || (p == q && next != BinOp::Pow)
+    }
+}
+
+/// The tree of one `expr` (operands and operators in a row), with its depth.
+///
+/// Precedence by two stacks (Dijkstra's shunting yard), not recursion, so `- - ... x` or
+/// `x ^ x ^ ... x` costs no stack; only parentheses and calls recurse, and
+/// [`check_nesting`] bounds them. Each node's depth is checked against [`MAX_DEPTH`] as
+/// it is made, and the count of nodes against [`MAX_NODES`].
+fn build(pairs: Pairs<Rule>, nodes: &mut usize) -> Result<(Expr, usize), SyntaxError> {
+    let mut operands: Vec<(Expr, usize)> = Vec::new();
+    let mut pending: Vec<Pending> = Vec::new();
+    for p in pairs {
+        let at = p.as_span().start();
+        let op = match p.as_rule() {
+            Rule::neg => {
+                pending.push(Pending::Neg(at));
+                continue;
+            }
+            Rule::add => BinOp::Add,
+            Rule::sub => BinOp::Sub,
+            Rule::mul => BinOp::Mul,
+            Rule::div => BinOp::Div,
+            Rule::pow => BinOp::Pow,
+            _ => {
+                operands.push(primary(p, nodes)?);
+                continue;
+            }
+        };
+        while let Some(&top) = pending.last() {
+            if !top.applies_before(op) {
+                break;
+            }
+            pending.pop();
+            apply(top, &mut operands, nodes)?;
+        }
+        pending.push(Pending::Bin(op, at));
+    }
+    while let Some(top) = pending.pop() {
+        apply(top, &mut operands, nodes)?;
+    }
+    let out = operands.pop().expect("an expr holds an operand");
+    debug_assert!(operands.is_empty(), "every operator took its operands");
+    Ok(out)
+}
+
+/// Counts a new node of depth `depth`, made at `offset`, against the limits.
+fn count(nodes: &mut usize, depth: usize, offset: usize) -> Result<(), SyntaxError> {
+    *nodes += 1;
+    let message = if *nodes > MAX_NODES {
+        format!("the expression has more than {MAX_NODES} terms and operations (the limit)")
+    } else if depth > MAX_DEPTH {
+        format!("the expression nests more than {MAX_DEPTH} operations deep here (the limit)")
+    } else {
+        return Ok(());
+    };
+    Err(SyntaxError {
+        offset,
+        message: format!("{message}: split it with [define] intermediates"),
+    })
+}
+
+/// Applies a pending operator to the operands on top of the stack.
+fn apply(
+    op: Pending,
+    operands: &mut Vec<(Expr, usize)>,
+    nodes: &mut usize,
+) -> Result<(), SyntaxError> {
+    let (b, db) = operands.pop().expect("an operator has an operand after it");
+    let (node, span, depth) = match op {
+        Pending::Neg(at) => {
+            let span = (at, b.span.1);
+            (Node::Neg(Box::new(b)), span, db + 1)
+        }
+        Pending::Bin(op, _) => {
+            let (a, da) = operands
+                .pop()
+                .expect("a binary operator has an operand before it");
+            let span = (a.span.0, b.span.1);
+            (
+                Node::Bin(op, Box::new(a), Box::new(b)),
+                span,
+                da.max(db) + 1,
+            )
+        }
+    };
+    let at = match op {
+        Pending::Neg(at) | Pending::Bin(_, at) => at,
+    };
+    count(nodes, depth, at)?;
+    operands.push((Expr { node, span }, depth));
+    Ok(())
+}
+
+/// A number, a name, a call or a parenthesised expression, with its depth.
+fn primary(
+    p: pest::iterators::Pair<Rule>,
+    nodes: &mut usize,
+) -> Result<(Expr, usize), SyntaxError> {
+    let span = span_of(&p);
+    let (node, depth) = match p.as_rule() {
+        Rule::number => {
+            let v: f64 = p.as_str().parse().map_err(|_| SyntaxError {
+                offset: span.0,
+                message: format!("`{}` is not a number", p.as_str()),
+            })?;
+            if !v.is_finite() {
+                return Err(SyntaxError {
+                    offset: span.0,
+                    message: format!("`{}` is too large for a double", p.as_str()),
+                });
+            }
+            (Node::Num(v), 1)
+        }
+        Rule::ident => (Node::Name(p.as_str().to_string()), 1),
+        Rule::call => {
+            let mut inner = p.into_inner();
+            let name = inner.next().expect("a call starts with its name");
+            let mut args = Vec::new();
+            let mut depth = 0;
+            for a in inner {
+                let (e, d) = build(a.into_inner(), nodes)?;
+                depth = depth.max(d);
+                args.push(e);
+            }
+            (Node::Call(name.as_str().to_string(), args), depth + 1)
+        }
+        Rule::expr => return build(p.into_inner(), nodes),
+        r => unreachable!("primary {r:?}"),
+    };
+    count(nodes, depth, span.0)?;
+    Ok((Expr { node, span }, depth))
+}
 #[cfg(test)]
 mod tests {
     use super::*;

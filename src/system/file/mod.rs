@@ -38,6 +38,8 @@ pub mod expr;
 pub mod program;
 pub mod wgsl;
 
+pub use expr::{MAX_DEPTH, MAX_NODES};
+
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 
@@ -201,12 +203,30 @@ impl FileSystem {
     /// Reads, checks and compiles the system file at `path`; `options` override `dt`, the
     /// parameter `damping` and the input box (`[-u_max, u_max]` for every input).
     pub fn load(path: &Path, options: SystemOptions) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        use std::io::Read;
+        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        // One byte past the limit is enough to refuse (a pipe or /dev/zero ends there too).
+        let mut bytes = Vec::new();
+        file.take(MAX_FILE_BYTES as u64 + 1)
+            .read_to_end(&mut bytes)
+            .map_err(|e| Error::io(path, e))?;
+        if bytes.len() > MAX_FILE_BYTES {
+            return Err(too_large(path));
+        }
+        let text = String::from_utf8(bytes).map_err(|e| {
+            Error::io(
+                path,
+                std::io::Error::new(std::io::ErrorKind::InvalidData, e),
+            )
+        })?;
         Self::parse(path, &text, options)
     }
 
     /// [`FileSystem::load`] of a file's text (`path` names it in errors).
     pub fn parse(path: &Path, text: &str, options: SystemOptions) -> Result<Self> {
+        if text.len() > MAX_FILE_BYTES {
+            return Err(too_large(path));
+        }
         Loader {
             path,
             text,
@@ -1075,6 +1095,20 @@ pub fn shipped(name: &str) -> Result<FileSystem> {
         text,
         SystemOptions::default(),
     )
+}
+
+/// The largest system file bkde reads (2 MiB): a file holds a few expressions of at most
+/// [`expr::MAX_NODES`] nodes each, and its trees take some 100 times its size in memory.
+pub const MAX_FILE_BYTES: usize = 2 << 20;
+
+fn too_large(path: &Path) -> Error {
+    Error::File {
+        path: path.to_path_buf(),
+        message: format!(
+            "larger than {} MiB, the limit for a system file",
+            MAX_FILE_BYTES >> 20
+        ),
+    }
 }
 
 /// RK4 substeps per `dt` when a file gives none.

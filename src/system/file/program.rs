@@ -333,37 +333,82 @@ impl Scope {
         &self.defs
     }
 
-    /// The resolved tree of definition `i` (resolved on first use).
+    /// The resolved tree of definition `i` (resolved on first use, after the definitions
+    /// it reads).
     pub fn def(&mut self, i: usize) -> Result<(Resolved, Uses), ExprError> {
-        match &self.state[i] {
-            DefState::Done(r, u) => return Ok((r.clone(), *u)),
-            DefState::Active => {
-                let start = self.stack.iter().position(|&j| j == i).unwrap_or(0);
-                let mut chain: Vec<&str> = self.stack[start..]
-                    .iter()
-                    .map(|&j| self.defs[j].name.as_str())
-                    .collect();
-                chain.push(&self.defs[i].name);
-                let d = &self.defs[i];
-                return Err(ExprError {
-                    source: d.source,
-                    offset: 0,
-                    message: format!(
-                        "`{}` is defined in terms of itself: {}",
-                        d.name,
-                        chain.join(" -> ")
-                    ),
-                });
-            }
-            DefState::Todo => {}
+        if let DefState::Todo = self.state[i] {
+            self.settle(i)?;
         }
-        self.state[i] = DefState::Active;
-        self.stack.push(i);
+        match &self.state[i] {
+            DefState::Done(r, u) => Ok((r.clone(), *u)),
+            _ => Err(self.cycle(i)),
+        }
+    }
+
+    /// Resolves definition `root` and every definition it reads, each after those it reads,
+    /// by a depth-first walk with its own stack: a chain of 10,000 definitions costs no
+    /// call stack, and resolving one definition then meets only resolved names.
+    fn settle(&mut self, root: usize) -> Result<(), ExprError> {
+        self.state[root] = DefState::Active;
+        self.stack.push(root);
+        let mut frames = vec![(root, self.dependencies(root), 0)];
+        while let Some((d, deps, next)) = frames.last_mut() {
+            if let Some(&j) = deps.get(*next) {
+                *next += 1;
+                match self.state[j] {
+                    DefState::Done(..) => {}
+                    DefState::Active => return Err(self.cycle(j)),
+                    DefState::Todo => {
+                        self.state[j] = DefState::Active;
+                        self.stack.push(j);
+                        let deps = self.dependencies(j);
+                        frames.push((j, deps, 0));
+                    }
+                }
+            } else {
+                let d = *d;
+                frames.pop();
+                self.finish(d)?;
+                self.stack.pop();
+            }
+        }
+        Ok(())
+    }
+
+    /// The definitions definition `i`'s text names, in the order written (the name inside
+    /// `on(...)` is a switch's mode bit, not a read of its value).
+    fn dependencies(&self, i: usize) -> Vec<usize> {
+        let mut out = Vec::new();
+        let mut todo = vec![&self.defs[i].expr];
+        while let Some(e) = todo.pop() {
+            match &e.node {
+                Node::Name(n) => {
+                    if let Some(Sym::Def(j)) = self.names.get(n.as_str()) {
+                        out.push(*j);
+                    }
+                }
+                Node::Num(_) => {}
+                Node::Neg(a) => todo.push(a),
+                Node::Bin(_, a, b) => {
+                    todo.push(b);
+                    todo.push(a);
+                }
+                Node::Call(f, args) if f == ON && args.len() == 1 => {
+                    if !matches!(args[0].node, Node::Name(_)) {
+                        todo.push(&args[0]);
+                    }
+                }
+                Node::Call(_, args) => todo.extend(args.iter().rev()),
+            }
+        }
+        out
+    }
+
+    /// Resolves definition `i`, whose dependencies are resolved.
+    fn finish(&mut self, i: usize) -> Result<(), ExprError> {
         let expr = self.defs[i].expr.clone();
         let source = self.defs[i].source;
-        let out = self.resolve(&expr, source);
-        self.stack.pop();
-        let (r, uses) = out?;
+        let (r, uses) = self.resolve(&expr, source)?;
         let d = &self.defs[i];
         if d.kind == DefKind::Parameter && r.as_const().is_none() {
             let what = if uses.state {
@@ -382,8 +427,28 @@ impl Scope {
                 ),
             });
         }
-        self.state[i] = DefState::Done(r.clone(), uses);
-        Ok((r, uses))
+        self.state[i] = DefState::Done(r, uses);
+        Ok(())
+    }
+
+    /// The error for definition `i`, met again while it is being resolved.
+    fn cycle(&self, i: usize) -> ExprError {
+        let start = self.stack.iter().position(|&j| j == i).unwrap_or(0);
+        let mut chain: Vec<&str> = self.stack[start..]
+            .iter()
+            .map(|&j| self.defs[j].name.as_str())
+            .collect();
+        chain.push(&self.defs[i].name);
+        let d = &self.defs[i];
+        ExprError {
+            source: d.source,
+            offset: 0,
+            message: format!(
+                "`{}` is defined in terms of itself: {}",
+                d.name,
+                chain.join(" -> ")
+            ),
+        }
     }
 
     /// The value of a constant expression (a parameter, a bound, `dt`, `H_max`).
@@ -489,7 +554,11 @@ impl Scope {
                 let (rb, ub) = self.resolve(b, source)?;
                 let uses = ua.or(ub);
                 if *op == BinOp::Div && rb.as_const() == Some(0.0) {
-                    return Err(self.err(source, b.span, format!("division by zero: `{b}` is 0")));
+                    return Err(self.err(
+                        source,
+                        b.span,
+                        format!("division by zero: `{}` is 0", b.brief()),
+                    ));
                 }
                 match (ra.as_const(), rb.as_const(), op) {
                     (_, Some(n), BinOp::Pow) if n.fract() == 0.0 && n.abs() <= MAX_POWI => {
@@ -509,7 +578,10 @@ impl Scope {
                 return Err(self.err(
                     source,
                     e.span,
-                    format!("`{e}` is not finite ({v}) for the file's parameters"),
+                    format!(
+                        "`{}` is not finite ({v}) for the file's parameters",
+                        e.brief()
+                    ),
                 ));
             }
         }
@@ -600,39 +672,31 @@ impl Scope {
     }
 
     /// The definitions `roots` read, directly or through others, each after those it
-    /// reads (the order to compute them in).
-    pub fn needed_defs(&mut self, roots: &[Resolved]) -> Vec<usize> {
+    /// reads (the order to compute them in). A depth-first walk with its own stack, so a
+    /// long chain of definitions costs no call stack.
+    pub fn needed_defs(&self, roots: &[Resolved]) -> Vec<usize> {
         let mut order = Vec::new();
         let mut seen = vec![false; self.defs.len()];
         for r in roots {
-            self.visit(r, &mut seen, &mut order);
+            let mut frames: Vec<(Option<usize>, Vec<usize>, usize)> =
+                vec![(None, defines_in(r), 0)];
+            while let Some((d, deps, next)) = frames.last_mut() {
+                if let Some(&j) = deps.get(*next) {
+                    *next += 1;
+                    if !seen[j] {
+                        seen[j] = true;
+                        let deps = self.resolved_def(j).map(defines_in).unwrap_or_default();
+                        frames.push((Some(j), deps, 0));
+                    }
+                } else {
+                    if let Some(d) = *d {
+                        order.push(d);
+                    }
+                    frames.pop();
+                }
+            }
         }
         order
-    }
-
-    fn visit(&mut self, r: &Resolved, seen: &mut [bool], order: &mut Vec<usize>) {
-        match r {
-            Resolved::Define(i) => {
-                if !seen[*i] {
-                    seen[*i] = true;
-                    if let DefState::Done(d, _) = self.state[*i].clone() {
-                        self.visit(&d, seen, order);
-                    }
-                    order.push(*i);
-                }
-            }
-            Resolved::Neg(a) | Resolved::Powi(a, _) => self.visit(a, seen, order),
-            Resolved::Bin(_, a, b) => {
-                self.visit(a, seen, order);
-                self.visit(b, seen, order);
-            }
-            Resolved::Call(_, args) => {
-                for a in args {
-                    self.visit(a, seen, order);
-                }
-            }
-            Resolved::Const(_) | Resolved::State(_) | Resolved::Input(_) | Resolved::On(_) => {}
-        }
     }
 
     /// The resolved tree of a definition already resolved.
@@ -642,6 +706,25 @@ impl Scope {
             _ => None,
         }
     }
+}
+
+/// The intermediates `r` reads directly, in the order written.
+fn defines_in(r: &Resolved) -> Vec<usize> {
+    let mut out = Vec::new();
+    let mut todo = vec![r];
+    while let Some(r) = todo.pop() {
+        match r {
+            Resolved::Define(i) => out.push(*i),
+            Resolved::Neg(a) | Resolved::Powi(a, _) => todo.push(a),
+            Resolved::Bin(_, a, b) => {
+                todo.push(b);
+                todo.push(a);
+            }
+            Resolved::Call(_, args) => todo.extend(args.iter().rev()),
+            Resolved::Const(_) | Resolved::State(_) | Resolved::Input(_) | Resolved::On(_) => {}
+        }
+    }
+    out
 }
 
 /// One instruction. The registers are `[states | inputs | constants | results]`: the
@@ -710,15 +793,24 @@ thread_local! {
 impl Program {
     /// Compiles `roots` (resolved in `scope`).
     pub fn compile(scope: &Scope, roots: &[Resolved]) -> Self {
+        // The intermediates first, each after those it reads, so neither pass below
+        // follows a definition into another (a long chain costs no call stack).
+        let order = scope.needed_defs(roots);
+        let trees: Vec<&Resolved> = order
+            .iter()
+            .map(|&i| {
+                scope
+                    .resolved_def(i)
+                    .expect("a Define node refers to a resolved definition")
+            })
+            .collect();
         let mut consts = Vec::new();
         let mut const_index = HashMap::new();
-        let mut seen = vec![false; scope.defs.len()];
-        for r in roots {
-            collect_consts(scope, r, &mut consts, &mut const_index, &mut seen);
+        for r in trees.iter().copied().chain(roots) {
+            collect_consts(r, &mut consts, &mut const_index);
         }
         let (dim, inputs) = (scope.n_states, scope.n_inputs);
         let mut c = Compiler {
-            scope,
             code: Vec::new(),
             base: (dim + inputs + consts.len()) as u32,
             dim: dim as u32,
@@ -727,6 +819,10 @@ impl Program {
             memo: HashMap::new(),
             defs: HashMap::new(),
         };
+        for (&i, r) in order.iter().zip(&trees) {
+            let reg = c.emit(r);
+            c.defs.insert(i, reg);
+        }
         let outputs: Vec<u32> = roots.iter().map(|r| c.emit(r)).collect();
         let base = c.base;
         let (code, outputs) = fuse(c.code, outputs, base);
@@ -1022,14 +1118,8 @@ fn fuse(mut code: Vec<Inst>, mut outputs: Vec<u32>, base: u32) -> (Vec<Inst>, Ve
     (kept, outputs)
 }
 
-/// The constants `r` reads (through the intermediates too), each once, in first-use order.
-fn collect_consts(
-    scope: &Scope,
-    r: &Resolved,
-    consts: &mut Vec<f64>,
-    index: &mut HashMap<u64, u32>,
-    seen: &mut [bool],
-) {
+/// The constants `r` reads (not through the intermediates), each once, in first-use order.
+fn collect_consts(r: &Resolved, consts: &mut Vec<f64>, index: &mut HashMap<u64, u32>) {
     match r {
         Resolved::Const(v) => {
             index.entry(v.to_bits()).or_insert_with(|| {
@@ -1037,30 +1127,21 @@ fn collect_consts(
                 (consts.len() - 1) as u32
             });
         }
-        Resolved::Define(i) => {
-            if !seen[*i] {
-                seen[*i] = true;
-                if let Some(d) = scope.resolved_def(*i) {
-                    collect_consts(scope, d, consts, index, seen);
-                }
-            }
-        }
-        Resolved::Neg(a) | Resolved::Powi(a, _) => collect_consts(scope, a, consts, index, seen),
+        Resolved::Neg(a) | Resolved::Powi(a, _) => collect_consts(a, consts, index),
         Resolved::Bin(_, a, b) => {
-            collect_consts(scope, a, consts, index, seen);
-            collect_consts(scope, b, consts, index, seen);
+            collect_consts(a, consts, index);
+            collect_consts(b, consts, index);
         }
         Resolved::Call(_, args) => {
             for a in args {
-                collect_consts(scope, a, consts, index, seen);
+                collect_consts(a, consts, index);
             }
         }
-        Resolved::State(_) | Resolved::Input(_) | Resolved::On(_) => {}
+        Resolved::Define(_) | Resolved::State(_) | Resolved::Input(_) | Resolved::On(_) => {}
     }
 }
 
-struct Compiler<'a> {
-    scope: &'a Scope,
+struct Compiler {
     code: Vec<Inst>,
     /// Register of the first result.
     base: u32,
@@ -1073,7 +1154,7 @@ struct Compiler<'a> {
     defs: HashMap<usize, u32>,
 }
 
-impl Compiler<'_> {
+impl Compiler {
     fn push(&mut self, inst: Inst) -> u32 {
         self.code.push(inst);
         self.base + (self.code.len() - 1) as u32
@@ -1092,19 +1173,7 @@ impl Compiler<'_> {
                 self.memo.insert(*i, reg);
                 reg
             }
-            Resolved::Define(i) => {
-                if let Some(&reg) = self.defs.get(i) {
-                    return reg;
-                }
-                let def = self
-                    .scope
-                    .resolved_def(*i)
-                    .expect("a Define node refers to a resolved definition")
-                    .clone();
-                let reg = self.emit(&def);
-                self.defs.insert(*i, reg);
-                reg
-            }
+            Resolved::Define(i) => self.defs[i],
             Resolved::Neg(a) => {
                 let a = self.emit(a);
                 self.push(Inst::Neg(a))
