@@ -220,6 +220,11 @@ pub fn reserve(n: usize, states: usize, d: usize) -> Result<Vec<f64>> {
             size: "more values than an address space holds".into(),
             hint: "",
         })?;
+    crate::memory::check_fits(
+        || format!("{n} trajectories x {states} states x {d} values"),
+        total as f64 * 8.0,
+        " (bkde simulate and predict stream long outputs to a file)",
+    )?;
     let mut data = Vec::new();
     data.try_reserve_exact(total).map_err(|_| Error::Memory {
         what: format!("{n} trajectories x {states} states x {d} values"),

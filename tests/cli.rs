@@ -2954,3 +2954,42 @@ fn threads_out_of_range_are_refused() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+/// Sizes a user sets go through a memory check before their allocation: each is an error
+/// that names what does not fit (rc 1, no output), where it aborted (rc 134) on the
+/// allocation. The sizes are beyond any machine's memory (1e6 observables: a 128 TB
+/// factor), so the test does not depend on this one's.
+#[test]
+fn sizes_beyond_memory_are_refused_before_the_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let edmd = |extra: &[&str]| {
+        let mut args = vec!["edmd", "--system", "pendulum", "--accepted", "2000"];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--output-dir", p(&out)]);
+        args.iter().map(|s| s.to_string()).collect::<Vec<_>>()
+    };
+    let factor = "the least-squares factor of 1000002 observables (2000004 columns)";
+    for (args, message) in [
+        (edmd(&["--rbf", "1000000"]), factor),
+        (edmd(&["--rbf", "1000000", "--solver", "gram"]), factor),
+        (edmd(&["--select", "--select-rbf", "1000000"]), factor),
+        (
+            edmd(&["--rbf", "30", "--n-val", "100000000000"]),
+            "100000000000 validation trajectories of ",
+        ),
+    ] {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        fails(&args, message, &out);
+        fails(&args, "do not fit in memory (", &out);
+    }
+    let o = quick_run(&out, &["--set", "validation.count=1000000000000"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("1000000000000 validation trajectories")
+            && stderr(&o).contains("do not fit in memory"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists());
+}

@@ -300,6 +300,17 @@ impl<'a> Bkde<'a> {
             }
             TrainerKind::Burn => false,
         };
+        let rows = data.pairs.pairs.len();
+        let batch = match config.batch_size {
+            0 => rows,
+            b => b.min(rows),
+        };
+        crate::encoder::model::check_training_fits(
+            data.setup.sys.dim(),
+            &config.hidden,
+            batch,
+            native,
+        )?;
         let mut trainer = Trainer::new(
             config,
             compute,

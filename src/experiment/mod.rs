@@ -192,6 +192,15 @@ pub fn validation_truth_with(
         // The file's first `steps` steps (all it has when it is shorter).
         return Ok(truth.head(steps + 1));
     }
+    if let Validation::Seeded { count, .. } = spec {
+        // The truth and the model's predictions, each `count x (steps + 1) x d`.
+        let values = *count as f64 * (steps as f64 + 1.0) * setup.sys.dim() as f64;
+        crate::memory::check_fits(
+            || format!("{count} validation trajectories of {steps} steps"),
+            2.0 * 8.0 * values,
+            " (fewer validation trajectories, or fewer steps)",
+        )?;
+    }
     let x0 = spec.initial_states(setup.sys.as_ref())?;
     Cpu.trajectories(setup.sys.as_ref(), integrator, &x0, steps)
 }

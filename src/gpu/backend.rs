@@ -269,7 +269,7 @@ impl Compute for Gpu {
     ) -> Result<Box<dyn Reduction + 'a>> {
         Ok(match solver {
             Solver::Qr => Box::new(QrReduction::new(obs, default_block(obs.dim()))?),
-            Solver::Gram => Box::new(GramReduction::new(self, obs)),
+            Solver::Gram => Box::new(GramReduction::new(self, obs)?),
         })
     }
 
@@ -310,14 +310,22 @@ struct GramReduction<'a> {
 }
 
 impl<'a> GramReduction<'a> {
-    fn new(gpu: &'a Gpu, obs: &'a dyn Observables) -> Self {
-        let w = 2 * obs.dim();
-        Self {
+    fn new(gpu: &'a Gpu, obs: &'a dyn Observables) -> Result<Self> {
+        let m = obs.dim();
+        // The sums `[[R, Q^T], [Q, R']]`, a block's three `m x m` sums, and the solve's
+        // factorisation of `R` (about four more).
+        crate::memory::check_fits(
+            || format!("the Gram sums of {m} observables"),
+            8.0 * 11.0 * (m as f64).powi(2),
+            crate::kde::FEWER_OBSERVABLES,
+        )?;
+        let w = 2 * m;
+        Ok(Self {
             gpu,
             obs,
             g: DMatrix::zeros(w, w),
             n: 0,
-        }
+        })
     }
 }
 

@@ -31,6 +31,9 @@ use super::dense::{r_factor, to_nalgebra};
 use super::Gram;
 use crate::error::{ensure_finite, Error, Result};
 
+/// The hint of an out-of-memory error on a factor.
+pub const FEWER_OBSERVABLES: &str = " (fewer observables: a smaller dictionary)";
+
 /// Fewest rows per leaf block of the streamed QR ([`default_block`]).
 pub const MIN_BLOCK: usize = 4096;
 
@@ -303,7 +306,7 @@ impl QrReducer {
         if block == 0 {
             return Err(Error::invalid("QR block size", block, "at least 1 row"));
         }
-        Ok(Self {
+        let reducer = Self {
             m,
             p,
             d,
@@ -312,7 +315,30 @@ impl QrReducer {
             levels: Vec::new(),
             leaves: 0,
             rows: 0,
-        })
+        };
+        reducer.check_fits(0)?;
+        Ok(reducer)
+    }
+
+    /// An error unless the factors the tree holds, a merge's (four `w x w`: the two
+    /// factors, their stack of `2w` rows) and `rows` more rows of the width (lifted and
+    /// copied for the QR: three times) fit in memory. Checked when the reducer is made
+    /// (no rows) and before rows are read, so 10^5 observables (a 2·10^5-wide factor,
+    /// 320 GB) are refused at the start instead of aborting on the allocation.
+    fn check_fits(&self, rows: usize) -> Result<()> {
+        let w = self.width() as f64;
+        let held = self.levels.iter().flatten().count() as f64 + 4.0;
+        crate::memory::check_fits(
+            || {
+                format!(
+                    "the least-squares factor of {} observables ({} columns)",
+                    self.m,
+                    self.width()
+                )
+            },
+            8.0 * w * (held * w + 3.0 * rows as f64),
+            FEWER_OBSERVABLES,
+        )
     }
 
     /// Adds lifted rows: `z`, `zf` row-major, `m` values per sample (`z` with its `p`
@@ -351,13 +377,16 @@ impl QrReducer {
         while at < rows {
             let pending = self.pending.len() / w;
             if pending == 0 && rows - at >= self.block {
-                // At a leaf boundary: whole leaves straight from the source.
+                // At a leaf boundary: whole leaves straight from the source, a leaf per
+                // thread at a time.
                 let full = (rows - at) / self.block;
+                self.check_fits(full.min(rayon::current_num_threads()) * self.block)?;
                 self.push_leaves(source, at, full as u64)?;
                 at += full * self.block;
                 continue;
             }
             let take = (buffer_rows - pending).min(rows - at);
+            self.check_fits(pending + take)?;
             let (z, zf) = read_rows(source, r, m, at, take)?;
             for i in 0..take {
                 self.pending.extend_from_slice(&z[i * r..(i + 1) * r]);

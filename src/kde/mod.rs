@@ -32,7 +32,9 @@ use nalgebra::DMatrix;
 use serde::Serialize;
 
 pub use dense::{eigenvalues, spectral_radius};
-pub use factor::{default_block, Factor, OneStep, QrReducer, Reduced, RowSource, MIN_BLOCK};
+pub use factor::{
+    default_block, Factor, OneStep, QrReducer, Reduced, RowSource, FEWER_OBSERVABLES, MIN_BLOCK,
+};
 
 pub use stable::{stabilize, Stabilize, StabilizeOptions, Stabilized};
 
