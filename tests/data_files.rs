@@ -514,3 +514,104 @@ fn bad_data_files_are_clear_errors() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("cannot be used with"));
 }
+
+/// Degenerate data fits, with a warning that says what is wrong, on every path: 200 copies
+/// of one pair (a rank-1 problem, whose QR once overflowed to "non-finite value in the
+/// least-squares factor (inf)" in `run`), and pairs far outside the box (once fitted without
+/// a word; one pair at 1e300 among 500 left a rank-1 fit in silence).
+#[test]
+fn degenerate_and_far_away_data_fit_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let at = |f: &str| dir.path().join(f);
+    let pend = SystemKind::Pendulum.build(Default::default()).unwrap();
+    let integ = Integrator::for_system(pend.as_ref());
+    let pairs = |x: &[f64]| {
+        let fx = integ.flow_map(pend.as_ref(), x).unwrap();
+        let rows: Vec<f64> = x
+            .chunks(2)
+            .zip(fx.chunks(2))
+            .flat_map(|(a, b)| [a[0], a[1], b[0], b[1]])
+            .collect();
+        (x.len() / 2, rows)
+    };
+    let (n, rows) = pairs(&[0.3, -0.2].repeat(200));
+    write_npy(&at("same.npy"), n, 4, &rows).unwrap();
+    let mut x = bkde::data::random_region_states(pend.as_ref(), 500, 4).unwrap();
+    x[0] = 1e300;
+    let (n, mut rows) = pairs(&x[2..]);
+    rows.splice(0..0, [1e300, 0.0, 1e300, 0.0]);
+    write_npy(&at("huge.npy"), n + 1, 4, &rows).unwrap();
+    let x: Vec<f64> = x[2..].iter().map(|v| 1000.0 * v).collect();
+    let (n, rows) = pairs(&x);
+    write_npy(&at("far.npy"), n, 4, &rows).unwrap();
+
+    let rank_deficient = "rank-deficient fit: the 200 samples span only 1 of the";
+    let mut a_of_paths: Vec<Vec<f64>> = Vec::new();
+    let mut runs = vec![
+        ("same.npy", vec!["--device", "cpu"], rank_deficient),
+        (
+            "same.npy",
+            vec!["--device", "cpu", "--solver", "gram"],
+            rank_deficient,
+        ),
+        (
+            "huge.npy",
+            vec!["--device", "cpu"],
+            "1 of the 500 pairs lies far outside the box",
+        ),
+        (
+            "far.npy",
+            vec!["--device", "cpu"],
+            "499 of the 499 pairs lie far outside the box",
+        ),
+    ];
+    if std::env::var_os("BKDE_REQUIRE_GPU").is_some()
+        || bkde::gpu::GpuContext::new(&Default::default()).is_ok()
+    {
+        runs.push(("same.npy", vec!["--device", "gpu"], rank_deficient));
+        runs.push((
+            "same.npy",
+            vec!["--device", "gpu", "--solver", "gram"],
+            rank_deficient,
+        ));
+    }
+    for (k, (file, extra, warning)) in runs.into_iter().enumerate() {
+        let (out, data) = (at(&format!("r{k}")), at(file));
+        let mut args = vec![
+            "edmd", "--system", "pendulum", "--rbf", "100", "--n-val", "5", "--pairs",
+        ];
+        args.push(p(&data));
+        args.extend(extra.iter().copied());
+        args.extend(["--output-dir", p(&out)]);
+        let o = bkde(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{args:?}: {err}");
+        assert!(
+            err.contains(&format!("warning: {warning}")),
+            "{args:?}: {err}"
+        );
+        let m = json(&out.join("metrics.json"));
+        let listed = m["warnings"].as_array().unwrap();
+        assert!(
+            listed.iter().any(|w| w.as_str().unwrap().contains(warning)),
+            "{args:?}: {listed:?}"
+        );
+        if file != "same.npy" {
+            assert!(
+                m["data"]["warning"].as_str().unwrap().contains(warning),
+                "{m}"
+            );
+        }
+        if file == "same.npy" {
+            assert_eq!(m["rank"], 1, "{args:?}");
+            a_of_paths.push(read_npy(&out.join("A.npy")).unwrap().2);
+        }
+    }
+    // A rank-1 problem has one minimum-norm solution: every path gives it (1e-8 of the
+    // largest entry: the paths reduce the same rows in different orders, and at rank 1
+    // the cut-off direction's rounding does not reach A).
+    for a in &a_of_paths[1..] {
+        let d = rel_diff(a, &a_of_paths[0]);
+        assert!(d < 1e-8, "paths differ by {d:e}");
+    }
+}

@@ -171,6 +171,13 @@ def test_untrusted_system_files_are_errors_not_crashes(tmp_path):
         bkde.System.from_toml(path)
 
 
+def test_sizes_beyond_memory_raise_memory_error(pendulum):
+    # 10^7 centres: a factor of 2e7 columns (3.2e15 bytes), refused before the allocation
+    # that aborted the interpreter.
+    with pytest.raises(MemoryError, match="do not fit in memory"):
+        bkde.EDMD(n_rbf=10**7).fit(system=pendulum, samples=2_000)
+
+
 def test_bad_input_raises(pendulum, tmp_path):
     with pytest.raises(ValueError, match="system"):
         bkde.System.builtin("pendulumm")

@@ -23,6 +23,7 @@ use super::npy::read_npy_array;
 use super::Pairs;
 use crate::error::{Error, Result};
 use crate::progress::Progress;
+use crate::system::Interval;
 use crate::timings::Timings;
 use crate::trajectory::Trajectories;
 
@@ -85,6 +86,7 @@ impl ArrayData {
                 path: None,
                 pairs: n,
                 trajectories: None,
+                warning: None,
             },
         })))
     }
@@ -109,6 +111,55 @@ impl Serialize for ArrayData {
     }
 }
 
+/// How far outside the box a state may lie, in box widths beyond its edge, before the data
+/// are said to lie far outside it (trajectories that leave the box a little are common).
+pub const FAR_OUTSIDE_WIDTHS: f64 = 1.0;
+
+/// A warning when states of `pairs` (either side) lie more than [`FAR_OUTSIDE_WIDTHS`] box
+/// widths beyond the box: the dictionary is built for the box (its centres, its scaling),
+/// and a few such pairs can dominate the least squares (one pair at 1e300 among 500 leaves
+/// a fit of rank 1).
+fn far_outside(pairs: &Pairs, states: &[&str], bounds: &[Interval]) -> Option<String> {
+    let d = pairs.dim;
+    if bounds.len() != d || d == 0 {
+        return None;
+    }
+    let beyond = |j: usize, v: f64| {
+        let b = bounds[j];
+        (b.lo - v).max(v - b.hi) / b.width()
+    };
+    let (mut count, mut worst) = (0usize, (0.0f64, 0usize, 0usize));
+    for (k, (x, y)) in pairs
+        .x
+        .chunks_exact(d)
+        .zip(pairs.fx.chunks_exact(d))
+        .enumerate()
+    {
+        let mut far = false;
+        for (j, &v) in x.iter().chain(y).enumerate() {
+            let e = beyond(j % d, v);
+            if e > FAR_OUTSIDE_WIDTHS {
+                far = true;
+                if e > worst.0 {
+                    worst = (e, k, j);
+                }
+            }
+        }
+        count += usize::from(far);
+    }
+    (count > 0).then(|| {
+        let (e, k, j) = worst;
+        let side = if j < d { "" } else { "_next" };
+        let v = if j < d { pairs.x[k * d + j] } else { pairs.fx[k * d + j - d] };
+        format!(
+            "{count} of the {} pairs {} far outside the box (more than {FAR_OUTSIDE_WIDTHS} box width beyond it; farthest: {}{side} = {v:.4e} in pair {k}, {e:.1e} widths out): the dictionary is built for the box, and such pairs can dominate the fit",
+            pairs.len(),
+            if count == 1 { "lies" } else { "lie" },
+            states[j % d],
+        )
+    })
+}
+
 /// Where a fit's training pairs came from (recorded in `metrics.json`).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DataSource {
@@ -122,6 +173,10 @@ pub struct DataSource {
     /// Trajectories they were cut from, for a trajectories file.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub trajectories: Option<usize>,
+    /// What the user should know about the data (pairs far outside the box); also among
+    /// the run's warnings.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub warning: Option<String>,
 }
 
 impl DataSource {
@@ -132,7 +187,13 @@ impl DataSource {
             path: None,
             pairs,
             trajectories: None,
+            warning: None,
         }
+    }
+
+    /// The run's warnings about the data.
+    pub fn warnings(&self) -> Vec<String> {
+        self.warning.iter().cloned().collect()
     }
 
     /// One line for a summary: `51558 samples (80000 raw)` for QMC pairs drawn from
@@ -195,16 +256,22 @@ impl DataFile {
 
     /// [`DataFile::read`] as an experiment's stage: shown in `progress`, its seconds added to
     /// `timings.sample_s` (the reading stands where the sampling would).
+    ///
+    /// States far outside `bounds` (the system's box) are named in the source's warning.
     pub fn read_timed(
         &self,
         states: &[&str],
         inputs: &[&str],
+        bounds: &[Interval],
         progress: &dyn Progress,
         timings: &mut Timings,
     ) -> Result<FileData> {
         let t = Instant::now();
         progress.begin("training data", None);
-        let data = self.read(states, inputs);
+        let data = self.read(states, inputs).map(|mut data| {
+            data.source.warning = far_outside(&data.pairs, states, bounds);
+            data
+        });
         progress.finish();
         timings.sample_s += t.elapsed().as_secs_f64();
         data
@@ -236,6 +303,7 @@ impl DataFile {
                         path: Some(path.clone()),
                         pairs: n,
                         trajectories: None,
+                        warning: None,
                     },
                 })
             }
@@ -259,6 +327,7 @@ impl DataFile {
                         path: Some(path.clone()),
                         pairs: n,
                         trajectories: Some(traj.n_traj()),
+                        warning: None,
                     },
                 })
             }

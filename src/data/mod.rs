@@ -76,7 +76,7 @@ impl QmcPairs {
         progress: &dyn Progress,
         timings: &mut Timings,
     ) -> Result<Self> {
-        let data = file.read_timed(sys.state_names(), &[], progress, timings)?;
+        let data = file.read_timed(sys.state_names(), &[], sys.bounds(), progress, timings)?;
         Ok(Self {
             pairs: data.pairs,
             raw_count: 0,

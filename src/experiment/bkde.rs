@@ -111,7 +111,7 @@ impl BkdeRun {
                     .map(|e| ("B-KDE recompute", &e.diagnostics)),
             )
             .chain(self.edmd.iter().map(|d| ("EDMD baseline", d)));
-        let mut out: Vec<String> = Vec::new();
+        let mut out: Vec<String> = self.data.warnings();
         for (what, d) in fits {
             for w in d.warnings() {
                 let w = format!("{what}: {w}");

@@ -140,7 +140,8 @@ pub struct EdmdRun {
 impl EdmdRun {
     /// What the user should know about the fit (printed, and in `metrics.json`).
     pub fn warnings(&self) -> Vec<String> {
-        let mut out = self.model.diagnostics.warnings();
+        let mut out = self.data.warnings();
+        out.extend(self.model.diagnostics.warnings());
         for (rollout, stats) in &self.method.mae {
             let first = stats
                 .mean
@@ -297,7 +298,8 @@ fn fit_on(
     let held: Option<(Vec<f64>, Vec<f64>, u64, DataSource)> = match (&config.data, config.fit_data)
     {
         (Some(file), _) => {
-            let data = file.read_timed(sys.state_names(), &[], progress, &mut timings)?;
+            let data =
+                file.read_timed(sys.state_names(), &[], sys.bounds(), progress, &mut timings)?;
             Some((data.pairs.x, data.pairs.fx, 0, data.source))
         }
         (None, FitOn::Qmc) => match config.select.is_some() || config.train.steps > 0 {
@@ -330,6 +332,7 @@ fn fit_on(
                 path: None,
                 pairs: data.len(),
                 trajectories: Some(x0.len() / sys.dim()),
+                warning: None,
             };
             Some((data.x, data.fx, samples.raw_count, source))
         }

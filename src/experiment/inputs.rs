@@ -171,7 +171,7 @@ pub struct InputRun {
 impl InputRun {
     /// What the user should know about the fits (each method's solve, said once).
     pub fn warnings(&self) -> Vec<String> {
-        let mut w: Vec<String> = Vec::new();
+        let mut w: Vec<String> = self.data.warnings();
         for m in &self.methods {
             for line in m.diagnostics.warnings() {
                 let line = format!("{}: {line}", m.kind());
@@ -239,8 +239,13 @@ pub fn run(
             (train, source)
         }
         Some(file) => {
-            let data =
-                file.read_timed(sys.state_names(), sys.input_names(), progress, &mut timings)?;
+            let data = file.read_timed(
+                sys.state_names(),
+                sys.input_names(),
+                sys.bounds(),
+                progress,
+                &mut timings,
+            )?;
             let train = InputPairs {
                 d,
                 p,

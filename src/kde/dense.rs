@@ -235,8 +235,16 @@ fn householder(x: &mut [f64]) -> f64 {
     let alpha = *head;
     let norm = scale * ((alpha / scale) * (alpha / scale) + tail_sq).sqrt();
     let beta = if alpha >= 0.0 { -norm } else { norm };
-    let inv = 1.0 / (alpha - beta);
-    tail.iter_mut().for_each(|x| *x *= inv);
+    // The reciprocal overflows when the column is subnormal (the tail of a rank-deficient
+    // block shrinks by ~ε a column: 200 copies of one row reach 1e-310 by column 20); divide
+    // then, so the reflector stays finite.
+    let denominator = alpha - beta;
+    let inv = 1.0 / denominator;
+    if inv.is_finite() {
+        tail.iter_mut().for_each(|x| *x *= inv);
+    } else {
+        tail.iter_mut().for_each(|x| *x /= denominator);
+    }
     *head = beta;
     (beta - alpha) / beta
 }
@@ -428,6 +436,28 @@ pub fn spectral_radius(a: &DMatrix<f64>) -> Result<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// 200 copies of one row of 102 columns (rank 1): each reflection leaves the next
+    /// column's tail ~ε smaller, subnormal by column ~20, where the reflector's reciprocal
+    /// overflowed and the factor filled with inf. It is finite, and `RᵀR = AᵀA`.
+    #[test]
+    fn r_factor_of_repeated_rows_is_finite() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for trial in 0..20 {
+            let row: Vec<f64> = (0..132).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let a = Mat::from_fn(200, 132, |_, j| row[j]);
+            let r = r_factor(a.clone());
+            assert!(
+                (0..r.nrows()).all(|i| (0..132).all(|j| r[(i, j)].is_finite())),
+                "trial {trial}: the factor of a rank-1 block is not finite"
+            );
+            let (an, rn) = (to_nalgebra(a.as_ref()), to_nalgebra(r.as_ref()));
+            let diff = an.transpose() * &an - rn.transpose() * &rn;
+            // Entries of AᵀA are at most 200: a few roundings of each.
+            assert!(diff.amax() < 1e-11, "trial {trial}: {}", diff.amax());
+        }
+    }
 
     #[test]
     fn r_factor_reproduces_the_gram_matrix() {

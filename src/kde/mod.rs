@@ -155,6 +155,9 @@ pub struct Diagnostics {
     pub reduction: Reduced,
     pub n_samples: usize,
     pub n_observables: usize,
+    /// State dimension `d` (the first `d` observables).
+    #[serde(skip)]
+    pub n_states: usize,
     /// Inputs `p` of a model `z' = A z + B u` (0: autonomous); the regressors are
     /// `n_observables + n_inputs` and `rank` counts among them.
     pub n_inputs: usize,
@@ -200,6 +203,13 @@ impl Diagnostics {
             w.push(format!(
                 "under-determined fit: {} samples for {what}, so the data do not determine A (rank {} of {regressors}); raise the sample count",
                 self.n_samples, self.rank
+            ));
+        } else if self.rank < regressors.min(self.n_states + 1) {
+            // Enough rows, but they span fewer directions than the state and a constant:
+            // repeated or degenerate pairs (200 copies of one pair: rank 1).
+            w.push(format!(
+                "rank-deficient fit: the {} samples span only {} of the {regressors} regressors' directions at rcond {:.1e}, fewer than the {} state variables and a constant, so the data do not determine A (are the pairs repeated or degenerate?)",
+                self.n_samples, self.rank, self.rcond, self.n_states
             ));
         }
         w
@@ -337,6 +347,7 @@ impl<'a> Decomposition<'a> {
                 reduction: self.factor.reduction(),
                 n_samples: self.factor.n_samples(),
                 n_observables: m,
+                n_states: self.factor.state_dim(),
                 n_inputs: p,
                 rcond,
                 rank,

@@ -194,7 +194,11 @@ impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
             selection: run.selection.as_ref(),
             training: run.training.as_ref(),
             timings: &run.timings,
-            fit: (&run.model.diagnostics).into(),
+            fit: DiagnosticsJson {
+                // The run's: the fit's, the data's and the rollouts'.
+                warnings: run.warnings(),
+                ..(&run.model.diagnostics).into()
+            },
         }
     }
 }
