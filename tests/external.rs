@@ -308,8 +308,20 @@ fn a_failing_or_non_finite_function_is_an_error_naming_the_block() {
             0.1,
         )
     };
-    let sys = ExternalSystem::new(spec, None, Some(bad_energy)).unwrap();
-    let e = sample(&Cpu, &sys, SampleRequest::Raw(10), 0, &|_| {})
+    // Checked on load at Halton points of the box, as a system file's expressions are.
+    let e = ExternalSystem::new(spec.clone(), None, Some(bad_energy))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("energy") && e.contains("inf"), "{e}");
+    // An energy that fails only away from the probe points reaches the sampler.
+    let late: Box<dyn BlockFn> = Box::new(|x: &[f64], _: &[f64], out: &mut [f64]| {
+        for (o, v) in out.iter_mut().zip(x) {
+            *o = if *v > 0.99999 { f64::INFINITY } else { 0.0 };
+        }
+        Ok(())
+    });
+    let sys = ExternalSystem::new(spec, None, Some(late)).unwrap();
+    let e = sample(&Cpu, &sys, SampleRequest::Raw(200_000), 0, &|_| {})
         .unwrap_err()
         .to_string();
     assert!(e.contains("energy") && e.contains("inf"), "{e}");

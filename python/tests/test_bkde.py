@@ -241,6 +241,16 @@ def test_a_failing_user_function_names_the_block():
             ),
             10,
         )
+    # The energy is checked when the system is made, at Halton points of the box (as a
+    # system file's expressions are), not minutes into a run.
+    with pytest.raises(RuntimeError, match="energy.*returned NaN for state"):
+        bkde.System.from_function(
+            states=["a", "b"],
+            bounds=[(-1, 1), (-1, 1)],
+            dt=0.1,
+            energy=lambda x: np.where(x[:, 0] > 0.5, np.nan, 0.0),
+            h_max=1.0,
+        )
 
 
 def test_keyboard_interrupt_in_a_user_function_stops_the_work():

@@ -232,7 +232,7 @@ impl ExternalSystem {
         if spec.substeps == 0 {
             return Err(Error::invalid("substeps", 0, "at least 1"));
         }
-        Ok(Self {
+        let sys = Self {
             inner: Arc::new(Inner {
                 name: Box::leak(spec.name.clone().into_boxed_str()),
                 states: leak_names(&spec.state_names),
@@ -241,7 +241,34 @@ impl ExternalSystem {
                 dynamics,
                 energy,
             }),
-        })
+        };
+        sys.probe_energy()?;
+        Ok(sys)
+    }
+
+    /// The energy at the box's centre and at Halton points of the box
+    /// ([`super::file::PROBE_POINTS`] in all), as a system file's expressions are checked
+    /// on load: an energy that fails or is not finite there is an error when the system is
+    /// made, not minutes into a run. The dynamics are not called here (a simulator's step
+    /// may be costly or keep state); every block they compute is checked.
+    fn probe_energy(&self) -> Result<()> {
+        if self.inner.energy.is_none() {
+            return Ok(());
+        }
+        let d = self.dim();
+        let n = super::file::PROBE_POINTS as usize;
+        let mut x = crate::qmc::Halton::new(d)?.points(0, n)?;
+        for (k, row) in x.chunks_exact_mut(d).enumerate() {
+            for (v, b) in row.iter_mut().zip(&self.inner.spec.bounds) {
+                *v = if k == 0 {
+                    0.5 * (b.lo + b.hi)
+                } else {
+                    b.lo + b.width() * *v
+                };
+            }
+        }
+        let mut h = vec![0.0; n];
+        self.energies(&x, &mut h)
     }
 
     pub fn spec(&self) -> &ExternalSpec {

@@ -1114,7 +1114,7 @@ fn too_large(path: &Path) -> Error {
 /// RK4 substeps per `dt` when a file gives none.
 pub const DEFAULT_SUBSTEPS: usize = 20;
 /// Halton points of the box at which every expression is checked to be finite on load.
-const PROBE_POINTS: u64 = 2048;
+pub const PROBE_POINTS: u64 = 2048;
 
 /// A band that exceeds the f32 energy's error anywhere in the box when no `energy_band` is
 /// given: 1e-3 of the largest |H| at the probe points (f32 arithmetic is good to ~1e-7
