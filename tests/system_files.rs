@@ -372,6 +372,23 @@ fn bad_files_name_the_line_and_column() {
         "12:11",
         "defined in terms of itself",
     );
+    // A switch must be an intermediate; an equilibrium lies in the box; a box's width is a
+    // double.
+    assert_error(
+        &with("h_max = 1\n", "h_max = 1\nswitches = [\"k\"]\n"),
+        "6:13",
+        "switch `k` is a parameter",
+    );
+    assert_error(
+        &with("h_max = 1\n", "h_max = 1\nequilibrium = [5, 0]\n"),
+        "6:16",
+        "equilibrium[0]: x = 5 is outside the box [-1, 1]",
+    );
+    assert_error(
+        &with("x = [-1, 1]", "x = [-1e308, 1e308]"),
+        "19:5",
+        "box.x: [-1e308, 1e308] is wider than a double holds",
+    );
     // Names like functions or WGSL keywords.
     assert_error(
         &with(r#"states = ["x", "v"]"#, r#"states = ["x", "sin"]"#),

@@ -171,11 +171,11 @@ fn check_box(what: &'static str, bounds: &[Interval], names: &[String]) -> Resul
         ));
     }
     for (b, n) in bounds.iter().zip(names) {
-        if !(b.lo.is_finite() && b.hi.is_finite() && b.lo < b.hi) {
+        if !(b.lo.is_finite() && b.hi.is_finite() && b.lo < b.hi && b.width().is_finite()) {
             return Err(Error::invalid(
                 what,
                 format!("{n} in [{}, {}]", b.lo, b.hi),
-                "finite intervals with lo < hi",
+                "finite intervals with lo < hi, whose width is finite",
             ));
         }
     }

@@ -547,6 +547,15 @@ impl Loader<'_> {
                     ),
                 ));
             };
+            if scope.defs()[d].kind != DefKind::Intermediate {
+                return Err(self.error_span(
+                    s,
+                    format!(
+                        "switch `{}` is a parameter (a constant, never crossing zero): a switching function is an intermediate of [define]",
+                        s.get_ref()
+                    ),
+                ));
+            }
             if switch_defs.contains(&d) {
                 return Err(self.error_span(s, format!("switch `{}` is listed twice", s.get_ref())));
             }
@@ -663,11 +672,20 @@ impl Loader<'_> {
                 let mut v = Vec::new();
                 for (i, c) in eq.get_ref().iter().enumerate() {
                     let (e, s) = self.value_expr(format!("equilibrium[{i}]"), c)?;
-                    v.push(
-                        scope
-                            .constant(&e, s, "equilibrium")
-                            .map_err(|e| self.expr_error(e))?,
-                    );
+                    let value = scope
+                        .constant(&e, s, "equilibrium")
+                        .map_err(|e| self.expr_error(e))?;
+                    let b = bounds[i];
+                    if !(b.lo <= value && value <= b.hi) {
+                        return Err(self.error_span(
+                            c,
+                            format!(
+                                "equilibrium[{i}]: {} = {value} is outside the box [{}, {}]",
+                                states[i], b.lo, b.hi
+                            ),
+                        ));
+                    }
+                    v.push(value);
                 }
                 Some(v)
             }
@@ -872,6 +890,14 @@ impl Loader<'_> {
                 return Err(self.error_span(
                     v,
                     format!("{table}.{n}: [{lo_v}, {hi_v}] is empty or inverted (needs lo < hi)"),
+                ));
+            }
+            if !(hi_v - lo_v).is_finite() {
+                return Err(self.error_span(
+                    v,
+                    format!(
+                        "{table}.{n}: [{lo_v:e}, {hi_v:e}] is wider than a double holds (hi - lo overflows)"
+                    ),
                 ));
             }
             let limit = crate::system::MAX_INPUT_BOUND;
