@@ -414,6 +414,18 @@ def test_bkde_fits_saves_and_predicts_as_the_cli(pendulum, tmp_path):
     # The same configuration trains the same model in both front-ends (deterministic
     # training on the CPU).
     assert np.array_equal(from_cli.A, est.A)
+    # A tampered model (A scaled by 1e200) diverges: refused in both front-ends, where
+    # Python returned NaN in silence.
+    a_path = cli_run / "model" / "A.npy"
+    np.save(a_path, np.load(a_path) * 1e200)
+    with pytest.raises(ValueError, match=r"trajectory 0 at step \d+ \(the rollout diverged\)"):
+        bkde.load(cli_run).predict(x0, 25)
+    refused = subprocess.run(
+        [exe, "predict", "--model", str(cli_run), "--input", str(states), "--steps", "25", "--output", str(out2)],
+        capture_output=True,
+        text=True,
+    )
+    assert refused.returncode == 1 and "the rollout diverged" in refused.stderr
 
 
 def test_bkde_bad_configuration_raises():
