@@ -2993,3 +2993,72 @@ fn sizes_beyond_memory_are_refused_before_the_work() {
     );
     assert!(!out.exists());
 }
+
+/// A model of a system file carries a copy of the file, which `model.json` names: the run
+/// directory predicts after it is moved and the original file is gone (the path was read
+/// against the working directory). `model.json` may name only a regular `.toml` file: an
+/// edit to `/etc/passwd` or a FIFO (which blocked `predict`) is refused, naming it.
+#[test]
+fn a_model_of_a_system_file_carries_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let system = dir.path().join("duffing.toml");
+    std::fs::copy(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("systems/duffing.toml"),
+        &system,
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    let set = format!("system={}", p(&system));
+    let o = quick_run(&run, &["--set", &set]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info = read_json(&run.join("model/model.json"));
+    assert_eq!(info["system"], "duffing.toml");
+    assert!(run.join("model/duffing.toml").is_file());
+    std::fs::remove_file(&system).unwrap();
+    let moved = dir.path().join("elsewhere/run");
+    std::fs::create_dir_all(moved.parent().unwrap()).unwrap();
+    std::fs::rename(&run, &moved).unwrap();
+    let x0 = dir.path().join("x0.csv");
+    std::fs::write(&x0, "x,v\n0.1,0.2\n").unwrap();
+    let out = dir.path().join("pred.csv");
+    let predict = |model: &Path| {
+        bkde(&[
+            "predict",
+            "--model",
+            p(model),
+            "--input",
+            p(&x0),
+            "--steps",
+            "5",
+            "--output",
+            p(&out),
+        ])
+    };
+    let o = predict(&moved);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 7);
+    std::fs::remove_file(&out).unwrap();
+
+    let info_path = moved.join("model/model.json");
+    let original = std::fs::read_to_string(&info_path).unwrap();
+    let fifo = dir.path().join("fifo.toml");
+    let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+    let mut names = vec!["/etc/passwd".to_string()];
+    if made.is_ok_and(|s| s.success()) {
+        names.push(p(&fifo).to_string());
+    }
+    for named in names {
+        let edited = original.replace("\"duffing.toml\"", &format!("\"{named}\""));
+        std::fs::write(&info_path, edited).unwrap();
+        let o = predict(&moved);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains(&format!(
+                "names the system file {named}, which is not a regular .toml file"
+            )),
+            "{named}: {}",
+            stderr(&o)
+        );
+        assert!(!out.exists());
+    }
+}

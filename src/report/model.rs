@@ -156,7 +156,48 @@ pub fn save(
     if let Some(b) = b {
         write_matrix_npy(&dir.join("B.npy"), b)?;
     }
-    write_json(&dir.join("model.json"), info)
+    // A system file travels with the model: a copy beside it, which model.json names by
+    // its file name, so the model loads from anywhere the directory is moved.
+    let mut info = info.clone();
+    if let SystemSpec::File(path) = &info.system {
+        let name = path
+            .file_name()
+            .map(std::path::PathBuf::from)
+            .ok_or_else(|| bad(path, "a system file path without a file name".into()))?;
+        let text = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        write_atomic(&dir.join(&name), &text)?;
+        info.system = SystemSpec::File(name);
+    }
+    write_json(&dir.join("model.json"), &info)
+}
+
+/// The system file a model's `model.json` names, resolved: a relative path against the
+/// model's directory (where [`save`] copies the file), else, for models saved before the
+/// copy, against the working directory. Only a regular `.toml` file is read: a name
+/// edited to `/etc/passwd` or a FIFO (which would block the read) is refused.
+fn model_system_file(dir: &Path, info_path: &Path, named: &Path) -> Result<std::path::PathBuf> {
+    let beside = dir.join(named);
+    let path = if named.is_relative() && beside.exists() {
+        beside
+    } else {
+        named.to_path_buf()
+    };
+    let regular = std::fs::metadata(&path).is_ok_and(|m| m.is_file());
+    if !regular || path.extension().is_none_or(|e| e != "toml") {
+        return Err(bad(
+            info_path,
+            format!(
+                "names the system file {}, which is not a regular .toml file{}",
+                path.display(),
+                if path.exists() {
+                    ""
+                } else {
+                    " (it does not exist)"
+                }
+            ),
+        ));
+    }
+    Ok(path)
 }
 
 /// A loaded model: its description and the f64 encoder with its `A`, and the stable `A`
@@ -252,7 +293,12 @@ fn read_info(
             .get("system")
             .and_then(|s| s.as_str())
             .unwrap_or_default();
-        if named != given.to_string() {
+        // A system file is copied beside the model and named there by its file name.
+        let same_file = match given {
+            SystemSpec::File(p) => p.file_name() == Path::new(named).file_name(),
+            _ => false,
+        };
+        if named != given.to_string() && !same_file {
             return Err(bad(
                 info_path,
                 format!("a model of the {named} system, not of {given}"),
@@ -266,6 +312,10 @@ fn read_info(
     let mut info: ModelInfo = serde_json::from_value(value).map_err(not_model)?;
     if let Some(given) = given {
         info.system = given.clone();
+    }
+    if let SystemSpec::File(named) = &info.system {
+        let dir = info_path.parent().unwrap_or(Path::new("."));
+        info.system = SystemSpec::File(model_system_file(dir, info_path, named)?);
     }
     if info.format != MODEL_FORMAT {
         return Err(bad(
