@@ -134,6 +134,16 @@ fn short_number(text: String) -> String {
     }
 }
 
+/// Text a message quotes from the user's input (a CSV field, a header, an expression):
+/// its first `max` characters and how long it was, when it is longer (a 50 MB field once
+/// went to stderr whole).
+pub fn brief(text: &str, max: usize) -> String {
+    match text.char_indices().nth(max) {
+        Some((cut, _)) => format!("{}... ({} bytes)", &text[..cut], text.len()),
+        None => text.to_string(),
+    }
+}
+
 impl Error {
     /// Shorthand for [`Error::InvalidParameter`].
     pub fn invalid(

@@ -453,6 +453,16 @@ fn bad_data_files_are_clear_errors() {
             "traj,step,theta,theta_dot\n".into(),
             "holds no trajectories",
         ),
+        // A field of 5 MB is quoted by its first 40 characters and its length.
+        (
+            "--pairs",
+            "huge-field.csv",
+            format!(
+                "theta,theta_dot,theta_next,theta_dot_next\n{good_rows}0.1,{},0.2,0.3\n",
+                "9x".repeat(2_500_000)
+            ),
+            "line 22: `9x9x9x9x9x9x9x9x9x9x9x9x9x9x9x9x9x9x9x9x... (5000000 bytes)` is not a number (theta_dot)",
+        ),
     ];
     for (flag, name, text, message) in cases {
         std::fs::write(at(name), text).unwrap();
@@ -472,7 +482,12 @@ fn bad_data_files_are_clear_errors() {
         ]);
         assert!(!o.status.success(), "{name} was accepted");
         let e = String::from_utf8_lossy(&o.stderr);
-        assert!(e.contains(message) && e.contains(name), "{name}: {e}");
+        assert!(
+            e.contains(message) && e.contains(name),
+            "{name}: {}",
+            &e[..e.len().min(300)]
+        );
+        assert!(e.len() < 1000, "{name}: {} bytes of stderr", e.len());
         assert!(!out.exists(), "{name}: an output was left");
     }
     // A .npy with a NaN names its row and column; one of the wrong shape says the shape.

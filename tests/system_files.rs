@@ -389,6 +389,17 @@ fn bad_files_name_the_line_and_column() {
         "19:5",
         "box.x: [-1e308, 1e308] is wider than a double holds",
     );
+    // Names that would make CSV headers ambiguous.
+    assert_error(
+        &with(r#"states = ["x", "v"]"#, r#"states = ["x", "step"]"#),
+        "1:16",
+        "`step` is a column of trajectory files (traj,step,<states>): rename it",
+    );
+    assert_error(
+        &with(r#"inputs = ["u"]"#, r#"inputs = ["x_next"]"#),
+        "2:11",
+        "`x_next` is a pairs file's column of state `x`'s successor: rename it",
+    );
     // Names like functions or WGSL keywords.
     assert_error(
         &with(r#"states = ["x", "v"]"#, r#"states = ["x", "sin"]"#),

@@ -205,6 +205,10 @@ def test_bad_input_raises(pendulum, tmp_path):
         bkde.System.from_function(states=["a"], bounds=[(0, 1)], dt=0.1, energy=lambda x: x[:, 0])
     with pytest.raises(ValueError, match="lo < hi"):
         bkde.System.from_function(states=["a"], bounds=[(1, 0)], dt=0.1)
+    with pytest.raises(ValueError, match="width is finite"):
+        bkde.System.from_function(states=["a"], bounds=[(-1e308, 1e308)], dt=0.1)
+    with pytest.raises(ValueError, match=r"`a_next` is a pairs file's column of state `a`'s successor"):
+        bkde.System.from_function(states=["a", "a_next"], bounds=[(0, 1), (0, 1)], dt=0.1)
     data_only = bkde.System.from_function(states=["a"], bounds=[(0, 1)], dt=0.1)
     with pytest.raises(ValueError, match="no dynamics"):
         bkde.simulate(data_only, [[0.5]], 3)

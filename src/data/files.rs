@@ -527,7 +527,7 @@ pub(crate) fn read_csv(path: &Path, header: &[String]) -> Result<(Vec<u64>, Vec<
             1,
             format!(
                 "header is `{}`, expected `{}`",
-                got.join(","),
+                crate::error::brief(&got.join(","), 200),
                 header.join(",")
             ),
         ));
@@ -548,13 +548,20 @@ pub(crate) fn read_csv(path: &Path, header: &[String]) -> Result<(Vec<u64>, Vec<
         }
         for (field, name) in record.iter().zip(header) {
             let v: f64 = field.parse().map_err(|_| {
-                csv_error(path, line, format!("`{field}` is not a number ({name})"))
+                csv_error(
+                    path,
+                    line,
+                    format!(
+                        "`{}` is not a number ({name})",
+                        crate::error::brief(field, 40)
+                    ),
+                )
             })?;
             if !v.is_finite() {
                 return Err(csv_error(
                     path,
                     line,
-                    format!("{name} = {field} is not finite"),
+                    format!("{name} = {} is not finite", crate::error::brief(field, 40)),
                 ));
             }
             out.push(v);

@@ -207,6 +207,12 @@ impl ExternalSystem {
                 "names that are not state names",
             ));
         }
+        let states: Vec<&str> = spec.state_names.iter().map(String::as_str).collect();
+        for n in spec.state_names.iter().chain(&spec.input_names) {
+            if let Some(why) = super::column_clash(n, &states) {
+                return Err(Error::Config(format!("{why}: rename it")));
+            }
+        }
         check_box("state box", &spec.bounds, &spec.state_names)?;
         check_box("input box", &spec.input_bounds, &spec.input_names)?;
         check_dt(spec.dt)?;

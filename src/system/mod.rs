@@ -395,6 +395,21 @@ impl SystemKind {
     }
 }
 
+/// Why a state or input name would make the CSV files bkde writes and reads ambiguous, if
+/// it would: `traj` and `step` are the trajectory files' first columns, and
+/// `<state>_next` is a pairs file's column of that state's successor.
+pub fn column_clash(name: &str, states: &[&str]) -> Option<String> {
+    if name == "traj" || name == "step" {
+        return Some(format!(
+            "`{name}` is a column of trajectory files (traj,step,<states>)"
+        ));
+    }
+    states
+        .iter()
+        .find(|s| name.strip_suffix("_next") == Some(**s))
+        .map(|s| format!("`{name}` is a pairs file's column of state `{s}`'s successor"))
+}
+
 /// Which system: one bkde ships with, a system file (`systems/*.toml`, or a user's), or
 /// user functions ([`ExternalSystem`], e.g. from the Python package).
 ///

@@ -73,14 +73,10 @@ impl Expr {
 }
 
 impl Expr {
-    /// The expression written back for a message: its first 60 characters and `...` when
-    /// longer (a subtree can hold [`MAX_NODES`] nodes).
+    /// The expression written back for a message, its first 60 characters when longer (a
+    /// subtree can hold [`MAX_NODES`] nodes).
     pub fn brief(&self) -> String {
-        let text = self.to_string();
-        match text.char_indices().nth(60) {
-            Some((cut, _)) => format!("{}...", &text[..cut]),
-            None => text,
-        }
+        crate::error::brief(&self.to_string(), 60)
     }
 }
 

@@ -482,6 +482,12 @@ impl Loader<'_> {
             .map(|s| s.get_ref().clone())
             .collect();
         let inputs: Vec<String> = spec.inputs.iter().map(|s| s.get_ref().clone()).collect();
+        let state_refs: Vec<&str> = states.iter().map(String::as_str).collect();
+        for n in spec.states.get_ref().iter().chain(&spec.inputs) {
+            if let Some(why) = crate::system::column_clash(n.get_ref(), &state_refs) {
+                return Err(self.error_span(n, format!("{why}: rename it")));
+            }
+        }
 
         // Definitions: parameters (with the damping override) and intermediates.
         let mut defs = Vec::new();
