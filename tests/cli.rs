@@ -3062,3 +3062,54 @@ fn a_model_of_a_system_file_carries_the_file() {
         assert!(!out.exists());
     }
 }
+
+/// A run directory another command wrote is not replaced without `--replace` (an `edmd`
+/// over a long `bkde run` replaced it with rc 0): the error names the run's command, and
+/// the run stays. A command's own runs are replaced as before.
+#[test]
+fn replacing_another_commands_run_needs_replace() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let o = quick_run(&run, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let edmd = |extra: &[&str]| {
+        let mut args = vec![
+            "edmd",
+            "--system",
+            "pendulum",
+            "--accepted",
+            "2000",
+            "--rbf",
+            "10",
+            "--n-val",
+            "5",
+            "--output-dir",
+        ];
+        args.push(p(&run));
+        args.extend_from_slice(extra);
+        bkde(&args)
+    };
+    let o = edmd(&[]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains(
+            "holds a complete run of `bkde run`, which `bkde edmd` would replace: pass --replace"
+        ),
+        "{}",
+        stderr(&o)
+    );
+    assert!(
+        run.join("model/encoder.bpk").is_file(),
+        "the run was touched"
+    );
+    let o = edmd(&["--replace"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let marker = std::fs::read_to_string(run.join(".bkde-run")).unwrap();
+    assert!(
+        marker.contains("\"command\": \"edmd\"") || marker.contains("\"command\":\"edmd\""),
+        "{marker}"
+    );
+    // Its own run: replaced without the flag.
+    let o = edmd(&[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}

@@ -751,7 +751,27 @@ impl OutputDir {
     /// work: a destination that is a file, a directory of someone else's files, or one
     /// that cannot be created fails here.
     pub fn create(path: &Path, command: &str) -> Result<Self> {
-        existing(path)?;
+        Self::create_replacing(path, command, false)
+    }
+
+    /// [`OutputDir::create`]; a run directory another command wrote (a long `bkde run`
+    /// under an `edmd`) is refused unless `replace` (the CLI's `--replace`).
+    pub fn create_replacing(path: &Path, command: &str, replace: bool) -> Result<Self> {
+        if let Existing::Run(marker) = existing(path)? {
+            if marker.command != command && !replace {
+                let status = match marker.status {
+                    RunStatus::Complete => "complete",
+                    RunStatus::Failed => "failed",
+                };
+                return Err(Error::File {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "holds a {status} run of `bkde {}`, which `bkde {command}` would replace: pass --replace to replace it, or choose another output directory",
+                        marker.command
+                    ),
+                });
+            }
+        }
         // The folders made for it, deepest first: removed again if the run never lands.
         let mut made = Vec::new();
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {

@@ -165,6 +165,10 @@ pub struct Args {
     /// Run directory to write (metrics.json, A.npy, CSVs).
     #[arg(long)]
     output_dir: PathBuf,
+    /// Replace the output directory even when another command wrote it (its own runs are
+    /// always replaced).
+    #[arg(long)]
+    replace: bool,
 }
 
 /// `DEGREE:RBFS`, e.g. `11:24`.
@@ -316,7 +320,7 @@ pub fn exec(a: Args) -> Result<()> {
     };
     config.train.validate()?;
     // The destination is checked (and staged) before any work.
-    let out = OutputDir::create(&a.output_dir, "edmd")?;
+    let out = OutputDir::create_replacing(&a.output_dir, "edmd", a.replace)?;
     config.validation = match (&a.val_states, &a.data.val_trajectories) {
         (Some(path), _) => Validation::states(read_states_csv(path, names)?, names.len())?,
         (None, Some(path)) => {

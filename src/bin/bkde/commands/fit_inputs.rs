@@ -87,6 +87,10 @@ pub struct Args {
     /// Run directory to write (metrics.json, A_/B_ matrices, MAE CSVs, model/).
     #[arg(long)]
     output_dir: PathBuf,
+    /// Replace the output directory even when another command wrote it (its own runs are
+    /// always replaced).
+    #[arg(long)]
+    replace: bool,
 }
 
 pub fn exec(a: Args) -> Result<()> {
@@ -133,7 +137,7 @@ pub fn exec(a: Args) -> Result<()> {
         &a.output_dir,
         &bkde::report::model::protected_dir(&a.model),
     )?;
-    let out = OutputDir::create(&a.output_dir, "fit-inputs")?;
+    let out = OutputDir::create_replacing(&a.output_dir, "fit-inputs", a.replace)?;
     let dev = a.device.select()?;
     let t = Instant::now();
     let run = inputs::run(

@@ -49,6 +49,10 @@ pub struct Args {
     /// Run directory to write (metrics.json, figures/, model/, CSVs, .npy).
     #[arg(long, required_unless_present = "print_config")]
     output_dir: Option<PathBuf>,
+    /// Replace the output directory even when another command wrote it (its own runs are
+    /// always replaced).
+    #[arg(long)]
+    replace: bool,
 }
 
 pub fn exec(a: Args) -> Result<()> {
@@ -82,7 +86,7 @@ pub fn exec(a: Args) -> Result<()> {
     if let Some(model) = &a.init_model {
         bkde::report::output::check_apart(&out_path, &bkde::report::model::protected_dir(model))?;
     }
-    let out = OutputDir::create(&out_path, "run")?;
+    let out = OutputDir::create_replacing(&out_path, "run", a.replace)?;
     let names = config.system.build(config.system_options())?.state_names();
     let val_states = match &a.val_states {
         Some(p) => Some(read_states_csv(p, names)?),
