@@ -259,6 +259,19 @@ fn bad_mpc_problems_are_clear_errors() {
         Mpc::new(big, settings(2, 20, -1.0, 1.0)),
         Err(Error::NonFinite { .. })
     ));
+    // A model that grows by 1.5 a step: over a horizon of 2000 its input response
+    // C A^k B passes 1e154 near k = 870, where the Hessian's products would overflow after
+    // minutes of work; refused at the step, naming the horizon that avoids it.
+    let growing = InputModel::new(DMatrix::<f64>::identity(3, 3) * 1.5, b.clone(), 3).unwrap();
+    let e = Mpc::new(growing.clone(), settings(2, 2000, -1.0, 1.0)).unwrap_err();
+    assert!(matches!(e, Error::NonFinite { .. }), "{e}");
+    let message = e.to_string();
+    assert!(
+        message.contains("the QP's Hessian of horizon 2000")
+            && message.contains("a horizon of at most"),
+        "{message}"
+    );
+    Mpc::new(growing, settings(2, 20, -1.0, 1.0)).unwrap();
     // A model with no input columns.
     assert!(InputModel::new(a.clone(), DMatrix::zeros(3, 0), 3).is_err());
 }

@@ -297,12 +297,28 @@ impl Condensed {
         sum.view_mut((0, 0), (d, d)).fill_with_identity();
         let mut impulse = Vec::with_capacity(h);
         impulse.push(model.b.rows(0, d).into_owned());
+        // Every Hessian entry is a sum of at most H d weighted products of two impulse
+        // entries: bounded by 2 q_max H d g^2 for the largest impulse entry g so far. When
+        // that bound overflows, the Hessian may, and its product (seconds to minutes at
+        // long horizons) is not worth forming: refused at the step it happens.
+        let q_max = settings.q.iter().fold(0.0f64, |a, q| a.max(q.abs()));
+        let mut g_max = impulse[0].amax();
         for k in 1..=h {
             phi.view_mut(((k - 1) * d, 0), (d, m)).copy_from(&cak);
             psi.view_mut(((k - 1) * d, 0), (d, m)).copy_from(&sum);
             sum += &cak;
             if k < h {
-                impulse.push(&cak * &model.b);
+                let next = &cak * &model.b;
+                g_max = g_max.max(next.amax());
+                let bound = 2.0 * q_max * (h * d) as f64 * g_max * g_max;
+                if !bound.is_finite() || !g_max.is_finite() {
+                    return Err(Error::NonFinite {
+                        context: format!(
+                            "the QP's Hessian of horizon {h}: the model's {k}-step response to an input, C A^{k} B, reaches {g_max:.1e}, whose square overflows; a horizon of at most {k} steps avoids it"
+                        ),
+                    });
+                }
+                impulse.push(next);
                 cak = &cak * &model.a;
             }
         }
