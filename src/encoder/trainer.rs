@@ -555,3 +555,61 @@ pub fn one_step_errors(
         err.rows(0, d).norm_squared() / (n * d) as f64,
     ))
 }
+
+/// Weights of the network `d -> hidden -> [x, g(x)] -> A`: every layer's matrix and bias,
+/// and the Koopman layer's `(d + m)^2`.
+pub fn parameter_count(d: usize, hidden: &[usize]) -> f64 {
+    let mut count = 0.0;
+    let mut width = d as f64;
+    for &w in hidden {
+        count += (width + 1.0) * w as f64;
+        width = w as f64;
+    }
+    let n = d as f64 + width;
+    count + n * n
+}
+
+/// An error unless training the network on mini-batches of `batch` rows fits in memory.
+/// The weights are held about six times in f32 (burn's network, the trainer's copy, Adam's
+/// two moments, the summed gradient, the copy kept to roll back a failed epoch); the native
+/// trainer adds one gradient per [`super::native::CHUNK`] rows of a batch (summed after the
+/// parallel pass), so `hidden = [16384] * 4` (1.1e9 weights, 4.3 GB each) is refused here
+/// instead of aborting on an allocation.
+pub fn check_training_fits(d: usize, hidden: &[usize], batch: usize, native: bool) -> Result<()> {
+    let weights = parameter_count(d, hidden);
+    let chunks = if native {
+        batch.div_ceil(super::native::CHUNK).max(1) as f64
+    } else {
+        0.0
+    };
+    crate::memory::check_fits(
+        || {
+            format!(
+                "training a network of hidden widths {hidden:?} on mini-batches of {batch} rows"
+            )
+        },
+        4.0 * weights * (6.0 + chunks),
+        " (narrower hidden layers, or a smaller batch_size)",
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{check_training_fits, parameter_count};
+
+    /// The weight count is the layers' (with biases) and the Koopman layer's; a network
+    /// far beyond any machine is refused as out of memory, one of the presets' size is not.
+    #[test]
+    fn training_memory_is_checked_from_the_architecture() {
+        // 2 -> 3 -> 4: (2 + 1) 3 + (3 + 1) 4 = 25, Koopman (2 + 4)^2 = 36.
+        assert_eq!(parameter_count(2, &[3, 4]), 61.0);
+        let e = check_training_fits(2, &[16384; 4], 1_000_000, true).unwrap_err();
+        assert!(matches!(e, crate::error::Error::Memory { .. }), "{e}");
+        assert!(
+            e.to_string()
+                .contains("hidden widths [16384, 16384, 16384, 16384]"),
+            "{e}"
+        );
+        check_training_fits(2, &[100, 100, 100], 51_558, true).unwrap();
+    }
+}

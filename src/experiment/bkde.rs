@@ -305,7 +305,7 @@ impl<'a> Bkde<'a> {
             0 => rows,
             b => b.min(rows),
         };
-        crate::encoder::model::check_training_fits(
+        crate::encoder::trainer::check_training_fits(
             data.setup.sys.dim(),
             &config.hidden,
             batch,

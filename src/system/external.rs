@@ -253,7 +253,7 @@ impl ExternalSystem {
     }
 
     /// The energy at the box's centre and at Halton points of the box
-    /// ([`super::file::PROBE_POINTS`] in all), as a system file's expressions are checked
+    /// ([`super::PROBE_POINTS`] in all), as a system file's expressions are checked
     /// on load: an energy that fails or is not finite there is an error when the system is
     /// made, not minutes into a run. The dynamics are not called here (a simulator's step
     /// may be costly or keep state); every block they compute is checked.
@@ -262,7 +262,7 @@ impl ExternalSystem {
             return Ok(());
         }
         let d = self.dim();
-        let n = super::file::PROBE_POINTS as usize;
+        let n = super::PROBE_POINTS as usize;
         let mut x = crate::qmc::Halton::new(d)?.points(0, n)?;
         for (k, row) in x.chunks_exact_mut(d).enumerate() {
             for (v, b) in row.iter_mut().zip(&self.inner.spec.bounds) {

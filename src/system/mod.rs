@@ -395,6 +395,10 @@ impl SystemKind {
     }
 }
 
+/// Halton points of the box (its centre first) at which a system is checked on load: every
+/// expression of a system file, the energy of a system of functions.
+pub const PROBE_POINTS: u64 = 2048;
+
 /// Why a state or input name would make the CSV files bkde writes and reads ambiguous, if
 /// it would: `traj` and `step` are the trajectory files' first columns, and
 /// `<state>_next` is a pairs file's column of that state's successor.

@@ -47,7 +47,9 @@ use serde::Deserialize;
 use toml::Spanned;
 
 use self::program::{Def, DefKind, ExprError, Func, Program, Resolved, Scope, Uses};
-use super::{mode_from_values, Interval, Lanes, Mode, System, SystemOptions, Wgsl, LANES};
+use super::{
+    mode_from_values, Interval, Lanes, Mode, System, SystemOptions, Wgsl, LANES, PROBE_POINTS,
+};
 use crate::error::{Error, Result};
 
 /// Names a file may not give: WGSL's keywords and reserved words that could be mistaken
@@ -1145,8 +1147,6 @@ fn too_large(path: &Path) -> Error {
 
 /// RK4 substeps per `dt` when a file gives none.
 pub const DEFAULT_SUBSTEPS: usize = 20;
-/// Halton points of the box at which every expression is checked to be finite on load.
-pub const PROBE_POINTS: u64 = 2048;
 
 /// A band that exceeds the f32 energy's error anywhere in the box when no `energy_band` is
 /// given: 1e-3 of the largest |H| at the probe points (f32 arithmetic is good to ~1e-7
