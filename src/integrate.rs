@@ -540,8 +540,9 @@ fn tableau_step_lanes<S: System + ?Sized, const N: usize>(
     }
 }
 
-/// The most substeps per time step an integrator takes.
-pub const MAX_SUBSTEPS: usize = 1_000_000;
+/// The most substeps per time step an integrator takes (defined with the systems, whose
+/// files may ask for substeps).
+pub use crate::system::MAX_SUBSTEPS;
 
 /// A fixed-step Runge–Kutta integrator (RK4 unless told otherwise, [`RkMethod`]):
 /// `substeps` equal steps per `dt`, with switch location.

@@ -43,6 +43,31 @@ pub trait Observables: Send + Sync {
     }
 }
 
+crate::choice! {
+    /// The univariate family of a polynomial dictionary.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum PolyBasis: "polynomial basis" {
+        /// Legendre, orthonormal under the uniform weight on [-1, 1].
+        #[default]
+        Legendre = "legendre",
+        /// Chebyshev of the first kind, orthogonal under 1/sqrt(1 - u^2).
+        Chebyshev = "chebyshev",
+    }
+}
+
+crate::choice! {
+    /// What a switch observable is made of ([`crate::switching`]).
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+    pub enum SwitchForm: "switch form" {
+        /// The two moments of max(s_i, 0) over the step, integrated along the RK4-drifted
+        /// path through the times.
+        #[default]
+        Integrals = "integrals",
+        /// max(s_i, 0) at each midpoint-drifted time.
+        Values = "values",
+    }
+}
+
 /// A lifting described by its data, in a form the GPU's Gram kernel evaluates in the shader
 /// (`shaders/z_lift.wgsl` with `z_rbf.wgsl`, `z_poly.wgsl`, `z_switch.wgsl`).
 #[derive(Debug, Clone, PartialEq)]
@@ -62,7 +87,7 @@ pub enum ShaderLift<'a> {
     /// family in the `angles` coordinates) over the multi-indices `alphas` (row-major, `d`
     /// per observable), `u_i = (x_i − lo_i) · scale_i − 1` ([`crate::polynomial`]).
     Polynomial {
-        basis: crate::polynomial::PolyBasis,
+        basis: PolyBasis,
         lo: &'a [f64],
         scale: &'a [f64],
         angles: u32,
@@ -78,7 +103,7 @@ pub enum ShaderLift<'a> {
         dim: usize,
         switches: usize,
         taus: &'a [f64],
-        form: crate::switching::SwitchForm,
+        form: SwitchForm,
         /// 0: the constant; 1: `[x, 1]`; 2 and more: `[x, g_α]` with the Legendre
         /// polynomials `poly` (its box and multi-indices).
         degree: usize,
@@ -95,7 +120,7 @@ pub enum ShaderLift<'a> {
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub enum ShaderLiftKind {
     Rbf(RbfKernel),
-    Polynomial(crate::polynomial::PolyBasis),
+    Polynomial(PolyBasis),
     /// Switch observables of the system whose WGSL piece this is.
     Switch(String),
     /// The parts' kinds in order (none a union).

@@ -38,17 +38,9 @@ pub const MAX_TERMS: usize = 20_000;
 // The error messages spell these limits out.
 const _: () = assert!(MAX_DEGREE == 64 && MAX_TERMS == 20_000 && MAX_STATE_DIM == 32);
 
-crate::choice! {
-    /// The univariate family of a polynomial dictionary.
-    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
-    pub enum PolyBasis: "polynomial basis" {
-        /// Legendre, orthonormal under the uniform weight on [-1, 1].
-        #[default]
-        Legendre = "legendre",
-        /// Chebyshev of the first kind, orthogonal under 1/sqrt(1 - u^2).
-        Chebyshev = "chebyshev",
-    }
-}
+/// The univariate family of a polynomial dictionary (defined with the lifts' vocabulary,
+/// [`crate::observables::ShaderLift`], which names it).
+pub use crate::observables::PolyBasis;
 
 crate::choice! {
     /// Which multi-indices of degree up to `p` a polynomial dictionary holds.

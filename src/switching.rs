@@ -65,18 +65,9 @@ pub struct SwitchSpec {
     pub form: SwitchForm,
 }
 
-crate::choice! {
-    /// What a switch observable is made of ([module docs](self)).
-    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
-    pub enum SwitchForm: "switch form" {
-        /// The two moments of max(s_i, 0) over the step, integrated along the RK4-drifted
-        /// path through the times.
-        #[default]
-        Integrals = "integrals",
-        /// max(s_i, 0) at each midpoint-drifted time.
-        Values = "values",
-    }
-}
+/// What a switch observable is made of (defined with the lifts' vocabulary,
+/// [`crate::observables::ShaderLift`], which names it).
+pub use crate::observables::SwitchForm;
 
 impl SwitchForm {
     /// Observables per switch and multiplier for `times` drift times.

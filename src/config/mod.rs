@@ -22,19 +22,8 @@ use crate::kde::{KdeOptions, Solver, StabilizeOptions};
 use crate::sampling::SampleRequest;
 use crate::system::{SystemOptions, SystemSpec};
 
-/// What a phase's gradient steps minimise.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Loss {
-    /// Eq. 15: `||A z_t - z_{t+1}||^2` over all `d+m` rows (the paper's).
-    #[default]
-    Eq15,
-    /// The state rows only, `||[A z_t]_x - x_{t+1}||^2`: exactly the one-step error of the
-    /// re-encoded rollout. With `A` frozen to `A_KDE`, whose state rows are the
-    /// least-squares fit of `x_{t+1}` on `z(x_t)`, encoder steps and recomputes are then
-    /// block-coordinate descent on one objective.
-    State,
-}
+/// What a phase's gradient steps minimise (the encoder's, named in configurations).
+pub use crate::encoder::model::Loss;
 
 /// Which code trains the network.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

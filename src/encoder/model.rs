@@ -11,6 +11,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::mish;
 use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::error::{Error, Result};
@@ -36,6 +37,20 @@ pub fn check_architecture(d: usize, hidden: &[usize]) -> Result<()> {
         return Err(Error::invalid("hidden layer width", w, "1 to 16384"));
     }
     Ok(())
+}
+
+/// What a phase's gradient steps minimise (a phase's `loss` in a run configuration).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Loss {
+    /// Eq. 15: `||A z_t - z_{t+1}||^2` over all `d+m` rows (the paper's).
+    #[default]
+    Eq15,
+    /// The state rows only, `||[A z_t]_x - x_{t+1}||^2`: exactly the one-step error of the
+    /// re-encoded rollout. With `A` frozen to `A_KDE`, whose state rows are the
+    /// least-squares fit of `x_{t+1}` on `z(x_t)`, encoder steps and recomputes are then
+    /// block-coordinate descent on one objective.
+    State,
 }
 
 /// The encoder and the Koopman layer.
@@ -272,7 +287,7 @@ pub trait EpochTrainer {
         order: &[i64],
         batch: usize,
         lr: f64,
-        loss: crate::config::Loss,
+        loss: Loss,
         koopman_frozen: bool,
     ) -> Result<(Network, f64, f64)>;
     /// Eq. 15 and the state-row MSE of `net` on the validation pairs (no gradients).

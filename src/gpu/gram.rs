@@ -22,27 +22,9 @@ use super::GpuContext;
 use crate::error::{Error, Result};
 use crate::observables::{Observables, RbfDictionary, RbfKernel, ShaderLift, ShaderLiftKind};
 
-/// How the Gram kernel splits the output among invocations.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum GramLayout {
-    /// One output per invocation, `TILE x TILE` tiles (`gram.wgsl`): 3 workgroup-memory
-    /// reads per 2 products.
-    OneOutput,
-    /// A `REG x REG` block per invocation, `4 RT` tiles (`gram_reg.wgsl`): 12 reads per 32
-    /// products, and `R` only on the tiles on and above the diagonal (mirrored on the host).
-    Register,
-}
+pub use super::shader::GramLayout;
 
 impl GramLayout {
-    /// Name in reports.
-    pub fn key(self) -> &'static str {
-        match self {
-            Self::OneOutput => "one_output",
-            Self::Register => "register",
-        }
-    }
-
     /// Output tile side and rows staged per step, for rows of `real`.
     fn geometry(self, real: Real) -> (u64, u64) {
         let (rows, rrows) = shader::rows(real);

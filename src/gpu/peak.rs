@@ -6,26 +6,7 @@ use super::shader::{self, Access, Pipelines, WG};
 use super::GpuContext;
 use crate::error::{Error, Result};
 
-/// Which accumulator the peak runs through.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PeakAcc {
-    /// Plain f32 `acc + a * b` (the hardware's f32 FMA rate).
-    F32,
-    /// Native f64 (`SHADER_F64`), f64 operands: the f64 path's Gram accumulator.
-    F64,
-    /// Double-f32: the emulated Gram's accumulator (one `acc_add_prod` counted as 2 flops).
-    Df64,
-}
-
-impl PeakAcc {
-    pub fn key(self) -> &'static str {
-        match self {
-            Self::F32 => "f32",
-            Self::F64 => "f64",
-            Self::Df64 => "df64",
-        }
-    }
-}
+pub use super::shader::PeakAcc;
 
 /// Independent chains per invocation (`CHAINS` in the shader).
 const CHAINS: u64 = 8;

@@ -10,6 +10,49 @@ use crate::polynomial::PolyBasis;
 use crate::qmc::PRIMES;
 use crate::system::SystemKind;
 
+/// How the Gram kernel splits the output among invocations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GramLayout {
+    /// One output per invocation, `TILE x TILE` tiles (`gram.wgsl`): 3 workgroup-memory
+    /// reads per 2 products.
+    OneOutput,
+    /// A `REG x REG` block per invocation, `4 RT` tiles (`gram_reg.wgsl`): 12 reads per 32
+    /// products, and `R` only on the tiles on and above the diagonal (mirrored on the host).
+    Register,
+}
+
+impl GramLayout {
+    /// Name in reports.
+    pub fn key(self) -> &'static str {
+        match self {
+            Self::OneOutput => "one_output",
+            Self::Register => "register",
+        }
+    }
+}
+
+/// Which accumulator the peak runs through.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PeakAcc {
+    /// Plain f32 `acc + a * b` (the hardware's f32 FMA rate).
+    F32,
+    /// Native f64 (`SHADER_F64`), f64 operands: the f64 path's Gram accumulator.
+    F64,
+    /// Double-f32: the emulated Gram's accumulator (one `acc_add_prod` counted as 2 flops).
+    Df64,
+}
+
+impl PeakAcc {
+    pub fn key(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::F64 => "f64",
+            Self::Df64 => "df64",
+        }
+    }
+}
+
 /// Workgroup size of the 1-D kernels (sampling, flow map), shared with WGSL as `WG`.
 pub const WG: u32 = 256;
 /// Output tile side of the Gram kernel (workgroup TILE x TILE), shared as `TILE`.
@@ -262,7 +305,7 @@ pub fn gram_source(
         precision.real(),
         precision.gram(shader_f64),
         lift,
-        super::GramLayout::Register,
+        GramLayout::Register,
     )
 }
 
@@ -271,11 +314,11 @@ pub fn gram_source_with(
     real: Real,
     acc: GramPrecision,
     lift: Option<(usize, ShaderLiftKind)>,
-    layout: super::GramLayout,
+    layout: GramLayout,
 ) -> String {
     let kernel = match layout {
-        super::GramLayout::OneOutput => ("gram.wgsl", GRAM),
-        super::GramLayout::Register => ("gram_reg.wgsl", GRAM_REG),
+        GramLayout::OneOutput => ("gram.wgsl", GRAM),
+        GramLayout::Register => ("gram_reg.wgsl", GRAM_REG),
     };
     let acc = match acc {
         GramPrecision::F64 => ("acc_f64.wgsl", ACC_F64),
@@ -426,11 +469,11 @@ pub fn lift_kinds() -> Vec<ShaderLiftKind> {
 
 /// The FMA-peak kernel through one accumulator (operands in f64 for the f64 one: the f64
 /// path's rate; in f32 for the others).
-pub fn peak_source(acc: super::PeakAcc) -> String {
+pub fn peak_source(acc: PeakAcc) -> String {
     let (real, acc) = match acc {
-        super::PeakAcc::F32 => (Real::F32, ("acc_f32.wgsl", ACC_F32)),
-        super::PeakAcc::F64 => (Real::F64, ("acc_f64.wgsl", ACC_F64)),
-        super::PeakAcc::Df64 => (Real::F32, ("acc_df64.wgsl", ACC_DF64)),
+        PeakAcc::F32 => (Real::F32, ("acc_f32.wgsl", ACC_F32)),
+        PeakAcc::F64 => (Real::F64, ("acc_f64.wgsl", ACC_F64)),
+        PeakAcc::Df64 => (Real::F32, ("acc_df64.wgsl", ACC_DF64)),
     };
     compose(
         real,
@@ -500,7 +543,7 @@ pub fn all_sources() -> Vec<Composed> {
         let (real, acc) = (precision.real(), precision.gram(true));
         let p = precision.key();
         let wide = real == Real::F64 || acc == GramPrecision::F64;
-        for layout in [super::GramLayout::Register, super::GramLayout::OneOutput] {
+        for layout in [GramLayout::Register, GramLayout::OneOutput] {
             let l = layout.key();
             push(
                 format!("gram/{l}/stored/{p}"),
@@ -530,15 +573,11 @@ pub fn all_sources() -> Vec<Composed> {
             }
         }
     }
-    for acc in [
-        super::PeakAcc::F32,
-        super::PeakAcc::F64,
-        super::PeakAcc::Df64,
-    ] {
+    for acc in [PeakAcc::F32, PeakAcc::F64, PeakAcc::Df64] {
         push(
             format!("fma_peak/{}", acc.key()),
             peak_source(acc),
-            acc == super::PeakAcc::F64,
+            acc == PeakAcc::F64,
         );
     }
     out

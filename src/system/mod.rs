@@ -395,6 +395,10 @@ impl SystemKind {
     }
 }
 
+/// The most RK substeps per time step an integrator takes, and so the most a system (a
+/// file's `substeps`) may ask for.
+pub const MAX_SUBSTEPS: usize = 1_000_000;
+
 /// Halton points of the box (its centre first) at which a system is checked on load: every
 /// expression of a system file, the energy of a system of functions.
 pub const PROBE_POINTS: u64 = 2048;

@@ -48,7 +48,8 @@ use toml::Spanned;
 
 use self::program::{Def, DefKind, ExprError, Func, Program, Resolved, Scope, Uses};
 use super::{
-    mode_from_values, Interval, Lanes, Mode, System, SystemOptions, Wgsl, LANES, PROBE_POINTS,
+    mode_from_values, Interval, Lanes, Mode, System, SystemOptions, Wgsl, LANES, MAX_SUBSTEPS,
+    PROBE_POINTS,
 };
 use crate::error::{Error, Result};
 
@@ -601,19 +602,13 @@ impl Loader<'_> {
             return Err(self.error_span(&spec.dt, format!("dt: {dt} is not a finite number > 0")));
         }
         let substeps = match &spec.substeps {
-            Some(n)
-                if *n.get_ref() >= 1 && *n.get_ref() <= crate::integrate::MAX_SUBSTEPS as i64 =>
-            {
+            Some(n) if *n.get_ref() >= 1 && *n.get_ref() <= MAX_SUBSTEPS as i64 => {
                 *n.get_ref() as usize
             }
             Some(n) => {
                 return Err(self.error_span(
                     n,
-                    format!(
-                        "substeps: {} is not in 1..={}",
-                        n.get_ref(),
-                        crate::integrate::MAX_SUBSTEPS
-                    ),
+                    format!("substeps: {} is not in 1..={}", n.get_ref(), MAX_SUBSTEPS),
                 ))
             }
             None => DEFAULT_SUBSTEPS,
