@@ -28,6 +28,7 @@
 //! `B_i` the columns `i m .. (i + 1) m` of the fitted input matrix and `B` its last `p`.
 
 pub mod mpc;
+pub mod problem;
 pub mod sqp;
 
 use nalgebra::DMatrix;

@@ -28,14 +28,16 @@
 //! [`SqpSettings::tolerance`] of its box. On a linear model whose lifted prediction is exact
 //! the linearisation is the model and the first QP's solution is the linear MPC's (tested).
 //!
-//! [`Prediction`]: super::mpc::Prediction
-//! [`SqpSettings::iterations`]: super::mpc::SqpSettings::iterations
-//! [`SqpSettings::tolerance`]: super::mpc::SqpSettings::tolerance
+//! [`Prediction`]: super::problem::Prediction
+//! [`SqpSettings::iterations`]: super::problem::SqpSettings::iterations
+//! [`SqpSettings::tolerance`]: super::problem::SqpSettings::tolerance
 
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
-use super::mpc::{hessian, linear_term, upper_csc, InputModel, Mpc, Plan, Prediction};
+use clarabel::algebra::CscMatrix;
+
+use super::problem::{hessian, linear_term, upper_csc, InputModel, MpcSettings, Plan, Prediction};
 use crate::error::{ensure_finite, Error, Result};
 use crate::observables::Observables;
 
@@ -250,7 +252,7 @@ fn states(traj: &[DVector<f64>], d: usize) -> Vec<f64> {
 
 /// The MPC's cost of a rollout: `Σ_k |C z_k − x_ref,k|²_Q + |u_k − u_ref|²_R` (`target`: one
 /// state held, or one per step).
-fn cost(mpc: &Mpc, traj: &[DVector<f64>], u: &[f64], target: &[f64], u_ref: &[f64]) -> f64 {
+fn cost(mpc: &dyn Problem, traj: &[DVector<f64>], u: &[f64], target: &[f64], u_ref: &[f64]) -> f64 {
     let s = mpc.settings();
     let (d, p, n) = (s.q.len(), u_ref.len(), target.len());
     let states: f64 = traj[1..]
@@ -448,9 +450,20 @@ fn lifted_sensitivities(model: &InputModel, roll: &Rollout, u: &[f64]) -> DMatri
     gamma
 }
 
+/// What the SQP needs of the MPC it iterates for ([`super::mpc::Mpc`]): the model, the
+/// settings, the state rows of a re-encoded prediction, and its QP solver.
+pub(crate) trait Problem {
+    fn model(&self) -> &InputModel;
+    fn settings(&self) -> &MpcSettings;
+    fn rows(&self) -> Option<&Rows>;
+    /// The box-constrained QP `min ½ uᵀ P u + linᵀ u`: the inputs and the solver's
+    /// iterations.
+    fn qp(&self, hessian: &CscMatrix<f64>, lin: &DVector<f64>) -> Result<(Vec<f64>, u32)>;
+}
+
 /// The SQP's plan (module docs); `Mpc::solve` checked the shapes and values.
 pub(crate) fn solve(
-    mpc: &Mpc,
+    mpc: &dyn Problem,
     z0: &[f64],
     target: &[f64],
     u_ref: &[f64],
