@@ -4,8 +4,11 @@
 //! encoder) and their unions.
 
 use crate::cpu::Cpu;
+use nalgebra::DMatrix;
+
+use crate::encoder::trainable::{check_vjp, Trainable};
 use crate::encoder::HostEncoder;
-use crate::error::{Error, Result};
+use crate::error::{shape, Error, Result};
 use crate::observables::{Observables, RbfDictionary, RbfWidth, ShaderLift};
 use crate::polynomial::PolynomialDictionary;
 use crate::sampling::{sample, SampleRequest};
@@ -230,6 +233,75 @@ impl Observables for Dictionary {
                     .map(|p| p.shader_lift())
                     .collect::<Option<_>>()?,
             ),
+        }
+    }
+}
+
+/// A dictionary's parameters are its parts' ([`crate::encoder::trainable`]): an RBF
+/// dictionary's centres and width, an encoder's weights, none for polynomials and switch
+/// observables; a union's are its parts' in order.
+impl Trainable for Dictionary {
+    fn n_params(&self) -> usize {
+        match self {
+            Self::Rbf(r) => r.n_params(),
+            Self::Encoder(e) => Trainable::n_params(e),
+            Self::Polynomial(_) | Self::Switch(_) => 0,
+            Self::Union(parts) => parts.iter().map(Trainable::n_params).sum(),
+        }
+    }
+    fn params(&self) -> Vec<f64> {
+        match self {
+            Self::Rbf(r) => r.params(),
+            Self::Encoder(e) => Trainable::params(e),
+            Self::Polynomial(_) | Self::Switch(_) => Vec::new(),
+            Self::Union(parts) => parts.iter().flat_map(Trainable::params).collect(),
+        }
+    }
+    fn with_params(&self, p: &[f64]) -> Result<Self> {
+        if p.len() != self.n_params() {
+            return Err(shape(
+                "dictionary parameters",
+                format!("{}", self.n_params()),
+                format!("{}", p.len()),
+            ));
+        }
+        Ok(match self {
+            Self::Rbf(r) => Self::Rbf(r.with_params(p)?),
+            Self::Encoder(e) => Self::Encoder(Trainable::with_params(e, p)?),
+            Self::Polynomial(_) | Self::Switch(_) => self.clone(),
+            Self::Union(parts) => {
+                let mut at = 0;
+                let mut out = Vec::with_capacity(parts.len());
+                for part in parts {
+                    let k = part.n_params();
+                    out.push(part.with_params(&p[at..at + k])?);
+                    at += k;
+                }
+                Self::Union(out)
+            }
+        })
+    }
+    fn add_vjp(&self, xs: &[f64], dg: &DMatrix<f64>, grad: &mut [f64]) -> Result<()> {
+        check_vjp("dictionary gradient", self, self.n_params(), xs, dg, grad)?;
+        match self {
+            Self::Rbf(r) => r.add_vjp(xs, dg, grad),
+            Self::Encoder(e) => Trainable::add_vjp(e, xs, dg, grad),
+            Self::Polynomial(_) | Self::Switch(_) => Ok(()),
+            Self::Union(parts) => {
+                // Each part's rows of the cotangent, its slice of the gradient.
+                let d = self.state_dim();
+                let (mut row, mut at) = (0, 0);
+                for part in parts {
+                    let (m, k) = (part.dim() - d, part.n_params());
+                    if k > 0 {
+                        let rows = dg.rows(row, m).into_owned();
+                        part.add_vjp(xs, &rows, &mut grad[at..at + k])?;
+                    }
+                    row += m;
+                    at += k;
+                }
+                Ok(())
+            }
         }
     }
 }

@@ -566,6 +566,15 @@ impl Integrator {
         })
     }
 
+    /// `substeps` when given (checked as [`Integrator::new`] checks it), else the
+    /// system's default: what `--substeps` and `substeps=` mean everywhere.
+    pub fn for_system_or<S: System + ?Sized>(sys: &S, substeps: Option<usize>) -> Result<Self> {
+        match substeps {
+            Some(n) => Self::new(n),
+            None => Ok(Self::for_system(sys)),
+        }
+    }
+
     /// The system's default number of substeps.
     pub fn for_system<S: System + ?Sized>(sys: &S) -> Self {
         Self {

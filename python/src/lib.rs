@@ -546,10 +546,7 @@ fn integrator(
     substeps: Option<usize>,
 ) -> PyResult<Integrator> {
     let method: RkMethod = choice(py, method)?;
-    let i = match substeps {
-        Some(n) => Integrator::new(n).map_err(|e| to_py(py, e, None))?,
-        None => Integrator::for_system(sys),
-    };
+    let i = Integrator::for_system_or(sys, substeps).map_err(|e| to_py(py, e, None))?;
     Ok(i.with_method(method))
 }
 

@@ -16,7 +16,6 @@
 use nalgebra::DMatrix;
 
 use super::model::HostEncoder;
-use crate::dictionary::Dictionary;
 use crate::error::{shape, Result};
 use crate::observables::{Observables, RbfDictionary, RbfKernel, MAX_STATE_DIM};
 
@@ -55,7 +54,7 @@ impl Trainable for HostEncoder {
 }
 
 /// Checks the shapes of an [`Trainable::add_vjp`] call.
-fn check_vjp(
+pub(crate) fn check_vjp(
     what: &'static str,
     obs: &dyn Observables,
     n_params: usize,
@@ -138,71 +137,5 @@ impl Trainable for RbfDictionary {
             }
         }
         Ok(())
-    }
-}
-
-impl Trainable for Dictionary {
-    fn n_params(&self) -> usize {
-        match self {
-            Self::Rbf(r) => r.n_params(),
-            Self::Encoder(e) => Trainable::n_params(e),
-            Self::Polynomial(_) | Self::Switch(_) => 0,
-            Self::Union(parts) => parts.iter().map(Trainable::n_params).sum(),
-        }
-    }
-    fn params(&self) -> Vec<f64> {
-        match self {
-            Self::Rbf(r) => r.params(),
-            Self::Encoder(e) => Trainable::params(e),
-            Self::Polynomial(_) | Self::Switch(_) => Vec::new(),
-            Self::Union(parts) => parts.iter().flat_map(Trainable::params).collect(),
-        }
-    }
-    fn with_params(&self, p: &[f64]) -> Result<Self> {
-        if p.len() != self.n_params() {
-            return Err(shape(
-                "dictionary parameters",
-                format!("{}", self.n_params()),
-                format!("{}", p.len()),
-            ));
-        }
-        Ok(match self {
-            Self::Rbf(r) => Self::Rbf(r.with_params(p)?),
-            Self::Encoder(e) => Self::Encoder(Trainable::with_params(e, p)?),
-            Self::Polynomial(_) | Self::Switch(_) => self.clone(),
-            Self::Union(parts) => {
-                let mut at = 0;
-                let mut out = Vec::with_capacity(parts.len());
-                for part in parts {
-                    let k = part.n_params();
-                    out.push(part.with_params(&p[at..at + k])?);
-                    at += k;
-                }
-                Self::Union(out)
-            }
-        })
-    }
-    fn add_vjp(&self, xs: &[f64], dg: &DMatrix<f64>, grad: &mut [f64]) -> Result<()> {
-        check_vjp("dictionary gradient", self, self.n_params(), xs, dg, grad)?;
-        match self {
-            Self::Rbf(r) => r.add_vjp(xs, dg, grad),
-            Self::Encoder(e) => Trainable::add_vjp(e, xs, dg, grad),
-            Self::Polynomial(_) | Self::Switch(_) => Ok(()),
-            Self::Union(parts) => {
-                // Each part's rows of the cotangent, its slice of the gradient.
-                let d = self.state_dim();
-                let (mut row, mut at) = (0, 0);
-                for part in parts {
-                    let (m, k) = (part.dim() - d, part.n_params());
-                    if k > 0 {
-                        let rows = dg.rows(row, m).into_owned();
-                        part.add_vjp(xs, &rows, &mut grad[at..at + k])?;
-                    }
-                    row += m;
-                    at += k;
-                }
-                Ok(())
-            }
-        }
     }
 }

@@ -76,10 +76,7 @@ impl Setup {
         substeps: Option<usize>,
     ) -> Result<Self> {
         let sys = spec.into().build(options)?;
-        let integrator = match substeps {
-            Some(n) => Integrator::new(n)?,
-            None => Integrator::for_system(sys.as_ref()),
-        };
+        let integrator = Integrator::for_system_or(sys.as_ref(), substeps)?;
         Ok(Self { sys, integrator })
     }
 

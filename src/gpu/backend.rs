@@ -222,10 +222,9 @@ impl Compute for Gpu {
         check_dynamics(sys)?;
         check_states(states, sys.dim())?;
         if sys.input_dim() == 0 {
-            return Err(Error::Config(format!(
-                "the {} system takes no inputs",
-                sys.name()
-            )));
+            return Err(Error::NoInputs {
+                system: sys.name().to_string(),
+            });
         }
         ensure_finite(inputs, || "inputs".into())?;
         let out = self.flow_kernel(sys, integrator.method())?.run(

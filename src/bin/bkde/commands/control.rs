@@ -106,11 +106,8 @@ pub fn exec(a: Args) -> Result<()> {
         );
     };
     let sys = loaded.info.system.build(loaded.info.system_options()?)?;
-    let integrator = match a.substeps {
-        Some(n) => bkde::Integrator::new(n)?,
-        None => bkde::Integrator::for_system(sys.as_ref()),
-    }
-    .with_method(a.integrator);
+    let integrator =
+        bkde::Integrator::for_system_or(sys.as_ref(), a.substeps)?.with_method(a.integrator);
     let names = loaded.info.state_names.clone();
     let target = match &a.reference {
         Some(path) => {

@@ -107,11 +107,8 @@ pub fn exec(a: Args) -> Result<()> {
         u_max: a.u_max.or(base.u_max),
         ..base
     })?;
-    let integrator = match a.substeps {
-        Some(n) => bkde::Integrator::new(n)?,
-        None => bkde::Integrator::for_system(sys.as_ref()),
-    }
-    .with_method(a.integrator);
+    let integrator =
+        bkde::Integrator::for_system_or(sys.as_ref(), a.substeps)?.with_method(a.integrator);
     let mut config = InputsConfig::new(&kind);
     if let Some(r) = a.count.request() {
         config.samples = r;
