@@ -6,9 +6,9 @@
 //! `input(i)`, and the file's names appear only in comments. The piece is written in `Real`
 //! (f64 or f32, the kernels' precision) with the elementary functions of
 //! `shaders/math_f64.wgsl` (`m_sin`, ...), the same operations in the same order as the
-//! CPU's bytecode. Constants (the folded
-//! parameters) are abstract-float literals with the f64's shortest round-trip digits, exact
-//! in f64 (and rounded to f32 by the f32 kernels), so a kernel reads no parameter buffer.
+//! CPU's bytecode. Constants (the folded parameters) are abstract-float literals with the
+//! f64's shortest round-trip digits, exact in f64 (and rounded to f32 by the f32 kernels),
+//! so a kernel reads no parameter buffer.
 
 use std::fmt::Write;
 
