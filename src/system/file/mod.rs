@@ -455,6 +455,84 @@ impl Loader<'_> {
         Ok(())
     }
 
+    /// The switching functions: the `[define]` intermediates `switches` names, in
+    /// mode-bit order.
+    fn switch_defs(&self, spec: &Spec, scope: &Scope) -> Result<Vec<usize>> {
+        if spec.switches.len() > 31 {
+            return Err(self.error_span(&spec.switches[31], "at most 31 switching functions"));
+        }
+        let mut switch_defs = Vec::new();
+        for s in &spec.switches {
+            let Some(d) = scope.def_index(s.get_ref()) else {
+                return Err(self.error_span(
+                    s,
+                    format!(
+                        "switch `{}` is not an intermediate of [define]",
+                        s.get_ref()
+                    ),
+                ));
+            };
+            if scope.defs()[d].kind != DefKind::Intermediate {
+                return Err(self.error_span(
+                    s,
+                    format!(
+                        "switch `{}` is a parameter (a constant, never crossing zero): a switching function is an intermediate of [define]",
+                        s.get_ref()
+                    ),
+                ));
+            }
+            if switch_defs.contains(&d) {
+                return Err(self.error_span(s, format!("switch `{}` is listed twice", s.get_ref())));
+            }
+            switch_defs.push(d);
+        }
+        Ok(switch_defs)
+    }
+
+    /// The file's `equilibrium`: one constant per state, inside the box.
+    fn equilibrium(
+        &mut self,
+        spec: &Spec,
+        scope: &mut Scope,
+        bounds: &[Interval],
+        states: &[String],
+    ) -> Result<Option<Vec<f64>>> {
+        Ok(match &spec.equilibrium {
+            None => None,
+            Some(eq) => {
+                if eq.get_ref().len() != states.len() {
+                    return Err(self.error_span(
+                        eq,
+                        format!(
+                            "equilibrium has {} values for {} states",
+                            eq.get_ref().len(),
+                            states.len()
+                        ),
+                    ));
+                }
+                let mut v = Vec::new();
+                for (i, c) in eq.get_ref().iter().enumerate() {
+                    let (e, s) = self.value_expr(format!("equilibrium[{i}]"), c)?;
+                    let value = scope
+                        .constant(&e, s, "equilibrium")
+                        .map_err(|e| self.expr_error(e))?;
+                    let b = bounds[i];
+                    if !(b.lo <= value && value <= b.hi) {
+                        return Err(self.error_span(
+                            c,
+                            format!(
+                                "equilibrium[{i}]: {} = {value} is outside the box [{}, {}]",
+                                states[i], b.lo, b.hi
+                            ),
+                        ));
+                    }
+                    v.push(value);
+                }
+                Some(v)
+            }
+        })
+    }
+
     fn load(mut self, options: SystemOptions) -> Result<FileSystem> {
         let spec: Spec = toml::from_str(self.text).map_err(|e| {
             let at = e.span().map(|s| s.start);
@@ -541,35 +619,7 @@ impl Loader<'_> {
         }
         let mut scope = Scope::new(&states, &inputs, defs);
 
-        // Switching functions: names of intermediates, in mode-bit order.
-        if spec.switches.len() > 31 {
-            return Err(self.error_span(&spec.switches[31], "at most 31 switching functions"));
-        }
-        let mut switch_defs = Vec::new();
-        for s in &spec.switches {
-            let Some(d) = scope.def_index(s.get_ref()) else {
-                return Err(self.error_span(
-                    s,
-                    format!(
-                        "switch `{}` is not an intermediate of [define]",
-                        s.get_ref()
-                    ),
-                ));
-            };
-            if scope.defs()[d].kind != DefKind::Intermediate {
-                return Err(self.error_span(
-                    s,
-                    format!(
-                        "switch `{}` is a parameter (a constant, never crossing zero): a switching function is an intermediate of [define]",
-                        s.get_ref()
-                    ),
-                ));
-            }
-            if switch_defs.contains(&d) {
-                return Err(self.error_span(s, format!("switch `{}` is listed twice", s.get_ref())));
-            }
-            switch_defs.push(d);
-        }
+        let switch_defs = self.switch_defs(&spec, &scope)?;
         scope.set_switches(switch_defs.clone());
         // Every parameter is constant (resolving reports the first that is not).
         for i in 0..scope.defs().len() {
@@ -659,40 +709,7 @@ impl Loader<'_> {
             crate::system::check_u_max(u)?;
             input_bounds = vec![Interval::new(-u, u); inputs.len()];
         }
-        let equilibrium = match &spec.equilibrium {
-            None => None,
-            Some(eq) => {
-                if eq.get_ref().len() != states.len() {
-                    return Err(self.error_span(
-                        eq,
-                        format!(
-                            "equilibrium has {} values for {} states",
-                            eq.get_ref().len(),
-                            states.len()
-                        ),
-                    ));
-                }
-                let mut v = Vec::new();
-                for (i, c) in eq.get_ref().iter().enumerate() {
-                    let (e, s) = self.value_expr(format!("equilibrium[{i}]"), c)?;
-                    let value = scope
-                        .constant(&e, s, "equilibrium")
-                        .map_err(|e| self.expr_error(e))?;
-                    let b = bounds[i];
-                    if !(b.lo <= value && value <= b.hi) {
-                        return Err(self.error_span(
-                            c,
-                            format!(
-                                "equilibrium[{i}]: {} = {value} is outside the box [{}, {}]",
-                                states[i], b.lo, b.hi
-                            ),
-                        ));
-                    }
-                    v.push(value);
-                }
-                Some(v)
-            }
-        };
+        let equilibrium = self.equilibrium(&spec, &mut scope, &bounds, &states)?;
 
         // The three functions: energy, switches, right-hand side.
         let energy = match &spec.energy {
