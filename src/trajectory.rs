@@ -208,6 +208,13 @@ pub fn for_each_piece<S: Stepper>(
     Ok(())
 }
 
+/// Where a rollout diverged: the (trajectory, step) of the first value of `states` that is
+/// not finite, for trajectories of `len` states of dimension `d` stored one after another.
+pub fn first_non_finite(states: &[f64], d: usize, len: usize) -> Option<(usize, usize)> {
+    let i = states.iter().position(|v| !v.is_finite())?;
+    Some((i / d / len, i / d % len))
+}
+
 /// An empty buffer with room for `n` trajectories of `states` states of dimension `d`, or
 /// a clear error when it cannot be had (an overflowing size, or more memory than the
 /// system grants), never an abort.

@@ -610,9 +610,7 @@ fn rollout_rows<'py>(
         let traj = self::rollout(model, obs, &xs, steps, how)?;
         // As `bkde predict` refuses to write a diverged rollout (a model whose A was
         // scaled by 1e200 gave NaN here in silence).
-        let values = traj.as_slice();
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            let (j, t) = (i / d / (steps + 1), i / d % (steps + 1));
+        if let Some((j, t)) = bkde::trajectory::first_non_finite(traj.as_slice(), d, steps + 1) {
             return Err(bkde::Error::NonFinite {
                 context: format!("trajectory {j} at step {t} (the rollout diverged)"),
             });

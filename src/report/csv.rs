@@ -76,8 +76,7 @@ pub fn stream_trajectories_csv<S: Stepper>(
     writeln!(file.writer(), "traj,step,{}", names.join(",")).map_err(|e| Error::io(path, e))?;
     let mut rows = 0u64;
     for_each_piece(stepper, x0, steps, PIECE_BYTES, |piece| {
-        if let Some(i) = piece.states.iter().position(|v| !v.is_finite()) {
-            let (j, t) = (i / d / piece.len, i / d % piece.len);
+        if let Some((j, t)) = crate::trajectory::first_non_finite(piece.states, d, piece.len) {
             return Err(Error::NonFinite {
                 context: format!(
                     "trajectory {} at step {} (the rollout diverged; nothing written)",
