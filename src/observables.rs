@@ -386,6 +386,56 @@ impl RbfDictionary {
     pub fn normalisation(&self) -> (&[f64], &[f64]) {
         (&self.lo, &self.inv_width)
     }
+
+    /// The dictionary of a saved model: the normalisation ([`RbfDictionary::normalisation`])
+    /// and the normalised centres as they were, so that it lifts bit for bit as the one
+    /// saved.
+    pub fn from_normalisation(
+        lo: Vec<f64>,
+        inv_width: Vec<f64>,
+        centres: Vec<f64>,
+        sigma: f64,
+        kernel: RbfKernel,
+    ) -> Result<Self> {
+        let d = lo.len();
+        if d == 0 || d > MAX_STATE_DIM || inv_width.len() != d {
+            return Err(Error::invalid(
+                "rbf normalisation",
+                format!("{d} lower corners and {} inverse widths", inv_width.len()),
+                "1 to 32 of each, as many",
+            ));
+        }
+        if lo
+            .iter()
+            .chain(&inv_width)
+            .chain(&centres)
+            .any(|v| !v.is_finite())
+            || inv_width.iter().any(|w| *w <= 0.0)
+        {
+            return Err(Error::invalid(
+                "rbf normalisation and centres",
+                "a non-finite value or a width <= 0",
+                "finite values, widths > 0",
+            ));
+        }
+        if centres.is_empty() || !centres.len().is_multiple_of(d) {
+            return Err(Error::invalid(
+                "rbf centres",
+                centres.len(),
+                "a non-empty multiple of the state dimension",
+            ));
+        }
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(Error::invalid("rbf width", sigma, "a finite number > 0"));
+        }
+        Ok(Self {
+            lo,
+            inv_width,
+            centres,
+            sigma,
+            kernel,
+        })
+    }
 }
 
 impl Observables for RbfDictionary {

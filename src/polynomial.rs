@@ -166,6 +166,36 @@ impl PolynomialDictionary {
         self.spec
     }
 
+    /// Lower box corner and `2 / (hi − lo)` per coordinate (the map onto [-1, 1]).
+    pub fn normalisation(&self) -> (&[f64], &[f64]) {
+        (&self.lo, &self.scale)
+    }
+
+    /// The dictionary of a saved model: `spec` with the normalisation as it was
+    /// ([`PolynomialDictionary::normalisation`]), so that it lifts bit for bit as the one
+    /// saved.
+    pub fn from_normalisation(spec: PolynomialSpec, lo: Vec<f64>, scale: Vec<f64>) -> Result<Self> {
+        if lo.len() != scale.len()
+            || lo.iter().chain(&scale).any(|v| !v.is_finite())
+            || scale.iter().any(|s| *s <= 0.0)
+        {
+            return Err(Error::invalid(
+                "polynomial normalisation",
+                format!("{} lower corners and {} scales", lo.len(), scale.len()),
+                "as many of each, finite, scales > 0",
+            ));
+        }
+        // The checks of `new` (dimension, degree, angles) on a box of the same dimension.
+        let unit = vec![Interval { lo: -1.0, hi: 1.0 }; lo.len()];
+        let alphas = Self::new(&unit, spec)?.alphas;
+        Ok(Self {
+            spec,
+            lo,
+            scale,
+            alphas,
+        })
+    }
+
     /// Number of polynomial observables (the constant included, the state excluded).
     pub fn count(&self) -> usize {
         self.alphas.len() / self.lo.len()

@@ -3113,3 +3113,132 @@ fn replacing_another_commands_run_needs_replace() {
     let o = edmd(&[]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+/// `bkde edmd` saves its model: `predict` rolls it out from its own validation states,
+/// `fit-inputs` fits a model with inputs on its dictionary (saved as a dictionary model
+/// with B), `control` closes the loop with that, and the commands that need an encoder
+/// (`fit-inputs --varpro-steps`, `run --init-model`) refuse it before writing anything.
+#[test]
+fn an_edmd_model_is_read_by_predict_fit_inputs_and_control() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("edmd");
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "pendulum",
+        "--dictionary",
+        "legendre",
+        "--degree",
+        "6",
+        "--angles",
+        "0",
+        "--raw",
+        "8000",
+        "--n-val",
+        "6",
+        "--steps",
+        "20",
+        "--output-dir",
+        p(&run),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info = read_json(&run.join("model/model.json"));
+    assert_eq!(info["observables"], "dictionary");
+    assert_eq!(info["method"], "edmd");
+    let desc = read_json(&run.join("model/dictionary.json"));
+    assert_eq!(desc["parts"][0]["kind"], "polynomial");
+    assert_eq!(desc["parts"][0]["angles"], serde_json::json!([0]));
+    // The saved A is the run's.
+    assert_eq!(
+        std::fs::read(run.join("model/A.npy")).unwrap(),
+        std::fs::read(run.join("A.npy")).unwrap()
+    );
+
+    let pred = dir.path().join("pred.csv");
+    let o = bkde(&[
+        "predict",
+        "--model",
+        p(&run),
+        "--input",
+        p(&run.join("validation_initial_states.csv")),
+        "--steps",
+        "20",
+        "--output",
+        p(&pred),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("edmd model of pendulum"),
+        "{}",
+        stdout(&o)
+    );
+    assert_eq!(
+        std::fs::read_to_string(&pred).unwrap().lines().count(),
+        1 + 6 * 21
+    );
+
+    let refused = dir.path().join("refused");
+    let o = bkde(&[
+        "fit-inputs",
+        "--model",
+        p(&run),
+        "--varpro-steps",
+        "3",
+        "--output-dir",
+        p(&refused),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("trains an encoder") && stderr(&o).contains("fixed dictionary"),
+        "{}",
+        stderr(&o)
+    );
+    let mut args = vec!["run"];
+    args.extend_from_slice(&QUICK_RUN);
+    args.extend_from_slice(&["--init-model", p(&run), "--output-dir", p(&refused)]);
+    let o = bkde(&args);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("learned observables"), "{}", stderr(&o));
+    assert!(
+        !refused.exists(),
+        "a refused command wrote its output directory"
+    );
+
+    let fit = dir.path().join("fit");
+    let o = bkde(&[
+        "fit-inputs",
+        "--model",
+        p(&run),
+        "--raw",
+        "6000",
+        "--n-val",
+        "4",
+        "--steps",
+        "10",
+        "--output-dir",
+        p(&fit),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info = read_json(&fit.join("model/model.json"));
+    assert_eq!(info["observables"], "dictionary");
+    assert_eq!(info["inputs"]["names"], serde_json::json!(["torque"]));
+    assert!(fit.join("model/B.npy").is_file() && fit.join("model/dictionary_0.npy").is_file());
+    let out = dir.path().join("loop.csv");
+    let o = bkde(&[
+        "control",
+        "--model",
+        p(&fit),
+        "--x0",
+        "0,0",
+        "--target",
+        "0.5,0",
+        "--steps",
+        "4",
+        "--horizon",
+        "8",
+        "--output",
+        p(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 6);
+}

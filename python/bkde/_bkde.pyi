@@ -87,6 +87,9 @@ class System:
 class EdmdModel:
     """A fitted model with a fixed dictionary (what :class:`bkde.EDMD` holds)."""
 
+    def save(self, path: str) -> str:
+        """Writes ``model/`` (the dictionary and ``A``) and ``config.json``; returns the path."""
+
     @property
     def A(self) -> Array: ...
     @property
@@ -164,7 +167,7 @@ def fit_edmd(
 ) -> EdmdModel: ...
 
 class KoopmanModel:
-    """A model with learned observables: a B-KDE run fitted here, or a loaded model directory."""
+    """A saved kind of model: a B-KDE run or a fit with inputs made here, or a loaded model directory (learned observables or a fixed dictionary)."""
 
     @property
     def A(self) -> Array: ...
@@ -238,6 +241,9 @@ def fit_inputs(
 
 class InputModel:
     """A fitted model with inputs ``z' = A z + B u`` and its fixed dictionary."""
+
+    def save(self, path: str) -> str:
+        """Writes ``model/`` (the dictionary, ``A``, ``B``, the inputs) and ``config.json``; returns the path."""
 
     @property
     def A(self) -> Array: ...

@@ -345,6 +345,13 @@ class EDMD(_Model):
     def system_(self) -> System:
         return self._model().system
 
+    def save(self, path) -> str:
+        """Writes the directory ``path`` atomically: ``model/`` (the dictionary and ``A``,
+        as ``bkde edmd`` saves it) and ``config.json``. ``bkde predict --model path``,
+        ``bkde fit-inputs --model path`` and :func:`load` read it and predict the same
+        numbers, bit for bit. Returns where it is."""
+        return str(self._model().save(path))
+
     def __repr__(self) -> str:
         fitted = "" if self.model_ is None else f", fitted: {self.model_.dictionary}"
         return f"EDMD(dictionary={self.dictionary!r}{fitted})"
@@ -517,11 +524,14 @@ class BKDE(_Model):
 
 
 def load(path, system: Optional[System] = None) -> BKDE:
-    """The model of a run directory written by ``bkde run``, ``bkde fit-inputs`` or
-    :meth:`BKDE.save` (or its ``model/``), checked as ``bkde predict`` checks it; it
-    predicts the same numbers as ``bkde predict``, bit for bit. A model of a system of
-    Python functions needs that system again (``system=``): its ``model.json`` names it
-    but cannot rebuild it."""
+    """The model of a directory written by ``bkde run``, ``bkde edmd``, ``bkde
+    fit-inputs``, :meth:`BKDE.save`, :meth:`EDMD.save` or :meth:`EDMDc.save` (or its
+    ``model/``), checked as ``bkde predict`` checks it; it predicts the same numbers as
+    ``bkde predict``, bit for bit. Every kind loads into a :class:`BKDE` (``predict``,
+    ``lift``, ``fit_inputs``, :class:`MPC`); ``info_["observables"]`` says whether it lifts
+    with a learned encoder (absent) or a fixed dictionary (``"dictionary"``). A model of a
+    system of Python functions needs that system again (``system=``): its ``model.json``
+    names it but cannot rebuild it."""
     est = BKDE()
     est.model_ = _bkde.load_model(path, system)
     return est
@@ -609,6 +619,13 @@ class EDMDc(_Lifted):
     def B(self) -> np.ndarray:
         """``B`` (``m x p``)."""
         return self._model().B
+
+    def save(self, path) -> str:
+        """Writes the directory ``path`` atomically: ``model/`` (the dictionary, ``A``,
+        ``B`` and the inputs' names, box and class, as ``bkde fit-inputs`` saves a model)
+        and ``config.json``. ``bkde predict --input-sequence``, ``bkde control`` and
+        :func:`load` (then :class:`MPC`) read it. Returns where it is."""
+        return str(self._model().save(path))
 
     @property
     def diagnostics_(self) -> dict:

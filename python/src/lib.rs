@@ -16,7 +16,6 @@ use bkde::data::{ArrayData, DataFile};
 use bkde::device::{select as select_device, DeviceChoice};
 use bkde::dictionary::Dictionary;
 use bkde::encoder::burn_device;
-use bkde::encoder::model::HostEncoder;
 use bkde::eval::{predict as rollout, Model, Rollout};
 use bkde::experiment::bkde::{run as run_bkde, BkdeRun};
 use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
@@ -32,7 +31,7 @@ use bkde::progress::Progress;
 use bkde::report::bkde::{saved_model, write_run};
 use bkde::report::control::write_fit;
 use bkde::report::metrics::BkdeMetrics;
-use bkde::report::model::ModelInfo;
+use bkde::report::model::{Lift, ModelInfo};
 use bkde::report::OutputDir;
 use bkde::sampling::{sample as draw, SampleRequest};
 use bkde::system::{
@@ -1114,6 +1113,32 @@ fn fit_edmd<'py>(
 
 #[pymethods]
 impl PyEdmdModel {
+    /// Writes the directory `path` (`model/`: the dictionary and `A`; `config.json`: the
+    /// configuration fitted), atomically, as `bkde edmd` writes its `model/`: `bkde predict
+    /// --model path`, `bkde fit-inputs` and `bkde.load` read it. Returns where it is.
+    fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<PathBuf> {
+        let s = self.system.get();
+        let info = ModelInfo::of_dictionary(
+            s.spec.clone(),
+            s.sys.params(),
+            s.sys.state_names().iter().map(|n| n.to_string()).collect(),
+            self.fit.dictionary.dim(),
+            "edmd",
+        );
+        let fit = &self.fit;
+        let committed = detached(py, None, || {
+            bkde::report::write_model_only(
+                OutputDir::create(&path, "edmd")?,
+                &fit.config,
+                Lift::Dictionary(&fit.dictionary),
+                &fit.model.a,
+                None,
+                &info,
+            )
+        })?;
+        Ok(committed.path)
+    }
+
     /// `A` (`m x m`): `z(x_{t+1}) ≈ A z(x_t)`, the state first in `z`.
     #[getter]
     #[allow(non_snake_case)]
@@ -1218,11 +1243,15 @@ impl PyEdmdModel {
     }
 }
 
-/// A Koopman model with learned observables (an encoder): a B-KDE run fitted here
-/// ([`fit_bkde`]) or a model directory loaded from disk ([`load_model`]).
+/// A saved kind of Koopman model: a B-KDE run or a fit with inputs made here
+/// ([`fit_bkde`], [`fit_inputs`]), or a model directory loaded from disk ([`load_model`]),
+/// whose observables are an encoder or a fixed dictionary.
 #[pyclass(name = "KoopmanModel", module = "bkde._bkde", frozen)]
 struct PyKoopmanModel {
-    encoder: HostEncoder,
+    /// The observables: an encoder ([`Dictionary::Encoder`]) or a fixed dictionary (a
+    /// loaded model of `bkde edmd`, a fit with inputs on one).
+    observables: Dictionary,
+    a: nalgebra::DMatrix<f64>,
     stable: Option<nalgebra::DMatrix<f64>>,
     b: Option<nalgebra::DMatrix<f64>>,
     info: ModelInfo,
@@ -1304,7 +1333,8 @@ fn fit_bkde<'py>(
         )?),
     };
     Ok(PyKoopmanModel {
-        encoder: run.model.clone(),
+        a: run.model.a.clone(),
+        observables: Dictionary::Encoder(run.model.clone()),
         stable,
         b: None,
         info,
@@ -1420,23 +1450,24 @@ fn fit_inputs<'py>(
     let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
     let compute = compute(py, device)?;
     let watch = Watch::new(progress);
-    let (spec, start_encoder) = (s.spec.clone(), &model.encoder);
+    let (spec, start) = (s.spec.clone(), &model.observables);
     let run = interruptible(py, s.stash(), &watch, || {
         bkde::experiment::inputs::run(
             compute.as_ref(),
             sys.as_ref(),
             spec,
             &integ,
-            start_encoder,
+            start,
             &config,
             &watch,
         )
     })?;
     // What `save` will write into model/, so the model here is the one saved.
-    let (encoder, info) = bkde::report::control::saved_model(&run, sys.as_ref());
+    let (observables, info) = bkde::report::control::saved_model(&run, sys.as_ref());
     let b = run.kept_method().b().clone();
     Ok(PyKoopmanModel {
-        encoder,
+        observables,
+        a: run.kept_method().method.a.clone(),
         stable: None,
         b: Some(b),
         info,
@@ -1483,7 +1514,8 @@ fn load_model(
         }
     };
     Ok(PyKoopmanModel {
-        encoder: loaded.encoder,
+        observables: loaded.observables,
+        a: loaded.a,
         stable: loaded.stable,
         b: loaded.b,
         info: loaded.info,
@@ -1510,7 +1542,7 @@ impl PyKoopmanModel {
     #[getter]
     #[allow(non_snake_case)]
     fn A<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        matrix(py, &self.encoder.a)
+        matrix(py, &self.a)
     }
 
     /// The stable `A` saved beside it (a run with `stabilize`), if any.
@@ -1533,7 +1565,7 @@ impl PyKoopmanModel {
         &self,
         py: Python<'py>,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
-        eigenvalues(py, &self.encoder.a)
+        eigenvalues(py, &self.a)
     }
 
     /// `model.json`: the system, the state names, the architecture, the method.
@@ -1599,7 +1631,7 @@ impl PyKoopmanModel {
 
     #[getter]
     fn n_observables(&self) -> usize {
-        self.encoder.dim()
+        self.observables.dim()
     }
 
     #[getter]
@@ -1618,7 +1650,7 @@ impl PyKoopmanModel {
         py: Python<'py>,
         x: PyReadonlyArray2<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        lift_rows(py, &self.encoder, &x)
+        lift_rows(py, &self.observables, &x)
     }
 
     /// `steps` steps from each state of `x0` (`n x (steps + 1) x d`), as `bkde predict`
@@ -1644,15 +1676,7 @@ impl PyKoopmanModel {
                 return Err(PyValueError::new_err("a model with inputs is saved stable already (stabilize): predict without stable"));
             }
             let forcing = Some((b, self.input_class(), u));
-            return rollout_rows(
-                py,
-                &self.encoder,
-                &x0,
-                &self.encoder.a,
-                forcing,
-                steps,
-                rollout,
-            );
+            return rollout_rows(py, &self.observables, &x0, &self.a, forcing, steps, rollout);
         }
         if self.b.is_some() {
             return Err(PyValueError::new_err(
@@ -1660,7 +1684,7 @@ impl PyKoopmanModel {
             ));
         }
         let a = match (stable, &self.stable) {
-            (false, _) => &self.encoder.a,
+            (false, _) => &self.a,
             (true, Some(a)) => a,
             (true, None) => {
                 return Err(PyValueError::new_err(
@@ -1668,7 +1692,7 @@ impl PyKoopmanModel {
                 ))
             }
         };
-        rollout_rows(py, &self.encoder, &x0, a, None, steps, rollout)
+        rollout_rows(py, &self.observables, &x0, a, None, steps, rollout)
     }
 
     /// Writes the run directory `path` as `bkde run --output-dir path` does (config.toml,
@@ -1867,6 +1891,44 @@ fn fit_edmdc<'py>(
 
 #[pymethods]
 impl PyInputModel {
+    /// Writes the directory `path` (`model/`: the dictionary, `A`, `B` and the inputs'
+    /// names, box and class), atomically, as `bkde fit-inputs` writes its `model/`: `bkde
+    /// predict --input-sequence`, `bkde control` and `bkde.load` read it. Returns where it
+    /// is.
+    fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<PathBuf> {
+        let s = self.system.get();
+        let (names, bounds) = bkde::control::input_box(s.sys.as_ref());
+        let mut info = ModelInfo::of_dictionary(
+            s.spec.clone(),
+            s.sys.params(),
+            s.sys.state_names().iter().map(|n| n.to_string()).collect(),
+            self.dictionary.dim(),
+            "edmd",
+        );
+        info.inputs = Some(bkde::report::model::InputInfo {
+            names,
+            bounds,
+            class: self.class,
+        });
+        let config = serde_json::json!({
+            "dictionary": self.label,
+            "model_class": self.class,
+            "n_samples": self.n_samples,
+            "stable": self.stable,
+        });
+        let committed = detached(py, None, || {
+            bkde::report::write_model_only(
+                OutputDir::create(&path, "fit-inputs")?,
+                &config,
+                Lift::Dictionary(&self.dictionary),
+                &self.a,
+                Some(&self.b),
+                &info,
+            )
+        })?;
+        Ok(committed.path)
+    }
+
     /// `A` (`m x m`), the stable one when the fit was stabilised.
     #[getter]
     #[allow(non_snake_case)]
@@ -2051,10 +2113,10 @@ impl PyMpc {
             };
             let system = m.system.as_ref().map(|s| s.clone_ref(py));
             (
-                m.encoder.a.clone(),
+                m.a.clone(),
                 b.clone(),
                 m.input_class(),
-                Arc::new(m.encoder.clone()),
+                Arc::new(m.observables.clone()),
                 system,
             )
         } else {

@@ -742,3 +742,50 @@ def test_bounds_take_any_array_like_and_no_states_predict_nothing(pendulum):
     model = bkde.EDMD(n_rbf=10).fit(system=pendulum, samples=2000)
     out = model.predict(np.zeros((0, 2)), 3)
     assert out.shape == (0, 4, 2) and out.dtype == np.float64
+
+
+def test_edmd_and_edmdc_save_models_both_front_ends_read(pendulum, tmp_path):
+    import subprocess
+
+    est = bkde.EDMD(dictionary="legendre", degree=6, angles=[0]).fit(system=pendulum, samples=8000)
+    x0 = bkde.sample(pendulum, 5, start=30_000)
+    pred = est.predict(x0, 20)
+    run = tmp_path / "edmd"
+    assert est.save(run) == str(run)
+    assert (run / "model" / "dictionary.json").is_file() and (run / "config.json").is_file()
+    loaded = bkde.load(run)
+    assert loaded.info_["observables"] == "dictionary"
+    assert np.array_equal(loaded.A, est.A)
+    assert np.array_equal(loaded.lift(x0), est.lift(x0))
+    assert np.array_equal(loaded.predict(x0, 20), pred), "bit for bit"
+    # `bkde predict` reads the model Python saved and gives the same numbers.
+    states = tmp_path / "x0.csv"
+    np.savetxt(states, x0, delimiter=",", header="theta,theta_dot", comments="", fmt="%.17g")
+    out = tmp_path / "pred.csv"
+    subprocess.run(
+        [bkde_binary(), "predict", "--model", str(run), "--input", str(states), "--steps", "20", "--output", str(out)],
+        check=True,
+        capture_output=True,
+    )
+    cli = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert np.array_equal(cli[:, 2:].reshape(5, 21, 2), pred), "bit for bit"
+
+    # A fit with inputs on the loaded dictionary; B-KDE with inputs needs an encoder.
+    forced_here = loaded.fit_inputs(samples=6000, n_val=4, steps=10)
+    assert forced_here.B.shape == (est.n_observables_, 1)
+    assert forced_here.info_["observables"] == "dictionary"
+    with pytest.raises(ValueError, match="trains an encoder"):
+        loaded.fit_inputs(samples=6000, varpro_steps=2)
+
+    # EDMDc: saved with B and its inputs, loaded, the same rollouts and the same MPC.
+    forced = bkde.EDMDc(n_rbf=30).fit(system=pendulum, samples=8000)
+    frun = tmp_path / "edmdc"
+    forced.save(frun)
+    back = bkde.load(frun)
+    assert back.info_["inputs"]["names"] == ["torque"]
+    assert np.array_equal(back.B, forced.B) and np.array_equal(back.A, forced.A)
+    u = np.random.default_rng(2).uniform(-10, 10, (5, 10, 1))
+    assert np.array_equal(back.predict(x0, u=u), forced.predict(x0, u))
+    a = bkde.MPC(forced, [1.0, 0.0], horizon=10).closed_loop([0.0, 0.0], 5)
+    b = bkde.MPC(back, [1.0, 0.0], horizon=10).closed_loop([0.0, 0.0], 5)
+    assert np.array_equal(a["inputs"], b["inputs"]) and np.array_equal(a["states"], b["states"])

@@ -387,6 +387,38 @@ impl HostEncoder {
         p
     }
 
+    /// The encoder `d -> hidden` with the parameters `p` (as [`HostEncoder::params`]) and a
+    /// zero `A`: an encoder part of a saved dictionary.
+    pub fn from_params(d: usize, hidden: &[usize], p: &[f64]) -> Result<Self> {
+        check_architecture(d, hidden)?;
+        let mut fan_in = d;
+        let layers = hidden
+            .iter()
+            .map(|&out| {
+                let layer = HostLayer {
+                    w: DMatrix::zeros(out, fan_in),
+                    b: vec![0.0; out],
+                };
+                fan_in = out;
+                layer
+            })
+            .collect();
+        let n = d + fan_in;
+        let template = Self {
+            d,
+            layers,
+            a: DMatrix::zeros(n, n),
+        };
+        if p.iter().any(|v| !v.is_finite()) {
+            return Err(Error::invalid(
+                "encoder parameters",
+                "a non-finite value",
+                "finite numbers",
+            ));
+        }
+        template.with_params(p)
+    }
+
     /// The same architecture with the parameters `p` (as [`HostEncoder::params`]) and `A`
     /// kept.
     pub fn with_params(&self, p: &[f64]) -> Result<Self> {

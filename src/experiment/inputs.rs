@@ -1,9 +1,10 @@
-//! `bkde fit-inputs`: models with inputs `z' = A z + B u` from a saved encoder.
+//! `bkde fit-inputs`: models with inputs `z' = A z + B u` from a saved model's observables
+//! (an encoder, or a fixed dictionary).
 //!
 //! 1. QMC pairs over state × input ([`crate::control::pairs`]).
-//! 2. KDE with inputs: the encoder's observables, `[A B]` by the exact solve (or, with the
+//! 2. KDE with inputs: the model's observables, `[A B]` by the exact solve (or, with the
 //!    Gram solver, the normal equations from the device's Gram sums).
-//! 3. B-KDE with inputs (optional): variable projection of the encoder on the one-step
+//! 3. B-KDE with inputs (optional, an encoder): variable projection of it on the one-step
 //!    error of `A z + B u` ([`crate::encoder::varpro`], `[A* B*]` exact at every step),
 //!    early-stopped on the validation pairs.
 //! 4. EDMD with inputs (optional): a Gaussian RBF dictionary with the same solve.
@@ -22,6 +23,7 @@ use crate::compute::Compute;
 use crate::config::{defaults, EdmdBaseline, VarproConfig};
 use crate::control::{pairs, random_inputs, stabilize_pair, InputPairs, ModelClass, StablePair};
 use crate::data::{random_region_states, DataFile, DataSource};
+use crate::dictionary::Dictionary;
 use crate::encoder::model::HostEncoder;
 use crate::encoder::varpro::EncoderProblem;
 use crate::error::{Error, Result};
@@ -158,8 +160,9 @@ pub struct InputRun {
     pub integrator: Integrator,
     /// KDE first, then B-KDE and EDMD when run.
     pub methods: Vec<InputMethod>,
-    /// The encoder of the kept model (B-KDE's when it ran, else the start's) with its `A`.
-    pub encoder: HostEncoder,
+    /// The observables of the kept model: B-KDE's encoder when it ran, else the start's
+    /// (an encoder or a dictionary).
+    pub observables: Dictionary,
     /// Which method the saved model is (B-KDE's when it ran, else KDE's).
     pub kept: MethodKind,
     pub varpro: Option<VarproSummary>,
@@ -200,15 +203,30 @@ struct Fitted<'o> {
     factor: Factor,
 }
 
-/// Fits the models with inputs of `sys` (the system `kind`) from the encoder `start` (its
-/// `A` is not used).
+/// Whether `config` can start from the observables `start`: B-KDE with inputs (varpro
+/// steps > 0) trains an encoder, so it needs one (a front-end asks before it writes
+/// anything).
+pub fn check_start(start: &Dictionary, config: &InputsConfig) -> Result<()> {
+    if config.varpro.steps > 0 && !matches!(start, Dictionary::Encoder(_)) {
+        return Err(Error::Config(format!(
+            "B-KDE with inputs (varpro steps {}) trains an encoder, and this model's observables are a fixed dictionary ({}): fit with 0 varpro steps",
+            config.varpro.steps,
+            start.label()
+        )));
+    }
+    Ok(())
+}
+
+/// Fits the models with inputs of `sys` (the system `kind`) on the observables `start` (a
+/// saved model's: an encoder, whose `A` is not used, or a fixed dictionary; B-KDE with
+/// inputs trains an encoder only).
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     compute: &dyn Compute,
     sys: &dyn System,
     kind: SystemSpec,
     integrator: &Integrator,
-    start: &HostEncoder,
+    start: &Dictionary,
     config: &InputsConfig,
     progress: &dyn Progress,
 ) -> Result<InputRun> {
@@ -216,12 +234,17 @@ pub fn run(
     let d = sys.dim();
     if start.state_dim() != d {
         return Err(Error::Shape {
-            what: "encoder",
+            what: "observables",
             expected: format!("{d} states (the {} system)", sys.name()),
             found: format!("{} states", start.state_dim()),
         });
     }
     config.validate()?;
+    check_start(start, config)?;
+    let start_encoder = match start {
+        Dictionary::Encoder(e) => Some(e),
+        _ => None,
+    };
     let mut timings = Timings::default();
     let (train, data) = match &config.data {
         None => {
@@ -280,8 +303,7 @@ pub fn run(
     let kde = crate::kde::solve(&kde_factor, config.kde)?;
     progress.finish();
     timings.kde_s = t.elapsed().as_secs_f64();
-    let mut encoder = start.clone();
-    encoder.a = kde.a.clone();
+    let mut observables = start.clone();
     let mut fitted = vec![Fitted {
         kind: MethodKind::Kde,
         obs: Box::new(start.clone()),
@@ -290,11 +312,11 @@ pub fn run(
     }];
     let mut kept = MethodKind::Kde;
     let mut varpro = None;
-    if config.varpro.steps > 0 {
+    if let Some(start) = start_encoder.filter(|_| config.varpro.steps > 0) {
         let (summary, point) = bootstrap(start, &train, &val, config, progress)?;
         timings.varpro_s = summary.seconds;
         varpro = Some(summary);
-        encoder = point.host.clone();
+        observables = Dictionary::Encoder(point.host.clone());
         fitted.push(Fitted {
             kind: MethodKind::Bkde,
             obs: Box::new(point.host),
@@ -367,7 +389,7 @@ pub fn run(
         data,
         integrator: *integrator,
         methods,
-        encoder,
+        observables,
         kept,
         varpro,
         truth,

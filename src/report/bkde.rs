@@ -215,15 +215,12 @@ pub fn saved_model(run: &BkdeRun) -> (Option<&nalgebra::DMatrix<f64>>, ModelInfo
         system: run.config.system.clone(),
         system_params: run.system_params.clone(),
         state_names: run.state_names.clone(),
+        observables: model::ObservablesKind::Encoder,
         hidden: run.config.hidden.clone(),
         dim: run.model.dim(),
         method: run.saved_method().key().into(),
         failure: run.failure.as_ref().map(ToString::to_string),
-        stable: stable.map(|st| model::StableInfo {
-            method: st.report.method.key().into(),
-            rho_max: st.report.rho_max,
-            spectral_radius: st.report.rho_after,
-        }),
+        stable: stable.map(|st| model::StableInfo::from(&st.report)),
         inputs: None,
     };
     (stable.map(|st| &st.report.a), info)
@@ -244,10 +241,15 @@ pub fn write_run(run: &BkdeRun, out: OutputDir) -> Result<Committed> {
         super::write_mae_csv(&out.file("mae_equilibrium.csv"), &run.state_names, stats)?;
     }
     write_initial_states(&out, &run.state_names, &run.validation)?;
-    let model_dir = out.file("model");
-    std::fs::create_dir_all(&model_dir).map_err(|e| Error::io(&model_dir, e))?;
     let (stable, info) = saved_model(run);
-    model::save(&model_dir, &run.network, &run.model, stable, None, &info)?;
+    super::save_model(
+        &out.file("model"),
+        model::Lift::Encoder(&run.network),
+        &run.model.a,
+        stable,
+        None,
+        &info,
+    )?;
     write_figures(run, &out.file(""))?;
     out.commit(if run.failure.is_some() {
         RunStatus::Failed

@@ -7,12 +7,13 @@ use std::path::Path;
 use burn::prelude::Device;
 
 use super::metrics::InputsMetrics;
-use super::model::{self, InputInfo, ModelInfo, MODEL_FORMAT};
+use super::model::{InputInfo, Lift, ModelInfo, ObservablesKind, MODEL_FORMAT};
 use super::plots::{self, MaeCurve};
 use super::{write_json, write_mae_csvs, write_matrix_npy};
 use super::{AtomicFile, Committed, OutputDir, RunStatus};
 use crate::control::mpc::ClosedLoop;
-use crate::encoder::model::{HostEncoder, Network};
+use crate::dictionary::Dictionary;
+use crate::encoder::model::Network;
 use crate::error::{Error, Result};
 use crate::eval::Rollout;
 use crate::experiment::control::ControlRun;
@@ -22,7 +23,7 @@ use crate::system::{Interval, System};
 
 /// Writes a `bkde fit-inputs` run directory and commits it: `metrics.json`, per method
 /// `A_<m>.npy`, `B_<m>.npy`, `mae_<m>_<rollout>.csv`, `fig_inputs_mae.png`, and `model/`
-/// (the kept encoder with its `A` and `B`).
+/// (the kept observables, an encoder or a dictionary, with its `A` and `B`).
 pub fn write_fit(run: &InputRun, sys: &dyn System, out: OutputDir) -> Result<Committed> {
     let names = &run.state_names;
     let (input_names, bounds) = crate::control::input_box(sys);
@@ -56,35 +57,42 @@ pub fn write_fit(run: &InputRun, sys: &dyn System, out: OutputDir) -> Result<Com
         1e3,
     )?;
     let model_dir = out.file("model");
-    std::fs::create_dir_all(&model_dir).map_err(|e| Error::io(&model_dir, e))?;
-    let (host, info) = saved_model(run, sys);
-    let network = Network::new(sys.dim(), &host.hidden(), &Device::flex())?
-        .with_params_f32(&host.params_f32()?, true)?;
-    model::save(
-        &model_dir,
-        &network,
-        &host,
-        None,
-        Some(run.kept_method().b()),
-        &info,
-    )?;
+    let (observables, info) = saved_model(run, sys);
+    let a = &run.kept_method().method.a;
+    let b = Some(run.kept_method().b());
+    match &observables {
+        Dictionary::Encoder(host) => {
+            let network = Network::new(sys.dim(), &host.hidden(), &Device::flex())?
+                .with_params_f32(&host.params_f32()?, true)?;
+            super::save_model(&model_dir, Lift::Encoder(&network), a, None, b, &info)?;
+        }
+        dict => super::save_model(&model_dir, Lift::Dictionary(dict), a, None, b, &info)?,
+    }
     out.commit(RunStatus::Complete)
 }
 
-/// What `model/` holds of a fit with inputs: the kept method's encoder with its `A`, and
-/// `model.json` (its inputs named, boxed and classed); `B` is the kept method's.
-pub fn saved_model(run: &InputRun, sys: &dyn System) -> (HostEncoder, ModelInfo) {
+/// What `model/` holds of a fit with inputs: the kept method's observables (an encoder,
+/// with the kept `A`, or a dictionary), and `model.json` (its inputs named, boxed and
+/// classed); `A` and `B` are the kept method's.
+pub fn saved_model(run: &InputRun, sys: &dyn System) -> (Dictionary, ModelInfo) {
     let kept = run.kept_method();
-    let mut host = run.encoder.clone();
-    host.a = kept.method.a.clone();
+    let mut observables = run.observables.clone();
+    let (kind, hidden) = match &mut observables {
+        Dictionary::Encoder(host) => {
+            host.a = kept.method.a.clone();
+            (ObservablesKind::Encoder, host.hidden())
+        }
+        _ => (ObservablesKind::Dictionary, Vec::new()),
+    };
     let (names, bounds) = crate::control::input_box(sys);
     let info = ModelInfo {
         format: MODEL_FORMAT.into(),
         system: run.system.clone(),
         system_params: run.system_params.clone(),
         state_names: run.state_names.clone(),
-        hidden: host.hidden(),
-        dim: host.dim(),
+        observables: kind,
+        hidden,
+        dim: observables.dim(),
         method: kept.kind().key().into(),
         failure: None,
         stable: None,
@@ -94,7 +102,7 @@ pub fn saved_model(run: &InputRun, sys: &dyn System) -> (HostEncoder, ModelInfo)
             class: run.config.model_class,
         }),
     };
-    (host, info)
+    (observables, info)
 }
 
 /// A closed loop as CSV, staged (commit it, alone or with the other outputs):

@@ -4,6 +4,7 @@
 pub mod bkde;
 pub mod control;
 pub mod csv;
+pub mod dictionary;
 pub mod metrics;
 pub mod model;
 mod npy;
@@ -36,14 +37,63 @@ pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
 }
 
 /// Writes a complete EDMD run directory: `metrics.json`, `config.json`, `A.npy`,
-/// `mae_reencode.csv`, `mae_linear.csv` and `validation_initial_states.csv`, into `out`
+/// `mae_reencode.csv`, `mae_linear.csv`, `validation_initial_states.csv` and `model/` (the
+/// dictionary and its `A`, [`model`]), into `out`
 /// (staged before the work with [`OutputDir::create`]), and commits it.
 pub fn write_edmd(run: &crate::experiment::edmd::EdmdRun, out: OutputDir) -> Result<Committed> {
     write_json(&out.file("metrics.json"), &metrics::EdmdMetrics::from(run))?;
     write_json(&out.file("config.json"), &run.config)?;
     write_method_files(&out, "", &run.state_names, &run.method)?;
     write_initial_states(&out, &run.state_names, &run.validation)?;
+    let stable = run.method.stable.as_ref().map(|st| &st.report);
+    let mut info = model::ModelInfo::of_dictionary(
+        run.config.system.clone(),
+        run.system_params.clone(),
+        run.state_names.clone(),
+        crate::observables::Observables::dim(&run.dictionary),
+        "edmd",
+    );
+    info.stable = stable.map(model::StableInfo::from);
+    save_model(
+        &out.file("model"),
+        model::Lift::Dictionary(&run.dictionary),
+        &run.method.a,
+        stable.map(|st| &st.a),
+        None,
+        &info,
+    )?;
     out.commit(RunStatus::Complete)
+}
+
+/// Writes a directory holding a model and the configuration it was fitted with only
+/// (`model/`, [`model`]; `config.json`) and commits it: what a fit made without
+/// validation (the Python package's `EDMD.save`, `EDMDc.save`) saves, read by every
+/// reader of models as a run directory is.
+pub fn write_model_only(
+    out: OutputDir,
+    config: &impl serde::Serialize,
+    lift: model::Lift<'_>,
+    a: &nalgebra::DMatrix<f64>,
+    b: Option<&nalgebra::DMatrix<f64>>,
+    info: &model::ModelInfo,
+) -> Result<Committed> {
+    write_json(&out.file("config.json"), config)?;
+    save_model(&out.file("model"), lift, a, None, b, info)?;
+    out.commit(RunStatus::Complete)
+}
+
+/// Creates the model directory `dir` (inside a staged run directory) and saves the model
+/// there ([`model::save`]).
+pub(crate) fn save_model(
+    dir: &Path,
+    lift: model::Lift<'_>,
+    a: &nalgebra::DMatrix<f64>,
+    stable: Option<&nalgebra::DMatrix<f64>>,
+    b: Option<&nalgebra::DMatrix<f64>>,
+    info: &model::ModelInfo,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    model::save(dir, lift, a, stable, b, info)
 }
 
 /// Writes `PREFIX_<rollout>.csv` for each rollout's statistics.

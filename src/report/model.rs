@@ -1,6 +1,10 @@
-//! A trained B-KDE model on disk, and back: `model/` in a run directory holds
+//! A fitted model on disk, and back: `model/` in a run directory holds
 //!
-//! - `encoder.bpk`: the burn record of the [`Network`] (encoder and linear layer, f32);
+//! - `encoder.bpk`: the burn record of the [`Network`] (encoder and linear layer, f32), for
+//!   a model of learned observables (`bkde run`, `fit-inputs` from one);
+//! - `dictionary.json` with its `.npy` files instead, for a model of a fixed dictionary
+//!   (`bkde edmd`, any dictionary or selection; [`super::dictionary`]), said by
+//!   `model.json`'s `"observables": "dictionary"`;
 //! - `A.npy`: the kept Koopman matrix in f64 (the linear layer holds it rounded to f32);
 //! - `model.json`: what is needed to rebuild it (system, state names, architecture);
 //! - `A_stable.npy`, when the run made the kept `A` stable (`stabilize`): that matrix,
@@ -9,8 +13,8 @@
 //!   named and boxed in `model.json`'s `inputs` (a bilinear model's `[B_0 … B_{p-1} B]`,
 //!   `inputs.class = "bilinear"`); `bkde control` and `bkde predict --inputs` use it.
 //!
-//! `bkde predict` loads the three and rolls the f64 model out; the predictions are those
-//! the run itself reports, bit for bit.
+//! `bkde predict` loads them and rolls the f64 model out; the predictions are those the
+//! run itself reports, bit for bit.
 
 use std::path::Path;
 
@@ -21,6 +25,7 @@ use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 use super::{read_npy, write_atomic, write_json, write_matrix_npy};
+use crate::dictionary::Dictionary;
 use crate::encoder::model::{HostEncoder, Network};
 use crate::error::{Error, Result};
 use crate::observables::Observables;
@@ -37,6 +42,11 @@ pub struct ModelInfo {
     pub system: SystemSpec,
     pub system_params: serde_json::Value,
     pub state_names: Vec<String>,
+    /// What lifts the states: an encoder (`encoder.bpk`, the default, so that models saved
+    /// before dictionaries could be still load) or a fixed dictionary (`dictionary.json`).
+    #[serde(default, skip_serializing_if = "ObservablesKind::is_encoder")]
+    pub observables: ObservablesKind,
+    /// The encoder's hidden widths (empty for a dictionary).
     pub hidden: Vec<usize>,
     /// `d + m`.
     pub dim: usize,
@@ -52,6 +62,40 @@ pub struct ModelInfo {
     /// The model's inputs (`B.npy` beside `A.npy`), when it has any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inputs: Option<InputInfo>,
+}
+
+/// What lifts the states of a saved model.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObservablesKind {
+    /// A learned encoder, `encoder.bpk`.
+    #[default]
+    Encoder,
+    /// A fixed dictionary, `dictionary.json` ([`super::dictionary`]).
+    Dictionary,
+}
+
+impl ObservablesKind {
+    fn is_encoder(&self) -> bool {
+        *self == Self::Encoder
+    }
+}
+
+/// What a saved model lifts with: the burn network of an encoder (its f32 record is what
+/// `encoder.bpk` holds), or a dictionary.
+#[derive(Debug, Clone, Copy)]
+pub enum Lift<'a> {
+    Encoder(&'a Network),
+    Dictionary(&'a Dictionary),
+}
+
+impl Lift<'_> {
+    fn kind(&self) -> ObservablesKind {
+        match self {
+            Self::Encoder(_) => ObservablesKind::Encoder,
+            Self::Dictionary(_) => ObservablesKind::Dictionary,
+        }
+    }
 }
 
 /// The inputs of a model `z' = A z + B u`.
@@ -80,7 +124,41 @@ pub struct StableInfo {
     pub spectral_radius: f64,
 }
 
+impl From<&crate::kde::Stabilized> for StableInfo {
+    fn from(st: &crate::kde::Stabilized) -> Self {
+        Self {
+            method: st.method.key().into(),
+            rho_max: st.rho_max,
+            spectral_radius: st.rho_after,
+        }
+    }
+}
+
 impl ModelInfo {
+    /// The description of an autonomous model of a fixed dictionary lifting to `dim`, fitted
+    /// by `method` (`edmd`), complete, with no stable variant.
+    pub fn of_dictionary(
+        system: SystemSpec,
+        system_params: serde_json::Value,
+        state_names: Vec<String>,
+        dim: usize,
+        method: &str,
+    ) -> Self {
+        Self {
+            format: MODEL_FORMAT.into(),
+            system,
+            system_params,
+            state_names,
+            observables: ObservablesKind::Dictionary,
+            hidden: Vec::new(),
+            dim,
+            method: method.into(),
+            failure: None,
+            stable: None,
+            inputs: None,
+        }
+    }
+
     /// The overrides of the system the model was made on, from `system_params` (`dt`, `b`,
     /// `u_max`; absent ones take the defaults): the commands that run the true system
     /// (`fit-inputs`, `control`) run that one, not the default plant.
@@ -115,23 +193,28 @@ impl ModelInfo {
     }
 }
 
-/// Writes `network` and the f64 `model` into the existing directory `dir`, `stable`
-/// (`A_stable.npy`) when `info.stable` describes one and `b` (`B.npy`) when `info.inputs`
-/// does.
+/// Writes the observables `lift` and the f64 `a` into the existing directory `dir`,
+/// `stable` (`A_stable.npy`) when `info.stable` describes one and `b` (`B.npy`) when
+/// `info.inputs` does.
 pub fn save(
     dir: &Path,
-    network: &Network,
-    model: &HostEncoder,
+    lift: Lift<'_>,
+    a: &DMatrix<f64>,
     stable: Option<&DMatrix<f64>>,
     b: Option<&DMatrix<f64>>,
     info: &ModelInfo,
 ) -> Result<()> {
-    if b.is_some() != info.inputs.is_some() || stable.is_some() != info.stable.is_some() {
+    if b.is_some() != info.inputs.is_some()
+        || stable.is_some() != info.stable.is_some()
+        || lift.kind() != info.observables
+    {
         return Err(crate::error::shape(
             "model.json",
-            "exactly the matrices saved beside A described",
+            "exactly the observables and the matrices saved beside A described",
             format!(
-                "B {} and inputs {}, A_stable {} and stable {}",
+                "{:?} lift and {:?} observables, B {} and inputs {}, A_stable {} and stable {}",
+                lift.kind(),
+                info.observables,
                 b.is_some(),
                 info.inputs.is_some(),
                 stable.is_some(),
@@ -139,17 +222,22 @@ pub fn save(
             ),
         ));
     }
-    let bytes = network
-        .clone()
-        .map(&mut NumberedIds(0))
-        .into_record()
-        .into_bytes()
-        .map_err(|e| Error::File {
-            path: dir.join("encoder.bpk"),
-            message: format!("serialising the encoder: {e}"),
-        })?;
-    write_atomic(&dir.join("encoder.bpk"), &bytes)?;
-    write_matrix_npy(&dir.join("A.npy"), &model.a)?;
+    match lift {
+        Lift::Encoder(network) => {
+            let bytes = network
+                .clone()
+                .map(&mut NumberedIds(0))
+                .into_record()
+                .into_bytes()
+                .map_err(|e| Error::File {
+                    path: dir.join("encoder.bpk"),
+                    message: format!("serialising the encoder: {e}"),
+                })?;
+            write_atomic(&dir.join("encoder.bpk"), &bytes)?;
+        }
+        Lift::Dictionary(dict) => super::dictionary::save(dir, dict)?,
+    }
+    write_matrix_npy(&dir.join("A.npy"), a)?;
     if let Some(a) = stable {
         write_matrix_npy(&dir.join("A_stable.npy"), a)?;
     }
@@ -200,12 +288,13 @@ fn model_system_file(dir: &Path, info_path: &Path, named: &Path) -> Result<std::
     Ok(path)
 }
 
-/// A loaded model: its description and the f64 encoder with its `A`, and the stable `A`
-/// when the model has one.
+/// A loaded model: its description, its observables (an encoder, [`Dictionary::Encoder`],
+/// or a fixed dictionary) with its `A`, and the stable `A` when the model has one.
 #[derive(Debug, Clone)]
 pub struct LoadedModel {
     pub info: ModelInfo,
-    pub encoder: HostEncoder,
+    pub observables: Dictionary,
+    pub a: DMatrix<f64>,
     pub stable: Option<DMatrix<f64>>,
     /// `B` of a model with inputs.
     pub b: Option<DMatrix<f64>>,
@@ -246,8 +335,19 @@ pub fn load_for(path: &Path, system: Option<&SystemSpec>) -> Result<LoadedModel>
     let dir = model_dir(path);
     let info_path = dir.join("model.json");
     let (info, sys) = read_info(&info_path, system)?;
-    let mut encoder = read_encoder(&dir.join("encoder.bpk"), &info)?;
-    let m = encoder.dim();
+    let mut observables = match info.observables {
+        ObservablesKind::Encoder => {
+            Dictionary::Encoder(read_encoder(&dir.join("encoder.bpk"), &info)?)
+        }
+        ObservablesKind::Dictionary => super::dictionary::load(&dir, sys.as_ref())?,
+    };
+    let m = observables.dim();
+    if m != info.dim {
+        return Err(bad(
+            &info_path,
+            format!("says {} observables, its dictionary lifts to {m}", info.dim),
+        ));
+    }
     let a = read_matrix(&dir.join("A.npy"), m, m)?;
     let stable = match &info.stable {
         Some(_) => Some(read_matrix(&dir.join("A_stable.npy"), m, m)?),
@@ -261,13 +361,26 @@ pub fn load_for(path: &Path, system: Option<&SystemSpec>) -> Result<LoadedModel>
         }
         None => None,
     };
-    encoder.a = a;
+    if let Dictionary::Encoder(e) = &mut observables {
+        e.a = a.clone();
+    }
     Ok(LoadedModel {
         info,
-        encoder,
+        observables,
+        a,
         stable,
         b,
     })
+}
+
+impl LoadedModel {
+    /// The encoder of a model of learned observables; `None` for a fixed dictionary.
+    pub fn encoder(&self) -> Option<&HostEncoder> {
+        match &self.observables {
+            Dictionary::Encoder(e) => Some(e),
+            _ => None,
+        }
+    }
 }
 
 /// An [`Error::File`] about `path`.
@@ -376,7 +489,9 @@ fn read_matrix(path: &Path, rows: usize, cols: usize) -> Result<DMatrix<f64>> {
     if (r, c) != (rows, cols) {
         return Err(bad(
             path,
-            format!("the matrix is {r}x{c}, expected {rows}x{cols} (the encoder lifts to {rows})"),
+            format!(
+                "the matrix is {r}x{c}, expected {rows}x{cols} (the observables lift to {rows})"
+            ),
         ));
     }
     if let Some(i) = a.iter().position(|v| !v.is_finite()) {

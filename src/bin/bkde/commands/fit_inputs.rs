@@ -18,8 +18,8 @@ use bkde::SystemOptions;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// A saved model (a run directory of `bkde run`, or its model/) whose encoder lifts the
-    /// state; its A is not used.
+    /// A saved model (a run directory of `bkde run` or `bkde edmd`, or its model/) whose
+    /// observables (an encoder, or a fixed dictionary) lift the state; its A is not used.
     #[arg(long)]
     model: PathBuf,
     /// Where the sampling and the forced flow map run (the solve is the exact host QR).
@@ -130,6 +130,7 @@ pub fn exec(a: Args) -> Result<()> {
     config.steps = a.steps.unwrap_or(config.steps);
     config.seed = a.seed;
     config.validate()?;
+    inputs::check_start(&loaded.observables, &config)?;
     bkde::report::output::check_apart(
         &a.output_dir,
         &bkde::report::model::protected_dir(&a.model),
@@ -142,7 +143,7 @@ pub fn exec(a: Args) -> Result<()> {
         sys.as_ref(),
         kind,
         &integrator,
-        &loaded.encoder,
+        &loaded.observables,
         &config,
         &Bars::new(),
     )?;

@@ -12,7 +12,7 @@ use bkde::eval::{Inputs, Model, ModelStepper, Rollout};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// A run directory of `bkde run` (or its model/ directory).
+    /// A run directory of `bkde run`, `bkde edmd` or `bkde fit-inputs` (or its model/).
     #[arg(long)]
     model: PathBuf,
     /// Initial states, CSV with a header of the model's state names.
@@ -89,7 +89,7 @@ pub fn exec(a: Args) -> Result<()> {
                 }
             }
             what = format!(" with inputs {}", inputs.names.join(", "));
-            Model::of_class(&loaded.encoder.a, b, Inputs::Shared(&u), inputs.class)
+            Model::of_class(&loaded.a, b, Inputs::Shared(&u), inputs.class)
         }
         (Some(_), _, _) => anyhow::bail!(
             "{} has no inputs: --input-sequence needs a model of `bkde fit-inputs`",
@@ -117,9 +117,9 @@ pub fn exec(a: Args) -> Result<()> {
             );
             Model::autonomous(m)
         }
-        (None, None, _) => Model::autonomous(&loaded.encoder.a),
+        (None, None, _) => Model::autonomous(&loaded.a),
     };
-    let stepper = ModelStepper::new(model, &loaded.encoder, a.rollout)?;
+    let stepper = ModelStepper::new(model, &loaded.observables, a.rollout)?;
     let rows = super::stream_rows(&a.output, &names, &stepper, &x0, a.steps, "predicting")?;
     println!(
         "{} trajectories x {} steps ({} rollout, {} model of {}{what}) in {:.3} s: {rows} rows -> {}",

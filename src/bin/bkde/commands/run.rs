@@ -105,7 +105,14 @@ pub fn exec(a: Args) -> Result<()> {
             if let Some(f) = &loaded.info.failure {
                 eprintln!("warning: starting from the model of a failed run ({f})");
             }
-            Some(loaded.encoder)
+            match loaded.observables {
+                bkde::dictionary::Dictionary::Encoder(e) => Some(e),
+                dict => anyhow::bail!(
+                    "{} is a model of a fixed dictionary ({}): --init-model starts from a model of learned observables (bkde run, fit-inputs from one)",
+                    p.display(),
+                    dict.label()
+                ),
+            }
         }
         None => None,
     };
