@@ -2205,7 +2205,7 @@ fn edmd_fits_polynomials_and_selects_on_held_out_pairs() {
         ),
         (
             &["--dictionary", "legendre", "--switch-degree", "2"][..],
-            "only --dictionary legendre+switch has",
+            "only the legendre+switch dictionary has",
         ),
         (
             &["--dictionary", "legendre+switch", "--switch-form", "points"][..],

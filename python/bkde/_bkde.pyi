@@ -6,6 +6,9 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
+DEFAULT_N_RBF: int
+DEFAULT_DEGREE: int
+DEFAULT_WIDTH_FACTOR: float
 
 Array = npt.NDArray[np.float64]
 Progress = Callable[[str, int, Optional[int]], Any]
@@ -149,14 +152,15 @@ def fit_edmd(
     select: bool = False,
     select_degrees: Optional[list[int]] = None,
     select_rbf: Optional[list[int]] = None,
+    select_union: Optional[list[tuple[int, int]]] = None,
     select_rcond: Optional[list[float]] = None,
     encoder: Optional[list[int]] = None,
     encoder_seed: int = 0,
     train_steps: int = 0,
     train_lr: float = 1e-2,
-    switch_form: str = "integrals",
-    switch_times: int = 9,
-    switch_degree: int = 1,
+    switch_form: Optional[str] = None,
+    switch_times: Optional[int] = None,
+    switch_degree: Optional[int] = None,
     samples: Optional[int] = None,
     raw: bool = True,
     start: int = 0,
@@ -227,6 +231,7 @@ def fit_inputs(
     start: int = 0,
     solver: str = "qr",
     rcond: Optional[float] = None,
+    model_class: str = "linear",
     varpro_steps: int = 0,
     edmd_rbf: int = 0,
     stabilize: Optional[float] = None,
@@ -260,6 +265,11 @@ class InputModel:
     @property
     def n_samples(self) -> int: ...
     @property
+    def n_inputs(self) -> int: ...
+    @property
+    def model_class(self) -> str:
+        """``"linear"``, ``"bilinear"`` or ``"quadratic"``."""
+    @property
     def system(self) -> System: ...
     def lift(self, x: Array) -> Array: ...
     def predict(self, x0: Array, u: npt.NDArray[np.float64], rollout: str = "reencode") -> Array: ...
@@ -279,9 +289,9 @@ def fit_edmdc(
     angles: Sequence[int] = (),
     rcond: Optional[float] = None,
     stabilize: Optional[float] = None,
-    switch_form: str = "integrals",
-    switch_times: int = 9,
-    switch_degree: int = 1,
+    switch_form: Optional[str] = None,
+    switch_times: Optional[int] = None,
+    switch_degree: Optional[int] = None,
     model_class: str = "linear",
     samples: Optional[int] = None,
     raw: bool = True,

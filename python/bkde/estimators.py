@@ -3,6 +3,7 @@ expect them."""
 
 from __future__ import annotations
 
+import inspect
 import json
 from typing import Any, Callable, Optional, Sequence
 
@@ -31,7 +32,39 @@ def _data_system(x: np.ndarray, y: np.ndarray) -> System:
     )
 
 
-class _Lifted:
+class _Params:
+    """scikit-learn's parameter protocol, read from ``__init__``'s signature as its
+    ``BaseEstimator`` reads it: every constructor argument is an attribute of the same
+    name, stored as given (so ``sklearn.base.clone`` works), and converted at ``fit``."""
+
+    @classmethod
+    def _param_names(cls) -> list:
+        sig = inspect.signature(cls.__init__)
+        return [
+            p.name
+            for p in sig.parameters.values()
+            if p.name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+        ]
+
+    def get_params(self, deep: bool = True) -> dict:
+        """The constructor's parameters (scikit-learn's protocol)."""
+        return {k: getattr(self, k) for k in self._param_names()}
+
+    def set_params(self, **params):
+        """Sets constructor parameters by name (scikit-learn's protocol); returns self."""
+        names = self._param_names()
+        for k, v in params.items():
+            if k not in names:
+                raise ValueError(f"{type(self).__name__} has no parameter {k!r}")
+            setattr(self, k, v)
+        return self
+
+
+def _ints(v) -> Optional[list]:
+    return None if v is None else [int(x) for x in v]
+
+
+class _Lifted(_Params):
     """What every fitted model offers: its matrix, its spectrum, its observables."""
 
     model_: Any = None
@@ -146,8 +179,10 @@ class EDMD(_Model):
     rcond : relative cut-off on the singular values (default ``max(N, m) eps``).
     select : choose the dictionary and cut-off on held-out QMC pairs (never on data you
         score with): the grid is Legendre degrees and 100/200/400 RBFs, each with several
-        cut-offs; ``select_degrees``, ``select_rbf``, ``select_rcond`` replace parts of it.
-        The table is ``selection_`` after the fit.
+        cut-offs; ``select_degrees`` (the basis: ``"chebyshev"``'s when that is the
+        dictionary, else Legendre), ``select_rbf``, ``select_rcond`` replace parts of it,
+        ``select_union`` adds Legendre + RBF unions as ``(degree, n_rbf)`` pairs. The table
+        is ``selection_`` after the fit.
     encoder, encoder_seed : add an encoder (an MLP with Mish, hidden widths ``[..., m]``:
         ``m`` observables) to the dictionary, trained by ``train_steps`` with the rest fixed:
         it learns what the fixed dictionary misses.
@@ -159,9 +194,10 @@ class EDMD(_Model):
         conditioned (narrow RBFs, low-degree polynomials with an encoder), not where it is
         at the rounding floor (the default 4x width).
     switch_form, switch_times, switch_degree : the switch observables
-        (``"legendre+switch"``) of each switching function ``s_i`` at the states drifted
-        by ``0, dt / (n - 1), ..., dt`` (``n = switch_times``), times Legendre polynomials
-        ``q_k`` up to ``switch_degree``: ``"integrals"``, the two moments
+        (``"legendre+switch"`` only; ``None``: ``"integrals"``, 9, 1) of each switching
+        function ``s_i`` at the states drifted by ``0, dt / (n - 1), ..., dt`` (``n =
+        switch_times``), times Legendre polynomials ``q_k`` up to ``switch_degree``:
+        ``"integrals"``, the two moments
         ``int (1 - u)^m max(s_i, 0) du`` (``m = 0, 1``) over the RK4-drifted path, or
         ``"values"``, ``max(s_i(x_j), 0)`` at each midpoint-drifted time.
     integrator, substeps : the flow map of the QMC pairs (``"rk4"`` or ``"rk8"``).
@@ -180,11 +216,11 @@ class EDMD(_Model):
         self,
         dictionary: str = "rbf",
         *,
-        n_rbf: int = 100,
-        width_factor: float = 4.0,
+        n_rbf: int = _bkde.DEFAULT_N_RBF,
+        width_factor: float = _bkde.DEFAULT_WIDTH_FACTOR,
         width: Optional[float] = None,
         centres=None,
-        degree: int = 10,
+        degree: int = _bkde.DEFAULT_DEGREE,
         index_set: str = "total",
         angles=(),
         solver: str = "qr",
@@ -192,14 +228,15 @@ class EDMD(_Model):
         select: bool = False,
         select_degrees: Optional[Sequence[int]] = None,
         select_rbf: Optional[Sequence[int]] = None,
+        select_union: Optional[Sequence[Sequence[int]]] = None,
         select_rcond: Optional[Sequence[float]] = None,
         encoder: Optional[Sequence[int]] = None,
         encoder_seed: int = 0,
         train_steps: int = 0,
         train_lr: float = 1e-2,
-        switch_form: str = "integrals",
-        switch_times: int = 9,
-        switch_degree: int = 1,
+        switch_form: Optional[str] = None,
+        switch_times: Optional[int] = None,
+        switch_degree: Optional[int] = None,
         integrator: str = "rk4",
         substeps: Optional[int] = None,
         device: str = "cpu",
@@ -212,12 +249,13 @@ class EDMD(_Model):
         self.centres = centres
         self.degree = degree
         self.index_set = index_set
-        self.angles = tuple(int(a) for a in angles)
+        self.angles = angles
         self.solver = solver
         self.rcond = rcond
         self.select = select
         self.select_degrees = select_degrees
         self.select_rbf = select_rbf
+        self.select_union = select_union
         self.select_rcond = select_rcond
         self.encoder = encoder
         self.encoder_seed = encoder_seed
@@ -231,23 +269,6 @@ class EDMD(_Model):
         self.device = device
         self.progress = progress
         self.model_: Optional[_bkde.EdmdModel] = None
-
-    def get_params(self, deep: bool = True) -> dict:
-        """The constructor's parameters (scikit-learn's protocol)."""
-        names = [
-            "dictionary", "n_rbf", "width_factor", "width", "centres", "degree", "index_set",
-            "angles", "solver", "rcond", "select", "select_degrees", "select_rbf", "select_rcond",
-            "encoder", "encoder_seed", "train_steps", "train_lr", "switch_form", "switch_times",
-            "switch_degree", "integrator", "substeps", "device", "progress",
-        ]
-        return {k: getattr(self, k) for k in names}
-
-    def set_params(self, **params) -> "EDMD":
-        for k, v in params.items():
-            if k not in self.get_params():
-                raise ValueError(f"EDMD has no parameter {k!r}")
-            setattr(self, k, v)
-        return self
 
     def fit(
         self,
@@ -286,20 +307,23 @@ class EDMD(_Model):
             width=self.width,
             centres=centres,
             degree=int(self.degree),
-            index_set=self.index_set, angles=list(self.angles),
+            index_set=self.index_set, angles=_ints(self.angles),
             solver=self.solver,
             rcond=self.rcond,
             select=bool(self.select),
-            select_degrees=None if self.select_degrees is None else list(self.select_degrees),
-            select_rbf=None if self.select_rbf is None else list(self.select_rbf),
-            select_rcond=None if self.select_rcond is None else list(self.select_rcond),
-            encoder=None if self.encoder is None else [int(w) for w in self.encoder],
+            select_degrees=_ints(self.select_degrees),
+            select_rbf=_ints(self.select_rbf),
+            select_union=None if self.select_union is None else [
+                (int(p), int(m)) for p, m in self.select_union
+            ],
+            select_rcond=None if self.select_rcond is None else [float(r) for r in self.select_rcond],
+            encoder=_ints(self.encoder),
             encoder_seed=int(self.encoder_seed),
             train_steps=int(self.train_steps),
             train_lr=float(self.train_lr),
-            switch_form=str(self.switch_form),
-            switch_times=int(self.switch_times),
-            switch_degree=int(self.switch_degree),
+            switch_form=self.switch_form,
+            switch_times=self.switch_times,
+            switch_degree=self.switch_degree,
             samples=samples,
             raw=raw,
             start=int(start),
@@ -555,17 +579,17 @@ class EDMDc(_Lifted):
         self,
         dictionary: str = "rbf",
         *,
-        n_rbf: int = 100,
-        width_factor: float = 4.0,
+        n_rbf: int = _bkde.DEFAULT_N_RBF,
+        width_factor: float = _bkde.DEFAULT_WIDTH_FACTOR,
         width: Optional[float] = None,
-        degree: int = 10,
+        degree: int = _bkde.DEFAULT_DEGREE,
         index_set: str = "total",
         angles=(),
         rcond: Optional[float] = None,
         stabilize: Optional[float] = None,
-        switch_form: str = "integrals",
-        switch_times: int = 9,
-        switch_degree: int = 1,
+        switch_form: Optional[str] = None,
+        switch_times: Optional[int] = None,
+        switch_degree: Optional[int] = None,
         model_class: str = "linear",
         integrator: str = "rk4",
         substeps: Optional[int] = None,
@@ -581,7 +605,7 @@ class EDMDc(_Lifted):
         self.width = width
         self.degree = degree
         self.index_set = index_set
-        self.angles = tuple(int(a) for a in angles)
+        self.angles = angles
         self.rcond = rcond
         self.stabilize = stabilize
         self.integrator = integrator
@@ -604,11 +628,11 @@ class EDMDc(_Lifted):
             system, x, u, y,
             dictionary=self.dictionary, n_rbf=int(self.n_rbf),
             width_factor=float(self.width_factor), width=self.width, degree=int(self.degree),
-            index_set=self.index_set, angles=list(self.angles), rcond=self.rcond,
+            index_set=self.index_set, angles=_ints(self.angles), rcond=self.rcond,
             stabilize=self.stabilize,
-            switch_form=str(self.switch_form),
-            switch_times=int(self.switch_times),
-            switch_degree=int(self.switch_degree),
+            switch_form=self.switch_form,
+            switch_times=self.switch_times,
+            switch_degree=self.switch_degree,
             model_class=self.model_class,
             samples=samples, raw=raw, start=int(start), integrator=self.integrator,
             substeps=self.substeps, device=self.device,

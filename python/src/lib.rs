@@ -20,13 +20,11 @@ use bkde::eval::{predict as rollout, Model, Rollout};
 use bkde::experiment::bkde::{run as run_bkde, BkdeRun};
 use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
 use bkde::experiment::inputs::{InputRun, InputsConfig};
-use bkde::experiment::select::SelectOptions;
-use bkde::experiment::{DictionaryKind, DictionarySpec, RbfSpec};
+use bkde::experiment::{DictionaryArgs, SelectArgs, SwitchArgs};
 use bkde::gpu::{GpuContext, GpuOptions, GpuPrecision};
 use bkde::integrate::{Integrator, RkMethod};
 use bkde::kde::{KdeOptions, Solver};
 use bkde::observables::Observables;
-use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
 use bkde::progress::Progress;
 use bkde::report::bkde::{saved_model, write_run};
 use bkde::report::control::write_fit;
@@ -38,7 +36,7 @@ use bkde::system::{
     BlockFn, DynamicsKind, ExternalSpec, ExternalSystem, Interval, System, SystemKind,
     SystemOptions, SystemSpec,
 };
-use bkde::{Error, RbfWidth};
+use bkde::Error;
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayDyn, PyArrayMethods, PyReadonlyArray2,
     PyReadonlyArray3, PyUntypedArrayMethods,
@@ -888,17 +886,10 @@ fn matrix<'py>(py: Python<'py>, m: &nalgebra::DMatrix<f64>) -> PyResult<Bound<'p
     rows.into_pyarray(py).reshape([r, c])
 }
 
-/// The angle coordinates as `PolynomialSpec::angles`' bits.
-fn angle_bits(py: Python<'_>, angles: &[usize]) -> PyResult<u32> {
-    Ok(PolynomialSpec::legendre(2)
-        .with_angles(angles)
-        .map_err(|e| to_py(py, e, None))?
-        .angles)
-}
-
-/// The dictionary a front-end's arguments describe (those of `bkde edmd`).
+/// The dictionary keywords mapped onto the experiment layer's [`DictionaryArgs`], as
+/// `bkde edmd`'s flags are: the defaults, the checks and the selection's grid are its.
 #[allow(clippy::too_many_arguments)]
-fn dictionary_spec(
+fn dictionary_args(
     py: Python<'_>,
     kind: &str,
     n_rbf: usize,
@@ -906,27 +897,29 @@ fn dictionary_spec(
     width: Option<f64>,
     centres: Option<Vec<f64>>,
     degree: usize,
-    index_set: IndexSet,
-    angles: &[usize],
-) -> PyResult<DictionarySpec> {
-    let rbf = RbfSpec {
-        count: n_rbf,
-        centres,
-        width: match width {
-            Some(s) => RbfWidth::Absolute(s),
-            None => RbfWidth::Spacing(width_factor),
-        },
-        ..RbfSpec::halton(n_rbf)
-    };
-    let poly = PolynomialSpec {
-        basis: PolyBasis::Legendre,
+    index_set: &str,
+    angles: Vec<usize>,
+    switch_form: Option<&str>,
+    switch_times: Option<usize>,
+    switch_degree: Option<usize>,
+) -> PyResult<DictionaryArgs> {
+    Ok(DictionaryArgs {
+        kind: choice(py, kind)?,
+        rbf: n_rbf,
+        rbf_centres: centres,
+        rbf_width: width,
+        rbf_width_factor: width_factor,
         degree,
-        index_set,
-        angles: 0,
-    }
-    .with_angles(angles)
-    .map_err(|e| to_py(py, e, None))?;
-    Ok(DictionarySpec::of_kind(choice(py, kind)?, rbf, poly))
+        index_set: choice(py, index_set)?,
+        angles,
+        switch: SwitchArgs {
+            form: switch_form.map(|f| choice(py, f)).transpose()?,
+            times: switch_times,
+            degree: switch_degree,
+        },
+        encoder: None,
+        select: None,
+    })
 }
 
 /// The training pairs `x -> y` (`d` states each) as data, or none (QMC pairs).
@@ -956,27 +949,14 @@ fn pairs_arg(
     }
 }
 
-/// The switch observables of a `legendre+switch` dictionary, from the keyword arguments.
-fn switch_spec(
-    py: Python<'_>,
-    form: &str,
-    times: usize,
-    degree: usize,
-) -> PyResult<bkde::switching::SwitchSpec> {
-    Ok(bkde::switching::SwitchSpec {
-        times,
-        degree,
-        form: choice(py, form)?,
-    })
-}
-
 /// Fits EDMD with a fixed dictionary on the system's QMC pairs, or on the pairs `x -> y`.
 #[pyfunction]
-#[pyo3(signature = (system, x=None, y=None, *, dictionary="rbf", n_rbf=100, width_factor=4.0,
-    width=None, centres=None, degree=10, index_set="total", angles=Vec::new(), solver="qr",
-    rcond=None, select=false,
-    select_degrees=None, select_rbf=None, select_rcond=None, encoder=None, encoder_seed=0, train_steps=0, train_lr=1e-2,
-    switch_form="integrals", switch_times=9, switch_degree=1,
+#[pyo3(signature = (system, x=None, y=None, *, dictionary="rbf",
+    n_rbf=bkde::experiment::DEFAULT_RBF_COUNT, width_factor=bkde::observables::DEFAULT_WIDTH_FACTOR,
+    width=None, centres=None, degree=bkde::experiment::DEFAULT_DEGREE, index_set="total",
+    angles=Vec::new(), solver="qr", rcond=None, select=false, select_degrees=None,
+    select_rbf=None, select_union=None, select_rcond=None, encoder=None, encoder_seed=0,
+    train_steps=0, train_lr=1e-2, switch_form=None, switch_times=None, switch_degree=None,
     samples=None, raw=true, start=0, integrator="rk4", substeps=None, device="cpu",
     progress=None))]
 #[allow(clippy::too_many_arguments)]
@@ -998,14 +978,15 @@ fn fit_edmd<'py>(
     select: bool,
     select_degrees: Option<Vec<usize>>,
     select_rbf: Option<Vec<usize>>,
+    select_union: Option<Vec<(usize, usize)>>,
     select_rcond: Option<Vec<f64>>,
     encoder: Option<Vec<usize>>,
     encoder_seed: u64,
     train_steps: usize,
     train_lr: f64,
-    switch_form: &str,
-    switch_times: usize,
-    switch_degree: usize,
+    switch_form: Option<&str>,
+    switch_times: Option<usize>,
+    switch_degree: Option<usize>,
     samples: Option<u64>,
     raw: bool,
     start: u64,
@@ -1030,8 +1011,7 @@ fn fit_edmd<'py>(
         };
     }
     let centres = centres.map(|c| states(&c, d, "centres")).transpose()?;
-    let index_set = choice::<IndexSet>(py, index_set)?;
-    config.dictionary = dictionary_spec(
+    let mut args = dictionary_args(
         py,
         dictionary,
         n_rbf,
@@ -1040,59 +1020,30 @@ fn fit_edmd<'py>(
         centres,
         degree,
         index_set,
-        &angles,
+        angles,
+        switch_form,
+        switch_times,
+        switch_degree,
     )?;
-    config
-        .dictionary
-        .set_switch(switch_spec(py, switch_form, switch_times, switch_degree)?);
+    args.select = select.then_some(SelectArgs {
+        degrees: select_degrees,
+        rbf: select_rbf,
+        unions: select_union,
+        rconds: select_rcond,
+    });
+    args.encoder = encoder.map(|hidden| bkde::experiment::EncoderSpec {
+        hidden,
+        seed: encoder_seed,
+    });
+    let chosen = args
+        .into_spec(sys.as_ref())
+        .map_err(|e| to_py(py, e, None))?;
+    config.dictionary = chosen.dictionary;
+    config.select = chosen.select;
     config.kde = KdeOptions {
         solver: choice::<Solver>(py, solver)?,
         rcond,
     };
-    if select {
-        let mut opts = SelectOptions::default_for(sys.as_ref());
-        let is_poly = |d: &DictionarySpec| matches!(d, DictionarySpec::Polynomial(_));
-        if let Some(degrees) = select_degrees {
-            opts.dictionaries.retain(|d| !is_poly(d));
-            let degrees: Vec<usize> = degrees.into_iter().filter(|&p| p > 0).collect();
-            opts.dictionaries.extend(SelectOptions::polynomials(
-                &degrees,
-                PolyBasis::Legendre,
-                index_set,
-            ));
-        }
-        if let Some(counts) = select_rbf {
-            opts.dictionaries
-                .retain(|d| !matches!(d, DictionarySpec::Rbf(_)));
-            opts.dictionaries.extend(
-                counts
-                    .into_iter()
-                    .filter(|&c| c > 0)
-                    .map(|c| DictionarySpec::Rbf(RbfSpec::halton(c))),
-            );
-        }
-        if let Some(r) = select_rcond {
-            opts.rconds = r.into_iter().map(Some).collect();
-        }
-        // The switch union the keywords describe is one more candidate.
-        if choice::<DictionaryKind>(py, dictionary)? == DictionaryKind::LegendreSwitch {
-            opts = opts.with_candidate(config.dictionary.clone());
-        }
-        config.select = Some(opts.with_angles(angle_bits(py, &angles)?));
-    }
-    if let Some(hidden) = encoder {
-        if select {
-            return Err(PyValueError::new_err(
-                "encoder adds a trained encoder to one dictionary; select chooses among fixed ones: use one of them",
-            ));
-        }
-        config.dictionary = config
-            .dictionary
-            .with_encoder(bkde::experiment::EncoderSpec {
-                hidden,
-                seed: encoder_seed,
-            });
-    }
     config.train = bkde::config::VarproConfig {
         steps: train_steps,
         lr: train_lr,
@@ -1749,9 +1700,10 @@ struct PyInputModel {
 /// Fits EDMD with inputs (`[A B]` by the exact least squares on `[z(x) | u] -> z(y)`) on
 /// the system's QMC pairs over state × input, or on the triples `(x, u, y)`.
 #[pyfunction]
-#[pyo3(signature = (system, x=None, u=None, y=None, *, dictionary="rbf", n_rbf=100,
-    width_factor=4.0, width=None, degree=10, index_set="total", angles=Vec::new(), rcond=None,
-    stabilize=None, switch_form="integrals", switch_times=9, switch_degree=1,
+#[pyo3(signature = (system, x=None, u=None, y=None, *, dictionary="rbf",
+    n_rbf=bkde::experiment::DEFAULT_RBF_COUNT, width_factor=bkde::observables::DEFAULT_WIDTH_FACTOR,
+    width=None, degree=bkde::experiment::DEFAULT_DEGREE, index_set="total", angles=Vec::new(),
+    rcond=None, stabilize=None, switch_form=None, switch_times=None, switch_degree=None,
     model_class="linear", samples=None, raw=true, start=0, integrator="rk4", substeps=None,
     device="cpu"))]
 #[allow(clippy::too_many_arguments)]
@@ -1770,9 +1722,9 @@ fn fit_edmdc<'py>(
     angles: Vec<usize>,
     rcond: Option<f64>,
     stabilize: Option<f64>,
-    switch_form: &str,
-    switch_times: usize,
-    switch_degree: usize,
+    switch_form: Option<&str>,
+    switch_times: Option<usize>,
+    switch_degree: Option<usize>,
     model_class: &str,
     samples: Option<u64>,
     raw: bool,
@@ -1787,8 +1739,7 @@ fn fit_edmdc<'py>(
     let err = |e| to_py(py, e, None);
     let p = bkde::control::check_inputs(sys.as_ref()).map_err(err)?;
     let d = sys.dim();
-    let index_set = choice::<IndexSet>(py, index_set)?;
-    let mut spec = dictionary_spec(
+    let spec = dictionary_args(
         py,
         dictionary,
         n_rbf,
@@ -1797,9 +1748,14 @@ fn fit_edmdc<'py>(
         None,
         degree,
         index_set,
-        &angles,
-    )?;
-    spec.set_switch(switch_spec(py, switch_form, switch_times, switch_degree)?);
+        angles,
+        switch_form,
+        switch_times,
+        switch_degree,
+    )?
+    .into_spec(sys.as_ref())
+    .map_err(err)?
+    .dictionary;
     let kde = KdeOptions {
         solver: Solver::Qr,
         rcond,
@@ -1966,7 +1922,7 @@ impl PyInputModel {
         self.label.clone()
     }
 
-    /// `linear` or `bilinear`.
+    /// `linear`, `bilinear` or `quadratic`.
     #[getter]
     fn model_class(&self) -> &'static str {
         self.class.key()
@@ -2278,5 +2234,13 @@ fn _bkde(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(simulate, m)?)?;
     m.add_function(wrap_pyfunction!(fit_edmd, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    // The dictionary defaults, one constant each in the experiment layer (the estimators'
+    // signatures show them).
+    m.add("DEFAULT_N_RBF", bkde::experiment::DEFAULT_RBF_COUNT)?;
+    m.add("DEFAULT_DEGREE", bkde::experiment::DEFAULT_DEGREE)?;
+    m.add(
+        "DEFAULT_WIDTH_FACTOR",
+        bkde::observables::DEFAULT_WIDTH_FACTOR,
+    )?;
     Ok(())
 }

@@ -1,6 +1,7 @@
 """The Python package: arrays in and out, systems of Python functions, the EDMD
 estimator, exceptions, and the GIL released during bkde's work."""
 
+import inspect
 import threading
 import time
 
@@ -453,7 +454,7 @@ def test_angle_coordinates_take_the_periodic_trigonometric_family(pendulum):
     x = np.array([[1.2, 0.4], [-2.9, -1.0]])
     wrapped = x + [2 * np.pi, 0.0]
     np.testing.assert_allclose(trig.lift(x)[:, 2:], trig.lift(wrapped)[:, 2:], rtol=0, atol=1e-12)
-    assert trig.get_params()["angles"] == (0,)
+    assert trig.get_params()["angles"] == [0]  # as given (scikit-learn's protocol)
     with pytest.raises(ValueError, match="angle coordinates"):
         bkde.EDMD("legendre", degree=5, angles=[2]).fit(system=pendulum)
 
@@ -464,8 +465,9 @@ def test_switch_observables_on_a_switched_system(pendulum):
     switch = bkde.EDMD("legendre+switch", degree=2).fit(system=cable3, samples=100_000)
     # The state and Legendre 2 (28), then 2 integrals x 3 cables x [x, 1].
     assert switch.n_observables_ == 28 + 2 * 3 * 7
-    assert switch.get_params()["switch_times"] == 9
-    assert switch.get_params()["switch_form"] == "integrals"
+    # Unset switch settings are the defaults (integrals, 9 times, degree 1: counted above).
+    assert switch.get_params()["switch_times"] is None
+    assert switch.get_params()["switch_form"] is None
     # The kinks of slack cables: x2,000 on the one-step state MSE (the Rust test).
     mse = lambda m: m.diagnostics_["train"]["state_mse"]
     assert mse(switch) < 0.01 * mse(poly)
@@ -789,3 +791,130 @@ def test_edmd_and_edmdc_save_models_both_front_ends_read(pendulum, tmp_path):
     a = bkde.MPC(forced, [1.0, 0.0], horizon=10).closed_loop([0.0, 0.0], 5)
     b = bkde.MPC(back, [1.0, 0.0], horizon=10).closed_loop([0.0, 0.0], 5)
     assert np.array_equal(a["inputs"], b["inputs"]) and np.array_equal(a["states"], b["states"])
+
+
+# Every `bkde edmd` flag of the dictionary beside its Python keyword: both front-ends map
+# them onto the experiment layer's DictionaryArgs, so they build the same dictionary, the
+# same selection grid and the same A, bit for bit.
+CLI_AND_PYTHON = [
+    ([], {}),
+    (["--dictionary", "thin-plate", "--rbf", "20"], dict(dictionary="thin-plate", n_rbf=20)),
+    (["--rbf", "30", "--rbf-width", "0.2"], dict(n_rbf=30, width=0.2)),
+    (["--rbf", "30", "--rbf-width-factor", "2"], dict(n_rbf=30, width_factor=2.0)),
+    (["--dictionary", "chebyshev", "--degree", "6", "--index-set", "hyperbolic"],
+     dict(dictionary="chebyshev", degree=6, index_set="hyperbolic")),
+    (["--dictionary", "legendre", "--degree", "5", "--angles", "0"],
+     dict(dictionary="legendre", degree=5, angles=[0])),
+    (["--dictionary", "legendre+rbf", "--degree", "3", "--rbf", "10"],
+     dict(dictionary="legendre+rbf", degree=3, n_rbf=10)),
+    (["--dictionary", "chebyshev", "--select", "--select-degrees", "3,5", "--select-rbf", "0",
+      "--select-rcond", "0"],
+     dict(dictionary="chebyshev", select=True, select_degrees=[3, 5], select_rbf=[0],
+          select_rcond=[0.0])),
+    (["--select", "--select-degrees", "0", "--select-rbf", "10", "--select-union", "3:10",
+      "--select-rcond", "0,1e-12"],
+     dict(select=True, select_degrees=[0], select_rbf=[10], select_union=[(3, 10)],
+          select_rcond=[0.0, 1e-12])),
+    (["--dictionary", "legendre", "--degree", "3", "--encoder", "4", "--encoder-seed", "2"],
+     dict(dictionary="legendre", degree=3, encoder=[4], encoder_seed=2)),
+    (["--solver", "gram", "--rcond", "1e-10", "--rbf", "20"],
+     dict(solver="gram", rcond=1e-10, n_rbf=20)),
+]
+
+
+@pytest.mark.parametrize("flags,keywords", CLI_AND_PYTHON)
+def test_every_dictionary_flag_builds_what_its_keyword_builds(pendulum, tmp_path, flags, keywords):
+    import json
+    import subprocess
+
+    out = tmp_path / "cli"
+    subprocess.run(
+        [bkde_binary(), "edmd", "--system", "pendulum", "--raw", "3000", "--n-val", "2",
+         "--steps", "2", *flags, "--output-dir", str(out)],
+        check=True,
+        capture_output=True,
+    )
+    cli = json.loads((out / "config.json").read_text())
+    est = bkde.EDMD(**keywords).fit(system=pendulum, samples=3000)
+    assert est.config_["dictionary"] == cli["dictionary"], flags
+    assert est.config_["select"] == cli["select"], flags
+    assert np.array_equal(np.load(out / "A.npy"), est.A), flags
+
+
+def test_the_switch_flags_build_what_their_keywords_build(tmp_path):
+    import json
+    import subprocess
+
+    cable3 = bkde.System.builtin("cable3")
+    out = tmp_path / "cli"
+    subprocess.run(
+        [bkde_binary(), "edmd", "--system", "cable3", "--raw", "20000", "--n-val", "2",
+         "--steps", "2", "--dictionary", "legendre+switch", "--degree", "2",
+         "--switch-form", "values", "--switch-times", "3", "--switch-degree", "0",
+         "--output-dir", str(out)],
+        check=True,
+        capture_output=True,
+    )
+    cli = json.loads((out / "config.json").read_text())
+    est = bkde.EDMD("legendre+switch", degree=2, switch_form="values", switch_times=3,
+                    switch_degree=0).fit(system=cable3, samples=20000)
+    assert est.config_["dictionary"] == cli["dictionary"]
+    assert np.array_equal(np.load(out / "A.npy"), est.A)
+
+
+def test_settings_a_dictionary_does_not_have_are_refused_as_on_the_cli(pendulum):
+    with pytest.raises(ValueError, match="only the legendre\\+switch dictionary has"):
+        bkde.EDMD("legendre", switch_degree=2).fit(system=pendulum, samples=2000)
+    with pytest.raises(ValueError, match="only the legendre\\+switch dictionary has"):
+        bkde.EDMDc("rbf", switch_form="values").fit(system=pendulum, samples=2000)
+    with pytest.raises(ValueError, match="has no RBFs"):
+        bkde.EDMD("legendre", centres=[[0.0, 0.0]]).fit(system=pendulum, samples=2000)
+    with pytest.raises(ValueError, match="use one of them"):
+        bkde.EDMD(select=True, encoder=[4]).fit(system=pendulum, samples=2000)
+
+
+def test_every_estimator_follows_the_scikit_learn_parameter_protocol(pendulum):
+    from sklearn.base import clone
+
+    for est in [
+        bkde.EDMD("legendre", degree=4, angles=(0,), select_union=[(3, 10)]),
+        bkde.EDMDc(n_rbf=20, angles=[0]),
+        bkde.BKDE("pendulum-quick", set={"pretrain.epochs": 2}),
+    ]:
+        twin = clone(est)
+        assert type(twin) is type(est) and twin.get_params() == est.get_params()
+        assert set(est.get_params()) == set(
+            inspect.signature(type(est).__init__).parameters
+        ) - {"self"}
+        with pytest.raises(ValueError, match="no parameter"):
+            est.set_params(not_a_parameter=1)
+    edmd = bkde.EDMD().set_params(n_rbf=20)
+    assert edmd.n_rbf == 20 and clone(edmd).n_rbf == 20
+    assert clone(edmd).fit(system=pendulum, samples=2000).n_observables_ == 22
+
+
+def test_the_type_stubs_name_what_the_extension_has():
+    import ast
+    import pathlib
+
+    from bkde import _bkde
+
+    tree = ast.parse(pathlib.Path(bkde.__file__).with_name("_bkde.pyi").read_text())
+    checked = 0
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef):
+            real = getattr(_bkde, node.name)
+            stub = [a.arg for a in node.args.args + node.args.kwonlyargs]
+            assert stub == list(inspect.signature(real).parameters), node.name
+            checked += 1
+        elif isinstance(node, ast.ClassDef):
+            cls = getattr(_bkde, node.name)
+            stubbed = {i.name for i in node.body if isinstance(i, ast.FunctionDef)}
+            for name in stubbed - {"__init__"}:
+                assert hasattr(cls, name), f"{node.name}.{name} is in the stubs only"
+                checked += 1
+            public = {n for n in dir(cls) if not n.startswith("_")}
+            assert public <= stubbed, f"{node.name}: {sorted(public - stubbed)} have no stub"
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            assert hasattr(_bkde, node.target.id), node.target.id
+    assert checked > 20

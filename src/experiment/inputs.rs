@@ -76,7 +76,7 @@ impl InputsConfig {
             kde: KdeOptions::default(),
             varpro: VarproConfig::default(),
             edmd: EdmdBaseline {
-                rbf: 100,
+                rbf: super::DEFAULT_RBF_COUNT,
                 width_factor: DEFAULT_WIDTH_FACTOR,
             },
             stabilize: None,

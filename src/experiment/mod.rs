@@ -6,11 +6,13 @@
 //!   evaluation: `bkde edmd`.
 //! - [`bkde`]: Algorithm 1 as a value with phases (pretrain, swap, bootstrap, variable
 //!   projection, evaluate, stabilise, the EDMD baseline): `bkde run`.
-//! - [`inputs`]: models with inputs `z' = A z + B u` from a saved encoder (KDE, B-KDE, EDMD
-//!   with inputs): `bkde fit-inputs`.
+//! - [`inputs`]: models with inputs `z' = A z + B u` from a saved model's observables (KDE,
+//!   B-KDE, EDMD with inputs): `bkde fit-inputs`.
 //! - [`control`]: model predictive control closed on the true system: `bkde control`.
 //! - [`select`]: which dictionary and cut-off `bkde edmd --select` fits, chosen on held-out
 //!   QMC pairs.
+//! - [`dictionary_args`]: the dictionary and the selection's grid as the front-ends
+//!   describe them ([`DictionaryArgs`]), with the defaults and the checks they share.
 //!
 //! What they share is here: the system and its integrator ([`Setup`]), the validation truth
 //! ([`validation_truth`], always on the CPU in f64: a GPU's f32 truth would blur comparisons
@@ -21,6 +23,7 @@
 
 pub mod bkde;
 pub mod control;
+pub mod dictionary_args;
 pub mod edmd;
 pub mod inputs;
 pub mod select;
@@ -43,6 +46,9 @@ use crate::system::{System, SystemOptions, SystemSpec};
 use crate::trajectory::Trajectories;
 
 pub use crate::config::DEFAULT_VALIDATION_SEED;
+pub use dictionary_args::{
+    DictionaryArgs, DictionaryChoice, SelectArgs, SwitchArgs, DEFAULT_DEGREE, DEFAULT_RBF_COUNT,
+};
 
 /// Steps at which summaries report errors (those a validation set has), with its last.
 pub const SUMMARY_STEPS: [usize; 5] = [1, 10, 50, 100, 1000];
@@ -369,7 +375,7 @@ pub enum DictionarySpec {
 impl Default for DictionarySpec {
     /// 100 Gaussian RBFs at the first Halton points of the region, 4x their spacing wide.
     fn default() -> Self {
-        Self::Rbf(RbfSpec::halton(100))
+        Self::Rbf(RbfSpec::halton(DEFAULT_RBF_COUNT))
     }
 }
 

@@ -11,18 +11,16 @@ use crate::args::{choice, parse_steps, CountArgs, DataArgs, DeviceArgs, SystemAr
 use crate::progress::Bars;
 use bkde::data::read_states_csv;
 use bkde::experiment::edmd::{self, EdmdConfig, FitOn};
-use bkde::experiment::select::SelectOptions;
 use bkde::experiment::{
-    DictionaryKind, DictionarySpec, EncoderSpec, RbfSpec, TruthIntegrator, Validation,
-    DEFAULT_VALIDATION_SEED,
+    DictionaryArgs, DictionaryKind, EncoderSpec, SelectArgs, SwitchArgs, TruthIntegrator,
+    Validation, DEFAULT_DEGREE, DEFAULT_RBF_COUNT, DEFAULT_VALIDATION_SEED,
 };
 use bkde::integrate::RkMethod;
 use bkde::kde::{KdeOptions, Solver, Stabilize, StabilizeOptions};
-use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
+use bkde::polynomial::IndexSet;
 use bkde::report::summary::EdmdSummary;
 use bkde::report::OutputDir;
-use bkde::switching::{SwitchForm, SwitchSpec};
-use bkde::RbfWidth;
+use bkde::switching::SwitchForm;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -41,7 +39,7 @@ pub struct Args {
     #[arg(long, value_parser = choice::<DictionaryKind>(), default_value_t = DictionaryKind::Rbf)]
     dictionary: DictionaryKind,
     /// Largest polynomial degree (legendre, chebyshev).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = DEFAULT_DEGREE)]
     degree: usize,
     /// Which multi-indices up to --degree: total (|alpha| <= degree) or hyperbolic
     /// (prod (alpha_i + 1) <= degree + 1).
@@ -92,7 +90,7 @@ pub struct Args {
     #[arg(long)]
     switch_degree: Option<usize>,
     /// Number of Gaussian RBFs (centres: first Halton points of the energy region).
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = DEFAULT_RBF_COUNT)]
     rbf: usize,
     /// RBF centres, CSV with a header of state names (overrides --rbf).
     #[arg(long)]
@@ -196,109 +194,39 @@ pub fn exec(a: Args) -> Result<()> {
     if let Some(r) = a.count.request() {
         config.samples = r;
     }
-    let rbf = RbfSpec {
-        count: a.rbf,
-        centres: match (&a.rbf_centres, a.dictionary) {
-            (
-                Some(path),
-                DictionaryKind::Rbf
-                | DictionaryKind::LegendreRbf
-                | DictionaryKind::ThinPlate
-                | DictionaryKind::LegendreThinPlate,
-            ) => Some(read_states_csv(path, names)?),
-            _ => None,
-        },
-        width: match a.rbf_width {
-            Some(s) => RbfWidth::Absolute(s),
-            None => RbfWidth::Spacing(a.rbf_width_factor),
-        },
-        ..RbfSpec::halton(a.rbf)
-    };
-    let poly = PolynomialSpec {
-        basis: PolyBasis::Legendre,
+    let select = a.select.then(|| SelectArgs {
+        degrees: a.select_degrees.clone(),
+        rbf: a.select_rbf.clone(),
+        unions: a.select_union.clone(),
+        rconds: a.select_rcond.clone(),
+    });
+    let args = DictionaryArgs {
+        kind: a.dictionary,
+        rbf: a.rbf,
+        rbf_centres: a
+            .rbf_centres
+            .as_ref()
+            .map(|path| read_states_csv(path, names))
+            .transpose()?,
+        rbf_width: a.rbf_width,
+        rbf_width_factor: a.rbf_width_factor,
         degree: a.degree,
         index_set: a.index_set,
-        angles: 0,
-    }
-    .with_angles(&a.angles)?;
-    config.dictionary = DictionarySpec::of_kind(a.dictionary, rbf, poly);
-    let given = [
-        a.switch_form.map(|_| "--switch-form"),
-        a.switch_times.map(|_| "--switch-times"),
-        a.switch_degree.map(|_| "--switch-degree"),
-    ];
-    if let (Some(flag), false) = (
-        given.iter().flatten().next(),
-        a.dictionary == DictionaryKind::LegendreSwitch,
-    ) {
-        anyhow::bail!(
-            "{flag} sets the switch observables, which only --dictionary legendre+switch has \
-             (this run's dictionary: {})",
-            a.dictionary
-        );
-    }
-    let default = SwitchSpec::default();
-    config.dictionary.set_switch(SwitchSpec {
-        times: a.switch_times.unwrap_or(default.times),
-        degree: a.switch_degree.unwrap_or(default.degree),
-        form: a.switch_form.unwrap_or(default.form),
-    });
-    // The switch union the flags describe, one more candidate of a selection.
-    let switch_union =
-        (a.dictionary == DictionaryKind::LegendreSwitch).then(|| config.dictionary.clone());
-    if let Some(hidden) = &a.encoder {
-        config.dictionary = config.dictionary.with_encoder(EncoderSpec {
+        angles: a.angles.clone(),
+        switch: SwitchArgs {
+            form: a.switch_form,
+            times: a.switch_times,
+            degree: a.switch_degree,
+        },
+        encoder: a.encoder.as_ref().map(|hidden| EncoderSpec {
             hidden: hidden.clone(),
             seed: a.encoder_seed,
-        });
-    }
-    if a.select {
-        let sys = kind.build(config.system_options)?;
-        let mut opts = SelectOptions::default_for(sys.as_ref());
-        let is_poly = |d: &DictionarySpec| matches!(d, DictionarySpec::Polynomial(_));
-        if let Some(degrees) = &a.select_degrees {
-            let basis = match a.dictionary {
-                DictionaryKind::Chebyshev => PolyBasis::Chebyshev,
-                _ => PolyBasis::Legendre,
-            };
-            opts.dictionaries.retain(|d| !is_poly(d));
-            let degrees: Vec<usize> = degrees.iter().copied().filter(|&p| p > 0).collect();
-            opts.dictionaries
-                .extend(SelectOptions::polynomials(&degrees, basis, a.index_set));
-        }
-        if let Some(counts) = &a.select_rbf {
-            opts.dictionaries
-                .retain(|d| !matches!(d, DictionarySpec::Rbf(_)));
-            opts.dictionaries.extend(
-                counts
-                    .iter()
-                    .filter(|&&c| c > 0)
-                    .map(|&c| DictionarySpec::Rbf(RbfSpec::halton(c))),
-            );
-        }
-        if let Some(union) = switch_union {
-            opts = opts.with_candidate(union);
-        }
-        if let Some(unions) = &a.select_union {
-            opts.dictionaries
-                .extend(unions.iter().map(|&(degree, rbf)| {
-                    DictionarySpec::Union(vec![
-                        DictionarySpec::Polynomial(PolynomialSpec {
-                            basis: PolyBasis::Legendre,
-                            degree,
-                            index_set: a.index_set,
-                            angles: 0,
-                        }),
-                        DictionarySpec::Rbf(RbfSpec::halton(rbf)),
-                    ])
-                }));
-        }
-        if let Some(r) = &a.select_rcond {
-            opts.rconds = r.iter().map(|&r| Some(r)).collect();
-        }
-        // The angle coordinates hold for every polynomial dictionary of the grid.
-        config.select = Some(opts.with_angles(poly.angles));
-    }
+        }),
+        select,
+    };
+    let chosen = args.into_spec(kind.build(config.system_options)?.as_ref())?;
+    config.dictionary = chosen.dictionary;
+    config.select = chosen.select;
     config.kde = KdeOptions {
         solver: a.solver,
         rcond: a.rcond,
