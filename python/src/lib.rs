@@ -1756,13 +1756,7 @@ fn fit_edmdc<'py>(
     .into_spec(sys.as_ref())
     .map_err(err)?
     .dictionary;
-    let kde = KdeOptions {
-        solver: Solver::Qr,
-        rcond,
-    }
-    .validated()
-    .map_err(err)?;
-    let given = match (x, u, y) {
+    let data = match (x, u, y) {
         (None, None, None) => None,
         (Some(x), Some(u), Some(y)) => {
             let n = x.shape()[0];
@@ -1781,7 +1775,7 @@ fn fit_edmdc<'py>(
                 states(&y, d, "y")?,
             )
             .map_err(err)?;
-            Some(data)
+            Some(DataFile::Arrays(data))
         }
         _ => {
             return Err(PyValueError::new_err(
@@ -1789,58 +1783,40 @@ fn fit_edmdc<'py>(
             ))
         }
     };
-    let request = match samples {
-        Some(n) if raw => SampleRequest::Raw(n),
-        Some(n) => SampleRequest::Accepted(n),
-        None => bkde::config::defaults(&sys_ref.spec).samples,
+    let config = bkde::experiment::inputs::FixedConfig {
+        dictionary: spec.clone(),
+        samples: match samples {
+            Some(n) if raw => SampleRequest::Raw(n),
+            Some(n) => SampleRequest::Accepted(n),
+            None => bkde::config::defaults(&sys_ref.spec).samples,
+        },
+        halton_start: start,
+        data,
+        rcond,
+        model_class: class,
+        stabilize,
     };
     let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
     let compute = compute(py, device)?;
-    let (pairs, dict, koopman, stable) = detached(py, sys_ref.stash(), || {
-        let pairs = match given {
-            None => bkde::control::pairs(
-                compute.as_ref(),
-                sys.as_ref(),
-                &integ,
-                request,
-                start,
-                &mut bkde::timings::Timings::default(),
-            )?,
-            Some(data) => {
-                let f = data.data();
-                bkde::control::InputPairs {
-                    d,
-                    p,
-                    x: f.pairs.x.clone(),
-                    u: f.inputs.clone(),
-                    fx: f.pairs.fx.clone(),
-                    indices: Vec::new(),
-                    raw_count: 0,
-                }
-            }
-        };
-        bkde::fit::check_sample_count_with_inputs(pairs.len(), d, p)?;
-        let dict = spec.build(sys.as_ref())?;
-        let factor = bkde::control::factor_of_class(&dict, &pairs, class)?;
-        let koopman = bkde::kde::solve(&factor, kde)?;
-        let stable = stabilize
-            .map(|rho| bkde::control::stabilize_pair(&factor, &koopman.a, &koopman.b, rho))
-            .transpose()?;
-        Ok((pairs.len(), dict, koopman, stable))
+    let fit = detached(py, sys_ref.stash(), || {
+        bkde::experiment::inputs::fit_fixed(
+            compute.as_ref(),
+            sys.as_ref(),
+            &integ,
+            &config,
+            &bkde::progress::Silent,
+        )
     })?;
-    let (a, b) = match &stable {
-        Some(st) => (st.a.clone(), st.b.clone()),
-        None => (koopman.a.clone(), koopman.b.clone()),
-    };
+    let (a, b) = fit.pair();
     Ok(PyInputModel {
-        a,
-        b,
+        a: a.clone(),
+        b: b.clone(),
         class,
-        dictionary: Arc::new(dict),
         label: spec.label(),
-        diagnostics: koopman.diagnostics,
-        stable,
-        n_samples: pairs,
+        diagnostics: fit.koopman.diagnostics,
+        stable: fit.stable,
+        n_samples: fit.n_samples,
+        dictionary: Arc::new(fit.dictionary),
         system: system.unbind(),
     })
 }

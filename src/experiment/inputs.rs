@@ -16,7 +16,7 @@
 use std::time::Instant;
 
 use super::{
-    evaluate, run_varpro, Method, MethodKind, RbfSpec, Truth, VarproSummary,
+    evaluate, run_varpro, DictionarySpec, Method, MethodKind, RbfSpec, Truth, VarproSummary,
     DEFAULT_VALIDATION_SEED,
 };
 use crate::compute::Compute;
@@ -246,42 +246,12 @@ pub fn run(
         _ => None,
     };
     let mut timings = Timings::default();
-    let (train, data) = match &config.data {
-        None => {
-            progress.begin("QMC pairs over state x input", None);
-            let train = pairs(
-                compute,
-                sys,
-                integrator,
-                config.samples,
-                config.halton_start,
-                &mut timings,
-            )?;
-            progress.finish();
-            let source = DataSource::qmc(train.len());
-            (train, source)
-        }
-        Some(file) => {
-            let data = file.read_timed(
-                sys.state_names(),
-                sys.input_names(),
-                sys.bounds(),
-                progress,
-                &mut timings,
-            )?;
-            let train = InputPairs {
-                d,
-                p,
-                x: data.pairs.x,
-                u: data.inputs,
-                fx: data.pairs.fx,
-                indices: Vec::new(),
-                raw_count: 0,
-            };
-            (train, data.source)
-        }
+    let source = PairSource {
+        samples: config.samples,
+        halton_start: config.halton_start,
+        data: config.data.as_ref(),
     };
-    crate::fit::check_sample_count_with_inputs(train.len(), d, p)?;
+    let (train, data) = training_pairs(compute, sys, integrator, source, progress, &mut timings)?;
 
     let t = Instant::now();
     progress.begin("validation trajectories under random inputs", None);
@@ -395,6 +365,146 @@ pub fn run(
         truth,
         inputs,
         timings,
+    })
+}
+
+/// Where the training pairs `(x, u, y)` of a fit with inputs come from: QMC samples over
+/// state × input (`samples` from `halton_start`), or the file or arrays `data`.
+#[derive(Debug, Clone, Copy)]
+pub struct PairSource<'a> {
+    pub samples: SampleRequest,
+    pub halton_start: u64,
+    pub data: Option<&'a DataFile>,
+}
+
+/// The training pairs of `source` for `sys` (checked: enough of them for the state and
+/// input dimensions) and where they came from.
+pub fn training_pairs(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    integrator: &Integrator,
+    source: PairSource<'_>,
+    progress: &dyn Progress,
+    timings: &mut Timings,
+) -> Result<(InputPairs, DataSource)> {
+    let p = crate::control::check_inputs(sys)?;
+    let d = sys.dim();
+    let (train, data) = match source.data {
+        None => {
+            progress.begin("QMC pairs over state x input", None);
+            let train = pairs(
+                compute,
+                sys,
+                integrator,
+                source.samples,
+                source.halton_start,
+                timings,
+            )?;
+            progress.finish();
+            let data = DataSource::qmc(train.len());
+            (train, data)
+        }
+        Some(file) => {
+            let data = file.read_timed(
+                sys.state_names(),
+                sys.input_names(),
+                sys.bounds(),
+                progress,
+                timings,
+            )?;
+            let train = InputPairs {
+                d,
+                p,
+                x: data.pairs.x,
+                u: data.inputs,
+                fx: data.pairs.fx,
+                indices: Vec::new(),
+                raw_count: 0,
+            };
+            (train, data.source)
+        }
+    };
+    crate::fit::check_sample_count_with_inputs(train.len(), d, p)?;
+    Ok((train, data))
+}
+
+/// EDMD with inputs on a fixed dictionary, fitted without validation (what a front-end
+/// that evaluates on its own data keeps: the Python package's `EDMDc`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FixedConfig {
+    pub dictionary: DictionarySpec,
+    pub samples: SampleRequest,
+    pub halton_start: u64,
+    /// Training triples instead of QMC pairs.
+    pub data: Option<DataFile>,
+    /// The exact solve's cut-off (the solver is the exact QR, for every class).
+    pub rcond: Option<f64>,
+    pub model_class: ModelClass,
+    /// Make the pair stable (`ρ(A) ≤ rho_max`, `B` refitted).
+    pub stabilize: Option<f64>,
+}
+
+/// What [`fit_fixed`] fitted: the dictionary, `[A B]` and its solve, the stable pair when
+/// asked (then the model's `A` and `B`), and the pairs it saw.
+#[derive(Debug, Clone)]
+pub struct FixedFit {
+    pub dictionary: Dictionary,
+    pub koopman: Koopman,
+    pub stable: Option<StablePair>,
+    pub n_samples: usize,
+    pub data: DataSource,
+}
+
+impl FixedFit {
+    /// The model's `(A, B)`: the stable pair when it was made stable.
+    pub fn pair(&self) -> (&nalgebra::DMatrix<f64>, &nalgebra::DMatrix<f64>) {
+        match &self.stable {
+            Some(st) => (&st.a, &st.b),
+            None => (&self.koopman.a, &self.koopman.b),
+        }
+    }
+}
+
+/// Fits `[A B]` of `config`'s dictionary on `sys`'s pairs by the exact QR of its class.
+pub fn fit_fixed(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    integrator: &Integrator,
+    config: &FixedConfig,
+    progress: &dyn Progress,
+) -> Result<FixedFit> {
+    let kde = KdeOptions {
+        solver: crate::kde::Solver::Qr,
+        rcond: config.rcond,
+    }
+    .validated()?;
+    if let Some(rho) = config.stabilize {
+        if !(rho.is_finite() && rho > 0.0) {
+            return Err(Error::invalid("rho_max", rho, "a finite number > 0"));
+        }
+    }
+    let source = PairSource {
+        samples: config.samples,
+        halton_start: config.halton_start,
+        data: config.data.as_ref(),
+    };
+    let mut timings = Timings::default();
+    let (train, data) = training_pairs(compute, sys, integrator, source, progress, &mut timings)?;
+    progress.begin("EDMD with inputs (exact solve)", None);
+    let dictionary = config.dictionary.build(sys)?;
+    let factor = crate::control::factor_of_class(&dictionary, &train, config.model_class)?;
+    let koopman = crate::kde::solve(&factor, kde)?;
+    let stable = config
+        .stabilize
+        .map(|rho| stabilize_pair(&factor, &koopman.a, &koopman.b, rho))
+        .transpose()?;
+    progress.finish();
+    Ok(FixedFit {
+        dictionary,
+        koopman,
+        stable,
+        n_samples: train.len(),
+        data,
     })
 }
 
