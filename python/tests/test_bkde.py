@@ -771,6 +771,24 @@ def test_edmd_and_edmdc_save_models_both_front_ends_read(pendulum, tmp_path):
     )
     cli = np.loadtxt(out, delimiter=",", skiprows=1)
     assert np.array_equal(cli[:, 2:].reshape(5, 21, 2), pred), "bit for bit"
+    # And back: a model `bkde edmd` saves loads here and predicts what `bkde predict` does.
+    cli_run = tmp_path / "cli-edmd"
+    subprocess.run(
+        [bkde_binary(), "edmd", "--system", "pendulum", "--dictionary", "legendre+rbf",
+         "--degree", "4", "--rbf", "12", "--raw", "6000", "--n-val", "2", "--steps", "2",
+         "--output-dir", str(cli_run)],
+        check=True,
+        capture_output=True,
+    )
+    out2 = tmp_path / "pred2.csv"
+    subprocess.run(
+        [bkde_binary(), "predict", "--model", str(cli_run), "--input", str(states), "--steps", "20",
+         "--output", str(out2)],
+        check=True,
+        capture_output=True,
+    )
+    from_cli = bkde.load(cli_run).predict(x0, 20)
+    assert np.array_equal(np.loadtxt(out2, delimiter=",", skiprows=1)[:, 2:].reshape(5, 21, 2), from_cli)
 
     # A fit with inputs on the loaded dictionary; B-KDE with inputs needs an encoder.
     forced_here = loaded.fit_inputs(samples=6000, n_val=4, steps=10)
