@@ -15,8 +15,8 @@ use std::sync::Arc;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
+use bkde::backend::gpu::{Gpu, GpuContext};
 use bkde::bench::{cases, BenchConfig, Inputs};
-use bkde::gpu::{Gpu, GpuContext};
 use bkde::kde::Solver;
 
 fn sizes() -> Vec<u64> {

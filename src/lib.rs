@@ -5,22 +5,25 @@
 //! (Nozawa, Kamienski, O'Neill & Asada, *A Monte Carlo Approach to Koopman Direct
 //! Encoding and Its Application to the Learning of Neural-Network Observables*).
 //!
-//! Three layers, edges pointing down:
+//! Three layers, edges pointing down, each a folder of `src/`:
 //!
-//! - **stages**, each testable alone: [`qmc`], [`system`], [`sampling`], [`integrate`] (the
-//!   flow map `F`, RK4 with switch location), [`observables`] (RBFs, [`polynomial`], the
-//!   fixed kinds as one [`dictionary::Dictionary`]), [`fit`] (the least-squares
-//!   factor of lifted pairs on a device, `A` solved on the host by [`kde`]), [`eval`] (the
-//!   one rollout, error statistics), [`encoder`] (the MLP and its trainers), [`control`]
-//!   (pairs with inputs, MPC), and the devices behind [`compute::Compute`]: [`cpu::Cpu`] is
-//!   the f64 reference, [`gpu::Gpu`] the WGSL kernels;
+//! - **stages**, each testable alone: [`util`] (named choices, progress, timings, memory
+//!   checks), [`system`], [`sampling`] (the Halton sequence, [`sampling::qmc`], and the
+//!   energy-bounded sample sets), [`integrate`] (the flow map `F`, RK4 and RK8 with switch
+//!   location, [`integrate::trajectory`]), [`observables`] (RBFs,
+//!   [`observables::polynomial`], [`observables::switching`], the fixed kinds as one
+//!   [`Dictionary`]), [`encoder`] (the MLP and its trainers), [`kde`] (`A` solved on the
+//!   host), [`fit`] (the least-squares factor of lifted pairs on a device, and
+//!   [`fit::eval`], the one rollout and its error statistics), [`data`], [`control`]
+//!   (pairs with inputs, MPC), and the devices behind [`backend::Compute`]
+//!   ([`backend`]): [`Cpu`] is the f64 reference, [`backend::gpu::Gpu`] the WGSL kernels;
 //! - **experiments** ([`experiment`]), the one place stages are composed, with typed
 //!   configurations ([`config`]): EDMD, B-KDE runs, fits with inputs, control;
 //! - **outputs** ([`report`]: atomic run directories, typed `metrics.json`, figures,
 //!   summaries) and the bench ([`mod@bench`]). The `bkde` command line is one front-end on top.
 //!
 //! ```
-//! use bkde::compute::reduce;
+//! use bkde::backend::reduce;
 //! use bkde::kde::{solve, KdeOptions, Solver};
 //! use bkde::sampling::{sample, SampleRequest};
 //! use bkde::system::{Pendulum, PendulumParams};
@@ -46,7 +49,7 @@
 //! ```no_run
 //! use bkde::config::Preset;
 //! use bkde::encoder::TrainDevice;
-//! use bkde::progress::Silent;
+//! use bkde::util::progress::Silent;
 //!
 //! let mut config = Preset::PendulumQuick.config();
 //! config.pretrain.epochs = 10;
@@ -55,41 +58,30 @@
 //! # Ok::<(), bkde::Error>(())
 //! ```
 
+// The layers, bottom up (nothing imports from a layer above it).
+pub mod backend;
 pub mod bench;
-pub mod choice;
-pub mod compute;
 pub mod config;
 pub mod control;
-pub mod cpu;
 pub mod data;
-pub mod device;
-pub mod dictionary;
 pub mod encoder;
 pub mod error;
-pub mod eval;
 pub mod experiment;
 pub mod fit;
-pub mod gpu;
 pub mod integrate;
 pub mod kde;
-pub mod memory;
 pub mod observables;
-pub mod polynomial;
-pub mod progress;
-pub mod qmc;
 pub mod report;
 pub mod sampling;
-pub mod stream;
-pub mod switching;
 pub mod system;
-pub mod timings;
-pub mod trajectory;
+pub mod util;
 
-pub use compute::Compute;
-pub use cpu::Cpu;
+pub use backend::cpu::Cpu;
+pub use backend::Compute;
 pub use error::{Error, Result};
+pub use integrate::trajectory::Trajectories;
 pub use integrate::Integrator;
 pub use kde::{Factor, Gram, KdeOptions, Koopman, Solver};
+pub use observables::dictionary::Dictionary;
 pub use observables::{Observables, RbfDictionary, RbfWidth, StateObservables};
 pub use system::{System, SystemKind, SystemOptions};
-pub use trajectory::Trajectories;

@@ -3,7 +3,7 @@
 //! pendulum the one-step floor of a constant `B` removed.
 
 use bkde::control::{factor_of_class, InputPairs, ModelClass};
-use bkde::eval::{predict, Inputs, Model, Rollout};
+use bkde::fit::eval::{predict, Inputs, Model, Rollout};
 use bkde::kde::{solve, KdeOptions};
 use bkde::{RbfDictionary, RbfWidth, StateObservables};
 use nalgebra::{DMatrix, DVector};
@@ -263,12 +263,8 @@ fn fit_inputs_saves_a_bilinear_model_that_predict_reads_and_control_drives() {
         .collect();
     let u = [1.5, -3.0, 4.0];
     let expected = predict(
-        Model::bilinear(
-            &loaded.encoder.a,
-            loaded.b.as_ref().unwrap(),
-            Inputs::Shared(&u),
-        ),
-        &loaded.encoder,
+        Model::bilinear(&loaded.a, loaded.b.as_ref().unwrap(), Inputs::Shared(&u)),
+        &loaded.observables,
         &[0.3, -0.2, -1.0, 0.5],
         3,
         Rollout::Reencode,

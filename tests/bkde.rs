@@ -3,16 +3,16 @@
 
 mod common;
 
-use bkde::choice::Choice;
 use bkde::config::{Loss, Preset, RunConfig, TrainerKind};
 use bkde::encoder::model::Network;
 use bkde::encoder::trainer::one_step_errors;
 use bkde::encoder::TrainDevice;
-use bkde::eval::{predict, Model, Rollout};
 use bkde::experiment::bkde::BkdeRun;
 use bkde::experiment::{Failure, MethodKind};
-use bkde::progress::Silent;
+use bkde::fit::eval::{predict, Model, Rollout};
 use bkde::report::model;
+use bkde::util::choice::Choice;
+use bkde::util::progress::Silent;
 use bkde::{Cpu, Observables};
 use burn::prelude::*;
 use nalgebra::DMatrix;
@@ -220,7 +220,8 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
     let loaded = model::load(&out).unwrap();
     assert_eq!(loaded.info.failure, None);
     assert_eq!(loaded.info.method, "bkde");
-    assert_eq!(loaded.encoder, run.model);
+    assert_eq!(loaded.encoder(), Some(&run.model));
+    assert_eq!(loaded.a, run.model.a);
     let x0 = run.validation.initial_states();
     for &rollout in Rollout::ALL {
         let before = predict(
@@ -232,8 +233,8 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
         )
         .unwrap();
         let after = predict(
-            Model::autonomous(&loaded.encoder.a),
-            &loaded.encoder,
+            Model::autonomous(&loaded.a),
+            &loaded.observables,
             &x0,
             40,
             rollout,
@@ -243,8 +244,8 @@ fn recomputes_follow_the_schedule_and_saved_models_predict_identically() {
     }
     // And the re-encoded one is what the run evaluated.
     let again = predict(
-        Model::autonomous(&loaded.encoder.a),
-        &loaded.encoder,
+        Model::autonomous(&loaded.a),
+        &loaded.observables,
         &x0,
         40,
         Rollout::Reencode,

@@ -3,10 +3,10 @@
 
 mod common;
 
+use bkde::backend::gpu::Gpu;
 use bkde::config::Preset;
 use bkde::encoder::model::{read_f32, Network};
-use bkde::gpu::Gpu;
-use bkde::progress::Silent;
+use bkde::util::progress::Silent;
 use bkde::Observables;
 use burn::prelude::*;
 

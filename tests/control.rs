@@ -29,12 +29,12 @@ fn input_box_sampling_keeps_the_region_and_scales_inputs_into_the_box() {
     }
     // The state part is the autonomous sampling's: the same first-two Halton coordinates,
     // so the same points are kept (bases 2 and 3; the input takes base 5).
-    let auto = bkde::cpu::sample_block(&sys, 0, 20_000).unwrap();
+    let auto = bkde::backend::cpu::sample_block(&sys, 0, 20_000).unwrap();
     assert_eq!(auto.indices, idx);
     assert_eq!(auto.states, x);
     // Input values are the base-5 radical inverse of the index, scaled to [-10, 10].
     for (k, &i) in idx.iter().enumerate().take(50) {
-        let want = -10.0 + 20.0 * bkde::qmc::radical_inverse(i, 5);
+        let want = -10.0 + 20.0 * bkde::sampling::qmc::radical_inverse(i, 5);
         assert_eq!(u[k], want);
     }
     // Accepted(n): exactly n, the raw count up to the last one kept.

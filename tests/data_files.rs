@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use bkde::cpu::Cpu;
+use bkde::backend::cpu::Cpu;
 use bkde::integrate::Integrator;
 use bkde::report::{read_npy, write_npy};
 use bkde::sampling::SampleRequest;
@@ -251,7 +251,7 @@ fn run_and_fit_inputs_train_on_files() {
     assert!(at("pred.csv").is_file());
 
     // Pairs over state x input, as fit-inputs samples them, in a CSV.
-    let mut timings = bkde::timings::Timings::default();
+    let mut timings = bkde::util::timings::Timings::default();
     let pairs = bkde::control::pairs(
         &Cpu,
         sys.as_ref(),
@@ -581,7 +581,7 @@ fn degenerate_and_far_away_data_fit_with_a_warning() {
         ),
     ];
     if std::env::var_os("BKDE_REQUIRE_GPU").is_some()
-        || bkde::gpu::GpuContext::new(&Default::default()).is_ok()
+        || bkde::backend::gpu::GpuContext::new(&Default::default()).is_ok()
     {
         runs.push(("same.npy", vec!["--device", "gpu"], rank_deficient));
         runs.push((

@@ -2,16 +2,16 @@
 //! Koopman lift is finite is recovered exactly; the selection never looks at the validation
 //! set; high-degree Legendre polynomials fitted on RK8 pairs reach the exact flow.
 
-use bkde::compute::reduce;
+use bkde::backend::reduce;
 use bkde::experiment::edmd::{self, EdmdConfig};
 use bkde::experiment::select::SelectOptions;
 use bkde::experiment::{DictionarySpec, RbfSpec, TruthIntegrator, Validation};
 use bkde::integrate::RkMethod;
 use bkde::kde::{solve, KdeOptions, Solver};
-use bkde::polynomial::{IndexSet, PolyBasis, PolynomialDictionary, PolynomialSpec};
-use bkde::progress::Silent;
+use bkde::observables::polynomial::{IndexSet, PolyBasis, PolynomialDictionary, PolynomialSpec};
 use bkde::sampling::SampleRequest;
 use bkde::system::{Interval, SystemKind};
+use bkde::util::progress::Silent;
 use bkde::{Cpu, Observables};
 
 /// `x' = λ x, y' = μ y + c x²` (a polynomial map with the finite invariant span
@@ -29,8 +29,8 @@ fn a_polynomial_map_with_a_finite_lift_is_recovered_exactly() {
     let n = 2000;
     let mut x = Vec::with_capacity(2 * n);
     for i in 0..n as u64 {
-        x.push(2.0 * bkde::qmc::radical_inverse(i, 2) - 1.0);
-        x.push(2.0 * bkde::qmc::radical_inverse(i, 3) - 1.0);
+        x.push(2.0 * bkde::sampling::qmc::radical_inverse(i, 2) - 1.0);
+        x.push(2.0 * bkde::sampling::qmc::radical_inverse(i, 3) - 1.0);
     }
     let fx: Vec<f64> = x
         .chunks_exact(2)
@@ -116,8 +116,8 @@ fn the_selection_never_looks_at_the_validation_set() {
     assert_eq!(untimed(sa), untimed(sb), "the selections differ");
     assert_eq!(sa.scores.len(), 8);
     assert_ne!(
-        a.method.stats(bkde::eval::Rollout::Reencode).mean[20],
-        b.method.stats(bkde::eval::Rollout::Reencode).mean[20],
+        a.method.stats(bkde::fit::eval::Rollout::Reencode).mean[20],
+        b.method.stats(bkde::fit::eval::Rollout::Reencode).mean[20],
         "the two validation sets should differ"
     );
     let choice = sa.choice();
@@ -150,7 +150,8 @@ fn legendre_polynomials_on_rk8_pairs_reach_the_exact_flow() {
         c.validation = Validation::Seeded { count: 64, seed: 7 };
         edmd::run(&c, &Cpu, &Silent).unwrap()
     };
-    let at100 = |r: &edmd::EdmdRun| r.method.stats(bkde::eval::Rollout::Reencode).mean[100].clone();
+    let at100 =
+        |r: &edmd::EdmdRun| r.method.stats(bkde::fit::eval::Rollout::Reencode).mean[100].clone();
     let rk8 = at100(&run(RkMethod::Rk8));
     let rk4 = at100(&run(RkMethod::Rk4));
     eprintln!("Legendre 20 at step 100: RK8 pairs {rk8:?}, RK4 pairs {rk4:?}");
@@ -165,7 +166,7 @@ fn legendre_polynomials_on_rk8_pairs_reach_the_exact_flow() {
 /// the parts' lifts put side by side, one state at a time or in a batch.
 #[test]
 fn a_union_lifts_the_state_once_and_then_each_part() {
-    use bkde::dictionary::Dictionary;
+    use bkde::observables::dictionary::Dictionary;
     use bkde::system::{Pendulum, PendulumParams};
     let sys = Pendulum::new(PendulumParams::default()).unwrap();
     let poly = DictionarySpec::Polynomial(PolynomialSpec::legendre(5));
@@ -350,7 +351,7 @@ fn an_encoder_added_to_polynomials_learns_what_they_miss() {
 /// default grid holds the union for cable3, not for the smooth pendulum.
 #[test]
 fn switch_observables_follow_the_kinks_of_a_switched_flow_map() {
-    use bkde::switching::SwitchSpec;
+    use bkde::observables::switching::SwitchSpec;
     let mut config = EdmdConfig::new(SystemKind::Cable3);
     config.samples = SampleRequest::Raw(100_000);
     config.validation = Validation::Seeded { count: 8, seed: 4 };
@@ -375,7 +376,7 @@ fn switch_observables_follow_the_kinks_of_a_switched_flow_map() {
     );
     assert!(mse(&switch) * 100.0 < mse(&poly));
     let mae = |r: &edmd::EdmdRun, t: usize| {
-        r.method.stats(bkde::eval::Rollout::Reencode).mean[t][..3]
+        r.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t][..3]
             .iter()
             .sum::<f64>()
     };
@@ -396,7 +397,7 @@ fn switch_observables_follow_the_kinks_of_a_switched_flow_map() {
 /// clear error.
 #[test]
 fn switch_observables_need_a_switched_system_and_a_drift_time() {
-    use bkde::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
+    use bkde::observables::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
     let pendulum = SystemKind::Pendulum.build(Default::default()).unwrap();
     let err = SwitchDictionary::new(pendulum.as_ref(), SwitchSpec::default())
         .unwrap_err()
@@ -468,7 +469,7 @@ fn switch_observables_need_a_switched_system_and_a_drift_time() {
 /// the values here, so 1e-8 is a safe bound.
 #[test]
 fn hinge_moments_are_exact_for_a_linear_piece() {
-    use bkde::switching::hinge_moments;
+    use bkde::observables::switching::hinge_moments;
     let fine = |u0: f64, u1: f64, a: f64, b: f64| {
         let cells = 20_000;
         let h = (u1 - u0) / cells as f64;
@@ -479,7 +480,7 @@ fn hinge_moments_are_exact_for_a_linear_piece() {
         })
     };
     for i in 0..200u64 {
-        let r = |b| bkde::qmc::radical_inverse(i + 1, b);
+        let r = |b| bkde::sampling::qmc::radical_inverse(i + 1, b);
         let (u0, u1) = (0.5 * r(2), 0.5 + 0.5 * r(3));
         let (a, b) = (2.0 * r(5) - 1.0, 2.0 * r(7) - 1.0);
         let exact = hinge_moments(u0, u1, a, b);
@@ -507,7 +508,7 @@ fn hinge_moments_are_exact_for_a_linear_piece() {
 /// 1.1e-6), so 3e-6; the trapezoid adds ~1e-8.
 #[test]
 fn switch_integrals_follow_the_drifted_path() {
-    use bkde::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
+    use bkde::observables::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
     let cable3 = SystemKind::Cable3.build(Default::default()).unwrap();
     let sys = cable3.as_ref();
     let dict = SwitchDictionary::new(
@@ -574,8 +575,8 @@ fn switch_integrals_follow_the_drifted_path() {
 /// (it is lifted on the host), a union of one has.
 #[test]
 fn a_union_of_two_switch_parts_is_lifted_on_the_host() {
-    use bkde::dictionary::Dictionary;
-    use bkde::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
+    use bkde::observables::dictionary::Dictionary;
+    use bkde::observables::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
     let cable3 = SystemKind::Cable3.build(Default::default()).unwrap();
     let part = |form| {
         Dictionary::Switch(

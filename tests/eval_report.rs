@@ -2,8 +2,8 @@
 
 mod common;
 
-use bkde::compute::reduce;
-use bkde::eval::{mae, predict, Model, Rollout};
+use bkde::backend::reduce;
+use bkde::fit::eval::{mae, predict, Model, Rollout};
 use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::report::{read_npy, write_npy, Committed, OutputDir, RunMarker, RunStatus};
 use bkde::sampling::{sample, SampleRequest};
@@ -21,7 +21,7 @@ fn an_exact_model_predicts_a_linear_system_both_ways() {
     let model = solve(&factor, KdeOptions::default()).unwrap();
     let x0 = [0.5, 0.0, -0.2, 1.0, 0.9, -1.5];
     let truth = integ.trajectories(&sys, &x0, 50).unwrap();
-    for &r in <Rollout as bkde::choice::Choice>::ALL {
+    for &r in <Rollout as bkde::util::choice::Choice>::ALL {
         let pred = predict(Model::autonomous(&model.a), &obs, &x0, 50, r).unwrap();
         // 50 products with a matrix exact to ~1e-15: error grows linearly, ~1e-13.
         assert!(
@@ -212,10 +212,10 @@ fn what_dead_processes_left_is_cleaned_and_a_run_set_aside_is_restored() {
 
 #[test]
 fn trajectories_in_bounded_pieces_equal_those_in_memory() {
-    use bkde::trajectory::{collect, for_each_piece};
+    use bkde::integrate::trajectory::{collect, for_each_piece};
     let sys = LinearOscillator::new();
     let integ = Integrator::new(4).unwrap();
-    let stepper = bkde::compute::FlowStepper {
+    let stepper = bkde::backend::FlowStepper {
         compute: &Cpu,
         sys: &sys,
         integrator: &integ,

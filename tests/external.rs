@@ -13,12 +13,12 @@ use bkde::data::{ArrayData, DataFile};
 use bkde::error::Error;
 use bkde::experiment::edmd::{fit_model, EdmdConfig};
 use bkde::integrate::{Integrator, RkMethod};
-use bkde::progress::Silent;
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{
     BlockFn, DynamicsKind, ExternalSpec, ExternalSystem, Mode, System, SystemKind, SystemOptions,
     SystemSpec,
 };
+use bkde::util::progress::Silent;
 use bkde::{Compute, Cpu};
 
 fn pendulum() -> Box<dyn System> {
@@ -406,7 +406,7 @@ fn bad_specs_are_refused() {
 #[test]
 fn a_gpu_compute_samples_and_steps_a_black_box_on_the_host() {
     let Some(ctx) = common::gpu() else { return };
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let (calls, widest) = counters();
     let ext = imitation(DynamicsKind::FlowMap, 4096, calls, widest);
     let a = sample(&gpu, &ext, SampleRequest::Raw(20_000), 0, &|_| {}).unwrap();

@@ -5,14 +5,14 @@ mod common;
 
 use std::sync::Arc;
 
-use bkde::compute::reduce;
-use bkde::cpu::{gram as gram_cpu, sample_block as sample_block_cpu};
-use bkde::gpu::{
+use bkde::backend::cpu::{gram as gram_cpu, sample_block as sample_block_cpu};
+use bkde::backend::gpu::{
     GpuContext, GpuOptions, GpuPrecision, GramKernel, GramLayout, GramSource, PointsKernel,
     PointsMethod, Precision, Real, SampleKernel,
 };
+use bkde::backend::reduce;
 use bkde::kde::{solve, KdeOptions, Solver};
-use bkde::qmc::Halton;
+use bkde::sampling::qmc::Halton;
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
 use bkde::{Compute, Cpu, Integrator, Observables, RbfDictionary, RbfWidth};
@@ -48,7 +48,7 @@ fn gram_of_lifted_rows_case(ctx: &Arc<GpuContext>) {
     let (mut z, mut zf) = (vec![0.0; x.len() / 2 * m], vec![0.0; x.len() / 2 * m]);
     rbf.lift_batch(&x, &mut z).unwrap();
     rbf.lift_batch(&fx, &mut zf).unwrap();
-    let gpu = bkde::gpu::Gpu::new(ctx.clone())
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone())
         .gram_lifted(m, &z, &zf)
         .unwrap();
     let cpu = Cpu.gram_lifted(m, &z, &zf).unwrap();
@@ -172,7 +172,7 @@ fn unaligned_blocks_case(ctx: &Arc<GpuContext>) {
     let points = PointsKernel::new(ctx, 2).unwrap();
     let sampler = SampleKernel::new(ctx, &sys).unwrap();
     let halton = Halton::new(2).unwrap();
-    let end = bkde::gpu::MAX_GPU_INDEX;
+    let end = bkde::backend::gpu::MAX_GPU_INDEX;
     let tol = point_tol(ctx.real(), sys.bounds());
     for (start, n) in [
         (0, 1),
@@ -247,7 +247,7 @@ fn papers_samples_case(ctx: &Arc<GpuContext>) {
 fn gpu_sampling_is_the_cpu_set_on_random_cable3_ranges() {
     let ctx = need_gpu!();
     let sys = cable3();
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     for _ in 0..3 {
         let start = rng.random_range(0..50_000_000u64);
@@ -266,7 +266,7 @@ fn gpu_sampling_is_the_cpu_set_on_random_cable3_ranges() {
 /// One flow step on random region states: GPU against CPU (f64); returns the max error per
 /// state component, relative to the component's box width.
 fn flow_error(ctx: &Arc<GpuContext>, sys: &dyn System, substeps: usize, locate: bool) -> f64 {
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let x = region_states(sys, 4096, 11);
     let integ = Integrator::new(substeps)
         .unwrap()
@@ -336,7 +336,7 @@ fn cable3_flow_matches_the_cpu_at_each_precision() {
 #[test]
 fn rk8_flow_matches_the_cpu() {
     for ctx in gpus() {
-        let gpu = bkde::gpu::Gpu::new(ctx.clone());
+        let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
         for (sys, substeps) in [(&pendulum() as &dyn System, 4), (&cable3(), 20)] {
             let x = region_states(sys, 2048, 12);
             let integ = Integrator::new(substeps)
@@ -369,7 +369,7 @@ fn forced_flow_matches_the_cpu_and_zero_input_is_the_autonomous_kernel() {
 }
 
 fn forced_flow_case(ctx: &Arc<GpuContext>) {
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let tols = match ctx.real() {
         Real::F64 => [1e-13, 1e-11],
         Real::F32 => [1e-5, 1e-4],
@@ -420,7 +420,7 @@ fn the_gram_route_with_inputs_on_the_gpu_recovers_a_linear_system() {
 }
 
 fn gram_route_case(ctx: &Arc<GpuContext>) {
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let a = nalgebra::DMatrix::from_row_slice(2, 2, &[0.9, 0.2, -0.1, 0.8]);
     let b = nalgebra::DMatrix::from_row_slice(2, 1, &[0.5, 1.0]);
     let pairs = common::linear_input_pairs(&a, &b, 3000, 0.5);
@@ -444,7 +444,7 @@ fn gram_route_case(ctx: &Arc<GpuContext>) {
 fn gpu_trajectories_match_the_cpu() {
     for ctx in gpus() {
         let sys = pendulum();
-        let gpu = bkde::gpu::Gpu::new(ctx.clone());
+        let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
         let x = region_states(&sys, 64, 3);
         let integ = Integrator::for_system(&sys);
         let g = gpu.trajectories(&sys, &integ, &x, 50).unwrap();
@@ -530,22 +530,22 @@ fn stored_gram_sums_match_f64_sums_of_the_same_rows() {
 fn fma_peak_kernels_run_on_every_accumulator() {
     let ctx = need_gpu!();
     for acc in [
-        bkde::gpu::PeakAcc::F32,
-        bkde::gpu::PeakAcc::F64,
-        bkde::gpu::PeakAcc::Df64,
+        bkde::backend::gpu::PeakAcc::F32,
+        bkde::backend::gpu::PeakAcc::F64,
+        bkde::backend::gpu::PeakAcc::Df64,
     ] {
-        match bkde::gpu::PeakKernel::new(ctx, acc) {
+        match bkde::backend::gpu::PeakKernel::new(ctx, acc) {
             Ok(k) => k.run(ctx, 1024).unwrap(),
             Err(e) => {
                 assert!(
-                    acc == bkde::gpu::PeakAcc::F64 && !ctx.summary().shader_f64,
+                    acc == bkde::backend::gpu::PeakAcc::F64 && !ctx.summary().shader_f64,
                     "{e}"
                 );
             }
         }
     }
     assert_eq!(
-        bkde::gpu::PeakKernel::flops(1024),
+        bkde::backend::gpu::PeakKernel::flops(1024),
         (1024u64 * 1024 * 8 * 2) as f64
     );
 }
@@ -601,7 +601,7 @@ fn rbf_kde_case(request: GpuPrecision) {
     };
     assert!(er < tol && eq < tol, "{precision}: R {er}, Q {eq}");
     // The Gram solver on the GPU's reduction (its sums, factored) against the CPU's.
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let f_gpu = reduce(&gpu, &rbf, Solver::Gram, &x, &fx).unwrap();
     let f_cpu = reduce(&Cpu, &rbf, Solver::Gram, &x, &fx).unwrap();
     let a_gpu = solve(&f_gpu, KdeOptions::new(Solver::Gram)).unwrap();
@@ -643,7 +643,7 @@ fn rbf_kde_case(request: GpuPrecision) {
 #[test]
 fn the_exact_solve_on_the_gpu_path_reaches_the_cpus_accuracy() {
     let ctx = need_gpu!();
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let mut config = bkde::experiment::edmd::EdmdConfig::new(bkde::SystemKind::Pendulum);
     config.samples = SampleRequest::Raw(20_000);
     config.dictionary = bkde::experiment::DictionarySpec::Rbf(bkde::experiment::RbfSpec {
@@ -651,11 +651,11 @@ fn the_exact_solve_on_the_gpu_path_reaches_the_cpus_accuracy() {
         ..bkde::experiment::RbfSpec::halton(100)
     });
     config.validation = bkde::experiment::Validation::Seeded { count: 64, seed: 3 };
-    let silent = bkde::progress::Silent;
+    let silent = bkde::util::progress::Silent;
     let g = bkde::experiment::edmd::run(&config, &gpu, &silent).unwrap();
     let c = bkde::experiment::edmd::run(&config, &Cpu, &silent).unwrap();
     let at = |r: &bkde::experiment::edmd::EdmdRun, t: usize| -> Vec<f64> {
-        r.method.stats(bkde::eval::Rollout::Reencode).mean[t].clone()
+        r.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t].clone()
     };
     for t in [10, 100] {
         let (eg, ec) = (at(&g, t), at(&c, t));
@@ -681,7 +681,7 @@ fn the_exact_solve_on_the_gpu_path_reaches_the_cpus_accuracy() {
 fn the_swap_of_a_small_encoder_on_the_gpu_path_matches_the_cpu() {
     use burn::prelude::*;
     let ctx = need_gpu!();
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let setup =
         bkde::experiment::Setup::new(bkde::SystemKind::Pendulum, Default::default(), None).unwrap();
     let device = Device::flex();
@@ -692,8 +692,8 @@ fn the_swap_of_a_small_encoder_on_the_gpu_path_matches_the_cpu() {
     let truth = bkde::experiment::validation_truth(&setup, &spec, 60).unwrap();
     let mut mae = Vec::new();
     for compute in [&gpu as &dyn Compute, &Cpu] {
-        let mut t = bkde::timings::Timings::default();
-        let silent = bkde::progress::Silent;
+        let mut t = bkde::util::timings::Timings::default();
+        let silent = bkde::util::progress::Silent;
         let pairs = bkde::data::qmc_pairs(
             compute,
             setup.sys.as_ref(),
@@ -724,7 +724,7 @@ fn the_swap_of_a_small_encoder_on_the_gpu_path_matches_the_cpu() {
             bkde::experiment::Truth::autonomous(&truth),
         )
         .unwrap();
-        mae.push(m.stats(bkde::eval::Rollout::Reencode).mean[60].clone());
+        mae.push(m.stats(bkde::fit::eval::Rollout::Reencode).mean[60].clone());
     }
     eprintln!(
         "encoder swap, MAE at step 60: GPU path {:?}, CPU {:?}",
@@ -771,7 +771,7 @@ fn small_adapter_limits_chunk_the_work_and_refuse_what_cannot_fit() {
     };
     let small = Arc::new(small);
     let sys = pendulum();
-    let gpu = bkde::gpu::Gpu::new(small.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(small.clone());
     // 64 KiB bindings: 4096 f64 pendulum states per chunk, 8192 f64 per Gram chunk.
     let set = sample(&gpu, &sys, SampleRequest::Raw(80_000), 0, &|_| {}).unwrap();
     assert_eq!(set.len(), 51_558);
@@ -804,7 +804,7 @@ fn a_lost_device_gives_an_error_not_a_hang_or_a_panic() {
         return;
     };
     let ctx = Arc::new(ctx);
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let sys = pendulum();
     let x = region_states(&sys, 1000, 1);
     let integ = Integrator::for_system(&sys);
@@ -827,15 +827,17 @@ fn ten_million_samples_stream_through_small_buffers() {
     }) else {
         return;
     };
-    let gpu = bkde::gpu::Gpu::new(Arc::new(small));
+    let gpu = bkde::backend::gpu::Gpu::new(Arc::new(small));
     let sys = pendulum();
     let integ = Integrator::for_system(&sys);
     let rbf = RbfDictionary::halton(&sys, 4, RbfWidth::default()).unwrap();
     let request = SampleRequest::Accepted(10_000_000);
     let t = std::time::Instant::now();
-    let (g, gs) = bkde::stream::qmc_gram(&gpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
+    let (g, gs) =
+        bkde::sampling::stream::qmc_gram(&gpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
     let gpu_s = t.elapsed().as_secs_f64();
-    let (c, cs) = bkde::stream::qmc_gram(&Cpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
+    let (c, cs) =
+        bkde::sampling::stream::qmc_gram(&Cpu, &sys, &integ, &rbf, request, 0, &|_| {}).unwrap();
     assert_eq!(g.n, 10_000_000);
     assert_eq!(gs.raw_count, cs.raw_count);
     let (er, eq) = (rel_frobenius(&g.r, &c.r), rel_frobenius(&g.q, &c.q));
@@ -858,7 +860,7 @@ fn ten_million_samples_stream_through_small_buffers() {
 fn long_trajectories_match_and_cut_short_loops_are_errors() {
     let ctx = need_gpu!();
     let sys = pendulum();
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let x = region_states(&sys, 8, 4);
     let integ = Integrator::for_system(&sys);
     let g = gpu.trajectories(&sys, &integ, &x, 1000).unwrap();
@@ -894,15 +896,15 @@ fn long_trajectories_match_and_cut_short_loops_are_errors() {
 fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
     use bkde::experiment::edmd::{self, EdmdConfig};
     use bkde::experiment::{DictionarySpec, RbfSpec};
-    use bkde::polynomial::PolynomialSpec;
+    use bkde::observables::polynomial::PolynomialSpec;
     let Some(ctx) = gpu_at(GpuPrecision::F32) else {
         return;
     };
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let mut config = EdmdConfig::new(bkde::SystemKind::Pendulum);
     config.samples = SampleRequest::Raw(20_000);
     config.validation = bkde::experiment::Validation::Seeded { count: 32, seed: 5 };
-    let silent = bkde::progress::Silent;
+    let silent = bkde::util::progress::Silent;
     let dictionaries = [
         (
             "Legendre 8",
@@ -925,8 +927,8 @@ fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
             let g = edmd::run(&config, &gpu, &silent).unwrap();
             let c = edmd::run(&config, &Cpu, &silent).unwrap();
             for t in [1, 10, 100] {
-                let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
-                let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+                let eg = &g.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t];
+                let ec = &c.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t];
                 eprintln!("{name}, {solver}, step {t}: GPU path {eg:?}, CPU {ec:?}");
                 for (a, b) in eg.iter().zip(ec) {
                     assert!(
@@ -942,8 +944,8 @@ fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
     config.kde = bkde::KdeOptions::new(Solver::Qr);
     let g = edmd::run(&config, &gpu, &silent).unwrap();
     let c = edmd::run(&config, &Cpu, &silent).unwrap();
-    let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[10];
-    let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[10];
+    let eg = &g.method.stats(bkde::fit::eval::Rollout::Reencode).mean[10];
+    let ec = &c.method.stats(bkde::fit::eval::Rollout::Reencode).mean[10];
     eprintln!("RK8 pairs, step 10: GPU path {eg:?}, CPU {ec:?}");
     for (a, b) in eg.iter().zip(ec) {
         assert!((a - b).abs() <= 0.05 * b, "RK8, step 10: {a:e} vs {b:e}");
@@ -962,7 +964,7 @@ fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
     let Some(ctx) = gpu_at(GpuPrecision::F32) else {
         return;
     };
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let mut config = EdmdConfig::new(bkde::SystemKind::Cable3);
     config.samples = SampleRequest::Raw(200_000);
     config.validation = bkde::experiment::Validation::Seeded { count: 16, seed: 5 };
@@ -970,16 +972,16 @@ fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
     config.dictionary = DictionarySpec::of_kind(
         DictionaryKind::LegendreSwitch,
         RbfSpec::halton(1),
-        bkde::polynomial::PolynomialSpec::legendre(2),
+        bkde::observables::polynomial::PolynomialSpec::legendre(2),
     );
-    let silent = bkde::progress::Silent;
+    let silent = bkde::util::progress::Silent;
     for solver in [Solver::Qr, Solver::Gram] {
         config.kde = bkde::KdeOptions::new(solver);
         let g = edmd::run(&config, &gpu, &silent).unwrap();
         let c = edmd::run(&config, &Cpu, &silent).unwrap();
         for t in [1, 10] {
-            let eg = &g.method.stats(bkde::eval::Rollout::Reencode).mean[t];
-            let ec = &c.method.stats(bkde::eval::Rollout::Reencode).mean[t];
+            let eg = &g.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t];
+            let ec = &c.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t];
             eprintln!("switch integrals 9x1, {solver}, step {t}: GPU path {eg:?}, CPU {ec:?}");
             for (a, b) in eg.iter().zip(ec).take(3) {
                 assert!(
@@ -1014,9 +1016,9 @@ fn every_shader_lift_matches_the_cpu_lift() {
 }
 
 fn shader_lifts_case(ctx: &Arc<GpuContext>) {
-    use bkde::dictionary::Dictionary;
+    use bkde::observables::dictionary::Dictionary;
+    use bkde::observables::polynomial::{PolyBasis, PolynomialDictionary, PolynomialSpec};
     use bkde::observables::{RbfKernel, ShaderLiftKind};
-    use bkde::polynomial::{PolyBasis, PolynomialDictionary, PolynomialSpec};
     use bkde::Observables;
     const TOL_F64: f64 = 1e-12;
     let tol = match ctx.real() {
@@ -1050,12 +1052,12 @@ fn shader_lifts_case(ctx: &Arc<GpuContext>) {
         ) as Box<dyn Observables>
     };
     // Switch observables, evaluated by the system's own WGSL piece.
-    use bkde::switching::SwitchForm::{Integrals, Values};
+    use bkde::observables::switching::SwitchForm::{Integrals, Values};
     let switch = |sys: &dyn System, times, degree, form| {
         let poly = PolynomialDictionary::new(sys.bounds(), legendre(2)).unwrap();
-        let switch = bkde::switching::SwitchDictionary::new(
+        let switch = bkde::observables::switching::SwitchDictionary::new(
             sys,
-            bkde::switching::SwitchSpec {
+            bkde::observables::switching::SwitchSpec {
                 times,
                 degree,
                 form,
@@ -1193,9 +1195,9 @@ fn shader_lifts_case(ctx: &Arc<GpuContext>) {
 fn a_gram_kernel_refuses_a_lift_of_another_kind() {
     let ctx = need_gpu!();
     let p = pendulum();
-    let poly = bkde::polynomial::PolynomialDictionary::new(
+    let poly = bkde::observables::polynomial::PolynomialDictionary::new(
         p.bounds(),
-        bkde::polynomial::PolynomialSpec::legendre(4),
+        bkde::observables::polynomial::PolynomialSpec::legendre(4),
     )
     .unwrap();
     let k = GramKernel::new(

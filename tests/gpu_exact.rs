@@ -21,10 +21,10 @@
 
 mod common;
 
+use bkde::backend::gpu::{GpuPrecision, Precision};
 use bkde::experiment::edmd::{self, EdmdConfig, EdmdRun};
 use bkde::experiment::{DictionaryKind, DictionarySpec, RbfSpec};
-use bkde::gpu::{GpuPrecision, Precision};
-use bkde::polynomial::PolynomialSpec;
+use bkde::observables::polynomial::PolynomialSpec;
 use bkde::sampling::SampleRequest;
 use bkde::Cpu;
 
@@ -38,7 +38,7 @@ fn rel_frobenius(a: &nalgebra::DMatrix<f64>, b: &nalgebra::DMatrix<f64>) -> f64 
 
 /// The re-encoded rollout's mean absolute error of each state at step `t`.
 fn mae(run: &EdmdRun, t: usize) -> Vec<f64> {
-    run.method.stats(bkde::eval::Rollout::Reencode).mean[t].clone()
+    run.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t].clone()
 }
 
 /// How closely a model must agree: A to `a` (relative, Frobenius), the MAE to `mae`
@@ -67,15 +67,20 @@ fn same_model(name: &str, config: &EdmdConfig, tol: Tol) {
     if ctx.precision() != Precision::F64 {
         return;
     }
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
-    let silent = bkde::progress::Silent;
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
+    let silent = bkde::util::progress::Silent;
     let g = edmd::run(config, &gpu, &silent).unwrap();
     let c = edmd::run(config, &Cpu, &silent).unwrap();
     assert_eq!(g.precision, Precision::F64, "{name}");
     assert_eq!(g.n_samples, c.n_samples, "{name}: the accepted sets differ");
     assert_eq!(g.model.a.shape(), c.model.a.shape(), "{name}");
     let da = rel_frobenius(&g.model.a, &c.model.a);
-    let last = c.method.stats(bkde::eval::Rollout::Reencode).mean.len() - 1;
+    let last = c
+        .method
+        .stats(bkde::fit::eval::Rollout::Reencode)
+        .mean
+        .len()
+        - 1;
     let mut worst = 0.0f64;
     let mut bad = Vec::new();
     for t in [1, 10, last] {
@@ -132,11 +137,13 @@ fn rbf100_and_cable3_switch_models_on_the_gpu_are_the_cpus() {
         RbfSpec::halton(1),
         PolynomialSpec::legendre(2),
     );
-    config.dictionary.set_switch(bkde::switching::SwitchSpec {
-        times: 9,
-        degree: 3,
-        form: bkde::switching::SwitchForm::Integrals,
-    });
+    config
+        .dictionary
+        .set_switch(bkde::observables::switching::SwitchSpec {
+            times: 9,
+            degree: 3,
+            form: bkde::observables::switching::SwitchForm::Integrals,
+        });
     config.steps = Some(50);
     same_model(
         "cable3, Legendre 2 + switch integrals 9 x 3",
@@ -149,11 +156,13 @@ fn rbf100_and_cable3_switch_models_on_the_gpu_are_the_cpus() {
     // ~1e-15 (tests/gpu.rs), but the normal equations square cond(Z), so A follows them only
     // to ~cond(Z)^2 eps; measured on lavapipe: A 1.9e-8 relative, MAE 7.2e-9.
     config.samples = SampleRequest::Raw(50_000);
-    config.dictionary.set_switch(bkde::switching::SwitchSpec {
-        times: 9,
-        degree: 1,
-        form: bkde::switching::SwitchForm::Integrals,
-    });
+    config
+        .dictionary
+        .set_switch(bkde::observables::switching::SwitchSpec {
+            times: 9,
+            degree: 1,
+            form: bkde::observables::switching::SwitchForm::Integrals,
+        });
     config.kde = bkde::kde::KdeOptions::new(bkde::kde::Solver::Gram);
     same_model(
         "cable3, Legendre 2 + switch integrals 9 x 1, Gram solver",

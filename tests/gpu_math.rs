@@ -8,7 +8,7 @@
 
 mod common;
 
-use bkde::gpu::{shader, GpuContext, Real};
+use bkde::backend::gpu::{shader, GpuContext, Real};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

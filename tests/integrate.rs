@@ -401,7 +401,7 @@ impl bkde::Compute for FlowOnly {
         &'a self,
         obs: &'a dyn bkde::Observables,
         solver: bkde::Solver,
-    ) -> bkde::Result<Box<dyn bkde::compute::Reduction + 'a>> {
+    ) -> bkde::Result<Box<dyn bkde::backend::Reduction + 'a>> {
         Cpu.reduction(obs, solver)
     }
 }

@@ -3,11 +3,11 @@
 
 mod common;
 
-use bkde::compute::reduce;
-use bkde::cpu::{gram as gram_cpu, gram_lifted as gram_lifted_cpu};
+use bkde::backend::cpu::{gram as gram_cpu, gram_lifted as gram_lifted_cpu};
+use bkde::backend::reduce;
 use bkde::data::training_pairs;
 use bkde::kde::{solve, Decomposition, Factor, KdeOptions, QrReducer, Solver};
-use bkde::qmc::Halton;
+use bkde::sampling::qmc::Halton;
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Pendulum, PendulumParams, System};
 use bkde::{Cpu, Error, Integrator, Observables, RbfDictionary, RbfWidth, StateObservables};
@@ -394,12 +394,12 @@ fn kde_with_rbfs_keeps_the_state_rows_of_a_linear_system_exact() {
     let factor = reduce(&Cpu, &dict, Solver::Qr, &pairs.x, &pairs.fx).unwrap();
     let model = solve(&factor, KdeOptions::default()).unwrap();
     let x0 = [0.3, -0.4];
-    let pred = bkde::eval::predict(
-        bkde::eval::Model::autonomous(&model.a),
+    let pred = bkde::fit::eval::predict(
+        bkde::fit::eval::Model::autonomous(&model.a),
         &dict,
         &x0,
         1,
-        bkde::eval::Rollout::Reencode,
+        bkde::fit::eval::Rollout::Reencode,
     )
     .unwrap();
     let truth = integ.flow_map(&sys, &x0).unwrap();
@@ -690,7 +690,7 @@ fn f32_rounded_inputs_spoil_the_exact_solve_but_f32_targets_do_not() {
             Truth::autonomous(&truth),
         )
         .unwrap();
-        e.stats(bkde::eval::Rollout::Reencode).mean[100]
+        e.stats(bkde::fit::eval::Rollout::Reencode).mean[100]
             .iter()
             .sum::<f64>()
     };

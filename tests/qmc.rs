@@ -1,6 +1,6 @@
 //! Halton sequence: known values, exactness for large indices, and invariants.
 
-use bkde::qmc::{radical_inverse, Halton, PRIMES};
+use bkde::sampling::qmc::{radical_inverse, Halton, PRIMES};
 use proptest::prelude::*;
 
 #[test]

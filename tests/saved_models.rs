@@ -2,19 +2,19 @@
 //! model loaded from it lifts, holds `A` and predicts bit for bit as the run's own; a
 //! broken dictionary description is a clear error naming its file.
 
-use bkde::dictionary::Dictionary;
-use bkde::eval::{predict, Model, Rollout};
 use bkde::experiment::edmd::{self, EdmdConfig, EdmdRun};
 use bkde::experiment::{DictionarySpec, EncoderSpec, RbfSpec, Validation};
+use bkde::fit::eval::{predict, Model, Rollout};
 use bkde::kde::{Stabilize, StabilizeOptions};
+use bkde::observables::dictionary::Dictionary;
+use bkde::observables::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
+use bkde::observables::switching::SwitchSpec;
 use bkde::observables::RbfKernel;
-use bkde::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
-use bkde::progress::Silent;
 use bkde::report::model::{self, LoadedModel, ObservablesKind};
 use bkde::report::{write_edmd, OutputDir};
 use bkde::sampling::SampleRequest;
-use bkde::switching::SwitchSpec;
 use bkde::system::SystemKind;
+use bkde::util::progress::Silent;
 use bkde::{Cpu, Observables};
 
 /// A small EDMD run of `dictionary` on `system` (4,000 raw Halton indices, 8 validation

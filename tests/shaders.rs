@@ -1,8 +1,8 @@
 //! Every composed WGSL source parses and validates with naga (no GPU needed), and the
 //! host's uniform structs have the size WGSL gives them.
 
-use bkde::gpu::shader;
-use bkde::gpu::{Precision, Real};
+use bkde::backend::gpu::shader;
+use bkde::backend::gpu::{Precision, Real};
 use bkde::integrate::RkMethod;
 
 fn parse(name: &str, src: &str) -> naga::Module {
@@ -114,7 +114,7 @@ fn member_offset(module: &naga::Module, name: &str, member: &str) -> u32 {
 #[test]
 fn uniform_structs_match_their_wgsl_layout() {
     let pendulum = include_str!("../shaders/pendulum.wgsl");
-    let host = std::mem::size_of::<bkde::gpu::FlowParams>();
+    let host = std::mem::size_of::<bkde::backend::gpu::FlowParams>();
     for real in [Real::F64, Real::F32] {
         let flow = parse("flow", &shader::flow_source(pendulum, RkMethod::Rk4, real));
         // `h`, one `Real`, at byte 32 ([`Real::words`]); the host's struct holds the rest.
@@ -130,7 +130,7 @@ fn uniform_structs_match_their_wgsl_layout() {
     );
     assert_eq!(
         struct_size(&sample, "SampleParams") as usize,
-        std::mem::size_of::<bkde::gpu::SampleParams>()
+        std::mem::size_of::<bkde::backend::gpu::SampleParams>()
     );
     let gram = parse(
         "gram",
@@ -145,7 +145,7 @@ fn uniform_structs_match_their_wgsl_layout() {
     );
     assert_eq!(
         struct_size(&gram, "GramParams") as usize,
-        std::mem::size_of::<bkde::gpu::GramParams>()
+        std::mem::size_of::<bkde::backend::gpu::GramParams>()
     );
 }
 

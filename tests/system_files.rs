@@ -191,15 +191,19 @@ fn every_shipped_files_generated_wgsl_validates() {
         let w = sys
             .wgsl()
             .unwrap_or_else(|| panic!("{name}: no WGSL: {:?}", sys.wgsl_source()));
-        use bkde::gpu::Real;
+        use bkde::backend::gpu::Real;
         for real in [Real::F64, Real::F32] {
             validate(
                 &format!("flow/{name}/{real:?}"),
-                &bkde::gpu::shader::flow_source(&w.source, bkde::integrate::RkMethod::Rk4, real),
+                &bkde::backend::gpu::shader::flow_source(
+                    &w.source,
+                    bkde::integrate::RkMethod::Rk4,
+                    real,
+                ),
             );
             validate(
                 &format!("sample/{name}/{real:?}"),
-                &bkde::gpu::shader::sample_source(&w.source, sys.dim(), real),
+                &bkde::backend::gpu::shader::sample_source(&w.source, sys.dim(), real),
             );
         }
         // The file's names never reach WGSL: only indices do (`x` is the kernels' own
@@ -224,7 +228,7 @@ fn every_shipped_files_generated_wgsl_validates() {
 #[test]
 fn every_shipped_file_runs_on_the_gpu_like_the_cpu() {
     let Some(ctx) = common::gpu() else { return };
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     for (name, sys) in shipped() {
         let x = bkde::data::random_region_states(&sys, 2048, 3).unwrap();
         let integ = Integrator::for_system(&sys);
@@ -251,7 +255,7 @@ fn every_shipped_file_runs_on_the_gpu_like_the_cpu() {
 #[test]
 fn generated_kernels_match_the_hand_written_ones() {
     let Some(ctx) = common::gpu() else { return };
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let pairs: [(FileSystem, Box<dyn System>, f64); 2] = [
         (
             load("pendulum.toml"),
@@ -715,7 +719,8 @@ fn expressions_at_the_limit_load_compute_and_build_for_the_gpu() {
         // ((x^2)^2)^2... 60 deep: the piece once wrote `a` twice per level (2^60 bytes).
         (format!("{}x{}", repeat("(", 60), repeat("^2)", 60)), 0.0),
     ];
-    let gpu = common::gpu_at(bkde::gpu::GpuPrecision::F64).map(|c| bkde::gpu::Gpu::new(c.clone()));
+    let gpu = common::gpu_at(bkde::backend::gpu::GpuPrecision::F64)
+        .map(|c| bkde::backend::gpu::Gpu::new(c.clone()));
     for (rhs, value) in cases {
         let what = &rhs[..rhs.len().min(40)];
         let sys =
@@ -727,11 +732,15 @@ fn expressions_at_the_limit_load_compute_and_build_for_the_gpu() {
             "{what}: {} bytes of WGSL",
             w.source.len()
         );
-        use bkde::gpu::Real;
+        use bkde::backend::gpu::Real;
         for real in [Real::F64, Real::F32] {
             validate(
                 &format!("flow/{what}/{real:?}"),
-                &bkde::gpu::shader::flow_source(&w.source, bkde::integrate::RkMethod::Rk4, real),
+                &bkde::backend::gpu::shader::flow_source(
+                    &w.source,
+                    bkde::integrate::RkMethod::Rk4,
+                    real,
+                ),
             );
         }
         if let Some(gpu) = &gpu {
@@ -772,10 +781,10 @@ fn a_long_chain_of_definitions_loads_in_either_order() {
         let w = sys.wgsl().unwrap();
         validate(
             &format!("flow/chain {order}/F64"),
-            &bkde::gpu::shader::flow_source(
+            &bkde::backend::gpu::shader::flow_source(
                 &w.source,
                 bkde::integrate::RkMethod::Rk4,
-                bkde::gpu::Real::F64,
+                bkde::backend::gpu::Real::F64,
             ),
         );
     }
@@ -827,7 +836,7 @@ fn oversized_expressions_and_files_are_refused() {
 #[test]
 fn two_files_of_one_name_get_their_own_gpu_kernels() {
     let Some(ctx) = common::gpu() else { return };
-    let gpu = bkde::gpu::Gpu::new(ctx.clone());
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
     let x: Vec<f64> = (0..64).map(|i| -1.0 + i as f64 / 32.0).collect();
     for rhs in ["x", "-x", "2 * x"] {
         let sys = parse_text(&one_state(rhs, "")).unwrap();

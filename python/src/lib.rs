@@ -8,24 +8,23 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
-use bkde::compute::Compute;
+use bkde::backend::device::{select as select_device, DeviceChoice};
+use bkde::backend::gpu::{GpuContext, GpuOptions, GpuPrecision};
+use bkde::backend::Compute;
 use bkde::config::{Preset, RunConfig};
 use bkde::control::mpc::{closed_loop, Controller, InputModel, InputReference, Mpc, MpcSettings};
 use bkde::control::ModelClass;
 use bkde::data::{ArrayData, DataFile};
-use bkde::device::{select as select_device, DeviceChoice};
-use bkde::dictionary::Dictionary;
 use bkde::encoder::burn_device;
-use bkde::eval::{predict as rollout, Model, Rollout};
 use bkde::experiment::bkde::{run as run_bkde, BkdeRun};
 use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
 use bkde::experiment::inputs::{InputRun, InputsConfig};
 use bkde::experiment::{DictionaryArgs, SelectArgs, SwitchArgs};
-use bkde::gpu::{GpuContext, GpuOptions, GpuPrecision};
+use bkde::fit::eval::{predict as rollout, Model, Rollout};
 use bkde::integrate::{Integrator, RkMethod};
 use bkde::kde::{KdeOptions, Solver};
+use bkde::observables::dictionary::Dictionary;
 use bkde::observables::Observables;
-use bkde::progress::Progress;
 use bkde::report::bkde::{saved_model, write_run};
 use bkde::report::control::write_fit;
 use bkde::report::metrics::BkdeMetrics;
@@ -36,6 +35,7 @@ use bkde::system::{
     BlockFn, DynamicsKind, ExternalSpec, ExternalSystem, Interval, System, SystemKind,
     SystemOptions, SystemSpec,
 };
+use bkde::util::progress::Progress;
 use bkde::Error;
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayDyn, PyArrayMethods, PyReadonlyArray2,
@@ -600,14 +600,16 @@ fn rollout_rows<'py>(
         let model = match &inputs {
             None => Model::autonomous(a),
             Some((b, class, us)) => {
-                let inputs = bkde::eval::Inputs::PerTrajectory { values: us, steps };
+                let inputs = bkde::fit::eval::Inputs::PerTrajectory { values: us, steps };
                 Model::of_class(a, b, inputs, *class)
             }
         };
         let traj = self::rollout(model, obs, &xs, steps, how)?;
         // As `bkde predict` refuses to write a diverged rollout (a model whose A was
         // scaled by 1e200 gave NaN here in silence).
-        if let Some((j, t)) = bkde::trajectory::first_non_finite(traj.as_slice(), d, steps + 1) {
+        if let Some((j, t)) =
+            bkde::integrate::trajectory::first_non_finite(traj.as_slice(), d, steps + 1)
+        {
             return Err(bkde::Error::NonFinite {
                 context: format!("trajectory {j} at step {t} (the rollout diverged)"),
             });
@@ -1804,7 +1806,7 @@ fn fit_edmdc<'py>(
             sys.as_ref(),
             &integ,
             &config,
-            &bkde::progress::Silent,
+            &bkde::util::progress::Silent,
         )
     })?;
     let (a, b) = fit.pair();

@@ -8,24 +8,24 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::compute::{Compute, Reduction};
-use crate::cpu::{self, Cpu, QrReduction};
-use crate::dictionary::Dictionary;
-use crate::error::{Error, Result};
-use crate::gpu::{
+use crate::backend::cpu::{self, Cpu, QrReduction};
+use crate::backend::gpu::{
     FlowKernel, Gpu, GramKernel, GramLayout, GramPrecision, GramSource, PeakAcc, PeakKernel,
     PointsKernel, PointsMethod, Precision, Real, SampleKernel,
 };
+use crate::backend::{Compute, Reduction};
+use crate::error::{Error, Result};
 use crate::integrate::Integrator;
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
+use crate::observables::dictionary::Dictionary;
+use crate::observables::polynomial::{PolynomialDictionary, PolynomialSpec};
+use crate::observables::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
-use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
-use crate::progress::Progress;
-use crate::qmc::Halton;
+use crate::sampling::qmc::Halton;
+use crate::sampling::stream;
 use crate::sampling::{sample, SampleRequest};
-use crate::stream;
-use crate::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
 use crate::system::{Cable3, Cable3Params, FileSystem, Pendulum, PendulumParams, System};
+use crate::util::progress::Progress;
 
 /// Substeps per dt in the flow benchmark (the numpy anchor uses 10).
 pub const FLOW_SUBSTEPS: usize = 10;
@@ -130,7 +130,7 @@ pub struct BenchRow {
 pub struct BenchReport {
     pub cpu: String,
     pub cpu_threads: usize,
-    pub adapter: Option<crate::gpu::AdapterSummary>,
+    pub adapter: Option<crate::backend::gpu::AdapterSummary>,
     pub config: BenchConfig,
     pub results: Vec<BenchRow>,
 }
@@ -959,7 +959,7 @@ impl<'a> Cases<'a> {
             }
             // The solve from a factor costs the same whatever N: once, at the first size.
             if first && cpu {
-                let factor = crate::compute::reduce(&Cpu, rbf, Solver::Qr, x, f)?;
+                let factor = crate::backend::reduce(&Cpu, rbf, Solver::Qr, x, f)?;
                 for &solver in &config.solvers {
                     let factor = factor.clone();
                     out.push(Case::new(

@@ -454,7 +454,7 @@ mod tests {
 
     #[test]
     fn every_preset_is_valid_and_round_trips_through_toml() {
-        use crate::choice::Choice;
+        use crate::util::choice::Choice;
         for &preset in Preset::ALL {
             let cfg = preset.config();
             cfg.validate().unwrap();

@@ -36,16 +36,16 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::compute::Compute;
+use crate::backend::Compute;
 use crate::error::{ensure_finite, Error, Result};
+use crate::integrate::trajectory::Trajectories;
 use crate::integrate::Integrator;
 use crate::kde::{default_block, solve, Factor, KdeOptions, Koopman, QrReducer, RowSource};
 use crate::observables::Observables;
-use crate::qmc::Halton;
+use crate::sampling::qmc::Halton;
 use crate::sampling::SampleRequest;
 use crate::system::{Interval, System};
-use crate::timings::{timed, Timings};
-use crate::trajectory::Trajectories;
+use crate::util::timings::{timed, Timings};
 
 /// QMC pairs of a system with inputs: `fx[n] = F(x[n], u[n])`.
 #[derive(Debug, Clone, PartialEq)]

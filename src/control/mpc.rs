@@ -124,7 +124,7 @@ impl Condensed {
         // and its upper triangle as triplets ((H p)^2 · 8 B + (H p)^2 / 2 · 24 B).
         let (hf, df, mf, pf) = (h as f64, d as f64, m as f64, p as f64);
         let bytes = 8.0 * (2.0 * hf * df * mf + 2.0 * hf * df * hf * pf) + 20.0 * (hf * pf).powi(2);
-        crate::memory::check_fits(
+        crate::util::memory::check_fits(
             || {
                 format!(
                     "the condensed MPC problem of horizon {h} ({} inputs to choose)",
@@ -552,7 +552,7 @@ pub fn closed_loop(
     ensure_finite(x0, || "the initial state".into())?;
     // The closed loop is kept whole: per step the state, the input, the solve's time,
     // iterations and prediction error.
-    crate::memory::check_fits(
+    crate::util::memory::check_fits(
         || format!("a closed loop of {steps} steps"),
         steps as f64 * (d + p + 4) as f64 * 8.0,
         " (control keeps the whole closed loop in memory: ask for fewer steps)",

@@ -55,7 +55,7 @@ pub(crate) fn check_fits(model: &InputModel, h: usize, prediction: Prediction) -
         _ => (m, m * m),
     };
     let bytes = 8.0 * (2.0 * n * hf * p + jac + hf * d * hf * p + (hf + 1.0) * m + hf * n * k * p);
-    crate::memory::check_fits(
+    crate::util::memory::check_fits(
         || format!("the SQP of horizon {h} over {} observables", model.dim()),
         bytes,
         " (a horizon of tens of steps is usual; the default is 20)",

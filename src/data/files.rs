@@ -22,10 +22,10 @@ use serde::{Deserialize, Serialize};
 use super::npy::read_npy_array;
 use super::Pairs;
 use crate::error::{Error, Result};
-use crate::progress::Progress;
+use crate::integrate::trajectory::Trajectories;
 use crate::system::Interval;
-use crate::timings::Timings;
-use crate::trajectory::Trajectories;
+use crate::util::progress::Progress;
+use crate::util::timings::Timings;
 
 /// A file of training data (`data = { pairs = "..." }` or `{ trajectories = "..." }` in a
 /// run configuration).

@@ -13,14 +13,14 @@ use rand_chacha::ChaCha8Rng;
 
 use std::time::Instant;
 
-use crate::compute::Compute;
+use crate::backend::Compute;
 use crate::error::{Error, Result};
+use crate::integrate::trajectory::Trajectories;
 use crate::integrate::Integrator;
-use crate::progress::Progress;
 use crate::sampling::{SampleRequest, SampleSet};
 use crate::system::System;
-use crate::timings::Timings;
-use crate::trajectory::Trajectories;
+use crate::util::progress::Progress;
+use crate::util::timings::Timings;
 
 /// Training pairs `(x_n, F(x_n))`, row-major.
 #[derive(Debug, Clone, PartialEq)]

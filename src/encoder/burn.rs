@@ -191,7 +191,7 @@ impl TrainDevice {
 
 /// The burn device of a run: wgpu on the GPU context's own device when there is one,
 /// else flex on the CPU.
-pub fn burn_device(gpu: Option<&crate::gpu::GpuContext>) -> Result<TrainDevice> {
+pub fn burn_device(gpu: Option<&crate::backend::gpu::GpuContext>) -> Result<TrainDevice> {
     match gpu {
         Some(ctx) => {
             let (instance, adapter, device, queue, backend) = ctx.setup_parts();

@@ -19,18 +19,18 @@ use super::burn::BurnTrainer;
 use super::model::{EpochTrainer, HostEncoder, Network};
 use super::native::NativeBackend;
 use super::varpro::{optimize, EncoderPoint, EncoderProblem, StepRecord, StopReason};
-use crate::compute::Compute;
+use crate::backend::Compute;
 use crate::config::{PhaseConfig, RekdeConfig, RunConfig};
 use crate::data::QmcPairs;
 use crate::error::{Error, Result};
 use crate::fit::fit;
+use crate::integrate::trajectory::Trajectories;
 use crate::integrate::Integrator;
 use crate::kde::{Decomposition, Diagnostics, Factor, Koopman, Solver};
 use crate::observables::Observables;
-use crate::progress::{Progress, Silent};
 use crate::system::System;
-use crate::timings::Timings;
-use crate::trajectory::Trajectories;
+use crate::util::progress::{Progress, Silent};
+use crate::util::timings::Timings;
 
 /// Training phase of an epoch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -582,7 +582,7 @@ pub fn check_training_fits(d: usize, hidden: &[usize], batch: usize, native: boo
     } else {
         0.0
     };
-    crate::memory::check_fits(
+    crate::util::memory::check_fits(
         || {
             format!(
                 "training a network of hidden widths {hidden:?} on mini-batches of {batch} rows"

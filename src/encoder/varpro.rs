@@ -1080,9 +1080,9 @@ mod tests {
     /// differences ([`check_gradient`]) for both objectives.
     #[test]
     fn the_varpro_gradient_of_rbf_centres_and_width_matches_finite_differences() {
-        use crate::dictionary::Dictionary;
+        use crate::observables::dictionary::Dictionary;
+        use crate::observables::polynomial::{PolynomialDictionary, PolynomialSpec};
         use crate::observables::{RbfDictionary, RbfKernel};
-        use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
         use crate::system::Interval;
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);

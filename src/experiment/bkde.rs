@@ -25,7 +25,7 @@ use super::{
     evaluate, evaluate_stable, validation_truth, Failure, Method, MethodKind, RbfSpec, Setup,
     Truth, Validation,
 };
-use crate::compute::Compute;
+use crate::backend::Compute;
 use crate::config::{RunConfig, TrainerKind};
 use crate::data::{qmc_pairs, QmcPairs};
 use crate::encoder::model::{HostEncoder, Network};
@@ -36,12 +36,12 @@ use crate::encoder::varpro::StepRecord;
 use crate::encoder::varpro::StopReason;
 use crate::encoder::TrainDevice;
 use crate::error::{Error, Result};
-use crate::eval::ErrorStats;
+use crate::fit::eval::ErrorStats;
+use crate::integrate::trajectory::Trajectories;
 use crate::kde::{Diagnostics, Factor};
 use crate::observables::{Observables, RbfWidth};
-use crate::progress::{Progress, Silent};
-use crate::timings::Timings;
-use crate::trajectory::Trajectories;
+use crate::util::progress::{Progress, Silent};
+use crate::util::timings::Timings;
 
 /// Everything a run produced. A run stopped by a guard still returns one, with
 /// `failure` set and the last good model.
@@ -50,7 +50,7 @@ pub struct BkdeRun {
     /// The device of sampling, flow map and reductions.
     pub compute_device: String,
     /// Their precision (f64 on the CPU; the GPU kernels', `--gpu-precision`).
-    pub compute_precision: crate::gpu::precision::Precision,
+    pub compute_precision: crate::backend::gpu::precision::Precision,
     /// The device burn trained on.
     pub train_device: String,
     pub state_names: Vec<String>,
@@ -77,7 +77,7 @@ pub struct BkdeRun {
     /// Variable-projection B-KDE, when it ran.
     pub varpro: Option<VarproReport>,
     pub methods: Vec<Method>,
-    /// The equilibrium predictor `x̂_t = x_eq` ([`crate::eval::equilibrium_mae`]), when
+    /// The equilibrium predictor `x̂_t = x_eq` ([`crate::fit::eval::equilibrium_mae`]), when
     /// the system knows its rest state.
     pub equilibrium: Option<(Vec<f64>, ErrorStats)>,
     /// How the EDMD baseline's `A` was solved.
@@ -736,7 +736,7 @@ impl<'a> Bkde<'a> {
         };
         let equilibrium = match data.setup.sys.equilibrium() {
             Some(x_eq) => {
-                let stats = crate::eval::equilibrium_mae(&x_eq, &data.validation)?;
+                let stats = crate::fit::eval::equilibrium_mae(&x_eq, &data.validation)?;
                 Some((x_eq, stats))
             }
             None => None,

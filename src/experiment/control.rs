@@ -24,8 +24,8 @@ use crate::control::ModelClass;
 use crate::error::{Error, Result};
 use crate::integrate::Integrator;
 use crate::observables::Observables;
-use crate::progress::Progress;
 use crate::system::{Interval, System};
+use crate::util::progress::Progress;
 
 /// Default prediction horizon (steps).
 pub const DEFAULT_HORIZON: usize = 20;

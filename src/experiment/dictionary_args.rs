@@ -6,9 +6,9 @@
 use super::select::SelectOptions;
 use super::{DictionaryKind, DictionarySpec, EncoderSpec, RbfSpec};
 use crate::error::{Error, Result};
+use crate::observables::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
+use crate::observables::switching::{SwitchForm, SwitchSpec};
 use crate::observables::{RbfWidth, DEFAULT_WIDTH_FACTOR};
-use crate::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
-use crate::switching::{SwitchForm, SwitchSpec};
 use crate::system::System;
 
 /// Gaussian RBFs of the default dictionary (and of `fit-inputs`' EDMD baseline).

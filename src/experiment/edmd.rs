@@ -11,20 +11,20 @@ use super::{
     evaluate, evaluate_stable, validation_truth_with, DictionarySpec, Method, MethodKind, Setup,
     Truth, TruthIntegrator, Validation, VarproSummary, DEFAULT_VALIDATION_SEED,
 };
-use crate::compute::Compute;
+use crate::backend::Compute;
 use crate::config::defaults;
 use crate::config::VarproConfig;
 use crate::data::{random_region_states, trajectory_pairs, DataFile, DataSource};
-use crate::dictionary::Dictionary;
 use crate::error::{Error, Result};
 use crate::fit::{fit, FitData};
+use crate::integrate::trajectory::Trajectories;
 use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{KdeOptions, Koopman, StabilizeOptions};
-use crate::progress::Progress;
+use crate::observables::dictionary::Dictionary;
 use crate::sampling::{sample, SampleRequest};
 use crate::system::{SystemOptions, SystemSpec};
-use crate::timings::Timings;
-use crate::trajectory::Trajectories;
+use crate::util::progress::Progress;
+use crate::util::timings::Timings;
 
 /// Seed of trajectory-data fitting states (different from validation's).
 const FIT_SEED_OFFSET: u64 = 0x5eed;
@@ -115,7 +115,7 @@ pub struct EdmdRun {
     pub config: EdmdConfig,
     pub device: String,
     /// The precision of the sampling, flow map and reductions (f64 on the CPU).
-    pub precision: crate::gpu::precision::Precision,
+    pub precision: crate::backend::gpu::precision::Precision,
     pub state_names: Vec<String>,
     pub system_params: serde_json::Value,
     pub substeps: usize,
@@ -149,11 +149,11 @@ impl EdmdRun {
                 .position(|row| row.iter().any(|v| !v.is_finite()));
             if let Some(step) = first {
                 let why = match rollout {
-                    crate::eval::Rollout::Linear => format!(
+                    crate::fit::eval::Rollout::Linear => format!(
                         "spectral radius {:.4}",
                         self.model.diagnostics.spectral_radius
                     ),
-                    crate::eval::Rollout::Reencode => {
+                    crate::fit::eval::Rollout::Reencode => {
                         "the predicted states left the region the dictionary was fitted on"
                             .to_string()
                     }

@@ -10,7 +10,7 @@
 //! 4. EDMD with inputs (optional): a Gaussian RBF dictionary with the same solve.
 //! 5. Each model made stable when asked (`ρ(A) ≤ ρ_max`, `B` refitted), then the open-loop
 //!    evaluation of each on random input sequences from random initial states: the same
-//!    [`super::evaluate`] (both rollouts of [`crate::eval::ModelStepper`]) as every
+//!    [`super::evaluate`] (both rollouts of [`crate::fit::eval::ModelStepper`]) as every
 //!    autonomous method.
 
 use std::time::Instant;
@@ -19,22 +19,22 @@ use super::{
     evaluate, run_varpro, DictionarySpec, Method, MethodKind, RbfSpec, Truth, VarproSummary,
     DEFAULT_VALIDATION_SEED,
 };
-use crate::compute::Compute;
+use crate::backend::Compute;
 use crate::config::{defaults, EdmdBaseline, VarproConfig};
 use crate::control::{pairs, random_inputs, stabilize_pair, InputPairs, ModelClass, StablePair};
 use crate::data::{random_region_states, DataFile, DataSource};
-use crate::dictionary::Dictionary;
 use crate::encoder::model::HostEncoder;
 use crate::encoder::varpro::EncoderProblem;
 use crate::error::{Error, Result};
+use crate::integrate::trajectory::Trajectories;
 use crate::integrate::Integrator;
 use crate::kde::{Diagnostics, Factor, KdeOptions, Koopman};
+use crate::observables::dictionary::Dictionary;
 use crate::observables::{Observables, RbfWidth, DEFAULT_WIDTH_FACTOR};
-use crate::progress::Progress;
 use crate::sampling::SampleRequest;
 use crate::system::{System, SystemSpec};
-use crate::timings::Timings;
-use crate::trajectory::Trajectories;
+use crate::util::progress::Progress;
+use crate::util::timings::Timings;
 
 /// Seed offset of the validation input sequences (from the states' seed).
 const INPUT_SEED_OFFSET: u64 = 0x5eed;

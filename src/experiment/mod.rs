@@ -17,7 +17,7 @@
 //! What they share is here: the system and its integrator ([`Setup`]), the validation truth
 //! ([`validation_truth`], always on the CPU in f64: a GPU's f32 truth would blur comparisons
 //! between devices), one evaluation of a fitted method ([`evaluate`]: both rollouts of
-//! [`crate::eval::ModelStepper`] against the truth), and one failure type ([`Failure`]).
+//! [`crate::fit::eval::ModelStepper`] against the truth), and one failure type ([`Failure`]).
 //! The stages themselves (sampling, flow map, [`crate::fit::fit`], training) know nothing
 //! of experiments.
 
@@ -31,19 +31,19 @@ pub mod select;
 use nalgebra::DMatrix;
 use serde::Serialize;
 
-use crate::compute::Compute;
+use crate::backend::cpu::Cpu;
+use crate::backend::Compute;
 use crate::control::ModelClass;
-use crate::cpu::Cpu;
 use crate::data::random_region_states;
-use crate::dictionary::Dictionary;
 use crate::error::{Error, Result};
-use crate::eval::{mae, predict, ErrorStats, Model, Rollout};
+use crate::fit::eval::{mae, predict, ErrorStats, Model, Rollout};
+use crate::integrate::trajectory::Trajectories;
 use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{stabilize, Factor, Stabilize, StabilizeOptions, Stabilized};
+use crate::observables::dictionary::Dictionary;
+use crate::observables::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::observables::{Observables, RbfDictionary, RbfKernel, RbfWidth};
-use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::system::{System, SystemOptions, SystemSpec};
-use crate::trajectory::Trajectories;
 
 pub use crate::config::DEFAULT_VALIDATION_SEED;
 pub use dictionary_args::{
@@ -198,7 +198,7 @@ pub fn validation_truth_with(
     if let Validation::Seeded { count, .. } = spec {
         // The truth and the model's predictions, each `count x (steps + 1) x d`.
         let values = *count as f64 * (steps as f64 + 1.0) * setup.sys.dim() as f64;
-        crate::memory::check_fits(
+        crate::util::memory::check_fits(
             || format!("{count} validation trajectories of {steps} steps"),
             2.0 * 8.0 * values,
             " (fewer validation trajectories, or fewer steps)",
@@ -323,7 +323,7 @@ pub(crate) fn run_varpro<E: crate::encoder::Trainable>(
     theta: Vec<f64>,
     settings: &crate::config::VarproConfig,
     label: &str,
-    progress: &dyn crate::progress::Progress,
+    progress: &dyn crate::util::progress::Progress,
 ) -> Result<(VarproSummary, crate::encoder::varpro::EncoderPoint<E>)> {
     use crate::encoder::varpro::{optimize, Problem};
     let t = std::time::Instant::now();
@@ -364,8 +364,8 @@ impl EncoderSpec {
 pub enum DictionarySpec {
     Rbf(RbfSpec),
     Polynomial(PolynomialSpec),
-    /// Switch observables ([`crate::switching`]).
-    Switch(crate::switching::SwitchSpec),
+    /// Switch observables ([`crate::observables::switching`]).
+    Switch(crate::observables::switching::SwitchSpec),
     /// A freshly initialised encoder (trained with the dictionary, `EdmdConfig::train`).
     Encoder(EncoderSpec),
     /// The state once, then every part's observables.
@@ -385,7 +385,7 @@ impl DictionarySpec {
     /// by the kind's; a union takes Legendre polynomials), the default switch observables
     /// ([`DictionarySpec::set_switch`] replaces them).
     pub fn of_kind(kind: DictionaryKind, rbf: RbfSpec, poly: PolynomialSpec) -> Self {
-        use crate::polynomial::PolyBasis;
+        use crate::observables::polynomial::PolyBasis;
         let poly = |basis| Self::Polynomial(PolynomialSpec { basis, ..poly });
         let radial = |kernel| {
             Self::Rbf(RbfSpec {
@@ -424,7 +424,7 @@ impl DictionarySpec {
     }
 
     /// `spec` for every switch part.
-    pub fn set_switch(&mut self, spec: crate::switching::SwitchSpec) {
+    pub fn set_switch(&mut self, spec: crate::observables::switching::SwitchSpec) {
         match self {
             Self::Switch(s) => *s = spec,
             Self::Union(parts) => parts.iter_mut().for_each(|p| p.set_switch(spec)),
@@ -475,9 +475,9 @@ impl DictionarySpec {
             Self::Polynomial(p) => {
                 Dictionary::Polynomial(PolynomialDictionary::new(sys.bounds(), *p)?)
             }
-            Self::Switch(s) => {
-                Dictionary::Switch(crate::switching::SwitchDictionary::new(sys, *s)?)
-            }
+            Self::Switch(s) => Dictionary::Switch(
+                crate::observables::switching::SwitchDictionary::new(sys, *s)?,
+            ),
             Self::Encoder(e) => Dictionary::Encoder(e.build(sys.dim())?),
             Self::Union(parts) => Dictionary::union(
                 parts
@@ -513,7 +513,7 @@ impl Serialize for DictionarySpec {
                 "basis": p.basis,
                 "degree": p.degree,
                 "index_set": p.index_set,
-                "angles": crate::polynomial::angle_list(p.angles),
+                "angles": crate::observables::polynomial::angle_list(p.angles),
             }),
             Self::Switch(w) => serde_json::json!({
                 "kind": "switch",
@@ -560,7 +560,7 @@ pub struct Method {
     pub spectral_radius: f64,
     /// State-row MSE of one step on the training pairs (f64).
     pub train_state_mse: f64,
-    /// MAE statistics per rollout, in [`Rollout::ALL`](crate::choice::Choice::ALL) order.
+    /// MAE statistics per rollout, in [`Rollout::ALL`](crate::util::choice::Choice::ALL) order.
     pub mae: Vec<(Rollout, ErrorStats)>,
     /// Re-encoded predictions of the validation trajectories (for figures).
     pub prediction: Trajectories,
@@ -572,7 +572,7 @@ pub struct Method {
 #[derive(Debug, Clone)]
 pub struct StableMethod {
     pub report: Stabilized,
-    /// MAE statistics per rollout, in [`Rollout::ALL`](crate::choice::Choice::ALL) order.
+    /// MAE statistics per rollout, in [`Rollout::ALL`](crate::util::choice::Choice::ALL) order.
     pub mae: Vec<(Rollout, ErrorStats)>,
 }
 
@@ -626,7 +626,7 @@ impl<'a> Truth<'a> {
         match (b, self.inputs) {
             (None, None) => Ok(Model::autonomous(a)),
             (Some((b, class)), Some(values)) => {
-                let inputs = crate::eval::Inputs::PerTrajectory { values, steps };
+                let inputs = crate::fit::eval::Inputs::PerTrajectory { values, steps };
                 Ok(Model::of_class(a, b, inputs, class))
             }
             (Some(_), None) => Err(Error::Shape {
@@ -643,14 +643,14 @@ impl<'a> Truth<'a> {
     }
 
     /// Every rollout of `(a, b)` lifted by `obs` against the truth: the MAE statistics in
-    /// [`Rollout::ALL`](crate::choice::Choice::ALL) order and the re-encoded prediction.
+    /// [`Rollout::ALL`](crate::util::choice::Choice::ALL) order and the re-encoded prediction.
     fn errors(
         &self,
         obs: &dyn Observables,
         a: &DMatrix<f64>,
         b: Option<(&DMatrix<f64>, ModelClass)>,
     ) -> Result<(Vec<(Rollout, ErrorStats)>, Trajectories)> {
-        use crate::choice::Choice;
+        use crate::util::choice::Choice;
         let truth = self.trajectories;
         let x0 = truth.initial_states();
         let steps = truth.n_states() - 1;

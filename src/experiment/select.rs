@@ -14,14 +14,14 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::{DictionarySpec, RbfSpec, Setup};
-use crate::compute::{reduce, Compute};
+use crate::backend::{reduce, Compute};
 use crate::error::{Error, Result};
-use crate::eval::{mae, predict, Model, Rollout};
+use crate::fit::eval::{mae, predict, Model, Rollout};
 use crate::kde::{Decomposition, KdeOptions, Solver};
+use crate::observables::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
 use crate::observables::Observables;
-use crate::polynomial::{IndexSet, PolyBasis, PolynomialSpec};
-use crate::progress::Progress;
 use crate::system::System;
+use crate::util::progress::Progress;
 
 /// One sample in this many is held out.
 pub const HOLDOUT_EVERY: usize = 5;
@@ -51,7 +51,7 @@ impl SelectOptions {
     /// to 2 states) or 2, 3, 4, … (more states), as long as they have at most
     /// [`MAX_DEFAULT_OBSERVABLES`] observables, 100, 200 and 400 Gaussian RBFs (4x
     /// spacing), and for a switched system Legendre 2 with switch integrals (9 times ×
-    /// degree 2 and 3, up to twice as many observables; [`crate::switching`]), each with no
+    /// degree 2 and 3, up to twice as many observables; [`crate::observables::switching`]), each with no
     /// cut-off, 1e-13, 1e-11 and the solver's default.
     pub fn default_for(sys: &dyn System) -> Self {
         let d = sys.dim();
@@ -75,11 +75,11 @@ impl SelectOptions {
         // A switched system's kinks: Legendre 2 with switch integrals, allowed twice the
         // size (they are worth it: on cable3 the integrals of degree 3, 532 observables,
         // are x6.5 more accurate after one step than those of degree 2, 196).
-        if crate::switching::SwitchDictionary::check_system(sys).is_ok() {
+        if crate::observables::switching::SwitchDictionary::check_system(sys).is_ok() {
             dictionaries.extend(
                 [2, 3]
                     .into_iter()
-                    .map(|degree| crate::switching::SwitchSpec {
+                    .map(|degree| crate::observables::switching::SwitchSpec {
                         degree,
                         ..Default::default()
                     })
@@ -263,7 +263,8 @@ pub fn select(
     let (n_fit, n_holdout) = (xf.len() / d, xh.len() / d);
     let starts = n_holdout.min(ROLLOUT_STARTS);
     let x0 = &xh[..starts * d];
-    let truth = crate::cpu::Cpu.trajectories(sys, &setup.integrator, x0, opts.rollout_steps)?;
+    let truth =
+        crate::backend::cpu::Cpu.trajectories(sys, &setup.integrator, x0, opts.rollout_steps)?;
     let widths: Vec<f64> = sys.bounds().iter().map(|b| b.width()).collect();
 
     let total = (opts.dictionaries.len() * opts.rconds.len()) as u64;

@@ -328,7 +328,7 @@ impl QrReducer {
     fn check_fits(&self, rows: usize) -> Result<()> {
         let w = self.width() as f64;
         let held = self.levels.iter().flatten().count() as f64 + 4.0;
-        crate::memory::check_fits(
+        crate::util::memory::check_fits(
             || {
                 format!(
                     "the least-squares factor of {} observables ({} columns)",

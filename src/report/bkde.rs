@@ -14,9 +14,9 @@ use super::{
 };
 use crate::encoder::trainer::EpochRecord;
 use crate::error::{Error, Result};
-use crate::eval::Rollout;
 use crate::experiment::bkde::BkdeRun;
 use crate::experiment::MethodKind;
+use crate::fit::eval::Rollout;
 use crate::observables::Observables;
 
 fn write_history_csv(path: &Path, history: &[EpochRecord]) -> Result<()> {
@@ -80,7 +80,7 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
             .map(|e| e.epoch as f64)
             .collect::<Vec<_>>(),
     )?;
-    let preds: Vec<(MethodKind, &crate::trajectory::Trajectories)> = run
+    let preds: Vec<(MethodKind, &crate::integrate::trajectory::Trajectories)> = run
         .methods
         .iter()
         .map(|m| (m.kind, &m.prediction))
@@ -103,7 +103,7 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
     } else {
         (0..d / 2).map(|i| (i, i + d / 2)).collect()
     };
-    let best: Vec<(MethodKind, &crate::trajectory::Trajectories)> = preds
+    let best: Vec<(MethodKind, &crate::integrate::trajectory::Trajectories)> = preds
         .iter()
         .copied()
         .filter(|(k, _)| *k != MethodKind::Pretrain)
@@ -116,7 +116,7 @@ pub fn write_figures(run: &BkdeRun, dir: &Path) -> Result<()> {
         if d == 2 { 40 } else { 6 },
         &run.state_names,
     )?;
-    let stats: Vec<(MethodKind, &crate::eval::ErrorStats)> = run
+    let stats: Vec<(MethodKind, &crate::fit::eval::ErrorStats)> = run
         .methods
         .iter()
         .map(|m| (m.kind, m.stats(Rollout::Reencode)))

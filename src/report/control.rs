@@ -12,12 +12,12 @@ use super::plots::{self, MaeCurve};
 use super::{write_json, write_mae_csvs, write_matrix_npy};
 use super::{AtomicFile, Committed, OutputDir, RunStatus};
 use crate::control::mpc::ClosedLoop;
-use crate::dictionary::Dictionary;
 use crate::encoder::model::Network;
 use crate::error::{Error, Result};
-use crate::eval::Rollout;
 use crate::experiment::control::ControlRun;
 use crate::experiment::inputs::InputRun;
+use crate::fit::eval::Rollout;
+use crate::observables::dictionary::Dictionary;
 use crate::observables::Observables;
 use crate::system::{Interval, System};
 

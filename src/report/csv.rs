@@ -7,7 +7,7 @@ use std::path::Path;
 
 use super::AtomicFile;
 use crate::error::{ensure_finite, Error, Result};
-use crate::trajectory::{for_each_piece, Stepper, Trajectories, PIECE_BYTES};
+use crate::integrate::trajectory::{for_each_piece, Stepper, Trajectories, PIECE_BYTES};
 
 /// Writes row-major states under a header of state names, atomically.
 pub fn write_states_csv(path: &Path, names: &[&str], states: &[f64]) -> Result<()> {
@@ -76,7 +76,9 @@ pub fn stream_trajectories_csv<S: Stepper>(
     writeln!(file.writer(), "traj,step,{}", names.join(",")).map_err(|e| Error::io(path, e))?;
     let mut rows = 0u64;
     for_each_piece(stepper, x0, steps, PIECE_BYTES, |piece| {
-        if let Some((j, t)) = crate::trajectory::first_non_finite(piece.states, d, piece.len) {
+        if let Some((j, t)) =
+            crate::integrate::trajectory::first_non_finite(piece.states, d, piece.len)
+        {
             return Err(Error::NonFinite {
                 context: format!(
                     "trajectory {} at step {} (the rollout diverged; nothing written)",

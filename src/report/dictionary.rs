@@ -21,12 +21,12 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::{read_npy, write_json, write_npy};
-use crate::dictionary::Dictionary;
 use crate::encoder::HostEncoder;
 use crate::error::{Error, Result};
+use crate::observables::dictionary::Dictionary;
+use crate::observables::polynomial::{angle_list, IndexSet, PolynomialDictionary, PolynomialSpec};
+use crate::observables::switching::{SwitchDictionary, SwitchSpec};
 use crate::observables::{Observables, PolyBasis, RbfDictionary, RbfKernel, SwitchForm};
-use crate::polynomial::{angle_list, IndexSet, PolynomialDictionary, PolynomialSpec};
-use crate::switching::{SwitchDictionary, SwitchSpec};
 use crate::system::System;
 
 /// Format tag of `dictionary.json`.

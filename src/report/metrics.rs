@@ -9,19 +9,19 @@ use serde::ser::SerializeMap;
 use serde::{Serialize, Serializer};
 
 use crate::encoder::trainer::{EpochRecord, KdeEvent, RcondPoint};
-use crate::eval::{ErrorStats, Rollout};
 use crate::experiment::bkde::{BkdeRun, VarproReport};
 use crate::experiment::edmd::{EdmdRun, FitOn};
 use crate::experiment::inputs::{InputRun, InputsConfig};
 use crate::experiment::select::Selection;
 use crate::experiment::VarproSummary;
 use crate::experiment::{Failure, Method};
+use crate::fit::eval::{ErrorStats, Rollout};
 use crate::integrate::RkMethod;
 use crate::kde::{Diagnostics, Reduced, Solver, Stabilized};
 use crate::observables::Observables;
 use crate::sampling::SampleRequest;
 use crate::system::{Interval, SystemSpec};
-use crate::timings::Timings;
+use crate::util::timings::Timings;
 
 /// A solve's diagnostics (the EDMD fit, the swap, every recompute, the baselines).
 #[derive(Debug, Serialize)]
@@ -126,7 +126,7 @@ pub struct EdmdMetrics<'a> {
     pub device: &'a str,
     /// The precision of the sampling, flow map and reductions: `f64` (the CPU, or a GPU at
     /// `--gpu-precision f64`), `df64` or `f32`.
-    pub precision: crate::gpu::precision::Precision,
+    pub precision: crate::backend::gpu::precision::Precision,
     pub state_names: &'a [String],
     pub system_params: &'a serde_json::Value,
     pub substeps: usize,
@@ -279,7 +279,7 @@ pub struct BkdeMetrics<'a> {
     pub system: SystemSpec,
     pub device: DevicesJson<'a>,
     /// The precision of the sampling, flow map and reductions (as in `bkde edmd`'s).
-    pub precision: crate::gpu::precision::Precision,
+    pub precision: crate::backend::gpu::precision::Precision,
     pub state_names: &'a [String],
     pub system_params: &'a serde_json::Value,
     pub substeps: usize,

@@ -101,7 +101,7 @@ pub(crate) fn write_mae_csvs(
     out: &OutputDir,
     prefix: &str,
     names: &[String],
-    mae: &[(crate::eval::Rollout, crate::eval::ErrorStats)],
+    mae: &[(crate::fit::eval::Rollout, crate::fit::eval::ErrorStats)],
 ) -> Result<()> {
     for (rollout, stats) in mae {
         write_mae_csv(
@@ -117,7 +117,7 @@ pub(crate) fn write_mae_csvs(
 pub(crate) fn write_initial_states(
     out: &OutputDir,
     names: &[String],
-    validation: &crate::trajectory::Trajectories,
+    validation: &crate::integrate::trajectory::Trajectories,
 ) -> Result<()> {
     let names: Vec<&str> = names.iter().map(String::as_str).collect();
     csv::write_states_csv(
@@ -145,7 +145,11 @@ pub(crate) fn write_method_files(
 }
 
 /// Writes `step,mean_<name>...,std_<name>...` rows.
-pub fn write_mae_csv(path: &Path, names: &[String], stats: &crate::eval::ErrorStats) -> Result<()> {
+pub fn write_mae_csv(
+    path: &Path,
+    names: &[String],
+    stats: &crate::fit::eval::ErrorStats,
+) -> Result<()> {
     let mut f = AtomicFile::create(path)?;
     let res = (|| -> std::io::Result<()> {
         let w = f.writer();

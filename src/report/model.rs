@@ -25,9 +25,9 @@ use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 use super::{read_npy, write_atomic, write_json, write_matrix_npy};
-use crate::dictionary::Dictionary;
 use crate::encoder::model::{HostEncoder, Network};
 use crate::error::{Error, Result};
+use crate::observables::dictionary::Dictionary;
 use crate::observables::Observables;
 use crate::system::{SystemOptions, SystemSpec};
 

@@ -6,9 +6,9 @@ use std::sync::Once;
 use plotters::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::eval::ErrorStats;
 use crate::experiment::MethodKind;
-use crate::trajectory::Trajectories;
+use crate::fit::eval::ErrorStats;
+use crate::integrate::trajectory::Trajectories;
 
 static FONT: Once = Once::new();
 const FONT_BYTES: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");

@@ -5,13 +5,13 @@
 use std::fmt::{self, Display, Formatter};
 
 use crate::control::mpc::InputReference;
-use crate::eval::{ErrorStats, Rollout};
 use crate::experiment::bkde::BkdeRun;
 use crate::experiment::control::ControlRun;
 use crate::experiment::edmd::EdmdRun;
 use crate::experiment::inputs::InputRun;
 use crate::experiment::select::Selection;
 use crate::experiment::summary_steps;
+use crate::fit::eval::{ErrorStats, Rollout};
 use crate::kde::{Diagnostics, Stabilize, Stabilized};
 
 /// One line on how `A` was solved: the solver, the rank kept, the conditioning.

@@ -263,7 +263,7 @@ impl ExternalSystem {
         }
         let d = self.dim();
         let n = super::PROBE_POINTS as usize;
-        let mut x = crate::qmc::Halton::new(d)?.points(0, n)?;
+        let mut x = crate::sampling::qmc::Halton::new(d)?.points(0, n)?;
         for (k, row) in x.chunks_exact_mut(d).enumerate() {
             for (v, b) in row.iter_mut().zip(&self.inner.spec.bounds) {
                 *v = if k == 0 {

@@ -516,7 +516,7 @@ impl std::str::FromStr for SystemSpec {
             value: s.to_string(),
             expected: format!(
                 "one of {}, or a system file (.toml)",
-                <SystemKind as crate::choice::Choice>::KEYS.join(", ")
+                <SystemKind as crate::util::choice::Choice>::KEYS.join(", ")
             ),
         })
     }

@@ -69,34 +69,36 @@ pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
 
 /// The GPU context every GPU test shares (one per test binary), or `None` with a message
 /// when this machine has no adapter: GPU tests skip there instead of failing.
-pub fn gpu() -> Option<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
+pub fn gpu() -> Option<&'static std::sync::Arc<bkde::backend::gpu::GpuContext>> {
     use std::sync::{Arc, OnceLock};
-    static CTX: OnceLock<Option<Arc<bkde::gpu::GpuContext>>> = OnceLock::new();
-    let ctx = CTX.get_or_init(|| match bkde::gpu::GpuContext::new(&Default::default()) {
-        Ok(ctx) => {
-            eprintln!("GPU tests run on {}", ctx.summary());
-            Some(Arc::new(ctx))
-        }
-        Err(e) => {
-            // CI has lavapipe and sets BKDE_REQUIRE_GPU, so a skip there is a failure.
-            if std::env::var_os("BKDE_REQUIRE_GPU").is_some() {
-                panic!("BKDE_REQUIRE_GPU is set but there is no GPU adapter: {e}");
+    static CTX: OnceLock<Option<Arc<bkde::backend::gpu::GpuContext>>> = OnceLock::new();
+    let ctx = CTX.get_or_init(
+        || match bkde::backend::gpu::GpuContext::new(&Default::default()) {
+            Ok(ctx) => {
+                eprintln!("GPU tests run on {}", ctx.summary());
+                Some(Arc::new(ctx))
             }
-            skip_message(&format!("skipping GPU tests: {e}"));
-            None
-        }
-    });
+            Err(e) => {
+                // CI has lavapipe and sets BKDE_REQUIRE_GPU, so a skip there is a failure.
+                if std::env::var_os("BKDE_REQUIRE_GPU").is_some() {
+                    panic!("BKDE_REQUIRE_GPU is set but there is no GPU adapter: {e}");
+                }
+                skip_message(&format!("skipping GPU tests: {e}"));
+                None
+            }
+        },
+    );
     ctx.as_ref()
 }
 
 /// A GPU context whose kernels run at `precision` (one per test binary and precision), or
 /// `None` where there is no adapter or it lacks the precision (f64 without `SHADER_F64`).
 pub fn gpu_at(
-    precision: bkde::gpu::GpuPrecision,
-) -> Option<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
-    use bkde::gpu::GpuPrecision;
+    precision: bkde::backend::gpu::GpuPrecision,
+) -> Option<&'static std::sync::Arc<bkde::backend::gpu::GpuContext>> {
+    use bkde::backend::gpu::GpuPrecision;
     use std::sync::{Arc, OnceLock};
-    type Slot = OnceLock<Option<Arc<bkde::gpu::GpuContext>>>;
+    type Slot = OnceLock<Option<Arc<bkde::backend::gpu::GpuContext>>>;
     static SLOTS: [Slot; 4] = [const { OnceLock::new() }; 4];
     let at = match precision {
         GpuPrecision::Auto => 0,
@@ -107,7 +109,7 @@ pub fn gpu_at(
     SLOTS[at]
         .get_or_init(|| {
             gpu()?;
-            bkde::gpu::GpuContext::new(&bkde::gpu::GpuOptions {
+            bkde::backend::gpu::GpuContext::new(&bkde::backend::gpu::GpuOptions {
                 precision,
                 ..Default::default()
             })
@@ -119,8 +121,8 @@ pub fn gpu_at(
 
 /// The contexts of every kernel precision the adapter offers: f64 (with `SHADER_F64`), f32
 /// and df64 (f32 kernels, double-f32 Gram sums); empty without an adapter.
-pub fn gpus() -> Vec<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
-    use bkde::gpu::GpuPrecision;
+pub fn gpus() -> Vec<&'static std::sync::Arc<bkde::backend::gpu::GpuContext>> {
+    use bkde::backend::gpu::GpuPrecision;
     [GpuPrecision::F64, GpuPrecision::F32, GpuPrecision::Df64]
         .into_iter()
         .filter_map(gpu_at)
@@ -128,8 +130,8 @@ pub fn gpus() -> Vec<&'static std::sync::Arc<bkde::gpu::GpuContext>> {
 }
 
 /// Like [`gpu`], but a context of its own with other options.
-pub fn gpu_with(opts: bkde::gpu::GpuOptions) -> Option<bkde::gpu::GpuContext> {
-    match bkde::gpu::GpuContext::new(&opts) {
+pub fn gpu_with(opts: bkde::backend::gpu::GpuOptions) -> Option<bkde::backend::gpu::GpuContext> {
+    match bkde::backend::gpu::GpuContext::new(&opts) {
         Ok(ctx) => Some(ctx),
         Err(e) => {
             if std::env::var_os("BKDE_REQUIRE_GPU").is_some() {
@@ -178,7 +180,7 @@ impl bkde::Observables for Monomials {
 /// and their images under `x -> a x`.
 pub fn scaled_pairs(n: usize, lo: f64, hi: f64, a: f64) -> (Vec<f64>, Vec<f64>) {
     let x: Vec<f64> = (0..n as u64)
-        .map(|i| lo + (hi - lo) * bkde::qmc::radical_inverse(i, 2))
+        .map(|i| lo + (hi - lo) * bkde::sampling::qmc::radical_inverse(i, 2))
         .collect();
     let fx = x.iter().map(|v| a * v).collect();
     (x, fx)

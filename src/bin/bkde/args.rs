@@ -4,12 +4,12 @@ use anyhow::Result;
 use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
 use clap::Args;
 
-use bkde::choice::Choice;
-use bkde::device::{DeviceChoice, Selected};
-use bkde::gpu::{GpuOptions, GpuPrecision};
+use bkde::backend::device::{DeviceChoice, Selected};
+use bkde::backend::gpu::{GpuOptions, GpuPrecision};
 use bkde::integrate::RkMethod;
 use bkde::sampling::SampleRequest;
 use bkde::system::SystemSpec;
+use bkde::util::choice::Choice;
 use bkde::SystemOptions;
 
 /// The values of a library enum as clap's possible values, each with its help.
@@ -65,7 +65,7 @@ impl DeviceArgs {
             precision: self.gpu_precision,
             ..Default::default()
         };
-        let selected = bkde::device::select(self.device, &opts)?;
+        let selected = bkde::backend::device::select(self.device, &opts)?;
         if let Some(w) = &selected.warning {
             eprintln!("warning: {w}");
         }

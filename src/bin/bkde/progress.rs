@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-use bkde::progress::Progress;
+use bkde::util::progress::Progress;
 
 /// Draws the library's progress with indicatif; hidden when stderr is not a terminal,
 /// where a status line is printed at most every [`LOG_EVERY`] instead (long runs in CI

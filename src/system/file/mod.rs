@@ -962,7 +962,7 @@ impl Loader<'_> {
             }
         }
         let probe = Program::compile(scope, &roots);
-        let halton = crate::qmc::Halton::new(d + p)?;
+        let halton = crate::sampling::qmc::Halton::new(d + p)?;
         let mut point = vec![0.0; d + p];
         let mut vals = vec![0.0; probe.len()];
         let mut dx = vec![0.0; d];
@@ -1169,7 +1169,7 @@ fn default_energy_band(sys: &FileSystem) -> f64 {
         return 1e-6;
     };
     let d = sys.dim();
-    let Ok(halton) = crate::qmc::Halton::new(d) else {
+    let Ok(halton) = crate::sampling::qmc::Halton::new(d) else {
         return 1e-6;
     };
     let mut point = vec![0.0; d];

@@ -3,7 +3,7 @@
 use anyhow::Result;
 
 pub fn exec() -> Result<()> {
-    let names = bkde::gpu::GpuContext::list_adapters();
+    let names = bkde::backend::gpu::GpuContext::list_adapters();
     if names.is_empty() {
         println!("no GPU adapter (on Debian: apt-get install mesa-vulkan-drivers)");
     }

@@ -43,7 +43,10 @@ pub struct Args {
 
 pub fn exec(a: Args) -> Result<()> {
     let dev = a.device.select()?;
-    let gpu = dev.gpu.as_ref().map(|ctx| bkde::gpu::Gpu::new(ctx.clone()));
+    let gpu = dev
+        .gpu
+        .as_ref()
+        .map(|ctx| bkde::backend::gpu::Gpu::new(ctx.clone()));
     let mut config = bkde::bench::BenchConfig {
         min_seconds: a.min_seconds,
         ..Default::default()

@@ -17,10 +17,10 @@ use bkde::experiment::{
 };
 use bkde::integrate::RkMethod;
 use bkde::kde::{KdeOptions, Solver, Stabilize, StabilizeOptions};
-use bkde::polynomial::IndexSet;
+use bkde::observables::polynomial::IndexSet;
+use bkde::observables::switching::SwitchForm;
 use bkde::report::summary::EdmdSummary;
 use bkde::report::OutputDir;
-use bkde::switching::SwitchForm;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {

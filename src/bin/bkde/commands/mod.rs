@@ -15,10 +15,10 @@ use std::path::Path;
 use anyhow::Result;
 
 use crate::progress::Bars;
-use bkde::progress::Progress;
+use bkde::util::progress::Progress;
 
 /// Streams trajectories to a CSV file with a progress bar over its rows.
-pub fn stream_rows<S: bkde::trajectory::Stepper>(
+pub fn stream_rows<S: bkde::integrate::trajectory::Stepper>(
     path: &Path,
     names: &[&str],
     stepper: &S,

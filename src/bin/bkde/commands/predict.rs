@@ -8,7 +8,7 @@ use anyhow::Result;
 
 use crate::args::{choice, parse_steps};
 use bkde::data::read_states_csv;
-use bkde::eval::{Inputs, Model, ModelStepper, Rollout};
+use bkde::fit::eval::{Inputs, Model, ModelStepper, Rollout};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {

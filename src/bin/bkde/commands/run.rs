@@ -106,7 +106,7 @@ pub fn exec(a: Args) -> Result<()> {
                 eprintln!("warning: starting from the model of a failed run ({f})");
             }
             match loaded.observables {
-                bkde::dictionary::Dictionary::Encoder(e) => Some(e),
+                bkde::observables::dictionary::Dictionary::Encoder(e) => Some(e),
                 dict => anyhow::bail!(
                     "{} is a model of a fixed dictionary ({}): --init-model starts from a model of learned observables (bkde run, fit-inputs from one)",
                     p.display(),

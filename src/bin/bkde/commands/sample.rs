@@ -6,9 +6,9 @@ use anyhow::{Context, Result};
 
 use crate::args::{CountArgs, DeviceArgs, SystemArgs};
 use crate::progress::Bars;
-use bkde::progress::Progress;
 use bkde::report::csv::write_states_csv;
 use bkde::sampling::{sample, SampleRequest};
+use bkde::util::progress::Progress;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {

@@ -38,7 +38,7 @@ pub fn exec(a: Args) -> Result<()> {
     let x0 = read_states_csv(&a.input, sys.state_names())?;
     let dev = a.device.select()?;
     let t = Instant::now();
-    let stepper = bkde::compute::FlowStepper {
+    let stepper = bkde::backend::FlowStepper {
         compute: dev.compute.as_ref(),
         sys: sys.as_ref(),
         integrator: integ,

@@ -1,6 +1,6 @@
 //! Halton sampling on the GPU: points scaled to the box, the energy filter, and a
 //! deterministic prefix-sum compaction (`shaders/sample.wgsl`), the counterpart of
-//! [`crate::cpu::sample_block`].
+//! [`crate::backend::cpu::sample_block`].
 //!
 //! The kernel's energy (f64, or f32) decides every point farther than [`energy_band`] from
 //! `H_max`; the few inside the band come back marked undecided and are decided on the host
@@ -17,8 +17,8 @@ use super::flow::{sys_params, wgsl_of};
 use super::precision::Real;
 use super::shader::{self, Access, Pipelines, HALTON_PER, WG};
 use super::GpuContext;
-use crate::compute::SampleBlock;
-use crate::cpu::{sample_block as sample_block_cpu, states_of_indices};
+use crate::backend::cpu::{sample_block as sample_block_cpu, states_of_indices};
+use crate::backend::SampleBlock;
 use crate::error::{Error, Result};
 use crate::system::{Interval, System, Wgsl};
 

@@ -3,16 +3,16 @@
 //! [`Dictionary`], the one type over the kinds (RBFs, polynomials, switch observables, an
 //! encoder) and their unions.
 
-use crate::cpu::Cpu;
+use crate::backend::cpu::Cpu;
 use nalgebra::DMatrix;
 
 use crate::encoder::trainable::{check_vjp, Trainable};
 use crate::encoder::HostEncoder;
 use crate::error::{shape, Error, Result};
+use crate::observables::polynomial::PolynomialDictionary;
+use crate::observables::switching::SwitchDictionary;
 use crate::observables::{Observables, RbfDictionary, RbfWidth, ShaderLift};
-use crate::polynomial::PolynomialDictionary;
 use crate::sampling::{sample, SampleRequest};
-use crate::switching::SwitchDictionary;
 use crate::system::System;
 
 /// Halton points drawn to estimate a region's volume fraction for given centres.
@@ -47,7 +47,7 @@ pub enum Dictionary {
     /// Orthogonal polynomials on the box.
     Polynomial(PolynomialDictionary),
     /// A switched system's switching functions at drifted states, times polynomials
-    /// ([`crate::switching`]).
+    /// ([`crate::observables::switching`]).
     Switch(SwitchDictionary),
     /// A neural encoder's outputs (an MLP with Mish, [`HostEncoder`]), whose weights
     /// variable projection trains (`bkde edmd --encoder`, in a union beside the fixed
@@ -72,7 +72,7 @@ impl Dictionary {
             },
             Self::Polynomial(p) => {
                 let s = p.spec();
-                let angles = match crate::polynomial::angle_list(s.angles) {
+                let angles = match crate::observables::polynomial::angle_list(s.angles) {
                     a if a.is_empty() => String::new(),
                     a => format!(", trigonometric in {a:?}"),
                 };

@@ -13,7 +13,7 @@
 //! origin of the unit cube. Indices up to [`MAX_INDEX`] are accepted.
 //!
 //! ```
-//! let h = bkde::qmc::Halton::new(2)?;
+//! let h = bkde::sampling::qmc::Halton::new(2)?;
 //! assert_eq!(h.points(1, 2)?, [0.5, 1.0 / 3.0, 0.25, 2.0 / 3.0]);
 //! # Ok::<(), bkde::Error>(())
 //! ```

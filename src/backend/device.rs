@@ -2,10 +2,10 @@
 
 use std::sync::Arc;
 
-use crate::compute::Compute;
-use crate::cpu::Cpu;
+use crate::backend::cpu::Cpu;
+use crate::backend::gpu::{Gpu, GpuContext, GpuOptions};
+use crate::backend::Compute;
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, GpuContext, GpuOptions};
 
 crate::choice! {
     /// Where the heavy work runs.
@@ -63,7 +63,7 @@ pub fn select(choice: DeviceChoice, opts: &GpuOptions) -> Result<Selected> {
         DeviceChoice::Gpu => GpuContext::new(opts).map(gpu),
         DeviceChoice::Auto => {
             let named = opts.adapter.is_some()
-                || std::env::var(crate::gpu::ADAPTER_ENV).is_ok_and(|s| !s.is_empty());
+                || std::env::var(crate::backend::gpu::ADAPTER_ENV).is_ok_and(|s| !s.is_empty());
             let auto = GpuOptions {
                 hardware_only: !named,
                 ..opts.clone()

@@ -3,11 +3,11 @@
 //!
 //! | kernel | CPU reference | shader |
 //! |---|---|---|
-//! | [`SampleKernel`] | [`crate::cpu::sample_block`] | `halton.wgsl` + the walk ([`shader::halton_walk`]) + `sample.wgsl` |
-//! | [`PointsKernel`] | [`crate::qmc::Halton::points`] | `halton.wgsl` + the walk + `points.wgsl` |
+//! | [`SampleKernel`] | [`crate::backend::cpu::sample_block`] | `halton.wgsl` + the walk ([`shader::halton_walk`]) + `sample.wgsl` |
+//! | [`PointsKernel`] | [`crate::sampling::qmc::Halton::points`] | `halton.wgsl` + the walk + `points.wgsl` |
 //! | [`FlowKernel`] | [`crate::Integrator::flow_map`], [`crate::Integrator::forced_flow_map`] (inputs held) | system + `rk4.wgsl` + `flow.wgsl` |
 //! | [`PeakKernel`] | – (the adapter's multiply-add rate, for `bkde bench`) | accumulator + `fma_peak.wgsl` |
-//! | [`GramKernel`] | [`crate::cpu::gram`] | `gram_reg.wgsl` (register-tiled; `gram.wgsl`: one output per invocation) + accumulator + row source |
+//! | [`GramKernel`] | [`crate::backend::cpu::gram`] | `gram_reg.wgsl` (register-tiled; `gram.wgsl`: one output per invocation) + accumulator + row source |
 //!
 //! Work functions take a [`GpuContext`] (device and queue), so tests can hand any adapter
 //! to them; [`Gpu`] puts the kernels behind [`crate::Compute`].

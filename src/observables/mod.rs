@@ -3,6 +3,10 @@
 //! The state always comes first, so the state rows of `A z` are the state prediction.
 //! Dictionaries (Gaussian RBFs here) and learned encoders implement the same trait.
 
+pub mod dictionary;
+pub mod polynomial;
+pub mod switching;
+
 use serde_json::json;
 
 use crate::error::{Error, Result};
@@ -56,7 +60,7 @@ crate::choice! {
 }
 
 crate::choice! {
-    /// What a switch observable is made of ([`crate::switching`]).
+    /// What a switch observable is made of ([`crate::observables::switching`]).
     #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
     pub enum SwitchForm: "switch form" {
         /// The two moments of max(s_i, 0) over the step, integrated along the RK4-drifted
@@ -85,7 +89,7 @@ pub enum ShaderLift<'a> {
     },
     /// `z = [x, g_α(x)]` with products of orthogonal polynomials (or of the trigonometric
     /// family in the `angles` coordinates) over the multi-indices `alphas` (row-major, `d`
-    /// per observable), `u_i = (x_i − lo_i) · scale_i − 1` ([`crate::polynomial`]).
+    /// per observable), `u_i = (x_i − lo_i) · scale_i − 1` ([`crate::observables::polynomial`]).
     Polynomial {
         basis: PolyBasis,
         lo: &'a [f64],
@@ -93,7 +97,7 @@ pub enum ShaderLift<'a> {
         angles: u32,
         alphas: &'a [u8],
     },
-    /// `z = [x, g(x)]` with switch observables ([`crate::switching`]: the integrals of
+    /// `z = [x, g(x)]` with switch observables ([`crate::observables::switching`]: the integrals of
     /// `max(s_i, 0)` over the drifted path, or its values at the drift times, times
     /// `q_k(x)`), evaluated by the system's own WGSL piece.
     Switch {

@@ -6,15 +6,15 @@ use std::sync::{Arc, Mutex};
 use nalgebra::DMatrix;
 
 use super::{FlowKernel, GpuContext, GramKernel, GramSource, Real, SampleKernel};
-use crate::compute::{check_lifted, check_pairs, Compute, Reduction, SampleBlock};
-use crate::cpu::QrReduction;
+use crate::backend::cpu::QrReduction;
+use crate::backend::{check_lifted, check_pairs, Compute, Reduction, SampleBlock};
 use crate::error::{ensure_finite, Error, Result};
+use crate::integrate::trajectory::Trajectories;
 use crate::integrate::{check_dynamics, check_states};
 use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{default_block, Factor, Gram, Solver};
 use crate::observables::{Observables, ShaderLiftKind};
 use crate::system::System;
-use crate::trajectory::Trajectories;
 
 /// What a system's kernels are built from: its name, its WGSL piece (two files of one
 /// name, or a file edited and loaded again, differ only there) and its sizes. The
@@ -186,7 +186,7 @@ impl Compute for Gpu {
     /// where its functions run: the GPU serves its dictionary's reductions only.
     fn sample_block(&self, sys: &dyn System, start: u64, count: u64) -> Result<SampleBlock> {
         if sys.external().is_some() {
-            return crate::cpu::sample_block(sys, start, count);
+            return crate::backend::cpu::sample_block(sys, start, count);
         }
         let kernel = self.cached(
             |c| &mut c.sample,
@@ -289,7 +289,7 @@ impl Compute for Gpu {
         // One dispatch for all steps; the kernel writes steps 1..=steps per state.
         let flowed = self.flow_steps(sys, integrator, x0, steps)?;
         let n = x0.len() / d;
-        let mut data = crate::trajectory::reserve(n, steps.saturating_add(1), d)?;
+        let mut data = crate::integrate::trajectory::reserve(n, steps.saturating_add(1), d)?;
         for (k, start) in x0.chunks_exact(d).enumerate() {
             data.extend_from_slice(start);
             data.extend_from_slice(&flowed[k * steps * d..(k + 1) * steps * d]);
@@ -313,7 +313,7 @@ impl<'a> GramReduction<'a> {
         let m = obs.dim();
         // The sums `[[R, Q^T], [Q, R']]`, a block's three `m x m` sums, and the solve's
         // factorisation of `R` (about four more).
-        crate::memory::check_fits(
+        crate::util::memory::check_fits(
             || format!("the Gram sums of {m} observables"),
             8.0 * 11.0 * (m as f64).powi(2),
             crate::kde::FEWER_OBSERVABLES,

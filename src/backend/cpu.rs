@@ -1,19 +1,19 @@
 //! The CPU backend: the f64, rayon-parallel reference of every [`Compute`] operation. The
-//! GPU kernels (`crate::gpu`) follow these functions step for step and are tested against
+//! GPU kernels (`crate::backend::gpu`) follow these functions step for step and are tested against
 //! them.
 
 use nalgebra::DMatrix;
 use rayon::prelude::*;
 
-use crate::compute::{check_lifted, check_pairs, Compute, Reduction, SampleBlock};
+use crate::backend::{check_lifted, check_pairs, Compute, Reduction, SampleBlock};
 use crate::error::{Error, Result};
+use crate::integrate::trajectory::Trajectories;
 use crate::integrate::Integrator;
 use crate::kde::dense::{add_gram, mirror_lower};
 use crate::kde::{default_block, Factor, Gram, QrReducer, RowSource, Solver};
 use crate::observables::Observables;
-use crate::qmc::Halton;
+use crate::sampling::qmc::Halton;
 use crate::system::System;
-use crate::trajectory::Trajectories;
 
 /// Rows lifted and reduced at a time per thread by the Gram reduction: memory stays
 /// `O(chunk · m)`, not `O(N m)`.

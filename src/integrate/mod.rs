@@ -24,14 +24,16 @@
 //! from the trial already taken. Every value equals the one-state-at-a-time integrator's
 //! bit for bit (`tests/system_files.rs`).
 
+pub mod trajectory;
+
 use rayon::prelude::*;
 
 use crate::error::{ensure_finite, Error, Result};
+use crate::integrate::trajectory::Trajectories;
 use crate::system::{
     gather_lane, lane_mode, mode_from_values, scatter_lane, DynamicsKind, ExternalSystem, Forced,
     Lanes, Mode, System, LANES,
 };
-use crate::trajectory::Trajectories;
 
 /// An explicit Runge–Kutta method as a Butcher tableau `(c, A, b)`, `A` strictly lower triangular.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -897,7 +899,7 @@ impl Integrator {
             Keep::Last => 1,
         };
         let len = states * d;
-        let mut data = crate::trajectory::reserve(n, states, d)?;
+        let mut data = crate::integrate::trajectory::reserve(n, states, d)?;
         data.resize(n * len, 0.0);
         if let Some(ext) = sys.external() {
             self.drive_external(ext, x0, held, steps, keep, &mut data)?;

@@ -1,13 +1,17 @@
 //! The heavy, embarrassingly parallel operations behind one trait, so the pipeline does
-//! not know whether the CPU or a GPU runs them. [`crate::cpu::Cpu`] is the f64 reference
-//! every other implementation is tested against; [`crate::gpu::Gpu`] runs WGSL kernels.
+//! not know whether the CPU or a GPU runs them. [`crate::backend::cpu::Cpu`] is the f64 reference
+//! every other implementation is tested against; [`crate::backend::gpu::Gpu`] runs WGSL kernels.
+
+pub mod cpu;
+pub mod device;
+pub mod gpu;
 
 use crate::error::{Error, Result};
+use crate::integrate::trajectory::{Stepper, Trajectories};
 use crate::integrate::Integrator;
 use crate::kde::{Factor, Gram, Solver};
 use crate::observables::Observables;
 use crate::system::System;
-use crate::trajectory::{Stepper, Trajectories};
 
 /// Accepted points of one contiguous block of Halton indices, in index order.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -35,8 +39,8 @@ pub trait Compute: Send + Sync {
 
     /// The precision the work computes in: f64 on the CPU, the kernels' on a GPU
     /// (`--gpu-precision`).
-    fn precision(&self) -> crate::gpu::precision::Precision {
-        crate::gpu::precision::Precision::F64
+    fn precision(&self) -> crate::backend::gpu::precision::Precision {
+        crate::backend::gpu::precision::Precision::F64
     }
 
     /// Box-scaled Halton points of indices `start .. start + count` that satisfy
@@ -87,7 +91,7 @@ pub trait Compute: Send + Sync {
     ) -> Result<Trajectories> {
         let d = sys.dim();
         let n = x0.len() / d;
-        let mut data = crate::trajectory::reserve(n, steps.saturating_add(1), d)?;
+        let mut data = crate::integrate::trajectory::reserve(n, steps.saturating_add(1), d)?;
         data.resize(n * (steps + 1) * d, 0.0);
         let mut current = x0.to_vec();
         let put = |data: &mut [f64], t: usize, states: &[f64]| {

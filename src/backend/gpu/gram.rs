@@ -157,8 +157,8 @@ fn part_table(lift: &ShaderLift<'_>) -> Vec<f64> {
                 multipliers as f64,
                 if degree > 0 { 1.0 } else { 0.0 },
                 match form {
-                    crate::switching::SwitchForm::Values => 0.0,
-                    crate::switching::SwitchForm::Integrals => 1.0,
+                    crate::observables::switching::SwitchForm::Values => 0.0,
+                    crate::observables::switching::SwitchForm::Integrals => 1.0,
                 },
             ];
             t.extend(taus.iter().copied());

@@ -1,12 +1,15 @@
 //! Quasi-Monte Carlo sample sets: Halton points scaled to a system's box and kept where
 //! `H(x) <= H_max` (paper §III, Fig. 1).
 
+pub mod qmc;
+pub mod stream;
+
 use serde::Serialize;
 
-use crate::compute::Compute;
-pub use crate::compute::SampleBlock;
+use crate::backend::Compute;
+pub use crate::backend::SampleBlock;
 use crate::error::{Error, Result};
-use crate::qmc::MAX_INDEX;
+use crate::sampling::qmc::MAX_INDEX;
 use crate::system::System;
 
 /// Halton indices processed per block when streaming.

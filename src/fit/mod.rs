@@ -1,18 +1,20 @@
 //! Stage 4 of every experiment: observables + pairs → the least-squares factor on a
 //! [`Compute`] device → `A` solved in f64 on the host ([`fit`]).
 
+pub mod eval;
+
 use std::time::Instant;
 
-use crate::compute::Compute;
+use crate::backend::Compute;
 use crate::error::{Error, Result};
 use crate::integrate::Integrator;
 use crate::kde::{solve, Factor, KdeOptions, Koopman};
 use crate::observables::Observables;
-use crate::progress::Progress;
+use crate::sampling::stream::qmc_factor;
 use crate::sampling::SampleRequest;
-use crate::stream::qmc_factor;
 use crate::system::System;
-use crate::timings::Timings;
+use crate::util::progress::Progress;
+use crate::util::timings::Timings;
 
 /// Fewer than `d + 1` pairs cannot determine even a linear model of the state (it has
 /// `d` coefficients per row, plus the data's offset); refuse them rather than report a
@@ -78,7 +80,7 @@ pub fn fit(
         FitData::Pairs { x, fx } => {
             let t = Instant::now();
             progress.begin("reduce the lifted pairs", None);
-            let factor = crate::compute::reduce(compute, obs, opts.solver, x, fx)?;
+            let factor = crate::backend::reduce(compute, obs, opts.solver, x, fx)?;
             progress.finish();
             timings.reduce_s += t.elapsed().as_secs_f64();
             (factor, None)

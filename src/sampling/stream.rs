@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use nalgebra::DMatrix;
 
-use crate::compute::Compute;
+use crate::backend::Compute;
 use crate::error::Result;
 use crate::integrate::Integrator;
 use crate::kde::{Factor, Gram, Solver};

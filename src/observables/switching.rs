@@ -41,15 +41,15 @@ use std::sync::Arc;
 use serde_json::json;
 
 use crate::error::{Error, Result};
+use crate::observables::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::observables::{Observables, ShaderLift, MAX_STATE_DIM};
-use crate::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::system::System;
 
 /// Largest number of drift times a [`SwitchDictionary`] takes.
 pub const MAX_TIMES: usize = 64;
 
 /// Largest number of observables a [`SwitchDictionary`] builds (as polynomials).
-pub const MAX_OBSERVABLES: usize = crate::polynomial::MAX_TERMS;
+pub const MAX_OBSERVABLES: usize = crate::observables::polynomial::MAX_TERMS;
 
 // The error messages spell these limits out.
 const _: () = assert!(MAX_TIMES == 64 && MAX_STATE_DIM == 32 && MAX_OBSERVABLES == 20_000);

@@ -4,8 +4,8 @@ use nalgebra::{DMatrix, DMatrixView};
 use serde::Serialize;
 
 use crate::error::{ensure_finite, Error, Result};
+use crate::integrate::trajectory::{collect, Stepper, Trajectories};
 use crate::observables::Observables;
-use crate::trajectory::{collect, Stepper, Trajectories};
 use rayon::prelude::*;
 
 crate::choice! {

@@ -55,7 +55,7 @@ macro_rules! choice {
             $( $(#[$($attr)*])* $variant, )+
         }
 
-        impl $crate::choice::Choice for $name {
+        impl $crate::util::choice::Choice for $name {
             const WHAT: &'static str = $what;
             const ALL: &'static [Self] = &[$(Self::$variant),+];
             const KEYS: &'static [&'static str] = &[$($key),+];
@@ -72,7 +72,7 @@ macro_rules! choice {
         impl $name {
             /// The value's name on the command line and in files.
             pub fn key(self) -> &'static str {
-                <Self as $crate::choice::Choice>::key(self)
+                <Self as $crate::util::choice::Choice>::key(self)
             }
         }
 
@@ -85,12 +85,12 @@ macro_rules! choice {
         impl ::std::str::FromStr for $name {
             type Err = $crate::Error;
             fn from_str(s: &str) -> $crate::Result<Self> {
-                <Self as $crate::choice::Choice>::from_key(s).ok_or_else(|| {
+                <Self as $crate::util::choice::Choice>::from_key(s).ok_or_else(|| {
                     $crate::Error::UnknownName {
                         what: $what,
                         value: s.to_string(),
-                        expected: $crate::choice::one_of(
-                            <Self as $crate::choice::Choice>::KEYS,
+                        expected: $crate::util::choice::one_of(
+                            <Self as $crate::util::choice::Choice>::KEYS,
                         ),
                     }
                 })
@@ -111,10 +111,10 @@ macro_rules! choice {
                 d: D,
             ) -> ::std::result::Result<Self, D::Error> {
                 let s = <::std::string::String as ::serde::Deserialize>::deserialize(d)?;
-                <Self as $crate::choice::Choice>::from_key(&s).ok_or_else(|| {
+                <Self as $crate::util::choice::Choice>::from_key(&s).ok_or_else(|| {
                     <D::Error as ::serde::de::Error>::unknown_variant(
                         &s,
-                        <Self as $crate::choice::Choice>::KEYS,
+                        <Self as $crate::util::choice::Choice>::KEYS,
                     )
                 })
             }

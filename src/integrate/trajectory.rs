@@ -97,8 +97,8 @@ impl Trajectories {
     }
 }
 
-/// Trajectories computed in pieces: the true flow ([`crate::compute::FlowStepper`]) or a
-/// model's rollout ([`crate::eval::ModelStepper`]). [`for_each_piece`] drives it so
+/// Trajectories computed in pieces: the true flow ([`crate::backend::FlowStepper`]) or a
+/// model's rollout ([`crate::fit::eval::ModelStepper`]). [`for_each_piece`] drives it so
 /// that memory stays bounded whatever the number of trajectories or steps.
 pub trait Stepper {
     /// What a block of trajectories carries from one piece to the next.
@@ -227,7 +227,7 @@ pub fn reserve(n: usize, states: usize, d: usize) -> Result<Vec<f64>> {
             size: "more values than an address space holds".into(),
             hint: "",
         })?;
-    crate::memory::check_fits(
+    crate::util::memory::check_fits(
         || format!("{n} trajectories x {states} states x {d} values"),
         total as f64 * 8.0,
         " (bkde simulate and predict stream long outputs to a file)",
