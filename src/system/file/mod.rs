@@ -533,212 +533,24 @@ impl Loader<'_> {
         })
     }
 
+    /// The file as a system: one step per part of the format, in dependency order (names,
+    /// definitions, the constants, the boxes, the functions), then the generated WGSL.
     fn load(mut self, options: SystemOptions) -> Result<FileSystem> {
         let spec: Spec = toml::from_str(self.text).map_err(|e| {
             let at = e.span().map(|s| s.start);
             self.error_at(at, e.message().trim().to_string())
         })?;
-
-        // Names.
-        let mut seen = HashSet::new();
-        if spec.states.get_ref().is_empty() {
-            return Err(self.error_span(&spec.states, "`states` is empty"));
-        }
-        for s in spec.states.get_ref() {
-            self.check_name("state", s, &mut seen)?;
-        }
-        for s in &spec.inputs {
-            self.check_name("input", s, &mut seen)?;
-        }
-        for k in spec.parameters.keys() {
-            self.check_name("parameter", k, &mut seen)?;
-        }
-        for k in spec.define.keys() {
-            self.check_name("intermediate", k, &mut seen)?;
-        }
-        let states: Vec<String> = spec
-            .states
-            .get_ref()
-            .iter()
-            .map(|s| s.get_ref().clone())
-            .collect();
-        let inputs: Vec<String> = spec.inputs.iter().map(|s| s.get_ref().clone()).collect();
-        let state_refs: Vec<&str> = states.iter().map(String::as_str).collect();
-        for n in spec.states.get_ref().iter().chain(&spec.inputs) {
-            if let Some(why) = crate::system::column_clash(n.get_ref(), &state_refs) {
-                return Err(self.error_span(n, format!("{why}: rename it")));
-            }
-        }
-
-        // Definitions: parameters (with the damping override) and intermediates.
-        let mut defs = Vec::new();
-        let mut damping_found = false;
-        for (k, v) in &spec.parameters {
-            let label = format!("parameters.{}", k.get_ref());
-            let (expr, source) = if k.get_ref() == "damping" && options.damping.is_some() {
-                damping_found = true;
-                let d = options.damping.unwrap_or_default();
-                crate::system::check_damping(d)?;
-                let i = self.sources.len();
-                self.sources.push(Source {
-                    label: "--damping".into(),
-                    at: None,
-                });
-                (
-                    expr::Expr {
-                        node: expr::Node::Num(d),
-                        span: (0, 0),
-                    },
-                    i,
-                )
-            } else {
-                self.value_expr(label, v)?
-            };
-            defs.push(Def {
-                name: k.get_ref().clone(),
-                kind: DefKind::Parameter,
-                expr,
-                source,
-            });
-        }
-        if options.damping.is_some() && !damping_found {
-            return Err(Error::invalid(
-                "damping",
-                options.damping.unwrap_or_default(),
-                "no override: the system file has no parameter named `damping`",
-            ));
-        }
-        for (k, v) in &spec.define {
-            let (expr, source) = self.parse_expr(format!("define.{}", k.get_ref()), v)?;
-            defs.push(Def {
-                name: k.get_ref().clone(),
-                kind: DefKind::Intermediate,
-                expr,
-                source,
-            });
-        }
-        let mut scope = Scope::new(&states, &inputs, defs);
-
+        let (states, inputs) = self.names(&spec)?;
+        let mut scope = self.definitions(&spec, options, &states, &inputs)?;
         let switch_defs = self.switch_defs(&spec, &scope)?;
         scope.set_switches(switch_defs.clone());
-        // Every parameter is constant (resolving reports the first that is not).
-        for i in 0..scope.defs().len() {
-            if scope.defs()[i].kind == DefKind::Parameter {
-                scope.def(i).map_err(|e| self.expr_error(e))?;
-            }
-        }
-        let parameters: Vec<(String, f64)> = (0..scope.defs().len())
-            .filter(|&i| scope.defs()[i].kind == DefKind::Parameter)
-            .map(|i| {
-                let v = match scope.resolved_def(i) {
-                    Some(Resolved::Const(v)) => *v,
-                    _ => f64::NAN,
-                };
-                (scope.defs()[i].name.clone(), v)
-            })
-            .collect();
-
-        // Constants of the file: dt, substeps, H_max, the boxes, the equilibrium.
-        let dt = match options.dt {
-            Some(dt) => dt,
-            None => {
-                let (e, s) = self.value_expr("dt".into(), &spec.dt)?;
-                scope
-                    .constant(&e, s, "dt")
-                    .map_err(|e| self.expr_error(e))?
-            }
-        };
-        if !(dt.is_finite() && dt > 0.0) {
-            return Err(self.error_span(&spec.dt, format!("dt: {dt} is not a finite number > 0")));
-        }
-        let substeps = match &spec.substeps {
-            Some(n) if *n.get_ref() >= 1 && *n.get_ref() <= MAX_SUBSTEPS as i64 => {
-                *n.get_ref() as usize
-            }
-            Some(n) => {
-                return Err(self.error_span(
-                    n,
-                    format!("substeps: {} is not in 1..={}", n.get_ref(), MAX_SUBSTEPS),
-                ))
-            }
-            None => DEFAULT_SUBSTEPS,
-        };
-        let h_max = match (&spec.energy, &spec.h_max) {
-            (Some(_), Some(h)) => {
-                let (e, s) = self.value_expr("h_max".into(), h)?;
-                let v = scope
-                    .constant(&e, s, "h_max")
-                    .map_err(|e| self.expr_error(e))?;
-                // `h_max` may be used by the box and the equilibrium.
-                Some(v)
-            }
-            (None, None) => None,
-            (Some(e), None) => {
-                return Err(self.error_span(e, "`energy` is given without `h_max`"));
-            }
-            (None, Some(h)) => {
-                return Err(self.error_span(h, "`h_max` is given without `energy`"));
-            }
-        };
-        if let (Some(h), Some(at)) = (h_max, &spec.h_max) {
-            let src = self.sources.len() - 1;
-            if !scope.add_constant("h_max", h, src) {
-                return Err(self.error_span(
-                    at,
-                    "a parameter is named `h_max`, the name of the file's energy bound: rename it",
-                ));
-            }
-        }
+        let parameters = self.parameters(&mut scope)?;
+        let (dt, substeps) = self.time_step(&spec, options, &mut scope)?;
+        let h_max = self.energy_bound(&spec, &mut scope)?;
         let bounds = self.boxes("box", &spec.bounds, &states, &mut scope)?;
-        let mut input_bounds = match (&spec.input_box, inputs.is_empty()) {
-            (Some(b), _) => self.boxes("input_box", b, &inputs, &mut scope)?,
-            (None, true) => Vec::new(),
-            (None, false) => {
-                return Err(self.error_span(
-                    &spec.inputs[0],
-                    "inputs are declared without an [input_box]",
-                ));
-            }
-        };
-        if let Some(u) = options.u_max {
-            if inputs.is_empty() {
-                return Err(Error::NoInputs {
-                    system: self.display_name(&spec),
-                });
-            }
-            crate::system::check_u_max(u)?;
-            input_bounds = vec![Interval::new(-u, u); inputs.len()];
-        }
+        let input_bounds = self.input_box(&spec, options, &inputs, &mut scope)?;
         let equilibrium = self.equilibrium(&spec, &mut scope, &bounds, &states)?;
-
-        // The three functions: energy, switches, right-hand side.
-        let energy = match &spec.energy {
-            None => None,
-            Some(e) => {
-                let (expr, s) = self.parse_expr("energy".into(), e)?;
-                let (r, uses) = scope.resolve(&expr, s).map_err(|e| self.expr_error(e))?;
-                self.only_state("energy", e, uses)?;
-                Some(r)
-            }
-        };
-        let mut switches = Vec::new();
-        for (i, &d) in switch_defs.iter().enumerate() {
-            let (r, uses) = scope.def(d).map_err(|e| self.expr_error(e))?;
-            if uses.mode {
-                return Err(self.error_span(
-                    &spec.switches[i],
-                    format!(
-                        "switch `{}` reads the mode (`on`): only a right-hand side may",
-                        spec.switches[i].get_ref()
-                    ),
-                ));
-            }
-            switches.push(r);
-        }
-        let mut rhs = Vec::new();
-        if let Some(rhs_spec) = &spec.rhs {
-            self.right_hand_sides(rhs_spec, &states, &mut scope, &mut rhs)?;
-        }
+        let (energy, switches, rhs) = self.functions(&spec, &mut scope, &switch_defs, &states)?;
 
         let name = self.display_name(&spec);
         let wgsl = match &spec.rhs {
@@ -779,6 +591,255 @@ impl Loader<'_> {
             energy_band: 0.0,
         };
         self.finish(sys, &mut scope, &spec, &states)
+    }
+
+    /// The names of the states and inputs, every name of the file checked: a name, not a
+    /// function's or a reserved word, defined once, no clash with the output columns.
+    fn names(&self, spec: &Spec) -> Result<(Vec<String>, Vec<String>)> {
+        let mut seen = HashSet::new();
+        if spec.states.get_ref().is_empty() {
+            return Err(self.error_span(&spec.states, "`states` is empty"));
+        }
+        for s in spec.states.get_ref() {
+            self.check_name("state", s, &mut seen)?;
+        }
+        for s in &spec.inputs {
+            self.check_name("input", s, &mut seen)?;
+        }
+        for k in spec.parameters.keys() {
+            self.check_name("parameter", k, &mut seen)?;
+        }
+        for k in spec.define.keys() {
+            self.check_name("intermediate", k, &mut seen)?;
+        }
+        let states: Vec<String> = spec
+            .states
+            .get_ref()
+            .iter()
+            .map(|s| s.get_ref().clone())
+            .collect();
+        let inputs: Vec<String> = spec.inputs.iter().map(|s| s.get_ref().clone()).collect();
+        let state_refs: Vec<&str> = states.iter().map(String::as_str).collect();
+        for n in spec.states.get_ref().iter().chain(&spec.inputs) {
+            if let Some(why) = crate::system::column_clash(n.get_ref(), &state_refs) {
+                return Err(self.error_span(n, format!("{why}: rename it")));
+            }
+        }
+        Ok((states, inputs))
+    }
+
+    /// The scope of the file's definitions: `[parameters]` (with the `--damping`
+    /// override) and `[define]`'s intermediates.
+    fn definitions(
+        &mut self,
+        spec: &Spec,
+        options: SystemOptions,
+        states: &[String],
+        inputs: &[String],
+    ) -> Result<Scope> {
+        let mut defs = Vec::new();
+        let mut damping_found = false;
+        for (k, v) in &spec.parameters {
+            let label = format!("parameters.{}", k.get_ref());
+            let (expr, source) = match options.damping {
+                Some(d) if k.get_ref() == "damping" => {
+                    damping_found = true;
+                    crate::system::check_damping(d)?;
+                    let i = self.sources.len();
+                    self.sources.push(Source {
+                        label: "--damping".into(),
+                        at: None,
+                    });
+                    (
+                        expr::Expr {
+                            node: expr::Node::Num(d),
+                            span: (0, 0),
+                        },
+                        i,
+                    )
+                }
+                _ => self.value_expr(label, v)?,
+            };
+            defs.push(Def {
+                name: k.get_ref().clone(),
+                kind: DefKind::Parameter,
+                expr,
+                source,
+            });
+        }
+        if let (Some(d), false) = (options.damping, damping_found) {
+            return Err(Error::invalid(
+                "damping",
+                d,
+                "no override: the system file has no parameter named `damping`",
+            ));
+        }
+        for (k, v) in &spec.define {
+            let (expr, source) = self.parse_expr(format!("define.{}", k.get_ref()), v)?;
+            defs.push(Def {
+                name: k.get_ref().clone(),
+                kind: DefKind::Intermediate,
+                expr,
+                source,
+            });
+        }
+        Ok(Scope::new(states, inputs, defs))
+    }
+
+    /// Every parameter's value (each must be constant: resolving reports the first that is
+    /// not), in the file's order.
+    fn parameters(&self, scope: &mut Scope) -> Result<Vec<(String, f64)>> {
+        for i in 0..scope.defs().len() {
+            if scope.defs()[i].kind == DefKind::Parameter {
+                scope.def(i).map_err(|e| self.expr_error(e))?;
+            }
+        }
+        Ok((0..scope.defs().len())
+            .filter(|&i| scope.defs()[i].kind == DefKind::Parameter)
+            .map(|i| {
+                let v = match scope.resolved_def(i) {
+                    Some(Resolved::Const(v)) => *v,
+                    _ => f64::NAN,
+                };
+                (scope.defs()[i].name.clone(), v)
+            })
+            .collect())
+    }
+
+    /// `dt` (or the `--dt` override) and `substeps`.
+    fn time_step(
+        &mut self,
+        spec: &Spec,
+        options: SystemOptions,
+        scope: &mut Scope,
+    ) -> Result<(f64, usize)> {
+        let dt = match options.dt {
+            Some(dt) => dt,
+            None => {
+                let (e, s) = self.value_expr("dt".into(), &spec.dt)?;
+                scope
+                    .constant(&e, s, "dt")
+                    .map_err(|e| self.expr_error(e))?
+            }
+        };
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(self.error_span(&spec.dt, format!("dt: {dt} is not a finite number > 0")));
+        }
+        let substeps = match &spec.substeps {
+            Some(n) if *n.get_ref() >= 1 && *n.get_ref() <= MAX_SUBSTEPS as i64 => {
+                *n.get_ref() as usize
+            }
+            Some(n) => {
+                return Err(self.error_span(
+                    n,
+                    format!("substeps: {} is not in 1..={}", n.get_ref(), MAX_SUBSTEPS),
+                ))
+            }
+            None => DEFAULT_SUBSTEPS,
+        };
+        Ok((dt, substeps))
+    }
+
+    /// `h_max`, given with `energy` or not at all, and then a constant the box and the
+    /// equilibrium may use.
+    fn energy_bound(&mut self, spec: &Spec, scope: &mut Scope) -> Result<Option<f64>> {
+        let h_max = match (&spec.energy, &spec.h_max) {
+            (Some(_), Some(h)) => {
+                let (e, s) = self.value_expr("h_max".into(), h)?;
+                let v = scope
+                    .constant(&e, s, "h_max")
+                    .map_err(|e| self.expr_error(e))?;
+                Some(v)
+            }
+            (None, None) => None,
+            (Some(e), None) => {
+                return Err(self.error_span(e, "`energy` is given without `h_max`"));
+            }
+            (None, Some(h)) => {
+                return Err(self.error_span(h, "`h_max` is given without `energy`"));
+            }
+        };
+        if let (Some(h), Some(at)) = (h_max, &spec.h_max) {
+            let src = self.sources.len() - 1;
+            if !scope.add_constant("h_max", h, src) {
+                return Err(self.error_span(
+                    at,
+                    "a parameter is named `h_max`, the name of the file's energy bound: rename it",
+                ));
+            }
+        }
+        Ok(h_max)
+    }
+
+    /// The `[input_box]` (required with inputs), or `±u_max` for every input with the
+    /// `--u-max` override.
+    fn input_box(
+        &mut self,
+        spec: &Spec,
+        options: SystemOptions,
+        inputs: &[String],
+        scope: &mut Scope,
+    ) -> Result<Vec<Interval>> {
+        let given = match (&spec.input_box, inputs.is_empty()) {
+            (Some(b), _) => self.boxes("input_box", b, inputs, scope)?,
+            (None, true) => Vec::new(),
+            (None, false) => {
+                return Err(self.error_span(
+                    &spec.inputs[0],
+                    "inputs are declared without an [input_box]",
+                ));
+            }
+        };
+        match options.u_max {
+            None => Ok(given),
+            Some(_) if inputs.is_empty() => Err(Error::NoInputs {
+                system: self.display_name(spec),
+            }),
+            Some(u) => {
+                crate::system::check_u_max(u)?;
+                Ok(vec![Interval::new(-u, u); inputs.len()])
+            }
+        }
+    }
+
+    /// The three functions, resolved: the energy (of the state only), the switching
+    /// functions (which may not read the mode) and the right-hand side.
+    #[allow(clippy::type_complexity)]
+    fn functions(
+        &mut self,
+        spec: &Spec,
+        scope: &mut Scope,
+        switch_defs: &[usize],
+        states: &[String],
+    ) -> Result<(Option<Resolved>, Vec<Resolved>, Vec<Resolved>)> {
+        let energy = match &spec.energy {
+            None => None,
+            Some(e) => {
+                let (expr, s) = self.parse_expr("energy".into(), e)?;
+                let (r, uses) = scope.resolve(&expr, s).map_err(|e| self.expr_error(e))?;
+                self.only_state("energy", e, uses)?;
+                Some(r)
+            }
+        };
+        let mut switches = Vec::new();
+        for (i, &d) in switch_defs.iter().enumerate() {
+            let (r, uses) = scope.def(d).map_err(|e| self.expr_error(e))?;
+            if uses.mode {
+                return Err(self.error_span(
+                    &spec.switches[i],
+                    format!(
+                        "switch `{}` reads the mode (`on`): only a right-hand side may",
+                        spec.switches[i].get_ref()
+                    ),
+                ));
+            }
+            switches.push(r);
+        }
+        let mut rhs = Vec::new();
+        if let Some(rhs_spec) = &spec.rhs {
+            self.right_hand_sides(rhs_spec, states, scope, &mut rhs)?;
+        }
+        Ok((energy, switches, rhs))
     }
 
     /// The right-hand side of every state, resolved, into `rhs` (in the states' order).
