@@ -310,14 +310,7 @@ pub struct Inputs {
     /// Per Gram precision (f64 rows and sums, f32 rows with f64 sums, double-f32) and
     /// layout: its label, the peak it is read against, the RBF and the stored-rows kernels,
     /// and one kernel per dictionary of `lifted`.
-    grams: Vec<(
-        &'static str,
-        PeakAcc,
-        GramLayout,
-        GramKernel,
-        GramKernel,
-        Vec<GramKernel>,
-    )>,
+    grams: Vec<GramKernels>,
     dictionaries: Vec<RbfDictionary>,
     /// Dictionaries the Gram kernel lifts in the shader, by name: Legendre polynomials of
     /// total degree 3 on cable3's box (`poly`, m = 84) and Legendre 2 with cable3's switch
@@ -326,6 +319,75 @@ pub struct Inputs {
     lifted: Vec<(&'static str, Dictionary)>,
     /// Per dictionary: its rows lifted beforehand.
     stored: Vec<(Vec<f64>, Vec<f64>)>,
+}
+
+/// The Gram kernels of one precision and layout ([`Inputs::grams`]).
+struct GramKernels {
+    label: &'static str,
+    peak: PeakAcc,
+    layout: GramLayout,
+    rbf: GramKernel,
+    stored: GramKernel,
+    /// One per dictionary of [`Inputs::lifted`].
+    lifted: Vec<GramKernel>,
+}
+
+impl GramKernels {
+    /// The kernels of every Gram precision the adapter has (f64 rows and sums, f32 rows
+    /// with f64 sums, double-f32) in both layouts (the register-tiled kernel, and the
+    /// one-output kernel it replaced, for the ratio).
+    fn all(g: &Gpu, shader_f64: bool, lifted: &[(&'static str, Dictionary)]) -> Result<Vec<Self>> {
+        let mut precisions = vec![Precision::Df64];
+        if shader_f64 {
+            precisions.splice(0..0, [Precision::F64, Precision::F32]);
+        }
+        let mut out = Vec::new();
+        for p in precisions {
+            for layout in [GramLayout::Register, GramLayout::OneOutput] {
+                let label = match (p, layout) {
+                    (Precision::F64, GramLayout::Register) => "f64",
+                    (Precision::F32, GramLayout::Register) => "f32 rows",
+                    (Precision::Df64, GramLayout::Register) => "df64",
+                    (Precision::F64, GramLayout::OneOutput) => "f64, one output",
+                    (Precision::F32, GramLayout::OneOutput) => "f32 rows, one output",
+                    (Precision::Df64, GramLayout::OneOutput) => "df64, one output",
+                };
+                let peak = match p.gram(shader_f64) {
+                    GramPrecision::F64 => PeakAcc::F64,
+                    GramPrecision::EmulatedF64 => PeakAcc::Df64,
+                };
+                let lifted = lifted
+                    .iter()
+                    .map(|(_, dict)| {
+                        let kind = dict
+                            .shader_lift()
+                            .ok_or_else(|| Error::Gpu("a bench lift is a shader lift".into()))?
+                            .kind();
+                        GramKernel::with_layout(
+                            g.context(),
+                            p,
+                            GramSource::Lift { dim: 6, kind },
+                            layout,
+                        )
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                out.push(Self {
+                    label,
+                    peak,
+                    layout,
+                    rbf: GramKernel::with_layout(
+                        g.context(),
+                        p,
+                        GramSource::gaussian_rbf(6),
+                        layout,
+                    )?,
+                    stored: GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,
+                    lifted,
+                });
+            }
+        }
+        Ok(out)
+    }
 }
 
 impl Inputs {
@@ -404,59 +466,10 @@ impl Inputs {
             }
             None => Vec::new(),
         };
-        let mut grams = Vec::new();
-        if let Some(g) = gpu.filter(|_| config.measures(Solver::Gram)) {
-            let mut precisions = vec![Precision::Df64];
-            if shader_f64 {
-                precisions.splice(0..0, [Precision::F64, Precision::F32]);
-            }
-            // The register-tiled kernel, and the one-output kernel it replaced for the ratio.
-            for p in precisions {
-                for layout in [GramLayout::Register, GramLayout::OneOutput] {
-                    let label = match (p, layout) {
-                        (Precision::F64, GramLayout::Register) => "f64",
-                        (Precision::F32, GramLayout::Register) => "f32 rows",
-                        (Precision::Df64, GramLayout::Register) => "df64",
-                        (Precision::F64, GramLayout::OneOutput) => "f64, one output",
-                        (Precision::F32, GramLayout::OneOutput) => "f32 rows, one output",
-                        (Precision::Df64, GramLayout::OneOutput) => "df64, one output",
-                    };
-                    let peak = match p.gram(shader_f64) {
-                        GramPrecision::F64 => PeakAcc::F64,
-                        GramPrecision::EmulatedF64 => PeakAcc::Df64,
-                    };
-                    grams.push((
-                        label,
-                        peak,
-                        layout,
-                        GramKernel::with_layout(
-                            g.context(),
-                            p,
-                            GramSource::gaussian_rbf(6),
-                            layout,
-                        )?,
-                        GramKernel::with_layout(g.context(), p, GramSource::Stored, layout)?,
-                        lifted
-                            .iter()
-                            .map(|(_, dict)| {
-                                let kind = dict
-                                    .shader_lift()
-                                    .ok_or_else(|| {
-                                        Error::Gpu("a bench lift is a shader lift".into())
-                                    })?
-                                    .kind();
-                                GramKernel::with_layout(
-                                    g.context(),
-                                    p,
-                                    GramSource::Lift { dim: 6, kind },
-                                    layout,
-                                )
-                            })
-                            .collect::<Result<Vec<_>>>()?,
-                    ));
-                }
-            }
-        }
+        let grams = match gpu.filter(|_| config.measures(Solver::Gram)) {
+            Some(g) => GramKernels::all(g, shader_f64, &lifted)?,
+            None => Vec::new(),
+        };
         let dictionaries = config
             .rbf_counts
             .iter()
@@ -503,6 +516,56 @@ impl Inputs {
             stored,
             lifted,
         })
+    }
+}
+
+/// The GPU's Gram rows of one RBF dictionary at `n` rows: every precision and layout of
+/// `grams` from the states `(x, f)` (lifted in the shader), and from the rows lifted
+/// beforehand when they are given.
+fn gpu_gram_cases<'a>(
+    g: &'a Gpu,
+    grams: &'a [GramKernels],
+    rbf: &'a RbfDictionary,
+    (x, f): (&'a [f64], &'a [f64]),
+    stored_rows: Option<(&'a [f64], &'a [f64])>,
+    n: u64,
+    out: &mut Vec<Case<'a>>,
+) {
+    let m = rbf.dim();
+    let mf = m as f64;
+    let gram_gflop = 4.0 * n as f64 * mf * mf / 1e9;
+    for k in grams {
+        // The one-output kernel is there for the ratio: up to 1e6 rows.
+        if k.layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
+            continue;
+        }
+        let device = format!("{} {}", gpu_name(g), k.label);
+        let k_rbf = &k.rbf;
+        out.push(
+            Case::new(
+                format!("gram_rbf_m{m}"),
+                device.clone(),
+                n,
+                gram_gflop,
+                Unit::Gflops,
+                move || k_rbf.sums_rbf(g.context(), rbf, x, f).map(|_| ()),
+            )
+            .against(k.peak),
+        );
+        if let Some((zs, zfs)) = stored_rows {
+            let k_stored = &k.stored;
+            out.push(
+                Case::new(
+                    format!("gram_stored_m{m}"),
+                    device,
+                    n,
+                    gram_gflop,
+                    Unit::Gflops,
+                    move || k_stored.sums_stored(g.context(), m, zs, zfs).map(|_| ()),
+                )
+                .against(k.peak),
+            );
+        }
     }
 }
 
@@ -827,17 +890,17 @@ impl<'a> Cases<'a> {
             let (Some(g), Some(lift)) = (self.gpu, dict.shader_lift()) else {
                 continue;
             };
-            for (label, peak, layout, _, _, kernels) in grams {
-                if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
+            for k in grams {
+                if k.layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
                     continue;
                 }
-                let device = format!("{} {label}", gpu_name(g));
-                let (lift, kernel) = (lift.clone(), &kernels[i]);
+                let device = format!("{} {}", gpu_name(g), k.label);
+                let (lift, kernel) = (lift.clone(), &k.lifted[i]);
                 out.push(
                     Case::new(name.clone(), device, n, gflop, Unit::Gflops, move || {
                         kernel.sums_lift(g.context(), &lift, x, f).map(|_| ())
                     })
-                    .against(*peak),
+                    .against(k.peak),
                 );
             }
         }
@@ -893,40 +956,8 @@ impl<'a> Cases<'a> {
                     }
                 }
                 if let Some(g) = gpu {
-                    for (label, peak, layout, k_rbf, k_stored, _) in grams {
-                        // The one-output kernel is there for the ratio: up to 1e6 rows.
-                        if *layout == GramLayout::OneOutput && n > ONE_OUTPUT_MAX_N {
-                            continue;
-                        }
-                        let device = format!("{} {label}", gpu_name(g));
-                        out.push(
-                            Case::new(
-                                format!("gram_rbf_m{m}"),
-                                device.clone(),
-                                n,
-                                gram_gflop,
-                                Unit::Gflops,
-                                move || k_rbf.sums_rbf(g.context(), rbf, x, f).map(|_| ()),
-                            )
-                            .against(*peak),
-                        );
-                        if fits_stored {
-                            let (zs, zfs) = (&rows.0[..nu * m], &rows.1[..nu * m]);
-                            out.push(
-                                Case::new(
-                                    format!("gram_stored_m{m}"),
-                                    device,
-                                    n,
-                                    gram_gflop,
-                                    Unit::Gflops,
-                                    move || {
-                                        k_stored.sums_stored(g.context(), m, zs, zfs).map(|_| ())
-                                    },
-                                )
-                                .against(*peak),
-                            );
-                        }
-                    }
+                    let stored_rows = fits_stored.then(|| (&rows.0[..nu * m], &rows.1[..nu * m]));
+                    gpu_gram_cases(g, grams, rbf, (x, f), stored_rows, n, out);
                 }
             }
             if config.measures(Solver::Qr) && cpu {

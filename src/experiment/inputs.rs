@@ -253,18 +253,7 @@ pub fn run(
     };
     let (train, data) = training_pairs(compute, sys, integrator, source, progress, &mut timings)?;
 
-    let t = Instant::now();
-    progress.begin("validation trajectories under random inputs", None);
-    let x0 = random_region_states(sys, config.n_val, config.seed)?;
-    let inputs = random_inputs(
-        sys,
-        config.n_val,
-        config.steps,
-        config.seed ^ INPUT_SEED_OFFSET,
-    )?;
-    let truth = integrator.forced_trajectories(sys, &x0, &inputs, config.steps)?;
-    progress.finish();
-    timings.validation_s = t.elapsed().as_secs_f64();
+    let (truth, inputs) = validation(sys, integrator, config, progress, &mut timings)?;
     let val = InputPairs::from_trajectories(&truth, &inputs, p)?;
 
     let t = Instant::now();
@@ -297,22 +286,7 @@ pub fn run(
     }
     if config.edmd.rbf > 0 {
         let t = Instant::now();
-        progress.begin("EDMD with inputs (RBF dictionary)", None);
-        let dict = RbfSpec {
-            count: config.edmd.rbf,
-            width: RbfWidth::Spacing(config.edmd.width_factor),
-            ..RbfSpec::halton(config.edmd.rbf)
-        }
-        .build(sys)?;
-        let factor = factor(compute, &dict, &train, config)?;
-        let koopman = crate::kde::solve(&factor, config.kde)?;
-        progress.finish();
-        fitted.push(Fitted {
-            kind: MethodKind::Edmd,
-            obs: Box::new(dict),
-            koopman,
-            factor,
-        });
+        fitted.push(edmd_baseline(compute, sys, &train, config, progress)?);
         timings.edmd_s = t.elapsed().as_secs_f64();
     }
 
@@ -322,31 +296,10 @@ pub fn run(
         trajectories: &truth,
         inputs: Some(&inputs),
     };
-    let mut methods = Vec::with_capacity(fitted.len());
-    for f in fitted {
-        let k = f.koopman;
-        let stable = match config.stabilize {
-            Some(rho) => Some(stabilize_pair(&f.factor, &k.a, &k.b, rho)?),
-            None => None,
-        };
-        let (a, b) = match &stable {
-            Some(s) => (&s.a, &s.b),
-            None => (&k.a, &k.b),
-        };
-        let method = evaluate(
-            f.kind,
-            f.obs.as_ref(),
-            a,
-            Some((b, config.model_class)),
-            k.diagnostics.train.state_mse,
-            truth_with_inputs,
-        )?;
-        methods.push(InputMethod {
-            method,
-            diagnostics: k.diagnostics,
-            stable,
-        });
-    }
+    let methods = fitted
+        .into_iter()
+        .map(|f| evaluate_fitted(f, config, truth_with_inputs))
+        .collect::<Result<Vec<_>>>()?;
     progress.finish();
     timings.evaluate_s = t.elapsed().as_secs_f64();
     Ok(InputRun {
@@ -505,6 +458,82 @@ pub fn fit_fixed(
         stable,
         n_samples: train.len(),
         data,
+    })
+}
+
+/// The validation truth: `n_val` random states of the region, each driven by its own
+/// random input sequence, integrated `steps` steps.
+fn validation(
+    sys: &dyn System,
+    integrator: &Integrator,
+    config: &InputsConfig,
+    progress: &dyn Progress,
+    timings: &mut Timings,
+) -> Result<(Trajectories, Vec<f64>)> {
+    let t = Instant::now();
+    progress.begin("validation trajectories under random inputs", None);
+    let x0 = random_region_states(sys, config.n_val, config.seed)?;
+    let inputs = random_inputs(
+        sys,
+        config.n_val,
+        config.steps,
+        config.seed ^ INPUT_SEED_OFFSET,
+    )?;
+    let truth = integrator.forced_trajectories(sys, &x0, &inputs, config.steps)?;
+    progress.finish();
+    timings.validation_s = t.elapsed().as_secs_f64();
+    Ok((truth, inputs))
+}
+
+/// The EDMD-with-inputs baseline: `config.edmd`'s Gaussian RBFs, the same solve.
+fn edmd_baseline<'o>(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    train: &InputPairs,
+    config: &InputsConfig,
+    progress: &dyn Progress,
+) -> Result<Fitted<'o>> {
+    progress.begin("EDMD with inputs (RBF dictionary)", None);
+    let dict = RbfSpec {
+        count: config.edmd.rbf,
+        width: RbfWidth::Spacing(config.edmd.width_factor),
+        ..RbfSpec::halton(config.edmd.rbf)
+    }
+    .build(sys)?;
+    let factor = factor(compute, &dict, train, config)?;
+    let koopman = crate::kde::solve(&factor, config.kde)?;
+    progress.finish();
+    Ok(Fitted {
+        kind: MethodKind::Edmd,
+        obs: Box::new(dict),
+        koopman,
+        factor,
+    })
+}
+
+/// A fitted pair made stable when asked, then evaluated open loop against the truth.
+fn evaluate_fitted(f: Fitted<'_>, config: &InputsConfig, truth: Truth<'_>) -> Result<InputMethod> {
+    let k = f.koopman;
+    let stable = match config.stabilize {
+        Some(rho) => Some(stabilize_pair(&f.factor, &k.a, &k.b, rho)?),
+        None => None,
+    };
+    let (a, b) = match &stable {
+        Some(s) => (&s.a, &s.b),
+        None => (&k.a, &k.b),
+    };
+    let method = evaluate(
+        f.kind,
+        f.obs.as_ref(),
+        a,
+        Some((b, config.model_class)),
+        k.diagnostics.train.state_mse,
+        truth,
+    )?;
+    Ok(InputMethod {
+        method,
+        diagnostics: k.diagnostics,
+        stable,
     })
 }
 

@@ -259,62 +259,7 @@ impl Display for RunSummary<'_> {
                 writeln!(f, "stabilised {} {}", m.kind.key(), StableLine(&st.report))?;
             }
         }
-        let steps = run.summary_steps();
-        write!(
-            f,
-            "{:<9} {:>7} {:>10} {:>11}",
-            "method", "rollout", "rho(A)", "train MSE"
-        )?;
-        for s in &steps {
-            for n in &run.state_names {
-                write!(f, " {:>10}", format!("{n}@{s}"))?;
-            }
-        }
-        writeln!(f)?;
-        for m in &run.methods {
-            let stable = m.stable.iter().map(|st| {
-                (
-                    format!("{}/{}", m.kind.key(), st.report.method.key()),
-                    st.report.rho_after,
-                    st.report.after.state_mse,
-                    &st.mae,
-                )
-            });
-            let rows = std::iter::once((
-                m.kind.key().to_string(),
-                m.spectral_radius,
-                m.train_state_mse,
-                &m.mae,
-            ))
-            .chain(stable);
-            for (label, rho, mse, mae) in rows {
-                for (rollout, stats) in mae {
-                    write!(
-                        f,
-                        "{:<9} {:>7} {:>10.6} {:>11.3e}",
-                        label,
-                        rollout.key(),
-                        rho,
-                        mse
-                    )?;
-                    for &s in &steps {
-                        for v in &stats.mean[s] {
-                            write!(f, " {v:>10.3e}")?;
-                        }
-                    }
-                    writeln!(f)?;
-                }
-            }
-        }
-        if let Some((_, stats)) = &run.equilibrium {
-            write!(f, "{:<9} {:>7} {:>10} {:>11}", "equilib.", "-", "-", "-")?;
-            for &s in &steps {
-                for v in &stats.mean[s] {
-                    write!(f, " {v:>10.3e}")?;
-                }
-            }
-            writeln!(f)?;
-        }
+        error_table(run, f)?;
         let t = &run.timings;
         write!(
             f,
@@ -331,6 +276,68 @@ impl Display for RunSummary<'_> {
             self.seconds
         )
     }
+}
+
+/// The table of every method (and its stable variant) per rollout: `ρ(A)`, the training
+/// MSE and the mean error of each state at the summary steps; the equilibrium last.
+fn error_table(run: &BkdeRun, f: &mut Formatter<'_>) -> fmt::Result {
+    let steps = run.summary_steps();
+    write!(
+        f,
+        "{:<9} {:>7} {:>10} {:>11}",
+        "method", "rollout", "rho(A)", "train MSE"
+    )?;
+    for s in &steps {
+        for n in &run.state_names {
+            write!(f, " {:>10}", format!("{n}@{s}"))?;
+        }
+    }
+    writeln!(f)?;
+    for m in &run.methods {
+        let stable = m.stable.iter().map(|st| {
+            (
+                format!("{}/{}", m.kind.key(), st.report.method.key()),
+                st.report.rho_after,
+                st.report.after.state_mse,
+                &st.mae,
+            )
+        });
+        let rows = std::iter::once((
+            m.kind.key().to_string(),
+            m.spectral_radius,
+            m.train_state_mse,
+            &m.mae,
+        ))
+        .chain(stable);
+        for (label, rho, mse, mae) in rows {
+            for (rollout, stats) in mae {
+                write!(
+                    f,
+                    "{:<9} {:>7} {:>10.6} {:>11.3e}",
+                    label,
+                    rollout.key(),
+                    rho,
+                    mse
+                )?;
+                for &s in &steps {
+                    for v in &stats.mean[s] {
+                        write!(f, " {v:>10.3e}")?;
+                    }
+                }
+                writeln!(f)?;
+            }
+        }
+    }
+    if let Some((_, stats)) = &run.equilibrium {
+        write!(f, "{:<9} {:>7} {:>10} {:>11}", "equilib.", "-", "-", "-")?;
+        for &s in &steps {
+            for v in &stats.mean[s] {
+                write!(f, " {v:>10.3e}")?;
+            }
+        }
+        writeln!(f)?;
+    }
+    Ok(())
 }
 
 /// `bkde fit-inputs`' summary: the pairs, B-KDE with inputs, every method's fit and
