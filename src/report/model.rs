@@ -374,6 +374,29 @@ pub fn load_for(path: &Path, system: Option<&SystemSpec>) -> Result<LoadedModel>
 }
 
 impl LoadedModel {
+    /// The model as the MPC takes it (`bkde control`): `A`, `B`, how the inputs enter, the
+    /// state names and the input box it was fitted on. A model without inputs is an error.
+    pub fn control_model(&self) -> Result<crate::experiment::control::ControlModel<'_>> {
+        let (Some(b), Some(inputs)) = (&self.b, &self.info.inputs) else {
+            return Err(Error::Config(format!(
+                "this {} model has no inputs (no B): fit one with inputs first (bkde fit-inputs)",
+                self.info.system
+            )));
+        };
+        Ok(crate::experiment::control::ControlModel {
+            label: match inputs.class {
+                crate::control::ModelClass::Linear => format!("koopman ({})", self.info.method),
+                class => format!("koopman ({}, {class})", self.info.method),
+            },
+            obs: &self.observables,
+            a: self.a.clone(),
+            b: b.clone(),
+            class: inputs.class,
+            state_names: self.info.state_names.clone(),
+            bounds: inputs.bounds.clone(),
+        })
+    }
+
     /// The encoder of a model of learned observables; `None` for a fixed dictionary.
     pub fn encoder(&self) -> Option<&HostEncoder> {
         match &self.observables {

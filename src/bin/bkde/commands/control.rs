@@ -8,7 +8,7 @@ use anyhow::Result;
 use crate::args::{choice, parse_steps};
 use crate::progress::Bars;
 use bkde::control::mpc::{Disturbance, Prediction, SqpSettings};
-use bkde::experiment::control::{self, ControlConfig, ControlModel, URef, Weights};
+use bkde::experiment::control::{self, ControlConfig, URef, Weights};
 use bkde::integrate::RkMethod;
 use bkde::report::summary::ControlSummary;
 
@@ -98,7 +98,7 @@ pub struct Args {
 
 pub fn exec(a: Args) -> Result<()> {
     let loaded = bkde::report::model::load(&a.model)?;
-    let (Some(b), Some(inputs)) = (loaded.b.clone(), loaded.info.inputs.clone()) else {
+    let (Some(_), Some(inputs)) = (&loaded.b, loaded.info.inputs.clone()) else {
         anyhow::bail!(
             "{} is a model without inputs: fit one with `bkde fit-inputs --model {}`",
             a.model.display(),
@@ -151,18 +151,7 @@ pub fn exec(a: Args) -> Result<()> {
         ));
     }
     bkde::report::output::check_outputs(&outputs, &bkde::report::model::protected_dir(&a.model))?;
-    let model = ControlModel {
-        label: match inputs.class {
-            bkde::control::ModelClass::Linear => format!("koopman ({})", loaded.info.method),
-            class => format!("koopman ({}, {class})", loaded.info.method),
-        },
-        obs: &loaded.observables,
-        a: loaded.a.clone(),
-        b,
-        class: inputs.class,
-        state_names: names.clone(),
-        bounds: inputs.bounds.clone(),
-    };
+    let model = loaded.control_model()?;
     let run = control::run(sys.as_ref(), &integrator, &model, &config, &Bars::new())?;
     for w in &run.warnings {
         eprintln!("warning: {w}");

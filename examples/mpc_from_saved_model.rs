@@ -1,0 +1,103 @@
+//! Model predictive control from a saved model with inputs: the model directory given (a
+//! run of `bkde fit-inputs`, or a model saved with inputs by the Python package), or else
+//! one made here first (EDMD with inputs on the pendulum's pairs over state × torque, the
+//! trigonometric Legendre polynomials of degree 3 in the angle, saved as `bkde fit-inputs`
+//! saves it); then the closed loop on the true system from rest to the first state at 1.
+//!
+//! ```sh
+//! cargo run --release --example mpc_from_saved_model [MODEL_DIR]
+//! ```
+
+use std::path::PathBuf;
+
+use bkde::experiment::control::{self, ControlConfig};
+use bkde::experiment::inputs::{fit_fixed, FixedConfig};
+use bkde::experiment::{DictionaryArgs, DictionaryKind};
+use bkde::report::model::{self, InputInfo, Lift, ModelInfo};
+use bkde::report::summary::ControlSummary;
+use bkde::report::{write_model_only, OutputDir};
+use bkde::sampling::SampleRequest;
+use bkde::system::{SystemKind, SystemSpec};
+use bkde::util::progress::Silent;
+use bkde::{Cpu, Integrator, Observables};
+
+/// Fits EDMD with inputs on the pendulum and saves it in `dir`.
+fn fit_and_save(dir: &std::path::Path) -> bkde::Result<PathBuf> {
+    let spec = SystemSpec::Builtin(SystemKind::Pendulum);
+    let sys = spec.build(Default::default())?;
+    let config = FixedConfig {
+        dictionary: DictionaryArgs {
+            kind: DictionaryKind::Legendre,
+            degree: 3,
+            angles: vec![0],
+            ..Default::default()
+        }
+        .into_spec(sys.as_ref())?
+        .dictionary,
+        samples: SampleRequest::Raw(20_000),
+        halton_start: 0,
+        data: None,
+        rcond: None,
+        model_class: Default::default(),
+        stabilize: None,
+    };
+    let fit = fit_fixed(
+        &Cpu,
+        sys.as_ref(),
+        &Integrator::for_system(sys.as_ref()),
+        &config,
+        &Silent,
+    )?;
+    let (a, b) = fit.pair();
+    let (names, bounds) = bkde::control::input_box(sys.as_ref());
+    let mut info = ModelInfo::of_dictionary(
+        spec,
+        sys.params(),
+        sys.state_names().iter().map(|n| n.to_string()).collect(),
+        fit.dictionary.dim(),
+        "edmd",
+    );
+    info.inputs = Some(InputInfo {
+        names,
+        bounds,
+        class: config.model_class,
+    });
+    let out = OutputDir::create_replacing(dir, "fit-inputs", true)?;
+    let committed = write_model_only(
+        out,
+        &serde_json::json!({ "dictionary": config.dictionary.label() }),
+        Lift::Dictionary(&fit.dictionary),
+        a,
+        Some(b),
+        &info,
+    )?;
+    Ok(committed.path)
+}
+
+fn main() -> bkde::Result<()> {
+    let path = match std::env::args().nth(1) {
+        Some(p) => PathBuf::from(p),
+        None => fit_and_save(&std::env::temp_dir().join("bkde-example-mpc"))?,
+    };
+    let loaded = model::load(&path)?;
+    let sys = loaded.info.system.build(loaded.info.system_options()?)?;
+    let integrator = Integrator::for_system(sys.as_ref());
+    let mut target = vec![0.0; sys.dim()];
+    target[0] = 1.0;
+    let config = ControlConfig::new(vec![0.0; sys.dim()], target, 60);
+    let run = control::run(
+        sys.as_ref(),
+        &integrator,
+        &loaded.control_model()?,
+        &config,
+        &Silent,
+    )?;
+    println!(
+        "{}",
+        ControlSummary {
+            run: &run,
+            system: sys.name()
+        }
+    );
+    Ok(())
+}
