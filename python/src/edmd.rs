@@ -1,0 +1,333 @@
+//! `EdmdModel`: EDMD with a fixed dictionary (the keywords mapped onto the experiment
+//! layer's `DictionaryArgs`).
+
+use std::path::PathBuf;
+
+use bkde::data::{ArrayData, DataFile};
+use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
+use bkde::experiment::{DictionaryArgs, SelectArgs, SwitchArgs};
+use bkde::kde::{KdeOptions, Solver};
+use bkde::observables::Observables;
+use bkde::report::model::{Lift, ModelInfo};
+use bkde::report::OutputDir;
+use bkde::sampling::SampleRequest;
+use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+
+use crate::{arrays::*, device::*, errors::*, progress::*, system::*};
+
+/// A fitted EDMD / KDE model with a fixed dictionary.
+#[pyclass(name = "EdmdModel", module = "bkde._bkde", frozen)]
+pub(crate) struct PyEdmdModel {
+    pub(crate) fit: EdmdFit,
+    pub(crate) system: Py<PySystem>,
+}
+
+/// The dictionary keywords mapped onto the experiment layer's [`DictionaryArgs`], as
+/// `bkde edmd`'s flags are: the defaults, the checks and the selection's grid are its.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn dictionary_args(
+    py: Python<'_>,
+    kind: &str,
+    n_rbf: usize,
+    width_factor: f64,
+    width: Option<f64>,
+    centres: Option<Vec<f64>>,
+    degree: usize,
+    index_set: &str,
+    angles: Vec<usize>,
+    switch_form: Option<&str>,
+    switch_times: Option<usize>,
+    switch_degree: Option<usize>,
+) -> PyResult<DictionaryArgs> {
+    Ok(DictionaryArgs {
+        kind: choice(py, kind)?,
+        rbf: n_rbf,
+        rbf_centres: centres,
+        rbf_width: width,
+        rbf_width_factor: width_factor,
+        degree,
+        index_set: choice(py, index_set)?,
+        angles,
+        switch: SwitchArgs {
+            form: switch_form.map(|f| choice(py, f)).transpose()?,
+            times: switch_times,
+            degree: switch_degree,
+        },
+        encoder: None,
+        select: None,
+    })
+}
+
+/// The training pairs `x -> y` (`d` states each) as data, or none (QMC pairs).
+pub(crate) fn pairs_arg(
+    py: Python<'_>,
+    d: usize,
+    x: Option<PyReadonlyArray2<'_, f64>>,
+    y: Option<PyReadonlyArray2<'_, f64>>,
+) -> PyResult<Option<DataFile>> {
+    match (x, y) {
+        (None, None) => Ok(None),
+        (Some(x), Some(y)) => {
+            if x.shape() != y.shape() {
+                return Err(PyValueError::new_err(format!(
+                    "x has shape {:?} and y {:?}: one next state per state",
+                    x.shape(),
+                    y.shape()
+                )));
+            }
+            let data = ArrayData::new(d, 0, states(&x, d, "x")?, Vec::new(), states(&y, d, "y")?)
+                .map_err(|e| to_py(py, e, None))?;
+            Ok(Some(DataFile::Arrays(data)))
+        }
+        _ => Err(PyValueError::new_err(
+            "give both x and y (pairs), or neither (QMC)",
+        )),
+    }
+}
+
+/// Fits EDMD with a fixed dictionary on the system's QMC pairs, or on the pairs `x -> y`.
+#[pyfunction]
+#[pyo3(signature = (system, x=None, y=None, *, dictionary="rbf",
+    n_rbf=bkde::experiment::DEFAULT_RBF_COUNT, width_factor=bkde::observables::DEFAULT_WIDTH_FACTOR,
+    width=None, centres=None, degree=bkde::experiment::DEFAULT_DEGREE, index_set="total",
+    angles=Vec::new(), solver="qr", rcond=None, select=false, select_degrees=None,
+    select_rbf=None, select_union=None, select_rcond=None, encoder=None, encoder_seed=0,
+    train_steps=0, train_lr=1e-2, switch_form=None, switch_times=None, switch_degree=None,
+    samples=None, raw=true, start=0, integrator="rk4", substeps=None, device="cpu",
+    progress=None))]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn fit_edmd<'py>(
+    py: Python<'py>,
+    system: Bound<'py, PySystem>,
+    x: Option<PyReadonlyArray2<'py, f64>>,
+    y: Option<PyReadonlyArray2<'py, f64>>,
+    dictionary: &str,
+    n_rbf: usize,
+    width_factor: f64,
+    width: Option<f64>,
+    centres: Option<PyReadonlyArray2<'py, f64>>,
+    degree: usize,
+    index_set: &str,
+    angles: Vec<usize>,
+    solver: &str,
+    rcond: Option<f64>,
+    select: bool,
+    select_degrees: Option<Vec<usize>>,
+    select_rbf: Option<Vec<usize>>,
+    select_union: Option<Vec<(usize, usize)>>,
+    select_rcond: Option<Vec<f64>>,
+    encoder: Option<Vec<usize>>,
+    encoder_seed: u64,
+    train_steps: usize,
+    train_lr: f64,
+    switch_form: Option<&str>,
+    switch_times: Option<usize>,
+    switch_degree: Option<usize>,
+    samples: Option<u64>,
+    raw: bool,
+    start: u64,
+    integrator: &str,
+    substeps: Option<usize>,
+    device: &str,
+    progress: Option<Py<PyAny>>,
+) -> PyResult<PyEdmdModel> {
+    let sys_ref = system.get();
+    let sys = sys_ref.sys.clone();
+    let d = sys.dim();
+    let mut config = EdmdConfig::new(sys_ref.spec.clone());
+    config.system_options = sys_ref.options;
+    config.substeps = substeps;
+    config.integrator = choice(py, integrator)?;
+    config.halton_start = start;
+    if let Some(n) = samples {
+        config.samples = if raw {
+            SampleRequest::Raw(n)
+        } else {
+            SampleRequest::Accepted(n)
+        };
+    }
+    let centres = centres.map(|c| states(&c, d, "centres")).transpose()?;
+    let mut args = dictionary_args(
+        py,
+        dictionary,
+        n_rbf,
+        width_factor,
+        width,
+        centres,
+        degree,
+        index_set,
+        angles,
+        switch_form,
+        switch_times,
+        switch_degree,
+    )?;
+    args.select = select.then_some(SelectArgs {
+        degrees: select_degrees,
+        rbf: select_rbf,
+        unions: select_union,
+        rconds: select_rcond,
+    });
+    args.encoder = encoder.map(|hidden| bkde::experiment::EncoderSpec {
+        hidden,
+        seed: encoder_seed,
+    });
+    let chosen = args
+        .into_spec(sys.as_ref())
+        .map_err(|e| to_py(py, e, None))?;
+    config.dictionary = chosen.dictionary;
+    config.select = chosen.select;
+    config.kde = KdeOptions {
+        solver: choice::<Solver>(py, solver)?,
+        rcond,
+    };
+    config.train = bkde::config::VarproConfig {
+        steps: train_steps,
+        lr: train_lr,
+        ..Default::default()
+    };
+    config.train.validate().map_err(|e| to_py(py, e, None))?;
+    config.data = pairs_arg(py, d, x, y)?;
+    let compute = compute(py, device)?;
+    let watch = Watch::new(progress);
+    let fit = interruptible(py, sys_ref.stash(), &watch, || {
+        fit_model(&config, compute.as_ref(), &watch)
+    })?;
+    Ok(PyEdmdModel {
+        fit,
+        system: system.unbind(),
+    })
+}
+
+#[pymethods]
+impl PyEdmdModel {
+    /// Writes the directory `path` (`model/`: the dictionary and `A`; `config.json`: the
+    /// configuration fitted), atomically, as `bkde edmd` writes its `model/`: `bkde predict
+    /// --model path`, `bkde fit-inputs` and `bkde.load` read it. Returns where it is.
+    fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<PathBuf> {
+        let s = self.system.get();
+        let info = ModelInfo::of_dictionary(
+            s.spec.clone(),
+            s.sys.params(),
+            s.sys.state_names().iter().map(|n| n.to_string()).collect(),
+            self.fit.dictionary.dim(),
+            "edmd",
+        );
+        let fit = &self.fit;
+        let committed = detached(py, None, || {
+            bkde::report::write_model_only(
+                OutputDir::create(&path, "edmd")?,
+                &fit.config,
+                Lift::Dictionary(&fit.dictionary),
+                &fit.model.a,
+                None,
+                &info,
+            )
+        })?;
+        Ok(committed.path)
+    }
+
+    /// `A` (`m x m`): `z(x_{t+1}) ≈ A z(x_t)`, the state first in `z`.
+    #[getter]
+    #[allow(non_snake_case)]
+    fn A<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        matrix(py, &self.fit.model.a)
+    }
+
+    /// The eigenvalues of `A` (complex).
+    #[getter]
+    fn eigenvalues<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+        eigenvalues(py, &self.fit.model.a)
+    }
+
+    /// The solve's diagnostics (JSON): rank, cut-off, condition, training error.
+    fn diagnostics_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.fit.model.diagnostics)
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// The selection's table and choice (JSON), when it ran.
+    fn selection_json(&self) -> PyResult<Option<String>> {
+        self.fit
+            .selection
+            .as_ref()
+            .map(serde_json::to_string)
+            .transpose()
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// The training of the dictionary's parameters (JSON), when it ran.
+    fn training_json(&self) -> PyResult<Option<String>> {
+        self.fit
+            .training
+            .as_ref()
+            .map(serde_json::to_string)
+            .transpose()
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// The configuration fitted (JSON), with a selection's choice.
+    fn config_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.fit.config).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// Seconds per stage (JSON).
+    fn timings_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.fit.timings).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    }
+
+    /// The dictionary, e.g. `rbf 100 x4`.
+    #[getter]
+    fn dictionary(&self) -> String {
+        self.fit.config.dictionary.label()
+    }
+
+    #[getter]
+    fn n_observables(&self) -> usize {
+        self.fit.dictionary.dim()
+    }
+
+    #[getter]
+    fn n_samples(&self) -> usize {
+        self.fit.n_samples
+    }
+
+    #[getter]
+    fn system(&self, py: Python<'_>) -> Py<PySystem> {
+        self.system.clone_ref(py)
+    }
+
+    /// The observables `z(x)` of each state (`n x m`).
+    fn lift<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        lift_rows(py, &self.fit.dictionary, &x)
+    }
+
+    /// `steps` steps from each state of `x0` (`n x (steps + 1) x d`): `reencode` lifts
+    /// every predicted state again (the paper's evaluation), `linear` is `z_t = A^t z(x_0)`.
+    #[pyo3(signature = (x0, steps, rollout="reencode"))]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        x0: PyReadonlyArray2<'py, f64>,
+        steps: usize,
+        rollout: &str,
+    ) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        rollout_rows(
+            py,
+            &self.fit.dictionary,
+            &x0,
+            &self.fit.model.a,
+            None,
+            steps,
+            rollout,
+        )
+    }
+}
