@@ -677,8 +677,8 @@ class MPC:
     ``MPC(model, target, horizon=20, q=None, r=None, bounds=None, u_ref="model",
     disturbance="lifted", sqp_iterations=3, sqp_tol=1e-6, prediction="auto")``: the
     condensed QP of each step (clarabel) over ``horizon`` steps, state weights ``q`` (default 1 on the positions, 0.1
-    on the velocities), input weights ``r`` (default 1e-2), the input box of the model's
-    system (or ``bounds``), the input reference (``"model"``: the input that holds the
+    on the velocities), input weights ``r`` (default 1e-2), the input box (``bounds``, else
+    the box a loaded model was fitted on, else the model's system's), the input reference (``"model"``: the input that holds the
     target in the model; ``"zero"``; or values) and the lifted disturbance estimate that
     removes offsets. ``target`` is one state, or a reference to track (``T x d``, row ``t``
     the state wanted at step ``t``, the last row held).
@@ -724,3 +724,10 @@ class MPC:
     def reset(self) -> None:
         """Forgets the disturbance estimate (a new run)."""
         self._mpc.reset()
+
+    def save(self, path) -> str:
+        """Writes the directory ``path`` atomically: ``model/`` (the controller's model with
+        inputs and the input box it controls in; :func:`load` and ``bkde control --model``
+        read it) and ``config.json`` (the horizon, the weights, the target, the input
+        reference). Returns where it is."""
+        return str(self._mpc.save(path))

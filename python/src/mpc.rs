@@ -4,7 +4,12 @@ use std::sync::Arc;
 
 use bkde::control::mpc::{closed_loop, Controller, InputModel, InputReference, Mpc, MpcSettings};
 use bkde::control::ModelClass;
+use std::path::PathBuf;
+
+use bkde::observables::dictionary::Dictionary;
 use bkde::observables::Observables;
+use bkde::report::model::{InputInfo, Lift, ModelInfo};
+use bkde::report::{write_model_only, OutputDir};
 use numpy::{IntoPyArray, PyArray1, PyArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -16,7 +21,10 @@ use crate::{arrays::*, errors::*, inputs::*, koopman::*, system::*};
 #[pyclass(name = "MPC", module = "bkde._bkde")]
 pub(crate) struct PyMpc {
     pub(crate) mpc: Mpc,
-    pub(crate) lift: Arc<dyn Observables>,
+    /// The model's observables (a dictionary, or an encoder as one).
+    pub(crate) lift: Arc<Dictionary>,
+    /// The method that fitted the model (`edmd`, `kde`, `bkde`), for `save`.
+    pub(crate) method: String,
     pub(crate) controller: Controller,
     /// The model's system: the default plant of `closed_loop`.
     pub(crate) system: Option<Py<PySystem>>,
@@ -82,38 +90,46 @@ impl PyMpc {
             nalgebra::DMatrix<f64>,
             nalgebra::DMatrix<f64>,
             ModelClass,
-            Arc<dyn Observables>,
+            Arc<Dictionary>,
             Option<Py<PySystem>>,
+            String,
+            Option<Vec<bkde::system::Interval>>,
         );
-        let (a, b, class, lift, system): Parts = if let Ok(m) = model.cast::<PyInputModel>() {
-            let m = m.get();
-            (
-                m.a.clone(),
-                m.b.clone(),
-                m.class,
-                m.dictionary.clone(),
-                Some(m.system.clone_ref(py)),
-            )
-        } else if let Ok(m) = model.cast::<PyKoopmanModel>() {
-            let m = m.get();
-            let Some(b) = &m.b else {
-                return Err(PyValueError::new_err(
-                    "this model has no inputs (no B): fit one with inputs first (fit_inputs)",
+        let (a, b, class, lift, system, method, fitted_box): Parts =
+            if let Ok(m) = model.cast::<PyInputModel>() {
+                let m = m.get();
+                (
+                    m.a.clone(),
+                    m.b.clone(),
+                    m.class,
+                    m.dictionary.clone(),
+                    Some(m.system.clone_ref(py)),
+                    "edmd".to_string(),
+                    None,
+                )
+            } else if let Ok(m) = model.cast::<PyKoopmanModel>() {
+                let m = m.get();
+                let Some(b) = &m.b else {
+                    return Err(PyValueError::new_err(
+                        "this model has no inputs (no B): fit one with inputs first (fit_inputs)",
+                    ));
+                };
+                let system = m.system.as_ref().map(|s| s.clone_ref(py));
+                (
+                    m.a.clone(),
+                    b.clone(),
+                    m.input_class(),
+                    Arc::new(m.observables.clone()),
+                    system,
+                    m.info.method.clone(),
+                    // The box the model was fitted on (model.json), as `bkde control` takes it.
+                    m.info.inputs.as_ref().map(|i| i.bounds.clone()),
+                )
+            } else {
+                return Err(PyTypeError::new_err(
+                    "MPC takes a model with inputs (an InputModel or a KoopmanModel with B)",
                 ));
             };
-            let system = m.system.as_ref().map(|s| s.clone_ref(py));
-            (
-                m.a.clone(),
-                b.clone(),
-                m.input_class(),
-                Arc::new(m.observables.clone()),
-                system,
-            )
-        } else {
-            return Err(PyTypeError::new_err(
-                "MPC takes a model with inputs (an InputModel or a KoopmanModel with B)",
-            ));
-        };
         let d = lift.state_dim();
         let err = |e| to_py(py, e, None);
         // The model checks B's width for its class; p follows from it.
@@ -123,10 +139,11 @@ impl PyMpc {
             horizon,
             q: q.unwrap_or_else(|| bkde::experiment::control::default_q(d)),
             r: r.unwrap_or_else(|| vec![bkde::experiment::control::DEFAULT_R; p]),
-            bounds: match (bounds, &system) {
-                (Some(b), _) => intervals("bounds", pairs("bounds", &b)?)?,
-                (None, Some(s)) => s.get().sys.input_bounds().to_vec(),
-                (None, None) => {
+            bounds: match (bounds, fitted_box, &system) {
+                (Some(b), _, _) => intervals("bounds", pairs("bounds", &b)?)?,
+                (None, Some(fitted), _) => fitted,
+                (None, None, Some(s)) => s.get().sys.input_bounds().to_vec(),
+                (None, None, None) => {
                     return Err(PyValueError::new_err(
                         "the model's system is not known: give the input bounds",
                     ))
@@ -147,6 +164,7 @@ impl PyMpc {
         let controller = Controller::new(&mpc, lift.as_ref(), &target, u_ref).map_err(err)?;
         Ok(Self {
             lift,
+            method,
             mpc,
             controller,
             system,
@@ -235,6 +253,51 @@ impl PyMpc {
         out.set_item("qps", run.qps)?;
         out.set_item("prediction_error", run.prediction_error.into_pyarray(py))?;
         Ok(out)
+    }
+
+    /// Writes the directory `path` atomically: `model/`, the MPC's model with inputs (its
+    /// observables, `A`, `B`, the class, the input box it controls in), which `bkde.load`
+    /// and `bkde control --model` read, and `config.json`, the controller's settings (the
+    /// horizon, the weights, the box, the target, the input reference). Returns where it
+    /// is.
+    fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<PathBuf> {
+        let Some(system) = &self.system else {
+            return Err(PyValueError::new_err(
+                "this MPC's model has no system to name (give the model's system): it cannot be saved",
+            ));
+        };
+        let s = system.get();
+        let model = self.mpc.model();
+        let settings = self.mpc.settings();
+        let mut info = ModelInfo::of_dictionary(
+            s.spec.clone(),
+            s.sys.params(),
+            s.sys.state_names().iter().map(|n| n.to_string()).collect(),
+            self.lift.dim(),
+            &self.method,
+        );
+        info.inputs = Some(InputInfo {
+            names: s.sys.input_names().iter().map(|n| n.to_string()).collect(),
+            bounds: settings.bounds.clone(),
+            class: model.class,
+        });
+        let config = serde_json::json!({
+            "mpc": settings,
+            "target": self.controller.target(),
+            "u_ref": self.controller.input_reference(),
+        });
+        let lift = self.lift.as_ref();
+        let committed = detached(py, None, || {
+            write_model_only(
+                OutputDir::create(&path, "mpc")?,
+                &config,
+                Lift::Dictionary(lift),
+                &model.a,
+                Some(&model.b),
+                &info,
+            )
+        })?;
+        Ok(committed.path)
     }
 
     /// Forgets the disturbance estimate and the step count (a new run).

@@ -747,6 +747,7 @@ def test_bounds_take_any_array_like_and_no_states_predict_nothing(pendulum):
 
 
 def test_edmd_and_edmdc_save_models_both_front_ends_read(pendulum, tmp_path):
+    import json
     import subprocess
 
     est = bkde.EDMD(dictionary="legendre", degree=6, angles=[0]).fit(system=pendulum, samples=8000)
@@ -809,6 +810,17 @@ def test_edmd_and_edmdc_save_models_both_front_ends_read(pendulum, tmp_path):
     a = bkde.MPC(forced, [1.0, 0.0], horizon=10).closed_loop([0.0, 0.0], 5)
     b = bkde.MPC(back, [1.0, 0.0], horizon=10).closed_loop([0.0, 0.0], 5)
     assert np.array_equal(a["inputs"], b["inputs"]) and np.array_equal(a["states"], b["states"])
+    # MPC.save: its model (with the box it controls in) and its settings.
+    mpc = bkde.MPC(back, [1.0, 0.0], horizon=10, bounds=[(-5.0, 5.0)])
+    mrun = tmp_path / "mpc"
+    assert mpc.save(mrun) == str(mrun)
+    saved = json.loads((mrun / "config.json").read_text())
+    assert saved["mpc"]["horizon"] == 10 and saved["target"] == [1.0, 0.0]
+    again = bkde.load(mrun)
+    assert again.info_["inputs"]["bounds"] == [{"lo": -5.0, "hi": 5.0}]
+    c = bkde.MPC(again, [1.0, 0.0], horizon=10).closed_loop([0.0, 0.0], 5)
+    d = bkde.MPC(back, [1.0, 0.0], horizon=10, bounds=[(-5.0, 5.0)]).closed_loop([0.0, 0.0], 5)
+    assert np.array_equal(c["inputs"], d["inputs"])
 
 
 # Every `bkde edmd` flag of the dictionary beside its Python keyword: both front-ends map
