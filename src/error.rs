@@ -3,7 +3,9 @@
 use std::path::PathBuf;
 
 /// Everything that can go wrong in bkde, with the offending value where there is one.
+/// New kinds of failure may be added: a caller's `match` needs a wildcard arm.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum Error {
     /// A configuration value outside its valid range.
     #[error("invalid value for `{name}`: {value} (expected {expected})")]

@@ -85,3 +85,13 @@ pub use kde::{Factor, Gram, KdeOptions, Koopman, Solver};
 pub use observables::dictionary::Dictionary;
 pub use observables::{Observables, RbfDictionary, RbfWidth, StateObservables};
 pub use system::{System, SystemKind, SystemOptions};
+
+// The experiment layer's entry points and their configurations: what a program on the
+// library calls (examples/ shows each).
+pub use experiment::bkde::{run as run_bkde, BkdeRun};
+pub use experiment::control::{run as run_control, ControlConfig, ControlRun};
+pub use experiment::edmd::{fit_model as fit_edmd, run as run_edmd, EdmdConfig, EdmdFit, EdmdRun};
+pub use experiment::inputs::{
+    fit_fixed as fit_edmdc, run as run_inputs, FixedConfig, FixedFit, InputRun, InputsConfig,
+};
+pub use experiment::{DictionaryArgs, DictionarySpec};
