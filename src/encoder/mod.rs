@@ -19,6 +19,7 @@ pub mod adam;
 pub mod burn;
 pub mod model;
 pub mod native;
+pub mod optimize;
 pub mod trainable;
 pub mod trainer;
 pub mod varpro;
