@@ -512,7 +512,7 @@ fn reencoded_sqp_on_an_exact_lifting_is_the_condensed_qp() {
     // z = [x, 1] with A_z = [[A, c], [0, 1]]: lifting the predicted state again gives the
     // lifted prediction back, so the re-encoded SQP (the lifting's Jacobian by central
     // differences, m = 4 > d = 3) solves the condensed QP.
-    use bkde::control::mpc::AffineLift;
+    use bkde::control::baseline::AffineLift;
     let (a, _, b) = truth();
     let mut az = DMatrix::zeros(4, 4);
     az.view_mut((0, 0), (3, 3)).copy_from(&a);
@@ -643,7 +643,8 @@ fn sqp_ends_at_a_stationary_point_of_the_nonlinear_cost_inside_the_box() {
 
 #[test]
 fn the_reencoded_nmpc_swings_the_pendulum_up_where_the_lifted_prediction_fails() {
-    use bkde::control::mpc::{closed_loop, tracking, InputReference};
+    use bkde::control::closed_loop::{closed_loop, tracking};
+    use bkde::control::mpc::InputReference;
     let (sys, integrator, data, rbf) = pendulum_with_inputs();
     let target = [2.0, 0.0];
     let run = |class, prediction| {
@@ -678,7 +679,8 @@ fn the_reencoded_nmpc_swings_the_pendulum_up_where_the_lifted_prediction_fails()
         )
         .unwrap()
     };
-    let tr = |run: &bkde::control::mpc::ClosedLoop| tracking(run, &target, &[0], 1e-2, sys.dt());
+    let tr =
+        |run: &bkde::control::closed_loop::ClosedLoop| tracking(run, &target, &[0], 1e-2, sys.dt());
     // The bilinear model's default: the re-encoded prediction, by SQP.
     let bilinear = run(ModelClass::Bilinear, Prediction::Auto);
     assert!(
@@ -768,7 +770,7 @@ fn the_mpc_tracks_a_feasible_reference_with_either_prediction() {
         s.r = vec![1e-8; 2];
         s.sqp.prediction = prediction;
         let mpc = Mpc::new(InputModel::new(a.clone(), b.clone(), 3).unwrap(), s).unwrap();
-        let mut ctl = bkde::control::mpc::Controller::new(
+        let mut ctl = bkde::control::controller::Controller::new(
             &mpc,
             &ID,
             &reference,

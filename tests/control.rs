@@ -4,7 +4,8 @@
 mod common;
 
 use bkde::control;
-use bkde::control::mpc::{self, Disturbance, InputModel, InputReference, Mpc, MpcSettings};
+use bkde::control::mpc::{Disturbance, InputModel, InputReference, Mpc, MpcSettings};
+use bkde::control::{baseline, closed_loop};
 use bkde::kde::{KdeOptions, QrReducer};
 use bkde::observables::StateObservables;
 use bkde::sampling::SampleRequest;
@@ -191,11 +192,11 @@ fn closed_loop_on_the_pendulum_with_its_linearisation_holds_the_target() {
     let sys = pendulum();
     let integ = Integrator::for_system(&sys);
     let target = [2.0, 0.0];
-    let (u_hold, residual) = mpc::holding_input(&sys, &integ, &target).unwrap();
+    let (u_hold, residual) = baseline::holding_input(&sys, &integ, &target).unwrap();
     // At rest at θ = 2 the torque balances gravity: g sin 2.
     assert!((u_hold[0] - 9.81 * 2f64.sin()).abs() < 1e-8, "{u_hold:?}");
     assert!(residual < 1e-12);
-    let lin = mpc::linearised(&sys, &integ, &target, &u_hold).unwrap();
+    let lin = baseline::linearised(&sys, &integ, &target, &u_hold).unwrap();
     let ctl = Mpc::new(
         lin,
         MpcSettings {
@@ -208,10 +209,10 @@ fn closed_loop_on_the_pendulum_with_its_linearisation_holds_the_target() {
         },
     )
     .unwrap();
-    let run = mpc::closed_loop(
+    let run = closed_loop::closed_loop(
         &sys,
         &integ,
-        &mpc::AffineLift { d: 2 },
+        &baseline::AffineLift { d: 2 },
         &ctl,
         &[0.0, 0.0],
         &target,
@@ -221,7 +222,7 @@ fn closed_loop_on_the_pendulum_with_its_linearisation_holds_the_target() {
     )
     .unwrap();
     assert!(run.inputs.iter().all(|u| u.abs() <= 10.0));
-    let tr = mpc::tracking(&run, &target, &[0], 1e-2, sys.dt());
+    let tr = closed_loop::tracking(&run, &target, &[0], 1e-2, sys.dt());
     assert!(tr.final_error < 1e-3, "{tr:?}");
     assert!(tr.settle_time.is_some_and(|t| t <= 5.0), "{tr:?}");
 }
@@ -285,9 +286,9 @@ fn the_offset_free_loop_removes_a_wrong_models_steady_state_error() {
     let integ = Integrator::for_system(&sys);
     let target = [2.0, 0.0];
     let wrong = [1.8, 0.0];
-    let (u_wrong, _) = mpc::holding_input(&sys, &integ, &wrong).unwrap();
+    let (u_wrong, _) = baseline::holding_input(&sys, &integ, &wrong).unwrap();
     let run = |disturbance, reference: &InputReference| {
-        let lin = mpc::linearised(&sys, &integ, &wrong, &u_wrong).unwrap();
+        let lin = baseline::linearised(&sys, &integ, &wrong, &u_wrong).unwrap();
         let ctl = Mpc::new(
             lin,
             MpcSettings {
@@ -300,10 +301,10 @@ fn the_offset_free_loop_removes_a_wrong_models_steady_state_error() {
             },
         )
         .unwrap();
-        let out = mpc::closed_loop(
+        let out = closed_loop::closed_loop(
             &sys,
             &integ,
-            &mpc::AffineLift { d: 2 },
+            &baseline::AffineLift { d: 2 },
             &ctl,
             &[2.0, 0.0],
             &target,
@@ -312,7 +313,7 @@ fn the_offset_free_loop_removes_a_wrong_models_steady_state_error() {
             &mut |_| {},
         )
         .unwrap();
-        mpc::tracking(&out, &target, &[0], 1e-2, sys.dt())
+        closed_loop::tracking(&out, &target, &[0], 1e-2, sys.dt())
     };
     let biased = run(Disturbance::None, &InputReference::Steady);
     let free = run(Disturbance::Lifted, &InputReference::Steady);
@@ -360,7 +361,7 @@ fn a_stable_pair_has_its_spectral_radius_and_the_best_b_for_its_a() {
 /// of its steps (two states at the least); one that only ends inside has not.
 #[test]
 fn settling_needs_a_stay_inside_the_band_not_a_last_state() {
-    let loop_of = |x: &[f64]| mpc::ClosedLoop {
+    let loop_of = |x: &[f64]| closed_loop::ClosedLoop {
         d: 1,
         p: 1,
         states: x.to_vec(),
@@ -370,7 +371,7 @@ fn settling_needs_a_stay_inside_the_band_not_a_last_state() {
         qps: vec![1; x.len() - 1],
         prediction_error: vec![0.0; x.len() - 1],
     };
-    let tr = |x: &[f64]| mpc::tracking(&loop_of(x), &[0.0], &[0], 0.1, 0.5).settle_time;
+    let tr = |x: &[f64]| closed_loop::tracking(&loop_of(x), &[0.0], &[0], 0.1, 0.5).settle_time;
     // Ten steps: outside until the last state, then until the last two.
     let mut x = vec![1.0; 11];
     x[10] = 0.0;

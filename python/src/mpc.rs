@@ -2,7 +2,9 @@
 
 use std::sync::Arc;
 
-use bkde::control::mpc::{closed_loop, Controller, InputModel, InputReference, Mpc, MpcSettings};
+use bkde::control::closed_loop::closed_loop;
+use bkde::control::controller::Controller;
+use bkde::control::mpc::{InputModel, InputReference, Mpc, MpcSettings};
 use bkde::control::ModelClass;
 use std::path::PathBuf;
 

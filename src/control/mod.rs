@@ -27,6 +27,9 @@
 //! Folkestad & Burdick 2021): the factor's input columns are those `p (m + 1)` regressors,
 //! `B_i` the columns `i m .. (i + 1) m` of the fitted input matrix and `B` its last `p`.
 
+pub mod baseline;
+pub mod closed_loop;
+pub mod controller;
 pub mod mpc;
 pub mod problem;
 pub mod sqp;

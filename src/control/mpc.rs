@@ -12,7 +12,7 @@
 //! are built once; each step only `q` changes. The QP goes to Clarabel (an interior-point
 //! conic solver, pure Rust) with the box as `[I; −I] U ≤ [u_hi; −u_lo]`. The first input,
 //! clipped into the box (the interior point can sit 1e-9 outside it), is applied to the
-//! *true* system; the measured state is lifted again; repeat ([`closed_loop`]).
+//! *true* system; the measured state is lifted again; repeat ([`closed_loop`](super::closed_loop::closed_loop)).
 //!
 //! **Offset-free** ([`Disturbance::Lifted`], the default): a model's one-step error near the
 //! target is a bias that the loop would settle on (measured: 4.8e-2 rad on the pendulum
@@ -34,7 +34,7 @@
 //! recursion's errors grow through `A`.
 //!
 //! The target is one state held over the horizon, or a reference of one state a step
-//! ([`Controller::new`]) to track.
+//! ([`Controller::new`](super::controller::Controller::new)) to track.
 
 use std::time::Instant;
 
@@ -50,9 +50,7 @@ pub use super::problem::{Disturbance, InputModel, MpcSettings, Plan, Prediction,
 use super::sqp;
 use super::ModelClass;
 use crate::error::{ensure_finite, Error, Result};
-use crate::integrate::Integrator;
 use crate::observables::Observables;
-use crate::system::{Interval, System};
 
 /// The input reference `u_ref` of the `|u − u_ref|_R` term.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -105,19 +103,19 @@ impl InputReference {
 
 /// The horizon matrices of a linear model, built once.
 #[derive(Debug, Clone)]
-struct Condensed {
+pub(super) struct Condensed {
     /// `Φ` (`H d x m`): `Y = Φ z_0 + Γ U (+ Ψ d)`.
-    phi: DMatrix<f64>,
+    pub(super) phi: DMatrix<f64>,
     /// `Ψ` (`H d x m`), `Ψ_k = C Σ_{i<k} A^i`: the response to a held disturbance.
-    psi: DMatrix<f64>,
+    pub(super) psi: DMatrix<f64>,
     /// `Γ` (`H d x H p`).
-    gamma: DMatrix<f64>,
+    pub(super) gamma: DMatrix<f64>,
     /// `P = 2 (Γᵀ Q̄ Γ + R̄)`, upper triangle in CSC.
-    hessian: CscMatrix<f64>,
+    pub(super) hessian: CscMatrix<f64>,
 }
 
 impl Condensed {
-    fn new(model: &InputModel, settings: &MpcSettings) -> Result<Self> {
+    pub(super) fn new(model: &InputModel, settings: &MpcSettings) -> Result<Self> {
         let (d, m, p, h) = (model.d, model.dim(), model.inputs(), settings.horizon);
         // What the condensed problem holds at once: the prediction rows (Φ, Ψ: 2 H d m),
         // the impulse matrix and its weighted copy (Γ, Q Γ: 2 H d · H p), the dense Hessian
@@ -197,18 +195,18 @@ impl Condensed {
 /// prediction, SQP otherwise.
 #[derive(Debug, Clone)]
 pub struct Mpc {
-    model: InputModel,
-    settings: MpcSettings,
+    pub(super) model: InputModel,
+    pub(super) settings: MpcSettings,
     /// The prediction, made definite.
-    prediction: Prediction,
+    pub(super) prediction: Prediction,
     /// The horizon matrices of a linear model's lifted prediction (`None`: SQP, whose `Γ`
     /// changes with the trajectory).
-    condensed: Option<Condensed>,
+    pub(super) condensed: Option<Condensed>,
     /// The state rows `C A`, `C B` of a re-encoded prediction.
-    rows: Option<sqp::Rows>,
+    pub(super) rows: Option<sqp::Rows>,
     /// The box as `[I; −I]`, CSC.
-    constraints: CscMatrix<f64>,
-    rhs: Vec<f64>,
+    pub(super) constraints: CscMatrix<f64>,
+    pub(super) rhs: Vec<f64>,
 }
 
 impl Mpc {
@@ -479,520 +477,5 @@ impl sqp::Problem for Mpc {
 
     fn qp(&self, hessian: &CscMatrix<f64>, lin: &DVector<f64>) -> Result<(Vec<f64>, u32)> {
         Mpc::qp(self, hessian, lin)
-    }
-}
-
-/// A closed-loop run: the true system driven by the MPC's first inputs.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ClosedLoop {
-    pub d: usize,
-    pub p: usize,
-    /// `steps + 1` states, row-major.
-    pub states: Vec<f64>,
-    /// `steps` inputs applied, row-major.
-    pub inputs: Vec<f64>,
-    /// QP wall time of each step, seconds.
-    pub solve_seconds: Vec<f64>,
-    /// Interior-point iterations of each step (summed over its QPs).
-    pub iterations: Vec<u32>,
-    /// QPs of each step (SQP iterations; 1 for a linear model).
-    pub qps: Vec<u32>,
-    /// The model's one-step prediction error of each applied step, `|C z_1 − x_{t+1}|∞`
-    /// (with the disturbance estimate it predicted with).
-    pub prediction_error: Vec<f64>,
-}
-
-impl ClosedLoop {
-    pub fn steps(&self) -> usize {
-        self.inputs.len() / self.p
-    }
-    pub fn state(&self, t: usize) -> &[f64] {
-        &self.states[t * self.d..(t + 1) * self.d]
-    }
-}
-
-/// Runs `steps` steps of MPC on the true `sys` from `x0` towards `target` (`d` values, or a
-/// reference of `d` values a step: [`Controller::new`]): lift the measured state with
-/// `lift`, solve, apply the first input for `dt` to the true (nonlinear) system, repeat.
-/// `on_step(t)` after each step (progress).
-#[allow(clippy::too_many_arguments)]
-pub fn closed_loop(
-    sys: &dyn System,
-    integrator: &Integrator,
-    lift: &dyn Observables,
-    mpc: &Mpc,
-    x0: &[f64],
-    target: &[f64],
-    u_ref: &InputReference,
-    steps: usize,
-    on_step: &mut dyn FnMut(usize),
-) -> Result<ClosedLoop> {
-    let (d, p) = (sys.dim(), sys.input_dim());
-    if p == 0 || mpc.model.inputs() != p || mpc.model.d != d || lift.state_dim() != d {
-        return Err(crate::error::shape(
-            "model",
-            format!("{d} states and {p} inputs (the {} system's)", sys.name()),
-            format!("{} states and {} inputs", mpc.model.d, mpc.model.inputs()),
-        ));
-    }
-    if lift.dim() != mpc.model.a.nrows() {
-        return Err(crate::error::shape(
-            "lifting",
-            format!("{} observables (A's)", mpc.model.a.nrows()),
-            format!("{}", lift.dim()),
-        ));
-    }
-    if x0.len() != d {
-        return Err(crate::error::shape(
-            "initial state",
-            format!("{d} values"),
-            format!("{}", x0.len()),
-        ));
-    }
-    ensure_finite(x0, || "the initial state".into())?;
-    // The closed loop is kept whole: per step the state, the input, the solve's time,
-    // iterations and prediction error.
-    crate::util::memory::check_fits(
-        || format!("a closed loop of {steps} steps"),
-        steps as f64 * (d + p + 4) as f64 * 8.0,
-        " (control keeps the whole closed loop in memory: ask for fewer steps)",
-    )?;
-    let mut out = ClosedLoop {
-        d,
-        p,
-        states: x0.to_vec(),
-        inputs: Vec::with_capacity(steps * p),
-        solve_seconds: Vec::with_capacity(steps),
-        iterations: Vec::with_capacity(steps),
-        qps: Vec::with_capacity(steps),
-        prediction_error: Vec::with_capacity(steps),
-    };
-    let mut controller = Controller::new(mpc, lift, target, u_ref.clone())?;
-    let mut x = x0.to_vec();
-    for t in 0..steps {
-        let plan = controller.step(mpc, lift, &x, t)?;
-        let u = &plan.inputs[..p];
-        // Through the integrator's driver: a system of user functions steps there.
-        x = integrator.forced_flow_map(sys, &x, u)?;
-        ensure_finite(&x, || {
-            format!(
-                "the {} state at step {} (the integration blew up)",
-                sys.name(),
-                t + 1
-            )
-        })?;
-        let err = x
-            .iter()
-            .zip(&plan.predicted[..d])
-            .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
-        out.states.extend_from_slice(&x);
-        out.inputs.extend_from_slice(u);
-        out.solve_seconds.push(plan.seconds);
-        out.iterations.push(plan.iterations);
-        out.qps.push(plan.qps);
-        out.prediction_error.push(err);
-        on_step(t + 1);
-    }
-    Ok(out)
-}
-
-/// The state of an offset-free MPC between its steps: the target, its lifted value, the
-/// input reference, and the model's prediction of the state it will measure next (the
-/// disturbance estimate is its error). [`closed_loop`] drives one over the true system; a
-/// front-end that steps the plant itself (the Python package's `MPC.step`) drives another.
-#[derive(Debug, Clone)]
-pub struct Controller {
-    /// The reference, `d` values a step from step 0 (one row: a fixed target; the last
-    /// row is held past the end).
-    target: Vec<f64>,
-    /// The first row lifted.
-    z_target: Vec<f64>,
-    u_ref: InputReference,
-    /// The model's one-step lifted prediction of the next measured state.
-    expected: Option<DVector<f64>>,
-    dist: Vec<f64>,
-    z: Vec<f64>,
-    /// The last plan's inputs shifted by one step (the last held): the next SQP's start.
-    warm: Option<Vec<f64>>,
-}
-
-impl Controller {
-    /// A controller of `mpc` towards `target` (`d` values), or along a reference (`d`
-    /// values for each step from the current one, row `t` the state wanted at step `t`; the
-    /// last row is held once passed), lifting with `lift`.
-    pub fn new(
-        mpc: &Mpc,
-        lift: &dyn Observables,
-        target: &[f64],
-        u_ref: InputReference,
-    ) -> Result<Self> {
-        let (d, m) = (mpc.model.d, mpc.model.a.nrows());
-        if target.is_empty() || target.len() % d != 0 || lift.dim() != m || lift.state_dim() != d {
-            return Err(crate::error::shape(
-                "controller",
-                format!(
-                    "a target of {d} values (or {d} a step) and a lifting of {d} states to {m}"
-                ),
-                format!(
-                    "a target of {} values and a lifting of {} states to {}",
-                    target.len(),
-                    lift.state_dim(),
-                    lift.dim()
-                ),
-            ));
-        }
-        ensure_finite(target, || "the target".into())?;
-        let mut z_target = vec![0.0; m];
-        lift.lift(&target[..d], &mut z_target);
-        ensure_finite(&z_target, || "the lifted target".into())?;
-        Ok(Self {
-            target: target.to_vec(),
-            z_target,
-            u_ref,
-            expected: None,
-            dist: vec![0.0; m],
-            z: vec![0.0; m],
-            warm: None,
-        })
-    }
-
-    /// The target state (or the reference, `d` values a step).
-    pub fn target(&self) -> &[f64] {
-        &self.target
-    }
-
-    /// The input reference.
-    pub fn input_reference(&self) -> &InputReference {
-        &self.u_ref
-    }
-
-    /// The plan from the measured state `x` (step `t`, for messages): lift it, update the
-    /// disturbance estimate from the last prediction, solve. The caller applies the plan's
-    /// first input; the next call assumes it was.
-    pub fn step(&mut self, mpc: &Mpc, lift: &dyn Observables, x: &[f64], t: usize) -> Result<Plan> {
-        let p = mpc.model.inputs();
-        if x.len() != mpc.model.d {
-            return Err(crate::error::shape(
-                "measured state",
-                format!("{} values", mpc.model.d),
-                format!("{}", x.len()),
-            ));
-        }
-        ensure_finite(x, || format!("the measured state at step {t}"))?;
-        lift.lift(x, &mut self.z);
-        ensure_finite(&self.z, || format!("the lifted state at step {t}"))?;
-        if let (Disturbance::Lifted, Some(e)) = (mpc.settings.disturbance, &self.expected) {
-            for ((di, zi), ei) in self.dist.iter_mut().zip(&self.z).zip(e.iter()) {
-                *di = zi - ei;
-            }
-        }
-        let used = (mpc.settings.disturbance == Disturbance::Lifted).then_some(&self.dist[..]);
-        let d = mpc.model.d;
-        let plan = if self.target.len() == d {
-            let reference = self
-                .u_ref
-                .at(&mpc.model, &self.z_target, &self.target, used)?;
-            mpc.solve(
-                &self.z,
-                &self.target,
-                &reference,
-                used,
-                self.warm.as_deref(),
-                Some(lift),
-            )?
-        } else {
-            // Tracking: the rows t + 1 .. t + H of the reference (the last held), and the
-            // input reference that holds the next one.
-            let rows = self.target.len() / d;
-            let row = |k: usize| {
-                let r = k.min(rows - 1);
-                &self.target[r * d..(r + 1) * d]
-            };
-            let ahead: Vec<f64> = (1..=mpc.settings.horizon)
-                .flat_map(|k| row(t + k).iter().copied())
-                .collect();
-            let mut z_next = vec![0.0; self.z.len()];
-            lift.lift(row(t + 1), &mut z_next);
-            ensure_finite(&z_next, || {
-                format!("the lifted reference at step {}", t + 1)
-            })?;
-            let reference = self.u_ref.at(&mpc.model, &z_next, row(t + 1), used)?;
-            mpc.solve(
-                &self.z,
-                &ahead,
-                &reference,
-                used,
-                self.warm.as_deref(),
-                Some(lift),
-            )?
-        };
-        let zv = DVector::from_column_slice(&self.z);
-        self.expected = Some(mpc.model.step(&zv, &plan.inputs[..p]));
-        let mut warm = plan.inputs[p..].to_vec();
-        warm.extend_from_slice(&plan.inputs[plan.inputs.len() - p..]);
-        self.warm = Some(warm);
-        Ok(plan)
-    }
-
-    /// Forgets the last plan and disturbance estimate: the next step starts afresh.
-    pub fn reset(&mut self) {
-        self.expected = None;
-        self.dist.fill(0.0);
-        self.warm = None;
-    }
-}
-
-/// One step `F(x, u)` of the true system, checked finite.
-fn forced_step(
-    sys: &dyn System,
-    integrator: &Integrator,
-    x: &[f64],
-    u: &[f64],
-) -> Result<Vec<f64>> {
-    let y = integrator.forced_flow_map(sys, x, u)?;
-    ensure_finite(&y, || {
-        format!("the {} flow map at {x:?}, {u:?}", sys.name())
-    })?;
-    Ok(y)
-}
-
-/// The true system linearised at an equilibrium `(x_ref, u_ref)` (`F(x_ref, u_ref) =
-/// x_ref`) by central differences of the flow map, as an affine model in the absolute
-/// state: `x' = x_ref + A (x − x_ref) + B (u − u_ref)`, written with a constant observable,
-/// `z = [x, 1]`, `A_z = [[A, c], [0, 1]]`, `B_z = [B; 0]`, `c = x_ref − A x_ref − B u_ref`.
-/// The classic baseline of Koopman MPC (lift: [`AffineLift`]).
-pub fn linearised(
-    sys: &dyn System,
-    integrator: &Integrator,
-    x_ref: &[f64],
-    u_ref: &[f64],
-) -> Result<InputModel> {
-    let (d, p) = (sys.dim(), sys.input_dim());
-    if x_ref.len() != d || u_ref.len() != p || p == 0 {
-        return Err(crate::error::shape(
-            "linearisation point",
-            format!("{d} states and {p} inputs"),
-            format!("{} and {}", x_ref.len(), u_ref.len()),
-        ));
-    }
-    let flow = |x: &[f64], u: &[f64]| forced_step(sys, integrator, x, u);
-    // Central differences: truncation O(h²), rounding O(ε/h); h = 1e-5 balances them for
-    // O(1) states (error ~1e-10).
-    const H: f64 = 1e-5;
-    let mut a = DMatrix::zeros(d, d);
-    for j in 0..d {
-        let (mut xp, mut xm) = (x_ref.to_vec(), x_ref.to_vec());
-        xp[j] += H;
-        xm[j] -= H;
-        let (fp, fm) = (flow(&xp, u_ref)?, flow(&xm, u_ref)?);
-        for i in 0..d {
-            a[(i, j)] = (fp[i] - fm[i]) / (2.0 * H);
-        }
-    }
-    let mut b = DMatrix::zeros(d, p);
-    for j in 0..p {
-        let (mut up, mut um) = (u_ref.to_vec(), u_ref.to_vec());
-        up[j] += H;
-        um[j] -= H;
-        let (fp, fm) = (flow(x_ref, &up)?, flow(x_ref, &um)?);
-        for i in 0..d {
-            b[(i, j)] = (fp[i] - fm[i]) / (2.0 * H);
-        }
-    }
-    let xr = DVector::from_column_slice(x_ref);
-    let c = &xr - &a * &xr - &b * DVector::from_column_slice(u_ref);
-    let mut az = DMatrix::zeros(d + 1, d + 1);
-    az.view_mut((0, 0), (d, d)).copy_from(&a);
-    az.view_mut((0, d), (d, 1)).copy_from(&c);
-    az[(d, d)] = 1.0;
-    let mut bz = DMatrix::zeros(d + 1, p);
-    bz.view_mut((0, 0), (d, p)).copy_from(&b);
-    InputModel::new(az, bz, d)
-}
-
-/// The input that holds `x_ref` at rest, `F(x_ref, u) = x_ref`, by Gauss–Newton on the
-/// flow map from several starts (least squares when no input holds it exactly); with the
-/// residual `|F(x_ref, u) − x_ref|∞` it leaves.
-pub fn holding_input(
-    sys: &dyn System,
-    integrator: &Integrator,
-    x_ref: &[f64],
-) -> Result<(Vec<f64>, f64)> {
-    let (d, p) = (sys.dim(), sys.input_dim());
-    if x_ref.len() != d || p == 0 {
-        return Err(crate::error::shape(
-            "target state",
-            format!("{d} values ({p} inputs)"),
-            format!("{}", x_ref.len()),
-        ));
-    }
-    ensure_finite(x_ref, || "the target state".into())?;
-    let residual = |u: &[f64]| -> Result<DVector<f64>> {
-        let y = forced_step(sys, integrator, x_ref, u)?;
-        Ok(DVector::from_iterator(
-            d,
-            y.iter().zip(x_ref).map(|(a, b)| a - b),
-        ))
-    };
-    // Gauss–Newton from several starts: u = 0 and the 3^p points {lo/2, 0, hi/2}^p (at most
-    // 3^4): from a start where a cable is slack the flow map is flat in that winch, and
-    // Newton cannot leave it. The best end point wins.
-    let bounds = sys.input_bounds();
-    let levels = |b: &Interval| [0.0, 0.5 * b.lo, 0.5 * b.hi];
-    let starts = 3usize.pow(p.min(4) as u32);
-    let mut best: Option<(Vec<f64>, DVector<f64>)> = None;
-    for s in 0..starts {
-        let mut code = s;
-        let u0: Vec<f64> = (0..p)
-            .map(|j| {
-                let level = if j < 4 { code % 3 } else { 0 };
-                code /= 3;
-                levels(&bounds[j])[level]
-            })
-            .collect();
-        let (u, r) = gauss_newton(&residual, u0, d, p)?;
-        if best.as_ref().is_none_or(|(_, b)| r.norm() < b.norm()) {
-            best = Some((u, r));
-        }
-    }
-    let (u, r) = best.ok_or_else(|| Error::LinearAlgebra("holding input: no start".into()))?;
-    Ok((u, r.amax()))
-}
-
-/// Gauss–Newton with backtracking on `residual(u)` from `u`, forward-difference Jacobian.
-fn gauss_newton(
-    residual: &dyn Fn(&[f64]) -> Result<DVector<f64>>,
-    mut u: Vec<f64>,
-    d: usize,
-    p: usize,
-) -> Result<(Vec<f64>, DVector<f64>)> {
-    const H: f64 = 1e-6;
-    let mut r = residual(&u)?;
-    for _ in 0..50 {
-        let mut jac = DMatrix::zeros(d, p);
-        for j in 0..p {
-            let mut up = u.clone();
-            up[j] += H;
-            let rp = residual(&up)?;
-            jac.set_column(j, &((rp - &r) / H));
-        }
-        let step = jac
-            .svd(true, true)
-            .solve(&r, 1e-12)
-            .map_err(|e| Error::LinearAlgebra(format!("holding input: {e}")))?;
-        // Backtracking: a full step can slacken a cable, where the flow map is flat in u.
-        let mut scale = 1.0;
-        let mut accepted = None;
-        while scale > 1e-6 {
-            let trial: Vec<f64> = u
-                .iter()
-                .zip(step.iter())
-                .map(|(v, s)| v - scale * s)
-                .collect();
-            let next = residual(&trial)?;
-            if next.norm() < r.norm() {
-                accepted = Some((trial, next));
-                break;
-            }
-            scale *= 0.5;
-        }
-        let Some((trial, next)) = accepted else { break };
-        let done = r.norm() - next.norm() <= 1e-12 * r.norm();
-        u = trial;
-        r = next;
-        if done || r.amax() < 1e-14 {
-            break;
-        }
-    }
-    Ok((u, r))
-}
-
-/// `z = [x, 1]`: the lifting of [`linearised`]'s affine model.
-#[derive(Debug, Clone, Copy)]
-pub struct AffineLift {
-    pub d: usize,
-}
-
-impl Observables for AffineLift {
-    fn state_dim(&self) -> usize {
-        self.d
-    }
-    fn dim(&self) -> usize {
-        self.d + 1
-    }
-    fn lift(&self, x: &[f64], z: &mut [f64]) {
-        z[..self.d].copy_from_slice(x);
-        z[self.d] = 1.0;
-    }
-    fn describe(&self) -> serde_json::Value {
-        serde_json::json!({ "kind": "affine", "dim": self.d + 1 })
-    }
-}
-
-/// Settling and tracking of a closed loop against `target` (or a reference, row `t` the
-/// state wanted at step `t`) on the state coordinates `tracked` (the positions).
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Tracking {
-    /// First time after which every tracked coordinate stays within `tolerance` of the
-    /// target to the end, for at least the last 10 % of the steps (two states at the
-    /// least): a loop that only ends inside the band has not settled (`None`).
-    pub settle_time: Option<f64>,
-    pub tolerance: f64,
-    /// `max |x_i − target_i|` over the tracked coordinates at the last step.
-    pub final_error: f64,
-    /// The same, the largest over the last 10 % of the steps (the steady state).
-    pub steady_error: f64,
-    /// Largest `|u|` applied.
-    pub max_input: f64,
-    /// Wall time of a step's solve (all its QPs): median and largest, milliseconds.
-    pub solve_ms_median: f64,
-    pub solve_ms_max: f64,
-    /// QPs per step, mean and largest (1 for a linear model; the SQP's iterations).
-    pub qps_mean: f64,
-    pub qps_max: u32,
-    /// Largest one-step prediction error of the model along the loop.
-    pub max_prediction_error: f64,
-}
-
-/// [`Tracking`] of a closed loop.
-pub fn tracking(
-    run: &ClosedLoop,
-    target: &[f64],
-    tracked: &[usize],
-    tolerance: f64,
-    dt: f64,
-) -> Tracking {
-    // A reference: row t is the state wanted at step t (the last held).
-    let rows = (target.len() / run.d.max(1)).max(1);
-    let err = |t: usize| {
-        let row = &target[t.min(rows - 1) * run.d..];
-        tracked
-            .iter()
-            .map(|&i| (run.state(t)[i] - row[i]).abs())
-            .fold(0.0f64, f64::max)
-    };
-    let steps = run.steps();
-    let tail = (steps / 10).max(1);
-    let last_out = (0..=steps).rev().find(|&t| err(t) > tolerance);
-    let settle_time = match last_out {
-        None => Some(0.0),
-        // States t+1..=steps are inside: enough of them to call it settled.
-        Some(t) if steps - t >= tail.max(2) => Some((t + 1) as f64 * dt),
-        Some(_) => None,
-    };
-    let steady_error = (steps + 1 - tail..=steps).map(err).fold(0.0, f64::max);
-    let mut ms: Vec<f64> = run.solve_seconds.iter().map(|s| s * 1e3).collect();
-    ms.sort_by(f64::total_cmp);
-    Tracking {
-        settle_time,
-        tolerance,
-        final_error: err(steps),
-        steady_error,
-        max_input: run.inputs.iter().fold(0.0f64, |a, u| a.max(u.abs())),
-        solve_ms_median: ms.get(ms.len() / 2).copied().unwrap_or(0.0),
-        solve_ms_max: ms.last().copied().unwrap_or(0.0),
-        qps_mean: run.qps.iter().map(|&q| q as f64).sum::<f64>() / run.qps.len().max(1) as f64,
-        qps_max: run.qps.iter().copied().max().unwrap_or(0),
-        max_prediction_error: run.prediction_error.iter().fold(0.0, |a: f64, &e| a.max(e)),
     }
 }

@@ -16,10 +16,9 @@
 use nalgebra::DMatrix;
 use serde::Serialize;
 
-use crate::control::mpc::{
-    self, closed_loop, holding_input, linearised, tracking, AffineLift, ClosedLoop, Disturbance,
-    InputReference, Mpc, MpcSettings, SqpSettings, Tracking,
-};
+use crate::control::baseline::{holding_input, linearised, AffineLift};
+use crate::control::closed_loop::{closed_loop, tracking, ClosedLoop, Tracking};
+use crate::control::mpc::{self, Disturbance, InputReference, Mpc, MpcSettings, SqpSettings};
 use crate::control::ModelClass;
 use crate::error::{Error, Result};
 use crate::integrate::Integrator;

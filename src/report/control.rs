@@ -11,7 +11,7 @@ use super::model::{InputInfo, Lift, ModelInfo, ObservablesKind, MODEL_FORMAT};
 use super::plots::{self, MaeCurve};
 use super::{write_json, write_mae_csvs, write_matrix_npy};
 use super::{AtomicFile, Committed, OutputDir, RunStatus};
-use crate::control::mpc::ClosedLoop;
+use crate::control::closed_loop::ClosedLoop;
 use crate::encoder::model::Network;
 use crate::error::{Error, Result};
 use crate::experiment::control::ControlRun;

@@ -582,7 +582,7 @@ pub fn mae_curves(
 
 /// Closed-loop runs (`bkde control`): one panel per state with the target dashed, one per
 /// Panel `i` of a closed loop over time: state `i`, or input `i − d` (one fewer point).
-fn loop_series(r: &crate::control::mpc::ClosedLoop, i: usize, dt: f64) -> Vec<(f64, f64)> {
+fn loop_series(r: &crate::control::closed_loop::ClosedLoop, i: usize, dt: f64) -> Vec<(f64, f64)> {
     if i < r.d {
         (0..=r.steps())
             .map(|t| (t as f64 * dt, r.state(t)[i]))
@@ -606,7 +606,7 @@ fn reference_line(target: &[f64], d: usize, i: usize, steps: usize, dt: f64) -> 
 /// input with the box dashed; one colour per controller.
 pub fn closed_loop(
     path: &Path,
-    runs: &[(&str, &crate::control::mpc::ClosedLoop)],
+    runs: &[(&str, &crate::control::closed_loop::ClosedLoop)],
     names: &[String],
     input_names: &[String],
     target: &[f64],
@@ -643,7 +643,7 @@ pub fn closed_loop(
     let t_end = steps as f64 * dt;
     for i in 0..panels {
         let is_state = i < d;
-        let series = |r: &crate::control::mpc::ClosedLoop| loop_series(r, i, dt);
+        let series = |r: &crate::control::closed_loop::ClosedLoop| loop_series(r, i, dt);
         let reference = if is_state {
             reference_line(target, d, i, steps, dt)
         } else {
