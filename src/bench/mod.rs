@@ -390,6 +390,43 @@ impl GramKernels {
     }
 }
 
+/// The dictionaries the Gram kernel lifts in the shader ([`Inputs::lifted`]): Legendre 3 on
+/// cable3's box, and Legendre 2 with cable3's switch values (5 times × degree 1) and
+/// integrals (9 times × degree 2).
+fn lifted_dictionaries(cable3: &Cable3) -> Result<Vec<(&'static str, Dictionary)>> {
+    // Legendre 2 with cable3's switch observables.
+    let switch_union = |form, times, degree| {
+        Dictionary::union(vec![
+            Dictionary::Polynomial(PolynomialDictionary::new(
+                cable3.bounds(),
+                PolynomialSpec::legendre(2),
+            )?),
+            Dictionary::Switch(SwitchDictionary::new(
+                cable3,
+                SwitchSpec {
+                    times,
+                    degree,
+                    form,
+                },
+            )?),
+        ])
+    };
+    Ok(vec![
+        (
+            "poly",
+            Dictionary::Polynomial(PolynomialDictionary::new(
+                cable3.bounds(),
+                PolynomialSpec::legendre(3),
+            )?),
+        ),
+        ("switch", switch_union(SwitchForm::Values, 5, 1)?),
+        (
+            "switch_integrals",
+            switch_union(SwitchForm::Integrals, 9, 2)?,
+        ),
+    ])
+}
+
 impl Inputs {
     /// The inputs of `config`'s cases, with `gpu`'s kernels when there is one.
     pub fn new(config: &BenchConfig, gpu: Option<&Gpu>) -> Result<Self> {
@@ -408,37 +445,7 @@ impl Inputs {
         let pendulum_integ = Integrator::for_system(&pendulum);
         let pendulum_rbf = RbfDictionary::halton(&pendulum, 100, RbfWidth::default())?;
         let halton = Halton::new(6)?;
-        // Legendre 2 with cable3's switch observables.
-        let switch_union = |form, times, degree| {
-            Dictionary::union(vec![
-                Dictionary::Polynomial(PolynomialDictionary::new(
-                    cable3.bounds(),
-                    PolynomialSpec::legendre(2),
-                )?),
-                Dictionary::Switch(SwitchDictionary::new(
-                    &cable3,
-                    SwitchSpec {
-                        times,
-                        degree,
-                        form,
-                    },
-                )?),
-            ])
-        };
-        let lifted = vec![
-            (
-                "poly",
-                Dictionary::Polynomial(PolynomialDictionary::new(
-                    cable3.bounds(),
-                    PolynomialSpec::legendre(3),
-                )?),
-            ),
-            ("switch", switch_union(SwitchForm::Values, 5, 1)?),
-            (
-                "switch_integrals",
-                switch_union(SwitchForm::Integrals, 9, 2)?,
-            ),
-        ];
+        let lifted = lifted_dictionaries(&cable3)?;
         // Kernels built once (their pipelines compile outside the timed runs).
         let shader_f64 = gpu.is_some_and(|g| g.context().summary().shader_f64);
         let reals: &[(Real, &str)] = if shader_f64 {

@@ -7,7 +7,7 @@ use burn::prelude::*;
 use super::adam::burn_adam;
 use super::model::EpochTrainer;
 use super::model::{read_f32, Network};
-use crate::config::Loss;
+use super::options::Loss;
 use crate::error::{Error, Result};
 
 /// Training pairs (autodiff device) and validation pairs (plain device) as f32 tensors.

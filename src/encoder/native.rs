@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use super::adam::Adam;
 use super::model::EpochTrainer;
 use super::model::{Network, Params};
-use crate::config::Loss;
+use super::options::Loss;
 use crate::error::{Error, Result};
 use crate::kde::dense::gemm_f32;
 

@@ -9,8 +9,8 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::adam::Adam;
-use crate::config::Optimizer;
-use crate::config::VarproConfig;
+use super::options::Optimizer;
+use super::options::VarproConfig;
 use crate::error::{Error, Result};
 
 /// A function with its gradient, and a validation error of each point it evaluates.
@@ -330,8 +330,8 @@ fn line_search<P: Problem>(
 
 #[cfg(test)]
 mod tests {
+    use super::super::options::Objective;
     use super::*;
-    use crate::config::Objective;
 
     /// A quadratic whose validation error falls until step `k` and rises after it.
     struct Bowl {

@@ -29,8 +29,8 @@ use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use super::model::HostEncoder;
+pub use super::options::{Objective, Optimizer};
 use super::trainable::Trainable;
-pub use crate::config::{Objective, Optimizer};
 use crate::error::Result;
 use crate::kde::{default_block, solve, Factor, KdeOptions, Koopman, QrReducer};
 
