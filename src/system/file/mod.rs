@@ -35,7 +35,9 @@
 //! and every rule are in `docs/systems.md`.
 
 pub mod expr;
+pub mod func;
 pub mod program;
+pub mod scope;
 pub mod wgsl;
 
 pub use expr::{MAX_DEPTH, MAX_NODES};
@@ -46,7 +48,9 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use toml::Spanned;
 
-use self::program::{Def, DefKind, ExprError, Func, Program, Resolved, Scope, Uses};
+use self::func::Func;
+use self::program::Program;
+use self::scope::{Def, DefKind, ExprError, Resolved, Scope, Uses};
 use super::{
     mode_from_values, Interval, Lanes, Mode, System, SystemOptions, Wgsl, LANES, MAX_SUBSTEPS,
     PROBE_POINTS,
@@ -135,8 +139,8 @@ const RESERVED: &[&str] = &[
     "public",
     "select",
     "bitcast",
-    program::ON,
-    program::PI,
+    scope::ON,
+    scope::PI,
 ];
 
 /// A system file as written (spans are byte ranges in the file).

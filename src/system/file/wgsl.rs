@@ -13,7 +13,8 @@
 use std::fmt::Write;
 
 use super::expr::BinOp;
-use super::program::{Func, Resolved, Scope};
+use super::func::Func;
+use super::scope::{Resolved, Scope};
 
 /// Inputs the GPU kernels can hold (`held_input` in `shaders/system.wgsl`).
 pub const MAX_GPU_INPUTS: usize = 4;
