@@ -20,7 +20,7 @@
 //! - **experiments** ([`experiment`]), the one place stages are composed, with typed
 //!   configurations ([`config`]): EDMD, B-KDE runs, fits with inputs, control;
 //! - **outputs** ([`report`]: atomic run directories, typed `metrics.json`, figures,
-//!   summaries) and the bench ([`mod@bench`]). The `bkde` command line is one front-end on top.
+//!   summaries) and the bench (`bench`, feature `bench`). The `bkde` command line is one front-end on top.
 //!
 //! ```
 //! use bkde::backend::reduce;
@@ -58,23 +58,30 @@
 //! # Ok::<(), bkde::Error>(())
 //! ```
 
-// The layers, bottom up (nothing imports from a layer above it).
+// The foundations every layer uses.
+pub mod error;
+pub mod util;
+
+// The stages, each testable alone (docs/architecture.md gives what each holds).
 pub mod backend;
-pub mod bench;
-pub mod config;
 pub mod control;
 pub mod data;
 pub mod encoder;
-pub mod error;
-pub mod experiment;
 pub mod fit;
 pub mod integrate;
 pub mod kde;
 pub mod observables;
-pub mod report;
 pub mod sampling;
 pub mod system;
-pub mod util;
+
+// The experiments, the one place stages are composed, and their configurations.
+pub mod config;
+pub mod experiment;
+
+// Outputs, and the benchmark cases (feature `bench`, on with the command line).
+#[cfg(feature = "bench")]
+pub mod bench;
+pub mod report;
 
 pub use backend::cpu::Cpu;
 pub use backend::Compute;
