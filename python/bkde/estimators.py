@@ -336,26 +336,24 @@ class EDMD(_Model):
 
     @property
     def diagnostics_(self) -> dict:
-        return json.loads(self._model().diagnostics_json())
+        return self._model().diagnostics()
 
     @property
     def selection_(self) -> Optional[dict]:
-        s = self._model().selection_json()
-        return None if s is None else json.loads(s)
+        return self._model().selection()
 
     @property
     def training_(self) -> Optional[dict]:
         """The training of the dictionary's parameters: objective and held-out error per step."""
-        s = self._model().training_json()
-        return None if s is None else json.loads(s)
+        return self._model().training()
 
     @property
     def config_(self) -> dict:
-        return json.loads(self._model().config_json())
+        return self._model().config()
 
     @property
     def timings_(self) -> dict:
-        return json.loads(self._model().timings_json())
+        return self._model().timings()
 
     @property
     def dictionary_(self) -> str:
@@ -461,13 +459,12 @@ class BKDE(_Model):
     @property
     def info_(self) -> dict:
         """``model.json``: the system, the state names, the architecture, the method."""
-        return json.loads(self._model().info_json())
+        return self._model().info()
 
     @property
     def metrics_(self) -> Optional[dict]:
         """The run's ``metrics.json`` (validation errors per method, timings, the solves)."""
-        m = self._model().metrics_json()
-        return None if m is None else json.loads(m)
+        return self._model().metrics()
 
     @property
     def config_(self) -> Optional[str]:
@@ -498,8 +495,7 @@ class BKDE(_Model):
     @property
     def inputs_(self) -> Optional[list]:
         """Per method of a fit with inputs made here: its training error and MAE per step."""
-        m = self._model().inputs_json()
-        return None if m is None else json.loads(m)
+        return self._model().inputs()
 
     @property
     def system_(self) -> Optional[System]:
@@ -653,7 +649,7 @@ class EDMDc(_Lifted):
 
     @property
     def diagnostics_(self) -> dict:
-        return json.loads(self._model().diagnostics_json())
+        return self._model().diagnostics()
 
     @property
     def system_(self) -> System:

@@ -122,9 +122,19 @@ pub(crate) fn matrix<'py>(
     rows.into_pyarray(py).reshape([r, c])
 }
 
-/// The JSON of a serialisable value.
-pub(crate) fn json(v: &impl serde::Serialize) -> PyResult<String> {
-    serde_json::to_string(v).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+/// A serialisable value as Python objects (dicts, lists, numbers, strings; non-finite
+/// numbers as `None`): how results cross the binding.
+pub(crate) fn to_python(py: Python<'_>, v: &impl serde::Serialize) -> PyResult<Py<PyAny>> {
+    let text = serde_json::to_string(v).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    Ok(py.import("json")?.call_method1("loads", (text,))?.unbind())
+}
+
+/// An optional serialisable value as Python objects, `None` as `None`.
+pub(crate) fn to_python_opt<T: serde::Serialize>(
+    py: Python<'_>,
+    v: Option<&T>,
+) -> PyResult<Option<Py<PyAny>>> {
+    v.map(|v| to_python(py, v)).transpose()
 }
 
 /// Input sequences `n x steps x p` as values (`[trajectory][step][input]`).

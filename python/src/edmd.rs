@@ -12,7 +12,7 @@ use bkde::report::model::{Lift, ModelInfo};
 use bkde::report::OutputDir;
 use bkde::sampling::SampleRequest;
 use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 use crate::{arrays::*, device::*, errors::*, progress::*, system::*};
@@ -244,40 +244,29 @@ impl PyEdmdModel {
         eigenvalues(py, &self.fit.model.a)
     }
 
-    /// The solve's diagnostics (JSON): rank, cut-off, condition, training error.
-    fn diagnostics_json(&self) -> PyResult<String> {
-        serde_json::to_string(&self.fit.model.diagnostics)
-            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    /// The solve's diagnostics: rank, cut-off, condition, training error.
+    fn diagnostics(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+        to_python(py, &self.fit.model.diagnostics)
     }
 
-    /// The selection's table and choice (JSON), when it ran.
-    fn selection_json(&self) -> PyResult<Option<String>> {
-        self.fit
-            .selection
-            .as_ref()
-            .map(serde_json::to_string)
-            .transpose()
-            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    /// The selection's table and choice, when it ran.
+    fn selection(&self, py: Python<'_>) -> PyResult<Option<Py<PyAny>>> {
+        to_python_opt(py, self.fit.selection.as_ref())
     }
 
-    /// The training of the dictionary's parameters (JSON), when it ran.
-    fn training_json(&self) -> PyResult<Option<String>> {
-        self.fit
-            .training
-            .as_ref()
-            .map(serde_json::to_string)
-            .transpose()
-            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    /// The training of the dictionary's parameters, when it ran.
+    fn training(&self, py: Python<'_>) -> PyResult<Option<Py<PyAny>>> {
+        to_python_opt(py, self.fit.training.as_ref())
     }
 
-    /// The configuration fitted (JSON), with a selection's choice.
-    fn config_json(&self) -> PyResult<String> {
-        serde_json::to_string(&self.fit.config).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    /// The configuration fitted, with a selection's choice.
+    fn config(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+        to_python(py, &self.fit.config)
     }
 
-    /// Seconds per stage (JSON).
-    fn timings_json(&self) -> PyResult<String> {
-        serde_json::to_string(&self.fit.timings).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    /// Seconds per stage.
+    fn timings(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+        to_python(py, &self.fit.timings)
     }
 
     /// The dictionary, e.g. `rbf 100 x4`.

@@ -222,13 +222,14 @@ impl PyInputModel {
         eigenvalues(py, &self.a)
     }
 
-    fn diagnostics_json(&self) -> PyResult<String> {
-        json(&self.diagnostics)
+    /// The solve's diagnostics: rank, cut-off, condition, training error.
+    fn diagnostics(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+        to_python(py, &self.diagnostics)
     }
 
-    /// What the stabilisation did (JSON), when asked.
-    fn stable_json(&self) -> PyResult<Option<String>> {
-        self.stable.as_ref().map(json).transpose()
+    /// What the stabilisation did, when asked.
+    fn stable(&self, py: Python<'_>) -> PyResult<Option<Py<PyAny>>> {
+        to_python_opt(py, self.stable.as_ref())
     }
 
     #[getter]

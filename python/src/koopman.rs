@@ -334,15 +334,15 @@ impl PyKoopmanModel {
         eigenvalues(py, &self.a)
     }
 
-    /// `model.json`: the system, the state names, the architecture, the method.
-    fn info_json(&self) -> PyResult<String> {
-        json(&self.info)
+    /// `model.json`: the system, the state names, the observables, the method.
+    fn info(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+        to_python(py, &self.info)
     }
 
     /// The run's `metrics.json` (a B-KDE run fitted here), else `None`.
-    fn metrics_json(&self) -> PyResult<Option<String>> {
+    fn metrics(&self, py: Python<'_>) -> PyResult<Option<Py<PyAny>>> {
         match self.run.as_deref() {
-            Some(Fitted::Bkde(r)) => json(&BkdeMetrics::from(r)).map(Some),
+            Some(Fitted::Bkde(r)) => to_python(py, &BkdeMetrics::from(r)).map(Some),
             _ => Ok(None),
         }
     }
@@ -355,9 +355,9 @@ impl PyKoopmanModel {
         }
     }
 
-    /// Open-loop errors of each method with inputs (JSON: `method`, MAE per step), for a
-    /// fit with inputs made here.
-    fn inputs_json(&self) -> PyResult<Option<String>> {
+    /// Open-loop errors of each method with inputs (`method`, MAE per step), for a fit with
+    /// inputs made here.
+    fn inputs(&self, py: Python<'_>) -> PyResult<Option<Py<PyAny>>> {
         match self.run.as_deref() {
             Some(Fitted::Inputs(r, _)) => {
                 let rows: Vec<serde_json::Value> = r
@@ -377,7 +377,7 @@ impl PyKoopmanModel {
                         })
                     })
                     .collect();
-                json(&rows).map(Some)
+                to_python(py, &rows).map(Some)
             }
             _ => Ok(None),
         }

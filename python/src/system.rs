@@ -364,9 +364,9 @@ impl PySystem {
             .collect()
     }
 
-    /// The system's parameters as JSON (what metrics record).
-    fn params_json(&self) -> String {
-        self.sys.params().to_string()
+    /// The system's parameters (what metrics record).
+    fn params(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+        to_python(py, &self.sys.params())
     }
 
     /// `H(x)` of each state of `x` (`n x d`).
