@@ -50,13 +50,7 @@ fn fit_and_save(dir: &std::path::Path) -> bkde::Result<PathBuf> {
     )?;
     let (a, b) = fit.pair();
     let (names, bounds) = bkde::control::input_box(sys.as_ref());
-    let mut info = ModelInfo::of_dictionary(
-        spec,
-        sys.params(),
-        sys.state_names().iter().map(|n| n.to_string()).collect(),
-        fit.dictionary.dim(),
-        "edmd",
-    );
+    let mut info = ModelInfo::of_dictionary_on(spec, sys.as_ref(), fit.dictionary.dim(), "edmd");
     info.inputs = Some(InputInfo {
         names,
         bounds,

@@ -207,10 +207,9 @@ impl PyEdmdModel {
     /// --model path`, `bkde fit-inputs` and `bkde.load` read it. Returns where it is.
     fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<PathBuf> {
         let s = self.system.get();
-        let info = ModelInfo::of_dictionary(
+        let info = ModelInfo::of_dictionary_on(
             s.spec.clone(),
-            s.sys.params(),
-            s.sys.state_names().iter().map(|n| n.to_string()).collect(),
+            s.sys.as_ref(),
             self.fit.dictionary.dim(),
             "edmd",
         );

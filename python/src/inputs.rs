@@ -168,10 +168,9 @@ impl PyInputModel {
     fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<PathBuf> {
         let s = self.system.get();
         let (names, bounds) = bkde::control::input_box(s.sys.as_ref());
-        let mut info = ModelInfo::of_dictionary(
+        let mut info = ModelInfo::of_dictionary_on(
             s.spec.clone(),
-            s.sys.params(),
-            s.sys.state_names().iter().map(|n| n.to_string()).collect(),
+            s.sys.as_ref(),
             self.dictionary.dim(),
             "edmd",
         );

@@ -271,10 +271,9 @@ impl PyMpc {
         let s = system.get();
         let model = self.mpc.model();
         let settings = self.mpc.settings();
-        let mut info = ModelInfo::of_dictionary(
+        let mut info = ModelInfo::of_dictionary_on(
             s.spec.clone(),
-            s.sys.params(),
-            s.sys.state_names().iter().map(|n| n.to_string()).collect(),
+            s.sys.as_ref(),
             self.lift.dim(),
             &self.method,
         );

@@ -159,6 +159,18 @@ impl ModelInfo {
         }
     }
 
+    /// [`ModelInfo::of_dictionary`] with the parameters and state names of `sys`, the system
+    /// `system` names.
+    pub fn of_dictionary_on(
+        system: SystemSpec,
+        sys: &dyn crate::system::System,
+        dim: usize,
+        method: &str,
+    ) -> Self {
+        let names = sys.state_names().iter().map(|n| n.to_string()).collect();
+        Self::of_dictionary(system, sys.params(), names, dim, method)
+    }
+
     /// The overrides of the system the model was made on, from `system_params` (`dt`, `b`,
     /// `u_max`; absent ones take the defaults): the commands that run the true system
     /// (`fit-inputs`, `control`) run that one, not the default plant.
