@@ -20,7 +20,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::{read_npy, write_json, write_npy};
+use super::{file_error, read_saved_npy, write_json, write_npy};
 use crate::encoder::HostEncoder;
 use crate::error::{Error, Result};
 use crate::observables::dictionary::Dictionary;
@@ -139,14 +139,6 @@ pub fn save(dir: &Path, dict: &Dictionary) -> Result<()> {
     write_json(&dir.join(DICTIONARY_FILE), &file)
 }
 
-/// An [`Error::File`] about `path`.
-fn bad(path: &Path, message: impl Into<String>) -> Error {
-    Error::File {
-        path: path.to_path_buf(),
-        message: message.into(),
-    }
-}
-
 /// The dictionary saved in `dir` by [`save`], for the system `sys` (the model's: its
 /// state dimension, and the switching functions of switch observables). Every error
 /// names the file it is about.
@@ -154,9 +146,9 @@ pub fn load(dir: &Path, sys: &dyn System) -> Result<Dictionary> {
     let path = dir.join(DICTIONARY_FILE);
     let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
     let file: DictionaryFile = serde_json::from_str(&text)
-        .map_err(|e| bad(&path, format!("not a bkde dictionary description ({e})")))?;
+        .map_err(|e| file_error(&path, format!("not a bkde dictionary description ({e})")))?;
     if file.format != DICTIONARY_FORMAT {
-        return Err(bad(
+        return Err(file_error(
             &path,
             format!(
                 "dictionary format `{}` (expected `{DICTIONARY_FORMAT}`)",
@@ -166,7 +158,7 @@ pub fn load(dir: &Path, sys: &dyn System) -> Result<Dictionary> {
     }
     let d = sys.dim();
     if file.state_dim != d {
-        return Err(bad(
+        return Err(file_error(
             &path,
             format!(
                 "a dictionary of {} states, the {} system has {d}",
@@ -176,22 +168,22 @@ pub fn load(dir: &Path, sys: &dyn System) -> Result<Dictionary> {
         ));
     }
     if file.parts.is_empty() {
-        return Err(bad(&path, "no parts"));
+        return Err(file_error(&path, "no parts"));
     }
     let mut parts = Vec::with_capacity(file.parts.len());
     for part in &file.parts {
         let built = load_part(dir, part, sys).map_err(|e| match e {
             e @ Error::File { .. } => e,
-            e => bad(&path, e.to_string()),
+            e => file_error(&path, e.to_string()),
         })?;
         parts.push(built);
     }
     let dict = match parts.len() {
         1 => parts.remove(0),
-        _ => Dictionary::union(parts).map_err(|e| bad(&path, e.to_string()))?,
+        _ => Dictionary::union(parts).map_err(|e| file_error(&path, e.to_string()))?,
     };
     if dict.dim() != file.dim {
-        return Err(bad(
+        return Err(file_error(
             &path,
             format!("its parts lift to {}, it says {}", dict.dim(), file.dim),
         ));
@@ -209,26 +201,12 @@ fn load_part(dir: &Path, part: &Part, sys: &dyn System) -> Result<Dictionary> {
             .file_name()
             .is_some_and(|f| f == std::ffi::OsStr::new(name));
         if !plain {
-            return Err(bad(
+            return Err(file_error(
                 &dir.join(DICTIONARY_FILE),
                 format!("data file `{name}` is not a file name beside it"),
             ));
         }
-        let path = dir.join(name);
-        let (r, c, values) = read_npy(&path)?;
-        if c != cols || rows.is_some_and(|n| n != r) {
-            return Err(bad(
-                &path,
-                format!(
-                    "the array is {r}x{c}, expected {}x{cols}",
-                    rows.map_or("n".to_string(), |n| n.to_string())
-                ),
-            ));
-        }
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return Err(bad(&path, format!("non-finite entry {i}: {}", values[i])));
-        }
-        Ok(values)
+        read_saved_npy(&dir.join(name), rows, cols, "")
     };
     Ok(match part {
         Part::Rbf {

@@ -24,6 +24,40 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 
+/// An [`Error::File`] about `path`.
+pub(crate) fn file_error(path: &Path, message: impl Into<String>) -> Error {
+    Error::File {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// The values of the f64 `.npy` file `path` of a saved model, row-major: `cols` columns and,
+/// when given, `rows` rows (`what_rows` says where that count comes from), every value
+/// finite. Every error names the file.
+pub(crate) fn read_saved_npy(
+    path: &Path,
+    rows: Option<usize>,
+    cols: usize,
+    what_rows: &str,
+) -> Result<Vec<f64>> {
+    let (r, c, values) = read_npy(path)?;
+    if c != cols || rows.is_some_and(|n| n != r) {
+        let rows = rows.map_or("n".to_string(), |n| n.to_string());
+        return Err(file_error(
+            path,
+            format!("the array is {r}x{c}, expected {rows}x{cols}{what_rows}"),
+        ));
+    }
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(file_error(
+            path,
+            format!("non-finite entry {i}: {}", values[i]),
+        ));
+    }
+    Ok(values)
+}
+
 /// Writes a matrix as a row-major f64 `.npy` file.
 pub fn write_matrix_npy(path: &Path, a: &nalgebra::DMatrix<f64>) -> Result<()> {
     write_npy(path, a.nrows(), a.ncols(), a.transpose().as_slice())

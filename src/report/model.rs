@@ -24,7 +24,7 @@ use burn::store::ModuleRecord;
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
-use super::{read_npy, write_atomic, write_json, write_matrix_npy};
+use super::{file_error, write_atomic, write_json, write_matrix_npy};
 use crate::encoder::model::{HostEncoder, Network};
 use crate::error::{Error, Result};
 use crate::observables::dictionary::Dictionary;
@@ -108,6 +108,18 @@ pub struct InputInfo {
     /// `[B_0 … B_{p-1} B]`, `m x p (m + 1)`). Absent: linear.
     #[serde(default, skip_serializing_if = "is_linear")]
     pub class: crate::control::ModelClass,
+}
+
+impl InputInfo {
+    /// The inputs of `sys` (names and box, [`crate::control::input_box`]) entering as `class`.
+    pub fn of_system(sys: &dyn crate::system::System, class: crate::control::ModelClass) -> Self {
+        let (names, bounds) = crate::control::input_box(sys);
+        Self {
+            names,
+            bounds,
+            class,
+        }
+    }
 }
 
 fn is_linear(class: &crate::control::ModelClass) -> bool {
@@ -263,7 +275,7 @@ pub fn save(
         let name = path
             .file_name()
             .map(std::path::PathBuf::from)
-            .ok_or_else(|| bad(path, "a system file path without a file name".into()))?;
+            .ok_or_else(|| file_error(path, "a system file path without a file name"))?;
         let text = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         write_atomic(&dir.join(&name), &text)?;
         info.system = SystemSpec::File(name);
@@ -284,7 +296,7 @@ fn model_system_file(dir: &Path, info_path: &Path, named: &Path) -> Result<std::
     };
     let regular = std::fs::metadata(&path).is_ok_and(|m| m.is_file());
     if !regular || path.extension().is_none_or(|e| e != "toml") {
-        return Err(bad(
+        return Err(file_error(
             info_path,
             format!(
                 "names the system file {}, which is not a regular .toml file{}",
@@ -355,7 +367,7 @@ pub fn load_for(path: &Path, system: Option<&SystemSpec>) -> Result<LoadedModel>
     };
     let m = observables.dim();
     if m != info.dim {
-        return Err(bad(
+        return Err(file_error(
             &info_path,
             format!("says {} observables, its dictionary lifts to {m}", info.dim),
         ));
@@ -418,14 +430,6 @@ impl LoadedModel {
     }
 }
 
-/// An [`Error::File`] about `path`.
-fn bad(path: &Path, message: String) -> Error {
-    Error::File {
-        path: path.to_path_buf(),
-        message,
-    }
-}
-
 /// `model.json`, checked: its format, and state names that are its system's (`given`, or
 /// the one it names).
 fn read_info(
@@ -434,7 +438,7 @@ fn read_info(
 ) -> Result<(ModelInfo, Box<dyn crate::system::System>)> {
     let text = std::fs::read_to_string(info_path).map_err(|e| Error::io(info_path, e))?;
     let not_model =
-        |e: serde_json::Error| bad(info_path, format!("not a bkde model description ({e})"));
+        |e: serde_json::Error| file_error(info_path, format!("not a bkde model description ({e})"));
     let mut value: serde_json::Value = serde_json::from_str(&text).map_err(not_model)?;
     if let Some(given) = given {
         let named = value
@@ -447,7 +451,7 @@ fn read_info(
             _ => false,
         };
         if named != given.to_string() && !same_file {
-            return Err(bad(
+            return Err(file_error(
                 info_path,
                 format!("a model of the {named} system, not of {given}"),
             ));
@@ -466,7 +470,7 @@ fn read_info(
         info.system = SystemSpec::File(model_system_file(dir, info_path, named)?);
     }
     if info.format != MODEL_FORMAT {
-        return Err(bad(
+        return Err(file_error(
             info_path,
             format!("model format `{}` (expected `{MODEL_FORMAT}`)", info.format),
         ));
@@ -474,9 +478,9 @@ fn read_info(
     let sys = info
         .system_options()
         .and_then(|opts| info.system.build(opts))
-        .map_err(|e| bad(info_path, e.to_string()))?;
+        .map_err(|e| file_error(info_path, e.to_string()))?;
     if info.state_names != sys.state_names() {
-        return Err(bad(
+        return Err(file_error(
             info_path,
             format!(
                 "state names {:?} are not those of the {} system ({:?})",
@@ -493,16 +497,16 @@ fn read_info(
 fn read_encoder(bpk: &Path, info: &ModelInfo) -> Result<HostEncoder> {
     let d = info.state_names.len();
     let device = Device::flex();
-    let net = Network::new(d, &info.hidden, &device).map_err(|e| bad(bpk, e.to_string()))?;
+    let net = Network::new(d, &info.hidden, &device).map_err(|e| file_error(bpk, e.to_string()))?;
     let bytes = std::fs::read(bpk).map_err(|e| Error::io(bpk, e))?;
     let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
-        .map_err(|e| bad(bpk, format!("not a burn record ({e})")))?;
+        .map_err(|e| file_error(bpk, format!("not a burn record ({e})")))?;
     let net = net
         .try_load_record(record)
-        .map_err(|e| bad(bpk, format!("does not fit model.json's network ({e})")))?;
-    let encoder = net.to_host().map_err(|e| bad(bpk, e.to_string()))?;
+        .map_err(|e| file_error(bpk, format!("does not fit model.json's network ({e})")))?;
+    let encoder = net.to_host().map_err(|e| file_error(bpk, e.to_string()))?;
     if encoder.state_dim() != d || encoder.hidden() != info.hidden || encoder.dim() != info.dim {
-        return Err(bad(
+        return Err(file_error(
             bpk,
             format!(
                 "the encoder is {} -> {:?} -> {}, model.json says {d} -> {:?} -> {}",
@@ -517,22 +521,12 @@ fn read_encoder(bpk: &Path, info: &ModelInfo) -> Result<HostEncoder> {
     Ok(encoder)
 }
 
-/// A finite `rows x cols` matrix from the `.npy` file `path` (`rows`: the encoder's lifted
+/// A finite `rows x cols` matrix from the `.npy` file `path` (`rows`: the observables'
 /// dimension).
 fn read_matrix(path: &Path, rows: usize, cols: usize) -> Result<DMatrix<f64>> {
-    let (r, c, a) = read_npy(path)?;
-    if (r, c) != (rows, cols) {
-        return Err(bad(
-            path,
-            format!(
-                "the matrix is {r}x{c}, expected {rows}x{cols} (the observables lift to {rows})"
-            ),
-        ));
-    }
-    if let Some(i) = a.iter().position(|v| !v.is_finite()) {
-        return Err(bad(path, format!("non-finite entry {i}: {}", a[i])));
-    }
-    Ok(DMatrix::from_row_slice(r, c, &a))
+    let hint = format!(" (the observables lift to {rows})");
+    let a = super::read_saved_npy(path, Some(rows), cols, &hint)?;
+    Ok(DMatrix::from_row_slice(rows, cols, &a))
 }
 
 /// `model.json`'s inputs: those of the system, in a box that is not empty.
@@ -551,7 +545,7 @@ fn check_inputs(
             .zip(sys.input_names())
             .any(|(a, b)| a != b)
     {
-        return Err(bad(
+        return Err(file_error(
             info_path,
             format!(
                 "inputs {:?} are not those of the {} system ({:?})",
@@ -566,7 +560,7 @@ fn check_inputs(
         .iter()
         .find(|b| !(b.lo.is_finite() && b.hi.is_finite() && b.lo <= b.hi))
     {
-        return Err(bad(
+        return Err(file_error(
             info_path,
             format!("the input box [{}, {}] is empty", b.lo, b.hi),
         ));
@@ -577,7 +571,7 @@ fn check_inputs(
         .iter()
         .find(|b| b.lo.abs() > limit || b.hi.abs() > limit)
     {
-        return Err(bad(
+        return Err(file_error(
             info_path,
             format!("the input box [{}, {}] reaches past ±{limit:e}", b.lo, b.hi),
         ));
