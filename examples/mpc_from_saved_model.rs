@@ -49,13 +49,8 @@ fn fit_and_save(dir: &std::path::Path) -> bkde::Result<PathBuf> {
         &Silent,
     )?;
     let (a, b) = fit.pair();
-    let (names, bounds) = bkde::control::input_box(sys.as_ref());
     let mut info = ModelInfo::of_dictionary_on(spec, sys.as_ref(), fit.dictionary.dim(), "edmd");
-    info.inputs = Some(InputInfo {
-        names,
-        bounds,
-        class: config.model_class,
-    });
+    info.inputs = Some(InputInfo::of_system(sys.as_ref(), config.model_class));
     let out = OutputDir::create_replacing(dir, "fit-inputs", true)?;
     let committed = write_model_only(
         out,

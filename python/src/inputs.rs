@@ -167,18 +167,16 @@ impl PyInputModel {
     /// is.
     fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<PathBuf> {
         let s = self.system.get();
-        let (names, bounds) = bkde::control::input_box(s.sys.as_ref());
         let mut info = ModelInfo::of_dictionary_on(
             s.spec.clone(),
             s.sys.as_ref(),
             self.dictionary.dim(),
             "edmd",
         );
-        info.inputs = Some(bkde::report::model::InputInfo {
-            names,
-            bounds,
-            class: self.class,
-        });
+        info.inputs = Some(bkde::report::model::InputInfo::of_system(
+            s.sys.as_ref(),
+            self.class,
+        ));
         let config = serde_json::json!({
             "dictionary": self.label,
             "model_class": self.class,

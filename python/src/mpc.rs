@@ -277,10 +277,10 @@ impl PyMpc {
             self.lift.dim(),
             &self.method,
         );
+        // The box it controls in, which may be narrower than the system's.
         info.inputs = Some(InputInfo {
-            names: s.sys.input_names().iter().map(|n| n.to_string()).collect(),
             bounds: settings.bounds.clone(),
-            class: model.class,
+            ..InputInfo::of_system(s.sys.as_ref(), model.class)
         });
         let config = serde_json::json!({
             "mpc": settings,

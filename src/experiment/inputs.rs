@@ -105,11 +105,7 @@ impl InputsConfig {
                 "a finite number > 0",
             ));
         }
-        if let Some(rho) = self.stabilize {
-            if !(rho.is_finite() && rho > 0.0) {
-                return Err(Error::invalid("rho_max", rho, "a finite number > 0"));
-            }
-        }
+        check_rho_max(self.stabilize)?;
         if self.model_class != ModelClass::Linear {
             if self.kde.solver != crate::kde::Solver::Qr {
                 return Err(Error::Config(format!(
@@ -119,6 +115,16 @@ impl InputsConfig {
             }
         }
         Ok(())
+    }
+}
+
+/// The largest eigenvalue modulus a stable pair is asked for, when one is: finite, > 0.
+fn check_rho_max(rho: Option<f64>) -> Result<()> {
+    match rho {
+        Some(rho) if !(rho.is_finite() && rho > 0.0) => {
+            Err(Error::invalid("rho_max", rho, "a finite number > 0"))
+        }
+        _ => Ok(()),
     }
 }
 
@@ -431,11 +437,7 @@ pub fn fit_fixed(
         rcond: config.rcond,
     }
     .validated()?;
-    if let Some(rho) = config.stabilize {
-        if !(rho.is_finite() && rho > 0.0) {
-            return Err(Error::invalid("rho_max", rho, "a finite number > 0"));
-        }
-    }
+    check_rho_max(config.stabilize)?;
     let source = PairSource {
         samples: config.samples,
         halton_start: config.halton_start,

@@ -292,23 +292,13 @@ impl RbfDictionary {
         if d == 0 || d > MAX_STATE_DIM {
             return Err(Error::invalid("rbf state dimension", d, "1 to 32"));
         }
-        if centres.is_empty() || !centres.len().is_multiple_of(d) {
-            return Err(Error::invalid(
-                "rbf centres",
-                centres.len(),
-                "a non-empty multiple of the state dimension",
-            ));
-        }
-        if !(sigma.is_finite() && sigma > 0.0) {
-            return Err(Error::invalid("rbf width", sigma, "a finite number > 0"));
-        }
-        Ok(Self {
-            lo: bounds.iter().map(|b| b.lo).collect(),
-            inv_width: bounds.iter().map(|b| 1.0 / b.width()).collect(),
+        Self::from_normalisation(
+            bounds.iter().map(|b| b.lo).collect(),
+            bounds.iter().map(|b| 1.0 / b.width()).collect(),
             centres,
             sigma,
-            kernel: RbfKernel::Gaussian,
-        })
+            RbfKernel::Gaussian,
+        )
     }
 
     /// The same box and kernel with other normalised centres (as many) and width `σ`.

@@ -84,7 +84,6 @@ pub fn saved_model(run: &InputRun, sys: &dyn System) -> (Dictionary, ModelInfo) 
         }
         _ => (ObservablesKind::Dictionary, Vec::new()),
     };
-    let (names, bounds) = crate::control::input_box(sys);
     let info = ModelInfo {
         format: MODEL_FORMAT.into(),
         system: run.system.clone(),
@@ -96,11 +95,7 @@ pub fn saved_model(run: &InputRun, sys: &dyn System) -> (Dictionary, ModelInfo) 
         method: kept.kind().key().into(),
         failure: None,
         stable: None,
-        inputs: Some(InputInfo {
-            names,
-            bounds,
-            class: run.config.model_class,
-        }),
+        inputs: Some(InputInfo::of_system(sys, run.config.model_class)),
     };
     (observables, info)
 }
