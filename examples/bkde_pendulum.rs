@@ -9,22 +9,16 @@
 use std::time::Instant;
 
 use bkde::config::Preset;
-use bkde::encoder::TrainDevice;
+use bkde::experiment::Env;
 use bkde::report::summary::RunSummary;
-use bkde::util::progress::Silent;
 
 fn main() -> bkde::Result<()> {
     let mut config = Preset::PendulumQuick.config();
     config.pretrain.epochs = 10;
     let t = Instant::now();
-    let run = bkde::experiment::bkde::run(
-        &config,
-        &bkde::Cpu,
-        &TrainDevice::cpu(),
-        None,
-        None,
-        &Silent,
-    )?;
+    // Everything on the CPU (the f64 reference), training on burn's CPU backend; a
+    // progress bar or a GPU would go in the environment.
+    let run = bkde::experiment::bkde::run(&config.into(), &Env::cpu())?;
     let seconds = t.elapsed().as_secs_f64();
     println!("{}", RunSummary { run: &run, seconds });
     Ok(())

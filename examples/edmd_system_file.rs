@@ -10,13 +10,12 @@
 use std::time::Instant;
 
 use bkde::experiment::edmd::{self, EdmdConfig};
-use bkde::experiment::{DictionaryArgs, DictionaryKind, Validation};
+use bkde::experiment::{DictionaryArgs, DictionaryKind, Env, Validation};
 use bkde::fit::eval::{predict, Model, Rollout};
 use bkde::report::summary::EdmdSummary;
 use bkde::report::{model, write_edmd, OutputDir};
 use bkde::system::SystemSpec;
-use bkde::util::progress::Silent;
-use bkde::{Cpu, Observables};
+use bkde::Observables;
 
 fn main() -> bkde::Result<()> {
     let file = std::env::args().nth(1).unwrap_or_else(|| {
@@ -25,17 +24,14 @@ fn main() -> bkde::Result<()> {
     let spec = SystemSpec::File(file.into());
     let sys = spec.build(Default::default())?;
     let mut config = EdmdConfig::new(spec);
-    config.dictionary = DictionaryArgs {
-        kind: DictionaryKind::Legendre,
-        degree: 8,
-        ..Default::default()
-    }
-    .into_spec(sys.as_ref())?
-    .dictionary;
+    let mut args = DictionaryArgs::default();
+    args.kind = DictionaryKind::Legendre;
+    args.degree = 8;
+    config.dictionary = args.into_spec(sys.as_ref())?.dictionary;
     config.validation = Validation::Seeded { count: 64, seed: 1 };
 
     let t = Instant::now();
-    let run = edmd::run(&config, &Cpu, &Silent)?;
+    let run = edmd::run(&config, &Env::cpu())?;
     let seconds = t.elapsed().as_secs_f64();
     println!("{}", EdmdSummary { run: &run, seconds });
 

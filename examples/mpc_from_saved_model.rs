@@ -12,42 +12,25 @@ use std::path::PathBuf;
 
 use bkde::experiment::control::{self, ControlConfig};
 use bkde::experiment::inputs::{fit_fixed, FixedConfig};
-use bkde::experiment::{DictionaryArgs, DictionaryKind};
+use bkde::experiment::{DictionaryArgs, DictionaryKind, Env};
 use bkde::report::model::{self, InputInfo, Lift, ModelInfo};
 use bkde::report::summary::ControlSummary;
 use bkde::report::{write_model_only, OutputDir};
 use bkde::sampling::SampleRequest;
 use bkde::system::{SystemKind, SystemSpec};
-use bkde::util::progress::Silent;
-use bkde::{Cpu, Integrator, Observables};
+use bkde::Observables;
 
 /// Fits EDMD with inputs on the pendulum and saves it in `dir`.
 fn fit_and_save(dir: &std::path::Path) -> bkde::Result<PathBuf> {
     let spec = SystemSpec::Builtin(SystemKind::Pendulum);
     let sys = spec.build(Default::default())?;
-    let config = FixedConfig {
-        dictionary: DictionaryArgs {
-            kind: DictionaryKind::Legendre,
-            degree: 3,
-            angles: vec![0],
-            ..Default::default()
-        }
-        .into_spec(sys.as_ref())?
-        .dictionary,
-        samples: SampleRequest::Raw(20_000),
-        halton_start: 0,
-        data: None,
-        rcond: None,
-        model_class: Default::default(),
-        stabilize: None,
-    };
-    let fit = fit_fixed(
-        &Cpu,
-        sys.as_ref(),
-        &Integrator::for_system(sys.as_ref()),
-        &config,
-        &Silent,
-    )?;
+    let mut args = DictionaryArgs::default();
+    args.kind = DictionaryKind::Legendre;
+    args.degree = 3;
+    args.angles = vec![0];
+    let mut config = FixedConfig::new(spec.clone(), args.into_spec(sys.as_ref())?.dictionary);
+    config.samples = SampleRequest::Raw(20_000);
+    let fit = fit_fixed(&config, &Env::cpu())?;
     let (a, b) = fit.pair();
     let mut info = ModelInfo::of_dictionary_on(spec, sys.as_ref(), fit.dictionary.dim(), "edmd");
     info.inputs = Some(InputInfo::of_system(sys.as_ref(), config.model_class));
@@ -70,17 +53,17 @@ fn main() -> bkde::Result<()> {
     };
     let loaded = model::load(&path)?;
     let sys = loaded.info.system.build(loaded.info.system_options()?)?;
-    let integrator = Integrator::for_system(sys.as_ref());
     let mut target = vec![0.0; sys.dim()];
     target[0] = 1.0;
-    let config = ControlConfig::new(vec![0.0; sys.dim()], target, 60);
-    let run = control::run(
-        sys.as_ref(),
-        &integrator,
-        &loaded.control_model()?,
-        &config,
-        &Silent,
-    )?;
+    let mut config = ControlConfig::new(
+        loaded.info.system.clone(),
+        loaded.control_model()?,
+        vec![0.0; sys.dim()],
+        target,
+        60,
+    );
+    config.system_options = loaded.info.system_options()?;
+    let run = control::run(&config, &Env::cpu())?;
     println!(
         "{}",
         ControlSummary {

@@ -110,9 +110,25 @@ pub enum Error {
         limit_name: &'static str,
         limit: u64,
     },
+    /// Something the chosen device or observables cannot do (f64 kernels on an adapter
+    /// without `SHADER_F64`, B-KDE on a fixed dictionary): what was asked, why not, and
+    /// what to use instead, so a caller can fall back.
+    #[error("{what}: {why}: use {instead}")]
+    Unsupported {
+        what: String,
+        why: String,
+        instead: String,
+    },
+    /// Two settings that exclude each other were both given (or neither of two that one
+    /// is needed of): which, and what to give.
+    #[error("{given}: {expected}")]
+    Conflict { given: String, expected: String },
     /// A run configuration that cannot be read or resolved (TOML, `--set`).
     #[error("configuration: {0}")]
     Config(String),
+    /// A broken invariant of bkde itself, not of the input: a bug to report.
+    #[error("internal error (a bug in bkde; please report it): {0}")]
+    Internal(String),
     /// Training stopped: a non-finite loss, a diverging Koopman matrix, a burn failure.
     #[error("training: {0}")]
     Training(String),

@@ -44,16 +44,16 @@
 //! # Ok::<(), bkde::Error>(())
 //! ```
 //!
-//! The experiments take typed configurations:
+//! Every experiment is `run(&config, &env)`: a typed configuration holding all the run needs,
+//! and an [`experiment::Env`] holding the devices and the progress:
 //!
 //! ```no_run
 //! use bkde::config::Preset;
-//! use bkde::encoder::TrainDevice;
-//! use bkde::util::progress::Silent;
+//! use bkde::experiment::Env;
 //!
 //! let mut config = Preset::PendulumQuick.config();
 //! config.pretrain.epochs = 10;
-//! let run = bkde::experiment::bkde::run(&config, &bkde::Cpu, &TrainDevice::cpu(), None, None, &Silent)?;
+//! let run = bkde::experiment::bkde::run(&config.into(), &Env::cpu())?;
 //! println!("{}", bkde::report::summary::RunSummary { run: &run, seconds: 0.0 });
 //! # Ok::<(), bkde::Error>(())
 //! ```
@@ -95,10 +95,11 @@ pub use system::{System, SystemKind, SystemOptions};
 
 // The experiment layer's entry points and their configurations: what a program on the
 // library calls (examples/ shows each).
+pub use experiment::bkde::BkdeConfig;
 pub use experiment::bkde::{run as run_bkde, BkdeRun};
 pub use experiment::control::{run as run_control, ControlConfig, ControlRun};
 pub use experiment::edmd::{fit_model as fit_edmd, run as run_edmd, EdmdConfig, EdmdFit, EdmdRun};
 pub use experiment::inputs::{
     fit_fixed as fit_edmdc, run as run_inputs, FixedConfig, FixedFit, InputRun, InputsConfig,
 };
-pub use experiment::{DictionaryArgs, DictionarySpec};
+pub use experiment::{DictionaryArgs, DictionarySpec, Env};

@@ -6,8 +6,8 @@ mod common;
 use bkde::config::{Loss, Preset, RunConfig, TrainerKind};
 use bkde::encoder::model::Network;
 use bkde::encoder::trainer::one_step_errors;
-use bkde::encoder::TrainDevice;
 use bkde::experiment::bkde::BkdeRun;
+use bkde::experiment::Env;
 use bkde::experiment::{Failure, MethodKind};
 use bkde::fit::eval::{predict, Model, Rollout};
 use bkde::report::model;
@@ -40,8 +40,8 @@ fn tiny() -> RunConfig {
 }
 
 fn train(cfg: &RunConfig) -> BkdeRun {
-    cfg.validate().unwrap();
-    bkde::experiment::bkde::run(cfg, &Cpu, &TrainDevice::cpu(), None, None, &Silent).unwrap()
+    cfg.check().unwrap();
+    bkde::experiment::bkde::run(&cfg.clone().into(), &Env::cpu()).unwrap()
 }
 
 #[test]
@@ -425,10 +425,11 @@ fn the_phases_run_one_at_a_time_as_the_whole_run_does() {
     cfg.bkde.epochs = 0;
     cfg.rekde.every = 0;
     cfg.edmd.rbf = 0;
-    cfg.validate().unwrap();
-    let data = BkdeData::prepare(&cfg, &Cpu, None, &Silent).unwrap();
+    cfg.check().unwrap();
+    let (job, env) = (cfg.clone().into(), Env::cpu());
+    let data = BkdeData::prepare(&job, &env).unwrap();
     assert_eq!(data.validation.n_traj(), cfg.validation.count);
-    let mut run = Bkde::new(&cfg, &Cpu, &data, &TrainDevice::cpu(), None).unwrap();
+    let mut run = Bkde::new(&job, &data, &env).unwrap();
     assert_eq!(run.pretrain(&Silent).unwrap(), ControlFlow::Continue(()));
     assert_eq!(run.swap(&Silent).unwrap(), ControlFlow::Continue(()));
     run.evaluate(&Silent).unwrap();
@@ -457,6 +458,6 @@ fn the_phases_run_one_at_a_time_as_the_whole_run_does() {
     let kde = |r: &BkdeRun| r.method(MethodKind::Kde).unwrap().a.clone();
     assert_eq!(kde(&whole), kde(&phases));
     // Phases out of order are an error, not a panic.
-    let mut early = Bkde::new(&cfg, &Cpu, &data, &TrainDevice::cpu(), None).unwrap();
+    let mut early = Bkde::new(&job, &data, &env).unwrap();
     assert!(early.swap(&Silent).is_err());
 }

@@ -6,7 +6,6 @@ mod common;
 use bkde::backend::gpu::Gpu;
 use bkde::config::Preset;
 use bkde::encoder::model::{read_f32, Network};
-use bkde::util::progress::Silent;
 use bkde::Observables;
 use burn::prelude::*;
 
@@ -54,9 +53,10 @@ fn burn_trains_on_the_shared_wgpu_device_and_matches_the_host_copy() {
     cfg.validation.steps = 5;
     cfg.validation.horizon = Some(5);
     cfg.varpro.steps = 2;
-    cfg.validate().unwrap();
+    cfg.check().unwrap();
     let compute = Gpu::new(ctx.clone());
-    let run = bkde::experiment::bkde::run(&cfg, &compute, &train, None, None, &Silent).unwrap();
+    let env = bkde::experiment::Env::new(&compute).with_train(train.clone());
+    let run = bkde::experiment::bkde::run(&cfg.clone().into(), &env).unwrap();
     assert!(run.failure.is_none(), "{:?}", run.failure);
     // Two pretraining epochs, one B-KDE epoch, and the variable-projection steps (on the
     // host in f64 whatever the device) that ran before any early stop.

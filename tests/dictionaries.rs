@@ -5,13 +5,13 @@
 use bkde::backend::reduce;
 use bkde::experiment::edmd::{self, EdmdConfig};
 use bkde::experiment::select::SelectOptions;
+use bkde::experiment::Env;
 use bkde::experiment::{DictionarySpec, RbfSpec, TruthIntegrator, Validation};
 use bkde::integrate::RkMethod;
 use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::observables::polynomial::{IndexSet, PolyBasis, PolynomialDictionary, PolynomialSpec};
 use bkde::sampling::SampleRequest;
 use bkde::system::{Interval, SystemKind};
-use bkde::util::progress::Silent;
 use bkde::{Cpu, Observables};
 
 /// `x' = λ x, y' = μ y + c x²` (a polynomial map with the finite invariant span
@@ -103,8 +103,8 @@ fn small_config(validation_seed: u64) -> EdmdConfig {
 /// candidate refitted on every sample.
 #[test]
 fn the_selection_never_looks_at_the_validation_set() {
-    let a = edmd::run(&small_config(1), &Cpu, &Silent).unwrap();
-    let b = edmd::run(&small_config(99), &Cpu, &Silent).unwrap();
+    let a = edmd::run(&small_config(1), &Env::cpu()).unwrap();
+    let b = edmd::run(&small_config(99), &Env::cpu()).unwrap();
     let (sa, sb) = (a.selection.as_ref().unwrap(), b.selection.as_ref().unwrap());
     // Everything but the clock.
     let untimed = |s: &bkde::experiment::select::Selection| {
@@ -148,7 +148,7 @@ fn legendre_polynomials_on_rk8_pairs_reach_the_exact_flow() {
             substeps: None,
         };
         c.validation = Validation::Seeded { count: 64, seed: 7 };
-        edmd::run(&c, &Cpu, &Silent).unwrap()
+        edmd::run(&c, &Env::cpu()).unwrap()
     };
     let at100 =
         |r: &edmd::EdmdRun| r.method.stats(bkde::fit::eval::Rollout::Reencode).mean[100].clone();
@@ -258,7 +258,7 @@ fn thin_plate_splines_converge_at_their_algebraic_order() {
         config.validation = Validation::Seeded { count: 8, seed: 4 };
         config.dictionary =
             DictionarySpec::of_kind(DictionaryKind::ThinPlate, RbfSpec::halton(count), poly);
-        let run = edmd::run(&config, &Cpu, &Silent).unwrap();
+        let run = edmd::run(&config, &Env::cpu()).unwrap();
         assert_eq!(
             run.dictionary.label(),
             format!("{count} thin-plate splines")
@@ -288,11 +288,11 @@ fn training_the_rbf_centres_and_width_lowers_the_one_step_error() {
         width: RbfWidth::Spacing(1.0),
         ..RbfSpec::halton(40)
     });
-    let fixed = edmd::run(&config, &Cpu, &Silent).unwrap();
+    let fixed = edmd::run(&config, &Env::cpu()).unwrap();
     assert!(fixed.training.is_none());
     config.train.steps = 20;
     config.train.lr = 1e-2;
-    let trained = edmd::run(&config, &Cpu, &Silent).unwrap();
+    let trained = edmd::run(&config, &Env::cpu()).unwrap();
     let t = trained.training.as_ref().expect("a training record");
     assert!(t.steps >= 1 && t.best_step >= 1, "{t:?}");
     assert!(t.best_value < t.start_value, "{t:?}");
@@ -305,7 +305,7 @@ fn training_the_rbf_centres_and_width_lowers_the_one_step_error() {
     let sigma = |r: &edmd::EdmdRun| r.dictionary.as_rbf().unwrap().sigma();
     assert!(sigma(&trained) != sigma(&fixed));
     config.dictionary = DictionarySpec::Polynomial(PolynomialSpec::legendre(4));
-    let err = edmd::run(&config, &Cpu, &Silent).unwrap_err().to_string();
+    let err = edmd::run(&config, &Env::cpu()).unwrap_err().to_string();
     assert!(err.contains("has none"), "{err}");
 }
 
@@ -320,14 +320,14 @@ fn an_encoder_added_to_polynomials_learns_what_they_miss() {
     config.samples = SampleRequest::Raw(10_000);
     config.validation = Validation::Seeded { count: 8, seed: 4 };
     config.dictionary = DictionarySpec::Polynomial(PolynomialSpec::legendre(4));
-    let poly = edmd::run(&config, &Cpu, &Silent).unwrap();
+    let poly = edmd::run(&config, &Env::cpu()).unwrap();
     config.dictionary = config.dictionary.with_encoder(EncoderSpec {
         hidden: vec![8],
         seed: 1,
     });
-    let untrained = edmd::run(&config, &Cpu, &Silent).unwrap();
+    let untrained = edmd::run(&config, &Env::cpu()).unwrap();
     config.train.steps = 60;
-    let trained = edmd::run(&config, &Cpu, &Silent).unwrap();
+    let trained = edmd::run(&config, &Env::cpu()).unwrap();
     assert_eq!(trained.dictionary.dim(), poly.dictionary.dim() + 8);
     let mse = |r: &edmd::EdmdRun| r.model.diagnostics.train.state_mse;
     eprintln!(
@@ -357,12 +357,12 @@ fn switch_observables_follow_the_kinks_of_a_switched_flow_map() {
     config.validation = Validation::Seeded { count: 8, seed: 4 };
     config.steps = Some(10);
     config.dictionary = DictionarySpec::Polynomial(PolynomialSpec::legendre(3));
-    let poly = edmd::run(&config, &Cpu, &Silent).unwrap();
+    let poly = edmd::run(&config, &Env::cpu()).unwrap();
     config.dictionary = DictionarySpec::Union(vec![
         DictionarySpec::Polynomial(PolynomialSpec::legendre(2)),
         DictionarySpec::Switch(SwitchSpec::default()),
     ]);
-    let switch = edmd::run(&config, &Cpu, &Silent).unwrap();
+    let switch = edmd::run(&config, &Env::cpu()).unwrap();
     // The state and Legendre 2 (28), then 2 integrals x 3 cables x [x, 1].
     assert_eq!(switch.dictionary.dim(), 28 + 2 * 3 * 7);
     // cable3 has a WGSL piece: the GPU's Gram kernel lifts the union in the shader.

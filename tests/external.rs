@@ -12,13 +12,13 @@ use std::sync::Arc;
 use bkde::data::{ArrayData, DataFile};
 use bkde::error::Error;
 use bkde::experiment::edmd::{fit_model, EdmdConfig};
+use bkde::experiment::Env;
 use bkde::integrate::{Integrator, RkMethod};
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{
     BlockFn, DynamicsKind, ExternalSpec, ExternalSystem, Mode, System, SystemKind, SystemOptions,
     SystemSpec,
 };
-use bkde::util::progress::Silent;
 use bkde::{Compute, Cpu};
 
 fn pendulum() -> Box<dyn System> {
@@ -139,8 +139,8 @@ fn a_black_box_flow_map_gives_the_builtin_samples_pairs_and_fit_bit_for_bit() {
     // The experiment layer takes it like any system: the same A as the built-in's.
     let mut config = EdmdConfig::new(SystemSpec::External(ext.clone()));
     config.samples = SampleRequest::Raw(80_000);
-    let a = fit_model(&config, &Cpu, &Silent).unwrap();
-    let b = fit_model(&EdmdConfig::new(SystemKind::Pendulum), &Cpu, &Silent).unwrap();
+    let a = fit_model(&config, &Env::cpu()).unwrap();
+    let b = fit_model(&EdmdConfig::new(SystemKind::Pendulum), &Env::cpu()).unwrap();
     assert_eq!(a.n_samples, 51_558);
     assert_eq!(a.model.a, b.model.a);
     assert_eq!(a.config.system.to_string(), "external:imitation");
@@ -210,8 +210,8 @@ fn pairs_in_memory_fit_the_a_of_the_same_pairs_sampled() {
     config.data = Some(DataFile::Arrays(
         ArrayData::new(2, 0, set.states.clone(), Vec::new(), fx).unwrap(),
     ));
-    let a = fit_model(&config, &Cpu, &Silent).unwrap();
-    let b = fit_model(&EdmdConfig::new(SystemKind::Pendulum), &Cpu, &Silent).unwrap();
+    let a = fit_model(&config, &Env::cpu()).unwrap();
+    let b = fit_model(&EdmdConfig::new(SystemKind::Pendulum), &Env::cpu()).unwrap();
     assert_eq!(a.model.a, b.model.a);
     assert_eq!(a.data.kind, "arrays");
     assert_eq!(a.data.pairs, 51_558);

@@ -11,6 +11,7 @@ use bkde::backend::gpu::{
     PointsMethod, Precision, Real, SampleKernel,
 };
 use bkde::backend::reduce;
+use bkde::experiment::Env;
 use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::sampling::qmc::Halton;
 use bkde::sampling::{sample, SampleRequest};
@@ -651,9 +652,8 @@ fn the_exact_solve_on_the_gpu_path_reaches_the_cpus_accuracy() {
         ..bkde::experiment::RbfSpec::halton(100)
     });
     config.validation = bkde::experiment::Validation::Seeded { count: 64, seed: 3 };
-    let silent = bkde::util::progress::Silent;
-    let g = bkde::experiment::edmd::run(&config, &gpu, &silent).unwrap();
-    let c = bkde::experiment::edmd::run(&config, &Cpu, &silent).unwrap();
+    let g = bkde::experiment::edmd::run(&config, &Env::new(&gpu)).unwrap();
+    let c = bkde::experiment::edmd::run(&config, &Env::new(&Cpu)).unwrap();
     let at = |r: &bkde::experiment::edmd::EdmdRun, t: usize| -> Vec<f64> {
         r.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t].clone()
     };
@@ -904,7 +904,6 @@ fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
     let mut config = EdmdConfig::new(bkde::SystemKind::Pendulum);
     config.samples = SampleRequest::Raw(20_000);
     config.validation = bkde::experiment::Validation::Seeded { count: 32, seed: 5 };
-    let silent = bkde::util::progress::Silent;
     let dictionaries = [
         (
             "Legendre 8",
@@ -924,8 +923,8 @@ fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
         // sums the observables it lifts in the shader, z_lift.wgsl).
         for solver in [Solver::Qr, Solver::Gram] {
             config.kde = bkde::KdeOptions::new(solver);
-            let g = edmd::run(&config, &gpu, &silent).unwrap();
-            let c = edmd::run(&config, &Cpu, &silent).unwrap();
+            let g = edmd::run(&config, &Env::new(&gpu)).unwrap();
+            let c = edmd::run(&config, &Env::new(&Cpu)).unwrap();
             for t in [1, 10, 100] {
                 let eg = &g.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t];
                 let ec = &c.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t];
@@ -942,8 +941,8 @@ fn polynomials_and_their_unions_on_the_gpu_path_reach_the_cpus_accuracy() {
     // RK8 pairs on the GPU: the CPU's model.
     config.integrator = bkde::integrate::RkMethod::Rk8;
     config.kde = bkde::KdeOptions::new(Solver::Qr);
-    let g = edmd::run(&config, &gpu, &silent).unwrap();
-    let c = edmd::run(&config, &Cpu, &silent).unwrap();
+    let g = edmd::run(&config, &Env::new(&gpu)).unwrap();
+    let c = edmd::run(&config, &Env::new(&Cpu)).unwrap();
     let eg = &g.method.stats(bkde::fit::eval::Rollout::Reencode).mean[10];
     let ec = &c.method.stats(bkde::fit::eval::Rollout::Reencode).mean[10];
     eprintln!("RK8 pairs, step 10: GPU path {eg:?}, CPU {ec:?}");
@@ -974,11 +973,10 @@ fn switch_observables_on_the_gpu_path_reach_the_cpus_accuracy() {
         RbfSpec::halton(1),
         bkde::observables::polynomial::PolynomialSpec::legendre(2),
     );
-    let silent = bkde::util::progress::Silent;
     for solver in [Solver::Qr, Solver::Gram] {
         config.kde = bkde::KdeOptions::new(solver);
-        let g = edmd::run(&config, &gpu, &silent).unwrap();
-        let c = edmd::run(&config, &Cpu, &silent).unwrap();
+        let g = edmd::run(&config, &Env::new(&gpu)).unwrap();
+        let c = edmd::run(&config, &Env::new(&Cpu)).unwrap();
         for t in [1, 10] {
             let eg = &g.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t];
             let ec = &c.method.stats(bkde::fit::eval::Rollout::Reencode).mean[t];

@@ -23,6 +23,7 @@ mod common;
 
 use bkde::backend::gpu::{GpuPrecision, Precision};
 use bkde::experiment::edmd::{self, EdmdConfig, EdmdRun};
+use bkde::experiment::Env;
 use bkde::experiment::{DictionaryKind, DictionarySpec, RbfSpec};
 use bkde::observables::polynomial::PolynomialSpec;
 use bkde::sampling::SampleRequest;
@@ -68,9 +69,8 @@ fn same_model(name: &str, config: &EdmdConfig, tol: Tol) {
         return;
     }
     let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
-    let silent = bkde::util::progress::Silent;
-    let g = edmd::run(config, &gpu, &silent).unwrap();
-    let c = edmd::run(config, &Cpu, &silent).unwrap();
+    let g = edmd::run(config, &Env::new(&gpu)).unwrap();
+    let c = edmd::run(config, &Env::new(&Cpu)).unwrap();
     assert_eq!(g.precision, Precision::F64, "{name}");
     assert_eq!(g.n_samples, c.n_samples, "{name}: the accepted sets differ");
     assert_eq!(g.model.a.shape(), c.model.a.shape(), "{name}");
@@ -217,12 +217,13 @@ fn auto_picks_f64_where_the_adapter_has_it() {
 }
 
 /// An f64 request on an adapter without `SHADER_F64` is an error that names the adapter
-/// and the alternatives; where the adapter has it, the request is granted.
+/// and the alternatives, of the kind a caller matches to fall back; where the adapter has
+/// it, the request is granted.
 #[test]
 fn an_f64_request_without_shader_f64_is_a_clear_error() {
-    let e = Precision::resolve(GpuPrecision::F64, false, "Apple M2 (Metal)")
-        .unwrap_err()
-        .to_string();
+    let err = Precision::resolve(GpuPrecision::F64, false, "Apple M2 (Metal)").unwrap_err();
+    assert!(matches!(err, bkde::Error::Unsupported { .. }), "{err:?}");
+    let e = err.to_string();
     for part in [
         "SHADER_F64",
         "Apple M2 (Metal)",

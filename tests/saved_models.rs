@@ -3,6 +3,7 @@
 //! broken dictionary description is a clear error naming its file.
 
 use bkde::experiment::edmd::{self, EdmdConfig, EdmdRun};
+use bkde::experiment::Env;
 use bkde::experiment::{DictionarySpec, EncoderSpec, RbfSpec, Validation};
 use bkde::fit::eval::{predict, Model, Rollout};
 use bkde::kde::{Stabilize, StabilizeOptions};
@@ -14,8 +15,7 @@ use bkde::report::model::{self, LoadedModel, ObservablesKind};
 use bkde::report::{write_edmd, OutputDir};
 use bkde::sampling::SampleRequest;
 use bkde::system::SystemKind;
-use bkde::util::progress::Silent;
-use bkde::{Cpu, Observables};
+use bkde::Observables;
 
 /// A small EDMD run of `dictionary` on `system` (4,000 raw Halton indices, 8 validation
 /// trajectories of 20 steps).
@@ -156,7 +156,7 @@ fn every_dictionary_kind_saves_a_model_that_predicts_bit_for_bit() {
         }),
     ];
     for (k, (what, c)) in cases.into_iter().enumerate() {
-        let run = edmd::run(&c, &Cpu, &Silent).unwrap();
+        let run = edmd::run(&c, &Env::cpu()).unwrap();
         let loaded = save_and_load(&run, &dir.path().join(format!("run{k}")));
         assert_same_model(&run, &loaded, what);
         if what.starts_with("a trained encoder") {
@@ -184,7 +184,7 @@ fn a_stable_variant_is_saved_beside_the_dictionary_model() {
         method: Stabilize::Schur,
         ..StabilizeOptions::default()
     };
-    let run = edmd::run(&c, &Cpu, &Silent).unwrap();
+    let run = edmd::run(&c, &Env::cpu()).unwrap();
     let loaded = save_and_load(&run, dir.path());
     let st = run.method.stable.as_ref().expect("a stable variant");
     let info = loaded
@@ -210,7 +210,7 @@ fn a_broken_dictionary_description_is_a_clear_error() {
             DictionarySpec::Rbf(RbfSpec::halton(10)),
         ]),
     );
-    let run = edmd::run(&c, &Cpu, &Silent).unwrap();
+    let run = edmd::run(&c, &Env::cpu()).unwrap();
     let base = dir.path().join("good");
     write_edmd(&run, OutputDir::create(&base, "edmd").unwrap()).unwrap();
     let json = std::fs::read_to_string(base.join("model/dictionary.json")).unwrap();

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use bkde::data::{ArrayData, DataFile};
 use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
-use bkde::experiment::{DictionaryArgs, SelectArgs, SwitchArgs};
+use bkde::experiment::{DictionaryArgs, Env, SelectArgs};
 use bkde::kde::{KdeOptions, Solver};
 use bkde::observables::Observables;
 use bkde::report::model::{Lift, ModelInfo};
@@ -41,23 +41,19 @@ pub(crate) fn dictionary_args(
     switch_times: Option<usize>,
     switch_degree: Option<usize>,
 ) -> PyResult<DictionaryArgs> {
-    Ok(DictionaryArgs {
-        kind: choice(py, kind)?,
-        rbf: n_rbf,
-        rbf_centres: centres,
-        rbf_width: width,
-        rbf_width_factor: width_factor,
-        degree,
-        index_set: choice(py, index_set)?,
-        angles,
-        switch: SwitchArgs {
-            form: switch_form.map(|f| choice(py, f)).transpose()?,
-            times: switch_times,
-            degree: switch_degree,
-        },
-        encoder: None,
-        select: None,
-    })
+    let mut args = DictionaryArgs::default();
+    args.kind = choice(py, kind)?;
+    args.rbf = n_rbf;
+    args.rbf_centres = centres;
+    args.rbf_width = width;
+    args.rbf_width_factor = width_factor;
+    args.degree = degree;
+    args.index_set = choice(py, index_set)?;
+    args.angles = angles;
+    args.switch.form = switch_form.map(|f| choice(py, f)).transpose()?;
+    args.switch.times = switch_times;
+    args.switch.degree = switch_degree;
+    Ok(args)
 }
 
 /// The training pairs `x -> y` (`d` states each) as data, or none (QMC pairs).
@@ -163,11 +159,13 @@ pub(crate) fn fit_edmd<'py>(
         switch_times,
         switch_degree,
     )?;
-    args.select = select.then_some(SelectArgs {
-        degrees: select_degrees,
-        rbf: select_rbf,
-        unions: select_union,
-        rconds: select_rcond,
+    args.select = select.then(|| {
+        let mut s = SelectArgs::default();
+        s.degrees = select_degrees;
+        s.rbf = select_rbf;
+        s.unions = select_union;
+        s.rconds = select_rcond;
+        s
     });
     args.encoder = encoder.map(|hidden| bkde::experiment::EncoderSpec {
         hidden,
@@ -187,12 +185,12 @@ pub(crate) fn fit_edmd<'py>(
         lr: train_lr,
         ..Default::default()
     };
-    config.train.validate().map_err(|e| to_py(py, e, None))?;
+    config.train.check().map_err(|e| to_py(py, e, None))?;
     config.data = pairs_arg(py, d, x, y)?;
     let compute = compute(py, device)?;
     let watch = Watch::new(progress);
     let fit = interruptible(py, sys_ref.stash(), &watch, || {
-        fit_model(&config, compute.as_ref(), &watch)
+        fit_model(&config, &Env::new(compute.as_ref()).with_progress(&watch))
     })?;
     Ok(PyEdmdModel {
         fit,

@@ -41,6 +41,7 @@ pub(crate) fn to_py(py: Python<'_>, e: Error, stash: Option<&Stash>) -> PyErr {
         Error::External { .. }
         | Error::NoAdapter { .. }
         | Error::Gpu(_)
+        | Error::Internal(_)
         | Error::LinearAlgebra(_)
         | Error::Training(_)
         | Error::Plot(_)

@@ -5,6 +5,9 @@ use std::sync::Arc;
 
 use bkde::control::ModelClass;
 use bkde::data::{ArrayData, DataFile};
+use bkde::experiment::inputs::{fit_fixed, FixedConfig};
+use bkde::experiment::Env;
+use bkde::integrate::Integrator;
 use bkde::observables::dictionary::Dictionary;
 use bkde::observables::Observables;
 use bkde::report::model::{Lift, ModelInfo};
@@ -121,29 +124,24 @@ pub(crate) fn fit_edmdc<'py>(
             ))
         }
     };
-    let config = bkde::experiment::inputs::FixedConfig {
-        dictionary: spec.clone(),
-        samples: match samples {
-            Some(n) if raw => SampleRequest::Raw(n),
-            Some(n) => SampleRequest::Accepted(n),
-            None => bkde::config::defaults(&sys_ref.spec).samples,
-        },
-        halton_start: start,
-        data,
-        rcond,
-        model_class: class,
-        stabilize,
-    };
-    let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
+    let mut config = FixedConfig::new(sys_ref.spec.clone(), spec.clone());
+    config.system_options = sys_ref.options;
+    config.substeps = substeps;
+    config.integrator = choice(py, integrator)?;
+    match samples {
+        Some(n) if raw => config.samples = SampleRequest::Raw(n),
+        Some(n) => config.samples = SampleRequest::Accepted(n),
+        None => {}
+    }
+    config.halton_start = start;
+    config.data = data;
+    config.rcond = rcond;
+    config.model_class = class;
+    config.stabilize = stabilize;
+    Integrator::for_system_or(sys.as_ref(), substeps).map_err(err)?;
     let compute = compute(py, device)?;
     let fit = detached(py, sys_ref.stash(), || {
-        bkde::experiment::inputs::fit_fixed(
-            compute.as_ref(),
-            sys.as_ref(),
-            &integ,
-            &config,
-            &bkde::util::progress::Silent,
-        )
+        fit_fixed(&config, &Env::new(compute.as_ref()))
     })?;
     let (a, b) = fit.pair();
     Ok(PyInputModel {

@@ -7,8 +7,10 @@ use bkde::config::{Preset, RunConfig};
 use bkde::control::ModelClass;
 use bkde::data::{ArrayData, DataFile};
 use bkde::encoder::burn_device;
-use bkde::experiment::bkde::{run as run_bkde, BkdeRun};
+use bkde::experiment::bkde::{run as run_bkde, BkdeConfig, BkdeRun};
 use bkde::experiment::inputs::{InputRun, InputsConfig};
+use bkde::experiment::Env;
+use bkde::integrate::Integrator;
 use bkde::kde::KdeOptions;
 use bkde::observables::dictionary::Dictionary;
 use bkde::observables::Observables;
@@ -87,12 +89,14 @@ pub(crate) fn fit_bkde<'py>(
     }
     let d = cfg.system.build(cfg.system_options()).map_err(err)?.dim();
     cfg.data = pairs_arg(py, d, x, y)?;
-    cfg.validate().map_err(err)?;
+    cfg.check().map_err(err)?;
     let (compute, gpu) = self::device(py, device)?;
     let watch = Watch::new(progress);
     let run = interruptible(py, stash.as_ref(), &watch, || {
-        let train = burn_device(gpu.as_deref())?;
-        run_bkde(&cfg, compute.as_ref(), &train, None, None, &watch)
+        let env = Env::new(compute.as_ref())
+            .with_train(burn_device(gpu.as_deref())?)
+            .with_progress(&watch);
+        run_bkde(&BkdeConfig::from(cfg.clone()), &env)
     })?;
     if let Some(f) = &run.failure {
         warn(
@@ -174,7 +178,10 @@ pub(crate) fn fit_inputs<'py>(
     let err = |e| to_py(py, e, None);
     let p = bkde::control::check_inputs(sys.as_ref()).map_err(err)?;
     let d = sys.dim();
-    let mut config = InputsConfig::new(&s.spec);
+    let mut config = InputsConfig::new(s.spec.clone(), model.observables.clone());
+    config.system_options = s.options;
+    config.substeps = substeps;
+    config.integrator = choice(py, integrator)?;
     if let Some(n) = samples {
         config.samples = if raw {
             SampleRequest::Raw(n)
@@ -212,21 +219,12 @@ pub(crate) fn fit_inputs<'py>(
             ))
         }
     };
-    config.validate().map_err(err)?;
-    let integ = self::integrator(py, sys.as_ref(), integrator, substeps)?;
+    config.check().map_err(err)?;
+    Integrator::for_system_or(sys.as_ref(), substeps).map_err(err)?;
     let compute = compute(py, device)?;
     let watch = Watch::new(progress);
-    let (spec, start) = (s.spec.clone(), &model.observables);
     let run = interruptible(py, s.stash(), &watch, || {
-        bkde::experiment::inputs::run(
-            compute.as_ref(),
-            sys.as_ref(),
-            spec,
-            &integ,
-            start,
-            &config,
-            &watch,
-        )
+        bkde::experiment::inputs::run(&config, &Env::new(compute.as_ref()).with_progress(&watch))
     })?;
     // What `save` will write into model/, so the model here is the one saved.
     let (observables, info) = bkde::report::control::saved_model(&run, sys.as_ref());

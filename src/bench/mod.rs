@@ -83,7 +83,7 @@ impl BenchConfig {
     }
 
     /// Checks the sizes and the time per measurement.
-    pub fn validate(&self) -> Result<()> {
+    pub fn check(&self) -> Result<()> {
         let config = self;
         if config.sizes.is_empty() || config.sizes.contains(&0) {
             return Err(Error::invalid(
@@ -430,7 +430,7 @@ fn lifted_dictionaries(cable3: &Cable3) -> Result<Vec<(&'static str, Dictionary)
 impl Inputs {
     /// The inputs of `config`'s cases, with `gpu`'s kernels when there is one.
     pub fn new(config: &BenchConfig, gpu: Option<&Gpu>) -> Result<Self> {
-        config.validate()?;
+        config.check()?;
         let cable3 = Cable3::new(Cable3Params::default())?;
         let pendulum = Pendulum::new(PendulumParams::default())?;
         let max_n = config.sizes.iter().copied().max().unwrap_or(0);

@@ -79,6 +79,7 @@ pub struct Guards {
 /// Everything a `bkde run` does.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[non_exhaustive]
 pub struct RunConfig {
     /// The preset this configuration started from.
     pub preset: Preset,
@@ -145,7 +146,7 @@ impl RunConfig {
     /// validated.
     pub fn resolve(preset: Preset, toml_text: Option<&str>, sets: &[String]) -> Result<Self> {
         let cfg: RunConfig = overrides::resolve(&preset.config(), toml_text, sets)?;
-        cfg.validate()?;
+        cfg.check()?;
         Ok(cfg)
     }
 
@@ -187,7 +188,7 @@ impl RunConfig {
     }
 
     /// Checks every value; the first bad one is the error.
-    pub fn validate(&self) -> Result<()> {
+    pub fn check(&self) -> Result<()> {
         self.system.build(self.system_options())?;
         if let Some(n) = self.substeps {
             crate::integrate::Integrator::new(n)?;
@@ -237,7 +238,7 @@ impl RunConfig {
                 "a finite number >= 0",
             ));
         }
-        self.kde_options().validated()?;
+        self.kde_options().check()?;
         if !(self.edmd.width_factor.is_finite() && self.edmd.width_factor > 0.0) {
             return Err(Error::invalid(
                 "edmd.width_factor",
@@ -254,8 +255,8 @@ impl RunConfig {
         if let Some(0) = self.validation.horizon {
             return Err(Error::invalid("validation.horizon", 0, "at least 1"));
         }
-        self.varpro.validate()?;
-        self.stabilize.validated()?;
+        self.varpro.check()?;
+        self.stabilize.check()?;
         if !(self.guards.max_spectral_radius.is_finite() && self.guards.max_spectral_radius > 0.0) {
             return Err(Error::invalid(
                 "guards.max_spectral_radius",
@@ -288,9 +289,10 @@ impl RunConfig {
         match (self.raw_samples, self.accepted_samples) {
             (Some(n), None) => Ok(SampleRequest::Raw(n)),
             (None, Some(n)) => Ok(SampleRequest::Accepted(n)),
-            (Some(_), Some(_)) => Err(Error::Config(
-                "give raw_samples or accepted_samples, not both".into(),
-            )),
+            (Some(_), Some(_)) => Err(Error::Conflict {
+                given: "raw_samples and accepted_samples were both given".into(),
+                expected: "give one".into(),
+            }),
             (None, None) => Err(Error::Config(
                 "give the sample count: raw_samples or accepted_samples".into(),
             )),
@@ -334,7 +336,7 @@ mod tests {
         use crate::util::choice::Choice;
         for &preset in Preset::ALL {
             let cfg = preset.config();
-            cfg.validate().unwrap();
+            cfg.check().unwrap();
             let text = cfg.to_toml().unwrap();
             assert!(text.contains(&format!("preset = \"{preset}\"")), "{text}");
             let back = RunConfig::resolve(preset, Some(&text), &[]).unwrap();

@@ -116,7 +116,7 @@ impl Default for VarproConfig {
 
 impl VarproConfig {
     /// Checks every value; the first bad one is the error.
-    pub fn validate(&self) -> Result<()> {
+    pub fn check(&self) -> Result<()> {
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(Error::invalid("varpro.lr", self.lr, "a finite number > 0"));
         }

@@ -16,13 +16,15 @@
 //!
 //! A training phase that a guard stops returns [`ControlFlow::Break`] with the [`Failure`];
 //! the later training phases are then skipped, the evaluation still runs, and the run
-//! returns what it measured with its last good model. [`run`] is the whole sequence.
+//! returns what it measured with its last good model. [`run`] is the whole sequence, on a
+//! [`BkdeConfig`]: the run configuration (what a TOML file holds) with what a front-end
+//! loaded for it (validation states, a starting model).
 
 use std::ops::ControlFlow;
 use std::time::Instant;
 
 use super::{
-    evaluate, evaluate_stable, validation_truth, Failure, Method, MethodKind, RbfSpec, Setup,
+    evaluate, evaluate_stable, validation_truth, Env, Failure, Method, MethodKind, RbfSpec, Setup,
     Truth, Validation,
 };
 use crate::backend::Compute;
@@ -34,7 +36,6 @@ use crate::encoder::trainer::{
 };
 use crate::encoder::varpro::StepRecord;
 use crate::encoder::varpro::StopReason;
-use crate::encoder::TrainDevice;
 use crate::error::{Error, Result};
 use crate::fit::eval::ErrorStats;
 use crate::integrate::trajectory::Trajectories;
@@ -42,6 +43,58 @@ use crate::kde::{Diagnostics, Factor};
 use crate::observables::{Observables, RbfWidth};
 use crate::util::progress::{Progress, Silent};
 use crate::util::timings::Timings;
+
+/// A whole B-KDE run: its configuration and what the front-end loaded for it.
+#[derive(Debug, Clone)]
+#[non_exhaustive]
+pub struct BkdeConfig {
+    /// What a run configuration file holds.
+    pub run: RunConfig,
+    /// Validation initial states (row-major, e.g. from a CSV file) instead of the
+    /// configuration's seeded draw or trajectory file.
+    pub validation_states: Option<Vec<f64>>,
+    /// Start from this encoder and its `A` (a saved model's) instead of a fresh network;
+    /// `pretrain.epochs` (0 allowed) continue from it.
+    pub init: Option<HostEncoder>,
+}
+
+impl From<RunConfig> for BkdeConfig {
+    fn from(run: RunConfig) -> Self {
+        Self {
+            run,
+            validation_states: None,
+            init: None,
+        }
+    }
+}
+
+impl BkdeConfig {
+    /// Checks the run configuration and the starting model against each other: what
+    /// [`Bkde::new`] refuses, before any data is drawn.
+    pub fn check(&self) -> Result<()> {
+        let config = &self.run;
+        config.check()?;
+        if self.init.is_none() && config.pretrain.epochs == 0 {
+            return Err(Error::invalid(
+                "pretrain.epochs",
+                0,
+                "at least 1 (KDE needs pretrained observables, paper §IV), or a starting model (--init-model)",
+            ));
+        }
+        if let Some(init) = &self.init {
+            let d = config.system.build(config.system_options())?.dim();
+            if init.state_dim() != d || init.hidden() != config.hidden {
+                return Err(Error::Config(format!(
+                    "the starting model is {} -> {:?}, the configuration asks for {d} -> {:?}",
+                    init.state_dim(),
+                    init.hidden(),
+                    config.hidden
+                )));
+            }
+        }
+        Ok(())
+    }
+}
 
 /// Everything a run produced. A run stopped by a guard still returns one, with
 /// `failure` set and the last good model.
@@ -175,15 +228,11 @@ pub struct BkdeData {
 }
 
 impl BkdeData {
-    /// The QMC set of `config` and its flow map on `compute`, and the validation truth from
-    /// `val_states` (row-major) or from the configuration's seeded draw.
-    pub fn prepare(
-        config: &RunConfig,
-        compute: &dyn Compute,
-        val_states: Option<Vec<f64>>,
-        progress: &dyn Progress,
-    ) -> Result<Self> {
-        config.validate()?;
+    /// The QMC set of `config` and its flow map on the environment's device, and the
+    /// validation truth from the given states or the configuration's seeded draw.
+    pub fn prepare(job: &BkdeConfig, env: &Env) -> Result<Self> {
+        let (config, compute, progress) = (&job.run, env.compute, env.progress);
+        config.check()?;
         let setup = Setup::new(
             config.system.clone(),
             config.system_options(),
@@ -206,13 +255,17 @@ impl BkdeData {
         };
         let t = Instant::now();
         progress.begin("validation trajectories", None);
-        let spec = match (val_states, &config.validation.trajectories) {
-            (Some(_), Some(path)) => {
-                return Err(Error::Config(format!(
-                    "validation initial states and validation trajectories ({}) were both given: give one",
+        let spec = match (
+            job.validation_states.clone(),
+            &config.validation.trajectories,
+        ) {
+            (Some(_), Some(path)) => return Err(Error::Conflict {
+                given: format!(
+                    "validation initial states and validation trajectories ({}) were both given",
                     path.display()
-                )))
-            }
+                ),
+                expected: "give one".into(),
+            }),
             (Some(s), None) => Validation::states(s, d)?,
             (None, Some(path)) => Validation::trajectories(path, setup.sys.as_ref())?,
             (None, None) => Validation::Seeded {
@@ -276,16 +329,12 @@ pub struct Bkde<'a> {
 }
 
 impl<'a> Bkde<'a> {
-    /// A fresh network (or the encoder and `A` of `init`) with its trainer on `train`.
-    /// Bad configuration is an error here, before any training.
-    pub fn new(
-        config: &'a RunConfig,
-        compute: &'a dyn Compute,
-        data: &'a BkdeData,
-        train: &TrainDevice,
-        init: Option<&HostEncoder>,
-    ) -> Result<Self> {
-        Self::check(config, init)?;
+    /// A fresh network (or the encoder and `A` of the configuration's `init`) with its
+    /// trainer on the environment's training device. Bad configuration is an error here,
+    /// before any training.
+    pub fn new(job: &'a BkdeConfig, data: &'a BkdeData, env: &'a Env<'a>) -> Result<Self> {
+        job.check()?;
+        let (config, compute, train) = (&job.run, env.compute, &env.train);
         let native = match config.trainer {
             TrainerKind::Auto => !train.gpu,
             TrainerKind::Native => {
@@ -321,7 +370,7 @@ impl<'a> Bkde<'a> {
             &train.device,
             native,
         )?;
-        if let Some(init) = init {
+        if let Some(init) = &job.init {
             trainer.load(init)?;
         }
         let train_device = if native {
@@ -352,31 +401,6 @@ impl<'a> Bkde<'a> {
             edmd: None,
             failure: None,
         })
-    }
-
-    /// Checks `config` and the starting model `init` against each other: what [`Bkde::new`]
-    /// refuses, before any data is drawn.
-    pub fn check(config: &RunConfig, init: Option<&HostEncoder>) -> Result<()> {
-        config.validate()?;
-        if init.is_none() && config.pretrain.epochs == 0 {
-            return Err(Error::invalid(
-                "pretrain.epochs",
-                0,
-                "at least 1 (KDE needs pretrained observables, paper §IV), or a starting model (--init-model)",
-            ));
-        }
-        if let Some(init) = init {
-            let d = config.system.build(config.system_options())?.dim();
-            if init.state_dim() != d || init.hidden() != config.hidden {
-                return Err(Error::Config(format!(
-                    "the starting model is {} -> {:?}, the configuration asks for {d} -> {:?}",
-                    init.state_dim(),
-                    init.hidden(),
-                    config.hidden
-                )));
-            }
-        }
-        Ok(())
     }
 
     /// Every training phase in Algorithm 1's order, up to the first that a guard stops
@@ -800,21 +824,14 @@ fn mean_seconds(history: &[EpochRecord], phase: Phase) -> f64 {
 }
 
 /// Runs Algorithm 1 end to end: the data, every training phase, the evaluation, the stable
-/// variants and the EDMD baseline. `init` starts from a saved model's encoder and `A`
-/// instead of a fresh network (`pretrain.epochs`, 0 allowed, continue from it). Bad
-/// configuration and failures before training are errors; a guard that stops training
-/// returns the run so far with `failure` set.
-pub fn run(
-    config: &RunConfig,
-    compute: &dyn Compute,
-    train: &TrainDevice,
-    val_states: Option<Vec<f64>>,
-    init: Option<&HostEncoder>,
-    progress: &dyn Progress,
-) -> Result<BkdeRun> {
-    Bkde::check(config, init)?;
-    let data = BkdeData::prepare(config, compute, val_states, progress)?;
-    let mut bkde = Bkde::new(config, compute, &data, train, init)?;
+/// variants and the EDMD baseline. `config.init` starts from a saved model's encoder and
+/// `A` instead of a fresh network. Bad configuration and failures before training are
+/// errors; a guard that stops training returns the run so far with `failure` set.
+pub fn run(config: &BkdeConfig, env: &Env) -> Result<BkdeRun> {
+    config.check()?;
+    let progress = env.progress;
+    let data = BkdeData::prepare(config, env)?;
+    let mut bkde = Bkde::new(config, &data, env)?;
     bkde.train(progress)?;
     bkde.evaluate(progress)?;
     bkde.stabilise(progress)?;

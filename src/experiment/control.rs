@@ -16,15 +16,16 @@
 use nalgebra::DMatrix;
 use serde::Serialize;
 
+use super::{Env, Setup};
 use crate::control::baseline::{holding_input, linearised, AffineLift};
 use crate::control::closed_loop::{closed_loop, tracking, ClosedLoop, Tracking};
 use crate::control::mpc::{self, Disturbance, InputReference, Mpc, MpcSettings, SqpSettings};
 use crate::control::ModelClass;
 use crate::error::{Error, Result};
-use crate::integrate::Integrator;
+use crate::integrate::RkMethod;
+use crate::observables::dictionary::Dictionary;
 use crate::observables::Observables;
-use crate::system::{Interval, System};
-use crate::util::progress::Progress;
+use crate::system::{Interval, SystemOptions, SystemSpec};
 
 /// Default prediction horizon (steps).
 pub const DEFAULT_HORIZON: usize = 20;
@@ -111,7 +112,23 @@ impl Weights {
 
 /// What `bkde control` does.
 #[derive(Debug, Clone, PartialEq, Serialize)]
+#[non_exhaustive]
 pub struct ControlConfig {
+    /// The true system the loop is closed on (a model's own, [`ModelInfo::system`]), its
+    /// overrides, and its integrator.
+    ///
+    /// [`ModelInfo::system`]: crate::report::model::ModelInfo
+    #[serde(skip)]
+    pub system: SystemSpec,
+    #[serde(skip)]
+    pub system_options: SystemOptions,
+    #[serde(skip)]
+    pub substeps: Option<usize>,
+    #[serde(skip)]
+    pub integrator: RkMethod,
+    /// The model the MPC predicts with.
+    #[serde(skip)]
+    pub model: ControlModel,
     /// Initial state and target state, or a reference to track: `d` values a step, row
     /// `t` the state wanted at step `t` (the last row held once passed).
     pub x0: Vec<f64>,
@@ -135,9 +152,21 @@ pub struct ControlConfig {
 }
 
 impl ControlConfig {
-    /// The policy's defaults from `x0` to `target` over `steps` steps.
-    pub fn new(x0: Vec<f64>, target: Vec<f64>, steps: usize) -> Self {
+    /// The policy's defaults with `model` on `system` (the system's integrator) from `x0`
+    /// to `target` over `steps` steps.
+    pub fn new(
+        system: impl Into<SystemSpec>,
+        model: ControlModel,
+        x0: Vec<f64>,
+        target: Vec<f64>,
+        steps: usize,
+    ) -> Self {
         Self {
+            system: system.into(),
+            system_options: SystemOptions::default(),
+            substeps: None,
+            integrator: RkMethod::Rk4,
+            model,
             x0,
             target,
             horizon: DEFAULT_HORIZON,
@@ -165,13 +194,14 @@ impl ControlConfig {
             .collect()
     }
 
-    /// Checks the values against a model of `state_names` with `p` inputs; the MPC's
-    /// settings and the input reference.
-    pub fn resolve(
-        &self,
-        state_names: &[String],
-        bounds: &[Interval],
-    ) -> Result<(MpcSettings, InputReference)> {
+    /// Checks the values against the model (its states and inputs).
+    pub fn check(&self) -> Result<()> {
+        self.check_resolved().map(|_| ())
+    }
+
+    /// [`ControlConfig::check`], giving the MPC's settings and the input reference.
+    fn check_resolved(&self) -> Result<(MpcSettings, InputReference)> {
+        let (state_names, bounds) = (&self.model.state_names, &self.model.bounds);
         let (d, p) = (state_names.len(), bounds.len());
         if self.x0.len() != d || self.target.is_empty() || self.target.len() % d != 0 {
             return Err(Error::Shape {
@@ -216,10 +246,11 @@ impl ControlConfig {
 
 /// A model with inputs to control with: `z' = A z + B W(z, u)` over the lifting `obs`, `W`
 /// the input regressors of its class (`u` for a linear model).
-pub struct ControlModel<'a> {
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlModel {
     /// Its name in reports (`koopman (kde)`).
     pub label: String,
-    pub obs: &'a dyn Observables,
+    pub obs: Dictionary,
     pub a: DMatrix<f64>,
     pub b: DMatrix<f64>,
     pub class: ModelClass,
@@ -246,17 +277,19 @@ pub struct ControlRun {
     pub warnings: Vec<String>,
 }
 
-/// Runs the MPC of `config` with `model` on the true `sys` (and the linearised baseline
-/// when asked), `progress` over each loop's steps.
-pub fn run(
-    sys: &dyn System,
-    integrator: &Integrator,
-    model: &ControlModel<'_>,
-    config: &ControlConfig,
-    progress: &dyn Progress,
-) -> Result<ControlRun> {
+/// Runs the MPC of `config` with its model on the true system (and the linearised baseline
+/// when asked), the environment's progress over each loop's steps.
+pub fn run(config: &ControlConfig, env: &Env) -> Result<ControlRun> {
+    let (settings, u_ref) = config.check_resolved()?;
+    let setup = Setup::new(
+        config.system.clone(),
+        config.system_options,
+        config.substeps,
+    )?
+    .with_method(config.integrator);
+    let (sys, integrator) = (setup.sys.as_ref(), &setup.integrator);
+    let (model, progress) = (&config.model, env.progress);
     let d = model.state_names.len();
-    let (settings, u_ref) = config.resolve(&model.state_names, &model.bounds)?;
     let input_model = mpc::InputModel::of_class(model.a.clone(), model.b.clone(), d, model.class)?;
     let controller = Mpc::new(input_model, settings.clone())?;
     let dt = sys.dt();
@@ -343,7 +376,7 @@ pub fn run(
             )
         });
     }
-    let mut loops = vec![run_loop(model.label.clone(), model.obs, &controller)?];
+    let mut loops = vec![run_loop(model.label.clone(), &model.obs, &controller)?];
     if config.baseline {
         let lin = linearised(sys, integrator, &point, &u_hold)?;
         let lin_ctl = Mpc::new(lin, settings.clone())?;

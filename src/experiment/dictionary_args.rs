@@ -19,6 +19,7 @@ pub const DEFAULT_DEGREE: usize = 10;
 
 /// The switch observables' settings as given (`None`: [`SwitchSpec::default`]'s).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[non_exhaustive]
 pub struct SwitchArgs {
     pub form: Option<SwitchForm>,
     pub times: Option<usize>,
@@ -28,6 +29,7 @@ pub struct SwitchArgs {
 /// The overrides of the selection's grid ([`SelectOptions::default_for`]); `None` keeps
 /// that part of the grid.
 #[derive(Debug, Clone, Default, PartialEq)]
+#[non_exhaustive]
 pub struct SelectArgs {
     /// Polynomial degrees (0s dropped; the basis: the dictionary's if it is a polynomial
     /// one, else Legendre; the index set: [`DictionaryArgs::index_set`]).
@@ -42,6 +44,7 @@ pub struct SelectArgs {
 
 /// A dictionary as a front-end describes it, with today's defaults ([`Default`]).
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub struct DictionaryArgs {
     pub kind: DictionaryKind,
     /// Gaussian RBFs (or thin-plate splines) at the first Halton points of the region.

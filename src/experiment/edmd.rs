@@ -8,8 +8,8 @@ use serde::Serialize;
 
 use super::select::{select, Holdout, SelectOptions, Selection};
 use super::{
-    evaluate, evaluate_stable, validation_truth_with, DictionarySpec, Method, MethodKind, Setup,
-    Truth, TruthIntegrator, Validation, VarproSummary, DEFAULT_VALIDATION_SEED,
+    evaluate, evaluate_stable, validation_truth_with, DictionarySpec, Env, Method, MethodKind,
+    Setup, Truth, TruthIntegrator, Validation, VarproSummary, DEFAULT_VALIDATION_SEED,
 };
 use crate::backend::Compute;
 use crate::config::defaults;
@@ -42,6 +42,7 @@ crate::choice! {
 
 /// A complete EDMD run description.
 #[derive(Debug, Clone, PartialEq, Serialize)]
+#[non_exhaustive]
 pub struct EdmdConfig {
     /// A built-in system's name or a system file's path.
     pub system: SystemSpec,
@@ -106,6 +107,33 @@ impl EdmdConfig {
             stabilize: StabilizeOptions::default(),
             train: VarproConfig::default(),
         }
+    }
+
+    /// Checks the values that need no system: the solve's cut-off, the stable variant's
+    /// bound, the dictionary training's settings, the selection's grid, and the options
+    /// that exclude each other. What depends on the system (the dictionary's size on its state, a data
+    /// file's columns) is checked where the system is built.
+    pub fn check(&self) -> Result<()> {
+        self.kde.check()?;
+        self.stabilize.check()?;
+        self.train.check()?;
+        if let Some(select) = &self.select {
+            select.check()?;
+            if self.data.is_none() && self.fit_data == FitOn::Trajectories {
+                return Err(select_needs_qmc());
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `--select` and `--fit-data trajectories` exclude each other.
+fn select_needs_qmc() -> Error {
+    Error::Conflict {
+        given: "--select with --fit-data trajectories".into(),
+        expected:
+            "--select chooses on held-out QMC pairs (or a data file's): it needs --fit-data qmc"
+                .into(),
     }
 }
 
@@ -198,26 +226,25 @@ fn setup(config: &EdmdConfig) -> Result<Setup> {
     .with_method(config.integrator))
 }
 
-/// Fits the model of `config` on `compute` (its pairs, the selection when asked, the exact
+/// Fits the model of `config` on `env` (its pairs, the selection when asked, the exact
 /// fit) without validating it: the first half of [`run`]. `config.validation` and
 /// `config.steps` are unused.
-pub fn fit_model(
-    config: &EdmdConfig,
-    compute: &dyn Compute,
-    progress: &dyn Progress,
-) -> Result<EdmdFit> {
+pub fn fit_model(config: &EdmdConfig, env: &Env) -> Result<EdmdFit> {
+    config.check()?;
     fit_on(
         config,
         &setup(config)?,
-        compute,
-        progress,
+        env.compute,
+        env.progress,
         Timings::default(),
     )
 }
 
-/// Runs the experiment on `compute`: the validation truth first (a bad validation file
-/// fails before the fit), then [`fit_model`]'s fit, then both rollouts against the truth.
-pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) -> Result<EdmdRun> {
+/// Runs the experiment on `env`: the validation truth first (a bad validation file fails
+/// before the fit), then [`fit_model`]'s fit, then both rollouts against the truth.
+pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
+    config.check()?;
+    let (compute, progress) = (env.compute, env.progress);
     let setup = setup(config)?;
     let truth_integrator = config.truth.resolve(&setup.integrator)?;
     let steps = config
@@ -251,7 +278,7 @@ pub fn run(config: &EdmdConfig, compute: &dyn Compute, progress: &dyn Progress) 
         &mut method,
         &dictionary,
         &fitted.factor,
-        config.stabilize.validated()?,
+        config.stabilize,
         &validation,
     )?;
     progress.finish();
@@ -287,7 +314,7 @@ fn fit_on(
     mut timings: Timings,
 ) -> Result<EdmdFit> {
     let sys = setup.sys.as_ref();
-    let kde = config.kde.validated()?;
+    let kde = config.kde;
     let steps = config
         .steps
         .unwrap_or(defaults(&config.system).validation.1);
@@ -312,10 +339,7 @@ fn fit_on(
         },
         (None, FitOn::Trajectories) => {
             if config.select.is_some() {
-                return Err(Error::Config(
-                    "--select chooses on held-out QMC pairs (or a data file's): it needs --fit-data qmc"
-                        .into(),
-                ));
+                return Err(select_needs_qmc());
             }
             // As many pairs as the QMC set has points, from seeded trajectories.
             let samples = qmc_samples(config, setup, compute, progress, &mut timings)?;
@@ -409,7 +433,7 @@ pub fn train_dictionary(
 ) -> Result<(Dictionary, VarproSummary)> {
     use crate::encoder::varpro::EncoderProblem;
     use crate::encoder::Trainable;
-    config.train.validate()?;
+    config.train.check()?;
     if dictionary.n_params() == 0 {
         return Err(Error::Config(format!(
             "training a dictionary moves its RBFs' centres and width and an encoder's weights (--encoder); {} has none",

@@ -16,8 +16,8 @@
 use std::time::Instant;
 
 use super::{
-    evaluate, run_varpro, DictionarySpec, Method, MethodKind, RbfSpec, Truth, VarproSummary,
-    DEFAULT_VALIDATION_SEED,
+    evaluate, run_varpro, DictionarySpec, Env, Method, MethodKind, RbfSpec, Setup, Truth,
+    VarproSummary, DEFAULT_VALIDATION_SEED,
 };
 use crate::backend::Compute;
 use crate::config::{defaults, EdmdBaseline, VarproConfig};
@@ -27,12 +27,12 @@ use crate::encoder::model::HostEncoder;
 use crate::encoder::varpro::EncoderProblem;
 use crate::error::{Error, Result};
 use crate::integrate::trajectory::Trajectories;
-use crate::integrate::Integrator;
+use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{Diagnostics, Factor, KdeOptions, Koopman};
 use crate::observables::dictionary::Dictionary;
 use crate::observables::{Observables, RbfWidth, DEFAULT_WIDTH_FACTOR};
 use crate::sampling::SampleRequest;
-use crate::system::{System, SystemSpec};
+use crate::system::{System, SystemOptions, SystemSpec};
 use crate::util::progress::Progress;
 use crate::util::timings::Timings;
 
@@ -41,7 +41,19 @@ const INPUT_SEED_OFFSET: u64 = 0x5eed;
 
 /// What `bkde fit-inputs` does.
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub struct InputsConfig {
+    /// A built-in system's name, a system file's path or a system of functions, and its
+    /// overrides (the input box `u_max`, `dt`).
+    pub system: SystemSpec,
+    pub system_options: SystemOptions,
+    /// RK substeps per `dt` (default: the system's) and the Runge–Kutta method of the
+    /// training pairs and the validation truth.
+    pub substeps: Option<usize>,
+    pub integrator: RkMethod,
+    /// The observables fitted on: a saved model's (an encoder, whose `A` is not used, or a
+    /// fixed dictionary; B-KDE with inputs trains an encoder only).
+    pub start: Dictionary,
     pub samples: SampleRequest,
     pub halton_start: u64,
     /// Training pairs `(x, u, y)` from a file instead of QMC samples over state × input
@@ -65,11 +77,18 @@ pub struct InputsConfig {
 }
 
 impl InputsConfig {
-    /// The defaults for `system`: the paper's sample set and validation shape, the exact
-    /// solve, no B-KDE, an EDMD baseline of 100 RBFs at the default width.
-    pub fn new(system: &SystemSpec) -> Self {
-        let p = defaults(system);
+    /// The defaults for `system` from the observables `start`: the paper's sample set and
+    /// validation shape, the system's integrator, the exact solve, no B-KDE, an EDMD
+    /// baseline of 100 RBFs at the default width.
+    pub fn new(system: impl Into<SystemSpec>, start: Dictionary) -> Self {
+        let system = system.into();
+        let p = defaults(&system);
         Self {
+            system,
+            system_options: SystemOptions::default(),
+            substeps: None,
+            integrator: RkMethod::Rk4,
+            start,
             samples: p.samples,
             halton_start: 0,
             data: None,
@@ -87,10 +106,11 @@ impl InputsConfig {
         }
     }
 
-    /// Checks every value; the first bad one is the error.
-    pub fn validate(&self) -> Result<()> {
-        self.kde.validated()?;
-        self.varpro.validate()?;
+    /// Checks every value, and that the observables can be trained when B-KDE is asked
+    /// for; the first bad one is the error.
+    pub fn check(&self) -> Result<()> {
+        self.kde.check()?;
+        self.varpro.check()?;
         if self.n_val == 0 || self.steps == 0 {
             return Err(Error::invalid(
                 "validation",
@@ -113,6 +133,16 @@ impl InputsConfig {
                     self.model_class
                 )));
             }
+        }
+        if self.varpro.steps > 0 && !matches!(self.start, Dictionary::Encoder(_)) {
+            return Err(Error::Unsupported {
+                what: format!("B-KDE with inputs (varpro steps {})", self.varpro.steps),
+                why: format!(
+                    "it trains an encoder, and this model's observables are a fixed dictionary ({})",
+                    self.start.label()
+                ),
+                instead: "0 varpro steps".into(),
+            });
         }
         Ok(())
     }
@@ -209,33 +239,17 @@ struct Fitted<'o> {
     factor: Factor,
 }
 
-/// Whether `config` can start from the observables `start`: B-KDE with inputs (varpro
-/// steps > 0) trains an encoder, so it needs one (a front-end asks before it writes
-/// anything).
-pub fn check_start(start: &Dictionary, config: &InputsConfig) -> Result<()> {
-    if config.varpro.steps > 0 && !matches!(start, Dictionary::Encoder(_)) {
-        return Err(Error::Config(format!(
-            "B-KDE with inputs (varpro steps {}) trains an encoder, and this model's observables are a fixed dictionary ({}): fit with 0 varpro steps",
-            config.varpro.steps,
-            start.label()
-        )));
-    }
-    Ok(())
-}
-
-/// Fits the models with inputs of `sys` (the system `kind`) on the observables `start` (a
-/// saved model's: an encoder, whose `A` is not used, or a fixed dictionary; B-KDE with
-/// inputs trains an encoder only).
-#[allow(clippy::too_many_arguments)]
-pub fn run(
-    compute: &dyn Compute,
-    sys: &dyn System,
-    kind: SystemSpec,
-    integrator: &Integrator,
-    start: &Dictionary,
-    config: &InputsConfig,
-    progress: &dyn Progress,
-) -> Result<InputRun> {
+/// Fits the models with inputs of `config`'s system on its observables `config.start`.
+pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
+    config.check()?;
+    let setup = Setup::new(
+        config.system.clone(),
+        config.system_options,
+        config.substeps,
+    )?
+    .with_method(config.integrator);
+    let (sys, integrator, start) = (setup.sys.as_ref(), &setup.integrator, &config.start);
+    let (compute, progress) = (env.compute, env.progress);
     let p = crate::control::check_inputs(sys)?;
     let d = sys.dim();
     if start.state_dim() != d {
@@ -245,8 +259,6 @@ pub fn run(
             found: format!("{} states", start.state_dim()),
         });
     }
-    config.validate()?;
-    check_start(start, config)?;
     let start_encoder = match start {
         Dictionary::Encoder(e) => Some(e),
         _ => None,
@@ -310,7 +322,7 @@ pub fn run(
     timings.evaluate_s = t.elapsed().as_secs_f64();
     Ok(InputRun {
         config: config.clone(),
-        system: kind,
+        system: config.system.clone(),
         system_params: sys.params(),
         state_names: sys.state_names().iter().map(|s| s.to_string()).collect(),
         n_samples: train.len(),
@@ -390,7 +402,13 @@ pub fn training_pairs(
 /// EDMD with inputs on a fixed dictionary, fitted without validation (what a front-end
 /// that evaluates on its own data keeps: the Python package's `EDMDc`).
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub struct FixedConfig {
+    /// The system, its overrides and its integrator, as in [`InputsConfig`].
+    pub system: SystemSpec,
+    pub system_options: SystemOptions,
+    pub substeps: Option<usize>,
+    pub integrator: RkMethod,
     pub dictionary: DictionarySpec,
     pub samples: SampleRequest,
     pub halton_start: u64,
@@ -424,20 +442,54 @@ impl FixedFit {
     }
 }
 
-/// Fits `[A B]` of `config`'s dictionary on `sys`'s pairs by the exact QR of its class.
-pub fn fit_fixed(
-    compute: &dyn Compute,
-    sys: &dyn System,
-    integrator: &Integrator,
-    config: &FixedConfig,
-    progress: &dyn Progress,
-) -> Result<FixedFit> {
-    let kde = KdeOptions {
-        solver: crate::kde::Solver::Qr,
-        rcond: config.rcond,
+impl FixedConfig {
+    /// `dictionary` on `system`'s paper sample set (or a file's default), its integrator,
+    /// the exact solve's default cut-off, the linear class, as fitted.
+    pub fn new(system: impl Into<SystemSpec>, dictionary: DictionarySpec) -> Self {
+        let system = system.into();
+        let samples = defaults(&system).samples;
+        Self {
+            system,
+            system_options: SystemOptions::default(),
+            substeps: None,
+            integrator: RkMethod::Rk4,
+            dictionary,
+            samples,
+            halton_start: 0,
+            data: None,
+            rcond: None,
+            model_class: ModelClass::Linear,
+            stabilize: None,
+        }
     }
-    .validated()?;
-    check_rho_max(config.stabilize)?;
+
+    /// The solve's options (the exact QR, for every class).
+    fn kde(&self) -> KdeOptions {
+        KdeOptions {
+            solver: crate::kde::Solver::Qr,
+            rcond: self.rcond,
+        }
+    }
+
+    /// Checks the cut-off and the stable pair's bound.
+    pub fn check(&self) -> Result<()> {
+        self.kde().check()?;
+        check_rho_max(self.stabilize)
+    }
+}
+
+/// Fits `[A B]` of `config`'s dictionary on its system's pairs by the exact QR of its class.
+pub fn fit_fixed(config: &FixedConfig, env: &Env) -> Result<FixedFit> {
+    config.check()?;
+    let kde = config.kde();
+    let setup = Setup::new(
+        config.system.clone(),
+        config.system_options,
+        config.substeps,
+    )?
+    .with_method(config.integrator);
+    let (sys, integrator) = (setup.sys.as_ref(), &setup.integrator);
+    let (compute, progress) = (env.compute, env.progress);
     let source = PairSource {
         samples: config.samples,
         halton_start: config.halton_start,

@@ -14,6 +14,10 @@
 //! - [`dictionary_args`]: the dictionary and the selection's grid as the front-ends
 //!   describe them ([`DictionaryArgs`]), with the defaults and the checks they share.
 //!
+//! Every experiment has one shape, `run(&config, &env)`: the configuration holds all
+//! that the run needs (checked by its `check()`, which `run` calls first), and [`Env`]
+//! the devices and the progress.
+//!
 //! What they share is here: the system and its integrator ([`Setup`]), the validation truth
 //! ([`validation_truth`], always on the CPU in f64: a GPU's f32 truth would blur comparisons
 //! between devices), one evaluation of a fitted method ([`evaluate`]: both rollouts of
@@ -25,6 +29,7 @@ pub mod bkde;
 pub mod control;
 pub mod dictionary_args;
 pub mod edmd;
+pub mod env;
 pub mod inputs;
 pub mod select;
 
@@ -49,6 +54,7 @@ pub use crate::config::DEFAULT_VALIDATION_SEED;
 pub use dictionary_args::{
     DictionaryArgs, DictionaryChoice, SelectArgs, SwitchArgs, DEFAULT_DEGREE, DEFAULT_RBF_COUNT,
 };
+pub use env::Env;
 
 /// Steps at which summaries report errors (those a validation set has), with its last.
 pub const SUMMARY_STEPS: [usize; 5] = [1, 10, 50, 100, 1000];

@@ -138,7 +138,8 @@ impl SelectOptions {
         self
     }
 
-    fn validated(&self) -> Result<()> {
+    /// Checks the grid: at least one dictionary and one cut-off, each cut-off in `[0, 1)`.
+    pub fn check(&self) -> Result<()> {
         if self.dictionaries.is_empty() || self.rconds.is_empty() {
             return Err(Error::invalid(
                 "selection grid",
@@ -158,7 +159,7 @@ impl SelectOptions {
                 rcond: *r,
                 ..KdeOptions::default()
             }
-            .validated()?;
+            .check()?;
         }
         Ok(())
     }
@@ -255,7 +256,7 @@ pub fn select(
     solver: Solver,
     progress: &dyn Progress,
 ) -> Result<Selection> {
-    opts.validated()?;
+    opts.check()?;
     let t0 = Instant::now();
     let sys = setup.sys.as_ref();
     let d = sys.dim();

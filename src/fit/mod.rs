@@ -75,7 +75,7 @@ pub fn fit(
     progress: &dyn Progress,
     timings: &mut Timings,
 ) -> Result<Fit> {
-    let opts = opts.validated()?;
+    opts.check()?;
     let (factor, raw_count) = match data {
         FitData::Pairs { x, fx } => {
             let t = Instant::now();

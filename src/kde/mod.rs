@@ -128,12 +128,12 @@ impl KdeOptions {
     }
 
     /// Checks `0 <= rcond < 1`.
-    pub fn validated(self) -> Result<Self> {
+    pub fn check(&self) -> Result<()> {
         match self.rcond {
             Some(r) if !(r.is_finite() && (0.0..1.0).contains(&r)) => {
                 Err(Error::invalid("rcond", r, "a number in [0, 1)"))
             }
-            _ => Ok(self),
+            _ => Ok(()),
         }
     }
 
@@ -297,7 +297,7 @@ impl<'a> Decomposition<'a> {
             solver: self.solver,
             rcond: Some(rcond),
         }
-        .validated()?;
+        .check()?;
         let (m, p) = (self.factor.dim(), self.factor.inputs());
         let sv = self.singular_values();
         let sigma_max = sv.first().copied().unwrap_or(0.0);
@@ -369,7 +369,7 @@ impl<'a> Decomposition<'a> {
 
 /// `A` from the factor with the solver and cut-off of `opts`.
 pub fn solve(factor: &Factor, opts: KdeOptions) -> Result<Koopman> {
-    let opts = opts.validated()?;
+    opts.check()?;
     Decomposition::new(factor, opts.solver)?
         .solve(opts.cutoff(factor.n_samples(), factor.regressors()))
 }

@@ -66,7 +66,7 @@ impl Default for StabilizeOptions {
 
 impl StabilizeOptions {
     /// Checks `0 < rho_max` (finite).
-    pub fn validated(self) -> Result<Self> {
+    pub fn check(&self) -> Result<()> {
         if !(self.rho_max.is_finite() && self.rho_max > 0.0) {
             return Err(Error::invalid(
                 "stabilize.rho_max",
@@ -74,7 +74,7 @@ impl StabilizeOptions {
                 "a finite number > 0",
             ));
         }
-        Ok(self)
+        Ok(())
     }
 }
 
@@ -186,7 +186,7 @@ fn project_once(a: &DMatrix<f64>, target: f64) -> Result<(DMatrix<f64>, usize)> 
 /// measures the one-step errors and is the objective of `lstsq` and `norm`. `None` keeps `a`
 /// as it is (with the report).
 pub fn stabilize(a: &DMatrix<f64>, factor: &Factor, opts: StabilizeOptions) -> Result<Stabilized> {
-    let opts = opts.validated()?;
+    opts.check()?;
     let rho_before = spectral_radius(a)?;
     let before = factor.one_step(a)?;
     let (stable, moved, iterations) = match opts.method {
@@ -434,7 +434,7 @@ mod tests {
             rho_max: 0.0,
             ..opts(Stabilize::Schur)
         }
-        .validated()
+        .check()
         .is_err());
     }
 }

@@ -400,7 +400,7 @@ pub fn load_for(path: &Path, system: Option<&SystemSpec>) -> Result<LoadedModel>
 impl LoadedModel {
     /// The model as the MPC takes it (`bkde control`): `A`, `B`, how the inputs enter, the
     /// state names and the input box it was fitted on. A model without inputs is an error.
-    pub fn control_model(&self) -> Result<crate::experiment::control::ControlModel<'_>> {
+    pub fn control_model(&self) -> Result<crate::experiment::control::ControlModel> {
         let (Some(b), Some(inputs)) = (&self.b, &self.info.inputs) else {
             return Err(Error::Config(format!(
                 "this {} model has no inputs (no B): fit one with inputs first (bkde fit-inputs)",
@@ -412,7 +412,7 @@ impl LoadedModel {
                 crate::control::ModelClass::Linear => format!("koopman ({})", self.info.method),
                 class => format!("koopman ({}, {class})", self.info.method),
             },
-            obs: &self.observables,
+            obs: self.observables.clone(),
             a: self.a.clone(),
             b: b.clone(),
             class: inputs.class,

@@ -76,10 +76,9 @@ impl Gpu {
         key: K,
         build: impl FnOnce() -> Result<V>,
     ) -> Result<Arc<V>> {
-        let mut cache = self
-            .cache
-            .lock()
-            .map_err(|_| Error::Gpu("kernel cache poisoned".into()))?;
+        let mut cache = self.cache.lock().map_err(|_| {
+            Error::Internal("the kernel cache's lock is poisoned (a thread panicked)".into())
+        })?;
         let map = pick(&mut cache);
         if let Some(k) = map.get(&key) {
             return Ok(k.clone());
@@ -333,7 +332,7 @@ impl Reduction for GramReduction<'_> {
         self.n += check_pairs(self.obs, x, fx)?;
         let m = self.obs.dim();
         let (r, q, next) = self.gpu.sums(self.obs, x, fx, true)?;
-        let rf = next.ok_or_else(|| Error::Gpu("the Gram kernel returned no R'".into()))?;
+        let rf = next.ok_or_else(|| Error::Internal("the Gram kernel returned no R'".into()))?;
         let mut g = self.g.view_mut((0, 0), (m, m));
         g += &r;
         let mut g = self.g.view_mut((m, 0), (m, m));

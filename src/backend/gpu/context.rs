@@ -311,10 +311,9 @@ impl GpuContext {
         if let Some(reason) = self.lost.lock().ok().and_then(|l| l.clone()) {
             return Err(Error::Gpu(format!("device lost ({reason})")));
         }
-        let mut errors = self
-            .errors
-            .lock()
-            .map_err(|_| Error::Gpu("error log poisoned".into()))?;
+        let mut errors = self.errors.lock().map_err(|_| {
+            Error::Internal("the GPU error log's lock is poisoned (a thread panicked)".into())
+        })?;
         if errors.is_empty() {
             return Ok(());
         }
@@ -470,7 +469,9 @@ impl GpuContext {
                     return Err(Error::Gpu(format!("mapping the read-back buffer: {e}")))
                 }
                 None if waited.elapsed() > SUBMISSION_TIMEOUT => {
-                    return Err(Error::Gpu("the read-back buffer was never mapped".into()))
+                    return Err(Error::Internal(
+                        "the read-back buffer was never mapped".into(),
+                    ))
                 }
                 None => std::thread::yield_now(),
             }

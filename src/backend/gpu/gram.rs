@@ -370,7 +370,7 @@ impl GramKernel {
             .iter()
             .find(|(l, _)| *l == layout)
             .map(|(_, p)| p)
-            .ok_or_else(|| Error::Gpu(format!("the Gram kernel has no {layout:?} pipeline")))
+            .ok_or_else(|| Error::Internal(format!("the Gram kernel has no {layout:?} pipeline")))
     }
 
     /// Sums over stored rows: `z`, `zf` row-major `n x m` (uploaded in the kernel's `Real`).
@@ -587,10 +587,9 @@ impl GramKernel {
         switch: &SwitchPass<'_>,
         values: &wgpu::Buffer,
     ) -> Result<()> {
-        let pre = self
-            .pre
-            .as_ref()
-            .ok_or_else(|| Error::Gpu("a switch lift's Gram kernel has no drift pass".into()))?;
+        let pre = self.pre.as_ref().ok_or_else(|| {
+            Error::Internal("a switch lift's Gram kernel has no drift pass".into())
+        })?;
         let params = ctx.uniform_buffer(
             "switch drift params",
             &PreParams {

@@ -68,11 +68,13 @@ impl Precision {
             GpuPrecision::Auto | GpuPrecision::Df64 => Ok(Self::Df64),
             GpuPrecision::F32 => Ok(Self::F32),
             GpuPrecision::F64 if shader_f64 => Ok(Self::F64),
-            GpuPrecision::F64 => Err(Error::Config(format!(
-                "--gpu-precision f64 needs an adapter with SHADER_F64, and {adapter} has none: \
-                 use --gpu-precision df64 (double-f32 Gram sums, f32 kernels), f32, or \
-                 --device cpu for the f64 reference"
-            ))),
+            GpuPrecision::F64 => Err(Error::Unsupported {
+                what: "--gpu-precision f64".into(),
+                why: format!("it needs an adapter with SHADER_F64, and {adapter} has none"),
+                instead: "--gpu-precision df64 (double-f32 Gram sums, f32 kernels), f32, or \
+                          --device cpu for the f64 reference"
+                    .into(),
+            }),
         }
     }
 

@@ -9,8 +9,10 @@ use crate::args::{choice, parse_steps};
 use crate::progress::Bars;
 use bkde::control::mpc::{Disturbance, Prediction, SqpSettings};
 use bkde::experiment::control::{self, ControlConfig, URef, Weights};
+use bkde::experiment::Env;
 use bkde::integrate::RkMethod;
 use bkde::report::summary::ControlSummary;
+use bkde::Cpu;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -105,9 +107,9 @@ pub fn exec(a: Args) -> Result<()> {
             a.model.display()
         );
     };
-    let sys = loaded.info.system.build(loaded.info.system_options()?)?;
-    let integrator =
-        bkde::Integrator::for_system_or(sys.as_ref(), a.substeps)?.with_method(a.integrator);
+    let system_options = loaded.info.system_options()?;
+    let sys = loaded.info.system.build(system_options)?;
+    bkde::Integrator::for_system_or(sys.as_ref(), a.substeps)?;
     let names = loaded.info.state_names.clone();
     let target = match &a.reference {
         Some(path) => {
@@ -116,22 +118,29 @@ pub fn exec(a: Args) -> Result<()> {
         }
         None => a.target,
     };
-    let config = ControlConfig {
-        horizon: a.horizon,
-        q: Weights::from_list(a.q),
-        r: Weights::from_list(a.r),
-        u_ref: a.u_ref,
-        disturbance: a.disturbance,
-        sqp: SqpSettings {
-            iterations: a.sqp_iterations,
-            tolerance: a.sqp_tol,
-            prediction: a.prediction,
-        },
-        baseline: a.baseline,
-        settle_tol: a.settle_tol,
-        ..ControlConfig::new(a.x0, target, a.steps)
+    let mut config = ControlConfig::new(
+        loaded.info.system.clone(),
+        loaded.control_model()?,
+        a.x0,
+        target,
+        a.steps,
+    );
+    config.system_options = system_options;
+    config.substeps = a.substeps;
+    config.integrator = a.integrator;
+    config.horizon = a.horizon;
+    config.q = Weights::from_list(a.q);
+    config.r = Weights::from_list(a.r);
+    config.u_ref = a.u_ref;
+    config.disturbance = a.disturbance;
+    config.sqp = SqpSettings {
+        iterations: a.sqp_iterations,
+        tolerance: a.sqp_tol,
+        prediction: a.prediction,
     };
-    config.resolve(&names, &inputs.bounds)?;
+    config.baseline = a.baseline;
+    config.settle_tol = a.settle_tol;
+    config.check()?;
     let plot = a.plot.unwrap_or_else(|| a.output.with_extension("png"));
     let baseline_csv = a.baseline.then(|| {
         let stem = a.output.file_stem().unwrap_or_default().to_string_lossy();
@@ -151,8 +160,8 @@ pub fn exec(a: Args) -> Result<()> {
         ));
     }
     bkde::report::output::check_outputs(&outputs, &bkde::report::model::protected_dir(&a.model))?;
-    let model = loaded.control_model()?;
-    let run = control::run(sys.as_ref(), &integrator, &model, &config, &Bars::new())?;
+    let bars = Bars::new();
+    let run = control::run(&config, &Env::new(&Cpu).with_progress(&bars))?;
     for w in &run.warnings {
         eprintln!("warning: {w}");
     }

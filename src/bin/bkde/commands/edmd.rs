@@ -12,8 +12,8 @@ use crate::progress::Bars;
 use bkde::data::read_states_csv;
 use bkde::experiment::edmd::{self, EdmdConfig, FitOn};
 use bkde::experiment::{
-    DictionaryArgs, DictionaryKind, EncoderSpec, SelectArgs, SwitchArgs, TruthIntegrator,
-    Validation, DEFAULT_DEGREE, DEFAULT_RBF_COUNT, DEFAULT_VALIDATION_SEED,
+    DictionaryArgs, DictionaryKind, EncoderSpec, Env, SelectArgs, TruthIntegrator, Validation,
+    DEFAULT_DEGREE, DEFAULT_RBF_COUNT, DEFAULT_VALIDATION_SEED,
 };
 use bkde::integrate::RkMethod;
 use bkde::kde::{KdeOptions, Solver, Stabilize, StabilizeOptions};
@@ -194,44 +194,42 @@ pub fn exec(a: Args) -> Result<()> {
     if let Some(r) = a.count.request() {
         config.samples = r;
     }
-    let select = a.select.then(|| SelectArgs {
-        degrees: a.select_degrees.clone(),
-        rbf: a.select_rbf.clone(),
-        unions: a.select_union.clone(),
-        rconds: a.select_rcond.clone(),
+    let select = a.select.then(|| {
+        let mut s = SelectArgs::default();
+        s.degrees = a.select_degrees.clone();
+        s.rbf = a.select_rbf.clone();
+        s.unions = a.select_union.clone();
+        s.rconds = a.select_rcond.clone();
+        s
     });
-    let args = DictionaryArgs {
-        kind: a.dictionary,
-        rbf: a.rbf,
-        rbf_centres: a
-            .rbf_centres
-            .as_ref()
-            .map(|path| read_states_csv(path, names))
-            .transpose()?,
-        rbf_width: a.rbf_width,
-        rbf_width_factor: a.rbf_width_factor,
-        degree: a.degree,
-        index_set: a.index_set,
-        angles: a.angles.clone(),
-        switch: SwitchArgs {
-            form: a.switch_form,
-            times: a.switch_times,
-            degree: a.switch_degree,
-        },
-        encoder: a.encoder.as_ref().map(|hidden| EncoderSpec {
-            hidden: hidden.clone(),
-            seed: a.encoder_seed,
-        }),
-        select,
-    };
+    let mut args = DictionaryArgs::default();
+    args.kind = a.dictionary;
+    args.rbf = a.rbf;
+    args.rbf_centres = a
+        .rbf_centres
+        .as_ref()
+        .map(|path| read_states_csv(path, names))
+        .transpose()?;
+    args.rbf_width = a.rbf_width;
+    args.rbf_width_factor = a.rbf_width_factor;
+    args.degree = a.degree;
+    args.index_set = a.index_set;
+    args.angles = a.angles.clone();
+    args.switch.form = a.switch_form;
+    args.switch.times = a.switch_times;
+    args.switch.degree = a.switch_degree;
+    args.encoder = a.encoder.as_ref().map(|hidden| EncoderSpec {
+        hidden: hidden.clone(),
+        seed: a.encoder_seed,
+    });
+    args.select = select;
     let chosen = args.into_spec(kind.build(config.system_options)?.as_ref())?;
     config.dictionary = chosen.dictionary;
     config.select = chosen.select;
     config.kde = KdeOptions {
         solver: a.solver,
         rcond: a.rcond,
-    }
-    .validated()?;
+    };
     config.fit_data = a.fit_data;
     config.data = a.data.file();
     config.steps = a.steps;
@@ -239,14 +237,13 @@ pub fn exec(a: Args) -> Result<()> {
         method: a.stabilize,
         rho_max: a.rho_max,
         ..StabilizeOptions::default()
-    }
-    .validated()?;
+    };
     config.train = bkde::config::VarproConfig {
         steps: a.train_steps,
         lr: a.train_lr,
         ..Default::default()
     };
-    config.train.validate()?;
+    config.check()?;
     // The destination is checked (and staged) before any work.
     let out = OutputDir::create_replacing(&a.output_dir, "edmd", a.replace)?;
     config.validation = match (&a.val_states, &a.data.val_trajectories) {
@@ -263,7 +260,11 @@ pub fn exec(a: Args) -> Result<()> {
     };
     let dev = a.device.select()?;
     let t = Instant::now();
-    let run = edmd::run(&config, dev.compute.as_ref(), &Bars::new())?;
+    let bars = Bars::new();
+    let run = edmd::run(
+        &config,
+        &Env::new(dev.compute.as_ref()).with_progress(&bars),
+    )?;
     let committed = bkde::report::write_edmd(&run, out)?;
     println!(
         "{}",

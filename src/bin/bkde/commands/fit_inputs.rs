@@ -10,6 +10,7 @@ use anyhow::Result;
 use crate::args::{choice, parse_steps, CountArgs, DeviceArgs};
 use crate::progress::Bars;
 use bkde::experiment::inputs::{self, InputsConfig};
+use bkde::experiment::Env;
 use bkde::integrate::RkMethod;
 use bkde::kde::{KdeOptions, Solver};
 use bkde::report::summary::InputsSummary;
@@ -103,13 +104,16 @@ pub fn exec(a: Args) -> Result<()> {
     let kind = loaded.info.system.clone();
     // The plant the model was made on (dt, damping), with this command's input box.
     let base = loaded.info.system_options()?;
-    let sys = kind.build(SystemOptions {
+    let system_options = SystemOptions {
         u_max: a.u_max.or(base.u_max),
         ..base
-    })?;
-    let integrator =
-        bkde::Integrator::for_system_or(sys.as_ref(), a.substeps)?.with_method(a.integrator);
-    let mut config = InputsConfig::new(&kind);
+    };
+    let sys = kind.build(system_options)?;
+    bkde::Integrator::for_system_or(sys.as_ref(), a.substeps)?;
+    let mut config = InputsConfig::new(kind, loaded.observables);
+    config.system_options = system_options;
+    config.substeps = a.substeps;
+    config.integrator = a.integrator;
     if let Some(r) = a.count.request() {
         config.samples = r;
     }
@@ -129,8 +133,7 @@ pub fn exec(a: Args) -> Result<()> {
     config.n_val = a.n_val.unwrap_or(config.n_val);
     config.steps = a.steps.unwrap_or(config.steps);
     config.seed = a.seed;
-    config.validate()?;
-    inputs::check_start(&loaded.observables, &config)?;
+    config.check()?;
     bkde::report::output::check_apart(
         &a.output_dir,
         &bkde::report::model::protected_dir(&a.model),
@@ -138,14 +141,10 @@ pub fn exec(a: Args) -> Result<()> {
     let out = OutputDir::create_replacing(&a.output_dir, "fit-inputs", a.replace)?;
     let dev = a.device.select()?;
     let t = Instant::now();
+    let bars = Bars::new();
     let run = inputs::run(
-        dev.compute.as_ref(),
-        sys.as_ref(),
-        kind,
-        &integrator,
-        &loaded.observables,
         &config,
-        &Bars::new(),
+        &Env::new(dev.compute.as_ref()).with_progress(&bars),
     )?;
     let committed = bkde::report::control::write_fit(&run, sys.as_ref(), out)?;
     println!(

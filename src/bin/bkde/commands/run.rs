@@ -10,6 +10,8 @@ use crate::args::{choice, DataArgs, DeviceArgs};
 use crate::progress::Bars;
 use bkde::config::{Preset, RunConfig};
 use bkde::data::read_states_csv;
+use bkde::experiment::bkde::BkdeConfig;
+use bkde::experiment::Env;
 use bkde::kde::Solver;
 use bkde::report::summary::RunSummary;
 use bkde::report::OutputDir;
@@ -75,7 +77,7 @@ pub fn exec(a: Args) -> Result<()> {
     if let Some(path) = &a.data.val_trajectories {
         config.validation.trajectories = Some(path.clone());
     }
-    config.validate()?;
+    config.check()?;
     if a.print_config {
         print!("{}", config.to_toml()?);
         return Ok(());
@@ -119,14 +121,14 @@ pub fn exec(a: Args) -> Result<()> {
     let dev = a.device.select()?;
     let train = bkde::encoder::burn_device(dev.gpu.as_deref())?;
     let t = Instant::now();
-    let run = bkde::experiment::bkde::run(
-        &config,
-        dev.compute.as_ref(),
-        &train,
-        val_states,
-        init.as_ref(),
-        &Bars::new(),
-    )?;
+    let mut job = BkdeConfig::from(config);
+    job.validation_states = val_states;
+    job.init = init;
+    let bars = Bars::new();
+    let env = Env::new(dev.compute.as_ref())
+        .with_train(train)
+        .with_progress(&bars);
+    let run = bkde::experiment::bkde::run(&job, &env)?;
     let committed = bkde::report::bkde::write_run(&run, out)?;
     println!(
         "{}",
