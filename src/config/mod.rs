@@ -275,6 +275,19 @@ impl RunConfig {
         }
     }
 
+    /// What the encoder's trainer reads of this configuration.
+    pub fn trainer_options(&self) -> crate::encoder::options::TrainerOptions {
+        crate::encoder::options::TrainerOptions {
+            seed: self.seed,
+            hidden: self.hidden.clone(),
+            batch_size: self.batch_size,
+            pretrain: self.pretrain.clone(),
+            bkde: self.bkde.clone(),
+            kde: self.kde_options(),
+            varpro: self.varpro.clone(),
+        }
+    }
+
     /// The system overrides.
     pub fn system_options(&self) -> SystemOptions {
         SystemOptions {

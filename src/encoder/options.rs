@@ -5,8 +5,29 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::kde::KdeOptions;
 
 pub use super::model::Loss;
+
+/// What Algorithm 1's trainer ([`crate::encoder::trainer::Trainer`]) reads of a run
+/// configuration: the network, its seed, the two phases' settings, the solve of `A`, and
+/// variable projection's. The run configuration builds it
+/// ([`crate::config::RunConfig::trainer_options`]); the encoder stage knows nothing of the
+/// rest of a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainerOptions {
+    /// Seed of the network's initial weights and of the epochs' shuffles.
+    pub seed: u64,
+    /// Hidden layer widths.
+    pub hidden: Vec<usize>,
+    /// Rows per step (0: the whole set) where a phase gives none.
+    pub batch_size: usize,
+    pub pretrain: PhaseConfig,
+    pub bkde: PhaseConfig,
+    /// The solve of `A` (the swap, the recomputes, variable projection's inner solve).
+    pub kde: KdeOptions,
+    pub varpro: VarproConfig,
+}
 
 /// Which code trains the network.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

@@ -18,10 +18,10 @@ use serde::Serialize;
 use super::burn::BurnTrainer;
 use super::model::{EpochTrainer, HostEncoder, Network};
 use super::native::NativeBackend;
+use super::options::TrainerOptions;
 use super::options::{PhaseConfig, RekdeConfig};
 use super::varpro::{optimize, EncoderPoint, EncoderProblem, StepRecord, StopReason};
 use crate::backend::Compute;
-use crate::config::RunConfig;
 use crate::data::QmcPairs;
 use crate::error::{Error, Result};
 use crate::fit::fit;
@@ -163,7 +163,7 @@ pub struct Solved {
 
 /// The state of Algorithm 1 between its steps.
 pub struct Trainer<'a> {
-    config: &'a RunConfig,
+    config: TrainerOptions,
     compute: &'a dyn Compute,
     sys: &'a dyn System,
     integrator: &'a Integrator,
@@ -183,7 +183,7 @@ impl<'a> Trainer<'a> {
     /// (`native`) or by burn.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
-        config: &'a RunConfig,
+        config: TrainerOptions,
         compute: &'a dyn Compute,
         sys: &'a dyn System,
         integrator: &'a Integrator,
@@ -213,7 +213,6 @@ impl<'a> Trainer<'a> {
             backend = Box::new(burn);
         }
         Ok(Self {
-            config,
             compute,
             sys,
             integrator,
@@ -222,6 +221,7 @@ impl<'a> Trainer<'a> {
             backend,
             net,
             rng: ChaCha8Rng::seed_from_u64(config.seed),
+            config,
             order: (0..n as i64).collect(),
             history: Vec::new(),
             koopman_frozen: false,
@@ -322,7 +322,7 @@ impl<'a> Trainer<'a> {
             self.integrator,
             host,
             self.pairs.fit_data(),
-            self.config.kde_options(),
+            self.config.kde,
             &Silent,
             timings,
         )?;
@@ -355,7 +355,7 @@ impl<'a> Trainer<'a> {
     ) -> Result<(Solved, Vec<RcondPoint>)> {
         let solved = self.kde(pretrained, timings)?;
         let t = Instant::now();
-        let solver = self.config.solver;
+        let solver = self.config.kde.solver;
         let dec = Decomposition::new(&solved.factor, solver)?;
         let (vz, vzf) = lift_rows(pretrained, &self.val.0, &self.val.1)?;
         let sweep = rcond_sweep(solver)
@@ -455,7 +455,7 @@ impl Trainer<'_> {
             val_u: &[],
             class: crate::control::ModelClass::Linear,
             objective: v.objective,
-            options: self.config.kde_options(),
+            options: self.config.kde,
             round_f32: true,
         };
         // The start's parameters are f32 values already (the trained network's).

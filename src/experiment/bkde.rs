@@ -259,13 +259,15 @@ impl BkdeData {
             job.validation_states.clone(),
             &config.validation.trajectories,
         ) {
-            (Some(_), Some(path)) => return Err(Error::Conflict {
-                given: format!(
+            (Some(_), Some(path)) => {
+                return Err(Error::Conflict {
+                    given: format!(
                     "validation initial states and validation trajectories ({}) were both given",
                     path.display()
                 ),
-                expected: "give one".into(),
-            }),
+                    expected: "give one".into(),
+                })
+            }
             (Some(s), None) => Validation::states(s, d)?,
             (None, Some(path)) => Validation::trajectories(path, setup.sys.as_ref())?,
             (None, None) => Validation::Seeded {
@@ -361,7 +363,7 @@ impl<'a> Bkde<'a> {
             native,
         )?;
         let mut trainer = Trainer::new(
-            config,
+            config.trainer_options(),
             compute,
             data.setup.sys.as_ref(),
             &data.setup.integrator,
