@@ -112,10 +112,15 @@ impl DictionaryArgs {
     /// themselves (counts, degrees, widths) are checked where the dictionary is built.
     pub fn into_spec(self, sys: &dyn System) -> Result<DictionaryChoice> {
         if self.rbf_centres.is_some() && !self.has_rbf() {
-            return Err(Error::Config(format!(
-                "RBF centres are given, and the {} dictionary has no RBFs",
-                self.kind
-            )));
+            return Err(Error::Conflict {
+                given: format!(
+                    "RBF centres are given, and the {} dictionary has no RBFs",
+                    self.kind
+                ),
+                expected:
+                    "centres with a dictionary of RBFs (rbf, thin-plate, or a union with them)"
+                        .into(),
+            });
         }
         let s = self.switch;
         let given = [
@@ -125,15 +130,19 @@ impl DictionaryArgs {
         ];
         let switched = self.kind == DictionaryKind::LegendreSwitch;
         if let (Some(what), false) = (given.iter().flatten().next(), switched) {
-            return Err(Error::Config(format!(
-                "{what} sets the switch observables, which only the legendre+switch dictionary has (this dictionary: {})",
-                self.kind
-            )));
+            return Err(Error::Conflict {
+                given: format!(
+                    "{what} sets the switch observables, which only the legendre+switch dictionary has (this dictionary: {})",
+                    self.kind
+                ),
+                expected: "the switch settings with --dictionary legendre+switch only".into(),
+            });
         }
         if self.encoder.is_some() && self.select.is_some() {
-            return Err(Error::Config(
-                "an encoder is added to one dictionary, and the selection chooses among fixed ones: use one of them".into(),
-            ));
+            return Err(Error::Conflict {
+                given: "an encoder is added to one dictionary, and the selection chooses among fixed ones".into(),
+                expected: "use one of them".into(),
+            });
         }
         let rbf = RbfSpec {
             count: self.rbf,

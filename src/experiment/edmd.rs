@@ -435,10 +435,12 @@ pub fn train_dictionary(
     use crate::encoder::Trainable;
     config.train.check()?;
     if dictionary.n_params() == 0 {
-        return Err(Error::Config(format!(
-            "training a dictionary moves its RBFs' centres and width and an encoder's weights (--encoder); {} has none",
-            dictionary.label()
-        )));
+        return Err(Error::Unsupported {
+            what: format!("training the {} dictionary", dictionary.label()),
+            why: "training moves RBFs' centres and width and an encoder's weights, and it has none"
+                .into(),
+            instead: "a dictionary with RBFs, or one with an encoder (--encoder)".into(),
+        });
     }
     let h = Holdout::split(x, fx, d, "the dictionary's training")?;
     let problem = EncoderProblem {

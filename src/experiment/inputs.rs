@@ -128,10 +128,14 @@ impl InputsConfig {
         check_rho_max(self.stabilize)?;
         if self.model_class != ModelClass::Linear {
             if self.kde.solver != crate::kde::Solver::Qr {
-                return Err(Error::Config(format!(
-                    "the {} class is fitted by the exact QR (--solver qr)",
-                    self.model_class
-                )));
+                return Err(Error::Unsupported {
+                    what: format!(
+                        "the {} class with the {} solver",
+                        self.model_class, self.kde.solver
+                    ),
+                    why: "it is fitted by the exact QR".into(),
+                    instead: "--solver qr".into(),
+                });
             }
         }
         if self.varpro.steps > 0 && !matches!(self.start, Dictionary::Encoder(_)) {
