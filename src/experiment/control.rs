@@ -25,7 +25,7 @@ use crate::error::{Error, Result};
 use crate::integrate::RkMethod;
 use crate::observables::dictionary::Dictionary;
 use crate::observables::Observables;
-use crate::system::{Interval, SystemOptions, SystemSpec};
+use crate::system::{Interval, System, SystemOptions, SystemSpec};
 
 /// Default prediction horizon (steps).
 pub const DEFAULT_HORIZON: usize = 20;
@@ -317,52 +317,7 @@ pub fn run(config: &ControlConfig, env: &Env) -> Result<ControlRun> {
         })
     };
     // What makes a task doubtful, said whether or not the baseline runs.
-    let mut warnings = Vec::new();
-    let rows: Vec<(String, &[f64])> =
-        std::iter::once(("initial state".to_string(), &config.x0[..]))
-            .chain(config.target.chunks_exact(d).enumerate().map(|(t, x)| {
-                let what = if config.reference_steps() == 1 {
-                    "target".to_string()
-                } else {
-                    format!("reference at step {t}")
-                };
-                (what, x)
-            }))
-            .collect();
-    for (what, x) in rows {
-        let outside: Vec<String> = sys
-            .bounds()
-            .iter()
-            .zip(x.iter())
-            .zip(&model.state_names)
-            .filter(|((b, v), _)| !b.contains(**v))
-            .map(|((b, v), n)| format!("{n} = {v} not in [{}, {}]", b.lo, b.hi))
-            .collect();
-        if !outside.is_empty() {
-            warnings.push(format!(
-                "the {what} lies outside the box the model was fitted on ({}): its predictions there are extrapolations",
-                outside.join(", ")
-            ));
-            if what != "initial state" {
-                break; // the first step of a reference that leaves the box is enough
-            }
-        }
-    }
-    if let InputReference::Fixed(u) = &u_ref {
-        let outside: Vec<String> = model
-            .bounds
-            .iter()
-            .zip(u)
-            .filter(|(b, v)| !b.contains(**v))
-            .map(|(b, v)| format!("{v} not in [{}, {}]", b.lo, b.hi))
-            .collect();
-        if !outside.is_empty() {
-            warnings.push(format!(
-                "the input reference lies outside the input box ({}): the inputs are clipped to the box",
-                outside.join(", ")
-            ));
-        }
-    }
+    let mut warnings = outside_warnings(sys, config, &u_ref);
     let point = config.set_point();
     let (u_hold, residual) = holding_input(sys, integrator, &point)?;
     if residual > EQUILIBRIUM_RESIDUAL {
@@ -398,4 +353,62 @@ pub fn run(config: &ControlConfig, env: &Env) -> Result<ControlRun> {
         loops,
         warnings,
     })
+}
+
+/// The warnings of a task that leaves the model's boxes: an initial state or a target (the
+/// first step of a reference) outside the state box, an input reference outside the input
+/// box.
+fn outside_warnings(
+    sys: &dyn System,
+    config: &ControlConfig,
+    u_ref: &InputReference,
+) -> Vec<String> {
+    let (model, d) = (&config.model, config.model.state_names.len());
+    let mut warnings = Vec::new();
+    let rows: Vec<(String, &[f64])> =
+        std::iter::once(("initial state".to_string(), &config.x0[..]))
+            .chain(config.target.chunks_exact(d).enumerate().map(|(t, x)| {
+                let what = if config.reference_steps() == 1 {
+                    "target".to_string()
+                } else {
+                    format!("reference at step {t}")
+                };
+                (what, x)
+            }))
+            .collect();
+    for (what, x) in rows {
+        let outside: Vec<String> = sys
+            .bounds()
+            .iter()
+            .zip(x.iter())
+            .zip(&model.state_names)
+            .filter(|((b, v), _)| !b.contains(**v))
+            .map(|((b, v), n)| format!("{n} = {v} not in [{}, {}]", b.lo, b.hi))
+            .collect();
+        if !outside.is_empty() {
+            warnings.push(format!(
+                "the {what} lies outside the box the model was fitted on ({}): its predictions there are extrapolations",
+                outside.join(", ")
+            ));
+            if what != "initial state" {
+                break; // the first step of a reference that leaves the box is enough
+            }
+        }
+    }
+    if let InputReference::Fixed(u) = u_ref {
+        let outside: Vec<String> = model
+            .bounds
+            .iter()
+            .zip(u)
+            .filter(|(b, v)| !b.contains(**v))
+            .map(|(b, v)| format!("{v} not in [{}, {}]", b.lo, b.hi))
+            .collect();
+        if !outside.is_empty() {
+            warnings.push(format!(
+                "the input reference lies outside the input box ({}): the inputs are clipped to the box",
+                outside.join(", ")
+            ));
+        }
+    }
+    warnings
 }
