@@ -200,6 +200,12 @@ class EDMD(_Model):
         ``"integrals"``, the two moments
         ``int (1 - u)^m max(s_i, 0) du`` (``m = 0, 1``) over the RK4-drifted path, or
         ``"values"``, ``max(s_i(x_j), 0)`` at each midpoint-drifted time.
+    sampler, sampler_seed, shift : the points of the QMC pairs: ``"halton"`` (the paper's,
+        unscrambled), ``"scrambled-halton"`` (random digit permutations), ``"sobol"``
+        (Owen-scrambled, Joe-Kuo direction numbers) or ``"random"`` (plain Monte Carlo),
+        randomised by ``sampler_seed``; ``shift`` adds a Cranley-Patterson random shift.
+        Fits with seeds ``0, 1, ...`` are independent replicates: their spread estimates the
+        sampling error of ``A``.
     integrator, substeps : the flow map of the QMC pairs (``"rk4"`` or ``"rk8"``).
     device : ``"cpu"`` (f64 reference), ``"gpu"`` or ``"auto"``, the GPU kernels' precision
         after a colon: ``"gpu:f64"`` (the CPU's model), ``"gpu:df64"``, ``"gpu:f32"``
@@ -237,6 +243,9 @@ class EDMD(_Model):
         switch_form: Optional[str] = None,
         switch_times: Optional[int] = None,
         switch_degree: Optional[int] = None,
+        sampler: str = "halton",
+        sampler_seed: int = 0,
+        shift: bool = False,
         integrator: str = "rk4",
         substeps: Optional[int] = None,
         device: str = "cpu",
@@ -264,6 +273,9 @@ class EDMD(_Model):
         self.switch_form = switch_form
         self.switch_times = switch_times
         self.switch_degree = switch_degree
+        self.sampler = sampler
+        self.sampler_seed = sampler_seed
+        self.shift = shift
         self.integrator = integrator
         self.substeps = substeps
         self.device = device
@@ -327,6 +339,9 @@ class EDMD(_Model):
             samples=samples,
             raw=raw,
             start=int(start),
+            sampler=self.sampler,
+            sampler_seed=int(self.sampler_seed),
+            shift=bool(self.shift),
             integrator=self.integrator,
             substeps=self.substeps,
             device=self.device,

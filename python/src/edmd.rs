@@ -91,8 +91,8 @@ pub(crate) fn pairs_arg(
     angles=Vec::new(), solver="qr", rcond=None, select=false, select_degrees=None,
     select_rbf=None, select_union=None, select_rcond=None, encoder=None, encoder_seed=0,
     train_steps=0, train_lr=1e-2, switch_form=None, switch_times=None, switch_degree=None,
-    samples=None, raw=true, start=0, integrator="rk4", substeps=None, device="cpu",
-    progress=None))]
+    samples=None, raw=true, start=0, sampler="halton", sampler_seed=0, shift=false,
+    integrator="rk4", substeps=None, device="cpu", progress=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn fit_edmd<'py>(
     py: Python<'py>,
@@ -124,6 +124,9 @@ pub(crate) fn fit_edmd<'py>(
     samples: Option<u64>,
     raw: bool,
     start: u64,
+    sampler: &str,
+    sampler_seed: u64,
+    shift: bool,
     integrator: &str,
     substeps: Option<usize>,
     device: &str,
@@ -137,6 +140,8 @@ pub(crate) fn fit_edmd<'py>(
     config.substeps = substeps;
     config.integrator = choice(py, integrator)?;
     config.halton_start = start;
+    config.sampler = bkde::sampling::Sampler::new(choice(py, sampler)?, sampler_seed);
+    config.sampler.shift = shift;
     if let Some(n) = samples {
         config.samples = if raw {
             SampleRequest::Raw(n)

@@ -849,7 +849,24 @@ CLI_AND_PYTHON = [
      dict(dictionary="legendre", degree=3, encoder=[4], encoder_seed=2)),
     (["--solver", "gram", "--rcond", "1e-10", "--rbf", "20"],
      dict(solver="gram", rcond=1e-10, n_rbf=20)),
+    (["--sampler", "sobol", "--sampler-seed", "3", "--rbf", "20"],
+     dict(sampler="sobol", sampler_seed=3, n_rbf=20)),
+    (["--sampler", "scrambled-halton", "--shift", "--rbf", "20"],
+     dict(sampler="scrambled-halton", shift=True, n_rbf=20)),
 ]
+
+
+def test_a_randomised_sampler_gives_a_replicate_per_seed(pendulum):
+    fit = lambda **k: bkde.EDMD(n_rbf=20, **k).fit(system=pendulum, samples=3000).A
+    plain = fit()
+    assert np.array_equal(fit(sampler="halton"), plain)
+    a, b = fit(sampler="sobol", sampler_seed=1), fit(sampler="sobol", sampler_seed=2)
+    assert np.array_equal(a, fit(sampler="sobol", sampler_seed=1))
+    assert not np.array_equal(a, b) and not np.array_equal(a, plain)
+    # Replicates of one model: close, as the QMC error of 3,000 points says.
+    assert np.linalg.norm(a[:2] - b[:2]) < 0.1 * np.linalg.norm(a[:2])
+    with pytest.raises(ValueError, match="sampler"):
+        fit(sampler="latin-hypercube")
 
 
 @pytest.mark.parametrize("flags,keywords", CLI_AND_PYTHON)

@@ -13,6 +13,7 @@ use crate::kde::dense::{add_gram, mirror_lower};
 use crate::kde::{default_block, Factor, Gram, QrReducer, RowSource, Solver};
 use crate::observables::Observables;
 use crate::sampling::qmc::Halton;
+use crate::sampling::sampler::Sampler;
 use crate::system::System;
 
 /// Rows lifted and reduced at a time per thread by the Gram reduction: memory stays
@@ -78,14 +79,25 @@ impl Compute for Cpu {
     }
 }
 
-/// The CPU reference of one sample block: points `start .. start + count`, scaled to the
-/// box (`x_j = lo_j + (hi_j - lo_j) u_j`), filtered by `H(x) <= H_max` in f64.
+/// The CPU reference of one sample block: Halton points `start .. start + count`, scaled
+/// to the box (`x_j = lo_j + (hi_j - lo_j) u_j`), filtered by `H(x) <= H_max` in f64.
 pub fn sample_block<S: System + ?Sized>(sys: &S, start: u64, count: u64) -> Result<SampleBlock> {
+    sample_block_with(sys, &Sampler::default(), start, count)
+}
+
+/// [`sample_block`] of the points of `sampler` (the default: the Halton sequence, the same
+/// points bit for bit).
+pub fn sample_block_with<S: System + ?Sized>(
+    sys: &S,
+    sampler: &Sampler,
+    start: u64,
+    count: u64,
+) -> Result<SampleBlock> {
     let d = sys.dim();
-    let halton = Halton::new(d)?;
+    let points = sampler.prepare(d)?;
     let n = usize::try_from(count)
         .map_err(|_| Error::invalid("block size", count, "fits in memory"))?;
-    let mut pts = halton.points(start, n)?;
+    let mut pts = points.points(start, n)?;
     let bounds = sys.bounds();
     let h_max = sys.h_max();
     pts.par_chunks_mut(d).for_each(|p| {

@@ -48,6 +48,23 @@ pub trait Compute: Send + Sync {
     /// states in f64 from their indices).
     fn sample_block(&self, sys: &dyn System, start: u64, count: u64) -> Result<SampleBlock>;
 
+    /// [`Compute::sample_block`] of the points of `sampler`. The plain Halton sequence goes
+    /// through the device's own kernels; the randomised samplers' points are made on the
+    /// host (the CPU reference), where they cost a small part of a run.
+    fn sample_block_with(
+        &self,
+        sys: &dyn System,
+        sampler: &crate::sampling::sampler::Sampler,
+        start: u64,
+        count: u64,
+    ) -> Result<SampleBlock> {
+        if sampler.is_plain_halton() {
+            self.sample_block(sys, start, count)
+        } else {
+            cpu::sample_block_with(sys, sampler, start, count)
+        }
+    }
+
     /// `F(x)` for every row-major state of `states`.
     fn flow_map(
         &self,

@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+use super::replicates::{ReplicateFit, Replicates};
 use super::select::{select, Holdout, SelectOptions, Selection};
 use super::{
     evaluate, evaluate_stable, validation_truth_with, DictionarySpec, Env, Method, MethodKind,
@@ -21,7 +22,7 @@ use crate::integrate::trajectory::Trajectories;
 use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{KdeOptions, Koopman, StabilizeOptions};
 use crate::observables::dictionary::Dictionary;
-use crate::sampling::{sample, SampleRequest};
+use crate::sampling::{sample_with, SampleRequest, Sampler};
 use crate::system::{SystemOptions, SystemSpec};
 use crate::util::progress::Progress;
 use crate::util::timings::Timings;
@@ -55,8 +56,13 @@ pub struct EdmdConfig {
     /// How the validation truth is integrated (default: as the training pairs).
     pub truth: TruthIntegrator,
     pub samples: SampleRequest,
-    /// First Halton index.
+    /// First index of the sampler.
     pub halton_start: u64,
+    /// The point set of the QMC pairs (default: the paper's Halton sequence).
+    pub sampler: Sampler,
+    /// Fit the model on this many randomisations of the sampler (seeds `seed, seed + 1,
+    /// …`) and report the mean ± standard error of its headline numbers; 1: one fit.
+    pub replicates: usize,
     /// The dictionary fitted (with [`EdmdConfig::select`]: replaced by the chosen one).
     pub dictionary: DictionarySpec,
     /// Choose the dictionary and cut-off on held-out QMC pairs first ([`select`]).
@@ -94,6 +100,8 @@ impl EdmdConfig {
             truth: TruthIntegrator::default(),
             samples: defaults.samples,
             halton_start: 0,
+            sampler: Sampler::default(),
+            replicates: 1,
             dictionary: DictionarySpec::default(),
             select: None,
             kde: KdeOptions::default(),
@@ -122,6 +130,42 @@ impl EdmdConfig {
             if self.data.is_none() && self.fit_data == FitOn::Trajectories {
                 return Err(select_needs_qmc());
             }
+        }
+        self.check_replicates()
+    }
+
+    /// Replicates need a randomised sampler's QMC pairs and a dictionary that is not
+    /// trained (each replicate fits the same dictionary).
+    fn check_replicates(&self) -> Result<()> {
+        if self.replicates == 0 {
+            return Err(Error::invalid("replicates", 0, "at least 1"));
+        }
+        if self.replicates == 1 {
+            return Ok(());
+        }
+        let conflict = |given: &str, expected: &str| {
+            Err(Error::Conflict {
+                given: format!("{} replicates {given}", self.replicates),
+                expected: expected.into(),
+            })
+        };
+        if !self.sampler.is_randomised() {
+            return conflict(
+                "of the unrandomised Halton sequence (every replicate the same points)",
+                "a randomised sampler (--sampler scrambled-halton, sobol or random, or --shift)",
+            );
+        }
+        if self.data.is_some() || self.fit_data == FitOn::Trajectories {
+            return conflict(
+                "of pairs that do not come from the sampler (a data file or trajectories)",
+                "QMC pairs (--fit-data qmc, no --pairs)",
+            );
+        }
+        if self.train.steps > 0 {
+            return conflict(
+                "of a trained dictionary",
+                "one fixed dictionary for every replicate (--train-steps 0)",
+            );
         }
         Ok(())
     }
@@ -162,6 +206,9 @@ pub struct EdmdRun {
     pub selection: Option<Selection>,
     /// The training of the dictionary's parameters, when it ran.
     pub training: Option<VarproSummary>,
+    /// The replicates' statistics, when more than one ran (the run's own numbers are the
+    /// first replicate's).
+    pub replicates: Option<Replicates>,
     pub timings: Timings,
 }
 
@@ -283,6 +330,26 @@ pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
     )?;
     progress.finish();
     timings.evaluate_s = t.elapsed().as_secs_f64();
+    let replicates = match config.replicates {
+        1 => None,
+        _ => {
+            let first = ReplicateFit {
+                seed: config.sampler.seed,
+                n_samples: fitted.n_samples,
+                a: model.a.clone(),
+                diagnostics: model.diagnostics.clone(),
+                mae: method.mae.clone(),
+            };
+            Some(replicates(
+                config,
+                first,
+                &setup,
+                env,
+                &validation,
+                &mut timings,
+            )?)
+        }
+    };
 
     Ok(EdmdRun {
         config: config.clone(),
@@ -301,8 +368,52 @@ pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
         method,
         selection: fitted.selection,
         training: fitted.training,
+        replicates,
         timings,
     })
+}
+
+/// Replicates `1..config.replicates` of the fit of `config` (the chosen dictionary and
+/// cut-off when a selection ran: the selection is not repeated), each evaluated against
+/// `validation`, with `first` (replicate 0) their statistics.
+fn replicates(
+    config: &EdmdConfig,
+    first: ReplicateFit,
+    setup: &Setup,
+    env: &Env,
+    validation: &Trajectories,
+    timings: &mut Timings,
+) -> Result<Replicates> {
+    let mut fits = vec![first];
+    for r in 1..config.replicates as u64 {
+        let mut c = config.clone();
+        c.select = None;
+        c.sampler = config.sampler.replicate(r);
+        let f = fit_on(&c, setup, env.compute, env.progress, Timings::default())?;
+        let t = Instant::now();
+        let method = evaluate(
+            MethodKind::Edmd,
+            &f.dictionary,
+            &f.model.a,
+            None,
+            f.model.diagnostics.train.state_mse,
+            Truth::autonomous(validation),
+        )?;
+        timings.add(&f.timings);
+        timings.evaluate_s += t.elapsed().as_secs_f64();
+        fits.push(ReplicateFit {
+            seed: c.sampler.seed,
+            n_samples: f.n_samples,
+            a: f.model.a,
+            diagnostics: f.model.diagnostics,
+            mae: method.mae,
+        });
+    }
+    Replicates::of(
+        config.sampler,
+        &fits,
+        &super::summary_steps(validation.n_states()),
+    )
 }
 
 /// [`fit_model`] on a built `setup`, adding to `timings`.
@@ -373,6 +484,7 @@ fn fit_on(
             FitData::Stream {
                 request: config.samples,
                 start: config.halton_start,
+                sampler: config.sampler,
             },
             None,
             None,
@@ -480,9 +592,10 @@ fn qmc_samples(
         "sampling (Halton + energy filter)",
         config.samples.raw_total(),
     );
-    let samples = sample(
+    let samples = sample_with(
         compute,
         setup.sys.as_ref(),
+        &config.sampler,
         config.samples,
         config.halton_start,
         &|done| progress.advance(done),

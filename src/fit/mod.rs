@@ -11,7 +11,7 @@ use crate::integrate::Integrator;
 use crate::kde::{solve, Factor, KdeOptions, Koopman};
 use crate::observables::Observables;
 use crate::sampling::stream::qmc_factor;
-use crate::sampling::SampleRequest;
+use crate::sampling::{SampleRequest, Sampler};
 use crate::system::System;
 use crate::util::progress::Progress;
 use crate::util::timings::Timings;
@@ -49,7 +49,11 @@ pub enum FitData<'a> {
     Pairs { x: &'a [f64], fx: &'a [f64] },
     /// The QMC set of `request` from Halton index `start`, sampled, flowed and reduced one
     /// block at a time: memory flat in N.
-    Stream { request: SampleRequest, start: u64 },
+    Stream {
+        request: SampleRequest,
+        start: u64,
+        sampler: Sampler,
+    },
 }
 
 /// A fitted Koopman matrix and the factor it was solved from (which evaluates the exact
@@ -85,7 +89,11 @@ pub fn fit(
             timings.reduce_s += t.elapsed().as_secs_f64();
             (factor, None)
         }
-        FitData::Stream { request, start } => {
+        FitData::Stream {
+            request,
+            start,
+            sampler,
+        } => {
             progress.begin("QMC samples -> flow map -> reduction", request.raw_total());
             let (factor, stats) = qmc_factor(
                 compute,
@@ -93,6 +101,7 @@ pub fn fit(
                 integrator,
                 obs,
                 opts.solver,
+                &sampler,
                 request,
                 start,
                 &|done| progress.advance(done),

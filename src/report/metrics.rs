@@ -136,6 +136,8 @@ pub struct EdmdMetrics<'a> {
     pub truth_integrator: serde_json::Value,
     pub n_samples: usize,
     pub raw_count: u64,
+    /// The point set of the QMC pairs: its kind, seed and shift.
+    pub sampler: crate::sampling::Sampler,
     pub fit_data: FitOn,
     /// Where the training pairs came from (as in `bkde run`'s metrics).
     pub data: &'a crate::data::DataSource,
@@ -157,6 +159,10 @@ pub struct EdmdMetrics<'a> {
     /// held-out error per step.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub training: Option<&'a VarproSummary>,
+    /// The replicates (`--replicates R`): mean ± standard error of every headline number,
+    /// and each replicate's row.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replicates: Option<&'a crate::experiment::replicates::Replicates>,
     pub timings: &'a Timings,
     /// The fit's diagnostics, at the top level.
     #[serde(flatten)]
@@ -179,6 +185,7 @@ impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
             }),
             n_samples: run.n_samples,
             raw_count: run.raw_count,
+            sampler: run.config.sampler,
             fit_data: run.config.fit_data,
             data: &run.data,
             dictionary: run.dictionary.describe(),
@@ -193,6 +200,7 @@ impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
             stable: stable_json(&run.method),
             selection: run.selection.as_ref(),
             training: run.training.as_ref(),
+            replicates: run.replicates.as_ref(),
             timings: &run.timings,
             fit: DiagnosticsJson {
                 // The run's: the fit's, the data's and the rollouts'.

@@ -9,6 +9,7 @@ use crate::experiment::bkde::BkdeRun;
 use crate::experiment::control::ControlRun;
 use crate::experiment::edmd::EdmdRun;
 use crate::experiment::inputs::InputRun;
+use crate::experiment::replicates::Replicates;
 use crate::experiment::select::Selection;
 use crate::experiment::summary_steps;
 use crate::fit::eval::{ErrorStats, Rollout};
@@ -119,6 +120,40 @@ impl Display for SelectionTable<'_> {
     }
 }
 
+/// The replicates' headline numbers, mean ± standard error.
+struct ReplicatesTable<'a>(&'a Replicates, &'a [String]);
+
+impl Display for ReplicatesTable<'_> {
+    fn fmt(&self, f: &mut Formatter<'_>) -> fmt::Result {
+        let (r, names) = (self.0, self.1);
+        writeln!(
+            f,
+            "replicates: {} randomisations of {} (seeds {}..{}), mean ± standard error:",
+            r.count,
+            r.sampler.kind,
+            r.sampler.seed,
+            r.sampler.seed + r.count as u64 - 1
+        )?;
+        writeln!(
+            f,
+            "  one-step state MSE {} | rho(A) {} | ||A_r - mean A|| / ||mean A|| {}",
+            r.one_step_state_mse, r.spectral_radius, r.a_deviation
+        )?;
+        if let Some(top) = r.leading_moduli.first() {
+            writeln!(f, "  |lambda_1| {top}")?;
+        }
+        // The re-encoded rollout's (the linear one's are in metrics.json).
+        for m in r.mae.iter().filter(|m| m.rollout == "reencode") {
+            write!(f, "  MAE {:<8} {:>5}", m.rollout, m.step)?;
+            for (n, v) in names.iter().zip(&m.per_state) {
+                write!(f, "  {n} {v}")?;
+            }
+            writeln!(f)?;
+        }
+        Ok(())
+    }
+}
+
 /// Candidates of a selection a summary lists (all are in `metrics.json`).
 const SELECTION_ROWS: usize = 6;
 
@@ -176,6 +211,9 @@ impl Display for EdmdSummary<'_> {
                 }
                 writeln!(f)?;
             }
+        }
+        if let Some(r) = &run.replicates {
+            write!(f, "{}", ReplicatesTable(r, &run.state_names))?;
         }
         let t = &run.timings;
         write!(

@@ -2,7 +2,10 @@
 //! `H(x) <= H_max` (paper §III, Fig. 1).
 
 pub mod qmc;
+pub mod sampler;
 pub mod stream;
+
+pub use sampler::{Sampler, SamplerKind};
 
 use serde::Serialize;
 
@@ -90,9 +93,11 @@ impl SampleSet {
 /// `Accepted(n)` the last block is cut at the n-th point. `progress` is called with the raw
 /// indices drawn so far. Returns `(accepted, raw_count)`, `raw_count` ending at the last
 /// accepted index for `Accepted`.
+#[allow(clippy::too_many_arguments)]
 pub fn for_each_block(
     compute: &dyn Compute,
     sys: &dyn System,
+    sampler: &Sampler,
     request: SampleRequest,
     start: u64,
     progress: &dyn Fn(u64),
@@ -100,16 +105,17 @@ pub fn for_each_block(
 ) -> Result<(u64, u64)> {
     let request = request.check()?;
     let d = sys.dim();
+    let max_index = sampler.max_index(d).min(MAX_INDEX);
     let (limit, target) = match request {
         SampleRequest::Raw(n) => (n, u64::MAX),
-        SampleRequest::Accepted(n) => (MAX_ACCEPTED_DRAW.min(MAX_INDEX - start.min(MAX_INDEX)), n),
+        SampleRequest::Accepted(n) => (MAX_ACCEPTED_DRAW.min(max_index - start.min(max_index)), n),
     };
     let mut drawn = 0u64;
     let mut accepted = 0u64;
     let mut last_index = None;
     while drawn < limit && accepted < target {
         let count = BLOCK.min(limit - drawn);
-        let mut block = compute.sample_block(sys, start + drawn, count)?;
+        let mut block = compute.sample_block_with(sys, sampler, start + drawn, count)?;
         drawn += count;
         let room = (target - accepted) as usize;
         if block.indices.len() > room {
@@ -195,6 +201,18 @@ pub fn sample(
     start: u64,
     progress: &dyn Fn(u64),
 ) -> Result<SampleSet> {
+    sample_with(compute, sys, &Sampler::default(), request, start, progress)
+}
+
+/// [`sample`] of the points of `sampler` (its indices from `start`).
+pub fn sample_with(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    sampler: &Sampler,
+    request: SampleRequest,
+    start: u64,
+    progress: &dyn Fn(u64),
+) -> Result<SampleSet> {
     let d = sys.dim();
     let (SampleRequest::Raw(n) | SampleRequest::Accepted(n)) = request;
     if n.saturating_mul(d as u64) > MAX_SET_VALUES {
@@ -211,11 +229,19 @@ pub fn sample(
         start,
         raw_count: 0,
     };
-    let (_, raw_count) = for_each_block(compute, sys, request, start, progress, &mut |block| {
-        set.states.extend_from_slice(&block.states);
-        set.indices.extend_from_slice(&block.indices);
-        Ok(())
-    })?;
+    let (_, raw_count) = for_each_block(
+        compute,
+        sys,
+        sampler,
+        request,
+        start,
+        progress,
+        &mut |block| {
+            set.states.extend_from_slice(&block.states);
+            set.indices.extend_from_slice(&block.indices);
+            Ok(())
+        },
+    )?;
     set.raw_count = raw_count;
     Ok(set)
 }

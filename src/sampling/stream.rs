@@ -11,7 +11,7 @@ use crate::error::Result;
 use crate::integrate::Integrator;
 use crate::kde::{Factor, Gram, Solver};
 use crate::observables::Observables;
-use crate::sampling::{for_each_block, SampleRequest};
+use crate::sampling::{for_each_block, SampleRequest, Sampler};
 use crate::system::System;
 
 /// What a streamed reduction took.
@@ -34,6 +34,7 @@ pub fn for_each_pair_block(
     compute: &dyn Compute,
     sys: &dyn System,
     integrator: &Integrator,
+    sampler: &Sampler,
     request: SampleRequest,
     start: u64,
     progress: &dyn Fn(u64),
@@ -41,15 +42,23 @@ pub fn for_each_pair_block(
 ) -> Result<StreamStats> {
     let (mut flow_s, mut reduce_s) = (0.0, 0.0);
     let t0 = Instant::now();
-    let (n, raw_count) = for_each_block(compute, sys, request, start, progress, &mut |block| {
-        let t = Instant::now();
-        let fx = compute.flow_map(sys, integrator, &block.states)?;
-        flow_s += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        each(&block.states, &fx)?;
-        reduce_s += t.elapsed().as_secs_f64();
-        Ok(())
-    })?;
+    let (n, raw_count) = for_each_block(
+        compute,
+        sys,
+        sampler,
+        request,
+        start,
+        progress,
+        &mut |block| {
+            let t = Instant::now();
+            let fx = compute.flow_map(sys, integrator, &block.states)?;
+            flow_s += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            each(&block.states, &fx)?;
+            reduce_s += t.elapsed().as_secs_f64();
+            Ok(())
+        },
+    )?;
     Ok(StreamStats {
         n_samples: n,
         raw_count,
@@ -68,6 +77,7 @@ pub fn qmc_factor(
     integrator: &Integrator,
     obs: &dyn Observables,
     solver: Solver,
+    sampler: &Sampler,
     request: SampleRequest,
     start: u64,
     progress: &dyn Fn(u64),
@@ -77,6 +87,7 @@ pub fn qmc_factor(
         compute,
         sys,
         integrator,
+        sampler,
         request,
         start,
         progress,
@@ -111,6 +122,7 @@ pub fn qmc_gram(
         compute,
         sys,
         integrator,
+        &Sampler::default(),
         request,
         start,
         progress,

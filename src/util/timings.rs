@@ -31,6 +31,28 @@ pub struct Timings {
     pub evaluate_s: f64,
 }
 
+impl Timings {
+    /// Adds every stage of `other` (a replicate's, a second fit's) to these.
+    pub fn add(&mut self, other: &Timings) {
+        let pairs = [
+            (&mut self.sample_s, other.sample_s),
+            (&mut self.flow_s, other.flow_s),
+            (&mut self.validation_s, other.validation_s),
+            (&mut self.reduce_s, other.reduce_s),
+            (&mut self.solve_s, other.solve_s),
+            (&mut self.pretrain_s, other.pretrain_s),
+            (&mut self.bkde_s, other.bkde_s),
+            (&mut self.varpro_s, other.varpro_s),
+            (&mut self.kde_s, other.kde_s),
+            (&mut self.edmd_s, other.edmd_s),
+            (&mut self.evaluate_s, other.evaluate_s),
+        ];
+        for (slot, v) in pairs {
+            *slot += v;
+        }
+    }
+}
+
 /// Runs `f` and adds its seconds to `slot`.
 pub fn timed<T>(slot: &mut f64, f: impl FnOnce() -> T) -> T {
     let t = std::time::Instant::now();

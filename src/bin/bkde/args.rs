@@ -7,7 +7,7 @@ use clap::Args;
 use bkde::backend::device::{DeviceChoice, Selected};
 use bkde::backend::gpu::{GpuOptions, GpuPrecision};
 use bkde::integrate::RkMethod;
-use bkde::sampling::SampleRequest;
+use bkde::sampling::{SampleRequest, Sampler, SamplerKind};
 use bkde::system::SystemSpec;
 use bkde::util::choice::Choice;
 use bkde::SystemOptions;
@@ -38,6 +38,32 @@ pub fn parse_count(s: &str) -> std::result::Result<u64, String> {
         Ok(v as u64)
     } else {
         Err(format!("`{s}` is not a whole number from 1 to 1e12"))
+    }
+}
+
+/// The point set the QMC pairs are drawn from.
+#[derive(Args, Debug, Clone)]
+pub struct SamplerArgs {
+    /// The points: halton (the paper's, unscrambled), scrambled-halton (random digit
+    /// permutations, Owen 2017), sobol (Joe-Kuo direction numbers, Owen-scrambled), random
+    /// (plain Monte Carlo). The randomised ones are made on the host on either device.
+    #[arg(long, value_parser = choice::<SamplerKind>(), default_value_t = SamplerKind::Halton)]
+    pub sampler: SamplerKind,
+    /// Seed of the randomisation (replicate r uses seed + r).
+    #[arg(long, default_value_t = 0)]
+    pub sampler_seed: u64,
+    /// A Cranley-Patterson random shift of every point (any sampler; the Halton sequence
+    /// becomes randomised).
+    #[arg(long)]
+    pub shift: bool,
+}
+
+impl SamplerArgs {
+    /// The sampler the flags describe.
+    pub fn sampler(&self) -> Sampler {
+        let mut s = Sampler::new(self.sampler, self.sampler_seed);
+        s.shift = self.shift;
+        s
     }
 }
 

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 
-use crate::args::{choice, parse_steps, CountArgs, DataArgs, DeviceArgs, SystemArgs};
+use crate::args::{choice, parse_steps, CountArgs, DataArgs, DeviceArgs, SamplerArgs, SystemArgs};
 use crate::progress::Bars;
 use bkde::data::read_states_csv;
 use bkde::experiment::edmd::{self, EdmdConfig, FitOn};
@@ -30,6 +30,13 @@ pub struct Args {
     device: DeviceArgs,
     #[command(flatten)]
     count: CountArgs,
+    #[command(flatten)]
+    sampler: SamplerArgs,
+    /// Fit the model on R randomisations of the sampler (seeds --sampler-seed, +1, ...) and
+    /// report the mean and standard error of its one-step error, MAE, eigenvalues and the
+    /// spread of A (needs a randomised sampler).
+    #[arg(long, default_value_t = 1)]
+    replicates: usize,
     /// The dictionary: rbf (Gaussian RBFs, --rbf*), thin-plate (thin-plate splines r^2 ln r
     /// at the RBF centres, no width), legendre or chebyshev (orthogonal polynomials on the
     /// state box, --degree, --index-set), or legendre+rbf, legendre+thin-plate,
@@ -194,6 +201,8 @@ pub fn exec(a: Args) -> Result<()> {
     if let Some(r) = a.count.request() {
         config.samples = r;
     }
+    config.sampler = a.sampler.sampler();
+    config.replicates = a.replicates;
     let select = a.select.then(|| {
         let mut s = SelectArgs::default();
         s.degrees = a.select_degrees.clone();

@@ -1,13 +1,14 @@
-//! `bkde sample`: Halton samples of a system's energy region, as CSV.
+//! `bkde sample`: QMC samples (Halton, or another sampler) of a system's energy region, as
+//! CSV.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 
-use crate::args::{CountArgs, DeviceArgs, SystemArgs};
+use crate::args::{CountArgs, DeviceArgs, SamplerArgs, SystemArgs};
 use crate::progress::Bars;
 use bkde::report::csv::write_states_csv;
-use bkde::sampling::{sample, SampleRequest};
+use bkde::sampling::{sample_with, SampleRequest};
 use bkde::util::progress::Progress;
 
 #[derive(clap::Args, Debug)]
@@ -18,7 +19,9 @@ pub struct Args {
     device: DeviceArgs,
     #[command(flatten)]
     count: CountArgs,
-    /// First Halton index (index 0 is the corner of the box).
+    #[command(flatten)]
+    sampler: SamplerArgs,
+    /// First index (index 0 of the Halton sequence is the corner of the box).
     #[arg(long, default_value_t = 0)]
     start: u64,
     /// Output CSV (header = state names).
@@ -40,15 +43,22 @@ pub fn exec(a: Args) -> Result<()> {
         SampleRequest::Accepted(_) => None,
     };
     bars.begin("sampling", total);
-    let set = sample(dev.compute.as_ref(), sys.as_ref(), request, a.start, &|d| {
-        bars.advance(d)
-    })?;
+    let sampler = a.sampler.sampler();
+    let set = sample_with(
+        dev.compute.as_ref(),
+        sys.as_ref(),
+        &sampler,
+        request,
+        a.start,
+        &|d| bars.advance(d),
+    )?;
     bars.finish();
     write_states_csv(&a.output, sys.state_names(), &set.states)?;
     println!(
-        "{} samples accepted of {} raw Halton points (indices {}..{}, {:.2} %) -> {}",
+        "{} samples accepted of {} raw {} points (indices {}..{}, {:.2} %) -> {}",
         set.len(),
         set.raw_count,
+        sampler,
         set.start,
         set.start + set.raw_count,
         100.0 * set.acceptance(),
