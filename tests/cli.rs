@@ -3242,3 +3242,55 @@ fn an_edmd_model_is_read_by_predict_fit_inputs_and_control() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 6);
 }
+
+/// `bkde qmc-study` at a small N: every case of the two samplers asked for, a rate for each,
+/// the CSV, the figure; Monte Carlo's smooth box integrals near the `1/√N` rate and Sobol's
+/// faster. A largest N below 2^10 is refused before anything is written.
+#[test]
+fn qmc_study_writes_the_rates_the_points_and_the_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("study");
+    let o = bkde(&[
+        "qmc-study",
+        "--device",
+        "cpu",
+        "--max-n",
+        "65536",
+        "--replicates",
+        "4",
+        "--samplers",
+        "random,sobol",
+        "--no-fit",
+        "--output-dir",
+        p(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("box 2-D poly"), "{}", stdout(&o));
+    let m = read_json(&out.join("metrics.json"));
+    let rates = m["rates"].as_array().unwrap();
+    let rate = |case: &str, sampler: &str| {
+        rates
+            .iter()
+            .find(|r| r["case"] == case && r["sampler"] == sampler)
+            .unwrap_or_else(|| panic!("no rate of {case}, {sampler}"))["slope"]
+            .as_f64()
+            .unwrap()
+    };
+    // 8 box cases and the regions with enough accepted points, per sampler.
+    assert!(rates.len() >= 2 * 10, "{}", rates.len());
+    // Monte Carlo: -1/2 in expectation (5 sizes of 4 replicates: a wide band); scrambled
+    // Sobol on a smooth 2-D integrand: -3/2 in theory, at least -1 here.
+    let mc = rate("box 2-D poly", "random");
+    assert!((-0.9..-0.2).contains(&mc), "Monte Carlo's rate {mc}");
+    assert!(rate("box 2-D poly", "sobol") < -1.0);
+    let csv = std::fs::read_to_string(out.join("study.csv")).unwrap();
+    assert!(csv.starts_with("case,sampler,n,error,mean\n") && csv.lines().count() > 40);
+    assert!(out.join("study.png").metadata().unwrap().len() > 10_000);
+
+    let bad = dir.path().join("bad");
+    fails(
+        &["qmc-study", "--max-n", "100", "--output-dir", p(&bad)],
+        "max_n",
+        &bad,
+    );
+}

@@ -10,6 +10,7 @@ pub mod model;
 mod npy;
 pub mod output;
 pub mod plots;
+pub mod qmc_study;
 pub mod summary;
 
 pub use crate::data::npy::read_npy;

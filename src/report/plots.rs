@@ -13,6 +13,11 @@ use crate::integrate::trajectory::Trajectories;
 static FONT: Once = Once::new();
 const FONT_BYTES: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 
+/// Registers the bundled font for the figures of other report modules.
+pub(crate) fn register_font() {
+    font();
+}
+
 fn font() {
     FONT.call_once(|| {
         // The font is bundled and valid; a failure here leaves text undrawn, not a panic.

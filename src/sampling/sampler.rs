@@ -376,10 +376,13 @@ fn mix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The golden-ratio increment of SplitMix64 (odd: multiplying by it is a bijection).
+const GOLDEN: u64 = 0x9e37_79b9_7f4a_7c15;
+
 /// A hash of three words.
 #[inline]
 fn hash3(a: u64, b: u64, c: u64) -> u64 {
-    mix64(a ^ mix64(b ^ mix64(c.wrapping_add(0x9e37_79b9_7f4a_7c15))))
+    mix64(a ^ mix64(b ^ mix64(c.wrapping_add(GOLDEN))))
 }
 
 /// The top 53 bits of `h` as a number in `[0, 1)`.
@@ -484,11 +487,13 @@ impl OwenSobol {
     fn coordinate(&self, index: u64, j: usize) -> f64 {
         let x = self.integer(index, j);
         let s = self.seeds[j];
-        // Bit k (from the top) flipped by a hash of its k leading bits of the original.
+        // Bit k (from the top) flipped by a hash of its k leading bits of the original: one
+        // mix of the seed and the injective key (prefix, k) per bit.
         let mut flips = 0u32;
         for k in 0..32u32 {
             let prefix = if k == 0 { 0 } else { u64::from(x >> (32 - k)) };
-            let bit = hash3(s, u64::from(k), prefix) >> 63;
+            let key = ((prefix << 6) | u64::from(k)).wrapping_mul(GOLDEN);
+            let bit = mix64(s ^ key) >> 63;
             flips |= (bit as u32) << (31 - k);
         }
         let head = u64::from(x ^ flips);

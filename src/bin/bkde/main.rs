@@ -43,6 +43,9 @@ enum Command {
     Control(commands::control::Args),
     /// Measure CPU and GPU throughput across sample counts (points/s, RK4 substeps/s, GFLOP/s).
     Bench(commands::bench::Args),
+    /// The error against N of every sampler (Monte Carlo, Halton, scrambled Halton, Sobol):
+    /// exact box integrals, means over energy regions, the Koopman matrix; fitted rates.
+    QmcStudy(commands::qmc_study::Args),
     /// List the GPU adapters wgpu can see, best first.
     Adapters,
 }
@@ -85,6 +88,7 @@ fn run(cli: Cli) -> Result<()> {
     }
     match cli.command {
         Command::Sample(a) => commands::sample::exec(a),
+        Command::QmcStudy(a) => commands::qmc_study::exec(a),
         Command::Simulate(a) => commands::simulate::exec(a),
         Command::Edmd(a) => commands::edmd::exec(a),
         Command::Run(a) => commands::run::exec(a),

@@ -6,6 +6,7 @@ pub mod control;
 pub mod edmd;
 pub mod fit_inputs;
 pub mod predict;
+pub mod qmc_study;
 pub mod run;
 pub mod sample;
 pub mod simulate;
