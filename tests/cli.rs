@@ -771,8 +771,8 @@ fn bench_prints_and_writes_the_throughput_table() {
     assert!(s.contains("halton_6d") && s.contains("GFLOP/s"), "{s}");
     let report = read_json(&out);
     let rows = report["results"].as_array().unwrap();
-    // 2 sizes x (points, sampling, four flows — cable3 and the pendulum, built-in and as
-    // system files —, the streamed QMC Gram, per RBF width the Gram and QR reductions of
+    // 2 sizes x (Halton points and the three randomised samplers' points, sampling, four
+    // flows — cable3 and the pendulum, built-in and as system files —, the streamed QMC Gram, per RBF width the Gram and QR reductions of
     // lifted and of stored rows, and the Gram sums of polynomials and of two switch unions) on
     // the CPU, the two solves
     // per width once, and a
@@ -781,11 +781,14 @@ fn bench_prints_and_writes_the_throughput_table() {
     // bilinear model's SQP with each prediction.
     assert_eq!(
         rows.len(),
-        2 * (7 + 2 * 4 + 3) + 2 * 2 + 2 * 2 + 2 * 3,
+        2 * (10 + 2 * 4 + 3) + 2 * 2 + 2 * 2 + 2 * 3,
         "{rows:?}"
     );
     let kernels: Vec<&str> = rows.iter().map(|r| r["kernel"].as_str().unwrap()).collect();
     for k in [
+        "sobol_6d",
+        "scrambled_halton_6d",
+        "random_6d",
         "qr_rbf_m106",
         "qr_stored_m506",
         "gram_stored_m106",
@@ -835,7 +838,12 @@ fn bench_prints_and_writes_the_throughput_table() {
         .iter()
         .map(|r| r["kernel"].as_str().unwrap().to_string())
         .collect();
-    assert_eq!(kernels, ["halton_6d", "sample_pendulum"], "{kernels:?}");
+    // `--only` matches parts of names: "halton" takes the scrambled sequence's row too.
+    assert_eq!(
+        kernels,
+        ["halton_6d", "scrambled_halton_6d", "sample_pendulum"],
+        "{kernels:?}"
+    );
     let none = bkde(&[
         "bench", "--device", "cpu", "--sizes", "1e3", "--only", "nothing",
     ]);

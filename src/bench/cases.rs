@@ -8,7 +8,7 @@ use crate::error::{Error, Result};
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
 use crate::observables::{Observables, RbfDictionary};
 use crate::sampling::stream;
-use crate::sampling::SampleRequest;
+use crate::sampling::{SampleRequest, Sampler, SamplerKind};
 use crate::system::System;
 
 use super::inputs::GramKernels;
@@ -193,6 +193,25 @@ impl<'a> Cases<'a> {
                 Unit::Points,
                 move || halton.fill(0, &mut buf),
             ));
+            // The randomised samplers beside it (their tables built outside the timing).
+            for kind in [
+                SamplerKind::ScrambledHalton,
+                SamplerKind::Sobol,
+                SamplerKind::Random,
+            ] {
+                let Ok(s) = Sampler::new(kind, 1).prepare(6) else {
+                    continue;
+                };
+                let mut buf = vec![0.0; nu * 6];
+                out.push(Case::new(
+                    format!("{}_6d", kind.key().replace('-', "_")),
+                    "cpu",
+                    n,
+                    n as f64,
+                    Unit::Points,
+                    move || s.fill(0, &mut buf),
+                ));
+            }
         }
         let Some(g) = gpu else {
             return;

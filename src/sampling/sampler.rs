@@ -312,6 +312,16 @@ impl PreparedSampler {
         self.check_range(start, (out.len() / d) as u64)?;
         if let Points::Halton(h) = &self.points {
             h.fill(start, out)?;
+        } else if let Points::Scrambled(s) = &self.points {
+            // A digit counter per coordinate: one exact integer update per point.
+            out.par_chunks_mut(FILL_CHUNK * d)
+                .enumerate()
+                .for_each(|(c, chunk)| {
+                    let first = start + (c * FILL_CHUNK) as u64;
+                    for j in 0..d {
+                        s.fill_column(j, first, chunk, d);
+                    }
+                });
         } else {
             out.par_chunks_mut(FILL_CHUNK * d)
                 .enumerate()
@@ -437,6 +447,40 @@ impl ScrambledHalton {
             digits,
             den,
             perms,
+        }
+    }
+
+    /// Coordinate `j` of the points `first, first + 1, …` into every `d`-th value of
+    /// `rows` (row-major): a counter of the index's digits whose exact numerator changes by
+    /// one permuted digit per step (and a carry), so every value is
+    /// [`ScrambledHalton::coordinate`]'s bit for bit.
+    fn fill_column(&self, j: usize, first: u64, rows: &mut [f64], d: usize) {
+        let (b, perms, k_max) = (self.bases[j], &self.perms[j], self.digits[j]);
+        let mut weights = vec![0u64; k_max];
+        let mut w = 1u64;
+        for slot in weights.iter_mut().rev() {
+            *slot = w;
+            w *= b;
+        }
+        let mut digits = vec![0u64; k_max];
+        let (mut i, mut num) = (first, 0u64);
+        for k in 0..k_max {
+            digits[k] = i % b;
+            i /= b;
+            num += u64::from(perms[k][digits[k] as usize]) * weights[k];
+        }
+        for row in rows.chunks_exact_mut(d) {
+            row[j] = num as f64 / self.den[j];
+            for k in 0..k_max {
+                let (dk, wk, table) = (digits[k], weights[k], &perms[k]);
+                let next = if dk + 1 < b { dk + 1 } else { 0 };
+                num =
+                    num - u64::from(table[dk as usize]) * wk + u64::from(table[next as usize]) * wk;
+                digits[k] = next;
+                if next != 0 {
+                    break;
+                }
+            }
         }
     }
 
@@ -582,6 +626,20 @@ mod tests {
                 }
                 assert_eq!(pts, again, "{kind} shift {shift}");
             }
+        }
+    }
+
+    /// The scrambled Halton counter over chunk boundaries and long carries, at a large
+    /// index, against each point's own digits.
+    #[test]
+    fn the_scrambled_counter_is_each_points_digits() {
+        let s = Sampler::new(SamplerKind::ScrambledHalton, 3).prepare(6).unwrap();
+        let start = (1u64 << 40) - 5_000;
+        let pts = s.points(start, 10_000).unwrap();
+        let mut one = [0.0; 6];
+        for (k, row) in pts.chunks(6).enumerate() {
+            s.point(start + k as u64, &mut one).unwrap();
+            assert_eq!(row, one, "index {}", start + k as u64);
         }
     }
 
