@@ -233,12 +233,12 @@ impl BkdeData {
     pub fn prepare(job: &BkdeConfig, env: &Env) -> Result<Self> {
         let (config, compute, progress) = (&job.run, env.compute, env.progress);
         config.check()?;
-        let setup = Setup::new(
-            config.system.clone(),
+        let setup = Setup::of(
+            &config.system,
             config.system_options(),
             config.substeps,
-        )?
-        .with_method(config.integrator);
+            config.integrator,
+        )?;
         let d = setup.sys.dim();
         let mut timings = Timings::default();
         let pairs = match &config.data {

@@ -281,12 +281,12 @@ pub struct ControlRun {
 /// when asked), the environment's progress over each loop's steps.
 pub fn run(config: &ControlConfig, env: &Env) -> Result<ControlRun> {
     let (settings, u_ref) = config.check_resolved()?;
-    let setup = Setup::new(
-        config.system.clone(),
+    let setup = Setup::of(
+        &config.system,
         config.system_options,
         config.substeps,
-    )?
-    .with_method(config.integrator);
+        config.integrator,
+    )?;
     let (sys, integrator) = (setup.sys.as_ref(), &setup.integrator);
     let (model, progress) = (&config.model, env.progress);
     let d = model.state_names.len();

@@ -265,12 +265,12 @@ pub struct EdmdFit {
 
 /// The system and integrator of `config`.
 fn setup(config: &EdmdConfig) -> Result<Setup> {
-    Ok(Setup::new(
-        config.system.clone(),
+    Setup::of(
+        &config.system,
         config.system_options,
         config.substeps,
-    )?
-    .with_method(config.integrator))
+        config.integrator,
+    )
 }
 
 /// Fits the model of `config` on `env` (its pairs, the selection when asked, the exact

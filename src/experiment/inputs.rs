@@ -246,12 +246,12 @@ struct Fitted<'o> {
 /// Fits the models with inputs of `config`'s system on its observables `config.start`.
 pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
     config.check()?;
-    let setup = Setup::new(
-        config.system.clone(),
+    let setup = Setup::of(
+        &config.system,
         config.system_options,
         config.substeps,
-    )?
-    .with_method(config.integrator);
+        config.integrator,
+    )?;
     let (sys, integrator, start) = (setup.sys.as_ref(), &setup.integrator, &config.start);
     let (compute, progress) = (env.compute, env.progress);
     let p = crate::control::check_inputs(sys)?;
@@ -486,12 +486,12 @@ impl FixedConfig {
 pub fn fit_fixed(config: &FixedConfig, env: &Env) -> Result<FixedFit> {
     config.check()?;
     let kde = config.kde();
-    let setup = Setup::new(
-        config.system.clone(),
+    let setup = Setup::of(
+        &config.system,
         config.system_options,
         config.substeps,
-    )?
-    .with_method(config.integrator);
+        config.integrator,
+    )?;
     let (sys, integrator) = (setup.sys.as_ref(), &setup.integrator);
     let (compute, progress) = (env.compute, env.progress);
     let source = PairSource {

@@ -94,6 +94,17 @@ impl Setup {
         Ok(Self { sys, integrator })
     }
 
+    /// The system `spec` with `options`, integrated by `method` with `substeps` steps per
+    /// `dt` (default: the system's): what every experiment's configuration describes.
+    pub fn of(
+        spec: &SystemSpec,
+        options: SystemOptions,
+        substeps: Option<usize>,
+        method: RkMethod,
+    ) -> Result<Self> {
+        Ok(Self::new(spec.clone(), options, substeps)?.with_method(method))
+    }
+
     /// The same setup integrating with `method` (RK4 by default).
     pub fn with_method(mut self, method: RkMethod) -> Self {
         self.integrator = self.integrator.with_method(method);

@@ -633,7 +633,9 @@ mod tests {
     /// index, against each point's own digits.
     #[test]
     fn the_scrambled_counter_is_each_points_digits() {
-        let s = Sampler::new(SamplerKind::ScrambledHalton, 3).prepare(6).unwrap();
+        let s = Sampler::new(SamplerKind::ScrambledHalton, 3)
+            .prepare(6)
+            .unwrap();
         let start = (1u64 << 40) - 5_000;
         let pts = s.points(start, 10_000).unwrap();
         let mut one = [0.0; 6];

@@ -27,12 +27,12 @@ pub struct Args {
 }
 
 pub fn exec(a: Args) -> Result<()> {
-    let setup = Setup::new(
-        a.system.system.clone(),
+    let setup = Setup::of(
+        &a.system.system,
         a.system.options(),
         a.system.substeps,
-    )?
-    .with_method(a.system.integrator);
+        a.system.integrator,
+    )?;
     let (sys, integ) = (&setup.sys, &setup.integrator);
     bkde::report::check_command_output(&a.output)?;
     let x0 = read_states_csv(&a.input, sys.state_names())?;
