@@ -139,6 +139,7 @@ fn pendulum_with_inputs() -> (
         &bkde::Cpu,
         sys.as_ref(),
         &integrator,
+        &Default::default(),
         bkde::sampling::SampleRequest::Raw(20_000),
         0,
         &mut Default::default(),

@@ -256,6 +256,7 @@ fn run_and_fit_inputs_train_on_files() {
         &Cpu,
         sys.as_ref(),
         &integ,
+        &Default::default(),
         SampleRequest::Raw(3000),
         0,
         &mut timings,

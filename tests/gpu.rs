@@ -698,6 +698,7 @@ fn the_swap_of_a_small_encoder_on_the_gpu_path_matches_the_cpu() {
             compute,
             setup.sys.as_ref(),
             &setup.integrator,
+            &Default::default(),
             SampleRequest::Raw(8_000),
             0,
             &silent,

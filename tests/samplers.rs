@@ -206,3 +206,36 @@ fn edmd_replicates_report_their_spread() {
     let err = edmd::run(&config, &Env::cpu()).unwrap_err();
     assert!(matches!(err, bkde::Error::Conflict { .. }), "{err}");
 }
+
+/// The sampler reaches the run configurations (`--set sampler.kind=...`; a default
+/// configuration writes no `sampler` key, so old ones read and write the same) and the
+/// pairs over state × input: their states are the autonomous sampling's, their inputs the
+/// further coordinates of the same points.
+#[test]
+fn run_configurations_and_input_pairs_take_the_sampler() {
+    use bkde::config::{Preset, RunConfig};
+    let sets = [
+        "sampler.kind=sobol".to_string(),
+        "sampler.seed=3".to_string(),
+    ];
+    let c = RunConfig::resolve(Preset::PendulumQuick, None, &sets).unwrap();
+    assert_eq!(c.sampler, Sampler::new(SamplerKind::Sobol, 3));
+    assert!(c.to_toml().unwrap().contains("[sampler]"));
+    let plain = RunConfig::resolve(Preset::PendulumQuick, None, &[]).unwrap();
+    assert!(!plain.to_toml().unwrap().contains("sampler"));
+    let bad = ["sampler.kind=latin".to_string()];
+    assert!(RunConfig::resolve(Preset::PendulumQuick, None, &bad).is_err());
+
+    let sys = SystemKind::Pendulum.build(Default::default()).unwrap();
+    let s = Sampler::new(SamplerKind::ScrambledHalton, 9);
+    let request = SampleRequest::Raw(3_000);
+    let (x, u, idx, _) =
+        bkde::control::sample_with(&bkde::Cpu, sys.as_ref(), &s, request, 0).unwrap();
+    let set =
+        bkde::sampling::sample_with(&bkde::Cpu, sys.as_ref(), &s, request, 0, &|_| {}).unwrap();
+    assert_eq!((x, idx), (set.states, set.indices));
+    let b = sys.input_bounds()[0];
+    assert!(u.iter().all(|v| b.contains(*v)));
+    let (_, u_halton, _, _) = bkde::control::sample(&bkde::Cpu, sys.as_ref(), request, 0).unwrap();
+    assert_ne!(u, u_halton);
+}

@@ -584,6 +584,8 @@ class EDMDc(_Lifted):
     ``[z | u ⊗ z | u]``: the input acting through the state, which a constant ``B`` cannot
     represent (``B`` is then ``[B_0 … B_{p-1} B]``, ``m x p (m + 1)``);
     ``"quadratic"`` adds each input's square (``[u ⊗ z, u² ⊗ z, u, u²]``).
+    ``sampler``, ``sampler_seed``, ``shift``: the point set over state × input, as
+    :class:`EDMD`'s.
     """
 
     def __init__(
@@ -602,11 +604,17 @@ class EDMDc(_Lifted):
         switch_times: Optional[int] = None,
         switch_degree: Optional[int] = None,
         model_class: str = "linear",
+        sampler: str = "halton",
+        sampler_seed: int = 0,
+        shift: bool = False,
         integrator: str = "rk4",
         substeps: Optional[int] = None,
         device: str = "cpu",
     ):
         self.model_class = model_class
+        self.sampler = sampler
+        self.sampler_seed = sampler_seed
+        self.shift = shift
         self.switch_form = switch_form
         self.switch_times = switch_times
         self.switch_degree = switch_degree
@@ -645,8 +653,9 @@ class EDMDc(_Lifted):
             switch_times=self.switch_times,
             switch_degree=self.switch_degree,
             model_class=self.model_class,
-            samples=samples, raw=raw, start=int(start), integrator=self.integrator,
-            substeps=self.substeps, device=self.device,
+            samples=samples, raw=raw, start=int(start), sampler=self.sampler,
+            sampler_seed=int(self.sampler_seed), shift=bool(self.shift),
+            integrator=self.integrator, substeps=self.substeps, device=self.device,
         )
         return self
 

@@ -45,8 +45,8 @@ pub(crate) struct PyInputModel {
     n_rbf=bkde::experiment::DEFAULT_RBF_COUNT, width_factor=bkde::observables::DEFAULT_WIDTH_FACTOR,
     width=None, degree=bkde::experiment::DEFAULT_DEGREE, index_set="total", angles=Vec::new(),
     rcond=None, stabilize=None, switch_form=None, switch_times=None, switch_degree=None,
-    model_class="linear", samples=None, raw=true, start=0, integrator="rk4", substeps=None,
-    device="cpu"))]
+    model_class="linear", samples=None, raw=true, start=0, sampler="halton", sampler_seed=0,
+    shift=false, integrator="rk4", substeps=None, device="cpu"))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn fit_edmdc<'py>(
     py: Python<'py>,
@@ -70,6 +70,9 @@ pub(crate) fn fit_edmdc<'py>(
     samples: Option<u64>,
     raw: bool,
     start: u64,
+    sampler: &str,
+    sampler_seed: u64,
+    shift: bool,
     integrator: &str,
     substeps: Option<usize>,
     device: &str,
@@ -134,6 +137,8 @@ pub(crate) fn fit_edmdc<'py>(
         None => {}
     }
     config.halton_start = start;
+    config.sampler = bkde::sampling::Sampler::new(choice(py, sampler)?, sampler_seed);
+    config.sampler.shift = shift;
     config.data = data;
     config.rcond = rcond;
     config.model_class = class;

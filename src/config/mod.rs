@@ -110,6 +110,11 @@ pub struct RunConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub data: Option<crate::data::DataFile>,
     pub halton_start: u64,
+    /// The point set of the QMC pairs: `sampler = { kind = "sobol", seed = 3 }`, or
+    /// `--set sampler.kind=scrambled-halton` (default, and absent from a written
+    /// configuration: the paper's Halton sequence).
+    #[serde(default, skip_serializing_if = "crate::sampling::Sampler::is_default")]
+    pub sampler: crate::sampling::Sampler,
     /// Seed of the weight initialisation and of the mini-batch order.
     pub seed: u64,
     /// Hidden widths; the last is the number of learned observables `m`.

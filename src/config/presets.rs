@@ -155,6 +155,7 @@ fn table(preset: Preset, system: SystemKind) -> RunConfig {
         accepted_samples: p.raw.is_none().then_some(p.n),
         data: None,
         halton_start: 0,
+        sampler: Default::default(),
         seed: 1,
         hidden: p.hidden.to_vec(),
         batch_size: paper_batch(system),

@@ -45,8 +45,7 @@ use crate::integrate::trajectory::Trajectories;
 use crate::integrate::Integrator;
 use crate::kde::{default_block, solve, Factor, KdeOptions, Koopman, QrReducer, RowSource};
 use crate::observables::Observables;
-use crate::sampling::qmc::Halton;
-use crate::sampling::SampleRequest;
+use crate::sampling::{SampleRequest, Sampler};
 use crate::system::{Interval, System};
 use crate::util::timings::{timed, Timings};
 
@@ -194,9 +193,22 @@ pub fn sample(
     request: SampleRequest,
     start: u64,
 ) -> Result<(Vec<f64>, Vec<f64>, Vec<u64>, u64)> {
+    sample_with(compute, sys, &Sampler::default(), request, start)
+}
+
+/// [`sample`] of the points of `sampler`: its `d`-dimensional points for the states, the
+/// last `p` coordinates of its `(d + p)`-dimensional points for the inputs (the first `d`
+/// of those are the states' own).
+pub fn sample_with(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    sampler: &Sampler,
+    request: SampleRequest,
+    start: u64,
+) -> Result<(Vec<f64>, Vec<f64>, Vec<u64>, u64)> {
     let p = check_inputs(sys)?;
     let d = sys.dim();
-    let set = crate::sampling::sample(compute, sys, request, start, &|_| {})?;
+    let set = crate::sampling::sample_with(compute, sys, sampler, request, start, &|_| {})?;
     if set.is_empty() {
         return Err(Error::EmptySampleSet(format!(
             "none of {} Halton points lies in the {} sampling region",
@@ -204,14 +216,14 @@ pub fn sample(
             sys.name()
         )));
     }
-    let halton = Halton::new(d + p)?;
+    let points = sampler.prepare(d + p)?;
     let ubounds = sys.input_bounds();
     let mut u = vec![0.0; set.len() * p];
     u.par_chunks_mut(p)
         .zip(set.indices.par_iter())
         .try_for_each(|(us, &i)| -> Result<()> {
             let mut point = vec![0.0; d + p];
-            halton.point(i, &mut point)?;
+            points.point(i, &mut point)?;
             for ((v, q), b) in us.iter_mut().zip(&point[d..]).zip(ubounds) {
                 *v = scale(b, *q);
             }
@@ -226,12 +238,13 @@ pub fn pairs(
     compute: &dyn Compute,
     sys: &dyn System,
     integrator: &Integrator,
+    sampler: &Sampler,
     request: SampleRequest,
     start: u64,
     timings: &mut Timings,
 ) -> Result<InputPairs> {
     let (x, u, indices, raw_count) = timed(&mut timings.sample_s, || {
-        sample(compute, sys, request, start)
+        sample_with(compute, sys, sampler, request, start)
     })?;
     let fx = timed(&mut timings.flow_s, || {
         compute.forced_flow_map(sys, integrator, &x, &u)

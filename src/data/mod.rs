@@ -95,10 +95,12 @@ impl QmcPairs {
 
 /// The QMC sample set of `request` (Halton indices from `start`) and its flow map, on
 /// `compute`.
+#[allow(clippy::too_many_arguments)]
 pub fn qmc_pairs(
     compute: &dyn Compute,
     sys: &dyn System,
     integrator: &Integrator,
+    sampler: &crate::sampling::Sampler,
     request: SampleRequest,
     start: u64,
     progress: &dyn Progress,
@@ -106,7 +108,9 @@ pub fn qmc_pairs(
 ) -> Result<QmcPairs> {
     let t = Instant::now();
     progress.begin("QMC samples (Halton + energy filter)", request.raw_total());
-    let set = crate::sampling::sample(compute, sys, request, start, &|k| progress.advance(k))?;
+    let set = crate::sampling::sample_with(compute, sys, sampler, request, start, &|k| {
+        progress.advance(k)
+    })?;
     progress.finish();
     timings.sample_s += t.elapsed().as_secs_f64();
     crate::fit::check_sample_count(set.len(), sys.dim())?;

@@ -246,6 +246,7 @@ impl BkdeData {
                 compute,
                 setup.sys.as_ref(),
                 &setup.integrator,
+                &config.sampler,
                 config.samples()?,
                 config.halton_start,
                 progress,

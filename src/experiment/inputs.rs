@@ -31,7 +31,7 @@ use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{Diagnostics, Factor, KdeOptions, Koopman};
 use crate::observables::dictionary::Dictionary;
 use crate::observables::{Observables, RbfWidth, DEFAULT_WIDTH_FACTOR};
-use crate::sampling::SampleRequest;
+use crate::sampling::{SampleRequest, Sampler};
 use crate::system::{System, SystemOptions, SystemSpec};
 use crate::util::progress::Progress;
 use crate::util::timings::Timings;
@@ -55,6 +55,8 @@ pub struct InputsConfig {
     /// fixed dictionary; B-KDE with inputs trains an encoder only).
     pub start: Dictionary,
     pub samples: SampleRequest,
+    /// The point set over state × input (default: the Halton sequence).
+    pub sampler: Sampler,
     pub halton_start: u64,
     /// Training pairs `(x, u, y)` from a file instead of QMC samples over state × input
     /// ([`crate::data::files`]; `samples` and `halton_start` are then unused).
@@ -90,6 +92,7 @@ impl InputsConfig {
             integrator: RkMethod::Rk4,
             start,
             samples: p.samples,
+            sampler: Sampler::default(),
             halton_start: 0,
             data: None,
             kde: KdeOptions::default(),
@@ -271,6 +274,7 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
     let source = PairSource {
         samples: config.samples,
         halton_start: config.halton_start,
+        sampler: config.sampler,
         data: config.data.as_ref(),
     };
     let (train, data) = training_pairs(compute, sys, integrator, source, progress, &mut timings)?;
@@ -349,6 +353,7 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
 pub struct PairSource<'a> {
     pub samples: SampleRequest,
     pub halton_start: u64,
+    pub sampler: Sampler,
     pub data: Option<&'a DataFile>,
 }
 
@@ -371,6 +376,7 @@ pub fn training_pairs(
                 compute,
                 sys,
                 integrator,
+                &source.sampler,
                 source.samples,
                 source.halton_start,
                 timings,
@@ -415,6 +421,8 @@ pub struct FixedConfig {
     pub integrator: RkMethod,
     pub dictionary: DictionarySpec,
     pub samples: SampleRequest,
+    /// The point set over state × input (default: the Halton sequence).
+    pub sampler: Sampler,
     pub halton_start: u64,
     /// Training triples instead of QMC pairs.
     pub data: Option<DataFile>,
@@ -459,6 +467,7 @@ impl FixedConfig {
             integrator: RkMethod::Rk4,
             dictionary,
             samples,
+            sampler: Sampler::default(),
             halton_start: 0,
             data: None,
             rcond: None,
@@ -497,6 +506,7 @@ pub fn fit_fixed(config: &FixedConfig, env: &Env) -> Result<FixedFit> {
     let source = PairSource {
         samples: config.samples,
         halton_start: config.halton_start,
+        sampler: config.sampler,
         data: config.data.as_ref(),
     };
     let mut timings = Timings::default();

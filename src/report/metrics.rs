@@ -433,6 +433,9 @@ pub struct VarproSettingsJson {
 pub struct InputsConfigJson {
     pub samples: SampleRequest,
     pub halton_start: u64,
+    /// The point set over state × input, when not the Halton sequence.
+    #[serde(skip_serializing_if = "crate::sampling::Sampler::is_default")]
+    pub sampler: crate::sampling::Sampler,
     pub kde: crate::kde::KdeOptions,
     pub varpro: VarproSettingsJson,
     pub objective: crate::config::Objective,
@@ -450,6 +453,7 @@ impl From<&InputsConfig> for InputsConfigJson {
         Self {
             samples: c.samples,
             halton_start: c.halton_start,
+            sampler: c.sampler,
             kde: c.kde,
             varpro: VarproSettingsJson {
                 steps: v.steps,

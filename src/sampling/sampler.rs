@@ -29,7 +29,9 @@
 //!
 //! A randomised sampler is a pure function of its seed and the index: replicates are the
 //! same sampler with seeds `seed, seed + 1, …`, and a shard of an index range is the same
-//! points wherever it is computed. The hash is SplitMix64's finaliser (Steele, Lea and
+//! points wherever it is computed. Coordinates are randomised independently, so the first
+//! `d` coordinates of a `(d + p)`-dimensional point are the `d`-dimensional point (the
+//! states of state × input pairs are the states' own samples). The hash is SplitMix64's finaliser (Steele, Lea and
 //! Flood, 2014), the permutations are drawn by ChaCha8 seeded from it.
 
 use rand::seq::SliceRandom;
@@ -117,6 +119,7 @@ const TAG_PERM: u64 = 0x5045_524d_0000_0004;
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Sampler {
+    #[serde(default)]
     pub kind: SamplerKind,
     /// Seed of the scrambling, the random points or the shift (unused by the plain Halton
     /// sequence without a shift).
@@ -135,6 +138,11 @@ impl Sampler {
             seed,
             shift: false,
         }
+    }
+
+    /// Whether this is the default (written configurations leave it out).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
     }
 
     /// Whether this is the paper's sequence, unrandomised (what the GPU kernels generate).
@@ -426,9 +434,11 @@ struct ScrambledHalton {
 
 impl ScrambledHalton {
     fn new(dim: usize, seed: u64) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(hash3(seed, TAG_PERM, dim as u64));
         let (mut bases, mut digits, mut den, mut perms) = (vec![], vec![], vec![], vec![]);
-        for &b in &PRIMES[..dim] {
+        for (j, &b) in PRIMES[..dim].iter().enumerate() {
+            // Each coordinate's tables from its own stream: the first coordinates of a
+            // longer point are the shorter point's.
+            let mut rng = ChaCha8Rng::seed_from_u64(hash3(seed, TAG_PERM, j as u64));
             let (k, p) = scramble_digits(b);
             let tables = (0..k)
                 .map(|_| {
@@ -642,6 +652,23 @@ mod tests {
         for (k, row) in pts.chunks(6).enumerate() {
             s.point(start + k as u64, &mut one).unwrap();
             assert_eq!(row, one, "index {}", start + k as u64);
+        }
+    }
+
+    /// The first coordinates of a longer point are the shorter point, for every sampler.
+    #[test]
+    fn points_of_more_dimensions_extend_the_shorter_ones() {
+        for kind in SamplerKind::ALL.iter().copied() {
+            let mut s = Sampler::new(kind, 11);
+            s.shift = true;
+            let (short, long) = (s.prepare(2).unwrap(), s.prepare(5).unwrap());
+            let (a, b) = (
+                short.points(77, 300).unwrap(),
+                long.points(77, 300).unwrap(),
+            );
+            for (x, y) in a.chunks(2).zip(b.chunks(5)) {
+                assert_eq!(x, &y[..2], "{kind}");
+            }
         }
     }
 

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 
-use crate::args::{choice, parse_steps, CountArgs, DeviceArgs};
+use crate::args::{choice, parse_steps, CountArgs, DeviceArgs, SamplerArgs};
 use crate::progress::Bars;
 use bkde::experiment::inputs::{self, InputsConfig};
 use bkde::experiment::Env;
@@ -28,6 +28,8 @@ pub struct Args {
     device: DeviceArgs,
     #[command(flatten)]
     count: CountArgs,
+    #[command(flatten)]
+    sampler: SamplerArgs,
     /// First Halton index.
     #[arg(long, default_value_t = 0)]
     halton_start: u64,
@@ -118,6 +120,7 @@ pub fn exec(a: Args) -> Result<()> {
         config.samples = r;
     }
     config.halton_start = a.halton_start;
+    config.sampler = a.sampler.sampler();
     config.data = a.pairs.clone().map(bkde::data::DataFile::Pairs);
     config.kde = KdeOptions {
         solver: a.solver,
