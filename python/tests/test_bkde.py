@@ -856,6 +856,13 @@ CLI_AND_PYTHON = [
 ]
 
 
+def test_edmdc_takes_the_sampler_of_its_state_input_pairs(pendulum):
+    fit = lambda **k: bkde.EDMDc(n_rbf=10, **k).fit(system=pendulum, samples=3000).B
+    a = fit(sampler="scrambled-halton", sampler_seed=2)
+    assert np.array_equal(a, fit(sampler="scrambled-halton", sampler_seed=2))
+    assert not np.array_equal(a, fit())
+
+
 def test_a_randomised_sampler_gives_a_replicate_per_seed(pendulum):
     fit = lambda **k: bkde.EDMD(n_rbf=20, **k).fit(system=pendulum, samples=3000).A
     plain = fit()
