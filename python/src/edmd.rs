@@ -140,8 +140,11 @@ pub(crate) fn fit_edmd<'py>(
     config.substeps = substeps;
     config.integrator = choice(py, integrator)?;
     config.halton_start = start;
-    config.sampler = bkde::sampling::Sampler::new(choice(py, sampler)?, sampler_seed);
-    config.sampler.shift = shift;
+    config.sampler = bkde::sampling::Sampler {
+        kind: choice(py, sampler)?,
+        seed: sampler_seed,
+        shift,
+    };
     if let Some(n) = samples {
         config.samples = if raw {
             SampleRequest::Raw(n)

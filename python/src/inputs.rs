@@ -137,8 +137,11 @@ pub(crate) fn fit_edmdc<'py>(
         None => {}
     }
     config.halton_start = start;
-    config.sampler = bkde::sampling::Sampler::new(choice(py, sampler)?, sampler_seed);
-    config.sampler.shift = shift;
+    config.sampler = bkde::sampling::Sampler {
+        kind: choice(py, sampler)?,
+        seed: sampler_seed,
+        shift,
+    };
     config.data = data;
     config.rcond = rcond;
     config.model_class = class;

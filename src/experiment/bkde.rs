@@ -231,8 +231,9 @@ impl BkdeData {
     /// The QMC set of `config` and its flow map on the environment's device, and the
     /// validation truth from the given states or the configuration's seeded draw.
     pub fn prepare(job: &BkdeConfig, env: &Env) -> Result<Self> {
+        // The whole job: a starting model that does not fit is refused before any data.
+        job.check()?;
         let (config, compute, progress) = (&job.run, env.compute, env.progress);
-        config.check()?;
         let setup = Setup::of(
             &config.system,
             config.system_options(),
@@ -831,7 +832,6 @@ fn mean_seconds(history: &[EpochRecord], phase: Phase) -> f64 {
 /// `A` instead of a fresh network. Bad configuration and failures before training are
 /// errors; a guard that stops training returns the run so far with `failure` set.
 pub fn run(config: &BkdeConfig, env: &Env) -> Result<BkdeRun> {
-    config.check()?;
     let progress = env.progress;
     let data = BkdeData::prepare(config, env)?;
     let mut bkde = Bkde::new(config, &data, env)?;

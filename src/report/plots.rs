@@ -25,7 +25,7 @@ fn font() {
     });
 }
 
-fn plot_err<E: std::fmt::Display>(path: &Path) -> impl FnOnce(E) -> Error + '_ {
+pub(crate) fn plot_err<E: std::fmt::Display>(path: &Path) -> impl FnOnce(E) -> Error + '_ {
     move |e| Error::Plot(format!("{}: {e}", path.display()))
 }
 

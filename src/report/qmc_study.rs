@@ -8,6 +8,7 @@ use std::io::Write;
 use plotters::prelude::*;
 
 use super::output::{Committed, OutputDir, RunStatus};
+use super::plots::plot_err;
 use super::write_json;
 use crate::error::{Error, Result};
 use crate::experiment::qmc_study::Study;
@@ -65,19 +66,18 @@ pub fn write_study(study: &Study, out: OutputDir) -> Result<Committed> {
 /// The log-log figure: error against N per case, a line per sampler.
 pub fn figure(study: &Study, path: &std::path::Path) -> Result<()> {
     super::plots::register_font();
-    let err = |e: &dyn Display| Error::Plot(format!("{}: {e}", path.display()));
     let cases = cases(study);
     let cols = 4usize;
     let rows = cases.len().div_ceil(cols).max(1);
     let root =
         BitMapBackend::new(path, (400 * cols as u32, 300 * rows as u32 + 40)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
+    root.fill(&WHITE).map_err(plot_err(path))?;
     let (head, body) = root.split_vertically(40);
     head.titled(
         "error against N (dashed: N^-1/2 and N^-1 through the first point)",
         ("sans-serif", 20),
     )
-    .map_err(|e| err(&e))?;
+    .map_err(plot_err(path))?;
     let areas = body.split_evenly((rows, cols));
     for (case, area) in cases.iter().zip(areas.iter()) {
         let pts: Vec<_> = study
@@ -103,14 +103,14 @@ pub fn figure(study: &Study, path: &std::path::Path) -> Result<()> {
                 (nlo / 1.5..nhi * 1.5).log_scale(),
                 (elo / 3.0..ehi * 3.0).log_scale(),
             )
-            .map_err(|e| err(&e))?;
+            .map_err(plot_err(path))?;
         chart
             .configure_mesh()
             .light_line_style(WHITE)
             .x_label_formatter(&|v| format!("{v:.0e}"))
             .y_label_formatter(&|v| format!("{v:.0e}"))
             .draw()
-            .map_err(|e| err(&e))?;
+            .map_err(plot_err(path))?;
         if let Some(first) = pts.first() {
             for power in [0.5, 1.0] {
                 let guide: Vec<(f64, f64)> = [nlo, nhi]
@@ -124,7 +124,7 @@ pub fn figure(study: &Study, path: &std::path::Path) -> Result<()> {
                         4,
                         BLACK.mix(0.4).stroke_width(1),
                     ))
-                    .map_err(|e| err(&e))?;
+                    .map_err(plot_err(path))?;
             }
         }
         for kind in SamplerKind::ALL.iter().copied() {
@@ -139,13 +139,13 @@ pub fn figure(study: &Study, path: &std::path::Path) -> Result<()> {
             let c = color(kind);
             let series = chart
                 .draw_series(LineSeries::new(line.clone(), c.stroke_width(2)))
-                .map_err(|e| err(&e))?;
+                .map_err(plot_err(path))?;
             series.label(kind.key()).legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2))
             });
             chart
                 .draw_series(line.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                .map_err(|e| err(&e))?;
+                .map_err(plot_err(path))?;
         }
         chart
             .configure_series_labels()
@@ -154,9 +154,9 @@ pub fn figure(study: &Study, path: &std::path::Path) -> Result<()> {
             .position(SeriesLabelPosition::LowerLeft)
             .label_font(("sans-serif", 11))
             .draw()
-            .map_err(|e| err(&e))?;
+            .map_err(plot_err(path))?;
     }
-    root.present().map_err(|e| err(&e))?;
+    root.present().map_err(plot_err(path))?;
     Ok(())
 }
 

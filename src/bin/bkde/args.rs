@@ -61,9 +61,11 @@ pub struct SamplerArgs {
 impl SamplerArgs {
     /// The sampler the flags describe.
     pub fn sampler(&self) -> Sampler {
-        let mut s = Sampler::new(self.sampler, self.sampler_seed);
-        s.shift = self.shift;
-        s
+        Sampler {
+            kind: self.sampler,
+            seed: self.sampler_seed,
+            shift: self.shift,
+        }
     }
 }
 
