@@ -1,4 +1,4 @@
-// Halton points scaled to the box, no filter: point generation on its own (benchmarks and
+// Sampler points scaled to the box, no filter: point generation on its own (benchmarks and
 // the Halton-value test). Invocation t writes the points of its walk that are in the block.
 
 @group(0) @binding(2) var<storage, read_write> points: array<Real>;
@@ -16,10 +16,10 @@ fn points_main(
     let first = first_of_walk(t);
     var w = walk_at(first);
     for (var j = 0u; j < PER; j++) {
-        let index = first + j;
-        if (in_block(index)) {
+        let p = t * PER + j;
+        if (in_block(p)) {
             let x = walk_point(w);
-            let k = index - sp.start;
+            let k = offset_of(p);
             for (var c = 0u; c < DIM; c++) {
                 points[k * DIM + c] = x[c];
             }
@@ -42,7 +42,7 @@ fn points_direct(
     if (k >= sp.n) {
         return;
     }
-    let x = walk_point(walk_at(sp.start + k));
+    let x = walk_point(walk_at(u64_add32(block_start(), k)));
     for (var c = 0u; c < DIM; c++) {
         points[k * DIM + c] = x[c];
     }

@@ -1,4 +1,4 @@
-// Energy filter and deterministic, order-preserving compaction of one block of Halton
+// Energy filter and deterministic, order-preserving compaction of one block of sample
 // indices, in three passes over the walks of PER = 16 indices (halton.wgsl):
 //   classify:    flag each point (0 reject, 1 accept, 2 undecided: within `band` of h_max),
 //                pack a walk's 16 flags in one u32 (2 bits each, index j at bits 2j..2j+1),
@@ -6,8 +6,8 @@
 //   scan_groups: one workgroup turns the per-group counts into exclusive offsets and the total;
 //   scatter:     each workgroup scans its walks' kept counts and writes the kept points at
 //                offset + local rank, so the order is the index order, run after run.
-// The passes move half a byte of flags per index between them; the Halton and energy work
-// is done once, in classify (scatter walks the counters again only for `sp.states`).
+// The passes move half a byte of flags per index between them; the sampler's and the energy
+// work is done once, in classify (scatter walks the counters again only for `sp.states`).
 // The host re-decides the undecided points exactly (f64, `System::in_region`).
 
 @group(0) @binding(2) var<storage, read_write> flags: array<u32>;
@@ -56,13 +56,15 @@ fn classify(
         let first = first_of_walk(t);
         var w = walk_at(first);
         for (var j = 0u; j < PER; j++) {
-            let index = first + j;
-            if (in_block(index)) {
+            if (in_block(t * PER + j)) {
+                near_wrap = false;
                 let h = energy(walk_point(w));
                 let h_max = sample_real[0];
                 let band = sample_real[1];
                 var flag = 0u;
-                if (h < h_max - band) {
+                if (near_wrap) {
+                    flag = 2u;
+                } else if (h < h_max - band) {
                     flag = 1u;
                 } else if (!(h > h_max + band)) {
                     // Near the bound, or not a number: the host decides.
@@ -130,7 +132,7 @@ fn scatter(
     for (var j = 0u; j < PER; j++) {
         let flag = (word >> (2u * j)) & 3u;
         if (flag != 0u) {
-            let k = first + j - sp.start;
+            let k = offset_of(t * PER + j);
             out_kept[at] = k | (flag << 30u);
             if (sp.states != 0u) {
                 let x = walk_point(w);

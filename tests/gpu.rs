@@ -5,7 +5,9 @@ mod common;
 
 use std::sync::Arc;
 
-use bkde::backend::cpu::{gram as gram_cpu, sample_block as sample_block_cpu};
+use bkde::backend::cpu::{
+    gram as gram_cpu, sample_block as sample_block_cpu, sample_block_with as sample_block_with_cpu,
+};
 use bkde::backend::gpu::{
     GpuContext, GpuOptions, GpuPrecision, GramKernel, GramLayout, GramSource, PointsKernel,
     PointsMethod, Precision, Real, SampleKernel,
@@ -14,13 +16,15 @@ use bkde::backend::reduce;
 use bkde::experiment::Env;
 use bkde::kde::{solve, KdeOptions, Solver};
 use bkde::sampling::qmc::Halton;
+use bkde::sampling::sampler::{Sampler, SamplerKind};
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Cable3, Cable3Params, Pendulum, PendulumParams, System};
+use bkde::util::choice::Choice;
 use bkde::{Compute, Cpu, Integrator, Observables, RbfDictionary, RbfWidth};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use common::{gpu, gpu_at, gpu_with, gpus, max_abs_diff};
+use common::{gpu, gpu_at, gpu_reals, gpu_with, gpus, max_abs_diff};
 
 macro_rules! need_gpu {
     () => {
@@ -127,7 +131,7 @@ fn halton_points_case(ctx: &Arc<GpuContext>) {
 
 /// The digit counter's claim (`halton.wgsl`): a walked point is the point computed from
 /// scratch bit for bit (the same f32 divisions on the same operands), over carries past the
-/// counters' fourth digit in every base, from an unaligned start.
+/// counters' fourth digit in every base, from unaligned starts below and past 2^32.
 #[test]
 fn halton_walks_equal_the_points_from_scratch_bit_for_bit() {
     for ctx in gpus() {
@@ -139,7 +143,8 @@ fn halton_walks_case(ctx: &Arc<GpuContext>) {
     for dim in [2, 6] {
         let kernel = PointsKernel::new(ctx, dim).unwrap();
         let bounds = vec![bkde::system::Interval::new(-1.5, 2.5); dim];
-        for start in [7, 3_000_001] {
+        // From an unaligned start, and across 2^32 and past 2^40 (the 64-bit counters).
+        for start in [7, 3_000_001, (1 << 32) - 20_001, (1 << 40) + 12_345] {
             let walked = kernel
                 .run_with(ctx, &bounds, start, 60_000, true, PointsMethod::Walk)
                 .unwrap();
@@ -159,10 +164,11 @@ fn halton_walks_case(ctx: &Arc<GpuContext>) {
 
 /// The Halton walks (`halton.wgsl`: 16 indices per invocation from a multiple of 16, a digit
 /// counter per coordinate) on blocks that start and end inside a walk, one of a single
-/// index, and the last indices a u32 holds: the points against the CPU's exact values,
-/// and the sampled sets against the CPU's.
+/// index, the indices on either side of 2^32 (the index's high word, `u64.wgsl`) and the
+/// last the CPU takes: the points against the CPU's exact values, and the sampled sets
+/// against the CPU's.
 #[test]
-fn halton_walks_cover_unaligned_blocks_up_to_the_last_u32_index() {
+fn halton_walks_cover_unaligned_blocks_across_2_pow_32_up_to_2_pow_53() {
     for ctx in gpus() {
         unaligned_blocks_case(ctx);
     }
@@ -174,6 +180,7 @@ fn unaligned_blocks_case(ctx: &Arc<GpuContext>) {
     let sampler = SampleKernel::new(ctx, &sys).unwrap();
     let halton = Halton::new(2).unwrap();
     let end = bkde::backend::gpu::MAX_GPU_INDEX;
+    let u32_end = 1u64 << 32;
     let tol = point_tol(ctx.real(), sys.bounds());
     for (start, n) in [
         (0, 1),
@@ -182,6 +189,12 @@ fn unaligned_blocks_case(ctx: &Arc<GpuContext>) {
         (123_457, 1_000),
         // 3^4 = 81 and 2^4 = 16 carries past the counters' fourth digit.
         (81 * 16 * 1_000 - 7, 3_000),
+        // The last indices a u32 holds, across it into the high word, and the last the
+        // CPU takes (2^53).
+        (u32_end - 4_099, 4_099),
+        (u32_end - 1, 1),
+        (u32_end - 2_000, 4_000),
+        (u32_end * 81 * 16 - 3, 3_000),
         (end - 4_099, 4_099),
         (end - 1, 1),
     ] {
@@ -198,6 +211,154 @@ fn unaligned_blocks_case(ctx: &Arc<GpuContext>) {
         let c = sample_block_cpu(&sys, start, n).unwrap();
         assert_eq!(g.indices, c.indices, "sample {start}+{n}");
     }
+}
+
+/// `points` (unit-cube points, row-major) scaled to `bounds`, as the CPU's sampler does.
+fn scaled(mut points: Vec<f64>, bounds: &[bkde::system::Interval]) -> Vec<f64> {
+    for p in points.chunks_mut(bounds.len()) {
+        for (v, b) in p.iter_mut().zip(bounds) {
+            *v = b.lo + b.width() * *v;
+        }
+    }
+    points
+}
+
+/// Every sampler's points on the GPU (`sampler.wgsl`; the Halton counters, shifted or not)
+/// against the CPU's, below and across 2^32 (Sobol: up to its last index, 2^32 - 1): to
+/// the points' tolerance (bit for bit at f64 on lavapipe), the walk equal to each point
+/// from scratch bit for bit. A shifted coordinate within 2e-6 of the wrap may land on the
+/// other side at f32 (the sampling kernel leaves such points to the host, tested below),
+/// so those are left out of the f32 comparison.
+#[test]
+fn every_samplers_gpu_points_match_the_cpu_across_2_pow_32() {
+    for ctx in gpu_reals() {
+        sampler_points_case(ctx);
+    }
+}
+
+fn sampler_points_case(ctx: &Arc<GpuContext>) {
+    let sys = cable3();
+    let bounds = sys.bounds();
+    let tol = point_tol(ctx.real(), bounds);
+    let top = 1u64 << 32;
+    let n = 3_000u64;
+    for kind in SamplerKind::ALL.iter().copied() {
+        for shift in [false, true] {
+            let sampler = Sampler {
+                kind,
+                seed: 5,
+                shift,
+            };
+            let kernel = PointsKernel::with_sampler(ctx, 6, ctx.real(), &sampler).unwrap();
+            let prepared = sampler.prepare(6).unwrap();
+            let starts = match kind {
+                SamplerKind::Sobol => [77, top - n],
+                _ => [77, top - n / 2],
+            };
+            for start in starts {
+                let label = format!("{} from {start}, {}", sampler.shape_key(), ctx.precision());
+                let walked = kernel.run(ctx, bounds, start, n, true).unwrap();
+                let direct = kernel
+                    .run_with(ctx, bounds, start, n, true, PointsMethod::Direct)
+                    .unwrap();
+                let differ = walked
+                    .iter()
+                    .zip(&direct)
+                    .filter(|(a, b)| a.to_bits() != b.to_bits())
+                    .count();
+                assert_eq!(differ, 0, "{label}: {differ} walked values differ");
+                let unit = prepared.points(start, n as usize).unwrap();
+                let cpu = scaled(unit.clone(), bounds);
+                let mut worst: f64 = 0.0;
+                let mut exact = 0;
+                for ((g, c), u) in walked.iter().zip(&cpu).zip(&unit) {
+                    exact += (g == c) as usize;
+                    let at_wrap =
+                        shift && ctx.real() == Real::F32 && !(2e-6..1.0 - 2e-6).contains(u);
+                    if !at_wrap {
+                        worst = worst.max((g - c).abs());
+                    }
+                }
+                eprintln!(
+                    "{label}: max abs error {worst:e}, {exact} of {} bit for bit",
+                    cpu.len()
+                );
+                assert!(worst <= tol, "{label}: {worst:e} > {tol:e}");
+            }
+        }
+    }
+}
+
+/// Every sampler's sampled set on the GPU is the CPU's, in the CPU's order, with the CPU's
+/// states, below and across 2^32; and at f32 a shifted point at the wrap is left to the
+/// host (flag 2) rather than decided on a value that may have wrapped the other way.
+#[test]
+fn every_samplers_gpu_sample_is_the_cpus() {
+    for ctx in gpu_reals() {
+        sampler_sets_case(ctx);
+    }
+}
+
+fn sampler_sets_case(ctx: &Arc<GpuContext>) {
+    let sys = pendulum();
+    let gpu = bkde::backend::gpu::Gpu::new(ctx.clone());
+    let top = 1u64 << 32;
+    for kind in SamplerKind::ALL.iter().copied() {
+        for shift in [false, true] {
+            let sampler = Sampler {
+                kind,
+                seed: 3,
+                shift,
+            };
+            let ranges = match kind {
+                SamplerKind::Sobol => [(0, 40_000), (top - 40_000, 40_000)],
+                _ => [(0, 40_000), (top - 20_000, 40_000)],
+            };
+            for (start, n) in ranges {
+                let g = gpu.sample_block_with(&sys, &sampler, start, n).unwrap();
+                let c = sample_block_with_cpu(&sys, &sampler, start, n).unwrap();
+                let label = format!("{} {start}+{n}, {}", sampler.shape_key(), ctx.precision());
+                assert!(c.indices.len() > n as usize / 2, "{label}");
+                assert_eq!(g.indices, c.indices, "{label}");
+                assert_eq!(g.states, c.states, "{label}");
+            }
+        }
+    }
+    // A point of the shifted Monte Carlo sampler with a coordinate within 5e-7 of the wrap
+    // (inside the f32 kernels' margin of 1e-6), found on the CPU.
+    let sampler = Sampler {
+        kind: SamplerKind::Random,
+        seed: 1,
+        shift: true,
+    };
+    let prepared = sampler.prepare(2).unwrap();
+    let unit = prepared.points(0, 1 << 22).unwrap();
+    let Some(at) = unit
+        .chunks(2)
+        .position(|p| p.iter().any(|&u| !(5e-7..1.0 - 5e-7).contains(&u)))
+    else {
+        panic!("no point within 5e-7 of the wrap among 2^22 (about 8 expected)");
+    };
+    let at = at as u64;
+    let start = at.saturating_sub(100);
+    let kernel = SampleKernel::with_sampler(ctx, &sys, ctx.real(), &sampler).unwrap();
+    let cand = kernel
+        .candidates_with(ctx, &sys, &sampler, start, 200, false)
+        .unwrap();
+    if ctx.real() == Real::F32 {
+        let k = cand
+            .offsets
+            .iter()
+            .position(|&o| o as u64 == at - start)
+            .expect("the point at the wrap is a candidate");
+        assert_eq!(
+            cand.flags[k], 2,
+            "the point at the wrap is left to the host"
+        );
+    }
+    let g = kernel.run_with(ctx, &sys, &sampler, start, 200).unwrap();
+    let c = sample_block_with_cpu(&sys, &sampler, start, 200).unwrap();
+    assert_eq!(g.indices, c.indices);
 }
 
 #[test]

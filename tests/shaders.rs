@@ -42,6 +42,9 @@ fn every_composed_shader_validates() {
         "flow/cable3/rk8/f64",
         "flow/pendulum/rk4/f32",
         "sample/cable3/f64",
+        "sample/pendulum/sobol+shift/f32",
+        "points/6d/scrambled-halton/f64",
+        "points/2d/halton+shift/f32",
     ] {
         assert!(sources.iter().any(|c| c.name == name), "no {name}");
     }
@@ -126,7 +129,13 @@ fn uniform_structs_match_their_wgsl_layout() {
     }
     let sample = parse(
         "sample",
-        &shader::sample_source(include_str!("../shaders/cable3.wgsl"), 6, Real::F64),
+        &shader::sample_source(
+            include_str!("../shaders/cable3.wgsl"),
+            6,
+            Real::F64,
+            &Default::default(),
+            false,
+        ),
     );
     assert_eq!(
         struct_size(&sample, "SampleParams") as usize,

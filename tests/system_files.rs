@@ -203,7 +203,13 @@ fn every_shipped_files_generated_wgsl_validates() {
             );
             validate(
                 &format!("sample/{name}/{real:?}"),
-                &bkde::backend::gpu::shader::sample_source(&w.source, sys.dim(), real),
+                &bkde::backend::gpu::shader::sample_source(
+                    &w.source,
+                    sys.dim(),
+                    real,
+                    &Default::default(),
+                    false,
+                ),
             );
         }
         // The file's names never reach WGSL: only indices do (`x` is the kernels' own

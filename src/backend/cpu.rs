@@ -12,8 +12,7 @@ use crate::integrate::Integrator;
 use crate::kde::dense::{add_gram, mirror_lower};
 use crate::kde::{default_block, Factor, Gram, QrReducer, RowSource, Solver};
 use crate::observables::Observables;
-use crate::sampling::qmc::Halton;
-use crate::sampling::sampler::Sampler;
+use crate::sampling::sampler::{PreparedSampler, Sampler};
 use crate::system::System;
 
 /// Rows lifted and reduced at a time per thread by the Gram reduction: memory stays
@@ -129,11 +128,27 @@ pub fn sample_block_with<S: System + ?Sized>(
 /// samples whose indices are known (a GPU's accepted set; strictly increasing, as every
 /// sample set's are).
 pub fn states_of_indices<S: System + ?Sized>(sys: &S, indices: &[u64]) -> Result<Vec<f64>> {
+    states_of_indices_with(sys, &Sampler::default().prepare(sys.dim())?, indices)
+}
+
+/// [`states_of_indices`] of the points of `sampler`: the states [`sample_block_with`] gives
+/// those indices, bit for bit.
+pub fn states_of_indices_with<S: System + ?Sized>(
+    sys: &S,
+    sampler: &PreparedSampler,
+    indices: &[u64],
+) -> Result<Vec<f64>> {
     let d = sys.dim();
-    let halton = Halton::new(d)?;
+    if sampler.dim() != d {
+        return Err(crate::error::shape(
+            "sampler",
+            format!("{d}-D points"),
+            format!("{}-D", sampler.dim()),
+        ));
+    }
     let bounds = sys.bounds();
     let mut out = vec![0.0; indices.len() * d];
-    halton.fill_indices(indices, &mut out)?;
+    sampler.fill_indices(indices, &mut out)?;
     out.par_chunks_mut(d).for_each(|x| {
         for (v, b) in x.iter_mut().zip(bounds) {
             *v = b.lo + b.width() * *v;

@@ -48,9 +48,10 @@ pub trait Compute: Send + Sync {
     /// states in f64 from their indices).
     fn sample_block(&self, sys: &dyn System, start: u64, count: u64) -> Result<SampleBlock>;
 
-    /// [`Compute::sample_block`] of the points of `sampler`. The plain Halton sequence goes
-    /// through the device's own kernels; the randomised samplers' points are made on the
-    /// host (the CPU reference), where they cost a small part of a run.
+    /// [`Compute::sample_block`] of the points of `sampler`: the same set and order on every
+    /// implementation. The default serves the plain Halton sequence through
+    /// [`Compute::sample_block`] and the randomised samplers on the host (the CPU
+    /// reference); the GPU overrides it with its kernels.
     fn sample_block_with(
         &self,
         sys: &dyn System,

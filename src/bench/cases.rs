@@ -8,10 +8,10 @@ use crate::error::{Error, Result};
 use crate::kde::{default_block, Decomposition, KdeOptions, QrReducer, Solver};
 use crate::observables::{Observables, RbfDictionary};
 use crate::sampling::stream;
-use crate::sampling::{SampleRequest, Sampler, SamplerKind};
+use crate::sampling::{SampleRequest, Sampler};
 use crate::system::System;
 
-use super::inputs::GramKernels;
+use super::inputs::{sampler_row, GramKernels, RANDOMISED};
 use super::{
     fixtures, BenchConfig, Case, Inputs, Unit, FLOW_SUBSTEPS, ONE_OUTPUT_MAX_N, SAMPLE_KERNEL_BLOCK,
 };
@@ -174,12 +174,14 @@ impl<'a> Cases<'a> {
         Ok(())
     }
 
-    /// Halton points, 6-D: the CPU's, and the GPU's walks and every point from scratch.
+    /// Sampler points, 6-D: the CPU's, the GPU's Halton walks and every point from scratch,
+    /// and the GPU's randomised samplers.
     fn points(&self, n: u64, out: &mut Vec<Case<'a>>) {
         let Inputs {
             cable3,
             halton,
             points,
+            sampler_points,
             ..
         } = self.inputs;
         let (cpu, gpu, nu) = (self.cpu, self.gpu, n as usize);
@@ -194,17 +196,13 @@ impl<'a> Cases<'a> {
                 move || halton.fill(0, &mut buf),
             ));
             // The randomised samplers beside it (their tables built outside the timing).
-            for kind in [
-                SamplerKind::ScrambledHalton,
-                SamplerKind::Sobol,
-                SamplerKind::Random,
-            ] {
+            for kind in RANDOMISED {
                 let Ok(s) = Sampler::new(kind, 1).prepare(6) else {
                     continue;
                 };
                 let mut buf = vec![0.0; nu * 6];
                 out.push(Case::new(
-                    format!("{}_6d", kind.key().replace('-', "_")),
+                    sampler_row(kind),
                     "cpu",
                     n,
                     n as f64,
@@ -233,6 +231,16 @@ impl<'a> Cases<'a> {
                     },
                 ));
             }
+        }
+        for (row, real, k) in sampler_points {
+            out.push(Case::new(
+                row.clone(),
+                format!("{} {real}", gpu_name(g)),
+                n,
+                n as f64,
+                Unit::Points,
+                move || k.run(g.context(), bounds, 0, n, false).map(|_| ()),
+            ));
         }
     }
 

@@ -14,7 +14,7 @@ use crate::observables::polynomial::{PolynomialDictionary, PolynomialSpec};
 use crate::observables::switching::{SwitchDictionary, SwitchForm, SwitchSpec};
 use crate::observables::{Observables, RbfDictionary, RbfWidth};
 use crate::sampling::qmc::Halton;
-use crate::sampling::{sample, SampleRequest};
+use crate::sampling::{sample, SampleRequest, Sampler, SamplerKind};
 use crate::system::{Cable3, Cable3Params, FileSystem, Pendulum, PendulumParams, System};
 
 /// The data and kernels the cases work on, built once (pipelines compile here, outside
@@ -36,6 +36,9 @@ pub struct Inputs {
     pub(super) halton: Halton,
     /// The points kernel in each precision the adapter has (f64 first), with its label.
     pub(super) points: Vec<(&'static str, PointsKernel)>,
+    /// The randomised samplers' points kernels (scrambled Halton, Sobol, Monte Carlo), each
+    /// precision the adapter has: the row's name, the precision's label and the kernel.
+    pub(super) sampler_points: Vec<(String, &'static str, PointsKernel)>,
     pub(super) sampler: Option<SampleKernel>,
     /// The flow kernels of the four flow systems ([`Cases::flow`]) in f32, beside the
     /// backend's (f64 where the adapter has it): the rows `flow_* ... f32 kernel`.
@@ -193,6 +196,16 @@ impl Inputs {
                 .collect::<Result<Vec<_>>>()?,
             None => Vec::new(),
         };
+        let mut sampler_points = Vec::new();
+        if let Some(g) = gpu {
+            for &(real, label) in reals {
+                for kind in RANDOMISED {
+                    let s = Sampler::new(kind, 1);
+                    let k = PointsKernel::with_sampler(g.context(), 6, real, &s)?;
+                    sampler_points.push((sampler_row(kind), label, k));
+                }
+            }
+        }
         let sampler = gpu
             .map(|g| SampleKernel::new(g.context(), &pendulum))
             .transpose()?;
@@ -249,6 +262,7 @@ impl Inputs {
             pendulum_rbf,
             halton,
             points,
+            sampler_points,
             sampler,
             flow_f32,
             grams,
@@ -257,4 +271,16 @@ impl Inputs {
             lifted,
         })
     }
+}
+
+/// The randomised samplers the bench times beside the Halton sequence.
+pub(super) const RANDOMISED: [SamplerKind; 3] = [
+    SamplerKind::ScrambledHalton,
+    SamplerKind::Sobol,
+    SamplerKind::Random,
+];
+
+/// The points row of a sampler: `scrambled_halton_6d`.
+pub(super) fn sampler_row(kind: SamplerKind) -> String {
+    format!("{}_6d", kind.key().replace('-', "_"))
 }

@@ -150,6 +150,21 @@ impl Sampler {
         self.kind == SamplerKind::Halton && !self.shift
     }
 
+    /// What a device kernel of the sampler is compiled for: the kind and the shift (the
+    /// seed is data, [`PreparedSampler::device_words`]).
+    pub fn shape(&self) -> Sampler {
+        Sampler { seed: 0, ..*self }
+    }
+
+    /// The shape's name in kernel labels: `sobol`, `halton+shift`.
+    pub fn shape_key(&self) -> String {
+        if self.shift {
+            format!("{}+shift", self.kind.key())
+        } else {
+            self.kind.key().to_string()
+        }
+    }
+
     /// Whether the points depend on the seed (replicates differ).
     pub fn is_randomised(&self) -> bool {
         !self.is_plain_halton()
@@ -256,6 +271,42 @@ impl PreparedSampler {
     /// Dimension of each point.
     pub fn dim(&self) -> usize {
         self.dim
+    }
+
+    /// The largest index (exclusive) it takes.
+    pub fn max_index(&self) -> u64 {
+        self.max_index
+    }
+
+    /// The shift's offsets, one per coordinate, where the sampler shifts.
+    pub fn shift_values(&self) -> Option<&[f64]> {
+        self.shift.as_deref()
+    }
+
+    /// The tables the GPU kernels read (`sampler_u32` in `shaders/sampler.wgsl`), the
+    /// 64-bit words low word first:
+    /// - scrambled Halton: each coordinate's permutations, digit by digit, `b` entries each
+    ///   (offsets in [`scrambled_layout`]);
+    /// - Sobol: each coordinate's 32 direction numbers, then each coordinate's seed;
+    /// - Monte Carlo: `seed ^ tag`, then each coordinate's inner hash `mix64(j + GOLDEN)`;
+    /// - Halton: one unread word (a binding is never empty).
+    pub fn device_words(&self) -> Vec<u32> {
+        let split = |w: u64| [w as u32, (w >> 32) as u32];
+        match &self.points {
+            Points::Halton(_) => vec![0],
+            Points::Scrambled(s) => s.perms.iter().flatten().flatten().copied().collect(),
+            Points::Sobol(s) => {
+                s.v.iter()
+                    .flatten()
+                    .copied()
+                    .chain(s.seeds.iter().flat_map(|&w| split(w)))
+                    .collect()
+            }
+            Points::Random { seed } => std::iter::once(*seed ^ TAG_RANDOM)
+                .chain((0..self.dim as u64).map(|j| mix64(j.wrapping_add(GOLDEN))))
+                .flat_map(split)
+                .collect(),
+        }
     }
 
     fn check_range(&self, start: u64, count: u64) -> Result<()> {
@@ -420,6 +471,23 @@ fn scramble_digits(b: u32) -> (usize, u64) {
         k += 1;
     }
     (k, p)
+}
+
+/// Where the scrambled Halton coordinates' permutations lie in
+/// [`PreparedSampler::device_words`]: per coordinate, its base `b`, the offset of its
+/// first table, its digits `K` and `b^K`.
+pub fn scrambled_layout(dim: usize) -> Vec<(u32, usize, usize, u64)> {
+    let mut at = 0;
+    PRIMES
+        .iter()
+        .take(dim)
+        .map(|&b| {
+            let (k, p) = scramble_digits(b);
+            let entry = (b, at, k, p);
+            at += k * b as usize;
+            entry
+        })
+        .collect()
 }
 
 /// Halton with random digit permutations: `perms[j][k]` permutes digit `k` of coordinate

@@ -129,6 +129,16 @@ pub fn gpus() -> Vec<&'static std::sync::Arc<bkde::backend::gpu::GpuContext>> {
         .collect()
 }
 
+/// One context per kernel scalar type (f64 where the adapter has it, f32): for kernels
+/// that the df64 precision runs in f32 as f32 does (points, sampling, the flow map).
+pub fn gpu_reals() -> Vec<&'static std::sync::Arc<bkde::backend::gpu::GpuContext>> {
+    use bkde::backend::gpu::GpuPrecision;
+    [GpuPrecision::F64, GpuPrecision::F32]
+        .into_iter()
+        .filter_map(gpu_at)
+        .collect()
+}
+
 /// Like [`gpu`], but a context of its own with other options.
 pub fn gpu_with(opts: bkde::backend::gpu::GpuOptions) -> Option<bkde::backend::gpu::GpuContext> {
     match bkde::backend::gpu::GpuContext::new(&opts) {

@@ -14,6 +14,7 @@ use crate::integrate::{check_dynamics, check_states};
 use crate::integrate::{Integrator, RkMethod};
 use crate::kde::{default_block, Factor, Gram, Solver};
 use crate::observables::{Observables, ShaderLiftKind};
+use crate::sampling::sampler::Sampler;
 use crate::system::System;
 
 /// What a system's kernels are built from: its name, its WGSL piece (two files of one
@@ -40,7 +41,8 @@ impl SystemKey {
 
 #[derive(Default)]
 struct Cache {
-    sample: HashMap<SystemKey, Arc<SampleKernel>>,
+    /// Per system and sampler shape ([`crate::sampling::sampler::Sampler::shape`]).
+    sample: HashMap<(SystemKey, Sampler), Arc<SampleKernel>>,
     flow: HashMap<(SystemKey, RkMethod), Arc<FlowKernel>>,
     gram: HashMap<Option<(usize, ShaderLiftKind)>, Arc<GramKernel>>,
 }
@@ -184,15 +186,27 @@ impl Compute for Gpu {
     /// A system of user functions ([`System::external`]) samples and steps on the host,
     /// where its functions run: the GPU serves its dictionary's reductions only.
     fn sample_block(&self, sys: &dyn System, start: u64, count: u64) -> Result<SampleBlock> {
+        self.sample_block_with(sys, &Sampler::default(), start, count)
+    }
+
+    /// Every sampler's points are made and filtered in the kernels (`sampler.wgsl` for the
+    /// randomised ones); the accepted set is the CPU's.
+    fn sample_block_with(
+        &self,
+        sys: &dyn System,
+        sampler: &Sampler,
+        start: u64,
+        count: u64,
+    ) -> Result<SampleBlock> {
         if sys.external().is_some() {
-            return crate::backend::cpu::sample_block(sys, start, count);
+            return crate::backend::cpu::sample_block_with(sys, sampler, start, count);
         }
         let kernel = self.cached(
             |c| &mut c.sample,
-            SystemKey::of(sys),
-            || SampleKernel::new(&self.ctx, sys),
+            (SystemKey::of(sys), sampler.shape()),
+            || SampleKernel::with_sampler(&self.ctx, sys, self.ctx.real(), sampler),
         )?;
-        kernel.run(&self.ctx, sys, start, count)
+        kernel.run_with(&self.ctx, sys, sampler, start, count)
     }
 
     fn flow_map(

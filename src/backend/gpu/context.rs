@@ -378,6 +378,15 @@ impl GpuContext {
         Ok(buf)
     }
 
+    /// A read-only storage buffer holding `words` (tables of integers).
+    pub fn u32_buffer(&self, label: &str, words: &[u32]) -> Result<wgpu::Buffer> {
+        let bytes: &[u8] = bytemuck::cast_slice(words);
+        self.check_binding(|| label.to_string(), bytes.len() as u64)?;
+        let buf = self.storage_buffer(label, bytes.len() as u64, false);
+        self.queue.write_buffer(&buf, 0, bytes);
+        Ok(buf)
+    }
+
     /// Copies `count` values in `real` from the start of `src` to the host as f64 (after the
     /// commands in `encoder`, which run in the same submission).
     pub fn read_back_real(

@@ -8,6 +8,7 @@ use crate::integrate::{
 use crate::observables::polynomial::PolyBasis;
 use crate::observables::{RbfKernel, ShaderLiftKind};
 use crate::sampling::qmc::PRIMES;
+use crate::sampling::sampler::{scrambled_layout, Sampler, SamplerKind};
 use crate::system::SystemKind;
 
 /// How the Gram kernel splits the output among invocations.
@@ -94,9 +95,11 @@ pub const MATH_F32: &str = include_str!("../../../shaders/math_f32.wgsl");
 pub const SYSTEM: &str = include_str!("../../../shaders/system.wgsl");
 pub const RK4_STEPPER: &str = include_str!("../../../shaders/rk4.wgsl");
 pub const FLOW: &str = include_str!("../../../shaders/flow.wgsl");
+pub const U64: &str = include_str!("../../../shaders/u64.wgsl");
 pub const HALTON: &str = include_str!("../../../shaders/halton.wgsl");
 pub const HALTON_F32: &str = include_str!("../../../shaders/halton_f32.wgsl");
 pub const HALTON_F64: &str = include_str!("../../../shaders/halton_f64.wgsl");
+pub const SAMPLER: &str = include_str!("../../../shaders/sampler.wgsl");
 pub const POINTS: &str = include_str!("../../../shaders/points.wgsl");
 pub const SAMPLE: &str = include_str!("../../../shaders/sample.wgsl");
 pub const GRAM_PARAMS: &str = include_str!("../../../shaders/gram_params.wgsl");
@@ -232,21 +235,64 @@ fn halton_digits(real: Real) -> (&'static str, &'static str) {
     }
 }
 
-/// Sampling (classify, scan, scatter) kernel for a system's WGSL piece of dimension `dim`.
-pub fn sample_source(system: &str, dim: usize, real: Real) -> String {
-    let [a, b, c] = system_parts(system);
-    let walk = halton_walk(dim);
-    compose(
+/// Whether a sampling kernel of `sampler` over indices below `end` needs the Halton
+/// counters' 64-bit paths (`WIDE` in `halton.wgsl`): a Halton walk past 2^32. The other
+/// samplers compute in 64 bits throughout.
+pub fn needs_wide(sampler: &Sampler, end: u64) -> bool {
+    sampler.kind == SamplerKind::Halton && end > 1 << 32
+}
+
+/// The sampler's pieces: 64-bit integers, `halton.wgsl` with `WIDE` (see [`needs_wide`]),
+/// the digit counter of `real`, the randomised samplers' functions where `sampler` is one,
+/// and the walk ([`sampler_walk`]).
+fn sampler_parts(
+    dim: usize,
+    real: Real,
+    sampler: &Sampler,
+    wide: bool,
+) -> Vec<(&'static str, String)> {
+    let mut parts = vec![
+        ("u64.wgsl", U64.to_string()),
+        ("index width", format!("const WIDE: bool = {wide};\n")),
+        ("halton.wgsl", HALTON.to_string()),
+        {
+            let (name, src) = halton_digits(real);
+            (name, src.to_string())
+        },
+    ];
+    if sampler.is_randomised() {
+        parts.push(("sampler.wgsl", SAMPLER.to_string()));
+    }
+    parts.push(("sampler walk", sampler_walk(dim, sampler, real)));
+    parts
+}
+
+fn compose_owned(
+    real: Real,
+    head: &[(&str, &str)],
+    owned: &[(&str, String)],
+    tail: &[(&str, &str)],
+) -> String {
+    let owned: Vec<(&str, &str)> = owned.iter().map(|(n, s)| (*n, s.as_str())).collect();
+    let parts: Vec<(&str, &str)> = head.iter().chain(&owned).chain(tail).copied().collect();
+    compose(real, &parts)
+}
+
+/// Sampling (classify, scan, scatter) kernel for a system's WGSL piece of dimension `dim`,
+/// its points those of `sampler` (its kind and shift; the seed is in the tables), with the
+/// 64-bit Halton paths when `wide` ([`needs_wide`]).
+pub fn sample_source(
+    system: &str,
+    dim: usize,
+    real: Real,
+    sampler: &Sampler,
+    wide: bool,
+) -> String {
+    compose_owned(
         real,
-        &[
-            a,
-            b,
-            c,
-            ("halton.wgsl", HALTON),
-            halton_digits(real),
-            ("halton walk", &walk),
-            ("sample.wgsl", SAMPLE),
-        ],
+        &system_parts(system),
+        &sampler_parts(dim, real, sampler, wide),
+        &[("sample.wgsl", SAMPLE)],
     )
 }
 
@@ -256,40 +302,75 @@ pub fn sample_source(system: &str, dim: usize, real: Real) -> String {
 /// slower on lavapipe; callers keep `dim` within `MAX_GPU_DIM`, far below `PRIMES.len()`).
 /// The box is read from `sample_real` (`[h_max, band, lo[dim], width[dim]]`).
 pub fn halton_walk(dim: usize) -> String {
-    let mut at = String::new();
-    let mut next = String::new();
-    let mut point = String::new();
-    for (c, base) in PRIMES.iter().take(dim).enumerate() {
-        at.push_str(&format!("    w[{c}] = digits_at(index, {base}u);\n"));
-        next.push_str(&format!("    n[{c}] = digits_next(w[{c}], {base}u);\n"));
-        point.push_str(&format!(
-            "    x[{c}] = sample_real[{lo}] + sample_real[{width}] * digits_value(w[{c}], {base}u);\n",
+    sampler_walk(dim, &Sampler::default(), Real::F64)
+}
+
+/// The walk of `sampler` in `dim` coordinates: the Halton digit counters ([`halton_walk`])
+/// or, for the scrambled and random samplers, the index itself with every coordinate
+/// computed from it (`sampler.wgsl`, each coordinate's base, table offset and digits as
+/// literals), then the shift where the sampler has one (`sample_real[2 + 2 dim + c]`) and
+/// the box. `real` is the type of the literals.
+pub fn sampler_walk(dim: usize, sampler: &Sampler, real: Real) -> String {
+    let scale = |c: usize, value: String| {
+        let value = if sampler.shift {
+            format!("shifted({value}, sample_real[{}])", 2 + 2 * dim + c)
+        } else {
+            value
+        };
+        format!(
+            "    x[{c}] = sample_real[{lo}] + sample_real[{width}] * {value};\n",
             lo = 2 + c,
             width = 2 + dim + c,
-        ));
+        )
+    };
+    let mut point = String::new();
+    if sampler.kind == SamplerKind::Halton {
+        let mut at = String::new();
+        let mut next = String::new();
+        for (c, base) in PRIMES.iter().take(dim).enumerate() {
+            at.push_str(&format!("    w[{c}] = digits_at(index, {base}u);\n"));
+            next.push_str(&format!("    n[{c}] = digits_next(w[{c}], {base}u);\n"));
+            point.push_str(&scale(c, format!("digits_value(w[{c}], {base}u)")));
+        }
+        return format!(
+            "alias Walk = array<Digits, {dim}>;\n\n\
+             fn walk_at(index: U64) -> Walk {{\n    var w: Walk;\n{at}    return w;\n}}\n\n\
+             fn walk_next(w: Walk) -> Walk {{\n    var n: Walk;\n{next}    return n;\n}}\n\n\
+             fn walk_point(w: Walk) -> State {{\n    var x: State;\n{point}    return x;\n}}\n"
+        );
+    }
+    let layout = scrambled_layout(dim);
+    for c in 0..dim {
+        let value = match sampler.kind {
+            SamplerKind::ScrambledHalton => {
+                let (b, at, k, den) = layout[c];
+                format!(
+                    "scrambled_halton(w, {b}u, {at}u, {k}u, {})",
+                    real.literal(den as f64)
+                )
+            }
+            SamplerKind::Sobol => format!("sobol_owen(w.x, {c}u, {}u)", 32 * dim),
+            SamplerKind::Random => format!("random_unit(w, {c}u)"),
+            SamplerKind::Halton => unreachable!("the Halton walk returned above"),
+        };
+        point.push_str(&scale(c, value));
     }
     format!(
-        "alias Walk = array<Digits, {dim}>;\n\n\
-         fn walk_at(index: u32) -> Walk {{\n    var w: Walk;\n{at}    return w;\n}}\n\n\
-         fn walk_next(w: Walk) -> Walk {{\n    var n: Walk;\n{next}    return n;\n}}\n\n\
+        "alias Walk = U64;\n\n\
+         fn walk_at(index: U64) -> Walk {{\n    return index;\n}}\n\n\
+         fn walk_next(w: Walk) -> Walk {{\n    return u64_add32(w, 1u);\n}}\n\n\
          fn walk_point(w: Walk) -> State {{\n    var x: State;\n{point}    return x;\n}}\n"
     )
 }
 
-/// Halton points of dimension `dim`, no system.
-pub fn points_source(dim: usize, real: Real) -> String {
+/// Points of `sampler` in dimension `dim`, no system (`wide`: as [`sample_source`]).
+pub fn points_source(dim: usize, real: Real, sampler: &Sampler, wide: bool) -> String {
     let piece = format!("const DIM: u32 = {dim}u;\nalias State = array<Real, DIM>;\n");
-    let walk = halton_walk(dim);
-    compose(
+    compose_owned(
         real,
-        &[
-            ("common.wgsl", COMMON),
-            ("dimension", &piece),
-            ("halton.wgsl", HALTON),
-            halton_digits(real),
-            ("halton walk", &walk),
-            ("points.wgsl", POINTS),
-        ],
+        &[("common.wgsl", COMMON), ("dimension", &piece)],
+        &sampler_parts(dim, real, sampler, wide),
+        &[("points.wgsl", POINTS)],
     )
 }
 
@@ -495,6 +576,39 @@ pub struct Composed {
     pub needs_f64: bool,
 }
 
+/// Every sampler shape a kernel is compiled for: each kind, with and without the shift,
+/// and the Halton ones with the 64-bit paths too.
+fn sampler_shapes() -> Vec<(Sampler, bool)> {
+    let mut out = Vec::new();
+    for &kind in <SamplerKind as crate::util::choice::Choice>::ALL {
+        for shift in [false, true] {
+            let sampler = Sampler {
+                kind,
+                seed: 0,
+                shift,
+            };
+            out.push((sampler, false));
+            if kind == SamplerKind::Halton {
+                out.push((sampler, true));
+            }
+        }
+    }
+    out
+}
+
+/// A kernel name's part for the sampler: nothing for the plain Halton sequence, `sobol/`,
+/// `halton+shift/wide/`.
+fn shape_part(sampler: &Sampler, wide: bool) -> String {
+    let mut part = String::new();
+    if !sampler.is_plain_halton() {
+        part = format!("{}/", sampler.shape_key());
+    }
+    if wide {
+        part.push_str("wide/");
+    }
+    part
+}
+
 /// Every composed source the program can build, in every precision (for validation tests).
 pub fn all_sources() -> Vec<Composed> {
     let mut out = Vec::new();
@@ -521,11 +635,13 @@ pub fn all_sources() -> Vec<Composed> {
                         wide,
                     );
                 }
-                push(
-                    format!("sample/{kind}/{r}"),
-                    sample_source(&w.source, sys.dim(), real),
-                    wide,
-                );
+                for (sampler, past_u32) in sampler_shapes() {
+                    push(
+                        format!("sample/{kind}/{}{r}", shape_part(&sampler, past_u32)),
+                        sample_source(&w.source, sys.dim(), real, &sampler, past_u32),
+                        wide,
+                    );
+                }
                 if sys.n_switches() > 0 {
                     push(
                         format!("switch_pre/{kind}/{r}"),
@@ -536,7 +652,13 @@ pub fn all_sources() -> Vec<Composed> {
             }
         }
         for d in [2, 6] {
-            push(format!("points/{d}d/{r}"), points_source(d, real), wide);
+            for (sampler, past_u32) in sampler_shapes() {
+                push(
+                    format!("points/{d}d/{}{r}", shape_part(&sampler, past_u32)),
+                    points_source(d, real, &sampler, past_u32),
+                    wide,
+                );
+            }
         }
     }
     for precision in <Precision as crate::util::choice::Choice>::ALL {
