@@ -6,6 +6,7 @@
 //! `bkde edmd`'s experiment report their spread.
 
 use bkde::experiment::edmd::{self, EdmdConfig};
+use bkde::experiment::target::TargetError;
 use bkde::experiment::Env;
 use bkde::sampling::qmc::PRIMES;
 use bkde::sampling::{SampleRequest, Sampler, SamplerKind};
@@ -205,6 +206,71 @@ fn edmd_replicates_report_their_spread() {
     config.sampler = Sampler::default();
     let err = edmd::run(&config, &Env::cpu()).unwrap_err();
     assert!(matches!(err, bkde::Error::Conflict { .. }), "{err}");
+}
+
+/// `--target-error`: an unreachable bound doubles every replicate's raw indices up to the
+/// limit (8,000 → 16,000 → 32,000), says it was not reached, and the grown replicate 0 is
+/// the fit of all its samples at once (the appended factor is the whole factor: `A` within
+/// 100 cond(Z) ε, the solve's rounding, and the same rank); a loose bound stops at the first size; one replicate, a
+/// bound of 0 and an unrandomised sampler are errors.
+#[test]
+fn a_target_error_doubles_the_samples_until_it_is_met() {
+    let mut config = EdmdConfig::new(SystemKind::Pendulum);
+    config.samples = SampleRequest::Raw(8_000);
+    config.dictionary =
+        bkde::experiment::DictionarySpec::Rbf(bkde::experiment::RbfSpec::halton(20));
+    config.validation = bkde::experiment::Validation::Seeded { count: 8, seed: 1 };
+    config.steps = Some(10);
+    config.sampler = Sampler::new(SamplerKind::Sobol, 2);
+    config.replicates = 3;
+    let mut target = TargetError::new(1e-12);
+    target.max_raw = 32_000;
+    config.target_error = Some(target);
+    let run = edmd::run(&config, &Env::cpu()).unwrap();
+    let report = run.target.as_ref().unwrap();
+    assert!(!report.reached);
+    let raw: Vec<u64> = report.stages.iter().map(|s| s.raw_count).collect();
+    assert_eq!(raw, [8_000, 16_000, 32_000]);
+    assert!(report.stages.iter().all(|s| s.value > 0.0 && s.value < 0.1));
+    assert_eq!(run.raw_count, 32_000);
+    assert_eq!(run.n_samples, report.chosen().n_samples);
+    assert!(run.warnings().iter().any(|w| w.contains("not reached")));
+    let rows = &run.replicates.as_ref().unwrap().rows;
+    assert!(rows.iter().all(|r| r.n_samples > 16_000), "{rows:?}");
+
+    let mut whole = config.clone();
+    whole.replicates = 1;
+    whole.target_error = None;
+    whole.samples = SampleRequest::Raw(32_000);
+    whole.kde.rcond = run.config.kde.rcond;
+    let fresh = edmd::run(&whole, &Env::cpu()).unwrap();
+    assert_eq!(fresh.n_samples, run.n_samples);
+    // The two factors differ by rounding (a few ε); the solve amplifies that by up to the
+    // condition number of the kept directions, cond(Z).
+    let d = (&fresh.model.a - &run.model.a).norm() / fresh.model.a.norm();
+    let kappa = fresh.model.diagnostics.cond_z;
+    eprintln!("grown against whole: {d:e} (cond(Z) {kappa:e})");
+    assert!(
+        d < 100.0 * kappa * f64::EPSILON,
+        "grown against whole: {d:e}, cond(Z) {kappa:e}"
+    );
+    assert_eq!(fresh.model.diagnostics.rank, run.model.diagnostics.rank);
+
+    let mut loose = config.clone();
+    loose.target_error = Some(TargetError::new(0.5));
+    let run = edmd::run(&loose, &Env::cpu()).unwrap();
+    let report = run.target.as_ref().unwrap();
+    assert!(report.reached);
+    assert_eq!(report.stages.len(), 1);
+    assert_eq!(run.raw_count, 8_000);
+
+    let (mut one, mut zero, mut plain) = (loose.clone(), loose.clone(), loose);
+    one.replicates = 1;
+    zero.target_error = Some(TargetError::new(0.0));
+    plain.sampler = Sampler::default();
+    for bad in [one, zero, plain] {
+        assert!(edmd::run(&bad, &Env::cpu()).is_err());
+    }
 }
 
 /// The sampler reaches the run configurations (`--set sampler.kind=...`; a default

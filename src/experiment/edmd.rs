@@ -8,6 +8,7 @@ use serde::Serialize;
 
 use super::replicates::{ReplicateFit, Replicates};
 use super::select::{select, Holdout, SelectOptions, Selection};
+use super::target::{TargetError, TargetReport, TargetStage};
 use super::{
     evaluate, evaluate_stable, validation_truth_with, DictionarySpec, Env, Method, MethodKind,
     Setup, Truth, TruthIntegrator, Validation, VarproSummary, DEFAULT_VALIDATION_SEED,
@@ -63,6 +64,10 @@ pub struct EdmdConfig {
     /// Fit the model on this many randomisations of the sampler (seeds `seed, seed + 1,
     /// …`) and report the mean ± standard error of its headline numbers; 1: one fit.
     pub replicates: usize,
+    /// Double every replicate's samples until their standard error is below a bound
+    /// ([`super::target`]; needs at least two replicates).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_error: Option<TargetError>,
     /// The dictionary fitted (with [`EdmdConfig::select`]: replaced by the chosen one).
     pub dictionary: DictionarySpec,
     /// Choose the dictionary and cut-off on held-out QMC pairs first ([`select`]).
@@ -102,6 +107,7 @@ impl EdmdConfig {
             halton_start: 0,
             sampler: Sampler::default(),
             replicates: 1,
+            target_error: None,
             dictionary: DictionarySpec::default(),
             select: None,
             kde: KdeOptions::default(),
@@ -139,6 +145,17 @@ impl EdmdConfig {
     fn check_replicates(&self) -> Result<()> {
         if self.replicates == 0 {
             return Err(Error::invalid("replicates", 0, "at least 1"));
+        }
+        if let Some(target) = &self.target_error {
+            target.check()?;
+            if self.replicates < 2 {
+                return Err(Error::Conflict {
+                    given: "--target-error with one replicate".into(),
+                    expected: "at least two replicates, whose spread is the error it bounds \
+                               (--replicates 4)"
+                        .into(),
+                });
+            }
         }
         if self.replicates == 1 {
             return Ok(());
@@ -209,6 +226,8 @@ pub struct EdmdRun {
     /// The replicates' statistics, when more than one ran (the run's own numbers are the
     /// first replicate's).
     pub replicates: Option<Replicates>,
+    /// What `--target-error` tried and chose.
+    pub target: Option<TargetReport>,
     pub timings: Timings,
 }
 
@@ -217,6 +236,7 @@ impl EdmdRun {
     pub fn warnings(&self) -> Vec<String> {
         let mut out = self.data.warnings();
         out.extend(self.model.diagnostics.warnings());
+        out.extend(self.target.as_ref().and_then(TargetReport::warning));
         for (rollout, stats) in &self.method.mae {
             let first = stats
                 .mean
@@ -306,7 +326,13 @@ pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
     timings.validation_s = t.elapsed().as_secs_f64();
 
     let fitted = fit_on(config, &setup, compute, progress, timings)?;
-    let mut timings = fitted.timings;
+    let mut timings = fitted.timings.clone();
+    // The replicates, grown to the target where there is one; the run's own numbers are
+    // replicate 0's.
+    let (fitted, replicates, target) = match config.replicates {
+        1 => (fitted, None, None),
+        _ => replicate_all(fitted, &setup, env, &validation, &mut timings)?,
+    };
     let config = &fitted.config;
     let dictionary = fitted.dictionary;
 
@@ -329,27 +355,7 @@ pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
         &validation,
     )?;
     progress.finish();
-    timings.evaluate_s = t.elapsed().as_secs_f64();
-    let replicates = match config.replicates {
-        1 => None,
-        _ => {
-            let first = ReplicateFit {
-                seed: config.sampler.seed,
-                n_samples: fitted.n_samples,
-                a: model.a.clone(),
-                diagnostics: model.diagnostics.clone(),
-                mae: method.mae.clone(),
-            };
-            Some(replicates(
-                config,
-                first,
-                &setup,
-                env,
-                &validation,
-                &mut timings,
-            )?)
-        }
-    };
+    timings.evaluate_s += t.elapsed().as_secs_f64();
 
     Ok(EdmdRun {
         config: config.clone(),
@@ -369,51 +375,135 @@ pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
         selection: fitted.selection,
         training: fitted.training,
         replicates,
+        target,
         timings,
     })
 }
 
-/// Replicates `1..config.replicates` of the fit of `config` (the chosen dictionary and
-/// cut-off when a selection ran: the selection is not repeated), each evaluated against
-/// `validation`, with `first` (replicate 0) their statistics.
-fn replicates(
-    config: &EdmdConfig,
-    first: ReplicateFit,
+/// The replicates of `first` (replicate 0): replicates `1..R` fitted with the dictionary
+/// and cut-off `first` chose (a selection is not repeated), their statistics against
+/// `validation`, and, with a target error, every replicate grown by doubling its samples
+/// until the target is met or the limit reached ([`super::target`]). Returns replicate 0
+/// as grown, the statistics and the target's report.
+fn replicate_all(
+    first: EdmdFit,
     setup: &Setup,
     env: &Env,
     validation: &Trajectories,
     timings: &mut Timings,
-) -> Result<Replicates> {
+) -> Result<(EdmdFit, Option<Replicates>, Option<TargetReport>)> {
+    let config = first.config.clone();
     let mut fits = vec![first];
     for r in 1..config.replicates as u64 {
         let mut c = config.clone();
         c.select = None;
         c.sampler = config.sampler.replicate(r);
         let f = fit_on(&c, setup, env.compute, env.progress, Timings::default())?;
-        let t = Instant::now();
-        let method = evaluate(
-            MethodKind::Edmd,
-            &f.dictionary,
-            &f.model.a,
-            None,
-            f.model.diagnostics.train.state_mse,
-            Truth::autonomous(validation),
-        )?;
         timings.add(&f.timings);
-        timings.evaluate_s += t.elapsed().as_secs_f64();
-        fits.push(ReplicateFit {
-            seed: c.sampler.seed,
-            n_samples: f.n_samples,
-            a: f.model.a,
-            diagnostics: f.model.diagnostics,
-            mae: method.mae,
+        fits.push(f);
+    }
+    let steps = super::summary_steps(validation.n_states());
+    let mut stats = replicate_stats(&config, &fits, validation, &steps, timings)?;
+    let mut report = None;
+    if let Some(target) = config.target_error {
+        let stage = |fits: &[EdmdFit], value: f64| TargetStage {
+            raw_count: fits[0].raw_count,
+            n_samples: fits[0].n_samples,
+            value,
+        };
+        let mut value = target.measure(&stats)?;
+        let mut stages = vec![stage(&fits, value)];
+        while value > target.value
+            && fits
+                .iter()
+                .all(|f| f.raw_count.saturating_mul(2) <= target.max_raw)
+        {
+            for f in &mut fits {
+                grow(f, setup, env, timings)?;
+            }
+            stats = replicate_stats(&config, &fits, validation, &steps, timings)?;
+            value = target.measure(&stats)?;
+            stages.push(stage(&fits, value));
+        }
+        report = Some(TargetReport {
+            target,
+            reached: value <= target.value,
+            stages,
         });
     }
-    Replicates::of(
-        config.sampler,
-        &fits,
-        &super::summary_steps(validation.n_states()),
-    )
+    Ok((fits.swap_remove(0), Some(stats), report))
+}
+
+/// The statistics of the replicates `fits`, each evaluated against `validation`.
+fn replicate_stats(
+    config: &EdmdConfig,
+    fits: &[EdmdFit],
+    validation: &Trajectories,
+    steps: &[usize],
+    timings: &mut Timings,
+) -> Result<Replicates> {
+    let t = Instant::now();
+    let evaluated = fits
+        .iter()
+        .map(|f| {
+            let method = evaluate(
+                MethodKind::Edmd,
+                &f.dictionary,
+                &f.model.a,
+                None,
+                f.model.diagnostics.train.state_mse,
+                Truth::autonomous(validation),
+            )?;
+            Ok(ReplicateFit {
+                seed: f.config.sampler.seed,
+                n_samples: f.n_samples,
+                a: f.model.a.clone(),
+                diagnostics: f.model.diagnostics.clone(),
+                mae: method.mae,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    timings.evaluate_s += t.elapsed().as_secs_f64();
+    Replicates::of(config.sampler, &evaluated, steps)
+}
+
+/// Doubles the samples of the streamed fit `f`: the next `raw_count` indices of its sampler,
+/// reduced and appended to its factor ([`crate::kde::Factor::merge`]), and `A` solved again
+/// at the cut-off of its first size (the default `max(N, m) ε` would move with N, and the
+/// rank with it: the doubling is to shrink the sampling error alone).
+fn grow(f: &mut EdmdFit, setup: &Setup, env: &Env, timings: &mut Timings) -> Result<()> {
+    if f.config.kde.rcond.is_none() {
+        f.config.kde.rcond = Some(f.model.diagnostics.rcond);
+    }
+    let c = &f.config;
+    let raw = f.raw_count;
+    env.progress.begin(
+        &format!("{} more samples ({})", raw, c.sampler.label()),
+        Some(raw),
+    );
+    let (extra, stats) = crate::sampling::stream::qmc_factor(
+        env.compute,
+        setup.sys.as_ref(),
+        &setup.integrator,
+        &f.dictionary,
+        c.kde.solver,
+        &c.sampler,
+        SampleRequest::Raw(raw),
+        c.halton_start + raw,
+        &|done| env.progress.advance(done),
+    )?;
+    env.progress.finish();
+    timings.sample_s += stats.sample_s;
+    timings.flow_s += stats.flow_s;
+    timings.reduce_s += stats.reduce_s;
+    f.factor = f.factor.merge(&extra)?;
+    let t = Instant::now();
+    f.model = crate::kde::solve(&f.factor, c.kde)?;
+    timings.solve_s += t.elapsed().as_secs_f64();
+    f.raw_count += stats.raw_count;
+    f.n_samples = f.factor.n_samples();
+    f.data = DataSource::qmc(f.n_samples);
+    Ok(())
 }
 
 /// [`fit_model`] on a built `setup`, adding to `timings`.

@@ -34,6 +34,7 @@ pub mod inputs;
 pub mod qmc_study;
 pub mod replicates;
 pub mod select;
+pub mod target;
 
 use nalgebra::DMatrix;
 use serde::Serialize;

@@ -138,6 +138,49 @@ impl Factor {
         self
     }
 
+    /// The factor of this factor's samples and `other`'s together: `[Z | Z']` of both sets
+    /// of rows over `√(N₁ + N₂)`, as the QR of `[√N₁ F₁; √N₂ F₂]` (the stacked factors carry
+    /// the same Gram sums as the rows: `FᵀF = [Z | Z']ᵀ[Z | Z'] / N`). This is how a streamed
+    /// fit grows by appending samples instead of fitting again. Both must be of one shape
+    /// and reduced alike.
+    pub fn merge(&self, other: &Factor) -> Result<Factor> {
+        if (self.m, self.p, self.d) != (other.m, other.p, other.d) {
+            return Err(crate::error::shape(
+                "factor to merge",
+                format!(
+                    "{} observables, {} inputs, {} states",
+                    self.m, self.p, self.d
+                ),
+                format!(
+                    "{} observables, {} inputs, {} states",
+                    other.m, other.p, other.d
+                ),
+            ));
+        }
+        if self.reduction != other.reduction {
+            return Err(Error::Conflict {
+                given: format!("a factor reduced by {}", other.reduction),
+                expected: format!("one reduced by {}, as the factor it joins", self.reduction),
+            });
+        }
+        let n = self.n + other.n;
+        let w = self.f.nrows();
+        let (a, b) = ((self.n as f64).sqrt(), (other.n as f64).sqrt());
+        let stacked = Mat::from_fn(2 * w, w, |i, j| {
+            if i < w {
+                a * self.f[(i, j)]
+            } else {
+                b * other.f[(i - w, j)]
+            }
+        });
+        let top = to_nalgebra(r_factor(stacked).as_ref());
+        let mut f = DMatrix::<f64>::zeros(w, w);
+        let rows = top.nrows().min(w);
+        f.view_mut((0, 0), (rows, w))
+            .copy_from(&(top.rows(0, rows) / (n as f64).sqrt()));
+        Ok(Factor::with_inputs(f, self.m, self.p, self.d, n)?.with_reduction(self.reduction))
+    }
+
     /// How the rows were reduced into this factor (reported with every solve).
     pub fn reduction(&self) -> Reduced {
         self.reduction
@@ -669,6 +712,36 @@ mod tests {
         }
         assert_eq!(dyadic_blocks(0, 6), vec![(0, 4), (4, 2)]);
         assert_eq!(dyadic_blocks(3, 6), vec![(3, 1), (4, 4), (8, 1)]);
+    }
+
+    /// Two factors merged are the factor of their rows together (compared through the
+    /// Gram matrix `FᵀF`, which the row signs of a QR factor leave unchanged), and a
+    /// factor of another shape or reduction is refused.
+    #[test]
+    fn merged_factors_are_the_factor_of_all_the_rows() {
+        let (m, n1, n2) = (4, 70, 45);
+        let row = |k: usize| ((k * 7 % 17) as f64 * 0.37).cos() + 0.1 * (k as f64 * 0.01).sin();
+        let z: Vec<f64> = (0..(n1 + n2) * m).map(row).collect();
+        let zf: Vec<f64> = (0..(n1 + n2) * m).map(|k| row(k + 3) * 0.9).collect();
+        let reduce = |z: &[f64], zf: &[f64]| {
+            let mut r = QrReducer::new(m, 2, 16).unwrap();
+            r.push(z, zf).unwrap();
+            r.finish().unwrap()
+        };
+        let split = n1 * m;
+        let merged = reduce(&z[..split], &zf[..split])
+            .merge(&reduce(&z[split..], &zf[split..]))
+            .unwrap();
+        let whole = reduce(&z, &zf);
+        assert_eq!(merged.n_samples(), n1 + n2);
+        let gram = |f: &Factor| f.matrix().transpose() * f.matrix();
+        let d = (gram(&merged) - gram(&whole)).abs().max();
+        assert!(d < 1e-14, "{d}");
+        let other = reduce(&z[..split], &zf[..split]).with_reduction(Reduced::Gram);
+        assert!(matches!(merged.merge(&other), Err(Error::Conflict { .. })));
+        let mut small = QrReducer::new(3, 2, 16).unwrap();
+        small.push(&z[..30], &zf[..30]).unwrap();
+        assert!(merged.merge(&small.finish().unwrap()).is_err());
     }
 
     #[test]

@@ -163,6 +163,10 @@ pub struct EdmdMetrics<'a> {
     /// and each replicate's row.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub replicates: Option<&'a crate::experiment::replicates::Replicates>,
+    /// `--target-error`: the bound, every size tried with its measured error, and whether
+    /// the last met the bound.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_error: Option<&'a crate::experiment::target::TargetReport>,
     pub timings: &'a Timings,
     /// The fit's diagnostics, at the top level.
     #[serde(flatten)]
@@ -201,6 +205,7 @@ impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
             selection: run.selection.as_ref(),
             training: run.training.as_ref(),
             replicates: run.replicates.as_ref(),
+            target_error: run.target.as_ref(),
             timings: &run.timings,
             fit: DiagnosticsJson {
                 // The run's: the fit's, the data's and the rollouts'.

@@ -215,6 +215,9 @@ impl Display for EdmdSummary<'_> {
         if let Some(r) = &run.replicates {
             write!(f, "{}", ReplicatesTable(r, &run.state_names))?;
         }
+        if let Some(t) = &run.target {
+            write!(f, "{t}")?;
+        }
         let t = &run.timings;
         write!(
             f,
