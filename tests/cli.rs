@@ -675,22 +675,28 @@ fn gpu_errors_are_clear() {
     assert!(stderr(&o).contains("no GPU adapter"), "{}", stderr(&o));
     assert!(!out.exists());
     if have_gpu() {
-        // Beyond the GPU's u32 Halton indices.
-        let o = bkde(&[
-            "sample",
-            "--system",
-            "pendulum",
-            "--raw",
-            "100",
-            "--start",
-            "4294967290",
-            "--device",
-            "gpu",
-            "--output",
-            p(&out),
-        ]);
+        // Across 2^32 the GPU's 64-bit indices sample; past the CPU's 2^53, on neither.
+        let sample_from = |start: &str| {
+            bkde(&[
+                "sample",
+                "--system",
+                "pendulum",
+                "--raw",
+                "100",
+                "--start",
+                start,
+                "--device",
+                "gpu",
+                "--output",
+                p(&out),
+            ])
+        };
+        let o = sample_from("4294967290");
+        assert!(o.status.success(), "{}", stderr(&o));
+        std::fs::remove_file(&out).unwrap();
+        let o = sample_from("9007199254740990");
         assert_eq!(o.status.code(), Some(1));
-        assert!(stderr(&o).contains("2^32"), "{}", stderr(&o));
+        assert!(stderr(&o).contains("2^53"), "{}", stderr(&o));
         assert!(!out.exists());
     }
 }
