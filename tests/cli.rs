@@ -3257,6 +3257,97 @@ fn an_edmd_model_is_read_by_predict_fit_inputs_and_control() {
     assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 6);
 }
 
+/// `bkde edmd --target-error` with replicates: the summary's trail, `metrics.json`'s
+/// `target_error` and `replicates`, the per-step `mae_replicates.csv` (a mean and a
+/// standard error per state and step, the errors positive past step 0) and the figure; a
+/// target that cannot be reached within `--max-raw` stops there with a warning.
+#[test]
+fn edmd_target_error_writes_the_trail_the_replicates_table_and_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |out: &Path, target: &str| {
+        bkde(&[
+            "edmd",
+            "--system",
+            "pendulum",
+            "--device",
+            "cpu",
+            "--raw",
+            "6000",
+            "--rbf",
+            "20",
+            "--n-val",
+            "8",
+            "--steps",
+            "12",
+            "--sampler",
+            "sobol",
+            "--target-error",
+            target,
+            "--replicates",
+            "3",
+            "--max-raw",
+            "24000",
+            "--output-dir",
+            p(out),
+        ])
+    };
+    let out = dir.path().join("reached");
+    let o = run(&out, "0.5");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("target: relative standard error"),
+        "{}",
+        stdout(&o)
+    );
+    let m = read_json(&out.join("metrics.json"));
+    assert_eq!(m["target_error"]["reached"], true);
+    assert_eq!(m["target_error"]["stages"].as_array().unwrap().len(), 1);
+    assert_eq!(m["replicates"]["count"], 3);
+    let csv = std::fs::read_to_string(out.join("mae_replicates.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "step,theta_mean,theta_se,theta_dot_mean,theta_dot_se"
+    );
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 13);
+    assert!(
+        rows[1..]
+            .iter()
+            .all(|r| r[1] > 0.0 && r[2] > 0.0 && r[2] < r[1]),
+        "{csv}"
+    );
+    assert!(
+        std::fs::metadata(out.join("fig_replicates_mae.png"))
+            .unwrap()
+            .len()
+            > 1000
+    );
+
+    let out = dir.path().join("limit");
+    let o = run(&out, "1e-9");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = read_json(&out.join("metrics.json"));
+    let raws: Vec<u64> = m["target_error"]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["raw_count"].as_u64().unwrap())
+        .collect();
+    assert_eq!(raws, [6_000, 12_000, 24_000]);
+    assert!(
+        m["warnings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| w.as_str().unwrap().contains("not reached")),
+        "{}",
+        m["warnings"]
+    );
+}
+
 /// `bkde qmc-study` at a small N: every case of the two samplers asked for, a rate for each,
 /// the CSV, the figure; Monte Carlo's smooth box integrals near the `1/√N` rate and Sobol's
 /// faster. A largest N below 2^10 is refused before anything is written.

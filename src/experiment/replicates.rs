@@ -89,6 +89,17 @@ pub struct Replicates {
     /// The validation MAE at the summary steps, each rollout.
     pub mae: Vec<ReplicateMae>,
     pub rows: Vec<ReplicateRow>,
+    /// The re-encoded rollout's MAE at every step, mean ± standard error per state (the
+    /// figure's and `mae_replicates.csv`'s; the metrics hold the summary steps).
+    #[serde(skip)]
+    pub curve: MaeCurveSe,
+}
+
+/// The MAE of a rollout at every step over the replicates: `mean[t][j]`, `se[t][j]`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MaeCurveSe {
+    pub mean: Vec<Vec<f64>>,
+    pub se: Vec<Vec<f64>>,
 }
 
 impl Replicates {
@@ -137,6 +148,16 @@ impl Replicates {
                 });
             }
         }
+        let mut curve = MaeCurveSe::default();
+        if let Some(k) = first.mae.iter().position(|(r, _)| *r == Rollout::Reencode) {
+            for t in 0..first.mae[k].1.n_states() {
+                let at: Vec<MeanSe> = (0..first.mae[k].1.mean[t].len())
+                    .map(|i| stat(&|f| f.mae[k].1.mean[t][i]))
+                    .collect();
+                curve.mean.push(at.iter().map(|v| v.mean).collect());
+                curve.se.push(at.iter().map(|v| v.se).collect());
+            }
+        }
         let deviation = |f: &ReplicateFit| (&f.a - &mean_a).norm() / norm;
         Ok(Self {
             count: fits.len(),
@@ -157,6 +178,7 @@ impl Replicates {
                     a_deviation: deviation(f),
                 })
                 .collect(),
+            curve,
         })
     }
 }

@@ -188,6 +188,7 @@ mod tests {
                     a_deviation,
                 })
                 .collect(),
+            curve: Default::default(),
         }
     }
 

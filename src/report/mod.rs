@@ -72,14 +72,27 @@ pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
 }
 
 /// Writes a complete EDMD run directory: `metrics.json`, `config.json`, `A.npy`,
-/// `mae_reencode.csv`, `mae_linear.csv`, `validation_initial_states.csv` and `model/` (the
-/// dictionary and its `A`, [`model`]), into `out`
+/// `mae_reencode.csv`, `mae_linear.csv`, `validation_initial_states.csv`, with replicates
+/// `mae_replicates.csv` and `fig_replicates_mae.png`, and `model/` (the dictionary and its
+/// `A`, [`model`]), into `out`
 /// (staged before the work with [`OutputDir::create`]), and commits it.
 pub fn write_edmd(run: &crate::experiment::edmd::EdmdRun, out: OutputDir) -> Result<Committed> {
     write_json(&out.file("metrics.json"), &metrics::EdmdMetrics::from(run))?;
     write_json(&out.file("config.json"), &run.config)?;
     write_method_files(&out, "", &run.state_names, &run.method)?;
     write_initial_states(&out, &run.state_names, &run.validation)?;
+    if let Some(r) = &run.replicates {
+        write_replicates_mae(&out.file("mae_replicates.csv"), &run.state_names, &r.curve)?;
+        plots::mae_replicates(
+            &out.file("fig_replicates_mae.png"),
+            &format!(
+                "MAE per step (re-encoded rollout) over {} replicates of {}: mean, band ±2 s.e.",
+                r.count, r.sampler.kind
+            ),
+            &r.curve,
+            &run.state_names,
+        )?;
+    }
     let stable = run.method.stable.as_ref().map(|st| &st.report);
     let mut info = model::ModelInfo::of_dictionary(
         run.config.system.clone(),
@@ -98,6 +111,29 @@ pub fn write_edmd(run: &crate::experiment::edmd::EdmdRun, out: OutputDir) -> Res
         &info,
     )?;
     out.commit(RunStatus::Complete)
+}
+
+/// `mae_replicates.csv`: `step`, then `<state>_mean`, `<state>_se` per state, the
+/// replicates' re-encoded MAE at every step.
+fn write_replicates_mae(
+    path: &Path,
+    names: &[String],
+    curve: &crate::experiment::replicates::MaeCurveSe,
+) -> Result<()> {
+    use std::fmt::Write as _;
+    let mut text = String::from("step");
+    for n in names {
+        let _ = write!(text, ",{n}_mean,{n}_se");
+    }
+    text.push('\n');
+    for (t, (mean, se)) in curve.mean.iter().zip(&curve.se).enumerate() {
+        let _ = write!(text, "{t}");
+        for (m, s) in mean.iter().zip(se) {
+            let _ = write!(text, ",{m:e},{s:e}");
+        }
+        text.push('\n');
+    }
+    write_atomic(path, text.as_bytes())
 }
 
 /// Writes a directory holding a model and the configuration it was fitted with only

@@ -482,6 +482,129 @@ pub fn mae_bands(
     Ok(())
 }
 
+/// The replicates' MAE per step (`bkde edmd --replicates R`), one column per state: above,
+/// the mean over the replicates with a band of ±2 standard errors (about 95 % of the mean's
+/// sampling error); below, that standard error relative to the mean, the sampling error a
+/// larger N would shrink (the band is often too thin to see beside the model's own error).
+pub fn mae_replicates(
+    path: &Path,
+    title: &str,
+    curve: &crate::experiment::replicates::MaeCurveSe,
+    names: &[String],
+) -> Result<()> {
+    font();
+    let d = names.len().max(1);
+    let cols = d.min(3);
+    let rows = d.div_ceil(cols);
+    let root = BitMapBackend::new(path, (480 * cols as u32, 2 * 300 * rows as u32 + 40))
+        .into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err(path))?;
+    let (head, body) = root.split_vertically(40);
+    head.titled(title, ("sans-serif", 20))
+        .map_err(plot_err(path))?;
+    let areas = body.split_evenly((2 * rows, cols));
+    let color = method_color(MethodKind::Edmd);
+    let steps = curve.mean.len();
+    let finite = |v: f64| v.is_finite() && v > 0.0;
+    // Step 0 (the initial states, no error) is left out of the log axes.
+    let log_range = |values: &mut dyn Iterator<Item = f64>| {
+        let (lo, hi) = values
+            .filter(|&v| finite(v))
+            .fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
+                (lo.min(v), hi.max(v))
+            });
+        if lo.is_finite() && hi > lo {
+            (lo / 2.0, hi * 2.0)
+        } else {
+            (1e-10, 1.0)
+        }
+    };
+    for i in 0..names.len() {
+        let mean: Vec<f64> = curve.mean.iter().map(|m| m[i]).collect();
+        let se: Vec<f64> = curve.se.iter().map(|s| s[i]).collect();
+        let upper: Vec<f64> = mean.iter().zip(&se).map(|(m, s)| m + 2.0 * s).collect();
+        // A lower edge at or below zero (a wide band on a log axis) is drawn at a tenth of
+        // the mean.
+        let lower: Vec<f64> = mean
+            .iter()
+            .zip(&se)
+            .map(|(m, s)| {
+                if m - 2.0 * s > 0.0 {
+                    m - 2.0 * s
+                } else {
+                    m / 10.0
+                }
+            })
+            .collect();
+        let (lo, hi) = log_range(&mut lower[1..].iter().chain(&upper[1..]).copied());
+        let x_max = (steps.max(2) - 1) as f64;
+        let mut chart = ChartBuilder::on(&areas[(i / cols) * cols + i % cols])
+            .caption(format!("{}: MAE", names[i]), ("sans-serif", 16))
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(62)
+            .build_cartesian_2d(0.0..x_max, (lo..hi).log_scale())
+            .map_err(plot_err(path))?;
+        chart
+            .configure_mesh()
+            .light_line_style(WHITE)
+            .x_desc("step")
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{v:.0e}"))
+            .draw()
+            .map_err(plot_err(path))?;
+        let band: Vec<(f64, f64)> = (1..steps)
+            .map(|t| (t as f64, upper[t]))
+            .chain((1..steps).rev().map(|t| (t as f64, lower[t])))
+            .filter(|p| finite(p.1))
+            .map(|(t, v)| (t, v.clamp(lo, hi)))
+            .collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                band,
+                color.mix(0.25).filled(),
+            )))
+            .map_err(plot_err(path))?;
+        chart
+            .draw_series(LineSeries::new(
+                (1..steps)
+                    .map(|t| (t as f64, mean[t]))
+                    .filter(|p| finite(p.1))
+                    .map(|(t, v)| (t, v.min(hi))),
+                color.stroke_width(2),
+            ))
+            .map_err(plot_err(path))?;
+        let relative: Vec<(f64, f64)> = (1..steps)
+            .map(|t| (t as f64, se[t] / mean[t]))
+            .filter(|p| finite(p.1))
+            .collect();
+        let (lo, hi) = log_range(&mut relative.iter().map(|p| p.1));
+        let mut chart = ChartBuilder::on(&areas[(rows + i / cols) * cols + i % cols])
+            .caption(
+                format!("{}: standard error / mean", names[i]),
+                ("sans-serif", 16),
+            )
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(62)
+            .build_cartesian_2d(0.0..x_max, (lo..hi).log_scale())
+            .map_err(plot_err(path))?;
+        chart
+            .configure_mesh()
+            .light_line_style(WHITE)
+            .x_desc("step")
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{v:.0e}"))
+            .draw()
+            .map_err(plot_err(path))?;
+        chart
+            .draw_series(LineSeries::new(relative, color.stroke_width(2)))
+            .map_err(plot_err(path))?;
+    }
+    root.present().map_err(plot_err(path))?;
+    Ok(())
+}
+
 /// One line of [`mae_curves`]: a label, a colour, whether it is dashed, and its MAE.
 pub struct MaeCurve<'a> {
     pub label: String,
