@@ -3237,6 +3237,52 @@ fn an_edmd_model_is_read_by_predict_fit_inputs_and_control() {
     assert_eq!(info["observables"], "dictionary");
     assert_eq!(info["inputs"]["names"], serde_json::json!(["torque"]));
     assert!(fit.join("model/B.npy").is_file() && fit.join("model/dictionary_0.npy").is_file());
+    // Replicates of the KDE model with inputs: each row its own seed, a spread reported;
+    // of the unrandomised sequence they are refused.
+    let reps = dir.path().join("replicates");
+    let fit_reps = |sampler: &str| {
+        bkde(&[
+            "fit-inputs",
+            "--model",
+            p(&run),
+            "--raw",
+            "6000",
+            "--n-val",
+            "4",
+            "--steps",
+            "10",
+            "--sampler",
+            sampler,
+            "--sampler-seed",
+            "5",
+            "--replicates",
+            "3",
+            "--output-dir",
+            p(&reps),
+        ])
+    };
+    let o = fit_reps("sobol");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("replicates: 3 randomisations of sobol"),
+        "{}",
+        stdout(&o)
+    );
+    let m = read_json(&reps.join("metrics.json"));
+    let seeds: Vec<u64> = m["replicates"]["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds, [5, 6, 7]);
+    let spread = m["replicates"]["a_deviation"]["mean"].as_f64().unwrap();
+    assert!(spread > 0.0 && spread < 0.5, "{spread}");
+    std::fs::remove_dir_all(&reps).unwrap();
+    let o = fit_reps("halton");
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("randomised sampler"), "{}", stderr(&o));
+    assert!(!reps.exists());
     let out = dir.path().join("loop.csv");
     let o = bkde(&[
         "control",

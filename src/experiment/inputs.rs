@@ -36,6 +36,8 @@ use crate::system::{System, SystemOptions, SystemSpec};
 use crate::util::progress::Progress;
 use crate::util::timings::Timings;
 
+use super::replicates::{ReplicateFit, Replicates};
+
 /// Seed offset of the validation input sequences (from the states' seed).
 const INPUT_SEED_OFFSET: u64 = 0x5eed;
 
@@ -57,6 +59,9 @@ pub struct InputsConfig {
     pub samples: SampleRequest,
     /// The point set over state × input (default: the Halton sequence).
     pub sampler: Sampler,
+    /// Fit the KDE model on this many randomisations of the sampler (seeds `seed, seed + 1,
+    /// …`) and report the mean ± standard error of its headline numbers; 1: one fit.
+    pub replicates: usize,
     pub halton_start: u64,
     /// Training pairs `(x, u, y)` from a file instead of QMC samples over state × input
     /// ([`crate::data::files`]; `samples` and `halton_start` are then unused).
@@ -93,6 +98,7 @@ impl InputsConfig {
             start,
             samples: p.samples,
             sampler: Sampler::default(),
+            replicates: 1,
             halton_start: 0,
             data: None,
             kde: KdeOptions::default(),
@@ -129,6 +135,25 @@ impl InputsConfig {
             ));
         }
         check_rho_max(self.stabilize)?;
+        if self.replicates == 0 {
+            return Err(Error::invalid("replicates", 0, "at least 1"));
+        }
+        if self.replicates > 1 && !self.sampler.is_randomised() {
+            return Err(Error::Conflict {
+                given: format!(
+                    "{} replicates of the unrandomised Halton sequence (every replicate the same points)",
+                    self.replicates
+                ),
+                expected: "a randomised sampler (--sampler scrambled-halton, sobol or random, or --shift)"
+                    .into(),
+            });
+        }
+        if self.replicates > 1 && self.data.is_some() {
+            return Err(Error::Conflict {
+                given: format!("{} replicates of pairs from a file", self.replicates),
+                expected: "QMC pairs over state × input (no --pairs)".into(),
+            });
+        }
         if self.model_class != ModelClass::Linear {
             if self.kde.solver != crate::kde::Solver::Qr {
                 return Err(Error::Unsupported {
@@ -211,6 +236,9 @@ pub struct InputRun {
     pub varpro: Option<VarproSummary>,
     pub truth: Trajectories,
     pub inputs: Vec<f64>,
+    /// The KDE model's replicates, when more than one ran (the run's own KDE model is
+    /// replicate 0).
+    pub replicates: Option<Replicates>,
     pub timings: Timings,
 }
 
@@ -328,6 +356,53 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
         .collect::<Result<Vec<_>>>()?;
     progress.finish();
     timings.evaluate_s = t.elapsed().as_secs_f64();
+    let replicates = match config.replicates {
+        1 => None,
+        _ => {
+            let kde = &methods[0];
+            let mut fits = vec![ReplicateFit {
+                seed: config.sampler.seed,
+                n_samples: train.len(),
+                a: kde.method.a.clone(),
+                diagnostics: kde.diagnostics.clone(),
+                mae: kde.method.mae.clone(),
+            }];
+            for r in 1..config.replicates as u64 {
+                let sampler = config.sampler.replicate(r);
+                let source = PairSource { sampler, ..source };
+                let (pairs, _) =
+                    training_pairs(compute, sys, integrator, source, progress, &mut timings)?;
+                let t = Instant::now();
+                let f = factor(compute, start, &pairs, config)?;
+                let koopman = crate::kde::solve(&f, config.kde)?;
+                timings.kde_s += t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                let m = evaluate_fitted(
+                    Fitted {
+                        kind: MethodKind::Kde,
+                        obs: Box::new(start.clone()),
+                        koopman,
+                        factor: f,
+                    },
+                    config,
+                    truth_with_inputs,
+                )?;
+                timings.evaluate_s += t.elapsed().as_secs_f64();
+                fits.push(ReplicateFit {
+                    seed: sampler.seed,
+                    n_samples: pairs.len(),
+                    a: m.method.a,
+                    diagnostics: m.diagnostics,
+                    mae: m.method.mae,
+                });
+            }
+            Some(Replicates::of(
+                config.sampler,
+                &fits,
+                &super::summary_steps(truth.n_states()),
+            )?)
+        }
+    };
     Ok(InputRun {
         config: config.clone(),
         system: config.system.clone(),
@@ -343,6 +418,7 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
         varpro,
         truth,
         inputs,
+        replicates,
         timings,
     })
 }

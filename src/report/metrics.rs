@@ -500,6 +500,9 @@ pub struct InputsMetrics<'a> {
     /// By method key (`kde`, `bkde`, `edmd`).
     pub methods: BTreeMap<&'static str, InputMethodJson<'a>>,
     pub varpro: Option<&'a VarproSummary>,
+    /// The KDE model's replicates (`--replicates R`), as in `bkde edmd`'s metrics.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replicates: Option<&'a crate::experiment::replicates::Replicates>,
     pub timings: InputTimingsJson,
     pub config: InputsConfigJson,
 }
@@ -538,6 +541,7 @@ impl<'a> InputsMetrics<'a> {
                 })
                 .collect(),
             varpro: run.varpro.as_ref(),
+            replicates: run.replicates.as_ref(),
             timings: InputTimingsJson {
                 pairs_s: t.sample_s + t.flow_s,
                 kde_s: t.kde_s,

@@ -452,6 +452,9 @@ impl Display for InputsSummary<'_> {
                 )?;
             }
         }
+        if let Some(r) = &run.replicates {
+            write!(f, "{}", ReplicatesTable(r, &run.state_names))?;
+        }
         let names = &run.state_names;
         write!(
             f,

@@ -30,6 +30,11 @@ pub struct Args {
     count: CountArgs,
     #[command(flatten)]
     sampler: SamplerArgs,
+    /// Fit the KDE model on R randomisations of the sampler (seeds --sampler-seed, +1, ...)
+    /// and report the mean and standard error of its one-step error, MAE, eigenvalues and
+    /// the spread of A (needs a randomised sampler).
+    #[arg(long, default_value_t = 1)]
+    replicates: usize,
     /// First Halton index.
     #[arg(long, default_value_t = 0)]
     halton_start: u64,
@@ -121,6 +126,7 @@ pub fn exec(a: Args) -> Result<()> {
     }
     config.halton_start = a.halton_start;
     config.sampler = a.sampler.sampler();
+    config.replicates = a.replicates;
     config.data = a.pairs.clone().map(bkde::data::DataFile::Pairs);
     config.kde = KdeOptions {
         solver: a.solver,
