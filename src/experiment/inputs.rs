@@ -180,6 +180,63 @@ impl InputsConfig {
     }
 }
 
+/// The KDE model's replicates: `kde` (replicate 0, fitted on `n0` pairs) and its fits on
+/// the sampler's replicates `1..R` of `source`, each evaluated against `truth`.
+#[allow(clippy::too_many_arguments)]
+fn kde_replicates(
+    kde: &InputMethod,
+    n0: usize,
+    config: &InputsConfig,
+    source: PairSource<'_>,
+    setup: &Setup,
+    env: &Env,
+    truth: Truth<'_>,
+    timings: &mut Timings,
+) -> Result<Replicates> {
+    let (sys, integrator, start) = (setup.sys.as_ref(), &setup.integrator, &config.start);
+    let mut fits = vec![ReplicateFit {
+        seed: config.sampler.seed,
+        n_samples: n0,
+        a: kde.method.a.clone(),
+        diagnostics: kde.diagnostics.clone(),
+        mae: kde.method.mae.clone(),
+    }];
+    for r in 1..config.replicates as u64 {
+        let sampler = config.sampler.replicate(r);
+        let source = PairSource { sampler, ..source };
+        let (pairs, _) =
+            training_pairs(env.compute, sys, integrator, source, env.progress, timings)?;
+        let t = Instant::now();
+        let f = factor(env.compute, start, &pairs, config)?;
+        let koopman = crate::kde::solve(&f, config.kde)?;
+        timings.kde_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let m = evaluate_fitted(
+            Fitted {
+                kind: MethodKind::Kde,
+                obs: Box::new(start.clone()),
+                koopman,
+                factor: f,
+            },
+            config,
+            truth,
+        )?;
+        timings.evaluate_s += t.elapsed().as_secs_f64();
+        fits.push(ReplicateFit {
+            seed: sampler.seed,
+            n_samples: pairs.len(),
+            a: m.method.a,
+            diagnostics: m.diagnostics,
+            mae: m.method.mae,
+        });
+    }
+    Replicates::of(
+        config.sampler,
+        &fits,
+        &super::summary_steps(truth.trajectories.n_states()),
+    )
+}
+
 /// The largest eigenvalue modulus a stable pair is asked for, when one is: finite, > 0.
 fn check_rho_max(rho: Option<f64>) -> Result<()> {
     match rho {
@@ -358,50 +415,16 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
     timings.evaluate_s = t.elapsed().as_secs_f64();
     let replicates = match config.replicates {
         1 => None,
-        _ => {
-            let kde = &methods[0];
-            let mut fits = vec![ReplicateFit {
-                seed: config.sampler.seed,
-                n_samples: train.len(),
-                a: kde.method.a.clone(),
-                diagnostics: kde.diagnostics.clone(),
-                mae: kde.method.mae.clone(),
-            }];
-            for r in 1..config.replicates as u64 {
-                let sampler = config.sampler.replicate(r);
-                let source = PairSource { sampler, ..source };
-                let (pairs, _) =
-                    training_pairs(compute, sys, integrator, source, progress, &mut timings)?;
-                let t = Instant::now();
-                let f = factor(compute, start, &pairs, config)?;
-                let koopman = crate::kde::solve(&f, config.kde)?;
-                timings.kde_s += t.elapsed().as_secs_f64();
-                let t = Instant::now();
-                let m = evaluate_fitted(
-                    Fitted {
-                        kind: MethodKind::Kde,
-                        obs: Box::new(start.clone()),
-                        koopman,
-                        factor: f,
-                    },
-                    config,
-                    truth_with_inputs,
-                )?;
-                timings.evaluate_s += t.elapsed().as_secs_f64();
-                fits.push(ReplicateFit {
-                    seed: sampler.seed,
-                    n_samples: pairs.len(),
-                    a: m.method.a,
-                    diagnostics: m.diagnostics,
-                    mae: m.method.mae,
-                });
-            }
-            Some(Replicates::of(
-                config.sampler,
-                &fits,
-                &super::summary_steps(truth.n_states()),
-            )?)
-        }
+        _ => Some(kde_replicates(
+            &methods[0],
+            train.len(),
+            config,
+            source,
+            &setup,
+            env,
+            truth_with_inputs,
+            &mut timings,
+        )?),
     };
     Ok(InputRun {
         config: config.clone(),

@@ -538,21 +538,8 @@ pub fn mae_replicates(
             .collect();
         let (lo, hi) = log_range(&mut lower[1..].iter().chain(&upper[1..]).copied());
         let x_max = (steps.max(2) - 1) as f64;
-        let mut chart = ChartBuilder::on(&areas[(i / cols) * cols + i % cols])
-            .caption(format!("{}: MAE", names[i]), ("sans-serif", 16))
-            .margin(8)
-            .x_label_area_size(32)
-            .y_label_area_size(62)
-            .build_cartesian_2d(0.0..x_max, (lo..hi).log_scale())
-            .map_err(plot_err(path))?;
-        chart
-            .configure_mesh()
-            .light_line_style(WHITE)
-            .x_desc("step")
-            .x_label_formatter(&|v| format!("{v:.0}"))
-            .y_label_formatter(&|v| format!("{v:.0e}"))
-            .draw()
-            .map_err(plot_err(path))?;
+        let area = &areas[(i / cols) * cols + i % cols];
+        let mut chart = step_log_panel(path, area, &format!("{}: MAE", names[i]), x_max, lo, hi)?;
         let band: Vec<(f64, f64)> = (1..steps)
             .map(|t| (t as f64, upper[t]))
             .chain((1..steps).rev().map(|t| (t as f64, lower[t])))
@@ -579,30 +566,48 @@ pub fn mae_replicates(
             .filter(|p| finite(p.1))
             .collect();
         let (lo, hi) = log_range(&mut relative.iter().map(|p| p.1));
-        let mut chart = ChartBuilder::on(&areas[(rows + i / cols) * cols + i % cols])
-            .caption(
-                format!("{}: standard error / mean", names[i]),
-                ("sans-serif", 16),
-            )
-            .margin(8)
-            .x_label_area_size(32)
-            .y_label_area_size(62)
-            .build_cartesian_2d(0.0..x_max, (lo..hi).log_scale())
-            .map_err(plot_err(path))?;
-        chart
-            .configure_mesh()
-            .light_line_style(WHITE)
-            .x_desc("step")
-            .x_label_formatter(&|v| format!("{v:.0}"))
-            .y_label_formatter(&|v| format!("{v:.0e}"))
-            .draw()
-            .map_err(plot_err(path))?;
+        let area = &areas[(rows + i / cols) * cols + i % cols];
+        let caption = format!("{}: standard error / mean", names[i]);
+        let mut chart = step_log_panel(path, area, &caption, x_max, lo, hi)?;
         chart
             .draw_series(LineSeries::new(relative, color.stroke_width(2)))
             .map_err(plot_err(path))?;
     }
     root.present().map_err(plot_err(path))?;
     Ok(())
+}
+
+/// A panel of values against the step `0..x_max` on a log axis `lo..hi`, its mesh drawn.
+fn step_log_panel<'a, 'b>(
+    path: &Path,
+    area: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    caption: &str,
+    x_max: f64,
+    lo: f64,
+    hi: f64,
+) -> Result<
+    ChartContext<
+        'a,
+        BitMapBackend<'b>,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, LogCoord<f64>>,
+    >,
+> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 16))
+        .margin(8)
+        .x_label_area_size(32)
+        .y_label_area_size(62)
+        .build_cartesian_2d(0.0..x_max, (lo..hi).log_scale())
+        .map_err(plot_err(path))?;
+    chart
+        .configure_mesh()
+        .light_line_style(WHITE)
+        .x_desc("step")
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .y_label_formatter(&|v| format!("{v:.0e}"))
+        .draw()
+        .map_err(plot_err(path))?;
+    Ok(chart)
 }
 
 /// One line of [`mae_curves`]: a label, a colour, whether it is dashed, and its MAE.
