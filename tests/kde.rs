@@ -6,7 +6,9 @@ mod common;
 use bkde::backend::cpu::{gram as gram_cpu, gram_lifted as gram_lifted_cpu};
 use bkde::backend::reduce;
 use bkde::data::training_pairs;
-use bkde::kde::{solve, Decomposition, Factor, KdeOptions, QrReducer, Solver};
+use bkde::kde::{
+    merge_plan, solve, Decomposition, Factor, KdeOptions, Partial, QrReducer, Reduced, Solver, Sums,
+};
 use bkde::sampling::qmc::Halton;
 use bkde::sampling::{sample, SampleRequest};
 use bkde::system::{Pendulum, PendulumParams, System};
@@ -705,4 +707,122 @@ fn f32_rounded_inputs_spoil_the_exact_solve_but_f32_targets_do_not() {
         (f32_targets - exact).abs() < 0.05 * exact,
         "{f32_targets:e} vs {exact:e}"
     );
+}
+
+/// The partial factor of rows `range` of `(z, zf)`, leaves of `block` rows.
+fn partial_of(
+    m: usize,
+    z: &[f64],
+    zf: &[f64],
+    block: usize,
+    range: std::ops::Range<usize>,
+) -> Partial {
+    let mut r = QrReducer::new(m, 2, block).unwrap();
+    r.push(
+        &z[range.start * m..range.end * m],
+        &zf[range.start * m..range.end * m],
+    )
+    .unwrap();
+    r.finish_partial().unwrap()
+}
+
+/// Shards of equal power-of-two numbers of whole leaves (the last one shorter or not)
+/// merged along `merge_plan` are the one-process factor bit for bit, for 1 to 7 shards:
+/// the plan is the reducer's own tree over those leaves.
+#[test]
+fn aligned_shards_merge_to_the_one_process_factor_bit_for_bit() {
+    let (block, n) = (64, 7 * 4 * 64);
+    let (m, z, zf) = rbf_rows(n);
+    for shards in 1..=7usize {
+        for leaves in [1usize, 2, 4] {
+            let size = leaves * block;
+            // The last shard: whole, or short by some rows.
+            for short in [0usize, 17] {
+                let total = shards * size - short;
+                let parts: Vec<Partial> = (0..shards)
+                    .map(|k| partial_of(m, &z, &zf, block, k * size..((k + 1) * size).min(total)))
+                    .collect();
+                let merged = merge_plan(shards).unwrap().merge(&parts).unwrap();
+                let whole = partial_of(m, &z, &zf, block, 0..total);
+                assert_eq!(merged.rows(), total as u64);
+                assert_eq!(
+                    merged.into_factor().unwrap().matrix().as_slice(),
+                    whole.into_factor().unwrap().matrix().as_slice(),
+                    "{shards} shards of {leaves} leaves, the last {short} rows short"
+                );
+            }
+        }
+    }
+}
+
+/// Shards cut anywhere merge to the factor of all the rows to rounding: compared through
+/// `FᵀF` (free of the rows' signs), relative 1e-13 (a few roundings of a QR of rows with
+/// cond ≈ 1e3), and `A` to 1e-12 relative.
+#[test]
+fn unaligned_shards_merge_to_the_one_process_factor_to_rounding() {
+    let n = 9_000;
+    let (m, z, zf) = rbf_rows(n);
+    let whole = partial_of(m, &z, &zf, 256, 0..n).into_factor().unwrap();
+    let gram = |f: &Factor| f.matrix().transpose() * f.matrix();
+    let a_whole = solve(&whole, KdeOptions::default()).unwrap().a;
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    for shards in [2usize, 3, 5, 7] {
+        let mut cuts: Vec<usize> = (1..shards).map(|_| rng.random_range(1..n)).collect();
+        cuts.sort_unstable();
+        cuts.dedup();
+        let bounds: Vec<usize> = std::iter::once(0).chain(cuts).chain([n]).collect();
+        let parts: Vec<Partial> = bounds
+            .windows(2)
+            .map(|w| partial_of(m, &z, &zf, 256, w[0]..w[1]))
+            .collect();
+        let merged = merge_plan(parts.len())
+            .unwrap()
+            .merge(&parts)
+            .unwrap()
+            .into_factor()
+            .unwrap();
+        let g = gram(&whole);
+        let d = (gram(&merged) - &g).abs().max() / g.abs().max();
+        assert!(
+            d <= 1e-13,
+            "{shards} shards at {bounds:?}: FᵀF differs by {d:e}"
+        );
+        let a = solve(&merged, KdeOptions::default()).unwrap().a;
+        let da = (&a - &a_whole).abs().max() / a_whole.abs().max();
+        assert!(da <= 1e-12, "{shards} shards: A differs by {da:e}");
+    }
+}
+
+/// Gram sums (a GPU's reduction) merge by adding them.
+#[test]
+fn gram_partials_merge_by_adding_their_sums() {
+    let g1 = DMatrix::from_fn(4, 4, |i, j| if i == j { 3.0 } else { 0.5 });
+    let g2 = DMatrix::from_fn(4, 4, |i, j| if i == j { 2.0 } else { 0.25 });
+    let r = Reduced::GpuGramF64;
+    let a = Partial::gram(g1.clone(), 2, 1, 10, r).unwrap();
+    let b = Partial::gram(g2.clone(), 2, 1, 5, r).unwrap();
+    let merged = a.merge(&b).unwrap();
+    assert_eq!(merged.rows(), 15);
+    assert_eq!(merged.sums(), &Sums::Gram(&g1 + &g2));
+    let direct = Factor::from_gram(&((&g1 + &g2) / 15.0), 2, 1, 15).unwrap();
+    assert_eq!(merged.into_factor().unwrap().matrix(), direct.matrix());
+    // Another reduction, or a factor of rows, does not merge with it.
+    let other = Partial::gram(g2, 2, 1, 5, Reduced::GpuGram).unwrap();
+    assert!(matches!(a.merge(&other), Err(Error::Conflict { .. })));
+}
+
+/// The merge plan covers every part once, in order, and is the reducer's tree shape.
+#[test]
+fn the_merge_plan_takes_every_part_once_in_order() {
+    for count in 1..40 {
+        let plan = merge_plan(count).unwrap();
+        assert_eq!(plan.parts(), (0..count).collect::<Vec<_>>());
+    }
+    use bkde::kde::MergePlan::{Merge, Part};
+    let p = |k| Box::new(Part(k));
+    assert_eq!(
+        merge_plan(3).unwrap(),
+        Merge(Box::new(Merge(p(0), p(1))), p(2))
+    );
+    assert!(merge_plan(0).is_err());
 }

@@ -10,7 +10,7 @@ use crate::error::{Error, Result};
 use crate::integrate::trajectory::Trajectories;
 use crate::integrate::Integrator;
 use crate::kde::dense::{add_gram, mirror_lower};
-use crate::kde::{default_block, Factor, Gram, QrReducer, RowSource, Solver};
+use crate::kde::{default_block, Gram, QrReducer, RowSource, Solver};
 use crate::observables::Observables;
 use crate::sampling::sampler::{PreparedSampler, Sampler};
 use crate::system::System;
@@ -264,7 +264,7 @@ impl Reduction for QrReduction<'_> {
         qr.push_source(&LiftRows { obs, x, fx })
     }
 
-    fn finish(self: Box<Self>) -> Result<Factor> {
-        self.qr.finish()
+    fn finish_partial(self: Box<Self>) -> Result<crate::kde::Partial> {
+        self.qr.finish_partial()
     }
 }

@@ -29,7 +29,12 @@ pub trait Reduction: Send {
     /// observables.
     fn push(&mut self, x: &[f64], fx: &[f64]) -> Result<()>;
     /// The factor of every pair pushed.
-    fn finish(self: Box<Self>) -> Result<Factor>;
+    fn finish(self: Box<Self>) -> Result<Factor> {
+        self.finish_partial()?.into_factor()
+    }
+    /// The same before it is scaled by the number of pairs: what merges exactly with the
+    /// partial factors of other pairs (a shard's, [`crate::kde::Partial`]).
+    fn finish_partial(self: Box<Self>) -> Result<crate::kde::Partial>;
 }
 
 /// Point generation, the batched flow map and the reductions of lifted pairs.

@@ -228,6 +228,8 @@ pub struct EdmdRun {
     pub replicates: Option<Replicates>,
     /// What `--target-error` tried and chose.
     pub target: Option<TargetReport>,
+    /// The shards a merged run's factor came from ([`super::shard`]).
+    pub shards: Option<super::shard::ShardReport>,
     pub timings: Timings,
 }
 
@@ -297,6 +299,16 @@ fn setup(config: &EdmdConfig) -> Result<Setup> {
 /// fit) without validating it: the first half of [`run`]. `config.validation` and
 /// `config.steps` are unused.
 pub fn fit_model(config: &EdmdConfig, env: &Env) -> Result<EdmdFit> {
+    fit_model_with(config, env, None)
+}
+
+/// [`fit_model`], or with `merged` (the shards' factor of `config`'s pairs,
+/// [`super::shard::merged`]) solved instead of reducing the pairs.
+pub fn fit_model_with(
+    config: &EdmdConfig,
+    env: &Env,
+    merged: Option<&super::shard::Merged>,
+) -> Result<EdmdFit> {
     config.check()?;
     fit_on(
         config,
@@ -304,12 +316,23 @@ pub fn fit_model(config: &EdmdConfig, env: &Env) -> Result<EdmdFit> {
         env.compute,
         env.progress,
         Timings::default(),
+        merged,
     )
 }
 
 /// Runs the experiment on `env`: the validation truth first (a bad validation file fails
 /// before the fit), then [`fit_model`]'s fit, then both rollouts against the truth.
 pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
+    run_with(config, env, None)
+}
+
+/// [`run`], or with `merged` (the shards' factor, [`super::shard::merged`]) solved instead
+/// of reducing the pairs: the run a one-process `bkde edmd` would have made.
+pub fn run_with(
+    config: &EdmdConfig,
+    env: &Env,
+    merged: Option<&super::shard::Merged>,
+) -> Result<EdmdRun> {
     config.check()?;
     let (compute, progress) = (env.compute, env.progress);
     let setup = setup(config)?;
@@ -325,7 +348,7 @@ pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
     progress.finish();
     timings.validation_s = t.elapsed().as_secs_f64();
 
-    let fitted = fit_on(config, &setup, compute, progress, timings)?;
+    let fitted = fit_on(config, &setup, compute, progress, timings, merged)?;
     let mut timings = fitted.timings.clone();
     // The replicates, grown to the target where there is one; the run's own numbers are
     // replicate 0's.
@@ -376,6 +399,7 @@ pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
         training: fitted.training,
         replicates,
         target,
+        shards: merged.map(|m| m.report.clone()),
         timings,
     })
 }
@@ -398,7 +422,14 @@ fn replicate_all(
         let mut c = config.clone();
         c.select = None;
         c.sampler = config.sampler.replicate(r);
-        let f = fit_on(&c, setup, env.compute, env.progress, Timings::default())?;
+        let f = fit_on(
+            &c,
+            setup,
+            env.compute,
+            env.progress,
+            Timings::default(),
+            None,
+        )?;
         timings.add(&f.timings);
         fits.push(f);
     }
@@ -506,14 +537,19 @@ fn grow(f: &mut EdmdFit, setup: &Setup, env: &Env, timings: &mut Timings) -> Res
     Ok(())
 }
 
-/// [`fit_model`] on a built `setup`, adding to `timings`.
+/// [`fit_model`] on a built `setup`, adding to `timings` (with `merged`: solving its factor).
 fn fit_on(
     config: &EdmdConfig,
     setup: &Setup,
     compute: &dyn Compute,
     progress: &dyn Progress,
     mut timings: Timings,
+    merged: Option<&super::shard::Merged>,
 ) -> Result<EdmdFit> {
+    if let Some(m) = merged {
+        super::shard::shard_range(config)?;
+        timings.reduce_s += m.report.merge_s;
+    }
     let sys = setup.sys.as_ref();
     let kde = config.kde;
     let steps = config
@@ -568,9 +604,19 @@ fn fit_on(
         kde.rcond = Some(s.choice().rcond_used);
         selection = Some(s);
     }
-    let (data, raw_count, source) = match &held {
-        Some((x, fx, raw, source)) => (FitData::Pairs { x, fx }, Some(*raw), Some(source.clone())),
-        None => (
+    let (data, raw_count, source) = match (&held, merged) {
+        (_, Some(m)) => (
+            FitData::Factor {
+                factor: &m.factor,
+                raw_count: m.raw_count,
+            },
+            None,
+            None,
+        ),
+        (Some((x, fx, raw, source)), None) => {
+            (FitData::Pairs { x, fx }, Some(*raw), Some(source.clone()))
+        }
+        (None, None) => (
             FitData::Stream {
                 request: config.samples,
                 start: config.halton_start,

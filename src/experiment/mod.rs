@@ -34,6 +34,7 @@ pub mod inputs;
 pub mod qmc_study;
 pub mod replicates;
 pub mod select;
+pub mod shard;
 pub mod target;
 
 use nalgebra::DMatrix;

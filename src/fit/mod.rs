@@ -54,6 +54,9 @@ pub enum FitData<'a> {
         start: u64,
         sampler: Sampler,
     },
+    /// The factor of the pairs, reduced already (a sharded run's, merged), of `raw_count`
+    /// sampler indices.
+    Factor { factor: &'a Factor, raw_count: u64 },
 }
 
 /// A fitted Koopman matrix and the factor it was solved from (which evaluates the exact
@@ -112,6 +115,7 @@ pub fn fit(
             timings.reduce_s += stats.reduce_s;
             (factor, Some(stats.raw_count))
         }
+        FitData::Factor { factor, raw_count } => (factor.clone(), Some(raw_count)),
     };
     check_sample_count(factor.n_samples(), sys.dim())?;
     let t = Instant::now();

@@ -310,6 +310,262 @@ impl Factor {
     }
 }
 
+/// What a [`Partial`] holds of its rows `[Z | Z']` (`w = 2m + p` columns).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sums {
+    /// The triangular factor of the rows themselves (not over `√N`): `k x w` upper
+    /// trapezoidal, `k = min(N, w)`. Merging is the QR of two stacked ([`Reduced::Qr`]).
+    Rows(DMatrix<f64>),
+    /// The Gram sums `[Z | Z']ᵀ[Z | Z']` (`w x w`, not over `N`). Merging adds them (a GPU's
+    /// [`Reduced::GpuGram`] and [`Reduced::GpuGramF64`]).
+    Gram(DMatrix<f64>),
+}
+
+impl Sums {
+    /// `rows`, or `gram`: what a factor file names them.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Sums::Rows(_) => "rows",
+            Sums::Gram(_) => "gram",
+        }
+    }
+
+    /// The matrix.
+    pub fn matrix(&self) -> &DMatrix<f64> {
+        match self {
+            Sums::Rows(r) | Sums::Gram(r) => r,
+        }
+    }
+}
+
+/// The least-squares factor of some rows before it is scaled by their count: what one shard
+/// of a run computes, merged exactly with the other shards' ([`Partial::merge`], in the
+/// fixed tree of [`merge_plan`]) and then made the run's [`Factor`]
+/// ([`Partial::into_factor`]). A [`QrReducer`]'s partial factor of the rows of `2^j`
+/// whole leaves is the node of its tree over those leaves, so shards of equal power-of-two
+/// leaf counts merge to the one-process factor bit for bit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Partial {
+    sums: Sums,
+    m: usize,
+    p: usize,
+    d: usize,
+    /// Rows `N`.
+    n: u64,
+    reduction: Reduced,
+}
+
+impl Partial {
+    /// A partial factor from its parts, checked: shape, finite, triangular where it is a
+    /// factor of rows, at least one row.
+    pub fn new(
+        sums: Sums,
+        m: usize,
+        p: usize,
+        d: usize,
+        n: u64,
+        reduction: Reduced,
+    ) -> Result<Self> {
+        let w = 2 * m + p;
+        let a = sums.matrix();
+        let rows_ok = match &sums {
+            Sums::Rows(r) => r.nrows() == (n.min(w as u64) as usize) && r.ncols() == w,
+            Sums::Gram(g) => g.shape() == (w, w),
+        };
+        if m == 0 || d == 0 || d > m || !rows_ok {
+            return Err(crate::error::shape(
+                "partial least-squares factor",
+                format!(
+                    "{} x {w} ({m} observables, {d} states, {p} inputs, {n} rows)",
+                    match &sums {
+                        Sums::Rows(_) => n.min(w as u64) as usize,
+                        Sums::Gram(_) => w,
+                    }
+                ),
+                format!("{} x {}", a.nrows(), a.ncols()),
+            ));
+        }
+        if n == 0 {
+            return Err(Error::EmptySampleSet(
+                "a partial least-squares factor of zero rows".into(),
+            ));
+        }
+        ensure_finite(a.as_slice(), || "the partial least-squares factor".into())?;
+        if let Sums::Rows(r) = &sums {
+            if (0..r.ncols()).any(|j| (j + 1..r.nrows()).any(|i| r[(i, j)] != 0.0)) {
+                return Err(Error::LinearAlgebra(
+                    "a partial factor of rows must be upper trapezoidal".into(),
+                ));
+            }
+        }
+        Ok(Self {
+            sums,
+            m,
+            p,
+            d,
+            n,
+            reduction,
+        })
+    }
+
+    /// The Gram sums of `n` rows reduced as `reduction` (a GPU's).
+    pub fn gram(g: DMatrix<f64>, m: usize, d: usize, n: u64, reduction: Reduced) -> Result<Self> {
+        Self::new(Sums::Gram(g), m, 0, d, n, reduction)
+    }
+
+    /// What it holds.
+    pub fn sums(&self) -> &Sums {
+        &self.sums
+    }
+    /// Observables `m`.
+    pub fn dim(&self) -> usize {
+        self.m
+    }
+    /// Inputs `p`.
+    pub fn inputs(&self) -> usize {
+        self.p
+    }
+    /// State dimension `d`.
+    pub fn state_dim(&self) -> usize {
+        self.d
+    }
+    /// Rows `N`.
+    pub fn rows(&self) -> u64 {
+        self.n
+    }
+    /// How its rows were reduced.
+    pub fn reduction(&self) -> Reduced {
+        self.reduction
+    }
+
+    /// The partial factor of this one's rows followed by `later`'s: the QR of the two
+    /// factors stacked (this one on top), or the sum of the Gram sums. Both must be of one
+    /// shape and reduced alike.
+    pub fn merge(&self, later: &Partial) -> Result<Partial> {
+        if (self.m, self.p, self.d) != (later.m, later.p, later.d) {
+            return Err(crate::error::shape(
+                "partial factor to merge",
+                format!(
+                    "{} observables, {} inputs, {} states",
+                    self.m, self.p, self.d
+                ),
+                format!(
+                    "{} observables, {} inputs, {} states",
+                    later.m, later.p, later.d
+                ),
+            ));
+        }
+        if self.reduction != later.reduction {
+            return Err(Error::Conflict {
+                given: format!("a partial factor reduced by {}", later.reduction),
+                expected: format!("one reduced by {}, as the factor it joins", self.reduction),
+            });
+        }
+        let sums = match (&self.sums, &later.sums) {
+            (Sums::Rows(a), Sums::Rows(b)) => Sums::Rows(to_nalgebra(
+                merge(&super::dense::to_faer(a), &super::dense::to_faer(b)).as_ref(),
+            )),
+            (Sums::Gram(a), Sums::Gram(b)) => Sums::Gram(a + b),
+            _ => {
+                return Err(Error::Conflict {
+                    given: format!("a partial factor of {}", later.sums.kind()),
+                    expected: format!("one of {}, as the factor it joins", self.sums.kind()),
+                })
+            }
+        };
+        Ok(Partial {
+            sums,
+            n: self.n + later.n,
+            ..*self
+        })
+    }
+
+    /// The factor of the rows: the triangular factor over `√N`, or the Cholesky factor of
+    /// the Gram sums over `N` ([`Factor::from_gram`]).
+    pub fn into_factor(self) -> Result<Factor> {
+        let (m, p, d, w) = (self.m, self.p, self.d, 2 * self.m + self.p);
+        let n = usize::try_from(self.n)
+            .map_err(|_| Error::invalid("rows of a factor", self.n, "at most usize::MAX"))?;
+        let factor = match self.sums {
+            Sums::Rows(top) => {
+                let scale = 1.0 / (self.n as f64).sqrt();
+                let mut f = DMatrix::<f64>::zeros(w, w);
+                let rows = top.nrows().min(w);
+                f.view_mut((0, 0), (rows, w))
+                    .copy_from(&(top.rows(0, rows) * scale));
+                Factor::with_inputs(f, m, p, d, n)?
+            }
+            Sums::Gram(g) => Factor::from_gram_with_inputs(&(g / self.n as f64), m, p, d, n)?,
+        };
+        Ok(factor.with_reduction(self.reduction))
+    }
+}
+
+/// The order in which [`Partial`]s of consecutive rows merge ([`merge_plan`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum MergePlan {
+    /// The `k`-th part.
+    Part(usize),
+    /// The merge of the earlier rows' (on top) and the later rows'.
+    Merge(Box<MergePlan>, Box<MergePlan>),
+}
+
+impl MergePlan {
+    /// The parts it merges, in order.
+    pub fn parts(&self) -> Vec<usize> {
+        match self {
+            MergePlan::Part(k) => vec![*k],
+            MergePlan::Merge(a, b) => [a.parts(), b.parts()].concat(),
+        }
+    }
+
+    /// Merges `parts` (consecutive rows, in order) along the plan.
+    pub fn merge(&self, parts: &[Partial]) -> Result<Partial> {
+        self.fold(parts, &|a, b| a.merge(b))
+    }
+
+    /// Combines `parts` along the plan with `merge(earlier, later)`.
+    pub fn fold<T: Clone>(&self, parts: &[T], merge: &dyn Fn(&T, &T) -> Result<T>) -> Result<T> {
+        match self {
+            MergePlan::Part(k) => parts
+                .get(*k)
+                .cloned()
+                .ok_or_else(|| Error::Internal(format!("merge plan part {k} of {}", parts.len()))),
+            MergePlan::Merge(a, b) => merge(&a.fold(parts, merge)?, &b.fold(parts, merge)?),
+        }
+    }
+}
+
+/// The fixed tree that merges `count` parts of consecutive rows: the [`QrReducer`]'s own
+/// over its leaves (maximal aligned power-of-two blocks, each a balanced tree, folded from
+/// the last), so that `2^j` parts of equally many whole leaves merge as the one-process
+/// tree does. The tree depends on `count` alone, never on which part finished first.
+pub fn merge_plan(count: usize) -> Result<MergePlan> {
+    fn balanced(start: usize, len: usize) -> MergePlan {
+        if len == 1 {
+            return MergePlan::Part(start);
+        }
+        let half = len / 2;
+        MergePlan::Merge(
+            Box::new(balanced(start, half)),
+            Box::new(balanced(start + half, half)),
+        )
+    }
+    if count == 0 {
+        return Err(Error::EmptySampleSet("no partial factors to merge".into()));
+    }
+    let blocks = dyadic_blocks(0, count as u64);
+    let mut acc: Option<MergePlan> = None;
+    for &(start, len) in blocks.iter().rev() {
+        let node = balanced(start as usize, len as usize);
+        acc = Some(match acc {
+            None => node,
+            Some(later) => MergePlan::Merge(Box::new(node), Box::new(later)),
+        });
+    }
+    acc.ok_or_else(|| Error::Internal("an empty merge plan".into()))
+}
+
 /// The streamed QR: feed lifted rows in any chunks with [`QrReducer::push`], get the
 /// [`Factor`] with [`QrReducer::finish`] (module docs for the tree).
 #[derive(Debug)]
@@ -492,7 +748,13 @@ impl QrReducer {
     }
 
     /// The factor of every row pushed (an error if there were none).
-    pub fn finish(mut self) -> Result<Factor> {
+    pub fn finish(self) -> Result<Factor> {
+        self.finish_partial()?.into_factor()
+    }
+
+    /// The unscaled factor of every row pushed, which merges with the partial factors of
+    /// other rows ([`Partial`]; an error if there were none).
+    pub fn finish_partial(mut self) -> Result<Partial> {
         if self.rows == 0 {
             return Err(Error::EmptySampleSet(
                 "no sample pairs for the least-squares factor".into(),
@@ -511,15 +773,15 @@ impl QrReducer {
             });
         }
         let top = acc.ok_or_else(|| Error::EmptySampleSet("no rows".into()))?;
-        let scale = 1.0 / (self.rows as f64).sqrt();
-        let top = to_nalgebra(top.as_ref());
-        let mut f = DMatrix::<f64>::zeros(w, w);
-        f.view_mut((0, 0), (top.nrows(), w))
-            .copy_from(&(top * scale));
-        Ok(
-            Factor::with_inputs(f, self.m, self.p, self.d, self.rows as usize)?
-                .with_reduction(Reduced::Qr),
-        )
+        debug_assert_eq!(top.ncols(), w);
+        Ok(Partial {
+            sums: Sums::Rows(to_nalgebra(top.as_ref())),
+            m: self.m,
+            p: self.p,
+            d: self.d,
+            n: self.rows,
+            reduction: Reduced::Qr,
+        })
     }
 
     /// The factor of `leaves` (a power of two) whole leaves from row `row0` of `source`.

@@ -26,6 +26,7 @@
 
 pub(crate) mod dense;
 mod factor;
+pub mod factor_file;
 pub mod stable;
 
 use nalgebra::DMatrix;
@@ -33,7 +34,8 @@ use serde::Serialize;
 
 pub use dense::{eigenvalues, spectral_radius};
 pub use factor::{
-    default_block, Factor, OneStep, QrReducer, Reduced, RowSource, FEWER_OBSERVABLES, MIN_BLOCK,
+    default_block, merge_plan, Factor, MergePlan, OneStep, Partial, QrReducer, Reduced, RowSource,
+    Sums, FEWER_OBSERVABLES, MIN_BLOCK,
 };
 
 pub use stable::{stabilize, Stabilize, StabilizeOptions, Stabilized};

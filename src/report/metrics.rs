@@ -167,6 +167,10 @@ pub struct EdmdMetrics<'a> {
     /// the last met the bound.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_error: Option<&'a crate::experiment::target::TargetReport>,
+    /// A merged run (`bkde merge`): its shards' ranges, rows, devices and seconds, and the
+    /// merge's seconds.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shards: Option<&'a crate::experiment::shard::ShardReport>,
     pub timings: &'a Timings,
     /// The fit's diagnostics, at the top level.
     #[serde(flatten)]
@@ -206,6 +210,7 @@ impl<'a> From<&'a EdmdRun> for EdmdMetrics<'a> {
             training: run.training.as_ref(),
             replicates: run.replicates.as_ref(),
             target_error: run.target.as_ref(),
+            shards: run.shards.as_ref(),
             timings: &run.timings,
             fit: DiagnosticsJson {
                 // The run's: the fit's, the data's and the rollouts'.

@@ -218,6 +218,9 @@ impl Display for EdmdSummary<'_> {
         if let Some(t) = &run.target {
             write!(f, "{t}")?;
         }
+        if let Some(s) = &run.shards {
+            write!(f, "{s}")?;
+        }
         let t = &run.timings;
         write!(
             f,

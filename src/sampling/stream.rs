@@ -9,7 +9,7 @@ use nalgebra::DMatrix;
 use crate::backend::Compute;
 use crate::error::Result;
 use crate::integrate::Integrator;
-use crate::kde::{Factor, Gram, Solver};
+use crate::kde::{Factor, Gram, Partial, Solver};
 use crate::observables::Observables;
 use crate::sampling::{for_each_block, SampleRequest, Sampler};
 use crate::system::System;
@@ -82,6 +82,32 @@ pub fn qmc_factor(
     start: u64,
     progress: &dyn Fn(u64),
 ) -> Result<(Factor, StreamStats)> {
+    let (partial, stats) = qmc_partial(
+        compute, sys, integrator, obs, solver, sampler, request, start, progress,
+    )?;
+    let t = Instant::now();
+    let factor = partial.into_factor()?;
+    let stats = StreamStats {
+        reduce_s: stats.reduce_s + t.elapsed().as_secs_f64(),
+        ..stats
+    };
+    Ok((factor, stats))
+}
+
+/// [`qmc_factor`] before it is scaled by the number of pairs: the partial factor of one
+/// index range, which merges exactly with other ranges' (a shard's, [`Partial`]).
+#[allow(clippy::too_many_arguments)]
+pub fn qmc_partial(
+    compute: &dyn Compute,
+    sys: &dyn System,
+    integrator: &Integrator,
+    obs: &dyn Observables,
+    solver: Solver,
+    sampler: &Sampler,
+    request: SampleRequest,
+    start: u64,
+    progress: &dyn Fn(u64),
+) -> Result<(Partial, StreamStats)> {
     let mut reduction = compute.reduction(obs, solver)?;
     let stats = for_each_pair_block(
         compute,
@@ -94,12 +120,12 @@ pub fn qmc_factor(
         &mut |x, fx| reduction.push(x, fx),
     )?;
     let t = Instant::now();
-    let factor = reduction.finish()?;
+    let partial = reduction.finish_partial()?;
     let stats = StreamStats {
         reduce_s: stats.reduce_s + t.elapsed().as_secs_f64(),
         ..stats
     };
-    Ok((factor, stats))
+    Ok((partial, stats))
 }
 
 /// `R = mean z(x) z(x)^T`, `Q = mean z(F(x)) z(x)^T` over the streamed QMC pairs (the

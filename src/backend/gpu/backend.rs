@@ -12,7 +12,7 @@ use crate::error::{ensure_finite, Error, Result};
 use crate::integrate::trajectory::Trajectories;
 use crate::integrate::{check_dynamics, check_states};
 use crate::integrate::{Integrator, RkMethod};
-use crate::kde::{default_block, Factor, Gram, Solver};
+use crate::kde::{default_block, Gram, Solver};
 use crate::observables::{Observables, ShaderLiftKind};
 use crate::sampling::sampler::Sampler;
 use crate::system::System;
@@ -358,18 +358,20 @@ impl Reduction for GramReduction<'_> {
         Ok(())
     }
 
-    fn finish(self: Box<Self>) -> Result<Factor> {
+    fn finish_partial(self: Box<Self>) -> Result<crate::kde::Partial> {
         if self.n == 0 {
             return Err(Error::EmptySampleSet("no sample pairs to reduce".into()));
         }
-        let g = &self.g / self.n as f64;
         let reduction = match self.gpu.ctx.real() {
             Real::F64 => crate::kde::Reduced::GpuGramF64,
             Real::F32 => crate::kde::Reduced::GpuGram,
         };
-        Ok(
-            Factor::from_gram(&g, self.obs.dim(), self.obs.state_dim(), self.n)?
-                .with_reduction(reduction),
+        crate::kde::Partial::gram(
+            self.g,
+            self.obs.dim(),
+            self.obs.state_dim(),
+            self.n as u64,
+            reduction,
         )
     }
 }

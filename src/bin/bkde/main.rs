@@ -30,6 +30,9 @@ enum Command {
     Simulate(commands::simulate::Args),
     /// Fit a Koopman matrix with a Gaussian RBF dictionary (EDMD / KDE) and validate it.
     Edmd(commands::edmd::Args),
+    /// Merge the factor files of a sharded `bkde edmd` run (--shard K/N --save-factor F)
+    /// exactly, then solve and evaluate it as the one-process run.
+    Merge(commands::merge::Args),
     /// Learn neural observables with B-KDE (pretraining, KDE swap, B-KDE) and evaluate them
     /// against EDMD: the paper's experiments, with figures.
     Run(commands::run::Args),
@@ -91,6 +94,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::QmcStudy(a) => commands::qmc_study::exec(a),
         Command::Simulate(a) => commands::simulate::exec(a),
         Command::Edmd(a) => commands::edmd::exec(a),
+        Command::Merge(a) => commands::merge::exec(a),
         Command::Run(a) => commands::run::exec(a),
         Command::Predict(a) => commands::predict::exec(a),
         Command::FitInputs(a) => commands::fit_inputs::exec(a),

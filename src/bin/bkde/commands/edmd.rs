@@ -184,9 +184,23 @@ pub struct Args {
     /// units, the width as ln sigma).
     #[arg(long, default_value_t = 1e-2)]
     train_lr: f64,
+    /// Compute only shard K of N of the run (1 <= K <= N): its share of the sampler's
+    /// index range, reduced into a factor file (--save-factor) that `bkde merge` merges
+    /// with the other shards' into the run this command would make in one process. Needs a
+    /// raw index count (--raw), no --select, --train-steps or replicates.
+    #[arg(
+        long,
+        value_name = "K/N",
+        requires = "save_factor",
+        conflicts_with = "output_dir"
+    )]
+    shard: Option<String>,
+    /// The shard's factor file to write (atomically).
+    #[arg(long, value_name = "FILE", requires = "shard")]
+    save_factor: Option<PathBuf>,
     /// Run directory to write (metrics.json, A.npy, CSVs).
-    #[arg(long)]
-    output_dir: PathBuf,
+    #[arg(long, required_unless_present = "shard")]
+    output_dir: Option<PathBuf>,
     /// Replace the output directory even when another command wrote it (its own runs are
     /// always replaced).
     #[arg(long)]
@@ -203,7 +217,93 @@ fn parse_union(s: &str) -> std::result::Result<(usize, usize), String> {
     ))
 }
 
+/// The arguments after `edmd` on this process's command line (what a factor file keeps for
+/// `bkde merge`).
+fn own_args() -> Vec<String> {
+    let all: Vec<String> = std::env::args().collect();
+    let at = all
+        .iter()
+        .skip(1)
+        .position(|s| s == "edmd")
+        .map_or(all.len(), |i| i + 2);
+    all[at.min(all.len())..].to_vec()
+}
+
+/// Parses `edmd`'s arguments as the command line does (`bkde merge` on a factor file's).
+pub fn parse(args: &[String]) -> Result<Args> {
+    #[derive(clap::Parser, Debug)]
+    #[command(name = "edmd")]
+    struct Edmd {
+        #[command(flatten)]
+        args: Args,
+    }
+    use clap::Parser;
+    Ok(Edmd::try_parse_from(std::iter::once("edmd".to_string()).chain(args.iter().cloned()))?.args)
+}
+
+impl Args {
+    /// This run as the one-process run that `bkde merge` makes of its shards: written to
+    /// `output_dir`, on `device`.
+    pub fn merged_into(mut self, output_dir: PathBuf, replace: bool, device: DeviceArgs) -> Self {
+        self.shard = None;
+        self.save_factor = None;
+        self.output_dir = Some(output_dir);
+        self.replace = replace;
+        self.device = device;
+        self
+    }
+}
+
 pub fn exec(a: Args) -> Result<()> {
+    if let Some(shard) = &a.shard {
+        return exec_shard(&a, shard);
+    }
+    exec_with(a, None)
+}
+
+/// `--shard K/N --save-factor F`: the shard's factor file, nothing else.
+fn exec_shard(a: &Args, shard: &str) -> Result<()> {
+    let shard = bkde::kde::factor_file::ShardSpec::parse(shard)?;
+    let path = a
+        .save_factor
+        .as_ref()
+        .ok_or_else(|| anyhow::anyhow!("--shard needs --save-factor FILE"))?;
+    let config = config_of(a)?;
+    bkde::experiment::shard::shard_range(&config)?;
+    bkde::report::output::check_output_file(path)?;
+    let dev = a.device.select()?;
+    let t = Instant::now();
+    let bars = Bars::new();
+    let file = bkde::experiment::shard::edmd_shard(
+        &config,
+        shard,
+        &Env::new(dev.compute.as_ref()).with_progress(&bars),
+        Some(own_args()),
+    )?;
+    let bytes = file.to_bytes()?;
+    bkde::report::output::write_atomic(path, &bytes)?;
+    let p = &file.header.pieces[0];
+    println!(
+        "shard {}: indices {}..{} of {}..{}, {} rows, {} factor ({} x {}, {}) in {:.2} s on {}",
+        shard.label(),
+        p.range[0],
+        p.range[1],
+        file.header.whole[0],
+        file.header.whole[1],
+        p.rows,
+        file.header.sums,
+        file.header.matrix_rows,
+        2 * file.header.m + file.header.p,
+        bkde::report::output::human_bytes(bytes.len() as u64),
+        t.elapsed().as_secs_f64(),
+        p.device
+    );
+    println!("wrote {}", path.display());
+    Ok(())
+}
+
+/// The configuration of `a` (files it names read, values checked).
+fn config_of(a: &Args) -> Result<EdmdConfig> {
     let kind = a.system.system.clone();
     let mut config = EdmdConfig::new(kind.clone());
     config.system_options = a.system.options();
@@ -280,8 +380,31 @@ pub fn exec(a: Args) -> Result<()> {
         ..Default::default()
     };
     config.check()?;
+    Ok(config)
+}
+
+/// A merged factor file, its name and the merge's seconds (`bkde merge`).
+pub struct MergedFile<'a> {
+    pub file: &'a bkde::kde::factor_file::FactorFile,
+    pub name: &'a str,
+    pub merge_s: f64,
+}
+
+/// The run of `a`, or with `merged` the run of its shards' merged factor (`bkde merge`).
+pub fn exec_with(a: Args, merged: Option<MergedFile<'_>>) -> Result<()> {
+    let mut config = config_of(&a)?;
+    let kind = a.system.system.clone();
+    let names = kind.build(config.system_options)?.state_names();
+    // The factor checked against this configuration before any output is staged.
+    let merged = merged
+        .map(|m| bkde::experiment::shard::merged(&config, m.file, m.name, m.merge_s))
+        .transpose()?;
+    let output_dir = a
+        .output_dir
+        .as_ref()
+        .ok_or_else(|| anyhow::anyhow!("--output-dir is required"))?;
     // The destination is checked (and staged) before any work.
-    let out = OutputDir::create_replacing(&a.output_dir, "edmd", a.replace)?;
+    let out = OutputDir::create_replacing(output_dir, "edmd", a.replace)?;
     config.validation = match (&a.val_states, &a.data.val_trajectories) {
         (Some(path), _) => Validation::states(read_states_csv(path, names)?, names.len())?,
         (None, Some(path)) => {
@@ -297,9 +420,10 @@ pub fn exec(a: Args) -> Result<()> {
     let dev = a.device.select()?;
     let t = Instant::now();
     let bars = Bars::new();
-    let run = edmd::run(
+    let run = edmd::run_with(
         &config,
         &Env::new(dev.compute.as_ref()).with_progress(&bars),
+        merged.as_ref(),
     )?;
     let committed = bkde::report::write_edmd(&run, out)?;
     println!(

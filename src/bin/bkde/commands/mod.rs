@@ -5,6 +5,7 @@ pub mod bench;
 pub mod control;
 pub mod edmd;
 pub mod fit_inputs;
+pub mod merge;
 pub mod predict;
 pub mod qmc_study;
 pub mod run;
