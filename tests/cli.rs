@@ -3445,3 +3445,123 @@ fn qmc_study_writes_the_rates_the_points_and_the_figure() {
         &bad,
     );
 }
+
+/// `bkde edmd --shard K/N --save-factor F` on each shard, then `bkde merge` (files in any
+/// order) writes the run the one-process `bkde edmd` writes: the same samples and `A` to
+/// 1e-12 relative (12 RBFs at 2x spacing: a well-conditioned solve), the shards in
+/// metrics.json. A shard that cannot run leaves no file; a merge that misses a shard
+/// leaves no run directory.
+#[test]
+fn edmd_shards_merge_into_the_one_process_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let common = [
+        "--system",
+        "pendulum",
+        "--device",
+        "cpu",
+        "--raw",
+        "6000",
+        "--rbf",
+        "12",
+        "--rbf-width-factor",
+        "2",
+        "--n-val",
+        "5",
+        "--steps",
+        "10",
+    ];
+    let file = |k: usize| dir.path().join(format!("shard{k}.bkf"));
+    for k in 1..=3 {
+        let shard = format!("{k}/3");
+        let path = file(k);
+        let mut args = vec!["--threads", "2", "edmd"];
+        args.extend(common);
+        args.extend(["--shard", &shard, "--save-factor", p(&path)]);
+        let o = bkde(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(
+            stdout(&o).contains(&format!("shard {k}/3: indices")),
+            "{}",
+            stdout(&o)
+        );
+    }
+    let merged = dir.path().join("merged");
+    let o = bkde(&[
+        "merge",
+        p(&file(3)),
+        p(&file(1)),
+        p(&file(2)),
+        "--output-dir",
+        p(&merged),
+        "--device",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("shards: 3 merged"), "{}", stdout(&o));
+    let one = dir.path().join("one");
+    let mut args = vec!["edmd"];
+    args.extend(common);
+    args.extend(["--output-dir", p(&one)]);
+    let o = bkde(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (_, _, a1) = bkde::report::read_npy(&one.join("A.npy")).unwrap();
+    let (_, _, a2) = bkde::report::read_npy(&merged.join("A.npy")).unwrap();
+    let scale = a1.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let d = common::max_abs_diff(&a1, &a2) / scale;
+    assert!(d <= 1e-12, "A differs by {d:e}");
+    let metrics = |dir: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
+    };
+    let (m1, m2) = (metrics(&one), metrics(&merged));
+    assert_eq!(m1["n_samples"], m2["n_samples"]);
+    assert_eq!(m1["raw_count"], m2["raw_count"]);
+    assert_eq!(m2["shards"]["count"], 3);
+    assert_eq!(m2["shards"]["pieces"].as_array().unwrap().len(), 3);
+    // A shard of an accepted-sample count is refused before any work: no file.
+    let bad = dir.path().join("bad.bkf");
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "pendulum",
+        "--accepted",
+        "1000",
+        "--shard",
+        "1/2",
+        "--save-factor",
+        p(&bad),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("raw index count"), "{}", stderr(&o));
+    assert!(!bad.exists());
+    // Two of three shards: no run (and nothing written), but a factor file of them.
+    let part = dir.path().join("part.bkf");
+    let nowhere = dir.path().join("nowhere");
+    let o = bkde(&[
+        "merge",
+        p(&file(1)),
+        p(&file(2)),
+        "--save-factor",
+        p(&part),
+        "--output-dir",
+        p(&nowhere),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("shard 3 missing"), "{}", stderr(&o));
+    assert!(!part.exists() && !nowhere.exists());
+    let o = bkde(&["merge", p(&file(1)), p(&file(2)), "--save-factor", p(&part)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // ... which merges with the third into the same run.
+    let again = dir.path().join("again");
+    let o = bkde(&[
+        "merge",
+        p(&part),
+        p(&file(3)),
+        "--output-dir",
+        p(&again),
+        "--device",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (_, _, a3) = bkde::report::read_npy(&again.join("A.npy")).unwrap();
+    assert_eq!(a3, a2, "merging in steps is merging at once");
+}

@@ -49,6 +49,10 @@ pub fn exec(a: Args) -> Result<()> {
     };
     let h = &merged.header;
     println!("merged {} ({} rows) in {merge_s:.3} s", h.label(), h.rows);
+    if a.output_dir.is_some() {
+        // A run needs every shard: nothing is written without them.
+        merged.check_complete(&name)?;
+    }
     if let Some(path) = &a.save_factor {
         bkde::report::output::write_atomic(path, &merged.to_bytes()?)?;
         println!("wrote {}", path.display());
