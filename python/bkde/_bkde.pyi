@@ -1,6 +1,6 @@
 """Type stubs of the extension module ``bkde._bkde`` (the Rust side of the package)."""
 
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -171,7 +171,30 @@ def fit_edmd(
     substeps: Optional[int] = None,
     device: str = "cpu",
     progress: Optional[Progress] = None,
-) -> EdmdModel: ...
+    shard: Optional[tuple[int, int]] = None,
+    factors: Optional[list[bytes]] = None,
+) -> Union[EdmdModel, bytes]:
+    """With ``shard=(k, n)``: shard ``k`` (0-based) of ``n`` of the QMC pairs' raw index
+    range, as a factor file's bytes; with ``factors``: the model solved from those shards'
+    factors (every shard of the run, merged); else the model."""
+    ...
+
+def merge_factors(files: list[bytes]) -> bytes:
+    """Factor files of consecutive shards of one run (any order) merged into one."""
+    ...
+
+def merge_plan(count: int) -> Union[int, tuple]:
+    """The fixed tree that merges ``count`` shards: an int, or ``(earlier, later)``."""
+    ...
+
+def factor_info(file: bytes) -> dict[str, Any]:
+    """A factor file's header: shards, rows, identity, each shard's range and seconds."""
+    ...
+
+def rebuild_system(spec: str, dt: Optional[float] = None, damping: Optional[float] = None,
+                   u_max: Optional[float] = None) -> System:
+    """A pickled System rebuilt (a built-in's name or a system file's path)."""
+    ...
 
 class KoopmanModel:
     """A saved kind of model: a B-KDE run or a fit with inputs made here, or a loaded model directory (learned observables or a fixed dictionary)."""

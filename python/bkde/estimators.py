@@ -308,11 +308,23 @@ class EDMD(_Model):
             raise ValueError("fit needs a system (its QMC pairs) or data (X, Y)")
         if system is None:
             system = _data_system(x, y)
-        centres = None if self.centres is None else as_states(self.centres, system.dim, "centres")
         self.model_ = _bkde.fit_edmd(
             system,
             x,
             y,
+            samples=samples,
+            raw=raw,
+            start=int(start),
+            progress=self.progress,
+            **self._native_params(system),
+        )
+        return self
+
+    def _native_params(self, system: System) -> dict:
+        """The estimator's parameters as the extension's ``fit_edmd`` takes them (without the
+        samples and the progress callback): what ``bkde.dask`` sends to every shard."""
+        centres = None if self.centres is None else as_states(self.centres, system.dim, "centres")
+        return dict(
             dictionary=self.dictionary,
             n_rbf=int(self.n_rbf),
             width_factor=float(self.width_factor),
@@ -336,18 +348,13 @@ class EDMD(_Model):
             switch_form=self.switch_form,
             switch_times=self.switch_times,
             switch_degree=self.switch_degree,
-            samples=samples,
-            raw=raw,
-            start=int(start),
             sampler=self.sampler,
             sampler_seed=int(self.sampler_seed),
             shift=bool(self.shift),
             integrator=self.integrator,
             substeps=self.substeps,
             device=self.device,
-            progress=self.progress,
         )
-        return self
 
     @property
     def diagnostics_(self) -> dict:

@@ -4,8 +4,11 @@
 use std::path::PathBuf;
 
 use bkde::data::{ArrayData, DataFile};
-use bkde::experiment::edmd::{fit_model, EdmdConfig, EdmdFit};
+use bkde::experiment::edmd::{fit_model_with, EdmdConfig, EdmdFit};
+use bkde::experiment::shard::{edmd_shard, merged, Merged};
 use bkde::experiment::{DictionaryArgs, Env, SelectArgs};
+use bkde::kde::factor_file::{FactorFile, ShardSpec};
+use bkde::kde::MergePlan;
 use bkde::kde::{KdeOptions, Solver};
 use bkde::observables::Observables;
 use bkde::report::model::{Lift, ModelInfo};
@@ -14,6 +17,7 @@ use bkde::sampling::SampleRequest;
 use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use pyo3::types::PyBytes;
 
 use crate::{arrays::*, device::*, errors::*, progress::*, system::*};
 
@@ -92,7 +96,7 @@ pub(crate) fn pairs_arg(
     select_rbf=None, select_union=None, select_rcond=None, encoder=None, encoder_seed=0,
     train_steps=0, train_lr=1e-2, switch_form=None, switch_times=None, switch_degree=None,
     samples=None, raw=true, start=0, sampler="halton", sampler_seed=0, shift=false,
-    integrator="rk4", substeps=None, device="cpu", progress=None))]
+    integrator="rk4", substeps=None, device="cpu", progress=None, shard=None, factors=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn fit_edmd<'py>(
     py: Python<'py>,
@@ -131,7 +135,9 @@ pub(crate) fn fit_edmd<'py>(
     substeps: Option<usize>,
     device: &str,
     progress: Option<Py<PyAny>>,
-) -> PyResult<PyEdmdModel> {
+    shard: Option<(u64, u64)>,
+    factors: Option<Vec<Vec<u8>>>,
+) -> PyResult<Py<PyAny>> {
     let sys_ref = system.get();
     let sys = sys_ref.sys.clone();
     let d = sys.dim();
@@ -197,13 +203,91 @@ pub(crate) fn fit_edmd<'py>(
     config.data = pairs_arg(py, d, x, y)?;
     let compute = compute(py, device)?;
     let watch = Watch::new(progress);
+    if let Some((index, count)) = shard {
+        // One shard's factor file, as bytes (bkde.dask maps these over a cluster).
+        let spec = ShardSpec::new(index, count).map_err(|e| to_py(py, e, None))?;
+        let file = interruptible(py, sys_ref.stash(), &watch, || {
+            edmd_shard(
+                &config,
+                spec,
+                &Env::new(compute.as_ref()).with_progress(&watch),
+                None,
+            )?
+            .to_bytes()
+        })?;
+        return Ok(PyBytes::new(py, &file).into_any().unbind());
+    }
     let fit = interruptible(py, sys_ref.stash(), &watch, || {
-        fit_model(&config, &Env::new(compute.as_ref()).with_progress(&watch))
+        let merged = factors
+            .map(|files| -> bkde::Result<Merged> {
+                let t = std::time::Instant::now();
+                let file = merge_bytes(files)?;
+                merged(&config, &file, "the factors", t.elapsed().as_secs_f64())
+            })
+            .transpose()?;
+        fit_model_with(
+            &config,
+            &Env::new(compute.as_ref()).with_progress(&watch),
+            merged.as_ref(),
+        )
     })?;
-    Ok(PyEdmdModel {
-        fit,
-        system: system.unbind(),
-    })
+    Ok(Py::new(
+        py,
+        PyEdmdModel {
+            fit,
+            system: system.unbind(),
+        },
+    )?
+    .into_any())
+}
+
+/// Factor files' bytes, checked, merged along the fixed plan over their shards.
+fn merge_bytes(files: Vec<Vec<u8>>) -> bkde::Result<FactorFile> {
+    let files = files
+        .iter()
+        .enumerate()
+        .map(|(k, b)| {
+            let name = format!("factor {k}");
+            Ok((name.clone(), FactorFile::from_bytes(b, &name)?))
+        })
+        .collect::<bkde::Result<Vec<_>>>()?;
+    FactorFile::merge_all(files)
+}
+
+/// Merges factor files' bytes (consecutive shards of one run, any order) into the bytes of
+/// one factor file: the steps of `bkde.dask`'s tree reduction.
+#[pyfunction]
+pub(crate) fn merge_factors<'py>(
+    py: Python<'py>,
+    files: Vec<Vec<u8>>,
+) -> PyResult<Bound<'py, PyBytes>> {
+    let bytes = detached(py, None, || merge_bytes(files)?.to_bytes())?;
+    Ok(PyBytes::new(py, &bytes))
+}
+
+/// A factor file's header (a dict): its shards, rows, identity, pieces.
+#[pyfunction]
+pub(crate) fn factor_info(py: Python<'_>, file: Vec<u8>) -> PyResult<Py<PyAny>> {
+    let f = FactorFile::from_bytes(&file, "the factor").map_err(|e| to_py(py, e, None))?;
+    to_python(py, &f.header)
+}
+
+/// The fixed tree that merges `count` consecutive shards: an int (a shard) or a pair
+/// `(earlier, later)` of trees. The result of merging along it does not depend on which
+/// shard finished first.
+#[pyfunction]
+pub(crate) fn merge_plan(py: Python<'_>, count: usize) -> PyResult<Py<PyAny>> {
+    fn tree(py: Python<'_>, plan: &MergePlan) -> PyResult<Py<PyAny>> {
+        Ok(match plan {
+            MergePlan::Part(k) => k.into_pyobject(py)?.into_any().unbind(),
+            MergePlan::Merge(a, b) => (tree(py, a)?, tree(py, b)?)
+                .into_pyobject(py)?
+                .into_any()
+                .unbind(),
+        })
+    }
+    let plan = bkde::kde::merge_plan(count).map_err(|e| to_py(py, e, None))?;
+    tree(py, &plan)
 }
 
 #[pymethods]

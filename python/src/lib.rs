@@ -33,6 +33,10 @@ fn _bkde(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(simulate::flow_map, m)?)?;
     m.add_function(wrap_pyfunction!(simulate::simulate, m)?)?;
     m.add_function(wrap_pyfunction!(edmd::fit_edmd, m)?)?;
+    m.add_function(wrap_pyfunction!(edmd::merge_factors, m)?)?;
+    m.add_function(wrap_pyfunction!(edmd::merge_plan, m)?)?;
+    m.add_function(wrap_pyfunction!(edmd::factor_info, m)?)?;
+    m.add_function(wrap_pyfunction!(system::rebuild_system, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     // The dictionary defaults, one constant each in the experiment layer (the estimators'
     // signatures show them).

@@ -385,6 +385,33 @@ impl PySystem {
         Ok(h.into_pyarray(py))
     }
 
+    /// Pickling (a built-in or a system file, rebuilt where it is unpickled: a Dask
+    /// worker's): the spec and its overrides. A system of Python functions is refused: build
+    /// it on the worker instead (`bkde.dask` takes a function that returns the system).
+    fn __reduce__(
+        &self,
+        py: Python<'_>,
+    ) -> PyResult<(Py<PyAny>, (String, Option<f64>, Option<f64>, Option<f64>))> {
+        let spec = match &self.spec {
+            SystemSpec::Builtin(_) => self.spec.to_string(),
+            SystemSpec::File(path) => std::fs::canonicalize(path)
+                .unwrap_or_else(|_| path.clone())
+                .display()
+                .to_string(),
+            SystemSpec::External(_) => {
+                return Err(PyTypeError::new_err(format!(
+                    "the system {:?} is made of Python functions and cannot be pickled: \
+                     pass a function that builds it (bkde.dask.fit_edmd(client, lambda: \
+                     System.from_function(...), ...)), so each worker builds its own",
+                    self.spec.to_string()
+                )))
+            }
+        };
+        let rebuild = py.import("bkde._bkde")?.getattr("rebuild_system")?.unbind();
+        let o = self.options;
+        Ok((rebuild, (spec, o.dt, o.damping, o.u_max)))
+    }
+
     fn __repr__(&self) -> String {
         format!(
             "System({:?}, kind={:?}, states={:?}, inputs={:?}, dt={})",
@@ -395,4 +422,19 @@ impl PySystem {
             self.sys.dt()
         )
     }
+}
+
+/// A pickled [`PySystem`] rebuilt: a built-in's name or a system file's path, with its
+/// overrides.
+#[pyfunction]
+#[pyo3(signature = (spec, dt=None, damping=None, u_max=None))]
+pub(crate) fn rebuild_system(
+    py: Python<'_>,
+    spec: &str,
+    dt: Option<f64>,
+    damping: Option<f64>,
+    u_max: Option<f64>,
+) -> PyResult<PySystem> {
+    let spec: SystemSpec = spec.parse().map_err(|e| to_py(py, e, None))?;
+    PySystem::built(py, spec, SystemOptions { dt, damping, u_max })
 }
