@@ -9,8 +9,8 @@ use bkde::kde::Solver;
 use bkde::sampling::{SampleRequest, Sampler, SamplerKind};
 use bkde::{Cpu, Error};
 
-/// Pendulum, 6,000 raw Halton indices, 12 RBFs at 2x spacing (cond(Z) ≈ 1e5: the solve is
-/// well conditioned, so `A` follows the factor's rounding closely).
+/// Pendulum, 6,000 raw Halton indices, 12 RBFs at 2x spacing (cond(Z) = 2.1e4: the solve
+/// is well conditioned, so `A` follows the factor's rounding closely).
 fn base() -> EdmdConfig {
     let mut c = EdmdConfig::new("pendulum".parse::<bkde::system::SystemSpec>().unwrap());
     c.samples = SampleRequest::Raw(6_000);
@@ -53,7 +53,7 @@ fn shards_cover_the_range_in_order_without_overlap() {
 
 /// 1 to 5 shards, given in any order, merge into the one-process fit: the same rows, the
 /// same raw count, `A` equal to 1e-12 relative (the merge's tree of QRs rounds otherwise
-/// than the one-process tree; at cond(Z) ≈ 1e5 that moves `A` by ~1e-14).
+/// than the one-process tree; at cond(Z) = 2.1e4 that moves `A` by 1.7e-13 at 5 shards).
 #[test]
 fn shards_of_a_run_merge_into_its_one_process_fit() {
     let config = base();

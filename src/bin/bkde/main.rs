@@ -55,6 +55,7 @@ enum Command {
 
 fn main() -> ExitCode {
     signals::private_runtime_dir();
+    signals::default_sigpipe();
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn"))
         .format_timestamp(None)
         .init();

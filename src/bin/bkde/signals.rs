@@ -86,3 +86,14 @@ pub fn private_runtime_dir() {
         }
     }
 }
+
+/// Restores SIGPIPE's default action (Rust ignores it, so a `println!` into a closed pipe
+/// panics): `bkde edmd ... | head -1` then ends quietly when `head` has read its line, as
+/// other Unix tools do. Outputs are committed before the summary is printed.
+pub fn default_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: setting a signal's disposition to SIG_DFL touches no memory of ours.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
