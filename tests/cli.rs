@@ -3565,3 +3565,79 @@ fn edmd_shards_merge_into_the_one_process_run() {
     let (_, _, a3) = bkde::report::read_npy(&again.join("A.npy")).unwrap();
     assert_eq!(a3, a2, "merging in steps is merging at once");
 }
+
+/// `bkde edmd --observables DIR` fits on a saved model's observables: on the pairs it was
+/// fitted on they give its `A` bit for bit (here a union of RBFs and a trained encoder,
+/// read back from `model/`), and the same run sharded and merged gives that `A` to 1e-11
+/// relative (cond(Z) = 5e4).
+#[test]
+fn edmd_refits_a_saved_models_observables_whole_or_in_shards() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "edmd", "--system", "pendulum", "--device", "cpu", "--raw", "6000", "--n-val", "5",
+            "--steps", "10",
+        ];
+        args.extend(extra);
+        let o = bkde(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+    };
+    let a_of = |d: &Path| bkde::report::read_npy(&d.join("A.npy")).unwrap().2;
+    let (first, again) = (dir.path().join("first"), dir.path().join("again"));
+    run(&[
+        "--rbf",
+        "12",
+        "--rbf-width-factor",
+        "2",
+        "--encoder",
+        "6",
+        "--train-steps",
+        "2",
+        "--output-dir",
+        p(&first),
+    ]);
+    run(&["--observables", p(&first), "--output-dir", p(&again)]);
+    assert_eq!(a_of(&first), a_of(&again));
+    let model = first.join("model");
+    let files: Vec<_> = (1..=2)
+        .map(|k| dir.path().join(format!("e{k}.bkf")))
+        .collect();
+    for (k, f) in files.iter().enumerate() {
+        let shard = format!("{}/2", k + 1);
+        run(&[
+            "--observables",
+            p(&model),
+            "--shard",
+            &shard,
+            "--save-factor",
+            p(f),
+        ]);
+    }
+    let merged = dir.path().join("merged");
+    let o = bkde(&[
+        "merge",
+        p(&files[0]),
+        p(&files[1]),
+        "--output-dir",
+        p(&merged),
+        "--device",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (a, b) = (a_of(&again), a_of(&merged));
+    let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let d = common::max_abs_diff(&a, &b) / scale;
+    assert!(d <= 1e-11, "A differs by {d:e}");
+    // Observables of another system are refused, naming the model.
+    let o = bkde(&[
+        "edmd",
+        "--system",
+        "cable3",
+        "--observables",
+        p(&first),
+        "--output-dir",
+        p(&dir.path().join("x")),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("pendulum"), "{}", stderr(&o));
+}

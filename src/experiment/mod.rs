@@ -391,6 +391,19 @@ pub enum DictionarySpec {
     Encoder(EncoderSpec),
     /// The state once, then every part's observables.
     Union(Vec<DictionarySpec>),
+    /// A saved model's observables, fixed: its encoder (learned by `bkde run`) or its
+    /// dictionary.
+    Saved(SavedObservables),
+}
+
+/// A saved model's observables and where they were read (`bkde edmd --observables DIR`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SavedObservables {
+    /// The model directory, as given.
+    pub path: std::path::PathBuf,
+    /// The model's method (`bkde`, `edmd`, ...).
+    pub method: String,
+    pub dictionary: std::sync::Arc<Dictionary>,
 }
 
 impl Default for DictionarySpec {
@@ -449,14 +462,14 @@ impl DictionarySpec {
         match self {
             Self::Switch(s) => *s = spec,
             Self::Union(parts) => parts.iter_mut().for_each(|p| p.set_switch(spec)),
-            Self::Rbf(_) | Self::Polynomial(_) | Self::Encoder(_) => {}
+            Self::Rbf(_) | Self::Polynomial(_) | Self::Encoder(_) | Self::Saved(_) => {}
         }
     }
 
     /// The coordinates `angles` ([`PolynomialSpec::angles`]) in every polynomial part.
     pub fn set_angles(&mut self, angles: u32) {
         match self {
-            Self::Rbf(_) | Self::Switch(_) | Self::Encoder(_) => {}
+            Self::Rbf(_) | Self::Switch(_) | Self::Encoder(_) | Self::Saved(_) => {}
             Self::Polynomial(p) => p.angles = angles,
             Self::Union(parts) => parts.iter_mut().for_each(|p| p.set_angles(angles)),
         }
@@ -481,6 +494,7 @@ impl DictionarySpec {
             Self::Polynomial(p) => format!("{} {} {}", p.basis, p.index_set, p.degree),
             Self::Switch(s) => format!("switch {} {}x{}", s.form, s.times, s.degree),
             Self::Encoder(e) => format!("encoder {:?}", e.hidden),
+            Self::Saved(s) => format!("the {} model's {}", s.method, s.dictionary.label()),
             Self::Union(parts) => parts
                 .iter()
                 .map(DictionarySpec::label)
@@ -500,6 +514,16 @@ impl DictionarySpec {
                 crate::observables::switching::SwitchDictionary::new(sys, *s)?,
             ),
             Self::Encoder(e) => Dictionary::Encoder(e.build(sys.dim())?),
+            Self::Saved(s) => {
+                if s.dictionary.state_dim() != sys.dim() {
+                    return Err(crate::error::shape(
+                        "a saved model's observables",
+                        format!("observables of the {}-D state of {}", sys.dim(), sys.name()),
+                        format!("observables of a {}-D state", s.dictionary.state_dim()),
+                    ));
+                }
+                s.dictionary.as_ref().clone()
+            }
             Self::Union(parts) => Dictionary::union(
                 parts
                     .iter()
@@ -546,6 +570,13 @@ impl Serialize for DictionarySpec {
                 "kind": "encoder",
                 "hidden": e.hidden,
                 "seed": e.seed,
+            }),
+            Self::Saved(v) => serde_json::json!({
+                "kind": "saved",
+                "path": v.path,
+                "method": v.method,
+                "observables": v.dictionary.dim(),
+                "dictionary": v.dictionary.describe(),
             }),
             Self::Union(parts) => serde_json::json!({
                 "kind": "union",

@@ -139,10 +139,13 @@ pub fn identity(
     id.insert("sampler".into(), serde_json::to_value(config.sampler)?);
     id.insert("samples".into(), serde_json::to_value(config.samples)?);
     id.insert("halton_start".into(), json!(config.halton_start));
-    id.insert(
-        "dictionary".into(),
-        serde_json::to_value(&config.dictionary)?,
-    );
+    let mut spec = serde_json::to_value(&config.dictionary)?;
+    if let Some(saved) = spec.as_object_mut().filter(|s| s["kind"] == "saved") {
+        // A saved model is the same wherever it is read from: its values are the
+        // fingerprint's.
+        saved.remove("path");
+    }
+    id.insert("dictionary".into(), spec);
     id.insert("observables".into(), json!(dictionary.dim()));
     id.insert(
         "observables_fnv1a".into(),

@@ -15,8 +15,8 @@ use bkde::data::read_states_csv;
 use bkde::experiment::edmd::{self, EdmdConfig, FitOn};
 use bkde::experiment::target::{TargetError, TargetOn};
 use bkde::experiment::{
-    DictionaryArgs, DictionaryKind, EncoderSpec, Env, SelectArgs, TruthIntegrator, Validation,
-    DEFAULT_DEGREE, DEFAULT_RBF_COUNT, DEFAULT_VALIDATION_SEED,
+    DictionaryArgs, DictionaryKind, DictionarySpec, EncoderSpec, Env, SavedObservables, SelectArgs,
+    TruthIntegrator, Validation, DEFAULT_DEGREE, DEFAULT_RBF_COUNT, DEFAULT_VALIDATION_SEED,
 };
 use bkde::integrate::RkMethod;
 use bkde::kde::{KdeOptions, Solver, Stabilize, StabilizeOptions};
@@ -62,6 +62,11 @@ pub struct Args {
     /// in it.
     #[arg(long, value_parser = choice::<DictionaryKind>(), default_value_t = DictionaryKind::Rbf)]
     dictionary: DictionaryKind,
+    /// Fit A on a saved model's observables instead of a dictionary: DIR is a run directory
+    /// or its model/ (the encoder a `bkde run` learned, or a `bkde edmd` dictionary): the
+    /// KDE step of that encoder at this run's samples (--shard spreads it over machines).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["select", "encoder"])]
+    observables: Option<PathBuf>,
     /// Largest polynomial degree (legendre, chebyshev).
     #[arg(long, default_value_t = DEFAULT_DEGREE)]
     degree: usize,
@@ -362,6 +367,14 @@ fn config_of(a: &Args) -> Result<EdmdConfig> {
     let chosen = args.into_spec(kind.build(config.system_options)?.as_ref())?;
     config.dictionary = chosen.dictionary;
     config.select = chosen.select;
+    if let Some(dir) = &a.observables {
+        let model = bkde::report::model::load_for(dir, Some(&kind))?;
+        config.dictionary = DictionarySpec::Saved(SavedObservables {
+            path: dir.clone(),
+            method: model.info.method.clone(),
+            dictionary: std::sync::Arc::new(model.observables),
+        });
+    }
     config.kde = KdeOptions {
         solver: a.solver,
         rcond: a.rcond,
