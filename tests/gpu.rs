@@ -1373,3 +1373,54 @@ fn a_gram_kernel_refuses_a_lift_of_another_kind() {
         .to_string();
     assert!(err.contains("Polynomial"), "{err}");
 }
+
+/// A shard computed on the GPU at f64 merges with shards computed on the CPU into the
+/// CPU's one-process fit (to 1e-12 relative in `A` at cond(Z) = 2e4: the f64 kernels' flow
+/// map rounds otherwise than the CPU's); an f32 shard, or a GPU's Gram sums beside the
+/// CPU's QR (`--solver gram`), is refused, naming why.
+#[test]
+fn gpu_shards_merge_with_cpu_shards_at_f64_and_others_are_refused() {
+    use bkde::experiment::edmd::{fit_model, fit_model_with, EdmdConfig};
+    use bkde::experiment::shard::{edmd_shard, merged};
+    use bkde::experiment::{DictionarySpec, Env, RbfSpec};
+    use bkde::kde::factor_file::{FactorFile, ShardSpec};
+    let Some(f64_ctx) = common::gpu_at(bkde::backend::gpu::GpuPrecision::F64) else {
+        return common::skip_message("no GPU adapter with f64: GPU shards not compared");
+    };
+    let mut config = EdmdConfig::new("pendulum".parse::<bkde::system::SystemSpec>().unwrap());
+    config.samples = bkde::sampling::SampleRequest::Raw(6_000);
+    let mut rbf = RbfSpec::halton(12);
+    rbf.width = RbfWidth::Spacing(2.0);
+    config.dictionary = DictionarySpec::Rbf(rbf);
+    let gpu = bkde::backend::gpu::Gpu::new(f64_ctx.clone());
+    let shard = |c: &EdmdConfig, k, on: &dyn Compute| {
+        let spec = ShardSpec::new(k, 3).unwrap();
+        (
+            format!("shard {k}"),
+            edmd_shard(c, spec, &Env::new(on), None).unwrap(),
+        )
+    };
+    let files = vec![
+        shard(&config, 0, &Cpu),
+        shard(&config, 1, &gpu),
+        shard(&config, 2, &Cpu),
+    ];
+    let file = FactorFile::merge_all(files).unwrap();
+    let m = merged(&config, &file, "merged", 0.0).unwrap();
+    let one = fit_model(&config, &Env::new(&Cpu)).unwrap();
+    let fit = fit_model_with(&config, &Env::new(&Cpu), Some(&m)).unwrap();
+    let d = (&fit.model.a - &one.model.a).abs().max() / one.model.a.abs().max();
+    eprintln!("a GPU f64 shard among CPU shards: A within {d:e}");
+    assert!(d <= 1e-12, "{d:e}");
+    if let Some(f32_ctx) = common::gpu_at(bkde::backend::gpu::GpuPrecision::F32) {
+        let gpu32 = bkde::backend::gpu::Gpu::new(f32_ctx.clone());
+        let files = vec![shard(&config, 0, &Cpu), shard(&config, 1, &gpu32)];
+        let err = FactorFile::merge_all(files).unwrap_err().to_string();
+        assert!(err.contains("precision"), "{err}");
+    }
+    let mut gram = config.clone();
+    gram.kde.solver = bkde::kde::Solver::Gram;
+    let files = vec![shard(&gram, 0, &Cpu), shard(&gram, 1, &gpu)];
+    let err = FactorFile::merge_all(files).unwrap_err().to_string();
+    assert!(err.contains("reduction"), "{err}");
+}
