@@ -21,6 +21,8 @@ crate::choice! {
         Steps = "steps/s",
         /// Raw Halton indices per second (a whole streamed pipeline).
         Indices = "indices/s",
+        /// Merges of two shards' factors per second (a sharded run's tree).
+        Merges = "merges/s",
     }
 }
 

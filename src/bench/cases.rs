@@ -512,6 +512,24 @@ impl<'a> Cases<'a> {
                     ));
                 }
             }
+            // A merge of two shards' factors (the QR of `2w x w`) costs the same whatever N:
+            // once, at the first size.
+            if first && cpu && config.measures(Solver::Qr) {
+                let mut r = QrReducer::new(m, 6, default_block(m))?;
+                let (mut z, mut zf) = (vec![0.0; nu * m], vec![0.0; nu * m]);
+                rbf.lift_batch(x, &mut z)?;
+                rbf.lift_batch(f, &mut zf)?;
+                r.push(&z, &zf)?;
+                let part = r.finish_partial()?;
+                out.push(Case::new(
+                    format!("merge_m{m}"),
+                    "cpu",
+                    n,
+                    1.0,
+                    Unit::Merges,
+                    move || part.merge(&part).map(|_| ()),
+                ));
+            }
             // The solve from a factor costs the same whatever N: once, at the first size.
             if first && cpu {
                 let factor = crate::backend::reduce(&Cpu, rbf, Solver::Qr, x, f)?;
