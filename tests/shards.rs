@@ -65,7 +65,7 @@ fn shards_of_a_run_merge_into_its_one_process_fit() {
         let file = FactorFile::merge_all(files).unwrap();
         assert_eq!(file.header.rows, one.n_samples as u64);
         let m = merged(&config, &file, "merged", 0.0).unwrap();
-        assert_eq!(m.raw_count, one.raw_count);
+        assert_eq!(m.raw_count(), one.raw_count);
         let fit = fit_model_with(&config, &env, Some(&m)).unwrap();
         assert_eq!(fit.n_samples, one.n_samples);
         let d = (&fit.model.a - &one.model.a).abs().max() / one.model.a.abs().max();

@@ -229,7 +229,7 @@ pub struct EdmdRun {
     /// What `--target-error` tried and chose.
     pub target: Option<TargetReport>,
     /// The shards a merged run's factor came from ([`super::shard`]).
-    pub shards: Option<super::shard::ShardReport>,
+    pub shards: Option<super::merged::ShardReport>,
     pub timings: Timings,
 }
 
@@ -286,7 +286,7 @@ pub struct EdmdFit {
 }
 
 /// The system and integrator of `config`.
-fn setup(config: &EdmdConfig) -> Result<Setup> {
+pub(crate) fn setup(config: &EdmdConfig) -> Result<Setup> {
     Setup::of(
         &config.system,
         config.system_options,
@@ -307,7 +307,7 @@ pub fn fit_model(config: &EdmdConfig, env: &Env) -> Result<EdmdFit> {
 pub fn fit_model_with(
     config: &EdmdConfig,
     env: &Env,
-    merged: Option<&super::shard::Merged>,
+    merged: Option<&super::merged::Merged>,
 ) -> Result<EdmdFit> {
     config.check()?;
     fit_on(
@@ -331,7 +331,7 @@ pub fn run(config: &EdmdConfig, env: &Env) -> Result<EdmdRun> {
 pub fn run_with(
     config: &EdmdConfig,
     env: &Env,
-    merged: Option<&super::shard::Merged>,
+    merged: Option<&super::merged::Merged>,
 ) -> Result<EdmdRun> {
     config.check()?;
     let (compute, progress) = (env.compute, env.progress);
@@ -544,10 +544,10 @@ fn fit_on(
     compute: &dyn Compute,
     progress: &dyn Progress,
     mut timings: Timings,
-    merged: Option<&super::shard::Merged>,
+    merged: Option<&super::merged::Merged>,
 ) -> Result<EdmdFit> {
     if let Some(m) = merged {
-        super::shard::shard_range(config)?;
+        // `merged` checked it against `config` ([`super::shard::merged`]).
         timings.reduce_s += m.report.merge_s;
     }
     let sys = setup.sys.as_ref();

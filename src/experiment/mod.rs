@@ -31,6 +31,7 @@ pub mod dictionary_args;
 pub mod edmd;
 pub mod env;
 pub mod inputs;
+pub mod merged;
 pub mod qmc_study;
 pub mod replicates;
 pub mod select;

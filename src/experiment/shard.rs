@@ -12,14 +12,13 @@ use std::collections::BTreeMap;
 use std::ops::Range;
 use std::time::Instant;
 
-use serde::Serialize;
 use serde_json::{json, Value};
 
 use super::edmd::{EdmdConfig, FitOn};
+pub use super::merged::{Merged, ShardReport};
 use super::{Env, Setup};
 use crate::error::{Error, Result};
-use crate::kde::factor_file::{fnv1a, FactorFile, Piece, ShardSpec};
-use crate::kde::Factor;
+use crate::kde::factor_file::{fnv1a, FactorFile, ShardSpec};
 use crate::observables::dictionary::Dictionary;
 use crate::observables::Observables;
 use crate::sampling::SampleRequest;
@@ -27,29 +26,6 @@ use crate::system::{System, SystemSpec};
 
 /// States the observables' fingerprint lifts.
 const PROBES: usize = 8;
-
-/// What a merged run reports of its shards (`metrics.json`'s `shards`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct ShardReport {
-    /// Shards the run was cut into.
-    pub count: u64,
-    /// The precision the shards computed in.
-    pub precision: String,
-    /// Each shard's range, rows, device and seconds.
-    pub pieces: Vec<Piece>,
-    /// Seconds of the merge (the files' tree of QRs or sums).
-    pub merge_s: f64,
-}
-
-/// A complete merged factor, checked against a configuration: what
-/// [`super::edmd::run_with`] solves instead of reducing pairs.
-#[derive(Debug, Clone)]
-pub struct Merged {
-    pub factor: Factor,
-    /// The sampler's indices behind it.
-    pub raw_count: u64,
-    pub report: ShardReport,
-}
 
 /// The index range a sharded run of `config` cuts, or why it cannot be sharded: shards are
 /// ranges of the sampler's indices, so the run must draw QMC pairs from a fixed raw count,
@@ -174,6 +150,14 @@ fn fingerprint(sys: &dyn System, dictionary: &Dictionary) -> Result<u64> {
     Ok(fnv1a(&bytes))
 }
 
+/// The system, the dictionary and the identity of `config`'s run.
+fn prepare(config: &EdmdConfig) -> Result<(Setup, Dictionary, BTreeMap<String, Value>)> {
+    let setup = super::edmd::setup(config)?;
+    let dictionary = config.dictionary.build(setup.sys.as_ref())?;
+    let identity = identity(config, &setup, &dictionary)?;
+    Ok((setup, dictionary, identity))
+}
+
 /// Computes shard `shard` of `config`'s run on `env`: its range of the sampler's indices
 /// sampled, flowed and reduced into a partial factor. `args` are the command line's, kept
 /// in the file for `bkde merge`.
@@ -185,14 +169,7 @@ pub fn edmd_shard(
 ) -> Result<FactorFile> {
     config.check()?;
     let whole = shard_range(config)?;
-    let setup = Setup::of(
-        &config.system,
-        config.system_options,
-        config.substeps,
-        config.integrator,
-    )?;
-    let dictionary = config.dictionary.build(setup.sys.as_ref())?;
-    let identity = identity(config, &setup, &dictionary)?;
+    let (setup, dictionary, identity) = prepare(config)?;
     let range = shard.range(whole.clone());
     let t = Instant::now();
     env.progress.begin(
@@ -234,15 +211,9 @@ pub fn merged(config: &EdmdConfig, file: &FactorFile, name: &str, merge_s: f64) 
     config.check()?;
     let whole = shard_range(config)?;
     file.check_complete(name)?;
-    let setup = Setup::of(
-        &config.system,
-        config.system_options,
-        config.substeps,
-        config.integrator,
-    )?;
-    let dictionary = config.dictionary.build(setup.sys.as_ref())?;
+    let (setup, _, identity) = prepare(config)?;
     let mut expected = file.clone();
-    expected.header.identity = identity(config, &setup, &dictionary)?;
+    expected.header.identity = identity;
     expected.header.whole = [whole.start, whole.end];
     expected.header.bkde_version = env!("CARGO_PKG_VERSION").to_string();
     expected.check_together("this configuration", file, name)?;
@@ -261,25 +232,4 @@ pub fn merged(config: &EdmdConfig, file: &FactorFile, name: &str, merge_s: f64) 
             merge_s,
         },
     })
-}
-
-impl std::fmt::Display for ShardReport {
-    /// One line: the shards, their rows, the slowest and the sum of their seconds.
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let rows: u64 = self.pieces.iter().map(|p| p.rows).sum();
-        let total: f64 = self.pieces.iter().map(|p| p.seconds).sum();
-        let slowest = self.pieces.iter().map(|p| p.seconds).fold(0.0, f64::max);
-        let mut devices: Vec<&str> = self.pieces.iter().map(|p| p.device.as_str()).collect();
-        devices.sort_unstable();
-        devices.dedup();
-        writeln!(
-            f,
-            "shards: {} merged ({rows} rows, {}), slowest {slowest:.2} s, all {total:.2} s, \
-             merge {:.3} s; on {}",
-            self.count,
-            self.precision,
-            self.merge_s,
-            devices.join(", ")
-        )
-    }
 }

@@ -144,25 +144,11 @@ impl Factor {
     /// fit grows by appending samples instead of fitting again. Both must be of one shape
     /// and reduced alike.
     pub fn merge(&self, other: &Factor) -> Result<Factor> {
-        if (self.m, self.p, self.d) != (other.m, other.p, other.d) {
-            return Err(crate::error::shape(
-                "factor to merge",
-                format!(
-                    "{} observables, {} inputs, {} states",
-                    self.m, self.p, self.d
-                ),
-                format!(
-                    "{} observables, {} inputs, {} states",
-                    other.m, other.p, other.d
-                ),
-            ));
-        }
-        if self.reduction != other.reduction {
-            return Err(Error::Conflict {
-                given: format!("a factor reduced by {}", other.reduction),
-                expected: format!("one reduced by {}, as the factor it joins", self.reduction),
-            });
-        }
+        check_joins(
+            "factor to merge",
+            (self.m, self.p, self.d, self.reduction),
+            (other.m, other.p, other.d, other.reduction),
+        )?;
         let n = self.n + other.n;
         let w = self.f.nrows();
         let (a, b) = ((self.n as f64).sqrt(), (other.n as f64).sqrt());
@@ -310,6 +296,32 @@ impl Factor {
     }
 }
 
+/// An error unless a factor of `(observables, inputs, states, reduction)` `b` can join one
+/// of `a`: one shape, reduced alike (`what`: the error's subject).
+fn check_joins(
+    what: &'static str,
+    a: (usize, usize, usize, Reduced),
+    b: (usize, usize, usize, Reduced),
+) -> Result<()> {
+    let shape = |(m, p, d, _): (usize, usize, usize, Reduced)| {
+        format!("{m} observables, {p} inputs, {d} states")
+    };
+    if (a.0, a.1, a.2) != (b.0, b.1, b.2) {
+        return Err(crate::error::shape(what, shape(a), shape(b)));
+    }
+    if a.3 != b.3 {
+        return Err(Error::Conflict {
+            given: format!(
+                "a {} reduced by {}",
+                what.trim_end_matches(" to merge"),
+                b.3
+            ),
+            expected: format!("one reduced by {}, as the factor it joins", a.3),
+        });
+    }
+    Ok(())
+}
+
 /// What a [`Partial`] holds of its rows `[Z | Z']` (`w = 2m + p` columns).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Sums {
@@ -442,25 +454,11 @@ impl Partial {
     /// factors stacked (this one on top), or the sum of the Gram sums. Both must be of one
     /// shape and reduced alike.
     pub fn merge(&self, later: &Partial) -> Result<Partial> {
-        if (self.m, self.p, self.d) != (later.m, later.p, later.d) {
-            return Err(crate::error::shape(
-                "partial factor to merge",
-                format!(
-                    "{} observables, {} inputs, {} states",
-                    self.m, self.p, self.d
-                ),
-                format!(
-                    "{} observables, {} inputs, {} states",
-                    later.m, later.p, later.d
-                ),
-            ));
-        }
-        if self.reduction != later.reduction {
-            return Err(Error::Conflict {
-                given: format!("a partial factor reduced by {}", later.reduction),
-                expected: format!("one reduced by {}, as the factor it joins", self.reduction),
-            });
-        }
+        check_joins(
+            "partial factor to merge",
+            (self.m, self.p, self.d, self.reduction),
+            (later.m, later.p, later.d, later.reduction),
+        )?;
         let sums = match (&self.sums, &later.sums) {
             (Sums::Rows(a), Sums::Rows(b)) => Sums::Rows(to_nalgebra(
                 merge(&super::dense::to_faer(a), &super::dense::to_faer(b)).as_ref(),
