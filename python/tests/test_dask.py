@@ -77,11 +77,13 @@ def test_sharded_fit_on_the_cluster_is_the_one_process_fit(client):
 
 
 def test_a_worker_killed_mid_run_does_not_change_the_result(client):
-    samples, shards = 160_000, 8
+    samples, shards = 800_000, 8
     reference = _bkde.merge_factors(local_shards(shards, samples))
     root, futures = bkde.dask.submit_edmd(client, pendulum(), bkde.EDMD(**PARAMS),
                                           shards=shards, samples=samples)
     done, _ = wait(futures, return_when="FIRST_COMPLETED")
+    # Mid-run: a shard is done, the merged factor is not.
+    assert not root.done()
     holder = next(iter(client.who_has(list(done)).values()))[0]
     pid = client.run(os.getpid, workers=[holder])[holder]
     os.kill(pid, signal.SIGKILL)
