@@ -780,14 +780,14 @@ fn bench_prints_and_writes_the_throughput_table() {
     // 2 sizes x (Halton points and the three randomised samplers' points, sampling, four
     // flows — cable3 and the pendulum, built-in and as system files —, the streamed QMC Gram, per RBF width the Gram and QR reductions of
     // lifted and of stored rows, and the Gram sums of polynomials and of two switch unions) on
-    // the CPU, the two solves
+    // the CPU, the two solves and a merge of two shards' factors
     // per width once, and a
     // training epoch and a variable-projection evaluation of each of the paper's two
     // shapes, and an MPC step at the pendulum and cable3 shapes: a linear model's QP and a
     // bilinear model's SQP with each prediction.
     assert_eq!(
         rows.len(),
-        2 * (10 + 2 * 4 + 3) + 2 * 2 + 2 * 2 + 2 * 3,
+        2 * (10 + 2 * 4 + 3) + 2 * 3 + 2 * 2 + 2 * 3,
         "{rows:?}"
     );
     let kernels: Vec<&str> = rows.iter().map(|r| r["kernel"].as_str().unwrap()).collect();

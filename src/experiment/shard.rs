@@ -6,7 +6,8 @@
 //! A shard is a pure function of its range and the run's configuration, so a lost shard is
 //! computed again and gives the same file. The merge is exact: shards whose rows are equal
 //! power-of-two numbers of the QR's leaves merge to the one-process factor bit for bit, any
-//! others to within rounding (measured ≤ 1e-12 relative in `A`).
+//! others to rounding (`FᵀF` to 1e-15 relative; `A` then moves as far as the solve's
+//! conditioning lets rounding move it, docs/scale-out.md).
 
 use std::collections::BTreeMap;
 use std::ops::Range;
