@@ -461,3 +461,39 @@ fn the_phases_run_one_at_a_time_as_the_whole_run_does() {
     let mut early = Bkde::new(&job, &data, &env).unwrap();
     assert!(early.swap(&Silent).is_err());
 }
+
+/// `replicates = 3` with a randomised sampler fits the KDE step again on three
+/// randomisations (the pretrained encoder fixed): replicate 0 is the run's own swap (its
+/// pairs, its one-step error), the others are other point sets; the unrandomised Halton
+/// sequence is refused.
+#[test]
+fn replicates_of_the_kde_step_start_from_the_runs_own_swap() {
+    let mut cfg = tiny();
+    cfg.sampler = bkde::sampling::Sampler {
+        kind: bkde::sampling::SamplerKind::Sobol,
+        seed: 3,
+        shift: false,
+    };
+    cfg.replicates = 3;
+    cfg.bkde.epochs = 0;
+    cfg.rekde.at = vec![];
+    let run = train(&cfg);
+    let swap = run.swap.as_ref().expect("the swap ran");
+    let r = run
+        .kde_replicates
+        .as_ref()
+        .expect("the KDE step's replicates");
+    assert_eq!((r.count, r.rows.len(), r.sampler.seed), (3, 3, 3));
+    assert_eq!(r.rows[0].n_samples, run.n_samples);
+    let rel = (r.rows[0].one_step_state_mse - swap.state_mse_after).abs() / swap.state_mse_after;
+    assert!(rel <= 1e-9, "replicate 0 is the swap: {rel:e}");
+    assert!(
+        r.rows[1].n_samples != r.rows[0].n_samples
+            || r.rows[1].one_step_state_mse != r.rows[0].one_step_state_mse
+    );
+    assert!(r.a_deviation.mean > 0.0 && r.one_step_state_mse.se > 0.0);
+    let mut plain = tiny();
+    plain.replicates = 3;
+    let err = plain.check().unwrap_err().to_string();
+    assert!(err.contains("randomised sampler"), "{err}");
+}

@@ -115,6 +115,12 @@ pub struct RunConfig {
     /// configuration: the paper's Halton sequence).
     #[serde(default, skip_serializing_if = "crate::sampling::Sampler::is_default")]
     pub sampler: crate::sampling::Sampler,
+    /// Fit the KDE step again on this many randomisations of the sampler (seeds `seed,
+    /// seed + 1, …`, the pretrained encoder fixed) and report the mean ± standard error of
+    /// its headline numbers (`kde_replicates` in metrics.json); 1: the run's fit alone.
+    /// Needs a randomised sampler (`sampler.kind`, or `sampler.shift`).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub replicates: usize,
     /// Seed of the weight initialisation and of the mini-batch order.
     pub seed: u64,
     /// Hidden widths; the last is the number of learned observables `m`.
@@ -199,6 +205,25 @@ impl RunConfig {
             crate::integrate::Integrator::new(n)?;
         }
         self.samples()?;
+        if self.replicates == 0 {
+            return Err(Error::invalid("replicates", 0, "at least 1"));
+        }
+        if self.replicates > 1 && (!self.sampler.is_randomised() || self.data.is_some()) {
+            return Err(Error::Conflict {
+                given: format!(
+                    "replicates = {} of {}",
+                    self.replicates,
+                    if self.data.is_some() {
+                        "pairs from a data file"
+                    } else {
+                        "the unrandomised Halton sequence (every replicate the same points)"
+                    }
+                ),
+                expected: "a randomised sampler's QMC pairs (sampler.kind = \"sobol\", \
+                           \"scrambled-halton\" or \"random\", or sampler.shift = true)"
+                    .into(),
+            });
+        }
         crate::encoder::model::check_architecture(1, &self.hidden)?;
         for (name, p) in [("pretrain", &self.pretrain), ("bkde", &self.bkde)] {
             if !(p.lr.is_finite() && p.lr > 0.0) {
@@ -413,4 +438,14 @@ mod tests {
             .to_string();
         assert!(err.contains("unknown variant"), "{err}");
     }
+}
+
+/// `1`, serde's default of [`RunConfig::replicates`].
+fn one() -> usize {
+    1
+}
+
+/// Whether `n` is 1 (a configuration without replicates writes none).
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }

@@ -156,6 +156,7 @@ fn table(preset: Preset, system: SystemKind) -> RunConfig {
         data: None,
         halton_start: 0,
         sampler: Default::default(),
+        replicates: 1,
         seed: 1,
         hidden: p.hidden.to_vec(),
         batch_size: paper_batch(system),

@@ -135,6 +135,9 @@ pub struct BkdeRun {
     pub equilibrium: Option<(Vec<f64>, ErrorStats)>,
     /// How the EDMD baseline's `A` was solved.
     pub edmd: Option<Diagnostics>,
+    /// The KDE step's replicates (`replicates` > 1): the mean ± standard error of its
+    /// headline numbers over R randomisations of the sampler.
+    pub kde_replicates: Option<super::replicates::Replicates>,
     pub validation: Trajectories,
     pub timings: Timings,
     /// The network to save (encoder + the kept A, f32), and its f64 host copy with the
@@ -329,6 +332,8 @@ pub struct Bkde<'a> {
     varpro: Option<VarproReport>,
     methods: Vec<Method>,
     edmd: Option<Diagnostics>,
+    /// The KDE step's replicates (`replicates` > 1).
+    kde_replicates: Option<super::replicates::Replicates>,
     failure: Option<Failure>,
 }
 
@@ -403,6 +408,7 @@ impl<'a> Bkde<'a> {
             varpro: None,
             methods: Vec::new(),
             edmd: None,
+            kde_replicates: None,
             failure: None,
         })
     }
@@ -747,6 +753,47 @@ impl<'a> Bkde<'a> {
         Ok(())
     }
 
+    /// The KDE step's replicates (`replicates` > 1): `A` fitted again with the pretrained
+    /// encoder fixed on R randomisations of the sampler (replicate 0 the run's own pairs),
+    /// each evaluated on the run's validation trajectories, as `bkde edmd --observables RUN
+    /// --replicates R` does (it is that fit, on the encoder in memory).
+    pub fn kde_replicates(&mut self, progress: &dyn Progress) -> Result<()> {
+        let c = self.config;
+        if c.replicates <= 1 || self.swap.is_none() {
+            return Ok(());
+        }
+        let t = Instant::now();
+        let encoder = self.pretrained()?.clone();
+        let mut e = super::edmd::EdmdConfig::new(c.system.clone());
+        e.system_options = c.system_options();
+        e.substeps = c.substeps;
+        e.integrator = c.integrator;
+        e.samples = c.samples()?;
+        e.halton_start = c.halton_start;
+        e.sampler = c.sampler;
+        e.replicates = c.replicates;
+        e.kde = c.kde_options();
+        e.dictionary = super::DictionarySpec::Saved(super::SavedObservables {
+            path: "the run's pretrained encoder".into(),
+            method: "kde".into(),
+            dictionary: std::sync::Arc::new(crate::observables::dictionary::Dictionary::Encoder(
+                encoder,
+            )),
+        });
+        let truth = self.data.validation.clone();
+        e.steps = Some(truth.n_states() - 1);
+        e.validation = super::Validation::Trajectories {
+            path: "the run's validation trajectories".into(),
+            count: truth.n_traj(),
+            steps: truth.n_states() - 1,
+            truth,
+        };
+        let env = super::Env::new(self.compute).with_progress(progress);
+        self.kde_replicates = super::edmd::run(&e, &env)?.replicates;
+        self.timings.kde_s += t.elapsed().as_secs_f64();
+        Ok(())
+    }
+
     /// The run's record: the kept model (else the network as it ended, with the pretrained
     /// host copy), the history, every event and method.
     pub fn finish(self) -> Result<BkdeRun> {
@@ -791,6 +838,7 @@ impl<'a> Bkde<'a> {
             methods: self.methods,
             equilibrium,
             edmd: self.edmd,
+            kde_replicates: self.kde_replicates,
             validation: data.validation.clone(),
             timings,
             network,
@@ -839,5 +887,6 @@ pub fn run(config: &BkdeConfig, env: &Env) -> Result<BkdeRun> {
     bkde.evaluate(progress)?;
     bkde.stabilise(progress)?;
     bkde.edmd_baseline(progress)?;
+    bkde.kde_replicates(progress)?;
     bkde.finish()
 }

@@ -325,6 +325,10 @@ pub struct BkdeMetrics<'a> {
     pub n_validation: usize,
     pub steps: usize,
     pub validation_pair_steps: usize,
+    /// `replicates = R`: the KDE step fitted on R randomisations of the sampler (the
+    /// pretrained encoder fixed), with `edmd --replicates`'s statistics.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kde_replicates: Option<&'a crate::experiment::replicates::Replicates>,
     pub timings: &'a Timings,
 }
 
@@ -402,6 +406,7 @@ impl<'a> From<&'a BkdeRun> for BkdeMetrics<'a> {
             n_validation: run.validation.n_traj(),
             steps: run.validation.n_states() - 1,
             validation_pair_steps: run.config.validation.steps,
+            kde_replicates: run.kde_replicates.as_ref(),
             timings: &run.timings,
         }
     }

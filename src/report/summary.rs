@@ -304,6 +304,9 @@ impl Display for RunSummary<'_> {
             }
         }
         error_table(run, f)?;
+        if let Some(r) = &run.kde_replicates {
+            write!(f, "KDE step, {}", ReplicatesTable(r, &run.state_names))?;
+        }
         let t = &run.timings;
         write!(
             f,
