@@ -206,6 +206,15 @@ class EDMD(_Model):
         randomised by ``sampler_seed``; ``shift`` adds a Cranley-Patterson random shift.
         Fits with seeds ``0, 1, ...`` are independent replicates: their spread estimates the
         sampling error of ``A``.
+    replicates : fit on this many randomisations of a randomised sampler (seeds
+        ``sampler_seed, +1, ...``) and report the mean ± standard error of the one-step
+        error, the MAE on the seeded validation trajectories (``bkde edmd``'s), the leading
+        eigenvalues and the spread of ``A`` (``replicates_``); the model is replicate 0's.
+    target_error, target_on, max_raw : double every replicate's samples (appended, not
+        refitted; 4 replicates unless ``replicates`` says otherwise) until the relative
+        standard error of the held-out one-step MAE (``target_on="one-step"``) or of ``A``
+        (``"a"``) is below ``target_error``, at most ``max_raw`` raw indices (default 2^24);
+        ``target_`` is the trail, ``n_samples_`` the N chosen.
     integrator, substeps : the flow map of the QMC pairs (``"rk4"`` or ``"rk8"``).
     device : ``"cpu"`` (f64 reference), ``"gpu"`` or ``"auto"``, the GPU kernels' precision
         after a colon: ``"gpu:f64"`` (the CPU's model), ``"gpu:df64"``, ``"gpu:f32"``
@@ -246,6 +255,10 @@ class EDMD(_Model):
         sampler: str = "halton",
         sampler_seed: int = 0,
         shift: bool = False,
+        replicates: int = 1,
+        target_error: Optional[float] = None,
+        target_on: str = "one-step",
+        max_raw: Optional[int] = None,
         integrator: str = "rk4",
         substeps: Optional[int] = None,
         device: str = "cpu",
@@ -276,6 +289,10 @@ class EDMD(_Model):
         self.sampler = sampler
         self.sampler_seed = sampler_seed
         self.shift = shift
+        self.replicates = replicates
+        self.target_error = target_error
+        self.target_on = target_on
+        self.max_raw = max_raw
         self.integrator = integrator
         self.substeps = substeps
         self.device = device
@@ -351,6 +368,10 @@ class EDMD(_Model):
             sampler=self.sampler,
             sampler_seed=int(self.sampler_seed),
             shift=bool(self.shift),
+            replicates=int(self.replicates),
+            target_error=None if self.target_error is None else float(self.target_error),
+            target_on=self.target_on,
+            max_raw=None if self.max_raw is None else int(self.max_raw),
             integrator=self.integrator,
             substeps=self.substeps,
             device=self.device,
@@ -363,6 +384,16 @@ class EDMD(_Model):
     @property
     def selection_(self) -> Optional[dict]:
         return self._model().selection()
+
+    @property
+    def replicates_(self) -> Optional[dict]:
+        """The replicates' mean ± standard error (``replicates > 1``), else ``None``."""
+        return self._model().replicates()
+
+    @property
+    def target_(self) -> Optional[dict]:
+        """What ``target_error`` tried and chose, else ``None``."""
+        return self._model().target()
 
     @property
     def training_(self) -> Optional[dict]:

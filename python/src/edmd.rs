@@ -26,6 +26,10 @@ use crate::{arrays::*, device::*, errors::*, progress::*, system::*};
 pub(crate) struct PyEdmdModel {
     pub(crate) fit: EdmdFit,
     pub(crate) system: Py<PySystem>,
+    /// The replicates' statistics (`replicates > 1`).
+    pub(crate) replicates: Option<bkde::experiment::replicates::Replicates>,
+    /// What `target_error` tried and chose.
+    pub(crate) target: Option<bkde::experiment::target::TargetReport>,
 }
 
 /// The dictionary keywords mapped onto the experiment layer's [`DictionaryArgs`], as
@@ -96,7 +100,8 @@ pub(crate) fn pairs_arg(
     select_rbf=None, select_union=None, select_rcond=None, encoder=None, encoder_seed=0,
     train_steps=0, train_lr=1e-2, switch_form=None, switch_times=None, switch_degree=None,
     samples=None, raw=true, start=0, sampler="halton", sampler_seed=0, shift=false,
-    integrator="rk4", substeps=None, device="cpu", progress=None, shard=None, factors=None))]
+    integrator="rk4", substeps=None, device="cpu", progress=None, shard=None, factors=None,
+    replicates=1, target_error=None, target_on="one-step", max_raw=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn fit_edmd<'py>(
     py: Python<'py>,
@@ -137,6 +142,10 @@ pub(crate) fn fit_edmd<'py>(
     progress: Option<Py<PyAny>>,
     shard: Option<(u64, u64)>,
     factors: Option<Vec<Vec<u8>>>,
+    replicates: usize,
+    target_error: Option<f64>,
+    target_on: &str,
+    max_raw: Option<u64>,
 ) -> PyResult<Py<PyAny>> {
     let sys_ref = system.get();
     let sys = sys_ref.sys.clone();
@@ -201,6 +210,19 @@ pub(crate) fn fit_edmd<'py>(
     };
     config.train.check().map_err(|e| to_py(py, e, None))?;
     config.data = pairs_arg(py, d, x, y)?;
+    config.replicates = replicates;
+    if let Some(value) = target_error {
+        let mut t = bkde::experiment::target::TargetError::new(value);
+        t.on = choice(py, target_on)?;
+        if let Some(max) = max_raw {
+            t.max_raw = max;
+        }
+        config.target_error = Some(t);
+        if replicates == 1 {
+            // As the command line: four replicates unless told otherwise.
+            config.replicates = 4;
+        }
+    }
     let compute = compute(py, device)?;
     let watch = Watch::new(progress);
     if let Some((index, count)) = shard {
@@ -216,6 +238,31 @@ pub(crate) fn fit_edmd<'py>(
             .to_bytes()
         })?;
         return Ok(PyBytes::new(py, &file).into_any().unbind());
+    }
+    if config.replicates > 1 {
+        // Replicates are evaluated on the seeded validation trajectories, as `bkde edmd`'s.
+        let run = interruptible(py, sys_ref.stash(), &watch, || {
+            bkde::experiment::edmd::run(&config, &Env::new(compute.as_ref()).with_progress(&watch))
+        })?;
+        let fit = EdmdFit {
+            config: run.config,
+            dictionary: run.dictionary,
+            model: run.model,
+            factor: run.factor,
+            n_samples: run.n_samples,
+            raw_count: run.raw_count,
+            data: run.data,
+            selection: run.selection,
+            training: run.training,
+            timings: run.timings,
+        };
+        let model = PyEdmdModel {
+            fit,
+            system: system.unbind(),
+            replicates: run.replicates,
+            target: run.target,
+        };
+        return Ok(Py::new(py, model)?.into_any());
     }
     let fit = interruptible(py, sys_ref.stash(), &watch, || {
         let merged = factors
@@ -236,6 +283,8 @@ pub(crate) fn fit_edmd<'py>(
         PyEdmdModel {
             fit,
             system: system.unbind(),
+            replicates: None,
+            target: None,
         },
     )?
     .into_any())
@@ -346,6 +395,17 @@ impl PyEdmdModel {
     /// The training of the dictionary's parameters, when it ran.
     fn training(&self, py: Python<'_>) -> PyResult<Option<Py<PyAny>>> {
         to_python_opt(py, self.fit.training.as_ref())
+    }
+
+    /// The replicates' mean ± standard error of every headline number (`replicates > 1`;
+    /// the model is replicate 0's), as `bkde edmd --replicates` reports them.
+    fn replicates(&self, py: Python<'_>) -> PyResult<Option<Py<PyAny>>> {
+        to_python_opt(py, self.replicates.as_ref())
+    }
+
+    /// What `target_error` tried (each size's measured error) and whether it was reached.
+    fn target(&self, py: Python<'_>) -> PyResult<Option<Py<PyAny>>> {
+        to_python_opt(py, self.target.as_ref())
     }
 
     /// The configuration fitted, with a selection's choice.

@@ -876,6 +876,24 @@ def test_a_randomised_sampler_gives_a_replicate_per_seed(pendulum):
         fit(sampler="latin-hypercube")
 
 
+def test_replicates_and_a_target_error_report_as_the_cli(pendulum):
+    est = bkde.EDMD(n_rbf=20, sampler="sobol", replicates=3).fit(system=pendulum, samples=3000)
+    r = est.replicates_
+    assert r["count"] == 3 and len(r["rows"]) == 3 and r["sampler"]["kind"] == "sobol"
+    # The model is replicate 0's: the fit of seed 0 alone.
+    alone = bkde.EDMD(n_rbf=20, sampler="sobol").fit(system=pendulum, samples=3000)
+    np.testing.assert_array_equal(est.A, alone.A)
+    assert alone.replicates_ is None and alone.target_ is None
+    assert r["a_deviation"]["mean"] > 0 and r["mae"][0]["per_state"][0]["se"] > 0
+    t = bkde.EDMD(n_rbf=20, sampler="sobol", target_error=0.5, target_on="a",
+                  max_raw=12_000).fit(system=pendulum, samples=3000)
+    trail = t.target_
+    assert trail["target"]["on"] == "a" and trail["stages"][0]["raw_count"] == 3000
+    assert t.replicates_["count"] == 4
+    with pytest.raises(ValueError, match="randomised sampler"):
+        bkde.EDMD(n_rbf=20, replicates=2).fit(system=pendulum, samples=3000)
+
+
 @pytest.mark.parametrize("flags,keywords", CLI_AND_PYTHON)
 def test_every_dictionary_flag_builds_what_its_keyword_builds(pendulum, tmp_path, flags, keywords):
     import json

@@ -216,6 +216,8 @@ pub struct EdmdRun {
     pub data: DataSource,
     pub dictionary: Dictionary,
     pub model: Koopman,
+    /// The least-squares factor `A` was solved from (replicate 0's with replicates).
+    pub factor: crate::kde::Factor,
     pub validation: Trajectories,
     /// The evaluated model (MAE of both rollouts, ρ(A), predictions).
     pub method: Method,
@@ -393,6 +395,7 @@ pub fn run_with(
         data: fitted.data,
         dictionary,
         model,
+        factor: fitted.factor,
         validation,
         method,
         selection: fitted.selection,
