@@ -70,6 +70,11 @@ def submit_edmd(client: Any, system: SystemLike, estimator: Optional[EDMD] = Non
         raise TypeError(f"bkde.dask shards an EDMD fit, not {type(estimator).__name__}")
     if int(shards) < 1:
         raise ValueError(f"shards must be at least 1, not {shards}")
+    if isinstance(system, System) and system.kind == "function":
+        raise TypeError(
+            f"the system {system.name!r} is made of Python functions and cannot be sent to "
+            "the workers: pass a function that builds it (bkde.dask.fit_edmd(client, "
+            "lambda: System.from_function(...), ...)), so each worker builds its own")
     params = estimator._native_params(_system(system))
     futures = [
         client.submit(shard_factor, system, params, k, int(shards), samples, int(start),

@@ -109,3 +109,22 @@ def test_factors_of_another_run_or_missing_shards_are_refused():
     with pytest.raises(ValueError, match="not a bkde factor file"):
         _bkde.merge_factors([a[0][:100]])
     assert _bkde.merge_plan(3) == ((0, 1), 2)
+
+
+def damped_rotation():
+    """A system of Python functions (a damped rotation, linear: exact in a polynomial
+    dictionary), built on whichever process calls it."""
+    c, s = 0.98 * np.cos(0.1), 0.98 * np.sin(0.1)
+    return bkde.System.from_function(
+        states=["x", "y"], bounds=[(-1, 1), (-1, 1)], dt=0.1,
+        flow_map=lambda x: np.stack([c * x[:, 0] - s * x[:, 1], s * x[:, 0] + c * x[:, 1]], axis=1))
+
+
+def test_a_system_of_python_functions_goes_to_the_workers_as_its_builder(client):
+    est = bkde.EDMD(dictionary="legendre", degree=2, device="cpu")
+    one = bkde.EDMD(dictionary="legendre", degree=2, device="cpu").fit(system=damped_rotation(),
+                                                                       samples=4_000)
+    sharded = bkde.dask.fit_edmd(client, damped_rotation, est, shards=3, samples=4_000)
+    np.testing.assert_allclose(sharded.A, one.A, rtol=0, atol=1e-12)
+    with pytest.raises(TypeError, match="a function that builds it"):
+        bkde.dask.fit_edmd(client, damped_rotation(), bkde.EDMD(), shards=2, samples=4_000)
