@@ -65,7 +65,9 @@ pub struct Args {
     /// Fit A on a saved model's observables instead of a dictionary: DIR is a run directory
     /// or its model/ (the encoder a `bkde run` learned, or a `bkde edmd` dictionary): the
     /// KDE step of that encoder at this run's samples (--shard spreads it over machines).
-    #[arg(long, value_name = "DIR", conflicts_with_all = ["select", "encoder"])]
+    #[arg(long, value_name = "DIR", conflicts_with_all = [
+        "select", "encoder", "dictionary", "rbf", "rbf_centres", "rbf_width", "degree",
+    ])]
     observables: Option<PathBuf>,
     /// Largest polynomial degree (legendre, chebyshev).
     #[arg(long, default_value_t = DEFAULT_DEGREE)]
