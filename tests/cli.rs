@@ -3283,6 +3283,55 @@ fn an_edmd_model_is_read_by_predict_fit_inputs_and_control() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("randomised sampler"), "{}", stderr(&o));
     assert!(!reps.exists());
+    // --target-error: every replicate doubled (appended to its factor) until the bound or
+    // the limit; the trail in metrics.json, the KDE model replicate 0's at the last size.
+    let target = dir.path().join("target");
+    let o = bkde(&[
+        "fit-inputs",
+        "--model",
+        p(&run),
+        "--raw",
+        "6000",
+        "--n-val",
+        "4",
+        "--steps",
+        "10",
+        "--sampler",
+        "sobol",
+        "--target-error",
+        "1e-9",
+        "--target-on",
+        "a",
+        "--max-raw",
+        "24000",
+        "--output-dir",
+        p(&target),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = read_json(&target.join("metrics.json"));
+    let stages: Vec<u64> = m["target_error"]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["raw_count"].as_u64().unwrap())
+        .collect();
+    assert_eq!(stages, [6000, 12000, 24000]);
+    assert_eq!(m["target_error"]["reached"], false);
+    assert_eq!(m["replicates"]["count"], 4);
+    let values: Vec<f64> = m["target_error"]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["value"].as_f64().unwrap())
+        .collect();
+    assert!(
+        values[2] < values[0],
+        "the spread of A shrinks with N: {values:?}"
+    );
+    assert_eq!(
+        m["replicates"]["rows"][0]["n_samples"], m["n_samples"],
+        "the model is replicate 0's at the N chosen"
+    );
     let out = dir.path().join("loop.csv");
     let o = bkde(&[
         "control",

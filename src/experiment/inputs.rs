@@ -37,6 +37,7 @@ use crate::util::progress::Progress;
 use crate::util::timings::Timings;
 
 use super::replicates::{ReplicateFit, Replicates};
+use super::target::{TargetReport, TargetStage};
 
 /// Seed offset of the validation input sequences (from the states' seed).
 const INPUT_SEED_OFFSET: u64 = 0x5eed;
@@ -62,6 +63,10 @@ pub struct InputsConfig {
     /// Fit the KDE model on this many randomisations of the sampler (seeds `seed, seed + 1,
     /// …`) and report the mean ± standard error of its headline numbers; 1: one fit.
     pub replicates: usize,
+    /// Double every replicate's samples (appended to its factor) until their standard error
+    /// is below a bound, as `bkde edmd --target-error` ([`super::target`]; at least two
+    /// replicates). The KDE model reported and saved is replicate 0's at the N chosen.
+    pub target_error: Option<super::target::TargetError>,
     pub halton_start: u64,
     /// Training pairs `(x, u, y)` from a file instead of QMC samples over state × input
     /// ([`crate::data::files`]; `samples` and `halton_start` are then unused).
@@ -99,6 +104,7 @@ impl InputsConfig {
             samples: p.samples,
             sampler: Sampler::default(),
             replicates: 1,
+            target_error: None,
             halton_start: 0,
             data: None,
             kde: KdeOptions::default(),
@@ -137,6 +143,17 @@ impl InputsConfig {
         check_rho_max(self.stabilize)?;
         if self.replicates == 0 {
             return Err(Error::invalid("replicates", 0, "at least 1"));
+        }
+        if let Some(target) = &self.target_error {
+            target.check()?;
+            if self.replicates < 2 {
+                return Err(Error::Conflict {
+                    given: "--target-error with one replicate".into(),
+                    expected: "at least two replicates, whose spread is the error it bounds \
+                               (--replicates 4)"
+                        .into(),
+                });
+            }
         }
         if self.replicates > 1 && !self.sampler.is_randomised() {
             return Err(Error::Conflict {
@@ -180,11 +197,23 @@ impl InputsConfig {
     }
 }
 
-/// The KDE model's replicates: `kde` (replicate 0, fitted on `n0` pairs) and its fits on
-/// the sampler's replicates `1..R` of `source`, each evaluated against `truth`.
+/// A replicate's streamed fit: its factor, the raw indices behind it, the cut-off of its
+/// first size (kept as it grows, as `bkde edmd --target-error` does).
+struct Grown {
+    factor: Factor,
+    raw: u64,
+    rcond: f64,
+}
+
+/// The KDE model's replicates: `kde` (replicate 0, fitted on `n0` pairs, its factor
+/// `first`) and its fits on the sampler's replicates `1..R` of `source`, each evaluated
+/// against `truth`; with a target error every replicate grown by doubling its raw indices
+/// until the target is met or the limit reached. Returns the statistics, the target's
+/// report and, when it grew, replicate 0's method with its samples and raw indices.
 #[allow(clippy::too_many_arguments)]
 fn kde_replicates(
     kde: &InputMethod,
+    first: Grown,
     n0: usize,
     config: &InputsConfig,
     source: PairSource<'_>,
@@ -192,49 +221,117 @@ fn kde_replicates(
     env: &Env,
     truth: Truth<'_>,
     timings: &mut Timings,
-) -> Result<Replicates> {
+) -> Result<(
+    Replicates,
+    Option<TargetReport>,
+    Option<(InputMethod, usize, u64)>,
+)> {
     let (sys, integrator, start) = (setup.sys.as_ref(), &setup.integrator, &config.start);
-    let mut fits = vec![ReplicateFit {
-        seed: config.sampler.seed,
-        n_samples: n0,
-        a: kde.method.a.clone(),
-        diagnostics: kde.diagnostics.clone(),
-        mae: kde.method.mae.clone(),
-    }];
-    for r in 1..config.replicates as u64 {
-        let sampler = config.sampler.replicate(r);
-        let source = PairSource { sampler, ..source };
+    let steps = super::summary_steps(truth.trajectories.n_states());
+    let fit_of = |seed, n_samples, m: &InputMethod| ReplicateFit {
+        seed,
+        n_samples,
+        a: m.method.a.clone(),
+        diagnostics: m.diagnostics.clone(),
+        mae: m.method.mae.clone(),
+    };
+    // Solved from a factor and evaluated as the run's KDE model is.
+    let solve_eval =
+        |f: Factor, rcond: Option<f64>, timings: &mut Timings| -> Result<InputMethod> {
+            let t = Instant::now();
+            let koopman = crate::kde::solve(
+                &f,
+                KdeOptions {
+                    rcond: rcond.or(config.kde.rcond),
+                    ..config.kde
+                },
+            )?;
+            timings.kde_s += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let m = evaluate_fitted(
+                Fitted {
+                    kind: MethodKind::Kde,
+                    obs: Box::new(start.clone()),
+                    koopman,
+                    factor: f,
+                },
+                config,
+                truth,
+            )?;
+            timings.evaluate_s += t.elapsed().as_secs_f64();
+            Ok(m)
+        };
+    // The pairs of `raw` indices of `sampler` from `at`, reduced.
+    let reduce = |sampler: Sampler, samples: SampleRequest, at: u64, timings: &mut Timings| {
+        let source = PairSource {
+            sampler,
+            samples,
+            halton_start: at,
+            ..source
+        };
         let (pairs, _) =
             training_pairs(env.compute, sys, integrator, source, env.progress, timings)?;
         let t = Instant::now();
         let f = factor(env.compute, start, &pairs, config)?;
-        let koopman = crate::kde::solve(&f, config.kde)?;
         timings.kde_s += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let m = evaluate_fitted(
-            Fitted {
-                kind: MethodKind::Kde,
-                obs: Box::new(start.clone()),
-                koopman,
-                factor: f,
-            },
-            config,
-            truth,
-        )?;
-        timings.evaluate_s += t.elapsed().as_secs_f64();
-        fits.push(ReplicateFit {
-            seed: sampler.seed,
-            n_samples: pairs.len(),
-            a: m.method.a,
-            diagnostics: m.diagnostics,
-            mae: m.method.mae,
+        Ok::<_, Error>((f, pairs.raw_count))
+    };
+    let mut grown = vec![first];
+    let mut fits = vec![fit_of(config.sampler.seed, n0, kde)];
+    let mut zero = None;
+    for r in 1..config.replicates as u64 {
+        let sampler = config.sampler.replicate(r);
+        let (f, raw) = reduce(sampler, config.samples, config.halton_start, timings)?;
+        let m = solve_eval(f.clone(), None, timings)?;
+        grown.push(Grown {
+            factor: f.clone(),
+            raw,
+            rcond: m.diagnostics.rcond,
         });
+        fits.push(fit_of(sampler.seed, f.n_samples(), &m));
     }
-    Replicates::of(
-        config.sampler,
-        &fits,
-        &super::summary_steps(truth.trajectories.n_states()),
-    )
+    let mut stats = Replicates::of(config.sampler, &fits, &steps)?;
+    let Some(target) = config.target_error else {
+        return Ok((stats, None, None));
+    };
+    let stage = |g: &Grown, value| TargetStage {
+        raw_count: g.raw,
+        n_samples: g.factor.n_samples(),
+        value,
+    };
+    let mut value = target.measure(&stats)?;
+    let mut stages = vec![stage(&grown[0], value)];
+    while value > target.value
+        && grown
+            .iter()
+            .all(|g| g.raw.saturating_mul(2) <= target.max_raw)
+    {
+        for (r, (g, fit)) in grown.iter_mut().zip(fits.iter_mut()).enumerate() {
+            let sampler = config.sampler.replicate(r as u64);
+            let (extra, raw) = reduce(
+                sampler,
+                SampleRequest::Raw(g.raw),
+                config.halton_start + g.raw,
+                timings,
+            )?;
+            g.factor = g.factor.merge(&extra)?;
+            g.raw += raw;
+            let m = solve_eval(g.factor.clone(), Some(g.rcond), timings)?;
+            *fit = fit_of(sampler.seed, g.factor.n_samples(), &m);
+            if r == 0 {
+                zero = Some((m, g.factor.n_samples(), g.raw));
+            }
+        }
+        stats = Replicates::of(config.sampler, &fits, &steps)?;
+        value = target.measure(&stats)?;
+        stages.push(stage(&grown[0], value));
+    }
+    let report = TargetReport {
+        target,
+        reached: value <= target.value,
+        stages,
+    };
+    Ok((stats, Some(report), zero))
 }
 
 /// The largest eigenvalue modulus a stable pair is asked for, when one is: finite, > 0.
@@ -296,6 +393,8 @@ pub struct InputRun {
     /// The KDE model's replicates, when more than one ran (the run's own KDE model is
     /// replicate 0).
     pub replicates: Option<Replicates>,
+    /// What `--target-error` tried and chose.
+    pub target: Option<super::target::TargetReport>,
     pub timings: Timings,
 }
 
@@ -371,6 +470,11 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
     progress.begin("KDE with inputs (exact solve)", None);
     let kde_factor = factor(compute, start, &train, config)?;
     let kde = crate::kde::solve(&kde_factor, config.kde)?;
+    let first = Grown {
+        factor: kde_factor.clone(),
+        raw: train.raw_count,
+        rcond: kde.diagnostics.rcond,
+    };
     progress.finish();
     timings.kde_s = t.elapsed().as_secs_f64();
     let mut observables = start.clone();
@@ -413,26 +517,36 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
         .collect::<Result<Vec<_>>>()?;
     progress.finish();
     timings.evaluate_s = t.elapsed().as_secs_f64();
-    let replicates = match config.replicates {
-        1 => None,
-        _ => Some(kde_replicates(
-            &methods[0],
-            train.len(),
-            config,
-            source,
-            &setup,
-            env,
-            truth_with_inputs,
-            &mut timings,
-        )?),
+    let mut methods = methods;
+    let (mut n_samples, mut raw_count) = (train.len(), train.raw_count);
+    let (replicates, target) = match config.replicates {
+        1 => (None, None),
+        _ => {
+            let (stats, target, grown) = kde_replicates(
+                &methods[0],
+                first,
+                train.len(),
+                config,
+                source,
+                &setup,
+                env,
+                truth_with_inputs,
+                &mut timings,
+            )?;
+            if let Some((method, n, raw)) = grown {
+                methods[0] = method;
+                (n_samples, raw_count) = (n, raw);
+            }
+            (Some(stats), target)
+        }
     };
     Ok(InputRun {
         config: config.clone(),
         system: config.system.clone(),
         system_params: sys.params(),
         state_names: sys.state_names().iter().map(|s| s.to_string()).collect(),
-        n_samples: train.len(),
-        raw_count: train.raw_count,
+        n_samples,
+        raw_count,
         data,
         integrator: *integrator,
         methods,
@@ -442,6 +556,7 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
         truth,
         inputs,
         replicates,
+        target,
         timings,
     })
 }

@@ -513,6 +513,9 @@ pub struct InputsMetrics<'a> {
     /// The KDE model's replicates (`--replicates R`), as in `bkde edmd`'s metrics.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub replicates: Option<&'a crate::experiment::replicates::Replicates>,
+    /// `--target-error`: as in `bkde edmd`'s metrics.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_error: Option<&'a crate::experiment::target::TargetReport>,
     pub timings: InputTimingsJson,
     pub config: InputsConfigJson,
 }
@@ -552,6 +555,7 @@ impl<'a> InputsMetrics<'a> {
                 .collect(),
             varpro: run.varpro.as_ref(),
             replicates: run.replicates.as_ref(),
+            target_error: run.target.as_ref(),
             timings: InputTimingsJson {
                 pairs_s: t.sample_s + t.flow_s,
                 kde_s: t.kde_s,

@@ -461,6 +461,9 @@ impl Display for InputsSummary<'_> {
         if let Some(r) = &run.replicates {
             write!(f, "{}", ReplicatesTable(r, &run.state_names))?;
         }
+        if let Some(t) = &run.target {
+            write!(f, "{t}")?;
+        }
         let names = &run.state_names;
         write!(
             f,
