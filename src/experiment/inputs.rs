@@ -145,15 +145,7 @@ impl InputsConfig {
             return Err(Error::invalid("replicates", 0, "at least 1"));
         }
         if let Some(target) = &self.target_error {
-            target.check()?;
-            if self.replicates < 2 {
-                return Err(Error::Conflict {
-                    given: "--target-error with one replicate".into(),
-                    expected: "at least two replicates, whose spread is the error it bounds \
-                               (--replicates 4)"
-                        .into(),
-                });
-            }
+            target.check_for(self.replicates)?;
         }
         if self.replicates > 1 && !self.sampler.is_randomised() {
             return Err(Error::Conflict {

@@ -71,6 +71,21 @@ impl TargetError {
         Ok(())
     }
 
+    /// [`TargetError::check`], and at least two replicates (`replicates`), whose spread is
+    /// the error it bounds.
+    pub fn check_for(&self, replicates: usize) -> Result<()> {
+        self.check()?;
+        if replicates < 2 {
+            return Err(Error::Conflict {
+                given: "--target-error with one replicate".into(),
+                expected: "at least two replicates, whose spread is the error it bounds \
+                           (--replicates 4)"
+                    .into(),
+            });
+        }
+        Ok(())
+    }
+
     /// The standard error this target bounds, of `stats`.
     pub fn measure(&self, stats: &Replicates) -> Result<f64> {
         match self.on {

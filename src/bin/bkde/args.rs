@@ -6,6 +6,7 @@ use clap::Args;
 
 use bkde::backend::device::{DeviceChoice, Selected};
 use bkde::backend::gpu::{GpuOptions, GpuPrecision};
+use bkde::experiment::target::{TargetError, TargetOn};
 use bkde::integrate::RkMethod;
 use bkde::sampling::{SampleRequest, Sampler, SamplerKind};
 use bkde::system::SystemSpec;
@@ -38,6 +39,51 @@ pub fn parse_count(s: &str) -> std::result::Result<u64, String> {
         Ok(v as u64)
     } else {
         Err(format!("`{s}` is not a whole number from 1 to 1e12"))
+    }
+}
+
+/// Replicates of a fit and the sampling error they are grown to (`edmd`, `fit-inputs`).
+#[derive(Args, Debug, Clone)]
+pub struct ReplicateArgs {
+    /// Fit the model on R randomisations of the sampler (seeds --sampler-seed, +1, ...) and
+    /// report the mean and standard error of its one-step error, MAE, eigenvalues and the
+    /// spread of A (needs a randomised sampler).
+    /// (Default 1; 4 with --target-error.)
+    #[arg(long)]
+    pub replicates: Option<usize>,
+    /// Double every replicate's samples (appended to its factor, nothing refitted) until the
+    /// replicates' relative standard error of the held-out one-step MAE (or of A: --target-on
+    /// a) is below E, and report the N chosen; the model written is replicate 0's at that N
+    /// (needs a randomised sampler).
+    #[arg(long, value_name = "E")]
+    pub target_error: Option<f64>,
+    /// What --target-error bounds: one-step (the held-out one-step MAE, largest over the
+    /// states) or a (the mean Koopman matrix, Frobenius norm).
+    #[arg(long, value_parser = choice::<TargetOn>(), default_value_t = TargetOn::OneStep)]
+    pub target_on: TargetOn,
+    /// Raw indices per replicate past which --target-error stops doubling (default 2^24;
+    /// scientific notation allowed).
+    #[arg(long, value_name = "N", value_parser = parse_count)]
+    pub max_raw: Option<u64>,
+}
+
+impl ReplicateArgs {
+    /// The target error asked for.
+    pub fn target(&self) -> Option<TargetError> {
+        self.target_error.map(|value| {
+            let mut t = TargetError::new(value);
+            t.on = self.target_on;
+            if let Some(max) = self.max_raw {
+                t.max_raw = max;
+            }
+            t
+        })
+    }
+
+    /// The replicates: as given, else 4 with a target error and 1 without.
+    pub fn count(&self) -> usize {
+        self.replicates
+            .unwrap_or(if self.target_error.is_some() { 4 } else { 1 })
     }
 }
 

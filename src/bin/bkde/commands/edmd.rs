@@ -8,12 +8,11 @@ use std::time::Instant;
 use anyhow::Result;
 
 use crate::args::{
-    choice, parse_count, parse_steps, CountArgs, DataArgs, DeviceArgs, SamplerArgs, SystemArgs,
+    choice, parse_steps, CountArgs, DataArgs, DeviceArgs, ReplicateArgs, SamplerArgs, SystemArgs,
 };
 use crate::progress::Bars;
 use bkde::data::read_states_csv;
 use bkde::experiment::edmd::{self, EdmdConfig, FitOn};
-use bkde::experiment::target::{TargetError, TargetOn};
 use bkde::experiment::{
     DictionaryArgs, DictionaryKind, DictionarySpec, EncoderSpec, Env, SavedObservables, SelectArgs,
     TruthIntegrator, Validation, DEFAULT_DEGREE, DEFAULT_RBF_COUNT, DEFAULT_VALIDATION_SEED,
@@ -35,25 +34,8 @@ pub struct Args {
     count: CountArgs,
     #[command(flatten)]
     sampler: SamplerArgs,
-    /// Fit the model on R randomisations of the sampler (seeds --sampler-seed, +1, ...) and
-    /// report the mean and standard error of its one-step error, MAE, eigenvalues and the
-    /// spread of A (needs a randomised sampler).
-    /// (Default 1; 4 with --target-error.)
-    #[arg(long)]
-    replicates: Option<usize>,
-    /// Double every replicate's samples (appended to its fit, nothing refitted) until the
-    /// replicates' relative standard error of the held-out one-step MAE (or of A: --target-on
-    /// a) is below E, and report the N chosen (needs a randomised sampler).
-    #[arg(long, value_name = "E")]
-    target_error: Option<f64>,
-    /// What --target-error bounds: one-step (the held-out one-step MAE, largest over the
-    /// states) or a (the mean Koopman matrix, Frobenius norm).
-    #[arg(long, value_parser = choice::<TargetOn>(), default_value_t = TargetOn::OneStep)]
-    target_on: TargetOn,
-    /// Raw indices per replicate past which --target-error stops doubling (default 2^24;
-    /// scientific notation allowed).
-    #[arg(long, value_name = "N", value_parser = parse_count)]
-    max_raw: Option<u64>,
+    #[command(flatten)]
+    replicates: ReplicateArgs,
     /// The dictionary: rbf (Gaussian RBFs, --rbf*), thin-plate (thin-plate splines r^2 ln r
     /// at the RBF centres, no width), legendre or chebyshev (orthogonal polynomials on the
     /// state box, --degree, --index-set), or legendre+rbf, legendre+thin-plate,
@@ -326,17 +308,8 @@ fn config_of(a: &Args) -> Result<EdmdConfig> {
         config.samples = r;
     }
     config.sampler = a.sampler.sampler();
-    config.target_error = a.target_error.map(|value| {
-        let mut t = TargetError::new(value);
-        t.on = a.target_on;
-        if let Some(max) = a.max_raw {
-            t.max_raw = max;
-        }
-        t
-    });
-    config.replicates = a
-        .replicates
-        .unwrap_or(if a.target_error.is_some() { 4 } else { 1 });
+    config.target_error = a.replicates.target();
+    config.replicates = a.replicates.count();
     let select = a.select.then(|| {
         let mut s = SelectArgs::default();
         s.degrees = a.select_degrees.clone();

@@ -7,10 +7,9 @@ use std::time::Instant;
 
 use anyhow::Result;
 
-use crate::args::{choice, parse_steps, CountArgs, DeviceArgs, SamplerArgs};
+use crate::args::{choice, parse_steps, CountArgs, DeviceArgs, ReplicateArgs, SamplerArgs};
 use crate::progress::Bars;
 use bkde::experiment::inputs::{self, InputsConfig};
-use bkde::experiment::target::{TargetError, TargetOn};
 use bkde::experiment::Env;
 use bkde::integrate::RkMethod;
 use bkde::kde::{KdeOptions, Solver};
@@ -31,24 +30,8 @@ pub struct Args {
     count: CountArgs,
     #[command(flatten)]
     sampler: SamplerArgs,
-    /// Fit the KDE model on R randomisations of the sampler (seeds --sampler-seed, +1, ...)
-    /// and report the mean and standard error of its one-step error, MAE, eigenvalues and
-    /// the spread of A (needs a randomised sampler).
-    /// (Default 1; 4 with --target-error.)
-    #[arg(long)]
-    replicates: Option<usize>,
-    /// Double every replicate's samples (appended to its factor, nothing refitted) until the
-    /// replicates' relative standard error of the one-step MAE under the validation inputs
-    /// (or of A: --target-on a) is below E, and report the N chosen; the KDE model written
-    /// is replicate 0's at that N (needs a randomised sampler).
-    #[arg(long, value_name = "E")]
-    target_error: Option<f64>,
-    /// What --target-error bounds: one-step or a.
-    #[arg(long, value_parser = choice::<TargetOn>(), default_value_t = TargetOn::OneStep)]
-    target_on: TargetOn,
-    /// Raw indices per replicate past which --target-error stops doubling (default 2^24).
-    #[arg(long, value_name = "N", value_parser = crate::args::parse_count)]
-    max_raw: Option<u64>,
+    #[command(flatten)]
+    replicates: ReplicateArgs,
     /// First Halton index.
     #[arg(long, default_value_t = 0)]
     halton_start: u64,
@@ -140,17 +123,8 @@ pub fn exec(a: Args) -> Result<()> {
     }
     config.halton_start = a.halton_start;
     config.sampler = a.sampler.sampler();
-    config.target_error = a.target_error.map(|value| {
-        let mut t = TargetError::new(value);
-        t.on = a.target_on;
-        if let Some(max) = a.max_raw {
-            t.max_raw = max;
-        }
-        t
-    });
-    config.replicates = a
-        .replicates
-        .unwrap_or(if a.target_error.is_some() { 4 } else { 1 });
+    config.target_error = a.replicates.target();
+    config.replicates = a.replicates.count();
     config.data = a.pairs.clone().map(bkde::data::DataFile::Pairs);
     config.kde = KdeOptions {
         solver: a.solver,
