@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use super::replicates::{ReplicateFit, Replicates};
 use super::select::{select, Holdout, SelectOptions, Selection};
-use super::target::{TargetError, TargetReport, TargetStage};
+use super::target::{TargetError, TargetReport};
 use super::{
     evaluate, evaluate_stable, validation_truth_with, DictionarySpec, Env, Method, MethodKind,
     Setup, Truth, TruthIntegrator, Validation, VarproSummary, DEFAULT_VALIDATION_SEED,
@@ -259,6 +259,12 @@ impl EdmdRun {
     }
 }
 
+impl super::target::Growing for EdmdFit {
+    fn size(&self) -> (u64, usize) {
+        (self.raw_count, self.n_samples)
+    }
+}
+
 /// A fitted EDMD model before any validation ([`fit_model`]): what a front-end that
 /// evaluates on its own data (the Python package) keeps.
 #[derive(Debug, Clone)]
@@ -432,30 +438,14 @@ fn replicate_all(
     let mut stats = replicate_stats(&config, &fits, validation, &steps, timings)?;
     let mut report = None;
     if let Some(target) = config.target_error {
-        let stage = |fits: &[EdmdFit], value: f64| TargetStage {
-            raw_count: fits[0].raw_count,
-            n_samples: fits[0].n_samples,
-            value,
-        };
-        let mut value = target.measure(&stats)?;
-        let mut stages = vec![stage(&fits, value)];
-        while value > target.value
-            && fits
-                .iter()
-                .all(|f| f.raw_count.saturating_mul(2) <= target.max_raw)
-        {
-            for f in &mut fits {
-                grow(f, setup, env, timings)?;
-            }
-            stats = replicate_stats(&config, &fits, validation, &steps, timings)?;
-            value = target.measure(&stats)?;
-            stages.push(stage(&fits, value));
-        }
-        report = Some(TargetReport {
-            target,
-            reached: value <= target.value,
-            stages,
-        });
+        let (grown, trail) = target.grow(
+            &mut fits,
+            stats,
+            &mut |_, f, timings| grow(f, setup, env, timings),
+            &mut |fits, timings| replicate_stats(&config, fits, validation, &steps, timings),
+            timings,
+        )?;
+        (stats, report) = (grown, Some(trail));
     }
     Ok((fits.swap_remove(0), Some(stats), report))
 }
@@ -532,39 +522,29 @@ fn grow(f: &mut EdmdFit, setup: &Setup, env: &Env, timings: &mut Timings) -> Res
     Ok(())
 }
 
-/// [`fit_model`] on a built `setup`, adding to `timings` (with `merged`: solving its factor).
-fn fit_on(
+/// The pairs in memory, their raw indices and where they came from: a file's, or those the
+/// selection, the dictionary's training or trajectory data need; `None` for QMC pairs
+/// without them (the fit streams those).
+fn held_pairs(
     config: &EdmdConfig,
     setup: &Setup,
     compute: &dyn Compute,
     progress: &dyn Progress,
-    mut timings: Timings,
-    merged: Option<&super::merged::Merged>,
-) -> Result<EdmdFit> {
-    if let Some(m) = merged {
-        // `merged` checked it against `config` ([`super::shard::merged`]).
-        timings.reduce_s += m.report.merge_s;
-    }
+    timings: &mut Timings,
+) -> Result<Option<(Vec<f64>, Vec<f64>, u64, DataSource)>> {
     let sys = setup.sys.as_ref();
-    let kde = config.kde;
     let steps = config
         .steps
         .unwrap_or(defaults(&config.system).validation.1);
-    let (mut dictionary_spec, mut kde) = (config.dictionary.clone(), kde);
-    let mut selection = None;
-    // The pairs in memory: a file's, or those the selection or trajectory data need; else
-    // (QMC pairs without selection) the fit streams them.
-    let held: Option<(Vec<f64>, Vec<f64>, u64, DataSource)> = match (&config.data, config.fit_data)
-    {
+    Ok(match (&config.data, config.fit_data) {
         (Some(file), _) => {
-            let data =
-                file.read_timed(sys.state_names(), &[], sys.bounds(), progress, &mut timings)?;
+            let data = file.read_timed(sys.state_names(), &[], sys.bounds(), progress, timings)?;
             Some((data.pairs.x, data.pairs.fx, 0, data.source))
         }
         (None, FitOn::Qmc) => match config.select.is_some() || config.train.steps > 0 {
             false => None,
             true => {
-                let (samples, fx) = qmc_pairs(config, setup, compute, progress, &mut timings)?;
+                let (samples, fx) = qmc_pairs(config, setup, compute, progress, timings)?;
                 let source = DataSource::qmc(samples.len());
                 Some((samples.states, fx, samples.raw_count, source))
             }
@@ -574,7 +554,7 @@ fn fit_on(
                 return Err(select_needs_qmc());
             }
             // As many pairs as the QMC set has points, from seeded trajectories.
-            let samples = qmc_samples(config, setup, compute, progress, &mut timings)?;
+            let samples = qmc_samples(config, setup, compute, progress, timings)?;
             let t = Instant::now();
             progress.begin("training trajectories", None);
             let seed = config.validation.seed() ^ FIT_SEED_OFFSET;
@@ -592,7 +572,26 @@ fn fit_on(
             };
             Some((data.x, data.fx, samples.raw_count, source))
         }
-    };
+    })
+}
+
+/// [`fit_model`] on a built `setup`, adding to `timings` (with `merged`: solving its factor).
+fn fit_on(
+    config: &EdmdConfig,
+    setup: &Setup,
+    compute: &dyn Compute,
+    progress: &dyn Progress,
+    mut timings: Timings,
+    merged: Option<&super::merged::Merged>,
+) -> Result<EdmdFit> {
+    if let Some(m) = merged {
+        // `merged` checked it against `config` ([`super::shard::merged`]).
+        timings.reduce_s += m.report.merge_s;
+    }
+    let sys = setup.sys.as_ref();
+    let (mut dictionary_spec, mut kde) = (config.dictionary.clone(), config.kde);
+    let mut selection = None;
+    let held = held_pairs(config, setup, compute, progress, &mut timings)?;
     if let (Some(opts), Some((x, fx, ..))) = (&config.select, &held) {
         let s = select(compute, setup, x, fx, opts, kde.solver, progress)?;
         dictionary_spec = s.choice().dictionary.clone();

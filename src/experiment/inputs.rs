@@ -37,7 +37,7 @@ use crate::util::progress::Progress;
 use crate::util::timings::Timings;
 
 use super::replicates::{ReplicateFit, Replicates};
-use super::target::{TargetReport, TargetStage};
+use super::target::TargetReport;
 
 /// Seed offset of the validation input sequences (from the states' seed).
 const INPUT_SEED_OFFSET: u64 = 0x5eed;
@@ -190,140 +190,158 @@ impl InputsConfig {
 }
 
 /// A replicate's streamed fit: its factor, the raw indices behind it, the cut-off of its
-/// first size (kept as it grows, as `bkde edmd --target-error` does).
+/// first size (kept as it grows, as `bkde edmd --target-error` does), and its numbers.
 struct Grown {
     factor: Factor,
     raw: u64,
     rcond: f64,
+    fit: ReplicateFit,
 }
 
-/// The KDE model's replicates: `kde` (replicate 0, fitted on `n0` pairs, its factor
-/// `first`) and its fits on the sampler's replicates `1..R` of `source`, each evaluated
-/// against `truth`; with a target error every replicate grown by doubling its raw indices
-/// until the target is met or the limit reached. Returns the statistics, the target's
-/// report and, when it grew, replicate 0's method with its samples and raw indices.
-#[allow(clippy::too_many_arguments)]
-fn kde_replicates(
-    kde: &InputMethod,
-    first: Grown,
-    n0: usize,
-    config: &InputsConfig,
-    source: PairSource<'_>,
-    setup: &Setup,
-    env: &Env,
-    truth: Truth<'_>,
-    timings: &mut Timings,
-) -> Result<(
-    Replicates,
-    Option<TargetReport>,
-    Option<(InputMethod, usize, u64)>,
-)> {
-    let (sys, integrator, start) = (setup.sys.as_ref(), &setup.integrator, &config.start);
-    let steps = super::summary_steps(truth.trajectories.n_states());
-    let fit_of = |seed, n_samples, m: &InputMethod| ReplicateFit {
+impl super::target::Growing for Grown {
+    fn size(&self) -> (u64, usize) {
+        (self.raw, self.factor.n_samples())
+    }
+}
+
+/// What fits a replicate of the KDE model with inputs: its pairs reduced, solved and
+/// evaluated as the run's KDE model is.
+struct ReplicateFitter<'a> {
+    config: &'a InputsConfig,
+    source: PairSource<'a>,
+    setup: &'a Setup,
+    env: &'a Env<'a>,
+    truth: Truth<'a>,
+}
+
+impl ReplicateFitter<'_> {
+    /// The factor of the pairs of `samples` of `sampler` from index `at`, and the raw
+    /// indices drawn.
+    fn reduce(
+        &self,
+        sampler: Sampler,
+        samples: SampleRequest,
+        at: u64,
+        timings: &mut Timings,
+    ) -> Result<(Factor, u64)> {
+        let (sys, integrator) = (self.setup.sys.as_ref(), &self.setup.integrator);
+        let source = PairSource {
+            sampler,
+            samples,
+            halton_start: at,
+            ..self.source
+        };
+        let env = self.env;
+        let (pairs, _) =
+            training_pairs(env.compute, sys, integrator, source, env.progress, timings)?;
+        let t = Instant::now();
+        let f = factor(env.compute, &self.config.start, &pairs, self.config)?;
+        timings.kde_s += t.elapsed().as_secs_f64();
+        Ok((f, pairs.raw_count))
+    }
+
+    /// `f` solved (at `rcond`, else the configuration's) and evaluated.
+    fn solve(&self, f: Factor, rcond: Option<f64>, timings: &mut Timings) -> Result<InputMethod> {
+        let c = self.config;
+        let t = Instant::now();
+        let opts = KdeOptions {
+            rcond: rcond.or(c.kde.rcond),
+            ..c.kde
+        };
+        let koopman = crate::kde::solve(&f, opts)?;
+        timings.kde_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let fitted = Fitted {
+            kind: MethodKind::Kde,
+            obs: Box::new(c.start.clone()),
+            koopman,
+            factor: f,
+        };
+        let m = evaluate_fitted(fitted, c, self.truth)?;
+        timings.evaluate_s += t.elapsed().as_secs_f64();
+        Ok(m)
+    }
+}
+
+/// A replicate's numbers from its evaluated method.
+fn replicate_fit(seed: u64, n_samples: usize, m: &InputMethod) -> ReplicateFit {
+    ReplicateFit {
         seed,
         n_samples,
         a: m.method.a.clone(),
         diagnostics: m.diagnostics.clone(),
         mae: m.method.mae.clone(),
-    };
-    // Solved from a factor and evaluated as the run's KDE model is.
-    let solve_eval =
-        |f: Factor, rcond: Option<f64>, timings: &mut Timings| -> Result<InputMethod> {
-            let t = Instant::now();
-            let koopman = crate::kde::solve(
-                &f,
-                KdeOptions {
-                    rcond: rcond.or(config.kde.rcond),
-                    ..config.kde
-                },
-            )?;
-            timings.kde_s += t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let m = evaluate_fitted(
-                Fitted {
-                    kind: MethodKind::Kde,
-                    obs: Box::new(start.clone()),
-                    koopman,
-                    factor: f,
-                },
-                config,
-                truth,
-            )?;
-            timings.evaluate_s += t.elapsed().as_secs_f64();
-            Ok(m)
-        };
-    // The pairs of `raw` indices of `sampler` from `at`, reduced.
-    let reduce = |sampler: Sampler, samples: SampleRequest, at: u64, timings: &mut Timings| {
-        let source = PairSource {
-            sampler,
-            samples,
-            halton_start: at,
-            ..source
-        };
-        let (pairs, _) =
-            training_pairs(env.compute, sys, integrator, source, env.progress, timings)?;
-        let t = Instant::now();
-        let f = factor(env.compute, start, &pairs, config)?;
-        timings.kde_s += t.elapsed().as_secs_f64();
-        Ok::<_, Error>((f, pairs.raw_count))
-    };
-    let mut grown = vec![first];
-    let mut fits = vec![fit_of(config.sampler.seed, n0, kde)];
-    let mut zero = None;
+    }
+}
+
+/// The KDE model's replicates (none with `replicates = 1`): `kde` (replicate 0, its factor
+/// and raw indices `first`) and its fits on the sampler's replicates `1..R`, each evaluated
+/// against the fitter's truth; with a target error every replicate grown by doubling its
+/// raw indices ([`super::target::TargetError::grow`]). Returns the statistics, the
+/// target's report and, when it grew, replicate 0's method with its samples and raw
+/// indices.
+fn kde_replicates(
+    kde: &InputMethod,
+    first: (Factor, u64),
+    fitter: &ReplicateFitter<'_>,
+    timings: &mut Timings,
+) -> Result<(
+    Option<Replicates>,
+    Option<TargetReport>,
+    Option<(InputMethod, usize, u64)>,
+)> {
+    let config = fitter.config;
+    if config.replicates <= 1 {
+        return Ok((None, None, None));
+    }
+    let steps = super::summary_steps(fitter.truth.trajectories.n_states());
+    let (factor0, raw0) = first;
+    let mut reps = vec![Grown {
+        fit: replicate_fit(config.sampler.seed, factor0.n_samples(), kde),
+        factor: factor0,
+        raw: raw0,
+        rcond: kde.diagnostics.rcond,
+    }];
     for r in 1..config.replicates as u64 {
         let sampler = config.sampler.replicate(r);
-        let (f, raw) = reduce(sampler, config.samples, config.halton_start, timings)?;
-        let m = solve_eval(f.clone(), None, timings)?;
-        grown.push(Grown {
-            factor: f.clone(),
+        let (f, raw) = fitter.reduce(sampler, config.samples, config.halton_start, timings)?;
+        let m = fitter.solve(f.clone(), None, timings)?;
+        reps.push(Grown {
+            fit: replicate_fit(sampler.seed, f.n_samples(), &m),
+            factor: f,
             raw,
             rcond: m.diagnostics.rcond,
         });
-        fits.push(fit_of(sampler.seed, f.n_samples(), &m));
     }
-    let mut stats = Replicates::of(config.sampler, &fits, &steps)?;
+    let of = |reps: &[Grown]| {
+        let fits: Vec<ReplicateFit> = reps.iter().map(|g| g.fit.clone()).collect();
+        Replicates::of(config.sampler, &fits, &steps)
+    };
+    let stats = of(&reps)?;
     let Some(target) = config.target_error else {
-        return Ok((stats, None, None));
+        return Ok((Some(stats), None, None));
     };
-    let stage = |g: &Grown, value| TargetStage {
-        raw_count: g.raw,
-        n_samples: g.factor.n_samples(),
-        value,
-    };
-    let mut value = target.measure(&stats)?;
-    let mut stages = vec![stage(&grown[0], value)];
-    while value > target.value
-        && grown
-            .iter()
-            .all(|g| g.raw.saturating_mul(2) <= target.max_raw)
-    {
-        for (r, (g, fit)) in grown.iter_mut().zip(fits.iter_mut()).enumerate() {
+    let mut zero = None;
+    let (stats, report) = target.grow(
+        &mut reps,
+        stats,
+        &mut |r, g, timings| {
             let sampler = config.sampler.replicate(r as u64);
-            let (extra, raw) = reduce(
-                sampler,
-                SampleRequest::Raw(g.raw),
-                config.halton_start + g.raw,
-                timings,
-            )?;
+            let at = config.halton_start + g.raw;
+            let (extra, raw) = fitter.reduce(sampler, SampleRequest::Raw(g.raw), at, timings)?;
             g.factor = g.factor.merge(&extra)?;
             g.raw += raw;
-            let m = solve_eval(g.factor.clone(), Some(g.rcond), timings)?;
-            *fit = fit_of(sampler.seed, g.factor.n_samples(), &m);
+            let m = fitter.solve(g.factor.clone(), Some(g.rcond), timings)?;
+            g.fit = replicate_fit(sampler.seed, g.factor.n_samples(), &m);
             if r == 0 {
                 zero = Some((m, g.factor.n_samples(), g.raw));
             }
-        }
-        stats = Replicates::of(config.sampler, &fits, &steps)?;
-        value = target.measure(&stats)?;
-        stages.push(stage(&grown[0], value));
-    }
-    let report = TargetReport {
-        target,
-        reached: value <= target.value,
-        stages,
-    };
-    Ok((stats, Some(report), zero))
+            Ok(())
+        },
+        &mut |reps, _| of(reps),
+        timings,
+    )?;
+    Ok((Some(stats), Some(report), zero))
 }
 
 /// The largest eigenvalue modulus a stable pair is asked for, when one is: finite, > 0.
@@ -462,11 +480,7 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
     progress.begin("KDE with inputs (exact solve)", None);
     let kde_factor = factor(compute, start, &train, config)?;
     let kde = crate::kde::solve(&kde_factor, config.kde)?;
-    let first = Grown {
-        factor: kde_factor.clone(),
-        raw: train.raw_count,
-        rcond: kde.diagnostics.rcond,
-    };
+    let first = (kde_factor.clone(), train.raw_count);
     progress.finish();
     timings.kde_s = t.elapsed().as_secs_f64();
     let mut observables = start.clone();
@@ -503,34 +517,27 @@ pub fn run(config: &InputsConfig, env: &Env) -> Result<InputRun> {
         trajectories: &truth,
         inputs: Some(&inputs),
     };
-    let methods = fitted
+    let mut methods = fitted
         .into_iter()
         .map(|f| evaluate_fitted(f, config, truth_with_inputs))
         .collect::<Result<Vec<_>>>()?;
     progress.finish();
     timings.evaluate_s = t.elapsed().as_secs_f64();
-    let mut methods = methods;
-    let (mut n_samples, mut raw_count) = (train.len(), train.raw_count);
-    let (replicates, target) = match config.replicates {
-        1 => (None, None),
-        _ => {
-            let (stats, target, grown) = kde_replicates(
-                &methods[0],
-                first,
-                train.len(),
-                config,
-                source,
-                &setup,
-                env,
-                truth_with_inputs,
-                &mut timings,
-            )?;
-            if let Some((method, n, raw)) = grown {
-                methods[0] = method;
-                (n_samples, raw_count) = (n, raw);
-            }
-            (Some(stats), target)
+    let fitter = ReplicateFitter {
+        config,
+        source,
+        setup: &setup,
+        env,
+        truth: truth_with_inputs,
+    };
+    let (replicates, target, grown) = kde_replicates(&methods[0], first, &fitter, &mut timings)?;
+    // With a target error, the KDE model is replicate 0's at the N chosen.
+    let (n_samples, raw_count) = match grown {
+        Some((method, n, raw)) => {
+            methods[0] = method;
+            (n, raw)
         }
+        None => (train.len(), train.raw_count),
     };
     Ok(InputRun {
         config: config.clone(),

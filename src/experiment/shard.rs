@@ -213,11 +213,12 @@ pub fn merged(config: &EdmdConfig, file: &FactorFile, name: &str, merge_s: f64) 
     let whole = shard_range(config)?;
     file.check_complete(name)?;
     let (setup, _, identity) = prepare(config)?;
-    let mut expected = file.clone();
-    expected.header.identity = identity;
-    expected.header.whole = [whole.start, whole.end];
-    expected.header.bkde_version = env!("CARGO_PKG_VERSION").to_string();
-    expected.check_together("this configuration", file, name)?;
+    // This configuration's header: the file's, with what the configuration determines.
+    let mut expected = file.header.clone();
+    expected.identity = identity;
+    expected.whole = [whole.start, whole.end];
+    expected.bkde_version = env!("CARGO_PKG_VERSION").to_string();
+    expected.check_together("this configuration", &file.header, name)?;
     let h = &file.header;
     crate::fit::check_sample_count(
         usize::try_from(h.rows).unwrap_or(usize::MAX),

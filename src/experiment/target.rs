@@ -15,6 +15,7 @@ use serde::Serialize;
 
 use super::replicates::Replicates;
 use crate::error::{Error, Result};
+use crate::util::timings::Timings;
 
 crate::choice! {
     /// Which standard error `--target-error` bounds.
@@ -105,6 +106,58 @@ impl TargetError {
                 Ok((sum / (r * (r - 1.0))).sqrt())
             }
         }
+    }
+}
+
+/// The replicates of a fit, as a target error grows them ([`TargetError::grow`]).
+pub trait Growing {
+    /// Raw indices and accepted samples behind it.
+    fn size(&self) -> (u64, usize);
+}
+
+impl TargetError {
+    /// Doubles every replicate (`grow(r, replicate, timings)`, which appends the next raw
+    /// indices of replicate `r`'s sampler) until the standard error of their statistics
+    /// (`stats(replicates, timings)`, starting from `first`) is below the target, or a
+    /// doubling would pass `max_raw`. Returns the last statistics and every size tried.
+    /// The one loop of `bkde edmd --target-error` and `bkde fit-inputs --target-error`.
+    pub fn grow<T: Growing>(
+        &self,
+        replicates: &mut [T],
+        first: Replicates,
+        grow: &mut dyn FnMut(usize, &mut T, &mut Timings) -> Result<()>,
+        stats: &mut dyn FnMut(&[T], &mut Timings) -> Result<Replicates>,
+        timings: &mut Timings,
+    ) -> Result<(Replicates, TargetReport)> {
+        let stage = |reps: &[T], value| {
+            let (raw_count, n_samples) = reps[0].size();
+            TargetStage {
+                raw_count,
+                n_samples,
+                value,
+            }
+        };
+        let mut current = first;
+        let mut value = self.measure(&current)?;
+        let mut stages = vec![stage(replicates, value)];
+        while value > self.value
+            && replicates
+                .iter()
+                .all(|r| r.size().0.saturating_mul(2) <= self.max_raw)
+        {
+            for (r, rep) in replicates.iter_mut().enumerate() {
+                grow(r, rep, timings)?;
+            }
+            current = stats(replicates, timings)?;
+            value = self.measure(&current)?;
+            stages.push(stage(replicates, value));
+        }
+        let report = TargetReport {
+            target: *self,
+            reached: value <= self.value,
+            stages,
+        };
+        Ok((current, report))
     }
 }
 

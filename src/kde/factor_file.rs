@@ -159,6 +159,22 @@ impl FactorHeader {
         }
     }
 
+    /// An error unless `other` (named `other_name`) describes shards of the same run as
+    /// this header (named `name`): every identity key, the precision, the whole range and
+    /// the shard count equal; the error names the first key that differs.
+    pub fn check_together(&self, name: &str, other: &FactorHeader, other_name: &str) -> Result<()> {
+        match first_difference(self, other) {
+            None => Ok(()),
+            Some((key, a, b)) => Err(Error::Conflict {
+                given: format!("{other_name} with {key} = {b}"),
+                expected: format!(
+                    "{key} = {a}, as in {name}: only shards of one run merge (the same \
+                     configuration, bkde version and shard count)"
+                ),
+            }),
+        }
+    }
+
     /// Whether it holds every shard of the run.
     pub fn is_complete(&self) -> bool {
         self.first == 0 && self.last == self.shards
@@ -277,19 +293,9 @@ impl FactorFile {
     }
 
     /// An error unless `other` (named `other_name`) belongs to the same run as this file
-    /// (named `name`): every identity key, the precision, the whole range and the shard
-    /// count equal.
+    /// (named `name`): [`FactorHeader::check_together`].
     pub fn check_together(&self, name: &str, other: &FactorFile, other_name: &str) -> Result<()> {
-        match first_difference(&self.header, &other.header) {
-            None => Ok(()),
-            Some((key, a, b)) => Err(Error::Conflict {
-                given: format!("{other_name} with {key} = {b}"),
-                expected: format!(
-                    "{key} = {a}, as in {name}: only shards of one run merge (the same \
-                     configuration, bkde version and shard count)"
-                ),
-            }),
-        }
+        self.header.check_together(name, &other.header, other_name)
     }
 
     /// The file of this file's shards followed by `later`'s: they must belong together and
